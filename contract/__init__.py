@@ -1,0 +1,9 @@
+"""gammapilot's shared contract: pose math, the observation/action spec, the wire format.
+
+Every other package imports this one; it depends on numpy and safetensors only.
+"""
+
+from contract.errors import ContractError, ErrorCode
+from contract.spec import PolicySpec, validate_observation
+
+__all__ = ["ContractError", "ErrorCode", "PolicySpec", "validate_observation"]

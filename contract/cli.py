@@ -1,0 +1,126 @@
+"""`gammapilot spec` and `gammapilot wire`: the contract, printed and checked from the shell.
+
+`wire example` writes valid request/response/error messages and `wire check` decodes a message
+file, so someone writing a client in another language can test their bytes against ours.
+"""
+
+from __future__ import annotations
+
+import argparse
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("spec", help="print the observation/action spec as JSON")
+    p.add_argument("--height", type=int, default=128, help="image height [px] (default 128)")
+    p.add_argument("--width", type=int, default=128, help="image width [px] (default 128)")
+    p.add_argument("--horizon", type=int, default=10, help="action horizon N (default 10)")
+    p.set_defaults(func=_spec)
+
+    w = sub.add_parser("wire", help="write example wire messages or check a message file")
+    wsub = w.add_subparsers(dest="wire_command", metavar="ACTION", required=True)
+    e = wsub.add_parser("example", help="write an example request, response and error reply")
+    e.add_argument("--out-dir", default="runs/wire-examples", help="folder to write into")
+    e.add_argument("--batch", type=int, default=1, help="batch size B (default 1)")
+    e.add_argument("--height", type=int, default=128, help="image height [px]")
+    e.add_argument("--width", type=int, default=128, help="image width [px]")
+    e.add_argument("--seed", type=int, default=0, help="random seed of the example content")
+    e.set_defaults(func=_example)
+    c = wsub.add_parser("check", help="decode a message file and report what it holds")
+    c.add_argument("path", help="a request, response or error-reply file")
+    c.add_argument(
+        "--kind", choices=["auto", "request", "response", "error"], default="auto",
+        help="what the file should be (default: tell from its content)",
+    )
+    c.set_defaults(func=_check)
+
+
+def _spec(args: argparse.Namespace) -> int:
+    from contract.spec import PolicySpec
+
+    spec = PolicySpec(height=args.height, width=args.width, action_horizon=args.horizon)
+    print(spec.to_json())
+    return 0
+
+
+def example_observation(batch: int, height: int, width: int, seed: int) -> dict:
+    """A valid, plausible observation: textured RGB, depth around 10 cm, a disc mask, a pose."""
+    import numpy as np
+
+    rng = np.random.default_rng(seed)
+    yy, xx = np.mgrid[0:height, 0:width]
+    disc = ((yy - height / 2) ** 2 + (xx - width / 2) ** 2) < (min(height, width) / 4) ** 2
+    q = rng.normal(size=(batch, 4))
+    q /= np.linalg.norm(q, axis=1, keepdims=True)
+    return {
+        "rgb": rng.integers(0, 256, size=(batch, height, width, 3), dtype=np.uint8),
+        "depth": (0.10 + 0.01 * rng.random((batch, height, width))).astype(np.float32),
+        "mask": np.broadcast_to(disc, (batch, height, width)).astype(np.uint8),
+        "pose": np.concatenate([rng.normal(0, 0.02, (batch, 3)) + [0, 0, 0.07], q], 1).astype(
+            np.float32
+        ),
+    }
+
+
+def _example(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    import numpy as np
+
+    from contract import ContractError, ErrorCode
+    from contract.atomic import atomic_write_bytes
+    from contract.wire import encode_error, encode_request, encode_response
+
+    if args.batch < 1:
+        raise ValueError(f"--batch must be >= 1, got {args.batch}")
+    out = Path(args.out_dir)
+    obs = example_observation(args.batch, args.height, args.width, args.seed)
+    rid = f"example-{args.seed}"
+    delta = np.zeros((args.batch, 7), np.float32)
+    delta[:, 0] = 0.01
+    std = np.full((args.batch, 7), 0.002, np.float32)
+    files = {
+        "request.safetensors": encode_request(obs, request_id=rid),
+        "response.safetensors": encode_response(delta, std, rid, "example-model"),
+        "error.json": encode_error(
+            ContractError(ErrorCode.BAD_SHAPE, "expected shape [128, 128, 3], got [64, 64, 3]",
+                          "rgb"), rid
+        ),
+    }
+    for name, data in files.items():
+        atomic_write_bytes(out / name, data)
+        print(f"wrote {out / name} ({len(data)} bytes)")
+    return 0
+
+
+def _check(args: argparse.Namespace) -> int:
+    import json
+    import sys
+    from pathlib import Path
+
+    from contract import ContractError
+    from contract.wire import decode_error, decode_request, decode_response, peek_kind
+
+    data = Path(args.path).read_bytes()
+    kind = args.kind
+    if kind == "auto":
+        kind = peek_kind(data)
+        kind = kind if kind in ("error", "response") else "request"
+    try:
+        if kind == "request":
+            req = decode_request(data)
+            shapes = {k: f"{v.dtype.name}{list(v.shape)}" for k, v in req.obs.items()}
+            print(json.dumps({"kind": "request", "request_id": req.request_id, "tensors": shapes}))
+        elif kind == "response":
+            res = decode_response(data)
+            print(json.dumps({
+                "kind": "response", "request_id": res.request_id,
+                "model_version": res.model_version, "delta": res.delta.tolist(),
+                "std": res.std.tolist(),
+            }))
+        else:
+            err = decode_error(data)
+            print(json.dumps({"kind": "error", **err.__dict__}))
+    except ContractError as e:
+        print(f"invalid {kind}: [{e.code.value}] {e}", file=sys.stderr)
+        return 1
+    return 0

@@ -1,0 +1,48 @@
+"""Zenoh key expressions of the service and the rollout telemetry (docs/wire.md lists them)."""
+
+from __future__ import annotations
+
+import re
+
+DEFAULT_NAMESPACE = "default"
+_CHUNK = re.compile(r"^[A-Za-z0-9_.\-]{1,64}$")
+
+
+def check_chunk(value: str, what: str) -> str:
+    """A namespace, instance or run name: 1-64 of [A-Za-z0-9_.-], so no wildcards or slashes."""
+    if not isinstance(value, str) or not _CHUNK.match(value):
+        raise ValueError(
+            f"{what}: {value!r} must be 1-64 characters of letters, digits, '_', '.', '-'"
+        )
+    return value
+
+
+def infer_key(namespace: str = DEFAULT_NAMESPACE) -> str:
+    """Queryable: wire request in, wire response (or error reply) out."""
+    return f"gammapilot/{check_chunk(namespace, 'namespace')}/policy/infer"
+
+
+def info_key(namespace: str = DEFAULT_NAMESPACE) -> str:
+    """Queryable: JSON model card."""
+    return f"gammapilot/{check_chunk(namespace, 'namespace')}/policy/info"
+
+
+def alive_key(namespace: str = DEFAULT_NAMESPACE, instance: str | None = None) -> str:
+    """Liveliness token of one replica, or (instance None) the wildcard matching all of them."""
+    ns = check_chunk(namespace, "namespace")
+    inst = "*" if instance is None else check_chunk(instance, "instance")
+    return f"gammapilot/{ns}/policy/alive/{inst}"
+
+
+def rollout_step_key(namespace: str = DEFAULT_NAMESPACE, run: str | None = None) -> str:
+    """Publication of one closed-loop tick (run None: wildcard over runs)."""
+    ns = check_chunk(namespace, "namespace")
+    r = "*" if run is None else check_chunk(run, "run")
+    return f"gammapilot/{ns}/rollout/{r}/step"
+
+
+def rollout_summary_key(namespace: str = DEFAULT_NAMESPACE, run: str | None = None) -> str:
+    """Publication of an episode summary (run None: wildcard over runs)."""
+    ns = check_chunk(namespace, "namespace")
+    r = "*" if run is None else check_chunk(run, "run")
+    return f"gammapilot/{ns}/rollout/{r}/summary"
