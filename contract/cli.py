@@ -42,25 +42,6 @@ def _spec(args: argparse.Namespace) -> int:
     return 0
 
 
-def example_observation(batch: int, height: int, width: int, seed: int) -> dict:
-    """A valid, plausible observation: textured RGB, depth around 10 cm, a disc mask, a pose."""
-    import numpy as np
-
-    rng = np.random.default_rng(seed)
-    yy, xx = np.mgrid[0:height, 0:width]
-    disc = ((yy - height / 2) ** 2 + (xx - width / 2) ** 2) < (min(height, width) / 4) ** 2
-    q = rng.normal(size=(batch, 4))
-    q /= np.linalg.norm(q, axis=1, keepdims=True)
-    return {
-        "rgb": rng.integers(0, 256, size=(batch, height, width, 3), dtype=np.uint8),
-        "depth": (0.10 + 0.01 * rng.random((batch, height, width))).astype(np.float32),
-        "mask": np.broadcast_to(disc, (batch, height, width)).astype(np.uint8),
-        "pose": np.concatenate([rng.normal(0, 0.02, (batch, 3)) + [0, 0, 0.07], q], 1).astype(
-            np.float32
-        ),
-    }
-
-
 def _example(args: argparse.Namespace) -> int:
     from pathlib import Path
 
@@ -68,6 +49,7 @@ def _example(args: argparse.Namespace) -> int:
 
     from contract import ContractError, ErrorCode
     from contract.atomic import atomic_write_bytes
+    from contract.spec import example_observation
     from contract.wire import encode_error, encode_request, encode_response
 
     if args.batch < 1:

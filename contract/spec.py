@@ -162,3 +162,25 @@ def validate_observation(
             "pose",
         )
     return arrs
+
+
+def example_observation(
+    batch: int = 1, height: int = 128, width: int = 128, seed: int = 0
+) -> dict[str, np.ndarray]:
+    """A valid, batched observation: random RGB, depth about 10 cm, a disc mask, a unit pose.
+
+    For examples and tests of code that moves observations around (wire, service, client).
+    """
+    rng = np.random.default_rng(seed)
+    yy, xx = np.mgrid[0:height, 0:width]
+    disc = ((yy - height / 2) ** 2 + (xx - width / 2) ** 2) < (min(height, width) / 4) ** 2
+    q = rng.normal(size=(batch, 4))
+    q /= np.linalg.norm(q, axis=1, keepdims=True)
+    return {
+        "rgb": rng.integers(0, 256, size=(batch, height, width, 3), dtype=np.uint8),
+        "depth": (0.10 + 0.01 * rng.random((batch, height, width))).astype(np.float32),
+        "mask": np.broadcast_to(disc, (batch, height, width)).astype(np.uint8),
+        "pose": np.concatenate([rng.normal(0, 0.02, (batch, 3)) + [0, 0, 0.07], q], 1).astype(
+            np.float32
+        ),
+    }
