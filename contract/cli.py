@@ -28,7 +28,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     c = wsub.add_parser("check", help="decode a message file and report what it holds")
     c.add_argument("path", help="a request, response or error-reply file")
     c.add_argument(
-        "--kind", choices=["auto", "request", "response", "error"], default="auto",
+        "--kind",
+        choices=["auto", "request", "response", "error"],
+        default="auto",
         help="what the file should be (default: tell from its content)",
     )
     c.set_defaults(func=_check)
@@ -64,8 +66,10 @@ def _example(args: argparse.Namespace) -> int:
         "request.safetensors": encode_request(obs, request_id=rid),
         "response.safetensors": encode_response(delta, std, rid, "example-model"),
         "error.json": encode_error(
-            ContractError(ErrorCode.BAD_SHAPE, "expected shape [128, 128, 3], got [64, 64, 3]",
-                          "rgb"), rid
+            ContractError(
+                ErrorCode.BAD_SHAPE, "expected shape [128, 128, 3], got [64, 64, 3]", "rgb"
+            ),
+            rid,
         ),
     }
     for name, data in files.items():
@@ -94,11 +98,17 @@ def _check(args: argparse.Namespace) -> int:
             print(json.dumps({"kind": "request", "request_id": req.request_id, "tensors": shapes}))
         elif kind == "response":
             res = decode_response(data)
-            print(json.dumps({
-                "kind": "response", "request_id": res.request_id,
-                "model_version": res.model_version, "delta": res.delta.tolist(),
-                "std": res.std.tolist(),
-            }))
+            print(
+                json.dumps(
+                    {
+                        "kind": "response",
+                        "request_id": res.request_id,
+                        "model_version": res.model_version,
+                        "delta": res.delta.tolist(),
+                        "std": res.std.tolist(),
+                    }
+                )
+            )
         else:
             err = decode_error(data)
             print(json.dumps({"kind": "error", **err.__dict__}))

@@ -9,7 +9,7 @@ from __future__ import annotations
 import enum
 
 
-class ErrorCode(str, enum.Enum):
+class ErrorCode(enum.StrEnum):
     """Stable error codes; their string values travel on the wire (docs/wire.md)."""
 
     MALFORMED = "malformed"  # bytes that are not a valid message

@@ -143,7 +143,8 @@ def validate_observation(
     depth = arrs["depth"]
     if depth.size and depth.min() < 0:
         raise ContractError(
-            ErrorCode.BAD_VALUE, f"must be >= 0 metres (0 = no return), found {depth.min():.4g}",
+            ErrorCode.BAD_VALUE,
+            f"must be >= 0 metres (0 = no return), found {depth.min():.4g}",
             "depth",
         )
     if depth.size and depth.max() > limits.max_depth_m:

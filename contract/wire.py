@@ -79,7 +79,8 @@ def _encode(tensors: Mapping[str, np.ndarray], metadata: Mapping[str, str]) -> b
 def _check_id(request_id: str) -> str:
     if not isinstance(request_id, str) or len(request_id) > MAX_ID_CHARS:
         raise ContractError(
-            ErrorCode.BAD_VALUE, f"must be a string of at most {MAX_ID_CHARS} characters",
+            ErrorCode.BAD_VALUE,
+            f"must be a string of at most {MAX_ID_CHARS} characters",
             "request_id",
         )
     return request_id
@@ -128,7 +129,9 @@ def _parse_header(data: Any, max_bytes: int) -> tuple[bytes, dict[str, Any], dic
     if isinstance(data, memoryview | bytearray):
         data = bytes(data)
     if not isinstance(data, bytes):
-        raise ContractError(ErrorCode.MALFORMED, f"payload must be bytes, got {type(data).__name__}")
+        raise ContractError(
+            ErrorCode.MALFORMED, f"payload must be bytes, got {type(data).__name__}"
+        )
     if len(data) > max_bytes:
         raise ContractError(
             ErrorCode.TOO_LARGE, f"payload of {len(data)} bytes exceeds the limit of {max_bytes}"
@@ -215,7 +218,9 @@ def decode_request(
     except ContractError:
         raise
     except Exception as e:  # the boundary promise: nothing but ContractError leaves here
-        raise ContractError(ErrorCode.MALFORMED, f"undecodable request: {type(e).__name__}") from None
+        raise ContractError(
+            ErrorCode.MALFORMED, f"undecodable request: {type(e).__name__}"
+        ) from None
 
 
 def decode_response(data: Any, max_bytes: int = DEFAULT_MAX_BYTES) -> Response:
@@ -228,7 +233,9 @@ def decode_response(data: Any, max_bytes: int = DEFAULT_MAX_BYTES) -> Response:
         for key in ACTION_KEYS:
             a = arrays[key]
             if a.ndim != 2 or a.shape[1] != POSE_DIM:
-                raise ContractError(ErrorCode.BAD_SHAPE, f"expected [B, 7], got {list(a.shape)}", key)
+                raise ContractError(
+                    ErrorCode.BAD_SHAPE, f"expected [B, 7], got {list(a.shape)}", key
+                )
         if arrays["delta"].shape != arrays["std"].shape:
             raise ContractError(ErrorCode.BAD_SHAPE, "delta and std differ in batch size", "std")
         return Response(
@@ -240,7 +247,9 @@ def decode_response(data: Any, max_bytes: int = DEFAULT_MAX_BYTES) -> Response:
     except ContractError:
         raise
     except Exception as e:
-        raise ContractError(ErrorCode.MALFORMED, f"undecodable response: {type(e).__name__}") from None
+        raise ContractError(
+            ErrorCode.MALFORMED, f"undecodable response: {type(e).__name__}"
+        ) from None
 
 
 def peek_kind(data: Any, max_bytes: int = DEFAULT_MAX_BYTES) -> str:

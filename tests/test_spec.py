@@ -50,8 +50,8 @@ def test_unknown_key():
 
 
 @pytest.mark.parametrize(
-    ("key", "dtype"), [("rgb", np.float32), ("depth", np.float64), ("mask", np.bool_),
-                       ("pose", np.float64)]
+    ("key", "dtype"),
+    [("rgb", np.float32), ("depth", np.float64), ("mask", np.bool_), ("pose", np.float64)],
 )
 def test_wrong_dtype(key, dtype):
     obs = good()
