@@ -1,0 +1,2 @@
+"""The Zenoh inference service on onnxruntime: observation in, N-step pose delta out. Never imports torch.
+"""

@@ -1,0 +1,63 @@
+"""The gammapilot command: subcommands that exist, and the contract's own tools."""
+
+import json
+import subprocess
+import sys
+
+import pytest
+
+import gammapilot
+from contract.wire import decode_request
+
+
+def run(*args):
+    return subprocess.run(
+        [sys.executable, "-m", "gammapilot", *args], capture_output=True, text=True, timeout=60
+    )
+
+
+def test_help_lists_the_contract_commands():
+    out = run("--help")
+    assert out.returncode == 0
+    assert "spec" in out.stdout and "wire" in out.stdout
+
+
+def test_no_command_prints_help_and_fails():
+    assert gammapilot.main([]) == 2
+
+
+def test_spec_prints_json_with_the_requested_size(capsys):
+    assert gammapilot.main(["spec", "--height", "64", "--width", "80", "--horizon", "5"]) == 0
+    d = json.loads(capsys.readouterr().out)
+    assert (d["height"], d["width"], d["action_horizon"]) == (64, 80, 5)
+
+
+def test_wire_example_then_check(tmp_path, capsys):
+    assert gammapilot.main(["wire", "example", "--out-dir", str(tmp_path), "--batch", "2"]) == 0
+    req = decode_request((tmp_path / "request.safetensors").read_bytes())
+    assert req.batch_size == 2
+    capsys.readouterr()
+    assert gammapilot.main(["wire", "check", str(tmp_path / "response.safetensors")]) == 0
+    assert json.loads(capsys.readouterr().out)["kind"] == "response"
+    assert gammapilot.main(["wire", "check", str(tmp_path / "error.json")]) == 0
+    assert json.loads(capsys.readouterr().out)["code"] == "bad_shape"
+
+
+def test_wire_check_reports_a_broken_file_and_exits_non_zero(tmp_path):
+    bad = tmp_path / "bad.safetensors"
+    bad.write_bytes(b"\x10\x00\x00\x00\x00\x00\x00\x00{not json}......")
+    out = run("wire", "check", str(bad))
+    assert out.returncode == 1
+    assert "malformed" in out.stderr
+
+
+def test_missing_file_is_one_clear_line():
+    out = run("wire", "check", "/nonexistent/x.safetensors")
+    assert out.returncode == 1
+    assert out.stderr.strip().count("\n") == 0 and "No such file" in out.stderr
+
+
+@pytest.mark.parametrize("bad", [["spec", "--height", "0"], ["wire", "example", "--batch", "0"]])
+def test_bad_arguments_fail_with_one_line(bad):
+    out = run(*bad)
+    assert out.returncode == 1 and out.stderr.startswith("gammapilot ")

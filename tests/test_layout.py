@@ -1,0 +1,83 @@
+"""The architecture's import rules (shared/docs/ARCHITECTURE.md), checked on the source tree."""
+
+import ast
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+ROOMS = ("contract", "sim_harness", "training", "export", "service", "client")
+# Which project rooms each room may import.
+MAY_IMPORT = {
+    "contract": {"contract"},
+    "sim_harness": {"contract", "client", "sim_harness"},
+    "training": {"contract", "training"},
+    "export": {"contract", "training", "export"},
+    "service": {"contract", "service"},
+    "client": {"contract", "client"},
+}
+# Third-party packages a room must never import.
+NEVER = {"service": {"torch", "onnx", "onnxscript"}, "client": {"torch"}}
+
+
+def imports_of(path: Path) -> set[str]:
+    tree = ast.parse(path.read_text(), filename=str(path))
+    names = set()
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Import):
+            names.update(a.name.split(".")[0] for a in node.names)
+        elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
+            names.add(node.module.split(".")[0])
+    return names
+
+
+def room_files(room):
+    return sorted((ROOT / room).rglob("*.py"))
+
+
+@pytest.mark.parametrize("room", ROOMS)
+def test_room_imports_follow_the_architecture(room):
+    bad = []
+    for path in room_files(room):
+        for name in imports_of(path):
+            if name in ROOMS and name not in MAY_IMPORT[room]:
+                bad.append(f"{path.relative_to(ROOT)} imports {name}")
+            if name in NEVER.get(room, ()):
+                bad.append(f"{path.relative_to(ROOT)} imports {name}")
+    assert not bad, "\n".join(bad)
+
+
+def test_contract_depends_on_numpy_and_safetensors_only():
+    allowed = set(sys.stdlib_module_names) | {"numpy", "safetensors", "contract"}
+    bad = [
+        f"{p.relative_to(ROOT)}: {n}"
+        for p in room_files("contract")
+        for n in imports_of(p)
+        if n not in allowed
+    ]
+    assert not bad, bad
+
+
+CLI_MODULES = [ROOT / room / "cli.py" for room in ROOMS if (ROOT / room / "cli.py").exists()]
+
+
+@pytest.mark.parametrize("path", CLI_MODULES, ids=lambda p: p.parent.name)
+def test_cli_modules_import_only_the_standard_library_at_module_level(path):
+    # `gammapilot --help` imports every room's cli.py: it must stay light and work in an image
+    # that lacks the other rooms' dependencies.
+    tree = ast.parse(path.read_text())
+    top = set()
+    for node in tree.body:
+        if isinstance(node, ast.Import):
+            top.update(a.name.split(".")[0] for a in node.names)
+        elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
+            top.add(node.module.split(".")[0])
+    assert top <= set(sys.stdlib_module_names), top - set(sys.stdlib_module_names)
+
+
+def test_top_level_layout_exists():
+    for name in (*ROOMS, "tests", "docker", "benchmarks", "docs"):
+        assert (ROOT / name).is_dir(), name
+    for name in ("pyproject.toml", "README.md", "Makefile", ".ci/run", "docs/wire.md"):
+        assert (ROOT / name).is_file(), name

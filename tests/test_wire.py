@@ -1,0 +1,183 @@
+"""Wire format: round trips, and every kind of broken message rejected with a ContractError."""
+
+import json
+import struct
+
+import numpy as np
+import pytest
+import safetensors.numpy
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from contract import wire
+from contract.errors import ContractError, ErrorCode
+from contract.spec import PolicySpec, example_observation
+
+H, W = 12, 16
+
+
+def obs(batch=2, seed=0):
+    return example_observation(batch, H, W, seed)
+
+
+def raw_message(tensors, metadata=None):
+    meta = {"protocol": "1", "kind": "request", "request_id": "r1"}
+    if metadata is not None:
+        meta = metadata
+    return safetensors.numpy.save(tensors, metadata=meta)
+
+
+def rejects(data, code=None, field=None, **kw):
+    with pytest.raises(ContractError) as info:
+        wire.decode_request(data, **kw)
+    if code is not None:
+        assert info.value.code == code, info.value
+    if field is not None:
+        assert info.value.field == field, info.value
+    return info.value
+
+
+@given(st.integers(1, 4), st.integers(0, 2**31), st.text(max_size=40))
+@settings(max_examples=30, deadline=None)
+def test_request_round_trip(batch, seed, rid):
+    o = obs(batch, seed)
+    req = wire.decode_request(wire.encode_request(o, request_id=rid))
+    assert req.request_id == rid and req.batch_size == batch
+    for k, v in o.items():
+        assert req.obs[k].dtype == v.dtype
+        np.testing.assert_array_equal(req.obs[k], v)
+
+
+def test_single_observation_may_omit_batch_axis():
+    single = {k: v[0] for k, v in obs(1).items()}
+    data = raw_message(single)
+    req = wire.decode_request(data)
+    assert req.batch_size == 1 and req.obs["rgb"].shape == (1, H, W, 3)
+
+
+def test_response_round_trip_and_error_round_trip():
+    delta = np.arange(14, dtype=np.float32).reshape(2, 7) / 100
+    std = np.full((2, 7), 0.01, np.float32)
+    res = wire.decode_response(wire.encode_response(delta, std, "abc", "m1"))
+    np.testing.assert_array_equal(res.delta, delta)
+    np.testing.assert_array_equal(res.std, std)
+    assert (res.request_id, res.model_version) == ("abc", "m1")
+    err = ContractError(ErrorCode.BAD_SHAPE, "expected shape [4], got [5]", "pose")
+    back = wire.decode_error(wire.encode_error(err, "abc"))
+    assert (back.code, back.field, back.request_id) == ("bad_shape", "pose", "abc")
+    assert "expected shape" in back.message
+    assert json.loads(wire.encode_error(err))["protocol"] == wire.PROTOCOL_VERSION
+
+
+def test_peek_kind():
+    assert wire.peek_kind(wire.encode_request(obs())) == "request"
+    d = wire.encode_response(np.zeros((1, 7), np.float32), np.zeros((1, 7), np.float32), "", "")
+    assert wire.peek_kind(d) == "response"
+    assert wire.peek_kind(b'{"code": "busy"}') == "error"
+    assert wire.peek_kind(b"\x00") == "unknown"
+
+
+def test_request_matching_the_spec_size_is_enforced():
+    rejects(wire.encode_request(obs()), ErrorCode.BAD_SHAPE, "rgb", spec=PolicySpec(16, 16))
+
+
+def test_truncated_messages_are_malformed():
+    data = wire.encode_request(obs())
+    for cut in (0, 3, 8, 20, len(data) // 2, len(data) - 1):
+        rejects(data[:cut], ErrorCode.MALFORMED)
+
+
+def test_oversized_payload():
+    data = wire.encode_request(obs())
+    err = rejects(data, ErrorCode.TOO_LARGE, max_bytes=len(data) - 1)
+    assert str(len(data)) in err.message
+
+
+def test_absurd_header_length_is_malformed_without_allocating():
+    rejects(struct.pack("<Q", 2**63) + b"{}", ErrorCode.MALFORMED)
+
+
+def test_wrong_dtype_is_named_before_loading():
+    o = {k: v.copy() for k, v in obs().items()}
+    o["depth"] = o["depth"].astype(np.float64)
+    rejects(raw_message(o), ErrorCode.BAD_DTYPE, "depth")
+    o = {k: v.copy() for k, v in obs().items()}
+    o["rgb"] = o["rgb"].astype(np.int8)
+    rejects(raw_message(o), ErrorCode.BAD_DTYPE, "rgb")
+
+
+def test_wrong_shape_and_rank():
+    o = obs()
+    o["mask"] = o["mask"][:, :, :5].copy()
+    rejects(raw_message(o), ErrorCode.BAD_SHAPE, "mask")
+    o = obs()
+    o["rgb"] = o["rgb"][None].copy()
+    rejects(raw_message(o), ErrorCode.BAD_SHAPE, "rgb")
+
+
+def test_nan_in_pose_and_inf_in_depth():
+    o = obs()
+    o["pose"][0, 2] = np.nan
+    rejects(raw_message(o), ErrorCode.NON_FINITE, "pose")
+    o = obs()
+    o["depth"][1, 2, 3] = np.inf
+    rejects(raw_message(o), ErrorCode.NON_FINITE, "depth")
+
+
+def test_missing_and_unknown_tensors():
+    o = obs()
+    del o["mask"]
+    rejects(raw_message(o), ErrorCode.MISSING_FIELD, "mask")
+    rejects(raw_message({**obs(), "weights": np.zeros(2, np.float32)}), ErrorCode.UNKNOWN_FIELD)
+
+
+def test_protocol_version_checks():
+    o = obs()
+    rejects(raw_message(o, {"kind": "request"}), ErrorCode.BAD_VERSION, "protocol")
+    err = rejects(raw_message(o, {"protocol": "2", "kind": "request"}), ErrorCode.BAD_VERSION)
+    assert "'2'" in err.message
+    rejects(raw_message(o, {"protocol": "1", "kind": "response"}), ErrorCode.MALFORMED, "kind")
+
+
+def test_response_decoder_rejects_a_request_and_garbage():
+    with pytest.raises(ContractError):
+        wire.decode_response(wire.encode_request(obs()))
+    with pytest.raises(ContractError):
+        wire.decode_response(b"not a message at all")
+
+
+def test_non_bytes_payload():
+    rejects("a string", ErrorCode.MALFORMED)
+    rejects(None, ErrorCode.MALFORMED)
+
+
+def test_unstructured_error_reply_still_decodes():
+    e = wire.decode_error(b"\xff\xfe not json")
+    assert e.code == "internal" and "unstructured" in e.message
+
+
+@given(st.binary(max_size=2048))
+@settings(max_examples=400, deadline=None)
+def test_random_bytes_are_rejected_cleanly(data):
+    with pytest.raises(ContractError):
+        wire.decode_request(data)
+    with pytest.raises(ContractError):
+        wire.decode_response(data)
+
+
+@given(st.data())
+@settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+def test_mutated_valid_messages_never_escape_as_other_exceptions(data):
+    good = bytearray(wire.encode_request(obs(1)))
+    n_header = struct.unpack("<Q", bytes(good[:8]))[0] + 8
+    for _ in range(data.draw(st.integers(1, 8))):
+        # Bias mutations towards the header, where structure lives.
+        pos = data.draw(st.integers(0, n_header + 64))
+        good[pos] = data.draw(st.integers(0, 255))
+    try:
+        req = wire.decode_request(bytes(good))
+    except ContractError:
+        return
+    # A mutation that still decodes must still be a valid observation.
+    assert set(req.obs) == {"rgb", "depth", "mask", "pose"}
+    assert np.all(np.isfinite(req.obs["pose"]))

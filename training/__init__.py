@@ -1,0 +1,2 @@
+"""Imitation learning: dataset reader, policy network, hybrid loss, training loop, open-loop evaluation.
+"""
