@@ -1,2 +1,1 @@
-"""ONNX export of a trained policy, with normalisation folded in and metadata, parity-checked against PyTorch.
-"""
+"""ONNX export of a trained policy: normalisation folded in, metadata, parity with PyTorch."""

@@ -1,2 +1,4 @@
-"""The Zenoh inference service on onnxruntime: observation in, N-step pose delta out. Never imports torch.
+"""The Zenoh inference service on onnxruntime: observation in, N-step pose delta out.
+
+Never imports torch.
 """

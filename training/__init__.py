@@ -1,2 +1,1 @@
-"""Imitation learning: dataset reader, policy network, hybrid loss, training loop, open-loop evaluation.
-"""
+"""Imitation learning: dataset reader, policy network, hybrid loss, training, open-loop eval."""
