@@ -1,0 +1,214 @@
+"""The demonstration dataset: robomimic's HDF5 layout, written one demonstration at a time.
+
+Layout (plain h5py can read it):
+  data                 attrs total, env_args, generator_config (JSON), seed, version,
+                       action_horizon, control_rate_hz, image_height, image_width
+  data/demo_<i>        attrs num_samples, scene, split, index, demo_config (JSON)
+    obs/rgb uint8 [T,H,W,3], obs/depth float32 [T,H,W] m, obs/mask uint8 [T,H,W],
+    obs/pose float32 [T,7] (tip in the camera frame, sign-continuous), obs/pose_world float64
+    [T,7], obs/joints float64 [T,7], obs/time float64 [T] s
+    actions float32 [T,7]: n_step_delta(obs/pose, N), attr action_horizon
+    camera/K float64 [3,3], camera/T_world_cam float64 [4,4]
+    target_polygon float64 [P,2] (scan plane, m), target_polygon_world float64 [P,3],
+    planned_path_world float64 [M,7]
+  mask/train|valid|test  byte strings b"demo_<i>"
+
+Every file this module writes (one demonstration, a shard, the merged set) has that layout, so
+one merge joins any of them. Files are written elsewhere and renamed when complete.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from collections.abc import Iterable, Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import h5py
+import numpy as np
+
+from contract.atomic import atomic_path
+from contract.pose import make_continuous, n_step_delta
+
+DATASET_VERSION = "1"
+SPLITS = ("train", "valid", "test")
+PAPER_SPLIT = (120, 40, 90)  # the paper's demonstrations per split, out of 250
+_IMG = {"compression": "gzip", "compression_opts": 4}
+
+
+@dataclasses.dataclass
+class Demo:
+    """One recorded demonstration (arrays over T ticks) and what produced it."""
+
+    index: int
+    scene: str
+    rgb: np.ndarray  # uint8 [T,H,W,3]
+    depth: np.ndarray  # float32 [T,H,W] m
+    mask: np.ndarray  # uint8 [T,H,W]
+    pose_cam: np.ndarray  # [T,7] tip pose in the camera frame
+    pose_world: np.ndarray  # [T,7]
+    joints: np.ndarray  # [T,7] rad
+    time_s: np.ndarray  # [T]
+    K: np.ndarray  # [3,3]
+    T_world_cam: np.ndarray  # [4,4]
+    target_polygon: np.ndarray  # [P,2] scan plane, m
+    target_polygon_world: np.ndarray  # [P,3]
+    planned_path_world: np.ndarray  # [M,7]
+    demo_config: dict[str, Any] = dataclasses.field(default_factory=dict)
+
+    @property
+    def name(self) -> str:
+        return f"demo_{self.index}"
+
+    @property
+    def num_samples(self) -> int:
+        return len(self.time_s)
+
+
+def split_of(index: int, total: int, seed: int, proportions: Sequence[int] = PAPER_SPLIT) -> str:
+    """The split of demonstration `index` out of `total`: a seeded permutation cut in the
+    paper's proportions, so it depends only on (seed, total, index), never on workers/shards."""
+    if not 0 <= index < total:
+        raise ValueError(f"index: {index} is outside 0..{total - 1}")
+    order = np.random.default_rng([seed, 7919]).permutation(total)
+    rank = int(np.flatnonzero(order == index)[0])
+    p = np.asarray(proportions, float) / np.sum(proportions)
+    n_train = round(total * p[0])
+    n_valid = round(total * p[1])
+    if total >= 3:  # every split gets at least one demonstration
+        n_train = min(max(n_train, 1), total - 2)
+        n_valid = min(max(n_valid, 1), total - n_train - 1)
+    if rank < n_train:
+        return "train"
+    return "valid" if rank < n_train + n_valid else "test"
+
+
+def _root_attrs(f: h5py.File, attrs: Mapping[str, Any]) -> None:
+    data = f.require_group("data")
+    for k, v in attrs.items():
+        data.attrs[k] = v
+
+
+def write_demo_file(path: str | Path, demo: Demo, root_attrs: Mapping[str, Any], n: int) -> None:
+    """Write one demonstration as a complete dataset file (atomically)."""
+    pose_cam = make_continuous(np.asarray(demo.pose_cam, np.float64))
+    actions = n_step_delta(pose_cam, n).astype(np.float32)
+    with atomic_path(path) as tmp, h5py.File(tmp, "w") as f:
+        _root_attrs(f, {**root_attrs, "total": demo.num_samples})
+        g = f["data"].create_group(demo.name)
+        g.attrs.update(
+            num_samples=demo.num_samples,
+            scene=demo.scene,
+            split=str(demo.demo_config.get("split", "")),
+            index=demo.index,
+            demo_config=json.dumps(demo.demo_config, sort_keys=True),
+        )
+        obs = g.create_group("obs")
+        _t, h, w = demo.depth.shape
+        obs.create_dataset("rgb", data=demo.rgb.astype(np.uint8), chunks=(1, h, w, 3), **_IMG)
+        obs.create_dataset(
+            "depth", data=demo.depth.astype(np.float32), chunks=(1, h, w), shuffle=True, **_IMG
+        )
+        obs.create_dataset("mask", data=demo.mask.astype(np.uint8), chunks=(1, h, w), **_IMG)
+        obs.create_dataset("pose", data=pose_cam.astype(np.float32))
+        obs.create_dataset("pose_world", data=np.asarray(demo.pose_world, np.float64))
+        obs.create_dataset("joints", data=np.asarray(demo.joints, np.float64))
+        obs.create_dataset("time", data=np.asarray(demo.time_s, np.float64))
+        act = g.create_dataset("actions", data=actions)
+        act.attrs["action_horizon"] = n
+        cam = g.create_group("camera")
+        cam.create_dataset("K", data=np.asarray(demo.K, np.float64))
+        cam.create_dataset("T_world_cam", data=np.asarray(demo.T_world_cam, np.float64))
+        g.create_dataset("target_polygon", data=np.asarray(demo.target_polygon, np.float64))
+        g.create_dataset(
+            "target_polygon_world", data=np.asarray(demo.target_polygon_world, np.float64)
+        )
+        g.create_dataset("planned_path_world", data=np.asarray(demo.planned_path_world, np.float64))
+        _write_masks(f, {demo.name: g.attrs["split"]})
+
+
+def _write_masks(f: h5py.File, splits: Mapping[str, str]) -> None:
+    if "mask" in f:
+        del f["mask"]
+    m = f.create_group("mask")
+    by_index = sorted(splits, key=lambda name: int(name.split("_")[1]))
+    for split in SPLITS:
+        names = [n.encode() for n in by_index if splits[n] == split]
+        m.create_dataset(split, data=np.array(names, dtype="S"))
+
+
+_SHARED_ATTRS = (
+    "generator_config",
+    "seed",
+    "version",
+    "action_horizon",
+    "image_height",
+    "image_width",
+    "control_rate_hz",
+)
+
+
+def merge(inputs: Iterable[str | Path], out: str | Path) -> dict[str, int]:
+    """Join dataset files (single demonstrations, shards) into one; returns demos per split.
+
+    Inputs must come from the same generator config, seed and version; a demonstration present
+    twice is an error. Written atomically: a failed merge leaves no output.
+    """
+    inputs = [Path(p) for p in inputs]
+    if not inputs:
+        raise ValueError("merge: no input files")
+    ref: dict[str, Any] | None = None
+    splits: dict[str, str] = {}
+    total = 0
+    with atomic_path(out) as tmp, h5py.File(tmp, "w") as dst:
+        data = dst.create_group("data")
+        for path in inputs:
+            if not path.is_file():
+                raise FileNotFoundError(f"merge: {path} does not exist")
+            with h5py.File(path, "r") as src:
+                if "data" not in src:
+                    raise ValueError(f"merge: {path} is not a gammapilot dataset (no 'data')")
+                attrs = dict(src["data"].attrs)
+                shared = {k: attrs.get(k) for k in _SHARED_ATTRS}
+                if ref is None:
+                    ref = shared
+                    for k, v in attrs.items():
+                        if k != "total":
+                            data.attrs[k] = v
+                elif json.dumps(_plain(shared), sort_keys=True) != json.dumps(
+                    _plain(ref), sort_keys=True
+                ):
+                    raise ValueError(
+                        f"merge: {path} was generated with another config, seed or version"
+                    )
+                for name in src["data"]:
+                    if name in data:
+                        raise ValueError(f"merge: {name} appears in more than one input")
+                    src.copy(src["data"][name], data, name=name)
+                    splits[name] = str(src["data"][name].attrs["split"])
+                    total += int(src["data"][name].attrs["num_samples"])
+        data.attrs["total"] = total
+        _write_masks(dst, splits)
+    return {s: sum(1 for v in splits.values() if v == s) for s in SPLITS}
+
+
+def _plain(d: Mapping[str, Any]) -> dict[str, Any]:
+    out = {}
+    for k, v in d.items():
+        if isinstance(v, np.generic):
+            v = v.item()
+        elif isinstance(v, bytes):
+            v = v.decode()
+        out[k] = v
+    return out
+
+
+def demo_names(path: str | Path, split: str | None = None) -> list[str]:
+    """Demonstration names of a dataset, all or one split's, in index order."""
+    with h5py.File(path, "r") as f:
+        if split is None:
+            return sorted(f["data"], key=lambda n: int(n.split("_")[1]))
+        if split not in SPLITS:
+            raise ValueError(f"split: must be one of {SPLITS}, got {split!r}")
+        return [n.decode() for n in f["mask"][split][()]]
