@@ -5,7 +5,7 @@ Layout (plain h5py can read it):
                        action_horizon, control_rate_hz, image_height, image_width
   data/demo_<i>        attrs num_samples, scene, split, index, demo_config (JSON)
     obs/rgb uint8 [T,H,W,3], obs/depth float32 [T,H,W] m, obs/mask uint8 [T,H,W],
-    obs/pose float32 [T,7] (tip in the camera frame, sign-continuous), obs/pose_world float64
+    obs/pose float32 [T,7] (tip in the camera frame, sign-continuous, first qw >= 0), obs/pose_world float64
     [T,7], obs/joints float64 [T,7], obs/time float64 [T] s
     actions float32 [T,7]: n_step_delta(obs/pose, N), attr action_horizon
     camera/K float64 [3,3], camera/T_world_cam float64 [4,4]
@@ -93,6 +93,8 @@ def _root_attrs(f: h5py.File, attrs: Mapping[str, Any]) -> None:
 def write_demo_file(path: str | Path, demo: Demo, root_attrs: Mapping[str, Any], n: int) -> None:
     """Write one demonstration as a complete dataset file (atomically)."""
     pose_cam = make_continuous(np.asarray(demo.pose_cam, np.float64))
+    if pose_cam[0, 3] < 0:  # one sign convention across demonstrations: the first qw >= 0
+        pose_cam[:, 3:] *= -1
     actions = n_step_delta(pose_cam, n).astype(np.float32)
     with atomic_path(path) as tmp, h5py.File(tmp, "w") as f:
         _root_attrs(f, {**root_attrs, "total": demo.num_samples})
