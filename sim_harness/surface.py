@@ -1,0 +1,60 @@
+"""Surface geometry of the tissue: smooth (vertex-interpolated) normals and the target mask.
+
+pybullet's ray hits carry the flat normal of the triangle they hit; the planner and the safety
+checks want the smooth normal a surgeon would see, so it is interpolated here from the mesh's
+vertex normals at the hit point (closest triangle, barycentric weights).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+class SurfaceModel:
+    """The tissue mesh (world coordinates) with smooth-normal queries."""
+
+    def __init__(self, mesh):
+        self.mesh = mesh
+        self._vertex_normals = np.asarray(mesh.vertex_normals)
+
+    def smooth_normals(self, points: np.ndarray) -> np.ndarray:
+        """Unit normals [N, 3] at points [N, 3] on (or very near) the surface.
+
+        Barycentric interpolation of the vertex normals over the closest triangle; the
+        orientation is the mesh's (for the built-in patches: +z side, away from the organ).
+        """
+        import trimesh
+
+        points = np.asarray(points, np.float64).reshape(-1, 3)
+        if len(points) == 0:
+            return np.zeros((0, 3))
+        closest, _, tri = self.mesh.nearest.on_surface(points)
+        corners = self.mesh.triangles[tri]
+        bary = trimesh.triangles.points_to_barycentric(corners, closest)
+        bary = np.clip(bary, 0.0, 1.0)
+        vn = self._vertex_normals[self.mesh.faces[tri]]  # [N, 3 corners, 3]
+        n = np.einsum("nk,nkd->nd", bary, vn)
+        norm = np.linalg.norm(n, axis=1, keepdims=True)
+        # Degenerate interpolation (opposite vertex normals): fall back on the face normal.
+        face_n = self.mesh.face_normals[tri]
+        return np.where(norm > 1e-9, n / np.maximum(norm, 1e-12), face_n)
+
+
+def polygon_mask(points_world: np.ndarray, valid: np.ndarray, polygon_xy) -> np.ndarray:
+    """Target-area mask: 1 where a pixel's surface point lies inside the target polygon.
+
+    The polygon is defined in the tissue's 2-D parameterisation, which for every scene here is
+    world x-y (the patch lies roughly in the x-y plane, z up): a surface point (x, y, z) is in
+    the target area when (x, y) is inside the polygon. points_world: back-projected pixels
+    [H, W, 3] [m]; valid: [H, W] bool, pixels that see the tissue; polygon_xy: a shapely
+    Polygon or an [M, 2] array of vertices [m]. Returns uint8 [H, W] in {0, 1}.
+    """
+    import shapely
+
+    poly = polygon_xy if isinstance(polygon_xy, shapely.Geometry) else shapely.Polygon(
+        np.asarray(polygon_xy, np.float64))
+    pts = np.asarray(points_world)
+    ok = np.asarray(valid, bool) & np.all(np.isfinite(pts), axis=-1)
+    inside = np.zeros(ok.shape, bool)
+    inside[ok] = shapely.contains_xy(poly, pts[ok][:, 0], pts[ok][:, 1])
+    return inside.astype(np.uint8)

@@ -1,0 +1,309 @@
+"""The simulated world: one pybullet client (DIRECT) holding a tissue scene and the robot.
+
+SimWorld sets joints kinematically (no dynamics are stepped: the demonstrations and rollouts
+command positions), reports the tip pose, renders RGB + depth + target mask through a Camera,
+and ray-casts onto the tissue for positions, smooth normals and the probe's standoff.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from contract.pose import pose_from_pos_quat_xyzw, pose_to_matrix, pose_to_pos_quat_xyzw
+from sim_harness.camera import Camera
+from sim_harness.errors import WorldError
+from sim_harness.kinematics import Kinematics
+from sim_harness.robot import JOINT_NAMES, N_JOINTS, TIP_LINK, RobotConfig
+from sim_harness.scenes import DEFAULT_CACHE, Scene, load_scene
+from sim_harness.surface import SurfaceModel, polygon_mask
+
+MAX_RAYS_PER_CALL = 16_384  # pybullet's rayTestBatch limit
+_TISSUE_GROUP = 0b10  # collision filter group bit of the tissue; rays test only this bit
+_ROBOT_GROUP = 0b01
+BACKGROUND_RGB = (18, 8, 8)
+
+
+@dataclass(frozen=True)
+class WorldConfig:
+    """How the world is built. renderer: "tiny" (CPU, default) or "egl" (where a GPU driver is)."""
+
+    robot: RobotConfig = field(default_factory=RobotConfig)
+    cache_dir: str = str(DEFAULT_CACHE)
+    robot_cache_dir: str = "runs/robot"
+    renderer: str = "tiny"
+
+
+@dataclass(frozen=True)
+class Lighting:
+    """TinyRenderer lighting: direction toward the light (world), colour, and shading weights."""
+
+    direction: tuple[float, float, float] = (0.3, -0.4, 1.0)
+    color: tuple[float, float, float] = (1.0, 1.0, 1.0)
+    ambient: float = 0.55
+    diffuse: float = 0.5
+    specular: float = 0.08
+
+
+@dataclass
+class Frame:
+    """One rendered image. rgb uint8 [H, W, 3]; depth float32 [H, W] metres along the optical
+    axis, 0 = no return; mask uint8 [H, W] target area (all 0 without a polygon); tissue bool
+    [H, W]: pixels that see the tissue; camera: intrinsics K and T_world_cam of this image."""
+
+    rgb: np.ndarray
+    depth: np.ndarray
+    mask: np.ndarray
+    tissue: np.ndarray
+    camera: Camera
+
+    @property
+    def K(self) -> np.ndarray:
+        return self.camera.K
+
+    @property
+    def T_world_cam(self) -> np.ndarray:
+        return self.camera.T_world_cam
+
+
+@dataclass
+class RayHits:
+    """Ray-cast results for N rays. hit bool [N]; position [N, 3] [m] and normal [N, 3] (smooth,
+    unit, turned toward the ray origin) are NaN where hit is False; distance [N] [m] from the
+    ray origin (NaN without a hit)."""
+
+    hit: np.ndarray
+    position: np.ndarray
+    normal: np.ndarray
+    distance: np.ndarray
+
+
+class SimWorld:
+    """A tissue scene and the iiwa14 with the gamma probe in one pybullet DIRECT client.
+
+    scene: a Scene, a built-in index (0-4) or a mesh path. Use as a context manager, or call
+    close(). Not thread-safe; one SimWorld per process or worker.
+    """
+
+    def __init__(self, scene: Scene | int | str = 0, config: WorldConfig | None = None):
+        import pybullet as p
+
+        self.config = config or WorldConfig()
+        self.scene = scene if isinstance(scene, Scene) else load_scene(scene,
+                                                                       self.config.cache_dir)
+        self.kin = Kinematics(self.config.robot, urdf_path=None)
+        self._p = p
+        self.client = p.connect(p.DIRECT)
+        try:
+            self._build()
+        except Exception:
+            p.disconnect(self.client)
+            raise
+        self.surface = SurfaceModel(self.scene.mesh)
+        self.set_joints(self.kin.home_q)
+
+    # --- building ---------------------------------------------------------------------------
+
+    def _build(self) -> None:
+        p, cid = self._p, self.client
+        obj = str(self.scene.obj_path)
+        vis = p.createVisualShape(p.GEOM_MESH, fileName=obj, physicsClientId=cid)
+        col = p.createCollisionShape(p.GEOM_MESH, fileName=obj,
+                                     flags=p.GEOM_FORCE_CONCAVE_TRIMESH, physicsClientId=cid)
+        if vis < 0 or col < 0:
+            raise WorldError(f"pybullet could not load the tissue mesh {obj}")
+        self.tissue_id = p.createMultiBody(0, col, vis, physicsClientId=cid)
+        self._texture_id = -1
+        if self.scene.texture_path is not None:
+            self._texture_id = p.loadTexture(str(self.scene.texture_path), physicsClientId=cid)
+            p.changeVisualShape(self.tissue_id, -1, textureUniqueId=self._texture_id,
+                                physicsClientId=cid)
+        p.setCollisionFilterGroupMask(self.tissue_id, -1, _TISSUE_GROUP, _ROBOT_GROUP,
+                                      physicsClientId=cid)
+        pos, q_xyzw = pose_to_pos_quat_xyzw(self.kin.T_world_base)
+        self.robot_id = p.loadURDF(str(self.kin.urdf_path), pos.tolist(), q_xyzw.tolist(),
+                                   useFixedBase=True, physicsClientId=cid)
+        names = {p.getJointInfo(self.robot_id, i, physicsClientId=cid)[1].decode(): i
+                 for i in range(p.getNumJoints(self.robot_id, physicsClientId=cid))}
+        self.joint_ids = [names[n] for n in JOINT_NAMES]
+        self.tip_link = names["probe_tip_joint"]  # a fixed joint's index is its child link's
+        for link in range(-1, p.getNumJoints(self.robot_id, physicsClientId=cid)):
+            p.setCollisionFilterGroupMask(self.robot_id, link, _ROBOT_GROUP, _TISSUE_GROUP,
+                                          physicsClientId=cid)
+        if self.config.renderer == "egl":
+            self._load_egl()
+        elif self.config.renderer != "tiny":
+            raise WorldError(f"renderer must be 'tiny' or 'egl', got {self.config.renderer!r}")
+
+    def _load_egl(self) -> None:
+        import pkgutil
+
+        egl = pkgutil.get_loader("eglRenderer")
+        plugin = -1
+        if egl is not None:
+            plugin = self._p.loadPlugin(egl.get_filename(), "_eglRendererPlugin",
+                                        physicsClientId=self.client)
+        if plugin < 0:
+            raise WorldError("EGL renderer not available on this machine; use renderer='tiny'")
+
+    def close(self) -> None:
+        """Disconnect the pybullet client (idempotent)."""
+        if self.client is not None and self._p.isConnected(self.client):
+            self._p.disconnect(self.client)
+        self.client = None
+
+    def __enter__(self) -> SimWorld:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def _cid(self) -> int:
+        if self.client is None:
+            raise WorldError("this SimWorld is closed")
+        return self.client
+
+    # --- robot ------------------------------------------------------------------------------
+
+    def set_joints(self, q: np.ndarray) -> None:
+        """Put the robot at joint positions q [7] (rad), kinematically."""
+        q = np.asarray(q, np.float64)
+        if q.shape != (N_JOINTS,) or not np.all(np.isfinite(q)):
+            raise WorldError(f"set_joints: expected 7 finite joint positions, got {q}")
+        cid = self._cid()
+        for j, qi in zip(self.joint_ids, q, strict=True):
+            self._p.resetJointState(self.robot_id, j, float(qi), physicsClientId=cid)
+
+    def joints(self) -> np.ndarray:
+        """Current joint positions [7] (rad)."""
+        cid = self._cid()
+        return np.array([s[0] for s in self._p.getJointStates(self.robot_id, self.joint_ids,
+                                                               physicsClientId=cid)])
+
+    def link_pose(self, link: int) -> np.ndarray:
+        """World pose of a robot link's URDF frame (pybullet's worldLinkFrame)."""
+        s = self._p.getLinkState(self.robot_id, link, computeForwardKinematics=True,
+                                 physicsClientId=self._cid())
+        return pose_from_pos_quat_xyzw(np.array(s[4]), np.array(s[5]))
+
+    def tip_pose(self) -> np.ndarray:
+        """World pose of the probe tip frame (z along the probe axis, out of the tip)."""
+        return self.link_pose(self.tip_link)
+
+    def tissue_distance(self, max_distance_m: float = 0.05) -> float:
+        """Smallest distance between any robot link and the tissue [m] (<= 0: contact);
+        max_distance_m when nothing is closer than that."""
+        pts = self._p.getClosestPoints(self.robot_id, self.tissue_id, max_distance_m,
+                                       physicsClientId=self._cid())
+        return min((c[8] for c in pts), default=max_distance_m)
+
+    # --- surface queries --------------------------------------------------------------------
+
+    def raycast(self, origins: np.ndarray, ends: np.ndarray) -> RayHits:
+        """Cast rays from origins [N, 3] to ends [N, 3] [m] against the tissue only.
+
+        Batches of up to 16,384 rays per pybullet call. Normals are the smooth surface normals
+        at the hit points, turned to face the ray origin.
+        """
+        origins = np.atleast_2d(np.asarray(origins, np.float64))
+        ends = np.atleast_2d(np.asarray(ends, np.float64))
+        if origins.shape != ends.shape or origins.shape[-1] != 3:
+            raise WorldError(f"raycast: origins {origins.shape} and ends {ends.shape} differ")
+        n = len(origins)
+        hit = np.zeros(n, bool)
+        pos = np.full((n, 3), np.nan)
+        frac = np.full(n, np.nan)
+        cid = self._cid()
+        for s in range(0, n, MAX_RAYS_PER_CALL):
+            e = min(s + MAX_RAYS_PER_CALL, n)
+            out = self._p.rayTestBatch(origins[s:e].tolist(), ends[s:e].tolist(),
+                                       collisionFilterMask=_TISSUE_GROUP, physicsClientId=cid)
+            for i, r in enumerate(out):
+                if r[0] == self.tissue_id:
+                    hit[s + i], frac[s + i], pos[s + i] = True, r[2], r[3]
+        normal = np.full((n, 3), np.nan)
+        if hit.any():
+            nrm = self.surface.smooth_normals(pos[hit])
+            d = ends[hit] - origins[hit]
+            flip = np.sum(nrm * d, axis=1) > 0
+            nrm[flip] *= -1
+            normal[hit] = nrm
+        dist = frac * np.linalg.norm(ends - origins, axis=1)
+        return RayHits(hit, pos, normal, dist)
+
+    def project_to_surface(self, points_xy: np.ndarray, height_m: float = 0.5) -> RayHits:
+        """Drop points given in the tissue's x-y parameterisation [N, 2] onto the surface
+        (vertical rays from height_m above the scene's top)."""
+        xy = np.atleast_2d(np.asarray(points_xy, np.float64))
+        top = self.scene.bounds[1, 2] + height_m
+        bottom = self.scene.bounds[0, 2] - height_m
+        origins = np.column_stack([xy, np.full(len(xy), top)])
+        ends = np.column_stack([xy, np.full(len(xy), bottom)])
+        return self.raycast(origins, ends)
+
+    def standoff(self, tip_pose_world: np.ndarray | None = None, back_m: float = 0.1,
+                 max_m: float = 0.5) -> float:
+        """Distance from the probe tip to the tissue along the probe axis [m].
+
+        Negative when the tip is below the surface (the ray starts back_m behind the tip, so a
+        tip inside the tissue is seen). NaN when the axis misses the tissue within max_m.
+        tip_pose_world defaults to the current tip pose.
+        """
+        T = pose_to_matrix(self.tip_pose() if tip_pose_world is None else tip_pose_world)
+        axis, tip = T[:3, 2], T[:3, 3]
+        r = self.raycast((tip - back_m * axis)[None], (tip + max_m * axis)[None])
+        return float(r.distance[0] - back_m) if r.hit[0] else float("nan")
+
+    # --- rendering --------------------------------------------------------------------------
+
+    def render(self, camera: Camera, polygon_xy=None, lighting: Lighting | None = None,
+               tint_rgb: tuple[float, float, float] | None = None) -> Frame:
+        """Render RGB, depth and the target mask through camera.
+
+        polygon_xy: target polygon in world x-y [m] (shapely Polygon or [M, 2]); without it the
+        mask is all zeros. tint_rgb: multiplies the tissue texture (per-demo colour variation).
+        """
+        p, cid = self._p, self._cid()
+        light = lighting or Lighting()
+        if tint_rgb is not None:
+            p.changeVisualShape(self.tissue_id, -1, rgbaColor=[*tint_rgb, 1.0],
+                                physicsClientId=cid)
+        renderer = (p.ER_BULLET_HARDWARE_OPENGL if self.config.renderer == "egl"
+                    else p.ER_TINY_RENDERER)
+        _, _, rgba, depth_buf, seg = p.getCameraImage(
+            camera.width, camera.height, camera.view_matrix(), camera.projection_matrix(),
+            lightDirection=list(light.direction), lightColor=list(light.color),
+            lightAmbientCoeff=light.ambient, lightDiffuseCoeff=light.diffuse,
+            lightSpecularCoeff=light.specular, shadow=0, renderer=renderer,
+            physicsClientId=cid)
+        rgb = np.asarray(rgba, np.uint8).reshape(camera.height, camera.width, 4)[..., :3].copy()
+        depth = camera.depth_from_buffer(
+            np.asarray(depth_buf, np.float32).reshape(camera.height, camera.width))
+        seg = np.asarray(seg).reshape(camera.height, camera.width)
+        tissue = seg == self.tissue_id
+        rgb[seg < 0] = BACKGROUND_RGB  # nothing there: dark, as beyond a laparoscope's light
+        if polygon_xy is None:
+            mask = np.zeros((camera.height, camera.width), np.uint8)
+        else:
+            mask = polygon_mask(camera.back_project(depth), tissue & (depth > 0), polygon_xy)
+        return Frame(rgb=rgb, depth=depth, mask=mask, tissue=tissue, camera=camera)
+
+    def default_camera(self, distance_m: float = 0.2, width: int = 128, height: int = 128,
+                       fov_deg: float = 60.0) -> Camera:
+        """A camera looking down at the scene centre from distance_m, tilted 20 deg toward the
+        robot's far side so the probe stays in view; image top faces away from the robot."""
+        target = self.scene.center.copy()
+        target[2] = self.scene.bounds[1, 2]
+        tilt = np.radians(20.0)
+        eye = target + distance_m * np.array([np.sin(tilt), 0.0, np.cos(tilt)])
+        return Camera.look_at(eye, target, up=(1.0, 0.0, 0.0), fov_deg=fov_deg, width=width,
+                              height=height)
+
+    @property
+    def urdf_path(self) -> Path:
+        return self.kin.urdf_path
+
+
+__all__ = ["TIP_LINK", "Frame", "Lighting", "RayHits", "SimWorld", "WorldConfig"]
