@@ -23,8 +23,10 @@ from contract.pose import (
 )
 from sim_harness.robot import HOME_Q, N_JOINTS, TIP_LINK, RobotConfig, write_urdf
 
-# Shoulder (joint 2 axis) to wrist centre (joint 6 axis) at full stretch: 0.42 + 0.40 m.
+# Shoulder (joint 2 axis) to wrist centre (joint 6 axis) at full stretch: 0.42 + 0.40 m; fully
+# folded (joint 4 at its 120 deg limit) the two are still sqrt(.42^2 + .40^2 - .42 * .40) apart.
 _ARM_REACH_M = 0.82
+_ARM_MIN_REACH_M = 0.40  # 0.41 m, less a margin
 _SHOULDER_Z_M = 0.36  # base to joint 2
 
 
@@ -159,7 +161,8 @@ class Kinematics:
         """Cheap necessary test: can the wrist centre get to where this tip pose needs it?"""
         T = pose_to_matrix(pose_compose(pose_inverse(self.T_world_base), target_pose_world))
         wrist = T[:3, 3] - T[:3, 2] * (self.config.probe.tip_offset_m + 0.081)
-        return bool(np.linalg.norm(wrist - [0.0, 0.0, _SHOULDER_Z_M]) > _ARM_REACH_M)
+        d = float(np.linalg.norm(wrist - [0.0, 0.0, _SHOULDER_Z_M]))
+        return not _ARM_MIN_REACH_M <= d <= _ARM_REACH_M
 
     def solve_ik(
         self,

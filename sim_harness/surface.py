@@ -58,3 +58,32 @@ def polygon_mask(points_world: np.ndarray, valid: np.ndarray, polygon_xy) -> np.
     inside = np.zeros(ok.shape, bool)
     inside[ok] = shapely.contains_xy(poly, pts[ok][:, 0], pts[ok][:, 1])
     return inside.astype(np.uint8)
+
+
+def tip_pose_over_surface(point: np.ndarray, normal: np.ndarray, standoff_m: float = 0.03,
+                          x_hint: np.ndarray = (-1.0, 0.0, 0.0)) -> np.ndarray:
+    """Probe tip pose perpendicular to the surface: standoff_m along the normal from point, with
+    the probe axis (tip z) along the inward normal; tip x is x_hint made perpendicular to the
+    axis (so neighbouring poses do not spin about the axis). Vectorised: [..., 3] -> [..., 7].
+
+    The default x_hint matches HOME_Q, where the tip's x axis points along world -x.
+    """
+    from contract.pose import matrix_to_pose
+
+    point = np.asarray(point, np.float64)
+    n = np.asarray(normal, np.float64)
+    n = n / np.linalg.norm(n, axis=-1, keepdims=True)
+    z = -n
+    hint = np.broadcast_to(np.asarray(x_hint, np.float64), z.shape)
+    x = hint - np.sum(hint * z, axis=-1, keepdims=True) * z
+    bad = np.linalg.norm(x, axis=-1) < 1e-6
+    if np.any(bad):  # hint along the axis: any perpendicular will do
+        alt = np.broadcast_to(np.array([0.0, 1.0, 0.0]), z.shape)
+        x = np.where(bad[..., None], alt - np.sum(alt * z, axis=-1, keepdims=True) * z, x)
+    x = x / np.linalg.norm(x, axis=-1, keepdims=True)
+    y = np.cross(z, x)
+    T = np.zeros((*z.shape[:-1], 4, 4))
+    T[..., :3, 0], T[..., :3, 1], T[..., :3, 2] = x, y, z
+    T[..., :3, 3] = point + standoff_m * n
+    T[..., 3, 3] = 1.0
+    return matrix_to_pose(T)

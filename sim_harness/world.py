@@ -290,15 +290,20 @@ class SimWorld:
             mask = polygon_mask(camera.back_project(depth), tissue & (depth > 0), polygon_xy)
         return Frame(rgb=rgb, depth=depth, mask=mask, tissue=tissue, camera=camera)
 
-    def default_camera(self, distance_m: float = 0.2, width: int = 128, height: int = 128,
-                       fov_deg: float = 60.0) -> Camera:
-        """A camera looking down at the scene centre from distance_m, tilted 20 deg toward the
-        robot's far side so the probe stays in view; image top faces away from the robot."""
+    def default_camera(self, distance_m: float = 0.18, width: int = 128, height: int = 128,
+                       fov_deg: float = 60.0, tilt_deg: float = 35.0) -> Camera:
+        """A camera looking at the scene centre from distance_m, tilted tilt_deg from vertical
+        on the side opposite the robot (so the arm does not block the view), horizon level:
+        the robot comes into the image from the top."""
         target = self.scene.center.copy()
         target[2] = self.scene.bounds[1, 2]
-        tilt = np.radians(20.0)
-        eye = target + distance_m * np.array([np.sin(tilt), 0.0, np.cos(tilt)])
-        return Camera.look_at(eye, target, up=(1.0, 0.0, 0.0), fov_deg=fov_deg, width=width,
+        base = np.asarray(self.config.robot.base_position_m, np.float64)
+        away = target[:2] - base[:2]
+        away = away / max(float(np.linalg.norm(away)), 1e-9)
+        tilt = np.radians(tilt_deg)
+        eye = target + distance_m * np.array([np.sin(tilt) * away[0], np.sin(tilt) * away[1],
+                                              np.cos(tilt)])
+        return Camera.look_at(eye, target, up=(0.0, 0.0, 1.0), fov_deg=fov_deg, width=width,
                               height=height)
 
     @property

@@ -1,0 +1,109 @@
+"""What the camera sees, as one picture: RGB, depth colour map, and the target mask overlaid.
+
+Used by `gammapilot scene show`; the example target polygon and probe placement here are for
+looking at a scene, not the demonstration generator's (that lives with the expert planner).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from contract.atomic import atomic_path
+from sim_harness.kinematics import IKResult
+from sim_harness.surface import tip_pose_over_surface
+from sim_harness.world import Frame, SimWorld
+
+
+@dataclass(frozen=True)
+class ShowConfig:
+    """Options of `gammapilot scene show` (each maps to a flag)."""
+
+    width: int = 128
+    height: int = 128
+    distance_m: float = 0.18
+    fov_deg: float = 60.0
+    polygon_sigma_m: float = 0.015
+    standoff_m: float = 0.03
+    seed: int = 0
+
+
+def example_polygon(world: SimWorld, sigma_m: float, seed: int) -> np.ndarray:
+    """Convex hull [M, 2] of 10 Gaussian points (sigma_m) around the scene centre, in world x-y."""
+    from scipy.spatial import ConvexHull
+
+    rng = np.random.default_rng(seed)
+    pts = world.scene.center[:2] + rng.normal(0.0, sigma_m, (10, 2))
+    return pts[ConvexHull(pts).vertices]
+
+
+def place_probe_over(world: SimWorld, xy: np.ndarray, standoff_m: float) -> IKResult | None:
+    """Move the robot so the probe is perpendicular over the surface point below xy."""
+    hit = world.project_to_surface(np.asarray(xy)[None])
+    if not hit.hit[0]:
+        return None
+    target = tip_pose_over_surface(hit.position[0], hit.normal[0], standoff_m)
+    res = world.kin.solve_ik(target, world.joints())
+    if res.ok:
+        world.set_joints(res.q)
+    return res
+
+
+def save_frame_picture(frame: Frame, out: str | Path, title: str = "") -> Path:
+    """Write RGB | depth | mask overlay side by side as a PNG (atomically)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(1, 3, figsize=(12, 4.4), constrained_layout=True)
+    ax[0].imshow(frame.rgb)
+    ax[0].set_title("RGB")
+    d = np.where(frame.depth > 0, frame.depth * 100, np.nan)  # cm
+    im = ax[1].imshow(d, cmap="viridis")
+    ax[1].set_title("depth along the optical axis [cm]")
+    fig.colorbar(im, ax=ax[1], fraction=0.046, pad=0.02)
+    overlay = frame.rgb.astype(np.float64)
+    m = frame.mask.astype(bool)
+    overlay[m] = 0.45 * overlay[m] + 0.55 * np.array([40.0, 230.0, 90.0])
+    ax[2].imshow(overlay.astype(np.uint8))
+    if m.any():
+        ax[2].contour(m, levels=[0.5], colors="lime", linewidths=1.0)
+    ax[2].set_title(f"target mask ({int(m.sum())} px)")
+    K = frame.K
+    fig.suptitle(f"{title}  {frame.rgb.shape[1]}x{frame.rgb.shape[0]}, fx={K[0, 0]:.1f} "
+                 f"fy={K[1, 1]:.1f} cx={K[0, 2]:.1f} cy={K[1, 2]:.1f} px")
+    for a in ax:
+        a.set_xticks([])
+        a.set_yticks([])
+    out = Path(out)
+    with atomic_path(out) as tmp:
+        fig.savefig(tmp, format="png", dpi=110)
+    plt.close(fig)
+    return out
+
+
+def show_scene(world: SimWorld, out: str | Path, cfg: ShowConfig | None = None) -> dict:
+    """Place the probe over an example target area, render, and write the picture.
+
+    Returns a summary (paths, pixel counts, camera) for the CLI to print.
+    """
+    cfg = cfg or ShowConfig()
+    polygon = example_polygon(world, cfg.polygon_sigma_m, cfg.seed)
+    ik = place_probe_over(world, polygon.mean(axis=0), cfg.standoff_m)
+    cam = world.default_camera(cfg.distance_m, cfg.width, cfg.height, cfg.fov_deg)
+    frame = world.render(cam, polygon_xy=polygon)
+    path = save_frame_picture(frame, out, title=world.scene.name)
+    return {
+        "out": str(path),
+        "scene": world.scene.name,
+        "obj": str(world.scene.obj_path),
+        "faces": len(world.scene.mesh.faces),
+        "tissue_px": int(frame.tissue.sum()),
+        "mask_px": int(frame.mask.sum()),
+        "probe_placed": bool(ik is not None and ik.ok),
+        "standoff_cm": round(world.standoff() * 100, 2),
+        "K": frame.K.round(3).tolist(),
+    }
