@@ -122,9 +122,17 @@ class PlannedPath:
 
 
 def plan_path(
-    path_uv: np.ndarray, plane: ScanPlane, surface: Surface, cfg: ExpertConfig = ExpertConfig()
+    path_uv: np.ndarray,
+    plane: ScanPlane,
+    surface: Surface,
+    cfg: ExpertConfig = ExpertConfig(),
+    heading_world: np.ndarray | None = None,
 ) -> PlannedPath:
-    """Steps 3-4 for a 2-D coverage path [M, 2] (scan plane, m)."""
+    """Steps 3-4 for a 2-D coverage path [M, 2] (scan plane, m).
+
+    heading_world: the direction the tip's x axis is kept closest to (default: the scan
+    plane's u axis); the collector passes the robot's natural wrist heading.
+    """
     fine_uv = densify(np.asarray(path_uv, float), cfg.sample_step_m)
     pts, normals, hit = surface.project_down(plane.to_world_xy(fine_uv))
     if not np.all(hit):
@@ -132,7 +140,7 @@ def plan_path(
     window = max(1, round(cfg.normal_smoothing_m / cfg.sample_step_m))
     normals = _smooth_normals(np.asarray(normals, float), window)
     tips = pts + cfg.standoff_m * normals
-    heading = np.array([*plane.u_axis, 0.0])
+    heading = np.array([*plane.u_axis, 0.0]) if heading_world is None else heading_world
     quats = probe_orientation(normals, heading)
 
     # Time per fine segment: constant tip speed, slowed where the orientation would turn faster

@@ -1,0 +1,308 @@
+"""Demonstration collection: sample a target area and a camera the paper's way, plan the
+expert path, follow it with Pinocchio IK at the control rate and record every tick.
+
+A demonstration depends only on (seed, index). One that cannot be executed (target off the
+tissue, unreachable, probe touching the tissue) is rejected and resampled; the reasons are
+counted in its record.
+"""
+
+from __future__ import annotations
+
+import collections
+import dataclasses
+import json
+import math
+from typing import Any
+
+import numpy as np
+from shapely.geometry import Polygon, box
+
+from sim_harness.camera import Camera
+from sim_harness.dataset import DATASET_VERSION, Demo, split_of
+from sim_harness.expert import ExpertConfig, PathOffTissueError, ScanPlane, plan_path
+from sim_harness.planner import (
+    CoverageConfig,
+    TargetAreaConfig,
+    coverage_path,
+    path_length,
+    sample_target_area,
+)
+
+
+@dataclasses.dataclass(frozen=True)
+class CameraRule:
+    """The demonstration camera (the paper's rule): it looks at the target area's centre from a
+    distance at which the area fills `fill_share` of the image, tilted `tilt_deg` from vertical
+    on the side away from the robot, with small random tilt, azimuth and roll about the optical
+    axis (a laparoscope keeps the horizon roughly level). Angles in degrees, distances in m."""
+
+    fov_deg: float = 60.0
+    fill_share: float = 0.12
+    min_distance_m: float = 0.08
+    max_distance_m: float = 0.22
+    tilt_deg: float = 30.0
+    tilt_jitter_deg: float = 5.0
+    azimuth_jitter_deg: float = 15.0
+    roll_jitter_deg: float = 5.0
+
+
+@dataclasses.dataclass(frozen=True)
+class AppearanceRule:
+    """Per-demonstration light direction and texture tint (each channel times U(1 - tint, 1))."""
+
+    light_elevation_deg: tuple[float, float] = (40.0, 85.0)
+    tint: float = 0.15
+
+
+@dataclasses.dataclass(frozen=True)
+class GeneratorConfig:
+    """Everything that decides a dataset. Defaults: the paper's 250 demonstrations from five
+    scenes at 10 Hz, 128 x 128 images, N = 10."""
+
+    n_demos: int = 250
+    scenes: tuple[int, ...] = (0, 1, 2, 3, 4)
+    seed: int = 0
+    image_height: int = 128
+    image_width: int = 128
+    action_horizon: int = 10
+    edge_margin_m: float = 0.03  # target centres stay this far inside the patch
+    min_clearance_m: float = 0.002  # robot-tissue distance below this counts as contact
+    max_attempts: int = 30
+    target: TargetAreaConfig = dataclasses.field(default_factory=TargetAreaConfig)
+    coverage: CoverageConfig = dataclasses.field(default_factory=CoverageConfig)
+    expert: ExpertConfig = dataclasses.field(default_factory=ExpertConfig)
+    camera: CameraRule = dataclasses.field(default_factory=CameraRule)
+    appearance: AppearanceRule = dataclasses.field(default_factory=AppearanceRule)
+
+    def __post_init__(self) -> None:
+        if self.n_demos < 1:
+            raise ValueError(f"n_demos: must be >= 1, got {self.n_demos}")
+        if not self.scenes:
+            raise ValueError("scenes: at least one scene is needed")
+        if self.action_horizon < 1:
+            raise ValueError(f"action_horizon: must be >= 1, got {self.action_horizon}")
+
+    def to_json(self) -> str:
+        return json.dumps(dataclasses.asdict(self), sort_keys=True)
+
+    @classmethod
+    def from_json(cls, text: str) -> GeneratorConfig:
+        d = json.loads(text)
+        nested = {
+            "target": TargetAreaConfig,
+            "coverage": CoverageConfig,
+            "expert": ExpertConfig,
+            "camera": CameraRule,
+            "appearance": AppearanceRule,
+        }
+        for key, typ in nested.items():
+            if key in d:
+                sub = d[key]
+                if key == "appearance":
+                    sub = {**sub, "light_elevation_deg": tuple(sub["light_elevation_deg"])}
+                d[key] = typ(**sub)
+        d["scenes"] = tuple(d.get("scenes", (0,)))
+        return cls(**d)
+
+
+def root_attrs(cfg: GeneratorConfig) -> dict[str, Any]:
+    """The `data` group's attributes for a dataset generated with cfg."""
+    env_args = {
+        "env_name": "gammapilot-sim",
+        "type": "pybullet",
+        "env_kwargs": {
+            "scenes": list(cfg.scenes),
+            "image_height": cfg.image_height,
+            "image_width": cfg.image_width,
+            "control_rate_hz": cfg.expert.control_rate_hz,
+        },
+    }
+    return {
+        "env_args": json.dumps(env_args),
+        "generator_config": cfg.to_json(),
+        "seed": cfg.seed,
+        "version": DATASET_VERSION,
+        "action_horizon": cfg.action_horizon,
+        "control_rate_hz": cfg.expert.control_rate_hz,
+        "image_height": cfg.image_height,
+        "image_width": cfg.image_width,
+    }
+
+
+class RejectedError(Exception):
+    """This draw cannot be executed; `reason` is counted and another draw is made."""
+
+    def __init__(self, reason: str, detail: str = ""):
+        self.reason = reason
+        super().__init__(f"{reason}: {detail}" if detail else reason)
+
+
+def camera_distance_m(area_m2: float, rule: CameraRule) -> float:
+    """Distance at which an area fills `fill_share` of a square image of vertical fov."""
+    width = math.sqrt(area_m2 / rule.fill_share)
+    d = width / (2.0 * math.tan(math.radians(rule.fov_deg) / 2.0))
+    return float(np.clip(d, rule.min_distance_m, rule.max_distance_m))
+
+
+def place_camera(
+    world, target_point: np.ndarray, area_m2: float, cfg: GeneratorConfig, rng: np.random.Generator
+) -> tuple[Camera, dict[str, float]]:
+    """The demonstration camera for a target area centred at target_point."""
+    rule = cfg.camera
+    base = np.asarray(world.config.robot.base_position_m, float)
+    away = target_point[:2] - base[:2]
+    azimuth = math.atan2(away[1], away[0]) + math.radians(
+        rng.uniform(-rule.azimuth_jitter_deg, rule.azimuth_jitter_deg)
+    )
+    tilt = math.radians(rule.tilt_deg + rng.uniform(-rule.tilt_jitter_deg, rule.tilt_jitter_deg))
+    roll = rng.uniform(-rule.roll_jitter_deg, rule.roll_jitter_deg)
+    d = camera_distance_m(area_m2, rule)
+    direction = np.array(
+        [math.sin(tilt) * math.cos(azimuth), math.sin(tilt) * math.sin(azimuth), math.cos(tilt)]
+    )
+    cam = Camera.look_at(
+        target_point + d * direction,
+        target_point,
+        roll_deg=roll,
+        fov_deg=rule.fov_deg,
+        width=cfg.image_width,
+        height=cfg.image_height,
+    )
+    return cam, {
+        "distance_m": d,
+        "tilt_deg": math.degrees(tilt),
+        "azimuth_deg": math.degrees(azimuth),
+        "roll_deg": roll,
+    }
+
+
+class _Surface:
+    """The expert's Surface over a SimWorld (vertical rays onto the tissue)."""
+
+    def __init__(self, world):
+        self.world = world
+
+    def project_down(self, xy_world: np.ndarray):
+        h = self.world.project_to_surface(xy_world)
+        return h.position, h.normal, h.hit
+
+
+def _attempt(world, rng: np.random.Generator, cfg: GeneratorConfig, index: int):
+    from sim_harness.world import Lighting
+
+    lo, hi = world.scene.bounds[0, :2], world.scene.bounds[1, :2]
+    inner = box(*(lo + cfg.edge_margin_m), *(hi - cfg.edge_margin_m))
+    centre = rng.uniform(lo + cfg.edge_margin_m, hi - cfg.edge_margin_m)
+    poly = sample_target_area(rng, centre, cfg.target)
+    if not box(*(lo + 0.005), *(hi - 0.005)).contains(poly) or not inner.contains(poly.centroid):
+        raise RejectedError("off_tissue", "target area beyond the patch")
+    c = np.array(poly.centroid.coords[0])
+    surface = _Surface(world)
+    pts, _, hit = surface.project_down(c[None])
+    if not hit[0]:
+        raise RejectedError("off_tissue", "no tissue under the target centre")
+    camera, cam_info = place_camera(world, pts[0], poly.area, cfg, rng)
+    el = math.radians(rng.uniform(*cfg.appearance.light_elevation_deg))
+    az = rng.uniform(0, 2 * math.pi)
+    light = Lighting(
+        direction=(math.cos(el) * math.cos(az), math.cos(el) * math.sin(az), math.sin(el))
+    )
+    tint = tuple(float(x) for x in rng.uniform(1 - cfg.appearance.tint, 1.0, 3))
+
+    plane = ScanPlane.from_camera(camera.T_world_cam, c)
+    poly_uv = Polygon(plane.to_uv(np.asarray(poly.exterior.coords)))
+    path_uv = coverage_path(poly_uv, cfg.coverage)
+    base = np.asarray(world.config.robot.base_position_m, float)
+    heading = np.array([*(base[:2] - c) / np.linalg.norm(base[:2] - c), 0.0])
+    try:
+        planned = plan_path(path_uv, plane, surface, cfg.expert, heading_world=heading)
+    except PathOffTissueError as e:
+        raise RejectedError("off_tissue", str(e)) from None
+
+    kin = world.kin
+    dt = 1.0 / cfg.expert.control_rate_hz
+    first = kin.solve_ik(planned.pose_world[0], kin.home_q)
+    if not first.ok:
+        raise RejectedError("unreachable", "first waypoint")
+    q = first.q
+    T = len(planned.time_s)
+    rec = collections.defaultdict(list)
+    for t in range(T):
+        if t > 0:
+            res = kin.solve_ik(planned.pose_world[t], q)
+            if not res.ok:
+                raise RejectedError("unreachable", f"waypoint {t}")
+            if np.any(np.abs(res.q - q) > kin.v_max * dt * 1.0001):
+                raise RejectedError("too_fast", f"joint speed limit at waypoint {t}")
+            q = res.q
+        world.set_joints(q)
+        if world.tissue_distance(0.02) < cfg.min_clearance_m:
+            raise RejectedError("contact", f"robot touches the tissue at waypoint {t}")
+        frame = world.render(camera, poly, light, tint)
+        tip = world.tip_pose()
+        rec["rgb"].append(frame.rgb)
+        rec["depth"].append(frame.depth)
+        rec["mask"].append(frame.mask)
+        rec["pose_world"].append(tip)
+        rec["joints"].append(q.copy())
+    pose_world = np.stack(rec["pose_world"])
+    poly_xy = np.asarray(poly.exterior.coords)[:-1]
+    poly_pts, _, _ = surface.project_down(poly_xy)
+    info = {
+        "index": index,
+        "scene": world.scene.name,
+        "split": split_of(index, cfg.n_demos, cfg.seed),
+        "path_length_m": path_length(path_uv),
+        "area_m2": float(poly.area),
+        "num_samples": T,
+        "duration_s": planned.duration_s,
+        "camera": cam_info,
+        "light_direction": list(light.direction),
+        "tint_rgb": list(tint),
+    }
+    demo = Demo(
+        index=index,
+        scene=world.scene.name,
+        rgb=np.stack(rec["rgb"]),
+        depth=np.stack(rec["depth"]),
+        mask=np.stack(rec["mask"]),
+        pose_cam=camera.pose_in_camera(pose_world),
+        pose_world=pose_world,
+        joints=np.stack(rec["joints"]),
+        time_s=planned.time_s,
+        K=camera.K,
+        T_world_cam=camera.T_world_cam,
+        target_polygon=poly_xy,
+        target_polygon_world=poly_pts,
+        planned_path_world=planned.pose_world,
+        demo_config=info,
+    )
+    return demo, info
+
+
+def collect_demo(index: int, cfg: GeneratorConfig, cache: dict[int, Any]) -> tuple[Demo, dict]:
+    """Demonstration `index` of the dataset cfg describes; `cache` keeps one SimWorld per scene
+    for this process."""
+    from sim_harness.world import SimWorld
+
+    if not 0 <= index < cfg.n_demos:
+        raise ValueError(f"index: {index} is outside 0..{cfg.n_demos - 1}")
+    scene_id = cfg.scenes[index % len(cfg.scenes)]
+    if scene_id not in cache:
+        cache[scene_id] = SimWorld(scene_id)
+    world = cache[scene_id]
+    rng = np.random.default_rng([cfg.seed, index])
+    rejected: collections.Counter[str] = collections.Counter()
+    for _ in range(cfg.max_attempts):
+        try:
+            demo, info = _attempt(world, rng, cfg, index)
+        except RejectedError as r:
+            rejected[r.reason] += 1
+            continue
+        info["rejected"] = dict(rejected)
+        demo.demo_config = info
+        return demo, info
+    raise RuntimeError(
+        f"demonstration {index}: no executable draw in {cfg.max_attempts} attempts "
+        f"({dict(rejected)})"
+    )

@@ -1,0 +1,103 @@
+"""`gammapilot generate`: the demonstration dataset from the command line (and `generate merge`).
+
+Imports only the standard library at module level, like every cli module.
+"""
+
+from __future__ import annotations
+
+import argparse
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    g = sub.add_parser(
+        "generate",
+        help="generate expert demonstrations into an HDF5 dataset (or: generate merge ...)",
+        description="Generate the paper's expert scanning demonstrations (default: 250 from 5 "
+        "scenes) into one robomimic-style HDF5 file. Resumable: rerun the same command after "
+        "a kill. `gammapilot generate merge A.h5 B.h5 ... --out X.h5` joins shards.",
+    )
+    g.add_argument("action", nargs="?", choices=["merge"], help="merge: join shard files")
+    g.add_argument("inputs", nargs="*", help="with merge: the shard files to join")
+    g.add_argument("--out", default="runs/data/demos.h5", help="dataset file to write")
+    g.add_argument("--n-demos", type=int, default=250, help="demonstrations (default 250)")
+    g.add_argument("--scenes", default="0,1,2,3,4", help="built-in scenes, e.g. 0,1,2,3,4")
+    g.add_argument("--seed", type=int, default=0, help="dataset seed (default 0)")
+    g.add_argument("--workers", type=int, default=1, help="parallel processes (default 1)")
+    g.add_argument("--shard", default=None, help="i/n: make only shard i of n (0-based)")
+    g.add_argument("--image-size", type=int, default=128, help="square image side [px]")
+    g.add_argument("--horizon", type=int, default=10, help="action horizon N [ticks]")
+    g.add_argument("--rate-hz", type=float, default=10.0, help="control rate (default 10)")
+    g.add_argument("--speed-cm-s", type=float, default=1.0, help="tip speed (default 1 cm/s)")
+    g.add_argument("--spacing-cm", type=float, default=2.2, help="swath spacing (default 2.2)")
+    g.add_argument(
+        "--cover",
+        choices=["clipped", "full"],
+        default="clipped",
+        help="clipped: the paper's raster; full: every point within half a spacing",
+    )
+    g.add_argument(
+        "--sweep-angle-deg",
+        type=float,
+        default=0.0,
+        help="turn the raster lines away from the image rows (default 0)",
+    )
+    g.add_argument("--preview", type=int, default=4, help="demonstrations in the picture")
+    g.add_argument("--keep-parts", action="store_true", help="keep the per-demo files")
+    g.set_defaults(func=_generate)
+
+
+def _generate(args: argparse.Namespace) -> int:
+    import dataclasses
+    import json
+    from pathlib import Path
+
+    from sim_harness.collect import GeneratorConfig
+    from sim_harness.generate import (
+        format_stats,
+        generate,
+        parse_shard,
+        preview_path,
+        stats_path,
+    )
+    from sim_harness.planner import CoverageConfig
+
+    out = Path(args.out)
+    if args.action == "merge":
+        from sim_harness.dataset import merge
+
+        if not args.inputs:
+            raise ValueError("merge: give the shard files to join")
+        counts = merge(args.inputs, out)
+        print(json.dumps({"out": str(out), "splits": counts}))
+        return 0
+    if args.inputs:
+        raise ValueError(f"unexpected arguments {args.inputs} (did you mean `generate merge`?)")
+    try:
+        scenes = tuple(int(s) for s in args.scenes.split(",") if s.strip())
+    except ValueError:
+        raise ValueError(f"--scenes: expected numbers such as 0,1,2, got {args.scenes!r}") from None
+    base = GeneratorConfig()
+    cfg = GeneratorConfig(
+        n_demos=args.n_demos,
+        scenes=scenes,
+        seed=args.seed,
+        image_height=args.image_size,
+        image_width=args.image_size,
+        action_horizon=args.horizon,
+        target=base.target,
+        coverage=CoverageConfig(
+            spacing_m=args.spacing_cm / 100, cover=args.cover, angle_deg=args.sweep_angle_deg
+        ),
+        expert=dataclasses.replace(
+            base.expert, speed_m_s=args.speed_cm_s / 100, control_rate_hz=args.rate_hz
+        ),
+    )
+    shard = parse_shard(args.shard)
+    stats = generate(cfg, out, workers=args.workers, shard=shard, keep_parts=args.keep_parts)
+    print(format_stats(stats))
+    print(f"wrote {out}, {stats_path(out)}")
+    if args.preview > 0:
+        from sim_harness.preview import write_preview
+
+        print(f"wrote {write_preview(out, preview_path(out), args.preview)}")
+    return 0
