@@ -1,0 +1,166 @@
+"""gammapilot generate end to end at a small size: layout, geometry of the recorded scans,
+determinism across workers and shards, resumption."""
+
+import dataclasses
+import json
+
+import h5py
+import numpy as np
+import pytest
+
+import gammapilot
+from contract.pose import change_frame, quat_angle, quat_rotate
+from sim_harness.collect import GeneratorConfig, collect_demo
+from sim_harness.dataset import demo_names, merge
+from sim_harness.generate import generate, part_path, stats_path
+
+SMALL = GeneratorConfig(n_demos=3, scenes=(0, 2), image_height=32, image_width=32)
+
+
+def contents(path):
+    """Every dataset's bytes and every attribute, by name: the content, not the file bytes."""
+    out = {}
+    with h5py.File(path, "r") as f:
+
+        def visit(name, obj):
+            attrs = {
+                k: (v.tolist() if isinstance(v, np.ndarray) else v) for k, v in obj.attrs.items()
+            }
+            data = obj[()].tobytes() if isinstance(obj, h5py.Dataset) else None
+            out[name] = (str(attrs), data)
+
+        f.visititems(visit)
+    return out
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+    out = tmp_path_factory.mktemp("gen") / "demos.h5"
+    stats = generate(SMALL, out, workers=1, progress=False)
+    return out, stats
+
+
+def test_layout_opens_with_plain_h5py(dataset):
+    path, stats = dataset
+    with h5py.File(path, "r") as f:
+        assert f["data"].attrs["action_horizon"] == 10
+        assert json.loads(f["data"].attrs["generator_config"])["n_demos"] == 3
+        g = f["data/demo_0"]
+        t = g.attrs["num_samples"]
+        assert g["obs/rgb"].shape == (t, 32, 32, 3) and g["obs/rgb"].dtype == np.uint8
+        assert g["obs/depth"].shape == (t, 32, 32) and g["obs/mask"].dtype == np.uint8
+        assert g["actions"].shape == (t, 7) and g["camera/K"].shape == (3, 3)
+        assert set(np.unique(g["obs/mask"][()])) <= {0, 1} and g["obs/mask"][()].any()
+        assert sum(len(f["mask"][s]) for s in ("train", "valid", "test")) == 3
+    assert stats["demonstrations"] == 3
+    saved = json.loads(stats_path(path).read_text())
+    assert saved["trajectory_length_cm"]["paper"] == [2.64, 4.82, 9.12]
+
+
+def test_camera_frame_poses_agree_with_world_poses(dataset):
+    path, _ = dataset
+    with h5py.File(path, "r") as f:
+        for name in f["data"]:
+            g = f["data"][name]
+            T_world_cam = g["camera/T_world_cam"][()]
+            back = change_frame(g["obs/pose"][()].astype(np.float64), T_world_cam)
+            world = g["obs/pose_world"][()]
+            assert np.abs(back[:, :3] - world[:, :3]).max() < 1e-6
+            assert quat_angle(back[:, 3:], world[:, 3:]).max() < 1e-3
+
+
+def test_planned_tip_holds_3cm_and_is_perpendicular(dataset):
+    from sim_harness.world import SimWorld
+
+    path, _ = dataset
+    with h5py.File(path, "r") as f:
+        g = f["data/demo_0"]
+        planned = g["planned_path_world"][()]
+        executed = g["obs/pose_world"][()]
+    with SimWorld(0) as world:
+        axis = quat_rotate(planned[:, 3:], np.array([0.0, 0.0, 1.0]))
+        hits = world.raycast(planned[:, :3], planned[:, :3] + 0.1 * axis)
+        assert hits.hit.all()
+        assert np.abs(hits.distance - 0.03).max() < 1e-3
+        tilt = np.degrees(np.arccos(np.clip(np.sum(-axis * hits.normal, axis=1), -1, 1)))
+        assert tilt.max() < 1.0, tilt.max()
+    # The robot executed the plan (IK to 0.5 mm).
+    assert np.linalg.norm(executed[:, :3] - planned[:, :3], axis=1).max() < 5e-4
+
+
+def test_same_content_with_one_and_two_workers(dataset, tmp_path):
+    path, _ = dataset
+    two = tmp_path / "two.h5"
+    generate(SMALL, two, workers=2, progress=False)
+    assert contents(two) == contents(path)
+
+
+def test_shards_merged_equal_the_single_run(dataset, tmp_path):
+    path, _ = dataset
+    a, b = tmp_path / "a.h5", tmp_path / "b.h5"
+    generate(SMALL, a, shard=(0, 2), progress=False)
+    generate(SMALL, b, shard=(1, 2), progress=False)
+    assert demo_names(a) == ["demo_0", "demo_2"] and demo_names(b) == ["demo_1"]
+    merged = tmp_path / "merged.h5"
+    merge([a, b], merged)
+    assert contents(merged) == contents(path)
+
+
+def test_a_killed_run_resumes_from_the_demonstrations_it_finished(dataset, tmp_path):
+    path, _ = dataset
+    out = tmp_path / "resumed.h5"
+    cfg_file = part_path(out, 0).parent / "generator_config.json"
+    # What a kill after one demonstration leaves: one whole part and the config.
+    generate(SMALL, out, keep_parts=True, progress=False)
+    for i in (1, 2):
+        part_path(out, i).unlink()
+    out.unlink()
+    mtime = part_path(out, 0).stat().st_mtime_ns
+    assert cfg_file.exists()
+    generate(SMALL, out, keep_parts=True, progress=False)
+    assert part_path(out, 0).stat().st_mtime_ns == mtime  # reused, not made again
+    assert contents(out) == contents(path)
+    generate(SMALL, out, progress=False)  # everything there: merge only, then tidy up
+    assert not part_path(out, 0).parent.exists()
+
+
+def test_resuming_with_another_config_is_refused(tmp_path):
+    out = tmp_path / "x.h5"
+    part_path(out, 0).parent.mkdir(parents=True)
+    (part_path(out, 0).parent / "generator_config.json").write_text("{}")
+    with pytest.raises(ValueError, match="another config"):
+        generate(SMALL, out, progress=False)
+
+
+def test_unexecutable_draws_are_rejected_and_counted():
+    # Large areas near the patch edge: many draws leave the tissue and are drawn again.
+    cfg = dataclasses.replace(
+        SMALL,
+        edge_margin_m=0.01,
+        target=dataclasses.replace(SMALL.target, sigma_m=0.03),
+    )
+    rejected = {}
+    for i in range(3):
+        _, info = collect_demo(i, cfg, {})
+        for k, v in info["rejected"].items():
+            rejected[k] = rejected.get(k, 0) + v
+    assert rejected.get("off_tissue", 0) > 0
+
+
+def test_cli_generate_then_merge(tmp_path, capsys):
+    a = tmp_path / "s0.h5"
+    b = tmp_path / "s1.h5"
+    common = ["--n-demos", "2", "--scenes", "1", "--image-size", "24", "--preview", "1"]
+    assert gammapilot.main(["generate", *common, "--shard", "0/2", "--out", str(a)]) == 0
+    assert (tmp_path / "s0.preview.png").stat().st_size > 1000
+    assert gammapilot.main(["generate", *common, "--shard", "1/2", "--out", str(b)]) == 0
+    out = capsys.readouterr().out
+    assert "trajectory length [cm] paper" in out
+    assert (
+        gammapilot.main(["generate", "merge", str(a), str(b), "--out", str(tmp_path / "m.h5")]) == 0
+    )
+    assert demo_names(tmp_path / "m.h5") == ["demo_0", "demo_1"]
+
+
+def test_cli_rejects_a_bad_shard():
+    assert gammapilot.main(["generate", "--shard", "3/2"]) == 1
