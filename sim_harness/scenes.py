@@ -19,7 +19,7 @@ import numpy as np
 from contract.atomic import atomic_write_bytes, atomic_write_text
 from sim_harness.errors import SceneError
 
-GENERATOR_VERSION = 1
+GENERATOR_VERSION = 2
 N_BUILTIN = 5
 DEFAULT_CACHE = Path("runs/scenes")
 USER_MESH_SUFFIXES = (".obj", ".ply", ".glb", ".gltf", ".stl", ".off")
@@ -117,11 +117,11 @@ class _HeightField:
         for _ in range(p.n_folds):
             c = rng.uniform(-0.5 * half, 0.5 * half, 2)
             theta = rng.uniform(0, np.pi)
-            self.folds.append((c, theta, rng.uniform(6.0, 14.0), rng.uniform(0.006, 0.012),
+            self.folds.append((c, theta, rng.uniform(6.0, 14.0), rng.uniform(0.009, 0.016),
                                rng.uniform(0.5, 1.0), rng.uniform(0.004, 0.008)))
         self.waves = [(rng.normal(0, 25.0, 2), rng.uniform(0, 2 * np.pi), rng.uniform(0.05, 0.15))
                       for _ in range(4)]
-        self.dome = rng.uniform(2.0, 6.0)  # [1/m]: curvature of the organ's overall shape
+        self.dome = rng.uniform(0.8, 2.0)  # [1/m]: curvature of the organ's overall shape
         self.scale, self.offset = 1.0, 0.0
 
     def raw(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:

@@ -243,6 +243,12 @@ class SimWorld:
         ends = np.column_stack([xy, np.full(len(xy), bottom)])
         return self.raycast(origins, ends)
 
+    def project_down(self, xy_world: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Vertical rays down at xy [M, 2]: hit points [M, 3], unit smooth normals [M, 3]
+        (out of the tissue, up-ish) and a hit mask [M] (the expert planner's Surface)."""
+        h = self.project_to_surface(xy_world)
+        return h.position, h.normal, h.hit
+
     def standoff(self, tip_pose_world: np.ndarray | None = None, back_m: float = 0.1,
                  max_m: float = 0.5) -> float:
         """Distance from the probe tip to the tissue along the probe axis [m].
