@@ -176,17 +176,6 @@ def place_camera(
     }
 
 
-class _Surface:
-    """The expert's Surface over a SimWorld (vertical rays onto the tissue)."""
-
-    def __init__(self, world):
-        self.world = world
-
-    def project_down(self, xy_world: np.ndarray):
-        h = self.world.project_to_surface(xy_world)
-        return h.position, h.normal, h.hit
-
-
 def _attempt(world, rng: np.random.Generator, cfg: GeneratorConfig, index: int):
     from sim_harness.world import Lighting
 
@@ -197,8 +186,7 @@ def _attempt(world, rng: np.random.Generator, cfg: GeneratorConfig, index: int):
     if not box(*(lo + 0.005), *(hi - 0.005)).contains(poly) or not inner.contains(poly.centroid):
         raise RejectedError("off_tissue", "target area beyond the patch")
     c = np.array(poly.centroid.coords[0])
-    surface = _Surface(world)
-    pts, _, hit = surface.project_down(c[None])
+    pts, _, hit = world.project_down(c[None])
     if not hit[0]:
         raise RejectedError("off_tissue", "no tissue under the target centre")
     camera, cam_info = place_camera(world, pts[0], poly.area, cfg, rng)
@@ -215,7 +203,7 @@ def _attempt(world, rng: np.random.Generator, cfg: GeneratorConfig, index: int):
     base = np.asarray(world.config.robot.base_position_m, float)
     heading = np.array([*(base[:2] - c) / np.linalg.norm(base[:2] - c), 0.0])
     try:
-        planned = plan_path(path_uv, plane, surface, cfg.expert, heading_world=heading)
+        planned = plan_path(path_uv, plane, world, cfg.expert, heading_world=heading)
     except PathOffTissueError as e:
         raise RejectedError("off_tissue", str(e)) from None
 
@@ -247,7 +235,7 @@ def _attempt(world, rng: np.random.Generator, cfg: GeneratorConfig, index: int):
         rec["joints"].append(q.copy())
     pose_world = np.stack(rec["pose_world"])
     poly_xy = np.asarray(poly.exterior.coords)[:-1]
-    poly_pts, _, _ = surface.project_down(poly_xy)
+    poly_pts, _, _ = world.project_down(poly_xy)
     info = {
         "index": index,
         "scene": world.scene.name,
