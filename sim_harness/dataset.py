@@ -5,11 +5,11 @@ Layout (plain h5py can read it):
                        action_horizon, control_rate_hz, image_height, image_width
   data/demo_<i>        attrs num_samples, scene, split, index, demo_config (JSON)
     obs/rgb uint8 [T,H,W,3], obs/depth float32 [T,H,W] m, obs/mask uint8 [T,H,W],
-    obs/pose float32 [T,7] (tip in the camera frame, sign-continuous, first qw >= 0), obs/pose_world float64
-    [T,7], obs/joints float64 [T,7], obs/time float64 [T] s
+    obs/pose float32 [T,7] (tip in the camera frame, sign-continuous, first qw >= 0),
+    obs/pose_world float64 [T,7], obs/joints float64 [T,7], obs/time float64 [T] s
     actions float32 [T,7]: n_step_delta(obs/pose, N), attr action_horizon
     camera/K float64 [3,3], camera/T_world_cam float64 [4,4]
-    target_polygon float64 [P,2] (scan plane, m), target_polygon_world float64 [P,3],
+    target_polygon float64 [P,2] (world x-y, m), target_polygon_world float64 [P,3],
     planned_path_world float64 [M,7]
   mask/train|valid|test  byte strings b"demo_<i>"
 
@@ -52,7 +52,7 @@ class Demo:
     time_s: np.ndarray  # [T]
     K: np.ndarray  # [3,3]
     T_world_cam: np.ndarray  # [4,4]
-    target_polygon: np.ndarray  # [P,2] scan plane, m
+    target_polygon: np.ndarray  # [P,2] world x-y (the tissue's parameterisation), m
     target_polygon_world: np.ndarray  # [P,3]
     planned_path_world: np.ndarray  # [M,7]
     demo_config: dict[str, Any] = dataclasses.field(default_factory=dict)
