@@ -19,7 +19,13 @@ from shapely.geometry import Polygon, box
 
 from sim_harness.camera import Camera
 from sim_harness.dataset import DATASET_VERSION, Demo, split_of
-from sim_harness.expert import ExpertConfig, PathOffTissueError, ScanPlane, plan_path
+from sim_harness.expert import (
+    ExpertConfig,
+    PathOffTissueError,
+    PlannedPath,
+    ScanPlane,
+    plan_path,
+)
 from sim_harness.planner import (
     CoverageConfig,
     TargetAreaConfig,
@@ -176,7 +182,23 @@ def place_camera(
     }
 
 
-def _attempt(world, rng: np.random.Generator, cfg: GeneratorConfig, index: int):
+@dataclasses.dataclass
+class Episode:
+    """One drawn scan: target area, camera, appearance and the expert's plan."""
+
+    polygon: Polygon  # target area, world x-y [m]
+    camera: Camera
+    light: Any  # sim_harness.world.Lighting
+    tint_rgb: tuple[float, float, float]
+    plane: ScanPlane
+    path_uv: np.ndarray  # the 2-D coverage path (scan plane) [M, 2]
+    planned: PlannedPath
+    info: dict[str, Any]
+
+
+def sample_episode(world, rng: np.random.Generator, cfg: GeneratorConfig) -> Episode:
+    """Draw a target area, a camera and the lighting the paper's way, and plan the expert path
+    (steps 1-4). Raises RejectedError when the draw cannot be scanned."""
     from sim_harness.world import Lighting
 
     lo, hi = world.scene.bounds[0, :2], world.scene.bounds[1, :2]
@@ -206,16 +228,36 @@ def _attempt(world, rng: np.random.Generator, cfg: GeneratorConfig, index: int):
         planned = plan_path(path_uv, plane, world, cfg.expert, heading_world=heading)
     except PathOffTissueError as e:
         raise RejectedError("off_tissue", str(e)) from None
+    info = {
+        "scene": world.scene.name,
+        "path_length_m": path_length(path_uv),
+        "area_m2": float(poly.area),
+        "duration_s": planned.duration_s,
+        "camera": cam_info,
+        "light_direction": list(light.direction),
+        "tint_rgb": list(tint),
+    }
+    return Episode(poly, camera, light, tint, plane, path_uv, planned, info)
 
-    kin = world.kin
-    dt = 1.0 / cfg.expert.control_rate_hz
-    first = kin.solve_ik(planned.pose_world[0], kin.home_q)
+
+def start_configuration(world, episode: Episode) -> np.ndarray:
+    """Joint positions that put the tip on the plan's first pose (raises RejectedError)."""
+    first = world.kin.solve_ik(episode.planned.pose_world[0], world.kin.home_q)
     if not first.ok:
         raise RejectedError("unreachable", "first waypoint")
-    q = first.q
-    T = len(planned.time_s)
+    return first.q
+
+
+def track_expert(world, episode: Episode, cfg: GeneratorConfig, record: bool = True):
+    """Follow the plan with IK at the control rate; with `record`, render and record each
+    tick. Raises RejectedError on an unreachable waypoint, a joint speed over its limit, or
+    contact with the tissue. Returns the recorded arrays (empty without `record`)."""
+    kin = world.kin
+    dt = 1.0 / cfg.expert.control_rate_hz
+    planned = episode.planned
+    q = start_configuration(world, episode)
     rec = collections.defaultdict(list)
-    for t in range(T):
+    for t in range(len(planned.time_s)):
         if t > 0:
             res = kin.solve_ik(planned.pose_world[t], q)
             if not res.ok:
@@ -226,71 +268,75 @@ def _attempt(world, rng: np.random.Generator, cfg: GeneratorConfig, index: int):
         world.set_joints(q)
         if world.tissue_distance(0.02) < cfg.min_clearance_m:
             raise RejectedError("contact", f"robot touches the tissue at waypoint {t}")
-        frame = world.render(camera, poly, light, tint)
-        tip = world.tip_pose()
-        rec["rgb"].append(frame.rgb)
-        rec["depth"].append(frame.depth)
-        rec["mask"].append(frame.mask)
-        rec["pose_world"].append(tip)
-        rec["joints"].append(q.copy())
-    pose_world = np.stack(rec["pose_world"])
-    poly_xy = np.asarray(poly.exterior.coords)[:-1]
-    poly_pts, _, _ = world.project_down(poly_xy)
-    info = {
-        "index": index,
-        "scene": world.scene.name,
-        "split": split_of(index, cfg.n_demos, cfg.seed),
-        "path_length_m": path_length(path_uv),
-        "area_m2": float(poly.area),
-        "num_samples": T,
-        "duration_s": planned.duration_s,
-        "camera": cam_info,
-        "light_direction": list(light.direction),
-        "tint_rgb": list(tint),
-    }
-    demo = Demo(
-        index=index,
-        scene=world.scene.name,
-        rgb=np.stack(rec["rgb"]),
-        depth=np.stack(rec["depth"]),
-        mask=np.stack(rec["mask"]),
-        pose_cam=camera.pose_in_camera(pose_world),
-        pose_world=pose_world,
-        joints=np.stack(rec["joints"]),
-        time_s=planned.time_s,
-        K=camera.K,
-        T_world_cam=camera.T_world_cam,
-        target_polygon=poly_xy,
-        target_polygon_world=poly_pts,
-        planned_path_world=planned.pose_world,
-        demo_config=info,
-    )
-    return demo, info
+        if record:
+            frame = world.render(episode.camera, episode.polygon, episode.light, episode.tint_rgb)
+            rec["rgb"].append(frame.rgb)
+            rec["depth"].append(frame.depth)
+            rec["mask"].append(frame.mask)
+            rec["pose_world"].append(world.tip_pose())
+            rec["joints"].append(q.copy())
+    return {k: np.stack(v) for k, v in rec.items()}
+
+
+def draw_episode(world, rng: np.random.Generator, cfg: GeneratorConfig, record: bool = True):
+    """Draw until an episode can be executed by the expert; returns (episode, recording,
+    rejection counts). Raises RuntimeError after cfg.max_attempts draws."""
+    rejected: collections.Counter[str] = collections.Counter()
+    for _ in range(cfg.max_attempts):
+        try:
+            episode = sample_episode(world, rng, cfg)
+            recording = track_expert(world, episode, cfg, record)
+        except RejectedError as r:
+            rejected[r.reason] += 1
+            continue
+        return episode, recording, dict(rejected)
+    raise RuntimeError(f"no executable draw in {cfg.max_attempts} attempts ({dict(rejected)})")
 
 
 def collect_demo(index: int, cfg: GeneratorConfig, cache: dict[int, Any]) -> tuple[Demo, dict]:
     """Demonstration `index` of the dataset cfg describes; `cache` keeps one SimWorld per scene
     for this process."""
-    from sim_harness.world import SimWorld
-
     if not 0 <= index < cfg.n_demos:
         raise ValueError(f"index: {index} is outside 0..{cfg.n_demos - 1}")
-    scene_id = cfg.scenes[index % len(cfg.scenes)]
-    if scene_id not in cache:
-        cache[scene_id] = SimWorld(scene_id)
-    world = cache[scene_id]
+    world = world_for(cfg.scenes[index % len(cfg.scenes)], cache)
     rng = np.random.default_rng([cfg.seed, index])
-    rejected: collections.Counter[str] = collections.Counter()
-    for _ in range(cfg.max_attempts):
-        try:
-            demo, info = _attempt(world, rng, cfg, index)
-        except RejectedError as r:
-            rejected[r.reason] += 1
-            continue
-        info["rejected"] = dict(rejected)
-        demo.demo_config = info
-        return demo, info
-    raise RuntimeError(
-        f"demonstration {index}: no executable draw in {cfg.max_attempts} attempts "
-        f"({dict(rejected)})"
+    try:
+        ep, rec, rejected = draw_episode(world, rng, cfg, record=True)
+    except RuntimeError as e:
+        raise RuntimeError(f"demonstration {index}: {e}") from None
+    info = {
+        **ep.info,
+        "index": index,
+        "split": split_of(index, cfg.n_demos, cfg.seed),
+        "num_samples": len(ep.planned.time_s),
+        "rejected": rejected,
+    }
+    poly_xy = np.asarray(ep.polygon.exterior.coords)[:-1]
+    poly_pts, _, _ = world.project_down(poly_xy)
+    demo = Demo(
+        index=index,
+        scene=world.scene.name,
+        rgb=rec["rgb"],
+        depth=rec["depth"],
+        mask=rec["mask"],
+        pose_cam=ep.camera.pose_in_camera(rec["pose_world"]),
+        pose_world=rec["pose_world"],
+        joints=rec["joints"],
+        time_s=ep.planned.time_s,
+        K=ep.camera.K,
+        T_world_cam=ep.camera.T_world_cam,
+        target_polygon=poly_xy,
+        target_polygon_world=poly_pts,
+        planned_path_world=ep.planned.pose_world,
+        demo_config=info,
     )
+    return demo, info
+
+
+def world_for(scene: int | str, cache: dict[Any, Any]):
+    """The process's SimWorld for a scene (built once, then reused)."""
+    from sim_harness.world import SimWorld
+
+    if scene not in cache:
+        cache[scene] = SimWorld(scene)
+    return cache[scene]
