@@ -1,0 +1,181 @@
+"""Closed-loop metrics from rollout telemetry: the paper's errors per tick, and per episode the
+coverage of the target area, standoff and tilt, path length, duration, contacts, holds and
+success. Pure functions over the decoded messages; client/metrics_client.py does the Zenoh and
+the report.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Mapping, Sequence
+from typing import Any
+
+import numpy as np
+import shapely
+from shapely.geometry import LineString, Point, Polygon
+
+from contract.pose import angle_error, distance_error
+from contract.telemetry import STEP_FLAGS
+
+
+@dataclasses.dataclass(frozen=True)
+class CoverageRule:
+    """What counts as scanned: within `footprint_radius_m` of the probe axis' hit point, while
+    the standoff is standoff_target ± standoff_tol_m and the tilt at most max_tilt_rad.
+    footprint_radius_m None: half the swath spacing of the episode."""
+
+    footprint_radius_m: float | None = None
+    standoff_tol_m: float = 0.01
+    max_tilt_rad: float = math.radians(15.0)
+
+
+def covered_area(hits_xy: np.ndarray, valid: np.ndarray, radius_m: float):
+    """The area swept by a disc of radius_m along the hit points, over runs of valid ticks."""
+    pieces = []
+    run: list[np.ndarray] = []
+    for p, ok in zip(np.asarray(hits_xy, float), np.asarray(valid, bool), strict=True):
+        if ok and np.all(np.isfinite(p)):
+            run.append(p)
+            continue
+        if run:
+            pieces.append(_swept(run, radius_m))
+        run = []
+    if run:
+        pieces.append(_swept(run, radius_m))
+    return shapely.union_all(pieces) if pieces else Polygon()
+
+
+def _swept(points: list[np.ndarray], radius_m: float):
+    if len(points) == 1:
+        return Point(points[0]).buffer(radius_m, quad_segs=32)
+    return LineString(points).buffer(radius_m, quad_segs=32)
+
+
+def coverage(polygon_xy: Sequence[Sequence[float]], covered) -> float:
+    """Share of the target polygon inside the covered area, in [0, 1]."""
+    poly = Polygon(polygon_xy)
+    return float(poly.intersection(covered).area / poly.area) if poly.area > 0 else 0.0
+
+
+def path_length_m(points: np.ndarray) -> float:
+    pts = np.asarray(points, float)
+    pts = pts[np.all(np.isfinite(pts), axis=1)]
+    return float(np.linalg.norm(np.diff(pts, axis=0), axis=1).sum()) if len(pts) > 1 else 0.0
+
+
+def episode_metrics(
+    steps: Sequence[Mapping[str, np.ndarray]],
+    summary: Mapping[str, Any],
+    rule: CoverageRule = CoverageRule(),
+) -> dict[str, Any]:
+    """Metrics of one episode from its step tensors (in tick order) and its summary."""
+    radius = rule.footprint_radius_m or summary["swath_spacing_m"] / 2
+    target = float(summary["standoff_target_m"])
+    polygon = summary["polygon_xy"]
+    planned = np.asarray(summary["planned_hits_xy"], float)
+    expert_cov = coverage(polygon, covered_area(planned, np.ones(len(planned), bool), radius))
+    out: dict[str, Any] = {
+        "run": summary["run"],
+        "episode": int(summary["episode"]),
+        "policy": summary["policy"],
+        "scene": summary["scene"],
+        "ticks": int(summary["ticks"]),
+        "end_reason": summary["end_reason"],
+        "expert_coverage": expert_cov,
+        "footprint_radius_m": radius,
+    }
+    if not steps:
+        out.update(
+            coverage=0.0,
+            coverage_vs_expert=0.0,
+            success=False,
+            contacts=0,
+            holds=0,
+            distance_error_m=float("nan"),
+            angle_error_rad=float("nan"),
+            mean_standoff_error_m=float("nan"),
+            mean_tilt_rad=float("nan"),
+            path_length_m=0.0,
+            expert_path_length_m=summary["expert_path_length_m"],
+            duration_s=0.0,
+            time_limit_s=summary["time_limit_s"],
+        )
+        return out
+    hits = np.stack([s["hit_xy"] for s in steps])
+    standoff = np.array([float(s["standoff_m"][0]) for s in steps])
+    tilt = np.array([float(s["tilt_rad"][0]) for s in steps])
+    flags = np.stack([s["flags"] for s in steps]).astype(bool)
+    ok = (np.abs(standoff - target) <= rule.standoff_tol_m) & (tilt <= rule.max_tilt_rad)
+    cov = coverage(polygon, covered_area(hits, ok, radius))
+    pred = np.stack([s["pred_delta"] for s in steps]).astype(np.float64)
+    exp = np.stack([s["expert_delta"] for s in steps])
+    pose = np.stack([s["tip_pose_cam"] for s in steps])
+    good = np.all(np.isfinite(pred), axis=1)
+    dist = distance_error(pred[good], exp[good])
+    ang = angle_error(pose[good], pred[good], exp[good])
+    tip = np.stack([s["tip_pose_world"][:3] for s in steps])
+    contacts = int(flags[:, STEP_FLAGS.index("contact")].sum())
+    holds = int(
+        flags[:, STEP_FLAGS.index("hold_ik")].sum() + flags[:, STEP_FLAGS.index("hold_nan")].sum()
+    )
+    within = (
+        not str(summary["end_reason"]).startswith("service_lost")
+        and float(summary["duration_s"]) <= float(summary["time_limit_s"]) + 1e-9
+    )
+    rel = cov / expert_cov if expert_cov > 0 else 0.0
+    out.update(
+        coverage=cov,
+        coverage_vs_expert=rel,
+        success=bool(rel >= 0.9 and contacts == 0 and within),
+        contacts=contacts,
+        holds=holds,
+        distance_error_m=float(np.mean(dist)) if len(dist) else float("nan"),
+        distance_error_sd_m=float(np.std(dist)) if len(dist) else float("nan"),
+        angle_error_rad=float(np.mean(ang)) if len(ang) else float("nan"),
+        angle_error_sd_rad=float(np.std(ang)) if len(ang) else float("nan"),
+        mean_standoff_error_m=float(np.nanmean(np.abs(standoff - target)))
+        if np.isfinite(standoff).any()
+        else float("nan"),
+        mean_tilt_rad=float(np.nanmean(tilt)) if np.isfinite(tilt).any() else float("nan"),
+        path_length_m=path_length_m(tip),
+        expert_path_length_m=path_length_m(np.asarray(summary["planned_tip_path_world"])),
+        duration_s=float(summary["duration_s"]),
+        time_limit_s=float(summary["time_limit_s"]),
+    )
+    return out
+
+
+def policy_rows(episodes: Sequence[Mapping[str, Any]]) -> list[dict[str, Any]]:
+    """One row per policy: means over its episodes (reports print cm and degrees)."""
+    rows = []
+    for policy in sorted({e["policy"] for e in episodes}, key=_policy_order):
+        es = [e for e in episodes if e["policy"] == policy]
+
+        def mean(key, es=es):
+            v = np.array([e.get(key, np.nan) for e in es], float)
+            return float(np.nanmean(v)) if np.isfinite(v).any() else float("nan")
+
+        rows.append(
+            {
+                "policy": policy,
+                "episodes": len(es),
+                "success_rate": float(np.mean([e["success"] for e in es])),
+                "coverage_pct": 100 * mean("coverage"),
+                "coverage_vs_expert_pct": 100 * mean("coverage_vs_expert"),
+                "distance_error_cm": 100 * mean("distance_error_m"),
+                "angle_error_deg": math.degrees(mean("angle_error_rad")),
+                "standoff_error_mm": 1000 * mean("mean_standoff_error_m"),
+                "tilt_deg": math.degrees(mean("mean_tilt_rad")),
+                "path_length_cm": 100 * mean("path_length_m"),
+                "expert_path_length_cm": 100 * mean("expert_path_length_m"),
+                "duration_s": mean("duration_s"),
+                "contacts": int(sum(e["contacts"] for e in es)),
+                "holds": int(sum(e["holds"] for e in es)),
+            }
+        )
+    return rows
+
+
+def _policy_order(name: str) -> tuple[int, str]:
+    return ({"service": 0, "expert": 1, "zero": 2}.get(name, 3), name)
