@@ -1,2 +1,1 @@
-"""The client SDK (PolicyClient) and the metrics client that turns rollout telemetry into a report.
-"""
+"""The client SDK (PolicyClient) and the metrics client (rollout telemetry -> report)."""

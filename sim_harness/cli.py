@@ -63,9 +63,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     show.add_argument("--seed", type=int, default=0, help="seed of the example target polygon")
     show.set_defaults(func=_show)
 
-    from sim_harness import generate_cli
+    from sim_harness import generate_cli, rollout_cli
 
     generate_cli.register(sub)
+    rollout_cli.register(sub)
 
 
 def _show(args: argparse.Namespace) -> int:

@@ -1,0 +1,82 @@
+"""`gammapilot metrics`: the closed-loop report from rollout telemetry. Standard library only at
+module level."""
+
+from __future__ import annotations
+
+import argparse
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    m = sub.add_parser(
+        "metrics",
+        help="listen to rollout telemetry and write the closed-loop report",
+        description="Subscribe to gammapilot/<ns>/rollout/*/step and .../summary, compute per "
+        "tick the paper's distance and angle errors against the expert, per episode coverage, "
+        "standoff, tilt, path length, contacts, holds and success; write report.json, "
+        "report.md, a PNG and an MP4 per episode.",
+    )
+    m.add_argument("--connect", default="tcp/127.0.0.1:7447", help="Zenoh endpoints (comma)")
+    m.add_argument(
+        "--listen",
+        default="tcp/127.0.0.1:0",
+        help="Zenoh endpoints to listen on (comma; default: an ephemeral loopback "
+        "port so rollout harnesses can reach this process)",
+    )
+    m.add_argument("--namespace", default="default", help="telemetry namespace")
+    m.add_argument("--run", default=None, help="only this run (default: all)")
+    m.add_argument(
+        "--expect",
+        type=int,
+        default=0,
+        help="stop after this many episode summaries (default: at the timeout)",
+    )
+    m.add_argument("--timeout-s", type=float, default=600.0, help="stop after this long [s]")
+    m.add_argument(
+        "--idle-s",
+        type=float,
+        default=0.0,
+        help="stop this long after the last message (default: never)",
+    )
+    m.add_argument("--out-dir", default="runs/report", help="report folder")
+    m.add_argument(
+        "--footprint-radius-cm",
+        type=float,
+        default=None,
+        help="probe footprint radius (default: half the swath spacing)",
+    )
+    m.add_argument("--no-video", action="store_true", help="skip the MP4s")
+    m.set_defaults(func=_metrics)
+
+
+def _metrics(args: argparse.Namespace) -> int:
+    from client.metrics import CoverageRule
+    from client.metrics_client import MetricsConfig, run_metrics
+    from client.report import markdown_table
+    from client.zenoh_config import split_endpoints
+
+    radius = None if args.footprint_radius_cm is None else args.footprint_radius_cm / 100
+    if radius is not None and radius <= 0:
+        raise ValueError(f"--footprint-radius-cm: must be > 0, got {args.footprint_radius_cm}")
+    cfg = MetricsConfig(
+        connect=split_endpoints(args.connect),
+        listen=split_endpoints(args.listen),
+        namespace=args.namespace,
+        run=args.run,
+        expect=args.expect,
+        timeout_s=args.timeout_s,
+        idle_s=args.idle_s,
+        out_dir=args.out_dir,
+        video=not args.no_video,
+        rule=CoverageRule(footprint_radius_m=radius),
+    )
+    collector = run_metrics(cfg)
+    if not collector.episodes:
+        print("gammapilot metrics: no episode summaries arrived")
+        return 1
+    md, rows = collector.report()
+    print(markdown_table(rows))
+    print(f"report: {md}")
+    if args.expect and len(collector.episodes) < args.expect:
+        print(f"gammapilot metrics: only {len(collector.episodes)} of {args.expect} episodes")
+        return 1
+    return 0

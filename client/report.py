@@ -1,0 +1,174 @@
+"""The rollout report: JSON and Markdown tables with a row per policy, a picture per episode
+(target polygon, covered area shaded, executed path over the expert's) and a video of the
+camera view with the target mask and the predicted motion drawn in."""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from contract.atomic import atomic_path, atomic_write_text
+
+COLUMNS = (
+    ("policy", "policy", "{}"),
+    ("episodes", "episodes", "{}"),
+    ("success_rate", "success", "{:.0%}"),
+    ("coverage_pct", "coverage %", "{:.1f}"),
+    ("coverage_vs_expert_pct", "vs expert %", "{:.1f}"),
+    ("distance_error_cm", "dist. err. cm", "{:.2f}"),
+    ("angle_error_deg", "angle err. deg", "{:.1f}"),
+    ("standoff_error_mm", "standoff err. mm", "{:.1f}"),
+    ("tilt_deg", "tilt deg", "{:.1f}"),
+    ("path_length_cm", "path cm", "{:.1f}"),
+    ("expert_path_length_cm", "expert path cm", "{:.1f}"),
+    ("duration_s", "duration s", "{:.1f}"),
+    ("contacts", "contacts", "{}"),
+    ("holds", "holds", "{}"),
+)
+
+
+def _fmt(fmt: str, v: Any) -> str:
+    if isinstance(v, float) and not math.isfinite(v):
+        return "n/a"
+    return fmt.format(v)
+
+
+def markdown_table(rows: Sequence[Mapping[str, Any]]) -> str:
+    head = "| " + " | ".join(c[1] for c in COLUMNS) + " |"
+    sep = "|" + "|".join("---" for _ in COLUMNS) + "|"
+    body = ["| " + " | ".join(_fmt(c[2], r[c[0]]) for c in COLUMNS) + " |" for r in rows]
+    return "\n".join([head, sep, *body])
+
+
+def write_report(
+    out_dir: str | Path,
+    rows: Sequence[Mapping[str, Any]],
+    episodes: Sequence[Mapping[str, Any]],
+    meta: Mapping[str, Any],
+) -> Path:
+    """report.json and report.md in out_dir; returns the Markdown path."""
+    out = Path(out_dir)
+    body = {"meta": dict(meta), "policies": list(rows), "episodes": list(episodes)}
+    atomic_write_text(out / "report.json", json.dumps(body, indent=2, default=_jsonable))
+    lines = [
+        "# gammapilot closed-loop rollout report",
+        "",
+        f"Episodes drawn from held-out seeds; coverage counts the target area within "
+        f"{1000 * meta.get('footprint_radius_m', float('nan')):.0f} mm of the probe axis' hit "
+        "point while the standoff is 3 ± 1 cm and the tilt at most 15°. Success: coverage at "
+        "least 90% of the expert's planned path on the same episode, no contact, within the "
+        "time limit (twice the expert's duration).",
+        "",
+        markdown_table(rows),
+        "",
+        "## Episodes",
+        "",
+        "| policy | episode | scene | ticks | end | coverage % | expert % | success |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for e in episodes:
+        lines.append(
+            f"| {e['policy']} | {e['episode']} | {e['scene']} | {e['ticks']} | "
+            f"{e['end_reason']} | {100 * e['coverage']:.1f} | {100 * e['expert_coverage']:.1f} "
+            f"| {'yes' if e['success'] else 'no'} |"
+        )
+        if e.get("picture"):
+            lines.append(f"|  | ![{e['policy']} {e['episode']}]({e['picture']}) |||||||")
+    atomic_write_text(out / "report.md", "\n".join(lines) + "\n")
+    return out / "report.md"
+
+
+def _jsonable(v: Any) -> Any:
+    if isinstance(v, np.generic):
+        return v.item()
+    if isinstance(v, np.ndarray):
+        return v.tolist()
+    raise TypeError(f"not JSON: {type(v).__name__}")
+
+
+def episode_picture(
+    path: str | Path, summary: Mapping[str, Any], steps, covered, metrics: Mapping[str, Any]
+) -> Path:
+    """Top view: polygon, covered area shaded, executed path over the expert's."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(4.2, 4.2))
+    poly = np.asarray(summary["polygon_xy"], float) * 100
+    geoms = getattr(covered, "geoms", [covered])
+    for g in geoms:
+        if not g.is_empty and hasattr(g, "exterior"):
+            xy = np.asarray(g.exterior.coords) * 100
+            ax.fill(xy[:, 0], xy[:, 1], color="tab:green", alpha=0.3, lw=0)
+    ax.fill([], [], color="tab:green", alpha=0.3, label="covered")
+    ax.plot(poly[:, 0], poly[:, 1], "k-", lw=1.5, label="target area")
+    planned = np.asarray(summary["planned_hits_xy"], float) * 100
+    ax.plot(planned[:, 0], planned[:, 1], "--", color="tab:orange", lw=1.2, label="expert plan")
+    if steps:
+        hits = np.stack([s["hit_xy"] for s in steps]) * 100
+        ax.plot(hits[:, 0], hits[:, 1], "-", color="tab:blue", lw=1.2, label="executed")
+        ax.plot(hits[:1, 0], hits[:1, 1], "o", color="tab:blue", ms=4)
+    ax.set_aspect("equal")
+    ax.set_xlabel("world x [cm]")
+    ax.set_ylabel("world y [cm]")
+    ax.set_title(
+        f"{summary['policy']} episode {summary['episode']}: coverage "
+        f"{100 * metrics['coverage']:.0f}% (expert {100 * metrics['expert_coverage']:.0f}%)",
+        fontsize=9,
+    )
+    ax.legend(fontsize=7, loc="best")
+    fig.tight_layout()
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, dpi=100, format="png")
+    plt.close(fig)
+    return Path(path)
+
+
+def _project(K: np.ndarray, p_cam: np.ndarray) -> tuple[float, float] | None:
+    if p_cam[2] <= 1e-6:
+        return None
+    return (
+        float(K[0, 0] * p_cam[0] / p_cam[2] + K[0, 2]),
+        float(K[1, 1] * p_cam[1] / p_cam[2] + K[1, 2]),
+    )
+
+
+def episode_video(path: str | Path, steps, fps: float, scale: int = 3) -> Path | None:
+    """MP4 of the camera view: mask tinted, the tip, the predicted motion (red arrow, dp over
+    N ticks) and the expert's (yellow). None when the telemetry carried no images."""
+    if not steps or "rgb" not in steps[0]:
+        return None
+    import imageio.v3 as iio
+    from PIL import Image, ImageDraw
+
+    frames = []
+    for s in steps:
+        rgb = s["rgb"].astype(np.float32)
+        m = s["mask"].astype(bool)
+        rgb[m] = 0.65 * rgb[m] + 0.35 * np.array([0, 255, 120])
+        img = Image.fromarray(rgb.clip(0, 255).astype(np.uint8))
+        img = img.resize((img.width * scale, img.height * scale), Image.NEAREST)
+        draw = ImageDraw.Draw(img)
+        K = s["K"] * np.array([[scale, 1, scale], [1, scale, scale], [1, 1, 1]])
+        tip = s["tip_pose_cam"][:3]
+        a = _project(K, tip)
+        for delta, colour in ((s["expert_delta"], (255, 220, 0)), (s["pred_delta"], (255, 40, 40))):
+            d = np.asarray(delta, float)
+            b = _project(K, tip + d[:3]) if np.all(np.isfinite(d)) else None
+            if a and b:
+                draw.line([a, b], fill=colour, width=2)
+                draw.ellipse([b[0] - 3, b[1] - 3, b[0] + 3, b[1] + 3], outline=colour, width=2)
+        if a:
+            draw.ellipse([a[0] - 3, a[1] - 3, a[0] + 3, a[1] + 3], fill=(255, 255, 255))
+        draw.text((4, 4), f"t={float(s['time_s'][0]):.1f}s", fill=(255, 255, 255))
+        frames.append(np.asarray(img))
+    with atomic_path(path) as tmp:
+        iio.imwrite(tmp, np.stack(frames), fps=fps, codec="libx264", extension=".mp4")
+    return Path(path)

@@ -1,0 +1,160 @@
+"""`gammapilot rollout`: closed-loop episodes through the inference service (and the expert and
+zero references), published as telemetry on Zenoh. Standard library only at module level."""
+
+from __future__ import annotations
+
+import argparse
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    r = sub.add_parser(
+        "rollout",
+        help="run closed-loop scanning episodes and publish their telemetry",
+        description="Closed-loop rollouts on held-out episodes: render, ask the policy for dp, "
+        "move 1/N of it per tick through IK, publish each tick on "
+        "gammapilot/<ns>/rollout/<run>/step and a summary per episode. Run `gammapilot "
+        "metrics` beside it for the report.",
+    )
+    r.add_argument(
+        "--policy", default="service", help="comma list of service, expert, zero (default: service)"
+    )
+    r.add_argument(
+        "--no-references", action="store_true", help="do not add the expert and zero reference runs"
+    )
+    r.add_argument("--episodes", type=int, default=3, help="episodes per policy (default 3)")
+    r.add_argument("--seed", type=int, default=0, help="dataset seed; episodes are held out")
+    r.add_argument(
+        "--scene",
+        default=None,
+        help="built-in scene index or a mesh file (default: cycle the 5 built-ins)",
+    )
+    r.add_argument("--connect", default="tcp/127.0.0.1:7447", help="Zenoh endpoints (comma)")
+    r.add_argument(
+        "--listen",
+        default="tcp/127.0.0.1:0",
+        help="Zenoh endpoints to listen on (comma; default an ephemeral loopback "
+        "port, so peers such as the metrics client can reach this process)",
+    )
+    r.add_argument("--namespace", default="default", help="service and telemetry namespace")
+    r.add_argument("--run", default=None, help="run name (default: rollout-<time>)")
+    r.add_argument("--timeout-s", type=float, default=2.0, help="per-query timeout [s]")
+    r.add_argument(
+        "--ready-timeout-s", type=float, default=30.0, help="how long to wait for the service [s]"
+    )
+    r.add_argument(
+        "--wait-metrics-s",
+        type=float,
+        default=0.0,
+        help="wait up to this long for a telemetry subscriber before starting",
+    )
+    r.add_argument(
+        "--image-size",
+        type=int,
+        default=128,
+        help="render size without a service (with one, its model's size is used)",
+    )
+    r.add_argument("--horizon", type=int, default=10, help="N without a service")
+    r.add_argument("--no-images", action="store_true", help="telemetry without camera images")
+    r.set_defaults(func=_rollout)
+
+
+def _rollout(args: argparse.Namespace) -> int:
+    import dataclasses
+    import json
+    import time
+
+    import zenoh
+
+    from client.zenoh_config import split_endpoints, zenoh_config
+    from contract import keys
+    from contract.telemetry import encode_step, encode_summary
+    from sim_harness.collect import GeneratorConfig
+    from sim_harness.rollout import ExpertPolicy, Harness, RolloutConfig, ServicePolicy, ZeroPolicy
+
+    policies = [p.strip() for p in args.policy.split(",") if p.strip()]
+    if not args.no_references:
+        policies += [p for p in ("expert", "zero") if p not in policies]
+    unknown = set(policies) - {"service", "expert", "zero"}
+    if unknown:
+        raise ValueError(f"--policy: unknown {sorted(unknown)}; use service, expert, zero")
+    run = keys.check_chunk(args.run or time.strftime("rollout-%Y%m%d-%H%M%S"), "run")
+    scene = None
+    if args.scene is not None:
+        scene = int(args.scene) if args.scene.isdigit() else args.scene
+    connect = split_endpoints(args.connect)
+    size, horizon = (args.image_size, args.image_size), args.horizon
+    client = None
+    if "service" in policies:
+        from client.policy_client import PolicyClient, PolicyClientError
+
+        client = PolicyClient(connect=connect, namespace=args.namespace, timeout_s=args.timeout_s)
+        try:
+            info = client.wait_ready(args.ready_timeout_s)
+        except PolicyClientError as e:
+            client.close()
+            raise RuntimeError(f"no inference service answered on {list(connect)}: {e}") from None
+        spec = info["spec"]
+        size, horizon = (int(spec["height"]), int(spec["width"])), int(spec["action_horizon"])
+    gen = dataclasses.replace(
+        GeneratorConfig(seed=args.seed),
+        image_height=size[0],
+        image_width=size[1],
+        action_horizon=horizon,
+    )
+    cfg = RolloutConfig(episodes=args.episodes, seed=args.seed, telemetry_images=not args.no_images)
+    aborted = 0
+    try:
+        with zenoh.open(zenoh_config(connect, split_endpoints(args.listen))) as session:
+            block = zenoh.CongestionControl.BLOCK
+            step_pub = session.declare_publisher(
+                keys.rollout_step_key(args.namespace, run), congestion_control=block
+            )
+            sum_pub = session.declare_publisher(
+                keys.rollout_summary_key(args.namespace, run), congestion_control=block
+            )
+            deadline = time.monotonic() + args.wait_metrics_s
+            while time.monotonic() < deadline and not sum_pub.matching_status.matching:
+                time.sleep(0.05)
+
+            def publish(kind, payload, episode, policy_name):
+                if kind == "step":
+                    step_pub.put(encode_step(payload, run, episode, policy_name))
+                else:
+                    sum_pub.put(encode_summary(payload))
+
+            for name in policies:
+                policy = {
+                    "service": lambda: ServicePolicy(client),
+                    "expert": lambda: ExpertPolicy(horizon),
+                    "zero": ZeroPolicy,
+                }[name]()
+                harness = Harness(gen, cfg, lambda k, p, e, n=name: publish(k, p, e, n))
+                for e in range(cfg.episodes):
+                    s = harness.run_episode(policy, e, run=run, scene=scene)
+                    aborted += s["end_reason"].startswith("service_lost")
+                    print(
+                        json.dumps(
+                            {
+                                k: s[k]
+                                for k in (
+                                    "policy",
+                                    "episode",
+                                    "scene",
+                                    "ticks",
+                                    "end_reason",
+                                    "holds_ik",
+                                    "contacts",
+                                )
+                            }
+                        ),
+                        flush=True,
+                    )
+                harness.close()
+            time.sleep(0.3)  # let the last publications leave before the session closes
+    finally:
+        if client is not None:
+            client.close()
+    if aborted:
+        print(f"gammapilot rollout: {aborted} episode(s) aborted: the service was lost")
+        return 1
+    return 0
