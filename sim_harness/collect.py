@@ -43,8 +43,8 @@ class CameraRule:
     axis (a laparoscope keeps the horizon roughly level). Angles in degrees, distances in m."""
 
     fov_deg: float = 60.0
-    fill_share: float = 0.12
-    min_distance_m: float = 0.08
+    fill_share: float = 0.06
+    min_distance_m: float = 0.06
     max_distance_m: float = 0.22
     tilt_deg: float = 30.0
     tilt_jitter_deg: float = 5.0

@@ -1,0 +1,118 @@
+"""Closed-loop metrics on hand-made telemetry with known answers."""
+
+import math
+
+import numpy as np
+import pytest
+from shapely.geometry import Polygon
+
+from client.metrics import (
+    CoverageRule,
+    coverage,
+    covered_area,
+    episode_metrics,
+    path_length_m,
+    policy_rows,
+)
+
+SQUARE = [(0, 0), (0.04, 0), (0.04, 0.04), (0, 0.04), (0, 0)]
+
+
+def steps_along(xs, y, standoff=0.03, tilt=0.0, pred=None, contact=False):
+    out = []
+    for i, x in enumerate(xs):
+        pd = np.zeros(7, np.float32) if pred is None else pred
+        out.append(
+            {
+                "tick": np.array([i]),
+                "time_s": np.array([0.1 * i]),
+                "tip_pose_world": np.array([x, y, standoff, 0, 1, 0, 0.0]),
+                "tip_pose_cam": np.array([0, 0, 0.1, 1, 0, 0, 0.0]),
+                "pred_delta": pd,
+                "expert_delta": np.array([0.01, 0, 0, 0, 0, 0, 0.0]),
+                "standoff_m": np.array([standoff]),
+                "tilt_rad": np.array([tilt]),
+                "hit_xy": np.array([x, y]),
+                "flags": np.array([0, 0, int(contact), 0, 0, 0], np.uint8),
+            }
+        )
+    return out
+
+
+def summary(policy="service", **kw):
+    planned = [[x, 0.02] for x in np.linspace(0, 0.04, 41)]
+    return {
+        "run": "r",
+        "episode": 0,
+        "policy": policy,
+        "scene": "s",
+        "ticks": 41,
+        "end_reason": "stopped",
+        "polygon_xy": SQUARE,
+        "planned_hits_xy": planned,
+        "planned_tip_path_world": [[x, 0.02, 0.03] for x in np.linspace(0, 0.04, 41)],
+        "expert_path_length_m": 0.04,
+        "standoff_target_m": 0.03,
+        "swath_spacing_m": 0.02,
+        "duration_s": 4.1,
+        "time_limit_s": 8.2,
+        **kw,
+    }
+
+
+def test_covered_area_of_a_line_is_a_stadium():
+    area = covered_area(np.array([[0, 0], [0.04, 0]]), np.array([True, True]), 0.01)
+    assert area.area == pytest.approx(0.04 * 0.02 + math.pi * 0.01**2, rel=1e-3)
+
+
+def test_a_pass_through_the_middle_covers_the_band_and_matches_the_expert():
+    m = episode_metrics(steps_along(np.linspace(0, 0.04, 41), 0.02), summary())
+    assert m["coverage"] == pytest.approx(0.5, abs=0.01)  # a 2 cm band of a 4 cm square
+    assert m["expert_coverage"] == pytest.approx(0.5, abs=0.01)
+    assert m["coverage_vs_expert"] == pytest.approx(1.0, abs=0.01)
+    assert m["success"] and m["contacts"] == 0
+    assert m["path_length_m"] == pytest.approx(0.04)
+    assert m["distance_error_m"] == pytest.approx(0.01)
+
+
+def test_ticks_out_of_standoff_or_tilted_do_not_count():
+    far = episode_metrics(steps_along(np.linspace(0, 0.04, 41), 0.02, standoff=0.045), summary())
+    assert far["coverage"] == 0.0 and not far["success"]
+    tilted = episode_metrics(
+        steps_along(np.linspace(0, 0.04, 41), 0.02, tilt=math.radians(20)), summary()
+    )
+    assert tilted["coverage"] == 0.0
+
+
+def test_contact_fails_the_episode_and_footprint_option_applies():
+    m = episode_metrics(steps_along(np.linspace(0, 0.04, 41), 0.02, contact=True), summary())
+    assert m["contacts"] == 41 and not m["success"]
+    wide = episode_metrics(
+        steps_along(np.linspace(0, 0.04, 41), 0.02),
+        summary(),
+        CoverageRule(footprint_radius_m=0.02),
+    )
+    assert wide["coverage"] == pytest.approx(1.0, abs=0.01)
+
+
+def test_standing_still_covers_only_the_start_disc():
+    m = episode_metrics(steps_along([0.0] * 5, 0.02), summary(policy="zero"))
+    disc_in_square = math.pi * 0.01**2 / 2  # half the disc lies inside
+    assert m["coverage"] == pytest.approx(disc_in_square / 0.04**2, rel=0.02)
+    assert not m["success"]
+
+
+def test_policy_rows_order_and_units():
+    eps = [
+        episode_metrics(steps_along(np.linspace(0, 0.04, 41), 0.02), summary(p))
+        for p in ("zero", "expert", "service")
+    ]
+    rows = policy_rows(eps)
+    assert [r["policy"] for r in rows] == ["service", "expert", "zero"]
+    assert rows[0]["distance_error_cm"] == pytest.approx(1.0)
+    assert rows[0]["coverage_pct"] == pytest.approx(50, abs=1)
+
+
+def test_coverage_and_path_helpers():
+    assert coverage(SQUARE, Polygon(SQUARE)) == pytest.approx(1.0)
+    assert path_length_m(np.array([[0, 0], [0.03, 0.04], [np.nan, 0]])) == pytest.approx(0.05)
