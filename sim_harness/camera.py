@@ -12,7 +12,7 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from contract.pose import matrix_to_pose, pose_to_matrix
+from contract.pose import change_frame, matrix_to_pose
 
 # OpenCV camera frame -> OpenGL camera frame (y up, looking along -z): flip y and z.
 _CV_TO_GL = np.diag([1.0, -1.0, -1.0, 1.0])
@@ -124,13 +124,13 @@ class Camera:
         return np.asarray(points_world) @ T[:3, :3].T + T[:3, 3]
 
     def pose_in_camera(self, pose_world: np.ndarray) -> np.ndarray:
-        """A world pose [..., 7] expressed in the camera frame (the paper's p_t)."""
-        T = np.linalg.inv(self.T_world_cam) @ pose_to_matrix(pose_world)
-        return matrix_to_pose(T)
+        """World poses [..., 7] expressed in the camera frame (the paper's p_t); the quaternion
+        sign follows the input's, so a sign-continuous trajectory stays continuous."""
+        return change_frame(pose_world, np.linalg.inv(self.T_world_cam))
 
     def pose_in_world(self, pose_cam: np.ndarray) -> np.ndarray:
-        """A camera-frame pose [..., 7] expressed in the world."""
-        return matrix_to_pose(self.T_world_cam @ pose_to_matrix(pose_cam))
+        """Camera-frame poses [..., 7] expressed in the world (sign follows the input's)."""
+        return change_frame(pose_cam, self.T_world_cam)
 
     def project(self, points_world: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Pixel coordinates (u, v) [..., 2] and depth z [m] [...] of world points."""
@@ -174,10 +174,13 @@ class Camera:
         """pybullet projection matrix built from K (not from a field of view), column-major."""
         W, H, n, f = self.width, self.height, self.near_m, self.far_m
         fx, fy, cx, cy = self.K[0, 0], self.K[1, 1], self.K[0, 2], self.K[1, 2]
-        # OpenCV pixel u (centre of column u) sits at window x = u + 0.5; rows count from the top.
+        # pybullet's TinyRenderer samples column i at window x = i and returns image row v from
+        # window y = H - 1 - v (not at pixel centres, x + 0.5): measured against ray casts, a
+        # centre-sampling matrix leaves a half-pixel shift (up to 2.7 mm at grazing views at
+        # 10 cm). So OpenCV u maps to window x = u, and v to window y = H - 1 - v.
         P = np.array([
-            [2 * fx / W, 0.0, 1.0 - 2 * (cx + 0.5) / W, 0.0],
-            [0.0, 2 * fy / H, 2 * (cy + 0.5) / H - 1.0, 0.0],
+            [2 * fx / W, 0.0, 1.0 - 2 * cx / W, 0.0],
+            [0.0, 2 * fy / H, 2 * (cy + 1.0) / H - 1.0, 0.0],
             [0.0, 0.0, -(f + n) / (f - n), -2 * f * n / (f - n)],
             [0.0, 0.0, -1.0, 0.0],
         ])

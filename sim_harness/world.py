@@ -20,7 +20,9 @@ from sim_harness.robot import JOINT_NAMES, N_JOINTS, TIP_LINK, RobotConfig
 from sim_harness.scenes import DEFAULT_CACHE, Scene, load_scene
 from sim_harness.surface import SurfaceModel, polygon_mask
 
-MAX_RAYS_PER_CALL = 16_384  # pybullet's rayTestBatch limit
+# pybullet's rayTestBatch refuses more than 16,384 rays, and for exactly 16,384 it silently
+# returns only 16,383 results (measured, pybullet 3.2.7): so batches stay one below the limit.
+MAX_RAYS_PER_CALL = 16_383
 _TISSUE_GROUP = 0b10  # collision filter group bit of the tissue; rays test only this bit
 _ROBOT_GROUP = 0b01
 BACKGROUND_RGB = (18, 8, 8)
@@ -204,7 +206,7 @@ class SimWorld:
     def raycast(self, origins: np.ndarray, ends: np.ndarray) -> RayHits:
         """Cast rays from origins [N, 3] to ends [N, 3] [m] against the tissue only.
 
-        Batches of up to 16,384 rays per pybullet call. Normals are the smooth surface normals
+        Batches of up to 16,383 rays per pybullet call (see MAX_RAYS_PER_CALL). Normals are the smooth surface normals
         at the hit points, turned to face the ray origin.
         """
         origins = np.atleast_2d(np.asarray(origins, np.float64))
@@ -220,6 +222,8 @@ class SimWorld:
             e = min(s + MAX_RAYS_PER_CALL, n)
             out = self._p.rayTestBatch(origins[s:e].tolist(), ends[s:e].tolist(),
                                        collisionFilterMask=_TISSUE_GROUP, physicsClientId=cid)
+            if len(out) != e - s:
+                raise WorldError(f"rayTestBatch returned {len(out)} results for {e - s} rays")
             for i, r in enumerate(out):
                 if r[0] == self.tissue_id:
                     hit[s + i], frac[s + i], pos[s + i] = True, r[2], r[3]

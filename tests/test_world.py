@@ -1,0 +1,165 @@
+"""SimWorld: depth against ray casts, the target mask's area, ray casts, standoff, reachability."""
+
+import numpy as np
+import pytest
+from scipy.ndimage import binary_erosion
+
+from contract.pose import pose_to_matrix, quat_angle
+from sim_harness.camera import Camera
+from sim_harness.errors import WorldError
+from sim_harness.scenes import N_BUILTIN, builtin_scene
+from sim_harness.surface import tip_pose_over_surface
+from sim_harness.world import MAX_RAYS_PER_CALL, SimWorld, WorldConfig
+
+
+@pytest.fixture(scope="module")
+def cache(tmp_path_factory):
+    return tmp_path_factory.mktemp("scenes")
+
+
+@pytest.fixture(scope="module")
+def world(cache):
+    with SimWorld(builtin_scene(1, cache), WorldConfig(cache_dir=str(cache))) as w:
+        yield w
+
+
+def _rays_through_pixels(world, cam, pixels):
+    origin, dirs = cam.pixel_rays_world()
+    d = dirs[pixels]
+    return world.raycast(np.broadcast_to(origin, d.shape), origin + d)
+
+
+def test_back_projected_depth_lies_on_the_mesh_within_1mm_at_10cm(world):
+    cam = Camera.look_at([0.06, 0.03, 0.09], [0.0, 0.0, 0.01])  # ~10 cm, oblique
+    f = world.render(cam)
+    assert f.rgb.dtype == np.uint8 and f.rgb.shape == (128, 128, 3)
+    assert f.depth.dtype == np.float32 and f.depth.shape == (128, 128)
+    seen = f.tissue & (f.depth > 0)
+    assert 0.08 < np.median(f.depth[seen]) < 0.13
+    hits = _rays_through_pixels(world, cam, seen)
+    inner = binary_erosion(seen, iterations=1)[seen]  # silhouette pixels mix two surfaces
+    assert hits.hit[inner].all() and hits.hit.mean() > 0.99
+    err = np.linalg.norm(cam.back_project(f.depth)[seen] - hits.position, axis=1)
+    assert np.nanmax(err[inner & hits.hit]) < 1e-3
+    assert np.nanmedian(err) < 5e-5
+    # Depth is along the optical axis (camera z), not the ray length.
+    z_ray = (cam.world_to_cam(hits.position)[:, 2])
+    assert np.nanmedian(np.abs(z_ray - f.depth[seen])) < 5e-5
+
+
+def test_pixels_without_a_return_read_zero_depth(world):
+    cam = Camera.look_at([0.0, 0.0, 0.4], [0.3, 0.0, 0.0], up=(1, 0, 0))  # looks past the patch
+    f = world.render(cam)
+    none = ~f.tissue & (f.depth == 0)
+    assert none.sum() > 100 and (f.depth >= 0).all()
+    assert np.all(f.rgb[none] < 40)  # dark background
+
+
+def test_target_mask_area_matches_the_polygon_area(world):
+    import shapely
+
+    poly = shapely.Polygon([(-0.025, -0.02), (0.02, -0.03), (0.03, 0.015), (-0.01, 0.03)])
+    cam = Camera.look_at([0.01, 0.0, 0.16], [0.0, 0.0, 0.0], up=(1, 0, 0), width=256,
+                         height=256)
+    world.set_joints(np.array([1.2, 0.3, 0, -1.5, 0, 0.5, 0]))  # arm out of the view
+    f = world.render(cam, polygon_xy=poly)
+    assert f.mask.dtype == np.uint8 and f.mask.shape == (256, 256)
+    # World x-y area of each pixel's footprint: |det d(x, y)/d(u, v)| from back-projection.
+    P = cam.back_project(f.depth)
+    dxu, dyu = np.gradient(P[..., 0], axis=1), np.gradient(P[..., 1], axis=1)
+    dxv, dyv = np.gradient(P[..., 0], axis=0), np.gradient(P[..., 1], axis=0)
+    px_area = np.abs(dxu * dyv - dxv * dyu)
+    area = np.nansum(px_area[f.mask.astype(bool)])
+    assert area == pytest.approx(poly.area, rel=0.03)
+    assert f.mask[~f.tissue].sum() == 0
+    world.set_joints(world.kin.home_q)
+
+
+def test_mask_ignores_robot_pixels_over_the_polygon(world):
+    poly = [(-0.05, -0.05), (0.05, -0.05), (0.05, 0.05), (-0.05, 0.05)]
+    world.set_joints(world.kin.home_q)  # probe above the patch centre
+    cam = Camera.look_at([0.0, 0.0, 0.25], [0.0, 0.0, 0.0], up=(1, 0, 0))
+    f = world.render(cam, polygon_xy=poly)
+    robot = (f.depth > 0) & ~f.tissue
+    assert robot.sum() > 20  # the probe is in view, over the polygon
+    assert f.mask[robot].sum() == 0
+
+
+def test_raycast_batches_beyond_pybullets_limit_and_gives_smooth_upward_normals(world):
+    rng = np.random.default_rng(0)
+    n = MAX_RAYS_PER_CALL + 3000
+    xy = rng.uniform(-0.07, 0.07, (n, 2))
+    hits = world.project_to_surface(xy)
+    assert hits.hit.all()
+    assert hits.position[:, :2] == pytest.approx(xy, abs=1e-9)
+    assert np.linalg.norm(hits.normal, axis=1) == pytest.approx(1.0)
+    assert (hits.normal[:, 2] > 0.5).all()
+    miss = world.project_to_surface(np.array([[0.5, 0.5]]))
+    assert not miss.hit[0] and np.isnan(miss.position).all()
+    pts, normals, hit = world.project_down(xy[:10])
+    assert hit.all() and pts == pytest.approx(hits.position[:10])
+
+
+def test_raycast_ignores_the_robot(world):
+    world.set_joints(world.kin.home_q)
+    tip = pose_to_matrix(world.tip_pose())[:3, 3]
+    hits = world.raycast(np.array([[tip[0], tip[1], 0.5]]), np.array([[tip[0], tip[1], -0.5]]))
+    assert hits.hit[0] and hits.position[0, 2] < tip[2] - 0.01  # through the probe, on tissue
+
+
+def test_standoff_is_3cm_when_placed_and_negative_inside_the_tissue(world):
+    hit = world.project_to_surface(np.array([[0.01, -0.02]]))
+    target = tip_pose_over_surface(hit.position[0], hit.normal[0], 0.03)
+    r = world.kin.solve_ik(target).raise_for_status()
+    world.set_joints(r.q)
+    assert world.standoff() == pytest.approx(0.03, abs=5e-4)
+    assert world.tissue_distance() > 0.01
+    inside = tip_pose_over_surface(hit.position[0], hit.normal[0], -0.004)
+    assert world.standoff(inside) == pytest.approx(-0.004, abs=5e-4)
+    away = inside.copy()
+    away[3:] = [1.0, 0.0, 0.0, 0.0]  # tip z along world +z: pointing up, away from the tissue
+    away[2] = 0.3
+    assert np.isnan(world.standoff(away))
+
+
+def test_tip_pose_in_pybullet_matches_pinocchio(world):
+    rng = np.random.default_rng(3)
+    for q in world.kin.random_configurations(20, rng):
+        world.set_joints(q)
+        assert world.joints() == pytest.approx(q)
+        a, b = world.tip_pose(), world.kin.tip_pose(q)
+        assert np.linalg.norm(a[:3] - b[:3]) < 1e-6 and quat_angle(a[3:], b[3:]) < 1e-5
+    world.set_joints(world.kin.home_q)
+
+
+def test_whole_patch_is_reachable_perpendicular_at_3cm_in_every_scene(cache):
+    g = np.linspace(-0.073, 0.073, 7)  # corners and edges of the 15 x 15 cm patch included
+    xy = np.stack(np.meshgrid(g, g), -1).reshape(-1, 2)
+    rng = np.random.default_rng(5)
+    xy = np.concatenate([xy, rng.uniform(-0.075, 0.075, (15, 2))])
+    for i in range(N_BUILTIN):
+        with SimWorld(builtin_scene(i, cache), WorldConfig(cache_dir=str(cache))) as w:
+            pts, normals, hit = w.project_down(xy)
+            assert hit.all()
+            targets = tip_pose_over_surface(pts, normals, 0.03)
+            failed = [tuple(xy[k]) for k, t in enumerate(targets) if not w.kin.solve_ik(t).ok]
+            assert not failed, (i, failed)
+
+
+def test_render_options_and_errors(world, cache):
+    cam = world.default_camera()
+    a = world.render(cam)
+    b = world.render(cam, tint_rgb=(0.7, 0.7, 0.7))
+    world.render(cam, tint_rgb=(1.0, 1.0, 1.0))
+    t = a.tissue & b.tissue
+    assert b.rgb[t].mean() < a.rgb[t].mean() - 10
+    assert a.rgb[a.tissue].std() > 8  # textured, not a flat colour
+    with pytest.raises(WorldError):
+        world.set_joints(np.zeros(6))
+    w = SimWorld(builtin_scene(0, cache), WorldConfig(cache_dir=str(cache)))
+    w.close()
+    w.close()
+    with pytest.raises(WorldError, match="closed"):
+        w.joints()
+    with pytest.raises(WorldError, match="renderer"):
+        SimWorld(builtin_scene(0, cache), WorldConfig(cache_dir=str(cache), renderer="fancy"))
