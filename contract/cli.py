@@ -28,7 +28,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     c = wsub.add_parser("check", help="decode a message file and report what it holds")
     c.add_argument("path", help="a request, response or error-reply file")
     c.add_argument(
-        "--kind", choices=["auto", "request", "response", "error"], default="auto",
+        "--kind",
+        choices=["auto", "request", "response", "error"],
+        default="auto",
         help="what the file should be (default: tell from its content)",
     )
     c.set_defaults(func=_check)
@@ -42,25 +44,6 @@ def _spec(args: argparse.Namespace) -> int:
     return 0
 
 
-def example_observation(batch: int, height: int, width: int, seed: int) -> dict:
-    """A valid, plausible observation: textured RGB, depth around 10 cm, a disc mask, a pose."""
-    import numpy as np
-
-    rng = np.random.default_rng(seed)
-    yy, xx = np.mgrid[0:height, 0:width]
-    disc = ((yy - height / 2) ** 2 + (xx - width / 2) ** 2) < (min(height, width) / 4) ** 2
-    q = rng.normal(size=(batch, 4))
-    q /= np.linalg.norm(q, axis=1, keepdims=True)
-    return {
-        "rgb": rng.integers(0, 256, size=(batch, height, width, 3), dtype=np.uint8),
-        "depth": (0.10 + 0.01 * rng.random((batch, height, width))).astype(np.float32),
-        "mask": np.broadcast_to(disc, (batch, height, width)).astype(np.uint8),
-        "pose": np.concatenate([rng.normal(0, 0.02, (batch, 3)) + [0, 0, 0.07], q], 1).astype(
-            np.float32
-        ),
-    }
-
-
 def _example(args: argparse.Namespace) -> int:
     from pathlib import Path
 
@@ -68,6 +51,7 @@ def _example(args: argparse.Namespace) -> int:
 
     from contract import ContractError, ErrorCode
     from contract.atomic import atomic_write_bytes
+    from contract.spec import example_observation
     from contract.wire import encode_error, encode_request, encode_response
 
     if args.batch < 1:
@@ -82,8 +66,10 @@ def _example(args: argparse.Namespace) -> int:
         "request.safetensors": encode_request(obs, request_id=rid),
         "response.safetensors": encode_response(delta, std, rid, "example-model"),
         "error.json": encode_error(
-            ContractError(ErrorCode.BAD_SHAPE, "expected shape [128, 128, 3], got [64, 64, 3]",
-                          "rgb"), rid
+            ContractError(
+                ErrorCode.BAD_SHAPE, "expected shape [128, 128, 3], got [64, 64, 3]", "rgb"
+            ),
+            rid,
         ),
     }
     for name, data in files.items():
@@ -112,11 +98,17 @@ def _check(args: argparse.Namespace) -> int:
             print(json.dumps({"kind": "request", "request_id": req.request_id, "tensors": shapes}))
         elif kind == "response":
             res = decode_response(data)
-            print(json.dumps({
-                "kind": "response", "request_id": res.request_id,
-                "model_version": res.model_version, "delta": res.delta.tolist(),
-                "std": res.std.tolist(),
-            }))
+            print(
+                json.dumps(
+                    {
+                        "kind": "response",
+                        "request_id": res.request_id,
+                        "model_version": res.model_version,
+                        "delta": res.delta.tolist(),
+                        "std": res.std.tolist(),
+                    }
+                )
+            )
         else:
             err = decode_error(data)
             print(json.dumps({"kind": "error", **err.__dict__}))

@@ -1,0 +1,1 @@
+"""ONNX export of a trained policy: normalisation folded in, metadata, parity with PyTorch."""

@@ -1,0 +1,1 @@
+"""Imitation learning: dataset reader, policy network, hybrid loss, training, open-loop eval."""
