@@ -1,4 +1,4 @@
-"""The virtual laparoscope: a pinhole RGBD camera in the OpenCV convention, and its pybullet matrices.
+"""The virtual laparoscope: a pinhole RGBD camera (OpenCV convention) and its pybullet matrices.
 
 Camera frame: x right, y down, z forward (OpenCV). Pixel (u, v) = (column, row), with integer
 coordinates at pixel centres, as OpenCV's K assumes: u = fx * X / Z + cx. A centred principal

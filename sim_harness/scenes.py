@@ -206,7 +206,8 @@ def tissue_texture(p: TissueParams, height: _HeightField) -> np.ndarray:
     # Darken creases: a crease is where the surface lies below its local mean.
     h = height(X, Y)
     crease = gaussian_filter(h, 6) - h
-    img *= 1.0 - np.clip(crease / max(float(np.abs(crease).max()), 1e-12), -0.3, 1)[..., None] * 0.35
+    crease = np.clip(crease / max(float(np.abs(crease).max()), 1e-12), -0.3, 1.0)
+    img *= 1.0 - 0.35 * crease[..., None]
     img = np.clip(img, 0, 255).astype(np.uint8)
     vessels = np.ascontiguousarray(img.copy())
     _draw_vessels(rng, vessels, n_trees=int(rng.integers(3, 6)))

@@ -206,8 +206,8 @@ class SimWorld:
     def raycast(self, origins: np.ndarray, ends: np.ndarray) -> RayHits:
         """Cast rays from origins [N, 3] to ends [N, 3] [m] against the tissue only.
 
-        Batches of up to 16,383 rays per pybullet call (see MAX_RAYS_PER_CALL). Normals are the smooth surface normals
-        at the hit points, turned to face the ray origin.
+        Batches of up to 16,383 rays per pybullet call (see MAX_RAYS_PER_CALL). Normals are the
+        smooth surface normals at the hit points, turned to face the ray origin.
         """
         origins = np.atleast_2d(np.asarray(origins, np.float64))
         ends = np.atleast_2d(np.asarray(ends, np.float64))

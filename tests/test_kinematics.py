@@ -31,7 +31,7 @@ def random_tissue_targets(scene, n, seed, standoff=(0.01, 0.05), tilt_deg=15.0):
     normals = SurfaceModel(scene.mesh).smooth_normals(pts)
     poses = tip_pose_over_surface(pts, normals, 0.0)
     out = []
-    for pose, pt, nrm in zip(poses, pts, normals, strict=True):
+    for pose, pt in zip(poses, pts, strict=True):
         T = pose_to_matrix(pose)
         tilt = Rotation.from_rotvec(np.radians(tilt_deg) * rng.uniform(0, 1)
                                     * np.array([*rng.normal(size=2), 0.0]) /

@@ -1,4 +1,4 @@
-"""The generated iiwa14 + probe URDF: velocity limits, flange, probe, tip frame; both loaders agree."""
+"""The generated iiwa14 + probe URDF: limits, flange, probe, tip frame; both loaders agree."""
 
 import numpy as np
 import pinocchio as pin

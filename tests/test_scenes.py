@@ -87,7 +87,7 @@ def test_same_seed_gives_the_same_files_bytes(tmp_path, scenes):
 
 
 def test_builtin_index_out_of_range_is_a_scene_error(tmp_path):
-    with pytest.raises(SceneError, match="0..4"):
+    with pytest.raises(SceneError, match=r"0\.\.4"):
         builtin_scene(5, tmp_path)
 
 
@@ -143,7 +143,7 @@ def test_bad_user_meshes_are_clear_scene_errors(tmp_path):
     with pytest.raises(SceneError, match="unsupported"):
         user_scene(UserMeshConfig(path=str(tmp_path / "mesh.xyz")), tmp_path)
     (tmp_path / "points.obj").write_text("v 0 0 0\nv 1 0 0\nv 0 1 0\n")
-    with pytest.raises(SceneError, match="no faces|no triangle"):
+    with pytest.raises(SceneError, match=r"no faces|no triangle"):
         user_scene(UserMeshConfig(path=str(tmp_path / "points.obj")), tmp_path)
     (tmp_path / "nan.obj").write_text("v 0 0 0\nv nan 0 0\nv 0 0.1 0\nf 1 2 3\n")
     with pytest.raises(SceneError, match="NaN"):

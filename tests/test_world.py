@@ -96,7 +96,7 @@ def test_raycast_batches_beyond_pybullets_limit_and_gives_smooth_upward_normals(
     assert (hits.normal[:, 2] > 0.5).all()
     miss = world.project_to_surface(np.array([[0.5, 0.5]]))
     assert not miss.hit[0] and np.isnan(miss.position).all()
-    pts, normals, hit = world.project_down(xy[:10])
+    pts, _, hit = world.project_down(xy[:10])
     assert hit.all() and pts == pytest.approx(hits.position[:10])
 
 
