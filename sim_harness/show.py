@@ -12,6 +12,7 @@ from pathlib import Path
 import numpy as np
 
 from contract.atomic import atomic_path
+from sim_harness.camera import Camera
 from sim_harness.kinematics import IKResult
 from sim_harness.surface import tip_pose_over_surface
 from sim_harness.world import Frame, SimWorld
@@ -49,6 +50,22 @@ def place_probe_over(world: SimWorld, xy: np.ndarray, standoff_m: float) -> IKRe
     if res.ok:
         world.set_joints(res.q)
     return res
+
+
+def clear_view_camera(world: SimWorld, cfg: ShowConfig) -> Camera:
+    """The default camera from whichever side shows the most tissue past the arm.
+
+    A probe perpendicular to a steep fold leans its wrist toward one side; a laparoscope there
+    would look at the arm. Small test renders (48 x 48) at a few azimuths pick the clear side.
+    """
+    best, best_seen = None, -1.0
+    for az in (75.0, -75.0, 120.0, -120.0, 30.0, -30.0, 180.0, 0.0):
+        probe = world.default_camera(cfg.distance_m, 48, 48, cfg.fov_deg, azimuth_deg=az)
+        seen = float(world.render(probe).tissue.mean())
+        if seen > best_seen + 0.02:
+            best, best_seen = az, seen
+    return world.default_camera(cfg.distance_m, cfg.width, cfg.height, cfg.fov_deg,
+                                azimuth_deg=best)
 
 
 def save_frame_picture(frame: Frame, out: str | Path, title: str = "") -> Path:
@@ -93,7 +110,7 @@ def show_scene(world: SimWorld, out: str | Path, cfg: ShowConfig | None = None) 
     cfg = cfg or ShowConfig()
     polygon = example_polygon(world, cfg.polygon_sigma_m, cfg.seed)
     ik = place_probe_over(world, polygon.mean(axis=0), cfg.standoff_m)
-    cam = world.default_camera(cfg.distance_m, cfg.width, cfg.height, cfg.fov_deg)
+    cam = clear_view_camera(world, cfg)
     frame = world.render(cam, polygon_xy=polygon)
     path = save_frame_picture(frame, out, title=world.scene.name)
     return {

@@ -87,3 +87,33 @@ def tip_pose_over_surface(point: np.ndarray, normal: np.ndarray, standoff_m: flo
     T[..., :3, 3] = point + standoff_m * n
     T[..., 3, 3] = 1.0
     return matrix_to_pose(T)
+
+
+def random_probe_poses(mesh, n: int, seed: int, standoff_m: tuple[float, float] = (0.01, 0.05),
+                       tilt_deg: float = 15.0, margin_m: float = 0.0) -> np.ndarray:
+    """n tip poses [n, 7] over random points of the mesh (uniform by area): the probe axis along
+    the inward smooth normal tilted by up to tilt_deg, the tip standoff_m (uniform in the range)
+    from the surface, any rotation about the axis. margin_m drops points that close to the x-y
+    border. The IK tests and benchmarks draw their "reachable targets over the tissue" here."""
+    from scipy.spatial.transform import Rotation
+
+    from contract.pose import matrix_to_pose, pose_to_matrix
+
+    rng = np.random.default_rng(seed)
+    lo, hi = np.asarray(mesh.bounds)[:, :2] + [[margin_m, margin_m], [-margin_m, -margin_m]]
+    pts = np.zeros((0, 3))
+    draw = 0
+    while len(pts) < n:
+        cand, _ = mesh.sample(2 * n, return_index=True, seed=seed + 7919 * draw)
+        draw += 1
+        keep = np.all((cand[:, :2] >= lo) & (cand[:, :2] <= hi), axis=1)
+        pts = np.concatenate([pts, cand[keep]])[:n]
+    normals = SurfaceModel(mesh).smooth_normals(pts)
+    T = pose_to_matrix(tip_pose_over_surface(pts, normals, 0.0))
+    axis = rng.normal(size=(n, 2))
+    axis = np.column_stack([axis / np.linalg.norm(axis, axis=1, keepdims=True), np.zeros(n)])
+    tilt = Rotation.from_rotvec(axis * np.radians(tilt_deg) * rng.uniform(0, 1, (n, 1)))
+    spin = Rotation.from_euler("z", rng.uniform(-np.pi, np.pi, (n, 1)))
+    T[:, :3, :3] = T[:, :3, :3] @ (tilt * spin).as_matrix()
+    T[:, :3, 3] = pts - T[:, :3, 2] * rng.uniform(*standoff_m, (n, 1))
+    return matrix_to_pose(T)

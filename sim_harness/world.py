@@ -301,18 +301,21 @@ class SimWorld:
         return Frame(rgb=rgb, depth=depth, mask=mask, tissue=tissue, camera=camera)
 
     def default_camera(self, distance_m: float = 0.18, width: int = 128, height: int = 128,
-                       fov_deg: float = 60.0, tilt_deg: float = 35.0) -> Camera:
-        """A camera looking at the scene centre from distance_m, tilted tilt_deg from vertical
-        on the side opposite the robot (so the arm does not block the view), horizon level:
-        the robot comes into the image from the top."""
+                       fov_deg: float = 60.0, tilt_deg: float = 35.0,
+                       azimuth_deg: float = 75.0) -> Camera:
+        """A camera looking at the scene centre from distance_m, tilted tilt_deg from vertical,
+        horizon level. azimuth_deg: where the camera stands around the target, measured about
+        world z from the direction pointing away from the robot base (0: facing the robot,
+        which puts the wrist in front of the lens when the probe tilts toward the camera; the
+        default 75 looks from the side, the arm entering the image from one side)."""
         target = self.scene.center.copy()
         target[2] = self.scene.bounds[1, 2]
         base = np.asarray(self.config.robot.base_position_m, np.float64)
         away = target[:2] - base[:2]
-        away = away / max(float(np.linalg.norm(away)), 1e-9)
+        a = np.arctan2(away[1], away[0]) + np.radians(azimuth_deg)
         tilt = np.radians(tilt_deg)
-        eye = target + distance_m * np.array([np.sin(tilt) * away[0], np.sin(tilt) * away[1],
-                                              np.cos(tilt)])
+        eye = target + distance_m * np.array([np.sin(tilt) * np.cos(a),
+                                              np.sin(tilt) * np.sin(a), np.cos(tilt)])
         return Camera.look_at(eye, target, up=(0.0, 0.0, 1.0), fov_deg=fov_deg, width=width,
                               height=height)
 

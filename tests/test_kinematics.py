@@ -4,11 +4,11 @@ import numpy as np
 import pybullet as p
 import pytest
 
-from contract.pose import pose_from_pos_quat_xyzw, pose_to_matrix, quat_angle
+from contract.pose import pose_from_pos_quat_xyzw, quat_angle
 from sim_harness.kinematics import IKError, IKStatus, Kinematics
 from sim_harness.robot import HOME_Q, RobotConfig
 from sim_harness.scenes import builtin_scene
-from sim_harness.surface import SurfaceModel, tip_pose_over_surface
+from sim_harness.surface import SurfaceModel, random_probe_poses, tip_pose_over_surface
 
 
 @pytest.fixture(scope="module")
@@ -19,30 +19,6 @@ def kin(tmp_path_factory):
 @pytest.fixture(scope="module")
 def scene(tmp_path_factory):
     return builtin_scene(1, tmp_path_factory.mktemp("scenes"))
-
-
-def random_tissue_targets(scene, n, seed, standoff=(0.01, 0.05), tilt_deg=15.0):
-    """Tip poses over random surface points: probe along the inward normal tilted by up to
-    tilt_deg, standoff in the given range [m], any rotation about the axis."""
-    from scipy.spatial.transform import Rotation
-
-    rng = np.random.default_rng(seed)
-    pts, _ = scene.mesh.sample(n, return_index=True, seed=seed)
-    normals = SurfaceModel(scene.mesh).smooth_normals(pts)
-    poses = tip_pose_over_surface(pts, normals, 0.0)
-    out = []
-    for pose, pt in zip(poses, pts, strict=True):
-        T = pose_to_matrix(pose)
-        tilt = Rotation.from_rotvec(np.radians(tilt_deg) * rng.uniform(0, 1)
-                                    * np.array([*rng.normal(size=2), 0.0]) /
-                                    np.linalg.norm(rng.normal(size=2)))
-        spin = Rotation.from_euler("z", rng.uniform(-np.pi, np.pi))
-        T[:3, :3] = T[:3, :3] @ (tilt * spin).as_matrix()
-        T[:3, 3] = pt - T[:3, 2] * rng.uniform(*standoff)
-        out.append(T)
-    from contract.pose import matrix_to_pose
-
-    return matrix_to_pose(np.stack(out))
 
 
 def test_pinocchio_fk_matches_pybullet_over_1000_random_configurations(kin):
@@ -74,7 +50,7 @@ def test_pinocchio_fk_matches_pybullet_over_1000_random_configurations(kin):
 
 
 def test_ik_reaches_99_percent_of_random_tissue_targets_within_half_mm_and_degree(kin, scene):
-    targets = random_tissue_targets(scene, 150, seed=1)
+    targets = random_probe_poses(scene.mesh, 150, seed=1)
     results = [kin.solve_ik(t) for t in targets]
     ok = [r.ok for r in results]
     assert sum(ok) >= 148, sum(ok)  # >= 99 %
