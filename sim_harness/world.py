@@ -16,7 +16,7 @@ from contract.pose import pose_from_pos_quat_xyzw, pose_to_matrix, pose_to_pos_q
 from sim_harness.camera import Camera
 from sim_harness.errors import WorldError
 from sim_harness.kinematics import Kinematics
-from sim_harness.robot import JOINT_NAMES, N_JOINTS, TIP_LINK, RobotConfig
+from sim_harness.robot import JOINT_NAMES, N_JOINTS, TIP_LINK, RobotConfig, write_urdf
 from sim_harness.scenes import DEFAULT_CACHE, Scene, load_scene
 from sim_harness.surface import SurfaceModel, polygon_mask
 
@@ -95,7 +95,8 @@ class SimWorld:
         self.config = config or WorldConfig()
         self.scene = scene if isinstance(scene, Scene) else load_scene(scene,
                                                                        self.config.cache_dir)
-        self.kin = Kinematics(self.config.robot, urdf_path=None)
+        urdf = write_urdf(self.config.robot_cache_dir, self.config.robot.probe)
+        self.kin = Kinematics(self.config.robot, urdf_path=urdf)
         self._p = p
         self.client = p.connect(p.DIRECT)
         try:
