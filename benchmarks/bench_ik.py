@@ -97,8 +97,8 @@ def main() -> int:
     from sim_harness.world import SimWorld, WorldConfig
 
     rows, acc = [], {k: ([], [], []) for k in ("pin", "pyb", "pyb_plain", "pin_path",
-                                                 "pyb_path")}
-    path_stats = {"pin_path": [0, 0.0], "pyb_path": [0, 0.0]}
+                                                 "pyb_path", "pyb_plain_path")}
+    path_stats = {"pin_path": [0, 0.0], "pyb_path": [0, 0.0], "pyb_plain_path": [0, 0.0]}
     for i in range(N_BUILTIN):
         with SimWorld(builtin_scene(i, args.cache_dir), WorldConfig(cache_dir=args.cache_dir)) as w:
             kin, pyb, pyb_plain = w.kin, PybulletIK(w), PybulletIK(w, null_space=False)
@@ -126,15 +126,16 @@ def main() -> int:
                 continue
             pts, normals, hit = w.project_down(scan_path_xy())
             path = tip_pose_over_surface(pts[hit], normals[hit], 0.03)
-            for key in ("pin_path", "pyb_path"):
+            for key in ("pin_path", "pyb_path", "pyb_plain_path"):
                 q_prev = kin.solve_ik(path[0]).q
-                for t in tqdm(path, desc=f"scene {i} path {key[:3]}", leave=False):
+                for t in tqdm(path, desc=f"scene {i} {key}", leave=False):
                     t0 = time.perf_counter()
                     if key == "pin_path":
                         r = kin.solve_ik(t, q_prev)
                         q, ok = r.q, r.ok
                     else:
-                        q, ok = pyb.solve(t, q_prev), True
+                        solver = pyb if key == "pyb_path" else pyb_plain
+                        q, ok = solver.solve(t, q_prev), True
                     acc[key][2].append(time.perf_counter() - t0)
                     e = errors(kin, q, t)
                     acc[key][0].append(e if ok else (max(e[0], 1.0), e[1]))
@@ -146,7 +147,8 @@ def main() -> int:
              "pyb": "pybullet calculateInverseKinematics (null space: limits, rest pose), cold",
              "pyb_plain": "pybullet calculateInverseKinematics (plain DLS), cold from HOME_Q",
              "pin_path": "pinocchio + pink, scan path, warm start",
-             "pyb_path": "pybullet IK, scan path, warm start"}
+             "pyb_path": "pybullet IK (null space), scan path, warm start",
+             "pyb_plain_path": "pybullet IK (plain DLS), scan path, warm start"}
     for key, (e, wl, t) in acc.items():
         if e:
             row = summarise(names[key], e, wl, t)

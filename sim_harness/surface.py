@@ -14,8 +14,11 @@ class SurfaceModel:
     """The tissue mesh (world coordinates) with smooth-normal queries."""
 
     def __init__(self, mesh):
-        self.mesh = mesh
-        self._vertex_normals = np.asarray(mesh.vertex_normals)
+        # Texture seams split vertices in an OBJ; merged by position, the vertex normals are
+        # shared across a seam and stay smooth there.
+        self.mesh = mesh.copy()
+        self.mesh.merge_vertices(merge_tex=True, merge_norm=True)
+        self._vertex_normals = np.asarray(self.mesh.vertex_normals)
 
     def smooth_normals(self, points: np.ndarray) -> np.ndarray:
         """Unit normals [N, 3] at points [N, 3] on (or very near) the surface.
