@@ -16,11 +16,13 @@ from contract.pose import pose_from_pos_quat_xyzw, pose_to_matrix, pose_to_pos_q
 from sim_harness.camera import Camera
 from sim_harness.errors import WorldError
 from sim_harness.kinematics import Kinematics
-from sim_harness.robot import JOINT_NAMES, N_JOINTS, TIP_LINK, RobotConfig
+from sim_harness.robot import JOINT_NAMES, N_JOINTS, TIP_LINK, RobotConfig, write_urdf
 from sim_harness.scenes import DEFAULT_CACHE, Scene, load_scene
 from sim_harness.surface import SurfaceModel, polygon_mask
 
-MAX_RAYS_PER_CALL = 16_384  # pybullet's rayTestBatch limit
+# pybullet's rayTestBatch refuses more than 16,384 rays, and for exactly 16,384 it silently
+# returns only 16,383 results (measured, pybullet 3.2.7): so batches stay one below the limit.
+MAX_RAYS_PER_CALL = 16_383
 _TISSUE_GROUP = 0b10  # collision filter group bit of the tissue; rays test only this bit
 _ROBOT_GROUP = 0b01
 BACKGROUND_RGB = (18, 8, 8)
@@ -93,7 +95,8 @@ class SimWorld:
         self.config = config or WorldConfig()
         self.scene = scene if isinstance(scene, Scene) else load_scene(scene,
                                                                        self.config.cache_dir)
-        self.kin = Kinematics(self.config.robot, urdf_path=None)
+        urdf = write_urdf(self.config.robot_cache_dir, self.config.robot.probe)
+        self.kin = Kinematics(self.config.robot, urdf_path=urdf)
         self._p = p
         self.client = p.connect(p.DIRECT)
         try:
@@ -204,8 +207,8 @@ class SimWorld:
     def raycast(self, origins: np.ndarray, ends: np.ndarray) -> RayHits:
         """Cast rays from origins [N, 3] to ends [N, 3] [m] against the tissue only.
 
-        Batches of up to 16,384 rays per pybullet call. Normals are the smooth surface normals
-        at the hit points, turned to face the ray origin.
+        Batches of up to 16,383 rays per pybullet call (see MAX_RAYS_PER_CALL). Normals are the
+        smooth surface normals at the hit points, turned to face the ray origin.
         """
         origins = np.atleast_2d(np.asarray(origins, np.float64))
         ends = np.atleast_2d(np.asarray(ends, np.float64))
@@ -220,6 +223,8 @@ class SimWorld:
             e = min(s + MAX_RAYS_PER_CALL, n)
             out = self._p.rayTestBatch(origins[s:e].tolist(), ends[s:e].tolist(),
                                        collisionFilterMask=_TISSUE_GROUP, physicsClientId=cid)
+            if len(out) != e - s:
+                raise WorldError(f"rayTestBatch returned {len(out)} results for {e - s} rays")
             for i, r in enumerate(out):
                 if r[0] == self.tissue_id:
                     hit[s + i], frac[s + i], pos[s + i] = True, r[2], r[3]
@@ -297,18 +302,21 @@ class SimWorld:
         return Frame(rgb=rgb, depth=depth, mask=mask, tissue=tissue, camera=camera)
 
     def default_camera(self, distance_m: float = 0.18, width: int = 128, height: int = 128,
-                       fov_deg: float = 60.0, tilt_deg: float = 35.0) -> Camera:
-        """A camera looking at the scene centre from distance_m, tilted tilt_deg from vertical
-        on the side opposite the robot (so the arm does not block the view), horizon level:
-        the robot comes into the image from the top."""
+                       fov_deg: float = 60.0, tilt_deg: float = 35.0,
+                       azimuth_deg: float = 75.0) -> Camera:
+        """A camera looking at the scene centre from distance_m, tilted tilt_deg from vertical,
+        horizon level. azimuth_deg: where the camera stands around the target, measured about
+        world z from the direction pointing away from the robot base (0: facing the robot,
+        which puts the wrist in front of the lens when the probe tilts toward the camera; the
+        default 75 looks from the side, the arm entering the image from one side)."""
         target = self.scene.center.copy()
         target[2] = self.scene.bounds[1, 2]
         base = np.asarray(self.config.robot.base_position_m, np.float64)
         away = target[:2] - base[:2]
-        away = away / max(float(np.linalg.norm(away)), 1e-9)
+        a = np.arctan2(away[1], away[0]) + np.radians(azimuth_deg)
         tilt = np.radians(tilt_deg)
-        eye = target + distance_m * np.array([np.sin(tilt) * away[0], np.sin(tilt) * away[1],
-                                              np.cos(tilt)])
+        eye = target + distance_m * np.array([np.sin(tilt) * np.cos(a),
+                                              np.sin(tilt) * np.sin(a), np.cos(tilt)])
         return Camera.look_at(eye, target, up=(0.0, 0.0, 1.0), fov_deg=fov_deg, width=width,
                               height=height)
 
