@@ -14,33 +14,68 @@ class SurfaceModel:
     """The tissue mesh (world coordinates) with smooth-normal queries."""
 
     def __init__(self, mesh):
+        from scipy.spatial import cKDTree
+
         # Texture seams split vertices in an OBJ; merged by position, the vertex normals are
         # shared across a seam and stay smooth there.
         self.mesh = mesh.copy()
         self.mesh.merge_vertices(merge_tex=True, merge_norm=True)
         self._vertex_normals = np.asarray(self.mesh.vertex_normals)
+        # Plain arrays and a KD-tree over triangle centroids: the closed loop asks for a few
+        # normals every tick, and trimesh's exact nearest-point query costs milliseconds each
+        # (rebuilding and hashing its caches); a candidate search over the 8 nearest
+        # triangles gives the same triangle for points on the surface in about 0.1 ms.
+        self._faces = np.asarray(self.mesh.faces)
+        self._tri = np.asarray(self.mesh.triangles)
+        self._face_normals = np.asarray(self.mesh.face_normals)
+        self._tree = cKDTree(self._tri.mean(axis=1))
 
     def smooth_normals(self, points: np.ndarray) -> np.ndarray:
         """Unit normals [N, 3] at points [N, 3] on (or very near) the surface.
 
-        Barycentric interpolation of the vertex normals over the closest triangle; the
-        orientation is the mesh's (for the built-in patches: +z side, away from the organ).
+        Barycentric interpolation of the vertex normals over the triangle under each point;
+        the orientation is the mesh's (for the built-in patches: +z side, away from the organ).
+        Points farther than 1 mm from every candidate triangle fall back on trimesh's exact
+        closest-point query.
         """
-        import trimesh
-
         points = np.asarray(points, np.float64).reshape(-1, 3)
         if len(points) == 0:
             return np.zeros((0, 3))
-        closest, _, tri = self.mesh.nearest.on_surface(points)
-        corners = self.mesh.triangles[tri]
-        bary = trimesh.triangles.points_to_barycentric(corners, closest)
+        k = min(8, len(self._tri))
+        _, idx = self._tree.query(points, k=k)
+        idx = np.asarray(idx).reshape(len(points), k)
+        tri, bary, off = self._candidates(points, idx)
+        bad = off > 1e-3
+        if np.any(bad):
+            import trimesh
+
+            closest, _, t = self.mesh.nearest.on_surface(points[bad])
+            tri[bad] = t
+            bary[bad] = trimesh.triangles.points_to_barycentric(self._tri[t], closest)
         bary = np.clip(bary, 0.0, 1.0)
-        vn = self._vertex_normals[self.mesh.faces[tri]]  # [N, 3 corners, 3]
-        n = np.einsum("nk,nkd->nd", bary, vn)
+        n = np.einsum("nk,nkd->nd", bary, self._vertex_normals[self._faces[tri]])
         norm = np.linalg.norm(n, axis=1, keepdims=True)
         # Degenerate interpolation (opposite vertex normals): fall back on the face normal.
-        face_n = self.mesh.face_normals[tri]
-        return np.where(norm > 1e-9, n / np.maximum(norm, 1e-12), face_n)
+        return np.where(norm > 1e-9, n / np.maximum(norm, 1e-12), self._face_normals[tri])
+
+    def _candidates(self, points: np.ndarray, idx: np.ndarray):
+        """Best triangle among the candidates idx [N, k]: (triangle [N], barycentric [N, 3],
+        distance off it [N] in m: to its plane plus how far outside its edges)."""
+        a, b, c = self._tri[idx, 0], self._tri[idx, 1], self._tri[idx, 2]
+        v0, v1, v2 = b - a, c - a, points[:, None, :] - a
+        d00, d01, d11 = (v0 * v0).sum(-1), (v0 * v1).sum(-1), (v1 * v1).sum(-1)
+        d20, d21 = (v2 * v0).sum(-1), (v2 * v1).sum(-1)
+        den = np.where(np.abs(d00 * d11 - d01 * d01) > 1e-30, d00 * d11 - d01 * d01, 1e-30)
+        v = (d11 * d20 - d01 * d21) / den
+        w = (d00 * d21 - d01 * d20) / den
+        bary = np.stack([1.0 - v - w, v, w], axis=-1)
+        nrm = np.cross(v0, v1)
+        nrm /= np.maximum(np.linalg.norm(nrm, axis=-1, keepdims=True), 1e-30)
+        edge = np.sqrt(np.maximum(d00, d11))  # outside-ness in barycentric units -> metres
+        off = np.abs((v2 * nrm).sum(-1)) + np.clip(-bary, 0, None).sum(-1) * edge
+        best = np.argmin(off, axis=1)
+        r = np.arange(len(points))
+        return idx[r, best].copy(), bary[r, best], off[r, best]
 
 
 def polygon_mask(points_world: np.ndarray, valid: np.ndarray, polygon_xy) -> np.ndarray:
