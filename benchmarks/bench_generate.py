@@ -22,8 +22,9 @@ def main() -> None:
     ap.add_argument("--image-size", type=int, default=128, help="square image side [px]")
     ap.add_argument("--workers", default="1,2", help="worker counts to measure")
     args = ap.parse_args()
-    cfg = GeneratorConfig(n_demos=args.demos, image_height=args.image_size,
-                          image_width=args.image_size)
+    cfg = GeneratorConfig(
+        n_demos=args.demos, image_height=args.image_size, image_width=args.image_size
+    )
     rows = []
     for workers in (int(w) for w in args.workers.split(",")):
         with tempfile.TemporaryDirectory() as tmp:
@@ -32,11 +33,22 @@ def main() -> None:
             stats = generate(cfg, out, workers=workers, progress=False)
             dt = time.perf_counter() - t0
         per_min = args.demos / dt * 60
-        rows.append((workers, args.demos, stats["ticks"], dt, per_min, 250 / per_min,
-                     dt / stats["ticks"] * 1e3 * workers))
+        rows.append(
+            (
+                workers,
+                args.demos,
+                stats["ticks"],
+                dt,
+                per_min,
+                250 / per_min,
+                dt / stats["ticks"] * 1e3 * workers,
+            )
+        )
     print(f"cores: {os.cpu_count()}, image {args.image_size}x{args.image_size}")
-    print(f"{'workers':>8} {'demos':>6} {'ticks':>6} {'seconds':>8} {'demos/min':>10} "
-          f"{'250 demos [min]':>16} {'ms/tick/worker':>15}")
+    print(
+        f"{'workers':>8} {'demos':>6} {'ticks':>6} {'seconds':>8} {'demos/min':>10} "
+        f"{'250 demos [min]':>16} {'ms/tick/worker':>15}"
+    )
     for w, n, t, dt, pm, proj, mspt in rows:
         print(f"{w:8d} {n:6d} {t:6d} {dt:8.1f} {pm:10.1f} {proj:16.1f} {mspt:15.1f}")
 

@@ -36,26 +36,30 @@ def scan_path_xy(size_m: float = 0.10, spacing_m: float = 0.02, step_m: float = 
 class PybulletIK:
     """pybullet's own IK on the same URDF, null-space version (limits, rest pose = HOME_Q)."""
 
-    def __init__(self, world, iters: int = 200, threshold: float = 1e-6,
-                 null_space: bool = True):
+    def __init__(self, world, iters: int = 200, threshold: float = 1e-6, null_space: bool = True):
         import pybullet as p
 
         self.p, self.w = p, world
         k = world.kin
-        self.kw = dict(maxNumIterations=iters, residualThreshold=threshold,
-                       physicsClientId=world.client)
+        self.kw = dict(
+            maxNumIterations=iters, residualThreshold=threshold, physicsClientId=world.client
+        )
         if null_space:
-            self.kw.update(lowerLimits=k.q_lower.tolist(), upperLimits=k.q_upper.tolist(),
-                           jointRanges=(k.q_upper - k.q_lower).tolist(),
-                           restPoses=k.home_q.tolist())
+            self.kw.update(
+                lowerLimits=k.q_lower.tolist(),
+                upperLimits=k.q_upper.tolist(),
+                jointRanges=(k.q_upper - k.q_lower).tolist(),
+                restPoses=k.home_q.tolist(),
+            )
 
     def solve(self, target, q_init):
         from contract.pose import pose_to_pos_quat_xyzw
 
         self.w.set_joints(q_init)
         pos, q_xyzw = pose_to_pos_quat_xyzw(target)
-        q = self.p.calculateInverseKinematics(self.w.robot_id, self.w.tip_link, pos.tolist(),
-                                              q_xyzw.tolist(), **self.kw)
+        q = self.p.calculateInverseKinematics(
+            self.w.robot_id, self.w.tip_link, pos.tolist(), q_xyzw.tolist(), **self.kw
+        )
         return np.asarray(q[:7])
 
 
@@ -70,7 +74,9 @@ def summarise(name, errs, within, times):
     e = np.asarray(errs)
     ok = (e[:, 0] <= 5e-4) & (e[:, 1] <= np.radians(0.5)) & np.asarray(within)
     return {
-        "solver": name, "n": len(e), "success_pct": 100.0 * ok.mean(),
+        "solver": name,
+        "n": len(e),
+        "success_pct": 100.0 * ok.mean(),
         "within_limits_pct": 100.0 * np.mean(within),
         "pos_err_median_mm": 1e3 * float(np.median(e[:, 0])),
         "pos_err_p99_mm": 1e3 * float(np.percentile(e[:, 0], 99)),
@@ -96,8 +102,13 @@ def main() -> int:
     from sim_harness.surface import random_probe_poses, tip_pose_over_surface
     from sim_harness.world import SimWorld, WorldConfig
 
-    rows, acc = [], {k: ([], [], []) for k in ("pin", "pyb", "pyb_plain", "pin_path",
-                                                 "pyb_path", "pyb_plain_path")}
+    rows, acc = (
+        [],
+        {
+            k: ([], [], [])
+            for k in ("pin", "pyb", "pyb_plain", "pin_path", "pyb_path", "pyb_plain_path")
+        },
+    )
     path_stats = {"pin_path": [0, 0.0], "pyb_path": [0, 0.0], "pyb_plain_path": [0, 0.0]}
     for i in range(N_BUILTIN):
         with SimWorld(builtin_scene(i, args.cache_dir), WorldConfig(cache_dir=args.cache_dir)) as w:
@@ -143,12 +154,14 @@ def main() -> int:
                     path_stats[key][1] = max(path_stats[key][1], float(np.abs(q - q_prev).max()))
                     q_prev = q
                 path_stats[key][0] += len(path)
-    names = {"pin": "pinocchio + pink (ours), cold from HOME_Q",
-             "pyb": "pybullet calculateInverseKinematics (null space: limits, rest pose), cold",
-             "pyb_plain": "pybullet calculateInverseKinematics (plain DLS), cold from HOME_Q",
-             "pin_path": "pinocchio + pink, scan path, warm start",
-             "pyb_path": "pybullet IK (null space), scan path, warm start",
-             "pyb_plain_path": "pybullet IK (plain DLS), scan path, warm start"}
+    names = {
+        "pin": "pinocchio + pink (ours), cold from HOME_Q",
+        "pyb": "pybullet calculateInverseKinematics (null space: limits, rest pose), cold",
+        "pyb_plain": "pybullet calculateInverseKinematics (plain DLS), cold from HOME_Q",
+        "pin_path": "pinocchio + pink, scan path, warm start",
+        "pyb_path": "pybullet IK (null space), scan path, warm start",
+        "pyb_plain_path": "pybullet IK (plain DLS), scan path, warm start",
+    }
     for key, (e, wl, t) in acc.items():
         if e:
             row = summarise(names[key], e, wl, t)
@@ -157,18 +170,24 @@ def main() -> int:
                 row["failed_waypoints"] = round(row["n"] * (1 - row["success_pct"] / 100))
             rows.append(row)
     print("\nIK benchmark: success = <= 0.5 mm and <= 0.5 deg (independent FK) and within limits")
-    print("| solver | targets | success % | within limits % | pos err median / p99 [mm] | "
-          "angle err median / p99 [deg] | solves/s (median) |")
+    print(
+        "| solver | targets | success % | within limits % | pos err median / p99 [mm] | "
+        "angle err median / p99 [deg] | solves/s (median) |"
+    )
     print("|---|---|---|---|---|---|---|")
     for r in rows:
-        print(f"| {r['solver']} | {r['n']} | {r['success_pct']:.1f} | "
-              f"{r['within_limits_pct']:.1f} | {r['pos_err_median_mm']:.4f} / "
-              f"{r['pos_err_p99_mm']:.3f} | {r['ang_err_median_deg']:.4f} / "
-              f"{r['ang_err_p99_deg']:.3f} | {r['solves_per_s']:.0f} |")
+        print(
+            f"| {r['solver']} | {r['n']} | {r['success_pct']:.1f} | "
+            f"{r['within_limits_pct']:.1f} | {r['pos_err_median_mm']:.4f} / "
+            f"{r['pos_err_p99_mm']:.3f} | {r['ang_err_median_deg']:.4f} / "
+            f"{r['ang_err_p99_deg']:.3f} | {r['solves_per_s']:.0f} |"
+        )
     for r in rows:
         if "failed_waypoints" in r:
-            print(f"{r['solver']}: {r['failed_waypoints']} failed waypoints of {r['n']}, "
-                  f"largest joint step between waypoints {r['max_joint_step_rad']:.3f} rad")
+            print(
+                f"{r['solver']}: {r['failed_waypoints']} failed waypoints of {r['n']}, "
+                f"largest joint step between waypoints {r['max_joint_step_rad']:.3f} rad"
+            )
     out = Path(args.out)
     atomic_write_text(out, json.dumps(rows, indent=2))
     print(f"wrote {out}")

@@ -47,11 +47,21 @@ def main() -> int:
                 w.render(c)
                 render_only.append(time.perf_counter() - t0)
             seen = f.tissue.mean()
-            rows.append((i, len(w.scene.mesh.faces), 1e3 * np.median(times),
-                         1e3 * np.percentile(times, 90), 1e3 * np.median(render_only), seen,
-                         int(f.mask.sum())))
-    print(f"\nrender benchmark: {args.size}x{args.size}, RGB + depth + mask, tissue + robot, "
-          f"TinyRenderer, {args.frames} frames per scene")
+            rows.append(
+                (
+                    i,
+                    len(w.scene.mesh.faces),
+                    1e3 * np.median(times),
+                    1e3 * np.percentile(times, 90),
+                    1e3 * np.median(render_only),
+                    seen,
+                    int(f.mask.sum()),
+                )
+            )
+    print(
+        f"\nrender benchmark: {args.size}x{args.size}, RGB + depth + mask, tissue + robot, "
+        f"TinyRenderer, {args.frames} frames per scene"
+    )
     print("| scene | faces | median ms | p90 ms | median ms, no mask | tissue share | mask px |")
     print("|---|---|---|---|---|---|---|")
     for r in rows:

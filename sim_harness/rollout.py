@@ -231,11 +231,14 @@ class Harness:
         counts = {f: 0 for f in STEP_FLAGS}
         still, end_reason, ticks = 0, "time_limit", 0
         prev_cam = None
+        timing = {"render": 0.0, "policy": 0.0, "ik": 0.0, "safety": 0.0, "telemetry": 0.0}
         t0 = time.perf_counter()
         for tick in range(limit_ticks):
             world.set_joints(q)
             flags = {f: False for f in STEP_FLAGS}
+            t_a = time.perf_counter()
             frame = world.render(ep.camera, ep.polygon, ep.light, ep.tint_rgb)
+            timing["render"] += time.perf_counter() - t_a
             tip = world.tip_pose()
             pose_cam = ep.camera.pose_in_camera(tip)
             if prev_cam is not None and np.dot(prev_cam[3:], pose_cam[3:]) < 0:
@@ -257,26 +260,33 @@ class Harness:
                 else float("nan")
             )
             flags["contact"] = world.tissue_distance(0.01) <= 0.0
+            t_a = time.perf_counter()
             try:
                 dp = np.asarray(policy.act(obs, tip), np.float64)
             except PolicyLostError as e:
                 end_reason = f"service_lost: {e}"
                 break
+            timing["policy"] += time.perf_counter() - t_a
             expert_dp = expert.delta(tip)
             if dp.shape != (7,) or not np.all(np.isfinite(dp)):
                 flags["hold_nan"] = True
                 dp_move = np.zeros(7)
             else:
                 dp_move = dp
+                t_a = time.perf_counter()
                 target = apply_delta(pose_cam, frac * dp_move)
                 target_w = self._clamp(world, tip.copy(), ep.camera.pose_in_world(target), flags)
+                t_b = time.perf_counter()
                 r = kin.solve_ik(target_w, q)
                 if r.ok:
                     q = kin.limit_step(q, r.q, dt)
                 else:
                     flags["hold_ik"] = True
+                timing["safety"] += t_b - t_a
+                timing["ik"] += time.perf_counter() - t_b
             for f, v in flags.items():
                 counts[f] += int(v)
+            t_a = time.perf_counter()
             if self.publish is not None:
                 tensors = {
                     "tick": np.array([tick], np.int64),
@@ -299,6 +309,7 @@ class Harness:
                 if cfg.telemetry_images:
                     tensors["rgb"], tensors["mask"] = frame.rgb, frame.mask
                 self.publish("step", tensors, episode)
+            timing["telemetry"] += time.perf_counter() - t_a
             ticks = tick + 1
             still = still + 1 if np.linalg.norm(dp_move[:3]) < cfg.stop_threshold_m else 0
             if still >= cfg.stop_ticks:
@@ -330,6 +341,7 @@ class Harness:
             "control_rate_hz": gen.expert.control_rate_hz,
             "action_horizon": n,
             "wall_s": time.perf_counter() - t0,
+            "timing_ms_per_tick": {k: 1000 * v / max(ticks, 1) for k, v in timing.items()},
         }
         if self.publish is not None:
             self.publish("summary", summary, episode)
