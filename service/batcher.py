@@ -1,0 +1,214 @@
+"""Dynamic micro-batching in front of the model, modelled on Triton's dynamic batcher.
+
+Requests wait in a bounded queue; each worker thread takes the oldest, then keeps taking
+requests for at most `max_queue_delay_s` until `max_batch` samples are gathered, runs them as
+one model call and hands each request its slice. A full queue is refused at once (`BusyError`)
+rather than letting latency grow without bound. Workers block in onnxruntime with the GIL
+released, so several batches run at the same time.
+"""
+
+from __future__ import annotations
+
+import collections
+import dataclasses
+import logging
+import threading
+import time
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+
+from contract.spec import OBS_KEYS
+
+RunFn = Callable[[dict[str, np.ndarray]], tuple[np.ndarray, np.ndarray]]
+# done(delta [b,7], std [b,7], error, batch_size): exactly one of (delta, std) / error is set.
+DoneFn = Callable[[np.ndarray | None, np.ndarray | None, BaseException | None, int], None]
+
+
+class BusyError(RuntimeError):
+    """The request queue is full."""
+
+
+class StoppedError(RuntimeError):
+    """The batcher no longer takes requests (the service is shutting down)."""
+
+
+@dataclasses.dataclass
+class _Item:
+    obs: dict[str, np.ndarray]
+    done: DoneFn
+    enqueued: float  # time.perf_counter() [s]
+
+    @property
+    def n(self) -> int:
+        return int(self.obs["pose"].shape[0])
+
+
+class MicroBatcher:
+    """A bounded request queue served by `workers` threads that call `run` on merged batches.
+
+    `max_batch` is in samples (a request may itself carry several); a request larger than
+    `max_batch` runs alone. `on_batch(samples)` is called after each successful model call and
+    `on_depth(waiting)` whenever the queue length changes.
+    """
+
+    def __init__(
+        self,
+        run: RunFn,
+        max_batch: int = 8,
+        max_queue_delay_s: float = 0.0005,
+        queue_bound: int = 64,
+        workers: int = 2,
+        on_batch: Callable[[int], Any] | None = None,
+        on_depth: Callable[[int], Any] | None = None,
+    ) -> None:
+        self._run = run
+        self.max_batch = int(max_batch)
+        self.max_delay_s = float(max_queue_delay_s)
+        self.queue_bound = int(queue_bound)
+        self._on_batch = on_batch or (lambda n: None)
+        self._on_depth = on_depth or (lambda n: None)
+        self._queue: collections.deque[_Item] = collections.deque()
+        self._cond = threading.Condition()
+        self._accepting = True
+        self._closing = False
+        self._in_flight = 0  # requests taken by a worker and not yet answered
+        self._threads = [
+            threading.Thread(target=self._worker, name=f"batcher-{i}", daemon=True)
+            for i in range(int(workers))
+        ]
+        for t in self._threads:
+            t.start()
+
+    # --- producer side ----------------------------------------------------------------------
+
+    def submit(self, obs: dict[str, np.ndarray], done: DoneFn) -> None:
+        """Queue one validated, batched observation; `done` is called from a worker thread.
+
+        Raises BusyError when the queue is full and StoppedError after `stop_accepting`.
+        """
+        with self._cond:
+            if not self._accepting:
+                raise StoppedError("the service is shutting down")
+            if len(self._queue) >= self.queue_bound:
+                raise BusyError(f"request queue is full ({self.queue_bound} waiting); retry later")
+            self._queue.append(_Item(obs, done, time.perf_counter()))
+            depth = len(self._queue)
+            self._cond.notify()
+        self._on_depth(depth)
+
+    @property
+    def depth(self) -> int:
+        """Requests waiting (not yet taken by a worker)."""
+        return len(self._queue)
+
+    @property
+    def pending(self) -> int:
+        """Requests waiting or running."""
+        with self._cond:
+            return len(self._queue) + self._in_flight
+
+    # --- shutdown ---------------------------------------------------------------------------
+
+    def stop_accepting(self) -> None:
+        with self._cond:
+            self._accepting = False
+
+    def drain(self, timeout_s: float) -> bool:
+        """Wait until every accepted request is answered; True if that happened in time."""
+        deadline = time.monotonic() + timeout_s
+        with self._cond:
+            while self._queue or self._in_flight:
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    return False
+                self._cond.wait(min(left, 0.05))
+        return True
+
+    def close(self, timeout_s: float = 5.0) -> bool:
+        """Stop accepting, answer what is queued, end the workers; True when all were answered."""
+        self.stop_accepting()
+        drained = self.drain(timeout_s)
+        with self._cond:
+            self._closing = True
+            leftover = list(self._queue)
+            self._queue.clear()
+            self._cond.notify_all()
+        for item in leftover:
+            item.done(None, None, StoppedError("the service shut down before running the request"),
+                      0)
+        for t in self._threads:
+            t.join(timeout=1.0)
+        return drained and not leftover
+
+    # --- workers ----------------------------------------------------------------------------
+
+    def _take_batch(self) -> list[_Item] | None:
+        """Block for the first request, then gather more until full or the delay is spent."""
+        with self._cond:
+            while not self._queue:
+                if self._closing:
+                    return None
+                self._cond.wait(0.1)
+            first = self._queue.popleft()
+            batch, n = [first], first.n
+            deadline = time.perf_counter() + self.max_delay_s
+            while n < self.max_batch:
+                if self._queue:
+                    if n + self._queue[0].n > self.max_batch:
+                        break
+                    item = self._queue.popleft()
+                    batch.append(item)
+                    n += item.n
+                    continue
+                left = deadline - time.perf_counter()
+                if left <= 0 or self._closing:
+                    break
+                self._cond.wait(left)
+            self._in_flight += len(batch)
+            depth = len(self._queue)
+        self._on_depth(depth)
+        return batch
+
+    def _worker(self) -> None:
+        while True:
+            batch = self._take_batch()
+            if batch is None:
+                return
+            try:
+                self._run_batch(batch)
+            finally:
+                with self._cond:
+                    self._in_flight -= len(batch)
+                    self._cond.notify_all()
+
+    def _run_batch(self, batch: list[_Item]) -> None:
+        total = sum(item.n for item in batch)
+        try:
+            if len(batch) == 1:
+                merged = batch[0].obs
+            else:
+                merged = {k: np.concatenate([item.obs[k] for item in batch]) for k in OBS_KEYS}
+            delta, std = self._run(merged)
+            if delta.shape[0] != total or std.shape[0] != total:
+                raise RuntimeError(
+                    f"model returned {delta.shape[0]} rows for a batch of {total} samples"
+                )
+        except Exception as e:  # a model fault answers this batch with an error, never kills us
+            for item in batch:
+                _safe_done(item, None, None, e, total)
+            return
+        self._on_batch(total)
+        start = 0
+        for item in batch:
+            stop = start + item.n
+            _safe_done(item, delta[start:stop], std[start:stop], None, total)
+            start = stop
+
+
+def _safe_done(item: _Item, delta, std, error, total: int) -> None:
+    try:
+        item.done(delta, std, error, total)
+    except Exception:  # a failing reply callback must not take the worker down with it
+        logging.getLogger("gammapilot.service").exception("reply callback failed")

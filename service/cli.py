@@ -1,0 +1,117 @@
+"""`gammapilot serve` and `gammapilot health`: run the inference service, check that it answers."""
+
+from __future__ import annotations
+
+import argparse
+
+DEFAULT_LISTEN = "tcp/127.0.0.1:7447"  # service.config.DEFAULT_LISTEN (not imported: stdlib only)
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "serve", help="serve an ONNX policy over Zenoh",
+        description="Serve an ONNX policy on gammapilot/<ns>/policy/infer (and /info, /alive).",
+    )
+    p.add_argument("--model", required=True, help="policy.onnx from `gammapilot export`")
+    p.add_argument("--listen", action="append", default=None, metavar="ENDPOINT",
+                   help=f"Zenoh endpoint to listen on, repeatable (default {DEFAULT_LISTEN}; "
+                   "'none' listens on nothing)")
+    p.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
+                   help="Zenoh endpoint to connect to (a router or another peer), repeatable")
+    p.add_argument("--mode", choices=["peer", "client"], default="peer",
+                   help="Zenoh mode (default peer; client needs --connect to a router)")
+    p.add_argument("--multicast-scouting", action="store_true",
+                   help="discover peers by UDP multicast (off by default)")
+    p.add_argument("--namespace", default="default", help="key namespace (default 'default')")
+    p.add_argument("--instance", default=None,
+                   help="replica name in the liveliness key (default host-pid)")
+    p.add_argument("--ort-threads", type=int, default=0,
+                   help="onnxruntime intra-op threads per run (default 0: one per core)")
+    p.add_argument("--workers", type=int, default=2,
+                   help="model calls run concurrently (default 2)")
+    p.add_argument("--max-batch", type=int, default=8,
+                   help="samples per model call; 1 turns micro-batching off (default 8)")
+    p.add_argument("--max-queue-delay-ms", type=float, default=0.5,
+                   help="how long a worker waits to fill a batch [ms] (default 0.5)")
+    p.add_argument("--queue-bound", type=int, default=64,
+                   help="requests allowed to wait; beyond, an immediate 'busy' (default 64)")
+    p.add_argument("--max-request-mb", type=float, default=64.0,
+                   help="largest request payload [MiB] (default 64)")
+    p.add_argument("--metrics-host", default="127.0.0.1",
+                   help="address of the Prometheus endpoint (default 127.0.0.1)")
+    p.add_argument("--metrics-port", type=int, default=9464,
+                   help="port of the Prometheus endpoint, 0 for none (default 9464)")
+    p.add_argument("--drain-timeout", type=float, default=10.0,
+                   help="on SIGTERM, how long to finish queries in flight [s] (default 10)")
+    p.add_argument("--log-level", default="info", choices=["debug", "info", "warning", "error"])
+    p.set_defaults(func=_serve)
+
+    h = sub.add_parser("health", help="exit 0 only when a service answers its info query")
+    h.add_argument("--connect", action="append", default=None, metavar="ENDPOINT",
+                   help=f"endpoint of the service or a router (default {DEFAULT_LISTEN})")
+    h.add_argument("--namespace", default="default", help="key namespace (default 'default')")
+    h.add_argument("--timeout", type=float, default=3.0, help="seconds to wait (default 3)")
+    h.add_argument("--quiet", action="store_true", help="print nothing on success")
+    h.set_defaults(func=_health)
+
+
+def config_from_args(args: argparse.Namespace):
+    """The ServiceConfig that `gammapilot serve` flags describe."""
+    from service.config import ServiceConfig, default_instance_name
+
+    listen = args.listen if args.listen is not None else [DEFAULT_LISTEN]
+    listen = [e for e in listen if e.lower() != "none"]
+    return ServiceConfig(
+        model=args.model, listen=tuple(listen), connect=tuple(args.connect), mode=args.mode,
+        multicast_scouting=args.multicast_scouting, namespace=args.namespace,
+        instance=args.instance or default_instance_name(), ort_intra_threads=args.ort_threads,
+        workers=args.workers, max_batch=args.max_batch,
+        max_queue_delay_ms=args.max_queue_delay_ms, queue_bound=args.queue_bound,
+        max_request_bytes=int(args.max_request_mb * 1024 * 1024),
+        metrics_host=args.metrics_host, metrics_port=args.metrics_port,
+        drain_timeout_s=args.drain_timeout,
+    )
+
+
+def _serve(args: argparse.Namespace) -> int:
+    import signal
+    import threading
+
+    from service.logs import setup_logging
+    from service.server import PolicyService
+
+    log = setup_logging(args.log_level)
+    config = config_from_args(args)
+    stop = threading.Event()
+
+    def on_signal(signum, _frame) -> None:
+        log.info("signal received; shutting down", extra={"signal": signal.Signals(signum).name})
+        stop.set()
+
+    signal.signal(signal.SIGTERM, on_signal)
+    signal.signal(signal.SIGINT, on_signal)
+    service = PolicyService(config).start()  # ModelLoadError / ServiceStartError: one line
+    try:
+        while not stop.wait(0.5):  # a timed wait keeps the main thread responsive to signals
+            pass
+    finally:
+        drained = service.stop()
+    return 0 if drained else 1
+
+
+def _health(args: argparse.Namespace) -> int:
+    import json
+    import sys
+
+    from service.health import HealthCheckError, fetch_card
+
+    try:
+        card = fetch_card(args.connect or [DEFAULT_LISTEN], args.namespace, args.timeout)
+    except HealthCheckError as e:
+        print(f"gammapilot health: unhealthy: {e}", file=sys.stderr)
+        return 1
+    if not args.quiet:
+        print(json.dumps({"healthy": True, "instance": card.get("instance"),
+                          "model_version": card.get("model_version"),
+                          "uptime_s": card.get("uptime_s")}))
+    return 0

@@ -1,0 +1,70 @@
+"""Typed configuration of the inference service; every `gammapilot serve` flag maps to a field."""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import re
+import socket
+
+from contract.keys import DEFAULT_NAMESPACE, check_chunk
+from contract.wire import DEFAULT_MAX_BYTES
+
+DEFAULT_LISTEN = "tcp/127.0.0.1:7447"
+DEFAULT_METRICS_PORT = 9464  # the port Prometheus' registry lists for OpenTelemetry exporters
+
+
+def default_instance_name() -> str:
+    """host-pid, reduced to the characters a key-expression chunk may hold."""
+    host = re.sub(r"[^A-Za-z0-9_.\-]", "-", socket.gethostname())[:48] or "host"
+    return f"{host}-{os.getpid()}"
+
+
+@dataclasses.dataclass
+class ServiceConfig:
+    """How to serve a policy.
+
+    Times in seconds unless the name says otherwise. `max_batch` 1 turns micro-batching off.
+    `metrics_port` 0 turns the Prometheus endpoint off.
+    """
+
+    model: str = "policy.onnx"
+    listen: tuple[str, ...] = (DEFAULT_LISTEN,)
+    connect: tuple[str, ...] = ()
+    mode: str = "peer"  # "peer" or "client" (client: connect to a router, listen on nothing)
+    multicast_scouting: bool = False
+    namespace: str = DEFAULT_NAMESPACE
+    instance: str = dataclasses.field(default_factory=default_instance_name)
+    ort_intra_threads: int = 0  # 0: onnxruntime's choice (one per core)
+    ort_inter_threads: int = 1
+    workers: int = 2  # batches run concurrently (onnxruntime releases the GIL)
+    max_batch: int = 8  # samples per model call; 1 disables micro-batching
+    max_queue_delay_ms: float = 0.5  # how long a worker waits to fill a batch
+    queue_bound: int = 64  # requests waiting; beyond it a query gets an immediate "busy"
+    max_request_bytes: int = DEFAULT_MAX_BYTES
+    metrics_host: str = "127.0.0.1"
+    metrics_port: int = DEFAULT_METRICS_PORT
+    drain_timeout_s: float = 10.0  # on shutdown, how long to wait for queries in flight
+
+    def __post_init__(self) -> None:
+        self.listen = tuple(self.listen)
+        self.connect = tuple(self.connect)
+        check_chunk(self.namespace, "namespace")
+        check_chunk(self.instance, "instance")
+        if self.mode not in ("peer", "client"):
+            raise ValueError(f"mode: must be 'peer' or 'client', got {self.mode!r}")
+        if self.mode == "client" and not self.connect:
+            raise ValueError("mode 'client' needs at least one --connect endpoint (a router)")
+        positive = ("workers", "max_batch", "queue_bound", "max_request_bytes")
+        for name in positive:
+            if int(getattr(self, name)) < 1:
+                raise ValueError(f"{name}: must be >= 1, got {getattr(self, name)!r}")
+        for name in ("ort_intra_threads", "ort_inter_threads", "metrics_port"):
+            if int(getattr(self, name)) < 0:
+                raise ValueError(f"{name}: must be >= 0, got {getattr(self, name)!r}")
+        if not 0 <= self.max_queue_delay_ms <= 1000:
+            raise ValueError(
+                f"max_queue_delay_ms: must be in [0, 1000], got {self.max_queue_delay_ms!r}"
+            )
+        if self.drain_timeout_s < 0:
+            raise ValueError(f"drain_timeout_s: must be >= 0, got {self.drain_timeout_s!r}")

@@ -1,0 +1,44 @@
+"""`gammapilot health`: does a service answer `info`? Used by the container's HEALTHCHECK.
+
+Kept in the service package (not the client) because the service image carries only contract
+and service.
+"""
+
+from __future__ import annotations
+
+import json
+from typing import Any
+
+import zenoh
+
+from contract import keys
+from service.server import zenoh_config
+
+
+class HealthCheckError(RuntimeError):
+    """No service answered `info` in time, or its answer was not a model card."""
+
+
+def fetch_card(
+    connect: list[str] | tuple[str, ...], namespace: str = keys.DEFAULT_NAMESPACE,
+    timeout_s: float = 3.0,
+) -> dict[str, Any]:
+    """The model card of one replica reachable through `connect`; raises HealthCheckError."""
+    key = keys.info_key(namespace)
+    try:
+        with zenoh.open(zenoh_config("peer", (), tuple(connect))) as session:
+            replies = list(session.get(key, timeout=timeout_s))
+    except zenoh.ZError as e:
+        raise HealthCheckError(f"cannot open a Zenoh session to {list(connect)}: {e}") from None
+    for reply in replies:
+        if reply.ok is not None:
+            try:
+                card = json.loads(reply.ok.payload.to_bytes())
+            except ValueError:
+                raise HealthCheckError(f"{key} answered with something that is not JSON") from None
+            if isinstance(card, dict) and "model_version" in card:
+                return card
+            raise HealthCheckError(f"{key} answered without a model_version")
+    if replies:
+        raise HealthCheckError(f"{key} answered with an error")
+    raise HealthCheckError(f"no service answered {key} via {list(connect)} within {timeout_s} s")

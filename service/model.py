@@ -1,0 +1,136 @@
+"""The ONNX policy as the service runs it: one onnxruntime session, its interface checked once.
+
+The model interface (docs/service.md): inputs rgb uint8 [B,H,W,3], depth float32 [B,H,W],
+mask uint8 [B,H,W], pose float32 [B,7]; outputs delta and std float32 [B,7]; metadata
+"gammapilot.spec" (PolicySpec JSON) and "gammapilot.model_version".
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import onnxruntime as ort
+
+from contract.spec import ACTION_KEYS, OBS_KEYS, PolicySpec
+
+_ORT_TYPES = {"rgb": "tensor(uint8)", "depth": "tensor(float)", "mask": "tensor(uint8)",
+              "pose": "tensor(float)"}
+META_SPEC = "gammapilot.spec"
+META_VERSION = "gammapilot.model_version"
+
+
+class ModelLoadError(RuntimeError):
+    """The model file is missing, unreadable, or does not have the policy interface."""
+
+
+def _file_version(path: Path) -> str:
+    h = hashlib.sha256()
+    with path.open("rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()[:12]
+
+
+def _dims_match(declared: list[Any], expected: tuple[int, ...]) -> bool:
+    """Declared dims after the batch axis equal `expected`; symbolic dims are accepted."""
+    if len(declared) != len(expected) + 1:
+        return False
+    pairs = zip(declared[1:], expected, strict=True)
+    return all(not isinstance(d, int) or d == e for d, e in pairs)
+
+
+class PolicyModel:
+    """An onnxruntime session for a gammapilot policy; `run` is thread-safe.
+
+    Raises ModelLoadError with one clear sentence when the file or its interface is wrong.
+    """
+
+    def __init__(self, path: str | Path, intra_threads: int = 0, inter_threads: int = 1) -> None:
+        self.path = Path(path)
+        if not self.path.is_file():
+            raise ModelLoadError(f"model file {self.path} does not exist")
+        opts = ort.SessionOptions()
+        opts.intra_op_num_threads = int(intra_threads)
+        opts.inter_op_num_threads = int(inter_threads)
+        opts.log_severity_level = 3  # onnxruntime's own warnings would break the JSON log lines
+        try:
+            self.session = ort.InferenceSession(
+                str(self.path), sess_options=opts, providers=["CPUExecutionProvider"]
+            )
+        except Exception as e:  # onnxruntime raises its own Fail/InvalidProtobuf types
+            first = str(e).strip().splitlines()[0][:300] if str(e).strip() else type(e).__name__
+            raise ModelLoadError(
+                f"model file {self.path} is not a loadable ONNX model: {first}"
+            ) from None
+        self.metadata: dict[str, str] = dict(self.session.get_modelmeta().custom_metadata_map)
+        self.spec = self._read_spec()
+        self.model_version = self.metadata.get(META_VERSION) or _file_version(self.path)
+        self._check_interface()
+
+    def _read_spec(self) -> PolicySpec:
+        raw = self.metadata.get(META_SPEC)
+        if raw is None:
+            raise ModelLoadError(
+                f"model {self.path} has no '{META_SPEC}' metadata; export it with gammapilot export"
+            )
+        try:
+            return PolicySpec.from_dict(json.loads(raw))
+        except (ValueError, TypeError) as e:
+            raise ModelLoadError(
+                f"model {self.path}: '{META_SPEC}' metadata is invalid: {e}"
+            ) from None
+
+    def _check_interface(self) -> None:
+        shapes = self.spec.obs_shapes()
+        inputs = {i.name: i for i in self.session.get_inputs()}
+        if set(inputs) != set(OBS_KEYS):
+            raise ModelLoadError(
+                f"model {self.path} inputs are {sorted(inputs)}, expected {sorted(OBS_KEYS)}"
+            )
+        for key in OBS_KEYS:
+            node = inputs[key]
+            if node.type != _ORT_TYPES[key]:
+                raise ModelLoadError(
+                    f"model {self.path} input '{key}' is {node.type}, expected {_ORT_TYPES[key]}"
+                )
+            if not _dims_match(list(node.shape), shapes[key]):
+                raise ModelLoadError(
+                    f"model {self.path} input '{key}' has shape {node.shape}, expected "
+                    f"[B, {', '.join(map(str, shapes[key]))}] (from its '{META_SPEC}' metadata)"
+                )
+        outputs = {o.name: o for o in self.session.get_outputs()}
+        for key in ACTION_KEYS:
+            node = outputs.get(key)
+            if node is None:
+                raise ModelLoadError(f"model {self.path} has no output '{key}'")
+            if node.type != "tensor(float)" or not _dims_match(list(node.shape), (7,)):
+                raise ModelLoadError(
+                    f"model {self.path} output '{key}' is {node.type} {node.shape}, "
+                    "expected float [B, 7]"
+                )
+
+    def run(self, obs: dict[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+        """Batched observation (validated) -> (delta [B,7], std [B,7]) float32."""
+        delta, std = self.session.run(list(ACTION_KEYS), {k: obs[k] for k in OBS_KEYS})
+        return delta, std
+
+    def card(self) -> dict[str, Any]:
+        """The static part of the model card: file, version, spec, ONNX metadata, I/O."""
+        meta = self.session.get_modelmeta()
+        return {
+            "model_file": self.path.name,
+            "model_version": self.model_version,
+            "spec": self.spec.to_dict(),
+            "metadata": self.metadata,
+            "producer": meta.producer_name,
+            "graph": meta.graph_name,
+            "inputs": {i.name: {"type": i.type, "shape": i.shape}
+                       for i in self.session.get_inputs()},
+            "outputs": {o.name: {"type": o.type, "shape": o.shape}
+                        for o in self.session.get_outputs()},
+            "onnxruntime": ort.__version__,
+        }

@@ -1,0 +1,294 @@
+"""The Zenoh front of the service: queryables for infer and info, a liveliness token, shutdown.
+
+Queries arrive on zenoh-python's callback threads. They are decoded and validated there (cheap,
+and a bad request is answered at once), then handed to the micro-batcher; worker threads run the
+model and reply. Every query is answered exactly once - a response, or `reply_err` with a JSON
+error from contract.wire - and dropped, so no caller waits for its timeout.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import threading
+import time
+from importlib import metadata as importlib_metadata
+from typing import Any
+
+import numpy as np
+import zenoh
+
+from contract import keys
+from contract.errors import ContractError, ErrorCode
+from contract.wire import PROTOCOL_VERSION, decode_request, encode_error, encode_response
+from service.batcher import BusyError, MicroBatcher, StoppedError
+from service.config import ServiceConfig
+from service.metrics import ServiceMetrics
+from service.model import PolicyModel
+
+log = logging.getLogger("gammapilot.service")
+
+
+class ServiceStartError(RuntimeError):
+    """The service could not start (endpoint in use, bad Zenoh configuration, metrics port)."""
+
+
+def zenoh_config(
+    mode: str,
+    listen: tuple[str, ...] | list[str] = (),
+    connect: tuple[str, ...] | list[str] = (),
+    multicast_scouting: bool = False,
+    retry_max_ms: int = 1000,
+) -> zenoh.Config:
+    """A Zenoh configuration with explicit endpoints; reconnection is retried every <= 1 s."""
+    conf = zenoh.Config()
+    conf.insert_json5("mode", json.dumps(mode))
+    conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
+    conf.insert_json5("connect/endpoints", json.dumps(list(connect)))
+    conf.insert_json5("scouting/multicast/enabled", json.dumps(bool(multicast_scouting)))
+    # The default back-off grows to 4 s; a restarted replica should be found again sooner.
+    conf.insert_json5("connect/retry", json.dumps(
+        {"period_init_ms": 100, "period_max_ms": int(retry_max_ms), "period_increase_factor": 2}
+    ))
+    return conf
+
+
+def _package_version() -> str:
+    try:
+        return importlib_metadata.version("gammapilot")
+    except importlib_metadata.PackageNotFoundError:
+        return "0+unknown"
+
+
+class PolicyService:
+    """One replica: model + batcher + Zenoh session. Use `start()`/`stop()` or `with`.
+
+    Several replicas may share a namespace: the infer queryable is declared complete, so Zenoh
+    delivers each query to one of them, and each holds its own liveliness token.
+    """
+
+    def __init__(self, config: ServiceConfig, model: PolicyModel | None = None) -> None:
+        self.config = config
+        self.model = model or PolicyModel(
+            config.model, config.ort_intra_threads, config.ort_inter_threads
+        )
+        self.metrics = ServiceMetrics()
+        self.infer_key = keys.infer_key(config.namespace)
+        self.info_key = keys.info_key(config.namespace)
+        self.alive_key = keys.alive_key(config.namespace, config.instance)
+        self._session: zenoh.Session | None = None
+        self._entities: list[Any] = []
+        self._token = None
+        self._batcher: MicroBatcher | None = None
+        self._accepting = False
+        self._lock = threading.Lock()
+        self._counts = {"ok": 0, "error": 0, "busy": 0, "samples": 0, "batches": 0}
+        self._started_wall = 0.0
+        self._started = 0.0
+        self._stopped = threading.Event()
+
+    # --- lifecycle --------------------------------------------------------------------------
+
+    def start(self) -> PolicyService:
+        cfg = self.config
+        if cfg.metrics_port:
+            try:
+                self.metrics.serve(cfg.metrics_host, cfg.metrics_port)
+            except OSError as e:
+                raise ServiceStartError(
+                    f"metrics endpoint {cfg.metrics_host}:{cfg.metrics_port} unavailable: "
+                    f"{e.strerror or e}"
+                ) from None
+        self.metrics.model_info.info({
+            "model_version": self.model.model_version, "model_file": self.model.path.name,
+            "instance": cfg.instance, "namespace": cfg.namespace,
+            "height": str(self.model.spec.height), "width": str(self.model.spec.width),
+            "action_horizon": str(self.model.spec.action_horizon),
+        })
+        self._batcher = MicroBatcher(
+            self._run_model, max_batch=cfg.max_batch,
+            max_queue_delay_s=cfg.max_queue_delay_ms / 1000.0, queue_bound=cfg.queue_bound,
+            workers=cfg.workers, on_batch=self._on_batch, on_depth=self.metrics.queue_depth.set,
+        )
+        conf = zenoh_config(cfg.mode, cfg.listen if cfg.mode == "peer" else (), cfg.connect,
+                            cfg.multicast_scouting)
+        try:
+            self._session = zenoh.open(conf)
+        except zenoh.ZError as e:
+            self._batcher.close(0)
+            self.metrics.close()
+            raise ServiceStartError(
+                f"cannot open Zenoh session (listen {list(cfg.listen)}, connect "
+                f"{list(cfg.connect)}): {_first_line(e)}"
+            ) from None
+        self._started_wall = time.time()
+        self._started = time.monotonic()
+        self._accepting = True
+        s = self._session
+        self._entities = [
+            s.declare_queryable(self.infer_key, self._on_infer, complete=True),
+            s.declare_queryable(self.info_key, self._on_info),
+        ]
+        self._token = s.liveliness().declare_token(self.alive_key)
+        self.metrics.up.set(1)
+        log.info("service started", extra={
+            "instance": cfg.instance, "namespace": cfg.namespace, "listen": list(cfg.listen),
+            "connect": list(cfg.connect), "model_version": self.model.model_version,
+            "max_batch": cfg.max_batch, "workers": cfg.workers,
+        })
+        return self
+
+    def stop(self) -> bool:
+        """Graceful shutdown: refuse new queries, answer those in flight, drop the token, close.
+
+        Returns True when every accepted query was answered within `drain_timeout_s`.
+        """
+        if self._session is None:
+            return True
+        self._accepting = False
+        self.metrics.up.set(0)
+        for entity in self._entities:  # no new queries reach us; Zenoh routes them elsewhere
+            entity.undeclare()
+        self._entities = []
+        drained = self._batcher.close(self.config.drain_timeout_s) if self._batcher else True
+        if self._token is not None:
+            self._token.undeclare()
+            self._token = None
+        self._session.close()
+        self._session = None
+        self.metrics.close()
+        self._stopped.set()
+        log.info("service stopped", extra={
+            "instance": self.config.instance, "drained": drained, **self.counts(),
+        })
+        return drained
+
+    def __enter__(self) -> PolicyService:
+        return self.start()
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
+
+    # --- state ------------------------------------------------------------------------------
+
+    def counts(self) -> dict[str, int]:
+        with self._lock:
+            return dict(self._counts)
+
+    def card(self) -> dict[str, Any]:
+        """The model card answered on the info key."""
+        cfg = self.config
+        return {
+            **self.model.card(),
+            "protocol": PROTOCOL_VERSION,
+            "package_version": _package_version(),
+            "instance": cfg.instance,
+            "namespace": cfg.namespace,
+            "keys": {"infer": self.infer_key, "info": self.info_key, "alive": self.alive_key},
+            "started_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime(self._started_wall)),
+            "uptime_s": round(time.monotonic() - self._started, 3),
+            "accepting": self._accepting,
+            "batching": {"max_batch": cfg.max_batch, "max_queue_delay_ms": cfg.max_queue_delay_ms,
+                         "queue_bound": cfg.queue_bound, "workers": cfg.workers},
+            "queue_depth": self._batcher.depth if self._batcher else 0,
+            "counters": self.counts(),
+        }
+
+    # --- query handling ---------------------------------------------------------------------
+
+    def _run_model(self, obs: dict[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+        return self.model.run(obs)
+
+    def _on_batch(self, n: int) -> None:
+        self.metrics.batch_size.observe(n)
+        with self._lock:
+            self._counts["batches"] += 1
+            self._counts["samples"] += n
+
+    def _finish(self, t0: float, status: str) -> None:
+        self.metrics.requests.labels(status=status).inc()
+        self.metrics.latency.observe(time.perf_counter() - t0)
+        with self._lock:
+            self._counts["ok" if status == "ok" else "error"] += 1
+            if status == ErrorCode.BUSY.value:
+                self._counts["busy"] += 1
+
+    def _reply_error(self, query: zenoh.Query, error: ContractError, rid: str, t0: float) -> None:
+        try:
+            query.reply_err(encode_error(error, rid))
+        finally:
+            query.drop()
+            self._finish(t0, error.code.value)
+
+    def _on_info(self, query: zenoh.Query) -> None:
+        with query:
+            try:
+                query.reply(self.info_key, json.dumps(self.card()).encode("utf-8"))
+            except Exception:  # answer even then, so `gammapilot health` fails fast, not late
+                log.exception("info reply failed")
+                query.reply_err(encode_error(
+                    ContractError(ErrorCode.INTERNAL, "could not build the model card")))
+
+    def _on_infer(self, query: zenoh.Query) -> None:
+        t0 = time.perf_counter()
+        rid = ""
+        try:
+            if not self._accepting:
+                raise ContractError(ErrorCode.UNAVAILABLE, "the service is shutting down")
+            payload = query.payload
+            if payload is None:
+                raise ContractError(ErrorCode.MALFORMED, "query carries no payload")
+            if len(payload) > self.config.max_request_bytes:  # before copying it out of Zenoh
+                raise ContractError(
+                    ErrorCode.TOO_LARGE, f"payload of {len(payload)} bytes exceeds the limit "
+                    f"of {self.config.max_request_bytes}"
+                )
+            req = decode_request(payload.to_bytes(), self.model.spec,
+                                 self.config.max_request_bytes)
+            rid = req.request_id
+            try:
+                self._batcher.submit(req.obs, self._replier(query, rid, t0))
+            except BusyError as e:
+                raise ContractError(ErrorCode.BUSY, str(e)) from None
+            except StoppedError as e:
+                raise ContractError(ErrorCode.UNAVAILABLE, str(e)) from None
+        except ContractError as e:
+            log.debug("bad request", extra={"code": e.code.value, "field": e.field,
+                                            "request_id": rid, "error": e.message})
+            self._reply_error(query, e, rid, t0)
+        except Exception:  # a fault of ours; the caller still gets an answer
+            log.exception("infer callback failed", extra={"request_id": rid})
+            self._reply_error(query, ContractError(ErrorCode.INTERNAL, "internal error"), rid, t0)
+
+    def _replier(self, query: zenoh.Query, rid: str, t0: float):
+        version = self.model.model_version
+
+        def done(delta, std, error, batch_size: int) -> None:
+            if error is not None:
+                if isinstance(error, StoppedError):
+                    err = ContractError(ErrorCode.UNAVAILABLE, str(error))
+                else:
+                    log.error("model run failed", extra={"request_id": rid, "error": repr(error)})
+                    err = ContractError(ErrorCode.INTERNAL, f"model run failed: {error!r}"[:300])
+                self._reply_error(query, err, rid, t0)
+                return
+            try:
+                query.reply(self.infer_key, encode_response(delta, std, rid, version))
+            finally:
+                query.drop()
+                self._finish(t0, "ok")
+
+        return done
+
+    # --- waiting ----------------------------------------------------------------------------
+
+    def wait(self, timeout_s: float | None = None) -> bool:
+        """Block until the service has stopped; True if it did."""
+        return self._stopped.wait(timeout_s)
+
+
+def _first_line(e: BaseException) -> str:
+    text = str(e).strip()
+    line = text.splitlines()[0] if text else type(e).__name__
+    cut = line.find(" at /")  # zenoh appends the Rust source location
+    return (line[:cut] if cut > 0 else line)[:300]
