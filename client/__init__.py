@@ -1,0 +1,22 @@
+"""Clients of the gammapilot service: PolicyClient (inference over Zenoh).
+
+Imports contract and zenoh only; the rollout harness and the metrics client build on it.
+"""
+
+from client.policy_client import (
+    NoServiceError,
+    PolicyClient,
+    PolicyClientError,
+    Prediction,
+    ServerError,
+    ServiceTimeoutError,
+)
+
+__all__ = [
+    "NoServiceError",
+    "PolicyClient",
+    "PolicyClientError",
+    "Prediction",
+    "ServerError",
+    "ServiceTimeoutError",
+]

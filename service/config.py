@@ -39,7 +39,7 @@ class ServiceConfig:
     ort_inter_threads: int = 1
     workers: int = 2  # batches run concurrently (onnxruntime releases the GIL)
     max_batch: int = 8  # samples per model call; 1 disables micro-batching
-    max_queue_delay_ms: float = 0.5  # how long a worker waits to fill a batch
+    max_queue_delay_ms: float = 0.0  # extra wait to fill a batch; 0: batch what is queued
     queue_bound: int = 64  # requests waiting; beyond it a query gets an immediate "busy"
     max_request_bytes: int = DEFAULT_MAX_BYTES
     metrics_host: str = "127.0.0.1"

@@ -1,0 +1,244 @@
+"""PolicyClient: ask a gammapilot inference service for an action over Zenoh.
+
+    with PolicyClient(connect=["tcp/127.0.0.1:7447"]) as client:
+        client.wait_ready()
+        pred = client.predict(obs)          # obs: rgb, depth, mask, pose (one observation)
+        pose_next = apply_delta(obs["pose"], pred.delta)
+
+The client opens a Zenoh peer session that connects to the given endpoints (a service replica
+or a router) and reconnects by itself, so a restarted service is used again without a new
+client. Every call ends within `timeout_s` with a result or a typed exception.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import time
+from collections.abc import Mapping, Sequence
+from typing import Any
+
+import numpy as np
+import zenoh
+
+from contract import keys
+from contract.errors import ErrorCode
+from contract.spec import PolicySpec
+from contract.wire import (
+    DEFAULT_MAX_BYTES,
+    ErrorReply,
+    decode_error,
+    decode_response,
+    encode_request,
+    new_request_id,
+)
+
+DEFAULT_CONNECT = ("tcp/127.0.0.1:7447",)
+_RETRY_PAUSE_S = 0.02  # between attempts while no replica is reachable
+
+
+class PolicyClientError(RuntimeError):
+    """Base of the client's errors."""
+
+
+class ServiceTimeoutError(PolicyClientError):
+    """A service took the request but did not answer within the timeout."""
+
+
+class NoServiceError(PolicyClientError):
+    """No service answered on the key within the timeout (none running or none reachable)."""
+
+
+class ServerError(PolicyClientError):
+    """The service answered with a structured error; `.error` holds code, field and message."""
+
+    def __init__(self, error: ErrorReply) -> None:
+        self.error = error
+        where = f" [{error.field}]" if error.field else ""
+        super().__init__(f"{error.code}{where}: {error.message}")
+
+    @property
+    def code(self) -> str:
+        return self.error.code
+
+    @property
+    def field(self) -> str:
+        return self.error.field
+
+
+@dataclasses.dataclass(frozen=True)
+class Prediction:
+    """The policy's answer.
+
+    delta: p_{t+N} - p_t in the camera frame [m, quaternion delta], float32 [7] for `predict`,
+    [B, 7] for `predict_batch`; std: its predicted standard deviation, same shape and units;
+    latency_s: the round trip measured by the client [s].
+    """
+
+    delta: np.ndarray
+    std: np.ndarray
+    model_version: str
+    latency_s: float
+    request_id: str
+
+
+def _zenoh_config(connect: Sequence[str], multicast_scouting: bool) -> zenoh.Config:
+    conf = zenoh.Config()
+    conf.insert_json5("mode", json.dumps("peer"))
+    conf.insert_json5("listen/endpoints", json.dumps([]))
+    conf.insert_json5("connect/endpoints", json.dumps(list(connect)))
+    conf.insert_json5("scouting/multicast/enabled", json.dumps(bool(multicast_scouting)))
+    # Zenoh's default reconnection back-off grows to 4 s; a restarted service is found sooner.
+    conf.insert_json5("connect/retry", json.dumps(
+        {"period_init_ms": 100, "period_max_ms": 500, "period_increase_factor": 2}
+    ))
+    return conf
+
+
+class PolicyClient:
+    """Client of the inference service on namespace `namespace`; thread-safe; a context manager.
+
+    `connect`: Zenoh endpoints of a replica or a router. `timeout_s`: the most a call may take
+    [s]. `spec`: checks observations locally before sending (default: shape-agnostic checks;
+    the service checks against its model's spec either way).
+    """
+
+    def __init__(
+        self,
+        connect: Sequence[str] | str = DEFAULT_CONNECT,
+        namespace: str = keys.DEFAULT_NAMESPACE,
+        timeout_s: float = 2.0,
+        multicast_scouting: bool = False,
+        spec: PolicySpec | None = None,
+        max_response_bytes: int = DEFAULT_MAX_BYTES,
+    ) -> None:
+        if timeout_s <= 0:
+            raise ValueError(f"timeout_s must be > 0, got {timeout_s!r}")
+        self.connect = (connect,) if isinstance(connect, str) else tuple(connect)
+        self.namespace = keys.check_chunk(namespace, "namespace")
+        self.timeout_s = float(timeout_s)
+        self.spec = spec
+        self.max_response_bytes = int(max_response_bytes)
+        self._infer_key = keys.infer_key(namespace)
+        self._info_key = keys.info_key(namespace)
+        try:
+            self._session = zenoh.open(_zenoh_config(self.connect, multicast_scouting))
+        except zenoh.ZError as e:
+            raise PolicyClientError(
+                f"cannot open a Zenoh session to {list(self.connect)}: {e}"
+            ) from None
+
+    # --- lifecycle --------------------------------------------------------------------------
+
+    def close(self) -> None:
+        if self._session is not None:
+            self._session.close()
+            self._session = None
+
+    def __enter__(self) -> PolicyClient:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    # --- calls ------------------------------------------------------------------------------
+
+    def predict(self, obs: Mapping[str, np.ndarray], timeout_s: float | None = None) -> Prediction:
+        """One observation (rgb [H,W,3], depth [H,W], mask [H,W], pose [7]) -> delta/std [7]."""
+        if np.asarray(obs.get("pose")).ndim != 1:
+            raise ValueError("predict takes one observation (pose [7]); use predict_batch")
+        pred = self.predict_batch(obs, timeout_s)
+        return dataclasses.replace(pred, delta=pred.delta[0], std=pred.std[0])
+
+    def predict_batch(
+        self, obs: Mapping[str, np.ndarray], timeout_s: float | None = None
+    ) -> Prediction:
+        """A batch (leading B axis on every key) -> delta/std [B, 7].
+
+        Raises ContractError (a ValueError) for an observation that breaks the spec, before
+        anything is sent; ServerError, ServiceTimeoutError or NoServiceError otherwise.
+        """
+        rid = new_request_id()
+        payload = encode_request(obs, request_id=rid, spec=self.spec)
+        t0 = time.perf_counter()
+        data = self._call(self._infer_key, payload, timeout_s)
+        latency = time.perf_counter() - t0
+        res = decode_response(data, max_bytes=self.max_response_bytes)
+        if res.request_id != rid:
+            raise PolicyClientError(
+                f"response is for request {res.request_id!r}, expected {rid!r}"
+            )
+        return Prediction(res.delta, res.std, res.model_version, latency, rid)
+
+    def info(self, timeout_s: float | None = None) -> dict[str, Any]:
+        """The model card of a replica: ONNX metadata, spec, version, uptime, counters."""
+        data = self._call(self._info_key, None, timeout_s)
+        try:
+            card = json.loads(data)
+        except ValueError:
+            raise PolicyClientError("the info reply is not JSON") from None
+        if not isinstance(card, dict):
+            raise PolicyClientError("the info reply is not a JSON object")
+        return card
+
+    def send_raw(self, payload: bytes, timeout_s: float | None = None) -> bytes:
+        """Send hand-made bytes to the infer key and return the raw response bytes.
+
+        For testing a service (or another language's encoder) with arbitrary payloads; raises
+        ServerError with the service's structured error like `predict_batch`.
+        """
+        return self._call(self._infer_key, bytes(payload), timeout_s)
+
+    def replicas(self, timeout_s: float = 0.5) -> list[str]:
+        """Instance names of the replicas whose liveliness tokens this client sees."""
+        prefix = keys.alive_key(self.namespace, None)[:-1]
+        names = set()
+        for reply in self._session.liveliness().get(keys.alive_key(self.namespace),
+                                                    timeout=timeout_s):
+            if reply.ok is not None:
+                names.add(str(reply.ok.key_expr).removeprefix(prefix))
+        return sorted(names)
+
+    def wait_ready(self, timeout_s: float = 30.0) -> dict[str, Any]:
+        """Block until a replica answers `info`; returns its card. Raises NoServiceError."""
+        deadline = time.monotonic() + timeout_s
+        while True:
+            left = deadline - time.monotonic()
+            try:
+                return self.info(timeout_s=max(0.05, min(left, self.timeout_s)))
+            except (NoServiceError, ServiceTimeoutError):
+                if time.monotonic() >= deadline:
+                    raise NoServiceError(
+                        f"no service answered on {self._info_key} via {list(self.connect)} "
+                        f"within {timeout_s} s"
+                    ) from None
+
+    # --- transport --------------------------------------------------------------------------
+
+    def _call(self, key: str, payload: bytes | None, timeout_s: float | None) -> bytes:
+        """One query; retried while no replica is reachable or a replica is shutting down."""
+        if self._session is None:
+            raise PolicyClientError("the client is closed")
+        budget = self.timeout_s if timeout_s is None else float(timeout_s)
+        deadline = time.monotonic() + budget
+        while True:
+            left = deadline - time.monotonic()
+            got_timeout = False
+            for reply in self._session.get(key, payload=payload, timeout=max(left, 0.001)):
+                if reply.ok is not None:
+                    return reply.ok.payload.to_bytes()
+                raw = reply.err.payload.to_bytes()
+                if raw[:1] != b"{":  # Zenoh's own error, not the service's: the query timed out
+                    got_timeout = True
+                    continue
+                err = decode_error(raw)
+                if err.code != ErrorCode.UNAVAILABLE.value:
+                    raise ServerError(err)
+                # a replica shutting down has not run the request: try again (maybe elsewhere)
+            if got_timeout:
+                raise ServiceTimeoutError(f"no answer on {key} within {budget} s")
+            if time.monotonic() + _RETRY_PAUSE_S >= deadline:
+                raise NoServiceError(
+                    f"no service answered on {key} via {list(self.connect)} within {budget} s"
+                )
+            time.sleep(_RETRY_PAUSE_S)
