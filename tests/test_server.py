@@ -1,0 +1,283 @@
+"""service.server: queries over Zenoh get the model's answer or a structured error, always."""
+
+from __future__ import annotations
+
+import json
+import threading
+import time
+import urllib.request
+
+import numpy as np
+import pytest
+import safetensors.numpy
+from onnx_fixtures import MODEL_VERSION, reference_outputs, write_policy_model
+from service_fixtures import batch, endpoint, free_port, observation
+
+from client import NoServiceError, PolicyClient, ServerError
+from contract.wire import encode_request
+from service.config import ServiceConfig
+from service.server import PolicyService, ServiceStartError
+
+
+@pytest.fixture(scope="module")
+def model_path(tmp_path_factory):
+    return write_policy_model(tmp_path_factory.mktemp("m") / "policy.onnx")
+
+
+def config(model_path, port, **kw) -> ServiceConfig:
+    kw.setdefault("metrics_port", 0)
+    return ServiceConfig(model=str(model_path), listen=(endpoint(port),),
+                         ort_intra_threads=1, **kw)
+
+
+class SlowService(PolicyService):
+    """The real service with a model call that takes `delay_s` longer (to fill queues)."""
+
+    delay_s = 0.3
+
+    def _run_model(self, obs):
+        time.sleep(self.delay_s)
+        return super()._run_model(obs)
+
+
+@pytest.fixture(scope="module")
+def running(model_path):
+    port = free_port()
+    with PolicyService(config(model_path, port, metrics_port=free_port())) as svc, \
+            PolicyClient(connect=endpoint(port), timeout_s=3.0) as client:
+        client.wait_ready(10)
+        yield svc, client
+
+
+def raw_request(obs: dict, metadata: dict | None = None) -> bytes:
+    meta = {"protocol": "1", "kind": "request", "request_id": "r1"}
+    meta.update(metadata or {})
+    return safetensors.numpy.save({k: np.ascontiguousarray(v) for k, v in obs.items()},
+                                  metadata=meta)
+
+
+def test_prediction_equals_the_model_output(running):
+    _, client = running
+    obs = observation(seed=5)
+    pred = client.predict(obs)
+    ref_delta, ref_std = reference_outputs(obs)
+    np.testing.assert_allclose(pred.delta, ref_delta[0], atol=1e-6)
+    np.testing.assert_allclose(pred.std, ref_std[0], atol=1e-7)
+    assert pred.model_version == MODEL_VERSION and pred.latency_s > 0
+
+
+def test_batched_request_returns_one_row_per_sample(running):
+    _, client = running
+    obs = batch(5, seed=2)
+    pred = client.predict_batch(obs)
+    np.testing.assert_allclose(pred.delta, reference_outputs(obs)[0], atol=1e-6)
+
+
+def test_info_is_a_model_card_with_counters(running):
+    svc, client = running
+    client.predict(observation())
+    card = client.info()
+    assert card["model_version"] == MODEL_VERSION
+    assert card["spec"]["height"] == 128 and card["spec"]["action_horizon"] == 10
+    assert card["metadata"]["gammapilot.model_version"] == MODEL_VERSION
+    assert card["instance"] == svc.config.instance
+    assert card["counters"]["ok"] >= 1 and card["uptime_s"] > 0
+    assert card["keys"]["infer"] == "gammapilot/default/policy/infer"
+
+
+def _obs_with(key, value):
+    obs = batch(1)
+    obs[key] = value
+    return obs
+
+
+BAD_REQUESTS = {
+    "garbage bytes": (b"\x00\x01not a message", "malformed", ""),
+    "empty payload": (b"", "malformed", ""),
+    "json instead of safetensors": (b'{"rgb": [1, 2, 3]}', "malformed", ""),
+    "protocol version 2": (raw_request(batch(1), {"protocol": "2"}), "bad_version", "protocol"),
+    "a response sent as request": (raw_request(batch(1), {"kind": "response"}), "malformed",
+                                   "kind"),
+    "missing mask": (raw_request({k: v for k, v in batch(1).items() if k != "mask"}),
+                     "missing_field", "mask"),
+    "extra tensor": (raw_request({**batch(1), "lidar": np.zeros(3, np.float32)}),
+                     "unknown_field", "lidar"),
+    "depth as float64": (raw_request(_obs_with("depth", np.zeros((1, 128, 128)))),
+                         "bad_dtype", "depth"),
+    "rgb of another size": (raw_request(_obs_with("rgb", np.zeros((1, 64, 64, 3), np.uint8))),
+                            "bad_shape", "rgb"),
+    "NaN in pose": (raw_request(_obs_with("pose", np.full((1, 7), np.nan, np.float32))),
+                    "non_finite", "pose"),
+    "mask value 7": (raw_request(_obs_with("mask", np.full((1, 128, 128), 7, np.uint8))),
+                     "bad_value", "mask"),
+    "depth in millimetres": (raw_request(_obs_with("depth", np.full((1, 128, 128), 100.0,
+                                                                    np.float32))),
+                             "bad_value", "depth"),
+}
+
+
+@pytest.mark.parametrize("case", list(BAD_REQUESTS))
+def test_bad_request_gets_a_structured_error_naming_the_field(running, case):
+    _, client = running
+    payload, code, field = BAD_REQUESTS[case]
+    with pytest.raises(ServerError) as info:
+        client.send_raw(payload)
+    assert info.value.code == code
+    assert info.value.field == field
+    assert info.value.error.message
+    client.predict(observation())  # and the service still serves
+
+
+def test_oversized_payload_is_refused_as_too_large(model_path):
+    port = free_port()
+    with PolicyService(config(model_path, port, max_request_bytes=100_000)), \
+            PolicyClient(connect=endpoint(port), timeout_s=3.0) as client:
+        client.wait_ready(10)
+        with pytest.raises(ServerError) as info:
+            client.send_raw(encode_request(batch(1)))  # ~131 kB
+        assert info.value.code == "too_large"
+
+
+def test_full_queue_answers_busy_immediately(model_path):
+    port = free_port()
+    cfg = config(model_path, port, workers=1, max_batch=1, queue_bound=1)
+    with SlowService(cfg), PolicyClient(connect=endpoint(port), timeout_s=5.0) as client:
+        client.wait_ready(10)
+        outcomes: list[str] = []
+        lock = threading.Lock()
+
+        def call():
+            try:
+                client.predict(observation())
+                result = "ok"
+            except ServerError as e:
+                result = e.code
+            with lock:
+                outcomes.append(result)
+
+        threads = [threading.Thread(target=call) for _ in range(6)]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join(10)
+        # one runs, one waits, the other four are refused
+        assert outcomes.count("busy") >= 3 and outcomes.count("ok") >= 2, outcomes
+        assert client.info()["counters"]["busy"] == outcomes.count("busy")
+
+
+def test_concurrent_requests_are_micro_batched(model_path):
+    port = free_port()
+    cfg = config(model_path, port, workers=1, max_batch=8, queue_bound=64)
+    with SlowService(cfg) as svc, PolicyClient(connect=endpoint(port), timeout_s=10.0) as client:
+        client.wait_ready(10)
+        preds = {}
+
+        def call(i):
+            preds[i] = client.predict(observation(seed=i))
+
+        threads = [threading.Thread(target=call, args=(i,)) for i in range(9)]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join(15)
+        counts = svc.counts()
+        assert len(preds) == 9 and counts["samples"] == 9
+        assert counts["batches"] < 9  # requests that queued behind the first shared a call
+        for i, pred in preds.items():
+            np.testing.assert_allclose(pred.delta, reference_outputs(observation(seed=i))[0][0],
+                                       atol=1e-6)
+
+
+def test_metrics_endpoint_counts_requests_by_status(model_path):
+    port, mport = free_port(), free_port()
+    with PolicyService(config(model_path, port, metrics_port=mport)), \
+            PolicyClient(connect=endpoint(port), timeout_s=3.0) as client:
+        client.wait_ready(10)
+        for _ in range(3):
+            client.predict(observation())
+        with pytest.raises(ServerError):
+            client.send_raw(b"junk")
+        text = urllib.request.urlopen(f"http://127.0.0.1:{mport}/metrics", timeout=5).read()
+    text = text.decode()
+    assert 'gammapilot_requests_total{status="ok"} 3.0' in text
+    assert 'gammapilot_requests_total{status="malformed"} 1.0' in text
+    assert "gammapilot_request_latency_seconds_count 4.0" in text
+    assert "gammapilot_batch_size_count 3.0" in text
+    assert f'model_version="{MODEL_VERSION}"' in text
+    assert "gammapilot_queue_depth 0.0" in text
+
+
+def test_two_replicas_share_a_namespace_and_either_serves(model_path):
+    p1, p2 = free_port(), free_port()
+    a = PolicyService(config(model_path, p1, instance="replica-a")).start()
+    # replica b joins the network through a; the client knows both endpoints
+    b = PolicyService(ServiceConfig(model=str(model_path), listen=(endpoint(p2),),
+                                    connect=(endpoint(p1),), instance="replica-b",
+                                    metrics_port=0, ort_intra_threads=1)).start()
+    try:
+        with PolicyClient(connect=[endpoint(p1), endpoint(p2)], timeout_s=3.0) as client:
+            client.wait_ready(10)
+            deadline = time.monotonic() + 10
+            while client.replicas() != ["replica-a", "replica-b"] and time.monotonic() < deadline:
+                time.sleep(0.05)
+            assert client.replicas() == ["replica-a", "replica-b"]
+            for i in range(10):
+                client.predict(observation(seed=i))
+            # each query reached one replica, not both
+            assert a.counts()["ok"] + b.counts()["ok"] == 10
+            a.stop()
+            for i in range(5):
+                client.predict(observation(seed=i))
+            assert b.counts()["ok"] >= 5
+            assert client.replicas() == ["replica-b"]
+    finally:
+        a.stop()
+        b.stop()
+
+
+def test_stop_finishes_queries_in_flight_and_drops_the_token(model_path):
+    port = free_port()
+    cfg = config(model_path, port, workers=1, max_batch=1, instance="draining")
+    svc = SlowService(cfg).start()
+    with PolicyClient(connect=endpoint(port), timeout_s=5.0) as client:
+        client.wait_ready(10)
+        assert client.replicas() == ["draining"]
+        results = []
+
+        def call(i):
+            results.append(client.predict(observation(seed=i)))
+
+        threads = [threading.Thread(target=call, args=(i,)) for i in range(3)]
+        for t in threads:
+            t.start()
+        time.sleep(0.15)  # all three are now queued or running
+        assert svc.stop() is True
+        for t in threads:
+            t.join(10)
+        assert len(results) == 3
+        assert svc.counts()["ok"] == 3
+        assert client.replicas() == []
+        with pytest.raises(NoServiceError):
+            client.predict(observation(), timeout_s=0.3)
+
+
+def test_listen_endpoint_in_use_is_a_start_error(model_path):
+    port = free_port()
+    with PolicyService(config(model_path, port)):
+        second = PolicyService(config(model_path, port))
+        with pytest.raises(ServiceStartError, match="Address already in use"):
+            second.start()
+
+
+def test_metrics_port_in_use_is_a_start_error(model_path):
+    mport = free_port()
+    with PolicyService(config(model_path, free_port(), metrics_port=mport)):
+        with pytest.raises(ServiceStartError, match=f"metrics endpoint 127.0.0.1:{mport}"):
+            PolicyService(config(model_path, free_port(), metrics_port=mport)).start()
+
+
+def test_card_is_json_serialisable_before_any_request(model_path):
+    svc = PolicyService(config(model_path, free_port()))
+    with svc:
+        card = json.loads(json.dumps(svc.card()))
+    assert card["counters"] == {"ok": 0, "error": 0, "busy": 0, "samples": 0, "batches": 0}
