@@ -32,7 +32,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--max-batch", type=int, default=8,
                    help="samples per model call; 1 turns micro-batching off (default 8)")
     p.add_argument("--max-queue-delay-ms", type=float, default=0.0,
-                   help="extra wait for a batch to fill [ms] (default 0: batch what is already queued)")
+                   help="extra wait for a batch to fill [ms] (default 0: batch what is queued)")
     p.add_argument("--queue-bound", type=int, default=64,
                    help="requests allowed to wait; beyond, an immediate 'busy' (default 64)")
     p.add_argument("--max-request-mb", type=float, default=64.0,

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import logging
+import struct
 import threading
 import time
 from importlib import metadata as importlib_metadata
@@ -20,7 +21,14 @@ import zenoh
 
 from contract import keys
 from contract.errors import ContractError, ErrorCode
-from contract.wire import PROTOCOL_VERSION, decode_request, encode_error, encode_response
+from contract.wire import (
+    MAX_HEADER_BYTES,
+    MAX_ID_CHARS,
+    PROTOCOL_VERSION,
+    decode_request,
+    encode_error,
+    encode_response,
+)
 from service.batcher import BusyError, MicroBatcher, StoppedError
 from service.config import ServiceConfig
 from service.metrics import ServiceMetrics
@@ -243,8 +251,12 @@ class PolicyService:
                     ErrorCode.TOO_LARGE, f"payload of {len(payload)} bytes exceeds the limit "
                     f"of {self.config.max_request_bytes}"
                 )
-            req = decode_request(payload.to_bytes(), self.model.spec,
-                                 self.config.max_request_bytes)
+            data = payload.to_bytes()
+            try:
+                req = decode_request(data, self.model.spec, self.config.max_request_bytes)
+            except ContractError:
+                rid = _peek_request_id(data)  # so the caller can match the error to its request
+                raise
             rid = req.request_id
             try:
                 self._batcher.submit(req.obs, self._replier(query, rid, t0))
@@ -285,6 +297,18 @@ class PolicyService:
     def wait(self, timeout_s: float | None = None) -> bool:
         """Block until the service has stopped; True if it did."""
         return self._stopped.wait(timeout_s)
+
+
+def _peek_request_id(data: bytes) -> str:
+    """The request_id in a safetensors header's metadata, or "" (never raises)."""
+    try:
+        (n,) = struct.unpack("<Q", data[:8])
+        if n > MAX_HEADER_BYTES:
+            return ""
+        rid = json.loads(data[8 : 8 + n])["__metadata__"]["request_id"]
+        return rid[:MAX_ID_CHARS] if isinstance(rid, str) else ""
+    except Exception:
+        return ""
 
 
 def _first_line(e: BaseException) -> str:

@@ -58,7 +58,7 @@ def test_requests_queued_while_busy_are_merged_and_sliced_back():
     assert b.close(5.0)
     assert rec.sizes == [1, 6]
     for i in range(7):
-        delta, std, error, n = results[i]
+        delta, _std, error, n = results[i]
         assert error is None
         np.testing.assert_array_equal(delta, obs[i]["pose"])
         assert n == (1 if i == 0 else 6)

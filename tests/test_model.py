@@ -68,7 +68,7 @@ def test_image_size_disagreeing_with_the_spec_is_refused(tmp_path):
 
 def test_model_without_spec_metadata_is_refused(tmp_path):
     p = write_policy_model(tmp_path / "m.onnx", metadata={"gammapilot.model_version": "x"})
-    with pytest.raises(ModelLoadError, match="no 'gammapilot.spec' metadata"):
+    with pytest.raises(ModelLoadError, match=r"no 'gammapilot\.spec' metadata"):
         PolicyModel(p)
 
 

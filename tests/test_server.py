@@ -271,9 +271,9 @@ def test_listen_endpoint_in_use_is_a_start_error(model_path):
 
 def test_metrics_port_in_use_is_a_start_error(model_path):
     mport = free_port()
-    with PolicyService(config(model_path, free_port(), metrics_port=mport)):
-        with pytest.raises(ServiceStartError, match=f"metrics endpoint 127.0.0.1:{mport}"):
-            PolicyService(config(model_path, free_port(), metrics_port=mport)).start()
+    with PolicyService(config(model_path, free_port(), metrics_port=mport)), \
+            pytest.raises(ServiceStartError, match=f"metrics endpoint 127.0.0.1:{mport}"):
+        PolicyService(config(model_path, free_port(), metrics_port=mport)).start()
 
 
 def test_card_is_json_serialisable_before_any_request(model_path):
