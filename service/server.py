@@ -153,17 +153,19 @@ class PolicyService:
         """
         if self._session is None:
             return True
+        # New queries get `unavailable` (the client retries them, reaching another replica once
+        # this session is closed). The queryables are not undeclared one by one: in Zenoh 1.10
+        # undeclaring the complete queryable a client routes to leaves that client with no
+        # route to the other replicas until it reconnects; closing the session does not.
         self._accepting = False
         self.metrics.up.set(0)
-        for entity in self._entities:  # no new queries reach us; Zenoh routes them elsewhere
-            entity.undeclare()
-        self._entities = []
         drained = self._batcher.close(self.config.drain_timeout_s) if self._batcher else True
         if self._token is not None:
             self._token.undeclare()
             self._token = None
         self._session.close()
         self._session = None
+        self._entities = []
         self.metrics.close()
         self._stopped.set()
         log.info("service stopped", extra={
@@ -213,20 +215,21 @@ class PolicyService:
             self._counts["batches"] += 1
             self._counts["samples"] += n
 
-    def _finish(self, t0: float, status: str) -> None:
+    def _count(self, status: str) -> None:
+        """Counted before the reply goes out, so a caller never sees counters lag its answer."""
         self.metrics.requests.labels(status=status).inc()
-        self.metrics.latency.observe(time.perf_counter() - t0)
         with self._lock:
             self._counts["ok" if status == "ok" else "error"] += 1
             if status == ErrorCode.BUSY.value:
                 self._counts["busy"] += 1
 
     def _reply_error(self, query: zenoh.Query, error: ContractError, rid: str, t0: float) -> None:
+        self._count(error.code.value)
         try:
             query.reply_err(encode_error(error, rid))
         finally:
             query.drop()
-            self._finish(t0, error.code.value)
+            self.metrics.latency.observe(time.perf_counter() - t0)
 
     def _on_info(self, query: zenoh.Query) -> None:
         with query:
@@ -285,10 +288,17 @@ class PolicyService:
                 self._reply_error(query, err, rid, t0)
                 return
             try:
-                query.reply(self.infer_key, encode_response(delta, std, rid, version))
+                data = encode_response(delta, std, rid, version)
+            except Exception as e:  # a model output the wire format refuses (e.g. wrong shape)
+                self._reply_error(query, ContractError(
+                    ErrorCode.INTERNAL, f"model output cannot be encoded: {e}"[:300]), rid, t0)
+                return
+            self._count("ok")
+            try:
+                query.reply(self.infer_key, data)
             finally:
                 query.drop()
-                self._finish(t0, "ok")
+                self.metrics.latency.observe(time.perf_counter() - t0)
 
         return done
 
