@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 import os
 import re
+import secrets
 import socket
 
 from contract.keys import DEFAULT_NAMESPACE, check_chunk
@@ -15,9 +16,13 @@ DEFAULT_METRICS_PORT = 9464  # the port Prometheus' registry lists for OpenTelem
 
 
 def default_instance_name() -> str:
-    """host-pid, reduced to the characters a key-expression chunk may hold."""
-    host = re.sub(r"[^A-Za-z0-9_.\-]", "-", socket.gethostname())[:48] or "host"
-    return f"{host}-{os.getpid()}"
+    """host-pid-random, in the characters a key-expression chunk may hold.
+
+    The random part keeps replicas apart where host and pid repeat (containers on the host
+    network are all pid 1 on the same host name).
+    """
+    host = re.sub(r"[^A-Za-z0-9_.\-]", "-", socket.gethostname())[:40] or "host"
+    return f"{host}-{os.getpid()}-{secrets.token_hex(3)}"
 
 
 @dataclasses.dataclass

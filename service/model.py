@@ -23,6 +23,10 @@ META_SPEC = "gammapilot.spec"
 META_VERSION = "gammapilot.model_version"
 
 
+# onnxruntime's own warnings are plain text on stderr; keep the service's log JSON-only.
+ort.set_default_logger_severity(3)
+
+
 class ModelLoadError(RuntimeError):
     """The model file is missing, unreadable, or does not have the policy interface."""
 
