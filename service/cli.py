@@ -74,6 +74,7 @@ def config_from_args(args: argparse.Namespace):
 
 
 def _serve(args: argparse.Namespace) -> int:
+    import gc
     import signal
     import threading
 
@@ -91,6 +92,10 @@ def _serve(args: argparse.Namespace) -> int:
     signal.signal(signal.SIGTERM, on_signal)
     signal.signal(signal.SIGINT, on_signal)
     service = PolicyService(config).start()  # ModelLoadError / ServiceStartError: one line
+    # What start-up allocated (modules, the model) lives as long as the process: keep it out
+    # of the collector's scans, which otherwise show up as latency spikes.
+    gc.collect()
+    gc.freeze()
     try:
         while not stop.wait(0.5):  # a timed wait keeps the main thread responsive to signals
             pass

@@ -48,6 +48,7 @@ def build_policy_model(
     depth_dtype: type = np.float32,
     image_size: tuple[int, int] | None = None,
     extra_ops: int = 0,
+    conv_layers: int = 0,
 ) -> onnx.ModelProto:
     """The fixture policy as an ONNX model (opset 17, batch axis named "batch").
 
@@ -55,6 +56,9 @@ def build_policy_model(
     models that break the interface. `metadata` replaces the default metadata_props entirely.
     `extra_ops` adds that many 256x256 MatMul+Tanh layers on a branch weighted by zero, so the
     model costs measurable compute while its outputs stay those of `reference_outputs`.
+    `conv_layers` does the same with a small CNN on the RGB image (a stride-2 stem to 32
+    channels, then that many 3x3 convolutions at half resolution), so the cost grows with batch
+    like a real image policy's.
     """
     spec = spec or PolicySpec()
     h, w = image_size or spec.image_shape
@@ -117,6 +121,29 @@ def build_policy_model(
         nodes.append(helper.make_node("Mul", ["x_out", "zero"], ["x_zero"]))
         nodes.append(helper.make_node("Add", [acc, "x_zero"], ["acc_x"]))
         acc = "acc_x"
+    if conv_layers:
+        c = 32
+        inits.append(numpy_helper.from_array(
+            _RNG.normal(0, 0.1, (c, 3, 3, 3)).astype(np.float32), "conv_stem"))
+        inits.append(numpy_helper.from_array(
+            _RNG.normal(0, 0.05, (c, c, 3, 3)).astype(np.float32), "conv_w"))
+        inits.append(numpy_helper.from_array(
+            _RNG.normal(0, 0.05, (c, 7)).astype(np.float32), "conv_out"))
+        inits.append(numpy_helper.from_array(np.zeros(1, np.float32), "conv_zero"))
+        nodes.append(helper.make_node("Cast", [names["rgb"]], ["cnn_f"], to=TensorProto.FLOAT))
+        nodes.append(helper.make_node("Transpose", ["cnn_f"], ["cnn_nchw"], perm=[0, 3, 1, 2]))
+        nodes.append(helper.make_node("Conv", ["cnn_nchw", "conv_stem"], ["c0"],
+                                      strides=[2, 2], pads=[1, 1, 1, 1]))
+        x = "c0"
+        for i in range(conv_layers):
+            nodes.append(helper.make_node("Conv", [x, "conv_w"], [f"cc{i}"], pads=[1, 1, 1, 1]))
+            nodes.append(helper.make_node("Relu", [f"cc{i}"], [f"c{i + 1}"]))
+            x = f"c{i + 1}"
+        nodes.append(helper.make_node("ReduceMean", [x], ["cnn_m"], axes=[2, 3], keepdims=0))
+        nodes.append(helper.make_node("MatMul", ["cnn_m", "conv_out"], ["cnn_o"]))
+        nodes.append(helper.make_node("Mul", ["cnn_o", "conv_zero"], ["cnn_z"]))
+        nodes.append(helper.make_node("Add", [acc, "cnn_z"], ["acc_c"]))
+        acc = "acc_c"
     nodes.append(helper.make_node("Identity", [acc], ["delta"]))
     # std: the constant row broadcast to [B, 7] via 0 * delta + row.
     nodes.append(helper.make_node("Mul", ["delta", "zero_s"], ["delta0"]))
