@@ -32,7 +32,7 @@ class LatencyBenchConfig:
     n: int = 2000  # timed calls per row
     warmup: int = 200
     ort_threads: int = 1
-    out_dir: str = "runs/bench"
+    out_dir: str = "runs/bench"  # the fixture model and latency.png go here
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -45,7 +45,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--warmup", type=int, default=d.warmup, help="untimed calls first")
     p.add_argument("--ort-threads", type=int, default=d.ort_threads,
                    help="onnxruntime intra-op threads, both rows (default 1)")
-    p.add_argument("--out-dir", default=d.out_dir, help="where the fixture model is written")
+    p.add_argument("--out-dir", default=d.out_dir,
+                   help="where the fixture model and latency.png are written (default runs/bench)")
     cfg = LatencyBenchConfig(**vars(p.parse_args(argv)))
     if cfg.n < 10:
         raise SystemExit("bench_service_latency: --n must be >= 10")
@@ -91,7 +92,39 @@ def main(argv: list[str] | None = None) -> int:
           f"{'met' if overhead <= 1.0 else 'NOT met'}")
     print(f"target service p99 <= 2x p50: {ratio:.2f}x -> {'met' if ratio <= 2.0 else 'NOT met'}")
     print("(a PyTorch eager in-process row belongs to the export room's benchmark)")
+    png = plot_cdf(floor, service, Path(cfg.out_dir) / "latency.png", model_path.name)
+    print(f"wrote {png}")
     return 0
+
+
+def plot_cdf(floor: list[float], service: list[float], path: Path, title: str) -> Path:
+    """Latency distributions of both paths as empirical CDFs (log time axis)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    from contract.atomic import atomic_path
+
+    fig, ax = plt.subplots(figsize=(7, 4))
+    for label, samples in (("in-process onnxruntime", floor), ("service, TCP loopback", service)):
+        ms = np.sort(np.asarray(samples) * 1e3)
+        ax.step(ms, np.arange(1, len(ms) + 1) / len(ms), where="post", label=label)
+    ax.set_xscale("log")
+    ax.set_xlabel("latency [ms]")
+    ax.set_ylabel("fraction of calls")
+    ax.set_title(f"batch-1 latency, {title}")
+    ax.axhline(0.5, color="grey", lw=0.5)
+    ax.axhline(0.99, color="grey", lw=0.5)
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend(loc="lower right")
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, dpi=120, format="png")
+    plt.close(fig)
+    return path
 
 
 if __name__ == "__main__":

@@ -51,6 +51,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help=f"endpoint of the service or a router (default {DEFAULT_LISTEN})")
     h.add_argument("--namespace", default="default", help="key namespace (default 'default')")
     h.add_argument("--timeout", type=float, default=3.0, help="seconds to wait (default 3)")
+    h.add_argument("--wait", type=float, default=0.0,
+                   help="keep trying for this many seconds before giving up (default 0)")
     h.add_argument("--quiet", action="store_true", help="print nothing on success")
     h.set_defaults(func=_health)
 
@@ -111,7 +113,8 @@ def _health(args: argparse.Namespace) -> int:
     from service.health import HealthCheckError, fetch_card
 
     try:
-        card = fetch_card(args.connect or [DEFAULT_LISTEN], args.namespace, args.timeout)
+        card = fetch_card(args.connect or [DEFAULT_LISTEN], args.namespace, args.timeout,
+                          args.wait)
     except HealthCheckError as e:
         print(f"gammapilot health: unhealthy: {e}", file=sys.stderr)
         return 1

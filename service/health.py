@@ -7,6 +7,7 @@ and service.
 from __future__ import annotations
 
 import json
+import time
 from typing import Any
 
 import zenoh
@@ -21,13 +22,22 @@ class HealthCheckError(RuntimeError):
 
 def fetch_card(
     connect: list[str] | tuple[str, ...], namespace: str = keys.DEFAULT_NAMESPACE,
-    timeout_s: float = 3.0,
+    timeout_s: float = 3.0, wait_s: float = 0.0,
 ) -> dict[str, Any]:
-    """The model card of one replica reachable through `connect`; raises HealthCheckError."""
+    """The model card of one replica reachable through `connect`; raises HealthCheckError.
+
+    `timeout_s` bounds one query [s]; with `wait_s` > 0 the check is retried until a replica
+    answers or `wait_s` seconds have passed (for scripts that just started a service).
+    """
     key = keys.info_key(namespace)
+    deadline = time.monotonic() + wait_s
     try:
         with zenoh.open(zenoh_config("peer", (), tuple(connect))) as session:
-            replies = list(session.get(key, timeout=timeout_s))
+            while True:
+                replies = list(session.get(key, timeout=timeout_s))
+                if replies or time.monotonic() >= deadline:
+                    break
+                time.sleep(0.1)
     except zenoh.ZError as e:
         raise HealthCheckError(f"cannot open a Zenoh session to {list(connect)}: {e}") from None
     for reply in replies:

@@ -262,10 +262,13 @@ class PolicyService:
                 raise
             rid = req.request_id
             try:
+                self.metrics.in_flight.inc()
                 self._batcher.submit(req.obs, self._replier(query, rid, t0))
             except BusyError as e:
+                self.metrics.in_flight.dec()
                 raise ContractError(ErrorCode.BUSY, str(e)) from None
             except StoppedError as e:
+                self.metrics.in_flight.dec()
                 raise ContractError(ErrorCode.UNAVAILABLE, str(e)) from None
         except ContractError as e:
             log.debug("bad request", extra={"code": e.code.value, "field": e.field,
@@ -279,6 +282,7 @@ class PolicyService:
         version = self.model.model_version
 
         def done(delta, std, error, batch_size: int) -> None:
+            self.metrics.in_flight.dec()
             if error is not None:
                 if isinstance(error, StoppedError):
                     err = ContractError(ErrorCode.UNAVAILABLE, str(error))

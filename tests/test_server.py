@@ -205,6 +205,8 @@ def test_metrics_endpoint_counts_requests_by_status(model_path):
     assert "gammapilot_batch_size_count 3.0" in text
     assert f'model_version="{MODEL_VERSION}"' in text
     assert "gammapilot_queue_depth 0.0" in text
+    assert "gammapilot_requests_in_flight 0.0" in text
+    assert "gammapilot_up 1.0" in text
 
 
 def test_two_replicas_share_a_namespace_and_either_serves(model_path):

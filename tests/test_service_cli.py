@@ -91,6 +91,17 @@ def test_health_is_zero_only_when_a_service_answers(model_path):
     assert json.loads(up.stdout)["healthy"] is True
 
 
+def test_health_wait_sees_a_service_that_starts_later(model_path):
+    port = free_port()
+    health = subprocess.Popen([sys.executable, "-m", "gammapilot", "health", "--connect",
+                               endpoint(port), "--timeout", "1", "--wait", "40"], cwd=REPO,
+                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    with serve_process(model_path, port):
+        out, err = health.communicate(timeout=60)
+    assert health.returncode == 0, err
+    assert json.loads(out)["healthy"] is True
+
+
 def test_serve_help_lists_the_options():
     out = run_cli("serve", "--help").stdout
     for flag in ("--listen", "--connect", "--namespace", "--ort-threads", "--max-batch",
