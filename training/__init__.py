@@ -1,0 +1,1 @@
+"""Imitation learning for the gamma-probe policy: dataset, network, loss, training, evaluation."""

@@ -1,0 +1,142 @@
+"""Checkpoints without pickle: weights and optimiser tensors in safetensors, the rest in JSON.
+
+A run directory holds checkpoints/epoch_XXXX/{model,optimizer}.safetensors + state.json, and
+the pointers checkpoints/last.json and checkpoints/best.json; every file is written atomically
+and a pointer is moved only after its checkpoint is complete, so a crash never leaves a
+half-written checkpoint behind a pointer.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+from typing import Any
+
+import torch
+from safetensors.torch import load_file, save_file
+
+from contract.atomic import atomic_path, atomic_write_text
+from training.configuration_gamma import ExperimentConfig
+from training.modeling_gamma import GammaPolicy
+
+MODEL_FILE = "model.safetensors"
+OPTIM_FILE = "optimizer.safetensors"
+STATE_FILE = "state.json"
+
+
+class CheckpointError(ValueError):
+    """A checkpoint is missing, incomplete or does not match the run."""
+
+
+def _save_tensors(tensors: dict[str, torch.Tensor], target: Path, meta: dict[str, str]) -> None:
+    with atomic_path(target) as tmp:
+        save_file({k: v.detach().cpu().contiguous() for k, v in tensors.items()}, str(tmp), meta)
+
+
+def optimizer_to_flat(opt: torch.optim.Optimizer) -> tuple[dict[str, torch.Tensor], list]:
+    """Optimizer state dict -> (tensors 'state.<param>.<key>', JSON-able param_groups)."""
+    sd = opt.state_dict()
+    tensors: dict[str, torch.Tensor] = {}
+    for pid, st in sd["state"].items():
+        for k, v in st.items():
+            tensors[f"state.{pid}.{k}"] = v if isinstance(v, torch.Tensor) else torch.tensor(v)
+    return tensors, sd["param_groups"]
+
+
+def optimizer_from_flat(
+    opt: torch.optim.Optimizer, tensors: dict[str, torch.Tensor], groups: list
+) -> None:
+    state: dict[int, dict[str, torch.Tensor]] = {}
+    for name, v in tensors.items():
+        _, pid, key = name.split(".", 2)
+        state.setdefault(int(pid), {})[key] = v
+    opt.load_state_dict({"state": state, "param_groups": groups})
+
+
+def save_checkpoint(
+    run_dir: Path,
+    epoch: int,
+    model: GammaPolicy,
+    optimizer: torch.optim.Optimizer,
+    scheduler: torch.optim.lr_scheduler.LRScheduler,
+    state: dict[str, Any],
+) -> Path:
+    """Write checkpoints/epoch_<epoch>/ and move last.json onto it; returns the folder."""
+    ck = Path(run_dir) / "checkpoints" / f"epoch_{epoch:04d}"
+    ck.mkdir(parents=True, exist_ok=True)
+    _save_tensors(model.state_dict(), ck / MODEL_FILE,
+                  {"config": json.dumps(state["config"], sort_keys=True)})
+    tensors, groups = optimizer_to_flat(optimizer)
+    _save_tensors(tensors, ck / OPTIM_FILE, {})
+    full = {**state, "epoch": epoch, "optimizer_param_groups": groups,
+            "scheduler": scheduler.state_dict()}
+    atomic_write_text(ck / STATE_FILE, json.dumps(full, indent=1, sort_keys=True))
+    atomic_write_text(ck.parent / "last.json", json.dumps({"epoch": epoch, "dir": ck.name}))
+    return ck
+
+
+def mark_best(run_dir: Path, epoch: int, val_loss: float) -> None:
+    ck = Path(run_dir) / "checkpoints"
+    atomic_write_text(ck / "best.json", json.dumps(
+        {"epoch": epoch, "dir": f"epoch_{epoch:04d}", "val_loss": val_loss}))
+
+
+def prune(run_dir: Path) -> None:
+    """Remove epoch folders that neither last.json nor best.json points at."""
+    ck = Path(run_dir) / "checkpoints"
+    keep = set()
+    for ptr in ("last.json", "best.json"):
+        if (ck / ptr).is_file():
+            keep.add(json.loads((ck / ptr).read_text())["dir"])
+    for d in ck.glob("epoch_*"):
+        if d.is_dir() and d.name not in keep:
+            shutil.rmtree(d, ignore_errors=True)
+
+
+def resolve(path: str | Path, which: str = "best") -> Path:
+    """A checkpoint folder from a run directory (its best or last), or a checkpoint folder."""
+    p = Path(path)
+    if (p / MODEL_FILE).is_file() and (p / STATE_FILE).is_file():
+        return p
+    for base in (p / "checkpoints", p):
+        ptr = base / f"{which}.json"
+        if ptr.is_file():
+            ck = base / json.loads(ptr.read_text())["dir"]
+            if not (ck / MODEL_FILE).is_file():
+                raise CheckpointError(f"{ptr} points at {ck}, which has no {MODEL_FILE}")
+            return ck
+    raise CheckpointError(f"{p}: not a checkpoint folder or a run directory with {which}.json")
+
+
+def read_state(ck: Path) -> dict[str, Any]:
+    try:
+        return json.loads((Path(ck) / STATE_FILE).read_text())
+    except (OSError, json.JSONDecodeError) as e:
+        raise CheckpointError(f"{ck}: unreadable {STATE_FILE} ({e})") from e
+
+
+def load_policy(path: str | Path, which: str = "best") -> tuple[GammaPolicy, dict[str, Any]]:
+    """Rebuild the policy from a checkpoint (eval mode, CPU); returns (model, state.json)."""
+    ck = resolve(path, which)
+    state = read_state(ck)
+    cfg = ExperimentConfig.from_dict(state["config"])
+    model = GammaPolicy(cfg.policy)
+    model.load_state_dict(load_file(str(ck / MODEL_FILE)), strict=True)
+    model.eval()
+    state["checkpoint_dir"] = str(ck)
+    return model, state
+
+
+def load_training_state(
+    ck: Path,
+    model: GammaPolicy,
+    optimizer: torch.optim.Optimizer,
+    scheduler: torch.optim.lr_scheduler.LRScheduler,
+) -> dict[str, Any]:
+    """Restore model, optimiser and schedule in place from a checkpoint folder for --resume."""
+    state = read_state(ck)
+    model.load_state_dict(load_file(str(ck / MODEL_FILE)), strict=True)
+    optimizer_from_flat(optimizer, load_file(str(ck / OPTIM_FILE)), state["optimizer_param_groups"])
+    scheduler.load_state_dict(state["scheduler"])
+    return state

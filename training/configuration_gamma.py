@@ -1,0 +1,156 @@
+"""Configuration of the gamma-probe policy and its training: plain typed dataclasses and presets.
+
+LeRobot-style split: this file holds only configuration; the network is in modeling_gamma.py.
+Presets: `paper` (ResNet-34 at full width, decoder scaled x4 as the paper, 200 epochs, for a
+GPU), `cpu` (fits the 250-demonstration set into an hour on two CPU cores) and `tiny` (tests).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+from typing import Any
+
+
+@dataclasses.dataclass
+class GammaPolicyConfig:
+    """The network and its loss.
+
+    Images enter at `input_height` x `input_width`; the dataset/camera image (spec size) must be
+    an integer multiple of it and is average-pooled down (inside the ONNX graph too).
+    `encoder_width_mult`/`encoder_depth_mult` scale ResNet-34's channels/blocks (1/1 is
+    torchvision's resnet34, the only shape ImageNet weights fit). `decoder_scale` multiplies the
+    widths of the pose MLP and the ResNeXt decoder (the paper scaled its network up four times).
+    Loss = huber_weight * Huber(mean) + nll_weight * GaussianNLL(mean, exp(logvar))
+    + quat_norm_weight * mean((|q_t + dq| - 1)^2), the first two on normalised actions.
+    """
+
+    input_height: int = 128
+    input_width: int = 128
+    action_horizon: int = 10  # N: label dp = p_{t+N} - p_t
+    encoder_width_mult: float = 1.0
+    encoder_depth_mult: float = 1.0
+    decoder_scale: float = 1.0
+    pose_hidden: int = 64  # pose MLP width before decoder_scale
+    decoder_channels: int = 64  # ResNeXt channels before decoder_scale
+    decoder_length: int = 8  # length of the 1-D sequence the fused feature is reshaped into
+    decoder_blocks: int = 2
+    cardinality: int = 8  # groups of the grouped 1-D convolutions
+    huber_weight: float = 1.0
+    huber_delta: float = 1.0  # in normalised action units
+    nll_weight: float = 0.1
+    quat_norm_weight: float = 1.0
+    logvar_min: float = -10.0
+    logvar_max: float = 5.0
+
+    def __post_init__(self) -> None:
+        for name in ("input_height", "input_width", "action_horizon", "pose_hidden",
+                     "decoder_channels", "decoder_length", "decoder_blocks", "cardinality"):
+            v = getattr(self, name)
+            if not isinstance(v, int) or v < 1:
+                raise ValueError(f"{name}: must be a positive integer, got {v!r}")
+        for name in ("encoder_width_mult", "encoder_depth_mult", "decoder_scale"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"{name}: must be > 0, got {getattr(self, name)!r}")
+        if self.scaled(self.decoder_channels) % self.cardinality:
+            raise ValueError(
+                f"decoder channels {self.scaled(self.decoder_channels)} must be a multiple of "
+                f"cardinality {self.cardinality}"
+            )
+
+    def scaled(self, width: int) -> int:
+        return max(1, int(round(width * self.decoder_scale)))
+
+
+@dataclasses.dataclass
+class AugmentConfig:
+    """Training-time augmentation, applied per sample on the batch; never in evaluation.
+
+    Brightness/contrast factors are drawn in [1 - x, 1 + x]; depth noise is Gaussian [m] on
+    pixels with a return.
+    """
+
+    enabled: bool = True
+    brightness: float = 0.2
+    contrast: float = 0.2
+    depth_noise_m: float = 0.002
+
+
+@dataclasses.dataclass
+class TrainConfig:
+    """Optimiser, schedule and loop. lr in 1/step units of AdamW; grad_clip is a max L2 norm."""
+
+    epochs: int = 200
+    batch_size: int = 64
+    lr: float = 3e-4
+    weight_decay: float = 1e-4
+    warmup_epochs: int = 0
+    grad_clip: float = 1.0
+    seed: int = 0
+    augment: AugmentConfig = dataclasses.field(default_factory=AugmentConfig)
+
+
+@dataclasses.dataclass
+class ExperimentConfig:
+    """Everything a training run needs besides the data path: name, policy, training."""
+
+    name: str = "paper"
+    policy: GammaPolicyConfig = dataclasses.field(default_factory=GammaPolicyConfig)
+    train: TrainConfig = dataclasses.field(default_factory=TrainConfig)
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    def to_json(self) -> str:
+        return json.dumps(self.to_dict(), sort_keys=True)
+
+    def sha256(self) -> str:
+        return hashlib.sha256(self.to_json().encode()).hexdigest()
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> ExperimentConfig:
+        t = dict(d.get("train", {}))
+        t["augment"] = AugmentConfig(**t.get("augment", {}))
+        return cls(
+            name=d.get("name", "custom"),
+            policy=GammaPolicyConfig(**d.get("policy", {})),
+            train=TrainConfig(**t),
+        )
+
+
+def preset(name: str) -> ExperimentConfig:
+    """The named preset: 'paper', 'cpu' or 'tiny'."""
+    if name == "paper":
+        # ResNet-34 as published (ImageNet-compatible), head scaled up four times, 200 epochs.
+        return ExperimentConfig(
+            name="paper",
+            policy=GammaPolicyConfig(decoder_scale=4.0),
+            train=TrainConfig(epochs=200, batch_size=64, lr=3e-4),
+        )
+    if name == "cpu":
+        # Measured on this 2-core machine (benchmarks/bench_train_epoch.py): full-width
+        # ResNet-34 at 128x128 costs ~100 ms per training sample, i.e. >10 min per epoch of the
+        # 120 training demonstrations. Half width at 64x64 (the 128x128 camera image 2x2
+        # average-pooled in the graph) keeps all 34 layers and costs ~6 ms per sample.
+        return ExperimentConfig(
+            name="cpu",
+            policy=GammaPolicyConfig(
+                input_height=64, input_width=64, encoder_width_mult=0.5, decoder_scale=1.0
+            ),
+            train=TrainConfig(epochs=30, batch_size=64, lr=1e-3),
+        )
+    if name == "tiny":
+        return ExperimentConfig(
+            name="tiny",
+            policy=GammaPolicyConfig(
+                input_height=32, input_width=32, encoder_width_mult=0.125,
+                encoder_depth_mult=0.34, decoder_scale=0.5, pose_hidden=32,
+                decoder_channels=32, decoder_length=4, decoder_blocks=1, cardinality=4,
+            ),
+            train=TrainConfig(epochs=3, batch_size=32, lr=3e-3),
+        )
+    raise ValueError(f"unknown config preset {name!r}; choose one of {', '.join(PRESETS)}")
+
+
+PRESETS = ("paper", "cpu", "tiny")

@@ -1,0 +1,233 @@
+"""Reads the demonstrations HDF5 (robomimic layout) by split into memory, fits normalisation.
+
+A sample is the observation at t (RGB, depth, target mask, pose in the camera frame) and the
+label dp_t^N = p_{t+N} - p_t computed here from obs/pose with contract.pose.n_step_delta for any
+N (last pose repeated past the end). Images are decoded once, pooled to the network input size
+and kept as float16 in memory, so an epoch costs only indexing, not HDF5 decompression.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+from pathlib import Path
+from typing import Any
+
+import h5py
+import numpy as np
+import torch
+
+from contract.pose import n_step_delta
+from contract.spec import PolicySpec
+from training.configuration_gamma import AugmentConfig
+from training.modeling_gamma import NORM_KEYS, prepare_image
+
+SPLITS = ("train", "valid", "test")
+POSE_STD_FLOOR = 1e-3  # m or quaternion units: a near-constant pose component is not amplified
+ACTION_STD_FLOOR = 1e-5
+
+
+class DatasetFormatError(ValueError):
+    """The HDF5 file does not have the demonstrations layout this reader expects."""
+
+
+@dataclasses.dataclass
+class SplitData:
+    """One split in memory. image: float16 [S, 5, h, w] raw units (RGB 0..255, depth m, mask
+    0..1); pose, action: float32 [S, 7]; demo/t: int64 [S] (index into `demos`, time step)."""
+
+    image: torch.Tensor
+    pose: torch.Tensor
+    action: torch.Tensor
+    demo: torch.Tensor
+    t: torch.Tensor
+    demos: list[str]
+    split: str
+    action_horizon: int
+
+    def __len__(self) -> int:
+        return int(self.pose.shape[0])
+
+    def batch(self, idx: torch.Tensor) -> dict[str, torch.Tensor]:
+        """Samples at `idx` as a float32 batch {"image", "pose", "action"}."""
+        return {
+            "image": self.image[idx].to(torch.float32),
+            "pose": self.pose[idx],
+            "action": self.action[idx],
+        }
+
+
+def _natural_key(name: str) -> tuple[str, int]:
+    stem, _, num = name.rpartition("_")
+    return (stem, int(num)) if num.isdigit() else (name, -1)
+
+
+def dataset_attrs(path: str | Path) -> dict[str, Any]:
+    """The root `data` attributes (env_args and generator_config parsed from JSON)."""
+    with h5py.File(path, "r") as f:
+        if "data" not in f:
+            raise DatasetFormatError(f"{path}: no 'data' group; not a demonstrations file")
+        out: dict[str, Any] = {}
+        for k, v in f["data"].attrs.items():
+            if isinstance(v, bytes):
+                v = v.decode()
+            if isinstance(v, np.generic):
+                v = v.item()
+            if k in ("env_args", "generator_config") and isinstance(v, str):
+                try:
+                    v = json.loads(v)
+                except json.JSONDecodeError:
+                    pass
+            out[k] = v
+        return out
+
+
+def spec_from_file(path: str | Path, action_horizon: int | None = None) -> PolicySpec:
+    """The PolicySpec the file was recorded at (image size, control rate); N overridable."""
+    a = dataset_attrs(path)
+    try:
+        return PolicySpec(
+            height=int(a["image_height"]),
+            width=int(a["image_width"]),
+            action_horizon=int(action_horizon or a.get("action_horizon", 10)),
+            control_rate_hz=float(a.get("control_rate_hz", 10.0)),
+        )
+    except KeyError as e:
+        raise DatasetFormatError(f"{path}: data attribute {e} missing") from e
+
+
+def split_demos(path: str | Path, split: str) -> list[str]:
+    """Demonstration names listed in mask/<split>, in natural order (demo_2 before demo_10)."""
+    if split not in SPLITS:
+        raise ValueError(f"split must be one of {SPLITS}, got {split!r}")
+    with h5py.File(path, "r") as f:
+        if f"mask/{split}" not in f:
+            raise DatasetFormatError(f"{path}: no mask/{split} split list")
+        names = [n.decode() if isinstance(n, bytes) else str(n) for n in f[f"mask/{split}"][()]]
+        missing = [n for n in names if f"data/{n}" not in f]
+        if missing:
+            raise DatasetFormatError(f"{path}: mask/{split} names {missing[0]}, not in data/")
+    return sorted(names, key=_natural_key)
+
+
+def read_split(
+    path: str | Path,
+    split: str,
+    action_horizon: int,
+    out_hw: tuple[int, int],
+    max_demos: int | None = None,
+    progress: bool = False,
+    shard: tuple[int, int] = (0, 1),
+) -> SplitData:
+    """Load split `split` into memory with labels for horizon N = `action_horizon`.
+
+    `shard=(i, n)` keeps every n-th demonstration from the i-th (used by nothing that needs all
+    of a split; DDP ranks share the whole split and shard the sample order instead).
+    """
+    from tqdm import tqdm
+
+    names = split_demos(path, split)[shard[0] :: shard[1]]
+    if max_demos is not None:
+        names = names[:max_demos]
+    if not names:
+        raise DatasetFormatError(f"{path}: split {split!r} is empty")
+    images, poses, actions, demo_idx, ts = [], [], [], [], []
+    with h5py.File(path, "r") as f:
+        for i, name in enumerate(tqdm(names, desc=f"load {split}", disable=not progress,
+                                      unit="demo", leave=False)):
+            g = f[f"data/{name}"]
+            try:
+                pose = np.asarray(g["obs/pose"][()], dtype=np.float64)
+                rgb, depth, mask = g["obs/rgb"], g["obs/depth"], g["obs/mask"]
+                n_t = pose.shape[0]
+                if rgb.shape[0] != n_t or depth.shape[0] != n_t or mask.shape[0] != n_t:
+                    raise DatasetFormatError(f"{path}: {name}: obs lengths differ")
+                # decode in blocks of frames to bound the float32 peak
+                for s in range(0, n_t, 256):
+                    e = min(n_t, s + 256)
+                    img = prepare_image(
+                        torch.from_numpy(np.ascontiguousarray(rgb[s:e])),
+                        torch.from_numpy(np.asarray(depth[s:e], dtype=np.float32)),
+                        torch.from_numpy(np.asarray(mask[s:e])),
+                        out_hw,
+                    )
+                    images.append(img.to(torch.float16))
+            except KeyError as e:
+                raise DatasetFormatError(f"{path}: {name}: missing dataset {e}") from e
+            poses.append(pose.astype(np.float32))
+            actions.append(n_step_delta(pose, action_horizon).astype(np.float32))
+            demo_idx.append(np.full(n_t, i, dtype=np.int64))
+            ts.append(np.arange(n_t, dtype=np.int64))
+    return SplitData(
+        image=torch.cat(images),
+        pose=torch.from_numpy(np.concatenate(poses)),
+        action=torch.from_numpy(np.concatenate(actions)),
+        demo=torch.from_numpy(np.concatenate(demo_idx)),
+        t=torch.from_numpy(np.concatenate(ts)),
+        demos=names,
+        split=split,
+        action_horizon=action_horizon,
+    )
+
+
+def fit_normalization(train: SplitData) -> dict[str, np.ndarray]:
+    """Per-channel image and per-component pose/action mean and std, from the training split.
+
+    Accumulated in float64 over blocks of samples; std floored (POSE_STD_FLOOR,
+    ACTION_STD_FLOOR, 1e-3 for image channels) so constant components stay finite.
+    """
+    if train.split != "train":
+        raise ValueError(f"normalisation must be fitted on the training split, got {train.split!r}")
+    s1 = torch.zeros(train.image.shape[1], dtype=torch.float64)
+    s2 = torch.zeros_like(s1)
+    n = 0
+    for s in range(0, len(train), 1024):
+        x = train.image[s : s + 1024].to(torch.float64)
+        s1 += x.sum(dim=(0, 2, 3))
+        s2 += (x * x).sum(dim=(0, 2, 3))
+        n += x.shape[0] * x.shape[2] * x.shape[3]
+    im_mean = s1 / n
+    im_std = torch.sqrt(torch.clamp(s2 / n - im_mean**2, min=0.0)).clamp(min=1e-3)
+    pose = train.pose.to(torch.float64)
+    act = train.action.to(torch.float64)
+    stats = {
+        "image_mean": im_mean,
+        "image_std": im_std,
+        "pose_mean": pose.mean(0),
+        "pose_std": pose.std(0, unbiased=False).clamp(min=POSE_STD_FLOOR),
+        "action_mean": act.mean(0),
+        "action_std": act.std(0, unbiased=False).clamp(min=ACTION_STD_FLOOR),
+    }
+    return {k: stats[k].numpy().astype(np.float32) for k in NORM_KEYS}
+
+
+def augment_batch(
+    batch: dict[str, torch.Tensor], cfg: AugmentConfig, generator: torch.Generator
+) -> dict[str, torch.Tensor]:
+    """Colour jitter (brightness, contrast) and depth noise per sample; training only."""
+    if not cfg.enabled:
+        return batch
+    img = batch["image"].clone()
+    b = img.shape[0]
+
+    def uniform(x: float) -> torch.Tensor:
+        return 1.0 + (torch.rand(b, 1, 1, 1, generator=generator) * 2.0 - 1.0) * x
+
+    rgb = img[:, :3]
+    grey = rgb.mean(dim=(1, 2, 3), keepdim=True)
+    rgb = ((rgb - grey) * uniform(cfg.contrast) + grey) * uniform(cfg.brightness)
+    img[:, :3] = rgb.clamp(0.0, 255.0)
+    depth = img[:, 3:4]
+    noise = torch.randn(depth.shape, generator=generator) * cfg.depth_noise_m
+    img[:, 3:4] = torch.where(depth > 0, (depth + noise).clamp(min=0.0), depth)
+    return {**batch, "image": img}
+
+
+def file_sha256(path: str | Path, chunk: int = 1 << 22) -> str:
+    """SHA-256 of a file's bytes (identifies the dataset a model was trained on)."""
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        while block := f.read(chunk):
+            h.update(block)
+    return h.hexdigest()

@@ -1,0 +1,170 @@
+"""The gamma-probe policy network: ResNet-34 image encoder + pose MLP -> 1-D ResNeXt decoder.
+
+Narrow interface (as LeRobot / Diffusion Policy): `forward(batch) -> (loss, logs)` for training,
+`predict(image, pose) -> (delta [m], std)` for use. Normalisation statistics (fitted on the
+training split) live in buffers, so they travel with the weights and fold into the ONNX graph.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from training.configuration_gamma import GammaPolicyConfig
+from training.resnet import ResNetEncoder
+
+IMAGE_CHANNELS = 5  # R, G, B, depth [m], mask
+POSE_DIM = 7
+NORM_KEYS = ("image_mean", "image_std", "pose_mean", "pose_std", "action_mean", "action_std")
+
+
+def prepare_image(
+    rgb: torch.Tensor, depth: torch.Tensor, mask: torch.Tensor, out_hw: tuple[int, int]
+) -> torch.Tensor:
+    """Wire observation -> raw 5-channel image [B, 5, h, w] (RGB 0..255, depth m, mask 0..1).
+
+    rgb uint8 [B, H, W, 3] in R, G, B order; depth float32 [B, H, W]; mask uint8 [B, H, W].
+    H, W must be integer multiples of out_hw; the image is average-pooled by that factor (the
+    same op in training, evaluation and the ONNX graph, so the three agree exactly).
+    """
+    h, w = int(rgb.shape[1]), int(rgb.shape[2])
+    oh, ow = out_hw
+    if h % oh or w % ow or h // oh != w // ow:
+        raise ValueError(
+            f"image {h}x{w} is not an integer multiple (same in both axes) of the network "
+            f"input {oh}x{ow}"
+        )
+    x = torch.cat(
+        [
+            rgb.permute(0, 3, 1, 2).to(torch.float32),
+            depth.to(torch.float32).unsqueeze(1),
+            mask.to(torch.float32).unsqueeze(1),
+        ],
+        dim=1,
+    )
+    k = h // oh
+    return F.avg_pool2d(x, kernel_size=k, stride=k) if k > 1 else x
+
+
+class ResNeXtBlock1d(nn.Module):
+    """1-D ResNeXt bottleneck: 1x1 conv, grouped 3-tap conv, 1x1 conv, residual."""
+
+    def __init__(self, channels: int, cardinality: int) -> None:
+        super().__init__()
+        self.conv1 = nn.Conv1d(channels, channels, 1, bias=False)
+        self.bn1 = nn.BatchNorm1d(channels)
+        self.conv2 = nn.Conv1d(channels, channels, 3, padding=1, groups=cardinality, bias=False)
+        self.bn2 = nn.BatchNorm1d(channels)
+        self.conv3 = nn.Conv1d(channels, channels, 1, bias=False)
+        self.bn3 = nn.BatchNorm1d(channels)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        out = F.relu(self.bn1(self.conv1(x)))
+        out = F.relu(self.bn2(self.conv2(out)))
+        return F.relu(self.bn3(self.conv3(out)) + x)
+
+
+class GammaPolicy(nn.Module):
+    """Observation (image, pose) -> Gaussian over the N-step pose delta, per pose component."""
+
+    def __init__(self, config: GammaPolicyConfig) -> None:
+        super().__init__()
+        self.config = config
+        c = config
+        self.encoder = ResNetEncoder(IMAGE_CHANNELS, c.encoder_width_mult, c.encoder_depth_mult)
+        hp = c.scaled(c.pose_hidden)
+        self.pose_encoder = nn.Sequential(
+            nn.Linear(POSE_DIM, hp), nn.ReLU(), nn.Linear(hp, hp), nn.ReLU()
+        )
+        ch = c.scaled(c.decoder_channels)
+        self.channels, self.length = ch, c.decoder_length
+        self.fuse = nn.Linear(self.encoder.out_features + hp, ch * c.decoder_length)
+        self.decoder = nn.Sequential(
+            *[ResNeXtBlock1d(ch, c.cardinality) for _ in range(c.decoder_blocks)]
+        )
+        self.translation_head = nn.Sequential(nn.Linear(ch, ch), nn.ReLU(), nn.Linear(ch, 6))
+        self.rotation_head = nn.Sequential(nn.Linear(ch, ch), nn.ReLU(), nn.Linear(ch, 8))
+        for k, n in zip(NORM_KEYS, (IMAGE_CHANNELS, IMAGE_CHANNELS, 7, 7, 7, 7), strict=True):
+            init = torch.ones(n) if k.endswith("std") else torch.zeros(n)
+            self.register_buffer(k, init)
+
+    # --- normalisation ------------------------------------------------------------------------
+
+    def set_normalization(self, stats: Mapping[str, np.ndarray | torch.Tensor]) -> None:
+        """Install statistics from `training.dataset.fit_normalization` (train split only)."""
+        for k in NORM_KEYS:
+            v = torch.as_tensor(np.asarray(stats[k]), dtype=torch.float32)
+            buf = getattr(self, k)
+            if v.shape != buf.shape:
+                raise ValueError(f"normalisation {k}: expected shape {tuple(buf.shape)}, got {tuple(v.shape)}")
+            if k.endswith("std") and not bool(torch.all(v > 0)):
+                raise ValueError(f"normalisation {k}: standard deviations must be > 0")
+            buf.copy_(v)
+
+    def normalization(self) -> dict[str, list[float]]:
+        return {k: getattr(self, k).tolist() for k in NORM_KEYS}
+
+    # --- network ------------------------------------------------------------------------------
+
+    def forward_normalized(
+        self, image: torch.Tensor, pose: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Raw image [B, 5, h, w] and pose [B, 7] -> (mean, logvar) [B, 7] in normalised units."""
+        x = (image - self.image_mean[None, :, None, None]) / self.image_std[None, :, None, None]
+        p = (pose - self.pose_mean) / self.pose_std
+        f = torch.cat([self.encoder(x), self.pose_encoder(p)], dim=1)
+        z = F.relu(self.fuse(f)).view(-1, self.channels, self.length)
+        z = self.decoder(z).mean(dim=2)
+        t, r = self.translation_head(z), self.rotation_head(z)
+        mean = torch.cat([t[:, :3], r[:, :4]], dim=1)
+        logvar = torch.cat([t[:, 3:], r[:, 4:]], dim=1)
+        logvar = logvar.clamp(self.config.logvar_min, self.config.logvar_max)
+        return mean, logvar
+
+    def predict(self, image: torch.Tensor, pose: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Raw image [B, 5, h, w] and pose [B, 7] -> delta [B, 7] (metres / quaternion units,
+        camera frame) and its standard deviation [B, 7]."""
+        mean, logvar = self.forward_normalized(image, pose)
+        delta = mean * self.action_std + self.action_mean
+        std = torch.exp(0.5 * logvar) * self.action_std
+        return delta, std
+
+    def forward(
+        self, batch: Mapping[str, torch.Tensor]
+    ) -> tuple[torch.Tensor, dict[str, float]]:
+        """Training step: batch {"image", "pose", "action"} -> (loss, logs of its terms)."""
+        pose, action = batch["pose"], batch["action"]
+        mean, logvar = self.forward_normalized(batch["image"], pose)
+        target = (action - self.action_mean) / self.action_std
+        c = self.config
+        huber = F.huber_loss(mean, target, delta=c.huber_delta)
+        nll = F.gaussian_nll_loss(mean, target, torch.exp(logvar))
+        dq = mean[:, 3:] * self.action_std[3:] + self.action_mean[3:]
+        qnorm = ((pose[:, 3:] + dq).norm(dim=1) - 1.0).pow(2).mean()
+        loss = c.huber_weight * huber + c.nll_weight * nll + c.quat_norm_weight * qnorm
+        logs = {"loss": float(loss.detach()), "huber": float(huber.detach()),
+                "nll": float(nll.detach()), "quat_norm": float(qnorm.detach())}
+        return loss, logs
+
+
+class ObservationPolicy(nn.Module):
+    """The wire interface: (rgb uint8, depth m, mask uint8, pose) -> (delta m, std); exported."""
+
+    def __init__(self, policy: GammaPolicy) -> None:
+        super().__init__()
+        self.policy = policy
+        self.out_hw = (policy.config.input_height, policy.config.input_width)
+
+    def forward(
+        self, rgb: torch.Tensor, depth: torch.Tensor, mask: torch.Tensor, pose: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        image = prepare_image(rgb, depth, mask, self.out_hw)
+        return self.policy.predict(image, pose.to(torch.float32))
+
+
+def count_parameters(model: nn.Module) -> int:
+    return sum(p.numel() for p in model.parameters())

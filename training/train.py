@@ -1,0 +1,272 @@
+"""The training loop: AdamW, warm-up + cosine schedule, gradient clipping, seeded, resumable, DDP.
+
+Run alone or under torchrun (WORLD_SIZE > 1: DistributedDataParallel, gloo on CPU, nccl on
+GPU). Every source of randomness after start-up is derived from (seed, epoch, rank), so an
+epoch-boundary checkpoint plus --resume continues exactly as an uninterrupted run would.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import os
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+import torch.distributed as dist
+
+from contract.atomic import atomic_path
+from training import checkpoint as ckpt
+from training.configuration_gamma import ExperimentConfig
+from training.dataset import (
+    SplitData,
+    augment_batch,
+    dataset_attrs,
+    file_sha256,
+    fit_normalization,
+    read_split,
+    spec_from_file,
+)
+from training.modeling_gamma import GammaPolicy, count_parameters
+from training.resnet import load_torchvision_weights
+
+METRICS_FILE = "metrics.jsonl"
+
+
+def pick_device(name: str) -> torch.device:
+    """'auto' -> cuda if available, else cpu; otherwise the named device (checked)."""
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    dev = torch.device(name)
+    if dev.type == "cuda" and not torch.cuda.is_available():
+        raise RuntimeError("--device cuda asked for, but torch sees no CUDA GPU")
+    return dev
+
+
+@dataclasses.dataclass
+class DistInfo:
+    rank: int = 0
+    world: int = 1
+    local_rank: int = 0
+
+    @property
+    def main(self) -> bool:
+        return self.rank == 0
+
+
+def init_distributed(device: torch.device) -> DistInfo:
+    """Join the torchrun process group when WORLD_SIZE > 1 (env:// rendezvous)."""
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    if world <= 1:
+        return DistInfo()
+    if not dist.is_initialized():
+        dist.init_process_group(backend="nccl" if device.type == "cuda" else "gloo")
+    return DistInfo(dist.get_rank(), dist.get_world_size(), int(os.environ.get("LOCAL_RANK", 0)))
+
+
+def lr_factor(step: int, total: int, warmup: int) -> float:
+    """Linear warm-up over `warmup` steps, then cosine decay to 1% at `total`."""
+    if warmup > 0 and step < warmup:
+        return (step + 1) / warmup
+    progress = min(1.0, (step - warmup) / max(1, total - warmup))
+    return 0.01 + 0.99 * 0.5 * (1.0 + math.cos(math.pi * progress))
+
+
+def _reduce(values: torch.Tensor, info: DistInfo) -> torch.Tensor:
+    if info.world > 1:
+        dist.all_reduce(values, op=dist.ReduceOp.SUM)
+    return values
+
+
+@torch.no_grad()
+def validate(
+    model: GammaPolicy, data: SplitData, device: torch.device, info: DistInfo, batch_size: int
+) -> dict[str, float]:
+    """Mean validation loss terms and mean distance error [cm] over the split (all ranks)."""
+    model.eval()
+    idx = torch.arange(info.rank, len(data), info.world)
+    sums = torch.zeros(6, dtype=torch.float64)
+    for s in range(0, len(idx), batch_size):
+        b = {k: v.to(device) for k, v in data.batch(idx[s : s + batch_size]).items()}
+        _, logs = model(b)
+        delta, _ = model.predict(b["image"], b["pose"])
+        dist_m = (delta[:, :3] - b["action"][:, :3]).norm(dim=1).sum().item()
+        n = b["pose"].shape[0]
+        sums += torch.tensor([logs["loss"] * n, logs["huber"] * n, logs["nll"] * n,
+                              logs["quat_norm"] * n, dist_m, n], dtype=torch.float64)
+    sums = _reduce(sums, info)
+    n = max(1.0, float(sums[5]))
+    return {"val_loss": float(sums[0]) / n, "val_huber": float(sums[1]) / n,
+            "val_nll": float(sums[2]) / n, "val_quat_norm": float(sums[3]) / n,
+            "val_dist_cm": 100.0 * float(sums[4]) / n}
+
+
+def plot_losses(metrics: list[dict[str, Any]], target: Path) -> None:
+    """Training and validation loss per epoch (PNG)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    ep = [m["epoch"] for m in metrics]
+    fig, ax = plt.subplots(1, 2, figsize=(10, 4))
+    ax[0].plot(ep, [m["train_loss"] for m in metrics], "o-", label="train")
+    ax[0].plot(ep, [m["val_loss"] for m in metrics], "s-", label="validation")
+    ax[0].set_xlabel("epoch")
+    ax[0].set_ylabel("hybrid loss")
+    ax[0].legend()
+    ax[0].grid(alpha=0.3)
+    ax[1].plot(ep, [m["val_dist_cm"] for m in metrics], "s-", color="C2")
+    ax[1].set_xlabel("epoch")
+    ax[1].set_ylabel("validation distance error [cm]")
+    ax[1].grid(alpha=0.3)
+    fig.tight_layout()
+    with atomic_path(target) as tmp:
+        fig.savefig(tmp, format="png", dpi=100)
+    plt.close(fig)
+
+
+def _read_metrics(path: Path, upto_epoch: int) -> list[dict[str, Any]]:
+    if not path.is_file():
+        return []
+    rows = [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+    return [r for r in rows if r["epoch"] <= upto_epoch]
+
+
+def train(
+    data_path: str | Path,
+    out_dir: str | Path,
+    cfg: ExperimentConfig,
+    device: str = "auto",
+    resume: bool = False,
+    pretrained: str | None = None,
+    max_demos: int | None = None,
+    progress: bool = True,
+) -> dict[str, Any]:
+    """Train `cfg` on the file's train split, validate on valid; returns the run summary.
+
+    Writes to out_dir: checkpoints/ (see training.checkpoint), metrics.jsonl (one line per
+    epoch), loss.png. With resume=True continues from checkpoints/last.json.
+    """
+    from tqdm import tqdm
+
+    out = Path(out_dir)
+    dev = pick_device(device)
+    info = init_distributed(dev)
+    if dev.type == "cuda" and info.world > 1:
+        dev = torch.device("cuda", info.local_rank)
+        torch.cuda.set_device(dev)
+    if dev.type == "cpu" and info.world > 1:
+        torch.set_num_threads(max(1, (os.cpu_count() or 2) // info.world))
+    tc, pc = cfg.train, cfg.policy
+    last_ptr = out / "checkpoints" / "last.json"
+    if last_ptr.is_file() and not resume:
+        raise ckpt.CheckpointError(f"{out} already holds checkpoints; pass --resume or another --out")
+    if resume and not last_ptr.is_file():
+        raise ckpt.CheckpointError(f"--resume: {last_ptr} not found")
+
+    spec = spec_from_file(data_path, pc.action_horizon)
+    torch.manual_seed(tc.seed)
+    np.random.seed(tc.seed)
+    hw = (pc.input_height, pc.input_width)
+    train_data = read_split(data_path, "train", pc.action_horizon, hw, max_demos, progress and info.main)
+    valid_data = read_split(data_path, "valid", pc.action_horizon, hw, max_demos, progress and info.main)
+    stats = fit_normalization(train_data)
+
+    model = GammaPolicy(pc)
+    model.set_normalization(stats)
+    if pretrained:
+        load_torchvision_weights(model.encoder, pretrained)
+    model.to(dev)
+    net: torch.nn.Module = model
+    if info.world > 1:
+        net = torch.nn.parallel.DistributedDataParallel(
+            model, device_ids=[dev.index] if dev.type == "cuda" else None)
+    opt = torch.optim.AdamW(model.parameters(), lr=tc.lr, weight_decay=tc.weight_decay)
+    per_rank = len(train_data) // info.world
+    steps_per_epoch = max(1, math.ceil(per_rank / tc.batch_size))
+    total = steps_per_epoch * tc.epochs
+    warm = steps_per_epoch * tc.warmup_epochs
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: lr_factor(s, total, warm))
+
+    dataset_hash = file_sha256(data_path) if info.main else ""
+    start_epoch, best_val = 1, math.inf
+    metrics_path = out / METRICS_FILE
+    if resume:
+        ck = ckpt.resolve(out, "last")
+        prev = ckpt.read_state(ck)
+        if prev["config_sha256"] != cfg.sha256():
+            raise ckpt.CheckpointError(f"--resume: {ck} was trained with another config")
+        ckpt.load_training_state(ck, model, opt, sched)
+        start_epoch, best_val = prev["epoch"] + 1, prev["best_val_loss"]
+    history = _read_metrics(metrics_path, start_epoch - 1) if info.main else []
+    if info.main:
+        out.mkdir(parents=True, exist_ok=True)
+        metrics_path.write_text("".join(json.dumps(r) + "\n" for r in history))
+
+    base_state = {
+        "config": cfg.to_dict(), "config_sha256": cfg.sha256(), "spec": spec.to_dict(),
+        "normalization": {k: v.tolist() for k, v in stats.items()},
+        "dataset": {"path": str(data_path), "sha256": dataset_hash,
+                    "attrs": {k: v for k, v in dataset_attrs(data_path).items()
+                              if k in ("version", "seed", "total")},
+                    "train_demos": len(train_data.demos), "train_samples": len(train_data)},
+        "parameters": count_parameters(model), "world_size": info.world,
+    }
+    summary: dict[str, Any] = {}
+    for epoch in range(start_epoch, tc.epochs + 1):
+        t0 = time.perf_counter()
+        net.train()
+        g = torch.Generator().manual_seed(tc.seed * 1_000_003 + epoch)
+        perm = torch.randperm(len(train_data), generator=g)[: per_rank * info.world]
+        mine = perm[info.rank :: info.world]
+        aug_g = torch.Generator().manual_seed(tc.seed * 7919 + epoch * 131 + info.rank)
+        sums = torch.zeros(5, dtype=torch.float64)
+        bar = tqdm(range(steps_per_epoch), desc=f"epoch {epoch}/{tc.epochs}",
+                   disable=not (progress and info.main), leave=False, unit="batch")
+        for i in bar:
+            idx = mine[i * tc.batch_size : (i + 1) * tc.batch_size]
+            batch = augment_batch(train_data.batch(idx), tc.augment, aug_g)
+            batch = {k: v.to(dev, non_blocking=True) for k, v in batch.items()}
+            loss, logs = net(batch)
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(model.parameters(), tc.grad_clip)
+            opt.step()
+            sched.step()
+            n = len(idx)
+            sums += torch.tensor([logs["loss"] * n, logs["huber"] * n, logs["nll"] * n,
+                                  logs["quat_norm"] * n, n], dtype=torch.float64)
+            bar.set_postfix(loss=f"{logs['loss']:.4f}")
+        sums = _reduce(sums, info)
+        val = validate(model, valid_data, dev, info, max(64, tc.batch_size))
+        n = float(sums[4])
+        row = {"epoch": epoch, "train_loss": float(sums[0]) / n, "train_huber": float(sums[1]) / n,
+               "train_nll": float(sums[2]) / n, "train_quat_norm": float(sums[3]) / n, **val,
+               "lr": sched.get_last_lr()[0], "epoch_time_s": time.perf_counter() - t0}
+        improved = val["val_loss"] < best_val
+        best_val = min(best_val, val["val_loss"])
+        if info.main:
+            ckpt.save_checkpoint(out, epoch, model, opt, sched,
+                                 {**base_state, "best_val_loss": best_val, "metrics": row})
+            if improved:
+                ckpt.mark_best(out, epoch, val["val_loss"])
+            ckpt.prune(out)
+            history.append(row)
+            with open(metrics_path, "a") as f:
+                f.write(json.dumps(row) + "\n")
+            plot_losses(history, out / "loss.png")
+            if progress:
+                tqdm.write(f"epoch {epoch}: train {row['train_loss']:.4f}  val {val['val_loss']:.4f}"
+                           f"  val dist {val['val_dist_cm']:.2f} cm  ({row['epoch_time_s']:.1f} s)")
+        if info.world > 1:
+            dist.barrier()
+        summary = {"epoch": epoch, **row, "best_val_loss": best_val}
+    if info.world > 1:
+        dist.destroy_process_group()
+    summary["run_dir"] = str(out)
+    return summary
