@@ -231,3 +231,25 @@ def file_sha256(path: str | Path, chunk: int = 1 << 22) -> str:
         while block := f.read(chunk):
             h.update(block)
     return h.hexdigest()
+
+
+def read_wire_samples(
+    path: str | Path, split: str = "test", count: int = 8, seed: int = 0
+) -> dict[str, np.ndarray]:
+    """`count` observations of a split exactly as the wire carries them (batched rgb uint8,
+    depth float32 m, mask uint8, pose float32) plus their labels `action` for N from the file."""
+    rng = np.random.default_rng(seed)
+    names = split_demos(path, split)
+    n_file = int(dataset_attrs(path).get("action_horizon", 10))
+    out: dict[str, list[np.ndarray]] = {k: [] for k in ("rgb", "depth", "mask", "pose", "action")}
+    with h5py.File(path, "r") as f:
+        for _ in range(count):
+            g = f[f"data/{names[int(rng.integers(len(names)))]}"]
+            pose = np.asarray(g["obs/pose"][()], dtype=np.float64)
+            t = int(rng.integers(pose.shape[0]))
+            out["rgb"].append(np.asarray(g["obs/rgb"][t], dtype=np.uint8))
+            out["depth"].append(np.asarray(g["obs/depth"][t], dtype=np.float32))
+            out["mask"].append(np.asarray(g["obs/mask"][t], dtype=np.uint8))
+            out["pose"].append(pose[t].astype(np.float32))
+            out["action"].append(n_step_delta(pose, n_file)[t].astype(np.float32))
+    return {k: np.stack(v) for k, v in out.items()}

@@ -1,0 +1,1 @@
+"""ONNX export of the trained policy, with normalisation folded in and metadata, parity-checked."""

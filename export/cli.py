@@ -1,0 +1,36 @@
+"""`gammapilot export`: a training checkpoint -> the ONNX model the service runs, parity-checked.
+
+Only the standard library is imported here; torch and onnx load inside the handler.
+"""
+
+from __future__ import annotations
+
+import argparse
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "export", help="export a checkpoint to ONNX (wire interface, normalisation folded in)",
+        description="Export with the torch dynamo exporter (opset 18, dynamic batch), check the "
+        "graph with onnx.checker (full), write metadata_props, and compare onnxruntime with "
+        "PyTorch on dataset samples (fails above 1e-4 m on the delta).",
+    )
+    p.add_argument("checkpoint", help="run directory (its best checkpoint) or checkpoint folder")
+    p.add_argument("--out", default="runs/policy.onnx", help="ONNX file to write")
+    p.add_argument("--data", help="HDF5 for the parity check (default: the training file)")
+    p.add_argument("--eval-json", help="eval.json whose figures go into the metadata "
+                   "(default: <run>/eval/eval.json when present)")
+    p.add_argument("--samples", type=int, default=16, help="observations in the parity check")
+    p.set_defaults(func=_export)
+
+
+def _export(args: argparse.Namespace) -> int:
+    import json
+
+    from export.onnx_export import export_checkpoint
+
+    if args.samples < 1:
+        raise ValueError(f"--samples must be >= 1, got {args.samples}")
+    res = export_checkpoint(args.checkpoint, args.out, args.data, args.eval_json, args.samples)
+    print(json.dumps(res))
+    return 0

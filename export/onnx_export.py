@@ -1,0 +1,171 @@
+"""Export a checkpoint to the ONNX model the service runs, and check it against PyTorch.
+
+The graph takes exactly the wire observation -- rgb uint8 [B, H, W, 3] (R, G, B), depth float32
+[B, H, W] metres, mask uint8 [B, H, W], pose float32 [B, 7] camera frame -- and returns delta
+float32 [B, 7] (metres / quaternion units) and std float32 [B, 7]. Pooling to the network input
+size and all normalisation are inside the graph. Exported with the torch dynamo exporter.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import importlib.metadata
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import onnx
+import torch
+
+from contract.atomic import atomic_path
+from contract.pose import POSE_LAYOUT
+from contract.spec import ACTION_KEYS, OBS_KEYS, PolicySpec
+from training.checkpoint import MODEL_FILE, load_policy
+from training.modeling_gamma import GammaPolicy, ObservationPolicy
+
+OPSET = 18
+PARITY_TOL_M = 1e-4
+
+
+class ExportError(RuntimeError):
+    """The exported graph is invalid or disagrees with PyTorch."""
+
+
+def model_version(checkpoint_dir: str | Path) -> str:
+    """First 12 hex digits of the SHA-256 of the weights file."""
+    return hashlib.sha256((Path(checkpoint_dir) / MODEL_FILE).read_bytes()).hexdigest()[:12]
+
+
+def example_inputs(spec: PolicySpec, batch: int = 2, seed: int = 0) -> tuple[torch.Tensor, ...]:
+    rng = np.random.default_rng(seed)
+    h, w = spec.height, spec.width
+    q = rng.normal(size=(batch, 4))
+    q /= np.linalg.norm(q, axis=1, keepdims=True)
+    return (
+        torch.from_numpy(rng.integers(0, 256, (batch, h, w, 3), dtype=np.uint8)),
+        torch.from_numpy((0.1 + 0.05 * rng.random((batch, h, w))).astype(np.float32)),
+        torch.from_numpy(rng.integers(0, 2, (batch, h, w), dtype=np.uint8)),
+        torch.from_numpy(np.concatenate([rng.normal(0, 0.02, (batch, 3)), q], 1).astype(np.float32)),
+    )
+
+
+def export_model(
+    model: GammaPolicy, spec: PolicySpec, target: str | Path, metadata: dict[str, str]
+) -> onnx.ModelProto:
+    """Export the wire-interface graph of `model` to `target` (atomically); returns the proto."""
+    wrapper = ObservationPolicy(model).eval()
+    batch = torch.export.Dim("batch", min=1, max=4096)
+    args = example_inputs(spec)
+    with torch.no_grad():
+        program = torch.onnx.export(
+            wrapper, args, dynamo=True, opset_version=OPSET, input_names=list(OBS_KEYS),
+            output_names=list(ACTION_KEYS),
+            dynamic_shapes={k: {0: batch} for k in ("rgb", "depth", "mask", "pose")},
+            optimize=True, verbose=False,
+        )
+    proto = program.model_proto
+    for k, v in metadata.items():
+        entry = proto.metadata_props.add()
+        entry.key, entry.value = k, v
+    try:
+        onnx.checker.check_model(proto, full_check=True)
+    except onnx.checker.ValidationError as e:
+        raise ExportError(f"exported graph fails onnx.checker: {e}") from e
+    with atomic_path(target) as tmp:
+        onnx.save(proto, str(tmp))
+    return proto
+
+
+def ort_session(path: str | Path, threads: int = 2):
+    import onnxruntime as ort
+
+    so = ort.SessionOptions()
+    so.intra_op_num_threads = threads
+    so.inter_op_num_threads = 1
+    return ort.InferenceSession(str(path), so, providers=["CPUExecutionProvider"])
+
+
+@torch.no_grad()
+def torch_predict(model: GammaPolicy, obs: dict[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    """PyTorch reference on a wire observation batch (same preprocessing as the graph)."""
+    wrapper = ObservationPolicy(model).eval()
+    d, s = wrapper(*(torch.from_numpy(np.ascontiguousarray(obs[k])) for k in OBS_KEYS))
+    return d.numpy(), s.numpy()
+
+
+def parity(session: Any, model: GammaPolicy, obs: dict[str, np.ndarray]) -> dict[str, float]:
+    """Max abs differences onnxruntime vs PyTorch on delta [m] and std."""
+    d_ort, s_ort = session.run(list(ACTION_KEYS), {k: obs[k] for k in OBS_KEYS})
+    d_pt, s_pt = torch_predict(model, obs)
+    return {"delta_max_abs_diff": float(np.max(np.abs(d_ort - d_pt))),
+            "std_max_abs_diff": float(np.max(np.abs(s_ort - s_pt)))}
+
+
+def build_metadata(state: dict[str, Any], ck: Path, spec: PolicySpec,
+                   evaluation: dict[str, Any] | None) -> dict[str, str]:
+    try:
+        pkg = importlib.metadata.version("gammapilot")
+    except importlib.metadata.PackageNotFoundError:
+        pkg = "0+unknown"
+    meta = {
+        "gammapilot.spec": spec.to_json(),
+        "gammapilot.model_version": model_version(ck),
+        "gammapilot.package_version": pkg,
+        "gammapilot.action_horizon": str(spec.action_horizon),
+        "gammapilot.image_size": json.dumps([spec.height, spec.width]),
+        "gammapilot.units": json.dumps({"position": "m", "depth": "m", "delta": "m / quaternion",
+                                        "std": "same as delta"}),
+        "gammapilot.pose_layout": json.dumps(list(POSE_LAYOUT)),
+        "gammapilot.frame": spec.pose_frame,
+        "gammapilot.config": json.dumps(state["config"], sort_keys=True),
+        "gammapilot.config_sha256": state["config_sha256"],
+        "gammapilot.dataset_sha256": state["dataset"]["sha256"],
+        "gammapilot.dataset": json.dumps(state["dataset"], sort_keys=True),
+        "gammapilot.epoch": str(state["epoch"]),
+    }
+    if evaluation is not None:
+        keep = {k: evaluation[k] for k in ("model", "zero", "train_mean", "label_mean_abs_dp_cm",
+                                           "split", "samples") if k in evaluation}
+        meta["gammapilot.evaluation"] = json.dumps(keep, sort_keys=True)
+    return meta
+
+
+def export_checkpoint(
+    checkpoint: str | Path,
+    out: str | Path,
+    data: str | Path | None = None,
+    eval_json: str | Path | None = None,
+    samples: int = 16,
+) -> dict[str, Any]:
+    """Checkpoint (run dir or checkpoint folder) -> ONNX file, parity-checked; returns a summary.
+
+    Parity is checked on `samples` observations of the dataset's test split when `data` (or the
+    training file recorded in the checkpoint) exists, else on synthetic observations; raises
+    ExportError when delta differs by more than PARITY_TOL_M.
+    """
+    from training.dataset import read_wire_samples
+
+    model, state = load_policy(checkpoint)
+    ck = Path(state["checkpoint_dir"])
+    spec = PolicySpec.from_dict(state["spec"])
+    evaluation = None
+    for cand in ([Path(eval_json)] if eval_json else
+                 [ck.parent.parent / "eval" / "eval.json", ck / "eval" / "eval.json"]):
+        if cand.is_file():
+            evaluation = json.loads(cand.read_text())
+            break
+    meta = build_metadata(state, ck, spec, evaluation)
+    export_model(model, spec, out, meta)
+    data = Path(data) if data else Path(state["dataset"]["path"])
+    if data.is_file():
+        obs, source = read_wire_samples(data, "test", samples), f"{data} (test split)"
+    else:
+        obs = dict(zip(OBS_KEYS, (t.numpy() for t in example_inputs(spec, samples)), strict=True))
+        source = "synthetic observations"
+    result = parity(ort_session(out), model, obs)
+    if not result["delta_max_abs_diff"] <= PARITY_TOL_M:
+        raise ExportError(f"onnxruntime and PyTorch differ by {result['delta_max_abs_diff']:.3g} m "
+                          f"on delta (tolerance {PARITY_TOL_M} m)")
+    return {"out": str(out), "model_version": meta["gammapilot.model_version"],
+            "opset": OPSET, "parity_samples": source, **result}

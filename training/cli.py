@@ -1,0 +1,105 @@
+"""`gammapilot train` and `gammapilot evaluate`: imitation learning and open-loop evaluation.
+
+Only the standard library is imported here; torch and the rest load inside the handlers.
+"""
+
+from __future__ import annotations
+
+import argparse
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    t = sub.add_parser(
+        "train", help="train the policy on a demonstrations HDF5 (also under torchrun)",
+        description="Train the gamma-probe policy. Under `torchrun --nproc-per-node K -m "
+        "gammapilot train ...` it runs DistributedDataParallel (gloo on CPU, nccl on GPU).",
+    )
+    t.add_argument("data", help="demonstrations HDF5 (data/demo_i, mask/train|valid|test)")
+    t.add_argument("--config", default="cpu", choices=["paper", "cpu", "tiny"],
+                   help="preset (default cpu): paper = ResNet-34 x4 head, 200 epochs, GPU; "
+                   "cpu = fits an hour on 2 cores; tiny = tests")
+    t.add_argument("--out", default=None, help="run directory (default runs/train/<config>)")
+    t.add_argument("--epochs", type=int, help="override the preset's number of epochs")
+    t.add_argument("--batch-size", type=int, help="override the batch size (per process)")
+    t.add_argument("--lr", type=float, help="override the peak learning rate")
+    t.add_argument("--seed", type=int, help="override the random seed")
+    t.add_argument("--horizon", type=int, help="action horizon N in ticks (default 10)")
+    t.add_argument("--no-augment", action="store_true", help="turn off colour/depth augmentation")
+    t.add_argument("--pretrained", metavar="PATH",
+                   help="local torchvision resnet34 weights (.safetensors or .pth), conv1 "
+                   "inflated to 5 channels; needs encoder width and depth 1 (paper config)")
+    t.add_argument("--device", default="auto", help="auto (GPU if present), cpu, cuda, cuda:1")
+    t.add_argument("--resume", action="store_true", help="continue from the run's last checkpoint")
+    t.add_argument("--max-demos", type=int, help="use at most this many demos per split")
+    t.add_argument("--quiet", action="store_true", help="no progress bar")
+    t.set_defaults(func=_train)
+
+    e = sub.add_parser(
+        "evaluate", help="open-loop evaluation of a checkpoint: the paper's table + baselines",
+    )
+    e.add_argument("checkpoint", help="run directory (uses its best checkpoint) or checkpoint dir")
+    e.add_argument("--data", help="demonstrations HDF5 (default: the one the model trained on)")
+    e.add_argument("--split", default="test", choices=["train", "valid", "test"])
+    e.add_argument("--out", help="report folder (default <run>/eval)")
+    e.add_argument("--device", default="auto", help="auto, cpu or cuda")
+    e.add_argument("--max-demos", type=int, help="evaluate at most this many demonstrations")
+    e.add_argument("--quiet", action="store_true", help="no progress bar")
+    e.set_defaults(func=_evaluate)
+
+
+def build_config(args: argparse.Namespace):  # -> ExperimentConfig
+    """The preset named by --config with the command-line overrides applied."""
+    from training.configuration_gamma import preset
+
+    cfg = preset(args.config)
+    if args.epochs is not None:
+        cfg.train.epochs = args.epochs
+    if args.batch_size is not None:
+        cfg.train.batch_size = args.batch_size
+    if args.lr is not None:
+        cfg.train.lr = args.lr
+    if args.seed is not None:
+        cfg.train.seed = args.seed
+    if args.horizon is not None:
+        cfg.policy.action_horizon = args.horizon
+    if args.no_augment:
+        cfg.train.augment.enabled = False
+    if cfg.train.epochs < 1 or cfg.train.batch_size < 1 or cfg.policy.action_horizon < 1:
+        raise ValueError("--epochs, --batch-size and --horizon must be >= 1")
+    return cfg
+
+
+def _train(args: argparse.Namespace) -> int:
+    import json
+    from pathlib import Path
+
+    from training.train import train
+
+    if not Path(args.data).is_file():
+        raise ValueError(f"{args.data}: dataset file not found")
+    cfg = build_config(args)
+    out = args.out or f"runs/train/{args.config}"
+    summary = train(args.data, out, cfg, device=args.device, resume=args.resume,
+                    pretrained=args.pretrained, max_demos=args.max_demos, progress=not args.quiet)
+    if summary:
+        print(json.dumps({k: summary[k] for k in ("run_dir", "epoch", "val_loss", "val_dist_cm",
+                                                    "best_val_loss") if k in summary}))
+    return 0
+
+
+def _evaluate(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from training.checkpoint import read_state, resolve
+    from training.evaluate import evaluate, markdown_report
+
+    ck = resolve(args.checkpoint)
+    data = args.data or read_state(ck)["dataset"]["path"]
+    if not Path(data).is_file():
+        raise ValueError(f"{data}: dataset file not found (pass --data)")
+    run = Path(args.checkpoint)
+    out = args.out or str((run if (run / "checkpoints").is_dir() else ck) / "eval")
+    res = evaluate(ck, data, out, args.split, args.device, args.max_demos, not args.quiet)
+    print(markdown_report(res, f"open-loop evaluation ({res['config_name']})"))
+    print(f"wrote {out}/eval.json, eval.md, trajectories.png")
+    return 0

@@ -1,0 +1,164 @@
+"""Open-loop evaluation on the test split: the paper's table, trivial baselines, a trajectory plot.
+
+Metrics as the paper (Deng et al. 2023, Table I): RMSE of dp(x), dp(y), dp(z) [cm]; distance
+error |dp_pred(xyz) - dp_true(xyz)| mean +/- sd [cm]; direct angle error
+2 acos(|<normalise(q_t + dq_pred), normalise(q_t + dq_true)>|) mean +/- sd [deg]
+(contract.pose.angle_error). Baselines on the same samples: zero delta, training-mean delta.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from contract.atomic import atomic_path, atomic_write_text
+from contract.pose import angle_error, distance_error
+from training.checkpoint import load_policy
+from training.dataset import SplitData, read_split
+from training.modeling_gamma import GammaPolicy
+
+# The paper's reported figures (cm, deg), for the side-by-side table.
+PAPER = {"rmse_x_cm": 1.25, "rmse_y_cm": 1.29, "rmse_z_cm": 1.24, "dist_mean_cm": 1.69,
+         "dist_sd_cm": 1.38, "angle_mean_deg": 14.3, "angle_sd_deg": 9.8}
+
+
+@torch.no_grad()
+def predict_split(
+    model: GammaPolicy, data: SplitData, device: torch.device | str = "cpu", batch_size: int = 256
+) -> tuple[np.ndarray, np.ndarray]:
+    """Predicted delta and std [S, 7] (float64) for every sample of a split, in order."""
+    model.eval().to(device)
+    deltas, stds = [], []
+    for s in range(0, len(data), batch_size):
+        idx = torch.arange(s, min(len(data), s + batch_size))
+        b = data.batch(idx)
+        d, sd = model.predict(b["image"].to(device), b["pose"].to(device))
+        deltas.append(d.double().cpu().numpy())
+        stds.append(sd.double().cpu().numpy())
+    return np.concatenate(deltas), np.concatenate(stds)
+
+
+def open_loop_metrics(pose: np.ndarray, pred: np.ndarray, true: np.ndarray) -> dict[str, float]:
+    """The paper's figures for predictions `pred` vs labels `true` [S, 7] at poses `pose`."""
+    pose, pred, true = (np.asarray(a, dtype=np.float64) for a in (pose, pred, true))
+    rmse = np.sqrt(np.mean((pred[:, :3] - true[:, :3]) ** 2, axis=0)) * 100.0
+    dist = distance_error(pred, true) * 100.0
+    ang = np.degrees(angle_error(pose, pred, true))
+    return {"rmse_x_cm": float(rmse[0]), "rmse_y_cm": float(rmse[1]), "rmse_z_cm": float(rmse[2]),
+            "dist_mean_cm": float(dist.mean()), "dist_sd_cm": float(dist.std()),
+            "angle_mean_deg": float(ang.mean()), "angle_sd_deg": float(ang.std())}
+
+
+def evaluate_model(
+    model: GammaPolicy, data: SplitData, device: torch.device | str = "cpu"
+) -> dict[str, Any]:
+    """Model, zero and training-mean baselines on one split, plus label statistics."""
+    pred, std = predict_split(model, data, device)
+    pose, true = data.pose.double().numpy(), data.action.double().numpy()
+    mean_delta = model.action_mean.double().cpu().numpy()
+    res = {
+        "model": open_loop_metrics(pose, pred, true),
+        "zero": open_loop_metrics(pose, np.zeros_like(true), true),
+        "train_mean": open_loop_metrics(pose, np.broadcast_to(mean_delta, true.shape), true),
+        "label_mean_abs_dp_cm": float(np.linalg.norm(true[:, :3], axis=1).mean() * 100.0),
+        "predicted_std_mean_cm": float(std[:, :3].mean() * 100.0),
+        "samples": len(data), "demos": len(data.demos), "split": data.split,
+        "action_horizon": data.action_horizon,
+    }
+    res["dist_ratio_to_zero"] = res["model"]["dist_mean_cm"] / max(1e-12, res["zero"]["dist_mean_cm"])
+    res["_pred"] = pred  # for the plot; removed before writing
+    return res
+
+
+ROWS = (("RMSE dp(x) [cm]", "rmse_x_cm", None), ("RMSE dp(y) [cm]", "rmse_y_cm", None),
+        ("RMSE dp(z) [cm]", "rmse_z_cm", None), ("distance error [cm]", "dist_mean_cm", "dist_sd_cm"),
+        ("angle error [deg]", "angle_mean_deg", "angle_sd_deg"))
+
+
+def markdown_report(res: dict[str, Any], title: str) -> str:
+    def cell(m: dict[str, float], k: str, sd: str | None) -> str:
+        return f"{m[k]:.2f} ± {m[sd]:.2f}" if sd else f"{m[k]:.2f}"
+
+    lines = [f"# {title}", "",
+             f"Open-loop evaluation on the `{res['split']}` split: {res['samples']} samples from "
+             f"{res['demos']} demonstrations, N = {res['action_horizon']}. Mean |dp| of the labels: "
+             f"{res['label_mean_abs_dp_cm']:.2f} cm.", "",
+             "| metric | this model | paper | zero action | training-mean delta |",
+             "|---|---|---|---|---|"]
+    for name, k, sd in ROWS:
+        lines.append(f"| {name} | {cell(res['model'], k, sd)} | {cell(PAPER, k, sd)} | "
+                     f"{cell(res['zero'], k, sd)} | {cell(res['train_mean'], k, sd)} |")
+    lines += ["", f"Mean distance error relative to the zero-action baseline: "
+              f"{100 * res['dist_ratio_to_zero']:.1f} %.", ""]
+    return "\n".join(lines)
+
+
+def plot_trajectories(data: SplitData, pred: np.ndarray, target: Path, n_demos: int = 4) -> None:
+    """Paper Fig. 2 (right)-like: per demo, the ground-truth path (camera x-y, cm), current
+    positions and the predicted next positions p_t + dp_pred joined to them."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    demo = data.demo.numpy()
+    picks = np.unique(demo)[:n_demos]
+    fig, axes = plt.subplots(1, len(picks), figsize=(4.2 * len(picks), 4.2), squeeze=False)
+    pose = data.pose.double().numpy()
+    true = data.action.double().numpy()
+    for ax, d in zip(axes[0], picks, strict=True):
+        sel = np.flatnonzero(demo == d)
+        p = pose[sel, :3] * 100
+        nxt = p + pred[sel, :3] * 100
+        tgt = p + true[sel, :3] * 100
+        ax.plot(p[:, 0], p[:, 1], "-", color="0.3", lw=2, label="ground-truth path")
+        for a, b in zip(p, nxt, strict=True):
+            ax.plot([a[0], b[0]], [a[1], b[1]], "-", color="C1", lw=0.6, alpha=0.6)
+        ax.plot(tgt[:, 0], tgt[:, 1], ".", color="C2", ms=4, label="true p(t+N)")
+        ax.plot(nxt[:, 0], nxt[:, 1], "x", color="C1", ms=4, label="predicted p(t+N)")
+        ax.set_title(data.demos[d])
+        ax.set_xlabel("x camera [cm]")
+        ax.set_ylabel("y camera [cm]")
+        ax.invert_yaxis()  # OpenCV camera: y points down
+        ax.set_aspect("equal", adjustable="datalim")
+        ax.grid(alpha=0.3)
+    axes[0][0].legend(fontsize=8)
+    fig.tight_layout()
+    with atomic_path(target) as tmp:
+        fig.savefig(tmp, format="png", dpi=100)
+    plt.close(fig)
+
+
+def evaluate(
+    checkpoint: str | Path,
+    data_path: str | Path,
+    out_dir: str | Path,
+    split: str = "test",
+    device: str = "cpu",
+    max_demos: int | None = None,
+    progress: bool = True,
+) -> dict[str, Any]:
+    """Evaluate a checkpoint on a split; writes eval.json, eval.md and trajectories.png."""
+    from training.train import pick_device
+
+    model, state = load_policy(checkpoint)
+    cfg = model.config
+    data = read_split(data_path, split, cfg.action_horizon, (cfg.input_height, cfg.input_width),
+                      max_demos, progress)
+    res = evaluate_model(model, data, pick_device(device))
+    pred = res.pop("_pred")
+    res["paper"] = PAPER
+    res["checkpoint"] = state["checkpoint_dir"]
+    res["config_name"] = state["config"]["name"]
+    res["dataset"] = str(data_path)
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(out / "eval.json", json.dumps(res, indent=1, sort_keys=True))
+    atomic_write_text(out / "eval.md", markdown_report(
+        res, f"gammapilot open-loop evaluation ({res['config_name']} config)"))
+    plot_trajectories(data, pred, out / "trajectories.png")
+    return res
