@@ -46,7 +46,9 @@ def example_inputs(spec: PolicySpec, batch: int = 2, seed: int = 0) -> tuple[tor
         torch.from_numpy(rng.integers(0, 256, (batch, h, w, 3), dtype=np.uint8)),
         torch.from_numpy((0.1 + 0.05 * rng.random((batch, h, w))).astype(np.float32)),
         torch.from_numpy(rng.integers(0, 2, (batch, h, w), dtype=np.uint8)),
-        torch.from_numpy(np.concatenate([rng.normal(0, 0.02, (batch, 3)), q], 1).astype(np.float32)),
+        torch.from_numpy(
+            np.concatenate([rng.normal(0, 0.02, (batch, 3)), q], 1).astype(np.float32)
+        ),
     )
 
 

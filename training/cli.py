@@ -31,6 +31,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     t.add_argument("--device", default="auto", help="auto (GPU if present), cpu, cuda, cuda:1")
     t.add_argument("--resume", action="store_true", help="continue from the run's last checkpoint")
     t.add_argument("--max-demos", type=int, help="use at most this many demos per split")
+    t.add_argument("--stop-after-epoch", type=int, metavar="E",
+                   help="stop after epoch E (schedule unchanged); continue later with --resume")
     t.add_argument("--quiet", action="store_true", help="no progress bar")
     t.set_defaults(func=_train)
 
@@ -80,7 +82,8 @@ def _train(args: argparse.Namespace) -> int:
     cfg = build_config(args)
     out = args.out or f"runs/train/{args.config}"
     summary = train(args.data, out, cfg, device=args.device, resume=args.resume,
-                    pretrained=args.pretrained, max_demos=args.max_demos, progress=not args.quiet)
+                    pretrained=args.pretrained, max_demos=args.max_demos, progress=not args.quiet,
+                    stop_after_epoch=args.stop_after_epoch)
     if summary:
         print(json.dumps({k: summary[k] for k in ("run_dir", "epoch", "val_loss", "val_dist_cm",
                                                     "best_val_loss") if k in summary}))

@@ -8,6 +8,7 @@ and kept as float16 in memory, so an epoch costs only indexing, not HDF5 decompr
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import hashlib
 import json
@@ -75,10 +76,8 @@ def dataset_attrs(path: str | Path) -> dict[str, Any]:
             if isinstance(v, np.generic):
                 v = v.item()
             if k in ("env_args", "generator_config") and isinstance(v, str):
-                try:
+                with contextlib.suppress(json.JSONDecodeError):
                     v = json.loads(v)
-                except json.JSONDecodeError:
-                    pass
             out[k] = v
         return out
 

@@ -69,14 +69,19 @@ def evaluate_model(
         "samples": len(data), "demos": len(data.demos), "split": data.split,
         "action_horizon": data.action_horizon,
     }
-    res["dist_ratio_to_zero"] = res["model"]["dist_mean_cm"] / max(1e-12, res["zero"]["dist_mean_cm"])
+    zero_cm = max(1e-12, res["zero"]["dist_mean_cm"])
+    res["dist_ratio_to_zero"] = res["model"]["dist_mean_cm"] / zero_cm
     res["_pred"] = pred  # for the plot; removed before writing
     return res
 
 
-ROWS = (("RMSE dp(x) [cm]", "rmse_x_cm", None), ("RMSE dp(y) [cm]", "rmse_y_cm", None),
-        ("RMSE dp(z) [cm]", "rmse_z_cm", None), ("distance error [cm]", "dist_mean_cm", "dist_sd_cm"),
-        ("angle error [deg]", "angle_mean_deg", "angle_sd_deg"))
+ROWS = (
+    ("RMSE dp(x) [cm]", "rmse_x_cm", None),
+    ("RMSE dp(y) [cm]", "rmse_y_cm", None),
+    ("RMSE dp(z) [cm]", "rmse_z_cm", None),
+    ("distance error [cm]", "dist_mean_cm", "dist_sd_cm"),
+    ("angle error [deg]", "angle_mean_deg", "angle_sd_deg"),
+)
 
 
 def markdown_report(res: dict[str, Any], title: str) -> str:
@@ -85,8 +90,8 @@ def markdown_report(res: dict[str, Any], title: str) -> str:
 
     lines = [f"# {title}", "",
              f"Open-loop evaluation on the `{res['split']}` split: {res['samples']} samples from "
-             f"{res['demos']} demonstrations, N = {res['action_horizon']}. Mean |dp| of the labels: "
-             f"{res['label_mean_abs_dp_cm']:.2f} cm.", "",
+             f"{res['demos']} demonstrations, N = {res['action_horizon']}. "
+             f"Mean |dp| of the labels: {res['label_mean_abs_dp_cm']:.2f} cm.", "",
              "| metric | this model | paper | zero action | training-mean delta |",
              "|---|---|---|---|---|"]
     for name, k, sd in ROWS:

@@ -11,7 +11,7 @@ from collections.abc import Mapping
 
 import numpy as np
 import torch
-import torch.nn.functional as F
+import torch.nn.functional as F  # noqa: N812 (the usual torch idiom)
 from torch import nn
 
 from training.configuration_gamma import GammaPolicyConfig
@@ -100,7 +100,9 @@ class GammaPolicy(nn.Module):
             v = torch.as_tensor(np.asarray(stats[k]), dtype=torch.float32)
             buf = getattr(self, k)
             if v.shape != buf.shape:
-                raise ValueError(f"normalisation {k}: expected shape {tuple(buf.shape)}, got {tuple(v.shape)}")
+                raise ValueError(
+                    f"normalisation {k}: expected shape {tuple(buf.shape)}, got {tuple(v.shape)}"
+                )
             if k.endswith("std") and not bool(torch.all(v > 0)):
                 raise ValueError(f"normalisation {k}: standard deviations must be > 0")
             buf.copy_(v)

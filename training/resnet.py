@@ -60,9 +60,9 @@ class ResNetEncoder(nn.Module):
     ) -> None:
         super().__init__()
         if width_mult <= 0 or depth_mult <= 0:
-            raise ValueError(f"width_mult and depth_mult must be > 0, got {width_mult}, {depth_mult}")
-        widths = [max(8, int(round(BASE_WIDTH * width_mult * 2**i))) for i in range(4)]
-        blocks = [max(1, int(math.ceil(b * depth_mult - 1e-9))) for b in RESNET34_BLOCKS]
+            raise ValueError(f"width_mult and depth_mult must be > 0: {width_mult}, {depth_mult}")
+        widths = [max(8, round(BASE_WIDTH * width_mult * 2**i)) for i in range(4)]
+        blocks = [max(1, math.ceil(b * depth_mult - 1e-9)) for b in RESNET34_BLOCKS]
         self.in_channels = in_channels
         self.widths = widths
         self.blocks = blocks
@@ -120,7 +120,9 @@ def inflate_conv1(weight_rgb: torch.Tensor, in_channels: int) -> torch.Tensor:
     mean of the RGB filters, and the whole kernel is rescaled by 3/in_channels so the response
     to an input of similar statistics keeps its magnitude."""
     if weight_rgb.shape[1] != 3:
-        raise PretrainedWeightsError(f"conv1.weight: expected 3 input channels, got {weight_rgb.shape}")
+        raise PretrainedWeightsError(
+            f"conv1.weight: expected 3 input channels, got {tuple(weight_rgb.shape)}"
+        )
     extra = weight_rgb.mean(dim=1, keepdim=True).expand(-1, in_channels - 3, -1, -1)
     return torch.cat([weight_rgb, extra], dim=1) * (3.0 / in_channels)
 

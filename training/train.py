@@ -146,11 +146,14 @@ def train(
     pretrained: str | None = None,
     max_demos: int | None = None,
     progress: bool = True,
+    stop_after_epoch: int | None = None,
 ) -> dict[str, Any]:
     """Train `cfg` on the file's train split, validate on valid; returns the run summary.
 
     Writes to out_dir: checkpoints/ (see training.checkpoint), metrics.jsonl (one line per
     epoch), loss.png. With resume=True continues from checkpoints/last.json.
+    `stop_after_epoch` ends the run early (after that epoch's checkpoint) without changing the
+    schedule, for time-boxed sessions continued later with resume=True.
     """
     from tqdm import tqdm
 
@@ -165,7 +168,9 @@ def train(
     tc, pc = cfg.train, cfg.policy
     last_ptr = out / "checkpoints" / "last.json"
     if last_ptr.is_file() and not resume:
-        raise ckpt.CheckpointError(f"{out} already holds checkpoints; pass --resume or another --out")
+        raise ckpt.CheckpointError(
+            f"{out} already holds checkpoints; pass --resume or another --out"
+        )
     if resume and not last_ptr.is_file():
         raise ckpt.CheckpointError(f"--resume: {last_ptr} not found")
 
@@ -173,8 +178,9 @@ def train(
     torch.manual_seed(tc.seed)
     np.random.seed(tc.seed)
     hw = (pc.input_height, pc.input_width)
-    train_data = read_split(data_path, "train", pc.action_horizon, hw, max_demos, progress and info.main)
-    valid_data = read_split(data_path, "valid", pc.action_horizon, hw, max_demos, progress and info.main)
+    show = progress and info.main
+    train_data = read_split(data_path, "train", pc.action_horizon, hw, max_demos, show)
+    valid_data = read_split(data_path, "valid", pc.action_horizon, hw, max_demos, show)
     stats = fit_normalization(train_data)
 
     model = GammaPolicy(pc)
@@ -217,8 +223,11 @@ def train(
                     "train_demos": len(train_data.demos), "train_samples": len(train_data)},
         "parameters": count_parameters(model), "world_size": info.world,
     }
-    summary: dict[str, Any] = {}
-    for epoch in range(start_epoch, tc.epochs + 1):
+    summary: dict[str, Any] = dict(history[-1]) if history else {}
+    if start_epoch > tc.epochs and info.main and progress:
+        tqdm.write(f"{out}: already trained to epoch {tc.epochs}; nothing to do")
+    last_epoch = min(tc.epochs, stop_after_epoch or tc.epochs)
+    for epoch in range(start_epoch, last_epoch + 1):
         t0 = time.perf_counter()
         net.train()
         g = torch.Generator().manual_seed(tc.seed * 1_000_003 + epoch)
@@ -261,8 +270,10 @@ def train(
                 f.write(json.dumps(row) + "\n")
             plot_losses(history, out / "loss.png")
             if progress:
-                tqdm.write(f"epoch {epoch}: train {row['train_loss']:.4f}  val {val['val_loss']:.4f}"
-                           f"  val dist {val['val_dist_cm']:.2f} cm  ({row['epoch_time_s']:.1f} s)")
+                tqdm.write(
+                    f"epoch {epoch}: train {row['train_loss']:.4f}  val {val['val_loss']:.4f}  "
+                    f"val dist {val['val_dist_cm']:.2f} cm  ({row['epoch_time_s']:.1f} s)"
+                )
         if info.world > 1:
             dist.barrier()
         summary = {"epoch": epoch, **row, "best_val_loss": best_val}
