@@ -1,0 +1,23 @@
+"""Shared fixtures for the training/export tests: small synthetic demonstration files."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from tests.synthetic_h5 import write_synthetic
+
+
+@pytest.fixture(scope="session")
+def small_h5(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """12 demonstrations x 20 frames at 32x32 (6/2/4 split)."""
+    return write_synthetic(tmp_path_factory.mktemp("data") / "small.h5", n_demos=12, steps=20,
+                           size=32, seed=1)
+
+
+@pytest.fixture(scope="session")
+def learn_h5(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """40 demonstrations x 20 frames at 32x32: enough for the tiny config to learn."""
+    return write_synthetic(tmp_path_factory.mktemp("data") / "learn.h5", n_demos=40, steps=20,
+                           size=32, seed=2)

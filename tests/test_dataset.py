@@ -1,0 +1,92 @@
+"""The HDF5 reader: splits, labels for any N, normalisation on train only, augmentation."""
+
+from __future__ import annotations
+
+import h5py
+import numpy as np
+import pytest
+import torch
+
+from contract.pose import n_step_delta
+from training.configuration_gamma import AugmentConfig
+from training.dataset import (
+    DatasetFormatError,
+    augment_batch,
+    fit_normalization,
+    read_split,
+    read_wire_samples,
+    spec_from_file,
+    split_demos,
+)
+
+
+def test_splits_are_disjoint_and_in_natural_order(small_h5):
+    parts = {s: split_demos(small_h5, s) for s in ("train", "valid", "test")}
+    assert [len(v) for v in parts.values()] == [6, 2, 4]
+    assert not set(parts["train"]) & set(parts["test"])
+    assert parts["test"] == ["demo_8", "demo_9", "demo_10", "demo_11"]
+
+
+@pytest.mark.parametrize("n", [10, 3])
+def test_labels_are_n_step_deltas_of_the_pose_for_any_horizon(small_h5, n):
+    data = read_split(small_h5, "train", n, (32, 32))
+    assert len(data) == 6 * 20 and data.image.shape == (120, 5, 32, 32)
+    with h5py.File(small_h5) as f:
+        pose = f["data/demo_1/obs/pose"][()].astype(np.float64)
+    sel = (data.demo == 1).numpy()
+    np.testing.assert_allclose(data.action[sel].numpy(), n_step_delta(pose, n), atol=1e-7)
+    # the end of a scan teaches "stop": the last label is zero, the one N before is not
+    assert np.abs(data.action[sel][-1].numpy()).max() == 0
+    assert np.linalg.norm(data.action[sel][-n - 1, :3].numpy()) > 0.01
+
+
+def test_images_are_pooled_to_the_input_size(small_h5):
+    full = read_split(small_h5, "valid", 10, (32, 32))
+    half = read_split(small_h5, "valid", 10, (16, 16))
+    pooled = torch.nn.functional.avg_pool2d(full.image[:4].float(), 2)
+    torch.testing.assert_close(half.image[:4].float(), pooled, atol=0.07, rtol=1e-3)
+
+
+def test_normalisation_is_fitted_on_the_training_split_only(small_h5):
+    train = read_split(small_h5, "train", 10, (32, 32))
+    stats = fit_normalization(train)
+    img = train.image.double()
+    np.testing.assert_allclose(stats["image_mean"], img.mean(dim=(0, 2, 3)).numpy(), rtol=1e-5)
+    np.testing.assert_allclose(stats["action_std"][:2], train.action[:, :2].std(0, unbiased=False)
+                               .numpy(), rtol=1e-5)
+    assert stats["pose_std"][2] == pytest.approx(1e-3)  # constant z: floored, not zero
+    with pytest.raises(ValueError, match="training split"):
+        fit_normalization(read_split(small_h5, "valid", 10, (32, 32)))
+
+
+def test_augmentation_jitters_colour_and_depth_only_when_enabled(small_h5):
+    data = read_split(small_h5, "valid", 10, (32, 32))
+    b = data.batch(torch.arange(8))
+    g = torch.Generator().manual_seed(0)
+    off = augment_batch(b, AugmentConfig(enabled=False), g)
+    assert off["image"] is b["image"]
+    on = augment_batch(b, AugmentConfig(), g)
+    assert (on["image"][:, :3] - b["image"][:, :3]).abs().max() > 1.0
+    assert 0 < (on["image"][:, 3] - b["image"][:, 3]).abs().max() < 0.02
+    torch.testing.assert_close(on["image"][:, 4], b["image"][:, 4])  # mask untouched
+    assert (on["image"][:, 3][b["image"][:, 3] == 0] == 0).all()  # no-return stays 0
+    torch.testing.assert_close(on["action"], b["action"])
+
+
+def test_wire_samples_have_the_wire_dtypes(small_h5):
+    obs = read_wire_samples(small_h5, "test", 5)
+    assert obs["rgb"].dtype == np.uint8 and obs["rgb"].shape == (5, 32, 32, 3)
+    assert obs["depth"].dtype == np.float32 and obs["mask"].dtype == np.uint8
+    assert obs["pose"].shape == (5, 7) and obs["action"].shape == (5, 7)
+    spec = spec_from_file(small_h5)
+    assert (spec.height, spec.width, spec.action_horizon) == (32, 32, 10)
+
+
+def test_a_file_without_split_lists_is_refused(tmp_path, small_h5):
+    bad = tmp_path / "bad.h5"
+    with h5py.File(bad, "w") as f:
+        f.create_group("data")
+    with pytest.raises(DatasetFormatError, match="mask/train"):
+        read_split(bad, "train", 10, (32, 32))
+    with pytest.raises(ValueError, match="split must be"):
+        split_demos(small_h5, "training")

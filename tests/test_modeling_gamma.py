@@ -1,0 +1,123 @@
+"""The policy network: shapes, the hybrid loss, normalisation in buffers, preprocessing."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+import torch.nn.functional as F  # noqa: N812
+
+from training.configuration_gamma import GammaPolicyConfig, preset
+from training.modeling_gamma import GammaPolicy, ObservationPolicy, prepare_image
+
+
+def tiny_model() -> GammaPolicy:
+    torch.manual_seed(0)
+    return GammaPolicy(preset("tiny").policy)
+
+
+def batch(b: int = 4, hw: int = 32) -> dict[str, torch.Tensor]:
+    g = torch.Generator().manual_seed(1)
+    q = torch.randn(b, 4, generator=g)
+    q = q / q.norm(dim=1, keepdim=True)
+    return {
+        "image": torch.rand(b, 5, hw, hw, generator=g) * 100,
+        "pose": torch.cat([torch.randn(b, 3, generator=g) * 0.02, q], 1),
+        "action": torch.randn(b, 7, generator=g) * 0.01,
+    }
+
+
+def test_forward_returns_loss_and_logs_and_backpropagates():
+    m = tiny_model()
+    loss, logs = m(batch())
+    assert loss.ndim == 0 and torch.isfinite(loss)
+    assert set(logs) == {"loss", "huber", "nll", "quat_norm"}
+    loss.backward()
+    assert m.encoder.conv1.weight.grad is not None
+    assert m.translation_head[-1].weight.grad.abs().sum() > 0
+
+
+def test_loss_is_the_configured_weighted_sum():
+    m = tiny_model().eval()
+    b = batch()
+    with torch.no_grad():
+        _, logs = m(b)
+        mean, logvar = m.forward_normalized(b["image"], b["pose"])
+    huber = F.huber_loss(mean, b["action"], delta=1.0)  # identity normalisation
+    nll = F.gaussian_nll_loss(mean, b["action"], logvar.exp())
+    qn = ((b["pose"][:, 3:] + mean[:, 3:]).norm(dim=1) - 1).pow(2).mean()
+    c = m.config
+    assert logs["huber"] == pytest.approx(float(huber), rel=1e-5)
+    assert logs["nll"] == pytest.approx(float(nll), rel=1e-5)
+    assert logs["quat_norm"] == pytest.approx(float(qn), rel=1e-5)
+    want = c.huber_weight * huber + c.nll_weight * nll + c.quat_norm_weight * qn
+    assert logs["loss"] == pytest.approx(float(want), rel=1e-5)
+
+
+def test_predict_denormalises_with_the_stored_statistics():
+    m = tiny_model().eval()
+    stats = {"image_mean": np.full(5, 10.0), "image_std": np.full(5, 2.0),
+             "pose_mean": np.zeros(7), "pose_std": np.ones(7),
+             "action_mean": np.arange(7) * 0.01, "action_std": np.full(7, 0.5)}
+    m.set_normalization(stats)
+    for head in (m.translation_head[-1], m.rotation_head[-1]):
+        torch.nn.init.zeros_(head.weight)
+        torch.nn.init.zeros_(head.bias)
+    delta, std = m.predict(batch()["image"], batch()["pose"])
+    np.testing.assert_allclose(delta.detach().numpy(), np.tile(stats["action_mean"], (4, 1)),
+                               atol=1e-7)
+    np.testing.assert_allclose(std.detach().numpy(), 0.5, atol=1e-7)  # exp(0) * action_std
+    assert "action_mean" in m.state_dict()
+
+
+def test_bad_normalisation_is_refused():
+    m = tiny_model()
+    good = {k: np.ones(5 if k.startswith("image") else 7) for k in
+            ("image_mean", "image_std", "pose_mean", "pose_std", "action_mean", "action_std")}
+    with pytest.raises(ValueError, match="must be > 0"):
+        m.set_normalization({**good, "pose_std": np.zeros(7)})
+    with pytest.raises(ValueError, match="expected shape"):
+        m.set_normalization({**good, "image_mean": np.ones(3)})
+
+
+def test_decoder_uses_grouped_1d_convolutions_and_two_heads():
+    m = tiny_model()
+    convs = [mod for mod in m.decoder.modules() if isinstance(mod, torch.nn.Conv1d)]
+    assert any(c.groups == m.config.cardinality > 1 for c in convs)
+    assert m.translation_head[-1].out_features == 6  # 3 means + 3 log-variances
+    assert m.rotation_head[-1].out_features == 8  # 4 means + 4 log-variances
+
+
+def test_scale_factor_widens_the_head():
+    small = GammaPolicy(GammaPolicyConfig(input_height=32, input_width=32,
+                                          encoder_width_mult=0.125))
+    big = GammaPolicy(GammaPolicyConfig(input_height=32, input_width=32,
+                                        encoder_width_mult=0.125, decoder_scale=4.0))
+    assert big.channels == 4 * small.channels
+    assert big.pose_encoder[0].out_features == 4 * small.pose_encoder[0].out_features
+
+
+def test_prepare_image_average_pools_channels_in_rgb_depth_mask_order():
+    rgb = torch.zeros(1, 4, 4, 3, dtype=torch.uint8)
+    rgb[0, :2, :2, 0] = 200  # red in the top-left 2x2 block
+    depth = torch.full((1, 4, 4), 0.1)
+    depth[0, 0, 0] = 0.0
+    mask = torch.zeros(1, 4, 4, dtype=torch.uint8)
+    mask[0, 2:, 2:] = 1
+    x = prepare_image(rgb, depth, mask, (2, 2))
+    assert x.shape == (1, 5, 2, 2)
+    assert x[0, 0, 0, 0] == 200 and x[0, 1].abs().sum() == 0
+    assert x[0, 3, 0, 0] == pytest.approx(0.075)
+    assert x[0, 4, 1, 1] == 1 and x[0, 4, 0, 0] == 0
+    with pytest.raises(ValueError, match="integer multiple"):
+        prepare_image(torch.zeros(1, 5, 5, 3, dtype=torch.uint8), torch.zeros(1, 5, 5),
+                      torch.zeros(1, 5, 5, dtype=torch.uint8), (2, 2))
+
+
+def test_observation_policy_takes_the_wire_observation():
+    m = tiny_model().eval()
+    w = ObservationPolicy(m)
+    b = 3
+    d, s = w(torch.zeros(b, 64, 64, 3, dtype=torch.uint8), torch.full((b, 64, 64), 0.1),
+             torch.zeros(b, 64, 64, dtype=torch.uint8), torch.tensor([[0, 0, 0.1, 1, 0, 0, 0.0]] * b))
+    assert d.shape == (b, 7) and s.shape == (b, 7) and bool((s > 0).all())

@@ -1,0 +1,100 @@
+"""The training loop: learns, checkpoints each epoch, resumes exactly, runs under torchrun."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+from safetensors.torch import load_file
+
+from training.checkpoint import CheckpointError, load_policy
+from training.configuration_gamma import preset
+from training.dataset import read_split
+from training.evaluate import evaluate_model
+from training.train import lr_factor, train
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def tiny(epochs: int):
+    cfg = preset("tiny")
+    cfg.train.epochs = epochs
+    return cfg
+
+
+def test_tiny_config_beats_the_trivial_baselines(learn_h5, tmp_path):
+    summary = train(learn_h5, tmp_path / "run", tiny(8), device="cpu", progress=False)
+    assert summary["epoch"] == 8
+    model, _ = load_policy(tmp_path / "run")
+    test = read_split(learn_h5, "test", 10, (32, 32))
+    res = evaluate_model(model, test)
+    zero, mean = res["zero"]["dist_mean_cm"], res["train_mean"]["dist_mean_cm"]
+    got = res["model"]["dist_mean_cm"]
+    assert got <= 0.6 * zero and got <= 0.6 * mean, res
+    assert res["model"]["angle_mean_deg"] < 0.6 * res["zero"]["angle_mean_deg"], res
+
+
+def test_each_epoch_is_logged_and_checkpointed_and_best_is_kept(small_h5, tmp_path):
+    run = tmp_path / "run"
+    train(small_h5, run, tiny(3), device="cpu", progress=False)
+    rows = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()]
+    assert [r["epoch"] for r in rows] == [1, 2, 3]
+    assert all(r["val_loss"] > 0 and r["epoch_time_s"] > 0 for r in rows)
+    best = json.loads((run / "checkpoints" / "best.json").read_text())
+    assert best["epoch"] == min(rows, key=lambda r: r["val_loss"])["epoch"]
+    assert json.loads((run / "checkpoints" / "last.json").read_text())["epoch"] == 3
+    kept = sorted(p.name for p in (run / "checkpoints").glob("epoch_*"))
+    assert kept == sorted({f"epoch_{best['epoch']:04d}", "epoch_0003"})
+    assert (run / "loss.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    with pytest.raises(CheckpointError, match="--resume"):
+        train(small_h5, run, tiny(3), device="cpu", progress=False)
+
+
+def test_resume_continues_exactly_as_an_uninterrupted_run(small_h5, tmp_path):
+    train(small_h5, tmp_path / "straight", tiny(3), device="cpu", progress=False)
+    train(small_h5, tmp_path / "split", tiny(3), device="cpu", progress=False,
+          stop_after_epoch=1)
+    assert json.loads((tmp_path / "split/checkpoints/last.json").read_text())["epoch"] == 1
+    train(small_h5, tmp_path / "split", tiny(3), device="cpu", progress=False, resume=True)
+    a = load_file(str(tmp_path / "straight/checkpoints/epoch_0003/model.safetensors"))
+    b = load_file(str(tmp_path / "split/checkpoints/epoch_0003/model.safetensors"))
+    for k in a:
+        torch.testing.assert_close(a[k], b[k], rtol=0, atol=0, msg=k)
+    ra = (tmp_path / "straight/metrics.jsonl").read_text().splitlines()
+    rb = (tmp_path / "split/metrics.jsonl").read_text().splitlines()
+    assert [json.loads(x)["train_loss"] for x in ra] == [json.loads(x)["train_loss"] for x in rb]
+    with pytest.raises(CheckpointError, match="another config"):
+        train(small_h5, tmp_path / "split", tiny(4), device="cpu", progress=False, resume=True)
+
+
+def test_learning_rate_warms_up_then_follows_a_cosine():
+    assert lr_factor(0, 100, 10) == pytest.approx(0.1)
+    assert lr_factor(10, 100, 10) == pytest.approx(1.0)
+    assert lr_factor(55, 100, 10) == pytest.approx(0.505)
+    assert lr_factor(100, 100, 10) == pytest.approx(0.01)
+
+
+@pytest.mark.slow
+def test_runs_under_torchrun_with_two_cpu_processes(small_h5, tmp_path):
+    torchrun = Path(sys.executable).with_name("torchrun")
+    if not torchrun.exists():
+        torchrun = Path(shutil.which("torchrun") or "torchrun")
+    run = tmp_path / "ddp"
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": str(ROOT)}
+    proc = subprocess.run(
+        [str(torchrun), "--nproc-per-node", "2", "--master-port", "29517", "-m", "gammapilot",
+         "train", str(small_h5), "--config", "tiny", "--epochs", "2", "--out", str(run),
+         "--device", "cpu", "--quiet"],
+        cwd=ROOT, env=env, capture_output=True, text=True, timeout=240,
+    )
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    state = json.loads(next((run / "checkpoints").glob("epoch_0002/state.json")).read_text())
+    assert state["world_size"] == 2
+    rows = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()]
+    assert [r["epoch"] for r in rows] == [1, 2] and rows[-1]["val_loss"] > 0
