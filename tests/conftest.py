@@ -5,8 +5,13 @@ from __future__ import annotations
 from pathlib import Path
 
 import pytest
+import torch
 
 from tests.synthetic_h5 import write_synthetic
+
+# The tiny models gain nothing from a second thread, and on a shared 2-core machine two OpenMP
+# pools spinning against each other make them many times slower.
+torch.set_num_threads(1)
 
 
 @pytest.fixture(scope="session")

@@ -1,0 +1,96 @@
+"""ONNX export: the wire interface, metadata, checker, parity with PyTorch, channel order."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import onnx
+import pytest
+
+from contract.spec import PolicySpec
+from export.onnx_export import PARITY_TOL_M, export_checkpoint, ort_session, parity
+from training.checkpoint import load_policy
+from training.configuration_gamma import preset
+from training.dataset import read_wire_samples
+from training.evaluate import evaluate
+from training.train import train
+
+
+@pytest.fixture(scope="module")
+def exported(learn_h5, tmp_path_factory):
+    """A tiny model trained on learnable data, evaluated, then exported."""
+    tmp = tmp_path_factory.mktemp("export")
+    cfg = preset("tiny")
+    cfg.train.epochs = 6
+    cfg.policy.input_height = cfg.policy.input_width = 16  # exercises the in-graph 2x2 pooling
+    train(learn_h5, tmp / "run", cfg, device="cpu", progress=False)
+    evaluate(tmp / "run", learn_h5, tmp / "run" / "eval", progress=False)
+    summary = export_checkpoint(tmp / "run", tmp / "policy.onnx", learn_h5)
+    model, state = load_policy(tmp / "run")
+    return {"path": tmp / "policy.onnx", "summary": summary, "model": model, "state": state}
+
+
+def test_graph_takes_the_wire_observation_with_a_dynamic_batch(exported):
+    m = onnx.load(str(exported["path"]))
+    assert m.opset_import[0].version >= 18
+    onnx.checker.check_model(m, full_check=True)
+    elem = onnx.TensorProto
+    want_in = {"rgb": (elem.UINT8, ["batch", 32, 32, 3]), "depth": (elem.FLOAT, ["batch", 32, 32]),
+               "mask": (elem.UINT8, ["batch", 32, 32]), "pose": (elem.FLOAT, ["batch", 7])}
+    got = {i.name: (i.type.tensor_type.elem_type,
+                    [d.dim_param or d.dim_value for d in i.type.tensor_type.shape.dim])
+           for i in m.graph.input}
+    assert got == want_in
+    assert [o.name for o in m.graph.output] == ["delta", "std"]
+    sess = ort_session(exported["path"])
+    for b in (1, 5):
+        obs = read_wire_samples(exported["state"]["dataset"]["path"], "test", b, seed=b)
+        d, s = sess.run(None, {k: obs[k] for k in ("rgb", "depth", "mask", "pose")})
+        assert d.shape == (b, 7) and s.shape == (b, 7) and d.dtype == np.float32
+        assert (s > 0).all()
+
+
+def test_metadata_carries_spec_version_and_provenance(exported):
+    meta = ort_session(exported["path"]).get_modelmeta().custom_metadata_map
+    spec = PolicySpec.from_dict(json.loads(meta["gammapilot.spec"]))
+    assert (spec.height, spec.width, spec.action_horizon) == (32, 32, 10)
+    assert meta["gammapilot.model_version"] == exported["summary"]["model_version"]
+    assert len(meta["gammapilot.model_version"]) == 12
+    assert meta["gammapilot.package_version"]
+    assert meta["gammapilot.dataset_sha256"] == exported["state"]["dataset"]["sha256"]
+    assert json.loads(meta["gammapilot.pose_layout"]) == ["x", "y", "z", "qw", "qx", "qy", "qz"]
+    ev = json.loads(meta["gammapilot.evaluation"])
+    assert ev["model"]["dist_mean_cm"] < ev["zero"]["dist_mean_cm"]
+
+
+def test_onnxruntime_matches_pytorch_on_dataset_samples(exported, learn_h5):
+    obs = read_wire_samples(learn_h5, "test", 32, seed=3)
+    res = parity(ort_session(exported["path"]), exported["model"], obs)
+    assert res["delta_max_abs_diff"] <= PARITY_TOL_M
+    assert res["std_max_abs_diff"] <= 1e-4
+    assert exported["summary"]["delta_max_abs_diff"] <= PARITY_TOL_M
+
+
+def test_feeding_bgr_gives_a_different_answer(exported, learn_h5):
+    """The synthetic roll direction is coded in red vs blue: a swapped channel order must show."""
+    obs = read_wire_samples(learn_h5, "test", 32, seed=4)
+    sess = ort_session(exported["path"])
+    bgr = {**obs, "rgb": np.ascontiguousarray(obs["rgb"][..., ::-1])}
+    res_rgb = parity(sess, exported["model"], obs)
+    d_bgr, _ = sess.run(None, {k: bgr[k] for k in ("rgb", "depth", "mask", "pose")})
+    d_rgb, _ = sess.run(None, {k: obs[k] for k in ("rgb", "depth", "mask", "pose")})
+    assert res_rgb["delta_max_abs_diff"] <= PARITY_TOL_M
+    assert np.abs(d_bgr - d_rgb).max() > 100 * PARITY_TOL_M
+    # and the RGB answer is the closer one to the labels on the rotation components
+    err_rgb = np.abs(d_rgb[:, 3:] - obs["action"][:, 3:]).mean()
+    err_bgr = np.abs(d_bgr[:, 3:] - obs["action"][:, 3:]).mean()
+    assert err_rgb < err_bgr
+
+
+def test_wrong_dtype_is_rejected_by_the_graph(exported, learn_h5):
+    obs = read_wire_samples(learn_h5, "test", 2)
+    sess = ort_session(exported["path"])
+    with pytest.raises(Exception, match="(?i)type"):
+        sess.run(None, {**{k: obs[k] for k in ("depth", "mask", "pose")},
+                        "rgb": obs["rgb"].astype(np.float32)})
