@@ -24,7 +24,10 @@ def main() -> None:
     ap.add_argument("--size", type=int, default=128)
     ap.add_argument("--config", default="cpu", choices=["tiny", "cpu", "paper"])
     ap.add_argument("--train-steps", type=int, default=5, help="training steps to time")
+    ap.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
     a = ap.parse_args()
+    if a.threads:
+        torch.set_num_threads(a.threads)
     path = synthetic_file(a.demos, a.steps, a.size)
     cfg = preset(a.config)
     hw = (cfg.policy.input_height, cfg.policy.input_width)

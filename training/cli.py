@@ -33,6 +33,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     t.add_argument("--max-demos", type=int, help="use at most this many demos per split")
     t.add_argument("--stop-after-epoch", type=int, metavar="E",
                    help="stop after epoch E (schedule unchanged); continue later with --resume")
+    t.add_argument("--threads", type=int, help="torch CPU threads (default: torch's choice; "
+                   "1 is faster on a machine shared with other jobs)")
     t.add_argument("--quiet", action="store_true", help="no progress bar")
     t.set_defaults(func=_train)
 
@@ -83,7 +85,7 @@ def _train(args: argparse.Namespace) -> int:
     out = args.out or f"runs/train/{args.config}"
     summary = train(args.data, out, cfg, device=args.device, resume=args.resume,
                     pretrained=args.pretrained, max_demos=args.max_demos, progress=not args.quiet,
-                    stop_after_epoch=args.stop_after_epoch)
+                    stop_after_epoch=args.stop_after_epoch, threads=args.threads)
     if summary:
         print(json.dumps({k: summary[k] for k in ("run_dir", "epoch", "val_loss", "val_dist_cm",
                                                     "best_val_loss") if k in summary}))

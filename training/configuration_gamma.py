@@ -138,7 +138,7 @@ def preset(name: str) -> ExperimentConfig:
             policy=GammaPolicyConfig(
                 input_height=64, input_width=64, encoder_width_mult=0.5, decoder_scale=1.0
             ),
-            train=TrainConfig(epochs=50, batch_size=64, lr=1e-3),
+            train=TrainConfig(epochs=30, batch_size=64, lr=1e-3),
         )
     if name == "tiny":
         return ExperimentConfig(

@@ -147,13 +147,15 @@ def train(
     max_demos: int | None = None,
     progress: bool = True,
     stop_after_epoch: int | None = None,
+    threads: int | None = None,
 ) -> dict[str, Any]:
     """Train `cfg` on the file's train split, validate on valid; returns the run summary.
 
     Writes to out_dir: checkpoints/ (see training.checkpoint), metrics.jsonl (one line per
     epoch), loss.png. With resume=True continues from checkpoints/last.json.
     `stop_after_epoch` ends the run early (after that epoch's checkpoint) without changing the
-    schedule, for time-boxed sessions continued later with resume=True.
+    schedule, for time-boxed sessions continued later with resume=True. `threads` sets torch's
+    CPU threads (on a shared machine 1 thread beats 2 contending OpenMP pools).
     """
     from tqdm import tqdm
 
@@ -163,7 +165,9 @@ def train(
     if dev.type == "cuda" and info.world > 1:
         dev = torch.device("cuda", info.local_rank)
         torch.cuda.set_device(dev)
-    if dev.type == "cpu" and info.world > 1:
+    if threads:
+        torch.set_num_threads(threads)
+    elif dev.type == "cpu" and info.world > 1:
         torch.set_num_threads(max(1, (os.cpu_count() or 2) // info.world))
     tc, pc = cfg.train, cfg.policy
     last_ptr = out / "checkpoints" / "last.json"
