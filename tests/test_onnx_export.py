@@ -91,6 +91,6 @@ def test_feeding_bgr_gives_a_different_answer(exported, learn_h5):
 def test_wrong_dtype_is_rejected_by_the_graph(exported, learn_h5):
     obs = read_wire_samples(learn_h5, "test", 2)
     sess = ort_session(exported["path"])
-    with pytest.raises(Exception, match="(?i)type"):
+    with pytest.raises(Exception, match=r"(?i)type"):
         sess.run(None, {**{k: obs[k] for k in ("depth", "mask", "pose")},
                         "rgb": obs["rgb"].astype(np.float32)})

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import os
 import shutil
+import socket
 import subprocess
 import sys
 from pathlib import Path
@@ -86,9 +87,13 @@ def test_runs_under_torchrun_with_two_cpu_processes(small_h5, tmp_path):
     if not torchrun.exists():
         torchrun = Path(shutil.which("torchrun") or "torchrun")
     run = tmp_path / "ddp"
+    with socket.socket() as s:  # a free port for the rendezvous
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
     env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": str(ROOT)}
     proc = subprocess.run(
-        [str(torchrun), "--nproc-per-node", "2", "--master-port", "29517", "-m", "gammapilot",
+        [str(torchrun), "--nproc-per-node", "2", "--master-addr", "127.0.0.1",
+         "--master-port", str(port), "-m", "gammapilot",
          "train", str(small_h5), "--config", "tiny", "--epochs", "2", "--out", str(run),
          "--device", "cpu", "--quiet"],
         cwd=ROOT, env=env, capture_output=True, text=True, timeout=240,

@@ -76,10 +76,13 @@ def lr_factor(step: int, total: int, warmup: int) -> float:
     return 0.01 + 0.99 * 0.5 * (1.0 + math.cos(math.pi * progress))
 
 
-def _reduce(values: torch.Tensor, info: DistInfo) -> torch.Tensor:
-    if info.world > 1:
-        dist.all_reduce(values, op=dist.ReduceOp.SUM)
-    return values
+def _reduce(values: torch.Tensor, info: DistInfo, device: torch.device) -> torch.Tensor:
+    """Sum a small CPU tensor over ranks (nccl reduces only GPU tensors, hence the copy)."""
+    if info.world <= 1:
+        return values
+    t = values.to(device)
+    dist.all_reduce(t, op=dist.ReduceOp.SUM)
+    return t.cpu()
 
 
 @torch.no_grad()
@@ -98,7 +101,7 @@ def validate(
         n = b["pose"].shape[0]
         sums += torch.tensor([logs["loss"] * n, logs["huber"] * n, logs["nll"] * n,
                               logs["quat_norm"] * n, dist_m, n], dtype=torch.float64)
-    sums = _reduce(sums, info)
+    sums = _reduce(sums, info, device)
     n = max(1.0, float(sums[5]))
     return {"val_loss": float(sums[0]) / n, "val_huber": float(sums[1]) / n,
             "val_nll": float(sums[2]) / n, "val_quat_norm": float(sums[3]) / n,
@@ -255,7 +258,7 @@ def train(
             sums += torch.tensor([logs["loss"] * n, logs["huber"] * n, logs["nll"] * n,
                                   logs["quat_norm"] * n, n], dtype=torch.float64)
             bar.set_postfix(loss=f"{logs['loss']:.4f}")
-        sums = _reduce(sums, info)
+        sums = _reduce(sums, info, dev)
         val = validate(model, valid_data, dev, info, max(64, tc.batch_size))
         n = float(sums[4])
         row = {"epoch": epoch, "train_loss": float(sums[0]) / n, "train_huber": float(sums[1]) / n,
