@@ -118,6 +118,7 @@ def test_observation_policy_takes_the_wire_observation():
     m = tiny_model().eval()
     w = ObservationPolicy(m)
     b = 3
+    pose = torch.tensor([[0, 0, 0.1, 1, 0, 0, 0.0]] * b)
     d, s = w(torch.zeros(b, 64, 64, 3, dtype=torch.uint8), torch.full((b, 64, 64), 0.1),
-             torch.zeros(b, 64, 64, dtype=torch.uint8), torch.tensor([[0, 0, 0.1, 1, 0, 0, 0.0]] * b))
+             torch.zeros(b, 64, 64, dtype=torch.uint8), pose)
     assert d.shape == (b, 7) and s.shape == (b, 7) and bool((s > 0).all())
