@@ -103,3 +103,13 @@ def test_runs_under_torchrun_with_two_cpu_processes(small_h5, tmp_path):
     assert state["world_size"] == 2
     rows = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()]
     assert [r["epoch"] for r in rows] == [1, 2] and rows[-1]["val_loss"] > 0
+
+
+def test_device_auto_picks_cuda_only_when_present():
+    from training.train import pick_device
+
+    want = "cuda" if torch.cuda.is_available() else "cpu"
+    assert pick_device("auto").type == want
+    if not torch.cuda.is_available():
+        with pytest.raises(RuntimeError, match="no CUDA GPU"):
+            pick_device("cuda")
