@@ -1,1 +1,1 @@
-"""ONNX export of a trained policy: normalisation folded in, metadata, parity with PyTorch."""
+"""ONNX export of the trained policy, with normalisation folded in and metadata, parity-checked."""
