@@ -54,7 +54,7 @@ def main(argv: list[str] | None = None) -> int:
     from tqdm import tqdm
 
     from client import PolicyClient
-    from contract.cli import example_observation
+    from contract.spec import example_observation
     from service.model import PolicyModel
 
     model_path = Path(cfg.model) if cfg.model else fixture_model(Path(cfg.out_dir),

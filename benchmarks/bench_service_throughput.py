@@ -36,7 +36,7 @@ def _client(port: int, seconds: float, start_at: float, height: int, width: int,
     import numpy as np
 
     from client import PolicyClient
-    from contract.cli import example_observation
+    from contract.spec import example_observation
 
     obs = {k: v[0] for k, v in example_observation(1, height, width, 0).items()}
     lat, errors = [], 0

@@ -15,12 +15,12 @@ from pathlib import Path
 import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO / "tests"))  # the ONNX test fixture lives with the tests
+sys.path.insert(0, str(REPO))  # the ONNX test fixture lives with the tests (tests/)
 
 
 def fixture_model(out_dir: Path, conv_layers: int) -> Path:
     """The test fixture policy (optionally with a small CNN), written under out_dir."""
-    from onnx_fixtures import write_policy_model
+    from tests.onnx_fixtures import write_policy_model
 
     return write_policy_model(out_dir / f"fixture-conv{conv_layers}.onnx",
                               conv_layers=conv_layers)

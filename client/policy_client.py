@@ -21,6 +21,7 @@ from typing import Any
 import numpy as np
 import zenoh
 
+from client.zenoh_config import DEFAULT_CONNECT, zenoh_config
 from contract import keys
 from contract.errors import ErrorCode
 from contract.spec import PolicySpec
@@ -33,7 +34,6 @@ from contract.wire import (
     new_request_id,
 )
 
-DEFAULT_CONNECT = ("tcp/127.0.0.1:7447",)
 _RETRY_PAUSE_S = 0.02  # between attempts while no replica is reachable
 
 
@@ -82,19 +82,6 @@ class Prediction:
     request_id: str
 
 
-def _zenoh_config(connect: Sequence[str], multicast_scouting: bool) -> zenoh.Config:
-    conf = zenoh.Config()
-    conf.insert_json5("mode", json.dumps("peer"))
-    conf.insert_json5("listen/endpoints", json.dumps([]))
-    conf.insert_json5("connect/endpoints", json.dumps(list(connect)))
-    conf.insert_json5("scouting/multicast/enabled", json.dumps(bool(multicast_scouting)))
-    # Zenoh's default reconnection back-off grows to 4 s; a restarted service is found sooner.
-    conf.insert_json5("connect/retry", json.dumps(
-        {"period_init_ms": 100, "period_max_ms": 500, "period_increase_factor": 2}
-    ))
-    return conf
-
-
 class PolicyClient:
     """Client of the inference service on namespace `namespace`; thread-safe; a context manager.
 
@@ -122,7 +109,9 @@ class PolicyClient:
         self._infer_key = keys.infer_key(namespace)
         self._info_key = keys.info_key(namespace)
         try:
-            self._session = zenoh.open(_zenoh_config(self.connect, multicast_scouting))
+            self._session = zenoh.open(
+                zenoh_config(self.connect, multicast_scouting=multicast_scouting)
+            )
         except zenoh.ZError as e:
             raise PolicyClientError(
                 f"cannot open a Zenoh session to {list(self.connect)}: {e}"
@@ -165,9 +154,7 @@ class PolicyClient:
         latency = time.perf_counter() - t0
         res = decode_response(data, max_bytes=self.max_response_bytes)
         if res.request_id != rid:
-            raise PolicyClientError(
-                f"response is for request {res.request_id!r}, expected {rid!r}"
-            )
+            raise PolicyClientError(f"response is for request {res.request_id!r}, expected {rid!r}")
         return Prediction(res.delta, res.std, res.model_version, latency, rid)
 
     def info(self, timeout_s: float | None = None) -> dict[str, Any]:
@@ -193,8 +180,9 @@ class PolicyClient:
         """Instance names of the replicas whose liveliness tokens this client sees."""
         prefix = keys.alive_key(self.namespace, None)[:-1]
         names = set()
-        for reply in self._session.liveliness().get(keys.alive_key(self.namespace),
-                                                    timeout=timeout_s):
+        for reply in self._session.liveliness().get(
+            keys.alive_key(self.namespace), timeout=timeout_s
+        ):
             if reply.ok is not None:
                 names.add(str(reply.ok.key_expr).removeprefix(prefix))
         return sorted(names)

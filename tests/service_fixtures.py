@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from contract.cli import example_observation
+from contract.spec import example_observation
 
 REPO = Path(__file__).resolve().parents[1]
 

@@ -7,9 +7,9 @@ import time
 
 import numpy as np
 import pytest
-from service_fixtures import batch
 
 from service.batcher import BusyError, MicroBatcher, StoppedError
+from tests.service_fixtures import batch
 
 
 class Recorder:

@@ -17,10 +17,10 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from onnx_fixtures import MODEL_VERSION, reference_outputs, write_policy_model
-from service_fixtures import REPO, endpoint, free_port, observation
 
 from client import PolicyClient, ServerError
+from tests.onnx_fixtures import MODEL_VERSION, reference_outputs, write_policy_model
+from tests.service_fixtures import REPO, endpoint, free_port, observation
 
 pytestmark = [pytest.mark.docker, pytest.mark.slow]
 IMAGE = "gammapilot-service:test"

@@ -4,11 +4,11 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from onnx_fixtures import MODEL_VERSION, reference_outputs, write_policy_model
-from service_fixtures import batch
 
 from contract.spec import PolicySpec
 from service.model import ModelLoadError, PolicyModel
+from tests.onnx_fixtures import MODEL_VERSION, reference_outputs, write_policy_model
+from tests.service_fixtures import batch
 
 
 @pytest.fixture(scope="module")

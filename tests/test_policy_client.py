@@ -6,8 +6,6 @@ import time
 
 import numpy as np
 import pytest
-from onnx_fixtures import MODEL_VERSION, write_policy_model
-from service_fixtures import batch, endpoint, free_port, observation
 
 from client import (
     NoServiceError,
@@ -19,6 +17,8 @@ from client import (
 from contract.errors import ContractError
 from service.config import ServiceConfig
 from service.server import PolicyService
+from tests.onnx_fixtures import MODEL_VERSION, write_policy_model
+from tests.service_fixtures import batch, endpoint, free_port, observation
 
 
 @pytest.fixture(scope="module")

@@ -10,13 +10,13 @@ import urllib.request
 import numpy as np
 import pytest
 import safetensors.numpy
-from onnx_fixtures import MODEL_VERSION, reference_outputs, write_policy_model
-from service_fixtures import batch, endpoint, free_port, observation
 
 from client import NoServiceError, PolicyClient, ServerError
 from contract.wire import encode_request
 from service.config import ServiceConfig
 from service.server import PolicyService, ServiceStartError
+from tests.onnx_fixtures import MODEL_VERSION, reference_outputs, write_policy_model
+from tests.service_fixtures import batch, endpoint, free_port, observation
 
 
 @pytest.fixture(scope="module")

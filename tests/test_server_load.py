@@ -19,14 +19,14 @@ import pytest
 import safetensors.numpy
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
-from onnx_fixtures import reference_outputs, write_policy_model
-from service_fixtures import batch, endpoint, free_port, observation, rss_mb, serve_process
 
 from client import NoServiceError, PolicyClient, ServerError, ServiceTimeoutError
 from contract.errors import ErrorCode
 from contract.wire import encode_request
 from service.config import ServiceConfig
 from service.server import PolicyService
+from tests.onnx_fixtures import reference_outputs, write_policy_model
+from tests.service_fixtures import batch, endpoint, free_port, observation, rss_mb, serve_process
 
 LOAD_CLIENTS = 8
 LOAD_SECONDS = 30.0

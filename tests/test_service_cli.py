@@ -10,10 +10,10 @@ import subprocess
 import sys
 
 import pytest
-from onnx_fixtures import write_policy_model
-from service_fixtures import REPO, endpoint, free_port, serve_command, serve_process
 
 from client import PolicyClient
+from tests.onnx_fixtures import write_policy_model
+from tests.service_fixtures import REPO, endpoint, free_port, serve_command, serve_process
 
 
 @pytest.fixture(scope="module")

@@ -11,7 +11,7 @@ from collections.abc import Mapping
 
 import numpy as np
 import torch
-import torch.nn.functional as F  # noqa: N812 (the usual torch idiom)
+import torch.nn.functional as F
 from torch import nn
 
 from training.configuration_gamma import GammaPolicyConfig
