@@ -24,12 +24,38 @@ test: $(STAMP) lint
 	@$(BIN)/python -m pytest; rc=$$?; \
 	if [ $$rc -eq 5 ]; then echo "make test: no tests were collected" >&2; exit 1; fi; exit $$rc
 
+# The main job end to end at a small scale: demonstrations -> training -> ONNX -> service ->
+# closed-loop rollouts -> metrics report. Each step's output is a file target, so a second
+# `make demo` reuses what is already built and only serves and rolls out again.
 DEMO := runs/demo
-demo: $(STAMP)
-	@mkdir -p $(DEMO)
-	$(BIN)/gammapilot spec > $(DEMO)/spec.json
-	$(BIN)/gammapilot wire example --out-dir $(DEMO)/wire
-	$(BIN)/gammapilot wire check $(DEMO)/wire/request.safetensors
+DEMO_DEMOS ?= 40
+DEMO_EPOCHS ?= 12
+DEMO_EPISODES ?= 2
+DEMO_PORT ?= 7447
+
+$(DEMO)/demos.h5: | $(STAMP)
+	$(BIN)/gammapilot generate --n-demos $(DEMO_DEMOS) --workers 2 --out $@
+
+$(DEMO)/train/eval/eval.json: $(DEMO)/demos.h5
+	$(BIN)/gammapilot train $< --config cpu --epochs $(DEMO_EPOCHS) --out $(DEMO)/train
+	$(BIN)/gammapilot evaluate $(DEMO)/train
+
+$(DEMO)/policy.onnx: $(DEMO)/train/eval/eval.json
+	$(BIN)/gammapilot export $(DEMO)/train --out $@
+
+demo: $(STAMP) $(DEMO)/policy.onnx
+	@set -e; rm -rf $(DEMO)/report; \
+	$(BIN)/gammapilot serve --model $(DEMO)/policy.onnx --listen tcp/127.0.0.1:$(DEMO_PORT) \
+	  --metrics-port 0 --log-level warning & serve=$$!; \
+	trap 'kill -TERM $$serve 2>/dev/null; wait $$serve 2>/dev/null || true' EXIT; \
+	$(BIN)/gammapilot health --connect tcp/127.0.0.1:$(DEMO_PORT) --wait 60 --quiet; \
+	$(BIN)/gammapilot metrics --connect tcp/127.0.0.1:$(DEMO_PORT) \
+	  --expect $$(( 3 * $(DEMO_EPISODES) )) --timeout-s 600 --out-dir $(DEMO)/report \
+	  > $(DEMO)/metrics.log 2> $(DEMO)/metrics.err & metrics=$$!; \
+	$(BIN)/gammapilot rollout --episodes $(DEMO_EPISODES) --run demo \
+	  --connect tcp/127.0.0.1:$(DEMO_PORT) --wait-metrics-s 30; \
+	wait $$metrics || { cat $(DEMO)/metrics.err; exit 1; }; cat $(DEMO)/metrics.log; \
+	echo "open-loop evaluation: $(DEMO)/train/eval/eval.md"
 
 clean:
 	rm -rf runs .pytest_cache .ruff_cache .hypothesis
