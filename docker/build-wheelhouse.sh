@@ -1,9 +1,13 @@
 #!/usr/bin/env bash
-# Make the wheelhouse the service image installs from: a wheel of gammapilot that carries only
-# contract/ and service/ (plus the CLI entry point), and wheels of their dependencies for
-# CPython 3.11 on x86-64 Linux (the image's Python, whatever Python runs this script).
+# Make the wheelhouse an image installs from: a wheel of gammapilot that carries only the rooms
+# the image needs (plus the CLI entry point), and wheels of their dependencies for CPython 3.11
+# on x86-64 Linux (the image's Python, whatever Python runs this script).
 #
 #   docker/build-wheelhouse.sh [OUT_DIR]      (default: wheelhouse/ at the repository root)
+#
+# ROOMS and EXTRAS choose the image: the service (default) carries contract + service with the
+# [service] extra; the rollout harness and metrics client image carries
+# ROOMS="contract sim_harness client" EXTRAS="sim client" (no torch in either).
 set -euo pipefail
 ROOT="$(cd "$(dirname "$0")/.." && pwd)"
 OUT="$(mkdir -p "${1:-$ROOT/wheelhouse}" && cd "${1:-$ROOT/wheelhouse}" && pwd)"
@@ -11,16 +15,22 @@ PY="${PYTHON:-$ROOT/.venv/bin/python}"
 [ -x "$PY" ] || PY=python3
 STAGE="$(mktemp -d)"
 trap 'rm -rf "$STAGE"' EXIT
-cp -r "$ROOT/pyproject.toml" "$ROOT/gammapilot.py" "$ROOT/contract" "$ROOT/service" "$STAGE/"
+ROOMS="${ROOMS:-contract service}"
+EXTRAS="${EXTRAS:-service}"
+cp -r "$ROOT/pyproject.toml" "$ROOT/gammapilot.py" "$STAGE/"
+for room in $ROOMS; do cp -r "$ROOT/$room" "$STAGE/"; done
 [ -f "$ROOT/README.md" ] && cp "$ROOT/README.md" "$STAGE/"
 find "$STAGE" -name __pycache__ -prune -exec rm -rf {} +
 rm -f "$OUT"/gammapilot-*.whl
 "$PY" -m pip wheel --quiet --no-deps --wheel-dir "$OUT" "$STAGE"
-# The dependencies of the [service] extra, as binary wheels for the image's platform.
-DEPS=$("$PY" - "$ROOT/pyproject.toml" <<'PYEOF'
+# The dependencies of the chosen extras, as binary wheels for the image's platform.
+DEPS=$("$PY" - "$ROOT/pyproject.toml" $EXTRAS <<'PYEOF'
 import sys, tomllib
 p = tomllib.load(open(sys.argv[1], "rb"))["project"]
-print("\n".join(p["dependencies"] + p["optional-dependencies"]["service"]))
+deps = list(p["dependencies"])
+for extra in sys.argv[2:]:
+    deps += p["optional-dependencies"][extra]
+print("\n".join(dict.fromkeys(deps)))
 PYEOF
 )
 mapfile -t DEP_LIST <<< "$DEPS"

@@ -1,10 +1,13 @@
-# gammapilot deployment: the policy service now; the rollout harness and the metrics client join
-# here when their images exist. Host networking, because Zenoh discovery and the harness run on
-# the host too (and the project's private dockerd runs without a bridge).
+# gammapilot deployment: the policy service, and (profile "rollout") the closed-loop harness
+# and the metrics client beside it. Host networking, because Zenoh discovery runs on the host
+# too (and the project's private dockerd runs without a bridge).
 #
 #   docker/build-wheelhouse.sh wheelhouse                  # once per code change
-#   GAMMAPILOT_MODEL_DIR=$PWD/runs/export docker compose -f docker/compose.yaml up --build
-#   docker compose -f docker/compose.yaml --profile router up   # also the official Zenoh router
+#   ROOMS="contract sim_harness client" EXTRAS="sim client" \
+#       docker/build-wheelhouse.sh wheelhouse-harness      # for the rollout profile
+#   GAMMAPILOT_MODEL_DIR=$PWD/runs/demo docker compose -f docker/compose.yaml up --build
+#   docker compose -f docker/compose.yaml --profile rollout up   # + harness and metrics client
+#   docker compose -f docker/compose.yaml --profile router up    # also the official Zenoh router
 #
 # With the router profile, zenohd listens on 7448 and connects to the service on 7447, so
 # clients may use either `--connect tcp/127.0.0.1:7447` (the service) or `tcp/127.0.0.1:7448`.
@@ -50,5 +53,40 @@ services:
         condition: service_healthy
     restart: unless-stopped
 
-  # rollout:      the closed-loop harness (sim_harness room) - image and command to come
-  # metrics:      the rollout telemetry client (client room)  - image and command to come
+  metrics:
+    profiles: ["rollout"]
+    build:
+      context: ..
+      dockerfile: docker/Dockerfile.harness
+      args:
+        BASE_IMAGE: ${BASE_IMAGE:-python:3.11-slim}
+    image: gammapilot-harness:latest
+    network_mode: host
+    volumes:
+      - ${GAMMAPILOT_REPORT_DIR:-../runs/report}:/work/report
+    command:
+      - metrics
+      - --connect=tcp/127.0.0.1:${GAMMAPILOT_PORT:-7447}
+      - --listen=tcp/127.0.0.1:${GAMMAPILOT_METRICS_LISTEN_PORT:-7449}
+      - --namespace=${GAMMAPILOT_NAMESPACE:-default}
+      - --expect=${GAMMAPILOT_EXPECT:-9}
+      - --out-dir=/work/report
+    depends_on:
+      policy:
+        condition: service_healthy
+
+  rollout:
+    profiles: ["rollout"]
+    image: gammapilot-harness:latest
+    network_mode: host
+    command:
+      - rollout
+      - --episodes=${GAMMAPILOT_EPISODES:-3}
+      - --connect=tcp/127.0.0.1:${GAMMAPILOT_PORT:-7447}
+      - --namespace=${GAMMAPILOT_NAMESPACE:-default}
+      - --wait-metrics-s=60
+    depends_on:
+      policy:
+        condition: service_healthy
+      metrics:
+        condition: service_started
