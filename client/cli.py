@@ -15,14 +15,9 @@ def register(sub: argparse._SubParsersAction) -> None:
         "standoff, tilt, path length, contacts, holds and success; write report.json, "
         "report.md, a PNG and an MP4 per episode.",
     )
-    m.add_argument("--connect", default="tcp/127.0.0.1:7447", help="Zenoh endpoints (comma)")
-    m.add_argument(
-        "--listen",
-        default="tcp/127.0.0.1:0",
-        help="Zenoh endpoints to listen on (comma; default: an ephemeral loopback "
-        "port so rollout harnesses can reach this process)",
-    )
-    m.add_argument("--namespace", default="default", help="telemetry namespace")
+    from client.zenoh_config import add_endpoint_arguments
+
+    add_endpoint_arguments(m, "so rollout harnesses can reach this process", "telemetry namespace")
     m.add_argument("--run", default=None, help="only this run (default: all)")
     m.add_argument(
         "--expect",

@@ -39,3 +39,19 @@ def split_endpoints(text: str | Sequence[str] | None) -> tuple[str, ...]:
         return ()
     items = text.split(",") if isinstance(text, str) else list(text)
     return tuple(e.strip() for e in items if e.strip())
+
+
+def add_endpoint_arguments(parser, listen_help: str, namespace_help: str) -> None:
+    """--connect, --listen and --namespace, the same for every client-side command."""
+    parser.add_argument(
+        "--connect",
+        default=",".join(DEFAULT_CONNECT),
+        help="Zenoh endpoints to connect to (comma; default the service's)",
+    )
+    parser.add_argument(
+        "--listen",
+        default="tcp/127.0.0.1:0",
+        help="Zenoh endpoints to listen on (comma; default an ephemeral loopback "
+        f"port, {listen_help})",
+    )
+    parser.add_argument("--namespace", default="default", help=namespace_help)

@@ -13,8 +13,9 @@ from typing import Protocol
 
 import numpy as np
 
-from contract.pose import make_continuous, matrix_to_quat, quat_angle, quat_slerp
+from contract.pose import make_continuous, quat_angle, quat_slerp
 from sim_harness.planner import densify
+from sim_harness.surface import tip_pose_over_surface
 
 UP = np.array([0.0, 0.0, 1.0])
 
@@ -83,20 +84,6 @@ class PathOffTissueError(ValueError):
     """Part of the planned path does not project onto the tissue."""
 
 
-def probe_orientation(normal: np.ndarray, heading: np.ndarray) -> np.ndarray:
-    """Quaternions [M, 4] of the tip frame: z along -normal (into the tissue), x along the
-    heading projected perpendicular to z. One fixed heading per scan keeps the probe from
-    spinning about its axis."""
-    z = -np.asarray(normal, float)
-    z /= np.linalg.norm(z, axis=-1, keepdims=True)
-    h = np.broadcast_to(np.asarray(heading, float), z.shape)
-    x = h - np.sum(h * z, axis=-1, keepdims=True) * z
-    x /= np.linalg.norm(x, axis=-1, keepdims=True)
-    y = np.cross(z, x)
-    R = np.stack([x, y, z], axis=-1)
-    return make_continuous(matrix_to_quat(R))
-
-
 def _smooth_normals(normals: np.ndarray, window: int) -> np.ndarray:
     if window <= 1:
         return normals
@@ -139,9 +126,10 @@ def plan_path(
         raise PathOffTissueError(f"{int((~hit).sum())} of {len(hit)} path points miss the tissue")
     window = max(1, round(cfg.normal_smoothing_m / cfg.sample_step_m))
     normals = _smooth_normals(np.asarray(normals, float), window)
-    tips = pts + cfg.standoff_m * normals
     heading = np.array([*plane.u_axis, 0.0]) if heading_world is None else heading_world
-    quats = probe_orientation(normals, heading)
+    # One fixed heading for the tip's x axis keeps the probe from spinning about its axis.
+    poses = tip_pose_over_surface(pts, normals, cfg.standoff_m, x_hint=heading)
+    tips, quats = poses[:, :3], make_continuous(poses[:, 3:])
 
     # Time per fine segment: constant tip speed, slowed where the orientation would turn faster
     # than the angular-rate bound.

@@ -12,12 +12,11 @@ from contract.atomic import atomic_path
 
 
 def project_points(points_world: np.ndarray, K: np.ndarray, T_world_cam: np.ndarray) -> np.ndarray:
-    """Pixel coordinates [M, 2] (u right, v down) of world points [M, 3] seen by an OpenCV
-    camera with intrinsics K; points behind the camera come back as NaN."""
-    T_cam_world = np.linalg.inv(T_world_cam)
-    p = points_world @ T_cam_world[:3, :3].T + T_cam_world[:3, 3]
-    z = np.where(p[:, 2] > 1e-6, p[:, 2], np.nan)
-    return np.stack([K[0, 0] * p[:, 0] / z + K[0, 2], K[1, 1] * p[:, 1] / z + K[1, 2]], axis=1)
+    """Pixel coordinates [M, 2] (u right, v down) of world points [M, 3]; NaN behind the camera."""
+    from sim_harness.camera import Camera
+
+    uv, z = Camera(K=K, T_world_cam=T_world_cam).project(points_world)
+    return np.where((z > 1e-6)[:, None], uv, np.nan)
 
 
 def axis_hits(pose_world: np.ndarray, standoff_m: float) -> np.ndarray:

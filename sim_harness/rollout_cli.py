@@ -28,14 +28,13 @@ def register(sub: argparse._SubParsersAction) -> None:
         default=None,
         help="built-in scene index or a mesh file (default: cycle the 5 built-ins)",
     )
-    r.add_argument("--connect", default="tcp/127.0.0.1:7447", help="Zenoh endpoints (comma)")
-    r.add_argument(
-        "--listen",
-        default="tcp/127.0.0.1:0",
-        help="Zenoh endpoints to listen on (comma; default an ephemeral loopback "
-        "port, so peers such as the metrics client can reach this process)",
+    from client.zenoh_config import add_endpoint_arguments
+
+    add_endpoint_arguments(
+        r,
+        "so peers such as the metrics client can reach this process",
+        "service and telemetry namespace",
     )
-    r.add_argument("--namespace", default="default", help="service and telemetry namespace")
     r.add_argument("--run", default=None, help="run name (default: rollout-<time>)")
     r.add_argument("--timeout-s", type=float, default=2.0, help="per-query timeout [s]")
     r.add_argument(

@@ -9,7 +9,6 @@ from sim_harness.expert import (
     PathOffTissueError,
     ScanPlane,
     plan_path,
-    probe_orientation,
 )
 from sim_harness.planner import coverage_path, sample_target_area
 
@@ -96,12 +95,6 @@ def test_probe_does_not_spin_about_its_axis():
     # The tip's x axis stays within the surface tilt of the fixed heading.
     assert np.degrees(np.arccos(np.clip(x_axis @ heading, -1, 1))).max() < 25.0
     assert np.all(np.sum(path.pose_world[1:, 3:] * path.pose_world[:-1, 3:], axis=1) > 0)
-
-
-def test_probe_orientation_points_into_the_tissue():
-    q = probe_orientation(np.array([[0.0, 0.0, 1.0]]), np.array([1.0, 0.0, 0.0]))
-    assert np.allclose(quat_rotate(q, [0, 0, 1.0]), [[0, 0, -1.0]])
-    assert np.allclose(quat_rotate(q, [1.0, 0, 0]), [[1.0, 0, 0]])
 
 
 def test_path_off_the_tissue_is_refused():
