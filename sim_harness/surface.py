@@ -57,9 +57,13 @@ def polygon_mask(points_world: np.ndarray, valid: np.ndarray, polygon_xy) -> np.
     poly = polygon_xy if isinstance(polygon_xy, shapely.Geometry) else shapely.Polygon(
         np.asarray(polygon_xy, np.float64))
     pts = np.asarray(points_world)
-    ok = np.asarray(valid, bool) & np.all(np.isfinite(pts), axis=-1)
+    x, y = pts[..., 0], pts[..., 1]
+    x0, y0, x1, y1 = poly.bounds
+    with np.errstate(invalid="ignore"):  # NaN (no return) compares False
+        ok = np.asarray(valid, bool) & (x >= x0) & (x <= x1) & (y >= y0) & (y <= y1)
     inside = np.zeros(ok.shape, bool)
-    inside[ok] = shapely.contains_xy(poly, pts[ok][:, 0], pts[ok][:, 1])
+    # The bounding-box test is cheap; the exact test runs only on the few pixels it keeps.
+    inside[ok] = shapely.contains_xy(poly, x[ok], y[ok])
     return inside.astype(np.uint8)
 
 
