@@ -6,14 +6,14 @@ import pytest
 
 from contract.pose import pose_from_pos_quat_xyzw, quat_angle
 from sim_harness.kinematics import IKError, IKStatus, Kinematics
-from sim_harness.robot import HOME_Q, RobotConfig
+from sim_harness.robot import HOME_Q, RobotConfig, write_urdf
 from sim_harness.scenes import builtin_scene
 from sim_harness.surface import SurfaceModel, random_probe_poses, tip_pose_over_surface
 
 
 @pytest.fixture(scope="module")
 def kin(tmp_path_factory):
-    return Kinematics(urdf_path=None)
+    return Kinematics(urdf_path=write_urdf(tmp_path_factory.mktemp("robot")))
 
 
 @pytest.fixture(scope="module")

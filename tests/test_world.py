@@ -12,6 +12,10 @@ from sim_harness.surface import tip_pose_over_surface
 from sim_harness.world import MAX_RAYS_PER_CALL, SimWorld, WorldConfig
 
 
+def _config(cache, **kw):
+    return WorldConfig(cache_dir=str(cache), robot_cache_dir=str(cache), **kw)
+
+
 @pytest.fixture(scope="module")
 def cache(tmp_path_factory):
     return tmp_path_factory.mktemp("scenes")
@@ -19,7 +23,7 @@ def cache(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def world(cache):
-    with SimWorld(builtin_scene(1, cache), WorldConfig(cache_dir=str(cache))) as w:
+    with SimWorld(builtin_scene(1, cache), _config(cache)) as w:
         yield w
 
 
@@ -138,7 +142,7 @@ def test_whole_patch_is_reachable_perpendicular_at_3cm_in_every_scene(cache):
     rng = np.random.default_rng(5)
     xy = np.concatenate([xy, rng.uniform(-0.075, 0.075, (15, 2))])
     for i in range(N_BUILTIN):
-        with SimWorld(builtin_scene(i, cache), WorldConfig(cache_dir=str(cache))) as w:
+        with SimWorld(builtin_scene(i, cache), _config(cache)) as w:
             pts, normals, hit = w.project_down(xy)
             assert hit.all()
             targets = tip_pose_over_surface(pts, normals, 0.03)
@@ -156,10 +160,10 @@ def test_render_options_and_errors(world, cache):
     assert a.rgb[a.tissue].std() > 8  # textured, not a flat colour
     with pytest.raises(WorldError):
         world.set_joints(np.zeros(6))
-    w = SimWorld(builtin_scene(0, cache), WorldConfig(cache_dir=str(cache)))
+    w = SimWorld(builtin_scene(0, cache), _config(cache))
     w.close()
     w.close()
     with pytest.raises(WorldError, match="closed"):
         w.joints()
     with pytest.raises(WorldError, match="renderer"):
-        SimWorld(builtin_scene(0, cache), WorldConfig(cache_dir=str(cache), renderer="fancy"))
+        SimWorld(builtin_scene(0, cache), _config(cache, renderer="fancy"))
