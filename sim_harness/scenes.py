@@ -74,6 +74,7 @@ class UserMeshConfig:
     max_faces: int = 200_000
 
 
+UNTEXTURED_RGBA = (0.80, 0.45, 0.42, 1.0)
 MIN_EXTENT_M = 0.01
 MAX_EXTENT_M = 2.0
 
@@ -87,6 +88,9 @@ class Scene:
     texture_path: Path | None
     mesh: object  # trimesh.Trimesh (typed loosely so importing this module stays light)
     source: dict = field(default_factory=dict)
+    # Colour of an untextured mesh (pybullet shows no vertex colours): the mean vertex colour
+    # when the file has colours, else a tissue pink.
+    base_rgba: tuple[float, float, float, float] = UNTEXTURED_RGBA
 
     @property
     def bounds(self) -> np.ndarray:
@@ -286,8 +290,9 @@ def _load_written(folder: Path, stem: str, meta: dict, name: str) -> Scene:
     obj = folder / f"{stem}.obj"
     mesh = trimesh.load(obj, force="mesh", process=False)
     textures = sorted(p for p in folder.iterdir() if p.suffix.lower() in (".png", ".jpg"))
+    rgba = tuple(meta.get("base_rgba", UNTEXTURED_RGBA))
     return Scene(name=name, obj_path=obj, texture_path=textures[0] if textures else None,
-                 mesh=mesh, source=meta)
+                 mesh=mesh, source=meta, base_rgba=rgba)
 
 
 def builtin_scene(index: int, cache_dir: str | Path = DEFAULT_CACHE,
@@ -344,6 +349,7 @@ def user_scene(cfg: UserMeshConfig, cache_dir: str | Path = DEFAULT_CACHE) -> Sc
             "generator_version": GENERATOR_VERSION}
     folder = Path(cache_dir) / f"user_{path.stem}_{_digest(meta)}"
     if (folder / "scene.json").exists():
+        meta = json.loads((folder / "scene.json").read_text())
         return _load_written(folder, "mesh", meta, name=path.stem)
     try:
         mesh = trimesh.load(io.BytesIO(content), file_type=path.suffix.lower()[1:],
@@ -376,6 +382,9 @@ def user_scene(cfg: UserMeshConfig, cache_dir: str | Path = DEFAULT_CACHE) -> Sc
         lo, hi = mesh.bounds
         mesh.apply_translation([-(lo[0] + hi[0]) / 2, -(lo[1] + hi[1]) / 2, -lo[2]])
     mesh.apply_translation(cfg.offset_m)
+    if isinstance(mesh.visual, trimesh.visual.ColorVisuals) and mesh.visual.defined:
+        mean = np.asarray(mesh.visual.vertex_colors, np.float64).mean(axis=0) / 255.0
+        meta["base_rgba"] = [round(float(c), 4) for c in mean[:3]] + [1.0]
     if len(mesh.faces) > cfg.max_faces:
         mesh = _simplify(mesh, cfg.max_faces)
     _write_obj(mesh, folder, "mesh")

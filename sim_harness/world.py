@@ -119,7 +119,10 @@ class SimWorld:
             raise WorldError(f"pybullet could not load the tissue mesh {obj}")
         self.tissue_id = p.createMultiBody(0, col, vis, physicsClientId=cid)
         self._texture_id = -1
-        if self.scene.texture_path is not None:
+        if self.scene.texture_path is None:
+            p.changeVisualShape(self.tissue_id, -1, rgbaColor=list(self.scene.base_rgba),
+                                physicsClientId=cid)
+        else:
             self._texture_id = p.loadTexture(str(self.scene.texture_path), physicsClientId=cid)
             p.changeVisualShape(self.tissue_id, -1, textureUniqueId=self._texture_id,
                                 physicsClientId=cid)
@@ -279,8 +282,9 @@ class SimWorld:
         p, cid = self._p, self._cid()
         light = lighting or Lighting()
         if tint_rgb is not None:
-            p.changeVisualShape(self.tissue_id, -1, rgbaColor=[*tint_rgb, 1.0],
-                                physicsClientId=cid)
+            base = (1.0, 1.0, 1.0) if self._texture_id >= 0 else self.scene.base_rgba[:3]
+            rgba = [float(t) * b for t, b in zip(tint_rgb, base, strict=True)] + [1.0]
+            p.changeVisualShape(self.tissue_id, -1, rgbaColor=rgba, physicsClientId=cid)
         renderer = (p.ER_BULLET_HARDWARE_OPENGL if self.config.renderer == "egl"
                     else p.ER_TINY_RENDERER)
         _, _, rgba, depth_buf, seg = p.getCameraImage(

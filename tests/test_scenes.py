@@ -163,3 +163,16 @@ def test_load_scene_takes_an_index_or_a_path(tmp_path, scenes):
     _bowl(2).export(path)
     with pytest.raises(SceneError, match="scale"):
         load_scene(str(path), tmp_path)  # millimetres without a scale: too large
+
+
+def test_user_mesh_vertex_colours_become_its_base_colour(tmp_path):
+    mesh = _bowl(2)
+    mesh.visual.vertex_colors = np.tile([200, 100, 50, 255], (len(mesh.vertices), 1))
+    path = tmp_path / "coloured.ply"
+    mesh.export(path)
+    cfg = UserMeshConfig(path=str(path), scale=0.001)
+    s = user_scene(cfg, tmp_path / "c")
+    assert s.texture_path is None
+    assert s.base_rgba == pytest.approx((200 / 255, 100 / 255, 50 / 255, 1.0), abs=1e-3)
+    again = user_scene(cfg, tmp_path / "c")  # from the cache
+    assert again.base_rgba == s.base_rgba
