@@ -170,17 +170,27 @@ class Camera:
         V = np.linalg.inv(self.T_world_cam @ _CV_TO_GL)
         return V.T.reshape(-1).tolist()
 
-    def projection_matrix(self) -> list[float]:
-        """pybullet projection matrix built from K (not from a field of view), column-major."""
+    def projection_matrix(self, renderer: str = "tiny") -> list[float]:
+        """pybullet projection matrix built from K (not from a field of view), column-major.
+
+        renderer: "tiny" (TinyRenderer) or "egl" (OpenGL); they sample pixels differently.
+        """
         W, H, n, f = self.width, self.height, self.near_m, self.far_m
         fx, fy, cx, cy = self.K[0, 0], self.K[1, 1], self.K[0, 2], self.K[1, 2]
-        # pybullet's TinyRenderer samples column i at window x = i and returns image row v from
-        # window y = H - 1 - v (not at pixel centres, x + 0.5): measured against ray casts, a
-        # centre-sampling matrix leaves a half-pixel shift (up to 2.7 mm at grazing views at
-        # 10 cm). So OpenCV u maps to window x = u, and v to window y = H - 1 - v.
+        if renderer == "tiny":
+            # TinyRenderer samples column i at window x = i and returns image row v from window
+            # y = H - 1 - v, not at pixel centres: measured against ray casts, a centre-sampling
+            # matrix leaves a half-pixel shift (up to 2.7 mm at grazing views at 10 cm). So
+            # OpenCV u maps to window x = u, and v to window y = H - 1 - v.
+            ox, oy = 0.0, 1.0
+        elif renderer == "egl":
+            # OpenGL samples pixel centres: u maps to window x = u + 0.5, v to H - (v + 0.5).
+            ox, oy = 0.5, 0.5
+        else:
+            raise ValueError(f"renderer must be 'tiny' or 'egl', got {renderer!r}")
         P = np.array([
-            [2 * fx / W, 0.0, 1.0 - 2 * cx / W, 0.0],
-            [0.0, 2 * fy / H, 2 * (cy + 1.0) / H - 1.0, 0.0],
+            [2 * fx / W, 0.0, 1.0 - 2 * (cx + ox) / W, 0.0],
+            [0.0, 2 * fy / H, 2 * (cy + oy) / H - 1.0, 0.0],
             [0.0, 0.0, -(f + n) / (f - n), -2 * f * n / (f - n)],
             [0.0, 0.0, -1.0, 0.0],
         ])

@@ -111,6 +111,11 @@ class SimWorld:
 
     def _build(self) -> None:
         p, cid = self._p, self.client
+        # The EGL renderer sees only shapes created after it is loaded: load it first.
+        if self.config.renderer == "egl":
+            self._load_egl()
+        elif self.config.renderer != "tiny":
+            raise WorldError(f"renderer must be 'tiny' or 'egl', got {self.config.renderer!r}")
         obj = str(self.scene.obj_path)
         vis = p.createVisualShape(p.GEOM_MESH, fileName=obj, physicsClientId=cid)
         col = p.createCollisionShape(p.GEOM_MESH, fileName=obj,
@@ -138,10 +143,6 @@ class SimWorld:
         for link in range(-1, p.getNumJoints(self.robot_id, physicsClientId=cid)):
             p.setCollisionFilterGroupMask(self.robot_id, link, _ROBOT_GROUP, _TISSUE_GROUP,
                                           physicsClientId=cid)
-        if self.config.renderer == "egl":
-            self._load_egl()
-        elif self.config.renderer != "tiny":
-            raise WorldError(f"renderer must be 'tiny' or 'egl', got {self.config.renderer!r}")
 
     def _load_egl(self) -> None:
         import pkgutil
@@ -288,7 +289,8 @@ class SimWorld:
         renderer = (p.ER_BULLET_HARDWARE_OPENGL if self.config.renderer == "egl"
                     else p.ER_TINY_RENDERER)
         _, _, rgba, depth_buf, seg = p.getCameraImage(
-            camera.width, camera.height, camera.view_matrix(), camera.projection_matrix(),
+            camera.width, camera.height, camera.view_matrix(),
+            camera.projection_matrix(self.config.renderer),
             lightDirection=list(light.direction), lightColor=list(light.color),
             lightAmbientCoeff=light.ambient, lightDiffuseCoeff=light.diffuse,
             lightSpecularCoeff=light.specular, shadow=0, renderer=renderer,

@@ -74,7 +74,7 @@ def test_target_mask_area_matches_the_polygon_area(world):
     dxv, dyv = np.gradient(P[..., 0], axis=0), np.gradient(P[..., 1], axis=0)
     px_area = np.abs(dxu * dyv - dxv * dyu)
     area = np.nansum(px_area[f.mask.astype(bool)])
-    assert area == pytest.approx(poly.area, rel=0.03)
+    assert area == pytest.approx(poly.area, rel=0.01)  # measured: 0.03 %
     assert f.mask[~f.tissue].sum() == 0
     world.set_joints(world.kin.home_q)
 
@@ -167,3 +167,45 @@ def test_render_options_and_errors(world, cache):
         w.joints()
     with pytest.raises(WorldError, match="renderer"):
         SimWorld(builtin_scene(0, cache), _config(cache, renderer="fancy"))
+
+
+EGL_CHECK = """
+import json, sys
+import numpy as np
+from sim_harness.camera import Camera
+from sim_harness.errors import WorldError
+from sim_harness.scenes import builtin_scene
+from sim_harness.world import SimWorld, WorldConfig
+cache = sys.argv[1]
+try:
+    w = SimWorld(builtin_scene(1, cache), WorldConfig(cache_dir=cache, robot_cache_dir=cache,
+                                                      renderer="egl"))
+except WorldError as e:
+    print(json.dumps({"unavailable": str(e)}))
+    raise SystemExit(0)
+cam = Camera.look_at([0.06, 0.03, 0.09], [0.0, 0.0, 0.01])
+f = w.render(cam)
+o, d = cam.pixel_rays_world()
+h = w.raycast(np.broadcast_to(o, (int(f.tissue.sum()), 3)), o + d[f.tissue])
+e = np.linalg.norm(cam.back_project(f.depth)[f.tissue] - h.position, axis=1)
+print(json.dumps({"tissue": float(f.tissue.mean()), "median": float(np.nanmedian(e)),
+                  "p99": float(np.nanpercentile(e, 99))}))
+"""
+
+
+def test_egl_renderer_where_available_gives_the_same_geometry(cache):
+    # A subprocess: a broken GL driver must not take the test session down with it.
+    import json
+    import subprocess
+    import sys
+
+    out = subprocess.run([sys.executable, "-c", EGL_CHECK, str(cache)], capture_output=True,
+                         text=True, timeout=120)
+    lines = [ln for ln in out.stdout.splitlines() if ln.startswith("{")]
+    if out.returncode != 0 or not lines:
+        pytest.skip(f"EGL check did not run (rc {out.returncode})")
+    res = json.loads(lines[-1])
+    if "unavailable" in res:
+        pytest.skip(res["unavailable"])
+    assert res["tissue"] > 0.5
+    assert res["median"] < 5e-5 and res["p99"] < 1e-3
