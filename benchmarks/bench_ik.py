@@ -158,13 +158,13 @@ def main() -> int:
             rows.append(row)
     print("\nIK benchmark: success = <= 0.5 mm and <= 0.5 deg (independent FK) and within limits")
     print("| solver | targets | success % | within limits % | pos err median / p99 [mm] | "
-          "angle err median / p99 [deg] | solves/s (median) |")
-    print("|---|---|---|---|---|---|---|")
+          "angle err median / p99 [deg] | solves/s (median) | mean ms |")
+    print("|---|---|---|---|---|---|---|---|")
     for r in rows:
         print(f"| {r['solver']} | {r['n']} | {r['success_pct']:.1f} | "
               f"{r['within_limits_pct']:.1f} | {r['pos_err_median_mm']:.4f} / "
               f"{r['pos_err_p99_mm']:.3f} | {r['ang_err_median_deg']:.4f} / "
-              f"{r['ang_err_p99_deg']:.3f} | {r['solves_per_s']:.0f} |")
+              f"{r['ang_err_p99_deg']:.3f} | {r['solves_per_s']:.0f} | {r['mean_ms']:.2f} |")
     for r in rows:
         if "failed_waypoints" in r:
             print(f"{r['solver']}: {r['failed_waypoints']} failed waypoints of {r['n']}, "
