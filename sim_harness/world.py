@@ -69,6 +69,13 @@ class Frame:
     def T_world_cam(self) -> np.ndarray:
         return self.camera.T_world_cam
 
+    def observation(self, tip_pose_world: np.ndarray) -> dict[str, np.ndarray]:
+        """The policy's observation (contract OBS_KEYS and dtypes): this image and the tip
+        pose expressed in this camera's frame (the paper's p_t)."""
+        pose = self.camera.pose_in_camera(np.asarray(tip_pose_world, np.float64))
+        return {"rgb": self.rgb, "depth": self.depth, "mask": self.mask,
+                "pose": pose.astype(np.float32)}
+
 
 @dataclass
 class RayHits:

@@ -209,3 +209,16 @@ def test_egl_renderer_where_available_gives_the_same_geometry(cache):
         pytest.skip(res["unavailable"])
     assert res["tissue"] > 0.5
     assert res["median"] < 5e-5 and res["p99"] < 1e-3
+
+
+def test_frame_observation_passes_the_contract_validator(world):
+    from contract.spec import PolicySpec, validate_observation
+
+    world.set_joints(world.kin.home_q)
+    cam = world.default_camera()
+    f = world.render(cam, polygon_xy=[(-0.02, -0.02), (0.02, -0.02), (0.0, 0.02)])
+    obs = f.observation(world.tip_pose())
+    batched = validate_observation(obs, PolicySpec())
+    assert batched["rgb"].shape == (1, 128, 128, 3)
+    back = cam.pose_in_world(obs["pose"].astype(np.float64))
+    assert np.linalg.norm(back[:3] - world.tip_pose()[:3]) < 1e-6  # float32 round trip
