@@ -1,4 +1,10 @@
-"""The Zenoh inference service on onnxruntime: observation in, N-step pose delta out.
+"""The gammapilot inference service: an ONNX policy behind Zenoh queryables.
 
-Never imports torch.
+Imports contract, onnxruntime, zenoh, prometheus-client and numpy only (never torch), so the
+service image stays small. `PolicyService` is the server; `gammapilot serve` runs it.
 """
+
+from service.config import ServiceConfig
+from service.model import ModelLoadError, PolicyModel
+
+__all__ = ["ModelLoadError", "PolicyModel", "ServiceConfig"]

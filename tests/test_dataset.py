@@ -1,110 +1,92 @@
-"""The HDF5 dataset: robomimic layout, per-demo files merged into one, deterministic splits."""
+"""The HDF5 reader: splits, labels for any N, normalisation on train only, augmentation."""
+
+from __future__ import annotations
 
 import h5py
 import numpy as np
 import pytest
+import torch
 
 from contract.pose import n_step_delta
-from sim_harness.dataset import (
-    SPLITS,
-    Demo,
-    demo_names,
-    merge,
-    split_of,
-    write_demo_file,
+from training.configuration_gamma import AugmentConfig
+from training.dataset import (
+    DatasetFormatError,
+    augment_batch,
+    fit_normalization,
+    read_split,
+    read_wire_samples,
+    spec_from_file,
+    split_demos,
 )
 
-ROOT = {
-    "generator_config": "{}",
-    "seed": 5,
-    "version": "1",
-    "action_horizon": 3,
-    "control_rate_hz": 10.0,
-    "image_height": 8,
-    "image_width": 10,
-    "env_args": "{}",
-}
+
+def test_splits_are_disjoint_and_in_natural_order(small_h5):
+    parts = {s: split_demos(small_h5, s) for s in ("train", "valid", "test")}
+    assert [len(v) for v in parts.values()] == [6, 2, 4]
+    assert not set(parts["train"]) & set(parts["test"])
+    assert parts["test"] == ["demo_8", "demo_9", "demo_10", "demo_11"]
 
 
-def fake_demo(index, t=6, split="train"):
-    rng = np.random.default_rng(index)
-    q = np.tile([1.0, 0, 0, 0], (t, 1))
-    q[::2] *= -1  # sign flips the writer must make continuous
-    pose = np.concatenate([np.linspace(0, 0.01 * t, t)[:, None] * [1, 0, 0] + [0, 0, 0.1], q], 1)
-    return Demo(
-        index=index,
-        scene="scene_0",
-        rgb=rng.integers(0, 255, (t, 8, 10, 3), dtype=np.uint8),
-        depth=rng.random((t, 8, 10)).astype(np.float32),
-        mask=(rng.random((t, 8, 10)) > 0.5).astype(np.uint8),
-        pose_cam=pose,
-        pose_world=pose,
-        joints=np.zeros((t, 7)),
-        time_s=np.arange(t) / 10.0,
-        K=np.eye(3),
-        T_world_cam=np.eye(4),
-        target_polygon=np.zeros((4, 2)),
-        target_polygon_world=np.zeros((4, 3)),
-        planned_path_world=pose,
-        demo_config={"split": split, "tilt_deg": 3.0},
-    )
+@pytest.mark.parametrize("n", [10, 3])
+def test_labels_are_n_step_deltas_of_the_pose_for_any_horizon(small_h5, n):
+    data = read_split(small_h5, "train", n, (32, 32))
+    assert len(data) == 6 * 20 and data.image.shape == (120, 5, 32, 32)
+    with h5py.File(small_h5) as f:
+        pose = f["data/demo_1/obs/pose"][()].astype(np.float64)
+    sel = (data.demo == 1).numpy()
+    np.testing.assert_allclose(data.action[sel].numpy(), n_step_delta(pose, n), atol=1e-7)
+    # the end of a scan teaches "stop": the last label is zero, the one N before is not
+    assert np.abs(data.action[sel][-1].numpy()).max() == 0
+    assert np.linalg.norm(data.action[sel][-n - 1, :3].numpy()) > 0.01
 
 
-def test_demo_file_has_the_robomimic_layout(tmp_path):
-    path = tmp_path / "d.h5"
-    write_demo_file(path, fake_demo(4), ROOT, n=3)
-    with h5py.File(path, "r") as f:
-        g = f["data/demo_4"]
-        assert g.attrs["num_samples"] == 6 and g.attrs["split"] == "train"
-        for key, dtype in (
-            ("rgb", np.uint8),
-            ("depth", np.float32),
-            ("mask", np.uint8),
-            ("pose", np.float32),
-        ):
-            assert g["obs"][key].dtype == dtype
-        assert g["obs/rgb"].chunks == (1, 8, 10, 3) and g["obs/rgb"].compression == "gzip"
-        pose = g["obs/pose"][()]
-        assert np.all(pose[:, 3] > 0)  # made sign-continuous
-        np.testing.assert_allclose(g["actions"][()], n_step_delta(pose, 3), atol=1e-7)
-        assert g["actions"].attrs["action_horizon"] == 3
-        assert f["data"].attrs["seed"] == 5
-        assert [n.decode() for n in f["mask/train"][()]] == ["demo_4"]
+def test_images_are_pooled_to_the_input_size(small_h5):
+    full = read_split(small_h5, "valid", 10, (32, 32))
+    half = read_split(small_h5, "valid", 10, (16, 16))
+    pooled = torch.nn.functional.avg_pool2d(full.image[:4].float(), 2)
+    torch.testing.assert_close(half.image[:4].float(), pooled, atol=0.07, rtol=1e-3)
 
 
-def test_merge_joins_files_and_rebuilds_the_split_masks(tmp_path):
-    parts = []
-    for i, split in enumerate(["train", "test", "valid", "train"]):
-        parts.append(tmp_path / f"p{i}.h5")
-        write_demo_file(parts[-1], fake_demo(i, split=split), ROOT, n=3)
-    counts = merge(parts, tmp_path / "all.h5")
-    assert counts == {"train": 2, "valid": 1, "test": 1}
-    assert demo_names(tmp_path / "all.h5", "train") == ["demo_0", "demo_3"]
-    assert demo_names(tmp_path / "all.h5") == ["demo_0", "demo_1", "demo_2", "demo_3"]
-    with h5py.File(tmp_path / "all.h5", "r") as f:
-        assert f["data"].attrs["total"] == 24
-        np.testing.assert_array_equal(f["data/demo_2/obs/rgb"][()], fake_demo(2).rgb)
+def test_normalisation_is_fitted_on_the_training_split_only(small_h5):
+    train = read_split(small_h5, "train", 10, (32, 32))
+    stats = fit_normalization(train)
+    img = train.image.double()
+    np.testing.assert_allclose(stats["image_mean"], img.mean(dim=(0, 2, 3)).numpy(), rtol=1e-5)
+    np.testing.assert_allclose(stats["action_std"][:2], train.action[:, :2].std(0, unbiased=False)
+                               .numpy(), rtol=1e-5)
+    assert stats["pose_std"][2] == pytest.approx(1e-3)  # constant z: floored, not zero
+    with pytest.raises(ValueError, match="training split"):
+        fit_normalization(read_split(small_h5, "valid", 10, (32, 32)))
 
 
-def test_merge_refuses_duplicates_and_other_configs_and_writes_nothing(tmp_path):
-    a, b = tmp_path / "a.h5", tmp_path / "b.h5"
-    write_demo_file(a, fake_demo(0), ROOT, n=3)
-    write_demo_file(b, fake_demo(0), ROOT, n=3)
-    out = tmp_path / "out.h5"
-    with pytest.raises(ValueError, match="more than one input"):
-        merge([a, b], out)
-    assert not out.exists() and not list(tmp_path.glob(".out.h5*"))
-    write_demo_file(b, fake_demo(1), {**ROOT, "seed": 6}, n=3)
-    with pytest.raises(ValueError, match="another config"):
-        merge([a, b], out)
-    with pytest.raises(FileNotFoundError):
-        merge([a, tmp_path / "missing.h5"], out)
+def test_augmentation_jitters_colour_and_depth_only_when_enabled(small_h5):
+    data = read_split(small_h5, "valid", 10, (32, 32))
+    b = data.batch(torch.arange(8))
+    g = torch.Generator().manual_seed(0)
+    off = augment_batch(b, AugmentConfig(enabled=False), g)
+    assert off["image"] is b["image"]
+    on = augment_batch(b, AugmentConfig(), g)
+    assert (on["image"][:, :3] - b["image"][:, :3]).abs().max() > 1.0
+    assert 0 < (on["image"][:, 3] - b["image"][:, 3]).abs().max() < 0.02
+    torch.testing.assert_close(on["image"][:, 4], b["image"][:, 4])  # mask untouched
+    assert (on["image"][:, 3][b["image"][:, 3] == 0] == 0).all()  # no-return stays 0
+    torch.testing.assert_close(on["action"], b["action"])
 
 
-def test_split_depends_only_on_seed_total_and_index_and_has_the_paper_proportions():
-    splits = [split_of(i, 250, seed=1) for i in range(250)]
-    assert [splits.count(s) for s in SPLITS] == [120, 40, 90]
-    assert splits == [split_of(i, 250, seed=1) for i in range(250)]
-    assert splits != [split_of(i, 250, seed=2) for i in range(250)]
-    small = [split_of(i, 5, seed=0) for i in range(5)]
-    assert all(s in small for s in SPLITS)
+def test_wire_samples_have_the_wire_dtypes(small_h5):
+    obs = read_wire_samples(small_h5, "test", 5)
+    assert obs["rgb"].dtype == np.uint8 and obs["rgb"].shape == (5, 32, 32, 3)
+    assert obs["depth"].dtype == np.float32 and obs["mask"].dtype == np.uint8
+    assert obs["pose"].shape == (5, 7) and obs["action"].shape == (5, 7)
+    spec = spec_from_file(small_h5)
+    assert (spec.height, spec.width, spec.action_horizon) == (32, 32, 10)
+
+
+def test_a_file_without_split_lists_is_refused(tmp_path, small_h5):
+    bad = tmp_path / "bad.h5"
+    with h5py.File(bad, "w") as f:
+        f.create_group("data")
+    with pytest.raises(DatasetFormatError, match="mask/train"):
+        read_split(bad, "train", 10, (32, 32))
+    with pytest.raises(ValueError, match="split must be"):
+        split_demos(small_h5, "training")

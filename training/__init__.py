@@ -1,1 +1,1 @@
-"""Imitation learning: dataset reader, policy network, hybrid loss, training, open-loop eval."""
+"""Imitation learning for the gamma-probe policy: dataset, network, loss, training, evaluation."""
