@@ -110,17 +110,28 @@ def _fixed_joint(name: str, parent: str, child: str, z: float) -> ET.Element:
     return j
 
 
-def urdf_text(probe: ProbeConfig | None = None) -> str:
-    """The wrapped iiwa14 + probe URDF as text (deterministic for a given ProbeConfig)."""
+def urdf_text(probe: ProbeConfig | None = None, visual_mesh_dir: Path | None = None) -> str:
+    """The wrapped iiwa14 + probe URDF as text (deterministic for a given ProbeConfig).
+
+    visual_mesh_dir: where lighter copies of the link visual meshes lie (same file names, see
+    write_urdf); collision meshes always stay pybullet_data's.
+    """
     probe = probe or ProbeConfig()
     src = pybullet_iiwa_urdf()
     tree = ET.parse(src)
     robot = tree.getroot()
     robot.set("name", "iiwa14_gamma_probe")
     mesh_dir = src.parent
-    for mesh in robot.iter("mesh"):
-        # Absolute mesh paths: the generated file may live anywhere (runs/ cache).
-        mesh.set("filename", str((mesh_dir / mesh.get("filename")).resolve()))
+    for link in robot.iter("link"):
+        for tag in ("visual", "collision"):
+            for mesh in link.iter(tag):
+                for m in mesh.iter("mesh"):
+                    name = m.get("filename")
+                    # Absolute mesh paths: the generated file may live anywhere (runs/ cache).
+                    path = (mesh_dir / name).resolve()
+                    if tag == "visual" and visual_mesh_dir is not None:
+                        path = (Path(visual_mesh_dir) / Path(name).name).resolve()
+                    m.set("filename", str(path))
     joints = {j.get("name"): j for j in robot.findall("joint")}
     for name, vmax in zip(JOINT_NAMES, IIWA14_VELOCITY_LIMITS, strict=True):
         joints[name].find("limit").set("velocity", f"{vmax}")
@@ -146,9 +157,44 @@ def urdf_text(probe: ProbeConfig | None = None) -> str:
     return header + ET.tostring(robot, encoding="unicode") + "\n"
 
 
-def write_urdf(cache_dir: str | Path = "runs/robot", probe: ProbeConfig | None = None) -> Path:
-    """Write the URDF into cache_dir (named by a hash of its content) and return its path."""
-    text = urdf_text(probe)
+def _write_visual_meshes(folder: Path, fraction: float) -> None:
+    """Quadric-decimated copies of the link visual meshes, about `fraction` of their faces.
+
+    The camera renders the arm every tick; the full meshes (15k triangles) cost about a sixth
+    of a 128 x 128 TinyRenderer frame, and at laparoscope distance a fifth of them looks the
+    same. Colours come from the URDF materials (the copies carry no MTL).
+    """
+    import trimesh
+
+    src = pybullet_iiwa_urdf().parent / "meshes"
+    for obj in sorted(src.glob("link_*.obj")):
+        target = folder / obj.name
+        if target.exists():
+            continue
+        mesh = trimesh.load(obj, force="mesh", process=False)
+        light = mesh.simplify_quadric_decimation(face_count=max(100, int(len(mesh.faces)
+                                                                          * fraction)))
+        light.visual = trimesh.visual.ColorVisuals()
+        text = trimesh.exchange.obj.export_obj(light, include_normals=True, include_color=False,
+                                               include_texture=False, header=None, digits=6)
+        atomic_write_text(target, text)
+
+
+def write_urdf(cache_dir: str | Path = "runs/robot", probe: ProbeConfig | None = None,
+               visual_face_fraction: float = 0.2) -> Path:
+    """Write the URDF into cache_dir (named by a hash of its content) and return its path.
+
+    visual_face_fraction < 1 renders the arm with decimated copies of its visual meshes
+    (written under cache_dir); 1.0 keeps pybullet_data's. Kinematics and collisions are the
+    same either way.
+    """
+    if not 0.0 < visual_face_fraction <= 1.0:
+        raise ValueError(f"visual_face_fraction must lie in (0, 1], got {visual_face_fraction}")
+    mesh_dir = None
+    if visual_face_fraction < 1.0:
+        mesh_dir = Path(cache_dir) / f"iiwa_visual_{round(visual_face_fraction * 1000):04d}"
+        _write_visual_meshes(mesh_dir, visual_face_fraction)
+    text = urdf_text(probe, mesh_dir)
     digest = hashlib.sha256(text.encode()).hexdigest()[:12]
     path = Path(cache_dir) / f"iiwa14_gamma_probe_{digest}.urdf"
     if not path.exists():

@@ -30,12 +30,15 @@ BACKGROUND_RGB = (18, 8, 8)
 
 @dataclass(frozen=True)
 class WorldConfig:
-    """How the world is built. renderer: "tiny" (CPU, default) or "egl" (where a GPU driver is)."""
+    """How the world is built. renderer: "tiny" (CPU, default) or "egl" (where a GPU driver is).
+    robot_visual_fraction: share of the arm's visual-mesh faces kept for rendering (1.0: the
+    full pybullet_data meshes); kinematics and collisions do not depend on it."""
 
     robot: RobotConfig = field(default_factory=RobotConfig)
     cache_dir: str = str(DEFAULT_CACHE)
     robot_cache_dir: str = "runs/robot"
     renderer: str = "tiny"
+    robot_visual_fraction: float = 0.2
 
 
 @dataclass(frozen=True)
@@ -102,7 +105,8 @@ class SimWorld:
         self.config = config or WorldConfig()
         self.scene = scene if isinstance(scene, Scene) else load_scene(scene,
                                                                        self.config.cache_dir)
-        urdf = write_urdf(self.config.robot_cache_dir, self.config.robot.probe)
+        urdf = write_urdf(self.config.robot_cache_dir, self.config.robot.probe,
+                          self.config.robot_visual_fraction)
         self.kin = Kinematics(self.config.robot, urdf_path=urdf)
         self._p = p
         self.client = p.connect(p.DIRECT)

@@ -1,5 +1,7 @@
 """The generated iiwa14 + probe URDF: limits, flange, probe, tip frame; both loaders agree."""
 
+from pathlib import Path
+
 import numpy as np
 import pinocchio as pin
 import pybullet as p
@@ -10,6 +12,7 @@ from sim_harness.robot import (
     JOINT_NAMES,
     TIP_LINK,
     ProbeConfig,
+    pybullet_iiwa_urdf,
     urdf_text,
     write_urdf,
 )
@@ -69,4 +72,33 @@ def test_write_urdf_is_content_addressed(tmp_path):
     a = write_urdf(tmp_path)
     b = write_urdf(tmp_path)
     c = write_urdf(tmp_path, ProbeConfig(holder_length_m=0.04))
-    assert a == b and a != c and a.read_text() == urdf_text()
+    full = write_urdf(tmp_path, visual_face_fraction=1.0)
+    assert a == b and a != c and a != full and full.read_text() == urdf_text()
+    with pytest.raises(ValueError):
+        write_urdf(tmp_path, visual_face_fraction=0.0)
+
+
+def test_light_visual_meshes_keep_collisions_and_kinematics(tmp_path):
+    import re
+
+    import trimesh
+
+    light, full = write_urdf(tmp_path, visual_face_fraction=0.2), write_urdf(
+        tmp_path, visual_face_fraction=1.0)
+    files = re.findall(r'filename="([^"]+)"', light.read_text())
+    visuals = [f for f in files if f.endswith(".obj")]
+    collisions = [f for f in files if f.endswith(".stl")]
+    assert len(visuals) == 8 and len(collisions) == 8
+    assert collisions == [f for f in re.findall(r'filename="([^"]+)"', full.read_text())
+                          if f.endswith(".stl")]
+    for v in visuals:
+        orig = trimesh.load(pybullet_iiwa_urdf().parent / "meshes" / Path(v).name, force="mesh")
+        assert len(trimesh.load(v, force="mesh").faces) <= 0.21 * len(orig.faces) + 100
+    qs = np.random.default_rng(0).uniform(-1.0, 1.0, (20, 7))
+    m1, m2 = pin.buildModelFromUrdf(str(light)), pin.buildModelFromUrdf(str(full))
+    d1, d2 = m1.createData(), m2.createData()
+    for q in qs:
+        pin.framesForwardKinematics(m1, d1, q)
+        pin.framesForwardKinematics(m2, d2, q)
+        tip = m1.getFrameId(TIP_LINK)
+        assert d1.oMf[tip].homogeneous == pytest.approx(d2.oMf[tip].homogeneous)
