@@ -30,12 +30,15 @@ BACKGROUND_RGB = (18, 8, 8)
 
 @dataclass(frozen=True)
 class WorldConfig:
-    """How the world is built. renderer: "tiny" (CPU, default) or "egl" (where a GPU driver is)."""
+    """How the world is built. renderer: "tiny" (CPU, default) or "egl" (where a GPU driver is).
+    robot_visual_fraction: share of the arm's visual-mesh faces kept for rendering (1.0: the
+    full pybullet_data meshes); kinematics and collisions do not depend on it."""
 
     robot: RobotConfig = field(default_factory=RobotConfig)
     cache_dir: str = str(DEFAULT_CACHE)
     robot_cache_dir: str = "runs/robot"
     renderer: str = "tiny"
+    robot_visual_fraction: float = 0.2
 
 
 @dataclass(frozen=True)
@@ -69,6 +72,13 @@ class Frame:
     def T_world_cam(self) -> np.ndarray:
         return self.camera.T_world_cam
 
+    def observation(self, tip_pose_world: np.ndarray) -> dict[str, np.ndarray]:
+        """The policy's observation (contract OBS_KEYS and dtypes): this image and the tip
+        pose expressed in this camera's frame (the paper's p_t)."""
+        pose = self.camera.pose_in_camera(np.asarray(tip_pose_world, np.float64))
+        return {"rgb": self.rgb, "depth": self.depth, "mask": self.mask,
+                "pose": pose.astype(np.float32)}
+
 
 @dataclass
 class RayHits:
@@ -95,7 +105,8 @@ class SimWorld:
         self.config = config or WorldConfig()
         self.scene = scene if isinstance(scene, Scene) else load_scene(scene,
                                                                        self.config.cache_dir)
-        urdf = write_urdf(self.config.robot_cache_dir, self.config.robot.probe)
+        urdf = write_urdf(self.config.robot_cache_dir, self.config.robot.probe,
+                          self.config.robot_visual_fraction)
         self.kin = Kinematics(self.config.robot, urdf_path=urdf)
         self._p = p
         self.client = p.connect(p.DIRECT)
@@ -111,6 +122,11 @@ class SimWorld:
 
     def _build(self) -> None:
         p, cid = self._p, self.client
+        # The EGL renderer sees only shapes created after it is loaded: load it first.
+        if self.config.renderer == "egl":
+            self._load_egl()
+        elif self.config.renderer != "tiny":
+            raise WorldError(f"renderer must be 'tiny' or 'egl', got {self.config.renderer!r}")
         obj = str(self.scene.obj_path)
         vis = p.createVisualShape(p.GEOM_MESH, fileName=obj, physicsClientId=cid)
         col = p.createCollisionShape(p.GEOM_MESH, fileName=obj,
@@ -119,7 +135,10 @@ class SimWorld:
             raise WorldError(f"pybullet could not load the tissue mesh {obj}")
         self.tissue_id = p.createMultiBody(0, col, vis, physicsClientId=cid)
         self._texture_id = -1
-        if self.scene.texture_path is not None:
+        if self.scene.texture_path is None:
+            p.changeVisualShape(self.tissue_id, -1, rgbaColor=list(self.scene.base_rgba),
+                                physicsClientId=cid)
+        else:
             self._texture_id = p.loadTexture(str(self.scene.texture_path), physicsClientId=cid)
             p.changeVisualShape(self.tissue_id, -1, textureUniqueId=self._texture_id,
                                 physicsClientId=cid)
@@ -135,10 +154,6 @@ class SimWorld:
         for link in range(-1, p.getNumJoints(self.robot_id, physicsClientId=cid)):
             p.setCollisionFilterGroupMask(self.robot_id, link, _ROBOT_GROUP, _TISSUE_GROUP,
                                           physicsClientId=cid)
-        if self.config.renderer == "egl":
-            self._load_egl()
-        elif self.config.renderer != "tiny":
-            raise WorldError(f"renderer must be 'tiny' or 'egl', got {self.config.renderer!r}")
 
     def _load_egl(self) -> None:
         import pkgutil
@@ -279,12 +294,14 @@ class SimWorld:
         p, cid = self._p, self._cid()
         light = lighting or Lighting()
         if tint_rgb is not None:
-            p.changeVisualShape(self.tissue_id, -1, rgbaColor=[*tint_rgb, 1.0],
-                                physicsClientId=cid)
+            base = (1.0, 1.0, 1.0) if self._texture_id >= 0 else self.scene.base_rgba[:3]
+            rgba = [float(t) * b for t, b in zip(tint_rgb, base, strict=True)] + [1.0]
+            p.changeVisualShape(self.tissue_id, -1, rgbaColor=rgba, physicsClientId=cid)
         renderer = (p.ER_BULLET_HARDWARE_OPENGL if self.config.renderer == "egl"
                     else p.ER_TINY_RENDERER)
         _, _, rgba, depth_buf, seg = p.getCameraImage(
-            camera.width, camera.height, camera.view_matrix(), camera.projection_matrix(),
+            camera.width, camera.height, camera.view_matrix(),
+            camera.projection_matrix(self.config.renderer),
             lightDirection=list(light.direction), lightColor=list(light.color),
             lightAmbientCoeff=light.ambient, lightDiffuseCoeff=light.diffuse,
             lightSpecularCoeff=light.specular, shadow=0, renderer=renderer,

@@ -12,6 +12,10 @@ from sim_harness.surface import tip_pose_over_surface
 from sim_harness.world import MAX_RAYS_PER_CALL, SimWorld, WorldConfig
 
 
+def _config(cache, **kw):
+    return WorldConfig(cache_dir=str(cache), robot_cache_dir=str(cache), **kw)
+
+
 @pytest.fixture(scope="module")
 def cache(tmp_path_factory):
     return tmp_path_factory.mktemp("scenes")
@@ -19,7 +23,7 @@ def cache(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def world(cache):
-    with SimWorld(builtin_scene(1, cache), WorldConfig(cache_dir=str(cache))) as w:
+    with SimWorld(builtin_scene(1, cache), _config(cache)) as w:
         yield w
 
 
@@ -70,7 +74,7 @@ def test_target_mask_area_matches_the_polygon_area(world):
     dxv, dyv = np.gradient(P[..., 0], axis=0), np.gradient(P[..., 1], axis=0)
     px_area = np.abs(dxu * dyv - dxv * dyu)
     area = np.nansum(px_area[f.mask.astype(bool)])
-    assert area == pytest.approx(poly.area, rel=0.03)
+    assert area == pytest.approx(poly.area, rel=0.01)  # measured: 0.03 %
     assert f.mask[~f.tissue].sum() == 0
     world.set_joints(world.kin.home_q)
 
@@ -138,7 +142,7 @@ def test_whole_patch_is_reachable_perpendicular_at_3cm_in_every_scene(cache):
     rng = np.random.default_rng(5)
     xy = np.concatenate([xy, rng.uniform(-0.075, 0.075, (15, 2))])
     for i in range(N_BUILTIN):
-        with SimWorld(builtin_scene(i, cache), WorldConfig(cache_dir=str(cache))) as w:
+        with SimWorld(builtin_scene(i, cache), _config(cache)) as w:
             pts, normals, hit = w.project_down(xy)
             assert hit.all()
             targets = tip_pose_over_surface(pts, normals, 0.03)
@@ -156,10 +160,65 @@ def test_render_options_and_errors(world, cache):
     assert a.rgb[a.tissue].std() > 8  # textured, not a flat colour
     with pytest.raises(WorldError):
         world.set_joints(np.zeros(6))
-    w = SimWorld(builtin_scene(0, cache), WorldConfig(cache_dir=str(cache)))
+    w = SimWorld(builtin_scene(0, cache), _config(cache))
     w.close()
     w.close()
     with pytest.raises(WorldError, match="closed"):
         w.joints()
     with pytest.raises(WorldError, match="renderer"):
-        SimWorld(builtin_scene(0, cache), WorldConfig(cache_dir=str(cache), renderer="fancy"))
+        SimWorld(builtin_scene(0, cache), _config(cache, renderer="fancy"))
+
+
+EGL_CHECK = """
+import json, sys
+import numpy as np
+from sim_harness.camera import Camera
+from sim_harness.errors import WorldError
+from sim_harness.scenes import builtin_scene
+from sim_harness.world import SimWorld, WorldConfig
+cache = sys.argv[1]
+try:
+    w = SimWorld(builtin_scene(1, cache), WorldConfig(cache_dir=cache, robot_cache_dir=cache,
+                                                      renderer="egl"))
+except WorldError as e:
+    print(json.dumps({"unavailable": str(e)}))
+    raise SystemExit(0)
+cam = Camera.look_at([0.06, 0.03, 0.09], [0.0, 0.0, 0.01])
+f = w.render(cam)
+o, d = cam.pixel_rays_world()
+h = w.raycast(np.broadcast_to(o, (int(f.tissue.sum()), 3)), o + d[f.tissue])
+e = np.linalg.norm(cam.back_project(f.depth)[f.tissue] - h.position, axis=1)
+print(json.dumps({"tissue": float(f.tissue.mean()), "median": float(np.nanmedian(e)),
+                  "p99": float(np.nanpercentile(e, 99))}))
+"""
+
+
+def test_egl_renderer_where_available_gives_the_same_geometry(cache):
+    # A subprocess: a broken GL driver must not take the test session down with it.
+    import json
+    import subprocess
+    import sys
+
+    out = subprocess.run([sys.executable, "-c", EGL_CHECK, str(cache)], capture_output=True,
+                         text=True, timeout=120)
+    lines = [ln for ln in out.stdout.splitlines() if ln.startswith("{")]
+    if out.returncode != 0 or not lines:
+        pytest.skip(f"EGL check did not run (rc {out.returncode})")
+    res = json.loads(lines[-1])
+    if "unavailable" in res:
+        pytest.skip(res["unavailable"])
+    assert res["tissue"] > 0.5
+    assert res["median"] < 5e-5 and res["p99"] < 1e-3
+
+
+def test_frame_observation_passes_the_contract_validator(world):
+    from contract.spec import PolicySpec, validate_observation
+
+    world.set_joints(world.kin.home_q)
+    cam = world.default_camera()
+    f = world.render(cam, polygon_xy=[(-0.02, -0.02), (0.02, -0.02), (0.0, 0.02)])
+    obs = f.observation(world.tip_pose())
+    batched = validate_observation(obs, PolicySpec())
+    assert batched["rgb"].shape == (1, 128, 128, 3)
+    back = cam.pose_in_world(obs["pose"].astype(np.float64))
+    assert np.linalg.norm(back[:3] - world.tip_pose()[:3]) < 1e-6  # float32 round trip
