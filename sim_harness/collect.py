@@ -46,7 +46,7 @@ class CameraRule:
     fill_share: float = 0.06
     min_distance_m: float = 0.06
     max_distance_m: float = 0.22
-    tilt_deg: float = 30.0
+    tilt_deg: float = 40.0
     tilt_jitter_deg: float = 5.0
     azimuth_jitter_deg: float = 15.0
     roll_jitter_deg: float = 5.0
@@ -73,6 +73,7 @@ class GeneratorConfig:
     action_horizon: int = 10
     edge_margin_m: float = 0.03  # target centres stay this far inside the patch
     min_clearance_m: float = 0.002  # robot-tissue distance below this counts as contact
+    min_visible_share: float = 0.5  # of the target area the camera must see in the first frame
     max_attempts: int = 30
     target: TargetAreaConfig = dataclasses.field(default_factory=TargetAreaConfig)
     coverage: CoverageConfig = dataclasses.field(default_factory=CoverageConfig)
@@ -187,6 +188,7 @@ class Episode:
     """One drawn scan: target area, camera, appearance and the expert's plan."""
 
     polygon: Polygon  # target area, world x-y [m]
+    polygon_world: np.ndarray  # its corners on the tissue [P, 3]
     camera: Camera
     light: Any  # sim_harness.world.Lighting
     tint_rgb: tuple[float, float, float]
@@ -237,7 +239,10 @@ def sample_episode(world, rng: np.random.Generator, cfg: GeneratorConfig) -> Epi
         "light_direction": list(light.direction),
         "tint_rgb": list(tint),
     }
-    return Episode(poly, camera, light, tint, plane, path_uv, planned, info)
+    corners, _, hit = world.project_down(np.asarray(poly.exterior.coords)[:-1])
+    if not np.all(hit):
+        raise RejectedError("off_tissue", "a corner of the target area misses the tissue")
+    return Episode(poly, corners, camera, light, tint, plane, path_uv, planned, info)
 
 
 def start_configuration(world, episode: Episode) -> np.ndarray:
@@ -268,14 +273,27 @@ def track_expert(world, episode: Episode, cfg: GeneratorConfig, record: bool = T
         world.set_joints(q)
         if world.tissue_distance(0.02) < cfg.min_clearance_m:
             raise RejectedError("contact", f"robot touches the tissue at waypoint {t}")
-        if record:
+        if record or t == 0:
             frame = world.render(episode.camera, episode.polygon, episode.light, episode.tint_rgb)
+            if t == 0 and frame.mask.sum() < cfg.min_visible_share * visible_pixels(episode):
+                raise RejectedError("occluded", "the robot hides the target area from the camera")
+        if record:
             rec["rgb"].append(frame.rgb)
             rec["depth"].append(frame.depth)
             rec["mask"].append(frame.mask)
             rec["pose_world"].append(world.tip_pose())
             rec["joints"].append(q.copy())
     return {k: np.stack(v) for k, v in rec.items()}
+
+
+def visible_pixels(episode: Episode) -> float:
+    """Pixels the target area would cover in the image with nothing in front of it: the
+    polygon's corners on the tissue, projected (relief inside the polygon ignored)."""
+    cam = episode.camera
+    uv, z = cam.project(episode.polygon_world)
+    if np.any(z <= 0):
+        return float("inf")
+    return float(Polygon(uv).buffer(0).area)
 
 
 def draw_episode(world, rng: np.random.Generator, cfg: GeneratorConfig, record: bool = True):
@@ -312,7 +330,6 @@ def collect_demo(index: int, cfg: GeneratorConfig, cache: dict[int, Any]) -> tup
         "rejected": rejected,
     }
     poly_xy = np.asarray(ep.polygon.exterior.coords)[:-1]
-    poly_pts, _, _ = world.project_down(poly_xy)
     demo = Demo(
         index=index,
         scene=world.scene.name,
@@ -326,7 +343,7 @@ def collect_demo(index: int, cfg: GeneratorConfig, cache: dict[int, Any]) -> tup
         K=ep.camera.K,
         T_world_cam=ep.camera.T_world_cam,
         target_polygon=poly_xy,
-        target_polygon_world=poly_pts,
+        target_polygon_world=ep.polygon_world,
         planned_path_world=ep.planned.pose_world,
         demo_config=info,
     )

@@ -164,3 +164,14 @@ def test_cli_generate_then_merge(tmp_path, capsys):
 
 def test_cli_rejects_a_bad_shard():
     assert gammapilot.main(["generate", "--shard", "3/2"]) == 1
+
+
+def test_visible_target_estimate_matches_the_rendered_mask_when_nothing_is_in_front():
+    from sim_harness.collect import sample_episode, visible_pixels, world_for
+
+    gen = dataclasses.replace(SMALL, image_height=96, image_width=96)
+    world = world_for(0, {})
+    ep = sample_episode(world, np.random.default_rng([0, 3]), gen)
+    world.set_joints(world.kin.home_q)  # the arm folded away, far from the target area
+    frame = world.render(ep.camera, ep.polygon, ep.light, ep.tint_rgb)
+    assert frame.mask.sum() == pytest.approx(visible_pixels(ep), rel=0.15)
