@@ -10,7 +10,7 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 STATE_DIR="${GAMMAPILOT_DOCKER_DIR:-/tmp/gammapilot-docker}"
 ENV_FILE="runs/ci-docker.env"
-BASE_IMAGE="gammapilot-base:bookworm"
+BASE_IMAGE="gammapilot-base:bookworm-gomp"  # with libgomp1, which Pinocchio (harness image) needs
 mkdir -p runs "$STATE_DIR"
 log() { echo "setup-docker: $*" >&2; }
 
@@ -60,7 +60,7 @@ if ! docker image inspect "$BASE_IMAGE" >/dev/null 2>&1; then
   log "debootstrap bookworm -> $BASE_IMAGE (about a minute)"
   ROOT="$STATE_DIR/rootfs"
   rm -rf "$ROOT"
-  debootstrap --variant=minbase --include=python3,python3-venv,ca-certificates \
+  debootstrap --variant=minbase --include=python3,python3-venv,ca-certificates,libgomp1 \
     bookworm "$ROOT" > "$STATE_DIR/debootstrap.log" 2>&1 \
     || { log "debootstrap failed; see $STATE_DIR/debootstrap.log"; exit 1; }
   tar -C "$ROOT" -c . | docker import - "$BASE_IMAGE" >/dev/null
