@@ -21,6 +21,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--eval-json", help="eval.json whose figures go into the metadata "
                    "(default: <run>/eval/eval.json when present)")
     p.add_argument("--samples", type=int, default=16, help="observations in the parity check")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=_export)
 
 
@@ -31,6 +32,7 @@ def _export(args: argparse.Namespace) -> int:
 
     if args.samples < 1:
         raise ValueError(f"--samples must be >= 1, got {args.samples}")
-    res = export_checkpoint(args.checkpoint, args.out, args.data, args.eval_json, args.samples)
+    res = export_checkpoint(args.checkpoint, args.out, args.data, args.eval_json, args.samples,
+                            progress=not args.quiet)
     print(json.dumps(res))
     return 0

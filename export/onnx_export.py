@@ -139,6 +139,7 @@ def export_checkpoint(
     data: str | Path | None = None,
     eval_json: str | Path | None = None,
     samples: int = 16,
+    progress: bool = False,
 ) -> dict[str, Any]:
     """Checkpoint (run dir or checkpoint folder) -> ONNX file, parity-checked; returns a summary.
 
@@ -146,8 +147,11 @@ def export_checkpoint(
     training file recorded in the checkpoint) exists, else on synthetic observations; raises
     ExportError when delta differs by more than PARITY_TOL_M.
     """
+    from tqdm import tqdm
+
     from training.dataset import read_wire_samples
 
+    bar = tqdm(total=3, desc="export", disable=not progress, leave=False)
     model, state = load_policy(checkpoint)
     ck = Path(state["checkpoint_dir"])
     spec = PolicySpec.from_dict(state["spec"])
@@ -158,14 +162,21 @@ def export_checkpoint(
             evaluation = json.loads(cand.read_text())
             break
     meta = build_metadata(state, ck, spec, evaluation)
+    bar.set_postfix_str("dynamo export + onnx.checker")
     export_model(model, spec, out, meta)
+    bar.update()
+    bar.set_postfix_str("parity samples")
     data = Path(data) if data else Path(state["dataset"]["path"])
     if data.is_file():
         obs, source = read_wire_samples(data, "test", samples), f"{data} (test split)"
     else:
         obs = dict(zip(OBS_KEYS, (t.numpy() for t in example_inputs(spec, samples)), strict=True))
         source = "synthetic observations"
+    bar.update()
+    bar.set_postfix_str("onnxruntime vs PyTorch")
     result = parity(ort_session(out), model, obs)
+    bar.update()
+    bar.close()
     if not result["delta_max_abs_diff"] <= PARITY_TOL_M:
         raise ExportError(f"onnxruntime and PyTorch differ by {result['delta_max_abs_diff']:.3g} m "
                           f"on delta (tolerance {PARITY_TOL_M} m)")
