@@ -11,6 +11,7 @@ from __future__ import annotations
 import hashlib
 import importlib.metadata
 import json
+import os
 from pathlib import Path
 from typing import Any
 
@@ -76,6 +77,9 @@ def export_model(
         raise ExportError(f"exported graph fails onnx.checker: {e}") from e
     with atomic_path(target) as tmp:
         onnx.save(proto, str(tmp))
+    # the temporary file is created 0600; the model is an artefact other users (the service
+    # container) must read
+    os.chmod(target, 0o644)
     return proto
 
 
