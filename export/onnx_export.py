@@ -11,7 +11,9 @@ from __future__ import annotations
 import hashlib
 import importlib.metadata
 import json
+import logging
 import os
+import warnings
 from pathlib import Path
 from typing import Any
 
@@ -60,7 +62,12 @@ def export_model(
     wrapper = ObservationPolicy(model).eval()
     batch = torch.export.Dim("batch", min=1, max=4096)
     args = example_inputs(spec)
-    with torch.no_grad():
+    # The exporter warns about torchvision ops it cannot register (torchvision is not used
+    # here) and about deprecated pytree internals: noise for the user, not a problem.
+    logging.getLogger("torch.onnx._internal.exporter._registration").setLevel(logging.ERROR)
+    with torch.no_grad(), warnings.catch_warnings():
+        warnings.simplefilter("ignore", FutureWarning)
+        warnings.simplefilter("ignore", UserWarning)
         program = torch.onnx.export(
             wrapper, args, dynamo=True, opset_version=OPSET, input_names=list(OBS_KEYS),
             output_names=list(ACTION_KEYS),
