@@ -33,6 +33,9 @@ DEMO_EPOCHS ?= 12
 DEMO_EPISODES ?= 2
 DEMO_PORT ?= 7447
 
+$(DEMO)/scene_%.png: | $(STAMP)
+	$(BIN)/gammapilot scene show --scene $* --out $@ > /dev/null
+
 $(DEMO)/demos.h5: | $(STAMP)
 	$(BIN)/gammapilot generate --n-demos $(DEMO_DEMOS) --workers 2 --out $@
 
@@ -43,7 +46,7 @@ $(DEMO)/train/eval/eval.json: $(DEMO)/demos.h5
 $(DEMO)/policy.onnx: $(DEMO)/train/eval/eval.json
 	$(BIN)/gammapilot export $(DEMO)/train --out $@
 
-demo: $(STAMP) $(DEMO)/policy.onnx
+demo: $(STAMP) $(foreach i,0 1 2 3 4,$(DEMO)/scene_$(i).png) $(DEMO)/policy.onnx
 	@set -e; rm -rf $(DEMO)/report; \
 	$(BIN)/gammapilot serve --model $(DEMO)/policy.onnx --listen tcp/127.0.0.1:$(DEMO_PORT) \
 	  --metrics-port 0 --log-level warning & serve=$$!; \
@@ -55,7 +58,8 @@ demo: $(STAMP) $(DEMO)/policy.onnx
 	$(BIN)/gammapilot rollout --episodes $(DEMO_EPISODES) --run demo \
 	  --connect tcp/127.0.0.1:$(DEMO_PORT) --wait-metrics-s 30; \
 	wait $$metrics || { cat $(DEMO)/metrics.err; exit 1; }; cat $(DEMO)/metrics.log; \
-	echo "open-loop evaluation: $(DEMO)/train/eval/eval.md"
+	echo "open-loop evaluation: $(DEMO)/train/eval/eval.md; scenes: $(DEMO)/scene_*.png;" \
+	  "demonstrations: $(DEMO)/demos.preview.png"
 
 clean:
 	rm -rf runs .pytest_cache .ruff_cache .hypothesis
