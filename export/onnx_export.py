@@ -12,7 +12,6 @@ import hashlib
 import importlib.metadata
 import json
 import logging
-import os
 import warnings
 from pathlib import Path
 from typing import Any
@@ -82,11 +81,8 @@ def export_model(
         onnx.checker.check_model(proto, full_check=True)
     except onnx.checker.ValidationError as e:
         raise ExportError(f"exported graph fails onnx.checker: {e}") from e
-    with atomic_path(target) as tmp:
+    with atomic_path(target) as tmp:  # readable by others (the service container's user)
         onnx.save(proto, str(tmp))
-    # the temporary file is created 0600; the model is an artefact other users (the service
-    # container) must read
-    os.chmod(target, 0o644)
     return proto
 
 

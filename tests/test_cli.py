@@ -61,3 +61,14 @@ def test_missing_file_is_one_clear_line():
 def test_bad_arguments_fail_with_one_line(bad):
     out = run(*bad)
     assert out.returncode == 1 and out.stderr.startswith("gammapilot ")
+
+
+def test_atomic_writes_get_the_mode_of_a_plain_open(tmp_path):
+    import os
+
+    from contract.atomic import atomic_write_text
+
+    atomic_write_text(tmp_path / "a.json", "{}")
+    plain = tmp_path / "b.json"
+    plain.write_text("{}")
+    assert os.stat(tmp_path / "a.json").st_mode == os.stat(plain).st_mode
