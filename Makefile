@@ -40,17 +40,18 @@ $(DEMO)/demos.h5: | $(STAMP)
 	$(BIN)/gammapilot generate --n-demos $(DEMO_DEMOS) --workers 2 --out $@
 
 $(DEMO)/train/eval/eval.json: $(DEMO)/demos.h5
-	$(BIN)/gammapilot train $< --config cpu --epochs $(DEMO_EPOCHS) --out $(DEMO)/train
+	$(BIN)/gammapilot train $< --config cpu --epochs $(DEMO_EPOCHS) --out $(DEMO)/train \
+	  $(if $(wildcard $(DEMO)/train/checkpoints/last.json),--resume)
 	$(BIN)/gammapilot evaluate $(DEMO)/train
 
 $(DEMO)/policy.onnx: $(DEMO)/train/eval/eval.json
 	$(BIN)/gammapilot export $(DEMO)/train --out $@
 
 demo: $(STAMP) $(foreach i,0 1 2 3 4,$(DEMO)/scene_$(i).png) $(DEMO)/policy.onnx
-	@set -e; rm -rf $(DEMO)/report; \
+	@set -e; rm -rf $(DEMO)/report; serve=; metrics=; \
+	trap 'kill -TERM $$metrics $$serve 2>/dev/null; wait $$serve 2>/dev/null || true' EXIT; \
 	$(BIN)/gammapilot serve --model $(DEMO)/policy.onnx --listen tcp/127.0.0.1:$(DEMO_PORT) \
 	  --metrics-port 0 --log-level warning & serve=$$!; \
-	trap 'kill -TERM $$serve 2>/dev/null; wait $$serve 2>/dev/null || true' EXIT; \
 	$(BIN)/gammapilot health --connect tcp/127.0.0.1:$(DEMO_PORT) --wait 60 --quiet; \
 	$(BIN)/gammapilot metrics --connect tcp/127.0.0.1:$(DEMO_PORT) \
 	  --expect $$(( 3 * $(DEMO_EPISODES) )) --timeout-s 600 --out-dir $(DEMO)/report \

@@ -117,12 +117,11 @@ def episode_metrics(
     tip = np.stack([s["tip_pose_world"][:3] for s in steps])
     contacts = int(flags[:, STEP_FLAGS.index("contact")].sum())
     holds = int(
-        flags[:, STEP_FLAGS.index("hold_ik")].sum() + flags[:, STEP_FLAGS.index("hold_nan")].sum()
+        sum(flags[:, STEP_FLAGS.index(f)].sum() for f in ("hold_ik", "hold_nan", "hold_error"))
     )
-    within = (
-        not str(summary["end_reason"]).startswith("service_lost")
-        and float(summary["duration_s"]) <= float(summary["time_limit_s"]) + 1e-9
-    )
+    # Within the limit: the policy itself ended the scan (not the time limit, not a lost
+    # service).
+    within = summary["end_reason"] == "stopped"
     rel = cov / expert_cov if expert_cov > 0 else 0.0
     out.update(
         coverage=cov,

@@ -23,7 +23,7 @@ import zenoh
 
 from client.zenoh_config import DEFAULT_CONNECT, zenoh_config
 from contract import keys
-from contract.errors import ErrorCode
+from contract.errors import ContractError, ErrorCode
 from contract.spec import PolicySpec
 from contract.wire import (
     DEFAULT_MAX_BYTES,
@@ -152,9 +152,17 @@ class PolicyClient:
         t0 = time.perf_counter()
         data = self._call(self._infer_key, payload, timeout_s)
         latency = time.perf_counter() - t0
-        res = decode_response(data, max_bytes=self.max_response_bytes)
+        try:
+            res = decode_response(data, max_bytes=self.max_response_bytes)
+        except ContractError as e:
+            raise PolicyClientError(f"the service sent an invalid response: {e}") from None
         if res.request_id != rid:
             raise PolicyClientError(f"response is for request {res.request_id!r}, expected {rid!r}")
+        sent = int(np.asarray(obs["pose"]).reshape(-1, 7).shape[0])
+        if res.delta.shape[0] != sent:
+            raise PolicyClientError(
+                f"response holds {res.delta.shape[0]} predictions for {sent} observations"
+            )
         return Prediction(res.delta, res.std, res.model_version, latency, rid)
 
     def info(self, timeout_s: float | None = None) -> dict[str, Any]:

@@ -191,6 +191,22 @@ def quat_slerp(q0: np.ndarray, q1: np.ndarray, s: np.ndarray | float) -> np.ndar
     return quat_normalize(w0 * q0 + w1 * q1)
 
 
+def align_sign(pose_or_q: np.ndarray, reference: np.ndarray | None = None) -> np.ndarray:
+    """The same orientation with the quaternion sign chosen by the convention the datasets
+    use: <q, q_reference> >= 0 when a reference is given (continuity with the previous tick),
+    else qw >= 0 (the first tick). Works on quaternions [..., 4] or poses [..., 7]."""
+    a = _as_float(pose_or_q).copy()
+    if a.shape[-1] not in (4, POSE_DIM):
+        raise ValueError(f"expected quaternions [..., 4] or poses [..., 7], got {a.shape}")
+    q = a[..., -4:]
+    if reference is None:
+        flip = q[..., 0] < 0
+    else:
+        flip = np.sum(q * _as_float(reference)[..., -4:], axis=-1) < 0
+    a[..., -4:] = np.where(flip[..., None], -q, q)
+    return a
+
+
 def make_continuous(q_seq: np.ndarray, axis: int = -2) -> np.ndarray:
     """Flip signs along a sequence of quaternions [..., T, 4] so neighbours have <q_t, q_t+1> >= 0.
 

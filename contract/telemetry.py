@@ -25,26 +25,33 @@ from contract.wire import PROTOCOL_VERSION
 STEP_FLAGS = (
     "hold_ik",
     "hold_nan",
+    "hold_error",
     "contact",
     "clamped_step",
     "clamped_standoff",
     "clamped_workspace",
 )
-STEP_KEYS = (
-    "tick",
-    "time_s",
-    "tip_pose_world",
-    "tip_pose_cam",
-    "pred_delta",
-    "expert_delta",
-    "standoff_m",
-    "tilt_rad",
-    "hit_xy",
-    "flags",
-    "K",
-    "T_world_cam",
-)
-OPTIONAL_STEP_KEYS = ("rgb", "mask")
+# name -> (safetensors dtype, numpy dtype, shape; None: any size there)
+STEP_SPEC = {
+    "tick": ("I64", np.int64, (1,)),
+    "time_s": ("F64", np.float64, (1,)),
+    "tip_pose_world": ("F64", np.float64, (7,)),
+    "tip_pose_cam": ("F64", np.float64, (7,)),
+    "pred_delta": ("F32", np.float32, (7,)),
+    "expert_delta": ("F64", np.float64, (7,)),
+    "standoff_m": ("F64", np.float64, (1,)),
+    "tilt_rad": ("F64", np.float64, (1,)),
+    "hit_xy": ("F64", np.float64, (2,)),
+    "flags": ("U8", np.uint8, (len(STEP_FLAGS),)),
+    "K": ("F64", np.float64, (3, 3)),
+    "T_world_cam": ("F64", np.float64, (4, 4)),
+}
+OPTIONAL_STEP_SPEC = {
+    "rgb": ("U8", np.uint8, (None, None, 3)),
+    "mask": ("U8", np.uint8, (None, None)),
+}
+STEP_KEYS = tuple(STEP_SPEC)
+OPTIONAL_STEP_KEYS = tuple(OPTIONAL_STEP_SPEC)
 MAX_TELEMETRY_BYTES = 8 * 1024 * 1024
 
 
@@ -56,7 +63,10 @@ def encode_step(tensors: Mapping[str, np.ndarray], run: str, episode: int, polic
     extra = set(tensors) - set(STEP_KEYS) - set(OPTIONAL_STEP_KEYS)
     if extra:
         raise ContractError(ErrorCode.UNKNOWN_FIELD, "not a telemetry tensor", sorted(extra)[0])
-    arrays = {k: np.ascontiguousarray(v) for k, v in tensors.items()}
+    spec = {**STEP_SPEC, **OPTIONAL_STEP_SPEC}
+    arrays = {k: np.ascontiguousarray(v, dtype=spec[k][1]) for k, v in tensors.items()}
+    for key, arr in arrays.items():
+        _check_shape(key, arr.shape, spec[key][2])
     meta = {
         "protocol": PROTOCOL_VERSION,
         "kind": "rollout_step",
@@ -80,6 +90,15 @@ def decode_step(data: Any) -> tuple[dict[str, np.ndarray], dict[str, str]]:
         for key in STEP_KEYS:
             if key not in header:
                 raise ContractError(ErrorCode.MISSING_FIELD, "telemetry tensor is missing", key)
+        spec = {**STEP_SPEC, **OPTIONAL_STEP_SPEC}
+        for key, entry in header.items():
+            if key not in spec:
+                raise ContractError(ErrorCode.UNKNOWN_FIELD, "not a telemetry tensor", key[:64])
+            if entry.get("dtype") != spec[key][0]:
+                raise ContractError(
+                    ErrorCode.BAD_DTYPE, f"expected {spec[key][0]}, got {entry.get('dtype')!r}", key
+                )
+            _check_shape(key, tuple(entry["shape"]), spec[key][2])
         tensors = safetensors.numpy.load(raw)
         int(meta.get("episode", ""))
         return tensors, meta
@@ -87,6 +106,14 @@ def decode_step(data: Any) -> tuple[dict[str, np.ndarray], dict[str, str]]:
         raise
     except Exception as e:
         raise ContractError(ErrorCode.MALFORMED, f"undecodable telemetry: {e}") from None
+
+
+def _check_shape(key: str, shape: tuple, want: tuple) -> None:
+    if len(shape) != len(want) or any(
+        w is not None and s != w for s, w in zip(shape, want, strict=True)
+    ):
+        shown = ["*" if w is None else w for w in want]
+        raise ContractError(ErrorCode.BAD_SHAPE, f"expected shape {shown}, got {list(shape)}", key)
 
 
 def flags_dict(flags: np.ndarray) -> dict[str, bool]:

@@ -23,12 +23,12 @@ def intrinsics_from_fov(fov_deg: float, width: int, height: int) -> np.ndarray:
     if not 0.0 < fov_deg < 179.0:
         raise ValueError(f"fov_deg must lie in (0, 179), got {fov_deg}")
     fy = (height / 2.0) / np.tan(np.radians(fov_deg) / 2.0)
-    return np.array([[fy, 0.0, (width - 1) / 2.0], [0.0, fy, (height - 1) / 2.0],
-                     [0.0, 0.0, 1.0]])
+    return np.array([[fy, 0.0, (width - 1) / 2.0], [0.0, fy, (height - 1) / 2.0], [0.0, 0.0, 1.0]])
 
 
-def look_at_matrix(eye: np.ndarray, target: np.ndarray, up: np.ndarray = (0.0, 0.0, 1.0),
-                   roll_deg: float = 0.0) -> np.ndarray:
+def look_at_matrix(
+    eye: np.ndarray, target: np.ndarray, up: np.ndarray = (0.0, 0.0, 1.0), roll_deg: float = 0.0
+) -> np.ndarray:
     """T_world_cam [4, 4] (OpenCV) for a camera at eye [m] looking at target [m].
 
     up: world direction that appears toward the top of the image (image -y); when it is
@@ -42,8 +42,7 @@ def look_at_matrix(eye: np.ndarray, target: np.ndarray, up: np.ndarray = (0.0, 0
         raise ValueError("look_at: eye and target coincide")
     z = f / dist
     x = None
-    for hint in (np.asarray(up, np.float64), np.array([0.0, 1.0, 0.0]),
-                 np.array([1.0, 0.0, 0.0])):
+    for hint in (np.asarray(up, np.float64), np.array([0.0, 1.0, 0.0]), np.array([1.0, 0.0, 0.0])):
         c = np.cross(z, hint)
         if np.linalg.norm(c) > 1e-6 * max(np.linalg.norm(hint), 1e-12):
             x = c / np.linalg.norm(c)
@@ -88,19 +87,37 @@ class Camera:
     # --- constructors -----------------------------------------------------------------------
 
     @classmethod
-    def from_fov(cls, T_world_cam: np.ndarray, fov_deg: float = 60.0, width: int = 128,
-                 height: int = 128, **kw) -> Camera:
+    def from_fov(
+        cls,
+        T_world_cam: np.ndarray,
+        fov_deg: float = 60.0,
+        width: int = 128,
+        height: int = 128,
+        **kw,
+    ) -> Camera:
         """A camera at T_world_cam with a vertical field of view [deg]."""
-        return cls(K=intrinsics_from_fov(fov_deg, width, height), T_world_cam=T_world_cam,
-                   width=width, height=height, **kw)
+        return cls(
+            K=intrinsics_from_fov(fov_deg, width, height),
+            T_world_cam=T_world_cam,
+            width=width,
+            height=height,
+            **kw,
+        )
 
     @classmethod
-    def look_at(cls, eye: np.ndarray, target: np.ndarray, up: np.ndarray = (0.0, 0.0, 1.0),
-                roll_deg: float = 0.0, fov_deg: float = 60.0, width: int = 128,
-                height: int = 128, **kw) -> Camera:
+    def look_at(
+        cls,
+        eye: np.ndarray,
+        target: np.ndarray,
+        up: np.ndarray = (0.0, 0.0, 1.0),
+        roll_deg: float = 0.0,
+        fov_deg: float = 60.0,
+        width: int = 128,
+        height: int = 128,
+        **kw,
+    ) -> Camera:
         """A camera at eye [m] looking at target [m] (see look_at_matrix)."""
-        return cls.from_fov(look_at_matrix(eye, target, up, roll_deg), fov_deg, width, height,
-                            **kw)
+        return cls.from_fov(look_at_matrix(eye, target, up, roll_deg), fov_deg, width, height, **kw)
 
     def with_pose(self, T_world_cam: np.ndarray) -> Camera:
         """The same camera moved to T_world_cam."""
@@ -141,8 +158,9 @@ class Camera:
 
     def pixel_grid(self) -> tuple[np.ndarray, np.ndarray]:
         """u, v pixel-centre coordinates, each [H, W]."""
-        return np.meshgrid(np.arange(self.width, dtype=np.float64),
-                           np.arange(self.height, dtype=np.float64))
+        return np.meshgrid(
+            np.arange(self.width, dtype=np.float64), np.arange(self.height, dtype=np.float64)
+        )
 
     def back_project(self, depth_m: np.ndarray) -> np.ndarray:
         """World points [H, W, 3] of every pixel from a depth image [H, W] (z along the axis).
@@ -151,15 +169,19 @@ class Camera:
         """
         u, v = self.pixel_grid()
         z = np.where(depth_m > 0, depth_m, np.nan).astype(np.float64)
-        pc = np.stack([(u - self.K[0, 2]) / self.K[0, 0] * z,
-                       (v - self.K[1, 2]) / self.K[1, 1] * z, z], axis=-1)
+        pc = np.stack(
+            [(u - self.K[0, 2]) / self.K[0, 0] * z, (v - self.K[1, 2]) / self.K[1, 1] * z, z],
+            axis=-1,
+        )
         return pc @ self.T_world_cam[:3, :3].T + self.T_world_cam[:3, 3]
 
     def pixel_rays_world(self) -> tuple[np.ndarray, np.ndarray]:
         """Ray origin [3] and unit directions [H, W, 3] through every pixel centre, in the world."""
         u, v = self.pixel_grid()
-        d = np.stack([(u - self.K[0, 2]) / self.K[0, 0], (v - self.K[1, 2]) / self.K[1, 1],
-                      np.ones_like(u)], axis=-1)
+        d = np.stack(
+            [(u - self.K[0, 2]) / self.K[0, 0], (v - self.K[1, 2]) / self.K[1, 1], np.ones_like(u)],
+            axis=-1,
+        )
         d = d @ self.T_world_cam[:3, :3].T
         return self.T_world_cam[:3, 3].copy(), d / np.linalg.norm(d, axis=-1, keepdims=True)
 
@@ -188,12 +210,14 @@ class Camera:
             ox, oy = 0.5, 0.5
         else:
             raise ValueError(f"renderer must be 'tiny' or 'egl', got {renderer!r}")
-        P = np.array([
-            [2 * fx / W, 0.0, 1.0 - 2 * (cx + ox) / W, 0.0],
-            [0.0, 2 * fy / H, 2 * (cy + oy) / H - 1.0, 0.0],
-            [0.0, 0.0, -(f + n) / (f - n), -2 * f * n / (f - n)],
-            [0.0, 0.0, -1.0, 0.0],
-        ])
+        P = np.array(
+            [
+                [2 * fx / W, 0.0, 1.0 - 2 * (cx + ox) / W, 0.0],
+                [0.0, 2 * fy / H, 2 * (cy + oy) / H - 1.0, 0.0],
+                [0.0, 0.0, -(f + n) / (f - n), -2 * f * n / (f - n)],
+                [0.0, 0.0, -1.0, 0.0],
+            ]
+        )
         return P.T.reshape(-1).tolist()
 
     def depth_from_buffer(self, buffer: np.ndarray) -> np.ndarray:
@@ -208,12 +232,22 @@ class Camera:
 
     def to_dict(self) -> dict:
         """JSON-able description (K, T_world_cam, size, clipping)."""
-        return {"K": self.K.tolist(), "T_world_cam": self.T_world_cam.tolist(),
-                "width": self.width, "height": self.height, "near_m": self.near_m,
-                "far_m": self.far_m}
+        return {
+            "K": self.K.tolist(),
+            "T_world_cam": self.T_world_cam.tolist(),
+            "width": self.width,
+            "height": self.height,
+            "near_m": self.near_m,
+            "far_m": self.far_m,
+        }
 
     @classmethod
     def from_dict(cls, d: dict) -> Camera:
-        return cls(K=np.asarray(d["K"]), T_world_cam=np.asarray(d["T_world_cam"]),
-                   width=int(d["width"]), height=int(d["height"]),
-                   near_m=float(d["near_m"]), far_m=float(d["far_m"]))
+        return cls(
+            K=np.asarray(d["K"]),
+            T_world_cam=np.asarray(d["T_world_cam"]),
+            width=int(d["width"]),
+            height=int(d["height"]),
+            near_m=float(d["near_m"]),
+            far_m=float(d["far_m"]),
+        )

@@ -29,7 +29,7 @@ import h5py
 import numpy as np
 
 from contract.atomic import atomic_path
-from contract.pose import make_continuous, n_step_delta
+from contract.pose import align_sign, make_continuous, n_step_delta
 
 DATASET_VERSION = "1"
 SPLITS = ("train", "valid", "test")
@@ -92,9 +92,10 @@ def _root_attrs(f: h5py.File, attrs: Mapping[str, Any]) -> None:
 
 def write_demo_file(path: str | Path, demo: Demo, root_attrs: Mapping[str, Any], n: int) -> None:
     """Write one demonstration as a complete dataset file (atomically)."""
-    pose_cam = make_continuous(np.asarray(demo.pose_cam, np.float64))
-    if pose_cam[0, 3] < 0:  # one sign convention across demonstrations: the first qw >= 0
-        pose_cam[:, 3:] *= -1
+    # One sign convention across demonstrations (and the rollout): the first qw >= 0, then
+    # sign-continuous.
+    raw = np.asarray(demo.pose_cam, np.float64)
+    pose_cam = make_continuous(np.concatenate([align_sign(raw[:1]), raw[1:]]))
     actions = n_step_delta(pose_cam, n).astype(np.float32)
     with atomic_path(path) as tmp, h5py.File(tmp, "w") as f:
         _root_attrs(f, {**root_attrs, "total": demo.num_samples})

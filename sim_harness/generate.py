@@ -108,20 +108,29 @@ def generate(
         disable=not progress,
         file=sys.stderr,
     )
-    if todo and workers == 1:
-        _init_worker(cfg.to_json())
-        for i in todo:
-            _make_one(i, str(out))
-            bar.update()
-    elif todo:
-        ctx = multiprocessing.get_context("spawn")  # pybullet and zenoh do not survive fork
-        with cf.ProcessPoolExecutor(
-            workers, mp_context=ctx, initializer=_init_worker, initargs=(cfg.to_json(),)
-        ) as pool:
-            futures = [pool.submit(_make_one, i, str(out)) for i in todo]
-            for fut in cf.as_completed(futures):
-                fut.result()
+    try:
+        if todo and workers == 1:
+            _init_worker(cfg.to_json())
+            for i in todo:
+                _make_one(i, str(out))
                 bar.update()
+        elif todo:
+            ctx = multiprocessing.get_context("spawn")  # pybullet and zenoh do not survive fork
+            with cf.ProcessPoolExecutor(
+                workers, mp_context=ctx, initializer=_init_worker, initargs=(cfg.to_json(),)
+            ) as pool:
+                futures = [pool.submit(_make_one, i, str(out)) for i in todo]
+                try:
+                    for fut in cf.as_completed(futures):
+                        fut.result()
+                        bar.update()
+                except BaseException:
+                    # Fail now, not after every queued demonstration has run.
+                    pool.shutdown(wait=True, cancel_futures=True)
+                    raise
+    finally:
+        for world in _WORKER.pop("cache", {}).values():
+            world.close()
     bar.close()
 
     parts = [part_path(out, i) for i in indices]

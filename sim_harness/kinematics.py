@@ -179,8 +179,11 @@ class Kinematics:
         unreachable target.
         """
         cfg = config or IKConfig()
-        q0 = np.clip(np.asarray(q_init if q_init is not None else self.home_q, np.float64),
-                     self.q_lower, self.q_upper)
+        q0 = np.clip(
+            np.asarray(q_init if q_init is not None else self.home_q, np.float64),
+            self.q_lower,
+            self.q_upper,
+        )
         M_target = self._M_base_world * pin.SE3(pose_to_matrix(target_pose_world))
         if self.out_of_reach(target_pose_world):
             self.tip_pose_base(q0)
@@ -196,14 +199,18 @@ class Kinematics:
         for k in range(cfg.restarts):
             if result.ok:
                 break
-            start = self.home_q if k == 0 else np.clip(
-                self.home_q + rng.normal(0.0, 0.6, N_JOINTS), self.q_lower, self.q_upper)
+            start = (
+                self.home_q
+                if k == 0
+                else np.clip(
+                    self.home_q + rng.normal(0.0, 0.6, N_JOINTS), self.q_lower, self.q_upper
+                )
+            )
             r = self._solve_from(M_target, start, cfg, posture_q)
             iterations += r.iterations
             if r.ok or r.pos_err_m < result.pos_err_m:
                 result = r
-        return IKResult(result.q, result.status, result.pos_err_m, result.rot_err_rad,
-                        iterations)
+        return IKResult(result.q, result.status, result.pos_err_m, result.rot_err_rad, iterations)
 
     def _solve_from(
         self, M_target: pin.SE3, q0: np.ndarray, cfg: IKConfig, q_posture: np.ndarray
@@ -212,8 +219,12 @@ class Kinematics:
         from pink.tasks import FrameTask, PostureTask
 
         configuration = pink.Configuration(self.model, self.data, q0, copy_data=False)
-        tip_task = FrameTask(TIP_LINK, position_cost=cfg.position_cost,
-                             orientation_cost=cfg.orientation_cost, lm_damping=cfg.damping)
+        tip_task = FrameTask(
+            TIP_LINK,
+            position_cost=cfg.position_cost,
+            orientation_cost=cfg.orientation_cost,
+            lm_damping=cfg.damping,
+        )
         tip_task.set_target(M_target)
         posture = PostureTask(cost=cfg.posture_cost)
         posture.set_target(q_posture)
@@ -227,8 +238,9 @@ class Kinematics:
                 break
             tasks = [tip_task] if pos < cfg.refine_pos_m else [tip_task, posture]
             try:
-                v = pink.solve_ik(configuration, tasks, cfg.dt_s, solver=cfg.solver,
-                                  safety_break=False)
+                v = pink.solve_ik(
+                    configuration, tasks, cfg.dt_s, solver=cfg.solver, safety_break=False
+                )
             except pink.exceptions.PinkError:
                 break
             configuration.integrate_inplace(v, cfg.dt_s)

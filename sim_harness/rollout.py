@@ -22,8 +22,8 @@ from typing import Any, Protocol
 import numpy as np
 
 from contract.pose import (
+    align_sign,
     apply_delta,
-    make_continuous,
     quat_angle,
     quat_rotate,
     quat_slerp,
@@ -65,6 +65,10 @@ class PolicyLostError(RuntimeError):
     """The policy can no longer answer (service gone); the episode is aborted."""
 
 
+class PolicyHoldError(RuntimeError):
+    """No usable answer this tick (the service replied busy or with an error): hold, count."""
+
+
 class Policy(Protocol):
     name: str
 
@@ -86,7 +90,9 @@ class ExpertTracker:
         self.n = horizon
         self.k = 0
 
-    def delta(self, tip_pose_world: np.ndarray) -> np.ndarray:
+    def delta(self, tip_pose_world: np.ndarray, pose_cam: np.ndarray | None = None) -> np.ndarray:
+        """dp from the current tip pose; pose_cam is that pose in the camera frame with the
+        sign the policy saw (default: computed, qw >= 0), so p_t + dp reaches the target."""
         pos = self.planned[:, :3]
         lo, hi = max(self.k - self.n, 0), min(self.k + 3 * self.n + 1, len(pos))
         d = np.linalg.norm(pos[lo:hi] - tip_pose_world[:3], axis=1)
@@ -96,10 +102,13 @@ class ExpertTracker:
             k = int(np.argmin(d_all))
         self.k = k
         target = self.planned[min(k + self.n, len(pos) - 1)]
-        now_cam = self.camera.pose_in_camera(tip_pose_world)
-        target_cam = self.camera.pose_in_camera(target)
-        pair = make_continuous(np.stack([now_cam, target_cam]))
-        return pair[1] - pair[0]
+        now_cam = (
+            align_sign(self.camera.pose_in_camera(tip_pose_world))
+            if pose_cam is None
+            else np.asarray(pose_cam, np.float64)
+        )
+        target_cam = align_sign(self.camera.pose_in_camera(target), now_cam)
+        return target_cam - now_cam
 
 
 class ExpertPolicy:
@@ -115,7 +124,7 @@ class ExpertPolicy:
         self.tracker = ExpertTracker(episode, self.horizon)
 
     def act(self, obs: dict[str, np.ndarray], tip_pose_world: np.ndarray) -> np.ndarray:
-        return self.tracker.delta(tip_pose_world)
+        return self.tracker.delta(tip_pose_world, obs["pose"].astype(np.float64))
 
 
 class ZeroPolicy:
@@ -142,11 +151,14 @@ class ServicePolicy:
         pass
 
     def act(self, obs: dict[str, np.ndarray], tip_pose_world: np.ndarray) -> np.ndarray:
-        from client.policy_client import NoServiceError, ServiceTimeoutError
+        from client.policy_client import PolicyClientError, ServerError
+        from contract.errors import ContractError
 
         try:
             return np.asarray(self.client.predict(obs).delta, np.float64)
-        except (ServiceTimeoutError, NoServiceError) as e:
+        except ServerError as e:  # busy, or an error reply: this tick only
+            raise PolicyHoldError(f"{e.code}: {e}") from None
+        except (PolicyClientError, ContractError) as e:  # timeouts, no service, garbled replies
             raise PolicyLostError(str(e)) from None
 
 
@@ -240,9 +252,8 @@ class Harness:
             frame = world.render(ep.camera, ep.polygon, ep.light, ep.tint_rgb)
             timing["render"] += time.perf_counter() - t_a
             tip = world.tip_pose()
-            pose_cam = ep.camera.pose_in_camera(tip)
-            if prev_cam is not None and np.dot(prev_cam[3:], pose_cam[3:]) < 0:
-                pose_cam[3:] *= -1  # sign-continuous, as in the demonstrations
+            # The demonstrations' convention: first qw >= 0, then sign-continuous.
+            pose_cam = align_sign(ep.camera.pose_in_camera(tip), prev_cam)
             prev_cam = pose_cam
             obs = {
                 "rgb": frame.rgb,
@@ -251,8 +262,10 @@ class Harness:
                 "pose": pose_cam.astype(np.float32),
             }
             axis = quat_rotate(tip[3:], Z_AXIS)
-            ray = world.raycast(tip[None, :3], (tip[:3] + 0.5 * axis)[None])
-            standoff = float(ray.distance[0]) if ray.hit[0] else float("nan")
+            # From behind the tip, so a tip inside the tissue reads a negative standoff.
+            back = 0.1
+            ray = world.raycast((tip[:3] - back * axis)[None], (tip[:3] + 0.5 * axis)[None])
+            standoff = float(ray.distance[0]) - back if ray.hit[0] else float("nan")
             hit_xy = ray.position[0, :2] if ray.hit[0] else np.full(2, np.nan)
             tilt = (
                 float(np.arccos(np.clip(-axis @ ray.normal[0], -1, 1)))
@@ -266,10 +279,14 @@ class Harness:
             except PolicyLostError as e:
                 end_reason = f"service_lost: {e}"
                 break
+            except PolicyHoldError:
+                flags["hold_error"] = True
+                dp = np.full(7, np.nan)
             timing["policy"] += time.perf_counter() - t_a
-            expert_dp = expert.delta(tip)
-            if dp.shape != (7,) or not np.all(np.isfinite(dp)):
-                flags["hold_nan"] = True
+            expert_dp = expert.delta(tip, pose_cam)
+            held = dp.shape != (7,) or not np.all(np.isfinite(dp))
+            if held:
+                flags["hold_nan"] |= not flags["hold_error"]
                 dp_move = np.zeros(7)
             else:
                 dp_move = dp
@@ -311,7 +328,9 @@ class Harness:
                 self.publish("step", tensors, episode)
             timing["telemetry"] += time.perf_counter() - t_a
             ticks = tick + 1
-            still = still + 1 if np.linalg.norm(dp_move[:3]) < cfg.stop_threshold_m else 0
+            # A held tick is no answer, not a decision to stop.
+            small = not held and np.linalg.norm(dp_move[:3]) < cfg.stop_threshold_m
+            still = still + 1 if small else 0
             if still >= cfg.stop_ticks:
                 end_reason = "stopped"
                 break
@@ -328,6 +347,7 @@ class Harness:
             "end_reason": end_reason,
             "holds_ik": counts["hold_ik"],
             "holds_nan": counts["hold_nan"],
+            "holds_error": counts["hold_error"],
             "contacts": counts["contact"],
             "clamped_step": counts["clamped_step"],
             "clamped_standoff": counts["clamped_standoff"],

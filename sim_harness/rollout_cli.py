@@ -53,6 +53,12 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="render size without a service (with one, its model's size is used)",
     )
     r.add_argument("--horizon", type=int, default=10, help="N without a service")
+    r.add_argument(
+        "--rate-hz",
+        type=float,
+        default=10.0,
+        help="control rate without a service (with one, its model's rate)",
+    )
     r.add_argument("--no-images", action="store_true", help="telemetry without camera images")
     r.set_defaults(func=_rollout)
 
@@ -81,7 +87,7 @@ def _rollout(args: argparse.Namespace) -> int:
     if args.scene is not None:
         scene = int(args.scene) if args.scene.isdigit() else args.scene
     connect = split_endpoints(args.connect)
-    size, horizon = (args.image_size, args.image_size), args.horizon
+    size, horizon, rate_hz = (args.image_size, args.image_size), args.horizon, args.rate_hz
     client = None
     if "service" in policies:
         from client.policy_client import PolicyClient, PolicyClientError
@@ -94,11 +100,14 @@ def _rollout(args: argparse.Namespace) -> int:
             raise RuntimeError(f"no inference service answered on {list(connect)}: {e}") from None
         spec = info["spec"]
         size, horizon = (int(spec["height"]), int(spec["width"])), int(spec["action_horizon"])
+        rate_hz = float(spec.get("control_rate_hz", rate_hz))
+    base = GeneratorConfig(seed=args.seed)
     gen = dataclasses.replace(
-        GeneratorConfig(seed=args.seed),
+        base,
         image_height=size[0],
         image_width=size[1],
         action_horizon=horizon,
+        expert=dataclasses.replace(base.expert, control_rate_hz=rate_hz),
     )
     cfg = RolloutConfig(episodes=args.episodes, seed=args.seed, telemetry_images=not args.no_images)
     aborted = 0
@@ -115,39 +124,28 @@ def _rollout(args: argparse.Namespace) -> int:
             while time.monotonic() < deadline and not sum_pub.matching_status.matching:
                 time.sleep(0.05)
 
-            def publish(kind, payload, episode, policy_name):
-                if kind == "step":
-                    step_pub.put(encode_step(payload, run, episode, policy_name))
-                else:
-                    sum_pub.put(encode_summary(payload))
+            shown = ("policy", "episode", "scene", "ticks", "end_reason", "holds_ik", "contacts")
+            harness = Harness(gen, cfg)  # one world per scene, shared by the policies
+            try:
+                for name in policies:
+                    policy = {
+                        "service": lambda: ServicePolicy(client),
+                        "expert": lambda: ExpertPolicy(horizon),
+                        "zero": ZeroPolicy,
+                    }[name]()
 
-            for name in policies:
-                policy = {
-                    "service": lambda: ServicePolicy(client),
-                    "expert": lambda: ExpertPolicy(horizon),
-                    "zero": ZeroPolicy,
-                }[name]()
-                harness = Harness(gen, cfg, lambda k, p, e, n=name: publish(k, p, e, n))
-                for e in range(cfg.episodes):
-                    s = harness.run_episode(policy, e, run=run, scene=scene)
-                    aborted += s["end_reason"].startswith("service_lost")
-                    print(
-                        json.dumps(
-                            {
-                                k: s[k]
-                                for k in (
-                                    "policy",
-                                    "episode",
-                                    "scene",
-                                    "ticks",
-                                    "end_reason",
-                                    "holds_ik",
-                                    "contacts",
-                                )
-                            }
-                        ),
-                        flush=True,
-                    )
+                    def publish(kind, payload, episode, name=name):
+                        if kind == "step":
+                            step_pub.put(encode_step(payload, run, episode, name))
+                        else:
+                            sum_pub.put(encode_summary(payload))
+
+                    harness.publish = publish
+                    for e in range(cfg.episodes):
+                        s = harness.run_episode(policy, e, run=run, scene=scene)
+                        aborted += s["end_reason"].startswith("service_lost")
+                        print(json.dumps({k: s[k] for k in shown}), flush=True)
+            finally:
                 harness.close()
             time.sleep(0.3)  # let the last publications leave before the session closes
     finally:

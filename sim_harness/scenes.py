@@ -121,10 +121,20 @@ class _HeightField:
         for _ in range(p.n_folds):
             c = rng.uniform(-0.5 * half, 0.5 * half, 2)
             theta = rng.uniform(0, np.pi)
-            self.folds.append((c, theta, rng.uniform(6.0, 14.0), rng.uniform(0.009, 0.016),
-                               rng.uniform(0.5, 1.0), rng.uniform(0.004, 0.008)))
-        self.waves = [(rng.normal(0, 25.0, 2), rng.uniform(0, 2 * np.pi), rng.uniform(0.05, 0.15))
-                      for _ in range(4)]
+            self.folds.append(
+                (
+                    c,
+                    theta,
+                    rng.uniform(6.0, 14.0),
+                    rng.uniform(0.009, 0.016),
+                    rng.uniform(0.5, 1.0),
+                    rng.uniform(0.004, 0.008),
+                )
+            )
+        self.waves = [
+            (rng.normal(0, 25.0, 2), rng.uniform(0, 2 * np.pi), rng.uniform(0.05, 0.15))
+            for _ in range(4)
+        ]
         self.dome = rng.uniform(0.8, 2.0)  # [1/m]: curvature of the organ's overall shape
         self.scale, self.offset = 1.0, 0.0
 
@@ -136,8 +146,8 @@ class _HeightField:
             # Signed distance to a gently bent line through c at angle th.
             u = (x - cx) * np.cos(th) + (y - cy) * np.sin(th)
             d = -(x - cx) * np.sin(th) + (y - cy) * np.cos(th) - bend * np.sin(k * u)
-            ridge = np.exp(-((d - 0.7 * w) / w) ** 2)
-            groove = np.exp(-((d + 0.3 * w) / (0.6 * w)) ** 2)
+            ridge = np.exp(-(((d - 0.7 * w) / w) ** 2))
+            groove = np.exp(-(((d + 0.3 * w) / (0.6 * w)) ** 2))
             h = h + a * 0.01 * (ridge - 0.8 * groove)
         for (kx, ky), ph, a in self.waves:
             h = h + a * 0.01 * np.sin(kx * x + ky * y + ph)
@@ -181,8 +191,14 @@ def _draw_vessels(rng: np.random.Generator, img: np.ndarray, n_trees: int) -> No
                 pos = pos + 4.0 * np.array([np.cos(hd), np.sin(hd)])
                 pts.append(pos.copy())
                 if depth < 2 and rng.random() < 0.025:
-                    stack.append((pos.copy(), hd + rng.choice([-1, 1]) * rng.uniform(0.5, 1.1),
-                                  width * 0.65, depth + 1))
+                    stack.append(
+                        (
+                            pos.copy(),
+                            hd + rng.choice([-1, 1]) * rng.uniform(0.5, 1.1),
+                            width * 0.65,
+                            depth + 1,
+                        )
+                    )
                 if not (-20 < pos[0] < n + 20 and -20 < pos[1] < n + 20):
                     break
             line = np.round(np.array(pts) * 4).astype(np.int32)  # 2 fractional bits
@@ -239,15 +255,22 @@ def tissue_mesh(p: TissueParams):
     r = p.resolution
     idx = np.arange(r * r).reshape(r, r)
     a, b, c, d = idx[:-1, :-1], idx[:-1, 1:], idx[1:, :-1], idx[1:, 1:]
-    faces = np.concatenate([np.stack([a, b, d], -1).reshape(-1, 3),
-                            np.stack([a, d, c], -1).reshape(-1, 3)])
+    faces = np.concatenate(
+        [np.stack([a, b, d], -1).reshape(-1, 3), np.stack([a, d, c], -1).reshape(-1, 3)]
+    )
     uv = (verts[:, :2] + p.size_m / 2) / p.size_m
     image = Image.fromarray(tissue_texture(p, height))
     material = trimesh.visual.material.SimpleMaterial(
-        image=image, name="tissue", diffuse=(255, 255, 255, 255), ambient=(255, 255, 255, 255),
-        specular=(40, 40, 40, 255), glossiness=20.0)
-    mesh = trimesh.Trimesh(verts, faces, process=False,
-                           visual=trimesh.visual.TextureVisuals(uv=uv, material=material))
+        image=image,
+        name="tissue",
+        diffuse=(255, 255, 255, 255),
+        ambient=(255, 255, 255, 255),
+        specular=(40, 40, 40, 255),
+        glossiness=20.0,
+    )
+    mesh = trimesh.Trimesh(
+        verts, faces, process=False, visual=trimesh.visual.TextureVisuals(uv=uv, material=material)
+    )
     return mesh, image
 
 
@@ -272,8 +295,14 @@ def _write_obj(mesh, folder: Path, stem: str) -> tuple[Path, Path | None]:
 
     textured = isinstance(mesh.visual, trimesh.visual.TextureVisuals) and mesh.visual.uv is not None
     text, extra = trimesh.exchange.obj.export_obj(
-        mesh, include_normals=True, include_texture=textured, return_texture=True,
-        mtl_name=f"{stem}.mtl", header=None, digits=7)
+        mesh,
+        include_normals=True,
+        include_texture=textured,
+        return_texture=True,
+        mtl_name=f"{stem}.mtl",
+        header=None,
+        digits=7,
+    )
     texture = None
     for name, data in extra.items():
         atomic_write_bytes(folder / name, data)
@@ -291,20 +320,31 @@ def _load_written(folder: Path, stem: str, meta: dict, name: str) -> Scene:
     mesh = trimesh.load(obj, force="mesh", process=False)
     textures = sorted(p for p in folder.iterdir() if p.suffix.lower() in (".png", ".jpg"))
     rgba = tuple(meta.get("base_rgba", UNTEXTURED_RGBA))
-    return Scene(name=name, obj_path=obj, texture_path=textures[0] if textures else None,
-                 mesh=mesh, source=meta, base_rgba=rgba)
+    return Scene(
+        name=name,
+        obj_path=obj,
+        texture_path=textures[0] if textures else None,
+        mesh=mesh,
+        source=meta,
+        base_rgba=rgba,
+    )
 
 
-def builtin_scene(index: int, cache_dir: str | Path = DEFAULT_CACHE,
-                  params: TissueParams | None = None) -> Scene:
+def builtin_scene(
+    index: int, cache_dir: str | Path = DEFAULT_CACHE, params: TissueParams | None = None
+) -> Scene:
     """Built-in scene `index` (0-4), written to cache_dir on first use.
 
     params overrides the recipe (for example another seed); the folder name carries a hash of
     the parameters, so a changed recipe never reuses stale files.
     """
     p = params or builtin_params(index)
-    meta = {"kind": "builtin", "index": index, "params": asdict(p),
-            "generator_version": GENERATOR_VERSION}
+    meta = {
+        "kind": "builtin",
+        "index": index,
+        "params": asdict(p),
+        "generator_version": GENERATOR_VERSION,
+    }
     folder = Path(cache_dir) / f"tissue_{index}_{_digest(meta)}"
     done = folder / "scene.json"
     if not done.exists():
@@ -341,20 +381,30 @@ def user_scene(cfg: UserMeshConfig, cache_dir: str | Path = DEFAULT_CACHE) -> Sc
     if not path.is_file():
         raise SceneError(f"mesh file not found: {path}")
     if path.suffix.lower() not in USER_MESH_SUFFIXES:
-        raise SceneError(f"{path}: unsupported mesh format {path.suffix!r}; use one of "
-                         f"{', '.join(USER_MESH_SUFFIXES)}")
+        raise SceneError(
+            f"{path}: unsupported mesh format {path.suffix!r}; use one of "
+            f"{', '.join(USER_MESH_SUFFIXES)}"
+        )
     content = path.read_bytes()
-    meta = {"kind": "user", "file": str(path.resolve()),
-            "sha256": hashlib.sha256(content).hexdigest(), "config": asdict(cfg),
-            "generator_version": GENERATOR_VERSION}
+    meta = {
+        "kind": "user",
+        "file": str(path.resolve()),
+        "sha256": hashlib.sha256(content).hexdigest(),
+        "config": asdict(cfg),
+        "generator_version": GENERATOR_VERSION,
+    }
     folder = Path(cache_dir) / f"user_{path.stem}_{_digest(meta)}"
     if (folder / "scene.json").exists():
         meta = json.loads((folder / "scene.json").read_text())
         return _load_written(folder, "mesh", meta, name=path.stem)
     try:
-        mesh = trimesh.load(io.BytesIO(content), file_type=path.suffix.lower()[1:],
-                            force="mesh", process=False,
-                            resolver=trimesh.resolvers.FilePathResolver(str(path)))
+        mesh = trimesh.load(
+            io.BytesIO(content),
+            file_type=path.suffix.lower()[1:],
+            force="mesh",
+            process=False,
+            resolver=trimesh.resolvers.FilePathResolver(str(path)),
+        )
     except Exception as e:  # trimesh raises many kinds for a broken file
         raise SceneError(f"{path}: cannot read mesh ({type(e).__name__}: {e})") from e
     if not isinstance(mesh, trimesh.Trimesh):
@@ -377,7 +427,8 @@ def user_scene(cfg: UserMeshConfig, cache_dir: str | Path = DEFAULT_CACHE) -> Sc
         raise SceneError(
             f"{path}: mesh is {size:.4g} m across after scaling by {scale:g}; expected "
             f"{MIN_EXTENT_M}..{MAX_EXTENT_M} m (set the scale, e.g. 0.001 for millimetres, or "
-            "fit_size_m)")
+            "fit_size_m)"
+        )
     if cfg.center:
         lo, hi = mesh.bounds
         mesh.apply_translation([-(lo[0] + hi[0]) / 2, -(lo[1] + hi[1]) / 2, -lo[2]])
@@ -404,13 +455,15 @@ def _simplify(mesh, max_faces: int):
         from scipy.spatial import cKDTree
 
         _, nearest = cKDTree(mesh.vertices).query(simplified.vertices)
-        simplified.visual = trimesh.visual.TextureVisuals(uv=visual.uv[nearest],
-                                                          material=visual.material)
+        simplified.visual = trimesh.visual.TextureVisuals(
+            uv=visual.uv[nearest], material=visual.material
+        )
     return simplified
 
 
-def load_scene(scene: int | str, cache_dir: str | Path = DEFAULT_CACHE,
-               user: UserMeshConfig | None = None) -> Scene:
+def load_scene(
+    scene: int | str, cache_dir: str | Path = DEFAULT_CACHE, user: UserMeshConfig | None = None
+) -> Scene:
     """A built-in scene by index (int or digit string), or a user mesh by path or config."""
     if user is not None:
         return user_scene(user, cache_dir)

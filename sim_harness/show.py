@@ -64,8 +64,9 @@ def clear_view_camera(world: SimWorld, cfg: ShowConfig) -> Camera:
         seen = float(world.render(probe).tissue.mean())
         if seen > best_seen + 0.02:
             best, best_seen = az, seen
-    return world.default_camera(cfg.distance_m, cfg.width, cfg.height, cfg.fov_deg,
-                                azimuth_deg=best)
+    return world.default_camera(
+        cfg.distance_m, cfg.width, cfg.height, cfg.fov_deg, azimuth_deg=best
+    )
 
 
 def save_frame_picture(frame: Frame, out: str | Path, title: str = "") -> Path:
@@ -90,8 +91,10 @@ def save_frame_picture(frame: Frame, out: str | Path, title: str = "") -> Path:
         ax[2].contour(m, levels=[0.5], colors="lime", linewidths=1.0)
     ax[2].set_title(f"target mask ({int(m.sum())} px)")
     K = frame.K
-    fig.suptitle(f"{title}  {frame.rgb.shape[1]}x{frame.rgb.shape[0]}, fx={K[0, 0]:.1f} "
-                 f"fy={K[1, 1]:.1f} cx={K[0, 2]:.1f} cy={K[1, 2]:.1f} px")
+    fig.suptitle(
+        f"{title}  {frame.rgb.shape[1]}x{frame.rgb.shape[0]}, fx={K[0, 0]:.1f} "
+        f"fy={K[1, 1]:.1f} cx={K[0, 2]:.1f} cy={K[1, 2]:.1f} px"
+    )
     for a in ax:
         a.set_xticks([])
         a.set_yticks([])

@@ -89,8 +89,11 @@ def polygon_mask(points_world: np.ndarray, valid: np.ndarray, polygon_xy) -> np.
     """
     import shapely
 
-    poly = polygon_xy if isinstance(polygon_xy, shapely.Geometry) else shapely.Polygon(
-        np.asarray(polygon_xy, np.float64))
+    poly = (
+        polygon_xy
+        if isinstance(polygon_xy, shapely.Geometry)
+        else shapely.Polygon(np.asarray(polygon_xy, np.float64))
+    )
     pts = np.asarray(points_world)
     x, y = pts[..., 0], pts[..., 1]
     x0, y0, x1, y1 = poly.bounds
@@ -102,8 +105,12 @@ def polygon_mask(points_world: np.ndarray, valid: np.ndarray, polygon_xy) -> np.
     return inside.astype(np.uint8)
 
 
-def tip_pose_over_surface(point: np.ndarray, normal: np.ndarray, standoff_m: float = 0.03,
-                          x_hint: np.ndarray = (-1.0, 0.0, 0.0)) -> np.ndarray:
+def tip_pose_over_surface(
+    point: np.ndarray,
+    normal: np.ndarray,
+    standoff_m: float = 0.03,
+    x_hint: np.ndarray = (-1.0, 0.0, 0.0),
+) -> np.ndarray:
     """Probe tip pose perpendicular to the surface: standoff_m along the normal from point, with
     the probe axis (tip z) along the inward normal; tip x is x_hint made perpendicular to the
     axis (so neighbouring poses do not spin about the axis). Vectorised: [..., 3] -> [..., 7].
@@ -131,8 +138,14 @@ def tip_pose_over_surface(point: np.ndarray, normal: np.ndarray, standoff_m: flo
     return matrix_to_pose(T)
 
 
-def random_probe_poses(mesh, n: int, seed: int, standoff_m: tuple[float, float] = (0.01, 0.05),
-                       tilt_deg: float = 15.0, margin_m: float = 0.0) -> np.ndarray:
+def random_probe_poses(
+    mesh,
+    n: int,
+    seed: int,
+    standoff_m: tuple[float, float] = (0.01, 0.05),
+    tilt_deg: float = 15.0,
+    margin_m: float = 0.0,
+) -> np.ndarray:
     """n tip poses [n, 7] over random points of the mesh (uniform by area): the probe axis along
     the inward smooth normal tilted by up to tilt_deg, the tip standoff_m (uniform in the range)
     from the surface, any rotation about the axis. margin_m drops points that close to the x-y

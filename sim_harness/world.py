@@ -76,8 +76,12 @@ class Frame:
         """The policy's observation (contract OBS_KEYS and dtypes): this image and the tip
         pose expressed in this camera's frame (the paper's p_t)."""
         pose = self.camera.pose_in_camera(np.asarray(tip_pose_world, np.float64))
-        return {"rgb": self.rgb, "depth": self.depth, "mask": self.mask,
-                "pose": pose.astype(np.float32)}
+        return {
+            "rgb": self.rgb,
+            "depth": self.depth,
+            "mask": self.mask,
+            "pose": pose.astype(np.float32),
+        }
 
 
 @dataclass
@@ -103,10 +107,10 @@ class SimWorld:
         import pybullet as p
 
         self.config = config or WorldConfig()
-        self.scene = scene if isinstance(scene, Scene) else load_scene(scene,
-                                                                       self.config.cache_dir)
-        urdf = write_urdf(self.config.robot_cache_dir, self.config.robot.probe,
-                          self.config.robot_visual_fraction)
+        self.scene = scene if isinstance(scene, Scene) else load_scene(scene, self.config.cache_dir)
+        urdf = write_urdf(
+            self.config.robot_cache_dir, self.config.robot.probe, self.config.robot_visual_fraction
+        )
         self.kin = Kinematics(self.config.robot, urdf_path=urdf)
         self._p = p
         self.client = p.connect(p.DIRECT)
@@ -129,31 +133,43 @@ class SimWorld:
             raise WorldError(f"renderer must be 'tiny' or 'egl', got {self.config.renderer!r}")
         obj = str(self.scene.obj_path)
         vis = p.createVisualShape(p.GEOM_MESH, fileName=obj, physicsClientId=cid)
-        col = p.createCollisionShape(p.GEOM_MESH, fileName=obj,
-                                     flags=p.GEOM_FORCE_CONCAVE_TRIMESH, physicsClientId=cid)
+        col = p.createCollisionShape(
+            p.GEOM_MESH, fileName=obj, flags=p.GEOM_FORCE_CONCAVE_TRIMESH, physicsClientId=cid
+        )
         if vis < 0 or col < 0:
             raise WorldError(f"pybullet could not load the tissue mesh {obj}")
         self.tissue_id = p.createMultiBody(0, col, vis, physicsClientId=cid)
         self._texture_id = -1
         if self.scene.texture_path is None:
-            p.changeVisualShape(self.tissue_id, -1, rgbaColor=list(self.scene.base_rgba),
-                                physicsClientId=cid)
+            p.changeVisualShape(
+                self.tissue_id, -1, rgbaColor=list(self.scene.base_rgba), physicsClientId=cid
+            )
         else:
             self._texture_id = p.loadTexture(str(self.scene.texture_path), physicsClientId=cid)
-            p.changeVisualShape(self.tissue_id, -1, textureUniqueId=self._texture_id,
-                                physicsClientId=cid)
-        p.setCollisionFilterGroupMask(self.tissue_id, -1, _TISSUE_GROUP, _ROBOT_GROUP,
-                                      physicsClientId=cid)
+            p.changeVisualShape(
+                self.tissue_id, -1, textureUniqueId=self._texture_id, physicsClientId=cid
+            )
+        p.setCollisionFilterGroupMask(
+            self.tissue_id, -1, _TISSUE_GROUP, _ROBOT_GROUP, physicsClientId=cid
+        )
         pos, q_xyzw = pose_to_pos_quat_xyzw(self.kin.T_world_base)
-        self.robot_id = p.loadURDF(str(self.kin.urdf_path), pos.tolist(), q_xyzw.tolist(),
-                                   useFixedBase=True, physicsClientId=cid)
-        names = {p.getJointInfo(self.robot_id, i, physicsClientId=cid)[1].decode(): i
-                 for i in range(p.getNumJoints(self.robot_id, physicsClientId=cid))}
+        self.robot_id = p.loadURDF(
+            str(self.kin.urdf_path),
+            pos.tolist(),
+            q_xyzw.tolist(),
+            useFixedBase=True,
+            physicsClientId=cid,
+        )
+        names = {
+            p.getJointInfo(self.robot_id, i, physicsClientId=cid)[1].decode(): i
+            for i in range(p.getNumJoints(self.robot_id, physicsClientId=cid))
+        }
         self.joint_ids = [names[n] for n in JOINT_NAMES]
         self.tip_link = names["probe_tip_joint"]  # a fixed joint's index is its child link's
         for link in range(-1, p.getNumJoints(self.robot_id, physicsClientId=cid)):
-            p.setCollisionFilterGroupMask(self.robot_id, link, _ROBOT_GROUP, _TISSUE_GROUP,
-                                          physicsClientId=cid)
+            p.setCollisionFilterGroupMask(
+                self.robot_id, link, _ROBOT_GROUP, _TISSUE_GROUP, physicsClientId=cid
+            )
 
     def _load_egl(self) -> None:
         import pkgutil
@@ -161,8 +177,9 @@ class SimWorld:
         egl = pkgutil.get_loader("eglRenderer")
         plugin = -1
         if egl is not None:
-            plugin = self._p.loadPlugin(egl.get_filename(), "_eglRendererPlugin",
-                                        physicsClientId=self.client)
+            plugin = self._p.loadPlugin(
+                egl.get_filename(), "_eglRendererPlugin", physicsClientId=self.client
+            )
         if plugin < 0:
             raise WorldError("EGL renderer not available on this machine; use renderer='tiny'")
 
@@ -197,13 +214,18 @@ class SimWorld:
     def joints(self) -> np.ndarray:
         """Current joint positions [7] (rad)."""
         cid = self._cid()
-        return np.array([s[0] for s in self._p.getJointStates(self.robot_id, self.joint_ids,
-                                                               physicsClientId=cid)])
+        return np.array(
+            [
+                s[0]
+                for s in self._p.getJointStates(self.robot_id, self.joint_ids, physicsClientId=cid)
+            ]
+        )
 
     def link_pose(self, link: int) -> np.ndarray:
         """World pose of a robot link's URDF frame (pybullet's worldLinkFrame)."""
-        s = self._p.getLinkState(self.robot_id, link, computeForwardKinematics=True,
-                                 physicsClientId=self._cid())
+        s = self._p.getLinkState(
+            self.robot_id, link, computeForwardKinematics=True, physicsClientId=self._cid()
+        )
         return pose_from_pos_quat_xyzw(np.array(s[4]), np.array(s[5]))
 
     def tip_pose(self) -> np.ndarray:
@@ -213,8 +235,9 @@ class SimWorld:
     def tissue_distance(self, max_distance_m: float = 0.05) -> float:
         """Smallest distance between any robot link and the tissue [m] (<= 0: contact);
         max_distance_m when nothing is closer than that."""
-        pts = self._p.getClosestPoints(self.robot_id, self.tissue_id, max_distance_m,
-                                       physicsClientId=self._cid())
+        pts = self._p.getClosestPoints(
+            self.robot_id, self.tissue_id, max_distance_m, physicsClientId=self._cid()
+        )
         return min((c[8] for c in pts), default=max_distance_m)
 
     # --- surface queries --------------------------------------------------------------------
@@ -236,8 +259,12 @@ class SimWorld:
         cid = self._cid()
         for s in range(0, n, MAX_RAYS_PER_CALL):
             e = min(s + MAX_RAYS_PER_CALL, n)
-            out = self._p.rayTestBatch(origins[s:e].tolist(), ends[s:e].tolist(),
-                                       collisionFilterMask=_TISSUE_GROUP, physicsClientId=cid)
+            out = self._p.rayTestBatch(
+                origins[s:e].tolist(),
+                ends[s:e].tolist(),
+                collisionFilterMask=_TISSUE_GROUP,
+                physicsClientId=cid,
+            )
             if len(out) != e - s:
                 raise WorldError(f"rayTestBatch returned {len(out)} results for {e - s} rays")
             for i, r in enumerate(out):
@@ -269,8 +296,9 @@ class SimWorld:
         h = self.project_to_surface(xy_world)
         return h.position, h.normal, h.hit
 
-    def standoff(self, tip_pose_world: np.ndarray | None = None, back_m: float = 0.1,
-                 max_m: float = 0.5) -> float:
+    def standoff(
+        self, tip_pose_world: np.ndarray | None = None, back_m: float = 0.1, max_m: float = 0.5
+    ) -> float:
         """Distance from the probe tip to the tissue along the probe axis [m].
 
         Negative when the tip is below the surface (the ray starts back_m behind the tip, so a
@@ -284,8 +312,13 @@ class SimWorld:
 
     # --- rendering --------------------------------------------------------------------------
 
-    def render(self, camera: Camera, polygon_xy=None, lighting: Lighting | None = None,
-               tint_rgb: tuple[float, float, float] | None = None) -> Frame:
+    def render(
+        self,
+        camera: Camera,
+        polygon_xy=None,
+        lighting: Lighting | None = None,
+        tint_rgb: tuple[float, float, float] | None = None,
+    ) -> Frame:
         """Render RGB, depth and the target mask through camera.
 
         polygon_xy: target polygon in world x-y [m] (shapely Polygon or [M, 2]); without it the
@@ -297,18 +330,27 @@ class SimWorld:
             base = (1.0, 1.0, 1.0) if self._texture_id >= 0 else self.scene.base_rgba[:3]
             rgba = [float(t) * b for t, b in zip(tint_rgb, base, strict=True)] + [1.0]
             p.changeVisualShape(self.tissue_id, -1, rgbaColor=rgba, physicsClientId=cid)
-        renderer = (p.ER_BULLET_HARDWARE_OPENGL if self.config.renderer == "egl"
-                    else p.ER_TINY_RENDERER)
+        renderer = (
+            p.ER_BULLET_HARDWARE_OPENGL if self.config.renderer == "egl" else p.ER_TINY_RENDERER
+        )
         _, _, rgba, depth_buf, seg = p.getCameraImage(
-            camera.width, camera.height, camera.view_matrix(),
+            camera.width,
+            camera.height,
+            camera.view_matrix(),
             camera.projection_matrix(self.config.renderer),
-            lightDirection=list(light.direction), lightColor=list(light.color),
-            lightAmbientCoeff=light.ambient, lightDiffuseCoeff=light.diffuse,
-            lightSpecularCoeff=light.specular, shadow=0, renderer=renderer,
-            physicsClientId=cid)
+            lightDirection=list(light.direction),
+            lightColor=list(light.color),
+            lightAmbientCoeff=light.ambient,
+            lightDiffuseCoeff=light.diffuse,
+            lightSpecularCoeff=light.specular,
+            shadow=0,
+            renderer=renderer,
+            physicsClientId=cid,
+        )
         rgb = np.asarray(rgba, np.uint8).reshape(camera.height, camera.width, 4)[..., :3].copy()
         depth = camera.depth_from_buffer(
-            np.asarray(depth_buf, np.float32).reshape(camera.height, camera.width))
+            np.asarray(depth_buf, np.float32).reshape(camera.height, camera.width)
+        )
         seg = np.asarray(seg).reshape(camera.height, camera.width)
         tissue = seg == self.tissue_id
         rgb[seg < 0] = BACKGROUND_RGB  # nothing there: dark, as beyond a laparoscope's light
@@ -318,9 +360,15 @@ class SimWorld:
             mask = polygon_mask(camera.back_project(depth), tissue & (depth > 0), polygon_xy)
         return Frame(rgb=rgb, depth=depth, mask=mask, tissue=tissue, camera=camera)
 
-    def default_camera(self, distance_m: float = 0.18, width: int = 128, height: int = 128,
-                       fov_deg: float = 60.0, tilt_deg: float = 35.0,
-                       azimuth_deg: float = 75.0) -> Camera:
+    def default_camera(
+        self,
+        distance_m: float = 0.18,
+        width: int = 128,
+        height: int = 128,
+        fov_deg: float = 60.0,
+        tilt_deg: float = 35.0,
+        azimuth_deg: float = 75.0,
+    ) -> Camera:
         """A camera looking at the scene centre from distance_m, tilted tilt_deg from vertical,
         horizon level. azimuth_deg: where the camera stands around the target, measured about
         world z from the direction pointing away from the robot base (0: facing the robot,
@@ -332,10 +380,12 @@ class SimWorld:
         away = target[:2] - base[:2]
         a = np.arctan2(away[1], away[0]) + np.radians(azimuth_deg)
         tilt = np.radians(tilt_deg)
-        eye = target + distance_m * np.array([np.sin(tilt) * np.cos(a),
-                                              np.sin(tilt) * np.sin(a), np.cos(tilt)])
-        return Camera.look_at(eye, target, up=(0.0, 0.0, 1.0), fov_deg=fov_deg, width=width,
-                              height=height)
+        eye = target + distance_m * np.array(
+            [np.sin(tilt) * np.cos(a), np.sin(tilt) * np.sin(a), np.cos(tilt)]
+        )
+        return Camera.look_at(
+            eye, target, up=(0.0, 0.0, 1.0), fov_deg=fov_deg, width=width, height=height
+        )
 
     @property
     def urdf_path(self) -> Path:

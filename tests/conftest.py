@@ -17,12 +17,14 @@ torch.set_num_threads(1)
 @pytest.fixture(scope="session")
 def small_h5(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """12 demonstrations x 20 frames at 32x32 (6/2/4 split)."""
-    return write_synthetic(tmp_path_factory.mktemp("data") / "small.h5", n_demos=12, steps=20,
-                           size=32, seed=1)
+    return write_synthetic(
+        tmp_path_factory.mktemp("data") / "small.h5", n_demos=12, steps=20, size=32, seed=1
+    )
 
 
 @pytest.fixture(scope="session")
 def learn_h5(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """40 demonstrations x 20 frames at 32x32: enough for the tiny config to learn."""
-    return write_synthetic(tmp_path_factory.mktemp("data") / "learn.h5", n_demos=40, steps=20,
-                           size=32, seed=2)
+    return write_synthetic(
+        tmp_path_factory.mktemp("data") / "learn.h5", n_demos=40, steps=20, size=32, seed=2
+    )

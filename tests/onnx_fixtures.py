@@ -65,12 +65,12 @@ def build_policy_model(
     names = dict(zip(("rgb", "depth", "mask", "pose"), input_names, strict=True))
     dtypes = {"rgb": np.uint8, "depth": depth_dtype, "mask": np.uint8, "pose": np.float32}
     shapes = {
-        "rgb": ["batch", h, w, 3], "depth": ["batch", h, w], "mask": ["batch", h, w],
+        "rgb": ["batch", h, w, 3],
+        "depth": ["batch", h, w],
+        "mask": ["batch", h, w],
         "pose": ["batch", 7],
     }
-    inputs = [
-        helper.make_tensor_value_info(names[k], _ELEM[dtypes[k]], shapes[k]) for k in shapes
-    ]
+    inputs = [helper.make_tensor_value_info(names[k], _ELEM[dtypes[k]], shapes[k]) for k in shapes]
     outputs = [
         helper.make_tensor_value_info("delta", TensorProto.FLOAT, ["batch", 7]),
         helper.make_tensor_value_info("std", TensorProto.FLOAT, ["batch", 7]),
@@ -104,12 +104,15 @@ def build_policy_model(
     if extra_ops:
         # A cost-only branch: k dense 256x256 layers whose result is multiplied by zero, so the
         # outputs stay equal to reference_outputs while each call does measurable work.
-        inits.append(numpy_helper.from_array(
-            (_RNG.normal(0, 0.05, (7, 256))).astype(np.float32), "Wx_in"))
-        inits.append(numpy_helper.from_array(
-            (_RNG.normal(0, 0.05, (256, 256))).astype(np.float32), "Wx"))
-        inits.append(numpy_helper.from_array(
-            (_RNG.normal(0, 0.05, (256, 7))).astype(np.float32), "Wx_out"))
+        inits.append(
+            numpy_helper.from_array((_RNG.normal(0, 0.05, (7, 256))).astype(np.float32), "Wx_in")
+        )
+        inits.append(
+            numpy_helper.from_array((_RNG.normal(0, 0.05, (256, 256))).astype(np.float32), "Wx")
+        )
+        inits.append(
+            numpy_helper.from_array((_RNG.normal(0, 0.05, (256, 7))).astype(np.float32), "Wx_out")
+        )
         inits.append(numpy_helper.from_array(np.zeros(1, np.float32), "zero"))
         nodes.append(helper.make_node("MatMul", [names["pose"], "Wx_in"], ["x0"]))
         x = "x0"
@@ -123,17 +126,25 @@ def build_policy_model(
         acc = "acc_x"
     if conv_layers:
         c = 32
-        inits.append(numpy_helper.from_array(
-            _RNG.normal(0, 0.1, (c, 3, 3, 3)).astype(np.float32), "conv_stem"))
-        inits.append(numpy_helper.from_array(
-            _RNG.normal(0, 0.05, (c, c, 3, 3)).astype(np.float32), "conv_w"))
-        inits.append(numpy_helper.from_array(
-            _RNG.normal(0, 0.05, (c, 7)).astype(np.float32), "conv_out"))
+        inits.append(
+            numpy_helper.from_array(
+                _RNG.normal(0, 0.1, (c, 3, 3, 3)).astype(np.float32), "conv_stem"
+            )
+        )
+        inits.append(
+            numpy_helper.from_array(_RNG.normal(0, 0.05, (c, c, 3, 3)).astype(np.float32), "conv_w")
+        )
+        inits.append(
+            numpy_helper.from_array(_RNG.normal(0, 0.05, (c, 7)).astype(np.float32), "conv_out")
+        )
         inits.append(numpy_helper.from_array(np.zeros(1, np.float32), "conv_zero"))
         nodes.append(helper.make_node("Cast", [names["rgb"]], ["cnn_f"], to=TensorProto.FLOAT))
         nodes.append(helper.make_node("Transpose", ["cnn_f"], ["cnn_nchw"], perm=[0, 3, 1, 2]))
-        nodes.append(helper.make_node("Conv", ["cnn_nchw", "conv_stem"], ["c0"],
-                                      strides=[2, 2], pads=[1, 1, 1, 1]))
+        nodes.append(
+            helper.make_node(
+                "Conv", ["cnn_nchw", "conv_stem"], ["c0"], strides=[2, 2], pads=[1, 1, 1, 1]
+            )
+        )
         x = "c0"
         for i in range(conv_layers):
             nodes.append(helper.make_node("Conv", [x, "conv_w"], [f"cc{i}"], pads=[1, 1, 1, 1]))
@@ -152,12 +163,16 @@ def build_policy_model(
     graph = helper.make_graph(nodes, "gammapilot_fixture", inputs, outputs, inits)
     model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
     model.ir_version = 8
-    meta = metadata if metadata is not None else {
-        "gammapilot.spec": spec.to_json(),
-        "gammapilot.model_version": model_version,
-        "gammapilot.package_version": "0.1.0",
-        "gammapilot.config": json.dumps({"fixture": True}),
-    }
+    meta = (
+        metadata
+        if metadata is not None
+        else {
+            "gammapilot.spec": spec.to_json(),
+            "gammapilot.model_version": model_version,
+            "gammapilot.package_version": "0.1.0",
+            "gammapilot.config": json.dumps({"fixture": True}),
+        }
+    )
     for k, v in meta.items():
         entry = model.metadata_props.add()
         entry.key, entry.value = k, v

@@ -48,19 +48,36 @@ def rss_mb(pid: int) -> float:
 
 
 def serve_command(model: Path, port: int, *extra: str) -> list[str]:
-    return [sys.executable, "-m", "gammapilot", "serve", "--model", str(model),
-            "--listen", endpoint(port), "--metrics-port", "0", *extra]
+    return [
+        sys.executable,
+        "-m",
+        "gammapilot",
+        "serve",
+        "--model",
+        str(model),
+        "--listen",
+        endpoint(port),
+        "--metrics-port",
+        "0",
+        *extra,
+    ]
 
 
 @contextlib.contextmanager
-def serve_process(model: Path, port: int, *extra: str, ready_timeout_s: float = 30.0
-                  ) -> Iterator[subprocess.Popen]:
+def serve_process(
+    model: Path, port: int, *extra: str, ready_timeout_s: float = 30.0
+) -> Iterator[subprocess.Popen]:
     """`gammapilot serve` in a subprocess, ready (answers info) when entered; stopped on exit."""
     from service.health import HealthCheckError, fetch_card
 
-    proc = subprocess.Popen(serve_command(model, port, *extra), cwd=REPO,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            env={**os.environ, "PYTHONUNBUFFERED": "1"})
+    proc = subprocess.Popen(
+        serve_command(model, port, *extra),
+        cwd=REPO,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        env={**os.environ, "PYTHONUNBUFFERED": "1"},
+    )
     try:
         deadline = time.monotonic() + ready_timeout_s
         while True:

@@ -83,17 +83,20 @@ def write_synthetic(
             obs = g.create_group("obs")
             chunk = (1, size, size)
             obs.create_dataset("rgb", data=rgb, chunks=(1, size, size, 3), compression=compression)
-            obs.create_dataset("depth", data=depth.astype(np.float32), chunks=chunk,
-                               compression=compression)
-            obs.create_dataset("mask", data=mask.astype(np.uint8), chunks=chunk,
-                               compression=compression)
+            obs.create_dataset(
+                "depth", data=depth.astype(np.float32), chunks=chunk, compression=compression
+            )
+            obs.create_dataset(
+                "mask", data=mask.astype(np.uint8), chunks=chunk, compression=compression
+            )
             obs.create_dataset("pose", data=pose.astype(np.float32))
             obs.create_dataset("pose_world", data=pose.copy())
             obs.create_dataset("joints", data=rng.normal(0, 0.5, (steps, 7)))
             obs.create_dataset("time", data=t / 10.0)
             act = g.create_dataset(
-                "actions", data=n_step_delta(pose.astype(np.float32), action_horizon)
-                .astype(np.float32))
+                "actions",
+                data=n_step_delta(pose.astype(np.float32), action_horizon).astype(np.float32),
+            )
             act.attrs["action_horizon"] = action_horizon
             g.create_dataset("camera/K", data=K)
             g.create_dataset("camera/T_world_cam", data=T_world_cam)

@@ -43,6 +43,7 @@ class Recorder:
 def collect(results, i):
     def done(delta, std, error, batch_size):
         results[i] = (delta, std, error, batch_size)
+
     return done
 
 

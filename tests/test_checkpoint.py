@@ -27,14 +27,16 @@ def test_optimizer_state_round_trips_through_flat_tensors():
         net(torch.randn(4, 3)).sum().backward()
         opt.step()
     tensors, groups = optimizer_to_flat(opt)
-    assert set(tensors) == {f"state.{i}.{k}" for i in (0, 1)
-                            for k in ("step", "exp_avg", "exp_avg_sq")}
+    assert set(tensors) == {
+        f"state.{i}.{k}" for i in (0, 1) for k in ("step", "exp_avg", "exp_avg_sq")
+    }
     json.dumps(groups)  # JSON-able
     opt2 = torch.optim.AdamW(net.parameters(), lr=5.0)
     optimizer_from_flat(opt2, tensors, groups)
     assert opt2.param_groups[0]["lr"] == 1e-2
-    torch.testing.assert_close(opt2.state_dict()["state"][0]["exp_avg"],
-                               opt.state_dict()["state"][0]["exp_avg"])
+    torch.testing.assert_close(
+        opt2.state_dict()["state"][0]["exp_avg"], opt.state_dict()["state"][0]["exp_avg"]
+    )
 
 
 def test_checkpoint_holds_no_pickle_and_reloads_the_same_model(small_h5, tmp_path):
@@ -43,7 +45,10 @@ def test_checkpoint_holds_no_pickle_and_reloads_the_same_model(small_h5, tmp_pat
     train(small_h5, tmp_path / "run", cfg, device="cpu", progress=False)
     ck = resolve(tmp_path / "run")
     assert sorted(p.name for p in ck.iterdir()) == [
-        "model.safetensors", "optimizer.safetensors", "state.json"]
+        "model.safetensors",
+        "optimizer.safetensors",
+        "state.json",
+    ]
     model, state = load_policy(ck)
     assert state["epoch"] == 1 and state["config"]["name"] == "tiny"
     assert state["normalization"]["action_std"] == pytest.approx(model.action_std.tolist())

@@ -52,8 +52,9 @@ def test_normalisation_is_fitted_on_the_training_split_only(small_h5):
     stats = fit_normalization(train)
     img = train.image.double()
     np.testing.assert_allclose(stats["image_mean"], img.mean(dim=(0, 2, 3)).numpy(), rtol=1e-5)
-    np.testing.assert_allclose(stats["action_std"][:2], train.action[:, :2].std(0, unbiased=False)
-                               .numpy(), rtol=1e-5)
+    np.testing.assert_allclose(
+        stats["action_std"][:2], train.action[:, :2].std(0, unbiased=False).numpy(), rtol=1e-5
+    )
     assert stats["pose_std"][2] == pytest.approx(1e-3)  # constant z: floored, not zero
     with pytest.raises(ValueError, match="training split"):
         fit_normalization(read_split(small_h5, "valid", 10, (32, 32)))

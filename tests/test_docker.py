@@ -43,8 +43,9 @@ def docker_env() -> tuple[dict[str, str], str]:
 
 
 def docker(env, *args, timeout=120, check=True) -> subprocess.CompletedProcess:
-    proc = subprocess.run(["docker", *args], env=env, capture_output=True, text=True,
-                          timeout=timeout)
+    proc = subprocess.run(
+        ["docker", *args], env=env, capture_output=True, text=True, timeout=timeout
+    )
     if check and proc.returncode != 0:
         raise AssertionError(f"docker {' '.join(args[:3])} failed: {proc.stderr[-2000:]}")
     return proc
@@ -53,8 +54,11 @@ def docker(env, *args, timeout=120, check=True) -> subprocess.CompletedProcess:
 @pytest.fixture(scope="module")
 def engine():
     env, base = docker_env()
-    ok = shutil.which("docker") is not None and subprocess.run(
-        ["docker", "info"], env=env, capture_output=True, timeout=30).returncode == 0
+    ok = (
+        shutil.which("docker") is not None
+        and subprocess.run(["docker", "info"], env=env, capture_output=True, timeout=30).returncode
+        == 0
+    )
     if not ok:
         if os.environ.get("CI"):
             pytest.fail("no Docker engine answers (CI is set; .ci/setup-docker.sh should make one)")
@@ -66,10 +70,25 @@ def engine():
 def image(engine, tmp_path_factory):
     env, base = engine
     ctx = tmp_path_factory.mktemp("ctx")
-    subprocess.run([str(REPO / "docker" / "build-wheelhouse.sh"), str(ctx / "wheelhouse")],
-                   check=True, capture_output=True, timeout=300)
-    docker(env, "build", "-q", "-f", str(REPO / "docker" / "Dockerfile.service"),
-           "--build-arg", f"BASE_IMAGE={base}", "-t", IMAGE, str(ctx), timeout=600)
+    subprocess.run(
+        [str(REPO / "docker" / "build-wheelhouse.sh"), str(ctx / "wheelhouse")],
+        check=True,
+        capture_output=True,
+        timeout=300,
+    )
+    docker(
+        env,
+        "build",
+        "-q",
+        "-f",
+        str(REPO / "docker" / "Dockerfile.service"),
+        "--build-arg",
+        f"BASE_IMAGE={base}",
+        "-t",
+        IMAGE,
+        str(ctx),
+        timeout=600,
+    )
     return IMAGE
 
 
@@ -83,11 +102,32 @@ def container(engine, image, tmp_path):
     port, mport = free_port(), free_port()
     name = f"gammapilot-test-{port}"
     health = f"gammapilot health --quiet --connect {endpoint(port)} --timeout 2"
-    docker(env, "run", "-d", "--name", name, "--network", "host",
-           "-v", f"{models}:/models:ro", "--health-cmd", health, "--health-interval", "1s",
-           "--health-retries", "3", "--health-start-period", "30s", image,
-           "--model", "/models/policy.onnx", "--listen", endpoint(port),
-           "--metrics-port", str(mport))
+    docker(
+        env,
+        "run",
+        "-d",
+        "--name",
+        name,
+        "--network",
+        "host",
+        "-v",
+        f"{models}:/models:ro",
+        "--health-cmd",
+        health,
+        "--health-interval",
+        "1s",
+        "--health-retries",
+        "3",
+        "--health-start-period",
+        "30s",
+        image,
+        "--model",
+        "/models/policy.onnx",
+        "--listen",
+        endpoint(port),
+        "--metrics-port",
+        str(mport),
+    )
     try:
         yield name, port, mport
     finally:
@@ -119,14 +159,22 @@ def test_container_serves_good_and_bad_requests_and_is_healthy(engine, container
             break
         time.sleep(0.5)
     assert status == "healthy"
-    assert docker(env, "exec", name, "gammapilot", "health", "--connect",
-                  endpoint(port)).returncode == 0
+    assert (
+        docker(env, "exec", name, "gammapilot", "health", "--connect", endpoint(port)).returncode
+        == 0
+    )
     assert docker(env, "exec", name, "id", "-u").stdout.strip() != "0"
     probe = "import importlib.util as u; print(u.find_spec('torch'), u.find_spec('client'))"
     assert docker(env, "exec", name, "python", "-c", probe).stdout.split() == ["None", "None"]
-    metrics = docker(env, "exec", name, "python", "-c",
-                     f"import urllib.request as r; print(r.urlopen("
-                     f"'http://127.0.0.1:{mport}/metrics').read().decode())").stdout
+    metrics = docker(
+        env,
+        "exec",
+        name,
+        "python",
+        "-c",
+        f"import urllib.request as r; print(r.urlopen("
+        f"'http://127.0.0.1:{mport}/metrics').read().decode())",
+    ).stdout
     assert 'gammapilot_requests_total{status="ok"} 2.0' in metrics
     assert 'gammapilot_requests_total{status="bad_shape"} 1.0' in metrics
 
@@ -141,9 +189,22 @@ def test_container_with_a_missing_model_exits_nonzero_with_one_line(engine, imag
     env, _ = engine
     empty = tmp_path / "empty"
     empty.mkdir(mode=0o755)
-    proc = docker(env, "run", "--rm", "--network", "host", "-v", f"{empty}:/models:ro", image,
-                  "--model", "/models/policy.onnx", "--metrics-port", "0",
-                  check=False, timeout=120)
+    proc = docker(
+        env,
+        "run",
+        "--rm",
+        "--network",
+        "host",
+        "-v",
+        f"{empty}:/models:ro",
+        image,
+        "--model",
+        "/models/policy.onnx",
+        "--metrics-port",
+        "0",
+        check=False,
+        timeout=120,
+    )
     assert proc.returncode == 1
     lines = [line for line in proc.stderr.splitlines() if line.strip()]
     assert lines == ["gammapilot serve: error: model file /models/policy.onnx does not exist"]

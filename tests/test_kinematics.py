@@ -29,8 +29,9 @@ def test_pinocchio_fk_matches_pybullet_over_1000_random_configurations(kin):
         from contract.pose import pose_to_pos_quat_xyzw
 
         pos, q_xyzw = pose_to_pos_quat_xyzw(k.T_world_base)
-        rid = p.loadURDF(str(k.urdf_path), pos.tolist(), q_xyzw.tolist(), useFixedBase=True,
-                         physicsClientId=cid)
+        rid = p.loadURDF(
+            str(k.urdf_path), pos.tolist(), q_xyzw.tolist(), useFixedBase=True, physicsClientId=cid
+        )
         tip = p.getNumJoints(rid, physicsClientId=cid) - 1
         assert p.getJointInfo(rid, tip, physicsClientId=cid)[12].decode() == "probe_tip"
         qs = k.random_configurations(1000, np.random.default_rng(0))
@@ -136,7 +137,8 @@ def test_limit_step_respects_velocity_limits(kin):
     q1 = HOME_Q + 1.0
     q = kin.limit_step(HOME_Q, q1, dt_s=0.1)
     assert np.all(np.abs(q - HOME_Q) <= kin.v_max * 0.1 + 1e-12)
-    assert np.allclose((q - HOME_Q) / np.linalg.norm(q - HOME_Q), (q1 - HOME_Q) / np.linalg.norm(
-        q1 - HOME_Q))
+    assert np.allclose(
+        (q - HOME_Q) / np.linalg.norm(q - HOME_Q), (q1 - HOME_Q) / np.linalg.norm(q1 - HOME_Q)
+    )
     small = HOME_Q + 0.01
     assert np.allclose(kin.limit_step(HOME_Q, small, 0.1), small)

@@ -33,7 +33,7 @@ def steps_along(xs, y, standoff=0.03, tilt=0.0, pred=None, contact=False):
                 "standoff_m": np.array([standoff]),
                 "tilt_rad": np.array([tilt]),
                 "hit_xy": np.array([x, y]),
-                "flags": np.array([0, 0, int(contact), 0, 0, 0], np.uint8),
+                "flags": np.array([0, 0, 0, int(contact), 0, 0, 0], np.uint8),
             }
         )
     return out
@@ -116,3 +116,11 @@ def test_policy_rows_order_and_units():
 def test_coverage_and_path_helpers():
     assert coverage(SQUARE, Polygon(SQUARE)) == pytest.approx(1.0)
     assert path_length_m(np.array([[0, 0], [0.03, 0.04], [np.nan, 0]])) == pytest.approx(0.05)
+
+
+def test_an_episode_that_runs_into_the_time_limit_is_not_a_success():
+    m = episode_metrics(
+        steps_along(np.linspace(0, 0.04, 41), 0.02),
+        summary(end_reason="time_limit", duration_s=8.2),
+    )
+    assert m["coverage_vs_expert"] == pytest.approx(1.0, abs=0.01) and not m["success"]

@@ -73,7 +73,8 @@ def test_model_without_spec_metadata_is_refused(tmp_path):
 
 
 def test_missing_version_falls_back_to_the_file_hash(tmp_path):
-    p = write_policy_model(tmp_path / "m.onnx",
-                           metadata={"gammapilot.spec": PolicySpec().to_json()})
+    p = write_policy_model(
+        tmp_path / "m.onnx", metadata={"gammapilot.spec": PolicySpec().to_json()}
+    )
     version = PolicyModel(p).model_version
     assert len(version) == 12 and int(version, 16) >= 0

@@ -56,24 +56,32 @@ def test_loss_is_the_configured_weighted_sum():
 
 def test_predict_denormalises_with_the_stored_statistics():
     m = tiny_model().eval()
-    stats = {"image_mean": np.full(5, 10.0), "image_std": np.full(5, 2.0),
-             "pose_mean": np.zeros(7), "pose_std": np.ones(7),
-             "action_mean": np.arange(7) * 0.01, "action_std": np.full(7, 0.5)}
+    stats = {
+        "image_mean": np.full(5, 10.0),
+        "image_std": np.full(5, 2.0),
+        "pose_mean": np.zeros(7),
+        "pose_std": np.ones(7),
+        "action_mean": np.arange(7) * 0.01,
+        "action_std": np.full(7, 0.5),
+    }
     m.set_normalization(stats)
     for head in (m.translation_head[-1], m.rotation_head[-1]):
         torch.nn.init.zeros_(head.weight)
         torch.nn.init.zeros_(head.bias)
     delta, std = m.predict(batch()["image"], batch()["pose"])
-    np.testing.assert_allclose(delta.detach().numpy(), np.tile(stats["action_mean"], (4, 1)),
-                               atol=1e-7)
+    np.testing.assert_allclose(
+        delta.detach().numpy(), np.tile(stats["action_mean"], (4, 1)), atol=1e-7
+    )
     np.testing.assert_allclose(std.detach().numpy(), 0.5, atol=1e-7)  # exp(0) * action_std
     assert "action_mean" in m.state_dict()
 
 
 def test_bad_normalisation_is_refused():
     m = tiny_model()
-    good = {k: np.ones(5 if k.startswith("image") else 7) for k in
-            ("image_mean", "image_std", "pose_mean", "pose_std", "action_mean", "action_std")}
+    good = {
+        k: np.ones(5 if k.startswith("image") else 7)
+        for k in ("image_mean", "image_std", "pose_mean", "pose_std", "action_mean", "action_std")
+    }
     with pytest.raises(ValueError, match="must be > 0"):
         m.set_normalization({**good, "pose_std": np.zeros(7)})
     with pytest.raises(ValueError, match="expected shape"):
@@ -89,10 +97,14 @@ def test_decoder_uses_grouped_1d_convolutions_and_two_heads():
 
 
 def test_scale_factor_widens_the_head():
-    small = GammaPolicy(GammaPolicyConfig(input_height=32, input_width=32,
-                                          encoder_width_mult=0.125))
-    big = GammaPolicy(GammaPolicyConfig(input_height=32, input_width=32,
-                                        encoder_width_mult=0.125, decoder_scale=4.0))
+    small = GammaPolicy(
+        GammaPolicyConfig(input_height=32, input_width=32, encoder_width_mult=0.125)
+    )
+    big = GammaPolicy(
+        GammaPolicyConfig(
+            input_height=32, input_width=32, encoder_width_mult=0.125, decoder_scale=4.0
+        )
+    )
     assert big.channels == 4 * small.channels
     assert big.pose_encoder[0].out_features == 4 * small.pose_encoder[0].out_features
 
@@ -110,8 +122,12 @@ def test_prepare_image_average_pools_channels_in_rgb_depth_mask_order():
     assert x[0, 3, 0, 0] == pytest.approx(0.075)
     assert x[0, 4, 1, 1] == 1 and x[0, 4, 0, 0] == 0
     with pytest.raises(ValueError, match="integer multiple"):
-        prepare_image(torch.zeros(1, 5, 5, 3, dtype=torch.uint8), torch.zeros(1, 5, 5),
-                      torch.zeros(1, 5, 5, dtype=torch.uint8), (2, 2))
+        prepare_image(
+            torch.zeros(1, 5, 5, 3, dtype=torch.uint8),
+            torch.zeros(1, 5, 5),
+            torch.zeros(1, 5, 5, dtype=torch.uint8),
+            (2, 2),
+        )
 
 
 def test_observation_policy_takes_the_wire_observation():
@@ -119,6 +135,10 @@ def test_observation_policy_takes_the_wire_observation():
     w = ObservationPolicy(m)
     b = 3
     pose = torch.tensor([[0, 0, 0.1, 1, 0, 0, 0.0]] * b)
-    d, s = w(torch.zeros(b, 64, 64, 3, dtype=torch.uint8), torch.full((b, 64, 64), 0.1),
-             torch.zeros(b, 64, 64, dtype=torch.uint8), pose)
+    d, s = w(
+        torch.zeros(b, 64, 64, 3, dtype=torch.uint8),
+        torch.full((b, 64, 64), 0.1),
+        torch.zeros(b, 64, 64, dtype=torch.uint8),
+        pose,
+    )
     assert d.shape == (b, 7) and s.shape == (b, 7) and bool((s > 0).all())

@@ -36,11 +36,19 @@ def test_graph_takes_the_wire_observation_with_a_dynamic_batch(exported):
     assert m.opset_import[0].version >= 18
     onnx.checker.check_model(m, full_check=True)
     elem = onnx.TensorProto
-    want_in = {"rgb": (elem.UINT8, ["batch", 32, 32, 3]), "depth": (elem.FLOAT, ["batch", 32, 32]),
-               "mask": (elem.UINT8, ["batch", 32, 32]), "pose": (elem.FLOAT, ["batch", 7])}
-    got = {i.name: (i.type.tensor_type.elem_type,
-                    [d.dim_param or d.dim_value for d in i.type.tensor_type.shape.dim])
-           for i in m.graph.input}
+    want_in = {
+        "rgb": (elem.UINT8, ["batch", 32, 32, 3]),
+        "depth": (elem.FLOAT, ["batch", 32, 32]),
+        "mask": (elem.UINT8, ["batch", 32, 32]),
+        "pose": (elem.FLOAT, ["batch", 7]),
+    }
+    got = {
+        i.name: (
+            i.type.tensor_type.elem_type,
+            [d.dim_param or d.dim_value for d in i.type.tensor_type.shape.dim],
+        )
+        for i in m.graph.input
+    }
     assert got == want_in
     assert [o.name for o in m.graph.output] == ["delta", "std"]
     sess = ort_session(exported["path"])
@@ -92,5 +100,10 @@ def test_wrong_dtype_is_rejected_by_the_graph(exported, learn_h5):
     obs = read_wire_samples(learn_h5, "test", 2)
     sess = ort_session(exported["path"])
     with pytest.raises(Exception, match=r"(?i)type"):
-        sess.run(None, {**{k: obs[k] for k in ("depth", "mask", "pose")},
-                        "rgb": obs["rgb"].astype(np.float32)})
+        sess.run(
+            None,
+            {
+                **{k: obs[k] for k in ("depth", "mask", "pose")},
+                "rgb": obs["rgb"].astype(np.float32),
+            },
+        )

@@ -27,8 +27,15 @@ def model_path(tmp_path_factory):
 
 
 def service(model_path, port, **kw) -> PolicyService:
-    return PolicyService(ServiceConfig(model=str(model_path), listen=(endpoint(port),),
-                                       metrics_port=0, ort_intra_threads=1, **kw))
+    return PolicyService(
+        ServiceConfig(
+            model=str(model_path),
+            listen=(endpoint(port),),
+            metrics_port=0,
+            ort_intra_threads=1,
+            **kw,
+        )
+    )
 
 
 class SlowService(PolicyService):
@@ -49,8 +56,10 @@ def test_predict_returns_one_action_and_predict_batch_one_per_sample(model_path)
 
 
 def test_predict_refuses_a_batch():
-    with PolicyClient(connect=endpoint(free_port())) as client, \
-            pytest.raises(ValueError, match="predict_batch"):
+    with (
+        PolicyClient(connect=endpoint(free_port())) as client,
+        pytest.raises(ValueError, match="predict_batch"),
+    ):
         client.predict(batch(2))
 
 
@@ -77,8 +86,9 @@ def test_no_service_raises_no_service_error_within_the_timeout():
 
 def test_slow_service_raises_service_timeout_error(model_path):
     port = free_port()
-    svc = SlowService(ServiceConfig(model=str(model_path), listen=(endpoint(port),),
-                                    metrics_port=0))
+    svc = SlowService(
+        ServiceConfig(model=str(model_path), listen=(endpoint(port),), metrics_port=0)
+    )
     with svc, PolicyClient(connect=endpoint(port), timeout_s=0.3) as client:
         client.wait_ready(10)
         t0 = time.monotonic()

@@ -43,8 +43,10 @@ def torchvision_resnet34_shapes() -> dict[str, tuple[int, ...]]:
 
 def fake_imagenet_state() -> dict[str, torch.Tensor]:
     g = torch.Generator().manual_seed(0)
-    return {k: (torch.randn(s, generator=g) if s else torch.tensor(7))
-            for k, s in torchvision_resnet34_shapes().items()}
+    return {
+        k: (torch.randn(s, generator=g) if s else torch.tensor(7))
+        for k, s in torchvision_resnet34_shapes().items()
+    }
 
 
 def test_parameter_names_and_shapes_match_torchvision_resnet34():

@@ -83,14 +83,17 @@ def test_light_visual_meshes_keep_collisions_and_kinematics(tmp_path):
 
     import trimesh
 
-    light, full = write_urdf(tmp_path, visual_face_fraction=0.2), write_urdf(
-        tmp_path, visual_face_fraction=1.0)
+    light, full = (
+        write_urdf(tmp_path, visual_face_fraction=0.2),
+        write_urdf(tmp_path, visual_face_fraction=1.0),
+    )
     files = re.findall(r'filename="([^"]+)"', light.read_text())
     visuals = [f for f in files if f.endswith(".obj")]
     collisions = [f for f in files if f.endswith(".stl")]
     assert len(visuals) == 8 and len(collisions) == 8
-    assert collisions == [f for f in re.findall(r'filename="([^"]+)"', full.read_text())
-                          if f.endswith(".stl")]
+    assert collisions == [
+        f for f in re.findall(r'filename="([^"]+)"', full.read_text()) if f.endswith(".stl")
+    ]
     for v in visuals:
         orig = trimesh.load(pybullet_iiwa_urdf().parent / "meshes" / Path(v).name, force="mesh")
         assert len(trimesh.load(v, force="mesh").faces) <= 0.21 * len(orig.faces) + 100

@@ -97,11 +97,33 @@ class NaNs:
         return np.full(7, np.nan)
 
 
-def test_nan_predictions_hold_position_and_are_counted():
+def test_nan_predictions_hold_position_and_are_counted_but_do_not_stop_the_scan():
     s, steps = run(NaNs(), cfg=RolloutConfig(telemetry_images=False, time_limit_factor=0.2))
-    assert s["holds_nan"] == s["ticks"] and s["end_reason"] == "stopped"
+    assert s["holds_nan"] == s["ticks"] and s["end_reason"] == "time_limit"
     tips = np.stack([x["tip_pose_world"][:3] for x in steps])
     assert np.ptp(tips, axis=0).max() < 1e-6
+
+
+class Recorder:
+    """Records the poses it is shown and never moves."""
+
+    name = "recorder"
+
+    def reset(self, episode):
+        self.poses = []
+
+    def act(self, obs, tip):
+        self.poses.append(obs["pose"].astype(float))
+        return np.zeros(7)
+
+
+def test_observed_pose_follows_the_demonstrations_sign_convention():
+    # The dataset writes the first qw >= 0 and then a sign-continuous sequence; the policy
+    # must see the same convention in the loop, or its dq is added to -q.
+    rec = Recorder()
+    run(rec, episode=1)
+    assert rec.poses[0][3] >= 0
+    assert all(np.dot(a[3:], b[3:]) > 0 for a, b in zip(rec.poses, rec.poses[1:], strict=False))
 
 
 class Vanishing:

@@ -42,7 +42,7 @@ def test_builtin_relief_has_hills_and_folds_beyond_a_smooth_dome(scenes):
         r = (z - A @ np.linalg.lstsq(A, z, rcond=None)[0]).reshape(96, 96)
         assert np.ptp(r) > 0.3 * np.ptp(z), s.name
         interior = (slice(3, -3), slice(3, -3))
-        extrema = ((r == maximum_filter(r, size=7)) | (r == minimum_filter(r, size=7)))
+        extrema = (r == maximum_filter(r, size=7)) | (r == minimum_filter(r, size=7))
         assert extrema[interior].sum() >= 3, s.name
         tilt = np.degrees(np.arccos(np.clip(s.mesh.vertex_normals[:, 2], -1, 1)))
         assert 10.0 < np.percentile(tilt, 95) < 45.0, s.name  # curved, but a probe can follow
@@ -100,8 +100,9 @@ def _bowl(n_sub: int = 3):
 def test_user_mesh_loads_in_each_format_scaled_and_centred(tmp_path, suffix):
     path = tmp_path / f"bowl{suffix}"
     _bowl().export(path)
-    s = user_scene(UserMeshConfig(path=str(path), scale=0.001, offset_m=(0.0, 0.0, 0.01)),
-                   tmp_path / "cache")
+    s = user_scene(
+        UserMeshConfig(path=str(path), scale=0.001, offset_m=(0.0, 0.0, 0.01)), tmp_path / "cache"
+    )
     lo, hi = s.bounds
     assert hi[0] - lo[0] == pytest.approx(0.1, rel=0.01)
     assert (lo[:2] + hi[:2]) / 2 == pytest.approx([0, 0], abs=1e-6)
@@ -112,8 +113,9 @@ def test_user_mesh_loads_in_each_format_scaled_and_centred(tmp_path, suffix):
 def test_user_mesh_fit_size_and_rotation(tmp_path):
     path = tmp_path / "box.stl"
     trimesh.creation.box(extents=(2.0, 1.0, 0.5)).export(path)
-    s = user_scene(UserMeshConfig(path=str(path), fit_size_m=0.15, rotate_deg=(0, 0, 90)),
-                   tmp_path / "c")
+    s = user_scene(
+        UserMeshConfig(path=str(path), fit_size_m=0.15, rotate_deg=(0, 0, 90)), tmp_path / "c"
+    )
     ext = np.ptp(s.mesh.vertices, axis=0)
     assert ext == pytest.approx([0.075, 0.15, 0.0375], rel=1e-6)
 

@@ -26,8 +26,7 @@ def model_path(tmp_path_factory):
 
 def config(model_path, port, **kw) -> ServiceConfig:
     kw.setdefault("metrics_port", 0)
-    return ServiceConfig(model=str(model_path), listen=(endpoint(port),),
-                         ort_intra_threads=1, **kw)
+    return ServiceConfig(model=str(model_path), listen=(endpoint(port),), ort_intra_threads=1, **kw)
 
 
 class SlowService(PolicyService):
@@ -43,8 +42,10 @@ class SlowService(PolicyService):
 @pytest.fixture(scope="module")
 def running(model_path):
     port = free_port()
-    with PolicyService(config(model_path, port, metrics_port=free_port())) as svc, \
-            PolicyClient(connect=endpoint(port), timeout_s=3.0) as client:
+    with (
+        PolicyService(config(model_path, port, metrics_port=free_port())) as svc,
+        PolicyClient(connect=endpoint(port), timeout_s=3.0) as client,
+    ):
         client.wait_ready(10)
         yield svc, client
 
@@ -52,8 +53,9 @@ def running(model_path):
 def raw_request(obs: dict, metadata: dict | None = None) -> bytes:
     meta = {"protocol": "1", "kind": "request", "request_id": "r1"}
     meta.update(metadata or {})
-    return safetensors.numpy.save({k: np.ascontiguousarray(v) for k, v in obs.items()},
-                                  metadata=meta)
+    return safetensors.numpy.save(
+        {k: np.ascontiguousarray(v) for k, v in obs.items()}, metadata=meta
+    )
 
 
 def test_prediction_equals_the_model_output(running):
@@ -96,23 +98,46 @@ BAD_REQUESTS = {
     "empty payload": (b"", "malformed", ""),
     "json instead of safetensors": (b'{"rgb": [1, 2, 3]}', "malformed", ""),
     "protocol version 2": (raw_request(batch(1), {"protocol": "2"}), "bad_version", "protocol"),
-    "a response sent as request": (raw_request(batch(1), {"kind": "response"}), "malformed",
-                                   "kind"),
-    "missing mask": (raw_request({k: v for k, v in batch(1).items() if k != "mask"}),
-                     "missing_field", "mask"),
-    "extra tensor": (raw_request({**batch(1), "lidar": np.zeros(3, np.float32)}),
-                     "unknown_field", "lidar"),
-    "depth as float64": (raw_request(_obs_with("depth", np.zeros((1, 128, 128)))),
-                         "bad_dtype", "depth"),
-    "rgb of another size": (raw_request(_obs_with("rgb", np.zeros((1, 64, 64, 3), np.uint8))),
-                            "bad_shape", "rgb"),
-    "NaN in pose": (raw_request(_obs_with("pose", np.full((1, 7), np.nan, np.float32))),
-                    "non_finite", "pose"),
-    "mask value 7": (raw_request(_obs_with("mask", np.full((1, 128, 128), 7, np.uint8))),
-                     "bad_value", "mask"),
-    "depth in millimetres": (raw_request(_obs_with("depth", np.full((1, 128, 128), 100.0,
-                                                                    np.float32))),
-                             "bad_value", "depth"),
+    "a response sent as request": (
+        raw_request(batch(1), {"kind": "response"}),
+        "malformed",
+        "kind",
+    ),
+    "missing mask": (
+        raw_request({k: v for k, v in batch(1).items() if k != "mask"}),
+        "missing_field",
+        "mask",
+    ),
+    "extra tensor": (
+        raw_request({**batch(1), "lidar": np.zeros(3, np.float32)}),
+        "unknown_field",
+        "lidar",
+    ),
+    "depth as float64": (
+        raw_request(_obs_with("depth", np.zeros((1, 128, 128)))),
+        "bad_dtype",
+        "depth",
+    ),
+    "rgb of another size": (
+        raw_request(_obs_with("rgb", np.zeros((1, 64, 64, 3), np.uint8))),
+        "bad_shape",
+        "rgb",
+    ),
+    "NaN in pose": (
+        raw_request(_obs_with("pose", np.full((1, 7), np.nan, np.float32))),
+        "non_finite",
+        "pose",
+    ),
+    "mask value 7": (
+        raw_request(_obs_with("mask", np.full((1, 128, 128), 7, np.uint8))),
+        "bad_value",
+        "mask",
+    ),
+    "depth in millimetres": (
+        raw_request(_obs_with("depth", np.full((1, 128, 128), 100.0, np.float32))),
+        "bad_value",
+        "depth",
+    ),
 }
 
 
@@ -130,8 +155,10 @@ def test_bad_request_gets_a_structured_error_naming_the_field(running, case):
 
 def test_oversized_payload_is_refused_as_too_large(model_path):
     port = free_port()
-    with PolicyService(config(model_path, port, max_request_bytes=100_000)), \
-            PolicyClient(connect=endpoint(port), timeout_s=3.0) as client:
+    with (
+        PolicyService(config(model_path, port, max_request_bytes=100_000)),
+        PolicyClient(connect=endpoint(port), timeout_s=3.0) as client,
+    ):
         client.wait_ready(10)
         with pytest.raises(ServerError) as info:
             client.send_raw(encode_request(batch(1)))  # ~131 kB
@@ -184,14 +211,17 @@ def test_concurrent_requests_are_micro_batched(model_path):
         assert len(preds) == 9 and counts["samples"] == 9
         assert counts["batches"] < 9  # requests that queued behind the first shared a call
         for i, pred in preds.items():
-            np.testing.assert_allclose(pred.delta, reference_outputs(observation(seed=i))[0][0],
-                                       atol=1e-6)
+            np.testing.assert_allclose(
+                pred.delta, reference_outputs(observation(seed=i))[0][0], atol=1e-6
+            )
 
 
 def test_metrics_endpoint_counts_requests_by_status(model_path):
     port, mport = free_port(), free_port()
-    with PolicyService(config(model_path, port, metrics_port=mport)), \
-            PolicyClient(connect=endpoint(port), timeout_s=3.0) as client:
+    with (
+        PolicyService(config(model_path, port, metrics_port=mport)),
+        PolicyClient(connect=endpoint(port), timeout_s=3.0) as client,
+    ):
         client.wait_ready(10)
         for _ in range(3):
             client.predict(observation())
@@ -213,9 +243,16 @@ def test_two_replicas_share_a_namespace_and_either_serves(model_path):
     p1, p2 = free_port(), free_port()
     a = PolicyService(config(model_path, p1, instance="replica-a")).start()
     # replica b joins the network through a; the client knows both endpoints
-    b = PolicyService(ServiceConfig(model=str(model_path), listen=(endpoint(p2),),
-                                    connect=(endpoint(p1),), instance="replica-b",
-                                    metrics_port=0, ort_intra_threads=1)).start()
+    b = PolicyService(
+        ServiceConfig(
+            model=str(model_path),
+            listen=(endpoint(p2),),
+            connect=(endpoint(p1),),
+            instance="replica-b",
+            metrics_port=0,
+            ort_intra_threads=1,
+        )
+    ).start()
     try:
         with PolicyClient(connect=[endpoint(p1), endpoint(p2)], timeout_s=3.0) as client:
             client.wait_ready(10)
@@ -273,8 +310,10 @@ def test_listen_endpoint_in_use_is_a_start_error(model_path):
 
 def test_metrics_port_in_use_is_a_start_error(model_path):
     mport = free_port()
-    with PolicyService(config(model_path, free_port(), metrics_port=mport)), \
-            pytest.raises(ServiceStartError, match=f"metrics endpoint 127.0.0.1:{mport}"):
+    with (
+        PolicyService(config(model_path, free_port(), metrics_port=mport)),
+        pytest.raises(ServiceStartError, match=f"metrics endpoint 127.0.0.1:{mport}"),
+    ):
         PolicyService(config(model_path, free_port(), metrics_port=mport)).start()
 
 

@@ -45,8 +45,7 @@ def test_eight_clients_for_30_s_get_answers_without_errors_or_memory_growth(mode
     obs = [observation(seed=i) for i in range(LOAD_CLIENTS)]
     expected = [reference_outputs(o)[0][0] for o in obs]
     with serve_process(model_path, port, "--ort-threads", "1") as proc:
-        clients = [PolicyClient(connect=endpoint(port), timeout_s=5.0)
-                   for _ in range(LOAD_CLIENTS)]
+        clients = [PolicyClient(connect=endpoint(port), timeout_s=5.0) for _ in range(LOAD_CLIENTS)]
         try:
             for c, o in zip(clients, obs, strict=True):  # warm-up: allocator pools, caches
                 for _ in range(50):
@@ -84,8 +83,10 @@ def test_eight_clients_for_30_s_get_answers_without_errors_or_memory_growth(mode
     assert all(counts[i] > 0 for i in range(LOAD_CLIENTS))  # every client was served
     assert total >= LOAD_CLIENTS * LOAD_SECONDS  # at least 1 request per client per second
     assert rss_after - rss_before < RSS_GROWTH_LIMIT_MB, (rss_before, rss_after)
-    print(f"\nload: {total} requests in {LOAD_SECONDS:.0f} s ({total / LOAD_SECONDS:.0f}/s), "
-          f"RSS {rss_before:.1f} -> {rss_after:.1f} MiB")
+    print(
+        f"\nload: {total} requests in {LOAD_SECONDS:.0f} s ({total / LOAD_SECONDS:.0f}/s), "
+        f"RSS {rss_before:.1f} -> {rss_after:.1f} MiB"
+    )
 
 
 # --- malformed payloads ------------------------------------------------------------------
@@ -95,8 +96,9 @@ _VALID_BYTES = encode_request(_VALID, request_id="fuzz")
 
 
 def _st_bytes(arrays: dict, meta: dict) -> bytes:
-    return safetensors.numpy.save({k: np.ascontiguousarray(v) for k, v in arrays.items()},
-                                  metadata=meta)
+    return safetensors.numpy.save(
+        {k: np.ascontiguousarray(v) for k, v in arrays.items()}, metadata=meta
+    )
 
 
 _GOOD_META = {"protocol": "1", "kind": "request", "request_id": "fuzz"}
@@ -108,8 +110,11 @@ def broken_observation(draw) -> bytes:
     obs = {k: v.copy() for k, v in _VALID.items()}
     meta = dict(_GOOD_META)
     key = draw(st.sampled_from(sorted(obs)))
-    how = draw(st.sampled_from(["missing", "extra", "dtype", "shape", "nonfinite", "range",
-                                "version", "kind", "id"]))
+    how = draw(
+        st.sampled_from(
+            ["missing", "extra", "dtype", "shape", "nonfinite", "range", "version", "kind", "id"]
+        )
+    )
     if how == "missing":
         del obs[key]
     elif how == "extra":
@@ -154,16 +159,25 @@ def broken_observation(draw) -> bytes:
 @st.composite
 def lying_header(draw) -> bytes:
     """A length prefix that does not fit, or a header that is not the safetensors layout."""
-    body = draw(st.one_of(
-        st.binary(max_size=256),
-        st.recursive(st.none() | st.booleans() | st.integers() | st.text(max_size=8),
-                     lambda c: st.lists(c, max_size=4) | st.dictionaries(st.text(max_size=6), c,
-                                                                          max_size=4),
-                     max_leaves=12).map(lambda v: json.dumps(v).encode()),
-    ))
-    n = draw(st.one_of(st.just(len(body) + draw(st.integers(1, 10**6))),
-                       st.integers(2**16 + 1, 2**64 - 1),
-                       st.just(len(body))))
+    body = draw(
+        st.one_of(
+            st.binary(max_size=256),
+            st.recursive(
+                st.none() | st.booleans() | st.integers() | st.text(max_size=8),
+                lambda c: (
+                    st.lists(c, max_size=4) | st.dictionaries(st.text(max_size=6), c, max_size=4)
+                ),
+                max_leaves=12,
+            ).map(lambda v: json.dumps(v).encode()),
+        )
+    )
+    n = draw(
+        st.one_of(
+            st.just(len(body) + draw(st.integers(1, 10**6))),
+            st.integers(2**16 + 1, 2**64 - 1),
+            st.just(len(body)),
+        )
+    )
     data = struct.pack("<Q", n) + body
     if data == _VALID_BYTES:  # cannot happen; keeps the strategy honest
         data = data[:-1]
@@ -175,7 +189,7 @@ def malformed_payloads():
         st.binary(max_size=2048),
         st.integers(0, len(_VALID_BYTES) - 1).map(lambda k: _VALID_BYTES[:k]),
         st.tuples(st.integers(8, len(_VALID_BYTES) - 1), st.binary(min_size=1, max_size=64))
-        .map(lambda kb: _VALID_BYTES[:kb[0]] + kb[1])  # a valid start, then garbage
+        .map(lambda kb: _VALID_BYTES[: kb[0]] + kb[1])  # a valid start, then garbage
         .filter(lambda b: len(b) != len(_VALID_BYTES)),  # (same length could be valid pixels)
         lying_header(),
         broken_observation(),
@@ -185,14 +199,20 @@ def malformed_payloads():
 @pytest.mark.slow
 def test_ten_thousand_malformed_payloads_each_get_an_error_and_service_serves_on(model_path):
     port = free_port()
-    cfg = ServiceConfig(model=str(model_path), listen=(endpoint(port),), metrics_port=0,
-                        ort_intra_threads=1)
+    cfg = ServiceConfig(
+        model=str(model_path), listen=(endpoint(port),), metrics_port=0, ort_intra_threads=1
+    )
     codes: collections.Counter[str] = collections.Counter()
     with PolicyService(cfg) as svc, PolicyClient(connect=endpoint(port), timeout_s=5.0) as client:
         client.wait_ready(10)
 
-        @settings(max_examples=MALFORMED_EXAMPLES, deadline=None, database=None,
-                  derandomize=True, suppress_health_check=list(HealthCheck))
+        @settings(
+            max_examples=MALFORMED_EXAMPLES,
+            deadline=None,
+            database=None,
+            derandomize=True,
+            suppress_health_check=list(HealthCheck),
+        )
         @given(payload=malformed_payloads())
         def check(payload: bytes) -> None:
             with pytest.raises(ServerError) as info:
@@ -202,8 +222,7 @@ def test_ten_thousand_malformed_payloads_each_get_an_error_and_service_serves_on
         check()
         pred = client.predict(observation(seed=1))
         counts = svc.counts()
-    np.testing.assert_allclose(pred.delta, reference_outputs(observation(seed=1))[0][0],
-                               atol=1e-6)
+    np.testing.assert_allclose(pred.delta, reference_outputs(observation(seed=1))[0][0], atol=1e-6)
     assert sum(codes.values()) >= MALFORMED_EXAMPLES
     assert counts["error"] == sum(codes.values()) and counts["ok"] == 1
     assert set(codes) <= {c.value for c in ErrorCode} - {"internal", "busy", "unavailable"}
@@ -249,8 +268,11 @@ def test_killed_and_restarted_service_gives_clean_errors_then_the_client_recover
             worker.join(10)
 
     kinds = collections.Counter(k for _, _, k in outcomes)
-    timeline = [(round(t - killed_at, 3), round(d, 3), k) for t, d, k in outcomes
-                if k != "ok" or t > restarted_at]
+    timeline = [
+        (round(t - killed_at, 3), round(d, 3), k)
+        for t, d, k in outcomes
+        if k != "ok" or t > restarted_at
+    ]
     assert not [k for k in kinds if k.startswith("unexpected")], kinds
     before = [k for t, _, k in outcomes if t < killed_at - 0.1]
     after = [k for t, _, k in outcomes if t > restarted_at + 0.5]

@@ -22,8 +22,13 @@ def model_path(tmp_path_factory):
 
 
 def run_cli(*args: str, timeout: float = 60) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "gammapilot", *args], cwd=REPO,
-                          capture_output=True, text=True, timeout=timeout)
+    return subprocess.run(
+        [sys.executable, "-m", "gammapilot", *args],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+    )
 
 
 def assert_one_line_failure(proc: subprocess.CompletedProcess, *needles: str) -> None:
@@ -36,8 +41,10 @@ def assert_one_line_failure(proc: subprocess.CompletedProcess, *needles: str) ->
 
 def test_sigterm_stops_the_service_cleanly_with_json_logs(model_path):
     port = free_port()
-    with serve_process(model_path, port, "--instance", "cli-test") as proc, \
-            PolicyClient(connect=endpoint(port), timeout_s=3.0) as client:
+    with (
+        serve_process(model_path, port, "--instance", "cli-test") as proc,
+        PolicyClient(connect=endpoint(port), timeout_s=3.0) as client,
+    ):
         assert client.replicas() == ["cli-test"]
         proc.send_signal(signal.SIGTERM)
         rc = proc.wait(timeout=20)
@@ -71,8 +78,9 @@ def test_model_not_matching_the_interface_exits_nonzero_with_one_line(tmp_path):
 def test_endpoint_in_use_exits_nonzero_with_one_line(model_path):
     port = free_port()
     with serve_process(model_path, port):
-        proc = subprocess.run(serve_command(model_path, port), cwd=REPO, capture_output=True,
-                              text=True, timeout=60)
+        proc = subprocess.run(
+            serve_command(model_path, port), cwd=REPO, capture_output=True, text=True, timeout=60
+        )
     assert_one_line_failure(proc, "cannot open Zenoh session", "Address already in use")
 
 
@@ -93,9 +101,24 @@ def test_health_is_zero_only_when_a_service_answers(model_path):
 
 def test_health_wait_sees_a_service_that_starts_later(model_path):
     port = free_port()
-    health = subprocess.Popen([sys.executable, "-m", "gammapilot", "health", "--connect",
-                               endpoint(port), "--timeout", "1", "--wait", "40"], cwd=REPO,
-                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    health = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "gammapilot",
+            "health",
+            "--connect",
+            endpoint(port),
+            "--timeout",
+            "1",
+            "--wait",
+            "40",
+        ],
+        cwd=REPO,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     with serve_process(model_path, port):
         out, err = health.communicate(timeout=60)
     assert health.returncode == 0, err
@@ -104,6 +127,14 @@ def test_health_wait_sees_a_service_that_starts_later(model_path):
 
 def test_serve_help_lists_the_options():
     out = run_cli("serve", "--help").stdout
-    for flag in ("--listen", "--connect", "--namespace", "--ort-threads", "--max-batch",
-                 "--max-queue-delay-ms", "--queue-bound", "--metrics-port"):
+    for flag in (
+        "--listen",
+        "--connect",
+        "--namespace",
+        "--ort-threads",
+        "--max-batch",
+        "--max-queue-delay-ms",
+        "--queue-bound",
+        "--metrics-port",
+    ):
         assert flag in out

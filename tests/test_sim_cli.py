@@ -11,8 +11,18 @@ import gammapilot
 
 def test_scene_show_writes_a_three_panel_picture(tmp_path, capsys):
     out = tmp_path / "scene.png"
-    rc = gammapilot.main(["scene", "show", "--scene", "2", "--out", str(out),
-                          "--cache-dir", str(tmp_path / "scenes")])
+    rc = gammapilot.main(
+        [
+            "scene",
+            "show",
+            "--scene",
+            "2",
+            "--out",
+            str(out),
+            "--cache-dir",
+            str(tmp_path / "scenes"),
+        ]
+    )
     assert rc == 0
     summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert summary["probe_placed"] and abs(summary["standoff_cm"] - 3.0) < 0.05
@@ -27,17 +37,52 @@ def test_scene_show_takes_a_user_mesh(tmp_path, capsys):
     path = tmp_path / "box.ply"
     mesh.export(path)
     out = tmp_path / "mesh.png"
-    rc = gammapilot.main(["scene", "show", "--mesh", str(path), "--scale", "0.001",
-                          "--out", str(out), "--cache-dir", str(tmp_path / "scenes")])
+    rc = gammapilot.main(
+        [
+            "scene",
+            "show",
+            "--mesh",
+            str(path),
+            "--scale",
+            "0.001",
+            "--out",
+            str(out),
+            "--cache-dir",
+            str(tmp_path / "scenes"),
+        ]
+    )
     assert rc == 0 and out.exists()
     assert json.loads(capsys.readouterr().out.strip().splitlines()[-1])["faces"] == 12
 
 
 def test_scene_show_bad_mesh_fails_with_one_line(tmp_path, capsys):
-    rc = gammapilot.main(["scene", "show", "--mesh", str(tmp_path / "nope.obj"),
-                          "--out", str(tmp_path / "x.png"), "--cache-dir", str(tmp_path)])
+    rc = gammapilot.main(
+        [
+            "scene",
+            "show",
+            "--mesh",
+            str(tmp_path / "nope.obj"),
+            "--out",
+            str(tmp_path / "x.png"),
+            "--cache-dir",
+            str(tmp_path),
+        ]
+    )
     assert rc == 1
     err = capsys.readouterr().err.strip()
     assert "mesh file not found" in err and len(err.splitlines()) == 1
-    assert gammapilot.main(["scene", "show", "--scene", "9", "--out", str(tmp_path / "y.png"),
-                            "--cache-dir", str(tmp_path)]) == 1
+    assert (
+        gammapilot.main(
+            [
+                "scene",
+                "show",
+                "--scene",
+                "9",
+                "--out",
+                str(tmp_path / "y.png"),
+                "--cache-dir",
+                str(tmp_path),
+            ]
+        )
+        == 1
+    )

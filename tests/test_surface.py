@@ -16,8 +16,7 @@ def test_smooth_normals_on_a_sphere_are_radial_between_vertices():
     n = surf.smooth_normals(pts)
     radial = pts / np.linalg.norm(pts, axis=1, keepdims=True)
     smooth_err = np.degrees(np.arccos(np.clip(np.sum(n * radial, 1), -1, 1)))
-    flat_err = np.degrees(np.arccos(np.clip(np.sum(sphere.face_normals[face] * radial, 1), -1,
-                                            1)))
+    flat_err = np.degrees(np.arccos(np.clip(np.sum(sphere.face_normals[face] * radial, 1), -1, 1)))
     assert np.linalg.norm(n, axis=1) == pytest.approx(1.0)
     assert smooth_err.mean() < 0.5 * flat_err.mean()  # interpolated beats per-face
     assert smooth_err.max() < 5.0

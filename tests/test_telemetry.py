@@ -27,7 +27,7 @@ def step(tick=3):
         "standoff_m": np.array([0.03]),
         "tilt_rad": np.array([0.01]),
         "hit_xy": np.array([0.01, -0.02]),
-        "flags": np.array([0, 0, 1, 0, 0, 0], np.uint8),
+        "flags": np.array([0, 0, 0, 1, 0, 0, 0], np.uint8),
         "K": np.eye(3),
         "T_world_cam": np.eye(4),
     }
@@ -70,3 +70,22 @@ def test_random_bytes_never_escape_as_other_exceptions(data):
         decode_step(data)
     with pytest.raises(ContractError):
         decode_summary(data)
+
+
+@pytest.mark.parametrize(
+    ("key", "value", "code"),
+    [
+        ("tick", np.array(3, np.int64), ErrorCode.BAD_SHAPE),
+        ("hit_xy", np.zeros(3), ErrorCode.BAD_SHAPE),
+        ("flags", np.zeros(2, np.uint8), ErrorCode.BAD_SHAPE),
+        ("pred_delta", np.zeros(7, np.float64), ErrorCode.BAD_DTYPE),
+    ],
+)
+def test_well_formed_messages_with_wrong_shapes_or_dtypes_are_rejected(key, value, code):
+    import safetensors.numpy
+
+    tensors = {**step(), key: value}
+    meta = {"protocol": "1", "kind": "rollout_step", "run": "r", "episode": "0", "policy": "x"}
+    with pytest.raises(ContractError) as info:
+        decode_step(safetensors.numpy.save(tensors, metadata=meta))
+    assert info.value.code == code and info.value.field == key

@@ -59,8 +59,7 @@ def test_each_epoch_is_logged_and_checkpointed_and_best_is_kept(small_h5, tmp_pa
 
 def test_resume_continues_exactly_as_an_uninterrupted_run(small_h5, tmp_path):
     train(small_h5, tmp_path / "straight", tiny(3), device="cpu", progress=False)
-    train(small_h5, tmp_path / "split", tiny(3), device="cpu", progress=False,
-          stop_after_epoch=1)
+    train(small_h5, tmp_path / "split", tiny(3), device="cpu", progress=False, stop_after_epoch=1)
     assert json.loads((tmp_path / "split/checkpoints/last.json").read_text())["epoch"] == 1
     train(small_h5, tmp_path / "split", tiny(3), device="cpu", progress=False, resume=True)
     a = load_file(str(tmp_path / "straight/checkpoints/epoch_0003/model.safetensors"))
@@ -92,11 +91,33 @@ def test_runs_under_torchrun_with_two_cpu_processes(small_h5, tmp_path):
         port = s.getsockname()[1]
     env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": str(ROOT)}
     proc = subprocess.run(
-        [str(torchrun), "--nproc-per-node", "2", "--master-addr", "127.0.0.1",
-         "--master-port", str(port), "-m", "gammapilot",
-         "train", str(small_h5), "--config", "tiny", "--epochs", "2", "--out", str(run),
-         "--device", "cpu", "--quiet"],
-        cwd=ROOT, env=env, capture_output=True, text=True, timeout=240,
+        [
+            str(torchrun),
+            "--nproc-per-node",
+            "2",
+            "--master-addr",
+            "127.0.0.1",
+            "--master-port",
+            str(port),
+            "-m",
+            "gammapilot",
+            "train",
+            str(small_h5),
+            "--config",
+            "tiny",
+            "--epochs",
+            "2",
+            "--out",
+            str(run),
+            "--device",
+            "cpu",
+            "--quiet",
+        ],
+        cwd=ROOT,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=240,
     )
     assert proc.returncode == 0, proc.stderr[-3000:]
     state = json.loads(next((run / "checkpoints").glob("epoch_0002/state.json")).read_text())

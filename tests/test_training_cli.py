@@ -9,8 +9,22 @@ import gammapilot
 
 def test_train_then_evaluate_from_the_command_line(small_h5, tmp_path, capsys):
     run = tmp_path / "run"
-    rc = gammapilot.main(["train", str(small_h5), "--config", "tiny", "--epochs", "1",
-                          "--out", str(run), "--quiet", "--no-augment", "--horizon", "5"])
+    rc = gammapilot.main(
+        [
+            "train",
+            str(small_h5),
+            "--config",
+            "tiny",
+            "--epochs",
+            "1",
+            "--out",
+            str(run),
+            "--quiet",
+            "--no-augment",
+            "--horizon",
+            "5",
+        ]
+    )
     assert rc == 0
     out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert out["epoch"] == 1 and out["run_dir"] == str(run)

@@ -47,7 +47,7 @@ def test_back_projected_depth_lies_on_the_mesh_within_1mm_at_10cm(world):
     assert np.nanmax(err[inner & hits.hit]) < 1e-3
     assert np.nanmedian(err) < 5e-5
     # Depth is along the optical axis (camera z), not the ray length.
-    z_ray = (cam.world_to_cam(hits.position)[:, 2])
+    z_ray = cam.world_to_cam(hits.position)[:, 2]
     assert np.nanmedian(np.abs(z_ray - f.depth[seen])) < 5e-5
 
 
@@ -63,8 +63,7 @@ def test_target_mask_area_matches_the_polygon_area(world):
     import shapely
 
     poly = shapely.Polygon([(-0.025, -0.02), (0.02, -0.03), (0.03, 0.015), (-0.01, 0.03)])
-    cam = Camera.look_at([0.01, 0.0, 0.16], [0.0, 0.0, 0.0], up=(1, 0, 0), width=256,
-                         height=256)
+    cam = Camera.look_at([0.01, 0.0, 0.16], [0.0, 0.0, 0.0], up=(1, 0, 0), width=256, height=256)
     world.set_joints(np.array([1.2, 0.3, 0, -1.5, 0, 0.5, 0]))  # arm out of the view
     f = world.render(cam, polygon_xy=poly)
     assert f.mask.dtype == np.uint8 and f.mask.shape == (256, 256)
@@ -199,8 +198,9 @@ def test_egl_renderer_where_available_gives_the_same_geometry(cache):
     import subprocess
     import sys
 
-    out = subprocess.run([sys.executable, "-c", EGL_CHECK, str(cache)], capture_output=True,
-                         text=True, timeout=120)
+    out = subprocess.run(
+        [sys.executable, "-c", EGL_CHECK, str(cache)], capture_output=True, text=True, timeout=120
+    )
     lines = [ln for ln in out.stdout.splitlines() if ln.startswith("{")]
     if out.returncode != 0 or not lines:
         pytest.skip(f"EGL check did not run (rc {out.returncode})")
