@@ -61,8 +61,8 @@ def write_report(
         f"Episodes drawn from held-out seeds; coverage counts the target area within "
         f"{1000 * meta.get('footprint_radius_m', float('nan')):.0f} mm of the probe axis' hit "
         "point while the standoff is 3 ± 1 cm and the tilt at most 15°. Success: coverage at "
-        "least 90% of the expert's planned path on the same episode, no contact, within the "
-        "time limit (twice the expert's duration).",
+        "least 90% of the expert's planned path on the same episode, no contact, the scan ended by "
+        "the policy before the time limit (twice the expert's duration).",
         "",
         markdown_table(rows),
         "",
