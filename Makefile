@@ -49,7 +49,7 @@ $(DEMO)/policy.onnx: $(DEMO)/train/eval/eval.json
 
 demo: $(STAMP) $(foreach i,0 1 2 3 4,$(DEMO)/scene_$(i).png) $(DEMO)/policy.onnx
 	@set -e; rm -rf $(DEMO)/report; serve=; metrics=; \
-	trap 'kill -TERM $$metrics $$serve 2>/dev/null; wait $$serve 2>/dev/null || true' EXIT; \
+	trap 'kill -TERM $$metrics $$serve 2>/dev/null || true; wait $$serve 2>/dev/null || true' EXIT; \
 	$(BIN)/gammapilot serve --model $(DEMO)/policy.onnx --listen tcp/127.0.0.1:$(DEMO_PORT) \
 	  --metrics-port 0 --log-level warning & serve=$$!; \
 	$(BIN)/gammapilot health --connect tcp/127.0.0.1:$(DEMO_PORT) --wait 60 --quiet; \
