@@ -18,3 +18,24 @@ def synthetic_file(demos: int, steps: int, size: int, folder: str = "runs/synthe
         print(f"writing {path} ...", flush=True)
         write_synthetic(path, n_demos=demos, steps=steps, size=size)
     return path
+
+
+def median_train_step_s(model, batch, steps: int, lr: float = 1e-4) -> float:
+    """Median wall time [s] of one AdamW training step on `batch` (the first step, which warms
+    up allocators, is not counted)."""
+    import time
+
+    import torch
+
+    opt = torch.optim.AdamW(model.parameters(), lr=lr)
+    model.train()
+    times = []
+    for i in range(steps + 1):
+        t0 = time.perf_counter()
+        loss, _ = model(batch)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        if i:
+            times.append(time.perf_counter() - t0)
+    return sorted(times)[len(times) // 2]

@@ -10,7 +10,7 @@ import argparse
 import time
 
 import torch
-from _synthetic import synthetic_file
+from _synthetic import median_train_step_s, synthetic_file
 
 from training.configuration_gamma import preset
 from training.dataset import augment_batch, fit_normalization, read_split
@@ -45,19 +45,8 @@ def main() -> None:
     t_batches = time.perf_counter() - t0
     model = GammaPolicy(cfg.policy)
     model.set_normalization(fit_normalization(data))
-    opt = torch.optim.AdamW(model.parameters(), lr=1e-4)
     b = augment_batch(data.batch(perm[:bs]), cfg.train.augment, g)
-    model.train()
-    times = []
-    for i in range(a.train_steps + 1):
-        t0 = time.perf_counter()
-        loss, _ = model(b)
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
-        if i:
-            times.append(time.perf_counter() - t0)
-    t_step = sorted(times)[len(times) // 2]
+    t_step = median_train_step_s(model, b, a.train_steps)
     n = len(data)
     print(f"\nloader benchmark: {path.name}, train split {n} samples, config {a.config} "
           f"(input {hw[0]}x{hw[1]}, batch {bs}), torch threads {torch.get_num_threads()}")

@@ -16,7 +16,7 @@ import tempfile
 import time
 
 import torch
-from _synthetic import synthetic_file
+from _synthetic import median_train_step_s, synthetic_file
 
 from training.configuration_gamma import preset
 from training.dataset import fit_normalization, read_split
@@ -45,20 +45,9 @@ def main() -> None:
         data = read_split(path, "train", pc.action_horizon, hw, max_demos=12)
         model = GammaPolicy(pc)
         model.set_normalization(fit_normalization(data))
-        opt = torch.optim.AdamW(model.parameters(), lr=1e-4)
         bs = cfg.train.batch_size
         b = data.batch(torch.arange(min(bs, len(data))))
-        model.train()
-        ts = []
-        for i in range(a.timed_steps + 1):
-            t0 = time.perf_counter()
-            loss, _ = model(b)
-            opt.zero_grad()
-            loss.backward()
-            opt.step()
-            if i:
-                ts.append(time.perf_counter() - t0)
-        step = sorted(ts)[len(ts) // 2]
+        step = median_train_step_s(model, b, a.timed_steps)
         model.eval()
         with torch.no_grad():
             t0 = time.perf_counter()
