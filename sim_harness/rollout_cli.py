@@ -120,8 +120,11 @@ def _rollout(args: argparse.Namespace) -> int:
             sum_pub = session.declare_publisher(
                 keys.rollout_summary_key(args.namespace, run), congestion_control=block
             )
+            # Both keys must be routed to the subscriber, or the first ticks are lost.
             deadline = time.monotonic() + args.wait_metrics_s
-            while time.monotonic() < deadline and not sum_pub.matching_status.matching:
+            while time.monotonic() < deadline and not (
+                step_pub.matching_status.matching and sum_pub.matching_status.matching
+            ):
                 time.sleep(0.05)
 
             shown = ("policy", "episode", "scene", "ticks", "end_reason", "holds_ik", "contacts")
