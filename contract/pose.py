@@ -15,7 +15,6 @@ import numpy as np
 
 POSE_DIM = 7
 POSE_LAYOUT = ("x", "y", "z", "qw", "qx", "qy", "qz")
-IDENTITY_POSE = np.array([0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0])
 
 
 def _as_float(a: np.ndarray) -> np.ndarray:

@@ -20,7 +20,7 @@ import numpy as np
 import safetensors.numpy
 
 from contract.errors import ContractError, ErrorCode
-from contract.wire import PROTOCOL_VERSION
+from contract.wire import PROTOCOL_VERSION, parse_header  # same bounded header checks
 
 STEP_FLAGS = (
     "hold_ik",
@@ -79,10 +79,9 @@ def encode_step(tensors: Mapping[str, np.ndarray], run: str, episode: int, polic
 
 def decode_step(data: Any) -> tuple[dict[str, np.ndarray], dict[str, str]]:
     """(tensors, metadata) of a step message; raises ContractError on anything else."""
-    from contract.wire import _parse_header  # the same bounded header checks as requests
 
     try:
-        raw, header, meta = _parse_header(data, MAX_TELEMETRY_BYTES)
+        raw, header, meta = parse_header(data, MAX_TELEMETRY_BYTES)
         if meta.get("protocol") != PROTOCOL_VERSION:
             raise ContractError(ErrorCode.BAD_VERSION, "unsupported telemetry protocol", "protocol")
         if meta.get("kind") != "rollout_step":

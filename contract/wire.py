@@ -124,7 +124,7 @@ def encode_error(error: ContractError, request_id: str = "") -> bytes:
 # --- decoding -------------------------------------------------------------------------------
 
 
-def _parse_header(data: Any, max_bytes: int) -> tuple[bytes, dict[str, Any], dict[str, str]]:
+def parse_header(data: Any, max_bytes: int) -> tuple[bytes, dict[str, Any], dict[str, str]]:
     """Size checks and header parse; returns (bytes, tensor entries, metadata)."""
     if isinstance(data, memoryview | bytearray):
         data = bytes(data)
@@ -203,7 +203,7 @@ def decode_request(
 ) -> Request:
     """Decode and validate a request; raises ContractError (never anything else)."""
     try:
-        data, header, meta = _parse_header(data, max_bytes)
+        data, header, meta = parse_header(data, max_bytes)
         rid = _check_meta(meta, "request")
         _check_entries(header, _REQUEST_ST)
         for key, ranks in _REQUEST_RANKS.items():
@@ -226,7 +226,7 @@ def decode_request(
 def decode_response(data: Any, max_bytes: int = DEFAULT_MAX_BYTES) -> Response:
     """Decode a response; raises ContractError (never anything else)."""
     try:
-        data, header, meta = _parse_header(data, max_bytes)
+        data, header, meta = parse_header(data, max_bytes)
         rid = _check_meta(meta, "response")
         _check_entries(header, {k: "F32" for k in ACTION_KEYS})
         arrays = _load(data)
@@ -257,7 +257,7 @@ def peek_kind(data: Any, max_bytes: int = DEFAULT_MAX_BYTES) -> str:
     if bytes(data[:1]) == b"{":
         return "error"
     try:
-        _, _, meta = _parse_header(data, max_bytes)
+        _, _, meta = parse_header(data, max_bytes)
     except Exception:
         return "unknown"
     return meta.get("kind", "unknown")

@@ -10,7 +10,6 @@ few demonstrations (`<out stem>.preview.png`).
 from __future__ import annotations
 
 import concurrent.futures as cf
-import dataclasses
 import json
 import multiprocessing
 import shutil
@@ -191,8 +190,3 @@ def format_stats(stats: dict[str, Any]) -> str:
             vals = stats[key][who]
             lines.append(f"{label + ' ' + who:24s}" + "".join(f"{v:8.2f}" for v in vals))
     return "\n".join(lines)
-
-
-def config_with_overrides(cfg: GeneratorConfig, **fields: Any) -> GeneratorConfig:
-    """A copy of cfg with top-level fields replaced (None means keep)."""
-    return dataclasses.replace(cfg, **{k: v for k, v in fields.items() if v is not None})
