@@ -32,6 +32,13 @@ def register(sub: argparse._SubParsersAction) -> None:
         default=0.0,
         help="stop this long after the last message (default: never)",
     )
+    m.add_argument(
+        "--grace-s",
+        type=float,
+        default=2.0,
+        help="how long a summary waits for its episode's late steps [s] (Zenoh orders "
+        "messages per key, not across keys)",
+    )
     m.add_argument("--out-dir", default="runs/report", help="report folder")
     m.add_argument(
         "--footprint-radius-cm",
@@ -49,6 +56,8 @@ def _metrics(args: argparse.Namespace) -> int:
     from client.report import markdown_table
     from client.zenoh_config import split_endpoints
 
+    if args.grace_s < 0:
+        raise ValueError(f"--grace-s: must be >= 0, got {args.grace_s}")
     radius = None if args.footprint_radius_cm is None else args.footprint_radius_cm / 100
     if radius is not None and radius <= 0:
         raise ValueError(f"--footprint-radius-cm: must be > 0, got {args.footprint_radius_cm}")
@@ -60,6 +69,7 @@ def _metrics(args: argparse.Namespace) -> int:
         expect=args.expect,
         timeout_s=args.timeout_s,
         idle_s=args.idle_s,
+        grace_s=args.grace_s,
         out_dir=args.out_dir,
         video=not args.no_video,
         rule=CoverageRule(footprint_radius_m=radius),

@@ -31,18 +31,28 @@ class MetricsConfig:
     idle_s: float = 0.0
     out_dir: str = "runs/report"
     video: bool = True
+    # Zenoh keeps order per key, not across keys: an episode's summary can overtake its last
+    # steps. A summary waits this long for the ticks it announces before it is scored.
+    grace_s: float = 2.0
     rule: CoverageRule = dataclasses.field(default_factory=CoverageRule)
 
 
 class Collector:
     """Accumulates decoded steps per episode and turns each summary into metrics (+ picture
-    and video)."""
+    and video) once the ticks the summary announces have arrived, or `cfg.grace_s` after it
+    arrived (what never came is reported as lost)."""
 
     def __init__(self, cfg: MetricsConfig):
         self.cfg = cfg
         self.steps: dict[tuple[str, str, int], list[dict[str, Any]]] = {}
+        self.pending: dict[tuple[str, str, int], tuple[dict[str, Any], float]] = {}
+        self.done: set[tuple[str, str, int]] = set()
         self.episodes: list[dict[str, Any]] = []
         self.bad_messages = 0
+        self.late_steps = 0  # steps of an episode that was already scored
+
+    def on_message(self, kind: str, payload: bytes) -> None:
+        (self.on_step if kind == "step" else self.on_summary)(payload)
 
     def on_step(self, payload: bytes) -> None:
         try:
@@ -51,16 +61,37 @@ class Collector:
             self.bad_messages += 1
             return
         key = (meta["run"], meta["policy"], int(meta["episode"]))
+        if key in self.done:
+            self.late_steps += 1
+            return
         self.steps.setdefault(key, []).append(tensors)
 
-    def on_summary(self, payload: bytes) -> dict[str, Any] | None:
+    def on_summary(self, payload: bytes, now: float | None = None) -> None:
+        """Park the summary; `flush()` scores it."""
         try:
             summary = decode_summary(payload)
         except ContractError:
             self.bad_messages += 1
-            return None
+            return
         key = (summary["run"], summary["policy"], int(summary["episode"]))
-        steps = sorted(self.steps.pop(key, []), key=lambda s: int(s["tick"][0]))
+        self.pending[key] = (summary, time.monotonic() if now is None else now)
+
+    def flush(self, now: float | None = None, force: bool = False) -> list[dict[str, Any]]:
+        """Score every parked summary whose steps are all in, whose grace time is over, or
+        all of them (`force`); returns the new episodes' metrics."""
+        now = time.monotonic() if now is None else now
+        scored = []
+        for key, (summary, arrived) in list(self.pending.items()):
+            announced = summary.get("ticks")
+            complete = isinstance(announced, int) and len(self.steps.get(key, ())) >= announced
+            if force or complete or now - arrived >= self.cfg.grace_s:
+                del self.pending[key]
+                self.done.add(key)
+                scored.append(self._score(summary, self.steps.pop(key, [])))
+        return scored
+
+    def _score(self, summary: dict[str, Any], steps: list[dict[str, Any]]) -> dict[str, Any]:
+        steps = sorted(steps, key=lambda s: int(s["tick"][0]))
         m = episode_metrics(steps, summary, self.cfg.rule)
         m["ticks_received"] = len(steps)
         out = Path(self.cfg.out_dir)
@@ -93,6 +124,7 @@ class Collector:
                 "footprint_radius_m": radius,
                 "namespace": self.cfg.namespace,
                 "bad_messages": self.bad_messages,
+                "late_steps": self.late_steps,
                 "incomplete_episodes": [list(k) for k in self.steps],
             },
         )
@@ -153,12 +185,18 @@ def run_metrics(cfg: MetricsConfig, ready: Any = None, progress: bool = True) ->
                 try:
                     kind, payload = inbox.get(timeout=0.2)
                 except queue.Empty:
+                    bar.update(len(collector.flush()))
                     continue
                 last = time.monotonic()
-                if kind == "step":
-                    collector.on_step(payload)
-                elif collector.on_summary(payload) is not None:
-                    bar.update()
+                collector.on_message(kind, payload)
+                bar.update(len(collector.flush()))
+            while True:  # what already arrived still counts
+                try:
+                    kind, payload = inbox.get_nowait()
+                except queue.Empty:
+                    break
+                collector.on_message(kind, payload)
+            bar.update(len(collector.flush(force=True)))
         finally:
             bar.close()
             sub_s.undeclare()

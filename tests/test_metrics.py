@@ -124,3 +124,51 @@ def test_an_episode_that_runs_into_the_time_limit_is_not_a_success():
         summary(end_reason="time_limit", duration_s=8.2),
     )
     assert m["coverage_vs_expert"] == pytest.approx(1.0, abs=0.01) and not m["success"]
+
+
+def _collector(tmp_path, grace_s=2.0):
+    from client.metrics_client import Collector, MetricsConfig
+
+    return Collector(MetricsConfig(out_dir=str(tmp_path), video=False, grace_s=grace_s))
+
+
+def _encoded_steps(n):
+    from contract.telemetry import encode_step
+
+    out = []
+    for s in steps_along(np.linspace(0, 0.04, n), 0.02):
+        s = {**s, "K": np.eye(3), "T_world_cam": np.eye(4)}
+        s["tick"] = s["tick"].astype(np.int64)
+        out.append(encode_step(s, "r", 0, "service"))
+    return out
+
+
+def test_a_summary_that_overtakes_its_last_steps_waits_for_them(tmp_path):
+    from contract.telemetry import encode_summary
+
+    c = _collector(tmp_path)
+    steps = _encoded_steps(41)
+    for p in steps[:39]:
+        c.on_message("step", p)
+    c.on_message("summary", encode_summary(summary()))  # overtook ticks 39 and 40
+    assert c.flush(now=0.0) == [] and not c.episodes
+    for p in steps[39:]:
+        c.on_message("step", p)
+    (m,) = c.flush()
+    assert m["ticks_received"] == 41 and c.late_steps == 0
+    assert (tmp_path / "r-service-ep0.png").stat().st_size > 1000
+
+
+def test_a_lost_step_is_scored_after_the_grace_time_and_late_ones_are_counted(tmp_path):
+    from contract.telemetry import encode_summary
+
+    c = _collector(tmp_path, grace_s=1.0)
+    steps = _encoded_steps(41)
+    for p in steps[:40]:
+        c.on_message("step", p)
+    c.on_summary(encode_summary(summary()), now=100.0)
+    assert c.flush(now=100.5) == []
+    (m,) = c.flush(now=101.0)
+    assert m["ticks_received"] == 40 and m["ticks"] == 41
+    c.on_message("step", steps[40])
+    assert c.late_steps == 1 and not c.steps and c.flush(force=True) == []
