@@ -12,6 +12,7 @@ from training.configuration_gamma import AugmentConfig
 from training.dataset import (
     DatasetFormatError,
     augment_batch,
+    camera_intrinsics,
     fit_normalization,
     read_split,
     read_wire_samples,
@@ -91,3 +92,16 @@ def test_a_file_without_split_lists_is_refused(tmp_path, small_h5):
         read_split(bad, "train", 10, (32, 32))
     with pytest.raises(ValueError, match="split must be"):
         split_demos(small_h5, "training")
+
+
+def test_camera_intrinsics_are_the_one_k_every_demo_shares(small_h5, tmp_path):
+    import shutil
+
+    K = camera_intrinsics(small_h5)
+    assert K.shape == (3, 3) and K[0, 0] == 32 and K[0, 2] == 16
+    other = tmp_path / "two_cameras.h5"
+    shutil.copy(small_h5, other)
+    with h5py.File(other, "r+") as f:
+        f["data/demo_3/camera/K"][0, 0] = 40.0
+    with pytest.raises(DatasetFormatError, match="demo_3 has camera K"):
+        camera_intrinsics(other)

@@ -142,3 +142,36 @@ def test_observation_policy_takes_the_wire_observation():
         pose,
     )
     assert d.shape == (b, 7) and s.shape == (b, 7) and bool((s > 0).all())
+
+
+def test_probe_channels_peak_where_the_camera_projects_the_tip_and_its_axis_point():
+    """Two blobs at the pinhole projections of the tip and of the point 3 cm along the probe
+    axis, at the network's resolution (the 128 px camera image pooled 2 x 2 to 64 px)."""
+    from sim_harness.camera import Camera
+
+    cfg = GammaPolicyConfig(input_height=64, input_width=64, probe_channels=True)
+    m = GammaPolicy(cfg)
+    cam = Camera.from_fov(np.eye(4), fov_deg=60.0, width=128, height=128)
+    m.set_camera(cam.K, (128, 128))
+    # tip in the camera frame, probe axis (tip z) tilted: a rotation of 0.4 rad about camera y
+    a = 0.4
+    pose = torch.tensor([[0.02, -0.01, 0.10, np.cos(a / 2), 0.0, np.sin(a / 2), 0.0]])
+    axis = np.array([np.sin(a), 0.0, np.cos(a)])
+    blobs = m.probe(pose)
+    assert blobs.shape == (1, 2, 64, 64) and float(blobs.max()) <= 1.0
+    for ch, point in enumerate([pose[0, :3].numpy(), pose[0, :3].numpy() + 0.03 * axis]):
+        uv, _ = cam.project(point.astype(np.float64))  # identity extrinsics: world = camera
+        want = (uv - 0.5) / 2  # pixel centres of the 2 x 2 pooled image
+        v, u = np.unravel_index(int(blobs[0, ch].argmax()), (64, 64))
+        assert abs(u - want[0]) <= 0.5 and abs(v - want[1]) <= 0.5, (ch, (u, v), want)
+
+
+def test_probe_channels_need_a_sane_camera():
+    m = GammaPolicy(GammaPolicyConfig(input_height=32, input_width=32, probe_channels=True))
+    with pytest.raises(ValueError, match="fx, fy > 0"):
+        m.set_camera(np.zeros((3, 3)), (64, 64))
+    with pytest.raises(ValueError, match="integer multiple"):
+        m.set_camera(np.eye(3), (48, 64))
+    with pytest.raises(ValueError, match="no probe channels"):
+        tiny_model().set_camera(np.eye(3), (32, 32))
+    assert "probe.K_net" in m.state_dict() and "probe.grid_u" not in m.state_dict()

@@ -107,3 +107,25 @@ def test_wrong_dtype_is_rejected_by_the_graph(exported, learn_h5):
                 "rgb": obs["rgb"].astype(np.float32),
             },
         )
+
+
+def test_a_policy_with_probe_channels_exports_with_its_camera(learn_h5, tmp_path):
+    """The probe channels project with the dataset's K inside the graph: the K travels in the
+    checkpoint and parity with PyTorch (whose blobs test_modeling_gamma checks) holds."""
+    cfg = preset("tiny")
+    cfg.train.epochs = 1
+    cfg.policy.probe_channels = True
+    cfg.policy.input_height = cfg.policy.input_width = 16
+    train(learn_h5, tmp_path / "run", cfg, device="cpu", progress=False)
+    model, _ = load_policy(tmp_path / "run")
+    assert float(model.probe.K_net[0, 0]) == 16.0  # K of the 32 px images, pooled 2 x 2
+    summary = export_checkpoint(tmp_path / "run", tmp_path / "policy.onnx", learn_h5)
+    assert summary["delta_max_abs_diff"] <= PARITY_TOL_M
+    obs = read_wire_samples(learn_h5, "test", 8, seed=5)
+    sess = ort_session(tmp_path / "policy.onnx")
+    feed = {k: obs[k] for k in ("rgb", "depth", "mask", "pose")}
+    d0, _ = sess.run(None, feed)
+    moved = obs["pose"].copy()
+    moved[:, 0] += 0.01
+    d1, _ = sess.run(None, {**feed, "pose": moved})
+    assert np.abs(d1 - d0).max() > 1e-6

@@ -76,10 +76,10 @@ def save_checkpoint(
     return ck
 
 
-def mark_best(run_dir: Path, epoch: int, val_loss: float) -> None:
+def mark_best(run_dir: Path, epoch: int, metric: str, value: float) -> None:
     ck = Path(run_dir) / "checkpoints"
     atomic_write_text(ck / "best.json", json.dumps(
-        {"epoch": epoch, "dir": f"epoch_{epoch:04d}", "val_loss": val_loss}))
+        {"epoch": epoch, "dir": f"epoch_{epoch:04d}", "select_by": metric, metric: value}))
 
 
 def prune(run_dir: Path) -> None:

@@ -25,6 +25,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     t.add_argument("--seed", type=int, help="override the random seed")
     t.add_argument("--horizon", type=int, help="action horizon N in ticks (default 10)")
     t.add_argument("--no-augment", action="store_true", help="turn off colour/depth augmentation")
+    t.add_argument("--probe-channels", action=argparse.BooleanOptionalAction, default=None,
+                   help="draw the probe tip and where its axis meets the tissue into the image "
+                   "as two extra encoder channels (default: the preset's choice)")
+    t.add_argument("--select-by", choices=["val_loss", "val_huber", "val_dist_cm"],
+                   help="validation figure that picks the best checkpoint (default: the "
+                   "preset's)")
     t.add_argument("--pretrained", metavar="PATH",
                    help="local torchvision resnet34 weights (.safetensors or .pth), conv1 "
                    "inflated to 5 channels; needs encoder width and depth 1 (paper config)")
@@ -68,6 +74,10 @@ def build_config(args: argparse.Namespace):  # -> ExperimentConfig
         cfg.policy.action_horizon = args.horizon
     if args.no_augment:
         cfg.train.augment.enabled = False
+    if args.probe_channels is not None:
+        cfg.policy.probe_channels = args.probe_channels
+    if args.select_by is not None:
+        cfg.train.select_by = args.select_by
     if cfg.train.epochs < 1 or cfg.train.batch_size < 1 or cfg.policy.action_horizon < 1:
         raise ValueError("--epochs, --batch-size and --horizon must be >= 1")
     return cfg
@@ -88,7 +98,7 @@ def _train(args: argparse.Namespace) -> int:
                     stop_after_epoch=args.stop_after_epoch, threads=args.threads)
     if summary:
         print(json.dumps({k: summary[k] for k in ("run_dir", "epoch", "val_loss", "val_dist_cm",
-                                                    "best_val_loss") if k in summary}))
+                                                    "select_by", "best_val") if k in summary}))
     return 0
 
 

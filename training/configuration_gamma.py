@@ -43,6 +43,11 @@ class GammaPolicyConfig:
     quat_norm_weight: float = 1.0
     logvar_min: float = -10.0
     logvar_max: float = 5.0
+    # Draw the probe into the image: two extra encoder channels with Gaussian blobs (sigma in
+    # network-input pixels) where the tip and the point probe_reach_m along its axis project.
+    probe_channels: bool = False
+    probe_sigma_px: float = 1.5
+    probe_reach_m: float = 0.03
 
     def __post_init__(self) -> None:
         for name in ("input_height", "input_width", "action_horizon", "pose_hidden",
@@ -50,7 +55,8 @@ class GammaPolicyConfig:
             v = getattr(self, name)
             if not isinstance(v, int) or v < 1:
                 raise ValueError(f"{name}: must be a positive integer, got {v!r}")
-        for name in ("encoder_width_mult", "encoder_depth_mult", "decoder_scale"):
+        for name in ("encoder_width_mult", "encoder_depth_mult", "decoder_scale",
+                     "probe_sigma_px", "probe_reach_m"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name}: must be > 0, got {getattr(self, name)!r}")
         if self.scaled(self.decoder_channels) % self.cardinality:
@@ -77,6 +83,9 @@ class AugmentConfig:
     depth_noise_m: float = 0.002
 
 
+SELECT_BY = ("val_loss", "val_huber", "val_dist_cm")
+
+
 @dataclasses.dataclass
 class TrainConfig:
     """Optimiser, schedule and loop. lr in 1/step units of AdamW; grad_clip is a max L2 norm."""
@@ -89,6 +98,13 @@ class TrainConfig:
     grad_clip: float = 1.0
     seed: int = 0
     augment: AugmentConfig = dataclasses.field(default_factory=AugmentConfig)
+    # Validation figure that picks the best checkpoint (lower is better). The loss includes the
+    # NLL, which grows as the predicted variance turns overconfident; val_dist_cm is the task's.
+    select_by: str = "val_loss"
+
+    def __post_init__(self) -> None:
+        if self.select_by not in SELECT_BY:
+            raise ValueError(f"select_by: one of {', '.join(SELECT_BY)}, got {self.select_by!r}")
 
 
 @dataclasses.dataclass

@@ -96,6 +96,29 @@ def spec_from_file(path: str | Path, action_horizon: int | None = None) -> Polic
         raise DatasetFormatError(f"{path}: data attribute {e} missing") from e
 
 
+def camera_intrinsics(path: str | Path, rtol: float = 1e-6) -> np.ndarray:
+    """The K [3, 3] every demonstration's camera shares; an error if they differ (a policy that
+    draws the probe into the image is tied to one camera, as the service's wire format is)."""
+    with h5py.File(path, "r") as f:
+        if "data" not in f:
+            raise DatasetFormatError(f"{path}: no 'data' group; not a demonstrations file")
+        K0, first = None, None
+        for name in sorted(f["data"].keys(), key=_natural_key):
+            if f"data/{name}/camera/K" not in f:
+                raise DatasetFormatError(f"{path}: {name}: missing dataset camera/K")
+            K = np.asarray(f[f"data/{name}/camera/K"][()], np.float64)
+            if K0 is None:
+                K0, first = K, name
+            elif K.shape != K0.shape or not np.allclose(K, K0, rtol=rtol, atol=0):
+                raise DatasetFormatError(
+                    f"{path}: {name} has camera K {K.tolist()}, {first} has {K0.tolist()}; "
+                    "probe channels need one camera"
+                )
+    if K0 is None:
+        raise DatasetFormatError(f"{path}: no demonstrations")
+    return K0
+
+
 def split_demos(path: str | Path, split: str) -> list[str]:
     """Demonstration names listed in mask/<split>, in natural order (demo_2 before demo_10)."""
     if split not in SPLITS:

@@ -68,6 +68,66 @@ class ResNeXtBlock1d(nn.Module):
         return F.relu(self.bn3(self.conv3(out)) + x)
 
 
+def quat_z_axis(q: torch.Tensor) -> torch.Tensor:
+    """Third column of the rotation of unit quaternions [..., 4] (w, x, y, z): the probe axis."""
+    w, x, y, z = q.unbind(-1)
+    return torch.stack(
+        [2 * (x * z + w * y), 2 * (y * z - w * x), 1 - 2 * (x * x + y * y)], dim=-1
+    )
+
+
+class ProbeChannels(nn.Module):
+    """Two image channels drawn from the pose: Gaussian blobs where the probe tip and the point
+    `reach_m` along its axis (where it looks at the tissue) project into the image.
+
+    The paper fuses pose and image only after global pooling, which throws away where in the
+    image the probe is; on our data that policy memorises scenes (validation error flat from
+    epoch 3). Drawing the probe into the image lets convolutions relate it to the target mask
+    directly. No library offers this as a layer that exports to ONNX, so it is written here: a
+    pinhole projection with the camera's K and two exp() maps, all standard ops.
+    `K_net` is K at the network input's resolution (see `set_camera`).
+    """
+
+    def __init__(self, height: int, width: int, sigma_px: float, reach_m: float) -> None:
+        super().__init__()
+        self.sigma_px, self.reach_m = float(sigma_px), float(reach_m)
+        self.register_buffer("K_net", torch.eye(3))
+        self.register_buffer("grid_u", torch.arange(width, dtype=torch.float32), persistent=False)
+        self.register_buffer("grid_v", torch.arange(height, dtype=torch.float32), persistent=False)
+
+    def set_camera(self, K: np.ndarray, image_hw: tuple[int, int]) -> None:
+        """Install the camera's K [3, 3] for images of `image_hw` (the dataset/wire size); the
+        network sees them average-pooled by k, so pixel centre u maps to (u - (k - 1) / 2) / k."""
+        K = np.asarray(K, np.float64)
+        if K.shape != (3, 3) or not np.all(np.isfinite(K)) or K[0, 0] <= 0 or K[1, 1] <= 0:
+            raise ValueError(f"camera K must be a finite 3x3 with fx, fy > 0, got {K.tolist()}")
+        k = image_hw[0] / len(self.grid_v)
+        if k < 1 or image_hw[1] / len(self.grid_u) != k:
+            raise ValueError(
+                f"image {image_hw} is not an integer multiple of the network input "
+                f"{(len(self.grid_v), len(self.grid_u))}"
+            )
+        Kn = K.copy()
+        Kn[:2, :2] /= k
+        Kn[:2, 2] = (K[:2, 2] - (k - 1) / 2) / k
+        self.K_net.copy_(torch.as_tensor(Kn, dtype=torch.float32))
+
+    def _blob(self, p: torch.Tensor) -> torch.Tensor:
+        """Points [B, 3] in the camera frame -> [B, h, w] Gaussian at their projections."""
+        zc = p[:, 2].clamp(min=1e-3)  # behind the camera: drawn at the 1 mm plane, far away
+        u = self.K_net[0, 0] * p[:, 0] / zc + self.K_net[0, 2]
+        v = self.K_net[1, 1] * p[:, 1] / zc + self.K_net[1, 2]
+        du = (self.grid_u[None, None, :] - u[:, None, None]) ** 2
+        dv = (self.grid_v[None, :, None] - v[:, None, None]) ** 2
+        return torch.exp(-(du + dv) / (2 * self.sigma_px**2))
+
+    def forward(self, pose: torch.Tensor) -> torch.Tensor:
+        """Poses [B, 7] (camera frame, m) -> [B, 2, h, w] in [0, 1]: tip, axis point."""
+        tip = pose[:, :3]
+        axis = quat_z_axis(pose[:, 3:7] / pose[:, 3:7].norm(dim=1, keepdim=True).clamp(min=1e-6))
+        return torch.stack([self._blob(tip), self._blob(tip + self.reach_m * axis)], dim=1)
+
+
 class GammaPolicy(nn.Module):
     """Observation (image, pose) -> Gaussian over the N-step pose delta, per pose component."""
 
@@ -75,7 +135,13 @@ class GammaPolicy(nn.Module):
         super().__init__()
         self.config = config
         c = config
-        self.encoder = ResNetEncoder(IMAGE_CHANNELS, c.encoder_width_mult, c.encoder_depth_mult)
+        self.probe: ProbeChannels | None = None
+        if c.probe_channels:
+            self.probe = ProbeChannels(
+                c.input_height, c.input_width, c.probe_sigma_px, c.probe_reach_m
+            )
+        in_ch = IMAGE_CHANNELS + (2 if c.probe_channels else 0)
+        self.encoder = ResNetEncoder(in_ch, c.encoder_width_mult, c.encoder_depth_mult)
         hp = c.scaled(c.pose_hidden)
         self.pose_encoder = nn.Sequential(
             nn.Linear(POSE_DIM, hp), nn.ReLU(), nn.Linear(hp, hp), nn.ReLU()
@@ -107,6 +173,12 @@ class GammaPolicy(nn.Module):
                 raise ValueError(f"normalisation {k}: standard deviations must be > 0")
             buf.copy_(v)
 
+    def set_camera(self, K: np.ndarray, image_hw: tuple[int, int]) -> None:
+        """The camera the probe channels project with (required when the config has them)."""
+        if self.probe is None:
+            raise ValueError("this policy's config has no probe channels; it needs no camera")
+        self.probe.set_camera(K, image_hw)
+
     def normalization(self) -> dict[str, list[float]]:
         return {k: getattr(self, k).tolist() for k in NORM_KEYS}
 
@@ -117,6 +189,8 @@ class GammaPolicy(nn.Module):
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """Raw image [B, 5, h, w] and pose [B, 7] -> (mean, logvar) [B, 7] in normalised units."""
         x = (image - self.image_mean[None, :, None, None]) / self.image_std[None, :, None, None]
+        if self.probe is not None:
+            x = torch.cat([x, self.probe(pose)], dim=1)
         p = (pose - self.pose_mean) / self.pose_std
         f = torch.cat([self.encoder(x), self.pose_encoder(p)], dim=1)
         z = F.relu(self.fuse(f)).view(-1, self.channels, self.length)

@@ -25,6 +25,7 @@ from training.configuration_gamma import ExperimentConfig
 from training.dataset import (
     SplitData,
     augment_batch,
+    camera_intrinsics,
     dataset_attrs,
     file_sha256,
     fit_normalization,
@@ -192,6 +193,8 @@ def train(
 
     model = GammaPolicy(pc)
     model.set_normalization(stats)
+    if pc.probe_channels:
+        model.set_camera(camera_intrinsics(data_path), (spec.height, spec.width))
     if pretrained:
         load_torchvision_weights(model.encoder, pretrained)
     model.to(dev)
@@ -215,7 +218,7 @@ def train(
         if prev["config_sha256"] != cfg.sha256():
             raise ckpt.CheckpointError(f"--resume: {ck} was trained with another config")
         ckpt.load_training_state(ck, model, opt, sched)
-        start_epoch, best_val = prev["epoch"] + 1, prev["best_val_loss"]
+        start_epoch, best_val = prev["epoch"] + 1, prev["best_val"]
     history = _read_metrics(metrics_path, start_epoch - 1) if info.main else []
     if info.main:
         out.mkdir(parents=True, exist_ok=True)
@@ -264,13 +267,13 @@ def train(
         row = {"epoch": epoch, "train_loss": float(sums[0]) / n, "train_huber": float(sums[1]) / n,
                "train_nll": float(sums[2]) / n, "train_quat_norm": float(sums[3]) / n, **val,
                "lr": sched.get_last_lr()[0], "epoch_time_s": time.perf_counter() - t0}
-        improved = val["val_loss"] < best_val
-        best_val = min(best_val, val["val_loss"])
+        improved = val[tc.select_by] < best_val
+        best_val = min(best_val, val[tc.select_by])
         if info.main:
             ckpt.save_checkpoint(out, epoch, model, opt, sched,
-                                 {**base_state, "best_val_loss": best_val, "metrics": row})
+                                 {**base_state, "best_val": best_val, "metrics": row})
             if improved:
-                ckpt.mark_best(out, epoch, val["val_loss"])
+                ckpt.mark_best(out, epoch, tc.select_by, val[tc.select_by])
             ckpt.prune(out)
             history.append(row)
             with open(metrics_path, "a") as f:
@@ -283,7 +286,7 @@ def train(
                 )
         if info.world > 1:
             dist.barrier()
-        summary = {"epoch": epoch, **row, "best_val_loss": best_val}
+        summary = {"epoch": epoch, **row, "best_val": best_val, "select_by": tc.select_by}
     if info.world > 1:
         dist.destroy_process_group()
     summary["run_dir"] = str(out)
