@@ -175,3 +175,23 @@ def test_probe_channels_need_a_sane_camera():
     with pytest.raises(ValueError, match="no probe channels"):
         tiny_model().set_camera(np.eye(3), (32, 32))
     assert "probe.K_net" in m.state_dict() and "probe.grid_u" not in m.state_dict()
+
+
+def test_the_probe_crop_is_centred_on_the_axis_point_at_a_metric_scale():
+    cfg = GammaPolicyConfig(input_height=32, input_width=32, probe_crop_m=0.04)
+    m = GammaPolicy(cfg)
+    K = np.array([[40.0, 0, 15.5], [0, 40.0, 15.5], [0, 0, 1]])  # network-size image
+    m.set_camera(K, (32, 32))
+    # probe straight down the optical axis, tip 3 cm before the point (0.01, 0, 0.2)
+    pose = torch.tensor([[0.01, 0.0, 0.17, 1.0, 0.0, 0.0, 0.0]])
+    u, v = 40.0 * 0.01 / 0.2 + 15.5, 15.5  # the axis point's pixel: (17.5, 15.5)
+    image = torch.zeros(1, 1, 32, 32)
+    image[0, 0, 15:17, 17:19] = 1.0  # a 2 x 2 px square around it
+    crop = m.probe.crop(image, pose, cfg.probe_crop_m)
+    # 4 cm at 0.2 m is 8 px of the image, drawn over 32 px: the square is 8 px wide, centred
+    ys, xs = np.nonzero(crop[0, 0].numpy() > 0.5)
+    assert abs(xs.mean() - 15.5) < 0.6 and abs(ys.mean() - 15.5) < 0.6
+    assert 6 <= xs.max() - xs.min() + 1 <= 9 and (u, v) == (17.5, 15.5)
+    # the policy runs on it end to end
+    mean, logvar = m.forward_normalized(torch.rand(2, 5, 32, 32), pose.expand(2, 7))
+    assert mean.shape == (2, 7) and torch.isfinite(logvar).all()

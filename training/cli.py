@@ -28,6 +28,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     t.add_argument("--probe-channels", action=argparse.BooleanOptionalAction, default=None,
                    help="draw the probe tip and where its axis meets the tissue into the image "
                    "as two extra encoder channels (default: the preset's choice)")
+    t.add_argument("--probe-crop-cm", type=float, metavar="CM",
+                   help="the encoder sees a window CM wide centred where the probe axis meets "
+                   "the tissue (0: the whole image; default: the preset's)")
     t.add_argument("--select-by", choices=["val_loss", "val_huber", "val_dist_cm"],
                    help="validation figure that picks the best checkpoint (default: the "
                    "preset's)")
@@ -76,6 +79,10 @@ def build_config(args: argparse.Namespace):  # -> ExperimentConfig
         cfg.train.augment.enabled = False
     if args.probe_channels is not None:
         cfg.policy.probe_channels = args.probe_channels
+    if args.probe_crop_cm is not None:
+        if args.probe_crop_cm < 0:
+            raise ValueError(f"--probe-crop-cm: must be >= 0, got {args.probe_crop_cm}")
+        cfg.policy.probe_crop_m = args.probe_crop_cm / 100
     if args.select_by is not None:
         cfg.train.select_by = args.select_by
     if cfg.train.epochs < 1 or cfg.train.batch_size < 1 or cfg.policy.action_horizon < 1:

@@ -48,6 +48,9 @@ class GammaPolicyConfig:
     probe_channels: bool = False
     probe_sigma_px: float = 1.5
     probe_reach_m: float = 0.03
+    # > 0: the encoder sees a window this wide [m] centred where the probe axis meets the tissue
+    # (resampled from the image), instead of the whole image.
+    probe_crop_m: float = 0.0
 
     def __post_init__(self) -> None:
         for name in ("input_height", "input_width", "action_horizon", "pose_hidden",
@@ -59,6 +62,8 @@ class GammaPolicyConfig:
                      "probe_sigma_px", "probe_reach_m"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name}: must be > 0, got {getattr(self, name)!r}")
+        if not self.probe_crop_m >= 0:
+            raise ValueError(f"probe_crop_m: must be >= 0, got {self.probe_crop_m!r}")
         if self.scaled(self.decoder_channels) % self.cardinality:
             raise ValueError(
                 f"decoder channels {self.scaled(self.decoder_channels)} must be a multiple of "

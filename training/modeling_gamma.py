@@ -121,11 +121,42 @@ class ProbeChannels(nn.Module):
         dv = (self.grid_v[None, :, None] - v[:, None, None]) ** 2
         return torch.exp(-(du + dv) / (2 * self.sigma_px**2))
 
-    def forward(self, pose: torch.Tensor) -> torch.Tensor:
-        """Poses [B, 7] (camera frame, m) -> [B, 2, h, w] in [0, 1]: tip, axis point."""
+    def points(self, pose: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Poses [B, 7] (camera frame, m) -> tip and axis point [B, 3] (camera frame, m)."""
         tip = pose[:, :3]
         axis = quat_z_axis(pose[:, 3:7] / pose[:, 3:7].norm(dim=1, keepdim=True).clamp(min=1e-6))
-        return torch.stack([self._blob(tip), self._blob(tip + self.reach_m * axis)], dim=1)
+        return tip, tip + self.reach_m * axis
+
+    def forward(self, pose: torch.Tensor) -> torch.Tensor:
+        """Poses [B, 7] (camera frame, m) -> [B, 2, h, w] in [0, 1]: tip, axis point."""
+        tip, look = self.points(pose)
+        return torch.stack([self._blob(tip), self._blob(look)], dim=1)
+
+    def crop(self, image: torch.Tensor, pose: torch.Tensor, size_m: float) -> torch.Tensor:
+        """Resample image [B, C, h, w] to a window `size_m` wide (at the axis point's depth)
+        centred on where the probe axis meets the tissue; outside the image reads 0 (the
+        normalised mean). Centring and metric scale make the mask's geometry relative to the
+        probe the same wherever the camera stood."""
+        _, look = self.points(pose)
+        zc = look[:, 2].clamp(min=1e-3)
+        u = self.K_net[0, 0] * look[:, 0] / zc + self.K_net[0, 2]
+        v = self.K_net[1, 1] * look[:, 1] / zc + self.K_net[1, 2]
+        h, w = len(self.grid_v), len(self.grid_u)
+        half_u = self.K_net[0, 0] * (size_m / 2) / zc  # half window [px]
+        half_v = self.K_net[1, 1] * (size_m / 2) / zc
+        zero = torch.zeros_like(u)
+        # affine_grid maps output [-1, 1] to input normalised coordinates (align_corners=False:
+        # pixel centre u sits at (2u + 1) / w - 1)
+        theta = torch.stack(
+            [
+                torch.stack([2 * half_u / w, zero, (2 * u + 1) / w - 1], dim=1),
+                torch.stack([zero, 2 * half_v / h, (2 * v + 1) / h - 1], dim=1),
+            ],
+            dim=1,
+        )
+        grid = F.affine_grid(theta, [image.shape[0], image.shape[1], h, w], align_corners=False)
+        return F.grid_sample(image, grid, mode="bilinear", padding_mode="zeros",
+                             align_corners=False)
 
 
 class GammaPolicy(nn.Module):
@@ -136,7 +167,7 @@ class GammaPolicy(nn.Module):
         self.config = config
         c = config
         self.probe: ProbeChannels | None = None
-        if c.probe_channels:
+        if c.probe_channels or c.probe_crop_m > 0:
             self.probe = ProbeChannels(
                 c.input_height, c.input_width, c.probe_sigma_px, c.probe_reach_m
             )
@@ -176,7 +207,8 @@ class GammaPolicy(nn.Module):
     def set_camera(self, K: np.ndarray, image_hw: tuple[int, int]) -> None:
         """The camera the probe channels project with (required when the config has them)."""
         if self.probe is None:
-            raise ValueError("this policy's config has no probe channels; it needs no camera")
+            raise ValueError("this policy's config has no probe channels or crop; it needs no "
+                             "camera")
         self.probe.set_camera(K, image_hw)
 
     def normalization(self) -> dict[str, list[float]]:
@@ -188,9 +220,12 @@ class GammaPolicy(nn.Module):
         self, image: torch.Tensor, pose: torch.Tensor
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """Raw image [B, 5, h, w] and pose [B, 7] -> (mean, logvar) [B, 7] in normalised units."""
+        c = self.config
         x = (image - self.image_mean[None, :, None, None]) / self.image_std[None, :, None, None]
-        if self.probe is not None:
+        if c.probe_channels:
             x = torch.cat([x, self.probe(pose)], dim=1)
+        if c.probe_crop_m > 0:
+            x = self.probe.crop(x, pose, c.probe_crop_m)
         p = (pose - self.pose_mean) / self.pose_std
         f = torch.cat([self.encoder(x), self.pose_encoder(p)], dim=1)
         z = F.relu(self.fuse(f)).view(-1, self.channels, self.length)

@@ -193,7 +193,7 @@ def train(
 
     model = GammaPolicy(pc)
     model.set_normalization(stats)
-    if pc.probe_channels:
+    if model.probe is not None:
         model.set_camera(camera_intrinsics(data_path), (spec.height, spec.width))
     if pretrained:
         load_torchvision_weights(model.encoder, pretrained)
