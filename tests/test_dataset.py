@@ -73,6 +73,10 @@ def test_augmentation_jitters_colour_and_depth_only_when_enabled(small_h5):
     torch.testing.assert_close(on["image"][:, 4], b["image"][:, 4])  # mask untouched
     assert (on["image"][:, 3][b["image"][:, 3] == 0] == 0).all()  # no-return stays 0
     torch.testing.assert_close(on["action"], b["action"])
+    assert "crop_jitter" not in on  # only asked for by policies with a probe crop
+    j = augment_batch(b, AugmentConfig(crop_shift=0.3, crop_scale=0.1), g)["crop_jitter"]
+    assert j.shape == (8, 3) and j[:, :2].abs().max() <= 0.3 and j[:, 2].abs().max() <= 0.1
+    assert j[:, 0].std() > 0.05
 
 
 def test_wire_samples_have_the_wire_dtypes(small_h5):

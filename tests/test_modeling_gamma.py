@@ -192,6 +192,11 @@ def test_the_probe_crop_is_centred_on_the_axis_point_at_a_metric_scale():
     ys, xs = np.nonzero(crop[0, 0].numpy() > 0.5)
     assert abs(xs.mean() - 15.5) < 0.6 and abs(ys.mean() - 15.5) < 0.6
     assert 6 <= xs.max() - xs.min() + 1 <= 9 and (u, v) == (17.5, 15.5)
+    # crop jitter (training only): half a half-window to the right, same size -> the square
+    # sits 8 px left of the centre
+    moved = m.probe.crop(image, pose, cfg.probe_crop_m, torch.tensor([[0.5, 0.0, 0.0]]))
+    ys, xs = np.nonzero(moved[0, 0].numpy() > 0.5)
+    assert abs(xs.mean() - 7.5) < 0.6 and abs(ys.mean() - 15.5) < 0.6
     # the policy runs on it end to end
     mean, logvar = m.forward_normalized(torch.rand(2, 5, 32, 32), pose.expand(2, 7))
     assert mean.shape == (2, 7) and torch.isfinite(logvar).all()

@@ -86,6 +86,10 @@ class AugmentConfig:
     brightness: float = 0.2
     contrast: float = 0.2
     depth_noise_m: float = 0.002
+    # policies with a probe crop: the window's centre moves by up to crop_shift of its half
+    # width, its size by up to exp(+-crop_scale)
+    crop_shift: float = 0.0
+    crop_scale: float = 0.0
 
 
 SELECT_BY = ("val_loss", "val_huber", "val_dist_cm")

@@ -227,7 +227,8 @@ def fit_normalization(train: SplitData) -> dict[str, np.ndarray]:
 def augment_batch(
     batch: dict[str, torch.Tensor], cfg: AugmentConfig, generator: torch.Generator
 ) -> dict[str, torch.Tensor]:
-    """Colour jitter (brightness, contrast) and depth noise per sample; training only."""
+    """Colour jitter (brightness, contrast), depth noise and crop jitter per sample; training
+    only."""
     if not cfg.enabled:
         return batch
     img = batch["image"].clone()
@@ -243,7 +244,14 @@ def augment_batch(
     depth = img[:, 3:4]
     noise = torch.randn(depth.shape, generator=generator) * cfg.depth_noise_m
     img[:, 3:4] = torch.where(depth > 0, (depth + noise).clamp(min=0.0), depth)
-    return {**batch, "image": img}
+    out = {**batch, "image": img}
+    if cfg.crop_shift > 0 or cfg.crop_scale > 0:
+        # per sample: window centre offset (fractions of the half window) and log scale, used
+        # by a policy with a probe crop; the probe channels move with the view, so the label
+        # stays right
+        r = torch.rand(b, 3, generator=generator) * 2.0 - 1.0
+        out["crop_jitter"] = r * torch.tensor([cfg.crop_shift, cfg.crop_shift, cfg.crop_scale])
+    return out
 
 
 def file_sha256(path: str | Path, chunk: int = 1 << 22) -> str:

@@ -132,11 +132,18 @@ class ProbeChannels(nn.Module):
         tip, look = self.points(pose)
         return torch.stack([self._blob(tip), self._blob(look)], dim=1)
 
-    def crop(self, image: torch.Tensor, pose: torch.Tensor, size_m: float) -> torch.Tensor:
+    def crop(
+        self,
+        image: torch.Tensor,
+        pose: torch.Tensor,
+        size_m: float,
+        jitter: torch.Tensor | None = None,
+    ) -> torch.Tensor:
         """Resample image [B, C, h, w] to a window `size_m` wide (at the axis point's depth)
         centred on where the probe axis meets the tissue; outside the image reads 0 (the
         normalised mean). Centring and metric scale make the mask's geometry relative to the
-        probe the same wherever the camera stood."""
+        probe the same wherever the camera stood. `jitter` [B, 3] (training augmentation):
+        centre offset in fractions of the half window (u, v) and log scale."""
         _, look = self.points(pose)
         zc = look[:, 2].clamp(min=1e-3)
         u = self.K_net[0, 0] * look[:, 0] / zc + self.K_net[0, 2]
@@ -144,6 +151,10 @@ class ProbeChannels(nn.Module):
         h, w = len(self.grid_v), len(self.grid_u)
         half_u = self.K_net[0, 0] * (size_m / 2) / zc  # half window [px]
         half_v = self.K_net[1, 1] * (size_m / 2) / zc
+        if jitter is not None:
+            u, v = u + jitter[:, 0] * half_u, v + jitter[:, 1] * half_v
+            scale = torch.exp(jitter[:, 2])
+            half_u, half_v = half_u * scale, half_v * scale
         zero = torch.zeros_like(u)
         # affine_grid maps output [-1, 1] to input normalised coordinates (align_corners=False:
         # pixel centre u sits at (2u + 1) / w - 1)
@@ -217,15 +228,16 @@ class GammaPolicy(nn.Module):
     # --- network ------------------------------------------------------------------------------
 
     def forward_normalized(
-        self, image: torch.Tensor, pose: torch.Tensor
+        self, image: torch.Tensor, pose: torch.Tensor, crop_jitter: torch.Tensor | None = None
     ) -> tuple[torch.Tensor, torch.Tensor]:
-        """Raw image [B, 5, h, w] and pose [B, 7] -> (mean, logvar) [B, 7] in normalised units."""
+        """Raw image [B, 5, h, w] and pose [B, 7] -> (mean, logvar) [B, 7] in normalised units.
+        crop_jitter: training augmentation of the probe crop (see ProbeChannels.crop)."""
         c = self.config
         x = (image - self.image_mean[None, :, None, None]) / self.image_std[None, :, None, None]
         if c.probe_channels:
             x = torch.cat([x, self.probe(pose)], dim=1)
         if c.probe_crop_m > 0:
-            x = self.probe.crop(x, pose, c.probe_crop_m)
+            x = self.probe.crop(x, pose, c.probe_crop_m, crop_jitter)
         p = (pose - self.pose_mean) / self.pose_std
         f = torch.cat([self.encoder(x), self.pose_encoder(p)], dim=1)
         z = F.relu(self.fuse(f)).view(-1, self.channels, self.length)
@@ -249,7 +261,7 @@ class GammaPolicy(nn.Module):
     ) -> tuple[torch.Tensor, dict[str, float]]:
         """Training step: batch {"image", "pose", "action"} -> (loss, logs of its terms)."""
         pose, action = batch["pose"], batch["action"]
-        mean, logvar = self.forward_normalized(batch["image"], pose)
+        mean, logvar = self.forward_normalized(batch["image"], pose, batch.get("crop_jitter"))
         target = (action - self.action_mean) / self.action_std
         c = self.config
         huber = F.huber_loss(mean, target, delta=c.huber_delta)
