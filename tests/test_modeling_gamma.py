@@ -200,3 +200,19 @@ def test_the_probe_crop_is_centred_on_the_axis_point_at_a_metric_scale():
     # the policy runs on it end to end
     mean, logvar = m.forward_normalized(torch.rand(2, 5, 32, 32), pose.expand(2, 7))
     assert mean.shape == (2, 7) and torch.isfinite(logvar).all()
+
+
+def test_coordinate_channels_and_flatten_pooling_change_the_encoder_input_and_output():
+    cfg = GammaPolicyConfig(input_height=32, input_width=32, probe_channels=True,
+                            coord_channels=True, encoder_pool="flatten",
+                            encoder_width_mult=0.125, encoder_depth_mult=0.34)
+    m = GammaPolicy(cfg)
+    m.set_camera(np.array([[32.0, 0, 15.5], [0, 32.0, 15.5], [0, 0, 1]]), (32, 32))
+    assert m.encoder.conv1.in_channels == 5 + 2 + 2
+    assert m.encoder.out_features == m.encoder.widths[-1]  # 32 px -> a 1 x 1 final map
+    torch.testing.assert_close(m.coords[0, 0, 0], torch.linspace(-1, 1, 32))  # u along a row
+    loss, _ = m(batch(hw=32))
+    loss.backward()
+    assert torch.isfinite(loss)
+    with pytest.raises(ValueError, match="encoder_pool"):
+        GammaPolicyConfig(encoder_pool="max")

@@ -115,3 +115,16 @@ def test_pickled_objects_are_not_loaded(tmp_path):
         load_torchvision_weights(ResNetEncoder(5), path)
     with pytest.raises(PretrainedWeightsError, match="not found"):
         load_torchvision_weights(ResNetEncoder(5), tmp_path / "missing.pth")
+
+
+@pytest.mark.parametrize("hw", [(64, 64), (32, 48), (33, 33)])
+def test_flatten_pooling_keeps_every_cell_of_the_final_map(hw):
+    enc = ResNetEncoder(9, width_mult=0.125, depth_mult=0.34, pool="flatten", input_hw=hw)
+    out = enc(torch.rand(2, 9, *hw))
+    assert out.shape == (2, enc.out_features)
+    cells = enc.out_features // enc.widths[-1]
+    assert cells == {(64, 64): 4, (32, 48): 2, (33, 33): 4}[hw]
+    with pytest.raises(ValueError, match="pool"):
+        ResNetEncoder(5, pool="max")
+    with pytest.raises(ValueError, match="input_hw"):
+        ResNetEncoder(5, pool="flatten")

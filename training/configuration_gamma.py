@@ -51,6 +51,8 @@ class GammaPolicyConfig:
     # > 0: the encoder sees a window this wide [m] centred where the probe axis meets the tissue
     # (resampled from the image), instead of the whole image.
     probe_crop_m: float = 0.0
+    coord_channels: bool = False  # two more encoder channels: u, v in [-1, 1] (CoordConv)
+    encoder_pool: str = "avg"  # avg (torchvision's) | flatten (keeps where features are)
 
     def __post_init__(self) -> None:
         for name in ("input_height", "input_width", "action_horizon", "pose_hidden",
@@ -62,6 +64,8 @@ class GammaPolicyConfig:
                      "probe_sigma_px", "probe_reach_m"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name}: must be > 0, got {getattr(self, name)!r}")
+        if self.encoder_pool not in ("avg", "flatten"):
+            raise ValueError(f"encoder_pool: 'avg' or 'flatten', got {self.encoder_pool!r}")
         if not self.probe_crop_m >= 0:
             raise ValueError(f"probe_crop_m: must be >= 0, got {self.probe_crop_m!r}")
         if self.scaled(self.decoder_channels) % self.cardinality:

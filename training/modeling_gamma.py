@@ -182,8 +182,15 @@ class GammaPolicy(nn.Module):
             self.probe = ProbeChannels(
                 c.input_height, c.input_width, c.probe_sigma_px, c.probe_reach_m
             )
-        in_ch = IMAGE_CHANNELS + (2 if c.probe_channels else 0)
-        self.encoder = ResNetEncoder(in_ch, c.encoder_width_mult, c.encoder_depth_mult)
+        in_ch = IMAGE_CHANNELS + 2 * c.probe_channels + 2 * c.coord_channels
+        self.encoder = ResNetEncoder(
+            in_ch, c.encoder_width_mult, c.encoder_depth_mult, c.encoder_pool,
+            (c.input_height, c.input_width),
+        )
+        if c.coord_channels:  # CoordConv: u, v in [-1, 1] across the (cropped) image
+            v, u = torch.meshgrid(torch.linspace(-1, 1, c.input_height),
+                                  torch.linspace(-1, 1, c.input_width), indexing="ij")
+            self.register_buffer("coords", torch.stack([u, v])[None], persistent=False)
         hp = c.scaled(c.pose_hidden)
         self.pose_encoder = nn.Sequential(
             nn.Linear(POSE_DIM, hp), nn.ReLU(), nn.Linear(hp, hp), nn.ReLU()
@@ -238,6 +245,8 @@ class GammaPolicy(nn.Module):
             x = torch.cat([x, self.probe(pose)], dim=1)
         if c.probe_crop_m > 0:
             x = self.probe.crop(x, pose, c.probe_crop_m, crop_jitter)
+        if c.coord_channels:
+            x = torch.cat([x, self.coords.expand(x.shape[0], -1, -1, -1)], dim=1)
         p = (pose - self.pose_mean) / self.pose_std
         f = torch.cat([self.encoder(x), self.pose_encoder(p)], dim=1)
         z = F.relu(self.fuse(f)).view(-1, self.channels, self.length)

@@ -56,11 +56,18 @@ class ResNetEncoder(nn.Module):
     """
 
     def __init__(
-        self, in_channels: int = 5, width_mult: float = 1.0, depth_mult: float = 1.0
+        self,
+        in_channels: int = 5,
+        width_mult: float = 1.0,
+        depth_mult: float = 1.0,
+        pool: str = "avg",
+        input_hw: tuple[int, int] | None = None,
     ) -> None:
         super().__init__()
         if width_mult <= 0 or depth_mult <= 0:
             raise ValueError(f"width_mult and depth_mult must be > 0: {width_mult}, {depth_mult}")
+        if pool not in ("avg", "flatten") or (pool == "flatten" and input_hw is None):
+            raise ValueError(f"pool must be 'avg' or 'flatten' (with input_hw), got {pool!r}")
         widths = [max(8, round(BASE_WIDTH * width_mult * 2**i)) for i in range(4)]
         blocks = [max(1, math.ceil(b * depth_mult - 1e-9)) for b in RESNET34_BLOCKS]
         self.in_channels = in_channels
@@ -77,8 +84,14 @@ class ResNetEncoder(nn.Module):
             layer += [BasicBlock(planes, planes) for _ in range(n - 1)]
             setattr(self, f"layer{i + 1}", nn.Sequential(*layer))
             inplanes = planes
+        # avg: torchvision's global average (translation invariant); flatten: every cell of the
+        # final map, so the feature says where in the image something is
+        self.pool = pool
         self.avgpool = nn.AdaptiveAvgPool2d(1)
         self.out_features = widths[-1]
+        if pool == "flatten":
+            fh, fw = (_final_size(n) for n in input_hw)
+            self.out_features = widths[-1] * fh * fw
         for m in self.modules():  # torchvision's initialisation
             if isinstance(m, nn.Conv2d):
                 nn.init.kaiming_normal_(m.weight, mode="fan_out", nonlinearity="relu")
@@ -89,7 +102,14 @@ class ResNetEncoder(nn.Module):
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         x = self.maxpool(self.relu(self.bn1(self.conv1(x))))
         x = self.layer4(self.layer3(self.layer2(self.layer1(x))))
-        return torch.flatten(self.avgpool(x), 1)
+        return torch.flatten(x if self.pool == "flatten" else self.avgpool(x), 1)
+
+
+def _final_size(n: int) -> int:
+    """Side of the final feature map: conv1, max pool and layers 2-4 each halve (rounding up)."""
+    for _ in range(5):
+        n = (n - 1) // 2 + 1
+    return n
 
 
 def read_state_dict(path: str | Path) -> dict[str, torch.Tensor]:
