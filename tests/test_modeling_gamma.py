@@ -216,3 +216,23 @@ def test_coordinate_channels_and_flatten_pooling_change_the_encoder_input_and_ou
     assert torch.isfinite(loss)
     with pytest.raises(ValueError, match="encoder_pool"):
         GammaPolicyConfig(encoder_pool="max")
+
+
+def test_image_inputs_choose_what_the_encoder_sees():
+    torch.manual_seed(0)
+    cfg = GammaPolicyConfig(input_height=32, input_width=32, image_inputs=("mask",),
+                            encoder_width_mult=0.125, encoder_depth_mult=0.34)
+    m = GammaPolicy(cfg).eval()
+    assert m.encoder.conv1.in_channels == 1
+    b = batch(hw=32)
+    other = b["image"].clone()
+    other[:, :4] = torch.rand_like(other[:, :4]) * 255  # new RGB and depth, same mask
+    with torch.no_grad():
+        a, _ = m.forward_normalized(b["image"], b["pose"])
+        c, _ = m.forward_normalized(other, b["pose"])
+        other[:, 4] = 1 - other[:, 4]
+        d, _ = m.forward_normalized(other, b["pose"])
+    torch.testing.assert_close(a, c)
+    assert (a - d).abs().max() > 1e-4
+    with pytest.raises(ValueError, match="image_inputs"):
+        GammaPolicyConfig(image_inputs=("rgb", "ir"))

@@ -51,6 +51,8 @@ class GammaPolicyConfig:
     # > 0: the encoder sees a window this wide [m] centred where the probe axis meets the tissue
     # (resampled from the image), instead of the whole image.
     probe_crop_m: float = 0.0
+    # which observation channels the encoder sees (the wire always carries all three)
+    image_inputs: tuple[str, ...] = ("rgb", "depth", "mask")
     coord_channels: bool = False  # two more encoder channels: u, v in [-1, 1] (CoordConv)
     encoder_pool: str = "avg"  # avg (torchvision's) | flatten (keeps where features are)
 
@@ -64,6 +66,13 @@ class GammaPolicyConfig:
                      "probe_sigma_px", "probe_reach_m"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name}: must be > 0, got {getattr(self, name)!r}")
+        self.image_inputs = tuple(self.image_inputs)  # JSON gives a list
+        if not self.image_inputs or not set(self.image_inputs) <= {"rgb", "depth", "mask"} or len(
+            set(self.image_inputs)
+        ) != len(self.image_inputs):
+            raise ValueError(
+                f"image_inputs: distinct names from rgb, depth, mask, got {self.image_inputs!r}"
+            )
         if self.encoder_pool not in ("avg", "flatten"):
             raise ValueError(f"encoder_pool: 'avg' or 'flatten', got {self.encoder_pool!r}")
         if not self.probe_crop_m >= 0:

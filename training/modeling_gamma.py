@@ -182,7 +182,11 @@ class GammaPolicy(nn.Module):
             self.probe = ProbeChannels(
                 c.input_height, c.input_width, c.probe_sigma_px, c.probe_reach_m
             )
-        in_ch = IMAGE_CHANNELS + 2 * c.probe_channels + 2 * c.coord_channels
+        chans = {"rgb": [0, 1, 2], "depth": [3], "mask": [4]}
+        picked = [i for name in c.image_inputs for i in chans[name]]
+        self.register_buffer("image_inputs", torch.tensor(picked), persistent=False)
+        self.all_inputs = picked == list(range(IMAGE_CHANNELS))
+        in_ch = len(picked) + 2 * c.probe_channels + 2 * c.coord_channels
         self.encoder = ResNetEncoder(
             in_ch, c.encoder_width_mult, c.encoder_depth_mult, c.encoder_pool,
             (c.input_height, c.input_width),
@@ -241,6 +245,8 @@ class GammaPolicy(nn.Module):
         crop_jitter: training augmentation of the probe crop (see ProbeChannels.crop)."""
         c = self.config
         x = (image - self.image_mean[None, :, None, None]) / self.image_std[None, :, None, None]
+        if not self.all_inputs:
+            x = x.index_select(1, self.image_inputs)
         if c.probe_channels:
             x = torch.cat([x, self.probe(pose)], dim=1)
         if c.probe_crop_m > 0:

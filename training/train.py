@@ -196,6 +196,11 @@ def train(
     if model.probe is not None:
         model.set_camera(camera_intrinsics(data_path), (spec.height, spec.width))
     if pretrained:
+        if pc.image_inputs[0] != "rgb":
+            raise ValueError(
+                f"--pretrained: ImageNet filters need RGB as the first encoder input; the "
+                f"config's image_inputs are {list(pc.image_inputs)}"
+            )
         load_torchvision_weights(model.encoder, pretrained)
     model.to(dev)
     net: torch.nn.Module = model
