@@ -73,6 +73,32 @@ def test_resume_continues_exactly_as_an_uninterrupted_run(small_h5, tmp_path):
         train(small_h5, tmp_path / "split", tiny(4), device="cpu", progress=False, resume=True)
 
 
+def test_a_run_with_an_ema_and_crop_jitter_also_resumes_exactly(small_h5, tmp_path):
+    def cfg():
+        c = tiny(3)
+        c.train.ema_decay = 0.9
+        c.train.select_by = "val_dist_cm"
+        c.policy.probe_channels = True
+        c.policy.probe_crop_m = 0.5
+        c.train.augment.crop_shift, c.train.augment.crop_scale = 0.3, 0.1
+        return c
+
+    train(small_h5, tmp_path / "straight", cfg(), device="cpu", progress=False)
+    train(small_h5, tmp_path / "split", cfg(), device="cpu", progress=False, stop_after_epoch=2)
+    train(small_h5, tmp_path / "split", cfg(), device="cpu", progress=False, resume=True)
+    for name in ("model.safetensors", "train_model.safetensors"):
+        a = load_file(str(tmp_path / f"straight/checkpoints/epoch_0003/{name}"))
+        b = load_file(str(tmp_path / f"split/checkpoints/epoch_0003/{name}"))
+        for k in a:
+            torch.testing.assert_close(a[k], b[k], rtol=0, atol=0, msg=f"{name}: {k}")
+    ema = load_file(str(tmp_path / "straight/checkpoints/epoch_0003/model.safetensors"))
+    raw = load_file(str(tmp_path / "straight/checkpoints/epoch_0003/train_model.safetensors"))
+    k = "encoder.conv1.weight"
+    assert 0 < float((ema[k] - raw[k]).abs().max()) < float(raw[k].abs().max())
+    best = json.loads((tmp_path / "straight/checkpoints/best.json").read_text())
+    assert best["select_by"] == "val_dist_cm" and best["val_dist_cm"] > 0
+
+
 def test_learning_rate_warms_up_then_follows_a_cosine():
     assert lr_factor(0, 100, 10) == pytest.approx(0.1)
     assert lr_factor(10, 100, 10) == pytest.approx(1.0)

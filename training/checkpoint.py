@@ -20,7 +20,8 @@ from contract.atomic import atomic_path, atomic_write_text
 from training.configuration_gamma import ExperimentConfig
 from training.modeling_gamma import GammaPolicy
 
-MODEL_FILE = "model.safetensors"
+MODEL_FILE = "model.safetensors"  # the weights to use (the EMA when the run keeps one)
+TRAIN_MODEL_FILE = "train_model.safetensors"  # the raw training weights, with an EMA only
 OPTIM_FILE = "optimizer.safetensors"
 STATE_FILE = "state.json"
 
@@ -61,12 +62,17 @@ def save_checkpoint(
     optimizer: torch.optim.Optimizer,
     scheduler: torch.optim.lr_scheduler.LRScheduler,
     state: dict[str, Any],
+    ema: GammaPolicy | None = None,
 ) -> Path:
-    """Write checkpoints/epoch_<epoch>/ and move last.json onto it; returns the folder."""
+    """Write checkpoints/epoch_<epoch>/ and move last.json onto it; returns the folder. With an
+    `ema`, model.safetensors holds the EMA (what evaluation and export use) and the training
+    weights go to train_model.safetensors (what --resume continues from)."""
     ck = Path(run_dir) / "checkpoints" / f"epoch_{epoch:04d}"
     ck.mkdir(parents=True, exist_ok=True)
-    _save_tensors(model.state_dict(), ck / MODEL_FILE,
-                  {"config": json.dumps(state["config"], sort_keys=True)})
+    meta = {"config": json.dumps(state["config"], sort_keys=True)}
+    _save_tensors((ema or model).state_dict(), ck / MODEL_FILE, meta)
+    if ema is not None:
+        _save_tensors(model.state_dict(), ck / TRAIN_MODEL_FILE, meta)
     tensors, groups = optimizer_to_flat(optimizer)
     _save_tensors(tensors, ck / OPTIM_FILE, {})
     full = {**state, "epoch": epoch, "optimizer_param_groups": groups,
@@ -133,10 +139,18 @@ def load_training_state(
     model: GammaPolicy,
     optimizer: torch.optim.Optimizer,
     scheduler: torch.optim.lr_scheduler.LRScheduler,
+    ema: GammaPolicy | None = None,
 ) -> dict[str, Any]:
-    """Restore model, optimiser and schedule in place from a checkpoint folder for --resume."""
+    """Restore model (and EMA), optimiser and schedule in place from a checkpoint folder for
+    --resume."""
     state = read_state(ck)
-    model.load_state_dict(load_file(str(ck / MODEL_FILE)), strict=True)
+    if ema is not None:
+        if not (ck / TRAIN_MODEL_FILE).is_file():
+            raise CheckpointError(f"{ck}: no {TRAIN_MODEL_FILE}; the run kept no EMA")
+        ema.load_state_dict(load_file(str(ck / MODEL_FILE)), strict=True)
+        model.load_state_dict(load_file(str(ck / TRAIN_MODEL_FILE)), strict=True)
+    else:
+        model.load_state_dict(load_file(str(ck / MODEL_FILE)), strict=True)
     optimizer_from_flat(optimizer, load_file(str(ck / OPTIM_FILE)), state["optimizer_param_groups"])
     scheduler.load_state_dict(state["scheduler"])
     return state

@@ -54,6 +54,7 @@ class GammaPolicyConfig:
     # which observation channels the encoder sees (the wire always carries all three)
     image_inputs: tuple[str, ...] = ("rgb", "depth", "mask")
     coord_channels: bool = False  # two more encoder channels: u, v in [-1, 1] (CoordConv)
+    feature_dropout: float = 0.0  # dropout on the fused image + pose feature (training only)
     encoder_pool: str = "avg"  # avg (torchvision's) | flatten (keeps where features are)
 
     def __post_init__(self) -> None:
@@ -73,6 +74,8 @@ class GammaPolicyConfig:
             raise ValueError(
                 f"image_inputs: distinct names from rgb, depth, mask, got {self.image_inputs!r}"
             )
+        if not 0.0 <= self.feature_dropout < 1.0:
+            raise ValueError(f"feature_dropout: in [0, 1), got {self.feature_dropout!r}")
         if self.encoder_pool not in ("avg", "flatten"):
             raise ValueError(f"encoder_pool: 'avg' or 'flatten', got {self.encoder_pool!r}")
         if not self.probe_crop_m >= 0:
@@ -123,8 +126,13 @@ class TrainConfig:
     # Validation figure that picks the best checkpoint (lower is better). The loss includes the
     # NLL, which grows as the predicted variance turns overconfident; val_dist_cm is the task's.
     select_by: str = "val_loss"
+    # > 0: keep an exponential moving average of the weights (decay per step, warmed up as
+    # min(decay, (1 + step) / (10 + step))); validation, checkpoints' model and export use it
+    ema_decay: float = 0.0
 
     def __post_init__(self) -> None:
+        if not 0.0 <= self.ema_decay < 1.0:
+            raise ValueError(f"ema_decay: in [0, 1), got {self.ema_decay!r}")
         if self.select_by not in SELECT_BY:
             raise ValueError(f"select_by: one of {', '.join(SELECT_BY)}, got {self.select_by!r}")
 

@@ -254,7 +254,8 @@ class GammaPolicy(nn.Module):
         if c.coord_channels:
             x = torch.cat([x, self.coords.expand(x.shape[0], -1, -1, -1)], dim=1)
         p = (pose - self.pose_mean) / self.pose_std
-        f = torch.cat([self.encoder(x), self.pose_encoder(p)], dim=1)
+        f = F.dropout(torch.cat([self.encoder(x), self.pose_encoder(p)], dim=1),
+                      c.feature_dropout, self.training)
         z = F.relu(self.fuse(f)).view(-1, self.channels, self.length)
         z = self.decoder(z).mean(dim=2)
         t, r = self.translation_head(z), self.rotation_head(z)

@@ -7,6 +7,7 @@ epoch-boundary checkpoint plus --resume continues exactly as an uninterrupted ru
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import json
 import math
@@ -109,6 +110,20 @@ def validate(
             "val_dist_cm": 100.0 * float(sums[4]) / n}
 
 
+@torch.no_grad()
+def update_ema(ema: torch.nn.Module, model: torch.nn.Module, decay: float, step: int) -> None:
+    """ema <- d * ema + (1 - d) * model for parameters and float buffers (BatchNorm's running
+    statistics), d = min(decay, (1 + step) / (10 + step)); integer buffers are copied."""
+    d = min(decay, (1.0 + step) / (10.0 + step))
+    for e, m in zip(ema.parameters(), model.parameters(), strict=True):
+        e.lerp_(m, 1.0 - d)
+    for e, m in zip(ema.buffers(), model.buffers(), strict=True):
+        if e.dtype.is_floating_point:
+            e.lerp_(m, 1.0 - d)
+        else:
+            e.copy_(m)
+
+
 def plot_losses(metrics: list[dict[str, Any]], target: Path) -> None:
     """Training and validation loss per epoch (PNG)."""
     import matplotlib
@@ -207,6 +222,10 @@ def train(
     if info.world > 1:
         net = torch.nn.parallel.DistributedDataParallel(
             model, device_ids=[dev.index] if dev.type == "cuda" else None)
+    ema = None
+    if tc.ema_decay > 0:
+        ema = copy.deepcopy(model).eval()
+        ema.requires_grad_(False)
     opt = torch.optim.AdamW(model.parameters(), lr=tc.lr, weight_decay=tc.weight_decay)
     per_rank = len(train_data) // info.world
     steps_per_epoch = max(1, math.ceil(per_rank / tc.batch_size))
@@ -222,7 +241,7 @@ def train(
         prev = ckpt.read_state(ck)
         if prev["config_sha256"] != cfg.sha256():
             raise ckpt.CheckpointError(f"--resume: {ck} was trained with another config")
-        ckpt.load_training_state(ck, model, opt, sched)
+        ckpt.load_training_state(ck, model, opt, sched, ema)
         start_epoch, best_val = prev["epoch"] + 1, prev["best_val"]
     history = _read_metrics(metrics_path, start_epoch - 1) if info.main else []
     if info.main:
@@ -262,12 +281,14 @@ def train(
             torch.nn.utils.clip_grad_norm_(model.parameters(), tc.grad_clip)
             opt.step()
             sched.step()
+            if ema is not None:
+                update_ema(ema, model, tc.ema_decay, (epoch - 1) * steps_per_epoch + i)
             n = len(idx)
             sums += torch.tensor([logs["loss"] * n, logs["huber"] * n, logs["nll"] * n,
                                   logs["quat_norm"] * n, n], dtype=torch.float64)
             bar.set_postfix(loss=f"{logs['loss']:.4f}")
         sums = _reduce(sums, info, dev)
-        val = validate(model, valid_data, dev, info, max(64, tc.batch_size))
+        val = validate(ema or model, valid_data, dev, info, max(64, tc.batch_size))
         n = float(sums[4])
         row = {"epoch": epoch, "train_loss": float(sums[0]) / n, "train_huber": float(sums[1]) / n,
                "train_nll": float(sums[2]) / n, "train_quat_norm": float(sums[3]) / n, **val,
@@ -276,7 +297,7 @@ def train(
         best_val = min(best_val, val[tc.select_by])
         if info.main:
             ckpt.save_checkpoint(out, epoch, model, opt, sched,
-                                 {**base_state, "best_val": best_val, "metrics": row})
+                                 {**base_state, "best_val": best_val, "metrics": row}, ema)
             if improved:
                 ckpt.mark_best(out, epoch, tc.select_by, val[tc.select_by])
             ckpt.prune(out)
