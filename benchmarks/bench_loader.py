@@ -30,7 +30,7 @@ def main() -> None:
         torch.set_num_threads(a.threads)
     path = synthetic_file(a.demos, a.steps, a.size)
     cfg = preset(a.config)
-    hw = (cfg.policy.input_height, cfg.policy.input_width)
+    hw = cfg.policy.image_hw
     t0 = time.perf_counter()
     data = read_split(path, "train", cfg.policy.action_horizon, hw, progress=True)
     t_load = time.perf_counter() - t0

@@ -41,7 +41,7 @@ def main() -> None:
     for name in a.configs:
         cfg = preset(name)
         pc = cfg.policy
-        hw = (pc.input_height, pc.input_width)
+        hw = pc.image_hw
         data = read_split(path, "train", pc.action_horizon, hw, max_demos=12)
         model = GammaPolicy(pc)
         model.set_normalization(fit_normalization(data))

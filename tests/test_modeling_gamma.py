@@ -194,7 +194,7 @@ def test_the_probe_crop_is_centred_on_the_axis_point_at_a_metric_scale():
     assert 6 <= xs.max() - xs.min() + 1 <= 9 and (u, v) == (17.5, 15.5)
     # crop jitter (training only): half a half-window to the right, same size -> the square
     # sits 8 px left of the centre
-    moved = m.probe.crop(image, pose, cfg.probe_crop_m, torch.tensor([[0.5, 0.0, 0.0]]))
+    moved = m.probe.crop(image, pose, cfg.probe_crop_m, jitter=torch.tensor([[0.5, 0.0, 0.0]]))
     ys, xs = np.nonzero(moved[0, 0].numpy() > 0.5)
     assert abs(xs.mean() - 7.5) < 0.6 and abs(ys.mean() - 15.5) < 0.6
     # the policy runs on it end to end
@@ -236,3 +236,25 @@ def test_image_inputs_choose_what_the_encoder_sees():
     assert (a - d).abs().max() > 1e-4
     with pytest.raises(ValueError, match="image_inputs"):
         GammaPolicyConfig(image_inputs=("rgb", "ir"))
+
+
+def test_a_crop_can_read_a_finer_image_than_the_network_input():
+    cfg = GammaPolicyConfig(input_height=16, input_width=16, probe_channels=True,
+                            probe_crop_m=0.04, crop_source_height=32, crop_source_width=32,
+                            encoder_width_mult=0.125, encoder_depth_mult=0.34)
+    assert cfg.image_hw == (32, 32)
+    m = GammaPolicy(cfg)
+    K = np.array([[64.0, 0, 31.5], [0, 64.0, 31.5], [0, 0, 1]])  # a 64 px wire image
+    m.set_camera(K, (64, 64))
+    torch.testing.assert_close(m.probe.K_net[0], torch.tensor([32.0, 0.0, 15.5]))
+    obs = ObservationPolicy(m).eval()
+    assert obs.out_hw == (32, 32)
+    pose = torch.tensor([[0.0, 0.0, 0.17, 1.0, 0.0, 0.0, 0.0]] * 2)
+    rgb = torch.zeros(2, 64, 64, 3, dtype=torch.uint8)
+    delta, std = obs(rgb, torch.full((2, 64, 64), 0.2), torch.zeros(2, 64, 64, dtype=torch.uint8),
+                     pose)
+    assert delta.shape == (2, 7) and torch.isfinite(std).all()
+    crop = m.probe.crop(torch.rand(2, 1, 32, 32), pose, 0.04, (16, 16))
+    assert crop.shape == (2, 1, 16, 16)
+    with pytest.raises(ValueError, match="crop_source"):
+        GammaPolicyConfig(probe_crop_m=0.04, crop_source_height=32)

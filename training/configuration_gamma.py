@@ -51,6 +51,11 @@ class GammaPolicyConfig:
     # > 0: the encoder sees a window this wide [m] centred where the probe axis meets the tissue
     # (resampled from the image), instead of the whole image.
     probe_crop_m: float = 0.0
+    # the image size the crop (and the probe channels) read from, 0: input_height/width; the
+    # wire image is average-pooled to it, so a crop can read finer detail than the network's
+    # input size
+    crop_source_height: int = 0
+    crop_source_width: int = 0
     # which observation channels the encoder sees (the wire always carries all three)
     image_inputs: tuple[str, ...] = ("rgb", "depth", "mask")
     coord_channels: bool = False  # two more encoder channels: u, v in [-1, 1] (CoordConv)
@@ -78,6 +83,13 @@ class GammaPolicyConfig:
             raise ValueError(f"feature_dropout: in [0, 1), got {self.feature_dropout!r}")
         if self.encoder_pool not in ("avg", "flatten"):
             raise ValueError(f"encoder_pool: 'avg' or 'flatten', got {self.encoder_pool!r}")
+        if (self.crop_source_height > 0) != (self.crop_source_width > 0) or min(
+            self.crop_source_height, self.crop_source_width
+        ) < 0:
+            raise ValueError(
+                "crop_source_height/width: both 0 or both positive, got "
+                f"{self.crop_source_height}x{self.crop_source_width}"
+            )
         if not self.probe_crop_m >= 0:
             raise ValueError(f"probe_crop_m: must be >= 0, got {self.probe_crop_m!r}")
         if self.scaled(self.decoder_channels) % self.cardinality:
@@ -85,6 +97,13 @@ class GammaPolicyConfig:
                 f"decoder channels {self.scaled(self.decoder_channels)} must be a multiple of "
                 f"cardinality {self.cardinality}"
             )
+
+    @property
+    def image_hw(self) -> tuple[int, int]:
+        """The size images enter the policy at (wire image average-pooled to it)."""
+        if self.probe_crop_m > 0 and self.crop_source_height:
+            return self.crop_source_height, self.crop_source_width
+        return self.input_height, self.input_width
 
     def scaled(self, width: int) -> int:
         return max(1, round(width * self.decoder_scale))

@@ -152,7 +152,7 @@ def evaluate(
 
     model, state = load_policy(checkpoint)
     cfg = model.config
-    data = read_split(data_path, split, cfg.action_horizon, (cfg.input_height, cfg.input_width),
+    data = read_split(data_path, split, cfg.action_horizon, cfg.image_hw,
                       max_demos, progress)
     res = evaluate_model(model, data, pick_device(device))
     pred = res.pop("_pred")

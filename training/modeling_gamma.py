@@ -137,9 +137,11 @@ class ProbeChannels(nn.Module):
         image: torch.Tensor,
         pose: torch.Tensor,
         size_m: float,
+        out_hw: tuple[int, int] | None = None,
         jitter: torch.Tensor | None = None,
     ) -> torch.Tensor:
-        """Resample image [B, C, h, w] to a window `size_m` wide (at the axis point's depth)
+        """Resample image [B, C, h, w] to `out_hw` (default h, w) showing a window `size_m` wide
+        (at the axis point's depth)
         centred on where the probe axis meets the tissue; outside the image reads 0 (the
         normalised mean). Centring and metric scale make the mask's geometry relative to the
         probe the same wherever the camera stood. `jitter` [B, 3] (training augmentation):
@@ -165,7 +167,8 @@ class ProbeChannels(nn.Module):
             ],
             dim=1,
         )
-        grid = F.affine_grid(theta, [image.shape[0], image.shape[1], h, w], align_corners=False)
+        oh, ow = out_hw or (h, w)
+        grid = F.affine_grid(theta, [image.shape[0], image.shape[1], oh, ow], align_corners=False)
         return F.grid_sample(image, grid, mode="bilinear", padding_mode="zeros",
                              align_corners=False)
 
@@ -179,9 +182,7 @@ class GammaPolicy(nn.Module):
         c = config
         self.probe: ProbeChannels | None = None
         if c.probe_channels or c.probe_crop_m > 0:
-            self.probe = ProbeChannels(
-                c.input_height, c.input_width, c.probe_sigma_px, c.probe_reach_m
-            )
+            self.probe = ProbeChannels(*c.image_hw, c.probe_sigma_px, c.probe_reach_m)
         chans = {"rgb": [0, 1, 2], "depth": [3], "mask": [4]}
         picked = [i for name in c.image_inputs for i in chans[name]]
         self.register_buffer("image_inputs", torch.tensor(picked), persistent=False)
@@ -250,7 +251,8 @@ class GammaPolicy(nn.Module):
         if c.probe_channels:
             x = torch.cat([x, self.probe(pose)], dim=1)
         if c.probe_crop_m > 0:
-            x = self.probe.crop(x, pose, c.probe_crop_m, crop_jitter)
+            x = self.probe.crop(x, pose, c.probe_crop_m, (c.input_height, c.input_width),
+                                crop_jitter)
         if c.coord_channels:
             x = torch.cat([x, self.coords.expand(x.shape[0], -1, -1, -1)], dim=1)
         p = (pose - self.pose_mean) / self.pose_std
@@ -296,7 +298,7 @@ class ObservationPolicy(nn.Module):
     def __init__(self, policy: GammaPolicy) -> None:
         super().__init__()
         self.policy = policy
-        self.out_hw = (policy.config.input_height, policy.config.input_width)
+        self.out_hw = policy.config.image_hw
 
     def forward(
         self, rgb: torch.Tensor, depth: torch.Tensor, mask: torch.Tensor, pose: torch.Tensor

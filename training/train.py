@@ -200,7 +200,7 @@ def train(
     spec = spec_from_file(data_path, pc.action_horizon)
     torch.manual_seed(tc.seed)
     np.random.seed(tc.seed)
-    hw = (pc.input_height, pc.input_width)
+    hw = pc.image_hw
     show = progress and info.main
     train_data = read_split(data_path, "train", pc.action_horizon, hw, max_demos, show)
     valid_data = read_split(data_path, "valid", pc.action_horizon, hw, max_demos, show)
