@@ -196,14 +196,22 @@ def preset(name: str) -> ExperimentConfig:
     if name == "cpu":
         # Measured on this 2-core machine (benchmarks/bench_train_epoch.py): full-width
         # ResNet-34 at 128x128 costs ~100 ms per training sample, i.e. >10 min per epoch of the
-        # 120 training demonstrations. Half width at 64x64 (the 128x128 camera image 2x2
-        # average-pooled in the graph) keeps all 34 layers and costs ~6 ms per sample.
+        # 120 training demonstrations. A quarter width at 64x64 keeps all 34 layers and costs
+        # ~40 s per epoch on one thread. With 120 scans the paper's network memorises the
+        # scenes (validation error flat from epoch 3 at 80 % of the zero-action baseline), so
+        # this preset draws the probe into the image, shows the encoder an 8 cm window centred
+        # where the probe looks (plus coordinate channels, and a final map that keeps where
+        # things are), averages the weights and keeps the checkpoint with the lowest
+        # validation distance error (docs/training.md has the measurements).
         return ExperimentConfig(
             name="cpu",
             policy=GammaPolicyConfig(
-                input_height=64, input_width=64, encoder_width_mult=0.5, decoder_scale=1.0
+                input_height=64, input_width=64, encoder_width_mult=0.25, decoder_scale=1.0,
+                probe_channels=True, probe_crop_m=0.08, coord_channels=True,
+                encoder_pool="flatten",
             ),
-            train=TrainConfig(epochs=30, batch_size=64, lr=1e-3),
+            train=TrainConfig(epochs=30, batch_size=64, lr=1e-3, weight_decay=0.01,
+                              ema_decay=0.999, select_by="val_dist_cm"),
         )
     if name == "tiny":
         return ExperimentConfig(
