@@ -169,6 +169,11 @@ def export_checkpoint(
             evaluation = json.loads(cand.read_text())
             break
     meta = build_metadata(state, ck, spec, evaluation)
+    if model.probe is not None:
+        # the probe channels / crop project with this camera: a deployment must use the same
+        meta["gammapilot.camera_K"] = json.dumps(
+            model.probe.camera_K((spec.height, spec.width)).round(9).tolist()
+        )
     bar.set_postfix_str("dynamo export + onnx.checker")
     export_model(model, spec, out, meta)
     bar.update()

@@ -12,7 +12,7 @@ from contract.spec import PolicySpec
 from export.onnx_export import PARITY_TOL_M, export_checkpoint, ort_session, parity
 from training.checkpoint import load_policy
 from training.configuration_gamma import preset
-from training.dataset import read_wire_samples
+from training.dataset import camera_intrinsics, read_wire_samples
 from training.evaluate import evaluate
 from training.train import train
 
@@ -123,6 +123,9 @@ def test_a_policy_with_probe_channels_exports_with_its_camera(learn_h5, tmp_path
     assert float(model.probe.K_net[0, 0]) == 16.0  # K of the 32 px images, pooled 2 x 2
     summary = export_checkpoint(tmp_path / "run", tmp_path / "policy.onnx", learn_h5)
     assert summary["delta_max_abs_diff"] <= PARITY_TOL_M
+    meta = ort_session(tmp_path / "policy.onnx").get_modelmeta().custom_metadata_map
+    np.testing.assert_allclose(json.loads(meta["gammapilot.camera_K"]),
+                               camera_intrinsics(learn_h5), atol=1e-6)
     obs = read_wire_samples(learn_h5, "test", 8, seed=5)
     sess = ort_session(tmp_path / "policy.onnx")
     feed = {k: obs[k] for k in ("rgb", "depth", "mask", "pose")}

@@ -112,6 +112,15 @@ class ProbeChannels(nn.Module):
         Kn[:2, 2] = (K[:2, 2] - (k - 1) / 2) / k
         self.K_net.copy_(torch.as_tensor(Kn, dtype=torch.float32))
 
+    def camera_K(self, image_hw: tuple[int, int]) -> np.ndarray:
+        """The camera K [3, 3] for images of `image_hw` (the wire size): `set_camera` undone."""
+        k = image_hw[0] / len(self.grid_v)
+        Kn = self.K_net.detach().cpu().double().numpy()
+        K = Kn.copy()
+        K[:2, :2] *= k
+        K[:2, 2] = Kn[:2, 2] * k + (k - 1) / 2
+        return K
+
     def _blob(self, p: torch.Tensor) -> torch.Tensor:
         """Points [B, 3] in the camera frame -> [B, h, w] Gaussian at their projections."""
         zc = p[:, 2].clamp(min=1e-3)  # behind the camera: drawn at the 1 mm plane, far away
