@@ -157,6 +157,12 @@ def test_probe_channels_peak_where_the_camera_projects_the_tip_and_its_axis_poin
     a = 0.4
     pose = torch.tensor([[0.02, -0.01, 0.10, np.cos(a / 2), 0.0, np.sin(a / 2), 0.0]])
     axis = np.array([np.sin(a), 0.0, np.cos(a)])
+    from contract.pose import quat_to_matrix
+    from training.modeling_gamma import quat_z_axis
+
+    q = F.normalize(torch.randn(16, 4, generator=torch.Generator().manual_seed(2)))
+    np.testing.assert_allclose(quat_z_axis(q).numpy(), quat_to_matrix(q.numpy())[..., :, 2],
+                               atol=1e-6)
     blobs = m.probe(pose)
     assert blobs.shape == (1, 2, 64, 64) and float(blobs.max()) <= 1.0
     for ch, point in enumerate([pose[0, :3].numpy(), pose[0, :3].numpy() + 0.03 * axis]):
@@ -184,14 +190,14 @@ def test_the_probe_crop_is_centred_on_the_axis_point_at_a_metric_scale():
     m.set_camera(K, (32, 32))
     # probe straight down the optical axis, tip 3 cm before the point (0.01, 0, 0.2)
     pose = torch.tensor([[0.01, 0.0, 0.17, 1.0, 0.0, 0.0, 0.0]])
-    u, v = 40.0 * 0.01 / 0.2 + 15.5, 15.5  # the axis point's pixel: (17.5, 15.5)
+    # the axis point's pixel: u = 40 * 0.01 / 0.2 + 15.5 = 17.5, v = 15.5
     image = torch.zeros(1, 1, 32, 32)
     image[0, 0, 15:17, 17:19] = 1.0  # a 2 x 2 px square around it
     crop = m.probe.crop(image, pose, cfg.probe_crop_m)
     # 4 cm at 0.2 m is 8 px of the image, drawn over 32 px: the square is 8 px wide, centred
     ys, xs = np.nonzero(crop[0, 0].numpy() > 0.5)
     assert abs(xs.mean() - 15.5) < 0.6 and abs(ys.mean() - 15.5) < 0.6
-    assert 6 <= xs.max() - xs.min() + 1 <= 9 and (u, v) == (17.5, 15.5)
+    assert 6 <= xs.max() - xs.min() + 1 <= 9
     # crop jitter (training only): half a half-window to the right, same size -> the square
     # sits 8 px left of the centre
     moved = m.probe.crop(image, pose, cfg.probe_crop_m, jitter=torch.tensor([[0.5, 0.0, 0.0]]))

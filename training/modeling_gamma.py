@@ -69,7 +69,8 @@ class ResNeXtBlock1d(nn.Module):
 
 
 def quat_z_axis(q: torch.Tensor) -> torch.Tensor:
-    """Third column of the rotation of unit quaternions [..., 4] (w, x, y, z): the probe axis."""
+    """Third column of the rotation of unit quaternions [..., 4] (w, x, y, z): the probe axis.
+    The torch twin of `contract.pose.quat_to_matrix(q)[..., :, 2]`, needed inside the graph."""
     w, x, y, z = q.unbind(-1)
     return torch.stack(
         [2 * (x * z + w * y), 2 * (y * z - w * x), 1 - 2 * (x * x + y * y)], dim=-1
@@ -121,11 +122,17 @@ class ProbeChannels(nn.Module):
         K[:2, 2] = Kn[:2, 2] * k + (k - 1) / 2
         return K
 
-    def _blob(self, p: torch.Tensor) -> torch.Tensor:
-        """Points [B, 3] in the camera frame -> [B, h, w] Gaussian at their projections."""
-        zc = p[:, 2].clamp(min=1e-3)  # behind the camera: drawn at the 1 mm plane, far away
+    def _project(self, p: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Points [B, 3] in the camera frame -> pixel u, v [B] and depth z [B] (a point behind
+        the camera is projected from the 1 mm plane, far outside the image)."""
+        zc = p[:, 2].clamp(min=1e-3)
         u = self.K_net[0, 0] * p[:, 0] / zc + self.K_net[0, 2]
         v = self.K_net[1, 1] * p[:, 1] / zc + self.K_net[1, 2]
+        return u, v, zc
+
+    def _blob(self, p: torch.Tensor) -> torch.Tensor:
+        """Points [B, 3] in the camera frame -> [B, h, w] Gaussian at their projections."""
+        u, v, _ = self._project(p)
         du = (self.grid_u[None, None, :] - u[:, None, None]) ** 2
         dv = (self.grid_v[None, :, None] - v[:, None, None]) ** 2
         return torch.exp(-(du + dv) / (2 * self.sigma_px**2))
@@ -150,15 +157,13 @@ class ProbeChannels(nn.Module):
         jitter: torch.Tensor | None = None,
     ) -> torch.Tensor:
         """Resample image [B, C, h, w] to `out_hw` (default h, w) showing a window `size_m` wide
-        (at the axis point's depth)
-        centred on where the probe axis meets the tissue; outside the image reads 0 (the
-        normalised mean). Centring and metric scale make the mask's geometry relative to the
-        probe the same wherever the camera stood. `jitter` [B, 3] (training augmentation):
-        centre offset in fractions of the half window (u, v) and log scale."""
+        (at the axis point's depth) centred on where the probe axis meets the tissue; outside
+        the image reads 0 (the normalised mean). Centring and metric scale make the mask's
+        geometry relative to the probe the same wherever the camera stood. `jitter` [B, 3]
+        (training augmentation): centre offset in fractions of the half window (u, v) and log
+        scale."""
         _, look = self.points(pose)
-        zc = look[:, 2].clamp(min=1e-3)
-        u = self.K_net[0, 0] * look[:, 0] / zc + self.K_net[0, 2]
-        v = self.K_net[1, 1] * look[:, 1] / zc + self.K_net[1, 2]
+        u, v, zc = self._project(look)
         h, w = len(self.grid_v), len(self.grid_u)
         half_u = self.K_net[0, 0] * (size_m / 2) / zc  # half window [px]
         half_v = self.K_net[1, 1] * (size_m / 2) / zc
