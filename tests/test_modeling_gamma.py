@@ -264,3 +264,86 @@ def test_a_crop_can_read_a_finer_image_than_the_network_input():
     assert crop.shape == (2, 1, 16, 16)
     with pytest.raises(ValueError, match="crop_source"):
         GammaPolicyConfig(probe_crop_m=0.04, crop_source_height=32)
+
+
+def test_the_context_window_sees_the_target_area_beyond_the_probe_crop():
+    """A fine 4 cm crop is blind to a mask edge 5 cm from the probe; the 20 cm context window
+    is not, and it makes the prediction depend on it."""
+    torch.manual_seed(0)
+    base = dict(input_height=32, input_width=32, probe_crop_m=0.04, image_inputs=("mask",),
+                encoder_width_mult=0.125, encoder_depth_mult=0.34)
+    K = np.array([[40.0, 0, 15.5], [0, 40.0, 15.5], [0, 0, 1]])
+    pose = torch.tensor([[0.0, 0.0, 0.17, 1.0, 0.0, 0.0, 0.0]] * 2)  # axis point at (0, 0, 0.2)
+    image = torch.zeros(2, 5, 32, 32)
+    image[:, 4, 10:22, 10:22] = 1.0  # target area around the probe
+    far = image.clone()
+    far[:, 4, 2:6, 10:22] = 1.0  # more area 5 cm above it (10 px at 0.2 m): outside the crop
+    outs = {}
+    for ctx in (0.0, 0.2):
+        m = GammaPolicy(GammaPolicyConfig(**base, context_crop_m=ctx, context_size=16)).eval()
+        m.set_camera(K, (32, 32))
+        with torch.no_grad():
+            outs[ctx] = [m.forward_normalized(x, pose)[0] for x in (image, far)]
+    torch.testing.assert_close(outs[0.0][0], outs[0.0][1])
+    assert (outs[0.2][0] - outs[0.2][1]).abs().max() > 1e-4
+    m = GammaPolicy(GammaPolicyConfig(**base, context_crop_m=0.2, context_size=16))
+    assert m.context.out_features == 32 * 2 * 2  # 16 px -> 2 x 2 after three stride-2 convs
+    assert m.fuse.in_features == m.encoder.out_features + 64 + 128
+    m.set_camera(K, (32, 32))
+    wide = m.probe.crop(far[:, 4:5], pose, 0.2, (16, 16))
+    # 20 cm at 0.2 m is 40 px of the image over 16 px: the extra strip lies above the centre
+    ys, _ = np.nonzero(wide[0, 0].numpy() > 0.5)
+    assert ys.min() < 4
+    with pytest.raises(ValueError, match="context_inputs"):
+        GammaPolicyConfig(context_inputs=())
+    with pytest.raises(ValueError, match="context_crop_m"):
+        GammaPolicyConfig(context_crop_m=-0.1)
+
+
+def test_the_distance_term_is_the_mean_euclidean_translation_error():
+    torch.manual_seed(0)
+    cfg = preset("tiny").policy
+    cfg.dist_weight = 0.5
+    m = GammaPolicy(cfg).eval()
+    m.action_std.copy_(torch.tensor([0.01, 0.02, 0.03, 1, 1, 1, 1]))
+    b = batch()
+    with torch.no_grad():
+        _, logs = m(b)
+        mean, _ = m.forward_normalized(b["image"], b["pose"])
+    pred_m = mean[:, :3] * m.action_std[:3]  # action_mean is 0
+    want = (pred_m - b["action"][:, :3]).norm(dim=1).mean() / m.action_std[:3].mean()
+    assert logs["dist"] == pytest.approx(float(want), rel=1e-5)
+    rest = logs["huber"] + 0.1 * logs["nll"] + logs["quat_norm"]
+    assert logs["loss"] == pytest.approx(rest + 0.5 * float(want), rel=1e-5)
+
+
+def test_an_ensemble_predicts_its_members_mean_and_trains_each_on_its_own_loss():
+    torch.manual_seed(0)
+    cfg = preset("tiny").policy
+    cfg.ensemble_size = 3
+    m = GammaPolicy(cfg)
+    assert len(m.members) == 3 and len(m.encoders()) == 3
+    w = [mem.encoder.conv1.weight for mem in m.members]
+    assert (w[0] - w[1]).abs().max() > 1e-3  # independently initialised
+    stats = {"image_mean": np.full(5, 3.0), "image_std": np.full(5, 2.0),
+             "pose_mean": np.zeros(7), "pose_std": np.ones(7),
+             "action_mean": np.full(7, 0.001), "action_std": np.full(7, 0.01)}
+    m.set_normalization(stats)
+    for mem in m.members:  # the statistics reach every member
+        torch.testing.assert_close(mem.action_std, torch.full((7,), 0.01))
+    b = batch()
+    loss, logs = m(b)
+    parts = [mem(b) for mem in m.members]  # train mode: same batch statistics
+    assert float(loss.detach()) == pytest.approx(sum(float(p[0].detach()) for p in parts) / 3, rel=1e-5)
+    assert logs["huber"] == pytest.approx(sum(p[1]["huber"] for p in parts) / 3, rel=1e-5)
+    loss.backward()
+    assert all(mem.encoder.conv1.weight.grad.abs().sum() > 0 for mem in m.members)
+    m.eval()
+    with torch.no_grad():
+        delta, std = m.predict(b["image"], b["pose"])
+        single = [mem.predict(b["image"], b["pose"]) for mem in m.members]
+    ds = torch.stack([s[0] for s in single])
+    torch.testing.assert_close(delta, ds.mean(0))
+    var = torch.stack([s[1] ** 2 for s in single]).mean(0) + ds.var(0, correction=0)
+    torch.testing.assert_close(std, var.sqrt())
+    assert (std >= torch.stack([s[1] for s in single]).min(0).values - 1e-9).all()

@@ -160,3 +160,20 @@ def test_device_auto_picks_cuda_only_when_present():
     if not torch.cuda.is_available():
         with pytest.raises(RuntimeError, match="no CUDA GPU"):
             pick_device("cuda")
+
+
+def test_train_flags_override_the_preset_and_bad_values_are_refused():
+    import gammapilot
+    from training.cli import build_config
+
+    parser = gammapilot.build_parser()
+    args = parser.parse_args(["train", "d.h5", "--config", "cpu", "--context-crop-cm", "16",
+                              "--ensemble", "3", "--probe-crop-cm", "10", "--epochs", "2"])
+    cfg = build_config(args)
+    assert cfg.policy.context_crop_m == pytest.approx(0.16)
+    assert cfg.policy.probe_crop_m == pytest.approx(0.10)
+    assert cfg.policy.ensemble_size == 3 and cfg.train.epochs == 2
+    for bad, match in ((["--ensemble", "0"], "--ensemble"),
+                       (["--context-crop-cm", "-1"], "--context-crop-cm")):
+        with pytest.raises(ValueError, match=match):
+            build_config(parser.parse_args(["train", "d.h5", *bad]))

@@ -23,7 +23,8 @@ class GammaPolicyConfig:
     torchvision's resnet34, the only shape ImageNet weights fit). `decoder_scale` multiplies the
     widths of the pose MLP and the ResNeXt decoder (the paper scaled its network up four times).
     Loss = huber_weight * Huber(mean) + nll_weight * GaussianNLL(mean, exp(logvar))
-    + quat_norm_weight * mean((|q_t + dq| - 1)^2), the first two on normalised actions.
+    + quat_norm_weight * mean((|q_t + dq| - 1)^2) + dist_weight * mean(|dp_pred - dp_true|) / s,
+    the first two on normalised actions, s the mean of the translation components' stds.
     """
 
     input_height: int = 128
@@ -41,6 +42,10 @@ class GammaPolicyConfig:
     huber_delta: float = 1.0  # in normalised action units
     nll_weight: float = 0.1
     quat_norm_weight: float = 1.0
+    # weight of the mean Euclidean translation error (the evaluation's distance error, in units
+    # of the mean translation std): unlike the squared terms it favours the likelier of two
+    # futures over their average
+    dist_weight: float = 0.0
     logvar_min: float = -10.0
     logvar_max: float = 5.0
     # Draw the probe into the image: two extra encoder channels with Gaussian blobs (sigma in
@@ -61,10 +66,24 @@ class GammaPolicyConfig:
     coord_channels: bool = False  # two more encoder channels: u, v in [-1, 1] (CoordConv)
     feature_dropout: float = 0.0  # dropout on the fused image + pose feature (training only)
     encoder_pool: str = "avg"  # avg (torchvision's) | flatten (keeps where features are)
+    # > 0: a second, wide and coarse window this wide [m], centred like the probe crop, of the
+    # `context_inputs` channels at context_size x context_size px, through a small CNN whose
+    # flattened map joins the fused feature: the whole target area around the probe, so the
+    # policy can tell which raster line it is on (the fine crop shows only the probe's
+    # neighbourhood). Needs probe channels or a probe crop (the camera K).
+    context_crop_m: float = 0.0
+    context_size: int = 32
+    context_inputs: tuple[str, ...] = ("mask",)
+    context_channels: int = 32
+    # > 1: that many independently initialised networks, each trained on its own loss; the
+    # policy predicts their mean (std: the mixture's), one graph in ONNX. Averaging members
+    # that memorised the training scans differently cancels part of their errors.
+    ensemble_size: int = 1
 
     def __post_init__(self) -> None:
         for name in ("input_height", "input_width", "action_horizon", "pose_hidden",
-                     "decoder_channels", "decoder_length", "decoder_blocks", "cardinality"):
+                     "decoder_channels", "decoder_length", "decoder_blocks", "cardinality",
+                     "context_size", "context_channels", "ensemble_size"):
             v = getattr(self, name)
             if not isinstance(v, int) or v < 1:
                 raise ValueError(f"{name}: must be a positive integer, got {v!r}")
@@ -72,13 +91,15 @@ class GammaPolicyConfig:
                      "probe_sigma_px", "probe_reach_m"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name}: must be > 0, got {getattr(self, name)!r}")
-        self.image_inputs = tuple(self.image_inputs)  # JSON gives a list
-        if not self.image_inputs or not set(self.image_inputs) <= {"rgb", "depth", "mask"} or len(
-            set(self.image_inputs)
-        ) != len(self.image_inputs):
-            raise ValueError(
-                f"image_inputs: distinct names from rgb, depth, mask, got {self.image_inputs!r}"
-            )
+        for name in ("image_inputs", "context_inputs"):
+            v = tuple(getattr(self, name))  # JSON gives a list
+            setattr(self, name, v)
+            if not v or not set(v) <= {"rgb", "depth", "mask"} or len(set(v)) != len(v):
+                raise ValueError(f"{name}: distinct names from rgb, depth, mask, got {v!r}")
+        if not self.context_crop_m >= 0:
+            raise ValueError(f"context_crop_m: must be >= 0, got {self.context_crop_m!r}")
+        if self.context_crop_m > 0 and self.context_size < 8:
+            raise ValueError(f"context_size: at least 8 px, got {self.context_size}")
         if not 0.0 <= self.feature_dropout < 1.0:
             raise ValueError(f"feature_dropout: in [0, 1), got {self.feature_dropout!r}")
         if self.encoder_pool not in ("avg", "flatten"):

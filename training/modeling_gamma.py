@@ -7,6 +7,7 @@ training split) live in buffers, so they travel with the weights and fold into t
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Mapping
 
 import numpy as np
@@ -187,6 +188,30 @@ class ProbeChannels(nn.Module):
                              align_corners=False)
 
 
+class ContextEncoder(nn.Module):
+    """The wide context window [B, C, s, s] -> flat features: three stride-2 3x3 convolutions
+    (BN, ReLU) and a flatten, which keeps where the target area's edges lie relative to the
+    probe (the window's centre). Small on purpose: it reads a coarse binary-ish mask."""
+
+    def __init__(self, in_ch: int, size: int, channels: int) -> None:
+        super().__init__()
+        widths = (channels // 2, channels, channels)
+        layers: list[nn.Module] = []
+        c_in = in_ch
+        for c_out in widths:
+            layers += [nn.Conv2d(c_in, c_out, 3, stride=2, padding=1, bias=False),
+                       nn.BatchNorm2d(c_out), nn.ReLU(inplace=True)]
+            c_in = c_out
+        self.net = nn.Sequential(*layers)
+        side = size
+        for _ in widths:
+            side = (side + 1) // 2
+        self.out_features = channels * side * side
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.net(x).flatten(1)
+
+
 class GammaPolicy(nn.Module):
     """Observation (image, pose) -> Gaussian over the N-step pose delta, per pose component."""
 
@@ -195,11 +220,28 @@ class GammaPolicy(nn.Module):
         self.config = config
         c = config
         self.probe: ProbeChannels | None = None
-        if c.probe_channels or c.probe_crop_m > 0:
+        if c.probe_channels or c.probe_crop_m > 0 or c.context_crop_m > 0:
             self.probe = ProbeChannels(*c.image_hw, c.probe_sigma_px, c.probe_reach_m)
+        for k, n in zip(NORM_KEYS, (IMAGE_CHANNELS, IMAGE_CHANNELS, 7, 7, 7, 7), strict=True):
+            init = torch.ones(n) if k.endswith("std") else torch.zeros(n)
+            self.register_buffer(k, init)
+        self.members: nn.ModuleList | None = None
+        if c.ensemble_size > 1:
+            # each member is a whole single policy (its own buffers, kept equal to these by
+            # set_normalization / set_camera); this module only combines them
+            single = dataclasses.replace(c, ensemble_size=1)
+            self.members = nn.ModuleList(GammaPolicy(single) for _ in range(c.ensemble_size))
+            return
         chans = {"rgb": [0, 1, 2], "depth": [3], "mask": [4]}
         picked = [i for name in c.image_inputs for i in chans[name]]
         self.register_buffer("image_inputs", torch.tensor(picked), persistent=False)
+        self.context: ContextEncoder | None = None
+        ctx_features = 0
+        if c.context_crop_m > 0:
+            ctx = [i for name in c.context_inputs for i in chans[name]]
+            self.register_buffer("context_inputs", torch.tensor(ctx), persistent=False)
+            self.context = ContextEncoder(len(ctx), c.context_size, c.context_channels)
+            ctx_features = self.context.out_features
         self.all_inputs = picked == list(range(IMAGE_CHANNELS))
         in_ch = len(picked) + 2 * c.probe_channels + 2 * c.coord_channels
         self.encoder = ResNetEncoder(
@@ -216,15 +258,13 @@ class GammaPolicy(nn.Module):
         )
         ch = c.scaled(c.decoder_channels)
         self.channels, self.length = ch, c.decoder_length
-        self.fuse = nn.Linear(self.encoder.out_features + hp, ch * c.decoder_length)
+        self.fuse = nn.Linear(self.encoder.out_features + hp + ctx_features,
+                              ch * c.decoder_length)
         self.decoder = nn.Sequential(
             *[ResNeXtBlock1d(ch, c.cardinality) for _ in range(c.decoder_blocks)]
         )
         self.translation_head = nn.Sequential(nn.Linear(ch, ch), nn.ReLU(), nn.Linear(ch, 6))
         self.rotation_head = nn.Sequential(nn.Linear(ch, ch), nn.ReLU(), nn.Linear(ch, 8))
-        for k, n in zip(NORM_KEYS, (IMAGE_CHANNELS, IMAGE_CHANNELS, 7, 7, 7, 7), strict=True):
-            init = torch.ones(n) if k.endswith("std") else torch.zeros(n)
-            self.register_buffer(k, init)
 
     # --- normalisation ------------------------------------------------------------------------
 
@@ -240,6 +280,8 @@ class GammaPolicy(nn.Module):
             if k.endswith("std") and not bool(torch.all(v > 0)):
                 raise ValueError(f"normalisation {k}: standard deviations must be > 0")
             buf.copy_(v)
+        for m in self.members or ():
+            m.set_normalization(stats)
 
     def set_camera(self, K: np.ndarray, image_hw: tuple[int, int]) -> None:
         """The camera the probe channels project with (required when the config has them)."""
@@ -247,6 +289,12 @@ class GammaPolicy(nn.Module):
             raise ValueError("this policy's config has no probe channels or crop; it needs no "
                              "camera")
         self.probe.set_camera(K, image_hw)
+        for m in self.members or ():
+            m.set_camera(K, image_hw)
+
+    def encoders(self) -> list[ResNetEncoder]:
+        """The ResNet encoder of each member (one without an ensemble), for ImageNet weights."""
+        return [m.encoder for m in self.members] if self.members is not None else [self.encoder]
 
     def normalization(self) -> dict[str, list[float]]:
         return {k: getattr(self, k).tolist() for k in NORM_KEYS}
@@ -258,8 +306,19 @@ class GammaPolicy(nn.Module):
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """Raw image [B, 5, h, w] and pose [B, 7] -> (mean, logvar) [B, 7] in normalised units.
         crop_jitter: training augmentation of the probe crop (see ProbeChannels.crop)."""
+        if self.members is not None:
+            outs = [m.forward_normalized(image, pose, crop_jitter) for m in self.members]
+            means = torch.stack([o[0] for o in outs])
+            var = torch.stack([o[1].exp() for o in outs]).mean(0) + means.var(0, correction=0)
+            return means.mean(0), var.log()
         c = self.config
         x = (image - self.image_mean[None, :, None, None]) / self.image_std[None, :, None, None]
+        feats = []
+        if self.context is not None:
+            wide = self.probe.crop(x.index_select(1, self.context_inputs), pose,
+                                   c.context_crop_m, (c.context_size, c.context_size),
+                                   crop_jitter)
+            feats.append(self.context(wide))
         if not self.all_inputs:
             x = x.index_select(1, self.image_inputs)
         if c.probe_channels:
@@ -270,7 +329,7 @@ class GammaPolicy(nn.Module):
         if c.coord_channels:
             x = torch.cat([x, self.coords.expand(x.shape[0], -1, -1, -1)], dim=1)
         p = (pose - self.pose_mean) / self.pose_std
-        f = F.dropout(torch.cat([self.encoder(x), self.pose_encoder(p)], dim=1),
+        f = F.dropout(torch.cat([self.encoder(x), self.pose_encoder(p), *feats], dim=1),
                       c.feature_dropout, self.training)
         z = F.relu(self.fuse(f)).view(-1, self.channels, self.length)
         z = self.decoder(z).mean(dim=2)
@@ -291,7 +350,13 @@ class GammaPolicy(nn.Module):
     def forward(
         self, batch: Mapping[str, torch.Tensor]
     ) -> tuple[torch.Tensor, dict[str, float]]:
-        """Training step: batch {"image", "pose", "action"} -> (loss, logs of its terms)."""
+        """Training step: batch {"image", "pose", "action"} -> (loss, logs of its terms).
+        An ensemble's loss is the mean of its members' own losses (each fits the labels alone,
+        so they stay different), not the loss of their average."""
+        if self.members is not None:
+            parts = [m(batch) for m in self.members]
+            logs = {k: sum(p[1][k] for p in parts) / len(parts) for k in parts[0][1]}
+            return sum(p[0] for p in parts) / len(parts), logs
         pose, action = batch["pose"], batch["action"]
         mean, logvar = self.forward_normalized(batch["image"], pose, batch.get("crop_jitter"))
         target = (action - self.action_mean) / self.action_std
@@ -301,8 +366,14 @@ class GammaPolicy(nn.Module):
         dq = mean[:, 3:] * self.action_std[3:] + self.action_mean[3:]
         qnorm = ((pose[:, 3:] + dq).norm(dim=1) - 1.0).pow(2).mean()
         loss = c.huber_weight * huber + c.nll_weight * nll + c.quat_norm_weight * qnorm
-        logs = {"loss": float(loss.detach()), "huber": float(huber.detach()),
+        logs = {"loss": 0.0, "huber": float(huber.detach()),
                 "nll": float(nll.detach()), "quat_norm": float(qnorm.detach())}
+        if c.dist_weight > 0:
+            s = self.action_std[:3]
+            dist = ((mean[:, :3] - target[:, :3]) * s).norm(dim=1).mean() / s.mean()
+            loss = loss + c.dist_weight * dist
+            logs["dist"] = float(dist.detach())
+        logs["loss"] = float(loss.detach())
         return loss, logs
 
 

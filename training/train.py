@@ -216,7 +216,8 @@ def train(
                 f"--pretrained: ImageNet filters need RGB as the first encoder input; the "
                 f"config's image_inputs are {list(pc.image_inputs)}"
             )
-        load_torchvision_weights(model.encoder, pretrained)
+        for enc in model.encoders():
+            load_torchvision_weights(enc, pretrained)
     model.to(dev)
     net: torch.nn.Module = model
     if info.world > 1:
