@@ -41,24 +41,6 @@ def test_labels_are_n_step_deltas_of_the_pose_for_any_horizon(small_h5, n):
     assert np.linalg.norm(data.action[sel][-n - 1, :3].numpy()) > 0.01
 
 
-def test_a_batch_carries_the_translation_at_every_horizon_up_to_n(small_h5):
-    n = 5
-    data = read_split(small_h5, "train", n, (32, 32))
-    with h5py.File(small_h5) as f:
-        pose = f["data/demo_1/obs/pose"][()].astype(np.float64)
-    first = int(np.nonzero((data.demo == 1).numpy())[0][0])
-    idx = torch.arange(first, first + len(pose))  # all of demo_1, its end included
-    b = data.batch(idx)
-    assert b["future"].shape == (len(pose), n, 3)
-    for k in (1, 3, n):
-        later = np.minimum(np.arange(len(pose)) + k, len(pose) - 1)
-        np.testing.assert_allclose(b["future"][:, k - 1].numpy(),
-                                   pose[later, :3] - pose[:, :3], atol=1e-6)
-    torch.testing.assert_close(b["future"][:, n - 1], b["action"][:, :3], atol=1e-6, rtol=0)
-    # it never reads into the next demonstration: the last sample's future is standing still
-    assert float(b["future"][-1].abs().max()) == 0.0
-
-
 def test_images_are_pooled_to_the_input_size(small_h5):
     full = read_split(small_h5, "valid", 10, (32, 32))
     half = read_split(small_h5, "valid", 10, (16, 16))

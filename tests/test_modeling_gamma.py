@@ -334,8 +334,7 @@ def test_an_ensemble_predicts_its_members_mean_and_trains_each_on_its_own_loss()
     b = batch()
     loss, logs = m(b)
     parts = [mem(b) for mem in m.members]  # train mode: same batch statistics
-    want = sum(float(p[0].detach()) for p in parts) / 3
-    assert float(loss.detach()) == pytest.approx(want, rel=1e-5)
+    assert float(loss.detach()) == pytest.approx(sum(float(p[0].detach()) for p in parts) / 3, rel=1e-5)
     assert logs["huber"] == pytest.approx(sum(p[1]["huber"] for p in parts) / 3, rel=1e-5)
     loss.backward()
     assert all(mem.encoder.conv1.weight.grad.abs().sum() > 0 for mem in m.members)
@@ -348,24 +347,3 @@ def test_an_ensemble_predicts_its_members_mean_and_trains_each_on_its_own_loss()
     var = torch.stack([s[1] ** 2 for s in single]).mean(0) + ds.var(0, correction=0)
     torch.testing.assert_close(std, var.sqrt())
     assert (std >= torch.stack([s[1] for s in single]).min(0).values - 1e-9).all()
-
-
-def test_the_future_term_fits_the_decoder_sequence_to_evenly_spaced_horizons():
-    torch.manual_seed(0)
-    cfg = preset("tiny").policy  # N = 10, decoder length 4
-    cfg.future_weight = 0.5
-    m = GammaPolicy(cfg).eval()
-    assert m.future_steps.tolist() == [2, 4, 7, 9]  # horizons 3, 5, 8, 10 ticks, zero-based
-    b = batch()
-    b["future"] = torch.randn(4, 10, 3) * 0.01
-    with torch.no_grad():
-        _, logs = m(b)
-        f = m._encode(b["image"], b["pose"], None)
-        _, _, seq = m._decode(f)
-        want = F.huber_loss(m.future_head(seq).transpose(1, 2), b["future"][:, [2, 4, 7, 9]])
-    assert logs["future"] == pytest.approx(float(want), rel=1e-5)
-    rest = logs["huber"] + 0.1 * logs["nll"] + logs["quat_norm"]
-    assert logs["loss"] == pytest.approx(rest + 0.5 * float(want), rel=1e-5)
-    del b["future"]
-    with pytest.raises(ValueError, match="future"):
-        m(b)

@@ -46,10 +46,6 @@ class GammaPolicyConfig:
     # of the mean translation std): unlike the squared terms it favours the likelier of two
     # futures over their average
     dist_weight: float = 0.0
-    # > 0: the decoder's 1-D sequence also predicts the translation at decoder_length evenly
-    # spaced horizons ceil(N (i + 1) / L), i < L (Huber on the N-step-normalised deltas): the
-    # shape of the next second, not only its end, as extra supervision
-    future_weight: float = 0.0
     logvar_min: float = -10.0
     logvar_max: float = 5.0
     # Draw the probe into the image: two extra encoder channels with Gaussian blobs (sigma in

@@ -51,21 +51,11 @@ class SplitData:
         return int(self.pose.shape[0])
 
     def batch(self, idx: torch.Tensor) -> dict[str, torch.Tensor]:
-        """Samples at `idx` as a float32 batch {"image", "pose", "action", "future"}; future
-        [B, N, 3] is p_{t+k} - p_t (translation) for k = 1..N, the last pose repeated past the
-        demonstration's end (so future[:, N - 1] is the action's translation)."""
-        if not hasattr(self, "_last"):
-            # samples are stored demo by demo in time order: the demo's last sample index
-            lens = torch.bincount(self.demo)
-            self._last = torch.arange(len(self)) - self.t + lens[self.demo] - 1
-        k = torch.arange(1, self.action_horizon + 1)
-        fut = torch.minimum(idx[:, None] + k[None, :], self._last[idx][:, None])
-        pos = self.pose[:, :3]
+        """Samples at `idx` as a float32 batch {"image", "pose", "action"}."""
         return {
             "image": self.image[idx].to(torch.float32),
             "pose": self.pose[idx],
             "action": self.action[idx],
-            "future": pos[fut] - pos[idx][:, None, :],
         }
 
 

@@ -265,11 +265,6 @@ class GammaPolicy(nn.Module):
         )
         self.translation_head = nn.Sequential(nn.Linear(ch, ch), nn.ReLU(), nn.Linear(ch, 6))
         self.rotation_head = nn.Sequential(nn.Linear(ch, ch), nn.ReLU(), nn.Linear(ch, 8))
-        if c.future_weight > 0:
-            self.future_head = nn.Conv1d(ch, 3, 1)
-            n, steps = c.action_horizon, c.decoder_length
-            h = [min(n, -(-n * (i + 1) // steps)) for i in range(steps)]
-            self.register_buffer("future_steps", torch.tensor(h) - 1, persistent=False)
 
     # --- normalisation ------------------------------------------------------------------------
 
@@ -316,13 +311,6 @@ class GammaPolicy(nn.Module):
             means = torch.stack([o[0] for o in outs])
             var = torch.stack([o[1].exp() for o in outs]).mean(0) + means.var(0, correction=0)
             return means.mean(0), var.log()
-        mean, logvar, _ = self._decode(self._encode(image, pose, crop_jitter))
-        return mean, logvar
-
-    def _encode(
-        self, image: torch.Tensor, pose: torch.Tensor, crop_jitter: torch.Tensor | None
-    ) -> torch.Tensor:
-        """Raw image and pose -> the fused feature [B, F] (image, pose and context)."""
         c = self.config
         x = (image - self.image_mean[None, :, None, None]) / self.image_std[None, :, None, None]
         feats = []
@@ -341,18 +329,15 @@ class GammaPolicy(nn.Module):
         if c.coord_channels:
             x = torch.cat([x, self.coords.expand(x.shape[0], -1, -1, -1)], dim=1)
         p = (pose - self.pose_mean) / self.pose_std
-        return F.dropout(torch.cat([self.encoder(x), self.pose_encoder(p), *feats], dim=1),
-                         c.feature_dropout, self.training)
-
-    def _decode(self, f: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """Fused feature -> (mean, logvar) [B, 7] and the decoder sequence [B, C, L]."""
-        seq = self.decoder(F.relu(self.fuse(f)).view(-1, self.channels, self.length))
-        z = seq.mean(dim=2)
+        f = F.dropout(torch.cat([self.encoder(x), self.pose_encoder(p), *feats], dim=1),
+                      c.feature_dropout, self.training)
+        z = F.relu(self.fuse(f)).view(-1, self.channels, self.length)
+        z = self.decoder(z).mean(dim=2)
         t, r = self.translation_head(z), self.rotation_head(z)
         mean = torch.cat([t[:, :3], r[:, :4]], dim=1)
         logvar = torch.cat([t[:, 3:], r[:, 4:]], dim=1)
         logvar = logvar.clamp(self.config.logvar_min, self.config.logvar_max)
-        return mean, logvar, seq
+        return mean, logvar
 
     def predict(self, image: torch.Tensor, pose: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Raw image [B, 5, h, w] and pose [B, 7] -> delta [B, 7] (metres / quaternion units,
@@ -373,8 +358,7 @@ class GammaPolicy(nn.Module):
             logs = {k: sum(p[1][k] for p in parts) / len(parts) for k in parts[0][1]}
             return sum(p[0] for p in parts) / len(parts), logs
         pose, action = batch["pose"], batch["action"]
-        mean, logvar, seq = self._decode(self._encode(batch["image"], pose,
-                                                      batch.get("crop_jitter")))
+        mean, logvar = self.forward_normalized(batch["image"], pose, batch.get("crop_jitter"))
         target = (action - self.action_mean) / self.action_std
         c = self.config
         huber = F.huber_loss(mean, target, delta=c.huber_delta)
@@ -389,15 +373,6 @@ class GammaPolicy(nn.Module):
             dist = ((mean[:, :3] - target[:, :3]) * s).norm(dim=1).mean() / s.mean()
             loss = loss + c.dist_weight * dist
             logs["dist"] = float(dist.detach())
-        if c.future_weight > 0:
-            if "future" not in batch:
-                raise ValueError("future_weight > 0 needs the batch's 'future' deltas "
-                                 "(SplitData.batch provides them)")
-            want = batch["future"][:, self.future_steps] / self.action_std[:3]  # [B, L, 3]
-            future = F.huber_loss(self.future_head(seq).transpose(1, 2), want,
-                                  delta=c.huber_delta)
-            loss = loss + c.future_weight * future
-            logs["future"] = float(future.detach())
         logs["loss"] = float(loss.detach())
         return loss, logs
 
