@@ -300,23 +300,6 @@ def test_the_context_window_sees_the_target_area_beyond_the_probe_crop():
         GammaPolicyConfig(context_crop_m=-0.1)
 
 
-def test_the_distance_term_is_the_mean_euclidean_translation_error():
-    torch.manual_seed(0)
-    cfg = preset("tiny").policy
-    cfg.dist_weight = 0.5
-    m = GammaPolicy(cfg).eval()
-    m.action_std.copy_(torch.tensor([0.01, 0.02, 0.03, 1, 1, 1, 1]))
-    b = batch()
-    with torch.no_grad():
-        _, logs = m(b)
-        mean, _ = m.forward_normalized(b["image"], b["pose"])
-    pred_m = mean[:, :3] * m.action_std[:3]  # action_mean is 0
-    want = (pred_m - b["action"][:, :3]).norm(dim=1).mean() / m.action_std[:3].mean()
-    assert logs["dist"] == pytest.approx(float(want), rel=1e-5)
-    rest = logs["huber"] + 0.1 * logs["nll"] + logs["quat_norm"]
-    assert logs["loss"] == pytest.approx(rest + 0.5 * float(want), rel=1e-5)
-
-
 def test_an_ensemble_predicts_its_members_mean_and_trains_each_on_its_own_loss():
     torch.manual_seed(0)
     cfg = preset("tiny").policy
@@ -334,7 +317,8 @@ def test_an_ensemble_predicts_its_members_mean_and_trains_each_on_its_own_loss()
     b = batch()
     loss, logs = m(b)
     parts = [mem(b) for mem in m.members]  # train mode: same batch statistics
-    assert float(loss.detach()) == pytest.approx(sum(float(p[0].detach()) for p in parts) / 3, rel=1e-5)
+    want = sum(float(p[0].detach()) for p in parts) / 3
+    assert float(loss.detach()) == pytest.approx(want, rel=1e-5)
     assert logs["huber"] == pytest.approx(sum(p[1]["huber"] for p in parts) / 3, rel=1e-5)
     loss.backward()
     assert all(mem.encoder.conv1.weight.grad.abs().sum() > 0 for mem in m.members)

@@ -23,8 +23,7 @@ class GammaPolicyConfig:
     torchvision's resnet34, the only shape ImageNet weights fit). `decoder_scale` multiplies the
     widths of the pose MLP and the ResNeXt decoder (the paper scaled its network up four times).
     Loss = huber_weight * Huber(mean) + nll_weight * GaussianNLL(mean, exp(logvar))
-    + quat_norm_weight * mean((|q_t + dq| - 1)^2) + dist_weight * mean(|dp_pred - dp_true|) / s,
-    the first two on normalised actions, s the mean of the translation components' stds.
+    + quat_norm_weight * mean((|q_t + dq| - 1)^2), the first two on normalised actions.
     """
 
     input_height: int = 128
@@ -42,10 +41,6 @@ class GammaPolicyConfig:
     huber_delta: float = 1.0  # in normalised action units
     nll_weight: float = 0.1
     quat_norm_weight: float = 1.0
-    # weight of the mean Euclidean translation error (the evaluation's distance error, in units
-    # of the mean translation std): unlike the squared terms it favours the likelier of two
-    # futures over their average
-    dist_weight: float = 0.0
     logvar_min: float = -10.0
     logvar_max: float = 5.0
     # Draw the probe into the image: two extra encoder channels with Gaussian blobs (sigma in

@@ -366,14 +366,8 @@ class GammaPolicy(nn.Module):
         dq = mean[:, 3:] * self.action_std[3:] + self.action_mean[3:]
         qnorm = ((pose[:, 3:] + dq).norm(dim=1) - 1.0).pow(2).mean()
         loss = c.huber_weight * huber + c.nll_weight * nll + c.quat_norm_weight * qnorm
-        logs = {"loss": 0.0, "huber": float(huber.detach()),
+        logs = {"loss": float(loss.detach()), "huber": float(huber.detach()),
                 "nll": float(nll.detach()), "quat_norm": float(qnorm.detach())}
-        if c.dist_weight > 0:
-            s = self.action_std[:3]
-            dist = ((mean[:, :3] - target[:, :3]) * s).norm(dim=1).mean() / s.mean()
-            loss = loss + c.dist_weight * dist
-            logs["dist"] = float(dist.detach())
-        logs["loss"] = float(loss.detach())
         return loss, logs
 
 
