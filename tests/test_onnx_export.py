@@ -7,6 +7,7 @@ import json
 import numpy as np
 import onnx
 import pytest
+import torch
 
 from contract.spec import PolicySpec
 from export.onnx_export import PARITY_TOL_M, export_checkpoint, ort_session, parity
@@ -109,19 +110,22 @@ def test_wrong_dtype_is_rejected_by_the_graph(exported, learn_h5):
         )
 
 
-def test_a_policy_with_probe_channels_exports_with_its_camera(learn_h5, tmp_path):
+def test_an_ensemble_with_probe_channels_exports_with_its_camera(learn_h5, tmp_path):
     """The probe channels, crop and context window project with the dataset's K inside the
-    graph: the K travels in the checkpoint and parity with PyTorch (whose blobs and crops
-    test_modeling_gamma checks) holds."""
+    graph: the K travels in the checkpoint (every member's) and parity with PyTorch (whose
+    blobs, crops and ensemble mean test_modeling_gamma checks) holds for a 2-member ensemble."""
     cfg = preset("tiny")
     cfg.train.epochs = 1
     cfg.policy.probe_channels = True
     cfg.policy.probe_crop_m = 0.5  # the synthetic camera looks at the probe from 0.6 m
     cfg.policy.context_crop_m, cfg.policy.context_size = 1.0, 8  # and a wide context window
+    cfg.policy.ensemble_size = 2
     cfg.policy.input_height = cfg.policy.input_width = 16
     train(learn_h5, tmp_path / "run", cfg, device="cpu", progress=False)
     model, _ = load_policy(tmp_path / "run")
     assert float(model.probe.K_net[0, 0]) == 16.0  # K of the 32 px images, pooled 2 x 2
+    for member in model.members:
+        torch.testing.assert_close(member.probe.K_net, model.probe.K_net)
     summary = export_checkpoint(tmp_path / "run", tmp_path / "policy.onnx", learn_h5)
     assert summary["delta_max_abs_diff"] <= PARITY_TOL_M
     meta = ort_session(tmp_path / "policy.onnx").get_modelmeta().custom_metadata_map
