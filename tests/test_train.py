@@ -177,3 +177,17 @@ def test_train_flags_override_the_preset_and_bad_values_are_refused():
                        (["--context-crop-cm", "-1"], "--context-crop-cm")):
         with pytest.raises(ValueError, match=match):
             build_config(parser.parse_args(["train", "d.h5", *bad]))
+
+
+def test_a_stored_config_with_an_unknown_option_is_refused_by_name():
+    from training.configuration_gamma import ExperimentConfig
+
+    d = preset("cpu").to_dict()
+    assert ExperimentConfig.from_dict(d) == preset("cpu")
+    d["policy"]["warp_drive"] = 1
+    with pytest.raises(ValueError, match="policy: unknown option.*warp_drive"):
+        ExperimentConfig.from_dict(d)
+    d = preset("cpu").to_dict()
+    d["train"]["augment"]["sparkle"] = 0.5
+    with pytest.raises(ValueError, match=r"train\.augment: unknown option.*sparkle"):
+        ExperimentConfig.from_dict(d)

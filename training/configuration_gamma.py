@@ -191,12 +191,22 @@ class ExperimentConfig:
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> ExperimentConfig:
+        """The config a checkpoint stored; a key this version does not know (a checkpoint
+        from a newer or a development version) is refused by name."""
+
+        def build(kind: type, section: str, values: dict[str, Any]) -> Any:
+            unknown = sorted(set(values) - {f.name for f in dataclasses.fields(kind)})
+            if unknown:
+                raise ValueError(f"config {section}: unknown option(s) {', '.join(unknown)} "
+                                 "(written by another version of gammapilot?)")
+            return kind(**values)
+
         t = dict(d.get("train", {}))
-        t["augment"] = AugmentConfig(**t.get("augment", {}))
+        t["augment"] = build(AugmentConfig, "train.augment", t.get("augment", {}))
         return cls(
             name=d.get("name", "custom"),
-            policy=GammaPolicyConfig(**d.get("policy", {})),
-            train=TrainConfig(**t),
+            policy=build(GammaPolicyConfig, "policy", d.get("policy", {})),
+            train=build(TrainConfig, "train", t),
         )
 
 
