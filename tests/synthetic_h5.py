@@ -50,7 +50,8 @@ def write_synthetic(
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     yy, xx = np.mgrid[0:size, 0:size].astype(np.float32)
-    K = np.array([[size, 0, size / 2], [0, size, size / 2], [0, 0, 1]], dtype=np.float64)
+    K = np.array([[size, 0, (size - 1) / 2], [0, size, (size - 1) / 2], [0, 0, 1]],
+                 dtype=np.float64)  # principal point at the centre (OpenCV pixel centres)
     T_world_cam = np.eye(4)
     T_world_cam[:3, 3] = [0.5, 0.0, 0.6]
     total = 0

@@ -331,3 +331,30 @@ def test_an_ensemble_predicts_its_members_mean_and_trains_each_on_its_own_loss()
     var = torch.stack([s[1] ** 2 for s in single]).mean(0) + ds.var(0, correction=0)
     torch.testing.assert_close(std, var.sqrt())
     assert (std >= torch.stack([s[1] for s in single]).min(0).values - 1e-9).all()
+
+
+def test_a_mirror_trained_policy_takes_the_flag_and_needs_a_centred_camera():
+    torch.manual_seed(0)
+    cfg = GammaPolicyConfig(input_height=32, input_width=32, probe_channels=True,
+                            mirror_augment=True, encoder_width_mult=0.125,
+                            encoder_depth_mult=0.34)
+    m = GammaPolicy(cfg).eval()
+    assert m.pose_encoder[0].in_features == 8  # pose + the mirrored flag
+    K = np.array([[40.0, 0, 15.5], [0, 40.0, 15.5], [0, 0, 1]])
+    m.set_camera(K, (32, 32))
+    b = batch(hw=32)
+    with torch.no_grad():
+        plain, _ = m.forward_normalized(b["image"], b["pose"])
+        zero, _ = m.forward_normalized(b["image"], b["pose"], mirrored=torch.zeros(4))
+        one, _ = m.forward_normalized(b["image"], b["pose"], mirrored=torch.ones(4))
+    torch.testing.assert_close(plain, zero)  # in use the flag is 0
+    assert (plain - one).abs().max() > 1e-5
+    # with cx in the middle, the mirrored pose's probe blobs are the mirrored image's
+    pose = torch.tensor([[0.02, -0.01, 0.15, 0.9, 0.1, 0.3, 0.2]])
+    pose[:, 3:] /= pose[:, 3:].norm()
+    flipped = pose * torch.tensor([-1.0, 1, 1, 1, 1, -1, -1])
+    torch.testing.assert_close(m.probe(flipped), m.probe(pose).flip(-1), atol=1e-5, rtol=0)
+    off = K.copy()
+    off[0, 2] = 16.0
+    with pytest.raises(ValueError, match="principal point"):
+        m.set_camera(off, (32, 32))

@@ -73,13 +73,14 @@ def test_resume_continues_exactly_as_an_uninterrupted_run(small_h5, tmp_path):
         train(small_h5, tmp_path / "split", tiny(4), device="cpu", progress=False, resume=True)
 
 
-def test_a_run_with_an_ema_and_crop_jitter_also_resumes_exactly(small_h5, tmp_path):
+def test_a_run_with_an_ema_crop_jitter_and_mirroring_also_resumes_exactly(small_h5, tmp_path):
     def cfg():
         c = tiny(3)
         c.train.ema_decay = 0.9
         c.train.select_by = "val_dist_cm"
         c.policy.probe_channels = True
         c.policy.probe_crop_m = 0.5
+        c.policy.mirror_augment = True
         c.train.augment.crop_shift, c.train.augment.crop_scale = 0.3, 0.1
         return c
 
@@ -185,7 +186,7 @@ def test_a_stored_config_with_an_unknown_option_is_refused_by_name():
     d = preset("cpu").to_dict()
     assert ExperimentConfig.from_dict(d) == preset("cpu")
     d["policy"]["warp_drive"] = 1
-    with pytest.raises(ValueError, match="policy: unknown option.*warp_drive"):
+    with pytest.raises(ValueError, match=r"policy: unknown option.*warp_drive"):
         ExperimentConfig.from_dict(d)
     d = preset("cpu").to_dict()
     d["train"]["augment"]["sparkle"] = 0.5

@@ -74,6 +74,12 @@ class GammaPolicyConfig:
     # policy predicts their mean (std: the mixture's), one graph in ONNX. Averaging members
     # that memorised the training scans differently cancels part of their errors.
     ensemble_size: int = 1
+    # Training mirrors half of the samples left-right (image columns; pose and label about the
+    # camera's y-z plane, which needs a centred principal point) and tells the pose encoder
+    # through one more input, always 0 in use. The mirrored expert starts its raster going
+    # left; the flag keeps the two conventions apart while what they share (where a line
+    # ends, which line the probe is on) is learnt from twice as many target shapes.
+    mirror_augment: bool = False
 
     def __post_init__(self) -> None:
         for name in ("input_height", "input_width", "action_horizon", "pose_hidden",

@@ -51,6 +51,17 @@ def prepare_image(
     return F.avg_pool2d(x, kernel_size=k, stride=k) if k > 1 else x
 
 
+def check_mirror_camera(K: np.ndarray, image_hw: tuple[int, int]) -> None:
+    """Mirroring image columns is the reflection x -> -x of the camera frame only when the
+    principal point sits in the middle of the row: refuse a camera where it does not."""
+    cx, w = float(np.asarray(K)[0, 2]), image_hw[1]
+    if abs(cx - (w - 1) / 2) > 1e-6 * w:
+        raise ValueError(
+            f"mirror_augment needs the principal point in the middle of the image (cx = "
+            f"{(w - 1) / 2} for {w} px), this camera has cx = {cx}"
+        )
+
+
 class ResNeXtBlock1d(nn.Module):
     """1-D ResNeXt bottleneck: 1x1 conv, grouped 3-tap conv, 1x1 conv, residual."""
 
@@ -254,7 +265,7 @@ class GammaPolicy(nn.Module):
             self.register_buffer("coords", torch.stack([u, v])[None], persistent=False)
         hp = c.scaled(c.pose_hidden)
         self.pose_encoder = nn.Sequential(
-            nn.Linear(POSE_DIM, hp), nn.ReLU(), nn.Linear(hp, hp), nn.ReLU()
+            nn.Linear(POSE_DIM + c.mirror_augment, hp), nn.ReLU(), nn.Linear(hp, hp), nn.ReLU()
         )
         ch = c.scaled(c.decoder_channels)
         self.channels, self.length = ch, c.decoder_length
@@ -288,6 +299,8 @@ class GammaPolicy(nn.Module):
         if self.probe is None:
             raise ValueError("this policy's config has no probe channels or crop; it needs no "
                              "camera")
+        if self.config.mirror_augment:
+            check_mirror_camera(K, image_hw)
         self.probe.set_camera(K, image_hw)
         for m in self.members or ():
             m.set_camera(K, image_hw)
@@ -302,12 +315,15 @@ class GammaPolicy(nn.Module):
     # --- network ------------------------------------------------------------------------------
 
     def forward_normalized(
-        self, image: torch.Tensor, pose: torch.Tensor, crop_jitter: torch.Tensor | None = None
+        self, image: torch.Tensor, pose: torch.Tensor, crop_jitter: torch.Tensor | None = None,
+        mirrored: torch.Tensor | None = None,
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """Raw image [B, 5, h, w] and pose [B, 7] -> (mean, logvar) [B, 7] in normalised units.
-        crop_jitter: training augmentation of the probe crop (see ProbeChannels.crop)."""
+        crop_jitter: training augmentation of the probe crop (see ProbeChannels.crop);
+        mirrored [B]: 1 for samples the training mirrored (mirror_augment; 0 when None)."""
         if self.members is not None:
-            outs = [m.forward_normalized(image, pose, crop_jitter) for m in self.members]
+            outs = [m.forward_normalized(image, pose, crop_jitter, mirrored)
+                    for m in self.members]
             means = torch.stack([o[0] for o in outs])
             var = torch.stack([o[1].exp() for o in outs]).mean(0) + means.var(0, correction=0)
             return means.mean(0), var.log()
@@ -329,6 +345,9 @@ class GammaPolicy(nn.Module):
         if c.coord_channels:
             x = torch.cat([x, self.coords.expand(x.shape[0], -1, -1, -1)], dim=1)
         p = (pose - self.pose_mean) / self.pose_std
+        if c.mirror_augment:
+            flag = torch.zeros_like(p[:, :1]) if mirrored is None else mirrored[:, None].to(p)
+            p = torch.cat([p, flag], dim=1)
         f = F.dropout(torch.cat([self.encoder(x), self.pose_encoder(p), *feats], dim=1),
                       c.feature_dropout, self.training)
         z = F.relu(self.fuse(f)).view(-1, self.channels, self.length)
@@ -358,7 +377,8 @@ class GammaPolicy(nn.Module):
             logs = {k: sum(p[1][k] for p in parts) / len(parts) for k in parts[0][1]}
             return sum(p[0] for p in parts) / len(parts), logs
         pose, action = batch["pose"], batch["action"]
-        mean, logvar = self.forward_normalized(batch["image"], pose, batch.get("crop_jitter"))
+        mean, logvar = self.forward_normalized(batch["image"], pose, batch.get("crop_jitter"),
+                                               batch.get("mirrored"))
         target = (action - self.action_mean) / self.action_std
         c = self.config
         huber = F.huber_loss(mean, target, delta=c.huber_delta)

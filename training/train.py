@@ -33,7 +33,7 @@ from training.dataset import (
     read_split,
     spec_from_file,
 )
-from training.modeling_gamma import GammaPolicy, count_parameters
+from training.modeling_gamma import GammaPolicy, check_mirror_camera, count_parameters
 from training.resnet import load_torchvision_weights
 
 METRICS_FILE = "metrics.jsonl"
@@ -210,6 +210,8 @@ def train(
     model.set_normalization(stats)
     if model.probe is not None:
         model.set_camera(camera_intrinsics(data_path), (spec.height, spec.width))
+    elif pc.mirror_augment:
+        check_mirror_camera(camera_intrinsics(data_path), (spec.height, spec.width))
     if pretrained:
         if pc.image_inputs[0] != "rgb":
             raise ValueError(
@@ -274,7 +276,7 @@ def train(
                    disable=not (progress and info.main), leave=False, unit="batch")
         for i in bar:
             idx = mine[i * tc.batch_size : (i + 1) * tc.batch_size]
-            batch = augment_batch(train_data.batch(idx), tc.augment, aug_g)
+            batch = augment_batch(train_data.batch(idx), tc.augment, aug_g, pc.mirror_augment)
             batch = {k: v.to(dev, non_blocking=True) for k, v in batch.items()}
             loss, logs = net(batch)
             opt.zero_grad(set_to_none=True)
