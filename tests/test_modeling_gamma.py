@@ -358,3 +358,25 @@ def test_a_mirror_trained_policy_takes_the_flag_and_needs_a_centred_camera():
     off[0, 2] = 16.0
     with pytest.raises(ValueError, match="principal point"):
         m.set_camera(off, (32, 32))
+
+
+def test_xyz_channels_are_each_pixels_point_relative_to_where_the_probe_looks_in_cm():
+    cfg = GammaPolicyConfig(input_height=32, input_width=32, xyz_channels=True,
+                            encoder_width_mult=0.125, encoder_depth_mult=0.34)
+    m = GammaPolicy(cfg).eval()
+    assert m.encoder.conv1.in_channels == 5 + 3
+    K = np.array([[40.0, 0, 15.5], [0, 40.0, 15.5], [0, 0, 1]])
+    m.set_camera(K, (32, 32))
+    # probe down the optical axis, looking at (0.01, 0, 0.2); the tissue a plane at z = 0.2 m
+    pose = torch.tensor([[0.01, 0.0, 0.17, 1.0, 0.0, 0.0, 0.0]])
+    depth = torch.full((1, 32, 32), 0.2)
+    depth[0, 0, 0] = 0.0  # no return
+    pts = m.probe.points_map(depth, pose)[0]
+    # pixel u = 25, v = 5: x = (25 - 15.5) / 40 * 0.2 = 0.0475 m, y = (5 - 15.5) / 40 * 0.2
+    # = -0.0525 m; minus the look point (0.01, 0, 0.2) -> (3.75, -5.25, 0) cm
+    torch.testing.assert_close(pts[:, 5, 25], torch.tensor([3.75, -5.25, 0.0]), atol=1e-4,
+                               rtol=0)
+    assert pts[:, 0, 0].abs().max() == 0  # no return: 0
+    assert pts[2].abs().max() < 1e-4  # the plane is at the look point's depth
+    mean, _ = m.forward_normalized(torch.rand(1, 5, 32, 32) * 0.3, pose)
+    assert torch.isfinite(mean).all()

@@ -59,6 +59,10 @@ class GammaPolicyConfig:
     # which observation channels the encoder sees (the wire always carries all three)
     image_inputs: tuple[str, ...] = ("rgb", "depth", "mask")
     coord_channels: bool = False  # two more encoder channels: u, v in [-1, 1] (CoordConv)
+    # three more encoder channels: each pixel's 3-D point (back-projected from depth with the
+    # camera's K) minus the point where the probe looks, in cm, camera frame; 0 where the depth
+    # has no return. The surface ahead and the target area's extent, in the units of the label.
+    xyz_channels: bool = False
     feature_dropout: float = 0.0  # dropout on the fused image + pose feature (training only)
     encoder_pool: str = "avg"  # avg (torchvision's) | flatten (keeps where features are)
     # > 0: a second, wide and coarse window this wide [m], centred like the probe crop, of the

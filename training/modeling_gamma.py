@@ -155,6 +155,16 @@ class ProbeChannels(nn.Module):
         axis = quat_z_axis(pose[:, 3:7] / pose[:, 3:7].norm(dim=1, keepdim=True).clamp(min=1e-6))
         return tip, tip + self.reach_m * axis
 
+    def points_map(self, depth: torch.Tensor, pose: torch.Tensor) -> torch.Tensor:
+        """Depth [B, h, w] (m, 0: no return) and poses [B, 7] -> [B, 3, h, w]: every pixel's
+        3-D point minus the probe's axis point, in cm (camera frame); 0 where depth is 0."""
+        _, look = self.points(pose)
+        z = depth
+        x = (self.grid_u[None, None, :] - self.K_net[0, 2]) / self.K_net[0, 0] * z
+        y = (self.grid_v[None, :, None] - self.K_net[1, 2]) / self.K_net[1, 1] * z
+        pts = torch.stack([x, y, z], dim=1) - look[:, :, None, None]
+        return torch.where((z > 0)[:, None], pts * 100.0, torch.zeros_like(pts))
+
     def forward(self, pose: torch.Tensor) -> torch.Tensor:
         """Poses [B, 7] (camera frame, m) -> [B, 2, h, w] in [0, 1]: tip, axis point."""
         tip, look = self.points(pose)
@@ -231,7 +241,7 @@ class GammaPolicy(nn.Module):
         self.config = config
         c = config
         self.probe: ProbeChannels | None = None
-        if c.probe_channels or c.probe_crop_m > 0 or c.context_crop_m > 0:
+        if c.probe_channels or c.probe_crop_m > 0 or c.context_crop_m > 0 or c.xyz_channels:
             self.probe = ProbeChannels(*c.image_hw, c.probe_sigma_px, c.probe_reach_m)
         for k, n in zip(NORM_KEYS, (IMAGE_CHANNELS, IMAGE_CHANNELS, 7, 7, 7, 7), strict=True):
             init = torch.ones(n) if k.endswith("std") else torch.zeros(n)
@@ -254,7 +264,7 @@ class GammaPolicy(nn.Module):
             self.context = ContextEncoder(len(ctx), c.context_size, c.context_channels)
             ctx_features = self.context.out_features
         self.all_inputs = picked == list(range(IMAGE_CHANNELS))
-        in_ch = len(picked) + 2 * c.probe_channels + 2 * c.coord_channels
+        in_ch = len(picked) + 2 * c.probe_channels + 2 * c.coord_channels + 3 * c.xyz_channels
         self.encoder = ResNetEncoder(
             in_ch, c.encoder_width_mult, c.encoder_depth_mult, c.encoder_pool,
             (c.input_height, c.input_width),
@@ -339,6 +349,8 @@ class GammaPolicy(nn.Module):
             x = x.index_select(1, self.image_inputs)
         if c.probe_channels:
             x = torch.cat([x, self.probe(pose)], dim=1)
+        if c.xyz_channels:
+            x = torch.cat([x, self.probe.points_map(image[:, 3], pose)], dim=1)
         if c.probe_crop_m > 0:
             x = self.probe.crop(x, pose, c.probe_crop_m, (c.input_height, c.input_width),
                                 crop_jitter)
