@@ -30,6 +30,7 @@ test: $(STAMP) lint
 DEMO := runs/demo
 DEMO_DEMOS ?= 40
 DEMO_EPOCHS ?= 12
+DEMO_ENSEMBLE ?= 1
 DEMO_EPISODES ?= 2
 DEMO_PORT ?= 7447
 
@@ -40,7 +41,8 @@ $(DEMO)/demos.h5: | $(STAMP)
 	$(BIN)/gammapilot generate --n-demos $(DEMO_DEMOS) --workers 2 --out $@
 
 $(DEMO)/train/eval/eval.json: $(DEMO)/demos.h5
-	$(BIN)/gammapilot train $< --config cpu --epochs $(DEMO_EPOCHS) --out $(DEMO)/train \
+	$(BIN)/gammapilot train $< --config cpu --epochs $(DEMO_EPOCHS) \
+	  --ensemble $(DEMO_ENSEMBLE) --out $(DEMO)/train \
 	  $(if $(wildcard $(DEMO)/train/checkpoints/last.json),--resume)
 	$(BIN)/gammapilot evaluate $(DEMO)/train
 

@@ -236,17 +236,18 @@ def preset(name: str) -> ExperimentConfig:
         # ~40 s per epoch on one thread. With 120 scans the paper's network memorises the
         # scenes (validation error flat from epoch 3 at 80 % of the zero-action baseline), so
         # this preset draws the probe into the image, shows the encoder an 8 cm window centred
-        # where the probe looks (plus coordinate channels, and a final map that keeps where
-        # things are), averages the weights and keeps the checkpoint with the lowest
-        # validation distance error (docs/training.md has the measurements).
+        # where the probe looks (plus coordinate channels, each pixel's 3-D point relative to
+        # the probe in cm, and a final map that keeps where things are), averages the weights,
+        # keeps the checkpoint with the lowest validation distance error and averages three
+        # such networks (docs/training.md has the measurements).
         return ExperimentConfig(
             name="cpu",
             policy=GammaPolicyConfig(
                 input_height=64, input_width=64, encoder_width_mult=0.25, decoder_scale=1.0,
                 probe_channels=True, probe_crop_m=0.08, coord_channels=True,
-                encoder_pool="flatten",
+                xyz_channels=True, encoder_pool="flatten", ensemble_size=3,
             ),
-            train=TrainConfig(epochs=30, batch_size=64, lr=1e-3, weight_decay=0.01,
+            train=TrainConfig(epochs=12, batch_size=64, lr=1e-3, weight_decay=0.01,
                               ema_decay=0.999, select_by="val_dist_cm"),
         )
     if name == "tiny":
