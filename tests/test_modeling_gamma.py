@@ -8,7 +8,12 @@ import torch
 import torch.nn.functional as F
 
 from training.configuration_gamma import GammaPolicyConfig, preset
-from training.modeling_gamma import GammaPolicy, ObservationPolicy, prepare_image
+from training.modeling_gamma import (
+    GammaPolicy,
+    ObservationPolicy,
+    check_mirror_camera,
+    prepare_image,
+)
 
 
 def tiny_model() -> GammaPolicy:
@@ -354,10 +359,11 @@ def test_a_mirror_trained_policy_takes_the_flag_and_needs_a_centred_camera():
     pose[:, 3:] /= pose[:, 3:].norm()
     flipped = pose * torch.tensor([-1.0, 1, 1, 1, 1, -1, -1])
     torch.testing.assert_close(m.probe(flipped), m.probe(pose).flip(-1), atol=1e-5, rtol=0)
+    check_mirror_camera(K, (32, 32))
     off = K.copy()
     off[0, 2] = 16.0
     with pytest.raises(ValueError, match="principal point"):
-        m.set_camera(off, (32, 32))
+        check_mirror_camera(off, (32, 32))
 
 
 def test_xyz_channels_are_each_pixels_point_relative_to_where_the_probe_looks_in_cm():

@@ -192,3 +192,18 @@ def test_a_stored_config_with_an_unknown_option_is_refused_by_name():
     d["train"]["augment"]["sparkle"] = 0.5
     with pytest.raises(ValueError, match=r"train\.augment: unknown option.*sparkle"):
         ExperimentConfig.from_dict(d)
+
+
+def test_mirror_augment_refuses_a_camera_whose_principal_point_is_off_centre(small_h5, tmp_path):
+    import h5py
+
+    other = tmp_path / "off_centre.h5"
+    shutil.copy(small_h5, other)
+    with h5py.File(other, "r+") as f:
+        for name in f["data"]:
+            f[f"data/{name}/camera/K"][0, 2] = 16.0  # 32 px images: the centre is 15.5
+    cfg = tiny(1)
+    cfg.policy.mirror_augment = True
+    with pytest.raises(ValueError, match="principal point"):
+        train(other, tmp_path / "run", cfg, device="cpu", progress=False)
+    assert not (tmp_path / "run" / "checkpoints").exists()

@@ -69,7 +69,7 @@ class GammaPolicyConfig:
     # `context_inputs` channels at context_size x context_size px, through a small CNN whose
     # flattened map joins the fused feature: the whole target area around the probe, so the
     # policy can tell which raster line it is on (the fine crop shows only the probe's
-    # neighbourhood). Needs probe channels or a probe crop (the camera K).
+    # neighbourhood). Projects with the camera's K, like the probe crop.
     context_crop_m: float = 0.0
     context_size: int = 32
     context_inputs: tuple[str, ...] = ("mask",)

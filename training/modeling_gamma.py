@@ -159,11 +159,10 @@ class ProbeChannels(nn.Module):
         """Depth [B, h, w] (m, 0: no return) and poses [B, 7] -> [B, 3, h, w]: every pixel's
         3-D point minus the probe's axis point, in cm (camera frame); 0 where depth is 0."""
         _, look = self.points(pose)
-        z = depth
-        x = (self.grid_u[None, None, :] - self.K_net[0, 2]) / self.K_net[0, 0] * z
-        y = (self.grid_v[None, :, None] - self.K_net[1, 2]) / self.K_net[1, 1] * z
-        pts = torch.stack([x, y, z], dim=1) - look[:, :, None, None]
-        return torch.where((z > 0)[:, None], pts * 100.0, torch.zeros_like(pts))
+        x = (self.grid_u[None, None, :] - self.K_net[0, 2]) / self.K_net[0, 0] * depth
+        y = (self.grid_v[None, :, None] - self.K_net[1, 2]) / self.K_net[1, 1] * depth
+        pts = torch.stack([x, y, depth], dim=1) - look[:, :, None, None]
+        return pts * (100.0 * (depth > 0)[:, None])
 
     def forward(self, pose: torch.Tensor) -> torch.Tensor:
         """Poses [B, 7] (camera frame, m) -> [B, 2, h, w] in [0, 1]: tip, axis point."""
@@ -309,8 +308,6 @@ class GammaPolicy(nn.Module):
         if self.probe is None:
             raise ValueError("this policy's config has no probe channels or crop; it needs no "
                              "camera")
-        if self.config.mirror_augment:
-            check_mirror_camera(K, image_hw)
         self.probe.set_camera(K, image_hw)
         for m in self.members or ():
             m.set_camera(K, image_hw)

@@ -208,10 +208,12 @@ def train(
 
     model = GammaPolicy(pc)
     model.set_normalization(stats)
-    if model.probe is not None:
-        model.set_camera(camera_intrinsics(data_path), (spec.height, spec.width))
-    elif pc.mirror_augment:
-        check_mirror_camera(camera_intrinsics(data_path), (spec.height, spec.width))
+    if model.probe is not None or pc.mirror_augment:
+        K, wire_hw = camera_intrinsics(data_path), (spec.height, spec.width)
+        if pc.mirror_augment:  # the augmentation mirrors this camera's images
+            check_mirror_camera(K, wire_hw)
+        if model.probe is not None:
+            model.set_camera(K, wire_hw)
     if pretrained:
         if pc.image_inputs[0] != "rgb":
             raise ValueError(
