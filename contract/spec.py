@@ -3,8 +3,13 @@
 One typed description, shared by the camera, the dataset, the network, the ONNX graph and the
 service. Observation (single or batched with a leading B axis):
 rgb uint8 [H, W, 3]; depth float32 [H, W] metres along the optical axis (0 = no return);
-mask uint8 [H, W] in {0, 1}; pose float32 [7] = (x, y, z, qw, qx, qy, qz) in the camera frame.
-Action: delta float32 [7] = p_{t+N} - p_t in the camera frame, and its standard deviation [7].
+mask uint8 [H, W] in {0, 1}; pose float32 [7] = (x, y, z, qw, qx, qy, qz) in the camera frame;
+and, for a policy with scan memory (history_length L > 0), history float32 [L, 7]: the tip's past
+poses in the current camera frame, oldest first, entry j taken at tick max(t - (L - j) * stride,
+0) (`history_indices`), so before the scan's start the first pose repeats.
+Action: delta float32 [7] = p_{t+N} - p_t in the camera frame, and its standard deviation [7];
+a policy with a learned stop also returns done float32 [] in [0, 1]: its probability that the
+scan is complete (the expert would stop here).
 """
 
 from __future__ import annotations
@@ -19,10 +24,33 @@ import numpy as np
 from contract.errors import ContractError, ErrorCode
 from contract.pose import POSE_DIM, POSE_LAYOUT
 
-OBS_KEYS = ("rgb", "depth", "mask", "pose")
+OBS_KEYS = ("rgb", "depth", "mask", "pose")  # what every policy needs
+HISTORY_KEY = "history"  # scan memory: only for a spec with history_length > 0
+DONE_KEY = "done"  # the learned stop: only from a spec with stop_output
 ACTION_KEYS = ("delta", "std")
-OBS_DTYPES = {"rgb": np.uint8, "depth": np.float32, "mask": np.uint8, "pose": np.float32}
-ACTION_DTYPES = {"delta": np.float32, "std": np.float32}
+OBS_DTYPES = {"rgb": np.uint8, "depth": np.float32, "mask": np.uint8, "pose": np.float32,
+              HISTORY_KEY: np.float32}
+ACTION_DTYPES = {"delta": np.float32, "std": np.float32, DONE_KEY: np.float32}
+
+
+def history_indices(t: np.ndarray | int, length: int, stride: int) -> np.ndarray:
+    """Tick indices [..., L] of the history at tick(s) t: entry j is max(t - (L - j) * stride,
+    0), oldest first (the last is `stride` ticks ago); before tick 0 the start repeats."""
+    t = np.asarray(t, np.int64)
+    back = (length - np.arange(length, dtype=np.int64)) * int(stride)
+    return np.maximum(t[..., None] - back, 0)
+
+
+# The learned stop's label: the scan is done where less than this much of the expert's path
+# is left (at the expert's 1 cm/s and 10 Hz, the last three ticks).
+DONE_WITHIN_M = 0.003
+
+
+def remaining_path_m(positions: np.ndarray) -> np.ndarray:
+    """[T] path length [m] left from each point of a path [T, 3] to its end."""
+    p = np.asarray(positions, np.float64)
+    seg = np.linalg.norm(np.diff(p, axis=0), axis=1)
+    return np.concatenate([np.cumsum(seg[::-1])[::-1], [0.0]])
 
 
 @dataclasses.dataclass(frozen=True)
@@ -39,14 +67,42 @@ class PolicySpec:
     max_depth_m: float = 5.0  # a laparoscope sees centimetres; beyond this a depth is corrupt
     quat_norm_tol: float = 0.05
     pose_frame: str = "camera (OpenCV: x right, y down, z forward)"
+    # scan memory: L past tip poses at a stride of `history_stride` ticks (0: no memory)
+    history_length: int = 0
+    history_stride: int = 1
+    stop_output: bool = False  # the policy returns `done`, its learned stop
+    # what the model assumes about the camera and the probe (None: nothing, any camera): K
+    # [3, 3] for images of height x width, and the tip's standoff above the tissue [m]
+    camera_K: tuple[tuple[float, float, float], ...] | None = None
+    standoff_m: float | None = None
 
     def __post_init__(self) -> None:
-        for name in ("height", "width", "action_horizon"):
+        for name in ("height", "width", "action_horizon", "history_stride"):
             v = getattr(self, name)
             if not isinstance(v, int) or isinstance(v, bool) or v < 1:
                 raise ValueError(f"{name}: must be a positive integer, got {v!r}")
+        if not isinstance(self.history_length, int) or self.history_length < 0:
+            raise ValueError(f"history_length: must be an integer >= 0, got "
+                             f"{self.history_length!r}")
         if not self.control_rate_hz > 0:
             raise ValueError(f"control_rate_hz: must be > 0, got {self.control_rate_hz!r}")
+        if self.camera_K is not None:
+            K = np.asarray(self.camera_K, np.float64)
+            if K.shape != (3, 3) or not np.all(np.isfinite(K)):
+                raise ValueError(f"camera_K: must be a finite 3x3, got {self.camera_K!r}")
+            object.__setattr__(self, "camera_K", tuple(tuple(map(float, r)) for r in K))
+        if self.standoff_m is not None and not self.standoff_m > 0:
+            raise ValueError(f"standoff_m: must be > 0, got {self.standoff_m!r}")
+
+    @property
+    def obs_keys(self) -> tuple[str, ...]:
+        """The observation keys this spec needs: OBS_KEYS, and history with scan memory."""
+        return OBS_KEYS + ((HISTORY_KEY,) if self.history_length else ())
+
+    @property
+    def action_keys(self) -> tuple[str, ...]:
+        """The outputs: delta, std, and done with a learned stop."""
+        return ACTION_KEYS + ((DONE_KEY,) if self.stop_output else ())
 
     @property
     def image_shape(self) -> tuple[int, int]:
@@ -55,7 +111,10 @@ class PolicySpec:
     def obs_shapes(self) -> dict[str, tuple[int, ...]]:
         """Per-sample shapes (no batch axis) of each observation key."""
         h, w = self.height, self.width
-        return {"rgb": (h, w, 3), "depth": (h, w), "mask": (h, w), "pose": (POSE_DIM,)}
+        shapes = {"rgb": (h, w, 3), "depth": (h, w), "mask": (h, w), "pose": (POSE_DIM,)}
+        if self.history_length:
+            shapes[HISTORY_KEY] = (self.history_length, POSE_DIM)
+        return shapes
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready description, with dtypes and units, for model cards and ONNX metadata."""
@@ -67,9 +126,12 @@ class PolicySpec:
             for k, s in self.obs_shapes().items()
         }
         d["action"] = {
-            k: {"dtype": np.dtype(ACTION_DTYPES[k]).name, "shape": ["B", POSE_DIM]}
-            for k in ACTION_KEYS
+            k: {"dtype": np.dtype(ACTION_DTYPES[k]).name,
+                "shape": ["B"] if k == DONE_KEY else ["B", POSE_DIM]}
+            for k in self.action_keys
         }
+        if self.camera_K is not None:
+            d["camera_K"] = [list(r) for r in self.camera_K]
         return d
 
     def to_json(self) -> str:
@@ -93,13 +155,17 @@ def validate_observation(
     negative or absurd depth, quaternion norm far from 1.
     """
     limits = spec or PolicySpec()
-    for key in OBS_KEYS:
+    # Without a spec, history is optional; with one, it is required exactly when the spec has
+    # scan memory (a memory-less model refuses it as unknown).
+    keys = spec.obs_keys if spec is not None else OBS_KEYS + (
+        (HISTORY_KEY,) if HISTORY_KEY in obs else ())
+    for key in keys:
         if key not in obs:
             raise ContractError(ErrorCode.MISSING_FIELD, "required observation is missing", key)
-    extra = sorted(set(obs) - set(OBS_KEYS))
+    extra = sorted(set(obs) - set(keys))
     if extra:
         raise ContractError(ErrorCode.UNKNOWN_FIELD, "not an observation key", extra[0])
-    arrs = {k: np.asarray(obs[k]) for k in OBS_KEYS}
+    arrs = {k: np.asarray(obs[k]) for k in keys}
     for key, arr in arrs.items():
         if arr.dtype != OBS_DTYPES[key]:
             raise ContractError(
@@ -126,14 +192,19 @@ def validate_observation(
         got = list(arrs["depth"].shape if batched else arrs["depth"].shape[1:])
         raise ContractError(ErrorCode.BAD_SHAPE, f"expected [H, W] per sample, got {got}", "depth")
     want = {"rgb": (b, h, w, 3), "depth": (b, h, w), "mask": (b, h, w), "pose": (b, POSE_DIM)}
+    if HISTORY_KEY in arrs:
+        hist = arrs[HISTORY_KEY]
+        length = spec.history_length if spec is not None else (
+            hist.shape[1] if hist.ndim == 3 and hist.shape[1] > 0 else 1)
+        want[HISTORY_KEY] = (b, length, POSE_DIM)
     for key, arr in arrs.items():
         if arr.shape != want[key]:
             shown = list(want[key]) if batched else list(want[key][1:])
             got = list(arr.shape) if batched else list(arr.shape[1:])
             raise ContractError(ErrorCode.BAD_SHAPE, f"expected shape {shown}, got {got}", key)
 
-    for key in ("depth", "pose"):
-        if not np.all(np.isfinite(arrs[key])):
+    for key in ("depth", "pose", HISTORY_KEY):
+        if key in arrs and not np.all(np.isfinite(arrs[key])):
             raise ContractError(ErrorCode.NON_FINITE, "contains NaN or Inf", key)
     mask = arrs["mask"]
     if mask.size and mask.max() > 1:
@@ -153,22 +224,26 @@ def validate_observation(
             f"{depth.max():.4g} m is beyond {limits.max_depth_m} m; depth must be in metres",
             "depth",
         )
-    qn = np.linalg.norm(arrs["pose"][:, 3:].astype(np.float64), axis=-1)
-    worst = float(np.max(np.abs(qn - 1.0)))
-    if worst > limits.quat_norm_tol:
-        raise ContractError(
-            ErrorCode.BAD_VALUE,
-            f"quaternion norm must be 1 +/- {limits.quat_norm_tol}, found "
-            f"{float(qn[np.argmax(np.abs(qn - 1.0))]):.4g}",
-            "pose",
-        )
+    for key in ("pose", HISTORY_KEY):
+        if key not in arrs:
+            continue
+        qn = np.linalg.norm(arrs[key][..., 3:].astype(np.float64), axis=-1).ravel()
+        worst = float(np.max(np.abs(qn - 1.0)))
+        if worst > limits.quat_norm_tol:
+            raise ContractError(
+                ErrorCode.BAD_VALUE,
+                f"quaternion norm must be 1 +/- {limits.quat_norm_tol}, found "
+                f"{float(qn[np.argmax(np.abs(qn - 1.0))]):.4g}",
+                key,
+            )
     return arrs
 
 
 def example_observation(
-    batch: int = 1, height: int = 128, width: int = 128, seed: int = 0
+    batch: int = 1, height: int = 128, width: int = 128, seed: int = 0, history_length: int = 0
 ) -> dict[str, np.ndarray]:
-    """A valid, batched observation: random RGB, depth about 10 cm, a disc mask, a unit pose.
+    """A valid, batched observation: random RGB, depth about 10 cm, a disc mask, a unit pose,
+    and with `history_length` a history of small steps back from the pose.
 
     For examples and tests of code that moves observations around (wire, service, client).
     """
@@ -177,7 +252,7 @@ def example_observation(
     disc = ((yy - height / 2) ** 2 + (xx - width / 2) ** 2) < (min(height, width) / 4) ** 2
     q = rng.normal(size=(batch, 4))
     q /= np.linalg.norm(q, axis=1, keepdims=True)
-    return {
+    obs = {
         "rgb": rng.integers(0, 256, size=(batch, height, width, 3), dtype=np.uint8),
         "depth": (0.10 + 0.01 * rng.random((batch, height, width))).astype(np.float32),
         "mask": np.broadcast_to(disc, (batch, height, width)).astype(np.uint8),
@@ -185,3 +260,9 @@ def example_observation(
             np.float32
         ),
     }
+    if history_length:
+        back = np.arange(history_length, 0, -1, dtype=np.float32)[None, :, None] * 0.002
+        hist = np.repeat(obs["pose"][:, None], history_length, axis=1)
+        hist[:, :, :1] -= back  # it came from the left, 2 mm per entry
+        obs[HISTORY_KEY] = hist
+    return obs
