@@ -119,9 +119,9 @@ def episode_metrics(
     holds = int(
         sum(flags[:, STEP_FLAGS.index(f)].sum() for f in ("hold_ik", "hold_nan", "hold_error"))
     )
-    # Within the limit: the policy itself ended the scan (not the time limit, not a lost
-    # service).
-    within = summary["end_reason"] == "stopped"
+    # Within the limit: the policy itself ended the scan (its learned stop, "done", or the
+    # motion rule, "stopped"; not the time limit, not a lost service).
+    within = summary["end_reason"] in ("done", "stopped")
     rel = cov / expert_cov if expert_cov > 0 else 0.0
     out.update(
         coverage=cov,

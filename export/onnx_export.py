@@ -1,9 +1,11 @@
 """Export a checkpoint to the ONNX model the service runs, and check it against PyTorch.
 
 The graph takes exactly the wire observation -- rgb uint8 [B, H, W, 3] (R, G, B), depth float32
-[B, H, W] metres, mask uint8 [B, H, W], pose float32 [B, 7] camera frame -- and returns delta
-float32 [B, 7] (metres / quaternion units) and std float32 [B, 7]. Pooling to the network input
-size and all normalisation are inside the graph. Exported with the torch dynamo exporter.
+[B, H, W] metres, mask uint8 [B, H, W], pose float32 [B, 7] camera frame, and for a policy with
+scan memory history float32 [B, L, 7] -- and returns delta float32 [B, 7] (metres / quaternion
+units), std float32 [B, 7], and for a policy with a learned stop done float32 [B]. Pooling to
+the network input size, the drawing of the history and all normalisation are inside the graph.
+Exported with the torch dynamo exporter.
 """
 
 from __future__ import annotations
@@ -22,12 +24,15 @@ import torch
 
 from contract.atomic import atomic_path
 from contract.pose import POSE_LAYOUT
-from contract.spec import ACTION_KEYS, OBS_KEYS, PolicySpec
+import dataclasses
+
+from contract.spec import PolicySpec
 from training.checkpoint import MODEL_FILE, load_policy
 from training.modeling_gamma import GammaPolicy, ObservationPolicy
 
 OPSET = 18
 PARITY_TOL_M = 1e-4
+PARITY_TOL_DONE = 1e-4  # probability
 
 
 class ExportError(RuntimeError):
@@ -40,18 +45,34 @@ def model_version(checkpoint_dir: str | Path) -> str:
 
 
 def example_inputs(spec: PolicySpec, batch: int = 2, seed: int = 0) -> tuple[torch.Tensor, ...]:
+    """Random wire inputs in `spec.obs_keys` order (history: the pose plus small offsets)."""
     rng = np.random.default_rng(seed)
     h, w = spec.height, spec.width
     q = rng.normal(size=(batch, 4))
     q /= np.linalg.norm(q, axis=1, keepdims=True)
-    return (
+    pose = np.concatenate([rng.normal(0, 0.02, (batch, 3)), q], 1).astype(np.float32)
+    out = [
         torch.from_numpy(rng.integers(0, 256, (batch, h, w, 3), dtype=np.uint8)),
         torch.from_numpy((0.1 + 0.05 * rng.random((batch, h, w))).astype(np.float32)),
         torch.from_numpy(rng.integers(0, 2, (batch, h, w), dtype=np.uint8)),
-        torch.from_numpy(
-            np.concatenate([rng.normal(0, 0.02, (batch, 3)), q], 1).astype(np.float32)
-        ),
-    )
+        torch.from_numpy(pose),
+    ]
+    if spec.history_length:
+        hist = np.repeat(pose[:, None], spec.history_length, axis=1)
+        hist[:, :, :3] += rng.normal(0, 0.01, (batch, spec.history_length, 3))
+        out.append(torch.from_numpy(hist.astype(np.float32)))
+    return tuple(out)
+
+
+def served_spec(model: GammaPolicy, spec: PolicySpec) -> PolicySpec:
+    """The checkpoint's spec completed from the policy itself: memory, stop and the camera K
+    its probe channels project with (checkpoints from before these fields lack them)."""
+    c = model.config
+    K = (model.probe.camera_K((spec.height, spec.width)).round(9).tolist()
+         if model.probe is not None else None)
+    return dataclasses.replace(spec, history_length=c.history_length,
+                               history_stride=c.history_stride, stop_output=c.stop_head,
+                               camera_K=K)
 
 
 def export_model(
@@ -68,9 +89,9 @@ def export_model(
         warnings.simplefilter("ignore", FutureWarning)
         warnings.simplefilter("ignore", UserWarning)
         program = torch.onnx.export(
-            wrapper, args, dynamo=True, opset_version=OPSET, input_names=list(OBS_KEYS),
-            output_names=list(ACTION_KEYS),
-            dynamic_shapes={k: {0: batch} for k in ("rgb", "depth", "mask", "pose")},
+            wrapper, args, dynamo=True, opset_version=OPSET, input_names=list(spec.obs_keys),
+            output_names=list(spec.action_keys),
+            dynamic_shapes=tuple({0: batch} for _ in spec.obs_keys),
             optimize=True, verbose=False,
         )
     proto = program.model_proto
@@ -95,20 +116,29 @@ def ort_session(path: str | Path, threads: int = 2):
     return ort.InferenceSession(str(path), so, providers=["CPUExecutionProvider"])
 
 
+def _obs_keys(model: GammaPolicy) -> tuple[str, ...]:
+    return ("rgb", "depth", "mask", "pose") + (("history",) if model.config.history_length else ())
+
+
+def _out_keys(model: GammaPolicy) -> tuple[str, ...]:
+    return ("delta", "std") + (("done",) if model.config.stop_head else ())
+
+
 @torch.no_grad()
-def torch_predict(model: GammaPolicy, obs: dict[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
-    """PyTorch reference on a wire observation batch (same preprocessing as the graph)."""
+def torch_predict(model: GammaPolicy, obs: dict[str, np.ndarray]) -> tuple[np.ndarray, ...]:
+    """PyTorch reference on a wire observation batch (same preprocessing as the graph):
+    delta, std (and done with a stop head)."""
     wrapper = ObservationPolicy(model).eval()
-    d, s = wrapper(*(torch.from_numpy(np.ascontiguousarray(obs[k])) for k in OBS_KEYS))
-    return d.numpy(), s.numpy()
+    outs = wrapper(*(torch.from_numpy(np.ascontiguousarray(obs[k])) for k in _obs_keys(model)))
+    return tuple(o.numpy() for o in outs)
 
 
 def parity(session: Any, model: GammaPolicy, obs: dict[str, np.ndarray]) -> dict[str, float]:
-    """Max abs differences onnxruntime vs PyTorch on delta [m] and std."""
-    d_ort, s_ort = session.run(list(ACTION_KEYS), {k: obs[k] for k in OBS_KEYS})
-    d_pt, s_pt = torch_predict(model, obs)
-    return {"delta_max_abs_diff": float(np.max(np.abs(d_ort - d_pt))),
-            "std_max_abs_diff": float(np.max(np.abs(s_ort - s_pt)))}
+    """Max abs differences onnxruntime vs PyTorch on delta [m], std (and done)."""
+    ort_out = session.run(list(_out_keys(model)), {k: obs[k] for k in _obs_keys(model)})
+    pt_out = torch_predict(model, obs)
+    return {f"{k}_max_abs_diff": float(np.max(np.abs(a - b)))
+            for k, a, b in zip(_out_keys(model), ort_out, pt_out, strict=True)}
 
 
 def build_metadata(state: dict[str, Any], ck: Path, spec: PolicySpec,
@@ -161,7 +191,7 @@ def export_checkpoint(
     bar = tqdm(total=3, desc="export", disable=not progress, leave=False)
     model, state = load_policy(checkpoint)
     ck = Path(state["checkpoint_dir"])
-    spec = PolicySpec.from_dict(state["spec"])
+    spec = served_spec(model, PolicySpec.from_dict(state["spec"]))
     evaluation = None
     for cand in ([Path(eval_json)] if eval_json else
                  [ck.parent.parent / "eval" / "eval.json", ck / "eval" / "eval.json"]):
@@ -180,9 +210,12 @@ def export_checkpoint(
     bar.set_postfix_str("parity samples")
     data = Path(data) if data else Path(state["dataset"]["path"])
     if data.is_file():
-        obs, source = read_wire_samples(data, "test", samples), f"{data} (test split)"
+        obs = read_wire_samples(data, "test", samples, history=(spec.history_length,
+                                                                spec.history_stride))
+        source = f"{data} (test split)"
     else:
-        obs = dict(zip(OBS_KEYS, (t.numpy() for t in example_inputs(spec, samples)), strict=True))
+        obs = dict(zip(spec.obs_keys, (t.numpy() for t in example_inputs(spec, samples)),
+                       strict=True))
         source = "synthetic observations"
     bar.update()
     bar.set_postfix_str("onnxruntime vs PyTorch")
@@ -192,5 +225,8 @@ def export_checkpoint(
     if not result["delta_max_abs_diff"] <= PARITY_TOL_M:
         raise ExportError(f"onnxruntime and PyTorch differ by {result['delta_max_abs_diff']:.3g} m "
                           f"on delta (tolerance {PARITY_TOL_M} m)")
+    if not result.get("done_max_abs_diff", 0.0) <= PARITY_TOL_DONE:
+        raise ExportError(f"onnxruntime and PyTorch differ by {result['done_max_abs_diff']:.3g} "
+                          f"on done (tolerance {PARITY_TOL_DONE})")
     return {"out": str(out), "model_version": meta["gammapilot.model_version"],
             "opset": OPSET, "parity_samples": source, **result}

@@ -15,7 +15,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         "gammapilot train ...` it runs DistributedDataParallel (gloo on CPU, nccl on GPU).",
     )
     t.add_argument("data", help="demonstrations HDF5 (data/demo_i, mask/train|valid|test)")
-    t.add_argument("--config", default="cpu", choices=["paper", "cpu", "tiny"],
+    t.add_argument("--config", default="cpu", choices=["paper", "cpu", "memory", "tiny"],
                    help="preset (default cpu): paper = ResNet-34 x4 head, 200 epochs, GPU; "
                    "cpu = fits an hour on 2 cores; tiny = tests")
     t.add_argument("--out", default=None, help="run directory (default runs/train/<config>)")
@@ -43,6 +43,15 @@ def register(sub: argparse._SubParsersAction) -> None:
     t.add_argument("--pretrained", metavar="PATH",
                    help="local torchvision resnet34 weights (.safetensors or .pth), conv1 "
                    "inflated to 5 channels; needs encoder width and depth 1 (paper config)")
+    t.add_argument("--add-train", action="append", default=[], metavar="H5",
+                   help="another file whose train split joins the training set (DAgger data); "
+                        "repeatable")
+    t.add_argument("--init-from", metavar="RUN",
+                   help="start from this run's (or checkpoint's) weights: fine-tuning")
+    t.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="set any config field, e.g. --set policy.history_length=0 --set "
+                        "train.ema_decay=0 (VALUE as JSON, else a string); repeatable, applied "
+                        "after the other flags")
     t.add_argument("--device", default="auto", help="auto (GPU if present), cpu, cuda, cuda:1")
     t.add_argument("--resume", action="store_true", help="continue from the run's last checkpoint")
     t.add_argument("--max-demos", type=int, help="use at most this many demos per split")
@@ -101,7 +110,35 @@ def build_config(args: argparse.Namespace):  # -> ExperimentConfig
         cfg.train.select_by = args.select_by
     if cfg.train.epochs < 1 or cfg.train.batch_size < 1 or cfg.policy.action_horizon < 1:
         raise ValueError("--epochs, --batch-size and --horizon must be >= 1")
-    return cfg
+    return apply_overrides(cfg, getattr(args, "set", []) or [])
+
+
+def apply_overrides(cfg, items: list[str]):  # -> ExperimentConfig
+    """`KEY=VALUE` pairs (dotted paths into the config dict, VALUE parsed as JSON, else kept as
+    a string) applied to `cfg`; the config is rebuilt, so every field is validated again and an
+    unknown key is refused by name."""
+    import json
+
+    from training.configuration_gamma import ExperimentConfig
+
+    d = cfg.to_dict()
+    for item in items:
+        key, sep, raw = item.partition("=")
+        if not sep or not key:
+            raise ValueError(f"--set: expected KEY=VALUE, got {item!r}")
+        try:
+            value = json.loads(raw)
+        except json.JSONDecodeError:
+            value = raw
+        node, parts = d, key.split(".")
+        for part in parts[:-1]:
+            if not isinstance(node.get(part), dict):
+                raise ValueError(f"--set {key}: {part!r} is not a config section")
+            node = node[part]
+        if parts[-1] not in node:
+            raise ValueError(f"--set {key}: no such config field")
+        node[parts[-1]] = value
+    return ExperimentConfig.from_dict(d)
 
 
 def _train(args: argparse.Namespace) -> int:
@@ -116,7 +153,8 @@ def _train(args: argparse.Namespace) -> int:
     out = args.out or f"runs/train/{args.config}"
     summary = train(args.data, out, cfg, device=args.device, resume=args.resume,
                     pretrained=args.pretrained, max_demos=args.max_demos, progress=not args.quiet,
-                    stop_after_epoch=args.stop_after_epoch, threads=args.threads)
+                    stop_after_epoch=args.stop_after_epoch, threads=args.threads,
+                    add_train=args.add_train, init_from=args.init_from)
     if summary:
         print(json.dumps({k: summary[k] for k in ("run_dir", "epoch", "val_loss", "val_dist_cm",
                                                     "select_by", "best_val") if k in summary}))

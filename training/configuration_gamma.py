@@ -84,16 +84,31 @@ class GammaPolicyConfig:
     # left; the flag keeps the two conventions apart while what they share (where a line
     # ends, which line the probe is on) is learnt from twice as many target shapes.
     mirror_augment: bool = False
+    # Scan memory: the policy also sees the tip's last `history_length` poses at a stride of
+    # `history_stride` ticks (contract.spec.history_indices), drawn into the image inside the
+    # graph as two more encoder channels: "visited" (the max over past look points of a
+    # Gaussian `history_sigma_m` wide on the tissue) and "recent" (the same, weighted by
+    # recency, so the direction of travel shows). Projects with the camera's K.
+    history_length: int = 0
+    history_stride: int = 3
+    history_sigma_m: float = 0.004
+    # A learned stop: one more output, the logit of "the scan is done" (label: less than
+    # contract.spec.DONE_WITHIN_M of the expert's path is left), trained with binary cross
+    # entropy times stop_weight.
+    stop_head: bool = False
+    stop_weight: float = 0.5
 
     def __post_init__(self) -> None:
         for name in ("input_height", "input_width", "action_horizon", "pose_hidden",
                      "decoder_channels", "decoder_length", "decoder_blocks", "cardinality",
-                     "context_size", "context_channels", "ensemble_size"):
+                     "context_size", "context_channels", "ensemble_size", "history_stride"):
             v = getattr(self, name)
             if not isinstance(v, int) or v < 1:
                 raise ValueError(f"{name}: must be a positive integer, got {v!r}")
+        if not isinstance(self.history_length, int) or self.history_length < 0:
+            raise ValueError(f"history_length: an integer >= 0, got {self.history_length!r}")
         for name in ("encoder_width_mult", "encoder_depth_mult", "decoder_scale",
-                     "probe_sigma_px", "probe_reach_m"):
+                     "probe_sigma_px", "probe_reach_m", "history_sigma_m"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name}: must be > 0, got {getattr(self, name)!r}")
         for name in ("image_inputs", "context_inputs"):
@@ -250,6 +265,16 @@ def preset(name: str) -> ExperimentConfig:
             train=TrainConfig(epochs=12, batch_size=64, lr=1e-3, weight_decay=0.01,
                               ema_decay=0.999, select_by="val_dist_cm"),
         )
+    if name == "memory":
+        # The cpu policy with scan memory (48 past poses, 3 ticks apart: 14.4 s) and a learned
+        # stop, one network: what closed loop needs (docs/training.md, "Scan memory").
+        base = preset("cpu")
+        return ExperimentConfig(
+            name="memory",
+            policy=dataclasses.replace(base.policy, ensemble_size=1, history_length=48,
+                                       history_stride=3, stop_head=True),
+            train=base.train,
+        )
     if name == "tiny":
         return ExperimentConfig(
             name="tiny",
@@ -263,4 +288,4 @@ def preset(name: str) -> ExperimentConfig:
     raise ValueError(f"unknown config preset {name!r}; choose one of {', '.join(PRESETS)}")
 
 
-PRESETS = ("paper", "cpu", "tiny")
+PRESETS = ("paper", "cpu", "memory", "tiny")

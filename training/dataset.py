@@ -2,8 +2,13 @@
 
 A sample is the observation at t (RGB, depth, target mask, pose in the camera frame) and the
 label dp_t^N = p_{t+N} - p_t computed here from obs/pose with contract.pose.n_step_delta for any
-N (last pose repeated past the end). Images are decoded once, pooled to the network input size
-and kept as float16 in memory, so an epoch costs only indexing, not HDF5 decompression.
+N (last pose repeated past the end), and the stop label "done" (less than DONE_WITHIN_M of the
+path left). A demonstration added by DAgger (attribute source = "dagger") carries its labels
+instead: `actions` (the expert's dp from each visited state, for the file's N) and `dones`,
+since its own path is the learner's, not the expert's. With scan memory a batch also holds each
+sample's history, gathered from the same demonstration's poses (contract.spec.history_indices).
+Images are decoded once, pooled to the network input size and kept as float16 in memory, so an
+epoch costs only indexing, not HDF5 decompression.
 """
 
 from __future__ import annotations
@@ -20,7 +25,7 @@ import numpy as np
 import torch
 
 from contract.pose import n_step_delta
-from contract.spec import PolicySpec
+from contract.spec import DONE_WITHIN_M, PolicySpec, history_indices, remaining_path_m
 from training.configuration_gamma import AugmentConfig
 from training.modeling_gamma import NORM_KEYS, prepare_image
 
@@ -36,7 +41,9 @@ class DatasetFormatError(ValueError):
 @dataclasses.dataclass
 class SplitData:
     """One split in memory. image: float16 [S, 5, h, w] raw units (RGB 0..255, depth m, mask
-    0..1); pose, action: float32 [S, 7]; demo/t: int64 [S] (index into `demos`, time step)."""
+    0..1); pose, action: float32 [S, 7]; done: float32 [S] in {0, 1}; demo/t: int64 [S] (index
+    into `demos`, time step); start: int64 [D], each demonstration's first sample; source: per
+    demonstration "expert" or "dagger"."""
 
     image: torch.Tensor
     pose: torch.Tensor
@@ -46,17 +53,34 @@ class SplitData:
     demos: list[str]
     split: str
     action_horizon: int
+    done: torch.Tensor | None = None
+    start: torch.Tensor | None = None
+    source: list[str] = dataclasses.field(default_factory=list)
+    history_length: int = 0  # > 0: batches carry "history" [B, L, 7]
+    history_stride: int = 1
 
     def __len__(self) -> int:
         return int(self.pose.shape[0])
 
+    def history(self, idx: torch.Tensor) -> torch.Tensor:
+        """[B, L, 7]: the poses of each sample's demonstration at history_indices(t)."""
+        ticks = history_indices(self.t[idx].numpy(), self.history_length, self.history_stride)
+        rows = self.start[self.demo[idx]].numpy()[:, None] + ticks
+        return self.pose[torch.from_numpy(rows)]
+
     def batch(self, idx: torch.Tensor) -> dict[str, torch.Tensor]:
-        """Samples at `idx` as a float32 batch {"image", "pose", "action"}."""
-        return {
+        """Samples at `idx` as a float32 batch {"image", "pose", "action", "done"}, and
+        "history" with scan memory."""
+        out = {
             "image": self.image[idx].to(torch.float32),
             "pose": self.pose[idx],
             "action": self.action[idx],
         }
+        if self.done is not None:
+            out["done"] = self.done[idx]
+        if self.history_length:
+            out["history"] = self.history(idx)
+        return out
 
 
 def _natural_key(name: str) -> tuple[str, int]:
@@ -141,11 +165,13 @@ def read_split(
     max_demos: int | None = None,
     progress: bool = False,
     shard: tuple[int, int] = (0, 1),
+    history: tuple[int, int] = (0, 1),
 ) -> SplitData:
     """Load split `split` into memory with labels for horizon N = `action_horizon`.
 
     `shard=(i, n)` keeps every n-th demonstration from the i-th (used by nothing that needs all
     of a split; DDP ranks share the whole split and shard the sample order instead).
+    `history=(L, stride)`: batches carry each sample's L past poses (0: none).
     """
     from tqdm import tqdm
 
@@ -154,7 +180,7 @@ def read_split(
         names = names[:max_demos]
     if not names:
         raise DatasetFormatError(f"{path}: split {split!r} is empty")
-    images, poses, actions, demo_idx, ts = [], [], [], [], []
+    images, poses, actions, demo_idx, ts, dones, sources = [], [], [], [], [], [], []
     with h5py.File(path, "r") as f:
         for i, name in enumerate(tqdm(names, desc=f"load {split}", disable=not progress,
                                       unit="demo", leave=False)):
@@ -178,7 +204,16 @@ def read_split(
             except KeyError as e:
                 raise DatasetFormatError(f"{path}: {name}: missing dataset {e}") from e
             poses.append(pose.astype(np.float32))
-            actions.append(n_step_delta(pose, action_horizon).astype(np.float32))
+            source = g.attrs.get("source", "expert")
+            source = source.decode() if isinstance(source, bytes) else str(source)
+            sources.append(source)
+            if source == "dagger":
+                act, done = _stored_labels(path, name, g, action_horizon, n_t)
+            else:
+                act = n_step_delta(pose, action_horizon)
+                done = remaining_path_m(pose[:, :3]) < DONE_WITHIN_M
+            actions.append(act.astype(np.float32))
+            dones.append(done.astype(np.float32))
             demo_idx.append(np.full(n_t, i, dtype=np.int64))
             ts.append(np.arange(n_t, dtype=np.int64))
     return SplitData(
@@ -190,7 +225,50 @@ def read_split(
         demos=names,
         split=split,
         action_horizon=action_horizon,
+        done=torch.from_numpy(np.concatenate(dones)),
+        start=torch.from_numpy(np.cumsum([0] + [len(p) for p in poses[:-1]]).astype(np.int64)),
+        source=sources,
+        history_length=int(history[0]),
+        history_stride=int(history[1]),
     )
+
+
+def concat_splits(parts: list[SplitData]) -> SplitData:
+    """Several files' samples of one split as one (DAgger's aggregated training set); the
+    demonstration names are prefixed with their part's index when there are several."""
+    if len(parts) == 1:
+        return parts[0]
+    first = parts[0]
+    offsets = np.cumsum([0] + [len(p.demos) for p in parts[:-1]])
+    starts = np.cumsum([0] + [len(p) for p in parts[:-1]])
+    return dataclasses.replace(
+        first,
+        image=torch.cat([p.image for p in parts]),
+        pose=torch.cat([p.pose for p in parts]),
+        action=torch.cat([p.action for p in parts]),
+        demo=torch.cat([p.demo + int(o) for p, o in zip(parts, offsets, strict=True)]),
+        t=torch.cat([p.t for p in parts]),
+        demos=[f"{i}:{n}" for i, p in enumerate(parts) for n in p.demos],
+        done=torch.cat([p.done for p in parts]),
+        start=torch.cat([p.start + int(s) for p, s in zip(parts, starts, strict=True)]),
+        source=[s for p in parts for s in p.source],
+    )
+
+
+def _stored_labels(path, name: str, g, action_horizon: int, n_t: int):
+    """A DAgger demonstration's own labels: the expert's dp (for the horizon it was recorded
+    with, which must be the one asked for) and done, from `actions` and `dones`."""
+    n_file = int(g["actions"].attrs.get("action_horizon", -1)) if "actions" in g else -1
+    if n_file != action_horizon:
+        raise DatasetFormatError(
+            f"{path}: {name}: DAgger labels are for N = {n_file}, training asks N = "
+            f"{action_horizon}; relabel or train with the file's horizon"
+        )
+    act = np.asarray(g["actions"][()], np.float64)
+    done = np.asarray(g["dones"][()], np.float64) if "dones" in g else np.zeros(n_t)
+    if act.shape != (n_t, 7) or done.shape != (n_t,):
+        raise DatasetFormatError(f"{path}: {name}: actions/dones do not match obs length {n_t}")
+    return act, done > 0.5
 
 
 def fit_normalization(train: SplitData) -> dict[str, np.ndarray]:
@@ -236,8 +314,11 @@ def mirror_batch(batch: dict[str, torch.Tensor], sel: torch.Tensor) -> dict[str,
     adds "mirrored" [B] (1.0 where mirrored)."""
     signs = torch.where(sel[:, None], torch.tensor(MIRROR_SIGNS), torch.ones(7))
     img = torch.where(sel[:, None, None, None], batch["image"].flip(-1), batch["image"])
-    return {**batch, "image": img, "pose": batch["pose"] * signs,
-            "action": batch["action"] * signs, "mirrored": sel.to(torch.float32)}
+    out = {**batch, "image": img, "pose": batch["pose"] * signs,
+           "action": batch["action"] * signs, "mirrored": sel.to(torch.float32)}
+    if "history" in batch:
+        out["history"] = batch["history"] * signs[:, None]
+    return out
 
 
 def augment_batch(
@@ -284,14 +365,17 @@ def file_sha256(path: str | Path, chunk: int = 1 << 22) -> str:
 
 
 def read_wire_samples(
-    path: str | Path, split: str = "test", count: int = 8, seed: int = 0
+    path: str | Path, split: str = "test", count: int = 8, seed: int = 0,
+    history: tuple[int, int] = (0, 1),
 ) -> dict[str, np.ndarray]:
     """`count` observations of a split exactly as the wire carries them (batched rgb uint8,
-    depth float32 m, mask uint8, pose float32) plus their labels `action` for N from the file."""
+    depth float32 m, mask uint8, pose float32, and with history=(L, stride) > 0 the history
+    float32 [B, L, 7]) plus their labels `action` for N from the file."""
     rng = np.random.default_rng(seed)
     names = split_demos(path, split)
     n_file = int(dataset_attrs(path).get("action_horizon", 10))
-    out: dict[str, list[np.ndarray]] = {k: [] for k in ("rgb", "depth", "mask", "pose", "action")}
+    keys = ("rgb", "depth", "mask", "pose", "action") + (("history",) if history[0] else ())
+    out: dict[str, list[np.ndarray]] = {k: [] for k in keys}
     with h5py.File(path, "r") as f:
         for _ in range(count):
             g = f[f"data/{names[int(rng.integers(len(names)))]}"]
@@ -301,5 +385,7 @@ def read_wire_samples(
             out["depth"].append(np.asarray(g["obs/depth"][t], dtype=np.float32))
             out["mask"].append(np.asarray(g["obs/mask"][t], dtype=np.uint8))
             out["pose"].append(pose[t].astype(np.float32))
+            if history[0]:
+                out["history"].append(pose[history_indices(t, *history)].astype(np.float32))
             out["action"].append(n_step_delta(pose, n_file)[t].astype(np.float32))
     return {k: np.stack(v) for k, v in out.items()}

@@ -30,16 +30,21 @@ PAPER = {"rmse_x_cm": 1.25, "rmse_y_cm": 1.29, "rmse_z_cm": 1.24, "dist_mean_cm"
 def predict_split(
     model: GammaPolicy, data: SplitData, device: torch.device | str = "cpu", batch_size: int = 256
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Predicted delta and std [S, 7] (float64) for every sample of a split, in order."""
+    """Predicted delta and std [S, 7] (float64) for every sample of a split, in order, and the
+    done probability [S] (None without a stop head)."""
     model.eval().to(device)
-    deltas, stds = [], []
+    deltas, stds, dones = [], [], []
     for s in range(0, len(data), batch_size):
         idx = torch.arange(s, min(len(data), s + batch_size))
         b = data.batch(idx)
-        d, sd = model.predict(b["image"].to(device), b["pose"].to(device))
+        hist = b["history"].to(device) if "history" in b else None
+        d, sd, done = model.predict_all(b["image"].to(device), b["pose"].to(device), hist)
         deltas.append(d.double().cpu().numpy())
         stds.append(sd.double().cpu().numpy())
-    return np.concatenate(deltas), np.concatenate(stds)
+        if done is not None:
+            dones.append(done.double().cpu().numpy())
+    return (np.concatenate(deltas), np.concatenate(stds),
+            np.concatenate(dones) if dones else None)
 
 
 def open_loop_metrics(pose: np.ndarray, pred: np.ndarray, true: np.ndarray) -> dict[str, float]:
@@ -57,7 +62,7 @@ def evaluate_model(
     model: GammaPolicy, data: SplitData, device: torch.device | str = "cpu"
 ) -> dict[str, Any]:
     """Model, zero and training-mean baselines on one split, plus label statistics."""
-    pred, std = predict_split(model, data, device)
+    pred, std, done = predict_split(model, data, device)
     pose, true = data.pose.double().numpy(), data.action.double().numpy()
     mean_delta = model.action_mean.double().cpu().numpy()
     res = {
@@ -69,10 +74,32 @@ def evaluate_model(
         "samples": len(data), "demos": len(data.demos), "split": data.split,
         "action_horizon": data.action_horizon,
     }
+    if done is not None:
+        res["stop"] = stop_metrics(done, data)
     zero_cm = max(1e-12, res["zero"]["dist_mean_cm"])
     res["dist_ratio_to_zero"] = res["model"]["dist_mean_cm"] / zero_cm
     res["_pred"] = pred  # for the plot; removed before writing
     return res
+
+
+def stop_metrics(done: np.ndarray, data: SplitData, threshold: float = 0.5) -> dict[str, float]:
+    """The learned stop against its labels: accuracy, precision and recall of done > threshold
+    per sample, and per demonstration how many ticks before (-) or after (+) its labelled end
+    the prediction first says done (a premature stop ends a scan early)."""
+    said, true = done > threshold, data.done.numpy() > 0.5
+    tp = float(np.sum(said & true))
+    first = []
+    for i in range(len(data.demos)):
+        sel = data.demo.numpy() == i
+        d_said, d_true = np.flatnonzero(said[sel]), np.flatnonzero(true[sel])
+        end = d_true[0] if len(d_true) else int(sel.sum())
+        first.append((d_said[0] if len(d_said) else int(sel.sum())) - end)
+    first = np.asarray(first, np.float64)
+    return {"accuracy": float(np.mean(said == true)),
+            "precision": tp / max(1.0, float(said.sum())),
+            "recall": tp / max(1.0, float(true.sum())),
+            "premature_share": float(np.mean(first < -3)),
+            "first_done_offset_ticks_median": float(np.median(first))}
 
 
 ROWS = (
@@ -153,7 +180,7 @@ def evaluate(
     model, state = load_policy(checkpoint)
     cfg = model.config
     data = read_split(data_path, split, cfg.action_horizon, cfg.image_hw,
-                      max_demos, progress)
+                      max_demos, progress, history=(cfg.history_length, cfg.history_stride))
     res = evaluate_model(model, data, pick_device(device))
     pred = res.pop("_pred")
     res["paper"] = PAPER

@@ -164,6 +164,21 @@ class ProbeChannels(nn.Module):
         pts = torch.stack([x, y, depth], dim=1) - look[:, :, None, None]
         return pts * (100.0 * (depth > 0)[:, None])
 
+    def history_map(self, history: torch.Tensor, sigma_m: float) -> torch.Tensor:
+        """Past poses [B, L, 7] (camera frame, oldest first) -> [B, 2, h, w] in [0, 1]:
+        "visited", the max over the past look points of a Gaussian `sigma_m` wide on the tissue
+        (its pixel width from K and each point's depth), and "recent", the same with entry j
+        weighted (j + 1) / L, so the newest is brightest and the direction of travel shows."""
+        b, n = history.shape[0], history.shape[1]
+        _, look = self.points(history.reshape(b * n, 7))
+        u, v, zc = self._project(look)
+        sig = (self.K_net[0, 0] * sigma_m / zc).clamp(min=0.5).view(b, n, 1, 1)
+        du = (self.grid_u[None, None, None, :] - u.view(b, n, 1, 1)) ** 2
+        dv = (self.grid_v[None, None, :, None] - v.view(b, n, 1, 1)) ** 2
+        blobs = torch.exp(-(du + dv) / (2 * sig**2))  # [B, L, h, w]
+        w = torch.arange(1, n + 1, dtype=blobs.dtype, device=blobs.device).view(1, n, 1, 1) / n
+        return torch.stack([blobs.amax(dim=1), (blobs * w).amax(dim=1)], dim=1)
+
     def forward(self, pose: torch.Tensor) -> torch.Tensor:
         """Poses [B, 7] (camera frame, m) -> [B, 2, h, w] in [0, 1]: tip, axis point."""
         tip, look = self.points(pose)
@@ -240,7 +255,8 @@ class GammaPolicy(nn.Module):
         self.config = config
         c = config
         self.probe: ProbeChannels | None = None
-        if c.probe_channels or c.probe_crop_m > 0 or c.context_crop_m > 0 or c.xyz_channels:
+        if (c.probe_channels or c.probe_crop_m > 0 or c.context_crop_m > 0 or c.xyz_channels
+                or c.history_length):
             self.probe = ProbeChannels(*c.image_hw, c.probe_sigma_px, c.probe_reach_m)
         for k, n in zip(NORM_KEYS, (IMAGE_CHANNELS, IMAGE_CHANNELS, 7, 7, 7, 7), strict=True):
             init = torch.ones(n) if k.endswith("std") else torch.zeros(n)
@@ -263,7 +279,8 @@ class GammaPolicy(nn.Module):
             self.context = ContextEncoder(len(ctx), c.context_size, c.context_channels)
             ctx_features = self.context.out_features
         self.all_inputs = picked == list(range(IMAGE_CHANNELS))
-        in_ch = len(picked) + 2 * c.probe_channels + 2 * c.coord_channels + 3 * c.xyz_channels
+        in_ch = (len(picked) + 2 * c.probe_channels + 2 * c.coord_channels + 3 * c.xyz_channels
+                 + 2 * bool(c.history_length))
         self.encoder = ResNetEncoder(
             in_ch, c.encoder_width_mult, c.encoder_depth_mult, c.encoder_pool,
             (c.input_height, c.input_width),
@@ -285,6 +302,9 @@ class GammaPolicy(nn.Module):
         )
         self.translation_head = nn.Sequential(nn.Linear(ch, ch), nn.ReLU(), nn.Linear(ch, 6))
         self.rotation_head = nn.Sequential(nn.Linear(ch, ch), nn.ReLU(), nn.Linear(ch, 8))
+        self.stop_head: nn.Module | None = None
+        if c.stop_head:
+            self.stop_head = nn.Sequential(nn.Linear(ch, ch), nn.ReLU(), nn.Linear(ch, 1))
 
     # --- normalisation ------------------------------------------------------------------------
 
@@ -321,20 +341,27 @@ class GammaPolicy(nn.Module):
 
     # --- network ------------------------------------------------------------------------------
 
-    def forward_normalized(
+    def heads(
         self, image: torch.Tensor, pose: torch.Tensor, crop_jitter: torch.Tensor | None = None,
-        mirrored: torch.Tensor | None = None,
-    ) -> tuple[torch.Tensor, torch.Tensor]:
-        """Raw image [B, 5, h, w] and pose [B, 7] -> (mean, logvar) [B, 7] in normalised units.
-        crop_jitter: training augmentation of the probe crop (see ProbeChannels.crop);
+        mirrored: torch.Tensor | None = None, history: torch.Tensor | None = None,
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
+        """Raw image [B, 5, h, w], pose [B, 7] and (with scan memory) history [B, L, 7] ->
+        (mean, logvar) [B, 7] in normalised units and the stop logit [B] (None without a stop
+        head). crop_jitter: training augmentation of the probe crop (see ProbeChannels.crop);
         mirrored [B]: 1 for samples the training mirrored (mirror_augment; 0 when None)."""
+        c = self.config
+        if c.history_length and (history is None or history.shape[1:] != (c.history_length, 7)):
+            got = None if history is None else tuple(history.shape)
+            raise ValueError(f"this policy needs history [B, {c.history_length}, 7], got {got}")
         if self.members is not None:
-            outs = [m.forward_normalized(image, pose, crop_jitter, mirrored)
-                    for m in self.members]
+            outs = [m.heads(image, pose, crop_jitter, mirrored, history) for m in self.members]
             means = torch.stack([o[0] for o in outs])
             var = torch.stack([o[1].exp() for o in outs]).mean(0) + means.var(0, correction=0)
-            return means.mean(0), var.log()
-        c = self.config
+            done = None
+            if c.stop_head:  # the members' mean probability, as a logit
+                p = torch.stack([torch.sigmoid(o[2]) for o in outs]).mean(0)
+                done = torch.logit(p, eps=1e-6)
+            return means.mean(0), var.log(), done
         x = (image - self.image_mean[None, :, None, None]) / self.image_std[None, :, None, None]
         feats = []
         if self.context is not None:
@@ -348,6 +375,8 @@ class GammaPolicy(nn.Module):
             x = torch.cat([x, self.probe(pose)], dim=1)
         if c.xyz_channels:
             x = torch.cat([x, self.probe.points_map(image[:, 3], pose)], dim=1)
+        if c.history_length:
+            x = torch.cat([x, self.probe.history_map(history, c.history_sigma_m)], dim=1)
         if c.probe_crop_m > 0:
             x = self.probe.crop(x, pose, c.probe_crop_m, (c.input_height, c.input_width),
                                 crop_jitter)
@@ -365,20 +394,40 @@ class GammaPolicy(nn.Module):
         mean = torch.cat([t[:, :3], r[:, :4]], dim=1)
         logvar = torch.cat([t[:, 3:], r[:, 4:]], dim=1)
         logvar = logvar.clamp(self.config.logvar_min, self.config.logvar_max)
+        done = self.stop_head(z)[:, 0] if self.stop_head is not None else None
+        return mean, logvar, done
+
+    def forward_normalized(
+        self, image: torch.Tensor, pose: torch.Tensor, crop_jitter: torch.Tensor | None = None,
+        mirrored: torch.Tensor | None = None, history: torch.Tensor | None = None,
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """`heads` without the stop: (mean, logvar) [B, 7] in normalised units."""
+        mean, logvar, _ = self.heads(image, pose, crop_jitter, mirrored, history)
         return mean, logvar
 
-    def predict(self, image: torch.Tensor, pose: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """Raw image [B, 5, h, w] and pose [B, 7] -> delta [B, 7] (metres / quaternion units,
-        camera frame) and its standard deviation [B, 7]."""
-        mean, logvar = self.forward_normalized(image, pose)
+    def predict_all(
+        self, image: torch.Tensor, pose: torch.Tensor, history: torch.Tensor | None = None
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
+        """Raw image [B, 5, h, w], pose [B, 7] (and history [B, L, 7]) -> delta [B, 7] (metres
+        / quaternion units, camera frame), its standard deviation [B, 7] and the probability
+        [B] that the scan is done (None without a stop head)."""
+        mean, logvar, done = self.heads(image, pose, history=history)
         delta = mean * self.action_std + self.action_mean
         std = torch.exp(0.5 * logvar) * self.action_std
+        return delta, std, (torch.sigmoid(done) if done is not None else None)
+
+    def predict(
+        self, image: torch.Tensor, pose: torch.Tensor, history: torch.Tensor | None = None
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """`predict_all` without the stop: delta [B, 7] and its standard deviation [B, 7]."""
+        delta, std, _ = self.predict_all(image, pose, history)
         return delta, std
 
     def forward(
         self, batch: Mapping[str, torch.Tensor]
     ) -> tuple[torch.Tensor, dict[str, float]]:
-        """Training step: batch {"image", "pose", "action"} -> (loss, logs of its terms).
+        """Training step: batch {"image", "pose", "action"} (with scan memory "history", with a
+        stop head "done" [B] in {0, 1}) -> (loss, logs of its terms).
         An ensemble's loss is the mean of its members' own losses (each fits the labels alone,
         so they stay different), not the loss of their average."""
         if self.members is not None:
@@ -386,8 +435,8 @@ class GammaPolicy(nn.Module):
             logs = {k: sum(p[1][k] for p in parts) / len(parts) for k in parts[0][1]}
             return sum(p[0] for p in parts) / len(parts), logs
         pose, action = batch["pose"], batch["action"]
-        mean, logvar = self.forward_normalized(batch["image"], pose, batch.get("crop_jitter"),
-                                               batch.get("mirrored"))
+        mean, logvar, done = self.heads(batch["image"], pose, batch.get("crop_jitter"),
+                                        batch.get("mirrored"), batch.get("history"))
         target = (action - self.action_mean) / self.action_std
         c = self.config
         huber = F.huber_loss(mean, target, delta=c.huber_delta)
@@ -395,13 +444,19 @@ class GammaPolicy(nn.Module):
         dq = mean[:, 3:] * self.action_std[3:] + self.action_mean[3:]
         qnorm = ((pose[:, 3:] + dq).norm(dim=1) - 1.0).pow(2).mean()
         loss = c.huber_weight * huber + c.nll_weight * nll + c.quat_norm_weight * qnorm
-        logs = {"loss": float(loss.detach()), "huber": float(huber.detach()),
+        logs = {"loss": 0.0, "huber": float(huber.detach()),
                 "nll": float(nll.detach()), "quat_norm": float(qnorm.detach())}
+        if done is not None:
+            stop = F.binary_cross_entropy_with_logits(done, batch["done"].to(done))
+            loss = loss + c.stop_weight * stop
+            logs["stop_bce"] = float(stop.detach())
+        logs["loss"] = float(loss.detach())
         return loss, logs
 
 
 class ObservationPolicy(nn.Module):
-    """The wire interface: (rgb uint8, depth m, mask uint8, pose) -> (delta m, std); exported."""
+    """The wire interface: (rgb uint8, depth m, mask uint8, pose, and with scan memory history)
+    -> (delta m, std, and with a stop head done in [0, 1]); exported."""
 
     def __init__(self, policy: GammaPolicy) -> None:
         super().__init__()
@@ -409,10 +464,13 @@ class ObservationPolicy(nn.Module):
         self.out_hw = policy.config.image_hw
 
     def forward(
-        self, rgb: torch.Tensor, depth: torch.Tensor, mask: torch.Tensor, pose: torch.Tensor
-    ) -> tuple[torch.Tensor, torch.Tensor]:
+        self, rgb: torch.Tensor, depth: torch.Tensor, mask: torch.Tensor, pose: torch.Tensor,
+        history: torch.Tensor | None = None,
+    ) -> tuple[torch.Tensor, ...]:
         image = prepare_image(rgb, depth, mask, self.out_hw)
-        return self.policy.predict(image, pose.to(torch.float32))
+        hist = history.to(torch.float32) if history is not None else None
+        delta, std, done = self.policy.predict_all(image, pose.to(torch.float32), hist)
+        return (delta, std) if done is None else (delta, std, done)
 
 
 def count_parameters(model: nn.Module) -> int:

@@ -22,10 +22,12 @@ import torch.distributed as dist
 
 from contract.atomic import atomic_path
 from training import checkpoint as ckpt
+from contract.spec import PolicySpec
 from training.configuration_gamma import ExperimentConfig
 from training.dataset import (
     SplitData,
     augment_batch,
+    concat_splits,
     camera_intrinsics,
     dataset_attrs,
     file_sha256,
@@ -94,20 +96,25 @@ def validate(
     """Mean validation loss terms and mean distance error [cm] over the split (all ranks)."""
     model.eval()
     idx = torch.arange(info.rank, len(data), info.world)
-    sums = torch.zeros(6, dtype=torch.float64)
+    sums = torch.zeros(8, dtype=torch.float64)
     for s in range(0, len(idx), batch_size):
         b = {k: v.to(device) for k, v in data.batch(idx[s : s + batch_size]).items()}
         _, logs = model(b)
-        delta, _ = model.predict(b["image"], b["pose"])
+        delta, _, done = model.predict_all(b["image"], b["pose"], b.get("history"))
         dist_m = (delta[:, :3] - b["action"][:, :3]).norm(dim=1).sum().item()
         n = b["pose"].shape[0]
+        right = ((done > 0.5) == (b["done"] > 0.5)).sum().item() if done is not None else 0.0
         sums += torch.tensor([logs["loss"] * n, logs["huber"] * n, logs["nll"] * n,
-                              logs["quat_norm"] * n, dist_m, n], dtype=torch.float64)
+                              logs["quat_norm"] * n, dist_m, n, logs.get("stop_bce", 0.0) * n,
+                              right], dtype=torch.float64)
     sums = _reduce(sums, info, device)
     n = max(1.0, float(sums[5]))
-    return {"val_loss": float(sums[0]) / n, "val_huber": float(sums[1]) / n,
-            "val_nll": float(sums[2]) / n, "val_quat_norm": float(sums[3]) / n,
-            "val_dist_cm": 100.0 * float(sums[4]) / n}
+    out = {"val_loss": float(sums[0]) / n, "val_huber": float(sums[1]) / n,
+           "val_nll": float(sums[2]) / n, "val_quat_norm": float(sums[3]) / n,
+           "val_dist_cm": 100.0 * float(sums[4]) / n}
+    if model.config.stop_head:
+        out.update(val_stop_bce=float(sums[6]) / n, val_done_acc=float(sums[7]) / n)
+    return out
 
 
 @torch.no_grad()
@@ -156,6 +163,22 @@ def _read_metrics(path: Path, upto_epoch: int) -> list[dict[str, Any]]:
     return [r for r in rows if r["epoch"] <= upto_epoch]
 
 
+def model_spec(data_path: str | Path, pc) -> PolicySpec:
+    """The spec a policy of config `pc` trained on this file serves: the file's image size and
+    rate, the policy's horizon, memory and stop, the camera K it projects with (policies that
+    draw into the image) and the expert's standoff."""
+    spec = spec_from_file(data_path, pc.action_horizon)
+    needs_camera = (pc.probe_channels or pc.probe_crop_m > 0 or pc.context_crop_m > 0
+                    or pc.xyz_channels or pc.history_length)
+    expert = dataset_attrs(data_path).get("generator_config", {}).get("expert", {})
+    return dataclasses.replace(
+        spec, history_length=pc.history_length, history_stride=pc.history_stride,
+        stop_output=pc.stop_head,
+        camera_K=camera_intrinsics(data_path).tolist() if needs_camera else None,
+        standoff_m=expert.get("standoff_m"),
+    )
+
+
 def train(
     data_path: str | Path,
     out_dir: str | Path,
@@ -167,6 +190,8 @@ def train(
     progress: bool = True,
     stop_after_epoch: int | None = None,
     threads: int | None = None,
+    add_train: list[str | Path] | tuple = (),
+    init_from: str | Path | None = None,
 ) -> dict[str, Any]:
     """Train `cfg` on the file's train split, validate on valid; returns the run summary.
 
@@ -175,6 +200,10 @@ def train(
     `stop_after_epoch` ends the run early (after that epoch's checkpoint) without changing the
     schedule, for time-boxed sessions continued later with resume=True. `threads` sets torch's
     CPU threads (on a shared machine 1 thread beats 2 contending OpenMP pools).
+    `add_train`: more files whose train split joins the training set (DAgger's aggregated
+    data); validation stays on `data_path`'s. `init_from`: a checkpoint (run dir or checkpoint
+    folder) whose weights and normalisation start the run (fine-tuning); its config must be
+    this one's policy config.
     """
     from tqdm import tqdm
 
@@ -197,16 +226,26 @@ def train(
     if resume and not last_ptr.is_file():
         raise ckpt.CheckpointError(f"--resume: {last_ptr} not found")
 
-    spec = spec_from_file(data_path, pc.action_horizon)
+    spec = model_spec(data_path, pc)
     torch.manual_seed(tc.seed)
     np.random.seed(tc.seed)
     hw = pc.image_hw
     show = progress and info.main
-    train_data = read_split(data_path, "train", pc.action_horizon, hw, max_demos, show)
-    valid_data = read_split(data_path, "valid", pc.action_horizon, hw, max_demos, show)
+    hist = (pc.history_length, pc.history_stride)
+    train_data = concat_splits([
+        read_split(p, "train", pc.action_horizon, hw, max_demos, show, history=hist)
+        for p in [data_path, *add_train]])
+    valid_data = read_split(data_path, "valid", pc.action_horizon, hw, max_demos, show,
+                            history=hist)
     stats = fit_normalization(train_data)
 
     model = GammaPolicy(pc)
+    if init_from is not None:
+        start_model, start_state = ckpt.load_policy(init_from)
+        if dataclasses.asdict(start_model.config) != dataclasses.asdict(pc):
+            raise ckpt.CheckpointError(f"--init-from: {init_from} has another policy config")
+        # its normalisation comes with its weights (they were fitted to each other)
+        stats = {k: np.asarray(v, np.float32) for k, v in start_model.normalization().items()}
     model.set_normalization(stats)
     if model.probe is not None or pc.mirror_augment:
         K, wire_hw = camera_intrinsics(data_path), (spec.height, spec.width)
@@ -214,6 +253,8 @@ def train(
             check_mirror_camera(K, wire_hw)
         if model.probe is not None:
             model.set_camera(K, wire_hw)
+    if init_from is not None:
+        model.load_state_dict(start_model.state_dict())
     if pretrained:
         if pc.image_inputs[0] != "rgb":
             raise ValueError(
@@ -259,7 +300,9 @@ def train(
         "dataset": {"path": str(data_path), "sha256": dataset_hash,
                     "attrs": {k: v for k, v in dataset_attrs(data_path).items()
                               if k in ("version", "seed", "total")},
-                    "train_demos": len(train_data.demos), "train_samples": len(train_data)},
+                    "train_demos": len(train_data.demos), "train_samples": len(train_data),
+                    "add_train": [str(p) for p in add_train],
+                    "init_from": str(init_from) if init_from else None},
         "parameters": count_parameters(model), "world_size": info.world,
     }
     summary: dict[str, Any] = dict(history[-1]) if history else {}
