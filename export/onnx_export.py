@@ -10,6 +10,7 @@ Exported with the torch dynamo exporter.
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import importlib.metadata
 import json
@@ -24,8 +25,6 @@ import torch
 
 from contract.atomic import atomic_path
 from contract.pose import POSE_LAYOUT
-import dataclasses
-
 from contract.spec import PolicySpec
 from training.checkpoint import MODEL_FILE, load_policy
 from training.modeling_gamma import GammaPolicy, ObservationPolicy

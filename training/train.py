@@ -21,14 +21,14 @@ import torch
 import torch.distributed as dist
 
 from contract.atomic import atomic_path
-from training import checkpoint as ckpt
 from contract.spec import PolicySpec
+from training import checkpoint as ckpt
 from training.configuration_gamma import ExperimentConfig
 from training.dataset import (
     SplitData,
     augment_batch,
-    concat_splits,
     camera_intrinsics,
+    concat_splits,
     dataset_attrs,
     file_sha256,
     fit_normalization,
@@ -241,7 +241,7 @@ def train(
 
     model = GammaPolicy(pc)
     if init_from is not None:
-        start_model, start_state = ckpt.load_policy(init_from)
+        start_model, _ = ckpt.load_policy(init_from)
         if dataclasses.asdict(start_model.config) != dataclasses.asdict(pc):
             raise ckpt.CheckpointError(f"--init-from: {init_from} has another policy config")
         # its normalisation comes with its weights (they were fitted to each other)
