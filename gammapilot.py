@@ -14,7 +14,7 @@ import importlib.util
 import os
 import sys
 
-ROOMS = ("contract", "sim_harness", "training", "export", "service", "client")
+ROOMS = ("contract", "sim_harness", "training", "export", "service", "client", "dagger")
 
 
 def _version() -> str:

@@ -7,7 +7,7 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-ROOMS = ("contract", "sim_harness", "training", "export", "service", "client")
+ROOMS = ("contract", "sim_harness", "training", "export", "service", "client", "dagger")
 # Which project rooms each room may import.
 MAY_IMPORT = {
     "contract": {"contract"},
@@ -16,6 +16,8 @@ MAY_IMPORT = {
     "export": {"contract", "training", "export"},
     "service": {"contract", "service"},
     "client": {"contract", "client"},
+    # DAgger joins the rooms it orchestrates; never the service (it runs the model in-process)
+    "dagger": {"contract", "client", "sim_harness", "training", "export", "dagger"},
 }
 # Third-party packages a room must never import.
 NEVER = {"service": {"torch", "onnx", "onnxscript"}, "client": {"torch"}}

@@ -1,0 +1,56 @@
+"""`gammapilot dagger`: DAgger iterations on top of a trained run. Standard library only at
+module level."""
+
+from __future__ import annotations
+
+import argparse
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    d = sub.add_parser(
+        "dagger",
+        help="improve a trained policy with DAgger (expert-labelled on-policy states)",
+        description="Roll the policy out on training-stream episodes (beta-mixed with the "
+        "expert), label every visited state with the planner, add them to the training set, "
+        "fine-tune, score closed loop on validation-stream episodes, repeat; keeps the best. "
+        "Resumable: rerun the same command after a kill. Writes OUT/dagger.json, "
+        "OUT/success.png and OUT/iter_i/{dagger.h5,train/,score.json}.",
+    )
+    d.add_argument("data", help="the demonstrations HDF5 the run was trained on")
+    d.add_argument("--init", required=True, metavar="RUN", help="the trained run directory")
+    d.add_argument("--out", default="runs/dagger", help="output folder (default runs/dagger)")
+    d.add_argument("--iterations", type=int, default=2, help="DAgger iterations (default 2)")
+    d.add_argument("--episodes", type=int, default=40,
+                   help="training-stream episodes per iteration (default 40)")
+    d.add_argument("--val-episodes", type=int, default=20,
+                   help="validation-stream episodes per score (default 20)")
+    d.add_argument("--beta0", type=float, default=0.5,
+                   help="expert share of iteration i is beta0**i (default 0.5)")
+    d.add_argument("--epochs", type=int, default=4, help="fine-tuning epochs per iteration")
+    d.add_argument("--lr-scale", type=float, default=0.3,
+                   help="fine-tuning learning rate as a share of the run's (default 0.3)")
+    d.add_argument("--workers", type=int, default=None, help="rollout processes (default 2)")
+    d.add_argument("--seed", type=int, default=0, help="the dataset's seed (default 0)")
+    d.add_argument("--threads", type=int, default=None, help="torch threads for fine-tuning")
+    d.add_argument("--quiet", action="store_true", help="no progress bars")
+    d.set_defaults(func=_dagger)
+
+
+def _dagger(args: argparse.Namespace) -> int:
+    import json
+    from pathlib import Path
+
+    from dagger.loop import DaggerConfig, default_workers, run_dagger
+
+    if not Path(args.data).is_file():
+        raise ValueError(f"{args.data}: dataset file not found")
+    if not (Path(args.init) / "checkpoints").is_dir():
+        raise ValueError(f"--init {args.init}: not a training run directory (no checkpoints/)")
+    cfg = DaggerConfig(iterations=args.iterations, episodes=args.episodes,
+                       val_episodes=args.val_episodes, beta0=args.beta0, epochs=args.epochs,
+                       lr_scale=args.lr_scale, workers=args.workers or default_workers(),
+                       seed=args.seed, threads=args.threads)
+    state = run_dagger(args.data, args.init, args.out, cfg, progress=not args.quiet)
+    print(json.dumps({"best": state["best"], "success": {
+        it["iteration"]: it["score"]["success"] for it in state["iterations"]}}))
+    return 0

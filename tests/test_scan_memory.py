@@ -1,0 +1,186 @@
+"""Scan memory and the learned stop in the policy: the history channels, the stop head and its
+loss, the dataset's history and done labels (and DAgger's stored labels), the exported graph,
+and `--set` overrides."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+
+import h5py
+import numpy as np
+import onnx
+import pytest
+import torch
+
+from contract.spec import DONE_WITHIN_M, PolicySpec, history_indices, remaining_path_m
+from export.onnx_export import PARITY_TOL_DONE, export_checkpoint, ort_session
+from training.cli import apply_overrides
+from training.configuration_gamma import preset
+from training.dataset import DatasetFormatError, read_split
+from training.modeling_gamma import GammaPolicy, ProbeChannels
+from training.train import train
+
+L, STRIDE = 4, 2
+
+
+def memory_config():
+    cfg = preset("tiny")
+    cfg.policy = dataclasses.replace(cfg.policy, history_length=L, history_stride=STRIDE,
+                                     stop_head=True)
+    return cfg
+
+
+def camera_probe(size: int = 32) -> ProbeChannels:
+    p = ProbeChannels(size, size, 1.5, 0.03)
+    p.set_camera(np.array([[size, 0, (size - 1) / 2], [0, size, (size - 1) / 2], [0, 0, 1.0]]),
+                 (size, size))
+    return p
+
+
+def pose_at(x: float, y: float, z: float = 0.15) -> torch.Tensor:
+    # probe axis along +z of the camera: the look point is 3 cm further along the optical axis
+    return torch.tensor([x, y, z - 0.03, 1.0, 0.0, 0.0, 0.0])
+
+
+def test_history_map_marks_visited_points_and_their_recency():
+    probe = camera_probe()
+    # oldest at the left of the image, newest at the right, all at 15 cm depth
+    hist = torch.stack([pose_at(x, 0.0) for x in (-0.06, -0.02, 0.02, 0.06)])[None]
+    m = probe.history_map(hist, sigma_m=0.004)
+    assert m.shape == (1, 2, 32, 32)
+    visited, recent = m[0, 0], m[0, 1]
+    cols = [round(32 * x / 0.15 + 15.5) for x in (-0.06, -0.02, 0.02, 0.06)]
+    row = 15  # v = cy + 0 (pixel rows 15 and 16 straddle the centre)
+    for c in cols:
+        assert float(visited[row, c]) > 0.6  # each past look point is marked (0.5 px off)
+    assert float(visited[row, 15]) < 0.2 or float(visited[row, 16]) < 0.2  # between the points
+    assert float(visited[0, 0]) < 1e-6  # far away: nothing
+    # recency: the newest point is the brightest, each older one dimmer by 1/L
+    vals = [float(recent[row, c]) for c in cols]
+    assert vals == sorted(vals)
+    assert vals[-1] / vals[0] == pytest.approx(4.0, rel=0.1)
+
+
+def test_a_memory_policy_answers_differently_for_another_history_and_needs_one():
+    torch.manual_seed(0)
+    m = GammaPolicy(memory_config().policy).eval()
+    m.set_camera(np.array([[32, 0, 15.5], [0, 32, 15.5], [0, 0, 1.0]]), (32, 32))
+    image, pose = torch.rand(2, 5, 32, 32) * 100, torch.stack([pose_at(0, 0)] * 2)
+    left = torch.stack([pose_at(-0.01 * k, 0.0) for k in range(L, 0, -1)])
+    right = torch.stack([pose_at(0.01 * k, 0.0) for k in range(L, 0, -1)])
+    with torch.no_grad():
+        d1, _, p1 = m.predict_all(image, pose, torch.stack([left, left]))
+        d2, _, p2 = m.predict_all(image, pose, torch.stack([right, right]))
+    assert float((d1 - d2).abs().max()) > 1e-6
+    assert p1.shape == (2,) and bool(((p1 > 0) & (p1 < 1)).all())
+    with pytest.raises(ValueError, match=r"history \[B, 4, 7\]"):
+        m.predict_all(image, pose)
+
+
+def test_the_stop_loss_joins_the_hybrid_loss_with_its_weight():
+    torch.manual_seed(0)
+    m = GammaPolicy(memory_config().policy).eval()
+    b = {"image": torch.rand(4, 5, 32, 32) * 100, "pose": torch.stack([pose_at(0, 0)] * 4),
+         "action": torch.randn(4, 7) * 0.01, "history": torch.stack([pose_at(0, 0)] * 4)[:, None]
+         .expand(4, L, 7), "done": torch.tensor([0.0, 0.0, 1.0, 1.0])}
+    with torch.no_grad():
+        _, logs = m(b)
+        _, _, logit = m.heads(b["image"], b["pose"], history=b["history"])
+    bce = torch.nn.functional.binary_cross_entropy_with_logits(logit, b["done"])
+    assert logs["stop_bce"] == pytest.approx(float(bce), rel=1e-5)
+    rest = logs["huber"] + 0.1 * logs["nll"] + logs["quat_norm"]
+    assert logs["loss"] == pytest.approx(rest + m.config.stop_weight * float(bce), rel=1e-5)
+
+
+def test_dataset_gathers_each_samples_history_and_stop_label(learn_h5):
+    data = read_split(learn_h5, "valid", 10, (32, 32), history=(L, STRIDE))
+    idx = torch.arange(0, len(data), 3)
+    b = data.batch(idx)
+    assert b["history"].shape == (len(idx), L, 7)
+    with h5py.File(learn_h5, "r") as f:
+        for j, i in enumerate(idx.tolist()):
+            name = data.demos[int(data.demo[i])]
+            pose = f[f"data/{name}/obs/pose"][()]
+            t = int(data.t[i])
+            np.testing.assert_allclose(b["history"][j].numpy(),
+                                       pose[history_indices(t, L, STRIDE)], atol=1e-7)
+            want = remaining_path_m(pose[:, :3])[t] < DONE_WITHIN_M
+            assert float(b["done"][j]) == float(want)
+    assert 0 < float(data.done.mean()) < 0.5  # the last ticks of each demonstration
+
+
+def _with_dagger_demo(src, dst, n_label: int):
+    """A copy of src whose first train demonstration is marked as DAgger's, with its own
+    labels for horizon n_label."""
+    import shutil
+
+    shutil.copy(src, dst)
+    with h5py.File(dst, "r+") as f:
+        name = sorted(n.decode() for n in f["mask/train"][()])[0]
+        g = f[f"data/{name}"]
+        n_t = g["obs/pose"].shape[0]
+        if "actions" in g:
+            del g["actions"]
+        act = g.create_dataset("actions", data=np.full((n_t, 7), 0.001, np.float32))
+        act.attrs["action_horizon"] = n_label
+        g.create_dataset("dones", data=(np.arange(n_t) >= n_t - 2).astype(np.uint8))
+        g.attrs["source"] = "dagger"
+    return dst, name, n_t
+
+
+def test_dagger_demonstrations_train_on_their_stored_labels(learn_h5, tmp_path):
+    path, name, n_t = _with_dagger_demo(learn_h5, tmp_path / "d.h5", 10)
+    data = read_split(path, "train", 10, (32, 32))
+    i = data.demos.index(name)
+    sel = data.demo == i
+    assert data.source[i] == "dagger" and data.source.count("dagger") == 1
+    np.testing.assert_allclose(data.action[sel].numpy(), 0.001)
+    assert data.done[sel].tolist() == [0.0] * (n_t - 2) + [1.0, 1.0]
+    with pytest.raises(DatasetFormatError, match="DAgger labels are for N = 10"):
+        read_split(path, "train", 5, (32, 32))
+
+
+@pytest.fixture(scope="module")
+def memory_export(learn_h5, tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("memory")
+    cfg = memory_config()
+    cfg.train.epochs = 2
+    train(learn_h5, tmp / "run", cfg, device="cpu", progress=False)
+    summary = export_checkpoint(tmp / "run", tmp / "policy.onnx", learn_h5)
+    return tmp / "policy.onnx", summary
+
+
+def test_a_memory_policy_exports_history_in_and_done_out_with_parity(memory_export):
+    path, summary = memory_export
+    m = onnx.load(str(path))
+    shapes = {i.name: [d.dim_param or d.dim_value for d in i.type.tensor_type.shape.dim]
+              for i in m.graph.input}
+    assert shapes["history"] == ["batch", L, 7]
+    assert [o.name for o in m.graph.output] == ["delta", "std", "done"]
+    assert summary["done_max_abs_diff"] <= PARITY_TOL_DONE
+    meta = {p.key: p.value for p in m.metadata_props}
+    spec = PolicySpec.from_dict(json.loads(meta["gammapilot.spec"]))
+    assert (spec.history_length, spec.history_stride, spec.stop_output) == (L, STRIDE, True)
+    assert spec.camera_K is not None and spec.camera_K[0][0] == pytest.approx(32.0)
+    sess = ort_session(path)
+    rng = np.random.default_rng(0)
+    obs = {"rgb": rng.integers(0, 255, (3, 32, 32, 3), dtype=np.uint8),
+           "depth": np.full((3, 32, 32), 0.15, np.float32),
+           "mask": np.ones((3, 32, 32), np.uint8),
+           "pose": np.tile(pose_at(0, 0).numpy(), (3, 1)),
+           "history": np.tile(pose_at(0, 0).numpy(), (3, L, 1))}
+    d, s, done = sess.run(None, obs)
+    assert d.shape == (3, 7) and done.shape == (3,) and ((done > 0) & (done < 1)).all()
+
+
+def test_set_overrides_any_field_and_refuses_unknown_ones():
+    cfg = apply_overrides(preset("cpu"), ["policy.history_length=12", "train.ema_decay=0",
+                                          "name=ablation"])
+    assert cfg.policy.history_length == 12 and cfg.train.ema_decay == 0 and cfg.name == "ablation"
+    with pytest.raises(ValueError, match="no such config field"):
+        apply_overrides(preset("cpu"), ["policy.history_len=3"])
+    with pytest.raises(ValueError, match="history_length"):
+        apply_overrides(preset("cpu"), ["policy.history_length=-1"])
+    with pytest.raises(ValueError, match="KEY=VALUE"):
+        apply_overrides(preset("cpu"), ["policy.history_length"])
