@@ -1,7 +1,9 @@
 """`gammapilot spec` and `gammapilot wire`: the contract, printed and checked from the shell.
 
 `wire example` writes valid request/response/error messages and `wire check` decodes a message
-file, so someone writing a client in another language can test their bytes against ours.
+file, so someone writing a client in another language can test their bytes against ours. With
+`--history L` the example is of a model with scan memory and a learned stop (protocol 2:
+history in the request, done in the response); `--protocol 1` writes the old version.
 """
 
 from __future__ import annotations
@@ -14,6 +16,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--height", type=int, default=128, help="image height [px] (default 128)")
     p.add_argument("--width", type=int, default=128, help="image width [px] (default 128)")
     p.add_argument("--horizon", type=int, default=10, help="action horizon N (default 10)")
+    p.add_argument("--history", type=int, default=0, metavar="L",
+                   help="scan memory: L past poses (default 0: none)")
+    p.add_argument("--stride", type=int, default=1, help="ticks between history entries")
+    p.add_argument("--stop", action="store_true", help="the policy returns done (learned stop)")
     p.set_defaults(func=_spec)
 
     w = sub.add_parser("wire", help="write example wire messages or check a message file")
@@ -24,6 +30,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     e.add_argument("--height", type=int, default=128, help="image height [px]")
     e.add_argument("--width", type=int, default=128, help="image width [px]")
     e.add_argument("--seed", type=int, default=0, help="random seed of the example content")
+    e.add_argument("--history", type=int, default=0, metavar="L",
+                   help="a model with scan memory and a learned stop: history [B, L, 7] in the "
+                        "request, done [B] in the response (protocol 2; default 0: neither)")
+    e.add_argument("--protocol", choices=["1", "2"], default="2",
+                   help="the protocol version to write (default 2)")
     e.set_defaults(func=_example)
     c = wsub.add_parser("check", help="decode a message file and report what it holds")
     c.add_argument("path", help="a request, response or error-reply file")
@@ -39,7 +50,9 @@ def register(sub: argparse._SubParsersAction) -> None:
 def _spec(args: argparse.Namespace) -> int:
     from contract.spec import PolicySpec
 
-    spec = PolicySpec(height=args.height, width=args.width, action_horizon=args.horizon)
+    spec = PolicySpec(height=args.height, width=args.width, action_horizon=args.horizon,
+                      history_length=args.history, history_stride=args.stride,
+                      stop_output=args.stop)
     print(spec.to_json())
     return 0
 
@@ -56,15 +69,22 @@ def _example(args: argparse.Namespace) -> int:
 
     if args.batch < 1:
         raise ValueError(f"--batch must be >= 1, got {args.batch}")
+    if args.history < 0:
+        raise ValueError(f"--history must be >= 0, got {args.history}")
+    if args.history and args.protocol == "1":
+        raise ValueError("--history needs protocol 2 (protocol 1 has no history tensor)")
     out = Path(args.out_dir)
-    obs = example_observation(args.batch, args.height, args.width, args.seed)
+    obs = example_observation(args.batch, args.height, args.width, args.seed,
+                              history_length=args.history)
     rid = f"example-{args.seed}"
     delta = np.zeros((args.batch, 7), np.float32)
     delta[:, 0] = 0.01
     std = np.full((args.batch, 7), 0.002, np.float32)
+    done = np.full(args.batch, 0.25, np.float32) if args.history else None
     files = {
-        "request.safetensors": encode_request(obs, request_id=rid),
-        "response.safetensors": encode_response(delta, std, rid, "example-model"),
+        "request.safetensors": encode_request(obs, request_id=rid, protocol=args.protocol),
+        "response.safetensors": encode_response(delta, std, rid, "example-model", done=done,
+                                                protocol=args.protocol),
         "error.json": encode_error(
             ContractError(
                 ErrorCode.BAD_SHAPE, "expected shape [128, 128, 3], got [64, 64, 3]", "rgb"
@@ -95,17 +115,20 @@ def _check(args: argparse.Namespace) -> int:
         if kind == "request":
             req = decode_request(data)
             shapes = {k: f"{v.dtype.name}{list(v.shape)}" for k, v in req.obs.items()}
-            print(json.dumps({"kind": "request", "request_id": req.request_id, "tensors": shapes}))
+            print(json.dumps({"kind": "request", "protocol": req.protocol,
+                              "request_id": req.request_id, "tensors": shapes}))
         elif kind == "response":
             res = decode_response(data)
             print(
                 json.dumps(
                     {
                         "kind": "response",
+                        "protocol": res.protocol,
                         "request_id": res.request_id,
                         "model_version": res.model_version,
                         "delta": res.delta.tolist(),
                         "std": res.std.tolist(),
+                        "done": None if res.done is None else res.done.tolist(),
                     }
                 )
             )

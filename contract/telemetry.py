@@ -20,7 +20,10 @@ import numpy as np
 import safetensors.numpy
 
 from contract.errors import ContractError, ErrorCode
-from contract.wire import PROTOCOL_VERSION, parse_header  # same bounded header checks
+from contract.wire import parse_header  # same bounded header checks
+
+# Telemetry has its own version, independent of the inference protocol (contract.wire).
+TELEMETRY_PROTOCOL = "1"
 
 STEP_FLAGS = (
     "hold_ik",
@@ -68,7 +71,7 @@ def encode_step(tensors: Mapping[str, np.ndarray], run: str, episode: int, polic
     for key, arr in arrays.items():
         _check_shape(key, arr.shape, spec[key][2])
     meta = {
-        "protocol": PROTOCOL_VERSION,
+        "protocol": TELEMETRY_PROTOCOL,
         "kind": "rollout_step",
         "run": run,
         "episode": str(int(episode)),
@@ -82,7 +85,7 @@ def decode_step(data: Any) -> tuple[dict[str, np.ndarray], dict[str, str]]:
 
     try:
         raw, header, meta = parse_header(data, MAX_TELEMETRY_BYTES)
-        if meta.get("protocol") != PROTOCOL_VERSION:
+        if meta.get("protocol") != TELEMETRY_PROTOCOL:
             raise ContractError(ErrorCode.BAD_VERSION, "unsupported telemetry protocol", "protocol")
         if meta.get("kind") != "rollout_step":
             raise ContractError(ErrorCode.MALFORMED, "not a rollout step message", "kind")
@@ -121,7 +124,7 @@ def flags_dict(flags: np.ndarray) -> dict[str, bool]:
 
 def encode_summary(summary: Mapping[str, Any]) -> bytes:
     """An episode summary: UTF-8 JSON with protocol and kind added."""
-    body = {**summary, "protocol": PROTOCOL_VERSION, "kind": "rollout_summary"}
+    body = {**summary, "protocol": TELEMETRY_PROTOCOL, "kind": "rollout_summary"}
     return json.dumps(body, allow_nan=True).encode("utf-8")
 
 
@@ -132,7 +135,7 @@ def decode_summary(data: Any) -> dict[str, Any]:
         raise ContractError(ErrorCode.MALFORMED, f"summary is not JSON: {e}") from None
     if not isinstance(body, dict) or body.get("kind") != "rollout_summary":
         raise ContractError(ErrorCode.MALFORMED, "not a rollout summary", "kind")
-    if body.get("protocol") != PROTOCOL_VERSION:
+    if body.get("protocol") != TELEMETRY_PROTOCOL:
         raise ContractError(ErrorCode.BAD_VERSION, "unsupported telemetry protocol", "protocol")
     for key in ("run", "episode", "policy"):
         if key not in body:

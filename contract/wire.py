@@ -4,6 +4,11 @@ safetensors is cross-language and executes no code on load. A message is
 `u64 little-endian header length | JSON header | raw little-endian tensor bytes`; string metadata
 (protocol version, message kind, request id) lives in the header's `__metadata__`. docs/wire.md
 is the normative description. Decoding never lets an exception other than ContractError escape.
+
+Protocol 2 adds, to protocol 1, the optional request tensor `history` (F32 [B, L, 7], the scan
+memory) and the optional response tensor `done` (F32 [B], the learned stop). Both versions are
+decoded; a response is written in the version of its request, so protocol-1 clients keep
+working against a model without scan memory.
 """
 
 from __future__ import annotations
@@ -20,16 +25,27 @@ import safetensors.numpy
 
 from contract.errors import ContractError, ErrorCode
 from contract.pose import POSE_DIM
-from contract.spec import ACTION_KEYS, OBS_DTYPES, OBS_KEYS, PolicySpec, validate_observation
+from contract.spec import (
+    ACTION_KEYS,
+    DONE_KEY,
+    HISTORY_KEY,
+    OBS_DTYPES,
+    OBS_KEYS,
+    PolicySpec,
+    validate_observation,
+)
 
-PROTOCOL_VERSION = "1"
+PROTOCOL_VERSION = "2"  # what this side writes
+SUPPORTED_PROTOCOLS = ("1", "2")  # what this side reads
 DEFAULT_MAX_BYTES = 64 * 1024 * 1024
 MAX_HEADER_BYTES = 64 * 1024  # a valid header is a few hundred bytes
 MAX_ID_CHARS = 128
 _ST_DTYPES = {"U8": np.uint8, "F32": np.float32}  # the only dtypes the protocol uses
 _ST_NAME = {np.dtype(v): k for k, v in _ST_DTYPES.items()}
 _REQUEST_ST = {k: _ST_NAME[np.dtype(OBS_DTYPES[k])] for k in OBS_KEYS}
-_REQUEST_RANKS = {"rgb": (3, 4), "depth": (2, 3), "mask": (2, 3), "pose": (1, 2)}
+_HISTORY_ST = _ST_NAME[np.dtype(OBS_DTYPES[HISTORY_KEY])]
+_REQUEST_RANKS = {"rgb": (3, 4), "depth": (2, 3), "mask": (2, 3), "pose": (1, 2),
+                  HISTORY_KEY: (2, 3)}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -38,6 +54,7 @@ class Request:
 
     obs: dict[str, np.ndarray]
     request_id: str
+    protocol: str = PROTOCOL_VERSION  # the version it came in; the reply uses the same
 
     @property
     def batch_size(self) -> int:
@@ -46,12 +63,15 @@ class Request:
 
 @dataclasses.dataclass(frozen=True)
 class Response:
-    """A decoded inference response: delta and std, float32 [B, 7], metres and unitless quat."""
+    """A decoded inference response: delta and std, float32 [B, 7], metres and unitless quat;
+    done, float32 [B] in [0, 1], the learned stop (None: protocol 1, or a model without one)."""
 
     delta: np.ndarray
     std: np.ndarray
     request_id: str
     model_version: str
+    done: np.ndarray | None = None
+    protocol: str = PROTOCOL_VERSION
 
 
 @dataclasses.dataclass(frozen=True)
@@ -86,28 +106,74 @@ def _check_id(request_id: str) -> str:
     return request_id
 
 
+def _check_protocol(protocol: str) -> str:
+    if protocol not in SUPPORTED_PROTOCOLS:
+        raise ContractError(
+            ErrorCode.BAD_VERSION,
+            f"protocol version {str(protocol)[:32]!r} is not supported (this side speaks "
+            f"{', '.join(map(repr, SUPPORTED_PROTOCOLS))})",
+            "protocol",
+        )
+    return protocol
+
+
 def encode_request(
-    obs: Mapping[str, np.ndarray], request_id: str | None = None, spec: PolicySpec | None = None
+    obs: Mapping[str, np.ndarray],
+    request_id: str | None = None,
+    spec: PolicySpec | None = None,
+    protocol: str = PROTOCOL_VERSION,
 ) -> bytes:
-    """Validate an observation (single or batched) and encode it as a request message."""
+    """Validate an observation (single or batched) and encode it as a request message.
+
+    The observation may carry `history` ([L, 7] / [B, L, 7]) in protocol 2; with `spec`, it
+    must exactly when the spec has scan memory. Protocol 1 cannot carry it (unknown_field).
+    """
+    _check_protocol(protocol)
+    if protocol == "1" and HISTORY_KEY in obs:
+        raise ContractError(ErrorCode.UNKNOWN_FIELD, "protocol 1 has no history tensor",
+                            HISTORY_KEY)
     batched = validate_observation(obs, spec)
     rid = _check_id(new_request_id() if request_id is None else request_id)
-    meta = {"protocol": PROTOCOL_VERSION, "kind": "request", "request_id": rid}
+    meta = {"protocol": protocol, "kind": "request", "request_id": rid}
     return _encode(batched, meta)
 
 
-def encode_response(
-    delta: np.ndarray, std: np.ndarray, request_id: str, model_version: str
-) -> bytes:
-    """Encode a response; delta and std are float32 [B, 7]."""
-    arrays = {"delta": np.asarray(delta, np.float32), "std": np.asarray(std, np.float32)}
-    for k, a in arrays.items():
+def _check_actions(arrays: Mapping[str, np.ndarray]) -> None:
+    """delta and std [B, 7] with one B, done (if there) [B]."""
+    for k in ACTION_KEYS:
+        a = arrays[k]
         if a.ndim != 2 or a.shape[1] != POSE_DIM:
             raise ContractError(ErrorCode.BAD_SHAPE, f"expected [B, 7], got {list(a.shape)}", k)
-    if arrays["delta"].shape != arrays["std"].shape:
+    b = arrays["delta"].shape[0]
+    if arrays["std"].shape[0] != b:
         raise ContractError(ErrorCode.BAD_SHAPE, "delta and std differ in batch size", "std")
+    if DONE_KEY in arrays and arrays[DONE_KEY].shape != (b,):
+        raise ContractError(
+            ErrorCode.BAD_SHAPE,
+            f"expected [{b}] (one per sample of delta), got {list(arrays[DONE_KEY].shape)}",
+            DONE_KEY,
+        )
+
+
+def encode_response(
+    delta: np.ndarray,
+    std: np.ndarray,
+    request_id: str,
+    model_version: str,
+    done: np.ndarray | None = None,
+    protocol: str = PROTOCOL_VERSION,
+) -> bytes:
+    """Encode a response; delta and std are float32 [B, 7], done (protocol 2 only) [B]."""
+    _check_protocol(protocol)
+    arrays = {"delta": np.asarray(delta, np.float32), "std": np.asarray(std, np.float32)}
+    if done is not None:
+        if protocol == "1":
+            raise ContractError(ErrorCode.UNKNOWN_FIELD, "protocol 1 has no done tensor",
+                                DONE_KEY)
+        arrays[DONE_KEY] = np.asarray(done, np.float32)
+    _check_actions(arrays)
     meta = {
-        "protocol": PROTOCOL_VERSION,
+        "protocol": protocol,
         "kind": "response",
         "request_id": _check_id(request_id),
         "model_version": str(model_version),
@@ -160,32 +226,37 @@ def parse_header(data: Any, max_bytes: int) -> tuple[bytes, dict[str, Any], dict
     return data, header, meta
 
 
-def _check_meta(meta: Mapping[str, str], kind: str) -> str:
+def _check_meta(meta: Mapping[str, str], kind: str) -> tuple[str, str]:
+    """(request_id, protocol) of a message of `kind` in a supported version."""
     version = meta.get("protocol")
     if version is None:
         raise ContractError(ErrorCode.BAD_VERSION, "missing 'protocol' in metadata", "protocol")
-    if version != PROTOCOL_VERSION:
-        raise ContractError(
-            ErrorCode.BAD_VERSION,
-            f"protocol version {version[:32]!r} is not supported (this side speaks "
-            f"{PROTOCOL_VERSION!r})",
-            "protocol",
-        )
+    _check_protocol(version)
     if meta.get("kind") != kind:
         raise ContractError(
             ErrorCode.MALFORMED, f"expected a {kind} message, got {meta.get('kind')!r}", "kind"
         )
-    return _check_id(meta.get("request_id", ""))
+    return _check_id(meta.get("request_id", "")), version
 
 
-def _check_entries(header: Mapping[str, Any], expected: Mapping[str, str]) -> None:
+def _check_entries(
+    header: Mapping[str, Any],
+    expected: Mapping[str, str],
+    optional: Mapping[str, str] | None = None,
+    unknown_why: Mapping[str, str] | None = None,
+) -> None:
+    """Every `expected` tensor there, nothing beyond `optional`, dtypes as named."""
+    optional = optional or {}
     for key in expected:
         if key not in header:
             raise ContractError(ErrorCode.MISSING_FIELD, "tensor is missing", key)
     for key in header:
-        if key not in expected:
-            raise ContractError(ErrorCode.UNKNOWN_FIELD, "unexpected tensor", key[:64])
-    for key, st in expected.items():
+        if key not in expected and key not in optional:
+            why = (unknown_why or {}).get(key, "unexpected tensor")
+            raise ContractError(ErrorCode.UNKNOWN_FIELD, why, key[:64])
+    for key, st in {**expected, **optional}.items():
+        if key not in header:
+            continue
         got = header[key].get("dtype")
         if got != st:
             raise ContractError(ErrorCode.BAD_DTYPE, f"expected dtype {st}, got {got!r}", key)
@@ -201,20 +272,44 @@ def _load(data: bytes) -> dict[str, np.ndarray]:
 def decode_request(
     data: Any, spec: PolicySpec | None = None, max_bytes: int = DEFAULT_MAX_BYTES
 ) -> Request:
-    """Decode and validate a request; raises ContractError (never anything else)."""
+    """Decode and validate a request; raises ContractError (never anything else).
+
+    With `spec`, history is required exactly when the spec has scan memory: a request without
+    it (protocol 1 cannot carry it) is missing_field "history", a request with it for a
+    memory-less spec unknown_field "history". Without `spec`, protocol 2 may carry it or not.
+    """
     try:
         data, header, meta = parse_header(data, max_bytes)
-        rid = _check_meta(meta, "request")
-        _check_entries(header, _REQUEST_ST)
+        rid, version = _check_meta(meta, "request")
+        memory = spec is not None and spec.history_length > 0
+        optional, why = {}, {}
+        if version == "1":
+            why[HISTORY_KEY] = "protocol 1 has no history tensor" + (
+                ", and this model has no scan memory" if spec is not None and not memory
+                else f"; send it in protocol {PROTOCOL_VERSION}")
+        elif spec is None or memory:
+            optional[HISTORY_KEY] = _HISTORY_ST
+        else:
+            why[HISTORY_KEY] = "this model has no scan memory (history_length 0)"
+        _check_entries(header, _REQUEST_ST, optional, why)
         for key, ranks in _REQUEST_RANKS.items():
-            if len(header[key]["shape"]) not in ranks:
+            if key in header and len(header[key]["shape"]) not in ranks:
                 raise ContractError(
                     ErrorCode.BAD_SHAPE,
                     f"expected rank {ranks[0]} or {ranks[1]}, got shape {header[key]['shape']}",
                     key,
                 )
+        if memory and HISTORY_KEY not in header:
+            raise ContractError(
+                ErrorCode.MISSING_FIELD,
+                f"this model has scan memory: it needs history [B, {spec.history_length}, 7] "
+                f"(stride {spec.history_stride} ticks)"
+                + (f", which protocol 1 cannot carry; send protocol {PROTOCOL_VERSION}"
+                   if version == "1" else ""),
+                HISTORY_KEY,
+            )
         obs = validate_observation(_load(data), spec)
-        return Request(obs=obs, request_id=rid)
+        return Request(obs=obs, request_id=rid, protocol=version)
     except ContractError:
         raise
     except Exception as e:  # the boundary promise: nothing but ContractError leaves here
@@ -224,25 +319,22 @@ def decode_request(
 
 
 def decode_response(data: Any, max_bytes: int = DEFAULT_MAX_BYTES) -> Response:
-    """Decode a response; raises ContractError (never anything else)."""
+    """Decode a response of either protocol; raises ContractError (never anything else)."""
     try:
         data, header, meta = parse_header(data, max_bytes)
-        rid = _check_meta(meta, "response")
-        _check_entries(header, {k: "F32" for k in ACTION_KEYS})
+        rid, version = _check_meta(meta, "response")
+        optional = {} if version == "1" else {DONE_KEY: "F32"}
+        why = {DONE_KEY: "protocol 1 has no done tensor"}
+        _check_entries(header, {k: "F32" for k in ACTION_KEYS}, optional, why)
         arrays = _load(data)
-        for key in ACTION_KEYS:
-            a = arrays[key]
-            if a.ndim != 2 or a.shape[1] != POSE_DIM:
-                raise ContractError(
-                    ErrorCode.BAD_SHAPE, f"expected [B, 7], got {list(a.shape)}", key
-                )
-        if arrays["delta"].shape != arrays["std"].shape:
-            raise ContractError(ErrorCode.BAD_SHAPE, "delta and std differ in batch size", "std")
+        _check_actions(arrays)
         return Response(
             delta=arrays["delta"],
             std=arrays["std"],
             request_id=rid,
             model_version=meta.get("model_version", ""),
+            done=arrays.get(DONE_KEY),
+            protocol=version,
         )
     except ContractError:
         raise

@@ -43,6 +43,36 @@ def test_wire_example_then_check(tmp_path, capsys):
     assert json.loads(capsys.readouterr().out)["code"] == "bad_shape"
 
 
+def test_wire_example_with_history_is_protocol_2_with_done(tmp_path, capsys):
+    args = ["wire", "example", "--out-dir", str(tmp_path), "--batch", "2", "--history", "4"]
+    assert gammapilot.main(args) == 0
+    req = decode_request((tmp_path / "request.safetensors").read_bytes())
+    assert req.protocol == "2" and req.obs["history"].shape == (2, 4, 7)
+    capsys.readouterr()
+    assert gammapilot.main(["wire", "check", str(tmp_path / "request.safetensors")]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["protocol"] == "2" and out["tensors"]["history"] == "float32[2, 4, 7]"
+    assert gammapilot.main(["wire", "check", str(tmp_path / "response.safetensors")]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["protocol"] == "2" and out["done"] == [0.25, 0.25]
+
+
+def test_wire_example_in_protocol_1(tmp_path, capsys):
+    assert gammapilot.main(["wire", "example", "--out-dir", str(tmp_path), "--protocol", "1"]) == 0
+    assert decode_request((tmp_path / "request.safetensors").read_bytes()).protocol == "1"
+    capsys.readouterr()
+    assert gammapilot.main(["wire", "check", str(tmp_path / "response.safetensors")]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["protocol"] == "1" and out["done"] is None
+
+
+def test_spec_with_memory_and_stop(capsys):
+    assert gammapilot.main(["spec", "--history", "4", "--stride", "5", "--stop"]) == 0
+    d = json.loads(capsys.readouterr().out)
+    assert (d["history_length"], d["history_stride"], d["stop_output"]) == (4, 5, True)
+    assert d["observation"]["history"]["shape"] == ["B", 4, 7]
+
+
 def test_wire_check_reports_a_broken_file_and_exits_non_zero(tmp_path):
     bad = tmp_path / "bad.safetensors"
     bad.write_bytes(b"\x10\x00\x00\x00\x00\x00\x00\x00{not json}......")
@@ -57,7 +87,11 @@ def test_missing_file_is_one_clear_line():
     assert out.stderr.strip().count("\n") == 0 and "No such file" in out.stderr
 
 
-@pytest.mark.parametrize("bad", [["spec", "--height", "0"], ["wire", "example", "--batch", "0"]])
+@pytest.mark.parametrize("bad", [
+    ["spec", "--height", "0"],
+    ["wire", "example", "--batch", "0"],
+    ["wire", "example", "--history", "4", "--protocol", "1"],
+])
 def test_bad_arguments_fail_with_one_line(bad):
     out = run(*bad)
     assert out.returncode == 1 and out.stderr.startswith("gammapilot ")

@@ -1,10 +1,17 @@
 """The observation validator names the field and the problem for every kind of bad input."""
 
+import json
+
 import numpy as np
 import pytest
 
 from contract.errors import ContractError, ErrorCode
-from contract.spec import PolicySpec, example_observation, validate_observation
+from contract.spec import (
+    PolicySpec,
+    example_observation,
+    history_indices,
+    validate_observation,
+)
 
 
 def good(batch=2, h=16, w=20):
@@ -124,3 +131,57 @@ def test_spec_rejects_nonsense():
         PolicySpec(height=0)
     with pytest.raises(ValueError, match="action_horizon"):
         PolicySpec(action_horizon=1.5)
+
+
+# --- scan memory ------------------------------------------------------------------------------
+
+MEMORY = PolicySpec(height=16, width=20, history_length=4, history_stride=5, stop_output=True)
+
+
+def hgood(batch=2, length=4):
+    return example_observation(batch, 16, 20, seed=1, history_length=length)
+
+
+def test_history_is_required_exactly_when_the_spec_has_memory():
+    out = validate_observation(hgood(), MEMORY)
+    assert out["history"].shape == (2, 4, 7)
+    expect(good(), ErrorCode.MISSING_FIELD, "history", MEMORY)
+    expect(hgood(), ErrorCode.UNKNOWN_FIELD, "history", PolicySpec(16, 20))
+    assert "history" not in validate_observation(good())  # without a spec: optional
+    assert validate_observation(hgood(length=3))["history"].shape == (2, 3, 7)
+
+
+def test_history_shape_dtype_and_values():
+    expect(hgood(length=3), ErrorCode.BAD_SHAPE, "history", MEMORY, match="[2, 4, 7]")
+    obs = hgood()
+    obs["history"] = obs["history"].astype(np.float64)
+    expect(obs, ErrorCode.BAD_DTYPE, "history", MEMORY)
+    obs = hgood()
+    obs["history"][0, 1, 2] = np.inf
+    expect(obs, ErrorCode.NON_FINITE, "history", MEMORY)
+    obs = hgood()
+    obs["history"][1, 3, 3:] = 0.0
+    expect(obs, ErrorCode.BAD_VALUE, "history", MEMORY, match="norm")
+    one = {k: v[0] for k, v in hgood(1).items()}
+    assert validate_observation(one, MEMORY)["history"].shape == (1, 4, 7)
+
+
+def test_history_indices_worked_example():
+    """The docs/wire.md example: L = 4, stride 5."""
+    np.testing.assert_array_equal(history_indices(0, 4, 5), [0, 0, 0, 0])
+    np.testing.assert_array_equal(history_indices(7, 4, 5), [0, 0, 0, 2])
+    np.testing.assert_array_equal(history_indices(30, 4, 5), [10, 15, 20, 25])
+    np.testing.assert_array_equal(history_indices(np.array([0, 30]), 4, 5)[1], [10, 15, 20, 25])
+
+
+def test_memory_spec_keys_and_json_round_trip():
+    K = ((50.0, 0.0, 10.0), (0.0, 50.0, 8.0), (0.0, 0.0, 1.0))
+    spec = PolicySpec(history_length=4, history_stride=5, stop_output=True, camera_K=K,
+                      standoff_m=0.03)
+    assert spec.obs_keys == ("rgb", "depth", "mask", "pose", "history")
+    assert spec.action_keys == ("delta", "std", "done")
+    d = spec.to_dict()
+    assert d["action"]["done"] == {"dtype": "float32", "shape": ["B"]}
+    assert d["camera_K"][0] == [50.0, 0.0, 10.0]
+    assert PolicySpec.from_dict(json.loads(spec.to_json())) == spec
+    assert PolicySpec().obs_keys == ("rgb", "depth", "mask", "pose")

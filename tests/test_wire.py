@@ -134,9 +134,10 @@ def test_missing_and_unknown_tensors():
 def test_protocol_version_checks():
     o = obs()
     rejects(raw_message(o, {"kind": "request"}), ErrorCode.BAD_VERSION, "protocol")
-    err = rejects(raw_message(o, {"protocol": "2", "kind": "request"}), ErrorCode.BAD_VERSION)
-    assert "'2'" in err.message
+    err = rejects(raw_message(o, {"protocol": "3", "kind": "request"}), ErrorCode.BAD_VERSION)
+    assert "'3'" in err.message and "'1', '2'" in err.message
     rejects(raw_message(o, {"protocol": "1", "kind": "response"}), ErrorCode.MALFORMED, "kind")
+    assert wire.PROTOCOL_VERSION == "2" and wire.SUPPORTED_PROTOCOLS == ("1", "2")
 
 
 def test_response_decoder_rejects_a_request_and_garbage():
@@ -181,3 +182,155 @@ def test_mutated_valid_messages_never_escape_as_other_exceptions(data):
     # A mutation that still decodes must still be a valid observation.
     assert set(req.obs) == {"rgb", "depth", "mask", "pose"}
     assert np.all(np.isfinite(req.obs["pose"]))
+
+
+# --- protocol 2: history in, done out -------------------------------------------------------
+
+L = 4
+MEMORY = PolicySpec(H, W, history_length=L, history_stride=5, stop_output=True)
+
+
+def hobs(batch=2, seed=0, length=L):
+    return example_observation(batch, H, W, seed, history_length=length)
+
+
+def v2(tensors, **meta):
+    return raw_message(tensors, {"protocol": "2", "kind": "request", "request_id": "r2", **meta})
+
+
+def test_v2_request_with_history_round_trips():
+    o = hobs(3, seed=4)
+    data = wire.encode_request(o, request_id="h1", spec=MEMORY)
+    header = json.loads(data[8 : 8 + struct.unpack("<Q", data[:8])[0]])
+    assert header["__metadata__"]["protocol"] == "2"
+    assert header["history"] == {**header["history"], "dtype": "F32", "shape": [3, L, 7]}
+    for spec in (MEMORY, None):  # without a spec, history is optional and kept
+        req = wire.decode_request(data, spec=spec)
+        assert (req.protocol, req.request_id, req.batch_size) == ("2", "h1", 3)
+        np.testing.assert_array_equal(req.obs["history"], o["history"])
+        assert req.obs["history"].dtype == np.float32
+
+
+def test_single_v2_observation_may_carry_history_without_batch_axis():
+    single = {k: v[0] for k, v in hobs(1).items()}
+    assert single["history"].shape == (L, 7)
+    req = wire.decode_request(v2(single), spec=MEMORY)
+    assert req.obs["history"].shape == (1, L, 7) and req.obs["pose"].shape == (1, 7)
+
+
+def test_v1_request_still_decodes_and_says_so():
+    req = wire.decode_request(raw_message(obs()), spec=PolicySpec(H, W))
+    assert req.protocol == "1" and "history" not in req.obs
+    req = wire.decode_request(wire.encode_request(obs(), protocol="1"))
+    assert req.protocol == "1"
+
+
+def test_v1_request_carrying_history_is_unknown_field():
+    o = hobs()
+    for spec in (None, MEMORY, PolicySpec(H, W)):
+        err = rejects(raw_message(o), ErrorCode.UNKNOWN_FIELD, "history", spec=spec)
+        assert "protocol 1" in err.message
+    with pytest.raises(ContractError) as info:
+        wire.encode_request(o, protocol="1")
+    assert (info.value.code, info.value.field) == (ErrorCode.UNKNOWN_FIELD, "history")
+
+
+def test_memory_model_without_history_is_missing_field_in_either_protocol():
+    err = rejects(raw_message(obs()), ErrorCode.MISSING_FIELD, "history", spec=MEMORY)
+    assert f"[B, {L}, 7]" in err.message and "protocol 2" in err.message
+    err = rejects(v2(obs()), ErrorCode.MISSING_FIELD, "history", spec=MEMORY)
+    assert f"[B, {L}, 7]" in err.message and "stride 5" in err.message
+    with pytest.raises(ContractError) as info:
+        wire.encode_request(obs(), spec=MEMORY)
+    assert (info.value.code, info.value.field) == (ErrorCode.MISSING_FIELD, "history")
+
+
+def test_history_sent_to_a_memoryless_model_is_unknown_field():
+    err = rejects(v2(hobs()), ErrorCode.UNKNOWN_FIELD, "history", spec=PolicySpec(H, W))
+    assert "no scan memory" in err.message
+    # and without history, protocol 2 to a memory-less model is fine
+    assert wire.decode_request(v2(obs()), spec=PolicySpec(H, W)).protocol == "2"
+
+
+def test_history_of_the_wrong_length_rank_or_dtype():
+    err = rejects(v2(hobs(length=3)), ErrorCode.BAD_SHAPE, "history", spec=MEMORY)
+    assert "[2, 4, 7]" in err.message and "[2, 3, 7]" in err.message
+    o = hobs()
+    o["history"] = o["history"][..., :6].copy()
+    rejects(v2(o), ErrorCode.BAD_SHAPE, "history", spec=MEMORY)
+    o = hobs()
+    o["history"] = o["history"][None].copy()
+    rejects(v2(o), ErrorCode.BAD_SHAPE, "history", spec=MEMORY)
+    o = hobs()
+    o["history"] = o["history"].astype(np.float64)
+    rejects(v2(o), ErrorCode.BAD_DTYPE, "history", spec=MEMORY)
+    single = {k: v[0] for k, v in hobs(1).items()}
+    single["history"] = hobs(1)["history"]  # batched history with an unbatched pose
+    rejects(v2(single), ErrorCode.BAD_SHAPE, "history", spec=MEMORY)
+
+
+def test_history_with_nan_or_a_bad_quaternion():
+    o = hobs()
+    o["history"][1, 2, 0] = np.nan
+    rejects(v2(o), ErrorCode.NON_FINITE, "history", spec=MEMORY)
+    o = hobs()
+    o["history"][0, 0, 3:] *= 2.0
+    rejects(v2(o), ErrorCode.BAD_VALUE, "history", spec=MEMORY)
+
+
+def test_v2_response_with_done_round_trips():
+    delta = np.arange(21, dtype=np.float32).reshape(3, 7) / 100
+    std = np.full((3, 7), 0.01, np.float32)
+    done = np.array([0.1, 0.5, 0.97], np.float32)
+    res = wire.decode_response(wire.encode_response(delta, std, "d1", "m2", done=done))
+    assert (res.protocol, res.request_id, res.model_version) == ("2", "d1", "m2")
+    np.testing.assert_array_equal(res.done, done)
+    np.testing.assert_array_equal(res.delta, delta)
+    res = wire.decode_response(wire.encode_response(delta, std, "d1", "m2"))
+    assert res.protocol == "2" and res.done is None
+
+
+def test_v1_response_has_no_done():
+    delta = np.zeros((2, 7), np.float32)
+    res = wire.decode_response(wire.encode_response(delta, delta, "a", "m", protocol="1"))
+    assert res.protocol == "1" and res.done is None
+    with pytest.raises(ContractError) as info:
+        wire.encode_response(delta, delta, "a", "m", done=np.zeros(2, np.float32), protocol="1")
+    assert (info.value.code, info.value.field) == (ErrorCode.UNKNOWN_FIELD, "done")
+    raw = safetensors.numpy.save(
+        {"delta": delta, "std": delta, "done": np.zeros(2, np.float32)},
+        metadata={"protocol": "1", "kind": "response", "request_id": "a"},
+    )
+    with pytest.raises(ContractError) as info:
+        wire.decode_response(raw)
+    assert (info.value.code, info.value.field) == (ErrorCode.UNKNOWN_FIELD, "done")
+
+
+def test_done_of_the_wrong_shape_or_dtype_is_refused():
+    delta = np.zeros((2, 7), np.float32)
+    for bad in (np.zeros(3, np.float32), np.zeros((2, 1), np.float32), np.float32(0.5)):
+        with pytest.raises(ContractError) as info:
+            wire.encode_response(delta, delta, "a", "m", done=bad)
+        assert (info.value.code, info.value.field) == (ErrorCode.BAD_SHAPE, "done")
+    meta = {"protocol": "2", "kind": "response", "request_id": "a"}
+    raw = safetensors.numpy.save({"delta": delta, "std": delta, "done": np.zeros(3, np.float32)},
+                                 metadata=meta)
+    with pytest.raises(ContractError) as info:
+        wire.decode_response(raw)
+    assert (info.value.code, info.value.field) == (ErrorCode.BAD_SHAPE, "done")
+    raw = safetensors.numpy.save({"delta": delta, "std": delta, "done": np.zeros(2, np.uint8)},
+                                 metadata=meta)
+    with pytest.raises(ContractError) as info:
+        wire.decode_response(raw)
+    assert (info.value.code, info.value.field) == (ErrorCode.BAD_DTYPE, "done")
+
+
+def test_unsupported_protocol_on_encode():
+    with pytest.raises(ContractError) as info:
+        wire.encode_request(obs(), protocol="3")
+    assert info.value.code == ErrorCode.BAD_VERSION
+    z = np.zeros((1, 7), np.float32)
+    with pytest.raises(ContractError):
+        wire.encode_response(z, z, "", "", protocol="0")
+    err = ContractError(ErrorCode.BAD_SHAPE, "x", "history")
+    assert json.loads(wire.encode_error(err))["protocol"] == "2"
