@@ -73,7 +73,7 @@ class PolicySpec:
     stop_output: bool = False  # the policy returns `done`, its learned stop
     # what the model assumes about the camera and the probe (None: nothing, any camera): K
     # [3, 3] for images of height x width, and the tip's standoff above the tissue [m]
-    camera_K: tuple[tuple[float, float, float], ...] | None = None
+    camera_K: tuple[tuple[float, float, float], ...] | None = None  # noqa: N815 (K as written)
     standoff_m: float | None = None
 
     def __post_init__(self) -> None:
