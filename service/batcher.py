@@ -5,6 +5,11 @@ requests for at most `max_queue_delay_s` until `max_batch` samples are gathered,
 one model call and hands each request its slice. A full queue is refused at once (`BusyError`)
 rather than letting latency grow without bound. Workers block in onnxruntime with the GIL
 released, so several batches run at the same time.
+
+Nothing here knows the observation's keys or the model's outputs: requests are merged key by
+key (every key they carry, e.g. `history` for a model with scan memory; only requests with the
+same keys and per-sample shapes share a call), and every output the model returns (delta, std,
+done, ...) is split back by rows; an output of None (a model without that output) stays None.
 """
 
 from __future__ import annotations
@@ -19,11 +24,12 @@ from typing import Any
 
 import numpy as np
 
-from contract.spec import OBS_KEYS
-
-RunFn = Callable[[dict[str, np.ndarray]], tuple[np.ndarray, np.ndarray]]
-# done(delta [b,7], std [b,7], error, batch_size): exactly one of (delta, std) / error is set.
-DoneFn = Callable[[np.ndarray | None, np.ndarray | None, BaseException | None, int], None]
+Outputs = tuple[np.ndarray | None, ...]
+# run(merged obs) -> outputs, each [total, ...] or None
+RunFn = Callable[[dict[str, np.ndarray]], Outputs]
+# done(outputs, error, batch_size): outputs are this request's rows of each output (None
+# entries stay None); exactly one of outputs / error is set.
+DoneFn = Callable[[Outputs | None, BaseException | None, int], None]
 
 
 class BusyError(RuntimeError):
@@ -43,6 +49,16 @@ class _Item:
     @property
     def n(self) -> int:
         return int(self.obs["pose"].shape[0])
+
+    def joins(self, other: _Item) -> bool:
+        """Whether `other` can share a model call with this one: same keys, same per-sample
+        shapes and dtypes."""
+        if self.obs.keys() != other.obs.keys():
+            return False
+        return all(
+            a.shape[1:] == b.shape[1:] and a.dtype == b.dtype
+            for a, b in ((self.obs[k], other.obs[k]) for k in self.obs)
+        )
 
 
 class MicroBatcher:
@@ -136,8 +152,7 @@ class MicroBatcher:
             self._queue.clear()
             self._cond.notify_all()
         for item in leftover:
-            item.done(None, None, StoppedError("the service shut down before running the request"),
-                      0)
+            item.done(None, StoppedError("the service shut down before running the request"), 0)
         for t in self._threads:
             t.join(timeout=1.0)
         return drained and not leftover
@@ -156,7 +171,7 @@ class MicroBatcher:
             deadline = time.perf_counter() + self.max_delay_s
             while n < self.max_batch:
                 if self._queue:
-                    if n + self._queue[0].n > self.max_batch:
+                    if n + self._queue[0].n > self.max_batch or not first.joins(self._queue[0]):
                         break
                     item = self._queue.popleft()
                     batch.append(item)
@@ -189,26 +204,30 @@ class MicroBatcher:
             if len(batch) == 1:
                 merged = batch[0].obs
             else:
-                merged = {k: np.concatenate([item.obs[k] for item in batch]) for k in OBS_KEYS}
-            delta, std = self._run(merged)
-            if delta.shape[0] != total or std.shape[0] != total:
-                raise RuntimeError(
-                    f"model returned {delta.shape[0]} rows for a batch of {total} samples"
-                )
+                merged = {k: np.concatenate([item.obs[k] for item in batch])
+                          for k in batch[0].obs}
+            outputs = tuple(self._run(merged))
+            for out in outputs:
+                rows = None if out is None else (out.shape[0] if np.ndim(out) else 0)
+                if rows is not None and rows != total:
+                    raise RuntimeError(
+                        f"model returned {rows} rows for a batch of {total} samples"
+                    )
         except Exception as e:  # a model fault answers this batch with an error, never kills us
             for item in batch:
-                _safe_done(item, None, None, e, total)
+                _safe_done(item, None, e, total)
             return
         self._on_batch(total)
         start = 0
         for item in batch:
             stop = start + item.n
-            _safe_done(item, delta[start:stop], std[start:stop], None, total)
+            rows = tuple(None if out is None else out[start:stop] for out in outputs)
+            _safe_done(item, rows, None, total)
             start = stop
 
 
-def _safe_done(item: _Item, delta, std, error, total: int) -> None:
+def _safe_done(item: _Item, outputs, error, total: int) -> None:
     try:
-        item.done(delta, std, error, total)
+        item.done(outputs, error, total)
     except Exception:  # a failing reply callback must not take the worker down with it
         logging.getLogger("gammapilot.service").exception("reply callback failed")

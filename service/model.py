@@ -1,8 +1,10 @@
 """The ONNX policy as the service runs it: one onnxruntime session, its interface checked once.
 
 The model interface (docs/service.md): inputs rgb uint8 [B,H,W,3], depth float32 [B,H,W],
-mask uint8 [B,H,W], pose float32 [B,7]; outputs delta and std float32 [B,7]; metadata
-"gammapilot.spec" (PolicySpec JSON) and "gammapilot.model_version".
+mask uint8 [B,H,W], pose float32 [B,7], and with scan memory (spec history_length L > 0)
+history float32 [B,L,7] - exactly the spec's `obs_keys`; outputs delta and std float32 [B,7],
+and with a learned stop (spec stop_output) done float32 [B]; metadata "gammapilot.spec"
+(PolicySpec JSON) and "gammapilot.model_version".
 """
 
 from __future__ import annotations
@@ -15,10 +17,10 @@ from typing import Any
 import numpy as np
 import onnxruntime as ort
 
-from contract.spec import ACTION_KEYS, OBS_KEYS, PolicySpec
+from contract.spec import DONE_KEY, HISTORY_KEY, PolicySpec
 
 _ORT_TYPES = {"rgb": "tensor(uint8)", "depth": "tensor(float)", "mask": "tensor(uint8)",
-              "pose": "tensor(float)"}
+              "pose": "tensor(float)", HISTORY_KEY: "tensor(float)"}
 META_SPEC = "gammapilot.spec"
 META_VERSION = "gammapilot.model_version"
 
@@ -89,13 +91,17 @@ class PolicyModel:
             ) from None
 
     def _check_interface(self) -> None:
-        shapes = self.spec.obs_shapes()
+        spec = self.spec
+        shapes = spec.obs_shapes()
         inputs = {i.name: i for i in self.session.get_inputs()}
-        if set(inputs) != set(OBS_KEYS):
+        if set(inputs) != set(spec.obs_keys):
+            memory = (f"history_length {spec.history_length}: with scan memory"
+                      if spec.history_length else "history_length 0: no scan memory")
             raise ModelLoadError(
-                f"model {self.path} inputs are {sorted(inputs)}, expected {sorted(OBS_KEYS)}"
+                f"model {self.path} inputs are {sorted(inputs)}, expected "
+                f"{sorted(spec.obs_keys)} (its '{META_SPEC}' metadata says {memory})"
             )
-        for key in OBS_KEYS:
+        for key in spec.obs_keys:
             node = inputs[key]
             if node.type != _ORT_TYPES[key]:
                 raise ModelLoadError(
@@ -107,20 +113,30 @@ class PolicyModel:
                     f"[B, {', '.join(map(str, shapes[key]))}] (from its '{META_SPEC}' metadata)"
                 )
         outputs = {o.name: o for o in self.session.get_outputs()}
-        for key in ACTION_KEYS:
+        for key in spec.action_keys:
             node = outputs.get(key)
             if node is None:
-                raise ModelLoadError(f"model {self.path} has no output '{key}'")
-            if node.type != "tensor(float)" or not _dims_match(list(node.shape), (7,)):
+                why = f" (its '{META_SPEC}' metadata says stop_output)" if key == DONE_KEY else ""
+                raise ModelLoadError(f"model {self.path} has no output '{key}'{why}")
+            per_sample, shown = ((), "[B]") if key == DONE_KEY else ((7,), "[B, 7]")
+            if node.type != "tensor(float)" or not _dims_match(list(node.shape), per_sample):
                 raise ModelLoadError(
                     f"model {self.path} output '{key}' is {node.type} {node.shape}, "
-                    "expected float [B, 7]"
+                    f"expected float {shown}"
                 )
 
-    def run(self, obs: dict[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
-        """Batched observation (validated) -> (delta [B,7], std [B,7]) float32."""
-        delta, std = self.session.run(list(ACTION_KEYS), {k: obs[k] for k in OBS_KEYS})
-        return delta, std
+    def run(
+        self, obs: dict[str, np.ndarray]
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+        """Batched observation (validated) -> (delta [B,7], std [B,7], done [B] or None) float32.
+
+        done is None for a model without a learned stop (spec stop_output false).
+        """
+        keys = self.spec.action_keys
+        out = self.session.run(list(keys), {k: obs[k] for k in self.spec.obs_keys})
+        delta, std = out[0], out[1]
+        done = out[2] if len(keys) > 2 else None
+        return delta, std, done
 
     def card(self) -> dict[str, Any]:
         """The static part of the model card: file, version, spec, ONNX metadata, I/O."""

@@ -3,7 +3,9 @@
 Queries arrive on zenoh-python's callback threads. They are decoded and validated there (cheap,
 and a bad request is answered at once), then handed to the micro-batcher; worker threads run the
 model and reply. Every query is answered exactly once - a response, or `reply_err` with a JSON
-error from contract.wire - and dropped, so no caller waits for its timeout.
+error from contract.wire - and dropped, so no caller waits for its timeout. A response is
+written in the protocol of its request (`done` only in protocol 2, and only from a model with a
+learned stop), so protocol-1 clients keep working against a model without scan memory.
 """
 
 from __future__ import annotations
@@ -21,10 +23,12 @@ import zenoh
 
 from contract import keys
 from contract.errors import ContractError, ErrorCode
+from contract.spec import PolicySpec
 from contract.wire import (
     MAX_HEADER_BYTES,
     MAX_ID_CHARS,
     PROTOCOL_VERSION,
+    SUPPORTED_PROTOCOLS,
     decode_request,
     encode_error,
     encode_response,
@@ -191,6 +195,8 @@ class PolicyService:
         return {
             **self.model.card(),
             "protocol": PROTOCOL_VERSION,
+            "protocols": list(SUPPORTED_PROTOCOLS),
+            "needs": needs(self.model.spec),
             "package_version": _package_version(),
             "instance": cfg.instance,
             "namespace": cfg.namespace,
@@ -206,7 +212,9 @@ class PolicyService:
 
     # --- query handling ---------------------------------------------------------------------
 
-    def _run_model(self, obs: dict[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    def _run_model(
+        self, obs: dict[str, np.ndarray]
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
         return self.model.run(obs)
 
     def _on_batch(self, n: int) -> None:
@@ -263,7 +271,7 @@ class PolicyService:
             rid = req.request_id
             try:
                 self.metrics.in_flight.inc()
-                self._batcher.submit(req.obs, self._replier(query, rid, t0))
+                self._batcher.submit(req.obs, self._replier(query, rid, t0, req.protocol))
             except BusyError as e:
                 self.metrics.in_flight.dec()
                 raise ContractError(ErrorCode.BUSY, str(e)) from None
@@ -278,10 +286,10 @@ class PolicyService:
             log.exception("infer callback failed", extra={"request_id": rid})
             self._reply_error(query, ContractError(ErrorCode.INTERNAL, "internal error"), rid, t0)
 
-    def _replier(self, query: zenoh.Query, rid: str, t0: float):
+    def _replier(self, query: zenoh.Query, rid: str, t0: float, protocol: str):
         version = self.model.model_version
 
-        def done(delta, std, error, batch_size: int) -> None:
+        def done(outputs, error, batch_size: int) -> None:
             self.metrics.in_flight.dec()
             if error is not None:
                 if isinstance(error, StoppedError):
@@ -292,7 +300,9 @@ class PolicyService:
                 self._reply_error(query, err, rid, t0)
                 return
             try:
-                data = encode_response(delta, std, rid, version)
+                delta, std, stop = outputs
+                data = encode_response(delta, std, rid, version,
+                                       done=None if protocol == "1" else stop, protocol=protocol)
             except Exception as e:  # a model output the wire format refuses (e.g. wrong shape)
                 self._reply_error(query, ContractError(
                     ErrorCode.INTERNAL, f"model output cannot be encoded: {e}"[:300]), rid, t0)
@@ -311,6 +321,22 @@ class PolicyService:
     def wait(self, timeout_s: float | None = None) -> bool:
         """Block until the service has stopped; True if it did."""
         return self._stopped.wait(timeout_s)
+
+
+def needs(spec: PolicySpec) -> dict[str, Any]:
+    """What a client must send and may expect, for the info card: the observation keys, the
+    scan memory (L, stride), whether `done` comes back, and the camera and probe the model
+    assumes (None: any)."""
+    return {
+        "observation": list(spec.obs_keys),
+        "history_length": spec.history_length,
+        "history_stride": spec.history_stride,
+        "stop_output": spec.stop_output,
+        "camera_K": None if spec.camera_K is None else [list(r) for r in spec.camera_K],
+        "standoff_m": spec.standoff_m,
+        "height": spec.height,
+        "width": spec.width,
+    }
 
 
 def _peek_request_id(data: bytes) -> str:

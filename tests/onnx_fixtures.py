@@ -4,6 +4,12 @@ A test fixture, not a policy: delta is a fixed linear function of the pose plus 
 of rgb, depth and mask (so every output depends on every input), std is a positive constant.
 `reference_outputs` computes the same in numpy, so tests can check the service's numbers. The
 benchmarks import it too (or take a real exported model with --model).
+
+With a spec that has scan memory (history_length L > 0) the model also takes history
+[B, L, 7] and adds H_GAIN * (pose - mean of history over L) to delta: how far the tip moved
+from the average of its past poses. With stop_output it also returns done [B] =
+sigmoid(DONE_W . (pose - mean history) + DONE_B) (the moved term is 0 without memory).
+`reference_done` computes done in numpy.
 """
 
 from __future__ import annotations
@@ -24,20 +30,41 @@ C_RGB = np.full(7, 0.001, np.float32)  # per-output weight of mean(rgb)/255
 C_DEPTH = np.arange(1, 8, dtype=np.float32) * 0.01  # per-output weight of mean depth [m]
 C_MASK = np.linspace(0.02, -0.02, 7, dtype=np.float32)  # per-output weight of mask fraction
 STD = np.full(7, 0.003, np.float32)
+H_GAIN = np.float32(0.5)  # delta += H_GAIN * (pose - mean(history, over L))
+DONE_W = np.array([200.0, 0, 0, 0, 0, 0, 0], np.float32)  # done's weight of that moved term
+DONE_B = np.float32(0.0)
 MODEL_VERSION = "test-fixture-0001"
 
 _ELEM = {np.uint8: TensorProto.UINT8, np.float32: TensorProto.FLOAT}
 
 
+def _moved(obs: dict[str, np.ndarray]) -> np.ndarray:
+    """pose - mean of history over L, [B, 7] (zeros without history)."""
+    pose = obs["pose"].reshape(-1, 7).astype(np.float32)
+    if "history" not in obs:
+        return np.zeros_like(pose)
+    hist = obs["history"].reshape(pose.shape[0], -1, 7).astype(np.float32)
+    return pose - hist.mean(1)
+
+
 def reference_outputs(obs: dict[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
-    """What the fixture model computes, in numpy: (delta [B,7], std [B,7])."""
+    """What the fixture model computes, in numpy: (delta [B,7], std [B,7]); the history term
+    is included when `obs` has history."""
     pose = obs["pose"].reshape(-1, 7).astype(np.float32)
     b = pose.shape[0]
     m_rgb = obs["rgb"].reshape(b, -1).astype(np.float32).mean(1, keepdims=True) / 255.0
     m_depth = obs["depth"].reshape(b, -1).astype(np.float32).mean(1, keepdims=True)
     m_mask = obs["mask"].reshape(b, -1).astype(np.float32).mean(1, keepdims=True)
     delta = pose @ W_POSE + BIAS + m_rgb * C_RGB + m_depth * C_DEPTH + m_mask * C_MASK
+    if "history" in obs:
+        delta = delta + H_GAIN * _moved(obs)
     return delta.astype(np.float32), np.broadcast_to(STD, (b, 7)).astype(np.float32)
+
+
+def reference_done(obs: dict[str, np.ndarray]) -> np.ndarray:
+    """The fixture's done [B]: sigmoid(DONE_W . (pose - mean history) + DONE_B)."""
+    z = _moved(obs) @ DONE_W + DONE_B
+    return (1.0 / (1.0 + np.exp(-z))).astype(np.float32)
 
 
 def build_policy_model(
@@ -49,11 +76,15 @@ def build_policy_model(
     image_size: tuple[int, int] | None = None,
     extra_ops: int = 0,
     conv_layers: int = 0,
+    graph_spec: PolicySpec | None = None,
 ) -> onnx.ModelProto:
     """The fixture policy as an ONNX model (opset 17, batch axis named "batch").
 
+    The spec's history_length adds the history input, its stop_output the done output.
     `input_names`, `depth_dtype` and `image_size` (H, W declared in the graph) let tests make
-    models that break the interface. `metadata` replaces the default metadata_props entirely.
+    models that break the interface, and so does `graph_spec`: the graph then has the history
+    input and done output of `graph_spec` while the metadata keeps `spec`. `metadata`
+    replaces the default metadata_props entirely.
     `extra_ops` adds that many 256x256 MatMul+Tanh layers on a branch weighted by zero, so the
     model costs measurable compute while its outputs stay those of `reference_outputs`.
     `conv_layers` does the same with a small CNN on the RGB image (a stride-2 stem to 32
@@ -61,6 +92,7 @@ def build_policy_model(
     like a real image policy's.
     """
     spec = spec or PolicySpec()
+    gspec = graph_spec or spec
     h, w = image_size or spec.image_shape
     names = dict(zip(("rgb", "depth", "mask", "pose"), input_names, strict=True))
     dtypes = {"rgb": np.uint8, "depth": depth_dtype, "mask": np.uint8, "pose": np.float32}
@@ -71,10 +103,15 @@ def build_policy_model(
         "pose": ["batch", 7],
     }
     inputs = [helper.make_tensor_value_info(names[k], _ELEM[dtypes[k]], shapes[k]) for k in shapes]
+    if gspec.history_length:
+        inputs.append(helper.make_tensor_value_info(
+            "history", TensorProto.FLOAT, ["batch", gspec.history_length, 7]))
     outputs = [
         helper.make_tensor_value_info("delta", TensorProto.FLOAT, ["batch", 7]),
         helper.make_tensor_value_info("std", TensorProto.FLOAT, ["batch", 7]),
     ]
+    if gspec.stop_output:
+        outputs.append(helper.make_tensor_value_info("done", TensorProto.FLOAT, ["batch"]))
     inits = [
         numpy_helper.from_array(W_POSE, "W_pose"),
         numpy_helper.from_array(BIAS, "bias"),
@@ -155,6 +192,28 @@ def build_policy_model(
         nodes.append(helper.make_node("Mul", ["cnn_o", "conv_zero"], ["cnn_z"]))
         nodes.append(helper.make_node("Add", [acc, "cnn_z"], ["acc_c"]))
         acc = "acc_c"
+    if gspec.history_length or gspec.stop_output:
+        # moved = pose - mean(history over L), or 0 * pose without memory
+        if gspec.history_length:
+            nodes.append(helper.make_node("ReduceMean", ["history"], ["hist_m"], axes=[1],
+                                          keepdims=0))
+            nodes.append(helper.make_node("Sub", [names["pose"], "hist_m"], ["moved"]))
+        else:
+            nodes.append(helper.make_node("Mul", [names["pose"], "zero_m"], ["moved"]))
+            inits.append(numpy_helper.from_array(np.zeros(1, np.float32), "zero_m"))
+    if gspec.history_length:
+        inits.append(numpy_helper.from_array(np.array([H_GAIN], np.float32), "h_gain"))
+        nodes.append(helper.make_node("Mul", ["moved", "h_gain"], ["hist_t"]))
+        nodes.append(helper.make_node("Add", [acc, "hist_t"], ["acc_h"]))
+        acc = "acc_h"
+    if gspec.stop_output:
+        inits.append(numpy_helper.from_array(DONE_W[:, None], "done_w"))
+        inits.append(numpy_helper.from_array(np.array([DONE_B], np.float32), "done_b"))
+        inits.append(numpy_helper.from_array(np.array([1], np.int64), "sq1"))
+        nodes.append(helper.make_node("MatMul", ["moved", "done_w"], ["done_z0"]))
+        nodes.append(helper.make_node("Add", ["done_z0", "done_b"], ["done_z"]))
+        nodes.append(helper.make_node("Sigmoid", ["done_z"], ["done_p"]))
+        nodes.append(helper.make_node("Squeeze", ["done_p", "sq1"], ["done"]))
     nodes.append(helper.make_node("Identity", [acc], ["delta"]))
     # std: the constant row broadcast to [B, 7] via 0 * delta + row.
     nodes.append(helper.make_node("Mul", ["delta", "zero_s"], ["delta0"]))

@@ -8,6 +8,7 @@ import time
 import numpy as np
 import pytest
 
+from contract.spec import example_observation
 from service.batcher import BusyError, MicroBatcher, StoppedError
 from tests.service_fixtures import batch
 
@@ -41,8 +42,11 @@ class Recorder:
 
 
 def collect(results, i):
-    def done(delta, std, error, batch_size):
-        results[i] = (delta, std, error, batch_size)
+    """results[i] = (delta, std, error, batch_size, every output) once request i is answered."""
+
+    def done(outputs, error, batch_size):
+        delta, std = (None, None) if outputs is None else outputs[:2]
+        results[i] = (delta, std, error, batch_size, outputs)
 
     return done
 
@@ -59,7 +63,7 @@ def test_requests_queued_while_busy_are_merged_and_sliced_back():
     assert b.close(5.0)
     assert rec.sizes == [1, 6]
     for i in range(7):
-        delta, _std, error, n = results[i]
+        delta, _std, error, n, _ = results[i]
         assert error is None
         np.testing.assert_array_equal(delta, obs[i]["pose"])
         assert n == (1 if i == 0 else 6)
@@ -145,3 +149,88 @@ def test_two_workers_run_batches_concurrently():
         b.submit(batch(1, seed=i, size=8), collect(results, i))
     assert b.close(5.0)
     assert rec.max_active == 2 and len(results) == 2
+
+
+class MemoryRecorder:
+    """A stand-in for a model with scan memory and a stop: needs history, returns three
+    outputs (delta: the mean of each sample's history; std: the batch size; done: the row's
+    first history x), or a None done with `no_done`."""
+
+    def __init__(self, no_done: bool = False) -> None:
+        self.sizes: list[int] = []
+        self.keys: list[tuple[str, ...]] = []
+        self.no_done = no_done
+        self.gate = threading.Event()
+        self.started = threading.Event()
+
+    def __call__(self, obs):
+        self.started.set()
+        self.gate.wait(5)
+        n = obs["pose"].shape[0]
+        self.sizes.append(n)
+        self.keys.append(tuple(sorted(obs)))
+        hist = obs["history"]
+        done = None if self.no_done else hist[:, 0, 0].copy()
+        return hist.mean(1), np.full((n, 7), n, np.float32), done
+
+
+def test_history_is_merged_in_and_every_output_split_back_out():
+    rec = MemoryRecorder()
+    b = MicroBatcher(rec, max_batch=8, max_queue_delay_s=0.0, queue_bound=64, workers=1)
+    results = {}
+    sizes = [1, 2, 3, 2]
+    obs = [example_observation(n, 8, 8, seed=i, history_length=3) for i, n in enumerate(sizes)]
+    b.submit(obs[0], collect(results, 0))
+    rec.started.wait(1)  # the worker holds request 0; the next three queue up and merge
+    for i in range(1, 4):
+        b.submit(obs[i], collect(results, i))
+    rec.gate.set()
+    assert b.close(5.0)
+    assert rec.sizes == [1, 2 + 3 + 2]
+    assert all("history" in k for k in rec.keys)
+    for i in range(4):
+        delta, std, error, n, outputs = results[i]
+        assert error is None and len(outputs) == 3
+        np.testing.assert_array_equal(delta, obs[i]["history"].mean(1))
+        np.testing.assert_array_equal(outputs[2], obs[i]["history"][:, 0, 0])
+        assert outputs[2].shape == (sizes[i],)
+        assert std[0, 0] == n
+
+
+def test_a_none_output_stays_none_for_every_request():
+    rec = MemoryRecorder(no_done=True)
+    rec.gate.set()
+    b = MicroBatcher(rec, max_batch=8, queue_bound=8, workers=1)
+    results = {}
+    for i in range(2):
+        b.submit(example_observation(2, 8, 8, seed=i, history_length=2), collect(results, i))
+    assert b.close(5.0)
+    assert all(r[2] is None and r[4][2] is None and r[0].shape == (2, 7) for r in results.values())
+
+
+def test_requests_with_different_keys_or_shapes_do_not_share_a_call():
+    rec = Recorder(delay_s=0.05)
+    b = MicroBatcher(rec, max_batch=8, max_queue_delay_s=0.0, queue_bound=64, workers=1)
+    results = {}
+    b.submit(batch(1, size=8), collect(results, 0))
+    rec.started.wait(1)
+    b.submit(batch(1, size=8), collect(results, 1))
+    b.submit(example_observation(1, 8, 8, history_length=2), collect(results, 2))
+    b.submit(batch(1, size=16), collect(results, 3))
+    b.submit(batch(1, size=16), collect(results, 4))
+    assert b.close(5.0)
+    assert rec.sizes == [1, 1, 1, 2]
+    assert all(results[i][2] is None for i in range(5))
+
+
+def test_an_output_with_the_wrong_rows_is_an_error_for_the_batch():
+    def run(obs):
+        n = obs["pose"].shape[0]
+        return np.zeros((n, 7), np.float32), np.zeros((n, 7), np.float32), np.zeros(n + 1)
+
+    b = MicroBatcher(run, max_batch=8, queue_bound=8, workers=1)
+    results = {}
+    b.submit(batch(2, size=8), collect(results, 0))
+    assert b.close(5.0)
+    assert isinstance(results[0][2], RuntimeError) and "3 rows for a batch of 2" in str(
+        results[0][2])

@@ -5,10 +5,17 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from contract.spec import PolicySpec
+from contract.spec import PolicySpec, example_observation
 from service.model import ModelLoadError, PolicyModel
-from tests.onnx_fixtures import MODEL_VERSION, reference_outputs, write_policy_model
+from tests.onnx_fixtures import (
+    MODEL_VERSION,
+    reference_done,
+    reference_outputs,
+    write_policy_model,
+)
 from tests.service_fixtures import batch
+
+MEMORY = PolicySpec(height=32, width=32, history_length=4, history_stride=5, stop_output=True)
 
 
 @pytest.fixture(scope="module")
@@ -19,8 +26,9 @@ def model_path(tmp_path_factory):
 def test_run_matches_the_fixture_reference_for_a_batch(model_path):
     model = PolicyModel(model_path, intra_threads=1)
     obs = batch(4, seed=3)
-    delta, std = model.run(obs)
+    delta, std, done = model.run(obs)
     ref_delta, ref_std = reference_outputs(obs)
+    assert done is None  # no learned stop
     assert delta.shape == (4, 7) and std.shape == (4, 7)
     np.testing.assert_allclose(delta, ref_delta, atol=1e-6)
     np.testing.assert_allclose(std, ref_std, atol=1e-7)
@@ -78,3 +86,63 @@ def test_missing_version_falls_back_to_the_file_hash(tmp_path):
     )
     version = PolicyModel(p).model_version
     assert len(version) == 12 and int(version, 16) >= 0
+
+
+def test_memory_model_takes_history_and_returns_done(tmp_path):
+    model = PolicyModel(write_policy_model(tmp_path / "m.onnx", spec=MEMORY), intra_threads=1)
+    assert model.spec == MEMORY
+    assert set(model.card()["inputs"]) == {"rgb", "depth", "mask", "pose", "history"}
+    obs = example_observation(3, 32, 32, seed=2, history_length=4)
+    delta, _std, done = model.run(obs)
+    np.testing.assert_allclose(delta, reference_outputs(obs)[0], atol=1e-6)
+    np.testing.assert_allclose(done, reference_done(obs), atol=1e-6)
+    assert done.shape == (3,) and done.dtype == np.float32
+    # the example history came from 2 mm per entry to the left: pose - mean = 5 mm in x
+    still = {**obs, "history": np.repeat(obs["pose"][:, None], 4, axis=1)}
+    delta0, _, done0 = model.run(still)
+    np.testing.assert_allclose(delta - delta0, [[0.0025, 0, 0, 0, 0, 0, 0]] * 3, atol=1e-6)
+    np.testing.assert_allclose(done0, 0.5, atol=1e-6)
+    np.testing.assert_allclose(done, 1 / (1 + np.exp(-1.0)), atol=1e-6)
+
+
+def test_stop_only_model_returns_done_without_history(tmp_path):
+    spec = PolicySpec(height=32, width=32, stop_output=True)
+    model = PolicyModel(write_policy_model(tmp_path / "m.onnx", spec=spec))
+    _, _, done = model.run(example_observation(2, 32, 32))
+    np.testing.assert_allclose(done, [0.5, 0.5], atol=1e-6)
+
+
+def test_spec_with_memory_but_a_graph_without_history_is_refused(tmp_path):
+    p = write_policy_model(tmp_path / "m.onnx", spec=MEMORY,
+                           graph_spec=PolicySpec(height=32, width=32, stop_output=True))
+    with pytest.raises(ModelLoadError, match=r"inputs are .* history_length 4: with scan memory"):
+        PolicyModel(p)
+
+
+def test_graph_with_history_but_a_memoryless_spec_is_refused(tmp_path):
+    p = write_policy_model(tmp_path / "m.onnx", spec=PolicySpec(height=32, width=32),
+                           graph_spec=MEMORY)
+    with pytest.raises(ModelLoadError, match="history_length 0: no scan memory"):
+        PolicyModel(p)
+
+
+def test_history_of_another_length_in_the_graph_is_refused(tmp_path):
+    graph = PolicySpec(height=32, width=32, history_length=3, stop_output=True)
+    p = write_policy_model(tmp_path / "m.onnx", spec=MEMORY, graph_spec=graph)
+    with pytest.raises(ModelLoadError, match=r"input 'history' has shape .* \[B, 4, 7\]"):
+        PolicyModel(p)
+
+
+def test_stop_output_without_a_done_output_is_refused(tmp_path):
+    graph = PolicySpec(height=32, width=32, history_length=4)
+    p = write_policy_model(tmp_path / "m.onnx", spec=MEMORY, graph_spec=graph)
+    with pytest.raises(ModelLoadError, match=r"no output 'done'.*stop_output"):
+        PolicyModel(p)
+
+
+def test_a_done_output_beyond_the_spec_is_ignored(tmp_path):
+    spec = PolicySpec(height=32, width=32)
+    p = write_policy_model(tmp_path / "m.onnx", spec=spec,
+                           graph_spec=PolicySpec(height=32, width=32, stop_output=True))
+    _, _, done = PolicyModel(p).run(example_observation(1, 32, 32))
+    assert done is None

@@ -11,12 +11,17 @@ import numpy as np
 import pytest
 import safetensors.numpy
 
-from client import NoServiceError, PolicyClient, ServerError
-from contract.wire import encode_request
+from client import NoServiceError, PolicyClient, ServerError, spec_from_info
+from contract.spec import PolicySpec, example_observation
+from contract.wire import decode_response, encode_request
 from service.config import ServiceConfig
 from service.server import PolicyService, ServiceStartError
-from tests.onnx_fixtures import MODEL_VERSION, reference_outputs, write_policy_model
+from tests.onnx_fixtures import MODEL_VERSION, reference_done, reference_outputs, write_policy_model
 from tests.service_fixtures import batch, endpoint, free_port, observation
+
+K = ((100.0, 0.0, 64.0), (0.0, 100.0, 64.0), (0.0, 0.0, 1.0))
+MEMORY = PolicySpec(history_length=4, history_stride=5, stop_output=True, camera_K=K,
+                    standoff_m=0.03)
 
 
 @pytest.fixture(scope="module")
@@ -97,7 +102,12 @@ BAD_REQUESTS = {
     "garbage bytes": (b"\x00\x01not a message", "malformed", ""),
     "empty payload": (b"", "malformed", ""),
     "json instead of safetensors": (b'{"rgb": [1, 2, 3]}', "malformed", ""),
-    "protocol version 2": (raw_request(batch(1), {"protocol": "2"}), "bad_version", "protocol"),
+    "protocol version 3": (raw_request(batch(1), {"protocol": "3"}), "bad_version", "protocol"),
+    "history to a model without memory": (
+        raw_request(example_observation(1, 128, 128, history_length=4), {"protocol": "2"}),
+        "unknown_field",
+        "history",
+    ),
     "a response sent as request": (
         raw_request(batch(1), {"kind": "response"}),
         "malformed",
@@ -322,3 +332,137 @@ def test_card_is_json_serialisable_before_any_request(model_path):
     with svc:
         card = json.loads(json.dumps(svc.card()))
     assert card["counters"] == {"ok": 0, "error": 0, "busy": 0, "samples": 0, "batches": 0}
+
+
+# --- protocol 2: scan memory and the learned stop -------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def memory_running(tmp_path_factory):
+    path = write_policy_model(tmp_path_factory.mktemp("mm") / "memory.onnx", spec=MEMORY)
+    port = free_port()
+    with (
+        PolicyService(config(path, port)) as svc,
+        PolicyClient(connect=endpoint(port), timeout_s=3.0) as client,
+    ):
+        client.wait_ready(10)
+        yield svc, client
+
+
+def hist_obs(n=1, seed=0, length=4):
+    return example_observation(n, 128, 128, seed, history_length=length)
+
+
+def test_v2_round_trip_carries_history_in_and_done_out(memory_running):
+    _, client = memory_running
+    obs = hist_obs(3, seed=7)
+    pred = client.predict_batch(obs)
+    np.testing.assert_allclose(pred.delta, reference_outputs(obs)[0], atol=1e-6)
+    np.testing.assert_allclose(pred.done, reference_done(obs), atol=1e-6)
+    # the history reached the model: the example came 2 mm per entry from the left, so
+    # pose - mean(history) = 5 mm in x, times the fixture's gain 0.5
+    still = {**obs, "history": np.repeat(obs["pose"][:, None], 4, axis=1)}
+    pred0 = client.predict_batch(still)
+    np.testing.assert_allclose(pred.delta - pred0.delta, [[0.0025, 0, 0, 0, 0, 0, 0]] * 3,
+                               atol=1e-6)
+    np.testing.assert_allclose(pred0.done, 0.5, atol=1e-6)
+    np.testing.assert_allclose(pred.done, 1 / (1 + np.exp(-1.0)), atol=1e-6)
+    one = client.predict({k: v[0] for k, v in obs.items()})
+    assert isinstance(one.done, float) and abs(one.done - pred.done[0]) < 1e-6
+
+
+def test_v2_reply_holds_done_in_protocol_2(memory_running):
+    _, client = memory_running
+    obs = hist_obs(2, seed=1)
+    res = decode_response(client.send_raw(encode_request(obs, request_id="m1")))
+    assert (res.protocol, res.request_id, res.model_version) == ("2", "m1", MODEL_VERSION)
+    assert res.done.shape == (2,)
+    np.testing.assert_allclose(res.done, reference_done(obs), atol=1e-6)
+
+
+MEMORY_BAD_REQUESTS = {
+    "protocol 1 without history": (raw_request(batch(1)), "missing_field", "history"),
+    "protocol 2 without history": (
+        raw_request(batch(1), {"protocol": "2"}), "missing_field", "history"),
+    "protocol 1 with history": (raw_request(hist_obs()), "unknown_field", "history"),
+    "history of 3 entries for L = 4": (
+        raw_request(hist_obs(length=3), {"protocol": "2"}), "bad_shape", "history"),
+    "NaN in history": (
+        raw_request({**hist_obs(), "history": np.full((1, 4, 7), np.nan, np.float32)},
+                    {"protocol": "2"}),
+        "non_finite",
+        "history",
+    ),
+    "history as float64": (
+        raw_request({**hist_obs(), "history": hist_obs()["history"].astype(np.float64)},
+                    {"protocol": "2"}),
+        "bad_dtype",
+        "history",
+    ),
+}
+
+
+@pytest.mark.parametrize("case", list(MEMORY_BAD_REQUESTS))
+def test_memory_model_refuses_requests_without_a_valid_history(memory_running, case):
+    _, client = memory_running
+    payload, code, field = MEMORY_BAD_REQUESTS[case]
+    with pytest.raises(ServerError) as info:
+        client.send_raw(payload)
+    assert (info.value.code, info.value.field) == (code, field)
+    assert info.value.error.request_id == "r1"
+    if case == "protocol 1 without history":
+        assert "[B, 4, 7]" in info.value.error.message
+        assert "protocol 2" in info.value.error.message
+    if case == "history of 3 entries for L = 4":
+        assert "[1, 4, 7]" in info.value.error.message
+    assert client.predict_batch(hist_obs()).done.shape == (1,)  # and it still serves
+
+
+def test_v1_request_to_a_memoryless_model_is_answered_in_protocol_1(running):
+    _, client = running
+    obs = batch(2, seed=3)
+    res = decode_response(client.send_raw(raw_request(obs)))
+    assert (res.protocol, res.request_id, res.done) == ("1", "r1", None)
+    np.testing.assert_allclose(res.delta, reference_outputs(obs)[0], atol=1e-6)
+    res2 = decode_response(client.send_raw(raw_request(obs, {"protocol": "2"})))
+    assert res2.protocol == "2" and res2.done is None
+    np.testing.assert_array_equal(res2.delta, res.delta)
+    assert client.predict(observation()).done is None
+
+
+def test_a_stop_model_answers_done_in_protocol_2_and_not_in_1(tmp_path):
+    spec = PolicySpec(stop_output=True)
+    path = write_policy_model(tmp_path / "stop.onnx", spec=spec)
+    port = free_port()
+    with (
+        PolicyService(config(path, port)),
+        PolicyClient(connect=endpoint(port), timeout_s=3.0) as client,
+    ):
+        client.wait_ready(10)
+        old = decode_response(client.send_raw(raw_request(batch(2))))
+        new = decode_response(client.send_raw(raw_request(batch(2), {"protocol": "2"})))
+        one = client.predict(observation())
+    assert old.protocol == "1" and old.done is None
+    assert new.protocol == "2"
+    np.testing.assert_allclose(new.done, [0.5, 0.5], atol=1e-6)  # no history: sigmoid(0)
+    np.testing.assert_array_equal(new.delta, old.delta)
+    assert one.done == pytest.approx(0.5, abs=1e-6)
+
+
+def test_info_card_says_what_to_send(memory_running, running):
+    card = memory_running[1].info()
+    assert card["protocol"] == "2" and card["protocols"] == ["1", "2"]
+    assert card["needs"] == {
+        "observation": ["rgb", "depth", "mask", "pose", "history"],
+        "history_length": 4,
+        "history_stride": 5,
+        "stop_output": True,
+        "camera_K": [list(r) for r in K],
+        "standoff_m": 0.03,
+        "height": 128,
+        "width": 128,
+    }
+    assert spec_from_info(card) == MEMORY
+    plain = running[1].info()["needs"]
+    assert plain["observation"] == ["rgb", "depth", "mask", "pose"]
+    assert (plain["history_length"], plain["stop_output"], plain["camera_K"]) == (0, False, None)

@@ -148,7 +148,7 @@ def broken_observation(draw) -> bytes:
         else:
             obs["pose"][0, 3:] *= draw(st.sampled_from([0.0, 0.5, 1.2, 10.0]))
     elif how == "version":
-        meta["protocol"] = draw(st.text(max_size=8).filter(lambda s: s != "1"))
+        meta["protocol"] = draw(st.text(max_size=8).filter(lambda s: s not in ("1", "2")))
     elif how == "kind":
         meta["kind"] = draw(st.text(max_size=10).filter(lambda s: s != "request"))
     else:
