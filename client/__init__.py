@@ -11,6 +11,7 @@ from client.policy_client import (
     Prediction,
     ServerError,
     ServiceTimeoutError,
+    spec_from_info,
 )
 
 __all__ = [
@@ -20,4 +21,5 @@ __all__ = [
     "Prediction",
     "ServerError",
     "ServiceTimeoutError",
+    "spec_from_info",
 ]

@@ -5,6 +5,9 @@
         pred = client.predict(obs)          # obs: rgb, depth, mask, pose (one observation)
         pose_next = apply_delta(obs["pose"], pred.delta)
 
+A model with scan memory also needs `history` [L, 7] in the observation (L and the stride from
+`client.model_spec()`), and a model with a learned stop answers `pred.done` in [0, 1].
+
 The client opens a Zenoh peer session that connects to the given endpoints (a service replica
 or a router) and reconnects by itself, so a restarted service is used again without a new
 client. Every call ends within `timeout_s` with a result or a typed exception.
@@ -27,6 +30,7 @@ from contract.errors import ContractError, ErrorCode
 from contract.spec import PolicySpec
 from contract.wire import (
     DEFAULT_MAX_BYTES,
+    PROTOCOL_VERSION,
     ErrorReply,
     decode_error,
     decode_response,
@@ -72,7 +76,9 @@ class Prediction:
 
     delta: p_{t+N} - p_t in the camera frame [m, quaternion delta], float32 [7] for `predict`,
     [B, 7] for `predict_batch`; std: its predicted standard deviation, same shape and units;
-    latency_s: the round trip measured by the client [s].
+    latency_s: the round trip measured by the client [s]; done: the learned stop, the model's
+    probability in [0, 1] that the scan is complete - a float for `predict`, float32 [B] for
+    `predict_batch`, None when the model has no learned stop.
     """
 
     delta: np.ndarray
@@ -80,6 +86,22 @@ class Prediction:
     model_version: str
     latency_s: float
     request_id: str
+    done: float | np.ndarray | None = None
+
+
+def spec_from_info(info: Mapping[str, Any]) -> PolicySpec:
+    """The model's PolicySpec from its info card (`PolicyClient.info()`): image size, horizon,
+    scan memory (history_length, history_stride), learned stop, camera_K, standoff_m.
+
+    Raises PolicyClientError when the card has no valid spec.
+    """
+    raw = info.get("spec") if isinstance(info, Mapping) else None
+    if not isinstance(raw, Mapping):
+        raise PolicyClientError("the model card has no 'spec' object")
+    try:
+        return PolicySpec.from_dict(raw)
+    except (TypeError, ValueError) as e:
+        raise PolicyClientError(f"the model card's spec is not valid: {e}") from None
 
 
 class PolicyClient:
@@ -133,22 +155,26 @@ class PolicyClient:
     # --- calls ------------------------------------------------------------------------------
 
     def predict(self, obs: Mapping[str, np.ndarray], timeout_s: float | None = None) -> Prediction:
-        """One observation (rgb [H,W,3], depth [H,W], mask [H,W], pose [7]) -> delta/std [7]."""
+        """One observation (rgb [H,W,3], depth [H,W], mask [H,W], pose [7], and history [L,7]
+        for a model with scan memory) -> delta/std [7], done a float (or None)."""
         if np.asarray(obs.get("pose")).ndim != 1:
             raise ValueError("predict takes one observation (pose [7]); use predict_batch")
         pred = self.predict_batch(obs, timeout_s)
-        return dataclasses.replace(pred, delta=pred.delta[0], std=pred.std[0])
+        done = None if pred.done is None else float(pred.done[0])
+        return dataclasses.replace(pred, delta=pred.delta[0], std=pred.std[0], done=done)
 
     def predict_batch(
         self, obs: Mapping[str, np.ndarray], timeout_s: float | None = None
     ) -> Prediction:
-        """A batch (leading B axis on every key) -> delta/std [B, 7].
+        """A batch (leading B axis on every key, history [B, L, 7] with scan memory) ->
+        delta/std [B, 7], done [B] (or None).
 
-        Raises ContractError (a ValueError) for an observation that breaks the spec, before
-        anything is sent; ServerError, ServiceTimeoutError or NoServiceError otherwise.
+        Sent in protocol 2, history included when the observation has it. Raises ContractError
+        (a ValueError) for an observation that breaks the spec, before anything is sent;
+        ServerError, ServiceTimeoutError or NoServiceError otherwise.
         """
         rid = new_request_id()
-        payload = encode_request(obs, request_id=rid, spec=self.spec)
+        payload = encode_request(obs, request_id=rid, spec=self.spec, protocol=PROTOCOL_VERSION)
         t0 = time.perf_counter()
         data = self._call(self._infer_key, payload, timeout_s)
         latency = time.perf_counter() - t0
@@ -163,7 +189,7 @@ class PolicyClient:
             raise PolicyClientError(
                 f"response holds {res.delta.shape[0]} predictions for {sent} observations"
             )
-        return Prediction(res.delta, res.std, res.model_version, latency, rid)
+        return Prediction(res.delta, res.std, res.model_version, latency, rid, done=res.done)
 
     def info(self, timeout_s: float | None = None) -> dict[str, Any]:
         """The model card of a replica: ONNX metadata, spec, version, uptime, counters."""
@@ -175,6 +201,10 @@ class PolicyClient:
         if not isinstance(card, dict):
             raise PolicyClientError("the info reply is not a JSON object")
         return card
+
+    def model_spec(self, timeout_s: float | None = None) -> PolicySpec:
+        """The served model's PolicySpec, from a replica's info card (see `spec_from_info`)."""
+        return spec_from_info(self.info(timeout_s))
 
     def send_raw(self, payload: bytes, timeout_s: float | None = None) -> bytes:
         """Send hand-made bytes to the infer key and return the raw response bytes.

@@ -14,10 +14,12 @@ from client import (
     ServerError,
     ServiceTimeoutError,
 )
+from client.policy_client import Prediction, spec_from_info
 from contract.errors import ContractError
+from contract.spec import PolicySpec, example_observation
 from service.config import ServiceConfig
 from service.server import PolicyService
-from tests.onnx_fixtures import MODEL_VERSION, write_policy_model
+from tests.onnx_fixtures import MODEL_VERSION, reference_done, reference_outputs, write_policy_model
 from tests.service_fixtures import batch, endpoint, free_port, observation
 
 
@@ -53,6 +55,7 @@ def test_predict_returns_one_action_and_predict_batch_one_per_sample(model_path)
     assert one.delta.shape == (7,) and one.std.shape == (7,)
     assert many.delta.shape == (3, 7) and many.model_version == MODEL_VERSION
     assert one.request_id != many.request_id
+    assert one.done is None and many.done is None  # the fixture has no learned stop
 
 
 def test_predict_refuses_a_batch():
@@ -132,3 +135,53 @@ def test_client_started_before_the_service_and_kept_across_a_restart(model_path)
 def test_timeout_must_be_positive():
     with pytest.raises(ValueError, match="timeout_s"):
         PolicyClient(timeout_s=0)
+
+
+MEMORY = PolicySpec(height=32, width=32, history_length=3, history_stride=2, stop_output=True,
+                    camera_K=((40.0, 0, 16.0), (0, 40.0, 16.0), (0, 0, 1.0)), standoff_m=0.03)
+
+
+def test_memory_model_history_goes_through_and_done_comes_back(tmp_path):
+    path = write_policy_model(tmp_path / "memory.onnx", spec=MEMORY)
+    port = free_port()
+    with service(path, port), PolicyClient(connect=endpoint(port), timeout_s=3.0) as client:
+        client.wait_ready(10)
+        spec = client.model_spec()
+        obs = example_observation(4, spec.height, spec.width, seed=3,
+                                  history_length=spec.history_length)
+        many = client.predict_batch(obs)
+        one = client.predict({k: v[2] for k, v in obs.items()})
+        with pytest.raises(ServerError) as info:
+            client.predict({k: v[0] for k, v in obs.items() if k != "history"})
+    assert spec == MEMORY and spec.camera_K[0][0] == 40.0
+    assert many.done.shape == (4,) and many.done.dtype == np.float32
+    np.testing.assert_allclose(many.done, reference_done(obs), atol=1e-6)
+    np.testing.assert_allclose(many.delta, reference_outputs(obs)[0], atol=1e-6)
+    # history of 3 entries, 2 mm apart, the last 2 mm behind: pose - mean = 4 mm in x
+    np.testing.assert_allclose(many.done, 1 / (1 + np.exp(-200 * 0.004)), atol=1e-5)
+    assert isinstance(one.done, float) and one.done == pytest.approx(float(many.done[2]))
+    np.testing.assert_allclose(one.delta, many.delta[2], atol=1e-6)
+    assert (info.value.code, info.value.field) == ("missing_field", "history")
+
+
+def test_client_with_the_model_spec_checks_history_locally():
+    with PolicyClient(connect=endpoint(free_port()), timeout_s=5.0, spec=MEMORY) as client:
+        obs = {k: v[0] for k, v in example_observation(1, 32, 32, history_length=2).items()}
+        t0 = time.monotonic()
+        with pytest.raises(ContractError) as info:
+            client.predict(obs)
+        assert (info.value.code.value, info.value.field) == ("bad_shape", "history")
+        assert time.monotonic() - t0 < 1.0
+
+
+def test_spec_from_info_needs_a_valid_spec():
+    assert spec_from_info({"spec": MEMORY.to_dict()}) == MEMORY
+    with pytest.raises(PolicyClientError, match="no 'spec'"):
+        spec_from_info({"model_version": "x"})
+    with pytest.raises(PolicyClientError, match="not valid"):
+        spec_from_info({"spec": {"height": 0}})
+
+
+def test_prediction_done_defaults_to_none():
+    p = Prediction(np.zeros(7), np.zeros(7), "m", 0.001, "r")
+    assert p.done is None
