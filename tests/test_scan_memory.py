@@ -71,7 +71,7 @@ def test_a_memory_policy_answers_differently_for_another_history_and_needs_one()
     right = torch.stack([pose_at(0.01 * k, 0.0) for k in range(L, 0, -1)])
     with torch.no_grad():
         d1, _, p1 = m.predict_all(image, pose, torch.stack([left, left]))
-        d2, _, p2 = m.predict_all(image, pose, torch.stack([right, right]))
+        d2, _, _ = m.predict_all(image, pose, torch.stack([right, right]))
     assert float((d1 - d2).abs().max()) > 1e-6
     assert p1.shape == (2,) and bool(((p1 > 0) & (p1 < 1)).all())
     with pytest.raises(ValueError, match=r"history \[B, 4, 7\]"):
@@ -170,7 +170,7 @@ def test_a_memory_policy_exports_history_in_and_done_out_with_parity(memory_expo
            "mask": np.ones((3, 32, 32), np.uint8),
            "pose": np.tile(pose_at(0, 0).numpy(), (3, 1)),
            "history": np.tile(pose_at(0, 0).numpy(), (3, L, 1))}
-    d, s, done = sess.run(None, obs)
+    d, _, done = sess.run(None, obs)
     assert d.shape == (3, 7) and done.shape == (3,) and ((done > 0) & (done < 1)).all()
 
 
