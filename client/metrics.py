@@ -18,6 +18,15 @@ from shapely.geometry import LineString, Point, Polygon
 from contract.pose import angle_error, distance_error
 from contract.telemetry import STEP_FLAGS
 
+# report column -> the end reason it counts ("service_lost: <why>" counts as lost)
+END_COUNTS = {"ends_done": "done", "ends_stopped": "stopped", "ends_time_limit": "time_limit",
+              "ends_lost": "service_lost"}
+
+
+def end_counts(end_reasons: Sequence[str]) -> dict[str, int]:
+    """How many episodes ended each way: END_COUNTS' keys -> counts."""
+    return {k: sum(str(r).split(":")[0] == v for r in end_reasons) for k, v in END_COUNTS.items()}
+
 
 @dataclasses.dataclass(frozen=True)
 class CoverageRule:
@@ -146,7 +155,8 @@ def episode_metrics(
 
 
 def policy_rows(episodes: Sequence[Mapping[str, Any]]) -> list[dict[str, Any]]:
-    """One row per policy: means over its episodes (reports print cm and degrees)."""
+    """One row per policy: means over its episodes (reports print cm and degrees), and how
+    many ended each way (END_COUNTS)."""
     rows = []
     for policy in sorted({e["policy"] for e in episodes}, key=_policy_order):
         es = [e for e in episodes if e["policy"] == policy]
@@ -171,6 +181,7 @@ def policy_rows(episodes: Sequence[Mapping[str, Any]]) -> list[dict[str, Any]]:
                 "duration_s": mean("duration_s"),
                 "contacts": int(sum(e["contacts"] for e in es)),
                 "holds": int(sum(e["holds"] for e in es)),
+                **end_counts([e["end_reason"] for e in es]),
             }
         )
     return rows

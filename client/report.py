@@ -1,6 +1,7 @@
-"""The rollout report: JSON and Markdown tables with a row per policy, a picture per episode
-(target polygon, covered area shaded, executed path over the expert's) and a video of the
-camera view with the target mask and the predicted motion drawn in."""
+"""The rollout report: JSON and Markdown tables with a row per policy (its means, and how its
+episodes ended), a picture per episode (target polygon, covered area shaded, executed path over
+the expert's) and a video of the camera view with the target mask and the predicted motion drawn
+in."""
 
 from __future__ import annotations
 
@@ -29,11 +30,15 @@ COLUMNS = (
     ("duration_s", "duration s", "{:.1f}"),
     ("contacts", "contacts", "{}"),
     ("holds", "holds", "{}"),
+    ("ends_done", "done", "{}"),  # how episodes ended: the learned stop
+    ("ends_stopped", "stopped", "{}"),  # the motion rule
+    ("ends_time_limit", "time limit", "{}"),
+    ("ends_lost", "lost", "{}"),  # the service was lost
 )
 
 
 def _fmt(fmt: str, v: Any) -> str:
-    if isinstance(v, float) and not math.isfinite(v):
+    if isinstance(v, float) and not math.isfinite(v):  # also a column the row lacks
         return "n/a"
     return fmt.format(v)
 
@@ -41,7 +46,8 @@ def _fmt(fmt: str, v: Any) -> str:
 def markdown_table(rows: Sequence[Mapping[str, Any]]) -> str:
     head = "| " + " | ".join(c[1] for c in COLUMNS) + " |"
     sep = "|" + "|".join("---" for _ in COLUMNS) + "|"
-    body = ["| " + " | ".join(_fmt(c[2], r[c[0]]) for c in COLUMNS) + " |" for r in rows]
+    body = ["| " + " | ".join(_fmt(c[2], r.get(c[0], math.nan)) for c in COLUMNS) + " |"
+            for r in rows]
     return "\n".join([head, sep, *body])
 
 
@@ -62,7 +68,9 @@ def write_report(
         f"{1000 * meta.get('footprint_radius_m', float('nan')):.0f} mm of the probe axis' hit "
         "point while the standoff is 3 ± 1 cm and the tilt at most 15°. Success: coverage at "
         "least 90% of the expert's planned path on the same episode, no contact, the scan ended by "
-        "the policy before the time limit (twice the expert's duration).",
+        "the policy before the time limit (twice the expert's duration). The last columns count "
+        "how episodes ended: done (the policy's learned stop), stopped (it stood still: the "
+        "motion rule), time limit, lost (the service).",
         "",
         markdown_table(rows),
         "",

@@ -1,15 +1,19 @@
-"""The closed-loop rollout harness: render, ask a policy for dp, move 1/N of it through
-Pinocchio IK, with the safety a real robot needs; every tick is published on Zenoh.
+"""The closed-loop rollout harness: render, ask a scan policy (client.scan_policy) for this
+tick's action, pass it through the safety filter and Pinocchio IK; every tick is published on
+Zenoh and may be handed to a recorder (DAgger).
 
 Episodes are drawn exactly as the generator draws demonstrations (scene, target area, camera,
-lighting) but from a held-out seed stream: episode e uses rng([seed, HELD_OUT + e]) while
-demonstration i uses rng([seed, i]), so no episode is a training demonstration.
+lighting) but from other seed streams: episode e of stream "held_out" uses rng([seed, HELD_OUT
++ e]), of "train" rng([seed, TRAIN_STREAM + e]) and of "valid" rng([seed, VALID_STREAM + e]),
+while demonstration i uses rng([seed, i]), so no episode is a training demonstration.
 
-Step rule: the policy's delta spans N ticks; each tick the target is p_t + dp / N (quaternion
-renormalised), then clamped: at most max_step_m and max_step_rad per tick, inside the workspace
-(the patch's x-y bounds, at most max_height_m above the tissue), and never closer than
-min_standoff_m to the tissue along the probe axis. An IK failure or a non-finite prediction
-holds position (and is counted); a lost service aborts the episode.
+Each tick: observe (render, tip pose in the camera frame with the demonstrations' sign
+convention, standoff), decide (the policy's Action; the expert's from the same state; with
+probability beta the expert's is executed, drawn from rng([seed, stream + e, 7])), actuate
+(p_target = apply_delta(pose, step), clamped by sim_harness.safety, IK), record. The policy
+ends the scan (Action.stop: "done" by its learned stop, "stopped" by the motion rule); else
+"time_limit", or "service_lost: ..." when the policy can no longer answer. A held tick (IK
+failure, non-finite or no prediction) holds position and is counted.
 """
 
 from __future__ import annotations
@@ -17,91 +21,91 @@ from __future__ import annotations
 import dataclasses
 import math
 import time
-from typing import Any, Protocol
+from collections.abc import Callable, Mapping
+from typing import Any
 
 import numpy as np
 
-from contract.pose import (
-    align_sign,
-    apply_delta,
-    quat_angle,
-    quat_rotate,
-    quat_slerp,
+from client.scan_policy import (
+    Action,
+    Guess,
+    PolicyHoldError,
+    PolicyLostError,
+    ScanPolicy,
+    ScanPolicyConfig,
+    ServicePolicy,
 )
+from contract.pose import align_sign, apply_delta, quat_rotate
+from contract.spec import DONE_WITHIN_M, PolicySpec, remaining_path_m
 from contract.telemetry import STEP_FLAGS
 from sim_harness.collect import Episode, GeneratorConfig, draw_episode, world_for
+from sim_harness.safety import Z_AXIS, SafetyConfig, SafetyFilter
 
 HELD_OUT = 1_000_000  # episode seeds start here; demonstration indices stay below
-Z_AXIS = np.array([0.0, 0.0, 1.0])
+TRAIN_STREAM = 2_000_000  # DAgger's training draws
+VALID_STREAM = 3_000_000  # DAgger's model selection
+STREAMS = {"held_out": HELD_OUT, "train": TRAIN_STREAM, "valid": VALID_STREAM}
+BETA_DRAWS = 7  # third seed word of the expert-or-policy draws: rng([seed, stream + e, 7])
+
+__all__ = [
+    "BETA_DRAWS", "HELD_OUT", "STREAMS", "TRAIN_STREAM", "VALID_STREAM", "Action",
+    "ExpertPolicy", "ExpertTracker", "Harness", "PolicyHoldError", "PolicyLostError",
+    "RolloutConfig", "ScanPolicy", "ScanPolicyConfig", "ServicePolicy", "TickRecord",
+    "ZeroPolicy",
+]
 
 
 @dataclasses.dataclass(frozen=True)
 class RolloutConfig:
-    """Closed-loop settings. Units: m, rad, s."""
+    """Closed-loop settings. Units: s. The step and stop rules belong to the policy
+    (client.scan_policy.ScanPolicyConfig), the clamps to `safety`."""
 
     episodes: int = 3
-    seed: int = 0  # the dataset's seed: episodes use the held-out stream of the same seed
-    step_fraction: float | None = None  # of dp per tick; None: 1/N
-    max_step_m: float = 0.005
-    max_step_rad: float = math.radians(3.0)
-    min_standoff_m: float = 0.01
-    max_height_m: float = 0.08  # workspace: tip at most this far above the tissue
-    workspace_margin_m: float = 0.01  # beyond the patch's x-y bounds
-    stop_threshold_m: float = 0.0015  # |dp_xyz| below this counts as "stopped"
-    stop_ticks: int = 5  # ... for this many ticks in a row ends the episode
+    seed: int = 0  # the dataset's seed: episodes use the other streams of the same seed
     time_limit_factor: float = 2.0  # of the expert's duration
     telemetry_images: bool = True
+    safety: SafetyConfig = dataclasses.field(default_factory=SafetyConfig)
 
     def __post_init__(self) -> None:
         if self.episodes < 1:
             raise ValueError(f"episodes: must be >= 1, got {self.episodes}")
-        if self.step_fraction is not None and not 0 < self.step_fraction <= 1:
-            raise ValueError(f"step_fraction: must be in (0, 1], got {self.step_fraction}")
-        if self.min_standoff_m < 0.01:
-            raise ValueError("min_standoff_m: the probe is never commanded closer than 1 cm")
-
-
-class PolicyLostError(RuntimeError):
-    """The policy can no longer answer (service gone); the episode is aborted."""
-
-
-class PolicyHoldError(RuntimeError):
-    """No usable answer this tick (the service replied busy or with an error): hold, count."""
-
-
-class Policy(Protocol):
-    name: str
-
-    def reset(self, episode: Episode) -> None: ...
-
-    def act(self, obs: dict[str, np.ndarray], tip_pose_world: np.ndarray) -> np.ndarray:
-        """dp [7] in the camera frame for this observation."""
-        ...
+        if not self.time_limit_factor > 0:
+            raise ValueError(f"time_limit_factor: must be > 0, got {self.time_limit_factor}")
 
 
 class ExpertTracker:
     """The expert's dp from the current state: the nearest point of the planned path (searched
     forward from the last one, so crossings and turns do not send it back), N ticks ahead,
-    expressed as a camera-frame delta from the current pose."""
+    expressed as a camera-frame delta from the current pose; and its stop label there."""
 
     def __init__(self, episode: Episode, horizon: int):
         self.planned = episode.planned.pose_world
         self.camera = episode.camera
         self.n = horizon
         self.k = 0
+        self._remaining_m = remaining_path_m(self.planned[:, :3])
+        self._located: np.ndarray | None = None
+
+    def locate(self, tip_pose_world: np.ndarray) -> int:
+        """The index of the planned point the tip is at (and remember it)."""
+        tip = np.asarray(tip_pose_world, np.float64)
+        if self._located is not None and np.array_equal(tip, self._located):
+            return self.k  # the same state again: no second step of the forward search
+        pos = self.planned[:, :3]
+        lo, hi = max(self.k - self.n, 0), min(self.k + 3 * self.n + 1, len(pos))
+        d = np.linalg.norm(pos[lo:hi] - tip[:3], axis=1)
+        k = lo + int(np.argmin(d))
+        d_all = np.linalg.norm(pos - tip[:3], axis=1)
+        if d.min() > d_all.min() + 0.01:  # far off the window: relocate anywhere on the path
+            k = int(np.argmin(d_all))
+        self.k, self._located = k, tip.copy()
+        return k
 
     def delta(self, tip_pose_world: np.ndarray, pose_cam: np.ndarray | None = None) -> np.ndarray:
         """dp from the current tip pose; pose_cam is that pose in the camera frame with the
         sign the policy saw (default: computed, qw >= 0), so p_t + dp reaches the target."""
-        pos = self.planned[:, :3]
-        lo, hi = max(self.k - self.n, 0), min(self.k + 3 * self.n + 1, len(pos))
-        d = np.linalg.norm(pos[lo:hi] - tip_pose_world[:3], axis=1)
-        k = lo + int(np.argmin(d))
-        d_all = np.linalg.norm(pos - tip_pose_world[:3], axis=1)
-        if d.min() > d_all.min() + 0.01:  # far off the window: relocate anywhere on the path
-            k = int(np.argmin(d_all))
-        self.k = k
-        target = self.planned[min(k + self.n, len(pos) - 1)]
+        k = self.locate(tip_pose_world)
+        target = self.planned[min(k + self.n, len(self.planned) - 1)]
         now_cam = (
             align_sign(self.camera.pose_in_camera(tip_pose_world))
             if pose_cam is None
@@ -110,69 +114,231 @@ class ExpertTracker:
         target_cam = align_sign(self.camera.pose_in_camera(target), now_cam)
         return target_cam - now_cam
 
+    def remaining_m(self, tip_pose_world: np.ndarray | None = None) -> float:
+        """Planned path length [m] left from the tip's point (default: the last located)."""
+        k = self.k if tip_pose_world is None else self.locate(tip_pose_world)
+        return float(self._remaining_m[k])
 
-class ExpertPolicy:
-    """The planner itself, in the loop: the upper bound."""
+    def done_label(self, tip_pose_world: np.ndarray | None = None) -> bool:
+        """The learned stop's label: less than DONE_WITHIN_M of the planned path is left."""
+        return self.remaining_m(tip_pose_world) < DONE_WITHIN_M
+
+
+class ExpertPolicy(ScanPolicy):
+    """The planner itself, in the loop: the upper bound. Its done is the stop label (1 where
+    less than DONE_WITHIN_M of the plan is left), so it stops by the learner's rule."""
 
     name = "expert"
 
-    def __init__(self, horizon: int):
-        self.horizon = horizon
+    def __init__(self, horizon: int, config: ScanPolicyConfig | None = None):
+        super().__init__(PolicySpec(action_horizon=horizon, stop_output=True), config)
         self.tracker: ExpertTracker | None = None
 
-    def reset(self, episode: Episode) -> None:
-        self.tracker = ExpertTracker(episode, self.horizon)
+    def reset(self, episode: Episode | None = None) -> None:
+        if episode is None:
+            raise ValueError("ExpertPolicy.reset: the expert needs the episode (its plan)")
+        super().reset()
+        self.tracker = ExpertTracker(episode, self.spec.action_horizon)
 
-    def act(self, obs: dict[str, np.ndarray], tip_pose_world: np.ndarray) -> np.ndarray:
-        return self.tracker.delta(tip_pose_world, obs["pose"].astype(np.float64))
+    def predict(self, obs: Mapping[str, np.ndarray]) -> Guess:
+        pose_cam = np.asarray(obs["pose"], np.float64)
+        tip_world = self.tracker.camera.pose_in_world(pose_cam)
+        delta = self.tracker.delta(tip_world, pose_cam)
+        return Guess(delta, done=float(self.tracker.done_label()))
 
 
-class ZeroPolicy:
-    """Never moves: the lower bound."""
+class ZeroPolicy(ScanPolicy):
+    """Never moves: the lower bound (it stops by the motion rule)."""
 
     name = "zero"
 
-    def reset(self, episode: Episode) -> None:
-        pass
-
-    def act(self, obs: dict[str, np.ndarray], tip_pose_world: np.ndarray) -> np.ndarray:
-        return np.zeros(7)
+    def predict(self, obs: Mapping[str, np.ndarray]) -> Guess:
+        return Guess(np.zeros(7))
 
 
-class ServicePolicy:
-    """The learned policy behind the Zenoh inference service, through client.PolicyClient."""
+@dataclasses.dataclass
+class TickRecord:
+    """One closed-loop tick, as DAgger and the telemetry need it.
 
-    name = "service"
+    obs: what the policy saw (rgb, depth, mask, pose float32 [7], camera frame; its history
+    follows from the poses by contract.spec.history_indices); tip_pose_world [7];
+    tip_pose_cam [7] (float64, the sign convention of obs); policy_delta [7] (NaN: no answer),
+    policy_done (None: no learned stop); expert_delta [7] (the expert's dp from this state,
+    camera frame, same sign convention), expert_done (its stop label); executed: "policy" or
+    "expert"; step [7]: the executed step before the safety filter (zeros when held);
+    standoff_m, tilt_rad, hit_xy [2]: the probe axis on the tissue (NaN: it misses); flags:
+    STEP_FLAGS -> bool; stop_reason: "done", "stopped" or "" (the scan goes on).
+    """
 
-    def __init__(self, client: Any):
-        self.client = client
+    tick: int
+    time_s: float
+    obs: dict[str, np.ndarray]
+    tip_pose_world: np.ndarray
+    tip_pose_cam: np.ndarray
+    policy_delta: np.ndarray
+    policy_done: float | None
+    expert_delta: np.ndarray
+    expert_done: bool
+    executed: str
+    step: np.ndarray
+    standoff_m: float
+    tilt_rad: float
+    hit_xy: np.ndarray
+    flags: dict[str, bool]
+    K: np.ndarray
+    T_world_cam: np.ndarray
+    stop_reason: str = ""
 
-    def reset(self, episode: Episode) -> None:
-        pass
+    def to_telemetry(self, images: bool = True) -> dict[str, np.ndarray]:
+        """The step message's tensors (contract.telemetry STEP_SPEC), rgb and mask with images."""
+        tensors = {
+            "tick": np.array([self.tick], np.int64),
+            "time_s": np.array([self.time_s]),
+            "tip_pose_world": self.tip_pose_world,
+            "tip_pose_cam": self.tip_pose_cam,
+            "pred_delta": np.asarray(self.policy_delta, np.float32),
+            "expert_delta": self.expert_delta,
+            "standoff_m": np.array([self.standoff_m]),
+            "tilt_rad": np.array([self.tilt_rad]),
+            "hit_xy": self.hit_xy,
+            "flags": np.array([self.flags[f] for f in STEP_FLAGS], np.uint8),
+            "K": self.K,
+            "T_world_cam": self.T_world_cam,
+        }
+        if images:
+            tensors["rgb"], tensors["mask"] = self.obs["rgb"], self.obs["mask"]
+        return tensors
 
-    def act(self, obs: dict[str, np.ndarray], tip_pose_world: np.ndarray) -> np.ndarray:
-        from client.policy_client import PolicyClientError, ServerError
-        from contract.errors import ContractError
 
-        try:
-            return np.asarray(self.client.predict(obs).delta, np.float64)
-        except ServerError as e:  # busy, or an error reply: this tick only
-            raise PolicyHoldError(f"{e.code}: {e}") from None
-        except (PolicyClientError, ContractError) as e:  # timeouts, no service, garbled replies
-            raise PolicyLostError(str(e)) from None
+@dataclasses.dataclass
+class _Seen:
+    """What observe() found this tick."""
+
+    tick: int
+    obs: dict[str, np.ndarray]
+    tip: np.ndarray
+    pose_cam: np.ndarray
+    axis: Any  # sim_harness.world.AxisHit
+    flags: dict[str, bool]
 
 
-def _limit_rotation(q_from: np.ndarray, q_to: np.ndarray, max_rad: float):
-    """(q, clamped): q_to, or the orientation max_rad from q_from toward it."""
-    angle = float(quat_angle(q_from, q_to))
-    if angle <= max_rad:
-        return q_to, False
-    return quat_slerp(q_from, q_to, max_rad / angle), True
+Recorder = Callable[[TickRecord], None]
+
+
+class _EpisodeRun:
+    """One episode's state and its steps per tick: observe, decide, actuate, record."""
+
+    def __init__(self, harness: Harness, policy: ScanPolicy, episode: int, world, ep: Episode,
+                 beta: float, stream: str, recorder: Recorder | None):
+        gen, cfg = harness.gen, harness.cfg
+        self.harness, self.policy, self.index = harness, policy, episode
+        self.world, self.ep, self.beta, self.recorder = world, ep, beta, recorder
+        self.dt = 1.0 / gen.expert.control_rate_hz
+        self.limit_ticks = math.ceil(cfg.time_limit_factor * len(ep.planned.time_s))
+        self.safety = SafetyFilter(cfg.safety, world, world.scene.bounds)
+        self.expert = ExpertPolicy(gen.action_horizon, getattr(policy, "config", None))
+        self.expert.reset(ep)
+        policy.reset(ep)
+        self.draws = np.random.default_rng([cfg.seed, STREAMS[stream] + episode, BETA_DRAWS])
+        self.q = world.kin.solve_ik(ep.planned.pose_world[0], world.kin.home_q).q
+        self.prev_cam: np.ndarray | None = None
+        self.counts = {f: 0 for f in STEP_FLAGS}
+        self.expert_ticks = 0
+        self.timing = {"render": 0.0, "policy": 0.0, "ik": 0.0, "safety": 0.0, "telemetry": 0.0}
+
+    def observe(self, tick: int) -> _Seen:
+        """Render, read the tip pose (the demonstrations' sign convention: first qw >= 0, then
+        sign-continuous), the probe axis on the tissue and contact."""
+        world, ep = self.world, self.ep
+        world.set_joints(self.q)
+        t0 = time.perf_counter()
+        frame = world.render(ep.camera, ep.polygon, ep.light, ep.tint_rgb)
+        self.timing["render"] += time.perf_counter() - t0
+        tip = world.tip_pose()
+        pose_cam = align_sign(ep.camera.pose_in_camera(tip), self.prev_cam)
+        self.prev_cam = pose_cam
+        obs = {"rgb": frame.rgb, "depth": frame.depth, "mask": frame.mask,
+               "pose": pose_cam.astype(np.float32)}
+        flags = {f: False for f in STEP_FLAGS}
+        flags["contact"] = world.tissue_distance(0.01) <= 0.0
+        return _Seen(tick, obs, tip, pose_cam, world.axis_hit(tip), flags)
+
+    def decide(self, seen: _Seen) -> tuple[Action, Action, str]:
+        """(the policy's action, the expert's, which is executed). The policy is asked every
+        tick, so its memory stays continuous; raises PolicyLostError."""
+        t0 = time.perf_counter()
+        action = self.policy.select_action(seen.obs)
+        self.timing["policy"] += time.perf_counter() - t0
+        expert = self.expert.select_action(seen.obs)
+        seen.flags["hold_error"] = action.hold == "error"
+        seen.flags["hold_nan"] = action.hold == "nan"
+        executed = "expert" if self.draws.random() < self.beta else "policy"
+        return action, expert, executed
+
+    def step_of(self, action: Action, expert: Action, executed: str) -> Action:
+        """The executed action: the policy's, or the expert's delta under its step rule."""
+        if executed == "policy":
+            return action
+        step_rule = getattr(self.policy, "step_of", self.expert.step_of)
+        return dataclasses.replace(expert, step=step_rule(expert.delta))
+
+    def actuate(self, seen: _Seen, chosen: Action) -> None:
+        """Move toward apply_delta(pose, step) through the safety filter and IK (a held action
+        or an IK failure holds position)."""
+        if chosen.held:
+            return
+        t0 = time.perf_counter()
+        target_cam = apply_delta(seen.pose_cam, chosen.step)
+        target, clamps = self.safety.filter(seen.tip, self.ep.camera.pose_in_world(target_cam))
+        seen.flags["clamped_step"] = clamps.step
+        seen.flags["clamped_workspace"] = clamps.workspace
+        seen.flags["clamped_standoff"] = clamps.standoff
+        t1 = time.perf_counter()
+        kin = self.world.kin
+        r = kin.solve_ik(target, self.q)
+        if r.ok:
+            self.q = kin.limit_step(self.q, r.q, self.dt)
+        else:
+            seen.flags["hold_ik"] = True
+        self.timing["safety"] += t1 - t0
+        self.timing["ik"] += time.perf_counter() - t1
+
+    def record(self, seen: _Seen, action: Action, expert: Action, executed: str,
+               chosen: Action) -> TickRecord:
+        """Count the flags, publish the tick, hand it to the recorder."""
+        for f, v in seen.flags.items():
+            self.counts[f] += int(v)
+        self.expert_ticks += executed == "expert"
+        axis = seen.axis
+        rec = TickRecord(
+            tick=seen.tick, time_s=seen.tick * self.dt, obs=seen.obs, tip_pose_world=seen.tip,
+            tip_pose_cam=seen.pose_cam, policy_delta=action.delta, policy_done=action.done,
+            expert_delta=expert.delta, expert_done=bool(expert.done), executed=executed,
+            step=chosen.step, standoff_m=axis.standoff_m, tilt_rad=axis.tilt_rad,
+            hit_xy=axis.position[:2].copy(), flags=seen.flags, K=self.ep.camera.K,
+            T_world_cam=self.ep.camera.T_world_cam, stop_reason=chosen.stop_reason,
+        )
+        t0 = time.perf_counter()
+        publish = self.harness.publish
+        if publish is not None:
+            publish("step", rec.to_telemetry(self.harness.cfg.telemetry_images), self.index)
+        self.timing["telemetry"] += time.perf_counter() - t0
+        if self.recorder is not None:
+            self.recorder(rec)
+        return rec
+
+    def tick(self, tick: int) -> TickRecord:
+        """One tick: observe, decide, actuate, record (raises PolicyLostError)."""
+        seen = self.observe(tick)
+        action, expert, executed = self.decide(seen)
+        chosen = self.step_of(action, expert, executed)
+        self.actuate(seen, chosen)
+        return self.record(seen, action, expert, executed, chosen)
 
 
 class Harness:
-    """Runs episodes of one policy on one world per scene; `publish(kind, payload)` is called
-    with every step and summary (telemetry), or nothing when None."""
+    """Runs episodes of a scan policy on one world per scene; `publish(kind, payload, episode)`
+    is called with every step's tensors and every summary (telemetry), or nothing when None."""
 
     def __init__(self, gen: GeneratorConfig, cfg: RolloutConfig, publish=None):
         self.gen = gen
@@ -180,169 +346,75 @@ class Harness:
         self.publish = publish
         self._worlds: dict[Any, Any] = {}
 
-    def draw(self, episode: int, scene: int | str | None = None) -> tuple[Any, Episode]:
-        """The world and the episode of held-out draw `episode` (the expert can execute it)."""
+    def draw(
+        self, episode: int, scene: int | str | None = None, stream: str = "held_out"
+    ) -> tuple[Any, Episode]:
+        """The world and the episode of draw `episode` of a seed stream (the expert can
+        execute it)."""
+        if stream not in STREAMS:
+            raise ValueError(f"stream: must be one of {sorted(STREAMS)}, got {stream!r}")
         scene = self.gen.scenes[episode % len(self.gen.scenes)] if scene is None else scene
         world = world_for(scene, self._worlds)
-        rng = np.random.default_rng([self.cfg.seed, HELD_OUT + episode])
+        rng = np.random.default_rng([self.cfg.seed, STREAMS[stream] + episode])
         ep, _, _ = draw_episode(world, rng, self.gen, record=False)
         return world, ep
 
-    def _clamp(self, world, now: np.ndarray, target: np.ndarray, flags: dict[str, bool]):
-        cfg = self.cfg
-        step = target[:3] - now[:3]
-        if np.linalg.norm(step) > cfg.max_step_m:
-            target[:3] = now[:3] + step * (cfg.max_step_m / np.linalg.norm(step))
-            flags["clamped_step"] = True
-        target[3:], clamped = _limit_rotation(now[3:], target[3:], cfg.max_step_rad)
-        flags["clamped_step"] |= clamped
-        lo = world.scene.bounds[0, :2] - cfg.workspace_margin_m
-        hi = world.scene.bounds[1, :2] + cfg.workspace_margin_m
-        xy = np.clip(target[:2], lo, hi)
-        if not np.allclose(xy, target[:2]):
-            target[:2] = xy
-            flags["clamped_workspace"] = True
-        below, _, hit = world.project_down(target[None, :2])
-        if hit[0] and target[2] > below[0, 2] + cfg.max_height_m:
-            target[2] = below[0, 2] + cfg.max_height_m
-            flags["clamped_workspace"] = True
-        standoff = world.standoff(target)
-        if not np.isfinite(standoff) and hit[0]:
-            standoff = target[2] - below[0, 2]  # axis misses the tissue: use the vertical
-        if np.isfinite(standoff) and standoff < cfg.min_standoff_m:
-            axis = quat_rotate(target[3:], Z_AXIS)
-            target[:3] -= (cfg.min_standoff_m - standoff) * axis  # back off along the axis
-            flags["clamped_standoff"] = True
-        return target
-
     def run_episode(
         self,
-        policy: Policy,
+        policy: ScanPolicy,
         episode: int,
         run: str = "run",
         scene: int | str | None = None,
         render_size: tuple[int, int] | None = None,
+        beta: float = 0.0,
+        recorder: Recorder | None = None,
+        stream: str = "held_out",
     ) -> dict[str, Any]:
-        """One closed-loop episode; returns its summary (also published)."""
-        cfg, gen = self.cfg, self.gen
-        world, ep = self.draw(episode, scene)
-        if render_size is not None and (render_size[0], render_size[1]) != (
-            ep.camera.height,
-            ep.camera.width,
-        ):
+        """One closed-loop episode; returns its summary (also published).
+
+        beta: each tick the expert's action is executed with this probability (else the
+        policy's); recorder: called with every TickRecord; stream: "held_out", "train" or
+        "valid" (see the module docstring).
+        """
+        if not 0.0 <= beta <= 1.0:
+            raise ValueError(f"beta: must be in [0, 1], got {beta!r}")
+        world, ep = self.draw(episode, scene, stream)
+        if render_size is not None and tuple(render_size[:2]) != (ep.camera.height,
+                                                                  ep.camera.width):
             ep = _resize_camera(ep, *render_size)
-        n = gen.action_horizon
-        frac = cfg.step_fraction or 1.0 / n
-        dt = 1.0 / gen.expert.control_rate_hz
-        expert = ExpertTracker(ep, n)
-        policy.reset(ep)
-        kin = world.kin
-        res = kin.solve_ik(ep.planned.pose_world[0], kin.home_q)
-        q = res.q
-        limit_ticks = math.ceil(cfg.time_limit_factor * len(ep.planned.time_s))
-        counts = {f: 0 for f in STEP_FLAGS}
-        still, end_reason, ticks = 0, "time_limit", 0
-        prev_cam = None
-        timing = {"render": 0.0, "policy": 0.0, "ik": 0.0, "safety": 0.0, "telemetry": 0.0}
+        loop = _EpisodeRun(self, policy, episode, world, ep, beta, stream, recorder)
         t0 = time.perf_counter()
-        for tick in range(limit_ticks):
-            world.set_joints(q)
-            flags = {f: False for f in STEP_FLAGS}
-            t_a = time.perf_counter()
-            frame = world.render(ep.camera, ep.polygon, ep.light, ep.tint_rgb)
-            timing["render"] += time.perf_counter() - t_a
-            tip = world.tip_pose()
-            # The demonstrations' convention: first qw >= 0, then sign-continuous.
-            pose_cam = align_sign(ep.camera.pose_in_camera(tip), prev_cam)
-            prev_cam = pose_cam
-            obs = {
-                "rgb": frame.rgb,
-                "depth": frame.depth,
-                "mask": frame.mask,
-                "pose": pose_cam.astype(np.float32),
-            }
-            axis = quat_rotate(tip[3:], Z_AXIS)
-            # From behind the tip, so a tip inside the tissue reads a negative standoff.
-            back = 0.1
-            ray = world.raycast((tip[:3] - back * axis)[None], (tip[:3] + 0.5 * axis)[None])
-            standoff = float(ray.distance[0]) - back if ray.hit[0] else float("nan")
-            hit_xy = ray.position[0, :2] if ray.hit[0] else np.full(2, np.nan)
-            tilt = (
-                float(np.arccos(np.clip(-axis @ ray.normal[0], -1, 1)))
-                if ray.hit[0]
-                else float("nan")
-            )
-            flags["contact"] = world.tissue_distance(0.01) <= 0.0
-            t_a = time.perf_counter()
+        end_reason, ticks = "time_limit", 0
+        for tick in range(loop.limit_ticks):
             try:
-                dp = np.asarray(policy.act(obs, tip), np.float64)
+                rec = loop.tick(tick)
             except PolicyLostError as e:
                 end_reason = f"service_lost: {e}"
                 break
-            except PolicyHoldError:
-                flags["hold_error"] = True
-                dp = np.full(7, np.nan)
-            timing["policy"] += time.perf_counter() - t_a
-            expert_dp = expert.delta(tip, pose_cam)
-            held = dp.shape != (7,) or not np.all(np.isfinite(dp))
-            if held:
-                flags["hold_nan"] |= not flags["hold_error"]
-                dp_move = np.zeros(7)
-            else:
-                dp_move = dp
-                t_a = time.perf_counter()
-                target = apply_delta(pose_cam, frac * dp_move)
-                target_w = self._clamp(world, tip.copy(), ep.camera.pose_in_world(target), flags)
-                t_b = time.perf_counter()
-                r = kin.solve_ik(target_w, q)
-                if r.ok:
-                    q = kin.limit_step(q, r.q, dt)
-                else:
-                    flags["hold_ik"] = True
-                timing["safety"] += t_b - t_a
-                timing["ik"] += time.perf_counter() - t_b
-            for f, v in flags.items():
-                counts[f] += int(v)
-            t_a = time.perf_counter()
-            if self.publish is not None:
-                tensors = {
-                    "tick": np.array([tick], np.int64),
-                    "time_s": np.array([tick * dt]),
-                    "tip_pose_world": tip,
-                    "tip_pose_cam": pose_cam,
-                    "pred_delta": (
-                        dp.astype(np.float32)
-                        if dp.shape == (7,)
-                        else np.full(7, np.nan, np.float32)
-                    ),
-                    "expert_delta": expert_dp,
-                    "standoff_m": np.array([standoff]),
-                    "tilt_rad": np.array([tilt]),
-                    "hit_xy": hit_xy,
-                    "flags": np.array([flags[f] for f in STEP_FLAGS], np.uint8),
-                    "K": ep.camera.K,
-                    "T_world_cam": ep.camera.T_world_cam,
-                }
-                if cfg.telemetry_images:
-                    tensors["rgb"], tensors["mask"] = frame.rgb, frame.mask
-                self.publish("step", tensors, episode)
-            timing["telemetry"] += time.perf_counter() - t_a
             ticks = tick + 1
-            # A held tick is no answer, not a decision to stop.
-            small = not held and np.linalg.norm(dp_move[:3]) < cfg.stop_threshold_m
-            still = still + 1 if small else 0
-            if still >= cfg.stop_ticks:
-                end_reason = "stopped"
+            if rec.stop_reason:
+                end_reason = rec.stop_reason
                 break
-        planned_hits = _axis_hits(world, ep.planned.pose_world)
-        summary = {
+        summary = self._summary(loop, run, end_reason, ticks, stream, beta)
+        summary["wall_s"] = time.perf_counter() - t0
+        if self.publish is not None:
+            self.publish("summary", summary, episode)
+        return summary
+
+    def _summary(self, loop: _EpisodeRun, run: str, end_reason: str, ticks: int, stream: str,
+                 beta: float) -> dict[str, Any]:
+        gen, ep, world, counts = self.gen, loop.ep, loop.world, loop.counts
+        return {
             "run": run,
-            "episode": episode,
-            "policy": policy.name,
+            "episode": loop.index,
+            "policy": loop.policy.name,
             "scene": world.scene.name,
+            "stream": stream,
+            "beta": float(beta),
             "ticks": ticks,
-            "duration_s": ticks * dt,
-            "time_limit_s": limit_ticks * dt,
+            "expert_ticks": loop.expert_ticks,
+            "duration_s": ticks * loop.dt,
+            "time_limit_s": loop.limit_ticks * loop.dt,
             "expert_duration_s": ep.planned.duration_s,
             "end_reason": end_reason,
             "holds_ik": counts["hold_ik"],
@@ -353,19 +425,15 @@ class Harness:
             "clamped_standoff": counts["clamped_standoff"],
             "clamped_workspace": counts["clamped_workspace"],
             "polygon_xy": np.asarray(ep.polygon.exterior.coords).tolist(),
-            "planned_hits_xy": planned_hits.tolist(),
+            "planned_hits_xy": _axis_hits(world, ep.planned.pose_world).tolist(),
             "planned_tip_path_world": ep.planned.pose_world[:, :3].tolist(),
             "expert_path_length_m": float(ep.info["path_length_m"]),
             "standoff_target_m": gen.expert.standoff_m,
             "swath_spacing_m": gen.coverage.spacing_m,
             "control_rate_hz": gen.expert.control_rate_hz,
-            "action_horizon": n,
-            "wall_s": time.perf_counter() - t0,
-            "timing_ms_per_tick": {k: 1000 * v / max(ticks, 1) for k, v in timing.items()},
+            "action_horizon": gen.action_horizon,
+            "timing_ms_per_tick": {k: 1000 * v / max(ticks, 1) for k, v in loop.timing.items()},
         }
-        if self.publish is not None:
-            self.publish("summary", summary, episode)
-        return summary
 
     def close(self) -> None:
         for w in self._worlds.values():

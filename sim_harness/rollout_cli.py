@@ -11,9 +11,11 @@ def register(sub: argparse._SubParsersAction) -> None:
         "rollout",
         help="run closed-loop scanning episodes and publish their telemetry",
         description="Closed-loop rollouts on held-out episodes: render, ask the policy for dp, "
-        "move 1/N of it per tick through IK, publish each tick on "
-        "gammapilot/<ns>/rollout/<run>/step and a summary per episode. Run `gammapilot "
-        "metrics` beside it for the report.",
+        "move 1/N of it per tick through IK until the policy stops (its learned stop, or "
+        "the motion rule for a model without one), publish each tick on "
+        "gammapilot/<ns>/rollout/<run>/step and a summary per episode. A model trained for "
+        "another camera, image size or standoff is refused. Run `gammapilot metrics` beside "
+        "it for the report.",
     )
     r.add_argument(
         "--policy", default="service", help="comma list of service, expert, zero (default: service)"
@@ -63,6 +65,65 @@ def register(sub: argparse._SubParsersAction) -> None:
     r.set_defaults(func=_rollout)
 
 
+class ModelMismatchError(ValueError):
+    """The served model assumes another camera or probe than the episodes have; `field`,
+    `model` and `episodes` hold what differs."""
+
+    def __init__(self, field: str, model: str, episodes: str) -> None:
+        self.field, self.model, self.episodes = field, model, episodes
+        super().__init__(
+            f"the model assumes {field} {model}, the episodes have {episodes}; it was not "
+            "trained for this camera or probe"
+        )
+
+
+def check_model_fits(spec, gen, render_size: tuple[int, int] | None = None) -> None:
+    """Refuse (ModelMismatchError) a model whose spec (contract.spec.PolicySpec) differs from
+    the episodes of generator config `gen` rendered at render_size (default: gen's image size):
+    camera_K (the model's, scaled to the render size, against the episodes' camera),
+    standoff_m or image size. A camera_K or standoff_m of None assumes nothing and fits."""
+    import math
+
+    import numpy as np
+
+    from sim_harness.camera import intrinsics_from_fov
+
+    h, w = render_size or (gen.image_height, gen.image_width)
+    if spec.camera_K is not None:
+        K = np.asarray(spec.camera_K, np.float64)
+        sx, sy = w / spec.width, h / spec.height  # pixel centres: u' = (u + 0.5) * s - 0.5
+        scaled = np.array([[K[0, 0] * sx, K[0, 1] * sx, (K[0, 2] + 0.5) * sx - 0.5],
+                           [0.0, K[1, 1] * sy, (K[1, 2] + 0.5) * sy - 0.5], [0.0, 0.0, 1.0]])
+        ours = intrinsics_from_fov(gen.camera.fov_deg, w, h)
+        if not np.allclose(scaled, ours, rtol=1e-4, atol=1e-3):
+            raise ModelMismatchError("camera_K", _k_text(scaled, h, w), _k_text(ours, h, w))
+    if spec.standoff_m is not None and not math.isclose(
+        spec.standoff_m, gen.expert.standoff_m, rel_tol=1e-6, abs_tol=1e-9
+    ):
+        raise ModelMismatchError(
+            "standoff_m", f"{spec.standoff_m:g} m", f"{gen.expert.standoff_m:g} m"
+        )
+    if (spec.height, spec.width) != (h, w):  # after K: a lens that differs is named first
+        raise ModelMismatchError("image size", f"{spec.height}x{spec.width}", f"{h}x{w}")
+
+
+def _k_text(K, h: int, w: int) -> str:
+    return (f"fx={K[0, 0]:.2f} fy={K[1, 1]:.2f} cx={K[0, 2]:.2f} cy={K[1, 2]:.2f} "
+            f"at {h}x{w}")
+
+
+def _connect_service(args: argparse.Namespace, connect):
+    """(PolicyClient, the served model's PolicySpec); a RuntimeError when none answers."""
+    from client.policy_client import PolicyClient, PolicyClientError, spec_from_info
+
+    client = PolicyClient(connect=connect, namespace=args.namespace, timeout_s=args.timeout_s)
+    try:
+        return client, spec_from_info(client.wait_ready(args.ready_timeout_s))
+    except PolicyClientError as e:
+        client.close()
+        raise RuntimeError(f"no usable inference service on {list(connect)}: {e}") from None
+
+
 def _rollout(args: argparse.Namespace) -> int:
     import dataclasses
     import json
@@ -88,19 +149,11 @@ def _rollout(args: argparse.Namespace) -> int:
         scene = int(args.scene) if args.scene.isdigit() else args.scene
     connect = split_endpoints(args.connect)
     size, horizon, rate_hz = (args.image_size, args.image_size), args.horizon, args.rate_hz
-    client = None
+    client, spec = None, None
     if "service" in policies:
-        from client.policy_client import PolicyClient, PolicyClientError
-
-        client = PolicyClient(connect=connect, namespace=args.namespace, timeout_s=args.timeout_s)
-        try:
-            info = client.wait_ready(args.ready_timeout_s)
-        except PolicyClientError as e:
-            client.close()
-            raise RuntimeError(f"no inference service answered on {list(connect)}: {e}") from None
-        spec = info["spec"]
-        size, horizon = (int(spec["height"]), int(spec["width"])), int(spec["action_horizon"])
-        rate_hz = float(spec.get("control_rate_hz", rate_hz))
+        client, spec = _connect_service(args, connect)
+        size, horizon = (spec.height, spec.width), spec.action_horizon
+        rate_hz = spec.control_rate_hz
     base = GeneratorConfig(seed=args.seed)
     gen = dataclasses.replace(
         base,
@@ -109,6 +162,12 @@ def _rollout(args: argparse.Namespace) -> int:
         action_horizon=horizon,
         expert=dataclasses.replace(base.expert, control_rate_hz=rate_hz),
     )
+    if spec is not None:
+        try:
+            check_model_fits(spec, gen)
+        except ModelMismatchError:
+            client.close()
+            raise
     cfg = RolloutConfig(episodes=args.episodes, seed=args.seed, telemetry_images=not args.no_images)
     aborted = 0
     try:
@@ -132,7 +191,7 @@ def _rollout(args: argparse.Namespace) -> int:
             try:
                 for name in policies:
                     policy = {
-                        "service": lambda: ServicePolicy(client),
+                        "service": lambda: ServicePolicy(client, spec),
                         "expert": lambda: ExpertPolicy(horizon),
                         "zero": ZeroPolicy,
                     }[name]()

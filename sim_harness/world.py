@@ -96,6 +96,18 @@ class RayHits:
     distance: np.ndarray
 
 
+@dataclass
+class AxisHit:
+    """Where the probe axis meets the tissue: standoff_m [m] from the tip along the axis
+    (negative: the tip is inside), position [3] and smooth normal [3] (world), tilt_rad of the
+    axis against the normal; NaN where the axis misses."""
+
+    standoff_m: float
+    position: np.ndarray
+    normal: np.ndarray
+    tilt_rad: float
+
+
 class SimWorld:
     """A tissue scene and the iiwa14 with the gamma probe in one pybullet DIRECT client.
 
@@ -296,6 +308,23 @@ class SimWorld:
         h = self.project_to_surface(xy_world)
         return h.position, h.normal, h.hit
 
+    def axis_hit(
+        self, tip_pose_world: np.ndarray | None = None, back_m: float = 0.1, max_m: float = 0.5
+    ) -> AxisHit:
+        """Where the probe axis meets the tissue, from the tip (default: the current tip pose).
+
+        The ray starts back_m behind the tip, so a tip inside the tissue reads a negative
+        standoff; NaN everywhere when the axis misses the tissue within max_m of the tip.
+        """
+        T = pose_to_matrix(self.tip_pose() if tip_pose_world is None else tip_pose_world)
+        axis, tip = T[:3, 2], T[:3, 3]
+        r = self.raycast((tip - back_m * axis)[None], (tip + max_m * axis)[None])
+        if not r.hit[0]:
+            return AxisHit(float("nan"), np.full(3, np.nan), np.full(3, np.nan), float("nan"))
+        # The normal faces the ray origin: the angle to -axis is the tilt.
+        tilt = float(np.arccos(np.clip(-axis @ r.normal[0], -1.0, 1.0)))
+        return AxisHit(float(r.distance[0] - back_m), r.position[0], r.normal[0], tilt)
+
     def standoff(
         self, tip_pose_world: np.ndarray | None = None, back_m: float = 0.1, max_m: float = 0.5
     ) -> float:
@@ -305,10 +334,7 @@ class SimWorld:
         tip inside the tissue is seen). NaN when the axis misses the tissue within max_m.
         tip_pose_world defaults to the current tip pose.
         """
-        T = pose_to_matrix(self.tip_pose() if tip_pose_world is None else tip_pose_world)
-        axis, tip = T[:3, 2], T[:3, 3]
-        r = self.raycast((tip - back_m * axis)[None], (tip + max_m * axis)[None])
-        return float(r.distance[0] - back_m) if r.hit[0] else float("nan")
+        return self.axis_hit(tip_pose_world, back_m, max_m).standoff_m
 
     # --- rendering --------------------------------------------------------------------------
 
@@ -392,4 +418,4 @@ class SimWorld:
         return self.kin.urdf_path
 
 
-__all__ = ["TIP_LINK", "Frame", "Lighting", "RayHits", "SimWorld", "WorldConfig"]
+__all__ = ["TIP_LINK", "AxisHit", "Frame", "Lighting", "RayHits", "SimWorld", "WorldConfig"]

@@ -113,6 +113,16 @@ def test_policy_rows_order_and_units():
     assert rows[0]["coverage_pct"] == pytest.approx(50, abs=1)
 
 
+def test_policy_rows_count_how_episodes_ended():
+    steps = steps_along(np.linspace(0, 0.04, 41), 0.02)
+    ends = ["done", "done", "stopped", "time_limit", "service_lost: no reply in 2.0 s"]
+    rows = policy_rows([episode_metrics(steps, summary(end_reason=r)) for r in ends])
+    (row,) = rows
+    assert (row["ends_done"], row["ends_stopped"], row["ends_time_limit"], row["ends_lost"]) == (
+        2, 1, 1, 1)
+    assert row["success_rate"] == pytest.approx(3 / 5)  # done and stopped both end the scan
+
+
 def test_coverage_and_path_helpers():
     assert coverage(SQUARE, Polygon(SQUARE)) == pytest.approx(1.0)
     assert path_length_m(np.array([[0, 0], [0.03, 0.04], [np.nan, 0]])) == pytest.approx(0.05)

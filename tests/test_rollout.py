@@ -1,5 +1,6 @@
-"""The closed-loop harness in process: the expert executes faithfully, the zero policy does
-not move, and the safety layer holds against bad policies."""
+"""The closed-loop harness in process: the expert executes faithfully and stops by its done
+label, the zero policy does not move, the safety layer holds against bad policies, and the
+DAgger hooks (seed streams, beta, the recorder) do what they say."""
 
 import dataclasses
 
@@ -7,15 +8,24 @@ import numpy as np
 import pytest
 
 from client.metrics import episode_metrics
+from client.scan_policy import Guess, ScanPolicy, ScanPolicyConfig
 from contract.pose import quat_rotate
+from contract.spec import PolicySpec
+from contract.telemetry import STEP_KEYS
 from sim_harness.collect import GeneratorConfig
 from sim_harness.rollout import (
+    HELD_OUT,
+    STREAMS,
+    TRAIN_STREAM,
+    VALID_STREAM,
     ExpertPolicy,
     Harness,
     PolicyLostError,
     RolloutConfig,
+    TickRecord,
     ZeroPolicy,
 )
+from sim_harness.safety import SafetyConfig
 
 GEN = GeneratorConfig(image_height=32, image_width=32)
 
@@ -23,11 +33,11 @@ GEN = GeneratorConfig(image_height=32, image_width=32)
 QUIET = RolloutConfig(telemetry_images=False)
 
 
-def run(policy, episode=0, cfg=QUIET):
+def run(policy, episode=0, cfg=QUIET, **kw):
     steps = []
     h = Harness(GEN, cfg, lambda kind, p, e: steps.append(p) if kind == "step" else None)
     try:
-        s = h.run_episode(policy, episode, run="test")
+        s = h.run_episode(policy, episode, run="test", **kw)
     finally:
         h.close()
     return s, steps
@@ -37,7 +47,7 @@ def run(policy, episode=0, cfg=QUIET):
 def test_expert_in_the_loop_covers_what_its_plan_covers(episode):
     s, steps = run(ExpertPolicy(GEN.action_horizon), episode)
     m = episode_metrics(steps, s)
-    assert s["end_reason"] == "stopped"
+    assert s["end_reason"] == "done"  # its learned-stop label, two ticks in a row
     assert m["coverage_vs_expert"] >= 0.98, m
     assert m["contacts"] == 0 and m["holds"] == 0 and m["success"]
     assert m["mean_standoff_error_m"] < 0.002
@@ -63,38 +73,31 @@ def test_held_out_episodes_differ_from_demonstrations():
     h.close()
 
 
-class Diving:
+class Diving(ScanPolicy):
     """Pushes the probe 5 cm straight along its axis every call: into the tissue."""
 
     name = "diving"
 
-    def reset(self, episode):
-        self.ep = episode
-
-    def act(self, obs, tip):
-        return np.array(
+    def predict(self, obs):
+        return Guess(np.array(
             [*(0.05 * quat_rotate(obs["pose"][3:].astype(float), [0, 0, 1.0])), 0, 0, 0, 0]
-        )
+        ))
 
 
 def test_safety_never_commands_closer_than_1cm_and_clamps_steps():
-    cfg = RolloutConfig(telemetry_images=False, step_fraction=1.0)
-    s, steps = run(Diving(), cfg=cfg)
+    s, steps = run(Diving(config=ScanPolicyConfig(step_fraction=1.0)))
     standoff = np.array([float(x["standoff_m"][0]) for x in steps])
     assert np.nanmin(standoff) >= 0.0099
     assert s["clamped_standoff"] > 0 and s["clamped_step"] > 0 and s["contacts"] == 0
     tips = np.stack([x["tip_pose_world"][:3] for x in steps])
-    assert np.linalg.norm(np.diff(tips, axis=0), axis=1).max() <= cfg.max_step_m + 5e-4
+    assert np.linalg.norm(np.diff(tips, axis=0), axis=1).max() <= SafetyConfig().max_step_m + 5e-4
 
 
-class NaNs:
+class NaNs(ScanPolicy):
     name = "nans"
 
-    def reset(self, episode):
-        pass
-
-    def act(self, obs, tip):
-        return np.full(7, np.nan)
+    def predict(self, obs):
+        return Guess(np.full(7, np.nan))
 
 
 def test_nan_predictions_hold_position_and_are_counted_but_do_not_stop_the_scan():
@@ -104,17 +107,18 @@ def test_nan_predictions_hold_position_and_are_counted_but_do_not_stop_the_scan(
     assert np.ptp(tips, axis=0).max() < 1e-6
 
 
-class Recorder:
+class Recorder(ScanPolicy):
     """Records the poses it is shown and never moves."""
 
     name = "recorder"
 
-    def reset(self, episode):
+    def reset(self, episode=None):
+        super().reset(episode)
         self.poses = []
 
-    def act(self, obs, tip):
+    def predict(self, obs):
         self.poses.append(obs["pose"].astype(float))
-        return np.zeros(7)
+        return Guess(np.zeros(7))
 
 
 def test_observed_pose_follows_the_demonstrations_sign_convention():
@@ -126,19 +130,20 @@ def test_observed_pose_follows_the_demonstrations_sign_convention():
     assert all(np.dot(a[3:], b[3:]) > 0 for a, b in zip(rec.poses, rec.poses[1:], strict=False))
 
 
-class Vanishing:
+class Vanishing(ScanPolicy):
     """Answers twice, then its service is gone."""
 
     name = "service"
 
-    def reset(self, episode):
+    def reset(self, episode=None):
+        super().reset(episode)
         self.calls = 0
 
-    def act(self, obs, tip):
+    def predict(self, obs):
         self.calls += 1
         if self.calls > 2:
             raise PolicyLostError("no reply in 2.0 s")
-        return np.zeros(7)
+        return Guess(np.zeros(7))
 
 
 def test_a_lost_service_aborts_the_episode_cleanly():
@@ -148,4 +153,89 @@ def test_a_lost_service_aborts_the_episode_cleanly():
 
 def test_config_refuses_unsafe_standoff():
     with pytest.raises(ValueError, match="1 cm"):
-        dataclasses.replace(RolloutConfig(), min_standoff_m=0.005)
+        dataclasses.replace(RolloutConfig().safety, min_standoff_m=0.005)
+
+
+class Forgetful(ScanPolicy):
+    """Sits still and says it is done from its first answer on (a learned stop)."""
+
+    name = "forgetful"
+
+    def predict(self, obs):
+        return Guess(np.zeros(7), done=0.9)
+
+
+def test_a_learned_stop_ends_the_scan_as_done_after_done_ticks():
+    s, _ = run(Forgetful(PolicySpec(stop_output=True)))
+    assert s["end_reason"] == "done" and s["ticks"] == 2
+    s, _ = run(Forgetful(config=ScanPolicyConfig(stop_rule="motion")))
+    assert s["end_reason"] == "stopped" and s["ticks"] == 5
+
+
+def test_the_expert_done_label_is_true_only_at_the_end_of_the_plan():
+    h = Harness(GEN, QUIET)
+    try:
+        _, ep = h.draw(0)
+    finally:
+        h.close()
+    from sim_harness.rollout import ExpertTracker
+
+    planned = ep.planned.pose_world
+    tracker = ExpertTracker(ep, GEN.action_horizon)
+    assert not tracker.done_label(planned[0])
+    length = np.linalg.norm(np.diff(planned[:, :3], axis=0), axis=1).sum()
+    assert tracker.remaining_m() == pytest.approx(length) and length > 0.01
+    labels = [tracker.done_label(p) for p in planned]
+    first = labels.index(True)
+    assert all(labels[first:]) and not any(labels[:first])
+    # at the expert's 1 cm/s and 10 Hz, the last three ticks' worth of path (3 mm)
+    assert 2 <= len(planned) - first <= 4
+
+
+def test_streams_draw_different_episodes_and_are_reproducible():
+    assert len({HELD_OUT, TRAIN_STREAM, VALID_STREAM}) == 3 and set(STREAMS) == {
+        "held_out", "train", "valid"}
+    h = Harness(GEN, QUIET)
+    try:
+        cents = {s: np.asarray(h.draw(0, stream=s)[1].polygon.centroid.coords) for s in STREAMS}
+        again = np.asarray(h.draw(0, stream="train")[1].polygon.centroid.coords)
+        with pytest.raises(ValueError, match="stream"):
+            h.draw(0, stream="test")
+    finally:
+        h.close()
+    assert not np.allclose(cents["train"], cents["held_out"])
+    assert not np.allclose(cents["valid"], cents["train"])
+    assert np.allclose(again, cents["train"])
+
+
+def test_beta_mixes_expert_and_policy_reproducibly_and_the_recorder_gets_every_tick():
+    cfg = RolloutConfig(telemetry_images=False, time_limit_factor=0.5)
+    runs = []
+    for _ in range(2):
+        recs: list[TickRecord] = []
+        rec = Recorder(config=ScanPolicyConfig(stop_rule="done"))  # it never stops itself
+        s, steps = run(rec, cfg=cfg, beta=0.5, recorder=recs.append, stream="train")
+        runs.append([r.executed for r in recs])
+    assert runs[0] == runs[1] and {"expert", "policy"} == set(runs[0])
+    assert s["stream"] == "train" and s["beta"] == 0.5
+    assert s["expert_ticks"] == runs[0].count("expert") and len(recs) == s["ticks"]
+    assert len(rec.poses) == s["ticks"]  # the policy was asked every tick
+    r = recs[0]
+    assert set(r.obs) == {"rgb", "depth", "mask", "pose"} and r.obs["rgb"].shape == (32, 32, 3)
+    assert r.tick == 0 and r.tip_pose_world.shape == (7,) and r.expert_delta.shape == (7,)
+    assert isinstance(r.expert_done, bool) and r.policy_done is None
+    assert np.allclose(r.policy_delta, 0)
+    assert set(r.to_telemetry(images=False)) == set(STEP_KEYS)
+    for a, b in zip(recs, steps, strict=True):
+        assert np.array_equal(a.to_telemetry(images=False)["expert_delta"], b["expert_delta"])
+    # the policy never moves: only the expert's ticks move the tip
+    tips = np.stack([x.tip_pose_world[:3] for x in recs])
+    moved = np.linalg.norm(np.diff(tips, axis=0), axis=1) > 1e-6
+    assert np.array_equal(moved, np.array(runs[0][:-1]) == "expert")
+
+
+def test_beta_one_executes_the_expert_and_stops_by_its_label():
+    s, steps = run(ZeroPolicy(), beta=1.0)
+    assert s["end_reason"] == "done" and s["expert_ticks"] == s["ticks"]
+    m = episode_metrics(steps, s)
+    assert m["coverage_vs_expert"] >= 0.98

@@ -1,4 +1,5 @@
-"""SimWorld: depth against ray casts, the target mask's area, ray casts, standoff, reachability."""
+"""SimWorld: depth against ray casts, the target mask's area, ray casts, standoff and
+the probe axis' hit, reachability."""
 
 import numpy as np
 import pytest
@@ -123,6 +124,18 @@ def test_standoff_is_3cm_when_placed_and_negative_inside_the_tissue(world):
     away[3:] = [1.0, 0.0, 0.0, 0.0]  # tip z along world +z: pointing up, away from the tissue
     away[2] = 0.3
     assert np.isnan(world.standoff(away))
+
+
+def test_axis_hit_reads_standoff_hit_point_and_tilt_without_the_robot(world):
+    hit = world.project_to_surface(np.array([[0.01, -0.02]]))
+    over = tip_pose_over_surface(hit.position[0], hit.normal[0], 0.03)
+    a = world.axis_hit(over)
+    assert a.standoff_m == pytest.approx(0.03, abs=5e-4) and a.tilt_rad < np.radians(1)
+    assert np.linalg.norm(a.position - hit.position[0]) < 1e-3
+    away = over.copy()
+    away[3:], away[2] = [1.0, 0.0, 0.0, 0.0], 0.3
+    miss = world.axis_hit(away)
+    assert np.isnan(miss.standoff_m) and np.isnan(miss.tilt_rad) and np.isnan(miss.position).all()
 
 
 def test_tip_pose_in_pybullet_matches_pinocchio(world):

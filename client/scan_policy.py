@@ -1,0 +1,234 @@
+"""The client-side scan policy: one object, the same in the sim harness and in a real robot's
+loop, that decides what to execute: `reset()` at the start of a scan, `select_action(obs)` each
+tick. It keeps the scan memory, applies the step rule and the stop rule.
+
+    policy = ServicePolicy(client, spec)
+    policy.reset()
+    while not (action := policy.select_action(obs)).stop:
+        p_target = apply_delta(obs["pose"], action.step)   # then safety, IK, move, observe
+
+Scan memory: each observed pose (camera frame) is kept; a spec with history_length L > 0 gets
+`history` [L, 7] with entry j the pose of tick max(t - (L - j) * stride, 0) (contract.spec
+`history_indices`), t the number of select_action calls since reset (the current pose is tick
+t). The camera is assumed fixed during a scan (the poses are not re-expressed).
+Step rule: the prediction spans N ticks; each tick executes frac * delta, frac = step_fraction
+or 1 / N. Stop rules: "done" (the learned stop: done >= done_threshold for done_ticks ticks in
+a row), "motion" (|delta_xyz| < stop_threshold_m for stop_ticks ticks in a row), "both" (either
+ends the scan) or "auto" (done where the model gives it, else motion). A held tick (no usable
+prediction) moves nothing and is no decision to stop: it restarts both counts.
+Imports contract and numpy; client.policy_client only when ServicePolicy predicts.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Mapping
+from typing import Any
+
+import numpy as np
+
+from contract.pose import POSE_DIM
+from contract.spec import HISTORY_KEY, PolicySpec, history_indices
+
+STOP_RULES = ("auto", "done", "motion", "both")
+
+
+class PolicyLostError(RuntimeError):
+    """The policy can no longer answer (service gone): the scan is aborted."""
+
+
+class PolicyHoldError(RuntimeError):
+    """No usable answer this tick (the service replied busy or with an error): hold."""
+
+
+@dataclasses.dataclass(frozen=True)
+class ScanPolicyConfig:
+    """Step and stop rules. Units: m. stop_rule: one of STOP_RULES."""
+
+    step_fraction: float | None = None  # of delta per tick; None: 1/N
+    stop_rule: str = "auto"
+    done_threshold: float = 0.5  # the learned stop: done >= this ...
+    done_ticks: int = 2  # ... for this many ticks in a row
+    stop_threshold_m: float = 0.0015  # the motion rule: |delta_xyz| below this ...
+    stop_ticks: int = 5  # ... for this many ticks in a row
+
+    def __post_init__(self) -> None:
+        if self.step_fraction is not None and not 0 < self.step_fraction <= 1:
+            raise ValueError(f"step_fraction: must be in (0, 1], got {self.step_fraction!r}")
+        if self.stop_rule not in STOP_RULES:
+            raise ValueError(f"stop_rule: must be one of {STOP_RULES}, got {self.stop_rule!r}")
+        if not 0 < self.done_threshold <= 1:
+            raise ValueError(f"done_threshold: must be in (0, 1], got {self.done_threshold!r}")
+        for name in ("done_ticks", "stop_ticks"):
+            if not isinstance(getattr(self, name), int) or getattr(self, name) < 1:
+                raise ValueError(f"{name}: must be an integer >= 1, got {getattr(self, name)!r}")
+        if not self.stop_threshold_m >= 0:
+            raise ValueError(f"stop_threshold_m: must be >= 0, got {self.stop_threshold_m!r}")
+
+
+@dataclasses.dataclass(frozen=True)
+class Guess:
+    """What a policy's model answered for one observation: delta [7] (camera frame, p_{t+N} -
+    p_t), its std [7] or None, and done in [0, 1] or None (no learned stop)."""
+
+    delta: np.ndarray
+    std: np.ndarray | None = None
+    done: float | None = None
+
+
+@dataclasses.dataclass(frozen=True)
+class Action:
+    """One tick's decision.
+
+    step [7]: what to execute now, p_target = apply_delta(pose, step) (zeros when held);
+    delta [7]: the full N-step prediction, for telemetry (NaN where there was none); done: the
+    model's stop probability (None: no learned stop, or held); std [7] or None; stop: end the
+    scan after this tick; stop_reason: "done" (learned stop), "stopped" (motion rule) or "";
+    hold: "" (an answer), "nan" (a non-finite one) or "error" (the service could not answer).
+    """
+
+    step: np.ndarray
+    delta: np.ndarray
+    done: float | None = None
+    stop: bool = False
+    stop_reason: str = ""
+    std: np.ndarray | None = None
+    hold: str = ""
+
+    @property
+    def held(self) -> bool:
+        """No usable prediction this tick: nothing moves."""
+        return bool(self.hold)
+
+
+class ScanPolicy:
+    """Base of every scan policy: subclasses give `predict(obs) -> Guess`; this class holds
+    the scan memory and the step and stop rules. `spec`: the model's contract (horizon N,
+    history_length, history_stride, stop_output)."""
+
+    name = "policy"
+
+    def __init__(self, spec: PolicySpec | None = None, config: ScanPolicyConfig | None = None):
+        self.spec = spec or PolicySpec()
+        self.config = config or ScanPolicyConfig()
+        self._poses: list[np.ndarray] = []
+        self._done_run = 0
+        self._still_run = 0
+
+    # --- the interface ----------------------------------------------------------------------
+
+    def reset(self, episode: Any = None) -> None:
+        """Start a scan: forget the poses seen and the stop counts. `episode`: what a
+        simulated scan knows beyond the observation (the harness's expert uses its plan)."""
+        self._poses = []
+        self._done_run = 0
+        self._still_run = 0
+
+    def select_action(self, obs: Mapping[str, np.ndarray]) -> Action:
+        """This tick's Action for an observation (rgb, depth, mask, pose [7], camera frame).
+        Raises PolicyLostError when the policy can no longer answer."""
+        self._poses.append(np.asarray(obs["pose"], np.float32).reshape(POSE_DIM).copy())
+        query = dict(obs)
+        if self.spec.history_length:
+            query[HISTORY_KEY] = self.history()
+        try:
+            guess = self.predict(query)
+        except PolicyHoldError:
+            return self._held("error", np.full(POSE_DIM, np.nan))
+        return self.decide(guess)
+
+    def predict(self, obs: Mapping[str, np.ndarray]) -> Guess:
+        """The model's answer for one observation (with `history` when the spec has memory)."""
+        raise NotImplementedError
+
+    # --- scan memory ------------------------------------------------------------------------
+
+    @property
+    def tick(self) -> int:
+        """Tick of the last observation (-1 before the first)."""
+        return len(self._poses) - 1
+
+    def history(self) -> np.ndarray:
+        """float32 [L, 7]: the poses seen at history_indices(tick, L, stride), oldest first."""
+        if not self._poses:
+            raise RuntimeError("history: no observation since reset")
+        idx = history_indices(self.tick, self.spec.history_length, self.spec.history_stride)
+        return np.stack([self._poses[i] for i in idx]).astype(np.float32)
+
+    # --- step and stop rules ----------------------------------------------------------------
+
+    @property
+    def step_fraction(self) -> float:
+        """Share of the N-step delta executed per tick: step_fraction or 1 / N."""
+        return self.config.step_fraction or 1.0 / self.spec.action_horizon
+
+    def step_of(self, delta: np.ndarray) -> np.ndarray:
+        """The step rule: what one tick executes of an N-step delta [7]."""
+        return self.step_fraction * np.asarray(delta, np.float64)
+
+    def decide(self, guess: Guess) -> Action:
+        """The step and stop rules applied to one answer (counts carry across ticks)."""
+        delta = np.asarray(guess.delta, np.float64)
+        if delta.shape != (POSE_DIM,) or not np.all(np.isfinite(delta)):
+            shown = delta if delta.shape == (POSE_DIM,) else np.full(POSE_DIM, np.nan)
+            return self._held("nan", shown)
+        done = None if guess.done is None else float(guess.done)
+        if done is not None and not np.isfinite(done):
+            return self._held("nan", delta)
+        use_done, use_motion = self._rules(done)
+        self._done_run = self._done_run + 1 if (
+            use_done and done is not None and done >= self.config.done_threshold) else 0
+        small = use_motion and float(np.linalg.norm(delta[:3])) < self.config.stop_threshold_m
+        self._still_run = self._still_run + 1 if small else 0
+        reason = ("done" if self._done_run >= self.config.done_ticks
+                  else "stopped" if self._still_run >= self.config.stop_ticks else "")
+        std = None if guess.std is None else np.asarray(guess.std, np.float64)
+        return Action(self.step_of(delta), delta, done, bool(reason), reason, std)
+
+    def _rules(self, done: float | None) -> tuple[bool, bool]:
+        """(learned stop on, motion rule on) for this answer."""
+        rule = self.config.stop_rule
+        if rule == "auto":
+            has_done = done is not None or self.spec.stop_output
+            return has_done, not has_done
+        return rule in ("done", "both"), rule in ("motion", "both")
+
+    def _held(self, hold: str, delta: np.ndarray) -> Action:
+        self._done_run = self._still_run = 0
+        return Action(np.zeros(POSE_DIM), np.asarray(delta, np.float64), hold=hold)
+
+
+class ServicePolicy(ScanPolicy):
+    """The learned policy behind the Zenoh inference service, through client.PolicyClient
+    (anything with `predict(obs) -> Prediction` and `info()`). `spec`: the served model's
+    (None: read from the service's info card now)."""
+
+    name = "service"
+
+    def __init__(
+        self, client: Any, spec: PolicySpec | None = None, config: ScanPolicyConfig | None = None
+    ):
+        if spec is None:
+            from client.policy_client import spec_from_info
+
+            spec = spec_from_info(client.info())
+        super().__init__(spec, config)
+        self.client = client
+
+    def predict(self, obs: Mapping[str, np.ndarray]) -> Guess:
+        from client.policy_client import PolicyClientError, ServerError
+        from contract.errors import ContractError
+
+        query = {k: obs[k] for k in self.spec.obs_keys}
+        try:
+            pred = self.client.predict(query)
+        except ServerError as e:  # busy, or an error reply: this tick only
+            raise PolicyHoldError(f"{e.code}: {e}") from None
+        except (PolicyClientError, ContractError) as e:  # timeouts, no service, garbled replies
+            raise PolicyLostError(str(e)) from None
+        done = getattr(pred, "done", None)  # None: protocol 1, or a model without a stop
+        return Guess(
+            np.asarray(pred.delta, np.float64),
+            np.asarray(pred.std, np.float64),
+            None if done is None else float(np.asarray(done).reshape(-1)[0]),
+        )
