@@ -62,6 +62,12 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="control rate without a service (with one, its model's rate)",
     )
     r.add_argument("--no-images", action="store_true", help="telemetry without camera images")
+    r.add_argument("--stop-rule", default="auto", choices=["auto", "done", "motion", "both"],
+                   help="how the learned policy ends a scan: done (its learned stop), motion "
+                        "(|dp| < 1.5 mm for 5 ticks), both, or auto (done when the model has "
+                        "one, else motion; default)")
+    r.add_argument("--label", default="service", metavar="NAME",
+                   help="the learned policy's name in telemetry and reports (default service)")
     r.set_defaults(func=_rollout)
 
 
@@ -112,6 +118,11 @@ def _k_text(K, h: int, w: int) -> str:
             f"at {h}x{w}")
 
 
+def _named(policy, name: str):
+    policy.name = name  # the instance's name in telemetry, the class keeps its own
+    return policy
+
+
 def _connect_service(args: argparse.Namespace, connect):
     """(PolicyClient, the served model's PolicySpec); a RuntimeError when none answers."""
     from client.policy_client import PolicyClient, PolicyClientError, spec_from_info
@@ -131,6 +142,7 @@ def _rollout(args: argparse.Namespace) -> int:
 
     import zenoh
 
+    from client.scan_policy import ScanPolicyConfig
     from client.zenoh_config import split_endpoints, zenoh_config
     from contract import keys
     from contract.telemetry import encode_step, encode_summary
@@ -144,6 +156,9 @@ def _rollout(args: argparse.Namespace) -> int:
     if unknown:
         raise ValueError(f"--policy: unknown {sorted(unknown)}; use service, expert, zero")
     run = keys.check_chunk(args.run or time.strftime("rollout-%Y%m%d-%H%M%S"), "run")
+    label = keys.check_chunk(args.label, "label")
+    if label in ("expert", "zero"):
+        raise ValueError(f"--label: {label!r} is a reference policy's name; choose another")
     scene = None
     if args.scene is not None:
         scene = int(args.scene) if args.scene.isdigit() else args.scene
@@ -191,7 +206,8 @@ def _rollout(args: argparse.Namespace) -> int:
             try:
                 for name in policies:
                     policy = {
-                        "service": lambda: ServicePolicy(client, spec),
+                        "service": lambda: _named(ServicePolicy(
+                            client, spec, ScanPolicyConfig(stop_rule=args.stop_rule)), label),
                         "expert": lambda: ExpertPolicy(horizon),
                         "zero": ZeroPolicy,
                     }[name]()
