@@ -4,7 +4,9 @@ Iteration i (1, 2, ...): roll the current policy out on episode draws of the TRA
 (never the held-out stream that rollout reports use), executing each tick the expert's action
 with probability beta_i = beta0 ** i and the learner's otherwise; label every visited state with
 the expert's action from that state (the rest of the planned raster from where the probe is,
-`ExpertTracker`) and its stop label; store those states as demonstrations tagged with their
+`ExpertTracker`) and its stop label, the learner's own stop only recorded: a collection episode
+runs until the expert's done label has held 10 ticks, so a premature stop is labelled "go on"
+and the states just past the end "stop"; store those states as demonstrations tagged with their
 source and iteration (`iter_i/dagger.h5`, train split only: valid and test are untouched);
 fine-tune on the original training split plus every iteration's states; score closed loop on
 the validation stream; keep the best.
@@ -116,6 +118,7 @@ def rollout_job(job: dict[str, Any]) -> dict[str, Any]:
         policy, job["episode"], run=job.get("name", "dagger"), beta=job["beta"],
         recorder=records.append if job.get("part") else None, stream=job["stream"],
         render_size=job.get("render_size"),
+        end_on="expert" if job.get("part") else "policy",
     )
     metrics = episode_metrics(list(_WORKER["steps"]), summary)
     metrics["stream"], metrics["beta"] = job["stream"], job["beta"]

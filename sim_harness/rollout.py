@@ -369,13 +369,20 @@ class Harness:
         beta: float = 0.0,
         recorder: Recorder | None = None,
         stream: str = "held_out",
+        end_on: str = "policy",
+        overrun_ticks: int = 10,
     ) -> dict[str, Any]:
         """One closed-loop episode; returns its summary (also published).
 
         beta: each tick the expert's action is executed with this probability (else the
         policy's); recorder: called with every TickRecord; stream: "held_out", "train" or
-        "valid" (see the module docstring).
+        "valid" (see the module docstring). end_on "policy": the executed action's stop ends
+        the episode; "expert" (DAgger's collection): the policy's stop is only recorded, and
+        the episode ends once the expert's done label has held for `overrun_ticks` ticks (so
+        the states after a premature stop, and just past the true end, get their labels).
         """
+        if end_on not in ("policy", "expert"):
+            raise ValueError(f"end_on: 'policy' or 'expert', got {end_on!r}")
         if not 0.0 <= beta <= 1.0:
             raise ValueError(f"beta: must be in [0, 1], got {beta!r}")
         world, ep = self.draw(episode, scene, stream)
@@ -384,7 +391,7 @@ class Harness:
             ep = _resize_camera(ep, *render_size)
         loop = _EpisodeRun(self, policy, episode, world, ep, beta, stream, recorder)
         t0 = time.perf_counter()
-        end_reason, ticks = "time_limit", 0
+        end_reason, ticks, expert_done = "time_limit", 0, 0
         for tick in range(loop.limit_ticks):
             try:
                 rec = loop.tick(tick)
@@ -392,7 +399,11 @@ class Harness:
                 end_reason = f"service_lost: {e}"
                 break
             ticks = tick + 1
-            if rec.stop_reason:
+            expert_done = expert_done + 1 if rec.expert_done else 0
+            if end_on == "expert" and expert_done >= overrun_ticks:
+                end_reason = "expert_done"
+                break
+            if end_on == "policy" and rec.stop_reason:
                 end_reason = rec.stop_reason
                 break
         summary = self._summary(loop, run, end_reason, ticks, stream, beta)
