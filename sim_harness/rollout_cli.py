@@ -212,7 +212,7 @@ def _rollout(args: argparse.Namespace) -> int:
                         "zero": ZeroPolicy,
                     }[name]()
 
-                    def publish(kind, payload, episode, name=name):
+                    def publish(kind, payload, episode, name=policy.name):
                         if kind == "step":
                             step_pub.put(encode_step(payload, run, episode, name))
                         else:

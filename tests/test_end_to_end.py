@@ -64,6 +64,8 @@ def test_service_rollout_and_metrics_as_separate_processes(model, tmp_path):
                     "30",
                     "--run",
                     "e2e",
+                    "--label",
+                    "learned",
                 ),
                 cwd=REPO,
                 capture_output=True,
@@ -80,13 +82,13 @@ def test_service_rollout_and_metrics_as_separate_processes(model, tmp_path):
     assert "report:" in m_out
     report = json.loads((out / "report.json").read_text())
     by_policy = {e["policy"]: e for e in report["episodes"]}
-    assert set(by_policy) == {"service", "expert", "zero"}
+    assert set(by_policy) == {"learned", "expert", "zero"}  # --label names the learned one
     expert, zero = by_policy["expert"], by_policy["zero"]
     # The harness executes faithfully: the expert in the loop covers what its plan covers.
     assert expert["coverage_vs_expert"] >= 0.98 and expert["contacts"] == 0
     assert expert["success"] and expert["ticks_received"] == expert["ticks"]
     assert zero["coverage"] < 0.6 * expert["coverage"] and zero["path_length_m"] < 1e-6
-    assert by_policy["service"]["ticks_received"] > 0
+    assert by_policy["learned"]["ticks_received"] == by_policy["learned"]["ticks"] > 0
     assert (out / "e2e-expert-ep0.png").stat().st_size > 5000
     assert (out / "e2e-expert-ep0.mp4").stat().st_size > 1000
     assert "| expert |" in (out / "report.md").read_text()

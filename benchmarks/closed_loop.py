@@ -1,0 +1,117 @@
+"""Closed-loop comparison of exported policies through the inference service, on the same
+held-out episodes, as a user runs them: for each model, `gammapilot serve` in its own process,
+`gammapilot metrics` listening and `gammapilot rollout` (the expert and zero references once, with
+the first model). Prints one table (success, coverage vs the expert, errors, time, end reasons)
+and writes it with every report under --out.
+
+    .venv/bin/python benchmarks/closed_loop.py --episodes 50 \\
+        --model one-frame=runs/cpu1.onnx --model memory+stop=runs/memory.onnx \\
+        --model memory=runs/memory.onnx:motion      # the same model with the motion stop rule
+
+A model is LABEL=PATH[:STOP_RULE] (stop rule auto, done, motion or both; default auto).
+Episodes cycle the five built-in scenes (50 episodes: 10 per scene).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+from service_common import free_port
+
+ROOT = Path(__file__).resolve().parents[1]
+COLUMNS = (("success", "success_rate", "{:.0%}"), ("coverage vs expert %",
+           "coverage_vs_expert_pct", "{:.1f}"), ("dist. err. cm", "distance_error_cm", "{:.2f}"),
+           ("angle err. deg", "angle_error_deg", "{:.1f}"), ("duration s", "duration_s",
+           "{:.1f}"), ("contacts", "contacts", "{}"), ("done", "ends_done", "{}"),
+           ("stopped", "ends_stopped", "{}"), ("time limit", "ends_time_limit", "{}"),
+           ("lost", "ends_lost", "{}"))
+
+
+def gammapilot(*args: str) -> list[str]:
+    return [sys.executable, "-m", "gammapilot", *args]
+
+
+def parse_model(text: str) -> tuple[str, Path, str]:
+    label, sep, rest = text.partition("=")
+    if not sep or not label:
+        raise SystemExit(f"--model: expected LABEL=PATH[:STOP_RULE], got {text!r}")
+    path, _, rule = rest.partition(":")
+    rule = rule or "auto"
+    if rule not in ("auto", "done", "motion", "both"):
+        raise SystemExit(f"--model {label}: stop rule must be auto, done, motion or both")
+    if not Path(path).is_file():
+        raise SystemExit(f"--model {label}: {path} not found")
+    return label, Path(path), rule
+
+
+def run_one(label: str, model: Path, rule: str, episodes: int, refs: bool, out: Path,
+            seed: int) -> list[dict]:
+    """Serve one model, roll it out, collect its report; returns the report's policy rows."""
+    port = free_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    serve = subprocess.Popen(gammapilot("serve", "--model", str(model), "--listen", endpoint,
+                                        "--metrics-port", "0", "--log-level", "warning"),
+                             cwd=ROOT, env=env)
+    try:
+        subprocess.run(gammapilot("health", "--connect", endpoint, "--wait", "60", "--quiet"),
+                       cwd=ROOT, check=True, env=env)
+        report = out / label
+        metrics = subprocess.Popen(
+            gammapilot("metrics", "--connect", endpoint, "--expect",
+                       str(episodes * (3 if refs else 1)), "--timeout-s", "7200",
+                       "--out-dir", str(report), "--no-video"),
+            cwd=ROOT, env=env, stdout=subprocess.DEVNULL)
+        args = ["rollout", "--episodes", str(episodes), "--connect", endpoint, "--seed",
+                str(seed), "--wait-metrics-s", "30", "--label", label, "--stop-rule", rule,
+                "--run", "cmp", "--no-images"]
+        subprocess.run(gammapilot(*args, *([] if refs else ["--no-references"])), cwd=ROOT,
+                       check=True, env=env, stdout=subprocess.DEVNULL)
+        if metrics.wait(timeout=600) != 0:
+            raise SystemExit(f"{label}: the metrics client failed")
+        return json.loads((report / "report.json").read_text())["policies"]
+    finally:
+        serve.terminate()
+        serve.wait(timeout=60)
+
+
+def table(rows: list[dict]) -> str:
+    head = "| policy | episodes | " + " | ".join(c[0] for c in COLUMNS) + " |"
+    lines = [head, "|" + "---|" * (len(COLUMNS) + 2)]
+    for r in rows:
+        cells = [fmt.format(r[k]) if k in r else "n/a" for _, k, fmt in COLUMNS]
+        lines.append(f"| {r['policy']} | {r['episodes']} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--model", action="append", required=True, metavar="LABEL=PATH[:RULE]")
+    ap.add_argument("--episodes", type=int, default=50, help="held-out episodes per policy")
+    ap.add_argument("--seed", type=int, default=0, help="the dataset seed (held-out stream)")
+    ap.add_argument("--out", default="runs/closed_loop", help="report folder")
+    args = ap.parse_args()
+    models = [parse_model(m) for m in args.model]
+    out = Path(args.out)
+    rows: list[dict] = []
+    refs: list[dict] = []
+    for i, (label, path, rule) in enumerate(models):
+        got = run_one(label, path, rule, args.episodes, i == 0, out, args.seed)
+        rows += [r for r in got if r["policy"] == label]
+        if i == 0:
+            refs = [r for r in got if r["policy"] in ("expert", "zero")]
+        print(table([r for r in got if r["policy"] == label]).splitlines()[-1], flush=True)
+    rows += refs
+    text = table(rows)
+    (out / "table.md").write_text(text + "\n")
+    print(text)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
