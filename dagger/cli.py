@@ -13,8 +13,9 @@ def register(sub: argparse._SubParsersAction) -> None:
         description="Roll the policy out on training-stream episodes (beta-mixed with the "
         "expert), label every visited state with the planner, add them to the training set, "
         "fine-tune, score closed loop on validation-stream episodes, repeat; keeps the best. "
-        "Resumable: rerun the same command after a kill. Writes OUT/dagger.json, "
-        "OUT/success.png and OUT/iter_i/{dagger.h5,train/,score.json}.",
+        "Resumable: rerun the same command after a kill. Writes OUT/iter_i/{parts/,dagger.h5,"
+        "train/,score.json}, OUT/state.json as it goes, and at the end OUT/dagger.json (scores, "
+        "best iteration) and OUT/success.png; `gammapilot export OUT` exports the best.",
     )
     d.add_argument("data", help="the demonstrations HDF5 the run was trained on")
     d.add_argument("--init", required=True, metavar="RUN", help="the trained run directory")

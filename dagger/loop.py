@@ -32,7 +32,8 @@ import numpy as np
 
 from contract.atomic import atomic_path, atomic_write_text
 
-STATE_FILE = "dagger.json"
+STATE_FILE = "state.json"  # progress, rewritten after each iteration (resuming reads it)
+RESULT_FILE = "dagger.json"  # written once the loop is complete: iterations, scores, best
 
 
 @dataclasses.dataclass(frozen=True)
@@ -227,8 +228,8 @@ def run_dagger(
     data: str | Path, init_run: str | Path, out: str | Path, cfg: DaggerConfig,
     progress: bool = True, log: Callable[[str], None] = print,
 ) -> dict[str, Any]:
-    """The whole loop; returns the state written to out/dagger.json (iterations, scores,
-    best). Resumable: rerun with the same arguments."""
+    """The whole loop; returns the state written to out/dagger.json at the end (iterations,
+    scores, best). Resumable: rerun with the same arguments (progress is in out/state.json)."""
     from training.checkpoint import read_state, resolve
     from training.configuration_gamma import ExperimentConfig
     from training.dataset import dataset_attrs
@@ -244,6 +245,7 @@ def run_dagger(
     if state and {k: state.get(k) for k in want} != want:
         raise ValueError(f"{out} holds a DAgger run with other arguments ({out / STATE_FILE}); "
                          "use another --out")
+    (out / RESULT_FILE).unlink(missing_ok=True)  # stale until this run completes
     state = {**want, "iterations": state.get("iterations", [])}
     done_iters = {it["iteration"]: it for it in state["iterations"]}
     base = ExperimentConfig.from_dict(read_state(resolve(init_run, "best"))["config"])
@@ -317,6 +319,7 @@ def run_dagger(
     state["best"] = {"iteration": best["iteration"], "run": best["run"]}
     _write_state(out, state)
     plot_iterations(state["iterations"], out / "success.png")
+    atomic_write_text(out / RESULT_FILE, json.dumps(state, indent=1, sort_keys=True))
     return state
 
 

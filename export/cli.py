@@ -15,7 +15,8 @@ def register(sub: argparse._SubParsersAction) -> None:
         "graph with onnx.checker (full), write metadata_props, and compare onnxruntime with "
         "PyTorch on dataset samples (fails above 1e-4 m on the delta).",
     )
-    p.add_argument("checkpoint", help="run directory (its best checkpoint) or checkpoint folder")
+    p.add_argument("checkpoint", help="run directory (its best checkpoint), checkpoint "
+                   "folder, or a `gammapilot dagger` folder (its best iteration's run)")
     p.add_argument("--out", default="runs/policy.onnx", help="ONNX file to write")
     p.add_argument("--data", help="HDF5 for the parity check (default: the training file)")
     p.add_argument("--eval-json", help="eval.json whose figures go into the metadata "

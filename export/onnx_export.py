@@ -140,6 +140,19 @@ def parity(session: Any, model: GammaPolicy, obs: dict[str, np.ndarray]) -> dict
             for k, a, b in zip(_out_keys(model), ort_out, pt_out, strict=True)}
 
 
+def resolve_run(path: str | Path) -> Path:
+    """A run directory or checkpoint folder as given, or for a DAgger folder (one holding
+    dagger.json) the run of its best iteration."""
+    path = Path(path)
+    state_file = path / "dagger.json"
+    if state_file.is_file():
+        best = json.loads(state_file.read_text()).get("best")
+        if not best:
+            raise ExportError(f"{path}: the DAgger run has not finished (no best iteration)")
+        return Path(best["run"])
+    return path
+
+
 def build_metadata(state: dict[str, Any], ck: Path, spec: PolicySpec,
                    evaluation: dict[str, Any] | None) -> dict[str, str]:
     try:
@@ -188,7 +201,7 @@ def export_checkpoint(
     from training.dataset import read_wire_samples
 
     bar = tqdm(total=3, desc="export", disable=not progress, leave=False)
-    model, state = load_policy(checkpoint)
+    model, state = load_policy(resolve_run(checkpoint))
     ck = Path(state["checkpoint_dir"])
     spec = served_spec(model, PolicySpec.from_dict(state["spec"]))
     evaluation = None

@@ -85,19 +85,22 @@ def test_a_rerun_resumes_without_collecting_or_training_again(trained):
     parts = sorted((out / "iter_1" / "parts").glob("*.h5"))
     stamp = {p: p.stat().st_mtime_ns for p in parts}
     before = json.loads((out / "dagger.json").read_text())
-    # a run killed after collecting: the iteration's training and score are gone
+    # a run killed after collecting: the iteration's training and score are gone, and the
+    # result file was never written
     import shutil
 
     shutil.rmtree(out / "iter_1" / "train")
     (out / "iter_1" / "score.json").unlink()
-    state = json.loads((out / "dagger.json").read_text())
+    (out / "dagger.json").unlink()
+    state = json.loads((out / "state.json").read_text())
     state["iterations"] = state["iterations"][:1]
-    (out / "dagger.json").write_text(json.dumps(state))
+    (out / "state.json").write_text(json.dumps(state))
     again = run_dagger(trained["data"], trained["tmp"] / "run", out, trained["cfg"],
                        progress=False, log=lambda s: None)
     assert {p: p.stat().st_mtime_ns for p in parts} == stamp  # nothing collected twice
     assert again["iterations"][1]["states"] == before["iterations"][1]["states"]
     assert (out / "iter_1" / "score.json").is_file()
+    assert json.loads((out / "dagger.json").read_text())["best"] == again["best"]
 
 
 def test_other_arguments_in_the_same_folder_are_refused(trained):
@@ -105,3 +108,19 @@ def test_other_arguments_in_the_same_folder_are_refused(trained):
     with pytest.raises(ValueError, match="other arguments"):
         run_dagger(trained["data"], trained["tmp"] / "run", trained["tmp"] / "out", other,
                    progress=False)
+
+
+def test_export_of_a_dagger_folder_takes_its_best_iteration(trained, tmp_path):
+    from export.onnx_export import export_checkpoint
+
+    res = export_checkpoint(trained["tmp"] / "out", tmp_path / "p.onnx")
+    best = trained["state"]["best"]["run"]
+    meta = json.loads(json.dumps(res))
+    assert meta["delta_max_abs_diff"] < 1e-4 and "done_max_abs_diff" in meta
+    from training.checkpoint import read_state, resolve
+
+    want = read_state(resolve(best, "best"))
+    import onnx
+
+    props = {p.key: p.value for p in onnx.load(str(tmp_path / "p.onnx")).metadata_props}
+    assert props["gammapilot.config_sha256"] == want["config_sha256"]
