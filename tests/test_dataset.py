@@ -13,10 +13,12 @@ from training.dataset import (
     DatasetFormatError,
     augment_batch,
     camera_intrinsics,
+    demo_scenes,
     fit_normalization,
     mirror_batch,
     read_split,
     read_wire_samples,
+    select_scenes,
     spec_from_file,
     split_demos,
 )
@@ -140,3 +142,40 @@ def test_mirroring_reflects_image_pose_and_label_and_undoes_itself(small_h5):
     assert 40 < int(on["mirrored"].sum()) < 80
     assert "mirrored" not in augment_batch(big, AugmentConfig(), g)
     assert "mirrored" not in augment_batch(big, AugmentConfig(enabled=False), g, mirror=True)
+
+
+@pytest.fixture
+def three_scenes_h5(tmp_path, small_h5):
+    """small_h5 with demo_i on built-in scene i % 3 (tissue_0..2)."""
+    import shutil
+
+    path = tmp_path / "three_scenes.h5"
+    shutil.copy(small_h5, path)
+    with h5py.File(path, "r+") as f:
+        for name, g in f["data"].items():
+            g.attrs["scene"] = f"tissue_{int(name.split('_')[1]) % 3}"
+    return path
+
+
+def test_a_scene_filter_keeps_exactly_the_demonstrations_of_those_scenes(three_scenes_h5):
+    of = demo_scenes(three_scenes_h5)
+    for split in ("train", "valid"):
+        data = read_split(three_scenes_h5, split, 10, (32, 32), scenes=[0, "tissue_2"])
+        want = [n for n in split_demos(three_scenes_h5, split) if of[n] != "tissue_1"]
+        assert data.demos == want and len(want) > 0
+        assert data.demo.max().item() == len(want) - 1
+    every = read_split(three_scenes_h5, "train", 10, (32, 32))
+    one = read_split(three_scenes_h5, "train", 10, (32, 32), scenes=["1"])
+    assert {of[n] for n in one.demos} == {"tissue_1"} and len(one) < len(every)
+
+
+def test_scene_selection_names_what_the_file_lacks(three_scenes_h5):
+    assert select_scenes([three_scenes_h5]) is None
+    assert select_scenes([three_scenes_h5], exclude=["2"]) == ["tissue_0", "tissue_1"]
+    assert select_scenes([three_scenes_h5], scenes=[1, 2], exclude=[2]) == ["tissue_1"]
+    with pytest.raises(ValueError, match=r"'tissue_4' is not in .*it has tissue_0, tissue_1"):
+        select_scenes([three_scenes_h5], exclude=[4])
+    with pytest.raises(ValueError, match="no scene left"):
+        select_scenes([three_scenes_h5], scenes=[1], exclude=[1])
+    with pytest.raises(DatasetFormatError, match="no demonstrations of scenes"):
+        read_split(three_scenes_h5, "train", 10, (32, 32), scenes=["liver"])

@@ -36,6 +36,22 @@ def test_train_then_evaluate_from_the_command_line(small_h5, tmp_path, capsys):
     assert json.loads((run / "eval/eval.json").read_text())["action_horizon"] == 5
 
 
+def test_train_on_some_scenes_records_them_and_resume_keeps_them(small_h5, tmp_path, capsys):
+    run = tmp_path / "run"
+    common = ["train", str(small_h5), "--config", "tiny", "--epochs", "1", "--out", str(run),
+              "--quiet"]
+    assert gammapilot.main([*common, "--exclude-scenes", "synthetic_0,synthetic_6"]) == 0
+    state = json.loads((run / "checkpoints/epoch_0001/state.json").read_text())
+    kept = [f"synthetic_{i}" for i in range(1, 12) if i != 6]
+    assert state["dataset"]["scenes"] == kept and state["dataset"]["train_demos"] == 5
+    capsys.readouterr()
+    assert gammapilot.main([*common, "--resume"]) == 1  # without the filter
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "was trained on scenes" in err[0]
+    assert gammapilot.main([*common, "--scenes", "tissue_4", "--out", str(tmp_path / "b")]) == 1
+    assert "'tissue_4' is not in" in capsys.readouterr().err
+
+
 def test_bad_input_ends_in_one_line_and_exit_1(tmp_path, capsys):
     assert gammapilot.main(["train", str(tmp_path / "none.h5"), "--config", "tiny"]) == 1
     err = capsys.readouterr().err.strip().splitlines()

@@ -46,6 +46,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     t.add_argument("--add-train", action="append", default=[], metavar="H5",
                    help="another file whose train split joins the training set (DAgger data); "
                         "repeatable")
+    t.add_argument("--scenes", metavar="LIST",
+                   help="train and validate only on demonstrations of these scenes: built-in "
+                        "indices or scene names, e.g. 0,1,2,3 (default: all)")
+    t.add_argument("--exclude-scenes", metavar="LIST",
+                   help="leave these scenes out, e.g. 4 (leave-one-scene-out)")
     t.add_argument("--init-from", metavar="RUN",
                    help="start from this run's (or checkpoint's) weights: fine-tuning")
     t.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
@@ -145,20 +150,27 @@ def _train(args: argparse.Namespace) -> int:
     import json
     from pathlib import Path
 
+    from training.dataset import select_scenes
     from training.train import train
 
     if not Path(args.data).is_file():
         raise ValueError(f"{args.data}: dataset file not found")
     cfg = build_config(args)
+    scenes = select_scenes([args.data, *args.add_train], _items(args.scenes),
+                           _items(args.exclude_scenes))
     out = args.out or f"runs/train/{args.config}"
     summary = train(args.data, out, cfg, device=args.device, resume=args.resume,
                     pretrained=args.pretrained, max_demos=args.max_demos, progress=not args.quiet,
                     stop_after_epoch=args.stop_after_epoch, threads=args.threads,
-                    add_train=args.add_train, init_from=args.init_from)
+                    add_train=args.add_train, init_from=args.init_from, scenes=scenes)
     if summary:
         print(json.dumps({k: summary[k] for k in ("run_dir", "epoch", "val_loss", "val_dist_cm",
                                                     "select_by", "best_val") if k in summary}))
     return 0
+
+
+def _items(text: str | None) -> list[str] | None:
+    return None if text is None else [s.strip() for s in text.split(",") if s.strip()]
 
 
 def _evaluate(args: argparse.Namespace) -> int:

@@ -166,16 +166,21 @@ def read_split(
     progress: bool = False,
     shard: tuple[int, int] = (0, 1),
     history: tuple[int, int] = (0, 1),
+    scenes: list[str | int] | None = None,
 ) -> SplitData:
     """Load split `split` into memory with labels for horizon N = `action_horizon`.
 
     `shard=(i, n)` keeps every n-th demonstration from the i-th (used by nothing that needs all
     of a split; DDP ranks share the whole split and shard the sample order instead).
     `history=(L, stride)`: batches carry each sample's L past poses (0: none).
+    `scenes`: keep only demonstrations of these scenes (names, or built-in indices; see
+    `scene_names`).
     """
     from tqdm import tqdm
 
     names = split_demos(path, split)[shard[0] :: shard[1]]
+    if scenes is not None:
+        names = _of_scenes(path, split, names, scenes)
     if max_demos is not None:
         names = names[:max_demos]
     if not names:
@@ -389,3 +394,55 @@ def read_wire_samples(
                 out["history"].append(pose[history_indices(t, *history)].astype(np.float32))
             out["action"].append(n_step_delta(pose, n_file)[t].astype(np.float32))
     return {k: np.stack(v) for k, v in out.items()}
+
+
+def scene_names(scenes: list[str | int]) -> list[str]:
+    """Scene names as demonstrations carry them (attribute `scene`): a built-in index i (int or
+    digits) is "tissue_<i>", a name stays itself."""
+    out = []
+    for s in scenes:
+        text = str(s).strip()
+        out.append(f"tissue_{int(text)}" if text.isdigit() else text)
+    return out
+
+
+def demo_scenes(path: str | Path) -> dict[str, str]:
+    """Each demonstration's scene name (data/<demo> attribute `scene`; "" when absent)."""
+    with h5py.File(path, "r") as f:
+        return {name: _text(g.attrs.get("scene", "")) for name, g in f["data"].items()}
+
+
+def select_scenes(paths: list[str | Path], scenes: list[str | int] | None = None,
+                  exclude: list[str | int] | None = None) -> list[str] | None:
+    """The scene names to train on: `scenes` (default: every scene in the files) less
+    `exclude`; None when neither is given. Refuses a scene none of the files holds."""
+    if scenes is None and not exclude:
+        return None
+    held = sorted({s for p in paths for s in demo_scenes(p).values()}, key=_natural_key)
+    wanted = scene_names(scenes) if scenes is not None else held
+    dropped = scene_names(exclude or [])
+    unknown = [s for s in wanted + dropped if s not in held]
+    if unknown:
+        raise ValueError(f"scene {unknown[0]!r} is not in {', '.join(map(str, paths))} "
+                         f"(it has {', '.join(held)})")
+    kept = [s for s in wanted if s not in dropped]
+    if not kept:
+        raise ValueError(f"no scene left to train on ({', '.join(wanted) or 'none given'}, "
+                         f"less {', '.join(dropped) or 'nothing'})")
+    return kept
+
+
+def _of_scenes(path: str | Path, split: str, names: list[str],
+               scenes: list[str | int]) -> list[str]:
+    wanted = set(scene_names(scenes))
+    of = demo_scenes(path)
+    kept = [n for n in names if of.get(n) in wanted]
+    if not kept:
+        raise DatasetFormatError(
+            f"{path}: split {split!r} has no demonstrations of scenes {sorted(wanted)} (its "
+            f"scenes: {sorted({of.get(n, '') for n in names})})")
+    return kept
+
+
+def _text(v: Any) -> str:
+    return v.decode() if isinstance(v, bytes) else str(v)

@@ -33,6 +33,7 @@ from training.dataset import (
     file_sha256,
     fit_normalization,
     read_split,
+    scene_names,
     spec_from_file,
 )
 from training.modeling_gamma import GammaPolicy, check_mirror_camera, count_parameters
@@ -192,6 +193,7 @@ def train(
     threads: int | None = None,
     add_train: list[str | Path] | tuple = (),
     init_from: str | Path | None = None,
+    scenes: list[str | int] | None = None,
 ) -> dict[str, Any]:
     """Train `cfg` on the file's train split, validate on valid; returns the run summary.
 
@@ -203,7 +205,8 @@ def train(
     `add_train`: more files whose train split joins the training set (DAgger's aggregated
     data); validation stays on `data_path`'s. `init_from`: a checkpoint (run dir or checkpoint
     folder) whose weights and normalisation start the run (fine-tuning); its config must be
-    this one's policy config.
+    this one's policy config. `scenes`: train and validate only on demonstrations of these
+    scenes (names or built-in indices; training.dataset.read_split), recorded in the state.
     """
     from tqdm import tqdm
 
@@ -233,10 +236,11 @@ def train(
     show = progress and info.main
     hist = (pc.history_length, pc.history_stride)
     train_data = concat_splits([
-        read_split(p, "train", pc.action_horizon, hw, max_demos, show, history=hist)
+        read_split(p, "train", pc.action_horizon, hw, max_demos, show, history=hist,
+                   scenes=scenes)
         for p in [data_path, *add_train]])
     valid_data = read_split(data_path, "valid", pc.action_horizon, hw, max_demos, show,
-                            history=hist)
+                            history=hist, scenes=scenes)
     stats = fit_normalization(train_data)
 
     model = GammaPolicy(pc)
@@ -287,6 +291,9 @@ def train(
         prev = ckpt.read_state(ck)
         if prev["config_sha256"] != cfg.sha256():
             raise ckpt.CheckpointError(f"--resume: {ck} was trained with another config")
+        if prev["dataset"].get("scenes") != (None if scenes is None else scene_names(scenes)):
+            raise ckpt.CheckpointError(
+                f"--resume: {ck} was trained on scenes {prev['dataset'].get('scenes')}")
         ckpt.load_training_state(ck, model, opt, sched, ema)
         start_epoch, best_val = prev["epoch"] + 1, prev["best_val"]
     history = _read_metrics(metrics_path, start_epoch - 1) if info.main else []
@@ -302,7 +309,8 @@ def train(
                               if k in ("version", "seed", "total")},
                     "train_demos": len(train_data.demos), "train_samples": len(train_data),
                     "add_train": [str(p) for p in add_train],
-                    "init_from": str(init_from) if init_from else None},
+                    "init_from": str(init_from) if init_from else None,
+                    "scenes": None if scenes is None else scene_names(scenes)},
         "parameters": count_parameters(model), "world_size": info.world,
     }
     summary: dict[str, Any] = dict(history[-1]) if history else {}
