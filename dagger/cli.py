@@ -14,7 +14,10 @@ def register(sub: argparse._SubParsersAction) -> None:
         "expert), label every visited state with the planner, add them to the training set, "
         "fine-tune, score closed loop on validation-stream episodes, repeat; keeps the best. "
         "Resumable: rerun the same command after a kill. Writes OUT/dagger.json, "
-        "OUT/success.png and OUT/iter_i/{dagger.h5,train/,score.json}.",
+        "OUT/success.png and OUT/iter_i/{dagger.h5,train/,score.json}. The episodes cycle "
+        "the dataset's scenes (user meshes included, rebuilt from what the dataset recorded), "
+        "less any the run was not trained on (train --scenes), or those given by --scenes / "
+        "--mesh with the placement flags of `scene show`.",
     )
     d.add_argument("data", help="the demonstrations HDF5 the run was trained on")
     d.add_argument("--init", required=True, metavar="RUN", help="the trained run directory")
@@ -33,6 +36,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     d.add_argument("--seed", type=int, default=0, help="the dataset's seed (default 0)")
     d.add_argument("--threads", type=int, default=None, help="torch threads for fine-tuning")
     d.add_argument("--quiet", action="store_true", help="no progress bars")
+    d.add_argument("--scenes", default=None,
+                   help="built-in scenes of the episodes, e.g. 0,1 (default: the dataset's "
+                        "scenes the run was trained on)")
+    from sim_harness.scene_args import add_mesh_arguments
+
+    add_mesh_arguments(d, repeat=True)
     d.set_defaults(func=_dagger)
 
 
@@ -41,15 +50,18 @@ def _dagger(args: argparse.Namespace) -> int:
     from pathlib import Path
 
     from dagger.loop import DaggerConfig, default_workers, run_dagger
+    from sim_harness.scene_args import builtin_scenes, check_distinct_names, mesh_scenes_from_args
 
     if not Path(args.data).is_file():
         raise ValueError(f"{args.data}: dataset file not found")
     if not (Path(args.init) / "checkpoints").is_dir():
         raise ValueError(f"--init {args.init}: not a training run directory (no checkpoints/)")
+    scenes = builtin_scenes(args.scenes) + mesh_scenes_from_args(args)
+    check_distinct_names(scenes)
     cfg = DaggerConfig(iterations=args.iterations, episodes=args.episodes,
                        val_episodes=args.val_episodes, beta0=args.beta0, epochs=args.epochs,
                        lr_scale=args.lr_scale, workers=args.workers or default_workers(),
-                       seed=args.seed, threads=args.threads)
+                       seed=args.seed, threads=args.threads, scenes=scenes or None)
     state = run_dagger(args.data, args.init, args.out, cfg, progress=not args.quiet)
     print(json.dumps({"best": state["best"], "success": {
         it["iteration"]: it["score"]["success"] for it in state["iterations"]}}))

@@ -25,12 +25,15 @@ import multiprocessing
 import os
 from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import h5py
 import numpy as np
 
 from contract.atomic import atomic_path, atomic_write_text
+
+if TYPE_CHECKING:
+    from sim_harness.scenes import SceneSpec
 
 STATE_FILE = "dagger.json"
 
@@ -38,7 +41,8 @@ STATE_FILE = "dagger.json"
 @dataclasses.dataclass(frozen=True)
 class DaggerConfig:
     """The loop's sizes. beta_i = beta0 ** i; `epochs`: fine-tuning epochs per iteration at
-    `lr_scale` times the run's learning rate."""
+    `lr_scale` times the run's learning rate. `scenes`: the episodes' scenes (built-in indices,
+    placed user meshes) instead of the dataset's (see `dagger_scenes`)."""
 
     iterations: int = 2
     episodes: int = 40  # training-stream episodes per iteration
@@ -49,6 +53,7 @@ class DaggerConfig:
     workers: int = 1
     seed: int = 0  # the dataset's seed: the streams are the harness's
     threads: int | None = None  # torch threads of the fine-tuning
+    scenes: tuple[SceneSpec, ...] | None = None
 
     def __post_init__(self) -> None:
         for name in ("iterations", "episodes", "val_episodes", "epochs", "workers"):
@@ -59,6 +64,8 @@ class DaggerConfig:
             raise ValueError(f"beta0: must be in [0, 1], got {self.beta0!r}")
         if not self.lr_scale > 0:
             raise ValueError(f"lr_scale: must be > 0, got {self.lr_scale!r}")
+        if self.scenes is not None and not self.scenes:
+            raise ValueError("scenes: at least one scene, or None for the dataset's")
 
     def beta(self, iteration: int) -> float:
         return float(self.beta0**iteration)
@@ -177,6 +184,30 @@ def merge_parts(parts: Sequence[Path], out: Path, root_attrs: dict[str, Any]) ->
 # --- the loop -----------------------------------------------------------------------------
 
 
+def dagger_scenes(
+    dataset_scenes: Sequence[Any], run_scenes: Sequence[str] | None,
+    override: Sequence[Any] | None = None,
+) -> tuple[tuple[Any, ...], list[str] | None]:
+    """(the scenes the episodes cycle, the scene filter of the fine-tuning).
+
+    Episodes: `override` when given, else the dataset's scenes less those the initial run was
+    not trained on (`run_scenes`, its names; a held-out scene stays held out). Fine-tuning keeps
+    the run's filter (None: every scene), widened by the episodes' scenes."""
+    from sim_harness.scenes import scene_name
+
+    if override:
+        episodes = tuple(override)
+    else:
+        episodes = tuple(s for s in dataset_scenes
+                         if run_scenes is None or scene_name(s) in run_scenes)
+    if not episodes:
+        raise ValueError(f"the run was trained on scenes {list(run_scenes or [])}, none of the "
+                         f"dataset's {[scene_name(s) for s in dataset_scenes]}; pass --scenes")
+    if run_scenes is None:
+        return episodes, None
+    return episodes, sorted(set(run_scenes) | {scene_name(s) for s in episodes})
+
+
 def _map(jobs: list[dict[str, Any]], workers: int, desc: str, progress: bool):
     """Run rollout jobs in `workers` spawned processes (pybullet and torch keep their state
     per process), in order, with a progress bar."""
@@ -240,13 +271,19 @@ def run_dagger(
     gen_json = json.dumps(attrs["generator_config"])
     keep = {k: v for k, v in attrs.items() if isinstance(v, int | float | str)}
     state = _read_state(out)
-    want = {"data": str(data), "init_run": str(init_run), "config": dataclasses.asdict(cfg)}
+    want = json.loads(json.dumps(
+        {"data": str(data), "init_run": str(init_run), "config": dataclasses.asdict(cfg)}))
+    if "config" in state:  # a state written before `scenes` existed
+        state["config"] = {"scenes": None, **state["config"]}
     if state and {k: state.get(k) for k in want} != want:
         raise ValueError(f"{out} holds a DAgger run with other arguments ({out / STATE_FILE}); "
                          "use another --out")
     state = {**want, "iterations": state.get("iterations", [])}
     done_iters = {it["iteration"]: it for it in state["iterations"]}
-    base = ExperimentConfig.from_dict(read_state(resolve(init_run, "best"))["config"])
+    init_state = read_state(resolve(init_run, "best"))
+    base = ExperimentConfig.from_dict(init_state["config"])
+    gen_json, train_scenes = _episode_setup(gen_json, init_state["dataset"].get("scenes"),
+                                            cfg.scenes)
 
     def validate(run: Path, iteration: int) -> dict[str, Any]:
         path = out / f"iter_{iteration}" / "score.json"
@@ -302,7 +339,7 @@ def run_dagger(
                                        lr=base.train.lr * cfg.lr_scale)
         resume = (run_dir / "checkpoints" / "last.json").is_file()
         train(data, run_dir, ft, resume=resume, progress=progress, add_train=list(aggregated),
-              init_from=None if resume else current, threads=cfg.threads)
+              init_from=None if resume else current, threads=cfg.threads, scenes=train_scenes)
         s = validate(run_dir, i)
         done_iters[i] = {"iteration": i, "beta": beta, "states": states, "data": str(it_data),
                          "run": str(run_dir), "score": s}
@@ -318,6 +355,23 @@ def run_dagger(
     _write_state(out, state)
     plot_iterations(state["iterations"], out / "success.png")
     return state
+
+
+def _episode_setup(gen_json: str, run_scenes: list[str] | None,
+                   override: Sequence[Any] | None) -> tuple[str, list[str] | None]:
+    """The episodes' generator config (JSON) and the fine-tuning's scene filter; each user
+    mesh is built here once, so a moved or changed file fails in one line before any work."""
+    from sim_harness.collect import GeneratorConfig
+    from sim_harness.scenes import UserMeshConfig, user_scene
+
+    gen = GeneratorConfig.from_json(gen_json)
+    episodes, train_scenes = dagger_scenes(gen.scenes, run_scenes, override)
+    for s in episodes:
+        if isinstance(s, UserMeshConfig):
+            user_scene(s)
+    if episodes != gen.scenes:
+        gen_json = dataclasses.replace(gen, scenes=episodes).to_json()
+    return gen_json, train_scenes
 
 
 def plot_iterations(iterations: Sequence[dict[str, Any]], target: Path) -> None:

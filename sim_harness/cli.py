@@ -9,54 +9,12 @@ from __future__ import annotations
 import argparse
 
 
-def _floats3(text: str) -> tuple[float, float, float]:
-    parts = [float(x) for x in text.split(",")]
-    if len(parts) != 3:
-        raise argparse.ArgumentTypeError(f"expected three comma-separated numbers, got {text!r}")
-    return (parts[0], parts[1], parts[2])
-
-
 def add_scene_arguments(p: argparse.ArgumentParser) -> None:
-    """--scene / --mesh and the user-mesh placement flags (shared with other commands)."""
+    """--scene / --mesh, the user-mesh placement flags and --cache-dir."""
+    from sim_harness.scene_args import add_mesh_arguments
+
     p.add_argument("--scene", type=int, default=0, help="built-in scene index 0-4 (default 0)")
-    p.add_argument(
-        "--mesh",
-        default=None,
-        help="a mesh file (OBJ/PLY/GLB/STL) to use instead of a built-in scene",
-    )
-    p.add_argument(
-        "--scale",
-        type=float,
-        default=1.0,
-        help="--mesh: multiply the file's units by this (0.001 for millimetres)",
-    )
-    p.add_argument(
-        "--fit-size",
-        type=float,
-        default=None,
-        metavar="M",
-        help="--mesh: scale so the larger x-y extent is M metres (overrides --scale)",
-    )
-    p.add_argument(
-        "--rotate-deg",
-        type=_floats3,
-        default=(0.0, 0.0, 0.0),
-        metavar="RX,RY,RZ",
-        help="--mesh: rotations about x, y, z [deg] so the surface faces +z",
-    )
-    p.add_argument(
-        "--offset",
-        type=_floats3,
-        default=(0.0, 0.0, 0.0),
-        metavar="DX,DY,DZ",
-        help="--mesh: translation [m] after centring",
-    )
-    p.add_argument(
-        "--max-faces",
-        type=int,
-        default=200_000,
-        help="--mesh: simplify larger meshes to this many faces",
-    )
+    add_mesh_arguments(p)
     p.add_argument(
         "--cache-dir",
         default="runs/scenes",
@@ -66,18 +24,12 @@ def add_scene_arguments(p: argparse.ArgumentParser) -> None:
 
 def scene_from_args(args: argparse.Namespace):
     """The Scene selected by add_scene_arguments' flags."""
-    from sim_harness.scenes import UserMeshConfig, builtin_scene, user_scene
+    from sim_harness.scene_args import mesh_scenes_from_args
+    from sim_harness.scenes import builtin_scene, user_scene
 
-    if args.mesh:
-        cfg = UserMeshConfig(
-            path=args.mesh,
-            scale=args.scale,
-            fit_size_m=args.fit_size,
-            rotate_deg=args.rotate_deg,
-            offset_m=args.offset,
-            max_faces=args.max_faces,
-        )
-        return user_scene(cfg, args.cache_dir)
+    meshes = mesh_scenes_from_args(args, args.cache_dir)
+    if meshes:
+        return user_scene(meshes[0], args.cache_dir)
     return builtin_scene(args.scene, args.cache_dir)
 
 

@@ -33,6 +33,7 @@ from sim_harness.planner import (
     path_length,
     sample_target_area,
 )
+from sim_harness.scenes import SceneSpec, scene_from_json, scene_to_json
 
 
 @dataclasses.dataclass(frozen=True)
@@ -63,10 +64,11 @@ class AppearanceRule:
 @dataclasses.dataclass(frozen=True)
 class GeneratorConfig:
     """Everything that decides a dataset. Defaults: the paper's 250 demonstrations from five
-    scenes at 10 Hz, 128 x 128 images, N = 10."""
+    scenes at 10 Hz, 128 x 128 images, N = 10. Demonstration i is made on scenes[i % len]: a
+    built-in index or a placed user mesh (`UserMeshConfig`, stored in full in the JSON)."""
 
     n_demos: int = 250
-    scenes: tuple[int, ...] = (0, 1, 2, 3, 4)
+    scenes: tuple[SceneSpec, ...] = (0, 1, 2, 3, 4)
     seed: int = 0
     image_height: int = 128
     image_width: int = 128
@@ -108,7 +110,7 @@ class GeneratorConfig:
                 if key == "appearance":
                     sub = {**sub, "light_elevation_deg": tuple(sub["light_elevation_deg"])}
                 d[key] = typ(**sub)
-        d["scenes"] = tuple(d.get("scenes", (0,)))
+        d["scenes"] = tuple(scene_from_json(s) for s in d.get("scenes", (0,)))
         return cls(**d)
 
 
@@ -118,7 +120,7 @@ def root_attrs(cfg: GeneratorConfig) -> dict[str, Any]:
         "env_name": "gammapilot-sim",
         "type": "pybullet",
         "env_kwargs": {
-            "scenes": list(cfg.scenes),
+            "scenes": [scene_to_json(s) for s in cfg.scenes],
             "image_height": cfg.image_height,
             "image_width": cfg.image_width,
             "control_rate_hz": cfg.expert.control_rate_hz,
@@ -350,7 +352,7 @@ def collect_demo(index: int, cfg: GeneratorConfig, cache: dict[int, Any]) -> tup
     return demo, info
 
 
-def world_for(scene: int | str, cache: dict[Any, Any]):
+def world_for(scene: SceneSpec | str, cache: dict[Any, Any]):
     """The process's SimWorld for a scene (built once, then reused)."""
     from sim_harness.world import SimWorld
 

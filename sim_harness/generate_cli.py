@@ -14,13 +14,23 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="generate expert demonstrations into an HDF5 dataset (or: generate merge ...)",
         description="Generate the paper's expert scanning demonstrations (default: 250 from 5 "
         "scenes) into one robomimic-style HDF5 file. Resumable: rerun the same command after "
-        "a kill. `gammapilot generate merge A.h5 B.h5 ... --out X.h5` joins shards.",
+        "a kill. `gammapilot generate merge A.h5 B.h5 ... --out X.h5` joins shards. "
+        "--mesh FILE (repeatable) adds a user's own tissue mesh as a scene, placed by --scale, "
+        "--fit-size, --rotate-deg, --offset, --max-faces as in `scene show`; the dataset "
+        "records each mesh in full (path, placement, sha256).",
     )
     g.add_argument("action", nargs="?", choices=["merge"], help="merge: join shard files")
     g.add_argument("inputs", nargs="*", help="with merge: the shard files to join")
     g.add_argument("--out", default="runs/data/demos.h5", help="dataset file to write")
     g.add_argument("--n-demos", type=int, default=250, help="demonstrations (default 250)")
-    g.add_argument("--scenes", default="0,1,2,3,4", help="built-in scenes, e.g. 0,1,2,3,4")
+    g.add_argument(
+        "--scenes",
+        default=None,
+        help="built-in scenes, e.g. 0,1,2,3 (default: all five, or none when --mesh is given)",
+    )
+    from sim_harness.scene_args import add_mesh_arguments
+
+    add_mesh_arguments(g, repeat=True)
     g.add_argument("--seed", type=int, default=0, help="dataset seed (default 0)")
     g.add_argument("--workers", type=int, default=1, help="parallel processes (default 1)")
     g.add_argument("--shard", default=None, help="i/n: make only shard i of n (0-based)")
@@ -60,6 +70,7 @@ def _generate(args: argparse.Namespace) -> int:
         stats_path,
     )
     from sim_harness.planner import CoverageConfig
+    from sim_harness.scene_args import builtin_scenes, check_distinct_names, mesh_scenes_from_args
 
     out = Path(args.out)
     if args.action == "merge":
@@ -72,10 +83,15 @@ def _generate(args: argparse.Namespace) -> int:
         return 0
     if args.inputs:
         raise ValueError(f"unexpected arguments {args.inputs} (did you mean `generate merge`?)")
-    try:
-        scenes = tuple(int(s) for s in args.scenes.split(",") if s.strip())
-    except ValueError:
-        raise ValueError(f"--scenes: expected numbers such as 0,1,2, got {args.scenes!r}") from None
+    meshes = mesh_scenes_from_args(args)
+    if args.scenes is None:
+        builtins = () if meshes else GeneratorConfig().scenes
+    else:
+        builtins = builtin_scenes(args.scenes)
+    scenes = builtins + meshes
+    if not scenes:
+        raise ValueError("--scenes: no scene given (name built-in scenes or add --mesh FILE)")
+    check_distinct_names(scenes)
     base = GeneratorConfig()
     cfg = GeneratorConfig(
         n_demos=args.n_demos,

@@ -28,8 +28,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     r.add_argument(
         "--scene",
         default=None,
-        help="built-in scene index or a mesh file (default: cycle the 5 built-ins)",
+        help="built-in scene index (default: cycle the 5 built-ins); a mesh file here is "
+        "read as --mesh FILE",
     )
+    from sim_harness.scene_args import add_mesh_arguments
+
+    add_mesh_arguments(r)
     from client.zenoh_config import add_endpoint_arguments
 
     add_endpoint_arguments(
@@ -69,6 +73,19 @@ def register(sub: argparse._SubParsersAction) -> None:
     r.add_argument("--label", default="service", metavar="NAME",
                    help="the learned policy's name in telemetry and reports (default service)")
     r.set_defaults(func=_rollout)
+
+
+def episode_scenes(args: argparse.Namespace) -> tuple:
+    """The scenes the episodes cycle: --scene N, --mesh FILE with its placement flags (or a
+    path given to --scene), or () for the default built-ins."""
+    from sim_harness.scene_args import builtin_scenes, mesh_scenes_from_args
+
+    scene = args.scene
+    if scene is not None and args.mesh:
+        raise ValueError("--scene and --mesh: give one scene, not both")
+    if scene is not None and not scene.strip().isdigit():
+        args.mesh, scene = scene, None  # a mesh path, as before --mesh existed
+    return mesh_scenes_from_args(args) or builtin_scenes(scene, "--scene")
 
 
 class ModelMismatchError(ValueError):
@@ -159,9 +176,7 @@ def _rollout(args: argparse.Namespace) -> int:
     label = keys.check_chunk(args.label, "label")
     if label in ("expert", "zero"):
         raise ValueError(f"--label: {label!r} is a reference policy's name; choose another")
-    scene = None
-    if args.scene is not None:
-        scene = int(args.scene) if args.scene.isdigit() else args.scene
+    scenes = episode_scenes(args)
     connect = split_endpoints(args.connect)
     size, horizon, rate_hz = (args.image_size, args.image_size), args.horizon, args.rate_hz
     client, spec = None, None
@@ -172,6 +187,7 @@ def _rollout(args: argparse.Namespace) -> int:
     base = GeneratorConfig(seed=args.seed)
     gen = dataclasses.replace(
         base,
+        scenes=scenes or base.scenes,
         image_height=size[0],
         image_width=size[1],
         action_horizon=horizon,
@@ -220,7 +236,7 @@ def _rollout(args: argparse.Namespace) -> int:
 
                     harness.publish = publish
                     for e in range(cfg.episodes):
-                        s = harness.run_episode(policy, e, run=run, scene=scene)
+                        s = harness.run_episode(policy, e, run=run)
                         aborted += s["end_reason"].startswith("service_lost")
                         print(json.dumps({k: s[k] for k in shown}), flush=True)
             finally:

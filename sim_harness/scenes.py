@@ -63,6 +63,11 @@ class UserMeshConfig:
     [deg] applied first (to make the surface lie in the x-y plane, z up). center: put the x-y
     centre of the bounds at the origin and the lowest point at z = 0 (like the built-ins).
     offset_m: translation applied last [m]. max_faces: larger meshes are simplified to this.
+    sha256: when set, the file must still have this content (a dataset records it, so a scene
+    rebuilt later is the one its demonstrations saw).
+
+    Frozen and made of tuples, so it is hashable (one world per scene) and JSON-able
+    (`dataclasses.asdict`, back with `from_dict`): a scene of `GeneratorConfig.scenes`.
     """
 
     path: str
@@ -72,6 +77,45 @@ class UserMeshConfig:
     center: bool = True
     offset_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
     max_faces: int = 200_000
+    sha256: str | None = None
+
+    @property
+    def name(self) -> str:
+        """The scene's name (the file's stem), as demonstrations and reports carry it."""
+        return Path(self.path).stem
+
+    @classmethod
+    def from_dict(cls, d: dict) -> UserMeshConfig:
+        """The config `dataclasses.asdict` wrote (lists back to tuples)."""
+        d = dict(d)
+        for key in ("rotate_deg", "offset_m"):
+            if key in d:
+                d[key] = tuple(float(x) for x in d[key])
+        return cls(**d)
+
+
+SceneSpec = int | UserMeshConfig  # what builds a world: a built-in index or a placed user mesh
+
+
+def scene_name(spec: SceneSpec | str) -> str:
+    """The name demonstrations of this scene carry: tissue_<i>, or the mesh file's stem."""
+    if isinstance(spec, UserMeshConfig):
+        return spec.name
+    if isinstance(spec, int) or (isinstance(spec, str) and spec.isdigit()):
+        return f"tissue_{int(spec)}"
+    return Path(spec).stem
+
+
+def scene_from_json(value: int | str | dict) -> SceneSpec | str:
+    """A scene as GeneratorConfig's JSON holds it: an index, a placed mesh (dict) or a path."""
+    if isinstance(value, dict):
+        return UserMeshConfig.from_dict(value)
+    return value
+
+
+def scene_to_json(spec: SceneSpec | str) -> int | str | dict:
+    """The JSON form scene_from_json reads back."""
+    return asdict(spec) if isinstance(spec, UserMeshConfig) else spec
 
 
 UNTEXTURED_RGBA = (0.80, 0.45, 0.42, 1.0)
@@ -386,10 +430,16 @@ def user_scene(cfg: UserMeshConfig, cache_dir: str | Path = DEFAULT_CACHE) -> Sc
             f"{', '.join(USER_MESH_SUFFIXES)}"
         )
     content = path.read_bytes()
+    sha256 = hashlib.sha256(content).hexdigest()
+    if cfg.sha256 is not None and sha256 != cfg.sha256:
+        raise SceneError(
+            f"{path}: the file changed since this scene was recorded (sha256 {sha256[:12]}, "
+            f"recorded {cfg.sha256[:12]})"
+        )
     meta = {
         "kind": "user",
         "file": str(path.resolve()),
-        "sha256": hashlib.sha256(content).hexdigest(),
+        "sha256": sha256,
         "config": asdict(cfg),
         "generator_version": GENERATOR_VERSION,
     }
@@ -426,8 +476,8 @@ def user_scene(cfg: UserMeshConfig, cache_dir: str | Path = DEFAULT_CACHE) -> Sc
     if not MIN_EXTENT_M <= size <= MAX_EXTENT_M:
         raise SceneError(
             f"{path}: mesh is {size:.4g} m across after scaling by {scale:g}; expected "
-            f"{MIN_EXTENT_M}..{MAX_EXTENT_M} m (set the scale, e.g. 0.001 for millimetres, or "
-            "fit_size_m)"
+            f"{MIN_EXTENT_M}..{MAX_EXTENT_M} m (set the scale, --scale 0.001 for millimetres, "
+            "or the size, --fit-size M)"
         )
     if cfg.center:
         lo, hi = mesh.bounds
@@ -462,9 +512,14 @@ def _simplify(mesh, max_faces: int):
 
 
 def load_scene(
-    scene: int | str, cache_dir: str | Path = DEFAULT_CACHE, user: UserMeshConfig | None = None
+    scene: SceneSpec | str,
+    cache_dir: str | Path = DEFAULT_CACHE,
+    user: UserMeshConfig | None = None,
 ) -> Scene:
-    """A built-in scene by index (int or digit string), or a user mesh by path or config."""
+    """A built-in scene by index (int or digit string), or a user mesh by config or path (a
+    bare path takes the default placement)."""
+    if isinstance(scene, UserMeshConfig):
+        user = scene
     if user is not None:
         return user_scene(user, cache_dir)
     if isinstance(scene, int) or (isinstance(scene, str) and scene.isdigit()):

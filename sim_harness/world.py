@@ -17,7 +17,7 @@ from sim_harness.camera import Camera
 from sim_harness.errors import WorldError
 from sim_harness.kinematics import Kinematics
 from sim_harness.robot import JOINT_NAMES, N_JOINTS, TIP_LINK, RobotConfig, write_urdf
-from sim_harness.scenes import DEFAULT_CACHE, Scene, load_scene
+from sim_harness.scenes import DEFAULT_CACHE, Scene, SceneSpec, load_scene
 from sim_harness.surface import SurfaceModel, polygon_mask
 
 # pybullet's rayTestBatch refuses more than 16,384 rays, and for exactly 16,384 it silently
@@ -111,11 +111,12 @@ class AxisHit:
 class SimWorld:
     """A tissue scene and the iiwa14 with the gamma probe in one pybullet DIRECT client.
 
-    scene: a Scene, a built-in index (0-4) or a mesh path. Use as a context manager, or call
-    close(). Not thread-safe; one SimWorld per process or worker.
+    scene: a Scene, a built-in index (0-4), a placed user mesh (UserMeshConfig) or a mesh path
+    (default placement). Use as a context manager, or call close(). Not thread-safe; one
+    SimWorld per process or worker.
     """
 
-    def __init__(self, scene: Scene | int | str = 0, config: WorldConfig | None = None):
+    def __init__(self, scene: Scene | SceneSpec | str = 0, config: WorldConfig | None = None):
         import pybullet as p
 
         self.config = config or WorldConfig()

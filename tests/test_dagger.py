@@ -9,7 +9,7 @@ import h5py
 import numpy as np
 import pytest
 
-from dagger.loop import DaggerConfig, run_dagger
+from dagger.loop import DaggerConfig, dagger_scenes, run_dagger
 from sim_harness.collect import GeneratorConfig
 from sim_harness.generate import generate
 from training.configuration_gamma import preset
@@ -105,3 +105,18 @@ def test_other_arguments_in_the_same_folder_are_refused(trained):
     with pytest.raises(ValueError, match="other arguments"):
         run_dagger(trained["data"], trained["tmp"] / "run", trained["tmp"] / "out", other,
                    progress=False)
+
+
+def test_episodes_keep_a_held_out_scene_held_out_and_fine_tuning_keeps_the_filter():
+    from sim_harness.scenes import UserMeshConfig
+
+    liver = UserMeshConfig(path="/data/liver.ply", scale=0.001)
+    assert dagger_scenes((0, 1, 2), None) == ((0, 1, 2), None)
+    # a run trained with train --exclude-scenes 2: no episode on scene 2, nor its demos
+    assert dagger_scenes((0, 1, 2), ["tissue_0", "tissue_1"]) == ((0, 1),
+                                                                  ["tissue_0", "tissue_1"])
+    # episodes on the user's own mesh widen the filter so its states are trained on
+    assert dagger_scenes((0, 1, 2), ["tissue_0"], (liver,)) == ((liver,), ["liver", "tissue_0"])
+    with pytest.raises(ValueError, match="none of the dataset's"):
+        dagger_scenes((3,), ["tissue_0"])
+

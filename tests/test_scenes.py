@@ -12,6 +12,9 @@ from sim_harness.scenes import (
     UserMeshConfig,
     builtin_scene,
     load_scene,
+    scene_from_json,
+    scene_name,
+    scene_to_json,
     tissue_mesh,
     user_scene,
 )
@@ -178,3 +181,27 @@ def test_user_mesh_vertex_colours_become_its_base_colour(tmp_path):
     assert s.base_rgba == pytest.approx((200 / 255, 100 / 255, 50 / 255, 1.0), abs=1e-3)
     again = user_scene(cfg, tmp_path / "c")  # from the cache
     assert again.base_rgba == s.base_rgba
+
+
+
+def test_a_placed_mesh_goes_through_json_and_is_named_after_its_file():
+    import json
+
+    cfg = UserMeshConfig(path="/data/liver.ply", scale=0.001, rotate_deg=(90.0, 0.0, 0.0))
+    back = scene_from_json(json.loads(json.dumps(scene_to_json(cfg))))
+    assert back == cfg and hash(back) == hash(cfg) and isinstance(back.rotate_deg, tuple)
+    assert scene_from_json(3) == 3 and scene_to_json(3) == 3
+    assert [scene_name(s) for s in (cfg, 3, "2")] == ["liver", "tissue_3", "tissue_2"]
+
+
+def test_a_recorded_mesh_that_changed_since_is_refused(tmp_path):
+    import hashlib
+
+    path = tmp_path / "bowl.stl"
+    _bowl(2).export(path)
+    sha = hashlib.sha256(path.read_bytes()).hexdigest()
+    cfg = UserMeshConfig(path=str(path), scale=0.001, sha256=sha)
+    assert user_scene(cfg, tmp_path / "c").name == "bowl"
+    _bowl(3).export(path)
+    with pytest.raises(SceneError, match="changed since"):
+        user_scene(cfg, tmp_path / "c")
