@@ -4,7 +4,7 @@ Exports each config's network (random weights: latency does not depend on their 
 temporary ONNX file with the production exporter, then times the full wire interface (uint8
 image in, delta out) on the same observation. Prints a table.
 
-    .venv/bin/python benchmarks/bench_policy_latency.py [--configs tiny cpu paper --runs 50]
+    .venv/bin/python benchmarks/bench_policy_latency.py [--configs tiny cpu memory paper]
 """
 
 from __future__ import annotations
@@ -21,7 +21,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import torch
 
 from contract.spec import PolicySpec
-from export.onnx_export import example_inputs, export_model, ort_session
+from export.onnx_export import example_inputs, export_model, ort_session, served_spec
 from training.configuration_gamma import preset
 from training.modeling_gamma import GammaPolicy, ObservationPolicy, count_parameters
 
@@ -40,7 +40,7 @@ def timed(fn, runs: int) -> tuple[float, float]:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
-    ap.add_argument("--configs", nargs="+", default=["tiny", "cpu", "paper"])
+    ap.add_argument("--configs", nargs="+", default=["tiny", "cpu", "memory", "paper"])
     ap.add_argument("--runs", type=int, default=50)
     ap.add_argument("--image", type=int, default=128, help="camera image size (spec) [px]")
     ap.add_argument("--threads", type=int, default=2)
@@ -51,13 +51,12 @@ def main() -> None:
         for name in a.configs:
             cfg = preset(name)
             model = GammaPolicy(cfg.policy).eval()
-            spec = PolicySpec(height=a.image, width=a.image)
+            spec = served_spec(model, PolicySpec(height=a.image, width=a.image))
             path = Path(tmp) / f"{name}.onnx"
             export_model(model, spec, path, {"gammapilot.spec": spec.to_json()})
             args = example_inputs(spec, batch=1)
             wrapper = ObservationPolicy(model).eval()
-            feeds = dict(zip(("rgb", "depth", "mask", "pose"), (t.numpy() for t in args),
-                             strict=True))
+            feeds = dict(zip(spec.obs_keys, (t.numpy() for t in args), strict=True))
             sess = ort_session(path, threads=a.threads)
 
             def eager(wrapper=wrapper, args=args):

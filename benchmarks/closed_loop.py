@@ -50,7 +50,7 @@ def parse_model(text: str) -> tuple[str, Path, str]:
 
 
 def run_one(label: str, model: Path, rule: str, episodes: int, refs: bool, out: Path,
-            seed: int) -> list[dict]:
+            seed: int, scene: str | None = None) -> list[dict]:
     """Serve one model, roll it out, collect its report; returns the report's policy rows."""
     port = free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
@@ -70,6 +70,7 @@ def run_one(label: str, model: Path, rule: str, episodes: int, refs: bool, out: 
         args = ["rollout", "--episodes", str(episodes), "--connect", endpoint, "--seed",
                 str(seed), "--wait-metrics-s", "30", "--label", label, "--stop-rule", rule,
                 "--run", "cmp", "--no-images"]
+        args += ["--scene", scene] if scene is not None else []
         subprocess.run(gammapilot(*args, *([] if refs else ["--no-references"])), cwd=ROOT,
                        check=True, env=env, stdout=subprocess.DEVNULL)
         if metrics.wait(timeout=600) != 0:
@@ -95,13 +96,15 @@ def main() -> int:
     ap.add_argument("--episodes", type=int, default=50, help="held-out episodes per policy")
     ap.add_argument("--seed", type=int, default=0, help="the dataset seed (held-out stream)")
     ap.add_argument("--out", default="runs/closed_loop", help="report folder")
+    ap.add_argument("--scene", default=None,
+                    help="only this built-in scene (default: cycle the five)")
     args = ap.parse_args()
     models = [parse_model(m) for m in args.model]
     out = Path(args.out)
     rows: list[dict] = []
     refs: list[dict] = []
     for i, (label, path, rule) in enumerate(models):
-        got = run_one(label, path, rule, args.episodes, i == 0, out, args.seed)
+        got = run_one(label, path, rule, args.episodes, i == 0, out, args.seed, args.scene)
         rows += [r for r in got if r["policy"] == label]
         if i == 0:
             refs = [r for r in got if r["policy"] in ("expert", "zero")]
