@@ -276,9 +276,17 @@ def run_dagger(
         {"data": str(data), "init_run": str(init_run), "config": dataclasses.asdict(cfg)}))
     if "config" in state:  # a state written before `scenes` existed
         state["config"] = {"scenes": None, **state["config"]}
-    if state and {k: state.get(k) for k in want} != want:
+    def same_run(a: dict[str, Any], b: dict[str, Any]) -> bool:
+        # more iterations (or other workers/threads) continue a run; anything else is another
+        free = ("iterations", "workers", "threads")
+        strip = {k: v for k, v in a["config"].items() if k not in free}
+        return {**a, "config": strip} == {**b, "config": {
+            k: v for k, v in b["config"].items() if k not in free}}
+
+    if state and not same_run({k: state.get(k) for k in want}, want):
         raise ValueError(f"{out} holds a DAgger run with other arguments ({out / STATE_FILE}); "
-                         "use another --out")
+                         "use another --out (only --iterations, --workers and --threads may "
+                         "change to continue one)")
     (out / RESULT_FILE).unlink(missing_ok=True)  # stale until this run completes
     state = {**want, "iterations": state.get("iterations", [])}
     done_iters = {it["iteration"]: it for it in state["iterations"]}
