@@ -41,6 +41,34 @@ def test_tiny_config_beats_the_trivial_baselines(learn_h5, tmp_path):
     assert res["model"]["angle_mean_deg"] < 0.6 * res["zero"]["angle_mean_deg"], res
 
 
+# One epoch on small_h5 from seed 0, as the code at commit ef3b535 (before the Trainer, the
+# ensemble wrapper and the removal of unused options) logged it on this project's machine; the
+# tolerance leaves room for another CPU's summation order only.
+BEFORE_REFACTOR = {
+    "tiny": {"train_loss": 0.283028773466746, "val_loss": 0.40409860014915466,
+             "val_dist_cm": 2.1933750808238983},
+    "ensemble of 2": {"train_loss": 0.2821519399682681, "val_loss": 0.3959133177995682,
+                      "val_dist_cm": 2.2122380137443542},
+    "memory + stop": {"train_loss": 0.5693910400072734, "val_loss": 0.6617103815078735,
+                      "val_dist_cm": 2.189061939716339, "val_stop_bce": 0.549782395362854,
+                      "val_done_acc": 0.95},
+}
+
+
+@pytest.mark.parametrize("variant", list(BEFORE_REFACTOR))
+def test_one_epoch_logs_the_same_figures_as_before_the_refactor(small_h5, tmp_path, variant):
+    cfg = tiny(1)
+    if variant == "ensemble of 2":
+        cfg.policy.ensemble_size = 2
+    if variant == "memory + stop":
+        cfg.policy.history_length, cfg.policy.history_stride = 4, 2
+        cfg.policy.stop_head = True
+    train(small_h5, tmp_path / "run", cfg, device="cpu", progress=False)
+    (row,) = [json.loads(x) for x in (tmp_path / "run/metrics.jsonl").read_text().splitlines()]
+    for k, v in BEFORE_REFACTOR[variant].items():
+        assert row[k] == pytest.approx(v, rel=1e-5), k
+
+
 def test_each_epoch_is_logged_and_checkpointed_and_best_is_kept(small_h5, tmp_path):
     run = tmp_path / "run"
     train(small_h5, run, tiny(3), device="cpu", progress=False)
