@@ -14,7 +14,6 @@ from training.dataset import (
     augment_batch,
     camera_intrinsics,
     fit_normalization,
-    mirror_batch,
     read_split,
     read_wire_samples,
     spec_from_file,
@@ -110,33 +109,3 @@ def test_camera_intrinsics_are_the_one_k_every_demo_shares(small_h5, tmp_path):
         f["data/demo_3/camera/K"][0, 0] = 40.0
     with pytest.raises(DatasetFormatError, match="demo_3 has camera K"):
         camera_intrinsics(other)
-
-
-def test_mirroring_reflects_image_pose_and_label_and_undoes_itself(small_h5):
-    data = read_split(small_h5, "train", 10, (32, 32))
-    b = data.batch(torch.arange(0, 40, 4))
-    sel = torch.tensor([True, False] * 5)
-    m = mirror_batch(b, sel)
-    torch.testing.assert_close(m["image"][0], b["image"][0].flip(-1))
-    torch.testing.assert_close(m["image"][1], b["image"][1])
-    torch.testing.assert_close(m["pose"][0, [0, 5, 6]], -b["pose"][0, [0, 5, 6]])
-    torch.testing.assert_close(m["pose"][0, [1, 2, 3, 4]], b["pose"][0, [1, 2, 3, 4]])
-    torch.testing.assert_close(m["action"][0, [0, 5, 6]], -b["action"][0, [0, 5, 6]])
-    assert m["mirrored"].tolist() == [1.0, 0.0] * 5
-    # the reflected rotation is a rotation: R' = M R M (M = diag(-1, 1, 1))
-    from contract.pose import quat_to_matrix
-
-    R = quat_to_matrix(b["pose"][0, 3:].double().numpy())
-    Rm = quat_to_matrix(m["pose"][0, 3:].double().numpy())
-    M = np.diag([-1.0, 1.0, 1.0])
-    np.testing.assert_allclose(Rm, M @ R @ M, atol=1e-6)
-    twice = mirror_batch(m, sel)
-    for k in ("image", "pose", "action"):
-        torch.testing.assert_close(twice[k], b[k])
-    # in augmentation: about half of a batch, only with mirror=True and augmentation on
-    big = data.batch(torch.arange(120))
-    g = torch.Generator().manual_seed(0)
-    on = augment_batch(big, AugmentConfig(), g, mirror=True)
-    assert 40 < int(on["mirrored"].sum()) < 80
-    assert "mirrored" not in augment_batch(big, AugmentConfig(), g)
-    assert "mirrored" not in augment_batch(big, AugmentConfig(enabled=False), g, mirror=True)

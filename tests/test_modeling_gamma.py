@@ -11,7 +11,6 @@ from training.configuration_gamma import GammaPolicyConfig, preset
 from training.modeling_gamma import (
     GammaPolicy,
     ObservationPolicy,
-    check_mirror_camera,
     prepare_image,
 )
 
@@ -271,40 +270,6 @@ def test_a_crop_can_read_a_finer_image_than_the_network_input():
         GammaPolicyConfig(probe_crop_m=0.04, crop_source_height=32)
 
 
-def test_the_context_window_sees_the_target_area_beyond_the_probe_crop():
-    """A fine 4 cm crop is blind to a mask edge 5 cm from the probe; the 20 cm context window
-    is not, and it makes the prediction depend on it."""
-    torch.manual_seed(0)
-    base = dict(input_height=32, input_width=32, probe_crop_m=0.04, image_inputs=("mask",),
-                encoder_width_mult=0.125, encoder_depth_mult=0.34)
-    K = np.array([[40.0, 0, 15.5], [0, 40.0, 15.5], [0, 0, 1]])
-    pose = torch.tensor([[0.0, 0.0, 0.17, 1.0, 0.0, 0.0, 0.0]] * 2)  # axis point at (0, 0, 0.2)
-    image = torch.zeros(2, 5, 32, 32)
-    image[:, 4, 10:22, 10:22] = 1.0  # target area around the probe
-    far = image.clone()
-    far[:, 4, 2:6, 10:22] = 1.0  # more area 5 cm above it (10 px at 0.2 m): outside the crop
-    outs = {}
-    for ctx in (0.0, 0.2):
-        m = GammaPolicy(GammaPolicyConfig(**base, context_crop_m=ctx, context_size=16)).eval()
-        m.set_camera(K, (32, 32))
-        with torch.no_grad():
-            outs[ctx] = [m.forward_normalized(x, pose)[0] for x in (image, far)]
-    torch.testing.assert_close(outs[0.0][0], outs[0.0][1])
-    assert (outs[0.2][0] - outs[0.2][1]).abs().max() > 1e-4
-    m = GammaPolicy(GammaPolicyConfig(**base, context_crop_m=0.2, context_size=16))
-    assert m.context.out_features == 32 * 2 * 2  # 16 px -> 2 x 2 after three stride-2 convs
-    assert m.fuse.in_features == m.encoder.out_features + 64 + 128
-    m.set_camera(K, (32, 32))
-    wide = m.probe.crop(far[:, 4:5], pose, 0.2, (16, 16))
-    # 20 cm at 0.2 m is 40 px of the image over 16 px: the extra strip lies above the centre
-    ys, _ = np.nonzero(wide[0, 0].numpy() > 0.5)
-    assert ys.min() < 4
-    with pytest.raises(ValueError, match="context_inputs"):
-        GammaPolicyConfig(context_inputs=())
-    with pytest.raises(ValueError, match="context_crop_m"):
-        GammaPolicyConfig(context_crop_m=-0.1)
-
-
 def test_an_ensemble_predicts_its_members_mean_and_trains_each_on_its_own_loss():
     torch.manual_seed(0)
     cfg = preset("tiny").policy
@@ -336,34 +301,6 @@ def test_an_ensemble_predicts_its_members_mean_and_trains_each_on_its_own_loss()
     var = torch.stack([s[1] ** 2 for s in single]).mean(0) + ds.var(0, correction=0)
     torch.testing.assert_close(std, var.sqrt())
     assert (std >= torch.stack([s[1] for s in single]).min(0).values - 1e-9).all()
-
-
-def test_a_mirror_trained_policy_takes_the_flag_and_needs_a_centred_camera():
-    torch.manual_seed(0)
-    cfg = GammaPolicyConfig(input_height=32, input_width=32, probe_channels=True,
-                            mirror_augment=True, encoder_width_mult=0.125,
-                            encoder_depth_mult=0.34)
-    m = GammaPolicy(cfg).eval()
-    assert m.pose_encoder[0].in_features == 8  # pose + the mirrored flag
-    K = np.array([[40.0, 0, 15.5], [0, 40.0, 15.5], [0, 0, 1]])
-    m.set_camera(K, (32, 32))
-    b = batch(hw=32)
-    with torch.no_grad():
-        plain, _ = m.forward_normalized(b["image"], b["pose"])
-        zero, _ = m.forward_normalized(b["image"], b["pose"], mirrored=torch.zeros(4))
-        one, _ = m.forward_normalized(b["image"], b["pose"], mirrored=torch.ones(4))
-    torch.testing.assert_close(plain, zero)  # in use the flag is 0
-    assert (plain - one).abs().max() > 1e-5
-    # with cx in the middle, the mirrored pose's probe blobs are the mirrored image's
-    pose = torch.tensor([[0.02, -0.01, 0.15, 0.9, 0.1, 0.3, 0.2]])
-    pose[:, 3:] /= pose[:, 3:].norm()
-    flipped = pose * torch.tensor([-1.0, 1, 1, 1, 1, -1, -1])
-    torch.testing.assert_close(m.probe(flipped), m.probe(pose).flip(-1), atol=1e-5, rtol=0)
-    check_mirror_camera(K, (32, 32))
-    off = K.copy()
-    off[0, 2] = 16.0
-    with pytest.raises(ValueError, match="principal point"):
-        check_mirror_camera(off, (32, 32))
 
 
 def test_xyz_channels_are_each_pixels_point_relative_to_where_the_probe_looks_in_cm():

@@ -111,17 +111,16 @@ def test_wrong_dtype_is_rejected_by_the_graph(exported, learn_h5):
 
 
 def test_an_ensemble_with_probe_channels_exports_with_its_camera(learn_h5, tmp_path):
-    """The probe channels, xyz channels, crop and context window project with the dataset's K
-    inside the graph: the K travels in the checkpoint (every member's) and parity with PyTorch
-    (whose blobs, points, crops and ensemble mean test_modeling_gamma checks) holds for a
-    2-member ensemble trained with mirroring (its flag is a constant 0 in the graph)."""
+    """The probe channels, xyz channels and crop project with the dataset's K inside the
+    graph: the K travels in the checkpoint (every member's) and parity with PyTorch (whose
+    blobs, points, crops and ensemble mean test_modeling_gamma checks) holds for a 2-member
+    ensemble."""
     cfg = preset("tiny")
     cfg.train.epochs = 1
     cfg.policy.probe_channels = True
     cfg.policy.probe_crop_m = 0.5  # the synthetic camera looks at the probe from 0.6 m
-    cfg.policy.context_crop_m, cfg.policy.context_size = 1.0, 8  # and a wide context window
     cfg.policy.ensemble_size = 2
-    cfg.policy.xyz_channels = cfg.policy.mirror_augment = True
+    cfg.policy.xyz_channels = True
     cfg.policy.input_height = cfg.policy.input_width = 16
     train(learn_h5, tmp_path / "run", cfg, device="cpu", progress=False)
     model, _ = load_policy(tmp_path / "run")

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import shutil
@@ -101,14 +102,36 @@ def test_resume_continues_exactly_as_an_uninterrupted_run(small_h5, tmp_path):
         train(small_h5, tmp_path / "split", tiny(4), device="cpu", progress=False, resume=True)
 
 
-def test_a_run_with_an_ema_crop_jitter_and_mirroring_also_resumes_exactly(small_h5, tmp_path):
+def test_a_run_written_before_options_were_removed_still_resumes(small_h5, tmp_path):
+    """An older run's state.json lists the removed options (off) and a config_sha256 that
+    hashed them too: --resume compares this version's reading of the stored config."""
+    run = tmp_path / "run"
+    train(small_h5, run, tiny(2), device="cpu", progress=False, stop_after_epoch=1)
+
+    def make_old(epoch: int, **on) -> None:
+        path = run / f"checkpoints/epoch_{epoch:04d}/state.json"
+        state = json.loads(path.read_text())
+        state["config"]["policy"].update(
+            {"context_crop_m": 0.0, "context_size": 32, "context_inputs": ["mask"],
+             "context_channels": 32, "mirror_augment": False, "feature_dropout": 0.0, **on})
+        old_json = json.dumps(state["config"], sort_keys=True)
+        state["config_sha256"] = hashlib.sha256(old_json.encode()).hexdigest()
+        path.write_text(json.dumps(state))
+
+    make_old(1)
+    assert train(small_h5, run, tiny(2), device="cpu", progress=False, resume=True)["epoch"] == 2
+    make_old(2, mirror_augment=True)
+    with pytest.raises(CheckpointError, match="mirror_augment = True was removed"):
+        train(small_h5, run, tiny(2), device="cpu", progress=False, resume=True)
+
+
+def test_a_run_with_an_ema_and_crop_jitter_also_resumes_exactly(small_h5, tmp_path):
     def cfg():
         c = tiny(3)
         c.train.ema_decay = 0.9
         c.train.select_by = "val_dist_cm"
         c.policy.probe_channels = True
         c.policy.probe_crop_m = 0.5
-        c.policy.mirror_augment = True
         c.train.augment.crop_shift, c.train.augment.crop_scale = 0.3, 0.1
         return c
 
@@ -196,42 +219,12 @@ def test_train_flags_override_the_preset_and_bad_values_are_refused():
     from training.cli import build_config
 
     parser = gammapilot.build_parser()
-    args = parser.parse_args(["train", "d.h5", "--config", "cpu", "--context-crop-cm", "16",
-                              "--ensemble", "3", "--probe-crop-cm", "10", "--epochs", "2"])
+    args = parser.parse_args(["train", "d.h5", "--config", "cpu", "--ensemble", "3",
+                              "--probe-crop-cm", "10", "--epochs", "2"])
     cfg = build_config(args)
-    assert cfg.policy.context_crop_m == pytest.approx(0.16)
     assert cfg.policy.probe_crop_m == pytest.approx(0.10)
     assert cfg.policy.ensemble_size == 3 and cfg.train.epochs == 2
     for bad, match in ((["--ensemble", "0"], "--ensemble"),
-                       (["--context-crop-cm", "-1"], "--context-crop-cm")):
+                       (["--probe-crop-cm", "-1"], "--probe-crop-cm")):
         with pytest.raises(ValueError, match=match):
             build_config(parser.parse_args(["train", "d.h5", *bad]))
-
-
-def test_a_stored_config_with_an_unknown_option_is_refused_by_name():
-    from training.configuration_gamma import ExperimentConfig
-
-    d = preset("cpu").to_dict()
-    assert ExperimentConfig.from_dict(d) == preset("cpu")
-    d["policy"]["warp_drive"] = 1
-    with pytest.raises(ValueError, match=r"policy: unknown option.*warp_drive"):
-        ExperimentConfig.from_dict(d)
-    d = preset("cpu").to_dict()
-    d["train"]["augment"]["sparkle"] = 0.5
-    with pytest.raises(ValueError, match=r"train\.augment: unknown option.*sparkle"):
-        ExperimentConfig.from_dict(d)
-
-
-def test_mirror_augment_refuses_a_camera_whose_principal_point_is_off_centre(small_h5, tmp_path):
-    import h5py
-
-    other = tmp_path / "off_centre.h5"
-    shutil.copy(small_h5, other)
-    with h5py.File(other, "r+") as f:
-        for name in f["data"]:
-            f[f"data/{name}/camera/K"][0, 2] = 16.0  # 32 px images: the centre is 15.5
-    cfg = tiny(1)
-    cfg.policy.mirror_augment = True
-    with pytest.raises(ValueError, match="principal point"):
-        train(other, tmp_path / "run", cfg, device="cpu", progress=False)
-    assert not (tmp_path / "run" / "checkpoints").exists()

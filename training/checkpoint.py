@@ -122,11 +122,20 @@ def read_state(ck: Path) -> dict[str, Any]:
         raise CheckpointError(f"{ck}: unreadable {STATE_FILE} ({e})") from e
 
 
+def stored_config(state: dict[str, Any], ck: Path) -> ExperimentConfig:
+    """The config of a checkpoint's state.json as this version reads it (options it removed
+    dropped while off, see ExperimentConfig.from_dict); CheckpointError when it cannot."""
+    try:
+        return ExperimentConfig.from_dict(state["config"])
+    except (KeyError, TypeError, ValueError) as e:
+        raise CheckpointError(f"{ck}: this version cannot use its config: {e}") from e
+
+
 def load_policy(path: str | Path, which: str = "best") -> tuple[GammaPolicy, dict[str, Any]]:
     """Rebuild the policy from a checkpoint (eval mode, CPU); returns (model, state.json)."""
     ck = resolve(path, which)
     state = read_state(ck)
-    cfg = ExperimentConfig.from_dict(state["config"])
+    cfg = stored_config(state, ck)
     model = GammaPolicy(cfg.policy)
     model.load_state_dict(load_file(str(ck / MODEL_FILE)), strict=True)
     model.eval()

@@ -31,9 +31,6 @@ def register(sub: argparse._SubParsersAction) -> None:
     t.add_argument("--probe-crop-cm", type=float, metavar="CM",
                    help="the encoder sees a window CM wide centred where the probe axis meets "
                    "the tissue (0: the whole image; default: the preset's)")
-    t.add_argument("--context-crop-cm", type=float, metavar="CM",
-                   help="also show a coarse window CM wide of the target mask around the "
-                   "probe, so the policy sees the whole area (0: none; default: the preset's)")
     t.add_argument("--ensemble", type=int, metavar="M",
                    help="train M independently initialised networks and predict their mean "
                    "(one ONNX graph; M times the training time; default: the preset's)")
@@ -98,10 +95,6 @@ def build_config(args: argparse.Namespace):  # -> ExperimentConfig
         if args.probe_crop_cm < 0:
             raise ValueError(f"--probe-crop-cm: must be >= 0, got {args.probe_crop_cm}")
         cfg.policy.probe_crop_m = args.probe_crop_cm / 100
-    if args.context_crop_cm is not None:
-        if args.context_crop_cm < 0:
-            raise ValueError(f"--context-crop-cm: must be >= 0, got {args.context_crop_cm}")
-        cfg.policy.context_crop_m = args.context_crop_cm / 100
     if args.ensemble is not None:
         if args.ensemble < 1:
             raise ValueError(f"--ensemble: must be >= 1, got {args.ensemble}")

@@ -63,27 +63,11 @@ class GammaPolicyConfig:
     # camera's K) minus the point where the probe looks, in cm, camera frame; 0 where the depth
     # has no return. The surface ahead and the target area's extent, in the units of the label.
     xyz_channels: bool = False
-    feature_dropout: float = 0.0  # dropout on the fused image + pose feature (training only)
     encoder_pool: str = "avg"  # avg (torchvision's) | flatten (keeps where features are)
-    # > 0: a second, wide and coarse window this wide [m], centred like the probe crop, of the
-    # `context_inputs` channels at context_size x context_size px, through a small CNN whose
-    # flattened map joins the fused feature: the whole target area around the probe, so the
-    # policy can tell which raster line it is on (the fine crop shows only the probe's
-    # neighbourhood). Projects with the camera's K, like the probe crop.
-    context_crop_m: float = 0.0
-    context_size: int = 32
-    context_inputs: tuple[str, ...] = ("mask",)
-    context_channels: int = 32
     # > 1: that many independently initialised networks, each trained on its own loss; the
     # policy predicts their mean (std: the mixture's), one graph in ONNX. Averaging members
     # that memorised the training scans differently cancels part of their errors.
     ensemble_size: int = 1
-    # Training mirrors half of the samples left-right (image columns; pose and label about the
-    # camera's y-z plane, which needs a centred principal point) and tells the pose encoder
-    # through one more input, always 0 in use. The mirrored expert starts its raster going
-    # left; the flag keeps the two conventions apart while what they share (where a line
-    # ends, which line the probe is on) is learnt from twice as many target shapes.
-    mirror_augment: bool = False
     # Scan memory: the policy also sees the tip's last `history_length` poses at a stride of
     # `history_stride` ticks (contract.spec.history_indices), drawn into the image inside the
     # graph as two more encoder channels: "visited" (the max over past look points of a
@@ -101,7 +85,7 @@ class GammaPolicyConfig:
     def __post_init__(self) -> None:
         for name in ("input_height", "input_width", "action_horizon", "pose_hidden",
                      "decoder_channels", "decoder_length", "decoder_blocks", "cardinality",
-                     "context_size", "context_channels", "ensemble_size", "history_stride"):
+                     "ensemble_size", "history_stride"):
             v = getattr(self, name)
             if not isinstance(v, int) or v < 1:
                 raise ValueError(f"{name}: must be a positive integer, got {v!r}")
@@ -111,17 +95,10 @@ class GammaPolicyConfig:
                      "probe_sigma_px", "probe_reach_m", "history_sigma_m"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name}: must be > 0, got {getattr(self, name)!r}")
-        for name in ("image_inputs", "context_inputs"):
-            v = tuple(getattr(self, name))  # JSON gives a list
-            setattr(self, name, v)
-            if not v or not set(v) <= {"rgb", "depth", "mask"} or len(set(v)) != len(v):
-                raise ValueError(f"{name}: distinct names from rgb, depth, mask, got {v!r}")
-        if not self.context_crop_m >= 0:
-            raise ValueError(f"context_crop_m: must be >= 0, got {self.context_crop_m!r}")
-        if self.context_crop_m > 0 and self.context_size < 8:
-            raise ValueError(f"context_size: at least 8 px, got {self.context_size}")
-        if not 0.0 <= self.feature_dropout < 1.0:
-            raise ValueError(f"feature_dropout: in [0, 1), got {self.feature_dropout!r}")
+        self.image_inputs = tuple(self.image_inputs)  # JSON gives a list
+        v = self.image_inputs
+        if not v or not set(v) <= {"rgb", "depth", "mask"} or len(set(v)) != len(v):
+            raise ValueError(f"image_inputs: distinct names from rgb, depth, mask, got {v!r}")
         if self.encoder_pool not in ("avg", "flatten"):
             raise ValueError(f"encoder_pool: 'avg' or 'flatten', got {self.encoder_pool!r}")
         if (self.crop_source_height > 0) != (self.crop_source_width > 0) or min(
@@ -146,6 +123,12 @@ class GammaPolicyConfig:
             return self.crop_source_height, self.crop_source_width
         return self.input_height, self.input_width
 
+    @property
+    def needs_camera(self) -> bool:
+        """Whether the policy projects with the camera's K (it draws into or crops the image)."""
+        return bool(self.probe_channels or self.probe_crop_m > 0 or self.xyz_channels
+                    or self.history_length)
+
     def scaled(self, width: int) -> int:
         return max(1, round(width * self.decoder_scale))
 
@@ -169,6 +152,40 @@ class AugmentConfig:
 
 
 SELECT_BY = ("val_loss", "val_huber", "val_dist_cm")
+
+# Policy options this version removed (off in every preset; docs/training.md has the ablations
+# that found no gain), with the value that meant "off". A stored config may still carry them
+# while off (they then shaped nothing) and they are dropped; one that was on is refused.
+REMOVED_POLICY_SWITCHES: dict[str, Any] = {
+    "context_crop_m": 0.0, "mirror_augment": False, "feature_dropout": 0.0,
+}
+# ... and the settings of the removed context window, which shaped nothing while
+# context_crop_m was 0: dropped whatever their value
+REMOVED_POLICY_SETTINGS = ("context_size", "context_inputs", "context_channels")
+
+
+class RemovedOptionError(ValueError):
+    """A stored config turns on an option this version of gammapilot no longer has."""
+
+    def __init__(self, section: str, option: str, value: Any, off: Any) -> None:
+        super().__init__(
+            f"config {section}: option {option} = {value!r} was removed in this version of "
+            f"gammapilot (only its off value {off!r} can still be read; docs/training.md "
+            "says why it went)"
+        )
+        self.section, self.option, self.value, self.off = section, option, value, off
+
+
+def drop_removed_options(policy: dict[str, Any]) -> dict[str, Any]:
+    """A stored policy config without the options this version removed (REMOVED_POLICY_*);
+    RemovedOptionError for one that was on."""
+    out = dict(policy)
+    for name, off in REMOVED_POLICY_SWITCHES.items():
+        if name in out and out.pop(name) != off:
+            raise RemovedOptionError("policy", name, policy[name], off)
+    for name in REMOVED_POLICY_SETTINGS:
+        out.pop(name, None)
+    return out
 
 
 @dataclasses.dataclass
@@ -217,7 +234,9 @@ class ExperimentConfig:
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> ExperimentConfig:
         """The config a checkpoint stored; a key this version does not know (a checkpoint
-        from a newer or a development version) is refused by name."""
+        from a newer or a development version) is refused by name, options it removed are
+        dropped while off (`drop_removed_options`). The result's `sha256` is that of the same
+        config written by this version."""
 
         def build(kind: type, section: str, values: dict[str, Any]) -> Any:
             unknown = sorted(set(values) - {f.name for f in dataclasses.fields(kind)})
@@ -230,7 +249,7 @@ class ExperimentConfig:
         t["augment"] = build(AugmentConfig, "train.augment", t.get("augment", {}))
         return cls(
             name=d.get("name", "custom"),
-            policy=build(GammaPolicyConfig, "policy", d.get("policy", {})),
+            policy=build(GammaPolicyConfig, "policy", drop_removed_options(d.get("policy", {}))),
             train=build(TrainConfig, "train", t),
         )
 

@@ -302,31 +302,10 @@ def fit_normalization(train: SplitData) -> dict[str, np.ndarray]:
     return {k: stats[k].numpy().astype(np.float32) for k in NORM_KEYS}
 
 
-# pose / action components that change sign under the left-right mirror x -> -x of the camera
-# frame: x, and the quaternion's y and z (M R M with M = diag(-1, 1, 1) turns the rotation
-# axis a into (a_x, -a_y, -a_z)); layout (x, y, z, qw, qx, qy, qz)
-MIRROR_SIGNS = (-1.0, 1.0, 1.0, 1.0, 1.0, -1.0, -1.0)
-
-
-def mirror_batch(batch: dict[str, torch.Tensor], sel: torch.Tensor) -> dict[str, torch.Tensor]:
-    """Mirror the samples where `sel` [B] (bool) is set: image columns reversed, pose and action
-    reflected in the camera's y-z plane (exact when the principal point is at (W - 1) / 2);
-    adds "mirrored" [B] (1.0 where mirrored)."""
-    signs = torch.where(sel[:, None], torch.tensor(MIRROR_SIGNS), torch.ones(7))
-    img = torch.where(sel[:, None, None, None], batch["image"].flip(-1), batch["image"])
-    out = {**batch, "image": img, "pose": batch["pose"] * signs,
-           "action": batch["action"] * signs, "mirrored": sel.to(torch.float32)}
-    if "history" in batch:
-        out["history"] = batch["history"] * signs[:, None]
-    return out
-
-
 def augment_batch(
-    batch: dict[str, torch.Tensor], cfg: AugmentConfig, generator: torch.Generator,
-    mirror: bool = False,
+    batch: dict[str, torch.Tensor], cfg: AugmentConfig, generator: torch.Generator
 ) -> dict[str, torch.Tensor]:
-    """Colour jitter (brightness, contrast), depth noise and crop jitter per sample, and with
-    `mirror` (a policy with mirror_augment) a left-right mirror of half the samples; training
+    """Colour jitter (brightness, contrast), depth noise and crop jitter per sample; training
     only."""
     if not cfg.enabled:
         return batch
@@ -350,8 +329,6 @@ def augment_batch(
         # stays right
         r = torch.rand(b, 3, generator=generator) * 2.0 - 1.0
         out["crop_jitter"] = r * torch.tensor([cfg.crop_shift, cfg.crop_shift, cfg.crop_scale])
-    if mirror:
-        out = mirror_batch(out, torch.rand(b, generator=generator) < 0.5)
     return out
 
 

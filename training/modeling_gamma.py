@@ -51,17 +51,6 @@ def prepare_image(
     return F.avg_pool2d(x, kernel_size=k, stride=k) if k > 1 else x
 
 
-def check_mirror_camera(K: np.ndarray, image_hw: tuple[int, int]) -> None:
-    """Mirroring image columns is the reflection x -> -x of the camera frame only when the
-    principal point sits in the middle of the row: refuse a camera where it does not."""
-    cx, w = float(np.asarray(K)[0, 2]), image_hw[1]
-    if abs(cx - (w - 1) / 2) > 1e-6 * w:
-        raise ValueError(
-            f"mirror_augment needs the principal point in the middle of the image (cx = "
-            f"{(w - 1) / 2} for {w} px), this camera has cx = {cx}"
-        )
-
-
 class ResNeXtBlock1d(nn.Module):
     """1-D ResNeXt bottleneck: 1x1 conv, grouped 3-tap conv, 1x1 conv, residual."""
 
@@ -223,30 +212,6 @@ class ProbeChannels(nn.Module):
                              align_corners=False)
 
 
-class ContextEncoder(nn.Module):
-    """The wide context window [B, C, s, s] -> flat features: three stride-2 3x3 convolutions
-    (BN, ReLU) and a flatten, which keeps where the target area's edges lie relative to the
-    probe (the window's centre). Small on purpose: it reads a coarse binary-ish mask."""
-
-    def __init__(self, in_ch: int, size: int, channels: int) -> None:
-        super().__init__()
-        widths = (channels // 2, channels, channels)
-        layers: list[nn.Module] = []
-        c_in = in_ch
-        for c_out in widths:
-            layers += [nn.Conv2d(c_in, c_out, 3, stride=2, padding=1, bias=False),
-                       nn.BatchNorm2d(c_out), nn.ReLU(inplace=True)]
-            c_in = c_out
-        self.net = nn.Sequential(*layers)
-        side = size
-        for _ in widths:
-            side = (side + 1) // 2
-        self.out_features = channels * side * side
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return self.net(x).flatten(1)
-
-
 class GammaPolicy(nn.Module):
     """Observation (image, pose) -> Gaussian over the N-step pose delta, per pose component."""
 
@@ -255,8 +220,7 @@ class GammaPolicy(nn.Module):
         self.config = config
         c = config
         self.probe: ProbeChannels | None = None
-        if (c.probe_channels or c.probe_crop_m > 0 or c.context_crop_m > 0 or c.xyz_channels
-                or c.history_length):
+        if c.needs_camera:
             self.probe = ProbeChannels(*c.image_hw, c.probe_sigma_px, c.probe_reach_m)
         for k, n in zip(NORM_KEYS, (IMAGE_CHANNELS, IMAGE_CHANNELS, 7, 7, 7, 7), strict=True):
             init = torch.ones(n) if k.endswith("std") else torch.zeros(n)
@@ -271,13 +235,6 @@ class GammaPolicy(nn.Module):
         chans = {"rgb": [0, 1, 2], "depth": [3], "mask": [4]}
         picked = [i for name in c.image_inputs for i in chans[name]]
         self.register_buffer("image_inputs", torch.tensor(picked), persistent=False)
-        self.context: ContextEncoder | None = None
-        ctx_features = 0
-        if c.context_crop_m > 0:
-            ctx = [i for name in c.context_inputs for i in chans[name]]
-            self.register_buffer("context_inputs", torch.tensor(ctx), persistent=False)
-            self.context = ContextEncoder(len(ctx), c.context_size, c.context_channels)
-            ctx_features = self.context.out_features
         self.all_inputs = picked == list(range(IMAGE_CHANNELS))
         in_ch = (len(picked) + 2 * c.probe_channels + 2 * c.coord_channels + 3 * c.xyz_channels
                  + 2 * bool(c.history_length))
@@ -291,12 +248,11 @@ class GammaPolicy(nn.Module):
             self.register_buffer("coords", torch.stack([u, v])[None], persistent=False)
         hp = c.scaled(c.pose_hidden)
         self.pose_encoder = nn.Sequential(
-            nn.Linear(POSE_DIM + c.mirror_augment, hp), nn.ReLU(), nn.Linear(hp, hp), nn.ReLU()
+            nn.Linear(POSE_DIM, hp), nn.ReLU(), nn.Linear(hp, hp), nn.ReLU()
         )
         ch = c.scaled(c.decoder_channels)
         self.channels, self.length = ch, c.decoder_length
-        self.fuse = nn.Linear(self.encoder.out_features + hp + ctx_features,
-                              ch * c.decoder_length)
+        self.fuse = nn.Linear(self.encoder.out_features + hp, ch * c.decoder_length)
         self.decoder = nn.Sequential(
             *[ResNeXtBlock1d(ch, c.cardinality) for _ in range(c.decoder_blocks)]
         )
@@ -343,18 +299,17 @@ class GammaPolicy(nn.Module):
 
     def heads(
         self, image: torch.Tensor, pose: torch.Tensor, crop_jitter: torch.Tensor | None = None,
-        mirrored: torch.Tensor | None = None, history: torch.Tensor | None = None,
+        history: torch.Tensor | None = None,
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
         """Raw image [B, 5, h, w], pose [B, 7] and (with scan memory) history [B, L, 7] ->
         (mean, logvar) [B, 7] in normalised units and the stop logit [B] (None without a stop
-        head). crop_jitter: training augmentation of the probe crop (see ProbeChannels.crop);
-        mirrored [B]: 1 for samples the training mirrored (mirror_augment; 0 when None)."""
+        head). crop_jitter: training augmentation of the probe crop (see ProbeChannels.crop)."""
         c = self.config
         if c.history_length and (history is None or history.shape[1:] != (c.history_length, 7)):
             got = None if history is None else tuple(history.shape)
             raise ValueError(f"this policy needs history [B, {c.history_length}, 7], got {got}")
         if self.members is not None:
-            outs = [m.heads(image, pose, crop_jitter, mirrored, history) for m in self.members]
+            outs = [m.heads(image, pose, crop_jitter, history) for m in self.members]
             means = torch.stack([o[0] for o in outs])
             var = torch.stack([o[1].exp() for o in outs]).mean(0) + means.var(0, correction=0)
             done = None
@@ -363,12 +318,6 @@ class GammaPolicy(nn.Module):
                 done = torch.logit(p, eps=1e-6)
             return means.mean(0), var.log(), done
         x = (image - self.image_mean[None, :, None, None]) / self.image_std[None, :, None, None]
-        feats = []
-        if self.context is not None:
-            wide = self.probe.crop(x.index_select(1, self.context_inputs), pose,
-                                   c.context_crop_m, (c.context_size, c.context_size),
-                                   crop_jitter)
-            feats.append(self.context(wide))
         if not self.all_inputs:
             x = x.index_select(1, self.image_inputs)
         if c.probe_channels:
@@ -383,11 +332,7 @@ class GammaPolicy(nn.Module):
         if c.coord_channels:
             x = torch.cat([x, self.coords.expand(x.shape[0], -1, -1, -1)], dim=1)
         p = (pose - self.pose_mean) / self.pose_std
-        if c.mirror_augment:
-            flag = torch.zeros_like(p[:, :1]) if mirrored is None else mirrored[:, None].to(p)
-            p = torch.cat([p, flag], dim=1)
-        f = F.dropout(torch.cat([self.encoder(x), self.pose_encoder(p), *feats], dim=1),
-                      c.feature_dropout, self.training)
+        f = torch.cat([self.encoder(x), self.pose_encoder(p)], dim=1)
         z = F.relu(self.fuse(f)).view(-1, self.channels, self.length)
         z = self.decoder(z).mean(dim=2)
         t, r = self.translation_head(z), self.rotation_head(z)
@@ -399,10 +344,10 @@ class GammaPolicy(nn.Module):
 
     def forward_normalized(
         self, image: torch.Tensor, pose: torch.Tensor, crop_jitter: torch.Tensor | None = None,
-        mirrored: torch.Tensor | None = None, history: torch.Tensor | None = None,
+        history: torch.Tensor | None = None,
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """`heads` without the stop: (mean, logvar) [B, 7] in normalised units."""
-        mean, logvar, _ = self.heads(image, pose, crop_jitter, mirrored, history)
+        mean, logvar, _ = self.heads(image, pose, crop_jitter, history)
         return mean, logvar
 
     def predict_all(
@@ -436,7 +381,7 @@ class GammaPolicy(nn.Module):
             return sum(p[0] for p in parts) / len(parts), logs
         pose, action = batch["pose"], batch["action"]
         mean, logvar, done = self.heads(batch["image"], pose, batch.get("crop_jitter"),
-                                        batch.get("mirrored"), batch.get("history"))
+                                        batch.get("history"))
         target = (action - self.action_mean) / self.action_std
         c = self.config
         huber = F.huber_loss(mean, target, delta=c.huber_delta)

@@ -35,7 +35,7 @@ from training.dataset import (
     read_split,
     spec_from_file,
 )
-from training.modeling_gamma import GammaPolicy, check_mirror_camera, count_parameters
+from training.modeling_gamma import GammaPolicy, count_parameters
 from training.resnet import load_torchvision_weights
 
 METRICS_FILE = "metrics.jsonl"
@@ -168,13 +168,11 @@ def model_spec(data_path: str | Path, pc) -> PolicySpec:
     rate, the policy's horizon, memory and stop, the camera K it projects with (policies that
     draw into the image) and the expert's standoff."""
     spec = spec_from_file(data_path, pc.action_horizon)
-    needs_camera = (pc.probe_channels or pc.probe_crop_m > 0 or pc.context_crop_m > 0
-                    or pc.xyz_channels or pc.history_length)
     expert = dataset_attrs(data_path).get("generator_config", {}).get("expert", {})
     return dataclasses.replace(
         spec, history_length=pc.history_length, history_stride=pc.history_stride,
         stop_output=pc.stop_head,
-        camera_K=camera_intrinsics(data_path).tolist() if needs_camera else None,
+        camera_K=camera_intrinsics(data_path).tolist() if pc.needs_camera else None,
         standoff_m=expert.get("standoff_m"),
     )
 
@@ -247,12 +245,8 @@ def train(
         # its normalisation comes with its weights (they were fitted to each other)
         stats = {k: np.asarray(v, np.float32) for k, v in start_model.normalization().items()}
     model.set_normalization(stats)
-    if model.probe is not None or pc.mirror_augment:
-        K, wire_hw = camera_intrinsics(data_path), (spec.height, spec.width)
-        if pc.mirror_augment:  # the augmentation mirrors this camera's images
-            check_mirror_camera(K, wire_hw)
-        if model.probe is not None:
-            model.set_camera(K, wire_hw)
+    if model.probe is not None:
+        model.set_camera(camera_intrinsics(data_path), (spec.height, spec.width))
     if init_from is not None:
         model.load_state_dict(start_model.state_dict())
     if pretrained:
@@ -285,7 +279,9 @@ def train(
     if resume:
         ck = ckpt.resolve(out, "last")
         prev = ckpt.read_state(ck)
-        if prev["config_sha256"] != cfg.sha256():
+        # the stored config read as this version reads it (an old run's removed options
+        # dropped), not its stored hash, which hashed those options too
+        if ckpt.stored_config(prev, ck).sha256() != cfg.sha256():
             raise ckpt.CheckpointError(f"--resume: {ck} was trained with another config")
         ckpt.load_training_state(ck, model, opt, sched, ema)
         start_epoch, best_val = prev["epoch"] + 1, prev["best_val"]
@@ -321,7 +317,7 @@ def train(
                    disable=not (progress and info.main), leave=False, unit="batch")
         for i in bar:
             idx = mine[i * tc.batch_size : (i + 1) * tc.batch_size]
-            batch = augment_batch(train_data.batch(idx), tc.augment, aug_g, pc.mirror_augment)
+            batch = augment_batch(train_data.batch(idx), tc.augment, aug_g)
             batch = {k: v.to(dev, non_blocking=True) for k, v in batch.items()}
             loss, logs = net(batch)
             opt.zero_grad(set_to_none=True)
