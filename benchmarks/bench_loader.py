@@ -14,7 +14,7 @@ from _synthetic import median_train_step_s, synthetic_file
 
 from training.configuration_gamma import preset
 from training.dataset import augment_batch, fit_normalization, read_split
-from training.modeling_gamma import GammaPolicy
+from training.modeling_gamma import build_policy
 
 
 def main() -> None:
@@ -43,7 +43,7 @@ def main() -> None:
         augment_batch(data.batch(perm[s : s + bs]), cfg.train.augment, g)
         n_batches += 1
     t_batches = time.perf_counter() - t0
-    model = GammaPolicy(cfg.policy)
+    model = build_policy(cfg.policy)
     model.set_normalization(fit_normalization(data))
     b = augment_batch(data.batch(perm[:bs]), cfg.train.augment, g)
     t_step = median_train_step_s(model, b, a.train_steps)

@@ -23,7 +23,7 @@ import torch
 from contract.spec import PolicySpec
 from export.onnx_export import example_inputs, export_model, ort_session
 from training.configuration_gamma import preset
-from training.modeling_gamma import GammaPolicy, ObservationPolicy, count_parameters
+from training.modeling_gamma import ObservationPolicy, build_policy, count_parameters
 
 
 def timed(fn, runs: int) -> tuple[float, float]:
@@ -50,7 +50,7 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         for name in a.configs:
             cfg = preset(name)
-            model = GammaPolicy(cfg.policy).eval()
+            model = build_policy(cfg.policy).eval()
             spec = PolicySpec(height=a.image, width=a.image)
             path = Path(tmp) / f"{name}.onnx"
             export_model(model, spec, path, {"gammapilot.spec": spec.to_json()})

@@ -20,7 +20,7 @@ from _synthetic import median_train_step_s, synthetic_file
 
 from training.configuration_gamma import preset
 from training.dataset import fit_normalization, read_split
-from training.modeling_gamma import GammaPolicy, count_parameters
+from training.modeling_gamma import build_policy, count_parameters
 from training.train import train
 
 
@@ -43,7 +43,7 @@ def main() -> None:
         pc = cfg.policy
         hw = pc.image_hw
         data = read_split(path, "train", pc.action_horizon, hw, max_demos=12)
-        model = GammaPolicy(pc)
+        model = build_policy(pc)
         model.set_normalization(fit_normalization(data))
         bs = cfg.train.batch_size
         b = data.batch(torch.arange(min(bs, len(data))))

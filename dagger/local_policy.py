@@ -13,7 +13,7 @@ import torch
 from client.scan_policy import Guess, ScanPolicy, ScanPolicyConfig
 from contract.spec import PolicySpec
 from training.checkpoint import load_policy
-from training.modeling_gamma import GammaPolicy, ObservationPolicy
+from training.modeling_gamma import ObservationPolicy, Policy
 
 
 class TorchPolicy(ScanPolicy):
@@ -21,7 +21,7 @@ class TorchPolicy(ScanPolicy):
 
     name = "learner"
 
-    def __init__(self, model: GammaPolicy, spec: PolicySpec,
+    def __init__(self, model: Policy, spec: PolicySpec,
                  config: ScanPolicyConfig | None = None):
         super().__init__(spec, config)
         self.model = model.eval()

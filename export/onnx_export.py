@@ -27,7 +27,7 @@ from contract.atomic import atomic_path
 from contract.pose import POSE_LAYOUT
 from contract.spec import PolicySpec
 from training.checkpoint import MODEL_FILE, load_policy
-from training.modeling_gamma import GammaPolicy, ObservationPolicy
+from training.modeling_gamma import ObservationPolicy, Policy
 
 OPSET = 18
 PARITY_TOL_M = 1e-4
@@ -63,7 +63,7 @@ def example_inputs(spec: PolicySpec, batch: int = 2, seed: int = 0) -> tuple[tor
     return tuple(out)
 
 
-def served_spec(model: GammaPolicy, spec: PolicySpec) -> PolicySpec:
+def served_spec(model: Policy, spec: PolicySpec) -> PolicySpec:
     """The checkpoint's spec completed from the policy itself: memory, stop and the camera K
     its probe channels project with (checkpoints from before these fields lack them)."""
     c = model.config
@@ -75,7 +75,7 @@ def served_spec(model: GammaPolicy, spec: PolicySpec) -> PolicySpec:
 
 
 def export_model(
-    model: GammaPolicy, spec: PolicySpec, target: str | Path, metadata: dict[str, str]
+    model: Policy, spec: PolicySpec, target: str | Path, metadata: dict[str, str]
 ) -> onnx.ModelProto:
     """Export the wire-interface graph of `model` to `target` (atomically); returns the proto."""
     wrapper = ObservationPolicy(model).eval()
@@ -115,16 +115,16 @@ def ort_session(path: str | Path, threads: int = 2):
     return ort.InferenceSession(str(path), so, providers=["CPUExecutionProvider"])
 
 
-def _obs_keys(model: GammaPolicy) -> tuple[str, ...]:
+def _obs_keys(model: Policy) -> tuple[str, ...]:
     return ("rgb", "depth", "mask", "pose") + (("history",) if model.config.history_length else ())
 
 
-def _out_keys(model: GammaPolicy) -> tuple[str, ...]:
+def _out_keys(model: Policy) -> tuple[str, ...]:
     return ("delta", "std") + (("done",) if model.config.stop_head else ())
 
 
 @torch.no_grad()
-def torch_predict(model: GammaPolicy, obs: dict[str, np.ndarray]) -> tuple[np.ndarray, ...]:
+def torch_predict(model: Policy, obs: dict[str, np.ndarray]) -> tuple[np.ndarray, ...]:
     """PyTorch reference on a wire observation batch (same preprocessing as the graph):
     delta, std (and done with a stop head)."""
     wrapper = ObservationPolicy(model).eval()
@@ -132,7 +132,7 @@ def torch_predict(model: GammaPolicy, obs: dict[str, np.ndarray]) -> tuple[np.nd
     return tuple(o.numpy() for o in outs)
 
 
-def parity(session: Any, model: GammaPolicy, obs: dict[str, np.ndarray]) -> dict[str, float]:
+def parity(session: Any, model: Policy, obs: dict[str, np.ndarray]) -> dict[str, float]:
     """Max abs differences onnxruntime vs PyTorch on delta [m], std (and done)."""
     ort_out = session.run(list(_out_keys(model)), {k: obs[k] for k in _obs_keys(model)})
     pt_out = torch_predict(model, obs)

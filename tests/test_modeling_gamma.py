@@ -9,8 +9,10 @@ import torch.nn.functional as F
 
 from training.configuration_gamma import GammaPolicyConfig, preset
 from training.modeling_gamma import (
+    GammaEnsemble,
     GammaPolicy,
     ObservationPolicy,
+    build_policy,
     prepare_image,
 )
 
@@ -274,8 +276,9 @@ def test_an_ensemble_predicts_its_members_mean_and_trains_each_on_its_own_loss()
     torch.manual_seed(0)
     cfg = preset("tiny").policy
     cfg.ensemble_size = 3
-    m = GammaPolicy(cfg)
-    assert len(m.members) == 3 and len(m.encoders()) == 3
+    m = build_policy(cfg)
+    assert isinstance(m, GammaEnsemble) and len(m.members) == 3 and len(m.encoders()) == 3
+    assert all(type(mem) is GammaPolicy and mem.config.ensemble_size == 1 for mem in m.members)
     w = [mem.encoder.conv1.weight for mem in m.members]
     assert (w[0] - w[1]).abs().max() > 1e-3  # independently initialised
     stats = {"image_mean": np.full(5, 3.0), "image_std": np.full(5, 2.0),
@@ -323,3 +326,40 @@ def test_xyz_channels_are_each_pixels_point_relative_to_where_the_probe_looks_in
     assert pts[2].abs().max() < 1e-4  # the plane is at the look point's depth
     mean, _ = m.forward_normalized(torch.rand(1, 5, 32, 32) * 0.3, pose)
     assert torch.isfinite(mean).all()
+
+
+def test_build_policy_gives_one_network_or_an_ensemble_and_each_refuses_the_others_size():
+    cfg = preset("tiny").policy
+    assert type(build_policy(cfg)) is GammaPolicy
+    cfg.ensemble_size = 2
+    with pytest.raises(ValueError, match="GammaEnsemble"):
+        GammaPolicy(cfg)
+    cfg.ensemble_size = 1
+    with pytest.raises(ValueError, match="ensemble_size >= 2"):
+        GammaEnsemble(cfg)
+
+
+@pytest.mark.parametrize("members", [1, 3])
+def test_loss_and_prediction_are_forward_and_predict_all_from_one_forward(members):
+    """Validation's call: the same (loss, logs) as `forward` and the same (delta, std, done) as
+    `predict_all` (an ensemble's mixture), each member's network run once."""
+    torch.manual_seed(0)
+    cfg = preset("tiny").policy
+    cfg.ensemble_size, cfg.stop_head = members, True
+    m = build_policy(cfg).eval()
+    stats = {"image_mean": np.full(5, 3.0), "image_std": np.full(5, 2.0),
+             "pose_mean": np.zeros(7), "pose_std": np.ones(7),
+             "action_mean": np.full(7, 0.001), "action_std": np.full(7, 0.01)}
+    m.set_normalization(stats)
+    b = {**batch(), "done": torch.tensor([0.0, 1.0, 0.0, 1.0])}
+    calls = []
+    for enc in m.encoders():
+        enc.register_forward_hook(lambda *_: calls.append(1))
+    with torch.no_grad():
+        loss, logs, (delta, std, done) = m.loss_and_prediction(b)
+        assert len(calls) == members
+        want_loss, want_logs = m(b)
+        want = m.predict_all(b["image"], b["pose"])
+    assert float(loss) == float(want_loss) and logs == want_logs
+    for got, ref in zip((delta, std, done), want, strict=True):
+        torch.testing.assert_close(got, ref, rtol=0, atol=0)

@@ -151,6 +151,29 @@ def test_a_run_with_an_ema_and_crop_jitter_also_resumes_exactly(small_h5, tmp_pa
     assert best["select_by"] == "val_dist_cm" and best["val_dist_cm"] > 0
 
 
+def test_validation_runs_each_network_once_per_batch_and_scores_the_ensembles_mean(small_h5):
+    from training.dataset import fit_normalization
+    from training.modeling_gamma import build_policy
+    from training.train import DistInfo, validate
+
+    torch.manual_seed(0)
+    cfg = preset("tiny").policy
+    cfg.ensemble_size = 2
+    model = build_policy(cfg)
+    model.set_normalization(fit_normalization(read_split(small_h5, "train", 10, (32, 32))))
+    data = read_split(small_h5, "valid", 10, (32, 32))  # 40 samples: 3 batches of <= 16
+    calls = []
+    for enc in model.encoders():
+        enc.register_forward_hook(lambda *_: calls.append(1))
+    val = validate(model, data, torch.device("cpu"), DistInfo(), batch_size=16)
+    assert len(calls) == 3 * 2
+    b = data.batch(torch.arange(len(data)))
+    with torch.no_grad():
+        delta, _ = model.predict(b["image"], b["pose"])  # the members' mean
+    want_cm = 100 * float((delta[:, :3] - b["action"][:, :3]).norm(dim=1).mean())
+    assert val["val_dist_cm"] == pytest.approx(want_cm, rel=1e-5)
+
+
 def test_learning_rate_warms_up_then_follows_a_cosine():
     assert lr_factor(0, 100, 10) == pytest.approx(0.1)
     assert lr_factor(10, 100, 10) == pytest.approx(1.0)

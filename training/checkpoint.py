@@ -18,7 +18,7 @@ from safetensors.torch import load_file, save_file
 
 from contract.atomic import atomic_path, atomic_write_text
 from training.configuration_gamma import ExperimentConfig
-from training.modeling_gamma import GammaPolicy
+from training.modeling_gamma import Policy, build_policy
 
 MODEL_FILE = "model.safetensors"  # the weights to use (the EMA when the run keeps one)
 TRAIN_MODEL_FILE = "train_model.safetensors"  # the raw training weights, with an EMA only
@@ -58,11 +58,11 @@ def optimizer_from_flat(
 def save_checkpoint(
     run_dir: Path,
     epoch: int,
-    model: GammaPolicy,
+    model: Policy,
     optimizer: torch.optim.Optimizer,
     scheduler: torch.optim.lr_scheduler.LRScheduler,
     state: dict[str, Any],
-    ema: GammaPolicy | None = None,
+    ema: Policy | None = None,
 ) -> Path:
     """Write checkpoints/epoch_<epoch>/ and move last.json onto it; returns the folder. With an
     `ema`, model.safetensors holds the EMA (what evaluation and export use) and the training
@@ -131,12 +131,12 @@ def stored_config(state: dict[str, Any], ck: Path) -> ExperimentConfig:
         raise CheckpointError(f"{ck}: this version cannot use its config: {e}") from e
 
 
-def load_policy(path: str | Path, which: str = "best") -> tuple[GammaPolicy, dict[str, Any]]:
+def load_policy(path: str | Path, which: str = "best") -> tuple[Policy, dict[str, Any]]:
     """Rebuild the policy from a checkpoint (eval mode, CPU); returns (model, state.json)."""
     ck = resolve(path, which)
     state = read_state(ck)
     cfg = stored_config(state, ck)
-    model = GammaPolicy(cfg.policy)
+    model = build_policy(cfg.policy)
     model.load_state_dict(load_file(str(ck / MODEL_FILE)), strict=True)
     model.eval()
     state["checkpoint_dir"] = str(ck)
@@ -145,10 +145,10 @@ def load_policy(path: str | Path, which: str = "best") -> tuple[GammaPolicy, dic
 
 def load_training_state(
     ck: Path,
-    model: GammaPolicy,
+    model: Policy,
     optimizer: torch.optim.Optimizer,
     scheduler: torch.optim.lr_scheduler.LRScheduler,
-    ema: GammaPolicy | None = None,
+    ema: Policy | None = None,
 ) -> dict[str, Any]:
     """Restore model (and EMA), optimiser and schedule in place from a checkpoint folder for
     --resume."""

@@ -19,7 +19,7 @@ from contract.atomic import atomic_path, atomic_write_text
 from contract.pose import angle_error, distance_error
 from training.checkpoint import load_policy
 from training.dataset import SplitData, read_split
-from training.modeling_gamma import GammaPolicy
+from training.modeling_gamma import Policy
 
 # The paper's reported figures (cm, deg), for the side-by-side table.
 PAPER = {"rmse_x_cm": 1.25, "rmse_y_cm": 1.29, "rmse_z_cm": 1.24, "dist_mean_cm": 1.69,
@@ -28,7 +28,7 @@ PAPER = {"rmse_x_cm": 1.25, "rmse_y_cm": 1.29, "rmse_z_cm": 1.24, "dist_mean_cm"
 
 @torch.no_grad()
 def predict_split(
-    model: GammaPolicy, data: SplitData, device: torch.device | str = "cpu", batch_size: int = 256
+    model: Policy, data: SplitData, device: torch.device | str = "cpu", batch_size: int = 256
 ) -> tuple[np.ndarray, np.ndarray]:
     """Predicted delta and std [S, 7] (float64) for every sample of a split, in order, and the
     done probability [S] (None without a stop head)."""
@@ -59,7 +59,7 @@ def open_loop_metrics(pose: np.ndarray, pred: np.ndarray, true: np.ndarray) -> d
 
 
 def evaluate_model(
-    model: GammaPolicy, data: SplitData, device: torch.device | str = "cpu"
+    model: Policy, data: SplitData, device: torch.device | str = "cpu"
 ) -> dict[str, Any]:
     """Model, zero and training-mean baselines on one split, plus label statistics."""
     pred, std, done = predict_split(model, data, device)

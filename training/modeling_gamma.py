@@ -1,8 +1,11 @@
 """The gamma-probe policy network: ResNet-34 image encoder + pose MLP -> 1-D ResNeXt decoder.
 
 Narrow interface (as LeRobot / Diffusion Policy): `forward(batch) -> (loss, logs)` for training,
-`predict(image, pose) -> (delta [m], std)` for use. Normalisation statistics (fitted on the
-training split) live in buffers, so they travel with the weights and fold into the ONNX graph.
+`loss_and_prediction(batch)` for validation (both from one forward), `predict(image, pose) ->
+(delta [m], std)` for use. `build_policy(config)` gives one network (GammaPolicy) or an
+ensemble of them (GammaEnsemble), with the same interface. Normalisation statistics (fitted on
+the training split) live in buffers, so they travel with the weights and fold into the ONNX
+graph.
 """
 
 from __future__ import annotations
@@ -212,26 +215,120 @@ class ProbeChannels(nn.Module):
                              align_corners=False)
 
 
-class GammaPolicy(nn.Module):
-    """Observation (image, pose) -> Gaussian over the N-step pose delta, per pose component."""
+Heads = tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]  # mean, logvar, stop logit
+Prediction = tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]  # delta, std, done prob.
+
+
+class _SharedPolicy(nn.Module):
+    """What one network and an ensemble share: the config, the normalisation statistics in
+    buffers (fitted on the training split), the camera the probe channels project with, and
+    the step from normalised heads to a prediction in metres."""
 
     def __init__(self, config: GammaPolicyConfig) -> None:
         super().__init__()
         self.config = config
-        c = config
         self.probe: ProbeChannels | None = None
-        if c.needs_camera:
-            self.probe = ProbeChannels(*c.image_hw, c.probe_sigma_px, c.probe_reach_m)
+        if config.needs_camera:
+            self.probe = ProbeChannels(*config.image_hw, config.probe_sigma_px,
+                                       config.probe_reach_m)
         for k, n in zip(NORM_KEYS, (IMAGE_CHANNELS, IMAGE_CHANNELS, 7, 7, 7, 7), strict=True):
-            init = torch.ones(n) if k.endswith("std") else torch.zeros(n)
-            self.register_buffer(k, init)
-        self.members: nn.ModuleList | None = None
-        if c.ensemble_size > 1:
-            # each member is a whole single policy (its own buffers, kept equal to these by
-            # set_normalization / set_camera); this module only combines them
-            single = dataclasses.replace(c, ensemble_size=1)
-            self.members = nn.ModuleList(GammaPolicy(single) for _ in range(c.ensemble_size))
-            return
+            self.register_buffer(k, torch.ones(n) if k.endswith("std") else torch.zeros(n))
+
+    def set_normalization(self, stats: Mapping[str, np.ndarray | torch.Tensor]) -> None:
+        """Install statistics from `training.dataset.fit_normalization` (train split only)."""
+        for k in NORM_KEYS:
+            v = torch.as_tensor(np.asarray(stats[k]), dtype=torch.float32)
+            buf = getattr(self, k)
+            if v.shape != buf.shape:
+                raise ValueError(
+                    f"normalisation {k}: expected shape {tuple(buf.shape)}, got {tuple(v.shape)}"
+                )
+            if k.endswith("std") and not bool(torch.all(v > 0)):
+                raise ValueError(f"normalisation {k}: standard deviations must be > 0")
+            buf.copy_(v)
+
+    def set_camera(self, K: np.ndarray, image_hw: tuple[int, int]) -> None:
+        """The camera the probe channels project with (required when the config has them)."""
+        if self.probe is None:
+            raise ValueError("this policy's config has no probe channels or crop; it needs no "
+                             "camera")
+        self.probe.set_camera(K, image_hw)
+
+    def normalization(self) -> dict[str, list[float]]:
+        return {k: getattr(self, k).tolist() for k in NORM_KEYS}
+
+    def heads(
+        self, image: torch.Tensor, pose: torch.Tensor, crop_jitter: torch.Tensor | None = None,
+        history: torch.Tensor | None = None,
+    ) -> Heads:
+        """(mean, logvar) [B, 7] in normalised units and the stop logit [B] or None."""
+        raise NotImplementedError
+
+    def forward_normalized(
+        self, image: torch.Tensor, pose: torch.Tensor, crop_jitter: torch.Tensor | None = None,
+        history: torch.Tensor | None = None,
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """`heads` without the stop: (mean, logvar) [B, 7] in normalised units."""
+        mean, logvar, _ = self.heads(image, pose, crop_jitter, history)
+        return mean, logvar
+
+    def _prediction(
+        self, mean: torch.Tensor, logvar: torch.Tensor, done: torch.Tensor | None
+    ) -> Prediction:
+        """Normalised heads -> delta [B, 7] (metres / quaternion units, camera frame), its
+        standard deviation [B, 7] and the done probability [B] (None without a stop head)."""
+        delta = mean * self.action_std + self.action_mean
+        std = torch.exp(0.5 * logvar) * self.action_std
+        return delta, std, (torch.sigmoid(done) if done is not None else None)
+
+    def predict_all(
+        self, image: torch.Tensor, pose: torch.Tensor, history: torch.Tensor | None = None
+    ) -> Prediction:
+        """Raw image [B, 5, h, w], pose [B, 7] (and history [B, L, 7]) -> delta [B, 7] (metres
+        / quaternion units, camera frame), its standard deviation [B, 7] and the probability
+        [B] that the scan is done (None without a stop head)."""
+        return self._prediction(*self.heads(image, pose, history=history))
+
+    def predict(
+        self, image: torch.Tensor, pose: torch.Tensor, history: torch.Tensor | None = None
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """`predict_all` without the stop: delta [B, 7] and its standard deviation [B, 7]."""
+        delta, std, _ = self.predict_all(image, pose, history)
+        return delta, std
+
+    def _loss_and_heads(
+        self, batch: Mapping[str, torch.Tensor]
+    ) -> tuple[torch.Tensor, dict[str, float], Heads]:
+        """The hybrid loss, its logs and the heads they were computed from."""
+        raise NotImplementedError
+
+    def forward(
+        self, batch: Mapping[str, torch.Tensor]
+    ) -> tuple[torch.Tensor, dict[str, float]]:
+        """Training step: batch {"image", "pose", "action"} (with scan memory "history", with a
+        stop head "done" [B] in {0, 1}) -> (loss, logs of its terms)."""
+        loss, logs, _ = self._loss_and_heads(batch)
+        return loss, logs
+
+    def loss_and_prediction(
+        self, batch: Mapping[str, torch.Tensor]
+    ) -> tuple[torch.Tensor, dict[str, float], Prediction]:
+        """`forward`'s (loss, logs) and `predict_all`'s (delta, std, done) on the batch's
+        observations, from one forward (validation)."""
+        loss, logs, heads = self._loss_and_heads(batch)
+        return loss, logs, self._prediction(*heads)
+
+
+class GammaPolicy(_SharedPolicy):
+    """One network: observation (image, pose) -> Gaussian over the N-step pose delta, per pose
+    component (and with a stop head the logit of "the scan is done")."""
+
+    def __init__(self, config: GammaPolicyConfig) -> None:
+        if config.ensemble_size != 1:
+            raise ValueError(f"GammaPolicy is one network; ensemble_size {config.ensemble_size} "
+                             "is a GammaEnsemble (use build_policy)")
+        super().__init__(config)
+        c = config
         chans = {"rgb": [0, 1, 2], "depth": [3], "mask": [4]}
         picked = [i for name in c.image_inputs for i in chans[name]]
         self.register_buffer("image_inputs", torch.tensor(picked), persistent=False)
@@ -262,61 +359,17 @@ class GammaPolicy(nn.Module):
         if c.stop_head:
             self.stop_head = nn.Sequential(nn.Linear(ch, ch), nn.ReLU(), nn.Linear(ch, 1))
 
-    # --- normalisation ------------------------------------------------------------------------
-
-    def set_normalization(self, stats: Mapping[str, np.ndarray | torch.Tensor]) -> None:
-        """Install statistics from `training.dataset.fit_normalization` (train split only)."""
-        for k in NORM_KEYS:
-            v = torch.as_tensor(np.asarray(stats[k]), dtype=torch.float32)
-            buf = getattr(self, k)
-            if v.shape != buf.shape:
-                raise ValueError(
-                    f"normalisation {k}: expected shape {tuple(buf.shape)}, got {tuple(v.shape)}"
-                )
-            if k.endswith("std") and not bool(torch.all(v > 0)):
-                raise ValueError(f"normalisation {k}: standard deviations must be > 0")
-            buf.copy_(v)
-        for m in self.members or ():
-            m.set_normalization(stats)
-
-    def set_camera(self, K: np.ndarray, image_hw: tuple[int, int]) -> None:
-        """The camera the probe channels project with (required when the config has them)."""
-        if self.probe is None:
-            raise ValueError("this policy's config has no probe channels or crop; it needs no "
-                             "camera")
-        self.probe.set_camera(K, image_hw)
-        for m in self.members or ():
-            m.set_camera(K, image_hw)
-
     def encoders(self) -> list[ResNetEncoder]:
-        """The ResNet encoder of each member (one without an ensemble), for ImageNet weights."""
-        return [m.encoder for m in self.members] if self.members is not None else [self.encoder]
+        """The ResNet encoder (a list, as an ensemble's), for ImageNet weights."""
+        return [self.encoder]
 
-    def normalization(self) -> dict[str, list[float]]:
-        return {k: getattr(self, k).tolist() for k in NORM_KEYS}
-
-    # --- network ------------------------------------------------------------------------------
-
-    def heads(
-        self, image: torch.Tensor, pose: torch.Tensor, crop_jitter: torch.Tensor | None = None,
-        history: torch.Tensor | None = None,
-    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
-        """Raw image [B, 5, h, w], pose [B, 7] and (with scan memory) history [B, L, 7] ->
-        (mean, logvar) [B, 7] in normalised units and the stop logit [B] (None without a stop
-        head). crop_jitter: training augmentation of the probe crop (see ProbeChannels.crop)."""
+    def _input_image(
+        self, image: torch.Tensor, pose: torch.Tensor, crop_jitter: torch.Tensor | None,
+        history: torch.Tensor | None,
+    ) -> torch.Tensor:
+        """Raw image [B, 5, h, w] -> the encoder's input: normalised, the chosen channels, the
+        drawn probe, 3-D points and history channels, the probe crop and the coordinates."""
         c = self.config
-        if c.history_length and (history is None or history.shape[1:] != (c.history_length, 7)):
-            got = None if history is None else tuple(history.shape)
-            raise ValueError(f"this policy needs history [B, {c.history_length}, 7], got {got}")
-        if self.members is not None:
-            outs = [m.heads(image, pose, crop_jitter, history) for m in self.members]
-            means = torch.stack([o[0] for o in outs])
-            var = torch.stack([o[1].exp() for o in outs]).mean(0) + means.var(0, correction=0)
-            done = None
-            if c.stop_head:  # the members' mean probability, as a logit
-                p = torch.stack([torch.sigmoid(o[2]) for o in outs]).mean(0)
-                done = torch.logit(p, eps=1e-6)
-            return means.mean(0), var.log(), done
         x = (image - self.image_mean[None, :, None, None]) / self.image_std[None, :, None, None]
         if not self.all_inputs:
             x = x.index_select(1, self.image_inputs)
@@ -331,6 +384,20 @@ class GammaPolicy(nn.Module):
                                 crop_jitter)
         if c.coord_channels:
             x = torch.cat([x, self.coords.expand(x.shape[0], -1, -1, -1)], dim=1)
+        return x
+
+    def heads(
+        self, image: torch.Tensor, pose: torch.Tensor, crop_jitter: torch.Tensor | None = None,
+        history: torch.Tensor | None = None,
+    ) -> Heads:
+        """Raw image [B, 5, h, w], pose [B, 7] and (with scan memory) history [B, L, 7] ->
+        (mean, logvar) [B, 7] in normalised units and the stop logit [B] (None without a stop
+        head). crop_jitter: training augmentation of the probe crop (see ProbeChannels.crop)."""
+        c = self.config
+        if c.history_length and (history is None or history.shape[1:] != (c.history_length, 7)):
+            got = None if history is None else tuple(history.shape)
+            raise ValueError(f"this policy needs history [B, {c.history_length}, 7], got {got}")
+        x = self._input_image(image, pose, crop_jitter, history)
         p = (pose - self.pose_mean) / self.pose_std
         f = torch.cat([self.encoder(x), self.pose_encoder(p)], dim=1)
         z = F.relu(self.fuse(f)).view(-1, self.channels, self.length)
@@ -338,47 +405,14 @@ class GammaPolicy(nn.Module):
         t, r = self.translation_head(z), self.rotation_head(z)
         mean = torch.cat([t[:, :3], r[:, :4]], dim=1)
         logvar = torch.cat([t[:, 3:], r[:, 4:]], dim=1)
-        logvar = logvar.clamp(self.config.logvar_min, self.config.logvar_max)
+        logvar = logvar.clamp(c.logvar_min, c.logvar_max)
         done = self.stop_head(z)[:, 0] if self.stop_head is not None else None
         return mean, logvar, done
 
-    def forward_normalized(
-        self, image: torch.Tensor, pose: torch.Tensor, crop_jitter: torch.Tensor | None = None,
-        history: torch.Tensor | None = None,
-    ) -> tuple[torch.Tensor, torch.Tensor]:
-        """`heads` without the stop: (mean, logvar) [B, 7] in normalised units."""
-        mean, logvar, _ = self.heads(image, pose, crop_jitter, history)
-        return mean, logvar
-
-    def predict_all(
-        self, image: torch.Tensor, pose: torch.Tensor, history: torch.Tensor | None = None
-    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
-        """Raw image [B, 5, h, w], pose [B, 7] (and history [B, L, 7]) -> delta [B, 7] (metres
-        / quaternion units, camera frame), its standard deviation [B, 7] and the probability
-        [B] that the scan is done (None without a stop head)."""
-        mean, logvar, done = self.heads(image, pose, history=history)
-        delta = mean * self.action_std + self.action_mean
-        std = torch.exp(0.5 * logvar) * self.action_std
-        return delta, std, (torch.sigmoid(done) if done is not None else None)
-
-    def predict(
-        self, image: torch.Tensor, pose: torch.Tensor, history: torch.Tensor | None = None
-    ) -> tuple[torch.Tensor, torch.Tensor]:
-        """`predict_all` without the stop: delta [B, 7] and its standard deviation [B, 7]."""
-        delta, std, _ = self.predict_all(image, pose, history)
-        return delta, std
-
-    def forward(
+    def _loss_and_heads(
         self, batch: Mapping[str, torch.Tensor]
-    ) -> tuple[torch.Tensor, dict[str, float]]:
-        """Training step: batch {"image", "pose", "action"} (with scan memory "history", with a
-        stop head "done" [B] in {0, 1}) -> (loss, logs of its terms).
-        An ensemble's loss is the mean of its members' own losses (each fits the labels alone,
-        so they stay different), not the loss of their average."""
-        if self.members is not None:
-            parts = [m(batch) for m in self.members]
-            logs = {k: sum(p[1][k] for p in parts) / len(parts) for k in parts[0][1]}
-            return sum(p[0] for p in parts) / len(parts), logs
+    ) -> tuple[torch.Tensor, dict[str, float], Heads]:
+        """The hybrid loss, its terms and the heads they were computed from."""
         pose, action = batch["pose"], batch["action"]
         mean, logvar, done = self.heads(batch["image"], pose, batch.get("crop_jitter"),
                                         batch.get("history"))
@@ -396,14 +430,81 @@ class GammaPolicy(nn.Module):
             loss = loss + c.stop_weight * stop
             logs["stop_bce"] = float(stop.detach())
         logs["loss"] = float(loss.detach())
-        return loss, logs
+        return loss, logs, (mean, logvar, done)
+
+
+class GammaEnsemble(_SharedPolicy):
+    """`ensemble_size` independently initialised GammaPolicy members, each trained on its own
+    loss (so they stay different); it predicts their mean with the mixture's variance (mean of
+    the members' variances plus the variance of their means), one graph in ONNX.
+
+    The statistics and the camera are installed here and in every member, so the state dict
+    keeps the layout checkpoints have always had: these buffers at the top level, each member
+    whole under `members.<i>.`."""
+
+    def __init__(self, config: GammaPolicyConfig) -> None:
+        if config.ensemble_size < 2:
+            raise ValueError(f"an ensemble needs ensemble_size >= 2, got {config.ensemble_size}")
+        super().__init__(config)
+        single = dataclasses.replace(config, ensemble_size=1)
+        self.members = nn.ModuleList(GammaPolicy(single) for _ in range(config.ensemble_size))
+
+    def set_normalization(self, stats: Mapping[str, np.ndarray | torch.Tensor]) -> None:
+        super().set_normalization(stats)
+        for m in self.members:
+            m.set_normalization(stats)
+
+    def set_camera(self, K: np.ndarray, image_hw: tuple[int, int]) -> None:
+        super().set_camera(K, image_hw)
+        for m in self.members:
+            m.set_camera(K, image_hw)
+
+    def encoders(self) -> list[ResNetEncoder]:
+        """Each member's ResNet encoder, for ImageNet weights."""
+        return [m.encoder for m in self.members]
+
+    def _combine(self, outs: list[Heads]) -> Heads:
+        """Members' heads -> the mixture's: mean of means, log of (mean variance + variance of
+        the means), and the members' mean done probability as a logit."""
+        means = torch.stack([o[0] for o in outs])
+        var = torch.stack([o[1].exp() for o in outs]).mean(0) + means.var(0, correction=0)
+        done = None
+        if self.config.stop_head:
+            p = torch.stack([torch.sigmoid(o[2]) for o in outs]).mean(0)
+            done = torch.logit(p, eps=1e-6)
+        return means.mean(0), var.log(), done
+
+    def heads(
+        self, image: torch.Tensor, pose: torch.Tensor, crop_jitter: torch.Tensor | None = None,
+        history: torch.Tensor | None = None,
+    ) -> Heads:
+        """The mixture of the members' `GammaPolicy.heads`."""
+        return self._combine([m.heads(image, pose, crop_jitter, history) for m in self.members])
+
+    def _loss_and_heads(
+        self, batch: Mapping[str, torch.Tensor]
+    ) -> tuple[torch.Tensor, dict[str, float], Heads]:
+        """The mean of the members' own losses and logs (each fits the labels alone, so they
+        stay different; not the loss of their average) and the mixture of their heads."""
+        parts = [m._loss_and_heads(batch) for m in self.members]
+        logs = {k: sum(p[1][k] for p in parts) / len(parts) for k in parts[0][1]}
+        loss = sum(p[0] for p in parts) / len(parts)
+        return loss, logs, self._combine([p[2] for p in parts])
+
+
+Policy = GammaPolicy | GammaEnsemble  # what build_policy returns
+
+
+def build_policy(config: GammaPolicyConfig) -> Policy:
+    """The policy a config describes: one network, or an ensemble of `ensemble_size`."""
+    return GammaEnsemble(config) if config.ensemble_size > 1 else GammaPolicy(config)
 
 
 class ObservationPolicy(nn.Module):
     """The wire interface: (rgb uint8, depth m, mask uint8, pose, and with scan memory history)
     -> (delta m, std, and with a stop head done in [0, 1]); exported."""
 
-    def __init__(self, policy: GammaPolicy) -> None:
+    def __init__(self, policy: Policy) -> None:
         super().__init__()
         self.policy = policy
         self.out_hw = policy.config.image_hw

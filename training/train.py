@@ -35,7 +35,7 @@ from training.dataset import (
     read_split,
     spec_from_file,
 )
-from training.modeling_gamma import GammaPolicy, count_parameters
+from training.modeling_gamma import Policy, build_policy, count_parameters
 from training.resnet import load_torchvision_weights
 
 METRICS_FILE = "metrics.jsonl"
@@ -91,16 +91,16 @@ def _reduce(values: torch.Tensor, info: DistInfo, device: torch.device) -> torch
 
 @torch.no_grad()
 def validate(
-    model: GammaPolicy, data: SplitData, device: torch.device, info: DistInfo, batch_size: int
+    model: Policy, data: SplitData, device: torch.device, info: DistInfo, batch_size: int
 ) -> dict[str, float]:
-    """Mean validation loss terms and mean distance error [cm] over the split (all ranks)."""
+    """Mean validation loss terms and mean distance error [cm] (of an ensemble's mean
+    prediction) over the split (all ranks); one forward per batch."""
     model.eval()
     idx = torch.arange(info.rank, len(data), info.world)
     sums = torch.zeros(8, dtype=torch.float64)
     for s in range(0, len(idx), batch_size):
         b = {k: v.to(device) for k, v in data.batch(idx[s : s + batch_size]).items()}
-        _, logs = model(b)
-        delta, _, done = model.predict_all(b["image"], b["pose"], b.get("history"))
+        _, logs, (delta, _, done) = model.loss_and_prediction(b)
         dist_m = (delta[:, :3] - b["action"][:, :3]).norm(dim=1).sum().item()
         n = b["pose"].shape[0]
         right = ((done > 0.5) == (b["done"] > 0.5)).sum().item() if done is not None else 0.0
@@ -237,7 +237,7 @@ def train(
                             history=hist)
     stats = fit_normalization(train_data)
 
-    model = GammaPolicy(pc)
+    model = build_policy(pc)
     if init_from is not None:
         start_model, _ = ckpt.load_policy(init_from)
         if dataclasses.asdict(start_model.config) != dataclasses.asdict(pc):
