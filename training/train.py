@@ -1,8 +1,10 @@
 """The training loop: AdamW, warm-up + cosine schedule, gradient clipping, seeded, resumable, DDP.
 
-Run alone or under torchrun (WORLD_SIZE > 1: DistributedDataParallel, gloo on CPU, nccl on
-GPU). Every source of randomness after start-up is derived from (seed, epoch, rank), so an
-epoch-boundary checkpoint plus --resume continues exactly as an uninterrupted run would.
+`train(...)` builds a `Trainer` (data, model, optimiser, schedule, EMA, resumed state) and runs
+it: per epoch `train_epoch`, `validate`, `save_epoch`. Run alone or under torchrun (WORLD_SIZE
+> 1: DistributedDataParallel, gloo on CPU, nccl on GPU). Every source of randomness after
+start-up is derived from (seed, epoch, rank), so an epoch-boundary checkpoint plus --resume
+continues exactly as an uninterrupted run would.
 """
 
 from __future__ import annotations
@@ -19,11 +21,12 @@ from typing import Any
 import numpy as np
 import torch
 import torch.distributed as dist
+from tqdm import tqdm
 
 from contract.atomic import atomic_path
 from contract.spec import PolicySpec
 from training import checkpoint as ckpt
-from training.configuration_gamma import ExperimentConfig
+from training.configuration_gamma import ExperimentConfig, GammaPolicyConfig
 from training.dataset import (
     SplitData,
     augment_batch,
@@ -163,7 +166,7 @@ def _read_metrics(path: Path, upto_epoch: int) -> list[dict[str, Any]]:
     return [r for r in rows if r["epoch"] <= upto_epoch]
 
 
-def model_spec(data_path: str | Path, pc) -> PolicySpec:
+def model_spec(data_path: str | Path, pc: GammaPolicyConfig) -> PolicySpec:
     """The spec a policy of config `pc` trained on this file serves: the file's image size and
     rate, the policy's horizon, memory and stop, the camera K it projects with (policies that
     draw into the image) and the expert's standoff."""
@@ -175,6 +178,259 @@ def model_spec(data_path: str | Path, pc) -> PolicySpec:
         camera_K=camera_intrinsics(data_path).tolist() if pc.needs_camera else None,
         standoff_m=expert.get("standoff_m"),
     )
+
+
+def setup_device(device: str, threads: int | None) -> tuple[torch.device, DistInfo]:
+    """This rank's device (under torchrun one GPU per rank) and process group, and torch's CPU
+    threads: `threads`, else the cores shared out among CPU ranks."""
+    dev = pick_device(device)
+    info = init_distributed(dev)
+    if dev.type == "cuda" and info.world > 1:
+        dev = torch.device("cuda", info.local_rank)
+        torch.cuda.set_device(dev)
+    if threads:
+        torch.set_num_threads(threads)
+    elif dev.type == "cpu" and info.world > 1:
+        torch.set_num_threads(max(1, (os.cpu_count() or 2) // info.world))
+    return dev, info
+
+
+def check_run_dir(out: Path, resume: bool) -> None:
+    """A new run needs a directory without checkpoints, --resume one with them."""
+    last_ptr = out / "checkpoints" / "last.json"
+    if last_ptr.is_file() and not resume:
+        raise ckpt.CheckpointError(
+            f"{out} already holds checkpoints; pass --resume or another --out"
+        )
+    if resume and not last_ptr.is_file():
+        raise ckpt.CheckpointError(f"--resume: {last_ptr} not found")
+
+
+def load_splits(
+    data_path: str | Path, add_train: list[str | Path], pc: GammaPolicyConfig,
+    max_demos: int | None, progress: bool,
+) -> tuple[SplitData, SplitData]:
+    """The training set (the train splits of `data_path` and of each `add_train` file) and
+    `data_path`'s validation split, at the policy's image size, horizon and scan memory."""
+    hw, hist = pc.image_hw, (pc.history_length, pc.history_stride)
+    train_data = concat_splits([
+        read_split(p, "train", pc.action_horizon, hw, max_demos, progress, history=hist)
+        for p in [data_path, *add_train]])
+    valid_data = read_split(data_path, "valid", pc.action_horizon, hw, max_demos, progress,
+                            history=hist)
+    return train_data, valid_data
+
+
+def build_model(
+    pc: GammaPolicyConfig, train_data: SplitData, data_path: str | Path,
+    wire_hw: tuple[int, int], init_from: str | Path | None = None, pretrained: str | None = None,
+) -> tuple[Policy, dict[str, np.ndarray]]:
+    """The policy to train and its normalisation statistics: fitted on the training set, or
+    `init_from`'s weights with its statistics (they were fitted to each other); the file's
+    camera when the policy projects; `pretrained` ImageNet weights in every encoder."""
+    stats = fit_normalization(train_data)
+    model = build_policy(pc)
+    start = None
+    if init_from is not None:
+        start, _ = ckpt.load_policy(init_from)
+        if dataclasses.asdict(start.config) != dataclasses.asdict(pc):
+            raise ckpt.CheckpointError(f"--init-from: {init_from} has another policy config")
+        stats = {k: np.asarray(v, np.float32) for k, v in start.normalization().items()}
+    model.set_normalization(stats)
+    if model.probe is not None:
+        model.set_camera(camera_intrinsics(data_path), wire_hw)
+    if start is not None:
+        model.load_state_dict(start.state_dict())
+    if pretrained:
+        if pc.image_inputs[0] != "rgb":
+            raise ValueError(
+                f"--pretrained: ImageNet filters need RGB as the first encoder input; the "
+                f"config's image_inputs are {list(pc.image_inputs)}"
+            )
+        for enc in model.encoders():
+            load_torchvision_weights(enc, pretrained)
+    return model, stats
+
+
+class Trainer:
+    """One rank's part of a training run. Built once (device, data, model, optimiser,
+    schedule, EMA, resumed state), then `run` goes epoch by epoch: `train_epoch`, `validate`
+    and, on the main rank, `save_epoch`. `train` is the usual way in."""
+
+    def __init__(
+        self, data_path: str | Path, out_dir: str | Path, cfg: ExperimentConfig, *,
+        device: str = "auto", resume: bool = False, pretrained: str | None = None,
+        max_demos: int | None = None, progress: bool = True, threads: int | None = None,
+        add_train: list[str | Path] | tuple = (), init_from: str | Path | None = None,
+    ) -> None:
+        self.data_path, self.out, self.cfg = data_path, Path(out_dir), cfg
+        self.dev, self.info = setup_device(device, threads)
+        self.show = progress and self.info.main
+        check_run_dir(self.out, resume)
+        self.spec = model_spec(data_path, cfg.policy)
+        torch.manual_seed(cfg.train.seed)
+        np.random.seed(cfg.train.seed)
+        self.train_data, self.valid_data = load_splits(data_path, list(add_train), cfg.policy,
+                                                       max_demos, self.show)
+        self.model, stats = build_model(cfg.policy, self.train_data, data_path,
+                                        (self.spec.height, self.spec.width), init_from,
+                                        pretrained)
+        self._build_optimisation()
+        self.start_epoch, self.best_val = self._resume() if resume else (1, math.inf)
+        self.history = self._start_metrics()
+        self.base_state = self._base_state(stats, list(add_train), init_from)
+
+    def _build_optimisation(self) -> None:
+        """The model on its device (in DDP across ranks), its EMA copy, AdamW and the warm-up +
+        cosine schedule over the whole run."""
+        tc, info = self.cfg.train, self.info
+        self.model.to(self.dev)
+        self.net: torch.nn.Module = self.model
+        if info.world > 1:
+            self.net = torch.nn.parallel.DistributedDataParallel(
+                self.model, device_ids=[self.dev.index] if self.dev.type == "cuda" else None)
+        self.ema: Policy | None = None
+        if tc.ema_decay > 0:
+            self.ema = copy.deepcopy(self.model).eval()
+            self.ema.requires_grad_(False)
+        self.opt = torch.optim.AdamW(self.model.parameters(), lr=tc.lr,
+                                     weight_decay=tc.weight_decay)
+        self.per_rank = len(self.train_data) // info.world
+        self.steps_per_epoch = max(1, math.ceil(self.per_rank / tc.batch_size))
+        total, warm = self.steps_per_epoch * tc.epochs, self.steps_per_epoch * tc.warmup_epochs
+        self.sched = torch.optim.lr_scheduler.LambdaLR(self.opt,
+                                                       lambda s: lr_factor(s, total, warm))
+
+    def _resume(self) -> tuple[int, float]:
+        """Model, EMA, optimiser and schedule from the last checkpoint; returns the first
+        epoch still to run and the best validation figure so far."""
+        ck = ckpt.resolve(self.out, "last")
+        prev = ckpt.read_state(ck)
+        # the stored config read as this version reads it (an old run's removed options
+        # dropped), not its stored hash, which hashed those options too
+        if ckpt.stored_config(prev, ck).sha256() != self.cfg.sha256():
+            raise ckpt.CheckpointError(f"--resume: {ck} was trained with another config")
+        ckpt.load_training_state(ck, self.model, self.opt, self.sched, self.ema)
+        return prev["epoch"] + 1, prev["best_val"]
+
+    def _start_metrics(self) -> list[dict[str, Any]]:
+        """The main rank's metrics rows of the epochs done, metrics.jsonl cut back to them."""
+        if not self.info.main:
+            return []
+        path = self.out / METRICS_FILE
+        rows = _read_metrics(path, self.start_epoch - 1)
+        self.out.mkdir(parents=True, exist_ok=True)
+        path.write_text("".join(json.dumps(r) + "\n" for r in rows))
+        return rows
+
+    def _base_state(self, stats: dict[str, np.ndarray], add_train: list[str | Path],
+                    init_from: str | Path | None) -> dict[str, Any]:
+        """What every checkpoint's state.json records of the run besides its epoch."""
+        cfg, data_path = self.cfg, self.data_path
+        return {
+            "config": cfg.to_dict(), "config_sha256": cfg.sha256(), "spec": self.spec.to_dict(),
+            "normalization": {k: v.tolist() for k, v in stats.items()},
+            "dataset": {"path": str(data_path),
+                        "sha256": file_sha256(data_path) if self.info.main else "",
+                        "attrs": {k: v for k, v in dataset_attrs(data_path).items()
+                                  if k in ("version", "seed", "total")},
+                        "train_demos": len(self.train_data.demos),
+                        "train_samples": len(self.train_data),
+                        "add_train": [str(p) for p in add_train],
+                        "init_from": str(init_from) if init_from else None},
+            "parameters": count_parameters(self.model), "world_size": self.info.world,
+        }
+
+    def _step(self, batch: dict[str, torch.Tensor], step: int) -> dict[str, float]:
+        """One optimiser step (gradient clipped, schedule advanced, EMA updated); its logs."""
+        tc = self.cfg.train
+        batch = {k: v.to(self.dev, non_blocking=True) for k, v in batch.items()}
+        loss, logs = self.net(batch)
+        self.opt.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(self.model.parameters(), tc.grad_clip)
+        self.opt.step()
+        self.sched.step()
+        if self.ema is not None:
+            update_ema(self.ema, self.model, tc.ema_decay, step)
+        return logs
+
+    def train_epoch(self, epoch: int) -> dict[str, float]:
+        """One pass over this rank's share of an order drawn from (seed, epoch), augmented
+        from (seed, epoch, rank); the mean loss terms over all ranks."""
+        tc, info = self.cfg.train, self.info
+        self.net.train()
+        g = torch.Generator().manual_seed(tc.seed * 1_000_003 + epoch)
+        perm = torch.randperm(len(self.train_data), generator=g)[: self.per_rank * info.world]
+        mine = perm[info.rank :: info.world]
+        aug_g = torch.Generator().manual_seed(tc.seed * 7919 + epoch * 131 + info.rank)
+        sums = torch.zeros(5, dtype=torch.float64)
+        bar = tqdm(range(self.steps_per_epoch), desc=f"epoch {epoch}/{tc.epochs}",
+                   disable=not self.show, leave=False, unit="batch")
+        for i in bar:
+            idx = mine[i * tc.batch_size : (i + 1) * tc.batch_size]
+            batch = augment_batch(self.train_data.batch(idx), tc.augment, aug_g)
+            logs = self._step(batch, (epoch - 1) * self.steps_per_epoch + i)
+            n = len(idx)
+            sums += torch.tensor([logs["loss"] * n, logs["huber"] * n, logs["nll"] * n,
+                                  logs["quat_norm"] * n, n], dtype=torch.float64)
+            bar.set_postfix(loss=f"{logs['loss']:.4f}")
+        sums = _reduce(sums, info, self.dev)
+        n = float(sums[4])
+        return {"train_loss": float(sums[0]) / n, "train_huber": float(sums[1]) / n,
+                "train_nll": float(sums[2]) / n, "train_quat_norm": float(sums[3]) / n}
+
+    def save_epoch(self, epoch: int, row: dict[str, Any], improved: bool) -> None:
+        """The main rank's record of an epoch: its checkpoint (best.json moved onto it when
+        it improved, folders no pointer needs pruned), its metrics row, the loss plot."""
+        sel = self.cfg.train.select_by
+        ckpt.save_checkpoint(self.out, epoch, self.model, self.opt, self.sched,
+                             {**self.base_state, "best_val": self.best_val, "metrics": row},
+                             self.ema)
+        if improved:
+            ckpt.mark_best(self.out, epoch, sel, row[sel])
+        ckpt.prune(self.out)
+        self.history.append(row)
+        with open(self.out / METRICS_FILE, "a") as f:
+            f.write(json.dumps(row) + "\n")
+        plot_losses(self.history, self.out / "loss.png")
+        if self.show:
+            tqdm.write(
+                f"epoch {epoch}: train {row['train_loss']:.4f}  val {row['val_loss']:.4f}  "
+                f"val dist {row['val_dist_cm']:.2f} cm  ({row['epoch_time_s']:.1f} s)"
+            )
+
+    def run_epoch(self, epoch: int) -> dict[str, Any]:
+        """Train, validate (the EMA when the run keeps one) and record; the metrics row."""
+        t0 = time.perf_counter()
+        tc = self.cfg.train
+        train_logs = self.train_epoch(epoch)
+        scored = self.ema if self.ema is not None else self.model
+        val = validate(scored, self.valid_data, self.dev, self.info, max(64, tc.batch_size))
+        row = {"epoch": epoch, **train_logs, **val, "lr": self.sched.get_last_lr()[0],
+               "epoch_time_s": time.perf_counter() - t0}
+        improved = val[tc.select_by] < self.best_val
+        self.best_val = min(self.best_val, val[tc.select_by])
+        if self.info.main:
+            self.save_epoch(epoch, row, improved)
+        if self.info.world > 1:
+            dist.barrier()
+        return row
+
+    def run(self, stop_after_epoch: int | None = None) -> dict[str, Any]:
+        """The epochs not yet done, up to the config's last (or `stop_after_epoch`); returns
+        the last epoch's row with the best validation figure and the run directory."""
+        tc = self.cfg.train
+        summary: dict[str, Any] = dict(self.history[-1]) if self.history else {}
+        if self.start_epoch > tc.epochs and self.show:
+            tqdm.write(f"{self.out}: already trained to epoch {tc.epochs}; nothing to do")
+        for epoch in range(self.start_epoch, min(tc.epochs, stop_after_epoch or tc.epochs) + 1):
+            row = self.run_epoch(epoch)
+            summary = {**row, "best_val": self.best_val, "select_by": tc.select_by}
+        if self.info.world > 1:
+            dist.destroy_process_group()
+        summary["run_dir"] = str(self.out)
+        return summary
 
 
 def train(
@@ -203,161 +459,7 @@ def train(
     folder) whose weights and normalisation start the run (fine-tuning); its config must be
     this one's policy config.
     """
-    from tqdm import tqdm
-
-    out = Path(out_dir)
-    dev = pick_device(device)
-    info = init_distributed(dev)
-    if dev.type == "cuda" and info.world > 1:
-        dev = torch.device("cuda", info.local_rank)
-        torch.cuda.set_device(dev)
-    if threads:
-        torch.set_num_threads(threads)
-    elif dev.type == "cpu" and info.world > 1:
-        torch.set_num_threads(max(1, (os.cpu_count() or 2) // info.world))
-    tc, pc = cfg.train, cfg.policy
-    last_ptr = out / "checkpoints" / "last.json"
-    if last_ptr.is_file() and not resume:
-        raise ckpt.CheckpointError(
-            f"{out} already holds checkpoints; pass --resume or another --out"
-        )
-    if resume and not last_ptr.is_file():
-        raise ckpt.CheckpointError(f"--resume: {last_ptr} not found")
-
-    spec = model_spec(data_path, pc)
-    torch.manual_seed(tc.seed)
-    np.random.seed(tc.seed)
-    hw = pc.image_hw
-    show = progress and info.main
-    hist = (pc.history_length, pc.history_stride)
-    train_data = concat_splits([
-        read_split(p, "train", pc.action_horizon, hw, max_demos, show, history=hist)
-        for p in [data_path, *add_train]])
-    valid_data = read_split(data_path, "valid", pc.action_horizon, hw, max_demos, show,
-                            history=hist)
-    stats = fit_normalization(train_data)
-
-    model = build_policy(pc)
-    if init_from is not None:
-        start_model, _ = ckpt.load_policy(init_from)
-        if dataclasses.asdict(start_model.config) != dataclasses.asdict(pc):
-            raise ckpt.CheckpointError(f"--init-from: {init_from} has another policy config")
-        # its normalisation comes with its weights (they were fitted to each other)
-        stats = {k: np.asarray(v, np.float32) for k, v in start_model.normalization().items()}
-    model.set_normalization(stats)
-    if model.probe is not None:
-        model.set_camera(camera_intrinsics(data_path), (spec.height, spec.width))
-    if init_from is not None:
-        model.load_state_dict(start_model.state_dict())
-    if pretrained:
-        if pc.image_inputs[0] != "rgb":
-            raise ValueError(
-                f"--pretrained: ImageNet filters need RGB as the first encoder input; the "
-                f"config's image_inputs are {list(pc.image_inputs)}"
-            )
-        for enc in model.encoders():
-            load_torchvision_weights(enc, pretrained)
-    model.to(dev)
-    net: torch.nn.Module = model
-    if info.world > 1:
-        net = torch.nn.parallel.DistributedDataParallel(
-            model, device_ids=[dev.index] if dev.type == "cuda" else None)
-    ema = None
-    if tc.ema_decay > 0:
-        ema = copy.deepcopy(model).eval()
-        ema.requires_grad_(False)
-    opt = torch.optim.AdamW(model.parameters(), lr=tc.lr, weight_decay=tc.weight_decay)
-    per_rank = len(train_data) // info.world
-    steps_per_epoch = max(1, math.ceil(per_rank / tc.batch_size))
-    total = steps_per_epoch * tc.epochs
-    warm = steps_per_epoch * tc.warmup_epochs
-    sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: lr_factor(s, total, warm))
-
-    dataset_hash = file_sha256(data_path) if info.main else ""
-    start_epoch, best_val = 1, math.inf
-    metrics_path = out / METRICS_FILE
-    if resume:
-        ck = ckpt.resolve(out, "last")
-        prev = ckpt.read_state(ck)
-        # the stored config read as this version reads it (an old run's removed options
-        # dropped), not its stored hash, which hashed those options too
-        if ckpt.stored_config(prev, ck).sha256() != cfg.sha256():
-            raise ckpt.CheckpointError(f"--resume: {ck} was trained with another config")
-        ckpt.load_training_state(ck, model, opt, sched, ema)
-        start_epoch, best_val = prev["epoch"] + 1, prev["best_val"]
-    history = _read_metrics(metrics_path, start_epoch - 1) if info.main else []
-    if info.main:
-        out.mkdir(parents=True, exist_ok=True)
-        metrics_path.write_text("".join(json.dumps(r) + "\n" for r in history))
-
-    base_state = {
-        "config": cfg.to_dict(), "config_sha256": cfg.sha256(), "spec": spec.to_dict(),
-        "normalization": {k: v.tolist() for k, v in stats.items()},
-        "dataset": {"path": str(data_path), "sha256": dataset_hash,
-                    "attrs": {k: v for k, v in dataset_attrs(data_path).items()
-                              if k in ("version", "seed", "total")},
-                    "train_demos": len(train_data.demos), "train_samples": len(train_data),
-                    "add_train": [str(p) for p in add_train],
-                    "init_from": str(init_from) if init_from else None},
-        "parameters": count_parameters(model), "world_size": info.world,
-    }
-    summary: dict[str, Any] = dict(history[-1]) if history else {}
-    if start_epoch > tc.epochs and info.main and progress:
-        tqdm.write(f"{out}: already trained to epoch {tc.epochs}; nothing to do")
-    last_epoch = min(tc.epochs, stop_after_epoch or tc.epochs)
-    for epoch in range(start_epoch, last_epoch + 1):
-        t0 = time.perf_counter()
-        net.train()
-        g = torch.Generator().manual_seed(tc.seed * 1_000_003 + epoch)
-        perm = torch.randperm(len(train_data), generator=g)[: per_rank * info.world]
-        mine = perm[info.rank :: info.world]
-        aug_g = torch.Generator().manual_seed(tc.seed * 7919 + epoch * 131 + info.rank)
-        sums = torch.zeros(5, dtype=torch.float64)
-        bar = tqdm(range(steps_per_epoch), desc=f"epoch {epoch}/{tc.epochs}",
-                   disable=not (progress and info.main), leave=False, unit="batch")
-        for i in bar:
-            idx = mine[i * tc.batch_size : (i + 1) * tc.batch_size]
-            batch = augment_batch(train_data.batch(idx), tc.augment, aug_g)
-            batch = {k: v.to(dev, non_blocking=True) for k, v in batch.items()}
-            loss, logs = net(batch)
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            torch.nn.utils.clip_grad_norm_(model.parameters(), tc.grad_clip)
-            opt.step()
-            sched.step()
-            if ema is not None:
-                update_ema(ema, model, tc.ema_decay, (epoch - 1) * steps_per_epoch + i)
-            n = len(idx)
-            sums += torch.tensor([logs["loss"] * n, logs["huber"] * n, logs["nll"] * n,
-                                  logs["quat_norm"] * n, n], dtype=torch.float64)
-            bar.set_postfix(loss=f"{logs['loss']:.4f}")
-        sums = _reduce(sums, info, dev)
-        val = validate(ema or model, valid_data, dev, info, max(64, tc.batch_size))
-        n = float(sums[4])
-        row = {"epoch": epoch, "train_loss": float(sums[0]) / n, "train_huber": float(sums[1]) / n,
-               "train_nll": float(sums[2]) / n, "train_quat_norm": float(sums[3]) / n, **val,
-               "lr": sched.get_last_lr()[0], "epoch_time_s": time.perf_counter() - t0}
-        improved = val[tc.select_by] < best_val
-        best_val = min(best_val, val[tc.select_by])
-        if info.main:
-            ckpt.save_checkpoint(out, epoch, model, opt, sched,
-                                 {**base_state, "best_val": best_val, "metrics": row}, ema)
-            if improved:
-                ckpt.mark_best(out, epoch, tc.select_by, val[tc.select_by])
-            ckpt.prune(out)
-            history.append(row)
-            with open(metrics_path, "a") as f:
-                f.write(json.dumps(row) + "\n")
-            plot_losses(history, out / "loss.png")
-            if progress:
-                tqdm.write(
-                    f"epoch {epoch}: train {row['train_loss']:.4f}  val {val['val_loss']:.4f}  "
-                    f"val dist {val['val_dist_cm']:.2f} cm  ({row['epoch_time_s']:.1f} s)"
-                )
-        if info.world > 1:
-            dist.barrier()
-        summary = {"epoch": epoch, **row, "best_val": best_val, "select_by": tc.select_by}
-    if info.world > 1:
-        dist.destroy_process_group()
-    summary["run_dir"] = str(out)
-    return summary
+    trainer = Trainer(data_path, out_dir, cfg, device=device, resume=resume,
+                      pretrained=pretrained, max_demos=max_demos, progress=progress,
+                      threads=threads, add_train=add_train, init_from=init_from)
+    return trainer.run(stop_after_epoch)
