@@ -243,7 +243,10 @@ def score(metrics: Sequence[dict[str, Any]]) -> dict[str, Any]:
             "success": float(np.mean([m["success"] for m in metrics])),
             "coverage_vs_expert": float(np.mean([m["coverage_vs_expert"] for m in metrics])),
             "contacts": int(sum(m["contacts"] for m in metrics)),
-            "end_reasons": ends}
+            "end_reasons": ends,
+            "per_episode": [{k: m[k] for k in ("episode", "scene", "end_reason", "ticks",
+                                               "coverage_vs_expert", "success")}
+                            for m in metrics]}
 
 
 def _read_state(out: Path) -> dict[str, Any]:
