@@ -5,7 +5,7 @@ the first model). Prints one table (success, coverage vs the expert, errors, tim
 and writes it with every report under --out.
 
     .venv/bin/python benchmarks/closed_loop.py --episodes 50 \\
-        --model one-frame=runs/cpu1.onnx --model memory+stop=runs/memory.onnx \\
+        --model one-frame=runs/cpu1.onnx --model memory-stop=runs/memory.onnx:done \\
         --model memory=runs/memory.onnx:motion      # the same model with the motion stop rule
 
 A model is LABEL=PATH[:STOP_RULE] (stop rule auto, done, motion or both; default auto).
@@ -17,6 +17,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -40,6 +41,9 @@ def parse_model(text: str) -> tuple[str, Path, str]:
     label, sep, rest = text.partition("=")
     if not sep or not label:
         raise SystemExit(f"--model: expected LABEL=PATH[:STOP_RULE], got {text!r}")
+    if not re.fullmatch(r"[A-Za-z0-9_.-]{1,64}", label):
+        raise SystemExit(f"--model {label}: a label is 1-64 of A-Z a-z 0-9 _ . - (a Zenoh key "
+                         "chunk)")
     path, _, rule = rest.partition(":")
     rule = rule or "auto"
     if rule not in ("auto", "done", "motion", "both"):
@@ -71,10 +75,14 @@ def run_one(label: str, model: Path, rule: str, episodes: int, refs: bool, out: 
                 str(seed), "--wait-metrics-s", "30", "--label", label, "--stop-rule", rule,
                 "--run", "cmp", "--no-images"]
         args += ["--scene", scene] if scene is not None else []
-        subprocess.run(gammapilot(*args, *([] if refs else ["--no-references"])), cwd=ROOT,
-                       check=True, env=env, stdout=subprocess.DEVNULL)
-        if metrics.wait(timeout=600) != 0:
-            raise SystemExit(f"{label}: the metrics client failed")
+        try:
+            subprocess.run(gammapilot(*args, *([] if refs else ["--no-references"])),
+                           cwd=ROOT, check=True, env=env, stdout=subprocess.DEVNULL)
+            if metrics.wait(timeout=600) != 0:
+                raise SystemExit(f"{label}: the metrics client failed")
+        finally:
+            if metrics.poll() is None:
+                metrics.kill()
         return json.loads((report / "report.json").read_text())["policies"]
     finally:
         serve.terminate()
@@ -96,6 +104,8 @@ def main() -> int:
     ap.add_argument("--episodes", type=int, default=50, help="held-out episodes per policy")
     ap.add_argument("--seed", type=int, default=0, help="the dataset seed (held-out stream)")
     ap.add_argument("--out", default="runs/closed_loop", help="report folder")
+    ap.add_argument("--no-references", action="store_true",
+                    help="no expert and zero rows (e.g. more models beside an earlier run)")
     ap.add_argument("--scene", default=None,
                     help="only this built-in scene (default: cycle the five)")
     args = ap.parse_args()
@@ -104,7 +114,8 @@ def main() -> int:
     rows: list[dict] = []
     refs: list[dict] = []
     for i, (label, path, rule) in enumerate(models):
-        got = run_one(label, path, rule, args.episodes, i == 0, out, args.seed, args.scene)
+        got = run_one(label, path, rule, args.episodes, i == 0 and not args.no_references, out,
+                      args.seed, args.scene)
         rows += [r for r in got if r["policy"] == label]
         if i == 0:
             refs = [r for r in got if r["policy"] in ("expert", "zero")]
