@@ -104,11 +104,16 @@ def _harness(gen_json: str, seed: int):
     return _WORKER["harness"]
 
 
-def _policy(run: str):
+def _policy(run: str, stop: dict[str, Any] | None = None):
+    """The process's learner for a run, with the step and stop rules `stop`
+    (client.scan_policy.ScanPolicyConfig fields; None: the defaults)."""
+    from client.scan_policy import ScanPolicyConfig
     from dagger.local_policy import TorchPolicy
 
-    if _WORKER.get("policy_key") != run:
-        _WORKER.update(policy=TorchPolicy.from_checkpoint(run), policy_key=run)
+    key = (run, json.dumps(stop, sort_keys=True))
+    if _WORKER.get("policy_key") != key:
+        config = ScanPolicyConfig(**stop) if stop else None
+        _WORKER.update(policy=TorchPolicy.from_checkpoint(run, config), policy_key=key)
     return _WORKER["policy"]
 
 
@@ -118,7 +123,7 @@ def rollout_job(job: dict[str, Any]) -> dict[str, Any]:
     from client.metrics import episode_metrics
 
     harness = _harness(job["gen_json"], job["seed"])
-    policy = _policy(job["run"])
+    policy = _policy(job["run"], job.get("stop"))
     records: list[Any] = []
     _WORKER["steps"].clear()
     _WORKER["summaries"].clear()
