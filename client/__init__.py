@@ -1,5 +1,6 @@
-"""Clients of the gammapilot service: PolicyClient (inference over Zenoh) and the metrics
-client (rollout telemetry -> report).
+"""Clients of the gammapilot service: PolicyClient (inference over Zenoh), the scan policy a
+robot's loop runs (`client.scan_policy`: reset / select_action, holding the scan memory and the
+step and stop rules) and the metrics client (rollout telemetry -> report).
 
 Imports contract and zenoh only; the rollout harness and the metrics client build on it.
 """
