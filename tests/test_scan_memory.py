@@ -184,3 +184,14 @@ def test_set_overrides_any_field_and_refuses_unknown_ones():
         apply_overrides(preset("cpu"), ["policy.history_length=-1"])
     with pytest.raises(ValueError, match="KEY=VALUE"):
         apply_overrides(preset("cpu"), ["policy.history_length"])
+
+
+def test_a_wider_stop_window_labels_more_of_each_scan_done(learn_h5):
+    narrow = read_split(learn_h5, "valid", 10, (32, 32))
+    wide = read_split(learn_h5, "valid", 10, (32, 32), done_within_m=0.02)
+    assert float(wide.done.sum()) > float(narrow.done.sum()) > 0
+    assert bool((wide.done >= narrow.done).all())  # a superset: the window only grows
+    cfg = apply_overrides(memory_config(), ["policy.stop_within_m=0.01"])
+    assert cfg.policy.stop_within_m == 0.01
+    with pytest.raises(ValueError, match="stop_within_m"):
+        apply_overrides(memory_config(), ["policy.stop_within_m=0"])

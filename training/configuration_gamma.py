@@ -77,10 +77,11 @@ class GammaPolicyConfig:
     history_stride: int = 3
     history_sigma_m: float = 0.004
     # A learned stop: one more output, the logit of "the scan is done" (label: less than
-    # contract.spec.DONE_WITHIN_M of the expert's path is left), trained with binary cross
-    # entropy times stop_weight.
+    # stop_within_m of the expert's path is left; the default is contract.spec.DONE_WITHIN_M,
+    # the label DAgger's expert gives), trained with binary cross entropy times stop_weight.
     stop_head: bool = False
     stop_weight: float = 0.5
+    stop_within_m: float = 0.003
 
     def __post_init__(self) -> None:
         for name in ("input_height", "input_width", "action_horizon", "pose_hidden",
@@ -92,7 +93,7 @@ class GammaPolicyConfig:
         if not isinstance(self.history_length, int) or self.history_length < 0:
             raise ValueError(f"history_length: an integer >= 0, got {self.history_length!r}")
         for name in ("encoder_width_mult", "encoder_depth_mult", "decoder_scale",
-                     "probe_sigma_px", "probe_reach_m", "history_sigma_m"):
+                     "probe_sigma_px", "probe_reach_m", "history_sigma_m", "stop_within_m"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name}: must be > 0, got {getattr(self, name)!r}")
         self.image_inputs = tuple(self.image_inputs)  # JSON gives a list
