@@ -24,7 +24,6 @@ class TorchPolicy(ScanPolicy):
     def __init__(self, model: Policy, spec: PolicySpec,
                  config: ScanPolicyConfig | None = None):
         super().__init__(spec, config)
-        self.model = model.eval()
         self.wrapper = ObservationPolicy(model).eval()
 
     @classmethod

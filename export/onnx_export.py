@@ -69,9 +69,7 @@ def served_spec(model: Policy, spec: PolicySpec) -> PolicySpec:
     c = model.config
     K = (model.probe.camera_K((spec.height, spec.width)).round(9).tolist()
          if model.probe is not None else None)
-    return dataclasses.replace(spec, history_length=c.history_length,
-                               history_stride=c.history_stride, stop_output=c.stop_head,
-                               camera_K=K)
+    return dataclasses.replace(spec, **c.spec_fields(), camera_K=K)
 
 
 def export_model(
@@ -115,12 +113,9 @@ def ort_session(path: str | Path, threads: int = 2):
     return ort.InferenceSession(str(path), so, providers=["CPUExecutionProvider"])
 
 
-def _obs_keys(model: Policy) -> tuple[str, ...]:
-    return ("rgb", "depth", "mask", "pose") + (("history",) if model.config.history_length else ())
-
-
-def _out_keys(model: Policy) -> tuple[str, ...]:
-    return ("delta", "std") + (("done",) if model.config.stop_head else ())
+def _keys(model: Policy) -> PolicySpec:
+    """A spec whose obs_keys / action_keys are the policy's graph inputs / outputs."""
+    return PolicySpec(**model.config.spec_fields())
 
 
 @torch.no_grad()
@@ -128,16 +123,18 @@ def torch_predict(model: Policy, obs: dict[str, np.ndarray]) -> tuple[np.ndarray
     """PyTorch reference on a wire observation batch (same preprocessing as the graph):
     delta, std (and done with a stop head)."""
     wrapper = ObservationPolicy(model).eval()
-    outs = wrapper(*(torch.from_numpy(np.ascontiguousarray(obs[k])) for k in _obs_keys(model)))
+    outs = wrapper(*(torch.from_numpy(np.ascontiguousarray(obs[k]))
+                     for k in _keys(model).obs_keys))
     return tuple(o.numpy() for o in outs)
 
 
 def parity(session: Any, model: Policy, obs: dict[str, np.ndarray]) -> dict[str, float]:
     """Max abs differences onnxruntime vs PyTorch on delta [m], std (and done)."""
-    ort_out = session.run(list(_out_keys(model)), {k: obs[k] for k in _obs_keys(model)})
+    keys = _keys(model)
+    ort_out = session.run(list(keys.action_keys), {k: obs[k] for k in keys.obs_keys})
     pt_out = torch_predict(model, obs)
     return {f"{k}_max_abs_diff": float(np.max(np.abs(a - b)))
-            for k, a, b in zip(_out_keys(model), ort_out, pt_out, strict=True)}
+            for k, a, b in zip(keys.action_keys, ort_out, pt_out, strict=True)}
 
 
 def resolve_run(path: str | Path) -> Path:

@@ -12,6 +12,8 @@ import hashlib
 import json
 from typing import Any
 
+from contract.spec import DONE_WITHIN_M
+
 
 @dataclasses.dataclass
 class GammaPolicyConfig:
@@ -81,7 +83,7 @@ class GammaPolicyConfig:
     # the label DAgger's expert gives), trained with binary cross entropy times stop_weight.
     stop_head: bool = False
     stop_weight: float = 0.5
-    stop_within_m: float = 0.003
+    stop_within_m: float = DONE_WITHIN_M
 
     def __post_init__(self) -> None:
         for name in ("input_height", "input_width", "action_horizon", "pose_hidden",
@@ -129,6 +131,12 @@ class GammaPolicyConfig:
         """Whether the policy projects with the camera's K (it draws into or crops the image)."""
         return bool(self.probe_channels or self.probe_crop_m > 0 or self.xyz_channels
                     or self.history_length)
+
+    def spec_fields(self) -> dict[str, Any]:
+        """What the served contract.spec.PolicySpec takes from the policy: its scan memory and
+        whether it returns a stop."""
+        return {"history_length": self.history_length, "history_stride": self.history_stride,
+                "stop_output": self.stop_head}
 
     def scaled(self, width: int) -> int:
         return max(1, round(width * self.decoder_scale))

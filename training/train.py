@@ -175,8 +175,7 @@ def model_spec(data_path: str | Path, pc: GammaPolicyConfig) -> PolicySpec:
     spec = spec_from_file(data_path, pc.action_horizon)
     expert = dataset_attrs(data_path).get("generator_config", {}).get("expert", {})
     return dataclasses.replace(
-        spec, history_length=pc.history_length, history_stride=pc.history_stride,
-        stop_output=pc.stop_head,
+        spec, **pc.spec_fields(),
         camera_K=camera_intrinsics(data_path).tolist() if pc.needs_camera else None,
         standoff_m=expert.get("standoff_m"),
     )
