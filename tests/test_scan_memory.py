@@ -62,6 +62,50 @@ def test_history_map_marks_visited_points_and_their_recency():
     assert vals[-1] / vals[0] == pytest.approx(4.0, rel=0.1)
 
 
+def test_unscanned_marks_the_target_within_the_footprint_of_any_look_point_as_done():
+    size, z = 64, 0.15
+    probe = ProbeChannels(size, size, 1.5, 0.03)
+    probe.set_camera(np.array([[size, 0, (size - 1) / 2], [0, size, (size - 1) / 2],
+                               [0, 0, 1.0]]), (size, size))
+    depth, mask = torch.full((1, size, size), z), torch.ones(1, size, size)
+    far = pose_at(0.5, 0.5)  # looks far outside the image
+    r = 0.011
+    _, f = probe.unscanned(depth, mask, far[None], far[None, None].expand(1, 3, 7), r)
+    # the plane seen is 15 cm x 15 cm: all of it is target, none of it scanned
+    assert float(f[0, 4]) == pytest.approx(225.0, rel=1e-4)
+    assert float(f[0, 0]) == pytest.approx(1.0, abs=1e-4)
+    assert float(f[0, 1]) == pytest.approx(225.0, rel=1e-3)
+    # a line of look points down the middle (x = 0) scans a band 2r wide: 2.2 of 15 cm
+    line = torch.stack([pose_at(0.0, float(y)) for y in np.linspace(-0.08, 0.08, 41)])
+    left, f = probe.unscanned(depth, mask, line[-1:], line[None, :-1], r)
+    assert float(f[0, 0]) == pytest.approx(1 - 2 * r / 0.15, abs=0.01)
+    assert float(f[0, 2]) == pytest.approx(1 - 3 * r / 0.15, abs=0.01)  # at 1.5 r
+    assert float(left[0, 0, 32, 32]) < 0.01 and float(left[0, 0, 32, 2]) > 0.99
+    # the rest is symmetric about the line: its centroid lies on it (x ~ 0, y ~ 0), 8 cm
+    # up the image from the current look point (y = 8 cm)
+    assert float(f[0, 5]) == pytest.approx(0.0, abs=0.05)
+    assert float(f[0, 6]) == pytest.approx(-8.0, abs=0.1)
+    # scanning the left edge (x = -7 cm) leaves x in (-5.9, 7.5) cm: centroid 0.8 cm,
+    # 7.8 cm right of the look point
+    edge = torch.stack([pose_at(-0.07, float(y)) for y in np.linspace(-0.08, 0.08, 41)])
+    _, f = probe.unscanned(depth, mask, edge[-1:], edge[None, :-1], r)
+    assert float(f[0, 5]) == pytest.approx(7.8, abs=0.1)
+    # what the camera does not see (no depth return, or off the mask) is no target
+    depth[:, :, : size // 2] = 0
+    _, f = probe.unscanned(depth, mask, far[None], far[None, None].expand(1, 3, 7), r)
+    assert float(f[0, 4]) == pytest.approx(112.5, rel=1e-4)
+    mask[:, : size // 4] = 0
+    _, f = probe.unscanned(depth, mask, far[None], far[None, None].expand(1, 3, 7), r)
+    assert float(f[0, 4]) == pytest.approx(112.5 * 3 / 4, rel=1e-4)
+
+
+def test_coverage_input_needs_scan_memory():
+    with pytest.raises(ValueError, match="coverage_input: needs scan memory"):
+        apply_overrides(preset("cpu"), ["policy.coverage_input=true"])
+    cfg = preset("coverage").policy
+    assert cfg.coverage_input and cfg.history_length * cfg.history_stride >= 356  # 35.6 s
+
+
 def test_a_memory_policy_answers_differently_for_another_history_and_needs_one():
     torch.manual_seed(0)
     m = GammaPolicy(memory_config().policy).eval()
@@ -145,6 +189,7 @@ def test_dagger_demonstrations_train_on_their_stored_labels(learn_h5, tmp_path):
 def memory_export(learn_h5, tmp_path_factory):
     tmp = tmp_path_factory.mktemp("memory")
     cfg = memory_config()
+    cfg.policy.coverage_input = True  # the graph folds in the history and what is left to scan
     cfg.train.epochs = 2
     train(learn_h5, tmp / "run", cfg, device="cpu", progress=False)
     summary = export_checkpoint(tmp / "run", tmp / "policy.onnx", learn_h5)

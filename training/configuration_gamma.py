@@ -84,6 +84,13 @@ class GammaPolicyConfig:
     stop_head: bool = False
     stop_weight: float = 0.5
     stop_within_m: float = DONE_WITHIN_M
+    # What is left to scan (needs scan memory): from the whole image, the target pixels not
+    # yet within coverage_radius_m of a past or the current look point (the metrics'
+    # footprint: half the default 2.2 cm swath spacing) become one more encoder channel, and
+    # their share, area and centroid eight numbers the decoder and the stop head read
+    # (ProbeChannels.unscanned). The probe crop alone cannot see whether the area is done.
+    coverage_input: bool = False
+    coverage_radius_m: float = 0.011
 
     def __post_init__(self) -> None:
         for name in ("input_height", "input_width", "action_horizon", "pose_hidden",
@@ -95,9 +102,12 @@ class GammaPolicyConfig:
         if not isinstance(self.history_length, int) or self.history_length < 0:
             raise ValueError(f"history_length: an integer >= 0, got {self.history_length!r}")
         for name in ("encoder_width_mult", "encoder_depth_mult", "decoder_scale",
-                     "probe_sigma_px", "probe_reach_m", "history_sigma_m", "stop_within_m"):
+                     "probe_sigma_px", "probe_reach_m", "history_sigma_m", "stop_within_m",
+                     "coverage_radius_m"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name}: must be > 0, got {getattr(self, name)!r}")
+        if self.coverage_input and not self.history_length:
+            raise ValueError("coverage_input: needs scan memory (history_length > 0)")
         self.image_inputs = tuple(self.image_inputs)  # JSON gives a list
         v = self.image_inputs
         if not v or not set(v) <= {"rgb", "depth", "mask"} or len(set(v)) != len(v):
@@ -303,6 +313,16 @@ def preset(name: str) -> ExperimentConfig:
                                        history_stride=3, stop_head=True),
             train=base.train,
         )
+    if name == "coverage":
+        # The memory preset that also sees what is left to scan (coverage_input) over a
+        # history long enough for the longest demonstration (72 poses, 5 ticks apart: 36 s).
+        base = preset("memory")
+        return ExperimentConfig(
+            name="coverage",
+            policy=dataclasses.replace(base.policy, history_length=72, history_stride=5,
+                                       coverage_input=True),
+            train=base.train,
+        )
     if name == "tiny":
         return ExperimentConfig(
             name="tiny",
@@ -316,4 +336,4 @@ def preset(name: str) -> ExperimentConfig:
     raise ValueError(f"unknown config preset {name!r}; choose one of {', '.join(PRESETS)}")
 
 
-PRESETS = ("paper", "cpu", "memory", "tiny")
+PRESETS = ("paper", "cpu", "memory", "coverage", "tiny")

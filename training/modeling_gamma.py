@@ -23,6 +23,7 @@ from training.resnet import ResNetEncoder
 
 IMAGE_CHANNELS = 5  # R, G, B, depth [m], mask
 POSE_DIM = 7
+COVERAGE_FEATURES = 8  # ProbeChannels.unscanned: 2 x (share, area), target area, centroid
 NORM_KEYS = ("image_mean", "image_std", "pose_mean", "pose_std", "action_mean", "action_std")
 
 
@@ -165,11 +166,54 @@ class ProbeChannels(nn.Module):
         _, look = self.points(history.reshape(b * n, 7))
         u, v, zc = self._project(look)
         sig = (self.K_net[0, 0] * sigma_m / zc).clamp(min=0.5).view(b, n, 1, 1)
+        # separable: exp(-(du + dv) / 2s^2) = exp(-du / 2s^2) * exp(-dv / 2s^2), h + w
+        # exponentials per point instead of h * w (this map dominated a training step)
         du = (self.grid_u[None, None, None, :] - u.view(b, n, 1, 1)) ** 2
         dv = (self.grid_v[None, None, :, None] - v.view(b, n, 1, 1)) ** 2
-        blobs = torch.exp(-(du + dv) / (2 * sig**2))  # [B, L, h, w]
+        blobs = torch.exp(-dv / (2 * sig**2)) * torch.exp(-du / (2 * sig**2))  # [B, L, h, w]
         w = torch.arange(1, n + 1, dtype=blobs.dtype, device=blobs.device).view(1, n, 1, 1) / n
         return torch.stack([blobs.amax(dim=1), (blobs * w).amax(dim=1)], dim=1)
+
+    def unscanned(
+        self, depth: torch.Tensor, mask: torch.Tensor, pose: torch.Tensor,
+        history: torch.Tensor, radius_m: float, soft_m: float = 0.002,
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """What of the target area is still to scan, from the whole image (not the crop).
+
+        Depth [B, h, w] (m, 0: no return), mask [B, h, w] in [0, 1], the pose [B, 7] and the
+        history [B, L, 7] -> (map [B, 1, h, w], features [B, COVERAGE_FEATURES]). A target pixel
+        counts as scanned when its 3-D point (back-projected with K) lies within `radius_m` of
+        a look point, past or current: the metrics' footprint, made soft by a sigmoid `soft_m`
+        wide. The map is the target not yet scanned. The features: the share of the visible
+        target not yet scanned and its area (cm^2), the same for 1.5 x radius_m (a swath's
+        edge left by the raster's clipped line ends counts as done there, a missing line does
+        not), the visible target's area (cm^2; the arm hides part of it), and the unscanned
+        area's centroid relative to where the probe looks (cm, camera frame; 0 when nothing is
+        left). A stop and a direction need the whole area, which the probe crop does not show."""
+        b, n = history.shape[0], history.shape[1] + 1
+        _, look = self.points(torch.cat([history, pose[:, None]], dim=1).reshape(b * n, 7))
+        look = look.view(b, n, 3)
+        x = (self.grid_u[None, None, :] - self.K_net[0, 2]) / self.K_net[0, 0] * depth
+        y = (self.grid_v[None, :, None] - self.K_net[1, 2]) / self.K_net[1, 1] * depth
+        pts = torch.stack([x, y, depth], dim=-1).flatten(1, 2)  # [B, hw, 3]
+        # squared distances through one matmul ([B, n, hw], no [B, n, hw, 3] difference)
+        d2 = ((pts**2).sum(-1)[:, None, :] + (look**2).sum(-1)[:, :, None]
+              - 2 * look @ pts.transpose(1, 2))
+        dmin = d2.amin(dim=1).clamp(min=0).sqrt()  # [B, hw]
+        target = (mask * (depth > 0)).flatten(1)
+        pixel_m2 = (depth**2).flatten(1) / (self.K_net[0, 0] * self.K_net[1, 1])
+        a_target = (target * pixel_m2).sum(1)
+        feats, left = [], None
+        for r in (radius_m, 1.5 * radius_m):
+            rest = target * (1 - torch.sigmoid((r - dmin) / soft_m))
+            a_rest = (rest * pixel_m2).sum(1)
+            feats += [a_rest / (a_target + 1e-6), 1e4 * a_rest]
+            if left is None:
+                left, a_left = rest, a_rest
+        rel = pts - look[:, -1:, :]  # from the current look point
+        centroid = ((left * pixel_m2)[:, :, None] * rel).sum(1) / (a_left[:, None] + 1e-6)
+        feats = torch.cat([torch.stack(feats + [1e4 * a_target], dim=1), 100 * centroid], dim=1)
+        return left.view_as(depth)[:, None], feats
 
     def forward(self, pose: torch.Tensor) -> torch.Tensor:
         """Poses [B, 7] (camera frame, m) -> [B, 2, h, w] in [0, 1]: tip, axis point."""
@@ -334,7 +378,7 @@ class GammaPolicy(_SharedPolicy):
         self.register_buffer("image_inputs", torch.tensor(picked), persistent=False)
         self.all_inputs = picked == list(range(IMAGE_CHANNELS))
         in_ch = (len(picked) + 2 * c.probe_channels + 2 * c.coord_channels + 3 * c.xyz_channels
-                 + 2 * bool(c.history_length))
+                 + 2 * bool(c.history_length) + c.coverage_input)
         self.encoder = ResNetEncoder(
             in_ch, c.encoder_width_mult, c.encoder_depth_mult, c.encoder_pool,
             (c.input_height, c.input_width),
@@ -349,7 +393,14 @@ class GammaPolicy(_SharedPolicy):
         )
         ch = c.scaled(c.decoder_channels)
         self.channels, self.length = ch, c.decoder_length
-        self.fuse = nn.Linear(self.encoder.out_features + hp, ch * c.decoder_length)
+        self.coverage_encoder: nn.Module | None = None
+        hc = 0
+        if c.coverage_input:
+            hc = hp
+            self.coverage_encoder = nn.Sequential(
+                nn.Linear(COVERAGE_FEATURES, hc), nn.ReLU(), nn.Linear(hc, hc), nn.ReLU()
+            )
+        self.fuse = nn.Linear(self.encoder.out_features + hp + hc, ch * c.decoder_length)
         self.decoder = nn.Sequential(
             *[ResNeXtBlock1d(ch, c.cardinality) for _ in range(c.decoder_blocks)]
         )
@@ -357,7 +408,11 @@ class GammaPolicy(_SharedPolicy):
         self.rotation_head = nn.Sequential(nn.Linear(ch, ch), nn.ReLU(), nn.Linear(ch, 8))
         self.stop_head: nn.Module | None = None
         if c.stop_head:
-            self.stop_head = nn.Sequential(nn.Linear(ch, ch), nn.ReLU(), nn.Linear(ch, 1))
+            # with the coverage features the stop also reads them directly
+            self.stop_head = nn.Sequential(
+                nn.Linear(ch + COVERAGE_FEATURES * c.coverage_input, ch), nn.ReLU(),
+                nn.Linear(ch, 1),
+            )
 
     def encoders(self) -> list[ResNetEncoder]:
         """The ResNet encoder (a list, as an ensemble's), for ImageNet weights."""
@@ -366,10 +421,12 @@ class GammaPolicy(_SharedPolicy):
     def _input_image(
         self, image: torch.Tensor, pose: torch.Tensor, crop_jitter: torch.Tensor | None,
         history: torch.Tensor | None,
-    ) -> torch.Tensor:
-        """Raw image [B, 5, h, w] -> the encoder's input: normalised, the chosen channels, the
-        drawn probe, 3-D points and history channels, the probe crop and the coordinates."""
+    ) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """Raw image [B, 5, h, w] -> the encoder's input (normalised, the chosen channels, the
+        drawn probe, 3-D points, history and still-to-scan channels, the probe crop and the
+        coordinates) and the coverage features [B, COVERAGE_FEATURES] (None without)."""
         c = self.config
+        feats = None
         x = (image - self.image_mean[None, :, None, None]) / self.image_std[None, :, None, None]
         if not self.all_inputs:
             x = x.index_select(1, self.image_inputs)
@@ -379,12 +436,19 @@ class GammaPolicy(_SharedPolicy):
             x = torch.cat([x, self.probe.points_map(image[:, 3], pose)], dim=1)
         if c.history_length:
             x = torch.cat([x, self.probe.history_map(history, c.history_sigma_m)], dim=1)
+        if c.coverage_input:
+            left, raw = self.probe.unscanned(image[:, 3], image[:, 4], pose, history,
+                                             c.coverage_radius_m)
+            x = torch.cat([x, left], dim=1)
+            # to O(1) scale: shares as they are, areas as log(1 + cm^2), the centroid in dm
+            feats = torch.cat([raw[:, 0:1], torch.log1p(raw[:, 1:2]), raw[:, 2:3],
+                               torch.log1p(raw[:, 3:5]), raw[:, 5:] / 10], dim=1)
         if c.probe_crop_m > 0:
             x = self.probe.crop(x, pose, c.probe_crop_m, (c.input_height, c.input_width),
                                 crop_jitter)
         if c.coord_channels:
             x = torch.cat([x, self.coords.expand(x.shape[0], -1, -1, -1)], dim=1)
-        return x
+        return x, feats
 
     def heads(
         self, image: torch.Tensor, pose: torch.Tensor, crop_jitter: torch.Tensor | None = None,
@@ -397,16 +461,21 @@ class GammaPolicy(_SharedPolicy):
         if c.history_length and (history is None or history.shape[1:] != (c.history_length, 7)):
             got = None if history is None else tuple(history.shape)
             raise ValueError(f"this policy needs history [B, {c.history_length}, 7], got {got}")
-        x = self._input_image(image, pose, crop_jitter, history)
+        x, feats = self._input_image(image, pose, crop_jitter, history)
         p = (pose - self.pose_mean) / self.pose_std
-        f = torch.cat([self.encoder(x), self.pose_encoder(p)], dim=1)
+        parts = [self.encoder(x), self.pose_encoder(p)]
+        if self.coverage_encoder is not None:
+            parts.append(self.coverage_encoder(feats))
+        f = torch.cat(parts, dim=1)
         z = F.relu(self.fuse(f)).view(-1, self.channels, self.length)
         z = self.decoder(z).mean(dim=2)
         t, r = self.translation_head(z), self.rotation_head(z)
         mean = torch.cat([t[:, :3], r[:, :4]], dim=1)
         logvar = torch.cat([t[:, 3:], r[:, 4:]], dim=1)
         logvar = logvar.clamp(c.logvar_min, c.logvar_max)
-        done = self.stop_head(z)[:, 0] if self.stop_head is not None else None
+        done = None
+        if self.stop_head is not None:
+            done = self.stop_head(z if feats is None else torch.cat([z, feats], dim=1))[:, 0]
         return mean, logvar, done
 
     def _loss_and_heads(
