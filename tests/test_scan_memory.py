@@ -99,6 +99,19 @@ def test_unscanned_marks_the_target_within_the_footprint_of_any_look_point_as_do
     assert float(f[0, 4]) == pytest.approx(112.5 * 3 / 4, rel=1e-4)
 
 
+def test_train_offers_every_preset():
+    import argparse
+
+    from training.cli import register
+    from training.configuration_gamma import PRESETS
+
+    sub = argparse.ArgumentParser().add_subparsers()
+    register(sub)
+    train_parser = sub.choices["train"]
+    config = next(a for a in train_parser._actions if a.dest == "config")
+    assert tuple(config.choices) == PRESETS
+
+
 def test_coverage_input_needs_scan_memory():
     with pytest.raises(ValueError, match="coverage_input: needs scan memory"):
         apply_overrides(preset("cpu"), ["policy.coverage_input=true"])

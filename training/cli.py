@@ -15,9 +15,11 @@ def register(sub: argparse._SubParsersAction) -> None:
         "gammapilot train ...` it runs DistributedDataParallel (gloo on CPU, nccl on GPU).",
     )
     t.add_argument("data", help="demonstrations HDF5 (data/demo_i, mask/train|valid|test)")
-    t.add_argument("--config", default="cpu", choices=["paper", "cpu", "memory", "tiny"],
+    t.add_argument("--config", default="cpu",
+                   choices=["paper", "cpu", "memory", "coverage", "tiny"],
                    help="preset (default cpu): paper = ResNet-34 x4 head, 200 epochs, GPU; "
-                   "cpu = fits an hour on 2 cores; tiny = tests")
+                   "cpu = fits an hour on 2 cores; memory = cpu with scan memory and a learned "
+                   "stop; coverage = memory that also sees what is left to scan; tiny = tests")
     t.add_argument("--out", default=None, help="run directory (default runs/train/<config>)")
     t.add_argument("--epochs", type=int, help="override the preset's number of epochs")
     t.add_argument("--batch-size", type=int, help="override the batch size (per process)")
