@@ -37,6 +37,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     d.add_argument("--seed", type=int, default=0, help="the dataset's seed (default 0)")
     d.add_argument("--threads", type=int, default=None, help="torch threads for fine-tuning")
     d.add_argument("--quiet", action="store_true", help="no progress bars")
+    d.add_argument("--expert", choices=("revisit", "plan"), default="revisit",
+                   help="the labelling expert: revisit (default) also sends the probe back to "
+                        "a stretch of the plan it skipped; plan follows the plan from the "
+                        "nearest point")
     d.add_argument("--scenes", default=None,
                    help="built-in scenes of the episodes, e.g. 0,1 (default: the dataset's "
                         "scenes the run was trained on)")
@@ -62,7 +66,8 @@ def _dagger(args: argparse.Namespace) -> int:
     cfg = DaggerConfig(iterations=args.iterations, episodes=args.episodes,
                        val_episodes=args.val_episodes, beta0=args.beta0, epochs=args.epochs,
                        lr_scale=args.lr_scale, workers=args.workers or default_workers(),
-                       seed=args.seed, threads=args.threads, scenes=scenes or None)
+                       seed=args.seed, threads=args.threads, scenes=scenes or None,
+                       expert=args.expert)
     state = run_dagger(args.data, args.init, args.out, cfg, progress=not args.quiet)
     print(json.dumps({"best": state["best"], "success": {
         it["iteration"]: it["score"]["success"] for it in state["iterations"]}}))

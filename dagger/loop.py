@@ -4,7 +4,8 @@ Iteration i (1, 2, ...): roll the current policy out on episode draws of the TRA
 (never the held-out stream that rollout reports use), executing each tick the expert's action
 with probability beta_i = beta0 ** i and the learner's otherwise; label every visited state with
 the expert's action from that state (the rest of the planned raster from where the probe is,
-`ExpertTracker`) and its stop label, the learner's own stop only recorded: a collection episode
+`ExpertTracker`; by default the "revisit" expert, which also goes back to a stretch the
+learner skipped) and its stop label, the learner's own stop only recorded: a collection episode
 runs until the expert's done label has held 10 ticks, so a premature stop is labelled "go on"
 and the states just past the end "stop"; store those states as demonstrations tagged with their
 source and iteration (`iter_i/dagger.h5`, train split only: valid and test are untouched);
@@ -55,6 +56,9 @@ class DaggerConfig:
     seed: int = 0  # the dataset's seed: the streams are the harness's
     threads: int | None = None  # torch threads of the fine-tuning
     scenes: tuple[SceneSpec, ...] | None = None
+    # the labelling expert (sim_harness.rollout.RolloutConfig.expert): "revisit" goes back to
+    # what the learner skipped, "plan" follows the planned raster from the nearest point
+    expert: str = "revisit"
 
     def __post_init__(self) -> None:
         for name in ("iterations", "episodes", "val_episodes", "epochs", "workers"):
@@ -65,6 +69,8 @@ class DaggerConfig:
             raise ValueError(f"beta0: must be in [0, 1], got {self.beta0!r}")
         if not self.lr_scale > 0:
             raise ValueError(f"lr_scale: must be > 0, got {self.lr_scale!r}")
+        if self.expert not in ("plan", "revisit"):
+            raise ValueError(f"expert: 'plan' or 'revisit', got {self.expert!r}")
         if self.scenes is not None and not self.scenes:
             raise ValueError("scenes: at least one scene, or None for the dataset's")
 
@@ -83,16 +89,16 @@ def _worker_init(threads: int = 1) -> None:
     torch.set_num_threads(threads)
 
 
-def _harness(gen_json: str, seed: int):
+def _harness(gen_json: str, seed: int, expert: str = "plan"):
     from sim_harness.collect import GeneratorConfig
     from sim_harness.rollout import Harness, RolloutConfig
 
-    key = (gen_json, seed)
+    key = (gen_json, seed, expert)
     if _WORKER.get("harness_key") != key:
         if "harness" in _WORKER:
             _WORKER["harness"].close()
         gen = GeneratorConfig.from_json(gen_json)
-        cfg = RolloutConfig(seed=seed, telemetry_images=False)
+        cfg = RolloutConfig(seed=seed, telemetry_images=False, expert=expert)
         steps: list[dict[str, Any]] = []
         summaries: list[dict[str, Any]] = []
 
@@ -119,10 +125,11 @@ def _policy(run: str, stop: dict[str, Any] | None = None):
 
 def rollout_job(job: dict[str, Any]) -> dict[str, Any]:
     """One episode: {run, gen_json, seed, episode, stream, beta, part (file to record the
-    labelled states to, or None)} -> its metrics (client.metrics.episode_metrics)."""
+    labelled states to, or None), expert (the labelling expert, default "plan")} -> its
+    metrics (client.metrics.episode_metrics)."""
     from client.metrics import episode_metrics
 
-    harness = _harness(job["gen_json"], job["seed"])
+    harness = _harness(job["gen_json"], job["seed"], job.get("expert", "plan"))
     policy = _policy(job["run"], job.get("stop"))
     records: list[Any] = []
     _WORKER["steps"].clear()
@@ -282,8 +289,8 @@ def run_dagger(
     state = _read_state(out)
     want = json.loads(json.dumps(
         {"data": str(data), "init_run": str(init_run), "config": dataclasses.asdict(cfg)}))
-    if "config" in state:  # a state written before `scenes` existed
-        state["config"] = {"scenes": None, **state["config"]}
+    if "config" in state:  # a state written before `scenes` / `expert` existed
+        state["config"] = {"scenes": None, "expert": "plan", **state["config"]}
     def same_run(a: dict[str, Any], b: dict[str, Any]) -> bool:
         # more iterations (or other workers/threads) continue a run; anything else is another
         free = ("iterations", "workers", "threads")
@@ -336,7 +343,7 @@ def run_dagger(
         first = (i - 1) * cfg.episodes
         jobs = [dict(run=str(current), gen_json=gen_json, seed=cfg.seed, episode=e,
                      stream="train", beta=beta, iteration=i, name=f"dagger-{i}",
-                     part=str(parts_dir / f"ep_{e:06d}.h5"))
+                     part=str(parts_dir / f"ep_{e:06d}.h5"), expert=cfg.expert)
                 for e in range(first, first + cfg.episodes)]
         todo = [j for j in jobs if not Path(j["part"]).is_file()]
         collected = _map(todo, cfg.workers, f"collect iter {i} (beta {beta:.2f})", progress)

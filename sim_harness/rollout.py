@@ -65,8 +65,14 @@ class RolloutConfig:
     time_limit_factor: float = 2.0  # of the expert's duration
     telemetry_images: bool = True
     safety: SafetyConfig = dataclasses.field(default_factory=SafetyConfig)
+    # the expert that labels every state (and acts with probability beta): "plan" follows the
+    # planned raster from the nearest point; "revisit" also goes back to skipped stretches
+    # (ExpertTracker; DAgger's relabelling)
+    expert: str = "plan"
 
     def __post_init__(self) -> None:
+        if self.expert not in ("plan", "revisit"):
+            raise ValueError(f"expert: 'plan' or 'revisit', got {self.expert!r}")
         if self.episodes < 1:
             raise ValueError(f"episodes: must be >= 1, got {self.episodes}")
         if not self.time_limit_factor > 0:
@@ -76,15 +82,30 @@ class RolloutConfig:
 class ExpertTracker:
     """The expert's dp from the current state: the nearest point of the planned path (searched
     forward from the last one, so crossings and turns do not send it back), N ticks ahead,
-    expressed as a camera-frame delta from the current pose; and its stop label there."""
+    expressed as a camera-frame delta from the current pose; and its stop label there.
 
-    def __init__(self, episode: Episode, horizon: int):
+    `revisit` (DAgger's relabelling): the tracker also remembers which planned points the tip
+    has passed within `covered_m` of. When a stretch of at least `gap_m` of the plan behind
+    the tip was never passed (a skipped line, a premature turn), the dp heads back to that
+    stretch's start, at the plan's own N-step length, and the scan is not done until no such
+    stretch is left; the plan alone would tell a state that skipped a line to go on."""
+
+    def __init__(self, episode: Episode, horizon: int, revisit: bool = False,
+                 covered_m: float = 0.0165, gap_m: float = 0.01):
         self.planned = episode.planned.pose_world
         self.camera = episode.camera
         self.n = horizon
         self.k = 0
         self._remaining_m = remaining_path_m(self.planned[:, :3])
         self._located: np.ndarray | None = None
+        self.revisit, self.covered_m, self.gap_m = revisit, covered_m, gap_m
+        self.covered = np.zeros(len(self.planned), bool)
+        pos = self.planned[:, :3]
+        steps = np.linalg.norm(pos[horizon:] - pos[:-horizon], axis=1) if len(pos) > horizon \
+            else np.linalg.norm(pos[-1:] - pos[:1], axis=1)
+        self._step_m = float(max(np.median(steps), 1e-3))
+        self._along = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(pos, axis=0),
+                                                                      axis=1))])
 
     def locate(self, tip_pose_world: np.ndarray) -> int:
         """The index of the planned point the tip is at (and remember it)."""
@@ -98,21 +119,42 @@ class ExpertTracker:
         d_all = np.linalg.norm(pos - tip[:3], axis=1)
         if d.min() > d_all.min() + 0.01:  # far off the window: relocate anywhere on the path
             k = int(np.argmin(d_all))
+        self.covered |= d_all < self.covered_m
         self.k, self._located = k, tip.copy()
         return k
+
+    def gap(self) -> int | None:
+        """With `revisit`: the first planned point of the first stretch behind the tip (before
+        the located point) at least `gap_m` long that the tip never passed; else None."""
+        if not self.revisit:
+            return None
+        missed = ~self.covered[: self.k]
+        if not missed.any():
+            return None
+        # runs of missed points: starts and ends (exclusive)
+        edges = np.diff(np.concatenate([[0], missed.astype(np.int8), [0]]))
+        starts, ends = np.flatnonzero(edges == 1), np.flatnonzero(edges == -1)
+        for a, b in zip(starts, ends, strict=True):
+            if self._along[b - 1] - self._along[a] >= self.gap_m:
+                return int(a)
+        return None
 
     def delta(self, tip_pose_world: np.ndarray, pose_cam: np.ndarray | None = None) -> np.ndarray:
         """dp from the current tip pose; pose_cam is that pose in the camera frame with the
         sign the policy saw (default: computed, qw >= 0), so p_t + dp reaches the target."""
         k = self.locate(tip_pose_world)
-        target = self.planned[min(k + self.n, len(self.planned) - 1)]
+        g = self.gap()
+        target = self.planned[g if g is not None else min(k + self.n, len(self.planned) - 1)]
         now_cam = (
             align_sign(self.camera.pose_in_camera(tip_pose_world))
             if pose_cam is None
             else np.asarray(pose_cam, np.float64)
         )
         target_cam = align_sign(self.camera.pose_in_camera(target), now_cam)
-        return target_cam - now_cam
+        dp = target_cam - now_cam
+        if g is not None:  # back to the gap at the plan's pace
+            dp = dp * min(1.0, self._step_m / max(float(np.linalg.norm(dp[:3])), 1e-9))
+        return dp
 
     def remaining_m(self, tip_pose_world: np.ndarray | None = None) -> float:
         """Planned path length [m] left from the tip's point (default: the last located)."""
@@ -120,8 +162,9 @@ class ExpertTracker:
         return float(self._remaining_m[k])
 
     def done_label(self, tip_pose_world: np.ndarray | None = None) -> bool:
-        """The learned stop's label: less than DONE_WITHIN_M of the planned path is left."""
-        return self.remaining_m(tip_pose_world) < DONE_WITHIN_M
+        """The learned stop's label: less than DONE_WITHIN_M of the planned path is left (and
+        with `revisit`, no stretch of it was skipped)."""
+        return self.remaining_m(tip_pose_world) < DONE_WITHIN_M and self.gap() is None
 
 
 class ExpertPolicy(ScanPolicy):
@@ -130,15 +173,17 @@ class ExpertPolicy(ScanPolicy):
 
     name = "expert"
 
-    def __init__(self, horizon: int, config: ScanPolicyConfig | None = None):
+    def __init__(self, horizon: int, config: ScanPolicyConfig | None = None,
+                 revisit: bool = False):
         super().__init__(PolicySpec(action_horizon=horizon, stop_output=True), config)
         self.tracker: ExpertTracker | None = None
+        self.revisit = revisit  # see ExpertTracker
 
     def reset(self, episode: Episode | None = None) -> None:
         if episode is None:
             raise ValueError("ExpertPolicy.reset: the expert needs the episode (its plan)")
         super().reset()
-        self.tracker = ExpertTracker(episode, self.spec.action_horizon)
+        self.tracker = ExpertTracker(episode, self.spec.action_horizon, self.revisit)
 
     def predict(self, obs: Mapping[str, np.ndarray]) -> Guess:
         pose_cam = np.asarray(obs["pose"], np.float64)
@@ -236,7 +281,8 @@ class _EpisodeRun:
         self.dt = 1.0 / gen.expert.control_rate_hz
         self.limit_ticks = math.ceil(cfg.time_limit_factor * len(ep.planned.time_s))
         self.safety = SafetyFilter(cfg.safety, world, world.scene.bounds)
-        self.expert = ExpertPolicy(gen.action_horizon, getattr(policy, "config", None))
+        self.expert = ExpertPolicy(gen.action_horizon, getattr(policy, "config", None),
+                                   revisit=cfg.expert == "revisit")
         self.expert.reset(ep)
         policy.reset(ep)
         self.draws = np.random.default_rng([cfg.seed, STREAMS[stream] + episode, BETA_DRAWS])

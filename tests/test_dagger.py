@@ -108,6 +108,13 @@ def test_other_arguments_in_the_same_folder_are_refused(trained):
     with pytest.raises(ValueError, match="other arguments"):
         run_dagger(trained["data"], trained["tmp"] / "run", trained["tmp"] / "out", other,
                    progress=False)
+    plan = DaggerConfig(iterations=1, episodes=2, val_episodes=1, epochs=1, workers=1,
+                        expert="plan")  # another labelling expert is another run too
+    with pytest.raises(ValueError, match="other arguments"):
+        run_dagger(trained["data"], trained["tmp"] / "run", trained["tmp"] / "out", plan,
+                   progress=False)
+    with pytest.raises(ValueError, match="expert: 'plan' or 'revisit'"):
+        DaggerConfig(expert="oracle")
 
 
 def test_export_of_a_dagger_folder_takes_its_best_iteration(trained, tmp_path):

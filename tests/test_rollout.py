@@ -192,6 +192,54 @@ def test_the_expert_done_label_is_true_only_at_the_end_of_the_plan():
     assert 2 <= len(planned) - first <= 4
 
 
+def test_the_revisit_expert_sends_the_probe_back_to_a_skipped_stretch():
+    h = Harness(GEN, QUIET)
+    try:  # the longest plan of a few draws (a short one has nothing to skip)
+        ep = max((h.draw(e)[1] for e in range(8)), key=lambda e: len(e.planned.pose_world))
+    finally:
+        h.close()
+    from sim_harness.rollout import ExpertTracker
+
+    planned = ep.planned.pose_world
+    n = len(planned)
+    assert n > 60
+    along = np.concatenate([[0], np.cumsum(np.linalg.norm(np.diff(planned[:, :3], axis=0),
+                                                          axis=1))])
+    # the tip follows the plan to a, then jumps ahead to b, 2 cm or more from where it was
+    hn = GEN.action_horizon
+    a = n // 4
+    near = planned[max(a - hn, 0): a + 3 * hn + 1, :3]
+    b = next(i for i in range(a + 1, n - hn)
+             if along[i] - along[a] > 0.02
+             and np.linalg.norm(near - planned[i, :3], axis=1).min() > 0.02)
+    plan, revisit = (ExpertTracker(ep, GEN.action_horizon, revisit=r) for r in (False, True))
+    for p in planned[: a + 1]:
+        for t in (plan, revisit):
+            t.delta(p)
+    assert revisit.gap() is None  # nothing skipped yet
+    tip = planned[b]
+    dp_plan, dp_back = plan.delta(tip), revisit.delta(tip)
+    cam = ep.camera.pose_in_camera
+    ahead = cam(planned[b + GEN.action_horizon])[:3] - cam(tip)[:3]
+    np.testing.assert_allclose(dp_plan[:3], ahead, atol=1e-9)  # the plan: go on
+    g = revisit.gap()
+    assert g is not None and a < g < b  # the first point the tip never came near
+    back = cam(planned[g])[:3] - cam(tip)[:3]
+    cos = dp_back[:3] @ back / np.linalg.norm(dp_back[:3]) / np.linalg.norm(back)
+    assert cos > 0.9  # the revisit expert: back towards the skipped stretch
+    step = np.linalg.norm(ahead)
+    assert np.linalg.norm(dp_back[:3]) == pytest.approx(revisit._step_m, rel=1e-6)
+    assert 0.5 * step < revisit._step_m < 2 * step  # at the plan's pace
+    for p in planned[b:]:
+        for t in (plan, revisit):
+            t.delta(p)
+    assert plan.done_label() and not revisit.done_label()  # the end, but a stretch is missing
+    for p in planned[a:b]:  # the skipped stretch, then back to the end
+        revisit.delta(p)
+    revisit.delta(planned[-1])
+    assert revisit.gap() is None and revisit.done_label()
+
+
 def test_streams_draw_different_episodes_and_are_reproducible():
     assert len({HELD_OUT, TRAIN_STREAM, VALID_STREAM}) == 3 and set(STREAMS) == {
         "held_out", "train", "valid"}
