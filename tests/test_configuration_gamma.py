@@ -77,4 +77,5 @@ def test_flags_and_overrides_can_no_longer_set_a_removed_option():
 
 def test_every_preset_validates_and_says_whether_it_needs_the_camera():
     needs = {name: preset(name).policy.needs_camera for name in PRESETS}
-    assert needs == {"paper": False, "cpu": True, "memory": True, "tiny": False}
+    assert needs == {"paper": False, "cpu": True, "memory": True, "coverage": True,
+                     "tiny": False}
