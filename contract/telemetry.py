@@ -8,11 +8,18 @@ tissue); tilt_rad [1] (probe axis against the surface normal); hit_xy [2] (where
 the tissue, world x-y); flags uint8 [len(STEP_FLAGS)]; K [3, 3]; T_world_cam [4, 4]; optionally
 rgb uint8 [H, W, 3] and mask uint8 [H, W] (for the video). Metadata: protocol, kind
 "rollout_step", run, episode, policy.
+
+Both messages travel on an open network, so the decoders check a schema: every field the metrics
+client reads, its type, shape and range (STEP_SPEC + STEP_RANGES, STEP_META, SUMMARY_SCHEMA).
+A message that breaks it raises ContractError naming the field; nothing else escapes.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import json
+import math
+import re
 from collections.abc import Mapping
 from typing import Any
 
@@ -20,6 +27,7 @@ import numpy as np
 import safetensors.numpy
 
 from contract.errors import ContractError, ErrorCode
+from contract.keys import check_chunk
 from contract.wire import parse_header  # same bounded header checks
 
 # Telemetry has its own version, independent of the inference protocol (contract.wire).
@@ -56,6 +64,79 @@ OPTIONAL_STEP_SPEC = {
 STEP_KEYS = tuple(STEP_SPEC)
 OPTIONAL_STEP_KEYS = tuple(OPTIONAL_STEP_SPEC)
 MAX_TELEMETRY_BYTES = 8 * 1024 * 1024
+MAX_IMAGE_SIDE = 4096  # rgb / mask height and width [px]
+MAX_EPISODE = 10**9  # episode index and tick
+MAX_COORD_M = 1000.0  # any position or length [m]
+
+
+@dataclasses.dataclass(frozen=True)
+class Range:
+    """Allowed values of a number or of every element of a tensor: within [lo, hi] where
+    finite; nan: NaN allowed (a documented "none", e.g. the probe axis misses the tissue);
+    inf: +-Inf allowed too (a broken prediction is recorded as it came)."""
+
+    lo: float = -math.inf
+    hi: float = math.inf
+    nan: bool = False
+    inf: bool = False
+
+
+# The value ranges of the step tensors (see the module docstring for their meaning).
+STEP_RANGES = {
+    "tick": Range(0, MAX_EPISODE),
+    "time_s": Range(0, 1e7),
+    "tip_pose_world": Range(-MAX_COORD_M, MAX_COORD_M),
+    "tip_pose_cam": Range(-MAX_COORD_M, MAX_COORD_M),
+    "pred_delta": Range(nan=True, inf=True),  # NaN/Inf predictions are held and recorded
+    "expert_delta": Range(-MAX_COORD_M, MAX_COORD_M),
+    "standoff_m": Range(-MAX_COORD_M, MAX_COORD_M, nan=True),  # NaN: the axis misses
+    "tilt_rad": Range(0, math.pi, nan=True),
+    "hit_xy": Range(-MAX_COORD_M, MAX_COORD_M, nan=True),
+    "flags": Range(0, 1),
+    "K": Range(-1e7, 1e7),
+    "T_world_cam": Range(-MAX_COORD_M, MAX_COORD_M),
+}
+# Step metadata: run and policy are key-expression chunks, episode a decimal integer.
+STEP_META = {"protocol": TELEMETRY_PROTOCOL, "kind": "rollout_step",
+             "run": "chunk", "episode": "index", "policy": "chunk"}
+_INDEX = re.compile(r"^[0-9]{1,10}$")
+
+
+@dataclasses.dataclass(frozen=True)
+class Field:
+    """One summary field: kind "chunk" (a key-expression chunk), "text" (a string of at most
+    `max_len` characters), "int", "number" (int or float, never bool) or "points" (a list of
+    `dim`-vectors, between min_len and max_len of them); numbers lie in `range`."""
+
+    kind: str
+    range: Range = Range()
+    dim: int = 0
+    min_len: int = 0
+    max_len: int = 1024
+
+
+_COORD = Range(-MAX_COORD_M, MAX_COORD_M)
+_COORD_OR_NAN = Range(-MAX_COORD_M, MAX_COORD_M, nan=True)
+_MAX_POINTS = 200_000
+# Every field of a summary the metrics client reads (client/metrics.py `episode_metrics`, the
+# collector and the report); a summary may carry more, which is passed through unchecked.
+SUMMARY_SCHEMA = {
+    "run": Field("chunk"),
+    "episode": Field("int", Range(0, MAX_EPISODE)),
+    "policy": Field("chunk"),
+    "scene": Field("text", max_len=256),
+    "ticks": Field("int", Range(0, MAX_EPISODE)),
+    "end_reason": Field("text", max_len=1024),
+    "polygon_xy": Field("points", _COORD, dim=2, min_len=3, max_len=_MAX_POINTS),
+    "planned_hits_xy": Field("points", _COORD_OR_NAN, dim=2, max_len=_MAX_POINTS),
+    "planned_tip_path_world": Field("points", _COORD_OR_NAN, dim=3, max_len=_MAX_POINTS),
+    "expert_path_length_m": Field("number", Range(0, 1e6)),
+    "standoff_target_m": Field("number", Range(1e-6, MAX_COORD_M)),
+    "swath_spacing_m": Field("number", Range(1e-6, MAX_COORD_M)),
+    "duration_s": Field("number", Range(0, 1e7)),
+    "time_limit_s": Field("number", Range(0, 1e7)),
+    "control_rate_hz": Field("number", Range(1e-3, 1e4)),
+}
 
 
 def encode_step(tensors: Mapping[str, np.ndarray], run: str, episode: int, policy: str) -> bytes:
@@ -101,13 +182,65 @@ def decode_step(data: Any) -> tuple[dict[str, np.ndarray], dict[str, str]]:
                     ErrorCode.BAD_DTYPE, f"expected {spec[key][0]}, got {entry.get('dtype')!r}", key
                 )
             _check_shape(key, tuple(entry["shape"]), spec[key][2])
+        _check_step_meta(meta)
+        if ("rgb" in header) != ("mask" in header):
+            raise ContractError(ErrorCode.MISSING_FIELD, "rgb and mask come together", "mask")
+        if "rgb" in header:
+            h, w = header["rgb"]["shape"][:2]
+            if tuple(header["mask"]["shape"]) != (h, w):
+                raise ContractError(ErrorCode.BAD_SHAPE, "mask must be rgb's height x width",
+                                    "mask")
+            if not (1 <= h <= MAX_IMAGE_SIDE and 1 <= w <= MAX_IMAGE_SIDE):
+                raise ContractError(ErrorCode.BAD_SHAPE, f"image of {h} x {w} px", "rgb")
         tensors = safetensors.numpy.load(raw)
-        int(meta.get("episode", ""))
+        for key, rng in STEP_RANGES.items():
+            check_range(key, tensors[key], rng)
         return tensors, meta
     except ContractError:
         raise
     except Exception as e:
         raise ContractError(ErrorCode.MALFORMED, f"undecodable telemetry: {e}") from None
+
+
+def _check_step_meta(meta: Mapping[str, Any]) -> None:
+    for key, want in STEP_META.items():
+        value = meta.get(key)
+        if value is None:
+            raise ContractError(ErrorCode.MISSING_FIELD, "step metadata is missing", key)
+        if want == "chunk":
+            _chunk(key, value)
+        elif want == "index":
+            if not (isinstance(value, str) and _INDEX.match(value)):
+                raise ContractError(ErrorCode.BAD_VALUE, "must be a decimal episode index", key)
+        elif value != want:
+            code = ErrorCode.BAD_VERSION if key == "protocol" else ErrorCode.MALFORMED
+            raise ContractError(code, f"must be {want!r}", key)
+
+
+def _chunk(key: str, value: Any) -> None:
+    try:
+        check_chunk(value, key)
+    except ValueError:
+        raise ContractError(
+            ErrorCode.BAD_VALUE, "must be 1-64 characters of letters, digits, '_', '.', '-'", key
+        ) from None
+
+
+def check_range(key: str, values: Any, rng: Range) -> None:
+    """Raise ContractError (non_finite / bad_value, naming `key`) unless every element of
+    `values` lies in `rng`."""
+    try:
+        arr = np.asarray(values, dtype=np.float64)
+    except (OverflowError, TypeError, ValueError):
+        raise ContractError(ErrorCode.BAD_VALUE, "numbers out of the float64 range", key) from None
+    nan = np.isnan(arr)
+    inf = np.isinf(arr)
+    if (nan.any() and not rng.nan) or (inf.any() and not rng.inf):
+        raise ContractError(ErrorCode.NON_FINITE, "holds NaN or Inf", key)
+    finite = arr[~(nan | inf)]
+    if finite.size and (finite.min() < rng.lo or finite.max() > rng.hi):
+        bad = finite[(finite < rng.lo) | (finite > rng.hi)][0]
+        raise ContractError(ErrorCode.BAD_VALUE, f"{bad!r} outside [{rng.lo}, {rng.hi}]", key)
 
 
 def _check_shape(key: str, shape: tuple, want: tuple) -> None:
@@ -129,15 +262,55 @@ def encode_summary(summary: Mapping[str, Any]) -> bytes:
 
 
 def decode_summary(data: Any) -> dict[str, Any]:
+    """The summary's JSON object, checked against SUMMARY_SCHEMA; raises ContractError on
+    anything else (never another exception)."""
     try:
-        body = json.loads(bytes(data).decode("utf-8"))
-    except Exception as e:
-        raise ContractError(ErrorCode.MALFORMED, f"summary is not JSON: {e}") from None
+        raw = bytes(data)
+    except Exception:
+        raise ContractError(ErrorCode.MALFORMED, "summary is not bytes") from None
+    if len(raw) > MAX_TELEMETRY_BYTES:
+        raise ContractError(ErrorCode.TOO_LARGE, f"summary of {len(raw)} bytes")
+    try:
+        body = json.loads(raw.decode("utf-8"))
+    except Exception as e:  # also RecursionError on absurd nesting
+        raise ContractError(ErrorCode.MALFORMED, f"summary is not JSON: {str(e)[:200]}") from None
     if not isinstance(body, dict) or body.get("kind") != "rollout_summary":
         raise ContractError(ErrorCode.MALFORMED, "not a rollout summary", "kind")
     if body.get("protocol") != TELEMETRY_PROTOCOL:
         raise ContractError(ErrorCode.BAD_VERSION, "unsupported telemetry protocol", "protocol")
-    for key in ("run", "episode", "policy"):
+    for key, field in SUMMARY_SCHEMA.items():
         if key not in body:
             raise ContractError(ErrorCode.MISSING_FIELD, "summary field is missing", key)
+        check_summary_field(key, body[key], field)
     return body
+
+
+def check_summary_field(key: str, value: Any, field: Field) -> None:
+    """Raise ContractError naming `key` unless `value` fits `field`."""
+    if field.kind == "chunk":
+        _chunk(key, value)
+    elif field.kind == "text":
+        if not isinstance(value, str) or len(value) > field.max_len:
+            raise ContractError(ErrorCode.BAD_VALUE, f"must be text of <= {field.max_len}", key)
+    elif field.kind in ("int", "number"):
+        types = (int,) if field.kind == "int" else (int, float)
+        if isinstance(value, bool) or not isinstance(value, types):
+            raise ContractError(ErrorCode.BAD_DTYPE, f"must be an {field.kind}", key)
+        check_range(key, [value], field.range)
+    elif field.kind == "points":
+        if not isinstance(value, list) or not field.min_len <= len(value) <= field.max_len:
+            raise ContractError(
+                ErrorCode.BAD_SHAPE, f"must be a list of {field.min_len}-{field.max_len} points",
+                key,
+            )
+        for p in value:
+            if not isinstance(p, list) or len(p) != field.dim or any(
+                isinstance(v, bool) or not isinstance(v, (int, float)) for v in p
+            ):
+                raise ContractError(
+                    ErrorCode.BAD_SHAPE, f"every point must be {field.dim} numbers", key
+                )
+        if value:
+            check_range(key, value, field.range)
+    else:  # pragma: no cover - a schema error of ours
+        raise AssertionError(f"unknown field kind {field.kind!r}")

@@ -56,6 +56,7 @@ def summary(policy="service", **kw):
         "swath_spacing_m": 0.02,
         "duration_s": 4.1,
         "time_limit_s": 8.2,
+        "control_rate_hz": 10.0,
         **kw,
     }
 

@@ -8,6 +8,7 @@ from hypothesis import strategies as st
 from contract.errors import ContractError, ErrorCode
 from contract.telemetry import (
     STEP_FLAGS,
+    SUMMARY_SCHEMA,
     decode_step,
     decode_summary,
     encode_step,
@@ -53,9 +54,22 @@ def test_step_missing_or_unknown_tensor_is_refused():
         encode_step({**step(), "weights": np.zeros(2)}, "r", 0, "zero")
 
 
+def summary(**kw):
+    """A summary holding every SUMMARY_SCHEMA field."""
+    return {
+        "run": "r", "episode": 1, "policy": "service", "scene": "s", "ticks": 3,
+        "end_reason": "done", "polygon_xy": [[0, 0], [0.04, 0], [0.04, 0.04], [0, 0]],
+        "planned_hits_xy": [[0.0, 0.02], [float("nan"), float("nan")]],
+        "planned_tip_path_world": [[0.0, 0.02, 0.03]], "expert_path_length_m": 0.04,
+        "standoff_target_m": 0.03, "swath_spacing_m": 0.02, "duration_s": 0.3,
+        "time_limit_s": 8.0, "control_rate_hz": 10.0, **kw,
+    }
+
+
 def test_summary_round_trip_and_checks():
-    body = decode_summary(encode_summary({"run": "r", "episode": 1, "policy": "service"}))
+    body = decode_summary(encode_summary(summary()))
     assert body["episode"] == 1 and body["kind"] == "rollout_summary"
+    assert set(SUMMARY_SCHEMA) <= set(body)
     with pytest.raises(ContractError) as info:
         decode_summary(b'{"kind": "rollout_summary", "protocol": "1", "run": "r"}')
     assert info.value.code == ErrorCode.MISSING_FIELD
@@ -89,3 +103,82 @@ def test_well_formed_messages_with_wrong_shapes_or_dtypes_are_rejected(key, valu
     with pytest.raises(ContractError) as info:
         decode_step(safetensors.numpy.save(tensors, metadata=meta))
     assert info.value.code == code and info.value.field == key
+
+
+@pytest.mark.parametrize(
+    ("field", "value", "code"),
+    [
+        ("episode", "x", ErrorCode.BAD_DTYPE),  # the message that used to kill the report
+        ("episode", True, ErrorCode.BAD_DTYPE),
+        ("episode", -1, ErrorCode.BAD_VALUE),
+        ("ticks", 1.5, ErrorCode.BAD_DTYPE),
+        ("run", "a/b", ErrorCode.BAD_VALUE),
+        ("policy", 3, ErrorCode.BAD_VALUE),
+        ("scene", None, ErrorCode.BAD_VALUE),
+        ("polygon_xy", [[0, 0], [1, 1]], ErrorCode.BAD_SHAPE),
+        ("polygon_xy", [[0, 0], [1, "1"], [1, 0]], ErrorCode.BAD_SHAPE),
+        ("polygon_xy", [[0, 0], [1, float("nan")], [1, 0]], ErrorCode.NON_FINITE),
+        ("planned_hits_xy", [[0, 10**400]], ErrorCode.BAD_VALUE),
+        ("planned_tip_path_world", [[0, 0]], ErrorCode.BAD_SHAPE),
+        ("swath_spacing_m", 0.0, ErrorCode.BAD_VALUE),
+        ("standoff_target_m", float("inf"), ErrorCode.NON_FINITE),
+        ("control_rate_hz", "10", ErrorCode.BAD_DTYPE),
+        ("duration_s", -0.1, ErrorCode.BAD_VALUE),
+    ],
+)
+def test_summary_fields_of_the_wrong_type_or_range_are_refused(field, value, code):
+    with pytest.raises(ContractError) as info:
+        decode_summary(encode_summary(summary(**{field: value})))
+    assert (info.value.code, info.value.field) == (code, field)
+
+
+@pytest.mark.parametrize("field", sorted(SUMMARY_SCHEMA))
+def test_every_schema_field_of_a_summary_is_required(field):
+    body = summary()
+    del body[field]
+    with pytest.raises(ContractError) as info:
+        decode_summary(encode_summary(body))
+    assert (info.value.code, info.value.field) == (ErrorCode.MISSING_FIELD, field)
+
+
+def _raw_step(tensors, **meta):
+    import safetensors.numpy
+
+    base = {"protocol": "1", "kind": "rollout_step", "run": "r", "episode": "0", "policy": "x"}
+    return safetensors.numpy.save(tensors, metadata={**base, **meta})
+
+
+@pytest.mark.parametrize(
+    ("key", "value", "code"),
+    [
+        ("tick", np.array([-1], np.int64), ErrorCode.BAD_VALUE),
+        ("flags", np.array([0, 0, 2, 0, 0, 0, 0], np.uint8), ErrorCode.BAD_VALUE),
+        ("tip_pose_world", np.array([np.nan, 0, 0, 1, 0, 0, 0]), ErrorCode.NON_FINITE),
+        ("tilt_rad", np.array([4.0]), ErrorCode.BAD_VALUE),
+        ("hit_xy", np.array([np.inf, 0]), ErrorCode.NON_FINITE),
+        ("K", np.full((3, 3), 1e30), ErrorCode.BAD_VALUE),
+    ],
+)
+def test_step_values_out_of_range_are_refused(key, value, code):
+    with pytest.raises(ContractError) as info:
+        decode_step(_raw_step({**step(), key: value}))
+    assert (info.value.code, info.value.field) == (code, key)
+
+
+def test_documented_nan_values_pass_and_step_metadata_is_checked():
+    nan = {**step(), "standoff_m": np.array([np.nan]), "hit_xy": np.full(2, np.nan),
+           "pred_delta": np.full(7, np.nan, np.float32)}
+    tensors, _ = decode_step(_raw_step(nan))
+    assert np.isnan(tensors["standoff_m"][0])
+    for meta, field in (({"episode": "x"}, "episode"), ({"episode": "-1"}, "episode"),
+                        ({"run": "a/b"}, "run"), ({"policy": ""}, "policy")):
+        with pytest.raises(ContractError) as info:
+            decode_step(_raw_step(step(), **meta))
+        assert info.value.field == field
+    with pytest.raises(ContractError) as info:
+        decode_step(_raw_step({**step(), "rgb": np.zeros((4, 4, 3), np.uint8)}))
+    assert info.value.field == "mask"
+    with pytest.raises(ContractError) as info:
+        decode_step(_raw_step({**step(), "rgb": np.zeros((4, 4, 3), np.uint8),
+                               "mask": np.zeros((4, 5), np.uint8)}))
+    assert info.value.code == ErrorCode.BAD_SHAPE
