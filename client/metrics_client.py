@@ -1,11 +1,22 @@
 """`gammapilot metrics`: subscribe to rollout telemetry (possibly from another machine), compute
-the closed-loop metrics per episode and write the report."""
+the closed-loop metrics per episode and write the report.
+
+Anyone on the Zenoh network can publish on the telemetry keys, so nothing a message holds may
+stop the client: every message is checked against contract/telemetry.py's schema, a bad one is
+counted (by error code) and logged, and an episode whose scoring still fails is counted too.
+The report is rewritten (atomically) each time episodes are scored and once more on exit,
+SIGINT and SIGTERM included, so a stopped client keeps everything it had scored.
+"""
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
+import logging
 import queue
+import signal
 import sys
+import threading
 import time
 from collections.abc import Sequence
 from pathlib import Path
@@ -15,6 +26,10 @@ from client.metrics import CoverageRule, covered_area, episode_metrics, policy_r
 from contract import keys
 from contract.errors import ContractError
 from contract.telemetry import decode_step, decode_summary
+
+log = logging.getLogger("gammapilot.metrics")
+_LOG_FIRST = 20  # bad messages logged one by one; after that every _LOG_EVERY-th
+_LOG_EVERY = 1000
 
 
 @dataclasses.dataclass
@@ -49,16 +64,29 @@ class Collector:
         self.done: set[tuple[str, str, int]] = set()
         self.episodes: list[dict[str, Any]] = []
         self.bad_messages = 0
+        self.bad_by_kind = {"step": 0, "summary": 0}
+        self.bad_by_code: dict[str, int] = {}
         self.late_steps = 0  # steps of an episode that was already scored
+        self.duplicate_summaries = 0  # a summary of an episode already scored or parked
+        self.unscorable: list[dict[str, Any]] = []  # valid summaries whose scoring failed
 
     def on_message(self, kind: str, payload: bytes) -> None:
         (self.on_step if kind == "step" else self.on_summary)(payload)
 
+    def _bad(self, kind: str, error: ContractError) -> None:
+        self.bad_messages += 1
+        self.bad_by_kind[kind] += 1
+        code = error.code.value
+        self.bad_by_code[code] = self.bad_by_code.get(code, 0) + 1
+        if self.bad_messages <= _LOG_FIRST or self.bad_messages % _LOG_EVERY == 0:
+            log.warning("bad %s message #%d refused: %s", kind, self.bad_messages, error,
+                        extra={"code": code, "field": error.field})
+
     def on_step(self, payload: bytes) -> None:
         try:
             tensors, meta = decode_step(payload)
-        except ContractError:
-            self.bad_messages += 1
+        except ContractError as e:
+            self._bad("step", e)
             return
         key = (meta["run"], meta["policy"], int(meta["episode"]))
         if key in self.done:
@@ -70,10 +98,14 @@ class Collector:
         """Park the summary; `flush()` scores it."""
         try:
             summary = decode_summary(payload)
-        except ContractError:
-            self.bad_messages += 1
+        except ContractError as e:
+            self._bad("summary", e)
             return
-        key = (summary["run"], summary["policy"], int(summary["episode"]))
+        key = (summary["run"], summary["policy"], summary["episode"])
+        if key in self.done or key in self.pending:
+            self.duplicate_summaries += 1
+            log.warning("summary of %s again: ignored", key)
+            return
         self.pending[key] = (summary, time.monotonic() if now is None else now)
 
     def flush(self, now: float | None = None, force: bool = False) -> list[dict[str, Any]]:
@@ -87,29 +119,41 @@ class Collector:
             if force or complete or now - arrived >= self.cfg.grace_s:
                 del self.pending[key]
                 self.done.add(key)
-                scored.append(self._score(summary, self.steps.pop(key, [])))
+                steps = self.steps.pop(key, [])
+                try:
+                    scored.append(self._score(summary, steps))
+                except Exception as e:  # e.g. a self-intersecting polygon, mixed image sizes
+                    log.exception("episode %s could not be scored", key)
+                    self.unscorable.append({"key": list(key), "error": repr(e)[:300]})
         return scored
 
     def _score(self, summary: dict[str, Any], steps: list[dict[str, Any]]) -> dict[str, Any]:
         steps = sorted(steps, key=lambda s: int(s["tick"][0]))
         m = episode_metrics(steps, summary, self.cfg.rule)
         m["ticks_received"] = len(steps)
-        out = Path(self.cfg.out_dir)
-        stem = f"{summary['run']}-{summary['policy']}-ep{summary['episode']}"
+        m["picture"] = m["video"] = None
+        try:  # the figures are extras: a failure there keeps the episode's numbers
+            self._draw(summary, steps, m)
+        except Exception:
+            log.exception("episode %s: picture or video failed", m["episode"])
+        self.episodes.append(m)
+        return m
+
+    def _draw(self, summary: dict[str, Any], steps: list[dict[str, Any]], m: dict) -> None:
+        from shapely.geometry import Polygon
+
         from client.report import episode_picture, episode_video
 
+        out = Path(self.cfg.out_dir)
+        stem = f"{summary['run']}-{summary['policy']}-ep{summary['episode']}"
         valid = _valid_mask(steps, summary, self.cfg.rule)
         hits = [s["hit_xy"] for s in steps]
         covered = covered_area(hits, valid, m["footprint_radius_m"]) if steps else None
-        from shapely.geometry import Polygon
-
         episode_picture(out / f"{stem}.png", summary, steps, covered or Polygon(), m)
         m["picture"] = f"{stem}.png"
         if self.cfg.video:
             v = episode_video(out / f"{stem}.mp4", steps, float(summary["control_rate_hz"]))
             m["video"] = f"{stem}.mp4" if v else None
-        self.episodes.append(m)
-        return m
 
     def report(self) -> tuple[Path, list[dict[str, Any]]]:
         from client.report import write_report
@@ -124,6 +168,11 @@ class Collector:
                 "footprint_radius_m": radius,
                 "namespace": self.cfg.namespace,
                 "bad_messages": self.bad_messages,
+                "bad_steps": self.bad_by_kind["step"],
+                "bad_summaries": self.bad_by_kind["summary"],
+                "bad_by_code": dict(sorted(self.bad_by_code.items())),
+                "duplicate_summaries": self.duplicate_summaries,
+                "unscorable_episodes": list(self.unscorable),
                 "late_steps": self.late_steps,
                 "incomplete_episodes": [list(k) for k in self.steps],
             },
@@ -142,22 +191,35 @@ def _valid_mask(steps, summary, rule: CoverageRule):
     return (np.abs(standoff - target) <= rule.standoff_tol_m) & (tilt <= rule.max_tilt_rad)
 
 
-def run_metrics(cfg: MetricsConfig, ready: Any = None, progress: bool = True) -> Collector:
-    """Subscribe, collect until `expect` summaries (or timeout / idle), then return the
-    collector (its report is written by the caller or by `report()`). `ready` (a
-    threading.Event) is set once the subscribers are declared."""
+def run_metrics(
+    cfg: MetricsConfig,
+    ready: Any = None,
+    progress: bool = True,
+    stop: threading.Event | None = None,
+) -> Collector:
+    """Subscribe, collect until `expect` summaries (or timeout / idle / `stop` set / SIGINT or
+    SIGTERM), then return the collector. The report in `cfg.out_dir` is rewritten each time
+    episodes are scored and once more at the end. `ready` (a threading.Event) is set once the
+    subscribers are declared."""
     import zenoh
     from tqdm import tqdm
 
     from client.zenoh_config import zenoh_config
 
+    stop = threading.Event() if stop is None else stop
     inbox: queue.Queue[tuple[str, bytes]] = queue.Queue(maxsize=100_000)
     run = cfg.run
     step_key = keys.rollout_step_key(cfg.namespace, run)
     summary_key = keys.rollout_summary_key(cfg.namespace, run)
     collector = Collector(cfg)
     Path(cfg.out_dir).mkdir(parents=True, exist_ok=True)
-    with zenoh.open(zenoh_config(cfg.connect, cfg.listen)) as session:
+
+    def scored(n: int) -> None:
+        if n:
+            bar.update(n)
+            collector.report()
+
+    with _stop_on_signals(stop), zenoh.open(zenoh_config(cfg.connect, cfg.listen)) as session:
         # Zenoh's callback threads only queue the bytes; decoding and drawing happen here.
         sub_s = session.declare_subscriber(
             step_key, lambda s: inbox.put(("step", s.payload.to_bytes()))
@@ -177,7 +239,7 @@ def run_metrics(cfg: MetricsConfig, ready: Any = None, progress: bool = True) ->
         deadline = time.monotonic() + cfg.timeout_s
         last = None
         try:
-            while time.monotonic() < deadline:
+            while time.monotonic() < deadline and not stop.is_set():
                 if cfg.expect and len(collector.episodes) >= cfg.expect:
                     break
                 if cfg.idle_s and last is not None and time.monotonic() - last > cfg.idle_s:
@@ -185,20 +247,43 @@ def run_metrics(cfg: MetricsConfig, ready: Any = None, progress: bool = True) ->
                 try:
                     kind, payload = inbox.get(timeout=0.2)
                 except queue.Empty:
-                    bar.update(len(collector.flush()))
+                    scored(len(collector.flush()))
                     continue
                 last = time.monotonic()
                 collector.on_message(kind, payload)
-                bar.update(len(collector.flush()))
+                scored(len(collector.flush()))
             while True:  # what already arrived still counts
                 try:
                     kind, payload = inbox.get_nowait()
                 except queue.Empty:
                     break
                 collector.on_message(kind, payload)
-            bar.update(len(collector.flush(force=True)))
+            collector.flush(force=True)
         finally:
+            collector.report()  # on every way out, an exception of ours included
             bar.close()
             sub_s.undeclare()
             sub_e.undeclare()
     return collector
+
+
+@contextlib.contextmanager
+def _stop_on_signals(stop: threading.Event):
+    """SIGINT and SIGTERM set `stop` (the loop then writes the report and returns) while the
+    block runs; only in the main thread, where Python delivers signals."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    previous = {}
+
+    def handler(signum, frame):
+        log.warning("%s: writing the report and stopping", signal.Signals(signum).name)
+        stop.set()
+
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        previous[sig] = signal.signal(sig, handler)
+    try:
+        yield
+    finally:
+        for sig, h in previous.items():
+            signal.signal(sig, h)
