@@ -28,3 +28,19 @@ def learn_h5(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return write_synthetic(
         tmp_path_factory.mktemp("data") / "learn.h5", n_demos=40, steps=20, size=32, seed=2
     )
+
+
+@pytest.fixture(scope="session")
+def sim_cache_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A working directory for the sim tests: the worlds write their scene and robot caches
+    under the relative runs/scenes and runs/robot, so here they land in pytest's tmp dir (one
+    per session, shared by the modules), never in the repository's runs/."""
+    return tmp_path_factory.mktemp("sim-cwd")
+
+
+@pytest.fixture(scope="module")
+def in_sim_cache_dir(sim_cache_dir: Path):
+    """Run the module's tests with `sim_cache_dir` as the working directory."""
+    with pytest.MonkeyPatch.context() as mp:
+        mp.chdir(sim_cache_dir)
+        yield sim_cache_dir

@@ -19,6 +19,18 @@ from contract.spec import example_observation
 REPO = Path(__file__).resolve().parents[1]
 
 
+WAIT_S = 10.0  # the bound on every wait for a thread, a session or a process in the tests
+
+
+def wait_until(condition, what: str, timeout_s: float = WAIT_S) -> None:
+    """Poll `condition()` until it holds; fail the test after `timeout_s` (never a timing
+    assertion: the bound is only there so a broken test ends)."""
+    deadline = time.monotonic() + timeout_s
+    while not condition():
+        assert time.monotonic() < deadline, f"never happened within {timeout_s} s: {what}"
+        time.sleep(0.005)
+
+
 def free_port() -> int:
     """A TCP port on 127.0.0.1 that nothing listens on right now."""
     with socket.socket() as s:
@@ -37,6 +49,31 @@ def observation(seed: int = 0, size: int = 128) -> dict[str, np.ndarray]:
 
 def batch(n: int, seed: int = 0, size: int = 128) -> dict[str, np.ndarray]:
     return example_observation(n, size, size, seed)
+
+
+def gated_service(config):
+    """The real PolicyService whose model calls wait until the test sets `.gate` (so a test,
+    not the clock, decides how long a worker stays busy); `.entered` counts the calls that
+    reached the model."""
+    import threading
+
+    from service.server import PolicyService
+
+    class GatedService(PolicyService):
+        def __init__(self, cfg):
+            super().__init__(cfg)
+            self.gate = threading.Event()
+            self.entered = 0
+            self._entered_lock = threading.Lock()
+
+        def _run_model(self, obs):
+            with self._entered_lock:
+                self.entered += 1
+            if not self.gate.wait(60.0):
+                raise RuntimeError("the test never opened the gate")
+            return super()._run_model(obs)
+
+    return GatedService(config)
 
 
 def rss_mb(pid: int) -> float:

@@ -1,25 +1,31 @@
-"""service.batcher: requests that arrive together share one model call; a full queue says busy."""
+"""service.batcher: requests that arrive together share one model call; a full queue says busy.
+
+No test here depends on timing: a gated model stand-in holds the worker until the test has
+queued what it needs, and waits are bounded polls of the batcher's own counters.
+"""
 
 from __future__ import annotations
 
 import threading
-import time
 
 import numpy as np
 import pytest
 
 from contract.spec import example_observation
 from service.batcher import BusyError, MicroBatcher, StoppedError
-from tests.service_fixtures import batch
+from tests.service_fixtures import WAIT_S, batch, wait_until
 
 
 class Recorder:
-    """A model stand-in that records batch sizes; `delay_s` makes each call slow."""
+    """A model stand-in that records batch sizes; `gated`: each call waits until `gate` is set
+    (the test decides when the worker is free again)."""
 
-    def __init__(self, delay_s: float = 0.0, fail: bool = False) -> None:
+    def __init__(self, gated: bool = False, fail: bool = False) -> None:
         self.sizes: list[int] = []
-        self.delay_s = delay_s
         self.fail = fail
+        self.gate = threading.Event()
+        if not gated:
+            self.gate.set()
         self.started = threading.Event()
         self.active = 0
         self.max_active = 0
@@ -32,9 +38,10 @@ class Recorder:
             self.sizes.append(n)
             self.active += 1
             self.max_active = max(self.max_active, self.active)
-        time.sleep(self.delay_s)
+        opened = self.gate.wait(WAIT_S)
         with self._lock:
             self.active -= 1
+        assert opened, "the test never opened the gate"
         if self.fail:
             raise RuntimeError("model exploded")
         # the row index of every sample, so the test can check the slices
@@ -52,15 +59,16 @@ def collect(results, i):
 
 
 def test_requests_queued_while_busy_are_merged_and_sliced_back():
-    rec = Recorder(delay_s=0.05)
+    rec = Recorder(gated=True)
     b = MicroBatcher(rec, max_batch=8, max_queue_delay_s=0.0, queue_bound=64, workers=1)
     results = {}
     obs = [batch(1, seed=i, size=8) for i in range(7)]
     b.submit(obs[0], collect(results, 0))
-    rec.started.wait(1)  # the worker is now busy with request 0; the next six queue up
+    assert rec.started.wait(WAIT_S)  # the worker holds request 0; the next six queue up
     for i in range(1, 7):
         b.submit(obs[i], collect(results, i))
-    assert b.close(5.0)
+    rec.gate.set()
+    assert b.close(WAIT_S)
     assert rec.sizes == [1, 6]
     for i in range(7):
         delta, _std, error, n, _ = results[i]
@@ -70,23 +78,29 @@ def test_requests_queued_while_busy_are_merged_and_sliced_back():
 
 
 def test_max_batch_one_never_merges():
-    rec = Recorder(delay_s=0.01)
+    rec = Recorder(gated=True)
     b = MicroBatcher(rec, max_batch=1, queue_bound=64, workers=1)
     results = {}
     for i in range(5):
         b.submit(batch(1, seed=i, size=8), collect(results, i))
-    assert b.close(5.0)
+    wait_until(lambda: b.depth == 4, "four requests waiting behind the first")
+    rec.gate.set()
+    assert b.close(WAIT_S)
     assert rec.sizes == [1] * 5
 
 
-def test_queue_delay_gathers_requests_arriving_shortly_after():
+def test_queue_delay_gathers_requests_arriving_after_the_first():
+    # The delay is far longer than the test: the batch closes because it is full, not because
+    # a window of a few milliseconds happened to hold the requests.
     rec = Recorder()
-    b = MicroBatcher(rec, max_batch=4, max_queue_delay_s=0.2, queue_bound=64, workers=1)
+    b = MicroBatcher(rec, max_batch=4, max_queue_delay_s=60.0, queue_bound=64, workers=1)
     results = {}
-    for i in range(4):
+    b.submit(batch(1, seed=0, size=8), collect(results, 0))
+    wait_until(lambda: b.depth == 0, "the worker took request 0 and gathers more")
+    for i in range(1, 4):
+        assert not rec.started.is_set()  # still gathering
         b.submit(batch(1, seed=i, size=8), collect(results, i))
-        time.sleep(0.01)
-    assert b.close(5.0)
+    assert b.close(WAIT_S)
     assert rec.sizes == [4]
 
 
@@ -95,22 +109,23 @@ def test_a_request_larger_than_max_batch_runs_alone():
     b = MicroBatcher(rec, max_batch=4, queue_bound=8, workers=1)
     results = {}
     b.submit(batch(6, size=8), collect(results, 0))
-    assert b.close(5.0)
+    assert b.close(WAIT_S)
     assert rec.sizes == [6] and results[0][0].shape == (6, 7)
 
 
 def test_full_queue_raises_busy_at_once():
-    rec = Recorder(delay_s=0.3)
+    rec = Recorder(gated=True)
     b = MicroBatcher(rec, max_batch=1, queue_bound=2, workers=1)
     results = {}
     b.submit(batch(1, size=8), collect(results, 0))
-    rec.started.wait(1)
+    assert rec.started.wait(WAIT_S)
     b.submit(batch(1, size=8), collect(results, 1))
     b.submit(batch(1, size=8), collect(results, 2))
     with pytest.raises(BusyError, match="queue is full"):
         b.submit(batch(1, size=8), collect(results, 3))
     assert results == {}  # refused while request 0 still runs: no waiting for a free slot
-    assert b.close(5.0)
+    rec.gate.set()
+    assert b.close(WAIT_S)
     assert sorted(results) == [0, 1, 2]
 
 
@@ -120,16 +135,16 @@ def test_model_failure_answers_every_request_of_the_batch_and_the_worker_lives_o
     results = {}
     for i in range(3):
         b.submit(batch(1, seed=i, size=8), collect(results, i))
-    assert b.drain(5.0)
+    assert b.drain(WAIT_S)
     assert all(isinstance(results[i][2], RuntimeError) for i in range(3))
     rec.fail = False
     b.submit(batch(1, size=8), collect(results, 9))
-    assert b.close(5.0)
+    assert b.close(WAIT_S)
     assert results[9][2] is None
 
 
 def test_after_stop_accepting_submit_raises_stopped_and_queued_work_finishes():
-    rec = Recorder(delay_s=0.05)
+    rec = Recorder(gated=True)
     b = MicroBatcher(rec, max_batch=1, queue_bound=8, workers=1)
     results = {}
     for i in range(3):
@@ -137,17 +152,21 @@ def test_after_stop_accepting_submit_raises_stopped_and_queued_work_finishes():
     b.stop_accepting()
     with pytest.raises(StoppedError):
         b.submit(batch(1, size=8), collect(results, 5))
-    assert b.close(5.0)
+    assert results == {}  # nothing ran yet: all three are still to be answered
+    rec.gate.set()
+    assert b.close(WAIT_S)
     assert sorted(results) == [0, 1, 2] and all(r[2] is None for r in results.values())
 
 
 def test_two_workers_run_batches_concurrently():
-    rec = Recorder(delay_s=0.2)
+    rec = Recorder(gated=True)
     b = MicroBatcher(rec, max_batch=1, queue_bound=8, workers=2)
     results = {}
     for i in range(2):
         b.submit(batch(1, seed=i, size=8), collect(results, i))
-    assert b.close(5.0)
+    wait_until(lambda: rec.active == 2, "both workers inside the model at once")
+    rec.gate.set()
+    assert b.close(WAIT_S)
     assert rec.max_active == 2 and len(results) == 2
 
 
@@ -165,7 +184,7 @@ class MemoryRecorder:
 
     def __call__(self, obs):
         self.started.set()
-        self.gate.wait(5)
+        assert self.gate.wait(WAIT_S), "the test never opened the gate"
         n = obs["pose"].shape[0]
         self.sizes.append(n)
         self.keys.append(tuple(sorted(obs)))
@@ -181,11 +200,11 @@ def test_history_is_merged_in_and_every_output_split_back_out():
     sizes = [1, 2, 3, 2]
     obs = [example_observation(n, 8, 8, seed=i, history_length=3) for i, n in enumerate(sizes)]
     b.submit(obs[0], collect(results, 0))
-    rec.started.wait(1)  # the worker holds request 0; the next three queue up and merge
+    assert rec.started.wait(WAIT_S)  # the worker holds request 0; the next three queue up
     for i in range(1, 4):
         b.submit(obs[i], collect(results, i))
     rec.gate.set()
-    assert b.close(5.0)
+    assert b.close(WAIT_S)
     assert rec.sizes == [1, 2 + 3 + 2]
     assert all("history" in k for k in rec.keys)
     for i in range(4):
@@ -204,21 +223,22 @@ def test_a_none_output_stays_none_for_every_request():
     results = {}
     for i in range(2):
         b.submit(example_observation(2, 8, 8, seed=i, history_length=2), collect(results, i))
-    assert b.close(5.0)
+    assert b.close(WAIT_S)
     assert all(r[2] is None and r[4][2] is None and r[0].shape == (2, 7) for r in results.values())
 
 
 def test_requests_with_different_keys_or_shapes_do_not_share_a_call():
-    rec = Recorder(delay_s=0.05)
+    rec = Recorder(gated=True)
     b = MicroBatcher(rec, max_batch=8, max_queue_delay_s=0.0, queue_bound=64, workers=1)
     results = {}
     b.submit(batch(1, size=8), collect(results, 0))
-    rec.started.wait(1)
+    assert rec.started.wait(WAIT_S)
     b.submit(batch(1, size=8), collect(results, 1))
     b.submit(example_observation(1, 8, 8, history_length=2), collect(results, 2))
     b.submit(batch(1, size=16), collect(results, 3))
     b.submit(batch(1, size=16), collect(results, 4))
-    assert b.close(5.0)
+    rec.gate.set()
+    assert b.close(WAIT_S)
     assert rec.sizes == [1, 1, 1, 2]
     assert all(results[i][2] is None for i in range(5))
 
@@ -231,6 +251,6 @@ def test_an_output_with_the_wrong_rows_is_an_error_for_the_batch():
     b = MicroBatcher(run, max_batch=8, queue_bound=8, workers=1)
     results = {}
     b.submit(batch(2, size=8), collect(results, 0))
-    assert b.close(5.0)
+    assert b.close(WAIT_S)
     assert isinstance(results[0][2], RuntimeError) and "3 rows for a batch of 2" in str(
         results[0][2])

@@ -15,6 +15,7 @@ from tests.onnx_fixtures import write_policy_model
 from tests.service_fixtures import REPO, endpoint, free_port, serve_process
 
 SIZE = 32
+pytestmark = pytest.mark.usefixtures("in_sim_cache_dir")  # caches under tmp, not runs/
 
 
 @pytest.fixture(scope="module")
@@ -27,10 +28,12 @@ def gammapilot(*args):
     return [sys.executable, "-m", "gammapilot", *args]
 
 
-def test_service_rollout_and_metrics_as_separate_processes(model, tmp_path):
+def test_service_rollout_and_metrics_as_separate_processes(model, tmp_path, sim_cache_dir):
     port, metrics_port = free_port(), free_port()
     out = tmp_path / "report"
-    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    # The harness runs in the tmp cache folder (its scene and robot caches go there).
+    path = os.pathsep.join(p for p in (str(REPO), os.environ.get("PYTHONPATH", "")) if p)
+    env = {**os.environ, "PYTHONUNBUFFERED": "1", "PYTHONPATH": path}
     with serve_process(model, port, "--metrics-port", "0"):
         metrics = subprocess.Popen(
             gammapilot(
@@ -67,7 +70,7 @@ def test_service_rollout_and_metrics_as_separate_processes(model, tmp_path):
                     "--label",
                     "learned",
                 ),
-                cwd=REPO,
+                cwd=sim_cache_dir,
                 capture_output=True,
                 text=True,
                 timeout=240,
@@ -92,6 +95,7 @@ def test_service_rollout_and_metrics_as_separate_processes(model, tmp_path):
     assert (out / "e2e-expert-ep0.png").stat().st_size > 5000
     assert (out / "e2e-expert-ep0.mp4").stat().st_size > 1000
     assert "| expert |" in (out / "report.md").read_text()
+    assert any((sim_cache_dir / "runs" / "scenes").iterdir())  # the caches went to tmp
 
 
 def test_a_killed_service_aborts_the_episode_cleanly(model):

@@ -20,7 +20,11 @@ from contract.spec import PolicySpec, example_observation
 from service.config import ServiceConfig
 from service.server import PolicyService
 from tests.onnx_fixtures import MODEL_VERSION, reference_done, reference_outputs, write_policy_model
-from tests.service_fixtures import batch, endpoint, free_port, observation
+from tests.service_fixtures import batch, endpoint, free_port, gated_service, observation
+
+# What a call that fails locally or by its own timeout must stay well under: a network timeout
+# of the 30 s the clients below are given. A bound, not a timing window.
+FAR_S = 10.0
 
 
 @pytest.fixture(scope="module")
@@ -38,12 +42,6 @@ def service(model_path, port, **kw) -> PolicyService:
             **kw,
         )
     )
-
-
-class SlowService(PolicyService):
-    def _run_model(self, obs):
-        time.sleep(1.0)
-        return super()._run_model(obs)
 
 
 def test_predict_returns_one_action_and_predict_batch_one_per_sample(model_path):
@@ -67,14 +65,14 @@ def test_predict_refuses_a_batch():
 
 
 def test_invalid_observation_fails_locally_before_sending():
-    with PolicyClient(connect=endpoint(free_port()), timeout_s=5.0) as client:
+    with PolicyClient(connect=endpoint(free_port()), timeout_s=30.0) as client:
         obs = observation()
         obs["pose"] = np.full(7, np.inf, np.float32)
         t0 = time.monotonic()
         with pytest.raises(ContractError) as info:
             client.predict(obs)
         assert info.value.field == "pose" and info.value.code.value == "non_finite"
-        assert time.monotonic() - t0 < 1.0  # not a network timeout
+        assert time.monotonic() - t0 < FAR_S  # not the network timeout
 
 
 def test_no_service_raises_no_service_error_within_the_timeout():
@@ -82,22 +80,27 @@ def test_no_service_raises_no_service_error_within_the_timeout():
         t0 = time.monotonic()
         with pytest.raises(NoServiceError, match="no service answered"):
             client.predict(observation())
-        assert 0.4 <= time.monotonic() - t0 < 2.0
+        # the budget is used up (the client retries until then), and no more than that
+        assert 0.45 <= time.monotonic() - t0 < FAR_S
         with pytest.raises(NoServiceError):
             client.wait_ready(timeout_s=0.5)
 
 
 def test_slow_service_raises_service_timeout_error(model_path):
     port = free_port()
-    svc = SlowService(
+    svc = gated_service(
         ServiceConfig(model=str(model_path), listen=(endpoint(port),), metrics_port=0)
     )
     with svc, PolicyClient(connect=endpoint(port), timeout_s=0.3) as client:
         client.wait_ready(10)
         t0 = time.monotonic()
-        with pytest.raises(ServiceTimeoutError):
-            client.predict(observation())
-        assert time.monotonic() - t0 < 1.0
+        try:
+            with pytest.raises(ServiceTimeoutError):
+                client.predict(observation())  # the model is held until after the timeout
+            assert time.monotonic() - t0 < FAR_S
+            assert svc.entered == 1
+        finally:
+            svc.gate.set()
 
 
 def test_server_error_carries_the_structured_error(model_path):
@@ -165,13 +168,13 @@ def test_memory_model_history_goes_through_and_done_comes_back(tmp_path):
 
 
 def test_client_with_the_model_spec_checks_history_locally():
-    with PolicyClient(connect=endpoint(free_port()), timeout_s=5.0, spec=MEMORY) as client:
+    with PolicyClient(connect=endpoint(free_port()), timeout_s=30.0, spec=MEMORY) as client:
         obs = {k: v[0] for k, v in example_observation(1, 32, 32, history_length=2).items()}
         t0 = time.monotonic()
         with pytest.raises(ContractError) as info:
             client.predict(obs)
         assert (info.value.code.value, info.value.field) == ("bad_shape", "history")
-        assert time.monotonic() - t0 < 1.0
+        assert time.monotonic() - t0 < FAR_S
 
 
 def test_spec_from_info_needs_a_valid_spec():

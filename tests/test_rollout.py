@@ -28,6 +28,7 @@ from sim_harness.rollout import (
 from sim_harness.safety import SafetyConfig
 
 GEN = GeneratorConfig(image_height=32, image_width=32)
+pytestmark = pytest.mark.usefixtures("in_sim_cache_dir")  # caches under tmp, not runs/
 
 
 QUIET = RolloutConfig(telemetry_images=False)

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import json
 import threading
-import time
 import urllib.request
 
 import numpy as np
@@ -17,7 +16,15 @@ from contract.wire import decode_response, encode_request
 from service.config import ServiceConfig
 from service.server import PolicyService, ServiceStartError
 from tests.onnx_fixtures import MODEL_VERSION, reference_done, reference_outputs, write_policy_model
-from tests.service_fixtures import batch, endpoint, free_port, observation
+from tests.service_fixtures import (
+    WAIT_S,
+    batch,
+    endpoint,
+    free_port,
+    gated_service,
+    observation,
+    wait_until,
+)
 
 K = ((100.0, 0.0, 64.0), (0.0, 100.0, 64.0), (0.0, 0.0, 1.0))
 MEMORY = PolicySpec(history_length=4, history_stride=5, stop_output=True, camera_K=K,
@@ -32,16 +39,6 @@ def model_path(tmp_path_factory):
 def config(model_path, port, **kw) -> ServiceConfig:
     kw.setdefault("metrics_port", 0)
     return ServiceConfig(model=str(model_path), listen=(endpoint(port),), ort_intra_threads=1, **kw)
-
-
-class SlowService(PolicyService):
-    """The real service with a model call that takes `delay_s` longer (to fill queues)."""
-
-    delay_s = 0.3
-
-    def _run_model(self, obs):
-        time.sleep(self.delay_s)
-        return super()._run_model(obs)
 
 
 @pytest.fixture(scope="module")
@@ -178,7 +175,8 @@ def test_oversized_payload_is_refused_as_too_large(model_path):
 def test_full_queue_answers_busy_immediately(model_path):
     port = free_port()
     cfg = config(model_path, port, workers=1, max_batch=1, queue_bound=1)
-    with SlowService(cfg), PolicyClient(connect=endpoint(port), timeout_s=5.0) as client:
+    svc = gated_service(cfg)
+    with svc, PolicyClient(connect=endpoint(port), timeout_s=WAIT_S) as client:
         client.wait_ready(10)
         outcomes: list[str] = []
         lock = threading.Lock()
@@ -192,20 +190,26 @@ def test_full_queue_answers_busy_immediately(model_path):
             with lock:
                 outcomes.append(result)
 
-        threads = [threading.Thread(target=call) for _ in range(6)]
-        for t in threads:
-            t.start()
-        for t in threads:
-            t.join(10)
-        # one runs, one waits, the other four are refused
-        assert outcomes.count("busy") >= 3 and outcomes.count("ok") >= 2, outcomes
-        assert client.info()["counters"]["busy"] == outcomes.count("busy")
+        running, waiting = (threading.Thread(target=call) for _ in range(2))
+        running.start()
+        wait_until(lambda: svc.entered == 1, "the first request inside the model")
+        waiting.start()
+        wait_until(lambda: svc.card()["queue_depth"] == 1, "the second request queued")
+        for _ in range(4):  # the queue is full: refused at once, while the model is held
+            call()
+        assert outcomes == ["busy"] * 4
+        svc.gate.set()
+        running.join(WAIT_S)
+        waiting.join(WAIT_S)
+        assert sorted(outcomes) == ["busy"] * 4 + ["ok"] * 2
+        assert client.info()["counters"]["busy"] == 4
 
 
 def test_concurrent_requests_are_micro_batched(model_path):
     port = free_port()
     cfg = config(model_path, port, workers=1, max_batch=8, queue_bound=64)
-    with SlowService(cfg) as svc, PolicyClient(connect=endpoint(port), timeout_s=10.0) as client:
+    svc = gated_service(cfg)
+    with svc, PolicyClient(connect=endpoint(port), timeout_s=WAIT_S) as client:
         client.wait_ready(10)
         preds = {}
 
@@ -213,13 +217,17 @@ def test_concurrent_requests_are_micro_batched(model_path):
             preds[i] = client.predict(observation(seed=i))
 
         threads = [threading.Thread(target=call, args=(i,)) for i in range(9)]
-        for t in threads:
+        threads[0].start()
+        wait_until(lambda: svc.entered == 1, "the first request inside the model")
+        for t in threads[1:]:
             t.start()
+        wait_until(lambda: svc.card()["queue_depth"] == 8, "eight requests queued behind it")
+        svc.gate.set()
         for t in threads:
-            t.join(15)
+            t.join(WAIT_S)
         counts = svc.counts()
         assert len(preds) == 9 and counts["samples"] == 9
-        assert counts["batches"] < 9  # requests that queued behind the first shared a call
+        assert counts["batches"] == 2  # the eight that queued behind the first shared a call
         for i, pred in preds.items():
             np.testing.assert_allclose(
                 pred.delta, reference_outputs(observation(seed=i))[0][0], atol=1e-6
@@ -266,10 +274,7 @@ def test_two_replicas_share_a_namespace_and_either_serves(model_path):
     try:
         with PolicyClient(connect=[endpoint(p1), endpoint(p2)], timeout_s=3.0) as client:
             client.wait_ready(10)
-            deadline = time.monotonic() + 10
-            while client.replicas() != ["replica-a", "replica-b"] and time.monotonic() < deadline:
-                time.sleep(0.05)
-            assert client.replicas() == ["replica-a", "replica-b"]
+            wait_until(lambda: client.replicas() == ["replica-a", "replica-b"], "both replicas")
             for i in range(10):
                 client.predict(observation(seed=i))
             # each query reached one replica, not both
@@ -278,7 +283,7 @@ def test_two_replicas_share_a_namespace_and_either_serves(model_path):
             for i in range(5):
                 client.predict(observation(seed=i))
             assert b.counts()["ok"] >= 5
-            assert client.replicas() == ["replica-b"]
+            wait_until(lambda: client.replicas() == ["replica-b"], "a's token gone")
     finally:
         a.stop()
         b.stop()
@@ -287,10 +292,10 @@ def test_two_replicas_share_a_namespace_and_either_serves(model_path):
 def test_stop_finishes_queries_in_flight_and_drops_the_token(model_path):
     port = free_port()
     cfg = config(model_path, port, workers=1, max_batch=1, instance="draining")
-    svc = SlowService(cfg).start()
-    with PolicyClient(connect=endpoint(port), timeout_s=5.0) as client:
+    svc = gated_service(cfg).start()
+    with PolicyClient(connect=endpoint(port), timeout_s=WAIT_S) as client:
         client.wait_ready(10)
-        assert client.replicas() == ["draining"]
+        wait_until(lambda: client.replicas() == ["draining"], "the replica's token")
         results = []
 
         def call(i):
@@ -299,13 +304,20 @@ def test_stop_finishes_queries_in_flight_and_drops_the_token(model_path):
         threads = [threading.Thread(target=call, args=(i,)) for i in range(3)]
         for t in threads:
             t.start()
-        time.sleep(0.15)  # all three are now queued or running
-        assert svc.stop() is True
+        wait_until(lambda: svc.entered == 1 and svc.card()["queue_depth"] == 2,
+                   "one request running, two queued")
+        stopped = []
+        stopper = threading.Thread(target=lambda: stopped.append(svc.stop()))
+        stopper.start()
+        wait_until(lambda: not svc.card()["accepting"], "the service refusing new queries")
+        svc.gate.set()  # only now may the three accepted queries finish
+        stopper.join(WAIT_S)
         for t in threads:
-            t.join(10)
+            t.join(WAIT_S)
+        assert stopped == [True]
         assert len(results) == 3
         assert svc.counts()["ok"] == 3
-        assert client.replicas() == []
+        wait_until(lambda: client.replicas() == [], "the token dropped")
         with pytest.raises(NoServiceError):
             client.predict(observation(), timeout_s=0.3)
 
