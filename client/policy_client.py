@@ -11,12 +11,19 @@ A model with scan memory also needs `history` [L, 7] in the observation (L and t
 The client opens a Zenoh peer session that connects to the given endpoints (a service replica
 or a router) and reconnects by itself, so a restarted service is used again without a new
 client. Every call ends within `timeout_s` with a result or a typed exception.
+
+Several replicas share the load: the client follows their liveliness tokens and sends each
+request to one replica's own key, the one with the fewest requests outstanding from this
+client (ties in turn, round robin). A replica that does not answer (gone, shutting down) is
+skipped for a second and the request goes to the next, then to the shared key (Zenoh's choice),
+until the timeout.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import json
+import threading
 import time
 from collections.abc import Mapping, Sequence
 from typing import Any
@@ -39,6 +46,7 @@ from contract.wire import (
 )
 
 _RETRY_PAUSE_S = 0.02  # between attempts while no replica is reachable
+_SKIP_S = 1.0  # a replica that did not answer is left out this long (its token may linger)
 
 
 class PolicyClientError(RuntimeError):
@@ -78,7 +86,8 @@ class Prediction:
     [B, 7] for `predict_batch`; std: its predicted standard deviation, same shape and units;
     latency_s: the round trip measured by the client [s]; done: the learned stop, the model's
     probability in [0, 1] that the scan is complete - a float for `predict`, float32 [B] for
-    `predict_batch`, None when the model has no learned stop.
+    `predict_batch`, None when the model has no learned stop; replica: the instance that
+    answered.
     """
 
     delta: np.ndarray
@@ -87,6 +96,7 @@ class Prediction:
     latency_s: float
     request_id: str
     done: float | np.ndarray | None = None
+    replica: str | None = None  # the instance that answered (None: via the shared key)
 
 
 def spec_from_info(info: Mapping[str, Any]) -> PolicySpec:
@@ -109,7 +119,8 @@ class PolicyClient:
 
     `connect`: Zenoh endpoints of a replica or a router. `timeout_s`: the most a call may take
     [s]. `spec`: checks observations locally before sending (default: shape-agnostic checks;
-    the service checks against its model's spec either way).
+    the service checks against its model's spec either way). `spread`: send requests to the
+    replicas' own keys in turn (False: always the shared key, Zenoh's nearest replica).
     """
 
     def __init__(
@@ -120,6 +131,7 @@ class PolicyClient:
         multicast_scouting: bool = False,
         spec: PolicySpec | None = None,
         max_response_bytes: int = DEFAULT_MAX_BYTES,
+        spread: bool = True,
     ) -> None:
         if timeout_s <= 0:
             raise ValueError(f"timeout_s must be > 0, got {timeout_s!r}")
@@ -130,6 +142,13 @@ class PolicyClient:
         self.max_response_bytes = int(max_response_bytes)
         self._infer_key = keys.infer_key(namespace)
         self._info_key = keys.info_key(namespace)
+        self.spread = bool(spread)
+        self._lock = threading.Lock()
+        self._live: set[str] = set()  # replicas whose liveliness tokens are up
+        self._outstanding: dict[str, int] = {}  # this client's requests in flight per replica
+        self._skip_until: dict[str, float] = {}
+        self._turn = 0
+        self._alive_sub = None
         try:
             self._session = zenoh.open(
                 zenoh_config(self.connect, multicast_scouting=multicast_scouting)
@@ -138,11 +157,18 @@ class PolicyClient:
             raise PolicyClientError(
                 f"cannot open a Zenoh session to {list(self.connect)}: {e}"
             ) from None
+        if self.spread:
+            self._alive_sub = self._session.liveliness().declare_subscriber(
+                keys.alive_key(self.namespace), self._on_alive, history=True
+            )
 
     # --- lifecycle --------------------------------------------------------------------------
 
     def close(self) -> None:
         if self._session is not None:
+            if self._alive_sub is not None:
+                self._alive_sub.undeclare()
+                self._alive_sub = None
             self._session.close()
             self._session = None
 
@@ -176,7 +202,7 @@ class PolicyClient:
         rid = new_request_id()
         payload = encode_request(obs, request_id=rid, spec=self.spec, protocol=PROTOCOL_VERSION)
         t0 = time.perf_counter()
-        data = self._call(self._infer_key, payload, timeout_s)
+        data, replica = self._call(self._infer_key, payload, timeout_s, spread=self.spread)
         latency = time.perf_counter() - t0
         try:
             res = decode_response(data, max_bytes=self.max_response_bytes)
@@ -189,11 +215,12 @@ class PolicyClient:
             raise PolicyClientError(
                 f"response holds {res.delta.shape[0]} predictions for {sent} observations"
             )
-        return Prediction(res.delta, res.std, res.model_version, latency, rid, done=res.done)
+        return Prediction(res.delta, res.std, res.model_version, latency, rid, done=res.done,
+                          replica=replica)
 
     def info(self, timeout_s: float | None = None) -> dict[str, Any]:
         """The model card of a replica: ONNX metadata, spec, version, uptime, counters."""
-        data = self._call(self._info_key, None, timeout_s)
+        data, _ = self._call(self._info_key, None, timeout_s)
         try:
             card = json.loads(data)
         except ValueError:
@@ -212,7 +239,7 @@ class PolicyClient:
         For testing a service (or another language's encoder) with arbitrary payloads; raises
         ServerError with the service's structured error like `predict_batch`.
         """
-        return self._call(self._infer_key, bytes(payload), timeout_s)
+        return self._call(self._infer_key, bytes(payload), timeout_s)[0]
 
     def replicas(self, timeout_s: float = 0.5) -> list[str]:
         """Instance names of the replicas whose liveliness tokens this client sees."""
@@ -224,6 +251,12 @@ class PolicyClient:
             if reply.ok is not None:
                 names.add(str(reply.ok.key_expr).removeprefix(prefix))
         return sorted(names)
+
+    def known_replicas(self) -> list[str]:
+        """The replicas this client currently spreads requests over (from their liveliness
+        tokens; empty with spread=False)."""
+        with self._lock:
+            return sorted(self._live)
 
     def wait_ready(self, timeout_s: float = 30.0) -> dict[str, Any]:
         """Block until a replica answers `info`; returns its card. Raises NoServiceError."""
@@ -241,30 +274,87 @@ class PolicyClient:
 
     # --- transport --------------------------------------------------------------------------
 
-    def _call(self, key: str, payload: bytes | None, timeout_s: float | None) -> bytes:
-        """One query; retried while no replica is reachable or a replica is shutting down."""
+    def _on_alive(self, sample: zenoh.Sample) -> None:
+        """Liveliness: PUT, a replica came up; DELETE, it went away (Zenoh's callback thread)."""
+        name = keys.instance_of(sample.key_expr)
+        with self._lock:
+            if sample.kind == zenoh.SampleKind.PUT:
+                self._live.add(name)
+                self._skip_until.pop(name, None)
+            else:
+                self._live.discard(name)
+
+    def _pick(self, tried: set[str]) -> str | None:
+        """The live replica (not in `tried`, not skipped) with the fewest requests of ours
+        outstanding, in turn among equals; counted as outstanding until `_release`."""
+        now = time.monotonic()
+        with self._lock:
+            cands = sorted(
+                r for r in self._live if r not in tried and self._skip_until.get(r, 0.0) <= now
+            )
+            if not cands:
+                return None
+            low = min(self._outstanding.get(r, 0) for r in cands)
+            best = [r for r in cands if self._outstanding.get(r, 0) == low]
+            self._turn += 1
+            chosen = best[self._turn % len(best)]
+            self._outstanding[chosen] = self._outstanding.get(chosen, 0) + 1
+            return chosen
+
+    def _release(self, replica: str, answered: bool) -> None:
+        with self._lock:
+            self._outstanding[replica] -= 1
+            if not answered:
+                self._skip_until[replica] = time.monotonic() + _SKIP_S
+
+    def _call(
+        self, key: str, payload: bytes | None, timeout_s: float | None, spread: bool = False
+    ) -> tuple[bytes, str | None]:
+        """One query: (reply bytes, the replica that answered or None). With `spread`, to the
+        chosen replica's own key first, then the others', then the shared key; retried while
+        no replica is reachable or a replica is shutting down."""
         if self._session is None:
             raise PolicyClientError("the client is closed")
         budget = self.timeout_s if timeout_s is None else float(timeout_s)
         deadline = time.monotonic() + budget
         while True:
-            left = deadline - time.monotonic()
-            got_timeout = False
-            for reply in self._session.get(key, payload=payload, timeout=max(left, 0.001)):
-                if reply.ok is not None:
-                    return reply.ok.payload.to_bytes()
-                raw = reply.err.payload.to_bytes()
-                if raw[:1] != b"{":  # Zenoh's own error, not the service's: the query timed out
-                    got_timeout = True
-                    continue
-                err = decode_error(raw)
-                if err.code != ErrorCode.UNAVAILABLE.value:
-                    raise ServerError(err)
-                # a replica shutting down has not run the request: try again (maybe elsewhere)
-            if got_timeout:
-                raise ServiceTimeoutError(f"no answer on {key} within {budget} s")
+            tried: set[str] = set()
+            while spread and (replica := self._pick(tried)) is not None:
+                tried.add(replica)
+                data = None
+                try:
+                    target = keys.replica_infer_key(self.namespace, replica)
+                    data = self._query(target, payload, deadline, budget)
+                finally:
+                    self._release(replica, data is not None)
+                if data is not None:
+                    return data, replica
+            data = self._query(key, payload, deadline, budget)
+            if data is not None:
+                return data, None
             if time.monotonic() + _RETRY_PAUSE_S >= deadline:
                 raise NoServiceError(
                     f"no service answered on {key} via {list(self.connect)} within {budget} s"
                 )
             time.sleep(_RETRY_PAUSE_S)
+
+    def _query(self, key: str, payload: bytes | None, deadline: float, budget: float):
+        """The ok reply's bytes, or None when nothing answered or the replica is shutting down
+        (the request did not run: try again). Raises ServiceTimeoutError when a replica took
+        the query but did not answer in time, ServerError for the service's own errors."""
+        left = deadline - time.monotonic()
+        got_timeout = False
+        for reply in self._session.get(key, payload=payload, timeout=max(left, 0.001)):
+            if reply.ok is not None:
+                return reply.ok.payload.to_bytes()
+            raw = reply.err.payload.to_bytes()
+            if raw[:1] != b"{":  # Zenoh's own error, not the service's: the query timed out
+                got_timeout = True
+                continue
+            err = decode_error(raw)
+            if err.code != ErrorCode.UNAVAILABLE.value:
+                raise ServerError(err)
+            # a replica shutting down has not run the request: try again (maybe elsewhere)
+        if got_timeout:
+            raise ServiceTimeoutError(f"no answer on {key} within {budget} s")
+        return None

@@ -22,6 +22,19 @@ def infer_key(namespace: str = DEFAULT_NAMESPACE) -> str:
     return f"gammapilot/{check_chunk(namespace, 'namespace')}/policy/infer"
 
 
+def replica_infer_key(namespace: str = DEFAULT_NAMESPACE, instance: str | None = None) -> str:
+    """Queryable of one replica (the same protocol as `infer_key`), so a client can choose the
+    replica; instance None: the wildcard over all of them."""
+    ns = check_chunk(namespace, "namespace")
+    inst = "*" if instance is None else check_chunk(instance, "instance")
+    return f"gammapilot/{ns}/policy/replica/{inst}/infer"
+
+
+def instance_of(key_expr: str) -> str:
+    """The instance name in a liveliness (`alive_key`) key expression: its last chunk."""
+    return str(key_expr).rsplit("/", 1)[-1]
+
+
 def info_key(namespace: str = DEFAULT_NAMESPACE) -> str:
     """Queryable: JSON model card."""
     return f"gammapilot/{check_chunk(namespace, 'namespace')}/policy/info"

@@ -88,6 +88,7 @@ class PolicyService:
         self.infer_key = keys.infer_key(config.namespace)
         self.info_key = keys.info_key(config.namespace)
         self.alive_key = keys.alive_key(config.namespace, config.instance)
+        self.replica_key = keys.replica_infer_key(config.namespace, config.instance)
         self._session: zenoh.Session | None = None
         self._entities: list[Any] = []
         self._token = None
@@ -137,8 +138,13 @@ class PolicyService:
         self._started = time.monotonic()
         self._accepting = True
         s = self._session
+        # The shared key (Zenoh picks a replica: fail-over) and this replica's own key (the
+        # client picks: load spreading). The token comes last, once both answer.
         self._entities = [
             s.declare_queryable(self.infer_key, self._on_infer, complete=True),
+            s.declare_queryable(
+                self.replica_key, lambda q: self._on_infer(q, self.replica_key), complete=True
+            ),
             s.declare_queryable(self.info_key, self._on_info),
         ]
         self._token = s.liveliness().declare_token(self.alive_key)
@@ -200,7 +206,8 @@ class PolicyService:
             "package_version": _package_version(),
             "instance": cfg.instance,
             "namespace": cfg.namespace,
-            "keys": {"infer": self.infer_key, "info": self.info_key, "alive": self.alive_key},
+            "keys": {"infer": self.infer_key, "replica_infer": self.replica_key,
+                     "info": self.info_key, "alive": self.alive_key},
             "started_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime(self._started_wall)),
             "uptime_s": round(time.monotonic() - self._started, 3),
             "accepting": self._accepting,
@@ -248,7 +255,8 @@ class PolicyService:
                 query.reply_err(encode_error(
                     ContractError(ErrorCode.INTERNAL, "could not build the model card")))
 
-    def _on_infer(self, query: zenoh.Query) -> None:
+    def _on_infer(self, query: zenoh.Query, reply_key: str | None = None) -> None:
+        """A request on the shared infer key, or (reply_key) on this replica's own key."""
         t0 = time.perf_counter()
         rid = ""
         try:
@@ -271,7 +279,8 @@ class PolicyService:
             rid = req.request_id
             try:
                 self.metrics.in_flight.inc()
-                self._batcher.submit(req.obs, self._replier(query, rid, t0, req.protocol))
+                self._batcher.submit(req.obs, self._replier(
+                    query, rid, t0, req.protocol, reply_key or self.infer_key))
             except BusyError as e:
                 self.metrics.in_flight.dec()
                 raise ContractError(ErrorCode.BUSY, str(e)) from None
@@ -286,7 +295,7 @@ class PolicyService:
             log.exception("infer callback failed", extra={"request_id": rid})
             self._reply_error(query, ContractError(ErrorCode.INTERNAL, "internal error"), rid, t0)
 
-    def _replier(self, query: zenoh.Query, rid: str, t0: float, protocol: str):
+    def _replier(self, query: zenoh.Query, rid: str, t0: float, protocol: str, key: str):
         version = self.model.model_version
 
         def done(outputs, error, batch_size: int) -> None:
@@ -309,7 +318,7 @@ class PolicyService:
                 return
             self._count("ok")
             try:
-                query.reply(self.infer_key, data)
+                query.reply(key, data)
             finally:
                 query.drop()
                 self.metrics.latency.observe(time.perf_counter() - t0)

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import collections
+import threading
 import time
 
 import numpy as np
@@ -20,7 +22,15 @@ from contract.spec import PolicySpec, example_observation
 from service.config import ServiceConfig
 from service.server import PolicyService
 from tests.onnx_fixtures import MODEL_VERSION, reference_done, reference_outputs, write_policy_model
-from tests.service_fixtures import batch, endpoint, free_port, gated_service, observation
+from tests.service_fixtures import (
+    batch,
+    endpoint,
+    free_port,
+    gated_service,
+    observation,
+    serve_process,
+    wait_until,
+)
 
 # What a call that fails locally or by its own timeout must stay well under: a network timeout
 # of the 30 s the clients below are given. A bound, not a timing window.
@@ -188,3 +198,80 @@ def test_spec_from_info_needs_a_valid_spec():
 def test_prediction_done_defaults_to_none():
     p = Prediction(np.zeros(7), np.zeros(7), "m", 0.001, "r")
     assert p.done is None
+
+
+def test_two_replicas_share_the_load_and_one_killed_leaves_the_other_serving_the_rest(
+    model_path,
+):
+    p1, p2 = free_port(), free_port()
+    obs = observation(seed=5)
+    want = reference_outputs(obs)[0][0]
+    threads_n = 4
+    lock = threading.Lock()
+    with (
+        serve_process(model_path, p1, "--instance", "replica-a", "--ort-threads", "1") as a,
+        serve_process(model_path, p2, "--instance", "replica-b", "--ort-threads", "1",
+                      "--connect", endpoint(p1)),
+        PolicyClient(connect=[endpoint(p1), endpoint(p2)], timeout_s=5.0) as client,
+    ):
+        wait_until(lambda: client.known_replicas() == ["replica-a", "replica-b"],
+                   "both replicas' tokens", 30)
+        served: collections.Counter[str | None] = collections.Counter()
+        wrong = []
+
+        def share(n: int) -> None:
+            for _ in range(n):
+                pred = client.predict(obs)
+                if not np.allclose(pred.delta, want, atol=1e-6):
+                    wrong.append(pred.replica)
+                with lock:
+                    served[pred.replica] += 1
+
+        pool = [threading.Thread(target=share, args=(250,)) for _ in range(threads_n)]
+        for t in pool:
+            t.start()
+        for t in pool:
+            t.join(120)
+        assert sum(served.values()) == 1000 and not wrong
+        assert 350 <= served["replica-a"] <= 650 and 350 <= served["replica-b"] <= 650, served
+
+        # Now kill replica a (SIGKILL: no goodbye) while the four threads keep asking.
+        outcomes: list[tuple[float, str]] = []  # (start, replica that answered or the error)
+        stop = threading.Event()
+
+        def loop() -> None:
+            while not stop.is_set():
+                t0 = time.monotonic()
+                try:
+                    pred = client.predict(obs)
+                    kind = str(pred.replica)
+                    if not np.allclose(pred.delta, want, atol=1e-6):
+                        kind = "wrong"
+                except PolicyClientError as e:
+                    kind = type(e).__name__
+                with lock:
+                    outcomes.append((t0, kind))
+
+        def answered_by(name: str, since: float = 0.0) -> int:
+            with lock:
+                return sum(k == name and t >= since for t, k in outcomes)
+
+        pool = [threading.Thread(target=loop) for _ in range(threads_n)]
+        for t in pool:
+            t.start()
+        try:
+            wait_until(lambda: answered_by("replica-a") >= 50, "a serving before the kill", 30)
+            a.kill()
+            a.wait(10)
+            killed = time.monotonic()
+            wait_until(lambda: answered_by("replica-b", killed) >= 300, "b serving the rest", 60)
+        finally:
+            stop.set()
+            for t in pool:
+                t.join(30)
+        after = collections.Counter(k for t, k in outcomes if t >= killed)
+        lost = collections.Counter(k for _, k in outcomes if not k.startswith("replica-"))
+    # what began after the kill went to b; at most the requests in flight at the kill failed
+    assert set(after) == {"replica-b"}, after
+    assert sum(lost.values()) <= threads_n and "wrong" not in lost, lost
+    print(f"\nsplit of 1000: {dict(served)}; after the kill: {dict(after)}; lost: {dict(lost)}")
