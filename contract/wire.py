@@ -40,6 +40,23 @@ SUPPORTED_PROTOCOLS = ("1", "2")  # what this side reads
 DEFAULT_MAX_BYTES = 64 * 1024 * 1024
 MAX_HEADER_BYTES = 64 * 1024  # a valid header is a few hundred bytes
 MAX_ID_CHARS = 128
+REQUEST_LIMIT_BATCHES = 4  # the derived request limit: this many largest batches
+
+
+def request_bytes(spec: PolicySpec, batch: int) -> int:
+    """An upper bound on the size of a valid request of `batch` observations for `spec`
+    [bytes]: the tensors' bytes plus the length prefix and the largest header allowed."""
+    per_sample = sum(
+        int(np.prod(shape)) * np.dtype(OBS_DTYPES[k]).itemsize
+        for k, shape in spec.obs_shapes().items()
+    )
+    return 8 + MAX_HEADER_BYTES + int(batch) * per_sample
+
+
+def default_request_limit(spec: PolicySpec, max_batch: int) -> int:
+    """The service's request limit when none is given [bytes]: REQUEST_LIMIT_BATCHES times a
+    request of `max_batch` observations (a 128 x 128 model batching 8: 4.3 MB, not 64 MiB)."""
+    return REQUEST_LIMIT_BATCHES * request_bytes(spec, max_batch)
 _ST_DTYPES = {"U8": np.uint8, "F32": np.float32}  # the only dtypes the protocol uses
 _ST_NAME = {np.dtype(v): k for k, v in _ST_DTYPES.items()}
 _REQUEST_ST = {k: _ST_NAME[np.dtype(OBS_DTYPES[k])] for k in OBS_KEYS}

@@ -35,8 +35,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="extra wait for a batch to fill [ms] (default 0: batch what is queued)")
     p.add_argument("--queue-bound", type=int, default=64,
                    help="requests allowed to wait; beyond, an immediate 'busy' (default 64)")
-    p.add_argument("--max-request-mb", type=float, default=64.0,
-                   help="largest request payload [MiB] (default 64)")
+    p.add_argument("--max-request-mb", type=float, default=None,
+                   help="largest request payload [MiB] (default: 4 requests of --max-batch "
+                   "observations of the model's size, 4.3 MB for 128 x 128 and batch 8)")
     p.add_argument("--metrics-host", default="127.0.0.1",
                    help="address of the Prometheus endpoint (default 127.0.0.1)")
     p.add_argument("--metrics-port", type=int, default=9464,
@@ -69,7 +70,8 @@ def config_from_args(args: argparse.Namespace):
         instance=args.instance or default_instance_name(), ort_intra_threads=args.ort_threads,
         workers=args.workers, max_batch=args.max_batch,
         max_queue_delay_ms=args.max_queue_delay_ms, queue_bound=args.queue_bound,
-        max_request_bytes=int(args.max_request_mb * 1024 * 1024),
+        max_request_bytes=None if args.max_request_mb is None
+        else int(args.max_request_mb * 1024 * 1024),
         metrics_host=args.metrics_host, metrics_port=args.metrics_port,
         drain_timeout_s=args.drain_timeout,
     )

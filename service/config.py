@@ -9,7 +9,6 @@ import secrets
 import socket
 
 from contract.keys import DEFAULT_NAMESPACE, check_chunk
-from contract.wire import DEFAULT_MAX_BYTES
 
 DEFAULT_LISTEN = "tcp/127.0.0.1:7447"
 DEFAULT_METRICS_PORT = 9464  # the port Prometheus' registry lists for OpenTelemetry exporters
@@ -46,7 +45,9 @@ class ServiceConfig:
     max_batch: int = 8  # samples per model call; 1 disables micro-batching
     max_queue_delay_ms: float = 0.0  # extra wait to fill a batch; 0: batch what is queued
     queue_bound: int = 64  # requests waiting; beyond it a query gets an immediate "busy"
-    max_request_bytes: int = DEFAULT_MAX_BYTES
+    # None: derived from the model's spec, contract.wire.default_request_limit (4 requests of
+    # max_batch observations); a request above it is refused before it is decoded
+    max_request_bytes: int | None = None
     metrics_host: str = "127.0.0.1"
     metrics_port: int = DEFAULT_METRICS_PORT
     drain_timeout_s: float = 10.0  # on shutdown, how long to wait for queries in flight
@@ -62,6 +63,8 @@ class ServiceConfig:
             raise ValueError("mode 'client' needs at least one --connect endpoint (a router)")
         positive = ("workers", "max_batch", "queue_bound", "max_request_bytes")
         for name in positive:
+            if name == "max_request_bytes" and self.max_request_bytes is None:
+                continue
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"{name}: must be >= 1, got {getattr(self, name)!r}")
         for name in ("ort_intra_threads", "ort_inter_threads", "metrics_port"):

@@ -30,6 +30,7 @@ from contract.wire import (
     PROTOCOL_VERSION,
     SUPPORTED_PROTOCOLS,
     decode_request,
+    default_request_limit,
     encode_error,
     encode_response,
 )
@@ -85,6 +86,9 @@ class PolicyService:
             config.model, config.ort_intra_threads, config.ort_inter_threads
         )
         self.metrics = ServiceMetrics()
+        self.max_request_bytes = config.max_request_bytes or default_request_limit(
+            self.model.spec, config.max_batch
+        )
         self.infer_key = keys.infer_key(config.namespace)
         self.info_key = keys.info_key(config.namespace)
         self.alive_key = keys.alive_key(config.namespace, config.instance)
@@ -213,6 +217,7 @@ class PolicyService:
             "accepting": self._accepting,
             "batching": {"max_batch": cfg.max_batch, "max_queue_delay_ms": cfg.max_queue_delay_ms,
                          "queue_bound": cfg.queue_bound, "workers": cfg.workers},
+            "max_request_bytes": self.max_request_bytes,
             "queue_depth": self._batcher.depth if self._batcher else 0,
             "counters": self.counts(),
         }
@@ -265,14 +270,14 @@ class PolicyService:
             payload = query.payload
             if payload is None:
                 raise ContractError(ErrorCode.MALFORMED, "query carries no payload")
-            if len(payload) > self.config.max_request_bytes:  # before copying it out of Zenoh
+            if len(payload) > self.max_request_bytes:  # before copying it out of Zenoh
                 raise ContractError(
                     ErrorCode.TOO_LARGE, f"payload of {len(payload)} bytes exceeds the limit "
-                    f"of {self.config.max_request_bytes}"
+                    f"of {self.max_request_bytes}"
                 )
             data = payload.to_bytes()
             try:
-                req = decode_request(data, self.model.spec, self.config.max_request_bytes)
+                req = decode_request(data, self.model.spec, self.max_request_bytes)
             except ContractError:
                 rid = _peek_request_id(data)  # so the caller can match the error to its request
                 raise

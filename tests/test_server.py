@@ -478,3 +478,22 @@ def test_info_card_says_what_to_send(memory_running, running):
     plain = running[1].info()["needs"]
     assert plain["observation"] == ["rgb", "depth", "mask", "pose"]
     assert (plain["history_length"], plain["stop_output"], plain["camera_K"]) == (0, False, None)
+
+
+def test_the_default_request_limit_is_four_largest_batches_of_the_models_spec(model_path):
+    from contract.wire import default_request_limit, request_bytes
+
+    port = free_port()
+    with (
+        PolicyService(config(model_path, port, max_batch=8)) as svc,
+        PolicyClient(connect=endpoint(port), timeout_s=WAIT_S) as client,
+    ):
+        client.wait_ready(10)
+        limit = client.info()["max_request_bytes"]
+        assert limit == svc.max_request_bytes == default_request_limit(svc.model.spec, 8)
+        assert limit == 4 * request_bytes(svc.model.spec, 8) < 5 * 1024 * 1024  # not 64 MiB
+        assert len(encode_request(batch(32))) <= limit  # four full batches fit in one request
+        assert client.predict_batch(batch(32)).delta.shape == (32, 7)
+        with pytest.raises(ServerError) as info:
+            client.predict_batch(batch(40))
+        assert info.value.code == "too_large"
