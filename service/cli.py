@@ -1,4 +1,5 @@
-"""`gammapilot serve` and `gammapilot health`: run the inference service, check that it answers."""
+"""`gammapilot serve`, `gammapilot health` and `gammapilot router`: run the inference service,
+check that it answers, run a Zenoh router for a deployment over several machines."""
 
 from __future__ import annotations
 
@@ -56,6 +57,21 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="keep trying for this many seconds before giving up (default 0)")
     h.add_argument("--quiet", action="store_true", help="print nothing on success")
     h.set_defaults(func=_health)
+
+    r = sub.add_parser(
+        "router", help="run a Zenoh router (from zenoh-python) for replicas on several machines",
+        description="A Zenoh router (mode 'router'), opened by zenoh-python: replicas "
+        "(`serve --mode client --connect ENDPOINT`), harnesses and metrics clients connect to "
+        "it. Runs until SIGINT or SIGTERM.",
+    )
+    r.add_argument("--listen", action="append", default=None, metavar="ENDPOINT",
+                   help=f"endpoint to listen on, repeatable (default {DEFAULT_LISTEN})")
+    r.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
+                   help="another router to connect to, repeatable")
+    r.add_argument("--multicast-scouting", action="store_true",
+                   help="discover peers by UDP multicast (off by default)")
+    r.add_argument("--log-level", default="info", choices=["debug", "info", "warning", "error"])
+    r.set_defaults(func=_router)
 
 
 def config_from_args(args: argparse.Namespace):
@@ -124,4 +140,26 @@ def _health(args: argparse.Namespace) -> int:
         print(json.dumps({"healthy": True, "instance": card.get("instance"),
                           "model_version": card.get("model_version"),
                           "uptime_s": card.get("uptime_s")}))
+    return 0
+
+
+def _router(args: argparse.Namespace) -> int:
+    import signal
+    import threading
+
+    from service.logs import setup_logging
+    from service.router import ZenohRouter, run_router
+
+    log = setup_logging(args.log_level)
+    stop = threading.Event()
+
+    def on_signal(signum, _frame) -> None:
+        log.info("signal received; stopping the router",
+                 extra={"signal": signal.Signals(signum).name})
+        stop.set()
+
+    signal.signal(signal.SIGTERM, on_signal)
+    signal.signal(signal.SIGINT, on_signal)
+    router = ZenohRouter(args.listen or [DEFAULT_LISTEN], args.connect, args.multicast_scouting)
+    run_router(router, stop)
     return 0
