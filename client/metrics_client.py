@@ -49,6 +49,10 @@ class MetricsConfig:
     # Zenoh keeps order per key, not across keys: an episode's summary can overtake its last
     # steps. A summary waits this long for the ticks it announces before it is scored.
     grace_s: float = 2.0
+    # Bounds on what valid-looking steps of episodes whose summary has not come may hold (a
+    # publisher could invent episodes without end); beyond them steps are dropped and counted.
+    max_open_episodes: int = 1000
+    max_steps_per_episode: int = 20_000
     rule: CoverageRule = dataclasses.field(default_factory=CoverageRule)
 
 
@@ -67,6 +71,7 @@ class Collector:
         self.bad_by_kind = {"step": 0, "summary": 0}
         self.bad_by_code: dict[str, int] = {}
         self.late_steps = 0  # steps of an episode that was already scored
+        self.dropped_steps = 0  # over max_open_episodes / max_steps_per_episode
         self.duplicate_summaries = 0  # a summary of an episode already scored or parked
         self.unscorable: list[dict[str, Any]] = []  # valid summaries whose scoring failed
 
@@ -91,6 +96,13 @@ class Collector:
         key = (meta["run"], meta["policy"], int(meta["episode"]))
         if key in self.done:
             self.late_steps += 1
+            return
+        held = self.steps.get(key)
+        if held is None and len(self.steps) >= self.cfg.max_open_episodes:
+            self.dropped_steps += 1
+            return
+        if held is not None and len(held) >= self.cfg.max_steps_per_episode:
+            self.dropped_steps += 1
             return
         self.steps.setdefault(key, []).append(tensors)
 
@@ -172,6 +184,7 @@ class Collector:
                 "bad_summaries": self.bad_by_kind["summary"],
                 "bad_by_code": dict(sorted(self.bad_by_code.items())),
                 "duplicate_summaries": self.duplicate_summaries,
+                "dropped_steps": self.dropped_steps,
                 "unscorable_episodes": list(self.unscorable),
                 "late_steps": self.late_steps,
                 "incomplete_episodes": [list(k) for k in self.steps],

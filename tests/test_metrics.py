@@ -183,3 +183,24 @@ def test_a_lost_step_is_scored_after_the_grace_time_and_late_ones_are_counted(tm
     assert m["ticks_received"] == 40 and m["ticks"] == 41
     c.on_message("step", steps[40])
     assert c.late_steps == 1 and not c.steps and c.flush(force=True) == []
+
+
+def test_invented_episodes_and_duplicate_summaries_are_bounded_and_counted(tmp_path):
+    from client.metrics_client import Collector, MetricsConfig
+    from contract.telemetry import encode_step, encode_summary
+
+    c = Collector(MetricsConfig(out_dir=str(tmp_path), video=False, max_open_episodes=2,
+                                max_steps_per_episode=3))
+    step = _encoded_steps(1)[0]
+    tensors = steps_along([0.0], 0.02)[0]
+    tensors = {**tensors, "tick": tensors["tick"].astype(np.int64), "K": np.eye(3),
+               "T_world_cam": np.eye(4)}
+    for _ in range(4):  # episode 0: the fourth step is one too many
+        c.on_message("step", step)
+    for ep in (1, 2):  # the third open episode is one too many
+        c.on_message("step", encode_step(tensors, "r", ep, "service"))
+    assert c.dropped_steps == 2 and len(c.steps) == 2 and len(c.steps[("r", "service", 0)]) == 3
+    c.on_message("summary", encode_summary(summary(ticks=3)))
+    c.on_message("summary", encode_summary(summary(ticks=3)))  # the same episode again
+    assert c.duplicate_summaries == 1
+    assert len(c.flush()) == 1 and c.flush(force=True) == []
