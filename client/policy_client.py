@@ -321,12 +321,16 @@ class PolicyClient:
             tried: set[str] = set()
             while spread and (replica := self._pick(tried)) is not None:
                 tried.add(replica)
-                data = None
+                answered = False  # a structured error is an answer too; silence is not
                 try:
                     target = keys.replica_infer_key(self.namespace, replica)
                     data = self._query(target, payload, deadline, budget)
+                    answered = data is not None
+                except ServerError:
+                    answered = True
+                    raise
                 finally:
-                    self._release(replica, data is not None)
+                    self._release(replica, answered)
                 if data is not None:
                     return data, replica
             data = self._query(key, payload, deadline, budget)

@@ -23,6 +23,7 @@ from service.config import ServiceConfig
 from service.server import PolicyService
 from tests.onnx_fixtures import MODEL_VERSION, reference_done, reference_outputs, write_policy_model
 from tests.service_fixtures import (
+    WAIT_S,
     batch,
     endpoint,
     free_port,
@@ -275,3 +276,17 @@ def test_two_replicas_share_the_load_and_one_killed_leaves_the_other_serving_the
     assert set(after) == {"replica-b"}, after
     assert sum(lost.values()) <= threads_n and "wrong" not in lost, lost
     print(f"\nsplit of 1000: {dict(served)}; after the kill: {dict(after)}; lost: {dict(lost)}")
+
+
+def test_a_replica_that_answers_with_an_error_keeps_its_turn(model_path):
+    port = free_port()
+    with (
+        service(model_path, port, instance="only"),
+        PolicyClient(connect=endpoint(port), timeout_s=WAIT_S) as client,
+    ):
+        wait_until(lambda: client.known_replicas() == ["only"], "the replica's token")
+        with pytest.raises(ServerError):
+            client.predict(observation(size=64))  # refused by the replica: still an answer
+        assert client.predict(observation()).replica == "only"  # not skipped to the shared key
+    with PolicyClient(connect=endpoint(port), timeout_s=0.5, spread=False) as plain:
+        assert plain.known_replicas() == []
