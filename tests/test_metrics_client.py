@@ -172,6 +172,8 @@ def test_ten_thousand_malformed_messages_between_episodes_leave_every_episode_sc
     report = json.loads((tmp_path / "report.json").read_text())
     assert len(report["episodes"]) == n_real and report["meta"]["bad_messages"] == sent_bad
     assert report["meta"]["incomplete_episodes"] == []
+    print(f"\nmalformed sent {sent_bad}, counted {c.bad_messages} {c.bad_by_kind} "
+          f"{c.bad_by_code}; episodes scored {len(c.episodes)} of {n_real}")
 
 
 def test_sigterm_writes_the_report_with_every_episode_it_had(tmp_path):
