@@ -15,6 +15,7 @@ from sim_harness.dataset import demo_names, merge
 from sim_harness.generate import generate, part_path, stats_path
 
 SMALL = GeneratorConfig(n_demos=3, scenes=(0, 2), image_height=32, image_width=32)
+pytestmark = pytest.mark.usefixtures("in_sim_cache_dir")  # caches under tmp, not runs/
 
 
 def contents(path):
