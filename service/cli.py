@@ -1,4 +1,5 @@
-"""`gammapilot serve` and `gammapilot health`: run the inference service, check that it answers."""
+"""`gammapilot serve`, `gammapilot health` and `gammapilot router`: run the inference service,
+check that it answers, run a Zenoh router for a deployment over several machines."""
 
 from __future__ import annotations
 
@@ -35,8 +36,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="extra wait for a batch to fill [ms] (default 0: batch what is queued)")
     p.add_argument("--queue-bound", type=int, default=64,
                    help="requests allowed to wait; beyond, an immediate 'busy' (default 64)")
-    p.add_argument("--max-request-mb", type=float, default=64.0,
-                   help="largest request payload [MiB] (default 64)")
+    p.add_argument("--max-request-mb", type=float, default=None,
+                   help="largest request payload [MiB] (default: 4 requests of --max-batch "
+                   "observations of the model's size, 4.3 MB for 128 x 128 and batch 8)")
     p.add_argument("--metrics-host", default="127.0.0.1",
                    help="address of the Prometheus endpoint (default 127.0.0.1)")
     p.add_argument("--metrics-port", type=int, default=9464,
@@ -56,6 +58,21 @@ def register(sub: argparse._SubParsersAction) -> None:
     h.add_argument("--quiet", action="store_true", help="print nothing on success")
     h.set_defaults(func=_health)
 
+    r = sub.add_parser(
+        "router", help="run a Zenoh router (from zenoh-python) for replicas on several machines",
+        description="A Zenoh router (mode 'router'), opened by zenoh-python: replicas "
+        "(`serve --mode client --connect ENDPOINT`), harnesses and metrics clients connect to "
+        "it. Runs until SIGINT or SIGTERM.",
+    )
+    r.add_argument("--listen", action="append", default=None, metavar="ENDPOINT",
+                   help=f"endpoint to listen on, repeatable (default {DEFAULT_LISTEN})")
+    r.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
+                   help="another router to connect to, repeatable")
+    r.add_argument("--multicast-scouting", action="store_true",
+                   help="discover peers by UDP multicast (off by default)")
+    r.add_argument("--log-level", default="info", choices=["debug", "info", "warning", "error"])
+    r.set_defaults(func=_router)
+
 
 def config_from_args(args: argparse.Namespace):
     """The ServiceConfig that `gammapilot serve` flags describe."""
@@ -69,7 +86,8 @@ def config_from_args(args: argparse.Namespace):
         instance=args.instance or default_instance_name(), ort_intra_threads=args.ort_threads,
         workers=args.workers, max_batch=args.max_batch,
         max_queue_delay_ms=args.max_queue_delay_ms, queue_bound=args.queue_bound,
-        max_request_bytes=int(args.max_request_mb * 1024 * 1024),
+        max_request_bytes=None if args.max_request_mb is None
+        else int(args.max_request_mb * 1024 * 1024),
         metrics_host=args.metrics_host, metrics_port=args.metrics_port,
         drain_timeout_s=args.drain_timeout,
     )
@@ -122,4 +140,26 @@ def _health(args: argparse.Namespace) -> int:
         print(json.dumps({"healthy": True, "instance": card.get("instance"),
                           "model_version": card.get("model_version"),
                           "uptime_s": card.get("uptime_s")}))
+    return 0
+
+
+def _router(args: argparse.Namespace) -> int:
+    import signal
+    import threading
+
+    from service.logs import setup_logging
+    from service.router import ZenohRouter, run_router
+
+    log = setup_logging(args.log_level)
+    stop = threading.Event()
+
+    def on_signal(signum, _frame) -> None:
+        log.info("signal received; stopping the router",
+                 extra={"signal": signal.Signals(signum).name})
+        stop.set()
+
+    signal.signal(signal.SIGTERM, on_signal)
+    signal.signal(signal.SIGINT, on_signal)
+    router = ZenohRouter(args.listen or [DEFAULT_LISTEN], args.connect, args.multicast_scouting)
+    run_router(router, stop)
     return 0

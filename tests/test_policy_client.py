@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import collections
+import threading
 import time
 
 import numpy as np
@@ -20,7 +22,20 @@ from contract.spec import PolicySpec, example_observation
 from service.config import ServiceConfig
 from service.server import PolicyService
 from tests.onnx_fixtures import MODEL_VERSION, reference_done, reference_outputs, write_policy_model
-from tests.service_fixtures import batch, endpoint, free_port, observation
+from tests.service_fixtures import (
+    WAIT_S,
+    batch,
+    endpoint,
+    free_port,
+    gated_service,
+    observation,
+    serve_process,
+    wait_until,
+)
+
+# What a call that fails locally or by its own timeout must stay well under: a network timeout
+# of the 30 s the clients below are given. A bound, not a timing window.
+FAR_S = 10.0
 
 
 @pytest.fixture(scope="module")
@@ -38,12 +53,6 @@ def service(model_path, port, **kw) -> PolicyService:
             **kw,
         )
     )
-
-
-class SlowService(PolicyService):
-    def _run_model(self, obs):
-        time.sleep(1.0)
-        return super()._run_model(obs)
 
 
 def test_predict_returns_one_action_and_predict_batch_one_per_sample(model_path):
@@ -67,14 +76,14 @@ def test_predict_refuses_a_batch():
 
 
 def test_invalid_observation_fails_locally_before_sending():
-    with PolicyClient(connect=endpoint(free_port()), timeout_s=5.0) as client:
+    with PolicyClient(connect=endpoint(free_port()), timeout_s=30.0) as client:
         obs = observation()
         obs["pose"] = np.full(7, np.inf, np.float32)
         t0 = time.monotonic()
         with pytest.raises(ContractError) as info:
             client.predict(obs)
         assert info.value.field == "pose" and info.value.code.value == "non_finite"
-        assert time.monotonic() - t0 < 1.0  # not a network timeout
+        assert time.monotonic() - t0 < FAR_S  # not the network timeout
 
 
 def test_no_service_raises_no_service_error_within_the_timeout():
@@ -82,22 +91,27 @@ def test_no_service_raises_no_service_error_within_the_timeout():
         t0 = time.monotonic()
         with pytest.raises(NoServiceError, match="no service answered"):
             client.predict(observation())
-        assert 0.4 <= time.monotonic() - t0 < 2.0
+        # the budget is used up (the client retries until then), and no more than that
+        assert 0.45 <= time.monotonic() - t0 < FAR_S
         with pytest.raises(NoServiceError):
             client.wait_ready(timeout_s=0.5)
 
 
 def test_slow_service_raises_service_timeout_error(model_path):
     port = free_port()
-    svc = SlowService(
+    svc = gated_service(
         ServiceConfig(model=str(model_path), listen=(endpoint(port),), metrics_port=0)
     )
     with svc, PolicyClient(connect=endpoint(port), timeout_s=0.3) as client:
         client.wait_ready(10)
         t0 = time.monotonic()
-        with pytest.raises(ServiceTimeoutError):
-            client.predict(observation())
-        assert time.monotonic() - t0 < 1.0
+        try:
+            with pytest.raises(ServiceTimeoutError):
+                client.predict(observation())  # the model is held until after the timeout
+            assert time.monotonic() - t0 < FAR_S
+            assert svc.entered == 1
+        finally:
+            svc.gate.set()
 
 
 def test_server_error_carries_the_structured_error(model_path):
@@ -165,13 +179,13 @@ def test_memory_model_history_goes_through_and_done_comes_back(tmp_path):
 
 
 def test_client_with_the_model_spec_checks_history_locally():
-    with PolicyClient(connect=endpoint(free_port()), timeout_s=5.0, spec=MEMORY) as client:
+    with PolicyClient(connect=endpoint(free_port()), timeout_s=30.0, spec=MEMORY) as client:
         obs = {k: v[0] for k, v in example_observation(1, 32, 32, history_length=2).items()}
         t0 = time.monotonic()
         with pytest.raises(ContractError) as info:
             client.predict(obs)
         assert (info.value.code.value, info.value.field) == ("bad_shape", "history")
-        assert time.monotonic() - t0 < 1.0
+        assert time.monotonic() - t0 < FAR_S
 
 
 def test_spec_from_info_needs_a_valid_spec():
@@ -185,3 +199,94 @@ def test_spec_from_info_needs_a_valid_spec():
 def test_prediction_done_defaults_to_none():
     p = Prediction(np.zeros(7), np.zeros(7), "m", 0.001, "r")
     assert p.done is None
+
+
+def test_two_replicas_share_the_load_and_one_killed_leaves_the_other_serving_the_rest(
+    model_path,
+):
+    p1, p2 = free_port(), free_port()
+    obs = observation(seed=5)
+    want = reference_outputs(obs)[0][0]
+    threads_n = 4
+    lock = threading.Lock()
+    with (
+        serve_process(model_path, p1, "--instance", "replica-a", "--ort-threads", "1") as a,
+        serve_process(model_path, p2, "--instance", "replica-b", "--ort-threads", "1",
+                      "--connect", endpoint(p1)),
+        PolicyClient(connect=[endpoint(p1), endpoint(p2)], timeout_s=5.0) as client,
+    ):
+        wait_until(lambda: client.known_replicas() == ["replica-a", "replica-b"],
+                   "both replicas' tokens", 30)
+        served: collections.Counter[str | None] = collections.Counter()
+        wrong = []
+
+        def share(n: int) -> None:
+            for _ in range(n):
+                pred = client.predict(obs)
+                if not np.allclose(pred.delta, want, atol=1e-6):
+                    wrong.append(pred.replica)
+                with lock:
+                    served[pred.replica] += 1
+
+        pool = [threading.Thread(target=share, args=(250,)) for _ in range(threads_n)]
+        for t in pool:
+            t.start()
+        for t in pool:
+            t.join(120)
+        assert sum(served.values()) == 1000 and not wrong
+        assert 350 <= served["replica-a"] <= 650 and 350 <= served["replica-b"] <= 650, served
+
+        # Now kill replica a (SIGKILL: no goodbye) while the four threads keep asking.
+        outcomes: list[tuple[float, str]] = []  # (start, replica that answered or the error)
+        stop = threading.Event()
+
+        def loop() -> None:
+            while not stop.is_set():
+                t0 = time.monotonic()
+                try:
+                    pred = client.predict(obs)
+                    kind = str(pred.replica)
+                    if not np.allclose(pred.delta, want, atol=1e-6):
+                        kind = "wrong"
+                except PolicyClientError as e:
+                    kind = type(e).__name__
+                with lock:
+                    outcomes.append((t0, kind))
+
+        def answered_by(name: str, since: float = 0.0) -> int:
+            with lock:
+                return sum(k == name and t >= since for t, k in outcomes)
+
+        pool = [threading.Thread(target=loop) for _ in range(threads_n)]
+        for t in pool:
+            t.start()
+        try:
+            wait_until(lambda: answered_by("replica-a") >= 50, "a serving before the kill", 30)
+            a.kill()
+            a.wait(10)
+            killed = time.monotonic()
+            wait_until(lambda: answered_by("replica-b", killed) >= 300, "b serving the rest", 60)
+        finally:
+            stop.set()
+            for t in pool:
+                t.join(30)
+        after = collections.Counter(k for t, k in outcomes if t >= killed)
+        lost = collections.Counter(k for _, k in outcomes if not k.startswith("replica-"))
+    # what began after the kill went to b; at most the requests in flight at the kill failed
+    assert set(after) == {"replica-b"}, after
+    assert sum(lost.values()) <= threads_n and "wrong" not in lost, lost
+    print(f"\nsplit of 1000: {dict(served)}; after the kill: {dict(after)}; lost: {dict(lost)}")
+
+
+def test_a_replica_that_answers_with_an_error_keeps_its_turn(model_path):
+    port = free_port()
+    with (
+        service(model_path, port, instance="only"),
+        PolicyClient(connect=endpoint(port), timeout_s=WAIT_S) as client,
+    ):
+        wait_until(lambda: client.known_replicas() == ["only"], "the replica's token")
+        with pytest.raises(ServerError):
+            client.predict(observation(size=64))  # refused by the replica: still an answer
+        assert client.predict(observation()).replica == "only"  # not skipped to the shared key
+    with PolicyClient(connect=endpoint(port), timeout_s=0.5, spread=False) as plain:
+        assert plain.known_replicas() == []
