@@ -15,16 +15,19 @@ def zenoh_config(
 ):
     """A peer-mode zenoh.Config that connects to `connect` and listens on `listen`.
 
-    Multicast scouting is off unless asked (tests and hospitals' networks alike). Reconnection
+    A malformed endpoint is a ValueError naming --listen or --connect. Multicast scouting is
+    off unless asked (tests and hospitals' networks alike). Reconnection
     is retried quickly (Zenoh's default back-off grows to 4 s), so a restarted service is
     found again within about half a second.
     """
     import zenoh
 
+    from contract.endpoints import check_endpoints
+
     conf = zenoh.Config()
     conf.insert_json5("mode", json.dumps("peer"))
-    conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
-    conf.insert_json5("connect/endpoints", json.dumps(list(connect)))
+    conf.insert_json5("listen/endpoints", json.dumps(check_endpoints(listen, "--listen")))
+    conf.insert_json5("connect/endpoints", json.dumps(check_endpoints(connect, "--connect")))
     conf.insert_json5("scouting/multicast/enabled", json.dumps(bool(multicast_scouting)))
     conf.insert_json5(
         "connect/retry",

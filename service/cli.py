@@ -24,7 +24,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="discover peers by UDP multicast (off by default)")
     p.add_argument("--namespace", default="default", help="key namespace (default 'default')")
     p.add_argument("--instance", default=None,
-                   help="replica name in the liveliness key (default host-pid)")
+                   help="replica name in the liveliness key (default host-pid-random)")
     p.add_argument("--ort-threads", type=int, default=0,
                    help="onnxruntime intra-op threads per run (default 0: one per core)")
     p.add_argument("--workers", type=int, default=2,
@@ -57,8 +57,25 @@ def register(sub: argparse._SubParsersAction) -> None:
     h.set_defaults(func=_health)
 
 
+# ServiceConfig fields whose `gammapilot serve` flag is not --<field with dashes>
+_FLAG_OF_FIELD = {"ort_intra_threads": "--ort-threads", "max_request_bytes": "--max-request-mb",
+                  "drain_timeout_s": "--drain-timeout"}
+
+
 def config_from_args(args: argparse.Namespace):
-    """The ServiceConfig that `gammapilot serve` flags describe."""
+    """The ServiceConfig that `gammapilot serve` flags describe; a bad value is a ValueError
+    that names the flag (ServiceConfig's own message names the field)."""
+    try:
+        return _config(args)
+    except ValueError as e:
+        field, sep, rest = str(e).partition(": ")
+        if sep and field.isidentifier():
+            flag = _FLAG_OF_FIELD.get(field, "--" + field.replace("_", "-"))
+            raise ValueError(f"{flag}: {rest}") from None
+        raise
+
+
+def _config(args: argparse.Namespace):
     from service.config import ServiceConfig, default_instance_name
 
     listen = args.listen if args.listen is not None else [DEFAULT_LISTEN]

@@ -8,6 +8,7 @@ import re
 import secrets
 import socket
 
+from contract.endpoints import check_endpoints
 from contract.keys import DEFAULT_NAMESPACE, check_chunk
 from contract.wire import DEFAULT_MAX_BYTES
 
@@ -52,8 +53,8 @@ class ServiceConfig:
     drain_timeout_s: float = 10.0  # on shutdown, how long to wait for queries in flight
 
     def __post_init__(self) -> None:
-        self.listen = tuple(self.listen)
-        self.connect = tuple(self.connect)
+        self.listen = check_endpoints(self.listen, "listen")
+        self.connect = check_endpoints(self.connect, "connect")
         check_chunk(self.namespace, "namespace")
         check_chunk(self.instance, "instance")
         if self.mode not in ("peer", "client"):
@@ -67,6 +68,8 @@ class ServiceConfig:
         for name in ("ort_intra_threads", "ort_inter_threads", "metrics_port"):
             if int(getattr(self, name)) < 0:
                 raise ValueError(f"{name}: must be >= 0, got {getattr(self, name)!r}")
+        if self.metrics_port > 65535:
+            raise ValueError(f"metrics_port: must be in 0..65535, got {self.metrics_port!r}")
         if not 0 <= self.max_queue_delay_ms <= 1000:
             raise ValueError(
                 f"max_queue_delay_ms: must be in [0, 1000], got {self.max_queue_delay_ms!r}"

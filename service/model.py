@@ -57,6 +57,11 @@ class PolicyModel:
 
     def __init__(self, path: str | Path, intra_threads: int = 0, inter_threads: int = 1) -> None:
         self.path = Path(path)
+        if self.path.is_dir():
+            raise ModelLoadError(
+                f"model file {self.path} is a folder; give the .onnx file (`gammapilot export "
+                "--out`)"
+            )
         if not self.path.is_file():
             raise ModelLoadError(f"model file {self.path} does not exist")
         opts = ort.SessionOptions()

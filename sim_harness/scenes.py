@@ -406,6 +406,18 @@ def _rotation_xyz(deg: tuple[float, float, float]) -> np.ndarray:
     return R
 
 
+# leading bytes of files that are often given by mistake where a mesh is expected
+_NOT_MESH_MAGIC = {b"\x89PNG\r\n\x1a\n": "a PNG image", b"\xff\xd8\xff": "a JPEG image",
+                   b"PK\x03\x04": "a ZIP archive", b"%PDF": "a PDF document",
+                   b"\x1f\x8b": "gzip-compressed data", b"\x89HDF\r\n\x1a\n": "an HDF5 file"}
+
+
+def _not_a_mesh(content: bytes) -> str | None:
+    """What the bytes are when their signature says they are no mesh, else None."""
+    return next((kind for magic, kind in _NOT_MESH_MAGIC.items() if content.startswith(magic)),
+                None)
+
+
 def _validate(mesh, path: Path) -> None:
     if len(mesh.faces) == 0 or len(mesh.vertices) < 3:
         raise SceneError(f"{path}: mesh has no faces")
@@ -414,9 +426,11 @@ def _validate(mesh, path: Path) -> None:
 
 
 def user_scene(cfg: UserMeshConfig, cache_dir: str | Path = DEFAULT_CACHE) -> Scene:
-    """A user's mesh (OBJ / PLY / GLB / STL), placed and converted to a textured OBJ in cache_dir.
+    """A user's mesh (OBJ / PLY / GLB / glTF / STL / OFF), placed and converted to a textured
+    OBJ in cache_dir.
 
-    Raises SceneError for a missing or unreadable file, no faces, non-finite vertices, or a size
+    Raises SceneError for a missing or unreadable file (one that holds an image or an archive
+    under a mesh's name is named as such), no faces, non-finite vertices, or a size
     outside 1 cm .. 2 m after scaling (with a hint to use scale / fit_size_m).
     """
     import trimesh
@@ -430,6 +444,9 @@ def user_scene(cfg: UserMeshConfig, cache_dir: str | Path = DEFAULT_CACHE) -> Sc
             f"{', '.join(USER_MESH_SUFFIXES)}"
         )
     content = path.read_bytes()
+    kind = _not_a_mesh(content)
+    if kind:
+        raise SceneError(f"{path}: holds {kind}, not a mesh")
     sha256 = hashlib.sha256(content).hexdigest()
     if cfg.sha256 is not None and sha256 != cfg.sha256:
         raise SceneError(
@@ -455,6 +472,10 @@ def user_scene(cfg: UserMeshConfig, cache_dir: str | Path = DEFAULT_CACHE) -> Sc
             process=False,
             resolver=trimesh.resolvers.FilePathResolver(str(path)),
         )
+    except ImportError:  # trimesh falls back on optional text-encoding guessers for junk
+        raise SceneError(
+            f"{path}: cannot read it as a {path.suffix} mesh (unrecognised content)"
+        ) from None
     except Exception as e:  # trimesh raises many kinds for a broken file
         raise SceneError(f"{path}: cannot read mesh ({type(e).__name__}: {e})") from e
     if not isinstance(mesh, trimesh.Trimesh):
