@@ -152,32 +152,40 @@ _SHARED_ATTRS = (
 )
 
 
-def merge(inputs: Iterable[str | Path], out: str | Path) -> dict[str, int]:
+def merge(
+    inputs: Iterable[str | Path], out: str | Path, shard: tuple[int, int] = (0, 1)
+) -> dict[str, int]:
     """Join dataset files (single demonstrations, shards) into one; returns demos per split.
 
     Inputs must come from the same generator config, seed and version; a demonstration present
-    twice is an error. Written atomically: a failed merge leaves no output.
+    twice is an error, and so is one of `shard` (i, n: the indices i mod n of the config's
+    n_demos; (0, 1) is the whole set) that no input holds - the error names the shard files
+    missing when the inputs are shards. An output that is itself a shard (n > 1) records it in
+    the `shard` attribute. Written atomically: a failed merge leaves no output.
     """
     inputs = [Path(p) for p in inputs]
     if not inputs:
         raise ValueError("merge: no input files")
     ref: dict[str, Any] | None = None
     splits: dict[str, str] = {}
+    shards_in: set[str] = set()
     total = 0
     with atomic_path(out) as tmp, h5py.File(tmp, "w") as dst:
         data = dst.create_group("data")
         for path in inputs:
             if not path.is_file():
                 raise FileNotFoundError(f"merge: {path} does not exist")
-            with h5py.File(path, "r") as src:
+            with _read(path) as src:
                 if "data" not in src:
                     raise ValueError(f"merge: {path} is not a gammapilot dataset (no 'data')")
                 attrs = dict(src["data"].attrs)
                 shared = {k: attrs.get(k) for k in _SHARED_ATTRS}
+                if "shard" in attrs:
+                    shards_in.add(_plain(attrs)["shard"])
                 if ref is None:
                     ref = shared
                     for k, v in attrs.items():
-                        if k != "total":
+                        if k not in ("total", "shard"):
                             data.attrs[k] = v
                 elif json.dumps(_plain(shared), sort_keys=True) != json.dumps(
                     _plain(ref), sort_keys=True
@@ -191,9 +199,48 @@ def merge(inputs: Iterable[str | Path], out: str | Path) -> dict[str, int]:
                     src.copy(src["data"][name], data, name=name)
                     splits[name] = str(src["data"][name].attrs["split"])
                     total += int(src["data"][name].attrs["num_samples"])
+        _check_complete(splits, ref or {}, shard, shards_in)
         data.attrs["total"] = total
+        if shard[1] > 1:
+            data.attrs["shard"] = f"{shard[0]}/{shard[1]}"
         _write_masks(dst, splits)
     return {s: sum(1 for v in splits.values() if v == s) for s in SPLITS}
+
+
+def _read(path: Path) -> h5py.File:
+    """An HDF5 file opened read-only; a ValueError naming it when it is not one."""
+    try:
+        return h5py.File(path, "r")
+    except OSError as e:
+        raise ValueError(f"{path}: not a readable HDF5 file ({e})") from None
+
+
+def _check_complete(
+    names: Iterable[str], shared: Mapping[str, Any], shard: tuple[int, int], shards_in: set[str]
+) -> None:
+    """Refuse a merge that lacks demonstrations of its generator config (its n_demos; a config
+    without one, as in hand-made files, is not checked), naming the missing shards."""
+    try:
+        n_demos = int(json.loads(_plain(shared).get("generator_config") or "{}")["n_demos"])
+    except (KeyError, TypeError, ValueError):
+        return
+    i, n = shard
+    have = {int(name.split("_")[1]) for name in names}
+    missing = [k for k in range(i, n_demos, n) if k not in have]
+    if not missing:
+        return
+    counts = {int(s.split("/")[1]) for s in shards_in}
+    if len(counts) == 1 and n == 1:
+        (m,) = counts
+        gone = sorted({k % m for k in missing})
+        raise ValueError(
+            f"merge: incomplete: shard {', '.join(f'{g}/{m}' for g in gone)} missing "
+            f"({len(missing)} of {n_demos} demonstrations); give every shard's file"
+        )
+    shown = ", ".join(f"demo_{k}" for k in missing[:5]) + (", ..." if len(missing) > 5 else "")
+    raise ValueError(
+        f"merge: incomplete: {len(missing)} of {n_demos} demonstrations missing ({shown})"
+    )
 
 
 def _plain(d: Mapping[str, Any]) -> dict[str, Any]:
@@ -209,7 +256,7 @@ def _plain(d: Mapping[str, Any]) -> dict[str, Any]:
 
 def demo_names(path: str | Path, split: str | None = None) -> list[str]:
     """Demonstration names of a dataset, all or one split's, in index order."""
-    with h5py.File(path, "r") as f:
+    with _read(Path(path)) as f:
         if split is None:
             return sorted(f["data"], key=lambda n: int(n.split("_")[1]))
         if split not in SPLITS:

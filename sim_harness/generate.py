@@ -90,11 +90,13 @@ def generate(
         raise ValueError(f"--workers: must be >= 1, got {workers}")
     i_shard, n_shard = shard
     indices = [i for i in range(cfg.n_demos) if i % n_shard == i_shard]
-    parts_dir(out).mkdir(parents=True, exist_ok=True)
-    cfg_file = parts_dir(out) / "generator_config.json"
-    if cfg_file.exists() and cfg_file.read_text() != cfg.to_json():
+    parts = parts_dir(out)
+    parts.mkdir(parents=True, exist_ok=True)
+    cfg_file = parts / "generator_config.json"
+    held = _held_parts(parts)
+    if held and cfg_file.exists() and cfg_file.read_text() != cfg.to_json():
         raise ValueError(
-            f"{parts_dir(out)} holds demonstrations of another config; remove it or pick "
+            f"{parts} holds {len(held)} demonstrations of another config; remove it or pick "
             "another --out"
         )
     atomic_write_text(cfg_file, cfg.to_json())
@@ -104,7 +106,7 @@ def generate(
         initial=len(indices) - len(todo),
         desc="demonstrations",
         unit="demo",
-        disable=not progress,
+        disable=None if progress else True,  # None: off when stderr is not a terminal
         file=sys.stderr,
     )
     try:
@@ -127,21 +129,30 @@ def generate(
                     # Fail now, not after every queued demonstration has run.
                     pool.shutdown(wait=True, cancel_futures=True)
                     raise
+    except BaseException:
+        if not _held_parts(parts):  # nothing made that a rerun could reuse: leave no trace
+            shutil.rmtree(parts, ignore_errors=True)
+        raise
     finally:
         for world in _WORKER.pop("cache", {}).values():
             world.close()
-    bar.close()
+        bar.close()
 
-    parts = [part_path(out, i) for i in indices]
-    counts = merge(parts, out)
-    infos = [_info_of_part(p) for p in parts]
+    files = [part_path(out, i) for i in indices]
+    counts = merge(files, out, shard=shard)
+    infos = [_info_of_part(p) for p in files]
     stats = statistics(infos)
     stats["splits"] = counts
     stats["shard"] = f"{i_shard}/{n_shard}"
     atomic_write_text(stats_path(out), json.dumps(stats, indent=2, sort_keys=True))
     if not keep_parts:
-        shutil.rmtree(parts_dir(out))
+        shutil.rmtree(parts)
     return stats
+
+
+def _held_parts(parts: Path) -> list[Path]:
+    """The demonstration files already in a parts folder."""
+    return sorted(parts.glob("demo_*.h5"))
 
 
 def stats_path(out: Path) -> Path:

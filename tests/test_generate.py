@@ -128,8 +128,35 @@ def test_resuming_with_another_config_is_refused(tmp_path):
     out = tmp_path / "x.h5"
     part_path(out, 0).parent.mkdir(parents=True)
     (part_path(out, 0).parent / "generator_config.json").write_text("{}")
-    with pytest.raises(ValueError, match="another config"):
+    part_path(out, 0).write_bytes(b"a demonstration of that other config")
+    with pytest.raises(ValueError, match="holds 1 demonstrations of another config"):
         generate(SMALL, out, progress=False)
+
+
+def test_a_parts_folder_without_demonstrations_does_not_block_another_config(tmp_path):
+    out = tmp_path / "x.h5"
+    part_path(out, 0).parent.mkdir(parents=True)
+    (part_path(out, 0).parent / "generator_config.json").write_text("{}")
+    stats = generate(dataclasses.replace(SMALL, n_demos=1), out, progress=False)
+    assert stats["demonstrations"] == 1 and not part_path(out, 0).parent.exists()
+
+
+def test_a_generate_that_fails_before_any_demonstration_leaves_no_parts(tmp_path):
+    out = tmp_path / "x.h5"
+    with pytest.raises(ValueError, match="image size"):
+        generate(dataclasses.replace(SMALL, image_height=0, image_width=0), out, progress=False)
+    assert not part_path(out, 0).parent.exists() and not out.exists()
+
+
+def test_merge_of_shards_refuses_a_missing_shard_by_name(tmp_path):
+    shards = []
+    for i in (0, 2):
+        shards.append(tmp_path / f"s{i}.h5")
+        generate(SMALL, shards[-1], shard=(i, 3), progress=False)
+    out = tmp_path / "partial.h5"
+    with pytest.raises(ValueError, match=r"incomplete: shard 1/3 missing \(1 of 3 demo"):
+        merge(shards, out)
+    assert not out.exists()
 
 
 def test_unexecutable_draws_are_rejected_and_counted():
