@@ -24,8 +24,15 @@ def _version() -> str:
         return "0+unknown"
 
 
+class _Parser(argparse.ArgumentParser):
+    """argparse with usage errors in one line (the usage itself is one `--help` away)."""
+
+    def error(self, message: str):
+        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+    parser = _Parser(
         prog="gammapilot",
         description="Automated drop-in gamma probe scanning: simulate, learn, export, serve, "
         "roll out.",
@@ -53,12 +60,17 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("gammapilot: interrupted", file=sys.stderr)
         return 130
-    except (ValueError, OSError, RuntimeError) as e:
+    except Exception as e:
         # User-facing failures (bad input, missing file, unreachable service) end in one line;
-        # GAMMAPILOT_DEBUG=1 shows the traceback.
+        # anything else is a fault of ours, said so, also in one line. GAMMAPILOT_DEBUG=1
+        # shows the traceback.
         if os.environ.get("GAMMAPILOT_DEBUG"):
             raise
-        print(f"gammapilot {args.command}: error: {e}", file=sys.stderr)
+        text = " ".join(str(e).splitlines()) or type(e).__name__
+        if not isinstance(e, ValueError | OSError | RuntimeError):
+            text = (f"internal error: {type(e).__name__}: {text} (GAMMAPILOT_DEBUG=1 shows "
+                    "the traceback)")
+        print(f"gammapilot {args.command}: error: {text}", file=sys.stderr)
         return 1
 
 

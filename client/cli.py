@@ -56,8 +56,12 @@ def _metrics(args: argparse.Namespace) -> int:
     from client.report import markdown_table
     from client.zenoh_config import split_endpoints
 
-    if args.grace_s < 0:
-        raise ValueError(f"--grace-s: must be >= 0, got {args.grace_s}")
+    for flag, value, least in (("--expect", args.expect, 0), ("--idle-s", args.idle_s, 0),
+                               ("--grace-s", args.grace_s, 0)):
+        if value < least:
+            raise ValueError(f"{flag}: must be >= {least}, got {value}")
+    if args.timeout_s <= 0:
+        raise ValueError(f"--timeout-s: must be > 0, got {args.timeout_s}")
     radius = None if args.footprint_radius_cm is None else args.footprint_radius_cm / 100
     if radius is not None and radius <= 0:
         raise ValueError(f"--footprint-radius-cm: must be > 0, got {args.footprint_radius_cm}")

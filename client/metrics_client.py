@@ -156,8 +156,9 @@ def run_metrics(cfg: MetricsConfig, ready: Any = None, progress: bool = True) ->
     step_key = keys.rollout_step_key(cfg.namespace, run)
     summary_key = keys.rollout_summary_key(cfg.namespace, run)
     collector = Collector(cfg)
+    conf = zenoh_config(cfg.connect, cfg.listen)  # a bad endpoint fails before any folder
     Path(cfg.out_dir).mkdir(parents=True, exist_ok=True)
-    with zenoh.open(zenoh_config(cfg.connect, cfg.listen)) as session:
+    with zenoh.open(conf) as session:
         # Zenoh's callback threads only queue the bytes; decoding and drawing happen here.
         sub_s = session.declare_subscriber(
             step_key, lambda s: inbox.put(("step", s.payload.to_bytes()))
@@ -171,7 +172,7 @@ def run_metrics(cfg: MetricsConfig, ready: Any = None, progress: bool = True) ->
             total=cfg.expect or None,
             desc="episodes",
             unit="ep",
-            disable=not progress,
+            disable=None if progress else True,  # None: off when stderr is not a terminal
             file=sys.stderr,
         )
         deadline = time.monotonic() + cfg.timeout_s

@@ -150,6 +150,42 @@ def resolve_run(path: str | Path) -> Path:
     return path
 
 
+def card_dataset(record: dict[str, Any]) -> dict[str, Any]:
+    """The checkpoint's dataset record as the model card shows it: file names and hashes, no
+    paths of the training machine (the card travels with the model, to `info` on the wire)."""
+    def name(p: Any) -> str | None:
+        return None if p is None else Path(str(p)).name
+
+    out = dict(record)
+    out["path"] = name(record.get("path"))
+    out["add_train"] = [name(p) for p in record.get("add_train") or []]
+    out["init_from"] = name(record.get("init_from"))
+    return out
+
+
+def read_evaluation(eval_json: str | Path | None, ck: Path) -> dict[str, Any] | None:
+    """The eval.json whose figures go into the card: `eval_json` (ExportError naming it when it
+    is missing or no JSON object), else the run's or the checkpoint's own when present."""
+    if eval_json:
+        path = Path(eval_json)
+        if not path.is_file():
+            raise ExportError(f"--eval-json: {path} not found")
+    else:
+        found = [p for p in (ck.parent.parent / "eval" / "eval.json", ck / "eval" / "eval.json")
+                 if p.is_file()]
+        if not found:
+            return None
+        path = found[0]
+    try:
+        evaluation = json.loads(path.read_text())
+    except (UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise ExportError(f"--eval-json: {path} is not JSON ({e})") from None
+    if not isinstance(evaluation, dict):
+        raise ExportError(f"--eval-json: {path} holds no JSON object (`gammapilot evaluate` "
+                          "writes one)")
+    return evaluation
+
+
 def build_metadata(state: dict[str, Any], ck: Path, spec: PolicySpec,
                    evaluation: dict[str, Any] | None) -> dict[str, str]:
     try:
@@ -169,7 +205,7 @@ def build_metadata(state: dict[str, Any], ck: Path, spec: PolicySpec,
         "gammapilot.config": json.dumps(state["config"], sort_keys=True),
         "gammapilot.config_sha256": state["config_sha256"],
         "gammapilot.dataset_sha256": state["dataset"]["sha256"],
-        "gammapilot.dataset": json.dumps(state["dataset"], sort_keys=True),
+        "gammapilot.dataset": json.dumps(card_dataset(state["dataset"]), sort_keys=True),
         "gammapilot.epoch": str(state["epoch"]),
     }
     if evaluation is not None:
@@ -195,24 +231,36 @@ def export_checkpoint(
     """
     from tqdm import tqdm
 
-    from training.dataset import read_wire_samples
-
-    bar = tqdm(total=3, desc="export", disable=not progress, leave=False)
     model, state = load_policy(resolve_run(checkpoint))
     ck = Path(state["checkpoint_dir"])
     spec = served_spec(model, PolicySpec.from_dict(state["spec"]))
-    evaluation = None
-    for cand in ([Path(eval_json)] if eval_json else
-                 [ck.parent.parent / "eval" / "eval.json", ck / "eval" / "eval.json"]):
-        if cand.is_file():
-            evaluation = json.loads(cand.read_text())
-            break
-    meta = build_metadata(state, ck, spec, evaluation)
+    meta = build_metadata(state, ck, spec, read_evaluation(eval_json, ck))
     if model.probe is not None:
         # the probe channels / crop project with this camera: a deployment must use the same
         meta["gammapilot.camera_K"] = json.dumps(
             model.probe.camera_K((spec.height, spec.width)).round(9).tolist()
         )
+    # after what fails fast, so an error line is not glued to a bar; off when not a terminal
+    with tqdm(total=3, desc="export", disable=None if progress else True, leave=False) as bar:
+        result = _export_and_compare(model, spec, out, meta, state, data, samples, bar)
+    if not result["delta_max_abs_diff"] <= PARITY_TOL_M:
+        raise ExportError(f"onnxruntime and PyTorch differ by {result['delta_max_abs_diff']:.3g} m "
+                          f"on delta (tolerance {PARITY_TOL_M} m)")
+    if not result.get("done_max_abs_diff", 0.0) <= PARITY_TOL_DONE:
+        raise ExportError(f"onnxruntime and PyTorch differ by {result['done_max_abs_diff']:.3g} "
+                          f"on done (tolerance {PARITY_TOL_DONE})")
+    return {"out": str(out), "model_version": meta["gammapilot.model_version"],
+            "opset": OPSET, **result}
+
+
+def _export_and_compare(model: Policy, spec: PolicySpec, out: str | Path,
+                        meta: dict[str, str], state: dict[str, Any], data: str | Path | None,
+                        samples: int, bar: Any) -> dict[str, Any]:
+    """Write the graph, then its parity against PyTorch on `samples` observations of `data`'s
+    (default: the training file's) test split, or synthetic ones; the parity figures and
+    `parity_samples`, where they came from."""
+    from training.dataset import read_wire_samples
+
     bar.set_postfix_str("dynamo export + onnx.checker")
     export_model(model, spec, out, meta)
     bar.update()
@@ -230,12 +278,4 @@ def export_checkpoint(
     bar.set_postfix_str("onnxruntime vs PyTorch")
     result = parity(ort_session(out), model, obs)
     bar.update()
-    bar.close()
-    if not result["delta_max_abs_diff"] <= PARITY_TOL_M:
-        raise ExportError(f"onnxruntime and PyTorch differ by {result['delta_max_abs_diff']:.3g} m "
-                          f"on delta (tolerance {PARITY_TOL_M} m)")
-    if not result.get("done_max_abs_diff", 0.0) <= PARITY_TOL_DONE:
-        raise ExportError(f"onnxruntime and PyTorch differ by {result['done_max_abs_diff']:.3g} "
-                          f"on done (tolerance {PARITY_TOL_DONE})")
-    return {"out": str(out), "model_version": meta["gammapilot.model_version"],
-            "opset": OPSET, "parity_samples": source, **result}
+    return {**result, "parity_samples": source}

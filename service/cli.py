@@ -129,6 +129,11 @@ def _health(args: argparse.Namespace) -> int:
 
     from service.health import HealthCheckError, fetch_card
 
+    if args.timeout <= 0:
+        raise ValueError(f"--timeout: must be > 0, got {args.timeout}")
+    if args.wait < 0:
+        raise ValueError(f"--wait: must be >= 0, got {args.wait}")
+
     try:
         card = fetch_card(args.connect or [DEFAULT_LISTEN], args.namespace, args.timeout,
                           args.wait)

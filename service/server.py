@@ -22,6 +22,7 @@ import numpy as np
 import zenoh
 
 from contract import keys
+from contract.endpoints import check_endpoints
 from contract.errors import ContractError, ErrorCode
 from contract.spec import PolicySpec
 from contract.wire import (
@@ -52,11 +53,12 @@ def zenoh_config(
     multicast_scouting: bool = False,
     retry_max_ms: int = 1000,
 ) -> zenoh.Config:
-    """A Zenoh configuration with explicit endpoints; reconnection is retried every <= 1 s."""
+    """A Zenoh configuration with explicit endpoints; reconnection is retried every <= 1 s.
+    A malformed endpoint is a ValueError naming --listen or --connect."""
     conf = zenoh.Config()
     conf.insert_json5("mode", json.dumps(mode))
-    conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
-    conf.insert_json5("connect/endpoints", json.dumps(list(connect)))
+    conf.insert_json5("listen/endpoints", json.dumps(check_endpoints(listen, "--listen")))
+    conf.insert_json5("connect/endpoints", json.dumps(check_endpoints(connect, "--connect")))
     conf.insert_json5("scouting/multicast/enabled", json.dumps(bool(multicast_scouting)))
     # The default back-off grows to 4 s; a restarted replica should be found again sooner.
     conf.insert_json5("connect/retry", json.dumps(

@@ -24,13 +24,14 @@ def add_scene_arguments(p: argparse.ArgumentParser) -> None:
 
 def scene_from_args(args: argparse.Namespace):
     """The Scene selected by add_scene_arguments' flags."""
-    from sim_harness.scene_args import mesh_scenes_from_args
+    from sim_harness.scene_args import builtin_scenes, mesh_scenes_from_args
     from sim_harness.scenes import builtin_scene, user_scene
 
     meshes = mesh_scenes_from_args(args, args.cache_dir)
     if meshes:
         return user_scene(meshes[0], args.cache_dir)
-    return builtin_scene(args.scene, args.cache_dir)
+    (index,) = builtin_scenes(str(args.scene), "--scene")
+    return builtin_scene(index, args.cache_dir)
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -64,11 +65,11 @@ def register(sub: argparse._SubParsersAction) -> None:
 def _show(args: argparse.Namespace) -> int:
     import json
 
+    from sim_harness.scene_args import check_sizes
     from sim_harness.show import ShowConfig, show_scene
     from sim_harness.world import SimWorld, WorldConfig
 
-    if args.width < 8 or args.height < 8:
-        raise ValueError(f"image size must be at least 8x8, got {args.width}x{args.height}")
+    check_sizes(args)
     scene = scene_from_args(args)
     cfg = ShowConfig(
         width=args.width,

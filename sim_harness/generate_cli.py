@@ -70,7 +70,12 @@ def _generate(args: argparse.Namespace) -> int:
         stats_path,
     )
     from sim_harness.planner import CoverageConfig
-    from sim_harness.scene_args import builtin_scenes, check_distinct_names, mesh_scenes_from_args
+    from sim_harness.scene_args import (
+        builtin_scenes,
+        check_distinct_names,
+        check_sizes,
+        mesh_scenes_from_args,
+    )
 
     out = Path(args.out)
     if args.action == "merge":
@@ -83,6 +88,7 @@ def _generate(args: argparse.Namespace) -> int:
         return 0
     if args.inputs:
         raise ValueError(f"unexpected arguments {args.inputs} (did you mean `generate merge`?)")
+    check_sizes(args)
     meshes = mesh_scenes_from_args(args)
     if args.scenes is None:
         builtins = () if meshes else GeneratorConfig().scenes

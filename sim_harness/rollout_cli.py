@@ -165,7 +165,11 @@ def _rollout(args: argparse.Namespace) -> int:
     from contract.telemetry import encode_step, encode_summary
     from sim_harness.collect import GeneratorConfig
     from sim_harness.rollout import ExpertPolicy, Harness, RolloutConfig, ServicePolicy, ZeroPolicy
+    from sim_harness.scene_args import check_sizes
 
+    check_sizes(args)
+    if args.wait_metrics_s < 0:
+        raise ValueError(f"--wait-metrics-s: must be >= 0, got {args.wait_metrics_s}")
     policies = [p.strip() for p in args.policy.split(",") if p.strip()]
     if not args.no_references:
         policies += [p for p in ("expert", "zero") if p not in policies]

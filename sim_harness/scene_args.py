@@ -149,3 +149,15 @@ def check_distinct_names(scenes: tuple) -> None:
                 "stem or tissue_<i>); rename a file"
             )
         seen[name] = s
+
+
+MIN_IMAGE_PX = 8  # smaller renders hold too few pixels of the target to draw an area in
+
+
+def check_sizes(args: argparse.Namespace) -> None:
+    """Refuse image sizes below MIN_IMAGE_PX (--image-size, --width, --height) by flag, before
+    a world is built (a 0-pixel camera fails deep inside, a 4-pixel one draws no target)."""
+    for flag in ("--image-size", "--width", "--height"):
+        value = getattr(args, flag[2:].replace("-", "_"), None)
+        if value is not None and value < MIN_IMAGE_PX:
+            raise ValueError(f"{flag}: must be >= {MIN_IMAGE_PX} px, got {value}")

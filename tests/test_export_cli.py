@@ -4,19 +4,26 @@ from __future__ import annotations
 
 import json
 
+import pytest
+
 import gammapilot
 from training.configuration_gamma import preset
 from training.train import train
 
 
-def test_export_writes_a_parity_checked_onnx_file(small_h5, tmp_path, capsys):
+@pytest.fixture(scope="module")
+def run(small_h5, tmp_path_factory):
+    """A tiny model trained for one epoch."""
     cfg = preset("tiny")
     cfg.train.epochs = 1
-    train(small_h5, tmp_path / "run", cfg, device="cpu", progress=False)
+    out = tmp_path_factory.mktemp("export-cli") / "run"
+    train(small_h5, out, cfg, device="cpu", progress=False)
+    return out
+
+
+def test_export_writes_a_parity_checked_onnx_file(run, tmp_path, capsys):
     out = tmp_path / "p.onnx"
-    assert (
-        gammapilot.main(["export", str(tmp_path / "run"), "--out", str(out), "--samples", "4"]) == 0
-    )
+    assert gammapilot.main(["export", str(run), "--out", str(out), "--samples", "4"]) == 0
     res = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert out.is_file() and res["opset"] >= 18
     assert res["delta_max_abs_diff"] <= 1e-4
@@ -30,3 +37,19 @@ def test_export_of_a_missing_checkpoint_fails_cleanly(tmp_path, capsys):
     )
     assert "not a checkpoint" in capsys.readouterr().err
     assert not (tmp_path / "p.onnx").exists()
+
+
+@pytest.mark.parametrize(
+    ("content", "expected"),
+    [(None, "not found"), ("{not json", "is not JSON"), ("[1, 2]", "holds no JSON object")],
+)
+def test_a_bad_eval_json_is_named_and_nothing_is_written(run, tmp_path, capsys, content,
+                                                         expected):
+    bad = tmp_path / "eval.json"
+    if content is not None:
+        bad.write_text(content)
+    out = tmp_path / "p.onnx"
+    assert gammapilot.main(["export", str(run), "--out", str(out), "--eval-json", str(bad)]) == 1
+    (line,) = capsys.readouterr().err.splitlines()
+    assert line.startswith(f"gammapilot export: error: --eval-json: {bad} {expected}")
+    assert not out.exists()

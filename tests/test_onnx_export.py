@@ -60,6 +60,13 @@ def test_graph_takes_the_wire_observation_with_a_dynamic_batch(exported):
         assert (s > 0).all()
 
 
+def test_metadata_names_the_training_files_without_their_paths(exported, learn_h5):
+    meta = ort_session(exported["path"]).get_modelmeta().custom_metadata_map
+    assert json.loads(meta["gammapilot.dataset"])["path"] == learn_h5.name
+    leaked = [k for k, v in meta.items() if str(learn_h5.parent) in v]
+    assert leaked == []
+
+
 def test_metadata_carries_spec_version_and_provenance(exported):
     meta = ort_session(exported["path"]).get_modelmeta().custom_metadata_map
     spec = PolicySpec.from_dict(json.loads(meta["gammapilot.spec"]))

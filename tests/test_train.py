@@ -86,6 +86,16 @@ def test_each_epoch_is_logged_and_checkpointed_and_best_is_kept(small_h5, tmp_pa
         train(small_h5, run, tiny(3), device="cpu", progress=False)
 
 
+def test_resume_refuses_another_dataset_naming_both(small_h5, learn_h5, tmp_path):
+    run = tmp_path / "run"
+    train(small_h5, run, tiny(2), device="cpu", progress=False, stop_after_epoch=1)
+    with pytest.raises(CheckpointError) as e:
+        train(learn_h5, run, tiny(2), device="cpu", progress=False, resume=True)
+    assert f"trained on {small_h5} (sha256" in str(e.value)
+    assert f"not on {learn_h5} (sha256" in str(e.value)
+    assert json.loads((run / "checkpoints/last.json").read_text())["epoch"] == 1
+
+
 def test_resume_continues_exactly_as_an_uninterrupted_run(small_h5, tmp_path):
     train(small_h5, tmp_path / "straight", tiny(3), device="cpu", progress=False)
     train(small_h5, tmp_path / "split", tiny(3), device="cpu", progress=False, stop_after_epoch=1)
@@ -221,6 +231,8 @@ def test_runs_under_torchrun_with_two_cpu_processes(small_h5, tmp_path):
         timeout=240,
     )
     assert proc.returncode == 0, proc.stderr[-3000:]
+    summaries = [x for x in proc.stdout.splitlines() if x.startswith('{"run_dir"')]
+    assert len(summaries) == 1  # rank 0's, not one per rank
     state = json.loads(next((run / "checkpoints").glob("epoch_0002/state.json")).read_text())
     assert state["world_size"] == 2
     rows = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()]

@@ -17,6 +17,7 @@ import contextlib
 import dataclasses
 import hashlib
 import json
+import re
 from pathlib import Path
 from typing import Any
 
@@ -36,6 +37,20 @@ ACTION_STD_FLOOR = 1e-5
 
 class DatasetFormatError(ValueError):
     """The HDF5 file does not have the demonstrations layout this reader expects."""
+
+
+def open_h5(path: str | Path) -> h5py.File:
+    """The file opened read-only; DatasetFormatError naming it when it is missing or no HDF5
+    file (h5py's own message names neither)."""
+    if not Path(path).is_file():
+        raise DatasetFormatError(f"{path}: dataset file not found")
+    try:
+        return h5py.File(path, "r")
+    except OSError as e:
+        reason = re.search(r"\(([^()]*)\)\s*$", str(e))
+        raise DatasetFormatError(
+            f"{path}: not a readable HDF5 file ({reason[1] if reason else e})"
+        ) from None
 
 
 @dataclasses.dataclass
@@ -90,7 +105,7 @@ def _natural_key(name: str) -> tuple[str, int]:
 
 def dataset_attrs(path: str | Path) -> dict[str, Any]:
     """The root `data` attributes (env_args and generator_config parsed from JSON)."""
-    with h5py.File(path, "r") as f:
+    with open_h5(path) as f:
         if "data" not in f:
             raise DatasetFormatError(f"{path}: no 'data' group; not a demonstrations file")
         out: dict[str, Any] = {}
@@ -123,7 +138,7 @@ def spec_from_file(path: str | Path, action_horizon: int | None = None) -> Polic
 def camera_intrinsics(path: str | Path, rtol: float = 1e-6) -> np.ndarray:
     """The K [3, 3] every demonstration's camera shares; an error if they differ (a policy that
     draws the probe into the image is tied to one camera, as the service's wire format is)."""
-    with h5py.File(path, "r") as f:
+    with open_h5(path) as f:
         if "data" not in f:
             raise DatasetFormatError(f"{path}: no 'data' group; not a demonstrations file")
         K0, first = None, None
@@ -147,7 +162,7 @@ def split_demos(path: str | Path, split: str) -> list[str]:
     """Demonstration names listed in mask/<split>, in natural order (demo_2 before demo_10)."""
     if split not in SPLITS:
         raise ValueError(f"split must be one of {SPLITS}, got {split!r}")
-    with h5py.File(path, "r") as f:
+    with open_h5(path) as f:
         if f"mask/{split}" not in f:
             raise DatasetFormatError(f"{path}: no mask/{split} split list")
         names = [n.decode() if isinstance(n, bytes) else str(n) for n in f[f"mask/{split}"][()]]
@@ -189,9 +204,10 @@ def read_split(
     if not names:
         raise DatasetFormatError(f"{path}: split {split!r} is empty")
     images, poses, actions, demo_idx, ts, dones, sources = [], [], [], [], [], [], []
-    with h5py.File(path, "r") as f:
-        for i, name in enumerate(tqdm(names, desc=f"load {split}", disable=not progress,
-                                      unit="demo", leave=False)):
+    with open_h5(path) as f:
+        bar = tqdm(names, desc=f"load {split}", disable=None if progress else True,
+                   unit="demo", leave=False)  # None: off when stderr is not a terminal
+        for i, name in enumerate(bar):
             g = f[f"data/{name}"]
             try:
                 pose = np.asarray(g["obs/pose"][()], dtype=np.float64)
@@ -361,7 +377,7 @@ def read_wire_samples(
     n_file = int(dataset_attrs(path).get("action_horizon", 10))
     keys = ("rgb", "depth", "mask", "pose", "action") + (("history",) if history[0] else ())
     out: dict[str, list[np.ndarray]] = {k: [] for k in keys}
-    with h5py.File(path, "r") as f:
+    with open_h5(path) as f:
         for _ in range(count):
             g = f[f"data/{names[int(rng.integers(len(names)))]}"]
             pose = np.asarray(g["obs/pose"][()], dtype=np.float64)
@@ -388,7 +404,7 @@ def scene_names(scenes: list[str | int]) -> list[str]:
 
 def demo_scenes(path: str | Path) -> dict[str, str]:
     """Each demonstration's scene name (data/<demo> attribute `scene`; "" when absent)."""
-    with h5py.File(path, "r") as f:
+    with open_h5(path) as f:
         return {name: _text(g.attrs.get("scene", "")) for name, g in f["data"].items()}
 
 

@@ -272,6 +272,9 @@ class Trainer:
         self.dev, self.info = setup_device(device, threads)
         self.show = progress and self.info.main
         check_run_dir(self.out, resume)
+        # every rank checks a resumed run's dataset (a rank that refused alone would hang
+        # the others); a new run's hash is recorded by the main rank only
+        self.data_sha256 = file_sha256(data_path) if resume or self.info.main else ""
         self.spec = model_spec(data_path, cfg.policy)
         torch.manual_seed(cfg.train.seed)
         np.random.seed(cfg.train.seed)
@@ -315,6 +318,12 @@ class Trainer:
         # dropped), not its stored hash, which hashed those options too
         if ckpt.stored_config(prev, ck).sha256() != self.cfg.sha256():
             raise ckpt.CheckpointError(f"--resume: {ck} was trained with another config")
+        stored = prev["dataset"].get("sha256")
+        if stored and stored != self.data_sha256:
+            raise ckpt.CheckpointError(
+                f"--resume: {ck} was trained on {prev['dataset'].get('path')} (sha256 "
+                f"{stored[:12]}), not on {self.data_path} (sha256 {self.data_sha256[:12]}); "
+                "train into another --out")
         if prev["dataset"].get("scenes") != self.scenes:
             raise ckpt.CheckpointError(
                 f"--resume: {ck} was trained on scenes {prev['dataset'].get('scenes')}")
@@ -339,7 +348,7 @@ class Trainer:
             "config": cfg.to_dict(), "config_sha256": cfg.sha256(), "spec": self.spec.to_dict(),
             "normalization": {k: v.tolist() for k, v in stats.items()},
             "dataset": {"path": str(data_path),
-                        "sha256": file_sha256(data_path) if self.info.main else "",
+                        "sha256": self.data_sha256,
                         "attrs": {k: v for k, v in dataset_attrs(data_path).items()
                                   if k in ("version", "seed", "total")},
                         "train_demos": len(self.train_data.demos),
@@ -375,7 +384,7 @@ class Trainer:
         aug_g = torch.Generator().manual_seed(tc.seed * 7919 + epoch * 131 + info.rank)
         sums = torch.zeros(5, dtype=torch.float64)
         bar = tqdm(range(self.steps_per_epoch), desc=f"epoch {epoch}/{tc.epochs}",
-                   disable=not self.show, leave=False, unit="batch")
+                   disable=None if self.show else True, leave=False, unit="batch")
         for i in bar:
             idx = mine[i * tc.batch_size : (i + 1) * tc.batch_size]
             batch = augment_batch(self.train_data.batch(idx), tc.augment, aug_g)
@@ -438,6 +447,8 @@ class Trainer:
             summary = {**row, "best_val": self.best_val, "select_by": tc.select_by}
         if self.info.world > 1:
             dist.destroy_process_group()
+        if not self.info.main:
+            return {}  # one summary per run: the caller prints the main rank's
         summary["run_dir"] = str(self.out)
         return summary
 

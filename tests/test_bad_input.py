@@ -1,0 +1,171 @@
+"""Every command, given bad input, ends in one line on stderr that names the problem and the
+file or option, exits non-zero, prints no traceback and leaves nothing behind.
+
+Each case runs `python -m gammapilot` in its own process (what a user sees, including
+anything printed before the error). The processes run two at a time in a module fixture;
+each case is then its own test.
+"""
+
+from __future__ import annotations
+
+import concurrent.futures as cf
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from tests.onnx_fixtures import write_policy_model
+
+ROOT = Path(__file__).resolve().parents[1]
+
+# (id, argv with {placeholders} for the fixture's files, the expected part of the one line,
+#  paths relative to the working folder that must not exist afterwards)
+CASES = [
+    ("serve-listen-not-an-endpoint",
+     "serve --model {onnx} --listen foo --metrics-port 0",
+     "--listen: 'foo' is not a Zenoh endpoint (expected <protocol>/<address>", ()),
+    ("serve-connect-port-out-of-range",
+     "serve --model {onnx} --connect tcp/127.0.0.1:70000 --metrics-port 0",
+     "--connect: 'tcp/127.0.0.1:70000' needs host:port with a port in 0..65535", ()),
+    ("serve-metrics-port-out-of-range", "serve --model {onnx} --metrics-port 99999",
+     "--metrics-port: must be in 0..65535, got 99999", ()),
+    ("serve-metrics-port-not-a-number", "serve --model {onnx} --metrics-port abc",
+     "argument --metrics-port: invalid int value: 'abc'", ()),
+    ("serve-model-is-a-folder", "serve --model {folder} --metrics-port 0",
+     "is a folder; give the .onnx file", ()),
+    ("serve-model-missing", "serve --model {tmp}/absent.onnx --metrics-port 0",
+     "absent.onnx does not exist", ()),
+    ("serve-model-not-onnx", "serve --model {junk_onnx} --metrics-port 0",
+     "junk.onnx is not a loadable ONNX model", ()),
+    ("serve-workers-zero", "serve --model {onnx} --workers 0 --metrics-port 0",
+     "--workers: must be >= 1, got 0", ()),
+    ("serve-namespace-with-slash", "serve --model {onnx} --namespace a/b --metrics-port 0",
+     "--namespace: 'a/b' must be 1-64 characters", ()),
+    ("serve-queue-delay-too-long", "serve --model {onnx} --max-queue-delay-ms 5000",
+     "--max-queue-delay-ms: must be in [0, 1000], got 5000.0", ()),
+    ("health-connect-not-an-endpoint", "health --connect foo",
+     "--connect: 'foo' is not a Zenoh endpoint", ()),
+    ("health-negative-timeout", "health --timeout -1", "--timeout: must be > 0, got -1.0", ()),
+    ("metrics-connect-not-an-endpoint", "metrics --connect foo --timeout-s 2",
+     "--connect: 'foo' is not a Zenoh endpoint", ("runs",)),
+    ("metrics-listen-without-port", "metrics --listen tcp/127.0.0.1 --timeout-s 2",
+     "--listen: 'tcp/127.0.0.1' needs host:port", ("runs",)),
+    ("metrics-negative-expect", "metrics --expect -1 --timeout-s -5",
+     "--expect: must be >= 0, got -1", ("runs",)),
+    ("metrics-negative-timeout", "metrics --timeout-s -5", "--timeout-s: must be > 0, got -5.0",
+     ("runs",)),
+    ("metrics-zero-footprint", "metrics --footprint-radius-cm 0",
+     "--footprint-radius-cm: must be > 0, got 0.0", ("runs",)),
+    ("scene-mesh-is-a-png", "scene show --mesh {png_stl} --cache-dir c --out s.png",
+     "png.stl: holds a PNG image, not a mesh", ("s.png",)),
+    ("scene-mesh-missing", "scene show --mesh absent.stl --cache-dir c --out s.png",
+     "--mesh: mesh file not found: absent.stl", ("s.png",)),
+    ("scene-mesh-unknown-format", "scene show --mesh {txt} --cache-dir c --out s.png",
+     "unsupported mesh format '.txt'", ("s.png",)),
+    ("scene-mesh-without-faces", "scene show --mesh {junk_stl} --cache-dir c --out s.png",
+     "junk.stl: mesh has no faces", ("s.png",)),
+    ("scene-scale-without-mesh", "scene show --scale 2 --cache-dir c --out s.png",
+     "--scale given without --mesh FILE", ("s.png",)),
+    ("scene-index-out-of-range", "scene show --scene 9 --cache-dir c --out s.png",
+     "--scene: built-in scenes are 0..4, got 9", ("s.png",)),
+    ("scene-image-too-small", "scene show --width 4 --cache-dir c --out s.png",
+     "--width: must be >= 8 px, got 4", ("s.png",)),
+    ("generate-scene-out-of-range", "generate --n-demos 2 --scenes 9 --out s.h5",
+     "--scenes: built-in scenes are 0..4, got 9", ("s.h5", "s.h5.parts")),
+    ("generate-image-size-zero", "generate --n-demos 2 --scenes 4 --image-size 0 --out s.h5",
+     "--image-size: must be >= 8 px, got 0", ("s.h5", "s.h5.parts")),
+    ("generate-bad-shard", "generate --n-demos 2 --shard 3/2 --out s.h5",
+     "--shard: need 0 <= i < n, got '3/2'", ("s.h5", "s.h5.parts")),
+    ("generate-workers-zero", "generate --n-demos 2 --workers 0 --out s.h5",
+     "--workers: must be >= 1, got 0", ("s.h5", "s.h5.parts")),
+    ("merge-missing-shard-file", "generate merge {tmp}/absent.h5 --out m.h5",
+     "absent.h5 does not exist", ("m.h5",)),
+    ("merge-corrupt-file", "generate merge {corrupt_h5} --out m.h5",
+     "corrupt.h5: not a readable HDF5 file", ("m.h5",)),
+    ("merge-nothing", "generate merge --out m.h5", "merge: give the shard files to join",
+     ("m.h5",)),
+    ("train-corrupt-hdf5", "train {corrupt_h5} --config tiny --out r",
+     "corrupt.h5: not a readable HDF5 file (file signature not found)", ("r",)),
+    ("train-missing-dataset", "train absent.h5 --config tiny --out r",
+     "absent.h5: dataset file not found", ("r",)),
+    ("train-zero-epochs", "train {corrupt_h5} --config tiny --epochs 0 --out r",
+     "--epochs, --batch-size and --horizon must be >= 1", ("r",)),
+    ("train-unknown-set-field", "train {corrupt_h5} --config tiny --set train.nope=1 --out r",
+     "--set train.nope: no such config field", ("r",)),
+    ("evaluate-not-a-run", "evaluate {folder}", "folder: not a checkpoint folder", ()),
+    ("export-not-a-run", "export nothere --out x.onnx",
+     "nothere: not a checkpoint folder or a run directory", ("x.onnx",)),
+    ("export-zero-samples", "export nothere --samples 0 --out x.onnx",
+     "--samples must be >= 1, got 0", ("x.onnx",)),
+    ("rollout-unknown-policy", "rollout --policy foo", "--policy: unknown ['foo']", ()),
+    ("rollout-scene-out-of-range", "rollout --policy zero --no-references --scene 7",
+     "--scene: built-in scenes are 0..4, got 7", ()),
+    ("rollout-scene-is-a-png", "rollout --policy zero --no-references --scene {png_stl}",
+     "png.stl: holds a PNG image, not a mesh", ()),
+    ("rollout-connect-not-an-endpoint",
+     "rollout --policy zero --no-references --episodes 1 --connect foo",
+     "--connect: 'foo' is not a Zenoh endpoint", ()),
+    ("rollout-negative-wait", "rollout --policy zero --wait-metrics-s -1",
+     "--wait-metrics-s: must be >= 0, got -1.0", ()),
+    ("rollout-image-too-small", "rollout --policy zero --no-references --image-size 4",
+     "--image-size: must be >= 8 px, got 4", ()),
+    ("rollout-label-of-a-reference", "rollout --label expert",
+     "--label: 'expert' is a reference policy's name", ()),
+    ("wire-check-missing-file", "wire check absent.safetensors",
+     "No such file or directory: 'absent.safetensors'", ()),
+    ("wire-example-zero-batch", "wire example --batch 0 --out-dir w",
+     "--batch must be >= 1, got 0", ("w",)),
+    ("spec-zero-height", "spec --height 0", "height: must be a positive integer, got 0", ()),
+    ("dagger-missing-dataset", "dagger absent.h5 --init nothere",
+     "absent.h5: dataset file not found", ()),
+]
+
+
+@pytest.fixture(scope="module")
+def results(tmp_path_factory) -> dict[str, tuple[Path, subprocess.CompletedProcess]]:
+    """Every case run in its own working folder, two processes at a time."""
+    tmp = tmp_path_factory.mktemp("bad-input")
+    files = {
+        "tmp": tmp,
+        "onnx": write_policy_model(tmp / "policy.onnx"),
+        "folder": tmp / "folder",
+        "junk_onnx": tmp / "junk.onnx",
+        "png_stl": tmp / "png.stl",
+        "junk_stl": tmp / "junk.stl",
+        "txt": tmp / "notes.txt",
+        "corrupt_h5": tmp / "corrupt.h5",
+    }
+    files["folder"].mkdir()
+    files["junk_onnx"].write_bytes(b"not an onnx model\n")
+    files["png_stl"].write_bytes(b"\x89PNG\r\n\x1a\n" + bytes(200))  # a PNG renamed
+    files["junk_stl"].write_bytes(b"\x00\x01 not a mesh " * 20)
+    files["txt"].write_text("a text file\n")
+    files["corrupt_h5"].write_bytes(b"not hdf5 at all\n" * 10)
+    env = {**os.environ, "PYTHONPATH": str(ROOT), "OMP_NUM_THREADS": "1"}
+    env.pop("GAMMAPILOT_DEBUG", None)
+
+    def run(case) -> tuple[Path, subprocess.CompletedProcess]:
+        name, argv = case[0], case[1].format(**files).split()
+        cwd = tmp / "cwd" / name
+        cwd.mkdir(parents=True)
+        proc = subprocess.run([sys.executable, "-m", "gammapilot", *argv], cwd=cwd, env=env,
+                              capture_output=True, text=True, timeout=180)
+        return cwd, proc
+
+    with cf.ThreadPoolExecutor(2) as pool:
+        return dict(zip((c[0] for c in CASES), pool.map(run, CASES), strict=True))
+
+
+@pytest.mark.parametrize(("name", "argv", "expected", "absent"), CASES, ids=[c[0] for c in CASES])
+def test_bad_input_ends_in_one_line_naming_the_problem(results, name, argv, expected, absent):
+    cwd, proc = results[name]
+    command = argv.split()[0]
+    assert proc.returncode != 0
+    assert "Traceback" not in proc.stderr + proc.stdout
+    lines = [line for line in proc.stderr.splitlines() if line.strip()]
+    assert len(lines) == 1, proc.stderr
+    assert lines[0].startswith(f"gammapilot {command}: error: ")
+    assert expected in lines[0]
+    assert [p for p in absent if (cwd / p).exists()] == []
