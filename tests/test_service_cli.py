@@ -86,7 +86,7 @@ def test_endpoint_in_use_exits_nonzero_with_one_line(model_path):
 
 def test_bad_option_exits_nonzero_with_one_line(model_path):
     proc = run_cli("serve", "--model", str(model_path), "--max-batch", "0")
-    assert_one_line_failure(proc, "max_batch: must be >= 1")
+    assert_one_line_failure(proc, "--max-batch: must be >= 1")
 
 
 def test_health_is_zero_only_when_a_service_answers(model_path):
