@@ -50,7 +50,14 @@ def register(sub: argparse._SubParsersAction) -> None:
         "--wait-metrics-s",
         type=float,
         default=0.0,
-        help="wait up to this long for a telemetry subscriber before starting",
+        help="wait up to this long for a telemetry subscriber before starting; none by then "
+        "is a warning (default 0: no wait, no check)",
+    )
+    r.add_argument(
+        "--require-metrics",
+        action="store_true",
+        help="refuse to run without a telemetry subscriber (`gammapilot metrics`) after "
+        f"--wait-metrics-s (default {REQUIRE_WAIT_S:g} s with this flag)",
     )
     r.add_argument(
         "--image-size",
@@ -73,6 +80,34 @@ def register(sub: argparse._SubParsersAction) -> None:
     r.add_argument("--label", default="service", metavar="NAME",
                    help="the learned policy's name in telemetry and reports (default service)")
     r.set_defaults(func=_rollout)
+
+
+REQUIRE_WAIT_S = 10.0  # --require-metrics without --wait-metrics-s waits this long [s]
+
+
+def wait_for_subscriber(publishers, wait_s: float, require: bool, key: str) -> bool:
+    """Wait up to wait_s for every publisher to be routed to a subscriber (or the first ticks
+    are lost); whether they are. None by then: RuntimeError with `require`, else a warning on
+    stderr when there was a wait (without one, discovery has had no time to happen)."""
+    import sys
+    import time
+
+    def matched() -> bool:
+        return all(p.matching_status.matching for p in publishers)
+
+    deadline = time.monotonic() + wait_s
+    while time.monotonic() < deadline and not matched():
+        time.sleep(0.05)
+    if matched():
+        return True
+    what = f"no telemetry subscriber on {key} after {wait_s:g} s"
+    if require:
+        raise RuntimeError(f"--require-metrics: {what}; start `gammapilot metrics` first")
+    if wait_s > 0:
+        print(f"gammapilot rollout: warning: {what}; the episodes' telemetry goes nowhere "
+              "(start `gammapilot metrics` first, or pass --require-metrics to refuse)",
+              file=sys.stderr, flush=True)
+    return False
 
 
 def episode_scenes(args: argparse.Namespace) -> tuple:
@@ -214,12 +249,9 @@ def _rollout(args: argparse.Namespace) -> int:
             sum_pub = session.declare_publisher(
                 keys.rollout_summary_key(args.namespace, run), congestion_control=block
             )
-            # Both keys must be routed to the subscriber, or the first ticks are lost.
-            deadline = time.monotonic() + args.wait_metrics_s
-            while time.monotonic() < deadline and not (
-                step_pub.matching_status.matching and sum_pub.matching_status.matching
-            ):
-                time.sleep(0.05)
+            wait_s = args.wait_metrics_s or (REQUIRE_WAIT_S if args.require_metrics else 0.0)
+            wait_for_subscriber((step_pub, sum_pub), wait_s, args.require_metrics,
+                                keys.rollout_step_key(args.namespace, run))
 
             shown = ("policy", "episode", "scene", "ticks", "end_reason", "holds_ik", "contacts")
             harness = Harness(gen, cfg)  # one world per scene, shared by the policies

@@ -111,6 +111,10 @@ CASES = [
      "--wait-metrics-s: must be >= 0, got -1.0", ()),
     ("rollout-image-too-small", "rollout --policy zero --no-references --image-size 4",
      "--image-size: must be >= 8 px, got 4", ()),
+    ("rollout-without-a-telemetry-subscriber",
+     "rollout --policy zero --no-references --episodes 1 --connect tcp/127.0.0.1:1 "
+     "--wait-metrics-s 0.2 --require-metrics",
+     "--require-metrics: no telemetry subscriber on gammapilot/default/rollout/", ()),
     ("rollout-label-of-a-reference", "rollout --label expert",
      "--label: 'expert' is a reference policy's name", ()),
     ("wire-check-missing-file", "wire check absent.safetensors",

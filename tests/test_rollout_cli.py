@@ -1,5 +1,6 @@
 """`gammapilot rollout`'s model check: a model trained for another camera, image size or
-standoff is refused with one line naming both values; a spec that assumes nothing fits."""
+standoff is refused with one line naming both values; a spec that assumes nothing fits. Its
+telemetry check: no subscriber is a warning, or with --require-metrics a refusal."""
 
 import dataclasses
 
@@ -9,7 +10,7 @@ from contract.spec import PolicySpec
 from sim_harness.camera import intrinsics_from_fov
 from sim_harness.collect import CameraRule, GeneratorConfig
 from sim_harness.expert import ExpertConfig
-from sim_harness.rollout_cli import ModelMismatchError, check_model_fits
+from sim_harness.rollout_cli import ModelMismatchError, check_model_fits, wait_for_subscriber
 
 GEN = GeneratorConfig(image_height=64, image_width=64)
 
@@ -51,3 +52,23 @@ def test_another_standoff_is_refused():
     far = dataclasses.replace(GEN, expert=ExpertConfig(standoff_m=0.04))
     with pytest.raises(ModelMismatchError, match=r"standoff_m 0\.03 m, the episodes have 0\.04 m"):
         check_model_fits(spec(standoff_m=0.03), far)
+
+
+class _Publisher:
+    """What wait_for_subscriber reads of a zenoh publisher."""
+
+    def __init__(self, matching: bool) -> None:
+        self.matching_status = dataclasses.make_dataclass("S", ["matching"])(matching)
+
+
+def test_no_telemetry_subscriber_is_a_warning_after_a_wait(capsys):
+    assert not wait_for_subscriber([_Publisher(True), _Publisher(False)], 0.01, False, "k/step")
+    err = capsys.readouterr().err
+    assert err.startswith("gammapilot rollout: warning: no telemetry subscriber on k/step")
+    assert wait_for_subscriber([_Publisher(True)] * 2, 0.01, True, "k/step")
+    assert capsys.readouterr().err == ""
+
+
+def test_no_telemetry_subscriber_with_require_metrics_is_refused():
+    with pytest.raises(RuntimeError, match="--require-metrics: no telemetry subscriber on k/st"):
+        wait_for_subscriber([_Publisher(False)], 0.0, True, "k/step")

@@ -115,3 +115,14 @@ def test_bad_scene_input_fails_in_one_line(tmp_path, capsys, argv, expected):
     assert gammapilot.main(argv) == 1
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and expected in err[0], err
+
+
+@pytest.mark.parametrize("command", [["scene", "show"], ["generate"], ["rollout"],
+                                     ["dagger", "d.h5", "--init", "run"]])
+def test_every_command_that_builds_worlds_takes_the_same_mesh_flags(command):
+    placement = ["--scale", "2", "--fit-size", "0.1", "--rotate-deg", "0,0,90",
+                 "--offset", "0,0,0.01", "--max-faces", "100"]
+    args = gammapilot.build_parser().parse_args([*command, "--mesh", "m.stl", *placement])
+    assert (args.scale, args.fit_size, args.rotate_deg, args.max_faces) == (
+        2.0, 0.1, (0.0, 0.0, 90.0), 100)
+    assert args.mesh in ("m.stl", ["m.stl"])
