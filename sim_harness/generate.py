@@ -188,16 +188,15 @@ def statistics(infos: Sequence[dict[str, Any]]) -> dict[str, Any]:
 
 def format_stats(stats: dict[str, Any]) -> str:
     """The quartile table a person reads after a run."""
+    rows = [(f"{label} {who}", stats[key][who])
+            for key, label in (("trajectory_length_cm", "trajectory length [cm]"),
+                               ("coverage_area_cm2", "coverage area [cm²]"))
+            for who in ("ours", "paper")]
+    width = max(len(label) for label, _ in rows)
     lines = [
         f"{stats['demonstrations']} demonstrations, {stats['ticks']} ticks; splits "
         f"{stats.get('splits', {})}; rejected and resampled: {stats['rejected'] or 'none'}",
-        f"{'':24s}{'25th':>8s}{'median':>8s}{'75th':>8s}",
+        f"{'':{width}s}{'25th':>8s}{'median':>8s}{'75th':>8s}",
     ]
-    for key, label in (
-        ("trajectory_length_cm", "trajectory length [cm]"),
-        ("coverage_area_cm2", "coverage area [cm²]"),
-    ):
-        for who in ("ours", "paper"):
-            vals = stats[key][who]
-            lines.append(f"{label + ' ' + who:24s}" + "".join(f"{v:8.2f}" for v in vals))
+    lines += [f"{label:{width}s}" + "".join(f"{v:8.2f}" for v in vals) for label, vals in rows]
     return "\n".join(lines)

@@ -12,7 +12,7 @@ import gammapilot
 from contract.pose import change_frame, quat_angle, quat_rotate
 from sim_harness.collect import GeneratorConfig, collect_demo
 from sim_harness.dataset import demo_names, merge
-from sim_harness.generate import generate, part_path, stats_path
+from sim_harness.generate import format_stats, generate, part_path, stats_path
 
 SMALL = GeneratorConfig(n_demos=3, scenes=(0, 2), image_height=32, image_width=32)
 
@@ -202,3 +202,12 @@ def test_visible_target_estimate_matches_the_rendered_mask_when_nothing_is_in_fr
     world.set_joints(world.kin.home_q)  # the arm folded away, far from the target area
     frame = world.render(ep.camera, ep.polygon, ep.light, ep.tint_rgb)
     assert frame.mask.sum() == pytest.approx(visible_pixels(ep), rel=0.15)
+
+
+def test_the_quartile_table_has_its_columns_aligned():
+    q = {"ours": [1.234, 2.5, 10.0], "paper": [2.64, 4.82, 9.12]}
+    table = format_stats({"demonstrations": 2, "ticks": 9, "rejected": {},
+                          "trajectory_length_cm": q, "coverage_area_cm2": q})
+    header, *rows = table.splitlines()[1:]
+    assert len(rows) == 4 and {len(r) for r in rows} == {len(header)}
+    assert [r.index("2.50") for r in rows[::2]] == [header.index("median") + 2] * 2
