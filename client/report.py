@@ -102,26 +102,33 @@ def _jsonable(v: Any) -> Any:
 def episode_picture(
     path: str | Path, summary: Mapping[str, Any], steps, covered, metrics: Mapping[str, Any]
 ) -> Path:
-    """Top view: polygon, covered area shaded, executed path over the expert's."""
+    """Top view: polygon, what counts as covered (the footprint inside the polygon) shaded, the
+    footprint outside it in grey, executed path over the expert's; the legend below the axes,
+    off the data."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    from shapely.geometry import Polygon
 
-    fig, ax = plt.subplots(figsize=(4.2, 4.2))
+    fig, ax = plt.subplots(figsize=(4.2, 5.0))
     poly = np.asarray(summary["polygon_xy"], float) * 100
-    geoms = getattr(covered, "geoms", [covered])
-    for g in geoms:
-        if not g.is_empty and hasattr(g, "exterior"):
-            xy = np.asarray(g.exterior.coords) * 100
-            ax.fill(xy[:, 0], xy[:, 1], color="tab:green", alpha=0.3, lw=0)
-    ax.fill([], [], color="tab:green", alpha=0.3, label="covered")
+    target = Polygon(np.asarray(summary["polygon_xy"], float))
+    for part, colour, alpha in ((covered.intersection(target), "tab:green", 0.35),
+                                (covered.difference(target), "0.5", 0.15)):
+        for g in getattr(part, "geoms", [part]):
+            if not g.is_empty and hasattr(g, "exterior"):
+                xy = np.asarray(g.exterior.coords) * 100
+                ax.fill(xy[:, 0], xy[:, 1], color=colour, alpha=alpha, lw=0)
+    ax.fill([], [], color="tab:green", alpha=0.35, label="covered (inside the target: counts)")
+    ax.fill([], [], color="0.5", alpha=0.15, label="footprint outside (not counted)")
     ax.plot(poly[:, 0], poly[:, 1], "k-", lw=1.5, label="target area")
     planned = np.asarray(summary["planned_hits_xy"], float) * 100
     ax.plot(planned[:, 0], planned[:, 1], "--", color="tab:orange", lw=1.2, label="expert plan")
     if steps:
         hits = np.stack([s["hit_xy"] for s in steps]) * 100
-        ax.plot(hits[:, 0], hits[:, 1], "-", color="tab:blue", lw=1.2, label="executed")
+        ax.plot(hits[:, 0], hits[:, 1], "-", color="tab:blue", lw=1.2,
+                label="executed (dot: start)")
         ax.plot(hits[:1, 0], hits[:1, 1], "o", color="tab:blue", ms=4)
     ax.set_aspect("equal")
     ax.set_xlabel("world x [cm]")
@@ -131,10 +138,11 @@ def episode_picture(
         f"{100 * metrics['coverage']:.0f}% (expert {100 * metrics['expert_coverage']:.0f}%)",
         fontsize=9,
     )
-    ax.legend(fontsize=7, loc="best")
+    ax.legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.14), ncol=2,
+              frameon=False)
     fig.tight_layout()
     with atomic_path(path) as tmp:
-        fig.savefig(tmp, dpi=100, format="png")
+        fig.savefig(tmp, dpi=100, format="png", bbox_inches="tight")
     plt.close(fig)
     return Path(path)
 
@@ -148,35 +156,69 @@ def _project(K: np.ndarray, p_cam: np.ndarray) -> tuple[float, float] | None:
     )
 
 
+# the video's marks and their colours, as its legend strip names them
+TIP_RGB = (255, 255, 255)
+POLICY_RGB = (255, 40, 40)
+EXPERT_RGB = (255, 220, 0)
+MASK_RGB = (0, 255, 120)
+VIDEO_MARKS = (("tip", TIP_RGB), ("policy dp (N ticks)", POLICY_RGB), ("expert dp", EXPERT_RGB),
+               ("target mask", MASK_RGB))
+_LEGEND_ROW_PX = 14
+
+
+def _legend_strip(width: int):
+    """The strip under each frame that names the marks in their colours, in as many rows as
+    the width needs; its height a multiple of 16 (the codec's block size)."""
+    from PIL import Image, ImageDraw
+
+    measure = ImageDraw.Draw(Image.new("RGB", (1, 1)))
+    places, x, y = [], 4, 0
+    for label, colour in VIDEO_MARKS:
+        w = 16 + int(measure.textlength(label))
+        if x > 4 and x + w > width:
+            x, y = 4, y + _LEGEND_ROW_PX
+        places.append((x, y, label, colour))
+        x += w
+    strip = Image.new("RGB", (width, -(-(y + _LEGEND_ROW_PX + 2) // 16) * 16), (0, 0, 0))
+    draw = ImageDraw.Draw(strip)
+    for x, y, label, colour in places:
+        draw.rectangle([x, y + 5, x + 6, y + 11], fill=colour)
+        draw.text((x + 10, y + 2), label, fill=(230, 230, 230))
+    return strip
+
+
 def episode_video(path: str | Path, steps, fps: float, scale: int = 3) -> Path | None:
     """MP4 of the camera view: mask tinted, the tip, the predicted motion (red arrow, dp over
-    N ticks) and the expert's (yellow). None when the telemetry carried no images."""
+    N ticks) and the expert's (yellow), with a legend strip under the image naming them. None
+    when the telemetry carried no images."""
     if not steps or "rgb" not in steps[0]:
         return None
     import imageio.v3 as iio
     from PIL import Image, ImageDraw
 
-    frames = []
+    frames, legend = [], None
     for s in steps:
         rgb = s["rgb"].astype(np.float32)
         m = s["mask"].astype(bool)
-        rgb[m] = 0.65 * rgb[m] + 0.35 * np.array([0, 255, 120])
+        rgb[m] = 0.65 * rgb[m] + 0.35 * np.array(MASK_RGB)
         img = Image.fromarray(rgb.clip(0, 255).astype(np.uint8))
         img = img.resize((img.width * scale, img.height * scale), Image.NEAREST)
         draw = ImageDraw.Draw(img)
         K = s["K"] * np.array([[scale, 1, scale], [1, scale, scale], [1, 1, 1]])
         tip = s["tip_pose_cam"][:3]
         a = _project(K, tip)
-        for delta, colour in ((s["expert_delta"], (255, 220, 0)), (s["pred_delta"], (255, 40, 40))):
+        for delta, colour in ((s["expert_delta"], EXPERT_RGB), (s["pred_delta"], POLICY_RGB)):
             d = np.asarray(delta, float)
             b = _project(K, tip + d[:3]) if np.all(np.isfinite(d)) else None
             if a and b:
                 draw.line([a, b], fill=colour, width=2)
                 draw.ellipse([b[0] - 3, b[1] - 3, b[0] + 3, b[1] + 3], outline=colour, width=2)
         if a:
-            draw.ellipse([a[0] - 3, a[1] - 3, a[0] + 3, a[1] + 3], fill=(255, 255, 255))
+            draw.ellipse([a[0] - 3, a[1] - 3, a[0] + 3, a[1] + 3], fill=TIP_RGB)
         draw.text((4, 4), f"t={float(s['time_s'][0]):.1f}s", fill=(255, 255, 255))
-        frames.append(np.asarray(img))
+        if legend is None:
+            legend = np.asarray(_legend_strip(img.width))
+        frames.append(np.concatenate([np.asarray(img), legend], axis=0))
     with atomic_path(path) as tmp:
         iio.imwrite(tmp, np.stack(frames), fps=fps, codec="libx264", extension=".mp4")
     return Path(path)

@@ -46,7 +46,7 @@ def write_preview(dataset: str | Path, out_png: str | Path, n: int = 4) -> Path:
     from sim_harness.dataset import demo_names
 
     names = demo_names(dataset)[:n]
-    with h5py.File(dataset, "r") as f:
+    with h5py.File(dataset, "r") as f:  # demo_names above named an unreadable file
         gen = json.loads(f["data"].attrs["generator_config"])
     standoff_m = float(gen.get("expert", {}).get("standoff_m", 0.03))
     if not names:
@@ -61,9 +61,8 @@ def write_preview(dataset: str | Path, out_png: str | Path, n: int = 4) -> Path:
             # Drawn on the tissue, as the paper's Fig. 1c: where the probe axis meets it.
             path = project_points(axis_hits(g["planned_path_world"][()], standoff_m), K, T)
             ax.plot(path[:, 0], path[:, 1], "-", color="yellow", lw=1.2, label="planned path")
-            ax.plot(path[:1, 0], path[:1, 1], "o", color="yellow", ms=4)
-            done = project_points(axis_hits(g["obs/pose_world"][()], standoff_m), K, T)
-            ax.plot(done[:, 0], done[:, 1], ":", color="cyan", lw=1.0, label="executed")
+            ax.plot(path[:1, 0], path[:1, 1], "o", color="yellow", ms=4, label="start")
+            # (the executed path is not drawn: the expert follows the plan to within a pixel)
             ax.set_title(f"{name} ({g.attrs['scene']}, {g.attrs['num_samples']} ticks)", fontsize=8)
             ax.set_xlim(0, img.shape[1])
             ax.set_ylim(img.shape[0], 0)

@@ -1,8 +1,18 @@
-"""The rollout report's table: every policy row with its means and how its episodes ended."""
+"""The rollout report: the table (every policy row with its means and how its episodes ended),
+the episode picture (what counts as covered) and the video (its legend)."""
 
 import math
 
-from client.report import COLUMNS, markdown_table, write_report
+import numpy as np
+
+from client.report import (
+    COLUMNS,
+    VIDEO_MARKS,
+    episode_picture,
+    episode_video,
+    markdown_table,
+    write_report,
+)
 
 
 def row(**kw):
@@ -33,3 +43,40 @@ def test_write_report_puts_the_table_in_report_md(tmp_path):
     text = md.read_text()
     assert "| done | stopped | time limit | lost |" in text and "| n/a |" in text
     assert (tmp_path / "report.json").is_file()
+
+
+def _steps(n: int, size: int = 32) -> list[dict]:
+    K = np.array([[30.0, 0, size / 2], [0, 30.0, size / 2], [0, 0, 1]])
+    return [{"rgb": np.full((size, size, 3), 90, np.uint8),
+             "mask": np.zeros((size, size), np.uint8), "K": K,
+             "tip_pose_cam": np.array([0, 0, 0.1, 1, 0, 0, 0.0]),
+             "pred_delta": np.array([0.01, 0, 0, 0, 0, 0, 0.0]),
+             "expert_delta": np.array([0, 0.01, 0, 0, 0, 0, 0.0]),
+             "time_s": np.array([0.1 * i])} for i in range(n)]
+
+
+def test_the_video_has_a_legend_strip_under_the_image_naming_its_marks(tmp_path):
+    import imageio.v3 as iio
+
+    path = episode_video(tmp_path / "e.mp4", _steps(4, size=64), fps=10.0, scale=3)
+    frames = iio.imread(path)
+    assert frames.shape[2] == 3 * 64 and frames.shape[1] in (3 * 64 + 16, 3 * 64 + 32)
+    strip = frames[0, 3 * 64:].astype(int)
+    for _, rgb in VIDEO_MARKS[1:]:  # each colour's swatch (the codec shifts colours a little)
+        assert (np.abs(strip - rgb).sum(axis=2) < 90).any()
+
+
+def test_the_picture_shades_only_the_footprint_inside_the_target(tmp_path):
+    from PIL import Image
+    from shapely.geometry import Point
+
+    square = [(0, 0), (0.04, 0), (0.04, 0.04), (0, 0.04), (0, 0)]
+    summary = {"policy": "p", "episode": 0, "polygon_xy": square,
+               "planned_hits_xy": [[0.0, 0.0], [0.04, 0.04]]}
+    covered = Point(0.04, 0.02).buffer(0.015)  # half inside, half outside the square
+    metrics = {"coverage": 0.1, "expert_coverage": 1.0}
+    img = np.asarray(Image.open(episode_picture(tmp_path / "e.png", summary, [], covered,
+                                                metrics)).convert("RGB")).astype(int)
+    green = (np.abs(img - [177, 219, 177]).sum(axis=2) < 25).sum()  # tab:green at alpha 0.35
+    grey = (np.abs(img - [236, 236, 236]).sum(axis=2) < 6).sum()  # grey at alpha 0.15
+    assert green > 200 and grey > 200

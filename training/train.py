@@ -137,11 +137,14 @@ def update_ema(ema: torch.nn.Module, model: torch.nn.Module, decay: float, step:
 
 
 def plot_losses(metrics: list[dict[str, Any]], target: Path) -> None:
-    """Training and validation loss per epoch (PNG)."""
+    """Training and validation loss per epoch (PNG). Epochs are whole numbers on the x axis,
+    which spans at least three (a run of one epoch is a point, not ticks 0.96-1.04); the
+    distance axis starts at 0."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    from matplotlib.ticker import MaxNLocator
 
     ep = [m["epoch"] for m in metrics]
     fig, ax = plt.subplots(1, 2, figsize=(10, 4))
@@ -155,6 +158,11 @@ def plot_losses(metrics: list[dict[str, Any]], target: Path) -> None:
     ax[1].set_xlabel("epoch")
     ax[1].set_ylabel("validation distance error [cm]")
     ax[1].grid(alpha=0.3)
+    ax[1].set_ylim(bottom=0)
+    last = max(ep, default=1)
+    for a in ax:
+        a.xaxis.set_major_locator(MaxNLocator(integer=True))
+        a.set_xlim(max(0.5, last - max(last, 3) + 0.5), max(last, 3) + 0.5)
     fig.tight_layout()
     with atomic_path(target) as tmp:
         fig.savefig(tmp, format="png", dpi=100)
