@@ -42,4 +42,10 @@ def test_evaluate_writes_the_table_with_paper_and_baselines(small_h5, tmp_path):
     assert res["zero"]["angle_mean_deg"] > 0
     md = (tmp_path / "eval" / "eval.md").read_text()
     assert "| distance error [cm] |" in md and "1.69 ± 1.38" in md and "14.30 ± 9.80" in md
+    # the ratio to zero action comes first, the paper's column last with why it differs
+    first = md.splitlines()[2]
+    assert first.startswith("**Mean distance error relative to the zero-action baseline: ")
+    assert f"{100 * res['dist_ratio_to_zero']:.1f} %" in first
+    assert "| metric | this model | zero action | training-mean delta | paper |" in md
+    assert "The paper's column is on another scale" in md
     assert (tmp_path / "eval" / "trajectories.png").read_bytes()[:4] == b"\x89PNG"

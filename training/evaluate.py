@@ -115,17 +115,23 @@ def markdown_report(res: dict[str, Any], title: str) -> str:
     def cell(m: dict[str, float], k: str, sd: str | None) -> str:
         return f"{m[k]:.2f} ± {m[sd]:.2f}" if sd else f"{m[k]:.2f}"
 
+    ratio = res["dist_ratio_to_zero"]
+    verdict = "better than" if ratio < 1 else "no better than"
     lines = [f"# {title}", "",
+             f"**Mean distance error relative to the zero-action baseline: {100 * ratio:.1f} %** "
+             f"({verdict} standing still; below 100 % is learning).", "",
              f"Open-loop evaluation on the `{res['split']}` split: {res['samples']} samples from "
              f"{res['demos']} demonstrations, N = {res['action_horizon']}. "
              f"Mean |dp| of the labels: {res['label_mean_abs_dp_cm']:.2f} cm.", "",
-             "| metric | this model | paper | zero action | training-mean delta |",
+             "| metric | this model | zero action | training-mean delta | paper |",
              "|---|---|---|---|---|"]
     for name, k, sd in ROWS:
-        lines.append(f"| {name} | {cell(res['model'], k, sd)} | {cell(PAPER, k, sd)} | "
-                     f"{cell(res['zero'], k, sd)} | {cell(res['train_mean'], k, sd)} |")
-    lines += ["", f"Mean distance error relative to the zero-action baseline: "
-              f"{100 * res['dist_ratio_to_zero']:.1f} %.", ""]
+        lines.append(f"| {name} | {cell(res['model'], k, sd)} | {cell(res['zero'], k, sd)} | "
+                     f"{cell(res['train_mean'], k, sd)} | {cell(PAPER, k, sd)} |")
+    lines += ["", "The paper's column is on another scale: its errors are against its own "
+              "demonstrations' labels (another speed and horizon, so another size of dp, and no "
+              "zero-action figure), so only the ratio to zero action compares across the two.",
+              ""]
     return "\n".join(lines)
 
 
