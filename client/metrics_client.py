@@ -225,6 +225,7 @@ def run_metrics(
     step_key = keys.rollout_step_key(cfg.namespace, run)
     summary_key = keys.rollout_summary_key(cfg.namespace, run)
     collector = Collector(cfg)
+    conf = zenoh_config(cfg.connect, cfg.listen)  # a bad endpoint fails before any folder
     Path(cfg.out_dir).mkdir(parents=True, exist_ok=True)
 
     def scored(n: int) -> None:
@@ -232,7 +233,7 @@ def run_metrics(
             bar.update(n)
             collector.report()
 
-    with _stop_on_signals(stop), zenoh.open(zenoh_config(cfg.connect, cfg.listen)) as session:
+    with _stop_on_signals(stop), zenoh.open(conf) as session:
         # Zenoh's callback threads only queue the bytes; decoding and drawing happen here.
         sub_s = session.declare_subscriber(
             step_key, lambda s: inbox.put(("step", s.payload.to_bytes()))
@@ -246,7 +247,7 @@ def run_metrics(
             total=cfg.expect or None,
             desc="episodes",
             unit="ep",
-            disable=not progress,
+            disable=None if progress else True,  # None: off when stderr is not a terminal
             file=sys.stderr,
         )
         deadline = time.monotonic() + cfg.timeout_s

@@ -12,7 +12,7 @@ import gammapilot
 from contract.pose import change_frame, quat_angle, quat_rotate
 from sim_harness.collect import GeneratorConfig, collect_demo
 from sim_harness.dataset import demo_names, merge
-from sim_harness.generate import generate, part_path, stats_path
+from sim_harness.generate import format_stats, generate, part_path, stats_path
 
 SMALL = GeneratorConfig(n_demos=3, scenes=(0, 2), image_height=32, image_width=32)
 pytestmark = pytest.mark.usefixtures("in_sim_cache_dir")  # caches under tmp, not runs/
@@ -129,8 +129,35 @@ def test_resuming_with_another_config_is_refused(tmp_path):
     out = tmp_path / "x.h5"
     part_path(out, 0).parent.mkdir(parents=True)
     (part_path(out, 0).parent / "generator_config.json").write_text("{}")
-    with pytest.raises(ValueError, match="another config"):
+    part_path(out, 0).write_bytes(b"a demonstration of that other config")
+    with pytest.raises(ValueError, match="holds 1 demonstrations of another config"):
         generate(SMALL, out, progress=False)
+
+
+def test_a_parts_folder_without_demonstrations_does_not_block_another_config(tmp_path):
+    out = tmp_path / "x.h5"
+    part_path(out, 0).parent.mkdir(parents=True)
+    (part_path(out, 0).parent / "generator_config.json").write_text("{}")
+    stats = generate(dataclasses.replace(SMALL, n_demos=1), out, progress=False)
+    assert stats["demonstrations"] == 1 and not part_path(out, 0).parent.exists()
+
+
+def test_a_generate_that_fails_before_any_demonstration_leaves_no_parts(tmp_path):
+    out = tmp_path / "x.h5"
+    with pytest.raises(ValueError, match="image size"):
+        generate(dataclasses.replace(SMALL, image_height=0, image_width=0), out, progress=False)
+    assert not part_path(out, 0).parent.exists() and not out.exists()
+
+
+def test_merge_of_shards_refuses_a_missing_shard_by_name(tmp_path):
+    shards = []
+    for i in (0, 2):
+        shards.append(tmp_path / f"s{i}.h5")
+        generate(SMALL, shards[-1], shard=(i, 3), progress=False)
+    out = tmp_path / "partial.h5"
+    with pytest.raises(ValueError, match=r"incomplete: shard 1/3 missing \(1 of 3 demo"):
+        merge(shards, out)
+    assert not out.exists()
 
 
 def test_unexecutable_draws_are_rejected_and_counted():
@@ -176,3 +203,12 @@ def test_visible_target_estimate_matches_the_rendered_mask_when_nothing_is_in_fr
     world.set_joints(world.kin.home_q)  # the arm folded away, far from the target area
     frame = world.render(ep.camera, ep.polygon, ep.light, ep.tint_rgb)
     assert frame.mask.sum() == pytest.approx(visible_pixels(ep), rel=0.15)
+
+
+def test_the_quartile_table_has_its_columns_aligned():
+    q = {"ours": [1.234, 2.5, 10.0], "paper": [2.64, 4.82, 9.12]}
+    table = format_stats({"demonstrations": 2, "ticks": 9, "rejected": {},
+                          "trajectory_length_cm": q, "coverage_area_cm2": q})
+    header, *rows = table.splitlines()[1:]
+    assert len(rows) == 4 and {len(r) for r in rows} == {len(header)}
+    assert [r.index("2.50") for r in rows[::2]] == [header.index("median") + 2] * 2
