@@ -253,3 +253,21 @@ def test_a_wider_stop_window_labels_more_of_each_scan_done(learn_h5):
     assert cfg.policy.stop_within_m == 0.01
     with pytest.raises(ValueError, match="stop_within_m"):
         apply_overrides(memory_config(), ["policy.stop_within_m=0"])
+
+
+def test_a_soft_stop_label_grades_the_end_and_agrees_with_the_window(learn_h5):
+    window = read_split(learn_h5, "valid", 10, (32, 32))
+    soft = read_split(learn_h5, "valid", 10, (32, 32), done_label="soft")
+    w, s = window.done.numpy(), soft.done.numpy()
+    assert ((s > 0) & (s <= 1)).all()
+    # above one half exactly where the window says done, and 1 at each scan's last tick
+    assert ((s > 0.5) == (w > 0.5)).all()
+    last = np.concatenate([window.start.numpy()[1:], [len(window)]]) - 1
+    np.testing.assert_allclose(s[last], 1.0)
+    # graded: more distinct values than the window's two, rising toward each scan's end
+    assert len(np.unique(np.round(s, 4))) > 10
+    assert float(s[last - 5].mean()) < float(s[last - 2].mean()) < 1.0
+    cfg = apply_overrides(memory_config(), ["policy.stop_label=soft"])
+    assert cfg.policy.stop_label == "soft"
+    with pytest.raises(ValueError, match="stop_label"):
+        apply_overrides(memory_config(), ["policy.stop_label=graded"])

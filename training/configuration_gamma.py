@@ -14,6 +14,8 @@ from typing import Any
 
 from contract.spec import DONE_WITHIN_M
 
+STOP_LABELS = ("window", "soft")  # GammaPolicyConfig.stop_label
+
 
 @dataclasses.dataclass
 class GammaPolicyConfig:
@@ -84,6 +86,11 @@ class GammaPolicyConfig:
     stop_head: bool = False
     stop_weight: float = 0.5
     stop_within_m: float = DONE_WITHIN_M
+    # "window": the label is 1 where less than stop_within_m is left, else 0; "soft": a graded
+    # target 0.5 ** (left / stop_within_m) (1 at the end, 0.5 at stop_within_m, 1/32 five times
+    # as far), so every sample near the end says how near; above 0.5 where the window says 1.
+    # DAgger's states keep the expert's 0/1 label.
+    stop_label: str = "window"
     # What is left to scan (needs scan memory): from the whole image, the target pixels not
     # yet within coverage_radius_m of a past or the current look point (the metrics'
     # footprint: half the default 2.2 cm swath spacing) become one more encoder channel, and
@@ -106,6 +113,9 @@ class GammaPolicyConfig:
                      "coverage_radius_m"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name}: must be > 0, got {getattr(self, name)!r}")
+        if self.stop_label not in STOP_LABELS:
+            raise ValueError(f"stop_label: one of {', '.join(STOP_LABELS)}, got "
+                             f"{self.stop_label!r}")
         if self.coverage_input and not self.history_length:
             raise ValueError("coverage_input: needs scan memory (history_length > 0)")
         self.image_inputs = tuple(self.image_inputs)  # JSON gives a list

@@ -183,6 +183,7 @@ def read_split(
     history: tuple[int, int] = (0, 1),
     scenes: list[str | int] | None = None,
     done_within_m: float = DONE_WITHIN_M,
+    done_label: str = "window",
 ) -> SplitData:
     """Load split `split` into memory with labels for horizon N = `action_horizon`.
 
@@ -190,7 +191,8 @@ def read_split(
     of a split; DDP ranks share the whole split and shard the sample order instead).
     `history=(L, stride)`: batches carry each sample's L past poses (0: none).
     `done_within_m`: an expert demonstration's stop label is 1 where less than this much of
-    its path is left (DAgger's demonstrations carry their own).
+    its path is left (DAgger's demonstrations carry their own); `done_label` "soft" makes it
+    0.5 ** (left / done_within_m) instead (GammaPolicyConfig.stop_label).
     `scenes`: keep only demonstrations of these scenes (names, or built-in indices; see
     `scene_names`).
     """
@@ -235,7 +237,9 @@ def read_split(
                 act, done = _stored_labels(path, name, g, action_horizon, n_t)
             else:
                 act = n_step_delta(pose, action_horizon)
-                done = remaining_path_m(pose[:, :3]) < done_within_m
+                left = remaining_path_m(pose[:, :3])
+                done = (0.5 ** (left / done_within_m) if done_label == "soft"
+                        else left < done_within_m)
             actions.append(act.astype(np.float32))
             dones.append(done.astype(np.float32))
             demo_idx.append(np.full(n_t, i, dtype=np.int64))

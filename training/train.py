@@ -225,10 +225,11 @@ def load_splits(
     hw, hist = pc.image_hw, (pc.history_length, pc.history_stride)
     train_data = concat_splits([
         read_split(p, "train", pc.action_horizon, hw, max_demos, progress, history=hist,
-                   scenes=scenes, done_within_m=pc.stop_within_m)
+                   scenes=scenes, done_within_m=pc.stop_within_m, done_label=pc.stop_label)
         for p in [data_path, *add_train]])
     valid_data = read_split(data_path, "valid", pc.action_horizon, hw, max_demos, progress,
-                            history=hist, scenes=scenes, done_within_m=pc.stop_within_m)
+                            history=hist, scenes=scenes, done_within_m=pc.stop_within_m,
+                            done_label=pc.stop_label)
     return train_data, valid_data
 
 
