@@ -1,0 +1,186 @@
+"""Every command of README.md and docs/ RUNS as written, one after the other, in a fresh working
+directory, in the docs' reading order (README, then the docs as the README's table links them).
+
+Small sizes come from documented flags: each `gammapilot` command gets SMALL's flags for its
+subcommand appended (argparse keeps the last value of a flag, so the documented sizes are
+overridden and everything else, the paths that chain one command to the next included, is as
+written). The services listen on a free port instead of 7447 (`--listen` / `--connect`). The
+only files put there first are the user's meshes the docs name. A command ending in `&` runs
+in the background until its block ends: a service is then stopped with SIGTERM (exit 0), any
+other background command must have finished by itself with exit 0.
+
+Lines that are not `gammapilot` commands are run where they can be (`torchrun ... -m gammapilot`
+at the small sizes, a benchmark script with `--help`) and otherwise named in NOT_RUN with the
+test that covers them. Run time: see docs/training.md (about 11 min on 2 shared cores).
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import shlex
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+BIN = Path(sys.executable).parent
+ORDER = ["README.md", "docs/sim.md", "docs/demonstrations.md", "docs/training.md",
+         "docs/service.md", "docs/rollout.md", "docs/closed_loop.md", "docs/wire.md"]
+
+# Not run here, each with what covers it instead.
+NOT_RUN = {
+    "make demo": "tests/test_makefile.py",
+    "make test": "this suite",
+    "pip install": "make install (the suite runs in the venv it built)",
+    "python -m venv": "make install",
+    "docker": "tests/test_docker.py (needs a Docker engine)",
+}
+
+
+def small_flags(words: list[str], port: int) -> list[str]:
+    """The flags appended to `gammapilot WORDS...` (WORDS without the program name)."""
+    connect = ["--connect", f"tcp/127.0.0.1:{port}"]
+    sub = words[0]
+    if sub == "generate":
+        return [] if words[1:2] == ["merge"] else [
+            "--n-demos", "10", "--image-size", "32", "--preview", "1"]
+    return {
+        "train": ["--epochs", "1", "--max-demos", "2", "--threads", "1"],
+        "evaluate": ["--max-demos", "1"],
+        "dagger": ["--episodes", "1", "--val-episodes", "1", "--epochs", "1", "--workers", "1",
+                   "--threads", "1"],
+        "export": ["--samples", "2"],
+        "serve": ["--listen", f"tcp/127.0.0.1:{port}", "--metrics-port", "0"],
+        "health": connect,
+        "metrics": ["--expect", "3", "--timeout-s", "300", *connect],
+        "rollout": ["--episodes", "1", *connect],
+    }.get(sub, [])
+
+
+def fenced_lines(doc: Path) -> list[list[str]]:
+    """The shell blocks of `doc` (```sh / ```bash), each as its command lines: continuation
+    lines joined, comment-only and blank lines dropped."""
+    blocks = []
+    for block in re.findall(r"```(?:sh|bash)\n(.*?)```", doc.read_text(), flags=re.S):
+        lines = [ln for ln in block.replace("\\\n", " ").splitlines()
+                 if shlex.split(ln, comments=True)]
+        blocks.append(lines)
+    return blocks
+
+
+def plan(line: str, port: int) -> tuple[list[str] | None, bool, str]:
+    """(argv to run or None, background?, why not run) for one documented line."""
+    words = shlex.split(line, comments=True)
+    background = words[-1:] == ["&"]
+    words = words[:-1] if background else words
+    if words[0] == "gammapilot":
+        return [str(BIN / "gammapilot"), *words[1:], *small_flags(words[1:], port)], \
+            background, ""
+    if words[0] == "torchrun":
+        i = words.index("gammapilot")
+        assert words[i - 1] == "-m", line
+        return [str(BIN / "torchrun"), *words[1:], *small_flags(words[i + 1:], port)], \
+            background, ""
+    if words[0] == ".venv/bin/python" and words[1].startswith("benchmarks/"):
+        return [sys.executable, str(ROOT / words[1]), "--help"], background, ""
+    for prefix, why in NOT_RUN.items():
+        if line.lstrip().startswith(prefix) or f"&& {prefix}" in line:
+            return None, background, why
+    pytest.fail(f"a documented line this test neither runs nor names in NOT_RUN: {line}")
+
+
+def write_user_meshes(work: Path) -> None:
+    """The users' meshes the docs name: a bumpy 12 cm patch in millimetres, y up (the docs
+    place it with --scale 0.001 --rotate-deg 90,0,0)."""
+    import numpy as np
+    import trimesh
+
+    s = np.linspace(-60.0, 60.0, 25)
+    X, Y = np.meshgrid(s, s)
+    H = (8 * np.exp(-((X - 15) ** 2 + (Y + 10) ** 2) / 1250)
+         + 5 * np.exp(-((X + 20) ** 2 + (Y - 20) ** 2) / 800) - 0.002 * (X**2 + Y**2))
+    idx = np.arange(s.size**2).reshape(s.size, s.size)
+    a, b, c, d = idx[:-1, :-1], idx[:-1, 1:], idx[1:, :-1], idx[1:, 1:]
+    faces = np.concatenate([np.stack([a, b, d], -1).reshape(-1, 3),
+                            np.stack([a, d, c], -1).reshape(-1, 3)])
+    # authored y up: (X, H, -Y), which a rotation of 90 degrees about x takes to (X, Y, H)
+    verts = np.stack([X.ravel(), H.ravel() - H.min(), -Y.ravel()], axis=1)
+    mesh = trimesh.Trimesh(verts, faces)
+    for name in ("liver.ply", "my_reconstruction.ply"):
+        mesh.export(work / name)
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def tail(text: str, n: int = 5) -> str:
+    return " | ".join(text.strip().splitlines()[-n:])
+
+
+def test_the_docs_order_names_every_doc():
+    assert sorted(ORDER[1:]) == sorted(f"docs/{p.name}" for p in (ROOT / "docs").glob("*.md"))
+
+
+@pytest.mark.slow
+def test_the_documented_commands_run_in_order_from_a_fresh_directory(tmp_path):
+    work = tmp_path / "clone"
+    work.mkdir()
+    write_user_meshes(work)
+    port = free_port()
+    env = {**os.environ, "PATH": f"{BIN}{os.pathsep}{os.environ['PATH']}",
+           "OMP_NUM_THREADS": "1", "MPLBACKEND": "Agg"}
+    env.pop("GAMMAPILOT_DEBUG", None)
+    ran, skipped, timings = [], [], []
+    for doc in ORDER:
+        for block in fenced_lines(ROOT / doc):
+            background: list[tuple[str, subprocess.Popen]] = []
+            try:
+                for line in block:
+                    argv, bg, why = plan(line, port)
+                    if argv is None:
+                        skipped.append(f"{doc}: {line.strip()} ({why})")
+                        continue
+                    t0 = time.monotonic()
+                    if bg:
+                        background.append((line, subprocess.Popen(
+                            argv, cwd=work, env=env, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)))
+                        continue
+                    proc = subprocess.run(argv, cwd=work, env=env, capture_output=True,
+                                          text=True, timeout=900)
+                    timings.append((time.monotonic() - t0, f"{doc}: {line}"))
+                    print(f"{timings[-1][0]:7.1f} s  {timings[-1][1]}", flush=True)  # with -s
+                    assert proc.returncode == 0, (
+                        f"{doc}: `{line}` exited {proc.returncode}: {tail(proc.stderr)}")
+                    assert "Traceback" not in proc.stderr, f"{doc}: `{line}`: {proc.stderr}"
+                    # stderr is a pipe here, as in a log: no progress-bar frames in it
+                    assert "\r" not in proc.stderr, f"{doc}: `{line}` drew a progress bar"
+                    ran.append(line)
+            finally:
+                for line, p in background:
+                    if " serve " in f" {line} " and p.poll() is None:
+                        p.send_signal(signal.SIGTERM)
+                    try:
+                        err = p.communicate(timeout=120)[1]
+                    except subprocess.TimeoutExpired:
+                        p.kill()
+                        err = p.communicate()[1]
+                    assert p.returncode == 0, f"{doc}: `{line}` exited {p.returncode}: {tail(err)}"
+                    ran.append(line)
+    print("\n".join(["not run here:", *skipped]))  # shown with -s
+    for seconds, what in sorted(timings, reverse=True)[:10]:
+        print(f"{seconds:7.1f} s  {what}")
+    assert len(ran) > 40
+    # what the chain was for: a report and the models the docs serve
+    for path in ("runs/data/demos.h5", "runs/policy.onnx", "runs/report/report.md",
+                 "runs/models/dagger2.onnx", "demos.h5"):
+        assert (work / path).is_file(), path
