@@ -49,6 +49,15 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _close_progress_bars() -> None:
+    """Clear the progress bars an exception left open (the traceback keeps their loops
+    alive), so the error line starts a line of its own instead of ending a bar's."""
+    tqdm = sys.modules.get("tqdm")  # never imported here: the service image has no tqdm
+    for bar in list(getattr(getattr(tqdm, "tqdm", None), "_instances", ())):
+        bar.leave = False
+        bar.close()
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
@@ -58,6 +67,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         return int(args.func(args) or 0)
     except KeyboardInterrupt:
+        _close_progress_bars()
         print("gammapilot: interrupted", file=sys.stderr)
         return 130
     except Exception as e:
@@ -66,6 +76,7 @@ def main(argv: list[str] | None = None) -> int:
         # shows the traceback.
         if os.environ.get("GAMMAPILOT_DEBUG"):
             raise
+        _close_progress_bars()
         text = " ".join(str(e).splitlines()) or type(e).__name__
         if not isinstance(e, ValueError | OSError | RuntimeError):
             text = (f"internal error: {type(e).__name__}: {text} (GAMMAPILOT_DEBUG=1 shows "

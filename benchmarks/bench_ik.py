@@ -114,7 +114,7 @@ def main() -> int:
         with SimWorld(builtin_scene(i, args.cache_dir), WorldConfig(cache_dir=args.cache_dir)) as w:
             kin, pyb, pyb_plain = w.kin, PybulletIK(w), PybulletIK(w, null_space=False)
             targets = random_probe_poses(w.scene.mesh, args.targets_per_scene, seed=100 + i)
-            for t in tqdm(targets, desc=f"scene {i} random targets", leave=False):
+            for t in tqdm(targets, desc=f"scene {i} random targets", leave=False, disable=None):
                 t0 = time.perf_counter()
                 r = kin.solve_ik(t)
                 dt = time.perf_counter() - t0
@@ -139,7 +139,7 @@ def main() -> int:
             path = tip_pose_over_surface(pts[hit], normals[hit], 0.03)
             for key in ("pin_path", "pyb_path", "pyb_plain_path"):
                 q_prev = kin.solve_ik(path[0]).q
-                for t in tqdm(path, desc=f"scene {i} {key}", leave=False):
+                for t in tqdm(path, desc=f"scene {i} {key}", leave=False, disable=None):
                     t0 = time.perf_counter()
                     if key == "pin_path":
                         r = kin.solve_ik(t, q_prev)

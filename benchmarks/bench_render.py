@@ -35,7 +35,7 @@ def main() -> int:
             cam = clear_view_camera(w, ShowConfig(width=args.size, height=args.size))
             rng = np.random.default_rng(i)
             times, render_only = [], []
-            for _ in tqdm(range(args.frames), desc=f"scene {i}", leave=False):
+            for _ in tqdm(range(args.frames), desc=f"scene {i}", leave=False, disable=None):
                 # Jitter the camera a little so nothing is cached between frames.
                 T = cam.T_world_cam.copy()
                 T[:3, 3] += rng.normal(0, 0.002, 3)

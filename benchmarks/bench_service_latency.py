@@ -73,7 +73,7 @@ def main(argv: list[str] | None = None) -> int:
         for _ in range(cfg.warmup):
             client.predict(single)
         service = []
-        for _ in tqdm(range(cfg.n), desc="service round trips", leave=False):
+        for _ in tqdm(range(cfg.n), desc="service round trips", leave=False, disable=None):
             service.append(client.predict(single).latency_s)
 
     f, s = percentiles_ms(floor), percentiles_ms(service)

@@ -104,7 +104,7 @@ def main(argv: list[str] | None = None) -> int:
     spec = PolicyModel(model_path, intra_threads=1).spec
     plan = [(n, mb) for n in cfg.clients for mb in (1, cfg.max_batch)]
     rows = [run_row(model_path, cfg, n, mb, spec)
-            for n, mb in tqdm(plan, desc="throughput rows", leave=False)]
+            for n, mb in tqdm(plan, desc="throughput rows", leave=False, disable=None)]
     print(f"model {model_path.name} ({spec.height}x{spec.width}), batch-1 requests, "
           f"{cfg.seconds:g} s per row, workers {cfg.workers}, ort threads {cfg.ort_threads}, "
           f"max batch {cfg.max_batch} when on")

@@ -226,7 +226,8 @@ def _map(jobs: list[dict[str, Any]], workers: int, desc: str, progress: bool):
     per process), in order, with a progress bar."""
     from tqdm import tqdm
 
-    bar = tqdm(total=len(jobs), desc=desc, unit="episode", disable=not progress, leave=False)
+    bar = tqdm(total=len(jobs), desc=desc, unit="episode", leave=False,
+               disable=None if progress else True)  # None: off when stderr is not a terminal
     out: list[dict[str, Any]] = []
     try:
         if workers <= 1:
