@@ -53,3 +53,36 @@ def test_a_bad_eval_json_is_named_and_nothing_is_written(run, tmp_path, capsys, 
     (line,) = capsys.readouterr().err.splitlines()
     assert line.startswith(f"gammapilot export: error: --eval-json: {bad} {expected}")
     assert not out.exists()
+
+
+def test_the_model_card_and_info_carry_no_path_of_the_training_machine(run, small_h5,
+                                                                        tmp_path):
+    """A fine-tuned run (weights from another run, a second training file, evaluated) is
+    exported: its card, and the service's `info` built on it, name the files and their hashes
+    and never the folders they were in."""
+    import shutil
+
+    from export.onnx_export import export_checkpoint
+    from service.model import PolicyModel
+    from training.evaluate import evaluate
+
+    extra = tmp_path / "machine" / "dagger" / "extra.h5"
+    extra.parent.mkdir(parents=True)
+    shutil.copy(small_h5, extra)
+    cfg = preset("tiny")
+    cfg.train.epochs = 1
+    ft = tmp_path / "machine" / "runs" / "ft"
+    train(small_h5, ft, cfg, device="cpu", progress=False, add_train=[extra], init_from=run)
+    evaluate(ft, small_h5, ft / "eval", max_demos=2, progress=False)
+    out = tmp_path / "policy.onnx"
+    export_checkpoint(ft, out, samples=2)
+    model = PolicyModel(out)
+    roots = [str(p) for p in (small_h5.parent, run.parent, tmp_path / "machine", tmp_path)]
+    leaked = {k: v for k, v in model.metadata.items() if any(r in v for r in roots)}
+    assert leaked == {}
+    assert not any(r in json.dumps(model.card()) for r in roots)
+    dataset = json.loads(model.metadata["gammapilot.dataset"])
+    assert (dataset["path"], dataset["add_train"], dataset["init_from"]) == (
+        small_h5.name, ["extra.h5"], run.name)
+    assert model.metadata["gammapilot.dataset_sha256"] == dataset["sha256"]
+    assert len(dataset["sha256"]) == 64
