@@ -50,6 +50,10 @@ def register(sub: argparse._SubParsersAction) -> None:
 def _spec(args: argparse.Namespace) -> int:
     from contract.spec import PolicySpec
 
+    for flag, least in (("height", 1), ("width", 1), ("horizon", 1), ("history", 0),
+                        ("stride", 1)):
+        if getattr(args, flag) < least:
+            raise ValueError(f"--{flag}: must be >= {least}, got {getattr(args, flag)}")
     spec = PolicySpec(height=args.height, width=args.width, action_horizon=args.horizon,
                       history_length=args.history, history_stride=args.stride,
                       stop_output=args.stop)

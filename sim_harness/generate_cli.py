@@ -88,7 +88,8 @@ def _generate(args: argparse.Namespace) -> int:
         return 0
     if args.inputs:
         raise ValueError(f"unexpected arguments {args.inputs} (did you mean `generate merge`?)")
-    check_sizes(args)
+    check_sizes(args, {"--n-demos": ">= 1", "--horizon": ">= 1", "--rate-hz": "> 0",
+                       "--speed-cm-s": "> 0", "--spacing-cm": "> 0", "--preview": ">= 0"})
     meshes = mesh_scenes_from_args(args)
     if args.scenes is None:
         builtins = () if meshes else GeneratorConfig().scenes

@@ -202,9 +202,9 @@ def _rollout(args: argparse.Namespace) -> int:
     from sim_harness.rollout import ExpertPolicy, Harness, RolloutConfig, ServicePolicy, ZeroPolicy
     from sim_harness.scene_args import check_sizes
 
-    check_sizes(args)
-    if args.wait_metrics_s < 0:
-        raise ValueError(f"--wait-metrics-s: must be >= 0, got {args.wait_metrics_s}")
+    check_sizes(args, {"--episodes": ">= 1", "--horizon": ">= 1", "--rate-hz": "> 0",
+                       "--timeout-s": "> 0", "--ready-timeout-s": "> 0",
+                       "--wait-metrics-s": ">= 0"})
     policies = [p.strip() for p in args.policy.split(",") if p.strip()]
     if not args.no_references:
         policies += [p for p in ("expert", "zero") if p not in policies]

@@ -154,10 +154,22 @@ def check_distinct_names(scenes: tuple) -> None:
 MIN_IMAGE_PX = 8  # smaller renders hold too few pixels of the target to draw an area in
 
 
-def check_sizes(args: argparse.Namespace) -> None:
+_RANGES = {">= 0": lambda v: v >= 0, "> 0": lambda v: v > 0, ">= 1": lambda v: v >= 1}
+
+
+def check_sizes(args: argparse.Namespace, ranges: dict[str, str] | None = None) -> None:
     """Refuse image sizes below MIN_IMAGE_PX (--image-size, --width, --height) by flag, before
-    a world is built (a 0-pixel camera fails deep inside, a 4-pixel one draws no target)."""
+    a world is built (a 0-pixel camera fails deep inside, a 4-pixel one draws no target), and
+    any flag of `ranges` ({"--episodes": ">= 1", "--rate-hz": "> 0", ...}) outside its range:
+    by the flag's name, not the config field it fills."""
+    def value_of(flag: str):
+        return getattr(args, flag[2:].replace("-", "_"), None)
+
     for flag in ("--image-size", "--width", "--height"):
-        value = getattr(args, flag[2:].replace("-", "_"), None)
+        value = value_of(flag)
         if value is not None and value < MIN_IMAGE_PX:
             raise ValueError(f"{flag}: must be >= {MIN_IMAGE_PX} px, got {value}")
+    for flag, rule in (ranges or {}).items():
+        value = value_of(flag)
+        if value is not None and not _RANGES[rule](value):
+            raise ValueError(f"{flag}: must be {rule}, got {value:g}")

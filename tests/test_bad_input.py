@@ -17,6 +17,7 @@ from pathlib import Path
 import pytest
 
 from tests.onnx_fixtures import write_policy_model
+from tests.synthetic_h5 import write_synthetic
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -108,7 +109,7 @@ CASES = [
      "rollout --policy zero --no-references --episodes 1 --connect foo",
      "--connect: 'foo' is not a Zenoh endpoint", ()),
     ("rollout-negative-wait", "rollout --policy zero --wait-metrics-s -1",
-     "--wait-metrics-s: must be >= 0, got -1.0", ()),
+     "--wait-metrics-s: must be >= 0, got -1", ()),
     ("rollout-image-too-small", "rollout --policy zero --no-references --image-size 4",
      "--image-size: must be >= 8 px, got 4", ()),
     ("rollout-without-a-telemetry-subscriber",
@@ -121,16 +122,80 @@ CASES = [
      "No such file or directory: 'absent.safetensors'", ()),
     ("wire-example-zero-batch", "wire example --batch 0 --out-dir w",
      "--batch must be >= 1, got 0", ("w",)),
-    ("spec-zero-height", "spec --height 0", "height: must be a positive integer, got 0", ()),
+    ("spec-zero-height", "spec --height 0", "--height: must be >= 1, got 0", ()),
     ("dagger-missing-dataset", "dagger absent.h5 --init nothere",
      "absent.h5: dataset file not found", ()),
+    # ranges named by the flag, not the config field it fills
+    ("generate-zero-demos", "generate --n-demos 0 --out s.h5",
+     "--n-demos: must be >= 1, got 0", ("s.h5", "s.h5.parts")),
+    ("generate-zero-rate", "generate --rate-hz 0 --out s.h5", "--rate-hz: must be > 0, got 0",
+     ("s.h5", "s.h5.parts")),
+    ("generate-negative-preview", "generate --preview -1 --out s.h5",
+     "--preview: must be >= 0, got -1", ("s.h5", "s.h5.parts")),
+    ("generate-output-as-an-action", "generate s.h5",
+     "argument action: invalid choice: 's.h5' (choose from 'merge')", ("s.h5",)),
+    ("generate-scale-without-mesh", "generate --scale 0.001 --out s.h5",
+     "--scale given without --mesh FILE", ("s.h5", "s.h5.parts")),
+    ("merge-incomplete-shard-set", "generate merge {shard0} {shard2} --out m.h5",
+     "incomplete: shard 1/3 missing", ("m.h5",)),
+    ("rollout-zero-episodes", "rollout --policy zero --no-references --episodes 0",
+     "--episodes: must be >= 1, got 0", ()),
+    ("rollout-zero-timeout", "rollout --policy zero --no-references --timeout-s 0",
+     "--timeout-s: must be > 0, got 0", ()),
+    ("rollout-scale-without-mesh", "rollout --policy zero --no-references --scale 2",
+     "--scale given without --mesh FILE", ()),
+    ("rollout-mesh-missing", "rollout --policy zero --no-references --mesh absent.ply",
+     "--mesh: mesh file not found: absent.ply", ()),
+    ("health-negative-wait", "health --wait -1", "--wait: must be >= 0, got -1.0", ()),
+    ("router-listen-not-an-endpoint", "router --listen foo",
+     "--listen: 'foo' is not a Zenoh endpoint", ()),
+    ("spec-zero-horizon", "spec --horizon 0", "--horizon: must be >= 1, got 0", ()),
+    ("wire-check-not-safetensors", "wire check {txt}", "notes.txt", ()),
+    # a trained run and its datasets
+    ("train-resume-on-another-dataset", "train {other_h5} --config tiny --epochs 1 --out {run} "
+     "--resume", "--resume: ", ()),
+    ("train-into-a-finished-run", "train {h5} --config tiny --out {run}",
+     "already holds checkpoints; pass --resume or another --out", ()),
+    ("train-resume-of-nothing", "train {h5} --config tiny --out r --resume",
+     "--resume: r/checkpoints/last.json not found", ("r",)),
+    ("train-scene-not-in-the-file", "train {h5} --config tiny --scenes nope --out r",
+     "scene 'nope' is not in", ("r",)),
+    ("train-set-without-a-value", "train {h5} --config tiny --set train.epochs --out r",
+     "--set: expected KEY=VALUE, got 'train.epochs'", ("r",)),
+    ("train-set-a-word-for-a-number", "train {h5} --config tiny --set train.epochs=x --out r",
+     '--set train.epochs: expected a number, got "x"', ("r",)),
+    ("train-init-from-nothing", "train {h5} --config tiny --init-from nothere --out r",
+     "nothere: not a checkpoint folder or a run directory", ("r",)),
+    ("train-add-train-missing", "train {h5} --config tiny --add-train absent.h5 --out r",
+     "absent.h5: dataset file not found", ("r",)),
+    ("train-unknown-config", "train {h5} --config huge --out r",
+     "argument --config: invalid choice: 'huge'", ("r",)),
+    ("train-zero-max-demos", "train {h5} --config tiny --max-demos 0 --out r",
+     "--max-demos: must be >= 1, got 0", ("r",)),
+    ("train-negative-probe-crop", "train {h5} --config tiny --probe-crop-cm -1 --out r",
+     "--probe-crop-cm: must be >= 0, got -1.0", ("r",)),
+    ("evaluate-data-missing", "evaluate {run} --data absent.h5 --out e",
+     "absent.h5: dataset file not found (pass --data)", ("e",)),
+    ("evaluate-data-corrupt", "evaluate {run} --data {corrupt_h5} --out e",
+     "corrupt.h5: not a readable HDF5 file", ("e",)),
+    ("evaluate-zero-max-demos", "evaluate {run} --max-demos 0 --out e",
+     "--max-demos: must be >= 1, got 0", ("e",)),
+    ("export-eval-json-missing", "export {run} --eval-json absent.json --out x.onnx",
+     "--eval-json: absent.json not found", ("x.onnx",)),
+    ("export-eval-json-not-json", "export {run} --eval-json {txt} --out x.onnx",
+     "notes.txt is not JSON", ("x.onnx",)),
+    ("dagger-init-not-a-run", "dagger {h5} --init nothere --out d",
+     "nothere: not a checkpoint folder or a run directory", ("d",)),
 ]
 
 
 @pytest.fixture(scope="module")
 def results(tmp_path_factory) -> dict[str, tuple[Path, subprocess.CompletedProcess]]:
-    """Every case run in its own working folder, two processes at a time."""
-    tmp = tmp_path_factory.mktemp("bad-input")
+    return run_cases(tmp_path_factory.mktemp("bad-input"))
+
+
+def run_cases(tmp: Path) -> dict[str, tuple[Path, subprocess.CompletedProcess]]:
+    """Every case run in its own working folder under `tmp`, two processes at a time."""
     files = {
         "tmp": tmp,
         "onnx": write_policy_model(tmp / "policy.onnx"),
@@ -150,13 +215,37 @@ def results(tmp_path_factory) -> dict[str, tuple[Path, subprocess.CompletedProce
     env = {**os.environ, "PYTHONPATH": str(ROOT), "OMP_NUM_THREADS": "1"}
     env.pop("GAMMAPILOT_DEBUG", None)
 
+    def gammapilot(argv: list[str], cwd: Path) -> subprocess.CompletedProcess:
+        return subprocess.run([sys.executable, "-m", "gammapilot", *argv], cwd=cwd, env=env,
+                              capture_output=True, text=True, timeout=600)
+
+    def shard(i: int) -> Path:  # two shards of three: shard 1/3 missing
+        out = tmp / f"shard{i}.h5"
+        proc = gammapilot(["generate", "--n-demos", "3", "--scenes", "0", "--image-size", "16",
+                           "--shard", f"{i}/3", "--preview", "0", "--out", str(out)], tmp)
+        assert proc.returncode == 0, proc.stderr
+        return out
+
+    def trained_run() -> Path:  # a tiny run of one epoch, and a second dataset
+        files["h5"] = write_synthetic(tmp / "demos.h5", n_demos=6, steps=12, size=32, seed=1)
+        files["other_h5"] = write_synthetic(tmp / "other.h5", n_demos=6, steps=12, size=32,
+                                            seed=2)
+        run = tmp / "run"
+        proc = gammapilot(["train", str(files["h5"]), "--config", "tiny", "--epochs", "1",
+                           "--threads", "1", "--out", str(run)], tmp)
+        assert proc.returncode == 0, proc.stderr
+        return run
+
+    with cf.ThreadPoolExecutor(2) as pool:
+        made = {"shard0": pool.submit(shard, 0), "shard2": pool.submit(shard, 2),
+                "run": pool.submit(trained_run)}
+        files.update({k: f.result() for k, f in made.items()})
+
     def run(case) -> tuple[Path, subprocess.CompletedProcess]:
         name, argv = case[0], case[1].format(**files).split()
         cwd = tmp / "cwd" / name
         cwd.mkdir(parents=True)
-        proc = subprocess.run([sys.executable, "-m", "gammapilot", *argv], cwd=cwd, env=env,
-                              capture_output=True, text=True, timeout=180)
-        return cwd, proc
+        return cwd, gammapilot(argv, cwd)
 
     with cf.ThreadPoolExecutor(2) as pool:
         return dict(zip((c[0] for c in CASES), pool.map(run, CASES), strict=True))
@@ -173,3 +262,40 @@ def test_bad_input_ends_in_one_line_naming_the_problem(results, name, argv, expe
     assert lines[0].startswith(f"gammapilot {command}: error: ")
     assert expected in lines[0]
     assert [p for p in absent if (cwd / p).exists()] == []
+
+
+# the fixture's files as the matrix shows them
+SHOWN_AS = {"tmp": "TMP", "onnx": "policy.onnx", "folder": "folder/", "junk_onnx": "junk.onnx",
+            "png_stl": "png.stl", "junk_stl": "junk.stl", "txt": "notes.txt",
+            "corrupt_h5": "corrupt.h5", "h5": "demos.h5", "other_h5": "other.h5", "run": "run/",
+            "shard0": "shard0.h5", "shard2": "shard2.h5"}
+
+
+def matrix(results: dict[str, tuple[Path, subprocess.CompletedProcess]], tmp: str) -> str:
+    """The bad-input matrix as a markdown table: command, input, the line printed, exit
+    code (the fixture's folder shown as TMP)."""
+    rows = ["| command | input | what it printed | exit |", "|---|---|---|---|"]
+    for name, argv, _, _ in CASES:
+        _, proc = results[name]
+        words = argv.split()
+        n = 2 if words[0] in ("scene", "wire") or words[1:2] == ["merge"] else 1
+        line = " ".join(proc.stderr.split()).replace(tmp, "TMP").replace("|", "\\|")
+        shown = " ".join(words[n:]).format(**SHOWN_AS).replace("|", "\\|")
+        rows.append(f"| `{' '.join(words[:n])}` | `{shown}` | {line} | {proc.returncode} |")
+    return "\n".join(rows)
+
+
+def test_the_matrix_has_a_row_per_case_with_its_exit_code(results, tmp_path_factory):
+    """The figure of docs/errors.md: `python -m tests.test_bad_input` prints it."""
+    table = matrix(results, str(tmp_path_factory.getbasetemp()))
+    rows = table.splitlines()[2:]
+    assert len(rows) == len(CASES) >= 60
+    assert all(row.endswith((" | 1 |", " | 2 |")) for row in rows), table
+    print(f"\n{table}")  # shown with -s
+
+
+if __name__ == "__main__":  # the matrix, for docs/errors.md
+    import tempfile
+
+    with tempfile.TemporaryDirectory() as d:
+        print(matrix(run_cases(Path(d)), d))

@@ -22,7 +22,7 @@ def documented_commands() -> list[tuple[str, str]]:
     continuation lines joined and comments and a trailing & dropped."""
     out = []
     for doc in DOCS:
-        for block in re.findall(r"```sh\n(.*?)```", doc.read_text(), flags=re.S):
+        for block in re.findall(r"```(?:sh|bash)\n(.*?)```", doc.read_text(), flags=re.S):
             for line in block.replace("\\\n", " ").splitlines():
                 words = shlex.split(line, comments=True)
                 if words[-1:] == ["&"]:

@@ -11,7 +11,7 @@ other background command must have finished by itself with exit 0.
 
 Lines that are not `gammapilot` commands are run where they can be (`torchrun ... -m gammapilot`
 at the small sizes, a benchmark script with `--help`) and otherwise named in NOT_RUN with the
-test that covers them. Run time: see docs/training.md (about 11 min on 2 shared cores).
+test that covers them. Marked slow: it trains, exports, serves and rolls out, if at small sizes.
 """
 
 from __future__ import annotations
@@ -31,7 +31,8 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 BIN = Path(sys.executable).parent
 ORDER = ["README.md", "docs/sim.md", "docs/demonstrations.md", "docs/training.md",
-         "docs/service.md", "docs/rollout.md", "docs/closed_loop.md", "docs/wire.md"]
+         "docs/service.md", "docs/rollout.md", "docs/closed_loop.md", "docs/wire.md",
+         "docs/errors.md"]
 
 # Not run here, each with what covers it instead.
 NOT_RUN = {
@@ -48,10 +49,10 @@ def small_flags(words: list[str], port: int) -> list[str]:
     connect = ["--connect", f"tcp/127.0.0.1:{port}"]
     sub = words[0]
     if sub == "generate":
-        return [] if words[1:2] == ["merge"] else [
-            "--n-demos", "10", "--image-size", "32", "--preview", "1"]
+        # the default image size: the presets' network inputs (64, 128 px) divide it
+        return [] if words[1:2] == ["merge"] else ["--n-demos", "10", "--preview", "1"]
     return {
-        "train": ["--epochs", "1", "--max-demos", "2", "--threads", "1"],
+        "train": ["--epochs", "1", "--max-demos", "1", "--threads", "1"],
         "evaluate": ["--max-demos", "1"],
         "dagger": ["--episodes", "1", "--val-episodes", "1", "--epochs", "1", "--workers", "1",
                    "--threads", "1"],
@@ -131,6 +132,7 @@ def test_the_docs_order_names_every_doc():
 
 
 @pytest.mark.slow
+@pytest.mark.timeout(3600)
 def test_the_documented_commands_run_in_order_from_a_fresh_directory(tmp_path):
     work = tmp_path / "clone"
     work.mkdir()

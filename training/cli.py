@@ -6,6 +6,7 @@ Only the standard library is imported here; torch and the rest load inside the h
 from __future__ import annotations
 
 import argparse
+import json
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -117,8 +118,6 @@ def apply_overrides(cfg, items: list[str]):  # -> ExperimentConfig
     """`KEY=VALUE` pairs (dotted paths into the config dict, VALUE parsed as JSON, else kept as
     a string) applied to `cfg`; the config is rebuilt, so every field is validated again and an
     unknown key is refused by name."""
-    import json
-
     from training.configuration_gamma import ExperimentConfig
 
     d = cfg.to_dict()
@@ -137,12 +136,30 @@ def apply_overrides(cfg, items: list[str]):  # -> ExperimentConfig
             node = node[part]
         if parts[-1] not in node:
             raise ValueError(f"--set {key}: no such config field")
-        node[parts[-1]] = value
+        node[parts[-1]] = _same_kind(key, node[parts[-1]], value)
     return ExperimentConfig.from_dict(d)
 
 
+def _same_kind(key: str, old, new):
+    """`new` for a field that held `old`: a number for a number (an int stays an int), a
+    flag for a flag, a list for a list; else a ValueError naming the field."""
+    def kind(v) -> str:
+        if isinstance(v, bool):
+            return "true or false"
+        if isinstance(v, int | float):
+            return "a number"
+        return {str: "a string", list: "a list", dict: "a section"}.get(type(v), "")
+
+    if old is None or new is None or kind(old) == kind(new):
+        if isinstance(old, int) and not isinstance(old, bool) and isinstance(new, float):
+            if not new.is_integer():
+                raise ValueError(f"--set {key}: expected a whole number, got {new!r}")
+            return int(new)
+        return new
+    raise ValueError(f"--set {key}: expected {kind(old)}, got {json.dumps(new)}")
+
+
 def _train(args: argparse.Namespace) -> int:
-    import json
     from pathlib import Path
 
     from training.dataset import select_scenes
@@ -150,6 +167,10 @@ def _train(args: argparse.Namespace) -> int:
 
     if not Path(args.data).is_file():
         raise ValueError(f"{args.data}: dataset file not found")
+    for flag in ("max_demos", "threads", "stop_after_epoch"):
+        if getattr(args, flag) is not None and getattr(args, flag) < 1:
+            raise ValueError(f"--{flag.replace('_', '-')}: must be >= 1, got "
+                             f"{getattr(args, flag)}")
     cfg = build_config(args)
     scenes = select_scenes([args.data, *args.add_train], _items(args.scenes),
                            _items(args.exclude_scenes))
@@ -174,6 +195,8 @@ def _evaluate(args: argparse.Namespace) -> int:
     from training.checkpoint import read_state, resolve
     from training.evaluate import evaluate, markdown_report
 
+    if args.max_demos is not None and args.max_demos < 1:
+        raise ValueError(f"--max-demos: must be >= 1, got {args.max_demos}")
     ck = resolve(args.checkpoint)
     data = args.data or read_state(ck)["dataset"]["path"]
     if not Path(data).is_file():
