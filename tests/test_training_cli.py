@@ -3,6 +3,12 @@
 from __future__ import annotations
 
 import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
 
 import gammapilot
 
@@ -58,3 +64,23 @@ def test_bad_input_ends_in_one_line_and_exit_1(tmp_path, capsys):
     assert len(err) == 1 and "dataset file not found" in err[0]
     assert gammapilot.main(["evaluate", str(tmp_path)]) == 1
     assert "not a checkpoint" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_under_torchrun_only_rank_0_prints_the_summary(small_h5, tmp_path):
+    """Two gloo ranks on the CPU: one summary line and one epoch line on stdout, from a run
+    that used both ranks."""
+    run = tmp_path / "run"
+    proc = subprocess.run(
+        [str(Path(sys.executable).parent / "torchrun"), "--standalone", "--nproc-per-node", "2",
+         "-m", "gammapilot", "train", str(small_h5), "--config", "tiny", "--epochs", "1",
+         "--threads", "1", "--device", "cpu", "--out", str(run)],
+        capture_output=True, text=True, timeout=600, cwd=tmp_path,
+        env={**os.environ, "OMP_NUM_THREADS": "1"})
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    lines = proc.stdout.splitlines()
+    (summary,) = [json.loads(s) for s in lines if s.startswith("{")]
+    assert summary["run_dir"] == str(run) and summary["epoch"] == 1
+    assert len([s for s in lines if s.startswith("epoch 1:")]) == 1, proc.stdout  # rank 0's
+    state = json.loads((run / "checkpoints/epoch_0001/state.json").read_text())
+    assert state["world_size"] == 2
