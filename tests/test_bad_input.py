@@ -216,8 +216,12 @@ def run_cases(tmp: Path) -> dict[str, tuple[Path, subprocess.CompletedProcess]]:
     env.pop("GAMMAPILOT_DEBUG", None)
 
     def gammapilot(argv: list[str], cwd: Path) -> subprocess.CompletedProcess:
-        return subprocess.run([sys.executable, "-m", "gammapilot", *argv], cwd=cwd, env=env,
-                              capture_output=True, text=True, timeout=600)
+        """One process; a case that hangs fails alone (exit 124), not the whole module."""
+        try:
+            return subprocess.run([sys.executable, "-m", "gammapilot", *argv], cwd=cwd,
+                                  env=env, capture_output=True, text=True, timeout=600)
+        except subprocess.TimeoutExpired:
+            return subprocess.CompletedProcess(argv, 124, "", "timed out after 600 s")
 
     def shard(i: int) -> Path:  # two shards of three: shard 1/3 missing
         out = tmp / f"shard{i}.h5"
