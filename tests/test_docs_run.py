@@ -117,6 +117,20 @@ def write_user_meshes(work: Path) -> None:
         mesh.export(work / name)
 
 
+def run_bounded(argv: list[str], cwd: Path, env: dict, timeout_s: float):
+    """subprocess.run in a session of its own: past `timeout_s` the whole process group is
+    killed (a command's worker processes included), then TimeoutExpired."""
+    proc = subprocess.Popen(argv, cwd=cwd, env=env, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, start_new_session=True)
+    try:
+        out, err = proc.communicate(timeout=timeout_s)
+    except subprocess.TimeoutExpired:
+        os.killpg(proc.pid, signal.SIGKILL)
+        proc.communicate()
+        raise
+    return subprocess.CompletedProcess(argv, proc.returncode, out, err)
+
+
 def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
@@ -157,8 +171,7 @@ def test_the_documented_commands_run_in_order_from_a_fresh_directory(tmp_path):
                             argv, cwd=work, env=env, stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True)))
                         continue
-                    proc = subprocess.run(argv, cwd=work, env=env, capture_output=True,
-                                          text=True, timeout=900)
+                    proc = run_bounded(argv, work, env, 900)
                     timings.append((time.monotonic() - t0, f"{doc}: {line}"))
                     print(f"{timings[-1][0]:7.1f} s  {timings[-1][1]}", flush=True)  # with -s
                     assert proc.returncode == 0, (
