@@ -145,8 +145,13 @@ def test_the_docs_order_names_every_doc():
     assert sorted(ORDER[1:]) == sorted(f"docs/{p.name}" for p in (ROOT / "docs").glob("*.md"))
 
 
+# The whole chain at small sizes still generates, trains, runs DAgger and rolls out: about an
+# hour on the 2-core machine, three times the suite's budget. It runs on request only:
+# GAMMAPILOT_DOCS_RUN=1 .venv/bin/python -m pytest tests/test_docs_run.py
 @pytest.mark.slow
 @pytest.mark.timeout(3600)
+@pytest.mark.skipif(os.environ.get("GAMMAPILOT_DOCS_RUN") != "1",
+                    reason="the docs' whole chain (~1 h): set GAMMAPILOT_DOCS_RUN=1 to run it")
 def test_the_documented_commands_run_in_order_from_a_fresh_directory(tmp_path):
     work = tmp_path / "clone"
     work.mkdir()
