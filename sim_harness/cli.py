@@ -53,7 +53,10 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="camera distance from the scene centre [m] (default 0.18)",
     )
     show.add_argument("--fov", type=float, default=60.0, help="vertical field of view [deg]")
-    show.add_argument("--seed", type=int, default=0, help="seed of the example target polygon")
+    show.add_argument("--seed", type=int, default=0,
+                      help="seed of the example target polygon and its radiotracer")
+    show.add_argument("--no-sources", action="store_true",
+                      help="do not mark the example sentinel nodes and injection site")
     show.set_defaults(func=_show)
 
     from sim_harness import generate_cli, rollout_cli
@@ -77,6 +80,7 @@ def _show(args: argparse.Namespace) -> int:
         distance_m=args.distance,
         fov_deg=args.fov,
         seed=args.seed,
+        sources=not args.no_sources,
     )
     with SimWorld(scene, WorldConfig(cache_dir=args.cache_dir)) as world:
         summary = show_scene(world, args.out, cfg)

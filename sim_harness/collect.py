@@ -33,6 +33,7 @@ from sim_harness.planner import (
     path_length,
     sample_target_area,
 )
+from sim_harness.radiotracer import ProbeCounter, RadiationConfig, Sources, draw_sources
 from sim_harness.scenes import SceneSpec, scene_from_json, scene_to_json
 
 
@@ -82,6 +83,7 @@ class GeneratorConfig:
     expert: ExpertConfig = dataclasses.field(default_factory=ExpertConfig)
     camera: CameraRule = dataclasses.field(default_factory=CameraRule)
     appearance: AppearanceRule = dataclasses.field(default_factory=AppearanceRule)
+    radiation: RadiationConfig = dataclasses.field(default_factory=RadiationConfig)
 
     def __post_init__(self) -> None:
         if self.n_demos < 1:
@@ -111,6 +113,8 @@ class GeneratorConfig:
                     sub = {**sub, "light_elevation_deg": tuple(sub["light_elevation_deg"])}
                 d[key] = typ(**sub)
         d["scenes"] = tuple(scene_from_json(s) for s in d.get("scenes", (0,)))
+        if "radiation" in d:
+            d["radiation"] = RadiationConfig.from_dict(d["radiation"])
         return cls(**d)
 
 
@@ -198,6 +202,7 @@ class Episode:
     path_uv: np.ndarray  # the 2-D coverage path (scan plane) [M, 2]
     planned: PlannedPath
     info: dict[str, Any]
+    sources: Sources | None = None  # the radiotracer (sim_harness.radiotracer)
 
 
 def sample_episode(world, rng: np.random.Generator, cfg: GeneratorConfig) -> Episode:
@@ -309,6 +314,9 @@ def draw_episode(world, rng: np.random.Generator, cfg: GeneratorConfig, record: 
         except RejectedError as r:
             rejected[r.reason] += 1
             continue
+        # The sources come from a child of the draw's stream: the same for a demonstration and
+        # for a rollout of the same draw, and the stream itself is left as it was.
+        episode.sources = draw_sources(world, episode.polygon, rng.spawn(1)[0], cfg.radiation)
         return episode, recording, dict(rejected)
     raise RuntimeError(f"no executable draw in {cfg.max_attempts} attempts ({dict(rejected)})")
 
@@ -331,6 +339,12 @@ def collect_demo(index: int, cfg: GeneratorConfig, cache: dict[int, Any]) -> tup
         "num_samples": len(ep.planned.time_s),
         "rejected": rejected,
     }
+    info["sources"] = ep.sources.to_dict()
+    counts = None
+    if cfg.radiation.counts:
+        counter = ProbeCounter(world, ep.sources, cfg.radiation.probe,
+                               cfg.expert.control_rate_hz, demo_counts_rng(cfg.seed, index))
+        counts = counter.counts(rec["pose_world"])
     poly_xy = np.asarray(ep.polygon.exterior.coords)[:-1]
     demo = Demo(
         index=index,
@@ -348,8 +362,18 @@ def collect_demo(index: int, cfg: GeneratorConfig, cache: dict[int, Any]) -> tup
         target_polygon_world=ep.polygon_world,
         planned_path_world=ep.planned.pose_world,
         demo_config=info,
+        counts=counts,
+        sources=ep.sources,
     )
     return demo, info
+
+
+COUNT_DRAWS = 13  # third seed word of the Poisson draws of the probe's counts
+
+
+def demo_counts_rng(seed: int, index: int) -> np.random.Generator:
+    """The Poisson draws of demonstration `index`'s counts: rng([seed, index, 13])."""
+    return np.random.default_rng([seed, index, COUNT_DRAWS])
 
 
 def world_for(scene: SceneSpec | str, cache: dict[Any, Any]):

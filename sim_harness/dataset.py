@@ -11,6 +11,10 @@ Layout (plain h5py can read it):
     camera/K float64 [3,3], camera/T_world_cam float64 [4,4]
     target_polygon float64 [P,2] (world x-y, m), target_polygon_world float64 [P,3],
     planned_path_world float64 [M,7]
+    obs/counts int64 [T] (the gamma probe's counts per tick; absent when counts are off)
+    sources/position_world, surface_world, normal_world float64 [S,3], depth_m, activity_mbq
+      float64 [S], kind bytes [S] ("node" | "injection"); attrs background_mbq_per_m3,
+      background_cps (the radiotracer of sim_harness/radiotracer.py)
   mask/train|valid|test  byte strings b"demo_<i>"
 
 Every file this module writes (one demonstration, a shard, the merged set) has that layout, so
@@ -56,6 +60,8 @@ class Demo:
     target_polygon_world: np.ndarray  # [P,3]
     planned_path_world: np.ndarray  # [M,7]
     demo_config: dict[str, Any] = dataclasses.field(default_factory=dict)
+    counts: np.ndarray | None = None  # int64 [T] the probe's counts per tick
+    sources: Any = None  # sim_harness.radiotracer.Sources
 
     @property
     def name(self) -> str:
@@ -128,7 +134,21 @@ def write_demo_file(path: str | Path, demo: Demo, root_attrs: Mapping[str, Any],
             "target_polygon_world", data=np.asarray(demo.target_polygon_world, np.float64)
         )
         g.create_dataset("planned_path_world", data=np.asarray(demo.planned_path_world, np.float64))
+        if demo.counts is not None:
+            obs.create_dataset("counts", data=np.asarray(demo.counts, np.int64))
+        if demo.sources is not None:
+            _write_sources(g.create_group("sources"), demo.sources)
         _write_masks(f, {demo.name: g.attrs["split"]})
+
+
+def _write_sources(g: h5py.Group, sources) -> None:
+    for key in ("position_world", "surface_world", "normal_world"):
+        g.create_dataset(key, data=np.asarray(getattr(sources, key), np.float64).reshape(-1, 3))
+    for key in ("depth_m", "activity_mbq"):
+        g.create_dataset(key, data=np.asarray(getattr(sources, key), np.float64))
+    g.create_dataset("kind", data=np.array([k.encode() for k in sources.kind], dtype="S16"))
+    g.attrs["background_mbq_per_m3"] = float(sources.background_mbq_per_m3)
+    g.attrs["background_cps"] = float(sources.background_cps)
 
 
 def _write_masks(f: h5py.File, splits: Mapping[str, str]) -> None:

@@ -51,6 +51,9 @@ def register(sub: argparse._SubParsersAction) -> None:
         default=0.0,
         help="turn the raster lines away from the image rows (default 0)",
     )
+    g.add_argument("--no-counts", action="store_true",
+                   help="do not simulate the gamma probe's counts (the sources are still drawn "
+                   "and recorded)")
     g.add_argument("--preview", type=int, default=4, help="demonstrations in the picture")
     g.add_argument("--keep-parts", action="store_true", help="keep the per-demo files")
     g.set_defaults(func=_generate)
@@ -113,6 +116,7 @@ def _generate(args: argparse.Namespace) -> int:
         expert=dataclasses.replace(
             base.expert, speed_m_s=args.speed_cm_s / 100, control_rate_hz=args.rate_hz
         ),
+        radiation=dataclasses.replace(base.radiation, counts=not args.no_counts),
     )
     shard = parse_shard(args.shard)
     stats = generate(cfg, out, workers=args.workers, shard=shard, keep_parts=args.keep_parts)

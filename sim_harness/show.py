@@ -29,6 +29,7 @@ class ShowConfig:
     polygon_sigma_m: float = 0.015
     standoff_m: float = 0.03
     seed: int = 0
+    sources: bool = True  # draw an example radiotracer (nodes, injection site) from the seed
 
 
 def example_polygon(world: SimWorld, sigma_m: float, seed: int) -> np.ndarray:
@@ -69,8 +70,9 @@ def clear_view_camera(world: SimWorld, cfg: ShowConfig) -> Camera:
     )
 
 
-def save_frame_picture(frame: Frame, out: str | Path, title: str = "") -> Path:
-    """Write RGB | depth | mask overlay side by side as a PNG (atomically)."""
+def save_frame_picture(frame: Frame, out: str | Path, title: str = "", sources=None) -> Path:
+    """Write RGB | depth | mask overlay side by side as a PNG (atomically); with `sources`
+    (sim_harness.radiotracer.Sources) their projections marked on the RGB and the overlay."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -90,6 +92,9 @@ def save_frame_picture(frame: Frame, out: str | Path, title: str = "") -> Path:
     if m.any():
         ax[2].contour(m, levels=[0.5], colors="lime", linewidths=1.0)
     ax[2].set_title(f"target mask ({int(m.sum())} px)")
+    if sources is not None:
+        _mark_sources(ax[0], frame, sources)
+        _mark_sources(ax[2], frame, sources, legend=True)
     K = frame.K
     fig.suptitle(
         f"{title}  {frame.rgb.shape[1]}x{frame.rgb.shape[0]}, fx={K[0, 0]:.1f} "
@@ -100,9 +105,29 @@ def save_frame_picture(frame: Frame, out: str | Path, title: str = "") -> Path:
         a.set_yticks([])
     out = Path(out)
     with atomic_path(out) as tmp:
-        fig.savefig(tmp, format="png", dpi=110)
+        fig.savefig(tmp, format="png", dpi=110, bbox_inches="tight")
     plt.close(fig)
     return out
+
+
+def _mark_sources(ax, frame: Frame, sources, legend: bool = False) -> None:
+    """Sentinel nodes (cyan circles) and the injection site (magenta star), marked at the
+    surface point above each (a source seen through the tissue at the camera's slant would
+    appear displaced by its depth)."""
+    from sim_harness.radiotracer import INJECTION, NODE
+
+    uv, z = frame.camera.project(sources.surface_world)
+    for kind, colour, marker in ((NODE, "cyan", "o"), (INJECTION, "magenta", "*")):
+        idx = [i for i, k in enumerate(sources.kind) if k == kind and z[i] > 0]
+        labels = [f"{sources.activity_mbq[i]:.1f} MBq, {100 * sources.depth_m[i]:.1f} cm"
+                  for i in idx]
+        if idx:
+            ax.scatter(uv[idx, 0], uv[idx, 1], s=60, facecolors="none", edgecolors=colour,
+                       marker=marker, linewidths=1.5, label=f"{kind}: " + "; ".join(labels))
+    if legend and ax.get_legend_handles_labels()[0]:
+        ax.legend(fontsize=6, loc="upper center", bbox_to_anchor=(0.5, -0.02), frameon=False)
+    ax.set_xlim(-0.5, frame.rgb.shape[1] - 0.5)
+    ax.set_ylim(frame.rgb.shape[0] - 0.5, -0.5)
 
 
 def show_scene(world: SimWorld, out: str | Path, cfg: ShowConfig | None = None) -> dict:
@@ -115,7 +140,14 @@ def show_scene(world: SimWorld, out: str | Path, cfg: ShowConfig | None = None) 
     ik = place_probe_over(world, polygon.mean(axis=0), cfg.standoff_m)
     cam = clear_view_camera(world, cfg)
     frame = world.render(cam, polygon_xy=polygon)
-    path = save_frame_picture(frame, out, title=world.scene.name)
+    sources = None
+    if cfg.sources:
+        from shapely.geometry import Polygon
+
+        from sim_harness.radiotracer import draw_sources
+
+        sources = draw_sources(world, Polygon(polygon), np.random.default_rng([cfg.seed, 13]))
+    path = save_frame_picture(frame, out, title=world.scene.name, sources=sources)
     return {
         "out": str(path),
         "scene": world.scene.name,
@@ -126,4 +158,5 @@ def show_scene(world: SimWorld, out: str | Path, cfg: ShowConfig | None = None) 
         "probe_placed": bool(ik is not None and ik.ok),
         "standoff_cm": round(world.standoff() * 100, 2),
         "K": frame.K.round(3).tolist(),
+        "sources": None if sources is None else sources.to_dict(),
     }

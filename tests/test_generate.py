@@ -212,3 +212,20 @@ def test_the_quartile_table_has_its_columns_aligned():
     header, *rows = table.splitlines()[1:]
     assert len(rows) == 4 and {len(r) for r in rows} == {len(header)}
     assert [r.index("2.50") for r in rows[::2]] == [header.index("median") + 2] * 2
+
+
+def test_demonstrations_record_their_sources_and_counts(dataset):
+    import h5py
+
+    with h5py.File(dataset, "r") as f:
+        for name in f["data"]:
+            g = f["data"][name]
+            counts = g["obs/counts"][()]
+            assert counts.dtype == np.int64 and counts.shape == (g.attrs["num_samples"],)
+            assert counts.min() >= 0 and counts.sum() > 0  # the background alone counts
+            src = g["sources"]
+            kinds = [k.decode() for k in src["kind"][()]]
+            assert kinds.count("injection") <= 1 and kinds.count("node") <= 3
+            assert src["position_world"].shape == (len(kinds), 3)
+            recorded = json.loads(g.attrs["demo_config"])["sources"]
+            assert np.allclose(recorded["position_world"], src["position_world"][()], atol=1e-6)
