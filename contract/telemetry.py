@@ -6,8 +6,11 @@ tip_pose_cam [7]; pred_delta float32 [7] (the policy's dp, camera frame); expert
 expert's dp from the current state); standoff_m [1] (along the probe axis, NaN: axis misses the
 tissue); tilt_rad [1] (probe axis against the surface normal); hit_xy [2] (where the axis meets
 the tissue, world x-y); flags uint8 [len(STEP_FLAGS)]; K [3, 3]; T_world_cam [4, 4]; optionally
-rgb uint8 [H, W, 3] and mask uint8 [H, W] (for the video). Metadata: protocol, kind
-"rollout_step", run, episode, policy.
+rgb uint8 [H, W, 3] and mask uint8 [H, W] (for the video), and (version 2) counts int64 [1],
+the gamma probe's counts over this tick. Metadata: protocol, kind "rollout_step", run, episode,
+policy. Version 2 also adds the summary's optional `radiation` object (RADIATION_SCHEMA: the
+episode's sources and the probe model the counts were drawn with); version 1 messages (no
+counts, no radiation) are still read.
 
 Both messages travel on an open network, so the decoders check a schema: every field the metrics
 client reads, its type, shape and range (STEP_SPEC + STEP_RANGES, STEP_META, SUMMARY_SCHEMA).
@@ -31,7 +34,8 @@ from contract.keys import check_chunk
 from contract.wire import parse_header  # same bounded header checks
 
 # Telemetry has its own version, independent of the inference protocol (contract.wire).
-TELEMETRY_PROTOCOL = "1"
+TELEMETRY_PROTOCOL = "2"
+READ_PROTOCOLS = ("1", "2")  # what the decoders accept; "1" has no counts and no radiation
 
 STEP_FLAGS = (
     "hold_ik",
@@ -60,7 +64,9 @@ STEP_SPEC = {
 OPTIONAL_STEP_SPEC = {
     "rgb": ("U8", np.uint8, (None, None, 3)),
     "mask": ("U8", np.uint8, (None, None)),
+    "counts": ("I64", np.int64, (1,)),  # version 2
 }
+MAX_COUNTS = 10**9  # per tick
 STEP_KEYS = tuple(STEP_SPEC)
 OPTIONAL_STEP_KEYS = tuple(OPTIONAL_STEP_SPEC)
 MAX_TELEMETRY_BYTES = 8 * 1024 * 1024
@@ -97,7 +103,7 @@ STEP_RANGES = {
     "T_world_cam": Range(-MAX_COORD_M, MAX_COORD_M),
 }
 # Step metadata: run and policy are key-expression chunks, episode a decimal integer.
-STEP_META = {"protocol": TELEMETRY_PROTOCOL, "kind": "rollout_step",
+STEP_META = {"protocol": READ_PROTOCOLS, "kind": "rollout_step",
              "run": "chunk", "episode": "index", "policy": "chunk"}
 _INDEX = re.compile(r"^[0-9]{1,10}$")
 
@@ -105,8 +111,9 @@ _INDEX = re.compile(r"^[0-9]{1,10}$")
 @dataclasses.dataclass(frozen=True)
 class Field:
     """One summary field: kind "chunk" (a key-expression chunk), "text" (a string of at most
-    `max_len` characters), "int", "number" (int or float, never bool) or "points" (a list of
-    `dim`-vectors, between min_len and max_len of them); numbers lie in `range`."""
+    `max_len` characters), "int", "number" (int or float, never bool), "numbers" (a list of
+    them, at most max_len) or "points" (a list of `dim`-vectors, between min_len and max_len
+    of them); numbers lie in `range`."""
 
     kind: str
     range: Range = Range()
@@ -166,7 +173,7 @@ def decode_step(data: Any) -> tuple[dict[str, np.ndarray], dict[str, str]]:
 
     try:
         raw, header, meta = parse_header(data, MAX_TELEMETRY_BYTES)
-        if meta.get("protocol") != TELEMETRY_PROTOCOL:
+        if meta.get("protocol") not in READ_PROTOCOLS:
             raise ContractError(ErrorCode.BAD_VERSION, "unsupported telemetry protocol", "protocol")
         if meta.get("kind") != "rollout_step":
             raise ContractError(ErrorCode.MALFORMED, "not a rollout step message", "kind")
@@ -174,6 +181,8 @@ def decode_step(data: Any) -> tuple[dict[str, np.ndarray], dict[str, str]]:
             if key not in header:
                 raise ContractError(ErrorCode.MISSING_FIELD, "telemetry tensor is missing", key)
         spec = {**STEP_SPEC, **OPTIONAL_STEP_SPEC}
+        if meta["protocol"] == "1":
+            spec.pop("counts")
         for key, entry in header.items():
             if key not in spec:
                 raise ContractError(ErrorCode.UNKNOWN_FIELD, "not a telemetry tensor", key[:64])
@@ -195,6 +204,8 @@ def decode_step(data: Any) -> tuple[dict[str, np.ndarray], dict[str, str]]:
         tensors = safetensors.numpy.load(raw)
         for key, rng in STEP_RANGES.items():
             check_range(key, tensors[key], rng)
+        if "counts" in tensors:
+            check_range("counts", tensors["counts"], Range(0, MAX_COUNTS))
         return tensors, meta
     except ContractError:
         raise
@@ -212,9 +223,11 @@ def _check_step_meta(meta: Mapping[str, Any]) -> None:
         elif want == "index":
             if not (isinstance(value, str) and _INDEX.match(value)):
                 raise ContractError(ErrorCode.BAD_VALUE, "must be a decimal episode index", key)
+        elif isinstance(want, tuple):
+            if value not in want:
+                raise ContractError(ErrorCode.BAD_VERSION, f"must be one of {list(want)}", key)
         elif value != want:
-            code = ErrorCode.BAD_VERSION if key == "protocol" else ErrorCode.MALFORMED
-            raise ContractError(code, f"must be {want!r}", key)
+            raise ContractError(ErrorCode.MALFORMED, f"must be {want!r}", key)
 
 
 def _chunk(key: str, value: Any) -> None:
@@ -276,13 +289,70 @@ def decode_summary(data: Any) -> dict[str, Any]:
         raise ContractError(ErrorCode.MALFORMED, f"summary is not JSON: {str(e)[:200]}") from None
     if not isinstance(body, dict) or body.get("kind") != "rollout_summary":
         raise ContractError(ErrorCode.MALFORMED, "not a rollout summary", "kind")
-    if body.get("protocol") != TELEMETRY_PROTOCOL:
+    if body.get("protocol") not in READ_PROTOCOLS:
         raise ContractError(ErrorCode.BAD_VERSION, "unsupported telemetry protocol", "protocol")
     for key, field in SUMMARY_SCHEMA.items():
         if key not in body:
             raise ContractError(ErrorCode.MISSING_FIELD, "summary field is missing", key)
         check_summary_field(key, body[key], field)
+    if "radiation" in body:
+        if body["protocol"] == "1":
+            raise ContractError(ErrorCode.UNKNOWN_FIELD, "not in telemetry version 1",
+                                "radiation")
+        check_radiation(body["radiation"])
     return body
+
+
+# The summary's optional `radiation` object (version 2): the episode's sources (positions of
+# the nodes and the injection site, world frame, m; the surface point above each and its
+# outward normal; depth; activity MBq; kind) and the probe model (contract.gamma.ProbeModel's
+# fields) the counts were drawn with; counts: whether they were simulated.
+MAX_SOURCES = 64
+SOURCE_KINDS = ("node", "injection")
+_SOURCES_SCHEMA = {
+    "position_world": Field("points", _COORD, dim=3, max_len=MAX_SOURCES),
+    "surface_world": Field("points", _COORD, dim=3, max_len=MAX_SOURCES),
+    "normal_world": Field("points", Range(-1.0001, 1.0001), dim=3, max_len=MAX_SOURCES),
+    "depth_m": Field("numbers", Range(0, MAX_COORD_M), max_len=MAX_SOURCES),
+    "activity_mbq": Field("numbers", Range(0, 1e6), max_len=MAX_SOURCES),
+    "background_cps": Field("number", Range(0, 1e9)),
+}
+_PROBE_SCHEMA = {
+    "sensitivity_cps_per_mbq": Field("number", Range(1e-9, 1e12)),
+    "reference_distance_m": Field("number", Range(1e-6, MAX_COORD_M)),
+    "fwhm_deg": Field("number", Range(1e-3, 360.0)),
+    "shield_transmission": Field("number", Range(0, 1)),
+    "mu_per_m": Field("number", Range(0, 1e4)),
+    "min_distance_m": Field("number", Range(1e-9, MAX_COORD_M)),
+}
+
+
+def check_radiation(value: Any) -> None:
+    """Raise ContractError (naming `radiation.<field>`) unless value is a radiation object of
+    the schema above, its per-source lists all of one length."""
+    if not isinstance(value, dict):
+        raise ContractError(ErrorCode.BAD_DTYPE, "must be an object", "radiation")
+    for part, schema in (("sources", _SOURCES_SCHEMA), ("probe", _PROBE_SCHEMA)):
+        obj = value.get(part)
+        if not isinstance(obj, dict):
+            raise ContractError(ErrorCode.MISSING_FIELD, "must be an object",
+                                f"radiation.{part}")
+        for key, field in schema.items():
+            name = f"radiation.{part}.{key}"
+            if key not in obj:
+                raise ContractError(ErrorCode.MISSING_FIELD, "summary field is missing", name)
+            check_summary_field(name, obj[key], field)
+    src = value["sources"]
+    kinds = src.get("kind")
+    if not isinstance(kinds, list) or any(k not in SOURCE_KINDS for k in kinds):
+        raise ContractError(ErrorCode.BAD_VALUE, f"must be a list of {list(SOURCE_KINDS)}",
+                            "radiation.sources.kind")
+    for key in ("position_world", "surface_world", "normal_world", "depth_m", "activity_mbq"):
+        if len(src[key]) != len(kinds):
+            raise ContractError(ErrorCode.BAD_SHAPE, "one entry per source",
+                                f"radiation.sources.{key}")
+    if not isinstance(value.get("counts"), bool):
+        raise ContractError(ErrorCode.BAD_DTYPE, "must be true or false", "radiation.counts")
 
 
 def check_summary_field(key: str, value: Any, field: Field) -> None:
@@ -297,6 +367,14 @@ def check_summary_field(key: str, value: Any, field: Field) -> None:
         if isinstance(value, bool) or not isinstance(value, types):
             raise ContractError(ErrorCode.BAD_DTYPE, f"must be an {field.kind}", key)
         check_range(key, [value], field.range)
+    elif field.kind == "numbers":
+        if not isinstance(value, list) or len(value) > field.max_len or any(
+            isinstance(v, bool) or not isinstance(v, (int, float)) for v in value
+        ):
+            raise ContractError(ErrorCode.BAD_SHAPE, f"must be a list of <= {field.max_len} "
+                                "numbers", key)
+        if value:
+            check_range(key, value, field.range)
     elif field.kind == "points":
         if not isinstance(value, list) or not field.min_len <= len(value) <= field.max_len:
             raise ContractError(

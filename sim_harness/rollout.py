@@ -38,7 +38,8 @@ from client.scan_policy import (
 from contract.pose import align_sign, apply_delta, quat_rotate
 from contract.spec import DONE_WITHIN_M, PolicySpec, remaining_path_m
 from contract.telemetry import STEP_FLAGS
-from sim_harness.collect import Episode, GeneratorConfig, draw_episode, world_for
+from sim_harness.collect import COUNT_DRAWS, Episode, GeneratorConfig, draw_episode, world_for
+from sim_harness.radiotracer import ProbeCounter
 from sim_harness.safety import Z_AXIS, SafetyConfig, SafetyFilter
 
 HELD_OUT = 1_000_000  # episode seeds start here; demonstration indices stay below
@@ -233,6 +234,7 @@ class TickRecord:
     K: np.ndarray
     T_world_cam: np.ndarray
     stop_reason: str = ""
+    counts: int | None = None  # the gamma probe's counts over this tick (None: not simulated)
 
     def to_telemetry(self, images: bool = True) -> dict[str, np.ndarray]:
         """The step message's tensors (contract.telemetry STEP_SPEC), rgb and mask with images."""
@@ -252,6 +254,8 @@ class TickRecord:
         }
         if images:
             tensors["rgb"], tensors["mask"] = self.obs["rgb"], self.obs["mask"]
+        if self.counts is not None:
+            tensors["counts"] = np.array([self.counts], np.int64)
         return tensors
 
 
@@ -291,6 +295,7 @@ class _EpisodeRun:
         self.counts = {f: 0 for f in STEP_FLAGS}
         self.expert_ticks = 0
         self.timing = {"render": 0.0, "policy": 0.0, "ik": 0.0, "safety": 0.0, "telemetry": 0.0}
+        self.counter = episode_counter(gen, world, ep, cfg.seed, stream, episode)
 
     def observe(self, tick: int) -> _Seen:
         """Render, read the tip pose (the demonstrations' sign convention: first qw >= 0, then
@@ -364,6 +369,7 @@ class _EpisodeRun:
             hit_xy=axis.position[:2].copy(), flags=seen.flags, K=self.ep.camera.K,
             T_world_cam=self.ep.camera.T_world_cam, stop_reason=chosen.stop_reason,
         )
+        rec.counts = self.count(seen.tip)
         t0 = time.perf_counter()
         publish = self.harness.publish
         if publish is not None:
@@ -372,6 +378,15 @@ class _EpisodeRun:
         if self.recorder is not None:
             self.recorder(rec)
         return rec
+
+    def count(self, tip_pose_world: np.ndarray) -> int | None:
+        """The probe's counts over this tick at this pose (None without a counter)."""
+        if self.counter is None:
+            return None
+        t0 = time.perf_counter()
+        n = int(self.counter.counts(tip_pose_world)[0])
+        self.timing["counts"] = self.timing.get("counts", 0.0) + time.perf_counter() - t0
+        return n
 
     def tick(self, tick: int) -> TickRecord:
         """One tick: observe, decide, actuate, record (raises PolicyLostError)."""
@@ -490,12 +505,31 @@ class Harness:
             "control_rate_hz": gen.expert.control_rate_hz,
             "action_horizon": gen.action_horizon,
             "timing_ms_per_tick": {k: 1000 * v / max(ticks, 1) for k, v in loop.timing.items()},
+            **radiation_summary(gen, ep),
         }
 
     def close(self) -> None:
         for w in self._worlds.values():
             w.close()
         self._worlds.clear()
+
+
+def episode_counter(gen: GeneratorConfig, world, ep: Episode, seed: int, stream: str,
+                    episode: int) -> ProbeCounter | None:
+    """The probe's counter of an episode (its Poisson draws from rng([seed, stream + e, 13]));
+    None when the generator config turns counts off."""
+    if not gen.radiation.counts or ep.sources is None:
+        return None
+    rng = np.random.default_rng([seed, STREAMS[stream] + episode, COUNT_DRAWS])
+    return ProbeCounter(world, ep.sources, gen.radiation.probe, gen.expert.control_rate_hz, rng)
+
+
+def radiation_summary(gen: GeneratorConfig, ep: Episode) -> dict[str, Any]:
+    """The summary's `radiation` entry (contract.telemetry.check_radiation), or nothing."""
+    if ep.sources is None:
+        return {}
+    return {"radiation": {"sources": ep.sources.to_dict(), "probe": gen.radiation.probe.to_dict(),
+                          "counts": bool(gen.radiation.counts)}}
 
 
 def _axis_hits(world, poses: np.ndarray) -> np.ndarray:

@@ -73,6 +73,9 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="control rate without a service (with one, its model's rate)",
     )
     r.add_argument("--no-images", action="store_true", help="telemetry without camera images")
+    r.add_argument("--no-counts", action="store_true",
+                   help="do not simulate the gamma probe's counts (telemetry without them; the "
+                   "sources are still drawn and in the summary)")
     r.add_argument("--stop-rule", default="auto", choices=["auto", "done", "motion", "both"],
                    help="how the learned policy ends a scan: done (its learned stop), motion "
                         "(|dp| < 1.5 mm for 5 ticks), both, or auto (done when the model has "
@@ -231,6 +234,7 @@ def _rollout(args: argparse.Namespace) -> int:
         image_width=size[1],
         action_horizon=horizon,
         expert=dataclasses.replace(base.expert, control_rate_hz=rate_hz),
+        radiation=dataclasses.replace(base.radiation, counts=not args.no_counts),
     )
     if spec is not None:
         try:
