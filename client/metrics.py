@@ -73,12 +73,54 @@ def path_length_m(points: np.ndarray) -> float:
     return float(np.linalg.norm(np.diff(pts, axis=0), axis=1).sum()) if len(pts) > 1 else 0.0
 
 
+def detection_metrics(
+    steps: Sequence[Mapping[str, np.ndarray]],
+    summary: Mapping[str, Any],
+    rule: Any = None,
+    cfg: Any = None,
+) -> dict[str, Any]:
+    """Localisation of one episode (client.localise): the nodes found from the counts and
+    the probe poses, matched to the summary's true nodes. {} when the episode has no counts
+    (telemetry version 1, or counts turned off)."""
+    from client.localise import DetectionRule, LocaliseConfig, Scan, localise, match
+    from contract.gamma import ProbeModel, probe_axis
+
+    rad = summary.get("radiation")
+    if not rad or not rad.get("counts") or not steps or any("counts" not in s for s in steps):
+        return {}
+    rule = rule or DetectionRule()
+    src = rad["sources"]
+    kinds = src["kind"]
+    pos = np.asarray(src["position_world"], float).reshape(-1, 3)
+    nodes = [i for i, k in enumerate(kinds) if k == "node"]
+    inj = next((i for i, k in enumerate(kinds) if k == "injection"), None)
+    injection = None if inj is None else {
+        "position": pos[inj], "surface": np.asarray(src["surface_world"][inj], float),
+        "normal": np.asarray(src["normal_world"][inj], float)}
+    poses = np.stack([s["tip_pose_world"] for s in steps])
+    standoff = np.array([float(s["standoff_m"][0]) for s in steps])
+    axis = probe_axis(poses)
+    scan = Scan(poses[:, :3], axis, poses[:, :3] + standoff[:, None] * axis,
+                np.array([int(s["counts"][0]) for s in steps], float),
+                1.0 / float(summary["control_rate_hz"]))
+    found, info = localise(scan, ProbeModel.from_dict(rad["probe"]), injection,
+                           cfg or LocaliseConfig())
+    m = match(found, pos[nodes], np.asarray(src["activity_mbq"], float)[nodes],
+              np.asarray(src["depth_m"], float)[nodes], rule)
+    m["nodes_world"] = pos[nodes].tolist()
+    m["fit_background_cps"] = info["background_cps"]
+    m["total_counts"] = int(scan.counts.sum())
+    return m
+
+
 def episode_metrics(
     steps: Sequence[Mapping[str, np.ndarray]],
     summary: Mapping[str, Any],
     rule: CoverageRule = CoverageRule(),
+    detection: Any = None,
 ) -> dict[str, Any]:
-    """Metrics of one episode from its step tensors (in tick order) and its summary."""
+    """Metrics of one episode from its step tensors (in tick order) and its summary; with
+    counts, also what localisation found (detection_metrics, `detection` its DetectionRule)."""
     radius = rule.footprint_radius_m or summary["swath_spacing_m"] / 2
     target = float(summary["standoff_target_m"])
     polygon = summary["polygon_xy"]
@@ -151,7 +193,34 @@ def episode_metrics(
         duration_s=float(summary["duration_s"]),
         time_limit_s=float(summary["time_limit_s"]),
     )
+    det = detection_metrics(steps, summary, detection)
+    if det:
+        out.update(det, detection_success=bool(det["all_detectable_found"] and contacts == 0))
     return out
+
+
+def detection_row(es: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
+    """A policy's detection figures over the episodes that had counts: detection rate (of
+    nodes above the detection limit), median localisation error of those found [mm], false
+    positives per episode, and the share of episodes that found every detectable node."""
+    es = [e for e in es if "nodes_detectable" in e]
+    if not es:
+        return {}
+    detectable = sum(e["nodes_detectable"] for e in es)
+    errors = [err for e in es for err, d in zip(e["localisation_errors_mm"], e["detectable"],
+                                                strict=True) if d and err is not None]
+    lateral = [err for e in es for err, d in zip(e["lateral_errors_mm"], e["detectable"],
+                                                 strict=True) if d and err is not None]
+    return {
+        "detection_episodes": len(es),
+        "nodes_detectable": int(detectable),
+        "detection_rate": sum(e["detectable_found"] for e in es) / detectable
+        if detectable else float("nan"),
+        "localisation_error_mm": float(np.median(errors)) if errors else float("nan"),
+        "lateral_error_mm": float(np.median(lateral)) if lateral else float("nan"),
+        "false_positives_per_episode": float(np.mean([e["false_positives"] for e in es])),
+        "detection_success_rate": float(np.mean([e["detection_success"] for e in es])),
+    }
 
 
 def policy_rows(episodes: Sequence[Mapping[str, Any]]) -> list[dict[str, Any]]:
@@ -182,6 +251,7 @@ def policy_rows(episodes: Sequence[Mapping[str, Any]]) -> list[dict[str, Any]]:
                 "contacts": int(sum(e["contacts"] for e in es)),
                 "holds": int(sum(e["holds"] for e in es)),
                 **end_counts([e["end_reason"] for e in es]),
+                **detection_row(es),
             }
         )
     return rows

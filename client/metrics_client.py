@@ -154,7 +154,7 @@ class Collector:
     def _draw(self, summary: dict[str, Any], steps: list[dict[str, Any]], m: dict) -> None:
         from shapely.geometry import Polygon
 
-        from client.report import episode_picture, episode_video
+        from client.report import count_rate_map, episode_picture, episode_video
 
         out = Path(self.cfg.out_dir)
         stem = f"{summary['run']}-{summary['policy']}-ep{summary['episode']}"
@@ -163,6 +163,8 @@ class Collector:
         covered = covered_area(hits, valid, m["footprint_radius_m"]) if steps else None
         episode_picture(out / f"{stem}.png", summary, steps, covered or Polygon(), m)
         m["picture"] = f"{stem}.png"
+        if count_rate_map(out / f"{stem}-counts.png", summary, steps, m):
+            m["count_map"] = f"{stem}-counts.png"
         if self.cfg.video:
             v = episode_video(out / f"{stem}.mp4", steps, float(summary["control_rate_hz"]))
             m["video"] = f"{stem}.mp4" if v else None

@@ -34,6 +34,12 @@ COLUMNS = (
     ("ends_stopped", "stopped", "{}"),  # the motion rule
     ("ends_time_limit", "time limit", "{}"),
     ("ends_lost", "lost", "{}"),  # the service was lost
+    # the probe's counts (client/localise.py): nodes above the detection limit
+    ("detection_rate", "nodes found", "{:.0%}"),
+    ("localisation_error_mm", "loc. err. mm", "{:.1f}"),
+    ("lateral_error_mm", "lateral err. mm", "{:.1f}"),
+    ("false_positives_per_episode", "false pos./ep.", "{:.2f}"),
+    ("detection_success_rate", "all found", "{:.0%}"),
 )
 
 
@@ -70,25 +76,90 @@ def write_report(
         "least 90% of the expert's planned path on the same episode, no contact, the scan ended by "
         "the policy before the time limit (twice the expert's duration). The last columns count "
         "how episodes ended: done (the policy's learned stop), stopped (it stood still: the "
-        "motion rule), time limit, lost (the service).",
+        "motion rule), time limit, lost (the service). From the probe's counts (a maximum-"
+        "likelihood fit with a likelihood-ratio test, client/localise.py): nodes found, of "
+        "those above the detection limit (>= 1 MBq, <= 2 cm deep); their median localisation "
+        "error (3-D, and in x-y); false positives per episode; all found: the second success "
+        "rule, every node above the detection limit found and no contact.",
         "",
         markdown_table(rows),
         "",
         "## Episodes",
         "",
-        "| policy | episode | scene | ticks | end | coverage % | expert % | success |",
-        "|---|---|---|---|---|---|---|---|",
+        "| policy | episode | scene | ticks | end | coverage % | expert % | success "
+        "| nodes (detectable) | found | errors mm | false pos. | all found |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for e in episodes:
         lines.append(
             f"| {e['policy']} | {e['episode']} | {e['scene']} | {e['ticks']} | "
             f"{e['end_reason']} | {100 * e['coverage']:.1f} | {100 * e['expert_coverage']:.1f} "
-            f"| {'yes' if e['success'] else 'no'} |"
+            f"| {'yes' if e['success'] else 'no'} | {_detection_cells(e)} |"
         )
-        if e.get("picture"):
-            lines.append(f"|  | ![{e['policy']} {e['episode']}]({e['picture']}) |||||||")
+        for key in ("picture", "count_map"):
+            if e.get(key):
+                lines.append(f"|  | ![{e['policy']} {e['episode']}]({e[key]}) |||||||||||")
     atomic_write_text(out / "report.md", "\n".join(lines) + "\n")
     return out / "report.md"
+
+
+def _detection_cells(e: Mapping[str, Any]) -> str:
+    """The episode table's localisation cells (n/a without counts)."""
+    if "nodes" not in e:
+        return " | ".join(["n/a"] * 5)
+    errors = ", ".join("-" if x is None else f"{x:.1f}" for x in e["localisation_errors_mm"])
+    return (f"{e['nodes']} ({e['nodes_detectable']}) | {e['nodes_found']} | {errors or '-'} | "
+            f"{e['false_positives']} | {'yes' if e['all_detectable_found'] else 'no'}")
+
+
+def count_rate_map(path: str | Path, summary: Mapping[str, Any], steps,
+                   metrics: Mapping[str, Any]) -> Path | None:
+    """Top view of the count rate [cps] where the probe axis met the tissue, with the target
+    area, the true nodes (sized by activity, the detectable ones filled) and the found ones;
+    None without counts."""
+    if not steps or "counts" not in steps[0] or "nodes" not in metrics:
+        return None
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rate_hz = float(summary["control_rate_hz"])
+    hits = np.stack([s["hit_xy"] for s in steps]) * 100
+    rate = np.array([float(s["counts"][0]) for s in steps]) * rate_hz
+    fig, ax = plt.subplots(figsize=(4.6, 5.0))
+    poly = np.asarray(summary["polygon_xy"], float) * 100
+    ax.plot(poly[:, 0], poly[:, 1], "k-", lw=1.2, label="target area")
+    ok = np.all(np.isfinite(hits), axis=1)
+    sc = ax.scatter(hits[ok, 0], hits[ok, 1], c=rate[ok], cmap="inferno", s=18, lw=0)
+    fig.colorbar(sc, ax=ax, fraction=0.046, pad=0.02, label="count rate [cps]")
+    src = summary["radiation"]["sources"]
+    nodes = [i for i, k in enumerate(src["kind"]) if k == "node"]
+    for j, i in enumerate(nodes):
+        x, y = np.asarray(src["position_world"][i][:2]) * 100
+        filled = metrics["detectable"][j]
+        ax.scatter([x], [y], s=40 + 25 * src["activity_mbq"][i], marker="o",
+                   facecolors="tab:cyan" if filled else "none", edgecolors="tab:cyan", lw=1.5,
+                   label="true node (filled: above the limit)" if j == 0 else None)
+        ax.annotate(f"{src['activity_mbq'][i]:.1f} MBq\n{100 * src['depth_m'][i]:.1f} cm",
+                    (x, y), fontsize=6, color="tab:cyan", xytext=(5, 5),
+                    textcoords="offset points")
+    found = np.asarray(metrics["found_world"], float).reshape(-1, 3) * 100
+    if len(found):
+        ax.plot(found[:, 0], found[:, 1], "x", color="lime", ms=9, mew=2, label="found")
+    ax.set_aspect("equal")
+    ax.set_xlabel("world x [cm]")
+    ax.set_ylabel("world y [cm]")
+    ax.set_title(f"{summary['policy']} episode {summary['episode']}: {metrics['nodes_found']} of "
+                 f"{metrics['nodes']} nodes found, {metrics['false_positives']} false pos.",
+                 fontsize=9)
+    ax.legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.14), ncol=2,
+              frameon=False)
+    fig.tight_layout()
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, dpi=100, format="png", bbox_inches="tight")
+    plt.close(fig)
+    return Path(path)
 
 
 def _jsonable(v: Any) -> Any:
@@ -161,8 +232,9 @@ TIP_RGB = (255, 255, 255)
 POLICY_RGB = (255, 40, 40)
 EXPERT_RGB = (255, 220, 0)
 MASK_RGB = (0, 255, 120)
+RATE_RGB = (80, 200, 255)
 VIDEO_MARKS = (("tip", TIP_RGB), ("policy dp (N ticks)", POLICY_RGB), ("expert dp", EXPERT_RGB),
-               ("target mask", MASK_RGB))
+               ("target mask", MASK_RGB), ("count rate", RATE_RGB))
 _LEGEND_ROW_PX = 14
 
 
@@ -187,16 +259,28 @@ def _legend_strip(width: int):
     return strip
 
 
+def _rate_bar(draw, width: int, height: int, rate_cps: float, peak_cps: float) -> None:
+    """The probe's count rate as a bar along the right edge (full height: the episode's
+    peak), its value written above it."""
+    h = round((height - 20) * min(rate_cps / peak_cps, 1.0))
+    draw.rectangle([width - 10, 16, width - 3, height - 4], outline=(120, 120, 120))
+    if h > 0:
+        draw.rectangle([width - 9, height - 4 - h, width - 4, height - 5], fill=RATE_RGB)
+    draw.text((width - 60, 4), f"{rate_cps:.0f} cps", fill=RATE_RGB)
+
+
 def episode_video(path: str | Path, steps, fps: float, scale: int = 3) -> Path | None:
     """MP4 of the camera view: mask tinted, the tip, the predicted motion (red arrow, dp over
-    N ticks) and the expert's (yellow), with a legend strip under the image naming them. None
-    when the telemetry carried no images."""
+    N ticks) and the expert's (yellow), the probe's count rate as a bar on the right (with
+    counts), with a legend strip under the image naming them. None when the telemetry carried
+    no images."""
     if not steps or "rgb" not in steps[0]:
         return None
     import imageio.v3 as iio
     from PIL import Image, ImageDraw
 
     frames, legend = [], None
+    peak = max([float(s["counts"][0]) * fps for s in steps if "counts" in s] + [1.0])
     for s in steps:
         rgb = s["rgb"].astype(np.float32)
         m = s["mask"].astype(bool)
@@ -216,6 +300,8 @@ def episode_video(path: str | Path, steps, fps: float, scale: int = 3) -> Path |
         if a:
             draw.ellipse([a[0] - 3, a[1] - 3, a[0] + 3, a[1] + 3], fill=TIP_RGB)
         draw.text((4, 4), f"t={float(s['time_s'][0]):.1f}s", fill=(255, 255, 255))
+        if "counts" in s:
+            _rate_bar(draw, img.width, img.height, float(s["counts"][0]) * fps, peak)
         if legend is None:
             legend = np.asarray(_legend_strip(img.width))
         frames.append(np.concatenate([np.asarray(img), legend], axis=0))

@@ -1,0 +1,262 @@
+"""Hot-spot localisation from one episode's counts and probe poses: a maximum-likelihood fit of
+the probe's response model (contract/gamma.py) to the Poisson counts, one node at a time, each
+kept when the likelihood-ratio test against the model without it says so; then the found nodes
+are matched to the true ones. Pure numpy (+ scipy's Nelder-Mead); the metrics client calls it.
+
+The fitted model: rate_t = b + a_inj f_inj(t) + sum_k a_k f(x_k, t); b the background [cps],
+a the activities [MBq], f the response per MBq. The injection site's position is known (it is
+where the surgeon injected), its activity is fitted like the rest. The tissue a line crosses is
+estimated from the scan itself: below the surface point the probe axis hit nearest (in x-y) to
+the source, a plane normal to that tick's probe axis.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Mapping, Sequence
+from typing import Any
+
+import numpy as np
+
+from contract.gamma import ProbeModel
+
+
+@dataclasses.dataclass(frozen=True)
+class LocaliseConfig:
+    """grid_step_m / margin_m / depths_m: the candidate positions searched (x-y grid over the
+    scanned surface and this far beyond it; depths below it). threshold: 2 ln(likelihood
+    ratio) a node must add to be found (25: chance only ~1e-6 per candidate, and the scan has
+    some hundreds of them). max_nodes: at most this many are sought. min_separation_m: a new
+    node this close to a found one is the same node (model mismatch of a strong source)."""
+
+    grid_step_m: float = 0.004
+    margin_m: float = 0.01
+    depths_m: tuple[float, ...] = (0.005, 0.01, 0.015, 0.02, 0.025, 0.03, 0.035, 0.04)
+    threshold: float = 25.0
+    max_nodes: int = 4
+    min_separation_m: float = 0.012
+    em_iterations: int = 80
+    # What is known before the scan bounds two amplitudes; left free, a short scan (a few cm)
+    # cannot tell a node below it from a raised background or a brighter injection site (all
+    # three change little along it). The body background stays below ~3 cps here (its highest
+    # concentration, 150 MBq/m^3); the injection site holds at most the 240 MBq injected.
+    max_background_cps: float = 10.0
+    max_injection_mbq: float = 240.0
+
+
+@dataclasses.dataclass(frozen=True)
+class DetectionRule:
+    """Which true nodes a scan should find (the "detection limit"): at least min_activity_mbq
+    and at most max_depth_m deep; a found node within match_radius_m of a true one is it."""
+
+    min_activity_mbq: float = 1.0
+    max_depth_m: float = 0.02
+    match_radius_m: float = 0.015
+
+
+@dataclasses.dataclass
+class Scan:
+    """What the probe did: face positions [T, 3], unit axes [T, 3], the surface points the
+    axis hit [T, 3] (NaN: it missed), counts [T], the tick dt [s]."""
+
+    face: np.ndarray
+    axis: np.ndarray
+    surface: np.ndarray
+    counts: np.ndarray
+    dt: float
+
+    def __post_init__(self) -> None:
+        ok = np.all(np.isfinite(self.surface), axis=1)
+        self._surf, self._normal = self.surface[ok], -self.axis[ok]
+
+
+def tissue_path_estimate(scan: Scan, src: np.ndarray, plane_point: np.ndarray | None = None,
+                         plane_normal: np.ndarray | None = None) -> np.ndarray:
+    """Estimated path through tissue [T, S] from sources [S, 3] to every face: the line's
+    stretch below a plane through the nearest scanned surface point (or the given plane,
+    [S, 3] each), never longer than the line."""
+    src = np.asarray(src, float).reshape(-1, 3)
+    if plane_point is None:
+        if not len(scan._surf):
+            return np.zeros((len(scan.face), len(src)))
+        d2 = ((scan._surf[None, :, :2] - src[:, None, :2]) ** 2).sum(-1)
+        k = np.argmin(d2, axis=1)
+        plane_point, plane_normal = scan._surf[k], scan._normal[k]
+    h = np.einsum("sk,sk->s", plane_point - src, plane_normal)  # depth below the plane
+    d = scan.face[:, None, :] - src[None]
+    r = np.linalg.norm(d, axis=-1)
+    cos = np.einsum("tsk,sk->ts", d, plane_normal) / np.maximum(r, 1e-12)
+    return np.clip(np.maximum(h, 0.0)[None] / np.maximum(cos, 0.1), 0.0, r)
+
+
+def templates(scan: Scan, probe: ProbeModel, src: np.ndarray, **plane) -> np.ndarray:
+    """Expected counts per tick per MBq [S, T] of sources [S, 3]."""
+    path = tissue_path_estimate(scan, src, **plane)
+    return (probe.unit_rate_cps(scan.face, scan.axis, src, path) * scan.dt).T
+
+
+def log_likelihood(counts: np.ndarray, lam: np.ndarray) -> np.ndarray:
+    """Poisson log-likelihood over the last axis, without the log(n!) term."""
+    lam = np.maximum(lam, 1e-12)
+    return (counts * np.log(lam) - lam).sum(-1)
+
+
+def fit_amplitudes(counts: np.ndarray, F: np.ndarray, iterations: int = 80,
+                   init: np.ndarray | None = None, upper: np.ndarray | None = None) -> np.ndarray:
+    """Non-negative amplitudes [..., J] maximising the Poisson likelihood of counts [T] under
+    lam = theta @ F, F [..., J, T] (EM: multiplicative updates keep them >= 0), each at most
+    `upper` [J] (inf: unbounded; clipped after every update)."""
+    F = np.asarray(F, float)
+    denom = np.maximum(F.sum(-1), 1e-30)
+    theta = np.ones(F.shape[:-1]) if init is None else np.array(init, float)
+    theta = np.maximum(theta, 1e-9)
+    for _ in range(iterations):
+        lam = np.maximum(np.einsum("...j,...jt->...t", theta, F), 1e-12)
+        theta = theta * np.einsum("...jt,...t->...j", F, counts / lam) / denom
+        if upper is not None:
+            theta = np.minimum(theta, upper[: theta.shape[-1]])
+    return theta
+
+
+@dataclasses.dataclass
+class Found:
+    """One found node: position [3] (world, m), activity [MBq], its 2 ln likelihood ratio."""
+
+    position: np.ndarray
+    activity_mbq: float
+    lr: float
+
+
+def localise(scan: Scan, probe: ProbeModel, injection: Mapping[str, Any] | None = None,
+             cfg: LocaliseConfig = LocaliseConfig()) -> tuple[list[Found], dict[str, float]]:
+    """The nodes the counts show, strongest first, and the fit's figures (background cps,
+    injection activity, the last candidate's likelihood ratio)."""
+    counts = np.asarray(scan.counts, float)
+    fixed = [np.full(len(counts), scan.dt)]  # background: b [cps] * dt per tick
+    if injection is not None:
+        fixed.append(templates(scan, probe, injection["position"][None],
+                               plane_point=injection["surface"][None],
+                               plane_normal=injection["normal"][None])[0])
+    bounds = [cfg.max_background_cps] + ([cfg.max_injection_mbq] if injection else [])
+    upper = np.array(bounds + [np.inf] * (cfg.max_nodes + 1))
+    found: list[Found] = []
+    grid = _candidates(scan, cfg)
+    last_lr = 0.0
+    while len(found) < cfg.max_nodes and len(grid):
+        F0 = np.stack(fixed + [templates(scan, probe, f.position[None])[0] for f in found])
+        theta0 = fit_amplitudes(counts, F0, cfg.em_iterations, upper=upper)
+        lam0 = theta0 @ F0
+        ll0 = float(log_likelihood(counts, lam0))
+        # scan: one amplitude per candidate on top of the null fit (Newton, a >= 0)
+        Fc = templates(scan, probe, grid)
+        score = _profile_scores(counts, lam0, Fc)
+        best = int(np.argmax(score))
+        x, a, ll1 = _refine(scan, probe, counts, F0, theta0, grid[best], upper)
+        last_lr = 2 * (ll1 - ll0)
+        if last_lr < cfg.threshold:
+            break
+        if any(np.linalg.norm(x - f.position) < cfg.min_separation_m for f in found):
+            break  # the residual of a node already found, not another one
+        found.append(Found(x, a, last_lr))
+    # the final amplitudes of every found node, fitted together
+    F = np.stack(fixed + [templates(scan, probe, f.position[None])[0] for f in found])
+    theta = fit_amplitudes(counts, F, cfg.em_iterations, upper=upper)
+    for f, a in zip(found, theta[len(fixed):], strict=True):
+        f.activity_mbq = float(a)
+    info = {"background_cps": float(theta[0]), "last_lr": float(last_lr),
+            "injection_mbq": float(theta[1]) if injection is not None else float("nan")}
+    return found, info
+
+
+def _candidates(scan: Scan, cfg: LocaliseConfig) -> np.ndarray:
+    """Candidate positions [C, 3]: an x-y grid over the scanned surface, each depth below the
+    plane of its nearest surface sample."""
+    surf, normal = scan._surf, scan._normal
+    if not len(surf):
+        return np.zeros((0, 3))
+    lo, hi = surf[:, :2].min(0) - cfg.margin_m, surf[:, :2].max(0) + cfg.margin_m
+    gx = np.arange(lo[0], hi[0] + 1e-9, cfg.grid_step_m)
+    gy = np.arange(lo[1], hi[1] + 1e-9, cfg.grid_step_m)
+    xy = np.stack(np.meshgrid(gx, gy, indexing="ij"), -1).reshape(-1, 2)
+    k = np.argmin(((surf[None, :, :2] - xy[:, None]) ** 2).sum(-1), axis=1)
+    q, n = surf[k], normal[k]
+    z = q[:, 2] - ((xy - q[:, :2]) * n[:, :2]).sum(-1) / np.maximum(n[:, 2], 0.2)
+    top = np.column_stack([xy, z])
+    return np.concatenate([top - d * n for d in cfg.depths_m])
+
+
+def _profile_amplitudes(counts: np.ndarray, lam0: np.ndarray, F: np.ndarray,
+                        iterations: int = 12) -> np.ndarray:
+    """The amplitude a >= 0 [C] of F [C, T] on top of the rate lam0 [T] that maximises the
+    Poisson likelihood (Newton from the least-squares guess)."""
+    a = np.maximum((counts - lam0).clip(0) @ F.T / np.maximum((F**2).sum(-1), 1e-30), 0.0)
+    for _ in range(iterations):
+        lam = lam0 + a[:, None] * F
+        g = (counts * F / lam).sum(-1) - F.sum(-1)
+        h = -(counts * F**2 / lam**2).sum(-1)
+        a = np.maximum(a - g / np.minimum(h, -1e-30), 0.0)
+    return a
+
+
+def _profile_scores(counts: np.ndarray, lam0: np.ndarray, F: np.ndarray) -> np.ndarray:
+    """2 ln LR [C] of adding a * F[c] (the best a >= 0) to the null rate lam0 [T]."""
+    lam0 = np.maximum(lam0, 1e-12)
+    a = _profile_amplitudes(counts, lam0, F)
+    lam = lam0 + a[:, None] * F
+    return 2 * (log_likelihood(counts, lam) - log_likelihood(counts, lam0))
+
+
+def _refine(scan: Scan, probe: ProbeModel, counts: np.ndarray, F0: np.ndarray,
+            theta0: np.ndarray, x0: np.ndarray, upper: np.ndarray):
+    """The candidate's position refined by Nelder-Mead on its likelihood over the null fit
+    (its own amplitude profiled out), then every amplitude re-fitted there: (position [3],
+    its activity, log-likelihood)."""
+    from scipy.optimize import minimize
+
+    lam0 = np.maximum(theta0 @ F0, 1e-12)
+
+    def neg_ll(x):
+        F = templates(scan, probe, x[None])
+        a = _profile_amplitudes(counts, lam0, F)
+        return -float(log_likelihood(counts, lam0 + a[0] * F[0]))
+
+    res = minimize(neg_ll, x0, method="Nelder-Mead",
+                   options={"xatol": 2e-4, "fatol": 0.01, "maxfev": 200,
+                            "initial_simplex": x0 + np.vstack([np.zeros(3), 0.003 * np.eye(3)])})
+    x = res.x if res.fun <= neg_ll(x0) else x0
+    F = np.concatenate([F0, templates(scan, probe, x[None])])
+    theta = fit_amplitudes(counts, F, 80, init=np.append(theta0, 1.0), upper=upper)
+    return x, float(theta[-1]), float(log_likelihood(counts, theta @ F))
+
+
+def match(found: Sequence[Found], nodes: np.ndarray, activity: np.ndarray, depth: np.ndarray,
+          rule: DetectionRule = DetectionRule()) -> dict[str, Any]:
+    """Found nodes against the true ones [N, 3] (greedy, nearest pairs first, within the match
+    radius): per true node whether it was found and the error [mm] (3-D and in x-y); found
+    ones that match none are false positives."""
+    nodes = np.asarray(nodes, float).reshape(-1, 3)
+    pairs = sorted((float(np.linalg.norm(f.position - p)), i, j)
+                   for i, f in enumerate(found) for j, p in enumerate(nodes))
+    used_f, used_n, err = set(), set(), {}
+    for d, i, j in pairs:
+        if d <= rule.match_radius_m and i not in used_f and j not in used_n:
+            used_f.add(i), used_n.add(j)
+            err[j] = (d, float(np.linalg.norm(found[i].position[:2] - nodes[j, :2])))
+    detectable = [(a >= rule.min_activity_mbq and d <= rule.max_depth_m)
+                  for a, d in zip(activity, depth, strict=True)]
+    return {
+        "nodes": len(nodes),
+        "nodes_detectable": int(sum(detectable)),
+        "nodes_found": len(used_n),
+        "detectable_found": int(sum(1 for j in used_n if detectable[j])),
+        "all_detectable_found": all(j in used_n for j in range(len(nodes)) if detectable[j]),
+        "false_positives": len(found) - len(used_f),
+        "localisation_errors_mm": [round(1000 * err[j][0], 3) if j in err else None
+                                   for j in range(len(nodes))],
+        "lateral_errors_mm": [round(1000 * err[j][1], 3) if j in err else None
+                              for j in range(len(nodes))],
+        "detectable": detectable,
+        "found_world": [np.round(f.position, 6).tolist() for f in found],
+        "found_activity_mbq": [round(f.activity_mbq, 4) for f in found],
+        "found_lr": [round(f.lr, 2) for f in found],
+    }

@@ -1,0 +1,64 @@
+"""Localisation from counts: the maximum-likelihood fit finds a node under a raster scan of a
+flat tissue within millimetres, finds nothing in background alone, and the matching counts
+found, missed and false nodes."""
+
+import numpy as np
+import pytest
+
+from client.localise import DetectionRule, Found, LocaliseConfig, Scan, localise, match
+from client.metrics import detection_row
+from contract.gamma import ProbeModel
+
+PROBE = ProbeModel()
+
+
+def raster_scan(node=None, activity=2.0, background_cps=2.0, seed=0, standoff=0.03):
+    """A boustrophedon over 4 x 4 cm of a flat tissue (z = 0) at 1 cm/s and 10 Hz, the probe
+    pointing down; counts drawn from the model with the exact path (depth / cos)."""
+    xs = np.arange(-0.02, 0.0201, 0.001)
+    lines = [np.column_stack([xs if k % 2 == 0 else xs[::-1], np.full(len(xs), y)])
+             for k, y in enumerate(np.arange(-0.02, 0.0201, 0.01))]
+    xy = np.concatenate(lines)
+    face = np.column_stack([xy, np.full(len(xy), standoff)])
+    axis = np.tile([0, 0, -1.0], (len(xy), 1))
+    rate = np.full(len(xy), background_cps)
+    if node is not None:
+        node = np.asarray(node, float)
+        r = np.linalg.norm(face - node, axis=1)
+        path = -node[2] * r / (standoff - node[2])
+        rate = rate + activity * PROBE.unit_rate_cps(face, axis, node[None], path[:, None])[:, 0]
+    counts = np.random.default_rng(seed).poisson(rate * 0.1)
+    return Scan(face, axis, np.column_stack([xy, np.zeros(len(xy))]), counts, 0.1)
+
+
+@pytest.mark.parametrize("node", [(0.004, -0.006, -0.01), (-0.01, 0.008, -0.02)])
+def test_a_node_under_the_scan_is_found_within_millimetres(node):
+    found, _ = localise(raster_scan(node), PROBE)
+    assert len(found) == 1 and found[0].lr > 100
+    err = np.linalg.norm(found[0].position - node)
+    assert err < 0.004, err
+    assert found[0].activity_mbq == pytest.approx(2.0, rel=0.3)
+
+
+def test_background_alone_finds_nothing():
+    for seed in range(3):
+        found, info = localise(raster_scan(None, seed=seed), PROBE)
+        assert found == [] and info["last_lr"] < LocaliseConfig().threshold
+
+
+def test_matching_counts_found_missed_and_false_nodes():
+    nodes = np.array([[0, 0, -0.01], [0.03, 0, -0.01], [0.06, 0, -0.025]])
+    found = [Found(np.array([0.002, 0, -0.011]), 1.0, 50.0),
+             Found(np.array([-0.05, 0, -0.01]), 1.0, 30.0)]
+    m = match(found, nodes, np.array([2.0, 0.5, 3.0]), np.array([0.01, 0.01, 0.025]),
+              DetectionRule())
+    assert m["nodes"] == 3 and m["nodes_detectable"] == 1  # 0.5 MBq, 2.5 cm: below the limit
+    assert m["nodes_found"] == 1 and m["false_positives"] == 1 and m["all_detectable_found"]
+    assert m["localisation_errors_mm"][0] == pytest.approx(np.hypot(2, 1), abs=1e-3)
+    assert m["lateral_errors_mm"][0] == pytest.approx(2.0, abs=1e-3)
+    assert m["localisation_errors_mm"][1:] == [None, None]
+    row = detection_row([{**m, "detection_success": True},
+                         {**m, "detectable_found": 0, "all_detectable_found": False,
+                          "detection_success": False, "false_positives": 0}])
+    assert row["detection_rate"] == 0.5 and row["false_positives_per_episode"] == 0.5
+    assert row["detection_success_rate"] == 0.5
