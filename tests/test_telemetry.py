@@ -182,3 +182,48 @@ def test_documented_nan_values_pass_and_step_metadata_is_checked():
         decode_step(_raw_step({**step(), "rgb": np.zeros((4, 4, 3), np.uint8),
                                "mask": np.zeros((4, 5), np.uint8)}))
     assert info.value.code == ErrorCode.BAD_SHAPE
+
+
+def radiation(**sources):
+    """A version-2 summary's radiation object: one node and the injection site."""
+    from contract.gamma import ProbeModel
+
+    src = {"position_world": [[0, 0, -0.01], [0.05, 0, -0.02]],
+           "surface_world": [[0, 0, 0], [0.05, 0, 0]], "normal_world": [[0, 0, 1], [0, 0, 1]],
+           "depth_m": [0.01, 0.02], "activity_mbq": [1.5, 140.0], "kind": ["node", "injection"],
+           "background_mbq_per_m3": 50.0, "background_cps": 0.9, **sources}
+    return {"sources": src, "probe": ProbeModel().to_dict(), "counts": True}
+
+
+def test_version_2_carries_counts_and_radiation_and_version_1_is_still_read():
+    tensors, meta = decode_step(encode_step({**step(), "counts": np.array([17])}, "r", 0, "x"))
+    assert meta["protocol"] == "2" and tensors["counts"].dtype == np.int64
+    assert int(tensors["counts"][0]) == 17
+    body = decode_summary(encode_summary(summary(radiation=radiation())))
+    assert body["radiation"]["sources"]["kind"] == ["node", "injection"]
+    old = decode_step(_raw_step(step()))  # protocol "1", no counts
+    assert old[1]["protocol"] == "1" and "counts" not in old[0]
+    with pytest.raises(ContractError) as info:
+        decode_step(_raw_step({**step(), "counts": np.array([3], np.int64)}))
+    assert info.value.code == ErrorCode.UNKNOWN_FIELD and info.value.field == "counts"
+    with pytest.raises(ContractError) as info:
+        decode_step(_raw_step({**step(), "counts": np.array([-1], np.int64)}, protocol="2"))
+    assert info.value.field == "counts"
+
+
+@pytest.mark.parametrize(
+    ("rad", "field"),
+    [
+        ("not an object", "radiation"),
+        ({"probe": {}, "counts": True}, "radiation.sources"),
+        (radiation(kind=["node", "tumour"]), "radiation.sources.kind"),
+        (radiation(depth_m=[0.01]), "radiation.sources.depth_m"),
+        (radiation(activity_mbq=[1.0, float("nan")]), "radiation.sources.activity_mbq"),
+        ({**radiation(), "counts": 1}, "radiation.counts"),
+        ({**radiation(), "probe": {"fwhm_deg": 40.0}}, "radiation.probe.sensitivity_cps_per_mbq"),
+    ],
+)
+def test_a_broken_radiation_object_is_refused_by_name(rad, field):
+    with pytest.raises(ContractError) as info:
+        decode_summary(encode_summary(summary(radiation=rad)))
+    assert info.value.field == field
