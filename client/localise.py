@@ -151,7 +151,8 @@ def localise(scan: Scan, probe: ProbeModel, injection: Mapping[str, Any] | None 
         Fc = templates(scan, probe, grid)
         score = _profile_scores(counts, lam0, Fc)
         best = int(np.argmax(score))
-        x, a, ll1 = _refine(scan, probe, counts, F0, theta0, grid[best], upper)
+        x, a, ll1 = _refine(scan, probe, counts, F0, theta0, grid[best], upper,
+                            cfg.margin_m)
         last_lr = 2 * (ll1 - ll0)
         if last_lr < cfg.threshold:
             break
@@ -171,18 +172,24 @@ def localise(scan: Scan, probe: ProbeModel, injection: Mapping[str, Any] | None 
 def _candidates(scan: Scan, cfg: LocaliseConfig) -> np.ndarray:
     """Candidate positions [C, 3]: an x-y grid over the scanned surface, each depth below the
     plane of its nearest surface sample."""
-    surf, normal = scan._surf, scan._normal
+    surf = scan._surf
     if not len(surf):
         return np.zeros((0, 3))
     lo, hi = surf[:, :2].min(0) - cfg.margin_m, surf[:, :2].max(0) + cfg.margin_m
     gx = np.arange(lo[0], hi[0] + 1e-9, cfg.grid_step_m)
     gy = np.arange(lo[1], hi[1] + 1e-9, cfg.grid_step_m)
     xy = np.stack(np.meshgrid(gx, gy, indexing="ij"), -1).reshape(-1, 2)
+    return np.concatenate([below_surface(scan, xy, np.full(len(xy), d)) for d in cfg.depths_m])
+
+
+def below_surface(scan: Scan, xy: np.ndarray, depth_m: np.ndarray) -> np.ndarray:
+    """Points [N, 3] depth_m [N] below the scanned surface at x-y [N, 2]: on the plane of the
+    nearest surface sample (normal to that tick's axis), then along its inward normal."""
+    surf, normal = scan._surf, scan._normal
     k = np.argmin(((surf[None, :, :2] - xy[:, None]) ** 2).sum(-1), axis=1)
     q, n = surf[k], normal[k]
     z = q[:, 2] - ((xy - q[:, :2]) * n[:, :2]).sum(-1) / np.maximum(n[:, 2], 0.2)
-    top = np.column_stack([xy, z])
-    return np.concatenate([top - d * n for d in cfg.depths_m])
+    return np.column_stack([xy, z]) - depth_m[:, None] * n
 
 
 def _profile_amplitudes(counts: np.ndarray, lam0: np.ndarray, F: np.ndarray,
@@ -207,23 +214,32 @@ def _profile_scores(counts: np.ndarray, lam0: np.ndarray, F: np.ndarray) -> np.n
 
 
 def _refine(scan: Scan, probe: ProbeModel, counts: np.ndarray, F0: np.ndarray,
-            theta0: np.ndarray, x0: np.ndarray, upper: np.ndarray):
+            theta0: np.ndarray, x0: np.ndarray, upper: np.ndarray, margin_m: float):
     """The candidate's position refined by Nelder-Mead on its likelihood over the null fit
-    (its own amplitude profiled out), then every amplitude re-fitted there: (position [3],
-    its activity, log-likelihood)."""
+    (its own amplitude profiled out), over x-y (within the searched box) and the depth below
+    the scanned surface (kept within 1 mm - 6 cm: a node lies in the tissue), then every
+    amplitude re-fitted there: (position [3], its activity, log-likelihood)."""
     from scipy.optimize import minimize
 
     lam0 = np.maximum(theta0 @ F0, 1e-12)
 
-    def neg_ll(x):
-        F = templates(scan, probe, x[None])
+    lo = scan._surf[:, :2].min(0) - margin_m
+    hi = scan._surf[:, :2].max(0) + margin_m
+
+    def where(p):  # within the searched box: the scan says nothing of what lies beyond
+        return below_surface(scan, np.clip(p[None, :2], lo, hi), np.clip(p[2:3], 0.001, 0.06))[0]
+
+    def neg_ll(p):
+        F = templates(scan, probe, where(p)[None])
         a = _profile_amplitudes(counts, lam0, F)
         return -float(log_likelihood(counts, lam0 + a[0] * F[0]))
 
-    res = minimize(neg_ll, x0, method="Nelder-Mead",
+    top = below_surface(scan, x0[None, :2], np.zeros(1))[0]
+    p0 = np.array([x0[0], x0[1], float(np.linalg.norm(top - x0))])
+    res = minimize(neg_ll, p0, method="Nelder-Mead",
                    options={"xatol": 2e-4, "fatol": 0.01, "maxfev": 200,
-                            "initial_simplex": x0 + np.vstack([np.zeros(3), 0.003 * np.eye(3)])})
-    x = res.x if res.fun <= neg_ll(x0) else x0
+                            "initial_simplex": p0 + np.vstack([np.zeros(3), 0.003 * np.eye(3)])})
+    x = where(res.x if res.fun <= neg_ll(p0) else p0)
     F = np.concatenate([F0, templates(scan, probe, x[None])])
     theta = fit_amplitudes(counts, F, 80, init=np.append(theta0, 1.0), upper=upper)
     return x, float(theta[-1]), float(log_likelihood(counts, theta @ F))

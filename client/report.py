@@ -30,16 +30,16 @@ COLUMNS = (
     ("duration_s", "duration s", "{:.1f}"),
     ("contacts", "contacts", "{}"),
     ("holds", "holds", "{}"),
-    ("ends_done", "done", "{}"),  # how episodes ended: the learned stop
-    ("ends_stopped", "stopped", "{}"),  # the motion rule
-    ("ends_time_limit", "time limit", "{}"),
-    ("ends_lost", "lost", "{}"),  # the service was lost
     # the probe's counts (client/localise.py): nodes above the detection limit
     ("detection_rate", "nodes found", "{:.0%}"),
     ("localisation_error_mm", "loc. err. mm", "{:.1f}"),
     ("lateral_error_mm", "lateral err. mm", "{:.1f}"),
     ("false_positives_per_episode", "false pos./ep.", "{:.2f}"),
     ("detection_success_rate", "all found", "{:.0%}"),
+    ("ends_done", "done", "{}"),  # how episodes ended: the learned stop
+    ("ends_stopped", "stopped", "{}"),  # the motion rule
+    ("ends_time_limit", "time limit", "{}"),
+    ("ends_lost", "lost", "{}"),  # the service was lost
 )
 
 

@@ -215,9 +215,8 @@ def test_the_quartile_table_has_its_columns_aligned():
 
 
 def test_demonstrations_record_their_sources_and_counts(dataset):
-    import h5py
-
-    with h5py.File(dataset, "r") as f:
+    path, _ = dataset
+    with h5py.File(path, "r") as f:
         for name in f["data"]:
             g = f["data"][name]
             counts = g["obs/counts"][()]
