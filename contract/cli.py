@@ -140,6 +140,7 @@ def _check(args: argparse.Namespace) -> int:
             err = decode_error(data)
             print(json.dumps({"kind": "error", **err.__dict__}))
     except ContractError as e:
-        print(f"invalid {kind}: [{e.code.value}] {e}", file=sys.stderr)
+        print(f"gammapilot wire: error: {args.path}: invalid {kind}: [{e.code.value}] {e}",
+              file=sys.stderr)
         return 1
     return 0

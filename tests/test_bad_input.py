@@ -185,7 +185,7 @@ CASES = [
     ("export-eval-json-not-json", "export {run} --eval-json {txt} --out x.onnx",
      "notes.txt is not JSON", ("x.onnx",)),
     ("dagger-init-not-a-run", "dagger {h5} --init nothere --out d",
-     "nothere: not a checkpoint folder or a run directory", ("d",)),
+     "--init nothere: not a training run directory", ("d",)),
 ]
 
 

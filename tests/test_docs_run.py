@@ -31,8 +31,8 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 BIN = Path(sys.executable).parent
 ORDER = ["README.md", "docs/sim.md", "docs/demonstrations.md", "docs/training.md",
-         "docs/service.md", "docs/rollout.md", "docs/closed_loop.md", "docs/wire.md",
-         "docs/errors.md"]
+         "docs/service.md", "docs/rollout.md", "docs/radiotracer.md", "docs/closed_loop.md",
+         "docs/wire.md", "docs/errors.md"]
 
 # Not run here, each with what covers it instead.
 NOT_RUN = {

@@ -274,7 +274,8 @@ def test_beta_mixes_expert_and_policy_reproducibly_and_the_recorder_gets_every_t
     assert r.tick == 0 and r.tip_pose_world.shape == (7,) and r.expert_delta.shape == (7,)
     assert isinstance(r.expert_done, bool) and r.policy_done is None
     assert np.allclose(r.policy_delta, 0)
-    assert set(r.to_telemetry(images=False)) == set(STEP_KEYS)
+    # every step field, and the probe's counts (on by default: telemetry version 2)
+    assert set(r.to_telemetry(images=False)) == set(STEP_KEYS) | {"counts"}
     for a, b in zip(recs, steps, strict=True):
         assert np.array_equal(a.to_telemetry(images=False)["expert_delta"], b["expert_delta"])
     # the policy never moves: only the expert's ticks move the tip
