@@ -4,7 +4,10 @@ PYTHON ?= python3
 VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.gammapilot-installed
-EXTRAS ?= all,dev
+# `all` is every deployable part; viz (rerun-sdk, for `gammapilot view` and `metrics --rrd`) is
+# added for development and its tests. Without PyPI at hand: make install EXTRAS=all,dev (the
+# recording tests then skip).
+EXTRAS ?= all,viz,dev
 
 .PHONY: test lint demo install clean FORCE
 

@@ -13,7 +13,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         description="Subscribe to gammapilot/<ns>/rollout/*/step and .../summary, compute per "
         "tick the paper's distance and angle errors against the expert, per episode coverage, "
         "standoff, tilt, path length, contacts, holds and success; write report.json, "
-        "report.md, a PNG and an MP4 per episode.",
+        "report.md, a PNG and an MP4 per episode (and with --rrd a Rerun recording).",
     )
     from client.zenoh_config import add_endpoint_arguments
 
@@ -47,6 +47,19 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="probe footprint radius (default: half the swath spacing)",
     )
     m.add_argument("--no-video", action="store_true", help="skip the MP4s")
+    m.add_argument(
+        "--rrd",
+        metavar="FILE.rrd",
+        default=None,
+        help="also write a Rerun recording of every episode as its telemetry arrives (the "
+        "viz extra; open it with `rerun FILE.rrd`, also while it grows)",
+    )
+    m.add_argument(
+        "--scene-dir",
+        default="runs/scenes",
+        help="where the recording finds the tissue meshes the harness cached (default "
+        "runs/scenes; without them the tissue is left out)",
+    )
     m.set_defaults(func=_metrics)
 
 
@@ -65,6 +78,8 @@ def _metrics(args: argparse.Namespace) -> int:
     radius = None if args.footprint_radius_cm is None else args.footprint_radius_cm / 100
     if radius is not None and radius <= 0:
         raise ValueError(f"--footprint-radius-cm: must be > 0, got {args.footprint_radius_cm}")
+    if args.rrd is not None and not args.rrd.endswith(".rrd"):
+        raise ValueError(f"--rrd: a recording ends in .rrd, got {args.rrd!r}")
     cfg = MetricsConfig(
         connect=split_endpoints(args.connect),
         listen=split_endpoints(args.listen),
@@ -77,6 +92,8 @@ def _metrics(args: argparse.Namespace) -> int:
         out_dir=args.out_dir,
         video=not args.no_video,
         rule=CoverageRule(footprint_radius_m=radius),
+        rrd=args.rrd,
+        scene_dir=args.scene_dir,
     )
     collector = run_metrics(cfg)
     if not collector.episodes:

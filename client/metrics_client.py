@@ -5,7 +5,9 @@ Anyone on the Zenoh network can publish on the telemetry keys, so nothing a mess
 stop the client: every message is checked against contract/telemetry.py's schema, a bad one is
 counted (by error code) and logged, and an episode whose scoring still fails is counted too.
 The report is rewritten (atomically) each time episodes are scored and once more on exit,
-SIGINT and SIGTERM included, so a stopped client keeps everything it had scored.
+SIGINT and SIGTERM included, so a stopped client keeps everything it had scored. With `rrd`,
+every accepted step also goes into a Rerun recording as it arrives
+(client/telemetry_recording.py); a failure there is logged and counted, never fatal.
 """
 
 from __future__ import annotations
@@ -54,6 +56,8 @@ class MetricsConfig:
     max_open_episodes: int = 1000
     max_steps_per_episode: int = 20_000
     rule: CoverageRule = dataclasses.field(default_factory=CoverageRule)
+    rrd: str | None = None  # a Rerun recording written live (needs the viz extra)
+    scene_dir: str = "runs/scenes"  # where the recording looks for the harness's tissue meshes
 
 
 class Collector:
@@ -61,8 +65,11 @@ class Collector:
     and video) once the ticks the summary announces have arrived, or `cfg.grace_s` after it
     arrived (what never came is reported as lost)."""
 
-    def __init__(self, cfg: MetricsConfig):
+    def __init__(self, cfg: MetricsConfig, recording: Any = None):
         self.cfg = cfg
+        # A TelemetryRecording (or None): told of every accepted step and scored episode.
+        self.recording = recording
+        self.recording_errors = 0
         self.steps: dict[tuple[str, str, int], list[dict[str, Any]]] = {}
         self.pending: dict[tuple[str, str, int], tuple[dict[str, Any], float]] = {}
         self.done: set[tuple[str, str, int]] = set()
@@ -105,6 +112,17 @@ class Collector:
             self.dropped_steps += 1
             return
         self.steps.setdefault(key, []).append(tensors)
+        if self.recording is not None:
+            self._record("on_step", key, tensors)
+
+    def _record(self, method: str, *args: Any) -> None:
+        """Pass on to the recording; its failure costs the recording, never the metrics."""
+        try:
+            getattr(self.recording, method)(*args)
+        except Exception:
+            self.recording_errors += 1
+            if self.recording_errors <= _LOG_FIRST or self.recording_errors % _LOG_EVERY == 0:
+                log.exception("rrd: %s failed (#%d)", method, self.recording_errors)
 
     def on_summary(self, payload: bytes, now: float | None = None) -> None:
         """Park the summary; `flush()` scores it."""
@@ -144,21 +162,24 @@ class Collector:
         m = episode_metrics(steps, summary, self.cfg.rule)
         m["ticks_received"] = len(steps)
         m["picture"] = m["video"] = None
+        valid = _valid_mask(steps, summary, self.cfg.rule)
         try:  # the figures are extras: a failure there keeps the episode's numbers
-            self._draw(summary, steps, m)
+            self._draw(summary, steps, m, valid)
         except Exception:
             log.exception("episode %s: picture or video failed", m["episode"])
+        if self.recording is not None:
+            self._record("on_scored", summary, steps, m, valid)
         self.episodes.append(m)
         return m
 
-    def _draw(self, summary: dict[str, Any], steps: list[dict[str, Any]], m: dict) -> None:
+    def _draw(self, summary: dict[str, Any], steps: list[dict[str, Any]], m: dict,
+              valid) -> None:
         from shapely.geometry import Polygon
 
         from client.report import episode_picture, episode_video
 
         out = Path(self.cfg.out_dir)
         stem = f"{summary['run']}-{summary['policy']}-ep{summary['episode']}"
-        valid = _valid_mask(steps, summary, self.cfg.rule)
         hits = [s["hit_xy"] for s in steps]
         covered = covered_area(hits, valid, m["footprint_radius_m"]) if steps else None
         episode_picture(out / f"{stem}.png", summary, steps, covered or Polygon(), m)
@@ -188,6 +209,8 @@ class Collector:
                 "unscorable_episodes": list(self.unscorable),
                 "late_steps": self.late_steps,
                 "incomplete_episodes": [list(k) for k in self.steps],
+                "rrd": self.cfg.rrd,
+                "rrd_errors": self.recording_errors,
             },
         )
         return md, rows
@@ -214,18 +237,30 @@ def run_metrics(
     SIGTERM), then return the collector. The report in `cfg.out_dir` is rewritten each time
     episodes are scored and once more at the end. `ready` (a threading.Event) is set once the
     subscribers are declared."""
-    import zenoh
-    from tqdm import tqdm
-
     from client.zenoh_config import zenoh_config
 
     stop = threading.Event() if stop is None else stop
-    inbox: queue.Queue[tuple[str, bytes]] = queue.Queue(maxsize=100_000)
-    run = cfg.run
-    step_key = keys.rollout_step_key(cfg.namespace, run)
-    summary_key = keys.rollout_summary_key(cfg.namespace, run)
-    collector = Collector(cfg)
     conf = zenoh_config(cfg.connect, cfg.listen)  # a bad endpoint fails before any folder
+    recording = None
+    if cfg.rrd:  # a missing viz extra fails here, before anything is written
+        from client.telemetry_recording import TelemetryRecording
+
+        recording = TelemetryRecording(cfg.rrd, cfg.scene_dir)
+    try:
+        return _collect(cfg, conf, Collector(cfg, recording), stop, ready, progress)
+    finally:
+        if recording is not None:
+            recording.close()
+
+
+def _collect(cfg: MetricsConfig, conf: Any, collector: Collector, stop: threading.Event,
+             ready: Any, progress: bool) -> Collector:
+    import zenoh
+    from tqdm import tqdm
+
+    inbox: queue.Queue[tuple[str, bytes]] = queue.Queue(maxsize=100_000)
+    step_key = keys.rollout_step_key(cfg.namespace, cfg.run)
+    summary_key = keys.rollout_summary_key(cfg.namespace, cfg.run)
     Path(cfg.out_dir).mkdir(parents=True, exist_ok=True)
 
     def scored(n: int) -> None:

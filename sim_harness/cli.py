@@ -60,6 +60,35 @@ def register(sub: argparse._SubParsersAction) -> None:
 
     generate_cli.register(sub)
     rollout_cli.register(sub)
+    _register_view(sub)
+
+
+def _register_view(sub: argparse._SubParsersAction) -> None:
+    v = sub.add_parser(
+        "view",
+        help="write demonstrations as a Rerun recording (open it with `rerun FILE.rrd`)",
+        description="Record demonstrations of a dataset for the Rerun viewer: per demonstration "
+        "the textured tissue, the target polygon, the planned and the executed tip paths, the "
+        "tip frame, the camera frustum with its RGB, depth and mask, the expert's motion as an "
+        "arrow, standoff, tilt and the covered area, on the `tick` timeline. Needs the viz "
+        "extra (rerun-sdk); the tissue needs the sim extra.",
+    )
+    v.add_argument("dataset", metavar="DEMOS.h5", help="a dataset of `gammapilot generate`")
+    v.add_argument(
+        "--demo",
+        type=int,
+        nargs="+",
+        action="extend",
+        metavar="I",
+        help="demonstration indices (demo_I), repeatable (default: the first)",
+    )
+    v.add_argument("--out", required=True, metavar="FILE.rrd", help="recording to write")
+    v.add_argument(
+        "--cache-dir",
+        default="runs/scenes",
+        help="where rebuilt scene meshes are cached (default runs/scenes)",
+    )
+    v.set_defaults(func=_view)
 
 
 def _show(args: argparse.Namespace) -> int:
@@ -81,4 +110,20 @@ def _show(args: argparse.Namespace) -> int:
     with SimWorld(scene, WorldConfig(cache_dir=args.cache_dir)) as world:
         summary = show_scene(world, args.out, cfg)
     print(json.dumps(summary))
+    return 0
+
+
+def _view(args: argparse.Namespace) -> int:
+    from client.recording import import_rerun
+
+    import_rerun()  # the missing extra is said before the dataset is read
+    from sim_harness.view import format_rows, view_demos
+
+    if not str(args.out).endswith(".rrd"):
+        raise ValueError(f"--out: a recording ends in .rrd, got {args.out!r}")
+    if any(i < 0 for i in args.demo or ()):
+        raise ValueError(f"--demo: indices are >= 0, got {args.demo}")
+    rows = view_demos(args.dataset, args.out, args.demo, args.cache_dir)
+    print(format_rows(rows))
+    print(f"recording: {args.out} (open it with: rerun {args.out})")
     return 0

@@ -1,0 +1,427 @@
+"""Rerun recordings of scans (`.rrd`, open with `rerun FILE.rrd`): one episode's tissue, target,
+probe, camera, motions and errors in 3-D, on one timeline, `tick`, at the control rate.
+
+`gammapilot view` writes demonstrations (sim_harness/view.py), `gammapilot metrics --rrd` rollouts
+as their telemetry arrives (client/rrd_telemetry.py); both go through `EpisodeRecording`, so a
+demonstration and a rollout look alike. rerun-sdk is the `viz` extra (a 170 MB wheel, in no image):
+it is imported when a recording is opened, never at module level.
+
+Entities of an episode, under its root (`demo_3`, or `<run>/<policy>/ep<i>`; see ENTITIES):
+world (z up, metres) holds the tissue mesh, the target polygon on it, the planned tip path, the
+executed one (growing), the tip frame with the probe axis, the camera (frustum, RGB, depth,
+target mask) and the expert's and the policy's motions as arrows from the tip; series holds
+standoff, tilt, distance and angle error and the covered area as scalars.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+TIMELINE = "tick"
+PATH_CHUNK = 256  # executed-path points per entity: each tick re-logs at most this many
+LIFT_M = 0.0008  # lines drawn on the tissue sit this far above it, so the mesh does not hide them
+POLYGON_STEP_M = 0.002  # target edges are resampled this finely to follow the curved surface
+COVERED_TOLERANCE_M = 0.0002  # the covered area's outline is drawn simplified to this
+
+# Paths below an episode's root. world/executed_path/<k> holds points k*PATH_CHUNK onwards.
+ENTITIES = {
+    "world": "world",
+    "tissue": "world/tissue",
+    "target": "world/target",
+    "planned_path": "world/planned_path",
+    "executed_path": "world/executed_path",
+    "tip": "world/tip",
+    "probe_axis": "world/tip/probe_axis",
+    "covered": "world/covered",
+    "expert_motion": "world/motion/expert",
+    "predicted_motion": "world/motion/predicted",
+    "camera": "world/camera",
+    "image": "world/camera/image",
+    "rgb": "world/camera/image/rgb",
+    "depth": "world/camera/image/depth",
+    "mask": "world/camera/image/mask",
+    "series": "series",
+    "notes": "notes",
+}
+# Scalar series (under series/) and the factor from SI units: reports print cm and degrees.
+SERIES = {
+    "standoff_cm": 100.0,
+    "tilt_deg": math.degrees(1.0),
+    "distance_error_cm": 100.0,
+    "angle_error_deg": math.degrees(1.0),
+    "covered_cm2": 1e4,
+    "coverage_pct": 100.0,
+}
+COLOURS = {
+    "target": (255, 210, 0),
+    "planned_path": (80, 160, 255),
+    "executed_path": (255, 255, 255),
+    "covered": (60, 220, 90),
+    "expert_motion": (80, 160, 255),
+    "predicted_motion": (255, 120, 30),
+    "probe_axis": (230, 230, 230),
+}
+
+
+class RerunMissingError(RuntimeError):
+    """rerun-sdk is not installed (the `viz` extra)."""
+
+
+def import_rerun():
+    """The rerun module, or RerunMissingError saying how to get it."""
+    try:
+        import rerun
+    except ImportError:
+        raise RerunMissingError(
+            "Rerun recordings need rerun-sdk: pip install 'gammapilot[viz]'"
+        ) from None
+    return rerun
+
+
+def open_recording(path: str | Path, application_id: str = "gammapilot",
+                   recording_id: str | None = None):
+    """A RecordingStream that writes to `path` as data is logged (a viewer can follow the
+    file while it grows), with only the `tick` timeline (no wall-clock `log_time`)."""
+    rr = import_rerun()
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    rec = rr.RecordingStream(application_id, recording_id=recording_id)
+    rec.set_log_time_enabled(False)
+    rec.save(str(path))
+    return rec
+
+
+def close_recording(rec) -> None:
+    """Flush everything logged and close the file (it then carries its footer and index)."""
+    rec.flush()
+    rec.disconnect()
+
+
+@dataclasses.dataclass
+class TissueMesh:
+    """The tissue in world coordinates [m]: vertices [V,3], triangle indices [F,3], and when
+    known vertex normals [V,3], texture coordinates [V,2] (OpenGL: v up) and the texture image
+    (uint8 [H,W,3]); else one colour (RGBA in [0,1])."""
+
+    vertices: np.ndarray
+    faces: np.ndarray
+    normals: np.ndarray | None = None
+    uv: np.ndarray | None = None
+    texture: np.ndarray | None = None
+    rgba: tuple[float, float, float, float] = (0.80, 0.45, 0.42, 1.0)
+
+    @classmethod
+    def from_trimesh(cls, mesh, rgba=(0.80, 0.45, 0.42, 1.0)) -> TissueMesh:
+        """From a trimesh.Trimesh (duck-typed: the client does not need trimesh)."""
+        uv = texture = None
+        visual = getattr(mesh, "visual", None)
+        if getattr(visual, "uv", None) is not None:
+            image = getattr(getattr(visual, "material", None), "image", None)
+            if image is not None:
+                uv = np.asarray(visual.uv, np.float32)
+                texture = np.asarray(image.convert("RGB"), np.uint8)
+        return cls(
+            vertices=np.asarray(mesh.vertices, np.float32),
+            faces=np.asarray(mesh.faces, np.uint32),
+            normals=np.asarray(mesh.vertex_normals, np.float32),
+            uv=uv,
+            texture=texture,
+            rgba=tuple(rgba),
+        )
+
+
+class HeightMap:
+    """z of the tissue's top surface over world x-y, from its vertices: the highest vertex in
+    each cell of a grid about as fine as the mesh, empty cells filled from their neighbours.
+    Good to a fraction of a millimetre on a smooth patch: enough to draw lines onto it."""
+
+    def __init__(self, vertices: np.ndarray, cell_m: float | None = None):
+        v = np.asarray(vertices, np.float64)
+        lo, hi = v[:, :2].min(axis=0), v[:, :2].max(axis=0)
+        if cell_m is None:  # about two vertices per cell on a regular mesh
+            cell_m = max(float(np.sqrt(np.prod(np.maximum(hi - lo, 1e-6)) / len(v))) * 1.5,
+                         1e-4)
+        self.lo, self.cell = lo, cell_m
+        shape = np.maximum(np.ceil((hi - lo) / cell_m).astype(int), 1) + 1
+        ij = self._cells(v[:, :2], shape)
+        z = np.full(shape, -np.inf)
+        np.maximum.at(z, (ij[:, 0], ij[:, 1]), v[:, 2])
+        for _ in range(int(shape.max())):  # fill holes from the nearest filled cells
+            empty = ~np.isfinite(z)
+            if not empty.any():
+                break
+            padded = np.pad(z, 1, constant_values=-np.inf)
+            near = np.max([padded[1 + di:padded.shape[0] - 1 + di, 1 + dj:padded.shape[1] - 1 + dj]
+                           for di in (-1, 0, 1) for dj in (-1, 0, 1)], axis=0)
+            z = np.where(empty, near, z)
+        self.z = np.where(np.isfinite(z), z, float(v[:, 2].max()))
+
+    def _cells(self, xy: np.ndarray, shape) -> np.ndarray:
+        ij = np.floor((np.asarray(xy, np.float64) - self.lo) / self.cell + 0.5).astype(int)
+        return np.clip(ij, 0, np.asarray(shape) - 1)
+
+    def __call__(self, xy: np.ndarray) -> np.ndarray:
+        """z [N] at points xy [N, 2] (clamped to the mesh's extent)."""
+        ij = self._cells(np.asarray(xy, np.float64).reshape(-1, 2), self.z.shape)
+        return self.z[ij[:, 0], ij[:, 1]]
+
+
+def densify(points: np.ndarray, step_m: float, closed: bool = False) -> np.ndarray:
+    """The polyline [N, D] with points inserted so no segment is longer than step_m in x-y."""
+    p = np.asarray(points, np.float64)
+    if closed and len(p) > 1 and not np.allclose(p[0], p[-1]):
+        p = np.vstack([p, p[:1]])
+    if len(p) < 2:
+        return p
+    seg = p[1:] - p[:-1]
+    n = np.maximum(np.ceil(np.linalg.norm(seg[:, :2], axis=1) / step_m), 1).astype(int)
+    which = np.repeat(np.arange(len(seg)), n)  # segment of each new point
+    first = np.cumsum(n) - n
+    s = (np.arange(int(n.sum())) - first[which] + 1) / n[which]
+    return np.vstack([p[:1], p[which] + s[:, None] * seg[which]])
+
+
+class EpisodeRecording:
+    """One episode in a recording stream, under `root`. Log the scene once (`scene`,
+    `camera`), then each tick (`tick`), then, when known, the covered area (`coverage`)."""
+
+    def __init__(self, rec, root: str):
+        self.rr = import_rerun()
+        self.rec = rec
+        self.root = root.strip("/")
+        self.height: HeightMap | None = None
+        self.standoff_target_m: float = 0.03
+        self.T_world_cam: np.ndarray | None = None
+        self._path: list[np.ndarray] = []
+
+    def path(self, name: str) -> str:
+        """The full entity path of ENTITIES[name] (or of a series name)."""
+        sub = ENTITIES.get(name) or f"{ENTITIES['series']}/{name}"
+        return f"{self.root}/{sub}"
+
+    def _log(self, name: str, *archetypes, static: bool = False) -> None:
+        self.rec.log(self.path(name), *archetypes, static=static)
+
+    # --- once per episode --------------------------------------------------------------------
+
+    def scene(
+        self,
+        tissue: TissueMesh | None,
+        polygon_xy: np.ndarray | None = None,
+        polygon_world: np.ndarray | None = None,
+        planned_path_world: np.ndarray | None = None,
+        standoff_target_m: float = 0.03,
+        reference_points: np.ndarray | None = None,
+    ) -> None:
+        """The static scene: world axes, tissue, target polygon (lifted onto the tissue;
+        without a mesh, onto the nearest of `reference_points` or given as polygon_world),
+        planned tip path, and the probe axis drawn in the tip frame."""
+        rr = self.rr
+        self.standoff_target_m = float(standoff_target_m)
+        self._log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
+        if tissue is not None:
+            self.height = HeightMap(tissue.vertices)
+            kwargs: dict[str, Any] = {"vertex_normals": tissue.normals}
+            if tissue.texture is not None and tissue.uv is not None:
+                # OBJ's v runs upward; Rerun samples textures with v running down the image.
+                uv = np.column_stack([tissue.uv[:, 0], 1.0 - tissue.uv[:, 1]])
+                kwargs.update(vertex_texcoords=uv, albedo_texture=tissue.texture)
+            else:
+                kwargs.update(albedo_factor=tissue.rgba)
+            self._log("tissue", rr.Mesh3D(vertex_positions=tissue.vertices,
+                                          triangle_indices=tissue.faces, **kwargs), static=True)
+        else:
+            self.note("no tissue mesh: the scene's mesh was not found", static=True)
+        target = self._target(polygon_xy, polygon_world, reference_points)
+        if target is not None:
+            self._log("target", rr.LineStrips3D([target], colors=[COLOURS["target"]],
+                                                radii=[0.0006]), static=True)
+        if planned_path_world is not None and len(planned_path_world) > 1:
+            self._log("planned_path", rr.LineStrips3D(
+                [np.asarray(planned_path_world, np.float32)[:, :3]],
+                colors=[COLOURS["planned_path"]], radii=[0.0004]), static=True)
+        axis = [[0.0, 0.0, self.standoff_target_m]]
+        self._log("probe_axis", rr.Arrows3D(origins=[[0.0, 0.0, 0.0]], vectors=axis,
+                                            colors=[COLOURS["probe_axis"]], radii=[0.0005]),
+                  static=True)
+
+    def _target(self, polygon_xy, polygon_world, reference_points) -> np.ndarray | None:
+        if polygon_xy is None and polygon_world is None:
+            return None
+        if self.height is not None or polygon_world is None:
+            xy = np.asarray(polygon_xy if polygon_xy is not None else polygon_world, float)[:, :2]
+            ring = densify(xy, POLYGON_STEP_M, closed=True)
+            return np.column_stack([ring, self.surface_z(ring, reference_points)]).astype(
+                np.float32)
+        return densify(np.asarray(polygon_world, float), POLYGON_STEP_M, closed=True).astype(
+            np.float32)
+
+    def surface_z(self, xy: np.ndarray, reference_points: np.ndarray | None = None) -> np.ndarray:
+        """z [N] just above the tissue at xy [N, 2]: from the mesh; without one, the z of the
+        nearest reference point (e.g. where the probe axis met the tissue), else 0."""
+        xy = np.asarray(xy, np.float64).reshape(-1, 2)
+        if self.height is not None:
+            return self.height(xy) + LIFT_M
+        ref = None if reference_points is None else np.asarray(reference_points, float)
+        if ref is not None:
+            ref = ref[np.all(np.isfinite(ref), axis=1)]
+        if ref is None or not len(ref):
+            return np.zeros(len(xy))
+        d = np.linalg.norm(xy[:, None, :] - ref[None, :, :2], axis=2)
+        return ref[np.argmin(d, axis=1), 2] + LIFT_M
+
+    def camera(self, K: np.ndarray, T_world_cam: np.ndarray, width: int, height: int,
+               static: bool = True) -> None:
+        """The camera's pose (OpenCV axes: x right, y down, z forward) and its pinhole, drawn
+        as a frustum in the 3-D view."""
+        rr = self.rr
+        T = np.asarray(T_world_cam, np.float64)
+        self.T_world_cam = T
+        self._log("camera", rr.Transform3D(translation=T[:3, 3], mat3x3=T[:3, :3]),
+                  static=static)
+        self._log("image", rr.Pinhole(image_from_camera=np.asarray(K, np.float64),
+                                      resolution=[int(width), int(height)],
+                                      camera_xyz=rr.ViewCoordinates.RDF,
+                                      image_plane_distance=0.03), static=static)
+        self._log("mask", rr.AnnotationContext([(0, "background", (0, 0, 0, 0)),
+                                                (1, "target", (255, 210, 0, 110))]),
+                  static=True)
+
+    def note(self, text: str, static: bool = False) -> None:
+        self._log("notes", self.rr.TextLog(text), static=static)
+
+    # --- every tick --------------------------------------------------------------------------
+
+    def tick(
+        self,
+        tick: int,
+        tip_pose_world: np.ndarray,
+        rgb: np.ndarray | None = None,
+        depth: np.ndarray | None = None,
+        mask: np.ndarray | None = None,
+        expert_delta_cam: np.ndarray | None = None,
+        pred_delta_cam: np.ndarray | None = None,
+        series: Mapping[str, float] | None = None,
+    ) -> None:
+        """One tick: the tip frame (x, y, z, qw, qx, qy, qz in the world), the executed path
+        so far, the camera's images, the motions (the position part of each N-step delta,
+        camera frame, drawn from the tip in the world) and scalar series in SI units (SERIES'
+        names, converted here; a NaN is logged as a gap)."""
+        rr = self.rr
+        self.rec.set_time(TIMELINE, sequence=int(tick))
+        pose = np.asarray(tip_pose_world, np.float64)
+        q = pose[3:7]
+        self._log("tip", rr.Transform3D(translation=pose[:3],
+                                        quaternion=rr.Quaternion(xyzw=[q[1], q[2], q[3], q[0]])),
+                  rr.TransformAxes3D(0.01))
+        self._path.append(pose[:3].astype(np.float32))
+        k = (len(self._path) - 1) // PATH_CHUNK
+        start = max(k * PATH_CHUNK - 1, 0)  # the chunks share an end point: the line is whole
+        self.rec.log(f"{self.path('executed_path')}/{k:04d}",
+                     rr.LineStrips3D([np.asarray(self._path[start:])],
+                                     colors=[COLOURS["executed_path"]], radii=[0.0004]))
+        if rgb is not None:
+            self._log("rgb", rr.Image(np.asarray(rgb, np.uint8)))
+        if depth is not None:
+            self._log("depth", rr.DepthImage(np.asarray(depth, np.float32), meter=1.0))
+        if mask is not None:
+            self._log("mask", rr.SegmentationImage(np.asarray(mask, np.uint8)))
+        for name, delta in (("expert_motion", expert_delta_cam),
+                            ("predicted_motion", pred_delta_cam)):
+            if delta is None:
+                continue
+            d = np.asarray(delta, np.float64)[:3]
+            if self.T_world_cam is None or not np.all(np.isfinite(d)):
+                self._log(name, rr.Clear(recursive=False))
+                continue
+            self._log(name, rr.Arrows3D(origins=[pose[:3]], vectors=[self.T_world_cam[:3, :3] @ d],
+                                        colors=[COLOURS[name]], radii=[0.0006]))
+        for name, value in (series or {}).items():
+            self._log(name, rr.Scalars(float(value) * SERIES.get(name, 1.0)))
+
+    # --- once the episode is known in full ----------------------------------------------------
+
+    def coverage(
+        self,
+        ticks: Sequence[int],
+        hits_xy: np.ndarray,
+        valid: np.ndarray,
+        radius_m: float,
+        polygon_xy: np.ndarray | None = None,
+        reference_points: np.ndarray | None = None,
+    ) -> dict[str, float]:
+        """The covered area tick by tick (a disc of radius_m swept along the valid hit
+        points, as client.metrics.covered_area counts it): its outline on the tissue, its
+        area and, with the target polygon, the share of the target covered. May be logged
+        after the ticks themselves (Rerun places data at any tick). Returns the final
+        figures (covered_cm2, coverage_pct)."""
+        import shapely
+        from shapely.geometry import Point, Polygon
+
+        rr = self.rr
+        target = Polygon(polygon_xy) if polygon_xy is not None else None
+        covered = Polygon()
+        prev: np.ndarray | None = None
+        area = share = 0.0
+        for tick, p, ok in zip(ticks, np.asarray(hits_xy, float), np.asarray(valid, bool),
+                               strict=True):
+            self.rec.set_time(TIMELINE, sequence=int(tick))
+            if ok and np.all(np.isfinite(p)):
+                piece = (Point(p).buffer(radius_m, quad_segs=32) if prev is None
+                         else shapely.LineString([prev, p]).buffer(radius_m, quad_segs=32))
+                covered = shapely.union(covered, piece)
+                prev = p
+                outline = covered.simplify(COVERED_TOLERANCE_M)
+                self._log("covered", rr.LineStrips3D(self._rings(outline, reference_points),
+                                                     colors=[COLOURS["covered"]],
+                                                     radii=[0.0005]))
+            else:
+                prev = None
+            area = float(covered.area)
+            share = (float(target.intersection(covered).area / target.area)
+                     if target is not None and target.area > 0 else float("nan"))
+            self._log("covered_cm2", rr.Scalars(area * SERIES["covered_cm2"]))
+            if target is not None:
+                self._log("coverage_pct", rr.Scalars(share * SERIES["coverage_pct"]))
+        return {"covered_cm2": area * 1e4, "coverage_pct": share * 100}
+
+    def _rings(self, geometry, reference_points) -> list[np.ndarray]:
+        polys = getattr(geometry, "geoms", [geometry])
+        rings = []
+        for poly in polys:
+            for ring in (poly.exterior, *poly.interiors):  # buffers' rings are fine already
+                xy = np.asarray(ring.coords)[:, :2]
+                rings.append(np.column_stack([xy, self.surface_z(xy, reference_points)])
+                             .astype(np.float32))
+        return rings
+
+
+def episode_blueprint(roots: Sequence[str]):
+    """The viewer's layout: a tab per episode with the 3-D scene, the camera image and the
+    series (errors; standoff and tilt; coverage)."""
+    import rerun.blueprint as rrb
+
+    tabs = []
+    for root in roots:
+        s = f"{root}/{ENTITIES['series']}"
+        tabs.append(rrb.Horizontal(
+            rrb.Spatial3DView(origin=f"{root}/world", name="scene"),
+            rrb.Vertical(
+                rrb.Spatial2DView(origin=f"{root}/{ENTITIES['image']}", name="camera"),
+                rrb.TimeSeriesView(origin=s, name="standoff cm, tilt deg",
+                                   contents=[f"{s}/standoff_cm", f"{s}/tilt_deg"]),
+                rrb.TimeSeriesView(origin=s, name="distance error cm, angle error deg",
+                                   contents=[f"{s}/distance_error_cm", f"{s}/angle_error_deg"]),
+                rrb.TimeSeriesView(origin=s, name="covered cm², coverage %",
+                                   contents=[f"{s}/covered_cm2", f"{s}/coverage_pct"]),
+            ),
+            column_shares=[3, 2],
+            name=root,
+        ))
+    return rrb.Blueprint(rrb.Tabs(*tabs) if len(tabs) != 1 else tabs[0],
+                         rrb.TimePanel(state="expanded"), collapse_panels=False)

@@ -1,0 +1,180 @@
+"""`gammapilot view`: demonstrations of a dataset as a Rerun recording (open with
+`rerun FILE.rrd`), one tab per demonstration, in the same entities as a rollout's
+(client/recording.py).
+
+The tissue is rebuilt from the scene the demonstration names (a built-in index, or a user mesh
+of the dataset's generator config) and cached like the generator's; standoff and tilt are read
+off it along the recorded probe axis, the covered area under the metrics client's rule. A
+dataset whose scene cannot be rebuilt (a hand-made file) is still shown, without the tissue and
+those series. The demonstrations hold the expert's motion only (its N-step action); a policy's
+prediction appears in rollouts (`gammapilot metrics --rrd`).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import h5py
+import numpy as np
+
+from client.metrics import CoverageRule
+from client.recording import (
+    EpisodeRecording,
+    TissueMesh,
+    close_recording,
+    episode_blueprint,
+    open_recording,
+)
+from contract.atomic import atomic_path
+from contract.pose import pose_to_matrix
+from sim_harness.dataset import demo_names
+
+
+def view_demos(
+    h5_path: str | Path,
+    out: str | Path,
+    demos: Sequence[int] | None = None,
+    cache_dir: str | Path = "runs/scenes",
+    rule: CoverageRule | None = None,
+) -> list[dict[str, Any]]:
+    """Write demonstrations `demos` (indices; default the first) of the dataset to `out`
+    (atomically); covered area by `rule` (default: the metrics client's). Returns one line
+    of figures per demonstration."""
+    rule = rule or CoverageRule()
+    h5_path = Path(h5_path)
+    names = demo_names(h5_path)
+    if not names:
+        raise ValueError(f"{h5_path}: holds no demonstrations")
+    chosen = [names[0]] if not demos else [f"demo_{int(i)}" for i in demos]
+    missing = [n for n in chosen if n not in names]
+    if missing:
+        raise ValueError(f"--demo: {h5_path} has no {', '.join(missing)} (it holds "
+                         f"{names[0]} .. {names[-1]}, {len(names)} in all)")
+    rows = []
+    with h5py.File(h5_path, "r") as f, atomic_path(out) as tmp:
+        gen = _generator_config(f)
+        rec = open_recording(tmp, recording_id=f"{h5_path.stem}-{'-'.join(chosen)}")
+        try:
+            rec.send_blueprint(episode_blueprint(chosen))
+            scenes: dict[str, Any] = {}
+            for name in chosen:
+                rows.append(record_demo(rec, f["data"][name], name, gen, scenes, cache_dir, rule))
+        finally:
+            close_recording(rec)
+    return rows
+
+
+def _generator_config(f: h5py.File) -> dict[str, Any]:
+    raw = f["data"].attrs.get("generator_config")
+    try:
+        return json.loads(raw.decode() if isinstance(raw, bytes) else raw) if raw else {}
+    except ValueError:
+        return {}
+
+
+def record_demo(rec, g: h5py.Group, root: str, gen: dict[str, Any], scenes: dict[str, Any],
+                cache_dir: str | Path, rule: CoverageRule) -> dict[str, Any]:
+    """One demonstration (an HDF5 `data/demo_<i>` group) into `rec` under `root`."""
+    ep = EpisodeRecording(rec, root)
+    scene_name = str(g.attrs.get("scene", ""))
+    if scene_name not in scenes:
+        scenes[scene_name] = _scene(scene_name, gen, cache_dir)
+    scene = scenes[scene_name]
+    standoff_target = float(gen.get("expert", {}).get("standoff_m", 0.03))
+    spacing = float(gen.get("coverage", {}).get("spacing_m", 0.022))
+    pose_world = np.asarray(g["obs/pose_world"], np.float64)
+    polygon_xy = np.asarray(g["target_polygon"], np.float64)
+    ep.scene(
+        TissueMesh.from_trimesh(scene.mesh, scene.base_rgba) if scene is not None else None,
+        polygon_xy=polygon_xy,
+        polygon_world=g["target_polygon_world"][()] if "target_polygon_world" in g else None,
+        planned_path_world=g["planned_path_world"][()] if "planned_path_world" in g else None,
+        standoff_target_m=standoff_target,
+        reference_points=pose_world[:, :3],
+    )
+    if scene is None:
+        ep.note(f"scene {scene_name!r} is not a built-in or a mesh of this dataset's "
+                "generator config: no tissue, standoff, tilt or covered area", static=True)
+    obs = g["obs"]
+    rgb, depth, mask = obs["rgb"], obs["depth"], obs["mask"]
+    ep.camera(g["camera/K"][()], g["camera/T_world_cam"][()], rgb.shape[2], rgb.shape[1])
+    actions = np.asarray(g["actions"], np.float64)
+    axis = _axis_hits(scene, pose_world) if scene is not None else None
+    for t in range(len(pose_world)):
+        series = {} if axis is None else {"standoff_m": axis["standoff_m"][t],
+                                          "tilt_rad": axis["tilt_rad"][t]}
+        ep.tick(t, pose_world[t], rgb=rgb[t], depth=depth[t], mask=mask[t],
+                expert_delta_cam=actions[t],
+                series={_SERIES_OF[k]: v for k, v in series.items()})
+    row: dict[str, Any] = {"demo": root, "scene": scene_name, "ticks": len(pose_world)}
+    if axis is not None:
+        ok = (np.abs(axis["standoff_m"] - standoff_target) <= rule.standoff_tol_m) & (
+            axis["tilt_rad"] <= rule.max_tilt_rad)
+        radius = rule.footprint_radius_m or spacing / 2
+        row.update(ep.coverage(range(len(pose_world)), axis["hit_xy"], ok, radius, polygon_xy))
+    return row
+
+
+# the step quantities (SI, as telemetry names them) -> the recording's series
+_SERIES_OF = {"standoff_m": "standoff_cm", "tilt_rad": "tilt_deg"}
+
+
+def _scene(name: str, gen: dict[str, Any], cache_dir: str | Path):
+    """The Scene a demonstration names, rebuilt (or read from the cache); None when the name
+    is neither a built-in nor one of the generator config's scenes."""
+    from sim_harness.scenes import N_BUILTIN, load_scene, scene_from_json, scene_name
+
+    for value in gen.get("scenes", ()):
+        spec = scene_from_json(value)
+        if scene_name(spec) == name:
+            return load_scene(spec, cache_dir)
+    prefix, _, index = name.partition("_")
+    if prefix == "tissue" and index.isdigit() and int(index) < N_BUILTIN:
+        return load_scene(int(index), cache_dir)
+    return None
+
+
+def _axis_hits(scene, pose_world: np.ndarray) -> dict[str, np.ndarray]:
+    """Where each pose's probe axis (tip z) meets the tissue: standoff_m [T] along the axis,
+    tilt_rad [T] against the smooth normal, hit_xy [T, 2]; NaN where it misses (as the rollout
+    harness measures them, with trimesh's ray test instead of pybullet's)."""
+    from sim_harness.surface import SurfaceModel
+
+    T = pose_to_matrix(pose_world)
+    axis, tip = T[:, :3, 2], T[:, :3, 3]
+    back = 0.1  # start behind the tip, so a tip inside the tissue reads a negative standoff
+    origins = tip - back * axis
+    loc, ray, _ = scene.mesh.ray.intersects_location(origins, axis, multiple_hits=True)
+    n = len(pose_world)
+    standoff = np.full(n, np.nan)
+    hit = np.full((n, 3), np.nan)
+    for i in range(n):  # the nearest hit along each ray
+        mine = np.flatnonzero(ray == i)
+        if len(mine):
+            d = (loc[mine] - origins[i]) @ axis[i]
+            j = mine[np.argmin(d)]
+            standoff[i], hit[i] = float(d.min()) - back, loc[j]
+    tilt = np.full(n, np.nan)
+    ok = np.isfinite(standoff)
+    if ok.any():
+        normal = SurfaceModel(scene.mesh).smooth_normals(hit[ok])
+        cos = np.abs(np.sum(normal * axis[ok], axis=1))
+        tilt[ok] = np.arccos(np.clip(cos, -1.0, 1.0))
+    return {"standoff_m": standoff, "tilt_rad": tilt, "hit_xy": hit[:, :2]}
+
+
+def format_rows(rows: Sequence[dict[str, Any]]) -> str:
+    """A line per demonstration for the terminal."""
+    lines = []
+    for r in rows:
+        extra = ""
+        if "covered_cm2" in r:
+            pct = r["coverage_pct"]
+            extra = (f", covered {r['covered_cm2']:.2f} cm²"
+                     + (f" ({pct:.0f}% of the target)" if math.isfinite(pct) else ""))
+        lines.append(f"{r['demo']}: {r['scene']}, {r['ticks']} ticks{extra}")
+    return "\n".join(lines)
