@@ -4,17 +4,19 @@ a flat patch, camera images of the given size), so it needs neither Zenoh nor th
 
     .venv/bin/python benchmarks/bench_recording.py [--ticks 300] [--sizes 32 128] [--repeat 3]
 
-Per tick: the time of `Collector.on_message` for a step (decode, keep, and with --rrd log it),
-the recording's share of it, and that share of a 10 Hz control period; per episode, the time
-the recording adds when the episode is scored (scene, covered area tick by tick); the file's
-bytes per tick. The harness publishes and never waits for the client, so the recording slows
-the closed loop only if the client falls behind: the last column says how many 10 Hz episodes
-one client keeps up with, recording included.
+Per tick: the wall time of `Collector.on_message` for a step (decode, keep, and with --rrd log
+it) and the process's CPU time per tick (Rerun's encoder and file-writer threads included),
+the recording's share of it and that share of a 10 Hz control period; per episode, the CPU
+time the recording adds when the episode is scored (scene, covered area tick by tick); the
+file's size per tick. The harness publishes and never waits for the client, so the recording
+slows the closed loop only if the client falls behind (or takes the harness's cores): the last
+column says how many 10 Hz episodes one core of the client keeps up with, recording included.
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import tempfile
 import time
 from pathlib import Path
@@ -58,38 +60,33 @@ def episode(ticks: int, size: int, rng: np.random.Generator) -> tuple[list[bytes
 
 
 def run(steps: list[bytes], summary: bytes, folder: Path, record: bool) -> dict[str, float]:
+    """One episode through a Collector: wall time per step, and the process's CPU time (the
+    recording's background threads included) per tick, at scoring and at closing."""
     from client.metrics_client import Collector, MetricsConfig
     from client.telemetry_recording import TelemetryRecording
 
     rrd = folder / f"bench-{time.monotonic_ns()}.rrd"
     recording = TelemetryRecording(rrd, scene_dir=folder) if record else None
     collector = Collector(MetricsConfig(out_dir=str(folder), video=False), recording)
+    collector._draw = lambda *args: None  # the report's picture is not what is measured
     per_tick = []
+    cpu0 = time.process_time()
     for payload in steps:
         t0 = time.perf_counter()
         collector.on_message("step", payload)
         per_tick.append(time.perf_counter() - t0)
+    if recording is not None:
+        recording.rec.flush()  # what the steps cost the writer thread counts for the steps
+    cpu_steps = time.process_time() - cpu0
     collector.on_message("summary", summary)
-    scored = 0.0
-    if recording is not None:  # the recording's share of scoring, apart from the report's
-        on_scored = recording.on_scored
-
-        def timed(*args):
-            nonlocal scored
-            t0 = time.perf_counter()
-            on_scored(*args)
-            scored = time.perf_counter() - t0
-
-        recording.on_scored = timed
+    cpu0 = time.process_time()
     collector.flush(force=True)
-    t0 = time.perf_counter()
     if recording is not None:
         recording.close()
-    close = time.perf_counter() - t0
+    cpu_scored = time.process_time() - cpu0
     ms = 1e3 * np.asarray(per_tick)
-    return {"median": float(np.median(ms)), "p90": float(np.percentile(ms, 90)),
-            "p99": float(np.percentile(ms, 99)), "scored_ms": 1e3 * scored,
-            "close_ms": 1e3 * close,
+    return {"median": float(np.median(ms)), "p99": float(np.percentile(ms, 99)),
+            "cpu_per_tick": 1e3 * cpu_steps / len(steps), "cpu_scored": 1e3 * cpu_scored,
             "bytes_per_tick": rrd.stat().st_size / len(steps) if record else 0.0}
 
 
@@ -116,21 +113,24 @@ def main() -> int:
             def med(rs, key):
                 return float(np.median([r[key] for r in rs]))
 
-            extra = med(rec, "median") - med(base, "median")
-            rows.append((size, med(base, "median"), med(rec, "median"), med(rec, "p90"),
-                         med(rec, "p99"), extra, 100 * extra / (1e3 / CONTROL_HZ),
-                         med(rec, "scored_ms"), med(rec, "close_ms"),
+            extra = med(rec, "cpu_per_tick") - med(base, "cpu_per_tick")
+            rows.append((size, med(base, "median"), med(rec, "median"), med(rec, "p99"),
+                         med(base, "cpu_per_tick"), med(rec, "cpu_per_tick"), extra,
+                         100 * extra / (1e3 / CONTROL_HZ),
+                         med(rec, "cpu_scored") - med(base, "cpu_scored"),
                          med(rec, "bytes_per_tick") / 1024,
-                         int((1e3 / CONTROL_HZ) / med(rec, "median"))))
+                         int((1e3 / CONTROL_HZ) / med(rec, "cpu_per_tick"))))
+    load = os.getloadavg()[0]
     print(f"\nrecording benchmark: metrics Collector, one episode of {args.ticks} ticks with RGB "
-          f"+ mask, median of {args.repeat} episodes per row")
-    print("| image px | step ms, no rrd | step ms, rrd | p90 ms, rrd | p99 ms, rrd | rrd ms/tick "
-          "| of a 10 Hz tick | rrd ms at scoring | close ms | KiB/tick | 10 Hz episodes kept up "
-          "with |")
+          f"+ mask, median of {args.repeat} episodes per row; {os.cpu_count()} cores, load "
+          f"average {load:.1f} at the end (wall times stretch with the load, CPU times less)")
+    print("| image px | step ms, no rrd | step ms, rrd | p99 ms, rrd | CPU ms/tick, no rrd "
+          "| CPU ms/tick, rrd | rrd CPU ms/tick | of a 10 Hz tick | rrd CPU ms at scoring "
+          "| KiB/tick | 10 Hz episodes per client core |")
     print("|---|---|---|---|---|---|---|---|---|---|---|")
     for r in rows:
-        print(f"| {r[0]} x {r[0]} | {r[1]:.3f} | {r[2]:.3f} | {r[3]:.3f} | {r[4]:.3f} | "
-              f"{r[5]:.3f} | {r[6]:.1f}% | {r[7]:.0f} | {r[8]:.0f} | {r[9]:.1f} | {r[10]} |")
+        print(f"| {r[0]} x {r[0]} | {r[1]:.2f} | {r[2]:.2f} | {r[3]:.1f} | {r[4]:.2f} | "
+              f"{r[5]:.2f} | {r[6]:.2f} | {r[7]:.1f}% | {r[8]:.0f} | {r[9]:.1f} | {r[10]} |")
     return 0
 
 

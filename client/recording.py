@@ -287,7 +287,7 @@ class EpisodeRecording:
         self._log("image", rr.Pinhole(image_from_camera=np.asarray(K, np.float64),
                                       resolution=[int(width), int(height)],
                                       camera_xyz=rr.ViewCoordinates.RDF,
-                                      image_plane_distance=0.03), static=static)
+                                      image_plane_distance=0.02), static=static)
         self._log("mask", rr.AnnotationContext([(0, "background", (0, 0, 0, 0)),
                                                 (1, "target", (255, 210, 0, 110))]),
                   static=True)
@@ -367,28 +367,37 @@ class EpisodeRecording:
         target = Polygon(polygon_xy) if polygon_xy is not None else None
         covered = Polygon()
         prev: np.ndarray | None = None
-        area = share = 0.0
-        for tick, p, ok in zip(ticks, np.asarray(hits_xy, float), np.asarray(valid, bool),
-                               strict=True):
-            self.rec.set_time(TIMELINE, sequence=int(tick))
+        ticks = [int(t) for t in ticks]
+        area = np.zeros(len(ticks))
+        share = np.full(len(ticks), np.nan)
+        for i, (tick, p, ok) in enumerate(zip(ticks, np.asarray(hits_xy, float),
+                                              np.asarray(valid, bool), strict=True)):
             if ok and np.all(np.isfinite(p)):
                 piece = (Point(p).buffer(radius_m, quad_segs=32) if prev is None
                          else shapely.LineString([prev, p]).buffer(radius_m, quad_segs=32))
                 covered = shapely.union(covered, piece)
                 prev = p
+                self.rec.set_time(TIMELINE, sequence=tick)
                 outline = covered.simplify(COVERED_TOLERANCE_M)
                 self._log("covered", rr.LineStrips3D(self._rings(outline, reference_points),
                                                      colors=[COLOURS["covered"]],
-                                                     radii=[0.0005]))
+                                                     radii=[0.0007]))
             else:
                 prev = None
-            area = float(covered.area)
-            share = (float(target.intersection(covered).area / target.area)
-                     if target is not None and target.area > 0 else float("nan"))
-            self._log("covered_cm2", rr.Scalars(area * SERIES["covered_cm2"]))
-            if target is not None:
-                self._log("coverage_pct", rr.Scalars(share * SERIES["coverage_pct"]))
-        return {"covered_cm2": area * 1e4, "coverage_pct": share * 100}
+            area[i] = covered.area
+            if target is not None and target.area > 0:
+                share[i] = target.intersection(covered).area / target.area
+        # the series in one message each
+        index = [rr.TimeColumn(TIMELINE, sequence=ticks)]
+        self.rec.send_columns(self.path("covered_cm2"), indexes=index,
+                              columns=rr.Scalars.columns(scalars=area * SERIES["covered_cm2"]))
+        if target is not None:
+            self.rec.send_columns(self.path("coverage_pct"), indexes=index,
+                                  columns=rr.Scalars.columns(
+                                      scalars=share * SERIES["coverage_pct"]))
+        last = len(ticks) - 1
+        return {"covered_cm2": float(area[last]) * 1e4 if ticks else 0.0,
+                "coverage_pct": float(share[last]) * 100 if ticks else float("nan")}
 
     def _rings(self, geometry, reference_points) -> list[np.ndarray]:
         polys = getattr(geometry, "geoms", [geometry])
@@ -401,24 +410,55 @@ class EpisodeRecording:
         return rings
 
 
-def episode_blueprint(roots: Sequence[str]):
-    """The viewer's layout: a tab per episode with the 3-D scene, the camera image and the
-    series (errors; standoff and tilt; coverage)."""
+def eye_for(T_world_cam: np.ndarray, target_m: np.ndarray, turn_deg: float = 55.0,
+            back: float = 1.4):
+    """A 3-D view's eye (position, look target): the scene's camera turned `turn_deg` about the
+    vertical through `target_m` and `back` times as far, so the camera's frustum, the probe and
+    the paths are seen from the side rather than through the camera's image."""
+    cam = np.asarray(T_world_cam, float)[:3, 3]
+    target = np.asarray(target_m, float)
+    a = math.radians(turn_deg)
+    R = np.array([[math.cos(a), -math.sin(a), 0.0], [math.sin(a), math.cos(a), 0.0],
+                  [0.0, 0.0, 1.0]])
+    return target + back * (R @ (cam - target)), target
+
+
+def episode_blueprint(roots: Sequence[str], eyes: Mapping[str, tuple] | None = None,
+                      errors: bool = True):
+    """The viewer's layout: a tab per episode with the 3-D scene (its eye from `eyes`, see
+    `eye_for`), the camera's RGB with the target mask and its depth, and the series (standoff
+    and tilt; distance and angle error when `errors`, i.e. a policy predicted; coverage). The
+    depth image stays out of the 3-D view, where Rerun would draw it as a point cloud over the
+    tissue."""
     import rerun.blueprint as rrb
 
     tabs = []
     for root in roots:
         s = f"{root}/{ENTITIES['series']}"
+        depth = f"{root}/{ENTITIES['depth']}"
+        eye = (eyes or {}).get(root)
+        controls = (rrb.EyeControls3D(position=eye[0], look_target=eye[1], eye_up=[0, 0, 1])
+                    if eye is not None else None)
+        plots = [rrb.TimeSeriesView(origin=s, name="standoff cm, tilt deg",
+                                    contents=[f"{s}/standoff_cm", f"{s}/tilt_deg"])]
+        if errors:
+            plots.append(rrb.TimeSeriesView(
+                origin=s, name="distance error cm, angle error deg",
+                contents=[f"{s}/distance_error_cm", f"{s}/angle_error_deg"]))
+        plots.append(rrb.TimeSeriesView(origin=s, name="covered cm², coverage %",
+                                        contents=[f"{s}/covered_cm2", f"{s}/coverage_pct"]))
         tabs.append(rrb.Horizontal(
-            rrb.Spatial3DView(origin=f"{root}/world", name="scene"),
+            rrb.Spatial3DView(origin=f"{root}/world", name="scene",
+                              contents=["$origin/**", f"- {depth}"], eye_controls=controls),
             rrb.Vertical(
-                rrb.Spatial2DView(origin=f"{root}/{ENTITIES['image']}", name="camera"),
-                rrb.TimeSeriesView(origin=s, name="standoff cm, tilt deg",
-                                   contents=[f"{s}/standoff_cm", f"{s}/tilt_deg"]),
-                rrb.TimeSeriesView(origin=s, name="distance error cm, angle error deg",
-                                   contents=[f"{s}/distance_error_cm", f"{s}/angle_error_deg"]),
-                rrb.TimeSeriesView(origin=s, name="covered cm², coverage %",
-                                   contents=[f"{s}/covered_cm2", f"{s}/coverage_pct"]),
+                rrb.Horizontal(
+                    rrb.Spatial2DView(origin=f"{root}/{ENTITIES['image']}", name="camera",
+                                      contents=["$origin/**", f"- {depth}"]),
+                    rrb.Spatial2DView(origin=f"{root}/{ENTITIES['image']}", name="depth",
+                                      contents=[depth]),
+                ),
+                *plots,
+                row_shares=[2] + [1] * len(plots),
             ),
             column_shares=[3, 2],
             name=root,

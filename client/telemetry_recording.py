@@ -24,6 +24,7 @@ from client.recording import (
     TissueMesh,
     close_recording,
     episode_blueprint,
+    eye_for,
     open_recording,
 )
 from contract.pose import angle_error, distance_error, quat_rotate
@@ -53,13 +54,17 @@ class TelemetryRecording:
         self.episodes: dict[Key, EpisodeRecording] = {}
         self._camera: dict[Key, np.ndarray] = {}
         self._meshes: dict[str, TissueMesh | None] = {}
+        self._eyes: dict[str, tuple] = {}
         self.ticks = 0
 
     def on_step(self, key: Key, tensors: Mapping[str, np.ndarray]) -> None:
         ep = self.episodes.get(key)
         if ep is None:
             ep = self.episodes[key] = EpisodeRecording(self.rec, episode_root(key))
-            self.rec.send_blueprint(episode_blueprint([episode_root(k) for k in self.episodes]))
+            self._eyes[episode_root(key)] = eye_for(tensors["T_world_cam"],
+                                                    np.asarray(tensors["tip_pose_world"])[:3])
+            self.rec.send_blueprint(episode_blueprint([episode_root(k) for k in self.episodes],
+                                                      self._eyes))
         tick = int(tensors["tick"][0])
         T = np.asarray(tensors["T_world_cam"], np.float64)
         if key not in self._camera or not np.array_equal(self._camera[key], T):

@@ -1,4 +1,5 @@
-"""`gammapilot scene ...`: look at the simulated world from the shell.
+"""`gammapilot scene ...` and `gammapilot view`: look at the simulated world and the demonstrations
+from the shell (`view`: as a Rerun recording).
 
 Only the standard library is imported at module level (see gammapilot.py); the handlers import
 pybullet and friends when they run.

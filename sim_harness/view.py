@@ -13,6 +13,7 @@ prediction appears in rollouts (`gammapilot metrics --rrd`).
 from __future__ import annotations
 
 import json
+import logging
 import math
 from collections.abc import Sequence
 from pathlib import Path
@@ -27,11 +28,14 @@ from client.recording import (
     TissueMesh,
     close_recording,
     episode_blueprint,
+    eye_for,
     open_recording,
 )
 from contract.atomic import atomic_path
 from contract.pose import pose_to_matrix
 from sim_harness.dataset import demo_names
+
+log = logging.getLogger("gammapilot.view")
 
 
 def view_demos(
@@ -59,13 +63,21 @@ def view_demos(
         gen = _generator_config(f)
         rec = open_recording(tmp, recording_id=f"{h5_path.stem}-{'-'.join(chosen)}")
         try:
-            rec.send_blueprint(episode_blueprint(chosen))
+            eyes = {name: _eye(f["data"][name]) for name in chosen}
+            rec.send_blueprint(episode_blueprint(chosen, eyes, errors=False))
             scenes: dict[str, Any] = {}
             for name in chosen:
                 rows.append(record_demo(rec, f["data"][name], name, gen, scenes, cache_dir, rule))
         finally:
             close_recording(rec)
     return rows
+
+
+def _eye(g: h5py.Group):
+    """The 3-D view's eye: behind the demonstration's camera, looking at the target's middle."""
+    target = (np.mean(g["target_polygon_world"][()], axis=0) if "target_polygon_world" in g
+              else np.asarray(g["obs/pose_world"][0, :3]))
+    return eye_for(g["camera/T_world_cam"][()], target)
 
 
 def _generator_config(f: h5py.File) -> dict[str, Any]:
@@ -97,8 +109,9 @@ def record_demo(rec, g: h5py.Group, root: str, gen: dict[str, Any], scenes: dict
         reference_points=pose_world[:, :3],
     )
     if scene is None:
-        ep.note(f"scene {scene_name!r} is not a built-in or a mesh of this dataset's "
-                "generator config: no tissue, standoff, tilt or covered area", static=True)
+        ep.note(f"scene {scene_name!r}: no tissue (not a built-in or a mesh of this dataset's "
+                "generator config, or the sim extra is missing), so no standoff, tilt or "
+                "covered area", static=True)
     obs = g["obs"]
     rgb, depth, mask = obs["rgb"], obs["depth"], obs["mask"]
     ep.camera(g["camera/K"][()], g["camera/T_world_cam"][()], rgb.shape[2], rgb.shape[1])
@@ -125,17 +138,24 @@ _SERIES_OF = {"standoff_m": "standoff_cm", "tilt_rad": "tilt_deg"}
 
 def _scene(name: str, gen: dict[str, Any], cache_dir: str | Path):
     """The Scene a demonstration names, rebuilt (or read from the cache); None when the name
-    is neither a built-in nor one of the generator config's scenes."""
+    is neither a built-in nor one of the generator config's scenes, or when the sim extra
+    (trimesh and friends) is not installed."""
     from sim_harness.scenes import N_BUILTIN, load_scene, scene_from_json, scene_name
 
+    spec = None
     for value in gen.get("scenes", ()):
-        spec = scene_from_json(value)
-        if scene_name(spec) == name:
-            return load_scene(spec, cache_dir)
+        if scene_name(scene_from_json(value)) == name:
+            spec = scene_from_json(value)
     prefix, _, index = name.partition("_")
-    if prefix == "tissue" and index.isdigit() and int(index) < N_BUILTIN:
-        return load_scene(int(index), cache_dir)
-    return None
+    if spec is None and prefix == "tissue" and index.isdigit() and int(index) < N_BUILTIN:
+        spec = int(index)
+    if spec is None:
+        return None
+    try:
+        return load_scene(spec, cache_dir)
+    except ImportError as e:
+        log.warning("scene %s drawn without its tissue: %s (the sim extra)", name, e)
+        return None
 
 
 def _axis_hits(scene, pose_world: np.ndarray) -> dict[str, np.ndarray]:
