@@ -54,7 +54,7 @@ class TelemetryRecording:
         self.episodes: dict[Key, EpisodeRecording] = {}
         self._camera: dict[Key, np.ndarray] = {}
         self._meshes: dict[str, TissueMesh | None] = {}
-        self._eyes: dict[str, tuple] = {}
+        self._eyes: dict[str, tuple] = {}  # root -> the 3-D view's eye, one tab each
         self.ticks = 0
 
     def on_step(self, key: Key, tensors: Mapping[str, np.ndarray]) -> None:
@@ -63,8 +63,7 @@ class TelemetryRecording:
             ep = self.episodes[key] = EpisodeRecording(self.rec, episode_root(key))
             self._eyes[episode_root(key)] = eye_for(tensors["T_world_cam"],
                                                     np.asarray(tensors["tip_pose_world"])[:3])
-            self.rec.send_blueprint(episode_blueprint([episode_root(k) for k in self.episodes],
-                                                      self._eyes))
+            self.rec.send_blueprint(episode_blueprint(list(self._eyes), self._eyes))
         tick = int(tensors["tick"][0])
         T = np.asarray(tensors["T_world_cam"], np.float64)
         if key not in self._camera or not np.array_equal(self._camera[key], T):
@@ -88,8 +87,8 @@ class TelemetryRecording:
         """The episode's static scene and its covered area (steps in tick order; valid: the
         ticks that count as scanned)."""
         key = (summary["run"], summary["policy"], int(summary["episode"]))
-        ep = self.episodes.get(key) or EpisodeRecording(self.rec, episode_root(key))
-        self.episodes[key] = ep
+        # done with it afterwards: the collector records no steps of a scored episode
+        ep = self.episodes.pop(key, None) or EpisodeRecording(self.rec, episode_root(key))
         hits = _axis_points(steps)
         ep.scene(
             self._mesh(str(summary["scene"])),
