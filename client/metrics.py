@@ -38,6 +38,13 @@ class CoverageRule:
     standoff_tol_m: float = 0.01
     max_tilt_rad: float = math.radians(15.0)
 
+    def counts(self, standoff_m: np.ndarray, tilt_rad: np.ndarray,
+               standoff_target_m: float) -> np.ndarray:
+        """Which ticks count as scanned [T] (bool; a NaN standoff or tilt never does)."""
+        standoff, tilt = np.asarray(standoff_m, float), np.asarray(tilt_rad, float)
+        return (np.abs(standoff - standoff_target_m) <= self.standoff_tol_m) & (
+            tilt <= self.max_tilt_rad)
+
 
 def covered_area(hits_xy: np.ndarray, valid: np.ndarray, radius_m: float):
     """The area swept by a disc of radius_m along the hit points, over runs of valid ticks."""
@@ -115,7 +122,7 @@ def episode_metrics(
     standoff = np.array([float(s["standoff_m"][0]) for s in steps])
     tilt = np.array([float(s["tilt_rad"][0]) for s in steps])
     flags = np.stack([s["flags"] for s in steps]).astype(bool)
-    ok = (np.abs(standoff - target) <= rule.standoff_tol_m) & (tilt <= rule.max_tilt_rad)
+    ok = rule.counts(standoff, tilt, target)
     cov = coverage(polygon, covered_area(hits, ok, radius))
     pred = np.stack([s["pred_delta"] for s in steps]).astype(np.float64)
     exp = np.stack([s["expert_delta"] for s in steps])

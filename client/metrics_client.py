@@ -224,7 +224,7 @@ def _valid_mask(steps, summary, rule: CoverageRule):
     standoff = np.array([float(s["standoff_m"][0]) for s in steps])
     tilt = np.array([float(s["tilt_rad"][0]) for s in steps])
     target = float(summary["standoff_target_m"])
-    return (np.abs(standoff - target) <= rule.standoff_tol_m) & (tilt <= rule.max_tilt_rad)
+    return rule.counts(standoff, tilt, target)
 
 
 def run_metrics(

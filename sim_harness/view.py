@@ -125,8 +125,7 @@ def record_demo(rec, g: h5py.Group, root: str, gen: dict[str, Any], scenes: dict
                 series={_SERIES_OF[k]: v for k, v in series.items()})
     row: dict[str, Any] = {"demo": root, "scene": scene_name, "ticks": len(pose_world)}
     if axis is not None:
-        ok = (np.abs(axis["standoff_m"] - standoff_target) <= rule.standoff_tol_m) & (
-            axis["tilt_rad"] <= rule.max_tilt_rad)
+        ok = rule.counts(axis["standoff_m"], axis["tilt_rad"], standoff_target)
         radius = rule.footprint_radius_m or spacing / 2
         row.update(ep.coverage(range(len(pose_world)), axis["hit_xy"], ok, radius, polygon_xy))
     return row
