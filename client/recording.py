@@ -57,6 +57,7 @@ SERIES = {
     "angle_error_deg": math.degrees(1.0),
     "covered_cm2": 1e4,
     "coverage_pct": 100.0,
+    "gamma_counts": 1.0,  # the probe's counts in the tick (telemetry version 2)
 }
 COLOURS = {
     "target": (255, 210, 0),

@@ -33,9 +33,8 @@ log = logging.getLogger("gammapilot.metrics")
 Key = tuple[str, str, int]  # (run, policy, episode)
 
 # Step tensors logged as series as they are: telemetry name -> series name (client/recording.py
-# SERIES converts the unit). Gamma counts (the gamma issue) join here once the telemetry
-# carries them, e.g. "gamma_counts": "gamma_counts".
-STEP_SERIES = {"standoff_m": "standoff_cm", "tilt_rad": "tilt_deg"}
+# SERIES converts the unit); the probe's counts per tick where the telemetry carries them.
+STEP_SERIES = {"standoff_m": "standoff_cm", "tilt_rad": "tilt_deg", "counts": "gamma_counts"}
 
 
 def episode_root(key: Key) -> str:

@@ -225,6 +225,9 @@ def test_a_rollout_recording_holds_every_tick_with_the_errors(rollout):
     np.testing.assert_allclose(tip[3][0], sent[3]["tip_pose_world"][:3], atol=1e-6)
     standoff = rec.scalars(f"{ROOT}/series/standoff_cm")
     np.testing.assert_allclose(standoff, [100 * s["standoff_m"][0] for s in sent], atol=1e-4)
+    # the probe's counts, tick by tick as published (telemetry version 2)
+    counts = rec.scalars(f"{ROOT}/series/gamma_counts")
+    np.testing.assert_array_equal(counts, [float(s["counts"][0]) for s in sent])
     # the expert predicts its own motion: no distance error; the mean is the report's
     dist = rec.scalars(f"{ROOT}/series/distance_error_cm")
     assert len(dist) == ticks and np.mean(dist) == pytest.approx(
