@@ -16,6 +16,74 @@ import sys
 
 ROOMS = ("contract", "sim_harness", "training", "export", "service", "client", "dagger")
 
+# The optional groups of pyproject.toml (`pip install "gammapilot[GROUP]"`), each as the import
+# names of its distributions (tests/test_install.py keeps this in step with pyproject.toml),
+# and the groups each command needs. A command of no group needs only numpy and safetensors.
+EXTRA_MODULES = {
+    "service": ("onnxruntime", "zenoh", "prometheus_client"),
+    "client": ("zenoh", "matplotlib", "shapely", "imageio", "imageio_ffmpeg", "tqdm"),
+    "sim": ("pybullet", "pinocchio", "pink", "daqp", "qpsolvers", "trimesh", "rtree",
+            "fast_simplification", "scipy", "shapely", "cv2", "h5py", "PIL", "matplotlib",
+            "tqdm", "zenoh"),
+    "train": ("torch", "h5py", "matplotlib", "tqdm"),
+    "export": ("torch", "onnx", "onnxscript", "onnxruntime", "h5py", "tqdm"),
+}
+COMMAND_EXTRAS = {
+    "serve": ("service",), "health": ("service",), "router": ("service",),
+    "metrics": ("client",),
+    "scene": ("sim",), "generate": ("sim",), "rollout": ("sim",),
+    "train": ("train",), "evaluate": ("train",),
+    "export": ("export",),
+    "dagger": ("sim", "train"),
+}
+
+
+def _importable(module: str) -> bool:
+    try:
+        return importlib.util.find_spec(module) is not None
+    except (ImportError, ValueError):
+        return False
+
+
+def missing_modules(command: str) -> list[str]:
+    """The modules `command` needs that cannot be imported here (none: it can run)."""
+    needed = dict.fromkeys(m for g in COMMAND_EXTRAS.get(command, ()) for m in EXTRA_MODULES[g])
+    return [m for m in needed if not _importable(m)]
+
+
+def install_hint(command: str) -> str:
+    groups = ",".join(COMMAND_EXTRAS.get(command, ()))
+    return f"pip install 'gammapilot[{groups}]'"
+
+
+class _Commands:
+    """What a room's register() sees as `sub`: commands whose groups are installed go to the
+    real subparsers; the others are built on a parser that is thrown away, and remembered."""
+
+    def __init__(self, sub: argparse._SubParsersAction) -> None:
+        self._sub = sub
+        self.missing: dict[str, list[str]] = {}
+
+    def add_parser(self, name: str, **kwargs):
+        absent = missing_modules(name)
+        if absent:
+            self.missing[name] = absent
+            return _Parser(prog=f"gammapilot {name}", add_help=False)
+        return self._sub.add_parser(name, **kwargs)
+
+
+def _epilog(missing: dict[str, list[str]]) -> str:
+    """Which optional groups are installed, and what each missing command needs."""
+    groups = [g for g, mods in EXTRA_MODULES.items() if all(_importable(m) for m in mods)]
+    lines = [f"installed groups: {', '.join(groups) or 'none (spec and wire only)'}"]
+    by_hint: dict[str, list[str]] = {}
+    for name in missing:
+        by_hint.setdefault(install_hint(name), []).append(name)
+    if by_hint:
+        lines.append("not installed here (each needs an optional group of dependencies):")
+        lines += [f"  {', '.join(names):<24} {hint}" for hint, names in by_hint.items()]
+    return "\n".join(lines)
+
 
 def _version() -> str:
     try:
@@ -36,21 +104,38 @@ def build_parser() -> argparse.ArgumentParser:
         prog="gammapilot",
         description="Automated drop-in gamma probe scanning: simulate, learn, export, serve, "
         "roll out.",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     parser.add_argument("--version", action="version", version=f"gammapilot {_version()}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    commands = _Commands(sub)
     for room in ROOMS:
         try:
             if importlib.util.find_spec(f"{room}.cli") is None:
                 continue
         except ModuleNotFoundError:  # the room itself is not installed here
             continue
-        importlib.import_module(f"{room}.cli").register(sub)
+        importlib.import_module(f"{room}.cli").register(commands)
+    parser.epilog = _epilog(commands.missing)
+    parser.missing_commands = commands.missing
     return parser
+
+
+def _command_of(argv: list[str]) -> str | None:
+    """The subcommand argv names (top-level options are flags without values)."""
+    return next((a for a in argv if not a.startswith("-")), None)
 
 
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
+    argv = sys.argv[1:] if argv is None else list(argv)
+    command = _command_of(argv)
+    if command in parser.missing_commands:
+        absent = ", ".join(parser.missing_commands[command])
+        print(f"gammapilot {command}: not installed here: it needs the "
+              f"'{','.join(COMMAND_EXTRAS[command])}' extra (missing: {absent}); "
+              f"{install_hint(command)}", file=sys.stderr)
+        return 1
     args = parser.parse_args(argv)
     if not getattr(args, "func", None):
         parser.print_help()
@@ -67,7 +152,12 @@ def main(argv: list[str] | None = None) -> int:
         if os.environ.get("GAMMAPILOT_DEBUG"):
             raise
         text = " ".join(str(e).splitlines()) or type(e).__name__
-        if not isinstance(e, ValueError | OSError | RuntimeError):
+        if isinstance(e, ModuleNotFoundError) and e.name:
+            top = e.name.split(".")[0]
+            groups = [g for g, mods in EXTRA_MODULES.items() if top in mods]
+            hint = f"; pip install 'gammapilot[{groups[0]}]'" if groups else ""
+            text = f"needs the module {top!r}, which is not installed here{hint}"
+        elif not isinstance(e, ValueError | OSError | RuntimeError):
             text = (f"internal error: {type(e).__name__}: {text} (GAMMAPILOT_DEBUG=1 shows "
                     "the traceback)")
         print(f"gammapilot {args.command}: error: {text}", file=sys.stderr)

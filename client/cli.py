@@ -15,7 +15,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         "standoff, tilt, path length, contacts, holds and success; write report.json, "
         "report.md, a PNG and an MP4 per episode.",
     )
-    from client.zenoh_config import add_endpoint_arguments
+    from contract.zenoh_config import add_endpoint_arguments
 
     add_endpoint_arguments(m, "so rollout harnesses can reach this process", "telemetry namespace")
     m.add_argument("--run", default=None, help="only this run (default: all)")
@@ -54,7 +54,7 @@ def _metrics(args: argparse.Namespace) -> int:
     from client.metrics import CoverageRule
     from client.metrics_client import MetricsConfig, run_metrics
     from client.report import markdown_table
-    from client.zenoh_config import split_endpoints
+    from contract.zenoh_config import client_defaults, client_settings
 
     for flag, value, least in (("--expect", args.expect, 0), ("--idle-s", args.idle_s, 0),
                                ("--grace-s", args.grace_s, 0)):
@@ -65,9 +65,12 @@ def _metrics(args: argparse.Namespace) -> int:
     radius = None if args.footprint_radius_cm is None else args.footprint_radius_cm / 100
     if radius is not None and radius <= 0:
         raise ValueError(f"--footprint-radius-cm: must be > 0, got {args.footprint_radius_cm}")
+    settings = client_settings(args)
+    defaults = client_defaults(settings)
     cfg = MetricsConfig(
-        connect=split_endpoints(args.connect),
-        listen=split_endpoints(args.listen),
+        connect=defaults["connect"],
+        listen=defaults["listen"],
+        zenoh_settings=settings,
         namespace=args.namespace,
         run=args.run,
         expect=args.expect,

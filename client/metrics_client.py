@@ -39,6 +39,9 @@ class MetricsConfig:
 
     connect: Sequence[str] = ("tcp/127.0.0.1:7447",)
     listen: Sequence[str] = ()
+    # the session's settings (contract.zenoh_config: --zenoh-config, TLS); their endpoints,
+    # where given, replace connect and listen
+    zenoh_settings: Any = None
     namespace: str = keys.DEFAULT_NAMESPACE
     run: str | None = None  # only this run (default: every run)
     expect: int = 0
@@ -217,7 +220,7 @@ def run_metrics(
     import zenoh
     from tqdm import tqdm
 
-    from client.zenoh_config import zenoh_config
+    from contract.zenoh_config import ZenohSettings
 
     stop = threading.Event() if stop is None else stop
     inbox: queue.Queue[tuple[str, bytes]] = queue.Queue(maxsize=100_000)
@@ -225,7 +228,9 @@ def run_metrics(
     step_key = keys.rollout_step_key(cfg.namespace, run)
     summary_key = keys.rollout_summary_key(cfg.namespace, run)
     collector = Collector(cfg)
-    conf = zenoh_config(cfg.connect, cfg.listen)  # a bad endpoint fails before any folder
+    settings = cfg.zenoh_settings or ZenohSettings()
+    # a bad endpoint, file or TLS flag fails before any folder is made
+    conf = settings.build(zenoh.Config, "peer", cfg.listen, cfg.connect)
     Path(cfg.out_dir).mkdir(parents=True, exist_ok=True)
 
     def scored(n: int) -> None:

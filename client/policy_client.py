@@ -31,7 +31,6 @@ from typing import Any
 import numpy as np
 import zenoh
 
-from client.zenoh_config import DEFAULT_CONNECT, zenoh_config
 from contract import keys
 from contract.errors import ContractError, ErrorCode
 from contract.spec import PolicySpec
@@ -44,6 +43,7 @@ from contract.wire import (
     encode_request,
     new_request_id,
 )
+from contract.zenoh_config import DEFAULT_CONNECT, ZenohSettings
 
 _RETRY_PAUSE_S = 0.02  # between attempts while no replica is reachable
 _SKIP_S = 1.0  # a replica that did not answer is left out this long (its token may linger)
@@ -121,6 +121,8 @@ class PolicyClient:
     [s]. `spec`: checks observations locally before sending (default: shape-agnostic checks;
     the service checks against its model's spec either way). `spread`: send requests to the
     replicas' own keys in turn (False: always the shared key, Zenoh's nearest replica).
+    `zenoh_settings`: the session's settings (contract.zenoh_config: --zenoh-config, TLS; their
+    endpoints, where given, replace `connect`).
     """
 
     def __init__(
@@ -132,10 +134,16 @@ class PolicyClient:
         spec: PolicySpec | None = None,
         max_response_bytes: int = DEFAULT_MAX_BYTES,
         spread: bool = True,
+        zenoh_settings: ZenohSettings | None = None,
     ) -> None:
         if timeout_s <= 0:
             raise ValueError(f"timeout_s must be > 0, got {timeout_s!r}")
-        self.connect = (connect,) if isinstance(connect, str) else tuple(connect)
+        connect = (connect,) if isinstance(connect, str) else tuple(connect)
+        settings = zenoh_settings or ZenohSettings()
+        if multicast_scouting:
+            settings = settings.replace(multicast_scouting=True)
+        conf = settings.build(zenoh.Config, "peer", (), connect)  # ValueError: one line
+        self.connect = tuple(settings.endpoints((), connect)[1])
         self.namespace = keys.check_chunk(namespace, "namespace")
         self.timeout_s = float(timeout_s)
         self.spec = spec
@@ -150,9 +158,7 @@ class PolicyClient:
         self._turn = 0
         self._alive_sub = None
         try:
-            self._session = zenoh.open(
-                zenoh_config(self.connect, multicast_scouting=multicast_scouting)
-            )
+            self._session = zenoh.open(conf)
         except zenoh.ZError as e:
             raise PolicyClientError(
                 f"cannot open a Zenoh session to {list(self.connect)}: {e}"

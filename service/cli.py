@@ -9,6 +9,8 @@ DEFAULT_LISTEN = "tcp/127.0.0.1:7447"  # service.config.DEFAULT_LISTEN (not impo
 
 
 def register(sub: argparse._SubParsersAction) -> None:
+    from contract.zenoh_config import add_security_arguments
+
     p = sub.add_parser(
         "serve", help="serve an ONNX policy over Zenoh",
         description="Serve an ONNX policy on gammapilot/<ns>/policy/infer (and /info, /alive).",
@@ -19,7 +21,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                    "'none' listens on nothing)")
     p.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
                    help="Zenoh endpoint to connect to (a router or another peer), repeatable")
-    p.add_argument("--mode", choices=["peer", "client"], default="peer",
+    p.add_argument("--mode", choices=["peer", "client"], default=None,
                    help="Zenoh mode (default peer; client needs --connect to a router)")
     p.add_argument("--multicast-scouting", action="store_true",
                    help="discover peers by UDP multicast (off by default)")
@@ -46,6 +48,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--drain-timeout", type=float, default=10.0,
                    help="on SIGTERM, how long to finish queries in flight [s] (default 10)")
     p.add_argument("--log-level", default="info", choices=["debug", "info", "warning", "error"])
+    add_security_arguments(p)
     p.set_defaults(func=_serve)
 
     h = sub.add_parser("health", help="exit 0 only when a service answers its info query")
@@ -56,6 +59,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     h.add_argument("--wait", type=float, default=0.0,
                    help="keep trying for this many seconds before giving up (default 0)")
     h.add_argument("--quiet", action="store_true", help="print nothing on success")
+    add_security_arguments(h)
     h.set_defaults(func=_health)
 
     r = sub.add_parser(
@@ -71,12 +75,13 @@ def register(sub: argparse._SubParsersAction) -> None:
     r.add_argument("--multicast-scouting", action="store_true",
                    help="discover peers by UDP multicast (off by default)")
     r.add_argument("--log-level", default="info", choices=["debug", "info", "warning", "error"])
+    add_security_arguments(r)
     r.set_defaults(func=_router)
 
 
 # ServiceConfig fields whose `gammapilot serve` flag is not --<field with dashes>
 _FLAG_OF_FIELD = {"ort_intra_threads": "--ort-threads", "max_request_bytes": "--max-request-mb",
-                  "drain_timeout_s": "--drain-timeout"}
+                  "drain_timeout_s": "--drain-timeout", "zenoh_config": "--zenoh-config"}
 
 
 def config_from_args(args: argparse.Namespace):
@@ -95,11 +100,17 @@ def config_from_args(args: argparse.Namespace):
 def _config(args: argparse.Namespace):
     from service.config import ServiceConfig, default_instance_name
 
-    listen = args.listen if args.listen is not None else [DEFAULT_LISTEN]
-    listen = [e for e in listen if e.lower() != "none"]
+    file = getattr(args, "zenoh_config", None)
+    listen = args.listen
+    if listen is None:  # the file's endpoints, else the default
+        listen = None if file else (DEFAULT_LISTEN,)
+    else:
+        listen = tuple(e for e in listen if e.lower() != "none")
     return ServiceConfig(
-        model=args.model, listen=tuple(listen), connect=tuple(args.connect), mode=args.mode,
-        multicast_scouting=args.multicast_scouting, namespace=args.namespace,
+        model=args.model, listen=listen, connect=tuple(args.connect) or (None if file else ()),
+        mode=args.mode or (None if file else "peer"),
+        zenoh_config=file, tls_ca=args.tls_ca, tls_cert=args.tls_cert, tls_key=args.tls_key,
+        mtls=args.mtls, multicast_scouting=args.multicast_scouting, namespace=args.namespace,
         instance=args.instance or default_instance_name(), ort_intra_threads=args.ort_threads,
         workers=args.workers, max_batch=args.max_batch,
         max_queue_delay_ms=args.max_queue_delay_ms, queue_bound=args.queue_bound,
@@ -152,9 +163,11 @@ def _health(args: argparse.Namespace) -> int:
     if args.wait < 0:
         raise ValueError(f"--wait: must be >= 0, got {args.wait}")
 
+    from contract.zenoh_config import settings_from_args
+
+    settings = settings_from_args(args, connect=tuple(args.connect) if args.connect else None)
     try:
-        card = fetch_card(args.connect or [DEFAULT_LISTEN], args.namespace, args.timeout,
-                          args.wait)
+        card = fetch_card(settings, args.namespace, args.timeout, args.wait)
     except HealthCheckError as e:
         print(f"gammapilot health: unhealthy: {e}", file=sys.stderr)
         return 1
@@ -169,6 +182,7 @@ def _router(args: argparse.Namespace) -> int:
     import signal
     import threading
 
+    from contract.zenoh_config import settings_from_args
     from service.logs import setup_logging
     from service.router import ZenohRouter, run_router
 
@@ -182,6 +196,10 @@ def _router(args: argparse.Namespace) -> int:
 
     signal.signal(signal.SIGTERM, on_signal)
     signal.signal(signal.SIGINT, on_signal)
-    router = ZenohRouter(args.listen or [DEFAULT_LISTEN], args.connect, args.multicast_scouting)
+    settings = settings_from_args(
+        args, listen=tuple(args.listen) if args.listen else None,
+        connect=tuple(args.connect) if args.connect else None,
+        multicast_scouting=True if args.multicast_scouting else None)
+    router = ZenohRouter(settings=settings)
     run_router(router, stop)
     return 0

@@ -10,6 +10,7 @@ import socket
 
 from contract.endpoints import check_endpoints
 from contract.keys import DEFAULT_NAMESPACE, check_chunk
+from contract.zenoh_config import ZenohSettings
 
 DEFAULT_LISTEN = "tcp/127.0.0.1:7447"
 DEFAULT_METRICS_PORT = 9464  # the port Prometheus' registry lists for OpenTelemetry exporters
@@ -34,10 +35,17 @@ class ServiceConfig:
     """
 
     model: str = "policy.onnx"
-    listen: tuple[str, ...] = (DEFAULT_LISTEN,)
-    connect: tuple[str, ...] = ()
-    mode: str = "peer"  # "peer" or "client" (client: connect to a router, listen on nothing)
+    # None (listen, connect, mode): --zenoh-config's, else the default (DEFAULT_LISTEN, none,
+    # peer); what is given here overrides the file
+    listen: tuple[str, ...] | None = (DEFAULT_LISTEN,)
+    connect: tuple[str, ...] | None = ()
+    mode: str | None = "peer"  # "peer" or "client" (client: connect to a router, listen on nothing)
     multicast_scouting: bool = False
+    zenoh_config: str | None = None  # a Zenoh JSON5 configuration file (TLS, access control...)
+    tls_ca: str | None = None  # the short form of the file's transport/link/tls
+    tls_cert: str | None = None
+    tls_key: str | None = None
+    mtls: bool = False
     namespace: str = DEFAULT_NAMESPACE
     instance: str = dataclasses.field(default_factory=default_instance_name)
     ort_intra_threads: int = 0  # 0: onnxruntime's choice (one per core)
@@ -54,13 +62,15 @@ class ServiceConfig:
     drain_timeout_s: float = 10.0  # on shutdown, how long to wait for queries in flight
 
     def __post_init__(self) -> None:
-        self.listen = check_endpoints(self.listen, "listen")
-        self.connect = check_endpoints(self.connect, "connect")
+        if self.listen is not None:
+            self.listen = check_endpoints(self.listen, "listen")
+        if self.connect is not None:
+            self.connect = check_endpoints(self.connect, "connect")
         check_chunk(self.namespace, "namespace")
         check_chunk(self.instance, "instance")
-        if self.mode not in ("peer", "client"):
+        if self.mode not in ("peer", "client", None):
             raise ValueError(f"mode: must be 'peer' or 'client', got {self.mode!r}")
-        if self.mode == "client" and not self.connect:
+        if self.mode == "client" and not self.connect and not self.zenoh_config:
             raise ValueError("mode 'client' needs at least one --connect endpoint (a router)")
         positive = ("workers", "max_batch", "queue_bound", "max_request_bytes")
         for name in positive:
@@ -77,5 +87,25 @@ class ServiceConfig:
             raise ValueError(
                 f"max_queue_delay_ms: must be in [0, 1000], got {self.max_queue_delay_ms!r}"
             )
+        defaults = self.zenoh_defaults()  # a bad file or TLS flag fails here, in one line
+        self.zenoh_settings().to_dict(**defaults)
         if self.drain_timeout_s < 0:
             raise ValueError(f"drain_timeout_s: must be >= 0, got {self.drain_timeout_s!r}")
+
+    def zenoh_settings(self) -> ZenohSettings:
+        """The replica's Zenoh session settings (contract.zenoh_config builds the config):
+        in client mode it listens on nothing unless told."""
+        listen = self.listen
+        if self.mode == "client" and listen in (None, (DEFAULT_LISTEN,)):
+            listen = ()
+        return ZenohSettings(
+            mode=self.mode, listen=listen, connect=self.connect or None,
+            multicast_scouting=True if self.multicast_scouting else None,
+            config_file=self.zenoh_config,
+            tls_ca=self.tls_ca, tls_cert=self.tls_cert, tls_key=self.tls_key, mtls=self.mtls,
+            retry_max_ms=1000,
+        )
+
+    def zenoh_defaults(self) -> dict:
+        """What the session gets where neither these settings nor the file say."""
+        return {"mode": "peer", "listen": (DEFAULT_LISTEN,), "connect": ()}

@@ -13,7 +13,9 @@ from typing import Any
 import zenoh
 
 from contract import keys
-from service.server import zenoh_config
+from contract.zenoh_config import ZenohSettings
+
+DEFAULT_CONNECT = ("tcp/127.0.0.1:7447",)
 
 
 class HealthCheckError(RuntimeError):
@@ -21,18 +23,23 @@ class HealthCheckError(RuntimeError):
 
 
 def fetch_card(
-    connect: list[str] | tuple[str, ...], namespace: str = keys.DEFAULT_NAMESPACE,
-    timeout_s: float = 3.0, wait_s: float = 0.0,
+    connect: list[str] | tuple[str, ...] | ZenohSettings,
+    namespace: str = keys.DEFAULT_NAMESPACE, timeout_s: float = 3.0, wait_s: float = 0.0,
 ) -> dict[str, Any]:
-    """The model card of one replica reachable through `connect`; raises HealthCheckError.
+    """The model card of one replica reachable through `connect` (endpoints, or the
+    ZenohSettings of the session: --zenoh-config, TLS); raises HealthCheckError.
 
     `timeout_s` bounds one query [s]; with `wait_s` > 0 the check is retried until a replica
     answers or `wait_s` seconds have passed (for scripts that just started a service).
     """
     key = keys.info_key(namespace)
     deadline = time.monotonic() + wait_s
+    settings = connect if isinstance(connect, ZenohSettings) else ZenohSettings(
+        connect=tuple(connect))
+    conf = settings.build(zenoh.Config, "peer", (), DEFAULT_CONNECT)  # ValueError: one line
+    connect = settings.endpoints((), DEFAULT_CONNECT)[1]
     try:
-        with zenoh.open(zenoh_config("peer", (), tuple(connect))) as session:
+        with zenoh.open(conf) as session:
             while True:
                 replies = list(session.get(key, timeout=timeout_s))
                 if replies or time.monotonic() >= deadline:

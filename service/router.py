@@ -13,7 +13,9 @@ from collections.abc import Sequence
 
 import zenoh
 
-from service.server import ServiceStartError, _first_line, zenoh_config
+from contract.zenoh_config import ZenohSettings
+from service.errors import ServiceStartError
+from service.errors import first_line as _first_line
 
 log = logging.getLogger("gammapilot.router")
 DEFAULT_ROUTER_LISTEN = ("tcp/127.0.0.1:7447",)
@@ -24,19 +26,26 @@ class ZenohRouter:
 
     def __init__(
         self,
-        listen: Sequence[str] = DEFAULT_ROUTER_LISTEN,
-        connect: Sequence[str] = (),
+        listen: Sequence[str] | None = DEFAULT_ROUTER_LISTEN,
+        connect: Sequence[str] | None = (),
         multicast_scouting: bool = False,
+        settings: ZenohSettings | None = None,
     ) -> None:
-        if not listen:
+        """`settings` (--zenoh-config, TLS, and endpoints where given) replace listen, connect
+        and multicast_scouting; the mode is always router."""
+        if settings is None:
+            settings = ZenohSettings(listen=None if listen is None else tuple(listen),
+                                     connect=None if connect is None else tuple(connect),
+                                     multicast_scouting=bool(multicast_scouting))
+        self.settings = settings.replace(mode="router", retry_max_ms=1000)
+        self.listen, self.connect = (tuple(e) for e in self.settings.endpoints(
+            DEFAULT_ROUTER_LISTEN, ()))
+        if not self.listen:
             raise ValueError("a router needs at least one --listen endpoint")
-        self.listen = tuple(listen)
-        self.connect = tuple(connect)
-        self.multicast_scouting = bool(multicast_scouting)
         self._session: zenoh.Session | None = None
 
     def start(self) -> ZenohRouter:
-        conf = zenoh_config("router", self.listen, self.connect, self.multicast_scouting)
+        conf = self.settings.build(zenoh.Config, "router", DEFAULT_ROUTER_LISTEN, ())
         try:
             self._session = zenoh.open(conf)
         except zenoh.ZError as e:

@@ -22,7 +22,6 @@ import numpy as np
 import zenoh
 
 from contract import keys
-from contract.endpoints import check_endpoints
 from contract.errors import ContractError, ErrorCode
 from contract.spec import PolicySpec
 from contract.wire import (
@@ -37,35 +36,12 @@ from contract.wire import (
 )
 from service.batcher import BusyError, MicroBatcher, StoppedError
 from service.config import ServiceConfig
+from service.errors import ServiceStartError
+from service.errors import first_line as _first_line
 from service.metrics import ServiceMetrics
 from service.model import PolicyModel
 
 log = logging.getLogger("gammapilot.service")
-
-
-class ServiceStartError(RuntimeError):
-    """The service could not start (endpoint in use, bad Zenoh configuration, metrics port)."""
-
-
-def zenoh_config(
-    mode: str,
-    listen: tuple[str, ...] | list[str] = (),
-    connect: tuple[str, ...] | list[str] = (),
-    multicast_scouting: bool = False,
-    retry_max_ms: int = 1000,
-) -> zenoh.Config:
-    """A Zenoh configuration with explicit endpoints; reconnection is retried every <= 1 s.
-    A malformed endpoint is a ValueError naming --listen or --connect."""
-    conf = zenoh.Config()
-    conf.insert_json5("mode", json.dumps(mode))
-    conf.insert_json5("listen/endpoints", json.dumps(check_endpoints(listen, "--listen")))
-    conf.insert_json5("connect/endpoints", json.dumps(check_endpoints(connect, "--connect")))
-    conf.insert_json5("scouting/multicast/enabled", json.dumps(bool(multicast_scouting)))
-    # The default back-off grows to 4 s; a restarted replica should be found again sooner.
-    conf.insert_json5("connect/retry", json.dumps(
-        {"period_init_ms": 100, "period_max_ms": int(retry_max_ms), "period_increase_factor": 2}
-    ))
-    return conf
 
 
 def _package_version() -> str:
@@ -129,16 +105,16 @@ class PolicyService:
             max_queue_delay_s=cfg.max_queue_delay_ms / 1000.0, queue_bound=cfg.queue_bound,
             workers=cfg.workers, on_batch=self._on_batch, on_depth=self.metrics.queue_depth.set,
         )
-        conf = zenoh_config(cfg.mode, cfg.listen if cfg.mode == "peer" else (), cfg.connect,
-                            cfg.multicast_scouting)
+        settings, defaults = cfg.zenoh_settings(), cfg.zenoh_defaults()
+        listen, connect = settings.endpoints(defaults["listen"], defaults["connect"])
         try:
-            self._session = zenoh.open(conf)
-        except zenoh.ZError as e:
+            self._session = zenoh.open(settings.build(zenoh.Config, **defaults))
+        except (zenoh.ZError, ValueError) as e:
             self._batcher.close(0)
             self.metrics.close()
             raise ServiceStartError(
-                f"cannot open Zenoh session (listen {list(cfg.listen)}, connect "
-                f"{list(cfg.connect)}): {_first_line(e)}"
+                f"cannot open Zenoh session (listen {listen}, connect {connect}): "
+                f"{_first_line(e)}"
             ) from None
         self._started_wall = time.time()
         self._started = time.monotonic()
@@ -156,8 +132,9 @@ class PolicyService:
         self._token = s.liveliness().declare_token(self.alive_key)
         self.metrics.up.set(1)
         log.info("service started", extra={
-            "instance": cfg.instance, "namespace": cfg.namespace, "listen": list(cfg.listen),
-            "connect": list(cfg.connect), "model_version": self.model.model_version,
+            "instance": cfg.instance, "namespace": cfg.namespace, "listen": listen,
+            "connect": connect, "tls": settings.uses_tls or None,
+            "model_version": self.model.model_version,
             "max_batch": cfg.max_batch, "workers": cfg.workers,
         })
         return self
@@ -367,8 +344,3 @@ def _peek_request_id(data: bytes) -> str:
         return ""
 
 
-def _first_line(e: BaseException) -> str:
-    text = str(e).strip()
-    line = text.splitlines()[0] if text else type(e).__name__
-    cut = line.find(" at /")  # zenoh appends the Rust source location
-    return (line[:cut] if cut > 0 else line)[:300]

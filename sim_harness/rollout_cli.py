@@ -34,7 +34,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     from sim_harness.scene_args import add_mesh_arguments
 
     add_mesh_arguments(r)
-    from client.zenoh_config import add_endpoint_arguments
+    from contract.zenoh_config import add_endpoint_arguments
 
     add_endpoint_arguments(
         r,
@@ -175,11 +175,15 @@ def _named(policy, name: str):
     return policy
 
 
-def _connect_service(args: argparse.Namespace, connect):
-    """(PolicyClient, the served model's PolicySpec); a RuntimeError when none answers."""
+def _connect_service(args: argparse.Namespace, connect, settings=None):
+    """(PolicyClient, the served model's PolicySpec); a RuntimeError when none answers.
+    `settings`: the rollout's contract.zenoh_config.ZenohSettings (file, TLS); the client
+    connects only, it does not listen."""
     from client.policy_client import PolicyClient, PolicyClientError, spec_from_info
 
-    client = PolicyClient(connect=connect, namespace=args.namespace, timeout_s=args.timeout_s)
+    zs = None if settings is None else settings.replace(listen=())
+    client = PolicyClient(connect=connect, namespace=args.namespace, timeout_s=args.timeout_s,
+                          zenoh_settings=zs)
     try:
         return client, spec_from_info(client.wait_ready(args.ready_timeout_s))
     except PolicyClientError as e:
@@ -195,9 +199,9 @@ def _rollout(args: argparse.Namespace) -> int:
     import zenoh
 
     from client.scan_policy import ScanPolicyConfig
-    from client.zenoh_config import split_endpoints, zenoh_config
     from contract import keys
     from contract.telemetry import encode_step, encode_summary
+    from contract.zenoh_config import client_defaults, client_settings
     from sim_harness.collect import GeneratorConfig
     from sim_harness.rollout import ExpertPolicy, Harness, RolloutConfig, ServicePolicy, ZeroPolicy
     from sim_harness.scene_args import check_sizes
@@ -216,11 +220,14 @@ def _rollout(args: argparse.Namespace) -> int:
     if label in ("expert", "zero"):
         raise ValueError(f"--label: {label!r} is a reference policy's name; choose another")
     scenes = episode_scenes(args)
-    connect = split_endpoints(args.connect)
+    settings = client_settings(args)
+    defaults = client_defaults(settings)
+    conf = settings.build(zenoh.Config, **defaults)  # a bad endpoint, file or TLS flag: now
+    connect = tuple(settings.endpoints(defaults["listen"], defaults["connect"])[1])
     size, horizon, rate_hz = (args.image_size, args.image_size), args.horizon, args.rate_hz
     client, spec = None, None
     if "service" in policies:
-        client, spec = _connect_service(args, connect)
+        client, spec = _connect_service(args, connect, settings)
         size, horizon = (spec.height, spec.width), spec.action_horizon
         rate_hz = spec.control_rate_hz
     base = GeneratorConfig(seed=args.seed)
@@ -241,7 +248,7 @@ def _rollout(args: argparse.Namespace) -> int:
     cfg = RolloutConfig(episodes=args.episodes, seed=args.seed, telemetry_images=not args.no_images)
     aborted = 0
     try:
-        with zenoh.open(zenoh_config(connect, split_endpoints(args.listen))) as session:
+        with zenoh.open(conf) as session:
             block = zenoh.CongestionControl.BLOCK
             step_pub = session.declare_publisher(
                 keys.rollout_step_key(args.namespace, run), congestion_control=block

@@ -40,9 +40,9 @@ class Publisher:
     run key with congestion control BLOCK (nothing dropped on the way)."""
 
     def __init__(self, port: int, run: str):
-        from client.zenoh_config import zenoh_config
+        from contract.zenoh_config import ZenohSettings
 
-        self.session = zenoh.open(zenoh_config([endpoint(port)]))
+        self.session = zenoh.open(ZenohSettings(connect=(endpoint(port),)).build(zenoh.Config))
         block = zenoh.CongestionControl.BLOCK
         self.step = self.session.declare_publisher(keys.rollout_step_key(run=run),
                                                    congestion_control=block)

@@ -109,7 +109,8 @@ def test_slow_service_raises_service_timeout_error(model_path):
             with pytest.raises(ServiceTimeoutError):
                 client.predict(observation())  # the model is held until after the timeout
             assert time.monotonic() - t0 < FAR_S
-            assert svc.entered == 1
+            # the request reached the model (on a loaded machine, maybe after the timeout)
+            wait_until(lambda: svc.entered == 1, "the request reaching the model")
         finally:
             svc.gate.set()
 
