@@ -106,3 +106,35 @@ def test_client_side_sessions_listen_in_the_protocol_they_connect_with():
     assert split_endpoints("a/b:1, c/d:2") == ("a/b:1", "c/d:2")
     assert split_endpoints(None) is None and split_endpoints("") == ()
     assert json.dumps(ZenohSettings().to_dict()["listen"]) == '{"endpoints": []}'
+
+
+@pytest.mark.parametrize("command", [["serve", "--model", "m.onnx"], ["health"], ["router"],
+                                     ["metrics"], ["rollout"]], ids=lambda c: c[0])
+def test_every_command_that_opens_a_session_takes_the_security_flags(command):
+    import gammapilot
+
+    args = gammapilot.build_parser().parse_args([
+        *command, "--zenoh-config", "z.json5", "--tls-ca", "ca.pem", "--tls-cert", "me.pem",
+        "--tls-key", "me.key", "--mtls"])
+    assert (args.zenoh_config, args.tls_ca, args.tls_cert, args.tls_key, args.mtls) == (
+        "z.json5", "ca.pem", "me.pem", "me.key", True)
+
+
+def test_serve_flags_reach_the_service_config(tmp_path):
+    import gammapilot
+    from service.cli import config_from_args
+
+    for name in ("ca.pem", "me.pem", "me.key"):
+        (tmp_path / name).write_text("x")
+    f = tmp_path / "z.json5"
+    f.write_text("{listen: {endpoints: ['tls/127.0.0.1:7999']}}")
+    args = gammapilot.build_parser().parse_args([
+        "serve", "--model", "m.onnx", "--zenoh-config", str(f), "--tls-ca",
+        str(tmp_path / "ca.pem"), "--tls-cert", str(tmp_path / "me.pem"), "--tls-key",
+        str(tmp_path / "me.key"), "--mtls"])
+    cfg = config_from_args(args)
+    listen, connect = cfg.zenoh_settings().endpoints(("tcp/127.0.0.1:7447",), ())
+    assert listen == ["tls/127.0.0.1:7999"] and connect == []  # the file's, not the default
+    args.listen = ["tcp/127.0.0.1:7447"]
+    with pytest.raises(ValueError, match="no tls/ endpoint"):
+        config_from_args(args)  # TLS flags and only a plain endpoint: refused
