@@ -81,7 +81,7 @@ def _epilog(missing: dict[str, list[str]]) -> str:
         by_hint.setdefault(install_hint(name), []).append(name)
     if by_hint:
         lines.append("not installed here (each needs an optional group of dependencies):")
-        lines += [f"  {', '.join(names):<24} {hint}" for hint, names in by_hint.items()]
+        lines += [f"  {', '.join(names):<26} {hint}" for hint, names in by_hint.items()]
     return "\n".join(lines)
 
 

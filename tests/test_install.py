@@ -291,7 +291,8 @@ def project_wheel(tmp_path_factory) -> Path:
             (src / name).parent.mkdir(parents=True, exist_ok=True)
             (src / name).write_bytes((ROOT / name).read_bytes())
     out = tmp_path_factory.mktemp("wheel")
-    res = _sh([sys.executable, "-m", "pip", "wheel", "-q", "--no-deps", "-w", out, src], src)
+    res = _sh([sys.executable, "-m", "pip", "wheel", "-q", "--no-deps", "--no-build-isolation",
+               "-w", out, src], src)  # this venv's setuptools: nothing fetched for the build
     assert res.returncode == 0, res.stderr[-3000:]
     (wheel,) = out.glob("gammapilot-*.whl")
     return wheel
@@ -299,9 +300,12 @@ def project_wheel(tmp_path_factory) -> Path:
 
 def fresh_venv(where: Path, wheel: Path, groups: str) -> Path:
     """A new venv holding gammapilot[groups] and nothing else; its bin/ folder."""
-    res = _sh([sys.executable, "-m", "venv", where], ROOT)
+    res = _sh([sys.executable, "-m", "venv", "--without-pip", where], ROOT)
     assert res.returncode == 0, res.stderr
-    pip = [where / "bin" / "python", "-m", "pip", "install", "-q", "--disable-pip-version-check"]
+    # this venv's pip installs into the new one (no ensurepip: a minute saved per venv)
+    # --no-compile: byte-compiling torch and sympy is most of an install's time here
+    pip = [sys.executable, "-m", "pip", "--python", where / "bin" / "python", "install", "-q",
+           "--no-compile", "--disable-pip-version-check"]
     res = _sh([*pip, "-c", ROOT / "constraints.txt", f"gammapilot[{groups}] @ {wheel.as_uri()}"],
               ROOT)
     assert res.returncode == 0, res.stderr[-3000:]
@@ -310,6 +314,8 @@ def fresh_venv(where: Path, wheel: Path, groups: str) -> Path:
 
 @pytest.mark.slow
 @pytest.mark.timeout(3600)
+@pytest.mark.skipif(os.environ.get("GAMMAPILOT_SKIP_INSTALL_TEST") == "1",
+                    reason="GAMMAPILOT_SKIP_INSTALL_TEST=1")
 def test_each_group_installs_into_a_fresh_venv_and_runs(project_wheel, tmp_path):
     """train -> export -> service -> client -> sim, each in its own venv: a tiny model is
     trained in the train venv, exported in the export venv, served and health-checked in the
