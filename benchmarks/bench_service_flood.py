@@ -40,6 +40,7 @@ class FloodBenchConfig:
     limits: tuple[str, ...] = ("64", "default")  # --max-request-mb values; "default": derived
     ort_threads: int = 1
     out_dir: str = "runs/bench"
+    zenoh_config: str = ""  # the service's --zenoh-config (e.g. transport/link/rx limits)
 
 
 def _rss_mb(pid: int) -> float:
@@ -107,6 +108,8 @@ def run_row(model: Path, cfg: FloodBenchConfig, limit_mb: str, spec) -> list[obj
 
     port = free_port()
     extra = [] if limit_mb == "default" else ["--max-request-mb", limit_mb]
+    if cfg.zenoh_config:
+        extra += ["--zenoh-config", cfg.zenoh_config]
     ctx = mp.get_context("spawn")  # Zenoh sessions do not survive fork
     with service_process(model, port, "--ort-threads", str(cfg.ort_threads), *extra) as proc:
         with PolicyClient(connect=f"tcp/127.0.0.1:{port}") as c:
@@ -175,6 +178,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--ort-threads", type=int, default=d.ort_threads,
                    help="onnxruntime threads per call (default 1)")
     p.add_argument("--out-dir", default=d.out_dir, help="where the fixture model is written")
+    p.add_argument("--zenoh-config", default=d.zenoh_config, metavar="FILE",
+                   help="the service's Zenoh configuration (gammapilot serve --zenoh-config)")
     args = vars(p.parse_args(argv))
     args["limits"] = tuple(args["limits"])
     cfg = FloodBenchConfig(**args)
