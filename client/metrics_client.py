@@ -41,6 +41,9 @@ class MetricsConfig:
 
     connect: Sequence[str] = ("tcp/127.0.0.1:7447",)
     listen: Sequence[str] = ()
+    # the session's settings (contract.zenoh_config: --zenoh-config, TLS); their endpoints,
+    # where given, replace connect and listen
+    zenoh_settings: Any = None
     namespace: str = keys.DEFAULT_NAMESPACE
     run: str | None = None  # only this run (default: every run)
     expect: int = 0
@@ -239,10 +242,14 @@ def run_metrics(
     SIGTERM), then return the collector. The report in `cfg.out_dir` is rewritten each time
     episodes are scored and once more at the end. `ready` (a threading.Event) is set once the
     subscribers are declared."""
-    from client.zenoh_config import zenoh_config
+    import zenoh
+
+    from contract.zenoh_config import ZenohSettings
 
     stop = threading.Event() if stop is None else stop
-    conf = zenoh_config(cfg.connect, cfg.listen)  # a bad endpoint fails before any folder
+    settings = cfg.zenoh_settings or ZenohSettings()
+    # a bad endpoint, file or TLS flag fails before any folder is made
+    conf = settings.build(zenoh.Config, "peer", cfg.listen, cfg.connect)
     recording = None
     if cfg.rrd:  # a missing viz extra fails here, before anything is written
         from client.telemetry_recording import TelemetryRecording
