@@ -153,6 +153,13 @@ def count_rate_map(path: str | Path, summary: Mapping[str, Any], steps,
     ax.set_title(f"{summary['policy']} episode {summary['episode']}: {metrics['nodes_found']} of "
                  f"{metrics['nodes']} nodes found, {metrics['false_positives']} false pos.",
                  fontsize=9)
+    return _save_with_legend_below(fig, ax, path)
+
+
+def _save_with_legend_below(fig: Any, ax: Any, path: str | Path) -> Path:
+    """An episode map's legend below its axes (off the data), written atomically as PNG."""
+    import matplotlib.pyplot as plt
+
     ax.legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.14), ncol=2,
               frameon=False)
     fig.tight_layout()
@@ -209,13 +216,7 @@ def episode_picture(
         f"{100 * metrics['coverage']:.0f}% (expert {100 * metrics['expert_coverage']:.0f}%)",
         fontsize=9,
     )
-    ax.legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.14), ncol=2,
-              frameon=False)
-    fig.tight_layout()
-    with atomic_path(path) as tmp:
-        fig.savefig(tmp, dpi=100, format="png", bbox_inches="tight")
-    plt.close(fig)
-    return Path(path)
+    return _save_with_legend_below(fig, ax, path)
 
 
 def _project(K: np.ndarray, p_cam: np.ndarray) -> tuple[float, float] | None:

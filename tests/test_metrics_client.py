@@ -9,7 +9,6 @@ import signal
 import subprocess
 import sys
 import threading
-import time
 
 import numpy as np
 import pytest
@@ -20,7 +19,7 @@ from client.metrics_client import MetricsConfig, run_metrics
 from contract import keys
 from contract.errors import ContractError
 from contract.telemetry import decode_step, decode_summary, encode_step, encode_summary
-from tests.service_fixtures import REPO, endpoint, free_port
+from tests.service_fixtures import REPO, endpoint, free_port, wait_until
 from tests.test_metrics import steps_along, summary
 
 TICKS = 41
@@ -48,10 +47,9 @@ class Publisher:
                                                    congestion_control=block)
         self.summary = self.session.declare_publisher(keys.rollout_summary_key(run=run),
                                                       congestion_control=block)
-        deadline = time.monotonic() + 20
-        while not (self.step.matching_status.matching and self.summary.matching_status.matching):
-            assert time.monotonic() < deadline, "the metrics client's subscribers never matched"
-            time.sleep(0.05)
+        wait_until(lambda: (self.step.matching_status.matching
+                            and self.summary.matching_status.matching),
+                   "the metrics client's subscribers match", 20)
 
     def episode(self, steps, body, run: str, episode: int, send_steps: int | None = None):
         for s in steps[:send_steps]:
@@ -194,17 +192,15 @@ def test_sigterm_writes_the_report_with_every_episode_it_had(tmp_path):
             pub.episode(steps, body, "r", e, send_steps=sent)
         # Episode 2's summary follows 1's on the same key, so once 2 is in the report, 1 is
         # parked in the client; the report is written as episodes complete.
-        deadline = time.monotonic() + 60
-        while True:
+        def scored_0_and_2() -> bool:
             assert proc.poll() is None, proc.stderr.read()[-2000:]
             try:
                 report = json.loads((out / "report.json").read_text())
-                if {e["episode"] for e in report["episodes"]} == {0, 2}:
-                    break
             except (FileNotFoundError, json.JSONDecodeError):
-                pass
-            assert time.monotonic() < deadline, "episodes 0 and 2 never reached the report"
-            time.sleep(0.1)
+                return False
+            return {e["episode"] for e in report["episodes"]} == {0, 2}
+
+        wait_until(scored_0_and_2, "episodes 0 and 2 in the report", 60)
         proc.send_signal(signal.SIGTERM)
         proc.wait(timeout=60)
     finally:

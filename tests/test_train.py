@@ -46,8 +46,7 @@ def test_tiny_config_beats_the_trivial_baselines(learn_h5, tmp_path):
 # ensemble wrapper and the removal of unused options) logged it on this project's machine; the
 # tolerance leaves room for another CPU's summation order only (an AMD EPYC of the same machine
 # kind gives the tiny and ensemble rows within 3e-5 and 6e-5 of another CPU's; rounding alone,
-# the separable history map, moved memory + stop by 1.1e-4, so 2e-4 still fails on any change
-# of what is computed beyond rounding).
+# the separable history map, moved memory + stop by 1.1e-4).
 BEFORE_REFACTOR = {
     "tiny": {"train_loss": 0.283028773466746, "val_loss": 0.40409860014915466,
              "val_dist_cm": 2.1933750808238983},
