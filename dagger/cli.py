@@ -41,6 +41,10 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="the labelling expert: revisit (default) also sends the probe back to "
                         "a stretch of the plan it skipped; plan follows the plan from the "
                         "nearest point")
+    d.add_argument("--fine-tune", choices=("network", "stop"), default="network",
+                   help="what each iteration fits on the aggregated states: the whole network "
+                        "(default; --epochs at --lr-scale) or only the stop head, the rest "
+                        "frozen (seconds; early-stopped on held-out states)")
     d.add_argument("--scenes", default=None,
                    help="built-in scenes of the episodes, e.g. 0,1 (default: the dataset's "
                         "scenes the run was trained on)")
@@ -67,7 +71,7 @@ def _dagger(args: argparse.Namespace) -> int:
                        val_episodes=args.val_episodes, beta0=args.beta0, epochs=args.epochs,
                        lr_scale=args.lr_scale, workers=args.workers or default_workers(),
                        seed=args.seed, threads=args.threads, scenes=scenes or None,
-                       expert=args.expert)
+                       expert=args.expert, fine_tune=args.fine_tune)
     state = run_dagger(args.data, args.init, args.out, cfg, progress=not args.quiet)
     print(json.dumps({"best": state["best"], "success": {
         it["iteration"]: it["score"]["success"] for it in state["iterations"]}}))

@@ -9,8 +9,9 @@ learner skipped) and its stop label, the learner's own stop only recorded: a col
 runs until the expert's done label has held 10 ticks, so a premature stop is labelled "go on"
 and the states just past the end "stop"; store those states as demonstrations tagged with their
 source and iteration (`iter_i/dagger.h5`, train split only: valid and test are untouched);
-fine-tune on the original training split plus every iteration's states; score closed loop on
-the validation stream; keep the best.
+fine-tune on the original training split plus every iteration's states (the whole network, or
+with fine_tune "stop" only the stop head, training/stop_refit.py); score closed loop on the
+validation stream; keep the best.
 
 Everything lands in `out/` as whole files (atomic writes): one file per recorded episode, then
 the iteration's dataset, its training run (resumable), its score. A killed run continues where
@@ -38,6 +39,7 @@ if TYPE_CHECKING:
 
 STATE_FILE = "state.json"  # progress, rewritten after each iteration (resuming reads it)
 RESULT_FILE = "dagger.json"  # written once the loop is complete: iterations, scores, best
+FINE_TUNE = ("network", "stop")  # DaggerConfig.fine_tune
 
 
 @dataclasses.dataclass(frozen=True)
@@ -59,6 +61,10 @@ class DaggerConfig:
     # the labelling expert (sim_harness.rollout.RolloutConfig.expert): "revisit" goes back to
     # what the learner skipped, "plan" follows the planned raster from the nearest point
     expert: str = "revisit"
+    # what each iteration fits: "network" fine-tunes the whole policy (`epochs` at `lr_scale`),
+    # "stop" refits only its stop head on the aggregated states, the rest frozen
+    # (training/stop_refit.py: seconds instead of minutes per iteration)
+    fine_tune: str = "network"
 
     def __post_init__(self) -> None:
         for name in ("iterations", "episodes", "val_episodes", "epochs", "workers"):
@@ -71,6 +77,8 @@ class DaggerConfig:
             raise ValueError(f"lr_scale: must be > 0, got {self.lr_scale!r}")
         if self.expert not in ("plan", "revisit"):
             raise ValueError(f"expert: 'plan' or 'revisit', got {self.expert!r}")
+        if self.fine_tune not in FINE_TUNE:
+            raise ValueError(f"fine_tune: one of {', '.join(FINE_TUNE)}, got {self.fine_tune!r}")
         if self.scenes is not None and not self.scenes:
             raise ValueError("scenes: at least one scene, or None for the dataset's")
 
@@ -151,7 +159,8 @@ def write_part(path: str | Path, records: Sequence[Any], summary: dict[str, Any]
                job: dict[str, Any]) -> None:
     """The visited states of one episode and their expert labels, as one demonstration
     (group `demo`), atomically: obs/rgb, depth, mask, pose (what the learner saw), actions
-    (the expert's dp from each state, attribute action_horizon) and dones."""
+    (the expert's dp from each state, attribute action_horizon), dones and left_m (the plan
+    left behind each stop label, infinite while a stretch is skipped: the soft label's input)."""
     obs = {k: np.stack([r.obs[k] for r in records]) for k in ("rgb", "depth", "mask", "pose")}
     with atomic_path(path) as tmp, h5py.File(tmp, "w") as f:
         g = f.create_group("demo")
@@ -167,6 +176,7 @@ def write_part(path: str | Path, records: Sequence[Any], summary: dict[str, Any]
             "actions", data=np.stack([r.expert_delta for r in records]).astype(np.float32))
         act.attrs["action_horizon"] = int(summary["action_horizon"])
         g.create_dataset("dones", data=np.array([r.expert_done for r in records], np.uint8))
+        g.create_dataset("left_m", data=np.array([r.expert_left_m for r in records], np.float32))
         g.create_dataset("executed", data=np.array([r.executed for r in records], dtype="S"))
         g.attrs.update(source="dagger", iteration=int(job["iteration"]),
                        episode=int(job["episode"]), stream=job["stream"], beta=float(job["beta"]),
@@ -280,6 +290,7 @@ def run_dagger(
     from training.checkpoint import read_state, resolve
     from training.configuration_gamma import ExperimentConfig
     from training.dataset import dataset_attrs
+    from training.stop_refit import refit_stop
     from training.train import train
 
     data, init_run, out = Path(data), Path(init_run), Path(out)
@@ -291,7 +302,8 @@ def run_dagger(
     want = json.loads(json.dumps(
         {"data": str(data), "init_run": str(init_run), "config": dataclasses.asdict(cfg)}))
     if "config" in state:  # a state written before `scenes` / `expert` existed
-        state["config"] = {"scenes": None, "expert": "plan", **state["config"]}
+        state["config"] = {"scenes": None, "expert": "plan", "fine_tune": "network",
+                           **state["config"]}
     def same_run(a: dict[str, Any], b: dict[str, Any]) -> bool:
         # more iterations (or other workers/threads) continue a run; anything else is another
         free = ("iterations", "workers", "threads")
@@ -360,12 +372,19 @@ def run_dagger(
                 states = int(f["data"].attrs["total"])
         aggregated.append(it_data)
         run_dir = it_dir / "train"
-        ft = dataclasses.replace(base, name=f"{base.name}-dagger{i}")
-        ft.train = dataclasses.replace(base.train, epochs=cfg.epochs,
-                                       lr=base.train.lr * cfg.lr_scale)
-        resume = (run_dir / "checkpoints" / "last.json").is_file()
-        train(data, run_dir, ft, resume=resume, progress=progress, add_train=list(aggregated),
-              init_from=None if resume else current, threads=cfg.threads, scenes=train_scenes)
+        if cfg.fine_tune == "stop":
+            # one step that writes its pointers last: a killed refit is simply done again
+            if not (run_dir / "checkpoints" / "last.json").is_file():
+                refit_stop(data, current, run_dir, list(aggregated), scenes=train_scenes,
+                           progress=progress, threads=cfg.threads, log=log)
+        else:
+            ft = dataclasses.replace(base, name=f"{base.name}-dagger{i}")
+            ft.train = dataclasses.replace(base.train, epochs=cfg.epochs,
+                                           lr=base.train.lr * cfg.lr_scale)
+            resume = (run_dir / "checkpoints" / "last.json").is_file()
+            train(data, run_dir, ft, resume=resume, progress=progress,
+                  add_train=list(aggregated), init_from=None if resume else current,
+                  threads=cfg.threads, scenes=train_scenes)
         s = validate(run_dir, i)
         done_iters[i] = {"iteration": i, "beta": beta, "states": states, "data": str(it_data),
                          "run": str(run_dir), "score": s}

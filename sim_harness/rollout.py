@@ -167,6 +167,12 @@ class ExpertTracker:
         with `revisit`, no stretch of it was skipped)."""
         return self.remaining_m(tip_pose_world) < DONE_WITHIN_M and self.gap() is None
 
+    def left_label_m(self) -> float:
+        """What the stop label reads, as a distance: the planned path left from the last
+        located point, infinite while a stretch is skipped (the graded "soft" label of
+        GammaPolicyConfig.stop_label is 0.5 ** (left / DONE_WITHIN_M))."""
+        return self.remaining_m() if self.gap() is None else math.inf
+
 
 class ExpertPolicy(ScanPolicy):
     """The planner itself, in the loop: the upper bound. Its done is the stop label (1 where
@@ -235,6 +241,7 @@ class TickRecord:
     T_world_cam: np.ndarray
     stop_reason: str = ""
     counts: int | None = None  # the gamma probe's counts over this tick (None: not simulated)
+    expert_left_m: float = math.inf  # the plan left behind the stop label (ExpertTracker)
 
     def to_telemetry(self, images: bool = True) -> dict[str, np.ndarray]:
         """The step message's tensors (contract.telemetry STEP_SPEC), rgb and mask with images."""
@@ -368,6 +375,7 @@ class _EpisodeRun:
             step=chosen.step, standoff_m=axis.standoff_m, tilt_rad=axis.tilt_rad,
             hit_xy=axis.position[:2].copy(), flags=seen.flags, K=self.ep.camera.K,
             T_world_cam=self.ep.camera.T_world_cam, stop_reason=chosen.stop_reason,
+            expert_left_m=self.expert.tracker.left_label_m(),
         )
         rec.counts = self.count(seen.tip)
         t0 = time.perf_counter()

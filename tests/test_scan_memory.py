@@ -203,6 +203,8 @@ def memory_export(learn_h5, tmp_path_factory):
     tmp = tmp_path_factory.mktemp("memory")
     cfg = memory_config()
     cfg.policy.coverage_input = True  # the graph folds in the history and what is left to scan
+    cfg.policy.tilt_input = True  # ... and how the probe stands on the tissue
+    cfg.train.augment.pose_tilt_deg = 20.0
     cfg.train.epochs = 2
     train(learn_h5, tmp / "run", cfg, device="cpu", progress=False)
     summary = export_checkpoint(tmp / "run", tmp / "policy.onnx", learn_h5)

@@ -98,6 +98,13 @@ class GammaPolicyConfig:
     # (ProbeChannels.unscanned). The probe crop alone cannot see whether the area is done.
     coverage_input: bool = False
     coverage_radius_m: float = 0.011
+    # How the probe stands on the tissue, from the whole depth image: the surface normal
+    # where the probe axis meets it (a plane fitted to the depth within tilt_window_m), the
+    # probe axis, their cross product (the rotation back to perpendicular) and cosine: ten
+    # numbers the decoder and the stop head read (ProbeChannels.tilt). Demonstrations are
+    # always perpendicular, so it is learned together with train.augment.pose_tilt_deg.
+    tilt_input: bool = False
+    tilt_window_m: float = 0.005
 
     def __post_init__(self) -> None:
         for name in ("input_height", "input_width", "action_horizon", "pose_hidden",
@@ -110,7 +117,7 @@ class GammaPolicyConfig:
             raise ValueError(f"history_length: an integer >= 0, got {self.history_length!r}")
         for name in ("encoder_width_mult", "encoder_depth_mult", "decoder_scale",
                      "probe_sigma_px", "probe_reach_m", "history_sigma_m", "stop_within_m",
-                     "coverage_radius_m"):
+                     "coverage_radius_m", "tilt_window_m"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name}: must be > 0, got {getattr(self, name)!r}")
         if self.stop_label not in STOP_LABELS:
@@ -150,7 +157,7 @@ class GammaPolicyConfig:
     def needs_camera(self) -> bool:
         """Whether the policy projects with the camera's K (it draws into or crops the image)."""
         return bool(self.probe_channels or self.probe_crop_m > 0 or self.xyz_channels
-                    or self.history_length)
+                    or self.history_length or self.tilt_input)
 
     def spec_fields(self) -> dict[str, Any]:
         """What the served contract.spec.PolicySpec takes from the policy: its scan memory and
@@ -178,6 +185,21 @@ class AugmentConfig:
     # width, its size by up to exp(+-crop_scale)
     crop_shift: float = 0.0
     crop_scale: float = 0.0
+    # DART-style pose noise (the demonstrations never leave the plan, the learner does): a
+    # share pose_noise_p of the samples sees its current pose turned about its tip by up to
+    # pose_tilt_deg (uniform angle, random axis) and its tip moved by up to pose_shift_m per
+    # axis; the label becomes the delta from that pose to the same target pose, so it
+    # carries the way back (the image and the past poses stay as recorded)
+    pose_tilt_deg: float = 0.0
+    pose_shift_m: float = 0.0
+    pose_noise_p: float = 0.5
+
+    def __post_init__(self) -> None:
+        if not 0 <= self.pose_tilt_deg <= 90 or not self.pose_shift_m >= 0:
+            raise ValueError(f"pose_tilt_deg must be in [0, 90] and pose_shift_m >= 0, got "
+                             f"{self.pose_tilt_deg!r}, {self.pose_shift_m!r}")
+        if not 0 <= self.pose_noise_p <= 1:
+            raise ValueError(f"pose_noise_p: must be in [0, 1], got {self.pose_noise_p!r}")
 
 
 SELECT_BY = ("val_loss", "val_huber", "val_dist_cm")

@@ -17,6 +17,7 @@ import contextlib
 import dataclasses
 import hashlib
 import json
+import math
 import re
 from pathlib import Path
 from typing import Any
@@ -234,7 +235,8 @@ def read_split(
             source = source.decode() if isinstance(source, bytes) else str(source)
             sources.append(source)
             if source == "dagger":
-                act, done = _stored_labels(path, name, g, action_horizon, n_t)
+                act, done = _stored_labels(path, name, g, action_horizon, n_t,
+                                           done_within_m if done_label == "soft" else None)
             else:
                 act = n_step_delta(pose, action_horizon)
                 left = remaining_path_m(pose[:, :3])
@@ -283,9 +285,12 @@ def concat_splits(parts: list[SplitData]) -> SplitData:
     )
 
 
-def _stored_labels(path, name: str, g, action_horizon: int, n_t: int):
+def _stored_labels(path, name: str, g, action_horizon: int, n_t: int,
+                   soft_within_m: float | None = None):
     """A DAgger demonstration's own labels: the expert's dp (for the horizon it was recorded
-    with, which must be the one asked for) and done, from `actions` and `dones`."""
+    with, which must be the one asked for) and done, from `actions` and `dones`; with
+    `soft_within_m` the graded label 0.5 ** (left_m / soft_within_m) where the file records
+    `left_m` (files collected before it existed keep their 0/1 labels)."""
     n_file = int(g["actions"].attrs.get("action_horizon", -1)) if "actions" in g else -1
     if n_file != action_horizon:
         raise DatasetFormatError(
@@ -296,6 +301,11 @@ def _stored_labels(path, name: str, g, action_horizon: int, n_t: int):
     done = np.asarray(g["dones"][()], np.float64) if "dones" in g else np.zeros(n_t)
     if act.shape != (n_t, 7) or done.shape != (n_t,):
         raise DatasetFormatError(f"{path}: {name}: actions/dones do not match obs length {n_t}")
+    if soft_within_m is not None and "left_m" in g:
+        left = np.asarray(g["left_m"][()], np.float64)
+        if left.shape != (n_t,) or np.isnan(left).any() or (left < 0).any():
+            raise DatasetFormatError(f"{path}: {name}: left_m must be {n_t} distances >= 0")
+        return act, 0.5 ** (left / soft_within_m)
     return act, done > 0.5
 
 
@@ -351,6 +361,8 @@ def augment_batch(
     noise = torch.randn(depth.shape, generator=generator) * cfg.depth_noise_m
     img[:, 3:4] = torch.where(depth > 0, (depth + noise).clamp(min=0.0), depth)
     out = {**batch, "image": img}
+    if cfg.pose_tilt_deg > 0 or cfg.pose_shift_m > 0:
+        out.update(perturb_pose(batch["pose"], batch["action"], cfg, generator))
     if cfg.crop_shift > 0 or cfg.crop_scale > 0:
         # per sample: window centre offset (fractions of the half window) and log scale, used
         # by a policy with a probe crop; the probe channels move with the view, so the label
@@ -358,6 +370,38 @@ def augment_batch(
         r = torch.rand(b, 3, generator=generator) * 2.0 - 1.0
         out["crop_jitter"] = r * torch.tensor([cfg.crop_shift, cfg.crop_shift, cfg.crop_scale])
     return out
+
+
+def perturb_pose(pose: torch.Tensor, action: torch.Tensor, cfg: AugmentConfig,
+                 generator: torch.Generator) -> dict[str, torch.Tensor]:
+    """AugmentConfig's pose noise: {"pose", "action"} with a share pose_noise_p of the samples
+    turned about the tip (random axis, angle uniform up to pose_tilt_deg) and shifted (up to
+    pose_shift_m per axis), each label the delta from its new pose to the same target pose
+    (pose + action: the N-step delta is a difference of components, contract.pose)."""
+    b = pose.shape[0]
+    pick = (torch.rand(b, generator=generator) < cfg.pose_noise_p).to(pose.dtype)
+    axis = torch.randn(b, 3, generator=generator, dtype=pose.dtype)
+    axis = axis / axis.norm(dim=1, keepdim=True).clamp(min=1e-9)
+    half = torch.rand(b, generator=generator, dtype=pose.dtype) * pick * (
+        math.radians(cfg.pose_tilt_deg) / 2)
+    turn = torch.cat([torch.cos(half)[:, None], torch.sin(half)[:, None] * axis], dim=1)
+    q = _quat_mul(turn, pose[:, 3:])  # turned in the camera frame, about the tip
+    q = torch.where(((q * pose[:, 3:]).sum(1, keepdim=True) < 0), -q, q)  # the pose's sign
+    shift = (torch.rand(b, 3, generator=generator, dtype=pose.dtype) * 2 - 1) * (
+        cfg.pose_shift_m * pick[:, None])
+    new = torch.cat([pose[:, :3] + shift, q], dim=1)
+    return {"pose": new, "action": pose + action - new}
+
+
+def _quat_mul(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """Hamilton product of quaternions [B, 4] (w, x, y, z); contract.pose.quat_multiply's twin
+    for torch batches."""
+    aw, ax, ay, az = a.unbind(1)
+    bw, bx, by, bz = b.unbind(1)
+    return torch.stack([aw * bw - ax * bx - ay * by - az * bz,
+                        aw * bx + ax * bw + ay * bz - az * by,
+                        aw * by - ax * bz + ay * bw + az * bx,
+                        aw * bz + ax * by - ay * bx + az * bw], dim=1)
 
 
 def file_sha256(path: str | Path, chunk: int = 1 << 22) -> str:

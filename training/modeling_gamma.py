@@ -24,6 +24,7 @@ from training.resnet import ResNetEncoder
 IMAGE_CHANNELS = 5  # R, G, B, depth [m], mask
 POSE_DIM = 7
 COVERAGE_FEATURES = 8  # ProbeChannels.unscanned: 2 x (share, area), target area, centroid
+TILT_FEATURES = 10  # ProbeChannels.tilt: surface normal, probe axis, their cross product, cosine
 NORM_KEYS = ("image_mean", "image_std", "pose_mean", "pose_std", "action_mean", "action_std")
 
 
@@ -215,6 +216,43 @@ class ProbeChannels(nn.Module):
         feats = torch.cat([torch.stack(feats + [1e4 * a_target], dim=1), 100 * centroid], dim=1)
         return left.view_as(depth)[:, None], feats
 
+    def tilt(self, depth: torch.Tensor, pose: torch.Tensor, window_m: float) -> torch.Tensor:
+        """How the probe stands on the tissue: depth [B, h, w] (m, 0: no return) and the pose
+        [B, 7] -> [B, TILT_FEATURES]: the unit surface normal into the tissue where the probe
+        looks, the probe axis, their cross product (its length the sine of the tilt, its
+        direction the axis to turn about) and their cosine; camera frame.
+
+        The normal is that of the plane z = a x + b y + c fitted (weighted least squares, a
+        Gaussian window_m wide around the look point) to the back-projected depth: a 2 x 2
+        system solved in closed form, because no linear-algebra solver exports to ONNX. With
+        no depth return near the look point the normal falls back to the probe axis (tilt 0)."""
+        tip, look = self.points(pose)
+        axis = (look - tip) / self.reach_m
+        x = (self.grid_u[None, None, :] - self.K_net[0, 2]) / self.K_net[0, 0] * depth
+        y = (self.grid_v[None, :, None] - self.K_net[1, 2]) / self.K_net[1, 1] * depth
+        pts = torch.stack([x, y, depth], dim=-1).flatten(1, 2)  # [B, hw, 3]
+        d2 = ((pts - look[:, None, :]) ** 2).sum(-1)
+        w = torch.exp(-d2 / (2 * window_m**2)) * (depth > 0).flatten(1)
+        sw = w.sum(1, keepdim=True).clamp(min=1e-9)
+        mean = (w[:, :, None] * pts).sum(1) / sw
+        c = pts - mean[:, None, :]
+        def cov(i: int, j: int) -> torch.Tensor:
+            return (w * c[:, :, i] * c[:, :, j]).sum(1) / sw[:, 0]
+        sxx, sxy, syy, sxz, syz = cov(0, 0), cov(0, 1), cov(1, 1), cov(0, 2), cov(1, 2)
+        det = sxx * syy - sxy**2
+        ok = (det > 1e-14) & (sw[:, 0] > 1.0)  # enough returns spread over the window
+        det = torch.where(ok, det, torch.ones_like(det))
+        a = (syy * sxz - sxy * syz) / det
+        b = (sxx * syz - sxy * sxz) / det
+        # z grows away from the camera: (a, b, -1) points out of the tissue, so into it is
+        n = torch.stack([-a, -b, torch.ones_like(a)], dim=1)
+        n = n / n.norm(dim=1, keepdim=True)
+        n = torch.where(ok[:, None], n, axis)
+        ax, ay, az = axis.unbind(1)
+        nx, ny, nz = n.unbind(1)  # the cross product by hand: linalg_cross has no ONNX op
+        cross = torch.stack([ay * nz - az * ny, az * nx - ax * nz, ax * ny - ay * nx], dim=1)
+        return torch.cat([n, axis, cross, (axis * n).sum(1, keepdim=True)], dim=1)
+
     def forward(self, pose: torch.Tensor) -> torch.Tensor:
         """Poses [B, 7] (camera frame, m) -> [B, 2, h, w] in [0, 1]: tip, axis point."""
         tip, look = self.points(pose)
@@ -393,12 +431,14 @@ class GammaPolicy(_SharedPolicy):
         )
         ch = c.scaled(c.decoder_channels)
         self.channels, self.length = ch, c.decoder_length
+        # the features computed in the graph (what is left to scan, how the probe stands)
+        self.n_features = COVERAGE_FEATURES * c.coverage_input + TILT_FEATURES * c.tilt_input
         self.coverage_encoder: nn.Module | None = None
         hc = 0
-        if c.coverage_input:
+        if self.n_features:
             hc = hp
             self.coverage_encoder = nn.Sequential(
-                nn.Linear(COVERAGE_FEATURES, hc), nn.ReLU(), nn.Linear(hc, hc), nn.ReLU()
+                nn.Linear(self.n_features, hc), nn.ReLU(), nn.Linear(hc, hc), nn.ReLU()
             )
         self.fuse = nn.Linear(self.encoder.out_features + hp + hc, ch * c.decoder_length)
         self.decoder = nn.Sequential(
@@ -408,9 +448,9 @@ class GammaPolicy(_SharedPolicy):
         self.rotation_head = nn.Sequential(nn.Linear(ch, ch), nn.ReLU(), nn.Linear(ch, 8))
         self.stop_head: nn.Module | None = None
         if c.stop_head:
-            # with the coverage features the stop also reads them directly
+            # with the coverage (and tilt) features the stop also reads them directly
             self.stop_head = nn.Sequential(
-                nn.Linear(ch + COVERAGE_FEATURES * c.coverage_input, ch), nn.ReLU(),
+                nn.Linear(ch + self.n_features, ch), nn.ReLU(),
                 nn.Linear(ch, 1),
             )
 
@@ -424,7 +464,8 @@ class GammaPolicy(_SharedPolicy):
     ) -> tuple[torch.Tensor, torch.Tensor | None]:
         """Raw image [B, 5, h, w] -> the encoder's input (normalised, the chosen channels, the
         drawn probe, 3-D points, history and still-to-scan channels, the probe crop and the
-        coordinates) and the coverage features [B, COVERAGE_FEATURES] (None without)."""
+        coordinates) and the features computed in the graph [B, n_features] (coverage, then
+        tilt; None without either)."""
         c = self.config
         feats = None
         x = (image - self.image_mean[None, :, None, None]) / self.image_std[None, :, None, None]
@@ -443,6 +484,9 @@ class GammaPolicy(_SharedPolicy):
             # to O(1) scale: shares as they are, areas as log(1 + cm^2), the centroid in dm
             feats = torch.cat([raw[:, 0:1], torch.log1p(raw[:, 1:2]), raw[:, 2:3],
                                torch.log1p(raw[:, 3:5]), raw[:, 5:] / 10], dim=1)
+        if c.tilt_input:  # O(1) already: unit vectors, a sine and a cosine
+            tilt = self.probe.tilt(image[:, 3], pose, c.tilt_window_m)
+            feats = tilt if feats is None else torch.cat([feats, tilt], dim=1)
         if c.probe_crop_m > 0:
             x = self.probe.crop(x, pose, c.probe_crop_m, (c.input_height, c.input_width),
                                 crop_jitter)
@@ -450,13 +494,12 @@ class GammaPolicy(_SharedPolicy):
             x = torch.cat([x, self.coords.expand(x.shape[0], -1, -1, -1)], dim=1)
         return x, feats
 
-    def heads(
+    def trunk(
         self, image: torch.Tensor, pose: torch.Tensor, crop_jitter: torch.Tensor | None = None,
         history: torch.Tensor | None = None,
-    ) -> Heads:
-        """Raw image [B, 5, h, w], pose [B, 7] and (with scan memory) history [B, L, 7] ->
-        (mean, logvar) [B, 7] in normalised units and the stop logit [B] (None without a stop
-        head). crop_jitter: training augmentation of the probe crop (see ProbeChannels.crop)."""
+    ) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """Everything before the heads: the decoder's pooled output z [B, channels] and the
+        features computed in the graph [B, n_features] (None without coverage or tilt input)."""
         c = self.config
         if c.history_length and (history is None or history.shape[1:] != (c.history_length, 7)):
             got = None if history is None else tuple(history.shape)
@@ -468,14 +511,29 @@ class GammaPolicy(_SharedPolicy):
             parts.append(self.coverage_encoder(feats))
         f = torch.cat(parts, dim=1)
         z = F.relu(self.fuse(f)).view(-1, self.channels, self.length)
-        z = self.decoder(z).mean(dim=2)
+        return self.decoder(z).mean(dim=2), feats
+
+    @staticmethod
+    def stop_input(z: torch.Tensor, feats: torch.Tensor | None) -> torch.Tensor:
+        """What the stop head reads: z, and the graph's features when the policy has them."""
+        return z if feats is None else torch.cat([z, feats], dim=1)
+
+    def heads(
+        self, image: torch.Tensor, pose: torch.Tensor, crop_jitter: torch.Tensor | None = None,
+        history: torch.Tensor | None = None,
+    ) -> Heads:
+        """Raw image [B, 5, h, w], pose [B, 7] and (with scan memory) history [B, L, 7] ->
+        (mean, logvar) [B, 7] in normalised units and the stop logit [B] (None without a stop
+        head). crop_jitter: training augmentation of the probe crop (see ProbeChannels.crop)."""
+        c = self.config
+        z, feats = self.trunk(image, pose, crop_jitter, history)
         t, r = self.translation_head(z), self.rotation_head(z)
         mean = torch.cat([t[:, :3], r[:, :4]], dim=1)
         logvar = torch.cat([t[:, 3:], r[:, 4:]], dim=1)
         logvar = logvar.clamp(c.logvar_min, c.logvar_max)
         done = None
         if self.stop_head is not None:
-            done = self.stop_head(z if feats is None else torch.cat([z, feats], dim=1))[:, 0]
+            done = self.stop_head(self.stop_input(z, feats))[:, 0]
         return mean, logvar, done
 
     def _loss_and_heads(
