@@ -27,7 +27,8 @@ from service_common import free_port
 ROOT = Path(__file__).resolve().parents[1]
 COLUMNS = (("success", "success_rate", "{:.0%}"), ("coverage vs expert %",
            "coverage_vs_expert_pct", "{:.1f}"), ("dist. err. cm", "distance_error_cm", "{:.2f}"),
-           ("angle err. deg", "angle_error_deg", "{:.1f}"), ("duration s", "duration_s",
+           ("angle err. deg", "angle_error_deg", "{:.1f}"), ("tilt deg", "tilt_deg", "{:.1f}"),
+           ("ticks uncounted %", "uncounted_pct", "{:.1f}"), ("duration s", "duration_s",
            "{:.1f}"), ("contacts", "contacts", "{}"), ("done", "ends_done", "{}"),
            ("stopped", "ends_stopped", "{}"), ("time limit", "ends_time_limit", "{}"),
            ("lost", "ends_lost", "{}"))

@@ -154,6 +154,7 @@ def episode_metrics(
             angle_error_rad=float("nan"),
             mean_standoff_error_m=float("nan"),
             mean_tilt_rad=float("nan"),
+            uncounted_share=float("nan"),
             path_length_m=0.0,
             expert_path_length_m=summary["expert_path_length_m"],
             duration_s=0.0,
@@ -195,6 +196,8 @@ def episode_metrics(
         if np.isfinite(standoff).any()
         else float("nan"),
         mean_tilt_rad=float(np.nanmean(tilt)) if np.isfinite(tilt).any() else float("nan"),
+        # ticks whose look point the coverage does not count (tilted or off the standoff)
+        uncounted_share=float(1.0 - ok.mean()),
         path_length_m=path_length_m(tip),
         expert_path_length_m=path_length_m(np.asarray(summary["planned_tip_path_world"])),
         duration_s=float(summary["duration_s"]),
@@ -252,6 +255,7 @@ def policy_rows(episodes: Sequence[Mapping[str, Any]]) -> list[dict[str, Any]]:
                 "angle_error_deg": math.degrees(mean("angle_error_rad")),
                 "standoff_error_mm": 1000 * mean("mean_standoff_error_m"),
                 "tilt_deg": math.degrees(mean("mean_tilt_rad")),
+                "uncounted_pct": 100 * mean("uncounted_share"),
                 "path_length_cm": 100 * mean("path_length_m"),
                 "expert_path_length_cm": 100 * mean("expert_path_length_m"),
                 "duration_s": mean("duration_s"),

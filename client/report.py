@@ -25,6 +25,7 @@ COLUMNS = (
     ("angle_error_deg", "angle err. deg", "{:.1f}"),
     ("standoff_error_mm", "standoff err. mm", "{:.1f}"),
     ("tilt_deg", "tilt deg", "{:.1f}"),
+    ("uncounted_pct", "ticks uncounted %", "{:.1f}"),  # tilted or off the standoff
     ("path_length_cm", "path cm", "{:.1f}"),
     ("expert_path_length_cm", "expert path cm", "{:.1f}"),
     ("duration_s", "duration s", "{:.1f}"),

@@ -83,6 +83,14 @@ def test_ticks_out_of_standoff_or_tilted_do_not_count():
         steps_along(np.linspace(0, 0.04, 41), 0.02, tilt=math.radians(20)), summary()
     )
     assert tilted["coverage"] == 0.0
+    assert far["uncounted_share"] == tilted["uncounted_share"] == 1.0
+    # half the ticks tilted: half uncounted, and the policy row says it in percent
+    half = steps_along(np.linspace(0, 0.04, 40), 0.02)
+    for s in half[20:]:
+        s["tilt_rad"] = np.array([math.radians(20)])
+    m = episode_metrics(half, summary())
+    assert m["uncounted_share"] == pytest.approx(0.5)
+    assert policy_rows([m])[0]["uncounted_pct"] == pytest.approx(50.0)
 
 
 def test_contact_fails_the_episode_and_footprint_option_applies():
