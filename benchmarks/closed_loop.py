@@ -8,7 +8,8 @@ and writes it with every report under --out.
         --model one-frame=runs/cpu1.onnx --model memory-stop=runs/memory.onnx:done \\
         --model memory=runs/memory.onnx:motion      # the same model with the motion stop rule
 
-A model is LABEL=PATH[:STOP_RULE] (stop rule auto, done, motion or both; default auto).
+A model is LABEL=PATH[:STOP_RULE[:ORIENTATION]] (stop rule auto, done, motion or both; default
+auto; orientation policy or surface, `rollout --orientation`; default policy).
 Episodes cycle the five built-in scenes (50 episodes: 10 per scene).
 """
 
@@ -38,24 +39,28 @@ def gammapilot(*args: str) -> list[str]:
     return [sys.executable, "-m", "gammapilot", *args]
 
 
-def parse_model(text: str) -> tuple[str, Path, str]:
+def parse_model(text: str) -> tuple[str, Path, str, str]:
     label, sep, rest = text.partition("=")
     if not sep or not label:
-        raise SystemExit(f"--model: expected LABEL=PATH[:STOP_RULE], got {text!r}")
+        raise SystemExit(f"--model: expected LABEL=PATH[:STOP_RULE[:ORIENTATION]], got "
+                         f"{text!r}")
     if not re.fullmatch(r"[A-Za-z0-9_.-]{1,64}", label):
         raise SystemExit(f"--model {label}: a label is 1-64 of A-Z a-z 0-9 _ . - (a Zenoh key "
                          "chunk)")
     path, _, rule = rest.partition(":")
-    rule = rule or "auto"
+    rule, _, orientation = rule.partition(":")
+    rule, orientation = rule or "auto", orientation or "policy"
     if rule not in ("auto", "done", "motion", "both"):
         raise SystemExit(f"--model {label}: stop rule must be auto, done, motion or both")
+    if orientation not in ("policy", "surface"):
+        raise SystemExit(f"--model {label}: orientation must be policy or surface")
     if not Path(path).is_file():
         raise SystemExit(f"--model {label}: {path} not found")
-    return label, Path(path), rule
+    return label, Path(path), rule, orientation
 
 
 def run_one(label: str, model: Path, rule: str, episodes: int, refs: bool, out: Path,
-            seed: int, scene: str | None = None) -> list[dict]:
+            seed: int, scene: str | None = None, orientation: str = "policy") -> list[dict]:
     """Serve one model, roll it out, collect its report; returns the report's policy rows."""
     port = free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
@@ -74,7 +79,7 @@ def run_one(label: str, model: Path, rule: str, episodes: int, refs: bool, out: 
             cwd=ROOT, env=env, stdout=subprocess.DEVNULL)
         args = ["rollout", "--episodes", str(episodes), "--connect", endpoint, "--seed",
                 str(seed), "--wait-metrics-s", "30", "--label", label, "--stop-rule", rule,
-                "--run", "cmp", "--no-images"]
+                "--orientation", orientation, "--run", "cmp", "--no-images"]
         args += ["--scene", scene] if scene is not None else []
         try:
             subprocess.run(gammapilot(*args, *([] if refs else ["--no-references"])),
@@ -101,7 +106,8 @@ def table(rows: list[dict]) -> str:
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--model", action="append", required=True, metavar="LABEL=PATH[:RULE]")
+    ap.add_argument("--model", action="append", required=True,
+                    metavar="LABEL=PATH[:RULE[:ORIENTATION]]")
     ap.add_argument("--episodes", type=int, default=50, help="held-out episodes per policy")
     ap.add_argument("--seed", type=int, default=0, help="the dataset seed (held-out stream)")
     ap.add_argument("--out", default="runs/closed_loop", help="report folder")
@@ -114,9 +120,9 @@ def main() -> int:
     out = Path(args.out)
     rows: list[dict] = []
     refs: list[dict] = []
-    for i, (label, path, rule) in enumerate(models):
+    for i, (label, path, rule, orientation) in enumerate(models):
         got = run_one(label, path, rule, args.episodes, i == 0 and not args.no_references, out,
-                      args.seed, args.scene)
+                      args.seed, args.scene, orientation)
         rows += [r for r in got if r["policy"] == label]
         if i == 0:
             refs = [r for r in got if r["policy"] in ("expert", "zero")]

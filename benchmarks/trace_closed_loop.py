@@ -1,8 +1,9 @@
 """Why a closed-loop episode failed, tick by tick: a trained run in process (no service) on
 validation-stream episodes (never the held-out ones the reports use), printing per episode its
 end, coverage against the expert's and, every few ticks and wherever done rises, the policy's
-done probability, |dp|, the length of the plan still ahead of the probe, the start of a
-skipped stretch behind it (the revisit expert's "gap") and the plan index the probe is at.
+done probability, |dp|, its tilt from the surface normal (over 15 degrees a tick does not count
+for coverage), the length of the plan still ahead of the probe, the start of a skipped stretch
+behind it (the revisit expert's "gap") and the plan index the probe is at.
 
     .venv/bin/python benchmarks/trace_closed_loop.py runs/train/coverage --episodes 0-19
 """
@@ -11,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 from pathlib import Path
 
@@ -62,7 +64,9 @@ def main() -> int:
         _WORKER["steps"].clear()
         _WORKER["summaries"].clear()
         summary = harness.run_episode(policy, e, run="trace", stream="valid")
-        m = episode_metrics(list(_WORKER["steps"]), summary)
+        steps = list(_WORKER["steps"])
+        m = episode_metrics(steps, summary)
+        tilt = [math.degrees(float(s["tilt_rad"][0])) for s in steps]
         ok += bool(m["success"])
         print(f"episode {e}: {summary['end_reason']} after {len(trace)} ticks (plan "
               f"{len(tracker.planned)}), coverage {m['coverage_vs_expert']:.0%} of the expert's, "
@@ -71,8 +75,10 @@ def main() -> int:
             continue
         for t, (done, dp, rest, gap, k) in enumerate(trace):
             if t % args.every == 0 or (done or 0) > 0.1 or t >= len(trace) - 3:
+                tl = f"{tilt[t]:5.1f}" if t < len(tilt) else "  nan"
                 print(f"  tick {t:3d}  done {done if done is not None else float('nan'):.3f}"
-                      f"  |dp| {dp:.2f} cm  plan left {rest:.2f} cm  gap {gap}  at {k}")
+                      f"  |dp| {dp:.2f} cm  tilt {tl} deg  plan left {rest:.2f} cm  gap {gap}"
+                      f"  at {k}")
     print(f"success {ok} of {len(args.episodes)}")
     return 0
 

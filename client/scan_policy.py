@@ -31,6 +31,7 @@ from contract.pose import POSE_DIM
 from contract.spec import HISTORY_KEY, PolicySpec, history_indices
 
 STOP_RULES = ("auto", "done", "motion", "both")
+ORIENTATIONS = ("policy", "surface")  # ScanPolicyConfig.orientation
 
 
 class PolicyLostError(RuntimeError):
@@ -51,6 +52,12 @@ class ScanPolicyConfig:
     done_ticks: int = 2  # ... for this many ticks in a row
     stop_threshold_m: float = 0.0015  # the motion rule: |delta_xyz| below this ...
     stop_ticks: int = 5  # ... for this many ticks in a row
+    # "policy": the model's rotation as it is; "surface": the model's target orientation turned
+    # so the probe axis lies on the surface normal where the probe looks, fitted to the depth
+    # image within surface_window_m (contract.surface; needs the spec's camera K). Where no
+    # normal can be fitted (no depth near the look point) the model's rotation stands.
+    orientation: str = "policy"
+    surface_window_m: float = 0.003
 
     def __post_init__(self) -> None:
         if self.step_fraction is not None and not 0 < self.step_fraction <= 1:
@@ -64,6 +71,11 @@ class ScanPolicyConfig:
                 raise ValueError(f"{name}: must be an integer >= 1, got {getattr(self, name)!r}")
         if not self.stop_threshold_m >= 0:
             raise ValueError(f"stop_threshold_m: must be >= 0, got {self.stop_threshold_m!r}")
+        if self.orientation not in ORIENTATIONS:
+            raise ValueError(f"orientation: must be one of {ORIENTATIONS}, got "
+                             f"{self.orientation!r}")
+        if not self.surface_window_m > 0:
+            raise ValueError(f"surface_window_m: must be > 0, got {self.surface_window_m!r}")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -111,6 +123,9 @@ class ScanPolicy:
     def __init__(self, spec: PolicySpec | None = None, config: ScanPolicyConfig | None = None):
         self.spec = spec or PolicySpec()
         self.config = config or ScanPolicyConfig()
+        if self.config.orientation == "surface" and self.spec.camera_K is None:
+            raise ValueError("orientation 'surface' needs the camera K to fit the surface "
+                             "normal; this model's spec carries none")
         self._poses: list[np.ndarray] = []
         self._done_run = 0
         self._still_run = 0
@@ -135,7 +150,29 @@ class ScanPolicy:
             guess = self.predict(query)
         except PolicyHoldError:
             return self._held("error", np.full(POSE_DIM, np.nan))
+        if self.config.orientation == "surface":
+            guess = self.perpendicular(obs, guess)
         return self.decide(guess)
+
+    def perpendicular(self, obs: Mapping[str, np.ndarray], guess: Guess) -> Guess:
+        """`guess` with its target orientation (pose + delta) turned so the probe axis lies on
+        the surface normal where the probe looks now (orientation "surface")."""
+        from contract.pose import quat_normalize, quat_to_matrix
+        from contract.surface import surface_normal, turn_onto
+
+        delta = np.asarray(guess.delta, np.float64)
+        if delta.shape != (POSE_DIM,) or not np.all(np.isfinite(delta)):
+            return guess  # decide() holds on it
+        pose = np.asarray(obs["pose"], np.float64).reshape(POSE_DIM)
+        reach = self.spec.standoff_m or 0.03
+        look = pose[:3] + reach * quat_to_matrix(pose[3:])[:, 2]
+        n = surface_normal(obs["depth"], np.asarray(self.spec.camera_K), look,
+                           self.config.surface_window_m)
+        if n is None:
+            return guess
+        target = turn_onto(quat_normalize(pose[3:] + delta[3:]), n)
+        target = target if target @ pose[3:] >= 0 else -target  # the pose's sign
+        return dataclasses.replace(guess, delta=np.concatenate([delta[:3], target - pose[3:]]))
 
     def predict(self, obs: Mapping[str, np.ndarray]) -> Guess:
         """The model's answer for one observation (with `history` when the spec has memory)."""

@@ -182,6 +182,8 @@ class ExpertPolicy(ScanPolicy):
 
     def __init__(self, horizon: int, config: ScanPolicyConfig | None = None,
                  revisit: bool = False):
+        # the learner's step and stop rules, but the plan's own orientation
+        config = None if config is None else dataclasses.replace(config, orientation="policy")
         super().__init__(PolicySpec(action_horizon=horizon, stop_output=True), config)
         self.tracker: ExpertTracker | None = None
         self.revisit = revisit  # see ExpertTracker

@@ -80,6 +80,10 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="how the learned policy ends a scan: done (its learned stop), motion "
                         "(|dp| < 1.5 mm for 5 ticks), both, or auto (done when the model has "
                         "one, else motion; default)")
+    r.add_argument("--orientation", default="policy", choices=["policy", "surface"],
+                   help="the learned policy's rotation as it is (policy, default) or turned so "
+                        "the probe axis lies on the surface normal fitted to the depth where "
+                        "it looks (surface; needs a model whose spec carries the camera K)")
     r.add_argument("--label", default="service", metavar="NAME",
                    help="the learned policy's name in telemetry and reports (default service)")
     r.set_defaults(func=_rollout)
@@ -270,7 +274,9 @@ def _rollout(args: argparse.Namespace) -> int:
                 for name in policies:
                     policy = {
                         "service": lambda: _named(ServicePolicy(
-                            client, spec, ScanPolicyConfig(stop_rule=args.stop_rule)), label),
+                            client, spec, ScanPolicyConfig(stop_rule=args.stop_rule,
+                                                           orientation=args.orientation)),
+                            label),
                         "expert": lambda: ExpertPolicy(horizon),
                         "zero": ZeroPolicy,
                     }[name]()

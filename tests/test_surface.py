@@ -1,51 +1,105 @@
-"""Surface helpers: smooth normals, the polygon target mask, perpendicular probe poses."""
+"""The probe kept perpendicular by the client (`ScanPolicyConfig.orientation="surface"`): the
+surface normal fitted to a depth image (contract.surface) against analytic planes, the turn
+that puts the probe axis on it, and the step rule that uses them."""
+
+from __future__ import annotations
+
+import math
 
 import numpy as np
 import pytest
-import trimesh
 
-from contract.pose import pose_to_matrix
-from sim_harness.surface import SurfaceModel, polygon_mask, tip_pose_over_surface
+from client.scan_policy import Guess, ScanPolicy, ScanPolicyConfig
+from contract.pose import apply_delta, quat_multiply, quat_to_matrix
+from contract.spec import PolicySpec
+from contract.surface import surface_normal, turn_onto
+from sim_harness.rollout import ExpertPolicy
 
-
-def test_smooth_normals_on_a_sphere_are_radial_between_vertices():
-    sphere = trimesh.creation.icosphere(subdivisions=2, radius=0.05)
-    surf = SurfaceModel(sphere)
-    rng = np.random.default_rng(0)
-    pts, face = trimesh.sample.sample_surface(sphere, 200, seed=1)
-    n = surf.smooth_normals(pts)
-    radial = pts / np.linalg.norm(pts, axis=1, keepdims=True)
-    smooth_err = np.degrees(np.arccos(np.clip(np.sum(n * radial, 1), -1, 1)))
-    flat_err = np.degrees(np.arccos(np.clip(np.sum(sphere.face_normals[face] * radial, 1), -1, 1)))
-    assert np.linalg.norm(n, axis=1) == pytest.approx(1.0)
-    assert smooth_err.mean() < 0.5 * flat_err.mean()  # interpolated beats per-face
-    assert smooth_err.max() < 5.0
-    assert rng is not None
+SIZE = 128
+K = np.array([[110.0, 0.0, 63.5], [0.0, 110.0, 63.5], [0.0, 0.0, 1.0]])
 
 
-def test_polygon_mask_marks_points_inside_the_polygon_in_world_xy():
-    xs, ys = np.meshgrid(np.linspace(-0.05, 0.05, 101), np.linspace(-0.05, 0.05, 101))
-    pts = np.stack([xs, ys, 0.01 * np.sin(30 * xs)], -1)  # z does not matter
-    square = [[-0.02, -0.02], [0.02, -0.02], [0.02, 0.02], [-0.02, 0.02]]
-    valid = np.ones(xs.shape, bool)
-    m = polygon_mask(pts, valid, square)
-    assert m.dtype == np.uint8 and set(np.unique(m)) == {0, 1}
-    area = m.sum() * 0.001**2
-    assert area == pytest.approx(0.04**2, rel=0.06)
-    valid[:, :50] = False
-    pts[0, 60] = np.nan
-    assert polygon_mask(pts, valid, square)[:, :50].sum() == 0
+def plane_depth(normal: np.ndarray, z0: float = 0.15) -> np.ndarray:
+    """Depth [h, w] of the plane through (0, 0, z0) with unit `normal` (camera frame)."""
+    u, v = np.meshgrid(np.arange(SIZE, dtype=float), np.arange(SIZE, dtype=float))
+    ray = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u)])
+    return (normal[2] * z0 / np.tensordot(normal, ray, axes=1)).astype(np.float32)
 
 
-def test_tip_pose_over_surface_is_perpendicular_at_the_standoff():
-    pts = np.array([[0.0, 0.0, 0.01], [0.02, -0.01, 0.015]])
-    normals = np.array([[0.0, 0.0, 1.0], [0.3, 0.1, 0.9]])
-    poses = tip_pose_over_surface(pts, normals, 0.03)
-    for pose, pt, n in zip(poses, pts, normals, strict=True):
-        T = pose_to_matrix(pose)
-        n = n / np.linalg.norm(n)
-        assert T[:3, 2] == pytest.approx(-n)
-        assert T[:3, 3] == pytest.approx(pt + 0.03 * n)
-        assert T[:3, 0] @ np.array([-1.0, 0, 0]) > 0.9  # follows the x hint
-    vertical = tip_pose_over_surface(pts[0], [1.0, 0, 0], 0.03, x_hint=(1.0, 0, 0))
-    assert np.isfinite(vertical).all()  # hint along the axis: a perpendicular is chosen
+def axis_quat(axis: np.ndarray) -> np.ndarray:
+    z = np.array([0.0, 0.0, 1.0])
+    q = np.array([1.0 + float(z @ axis), *np.cross(z, axis)])
+    return q / np.linalg.norm(q)
+
+
+def normal_of(deg: float) -> np.ndarray:
+    s = math.radians(deg)
+    return np.array([0.0, math.sin(s), math.cos(s)])
+
+
+@pytest.mark.parametrize("slope_deg", [0.0, 30.0])
+def test_the_fitted_normal_is_the_planes(slope_deg):
+    n = normal_of(slope_deg)
+    got = surface_normal(plane_depth(n), K, np.array([0.0, 0.0, 0.15]))
+    np.testing.assert_allclose(got, n, atol=1e-4)
+    # no depth return near the point: no normal
+    assert surface_normal(np.zeros((SIZE, SIZE)), K, np.array([0.0, 0.0, 0.15])) is None
+
+
+def test_turn_onto_puts_the_axis_on_the_normal_and_keeps_the_roll():
+    n = normal_of(25.0)
+    roll = np.array([math.cos(0.4), 0.0, 0.0, math.sin(0.4)])  # 46 deg about the probe axis
+    tilted = quat_multiply(axis_quat(normal_of(-10.0)), roll)
+    q = turn_onto(tilted, n)
+    R, R0 = quat_to_matrix(q), quat_to_matrix(tilted)
+    np.testing.assert_allclose(R[:, 2], n, atol=1e-9)
+    # the smallest turn: about the camera's x axis only (both axes lie in the y-z plane), by
+    # the 35 deg between them; the roll about the probe axis rides along
+    turn = R @ R0.T
+    np.testing.assert_allclose(turn[:, 0], [1.0, 0.0, 0.0], atol=1e-9)
+    assert math.degrees(math.acos((np.trace(turn) - 1) / 2)) == pytest.approx(35.0)
+    assert q @ tilted > 0  # on the input's side of the sign
+
+
+class Still(ScanPolicy):
+    """Moves 1 cm along x over N ticks and wants no rotation."""
+
+    def predict(self, obs):
+        return Guess(np.array([0.01, 0, 0, 0, 0, 0, 0.0]))
+
+
+def _obs(pose, depth):
+    return {"rgb": np.zeros((SIZE, SIZE, 3), np.uint8), "depth": depth,
+            "mask": np.zeros((SIZE, SIZE), np.uint8), "pose": pose.astype(np.float32)}
+
+
+def test_the_surface_rule_turns_the_target_orientation_onto_the_normal():
+    n = normal_of(20.0)
+    depth = plane_depth(n)
+    spec = PolicySpec(camera_K=K.tolist(), standoff_m=0.03)
+    axis = normal_of(0.0)  # looking straight ahead: 20 deg off the surface normal
+    pose = np.concatenate([np.array([0.0, 0.0, 0.15]) - 0.03 * axis, axis_quat(axis)])
+    policy = Still(spec, ScanPolicyConfig(orientation="surface"))
+    policy.reset()
+    a = policy.select_action(_obs(pose, depth))
+    np.testing.assert_allclose(a.delta[:3], [0.01, 0, 0])  # translation as predicted
+    target = apply_delta(pose, a.delta)
+    np.testing.assert_allclose(quat_to_matrix(target[3:])[:, 2], n, atol=1e-3)
+    # the step is 1/N of it; the model's own rule leaves the tilt alone
+    np.testing.assert_allclose(a.step, a.delta / spec.action_horizon)
+    plain = Still(spec)
+    plain.reset()
+    np.testing.assert_allclose(plain.select_action(_obs(pose, depth)).delta[3:], 0.0)
+    # no depth where the probe looks: the model's rotation stands
+    policy.reset()
+    a = policy.select_action(_obs(pose, np.zeros_like(depth)))
+    np.testing.assert_allclose(a.delta[3:], 0.0)
+
+
+def test_the_surface_rule_needs_the_camera_and_the_expert_keeps_its_plan():
+    with pytest.raises(ValueError, match="needs the camera K"):
+        Still(PolicySpec(), ScanPolicyConfig(orientation="surface"))
+    with pytest.raises(ValueError, match="orientation"):
+        ScanPolicyConfig(orientation="normal")
+    expert = ExpertPolicy(10, ScanPolicyConfig(orientation="surface", stop_rule="done"))
+    assert expert.config.orientation == "policy" and expert.config.stop_rule == "done"

@@ -1,0 +1,54 @@
+"""The tissue's surface normal where the probe looks, from a depth image (numpy), and the turn
+that makes the probe perpendicular to it: what the client's `orientation="surface"` step rule
+uses (client.scan_policy). The policy graph has the torch twin (training.modeling_gamma
+`ProbeChannels.tilt`): the same weighted plane fit, inside ONNX.
+
+Camera frame (x right, y down, z forward); depth in m (0: no return); K [3, 3] of the image.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from contract.pose import quat_multiply, quat_normalize, quat_to_matrix
+
+
+def surface_normal(depth: np.ndarray, K: np.ndarray, point: np.ndarray,
+                   window_m: float = 0.003) -> np.ndarray | None:
+    """The unit normal into the tissue (away from the camera) of the plane z = a x + b y + c
+    fitted by weighted least squares to the depth's 3-D points, weighted by a Gaussian
+    `window_m` wide around `point` [3]; None where too few returns lie near it."""
+    depth = np.asarray(depth, np.float64)
+    h, w = depth.shape
+    u, v = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
+    pts = np.stack([(u - K[0, 2]) / K[0, 0] * depth, (v - K[1, 2]) / K[1, 1] * depth, depth],
+                   axis=-1).reshape(-1, 3)
+    wt = np.exp(-((pts - point) ** 2).sum(1) / (2 * window_m**2)) * (depth.reshape(-1) > 0)
+    sw = wt.sum()
+    if sw <= 1.0:
+        return None
+    c = pts - (wt[:, None] * pts).sum(0) / sw
+    S = (wt[:, None, None] * c[:, :, None] * c[:, None, :]).sum(0) / sw
+    A = S[:2, :2]
+    if np.linalg.det(A) <= 1e-14:
+        return None
+    a, b = np.linalg.solve(A, S[:2, 2])
+    n = np.array([-a, -b, 1.0])
+    return n / np.linalg.norm(n)
+
+
+def turn_onto(q: np.ndarray, normal: np.ndarray) -> np.ndarray:
+    """The orientation q (w, x, y, z) turned by the smallest rotation that takes its z axis (the
+    probe axis) onto `normal`: the roll about the axis is kept."""
+    q = quat_normalize(np.asarray(q, np.float64))
+    axis = quat_to_matrix(q)[:, 2]
+    n = np.asarray(normal, np.float64) / np.linalg.norm(normal)
+    c = float(np.clip(axis @ n, -1.0, 1.0))
+    k = np.cross(axis, n)
+    s = float(np.linalg.norm(k))
+    if s < 1e-12:
+        return q
+    half = np.arctan2(s, c) / 2
+    turn = np.concatenate([[np.cos(half)], np.sin(half) * k / s])
+    out = quat_normalize(quat_multiply(turn, q))
+    return out if out @ q >= 0 else -out
