@@ -48,6 +48,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     m.add_argument("--no-video", action="store_true", help="skip the MP4s")
     m.add_argument(
+        "--click-track",
+        action="store_true",
+        help="also write each episode's audible click track (<stem>.wav beside its video: "
+        "one click per count, at the probe's count rate; episodes with counts)",
+    )
+    m.add_argument(
         "--rrd",
         metavar="FILE.rrd",
         default=None,
@@ -94,6 +100,7 @@ def _metrics(args: argparse.Namespace) -> int:
         grace_s=args.grace_s,
         out_dir=args.out_dir,
         video=not args.no_video,
+        click_track=args.click_track,
         rule=CoverageRule(footprint_radius_m=radius),
         rrd=args.rrd,
         scene_dir=args.scene_dir,

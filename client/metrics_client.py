@@ -51,6 +51,9 @@ class MetricsConfig:
     idle_s: float = 0.0
     out_dir: str = "runs/report"
     video: bool = True
+    # the probe's audible click track (client/click_track.py) as <stem>.wav beside the video,
+    # for episodes with counts
+    click_track: bool = False
     # Zenoh keeps order per key, not across keys: an episode's summary can overtake its last
     # steps. A summary waits this long for the ticks it announces before it is scored.
     grace_s: float = 2.0
@@ -192,6 +195,16 @@ class Collector:
         if self.cfg.video:
             v = episode_video(out / f"{stem}.mp4", steps, float(summary["control_rate_hz"]))
             m["video"] = f"{stem}.mp4" if v else None
+        if self.cfg.click_track and steps and all("counts" in s for s in steps):
+            import numpy as np
+
+            from client.click_track import write_click_track
+
+            counts = np.array([int(s["counts"][0]) for s in steps])
+            rng = np.random.default_rng([int(summary["episode"]), 0xC1C])
+            m["clicks"] = write_click_track(out / f"{stem}.wav", counts,
+                                            1.0 / float(summary["control_rate_hz"]), rng)
+            m["click_track"] = f"{stem}.wav"
 
     def report(self) -> tuple[Path, list[dict[str, Any]]]:
         from client.report import write_report
