@@ -7,23 +7,30 @@ Held-out episodes (scene, target area, camera as `gammapilot rollout` draws them
 drawn injection site and background; the drawn nodes are replaced by one node per trial, under
 a uniform point of the target area, at each depth and activity of the grid. The probe follows
 the expert's planned path (what the expert executes in the closed loop, without rendering),
-counts are drawn per tick, and client/localise.py finds what it can. A trial with no node
-counts the false positives. Prints, per depth (rows) and activity (columns): detection %, then
-the median localisation error [mm] (3-D / x-y) of the found nodes; and the false positives per
-episode.
+counts are drawn per tick, and client/localise.py finds what it can (under the target area,
+0.5-3 cm deep). A trial with no node counts the false positives. Prints, per depth (rows) and
+activity (columns): detection %, then the median localisation error [mm] (3-D / x-y) of the
+found nodes; the false positives per episode; the issue's figure (nodes >= 1 MBq at <= 2 cm,
+pooled); and the same trials by the scan's shape (one raster line or more) and the node's
+distance to the scanned line, with the found nodes' ambiguity (how far a position about as
+likely lies): why the figure falls short where it does.
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
+import itertools
 
 import numpy as np
 
 
 def trial(world, ep, probe, depth_m, activity_mbq, rng):
-    """(found: bool, 3-D error m, x-y error m, false positives) of one node (or none when
-    activity is 0) under this episode's target area."""
+    """One node (none when activity is 0) under this episode's target area, the expert's scan
+    over it, localised: a dict with found (bool), err / lat (3-D / x-y error, m; NaN when
+    missed), fp (false positives), ambiguity (m: how far a position about as likely lies),
+    offset (the node's x-y distance to the nearest point the probe axis met, m) and lines (1:
+    a single raster line, the scan under 1 cm wide across its sweep; 2: more)."""
     from client.localise import Scan, localise, match
     from contract.gamma import probe_axis
     from sim_harness.radiotracer import INJECTION, ProbeCounter, _points_in
@@ -47,14 +54,31 @@ def trial(world, ep, probe, depth_m, activity_mbq, rng):
     counts = ProbeCounter(world, sources, probe, 10.0, rng).counts(poses)
     scan = Scan(poses[:, :3], probe_axis(poses), ep.planned.surface_world, counts, 0.1)
     injection = ({"position": pos[0], "surface": surf[0], "normal": nrm[0]} if keep else None)
-    found, _ = localise(scan, probe, injection)
+    found, _ = localise(scan, probe, injection,
+                        region_xy=np.asarray(ep.polygon.exterior.coords))
     nodes = [i for i, k in enumerate(kind) if k == "node"]
     m = match(found, pos[nodes], act[nodes], depth[nodes])
-    if not nodes:
-        return False, np.nan, np.nan, m["false_positives"]
-    err, lat = m["localisation_errors_mm"][0], m["lateral_errors_mm"][0]
-    return (err is not None, np.nan if err is None else err, np.nan if lat is None else lat,
-            m["false_positives"])
+    hits = ep.planned.surface_world[np.all(np.isfinite(ep.planned.surface_world), axis=1), :2]
+    out = {"fp": m["false_positives"], "lines": 1 if _width_across(hits) < 0.01 else 2,
+           "ticks": len(poses), "found": False, "err": np.nan, "lat": np.nan,
+           "ambiguity": np.nan, "offset": np.nan}
+    if nodes:
+        out["offset"] = float(np.min(np.linalg.norm(hits - pos[nodes[0], :2], axis=1)))
+        err, lat = m["localisation_errors_mm"][0], m["lateral_errors_mm"][0]
+        if err is not None:
+            i = min(range(len(found)), key=lambda k: np.linalg.norm(found[k].position
+                                                                    - pos[nodes[0]]))
+            out.update(found=True, err=err, lat=lat, ambiguity=1000 * found[i].ambiguity_m)
+    return out
+
+
+def _width_across(xy: np.ndarray) -> float:
+    """Extent [m] of points [N, 2] across their main direction (a single raster line: ~0)."""
+    if len(xy) < 2:
+        return 0.0
+    c = xy - xy.mean(0)
+    _, _, vt = np.linalg.svd(c, full_matrices=False)
+    return float(np.ptp(c @ vt[-1]))
 
 
 def main() -> int:
@@ -99,26 +123,68 @@ def main() -> int:
     return 0
 
 
+def _det(rs) -> float:
+    return 100 * float(np.mean([r["found"] for r in rs])) if rs else float("nan")
+
+
+def _median(rs, key) -> float:
+    v = [r[key] for r in rs if r["found"]]
+    return float(np.median(v)) if v else float("nan")
+
+
+OFFSET_BINS_MM = (0, 4, 8, 12, 16, 25)
+
+
 def print_tables(results, depths, activities) -> None:
     head = "depth cm " + "".join(f"{a:>14.2f}" for a in activities)
     print(f"detection % (of {len(results[(depths[0], activities[0])])} episodes), by activity "
           "[MBq]:")
     print(head)
     for d in depths:
-        row = [100 * np.mean([r[0] for r in results[(d, a)]]) for a in activities]
-        print(f"{d:8.1f} " + "".join(f"{v:14.0f}" for v in row))
+        print(f"{d:8.1f} " + "".join(f"{_det(results[(d, a)]):14.0f}" for a in activities))
     print("median localisation error mm, 3-D / x-y, of the found:")
     print(head)
     for d in depths:
-        cells = []
-        for a in activities:
-            e3 = [r[1] for r in results[(d, a)] if r[0]]
-            e2 = [r[2] for r in results[(d, a)] if r[0]]
-            cells.append(f"{np.median(e3):.1f} / {np.median(e2):.1f}" if e3 else "-")
+        cells = [f"{_median(results[(d, a)], 'err'):.1f} / {_median(results[(d, a)], 'lat'):.1f}"
+                 if any(r["found"] for r in results[(d, a)]) else "-" for a in activities]
         print(f"{d:8.1f} " + "".join(f"{c:>14s}" for c in cells))
-    fp_node = np.mean([r[3] for c, rs in results.items() if c != (0.0, 0.0) for r in rs])
-    fp_none = np.mean([r[3] for r in results[(0.0, 0.0)]])
+    fp_node = np.mean([r["fp"] for c, rs in results.items() if c != (0.0, 0.0) for r in rs])
+    fp_none = np.mean([r["fp"] for r in results[(0.0, 0.0)]])
     print(f"false positives per episode: {fp_none:.2f} without a node, {fp_node:.2f} beside one")
+    pool = _pool(results)
+    if not pool:
+        return
+    fp = np.mean([r["fp"] for r in pool] + [r["fp"] for r in results[(0.0, 0.0)]])
+    print(f"\nthe issue's figure, nodes >= 1 MBq at <= 2 cm ({len(pool)} trials): detection "
+          f"{_det(pool):.1f} %, median error {_median(pool, 'err'):.1f} mm 3-D "
+          f"({_median(pool, 'lat'):.1f} x-y), {fp:.2f} false positives per episode "
+          "(with and without a node)")
+    print("\nwhy, by the scan's shape and the node's offset from it (x-y distance to the "
+          "nearest point the probe axis met), the same trials:")
+    print(f"{'scan':>12} {'offset mm':>10} {'trials':>7} {'detected %':>11} {'err mm':>7} "
+          f"{'ambiguity mm':>13}")
+    for lines, name in ((1, "one line"), (2, ">= 2 lines")):
+        for lo, hi, rs in _by_offset(pool, lines):
+            if rs:
+                print(f"{name:>12} {f'{lo}-{hi}':>10} {len(rs):7d} {_det(rs):11.0f} "
+                      f"{_median(rs, 'err'):7.1f} {_median(rs, 'ambiguity'):13.1f}")
+    for lines, name in ((1, "one line"), (2, ">= 2 lines")):
+        rs = [r for r in pool if r["lines"] == lines]
+        if rs:
+            print(f"{name}: {len(rs)} trials ({100 * len(rs) / len(pool):.0f} %), detection "
+                  f"{_det(rs):.1f} %, median error {_median(rs, 'err'):.1f} mm, median scan "
+                  f"{np.median([r['ticks'] for r in rs]) / 10:.1f} s")
+
+
+def _by_offset(pool, lines):
+    """(low, high [mm], the trials) of each offset bin, for scans of this many lines."""
+    for lo, hi in itertools.pairwise(OFFSET_BINS_MM):
+        yield lo, hi, [r for r in pool if r["lines"] == lines and lo <= 1000 * r["offset"] < hi]
+
+
+def _pool(results):
+    """The trials of the issue's figure: nodes of >= 1 MBq at <= 2 cm."""
+    return [r for (d, a), rs in results.items() if a >= 1.0 and 0 < d <= 2.0 for r in rs]
 
 
 def plot(results, depths, activities, path) -> None:
@@ -129,19 +195,33 @@ def plot(results, depths, activities, path) -> None:
 
     from contract.atomic import atomic_path
 
-    fig, ax = plt.subplots(1, 2, figsize=(9, 3.6))
+    fig, ax = plt.subplots(1, 3, figsize=(13, 3.8))
     for d in depths:
-        det = [100 * np.mean([r[0] for r in results[(d, a)]]) for a in activities]
-        err = [np.median([r[1] for r in results[(d, a)] if r[0]] or [np.nan]) for a in activities]
-        ax[0].plot(activities, det, "o-", label=f"{d:g} cm deep")
-        ax[1].plot(activities, err, "o-", label=f"{d:g} cm deep")
-    for a, label in zip(ax, ("detection [%]", "median 3-D localisation error [mm]"),
+        ax[0].plot(activities, [_det(results[(d, a)]) for a in activities], "o-",
+                   label=f"{d:g} cm deep")
+        ax[1].plot(activities, [_median(results[(d, a)], "err") for a in activities], "o-",
+                   label=f"{d:g} cm deep")
+    for a, label in zip(ax[:2], ("detection [%]", "median 3-D localisation error [mm]"),
                         strict=True):
         a.set_xscale("log")
         a.set_xlabel("node activity [MBq]")
         a.set_ylabel(label)
         a.grid(alpha=0.3)
     ax[0].legend(fontsize=8)
+    pool = _pool(results)
+    mid = [(lo + hi) / 2 for lo, hi in itertools.pairwise(OFFSET_BINS_MM)]
+    for lines, name in ((1, "one raster line"), (2, ">= 2 raster lines")):
+        bins = [rs for _, _, rs in _by_offset(pool, lines)]
+        det, err = [_det(rs) for rs in bins], [_median(rs, "err") for rs in bins]
+        ax[2].plot(mid, det, "o-", label=f"detection, {name}")
+        ax[2].plot(mid, err, "s--", label=f"median error mm, {name}")
+    ax[2].axhline(95, color="grey", lw=0.8, ls=":")
+    ax[2].axhline(5, color="grey", lw=0.8, ls=":")
+    ax[2].set_xlabel("node's x-y distance to the scanned line [mm]")
+    ax[2].set_ylabel("detection [%] / error [mm]")
+    ax[2].set_title(">= 1 MBq, <= 2 cm deep", fontsize=9)
+    ax[2].grid(alpha=0.3)
+    ax[2].legend(fontsize=7)
     fig.suptitle("the expert's scan: the physics limit", fontsize=10)
     fig.tight_layout()
     with atomic_path(path) as tmp:

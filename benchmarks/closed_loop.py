@@ -1,8 +1,10 @@
 """Closed-loop comparison of exported policies through the inference service, on the same
 held-out episodes, as a user runs them: for each model, `gammapilot serve` in its own process,
 `gammapilot metrics` listening and `gammapilot rollout` (the expert and zero references once, with
-the first model). Prints one table (success, coverage vs the expert, errors, time, end reasons)
-and writes it with every report under --out.
+the first model). Prints one table (success, coverage vs the expert, errors, time, end reasons;
+and, from the probe's counts, the nodes >= 1 MBq at <= 2 cm, the share found, the median
+localisation error and the false positives per episode) and writes it with every report under
+--out.
 
     .venv/bin/python benchmarks/closed_loop.py --episodes 50 \\
         --model one-frame=runs/cpu1.onnx --model memory-stop=runs/memory.onnx:done \\
@@ -16,6 +18,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import re
 import subprocess
@@ -30,7 +33,11 @@ COLUMNS = (("success", "success_rate", "{:.0%}"), ("coverage vs expert %",
            ("angle err. deg", "angle_error_deg", "{:.1f}"), ("duration s", "duration_s",
            "{:.1f}"), ("contacts", "contacts", "{}"), ("done", "ends_done", "{}"),
            ("stopped", "ends_stopped", "{}"), ("time limit", "ends_time_limit", "{}"),
-           ("lost", "ends_lost", "{}"))
+           ("lost", "ends_lost", "{}"),
+           # from the probe's counts (client/localise.py): nodes >= 1 MBq at <= 2 cm
+           ("nodes", "nodes_detectable", "{}"), ("nodes found", "detection_rate", "{:.0%}"),
+           ("loc. err. mm", "localisation_error_mm", "{:.1f}"),
+           ("false pos./ep.", "false_positives_per_episode", "{:.2f}"))
 
 
 def gammapilot(*args: str) -> list[str]:
@@ -54,7 +61,7 @@ def parse_model(text: str) -> tuple[str, Path, str]:
 
 
 def run_one(label: str, model: Path, rule: str, episodes: int, refs: bool, out: Path,
-            seed: int, scene: str | None = None) -> list[dict]:
+            seed: int, scene: str | None = None, query_timeout_s: float = 2.0) -> list[dict]:
     """Serve one model, roll it out, collect its report; returns the report's policy rows."""
     port = free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
@@ -73,7 +80,7 @@ def run_one(label: str, model: Path, rule: str, episodes: int, refs: bool, out: 
             cwd=ROOT, env=env, stdout=subprocess.DEVNULL)
         args = ["rollout", "--episodes", str(episodes), "--connect", endpoint, "--seed",
                 str(seed), "--wait-metrics-s", "30", "--label", label, "--stop-rule", rule,
-                "--run", "cmp", "--no-images"]
+                "--run", "cmp", "--no-images", "--timeout-s", str(query_timeout_s)]
         args += ["--scene", scene] if scene is not None else []
         try:
             subprocess.run(gammapilot(*args, *([] if refs else ["--no-references"])),
@@ -89,11 +96,15 @@ def run_one(label: str, model: Path, rule: str, episodes: int, refs: bool, out: 
         serve.wait(timeout=60)
 
 
+def _finite(v) -> bool:
+    return v is not None and not (isinstance(v, float) and not math.isfinite(v))
+
+
 def table(rows: list[dict]) -> str:
     head = "| policy | episodes | " + " | ".join(c[0] for c in COLUMNS) + " |"
     lines = [head, "|" + "---|" * (len(COLUMNS) + 2)]
     for r in rows:
-        cells = [fmt.format(r[k]) if k in r else "n/a" for _, k, fmt in COLUMNS]
+        cells = [fmt.format(r[k]) if _finite(r.get(k)) else "n/a" for _, k, fmt in COLUMNS]
         lines.append(f"| {r['policy']} | {r['episodes']} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
@@ -108,14 +119,19 @@ def main() -> int:
                     help="no expert and zero rows (e.g. more models beside an earlier run)")
     ap.add_argument("--scene", default=None,
                     help="only this built-in scene (default: cycle the five)")
+    ap.add_argument("--query-timeout-s", type=float, default=2.0,
+                    help="the rollout's per-query timeout [s] (longer on a loaded machine: an "
+                    "answer later than this loses the episode)")
     args = ap.parse_args()
+    if not args.query_timeout_s > 0:
+        raise SystemExit(f"--query-timeout-s: must be > 0, got {args.query_timeout_s}")
     models = [parse_model(m) for m in args.model]
     out = Path(args.out)
     rows: list[dict] = []
     refs: list[dict] = []
     for i, (label, path, rule) in enumerate(models):
         got = run_one(label, path, rule, args.episodes, i == 0 and not args.no_references, out,
-                      args.seed, args.scene)
+                      args.seed, args.scene, args.query_timeout_s)
         rows += [r for r in got if r["policy"] == label]
         if i == 0:
             refs = [r for r in got if r["policy"] in ("expert", "zero")]

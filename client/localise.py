@@ -8,6 +8,12 @@ a the activities [MBq], f the response per MBq. The injection site's position is
 where the surgeon injected), its activity is fitted like the rest. The tissue a line crosses is
 estimated from the scan itself: below the surface point the probe axis hit nearest (in x-y) to
 the source, a plane normal to that tick's probe axis.
+
+What is known before the scan constrains the fit: a node lies 0.5-3 cm below the surface and,
+where the episode names its target area, under it. Each candidate is scored with every
+amplitude fitted again, and each found node reports its ambiguity: how far away (x-y) a
+position about as likely lies (one raster line leaves how far to the side, against the depth,
+open).
 """
 
 from __future__ import annotations
@@ -31,11 +37,24 @@ class LocaliseConfig:
 
     grid_step_m: float = 0.004
     margin_m: float = 0.01
-    depths_m: tuple[float, ...] = (0.005, 0.01, 0.015, 0.02, 0.025, 0.03, 0.035, 0.04)
+    depths_m: tuple[float, ...] = (0.005, 0.01, 0.015, 0.02, 0.025, 0.03)
     threshold: float = 25.0
     max_nodes: int = 4
     min_separation_m: float = 0.012
     em_iterations: int = 80
+    # What is known of where a node can be: 0.5-3 cm below the surface along the inward
+    # normal (the anatomy's range, sim_harness SourceConfig.depth_m), and, where the episode
+    # names its target area, under it (region_margin_m beyond its edge, for the difference
+    # between the tissue and the plane the scan sees).
+    depth_range_m: tuple[float, float] = (0.005, 0.03)
+    region_margin_m: float = 0.002
+    # Nelder-Mead starts: the best grid candidates at least min_separation_m apart.
+    starts: int = 3
+    # A found node's ambiguity: the farthest (in x-y, up to ambiguity_reach_m) position whose
+    # likelihood is within this 2 ln LR of the best (6: about a 95 % region); one raster line
+    # leaves a long one (how far to the side and how deep trade against each other).
+    ambiguity_2dll: float = 6.0
+    ambiguity_reach_m: float = 0.02
     # What is known before the scan bounds two amplitudes; left free, a short scan (a few cm)
     # cannot tell a node below it from a raised background or a brighter injection site (all
     # three change little along it). The body background stays below ~3 cps here (its highest
@@ -120,17 +139,26 @@ def fit_amplitudes(counts: np.ndarray, F: np.ndarray, iterations: int = 80,
 
 @dataclasses.dataclass
 class Found:
-    """One found node: position [3] (world, m), activity [MBq], its 2 ln likelihood ratio."""
+    """One found node: position [3] (world, m), activity [MBq], its 2 ln likelihood ratio,
+    and how far (x-y, m) a position about as likely lies (LocaliseConfig.ambiguity_2dll)."""
 
     position: np.ndarray
     activity_mbq: float
     lr: float
+    ambiguity_m: float = 0.0
 
 
 def localise(scan: Scan, probe: ProbeModel, injection: Mapping[str, Any] | None = None,
-             cfg: LocaliseConfig = LocaliseConfig()) -> tuple[list[Found], dict[str, float]]:
+             cfg: LocaliseConfig = LocaliseConfig(),
+             region_xy: Sequence[Sequence[float]] | None = None
+             ) -> tuple[list[Found], dict[str, float]]:
     """The nodes the counts show, strongest first, and the fit's figures (background cps,
-    injection activity, the last candidate's likelihood ratio)."""
+    injection activity, the last candidate's likelihood ratio). region_xy: the target area's
+    outline (world x-y) when known: nodes are sought under it only.
+
+    Every candidate is scored with all amplitudes (background, injection site, the nodes found
+    so far and its own) fitted again: the node's counts are not left to the background or the
+    injection site first."""
     counts = np.asarray(scan.counts, float)
     fixed = [np.full(len(counts), scan.dt)]  # background: b [cps] * dt per tick
     if injection is not None:
@@ -139,26 +167,29 @@ def localise(scan: Scan, probe: ProbeModel, injection: Mapping[str, Any] | None 
                                plane_normal=injection["normal"][None])[0])
     bounds = [cfg.max_background_cps] + ([cfg.max_injection_mbq] if injection else [])
     upper = np.array(bounds + [np.inf] * (cfg.max_nodes + 1))
+    region = _region(region_xy, cfg)
     found: list[Found] = []
-    grid = _candidates(scan, cfg)
+    grid = _candidates(scan, cfg, region)
+    Fc = templates(scan, probe, grid) if len(grid) else np.zeros((0, len(counts)))
     last_lr = 0.0
     while len(found) < cfg.max_nodes and len(grid):
         F0 = np.stack(fixed + [templates(scan, probe, f.position[None])[0] for f in found])
         theta0 = fit_amplitudes(counts, F0, cfg.em_iterations, upper=upper)
-        lam0 = theta0 @ F0
-        ll0 = float(log_likelihood(counts, lam0))
-        # scan: one amplitude per candidate on top of the null fit (Newton, a >= 0)
-        Fc = templates(scan, probe, grid)
-        score = _profile_scores(counts, lam0, Fc)
-        best = int(np.argmax(score))
-        x, a, ll1 = _refine(scan, probe, counts, F0, theta0, grid[best], upper,
-                            cfg.margin_m)
+        ll0 = float(log_likelihood(counts, theta0 @ F0))
+        ll, _ = joint_fit(counts, F0, theta0, Fc, upper, cfg.em_iterations // 2)
+        best = None
+        for c in _separated_best(grid, ll, cfg.starts, cfg.min_separation_m):
+            r = _refine(scan, probe, counts, F0, theta0, grid[c], upper, cfg, region)
+            if best is None or r[2] > best[2]:
+                best = r
+        x, a, ll1 = best
         last_lr = 2 * (ll1 - ll0)
         if last_lr < cfg.threshold:
             break
         if any(np.linalg.norm(x - f.position) < cfg.min_separation_m for f in found):
             break  # the residual of a node already found, not another one
-        found.append(Found(x, a, last_lr))
+        found.append(Found(x, a, last_lr, _ambiguity(scan, probe, counts, F0, x, upper, cfg,
+                                                      region)))
     # the final amplitudes of every found node, fitted together
     F = np.stack(fixed + [templates(scan, probe, f.position[None])[0] for f in found])
     theta = fit_amplitudes(counts, F, cfg.em_iterations, upper=upper)
@@ -169,17 +200,102 @@ def localise(scan: Scan, probe: ProbeModel, injection: Mapping[str, Any] | None 
     return found, info
 
 
-def _candidates(scan: Scan, cfg: LocaliseConfig) -> np.ndarray:
-    """Candidate positions [C, 3]: an x-y grid over the scanned surface, each depth below the
-    plane of its nearest surface sample."""
+def joint_fit(counts: np.ndarray, F0: np.ndarray, theta0: np.ndarray, Fc: np.ndarray,
+              upper: np.ndarray, iterations: int, chunk: int = 512
+              ) -> tuple[np.ndarray, np.ndarray]:
+    """Log-likelihood [C] and amplitudes [C, J + 1] of the model F0 [J, T] plus one more
+    source of template Fc[c] [T] each, every amplitude fitted again (EM from the fit without
+    it, theta0 [J], and the new amplitude's own best guess on top of it)."""
+    lam0 = np.maximum(theta0 @ F0, 1e-12)
+    ll = np.empty(len(Fc))
+    th = np.empty((len(Fc), len(F0) + 1))
+    for lo in range(0, len(Fc), chunk):
+        f = Fc[lo:lo + chunk]
+        F = np.concatenate([np.broadcast_to(F0, (len(f), *F0.shape)), f[:, None]], axis=1)
+        init = np.column_stack([np.broadcast_to(theta0, (len(f), len(theta0))),
+                                _profile_amplitudes(counts, lam0, f)])
+        t = fit_amplitudes(counts, F, iterations, init=init, upper=upper)
+        th[lo:lo + chunk] = t
+        ll[lo:lo + chunk] = log_likelihood(counts, np.einsum("cj,cjt->ct", t, F))
+    return ll, th
+
+
+def _ambiguity(scan: Scan, probe: ProbeModel, counts: np.ndarray, F0: np.ndarray,
+               x: np.ndarray, upper: np.ndarray, cfg: LocaliseConfig, region=None) -> float:
+    """How far [m] in x-y from the found node x a position about as likely lies: the
+    farthest point of a 2 mm x-y grid (within ambiguity_reach_m, under the target area where
+    known) whose likelihood, best over the depths (1 mm steps) with its own amplitude fitted
+    on top of the others' (F0 [J, T], fitted with x), is within ambiguity_2dll of x's."""
+    F = np.concatenate([F0, templates(scan, probe, x[None])])
+    theta = fit_amplitudes(counts, F, 2 * cfg.em_iterations, upper=upper)
+    lam0 = np.maximum(theta[:-1] @ F0, 1e-12)
+    best = float(log_likelihood(counts, theta @ F))
+    g = np.arange(-cfg.ambiguity_reach_m, cfg.ambiguity_reach_m + 1e-9, 0.002)
+    xy = x[:2] + np.stack(np.meshgrid(g, g, indexing="ij"), -1).reshape(-1, 2)
+    if region is not None:
+        import shapely
+
+        xy = xy[shapely.contains_xy(region, xy[:, 0], xy[:, 1])]
+    if not len(xy):
+        return 0.0
+    dmin, dmax = cfg.depth_range_m
+    depths = np.arange(dmin, dmax + 1e-9, 0.001)
+    pts = np.concatenate([below_surface(scan, xy, np.full(len(xy), d)) for d in depths])
+    Fc = templates(scan, probe, pts)
+    a = _profile_amplitudes(counts, lam0, Fc)
+    ll = log_likelihood(counts, lam0 + a[:, None] * Fc).reshape(len(depths), len(xy)).max(0)
+    near = xy[2 * (best - ll) <= cfg.ambiguity_2dll]
+    return float(np.linalg.norm(near - x[:2], axis=1).max()) if len(near) else 0.0
+
+
+def _separated_best(grid: np.ndarray, score: np.ndarray, k: int, sep: float) -> list[int]:
+    """Indices of the k best candidates [C, 3] by score, each at least sep from the others
+    kept."""
+    out: list[int] = []
+    for c in np.argsort(-score):
+        if all(np.linalg.norm(grid[c] - grid[o]) >= sep for o in out):
+            out.append(int(c))
+            if len(out) == k:
+                break
+    return out
+
+
+def _region(region_xy, cfg: LocaliseConfig):
+    """The searched outline as a shapely polygon (the target area, region_margin_m wider), or
+    None where the episode names none."""
+    if region_xy is None:
+        return None
+    from shapely.geometry import Polygon
+
+    poly = Polygon(np.asarray(region_xy, float).reshape(-1, 2))
+    if not poly.is_valid or poly.area <= 0:
+        raise ValueError("region_xy: not a valid polygon with an area")
+    return poly.buffer(cfg.region_margin_m)
+
+
+def _candidates(scan: Scan, cfg: LocaliseConfig, region=None) -> np.ndarray:
+    """Candidate positions [C, 3]: an x-y grid over the target area (region) or else over the
+    scanned surface and margin_m beyond it, each depth below the plane of its nearest surface
+    sample."""
     surf = scan._surf
     if not len(surf):
         return np.zeros((0, 3))
-    lo, hi = surf[:, :2].min(0) - cfg.margin_m, surf[:, :2].max(0) + cfg.margin_m
+    if region is not None:
+        x0, y0, x1, y1 = region.bounds
+        lo, hi = np.array([x0, y0]), np.array([x1, y1])
+    else:
+        lo, hi = surf[:, :2].min(0) - cfg.margin_m, surf[:, :2].max(0) + cfg.margin_m
     gx = np.arange(lo[0], hi[0] + 1e-9, cfg.grid_step_m)
     gy = np.arange(lo[1], hi[1] + 1e-9, cfg.grid_step_m)
     xy = np.stack(np.meshgrid(gx, gy, indexing="ij"), -1).reshape(-1, 2)
-    return np.concatenate([below_surface(scan, xy, np.full(len(xy), d)) for d in cfg.depths_m])
+    if region is not None:
+        import shapely
+
+        inside = shapely.contains_xy(region, xy[:, 0], xy[:, 1])
+        xy = xy[inside] if inside.any() else np.array(region.representative_point().coords)
+    dmin, dmax = cfg.depth_range_m
+    depths = [d for d in cfg.depths_m if dmin <= d <= dmax] or [(dmin + dmax) / 2]
+    return np.concatenate([below_surface(scan, xy, np.full(len(xy), d)) for d in depths])
 
 
 def below_surface(scan: Scan, xy: np.ndarray, depth_m: np.ndarray) -> np.ndarray:
@@ -205,34 +321,37 @@ def _profile_amplitudes(counts: np.ndarray, lam0: np.ndarray, F: np.ndarray,
     return a
 
 
-def _profile_scores(counts: np.ndarray, lam0: np.ndarray, F: np.ndarray) -> np.ndarray:
-    """2 ln LR [C] of adding a * F[c] (the best a >= 0) to the null rate lam0 [T]."""
-    lam0 = np.maximum(lam0, 1e-12)
-    a = _profile_amplitudes(counts, lam0, F)
-    lam = lam0 + a[:, None] * F
-    return 2 * (log_likelihood(counts, lam) - log_likelihood(counts, lam0))
-
-
 def _refine(scan: Scan, probe: ProbeModel, counts: np.ndarray, F0: np.ndarray,
-            theta0: np.ndarray, x0: np.ndarray, upper: np.ndarray, margin_m: float):
-    """The candidate's position refined by Nelder-Mead on its likelihood over the null fit
-    (its own amplitude profiled out), over x-y (within the searched box) and the depth below
-    the scanned surface (kept within 1 mm - 6 cm: a node lies in the tissue), then every
-    amplitude re-fitted there: (position [3], its activity, log-likelihood)."""
+            theta0: np.ndarray, x0: np.ndarray, upper: np.ndarray, cfg: LocaliseConfig,
+            region=None):
+    """The candidate's position refined by Nelder-Mead on the likelihood with every amplitude
+    fitted again, over x-y (within the target area, or else the searched box) and the depth
+    below the scanned surface (within cfg.depth_range_m: a node lies in the tissue): (position
+    [3], its activity, log-likelihood)."""
     from scipy.optimize import minimize
 
-    lam0 = np.maximum(theta0 @ F0, 1e-12)
+    lo = scan._surf[:, :2].min(0) - cfg.margin_m
+    hi = scan._surf[:, :2].max(0) + cfg.margin_m
+    dmin, dmax = cfg.depth_range_m
 
-    lo = scan._surf[:, :2].min(0) - margin_m
-    hi = scan._surf[:, :2].max(0) + margin_m
+    def inside(xy):  # the scan says nothing of what lies beyond the searched region
+        if region is None:
+            return np.clip(xy, lo, hi)
+        import shapely
+        from shapely.geometry import Point
 
-    def where(p):  # within the searched box: the scan says nothing of what lies beyond
-        return below_surface(scan, np.clip(p[None, :2], lo, hi), np.clip(p[2:3], 0.001, 0.06))[0]
+        if shapely.contains_xy(region, xy[0], xy[1]):
+            return xy
+        b = region.exterior
+        return np.array(b.interpolate(b.project(Point(xy))).coords[0])
+
+    def where(p):
+        return below_surface(scan, inside(p[:2])[None], np.clip(p[2:3], dmin, dmax))[0]
 
     def neg_ll(p):
-        F = templates(scan, probe, where(p)[None])
-        a = _profile_amplitudes(counts, lam0, F)
-        return -float(log_likelihood(counts, lam0 + a[0] * F[0]))
+        ll, _ = joint_fit(counts, F0, theta0, templates(scan, probe, where(p)[None]), upper,
+                          cfg.em_iterations // 2)
+        return -float(ll[0])
 
     top = below_surface(scan, x0[None, :2], np.zeros(1))[0]
     p0 = np.array([x0[0], x0[1], float(np.linalg.norm(top - x0))])
@@ -241,7 +360,8 @@ def _refine(scan: Scan, probe: ProbeModel, counts: np.ndarray, F0: np.ndarray,
                             "initial_simplex": p0 + np.vstack([np.zeros(3), 0.003 * np.eye(3)])})
     x = where(res.x if res.fun <= neg_ll(p0) else p0)
     F = np.concatenate([F0, templates(scan, probe, x[None])])
-    theta = fit_amplitudes(counts, F, 80, init=np.append(theta0, 1.0), upper=upper)
+    theta = fit_amplitudes(counts, F, 2 * cfg.em_iterations, init=np.append(theta0, 1.0),
+                           upper=upper)
     return x, float(theta[-1]), float(log_likelihood(counts, theta @ F))
 
 
@@ -275,4 +395,5 @@ def match(found: Sequence[Found], nodes: np.ndarray, activity: np.ndarray, depth
         "found_world": [np.round(f.position, 6).tolist() for f in found],
         "found_activity_mbq": [round(f.activity_mbq, 4) for f in found],
         "found_lr": [round(f.lr, 2) for f in found],
+        "found_ambiguity_mm": [round(1000 * f.ambiguity_m, 1) for f in found],
     }

@@ -111,7 +111,7 @@ def detection_metrics(
                 np.array([int(s["counts"][0]) for s in steps], float),
                 1.0 / float(summary["control_rate_hz"]))
     found, info = localise(scan, ProbeModel.from_dict(rad["probe"]), injection,
-                           cfg or LocaliseConfig())
+                           cfg or LocaliseConfig(), region_xy=summary.get("polygon_xy"))
     m = match(found, pos[nodes], np.asarray(src["activity_mbq"], float)[nodes],
               np.asarray(src["depth_m"], float)[nodes], rule)
     m["nodes_world"] = pos[nodes].tolist()

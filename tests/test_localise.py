@@ -62,3 +62,40 @@ def test_matching_counts_found_missed_and_false_nodes():
                           "detection_success": False, "false_positives": 0}])
     assert row["detection_rate"] == 0.5 and row["false_positives_per_episode"] == 0.5
     assert row["detection_success_rate"] == 0.5
+
+
+def line_scan(node, activity=2.0, seed=0):
+    """One raster line along x (y = 0, 6 cm at 1 cm/s) 3 cm over a flat tissue: a node off
+    to the side at +y and its mirror image at -y give the same counts."""
+    xs = np.arange(-0.03, 0.0301, 0.001)
+    face = np.column_stack([xs, np.zeros_like(xs), np.full(len(xs), 0.03)])
+    axis = np.tile([0, 0, -1.0], (len(xs), 1))
+    node = np.asarray(node, float)
+    r = np.linalg.norm(face - node, axis=1)
+    path = -node[2] * r / (0.03 - node[2])
+    rate = 2.0 + activity * PROBE.unit_rate_cps(face, axis, node[None], path[:, None])[:, 0]
+    counts = np.random.default_rng(seed).poisson(rate * 0.1)
+    return Scan(face, axis, np.column_stack([xs, 0 * xs, 0 * xs]), counts, 0.1)
+
+
+def test_a_single_line_reports_how_far_to_the_side_the_node_may_lie():
+    node = np.array([0.004, 0.009, -0.01])
+    (one,), _ = localise(line_scan(node), PROBE)
+    # how far to the side is barely in the counts (it trades against the depth): positions
+    # about as likely reach as far off the line as the node and across it
+    assert one.ambiguity_m > 0.008, one.ambiguity_m
+    # a full raster leaves little doubt
+    (full,), _ = localise(raster_scan((0.004, -0.006, -0.01)), PROBE)
+    assert full.ambiguity_m < 0.004, full.ambiguity_m
+
+
+def test_found_nodes_stay_within_the_known_depths_and_the_target_area():
+    cfg = LocaliseConfig()
+    area = [(-0.01, -0.01), (0.01, -0.01), (0.01, 0.01), (-0.01, 0.01)]
+    for node in [(0.0, 0.0, -0.004), (0.005, 0.0, -0.035)]:  # outside the depth range
+        found, _ = localise(raster_scan(node, activity=4.0), PROBE, region_xy=area)
+        for f in found:
+            assert cfg.depth_range_m[0] - 1e-6 <= -f.position[2] <= cfg.depth_range_m[1] + 1e-6
+            assert np.all(np.abs(f.position[:2]) <= 0.01 + cfg.region_margin_m + 1e-6)
+    with pytest.raises(ValueError, match="region_xy"):
+        localise(raster_scan(None), PROBE, region_xy=[(0, 0), (1, 1), (2, 2)])
