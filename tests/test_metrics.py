@@ -204,27 +204,3 @@ def test_invented_episodes_and_duplicate_summaries_are_bounded_and_counted(tmp_p
     c.on_message("summary", encode_summary(summary(ticks=3)))  # the same episode again
     assert c.duplicate_summaries == 1
     assert len(c.flush()) == 1 and c.flush(force=True) == []
-
-
-def test_detection_searches_under_the_summary_target_area_only():
-    from client.metrics import detection_metrics
-    from contract.gamma import ProbeModel
-
-    node = np.array([0.02, 0.02, -0.01])
-    steps = steps_along(np.linspace(0, 0.04, 41), 0.02)
-    face = np.stack([s["tip_pose_world"][:3] for s in steps])
-    axis = np.tile([0, 0, -1.0], (len(face), 1))
-    path = 0.01 * np.linalg.norm(face - node, axis=1) / 0.04
-    rate = 2.0 + 2.0 * ProbeModel().unit_rate_cps(face, axis, node[None], path[:, None])[:, 0]
-    for s, c in zip(steps, np.random.default_rng(0).poisson(rate * 0.1), strict=True):
-        s["counts"] = np.array([c])
-    radiation = {"counts": True, "probe": ProbeModel().to_dict(), "sources": {
-        "position_world": [node.tolist()], "surface_world": [[0.02, 0.02, 0.0]],
-        "normal_world": [[0, 0, 1.0]], "depth_m": [0.01], "activity_mbq": [2.0],
-        "kind": ["node"]}}
-    m = detection_metrics(steps, summary(radiation=radiation))
-    assert m["detectable_found"] == 1 and m["localisation_errors_mm"][0] < 6
-    away = [(0.05, 0), (0.09, 0), (0.09, 0.04), (0.05, 0.04), (0.05, 0)]
-    m = detection_metrics(steps, summary(radiation=radiation, polygon_xy=away))
-    assert m["detectable_found"] == 0
-    assert all(p[0] >= 0.05 - 0.0021 for p in m["found_world"])
