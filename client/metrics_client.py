@@ -117,6 +117,7 @@ class Collector:
         self.steps.setdefault(key, []).append(tensors)
         if self.recording is not None:
             self._record("on_step", key, tensors)
+        tensors.pop("depth", None)  # only the recording shows it: not kept until scoring
 
     def _record(self, method: str, *args: Any) -> None:
         """Pass on to the recording; its failure costs the recording, never the metrics."""

@@ -2,8 +2,9 @@
 tab per episode (`<run>/<policy>/ep<i>`), in the entities of client/recording.py.
 
 Each step is logged when the metrics client has decoded it: tip frame, executed path, camera
-with RGB and mask (when the harness sends images; the telemetry carries no depth), the policy's
-and the expert's motions, standoff, tilt, distance and angle error. What needs the episode's
+with RGB and mask (when the harness sends images) and depth (when it sends depth, `rollout
+--depth`), the policy's and the expert's motions, standoff, tilt, distance and angle error and
+the probe's counts. What needs the episode's
 summary comes when the episode is scored: the target polygon, the planned path, the tissue
 (read from the scene cache the harness wrote, when this machine has it and trimesh is
 installed) and the covered area tick by tick, by the report's own rule.
@@ -67,8 +68,8 @@ class TelemetryRecording:
         T = np.asarray(tensors["T_world_cam"], np.float64)
         if key not in self._camera or not np.array_equal(self._camera[key], T):
             self.rec.set_time(TIMELINE, sequence=tick)
-            h, w = (tensors["rgb"].shape[:2] if "rgb" in tensors
-                    else _size_from_K(tensors["K"]))
+            image = tensors.get("rgb", tensors.get("depth"))
+            h, w = image.shape[:2] if image is not None else _size_from_K(tensors["K"])
             ep.camera(tensors["K"], T, w, h, static=False)
             self._camera[key] = T
         pred = np.asarray(tensors["pred_delta"], np.float64)
@@ -77,7 +78,8 @@ class TelemetryRecording:
         if np.all(np.isfinite(pred)):
             series["distance_error_cm"] = float(distance_error(pred, expert))
             series["angle_error_deg"] = float(angle_error(tensors["tip_pose_cam"], pred, expert))
-        ep.tick(tick, tensors["tip_pose_world"], rgb=tensors.get("rgb"), mask=tensors.get("mask"),
+        ep.tick(tick, tensors["tip_pose_world"], rgb=tensors.get("rgb"),
+                depth=tensors.get("depth"), mask=tensors.get("mask"),
                 expert_delta_cam=expert, pred_delta_cam=pred, series=series)
         self.ticks += 1
 

@@ -6,11 +6,18 @@ tip_pose_cam [7]; pred_delta float32 [7] (the policy's dp, camera frame); expert
 expert's dp from the current state); standoff_m [1] (along the probe axis, NaN: axis misses the
 tissue); tilt_rad [1] (probe axis against the surface normal); hit_xy [2] (where the axis meets
 the tissue, world x-y); flags uint8 [len(STEP_FLAGS)]; K [3, 3]; T_world_cam [4, 4]; optionally
-rgb uint8 [H, W, 3] and mask uint8 [H, W] (for the video), and (version 2) counts int64 [1],
-the gamma probe's counts over this tick. Metadata: protocol, kind "rollout_step", run, episode,
-policy. Version 2 also adds the summary's optional `radiation` object (RADIATION_SCHEMA: the
-episode's sources and the probe model the counts were drawn with); version 1 messages (no
-counts, no radiation) are still read.
+rgb uint8 [H, W, 3] and mask uint8 [H, W] (for the video), (version 2) counts int64 [1],
+the gamma probe's counts over this tick, and (version 3) depth float32 [H, W], the camera's
+depth image in metres along the optical axis (0: no return; rgb's height x width when both
+come). Metadata: protocol, kind "rollout_step", run, episode, policy. Version 2 also adds the
+summary's optional `radiation` object (RADIATION_SCHEMA: the episode's sources and the probe
+model the counts were drawn with).
+
+A step message is written in the lowest version that holds its tensors (STEP_SINCE): without
+depth it is version 2, byte for byte what a harness wrote before depth existed, so a metrics
+client that reads only versions 1 and 2 still reads it; with depth it is version 3, which such
+a client refuses by its version. Summaries are version 2. Version 1 and 2 messages (no counts
+and radiation; no depth) are still read.
 
 Both messages travel on an open network, so the decoders check a schema: every field the metrics
 client reads, its type, shape and range (STEP_SPEC + STEP_RANGES, STEP_META, SUMMARY_SCHEMA).
@@ -34,8 +41,8 @@ from contract.keys import check_chunk
 from contract.wire import parse_header  # same bounded header checks
 
 # Telemetry has its own version, independent of the inference protocol (contract.wire).
-TELEMETRY_PROTOCOL = "2"
-READ_PROTOCOLS = ("1", "2")  # what the decoders accept; "1" has no counts and no radiation
+TELEMETRY_PROTOCOL = "2"  # summaries, and steps without depth
+READ_PROTOCOLS = ("1", "2", "3")  # what the decoders accept; "1" has no counts and no radiation
 
 STEP_FLAGS = (
     "hold_ik",
@@ -65,7 +72,11 @@ OPTIONAL_STEP_SPEC = {
     "rgb": ("U8", np.uint8, (None, None, 3)),
     "mask": ("U8", np.uint8, (None, None)),
     "counts": ("I64", np.int64, (1,)),  # version 2
+    "depth": ("F32", np.float32, (None, None)),  # version 3
 }
+# The version that introduced each optional step tensor (the protocol a message holding it is
+# written in, and the lowest in which a decoder accepts it).
+STEP_SINCE = {"rgb": "1", "mask": "1", "counts": "2", "depth": "3"}
 MAX_COUNTS = 10**9  # per tick
 STEP_KEYS = tuple(STEP_SPEC)
 OPTIONAL_STEP_KEYS = tuple(OPTIONAL_STEP_SPEC)
@@ -147,7 +158,8 @@ SUMMARY_SCHEMA = {
 
 
 def encode_step(tensors: Mapping[str, np.ndarray], run: str, episode: int, policy: str) -> bytes:
-    """A step message; tensors must hold every STEP_KEYS entry (and may hold rgb, mask)."""
+    """A step message; tensors must hold every STEP_KEYS entry (and may hold rgb, mask, counts,
+    depth), written in the lowest version that holds them (TELEMETRY_PROTOCOL at least)."""
     missing = [k for k in STEP_KEYS if k not in tensors]
     if missing:
         raise ContractError(ErrorCode.MISSING_FIELD, "telemetry tensor is missing", missing[0])
@@ -158,8 +170,10 @@ def encode_step(tensors: Mapping[str, np.ndarray], run: str, episode: int, polic
     arrays = {k: np.ascontiguousarray(v, dtype=spec[k][1]) for k, v in tensors.items()}
     for key, arr in arrays.items():
         _check_shape(key, arr.shape, spec[key][2])
+    protocol = max([TELEMETRY_PROTOCOL] + [STEP_SINCE[k] for k in arrays if k in STEP_SINCE],
+                   key=int)
     meta = {
-        "protocol": TELEMETRY_PROTOCOL,
+        "protocol": protocol,
         "kind": "rollout_step",
         "run": run,
         "episode": str(int(episode)),
@@ -180,9 +194,9 @@ def decode_step(data: Any) -> tuple[dict[str, np.ndarray], dict[str, str]]:
         for key in STEP_KEYS:
             if key not in header:
                 raise ContractError(ErrorCode.MISSING_FIELD, "telemetry tensor is missing", key)
-        spec = {**STEP_SPEC, **OPTIONAL_STEP_SPEC}
-        if meta["protocol"] == "1":
-            spec.pop("counts")
+        version = int(meta["protocol"])
+        spec = {**STEP_SPEC, **{k: v for k, v in OPTIONAL_STEP_SPEC.items()
+                                if int(STEP_SINCE[k]) <= version}}
         for key, entry in header.items():
             if key not in spec:
                 raise ContractError(ErrorCode.UNKNOWN_FIELD, "not a telemetry tensor", key[:64])
@@ -201,11 +215,20 @@ def decode_step(data: Any) -> tuple[dict[str, np.ndarray], dict[str, str]]:
                                     "mask")
             if not (1 <= h <= MAX_IMAGE_SIDE and 1 <= w <= MAX_IMAGE_SIDE):
                 raise ContractError(ErrorCode.BAD_SHAPE, f"image of {h} x {w} px", "rgb")
+        if "depth" in header:
+            h, w = header["depth"]["shape"]
+            if "rgb" in header and (h, w) != tuple(header["rgb"]["shape"][:2]):
+                raise ContractError(ErrorCode.BAD_SHAPE, "depth must be rgb's height x width",
+                                    "depth")
+            if not (1 <= h <= MAX_IMAGE_SIDE and 1 <= w <= MAX_IMAGE_SIDE):
+                raise ContractError(ErrorCode.BAD_SHAPE, f"image of {h} x {w} px", "depth")
         tensors = safetensors.numpy.load(raw)
         for key, rng in STEP_RANGES.items():
             check_range(key, tensors[key], rng)
         if "counts" in tensors:
             check_range("counts", tensors["counts"], Range(0, MAX_COUNTS))
+        if "depth" in tensors:  # metres along the optical axis, 0: no return
+            check_range("depth", tensors["depth"], Range(0, MAX_COORD_M))
         return tensors, meta
     except ContractError:
         raise

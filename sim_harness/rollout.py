@@ -65,6 +65,9 @@ class RolloutConfig:
     seed: int = 0  # the dataset's seed: episodes use the other streams of the same seed
     time_limit_factor: float = 2.0  # of the expert's duration
     telemetry_images: bool = True
+    # the depth image too (telemetry version 3; for `metrics --rrd`): off by default, so the
+    # telemetry stays version 2 for metrics clients that read no other
+    telemetry_depth: bool = False
     safety: SafetyConfig = dataclasses.field(default_factory=SafetyConfig)
     # the expert that labels every state (and acts with probability beta): "plan" follows the
     # planned raster from the nearest point; "revisit" also goes back to skipped stretches
@@ -236,8 +239,9 @@ class TickRecord:
     stop_reason: str = ""
     counts: int | None = None  # the gamma probe's counts over this tick (None: not simulated)
 
-    def to_telemetry(self, images: bool = True) -> dict[str, np.ndarray]:
-        """The step message's tensors (contract.telemetry STEP_SPEC), rgb and mask with images."""
+    def to_telemetry(self, images: bool = True, depth: bool = False) -> dict[str, np.ndarray]:
+        """The step message's tensors (contract.telemetry STEP_SPEC), rgb and mask with
+        images, the depth image with depth."""
         tensors = {
             "tick": np.array([self.tick], np.int64),
             "time_s": np.array([self.time_s]),
@@ -254,6 +258,8 @@ class TickRecord:
         }
         if images:
             tensors["rgb"], tensors["mask"] = self.obs["rgb"], self.obs["mask"]
+        if depth:
+            tensors["depth"] = self.obs["depth"]
         if self.counts is not None:
             tensors["counts"] = np.array([self.counts], np.int64)
         return tensors
@@ -373,7 +379,9 @@ class _EpisodeRun:
         t0 = time.perf_counter()
         publish = self.harness.publish
         if publish is not None:
-            publish("step", rec.to_telemetry(self.harness.cfg.telemetry_images), self.index)
+            cfg = self.harness.cfg
+            publish("step", rec.to_telemetry(cfg.telemetry_images, cfg.telemetry_depth),
+                    self.index)
         self.timing["telemetry"] += time.perf_counter() - t0
         if self.recorder is not None:
             self.recorder(rec)

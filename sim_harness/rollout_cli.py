@@ -73,6 +73,9 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="control rate without a service (with one, its model's rate)",
     )
     r.add_argument("--no-images", action="store_true", help="telemetry without camera images")
+    r.add_argument("--depth", action="store_true",
+                   help="telemetry with the camera's depth image too, for `metrics --rrd` "
+                   "(telemetry version 3: a metrics client older than it refuses the steps)")
     r.add_argument("--no-counts", action="store_true",
                    help="do not simulate the gamma probe's counts (telemetry without them; the "
                    "sources are still drawn and in the summary)")
@@ -249,7 +252,8 @@ def _rollout(args: argparse.Namespace) -> int:
         except ModelMismatchError:
             client.close()
             raise
-    cfg = RolloutConfig(episodes=args.episodes, seed=args.seed, telemetry_images=not args.no_images)
+    cfg = RolloutConfig(episodes=args.episodes, seed=args.seed, telemetry_images=not args.no_images,
+                        telemetry_depth=args.depth)
     aborted = 0
     try:
         with zenoh.open(conf) as session:

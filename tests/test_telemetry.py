@@ -211,6 +211,47 @@ def test_version_2_carries_counts_and_radiation_and_version_1_is_still_read():
     assert info.value.field == "counts"
 
 
+def test_version_3_carries_depth_and_a_step_without_it_is_still_version_2():
+    depth = np.linspace(0.0, 0.2, 12, dtype=np.float32).reshape(3, 4)
+    images = {"rgb": np.zeros((3, 4, 3), np.uint8), "mask": np.ones((3, 4), np.uint8)}
+    tensors, meta = decode_step(encode_step({**step(), **images, "depth": depth}, "r", 0, "x"))
+    assert meta["protocol"] == "3" and tensors["depth"].dtype == np.float32
+    np.testing.assert_array_equal(tensors["depth"], depth)
+    # depth alone (no rgb and mask) is a version-3 message too
+    assert decode_step(encode_step({**step(), "depth": depth}, "r", 0, "x"))[1]["protocol"] == "3"
+    # without depth nothing changes: version 2, what a harness wrote before depth existed
+    tensors, meta = decode_step(encode_step({**step(), **images, "counts": np.array([4])},
+                                            "r", 0, "x"))
+    assert meta == {"protocol": "2", "kind": "rollout_step", "run": "r", "episode": "0",
+                    "policy": "x"}
+    assert set(tensors) == set(step()) | {"rgb", "mask", "counts"}
+
+
+@pytest.mark.parametrize(
+    ("tensors", "protocol", "code"),
+    [
+        ({"depth": np.zeros((3, 4), np.float32)}, "2", ErrorCode.UNKNOWN_FIELD),  # not in v2
+        ({"depth": np.zeros((3, 4), np.float64)}, "3", ErrorCode.BAD_DTYPE),
+        ({"depth": np.zeros((3, 4, 1), np.float32)}, "3", ErrorCode.BAD_SHAPE),
+        ({"depth": np.full((3, 4), -0.1, np.float32)}, "3", ErrorCode.BAD_VALUE),
+        ({"depth": np.full((3, 4), np.nan, np.float32)}, "3", ErrorCode.NON_FINITE),
+        ({"depth": np.zeros((3, 5), np.float32), "rgb": np.zeros((3, 4, 3), np.uint8),
+          "mask": np.zeros((3, 4), np.uint8)}, "3", ErrorCode.BAD_SHAPE),
+        ({"depth": np.zeros((0, 4), np.float32)}, "3", ErrorCode.BAD_SHAPE),
+    ],
+)
+def test_a_broken_depth_image_is_refused_by_name(tensors, protocol, code):
+    with pytest.raises(ContractError) as info:
+        decode_step(_raw_step({**step(), **tensors}, protocol=protocol))
+    assert (info.value.code, info.value.field) == (code, "depth")
+
+
+def test_a_version_3_summary_is_read():
+    body = decode_summary(encode_summary(summary(radiation=radiation())).replace(
+        b'"protocol": "2"', b'"protocol": "3"'))
+    assert body["protocol"] == "3" and body["radiation"]["counts"] is True
+
+
 @pytest.mark.parametrize(
     ("rad", "field"),
     [
