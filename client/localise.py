@@ -18,7 +18,7 @@ from typing import Any
 
 import numpy as np
 
-from contract.gamma import ProbeModel
+from contract.gamma import ProbeModel, probe_axis
 
 
 @dataclasses.dataclass(frozen=True)
@@ -53,6 +53,11 @@ class DetectionRule:
     max_depth_m: float = 0.02
     match_radius_m: float = 0.015
 
+    def detectable(self, activity_mbq: Sequence[float], depth_m: Sequence[float]) -> list[bool]:
+        """Per node: whether it is above the detection limit."""
+        return [bool(a >= self.min_activity_mbq and d <= self.max_depth_m)
+                for a, d in zip(activity_mbq, depth_m, strict=True)]
+
 
 @dataclasses.dataclass
 class Scan:
@@ -68,6 +73,23 @@ class Scan:
     def __post_init__(self) -> None:
         ok = np.all(np.isfinite(self.surface), axis=1)
         self._surf, self._normal = self.surface[ok], -self.axis[ok]
+
+    @classmethod
+    def from_steps(cls, steps: Sequence[Mapping[str, np.ndarray]],
+                   control_rate_hz: float) -> Scan:
+        """The scan of telemetry steps in tick order (tip_pose_world, standoff_m, counts):
+        the probe face at the tip, the surface point standoff_m along its axis."""
+        poses = np.stack([np.asarray(s["tip_pose_world"], float) for s in steps])
+        standoff = np.array([float(s["standoff_m"][0]) for s in steps])
+        axis = probe_axis(poses)
+        return cls(poses[:, :3], axis, poses[:, :3] + standoff[:, None] * axis,
+                   np.array([int(s["counts"][0]) for s in steps], float),
+                   1.0 / float(control_rate_hz))
+
+    @property
+    def rate_cps(self) -> np.ndarray:
+        """The count rate [cps] of every tick [T]: the count-rate map at `surface`."""
+        return np.asarray(self.counts, float) / self.dt
 
 
 def tissue_path_estimate(scan: Scan, src: np.ndarray, plane_point: np.ndarray | None = None,
@@ -258,8 +280,7 @@ def match(found: Sequence[Found], nodes: np.ndarray, activity: np.ndarray, depth
         if d <= rule.match_radius_m and i not in used_f and j not in used_n:
             used_f.add(i), used_n.add(j)
             err[j] = (d, float(np.linalg.norm(found[i].position[:2] - nodes[j, :2])))
-    detectable = [(a >= rule.min_activity_mbq and d <= rule.max_depth_m)
-                  for a, d in zip(activity, depth, strict=True)]
+    detectable = rule.detectable(activity, depth)
     return {
         "nodes": len(nodes),
         "nodes_detectable": int(sum(detectable)),

@@ -90,7 +90,7 @@ def detection_metrics(
     the probe poses, matched to the summary's true nodes. {} when the episode has no counts
     (telemetry version 1, or counts turned off)."""
     from client.localise import DetectionRule, LocaliseConfig, Scan, localise, match
-    from contract.gamma import ProbeModel, probe_axis
+    from contract.gamma import ProbeModel
 
     rad = summary.get("radiation")
     if not rad or not rad.get("counts") or not steps or any("counts" not in s for s in steps):
@@ -104,12 +104,7 @@ def detection_metrics(
     injection = None if inj is None else {
         "position": pos[inj], "surface": np.asarray(src["surface_world"][inj], float),
         "normal": np.asarray(src["normal_world"][inj], float)}
-    poses = np.stack([s["tip_pose_world"] for s in steps])
-    standoff = np.array([float(s["standoff_m"][0]) for s in steps])
-    axis = probe_axis(poses)
-    scan = Scan(poses[:, :3], axis, poses[:, :3] + standoff[:, None] * axis,
-                np.array([int(s["counts"][0]) for s in steps], float),
-                1.0 / float(summary["control_rate_hz"]))
+    scan = Scan.from_steps(steps, float(summary["control_rate_hz"]))
     found, info = localise(scan, ProbeModel.from_dict(rad["probe"]), injection,
                            cfg or LocaliseConfig())
     m = match(found, pos[nodes], np.asarray(src["activity_mbq"], float)[nodes],

@@ -2,15 +2,18 @@
 probe, camera, motions and errors in 3-D, on one timeline, `tick`, at the control rate.
 
 `gammapilot view` writes demonstrations (sim_harness/view.py), `gammapilot metrics --rrd` rollouts
-as their telemetry arrives (client/rrd_telemetry.py); both go through `EpisodeRecording`, so a
+as their telemetry arrives (client/telemetry_recording.py); both go through `EpisodeRecording`, so a
 demonstration and a rollout look alike. rerun-sdk is the `viz` extra (a 170 MB wheel, in no image):
 it is imported when a recording is opened, never at module level.
 
 Entities of an episode, under its root (`demo_3`, or `<run>/<policy>/ep<i>`; see ENTITIES):
 world (z up, metres) holds the tissue mesh, the target polygon on it, the planned tip path, the
 executed one (growing), the tip frame with the probe axis, the camera (frustum, RGB, depth,
-target mask) and the expert's and the policy's motions as arrows from the tip; series holds
-standoff, tilt, distance and angle error and the covered area as scalars.
+target mask) and the expert's and the policy's motions as arrows from the tip, and where the
+probe counts the count-rate map over the tissue (a dot per tick where the probe axis met it,
+coloured by the rate) with the true nodes, the injection site and the nodes found; series
+holds standoff, tilt, distance and angle error, the covered area, gamma counts and count
+rate as scalars.
 """
 
 from __future__ import annotations
@@ -39,6 +42,11 @@ ENTITIES = {
     "tip": "world/tip",
     "probe_axis": "world/tip/probe_axis",
     "covered": "world/covered",
+    "count_rate": "world/count_rate",
+    "true_nodes": "world/nodes/true",
+    "injection": "world/nodes/injection",
+    "found_nodes": "world/nodes/found",
+    "node_depths": "world/nodes/depth",  # a line from each true node up to the surface
     "expert_motion": "world/motion/expert",
     "predicted_motion": "world/motion/predicted",
     "camera": "world/camera",
@@ -58,6 +66,7 @@ SERIES = {
     "covered_cm2": 1e4,
     "coverage_pct": 100.0,
     "gamma_counts": 1.0,  # the probe's counts in the tick (telemetry version 2)
+    "count_rate_cps": 1.0,  # the same as a rate, what the count-rate map shows
 }
 COLOURS = {
     "target": (255, 210, 0),
@@ -67,7 +76,24 @@ COLOURS = {
     "expert_motion": (80, 160, 255),
     "predicted_motion": (255, 120, 30),
     "probe_axis": (230, 230, 230),
+    "true_nodes": (0, 190, 230),  # the report's count-rate map's cyan
+    "hidden_nodes": (0, 95, 115),  # true nodes below the detection limit
+    "injection": (230, 60, 230),
+    "found_nodes": (60, 255, 60),
 }
+# The count-rate map's colours: matplotlib's inferno (as the report's count-rate PNG), sampled
+# at nine points from 0 to the episode's highest rate, linear between them.
+INFERNO = np.array([(0, 0, 4), (31, 12, 72), (85, 15, 109), (136, 34, 106), (186, 54, 85),
+                    (227, 89, 51), (249, 140, 10), (249, 201, 50), (252, 255, 164)], float)
+COUNT_RATE_RADIUS_M = 0.0012  # a dot of the count-rate map
+
+
+def inferno(value: np.ndarray, top: float) -> np.ndarray:
+    """RGB uint8 [N, 3] of values [N] on a scale from 0 to `top` (clipped)."""
+    x = np.clip(np.asarray(value, float) / max(float(top), 1e-12), 0.0, 1.0)
+    stops = np.linspace(0.0, 1.0, len(INFERNO))
+    return np.stack([np.interp(x, stops, INFERNO[:, c]) for c in range(3)], axis=1).round() \
+        .astype(np.uint8)
 
 
 class RerunMissingError(RuntimeError):
@@ -400,6 +426,83 @@ class EpisodeRecording:
         return {"covered_cm2": float(area[last]) * 1e4 if ticks else 0.0,
                 "coverage_pct": float(share[last]) * 100 if ticks else float("nan")}
 
+    def count_rate(self, ticks: Sequence[int], surface_world: np.ndarray,
+                   rate_cps: np.ndarray) -> dict[str, float]:
+        """The count-rate map over the tissue, tick by tick: a dot where the probe axis met
+        the tissue (surface_world [T, 3], NaN: it missed; lifted onto the mesh when there is
+        one) coloured by that tick's count rate [cps] on the episode's scale (inferno, 0 to
+        its highest rate), each tick showing every dot so far (entities count_rate/<k> of
+        PATH_CHUNK dots each, one message per entity), and the rate as the count_rate_cps
+        series. May be logged after the ticks themselves. Returns the highest rate."""
+        rr = self.rr
+        ticks = np.asarray([int(t) for t in ticks])
+        rate = np.asarray(rate_cps, float)
+        points = np.asarray(surface_world, float).reshape(-1, 3).copy()
+        ok = np.all(np.isfinite(points), axis=1) & np.isfinite(rate)
+        if self.height is not None and ok.any():
+            points[ok, 2] = self.surface_z(points[ok, :2])
+        top = float(rate[ok].max()) if ok.any() else 0.0
+        colours = inferno(rate, top)
+        self.rec.send_columns(self.path("count_rate_cps"),
+                              indexes=[rr.TimeColumn(TIMELINE, sequence=ticks)],
+                              columns=rr.Scalars.columns(scalars=rate))
+        for k in range(0, len(ticks), PATH_CHUNK):
+            # tick i of this chunk shows the chunk's dots k .. i (those that hit the tissue)
+            mine = np.arange(k, min(k + PATH_CHUNK, len(ticks)))
+            index = [np.flatnonzero(ok[k:i + 1]) + k for i in mine]
+            flat = np.concatenate(index)
+            self.rec.send_columns(
+                f"{self.path('count_rate')}/{k // PATH_CHUNK:04d}",
+                indexes=[rr.TimeColumn(TIMELINE, sequence=ticks[mine])],
+                columns=rr.Points3D.columns(
+                    positions=points[flat].astype(np.float32), colors=colours[flat],
+                    radii=np.full(len(flat), COUNT_RATE_RADIUS_M, np.float32),
+                ).partition([len(i) for i in index]),
+            )
+        return {"max_count_rate_cps": top}
+
+    def sources(self, position_world: np.ndarray, kinds: Sequence[str],
+                activity_mbq: Sequence[float], depth_m: Sequence[float],
+                surface_world: np.ndarray | None = None,
+                detectable: Sequence[bool] | None = None,
+                found_world: np.ndarray | None = None,
+                found_activity_mbq: Sequence[float] | None = None) -> None:
+        """The radio-labelled sources in the tissue (static): the true nodes (labelled with
+        activity and depth; dimmer when below the detection limit, `detectable` per node)
+        with a line up to the surface point above each (`surface_world`), so the mesh does
+        not hide where they are, the injection site and, when the counts were localised, the
+        nodes found."""
+        rr = self.rr
+        pos = np.asarray(position_world, float).reshape(-1, 3)
+        nodes = [i for i, k in enumerate(kinds) if k == "node"]
+        if nodes:
+            ok = list(detectable) if detectable is not None else [True] * len(nodes)
+            if surface_world is not None:
+                top = np.asarray(surface_world, float).reshape(-1, 3)
+                self._log("node_depths", rr.LineStrips3D(
+                    [np.stack([pos[i], top[i] + [0.0, 0.0, LIFT_M]]) for i in nodes],
+                    colors=[COLOURS["true_nodes" if o else "hidden_nodes"] for o in ok],
+                    radii=[0.0003]), static=True)
+            self._log("true_nodes", rr.Points3D(
+                pos[nodes], radii=[0.0008 + 0.0004 * min(float(activity_mbq[i]), 5.0)
+                                   for i in nodes],
+                colors=[COLOURS["true_nodes" if o else "hidden_nodes"] for o in ok],
+                labels=[f"{activity_mbq[i]:.1f} MBq, {100 * depth_m[i]:.1f} cm deep"
+                        + ("" if o else " (below the limit)") for i, o in zip(nodes, ok,
+                                                                              strict=True)]),
+                static=True)
+        inj = [i for i, k in enumerate(kinds) if k == "injection"]
+        if inj:
+            self._log("injection", rr.Points3D(
+                pos[inj], radii=[0.002], colors=[COLOURS["injection"]],
+                labels=[f"injection site, {activity_mbq[i]:.0f} MBq" for i in inj]), static=True)
+        if found_world is not None and len(found_world):
+            found = np.asarray(found_world, float).reshape(-1, 3)
+            act = list(found_activity_mbq or [float("nan")] * len(found))
+            self._log("found_nodes", rr.Points3D(
+                found, radii=[0.0012], colors=[COLOURS["found_nodes"]],
+                labels=[f"found: {a:.2f} MBq" for a in act]), static=True)
+
     def _rings(self, geometry, reference_points) -> list[np.ndarray]:
         polys = getattr(geometry, "geoms", [geometry])
         rings = []
@@ -448,6 +551,8 @@ def episode_blueprint(roots: Sequence[str], eyes: Mapping[str, tuple] | None = N
                 contents=[f"{s}/distance_error_cm", f"{s}/angle_error_deg"]))
         plots.append(rrb.TimeSeriesView(origin=s, name="covered cm², coverage %",
                                         contents=[f"{s}/covered_cm2", f"{s}/coverage_pct"]))
+        plots.append(rrb.TimeSeriesView(origin=s, name="gamma counts per tick, count rate cps",
+                                        contents=[f"{s}/gamma_counts", f"{s}/count_rate_cps"]))
         tabs.append(rrb.Horizontal(
             rrb.Spatial3DView(origin=f"{root}/world", name="scene",
                               contents=["$origin/**", f"- {depth}"], eye_controls=controls),

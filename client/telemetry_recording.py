@@ -2,12 +2,13 @@
 tab per episode (`<run>/<policy>/ep<i>`), in the entities of client/recording.py.
 
 Each step is logged when the metrics client has decoded it: tip frame, executed path, camera
-with RGB and mask (when the harness sends images) and depth (when it sends depth, `rollout
---depth`), the policy's and the expert's motions, standoff, tilt, distance and angle error and
-the probe's counts. What needs the episode's
-summary comes when the episode is scored: the target polygon, the planned path, the tissue
-(read from the scene cache the harness wrote, when this machine has it and trimesh is
-installed) and the covered area tick by tick, by the report's own rule.
+with RGB and mask (when the harness sends images) and depth (`rollout --depth`), the policy's
+and the expert's motions, standoff, tilt, distance and angle error, the probe's counts. What
+needs the episode's summary comes when the episode is scored: the target polygon, the planned
+path, the tissue (read from the scene cache the harness wrote, when this machine has it and
+trimesh is installed), the covered area tick by tick by the report's own rule, and where the
+probe counted, the count-rate map tick by tick (client.localise.Scan: the surface points and
+rates localisation fits) with the true nodes, the injection site and the nodes found.
 """
 
 from __future__ import annotations
@@ -19,6 +20,7 @@ from typing import Any
 
 import numpy as np
 
+from client.localise import Scan
 from client.recording import (
     TIMELINE,
     EpisodeRecording,
@@ -103,6 +105,16 @@ class TelemetryRecording:
             hit_xy = np.stack([np.asarray(s["hit_xy"], float) for s in steps])
             ep.coverage(ticks, hit_xy, valid, float(metrics["footprint_radius_m"]),
                         np.asarray(summary["polygon_xy"], float), reference_points=hits)
+            if all("counts" in s for s in steps):
+                scan = Scan.from_steps(steps, float(summary["control_rate_hz"]))
+                ep.count_rate(ticks, scan.surface, scan.rate_cps)
+        radiation = summary.get("radiation")
+        if isinstance(radiation, Mapping):
+            src = radiation["sources"]
+            ep.sources(src["position_world"], src["kind"], src["activity_mbq"], src["depth_m"],
+                       surface_world=src["surface_world"], detectable=metrics.get("detectable"),
+                       found_world=metrics.get("found_world"),
+                       found_activity_mbq=metrics.get("found_activity_mbq"))
         self.rec.set_time(TIMELINE, sequence=int(summary["ticks"]))
         ep.note(f"episode end: {summary['end_reason']}; coverage "
                 f"{100 * float(metrics.get('coverage', float('nan'))):.1f}%, success "

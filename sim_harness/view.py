@@ -7,7 +7,10 @@ of the dataset's generator config) and cached like the generator's; standoff and
 off it along the recorded probe axis, the covered area under the metrics client's rule. A
 dataset whose scene cannot be rebuilt (a hand-made file) is still shown, without the tissue and
 those series. The demonstrations hold the expert's motion only (its N-step action); a policy's
-prediction appears in rollouts (`gammapilot metrics --rrd`).
+prediction appears in rollouts (`gammapilot metrics --rrd`). Where the dataset holds the
+probe's counts and the sources, they are shown too: counts per tick, the count-rate map over
+the tissue and the true nodes (nothing is localised here: the nodes found are the metrics
+client's).
 """
 
 from __future__ import annotations
@@ -117,9 +120,12 @@ def record_demo(rec, g: h5py.Group, root: str, gen: dict[str, Any], scenes: dict
     ep.camera(g["camera/K"][()], g["camera/T_world_cam"][()], rgb.shape[2], rgb.shape[1])
     actions = np.asarray(g["actions"], np.float64)
     axis = _axis_hits(scene, pose_world) if scene is not None else None
+    counts = np.asarray(obs["counts"], np.int64) if "counts" in obs else None
     for t in range(len(pose_world)):
         series = {} if axis is None else {"standoff_m": axis["standoff_m"][t],
                                           "tilt_rad": axis["tilt_rad"][t]}
+        if counts is not None:
+            series["counts"] = counts[t]
         ep.tick(t, pose_world[t], rgb=rgb[t], depth=depth[t], mask=mask[t],
                 expert_delta_cam=actions[t],
                 series={_SERIES_OF[k]: v for k, v in series.items()})
@@ -128,11 +134,30 @@ def record_demo(rec, g: h5py.Group, root: str, gen: dict[str, Any], scenes: dict
         ok = rule.counts(axis["standoff_m"], axis["tilt_rad"], standoff_target)
         radius = rule.footprint_radius_m or spacing / 2
         row.update(ep.coverage(range(len(pose_world)), axis["hit_xy"], ok, radius, polygon_xy))
+        if counts is not None:
+            rate_hz = float(g.parent.attrs.get("control_rate_hz", 10.0))
+            row.update(ep.count_rate(range(len(pose_world)), axis["hit_world"],
+                                     counts * rate_hz))
+    if "sources" in g:
+        _record_sources(ep, g["sources"])
     return row
 
 
+def _record_sources(ep: EpisodeRecording, s: h5py.Group) -> None:
+    """The demonstration's radiotracer sources (sim_harness/dataset.py's `sources` group),
+    nodes marked by the metrics client's detection limit."""
+    from client.localise import DetectionRule
+
+    kinds = [k.decode() if isinstance(k, bytes) else str(k) for k in s["kind"][()]]
+    activity, depth = s["activity_mbq"][()], s["depth_m"][()]
+    nodes = [i for i, k in enumerate(kinds) if k == "node"]
+    ep.sources(s["position_world"][()], kinds, activity, depth,
+               surface_world=s["surface_world"][()],
+               detectable=DetectionRule().detectable(activity[nodes], depth[nodes]))
+
+
 # the step quantities (SI, as telemetry names them) -> the recording's series
-_SERIES_OF = {"standoff_m": "standoff_cm", "tilt_rad": "tilt_deg"}
+_SERIES_OF = {"standoff_m": "standoff_cm", "tilt_rad": "tilt_deg", "counts": "gamma_counts"}
 
 
 def _scene(name: str, gen: dict[str, Any], cache_dir: str | Path):
@@ -159,8 +184,9 @@ def _scene(name: str, gen: dict[str, Any], cache_dir: str | Path):
 
 def _axis_hits(scene, pose_world: np.ndarray) -> dict[str, np.ndarray]:
     """Where each pose's probe axis (tip z) meets the tissue: standoff_m [T] along the axis,
-    tilt_rad [T] against the smooth normal, hit_xy [T, 2]; NaN where it misses (as the rollout
-    harness measures them, with trimesh's ray test instead of pybullet's)."""
+    tilt_rad [T] against the smooth normal, hit_world [T, 3] and hit_xy [T, 2]; NaN where it
+    misses (as the rollout harness measures them, with trimesh's ray test instead of
+    pybullet's)."""
     from sim_harness.surface import SurfaceModel
 
     T = pose_to_matrix(pose_world)
@@ -183,7 +209,7 @@ def _axis_hits(scene, pose_world: np.ndarray) -> dict[str, np.ndarray]:
         normal = SurfaceModel(scene.mesh).smooth_normals(hit[ok])
         cos = np.abs(np.sum(normal * axis[ok], axis=1))
         tilt[ok] = np.arccos(np.clip(cos, -1.0, 1.0))
-    return {"standoff_m": standoff, "tilt_rad": tilt, "hit_xy": hit[:, :2]}
+    return {"standoff_m": standoff, "tilt_rad": tilt, "hit_xy": hit[:, :2], "hit_world": hit}
 
 
 def format_rows(rows: Sequence[dict[str, Any]]) -> str:

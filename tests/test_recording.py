@@ -129,6 +129,46 @@ def test_the_expert_holds_3_cm_and_covers_its_target(generated):
     assert 50.0 < share[-1] <= 100.0
 
 
+def last_points(rec: Recording, root: str, component: str = "Points3D:positions"):
+    """The count-rate map's dots at the last tick: every chunk entity's latest value."""
+    chunks = sorted(p for p in rec.paths if p.startswith(f"{root}/world/count_rate/"))
+    out = []
+    for path in chunks:
+        v = rec.values(path, component)
+        out += list(v[max(v)])
+    return np.array(out)
+
+
+def test_a_demonstration_recording_holds_its_counts_count_rate_map_and_nodes(generated):
+    import h5py
+
+    from client.recording import INFERNO
+
+    h5, rec = generated
+    with h5py.File(h5) as f:
+        g = f["data/demo_0"]
+        counts = g["obs/counts"][()]
+        rate_hz = float(f["data"].attrs["control_rate_hz"])
+        kinds = [k.decode() for k in g["sources/kind"][()]]
+        nodes = g["sources/position_world"][()][[k == "node" for k in kinds]]
+    np.testing.assert_array_equal(rec.scalars("/demo_0/series/gamma_counts"), counts)
+    np.testing.assert_allclose(rec.scalars("/demo_0/series/count_rate_cps"), counts * rate_hz)
+    # the map grows by one dot a tick (where the axis met the tissue), its brightest dot the
+    # highest rate: inferno's top colour
+    colours = last_points(rec, "/demo_0", "Points3D:colors")
+    positions = last_points(rec, "/demo_0")
+    standoff = rec.scalars("/demo_0/series/standoff_cm")
+    assert len(positions) == np.isfinite(standoff).sum() > 10
+    r, g, b = INFERNO[-1].astype(int)
+    assert (r << 24 | g << 16 | b << 8 | 255) in set(colours.tolist())  # packed RGBA
+    assert len(rec.values("/demo_0/world/count_rate/0000", "Points3D:positions")) == min(
+        len(counts), 256)
+    got = rec.values("/demo_0/world/nodes/true", "Points3D:positions")[-1]
+    np.testing.assert_allclose(np.array(got), nodes, atol=1e-6)
+    assert rec.is_static("/demo_0/world/nodes/injection")
+    assert rec.is_static("/demo_0/world/nodes/depth")
+
+
 def test_a_dataset_without_its_scene_is_recorded_without_the_tissue(tmp_path):
     h5 = write_synthetic(tmp_path / "s.h5", n_demos=3, steps=6, size=16)
     out = tmp_path / "s.rrd"
@@ -189,7 +229,7 @@ def rollout(tmp_path_factory, in_sim_cache_dir):
             data = encode_summary(payload)
         collector.on_message(kind, data)
 
-    harness = Harness(gen, RolloutConfig(), publish)
+    harness = Harness(gen, RolloutConfig(telemetry_depth=True), publish)
     try:
         summary = harness.run_episode(ExpertPolicy(gen.action_horizon), 0, run="test")
     finally:
@@ -246,3 +286,104 @@ def test_the_tissue_mesh_comes_from_the_harnesss_scene_cache(rollout):
     *_, rec = rollout
     (positions,) = rec.values(f"{ROOT}/world/tissue", "Mesh3D:vertex_positions").values()
     assert len(positions) > 1000
+
+
+def test_a_rollout_recording_holds_the_depth_images_the_harness_sent(rollout):
+    summary, _, sent, _, rec = rollout
+    depth = rec.values(f"{ROOT}/world/camera/image/depth", "DepthImage:buffer")
+    assert sorted(depth) == list(range(summary["ticks"]))
+    assert bytes(depth[5][0]) == sent[5]["depth"].astype(np.float32).tobytes()
+    assert sent[5]["depth"].max() > 0.05  # a real depth image: tissue some cm away
+
+
+def test_a_rollout_recording_holds_the_count_rate_map_and_the_nodes(rollout):
+    summary, m, sent, _, rec = rollout
+    rate = rec.scalars(f"{ROOT}/series/count_rate_cps")
+    np.testing.assert_allclose(rate, [summary["control_rate_hz"] * float(s["counts"][0])
+                                      for s in sent])
+    assert rate.max() > 0
+    hits = sum(np.isfinite(s["standoff_m"][0]) for s in sent)
+    assert len(last_points(rec, ROOT)) == hits > 10
+    src = summary["radiation"]["sources"]
+    nodes = [p for p, k in zip(src["position_world"], src["kind"], strict=True) if k == "node"]
+    got = rec.values(f"{ROOT}/world/nodes/true", "Points3D:positions")[-1]
+    np.testing.assert_allclose(np.array(got), nodes, atol=1e-6)
+    found = rec.values(f"{ROOT}/world/nodes/found", "Points3D:positions")
+    if m["found_world"]:  # what localisation found is drawn where it found it
+        np.testing.assert_allclose(np.array(found[-1]), m["found_world"], atol=1e-6)
+    else:
+        assert not found
+
+
+def test_a_reader_follows_the_recording_while_the_metrics_client_writes_it(tmp_path):
+    """`gammapilot metrics --rrd` in its own process, telemetry published over loopback Zenoh
+    in three parts: after each, the still-open file is read back (polled, no footer yet) until
+    it holds every tick sent so far; it grows part by part, and the summary's scene comes
+    last."""
+    import os
+    import subprocess
+
+    from contract.telemetry import encode_step, encode_summary
+    from tests.service_fixtures import REPO, endpoint, free_port, wait_until
+    from tests.test_metrics_client import Publisher, real_episode
+
+    port = free_port()
+    rrd = tmp_path / "live.rrd"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "gammapilot", "metrics", "--listen", endpoint(port), "--connect",
+         "", "--out-dir", str(tmp_path / "report"), "--no-video", "--expect", "1",
+         "--timeout-s", "300", "--rrd", str(rrd), "--scene-dir", str(tmp_path)],
+        cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+        env={**os.environ, "PYTHONUNBUFFERED": "1"},
+    )
+
+    def live() -> Recording | None:
+        """The file as it is now, still open (None while it cannot be read yet)."""
+        assert proc.poll() is None, proc.stderr.read()[-2000:]
+        try:
+            with warnings.catch_warnings():
+                warnings.filterwarnings("ignore", "RRD file has no footer")
+                return Recording(rrd)
+        except Exception:  # not there yet, or its last message half written
+            return None
+
+    seen: dict[str, Recording] = {}
+
+    def holds(ticks: int) -> bool:
+        """Whether the file holds `ticks` ticks of the tip (the read kept in `seen`)."""
+        rec = live()
+        if rec is None:
+            return False
+        seen["rec"] = rec
+        return len(rec.values(f"{LIVE}/world/tip", "Transform3D:translation")) >= ticks
+
+    LIVE = "/live/service/ep0"
+    steps, body = real_episode("live", 0, ticks=60)
+    body = {**body, "policy": "service"}
+    pub = None
+    grown = []
+    try:
+        pub = Publisher(port, "live")
+        for end in (20, 40, 60):
+            for s in steps[end - 20:end]:
+                pub.step.put(encode_step(s, "live", 0, "service"))
+            wait_until(lambda end=end: holds(end), f"{end} ticks in the live file", 60)
+            rec = seen["rec"]
+            grown.append((len(rec.values(f"{LIVE}/world/tip", "Transform3D:translation")),
+                          rrd.stat().st_size))
+            assert f"{LIVE}/world/target" not in rec.paths  # no summary yet
+        pub.summary.put(encode_summary(body))
+        proc.wait(timeout=120)
+    finally:
+        if pub is not None:
+            pub.close()
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert proc.returncode == 0, proc.stderr.read()[-2000:]
+    assert [t for t, _ in grown] == [20, 40, 60]
+    assert grown[0][1] < grown[1][1] < grown[2][1]
+    final = Recording(rrd)
+    assert f"{LIVE}/world/target" in final.paths
+    tip = final.values(f"{LIVE}/world/tip", "Transform3D:translation")
+    np.testing.assert_allclose(tip[30][0], steps[30]["tip_pose_world"][:3], atol=1e-9)
