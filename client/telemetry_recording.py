@@ -2,11 +2,13 @@
 tab per episode (`<run>/<policy>/ep<i>`), in the entities of client/recording.py.
 
 Each step is logged when the metrics client has decoded it: tip frame, executed path, camera
-with RGB and mask (when the harness sends images; the telemetry carries no depth), the policy's
-and the expert's motions, standoff, tilt, distance and angle error. What needs the episode's
-summary comes when the episode is scored: the target polygon, the planned path, the tissue
-(read from the scene cache the harness wrote, when this machine has it and trimesh is
-installed) and the covered area tick by tick, by the report's own rule.
+with RGB and mask (when the harness sends images) and depth (`rollout --depth`), the policy's
+and the expert's motions, standoff, tilt, distance and angle error, the probe's counts. What
+needs the episode's summary comes when the episode is scored: the target polygon, the planned
+path, the tissue (read from the scene cache the harness wrote, when this machine has it and
+trimesh is installed), the covered area tick by tick by the report's own rule, and where the
+probe counted, the count-rate map tick by tick (client.localise.Scan: the surface points and
+rates localisation fits) with the true nodes, the injection site and the nodes found.
 """
 
 from __future__ import annotations
@@ -18,6 +20,7 @@ from typing import Any
 
 import numpy as np
 
+from client.localise import Scan
 from client.recording import (
     TIMELINE,
     EpisodeRecording,
@@ -67,8 +70,8 @@ class TelemetryRecording:
         T = np.asarray(tensors["T_world_cam"], np.float64)
         if key not in self._camera or not np.array_equal(self._camera[key], T):
             self.rec.set_time(TIMELINE, sequence=tick)
-            h, w = (tensors["rgb"].shape[:2] if "rgb" in tensors
-                    else _size_from_K(tensors["K"]))
+            image = tensors.get("rgb", tensors.get("depth"))
+            h, w = image.shape[:2] if image is not None else _size_from_K(tensors["K"])
             ep.camera(tensors["K"], T, w, h, static=False)
             self._camera[key] = T
         pred = np.asarray(tensors["pred_delta"], np.float64)
@@ -77,7 +80,8 @@ class TelemetryRecording:
         if np.all(np.isfinite(pred)):
             series["distance_error_cm"] = float(distance_error(pred, expert))
             series["angle_error_deg"] = float(angle_error(tensors["tip_pose_cam"], pred, expert))
-        ep.tick(tick, tensors["tip_pose_world"], rgb=tensors.get("rgb"), mask=tensors.get("mask"),
+        ep.tick(tick, tensors["tip_pose_world"], rgb=tensors.get("rgb"),
+                depth=tensors.get("depth"), mask=tensors.get("mask"),
                 expert_delta_cam=expert, pred_delta_cam=pred, series=series)
         self.ticks += 1
 
@@ -101,6 +105,16 @@ class TelemetryRecording:
             hit_xy = np.stack([np.asarray(s["hit_xy"], float) for s in steps])
             ep.coverage(ticks, hit_xy, valid, float(metrics["footprint_radius_m"]),
                         np.asarray(summary["polygon_xy"], float), reference_points=hits)
+            if all("counts" in s for s in steps):
+                scan = Scan.from_steps(steps, float(summary["control_rate_hz"]))
+                ep.count_rate(ticks, scan.surface, scan.rate_cps)
+        radiation = summary.get("radiation")
+        if isinstance(radiation, Mapping):
+            src = radiation["sources"]
+            ep.sources(src["position_world"], src["kind"], src["activity_mbq"], src["depth_m"],
+                       surface_world=src["surface_world"], detectable=metrics.get("detectable"),
+                       found_world=metrics.get("found_world"),
+                       found_activity_mbq=metrics.get("found_activity_mbq"))
         self.rec.set_time(TIMELINE, sequence=int(summary["ticks"]))
         ep.note(f"episode end: {summary['end_reason']}; coverage "
                 f"{100 * float(metrics.get('coverage', float('nan'))):.1f}%, success "
