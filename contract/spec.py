@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 from collections.abc import Mapping
 from typing import Any
 
@@ -203,31 +204,35 @@ def validate_observation(
             got = list(arr.shape) if batched else list(arr.shape[1:])
             raise ContractError(ErrorCode.BAD_SHAPE, f"expected shape {shown}, got {got}", key)
 
-    for key in ("depth", "pose", HISTORY_KEY):
-        if key in arrs and not np.all(np.isfinite(arrs[key])):
+    # The image is scanned twice (min, max): a NaN or Inf shows in one of them, so the
+    # finiteness check needs no pass of its own.
+    depth = arrs["depth"]
+    lo, hi = (float(depth.min()), float(depth.max())) if depth.size else (0.0, 0.0)
+    if not (math.isfinite(lo) and math.isfinite(hi)):
+        raise ContractError(ErrorCode.NON_FINITE, "contains NaN or Inf", "depth")
+    for key in ("pose", HISTORY_KEY):
+        if key in arrs and not np.isfinite(arrs[key]).all():
             raise ContractError(ErrorCode.NON_FINITE, "contains NaN or Inf", key)
     mask = arrs["mask"]
     if mask.size and mask.max() > 1:
         raise ContractError(
             ErrorCode.BAD_VALUE, f"values must be 0 or 1, found {int(mask.max())}", "mask"
         )
-    depth = arrs["depth"]
-    if depth.size and depth.min() < 0:
+    if lo < 0:
         raise ContractError(
-            ErrorCode.BAD_VALUE,
-            f"must be >= 0 metres (0 = no return), found {depth.min():.4g}",
-            "depth",
+            ErrorCode.BAD_VALUE, f"must be >= 0 metres (0 = no return), found {lo:.4g}", "depth"
         )
-    if depth.size and depth.max() > limits.max_depth_m:
+    if hi > limits.max_depth_m:
         raise ContractError(
             ErrorCode.BAD_VALUE,
-            f"{depth.max():.4g} m is beyond {limits.max_depth_m} m; depth must be in metres",
+            f"{hi:.4g} m is beyond {limits.max_depth_m} m; depth must be in metres",
             "depth",
         )
     for key in ("pose", HISTORY_KEY):
         if key not in arrs:
             continue
-        qn = np.linalg.norm(arrs[key][..., 3:].astype(np.float64), axis=-1).ravel()
+        q = arrs[key][..., 3:].astype(np.float64)
+        qn = np.sqrt(np.einsum("...i,...i->...", q, q)).ravel()
         worst = float(np.max(np.abs(qn - 1.0)))
         if worst > limits.quat_norm_tol:
             raise ContractError(

@@ -15,13 +15,13 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import struct
 import uuid
 from collections.abc import Mapping
 from typing import Any
 
 import numpy as np
-import safetensors.numpy
 
 from contract.errors import ContractError, ErrorCode
 from contract.pose import POSE_DIM
@@ -109,8 +109,26 @@ def new_request_id() -> str:
 
 
 def _encode(tensors: Mapping[str, np.ndarray], metadata: Mapping[str, str]) -> bytes:
-    arrays = {k: np.ascontiguousarray(v) for k, v in tensors.items()}
-    return safetensors.numpy.save(arrays, metadata=dict(metadata))
+    """A safetensors buffer, written here in one copy (safetensors.numpy.save copies each
+    tensor twice): the header lists the tensors in key order, padded with spaces to 8 bytes."""
+    arrays = []
+    for k, v in sorted(tensors.items()):
+        a = np.asarray(v)
+        arrays.append((k, np.ascontiguousarray(a, a.dtype.newbyteorder("<"))))
+    header: dict[str, Any] = {"__metadata__": dict(metadata)}
+    offset = 0
+    for key, a in arrays:
+        st = _ST_NAME.get(a.dtype.newbyteorder("="))
+        if st is None:
+            raise ContractError(ErrorCode.BAD_DTYPE, f"dtype {a.dtype.name} is not on the wire",
+                                key)
+        header[key] = {"dtype": st, "shape": list(a.shape),
+                       "data_offsets": [offset, offset + a.nbytes]}
+        offset += a.nbytes
+    text = json.dumps(header, separators=(",", ":")).encode("utf-8")
+    text += b" " * (-len(text) % 8)
+    return b"".join([struct.pack("<Q", len(text)), text,
+                     *(a.reshape(-1).view(np.uint8) for _, a in arrays)])
 
 
 def _check_id(request_id: str) -> str:
@@ -279,17 +297,54 @@ def _check_entries(
             raise ContractError(ErrorCode.BAD_DTYPE, f"expected dtype {st}, got {got!r}", key)
 
 
-def _load(data: bytes) -> dict[str, np.ndarray]:
-    try:
-        return safetensors.numpy.load(data)
-    except Exception as e:  # safetensors raises its own error type and sometimes others
-        raise ContractError(ErrorCode.MALFORMED, f"tensor data is not valid: {e}") from None
+def _load(data: bytes, header: Mapping[str, Any]) -> dict[str, np.ndarray]:
+    """The tensors of a parsed message as read-only views into `data` (no copy), after the
+    checks safetensors makes: known dtypes, whole non-negative dimensions, each tensor's bytes
+    equal to its shape's, tensors back to back covering the data section exactly."""
+    (n,) = struct.unpack("<Q", data[:8])
+    start, size = 8 + n, len(data) - 8 - n
+    spans = []
+    for key, entry in header.items():
+        dtype, shape, offsets = entry.get("dtype"), entry["shape"], entry.get("data_offsets")
+        if dtype not in _ST_DTYPES:
+            raise ContractError(ErrorCode.MALFORMED, f"unknown dtype {str(dtype)[:16]!r}",
+                                key[:64])
+        if not all(type(d) is int and d >= 0 for d in shape):
+            raise ContractError(ErrorCode.MALFORMED, "shape must be whole numbers >= 0",
+                                key[:64])
+        if (not isinstance(offsets, list) or len(offsets) != 2
+                or not all(type(o) is int for o in offsets)):
+            raise ContractError(ErrorCode.MALFORMED, "data_offsets must be [begin, end]",
+                                key[:64])
+        itemsize = np.dtype(_ST_DTYPES[dtype]).itemsize
+        if offsets[1] - offsets[0] != math.prod(shape) * itemsize:
+            raise ContractError(ErrorCode.MALFORMED,
+                                "data_offsets do not match the shape and dtype", key[:64])
+        spans.append((offsets[0], offsets[1], key, dtype, shape))
+    spans.sort()
+    end = 0
+    for begin, stop, key, _, _ in spans:
+        if begin != end:
+            raise ContractError(ErrorCode.MALFORMED, "tensors overlap or leave a gap", key[:64])
+        end = stop
+    if end != size:
+        raise ContractError(
+            ErrorCode.MALFORMED, f"tensors cover {end} of the {size} data bytes")
+    buf = memoryview(data)
+    return {
+        key: np.frombuffer(buf[start + begin : start + stop],
+                           np.dtype(_ST_DTYPES[dtype]).newbyteorder("<")).reshape(shape)
+        for begin, stop, key, dtype, shape in spans
+    }
 
 
 def decode_request(
     data: Any, spec: PolicySpec | None = None, max_bytes: int = DEFAULT_MAX_BYTES
 ) -> Request:
     """Decode and validate a request; raises ContractError (never anything else).
+
+    The request's arrays are read-only views into `data` (a request is decoded without
+    copying its tensors).
 
     With `spec`, history is required exactly when the spec has scan memory: a request without
     it (protocol 1 cannot carry it) is missing_field "history", a request with it for a
@@ -325,7 +380,7 @@ def decode_request(
                    if version == "1" else ""),
                 HISTORY_KEY,
             )
-        obs = validate_observation(_load(data), spec)
+        obs = validate_observation(_load(data, header), spec)
         return Request(obs=obs, request_id=rid, protocol=version)
     except ContractError:
         raise
@@ -343,7 +398,7 @@ def decode_response(data: Any, max_bytes: int = DEFAULT_MAX_BYTES) -> Response:
         optional = {} if version == "1" else {DONE_KEY: "F32"}
         why = {DONE_KEY: "protocol 1 has no done tensor"}
         _check_entries(header, {k: "F32" for k in ACTION_KEYS}, optional, why)
-        arrays = _load(data)
+        arrays = {k: a.copy() for k, a in _load(data, header).items()}  # small; writable
         _check_actions(arrays)
         return Response(
             delta=arrays["delta"],

@@ -12,6 +12,7 @@ from hypothesis import strategies as st
 from contract import wire
 from contract.errors import ContractError, ErrorCode
 from contract.spec import PolicySpec, example_observation
+from contract.wire import decode_request, decode_response, encode_request, encode_response
 
 H, W = 12, 16
 
@@ -334,3 +335,68 @@ def test_unsupported_protocol_on_encode():
         wire.encode_response(z, z, "", "", protocol="0")
     err = ContractError(ErrorCode.BAD_SHAPE, "x", "history")
     assert json.loads(wire.encode_error(err))["protocol"] == "2"
+
+
+# --- the codec's own layout checks (it reads and writes safetensors without the library) ----
+
+
+def _message(header: dict, data: bytes) -> bytes:
+    text = json.dumps({"__metadata__": {"protocol": "2", "kind": "request",
+                                        "request_id": "r"}, **header}).encode()
+    return struct.pack("<Q", len(text)) + text + data
+
+
+def _layout(pose_offsets=(0, 28), pose_shape=(1, 7), extra=b"", pose_dtype="F32") -> bytes:
+    """A request with pose placed by hand after rgb, depth and mask of one 4 x 4 sample."""
+    header, parts, off = {}, [], 0
+    for key, dtype, shape, size in (("rgb", "U8", [1, 4, 4, 3], 48),
+                                    ("depth", "F32", [1, 4, 4], 64),
+                                    ("mask", "U8", [1, 4, 4], 16)):
+        header[key] = {"dtype": dtype, "shape": shape, "data_offsets": [off, off + size]}
+        parts.append(np.zeros(size, np.uint8).tobytes() if key != "depth"
+                     else np.full(16, 0.1, np.float32).tobytes())
+        off += size
+    header["pose"] = {"dtype": pose_dtype, "shape": list(pose_shape),
+                      "data_offsets": [off + pose_offsets[0], off + pose_offsets[1]]}
+    parts.append(np.array([0, 0, 0.07, 1, 0, 0, 0], np.float32).tobytes())
+    return _message(header, b"".join(parts) + extra)
+
+
+def test_encoded_messages_read_the_same_with_the_safetensors_library():
+    obs = example_observation(3, 16, 16, 5, history_length=2)
+    loaded = safetensors.numpy.load(encode_request(obs))
+    assert sorted(loaded) == sorted(obs)
+    for k, v in obs.items():
+        np.testing.assert_array_equal(loaded[k], v)
+    delta = np.arange(21, dtype=np.float32).reshape(3, 7)
+    out = safetensors.numpy.load(encode_response(delta, delta + 1, "r", "v", done=delta[:, 0]))
+    np.testing.assert_array_equal(out["std"], delta + 1)
+    np.testing.assert_array_equal(out["done"], delta[:, 0])
+
+
+def test_a_hand_placed_layout_decodes_and_the_arrays_are_views_of_the_payload():
+    data = _layout()
+    req = decode_request(data)
+    assert req.obs["pose"].tolist() == [[0.0, 0.0, pytest.approx(0.07), 1.0, 0.0, 0.0, 0.0]]
+    whole = np.frombuffer(data, np.uint8)
+    assert all(np.shares_memory(whole, a) for a in req.obs.values())  # no tensor copied
+    assert not req.obs["rgb"].flags.writeable
+    res = decode_response(encode_response(np.zeros((1, 7), np.float32),
+                                          np.ones((1, 7), np.float32), "r", "v"))
+    assert res.delta.flags.writeable  # a response is copied out: the caller may change it
+
+
+@pytest.mark.parametrize("data, says", [
+    (_layout(pose_offsets=(0, 24)), "do not match the shape"),
+    (_layout(pose_offsets=(4, 32), extra=b"\0" * 4), "overlap or leave a gap"),
+    (_layout(pose_offsets=(-28, 0)), "overlap or leave a gap"),
+    (_layout(extra=b"\0" * 8), "cover 156 of the 164 data bytes"),
+    (_layout(pose_offsets=(0, 28))[:-4], "cover 156 of the 152"),
+    (_layout(pose_shape=(1, -7), pose_offsets=(0, -28)), "whole numbers"),
+    (_layout(pose_shape=(1, 7.0)), "whole numbers"),
+])
+def test_tensor_layout_errors_are_malformed(data, says):
+    with pytest.raises(ContractError) as e:
+        decode_request(data)
+    assert e.value.code is ErrorCode.MALFORMED
+    assert says in e.value.message
