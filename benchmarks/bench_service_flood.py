@@ -1,6 +1,7 @@
 """The service under abuse: 8 clients flood it with maximum-size and oversized requests while a
 good client asks for one action after another; the service's RSS and the good requests'
-latency, for each request limit in one run (the old 64 MiB default beside the derived one).
+latency, for each service variant in one run (by default the old 64 MiB request limit beside
+the defaults; `--variant FLAGS` names others, e.g. another bulk budget).
 
 Each flooding client is its own process with its own Zenoh session and alternates two payloads
 made once: the largest valid batch that fits under the limit (it is served) and garbage 1 MiB
@@ -8,7 +9,7 @@ over the limit (refused with `too_large`). The good client sends batch-1 observa
 back. RSS is sampled every 50 ms from /proc: idle (after a warm-up), the peak during the flood,
 and after it (2 s later). A benchmark, not a test: it prints a table.
 
-    .venv/bin/python benchmarks/bench_service_flood.py [--seconds 30] [--limits 64 default]
+    .venv/bin/python benchmarks/bench_service_flood.py [--seconds 30] [--variant=FLAGS ...]
 """
 
 from __future__ import annotations
@@ -37,7 +38,8 @@ class FloodBenchConfig:
     model: str = ""  # empty: the test fixture policy
     seconds: float = 30.0  # flood time per row
     flood_clients: int = 8
-    limits: tuple[str, ...] = ("64", "default")  # --max-request-mb values; "default": derived
+    # one row per entry: a service with these extra `gammapilot serve` flags ("" = defaults)
+    variants: tuple[str, ...] = ("--max-request-mb 64", "")
     ort_threads: int = 1
     out_dir: str = "runs/bench"
     zenoh_config: str = ""  # the service's --zenoh-config (e.g. transport/link/rx limits)
@@ -103,17 +105,19 @@ def _good(port: int, start_at: float, end_at: float, height: int, width: int, q)
     q.put(("good", lat, failed))
 
 
-def run_row(model: Path, cfg: FloodBenchConfig, limit_mb: str, spec) -> list[object]:
+def run_row(model: Path, cfg: FloodBenchConfig, flags: str, spec) -> list[object]:
     from client import PolicyClient
 
     port = free_port()
-    extra = [] if limit_mb == "default" else ["--max-request-mb", limit_mb]
+    extra = flags.split()
     if cfg.zenoh_config:
         extra += ["--zenoh-config", cfg.zenoh_config]
     ctx = mp.get_context("spawn")  # Zenoh sessions do not survive fork
     with service_process(model, port, "--ort-threads", str(cfg.ort_threads), *extra) as proc:
         with PolicyClient(connect=f"tcp/127.0.0.1:{port}") as c:
-            limit = int(c.info()["max_request_bytes"])
+            card = c.info()
+            limit = int(card["max_request_bytes"])
+            budget = card.get("bulk_budget_bytes")
             obs = {k: v[0] for k, v in _example(spec).items()}
             for _ in range(50):  # warm-up: allocator pools, onnxruntime arenas
                 c.predict(obs)
@@ -153,8 +157,9 @@ def run_row(model: Path, cfg: FloodBenchConfig, limit_mb: str, spec) -> list[obj
             batch_n = r[2]
     (_, lat, failed), = [r for r in results if r[0] == "good"]
     pct = percentiles_ms(lat) if lat else {"p50": float("nan"), "p99": float("nan")}
-    return [f"{limit / 2**20:.1f} MiB" + (" (derived)" if limit_mb == "default" else ""),
-            batch_n, idle, peak[0], after, len(lat), failed, pct["p50"], pct["p99"],
+    return [flags or "(defaults)", f"{limit / 2**20:.1f}",
+            "-" if budget is None else f"{budget / 2**20:.1f}", batch_n, idle, peak[0], after,
+            len(lat), failed, pct["p50"], pct["p99"],
             1e3 * max(lat) if lat else float("nan"),
             " ".join(f"{k}:{v}" for k, v in sorted(flood.items()))]
 
@@ -172,27 +177,30 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--seconds", type=float, default=d.seconds, help="flood seconds per row")
     p.add_argument("--flood-clients", type=int, default=d.flood_clients,
                    help="flooding client processes (default 8)")
-    p.add_argument("--limits", nargs="+", default=list(d.limits),
-                   help="--max-request-mb per row; 'default' for the derived limit "
-                   "(default: 64 default)")
+    p.add_argument("--variant", dest="variants", action="append", default=None,
+                   metavar="FLAGS", help="a row: the service with these extra `gammapilot "
+                   "serve` flags (repeat; write --variant='--bulk-budget-mb 8', --variant= for "
+                   "the defaults; default: '--max-request-mb 64' and the defaults)")
     p.add_argument("--ort-threads", type=int, default=d.ort_threads,
                    help="onnxruntime threads per call (default 1)")
     p.add_argument("--out-dir", default=d.out_dir, help="where the fixture model is written")
     p.add_argument("--zenoh-config", default=d.zenoh_config, metavar="FILE",
                    help="the service's Zenoh configuration (gammapilot serve --zenoh-config)")
     args = vars(p.parse_args(argv))
-    args["limits"] = tuple(args["limits"])
+    args["variants"] = tuple(args["variants"] if args["variants"] is not None
+                             else d.variants)
     cfg = FloodBenchConfig(**args)
 
     from service.model import PolicyModel
 
     model_path = Path(cfg.model) if cfg.model else fixture_model(Path(cfg.out_dir), 0)
     spec = PolicyModel(model_path, intra_threads=1).spec
-    rows = [run_row(model_path, cfg, limit, spec) for limit in cfg.limits]
+    rows = [run_row(model_path, cfg, flags, spec) for flags in cfg.variants]
     print(f"model {model_path.name} ({spec.height}x{spec.width}); {cfg.flood_clients} clients "
           f"flood for {cfg.seconds:g} s with the largest valid batch under the limit and "
           "garbage 1 MiB over it; one good client sends batch-1 requests back to back")
-    print_table(["limit", "max batch sent", "idle RSS MB", "peak RSS MB", "after RSS MB",
+    print_table(["serve flags", "limit MiB", "bulk budget MiB", "max batch sent",
+                 "idle RSS MB", "peak RSS MB", "after RSS MB",
                  "good", "good failed", "good p50 ms", "good p99 ms", "good max ms",
                  "flood outcomes"], rows)
     return 0

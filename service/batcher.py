@@ -6,6 +6,11 @@ one model call and hands each request its slice. A full queue is refused at once
 rather than letting latency grow without bound. Workers block in onnxruntime with the GIL
 released, so several batches run at the same time.
 
+With `inline_when_idle`, a request that finds nothing queued and nothing running (and no
+`max_queue_delay_s` to wait for company) runs in the submitting thread: a lone request then
+costs no thread hand-off, the largest step of the service's own latency on a busy machine.
+Requests that arrive while it runs queue for the workers as usual.
+
 Nothing here knows the observation's keys or the model's outputs: requests are merged key by
 key (every key they carry, e.g. `history` for a model with scan memory; only requests with the
 same keys and per-sample shapes share a call), and every output the model returns (delta, std,
@@ -78,8 +83,10 @@ class MicroBatcher:
         workers: int = 2,
         on_batch: Callable[[int], Any] | None = None,
         on_depth: Callable[[int], Any] | None = None,
+        inline_when_idle: bool = False,
     ) -> None:
         self._run = run
+        self.inline_when_idle = bool(inline_when_idle) and float(max_queue_delay_s) <= 0
         self.max_batch = int(max_batch)
         self.max_delay_s = float(max_queue_delay_s)
         self.queue_bound = int(queue_bound)
@@ -89,7 +96,8 @@ class MicroBatcher:
         self._cond = threading.Condition()
         self._accepting = True
         self._closing = False
-        self._in_flight = 0  # requests taken by a worker and not yet answered
+        self._in_flight = 0  # requests taken by a worker (or run inline) and not yet answered
+        self.inlined = 0  # requests run in the submitting thread
         self._threads = [
             threading.Thread(target=self._worker, name=f"batcher-{i}", daemon=True)
             for i in range(int(workers))
@@ -102,16 +110,33 @@ class MicroBatcher:
     def submit(self, obs: dict[str, np.ndarray], done: DoneFn) -> None:
         """Queue one validated, batched observation; `done` is called from a worker thread.
 
-        Raises BusyError when the queue is full and StoppedError after `stop_accepting`.
+        Raises BusyError when the queue is full and StoppedError after `stop_accepting`. With
+        `inline_when_idle` and the batcher idle, the request runs (and `done` is called) in
+        this thread before submit returns.
         """
+        item = _Item(obs, done, time.perf_counter())
         with self._cond:
             if not self._accepting:
                 raise StoppedError("the service is shutting down")
-            if len(self._queue) >= self.queue_bound:
-                raise BusyError(f"request queue is full ({self.queue_bound} waiting); retry later")
-            self._queue.append(_Item(obs, done, time.perf_counter()))
-            depth = len(self._queue)
-            self._cond.notify()
+            inline = self.inline_when_idle and not self._queue and not self._in_flight
+            if inline:
+                self._in_flight += 1
+            else:
+                if len(self._queue) >= self.queue_bound:
+                    raise BusyError(
+                        f"request queue is full ({self.queue_bound} waiting); retry later")
+                self._queue.append(item)
+                depth = len(self._queue)
+                self._cond.notify()
+        if inline:
+            self.inlined += 1
+            try:
+                self._run_batch([item])
+            finally:
+                with self._cond:
+                    self._in_flight -= 1
+                    self._cond.notify_all()
+            return
         self._on_depth(depth)
 
     @property

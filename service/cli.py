@@ -38,9 +38,19 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="extra wait for a batch to fill [ms] (default 0: batch what is queued)")
     p.add_argument("--queue-bound", type=int, default=64,
                    help="requests allowed to wait; beyond, an immediate 'busy' (default 64)")
+    p.add_argument("--inline-when-idle", action="store_true",
+                   help="a request that finds the service idle runs at once on the receiving "
+                   "thread, no hand-off to a worker (for one harness per replica: while it "
+                   "runs, other queries wait in Zenoh, unbatched)")
+    p.add_argument("--direct-callback", action="store_true",
+                   help="decode requests on Zenoh's receiving thread, not the Python thread "
+                   "zenoh-python hands them to (one thread hand-off less)")
     p.add_argument("--max-request-mb", type=float, default=None,
                    help="largest request payload [MiB] (default: 4 requests of --max-batch "
                    "observations of the model's size, 4.3 MB for 128 x 128 and batch 8)")
+    p.add_argument("--bulk-budget-mb", type=float, default=None,
+                   help="bytes [MiB] that requests larger than one full batch may hold in the "
+                   "service at once; beyond, an immediate 'busy' (default: 2 x the request limit)")
     p.add_argument("--metrics-host", default="127.0.0.1",
                    help="address of the Prometheus endpoint (default 127.0.0.1)")
     p.add_argument("--metrics-port", type=int, default=9464,
@@ -81,6 +91,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 # ServiceConfig fields whose `gammapilot serve` flag is not --<field with dashes>
 _FLAG_OF_FIELD = {"ort_intra_threads": "--ort-threads", "max_request_bytes": "--max-request-mb",
+                  "bulk_budget_bytes": "--bulk-budget-mb",
                   "drain_timeout_s": "--drain-timeout", "zenoh_config": "--zenoh-config"}
 
 
@@ -112,10 +123,13 @@ def _config(args: argparse.Namespace):
         zenoh_config=file, tls_ca=args.tls_ca, tls_cert=args.tls_cert, tls_key=args.tls_key,
         mtls=args.mtls, multicast_scouting=args.multicast_scouting, namespace=args.namespace,
         instance=args.instance or default_instance_name(), ort_intra_threads=args.ort_threads,
-        workers=args.workers, max_batch=args.max_batch,
+        workers=args.workers, max_batch=args.max_batch, inline_when_idle=args.inline_when_idle,
+        direct_callback=args.direct_callback,
         max_queue_delay_ms=args.max_queue_delay_ms, queue_bound=args.queue_bound,
         max_request_bytes=None if args.max_request_mb is None
         else int(args.max_request_mb * 1024 * 1024),
+        bulk_budget_bytes=None if args.bulk_budget_mb is None
+        else int(args.bulk_budget_mb * 1024 * 1024),
         metrics_host=args.metrics_host, metrics_port=args.metrics_port,
         drain_timeout_s=args.drain_timeout,
     )

@@ -54,9 +54,21 @@ class ServiceConfig:
     max_batch: int = 8  # samples per model call; 1 disables micro-batching
     max_queue_delay_ms: float = 0.0  # extra wait to fill a batch; 0: batch what is queued
     queue_bound: int = 64  # requests waiting; beyond it a query gets an immediate "busy"
+    # a request that finds the service idle runs on the callback thread (no hand-off to a
+    # worker); while it runs, the next query waits in Zenoh instead of the queue (no "busy",
+    # no batching, one call at a time per key): for one harness per replica
+    inline_when_idle: bool = False
+    # decode and validate on Zenoh's receiving thread (zenoh.handlers.Callback indirect=False)
+    # instead of the Python thread zenoh-python hands each query to: one thread hand-off less
+    direct_callback: bool = False
     # None: derived from the model's spec, contract.wire.default_request_limit (4 requests of
     # max_batch observations); a request above it is refused before it is decoded
     max_request_bytes: int | None = None
+    # the bytes that requests larger than one full batch (max_batch observations) may hold in
+    # the service at once; beyond it such a request gets an immediate "busy" (one is always
+    # let in). None: derived, 2 x the request limit. Requests of up to a full batch do not
+    # count: queue_bound bounds them.
+    bulk_budget_bytes: int | None = None
     metrics_host: str = "127.0.0.1"
     metrics_port: int = DEFAULT_METRICS_PORT
     drain_timeout_s: float = 10.0  # on shutdown, how long to wait for queries in flight
@@ -72,9 +84,10 @@ class ServiceConfig:
             raise ValueError(f"mode: must be 'peer' or 'client', got {self.mode!r}")
         if self.mode == "client" and not self.connect and not self.zenoh_config:
             raise ValueError("mode 'client' needs at least one --connect endpoint (a router)")
-        positive = ("workers", "max_batch", "queue_bound", "max_request_bytes")
+        positive = ("workers", "max_batch", "queue_bound", "max_request_bytes",
+                    "bulk_budget_bytes")
         for name in positive:
-            if name == "max_request_bytes" and self.max_request_bytes is None:
+            if name in ("max_request_bytes", "bulk_budget_bytes") and getattr(self, name) is None:
                 continue
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"{name}: must be >= 1, got {getattr(self, name)!r}")

@@ -33,6 +33,7 @@ from contract.wire import (
     default_request_limit,
     encode_error,
     encode_response,
+    request_bytes,
 )
 from service.batcher import BusyError, MicroBatcher, StoppedError
 from service.config import ServiceConfig
@@ -67,6 +68,11 @@ class PolicyService:
         self.max_request_bytes = config.max_request_bytes or default_request_limit(
             self.model.spec, config.max_batch
         )
+        # a request of more than one full batch is "bulk": the bytes of those held at once
+        # are bounded by the budget (a flood of maximum-size requests cannot fill the memory)
+        self.full_batch_bytes = request_bytes(self.model.spec, config.max_batch)
+        self.bulk_budget_bytes = config.bulk_budget_bytes or 2 * self.max_request_bytes
+        self._bulk_bytes = 0
         self.infer_key = keys.infer_key(config.namespace)
         self.info_key = keys.info_key(config.namespace)
         self.alive_key = keys.alive_key(config.namespace, config.instance)
@@ -77,7 +83,8 @@ class PolicyService:
         self._batcher: MicroBatcher | None = None
         self._accepting = False
         self._lock = threading.Lock()
-        self._counts = {"ok": 0, "error": 0, "busy": 0, "samples": 0, "batches": 0}
+        self._counts = {"ok": 0, "error": 0, "busy": 0, "bulk_busy": 0, "samples": 0,
+                        "batches": 0}
         self._started_wall = 0.0
         self._started = 0.0
         self._stopped = threading.Event()
@@ -104,6 +111,7 @@ class PolicyService:
             self._run_model, max_batch=cfg.max_batch,
             max_queue_delay_s=cfg.max_queue_delay_ms / 1000.0, queue_bound=cfg.queue_bound,
             workers=cfg.workers, on_batch=self._on_batch, on_depth=self.metrics.queue_depth.set,
+            inline_when_idle=cfg.inline_when_idle,
         )
         settings, defaults = cfg.zenoh_settings(), cfg.zenoh_defaults()
         listen, connect = settings.endpoints(defaults["listen"], defaults["connect"])
@@ -123,9 +131,10 @@ class PolicyService:
         # The shared key (Zenoh picks a replica: fail-over) and this replica's own key (the
         # client picks: load spreading). The token comes last, once both answer.
         self._entities = [
-            s.declare_queryable(self.infer_key, self._on_infer, complete=True),
+            s.declare_queryable(self.infer_key, self._handler(self._on_infer), complete=True),
             s.declare_queryable(
-                self.replica_key, lambda q: self._on_infer(q, self.replica_key), complete=True
+                self.replica_key,
+                self._handler(lambda q: self._on_infer(q, self.replica_key)), complete=True
             ),
             s.declare_queryable(self.info_key, self._on_info),
         ]
@@ -172,6 +181,16 @@ class PolicyService:
     def __exit__(self, *exc: object) -> None:
         self.stop()
 
+    def _handler(self, fn):
+        """The infer callback, on Zenoh's receiving thread when `direct_callback` (decode and
+        validation there, the model on a worker), else on the thread zenoh-python starts."""
+        if self.config.direct_callback:
+            try:
+                return zenoh.handlers.Callback(fn, indirect=False)
+            except (AttributeError, TypeError):  # a zenoh-python without the option
+                return fn
+        return fn
+
     # --- state ------------------------------------------------------------------------------
 
     def counts(self) -> dict[str, int]:
@@ -195,8 +214,10 @@ class PolicyService:
             "uptime_s": round(time.monotonic() - self._started, 3),
             "accepting": self._accepting,
             "batching": {"max_batch": cfg.max_batch, "max_queue_delay_ms": cfg.max_queue_delay_ms,
-                         "queue_bound": cfg.queue_bound, "workers": cfg.workers},
+                         "queue_bound": cfg.queue_bound, "workers": cfg.workers,
+                         "inline_when_idle": cfg.inline_when_idle},
             "max_request_bytes": self.max_request_bytes,
+            "bulk_budget_bytes": self.bulk_budget_bytes,
             "queue_depth": self._batcher.depth if self._batcher else 0,
             "counters": self.counts(),
         }
@@ -254,23 +275,29 @@ class PolicyService:
                     ErrorCode.TOO_LARGE, f"payload of {len(payload)} bytes exceeds the limit "
                     f"of {self.max_request_bytes}"
                 )
-            data = payload.to_bytes()
+            bulk = self._admit(len(payload))  # before copying it out of Zenoh, too
             try:
-                req = decode_request(data, self.model.spec, self.max_request_bytes)
-            except ContractError:
-                rid = _peek_request_id(data)  # so the caller can match the error to its request
-                raise
-            rid = req.request_id
-            try:
-                self.metrics.in_flight.inc()
-                self._batcher.submit(req.obs, self._replier(
-                    query, rid, t0, req.protocol, reply_key or self.infer_key))
-            except BusyError as e:
-                self.metrics.in_flight.dec()
-                raise ContractError(ErrorCode.BUSY, str(e)) from None
-            except StoppedError as e:
-                self.metrics.in_flight.dec()
-                raise ContractError(ErrorCode.UNAVAILABLE, str(e)) from None
+                data = payload.to_bytes()
+                try:
+                    req = decode_request(data, self.model.spec, self.max_request_bytes)
+                except ContractError:
+                    rid = _peek_request_id(data)  # so the caller can match the error to it
+                    raise
+                rid = req.request_id
+                del data, payload  # the request's arrays are views of it: they keep it
+                try:
+                    self.metrics.in_flight.inc()
+                    self._batcher.submit(req.obs, self._replier(
+                        query, rid, t0, req.protocol, reply_key or self.infer_key, bulk))
+                    bulk = 0  # the replier releases it
+                except BusyError as e:
+                    self.metrics.in_flight.dec()
+                    raise ContractError(ErrorCode.BUSY, str(e)) from None
+                except StoppedError as e:
+                    self.metrics.in_flight.dec()
+                    raise ContractError(ErrorCode.UNAVAILABLE, str(e)) from None
+            finally:
+                self._release(bulk)
         except ContractError as e:
             log.debug("bad request", extra={"code": e.code.value, "field": e.field,
                                             "request_id": rid, "error": e.message})
@@ -279,10 +306,33 @@ class PolicyService:
             log.exception("infer callback failed", extra={"request_id": rid})
             self._reply_error(query, ContractError(ErrorCode.INTERNAL, "internal error"), rid, t0)
 
-    def _replier(self, query: zenoh.Query, rid: str, t0: float, protocol: str, key: str):
+    def _admit(self, size: int) -> int:
+        """The bytes a request of `size` holds of the bulk budget (0: not bulk); raises busy
+        when a bulk request would overrun the budget while others hold it."""
+        if size <= self.full_batch_bytes:
+            return 0
+        with self._lock:
+            if self._bulk_bytes and self._bulk_bytes + size > self.bulk_budget_bytes:
+                held = self._bulk_bytes
+                self._counts["bulk_busy"] += 1
+            else:
+                self._bulk_bytes += size
+                return size
+        raise ContractError(
+            ErrorCode.BUSY, f"requests larger than a full batch hold {held} of the "
+            f"{self.bulk_budget_bytes} bytes allowed; retry later")
+
+    def _release(self, bulk: int) -> None:
+        if bulk:
+            with self._lock:
+                self._bulk_bytes -= bulk
+
+    def _replier(self, query: zenoh.Query, rid: str, t0: float, protocol: str, key: str,
+                 bulk: int = 0):
         version = self.model.model_version
 
         def done(outputs, error, batch_size: int) -> None:
+            self._release(bulk)
             self.metrics.in_flight.dec()
             if error is not None:
                 if isinstance(error, StoppedError):

@@ -254,3 +254,47 @@ def test_an_output_with_the_wrong_rows_is_an_error_for_the_batch():
     assert b.close(WAIT_S)
     assert isinstance(results[0][2], RuntimeError) and "3 rows for a batch of 2" in str(
         results[0][2])
+
+
+def test_inline_when_idle_runs_a_lone_request_in_the_submitting_thread():
+    threads = []
+
+    def run(obs):
+        threads.append(threading.get_ident())
+        return obs["pose"].copy(), obs["pose"].copy()
+
+    b = MicroBatcher(run, max_batch=8, max_queue_delay_s=0, workers=1, inline_when_idle=True)
+    try:
+        results = {}
+        b.submit(batch(1, 0), collect(results, 0))
+        assert 0 in results  # answered before submit returned
+        assert threads == [threading.get_ident()] and b.inlined == 1
+    finally:
+        b.close()
+
+
+def test_inline_when_idle_queues_for_a_worker_while_a_request_runs():
+    model = Recorder(gated=True)
+    b = MicroBatcher(model, max_batch=8, max_queue_delay_s=0, workers=1,
+                     inline_when_idle=True)
+    try:
+        results = {}
+        first = threading.Thread(target=b.submit, args=(batch(1, 0), collect(results, 0)))
+        first.start()  # runs inline on this thread, held at the gate
+        wait_until(lambda: model.started.is_set(), "the inline request inside the model")
+        b.submit(batch(1, 1), collect(results, 1))  # not idle: queued, submit returns at once
+        assert b.depth == 1 and 1 not in results and b.inlined == 1
+        model.gate.set()
+        first.join(WAIT_S)
+        wait_until(lambda: len(results) == 2, "both answered")
+        assert b.inlined == 1 and model.sizes == [1, 1]
+    finally:
+        b.close()
+
+
+def test_a_queue_delay_turns_inline_off():
+    b = MicroBatcher(Recorder(), max_queue_delay_s=0.001, inline_when_idle=True)
+    try:
+        assert not b.inline_when_idle
+    finally:
+        b.close()

@@ -343,7 +343,8 @@ def test_card_is_json_serialisable_before_any_request(model_path):
     svc = PolicyService(config(model_path, free_port()))
     with svc:
         card = json.loads(json.dumps(svc.card()))
-    assert card["counters"] == {"ok": 0, "error": 0, "busy": 0, "samples": 0, "batches": 0}
+    assert card["counters"] == {"ok": 0, "error": 0, "busy": 0, "bulk_busy": 0, "samples": 0,
+                                "batches": 0}
 
 
 # --- protocol 2: scan memory and the learned stop -------------------------------------------
@@ -497,3 +498,55 @@ def test_the_default_request_limit_is_four_largest_batches_of_the_models_spec(mo
         with pytest.raises(ServerError) as info:
             client.predict_batch(batch(40))
         assert info.value.code == "too_large"
+        assert client.info()["bulk_budget_bytes"] == 2 * limit  # the derived bulk budget
+
+
+def test_bulk_requests_beyond_the_budget_get_busy_while_full_batches_still_queue(model_path):
+    port = free_port()
+    cfg = config(model_path, port, workers=1, max_batch=1, bulk_budget_bytes=300_000)
+    svc = gated_service(cfg)
+    two = batch(2)  # more than one full batch (max_batch 1): bulk, about 262 KB
+    assert svc.full_batch_bytes < len(encode_request(two)) < 300_000 < 2 * len(encode_request(two))
+    with svc, PolicyClient(connect=endpoint(port), timeout_s=WAIT_S) as client:
+        client.wait_ready(10)
+        answers: dict[str, object] = {}
+
+        def call(name, obs):
+            try:
+                answers[name] = client.predict_batch(obs).delta.shape
+            except ServerError as e:
+                answers[name] = e.code
+
+        held = threading.Thread(target=call, args=("bulk", two))
+        held.start()
+        wait_until(lambda: svc.entered == 1, "the bulk request inside the model")
+        with pytest.raises(ServerError) as info:  # a second one would overrun the budget
+            client.predict_batch(batch(2, 1))
+        assert info.value.code == "busy" and "larger than a full batch" in info.value.error.message
+        small = threading.Thread(target=call, args=("small", batch(1)))
+        small.start()  # one observation is not bulk: it queues behind the held request
+        wait_until(lambda: svc.card()["queue_depth"] == 1, "the small request queued")
+        svc.gate.set()
+        held.join(WAIT_S)
+        small.join(WAIT_S)
+        assert answers == {"bulk": (2, 7), "small": (1, 7)}
+        counters = client.info()["counters"]
+        assert counters["bulk_busy"] == 1 and counters["busy"] == 1
+        assert client.predict_batch(batch(2, 2)).delta.shape == (2, 7)  # the budget came back
+
+
+def test_direct_callback_and_inline_services_give_the_models_answer(model_path):
+    obs = batch(3, 4)
+    want = reference_outputs(obs)[0]
+    for kw in ({"direct_callback": True}, {"inline_when_idle": True}):
+        port = free_port()
+        with PolicyService(config(model_path, port, **kw)) as svc, \
+                PolicyClient(connect=endpoint(port), timeout_s=WAIT_S) as client:
+            client.wait_ready(10)
+            np.testing.assert_allclose(client.predict_batch(obs).delta, want, rtol=1e-5,
+                                       atol=1e-6)
+            with pytest.raises(ServerError) as info:
+                client.send_raw(b"\x00garbage")
+            assert info.value.code == "malformed"
+            assert svc.card()["batching"]["inline_when_idle"] is kw.get("inline_when_idle", False)
+        assert (svc._batcher.inlined > 0) is kw.get("inline_when_idle", False)
