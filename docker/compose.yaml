@@ -1,20 +1,21 @@
-# gammapilot deployment: the policy service, and (profile "rollout") the closed-loop harness
-# and the metrics client beside it. Host networking, because Zenoh discovery runs on the host
-# too (and the project's private dockerd runs without a bridge).
+# gammapilot deployment: a Zenoh router (`gammapilot router`, from the service image: nothing but
+# pip), two policy replicas that join it in client mode, and (profile "rollout") the closed-loop
+# harness and the metrics client, which know only the router. Host networking, because the
+# project's private dockerd runs without a bridge.
 #
 #   docker/build-wheelhouse.sh wheelhouse                  # once per code change
 #   ROOMS="contract sim_harness client" EXTRAS="sim client" \
 #       docker/build-wheelhouse.sh wheelhouse-harness      # for the rollout profile
-#   GAMMAPILOT_MODEL_DIR=$PWD/runs/demo docker compose -f docker/compose.yaml up --build
-#   docker compose -f docker/compose.yaml --profile rollout up   # + harness and metrics client
-#   docker compose -f docker/compose.yaml --profile router up    # also the official Zenoh router
+#   GAMMAPILOT_MODEL_DIR=$PWD/runs docker-compose -p gammapilot -f docker/compose.yaml up --build
+#   docker-compose -p gammapilot -f docker/compose.yaml --profile rollout up   # + harness, metrics
 #
-# With the router profile, zenohd listens on 7448 and connects to the service on 7447, so
-# clients may use either `--connect tcp/127.0.0.1:7447` (the service) or `tcp/127.0.0.1:7448`.
-name: gammapilot
+# Written for the Compose file format that Debian's docker-compose 1.29 reads as well as
+# `docker compose` v2: no top-level `name` (give it with -p). Clients connect to the router,
+# tcp/127.0.0.1:${GAMMAPILOT_ROUTER_PORT:-7447}; PolicyClient spreads requests over both
+# replicas. tests/test_compose.py checks every command below against the CLI's own parser.
 
 services:
-  policy:
+  router:
     build:
       context: ..
       dockerfile: docker/Dockerfile.service
@@ -22,35 +23,66 @@ services:
         BASE_IMAGE: ${BASE_IMAGE:-python:3.11-slim}
     image: gammapilot-service:latest
     network_mode: host
+    entrypoint: ["gammapilot", "router"]
+    command:
+      - --listen=tcp/127.0.0.1:${GAMMAPILOT_ROUTER_PORT:-7447}
+    healthcheck:
+      disable: true  # the image's check asks a policy service; the router has none
+    stop_signal: SIGTERM
+    restart: unless-stopped
+
+  policy-a:
+    image: gammapilot-service:latest
+    network_mode: host
     volumes:
-      - ${GAMMAPILOT_MODEL_DIR:-../runs/export}:/models:ro
+      - ${GAMMAPILOT_MODEL_DIR:-../runs}:/models:ro
     command:
       - --model=/models/${GAMMAPILOT_MODEL_FILE:-policy.onnx}
-      - --listen=tcp/127.0.0.1:${GAMMAPILOT_PORT:-7447}
+      - --mode=client
+      - --connect=tcp/127.0.0.1:${GAMMAPILOT_ROUTER_PORT:-7447}
+      - --instance=policy-a
       - --metrics-host=127.0.0.1
-      - --metrics-port=${GAMMAPILOT_METRICS_PORT:-9464}
+      - --metrics-port=${GAMMAPILOT_METRICS_PORT_A:-9464}
       - --namespace=${GAMMAPILOT_NAMESPACE:-default}
     healthcheck:
       test: ["CMD", "gammapilot", "health", "--quiet", "--timeout", "3",
-             "--connect", "tcp/127.0.0.1:${GAMMAPILOT_PORT:-7447}"]
+             "--connect", "tcp/127.0.0.1:${GAMMAPILOT_ROUTER_PORT:-7447}",
+             "--namespace", "${GAMMAPILOT_NAMESPACE:-default}"]
       interval: 10s
       timeout: 5s
       start_period: 20s
       retries: 3
+    depends_on:
+      - router
     stop_signal: SIGTERM
     stop_grace_period: 15s  # the service finishes queries in flight (--drain-timeout 10)
     restart: unless-stopped
 
-  zenoh-router:
-    profiles: ["router"]
-    image: eclipse/zenoh:1.10.2
+  policy-b:
+    image: gammapilot-service:latest
     network_mode: host
-    command: ["--listen", "tcp/127.0.0.1:7448",
-              "--connect", "tcp/127.0.0.1:${GAMMAPILOT_PORT:-7447}",
-              "--no-multicast-scouting", "--rest-http-port", "none"]
+    volumes:
+      - ${GAMMAPILOT_MODEL_DIR:-../runs}:/models:ro
+    command:
+      - --model=/models/${GAMMAPILOT_MODEL_FILE:-policy.onnx}
+      - --mode=client
+      - --connect=tcp/127.0.0.1:${GAMMAPILOT_ROUTER_PORT:-7447}
+      - --instance=policy-b
+      - --metrics-host=127.0.0.1
+      - --metrics-port=${GAMMAPILOT_METRICS_PORT_B:-9465}
+      - --namespace=${GAMMAPILOT_NAMESPACE:-default}
+    healthcheck:
+      test: ["CMD", "gammapilot", "health", "--quiet", "--timeout", "3",
+             "--connect", "tcp/127.0.0.1:${GAMMAPILOT_ROUTER_PORT:-7447}",
+             "--namespace", "${GAMMAPILOT_NAMESPACE:-default}"]
+      interval: 10s
+      timeout: 5s
+      start_period: 20s
+      retries: 3
     depends_on:
-      policy:
-        condition: service_healthy
+      - router
+    stop_signal: SIGTERM
+    stop_grace_period: 15s
     restart: unless-stopped
 
   metrics:
@@ -66,14 +98,12 @@ services:
       - ${GAMMAPILOT_REPORT_DIR:-../runs/report}:/work/report
     command:
       - metrics
-      - --connect=tcp/127.0.0.1:${GAMMAPILOT_PORT:-7447}
-      - --listen=tcp/127.0.0.1:${GAMMAPILOT_METRICS_LISTEN_PORT:-7449}
+      - --connect=tcp/127.0.0.1:${GAMMAPILOT_ROUTER_PORT:-7447}
       - --namespace=${GAMMAPILOT_NAMESPACE:-default}
-      - --expect=${GAMMAPILOT_EXPECT:-9}
+      - --expect=${GAMMAPILOT_EPISODES:-3}
       - --out-dir=/work/report
     depends_on:
-      policy:
-        condition: service_healthy
+      - router
 
   rollout:
     profiles: ["rollout"]
@@ -82,11 +112,11 @@ services:
     command:
       - rollout
       - --episodes=${GAMMAPILOT_EPISODES:-3}
-      - --connect=tcp/127.0.0.1:${GAMMAPILOT_PORT:-7447}
+      - --connect=tcp/127.0.0.1:${GAMMAPILOT_ROUTER_PORT:-7447}
       - --namespace=${GAMMAPILOT_NAMESPACE:-default}
       - --wait-metrics-s=60
     depends_on:
-      policy:
-        condition: service_healthy
-      metrics:
-        condition: service_started
+      - router
+      - policy-a
+      - policy-b
+      - metrics
