@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import concurrent.futures as cf
 import os
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -284,6 +285,7 @@ def matrix(results: dict[str, tuple[Path, subprocess.CompletedProcess]], tmp: st
         words = argv.split()
         n = 2 if words[0] in ("scene", "wire") or words[1:2] == ["merge"] else 1
         line = " ".join(proc.stderr.split()).replace(tmp, "TMP").replace("|", "\\|")
+        line = re.sub(r"-\d{8}-\d{6}\b", "-YYYYMMDD-HHMMSS", line)  # a run named by the clock
         shown = " ".join(words[n:]).format(**SHOWN_AS).replace("|", "\\|")
         rows.append(f"| `{' '.join(words[:n])}` | `{shown}` | {line} | {proc.returncode} |")
     return "\n".join(rows)
@@ -298,8 +300,41 @@ def test_the_matrix_has_a_row_per_case_with_its_exit_code(results, tmp_path_fact
     print(f"\n{table}")  # shown with -s
 
 
-if __name__ == "__main__":  # the matrix, for docs/errors.md
+# docs/errors.md holds the matrix between these lines (`--write` puts it there)
+DOC = ROOT / "docs" / "errors.md"
+BEGIN = "<!-- the matrix: .venv/bin/python -m tests.test_bad_input --write -->"
+END = "<!-- end of the matrix -->"
+
+
+def documented_matrix(text: str) -> str:
+    """The matrix docs/errors.md shows (between BEGIN and END)."""
+    if BEGIN not in text or END not in text:
+        raise ValueError(f"{DOC}: no matrix between {BEGIN!r} and {END!r}")
+    return text[text.index(BEGIN) + len(BEGIN) : text.index(END)].strip()
+
+
+def test_docs_errors_md_shows_what_the_commands_print(results):
+    """docs/errors.md's matrix is this run's, line for line: a changed message shows here."""
+    tmp = next(iter(results.values()))[0].parent.parent  # the cases run in TMP/cwd/<name>
+    assert documented_matrix(DOC.read_text()) == matrix(results, str(tmp)), (
+        "docs/errors.md's matrix is out of date: run .venv/bin/python -m tests.test_bad_input "
+        "--write")
+
+
+if __name__ == "__main__":  # the matrix, printed or (--write) put into docs/errors.md
     import tempfile
 
+    from contract.atomic import atomic_write_text
+
     with tempfile.TemporaryDirectory() as d:
-        print(matrix(run_cases(Path(d)), d))
+        table = matrix(run_cases(Path(d)), d)
+    if sys.argv[1:] == ["--write"]:
+        text = DOC.read_text()
+        documented_matrix(text)  # the markers must be there
+        head, tail = text.split(BEGIN, 1)[0], text.split(END, 1)[1]
+        atomic_write_text(DOC, f"{head}{BEGIN}\n\n{table}\n\n{END}{tail}")
+        print(f"wrote the matrix ({len(CASES)} cases) into {DOC}")
+    elif sys.argv[1:]:
+        raise SystemExit("usage: python -m tests.test_bad_input [--write]")
+    else:
+        print(table)
