@@ -27,8 +27,9 @@ from typing import Any
 
 import numpy as np
 
-from contract.pose import POSE_DIM
+from contract.pose import POSE_DIM, quat_normalize, quat_to_matrix
 from contract.spec import HISTORY_KEY, PolicySpec, history_indices
+from contract.surface import surface_normal, turn_onto
 
 STOP_RULES = ("auto", "done", "motion", "both")
 ORIENTATIONS = ("policy", "surface")  # ScanPolicyConfig.orientation
@@ -157,9 +158,6 @@ class ScanPolicy:
     def perpendicular(self, obs: Mapping[str, np.ndarray], guess: Guess) -> Guess:
         """`guess` with its target orientation (pose + delta) turned so the probe axis lies on
         the surface normal where the probe looks now (orientation "surface")."""
-        from contract.pose import quat_normalize, quat_to_matrix
-        from contract.surface import surface_normal, turn_onto
-
         delta = np.asarray(guess.delta, np.float64)
         if delta.shape != (POSE_DIM,) or not np.all(np.isfinite(delta)):
             return guess  # decide() holds on it

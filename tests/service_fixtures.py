@@ -136,3 +136,13 @@ def serve_process(
             except subprocess.TimeoutExpired:
                 proc.kill()
                 proc.wait()
+
+
+def end_process(proc, pub=None) -> None:
+    """A test's clean-up of a subprocess it talks to: close its publisher (None: none), kill
+    the process if it still runs and reap it."""
+    if pub is not None:
+        pub.close()
+    if proc.poll() is None:
+        proc.kill()
+        proc.wait()

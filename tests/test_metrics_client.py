@@ -19,7 +19,7 @@ from client.metrics_client import MetricsConfig, run_metrics
 from contract import keys
 from contract.errors import ContractError
 from contract.telemetry import decode_step, decode_summary, encode_step, encode_summary
-from tests.service_fixtures import REPO, endpoint, free_port, wait_until
+from tests.service_fixtures import REPO, end_process, endpoint, free_port, wait_until
 from tests.test_metrics import steps_along, summary
 
 TICKS = 41
@@ -204,11 +204,7 @@ def test_sigterm_writes_the_report_with_every_episode_it_had(tmp_path):
         proc.send_signal(signal.SIGTERM)
         proc.wait(timeout=60)
     finally:
-        if pub is not None:
-            pub.close()
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
+        end_process(proc, pub)
     assert proc.returncode == 0, proc.stderr.read()[-2000:]
     report = json.loads((out / "report.json").read_text())
     got = {e["episode"]: e["ticks_received"] for e in report["episodes"]}

@@ -324,7 +324,7 @@ def test_a_reader_follows_the_recording_while_the_metrics_client_writes_it(tmp_p
     import subprocess
 
     from contract.telemetry import encode_step, encode_summary
-    from tests.service_fixtures import REPO, endpoint, free_port, wait_until
+    from tests.service_fixtures import REPO, end_process, endpoint, free_port, wait_until
     from tests.test_metrics_client import Publisher, real_episode
 
     port = free_port()
@@ -375,11 +375,7 @@ def test_a_reader_follows_the_recording_while_the_metrics_client_writes_it(tmp_p
         pub.summary.put(encode_summary(body))
         proc.wait(timeout=120)
     finally:
-        if pub is not None:
-            pub.close()
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
+        end_process(proc, pub)
     assert proc.returncode == 0, proc.stderr.read()[-2000:]
     assert [t for t, _ in grown] == [20, 40, 60]
     assert grown[0][1] < grown[1][1] < grown[2][1]

@@ -25,7 +25,6 @@ from typing import Any
 
 import torch
 import torch.nn.functional as F
-from safetensors.torch import save_file
 from tqdm import tqdm
 
 from contract.atomic import atomic_path, atomic_write_text
@@ -174,12 +173,12 @@ def refit_stop(
         after.append(best["hold_bce"])
         log(f"stop head {k}: held-out BCE {rows[0]['hold_bce']:.4f} -> {best['hold_bce']:.4f} "
             f"(epoch {best['epoch']} of {len(rows) - 1})")
-    dagger_valid = {"expert_valid": _split_bce(model, x_valid, y_valid)}
     summary = {
         "init_run": str(init_run), "add_train": [str(p) for p in add_train],
         "config": dataclasses.asdict(cfg), "train_samples": int((~held).sum()),
         "holdout_samples": int(held.sum()), "valid_samples": len(valid_data),
-        "hold_bce_before": before, "hold_bce_after": after, "curves": curves, **dagger_valid,
+        "hold_bce_before": before, "hold_bce_after": after, "curves": curves,
+        "expert_valid": _split_bce(model, x_valid, y_valid),
     }
     _write_run(out, model, state, summary, train_data)
     plot_refit(curves, out / "stop_refit.png")
@@ -209,9 +208,7 @@ def _write_run(out: Path, model: Policy, init_state: dict[str, Any], summary: di
                                                     "hold_bce_after", "expert_valid")}
     state["epoch"] = 0
     meta = {"config": json.dumps(state["config"], sort_keys=True)}
-    with atomic_path(ck / ckpt.MODEL_FILE) as tmp:
-        save_file({k: v.detach().contiguous() for k, v in model.state_dict().items()},
-                  str(tmp), meta)
+    ckpt._save_tensors(model.state_dict(), ck / ckpt.MODEL_FILE, meta)
     atomic_write_text(ck / ckpt.STATE_FILE, json.dumps(state, indent=1, sort_keys=True))
     pointer = json.dumps({"epoch": 0, "dir": ck.name, "select_by": "stop_refit"})
     atomic_write_text(ck.parent / "best.json", pointer)
