@@ -99,3 +99,38 @@ def test_found_nodes_stay_within_the_known_depths_and_the_target_area():
             assert np.all(np.abs(f.position[:2]) <= 0.01 + cfg.region_margin_m + 1e-6)
     with pytest.raises(ValueError, match="region_xy"):
         localise(raster_scan(None), PROBE, region_xy=[(0, 0), (1, 1), (2, 2)])
+
+
+def test_detection_searches_under_the_summary_target_area_only():
+    """The metrics client seeks nodes under the summary's polygon_xy: a node under a raster of
+    the 4 x 4 cm area is found within millimetres; the same counts with the area elsewhere find
+    no node, and whatever is found lies under that area. (A single raster line would not do
+    for the first half: along one line the node's offset to the side trades against its depth,
+    test_a_single_line_reports_how_far_to_the_side_the_node_may_lie.)"""
+    from client.metrics import detection_metrics
+    from tests.test_metrics import summary
+
+    node = np.array([0.02, 0.02, -0.01])
+    xs = np.arange(0.0, 0.0401, 0.001)
+    xy = np.concatenate([np.column_stack([xs if k % 2 == 0 else xs[::-1], np.full(len(xs), y)])
+                         for k, y in enumerate((0.01, 0.02, 0.03))])
+    face = np.column_stack([xy, np.full(len(xy), 0.03)])
+    axis = np.tile([0, 0, -1.0], (len(face), 1))
+    path = 0.01 * np.linalg.norm(face - node, axis=1) / 0.04  # the line's quarter below z = 0
+    rate = 2.0 + 2.0 * PROBE.unit_rate_cps(face, axis, node[None], path[:, None])[:, 0]
+    steps = [{"tip_pose_world": np.array([*f, 0, 1, 0, 0.0]), "standoff_m": np.array([0.03]),
+              "counts": np.array([c])}
+             for f, c in zip(face, np.random.default_rng(0).poisson(rate * 0.1), strict=True)]
+    radiation = {"counts": True, "probe": PROBE.to_dict(), "sources": {
+        "position_world": [node.tolist()], "surface_world": [[0.02, 0.02, 0.0]],
+        "normal_world": [[0, 0, 1.0]], "depth_m": [0.01], "activity_mbq": [2.0],
+        "kind": ["node"]}}
+    m = detection_metrics(steps, summary(radiation=radiation))
+    assert m["detectable_found"] == 1 and m["false_positives"] == 0
+    assert m["localisation_errors_mm"][0] < 4, m["localisation_errors_mm"]
+    away = [(0.05, 0), (0.09, 0), (0.09, 0.04), (0.05, 0.04), (0.05, 0)]
+    m = detection_metrics(steps, summary(radiation=radiation, polygon_xy=away))
+    assert m["detectable_found"] == 0 and m["nodes_found"] == 0
+    margin = LocaliseConfig().region_margin_m
+    assert all(0.05 - margin - 1e-6 <= p[0] <= 0.09 + margin + 1e-6
+               and -margin - 1e-6 <= p[1] <= 0.04 + margin + 1e-6 for p in m["found_world"])
