@@ -55,6 +55,14 @@ class LocaliseConfig:
     # leaves a long one (how far to the side and how deep trade against each other).
     ambiguity_2dll: float = 6.0
     ambiguity_reach_m: float = 0.02
+    # The depths of that map, this far apart (the likelihood varies slowly with depth).
+    ambiguity_depth_step_m: float = 0.002
+    # The position reported: "mean", the likelihood-weighted mean over that map (x-y grid x
+    # depths, a uniform prior over them): where the likelihood is flat along a ridge (one
+    # raster line: the offset to the side against the depth, both sides of the line alike)
+    # the maximum lies anywhere along it and the mean in its middle, nearer the truth on
+    # average; where it is sharp the two agree. "mle": the maximum-likelihood position.
+    position: str = "mean"
     # What is known before the scan bounds two amplitudes; left free, a short scan (a few cm)
     # cannot tell a node below it from a raised background or a brighter injection site (all
     # three change little along it). The body background stays below ~3 cps here (its highest
@@ -161,13 +169,21 @@ def fit_amplitudes(counts: np.ndarray, F: np.ndarray, iterations: int = 80,
 
 @dataclasses.dataclass
 class Found:
-    """One found node: position [3] (world, m), activity [MBq], its 2 ln likelihood ratio,
-    and how far (x-y, m) a position about as likely lies (LocaliseConfig.ambiguity_2dll)."""
+    """One found node: position [3] (world, m: the estimate reported, LocaliseConfig.position),
+    activity [MBq], its 2 ln likelihood ratio, how far (x-y, m) a position about as likely
+    lies (LocaliseConfig.ambiguity_2dll), and the maximum-likelihood position the fit uses
+    (fit_position [3]; None: position)."""
 
     position: np.ndarray
     activity_mbq: float
     lr: float
     ambiguity_m: float = 0.0
+    fit_position: np.ndarray | None = None
+
+    @property
+    def mle(self) -> np.ndarray:
+        """The maximum-likelihood position [3] (what the fit's templates use)."""
+        return self.position if self.fit_position is None else self.fit_position
 
 
 def localise(scan: Scan, probe: ProbeModel, injection: Mapping[str, Any] | None = None,
@@ -181,6 +197,8 @@ def localise(scan: Scan, probe: ProbeModel, injection: Mapping[str, Any] | None 
     Every candidate is scored with all amplitudes (background, injection site, the nodes found
     so far and its own) fitted again: the node's counts are not left to the background or the
     injection site first."""
+    if cfg.position not in ("mean", "mle"):
+        raise ValueError(f"LocaliseConfig.position: mean or mle, got {cfg.position!r}")
     counts = np.asarray(scan.counts, float)
     fixed = [np.full(len(counts), scan.dt)]  # background: b [cps] * dt per tick
     if injection is not None:
@@ -195,7 +213,7 @@ def localise(scan: Scan, probe: ProbeModel, injection: Mapping[str, Any] | None 
     Fc = templates(scan, probe, grid) if len(grid) else np.zeros((0, len(counts)))
     last_lr = 0.0
     while len(found) < cfg.max_nodes and len(grid):
-        F0 = np.stack(fixed + [templates(scan, probe, f.position[None])[0] for f in found])
+        F0 = np.stack(fixed + [templates(scan, probe, f.mle[None])[0] for f in found])
         theta0 = fit_amplitudes(counts, F0, cfg.em_iterations, upper=upper)
         ll0 = float(log_likelihood(counts, theta0 @ F0))
         ll, _ = joint_fit(counts, F0, theta0, Fc, upper, cfg.em_iterations // 2)
@@ -208,12 +226,12 @@ def localise(scan: Scan, probe: ProbeModel, injection: Mapping[str, Any] | None 
         last_lr = 2 * (ll1 - ll0)
         if last_lr < cfg.threshold:
             break
-        if any(np.linalg.norm(x - f.position) < cfg.min_separation_m for f in found):
+        if any(np.linalg.norm(x - f.mle) < cfg.min_separation_m for f in found):
             break  # the residual of a node already found, not another one
-        found.append(Found(x, a, last_lr, _ambiguity(scan, probe, counts, F0, x, upper, cfg,
-                                                      region)))
+        reach, mean = _ambiguity(scan, probe, counts, F0, x, upper, cfg, region)
+        found.append(Found(mean if cfg.position == "mean" else x, a, last_lr, reach, x))
     # the final amplitudes of every found node, fitted together
-    F = np.stack(fixed + [templates(scan, probe, f.position[None])[0] for f in found])
+    F = np.stack(fixed + [templates(scan, probe, f.mle[None])[0] for f in found])
     theta = fit_amplitudes(counts, F, cfg.em_iterations, upper=upper)
     for f, a in zip(found, theta[len(fixed):], strict=True):
         f.activity_mbq = float(a)
@@ -243,11 +261,15 @@ def joint_fit(counts: np.ndarray, F0: np.ndarray, theta0: np.ndarray, Fc: np.nda
 
 
 def _ambiguity(scan: Scan, probe: ProbeModel, counts: np.ndarray, F0: np.ndarray,
-               x: np.ndarray, upper: np.ndarray, cfg: LocaliseConfig, region=None) -> float:
-    """How far [m] in x-y from the found node x a position about as likely lies: the
-    farthest point of a 2 mm x-y grid (within ambiguity_reach_m, under the target area where
-    known) whose likelihood, best over the depths (1 mm steps) with its own amplitude fitted
-    on top of the others' (F0 [J, T], fitted with x), is within ambiguity_2dll of x's."""
+               x: np.ndarray, upper: np.ndarray, cfg: LocaliseConfig, region=None
+               ) -> tuple[float, np.ndarray]:
+    """How far [m] in x-y from the found node x a position about as likely lies, and the
+    likelihood-weighted mean position [3]. The map: a 2 mm x-y grid centred on x (within
+    ambiguity_reach_m, under the target area where known) times the depths (every
+    ambiguity_depth_step_m), each point's likelihood with its own amplitude fitted on top of
+    the others' (F0 [J, T], fitted with x). The reach: the farthest x-y point whose likelihood,
+    best over the depths, is within ambiguity_2dll of x's. The mean: over the whole map (a
+    uniform prior), x-y and depth, placed below the scanned surface and kept under the area."""
     F = np.concatenate([F0, templates(scan, probe, x[None])])
     theta = fit_amplitudes(counts, F, 2 * cfg.em_iterations, upper=upper)
     lam0 = np.maximum(theta[:-1] @ F0, 1e-12)
@@ -259,15 +281,34 @@ def _ambiguity(scan: Scan, probe: ProbeModel, counts: np.ndarray, F0: np.ndarray
 
         xy = xy[shapely.contains_xy(region, xy[:, 0], xy[:, 1])]
     if not len(xy):
-        return 0.0
+        return 0.0, x
     dmin, dmax = cfg.depth_range_m
-    depths = np.arange(dmin, dmax + 1e-9, 0.001)
+    depths = np.arange(dmin, dmax + 1e-9, cfg.ambiguity_depth_step_m)
     pts = np.concatenate([below_surface(scan, xy, np.full(len(xy), d)) for d in depths])
     Fc = templates(scan, probe, pts)
     a = _profile_amplitudes(counts, lam0, Fc)
-    ll = log_likelihood(counts, lam0 + a[:, None] * Fc).reshape(len(depths), len(xy)).max(0)
-    near = xy[2 * (best - ll) <= cfg.ambiguity_2dll]
-    return float(np.linalg.norm(near - x[:2], axis=1).max()) if len(near) else 0.0
+    ll = log_likelihood(counts, lam0 + a[:, None] * Fc).reshape(len(depths), len(xy))
+    near = xy[2 * (best - ll.max(0)) <= cfg.ambiguity_2dll]
+    reach = float(np.linalg.norm(near - x[:2], axis=1).max()) if len(near) else 0.0
+    w = np.exp(ll - max(best, float(ll.max())))
+    w_xy, w_d = w.sum(0), w.sum(1)
+    mean_xy = _inside(region, (w_xy @ xy) / w_xy.sum())
+    mean_d = float(w_d @ depths / w_d.sum())
+    return reach, below_surface(scan, mean_xy[None], np.array([mean_d]))[0]
+
+
+def _inside(region, xy: np.ndarray) -> np.ndarray:
+    """x-y [2] kept under the region (its nearest boundary point when outside; as it is when
+    there is no region)."""
+    if region is None:
+        return xy
+    import shapely
+    from shapely.geometry import Point
+
+    if shapely.contains_xy(region, xy[0], xy[1]):
+        return xy
+    b = region.exterior
+    return np.array(b.interpolate(b.project(Point(xy))).coords[0])
 
 
 def _separated_best(grid: np.ndarray, score: np.ndarray, k: int, sep: float) -> list[int]:
@@ -357,15 +398,7 @@ def _refine(scan: Scan, probe: ProbeModel, counts: np.ndarray, F0: np.ndarray,
     dmin, dmax = cfg.depth_range_m
 
     def inside(xy):  # the scan says nothing of what lies beyond the searched region
-        if region is None:
-            return np.clip(xy, lo, hi)
-        import shapely
-        from shapely.geometry import Point
-
-        if shapely.contains_xy(region, xy[0], xy[1]):
-            return xy
-        b = region.exterior
-        return np.array(b.interpolate(b.project(Point(xy))).coords[0])
+        return np.clip(xy, lo, hi) if region is None else _inside(region, xy)
 
     def where(p):
         return below_surface(scan, inside(p[:2])[None], np.clip(p[2:3], dmin, dmax))[0]

@@ -89,6 +89,24 @@ def test_a_single_line_reports_how_far_to_the_side_the_node_may_lie():
     assert full.ambiguity_m < 0.004, full.ambiguity_m
 
 
+
+def test_on_one_line_the_reported_position_is_the_middle_of_the_ridge():
+    """Along one line the likelihood is flat along a ridge (offset to the side against depth,
+    both sides alike): its maximum may lie a centimetre off, the likelihood-weighted mean
+    (LocaliseConfig.position "mean", the default) stays near the node under the line."""
+    node = np.array([0.004, 0.0, -0.01])
+    mean_err, mle_err = [], []
+    for seed in range(3):
+        (one,), _ = localise(line_scan(node, seed=seed), PROBE)
+        mean_err.append(np.linalg.norm(one.position - node))
+        mle_err.append(np.linalg.norm(one.mle - node))
+    assert max(mean_err) < 0.005, mean_err
+    assert max(mle_err) > 0.008, mle_err  # the ridge is there: the maximum strays along it
+    (mle,), _ = localise(line_scan(node, seed=1), PROBE, cfg=LocaliseConfig(position="mle"))
+    assert np.allclose(mle.position, mle.mle)
+    with pytest.raises(ValueError, match="position"):
+        localise(line_scan(node), PROBE, cfg=LocaliseConfig(position="median"))
+
 def test_found_nodes_stay_within_the_known_depths_and_the_target_area():
     cfg = LocaliseConfig()
     area = [(-0.01, -0.01), (0.01, -0.01), (0.01, 0.01), (-0.01, 0.01)]
