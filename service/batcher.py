@@ -6,10 +6,15 @@ one model call and hands each request its slice. A full queue is refused at once
 rather than letting latency grow without bound. Workers block in onnxruntime with the GIL
 released, so several batches run at the same time.
 
-With `inline_when_idle`, a request that finds nothing queued and nothing running (and no
-`max_queue_delay_s` to wait for company) runs in the submitting thread: a lone request then
-costs no thread hand-off, the largest step of the service's own latency on a busy machine.
-Requests that arrive while it runs queue for the workers as usual.
+With `inline_when_idle` (and no `max_queue_delay_s` to wait for company), a request that finds
+nothing queued and a worker's share of capacity free runs in the submitting thread: a lone
+request then costs no thread hand-off, the largest step of the service's own latency. Inline
+runs count against `workers` (at most that many model calls at once, wherever they run), so a
+request that arrives meanwhile queues for a worker as usual: batched, or refused when the queue
+is full.
+
+Workers are woken only for work (a submit, or capacity coming back while requests wait); those
+waiting in `drain` have a condition of their own, so finishing a batch wakes no idle worker.
 
 Nothing here knows the observation's keys or the model's outputs: requests are merged key by
 key (every key they carry, e.g. `history` for a model with scan memory; only requests with the
@@ -92,42 +97,51 @@ class MicroBatcher:
         self.queue_bound = int(queue_bound)
         self._on_batch = on_batch or (lambda n: None)
         self._on_depth = on_depth or (lambda n: None)
+        self.workers = int(workers)
         self._queue: collections.deque[_Item] = collections.deque()
-        self._cond = threading.Condition()
+        lock = threading.Lock()
+        self._cond = threading.Condition(lock)  # workers: work queued and capacity free
+        self._idle = threading.Condition(lock)  # drain: nothing queued or running
         self._accepting = True
         self._closing = False
         self._in_flight = 0  # requests taken by a worker (or run inline) and not yet answered
+        self._calls = 0  # model calls running (a worker's batch, or an inline request)
         self.inlined = 0  # requests run in the submitting thread
         self._threads = [
             threading.Thread(target=self._worker, name=f"batcher-{i}", daemon=True)
-            for i in range(int(workers))
+            for i in range(self.workers)
         ]
         for t in self._threads:
             t.start()
 
     # --- producer side ----------------------------------------------------------------------
 
-    def submit(self, obs: dict[str, np.ndarray], done: DoneFn) -> None:
+    def submit(self, obs: dict[str, np.ndarray], done: DoneFn, inline: bool | None = None) -> None:
         """Queue one validated, batched observation; `done` is called from a worker thread.
 
         Raises BusyError when the queue is full and StoppedError after `stop_accepting`. With
-        `inline_when_idle` and the batcher idle, the request runs (and `done` is called) in
-        this thread before submit returns.
+        `inline` (default: `inline_when_idle`), no queue delay, nothing queued and a worker's
+        share of capacity free, the request runs (and `done` is called) in this thread before
+        submit returns.
         """
         item = _Item(obs, done, time.perf_counter())
+        inline = (self.inline_when_idle if inline is None else bool(inline)) \
+            and self.max_delay_s <= 0
         with self._cond:
             if not self._accepting:
                 raise StoppedError("the service is shutting down")
-            inline = self.inline_when_idle and not self._queue and not self._in_flight
+            inline = inline and not self._queue and self._calls < self.workers
             if inline:
                 self._in_flight += 1
+                self._calls += 1
             else:
                 if len(self._queue) >= self.queue_bound:
                     raise BusyError(
                         f"request queue is full ({self.queue_bound} waiting); retry later")
                 self._queue.append(item)
                 depth = len(self._queue)
-                self._cond.notify()
+                if self._calls < self.workers:
+                    self._cond.notify()
         if inline:
             self.inlined += 1
             try:
@@ -135,7 +149,11 @@ class MicroBatcher:
             finally:
                 with self._cond:
                     self._in_flight -= 1
-                    self._cond.notify_all()
+                    self._calls -= 1
+                    if self._queue:  # capacity came back for one waiting
+                        self._cond.notify()
+                    elif not self._in_flight:
+                        self._idle.notify_all()
             return
         self._on_depth(depth)
 
@@ -159,12 +177,12 @@ class MicroBatcher:
     def drain(self, timeout_s: float) -> bool:
         """Wait until every accepted request is answered; True if that happened in time."""
         deadline = time.monotonic() + timeout_s
-        with self._cond:
+        with self._idle:
             while self._queue or self._in_flight:
                 left = deadline - time.monotonic()
                 if left <= 0:
                     return False
-                self._cond.wait(min(left, 0.05))
+                self._idle.wait(min(left, 0.05))
         return True
 
     def close(self, timeout_s: float = 5.0) -> bool:
@@ -176,6 +194,7 @@ class MicroBatcher:
             leftover = list(self._queue)
             self._queue.clear()
             self._cond.notify_all()
+            self._idle.notify_all()
         for item in leftover:
             item.done(None, StoppedError("the service shut down before running the request"), 0)
         for t in self._threads:
@@ -185,9 +204,10 @@ class MicroBatcher:
     # --- workers ----------------------------------------------------------------------------
 
     def _take_batch(self) -> list[_Item] | None:
-        """Block for the first request, then gather more until full or the delay is spent."""
+        """Block for the first request (and free capacity: inline runs count against the
+        workers), then gather more until full or the delay is spent."""
         with self._cond:
-            while not self._queue:
+            while not self._queue or self._calls >= self.workers:
                 if self._closing:
                     return None
                 self._cond.wait(0.1)
@@ -207,6 +227,7 @@ class MicroBatcher:
                     break
                 self._cond.wait(left)
             self._in_flight += len(batch)
+            self._calls += 1
             depth = len(self._queue)
         self._on_depth(depth)
         return batch
@@ -221,7 +242,9 @@ class MicroBatcher:
             finally:
                 with self._cond:
                     self._in_flight -= len(batch)
-                    self._cond.notify_all()
+                    self._calls -= 1
+                    if not self._queue and not self._in_flight:
+                        self._idle.notify_all()
 
     def _run_batch(self, batch: list[_Item]) -> None:
         total = sum(item.n for item in batch)

@@ -38,13 +38,14 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="extra wait for a batch to fill [ms] (default 0: batch what is queued)")
     p.add_argument("--queue-bound", type=int, default=64,
                    help="requests allowed to wait; beyond, an immediate 'busy' (default 64)")
-    p.add_argument("--inline-when-idle", action="store_true",
-                   help="a request that finds the service idle runs at once on the receiving "
-                   "thread, no hand-off to a worker (for one harness per replica: while it "
-                   "runs, other queries wait in Zenoh, unbatched)")
+    p.add_argument("--inline-when-idle", action=argparse.BooleanOptionalAction, default=True,
+                   help="a lone request (nothing queued, a worker free) runs at once on the "
+                   "thread that received it, no hand-off to a worker; requests arriving "
+                   "meanwhile queue, batched, as ever (default on; --no-inline-when-idle: "
+                   "every request goes through the queue)")
     p.add_argument("--direct-callback", action="store_true",
-                   help="decode requests on Zenoh's receiving thread, not the Python thread "
-                   "zenoh-python hands them to (one thread hand-off less)")
+                   help="decode requests on Zenoh's receiving thread, not the service's own "
+                   "(one thread hand-off less; every request then runs on a worker)")
     p.add_argument("--max-request-mb", type=float, default=None,
                    help="largest request payload [MiB] (default: 4 requests of --max-batch "
                    "observations of the model's size, 4.3 MB for 128 x 128 and batch 8)")

@@ -54,12 +54,14 @@ class ServiceConfig:
     max_batch: int = 8  # samples per model call; 1 disables micro-batching
     max_queue_delay_ms: float = 0.0  # extra wait to fill a batch; 0: batch what is queued
     queue_bound: int = 64  # requests waiting; beyond it a query gets an immediate "busy"
-    # a request that finds the service idle runs on the callback thread (no hand-off to a
-    # worker); while it runs, the next query waits in Zenoh instead of the queue (no "busy",
-    # no batching, one call at a time per key): for one harness per replica
-    inline_when_idle: bool = False
+    # a lone request (nothing queued, a worker's share of capacity free) runs at once on the
+    # thread that received it, no hand-off to a worker; inline runs count against `workers`,
+    # and requests arriving meanwhile queue (batched, or "busy") as ever. Off with a queue delay
+    # or `direct_callback` (the model never runs on Zenoh's own thread)
+    inline_when_idle: bool = True
     # decode and validate on Zenoh's receiving thread (zenoh.handlers.Callback indirect=False)
-    # instead of the Python thread zenoh-python hands each query to: one thread hand-off less
+    # instead of the service's receiving threads: one thread hand-off less, but every request
+    # then goes to a worker (no inline run)
     direct_callback: bool = False
     # None: derived from the model's spec, contract.wire.default_request_limit (4 requests of
     # max_batch observations); a request above it is refused before it is decoded

@@ -1,11 +1,14 @@
 """The Zenoh front of the service: queryables for infer and info, a liveliness token, shutdown.
 
-Queries arrive on zenoh-python's callback threads. They are decoded and validated there (cheap,
-and a bad request is answered at once), then handed to the micro-batcher; worker threads run the
-model and reply. Every query is answered exactly once - a response, or `reply_err` with a JSON
-error from contract.wire - and dropped, so no caller waits for its timeout. A response is
-written in the protocol of its request (`done` only in protocol 2, and only from a model with a
-learned stop), so protocol-1 clients keep working against a model without scan memory.
+Queries on the infer keys are taken from Zenoh's channel by receiving threads of ours (two per
+key, so one may run a request while the other takes the next). They are decoded and validated
+there (cheap, and a bad request is answered at once), then handed to the micro-batcher: a lone
+request that finds a worker's share of capacity free runs at once on the receiving thread (no
+hand-off; `inline_when_idle`), others queue for the worker threads, which run the model and
+reply. Every query is answered exactly once - a response, or `reply_err` with a JSON error from
+contract.wire - and dropped, so no caller waits for its timeout. A response is written in the
+protocol of its request (`done` only in protocol 2, and only from a model with a learned stop),
+so protocol-1 clients keep working against a model without scan memory.
 """
 
 from __future__ import annotations
@@ -79,12 +82,14 @@ class PolicyService:
         self.replica_key = keys.replica_infer_key(config.namespace, config.instance)
         self._session: zenoh.Session | None = None
         self._entities: list[Any] = []
+        self._receivers: list[threading.Thread] = []
         self._token = None
         self._batcher: MicroBatcher | None = None
         self._accepting = False
         self._lock = threading.Lock()
         self._counts = {"ok": 0, "error": 0, "busy": 0, "bulk_busy": 0, "samples": 0,
                         "batches": 0}
+        self._status_counters: dict[str, Any] = {}  # the requests counter's child per status
         self._started_wall = 0.0
         self._started = 0.0
         self._stopped = threading.Event()
@@ -110,9 +115,12 @@ class PolicyService:
         self._batcher = MicroBatcher(
             self._run_model, max_batch=cfg.max_batch,
             max_queue_delay_s=cfg.max_queue_delay_ms / 1000.0, queue_bound=cfg.queue_bound,
-            workers=cfg.workers, on_batch=self._on_batch, on_depth=self.metrics.queue_depth.set,
-            inline_when_idle=cfg.inline_when_idle,
+            workers=cfg.workers, on_batch=self._on_batch,
+            inline_when_idle=cfg.inline_when_idle and not cfg.direct_callback,
         )
+        # read when scraped, not set per request
+        self.metrics.queue_depth.set_function(lambda: self._batcher.depth)
+        self.metrics.in_flight.set_function(lambda: self._batcher.pending)
         settings, defaults = cfg.zenoh_settings(), cfg.zenoh_defaults()
         listen, connect = settings.endpoints(defaults["listen"], defaults["connect"])
         try:
@@ -131,11 +139,8 @@ class PolicyService:
         # The shared key (Zenoh picks a replica: fail-over) and this replica's own key (the
         # client picks: load spreading). The token comes last, once both answer.
         self._entities = [
-            s.declare_queryable(self.infer_key, self._handler(self._on_infer), complete=True),
-            s.declare_queryable(
-                self.replica_key,
-                self._handler(lambda q: self._on_infer(q, self.replica_key)), complete=True
-            ),
+            self._declare_infer(self.infer_key, None),
+            self._declare_infer(self.replica_key, self.replica_key),
             s.declare_queryable(self.info_key, self._on_info),
         ]
         self._token = s.liveliness().declare_token(self.alive_key)
@@ -165,9 +170,12 @@ class PolicyService:
         if self._token is not None:
             self._token.undeclare()
             self._token = None
-        self._session.close()
+        self._session.close()  # ends the receiving threads (their channels close)
         self._session = None
         self._entities = []
+        for t in self._receivers:
+            t.join(timeout=5.0)
+        self._receivers = []
         self.metrics.close()
         self._stopped.set()
         log.info("service stopped", extra={
@@ -181,15 +189,39 @@ class PolicyService:
     def __exit__(self, *exc: object) -> None:
         self.stop()
 
-    def _handler(self, fn):
-        """The infer callback, on Zenoh's receiving thread when `direct_callback` (decode and
-        validation there, the model on a worker), else on the thread zenoh-python starts."""
+    def _declare_infer(self, key: str, reply_key: str | None):
+        """An infer queryable: with `direct_callback`, its callback runs on Zenoh's receiving
+        thread (decode there, the model on a worker); else two threads of ours take its queries
+        from a channel (one may run a lone request inline while the other takes the next)."""
+        s = self._session
         if self.config.direct_callback:
             try:
-                return zenoh.handlers.Callback(fn, indirect=False)
+                handler = zenoh.handlers.Callback(
+                    lambda q: self._on_infer(q, reply_key), indirect=False)
             except (AttributeError, TypeError):  # a zenoh-python without the option
-                return fn
-        return fn
+                handler = lambda q: self._on_infer(q, reply_key)  # noqa: E731
+            return s.declare_queryable(key, handler, complete=True)
+        queryable = s.declare_queryable(
+            key, zenoh.handlers.FifoChannel(max(self.config.queue_bound, 16)), complete=True)
+        for i in range(2):
+            t = threading.Thread(target=self._receive, args=(queryable, reply_key),
+                                 name=f"receive-{'replica' if reply_key else 'infer'}-{i}",
+                                 daemon=True)
+            t.start()
+            self._receivers.append(t)
+        return queryable
+
+    def _receive(self, queryable, reply_key: str | None) -> None:
+        """A receiving thread: each query of the channel in turn, until the session closes."""
+        while True:
+            try:
+                query = queryable.recv()
+            except zenoh.ZError:  # the channel closed with the session
+                return
+            try:
+                self._on_infer(query, reply_key)
+            except Exception:  # never ends the thread; _on_infer answers what it can
+                log.exception("receiving thread: query handling failed")
 
     # --- state ------------------------------------------------------------------------------
 
@@ -215,7 +247,8 @@ class PolicyService:
             "accepting": self._accepting,
             "batching": {"max_batch": cfg.max_batch, "max_queue_delay_ms": cfg.max_queue_delay_ms,
                          "queue_bound": cfg.queue_bound, "workers": cfg.workers,
-                         "inline_when_idle": cfg.inline_when_idle},
+                         "inline_when_idle": self._batcher.inline_when_idle
+                         if self._batcher else cfg.inline_when_idle},
             "max_request_bytes": self.max_request_bytes,
             "bulk_budget_bytes": self.bulk_budget_bytes,
             "queue_depth": self._batcher.depth if self._batcher else 0,
@@ -237,7 +270,10 @@ class PolicyService:
 
     def _count(self, status: str) -> None:
         """Counted before the reply goes out, so a caller never sees counters lag its answer."""
-        self.metrics.requests.labels(status=status).inc()
+        child = self._status_counters.get(status)
+        if child is None:
+            child = self._status_counters[status] = self.metrics.requests.labels(status=status)
+        child.inc()
         with self._lock:
             self._counts["ok" if status == "ok" else "error"] += 1
             if status == ErrorCode.BUSY.value:
@@ -286,15 +322,12 @@ class PolicyService:
                 rid = req.request_id
                 del data, payload  # the request's arrays are views of it: they keep it
                 try:
-                    self.metrics.in_flight.inc()
                     self._batcher.submit(req.obs, self._replier(
                         query, rid, t0, req.protocol, reply_key or self.infer_key, bulk))
                     bulk = 0  # the replier releases it
                 except BusyError as e:
-                    self.metrics.in_flight.dec()
                     raise ContractError(ErrorCode.BUSY, str(e)) from None
                 except StoppedError as e:
-                    self.metrics.in_flight.dec()
                     raise ContractError(ErrorCode.UNAVAILABLE, str(e)) from None
             finally:
                 self._release(bulk)
@@ -333,7 +366,6 @@ class PolicyService:
 
         def done(outputs, error, batch_size: int) -> None:
             self._release(bulk)
-            self.metrics.in_flight.dec()
             if error is not None:
                 if isinstance(error, StoppedError):
                     err = ContractError(ErrorCode.UNAVAILABLE, str(error))
