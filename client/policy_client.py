@@ -191,9 +191,10 @@ class PolicyClient:
         for a model with scan memory) -> delta/std [7], done a float (or None)."""
         if np.asarray(obs.get("pose")).ndim != 1:
             raise ValueError("predict takes one observation (pose [7]); use predict_batch")
-        pred = self.predict_batch(obs, timeout_s)
-        done = None if pred.done is None else float(pred.done[0])
-        return dataclasses.replace(pred, delta=pred.delta[0], std=pred.std[0], done=done)
+        p = self.predict_batch(obs, timeout_s)
+        done = None if p.done is None else float(p.done[0])
+        return Prediction(p.delta[0], p.std[0], p.model_version, p.latency_s, p.request_id,
+                          done=done, replica=p.replica)
 
     def predict_batch(
         self, obs: Mapping[str, np.ndarray], timeout_s: float | None = None

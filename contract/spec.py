@@ -145,6 +145,9 @@ class PolicySpec:
         return cls(**{k: v for k, v in d.items() if k in names})
 
 
+_DEFAULT_LIMITS = PolicySpec()  # the tolerances checked without a spec (frozen: shared)
+
+
 def validate_observation(
     obs: Mapping[str, np.ndarray], spec: PolicySpec | None = None
 ) -> dict[str, np.ndarray]:
@@ -155,7 +158,7 @@ def validate_observation(
     and the problem: missing or unknown key, dtype, shape, NaN/Inf, mask outside {0, 1},
     negative or absurd depth, quaternion norm far from 1.
     """
-    limits = spec or PolicySpec()
+    limits = spec or _DEFAULT_LIMITS
     # Without a spec, history is optional; with one, it is required exactly when the spec has
     # scan memory (a memory-less model refuses it as unknown).
     keys = spec.obs_keys if spec is not None else OBS_KEYS + (
