@@ -238,6 +238,10 @@ class ZenohSettings:
     tls_key: str | None = None
     mtls: bool = False
     retry_max_ms: int = 500  # the reconnection back-off's ceiling (Zenoh's default grows to 4 s)
+    # transport/shared_memory/enabled where the file does not say (None: Zenoh's default, on).
+    # The service turns it off: with it on, every local peer's 16 MiB pool stays mapped in the
+    # service after that peer has gone (docs/service.md, Benchmarks)
+    shared_memory: bool | None = None
 
     def __post_init__(self) -> None:
         for name in ("listen", "connect"):
@@ -278,6 +282,8 @@ class ZenohSettings:
         put("scouting/multicast/enabled", self.multicast_scouting, False)
         put("connect/retry", None, {"period_init_ms": 100, "period_max_ms": self.retry_max_ms,
                                     "period_increase_factor": 2})
+        if self.shared_memory is not None:
+            put("transport/shared_memory/enabled", None, self.shared_memory)
         self._apply_tls(conf)
         listen_eps = _for_mode(listen_eps, eff_mode)
         connect_eps = _for_mode(connect_eps, eff_mode)

@@ -75,8 +75,9 @@ class MicroBatcher:
     """A bounded request queue served by `workers` threads that call `run` on merged batches.
 
     `max_batch` is in samples (a request may itself carry several); a request larger than
-    `max_batch` runs alone. `on_batch(samples)` is called after each successful model call and
-    `on_depth(waiting)` whenever the queue length changes.
+    `max_batch` runs alone. `on_batch(samples)` is called after each successful model call,
+    `on_depth(waiting)` whenever the queue length changes, and `on_idle()` when the last request
+    running has been answered and released with nothing queued (outside the lock).
     """
 
     def __init__(
@@ -89,8 +90,10 @@ class MicroBatcher:
         on_batch: Callable[[int], Any] | None = None,
         on_depth: Callable[[int], Any] | None = None,
         inline_when_idle: bool = False,
+        on_idle: Callable[[], Any] | None = None,
     ) -> None:
         self._run = run
+        self._on_idle = on_idle
         self.inline_when_idle = bool(inline_when_idle) and float(max_queue_delay_s) <= 0
         self.max_batch = int(max_batch)
         self.max_delay_s = float(max_queue_delay_s)
@@ -147,13 +150,8 @@ class MicroBatcher:
             try:
                 self._run_batch([item])
             finally:
-                with self._cond:
-                    self._in_flight -= 1
-                    self._calls -= 1
-                    if self._queue:  # capacity came back for one waiting
-                        self._cond.notify()
-                    elif not self._in_flight:
-                        self._idle.notify_all()
+                del item, obs  # the request's memory goes before on_idle
+                self._finished(1, inline=True)
             return
         self._on_depth(depth)
 
@@ -237,14 +235,28 @@ class MicroBatcher:
             batch = self._take_batch()
             if batch is None:
                 return
+            n = len(batch)
             try:
                 self._run_batch(batch)
             finally:
-                with self._cond:
-                    self._in_flight -= len(batch)
-                    self._calls -= 1
-                    if not self._queue and not self._in_flight:
-                        self._idle.notify_all()
+                del batch  # not held while this worker waits for the next
+                self._finished(n)
+
+    def _finished(self, n: int, inline: bool = False) -> None:
+        """A model call of `n` requests is answered: capacity back, drainers told, on_idle."""
+        with self._cond:
+            self._in_flight -= n
+            self._calls -= 1
+            if inline and self._queue:  # a worker may wait for the capacity
+                self._cond.notify()
+            idle = not self._queue and not self._in_flight
+            if idle:
+                self._idle.notify_all()
+        if idle and self._on_idle is not None:
+            try:
+                self._on_idle()
+            except Exception:
+                logging.getLogger("gammapilot.service").exception("on_idle failed")
 
     def _run_batch(self, batch: list[_Item]) -> None:
         total = sum(item.n for item in batch)

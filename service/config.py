@@ -118,7 +118,7 @@ class ServiceConfig:
             multicast_scouting=True if self.multicast_scouting else None,
             config_file=self.zenoh_config,
             tls_ca=self.tls_ca, tls_cert=self.tls_cert, tls_key=self.tls_key, mtls=self.mtls,
-            retry_max_ms=1000,
+            retry_max_ms=1000, shared_memory=False,
         )
 
     def zenoh_defaults(self) -> dict:

@@ -13,6 +13,7 @@ so protocol-1 clients keep working against a model without scan memory.
 
 from __future__ import annotations
 
+import ctypes
 import json
 import logging
 import struct
@@ -48,6 +49,16 @@ from service.model import PolicyModel
 log = logging.getLogger("gammapilot.service")
 
 
+def _libc_malloc_trim():
+    try:
+        return ctypes.CDLL(None).malloc_trim  # glibc; elsewhere there is nothing to trim
+    except (OSError, AttributeError):
+        return None
+
+
+_MALLOC_TRIM = _libc_malloc_trim()
+
+
 def _package_version() -> str:
     try:
         return importlib_metadata.version("gammapilot")
@@ -76,6 +87,7 @@ class PolicyService:
         self.full_batch_bytes = request_bytes(self.model.spec, config.max_batch)
         self.bulk_budget_bytes = config.bulk_budget_bytes or 2 * self.max_request_bytes
         self._bulk_bytes = 0
+        self._trim_due = False
         self.infer_key = keys.infer_key(config.namespace)
         self.info_key = keys.info_key(config.namespace)
         self.alive_key = keys.alive_key(config.namespace, config.instance)
@@ -115,7 +127,7 @@ class PolicyService:
         self._batcher = MicroBatcher(
             self._run_model, max_batch=cfg.max_batch,
             max_queue_delay_s=cfg.max_queue_delay_ms / 1000.0, queue_bound=cfg.queue_bound,
-            workers=cfg.workers, on_batch=self._on_batch,
+            workers=cfg.workers, on_batch=self._on_batch, on_idle=self._on_idle,
             inline_when_idle=cfg.inline_when_idle and not cfg.direct_callback,
         )
         # read when scraped, not set per request
@@ -356,16 +368,33 @@ class PolicyService:
             f"{self.bulk_budget_bytes} bytes allowed; retry later")
 
     def _release(self, bulk: int) -> None:
+        """Give back a bulk request's share of the budget. Once the last has gone and the
+        service is idle, the heap's free pages go back to the system (glibc otherwise keeps the
+        megabytes bulk requests and their batches took in its arenas: docs/service.md)."""
         if bulk:
             with self._lock:
                 self._bulk_bytes -= bulk
+                last = self._bulk_bytes == 0
+            if last:
+                self._trim_due = True
+
+    def _on_idle(self) -> None:
+        """Nothing queued or running: after bulk requests, the heap's free pages go back."""
+        if self._trim_due and _MALLOC_TRIM is not None:
+            self._trim_due = False
+            _MALLOC_TRIM(0)
 
     def _replier(self, query: zenoh.Query, rid: str, t0: float, protocol: str, key: str,
                  bulk: int = 0):
         version = self.model.model_version
 
         def done(outputs, error, batch_size: int) -> None:
-            self._release(bulk)
+            try:
+                answer(outputs, error)
+            finally:
+                self._release(bulk)
+
+        def answer(outputs, error) -> None:
             if error is not None:
                 if isinstance(error, StoppedError):
                     err = ContractError(ErrorCode.UNAVAILABLE, str(error))
