@@ -6,7 +6,9 @@ noisy neighbour hits every row alike:
 - in-process onnxruntime (the model alone);
 - raw Zenoh echo: the request's bytes to a bare queryable in its own process, which replies
   with the same bytes (the issue's figure), and one that replies with a response-sized payload
-  (the bytes the service sends back: the transport the service really uses);
+  (the bytes the service sends back: the transport the service really uses); both with Zenoh's
+  shared memory off, as `gammapilot serve` has it, and a third row with it on (Zenoh's
+  default, which local peers then use for payloads over 3 KiB);
 - the service, pre-encoded request bytes over a bare session (no client SDK);
 - the service through PolicyClient.predict (encode, spread, decode: what a harness pays).
 
@@ -61,13 +63,15 @@ class LatencyBenchConfig:
     variants: tuple[str, ...] = ("",)
 
 
-def _echo_server(port: int, response_size: int, ready, stop) -> None:
-    """A bare Zenoh queryable in its own process: the transport floor, nothing else."""
+def _echo_server(port: int, response_size: int, ready, stop, shared_memory: bool) -> None:
+    """A bare Zenoh queryable in its own process: the transport floor, nothing else. Zenoh's
+    shared memory off as in the service (gammapilot serve), or on (Zenoh's default)."""
     import zenoh
 
     conf = zenoh.Config()
     conf.insert_json5("listen/endpoints", f'["tcp/127.0.0.1:{port}"]')
     conf.insert_json5("scouting/multicast/enabled", "false")
+    conf.insert_json5("transport/shared_memory/enabled", "true" if shared_memory else "false")
     response = b"\0" * response_size
 
     def same(query: zenoh.Query) -> None:
@@ -190,28 +194,34 @@ def main(argv: list[str] | None = None) -> int:
     response = encode_response(delta, std, "0" * 32, model.model_version, done=stop)
 
     ctx = mp.get_context("spawn")  # Zenoh sessions do not survive fork
-    echo_port = free_port()
-    ready, stop_echo = ctx.Event(), ctx.Event()
-    echo = ctx.Process(target=_echo_server, args=(echo_port, len(response), ready, stop_echo),
-                       daemon=True)
-    echo.start()
-    if not ready.wait(60):
-        raise SystemExit("bench_service_latency: the echo server did not start in 60 s")
+    echoes, stop_echo = [], ctx.Event()
+    for shm in (False, True):
+        port, ready = free_port(), ctx.Event()
+        proc = ctx.Process(target=_echo_server, daemon=True,
+                           args=(port, len(response), ready, stop_echo, shm))
+        proc.start()
+        if not ready.wait(60):
+            raise SystemExit("bench_service_latency: the echo server did not start in 60 s")
+        echoes.append((port, proc))
     infer = keys.infer_key(keys.DEFAULT_NAMESPACE)
     try:
         with contextlib.ExitStack() as stack:
-            echo_s = stack.enter_context(_session(echo_port))
+            echo_s, shm_s = (stack.enter_context(_session(port)) for port, _ in echoes)
             calls = {
                 "in-process onnxruntime": lambda: model.run(batched),
                 "raw Zenoh echo, same bytes back": lambda: _get(echo_s, ECHO_SAME, request),
                 "raw Zenoh, response-sized reply": lambda: _get(echo_s, ECHO_RESPONSE, request),
+                "raw Zenoh echo, shared memory on": lambda: _get(shm_s, ECHO_SAME, request),
             }
-            servers = {"raw Zenoh echo": echo.pid}  # CPU per request: busy-machine proof
+            # CPU per request (busy-machine proof): server -> (pid, rows it serves)
+            servers = {"raw Zenoh echo": (echoes[0][1].pid, 2),
+                       "raw Zenoh echo, shared memory on": (echoes[1][1].pid, 1)}
             for flags in cfg.variants:
                 port = free_port()
                 proc = stack.enter_context(service_process(
                     model_path, port, "--ort-threads", str(cfg.ort_threads), *flags.split()))
-                servers[f"service [{flags}]" if len(cfg.variants) > 1 else "service"] = proc.pid
+                servers[f"service [{flags}]" if len(cfg.variants) > 1 else "service"] = (
+                    proc.pid, 2)
                 raw_s = stack.enter_context(_session(port))
                 client = stack.enter_context(
                     PolicyClient(connect=f"tcp/127.0.0.1:{port}", timeout_s=5.0))
@@ -221,13 +231,14 @@ def main(argv: list[str] | None = None) -> int:
                     lambda s=raw_s: _get(s, infer, request))
                 calls[f"service, PolicyClient.predict{tag}"] = (
                     lambda c=client: c.predict(single))
-            cpu0 = {name: cpu_s(pid) for name, pid in servers.items()}
+            cpu0 = {name: cpu_s(pid) for name, (pid, _) in servers.items()}
             t = interleaved(calls, cfg.n, cfg.warmup)
-            cpu = {name: (cpu_s(pid) - cpu0[name]) / (2 * (cfg.n + cfg.warmup))
-                   for name, pid in servers.items()}
+            cpu = {name: (cpu_s(pid) - cpu0[name]) / (rows * (cfg.n + cfg.warmup))
+                   for name, (pid, rows) in servers.items()}
     finally:
         stop_echo.set()
-        echo.join(10)
+        for _, proc in echoes:
+            proc.join(10)
 
     stages = {
         "client: encode_request (validates)": timed(
@@ -251,7 +262,7 @@ def main(argv: list[str] | None = None) -> int:
              pct[name]["p99"] / pct[name]["p50"]] for name in names]
     print_table(["path", "p50 [ms]", "p99 [ms]", "mean [ms]", "p99/p50"], rows)
     print()
-    print_table(["server process (2 rows each)", "CPU per request [ms]"],
+    print_table(["server process", "CPU per request [ms]"],
                 [[name, 1e3 * c] for name, c in cpu.items()])
     print()
     sp = {name: percentiles_ms(v) for name, v in stages.items()}
@@ -260,14 +271,14 @@ def main(argv: list[str] | None = None) -> int:
     print()
     same, sized = pct[names[1]]["p50"], pct[names[2]]["p50"]
     rows = []
-    for raw_name, sdk_name in zip(names[3::2], names[4::2], strict=True):
+    for raw_name, sdk_name in zip(names[4::2], names[5::2], strict=True):
         rows += [[f"{raw_name} - onnxruntime - echo", pct[raw_name]["p50"] - floor_p50 - same],
                  [f"{sdk_name} - onnxruntime - echo", pct[sdk_name]["p50"] - floor_p50 - same],
                  [f"{sdk_name} - onnxruntime - response-sized",
                   pct[sdk_name]["p50"] - floor_p50 - sized]]
     rows.append(["the steps above, summed", sum(s["p50"] for s in sp.values())])
     print_table(["overhead at p50", "ms"], rows)
-    for sdk_name in names[4::2]:
+    for sdk_name in names[5::2]:
         over = pct[sdk_name]["p50"] - floor_p50 - same
         ratio = pct[sdk_name]["p99"] / pct[sdk_name]["p50"]
         print(f"{sdk_name}: overhead <= 0.2 ms: {over:.3f} ms -> "

@@ -298,3 +298,18 @@ def test_a_queue_delay_turns_inline_off():
         assert not b.inline_when_idle
     finally:
         b.close()
+
+
+def test_on_idle_is_called_once_the_last_request_is_answered():
+    model = Recorder(gated=True)
+    idle = threading.Event()
+    b = MicroBatcher(model, max_batch=8, workers=1, on_idle=idle.set)
+    try:
+        results = {}
+        b.submit(batch(1, 0), collect(results, 0))
+        wait_until(lambda: model.started.is_set(), "the request inside the model")
+        assert not idle.is_set()  # running: not idle (the gate holds it, no clock involved)
+        model.gate.set()
+        assert idle.wait(WAIT_S) and 0 in results and b.pending == 0
+    finally:
+        b.close()

@@ -44,6 +44,22 @@ def test_defaults_when_nothing_is_given():
     assert conf["connect"]["retry"]["period_max_ms"] == 500
 
 
+def test_the_service_has_shared_memory_off_unless_its_file_turns_it_on(tmp_path):
+    from service.config import ServiceConfig
+
+    def shm(**kw):
+        conf = ServiceConfig(**kw).zenoh_settings().to_dict("peer", [], [])
+        return conf["transport"]["shared_memory"]["enabled"]
+
+    assert shm() is False
+    f = tmp_path / "z.json5"
+    f.write_text("{transport: {shared_memory: {enabled: true}}}")
+    assert shm(zenoh_config=str(f)) is True
+    assert "shared_memory" not in ZenohSettings().to_dict().get("transport", {})  # clients: Zenoh's
+    conf = ServiceConfig().zenoh_settings().build(zenoh.Config)  # Zenoh takes it
+    assert json.loads(conf.get_json("transport/shared_memory/enabled")) is False
+
+
 def test_the_file_wins_over_defaults_and_the_command_line_over_the_file(tmp_path):
     f = tmp_path / "z.json5"
     f.write_text("{mode: 'client', connect: {endpoints: ['tcp/10.0.0.1:7447']}, "
