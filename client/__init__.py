@@ -14,6 +14,7 @@ from typing import Any
 
 __all__ = [
     "NoServiceError",
+    "PendingPrediction",
     "PolicyClient",
     "PolicyClientError",
     "Prediction",

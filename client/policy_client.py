@@ -7,6 +7,8 @@
 
 A model with scan memory also needs `history` [L, 7] in the observation (L and the stride from
 `client.model_spec()`), and a model with a learned stop answers `pred.done` in [0, 1].
+`client.submit(obs)` sends without waiting; its `result()` waits for the same Prediction (a
+closed loop works while the service computes).
 
 The client opens a Zenoh peer session that connects to the given endpoints (a service replica
 or a router) and reconnects by itself, so a restarted service is used again without a new
@@ -97,6 +99,43 @@ class Prediction:
     request_id: str
     done: float | np.ndarray | None = None
     replica: str | None = None  # the instance that answered (None: via the shared key)
+
+
+@dataclasses.dataclass(frozen=True)
+class _Sent:
+    """A request under way: what PolicyClient.submit sent and where."""
+
+    rid: str
+    obs: Mapping[str, np.ndarray]
+    payload: bytes
+    key: str
+    replica: str | None
+    replies: Any  # the Zenoh query's reply channel
+    deadline: float  # time.monotonic
+    budget: float  # s
+    t0: float  # time.perf_counter at sending
+
+
+class PendingPrediction:
+    """A request PolicyClient.submit sent: `result()` waits for its Prediction (once; later
+    calls give the same Prediction or raise the same error)."""
+
+    def __init__(self, client: PolicyClient, sent: _Sent) -> None:
+        self._client, self._sent = client, sent
+        self._pred: Prediction | None = None
+        self._error: BaseException | None = None
+
+    def result(self) -> Prediction:
+        """What predict would have returned (latency: from sending to the answer read)."""
+        if self._error is not None:
+            raise self._error
+        if self._pred is None:
+            try:
+                self._pred = self._client._finish(self._sent)
+            except Exception as e:
+                self._error = e
+                raise
+        return self._pred
 
 
 def spec_from_info(info: Mapping[str, Any]) -> PolicySpec:
@@ -209,7 +248,59 @@ class PolicyClient:
         payload = encode_request(obs, request_id=rid, spec=self.spec, protocol=PROTOCOL_VERSION)
         t0 = time.perf_counter()
         data, replica = self._call(self._infer_key, payload, timeout_s, spread=self.spread)
-        latency = time.perf_counter() - t0
+        return self._prediction(data, rid, obs, time.perf_counter() - t0, replica)
+
+    def submit(self, obs: Mapping[str, np.ndarray], timeout_s: float | None = None
+               ) -> PendingPrediction:
+        """Send one observation now and return at once; the PendingPrediction's `result()`
+        waits for the answer and gives what `predict` would have (raising what it raises),
+        so the caller can work while the service computes. The request goes where predict's
+        would; a replica that does not answer is left for the next, then the shared key, as
+        predict does, all within `timeout_s` of the sending."""
+        if np.asarray(obs.get("pose")).ndim != 1:
+            raise ValueError("submit takes one observation (pose [7])")
+        if self._session is None:
+            raise PolicyClientError("the client is closed")
+        rid = new_request_id()
+        payload = encode_request(obs, request_id=rid, spec=self.spec, protocol=PROTOCOL_VERSION)
+        budget = self.timeout_s if timeout_s is None else float(timeout_s)
+        deadline = time.monotonic() + budget
+        t0 = time.perf_counter()
+        replica = self._pick(set()) if self.spread else None
+        key = (self._infer_key if replica is None
+               else keys.replica_infer_key(self.namespace, replica))
+        try:
+            replies = self._session.get(key, payload=payload, timeout=budget)
+        except BaseException:
+            if replica is not None:
+                self._release(replica, True)
+            raise
+        return PendingPrediction(self, _Sent(rid, obs, payload, key, replica, replies, deadline,
+                                             budget, t0))
+
+    def _finish(self, sent: _Sent) -> Prediction:
+        """The answer to a submitted request (PendingPrediction.result)."""
+        answered = False
+        try:
+            data = self._replies(sent.replies, sent.key, sent.budget)
+            answered = data is not None
+        except ServerError:
+            answered = True
+            raise
+        finally:
+            if sent.replica is not None:
+                self._release(sent.replica, answered)
+        replica = sent.replica
+        if data is None:  # no answer there (gone, shutting down): on as predict goes on
+            data, replica = self._call(self._infer_key, sent.payload, None, spread=self.spread,
+                                       deadline=sent.deadline, budget=sent.budget)
+        one = self._prediction(data, sent.rid, sent.obs, time.perf_counter() - sent.t0, replica)
+        done = None if one.done is None else float(one.done[0])
+        return dataclasses.replace(one, delta=one.delta[0], std=one.std[0], done=done)
+
+    def _prediction(self, data: bytes, rid: str, obs: Mapping[str, np.ndarray], latency: float,
+                    replica: str | None) -> Prediction:
+        """The decoded, checked response to request `rid` (batched)."""
         try:
             res = decode_response(data, max_bytes=self.max_response_bytes)
         except ContractError as e:
@@ -314,15 +405,18 @@ class PolicyClient:
                 self._skip_until[replica] = time.monotonic() + _SKIP_S
 
     def _call(
-        self, key: str, payload: bytes | None, timeout_s: float | None, spread: bool = False
+        self, key: str, payload: bytes | None, timeout_s: float | None, spread: bool = False,
+        deadline: float | None = None, budget: float | None = None,
     ) -> tuple[bytes, str | None]:
         """One query: (reply bytes, the replica that answered or None). With `spread`, to the
         chosen replica's own key first, then the others', then the shared key; retried while
-        no replica is reachable or a replica is shutting down."""
+        no replica is reachable or a replica is shutting down. `deadline` (time.monotonic)
+        and `budget` [s]: a query already under way (submit), else timeout_s from now."""
         if self._session is None:
             raise PolicyClientError("the client is closed")
-        budget = self.timeout_s if timeout_s is None else float(timeout_s)
-        deadline = time.monotonic() + budget
+        if deadline is None or budget is None:
+            budget = self.timeout_s if timeout_s is None else float(timeout_s)
+            deadline = time.monotonic() + budget
         while True:
             tried: set[str] = set()
             while spread and (replica := self._pick(tried)) is not None:
@@ -353,8 +447,13 @@ class PolicyClient:
         (the request did not run: try again). Raises ServiceTimeoutError when a replica took
         the query but did not answer in time, ServerError for the service's own errors."""
         left = deadline - time.monotonic()
+        return self._replies(self._session.get(key, payload=payload, timeout=max(left, 0.001)),
+                             key, budget)
+
+    def _replies(self, replies: Any, key: str, budget: float) -> bytes | None:
+        """The ok reply's bytes among a query's replies (see _query)."""
         got_timeout = False
-        for reply in self._session.get(key, payload=payload, timeout=max(left, 0.001)):
+        for reply in replies:
             if reply.ok is not None:
                 return reply.ok.payload.to_bytes()
             raw = reply.err.payload.to_bytes()

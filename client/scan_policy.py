@@ -7,6 +7,11 @@ tick. It keeps the scan memory, applies the step rule and the stop rule.
     while not (action := policy.select_action(obs)).stop:
         p_target = apply_delta(obs["pose"], action.step)   # then safety, IK, move, observe
 
+`select_action(obs)` is `request_action(obs).result()`: a loop with work that does not depend
+on this tick's action (the harness's contact check, the probe's counts, the expert's label)
+can do it between the two, while the service computes (ServicePolicy sends the request in
+`request_action` and waits in `result`); what is decided is the same either way.
+
 Scan memory: each observed pose (camera frame) is kept; a spec with history_length L > 0 gets
 `history` [L, 7] with entry j the pose of tick max(t - (L - j) * stride, 0) (contract.spec
 `history_indices`), t the number of select_action calls since reset (the current pose is tick
@@ -22,7 +27,7 @@ Imports contract and numpy; client.policy_client only when ServicePolicy predict
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from typing import Any
 
 import numpy as np
@@ -114,10 +119,48 @@ class Action:
         return bool(self.hold)
 
 
+Answer = Callable[[], Guess]  # the model's answer, when asked for (raises as predict does)
+
+
+class PendingAction:
+    """This tick's action while the model thinks: `result()` waits for the answer, applies
+    the scan policy's rules and returns the Action (the same object on every call)."""
+
+    def __init__(self, policy: ScanPolicy, obs: Mapping[str, np.ndarray], answer: Answer):
+        self._policy, self._obs, self._answer = policy, obs, answer
+        self._action: Action | None = None
+        self._lost: PolicyLostError | None = None
+
+    @property
+    def done(self) -> bool:
+        """Whether result() has been called (the policy's counts have taken this answer)."""
+        return self._action is not None or self._lost is not None
+
+    def result(self) -> Action:
+        """The Action (raises PolicyLostError when the policy can no longer answer)."""
+        if self._lost is not None:
+            raise self._lost
+        if self._action is None:
+            policy = self._policy
+            try:
+                guess = self._answer()
+            except PolicyLostError as e:
+                self._lost = e
+                raise
+            except PolicyHoldError:
+                self._action = policy._held("error", np.full(POSE_DIM, np.nan))
+                return self._action
+            if policy.config.orientation == "surface":
+                guess = policy.perpendicular(self._obs, guess)
+            self._action = policy.decide(guess)
+        return self._action
+
+
 class ScanPolicy:
-    """Base of every scan policy: subclasses give `predict(obs) -> Guess`; this class holds
-    the scan memory and the step and stop rules. `spec`: the model's contract (horizon N,
-    history_length, history_stride, stop_output)."""
+    """Base of every scan policy: subclasses give `predict(obs) -> Guess` (and may give
+    `predict_async`, which asks now and answers later); this class holds the scan memory and
+    the step and stop rules. `spec`: the model's contract (horizon N, history_length,
+    history_stride, stop_output)."""
 
     name = "policy"
 
@@ -130,6 +173,7 @@ class ScanPolicy:
         self._poses: list[np.ndarray] = []
         self._done_run = 0
         self._still_run = 0
+        self._pending: PendingAction | None = None
 
     # --- the interface ----------------------------------------------------------------------
 
@@ -139,21 +183,31 @@ class ScanPolicy:
         self._poses = []
         self._done_run = 0
         self._still_run = 0
+        self._pending = None
 
     def select_action(self, obs: Mapping[str, np.ndarray]) -> Action:
         """This tick's Action for an observation (rgb, depth, mask, pose [7], camera frame).
         Raises PolicyLostError when the policy can no longer answer."""
+        return self.request_action(obs).result()
+
+    def request_action(self, obs: Mapping[str, np.ndarray]) -> PendingAction:
+        """Start this tick's decision: the observation joins the scan memory and the model is
+        asked (a ServicePolicy sends its request and returns at once); the PendingAction's
+        `result()` gives the Action select_action would have. The previous tick's must have
+        been taken first (the stop counts go tick by tick)."""
+        if self._pending is not None and not self._pending.done:
+            raise RuntimeError("request_action: take the previous tick's result() first")
         self._poses.append(np.asarray(obs["pose"], np.float32).reshape(POSE_DIM).copy())
         query = dict(obs)
         if self.spec.history_length:
             query[HISTORY_KEY] = self.history()
-        try:
-            guess = self.predict(query)
-        except PolicyHoldError:
-            return self._held("error", np.full(POSE_DIM, np.nan))
-        if self.config.orientation == "surface":
-            guess = self.perpendicular(obs, guess)
-        return self.decide(guess)
+        self._pending = PendingAction(self, obs, self.predict_async(query))
+        return self._pending
+
+    def predict_async(self, obs: Mapping[str, np.ndarray]) -> Answer:
+        """Ask the model now, hear it later: a callable that returns predict(obs)'s Guess (or
+        raises what predict raised). Here predict runs at once; ServicePolicy sends."""
+        return _now(self.predict, obs)
 
     def perpendicular(self, obs: Mapping[str, np.ndarray], guess: Guess) -> Guess:
         """`guess` with its target orientation (pose + delta) turned so the probe axis lies on
@@ -251,19 +305,53 @@ class ServicePolicy(ScanPolicy):
         self.client = client
 
     def predict(self, obs: Mapping[str, np.ndarray]) -> Guess:
-        from client.policy_client import PolicyClientError, ServerError
-        from contract.errors import ContractError
-
         query = {k: obs[k] for k in self.spec.obs_keys}
-        try:
-            pred = self.client.predict(query)
-        except ServerError as e:  # busy, or an error reply: this tick only
-            raise PolicyHoldError(f"{e.code}: {e}") from None
-        except (PolicyClientError, ContractError) as e:  # timeouts, no service, garbled replies
-            raise PolicyLostError(str(e)) from None
-        done = getattr(pred, "done", None)  # None: protocol 1, or a model without a stop
-        return Guess(
-            np.asarray(pred.delta, np.float64),
-            np.asarray(pred.std, np.float64),
-            None if done is None else float(np.asarray(done).reshape(-1)[0]),
-        )
+        return _guess(_client_call(self.client.predict, query))
+
+    def predict_async(self, obs: Mapping[str, np.ndarray]) -> Answer:
+        """The request goes out now (the client's `submit`), the answer is read when asked
+        for; a client without `submit` is asked at once (predict)."""
+        submit = getattr(self.client, "submit", None)
+        if submit is None:
+            return super().predict_async(obs)
+        query = {k: obs[k] for k in self.spec.obs_keys}
+        sent = _now(_client_call, submit, query)  # a request that cannot go out fails later
+        return lambda: _guess(_client_call(sent().result))
+
+
+def _now(fn: Callable[..., Any], *args: Any) -> Callable[[], Any]:
+    """fn(*args) run now, its value (or its PolicyHoldError / PolicyLostError) given later."""
+    try:
+        value = fn(*args)
+    except (PolicyHoldError, PolicyLostError) as e:
+        err = e
+
+        def fail() -> Any:
+            raise err
+
+        return fail
+    return lambda: value
+
+
+def _client_call(fn: Callable[..., Any], *args: Any) -> Any:
+    """fn(*args), the client's failures turned into the scan policy's: a busy or error reply
+    holds this tick (PolicyHoldError), anything else ends the scan (PolicyLostError)."""
+    from client.policy_client import PolicyClientError, ServerError
+    from contract.errors import ContractError
+
+    try:
+        return fn(*args)
+    except ServerError as e:  # busy, or an error reply: this tick only
+        raise PolicyHoldError(f"{e.code}: {e}") from None
+    except (PolicyClientError, ContractError) as e:  # timeouts, no service, garbled replies
+        raise PolicyLostError(str(e)) from None
+
+
+def _guess(pred: Any) -> Guess:
+    """A client Prediction as a Guess (done None: protocol 1, or a model without a stop)."""
+    done = getattr(pred, "done", None)
+    return Guess(
+        np.asarray(pred.delta, np.float64),
+        np.asarray(pred.std, np.float64),
+        None if done is None else float(np.asarray(done).reshape(-1)[0]),
+    )

@@ -12,7 +12,7 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from contract.pose import change_frame, matrix_to_pose
+from contract.pose import matrix_to_pose, pose_compose
 
 # OpenCV camera frame -> OpenGL camera frame (y up, looking along -z): flip y and z.
 _CV_TO_GL = np.diag([1.0, -1.0, -1.0, 1.0])
@@ -83,6 +83,19 @@ class Camera:
             raise ValueError(f"Camera: need 0 < near_m < far_m, got {self.near_m}, {self.far_m}")
         object.__setattr__(self, "K", K)
         object.__setattr__(self, "T_world_cam", T)
+        # What the closed loop asks of a fixed camera every tick, computed once: keyed by the
+        # bytes of K and T_world_cam, so an array changed in place is never served stale.
+        object.__setattr__(self, "_derived", {})
+
+    def _cached(self, name: str, make):
+        """make() once per value of K, T_world_cam and the image size."""
+        key = (name, self.K.tobytes(), self.T_world_cam.tobytes(), self.width, self.height)
+        got = self._derived.get(key)
+        if got is None:
+            if len(self._derived) > 8:
+                self._derived.clear()
+            got = self._derived[key] = make()
+        return got
 
     # --- constructors -----------------------------------------------------------------------
 
@@ -142,12 +155,16 @@ class Camera:
 
     def pose_in_camera(self, pose_world: np.ndarray) -> np.ndarray:
         """World poses [..., 7] expressed in the camera frame (the paper's p_t); the quaternion
-        sign follows the input's, so a sign-continuous trajectory stays continuous."""
-        return change_frame(pose_world, np.linalg.inv(self.T_world_cam))
+        sign follows the input's, so a sign-continuous trajectory stays continuous.
+        (contract.pose.change_frame with the inverse of T_world_cam, its pose computed once.)"""
+        cam_world = self._cached("cam_world",
+                                 lambda: matrix_to_pose(np.linalg.inv(self.T_world_cam)))
+        return pose_compose(cam_world, pose_world)
 
     def pose_in_world(self, pose_cam: np.ndarray) -> np.ndarray:
         """Camera-frame poses [..., 7] expressed in the world (sign follows the input's)."""
-        return change_frame(pose_cam, self.T_world_cam)
+        return pose_compose(self._cached("world_cam", lambda: matrix_to_pose(self.T_world_cam)),
+                            pose_cam)
 
     def project(self, points_world: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Pixel coordinates (u, v) [..., 2] and depth z [m] [...] of world points."""
@@ -167,13 +184,15 @@ class Camera:
 
         Pixels with depth 0 come back as NaN.
         """
-        u, v = self.pixel_grid()
+        x, y = self._cached("rays", self._normalised_grid)
         z = np.where(depth_m > 0, depth_m, np.nan).astype(np.float64)
-        pc = np.stack(
-            [(u - self.K[0, 2]) / self.K[0, 0] * z, (v - self.K[1, 2]) / self.K[1, 1] * z, z],
-            axis=-1,
-        )
+        pc = np.stack([x * z, y * z, z], axis=-1)
         return pc @ self.T_world_cam[:3, :3].T + self.T_world_cam[:3, 3]
+
+    def _normalised_grid(self) -> tuple[np.ndarray, np.ndarray]:
+        """(u - cx) / fx and (v - cy) / fy at every pixel centre, each [H, W]."""
+        u, v = self.pixel_grid()
+        return (u - self.K[0, 2]) / self.K[0, 0], (v - self.K[1, 2]) / self.K[1, 1]
 
     def pixel_rays_world(self) -> tuple[np.ndarray, np.ndarray]:
         """Ray origin [3] and unit directions [H, W, 3] through every pixel centre, in the world."""

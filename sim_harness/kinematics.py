@@ -112,7 +112,8 @@ class Kinematics:
         self.data = self.model.createData()
         self.tip_frame_id = self.model.getFrameId(TIP_LINK)
         self.T_world_base = self.config.base_pose()
-        self._M_base_world = pin.SE3(pose_to_matrix(pose_inverse(self.T_world_base)))
+        self._pose_base_world = pose_inverse(self.T_world_base)
+        self._M_base_world = pin.SE3(pose_to_matrix(self._pose_base_world))
         self.q_lower = self.model.lowerPositionLimit.copy()
         self.q_upper = self.model.upperPositionLimit.copy()
         self.v_max = self.model.velocityLimit.copy()
@@ -159,7 +160,7 @@ class Kinematics:
 
     def out_of_reach(self, target_pose_world: np.ndarray) -> bool:
         """Cheap necessary test: can the wrist centre get to where this tip pose needs it?"""
-        T = pose_to_matrix(pose_compose(pose_inverse(self.T_world_base), target_pose_world))
+        T = pose_to_matrix(pose_compose(self._pose_base_world, target_pose_world))
         wrist = T[:3, 3] - T[:3, 2] * (self.config.probe.tip_offset_m + 0.081)
         d = float(np.linalg.norm(wrist - [0.0, 0.0, _SHOULDER_Z_M]))
         return not _ARM_MIN_REACH_M <= d <= _ARM_REACH_M

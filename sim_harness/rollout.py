@@ -8,9 +8,12 @@ lighting) but from other seed streams: episode e of stream "held_out" uses rng([
 while demonstration i uses rng([seed, i]), so no episode is a training demonstration.
 
 Each tick: observe (render, tip pose in the camera frame with the demonstrations' sign
-convention, standoff), decide (the policy's Action; the expert's from the same state; with
-probability beta the expert's is executed, drawn from rng([seed, stream + e, 7])), actuate
-(p_target = apply_delta(pose, step), clamped by sim_harness.safety, IK), record. The policy
+convention), ask the policy (a ServicePolicy's request goes out and the service computes while
+the harness goes on: contact, the probe axis on the tissue and its standoff, the probe's counts
+and the expert's action from the same state, none of which depends on the policy's answer),
+decide (the policy's Action; with probability beta the expert's is executed, drawn from
+rng([seed, stream + e, 7])), actuate (p_target = apply_delta(pose, step), clamped by
+sim_harness.safety, IK), record. The policy
 ends the scan (Action.stop: "done" by its learned stop, "stopped" by the motion rule); else
 "time_limit", or "service_lost: ..." when the policy can no longer answer. A held tick (IK
 failure, non-finite or no prediction) holds position and is counted.
@@ -276,14 +279,15 @@ class TickRecord:
 
 @dataclasses.dataclass
 class _Seen:
-    """What observe() found this tick."""
+    """What observe() found this tick (and sense() added)."""
 
     tick: int
     obs: dict[str, np.ndarray]
     tip: np.ndarray
     pose_cam: np.ndarray
-    axis: Any  # sim_harness.world.AxisHit
     flags: dict[str, bool]
+    axis: Any = None  # sim_harness.world.AxisHit
+    counts: int | None = None
 
 
 Recorder = Callable[[TickRecord], None]
@@ -309,12 +313,13 @@ class _EpisodeRun:
         self.prev_cam: np.ndarray | None = None
         self.counts = {f: 0 for f in STEP_FLAGS}
         self.expert_ticks = 0
-        self.timing = {"render": 0.0, "policy": 0.0, "ik": 0.0, "safety": 0.0, "telemetry": 0.0}
+        self.timing = {"render": 0.0, "policy": 0.0, "ik": 0.0, "safety": 0.0, "telemetry": 0.0,
+                       "checks": 0.0, "expert": 0.0}
         self.counter = episode_counter(gen, world, ep, cfg.seed, stream, episode)
 
     def observe(self, tick: int) -> _Seen:
-        """Render, read the tip pose (the demonstrations' sign convention: first qw >= 0, then
-        sign-continuous), the probe axis on the tissue and contact."""
+        """Render and read the tip pose (the demonstrations' sign convention: first qw >= 0,
+        then sign-continuous)."""
         world, ep = self.world, self.ep
         world.set_joints(self.q)
         t0 = time.perf_counter()
@@ -325,17 +330,31 @@ class _EpisodeRun:
         self.prev_cam = pose_cam
         obs = {"rgb": frame.rgb, "depth": frame.depth, "mask": frame.mask,
                "pose": pose_cam.astype(np.float32)}
-        flags = {f: False for f in STEP_FLAGS}
-        flags["contact"] = world.tissue_distance(0.01) <= 0.0
-        return _Seen(tick, obs, tip, pose_cam, world.axis_hit(tip), flags)
+        return _Seen(tick, obs, tip, pose_cam, {f: False for f in STEP_FLAGS})
+
+    def sense(self, seen: _Seen) -> None:
+        """What the state shows beside the image: contact, the probe axis on the tissue, the
+        probe's counts over this tick."""
+        t0 = time.perf_counter()
+        seen.flags["contact"] = self.world.tissue_distance(0.01) <= 0.0
+        seen.axis = self.world.axis_hit(seen.tip)
+        self.timing["checks"] += time.perf_counter() - t0
+        seen.counts = self.count(seen.tip)
 
     def decide(self, seen: _Seen) -> tuple[Action, Action, str]:
         """(the policy's action, the expert's, which is executed). The policy is asked every
-        tick, so its memory stays continuous; raises PolicyLostError."""
+        tick, so its memory stays continuous; while it answers (a ServicePolicy's request is
+        out) the harness senses and asks the expert. Raises PolicyLostError."""
         t0 = time.perf_counter()
-        action = self.policy.select_action(seen.obs)
-        self.timing["policy"] += time.perf_counter() - t0
+        pending = self.policy.request_action(seen.obs)
+        asked = time.perf_counter() - t0
+        self.sense(seen)
+        t0 = time.perf_counter()
         expert = self.expert.select_action(seen.obs)
+        t1 = time.perf_counter()
+        action = pending.result()
+        self.timing["policy"] += asked + time.perf_counter() - t1
+        self.timing["expert"] += t1 - t0
         seen.flags["hold_error"] = action.hold == "error"
         seen.flags["hold_nan"] = action.hold == "nan"
         executed = "expert" if self.draws.random() < self.beta else "policy"
@@ -383,9 +402,8 @@ class _EpisodeRun:
             step=chosen.step, standoff_m=axis.standoff_m, tilt_rad=axis.tilt_rad,
             hit_xy=axis.position[:2].copy(), flags=seen.flags, K=self.ep.camera.K,
             T_world_cam=self.ep.camera.T_world_cam, stop_reason=chosen.stop_reason,
-            expert_left_m=self.expert.tracker.left_label_m(),
+            expert_left_m=self.expert.tracker.left_label_m(), counts=seen.counts,
         )
-        rec.counts = self.count(seen.tip)
         t0 = time.perf_counter()
         publish = self.harness.publish
         if publish is not None:

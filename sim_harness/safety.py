@@ -43,8 +43,10 @@ class SafetyConfig:
 class Tissue(Protocol):
     """What the filter needs of the world (sim_harness.world.SimWorld has both)."""
 
-    def project_down(self, xy_world: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Vertical rays down at xy [M, 2]: hit points [M, 3], normals [M, 3], hit mask [M]."""
+    def project_down(self, xy_world: np.ndarray, normals: bool = True
+                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Vertical rays down at xy [M, 2]: hit points [M, 3], normals [M, 3] (the filter
+        reads none and asks for none: normals=False), hit mask [M]."""
         ...
 
     def standoff(self, tip_pose_world: np.ndarray) -> float:
@@ -102,7 +104,7 @@ class SafetyFilter:
                      self.bounds_xy[1] + cfg.workspace_margin_m)
         clamped = not np.allclose(xy, out[:2])
         out[:2] = xy
-        below, _, hit = self.tissue.project_down(out[None, :2])
+        below, _, hit = self.tissue.project_down(out[None, :2], normals=False)
         if hit[0] and out[2] > below[0, 2] + cfg.max_height_m:
             out[2] = below[0, 2] + cfg.max_height_m
             clamped = True
@@ -114,7 +116,7 @@ class SafetyFilter:
         out = np.array(target, np.float64)
         standoff = self.tissue.standoff(out)
         if not np.isfinite(standoff):
-            below, _, hit = self.tissue.project_down(out[None, :2])
+            below, _, hit = self.tissue.project_down(out[None, :2], normals=False)
             standoff = out[2] - below[0, 2] if hit[0] else float("nan")
         if not (np.isfinite(standoff) and standoff < self.config.min_standoff_m):
             return out, False

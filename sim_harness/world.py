@@ -255,11 +255,13 @@ class SimWorld:
 
     # --- surface queries --------------------------------------------------------------------
 
-    def raycast(self, origins: np.ndarray, ends: np.ndarray) -> RayHits:
+    def raycast(self, origins: np.ndarray, ends: np.ndarray, normals: bool = True) -> RayHits:
         """Cast rays from origins [N, 3] to ends [N, 3] [m] against the tissue only.
 
         Batches of up to 16,383 rays per pybullet call (see MAX_RAYS_PER_CALL). Normals are the
-        smooth surface normals at the hit points, turned to face the ray origin.
+        smooth surface normals at the hit points, turned to face the ray origin; with
+        normals=False they are not computed (all NaN), for callers that need only where or how
+        far (the safety clamps, every tick).
         """
         origins = np.atleast_2d(np.asarray(origins, np.float64))
         ends = np.atleast_2d(np.asarray(ends, np.float64))
@@ -284,7 +286,7 @@ class SimWorld:
                 if r[0] == self.tissue_id:
                     hit[s + i], frac[s + i], pos[s + i] = True, r[2], r[3]
         normal = np.full((n, 3), np.nan)
-        if hit.any():
+        if normals and hit.any():
             nrm = self.surface.smooth_normals(pos[hit])
             d = ends[hit] - origins[hit]
             flip = np.sum(nrm * d, axis=1) > 0
@@ -293,20 +295,23 @@ class SimWorld:
         dist = frac * np.linalg.norm(ends - origins, axis=1)
         return RayHits(hit, pos, normal, dist)
 
-    def project_to_surface(self, points_xy: np.ndarray, height_m: float = 0.5) -> RayHits:
+    def project_to_surface(self, points_xy: np.ndarray, height_m: float = 0.5,
+                           normals: bool = True) -> RayHits:
         """Drop points given in the tissue's x-y parameterisation [N, 2] onto the surface
-        (vertical rays from height_m above the scene's top)."""
+        (vertical rays from height_m above the scene's top); normals as in raycast."""
         xy = np.atleast_2d(np.asarray(points_xy, np.float64))
         top = self.scene.bounds[1, 2] + height_m
         bottom = self.scene.bounds[0, 2] - height_m
         origins = np.column_stack([xy, np.full(len(xy), top)])
         ends = np.column_stack([xy, np.full(len(xy), bottom)])
-        return self.raycast(origins, ends)
+        return self.raycast(origins, ends, normals)
 
-    def project_down(self, xy_world: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def project_down(self, xy_world: np.ndarray, normals: bool = True
+                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Vertical rays down at xy [M, 2]: hit points [M, 3], unit smooth normals [M, 3]
-        (out of the tissue, up-ish) and a hit mask [M] (the expert planner's Surface)."""
-        h = self.project_to_surface(xy_world)
+        (out of the tissue, up-ish; NaN with normals=False) and a hit mask [M] (the expert
+        planner's Surface)."""
+        h = self.project_to_surface(xy_world, normals=normals)
         return h.position, h.normal, h.hit
 
     def axis_hit(
@@ -317,9 +322,7 @@ class SimWorld:
         The ray starts back_m behind the tip, so a tip inside the tissue reads a negative
         standoff; NaN everywhere when the axis misses the tissue within max_m of the tip.
         """
-        T = pose_to_matrix(self.tip_pose() if tip_pose_world is None else tip_pose_world)
-        axis, tip = T[:3, 2], T[:3, 3]
-        r = self.raycast((tip - back_m * axis)[None], (tip + max_m * axis)[None])
+        axis, r = self._axis_ray(tip_pose_world, back_m, max_m, normals=True)
         if not r.hit[0]:
             return AxisHit(float("nan"), np.full(3, np.nan), np.full(3, np.nan), float("nan"))
         # The normal faces the ray origin: the angle to -axis is the tilt.
@@ -333,9 +336,20 @@ class SimWorld:
 
         Negative when the tip is below the surface (the ray starts back_m behind the tip, so a
         tip inside the tissue is seen). NaN when the axis misses the tissue within max_m.
-        tip_pose_world defaults to the current tip pose.
+        tip_pose_world defaults to the current tip pose. The same ray as axis_hit, without
+        the smooth normal.
         """
-        return self.axis_hit(tip_pose_world, back_m, max_m).standoff_m
+        _, r = self._axis_ray(tip_pose_world, back_m, max_m, normals=False)
+        return float(r.distance[0] - back_m) if r.hit[0] else float("nan")
+
+    def _axis_ray(self, tip_pose_world: np.ndarray | None, back_m: float, max_m: float,
+                  normals: bool) -> tuple[np.ndarray, RayHits]:
+        """(probe axis [3], the hit of the ray along it from back_m behind the tip to max_m
+        beyond)."""
+        T = pose_to_matrix(self.tip_pose() if tip_pose_world is None else tip_pose_world)
+        axis, tip = T[:3, 2], T[:3, 3]
+        return axis, self.raycast((tip - back_m * axis)[None], (tip + max_m * axis)[None],
+                                  normals)
 
     # --- rendering --------------------------------------------------------------------------
 

@@ -102,3 +102,35 @@ def test_camera_round_trips_through_a_dict_and_rejects_bad_shapes():
         Camera(K=np.eye(2))
     with pytest.raises(ValueError):
         Camera(K=np.eye(3), near_m=1.0, far_m=0.5)
+
+
+def test_what_the_loop_asks_every_tick_is_computed_once_and_never_served_stale():
+    """pose_in_camera / pose_in_world / back_project keep what depends only on the camera;
+    the answers are change_frame's and the plain formula's, bit for bit, and a camera whose
+    arrays are changed in place answers for the new values."""
+    from contract.pose import change_frame
+
+    cam = Camera.look_at([0.1, -0.2, 0.3], [0.0, 0.0, 0.0], width=32, height=24)
+    rng = np.random.default_rng(1)
+    poses = np.concatenate([rng.normal(size=(20, 3)), rng.normal(size=(20, 4))], axis=1)
+    for p in poses:
+        assert (cam.pose_in_camera(p).tobytes()
+                == change_frame(p, np.linalg.inv(cam.T_world_cam)).tobytes())
+        assert cam.pose_in_world(p).tobytes() == change_frame(p, cam.T_world_cam).tobytes()
+    depth = rng.uniform(0.0, 0.5, (24, 32)).astype(np.float32)
+    depth[0, :5] = 0.0
+
+    def plain(c: Camera) -> np.ndarray:
+        u, v = c.pixel_grid()
+        z = np.where(depth > 0, depth, np.nan).astype(np.float64)
+        pc = np.stack([(u - c.K[0, 2]) / c.K[0, 0] * z, (v - c.K[1, 2]) / c.K[1, 1] * z, z], -1)
+        return pc @ c.T_world_cam[:3, :3].T + c.T_world_cam[:3, 3]
+
+    assert cam.back_project(depth).tobytes() == plain(cam).tobytes()
+    before = cam.pose_in_camera(poses[0])
+    cam.T_world_cam[:3, 3] += 0.05  # in place: the cache must not answer for the old pose
+    cam.K[0, 2] += 1.0
+    assert not np.allclose(cam.pose_in_camera(poses[0]), before)
+    assert (cam.pose_in_camera(poses[0]).tobytes()
+            == change_frame(poses[0], np.linalg.inv(cam.T_world_cam)).tobytes())
+    assert cam.back_project(depth).tobytes() == plain(cam).tobytes()

@@ -147,3 +147,20 @@ def test_wrong_shapes_are_named():
         P.pose_to_matrix(np.zeros(6))
     with pytest.raises(ValueError, match="zero norm"):
         P.quat_normalize(np.zeros(4))
+
+
+@pytest.mark.parametrize("dtype", [np.float64, np.float32])
+def test_one_quaternion_takes_the_short_path_to_the_same_bits(dtype):
+    """quat_to_matrix and quat_multiply build one quaternion's result without stacking (the
+    closed loop's every tick); the values are the batch path's, bit for bit."""
+    rng = np.random.default_rng(0)
+    q1 = rng.normal(size=(500, 4)).astype(dtype)
+    q2 = rng.normal(size=(500, 4)).astype(dtype)
+    batch_R, batch_q = P.quat_to_matrix(q1), P.quat_multiply(q1, q2)
+    for i in range(len(q1)):
+        R = P.quat_to_matrix(q1[i])
+        q = P.quat_multiply(q1[i], q2[i])
+        assert R.dtype == batch_R.dtype and R.shape == (3, 3)
+        assert q.dtype == batch_q.dtype and q.shape == (4,)
+        assert R.tobytes() == batch_R[i].tobytes()
+        assert q.tobytes() == batch_q[i].tobytes()

@@ -15,12 +15,13 @@ DOWN = np.array([0.0, 1.0, 0.0, 0.0])  # tip z axis along world -z: the probe po
 class FlatTissue:
     """The plane z = 0 over x, y in [-0.05, 0.05]."""
 
-    def project_down(self, xy):
+    def project_down(self, xy, normals=True):
         xy = np.atleast_2d(xy)
         hit = np.all(np.abs(xy) <= 0.05, axis=1)
         pts = np.column_stack([xy, np.zeros(len(xy))])
         pts[~hit] = np.nan
-        return pts, np.tile([0.0, 0.0, 1.0], (len(xy), 1)), hit
+        nrm = np.tile([0.0, 0.0, 1.0] if normals else [np.nan] * 3, (len(xy), 1))
+        return pts, nrm, hit
 
     def standoff(self, pose):
         axis_z = -1.0 if np.allclose(np.abs(pose[3:]), DOWN) else 0.0  # only the two tested

@@ -104,6 +104,28 @@ def test_raycast_batches_beyond_pybullets_limit_and_gives_smooth_upward_normals(
     assert hit.all() and pts == pytest.approx(hits.position[:10])
 
 
+def test_rays_without_normals_hit_the_same_and_standoff_reads_the_axis_hit(world):
+    """normals=False (the safety clamps' rays) changes nothing but the normals, which it
+    leaves NaN; standoff() is axis_hit's standoff, bit for bit."""
+    rng = np.random.default_rng(3)
+    xy = np.concatenate([rng.uniform(-0.07, 0.07, (50, 2)), [[0.5, 0.5]]])
+    full, bare = world.project_to_surface(xy), world.project_to_surface(xy, normals=False)
+    assert np.array_equal(full.hit, bare.hit) and not bare.hit[-1]
+    assert full.position.tobytes() == bare.position.tobytes()
+    assert full.distance.tobytes() == bare.distance.tobytes()
+    assert np.isnan(bare.normal).all() and np.isfinite(full.normal[full.hit]).all()
+    pts, nrm, hit = world.project_down(xy, normals=False)
+    assert pts.tobytes() == full.position.tobytes() and np.isnan(nrm).all()
+    for p in xy[:10]:
+        hit = world.project_to_surface(p[None])
+        for standoff in (0.03, -0.004):
+            pose = tip_pose_over_surface(hit.position[0], hit.normal[0], standoff)
+            pose[3:] = pose[3:] + rng.normal(0, 0.1, 4)  # tilted, so the axis is not vertical
+            pose[3:] /= np.linalg.norm(pose[3:])
+            a = world.axis_hit(pose).standoff_m
+            assert world.standoff(pose) == a or (np.isnan(a) and np.isnan(world.standoff(pose)))
+
+
 def test_raycast_ignores_the_robot(world):
     world.set_joints(world.kin.home_q)
     tip = pose_to_matrix(world.tip_pose())[:3, 3]
