@@ -437,23 +437,34 @@ class Harness:
     """Runs episodes of a scan policy on one world per scene; `publish(kind, payload, episode)`
     is called with every step's tensors and every summary (telemetry), or nothing when None."""
 
+    DRAWS_KEPT = 64  # episodes remembered by draw(): every policy of a rollout runs them
+
     def __init__(self, gen: GeneratorConfig, cfg: RolloutConfig, publish=None):
         self.gen = gen
         self.cfg = cfg
         self.publish = publish
         self._worlds: dict[Any, Any] = {}
+        self._draws: dict[tuple, Episode] = {}
 
     def draw(
         self, episode: int, scene: int | str | None = None, stream: str = "held_out"
     ) -> tuple[Any, Episode]:
         """The world and the episode of draw `episode` of a seed stream (the expert can
-        execute it)."""
+        execute it). A draw is a function of its seed, scene and the generator config, so
+        the last DRAWS_KEPT are kept: the next policy on the same episode skips the expert's
+        tracking (about a second each)."""
         if stream not in STREAMS:
             raise ValueError(f"stream: must be one of {sorted(STREAMS)}, got {stream!r}")
         scene = self.gen.scenes[episode % len(self.gen.scenes)] if scene is None else scene
         world = world_for(scene, self._worlds)
-        rng = np.random.default_rng([self.cfg.seed, STREAMS[stream] + episode])
-        ep, _, _ = draw_episode(world, rng, self.gen, record=False)
+        key = (self.cfg.seed, stream, episode, repr(scene), repr(self.gen))
+        ep = self._draws.pop(key, None)
+        if ep is None:
+            rng = np.random.default_rng([self.cfg.seed, STREAMS[stream] + episode])
+            ep, _, _ = draw_episode(world, rng, self.gen, record=False)
+        self._draws[key] = ep  # the newest last: the oldest goes first
+        while len(self._draws) > self.DRAWS_KEPT:
+            del self._draws[next(iter(self._draws))]
         return world, ep
 
     def run_episode(
@@ -548,6 +559,7 @@ class Harness:
         for w in self._worlds.values():
             w.close()
         self._worlds.clear()
+        self._draws.clear()
 
 
 def episode_counter(gen: GeneratorConfig, world, ep: Episode, seed: int, stream: str,

@@ -291,3 +291,27 @@ def test_a_replica_that_answers_with_an_error_keeps_its_turn(model_path):
         assert client.predict(observation()).replica == "only"  # not skipped to the shared key
     with PolicyClient(connect=endpoint(port), timeout_s=0.5, spread=False) as plain:
         assert plain.known_replicas() == []
+
+
+def test_submit_sends_now_and_its_result_is_what_predict_answers(model_path):
+    port = free_port()
+    svc = gated_service(
+        ServiceConfig(model=str(model_path), listen=(endpoint(port),), metrics_port=0)
+    )
+    with svc, PolicyClient(connect=endpoint(port), timeout_s=30.0) as client:
+        client.wait_ready(WAIT_S)
+        svc.gate.set()
+        want = client.predict(observation(seed=3))
+        svc.gate.clear()
+        pending = client.submit(observation(seed=3))
+        # out before anyone waits: the service holds it at the gate while the caller works
+        wait_until(lambda: svc.entered == 2, "the submitted request reaching the model")
+        svc.gate.set()
+        got = pending.result()
+        assert pending.result() is got
+        assert np.array_equal(got.delta, want.delta) and np.array_equal(got.std, want.std)
+        assert got.delta.shape == (7,) and got.done is None and got.latency_s > 0
+        with pytest.raises(ValueError, match="one observation"):
+            client.submit(batch(2))
+    with pytest.raises(PolicyClientError, match="closed"):
+        client.submit(observation())

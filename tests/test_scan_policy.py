@@ -204,3 +204,52 @@ def test_service_policy_holds_on_an_error_reply_and_is_lost_without_a_service():
     assert not pol.select_action(obs_of(poses(1)[0])).held
     with pytest.raises(PolicyLostError, match="gone"):
         pol.select_action(obs_of(poses(1)[0]))
+
+
+class Submitting(StandIn):
+    """A stand-in with `submit`: the request is logged when sent, the answer when read."""
+
+    def __init__(self, spec, answers):
+        super().__init__(spec, answers)
+        self.log = []
+
+    def submit(self, obs):
+        self.log.append("sent")
+        client = self
+
+        class Pending:
+            def result(self):
+                client.log.append("read")
+                return StandIn.predict(client, obs)
+
+        return Pending()
+
+
+def test_request_action_sends_at_once_and_decides_as_select_action_does():
+    from client.policy_client import NoServiceError, ServerError
+    from contract.wire import ErrorReply
+
+    busy = ServerError(ErrorReply(code="busy", message="queue full", field="", request_id="x"))
+    answers = [Pred(np.full(7, 0.01 * i, np.float32), np.ones(7, np.float32)) for i in range(4)]
+    script = [answers[0], busy, answers[1], answers[2], NoServiceError("gone")]
+    plain, sending = StandIn(PolicySpec(history_length=3), script), Submitting(
+        PolicySpec(history_length=3), script)
+    a, b = ServicePolicy(plain), ServicePolicy(sending)
+    a.reset(), b.reset()
+    for i, p in enumerate(poses(4)):
+        want = a.select_action(obs_of(p))
+        pending = b.request_action(obs_of(p))
+        assert sending.log[-1] == "sent"  # out before anything waits for it
+        with pytest.raises(RuntimeError, match="previous"):
+            b.request_action(obs_of(p))  # one tick at a time: the stop counts go in order
+        got = pending.result()
+        assert sending.log[-2:] == ["sent", "read"] and pending.result() is got
+        assert got.hold == want.hold and np.array_equal(got.step, want.step, equal_nan=True)
+        assert np.array_equal(plain.asked[i][HISTORY_KEY], sending.asked[i][HISTORY_KEY])
+    with pytest.raises(PolicyLostError, match="gone"):
+        a.select_action(obs_of(poses(1)[0]))
+    lost = b.request_action(obs_of(poses(1)[0]))
+    for _ in range(2):  # the same loss on every call, and the next tick may still be asked
+        with pytest.raises(PolicyLostError, match="gone"):
+            lost.result()
+    assert lost.done
