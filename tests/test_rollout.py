@@ -244,17 +244,25 @@ def test_the_revisit_expert_sends_the_probe_back_to_a_skipped_stretch():
 def test_streams_draw_different_episodes_and_are_reproducible():
     assert len({HELD_OUT, TRAIN_STREAM, VALID_STREAM}) == 3 and set(STREAMS) == {
         "held_out", "train", "valid"}
-    h = Harness(GEN, QUIET)
+    h, fresh = Harness(GEN, QUIET), Harness(GEN, QUIET)
     try:
-        cents = {s: np.asarray(h.draw(0, stream=s)[1].polygon.centroid.coords) for s in STREAMS}
-        again = np.asarray(h.draw(0, stream="train")[1].polygon.centroid.coords)
+        eps = {s: h.draw(0, stream=s)[1] for s in STREAMS}
+        cents = {s: np.asarray(e.polygon.centroid.coords) for s, e in eps.items()}
+        again = fresh.draw(0, stream="train")[1]  # drawn anew from the seed
         with pytest.raises(ValueError, match="stream"):
             h.draw(0, stream="test")
+        # kept: the same draw again without drawing, the oldest forgotten past DRAWS_KEPT
+        assert h.draw(0, stream="train")[1] is eps["train"]
+        h.DRAWS_KEPT = 2
+        h.draw(0, stream="valid")
+        assert h.draw(0, stream="held_out")[1] is not eps["held_out"]
     finally:
         h.close()
+        fresh.close()
     assert not np.allclose(cents["train"], cents["held_out"])
     assert not np.allclose(cents["valid"], cents["train"])
-    assert np.allclose(again, cents["train"])
+    assert np.asarray(again.polygon.centroid.coords).tobytes() == cents["train"].tobytes()
+    assert again.planned.pose_world.tobytes() == eps["train"].planned.pose_world.tobytes()
 
 
 def test_beta_mixes_expert_and_policy_reproducibly_and_the_recorder_gets_every_tick():
