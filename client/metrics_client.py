@@ -122,6 +122,11 @@ class Collector:
             self._record("on_step", key, tensors)
         tensors.pop("depth", None)  # only the recording shows it: not kept until scoring
 
+    def idle(self) -> None:
+        """No message for a while: the recording sends the ticks it holds."""
+        if self.recording is not None:
+            self._record("poll")
+
     def _record(self, method: str, *args: Any) -> None:
         """Pass on to the recording; its failure costs the recording, never the metrics."""
         try:
@@ -319,6 +324,7 @@ def _collect(cfg: MetricsConfig, conf: Any, collector: Collector, stop: threadin
                 try:
                     kind, payload = inbox.get(timeout=0.2)
                 except queue.Empty:
+                    collector.idle()
                     scored(len(collector.flush()))
                     continue
                 last = time.monotonic()

@@ -28,6 +28,9 @@ import numpy as np
 
 TIMELINE = "tick"
 PATH_CHUNK = 256  # executed-path points per entity: each tick re-logs at most this many
+# Ticks held and sent together (one columnar message per entity: a tenth of the per-message
+# cost of logging each tick); TelemetryRecording also sends them after FLUSH_S or when idle.
+BATCH_TICKS = 32
 LIFT_M = 0.0008  # lines drawn on the tissue sit this far above it, so the mesh does not hide them
 POLYGON_STEP_M = 0.002  # target edges are resampled this finely to follow the curved surface
 COVERED_TOLERANCE_M = 0.0002  # the covered area's outline is drawn simplified to this
@@ -213,11 +216,26 @@ def densify(points: np.ndarray, step_m: float, closed: bool = False) -> np.ndarr
     return np.vstack([p[:1], p[which] + s[:, None] * seg[which]])
 
 
+@dataclasses.dataclass
+class _Tick:
+    """A tick held by EpisodeRecording until its next flush."""
+
+    tick: int
+    pose: np.ndarray  # x, y, z, qw, qx, qy, qz
+    path_len: int  # executed-path points up to and including this tick
+    rgb: np.ndarray | None
+    depth: np.ndarray | None
+    mask: np.ndarray | None
+    motions: dict[str, np.ndarray | None]  # arrow vector in the world, None: cleared
+    series: dict[str, float]  # in SERIES' units
+
+
 class EpisodeRecording:
     """One episode in a recording stream, under `root`. Log the scene once (`scene`,
-    `camera`), then each tick (`tick`), then, when known, the covered area (`coverage`)."""
+    `camera`), then each tick (`tick`; sent `batch_ticks` at a time, and by `flush`), then,
+    when known, the covered area (`coverage`). Call `flush` after the last tick."""
 
-    def __init__(self, rec, root: str):
+    def __init__(self, rec, root: str, batch_ticks: int | None = None):
         self.rr = import_rerun()
         self.rec = rec
         self.root = root.strip("/")
@@ -225,6 +243,8 @@ class EpisodeRecording:
         self.standoff_target_m: float = 0.03
         self.T_world_cam: np.ndarray | None = None
         self._path: list[np.ndarray] = []
+        self.batch_ticks = max(int(BATCH_TICKS if batch_ticks is None else batch_ticks), 1)
+        self._held: list[_Tick] = []  # ticks not yet sent (tick, then flush)
 
     def path(self, name: str) -> str:
         """The full entity path of ENTITIES[name] (or of a series name)."""
@@ -338,38 +358,105 @@ class EpisodeRecording:
         """One tick: the tip frame (x, y, z, qw, qx, qy, qz in the world), the executed path
         so far, the camera's images, the motions (the position part of each N-step delta,
         camera frame, drawn from the tip in the world) and scalar series in SI units (SERIES'
-        names, converted here; a NaN is logged as a gap)."""
-        rr = self.rr
-        self.rec.set_time(TIMELINE, sequence=int(tick))
-        pose = np.asarray(tip_pose_world, np.float64)
-        q = pose[3:7]
-        self._log("tip", rr.Transform3D(translation=pose[:3],
-                                        quaternion=rr.Quaternion(xyzw=[q[1], q[2], q[3], q[0]])),
-                  rr.TransformAxes3D(0.01))
+        names, converted here; a NaN is logged as a gap). Held until `flush` (by itself every
+        `batch_ticks` ticks), which sends the held ticks in one columnar message per entity."""
+        self.rec.set_time(TIMELINE, sequence=int(tick))  # what is logged next goes at this tick
+        pose = np.array(tip_pose_world, np.float64)
         self._path.append(pose[:3].astype(np.float32))
-        k = (len(self._path) - 1) // PATH_CHUNK
-        start = max(k * PATH_CHUNK - 1, 0)  # the chunks share an end point: the line is whole
-        self.rec.log(f"{self.path('executed_path')}/{k:04d}",
-                     rr.LineStrips3D([np.asarray(self._path[start:])],
-                                     colors=[COLOURS["executed_path"]], radii=[0.0004]))
-        if rgb is not None:
-            self._log("rgb", rr.Image(np.asarray(rgb, np.uint8)))
-        if depth is not None:
-            self._log("depth", rr.DepthImage(np.asarray(depth, np.float32), meter=1.0))
-        if mask is not None:
-            self._log("mask", rr.SegmentationImage(np.asarray(mask, np.uint8)))
+        motions: dict[str, np.ndarray | None] = {}  # world vector, or None: cleared
         for name, delta in (("expert_motion", expert_delta_cam),
                             ("predicted_motion", pred_delta_cam)):
             if delta is None:
                 continue
             d = np.asarray(delta, np.float64)[:3]
-            if self.T_world_cam is None or not np.all(np.isfinite(d)):
-                self._log(name, rr.Clear(recursive=False))
-                continue
-            self._log(name, rr.Arrows3D(origins=[pose[:3]], vectors=[self.T_world_cam[:3, :3] @ d],
-                                        colors=[COLOURS[name]], radii=[0.0006]))
-        for name, value in (series or {}).items():
-            self._log(name, rr.Scalars(float(value) * SERIES.get(name, 1.0)))
+            ok = self.T_world_cam is not None and np.all(np.isfinite(d))
+            motions[name] = self.T_world_cam[:3, :3] @ d if ok else None
+        self._held.append(_Tick(
+            int(tick), pose, len(self._path),
+            *(None if a is None else np.asarray(a, dt) for a, dt in (
+                (rgb, np.uint8), (depth, np.float32), (mask, np.uint8))),
+            motions,
+            {name: float(v) * SERIES.get(name, 1.0) for name, v in (series or {}).items()},
+        ))
+        if len(self._held) >= self.batch_ticks:
+            self.flush()
+
+    @property
+    def held(self) -> int:
+        """Ticks logged but not yet sent (see `flush`)."""
+        return len(self._held)
+
+    def flush(self) -> None:
+        """Send the ticks held since the last flush: per entity one `send_columns` message
+        (its rows at their ticks), the same data `rr.log` per tick would have written."""
+        rows, self._held = self._held, []
+        if not rows:
+            return
+        rr = self.rr
+        ticks = np.array([r.tick for r in rows], np.int64)
+
+        def send(path: str, which: Sequence[int] | None, columns) -> None:
+            t = ticks if which is None else ticks[np.asarray(which, int)]
+            self.rec.send_columns(path, indexes=[rr.TimeColumn(TIMELINE, sequence=t)],
+                                  columns=columns)
+
+        n = len(rows)
+        pose = np.stack([r.pose for r in rows])
+        send(self.path("tip"), None, [
+            *rr.Transform3D.columns(translation=pose[:, :3], quaternion=pose[:, [4, 5, 6, 3]]),
+            *rr.TransformAxes3D.columns(axis_length=np.full(n, 0.01, np.float32)),
+        ])
+        # the executed path: each tick the whole line so far, in entities of PATH_CHUNK points
+        # (chunk k starts at point k*PATH_CHUNK - 1, so the chunks join)
+        path = np.stack(self._path)
+        by_chunk: dict[int, list[int]] = {}
+        for i, r in enumerate(rows):
+            by_chunk.setdefault((r.path_len - 1) // PATH_CHUNK, []).append(i)
+        for k, which in by_chunk.items():
+            start = max(k * PATH_CHUNK - 1, 0)
+            m = len(which)
+            send(f"{self.path('executed_path')}/{k:04d}", which, rr.LineStrips3D.columns(
+                strips=[path[start:rows[i].path_len] for i in which],
+                colors=np.tile(np.array([(*COLOURS["executed_path"], 255)], np.uint8), (m, 1)),
+                radii=np.full(m, 0.0004, np.float32)))
+        for name, archetype, model, kind, extra in (
+                ("rgb", rr.Image, "RGB", "U8", {}),
+                ("depth", rr.DepthImage, None, "F32", {"meter": 1.0}),
+                ("mask", rr.SegmentationImage, None, "U8", {})):
+            shapes: dict[tuple[int, ...], list[int]] = {}
+            for i, r in enumerate(rows):
+                image = getattr(r, name)
+                if image is not None:
+                    shapes.setdefault(image.shape, []).append(i)
+            for shape, which in shapes.items():  # one message per image size
+                m = len(which)
+                fmt = rr.components.ImageFormat(width=shape[1], height=shape[0],
+                                                color_model=model, channel_datatype=kind)
+                buffer = np.stack([getattr(rows[i], name) for i in which]).reshape(m, -1)
+                send(self.path(name), which, archetype.columns(
+                    buffer=buffer.view(np.uint8), format=[fmt] * m,
+                    **{key: np.full(m, v, np.float32) for key, v in extra.items()}))
+        for name in ("expert_motion", "predicted_motion"):
+            drawn = [i for i, r in enumerate(rows) if r.motions.get(name) is not None]
+            cleared = [i for i, r in enumerate(rows)
+                       if name in r.motions and r.motions[name] is None]
+            if drawn:
+                m = len(drawn)
+                send(self.path(name), drawn, rr.Arrows3D.columns(
+                    origins=pose[drawn, :3], vectors=np.stack([rows[i].motions[name]
+                                                               for i in drawn]),
+                    colors=np.tile(np.array([(*COLOURS[name], 255)], np.uint8), (m, 1)),
+                    radii=np.full(m, 0.0006, np.float32)))
+            if cleared:
+                send(self.path(name), cleared,
+                     rr.Clear.columns(is_recursive=np.zeros(len(cleared), bool)))
+        names: dict[str, list[int]] = {}
+        for i, r in enumerate(rows):
+            for name in r.series:
+                names.setdefault(name, []).append(i)
+        for name, which in names.items():
+            send(self.path(name), which, rr.Scalars.columns(
+                scalars=np.array([rows[i].series[name] for i in which], np.float64)))
 
     # --- once the episode is known in full ----------------------------------------------------
 
@@ -397,6 +484,7 @@ class EpisodeRecording:
         ticks = [int(t) for t in ticks]
         area = np.zeros(len(ticks))
         share = np.full(len(ticks), np.nan)
+        outlines: list[tuple[int, list[np.ndarray]]] = []  # (tick, its rings) where it grew
         for i, (tick, p, ok) in enumerate(zip(ticks, np.asarray(hits_xy, float),
                                               np.asarray(valid, bool), strict=True)):
             if ok and np.all(np.isfinite(p)):
@@ -404,16 +492,24 @@ class EpisodeRecording:
                          else shapely.LineString([prev, p]).buffer(radius_m, quad_segs=32))
                 covered = shapely.union(covered, piece)
                 prev = p
-                self.rec.set_time(TIMELINE, sequence=tick)
-                outline = covered.simplify(COVERED_TOLERANCE_M)
-                self._log("covered", rr.LineStrips3D(self._rings(outline, reference_points),
-                                                     colors=[COLOURS["covered"]],
-                                                     radii=[0.0007]))
+                outlines.append((tick, self._rings(covered.simplify(COVERED_TOLERANCE_M),
+                                                   reference_points)))
             else:
                 prev = None
             area[i] = covered.area
             if target is not None and target.area > 0:
                 share[i] = target.intersection(covered).area / target.area
+        if outlines:  # the outlines in one message: a row of strips per tick
+            n = len(outlines)
+            strips = rr.LineStrips3D.columns(strips=[r for _, rings in outlines for r in rings])
+            self.rec.send_columns(
+                self.path("covered"),
+                indexes=[rr.TimeColumn(TIMELINE, sequence=[t for t, _ in outlines])],
+                columns=[*strips.partition([len(rings) for _, rings in outlines]),
+                         *rr.LineStrips3D.columns(
+                             colors=np.tile(np.array([(*COLOURS["covered"], 255)], np.uint8),
+                                            (n, 1)),
+                             radii=np.full(n, 0.0007, np.float32))])
         # the series in one message each
         index = [rr.TimeColumn(TIMELINE, sequence=ticks)]
         self.rec.send_columns(self.path("covered_cm2"), indexes=index,

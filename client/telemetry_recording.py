@@ -14,6 +14,7 @@ rates localisation fits) with the true nodes, the injection site and the nodes f
 from __future__ import annotations
 
 import logging
+import time
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -38,6 +39,9 @@ Key = tuple[str, str, int]  # (run, policy, episode)
 # Step tensors logged as series as they are: telemetry name -> series name (client/recording.py
 # SERIES converts the unit); the probe's counts per tick where the telemetry carries them.
 STEP_SERIES = {"standoff_m": "standoff_cm", "tilt_rad": "tilt_deg", "counts": "gamma_counts"}
+# Held ticks (client/recording.py BATCH_TICKS) go out at the latest this long after the first
+# of them arrived, checked as steps arrive; `poll` sends them when no step comes.
+FLUSH_S = 0.5
 
 
 def episode_root(key: Key) -> str:
@@ -47,7 +51,10 @@ def episode_root(key: Key) -> str:
 
 class TelemetryRecording:
     """The recording the metrics client writes: `on_step` for every accepted step,
-    `on_scored` once per scored episode, `close` at the end."""
+    `on_scored` once per scored episode, `poll` when no telemetry came for a while, `close` at
+    the end. Steps are held and sent in batches (EpisodeRecording.flush): a batch of
+    BATCH_TICKS ticks, or what came in FLUSH_S, or what came before a pause (`poll`); a
+    reader following the file sees each tick within about FLUSH_S plus Rerun's own 0.2 s."""
 
     def __init__(self, path: str | Path, scene_dir: str | Path = "runs/scenes"):
         self.path = Path(path)
@@ -58,6 +65,7 @@ class TelemetryRecording:
         self._meshes: dict[str, TissueMesh | None] = {}
         self._eyes: dict[str, tuple] = {}  # root -> the 3-D view's eye, one tab each
         self.ticks = 0
+        self._held_since: float | None = None  # when the oldest tick not yet sent arrived
 
     def on_step(self, key: Key, tensors: Mapping[str, np.ndarray]) -> None:
         ep = self.episodes.get(key)
@@ -84,6 +92,24 @@ class TelemetryRecording:
                 depth=tensors.get("depth"), mask=tensors.get("mask"),
                 expert_delta_cam=expert, pred_delta_cam=pred, series=series)
         self.ticks += 1
+        now = time.monotonic()
+        if not any(e.held for e in self.episodes.values()):  # a batch went out
+            self._held_since = None
+        elif self._held_since is None:
+            self._held_since = now
+        elif now - self._held_since >= FLUSH_S:
+            self.flush()
+
+    def flush(self) -> None:
+        """Send every held tick (Rerun's stream then writes it to the file within 0.2 s)."""
+        for ep in self.episodes.values():
+            ep.flush()
+        self._held_since = None
+
+    def poll(self) -> None:
+        """No telemetry for a while: send what is held, so a reader sees the latest tick."""
+        if self._held_since is not None:
+            self.flush()
 
     def on_scored(self, summary: Mapping[str, Any], steps: Sequence[Mapping[str, np.ndarray]],
                   metrics: Mapping[str, Any], valid: np.ndarray) -> None:
@@ -92,6 +118,7 @@ class TelemetryRecording:
         key = (summary["run"], summary["policy"], int(summary["episode"]))
         # done with it afterwards: the collector records no steps of a scored episode
         ep = self.episodes.pop(key, None) or EpisodeRecording(self.rec, episode_root(key))
+        ep.flush()
         hits = _axis_points(steps)
         ep.scene(
             self._mesh(str(summary["scene"])),
@@ -127,6 +154,7 @@ class TelemetryRecording:
         return self._meshes[scene]
 
     def close(self) -> None:
+        self.flush()
         close_recording(self.rec)
 
 

@@ -129,6 +129,7 @@ def record_demo(rec, g: h5py.Group, root: str, gen: dict[str, Any], scenes: dict
         ep.tick(t, pose_world[t], rgb=rgb[t], depth=depth[t], mask=mask[t],
                 expert_delta_cam=actions[t],
                 series={_SERIES_OF[k]: v for k, v in series.items()})
+    ep.flush()
     row: dict[str, Any] = {"demo": root, "scene": scene_name, "ticks": len(pose_world)}
     if axis is not None:
         ok = rule.counts(axis["standoff_m"], axis["tilt_rad"], standoff_target)

@@ -222,6 +222,7 @@ def rollout(tmp_path_factory, in_sim_cache_dir):
             data = encode_step(payload, "test", episode, "expert")
             sent.append(decode_step(data)[0])
         else:
+            recording.flush()  # the ticks it holds (sent in batches), then Rerun's own buffer
             recording.rec.flush()
             with warnings.catch_warnings():  # a file still being written has no footer yet
                 warnings.filterwarnings("ignore", "RRD file has no footer")
