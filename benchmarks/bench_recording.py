@@ -75,8 +75,9 @@ def run(steps: list[bytes], summary: bytes, folder: Path, record: bool) -> dict[
         t0 = time.perf_counter()
         collector.on_message("step", payload)
         per_tick.append(time.perf_counter() - t0)
-    if recording is not None:
-        recording.rec.flush()  # what the steps cost the writer thread counts for the steps
+    if recording is not None:  # what the steps cost (held ticks, the writer thread) counts for them
+        recording.flush()
+        recording.rec.flush()
     cpu_steps = time.process_time() - cpu0
     collector.on_message("summary", summary)
     cpu0 = time.process_time()

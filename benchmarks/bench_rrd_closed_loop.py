@@ -6,7 +6,10 @@ loopback Zenoh with congestion control BLOCK, as `gammapilot rollout` does) and 
 client as its own process (`gammapilot metrics`, with or without --rrd), as a user runs them.
 
     .venv/bin/python benchmarks/bench_rrd_closed_loop.py [--rounds 3] [--episodes 1] \\
-        [--scene 0] [--image-size 128] [--depth]
+        [--scene 0] [--image-size 128] [--depth] [--baseline DIR]
+
+--baseline DIR also times the metrics client of another checkout (e.g. `git worktree add
+/tmp/base main`), both modes, in the same rounds: a before/after of the client in one run.
 
 Per mode, the median over rounds of: the harness's ticks per second and wall ms per tick (the
 episodes only, the world built beforehand) and how much of the tick it spent publishing
@@ -52,8 +55,10 @@ def free_port() -> int:
         return int(s.getsockname()[1])
 
 
-def one_run(harness, episodes: int, mode: str, folder: Path, tag: str) -> dict[str, float]:
-    """The episodes with a metrics client in `mode`; the figures of this run."""
+def one_run(harness, episodes: int, mode: str, folder: Path, tag: str,
+            client_repo: Path = REPO) -> dict[str, float]:
+    """The episodes with a metrics client in `mode` (that of the checkout client_repo); the
+    figures of this run."""
     import zenoh
 
     from contract import keys
@@ -72,7 +77,7 @@ def one_run(harness, episodes: int, mode: str, folder: Path, tag: str) -> dict[s
         from sim_harness.scenes import DEFAULT_CACHE
 
         cmd += ["--rrd", str(rrd), "--scene-dir", str(DEFAULT_CACHE.resolve())]
-    proc = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.DEVNULL,
+    proc = subprocess.Popen(cmd, cwd=client_repo, stdout=subprocess.DEVNULL,
                             env={**os.environ, "PYTHONUNBUFFERED": "1"})
     try:
         conf = ZenohSettings(connect=(endpoint,)).build(zenoh.Config)
@@ -118,7 +123,7 @@ def one_run(harness, episodes: int, mode: str, folder: Path, tag: str) -> dict[s
             "publish": publishing / ticks,
             "client_cpu": 1e3 * client_cpu_ticks / ticks, "client_after": client_after / episodes,
             "drain": drain,
-            "kib": rrd.stat().st_size / 1024 / ticks if mode == "rrd" else 0.0, "ticks": ticks}
+            "kib": rrd.stat().st_size / 1024 / ticks if rrd.exists() else 0.0, "ticks": ticks}
 
 
 def main() -> int:
@@ -128,6 +133,8 @@ def main() -> int:
     ap.add_argument("--scene", type=int, default=0, help="built-in scene (default 0)")
     ap.add_argument("--image-size", type=int, default=128, help="render size [px] (default 128)")
     ap.add_argument("--depth", action="store_true", help="telemetry with depth images too")
+    ap.add_argument("--baseline", type=Path, default=None,
+                    help="another checkout whose metrics client is timed too (both modes)")
     args = ap.parse_args()
     for flag, value in (("--rounds", args.rounds), ("--episodes", args.episodes)):
         if value < 1:
@@ -147,13 +154,18 @@ def main() -> int:
     harness = Harness(gen, RolloutConfig(telemetry_depth=args.depth))
     for e in range(args.episodes):
         harness.draw(e)  # build the world (and its scene cache) before anything is timed
-    runs: dict[str, list[dict[str, float]]] = {m: [] for m in MODES}
-    with tempfile.TemporaryDirectory() as tmp, tqdm(total=2 * args.rounds, desc="runs",
-                                                    disable=None) as bar:
+    if args.baseline is not None and not (args.baseline / "gammapilot.py").is_file():
+        ap.error(f"--baseline: {args.baseline} is not a gammapilot checkout")
+    modes = MODES + (tuple(f"baseline {m}" for m in MODES) if args.baseline else ())
+    runs: dict[str, list[dict[str, float]]] = {m: [] for m in modes}
+    with tempfile.TemporaryDirectory() as tmp, tqdm(total=len(modes) * args.rounds,
+                                                    desc="runs", disable=None) as bar:
         for r in range(args.rounds):
-            for mode in (MODES if r % 2 == 0 else MODES[::-1]):
+            for mode in (modes if r % 2 == 0 else modes[::-1]):
                 tag = f"bench{r}{mode.replace(' ', '')}"
-                runs[mode].append(one_run(harness, args.episodes, mode, Path(tmp), tag))
+                repo = args.baseline.resolve() if mode.startswith("baseline") else REPO
+                runs[mode].append(one_run(harness, args.episodes, mode.removeprefix(
+                    "baseline "), Path(tmp), tag, repo))
                 bar.update()
     harness.close()
 
@@ -170,15 +182,14 @@ def main() -> int:
           "| client CPU s per episode after them | client done s after the last tick "
           "| rrd KiB/tick |")
     print("|---|---|---|---|---|---|---|---|---|")
-    for mode in MODES:
+    for mode in modes:
         print(f"| {mode} | {med(mode, 'hz'):.1f} | {med(mode, 'ms'):.1f} | "
               f"{med(mode, 'publish'):.2f} | "
               f"{med(mode, 'cpu'):.1f} | {med(mode, 'client_cpu'):.1f} | "
               f"{med(mode, 'client_after'):.2f} | {med(mode, 'drain'):.1f} | "
               f"{med(mode, 'kib'):.1f} |")
-    print("per round (ticks/s, no rrd / rrd): " + ", ".join(
-        f"{a['hz']:.1f} / {b['hz']:.1f}" for a, b in zip(runs[MODES[0]], runs[MODES[1]],
-                                                         strict=True)))
+    print(f"per round (ticks/s, {' / '.join(modes)}): " + ", ".join(
+        " / ".join(f"{runs[m][r]['hz']:.1f}" for m in modes) for r in range(args.rounds)))
     return 0
 
 

@@ -196,6 +196,131 @@ def test_without_rerun_the_commands_say_which_extra_to_install(tmp_path, capsys,
     assert "gammapilot[viz]" in capsys.readouterr().err
 
 
+# --- ticks in batches ------------------------------------------------------------------------
+
+
+def log_per_tick(rec, ep, tick, pose, rgb, depth, mask, expert, pred, series):
+    """What EpisodeRecording.tick wrote before ticks were batched: one rr.log per entity and
+    tick (the reference the batched messages are held to)."""
+    from client.recording import COLOURS, PATH_CHUNK, SERIES
+
+    rec.set_time("tick", sequence=tick)
+    q = pose[3:7]
+    rec.log(ep.path("tip"), rr.Transform3D(translation=pose[:3],
+                                           quaternion=rr.Quaternion(xyzw=[q[1], q[2], q[3], q[0]])),
+            rr.TransformAxes3D(0.01))
+    ep._path.append(pose[:3].astype(np.float32))
+    k = (len(ep._path) - 1) // PATH_CHUNK
+    rec.log(f"{ep.path('executed_path')}/{k:04d}",
+            rr.LineStrips3D([np.asarray(ep._path[max(k * PATH_CHUNK - 1, 0):])],
+                            colors=[COLOURS["executed_path"]], radii=[0.0004]))
+    rec.log(ep.path("rgb"), rr.Image(rgb))
+    rec.log(ep.path("depth"), rr.DepthImage(depth, meter=1.0))
+    rec.log(ep.path("mask"), rr.SegmentationImage(mask))
+    for name, d in (("expert_motion", expert), ("predicted_motion", pred)):
+        if not np.all(np.isfinite(d[:3])):
+            rec.log(ep.path(name), rr.Clear(recursive=False))
+            continue
+        rec.log(ep.path(name), rr.Arrows3D(origins=[pose[:3]], vectors=[ep.T_world_cam[:3, :3]
+                                                                        @ d[:3]],
+                                           colors=[COLOURS[name]], radii=[0.0006]))
+    for name, value in series.items():
+        rec.log(ep.path(name), rr.Scalars(float(value) * SERIES[name]))
+
+
+def test_ticks_sent_in_batches_hold_what_logging_each_tick_held(tmp_path):
+    """Ticks held and sent `batch_ticks` at a time (send_columns) against rr.log per tick:
+    the same entities, each at the same ticks with the same values, across a path-chunk
+    boundary, with cleared motions, NaN gaps, a series some ticks lack and images of two
+    sizes; nothing is written before a batch is full or `flush` is called."""
+    from client.recording import PATH_CHUNK, EpisodeRecording, close_recording, open_recording
+
+    rng = np.random.default_rng(3)
+    T_world_cam = np.eye(4)
+    T_world_cam[:3, :3] = [[0, 1, 0], [1, 0, 0], [0, 0, -1]]
+    ticks = []
+    for t in range(PATH_CHUNK + 14):
+        side = 4 if t < 100 else 6  # the camera's size changes once
+        pred = rng.normal(0, 1e-3, 7)
+        if t % 9 == 4:
+            pred[0] = np.nan  # the policy predicted nothing usable: its arrow is cleared
+        series = {"standoff_cm": rng.normal(0.03, 1e-3), "tilt_deg": rng.normal(0.1, 0.01)}
+        if t % 5 == 0:
+            series["standoff_cm"] = np.nan  # the axis missed: a gap
+        if t % 3 == 0:
+            series["gamma_counts"] = float(rng.integers(0, 9))
+        pose = np.concatenate([rng.normal(0, 0.05, 3), rng.normal(0, 1, 4)])
+        pose[3:] /= np.linalg.norm(pose[3:])
+        ticks.append((t, pose, rng.integers(0, 255, (side, side, 3), np.uint8),
+                      rng.random((side, side)).astype(np.float32),
+                      rng.integers(0, 2, (side, side), np.uint8),
+                      rng.normal(0, 1e-3, 7), pred, series))
+    paths = {}
+    for mode in ("per tick", "batched"):
+        paths[mode] = tmp_path / f"{mode.replace(' ', '_')}.rrd"
+        rec = open_recording(paths[mode])
+        ep = EpisodeRecording(rec, "ep", batch_ticks=16)
+        ep.T_world_cam = T_world_cam
+        for i, (t, pose, rgb, depth, mask, expert, pred, series) in enumerate(ticks):
+            if mode == "per tick":
+                log_per_tick(rec, ep, t, pose, rgb, depth, mask, expert, pred, series)
+                continue
+            ep.tick(t, pose, rgb=rgb, depth=depth, mask=mask, expert_delta_cam=expert,
+                    pred_delta_cam=pred, series=series)
+            assert ep.held == (i + 1) % 16  # sent as each batch fills
+        ep.flush()
+        assert ep.held == 0
+        close_recording(rec)
+    want, got = Recording(paths["per tick"]), Recording(paths["batched"])
+    entities = {p for p in want.paths if not p.startswith("/__")}
+    assert entities == {p for p in got.paths if not p.startswith("/__")}
+    assert "/ep/world/executed_path/0001" in entities  # the path ran into its second chunk
+    compared = 0
+    for path in entities:
+        components = {n for c in want.chunks[path] for n in c.to_record_batch().schema.names
+                      if ":" in n}
+        assert components == {n for c in got.chunks[path] for n in c.to_record_batch().schema.names
+                              if ":" in n}, path
+        for component in components:
+            np.testing.assert_equal(got.values(path, component), want.values(path, component),
+                                    f"{path} {component}")  # NaN equals NaN here
+            compared += 1
+    assert compared > 20
+    cleared = got.values("/ep/world/motion/predicted", "Clear:is_recursive")
+    assert sorted(cleared) == [t for t in range(len(ticks)) if t % 9 == 4]
+
+
+def test_the_metrics_clients_recording_sends_held_ticks_when_idle(tmp_path, monkeypatch):
+    """TelemetryRecording holds ticks until a batch fills, FLUSH_S passes or `poll` (the
+    metrics client found no message): before poll a reader of the open file sees none of
+    them, after it all."""
+    import client.telemetry_recording as telemetry_recording
+    from contract.telemetry import decode_step, encode_step
+    from tests.test_metrics_client import real_episode
+
+    monkeypatch.setattr(telemetry_recording, "FLUSH_S", 1e9)  # only a full batch or poll
+    steps, _ = real_episode("idle", 0, ticks=5)
+    recording = telemetry_recording.TelemetryRecording(tmp_path / "idle.rrd",
+                                                       scene_dir=tmp_path)
+
+    def tip_ticks() -> list[int]:
+        recording.rec.flush()
+        with warnings.catch_warnings():  # a file still being written has no footer yet
+            warnings.filterwarnings("ignore", "RRD file has no footer")
+            live = Recording(tmp_path / "idle.rrd")
+        return sorted(live.values("/idle/service/ep0/world/tip", "Transform3D:translation"))
+
+    for s in steps:
+        recording.on_step(("idle", "service", 0), decode_step(encode_step(
+            s, "idle", 0, "service"))[0])
+    assert recording.episodes[("idle", "service", 0)].held == 5
+    assert tip_ticks() == []
+    recording.poll()
+    assert recording.episodes[("idle", "service", 0)].held == 0
+    assert tip_ticks() == [int(s["tick"][0]) for s in steps]
+    recording.close()
+
+
 # --- a rollout through the metrics client -----------------------------------------------------
 
 
