@@ -18,8 +18,10 @@ process, Zenoh's threads included), the metrics client's CPU ms per tick while t
 (decoding and, with --rrd, recording; its start-up left out) and its CPU seconds per episode
 after the last tick (any backlog, scoring with localisation, the report's pictures, with
 --rrd the scene, covered area and count-rate map, closing the file), how long after the last
-tick it finished, and the recording's size per tick. The harness runs as fast as it can,
-faster than the 10 Hz a real robot runs at, so the client is pressed harder here than in use.
+tick it finished, the client's CPU in all per tick (the two together: how the client's work
+splits between them depends on when it scored), and the recording's size per tick. The
+harness runs as fast as it can, faster than the 10 Hz a real robot runs at, so the client is
+pressed harder here than in use.
 Wall times stretch with the machine's load; the CPU times much less.
 """
 
@@ -122,6 +124,7 @@ def one_run(harness, episodes: int, mode: str, folder: Path, tag: str,
     return {"hz": ticks / wall, "ms": 1e3 * wall / ticks, "cpu": 1e3 * cpu / ticks,
             "publish": publishing / ticks,
             "client_cpu": 1e3 * client_cpu_ticks / ticks, "client_after": client_after / episodes,
+            "client_all": 1e3 * (client_cpu_ticks + client_after) / ticks,
             "drain": drain,
             "kib": rrd.stat().st_size / 1024 / ticks if rrd.exists() else 0.0, "ticks": ticks}
 
@@ -179,14 +182,15 @@ def main() -> int:
           f"{os.cpu_count()} cores, load average {os.getloadavg()[0]:.1f} at the end")
     print("| metrics client | harness ticks/s | harness ms/tick | of it publishing ms/tick "
           "| harness CPU ms/tick | client CPU ms/tick while the ticks ran "
-          "| client CPU s per episode after them | client done s after the last tick "
-          "| rrd KiB/tick |")
-    print("|---|---|---|---|---|---|---|---|---|")
+          "| client CPU s per episode after them | client CPU ms/tick in all "
+          "| client done s after the last tick | rrd KiB/tick |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
     for mode in modes:
         print(f"| {mode} | {med(mode, 'hz'):.1f} | {med(mode, 'ms'):.1f} | "
               f"{med(mode, 'publish'):.2f} | "
               f"{med(mode, 'cpu'):.1f} | {med(mode, 'client_cpu'):.1f} | "
-              f"{med(mode, 'client_after'):.2f} | {med(mode, 'drain'):.1f} | "
+              f"{med(mode, 'client_after'):.2f} | {med(mode, 'client_all'):.1f} | "
+              f"{med(mode, 'drain'):.1f} | "
               f"{med(mode, 'kib'):.1f} |")
     print(f"per round (ticks/s, {' / '.join(modes)}): " + ", ".join(
         " / ".join(f"{runs[m][r]['hz']:.1f}" for m in modes) for r in range(args.rounds)))
