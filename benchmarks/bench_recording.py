@@ -5,7 +5,8 @@ a flat patch, camera images of the given size), so it needs neither Zenoh nor th
     .venv/bin/python benchmarks/bench_recording.py [--ticks 300] [--sizes 32 128] [--repeat 3]
 
 Per tick: the wall time of `Collector.on_message` for a step (decode, keep, and with --rrd log
-it) and the process's CPU time per tick (Rerun's encoder and file-writer threads included),
+it: most steps only hold their tick, the step that fills a batch sends it, in the p99) and the
+process's CPU time per tick (Rerun's encoder and file-writer threads included),
 the recording's share of it and that share of a 10 Hz control period; per episode, the CPU
 time the recording adds when the episode is scored (scene, covered area tick by tick); the
 file's size per tick. The harness publishes and never waits for the client, so the recording
