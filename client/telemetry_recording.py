@@ -154,8 +154,10 @@ class TelemetryRecording:
         return self._meshes[scene]
 
     def close(self) -> None:
-        self.flush()
-        close_recording(self.rec)
+        try:  # the file is closed (footer, index) even if the last batch fails
+            self.flush()
+        finally:
+            close_recording(self.rec)
 
 
 def _size_from_K(K: np.ndarray) -> tuple[int, int]:
