@@ -36,12 +36,19 @@ ORDER = ["README.md", "docs/sim.md", "docs/demonstrations.md", "docs/training.md
 
 # Not run here, each with what covers it instead.
 NOT_RUN = {
-    "make demo": "tests/test_makefile.py",
     "make test": "this suite",
     "pip install": "make install (the suite runs in the venv it built)",
     "python -m venv": "make install",
     "docker": "tests/test_docker.py (needs a Docker engine)",
 }
+# TLS between machines (service-host, router-host, a service in the foreground): not on one
+# machine as written; tests/test_tls.py and tests/test_router.py run these commands on 127.0.0.1
+# with make-certs.sh's certificates.
+NOT_RUN_TLS = "tests/test_tls.py, tests/test_router.py (the hosts' names and their own shells)"
+
+# `make demo` at small sizes (its documented Make variables), on this test's port, with the
+# venv that runs this test (-o: the venv counts as built, it is not reinstalled here)
+SMALL_DEMO = ["DEMO_DEMOS=6", "DEMO_EPOCHS=1", "DEMO_EPISODES=1", "DEMO_DAGGER_EPISODES=1"]
 
 
 def small_flags(words: list[str], port: int) -> list[str]:
@@ -80,6 +87,8 @@ def plan(line: str, port: int) -> tuple[list[str] | None, bool, str]:
     words = shlex.split(line, comments=True)
     background = words[-1:] == ["&"]
     words = words[:-1] if background else words
+    if any(w.startswith("--tls-") for w in words):
+        return None, background, NOT_RUN_TLS
     if words[0] == "gammapilot":
         return [str(BIN / "gammapilot"), *words[1:], *small_flags(words[1:], port)], \
             background, ""
@@ -88,6 +97,13 @@ def plan(line: str, port: int) -> tuple[list[str] | None, bool, str]:
         assert words[i - 1] == "-m", line
         return [str(BIN / "torchrun"), *words[1:], *small_flags(words[i + 1:], port)], \
             background, ""
+    if words[:2] == ["make", "demo"]:
+        stamp = BIN.parent / ".gammapilot-installed"
+        return ["make", "--no-print-directory", "-f", str(ROOT / "Makefile"), "-o", str(stamp),
+                "demo", f"BIN={BIN}", f"STAMP={stamp}", f"DEMO_PORT={port}", *SMALL_DEMO], \
+            background, ""
+    if words[0] == "docs/deploy/make-certs.sh":
+        return ["bash", str(ROOT / words[0]), *words[1:]], background, ""
     if words[0] == ".venv/bin/python" and words[1].startswith("benchmarks/"):
         return [sys.executable, str(ROOT / words[1]), "--help"], background, ""
     for prefix, why in NOT_RUN.items():
@@ -143,6 +159,14 @@ def tail(text: str, n: int = 5) -> str:
 
 def test_the_docs_order_names_every_doc():
     assert sorted(ORDER[1:]) == sorted(f"docs/{p.name}" for p in (ROOT / "docs").glob("*.md"))
+
+
+def test_every_documented_line_is_run_or_named_with_what_covers_it():
+    """Fast: the plan of the whole chain (a line the chain would fail on as unknown fails here,
+    without the hour of running what comes before it)."""
+    planned = [plan(line, 7447) for doc in ORDER for block in fenced_lines(ROOT / doc)
+               for line in block]
+    assert sum(argv is not None for argv, _, _ in planned) > 40
 
 
 # The whole chain at small sizes still generates, trains, runs DAgger and rolls out: about an
