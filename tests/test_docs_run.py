@@ -56,8 +56,11 @@ def small_flags(words: list[str], port: int) -> list[str]:
     connect = ["--connect", f"tcp/127.0.0.1:{port}"]
     sub = words[0]
     if sub == "generate":
-        # the default image size: the presets' network inputs (64, 128 px) divide it
-        return [] if words[1:2] == ["merge"] else ["--n-demos", "10", "--preview", "1"]
+        # the default image size: the presets' network inputs (64, 128 px) divide it. Six
+        # demonstrations: every split holds one, and one of scene 2 in valid is left when scene
+        # 4 is excluded (training.md's loso4); ten made generating and DAgger's fine-tuning on
+        # the training split the chain's largest share
+        return [] if words[1:2] == ["merge"] else ["--n-demos", "6", "--preview", "1"]
     return {
         "train": ["--epochs", "1", "--max-demos", "1", "--threads", "1"],
         "evaluate": ["--max-demos", "1"],
@@ -172,8 +175,10 @@ def test_every_documented_line_is_run_or_named_with_what_covers_it():
 # The whole chain at small sizes still generates, trains, runs DAgger and rolls out: about an
 # hour on the 2-core machine, three times the suite's budget. It runs on request only:
 # GAMMAPILOT_DOCS_RUN=1 .venv/bin/python -m pytest tests/test_docs_run.py
+# The bound is two hours: each command has its own (900 s), and on a shared 2-core machine
+# (load 8-10) the chain's commands together pass one hour though none of them hangs.
 @pytest.mark.slow
-@pytest.mark.timeout(3600)
+@pytest.mark.timeout(7200)
 @pytest.mark.skipif(os.environ.get("GAMMAPILOT_DOCS_RUN") != "1",
                     reason="the docs' whole chain (~1 h): set GAMMAPILOT_DOCS_RUN=1 to run it")
 def test_the_documented_commands_run_in_order_from_a_fresh_directory(tmp_path):
@@ -221,6 +226,8 @@ def test_the_documented_commands_run_in_order_from_a_fresh_directory(tmp_path):
                     assert p.returncode == 0, f"{doc}: `{line}` exited {p.returncode}: {tail(err)}"
                     ran.append(line)
     print("\n".join(["not run here:", *skipped]))  # shown with -s
+    print(f"the chain: {sum(s for s, _ in timings):.0f} s in {len(timings)} foreground commands; "
+          "the longest:")
     for seconds, what in sorted(timings, reverse=True)[:10]:
         print(f"{seconds:7.1f} s  {what}")
     assert len(ran) > 40
