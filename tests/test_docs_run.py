@@ -172,15 +172,16 @@ def test_every_documented_line_is_run_or_named_with_what_covers_it():
     assert sum(argv is not None for argv, _, _ in planned) > 40
 
 
-# The whole chain at small sizes still generates, trains, runs DAgger and rolls out: about an
-# hour on the 2-core machine, three times the suite's budget. It runs on request only:
+# The whole chain at small sizes still generates, trains, runs DAgger and rolls out: an hour or
+# more on the 2-core machine (its commands took 9,914 s under load 8-18, docs/errors.md), many
+# times the suite's budget. It runs on request only:
 # GAMMAPILOT_DOCS_RUN=1 .venv/bin/python -m pytest tests/test_docs_run.py
 # The bound is two hours: each command has its own (900 s), and on a shared 2-core machine
 # (load 8-10) the chain's commands together pass one hour though none of them hangs.
 @pytest.mark.slow
 @pytest.mark.timeout(7200)
 @pytest.mark.skipif(os.environ.get("GAMMAPILOT_DOCS_RUN") != "1",
-                    reason="the docs' whole chain (~1 h): set GAMMAPILOT_DOCS_RUN=1 to run it")
+                    reason="the docs' whole chain (an hour or more): set GAMMAPILOT_DOCS_RUN=1 to run it")
 def test_the_documented_commands_run_in_order_from_a_fresh_directory(tmp_path):
     work = tmp_path / "clone"
     work.mkdir()
@@ -218,8 +219,8 @@ def test_the_documented_commands_run_in_order_from_a_fresh_directory(tmp_path):
                 for line, p in background:
                     if " serve " in f" {line} " and p.poll() is None:
                         p.send_signal(signal.SIGTERM)
-                    try:
-                        err = p.communicate(timeout=120)[1]
+                    try:  # a metrics client still drawing its episodes gets a command's bound
+                        err = p.communicate(timeout=900)[1]
                     except subprocess.TimeoutExpired:
                         p.kill()
                         err = p.communicate()[1]
