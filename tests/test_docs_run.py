@@ -181,7 +181,7 @@ def test_every_documented_line_is_run_or_named_with_what_covers_it():
 @pytest.mark.slow
 @pytest.mark.timeout(7200)
 @pytest.mark.skipif(os.environ.get("GAMMAPILOT_DOCS_RUN") != "1",
-                    reason="the docs' whole chain (an hour or more): set GAMMAPILOT_DOCS_RUN=1 to run it")
+                    reason="the docs' whole chain (an hour or more): GAMMAPILOT_DOCS_RUN=1 runs it")
 def test_the_documented_commands_run_in_order_from_a_fresh_directory(tmp_path):
     work = tmp_path / "clone"
     work.mkdir()
