@@ -36,12 +36,19 @@ ORDER = ["README.md", "docs/sim.md", "docs/demonstrations.md", "docs/training.md
 
 # Not run here, each with what covers it instead.
 NOT_RUN = {
-    "make demo": "tests/test_makefile.py",
     "make test": "this suite",
     "pip install": "make install (the suite runs in the venv it built)",
     "python -m venv": "make install",
     "docker": "tests/test_docker.py (needs a Docker engine)",
 }
+# TLS between machines (service-host, router-host, a service in the foreground): not on one
+# machine as written; tests/test_tls.py and tests/test_router.py run these commands on 127.0.0.1
+# with make-certs.sh's certificates.
+NOT_RUN_TLS = "tests/test_tls.py, tests/test_router.py (the hosts' names and their own shells)"
+
+# `make demo` at small sizes (its documented Make variables), on this test's port, with the
+# venv that runs this test (-o: the venv counts as built, it is not reinstalled here)
+SMALL_DEMO = ["DEMO_DEMOS=6", "DEMO_EPOCHS=1", "DEMO_EPISODES=1", "DEMO_DAGGER_EPISODES=1"]
 
 
 def small_flags(words: list[str], port: int) -> list[str]:
@@ -49,8 +56,11 @@ def small_flags(words: list[str], port: int) -> list[str]:
     connect = ["--connect", f"tcp/127.0.0.1:{port}"]
     sub = words[0]
     if sub == "generate":
-        # the default image size: the presets' network inputs (64, 128 px) divide it
-        return [] if words[1:2] == ["merge"] else ["--n-demos", "10", "--preview", "1"]
+        # the default image size: the presets' network inputs (64, 128 px) divide it. Six
+        # demonstrations: every split holds one, and one of scene 2 in valid is left when scene
+        # 4 is excluded (training.md's loso4); ten made generating and DAgger's fine-tuning on
+        # the training split the chain's largest share
+        return [] if words[1:2] == ["merge"] else ["--n-demos", "6", "--preview", "1"]
     return {
         "train": ["--epochs", "1", "--max-demos", "1", "--threads", "1"],
         "evaluate": ["--max-demos", "1"],
@@ -80,6 +90,8 @@ def plan(line: str, port: int) -> tuple[list[str] | None, bool, str]:
     words = shlex.split(line, comments=True)
     background = words[-1:] == ["&"]
     words = words[:-1] if background else words
+    if any(w.startswith("--tls-") for w in words):
+        return None, background, NOT_RUN_TLS
     if words[0] == "gammapilot":
         return [str(BIN / "gammapilot"), *words[1:], *small_flags(words[1:], port)], \
             background, ""
@@ -88,6 +100,13 @@ def plan(line: str, port: int) -> tuple[list[str] | None, bool, str]:
         assert words[i - 1] == "-m", line
         return [str(BIN / "torchrun"), *words[1:], *small_flags(words[i + 1:], port)], \
             background, ""
+    if words[:2] == ["make", "demo"]:
+        stamp = BIN.parent / ".gammapilot-installed"
+        return ["make", "--no-print-directory", "-f", str(ROOT / "Makefile"), "-o", str(stamp),
+                "demo", f"BIN={BIN}", f"STAMP={stamp}", f"DEMO_PORT={port}", *SMALL_DEMO], \
+            background, ""
+    if words[0] == "docs/deploy/make-certs.sh":
+        return ["bash", str(ROOT / words[0]), *words[1:]], background, ""
     if words[0] == ".venv/bin/python" and words[1].startswith("benchmarks/"):
         return [sys.executable, str(ROOT / words[1]), "--help"], background, ""
     for prefix, why in NOT_RUN.items():
@@ -145,13 +164,24 @@ def test_the_docs_order_names_every_doc():
     assert sorted(ORDER[1:]) == sorted(f"docs/{p.name}" for p in (ROOT / "docs").glob("*.md"))
 
 
-# The whole chain at small sizes still generates, trains, runs DAgger and rolls out: about an
-# hour on the 2-core machine, three times the suite's budget. It runs on request only:
+def test_every_documented_line_is_run_or_named_with_what_covers_it():
+    """Fast: the plan of the whole chain (a line the chain would fail on as unknown fails here,
+    without the hour of running what comes before it)."""
+    planned = [plan(line, 7447) for doc in ORDER for block in fenced_lines(ROOT / doc)
+               for line in block]
+    assert sum(argv is not None for argv, _, _ in planned) > 40
+
+
+# The whole chain at small sizes still generates, trains, runs DAgger and rolls out: an hour or
+# more on the 2-core machine (its commands took 9,914 s under load 8-18, docs/errors.md), many
+# times the suite's budget. It runs on request only:
 # GAMMAPILOT_DOCS_RUN=1 .venv/bin/python -m pytest tests/test_docs_run.py
+# The bound is two hours: each command has its own (900 s), and on a shared 2-core machine
+# (load 8-10) the chain's commands together pass one hour though none of them hangs.
 @pytest.mark.slow
-@pytest.mark.timeout(3600)
+@pytest.mark.timeout(7200)
 @pytest.mark.skipif(os.environ.get("GAMMAPILOT_DOCS_RUN") != "1",
-                    reason="the docs' whole chain (~1 h): set GAMMAPILOT_DOCS_RUN=1 to run it")
+                    reason="the docs' whole chain (an hour or more): GAMMAPILOT_DOCS_RUN=1 runs it")
 def test_the_documented_commands_run_in_order_from_a_fresh_directory(tmp_path):
     work = tmp_path / "clone"
     work.mkdir()
@@ -189,14 +219,16 @@ def test_the_documented_commands_run_in_order_from_a_fresh_directory(tmp_path):
                 for line, p in background:
                     if " serve " in f" {line} " and p.poll() is None:
                         p.send_signal(signal.SIGTERM)
-                    try:
-                        err = p.communicate(timeout=120)[1]
+                    try:  # a metrics client still drawing its episodes gets a command's bound
+                        err = p.communicate(timeout=900)[1]
                     except subprocess.TimeoutExpired:
                         p.kill()
                         err = p.communicate()[1]
                     assert p.returncode == 0, f"{doc}: `{line}` exited {p.returncode}: {tail(err)}"
                     ran.append(line)
     print("\n".join(["not run here:", *skipped]))  # shown with -s
+    print(f"the chain: {sum(s for s, _ in timings):.0f} s in {len(timings)} foreground commands; "
+          "the longest:")
     for seconds, what in sorted(timings, reverse=True)[:10]:
         print(f"{seconds:7.1f} s  {what}")
     assert len(ran) > 40
