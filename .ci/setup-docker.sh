@@ -1,10 +1,12 @@
 #!/usr/bin/env bash
-# Provide a Docker engine and a base image for the container test (tests/test_docker.py).
+# Provide a Docker engine, Compose and a base image for the container tests (tests/test_docker.py,
+# tests/test_compose_engine.py).
 #
 # On a machine with a working Docker this only records it. Otherwise (this project's machines:
 # no engine running, no image registry reachable) it installs Debian's docker.io, starts a
 # private dockerd without iptables or a bridge (containers then run with --network host), and
-# makes a Debian bookworm base image locally with debootstrap. What it found is written to
+# makes a Debian bookworm base image locally with debootstrap. Either way it installs Debian's
+# docker-compose (1.29) when no Compose is on PATH. What it found is written to
 # runs/ci-docker.env (DOCKER_HOST, GAMMAPILOT_BASE_IMAGE), which the test reads.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -20,6 +22,17 @@ write_env() {  # $1 DOCKER_HOST (may be empty), $2 base image
   log "wrote $ENV_FILE (DOCKER_HOST=${1:-default}, base image $2)"
 }
 
+install_debs() {  # Debian packages, installed only when missing
+  [ $# -gt 0 ] || return 0
+  log "installing $*"
+  export DEBIAN_FRONTEND=noninteractive
+  apt-get update -q >/dev/null
+  apt-get install -y -q "$@" >/dev/null
+}
+
+# 0. Compose (tests/test_compose_engine.py runs docker/compose.yaml with it).
+command -v docker-compose >/dev/null || install_debs docker-compose
+
 # 1. A normal engine that can already pull the default base image: nothing to do.
 if command -v docker >/dev/null && docker info >/dev/null 2>&1; then
   if docker image inspect python:3.11-slim >/dev/null 2>&1 \
@@ -33,12 +46,7 @@ fi
 need=()
 command -v dockerd >/dev/null || need+=(docker.io)
 command -v debootstrap >/dev/null || need+=(debootstrap)
-if [ ${#need[@]} -gt 0 ]; then
-  log "installing ${need[*]}"
-  export DEBIAN_FRONTEND=noninteractive
-  apt-get update -q >/dev/null
-  apt-get install -y -q "${need[@]}" >/dev/null
-fi
+install_debs ${need[@]+"${need[@]}"}
 SOCK="$STATE_DIR/docker.sock"
 export DOCKER_HOST="unix://$SOCK"
 if ! docker info >/dev/null 2>&1; then

@@ -22,6 +22,9 @@ for room in $ROOMS; do cp -r "$ROOT/$room" "$STAGE/"; done
 [ -f "$ROOT/README.md" ] && cp "$ROOT/README.md" "$STAGE/"
 find "$STAGE" -name __pycache__ -prune -exec rm -rf {} +
 rm -f "$OUT"/gammapilot-*.whl
+# Fixed zip timestamps: the same code gives the same wheel, so an image build that COPYs the
+# wheelhouse reuses Docker's layer cache instead of reinstalling (tests/docker_fixtures.py).
+export SOURCE_DATE_EPOCH="${SOURCE_DATE_EPOCH:-315532800}"
 "$PY" -m pip wheel --quiet --no-deps --wheel-dir "$OUT" "$STAGE"
 # The dependencies of the chosen extras, as binary wheels for the image's platform.
 DEPS=$("$PY" - "$ROOT/pyproject.toml" $EXTRAS <<'PYEOF'

@@ -21,7 +21,7 @@ services:
       dockerfile: docker/Dockerfile.service
       args:
         BASE_IMAGE: ${BASE_IMAGE:-python:3.11-slim}
-    image: gammapilot-service:latest
+    image: ${GAMMAPILOT_SERVICE_IMAGE:-gammapilot-service:latest}
     network_mode: host
     entrypoint: ["gammapilot", "router"]
     command:
@@ -32,7 +32,7 @@ services:
     restart: unless-stopped
 
   policy-a:
-    image: gammapilot-service:latest
+    image: ${GAMMAPILOT_SERVICE_IMAGE:-gammapilot-service:latest}
     network_mode: host
     volumes:
       - ${GAMMAPILOT_MODEL_DIR:-../runs}:/models:ro
@@ -47,7 +47,8 @@ services:
     healthcheck:
       test: ["CMD", "gammapilot", "health", "--quiet", "--timeout", "3",
              "--connect", "tcp/127.0.0.1:${GAMMAPILOT_ROUTER_PORT:-7447}",
-             "--namespace", "${GAMMAPILOT_NAMESPACE:-default}"]
+             "--namespace", "${GAMMAPILOT_NAMESPACE:-default}",
+             "--instance", "policy-a"]
       interval: 10s
       timeout: 5s
       start_period: 20s
@@ -59,7 +60,7 @@ services:
     restart: unless-stopped
 
   policy-b:
-    image: gammapilot-service:latest
+    image: ${GAMMAPILOT_SERVICE_IMAGE:-gammapilot-service:latest}
     network_mode: host
     volumes:
       - ${GAMMAPILOT_MODEL_DIR:-../runs}:/models:ro
@@ -74,7 +75,8 @@ services:
     healthcheck:
       test: ["CMD", "gammapilot", "health", "--quiet", "--timeout", "3",
              "--connect", "tcp/127.0.0.1:${GAMMAPILOT_ROUTER_PORT:-7447}",
-             "--namespace", "${GAMMAPILOT_NAMESPACE:-default}"]
+             "--namespace", "${GAMMAPILOT_NAMESPACE:-default}",
+             "--instance", "policy-b"]
       interval: 10s
       timeout: 5s
       start_period: 20s
@@ -92,22 +94,28 @@ services:
       dockerfile: docker/Dockerfile.harness
       args:
         BASE_IMAGE: ${BASE_IMAGE:-python:3.11-slim}
-    image: gammapilot-harness:latest
+    image: ${GAMMAPILOT_HARNESS_IMAGE:-gammapilot-harness:latest}
     network_mode: host
+    # the report folder must be writable by this user: give your own uid and gid
+    # (GAMMAPILOT_UID=$(id -u) GAMMAPILOT_GID=$(id -g)) to get the report owned by you
+    user: "${GAMMAPILOT_UID:-10001}:${GAMMAPILOT_GID:-10001}"
+    environment:
+      MPLCONFIGDIR: /tmp/matplotlib  # HOME is not this user's when it is not the image's
     volumes:
       - ${GAMMAPILOT_REPORT_DIR:-../runs/report}:/work/report
     command:
       - metrics
       - --connect=tcp/127.0.0.1:${GAMMAPILOT_ROUTER_PORT:-7447}
       - --namespace=${GAMMAPILOT_NAMESPACE:-default}
-      - --expect=${GAMMAPILOT_EPISODES:-3}
+      # the rollout's summaries: 3 x GAMMAPILOT_EPISODES (the service, expert and zero runs)
+      - --expect=${GAMMAPILOT_SUMMARIES:-9}
       - --out-dir=/work/report
     depends_on:
       - router
 
   rollout:
     profiles: ["rollout"]
-    image: gammapilot-harness:latest
+    image: ${GAMMAPILOT_HARNESS_IMAGE:-gammapilot-harness:latest}
     network_mode: host
     command:
       - rollout

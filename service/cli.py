@@ -65,6 +65,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     h.add_argument("--connect", action="append", default=None, metavar="ENDPOINT",
                    help=f"endpoint of the service or a router (default {DEFAULT_LISTEN})")
     h.add_argument("--namespace", default="default", help="key namespace (default 'default')")
+    h.add_argument("--instance", default=None,
+                   help="healthy only when this replica (serve --instance) answers, not any "
+                   "replica behind the router (default: any)")
     h.add_argument("--timeout", type=float, default=3.0, help="seconds to wait (default 3)")
     h.add_argument("--wait", type=float, default=0.0,
                    help="keep trying for this many seconds before giving up (default 0)")
@@ -181,7 +184,7 @@ def _health(args: argparse.Namespace) -> int:
 
     settings = settings_from_args(args, connect=tuple(args.connect) if args.connect else None)
     try:
-        card = fetch_card(settings, args.namespace, args.timeout, args.wait)
+        card = fetch_card(settings, args.namespace, args.timeout, args.wait, args.instance)
     except HealthCheckError as e:
         print(f"gammapilot health: unhealthy: {e}", file=sys.stderr)
         return 1

@@ -25,14 +25,20 @@ class HealthCheckError(RuntimeError):
 def fetch_card(
     connect: list[str] | tuple[str, ...] | ZenohSettings,
     namespace: str = keys.DEFAULT_NAMESPACE, timeout_s: float = 3.0, wait_s: float = 0.0,
+    instance: str | None = None,
 ) -> dict[str, Any]:
     """The model card of one replica reachable through `connect` (endpoints, or the
     ZenohSettings of the session: --zenoh-config, TLS); raises HealthCheckError.
 
     `timeout_s` bounds one query [s]; with `wait_s` > 0 the check is retried until a replica
     answers or `wait_s` seconds have passed (for scripts that just started a service).
+    `instance`: only that replica's card counts (every replica is asked), so a replica's own
+    check through a router does not pass on a sibling's answer.
     """
     key = keys.info_key(namespace)
+    if instance is not None:
+        keys.check_chunk(instance, "instance")
+    target = zenoh.QueryTarget.ALL if instance is not None else zenoh.QueryTarget.DEFAULT
     deadline = time.monotonic() + wait_s
     settings = connect if isinstance(connect, ZenohSettings) else ZenohSettings(
         connect=tuple(connect))
@@ -41,7 +47,12 @@ def fetch_card(
     try:
         with zenoh.open(conf) as session:
             while True:
-                replies = list(session.get(key, timeout=timeout_s))
+                replies = []
+                for reply in session.get(key, target=target, timeout=timeout_s):
+                    if instance is None or _instance_of(reply) == instance:
+                        replies.append(reply)
+                        if instance is not None:
+                            break  # its card: the others need not be waited for
                 if replies or time.monotonic() >= deadline:
                     break
                 time.sleep(0.1)
@@ -58,4 +69,16 @@ def fetch_card(
             raise HealthCheckError(f"{key} answered without a model_version")
     if replies:
         raise HealthCheckError(f"{key} answered with an error")
-    raise HealthCheckError(f"no service answered {key} via {list(connect)} within {timeout_s} s")
+    who = "no service" if instance is None else f"no replica {instance!r}"
+    raise HealthCheckError(f"{who} answered {key} via {list(connect)} within {timeout_s} s")
+
+
+def _instance_of(reply: Any) -> str | None:
+    """The instance named in a reply's model card (None: an error reply or no card)."""
+    if reply.ok is None:
+        return None
+    try:
+        card = json.loads(reply.ok.payload.to_bytes())
+    except ValueError:
+        return None
+    return card.get("instance") if isinstance(card, dict) else None

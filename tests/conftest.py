@@ -44,3 +44,32 @@ def in_sim_cache_dir(sim_cache_dir: Path):
     with pytest.MonkeyPatch.context() as mp:
         mp.chdir(sim_cache_dir)
         yield sim_cache_dir
+
+
+@pytest.fixture(scope="session")
+def docker_engine():
+    """(environment for the docker CLI, base image); skips without an engine unless CI."""
+    from tests.docker_fixtures import engine_or_skip
+
+    return engine_or_skip()
+
+
+@pytest.fixture(scope="session")
+def service_image(docker_engine, tmp_path_factory) -> str:
+    """The id of docker/Dockerfile.service built from this checkout (once per session)."""
+    from tests.docker_fixtures import SERVICE_TAG, build_image
+
+    env, base = docker_engine
+    return build_image(env, base, tmp_path_factory.mktemp("ctx-service"),
+                       "Dockerfile.service", SERVICE_TAG)
+
+
+@pytest.fixture(scope="session")
+def harness_image(docker_engine, tmp_path_factory) -> str:
+    """The id of docker/Dockerfile.harness (rollout harness + metrics client), once per session."""
+    from tests.docker_fixtures import HARNESS_TAG, build_image
+
+    env, base = docker_engine
+    return build_image(env, base, tmp_path_factory.mktemp("ctx-harness"), "Dockerfile.harness",
+                       HARNESS_TAG, rooms="contract sim_harness client", extras="sim client",
+                       wheelhouse="wheelhouse-harness")

@@ -2,7 +2,8 @@
 command it runs accepted by the CLI's own parser, every image built by one of its services,
 every variable given a default, and the router from the service image itself.
 
-No Docker engine is needed; tests/test_docker.py runs the image itself where one answers.
+No Docker engine is needed here; tests/test_compose_engine.py runs the file with docker-compose
+against the engine, and tests/test_docker.py the service image alone.
 """
 
 from __future__ import annotations
@@ -62,7 +63,8 @@ def test_every_variable_has_a_default():
 def test_every_image_is_built_by_a_service_and_every_dependency_exists(compose):
     services = compose["services"]
     built = {s["image"] for s in services.values() if "build" in s}
-    assert built == {"gammapilot-service:latest", "gammapilot-harness:latest"}
+    assert {_defaults(i) for i in built} == {"gammapilot-service:latest",
+                                             "gammapilot-harness:latest"}
     for name, svc in services.items():
         assert svc["image"] in built, name
         assert set(svc.get("depends_on", [])) <= set(services), name
@@ -90,6 +92,19 @@ def test_the_replicas_health_checks_are_cli_commands_and_ports_do_not_collide(co
         svc = compose["services"][name]
         check = [_defaults(a) for a in svc["healthcheck"]["test"]]
         assert check[:2] == ["CMD", "gammapilot"]
-        assert build_parser().parse_args(check[2:]).command == "health"
+        health = build_parser().parse_args(check[2:])
+        assert health.command == "health"
+        # its own replica, not whichever answers first through the router
+        assert health.instance == name
         ports.add(build_parser().parse_args(_argv(compose, name)[1:]).metrics_port)
     assert len(ports) == 2
+
+
+def test_the_metrics_client_waits_for_every_summary_the_rollout_publishes(compose):
+    """The rollout adds the expert and zero reference runs: 3 summaries per episode."""
+    rollout = build_parser().parse_args(_argv(compose, "rollout")[1:])
+    metrics = build_parser().parse_args(_argv(compose, "metrics")[1:])
+    assert not rollout.no_references and rollout.policy == "service"
+    assert metrics.expect == 3 * rollout.episodes
+    # the image's user by default; the caller's uid:gid so the report is theirs
+    assert _defaults(compose["services"]["metrics"]["user"]) == "10001:10001"

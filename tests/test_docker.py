@@ -1,17 +1,14 @@
 """docker/Dockerfile.service: the image builds offline from a wheelhouse, runs as non-root
 without torch, answers good and bad requests, reports healthy, and stops cleanly.
 
-Needs a Docker engine: DOCKER_HOST from the environment or from runs/ci-docker.env (written by
-.ci/setup-docker.sh, which also names a locally made base image). Skips only when no engine
-answers and CI is not set; in CI a missing engine fails.
+Needs a Docker engine (tests/docker_fixtures.py finds it: DOCKER_HOST from the environment or
+from runs/ci-docker.env, written by .ci/setup-docker.sh). Skips only when no engine answers and
+CI is not set; in CI a missing engine fails.
 """
 
 from __future__ import annotations
 
 import json
-import os
-import shutil
-import subprocess
 import time
 from pathlib import Path
 
@@ -19,77 +16,21 @@ import numpy as np
 import pytest
 
 from client import PolicyClient, ServerError
+from tests.docker_fixtures import docker
 from tests.onnx_fixtures import MODEL_VERSION, reference_outputs, write_policy_model
 from tests.service_fixtures import REPO, endpoint, free_port, observation
 
 pytestmark = [pytest.mark.docker, pytest.mark.slow]
-IMAGE = "gammapilot-service:test"
-
-
-def docker_env() -> tuple[dict[str, str], str]:
-    """Environment for the docker CLI and the base image to build on."""
-    env = dict(os.environ)
-    base = os.environ.get("GAMMAPILOT_BASE_IMAGE", "")
-    env_file = REPO / "runs" / "ci-docker.env"
-    if env_file.is_file():
-        for line in env_file.read_text().splitlines():
-            key, _, value = line.partition("=")
-            if key == "DOCKER_HOST" and value and "DOCKER_HOST" not in os.environ:
-                env["DOCKER_HOST"] = value
-            if key == "GAMMAPILOT_BASE_IMAGE" and value and not base:
-                base = value
-    env["DOCKER_BUILDKIT"] = "0"  # the classic builder needs no buildx plugin
-    return env, base or "python:3.11-slim"
-
-
-def docker(env, *args, timeout=120, check=True) -> subprocess.CompletedProcess:
-    proc = subprocess.run(
-        ["docker", *args], env=env, capture_output=True, text=True, timeout=timeout
-    )
-    if check and proc.returncode != 0:
-        raise AssertionError(f"docker {' '.join(args[:3])} failed: {proc.stderr[-2000:]}")
-    return proc
 
 
 @pytest.fixture(scope="module")
-def engine():
-    env, base = docker_env()
-    ok = (
-        shutil.which("docker") is not None
-        and subprocess.run(["docker", "info"], env=env, capture_output=True, timeout=30).returncode
-        == 0
-    )
-    if not ok:
-        if os.environ.get("CI"):
-            pytest.fail("no Docker engine answers (CI is set; .ci/setup-docker.sh should make one)")
-        pytest.skip("no Docker engine answers; run .ci/setup-docker.sh to make one")
-    return env, base
+def engine(docker_engine):
+    return docker_engine
 
 
 @pytest.fixture(scope="module")
-def image(engine, tmp_path_factory):
-    env, base = engine
-    ctx = tmp_path_factory.mktemp("ctx")
-    subprocess.run(
-        [str(REPO / "docker" / "build-wheelhouse.sh"), str(ctx / "wheelhouse")],
-        check=True,
-        capture_output=True,
-        timeout=300,
-    )
-    docker(
-        env,
-        "build",
-        "-q",
-        "-f",
-        str(REPO / "docker" / "Dockerfile.service"),
-        "--build-arg",
-        f"BASE_IMAGE={base}",
-        "-t",
-        IMAGE,
-        str(ctx),
-        timeout=600,
-    )
-    return IMAGE
+def image(service_image):
+    return service_image  # its id (tests/conftest.py builds it once per session)
 
 
 @pytest.fixture()

@@ -15,6 +15,7 @@ import pytest
 
 from client import PolicyClient
 from service.config import ServiceConfig
+from service.health import HealthCheckError, fetch_card
 from service.router import ZenohRouter
 from service.server import PolicyService, ServiceStartError
 from tests.onnx_fixtures import reference_outputs, write_policy_model
@@ -74,6 +75,35 @@ def test_replicas_and_a_client_that_know_only_the_router_share_the_work(model_pa
         if router.poll() is None:
             router.kill()
             router.wait()
+
+
+def test_a_replicas_own_health_check_does_not_pass_on_its_siblings_answer(model_path):
+    """compose.yaml checks each replica through the router: `health --instance` counts only
+    that replica's card (without it, policy-b answering kept a frozen policy-a healthy)."""
+    port = free_port()
+    with ZenohRouter([endpoint(port)]):
+        a = replica(model_path, endpoint(port), "health-a").start()
+        b = replica(model_path, endpoint(port), "health-b").start()
+        try:
+            via = [endpoint(port)]
+            wait_until(lambda: _answers(via, "health-a") and _answers(via, "health-b"),
+                       "both replicas answer info through the router", 30)
+            assert fetch_card(via, instance="health-b", timeout_s=WAIT_S)["instance"] == "health-b"
+            b.stop()
+            assert fetch_card(via, timeout_s=WAIT_S)["instance"] == "health-a"  # any replica
+            with pytest.raises(HealthCheckError, match="no replica 'health-b' answered"):
+                fetch_card(via, instance="health-b", timeout_s=1.0)
+            assert fetch_card(via, instance="health-a", timeout_s=WAIT_S)["instance"] == "health-a"
+        finally:
+            a.stop()
+            b.stop()
+
+
+def _answers(via: list[str], instance: str) -> bool:
+    try:
+        return fetch_card(via, instance=instance, timeout_s=1.0)["instance"] == instance
+    except HealthCheckError:
+        return False
 
 
 def test_a_router_on_a_port_in_use_is_a_start_error():
