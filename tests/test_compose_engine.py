@@ -116,6 +116,9 @@ def ok_requests(port: int) -> float:
     return 0.0
 
 
+# The first test of a session that needs the images builds them (each ~5 min on this shared
+# 2-core machine when Docker's layer cache misses; seconds when the code is unchanged).
+@pytest.mark.timeout(1800)
 def test_compose_file_runs_replicas_router_harness_and_metrics(stack):
     compose, env, project, ports, report = stack
 
