@@ -7,12 +7,16 @@
 #   ROOMS="contract sim_harness client" EXTRAS="sim client" \
 #       docker/build-wheelhouse.sh wheelhouse-harness      # for the rollout profile
 #   GAMMAPILOT_MODEL_DIR=$PWD/runs docker-compose -p gammapilot -f docker/compose.yaml up --build
-#   docker-compose -p gammapilot -f docker/compose.yaml --profile rollout up   # + harness, metrics
+#   mkdir -p runs/report; GAMMAPILOT_UID=$(id -u) GAMMAPILOT_GID=$(id -g) \
+#       docker-compose -p gammapilot -f docker/compose.yaml --profile rollout up  # + harness, metrics
+#   docker-compose -p gammapilot -f docker/compose.yaml --profile rollout down
 #
-# Written for the Compose file format that Debian's docker-compose 1.29 reads as well as
+# (BASE_IMAGE=gammapilot-base:bookworm-gomp for the build on the engine .ci/setup-docker.sh
+# makes.) Written for the Compose file format that Debian's docker-compose 1.29 reads as well as
 # `docker compose` v2: no top-level `name` (give it with -p). Clients connect to the router,
 # tcp/127.0.0.1:${GAMMAPILOT_ROUTER_PORT:-7447}; PolicyClient spreads requests over both
-# replicas. tests/test_compose.py checks every command below against the CLI's own parser.
+# replicas. tests/test_compose.py checks every command below against the CLI's own parser;
+# tests/test_compose_engine.py runs the file with docker-compose 1.29 against the engine.
 
 services:
   router:

@@ -37,7 +37,7 @@ def fetch_card(
     """
     key = keys.info_key(namespace)
     if instance is not None:
-        keys.check_chunk(instance, "instance")
+        keys.check_chunk(instance, "--instance")
     target = zenoh.QueryTarget.ALL if instance is not None else zenoh.QueryTarget.DEFAULT
     deadline = time.monotonic() + wait_s
     settings = connect if isinstance(connect, ZenohSettings) else ZenohSettings(

@@ -1,7 +1,8 @@
 """docker/compose.yaml run by Debian's `docker-compose` (1.29) against the real engine: the
 router and both policy replicas come up healthy, requests through the router are answered by
 both replicas (the SDK spreads them), the "rollout" profile's harness finishes its episodes and
-the metrics client writes the report, and `docker-compose down` leaves no container behind.
+the metrics client writes the report, a paused replica fails its own health check while its
+sibling answers, and `docker-compose down` leaves no container behind.
 
 Uses the images tests/conftest.py builds from this checkout (shared with tests/test_docker.py),
 free ports, a unique project name and namespace, and the tiny fixture model. Skips only when no
@@ -23,6 +24,7 @@ import pytest
 
 from client import PolicyClient
 from contract.spec import PolicySpec
+from service.health import HealthCheckError, fetch_card
 from tests.docker_fixtures import docker, missing
 from tests.onnx_fixtures import reference_outputs, write_policy_model
 from tests.service_fixtures import REPO, endpoint, free_port, observation, wait_until
@@ -164,6 +166,19 @@ def test_compose_file_runs_replicas_router_harness_and_metrics(stack):
     # the harness's queries went through the router to the replicas as well
     assert sum(ok_requests(ports[svc]) for svc in REPLICAS) > 40
 
-    # 4. down: nothing of the project is left.
+    # 4. A frozen replica fails its own check (compose.yaml's `health --instance`), although
+    # its sibling still answers the router's info query.
+    router = [endpoint(ports["router"])]
+    docker(env, "pause", f"{project}_policy-a_1")
+    try:
+        with pytest.raises(HealthCheckError, match="no replica 'policy-a' answered"):
+            fetch_card(router, project, timeout_s=3.0, instance="policy-a")
+        assert fetch_card(router, project, timeout_s=10.0)["instance"] == "policy-b"
+        assert fetch_card(router, project, timeout_s=10.0, instance="policy-b")["instance"] \
+            == "policy-b"
+    finally:
+        docker(env, "unpause", f"{project}_policy-a_1")
+
+    # 5. down: nothing of the project is left.
     compose("--profile", "rollout", "down", "--remove-orphans", "-t", "20")
     wait_until(lambda: containers(env, project) == [], "no container of the project", UP_S)
