@@ -7,7 +7,8 @@ sibling answers, and `docker-compose down` leaves no container behind.
 Uses the images tests/conftest.py builds from this checkout (shared with tests/test_docker.py),
 free ports, a unique project name and namespace, and the tiny fixture model. Skips only when no
 engine answers or no docker-compose is on PATH and CI is not set (.ci/setup-docker.sh installs
-both). About 1.5 minutes on this project's machine once the images are built.
+both). On this project's shared 2-core machine: 8 min with both images in Docker's cache (most
+of it `pip download` making the wheelhouses), 13 min when the service image is rebuilt.
 """
 
 from __future__ import annotations

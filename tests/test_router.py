@@ -86,11 +86,13 @@ def test_a_replicas_own_health_check_does_not_pass_on_its_siblings_answer(model_
         b = replica(model_path, endpoint(port), "health-b").start()
         try:
             via = [endpoint(port)]
-            wait_until(lambda: _answers(via, "health-a") and _answers(via, "health-b"),
+            wait_until(lambda: _answers(via, "health-a") == "health-a"
+                       and _answers(via, "health-b") == "health-b",
                        "both replicas answer info through the router", 30)
             assert fetch_card(via, instance="health-b", timeout_s=WAIT_S)["instance"] == "health-b"
             b.stop()
-            assert fetch_card(via, timeout_s=WAIT_S)["instance"] == "health-a"  # any replica
+            # any replica: health-a, once the router has dropped health-b's queryable
+            wait_until(lambda: _answers(via, None) == "health-a", "health-a answers alone", 30)
             with pytest.raises(HealthCheckError, match="no replica 'health-b' answered"):
                 fetch_card(via, instance="health-b", timeout_s=1.0)
             assert fetch_card(via, instance="health-a", timeout_s=WAIT_S)["instance"] == "health-a"
@@ -99,11 +101,12 @@ def test_a_replicas_own_health_check_does_not_pass_on_its_siblings_answer(model_
             b.stop()
 
 
-def _answers(via: list[str], instance: str) -> bool:
+def _answers(via: list[str], instance: str | None) -> str | None:
+    """The instance whose card answered (None: no answer)."""
     try:
-        return fetch_card(via, instance=instance, timeout_s=1.0)["instance"] == instance
+        return fetch_card(via, instance=instance, timeout_s=1.0)["instance"]
     except HealthCheckError:
-        return False
+        return None
 
 
 def test_a_router_on_a_port_in_use_is_a_start_error():
