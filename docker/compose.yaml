@@ -7,12 +7,16 @@
 #   ROOMS="contract sim_harness client" EXTRAS="sim client" \
 #       docker/build-wheelhouse.sh wheelhouse-harness      # for the rollout profile
 #   GAMMAPILOT_MODEL_DIR=$PWD/runs docker-compose -p gammapilot -f docker/compose.yaml up --build
-#   docker-compose -p gammapilot -f docker/compose.yaml --profile rollout up   # + harness, metrics
+#   mkdir -p runs/report; GAMMAPILOT_UID=$(id -u) GAMMAPILOT_GID=$(id -g) \
+#       docker-compose -p gammapilot -f docker/compose.yaml --profile rollout up  # + harness, metrics
+#   docker-compose -p gammapilot -f docker/compose.yaml --profile rollout down
 #
-# Written for the Compose file format that Debian's docker-compose 1.29 reads as well as
+# (BASE_IMAGE=gammapilot-base:bookworm-gomp for the build on the engine .ci/setup-docker.sh
+# makes.) Written for the Compose file format that Debian's docker-compose 1.29 reads as well as
 # `docker compose` v2: no top-level `name` (give it with -p). Clients connect to the router,
 # tcp/127.0.0.1:${GAMMAPILOT_ROUTER_PORT:-7447}; PolicyClient spreads requests over both
-# replicas. tests/test_compose.py checks every command below against the CLI's own parser.
+# replicas. tests/test_compose.py checks every command below against the CLI's own parser;
+# tests/test_compose_engine.py runs the file with docker-compose 1.29 against the engine.
 
 services:
   router:
@@ -21,7 +25,7 @@ services:
       dockerfile: docker/Dockerfile.service
       args:
         BASE_IMAGE: ${BASE_IMAGE:-python:3.11-slim}
-    image: gammapilot-service:latest
+    image: ${GAMMAPILOT_SERVICE_IMAGE:-gammapilot-service:latest}
     network_mode: host
     entrypoint: ["gammapilot", "router"]
     command:
@@ -32,7 +36,7 @@ services:
     restart: unless-stopped
 
   policy-a:
-    image: gammapilot-service:latest
+    image: ${GAMMAPILOT_SERVICE_IMAGE:-gammapilot-service:latest}
     network_mode: host
     volumes:
       - ${GAMMAPILOT_MODEL_DIR:-../runs}:/models:ro
@@ -47,7 +51,8 @@ services:
     healthcheck:
       test: ["CMD", "gammapilot", "health", "--quiet", "--timeout", "3",
              "--connect", "tcp/127.0.0.1:${GAMMAPILOT_ROUTER_PORT:-7447}",
-             "--namespace", "${GAMMAPILOT_NAMESPACE:-default}"]
+             "--namespace", "${GAMMAPILOT_NAMESPACE:-default}",
+             "--instance", "policy-a"]
       interval: 10s
       timeout: 5s
       start_period: 20s
@@ -59,7 +64,7 @@ services:
     restart: unless-stopped
 
   policy-b:
-    image: gammapilot-service:latest
+    image: ${GAMMAPILOT_SERVICE_IMAGE:-gammapilot-service:latest}
     network_mode: host
     volumes:
       - ${GAMMAPILOT_MODEL_DIR:-../runs}:/models:ro
@@ -74,7 +79,8 @@ services:
     healthcheck:
       test: ["CMD", "gammapilot", "health", "--quiet", "--timeout", "3",
              "--connect", "tcp/127.0.0.1:${GAMMAPILOT_ROUTER_PORT:-7447}",
-             "--namespace", "${GAMMAPILOT_NAMESPACE:-default}"]
+             "--namespace", "${GAMMAPILOT_NAMESPACE:-default}",
+             "--instance", "policy-b"]
       interval: 10s
       timeout: 5s
       start_period: 20s
@@ -92,22 +98,28 @@ services:
       dockerfile: docker/Dockerfile.harness
       args:
         BASE_IMAGE: ${BASE_IMAGE:-python:3.11-slim}
-    image: gammapilot-harness:latest
+    image: ${GAMMAPILOT_HARNESS_IMAGE:-gammapilot-harness:latest}
     network_mode: host
+    # the report folder must be writable by this user: give your own uid and gid
+    # (GAMMAPILOT_UID=$(id -u) GAMMAPILOT_GID=$(id -g)) to get the report owned by you
+    user: "${GAMMAPILOT_UID:-10001}:${GAMMAPILOT_GID:-10001}"
+    environment:
+      MPLCONFIGDIR: /tmp/matplotlib  # HOME is not this user's when it is not the image's
     volumes:
       - ${GAMMAPILOT_REPORT_DIR:-../runs/report}:/work/report
     command:
       - metrics
       - --connect=tcp/127.0.0.1:${GAMMAPILOT_ROUTER_PORT:-7447}
       - --namespace=${GAMMAPILOT_NAMESPACE:-default}
-      - --expect=${GAMMAPILOT_EPISODES:-3}
+      # the rollout's summaries: 3 x GAMMAPILOT_EPISODES (the service, expert and zero runs)
+      - --expect=${GAMMAPILOT_SUMMARIES:-9}
       - --out-dir=/work/report
     depends_on:
       - router
 
   rollout:
     profiles: ["rollout"]
-    image: gammapilot-harness:latest
+    image: ${GAMMAPILOT_HARNESS_IMAGE:-gammapilot-harness:latest}
     network_mode: host
     command:
       - rollout
