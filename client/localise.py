@@ -69,6 +69,11 @@ class LocaliseConfig:
     # concentration, 150 MBq/m^3); the injection site holds at most the 240 MBq injected.
     max_background_cps: float = 10.0
     max_injection_mbq: float = 240.0
+    # Every found node's position fitted again, together, each time one is added (False:
+    # the earlier greedy search, each node fixed where found and the search stopped at a
+    # candidate within min_separation_m of one): two nodes 1-2 cm apart first show as one
+    # deeper node between them.
+    joint_refit: bool = True
 
 
 @dataclasses.dataclass(frozen=True)
@@ -224,12 +229,41 @@ def localise(scan: Scan, probe: ProbeModel, injection: Mapping[str, Any] | None 
                 best = r
         x, a, ll1 = best
         last_lr = 2 * (ll1 - ll0)
-        if last_lr < cfg.threshold:
+        if last_lr < cfg.threshold and not (cfg.joint_refit and found):
             break
-        if any(np.linalg.norm(x - f.mle) < cfg.min_separation_m for f in found):
-            break  # the residual of a node already found, not another one
-        reach, mean = _ambiguity(scan, probe, counts, F0, x, upper, cfg, region)
-        found.append(Found(mean if cfg.position == "mean" else x, a, last_lr, reach, x))
+        if not cfg.joint_refit:
+            if any(np.linalg.norm(x - f.mle) < cfg.min_separation_m for f in found):
+                break  # the residual of a node already found, not another one
+            reach, mean = _ambiguity(scan, probe, counts, F0, x, upper, cfg, region)
+            found.append(Found(mean if cfg.position == "mean" else x, a, last_lr, reach, x))
+            continue
+        # every node's position fitted again with the new one (two close nodes first show
+        # as one deeper node between them, then its residual beside it, itself below the
+        # threshold while the first stays there); the new node kept when that fit passes
+        # the test against the nodes found so far (ll0, fitted together the same way), every
+        # node passes its own (against the rest without it) and none is within
+        # min_separation_m of another
+        if found:
+            pos = _refit_jointly(scan, probe, counts, fixed, [f.mle for f in found] + [x],
+                                 upper, cfg, region)
+        else:
+            pos = [x]
+        ll1, lrs = _node_lrs(scan, probe, counts, fixed, pos, upper, cfg)
+        if found:
+            last_lr = 2 * (ll1 - ll0)
+        close = any(np.linalg.norm(p - q) < cfg.min_separation_m
+                    for i, p in enumerate(pos) for q in pos[:i])
+        if last_lr < cfg.threshold or close or min(lrs) < cfg.threshold:
+            break  # the residual of a node already found (or noise), not another one
+        found = [Found(p, 0.0, lr, 0.0, p) for p, lr in zip(pos, lrs, strict=True)]
+    if cfg.joint_refit:  # each node's ambiguity and mean position beside the others
+        for k, f in enumerate(found):
+            Fk = np.stack(fixed + [templates(scan, probe, g.mle[None])[0]
+                                   for j, g in enumerate(found) if j != k])
+            f.ambiguity_m, mean = _ambiguity(scan, probe, counts, Fk, f.mle, upper, cfg,
+                                             region)
+            if cfg.position == "mean":
+                f.position = mean
     # the final amplitudes of every found node, fitted together
     F = np.stack(fixed + [templates(scan, probe, f.mle[None])[0] for f in found])
     theta = fit_amplitudes(counts, F, cfg.em_iterations, upper=upper)
@@ -238,6 +272,59 @@ def localise(scan: Scan, probe: ProbeModel, injection: Mapping[str, Any] | None 
     info = {"background_cps": float(theta[0]), "last_lr": float(last_lr),
             "injection_mbq": float(theta[1]) if injection is not None else float("nan")}
     return found, info
+
+
+def _node_lrs(scan: Scan, probe: ProbeModel, counts: np.ndarray, fixed: list[np.ndarray],
+              pos: Sequence[np.ndarray], upper: np.ndarray, cfg: LocaliseConfig
+              ) -> tuple[float, list[float]]:
+    """The log-likelihood of the fit with all nodes at pos [K][3], and each node's 2 ln
+    likelihood ratio: that fit against the fit without it (every other amplitude fitted
+    again)."""
+    Fn = [templates(scan, probe, p[None])[0] for p in pos]
+
+    def ll(F):
+        F = np.stack(F)
+        return float(log_likelihood(counts, fit_amplitudes(counts, F, 2 * cfg.em_iterations,
+                                                           upper=upper) @ F))
+
+    full = ll(fixed + Fn)
+    return full, [2 * (full - ll(fixed + Fn[:k] + Fn[k + 1:])) for k in range(len(pos))]
+
+
+def _refit_jointly(scan: Scan, probe: ProbeModel, counts: np.ndarray, fixed: list[np.ndarray],
+                   pos: Sequence[np.ndarray], upper: np.ndarray, cfg: LocaliseConfig,
+                   region=None) -> list[np.ndarray]:
+    """The nodes' positions [K][3] fitted together (Nelder-Mead over every node's x-y and
+    depth below the scanned surface, within the same bounds as _refine; all amplitudes
+    fitted again at every step), from pos."""
+    from scipy.optimize import minimize
+
+    lo = scan._surf[:, :2].min(0) - cfg.margin_m
+    hi = scan._surf[:, :2].max(0) + cfg.margin_m
+    dmin, dmax = cfg.depth_range_m
+
+    def where(p):
+        p = p.reshape(-1, 3)
+        xy = np.array([np.clip(q, lo, hi) if region is None else _inside(region, q)
+                       for q in p[:, :2]])
+        return below_surface(scan, xy, np.clip(p[:, 2], dmin, dmax))
+
+    def neg_ll(p):
+        F = np.concatenate([np.stack(fixed), templates(scan, probe, where(p))])
+        return -float(log_likelihood(counts, fit_amplitudes(counts, F, cfg.em_iterations,
+                                                            upper=upper) @ F))
+
+    p0 = np.concatenate([[q[0], q[1], float(np.linalg.norm(
+        below_surface(scan, q[None, :2], np.zeros(1))[0] - q))] for q in pos])
+    best, f_best = p0, neg_ll(p0)
+    for _ in range(2):  # a restart from where the first ended: six or more dimensions
+        res = minimize(neg_ll, best, method="Nelder-Mead",
+                       options={"xatol": 2e-4, "fatol": 0.01, "maxfev": 150 * len(pos),
+                                "initial_simplex": best + np.vstack([np.zeros(len(p0)),
+                                                                     0.003 * np.eye(len(p0))])})
+        if res.fun <= f_best:
+            best, f_best = res.x, float(res.fun)
+    return list(where(best))
 
 
 def joint_fit(counts: np.ndarray, F0: np.ndarray, theta0: np.ndarray, Fc: np.ndarray,

@@ -152,3 +152,46 @@ def test_detection_searches_under_the_summary_target_area_only():
     margin = LocaliseConfig().region_margin_m
     assert all(0.05 - margin - 1e-6 <= p[0] <= 0.09 + margin + 1e-6
                and -margin - 1e-6 <= p[1] <= 0.04 + margin + 1e-6 for p in m["found_world"])
+
+
+def raster_scan_of(nodes, activity=2.0, background_cps=2.0, seed=0, standoff=0.03):
+    """raster_scan with several nodes [N, 3] (each of the same activity) under it."""
+    base = raster_scan(None, background_cps=0.0, standoff=standoff)
+    rate = np.full(len(base.face), background_cps)
+    for node in np.asarray(nodes, float):
+        r = np.linalg.norm(base.face - node, axis=1)
+        path = -node[2] * r / (standoff - node[2])
+        rate = rate + activity * PROBE.unit_rate_cps(base.face, base.axis, node[None],
+                                                     path[:, None])[:, 0]
+    counts = np.random.default_rng(seed).poisson(rate * 0.1)
+    return Scan(base.face, base.axis, base.surface, counts, 0.1)
+
+
+TWO = np.array([(-0.01, -0.002, -0.01), (0.01, 0.002, -0.01)])  # 2 cm apart, 1 cm deep
+
+
+def test_two_nodes_two_centimetres_apart_are_both_found_within_millimetres():
+    for seed in range(3):
+        found, _ = localise(raster_scan_of(TWO, seed=seed), PROBE)
+        m = match(found, TWO, np.full(2, 2.0), np.full(2, 0.01))
+        assert len(found) == 2 and m["nodes_found"] == 2, (seed, m["found_world"])
+        assert max(m["localisation_errors_mm"]) < 5, (seed, m["localisation_errors_mm"])
+        assert all(f.lr > 100 for f in found)
+
+
+def test_the_greedy_search_merges_the_two_nodes_into_one_between_them():
+    """Why the joint refit: fitted one at a time, the two nodes first show as one deeper node
+    between them, and what is left beside it is not found at either node."""
+    found, _ = localise(raster_scan_of(TWO), PROBE, cfg=LocaliseConfig(joint_refit=False))
+    first = found[0].position
+    assert np.linalg.norm(first[:2]) < 0.004 and -first[2] > 0.013, first
+    m = match(found, TWO, np.full(2, 2.0), np.full(2, 0.01),
+              DetectionRule(match_radius_m=0.005))
+    assert m["nodes_found"] < 2, m["found_world"]
+
+
+def test_a_bright_single_node_is_not_split_in_two():
+    for seed in range(3):
+        found, _ = localise(raster_scan((0.004, -0.006, -0.01), activity=8.0, seed=seed), PROBE)
+        assert len(found) == 1, [f.position for f in found]
+        assert np.linalg.norm(found[0].position - (0.004, -0.006, -0.01)) < 0.004
