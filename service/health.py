@@ -39,6 +39,10 @@ def fetch_card(
     if instance is not None:
         keys.check_chunk(instance, "--instance")
     target = zenoh.QueryTarget.ALL if instance is not None else zenoh.QueryTarget.DEFAULT
+    # every replica answers on the same key: Zenoh's default (auto: latest) consolidation would
+    # keep one of their replies, so asking for one instance needs them all
+    consolidation = (zenoh.ConsolidationMode.NONE if instance is not None
+                     else zenoh.ConsolidationMode.DEFAULT)
     deadline = time.monotonic() + wait_s
     settings = connect if isinstance(connect, ZenohSettings) else ZenohSettings(
         connect=tuple(connect))
@@ -48,7 +52,8 @@ def fetch_card(
         with zenoh.open(conf) as session:
             while True:
                 replies = []
-                for reply in session.get(key, target=target, timeout=timeout_s):
+                for reply in session.get(key, target=target, consolidation=consolidation,
+                                          timeout=timeout_s):
                     if instance is None or _instance_of(reply) == instance:
                         replies.append(reply)
                         if instance is not None:

@@ -40,6 +40,10 @@ NOT_RUN = {
     "pip install": "make install (the suite runs in the venv it built)",
     "python -m venv": "make install",
     "docker": "tests/test_docker.py (needs a Docker engine)",
+    "ROOMS=": "tests/test_compose_engine.py (builds the harness wheelhouse; needs a Docker engine)",
+    "GAMMAPILOT_MODEL_DIR=": "tests/test_compose_engine.py (runs the compose file; needs a Docker "
+                             "engine)",
+    "mkdir -p runs/report": "tests/test_compose_engine.py (the compose recipe's report folder)",
 }
 # TLS between machines (service-host, router-host, a service in the foreground): not on one
 # machine as written; tests/test_tls.py and tests/test_router.py run these commands on 127.0.0.1
