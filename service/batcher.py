@@ -119,17 +119,15 @@ class MicroBatcher:
 
     # --- producer side ----------------------------------------------------------------------
 
-    def submit(self, obs: dict[str, np.ndarray], done: DoneFn, inline: bool | None = None) -> None:
+    def submit(self, obs: dict[str, np.ndarray], done: DoneFn) -> None:
         """Queue one validated, batched observation; `done` is called from a worker thread.
 
         Raises BusyError when the queue is full and StoppedError after `stop_accepting`. With
-        `inline` (default: `inline_when_idle`), no queue delay, nothing queued and a worker's
-        share of capacity free, the request runs (and `done` is called) in this thread before
-        submit returns.
+        `inline_when_idle` (no queue delay), nothing queued and a worker's share of capacity
+        free, the request runs (and `done` is called) in this thread before submit returns.
         """
         item = _Item(obs, done, time.perf_counter())
-        inline = (self.inline_when_idle if inline is None else bool(inline)) \
-            and self.max_delay_s <= 0
+        inline = self.inline_when_idle  # False where a queue delay is set
         with self._cond:
             if not self._accepting:
                 raise StoppedError("the service is shutting down")
