@@ -10,8 +10,10 @@ localisation error and the false positives per episode) and writes it with every
         --model one-frame=runs/cpu1.onnx --model memory-stop=runs/memory.onnx:done \\
         --model memory=runs/memory.onnx:motion      # the same model with the motion stop rule
 
-A model is LABEL=PATH[:STOP_RULE[:ORIENTATION]] (stop rule auto, done, motion or both; default
-auto; orientation policy or surface, `rollout --orientation`; default policy).
+A model is LABEL=PATH[:STOP_RULE[:ORIENTATION[:THRESHOLD[:TICKS]]]] (stop rule auto, done, motion
+or both; default auto; orientation policy or surface, `rollout --orientation`; default policy;
+the learned stop's done threshold and ticks in a row, `rollout --done-threshold/--done-ticks`,
+default 0.5 and 2), e.g. `tuned=runs/policy.onnx:done:policy:0.35:2`.
 Episodes cycle the five built-in scenes (50 episodes: 10 per scene).
 """
 
@@ -46,29 +48,49 @@ def gammapilot(*args: str) -> list[str]:
     return [sys.executable, "-m", "gammapilot", *args]
 
 
-def parse_model(text: str) -> tuple[str, Path, str, str]:
+def parse_model(text: str) -> tuple[str, Path, str, str, list[str]]:
+    """LABEL=PATH[:RULE[:ORIENTATION[:THRESHOLD[:TICKS]]]] -> label, path, rule, orientation and
+    the rollout's done-stop arguments."""
     label, sep, rest = text.partition("=")
     if not sep or not label:
-        raise SystemExit(f"--model: expected LABEL=PATH[:STOP_RULE[:ORIENTATION]], got "
-                         f"{text!r}")
+        raise SystemExit(f"--model: expected LABEL=PATH[:STOP_RULE[:ORIENTATION[:THRESHOLD"
+                         f"[:TICKS]]]], got {text!r}")
     if not re.fullmatch(r"[A-Za-z0-9_.-]{1,64}", label):
         raise SystemExit(f"--model {label}: a label is 1-64 of A-Z a-z 0-9 _ . - (a Zenoh key "
                          "chunk)")
-    path, _, rule = rest.partition(":")
-    rule, _, orientation = rule.partition(":")
+    path, *fields = rest.split(":")
+    if len(fields) > 4:
+        raise SystemExit(f"--model {label}: at most RULE:ORIENTATION:THRESHOLD:TICKS after the "
+                         f"path, got {':'.join(fields)!r}")
+    rule, orientation, threshold, ticks = (fields + [""] * 4)[:4]
     rule, orientation = rule or "auto", orientation or "policy"
     if rule not in ("auto", "done", "motion", "both"):
         raise SystemExit(f"--model {label}: stop rule must be auto, done, motion or both")
     if orientation not in ("policy", "surface"):
         raise SystemExit(f"--model {label}: orientation must be policy or surface")
+    stop: list[str] = []
+    if threshold:
+        try:
+            ok = 0 < float(threshold) <= 1
+        except ValueError:
+            ok = False
+        if not ok:
+            raise SystemExit(f"--model {label}: the done threshold must be a number in (0, 1], "
+                             f"got {threshold!r}")
+        stop += ["--done-threshold", threshold]
+    if ticks:
+        if not ticks.isdigit() or int(ticks) < 1:
+            raise SystemExit(f"--model {label}: the done ticks must be an integer >= 1, got "
+                             f"{ticks!r}")
+        stop += ["--done-ticks", ticks]
     if not Path(path).is_file():
         raise SystemExit(f"--model {label}: {path} not found")
-    return label, Path(path), rule, orientation
+    return label, Path(path), rule, orientation, stop
 
 
 def run_one(label: str, model: Path, rule: str, episodes: int, refs: bool, out: Path,
             seed: int, scene: str | None = None, orientation: str = "policy",
-            query_timeout_s: float = 2.0) -> list[dict]:
+            query_timeout_s: float = 2.0, stop: list[str] | None = None) -> list[dict]:
     """Serve one model, roll it out, collect its report; returns the report's policy rows."""
     port = free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
@@ -88,7 +110,7 @@ def run_one(label: str, model: Path, rule: str, episodes: int, refs: bool, out: 
         args = ["rollout", "--episodes", str(episodes), "--connect", endpoint, "--seed",
                 str(seed), "--wait-metrics-s", "30", "--label", label, "--stop-rule", rule,
                 "--orientation", orientation, "--run", "cmp", "--no-images",
-                "--timeout-s", str(query_timeout_s)]
+                "--timeout-s", str(query_timeout_s), *(stop or [])]
         args += ["--scene", scene] if scene is not None else []
         try:
             subprocess.run(gammapilot(*args, *([] if refs else ["--no-references"])),
@@ -120,7 +142,7 @@ def table(rows: list[dict]) -> str:
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--model", action="append", required=True,
-                    metavar="LABEL=PATH[:RULE[:ORIENTATION]]")
+                    metavar="LABEL=PATH[:RULE[:ORIENTATION[:THRESHOLD[:TICKS]]]]")
     ap.add_argument("--episodes", type=int, default=50, help="held-out episodes per policy")
     ap.add_argument("--seed", type=int, default=0, help="the dataset seed (held-out stream)")
     ap.add_argument("--out", default="runs/closed_loop", help="report folder")
@@ -138,9 +160,9 @@ def main() -> int:
     out = Path(args.out)
     rows: list[dict] = []
     refs: list[dict] = []
-    for i, (label, path, rule, orientation) in enumerate(models):
+    for i, (label, path, rule, orientation, stop) in enumerate(models):
         got = run_one(label, path, rule, args.episodes, i == 0 and not args.no_references, out,
-                      args.seed, args.scene, orientation, args.query_timeout_s)
+                      args.seed, args.scene, orientation, args.query_timeout_s, stop)
         rows += [r for r in got if r["policy"] == label]
         if i == 0:
             refs = [r for r in got if r["policy"] in ("expert", "zero")]

@@ -299,23 +299,14 @@ def _refit_jointly(scan: Scan, probe: ProbeModel, counts: np.ndarray, fixed: lis
     fitted again at every step), from pos."""
     from scipy.optimize import minimize
 
-    lo = scan._surf[:, :2].min(0) - cfg.margin_m
-    hi = scan._surf[:, :2].max(0) + cfg.margin_m
-    dmin, dmax = cfg.depth_range_m
-
-    def where(p):
-        p = p.reshape(-1, 3)
-        xy = np.array([np.clip(q, lo, hi) if region is None else _inside(region, q)
-                       for q in p[:, :2]])
-        return below_surface(scan, xy, np.clip(p[:, 2], dmin, dmax))
+    where = _placement(scan, cfg, region)
 
     def neg_ll(p):
-        F = np.concatenate([np.stack(fixed), templates(scan, probe, where(p))])
+        F = np.concatenate([np.stack(fixed), templates(scan, probe, where(p.reshape(-1, 3)))])
         return -float(log_likelihood(counts, fit_amplitudes(counts, F, cfg.em_iterations,
                                                             upper=upper) @ F))
 
-    p0 = np.concatenate([[q[0], q[1], float(np.linalg.norm(
-        below_surface(scan, q[None, :2], np.zeros(1))[0] - q))] for q in pos])
+    p0 = np.concatenate([_parameters(scan, q) for q in pos])
     best, f_best = p0, neg_ll(p0)
     for _ in range(2):  # a restart from where the first ended: six or more dimensions
         res = minimize(neg_ll, best, method="Nelder-Mead",
@@ -324,7 +315,30 @@ def _refit_jointly(scan: Scan, probe: ProbeModel, counts: np.ndarray, fixed: lis
                                                                      0.003 * np.eye(len(p0))])})
         if res.fun <= f_best:
             best, f_best = res.x, float(res.fun)
-    return list(where(best))
+    return list(where(best.reshape(-1, 3)))
+
+
+def _placement(scan: Scan, cfg: LocaliseConfig, region=None):
+    """Parameters [K, 3] (x, y, depth below the scanned surface) -> node positions [K, 3], held
+    within the bounds a fit searches: x-y inside the target area (or else the scanned box
+    widened by cfg.margin_m: the scan says nothing of what lies beyond the searched region),
+    the depth within cfg.depth_range_m (a node lies in the tissue)."""
+    lo = scan._surf[:, :2].min(0) - cfg.margin_m
+    hi = scan._surf[:, :2].max(0) + cfg.margin_m
+    dmin, dmax = cfg.depth_range_m
+
+    def where(p: np.ndarray) -> np.ndarray:
+        xy = np.clip(p[:, :2], lo, hi) if region is None else np.array(
+            [_inside(region, q) for q in p[:, :2]])
+        return below_surface(scan, xy, np.clip(p[:, 2], dmin, dmax))
+
+    return where
+
+
+def _parameters(scan: Scan, x: np.ndarray) -> np.ndarray:
+    """A position [3] -> the parameters _placement takes: x, y, depth below the surface."""
+    top = below_surface(scan, x[None, :2], np.zeros(1))[0]
+    return np.array([x[0], x[1], float(np.linalg.norm(top - x))])
 
 
 def joint_fit(counts: np.ndarray, F0: np.ndarray, theta0: np.ndarray, Fc: np.ndarray,
@@ -480,23 +494,17 @@ def _refine(scan: Scan, probe: ProbeModel, counts: np.ndarray, F0: np.ndarray,
     [3], its activity, log-likelihood)."""
     from scipy.optimize import minimize
 
-    lo = scan._surf[:, :2].min(0) - cfg.margin_m
-    hi = scan._surf[:, :2].max(0) + cfg.margin_m
-    dmin, dmax = cfg.depth_range_m
-
-    def inside(xy):  # the scan says nothing of what lies beyond the searched region
-        return np.clip(xy, lo, hi) if region is None else _inside(region, xy)
+    place = _placement(scan, cfg, region)
 
     def where(p):
-        return below_surface(scan, inside(p[:2])[None], np.clip(p[2:3], dmin, dmax))[0]
+        return place(p[None])[0]
 
     def neg_ll(p):
         ll, _ = joint_fit(counts, F0, theta0, templates(scan, probe, where(p)[None]), upper,
                           cfg.em_iterations // 2)
         return -float(ll[0])
 
-    top = below_surface(scan, x0[None, :2], np.zeros(1))[0]
-    p0 = np.array([x0[0], x0[1], float(np.linalg.norm(top - x0))])
+    p0 = _parameters(scan, x0)
     res = minimize(neg_ll, p0, method="Nelder-Mead",
                    options={"xatol": 2e-4, "fatol": 0.01, "maxfev": 200,
                             "initial_simplex": p0 + np.vstack([np.zeros(3), 0.003 * np.eye(3)])})

@@ -83,6 +83,11 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="how the learned policy ends a scan: done (its learned stop), motion "
                         "(|dp| < 1.5 mm for 5 ticks), both, or auto (done when the model has "
                         "one, else motion; default)")
+    r.add_argument("--done-threshold", type=float, default=0.5,
+                   metavar="P", help="the learned stop ends a scan when done >= P ... (default "
+                   "%(default)s)")
+    r.add_argument("--done-ticks", type=int, default=2, metavar="K",
+                   help="... for K ticks in a row (default %(default)s)")
     r.add_argument("--orientation", default="policy", choices=["policy", "surface"],
                    help="the learned policy's rotation as it is (policy, default) or turned so "
                         "the probe axis lies on the surface normal fitted to the depth where "
@@ -229,6 +234,11 @@ def _rollout(args: argparse.Namespace) -> int:
     label = keys.check_chunk(args.label, "label")
     if label in ("expert", "zero"):
         raise ValueError(f"--label: {label!r} is a reference policy's name; choose another")
+    try:
+        scan_cfg = ScanPolicyConfig(stop_rule=args.stop_rule, done_threshold=args.done_threshold,
+                                    done_ticks=args.done_ticks, orientation=args.orientation)
+    except ValueError as e:  # its field names are the flags' with underscores
+        raise ValueError(f"--{str(e).replace('_', '-')}") from None
     scenes = episode_scenes(args)
     settings = client_settings(args)
     defaults = client_defaults(settings)
@@ -277,10 +287,7 @@ def _rollout(args: argparse.Namespace) -> int:
             try:
                 for name in policies:
                     policy = {
-                        "service": lambda: _named(ServicePolicy(
-                            client, spec, ScanPolicyConfig(stop_rule=args.stop_rule,
-                                                           orientation=args.orientation)),
-                            label),
+                        "service": lambda: _named(ServicePolicy(client, spec, scan_cfg), label),
                         "expert": lambda: ExpertPolicy(horizon),
                         "zero": ZeroPolicy,
                     }[name]()

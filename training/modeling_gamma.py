@@ -166,14 +166,18 @@ class ProbeChannels(nn.Module):
         b, n = history.shape[0], history.shape[1]
         _, look = self.points(history.reshape(b * n, 7))
         u, v, zc = self._project(look)
-        sig = (self.K_net[0, 0] * sigma_m / zc).clamp(min=0.5).view(b, n, 1, 1)
+        sig = (self.K_net[0, 0] * sigma_m / zc).clamp(min=0.5).view(b, 1, n)
         # separable: exp(-(du + dv) / 2s^2) = exp(-du / 2s^2) * exp(-dv / 2s^2), h + w
-        # exponentials per point instead of h * w (this map dominated a training step)
-        du = (self.grid_u[None, None, None, :] - u.view(b, n, 1, 1)) ** 2
-        dv = (self.grid_v[None, None, :, None] - v.view(b, n, 1, 1)) ** 2
-        blobs = torch.exp(-dv / (2 * sig**2)) * torch.exp(-du / (2 * sig**2))  # [B, L, h, w]
-        w = torch.arange(1, n + 1, dtype=blobs.dtype, device=blobs.device).view(1, n, 1, 1) / n
-        return torch.stack([blobs.amax(dim=1), (blobs * w).amax(dim=1)], dim=1)
+        # exponentials per point instead of h * w (this map dominated a training step); the
+        # past points on the last axis: onnxruntime reduces a last axis about 20 times faster
+        # than a middle one (1.0 against 0.05 ms for these 72 x 64 x 64 on one thread)
+        du = (self.grid_u[None, :, None] - u.view(b, 1, n)) ** 2  # [B, w, L]
+        dv = (self.grid_v[None, :, None] - v.view(b, 1, n)) ** 2  # [B, h, L]
+        ev, eu = torch.exp(-dv / (2 * sig**2)), torch.exp(-du / (2 * sig**2))
+        w = torch.arange(1, n + 1, dtype=ev.dtype, device=ev.device).view(1, 1, n) / n
+        visited = (ev[:, :, None, :] * eu[:, None, :, :]).amax(dim=-1)  # [B, h, w]
+        recent = ((ev * w)[:, :, None, :] * eu[:, None, :, :]).amax(dim=-1)
+        return torch.stack([visited, recent], dim=1)
 
     def unscanned(
         self, depth: torch.Tensor, mask: torch.Tensor, pose: torch.Tensor,
@@ -197,10 +201,11 @@ class ProbeChannels(nn.Module):
         x = (self.grid_u[None, None, :] - self.K_net[0, 2]) / self.K_net[0, 0] * depth
         y = (self.grid_v[None, :, None] - self.K_net[1, 2]) / self.K_net[1, 1] * depth
         pts = torch.stack([x, y, depth], dim=-1).flatten(1, 2)  # [B, hw, 3]
-        # squared distances through one matmul ([B, n, hw], no [B, n, hw, 3] difference)
-        d2 = ((pts**2).sum(-1)[:, None, :] + (look**2).sum(-1)[:, :, None]
-              - 2 * look @ pts.transpose(1, 2))
-        dmin = d2.amin(dim=1).clamp(min=0).sqrt()  # [B, hw]
+        # squared distances through one matmul ([B, hw, n], no [B, hw, n, 3] difference), the
+        # look points on the last axis (reduced there: see history_map)
+        d2 = ((pts**2).sum(-1)[:, :, None] + (look**2).sum(-1)[:, None, :]
+              - 2 * pts @ look.transpose(1, 2))
+        dmin = d2.amin(dim=-1).clamp(min=0).sqrt()  # [B, hw]
         target = (mask * (depth > 0)).flatten(1)
         pixel_m2 = (depth**2).flatten(1) / (self.K_net[0, 0] * self.K_net[1, 1])
         a_target = (target * pixel_m2).sum(1)
@@ -281,18 +286,18 @@ class ProbeChannels(nn.Module):
             u, v = u + jitter[:, 0] * half_u, v + jitter[:, 1] * half_v
             scale = torch.exp(jitter[:, 2])
             half_u, half_v = half_u * scale, half_v * scale
-        zero = torch.zeros_like(u)
-        # affine_grid maps output [-1, 1] to input normalised coordinates (align_corners=False:
-        # pixel centre u sits at (2u + 1) / w - 1)
-        theta = torch.stack(
-            [
-                torch.stack([2 * half_u / w, zero, (2 * u + 1) / w - 1], dim=1),
-                torch.stack([zero, 2 * half_v / h, (2 * v + 1) / h - 1], dim=1),
-            ],
-            dim=1,
-        )
+        # the sampling grid of F.affine_grid with a scale-and-shift theta (align_corners=False:
+        # output pixel i sits at (2i + 1) / n - 1; pixel centre u of the input at
+        # (2u + 1) / w - 1), built separably: affine_grid's general [hw, 3] x [3, 2] product
+        # exports as a broadcast multiply and sum that cost a tenth of the graph's time
         oh, ow = out_hw or (h, w)
-        grid = F.affine_grid(theta, [image.shape[0], image.shape[1], oh, ow], align_corners=False)
+        xs = (2 * torch.arange(ow, dtype=u.dtype, device=u.device) + 1) / ow - 1
+        ys = (2 * torch.arange(oh, dtype=u.dtype, device=u.device) + 1) / oh - 1
+        gx = (2 * half_u / w)[:, None] * xs[None, :] + ((2 * u + 1) / w - 1)[:, None]  # [B, ow]
+        gy = (2 * half_v / h)[:, None] * ys[None, :] + ((2 * v + 1) / h - 1)[:, None]  # [B, oh]
+        b = image.shape[0]
+        grid = torch.stack([gx[:, None, :].expand(b, oh, ow), gy[:, :, None].expand(b, oh, ow)],
+                           dim=-1)
         return F.grid_sample(image, grid, mode="bilinear", padding_mode="zeros",
                              align_corners=False)
 
