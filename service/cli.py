@@ -30,6 +30,10 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="replica name in the liveliness key (default host-pid-random)")
     p.add_argument("--ort-threads", type=int, default=0,
                    help="onnxruntime intra-op threads per run (default 0: one per core)")
+    p.add_argument("--ort-spin", action="store_true",
+                   help="let onnxruntime's threads spin between runs (a little lower latency on "
+                        "cores the service has to itself; default off: on shared cores the "
+                        "spinning takes the CPU from everything else)")
     p.add_argument("--workers", type=int, default=2,
                    help="model calls run concurrently (default 2)")
     p.add_argument("--max-batch", type=int, default=8,
@@ -127,6 +131,7 @@ def _config(args: argparse.Namespace):
         zenoh_config=file, tls_ca=args.tls_ca, tls_cert=args.tls_cert, tls_key=args.tls_key,
         mtls=args.mtls, multicast_scouting=args.multicast_scouting, namespace=args.namespace,
         instance=args.instance or default_instance_name(), ort_intra_threads=args.ort_threads,
+        ort_spin=args.ort_spin,
         workers=args.workers, max_batch=args.max_batch, inline_when_idle=args.inline_when_idle,
         direct_callback=args.direct_callback,
         max_queue_delay_ms=args.max_queue_delay_ms, queue_bound=args.queue_bound,

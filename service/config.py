@@ -50,6 +50,7 @@ class ServiceConfig:
     instance: str = dataclasses.field(default_factory=default_instance_name)
     ort_intra_threads: int = 0  # 0: onnxruntime's choice (one per core)
     ort_inter_threads: int = 1
+    ort_spin: bool = False  # onnxruntime's threads spin between runs (cores of its own only)
     workers: int = 2  # batches run concurrently (onnxruntime releases the GIL)
     max_batch: int = 8  # samples per model call; 1 disables micro-batching
     max_queue_delay_ms: float = 0.0  # extra wait to fill a batch; 0: batch what is queued

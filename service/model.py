@@ -55,7 +55,8 @@ class PolicyModel:
     Raises ModelLoadError with one clear sentence when the file or its interface is wrong.
     """
 
-    def __init__(self, path: str | Path, intra_threads: int = 0, inter_threads: int = 1) -> None:
+    def __init__(self, path: str | Path, intra_threads: int = 0, inter_threads: int = 1,
+                 spin: bool = False) -> None:
         self.path = Path(path)
         if self.path.is_dir():
             raise ModelLoadError(
@@ -67,6 +68,11 @@ class PolicyModel:
         opts = ort.SessionOptions()
         opts.intra_op_num_threads = int(intra_threads)
         opts.inter_op_num_threads = int(inter_threads)
+        # onnxruntime's intra-op threads spin between runs by default: on cores the service
+        # shares (the closed loop's harness beside it) that burned 20 ms of CPU a tick, 4x the
+        # model's own, and slowed the tick by a fifth (docs/service.md); spin=True for cores
+        # of its own
+        opts.add_session_config_entry("session.intra_op.allow_spinning", "1" if spin else "0")
         opts.log_severity_level = 3  # onnxruntime's own warnings would break the JSON log lines
         try:
             self.session = ort.InferenceSession(

@@ -76,7 +76,7 @@ class PolicyService:
     def __init__(self, config: ServiceConfig, model: PolicyModel | None = None) -> None:
         self.config = config
         self.model = model or PolicyModel(
-            config.model, config.ort_intra_threads, config.ort_inter_threads
+            config.model, config.ort_intra_threads, config.ort_inter_threads, config.ort_spin
         )
         self.metrics = ServiceMetrics()
         self.max_request_bytes = config.max_request_bytes or default_request_limit(

@@ -34,6 +34,15 @@ def test_run_matches_the_fixture_reference_for_a_batch(model_path):
     np.testing.assert_allclose(std, ref_std, atol=1e-7)
 
 
+@pytest.mark.parametrize("spin", [False, True])
+def test_threads_spin_between_runs_only_when_asked(model_path, spin):
+    model = PolicyModel(model_path, spin=spin)
+    opts = model.session.get_session_options()
+    assert opts.get_session_config_entry("session.intra_op.allow_spinning") == str(int(spin))
+    delta, _, _ = model.run(batch(2, seed=1))  # and it runs either way
+    np.testing.assert_allclose(delta, reference_outputs(batch(2, seed=1))[0], atol=1e-6)
+
+
 def test_spec_and_version_come_from_the_metadata(model_path):
     model = PolicyModel(model_path)
     assert model.spec == PolicySpec()
