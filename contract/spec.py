@@ -15,6 +15,7 @@ scan is complete (the expert would stop here).
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import math
 from collections.abc import Mapping
@@ -158,6 +159,110 @@ def validate_observation(
     and the problem: missing or unknown key, dtype, shape, NaN/Inf, mask outside {0, 1},
     negative or absurd depth, quaternion norm far from 1.
     """
+    batched = _plainly_valid(obs, spec)
+    return batched if batched is not None else _check_observation(obs, spec)
+
+
+_DTYPES = {k: np.dtype(v) for k, v in OBS_DTYPES.items()}
+_POSE_SHAPE = (POSE_DIM,)
+_NORM_MARGIN = 1e-9  # the fast path's quaternion norms round apart from _check_observation's
+
+
+@functools.lru_cache(maxsize=32)
+def _sample_layout(spec: PolicySpec) -> tuple[tuple[str, np.dtype, tuple[int, ...]], ...]:
+    """(key, dtype, per-sample shape) of every observation key of `spec`, in its key order
+    (PolicySpec is frozen and hashable: a spec with other fields is another entry)."""
+    shapes = spec.obs_shapes()
+    return tuple((k, _DTYPES[k], shapes[k]) for k in spec.obs_keys)
+
+
+def _layout_of(obs: Mapping[str, np.ndarray], single: bool
+               ) -> tuple[tuple[str, np.dtype, tuple[int, ...]], ...] | None:
+    """The layout `obs` must have without a spec (image size from its depth, history length
+    from its history), or None where those two cannot say."""
+    depth, hist = obs.get("depth"), obs.get(HISTORY_KEY)
+    rank = 2 if single else 3
+    if type(depth) is not np.ndarray or depth.ndim != rank:
+        return None
+    h, w = depth.shape[-2:]
+    layout = (("rgb", _DTYPES["rgb"], (h, w, 3)), ("depth", _DTYPES["depth"], (h, w)),
+              ("mask", _DTYPES["mask"], (h, w)), ("pose", _DTYPES["pose"], _POSE_SHAPE))
+    if HISTORY_KEY not in obs:
+        return layout
+    if type(hist) is not np.ndarray or hist.ndim != rank or hist.shape[-2] == 0:
+        return None
+    return (*layout, (HISTORY_KEY, _DTYPES[HISTORY_KEY], (hist.shape[-2], POSE_DIM)))
+
+
+def _plainly_valid(
+    obs: Mapping[str, np.ndarray], spec: PolicySpec | None
+) -> dict[str, np.ndarray] | None:
+    """The observation batched, as `_check_observation` returns it, when it is plainly valid:
+    numpy arrays of exactly the keys, dtypes and shapes required and values inside the limits.
+    None otherwise, and `_check_observation` decides (and names what is wrong), so every
+    refusal and its message come from one place.
+
+    What this accepts `_check_observation` accepts too, with the same output; it is the path
+    every valid request takes on the client and the service, so it looks at each key once,
+    against a layout worked out once per spec, and skips what a numpy array of the right
+    dtype needs no longer (np.asarray, sorted key sets, ranks tried one by one).
+    """
+    pose = obs.get("pose")
+    if type(pose) is not np.ndarray:
+        return None
+    single = pose.shape == _POSE_SHAPE
+    if not single and (pose.ndim != 2 or pose.shape[1] != POSE_DIM or pose.shape[0] == 0):
+        return None
+    layout = _sample_layout(spec) if spec is not None else _layout_of(obs, single)
+    if layout is None or len(obs) != len(layout):
+        return None
+    b = pose.shape[0]
+    arrs = {}
+    for key, dtype, shape in layout:
+        a = obs.get(key)
+        if (type(a) is not np.ndarray or a.dtype != dtype
+                or a.shape != (shape if single else (b, *shape))):
+            return None
+        arrs[key] = a[None] if single else a
+    return arrs if _values_ok(arrs, spec or _DEFAULT_LIMITS) else None
+
+
+def _values_ok(arrs: Mapping[str, np.ndarray], limits: PolicySpec) -> bool:
+    """No value `_check_observation` would refuse: depth finite in [0, max_depth_m], mask in
+    {0, 1}, poses finite with unit quaternions. Comparisons with NaN are false, so a NaN (or an
+    infinity past a limit) fails them without a finiteness pass of its own."""
+    depth = arrs["depth"]
+    if not depth.size:
+        return False
+    lo, hi = float(depth.min()), float(depth.max())
+    if not (lo >= 0.0 and hi <= limits.max_depth_m and math.isfinite(hi)):
+        return False
+    if arrs["mask"].max() > 1:
+        return False
+    return all(_poses_ok(arrs[k], limits.quat_norm_tol)
+               for k in ("pose", HISTORY_KEY) if k in arrs)
+
+
+def _poses_ok(a: np.ndarray, tol: float) -> bool:
+    """Every pose of `a` [..., 7] finite, its quaternion's norm within `tol` of 1."""
+    if a.size == POSE_DIM:
+        # One pose, the usual request: plain floats cost a fraction of numpy's per-call
+        # overhead. A sum of float32 values cannot overflow in float64, so it is finite
+        # exactly when they all are; a NaN or infinite quaternion fails the comparison.
+        x, y, z, qw, qx, qy, qz = a.ravel().tolist()
+        norm = math.sqrt(qw * qw + qx * qx + qy * qy + qz * qz)
+        return math.isfinite(x + y + z) and abs(norm - 1.0) <= tol - _NORM_MARGIN
+    if not np.isfinite(a).all():
+        return False
+    q = a[..., 3:].astype(np.float64)
+    return float(np.max(np.abs(np.sqrt(np.einsum("...i,...i->...", q, q)) - 1.0))) <= tol
+
+
+def _check_observation(
+    obs: Mapping[str, np.ndarray], spec: PolicySpec | None
+) -> dict[str, np.ndarray]:
+    """validate_observation's every check in turn, raising the first that fails (the
+    reference: `_plainly_valid` only spares a valid observation this walk)."""
     limits = spec or _DEFAULT_LIMITS
     # Without a spec, history is optional; with one, it is required exactly when the spec has
     # scan memory (a memory-less model refuses it as unknown).

@@ -185,3 +185,69 @@ def test_memory_spec_keys_and_json_round_trip():
     assert d["camera_K"][0] == [50.0, 0.0, 10.0]
     assert PolicySpec.from_dict(json.loads(spec.to_json())) == spec
     assert PolicySpec().obs_keys == ("rgb", "depth", "mask", "pose")
+
+
+def _variants(spec):
+    """Observations on and just past every limit, single and batched, with and without
+    history: what the fast path (`_plainly_valid`) must accept or leave to the full check."""
+    h, w = (spec.height, spec.width) if spec is not None else (16, 20)
+    length = spec.history_length if spec is not None else 3
+    for batch in (1, 3):
+        base = example_observation(batch, h, w, seed=batch, history_length=length)
+        yield base
+        yield {k: v[0] for k, v in base.items()} if batch == 1 else base
+        for key, change in [
+            ("depth", lambda a: a.__setitem__((0, 0, 0), 5.0)),  # on the limit: valid
+            ("depth", lambda a: a.__setitem__((0, 0, 0), np.nextafter(np.float32(5), 6))),
+            ("depth", lambda a: a.__setitem__((0, 1, 1), -0.0)),
+            ("depth", lambda a: a.__setitem__((0, 1, 1), np.nan)),
+            ("depth", lambda a: a.__setitem__((0, 1, 1), np.inf)),
+            ("mask", lambda a: a.__setitem__((0, 2, 2), 2)),
+            ("pose", lambda a: a.__setitem__((0, 0), np.nan)),
+            ("pose", lambda a: a.__setitem__((0, 1), np.inf)),
+            ("pose", lambda a: a.__setitem__((0, 3), a[0, 3] * 1.06)),
+            ("pose", lambda a: a.__setitem__((0, slice(3, 7)), [1.05, 0, 0, 0])),  # the limit
+            ("pose", lambda a: a.__setitem__((0, slice(3, 7)), [0.95, 0, 0, 0])),
+            ("history", lambda a: a.__setitem__((0, 0, 2), np.nan)),
+            ("history", lambda a: a.__setitem__((0, 0, slice(3, 7)), [2.0, 0, 0, 0])),
+        ]:
+            obs = {k: v.copy() for k, v in base.items()}
+            if key in obs:
+                change(obs[key])
+                yield obs
+                yield {k: v[0] for k, v in obs.items()} if batch == 1 else obs
+        yield {**base, "depth": base["depth"].astype(">f4")}  # big-endian: not the dtype
+        yield {**base, "rgb": np.asfortranarray(base["rgb"])}  # not contiguous: valid
+        yield {**base, "pose": base["pose"].tolist()}  # not an array: valid
+        yield {**base, "extra": base["pose"]}
+        yield {k: v for k, v in base.items() if k != "mask"}
+        yield {**base, "mask": base["mask"][..., :-1]}
+
+
+@pytest.mark.parametrize("spec", [None, PolicySpec(height=16, width=20),
+                                  PolicySpec(height=8, width=8, history_length=4)])
+def test_the_fast_path_accepts_only_what_the_full_check_accepts_and_returns_the_same(spec):
+    from contract.spec import _check_observation, _plainly_valid
+
+    taken = 0
+    for obs in _variants(spec):
+        fast = _plainly_valid(obs, spec)
+        taken += fast is not None
+        try:
+            full = _check_observation(obs, spec)
+        except ContractError:
+            assert fast is None
+            continue
+        if fast is not None:
+            assert list(fast) == list(full)
+            for k in full:
+                assert fast[k].dtype == full[k].dtype and np.array_equal(fast[k], full[k])
+    assert taken >= 6  # the plain observations did take it
+
+
+def test_a_new_spec_brings_its_own_shapes_to_the_fast_path():
+    small, large = PolicySpec(height=16, width=20), PolicySpec(height=32, width=20)
+    validate_observation(single(16, 20), small)
+    expect(single(16, 20), ErrorCode.BAD_SHAPE, "rgb", large, match="[32, 20, 3]")
+    validate_observation(single(32, 20), large)
+    expect(single(32, 20), ErrorCode.BAD_SHAPE, "rgb", small, match="[16, 20, 3]")
