@@ -14,10 +14,12 @@ working against a model without scan memory.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import math
+import os
 import struct
-import uuid
+import sys
 from collections.abc import Mapping
 from typing import Any
 
@@ -102,33 +104,56 @@ class ErrorReply:
 
 
 def new_request_id() -> str:
-    return uuid.uuid4().hex
+    """32 random hex digits (uuid4's randomness without building a UUID: a request's cost)."""
+    return os.urandom(16).hex()
 
 
 # --- encoding -------------------------------------------------------------------------------
 
 
+_JSON = json.JSONEncoder(separators=(",", ":"))  # json.dumps(..., separators) builds one a call
+_LITTLE_ENDIAN = ("<", "|") + (("=",) if sys.byteorder == "little" else ())
+
+
+def _wire_array(v: Any) -> np.ndarray:
+    """`v` as a little-endian C-contiguous array; one that already is, as it usually is,
+    passes through without np.ascontiguousarray's dtype round."""
+    a = v if type(v) is np.ndarray else np.asarray(v)
+    if a.flags.c_contiguous and a.dtype.byteorder in _LITTLE_ENDIAN:
+        return a
+    return np.ascontiguousarray(a, a.dtype.newbyteorder("<"))
+
+
+@functools.lru_cache(maxsize=64)
+def _tensor_entries(layout: tuple[tuple[str, str, tuple[int, ...], int], ...]) -> str:
+    """The header's JSON after `__metadata__`, one `,"key":{...}` per tensor (key, wire
+    dtype, shape, bytes) back to back in key order: the same text json.dumps writes for the
+    whole header, kept per layout because a client's requests repeat theirs call after call."""
+    parts, offset = [], 0
+    for key, st, shape, nbytes in layout:
+        entry = {"dtype": st, "shape": list(shape), "data_offsets": [offset, offset + nbytes]}
+        parts.append(f",{_JSON.encode(key)}:{_JSON.encode(entry)}")
+        offset += nbytes
+    return "".join(parts)
+
+
 def _encode(tensors: Mapping[str, np.ndarray], metadata: Mapping[str, str]) -> bytes:
     """A safetensors buffer, written here in one copy (safetensors.numpy.save copies each
     tensor twice): the header lists the tensors in key order, padded with spaces to 8 bytes."""
-    arrays = []
-    for k, v in sorted(tensors.items()):
-        a = np.asarray(v)
-        arrays.append((k, np.ascontiguousarray(a, a.dtype.newbyteorder("<"))))
-    header: dict[str, Any] = {"__metadata__": dict(metadata)}
-    offset = 0
-    for key, a in arrays:
-        st = _ST_NAME.get(a.dtype.newbyteorder("="))
+    names = sorted(tensors)
+    arrays = [_wire_array(tensors[k]) for k in names]
+    layout = []
+    for key, a in zip(names, arrays, strict=True):
+        st = _ST_NAME.get(a.dtype) or _ST_NAME.get(a.dtype.newbyteorder("="))
         if st is None:
             raise ContractError(ErrorCode.BAD_DTYPE, f"dtype {a.dtype.name} is not on the wire",
                                 key)
-        header[key] = {"dtype": st, "shape": list(a.shape),
-                       "data_offsets": [offset, offset + a.nbytes]}
-        offset += a.nbytes
-    text = json.dumps(header, separators=(",", ":")).encode("utf-8")
+        layout.append((key, st, a.shape, a.nbytes))
+    text = ('{"__metadata__":' + _JSON.encode(dict(metadata)) + _tensor_entries(tuple(layout))
+            + "}").encode("utf-8")
     text += b" " * (-len(text) % 8)
-    return b"".join([struct.pack("<Q", len(text)), text,
-                     *(a.reshape(-1).view(np.uint8) for _, a in arrays)])
+    # bytes.join takes the (C-contiguous) arrays' buffers as they are: one copy of each
+    return b"".join([struct.pack("<Q", len(text)), text, *arrays])
 
 
 def _check_id(request_id: str) -> str:
@@ -390,16 +415,58 @@ def decode_request(
         ) from None
 
 
+@functools.lru_cache(maxsize=64)
+def _response_entries(batch: int, done: bool) -> dict[str, Any]:
+    """The tensor entries encode_response writes for `batch` predictions (with done or not),
+    in key order: delta [B, 7], done [B], std [B, 7], all F32, back to back."""
+    entries, offset = {}, 0
+    for key in sorted(ACTION_KEYS + ((DONE_KEY,) if done else ())):
+        shape = [batch] if key == DONE_KEY else [batch, POSE_DIM]
+        nbytes = 4 * math.prod(shape)
+        entries[key] = {"dtype": "F32", "shape": shape, "data_offsets": [offset, offset + nbytes]}
+        offset += nbytes
+    return entries
+
+
+def _as_written(data: bytes, header: Mapping[str, Any], version: str
+                ) -> dict[str, np.ndarray] | None:
+    """A response's arrays (copied, writable) when its tensor entries are exactly those
+    encode_response writes and fill the data section, which every check of
+    decode_response's passes; else None. One dict comparison in place of the walk through
+    each entry (the client decodes a response per request)."""
+    delta = header.get("delta")
+    batch = delta["shape"][0] if isinstance(delta, dict) and delta["shape"] else None
+    if type(batch) is not int or batch < 0:
+        return None
+    entries = _response_entries(batch, version != "1" and DONE_KEY in header)
+    # == takes 7.0 and True for 7 and 1; the full checks refuse them, so the types count too
+    if header != entries or not all(type(d) is int for e in header.values()
+                                    for d in (*e["shape"], *e["data_offsets"])):
+        return None
+    (n,) = struct.unpack("<Q", data[:8])
+    floats = (len(data) - 8 - n) // 4
+    if 4 * floats != len(data) - 8 - n or floats != (15 if len(entries) == 3 else 14) * batch:
+        return None
+    values = np.frombuffer(data, np.dtype("<f4"), floats, 8 + n).copy()
+    arrays = {}
+    for key, entry in entries.items():
+        begin, end = entry["data_offsets"]
+        arrays[key] = values[begin // 4 : end // 4].reshape(entry["shape"])
+    return arrays
+
+
 def decode_response(data: Any, max_bytes: int = DEFAULT_MAX_BYTES) -> Response:
     """Decode a response of either protocol; raises ContractError (never anything else)."""
     try:
         data, header, meta = parse_header(data, max_bytes)
         rid, version = _check_meta(meta, "response")
-        optional = {} if version == "1" else {DONE_KEY: "F32"}
-        why = {DONE_KEY: "protocol 1 has no done tensor"}
-        _check_entries(header, {k: "F32" for k in ACTION_KEYS}, optional, why)
-        arrays = {k: a.copy() for k, a in _load(data, header).items()}  # small; writable
-        _check_actions(arrays)
+        arrays = _as_written(data, header, version)
+        if arrays is None:  # not the layout encode_response writes: the full checks say why
+            optional = {} if version == "1" else {DONE_KEY: "F32"}
+            why = {DONE_KEY: "protocol 1 has no done tensor"}
+            _check_entries(header, {k: "F32" for k in ACTION_KEYS}, optional, why)
+            arrays = {k: a.copy() for k, a in _load(data, header).items()}  # small; writable
+            _check_actions(arrays)
         return Response(
             delta=arrays["delta"],
             std=arrays["std"],

@@ -400,3 +400,61 @@ def test_tensor_layout_errors_are_malformed(data, says):
         decode_request(data)
     assert e.value.code is ErrorCode.MALFORMED
     assert says in e.value.message
+
+
+def _as_json_dumps_writes(tensors, meta):
+    """The message as the encoder wrote it before it kept header entries per layout:
+    json.dumps of the whole header, then every tensor's bytes in key order (docs/wire.md)."""
+    header, offset = {"__metadata__": meta}, 0
+    for k in sorted(tensors):
+        a = np.ascontiguousarray(tensors[k])
+        st = {np.dtype(np.uint8): "U8", np.dtype(np.float32): "F32"}[a.dtype]
+        header[k] = {"dtype": st, "shape": list(a.shape),
+                     "data_offsets": [offset, offset + a.nbytes]}
+        offset += a.nbytes
+    text = json.dumps(header, separators=(",", ":")).encode()
+    text += b" " * (-len(text) % 8)
+    return struct.pack("<Q", len(text)) + text + b"".join(
+        np.ascontiguousarray(tensors[k]).tobytes() for k in sorted(tensors))
+
+
+@pytest.mark.parametrize("batch, size, rid", [(1, 12, "r1"), (3, 12, "r1"), (1, 8, "é\"x")])
+def test_requests_are_byte_for_byte_what_the_documented_layout_gives(batch, size, rid):
+    # again after another layout: the entries kept for one layout never serve another
+    for b, s in [(batch, size), (2, 6), (batch, size)]:
+        o = example_observation(b, s, s, seed=b, history_length=2)
+        meta = {"protocol": "2", "kind": "request", "request_id": rid}
+        assert encode_request(o, request_id=rid) == _as_json_dumps_writes(o, meta)
+    d = np.arange(14, dtype=np.float32).reshape(2, 7)
+    meta = {"protocol": "2", "kind": "response", "request_id": rid, "model_version": "m"}
+    assert encode_response(d, d + 1, rid, "m", done=d[:, 0]) == _as_json_dumps_writes(
+        {"delta": d, "std": d + 1, "done": d[:, 0]}, meta)
+
+
+def _response(entries, body):
+    meta = {"protocol": "2", "kind": "response", "request_id": "r"}
+    return _message({"__metadata__": meta, **entries}, body)
+
+
+@pytest.mark.parametrize("change", [
+    lambda e: e["delta"].__setitem__("shape", [1, 7.0]),
+    lambda e: e["delta"].__setitem__("shape", [True, 7]),
+    lambda e: e["std"].__setitem__("data_offsets", [28, 56.0]),
+    lambda e: e["std"].__setitem__("data_offsets", [True, 56]),
+])
+def test_a_response_entry_equal_to_the_usual_one_only_by_number_is_malformed(change):
+    entries = {"delta": {"dtype": "F32", "shape": [1, 7], "data_offsets": [0, 28]},
+               "std": {"dtype": "F32", "shape": [1, 7], "data_offsets": [28, 56]}}
+    assert decode_response(_response(entries, b"\0" * 56)).delta.shape == (1, 7)
+    change(entries)
+    with pytest.raises(ContractError) as e:
+        decode_response(_response(entries, b"\0" * 56))
+    assert e.value.code is ErrorCode.MALFORMED
+
+
+def test_a_response_with_bytes_past_its_tensors_is_malformed():
+    entries = {"delta": {"dtype": "F32", "shape": [1, 7], "data_offsets": [0, 28]},
+               "std": {"dtype": "F32", "shape": [1, 7], "data_offsets": [28, 56]}}
+    for body, says in [(b"\0" * 60, "cover 56 of the 60"), (b"\0" * 57, "cover 56 of the 57")]:
+        with pytest.raises(ContractError, match=says):
+            decode_response(_response(entries, body))
