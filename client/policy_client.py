@@ -27,7 +27,7 @@ import dataclasses
 import json
 import threading
 import time
-from collections.abc import Mapping, Sequence
+from collections.abc import Collection, Mapping, Sequence
 from typing import Any
 
 import numpy as np
@@ -191,7 +191,10 @@ class PolicyClient:
         self._info_key = keys.info_key(namespace)
         self.spread = bool(spread)
         self._lock = threading.Lock()
-        self._live: set[str] = set()  # replicas whose liveliness tokens are up
+        # replicas whose liveliness tokens are up -> their own infer key (built once, not per
+        # request), and their names in order (sorted when one comes or goes, not per pick)
+        self._live: dict[str, str] = {}
+        self._order: tuple[str, ...] = ()
         self._outstanding: dict[str, int] = {}  # this client's requests in flight per replica
         self._skip_until: dict[str, float] = {}
         self._turn = 0
@@ -228,12 +231,9 @@ class PolicyClient:
     def predict(self, obs: Mapping[str, np.ndarray], timeout_s: float | None = None) -> Prediction:
         """One observation (rgb [H,W,3], depth [H,W], mask [H,W], pose [7], and history [L,7]
         for a model with scan memory) -> delta/std [7], done a float (or None)."""
-        if np.asarray(obs.get("pose")).ndim != 1:
+        if np.ndim(obs.get("pose")) != 1:
             raise ValueError("predict takes one observation (pose [7]); use predict_batch")
-        p = self.predict_batch(obs, timeout_s)
-        done = None if p.done is None else float(p.done[0])
-        return Prediction(p.delta[0], p.std[0], p.model_version, p.latency_s, p.request_id,
-                          done=done, replica=p.replica)
+        return self._predict(obs, timeout_s, single=True)
 
     def predict_batch(
         self, obs: Mapping[str, np.ndarray], timeout_s: float | None = None
@@ -245,11 +245,15 @@ class PolicyClient:
         (a ValueError) for an observation that breaks the spec, before anything is sent;
         ServerError, ServiceTimeoutError or NoServiceError otherwise.
         """
+        return self._predict(obs, timeout_s, single=False)
+
+    def _predict(self, obs: Mapping[str, np.ndarray], timeout_s: float | None, single: bool
+                 ) -> Prediction:
         rid = new_request_id()
         payload = encode_request(obs, request_id=rid, spec=self.spec, protocol=PROTOCOL_VERSION)
         t0 = time.perf_counter()
         data, replica = self._call(self._infer_key, payload, timeout_s, spread=self.spread)
-        return self._prediction(data, rid, obs, time.perf_counter() - t0, replica)
+        return self._prediction(data, rid, obs, time.perf_counter() - t0, replica, single)
 
     def submit(self, obs: Mapping[str, np.ndarray], timeout_s: float | None = None
                ) -> PendingPrediction:
@@ -258,7 +262,7 @@ class PolicyClient:
         so the caller can work while the service computes. The request goes where predict's
         would; a replica that does not answer is left for the next, then the shared key, as
         predict does, all within `timeout_s` of the sending."""
-        if np.asarray(obs.get("pose")).ndim != 1:
+        if np.ndim(obs.get("pose")) != 1:
             raise ValueError("submit takes one observation (pose [7])")
         if self._session is None:
             raise PolicyClientError("the client is closed")
@@ -267,9 +271,8 @@ class PolicyClient:
         budget = self.timeout_s if timeout_s is None else float(timeout_s)
         deadline = time.monotonic() + budget
         t0 = time.perf_counter()
-        replica = self._pick(set()) if self.spread else None
-        key = (self._infer_key if replica is None
-               else keys.replica_infer_key(self.namespace, replica))
+        replica, key = self._pick(()) if self.spread else (None, None)
+        key = key or self._infer_key
         try:
             replies = self._session.get(key, payload=payload, timeout=budget)
         except BaseException:
@@ -295,24 +298,28 @@ class PolicyClient:
         if data is None:  # no answer there (gone, shutting down): on as predict goes on
             data, replica = self._call(self._infer_key, sent.payload, None, spread=self.spread,
                                        deadline=sent.deadline, budget=sent.budget)
-        one = self._prediction(data, sent.rid, sent.obs, time.perf_counter() - sent.t0, replica)
-        done = None if one.done is None else float(one.done[0])
-        return dataclasses.replace(one, delta=one.delta[0], std=one.std[0], done=done)
+        return self._prediction(data, sent.rid, sent.obs, time.perf_counter() - sent.t0, replica,
+                                single=True)
 
     def _prediction(self, data: bytes, rid: str, obs: Mapping[str, np.ndarray], latency: float,
-                    replica: str | None) -> Prediction:
-        """The decoded, checked response to request `rid` (batched)."""
+                    replica: str | None, single: bool) -> Prediction:
+        """The decoded, checked response to request `rid`: batched, or `single` (one
+        observation sent: delta/std [7], done a float)."""
         try:
             res = decode_response(data, max_bytes=self.max_response_bytes)
         except ContractError as e:
             raise PolicyClientError(f"the service sent an invalid response: {e}") from None
         if res.request_id != rid:
             raise PolicyClientError(f"response is for request {res.request_id!r}, expected {rid!r}")
-        sent = int(np.asarray(obs["pose"]).reshape(-1, 7).shape[0])
+        sent = 1 if single else int(np.asarray(obs["pose"]).reshape(-1, 7).shape[0])
         if res.delta.shape[0] != sent:
             raise PolicyClientError(
                 f"response holds {res.delta.shape[0]} predictions for {sent} observations"
             )
+        if single:
+            done = None if res.done is None else float(res.done[0])
+            return Prediction(res.delta[0], res.std[0], res.model_version, latency, rid,
+                              done=done, replica=replica)
         return Prediction(res.delta, res.std, res.model_version, latency, rid, done=res.done,
                           replica=replica)
 
@@ -354,7 +361,7 @@ class PolicyClient:
         """The replicas this client currently spreads requests over (from their liveliness
         tokens; empty with spread=False)."""
         with self._lock:
-            return sorted(self._live)
+            return list(self._order)
 
     def wait_ready(self, timeout_s: float = 30.0) -> dict[str, Any]:
         """Block until a replica answers `info`; returns its card. Raises NoServiceError."""
@@ -375,29 +382,39 @@ class PolicyClient:
     def _on_alive(self, sample: zenoh.Sample) -> None:
         """Liveliness: PUT, a replica came up; DELETE, it went away (Zenoh's callback thread)."""
         name = keys.instance_of(sample.key_expr)
+        try:
+            key = keys.replica_infer_key(self.namespace, name)
+        except ValueError:  # no replica can have that name: the token is none of ours
+            return
         with self._lock:
             if sample.kind == zenoh.SampleKind.PUT:
-                self._live.add(name)
+                self._live[name] = key
                 self._skip_until.pop(name, None)
             else:
-                self._live.discard(name)
+                self._live.pop(name, None)
+            self._order = tuple(sorted(self._live))
 
-    def _pick(self, tried: set[str]) -> str | None:
-        """The live replica (not in `tried`, not skipped) with the fewest requests of ours
-        outstanding, in turn among equals; counted as outstanding until `_release`."""
+    def _pick(self, tried: Collection[str]) -> tuple[str | None, str | None]:
+        """(name, infer key) of the live replica (not in `tried`, not skipped) with the fewest
+        requests of ours outstanding, in turn among equals, or (None, None); counted as
+        outstanding until `_release`."""
         now = time.monotonic()
         with self._lock:
-            cands = sorted(
-                r for r in self._live if r not in tried and self._skip_until.get(r, 0.0) <= now
-            )
-            if not cands:
-                return None
-            low = min(self._outstanding.get(r, 0) for r in cands)
-            best = [r for r in cands if self._outstanding.get(r, 0) == low]
+            best, low = [], None  # one pass over the names in order (per request: no sorts)
+            for r in self._order:
+                if r in tried or self._skip_until.get(r, 0.0) > now:
+                    continue
+                n = self._outstanding.get(r, 0)
+                if low is None or n < low:
+                    best, low = [r], n
+                elif n == low:
+                    best.append(r)
+            if not best:
+                return None, None
             self._turn += 1
             chosen = best[self._turn % len(best)]
-            self._outstanding[chosen] = self._outstanding.get(chosen, 0) + 1
-            return chosen
+            self._outstanding[chosen] = low + 1
+            return chosen, self._live[chosen]
 
     def _release(self, replica: str, answered: bool) -> None:
         with self._lock:
@@ -420,11 +437,13 @@ class PolicyClient:
             deadline = time.monotonic() + budget
         while True:
             tried: set[str] = set()
-            while spread and (replica := self._pick(tried)) is not None:
+            while spread:
+                replica, target = self._pick(tried)
+                if replica is None:
+                    break
                 tried.add(replica)
                 answered = False  # a structured error is an answer too; silence is not
                 try:
-                    target = keys.replica_infer_key(self.namespace, replica)
                     data = self._query(target, payload, deadline, budget)
                     answered = data is not None
                 except ServerError:

@@ -315,3 +315,24 @@ def test_submit_sends_now_and_its_result_is_what_predict_answers(model_path):
             client.submit(batch(2))
     with pytest.raises(PolicyClientError, match="closed"):
         client.submit(observation())
+
+
+def test_replicas_and_their_keys_follow_the_liveliness_tokens():
+    import zenoh
+
+    from contract import keys
+
+    class Token:  # what a liveliness sample tells _on_alive
+        def __init__(self, name, kind):
+            self.key_expr, self.kind = keys.alive_key("default", name), kind
+
+    with PolicyClient(connect=endpoint(free_port())) as client:
+        for name in ("r2", "r1", "r3"):
+            client._on_alive(Token(name, zenoh.SampleKind.PUT))
+        client._on_alive(Token("r2", zenoh.SampleKind.DELETE))
+        assert client.known_replicas() == ["r1", "r3"]
+        picked = {client._pick(()) for _ in range(4)}  # none released: the counts alternate
+        assert picked == {(r, keys.replica_infer_key("default", r)) for r in ("r1", "r3")}
+        assert client._pick({"r1", "r3"}) == (None, None)
+        client._on_alive(Token("r2", zenoh.SampleKind.PUT))  # back, under the same name
+        assert client._pick({"r1", "r3"}) == ("r2", keys.replica_infer_key("default", "r2"))
