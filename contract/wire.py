@@ -416,16 +416,20 @@ def decode_request(
 
 
 @functools.lru_cache(maxsize=64)
-def _response_entries(batch: int, done: bool) -> dict[str, Any]:
-    """The tensor entries encode_response writes for `batch` predictions (with done or not),
-    in key order: delta [B, 7], done [B], std [B, 7], all F32, back to back."""
-    entries, offset = {}, 0
+def _response_layout(batch: int, done: bool
+                     ) -> tuple[dict[str, Any], tuple[tuple[str, slice, tuple[int, ...]], ...]]:
+    """The tensor entries encode_response writes for `batch` predictions (with done or not):
+    delta [B, 7], done [B], std [B, 7], all F32, back to back in key order; and where each
+    lies among the data section's floats."""
+    entries, places, offset = {}, [], 0
     for key in sorted(ACTION_KEYS + ((DONE_KEY,) if done else ())):
-        shape = [batch] if key == DONE_KEY else [batch, POSE_DIM]
+        shape = (batch,) if key == DONE_KEY else (batch, POSE_DIM)
         nbytes = 4 * math.prod(shape)
-        entries[key] = {"dtype": "F32", "shape": shape, "data_offsets": [offset, offset + nbytes]}
+        entries[key] = {"dtype": "F32", "shape": list(shape),
+                        "data_offsets": [offset, offset + nbytes]}
+        places.append((key, slice(offset // 4, (offset + nbytes) // 4), shape))
         offset += nbytes
-    return entries
+    return entries, tuple(places)
 
 
 def _as_written(data: bytes, header: Mapping[str, Any], version: str
@@ -438,21 +442,17 @@ def _as_written(data: bytes, header: Mapping[str, Any], version: str
     batch = delta["shape"][0] if isinstance(delta, dict) and delta["shape"] else None
     if type(batch) is not int or batch < 0:
         return None
-    entries = _response_entries(batch, version != "1" and DONE_KEY in header)
+    entries, places = _response_layout(batch, version != "1" and DONE_KEY in header)
     # == takes 7.0 and True for 7 and 1; the full checks refuse them, so the types count too
     if header != entries or not all(type(d) is int for e in header.values()
                                     for d in (*e["shape"], *e["data_offsets"])):
         return None
     (n,) = struct.unpack("<Q", data[:8])
-    floats = (len(data) - 8 - n) // 4
-    if 4 * floats != len(data) - 8 - n or floats != (15 if len(entries) == 3 else 14) * batch:
+    floats = places[-1][1].stop
+    if len(data) - 8 - n != 4 * floats:
         return None
     values = np.frombuffer(data, np.dtype("<f4"), floats, 8 + n).copy()
-    arrays = {}
-    for key, entry in entries.items():
-        begin, end = entry["data_offsets"]
-        arrays[key] = values[begin // 4 : end // 4].reshape(entry["shape"])
-    return arrays
+    return {key: values[where].reshape(shape) for key, where, shape in places}
 
 
 def decode_response(data: Any, max_bytes: int = DEFAULT_MAX_BYTES) -> Response:
