@@ -227,15 +227,28 @@ def _plainly_valid(
     return arrs if _values_ok(arrs, spec or _DEFAULT_LIMITS) else None
 
 
+@functools.lru_cache(maxsize=8)
+def _depth_bits_limit(max_depth_m: float) -> int:
+    """The bits of the largest float32 <= max_depth_m, as a uint32 (-1: none can pass).
+
+    Float32 values from +0 up compare as their bits do, read as uint32; a negative value (sign
+    bit set), an infinity or a NaN (exponent all ones) reads larger than any finite limit's
+    bits. So one max over the depth's bits checks 0 <= depth <= max_depth_m, finite, where
+    min and max would scan the image twice (-0.0 is left to the full check, which takes it).
+    """
+    if not (math.isfinite(max_depth_m) and max_depth_m >= 0.0):
+        return -1
+    limit = np.float32(max_depth_m)
+    if float(limit) > max_depth_m:
+        limit = np.nextafter(limit, np.float32(0.0))
+    return int(limit.view(np.uint32))
+
+
 def _values_ok(arrs: Mapping[str, np.ndarray], limits: PolicySpec) -> bool:
     """No value `_check_observation` would refuse: depth finite in [0, max_depth_m], mask in
-    {0, 1}, poses finite with unit quaternions. Comparisons with NaN are false, so a NaN (or an
-    infinity past a limit) fails them without a finiteness pass of its own."""
-    depth = arrs["depth"]
-    if not depth.size:
-        return False
-    lo, hi = float(depth.min()), float(depth.max())
-    if not (lo >= 0.0 and hi <= limits.max_depth_m and math.isfinite(hi)):
+    {0, 1}, poses finite with unit quaternions."""
+    depth, bound = arrs["depth"], _depth_bits_limit(limits.max_depth_m)
+    if bound < 0 or not depth.size or depth.view(np.uint32).max() > bound:
         return False
     if arrs["mask"].max() > 1:
         return False

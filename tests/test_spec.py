@@ -225,6 +225,7 @@ def _variants(spec):
 
 
 @pytest.mark.parametrize("spec", [None, PolicySpec(height=16, width=20),
+                                  PolicySpec(height=16, width=20, max_depth_m=0.11),
                                   PolicySpec(height=8, width=8, history_length=4)])
 def test_the_fast_path_accepts_only_what_the_full_check_accepts_and_returns_the_same(spec):
     from contract.spec import _check_observation, _plainly_valid
