@@ -237,8 +237,9 @@ def _rollout(args: argparse.Namespace) -> int:
     try:
         scan_cfg = ScanPolicyConfig(stop_rule=args.stop_rule, done_threshold=args.done_threshold,
                                     done_ticks=args.done_ticks, orientation=args.orientation)
-    except ValueError as e:  # its field names are the flags' with underscores
-        raise ValueError(f"--{str(e).replace('_', '-')}") from None
+    except ValueError as e:  # "field: problem"; the field is the flag with underscores
+        field, _, problem = str(e).partition(":")
+        raise ValueError(f"--{field.replace('_', '-')}:{problem}") from None
     scenes = episode_scenes(args)
     settings = client_settings(args)
     defaults = client_defaults(settings)
