@@ -11,7 +11,8 @@ localisation error and the false positives per episode) and writes it with every
         --model memory=runs/memory.onnx:motion      # the same model with the motion stop rule
 
 A model is LABEL=PATH[:STOP_RULE[:ORIENTATION[:THRESHOLD[:TICKS]]]] (stop rule auto, done, motion
-or both; default auto; orientation policy or surface, `rollout --orientation`; default policy;
+or both; default auto; orientation policy, surface, limit or limitDEG (`rollout --orientation`,
+limit12 = `--orientation limit --tilt-limit-deg 12`); default policy;
 the learned stop's done threshold and ticks in a row, `rollout --done-threshold/--done-ticks`,
 default 0.5 and 2), e.g. `tuned=runs/policy.onnx:done:policy:0.35:2`.
 Episodes cycle the five built-in scenes (50 episodes: 10 per scene).
@@ -66,9 +67,14 @@ def parse_model(text: str) -> tuple[str, Path, str, str, list[str]]:
     rule, orientation = rule or "auto", orientation or "policy"
     if rule not in ("auto", "done", "motion", "both"):
         raise SystemExit(f"--model {label}: stop rule must be auto, done, motion or both")
-    if orientation not in ("policy", "surface"):
-        raise SystemExit(f"--model {label}: orientation must be policy or surface")
     stop: list[str] = []
+    limit = re.fullmatch(r"limit(\d+(?:\.\d+)?)?", orientation)
+    if limit:
+        orientation = "limit"
+        stop += ["--tilt-limit-deg", limit.group(1)] if limit.group(1) else []
+    elif orientation not in ("policy", "surface"):
+        raise SystemExit(f"--model {label}: orientation must be policy, surface, limit or "
+                         f"limitDEG (e.g. limit12), got {orientation!r}")
     if threshold:
         try:
             ok = 0 < float(threshold) <= 1

@@ -37,7 +37,7 @@ from contract.spec import HISTORY_KEY, PolicySpec, history_indices
 from contract.surface import surface_normal, turn_onto
 
 STOP_RULES = ("auto", "done", "motion", "both")
-ORIENTATIONS = ("policy", "surface")  # ScanPolicyConfig.orientation
+ORIENTATIONS = ("policy", "surface", "limit")  # ScanPolicyConfig.orientation
 
 
 class PolicyLostError(RuntimeError):
@@ -62,8 +62,11 @@ class ScanPolicyConfig:
     # so the probe axis lies on the surface normal where the probe looks, fitted to the depth
     # image within surface_window_m (contract.surface; needs the spec's camera K). Where no
     # normal can be fitted (no depth near the look point) the model's rotation stands.
+    # "limit": the model's rotation as it is while its target axis lies within tilt_limit_deg
+    # of that normal, turned back to the limit (no further) where it leans beyond it.
     orientation: str = "policy"
     surface_window_m: float = 0.003
+    tilt_limit_deg: float = 10.0
 
     def __post_init__(self) -> None:
         if self.step_fraction is not None and not 0 < self.step_fraction <= 1:
@@ -82,6 +85,8 @@ class ScanPolicyConfig:
                              f"{self.orientation!r}")
         if not self.surface_window_m > 0:
             raise ValueError(f"surface_window_m: must be > 0, got {self.surface_window_m!r}")
+        if not 0 < self.tilt_limit_deg < 90:
+            raise ValueError(f"tilt_limit_deg: must be in (0, 90), got {self.tilt_limit_deg!r}")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -150,7 +155,7 @@ class PendingAction:
             except PolicyHoldError:
                 self._action = policy._held("error", np.full(POSE_DIM, np.nan))
                 return self._action
-            if policy.config.orientation == "surface":
+            if policy.config.orientation != "policy":
                 guess = policy.perpendicular(self._obs, guess)
             self._action = policy.decide(guess)
         return self._action
@@ -167,9 +172,9 @@ class ScanPolicy:
     def __init__(self, spec: PolicySpec | None = None, config: ScanPolicyConfig | None = None):
         self.spec = spec or PolicySpec()
         self.config = config or ScanPolicyConfig()
-        if self.config.orientation == "surface" and self.spec.camera_K is None:
-            raise ValueError("orientation 'surface' needs the camera K to fit the surface "
-                             "normal; this model's spec carries none")
+        if self.config.orientation != "policy" and self.spec.camera_K is None:
+            raise ValueError(f"orientation {self.config.orientation!r} needs the camera K to fit "
+                             "the surface normal; this model's spec carries none")
         self._poses: list[np.ndarray] = []
         self._done_run = 0
         self._still_run = 0
@@ -211,7 +216,8 @@ class ScanPolicy:
 
     def perpendicular(self, obs: Mapping[str, np.ndarray], guess: Guess) -> Guess:
         """`guess` with its target orientation (pose + delta) turned so the probe axis lies on
-        the surface normal where the probe looks now (orientation "surface")."""
+        the surface normal where the probe looks now (orientation "surface"), or within
+        tilt_limit_deg of it (orientation "limit")."""
         delta = np.asarray(guess.delta, np.float64)
         if delta.shape != (POSE_DIM,) or not np.all(np.isfinite(delta)):
             return guess  # decide() holds on it
@@ -222,7 +228,9 @@ class ScanPolicy:
                            self.config.surface_window_m)
         if n is None:
             return guess
-        target = turn_onto(quat_normalize(pose[3:] + delta[3:]), n)
+        limit = self.config.orientation == "limit"
+        within = np.radians(self.config.tilt_limit_deg) if limit else 0.0
+        target = turn_onto(quat_normalize(pose[3:] + delta[3:]), n, within)
         target = target if target @ pose[3:] >= 0 else -target  # the pose's sign
         return dataclasses.replace(guess, delta=np.concatenate([delta[:3], target - pose[3:]]))
 

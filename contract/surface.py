@@ -1,6 +1,6 @@
 """The tissue's surface normal where the probe looks, from a depth image (numpy), and the turn
-that makes the probe perpendicular to it: what the client's `orientation="surface"` step rule
-uses (client.scan_policy). The policy graph has the torch twin (training.modeling_gamma
+that makes the probe perpendicular to it (or brings it within a tilt limit): what the client's
+`orientation="surface"` and `"limit"` step rules use (client.scan_policy). The policy graph has the torch twin (training.modeling_gamma
 `ProbeChannels.tilt`): the same weighted plane fit, inside ONNX.
 
 Camera frame (x right, y down, z forward); depth in m (0: no return); K [3, 3] of the image.
@@ -37,9 +37,11 @@ def surface_normal(depth: np.ndarray, K: np.ndarray, point: np.ndarray,
     return n / np.linalg.norm(n)
 
 
-def turn_onto(q: np.ndarray, normal: np.ndarray) -> np.ndarray:
+def turn_onto(q: np.ndarray, normal: np.ndarray, within_rad: float = 0.0) -> np.ndarray:
     """The orientation q (w, x, y, z) turned by the smallest rotation that takes its z axis (the
-    probe axis) onto `normal`: the roll about the axis is kept."""
+    probe axis) onto `normal`: the roll about the axis is kept. With `within_rad` > 0 the axis
+    is turned only as far as brings it within that angle of the normal (q unchanged where it is
+    already within): the client's `orientation="limit"`."""
     q = quat_normalize(np.asarray(q, np.float64))
     axis = quat_to_matrix(q)[:, 2]
     n = np.asarray(normal, np.float64) / np.linalg.norm(normal)
@@ -48,7 +50,9 @@ def turn_onto(q: np.ndarray, normal: np.ndarray) -> np.ndarray:
     s = float(np.linalg.norm(k))
     if s < 1e-12:
         return q
-    half = np.arctan2(s, c) / 2
+    half = (np.arctan2(s, c) - within_rad) / 2
+    if half <= 0:
+        return q
     turn = np.concatenate([[np.cos(half)], np.sin(half) * k / s])
     out = quat_normalize(quat_multiply(turn, q))
     return out if out @ q >= 0 else -out

@@ -88,10 +88,15 @@ def register(sub: argparse._SubParsersAction) -> None:
                    "%(default)s)")
     r.add_argument("--done-ticks", type=int, default=2, metavar="K",
                    help="... for K ticks in a row (default %(default)s)")
-    r.add_argument("--orientation", default="policy", choices=["policy", "surface"],
-                   help="the learned policy's rotation as it is (policy, default) or turned so "
+    r.add_argument("--orientation", default="policy", choices=["policy", "surface", "limit"],
+                   help="the learned policy's rotation as it is (policy, default), turned so "
                         "the probe axis lies on the surface normal fitted to the depth where "
-                        "it looks (surface; needs a model whose spec carries the camera K)")
+                        "it looks (surface), or turned back only where it leans more than "
+                        "--tilt-limit-deg from that normal (limit); surface and limit need a "
+                        "model whose spec carries the camera K")
+    r.add_argument("--tilt-limit-deg", type=float, default=10.0, metavar="DEG",
+                   help="--orientation limit: the most the probe axis may lean from the fitted "
+                        "normal (default %(default)s)")
     r.add_argument("--label", default="service", metavar="NAME",
                    help="the learned policy's name in telemetry and reports (default service)")
     r.set_defaults(func=_rollout)
@@ -236,7 +241,8 @@ def _rollout(args: argparse.Namespace) -> int:
         raise ValueError(f"--label: {label!r} is a reference policy's name; choose another")
     try:
         scan_cfg = ScanPolicyConfig(stop_rule=args.stop_rule, done_threshold=args.done_threshold,
-                                    done_ticks=args.done_ticks, orientation=args.orientation)
+                                    done_ticks=args.done_ticks, orientation=args.orientation,
+                                    tilt_limit_deg=args.tilt_limit_deg)
     except ValueError as e:  # "field: problem"; the field is the flag with underscores
         field, _, problem = str(e).partition(":")
         raise ValueError(f"--{field.replace('_', '-')}:{problem}") from None

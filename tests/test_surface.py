@@ -1,4 +1,5 @@
-"""The probe kept perpendicular by the client (`ScanPolicyConfig.orientation="surface"`): the
+"""The probe kept perpendicular by the client (`ScanPolicyConfig.orientation="surface"`, or
+within a tilt limit: "limit"): the
 surface normal fitted to a depth image (contract.surface) against analytic planes, the turn
 that puts the probe axis on it, and the step rule that uses them."""
 
@@ -59,6 +60,13 @@ def test_turn_onto_puts_the_axis_on_the_normal_and_keeps_the_roll():
     np.testing.assert_allclose(turn[:, 0], [1.0, 0.0, 0.0], atol=1e-9)
     assert math.degrees(math.acos((np.trace(turn) - 1) / 2)) == pytest.approx(35.0)
     assert q @ tilted > 0  # on the input's side of the sign
+    # within a limit: turned only as far as the limit, about the same axis; unchanged inside it
+    q10 = turn_onto(tilted, n, math.radians(10.0))
+    assert math.degrees(math.acos(quat_to_matrix(q10)[:, 2] @ n)) == pytest.approx(10.0)
+    turn10 = quat_to_matrix(q10) @ R0.T
+    np.testing.assert_allclose(turn10[:, 0], [1.0, 0.0, 0.0], atol=1e-9)
+    assert math.degrees(math.acos((np.trace(turn10) - 1) / 2)) == pytest.approx(25.0)
+    np.testing.assert_allclose(turn_onto(tilted, n, math.radians(40.0)), tilted)
 
 
 class Still(ScanPolicy):
@@ -96,9 +104,28 @@ def test_the_surface_rule_turns_the_target_orientation_onto_the_normal():
     np.testing.assert_allclose(a.delta[3:], 0.0)
 
 
+@pytest.mark.parametrize("lean_deg, want_deg", [(20.0, 12.0), (8.0, 8.0)])
+def test_the_limit_rule_turns_back_only_what_leans_past_the_limit(lean_deg, want_deg):
+    n = normal_of(lean_deg)
+    depth = plane_depth(n)
+    spec = PolicySpec(camera_K=K.tolist(), standoff_m=0.03)
+    axis = normal_of(0.0)
+    pose = np.concatenate([np.array([0.0, 0.0, 0.15]) - 0.03 * axis, axis_quat(axis)])
+    policy = Still(spec, ScanPolicyConfig(orientation="limit", tilt_limit_deg=12.0))
+    policy.reset()
+    a = policy.select_action(_obs(pose, depth))
+    target = apply_delta(pose, a.delta)
+    lean = math.degrees(math.acos(np.clip(quat_to_matrix(target[3:])[:, 2] @ n, -1, 1)))
+    assert lean == pytest.approx(want_deg, abs=0.05)
+    np.testing.assert_allclose(a.delta[:3], [0.01, 0, 0])
+    with pytest.raises(ValueError, match="tilt_limit_deg"):
+        ScanPolicyConfig(orientation="limit", tilt_limit_deg=0.0)
+
+
 def test_the_surface_rule_needs_the_camera_and_the_expert_keeps_its_plan():
-    with pytest.raises(ValueError, match="needs the camera K"):
-        Still(PolicySpec(), ScanPolicyConfig(orientation="surface"))
+    for orientation in ("surface", "limit"):
+        with pytest.raises(ValueError, match="needs the camera K"):
+            Still(PolicySpec(), ScanPolicyConfig(orientation=orientation))
     with pytest.raises(ValueError, match="orientation"):
         ScanPolicyConfig(orientation="normal")
     expert = ExpertPolicy(10, ScanPolicyConfig(orientation="surface", stop_rule="done"))
