@@ -283,20 +283,23 @@ def tissue_texture(p: TissueParams, height: _HeightField) -> np.ndarray:
     return img
 
 
-def tissue_mesh(p: TissueParams):
-    """The patch as a textured trimesh (vertex UVs, smooth normals) and its texture image."""
+def tissue_mesh(p: TissueParams, resolution: int | None = None):
+    """The patch as a textured trimesh (vertex UVs, smooth normals) and its texture image.
+    resolution: vertices per side of the mesh when not p.resolution (the relief is still fitted
+    on p.resolution's grid, so a coarser mesh samples the same surface: the render mesh)."""
     import trimesh
     from PIL import Image
 
-    if p.resolution < 8:
-        raise SceneError(f"resolution must be >= 8 vertices per side, got {p.resolution}")
+    r = p.resolution if resolution is None else resolution
+    if min(p.resolution, r) < 8:
+        raise SceneError(f"resolution must be >= 8 vertices per side, got {min(p.resolution, r)}")
     height = _HeightField(p)
     s = np.linspace(-p.size_m / 2, p.size_m / 2, p.resolution)
+    height.fit(*np.meshgrid(s, s), p.relief_m)
+    s = np.linspace(-p.size_m / 2, p.size_m / 2, r)
     X, Y = np.meshgrid(s, s)
-    height.fit(X, Y, p.relief_m)
     Z = height(X, Y)
     verts = np.stack([X.ravel(), Y.ravel(), Z.ravel()], axis=1)
-    r = p.resolution
     idx = np.arange(r * r).reshape(r, r)
     a, b, c, d = idx[:-1, :-1], idx[:-1, 1:], idx[1:, :-1], idx[1:, 1:]
     faces = np.concatenate(
@@ -396,6 +399,35 @@ def builtin_scene(
         _write_obj(mesh, folder, "tissue")
         atomic_write_text(done, json.dumps(meta, indent=2))  # written last: marks completion
     return _load_written(folder, "tissue", meta, name=f"tissue_{index}")
+
+
+def render_mesh(scene: Scene, max_faces: int | None) -> Path:
+    """The file pybullet renders the scene's tissue from: at most max_faces triangles (None: the
+    scene's own mesh). Rays, collisions and the surface model keep the full mesh; only the
+    image sees this one. A built-in scene is sampled again on a coarser grid of the same
+    relief (exact UVs); a user mesh is decimated (quadric), or kept whole when decimation
+    would lose its texture coordinates. Written beside the scene's files on first use."""
+    if max_faces is None or len(scene.mesh.faces) <= max_faces:
+        return scene.obj_path
+    stem = f"{scene.obj_path.stem}_render{max_faces}"
+    out = scene.obj_path.parent / f"{stem}.obj"
+    if out.exists():
+        return out
+    if scene.source.get("kind") == "builtin":
+        params = TissueParams(**scene.source["params"])
+        # 2 (r - 1)^2 triangles on r x r vertices
+        r = min(params.resolution, int(np.floor(np.sqrt(max_faces / 2))) + 1)
+        mesh, _ = tissue_mesh(params, resolution=r)
+    else:
+        import trimesh
+
+        mesh = _simplify(scene.mesh, max_faces)
+        textured = scene.texture_path is not None
+        if textured and not (isinstance(mesh.visual, trimesh.visual.TextureVisuals)
+                             and mesh.visual.uv is not None):
+            return scene.obj_path
+    _write_obj(mesh, out.parent, stem)
+    return out
 
 
 def _rotation_xyz(deg: tuple[float, float, float]) -> np.ndarray:

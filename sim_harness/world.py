@@ -17,7 +17,7 @@ from sim_harness.camera import Camera
 from sim_harness.errors import WorldError
 from sim_harness.kinematics import Kinematics
 from sim_harness.robot import JOINT_NAMES, N_JOINTS, TIP_LINK, RobotConfig, write_urdf
-from sim_harness.scenes import DEFAULT_CACHE, Scene, SceneSpec, load_scene
+from sim_harness.scenes import DEFAULT_CACHE, Scene, SceneSpec, load_scene, render_mesh
 from sim_harness.surface import SurfaceModel, polygon_mask
 
 # pybullet's rayTestBatch refuses more than 16,384 rays, and for exactly 16,384 it silently
@@ -32,13 +32,18 @@ BACKGROUND_RGB = (18, 8, 8)
 class WorldConfig:
     """How the world is built. renderer: "tiny" (CPU, default) or "egl" (where a GPU driver is).
     robot_visual_fraction: share of the arm's visual-mesh faces kept for rendering (1.0: the
-    full pybullet_data meshes); kinematics and collisions do not depend on it."""
+    full pybullet_data meshes); kinematics and collisions do not depend on it.
+    tissue_render_faces: the most triangles of the tissue as rendered (scenes.render_mesh; None:
+    the scene's own mesh); rays, collisions and the surface model keep the full mesh. The
+    TinyRenderer frame costs about a quarter microsecond a triangle: a built-in patch's 18,050
+    take 4 ms of a 10 ms frame."""
 
     robot: RobotConfig = field(default_factory=RobotConfig)
     cache_dir: str = str(DEFAULT_CACHE)
     robot_cache_dir: str = "runs/robot"
     renderer: str = "tiny"
     robot_visual_fraction: float = 0.2
+    tissue_render_faces: int | None = 5000
 
 
 @dataclass(frozen=True)
@@ -145,7 +150,8 @@ class SimWorld:
         elif self.config.renderer != "tiny":
             raise WorldError(f"renderer must be 'tiny' or 'egl', got {self.config.renderer!r}")
         obj = str(self.scene.obj_path)
-        vis = p.createVisualShape(p.GEOM_MESH, fileName=obj, physicsClientId=cid)
+        shown = str(render_mesh(self.scene, self.config.tissue_render_faces))
+        vis = p.createVisualShape(p.GEOM_MESH, fileName=shown, physicsClientId=cid)
         col = p.createCollisionShape(
             p.GEOM_MESH, fileName=obj, flags=p.GEOM_FORCE_CONCAVE_TRIMESH, physicsClientId=cid
         )

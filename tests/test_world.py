@@ -227,6 +227,45 @@ print(json.dumps({"tissue": float(f.tissue.mean()), "median": float(np.nanmedian
 """
 
 
+def test_the_rendered_tissue_is_coarser_and_the_same_picture(cache, world):
+    from sim_harness.scenes import render_mesh
+
+    scene = world.scene
+    shown = render_mesh(scene, world.config.tissue_render_faces)
+    assert shown != scene.obj_path and render_mesh(scene, None) == scene.obj_path
+    import trimesh
+
+    coarse = trimesh.load(shown, force="mesh", process=False)
+    assert len(coarse.faces) <= world.config.tissue_render_faces < len(scene.mesh.faces)
+    assert coarse.visual.uv is not None  # the texture still maps
+    cam = Camera.look_at([0.06, 0.03, 0.09], [0.0, 0.0, 0.01])
+    with SimWorld(scene, _config(cache, tissue_render_faces=None)) as full:
+        a, b = world.render(cam), full.render(cam)
+        both = a.tissue & b.tissue
+        assert np.abs(a.rgb.astype(int) - b.rgb.astype(int)).mean() < 1.0  # of 255 levels
+        assert np.abs(a.depth[both] - b.depth[both]).mean() < 1e-4  # 0.1 mm
+        assert (a.tissue != b.tissue).mean() < 0.002
+        # rays see the full mesh in both
+        ray = (np.array([[0.0, 0.0, 0.2]]), np.array([[0.0, 0.0, -0.2]]))
+        np.testing.assert_array_equal(world.raycast(*ray).position, full.raycast(*ray).position)
+
+
+def test_a_users_mesh_renders_decimated_with_its_uvs(tmp_path):
+    import trimesh
+
+    from sim_harness.scenes import (UserMeshConfig, builtin_params, load_scene, render_mesh,
+                                    tissue_mesh)
+
+    mesh, _ = tissue_mesh(builtin_params(0))
+    path = tmp_path / "user.obj"
+    mesh.export(path)
+    scene = load_scene(UserMeshConfig(str(path)), tmp_path / "cache")
+    shown = render_mesh(scene, 3000)
+    coarse = trimesh.load(shown, force="mesh", process=False)
+    assert len(coarse.faces) <= 3000 and coarse.visual.uv is not None
+    assert render_mesh(scene, 3000) == shown  # written once, then reused
+
+
 def test_egl_renderer_where_available_gives_the_same_geometry(cache):
     # A subprocess: a broken GL driver must not take the test session down with it.
     import json
