@@ -78,9 +78,9 @@ def main() -> int:
                     diff[j].append((np.abs(ref.rgb.astype(int) - f.rgb.astype(int)).mean(),
                                     np.abs(ref.depth[both] - f.depth[both]).mean(),
                                     (ref.tissue != f.tissue).mean()))
-            for j, (n, w) in enumerate(zip(args.tissue_faces, worlds, strict=True)):
-                import trimesh
+            import trimesh
 
+            for j, n in enumerate(args.tissue_faces):
                 shown = render_mesh(scene, n)
                 faces = len(trimesh.load(shown, force="mesh", process=False).faces)
                 d = np.mean(diff[j], axis=0)

@@ -1,7 +1,8 @@
 """The tissue's surface normal where the probe looks, from a depth image (numpy), and the turn
 that makes the probe perpendicular to it (or brings it within a tilt limit): what the client's
-`orientation="surface"` and `"limit"` step rules use (client.scan_policy). The policy graph has the torch twin (training.modeling_gamma
-`ProbeChannels.tilt`): the same weighted plane fit, inside ONNX.
+`orientation="surface"` and `"limit"` step rules use (client.scan_policy). The policy graph has
+the torch twin (training.modeling_gamma `ProbeChannels.tilt`): the same weighted plane fit,
+inside ONNX.
 
 Camera frame (x right, y down, z forward); depth in m (0: no return); K [3, 3] of the image.
 """

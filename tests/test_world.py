@@ -253,8 +253,13 @@ def test_the_rendered_tissue_is_coarser_and_the_same_picture(cache, world):
 def test_a_users_mesh_renders_decimated_with_its_uvs(tmp_path):
     import trimesh
 
-    from sim_harness.scenes import (UserMeshConfig, builtin_params, load_scene, render_mesh,
-                                    tissue_mesh)
+    from sim_harness.scenes import (
+        UserMeshConfig,
+        builtin_params,
+        load_scene,
+        render_mesh,
+        tissue_mesh,
+    )
 
     mesh, _ = tissue_mesh(builtin_params(0))
     path = tmp_path / "user.obj"
