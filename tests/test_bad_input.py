@@ -143,6 +143,8 @@ CASES = [
      "--done-threshold: must be in (0, 1], got 1.5", ()),
     ("rollout-zero-done-ticks", "rollout --policy zero --done-ticks 0",
      "--done-ticks: must be an integer >= 1, got 0", ()),
+    ("rollout-tilt-limit-past-90", "rollout --policy zero --orientation limit --tilt-limit-deg 95",
+     "--tilt-limit-deg: must be in (0, 90), got 95.0", ()),
     ("rollout-zero-episodes", "rollout --policy zero --no-references --episodes 0",
      "--episodes: must be >= 1, got 0", ()),
     ("rollout-zero-timeout", "rollout --policy zero --no-references --timeout-s 0",
