@@ -156,7 +156,7 @@ class PendingAction:
                 self._action = policy._held("error", np.full(POSE_DIM, np.nan))
                 return self._action
             if policy.config.orientation != "policy":
-                guess = policy.perpendicular(self._obs, guess)
+                guess = policy.orient(self._obs, guess)
             self._action = policy.decide(guess)
         return self._action
 
@@ -214,7 +214,7 @@ class ScanPolicy:
         raises what predict raised). Here predict runs at once; ServicePolicy sends."""
         return _now(self.predict, obs)
 
-    def perpendicular(self, obs: Mapping[str, np.ndarray], guess: Guess) -> Guess:
+    def orient(self, obs: Mapping[str, np.ndarray], guess: Guess) -> Guess:
         """`guess` with its target orientation (pose + delta) turned so the probe axis lies on
         the surface normal where the probe looks now (orientation "surface"), or within
         tilt_limit_deg of it (orientation "limit")."""
