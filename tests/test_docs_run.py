@@ -16,6 +16,7 @@ test that covers them. Marked slow: it trains, exports, serves and rolls out, if
 
 from __future__ import annotations
 
+import itertools
 import os
 import re
 import shlex
@@ -65,11 +66,15 @@ def small_flags(words: list[str], port: int) -> list[str]:
         # 4 is excluded (training.md's loso4); ten made generating and DAgger's fine-tuning on
         # the training split the chain's largest share
         return [] if words[1:2] == ["merge"] else ["--n-demos", "6", "--preview", "1"]
+    if sub == "dagger":
+        # the stop refit holds one collection episode out, so it needs two of them
+        stop_refit = "--fine-tune=stop" in words or any(
+            a == "--fine-tune" and b == "stop" for a, b in itertools.pairwise(words))
+        return ["--episodes", "2" if stop_refit else "1", "--val-episodes", "1", "--epochs",
+                "1", "--workers", "1", "--threads", "1"]
     return {
         "train": ["--epochs", "1", "--max-demos", "1", "--threads", "1"],
         "evaluate": ["--max-demos", "1"],
-        "dagger": ["--episodes", "1", "--val-episodes", "1", "--epochs", "1", "--workers", "1",
-                   "--threads", "1"],
         "export": ["--samples", "2"],
         "serve": ["--listen", f"tcp/127.0.0.1:{port}", "--metrics-port", "0"],
         "health": connect,
