@@ -15,8 +15,11 @@ def register(sub: argparse._SubParsersAction) -> None:
         "graph with onnx.checker (full), write metadata_props, and compare onnxruntime with "
         "PyTorch on dataset samples (fails above 1e-4 m on the delta).",
     )
-    p.add_argument("checkpoint", help="run directory (its best checkpoint), checkpoint "
-                   "folder, or a `gammapilot dagger` folder (its best iteration's run)")
+    p.add_argument("checkpoint", nargs="+", help="run directory (its best checkpoint), "
+                   "checkpoint folder, or a `gammapilot dagger` folder (its best iteration's "
+                   "run); several: one ensemble of them (the mean of their predictions, one "
+                   "graph), for runs of the same network that differ only in their loss or "
+                   "labels (other seeds, stop labels)")
     p.add_argument("--out", default="runs/policy.onnx", help="ONNX file to write")
     p.add_argument("--data", help="HDF5 for the parity check (default: the training file)")
     p.add_argument("--eval-json", help="eval.json whose figures go into the metadata "
@@ -33,7 +36,8 @@ def _export(args: argparse.Namespace) -> int:
 
     if args.samples < 1:
         raise ValueError(f"--samples must be >= 1, got {args.samples}")
-    res = export_checkpoint(args.checkpoint, args.out, args.data, args.eval_json, args.samples,
+    checkpoint = args.checkpoint[0] if len(args.checkpoint) == 1 else args.checkpoint
+    res = export_checkpoint(checkpoint, args.out, args.data, args.eval_json, args.samples,
                             progress=not args.quiet)
     print(json.dumps(res))
     return 0

@@ -27,6 +27,7 @@ from contract.atomic import atomic_path
 from contract.pose import POSE_LAYOUT
 from contract.spec import PolicySpec
 from training.checkpoint import MODEL_FILE, load_policy
+from training.ensemble import ensemble_of
 from training.modeling_gamma import ObservationPolicy, Policy
 
 OPSET = 18
@@ -38,8 +39,13 @@ class ExportError(RuntimeError):
     """The exported graph is invalid or disagrees with PyTorch."""
 
 
-def model_version(checkpoint_dir: str | Path) -> str:
-    """First 12 hex digits of the SHA-256 of the weights file."""
+def model_version(checkpoint_dir: str | Path, members: list[str | Path] | None = None) -> str:
+    """First 12 hex digits of the SHA-256 of the weights file; of an ensemble put together
+    from several runs (`members`: their checkpoint folders), of their files' digests in order."""
+    if members:
+        digests = b"".join(hashlib.sha256((Path(m) / MODEL_FILE).read_bytes()).digest()
+                           for m in members)
+        return hashlib.sha256(digests).hexdigest()[:12]
     return hashlib.sha256((Path(checkpoint_dir) / MODEL_FILE).read_bytes()).hexdigest()[:12]
 
 
@@ -194,7 +200,8 @@ def build_metadata(state: dict[str, Any], ck: Path, spec: PolicySpec,
         pkg = "0+unknown"
     meta = {
         "gammapilot.spec": spec.to_json(),
-        "gammapilot.model_version": model_version(ck),
+        "gammapilot.model_version": model_version(
+            ck, [m["checkpoint"] for m in state.get("members", [])]),
         "gammapilot.package_version": pkg,
         "gammapilot.action_horizon": str(spec.action_horizon),
         "gammapilot.image_size": json.dumps([spec.height, spec.width]),
@@ -208,6 +215,10 @@ def build_metadata(state: dict[str, Any], ck: Path, spec: PolicySpec,
         "gammapilot.dataset": json.dumps(card_dataset(state["dataset"]), sort_keys=True),
         "gammapilot.epoch": str(state["epoch"]),
     }
+    if "members" in state:  # an ensemble of separately trained runs: each one's identity
+        meta["gammapilot.members"] = json.dumps(
+            [{**m, "checkpoint": Path(m["checkpoint"]).parent.parent.name} for m in
+             state["members"]], sort_keys=True)
     if evaluation is not None:
         keep = {k: evaluation[k] for k in ("model", "zero", "train_mean", "label_mean_abs_dp_cm",
                                            "split", "samples") if k in evaluation}
@@ -216,7 +227,7 @@ def build_metadata(state: dict[str, Any], ck: Path, spec: PolicySpec,
 
 
 def export_checkpoint(
-    checkpoint: str | Path,
+    checkpoint: str | Path | list[str | Path],
     out: str | Path,
     data: str | Path | None = None,
     eval_json: str | Path | None = None,
@@ -224,6 +235,8 @@ def export_checkpoint(
     progress: bool = False,
 ) -> dict[str, Any]:
     """Checkpoint (run dir or checkpoint folder) -> ONNX file, parity-checked; returns a summary.
+    A list of several: one ensemble of them, their mean (training.ensemble; the card's
+    evaluation only from `eval_json`, no member's own figures stand for the ensemble's).
 
     Parity is checked on `samples` observations of the dataset's test split when `data` (or the
     training file recorded in the checkpoint) exists, else on synthetic observations; raises
@@ -231,10 +244,15 @@ def export_checkpoint(
     """
     from tqdm import tqdm
 
-    model, state = load_policy(resolve_run(checkpoint))
+    runs = [checkpoint] if isinstance(checkpoint, (str, Path)) else list(checkpoint)
+    if len(runs) == 1:
+        model, state = load_policy(resolve_run(runs[0]))
+    else:
+        model, state = ensemble_of([resolve_run(r) for r in runs])
     ck = Path(state["checkpoint_dir"])
     spec = served_spec(model, PolicySpec.from_dict(state["spec"]))
-    meta = build_metadata(state, ck, spec, read_evaluation(eval_json, ck))
+    evaluation = (read_evaluation(eval_json, ck) if len(runs) == 1 or eval_json else None)
+    meta = build_metadata(state, ck, spec, evaluation)
     if model.probe is not None:
         # the probe channels / crop project with this camera: a deployment must use the same
         meta["gammapilot.camera_K"] = json.dumps(
