@@ -10,6 +10,7 @@ Exported with the torch dynamo exporter.
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import hashlib
 import importlib.metadata
@@ -81,7 +82,12 @@ def served_spec(model: Policy, spec: PolicySpec) -> PolicySpec:
 def export_model(
     model: Policy, spec: PolicySpec, target: str | Path, metadata: dict[str, str]
 ) -> onnx.ModelProto:
-    """Export the wire-interface graph of `model` to `target` (atomically); returns the proto."""
+    """Export the wire-interface graph of `model` to `target` (atomically); returns the proto.
+    The graph's encoder stems take zero channels up to a multiple of 8 (`pad_stem`: the same
+    values, a faster convolution in onnxruntime); `model` itself is left as it is."""
+    model = copy.deepcopy(model)
+    for encoder in model.encoders():
+        encoder.pad_stem()
     wrapper = ObservationPolicy(model).eval()
     batch = torch.export.Dim("batch", min=1, max=4096)
     args = example_inputs(spec)

@@ -128,3 +128,21 @@ def test_flatten_pooling_keeps_every_cell_of_the_final_map(hw):
         ResNetEncoder(5, pool="max")
     with pytest.raises(ValueError, match="input_hw"):
         ResNetEncoder(5, pool="flatten")
+
+
+def test_a_padded_stem_gives_the_same_features():
+    """pad_stem (export only) appends zero channels and zero weights: the same output."""
+    torch.manual_seed(0)
+    enc = ResNetEncoder(in_channels=15, width_mult=0.25, depth_mult=0.25).eval()
+    x = torch.randn(2, 15, 64, 64)
+    with torch.no_grad():
+        before = enc(x)
+        enc.pad_stem()
+        after = enc(x)
+    assert enc.conv1.in_channels == 16 and enc.stem_pad == 1
+    torch.testing.assert_close(after, before, rtol=1e-5, atol=1e-6)
+    enc.pad_stem()  # once only
+    assert enc.conv1.in_channels == 16
+    aligned = ResNetEncoder(in_channels=8, width_mult=0.25, depth_mult=0.25)
+    aligned.pad_stem()
+    assert aligned.conv1.in_channels == 8 and aligned.stem_pad == 0

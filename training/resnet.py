@@ -74,6 +74,7 @@ class ResNetEncoder(nn.Module):
         self.widths = widths
         self.blocks = blocks
         self.conv1 = nn.Conv2d(in_channels, widths[0], 7, stride=2, padding=3, bias=False)
+        self.stem_pad = 0  # zero channels appended before conv1 (pad_stem, for export)
         self.bn1 = nn.BatchNorm2d(widths[0])
         self.relu = nn.ReLU(inplace=True)
         self.maxpool = nn.MaxPool2d(kernel_size=3, stride=2, padding=1)
@@ -99,7 +100,25 @@ class ResNetEncoder(nn.Module):
                 nn.init.ones_(m.weight)
                 nn.init.zeros_(m.bias)
 
+    def pad_stem(self, multiple: int = 8) -> None:
+        """For export, not training: append zero input channels up to a multiple of `multiple`
+        and extend the stem's weights with zeros to match. The same values; onnxruntime's
+        blocked (NCHWc) convolution then takes the stem, which it does not at an odd channel
+        count: a 15-channel 64 x 64 stem ran 0.86 ms, padded to 16 0.45 ms (one thread)."""
+        extra = -self.conv1.in_channels % multiple
+        if not extra or self.stem_pad:
+            return
+        old = self.conv1
+        new = nn.Conv2d(old.in_channels + extra, old.out_channels, old.kernel_size,
+                        stride=old.stride, padding=old.padding, bias=False)
+        with torch.no_grad():
+            new.weight.zero_()
+            new.weight[:, : old.in_channels] = old.weight
+        self.conv1, self.stem_pad = new.to(old.weight.device), extra
+
     def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if self.stem_pad:
+            x = nn.functional.pad(x, (0, 0, 0, 0, 0, self.stem_pad))
         x = self.maxpool(self.relu(self.bn1(self.conv1(x))))
         x = self.layer4(self.layer3(self.layer2(self.layer1(x))))
         return torch.flatten(x if self.pool == "flatten" else self.avgpool(x), 1)
