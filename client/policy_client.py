@@ -35,13 +35,13 @@ import zenoh
 
 from contract import keys
 from contract.errors import ContractError, ErrorCode
-from contract.spec import PolicySpec
+from contract.spec import DONE_KEY, PolicySpec
 from contract.wire import (
     DEFAULT_MAX_BYTES,
     PROTOCOL_VERSION,
     ErrorReply,
     decode_error,
-    decode_response,
+    decode_response_parts,
     encode_request,
     new_request_id,
 )
@@ -49,6 +49,11 @@ from contract.zenoh_config import DEFAULT_CONNECT, ZenohSettings
 
 _RETRY_PAUSE_S = 0.02  # between attempts while no replica is reachable
 _SKIP_S = 1.0  # a replica that did not answer is left out this long (its token may linger)
+
+
+def _ndim(a: Any) -> int:
+    """np.ndim(a), with an array's own ndim read directly (np.ndim is a Python-level call)."""
+    return a.ndim if type(a) is np.ndarray else np.ndim(a)
 
 
 class PolicyClientError(RuntimeError):
@@ -231,7 +236,7 @@ class PolicyClient:
     def predict(self, obs: Mapping[str, np.ndarray], timeout_s: float | None = None) -> Prediction:
         """One observation (rgb [H,W,3], depth [H,W], mask [H,W], pose [7], and history [L,7]
         for a model with scan memory) -> delta/std [7], done a float (or None)."""
-        if np.ndim(obs.get("pose")) != 1:
+        if _ndim(obs.get("pose")) != 1:
             raise ValueError("predict takes one observation (pose [7]); use predict_batch")
         return self._predict(obs, timeout_s, single=True)
 
@@ -262,7 +267,7 @@ class PolicyClient:
         so the caller can work while the service computes. The request goes where predict's
         would; a replica that does not answer is left for the next, then the shared key, as
         predict does, all within `timeout_s` of the sending."""
-        if np.ndim(obs.get("pose")) != 1:
+        if _ndim(obs.get("pose")) != 1:
             raise ValueError("submit takes one observation (pose [7])")
         if self._session is None:
             raise PolicyClientError("the client is closed")
@@ -305,23 +310,23 @@ class PolicyClient:
                     replica: str | None, single: bool) -> Prediction:
         """The decoded, checked response to request `rid`: batched, or `single` (one
         observation sent: delta/std [7], done a float)."""
-        try:
-            res = decode_response(data, max_bytes=self.max_response_bytes)
+        try:  # the arrays and fields alone: a Response would be built only to be taken apart
+            arrays, res_id, model_version, _ = decode_response_parts(
+                data, max_bytes=self.max_response_bytes)
         except ContractError as e:
             raise PolicyClientError(f"the service sent an invalid response: {e}") from None
-        if res.request_id != rid:
-            raise PolicyClientError(f"response is for request {res.request_id!r}, expected {rid!r}")
+        if res_id != rid:
+            raise PolicyClientError(f"response is for request {res_id!r}, expected {rid!r}")
+        delta, std, done = arrays["delta"], arrays["std"], arrays.get(DONE_KEY)
         sent = 1 if single else int(np.asarray(obs["pose"]).reshape(-1, 7).shape[0])
-        if res.delta.shape[0] != sent:
+        if delta.shape[0] != sent:
             raise PolicyClientError(
-                f"response holds {res.delta.shape[0]} predictions for {sent} observations"
+                f"response holds {delta.shape[0]} predictions for {sent} observations"
             )
         if single:
-            done = None if res.done is None else float(res.done[0])
-            return Prediction(res.delta[0], res.std[0], res.model_version, latency, rid,
-                              done=done, replica=replica)
-        return Prediction(res.delta, res.std, res.model_version, latency, rid, done=res.done,
-                          replica=replica)
+            return Prediction(delta[0], std[0], model_version, latency, rid,
+                              done=None if done is None else float(done[0]), replica=replica)
+        return Prediction(delta, std, model_version, latency, rid, done=done, replica=replica)
 
     def info(self, timeout_s: float | None = None) -> dict[str, Any]:
         """The model card of a replica: ONNX metadata, spec, version, uptime, counters."""

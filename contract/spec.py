@@ -176,6 +176,21 @@ def _sample_layout(spec: PolicySpec) -> tuple[tuple[str, np.dtype, tuple[int, ..
     return tuple((k, _DTYPES[k], shapes[k]) for k in spec.obs_keys)
 
 
+# The spec asked last and its layout: a client or a service checks every observation against
+# one spec object, and `is` spares the lru_cache's hash of all its fields (about 1 us) each time.
+_last_layout: tuple[PolicySpec | None, tuple] = (None, ())
+
+
+def _layout_for(spec: PolicySpec) -> tuple[tuple[str, np.dtype, tuple[int, ...]], ...]:
+    global _last_layout
+    last = _last_layout  # one read: another thread may replace it, never half of it
+    if last[0] is spec:
+        return last[1]
+    layout = _sample_layout(spec)
+    _last_layout = (spec, layout)
+    return layout
+
+
 def _layout_of(obs: Mapping[str, np.ndarray], single: bool
                ) -> tuple[tuple[str, np.dtype, tuple[int, ...]], ...] | None:
     """The layout `obs` must have without a spec (image size from its depth, history length
@@ -194,18 +209,18 @@ def _layout_of(obs: Mapping[str, np.ndarray], single: bool
     return (*layout, (HISTORY_KEY, _DTYPES[HISTORY_KEY], (hist.shape[-2], POSE_DIM)))
 
 
-def _plainly_valid(
-    obs: Mapping[str, np.ndarray], spec: PolicySpec | None
-) -> dict[str, np.ndarray] | None:
-    """The observation batched, as `_check_observation` returns it, when it is plainly valid:
-    numpy arrays of exactly the keys, dtypes and shapes required and values inside the limits.
-    None otherwise, and `_check_observation` decides (and names what is wrong), so every
-    refusal and its message come from one place.
+def plain_sizes(obs: Mapping[str, np.ndarray], spec: PolicySpec | None
+                ) -> tuple[int, int, int, int] | None:
+    """(B, H, W, L) of a plainly valid observation (B = 1 for a single one, L = 0 without
+    history): numpy arrays of exactly the keys, dtypes and shapes required and values inside
+    the limits. None otherwise: then `_check_observation` decides (and names what is wrong),
+    so every refusal and its message come from one place.
 
-    What this accepts `_check_observation` accepts too, with the same output; it is the path
-    every valid request takes on the client and the service, so it looks at each key once,
-    against a layout worked out once per spec, and skips what a numpy array of the right
-    dtype needs no longer (np.asarray, sorted key sets, ranks tried one by one).
+    What this accepts `_check_observation` accepts too; it is the path every valid request
+    takes on the client and the service, so it looks at each key once, against a layout
+    worked out once per spec, and skips what a numpy array of the right dtype needs no
+    longer (np.asarray, sorted key sets, ranks tried one by one). The arrays are checked as
+    they are, without a batch axis added: encode_request writes their bytes from them.
     """
     pose = obs.get("pose")
     if type(pose) is not np.ndarray:
@@ -213,18 +228,33 @@ def _plainly_valid(
     single = pose.shape == _POSE_SHAPE
     if not single and (pose.ndim != 2 or pose.shape[1] != POSE_DIM or pose.shape[0] == 0):
         return None
-    layout = _sample_layout(spec) if spec is not None else _layout_of(obs, single)
+    layout = _layout_for(spec) if spec is not None else _layout_of(obs, single)
     if layout is None or len(obs) != len(layout):
         return None
-    b = pose.shape[0]
-    arrs = {}
+    b = 1 if single else pose.shape[0]
     for key, dtype, shape in layout:
         a = obs.get(key)
         if (type(a) is not np.ndarray or a.dtype != dtype
                 or a.shape != (shape if single else (b, *shape))):
             return None
-        arrs[key] = a[None] if single else a
-    return arrs if _values_ok(arrs, spec or _DEFAULT_LIMITS) else None
+    if not _values_ok(obs, spec or _DEFAULT_LIMITS):
+        return None
+    h, w = layout[1][2]  # depth's (the layouts list rgb, depth, mask, pose, then history)
+    return b, h, w, (layout[4][2][0] if len(layout) == 5 else 0)
+
+
+def _plainly_valid(
+    obs: Mapping[str, np.ndarray], spec: PolicySpec | None
+) -> dict[str, np.ndarray] | None:
+    """The observation batched, as `_check_observation` returns it (same keys in the same
+    order, same arrays), when `plain_sizes` finds it plainly valid; else None."""
+    sizes = plain_sizes(obs, spec)
+    if sizes is None:
+        return None
+    keys = OBS_KEYS + ((HISTORY_KEY,) if sizes[3] else ())
+    if obs["pose"].ndim == 1:
+        return {k: obs[k][None] for k in keys}
+    return {k: obs[k] for k in keys}
 
 
 @functools.lru_cache(maxsize=8)

@@ -34,6 +34,7 @@ from contract.spec import (
     OBS_DTYPES,
     OBS_KEYS,
     PolicySpec,
+    plain_sizes,
     validate_observation,
 )
 
@@ -112,7 +113,9 @@ def new_request_id() -> str:
 
 
 _JSON = json.JSONEncoder(separators=(",", ":"))  # json.dumps(..., separators) builds one a call
-_LITTLE_ENDIAN = ("<", "|") + (("=",) if sys.byteorder == "little" else ())
+_JSON_STR = json.encoder.encode_basestring_ascii  # what _JSON writes a string with
+_NATIVE_IS_LITTLE = sys.byteorder == "little"
+_LITTLE_ENDIAN = ("<", "|") + (("=",) if _NATIVE_IS_LITTLE else ())
 
 
 def _wire_array(v: Any) -> np.ndarray:
@@ -137,6 +140,23 @@ def _tensor_entries(layout: tuple[tuple[str, str, tuple[int, ...], int], ...]) -
     return "".join(parts)
 
 
+def _meta_json(metadata: Mapping[str, str]) -> str:
+    """`_JSON.encode(dict(metadata))`, the same text: for strings alone it is each key and value
+    through the encoder's own string escape, joined, without building an encoder a call."""
+    if not all(type(k) is str and type(v) is str for k, v in metadata.items()):
+        return _JSON.encode(dict(metadata))
+    return "{" + ",".join([_JSON_STR(k) + ":" + _JSON_STR(v) for k, v in metadata.items()]) + "}"
+
+
+def _assemble(meta_json: str, entries: str, arrays: list[np.ndarray]) -> bytes:
+    """The message: length, header (`__metadata__`, then the tensor entries), padded with
+    spaces to 8 bytes, then the arrays' bytes in the entries' order. bytes.join takes the
+    (C-contiguous, little-endian) arrays' buffers as they are: one copy of each."""
+    text = ('{"__metadata__":' + meta_json + entries + "}").encode("utf-8")
+    text += b" " * (-len(text) % 8)
+    return b"".join([struct.pack("<Q", len(text)), text, *arrays])
+
+
 def _encode(tensors: Mapping[str, np.ndarray], metadata: Mapping[str, str]) -> bytes:
     """A safetensors buffer, written here in one copy (safetensors.numpy.save copies each
     tensor twice): the header lists the tensors in key order, padded with spaces to 8 bytes."""
@@ -149,11 +169,39 @@ def _encode(tensors: Mapping[str, np.ndarray], metadata: Mapping[str, str]) -> b
             raise ContractError(ErrorCode.BAD_DTYPE, f"dtype {a.dtype.name} is not on the wire",
                                 key)
         layout.append((key, st, a.shape, a.nbytes))
-    text = ('{"__metadata__":' + _JSON.encode(dict(metadata)) + _tensor_entries(tuple(layout))
-            + "}").encode("utf-8")
-    text += b" " * (-len(text) % 8)
-    # bytes.join takes the (C-contiguous) arrays' buffers as they are: one copy of each
-    return b"".join([struct.pack("<Q", len(text)), text, *arrays])
+    return _assemble(_meta_json(metadata), _tensor_entries(tuple(layout)), arrays)
+
+
+# A plainly valid request's tensors in key order, the order the header lists them in
+_REQUEST_ORDER = (tuple(sorted(OBS_KEYS)), tuple(sorted((*OBS_KEYS, HISTORY_KEY))))
+
+
+@functools.lru_cache(maxsize=64)
+def _request_entries(batch: int, height: int, width: int, length: int) -> str:
+    """The tensor entries `_encode` writes for a plainly valid request of these sizes
+    (length 0: no history): the header is a function of the four, so it is kept per four."""
+    shapes = {"rgb": (batch, height, width, 3), "depth": (batch, height, width),
+              "mask": (batch, height, width), "pose": (batch, POSE_DIM),
+              HISTORY_KEY: (batch, length, POSE_DIM)}
+    return _tensor_entries(tuple(
+        (k, _REQUEST_ST.get(k, _HISTORY_ST), shapes[k],
+         math.prod(shapes[k]) * np.dtype(OBS_DTYPES[k]).itemsize)
+        for k in _REQUEST_ORDER[length > 0]))
+
+
+def _encode_plain(obs: Mapping[str, np.ndarray], sizes: tuple[int, int, int, int],
+                  meta_json: str) -> bytes | None:
+    """The request `_encode` writes for an observation `plain_sizes` passed (its sizes), from
+    the caller's arrays as they are (a single observation's bytes are its batch of one's),
+    with the header's entries from `_request_entries`; None where an array is not
+    C-contiguous or this machine is big-endian (then `_encode` turns them as it must)."""
+    if not _NATIVE_IS_LITTLE:
+        return None
+    arrays = [obs[k] for k in _REQUEST_ORDER[sizes[3] > 0]]
+    for a in arrays:
+        if not a.flags.c_contiguous:
+            return None
+    return _assemble(meta_json, _request_entries(*sizes), arrays)
 
 
 def _check_id(request_id: str) -> str:
@@ -192,9 +240,16 @@ def encode_request(
     if protocol == "1" and HISTORY_KEY in obs:
         raise ContractError(ErrorCode.UNKNOWN_FIELD, "protocol 1 has no history tensor",
                             HISTORY_KEY)
-    batched = validate_observation(obs, spec)
+    sizes = plain_sizes(obs, spec)  # the usual request: valid, numpy arrays as they should be
+    if sizes is None:
+        batched = validate_observation(obs, spec)  # raises, naming the fault, or batches it
     rid = _check_id(new_request_id() if request_id is None else request_id)
     meta = {"protocol": protocol, "kind": "request", "request_id": rid}
+    if sizes is not None:
+        data = _encode_plain(obs, sizes, _meta_json(meta))
+        if data is not None:
+            return data
+        batched = validate_observation(obs, spec)
     return _encode(batched, meta)
 
 
@@ -251,7 +306,78 @@ def encode_error(error: ContractError, request_id: str = "") -> bytes:
 
 
 def parse_header(data: Any, max_bytes: int) -> tuple[bytes, dict[str, Any], dict[str, str]]:
-    """Size checks and header parse; returns (bytes, tensor entries, metadata)."""
+    """Size checks and header parse; returns (bytes, tensor entries, metadata).
+
+    The tensor entries may be shared with earlier calls (see `_HeaderCache`): read them, do
+    not change them."""
+    data, header, meta, _ = _parse(data, max_bytes)
+    return data, header, meta
+
+
+class _Known:
+    """A header seen before, less its request id: its tensor entries, its metadata (request
+    id aside) and, once decode_response has looked, the response layout it holds."""
+
+    __slots__ = ("header", "meta", "response_plan")
+
+    def __init__(self, header: dict[str, Any], meta: dict[str, str]) -> None:
+        self.header, self.meta = header, meta
+        self.response_plan: tuple | None = None  # see _response_plan; None: not looked at yet
+
+
+class _HeaderCache:
+    """Parsed headers by their text with the request id cut out.
+
+    A client's requests, and a service's responses to it, repeat one header but for the
+    request id, message after message; json.loads and the checks of the parse cost more than
+    the rest of decoding a response. The text is split where the id's value starts (after
+    the first `"request_id":"`) and ends (the next quote): A + id + B. A header whose A + B
+    was parsed before, and whose id is letters and digits only, parses to what that one did
+    with this id in place: when A + B holds no backslash (no escapes, so that quote ends the
+    string and nothing else changes meaning) and no other "request_id" key (so this string is
+    the one the metadata's request_id took, which the first parse confirms). Only headers
+    that passed every check of parse_header are kept; anything else is parsed in full.
+    """
+
+    MARK = b'"request_id":"'
+    MAX = 64  # distinct headers kept (a few per client and model); then it starts again
+
+    def __init__(self) -> None:
+        self._known: dict[bytes, _Known] = {}
+
+    @classmethod
+    def split(cls, text: bytes) -> tuple[bytes, str] | None:
+        """(A + B, the id) for a header whose id may be cut out, else None."""
+        i = text.find(cls.MARK)
+        if i < 0:
+            return None
+        i += len(cls.MARK)
+        j = text.find(b'"', i)
+        rid = text[i:j]
+        if j < 0 or not rid.isalnum():  # isalnum: ASCII letters and digits, not empty
+            return None
+        return text[:i] + text[j:], rid.decode("ascii")
+
+    def get(self, key: bytes) -> _Known | None:
+        return self._known.get(key)
+
+    def put(self, key: bytes, rid: str, header: dict[str, Any], meta: dict[str, str]
+            ) -> _Known | None:
+        """Keep a fully parsed header when what it parsed to follows from its text."""
+        if b"\\" in key or key.count(b'"request_id"') != 1 or meta.get("request_id") != rid:
+            return None
+        if len(self._known) >= self.MAX:
+            self._known.clear()
+        known = self._known[key] = _Known(header, meta)
+        return known
+
+
+_HEADERS = _HeaderCache()
+
+
+def _parse(data: Any, max_bytes: int
+           ) -> tuple[bytes, dict[str, Any], dict[str, str], _Known | None]:
+    """parse_header, and the header's _Known entry where it has one."""
     if isinstance(data, memoryview | bytearray):
         data = bytes(data)
     if not isinstance(data, bytes):
@@ -269,8 +395,16 @@ def parse_header(data: Any, max_bytes: int) -> tuple[bytes, dict[str, Any], dict
         raise ContractError(
             ErrorCode.MALFORMED, f"header length {n} is impossible for {len(data)} bytes"
         )
+    text = data[8 : 8 + n]
+    cut = _HEADERS.split(text)
+    if cut is not None:
+        known = _HEADERS.get(cut[0])
+        if known is not None:  # the header as parsed before, with this message's id
+            meta = dict(known.meta)
+            meta["request_id"] = cut[1]
+            return data, known.header, meta, known
     try:
-        header = json.loads(data[8 : 8 + n].decode("utf-8"))
+        header = json.loads(text.decode("utf-8"))
     except (UnicodeDecodeError, json.JSONDecodeError) as e:
         raise ContractError(ErrorCode.MALFORMED, f"header is not JSON: {e}") from None
     if not isinstance(header, dict):
@@ -283,7 +417,8 @@ def parse_header(data: Any, max_bytes: int) -> tuple[bytes, dict[str, Any], dict
     for name, entry in header.items():
         if not isinstance(entry, dict) or not isinstance(entry.get("shape"), list):
             raise ContractError(ErrorCode.MALFORMED, "tensor entry is not valid", name)
-    return data, header, meta
+    known = None if cut is None else _HEADERS.put(cut[0], cut[1], header, dict(meta))
+    return data, header, meta, known
 
 
 def _check_meta(meta: Mapping[str, str], kind: str) -> tuple[str, str]:
@@ -432,12 +567,12 @@ def _response_layout(batch: int, done: bool
     return entries, tuple(places)
 
 
-def _as_written(data: bytes, header: Mapping[str, Any], version: str
-                ) -> dict[str, np.ndarray] | None:
-    """A response's arrays (copied, writable) when its tensor entries are exactly those
-    encode_response writes and fill the data section, which every check of
-    decode_response's passes; else None. One dict comparison in place of the walk through
-    each entry (the client decodes a response per request)."""
+def _written_plan(header: Mapping[str, Any], version: str
+                  ) -> tuple[tuple[tuple[str, slice, tuple[int, ...]], ...], int] | None:
+    """Where each array lies among the data section's floats, and how many floats there are,
+    when a response's tensor entries are exactly those encode_response writes, which every
+    check of decode_response's passes; else None. One dict comparison in place of the walk
+    through each entry (the client decodes a response per request)."""
     delta = header.get("delta")
     batch = delta["shape"][0] if isinstance(delta, dict) and delta["shape"] else None
     if type(batch) is not int or batch < 0:
@@ -447,40 +582,59 @@ def _as_written(data: bytes, header: Mapping[str, Any], version: str
     if header != entries or not all(type(d) is int for e in header.values()
                                     for d in (*e["shape"], *e["data_offsets"])):
         return None
+    return places, places[-1][1].stop
+
+
+def _as_written(data: bytes, header: Mapping[str, Any], version: str, known: _Known | None
+                ) -> dict[str, np.ndarray] | None:
+    """A response's arrays (copied, writable) when its entries are those encode_response
+    writes (`_written_plan`) and fill the data section; else None. A header seen before
+    (`known`) keeps its plan, so a client's responses are compared once, not each time."""
+    if known is None:
+        plan = _written_plan(header, version)
+    else:
+        if known.response_plan is None:
+            known.response_plan = _written_plan(header, version) or ()
+        plan = known.response_plan
+    if not plan:
+        return None
+    places, floats = plan
     (n,) = struct.unpack("<Q", data[:8])
-    floats = places[-1][1].stop
     if len(data) - 8 - n != 4 * floats:
         return None
     values = np.frombuffer(data, np.dtype("<f4"), floats, 8 + n).copy()
     return {key: values[where].reshape(shape) for key, where, shape in places}
 
 
-def decode_response(data: Any, max_bytes: int = DEFAULT_MAX_BYTES) -> Response:
-    """Decode a response of either protocol; raises ContractError (never anything else)."""
+def decode_response_parts(data: Any, max_bytes: int = DEFAULT_MAX_BYTES
+                          ) -> tuple[dict[str, np.ndarray], str, str, str]:
+    """decode_response's contents without the Response: (arrays: delta, std and done if
+    there, request_id, model_version, protocol). For the client, which builds a Prediction
+    from them; raises ContractError (never anything else)."""
     try:
-        data, header, meta = parse_header(data, max_bytes)
+        data, header, meta, known = _parse(data, max_bytes)
         rid, version = _check_meta(meta, "response")
-        arrays = _as_written(data, header, version)
+        arrays = _as_written(data, header, version, known)
         if arrays is None:  # not the layout encode_response writes: the full checks say why
             optional = {} if version == "1" else {DONE_KEY: "F32"}
             why = {DONE_KEY: "protocol 1 has no done tensor"}
             _check_entries(header, {k: "F32" for k in ACTION_KEYS}, optional, why)
             arrays = {k: a.copy() for k, a in _load(data, header).items()}  # small; writable
             _check_actions(arrays)
-        return Response(
-            delta=arrays["delta"],
-            std=arrays["std"],
-            request_id=rid,
-            model_version=meta.get("model_version", ""),
-            done=arrays.get(DONE_KEY),
-            protocol=version,
-        )
+        return arrays, rid, meta.get("model_version", ""), version
     except ContractError:
         raise
     except Exception as e:
         raise ContractError(
             ErrorCode.MALFORMED, f"undecodable response: {type(e).__name__}"
         ) from None
+
+
+def decode_response(data: Any, max_bytes: int = DEFAULT_MAX_BYTES) -> Response:
+    """Decode a response of either protocol; raises ContractError (never anything else)."""
+    arrays, rid, model_version, version = decode_response_parts(data, max_bytes)
+    return Response(delta=arrays["delta"], std=arrays["std"], request_id=rid,
+                    model_version=model_version, done=arrays.get(DONE_KEY), protocol=version)
 
 
 def peek_kind(data: Any, max_bytes: int = DEFAULT_MAX_BYTES) -> str:

@@ -458,3 +458,133 @@ def test_a_response_with_bytes_past_its_tensors_is_malformed():
     for body, says in [(b"\0" * 60, "cover 56 of the 60"), (b"\0" * 57, "cover 56 of the 57")]:
         with pytest.raises(ContractError, match=says):
             decode_response(_response(entries, body))
+
+
+# --- the encoder's and the decoder's fast paths give what the full paths give ----------------
+
+
+@pytest.mark.parametrize("spec", [None, PolicySpec(H, W), MEMORY])
+def test_a_plainly_valid_request_is_written_as_the_batched_observation_would_be(spec):
+    length = spec.history_length if spec is not None else 2
+    for batch in (1, 3):
+        o = example_observation(batch, H, W, seed=batch, history_length=length)
+        forms = [o, {**o, "rgb": np.asfortranarray(o["rgb"])}]  # not C-contiguous: valid
+        if batch == 1:
+            forms += [{k: v[0] for k, v in form.items()} for form in forms]
+        for form in forms:
+            meta = {"protocol": "2", "kind": "request", "request_id": "r9"}
+            assert encode_request(form, request_id="r9", spec=spec) == _as_json_dumps_writes(
+                {k: v.reshape(o[k].shape) for k, v in form.items()}, meta)
+
+
+def test_a_bad_observation_is_refused_by_the_encoder_as_the_full_check_says():
+    o = hobs(1)
+    o["mask"][0, 0, 0] = 2
+    with pytest.raises(ContractError) as e:
+        encode_request(o, request_id="x" * 500)  # the observation's fault is named first
+    assert (e.value.code, e.value.field) == (ErrorCode.BAD_VALUE, "mask")
+    with pytest.raises(ContractError) as e:
+        encode_request(hobs(1), request_id="x" * 500)
+    assert e.value.field == "request_id"
+
+
+def _with_id(message: bytes, rid: bytes) -> bytes | None:
+    """The message with the value after its first `"request_id":"` replaced (its header's
+    length fixed), or None when it has none."""
+    (n,) = struct.unpack("<Q", message[:8])
+    text = message[8 : 8 + n]
+    i = text.find(b'"request_id":"')
+    if i < 0:
+        return None
+    i += len(b'"request_id":"')
+    j = text.find(b'"', i)
+    if j < 0:
+        return None
+    text = text[:i] + rid + text[j:]
+    return struct.pack("<Q", len(text)) + text + message[8 + n :]
+
+
+def _outcome(decode, data):
+    try:
+        got = decode(data)
+    except ContractError as e:
+        return ("error", e.code, e.field, str(e))
+    if isinstance(got, wire.Request):
+        return ("request", got.request_id, got.protocol,
+                {k: (v.dtype.str, v.shape, v.tobytes()) for k, v in got.obs.items()})
+    return ("response", got.request_id, got.model_version, got.protocol,
+            {k: None if v is None else (v.dtype.str, v.shape, v.tobytes())
+             for k, v in (("delta", got.delta), ("std", got.std), ("done", got.done))})
+
+
+def _same_as_parsed_afresh(decode, message, rid=b"f00d"):
+    """Decode `message`, then the same with another request id (its header as seen before
+    but for the id): what each gives, and the second is what a fresh parse gives."""
+    first = _outcome(decode, message)
+    other = _with_id(message, rid)
+    if other is None:
+        return first, None
+    seen = _outcome(decode, other)
+    wire._HEADERS._known.clear()
+    assert seen == _outcome(decode, other)
+    return first, seen
+
+
+def test_a_header_seen_before_takes_each_message_s_own_request_id():
+    d = np.arange(7, dtype=np.float32).reshape(1, 7)
+    for rid in ("a1", "b22", "c" * 128):
+        message = encode_response(d, d, rid, "m", done=np.zeros(1, np.float32))
+        assert decode_response(message).request_id == rid
+    with pytest.raises(ContractError) as e:  # the id's own checks still hold
+        decode_response(_with_id(message, b"d" * 129))
+    assert e.value.field == "request_id"
+    with pytest.raises(ContractError) as e:
+        decode_request(encode_request(obs(), request_id="a1")[:-1])  # same header, short data
+    assert e.value.code is ErrorCode.MALFORMED
+    for rid in ("r1", "r2", "r-3"):
+        assert decode_request(encode_request(obs(), request_id=rid)).request_id == rid
+
+
+@pytest.mark.parametrize("meta_json, rid", [
+    # the metadata's last request_id is the one: never the first's place
+    ('{"protocol":"2","kind":"response","request_id":"a1","request_id":"zz"}', "zz"),
+    # a second __metadata__ replaces the first
+    ('{"protocol":"2","kind":"response","request_id":"a1"},"__metadata__":{"protocol":"2",'
+     '"kind":"response"}', ""),
+    # an escape elsewhere: the text is not split, and its value is read as JSON reads it
+    ('{"protocol":"2","kind":"response","request_id":"a1","model_version":"m\\u00e9"}', "a1"),
+    ('{"protocol":"2","kind":"response","request_\\u0069d":"q","request_id":"a1"}', "a1"),
+])
+def test_a_header_whose_request_id_is_not_plainly_in_its_place_reads_as_json_does(meta_json,
+                                                                                   rid):
+    entries = ('"delta":{"dtype":"F32","shape":[1,7],"data_offsets":[0,28]},'
+               '"std":{"dtype":"F32","shape":[1,7],"data_offsets":[28,56]}')
+    text = ('{"__metadata__":' + meta_json + "," + entries + "}").encode()
+    message = struct.pack("<Q", len(text)) + text + b"\0" * 56
+    first, seen = _same_as_parsed_afresh(decode_response, message)
+    assert first[1] == rid
+    assert seen is not None and seen[1] == (rid if rid != "a1" else "f00d")
+    assert decode_response(message).request_id == rid
+
+
+def test_the_header_cache_starts_again_when_full():
+    d = np.zeros((1, 7), np.float32)
+    for i in range(wire._HeaderCache.MAX * 2 + 3):
+        res = decode_response(encode_response(d, d, f"r{i}", f"model{i}"))
+        assert (res.request_id, res.model_version) == (f"r{i}", f"model{i}")
+    assert len(wire._HEADERS._known) <= wire._HeaderCache.MAX
+
+
+@given(st.data())
+@settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+def test_mutated_headers_seen_before_decode_as_a_fresh_parse_does(data):
+    d = np.arange(14, dtype=np.float32).reshape(2, 7)
+    kind = data.draw(st.sampled_from(["request", "response"]))
+    good = bytearray(wire.encode_request(hobs(1), request_id="abc123") if kind == "request"
+                     else wire.encode_response(d, d, "abc123", "m", done=d[:, 0]))
+    n_header = struct.unpack("<Q", bytes(good[:8]))[0] + 8
+    for _ in range(data.draw(st.integers(0, 4))):
+        pos = data.draw(st.integers(8, n_header - 1))
+        good[pos] = data.draw(st.sampled_from(b'"\\:,{}[]0123456789abcdefghijklmnopqrstuvwxyz '))
+    decode = wire.decode_request if kind == "request" else wire.decode_response
+    _same_as_parsed_afresh(decode, bytes(good))
