@@ -479,8 +479,9 @@ class PolicyClient:
         """The ok reply's bytes among a query's replies (see _query)."""
         got_timeout = False
         for reply in replies:
-            if reply.ok is not None:
-                return reply.ok.payload.to_bytes()
+            ok = reply.ok  # (each read of it builds a Sample)
+            if ok is not None:
+                return ok.payload.to_bytes()
             raw = reply.err.payload.to_bytes()
             if raw[:1] != b"{":  # Zenoh's own error, not the service's: the query timed out
                 got_timeout = True

@@ -115,6 +115,7 @@ def new_request_id() -> str:
 _JSON = json.JSONEncoder(separators=(",", ":"))  # json.dumps(..., separators) builds one a call
 _JSON_STR = json.encoder.encode_basestring_ascii  # what _JSON writes a string with
 _NATIVE_IS_LITTLE = sys.byteorder == "little"
+_F32_LE = np.dtype("<f4")
 _LITTLE_ENDIAN = ("<", "|") + (("=",) if _NATIVE_IS_LITTLE else ())
 
 
@@ -244,13 +245,15 @@ def encode_request(
     if sizes is None:
         batched = validate_observation(obs, spec)  # raises, naming the fault, or batches it
     rid = _check_id(new_request_id() if request_id is None else request_id)
-    meta = {"protocol": protocol, "kind": "request", "request_id": rid}
     if sizes is not None:
-        data = _encode_plain(obs, sizes, _meta_json(meta))
+        # the metadata as _meta_json writes it; the protocol is one of SUPPORTED_PROTOCOLS
+        # (digits: nothing to escape)
+        meta_json = f'{{"protocol":"{protocol}","kind":"request","request_id":{_JSON_STR(rid)}}}'
+        data = _encode_plain(obs, sizes, meta_json)
         if data is not None:
             return data
         batched = validate_observation(obs, spec)
-    return _encode(batched, meta)
+    return _encode(batched, {"protocol": protocol, "kind": "request", "request_id": rid})
 
 
 def _check_actions(arrays: Mapping[str, np.ndarray]) -> None:
@@ -602,8 +605,10 @@ def _as_written(data: bytes, header: Mapping[str, Any], version: str, known: _Kn
     (n,) = struct.unpack("<Q", data[:8])
     if len(data) - 8 - n != 4 * floats:
         return None
-    values = np.frombuffer(data, np.dtype("<f4"), floats, 8 + n).copy()
-    return {key: values[where].reshape(shape) for key, where, shape in places}
+    values = np.frombuffer(data, _F32_LE, floats, 8 + n).copy()
+    # done [B] is its slice as it is; delta and std [B, 7] take a reshape
+    return {key: values[where] if len(shape) == 1 else values[where].reshape(shape)
+            for key, where, shape in places}
 
 
 def decode_response_parts(data: Any, max_bytes: int = DEFAULT_MAX_BYTES
