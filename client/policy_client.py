@@ -105,6 +105,19 @@ class Prediction:
     done: float | np.ndarray | None = None
     replica: str | None = None  # the instance that answered (None: via the shared key)
 
+    @classmethod
+    def _of(cls, delta: np.ndarray, std: np.ndarray, model_version: str, latency_s: float,
+            request_id: str, done: float | np.ndarray | None, replica: str | None
+            ) -> Prediction:
+        """Prediction(...) as the frozen dataclass's __init__ builds it, the fields set in one
+        update of the instance's __dict__ instead of one object.__setattr__ each (one is
+        built per request; the class has no __post_init__ to skip)."""
+        pred = object.__new__(cls)
+        pred.__dict__.update(delta=delta, std=std, model_version=model_version,
+                             latency_s=latency_s, request_id=request_id, done=done,
+                             replica=replica)
+        return pred
+
 
 @dataclasses.dataclass(frozen=True)
 class _Sent:
@@ -324,9 +337,9 @@ class PolicyClient:
                 f"response holds {delta.shape[0]} predictions for {sent} observations"
             )
         if single:
-            return Prediction(delta[0], std[0], model_version, latency, rid,
-                              done=None if done is None else float(done[0]), replica=replica)
-        return Prediction(delta, std, model_version, latency, rid, done=done, replica=replica)
+            return Prediction._of(delta[0], std[0], model_version, latency, rid,
+                                  None if done is None else float(done[0]), replica)
+        return Prediction._of(delta, std, model_version, latency, rid, done, replica)
 
     def info(self, timeout_s: float | None = None) -> dict[str, Any]:
         """The model card of a replica: ONNX metadata, spec, version, uptime, counters."""

@@ -165,6 +165,7 @@ def validate_observation(
 
 _DTYPES = {k: np.dtype(v) for k, v in OBS_DTYPES.items()}
 _POSE_SHAPE = (POSE_DIM,)
+_U32 = np.dtype(np.uint32)
 _NORM_MARGIN = 1e-9  # the fast path's quaternion norms round apart from _check_observation's
 
 
@@ -191,6 +192,18 @@ def _layout_for(spec: PolicySpec) -> tuple[tuple[str, np.dtype, tuple[int, ...]]
     return layout
 
 
+@functools.lru_cache(maxsize=32)
+def _sized_layout(h: int, w: int, length: int
+                  ) -> tuple[tuple[str, np.dtype, tuple[int, ...]], ...]:
+    """The layout of an observation of h x w images and `length` history poses (0: none),
+    built once per size rather than per observation."""
+    layout = (("rgb", _DTYPES["rgb"], (h, w, 3)), ("depth", _DTYPES["depth"], (h, w)),
+              ("mask", _DTYPES["mask"], (h, w)), ("pose", _DTYPES["pose"], _POSE_SHAPE))
+    if not length:
+        return layout
+    return (*layout, (HISTORY_KEY, _DTYPES[HISTORY_KEY], (length, POSE_DIM)))
+
+
 def _layout_of(obs: Mapping[str, np.ndarray], single: bool
                ) -> tuple[tuple[str, np.dtype, tuple[int, ...]], ...] | None:
     """The layout `obs` must have without a spec (image size from its depth, history length
@@ -200,13 +213,11 @@ def _layout_of(obs: Mapping[str, np.ndarray], single: bool
     if type(depth) is not np.ndarray or depth.ndim != rank:
         return None
     h, w = depth.shape[-2:]
-    layout = (("rgb", _DTYPES["rgb"], (h, w, 3)), ("depth", _DTYPES["depth"], (h, w)),
-              ("mask", _DTYPES["mask"], (h, w)), ("pose", _DTYPES["pose"], _POSE_SHAPE))
     if HISTORY_KEY not in obs:
-        return layout
+        return _sized_layout(h, w, 0)
     if type(hist) is not np.ndarray or hist.ndim != rank or hist.shape[-2] == 0:
         return None
-    return (*layout, (HISTORY_KEY, _DTYPES[HISTORY_KEY], (hist.shape[-2], POSE_DIM)))
+    return _sized_layout(h, w, hist.shape[-2])
 
 
 def plain_sizes(obs: Mapping[str, np.ndarray], spec: PolicySpec | None
@@ -277,10 +288,15 @@ def _depth_bits_limit(max_depth_m: float) -> int:
 def _values_ok(arrs: Mapping[str, np.ndarray], limits: PolicySpec) -> bool:
     """No value `_check_observation` would refuse: depth finite in [0, max_depth_m], mask in
     {0, 1}, poses finite with unit quaternions."""
+    # The largest value as a.item(a.argmax()), not a.max(): the same number, but max goes
+    # through numpy's ufunc reduction (type resolution, an iterator) and argmax through the
+    # dtype's own loop, far less code; on the client each check follows a round trip, which
+    # leaves little of numpy in the caches, so the code a call runs is most of what it costs.
     depth, bound = arrs["depth"], _depth_bits_limit(limits.max_depth_m)
-    if bound < 0 or not depth.size or depth.view(np.uint32).max() > bound:
+    if bound < 0 or not depth.size:
         return False
-    if arrs["mask"].max() > 1:
+    bits, mask = depth.view(_U32), arrs["mask"]
+    if bits.item(bits.argmax()) > bound or mask.item(mask.argmax()) > 1:
         return False
     return all(_poses_ok(arrs[k], limits.quat_norm_tol)
                for k in ("pose", HISTORY_KEY) if k in arrs)
@@ -292,7 +308,7 @@ def _poses_ok(a: np.ndarray, tol: float) -> bool:
         # One pose, the usual request: plain floats cost a fraction of numpy's per-call
         # overhead. A sum of float32 values cannot overflow in float64, so it is finite
         # exactly when they all are; a NaN or infinite quaternion fails the comparison.
-        x, y, z, qw, qx, qy, qz = a.ravel().tolist()
+        x, y, z, qw, qx, qy, qz = a.tolist() if a.ndim == 1 else a.ravel().tolist()
         norm = math.sqrt(qw * qw + qx * qx + qy * qy + qz * qz)
         return math.isfinite(x + y + z) and abs(norm - 1.0) <= tol - _NORM_MARGIN
     if not np.isfinite(a).all():

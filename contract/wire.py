@@ -605,9 +605,11 @@ def _as_written(data: bytes, header: Mapping[str, Any], version: str, known: _Kn
     (n,) = struct.unpack("<Q", data[:8])
     if len(data) - 8 - n != 4 * floats:
         return None
-    values = np.frombuffer(data, _F32_LE, floats, 8 + n).copy()
-    # done [B] is its slice as it is; delta and std [B, 7] take a reshape
-    return {key: values[where] if len(shape) == 1 else values[where].reshape(shape)
+    # the data section copied (writable, as the full path's copies are), each array made on
+    # it with its shape at its offset: one numpy call per array (bytes and bytearray copies
+    # are plain Python's, which stays in the caches; numpy's code does not)
+    values = bytearray(data[8 + n:])
+    return {key: np.ndarray(shape, _F32_LE, values, 4 * where.start)
             for key, where, shape in places}
 
 
