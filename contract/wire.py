@@ -198,11 +198,13 @@ def _encode_plain(obs: Mapping[str, np.ndarray], sizes: tuple[int, int, int, int
     C-contiguous or this machine is big-endian (then `_encode` turns them as it must)."""
     if not _NATIVE_IS_LITTLE:
         return None
-    arrays = [obs[k] for k in _REQUEST_ORDER[sizes[3] > 0]]
-    for a in arrays:
-        if not a.flags.c_contiguous:
-            return None
-    return _assemble(meta_json, _request_entries(*sizes), arrays)
+    try:
+        return _assemble(meta_json, _request_entries(*sizes),
+                         [obs[k] for k in _REQUEST_ORDER[sizes[3] > 0]])
+    except TypeError:
+        # bytes.join takes an array's buffer only when it is C-contiguous (numpy exports no
+        # other as a plain buffer), so this is the check, without a flags object per array
+        return None
 
 
 def _check_id(request_id: str) -> str:
