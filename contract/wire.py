@@ -62,6 +62,7 @@ def default_request_limit(spec: PolicySpec, max_batch: int) -> int:
     return REQUEST_LIMIT_BATCHES * request_bytes(spec, max_batch)
 _ST_DTYPES = {"U8": np.uint8, "F32": np.float32}  # the only dtypes the protocol uses
 _ST_NAME = {np.dtype(v): k for k, v in _ST_DTYPES.items()}
+_WIRE_DTYPES = {k: np.dtype(v).newbyteorder("<") for k, v in _ST_DTYPES.items()}
 _REQUEST_ST = {k: _ST_NAME[np.dtype(OBS_DTYPES[k])] for k in OBS_KEYS}
 _HISTORY_ST = _ST_NAME[np.dtype(OBS_DTYPES[HISTORY_KEY])]
 _REQUEST_RANKS = {"rgb": (3, 4), "depth": (2, 3), "mask": (2, 3), "pose": (1, 2),
@@ -321,13 +322,16 @@ def parse_header(data: Any, max_bytes: int) -> tuple[bytes, dict[str, Any], dict
 
 class _Known:
     """A header seen before, less its request id: its tensor entries, its metadata (request
-    id aside) and, once decode_response has looked, the response layout it holds."""
+    id aside) and, once decoded as such, the response layout it holds or the request checks
+    it passed (both functions of the header alone, given the request's spec)."""
 
-    __slots__ = ("header", "meta", "response_plan")
+    __slots__ = ("header", "meta", "request_checks", "response_plan")
 
     def __init__(self, header: dict[str, Any], meta: dict[str, str]) -> None:
         self.header, self.meta = header, meta
-        self.response_plan: tuple | None = None  # see _response_plan; None: not looked at yet
+        self.response_plan: tuple | None = None  # see _as_written; None: not looked at yet
+        # (spec, spans) once decode_request's checks passed for that spec (_request_checks)
+        self.request_checks: tuple | None = None
 
 
 class _HeaderCache:
@@ -462,12 +466,11 @@ def _check_entries(
             raise ContractError(ErrorCode.BAD_DTYPE, f"expected dtype {st}, got {got!r}", key)
 
 
-def _load(data: bytes, header: Mapping[str, Any]) -> dict[str, np.ndarray]:
-    """The tensors of a parsed message as read-only views into `data` (no copy), after the
-    checks safetensors makes: known dtypes, whole non-negative dimensions, each tensor's bytes
-    equal to its shape's, tensors back to back covering the data section exactly."""
-    (n,) = struct.unpack("<Q", data[:8])
-    start, size = 8 + n, len(data) - 8 - n
+def _spans(header: Mapping[str, Any]
+           ) -> tuple[tuple[tuple[int, int, str, np.dtype, list[int]], ...], int]:
+    """The checks safetensors makes of a header's tensor entries (known dtypes, whole
+    non-negative dimensions, each tensor's bytes equal to its shape's, tensors back to back):
+    (begin, end, key, dtype, shape) of each in data order, and where the last ends."""
     spans = []
     for key, entry in header.items():
         dtype, shape, offsets = entry.get("dtype"), entry["shape"], entry.get("data_offsets")
@@ -485,22 +488,70 @@ def _load(data: bytes, header: Mapping[str, Any]) -> dict[str, np.ndarray]:
         if offsets[1] - offsets[0] != math.prod(shape) * itemsize:
             raise ContractError(ErrorCode.MALFORMED,
                                 "data_offsets do not match the shape and dtype", key[:64])
-        spans.append((offsets[0], offsets[1], key, dtype, shape))
-    spans.sort()
+        spans.append((offsets[0], offsets[1], key, _WIRE_DTYPES[dtype], shape))
+    spans.sort(key=lambda span: span[:3])
     end = 0
     for begin, stop, key, _, _ in spans:
         if begin != end:
             raise ContractError(ErrorCode.MALFORMED, "tensors overlap or leave a gap", key[:64])
         end = stop
+    return tuple(spans), end
+
+
+def _views(data: bytes, spans: tuple[tuple[int, int, str, np.dtype, list[int]], ...],
+           end: int) -> dict[str, np.ndarray]:
+    """The tensors at `spans` (`_spans`) as read-only views into `data` (no copy), once the
+    tensors are seen to cover the data section exactly."""
+    (n,) = struct.unpack("<Q", data[:8])
+    start, size = 8 + n, len(data) - 8 - n
     if end != size:
         raise ContractError(
             ErrorCode.MALFORMED, f"tensors cover {end} of the {size} data bytes")
-    buf = memoryview(data)
-    return {
-        key: np.frombuffer(buf[start + begin : start + stop],
-                           np.dtype(_ST_DTYPES[dtype]).newbyteorder("<")).reshape(shape)
-        for begin, stop, key, dtype, shape in spans
-    }
+    # an array made on the bytes at its offset with its shape: one numpy call per tensor
+    return {key: np.ndarray(shape, dtype, data, start + begin)
+            for begin, _, key, dtype, shape in spans}
+
+
+def _load(data: bytes, header: Mapping[str, Any]) -> dict[str, np.ndarray]:
+    """The tensors of a parsed message as read-only views into `data` (no copy), after the
+    checks safetensors makes: known dtypes, whole non-negative dimensions, each tensor's bytes
+    equal to its shape's, tensors back to back covering the data section exactly."""
+    return _views(data, *_spans(header))
+
+
+def _request_checks(header: Mapping[str, Any], spec: PolicySpec | None, version: str
+                    ) -> tuple[tuple[tuple[int, int, str, np.dtype, list[int]], ...], int]:
+    """decode_request's checks of a request's header for `spec` (raises as they fail, in
+    turn), then its spans (`_spans`): all a function of the header, the spec and the version,
+    so a header seen before (`_Known`) keeps what they gave for its spec."""
+    memory = spec is not None and spec.history_length > 0
+    optional, why = {}, {}
+    if version == "1":
+        why[HISTORY_KEY] = "protocol 1 has no history tensor" + (
+            ", and this model has no scan memory" if spec is not None and not memory
+            else f"; send it in protocol {PROTOCOL_VERSION}")
+    elif spec is None or memory:
+        optional[HISTORY_KEY] = _HISTORY_ST
+    else:
+        why[HISTORY_KEY] = "this model has no scan memory (history_length 0)"
+    _check_entries(header, _REQUEST_ST, optional, why)
+    for key, ranks in _REQUEST_RANKS.items():
+        if key in header and len(header[key]["shape"]) not in ranks:
+            raise ContractError(
+                ErrorCode.BAD_SHAPE,
+                f"expected rank {ranks[0]} or {ranks[1]}, got shape {header[key]['shape']}",
+                key,
+            )
+    if memory and HISTORY_KEY not in header:
+        raise ContractError(
+            ErrorCode.MISSING_FIELD,
+            f"this model has scan memory: it needs history [B, {spec.history_length}, 7] "
+            f"(stride {spec.history_stride} ticks)"
+            + (f", which protocol 1 cannot carry; send protocol {PROTOCOL_VERSION}"
+               if version == "1" else ""),
+            HISTORY_KEY,
+        )
+    return _spans(header)
 
 
 def decode_request(
@@ -516,36 +567,16 @@ def decode_request(
     memory-less spec unknown_field "history". Without `spec`, protocol 2 may carry it or not.
     """
     try:
-        data, header, meta = parse_header(data, max_bytes)
+        data, header, meta, known = _parse(data, max_bytes)
         rid, version = _check_meta(meta, "request")
-        memory = spec is not None and spec.history_length > 0
-        optional, why = {}, {}
-        if version == "1":
-            why[HISTORY_KEY] = "protocol 1 has no history tensor" + (
-                ", and this model has no scan memory" if spec is not None and not memory
-                else f"; send it in protocol {PROTOCOL_VERSION}")
-        elif spec is None or memory:
-            optional[HISTORY_KEY] = _HISTORY_ST
+        kept = None if known is None else known.request_checks
+        if kept is not None and kept[0] is spec:  # this header passed them for this spec
+            spans = kept[1]
         else:
-            why[HISTORY_KEY] = "this model has no scan memory (history_length 0)"
-        _check_entries(header, _REQUEST_ST, optional, why)
-        for key, ranks in _REQUEST_RANKS.items():
-            if key in header and len(header[key]["shape"]) not in ranks:
-                raise ContractError(
-                    ErrorCode.BAD_SHAPE,
-                    f"expected rank {ranks[0]} or {ranks[1]}, got shape {header[key]['shape']}",
-                    key,
-                )
-        if memory and HISTORY_KEY not in header:
-            raise ContractError(
-                ErrorCode.MISSING_FIELD,
-                f"this model has scan memory: it needs history [B, {spec.history_length}, 7] "
-                f"(stride {spec.history_stride} ticks)"
-                + (f", which protocol 1 cannot carry; send protocol {PROTOCOL_VERSION}"
-                   if version == "1" else ""),
-                HISTORY_KEY,
-            )
-        obs = validate_observation(_load(data, header), spec)
+            spans = _request_checks(header, spec, version)
+            if known is not None:
+                known.request_checks = (spec, spans)
+        obs = validate_observation(_views(data, *spans), spec)
         return Request(obs=obs, request_id=rid, protocol=version)
     except ContractError:
         raise

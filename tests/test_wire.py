@@ -1,5 +1,6 @@
 """Wire format: round trips, and every kind of broken message rejected with a ContractError."""
 
+import functools
 import json
 import struct
 
@@ -586,5 +587,22 @@ def test_mutated_headers_seen_before_decode_as_a_fresh_parse_does(data):
     for _ in range(data.draw(st.integers(0, 4))):
         pos = data.draw(st.integers(8, n_header - 1))
         good[pos] = data.draw(st.sampled_from(b'"\\:,{}[]0123456789abcdefghijklmnopqrstuvwxyz '))
-    decode = wire.decode_request if kind == "request" else wire.decode_response
+    spec = data.draw(st.sampled_from([None, MEMORY, PolicySpec(H, W)]))
+    decode = (functools.partial(wire.decode_request, spec=spec) if kind == "request"
+              else wire.decode_response)
     _same_as_parsed_afresh(decode, bytes(good))
+
+
+def test_a_request_header_seen_before_is_checked_again_for_another_spec():
+    message = encode_request(hobs(1), request_id="a1")
+    for spec, field in [(MEMORY, None), (PolicySpec(H, W), "history"), (None, None),
+                        (PolicySpec(H, W), "history"), (MEMORY, None),
+                        (PolicySpec(H, W, history_length=L + 1), "history")]:
+        try:
+            req = decode_request(message, spec)
+        except ContractError as e:
+            assert e.field == field
+        else:
+            assert field is None and req.request_id == "a1"
+    with pytest.raises(ContractError, match="tensors cover"):
+        decode_request(message + b"\0" * 4, MEMORY)  # a header kept: the data still checked
