@@ -165,6 +165,7 @@ def validate_observation(
 
 _DTYPES = {k: np.dtype(v) for k, v in OBS_DTYPES.items()}
 _POSE_SHAPE = (POSE_DIM,)
+_U32 = np.dtype(np.uint32)
 _NORM_MARGIN = 1e-9  # the fast path's quaternion norms round apart from _check_observation's
 
 
@@ -176,6 +177,33 @@ def _sample_layout(spec: PolicySpec) -> tuple[tuple[str, np.dtype, tuple[int, ..
     return tuple((k, _DTYPES[k], shapes[k]) for k in spec.obs_keys)
 
 
+# The spec asked last and its layout: a client or a service checks every observation against
+# one spec object, and `is` spares the lru_cache's hash of all its fields (about 1 us) each time.
+_last_layout: tuple[PolicySpec | None, tuple] = (None, ())
+
+
+def _layout_for(spec: PolicySpec) -> tuple[tuple[str, np.dtype, tuple[int, ...]], ...]:
+    global _last_layout
+    last = _last_layout  # one read: another thread may replace it, never half of it
+    if last[0] is spec:
+        return last[1]
+    layout = _sample_layout(spec)
+    _last_layout = (spec, layout)
+    return layout
+
+
+@functools.lru_cache(maxsize=32)
+def _sized_layout(h: int, w: int, length: int
+                  ) -> tuple[tuple[str, np.dtype, tuple[int, ...]], ...]:
+    """The layout of an observation of h x w images and `length` history poses (0: none),
+    built once per size rather than per observation."""
+    layout = (("rgb", _DTYPES["rgb"], (h, w, 3)), ("depth", _DTYPES["depth"], (h, w)),
+              ("mask", _DTYPES["mask"], (h, w)), ("pose", _DTYPES["pose"], _POSE_SHAPE))
+    if not length:
+        return layout
+    return (*layout, (HISTORY_KEY, _DTYPES[HISTORY_KEY], (length, POSE_DIM)))
+
+
 def _layout_of(obs: Mapping[str, np.ndarray], single: bool
                ) -> tuple[tuple[str, np.dtype, tuple[int, ...]], ...] | None:
     """The layout `obs` must have without a spec (image size from its depth, history length
@@ -185,27 +213,25 @@ def _layout_of(obs: Mapping[str, np.ndarray], single: bool
     if type(depth) is not np.ndarray or depth.ndim != rank:
         return None
     h, w = depth.shape[-2:]
-    layout = (("rgb", _DTYPES["rgb"], (h, w, 3)), ("depth", _DTYPES["depth"], (h, w)),
-              ("mask", _DTYPES["mask"], (h, w)), ("pose", _DTYPES["pose"], _POSE_SHAPE))
     if HISTORY_KEY not in obs:
-        return layout
+        return _sized_layout(h, w, 0)
     if type(hist) is not np.ndarray or hist.ndim != rank or hist.shape[-2] == 0:
         return None
-    return (*layout, (HISTORY_KEY, _DTYPES[HISTORY_KEY], (hist.shape[-2], POSE_DIM)))
+    return _sized_layout(h, w, hist.shape[-2])
 
 
-def _plainly_valid(
-    obs: Mapping[str, np.ndarray], spec: PolicySpec | None
-) -> dict[str, np.ndarray] | None:
-    """The observation batched, as `_check_observation` returns it, when it is plainly valid:
-    numpy arrays of exactly the keys, dtypes and shapes required and values inside the limits.
-    None otherwise, and `_check_observation` decides (and names what is wrong), so every
-    refusal and its message come from one place.
+def plain_sizes(obs: Mapping[str, np.ndarray], spec: PolicySpec | None
+                ) -> tuple[int, int, int, int] | None:
+    """(B, H, W, L) of a plainly valid observation (B = 1 for a single one, L = 0 without
+    history): numpy arrays of exactly the keys, dtypes and shapes required and values inside
+    the limits. None otherwise: then `_check_observation` decides (and names what is wrong),
+    so every refusal and its message come from one place.
 
-    What this accepts `_check_observation` accepts too, with the same output; it is the path
-    every valid request takes on the client and the service, so it looks at each key once,
-    against a layout worked out once per spec, and skips what a numpy array of the right
-    dtype needs no longer (np.asarray, sorted key sets, ranks tried one by one).
+    What this accepts `_check_observation` accepts too; it is the path every valid request
+    takes on the client and the service, so it looks at each key once, against a layout
+    worked out once per spec, and skips what a numpy array of the right dtype needs no
+    longer (np.asarray, sorted key sets, ranks tried one by one). The arrays are checked as
+    they are, without a batch axis added: encode_request writes their bytes from them.
     """
     pose = obs.get("pose")
     if type(pose) is not np.ndarray:
@@ -213,18 +239,33 @@ def _plainly_valid(
     single = pose.shape == _POSE_SHAPE
     if not single and (pose.ndim != 2 or pose.shape[1] != POSE_DIM or pose.shape[0] == 0):
         return None
-    layout = _sample_layout(spec) if spec is not None else _layout_of(obs, single)
+    layout = _layout_for(spec) if spec is not None else _layout_of(obs, single)
     if layout is None or len(obs) != len(layout):
         return None
-    b = pose.shape[0]
-    arrs = {}
+    b = 1 if single else pose.shape[0]
     for key, dtype, shape in layout:
         a = obs.get(key)
         if (type(a) is not np.ndarray or a.dtype != dtype
                 or a.shape != (shape if single else (b, *shape))):
             return None
-        arrs[key] = a[None] if single else a
-    return arrs if _values_ok(arrs, spec or _DEFAULT_LIMITS) else None
+    if not _values_ok(obs, spec or _DEFAULT_LIMITS):
+        return None
+    h, w = layout[1][2]  # depth's (the layouts list rgb, depth, mask, pose, then history)
+    return b, h, w, (layout[4][2][0] if len(layout) == 5 else 0)
+
+
+def _plainly_valid(
+    obs: Mapping[str, np.ndarray], spec: PolicySpec | None
+) -> dict[str, np.ndarray] | None:
+    """The observation batched, as `_check_observation` returns it (same keys in the same
+    order, same arrays), when `plain_sizes` finds it plainly valid; else None."""
+    sizes = plain_sizes(obs, spec)
+    if sizes is None:
+        return None
+    keys = OBS_KEYS + ((HISTORY_KEY,) if sizes[3] else ())
+    if obs["pose"].ndim == 1:
+        return {k: obs[k][None] for k in keys}
+    return {k: obs[k] for k in keys}
 
 
 @functools.lru_cache(maxsize=8)
@@ -247,10 +288,15 @@ def _depth_bits_limit(max_depth_m: float) -> int:
 def _values_ok(arrs: Mapping[str, np.ndarray], limits: PolicySpec) -> bool:
     """No value `_check_observation` would refuse: depth finite in [0, max_depth_m], mask in
     {0, 1}, poses finite with unit quaternions."""
+    # The largest value as a.item(a.argmax()), not a.max(): the same number, but max goes
+    # through numpy's ufunc reduction (type resolution, an iterator) and argmax through the
+    # dtype's own loop, far less code; on the client each check follows a round trip, which
+    # leaves little of numpy in the caches, so the code a call runs is most of what it costs.
     depth, bound = arrs["depth"], _depth_bits_limit(limits.max_depth_m)
-    if bound < 0 or not depth.size or depth.view(np.uint32).max() > bound:
+    if bound < 0 or not depth.size:
         return False
-    if arrs["mask"].max() > 1:
+    bits, mask = depth.view(_U32), arrs["mask"]
+    if bits.item(bits.argmax()) > bound or mask.item(mask.argmax()) > 1:
         return False
     return all(_poses_ok(arrs[k], limits.quat_norm_tol)
                for k in ("pose", HISTORY_KEY) if k in arrs)
@@ -262,7 +308,7 @@ def _poses_ok(a: np.ndarray, tol: float) -> bool:
         # One pose, the usual request: plain floats cost a fraction of numpy's per-call
         # overhead. A sum of float32 values cannot overflow in float64, so it is finite
         # exactly when they all are; a NaN or infinite quaternion fails the comparison.
-        x, y, z, qw, qx, qy, qz = a.ravel().tolist()
+        x, y, z, qw, qx, qy, qz = a.tolist() if a.ndim == 1 else a.ravel().tolist()
         norm = math.sqrt(qw * qw + qx * qx + qy * qy + qz * qz)
         return math.isfinite(x + y + z) and abs(norm - 1.0) <= tol - _NORM_MARGIN
     if not np.isfinite(a).all():

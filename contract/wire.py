@@ -34,6 +34,7 @@ from contract.spec import (
     OBS_DTYPES,
     OBS_KEYS,
     PolicySpec,
+    plain_sizes,
     validate_observation,
 )
 
@@ -61,6 +62,7 @@ def default_request_limit(spec: PolicySpec, max_batch: int) -> int:
     return REQUEST_LIMIT_BATCHES * request_bytes(spec, max_batch)
 _ST_DTYPES = {"U8": np.uint8, "F32": np.float32}  # the only dtypes the protocol uses
 _ST_NAME = {np.dtype(v): k for k, v in _ST_DTYPES.items()}
+_WIRE_DTYPES = {k: np.dtype(v).newbyteorder("<") for k, v in _ST_DTYPES.items()}
 _REQUEST_ST = {k: _ST_NAME[np.dtype(OBS_DTYPES[k])] for k in OBS_KEYS}
 _HISTORY_ST = _ST_NAME[np.dtype(OBS_DTYPES[HISTORY_KEY])]
 _REQUEST_RANKS = {"rgb": (3, 4), "depth": (2, 3), "mask": (2, 3), "pose": (1, 2),
@@ -112,7 +114,10 @@ def new_request_id() -> str:
 
 
 _JSON = json.JSONEncoder(separators=(",", ":"))  # json.dumps(..., separators) builds one a call
-_LITTLE_ENDIAN = ("<", "|") + (("=",) if sys.byteorder == "little" else ())
+_JSON_STR = json.encoder.encode_basestring_ascii  # what _JSON writes a string with
+_NATIVE_IS_LITTLE = sys.byteorder == "little"
+_F32_LE = np.dtype("<f4")
+_LITTLE_ENDIAN = ("<", "|") + (("=",) if _NATIVE_IS_LITTLE else ())
 
 
 def _wire_array(v: Any) -> np.ndarray:
@@ -137,6 +142,23 @@ def _tensor_entries(layout: tuple[tuple[str, str, tuple[int, ...], int], ...]) -
     return "".join(parts)
 
 
+def _meta_json(metadata: Mapping[str, str]) -> str:
+    """`_JSON.encode(dict(metadata))`, the same text: for strings alone it is each key and value
+    through the encoder's own string escape, joined, without building an encoder a call."""
+    if not all(type(k) is str and type(v) is str for k, v in metadata.items()):
+        return _JSON.encode(dict(metadata))
+    return "{" + ",".join([_JSON_STR(k) + ":" + _JSON_STR(v) for k, v in metadata.items()]) + "}"
+
+
+def _assemble(meta_json: str, entries: str, arrays: list[np.ndarray]) -> bytes:
+    """The message: length, header (`__metadata__`, then the tensor entries), padded with
+    spaces to 8 bytes, then the arrays' bytes in the entries' order. bytes.join takes the
+    (C-contiguous, little-endian) arrays' buffers as they are: one copy of each."""
+    text = ('{"__metadata__":' + meta_json + entries + "}").encode("utf-8")
+    text += b" " * (-len(text) % 8)
+    return b"".join([struct.pack("<Q", len(text)), text, *arrays])
+
+
 def _encode(tensors: Mapping[str, np.ndarray], metadata: Mapping[str, str]) -> bytes:
     """A safetensors buffer, written here in one copy (safetensors.numpy.save copies each
     tensor twice): the header lists the tensors in key order, padded with spaces to 8 bytes."""
@@ -149,11 +171,41 @@ def _encode(tensors: Mapping[str, np.ndarray], metadata: Mapping[str, str]) -> b
             raise ContractError(ErrorCode.BAD_DTYPE, f"dtype {a.dtype.name} is not on the wire",
                                 key)
         layout.append((key, st, a.shape, a.nbytes))
-    text = ('{"__metadata__":' + _JSON.encode(dict(metadata)) + _tensor_entries(tuple(layout))
-            + "}").encode("utf-8")
-    text += b" " * (-len(text) % 8)
-    # bytes.join takes the (C-contiguous) arrays' buffers as they are: one copy of each
-    return b"".join([struct.pack("<Q", len(text)), text, *arrays])
+    return _assemble(_meta_json(metadata), _tensor_entries(tuple(layout)), arrays)
+
+
+# A plainly valid request's tensors in key order, the order the header lists them in
+_REQUEST_ORDER = (tuple(sorted(OBS_KEYS)), tuple(sorted((*OBS_KEYS, HISTORY_KEY))))
+
+
+@functools.lru_cache(maxsize=64)
+def _request_entries(batch: int, height: int, width: int, length: int) -> str:
+    """The tensor entries `_encode` writes for a plainly valid request of these sizes
+    (length 0: no history): the header is a function of the four, so it is kept per four."""
+    shapes = {"rgb": (batch, height, width, 3), "depth": (batch, height, width),
+              "mask": (batch, height, width), "pose": (batch, POSE_DIM),
+              HISTORY_KEY: (batch, length, POSE_DIM)}
+    return _tensor_entries(tuple(
+        (k, _REQUEST_ST.get(k, _HISTORY_ST), shapes[k],
+         math.prod(shapes[k]) * np.dtype(OBS_DTYPES[k]).itemsize)
+        for k in _REQUEST_ORDER[length > 0]))
+
+
+def _encode_plain(obs: Mapping[str, np.ndarray], sizes: tuple[int, int, int, int],
+                  meta_json: str) -> bytes | None:
+    """The request `_encode` writes for an observation `plain_sizes` passed (its sizes), from
+    the caller's arrays as they are (a single observation's bytes are its batch of one's),
+    with the header's entries from `_request_entries`; None where an array is not
+    C-contiguous or this machine is big-endian (then `_encode` turns them as it must)."""
+    if not _NATIVE_IS_LITTLE:
+        return None
+    try:
+        return _assemble(meta_json, _request_entries(*sizes),
+                         [obs[k] for k in _REQUEST_ORDER[sizes[3] > 0]])
+    except TypeError:
+        # bytes.join takes an array's buffer only when it is C-contiguous (numpy exports no
+        # other as a plain buffer), so this is the check, without a flags object per array
+        return None
 
 
 def _check_id(request_id: str) -> str:
@@ -192,10 +244,19 @@ def encode_request(
     if protocol == "1" and HISTORY_KEY in obs:
         raise ContractError(ErrorCode.UNKNOWN_FIELD, "protocol 1 has no history tensor",
                             HISTORY_KEY)
-    batched = validate_observation(obs, spec)
+    sizes = plain_sizes(obs, spec)  # the usual request: valid, numpy arrays as they should be
+    if sizes is None:
+        batched = validate_observation(obs, spec)  # raises, naming the fault, or batches it
     rid = _check_id(new_request_id() if request_id is None else request_id)
-    meta = {"protocol": protocol, "kind": "request", "request_id": rid}
-    return _encode(batched, meta)
+    if sizes is not None:
+        # the metadata as _meta_json writes it; the protocol is one of SUPPORTED_PROTOCOLS
+        # (digits: nothing to escape)
+        meta_json = f'{{"protocol":"{protocol}","kind":"request","request_id":{_JSON_STR(rid)}}}'
+        data = _encode_plain(obs, sizes, meta_json)
+        if data is not None:
+            return data
+        batched = validate_observation(obs, spec)
+    return _encode(batched, {"protocol": protocol, "kind": "request", "request_id": rid})
 
 
 def _check_actions(arrays: Mapping[str, np.ndarray]) -> None:
@@ -251,7 +312,81 @@ def encode_error(error: ContractError, request_id: str = "") -> bytes:
 
 
 def parse_header(data: Any, max_bytes: int) -> tuple[bytes, dict[str, Any], dict[str, str]]:
-    """Size checks and header parse; returns (bytes, tensor entries, metadata)."""
+    """Size checks and header parse; returns (bytes, tensor entries, metadata).
+
+    The tensor entries may be shared with earlier calls (see `_HeaderCache`): read them, do
+    not change them."""
+    data, header, meta, _ = _parse(data, max_bytes)
+    return data, header, meta
+
+
+class _Known:
+    """A header seen before, less its request id: its tensor entries, its metadata (request
+    id aside) and, once decoded as such, the response layout it holds or the request checks
+    it passed (both functions of the header alone, given the request's spec)."""
+
+    __slots__ = ("header", "meta", "request_checks", "response_plan")
+
+    def __init__(self, header: dict[str, Any], meta: dict[str, str]) -> None:
+        self.header, self.meta = header, meta
+        self.response_plan: tuple | None = None  # see _as_written; None: not looked at yet
+        # (spec, spans) once decode_request's checks passed for that spec (_request_checks)
+        self.request_checks: tuple | None = None
+
+
+class _HeaderCache:
+    """Parsed headers by their text with the request id cut out.
+
+    A client's requests, and a service's responses to it, repeat one header but for the
+    request id, message after message; json.loads and the checks of the parse cost more than
+    the rest of decoding a response. The text is split where the id's value starts (after
+    the first `"request_id":"`) and ends (the next quote): A + id + B. A header whose A + B
+    was parsed before, and whose id is letters and digits only, parses to what that one did
+    with this id in place: when A + B holds no backslash (no escapes, so that quote ends the
+    string and nothing else changes meaning) and no other "request_id" key (so this string is
+    the one the metadata's request_id took, which the first parse confirms). Only headers
+    that passed every check of parse_header are kept; anything else is parsed in full.
+    """
+
+    MARK = b'"request_id":"'
+    MAX = 64  # distinct headers kept (a few per client and model); then it starts again
+
+    def __init__(self) -> None:
+        self._known: dict[bytes, _Known] = {}
+
+    @classmethod
+    def split(cls, text: bytes) -> tuple[bytes, str] | None:
+        """(A + B, the id) for a header whose id may be cut out, else None."""
+        i = text.find(cls.MARK)
+        if i < 0:
+            return None
+        i += len(cls.MARK)
+        j = text.find(b'"', i)
+        rid = text[i:j]
+        if j < 0 or not rid.isalnum():  # isalnum: ASCII letters and digits, not empty
+            return None
+        return text[:i] + text[j:], rid.decode("ascii")
+
+    def get(self, key: bytes) -> _Known | None:
+        return self._known.get(key)
+
+    def put(self, key: bytes, rid: str, header: dict[str, Any], meta: dict[str, str]
+            ) -> _Known | None:
+        """Keep a fully parsed header when what it parsed to follows from its text."""
+        if b"\\" in key or key.count(b'"request_id"') != 1 or meta.get("request_id") != rid:
+            return None
+        if len(self._known) >= self.MAX:
+            self._known.clear()
+        known = self._known[key] = _Known(header, meta)
+        return known
+
+
+_HEADERS = _HeaderCache()
+
+
+def _parse(data: Any, max_bytes: int
+           ) -> tuple[bytes, dict[str, Any], dict[str, str], _Known | None]:
+    """parse_header, and the header's _Known entry where it has one."""
     if isinstance(data, memoryview | bytearray):
         data = bytes(data)
     if not isinstance(data, bytes):
@@ -269,8 +404,16 @@ def parse_header(data: Any, max_bytes: int) -> tuple[bytes, dict[str, Any], dict
         raise ContractError(
             ErrorCode.MALFORMED, f"header length {n} is impossible for {len(data)} bytes"
         )
+    text = data[8 : 8 + n]
+    cut = _HEADERS.split(text)
+    if cut is not None:
+        known = _HEADERS.get(cut[0])
+        if known is not None:  # the header as parsed before, with this message's id
+            meta = dict(known.meta)
+            meta["request_id"] = cut[1]
+            return data, known.header, meta, known
     try:
-        header = json.loads(data[8 : 8 + n].decode("utf-8"))
+        header = json.loads(text.decode("utf-8"))
     except (UnicodeDecodeError, json.JSONDecodeError) as e:
         raise ContractError(ErrorCode.MALFORMED, f"header is not JSON: {e}") from None
     if not isinstance(header, dict):
@@ -283,7 +426,8 @@ def parse_header(data: Any, max_bytes: int) -> tuple[bytes, dict[str, Any], dict
     for name, entry in header.items():
         if not isinstance(entry, dict) or not isinstance(entry.get("shape"), list):
             raise ContractError(ErrorCode.MALFORMED, "tensor entry is not valid", name)
-    return data, header, meta
+    known = None if cut is None else _HEADERS.put(cut[0], cut[1], header, dict(meta))
+    return data, header, meta, known
 
 
 def _check_meta(meta: Mapping[str, str], kind: str) -> tuple[str, str]:
@@ -322,12 +466,11 @@ def _check_entries(
             raise ContractError(ErrorCode.BAD_DTYPE, f"expected dtype {st}, got {got!r}", key)
 
 
-def _load(data: bytes, header: Mapping[str, Any]) -> dict[str, np.ndarray]:
-    """The tensors of a parsed message as read-only views into `data` (no copy), after the
-    checks safetensors makes: known dtypes, whole non-negative dimensions, each tensor's bytes
-    equal to its shape's, tensors back to back covering the data section exactly."""
-    (n,) = struct.unpack("<Q", data[:8])
-    start, size = 8 + n, len(data) - 8 - n
+def _spans(header: Mapping[str, Any]
+           ) -> tuple[tuple[tuple[int, int, str, np.dtype, list[int]], ...], int]:
+    """The checks safetensors makes of a header's tensor entries (known dtypes, whole
+    non-negative dimensions, each tensor's bytes equal to its shape's, tensors back to back):
+    (begin, end, key, dtype, shape) of each in data order, and where the last ends."""
     spans = []
     for key, entry in header.items():
         dtype, shape, offsets = entry.get("dtype"), entry["shape"], entry.get("data_offsets")
@@ -345,22 +488,70 @@ def _load(data: bytes, header: Mapping[str, Any]) -> dict[str, np.ndarray]:
         if offsets[1] - offsets[0] != math.prod(shape) * itemsize:
             raise ContractError(ErrorCode.MALFORMED,
                                 "data_offsets do not match the shape and dtype", key[:64])
-        spans.append((offsets[0], offsets[1], key, dtype, shape))
-    spans.sort()
+        spans.append((offsets[0], offsets[1], key, _WIRE_DTYPES[dtype], shape))
+    spans.sort(key=lambda span: span[:3])
     end = 0
     for begin, stop, key, _, _ in spans:
         if begin != end:
             raise ContractError(ErrorCode.MALFORMED, "tensors overlap or leave a gap", key[:64])
         end = stop
+    return tuple(spans), end
+
+
+def _views(data: bytes, spans: tuple[tuple[int, int, str, np.dtype, list[int]], ...],
+           end: int) -> dict[str, np.ndarray]:
+    """The tensors at `spans` (`_spans`) as read-only views into `data` (no copy), once the
+    tensors are seen to cover the data section exactly."""
+    (n,) = struct.unpack("<Q", data[:8])
+    start, size = 8 + n, len(data) - 8 - n
     if end != size:
         raise ContractError(
             ErrorCode.MALFORMED, f"tensors cover {end} of the {size} data bytes")
-    buf = memoryview(data)
-    return {
-        key: np.frombuffer(buf[start + begin : start + stop],
-                           np.dtype(_ST_DTYPES[dtype]).newbyteorder("<")).reshape(shape)
-        for begin, stop, key, dtype, shape in spans
-    }
+    # an array made on the bytes at its offset with its shape: one numpy call per tensor
+    return {key: np.ndarray(shape, dtype, data, start + begin)
+            for begin, _, key, dtype, shape in spans}
+
+
+def _load(data: bytes, header: Mapping[str, Any]) -> dict[str, np.ndarray]:
+    """The tensors of a parsed message as read-only views into `data` (no copy), after the
+    checks safetensors makes: known dtypes, whole non-negative dimensions, each tensor's bytes
+    equal to its shape's, tensors back to back covering the data section exactly."""
+    return _views(data, *_spans(header))
+
+
+def _request_checks(header: Mapping[str, Any], spec: PolicySpec | None, version: str
+                    ) -> tuple[tuple[tuple[int, int, str, np.dtype, list[int]], ...], int]:
+    """decode_request's checks of a request's header for `spec` (raises as they fail, in
+    turn), then its spans (`_spans`): all a function of the header, the spec and the version,
+    so a header seen before (`_Known`) keeps what they gave for its spec."""
+    memory = spec is not None and spec.history_length > 0
+    optional, why = {}, {}
+    if version == "1":
+        why[HISTORY_KEY] = "protocol 1 has no history tensor" + (
+            ", and this model has no scan memory" if spec is not None and not memory
+            else f"; send it in protocol {PROTOCOL_VERSION}")
+    elif spec is None or memory:
+        optional[HISTORY_KEY] = _HISTORY_ST
+    else:
+        why[HISTORY_KEY] = "this model has no scan memory (history_length 0)"
+    _check_entries(header, _REQUEST_ST, optional, why)
+    for key, ranks in _REQUEST_RANKS.items():
+        if key in header and len(header[key]["shape"]) not in ranks:
+            raise ContractError(
+                ErrorCode.BAD_SHAPE,
+                f"expected rank {ranks[0]} or {ranks[1]}, got shape {header[key]['shape']}",
+                key,
+            )
+    if memory and HISTORY_KEY not in header:
+        raise ContractError(
+            ErrorCode.MISSING_FIELD,
+            f"this model has scan memory: it needs history [B, {spec.history_length}, 7] "
+            f"(stride {spec.history_stride} ticks)"
+            + (f", which protocol 1 cannot carry; send protocol {PROTOCOL_VERSION}"
+               if version == "1" else ""),
+            HISTORY_KEY,
+        )
+    return _spans(header)
 
 
 def decode_request(
@@ -376,36 +567,16 @@ def decode_request(
     memory-less spec unknown_field "history". Without `spec`, protocol 2 may carry it or not.
     """
     try:
-        data, header, meta = parse_header(data, max_bytes)
+        data, header, meta, known = _parse(data, max_bytes)
         rid, version = _check_meta(meta, "request")
-        memory = spec is not None and spec.history_length > 0
-        optional, why = {}, {}
-        if version == "1":
-            why[HISTORY_KEY] = "protocol 1 has no history tensor" + (
-                ", and this model has no scan memory" if spec is not None and not memory
-                else f"; send it in protocol {PROTOCOL_VERSION}")
-        elif spec is None or memory:
-            optional[HISTORY_KEY] = _HISTORY_ST
+        kept = None if known is None else known.request_checks
+        if kept is not None and kept[0] is spec:  # this header passed them for this spec
+            spans = kept[1]
         else:
-            why[HISTORY_KEY] = "this model has no scan memory (history_length 0)"
-        _check_entries(header, _REQUEST_ST, optional, why)
-        for key, ranks in _REQUEST_RANKS.items():
-            if key in header and len(header[key]["shape"]) not in ranks:
-                raise ContractError(
-                    ErrorCode.BAD_SHAPE,
-                    f"expected rank {ranks[0]} or {ranks[1]}, got shape {header[key]['shape']}",
-                    key,
-                )
-        if memory and HISTORY_KEY not in header:
-            raise ContractError(
-                ErrorCode.MISSING_FIELD,
-                f"this model has scan memory: it needs history [B, {spec.history_length}, 7] "
-                f"(stride {spec.history_stride} ticks)"
-                + (f", which protocol 1 cannot carry; send protocol {PROTOCOL_VERSION}"
-                   if version == "1" else ""),
-                HISTORY_KEY,
-            )
-        obs = validate_observation(_load(data, header), spec)
+            spans = _request_checks(header, spec, version)
+            if known is not None:
+                known.request_checks = (spec, spans)
+        obs = validate_observation(_views(data, *spans), spec)
         return Request(obs=obs, request_id=rid, protocol=version)
     except ContractError:
         raise
@@ -432,12 +603,12 @@ def _response_layout(batch: int, done: bool
     return entries, tuple(places)
 
 
-def _as_written(data: bytes, header: Mapping[str, Any], version: str
-                ) -> dict[str, np.ndarray] | None:
-    """A response's arrays (copied, writable) when its tensor entries are exactly those
-    encode_response writes and fill the data section, which every check of
-    decode_response's passes; else None. One dict comparison in place of the walk through
-    each entry (the client decodes a response per request)."""
+def _written_plan(header: Mapping[str, Any], version: str
+                  ) -> tuple[tuple[tuple[str, slice, tuple[int, ...]], ...], int] | None:
+    """Where each array lies among the data section's floats, and how many floats there are,
+    when a response's tensor entries are exactly those encode_response writes, which every
+    check of decode_response's passes; else None. One dict comparison in place of the walk
+    through each entry (the client decodes a response per request)."""
     delta = header.get("delta")
     batch = delta["shape"][0] if isinstance(delta, dict) and delta["shape"] else None
     if type(batch) is not int or batch < 0:
@@ -447,40 +618,63 @@ def _as_written(data: bytes, header: Mapping[str, Any], version: str
     if header != entries or not all(type(d) is int for e in header.values()
                                     for d in (*e["shape"], *e["data_offsets"])):
         return None
+    return places, places[-1][1].stop
+
+
+def _as_written(data: bytes, header: Mapping[str, Any], version: str, known: _Known | None
+                ) -> dict[str, np.ndarray] | None:
+    """A response's arrays (copied, writable) when its entries are those encode_response
+    writes (`_written_plan`) and fill the data section; else None. A header seen before
+    (`known`) keeps its plan, so a client's responses are compared once, not each time."""
+    if known is None:
+        plan = _written_plan(header, version)
+    else:
+        if known.response_plan is None:
+            known.response_plan = _written_plan(header, version) or ()
+        plan = known.response_plan
+    if not plan:
+        return None
+    places, floats = plan
     (n,) = struct.unpack("<Q", data[:8])
-    floats = places[-1][1].stop
     if len(data) - 8 - n != 4 * floats:
         return None
-    values = np.frombuffer(data, np.dtype("<f4"), floats, 8 + n).copy()
-    return {key: values[where].reshape(shape) for key, where, shape in places}
+    # the data section copied (writable, as the full path's copies are), each array made on
+    # it with its shape at its offset: one numpy call per array (bytes and bytearray copies
+    # are plain Python's, which stays in the caches; numpy's code does not)
+    values = bytearray(data[8 + n:])
+    return {key: np.ndarray(shape, _F32_LE, values, 4 * where.start)
+            for key, where, shape in places}
 
 
-def decode_response(data: Any, max_bytes: int = DEFAULT_MAX_BYTES) -> Response:
-    """Decode a response of either protocol; raises ContractError (never anything else)."""
+def decode_response_parts(data: Any, max_bytes: int = DEFAULT_MAX_BYTES
+                          ) -> tuple[dict[str, np.ndarray], str, str, str]:
+    """decode_response's contents without the Response: (arrays: delta, std and done if
+    there, request_id, model_version, protocol). For the client, which builds a Prediction
+    from them; raises ContractError (never anything else)."""
     try:
-        data, header, meta = parse_header(data, max_bytes)
+        data, header, meta, known = _parse(data, max_bytes)
         rid, version = _check_meta(meta, "response")
-        arrays = _as_written(data, header, version)
+        arrays = _as_written(data, header, version, known)
         if arrays is None:  # not the layout encode_response writes: the full checks say why
             optional = {} if version == "1" else {DONE_KEY: "F32"}
             why = {DONE_KEY: "protocol 1 has no done tensor"}
             _check_entries(header, {k: "F32" for k in ACTION_KEYS}, optional, why)
             arrays = {k: a.copy() for k, a in _load(data, header).items()}  # small; writable
             _check_actions(arrays)
-        return Response(
-            delta=arrays["delta"],
-            std=arrays["std"],
-            request_id=rid,
-            model_version=meta.get("model_version", ""),
-            done=arrays.get(DONE_KEY),
-            protocol=version,
-        )
+        return arrays, rid, meta.get("model_version", ""), version
     except ContractError:
         raise
     except Exception as e:
         raise ContractError(
             ErrorCode.MALFORMED, f"undecodable response: {type(e).__name__}"
         ) from None
+
+
+def decode_response(data: Any, max_bytes: int = DEFAULT_MAX_BYTES) -> Response:
+    """Decode a response of either protocol; raises ContractError (never anything else)."""
+    arrays, rid, model_version, version = decode_response_parts(data, max_bytes)
+    return Response(delta=arrays["delta"], std=arrays["std"], request_id=rid,
+                    model_version=model_version, done=arrays.get(DONE_KEY), protocol=version)
 
 
 def peek_kind(data: Any, max_bytes: int = DEFAULT_MAX_BYTES) -> str:
