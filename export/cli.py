@@ -36,8 +36,7 @@ def _export(args: argparse.Namespace) -> int:
 
     if args.samples < 1:
         raise ValueError(f"--samples must be >= 1, got {args.samples}")
-    checkpoint = args.checkpoint[0] if len(args.checkpoint) == 1 else args.checkpoint
-    res = export_checkpoint(checkpoint, args.out, args.data, args.eval_json, args.samples,
+    res = export_checkpoint(args.checkpoint, args.out, args.data, args.eval_json, args.samples,
                             progress=not args.quiet)
     print(json.dumps(res))
     return 0

@@ -405,8 +405,8 @@ def render_mesh(scene: Scene, max_faces: int | None) -> Path:
     """The file pybullet renders the scene's tissue from: at most max_faces triangles (None: the
     scene's own mesh). Rays, collisions and the surface model keep the full mesh; only the
     image sees this one. A built-in scene is sampled again on a coarser grid of the same
-    relief (exact UVs); a user mesh is decimated (quadric), or kept whole when decimation
-    would lose its texture coordinates. Written beside the scene's files on first use."""
+    relief (exact UVs); a user mesh is decimated like the face budget's (`_simplify`, UVs
+    carried over). Written beside the scene's files on first use."""
     if max_faces is None or len(scene.mesh.faces) <= max_faces:
         return scene.obj_path
     stem = f"{scene.obj_path.stem}_render{max_faces}"
@@ -419,13 +419,7 @@ def render_mesh(scene: Scene, max_faces: int | None) -> Path:
         r = min(params.resolution, int(np.floor(np.sqrt(max_faces / 2))) + 1)
         mesh, _ = tissue_mesh(params, resolution=r)
     else:
-        import trimesh
-
         mesh = _simplify(scene.mesh, max_faces)
-        textured = scene.texture_path is not None
-        if textured and not (isinstance(mesh.visual, trimesh.visual.TextureVisuals)
-                             and mesh.visual.uv is not None):
-            return scene.obj_path
     _write_obj(mesh, out.parent, stem)
     return out
 

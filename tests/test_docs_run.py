@@ -59,8 +59,9 @@ SMALL_DEMO = ["DEMO_DEMOS=6", "DEMO_EPOCHS=1", "DEMO_EPISODES=1", "DEMO_DAGGER_E
 # Commands of a run that leaves scene 2 out (docs/closed_loop.md's leave-one-scene-out): at the
 # chain's six demonstrations the validation split holds one, of scene 2, so such a run has
 # nothing to validate on (`train` refuses, naming the split and its scenes). What covers them:
-NOT_RUN_LOSO2 = ("loso2-tilt-1000", "tests/test_dagger.py (DAgger on a run trained with "
-                 "--exclude-scenes 2) and training.md's loso4 commands, run here")
+LOSO2_RUN = "loso2-tilt-1000"
+NOT_RUN_LOSO2 = ("tests/test_dagger.py (DAgger on a run trained with --exclude-scenes 2) and "
+                 "training.md's loso4 commands, run here")
 
 
 def small_flags(words: list[str], port: int) -> list[str]:
@@ -108,8 +109,8 @@ def plan(line: str, port: int) -> tuple[list[str] | None, bool, str]:
     words = words[:-1] if background else words
     if any(w.startswith("--tls-") for w in words):
         return None, background, NOT_RUN_TLS
-    if any(NOT_RUN_LOSO2[0] in w for w in words) and words[0] == "gammapilot":
-        return None, background, NOT_RUN_LOSO2[1]
+    if words[0] == "gammapilot" and any(LOSO2_RUN in w for w in words):
+        return None, background, NOT_RUN_LOSO2
     if words[0] == "gammapilot":
         return [str(BIN / "gammapilot"), *words[1:], *small_flags(words[1:], port)], \
             background, ""

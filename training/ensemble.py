@@ -11,7 +11,6 @@ data). Everything else is refused by name.
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import json
 from pathlib import Path
 from typing import Any
@@ -19,6 +18,7 @@ from typing import Any
 import numpy as np
 
 from training.checkpoint import CheckpointError, load_policy
+from training.configuration_gamma import ExperimentConfig
 from training.modeling_gamma import GammaEnsemble, GammaPolicy
 
 # GammaPolicyConfig fields that change only the training loss or its labels: members may differ
@@ -27,7 +27,7 @@ LOSS_ONLY = ("huber_weight", "huber_delta", "nll_weight", "quat_norm_weight", "s
              "stop_within_m", "stop_label")
 
 
-def _policy_differences(first: dict[str, Any], other: dict[str, Any]) -> list[str]:
+def _differences(first: dict[str, Any], other: dict[str, Any]) -> list[str]:
     keys = sorted(set(first) | set(other))
     return [k for k in keys if first.get(k) != other.get(k)]
 
@@ -47,14 +47,14 @@ def ensemble_of(paths: list[str | Path]) -> tuple[GammaEnsemble, dict[str, Any]]
                                   "export it alone")
     pc0 = first["config"]["policy"]
     for (_, state), path in zip(loaded[1:], paths[1:], strict=True):
-        bad = [k for k in _policy_differences(pc0, state["config"]["policy"])
+        bad = [k for k in _differences(pc0, state["config"]["policy"])
                if k not in LOSS_ONLY]
         if bad:
             raise CheckpointError(f"{path}: its network differs from {paths[0]}'s in "
                                   f"policy.{', policy.'.join(bad)}; members may differ only in "
                                   f"{', '.join(LOSS_ONLY)}")
         if state["spec"] != first["spec"]:
-            diff = _policy_differences(first["spec"], state["spec"])
+            diff = _differences(first["spec"], state["spec"])
             raise CheckpointError(f"{path}: its spec differs from {paths[0]}'s in "
                                   f"{', '.join(diff)}")
         for key, ref in first["normalization"].items():
@@ -65,22 +65,21 @@ def ensemble_of(paths: list[str | Path]) -> tuple[GammaEnsemble, dict[str, Any]]
                                       f"{paths[0]}'s (trained on other data)")
     config = dataclasses.replace(first_model.config, ensemble_size=len(loaded))
     ensemble = GammaEnsemble(config)
+    members = [model.state_dict() for model, _ in loaded]
     merged = {}
-    own = {k: v for k, v in first_model.state_dict().items()}
     for name in ensemble.state_dict():
         if name.startswith("members."):
             i, _, rest = name[len("members."):].partition(".")
-            merged[name] = loaded[int(i)][0].state_dict()[rest]
+            merged[name] = members[int(i)][rest]
         else:
-            merged[name] = own[name]  # the shared buffers: statistics and camera
+            merged[name] = members[0][name]  # the shared buffers: statistics and camera
     ensemble.load_state_dict(merged, strict=True)
     ensemble.eval()
 
     state = json.loads(json.dumps({k: v for k, v in first.items()
                                    if k not in ("optimizer_param_groups", "scheduler")}))
     state["config"]["policy"]["ensemble_size"] = len(loaded)
-    text = json.dumps(state["config"], sort_keys=True)
-    state["config_sha256"] = hashlib.sha256(text.encode()).hexdigest()
+    state["config_sha256"] = ExperimentConfig.from_dict(state["config"]).sha256()
     state["members"] = [
         {"checkpoint": s["checkpoint_dir"], "config_sha256": s["config_sha256"],
          "epoch": s.get("epoch"),
