@@ -9,7 +9,7 @@ STAMP := $(VENV)/.gammapilot-installed
 # recording tests then skip).
 EXTRAS ?= all,viz,dev
 
-.PHONY: test lint demo install clean FORCE
+.PHONY: test lint demo paper install clean FORCE
 
 $(STAMP): pyproject.toml constraints.txt
 	@test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -40,7 +40,6 @@ DEMO_EPOCHS ?= 12
 DEMO_ENSEMBLE ?= 1
 DEMO_EPISODES ?= 2
 DEMO_DAGGER_EPISODES ?= 6
-DEMO_PORT ?= 7447
 
 # what each recorded size rebuilds when it changes
 $(DEMO)/.size-DEMOS: BUILDS = $(DEMO)/demos.h5
@@ -93,23 +92,23 @@ $(DEMO)/dagger/dagger.json: $(DEMO)/train/eval/eval.json $(DEMO)/.size-DAGGER_EP
 $(DEMO)/policy.onnx: $(DEMO)/dagger/dagger.json
 	$(BIN)/gammapilot export $(DEMO)/dagger --out $@
 
+# The shipped policy (models/scan-v1.onnx, configs/scan.toml) is rolled out beside the one the
+# demo trains, on the same episodes: the table shows a policy that finishes its scans.
 demo: $(STAMP) $(foreach i,0 1 2 3 4,$(DEMO)/scene_$(i).png) $(DEMO)/policy.onnx
 	@rebuilt=; reused=; for f in $(DEMO_STEPS); do \
 	  if [ $$f -nt $(DEMO_START) ]; then rebuilt="$$rebuilt $$f"; else reused="$$reused $$f"; fi; \
 	done; echo "make demo: rebuilt:$${rebuilt:- nothing}; reused:$${reused:- nothing}"
-	@set -e; rm -rf $(DEMO)/report; serve=; metrics=; \
-	trap 'kill -TERM $$metrics $$serve 2>/dev/null || true; wait $$serve 2>/dev/null || true' EXIT; \
-	$(BIN)/gammapilot serve --model $(DEMO)/policy.onnx --listen tcp/127.0.0.1:$(DEMO_PORT) \
-	  --metrics-port 0 --log-level warning & serve=$$!; \
-	$(BIN)/gammapilot health --connect tcp/127.0.0.1:$(DEMO_PORT) --wait 60 --quiet; \
-	$(BIN)/gammapilot metrics --connect tcp/127.0.0.1:$(DEMO_PORT) \
-	  --expect $$(( 3 * $(DEMO_EPISODES) )) --timeout-s 600 --out-dir $(DEMO)/report \
-	  > $(DEMO)/metrics.log 2> $(DEMO)/metrics.err & metrics=$$!; \
-	$(BIN)/gammapilot rollout --episodes $(DEMO_EPISODES) --run demo \
-	  --connect tcp/127.0.0.1:$(DEMO_PORT) --wait-metrics-s 30; \
-	wait $$metrics || { cat $(DEMO)/metrics.err; exit 1; }; cat $(DEMO)/metrics.log; \
-	echo "open-loop evaluation: $(DEMO)/train/eval/eval.md; DAgger: $(DEMO)/dagger/success.png;" \
-	  "scenes: $(DEMO)/scene_*.png; demonstrations: $(DEMO)/demos.preview.png"
+	@rm -rf $(DEMO)/report
+	$(BIN)/gammapilot closed-loop --episodes $(DEMO_EPISODES) --video --out $(DEMO)/report \
+	  --model demo=$(DEMO)/policy.onnx --shipped
+	@echo "open-loop evaluation: $(DEMO)/train/eval/eval.md; DAgger: $(DEMO)/dagger/success.png;" \
+	  "scenes: $(DEMO)/scene_*.png; demonstrations: $(DEMO)/demos.preview.png;" \
+	  "episodes: $(DEMO)/report/<policy>/report/"
+
+# The shipped policy from nothing: the pipeline with its recipe (runs/scan/model.onnx, its
+# report and card). `--ship models/scan-v1.onnx` would replace the shipped one.
+paper: $(STAMP)
+	$(BIN)/gammapilot pipeline configs/scan.toml --out runs/scan
 
 clean:
 	rm -rf runs .pytest_cache .ruff_cache .hypothesis

@@ -14,7 +14,8 @@ import importlib.util
 import os
 import sys
 
-ROOMS = ("contract", "sim_harness", "training", "export", "service", "client", "dagger")
+ROOMS = ("contract", "sim_harness", "training", "export", "service", "client", "dagger",
+         "pipeline")
 
 # The optional groups of pyproject.toml (`pip install "gammapilot[GROUP]"`), each as the import
 # names of its distributions (tests/test_install.py keeps this in step with pyproject.toml),
@@ -37,6 +38,8 @@ COMMAND_EXTRAS = {
     "export": ("export",),
     "dagger": ("sim", "train"),
     "view": ("viz",),
+    "closed-loop": ("service", "client", "sim"),
+    "pipeline": ("sim", "train", "export", "service", "client"),
 }
 
 

@@ -15,7 +15,9 @@ def register(sub: argparse._SubParsersAction) -> None:
         "serve", help="serve an ONNX policy over Zenoh",
         description="Serve an ONNX policy on gammapilot/<ns>/policy/infer (and /info, /alive).",
     )
-    p.add_argument("--model", required=True, help="policy.onnx from `gammapilot export`")
+    p.add_argument("--model", default=None,
+                   help="policy.onnx from `gammapilot export` (default: the shipped scan "
+                   "policy, models/scan-v1.onnx)")
     p.add_argument("--listen", action="append", default=None, metavar="ENDPOINT",
                    help=f"Zenoh endpoint to listen on, repeatable (default {DEFAULT_LISTEN}; "
                    "'none' listens on nothing)")
@@ -147,12 +149,22 @@ def _config(args: argparse.Namespace):
 def _serve(args: argparse.Namespace) -> int:
     import gc
     import signal
+    import sys
     import threading
 
     from service.logs import setup_logging
     from service.server import PolicyService
 
     log = setup_logging(args.log_level)
+    if args.model is None:
+        from models import SHIPPED_NAME, shipped_model
+
+        args.model = str(shipped_model())
+        if not shipped_model().is_file():
+            raise ValueError(f"--model: not given, and the shipped model {args.model} is not "
+                             "installed here; pass --model FILE.onnx")
+        print(f"gammapilot serve: serving the shipped model {SHIPPED_NAME} ({args.model}); "
+              "--model FILE.onnx serves another", file=sys.stderr, flush=True)
     config = config_from_args(args)
     stop = threading.Event()
 

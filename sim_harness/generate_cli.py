@@ -60,24 +60,15 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def _generate(args: argparse.Namespace) -> int:
-    import dataclasses
     import json
     from pathlib import Path
 
-    from sim_harness.collect import GeneratorConfig
     from sim_harness.generate import (
         format_stats,
         generate,
         parse_shard,
         preview_path,
         stats_path,
-    )
-    from sim_harness.planner import CoverageConfig
-    from sim_harness.scene_args import (
-        builtin_scenes,
-        check_distinct_names,
-        check_sizes,
-        mesh_scenes_from_args,
     )
 
     out = Path(args.out)
@@ -91,6 +82,32 @@ def _generate(args: argparse.Namespace) -> int:
         return 0
     if args.inputs:
         raise ValueError(f"unexpected arguments {args.inputs} (did you mean `generate merge`?)")
+    cfg = generator_config(args)
+    shard = parse_shard(args.shard)
+    stats = generate(cfg, out, workers=args.workers, shard=shard, keep_parts=args.keep_parts)
+    print(format_stats(stats))
+    print(f"wrote {out}, {stats_path(out)}")
+    if args.preview > 0:
+        from sim_harness.preview import write_preview
+
+        print(f"wrote {write_preview(out, preview_path(out), args.preview)}")
+    return 0
+
+
+def generator_config(args: argparse.Namespace):  # -> sim_harness.collect.GeneratorConfig
+    """The generator config `generate`'s flags describe (checked: sizes, scenes, meshes); the
+    pipeline compares it with what a dataset records to decide whether to reuse it."""
+    import dataclasses
+
+    from sim_harness.collect import GeneratorConfig
+    from sim_harness.planner import CoverageConfig
+    from sim_harness.scene_args import (
+        builtin_scenes,
+        check_distinct_names,
+        check_sizes,
+        mesh_scenes_from_args,
+    )
+
     check_sizes(args, {"--n-demos": ">= 1", "--horizon": ">= 1", "--rate-hz": "> 0",
                        "--speed-cm-s": "> 0", "--spacing-cm": "> 0", "--preview": ">= 0"})
     meshes = mesh_scenes_from_args(args)
@@ -119,12 +136,4 @@ def _generate(args: argparse.Namespace) -> int:
         ),
         radiation=dataclasses.replace(base.radiation, counts=not args.no_counts),
     )
-    shard = parse_shard(args.shard)
-    stats = generate(cfg, out, workers=args.workers, shard=shard, keep_parts=args.keep_parts)
-    print(format_stats(stats))
-    print(f"wrote {out}, {stats_path(out)}")
-    if args.preview > 0:
-        from sim_harness.preview import write_preview
-
-        print(f"wrote {write_preview(out, preview_path(out), args.preview)}")
-    return 0
+    return cfg

@@ -122,7 +122,7 @@ def plan(line: str, port: int) -> tuple[list[str] | None, bool, str]:
     if words[:2] == ["make", "demo"]:
         stamp = BIN.parent / ".gammapilot-installed"
         return ["make", "--no-print-directory", "-f", str(ROOT / "Makefile"), "-o", str(stamp),
-                "demo", f"BIN={BIN}", f"STAMP={stamp}", f"DEMO_PORT={port}", *SMALL_DEMO], \
+                "demo", f"BIN={BIN}", f"STAMP={stamp}", *SMALL_DEMO], \
             background, ""
     if words[0] == "docs/deploy/make-certs.sh":
         return ["bash", str(ROOT / words[0]), *words[1:]], background, ""

@@ -7,17 +7,22 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-ROOMS = ("contract", "sim_harness", "training", "export", "service", "client", "dagger")
+ROOMS = ("contract", "sim_harness", "training", "export", "service", "client", "dagger",
+         "pipeline", "models")
 # Which project rooms each room may import.
 MAY_IMPORT = {
     "contract": {"contract"},
     "sim_harness": {"contract", "client", "sim_harness"},
     "training": {"contract", "training"},
     "export": {"contract", "training", "export"},
-    "service": {"contract", "service"},
+    "service": {"contract", "service", "models"},  # models: the shipped policy's path
     "client": {"contract", "client"},
     # DAgger joins the rooms it orchestrates; never the service (it runs the model in-process)
     "dagger": {"contract", "client", "sim_harness", "training", "export", "dagger"},
+    # the pipeline runs the other rooms' commands (and reads their configs): the top layer
+    "pipeline": {"contract", "client", "sim_harness", "training", "export", "dagger",
+                 "pipeline", "models"},
+    "models": {"models"},  # the shipped model's files; imports nothing of the project
 }
 # Third-party packages a room must never import.
 NEVER = {"service": {"torch", "onnx", "onnxscript"}, "client": {"torch"}}
@@ -81,5 +86,6 @@ def test_cli_modules_import_only_the_standard_library_at_module_level(path):
 def test_top_level_layout_exists():
     for name in (*ROOMS, "tests", "docker", "benchmarks", "docs"):
         assert (ROOT / name).is_dir(), name
-    for name in ("pyproject.toml", "README.md", "Makefile", ".ci/run", "docs/wire.md"):
+    for name in ("pyproject.toml", "README.md", "Makefile", ".ci/run", "docs/wire.md",
+                 "configs/scan.toml"):
         assert (ROOT / name).is_file(), name

@@ -69,7 +69,8 @@ def test_a_second_demo_reuses_everything_and_says_so(demo):
     assert [c for c in BUILT if c in calls] == BUILT
     out, calls = demo(**SMALL)
     assert [c for c in BUILT if c in calls] == []
-    assert "rollout" in calls
+    assert "closed-loop" in calls
+    assert "--shipped" in calls["closed-loop"][0]
     assert ("make demo: rebuilt: nothing; reused: runs/demo/demos.h5 "
             "runs/demo/train/eval/eval.json runs/demo/dagger/dagger.json "
             "runs/demo/policy.onnx") in out

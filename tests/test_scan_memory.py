@@ -109,7 +109,7 @@ def test_train_offers_every_preset():
     register(sub)
     train_parser = sub.choices["train"]
     config = next(a for a in train_parser._actions if a.dest == "config")
-    assert tuple(config.choices) == PRESETS
+    assert all(f"{name} = {p.summary}" in config.help for name, p in PRESETS.items())
 
 
 def test_coverage_input_needs_scan_memory():

@@ -9,6 +9,14 @@ import argparse
 import json
 
 
+def _preset_help() -> str:
+    """The registry's presets for --help; the registry module imports only the standard
+    library and contract.spec, so `--help` stays light."""
+    from training.configuration_gamma import PRESETS
+
+    return "; ".join(f"{p.name} = {p.summary}" for p in PRESETS.values())
+
+
 def register(sub: argparse._SubParsersAction) -> None:
     t = sub.add_parser(
         "train", help="train the policy on a demonstrations HDF5 (also under torchrun)",
@@ -16,12 +24,13 @@ def register(sub: argparse._SubParsersAction) -> None:
         "gammapilot train ...` it runs DistributedDataParallel (gloo on CPU, nccl on GPU).",
     )
     t.add_argument("data", help="demonstrations HDF5 (data/demo_i, mask/train|valid|test)")
-    t.add_argument("--config", default="cpu",
-                   choices=["paper", "cpu", "memory", "coverage", "tiny"],
-                   help="preset (default cpu): paper = ResNet-34 x4 head, 200 epochs, GPU; "
-                   "cpu = fits an hour on 2 cores; memory = cpu with scan memory and a learned "
-                   "stop; coverage = memory that also sees what is left to scan; tiny = tests")
-    t.add_argument("--out", default=None, help="run directory (default runs/train/<config>)")
+    t.add_argument("--config", default="cpu", metavar="NAME_OR_FILE",
+                   help="a built-in preset or a recipe file (.toml/.json, e.g. "
+                   "configs/scan-stop3.toml: a `base` preset and the fields it sets; "
+                   "docs/training.md) (default cpu). Presets: "
+                   + _preset_help())
+    t.add_argument("--out", default=None, help="run directory (default runs/train/<config "
+                   "name>)")
     t.add_argument("--epochs", type=int, help="override the preset's number of epochs")
     t.add_argument("--batch-size", type=int, help="override the batch size (per process)")
     t.add_argument("--lr", type=float, help="override the peak learning rate")
@@ -82,9 +91,9 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def build_config(args: argparse.Namespace):  # -> ExperimentConfig
     """The preset named by --config with the command-line overrides applied."""
-    from training.configuration_gamma import preset
+    from training.config_file import load_config
 
-    cfg = preset(args.config)
+    cfg = load_config(args.config)
     if args.epochs is not None:
         cfg.train.epochs = args.epochs
     if args.batch_size is not None:
@@ -117,46 +126,10 @@ def build_config(args: argparse.Namespace):  # -> ExperimentConfig
 def apply_overrides(cfg, items: list[str]):  # -> ExperimentConfig
     """`KEY=VALUE` pairs (dotted paths into the config dict, VALUE parsed as JSON, else kept as
     a string) applied to `cfg`; the config is rebuilt, so every field is validated again and an
-    unknown key is refused by name."""
-    from training.configuration_gamma import ExperimentConfig
+    unknown key is refused by name (training.config_file.set_fields, as for recipe files)."""
+    from training.config_file import parse_set, set_fields
 
-    d = cfg.to_dict()
-    for item in items:
-        key, sep, raw = item.partition("=")
-        if not sep or not key:
-            raise ValueError(f"--set: expected KEY=VALUE, got {item!r}")
-        try:
-            value = json.loads(raw)
-        except json.JSONDecodeError:
-            value = raw
-        node, parts = d, key.split(".")
-        for part in parts[:-1]:
-            if not isinstance(node.get(part), dict):
-                raise ValueError(f"--set {key}: {part!r} is not a config section")
-            node = node[part]
-        if parts[-1] not in node:
-            raise ValueError(f"--set {key}: no such config field")
-        node[parts[-1]] = _same_kind(key, node[parts[-1]], value)
-    return ExperimentConfig.from_dict(d)
-
-
-def _same_kind(key: str, old, new):
-    """`new` for a field that held `old`: a number for a number (an int stays an int), a
-    flag for a flag, a list for a list; else a ValueError naming the field."""
-    def kind(v) -> str:
-        if isinstance(v, bool):
-            return "true or false"
-        if isinstance(v, int | float):
-            return "a number"
-        return {str: "a string", list: "a list", dict: "a section"}.get(type(v), "")
-
-    if old is None or new is None or kind(old) == kind(new):
-        if isinstance(old, int) and not isinstance(old, bool) and isinstance(new, float):
-            if not new.is_integer():
-                raise ValueError(f"--set {key}: expected a whole number, got {new!r}")
-            return int(new)
-        return new
-    raise ValueError(f"--set {key}: expected {kind(old)}, got {json.dumps(new)}")
+    return set_fields(cfg, parse_set(items), "--set")
 
 
 def _train(args: argparse.Namespace) -> int:
@@ -174,7 +147,7 @@ def _train(args: argparse.Namespace) -> int:
     cfg = build_config(args)
     scenes = select_scenes([args.data, *args.add_train], _items(args.scenes),
                            _items(args.exclude_scenes))
-    out = args.out or f"runs/train/{args.config}"
+    out = args.out or f"runs/train/{cfg.name}"
     summary = train(args.data, out, cfg, device=args.device, resume=args.resume,
                     pretrained=args.pretrained, max_demos=args.max_demos, progress=not args.quiet,
                     stop_after_epoch=args.stop_after_epoch, threads=args.threads,

@@ -1,8 +1,8 @@
 """Configuration of the gamma-probe policy and its training: plain typed dataclasses and presets.
 
 LeRobot-style split: this file holds only configuration; the network is in modeling_gamma.py.
-Presets: `paper` (ResNet-34 at full width, decoder scaled x4 as the paper, 200 epochs, for a
-GPU), `cpu` (fits the 250-demonstration set into an hour on two CPU cores) and `tiny` (tests).
+The built-in presets are one registry, `PRESETS` (name, one-line summary, builder); recipe
+files under configs/ start from one of them (training/config_file.py).
 """
 
 from __future__ import annotations
@@ -10,6 +10,7 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
+from collections.abc import Callable
 from typing import Any
 
 from contract.spec import DONE_WITHIN_M
@@ -305,67 +306,105 @@ class ExperimentConfig:
         )
 
 
+@dataclasses.dataclass(frozen=True)
+class Preset:
+    """A built-in configuration: its name, one line for `--help` and the docs, and its builder."""
+
+    name: str
+    summary: str
+    build: Callable[[], ExperimentConfig]
+
+
+# The one registry of built-in presets: `gammapilot train --config`, its `--help`, the docs'
+# preset table (tests/test_configs.py checks it) and the configs/ files' `base` all read it.
+PRESETS: dict[str, Preset] = {}
+
+
+def _register(name: str, summary: str):
+    def wrap(build: Callable[[], ExperimentConfig]) -> Callable[[], ExperimentConfig]:
+        PRESETS[name] = Preset(name, summary, build)
+        return build
+    return wrap
+
+
 def preset(name: str) -> ExperimentConfig:
-    """The named preset: 'paper', 'cpu' or 'tiny'."""
-    if name == "paper":
-        # ResNet-34 as published (ImageNet-compatible), head scaled up four times, 200 epochs.
-        return ExperimentConfig(
-            name="paper",
-            policy=GammaPolicyConfig(decoder_scale=4.0),
-            train=TrainConfig(epochs=200, batch_size=64, lr=3e-4),
-        )
-    if name == "cpu":
-        # Measured on this 2-core machine (benchmarks/bench_train_epoch.py): full-width
-        # ResNet-34 at 128x128 costs ~100 ms per training sample, i.e. >10 min per epoch of the
-        # 120 training demonstrations. A quarter width at 64x64 keeps all 34 layers and costs
-        # ~40 s per epoch on one thread. With 120 scans the paper's network memorises the
-        # scenes (validation error flat from epoch 3 at 80 % of the zero-action baseline), so
-        # this preset draws the probe into the image, shows the encoder an 8 cm window centred
-        # where the probe looks (plus coordinate channels, each pixel's 3-D point relative to
-        # the probe in cm, and a final map that keeps where things are), averages the weights,
-        # keeps the checkpoint with the lowest validation distance error and averages three
-        # such networks (docs/training.md has the measurements).
-        return ExperimentConfig(
-            name="cpu",
-            policy=GammaPolicyConfig(
-                input_height=64, input_width=64, encoder_width_mult=0.25, decoder_scale=1.0,
-                probe_channels=True, probe_crop_m=0.08, coord_channels=True,
-                xyz_channels=True, encoder_pool="flatten", ensemble_size=3,
-            ),
-            train=TrainConfig(epochs=12, batch_size=64, lr=1e-3, weight_decay=0.01,
-                              ema_decay=0.999, select_by="val_dist_cm"),
-        )
-    if name == "memory":
-        # The cpu policy with scan memory (48 past poses, 3 ticks apart: 14.4 s) and a learned
-        # stop, one network: what closed loop needs (docs/training.md, "Scan memory").
-        base = preset("cpu")
-        return ExperimentConfig(
-            name="memory",
-            policy=dataclasses.replace(base.policy, ensemble_size=1, history_length=48,
-                                       history_stride=3, stop_head=True),
-            train=base.train,
-        )
-    if name == "coverage":
-        # The memory preset that also sees what is left to scan (coverage_input) over a
-        # history long enough for the longest demonstration (72 poses, 5 ticks apart: 36 s).
-        base = preset("memory")
-        return ExperimentConfig(
-            name="coverage",
-            policy=dataclasses.replace(base.policy, history_length=72, history_stride=5,
-                                       coverage_input=True),
-            train=base.train,
-        )
-    if name == "tiny":
-        return ExperimentConfig(
-            name="tiny",
-            policy=GammaPolicyConfig(
-                input_height=32, input_width=32, encoder_width_mult=0.125,
-                encoder_depth_mult=0.34, decoder_scale=0.5, pose_hidden=32,
-                decoder_channels=32, decoder_length=4, decoder_blocks=1, cardinality=4,
-            ),
-            train=TrainConfig(epochs=3, batch_size=32, lr=3e-3),
-        )
-    raise ValueError(f"unknown config preset {name!r}; choose one of {', '.join(PRESETS)}")
+    """The named built-in preset, a fresh copy (one of `PRESETS`: paper, cpu, memory,
+    coverage, tiny)."""
+    if name not in PRESETS:
+        raise ValueError(f"unknown config preset {name!r}; choose one of {', '.join(PRESETS)}")
+    return PRESETS[name].build()
 
 
-PRESETS = ("paper", "cpu", "memory", "coverage", "tiny")
+@_register("paper", "ResNet-34 at full width, head scaled x4, 200 epochs: the paper's network, "
+           "for a GPU")
+def _paper() -> ExperimentConfig:
+    # ResNet-34 as published (ImageNet-compatible), head scaled up four times, 200 epochs.
+    return ExperimentConfig(
+        name="paper",
+        policy=GammaPolicyConfig(decoder_scale=4.0),
+        train=TrainConfig(epochs=200, batch_size=64, lr=3e-4),
+    )
+
+
+@_register("cpu", "a quarter-width ResNet-34 at 64 x 64 with a probe crop, three networks: "
+           "one frame, fits an hour on 2 CPU cores")
+def _cpu() -> ExperimentConfig:
+    # Measured on a 2-core machine (benchmarks/bench_train_epoch.py): full-width ResNet-34 at
+    # 128x128 costs ~100 ms per training sample, i.e. >10 min per epoch of the 120 training
+    # demonstrations. A quarter width at 64x64 keeps all 34 layers and costs ~40 s per epoch
+    # on one thread. With 120 scans the paper's network memorises the scenes (validation error
+    # flat from epoch 3 at 80 % of the zero-action baseline), so this preset draws the probe
+    # into the image, shows the encoder an 8 cm window centred where the probe looks (plus
+    # coordinate channels, each pixel's 3-D point relative to the probe in cm, and a final map
+    # that keeps where things are), averages the weights, keeps the checkpoint with the lowest
+    # validation distance error and averages three such networks (docs/training.md).
+    return ExperimentConfig(
+        name="cpu",
+        policy=GammaPolicyConfig(
+            input_height=64, input_width=64, encoder_width_mult=0.25, decoder_scale=1.0,
+            probe_channels=True, probe_crop_m=0.08, coord_channels=True,
+            xyz_channels=True, encoder_pool="flatten", ensemble_size=3,
+        ),
+        train=TrainConfig(epochs=12, batch_size=64, lr=1e-3, weight_decay=0.01,
+                          ema_decay=0.999, select_by="val_dist_cm"),
+    )
+
+
+@_register("memory", "cpu with scan memory (48 past poses) and a learned stop, one network")
+def _memory() -> ExperimentConfig:
+    # The cpu policy with scan memory (48 past poses, 3 ticks apart: 14.4 s) and a learned
+    # stop, one network: what closed loop needs (docs/training.md, "Scan memory").
+    base = preset("cpu")
+    return ExperimentConfig(
+        name="memory",
+        policy=dataclasses.replace(base.policy, ensemble_size=1, history_length=48,
+                                   history_stride=3, stop_head=True),
+        train=base.train,
+    )
+
+
+@_register("coverage", "memory that also sees what is left to scan (72 past poses, 5 ticks "
+           "apart); the shipped policy's members start from it (configs/)")
+def _coverage() -> ExperimentConfig:
+    # The memory preset that also sees what is left to scan (coverage_input) over a history
+    # long enough for the longest demonstration (72 poses, 5 ticks apart: 36 s).
+    base = preset("memory")
+    return ExperimentConfig(
+        name="coverage",
+        policy=dataclasses.replace(base.policy, history_length=72, history_stride=5,
+                                   coverage_input=True),
+        train=base.train,
+    )
+
+
+@_register("tiny", "a very small network and 3 epochs: for tests")
+def _tiny() -> ExperimentConfig:
+    return ExperimentConfig(
+        name="tiny",
+        policy=GammaPolicyConfig(
+            input_height=32, input_width=32, encoder_width_mult=0.125,
+            encoder_depth_mult=0.34, decoder_scale=0.5, pose_hidden=32,
+            decoder_channels=32, decoder_length=4, decoder_blocks=1, cardinality=4,
+        ),
+        train=TrainConfig(epochs=3, batch_size=32, lr=3e-3),
+    )

@@ -1,0 +1,146 @@
+"""`gammapilot closed-loop` and `gammapilot pipeline`. Standard library only at module level
+(see gammapilot.py); the handlers import the rest when they run."""
+
+from __future__ import annotations
+
+import argparse
+import json
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    c = sub.add_parser(
+        "closed-loop",
+        help="score exported policies in closed loop through the service, on the same "
+        "held-out episodes (one table)",
+        description="For each --model: `gammapilot serve` in its own process, `gammapilot "
+        "metrics` listening and `gammapilot rollout` on the same held-out episodes (the "
+        "expert and zero references beside the first model). Prints and writes one table "
+        "(OUT/table.md, OUT/table.json): success, coverage vs the expert, errors, time, how "
+        "the episodes ended, and the nodes found from the probe's counts; OUT/<label>/report "
+        "holds each model's report with a picture per episode.",
+    )
+    c.add_argument("--model", action="append", default=[],
+                   metavar="LABEL=PATH[:RULE[:ORIENTATION[:THRESHOLD[:TICKS]]]]",
+                   help="a policy (repeatable): RULE the stop rule (auto, done, motion, both; "
+                   "default auto), ORIENTATION policy, surface, limit or limitDEG, THRESHOLD "
+                   "and TICKS the learned stop's (rollout --done-threshold/--done-ticks); "
+                   "e.g. scan=models/scan-v1.onnx:done")
+    c.add_argument("--shipped", action="store_true",
+                   help="also score the shipped policy (models/scan-v1.onnx, stop rule done) "
+                   "after the --model ones")
+    c.add_argument("--episodes", type=int, default=50,
+                   help="held-out episodes per policy (default 50: 10 per built-in scene)")
+    c.add_argument("--seed", type=int, default=0,
+                   help="the episode stream's seed (default 0; held out of every dataset)")
+    c.add_argument("--out", default="runs/closed_loop", help="report folder (default "
+                   "runs/closed_loop)")
+    c.add_argument("--no-references", action="store_true",
+                   help="no expert and zero rows")
+    c.add_argument("--query-timeout-s", type=float, default=10.0,
+                   help="per-query timeout of the rollout [s] (default 10; an answer later than "
+                   "this loses the episode)")
+    c.add_argument("--video", action="store_true",
+                   help="record camera images and write an MP4 per episode (slower)")
+    c.add_argument("--scene", default=None,
+                   help="only this built-in scene (default: cycle the five)")
+    from sim_harness.scene_args import add_mesh_arguments
+
+    add_mesh_arguments(c)
+    c.set_defaults(func=_closed_loop)
+
+    p = sub.add_parser(
+        "pipeline",
+        help="from nothing to a scored policy: generate, train the members, export the "
+        "ensemble, evaluate in closed loop, report",
+        description="Run a recipe (e.g. configs/scan.toml, the shipped policy's): `generate` "
+        "the demonstrations, `train` each member (side by side while the cores allow), "
+        "`export` them as one ensemble, score it with `closed-loop` on the held-out episodes "
+        "of each seed, and write OUT/report.md and OUT/card.json. Each step's output is "
+        "reused when present and made from the same inputs, so a killed run resumes; each "
+        "step prints its wall time.",
+    )
+    p.add_argument("recipe", nargs="?", default="configs/scan.toml",
+                   help="recipe file (default configs/scan.toml)")
+    p.add_argument("--out", default=None, help="run folder (default runs/<recipe name>)")
+    p.add_argument("--set", action="append", default=[], metavar="SECTION.FIELD=VALUE",
+                   help="change a recipe field for this run, e.g. --set train.seed=1 or --set "
+                   "generate.n_demos=40 (VALUE as JSON, else a string); repeatable")
+    p.add_argument("--steps", default=None, metavar="LIST",
+                   help="only these steps, e.g. generate,train (default: all of generate, "
+                   "train, export, evaluate, report)")
+    p.add_argument("--ship", default=None, metavar="FILE.onnx",
+                   help="after the report, copy the model there with its card (FILE.card.json "
+                   "and FILE.md beside it), e.g. models/scan-v1.onnx")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=_pipeline)
+
+
+def _scene_args(args: argparse.Namespace, parser_defaults: dict) -> tuple[str, ...]:
+    """The rollout flags for --scene / --mesh and the placement flags that were given."""
+    out: list[str] = []
+    for dest in ("scene", "mesh", "scale", "fit_size", "rotate_deg", "offset", "max_faces"):
+        value = getattr(args, dest, None)
+        if value is None or value == parser_defaults.get(dest):
+            continue
+        if isinstance(value, list | tuple):
+            value = ",".join(f"{v:g}" if isinstance(v, float) else str(v) for v in value)
+        out += [f"--{dest.replace('_', '-')}", str(value)]
+    return tuple(out)
+
+
+def _closed_loop(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from pipeline.closed_loop import Evaluation, evaluate, parse_model, table
+
+    if args.episodes < 1:
+        raise ValueError(f"--episodes: must be >= 1, got {args.episodes}")
+    if not args.query_timeout_s > 0:
+        raise ValueError(f"--query-timeout-s: must be > 0, got {args.query_timeout_s}")
+    out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"--out {out}: exists and is not a folder")
+    models = [parse_model(m) for m in args.model]
+    if args.shipped:
+        from models import SHIPPED_NAME, shipped_model
+
+        models.append(parse_model(f"{SHIPPED_NAME}={shipped_model()}:done"))
+    if not models:
+        raise ValueError("--model: give at least one model (or --shipped)")
+    if args.mesh is not None and not Path(args.mesh).is_file():
+        raise ValueError(f"--mesh {args.mesh}: " + ("is a folder; give the mesh file"
+                         if Path(args.mesh).is_dir() else "mesh file not found"))
+    ev = Evaluation(episodes=args.episodes, seed=args.seed, references=not args.no_references,
+                    scene_args=_scene_args(args, {}), query_timeout_s=args.query_timeout_s,
+                    video=args.video)
+    rows = evaluate(models, ev, out)
+    print(table(rows))
+    print(f"wrote {out / 'table.md'}, {out / 'table.json'}; reports under {out}/<label>/report")
+    return 0
+
+
+def _pipeline(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from pipeline.recipe import load_recipe
+    from pipeline.run import STEPS, Pipeline
+
+    recipe = load_recipe(args.recipe, args.set)
+    steps = STEPS
+    if args.steps is not None:
+        steps = tuple(s.strip() for s in args.steps.split(",") if s.strip())
+        bad = [s for s in steps if s not in STEPS]
+        if bad or not steps:
+            raise ValueError(f"--steps: {', '.join(bad) or 'none given'}: choose from "
+                             f"{', '.join(STEPS)}")
+    out = Path(args.out or f"runs/{recipe.name}")
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"--out {out}: exists and is not a folder")
+    if args.ship is not None and Path(args.ship).suffix != ".onnx":
+        raise ValueError(f"--ship {args.ship}: give the .onnx file to write")
+    pipe = Pipeline(recipe, out, progress=not args.quiet)
+    pipe.run(steps)
+    if args.ship:
+        print(pipe.ship(args.ship))
+    print(json.dumps({"out": str(out), "report": str(out / "report.md")}))
+    return 0

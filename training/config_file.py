@@ -1,0 +1,143 @@
+"""Recipe files: a training configuration written by hand (TOML or JSON) instead of `--set` flags.
+
+A file names a built-in preset to start from (`base`, one of configuration_gamma.PRESETS) and
+the fields it changes, in the sections of ExperimentConfig:
+
+    base = "coverage"
+    name = "scan-stop3"
+    [policy]
+    stop_label = "soft"
+    [train.augment]
+    pose_tilt_deg = 25
+
+Every field goes through the same validation as `gammapilot train --set KEY=VALUE` (an unknown
+or misspelt field is refused by name, a value of the wrong kind by its field), so a file and
+the flags it replaces give the same config and the same config hash.
+"""
+
+from __future__ import annotations
+
+import json
+import tomllib
+from pathlib import Path
+from typing import Any
+
+from training.configuration_gamma import PRESETS, ExperimentConfig, preset
+
+CONFIG_SUFFIXES = (".toml", ".json")
+
+
+def is_config_file(name_or_path: str) -> bool:
+    """Whether `--config` names a file (a path or a recipe suffix) rather than a preset."""
+    return name_or_path not in PRESETS and (
+        Path(name_or_path).suffix in CONFIG_SUFFIXES or "/" in name_or_path)
+
+
+def read_config_file(path: str | Path) -> dict[str, Any]:
+    """The table a TOML or JSON recipe file holds; ValueError naming the file otherwise."""
+    path = Path(path)
+    if path.is_dir():
+        raise ValueError(f"--config {path}: is a folder; give a .toml or .json recipe file")
+    if not path.is_file():
+        raise ValueError(f"--config {path}: no such file (and not a preset: "
+                         f"{', '.join(PRESETS)})")
+    if path.suffix not in CONFIG_SUFFIXES:
+        raise ValueError(f"--config {path}: a recipe file ends in .toml or .json")
+    try:
+        text = path.read_text()
+        table = tomllib.loads(text) if path.suffix == ".toml" else json.loads(text)
+    except (UnicodeDecodeError, tomllib.TOMLDecodeError, json.JSONDecodeError) as e:
+        raise ValueError(f"--config {path}: not valid {path.suffix[1:].upper()} ({e})") from None
+    if not isinstance(table, dict):
+        raise ValueError(f"--config {path}: holds no table of fields")
+    return table
+
+
+def load_config(name_or_path: str) -> ExperimentConfig:
+    """A built-in preset by name, or a recipe file (its `base` preset with its fields set)."""
+    if not is_config_file(name_or_path):
+        return preset(name_or_path)
+    path = Path(name_or_path)
+    table = dict(read_config_file(path))
+    base = table.pop("base", None)
+    if base is not None and base not in PRESETS:
+        raise ValueError(f"--config {path}: base {base!r} is not a preset; choose one of "
+                         f"{', '.join(PRESETS)}")
+    cfg = preset(base) if base is not None else ExperimentConfig(name=path.stem)
+    items = flatten(table)
+    if "name" not in table:
+        items.append(("name", path.stem))
+    return set_fields(cfg, items, f"--config {path}")
+
+
+def flatten(table: dict[str, Any], prefix: str = "") -> list[tuple[str, Any]]:
+    """Nested sections as dotted keys: {"train": {"augment": {"x": 1}}} -> [("train.augment.x",
+    1)]. A section is a table; a list stays a value."""
+    out: list[tuple[str, Any]] = []
+    for key, value in table.items():
+        path = f"{prefix}{key}"
+        if isinstance(value, dict):
+            out += flatten(value, path + ".")
+        else:
+            out.append((path, value))
+    return out
+
+
+def parse_set(items: list[str]) -> list[tuple[str, Any]]:
+    """`KEY=VALUE` strings (VALUE as JSON, else kept as a string) as key, value pairs."""
+    out = []
+    for item in items:
+        key, sep, raw = item.partition("=")
+        if not sep or not key:
+            raise ValueError(f"--set: expected KEY=VALUE, got {item!r}")
+        try:
+            value = json.loads(raw)
+        except json.JSONDecodeError:
+            value = raw
+        out.append((key, value))
+    return out
+
+
+def set_fields(cfg: ExperimentConfig, items: list[tuple[str, Any]],
+               source: str = "--set") -> ExperimentConfig:
+    """`cfg` with each dotted field set; the config is rebuilt, so every field is validated
+    again. An unknown key, a section given a value or a value of another kind is refused,
+    naming `source` and the field."""
+    d = cfg.to_dict()
+    for key, value in items:
+        node, parts = d, key.split(".")
+        for part in parts[:-1]:
+            if not isinstance(node.get(part), dict):
+                raise ValueError(f"{source} {key}: {part!r} is not a config section")
+            node = node[part]
+        if parts[-1] not in node:
+            raise ValueError(f"{source} {key}: no such config field")
+        if isinstance(node[parts[-1]], dict):
+            raise ValueError(f"{source} {key}: is a config section, not a field")
+        node[parts[-1]] = same_kind(f"{source} {key}", node[parts[-1]], value)
+    try:
+        return ExperimentConfig.from_dict(d)
+    except (TypeError, ValueError) as e:
+        raise ValueError(f"{source}: {e}") from None
+
+
+def same_kind(where: str, old: Any, new: Any) -> Any:
+    """`new` for a field that held `old`: a number for a number (an int stays an int), a
+    flag for a flag, a list for a list; else a ValueError naming `where`."""
+    def kind(v: Any) -> str:
+        if isinstance(v, bool):
+            return "true or false"
+        if isinstance(v, int | float):
+            return "a number"
+        return {str: "a string", list: "a list", tuple: "a list",
+                dict: "a section"}.get(type(v), "")
+
+    if old is None or new is None or kind(old) == kind(new):
+        if isinstance(old, float) and isinstance(new, int) and not isinstance(new, bool):
+            return float(new)  # 25 and 25.0 are one config, with one hash
+        if isinstance(old, int) and not isinstance(old, bool) and isinstance(new, float):
+            if not new.is_integer():
+                raise ValueError(f"{where}: expected a whole number, got {new!r}")
+            return int(new)
+        return new
+    raise ValueError(f"{where}: expected {kind(old)}, got {json.dumps(new)}")
