@@ -1,6 +1,7 @@
 """`gammapilot pipeline` and `gammapilot closed-loop`: the recipe's checks, the model spec, and
-the whole pipeline at a tiny size — every step made once, then reused, a changed member refused
-by name, the card naming the recipe, the dataset and the closed-loop figures."""
+the whole pipeline at a tiny size — every step made once, then reused, the same ONNX file from
+a second run of the same recipe, a changed member refused by name, the card naming the recipe,
+the dataset and the closed-loop figures."""
 
 from __future__ import annotations
 
@@ -136,6 +137,15 @@ def test_the_pipeline_builds_then_reuses_every_step_and_ships_a_card(tmp_path):
         assert f"pipeline: {step}: reused" in again.stdout, again.stdout
     assert "pipeline: evaluate: seed 0 reused" in again.stdout
     assert json.loads((out / "card.json").read_text())["step_wall_s"] == card["step_wall_s"]
+
+    # the same recipe, seed and thread count from the same dataset: the same ONNX file
+    twin = tmp_path / "twin"
+    twin.mkdir()
+    (twin / "demos.h5").write_bytes((out / "demos.h5").read_bytes())
+    rerun = run_pipeline(str(recipe), "--out", str(twin), "--steps", "generate,train,export",
+                         cwd=tmp_path)
+    assert rerun.returncode == 0, rerun.stderr
+    assert (twin / "model.onnx").read_bytes() == (out / "model.onnx").read_bytes()
 
     (tmp_path / "b.toml").write_text(MEMBER.format(name="b", within=0.009))
     changed = run_pipeline(str(recipe), "--out", str(out), cwd=tmp_path)
