@@ -2,7 +2,7 @@
 
 Each room that offers commands has a `cli.py` with `register(subparsers)`; it must import only
 the standard library at module level, so `gammapilot --help` is fast and works in an image that
-carries a single room (the service container has only `contract` and `service`).
+carries a single room (the service container has only `contract`, `common` and `service`).
 """
 
 from __future__ import annotations

@@ -97,7 +97,7 @@ def main() -> int:
 
     from tqdm import tqdm
 
-    from contract.atomic import atomic_write_text
+    from common.atomic import atomic_write_text
     from sim_harness.scenes import N_BUILTIN, builtin_scene
     from sim_harness.surface import random_probe_poses, tip_pose_over_surface
     from sim_harness.world import SimWorld, WorldConfig

@@ -296,7 +296,7 @@ def plot_cdf(samples: dict[str, list[float]], path: Path, title: str) -> Path:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from contract.atomic import atomic_path
+    from common.atomic import atomic_path
 
     fig, ax = plt.subplots(figsize=(7, 4))
     for label, xs in samples.items():

@@ -1,5 +1,5 @@
 """Hot-spot localisation from one episode's counts and probe poses: a maximum-likelihood fit of
-the probe's response model (contract/gamma.py) to the Poisson counts, one node at a time, each
+the probe's response model (client/gamma.py) to the Poisson counts, one node at a time, each
 kept when the likelihood-ratio test against the model without it says so; then the found nodes
 are matched to the true ones. Pure numpy (+ scipy's Nelder-Mead); the metrics client calls it.
 
@@ -24,7 +24,7 @@ from typing import Any
 
 import numpy as np
 
-from contract.gamma import ProbeModel, probe_axis
+from client.gamma import ProbeModel, probe_axis
 
 
 @dataclasses.dataclass(frozen=True)

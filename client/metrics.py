@@ -89,8 +89,8 @@ def detection_metrics(
     """Localisation of one episode (client.localise): the nodes found from the counts and
     the probe poses, matched to the summary's true nodes. {} when the episode has no counts
     (telemetry version 1, or counts turned off)."""
+    from client.gamma import ProbeModel
     from client.localise import DetectionRule, LocaliseConfig, Scan, localise, match
-    from contract.gamma import ProbeModel
 
     rad = summary.get("radiation")
     if not rad or not rad.get("counts") or not steps or any("counts" not in s for s in steps):

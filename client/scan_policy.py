@@ -32,9 +32,9 @@ from typing import Any
 
 import numpy as np
 
+from client.surface import surface_normal, turn_onto
 from contract.pose import POSE_DIM, quat_normalize, quat_to_matrix
 from contract.spec import HISTORY_KEY, PolicySpec, history_indices
-from contract.surface import surface_normal, turn_onto
 
 STOP_RULES = ("auto", "done", "motion", "both")
 ORIENTATIONS = ("policy", "surface", "limit")  # ScanPolicyConfig.orientation
@@ -60,7 +60,7 @@ class ScanPolicyConfig:
     stop_ticks: int = 5  # ... for this many ticks in a row
     # "policy": the model's rotation as it is; "surface": the model's target orientation turned
     # so the probe axis lies on the surface normal where the probe looks, fitted to the depth
-    # image within surface_window_m (contract.surface; needs the spec's camera K). Where no
+    # image within surface_window_m (client.surface; needs the spec's camera K). Where no
     # normal can be fitted (no depth near the look point) the model's rotation stands.
     # "limit": the model's rotation as it is while its target axis lies within tilt_limit_deg
     # of that normal, turned back to the limit (no further) where it leans beyond it.

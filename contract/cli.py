@@ -67,7 +67,6 @@ def _example(args: argparse.Namespace) -> int:
     import numpy as np
 
     from contract import ContractError, ErrorCode
-    from contract.atomic import atomic_write_bytes
     from contract.spec import example_observation
     from contract.wire import encode_error, encode_request, encode_response
 
@@ -96,8 +95,11 @@ def _example(args: argparse.Namespace) -> int:
             rid,
         ),
     }
+    # plain writes: contract imports nothing of the other rooms (common.atomic included), and
+    # an example cut short by a crash is simply written again
+    out.mkdir(parents=True, exist_ok=True)
     for name, data in files.items():
-        atomic_write_bytes(out / name, data)
+        (out / name).write_bytes(data)
         print(f"wrote {out / name} ({len(data)} bytes)")
     return 0
 

@@ -328,7 +328,7 @@ def decode_summary(data: Any) -> dict[str, Any]:
 
 # The summary's optional `radiation` object (version 2): the episode's sources (positions of
 # the nodes and the injection site, world frame, m; the surface point above each and its
-# outward normal; depth; activity MBq; kind) and the probe model (contract.gamma.ProbeModel's
+# outward normal; depth; activity MBq; kind) and the probe model (client.gamma.ProbeModel's
 # fields) the counts were drawn with; counts: whether they were simulated.
 MAX_SOURCES = 64
 SOURCE_KINDS = ("node", "injection")

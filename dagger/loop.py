@@ -32,7 +32,7 @@ from typing import TYPE_CHECKING, Any
 import h5py
 import numpy as np
 
-from contract.atomic import atomic_path, atomic_write_text
+from common.atomic import atomic_path, atomic_write_text
 
 if TYPE_CHECKING:
     from sim_harness.scenes import SceneSpec

@@ -5,9 +5,9 @@
 #
 #   docker/build-wheelhouse.sh [OUT_DIR]      (default: wheelhouse/ at the repository root)
 #
-# ROOMS and EXTRAS choose the image: the service (default) carries contract + service with the
-# [service] extra; the rollout harness and metrics client image carries
-# ROOMS="contract sim_harness client" EXTRAS="sim client" (no torch in either).
+# ROOMS and EXTRAS choose the image: the service (default) carries contract + common + service with
+# the [service] extra; the rollout harness and metrics client image carries
+# ROOMS="contract common sim_harness client" EXTRAS="sim client" (no torch in either).
 set -euo pipefail
 ROOT="$(cd "$(dirname "$0")/.." && pwd)"
 OUT="$(mkdir -p "${1:-$ROOT/wheelhouse}" && cd "${1:-$ROOT/wheelhouse}" && pwd)"
@@ -15,7 +15,7 @@ PY="${PYTHON:-$ROOT/.venv/bin/python}"
 [ -x "$PY" ] || PY=python3
 STAGE="$(mktemp -d)"
 trap 'rm -rf "$STAGE"' EXIT
-ROOMS="${ROOMS:-contract service}"
+ROOMS="${ROOMS:-contract common service}"
 EXTRAS="${EXTRAS:-service}"
 cp -r "$ROOT/pyproject.toml" "$ROOT/gammapilot.py" "$STAGE/"
 for room in $ROOMS; do cp -r "$ROOT/$room" "$STAGE/"; done

@@ -24,7 +24,7 @@ import numpy as np
 import onnx
 import torch
 
-from contract.atomic import atomic_path
+from common.atomic import atomic_path
 from contract.pose import POSE_LAYOUT
 from contract.spec import PolicySpec
 from training.checkpoint import MODEL_FILE, load_policy

@@ -9,7 +9,7 @@ DEFAULT_LISTEN = "tcp/127.0.0.1:7447"  # service.config.DEFAULT_LISTEN (not impo
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    from contract.zenoh_config import add_security_arguments
+    from common.zenoh_flags import add_security_arguments
 
     p = sub.add_parser(
         "serve", help="serve an ONNX policy over Zenoh",
@@ -186,7 +186,7 @@ def _health(args: argparse.Namespace) -> int:
     if args.wait < 0:
         raise ValueError(f"--wait: must be >= 0, got {args.wait}")
 
-    from contract.zenoh_config import settings_from_args
+    from common.zenoh_flags import settings_from_args
 
     settings = settings_from_args(args, connect=tuple(args.connect) if args.connect else None)
     try:
@@ -205,7 +205,7 @@ def _router(args: argparse.Namespace) -> int:
     import signal
     import threading
 
-    from contract.zenoh_config import settings_from_args
+    from common.zenoh_flags import settings_from_args
     from service.logs import setup_logging
     from service.router import ZenohRouter, run_router
 

@@ -20,7 +20,7 @@ from typing import Any
 
 import numpy as np
 
-from contract.atomic import atomic_write_text
+from common.atomic import atomic_write_text
 from sim_harness.collect import GeneratorConfig, collect_demo, root_attrs
 from sim_harness.dataset import merge, write_demo_file
 

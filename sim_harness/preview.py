@@ -8,7 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
-from contract.atomic import atomic_path
+from common.atomic import atomic_path
 
 
 def project_points(points_world: np.ndarray, K: np.ndarray, T_world_cam: np.ndarray) -> np.ndarray:

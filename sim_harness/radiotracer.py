@@ -1,6 +1,6 @@
 """The simulated radiotracer and the probe's counts: sentinel nodes under the target area, an
 injection site beside it and a uniform body background (drawn from an episode's seed), and the
-Poisson counts the probe records each tick (contract/gamma.py's response model, the path
+Poisson counts the probe records each tick (client/gamma.py's response model, the path
 through tissue ray-cast through the scene's mesh).
 
 The activities follow a SENSEI study's protocol: 240 MBq of Tc-99m nanocolloid injected; the
@@ -19,7 +19,7 @@ from typing import Any
 
 import numpy as np
 
-from contract.gamma import ProbeModel, probe_axis
+from client.gamma import ProbeModel, probe_axis
 
 NODE, INJECTION = "node", "injection"
 
@@ -77,7 +77,7 @@ class Sources:
     position_world [S, 3]; surface_world [S, 3], the surface point above each (the source is
     depth_m below it along -normal_world [S, 3], the outward normal); kind: "node" or
     "injection" each. background_cps: the background's rate for the probe model it was made
-    with (contract.gamma.ProbeModel.background_cps).
+    with (client.gamma.ProbeModel.background_cps).
     """
 
     position_world: np.ndarray

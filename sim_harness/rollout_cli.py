@@ -34,7 +34,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     from sim_harness.scene_args import add_mesh_arguments
 
     add_mesh_arguments(r)
-    from contract.zenoh_config import add_endpoint_arguments
+    from common.zenoh_flags import add_endpoint_arguments
 
     add_endpoint_arguments(
         r,
@@ -219,9 +219,10 @@ def _rollout(args: argparse.Namespace) -> int:
     import zenoh
 
     from client.scan_policy import ScanPolicyConfig
+    from common.zenoh_flags import client_settings
     from contract import keys
     from contract.telemetry import encode_step, encode_summary
-    from contract.zenoh_config import client_defaults, client_settings
+    from contract.zenoh_config import client_defaults
     from sim_harness.collect import GeneratorConfig
     from sim_harness.rollout import ExpertPolicy, Harness, RolloutConfig, ServicePolicy, ZeroPolicy
     from sim_harness.scene_args import check_sizes

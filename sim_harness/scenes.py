@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from contract.atomic import atomic_write_bytes, atomic_write_text
+from common.atomic import atomic_write_bytes, atomic_write_text
 from sim_harness.errors import SceneError
 
 GENERATOR_VERSION = 2

@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
-from contract.atomic import atomic_path
+from common.atomic import atomic_path
 from sim_harness.camera import Camera
 from sim_harness.kinematics import IKResult
 from sim_harness.surface import tip_pose_over_surface

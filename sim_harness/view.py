@@ -34,7 +34,7 @@ from client.recording import (
     eye_for,
     open_recording,
 )
-from contract.atomic import atomic_path
+from common.atomic import atomic_path
 from contract.pose import pose_to_matrix
 from sim_harness.dataset import demo_names
 

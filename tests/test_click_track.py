@@ -12,7 +12,7 @@ from client.click_track import (
     read_click_starts,
     write_click_track,
 )
-from contract.gamma import ProbeModel
+from client.gamma import ProbeModel
 
 
 def pass_over_node(activity_mbq, background_cps=2.0, seed=0):

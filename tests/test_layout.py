@@ -7,17 +7,20 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-ROOMS = ("contract", "sim_harness", "training", "export", "service", "client", "dagger")
+ROOMS = ("contract", "common", "sim_harness", "training", "export", "service", "client",
+         "dagger")
 # Which project rooms each room may import.
 MAY_IMPORT = {
     "contract": {"contract"},
-    "sim_harness": {"contract", "client", "sim_harness"},
-    "training": {"contract", "training"},
-    "export": {"contract", "training", "export"},
-    "service": {"contract", "service"},
-    "client": {"contract", "client"},
+    # atomic writes and the Zenoh flags: above contract, below every other room
+    "common": {"contract", "common"},
+    "sim_harness": {"contract", "common", "client", "sim_harness"},
+    "training": {"contract", "common", "training"},
+    "export": {"contract", "common", "training", "export"},
+    "service": {"contract", "common", "service"},
+    "client": {"contract", "common", "client"},
     # DAgger joins the rooms it orchestrates; never the service (it runs the model in-process)
-    "dagger": {"contract", "client", "sim_harness", "training", "export", "dagger"},
+    "dagger": {"contract", "common", "client", "sim_harness", "training", "export", "dagger"},
 }
 # Third-party packages a room must never import.
 NEVER = {"service": {"torch", "onnx", "onnxscript"}, "client": {"torch"}}
@@ -55,6 +58,29 @@ def test_contract_depends_on_numpy_and_safetensors_only():
     bad = [
         f"{p.relative_to(ROOT)}: {n}"
         for p in room_files("contract")
+        for n in imports_of(p)
+        if n not in allowed
+    ]
+    assert not bad, bad
+
+
+def test_rooms_are_layered_without_cycles():
+    # a room may import only rooms below it: peeling off the rooms nothing left imports must
+    # empty the graph
+    left = {room: set(may) - {room} for room, may in MAY_IMPORT.items()}
+    while left:
+        bottom = [room for room, may in left.items() if not may & left.keys()]
+        assert bottom, f"import cycle among {sorted(left)}"
+        for room in bottom:
+            del left[room]
+
+
+def test_common_depends_on_the_standard_library_and_contract_only():
+    # every image carries common/, the service's included
+    allowed = set(sys.stdlib_module_names) | {"contract", "common"}
+    bad = [
+        f"{p.relative_to(ROOT)}: {n}"
+        for p in room_files("common")
         for n in imports_of(p)
         if n not in allowed
     ]

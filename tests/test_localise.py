@@ -5,9 +5,9 @@ found, missed and false nodes."""
 import numpy as np
 import pytest
 
+from client.gamma import ProbeModel
 from client.localise import DetectionRule, Found, LocaliseConfig, Scan, localise, match
 from client.metrics import detection_row
-from contract.gamma import ProbeModel
 
 PROBE = ProbeModel()
 

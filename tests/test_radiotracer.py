@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from shapely.geometry import Polygon
 
-from contract.gamma import ProbeModel, decay_factor, half_value_layer_m, probe_axis
+from client.gamma import ProbeModel, decay_factor, half_value_layer_m, probe_axis
 from sim_harness.radiotracer import (
     INJECTION,
     NODE,

@@ -50,7 +50,7 @@ def test_counts_are_published_every_tick_and_reproducible_from_the_seed(harness)
 
 def test_the_counts_follow_the_expected_rate_at_the_held_pose(harness):
     # the zero policy holds the first pose: the counts' mean is the rate there times dt
-    from contract.gamma import ProbeModel
+    from client.gamma import ProbeModel
     from sim_harness.radiotracer import ProbeCounter, Sources
 
     s, _, recs = run(harness)

@@ -1,6 +1,6 @@
 """The probe kept perpendicular by the client (`ScanPolicyConfig.orientation="surface"`, or
 within a tilt limit: "limit"): the
-surface normal fitted to a depth image (contract.surface) against analytic planes, the turn
+surface normal fitted to a depth image (client.surface) against analytic planes, the turn
 that puts the probe axis on it, and the step rule that uses them."""
 
 from __future__ import annotations
@@ -11,9 +11,9 @@ import numpy as np
 import pytest
 
 from client.scan_policy import Guess, ScanPolicy, ScanPolicyConfig
+from client.surface import surface_normal, turn_onto
 from contract.pose import apply_delta, quat_multiply, quat_to_matrix
 from contract.spec import PolicySpec
-from contract.surface import surface_normal, turn_onto
 from sim_harness.rollout import ExpertPolicy
 
 SIZE = 128

@@ -6,12 +6,12 @@ import json
 import pytest
 import zenoh
 
+from common.zenoh_flags import split_endpoints
 from contract.zenoh_config import (
     ZenohSettings,
     client_defaults,
     parse_json5,
     read_config_file,
-    split_endpoints,
 )
 
 

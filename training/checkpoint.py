@@ -16,7 +16,7 @@ from typing import Any
 import torch
 from safetensors.torch import load_file, save_file
 
-from contract.atomic import atomic_path, atomic_write_text
+from common.atomic import atomic_path, atomic_write_text
 from training.configuration_gamma import ExperimentConfig
 from training.modeling_gamma import Policy, build_policy
 

@@ -15,7 +15,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from contract.atomic import atomic_path, atomic_write_text
+from common.atomic import atomic_path, atomic_write_text
 from contract.pose import angle_error, distance_error
 from training.checkpoint import load_policy
 from training.dataset import SplitData, read_split

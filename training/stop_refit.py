@@ -27,7 +27,7 @@ import torch
 import torch.nn.functional as F
 from tqdm import tqdm
 
-from contract.atomic import atomic_path, atomic_write_text
+from common.atomic import atomic_path, atomic_write_text
 from training import checkpoint as ckpt
 from training.dataset import SplitData
 from training.modeling_gamma import GammaEnsemble, GammaPolicy, Policy

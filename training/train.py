@@ -24,7 +24,7 @@ import torch
 import torch.distributed as dist
 from tqdm import tqdm
 
-from contract.atomic import atomic_path
+from common.atomic import atomic_path
 from contract.spec import PolicySpec
 from training import checkpoint as ckpt
 from training.configuration_gamma import ExperimentConfig, GammaPolicyConfig

@@ -1,6 +1,10 @@
 """The gamma probe's response: expected count rate from point sources of Tc-99m, shared by the
-simulator (sim_harness/radiotracer.py, which draws the counts) and the metrics client (which
-fits the same model to the counts to localise the nodes). Pure numpy.
+simulator (sim_harness/radiotracer.py, which draws the counts) and the localiser
+(client/localise.py, which fits the same model to the counts to find the nodes). Pure numpy.
+
+It lives in client/ because both need it and only one direction of import is allowed:
+sim_harness may import client, client may not import sim_harness (tests/test_layout.py). It is
+not part of the wire, so it stays out of contract/.
 
 rate [counts/s] = S * A * g(theta) * (r0 / r)^2 * exp(-mu * d) + background, with S the
 sensitivity at r0 on the axis in air, A the activity [MBq], theta the angle between the probe
