@@ -21,7 +21,8 @@ ROOMS = ("contract", "sim_harness", "training", "export", "service", "client", "
 # and the groups each command needs. A command of no group needs only numpy and safetensors.
 EXTRA_MODULES = {
     "service": ("onnxruntime", "zenoh", "prometheus_client"),
-    "client": ("zenoh", "matplotlib", "shapely", "imageio", "imageio_ffmpeg", "tqdm", "scipy"),
+    "client": ("zenoh",),
+    "metrics": ("zenoh", "matplotlib", "shapely", "imageio", "imageio_ffmpeg", "tqdm", "scipy"),
     "sim": ("pybullet", "pinocchio", "pink", "daqp", "qpsolvers", "trimesh", "rtree",
             "fast_simplification", "scipy", "shapely", "cv2", "h5py", "PIL", "matplotlib",
             "tqdm", "zenoh"),
@@ -31,7 +32,7 @@ EXTRA_MODULES = {
 }
 COMMAND_EXTRAS = {
     "serve": ("service",), "health": ("service",), "router": ("service",),
-    "metrics": ("client",),
+    "metrics": ("metrics",),
     "scene": ("sim",), "generate": ("sim",), "rollout": ("sim",),
     "train": ("train",), "evaluate": ("train",),
     "export": ("export",),

@@ -2,9 +2,11 @@
 robot's loop runs (`client.scan_policy`: reset / select_action, holding the scan memory and the
 step and stop rules) and the metrics client (rollout telemetry -> report).
 
-Imports contract and zenoh only; the rollout harness and the metrics client build on it. The
-names below load on first use, so `client.scan_policy` (numpy only) works where zenoh is not
-installed (DAgger's in-process rollouts).
+Imports contract, common and zenoh only; the rollout harness and the metrics client build on
+it. The names below load on first use, so `client.scan_policy` (numpy only) works where zenoh is
+not installed (DAgger's in-process rollouts). The SDK (client.policy_client, client.scan_policy)
+needs the `client` extra (zenoh) alone; the metrics client, its reports, the localisation and
+the recordings need the `metrics` extra (and `viz` for Rerun).
 """
 
 from __future__ import annotations

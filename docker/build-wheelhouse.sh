@@ -7,7 +7,7 @@
 #
 # ROOMS and EXTRAS choose the image: the service (default) carries contract + common + service with
 # the [service] extra; the rollout harness and metrics client image carries
-# ROOMS="contract common sim_harness client" EXTRAS="sim client" (no torch in either).
+# ROOMS="contract common sim_harness client" EXTRAS="sim metrics" (no torch in either).
 set -euo pipefail
 ROOT="$(cd "$(dirname "$0")/.." && pwd)"
 OUT="$(mkdir -p "${1:-$ROOT/wheelhouse}" && cd "${1:-$ROOT/wheelhouse}" && pwd)"

@@ -4,7 +4,7 @@
 # project's private dockerd runs without a bridge.
 #
 #   docker/build-wheelhouse.sh wheelhouse                  # once per code change
-#   ROOMS="contract common sim_harness client" EXTRAS="sim client" \
+#   ROOMS="contract common sim_harness client" EXTRAS="sim metrics" \
 #       docker/build-wheelhouse.sh wheelhouse-harness      # for the rollout profile
 #   GAMMAPILOT_MODEL_DIR=$PWD/runs docker-compose -p gammapilot -f docker/compose.yaml up --build
 #   mkdir -p runs/report; GAMMAPILOT_UID=$(id -u) GAMMAPILOT_GID=$(id -g) \

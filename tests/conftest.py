@@ -72,5 +72,5 @@ def harness_image(docker_engine, tmp_path_factory) -> str:
     env, base = docker_engine
     return build_image(env, base, tmp_path_factory.mktemp("ctx-harness"), "Dockerfile.harness",
                        HARNESS_TAG, rooms="contract common sim_harness client",
-                       extras="sim client",
+                       extras="sim metrics",
                        wheelhouse="wheelhouse-harness")

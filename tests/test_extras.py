@@ -1,5 +1,6 @@
 """The optional groups keep rerun-sdk (170 MB with its viewer) where it belongs: in the `viz`
-extra only, pinned, out of `all` and out of the service and harness images."""
+extra only, pinned, out of `all` and out of the service and harness images; the client SDK's
+group holds zenoh alone, the metrics client's the rest."""
 
 from __future__ import annotations
 
@@ -27,3 +28,18 @@ def test_the_images_install_no_viz():
     for name in ("Dockerfile.service", "Dockerfile.harness"):
         installs = re.findall(r'"gammapilot\[([^\]]*)\]"', (ROOT / "docker" / name).read_text())
         assert installs and all("viz" not in i and "all" not in i for i in installs), name
+
+
+def test_the_client_sdk_group_is_zenoh_alone_and_the_metrics_client_has_its_own():
+    # a robot's code installs gammapilot[client] for PolicyClient and the scan policy; the
+    # report's plotting, geometry and video stack is the metrics group's
+    assert EXTRAS["client"] == ["eclipse-zenoh>=1.0,<2"]
+    names = {re.match(r"[A-Za-z0-9_.\-]+", d).group(0) for d in EXTRAS["metrics"]}
+    assert names == {"eclipse-zenoh", "matplotlib", "shapely", "imageio", "imageio-ffmpeg",
+                     "tqdm", "scipy"}
+
+
+def test_all_holds_every_deployable_group():
+    (spec,) = EXTRAS["all"]
+    groups = set(re.fullmatch(r"gammapilot\[([^\]]*)\]", spec).group(1).split(","))
+    assert groups == set(EXTRAS) - {"all", "viz", "dev"}

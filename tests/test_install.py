@@ -1,4 +1,5 @@
-"""Each optional group (pyproject's extras service, client, sim, train, export) runs alone.
+"""Each optional group (pyproject's extras service, client, metrics, sim, train, export) runs
+alone.
 
 Fast: the CLI runs in subprocesses where a sitecustomize on PYTHONPATH blocks the import of
 every dependency the group would not install (the other groups' distributions, less what the
@@ -25,7 +26,7 @@ from packaging.requirements import Requirement
 import gammapilot
 
 ROOT = Path(__file__).resolve().parents[1]
-GROUPS = ("service", "client", "sim", "train", "export")
+GROUPS = ("service", "client", "metrics", "sim", "train", "export")
 
 # distribution -> import name, where they differ (checked against pyproject.toml below)
 IMPORT_NAME = {
@@ -195,6 +196,20 @@ def commands_of(groups: tuple[str, ...]) -> list[str]:
     return [c for c in PROBES if set(gammapilot.COMMAND_EXTRAS.get(c, ())) <= set(groups)]
 
 
+def installed_groups(help_text: str) -> set[str]:
+    """The groups `gammapilot --help` names on its "installed groups:" line."""
+    line = next(x for x in help_text.splitlines() if x.startswith("installed groups:"))
+    return set(re.findall(r"\w+", line.partition(":")[2])) - {"none", "spec", "and", "wire",
+                                                               "only"}
+
+
+def groups_within(groups: tuple[str, ...], block: list[str]) -> set[str]:
+    """`groups` and every other group whose modules they install too (the client SDK's zenoh
+    comes with service, metrics and sim): what --help lists as installed."""
+    return set(groups) | {g for g, mods in gammapilot.EXTRA_MODULES.items()
+                          if not set(mods) & set(block)}
+
+
 def test_extra_modules_match_pyproject():
     extras = pyproject_extras()
     for g in (*GROUPS, "viz"):
@@ -236,6 +251,19 @@ def test_light_modules_stay_light():
     assert out.stdout.strip() == "False", out.stdout + out.stderr
 
 
+def test_the_client_sdk_imports_with_numpy_and_zenoh_alone(tmp_path):
+    """PolicyClient and the scan policy import where only the `client` group (zenoh) is
+    installed: the metrics client's dependencies blocked, and every other group's."""
+    metrics_only = ["matplotlib", "shapely", "imageio", "scipy", "tqdm"]
+    block = sorted(set(blocked_for(("client",))) | set(metrics_only))
+    blocker = write_blocker(tmp_path / "blocker")
+    code = ("import sys, client, client.policy_client, client.scan_policy; client.PolicyClient; "
+            f"print(sorted(set({metrics_only!r}) & set(sys.modules)))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         timeout=60, env=cli_env(block, blocker), cwd=tmp_path)
+    assert out.returncode == 0 and out.stdout.strip() == "[]", out.stdout + out.stderr
+
+
 # the installs a user makes: each group alone, none, and what DAgger needs
 MATRIX = [(), *((g,) for g in GROUPS), ("sim", "train")]
 
@@ -258,9 +286,7 @@ def test_each_group_runs_alone(groups, tmp_path):
         if "Traceback" in text or "internal error" in text or "needs the module" in text:
             problems.append(f"{list(args)}: {text.strip()[-400:]}")
     help_text = results[("--help",)].stdout
-    line = next(x for x in help_text.splitlines() if x.startswith("installed groups:"))
-    assert set(re.findall(r"\w+", line.partition(":")[2])) - {"none", "spec", "and", "wire",
-                                                               "only"} == set(groups)
+    assert installed_groups(help_text) == groups_within(groups, block)
     for c in mine:
         assert results[(c, "--help")].returncode == 0, (c, results[(c, "--help")].stderr)
         assert re.search(rf"^    {c}\b", help_text, re.M), f"{c} not listed in --help"
@@ -321,10 +347,11 @@ def fresh_venv(where: Path, wheel: Path, groups: str) -> Path:
 @pytest.mark.skipif(os.environ.get("GAMMAPILOT_SKIP_INSTALL_TEST") == "1",
                     reason="GAMMAPILOT_SKIP_INSTALL_TEST=1")
 def test_each_group_installs_into_a_fresh_venv_and_runs(project_wheel, tmp_path):
-    """train -> export -> service -> client -> sim, each in its own venv: a tiny model is
-    trained in the train venv, exported in the export venv, served and health-checked in the
-    service venv; the client venv's metrics client listens and reports that nothing came; the
-    sim venv renders a scene. Each venv also runs every probe of its commands."""
+    """train -> export -> service -> client -> metrics -> sim, each in its own venv: a tiny
+    model is trained in the train venv, exported in the export venv, served and health-checked
+    in the service venv; the client venv imports the SDK; the metrics venv's metrics client
+    listens and reports that nothing came; the sim venv renders a scene. Each venv also runs
+    every probe of its commands."""
     import shutil
 
     from tests.service_fixtures import endpoint, free_port
@@ -342,10 +369,12 @@ def test_each_group_installs_into_a_fresh_venv_and_runs(project_wheel, tmp_path)
                             f"{out.returncode}: {(out.stdout + out.stderr).strip()[-600:]}")
         return out
 
-    for group in ("train", "export", "service", "client", "sim"):
+    for group in ("train", "export", "service", "client", "metrics", "sim"):
         venv = tmp_path / f"venv-{group}"
         bin_ = fresh_venv(venv, project_wheel, group)
-        listed = check(bin_, ["--help"], 0, f"installed groups: {group}").stdout
+        listed = check(bin_, ["--help"], 0, "installed groups:").stdout
+        if group not in installed_groups(listed):
+            failures.append(f"{group}: --help does not list it as installed: {listed[-600:]}")
         for c in commands_of((group,)):
             args, rc, fragment = PROBES[c]
             check(bin_, [c, *args], rc, fragment)
@@ -372,6 +401,11 @@ def test_each_group_installs_into_a_fresh_venv_and_runs(project_wheel, tmp_path)
             if serve.returncode != 0:
                 failures.append(f"service: serve exited {serve.returncode}: {err[-600:]}")
         elif group == "client":
+            sdk = _sh([bin_ / "python", "-c", "import client.policy_client, client.scan_policy"],
+                      tmp_path)
+            if sdk.returncode != 0:
+                failures.append(f"client: the SDK does not import: {sdk.stderr[-600:]}")
+        elif group == "metrics":
             check(bin_, ["metrics", "--connect", endpoint(free_port()), "--timeout-s", "1",
                          "--out-dir", tmp_path / "report"], 1, "no episode summaries arrived")
         elif group == "sim":
