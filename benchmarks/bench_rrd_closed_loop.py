@@ -66,8 +66,7 @@ def one_run(harness, episodes: int, mode: str, folder: Path, tag: str,
     from contract import keys
     from contract.telemetry import encode_step, encode_summary
     from contract.zenoh_config import ZenohSettings
-    from sim_harness.rollout import ExpertPolicy
-    from sim_harness.rollout_cli import wait_for_subscriber
+    from sim_harness.rollout import ExpertPolicy, wait_for_subscriber
 
     port = free_port()
     endpoint = f"tcp/127.0.0.1:{port}"

@@ -17,14 +17,19 @@ sim_harness.safety, IK), record. The policy
 ends the scan (Action.stop: "done" by its learned stop, "stopped" by the motion rule); else
 "time_limit", or "service_lost: ..." when the policy can no longer answer. A held tick (IK
 failure, non-finite or no prediction) holds position and is counted.
+
+run_rollouts is the whole of `gammapilot rollout` as a function: it opens the Zenoh session,
+connects to the service, declares the telemetry publishers and runs each policy's episodes
+(the command only maps its flags to the arguments).
 """
 
 from __future__ import annotations
 
 import dataclasses
 import math
+import sys
 import time
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from typing import Any
 
 import numpy as np
@@ -38,12 +43,15 @@ from client.scan_policy import (
     ScanPolicyConfig,
     ServicePolicy,
 )
+from contract import keys
 from contract.pose import align_sign, apply_delta, quat_rotate
 from contract.spec import DONE_WITHIN_M, PolicySpec, remaining_path_m
 from contract.telemetry import STEP_FLAGS
+from contract.zenoh_config import ZenohSettings
 from sim_harness.collect import COUNT_DRAWS, Episode, GeneratorConfig, draw_episode, world_for
 from sim_harness.radiotracer import ProbeCounter
 from sim_harness.safety import Z_AXIS, SafetyConfig, SafetyFilter
+from sim_harness.scenes import SceneSpec
 
 HELD_OUT = 1_000_000  # episode seeds start here; demonstration indices stay below
 TRAIN_STREAM = 2_000_000  # DAgger's training draws
@@ -52,10 +60,11 @@ STREAMS = {"held_out": HELD_OUT, "train": TRAIN_STREAM, "valid": VALID_STREAM}
 BETA_DRAWS = 7  # third seed word of the expert-or-policy draws: rng([seed, stream + e, 7])
 
 __all__ = [
-    "BETA_DRAWS", "HELD_OUT", "STREAMS", "TRAIN_STREAM", "VALID_STREAM", "Action",
-    "ExpertPolicy", "ExpertTracker", "Harness", "PolicyHoldError", "PolicyLostError",
-    "RolloutConfig", "ScanPolicy", "ScanPolicyConfig", "ServicePolicy", "TickRecord",
-    "ZeroPolicy",
+    "BETA_DRAWS", "HELD_OUT", "POLICY_NAMES", "STREAMS", "TRAIN_STREAM", "VALID_STREAM",
+    "Action", "ExpertPolicy", "ExpertTracker", "Harness", "ModelMismatchError",
+    "PolicyHoldError", "PolicyLostError", "RolloutConfig", "ScanPolicy", "ScanPolicyConfig",
+    "ServicePolicy", "TickRecord", "ZeroPolicy", "check_model_fits", "run_rollouts",
+    "wait_for_subscriber",
 ]
 
 
@@ -593,3 +602,234 @@ def _resize_camera(ep: Episode, height: int, width: int) -> Episode:
 
     cam = Camera.from_fov(ep.camera.T_world_cam, ep.camera.fov_deg, width, height)
     return dataclasses.replace(ep, camera=cam)
+
+
+# --- rollouts through the service, published on Zenoh ----------------------------------------
+
+POLICY_NAMES = ("service", "expert", "zero")
+REFERENCE_POLICIES = ("expert", "zero")
+
+
+def wait_for_subscriber(publishers, wait_s: float, require: bool, key: str) -> bool:
+    """Wait up to wait_s [s] for every publisher to be routed to a subscriber (or the first
+    ticks are lost); whether they are. None by then: RuntimeError with `require`, else a warning
+    on stderr when there was a wait (without one, discovery has had no time to happen)."""
+    def matched() -> bool:
+        return all(p.matching_status.matching for p in publishers)
+
+    deadline = time.monotonic() + wait_s
+    while time.monotonic() < deadline and not matched():
+        time.sleep(0.05)
+    if matched():
+        return True
+    what = f"no telemetry subscriber on {key} after {wait_s:g} s"
+    if require:
+        raise RuntimeError(f"--require-metrics: {what}; start `gammapilot metrics` first")
+    if wait_s > 0:
+        print(f"gammapilot rollout: warning: {what}; the episodes' telemetry goes nowhere "
+              "(start `gammapilot metrics` first, or pass --require-metrics to refuse)",
+              file=sys.stderr, flush=True)
+    return False
+
+
+class ModelMismatchError(ValueError):
+    """The served model assumes another camera or probe than the episodes have; `field`,
+    `model` and `episodes` hold what differs."""
+
+    def __init__(self, field: str, model: str, episodes: str) -> None:
+        self.field, self.model, self.episodes = field, model, episodes
+        super().__init__(
+            f"the model assumes {field} {model}, the episodes have {episodes}; it was not "
+            "trained for this camera or probe"
+        )
+
+
+def check_model_fits(spec: PolicySpec, gen: GeneratorConfig,
+                     render_size: tuple[int, int] | None = None) -> None:
+    """Refuse (ModelMismatchError) a model whose spec differs from the episodes of generator
+    config `gen` rendered at render_size [px] (height, width; default: gen's image size):
+    camera_K (the model's, scaled to the render size, against the episodes' camera),
+    standoff_m or image size. A camera_K or standoff_m of None assumes nothing and fits."""
+    from sim_harness.camera import intrinsics_from_fov
+
+    h, w = render_size or (gen.image_height, gen.image_width)
+    if spec.camera_K is not None:
+        K = np.asarray(spec.camera_K, np.float64)
+        sx, sy = w / spec.width, h / spec.height  # pixel centres: u' = (u + 0.5) * s - 0.5
+        scaled = np.array([[K[0, 0] * sx, K[0, 1] * sx, (K[0, 2] + 0.5) * sx - 0.5],
+                           [0.0, K[1, 1] * sy, (K[1, 2] + 0.5) * sy - 0.5], [0.0, 0.0, 1.0]])
+        ours = intrinsics_from_fov(gen.camera.fov_deg, w, h)
+        if not np.allclose(scaled, ours, rtol=1e-4, atol=1e-3):
+            raise ModelMismatchError("camera_K", _k_text(scaled, h, w), _k_text(ours, h, w))
+    if spec.standoff_m is not None and not math.isclose(
+        spec.standoff_m, gen.expert.standoff_m, rel_tol=1e-6, abs_tol=1e-9
+    ):
+        raise ModelMismatchError(
+            "standoff_m", f"{spec.standoff_m:g} m", f"{gen.expert.standoff_m:g} m"
+        )
+    if (spec.height, spec.width) != (h, w):  # after K: a lens that differs is named first
+        raise ModelMismatchError("image size", f"{spec.height}x{spec.width}", f"{h}x{w}")
+
+
+def _k_text(K: np.ndarray, h: int, w: int) -> str:
+    return (f"fx={K[0, 0]:.2f} fy={K[1, 1]:.2f} cx={K[0, 2]:.2f} cy={K[1, 2]:.2f} "
+            f"at {h}x{w}")
+
+
+def _named(policy: ScanPolicy, name: str) -> ScanPolicy:
+    policy.name = name  # the instance's name in telemetry, the class keeps its own
+    return policy
+
+
+def _connect_service(connect: Sequence[str], namespace: str, timeout_s: float,
+                     ready_timeout_s: float, settings: ZenohSettings | None = None):
+    """(PolicyClient, the served model's PolicySpec); a RuntimeError when none answers.
+    `settings`: the rollout's session settings (file, TLS); the client connects only, it does
+    not listen."""
+    from client.policy_client import PolicyClient, PolicyClientError, spec_from_info
+
+    zs = None if settings is None else settings.replace(listen=())
+    client = PolicyClient(connect=connect, namespace=namespace, timeout_s=timeout_s,
+                          zenoh_settings=zs)
+    try:
+        return client, spec_from_info(client.wait_ready(ready_timeout_s))
+    except PolicyClientError as e:
+        client.close()
+        raise RuntimeError(f"no usable inference service on {list(connect)}: {e}") from None
+
+
+def run_rollouts(
+    policies: Sequence[str] = POLICY_NAMES,
+    *,
+    run: str,
+    rollout: RolloutConfig | None = None,
+    scenes: Sequence[SceneSpec] = (),
+    scan: ScanPolicyConfig | None = None,
+    label: str = "service",
+    namespace: str = keys.DEFAULT_NAMESPACE,
+    zenoh_settings: ZenohSettings | None = None,
+    timeout_s: float = 2.0,
+    ready_timeout_s: float = 30.0,
+    wait_metrics_s: float = 0.0,
+    require_metrics: bool = False,
+    image_size: int = 128,
+    horizon: int = 10,
+    rate_hz: float = 10.0,
+    counts: bool = True,
+    on_episode: Callable[[dict[str, Any]], None] | None = None,
+) -> list[dict[str, Any]]:
+    """Closed-loop episodes of each policy in turn on the same held-out episodes, every tick
+    and summary published as telemetry on Zenoh (what `gammapilot rollout` runs).
+
+    Args:
+        policies: names among "service" (the learned policy through the inference service),
+            "expert" and "zero" (the references), run in this order.
+        run: the run's name in the telemetry keys (1-64 of [A-Za-z0-9_.-]).
+        rollout: episodes, seed (held-out streams of the dataset's seed), telemetry images
+            and depth, safety clamps (default RolloutConfig()).
+        scenes: the scenes the episodes cycle (built-in indices or placed user meshes,
+            sim_harness.scenes.SceneSpec); () for the generator's default built-ins.
+        scan: the service policy's step and stop rules (default ScanPolicyConfig()).
+        label: the service policy's name in telemetry and reports (not "expert" or "zero").
+        namespace: the service's and the telemetry's Zenoh namespace.
+        zenoh_settings: the session (endpoints, mode, --zenoh-config file, TLS); the
+            client-side defaults fill what it leaves out (peer, connect to the service's
+            default endpoint, listen on an ephemeral loopback port). Default: all defaults.
+        timeout_s: the most one inference query may take [s].
+        ready_timeout_s: how long to wait for the service to answer [s].
+        wait_metrics_s: how long to wait for a telemetry subscriber before the first
+            episode [s] (0: no wait).
+        require_metrics: no subscriber after wait_metrics_s is a RuntimeError (else a
+            warning on stderr when there was a wait).
+        image_size: render size [px] without a service (with one, its model's size).
+        horizon: the action horizon N [ticks] without a service (with one, its model's).
+        rate_hz: the control rate [Hz] without a service (with one, its model's).
+        counts: simulate the gamma probe's counts (the sources are drawn either way).
+        on_episode: called with each episode's summary as it ends (progress).
+
+    Returns:
+        Every episode's summary (policy, episode, scene, ticks, end_reason, ...), in the
+        order run; an end_reason starting "service_lost" is an episode the service
+        abandoned.
+
+    Raises:
+        ValueError: a bad argument, endpoint, configuration file or TLS setting (naming it).
+        RuntimeError: no usable service, or no telemetry subscriber with require_metrics.
+        ModelMismatchError: the served model was trained for another camera, image size or
+            standoff.
+    """
+    import zenoh
+
+    from contract.telemetry import encode_step, encode_summary
+    from contract.zenoh_config import client_defaults
+
+    policies = list(policies)
+    unknown = set(policies) - set(POLICY_NAMES)
+    if unknown:
+        raise ValueError(f"policies: unknown {sorted(unknown)}; use {', '.join(POLICY_NAMES)}")
+    run = keys.check_chunk(run, "run")
+    label = keys.check_chunk(label, "label")
+    if label in REFERENCE_POLICIES:
+        raise ValueError(f"label: {label!r} is a reference policy's name; choose another")
+    cfg = rollout or RolloutConfig()
+    scan = scan or ScanPolicyConfig()
+    settings = zenoh_settings or ZenohSettings()
+    defaults = client_defaults(settings)
+    conf = settings.build(zenoh.Config, **defaults)  # a bad endpoint, file or TLS flag: now
+    connect = tuple(settings.endpoints(defaults["listen"], defaults["connect"])[1])
+    size = (image_size, image_size)
+    client, spec = None, None
+    if "service" in policies:
+        client, spec = _connect_service(connect, namespace, timeout_s, ready_timeout_s,
+                                        settings)
+        size, horizon = (spec.height, spec.width), spec.action_horizon
+        rate_hz = spec.control_rate_hz
+    results: list[dict[str, Any]] = []
+    try:
+        base = GeneratorConfig(seed=cfg.seed)
+        gen = dataclasses.replace(
+            base,
+            scenes=tuple(scenes) or base.scenes,
+            image_height=size[0],
+            image_width=size[1],
+            action_horizon=horizon,
+            expert=dataclasses.replace(base.expert, control_rate_hz=rate_hz),
+            radiation=dataclasses.replace(base.radiation, counts=counts),
+        )
+        if spec is not None:
+            check_model_fits(spec, gen)
+        with zenoh.open(conf) as session:
+            block = zenoh.CongestionControl.BLOCK
+            step_key = keys.rollout_step_key(namespace, run)
+            step_pub = session.declare_publisher(step_key, congestion_control=block)
+            sum_pub = session.declare_publisher(keys.rollout_summary_key(namespace, run),
+                                                congestion_control=block)
+            wait_for_subscriber((step_pub, sum_pub), wait_metrics_s, require_metrics, step_key)
+            harness = Harness(gen, cfg)  # one world per scene, shared by the policies
+            try:
+                for name in policies:
+                    policy = {
+                        "service": lambda: _named(ServicePolicy(client, spec, scan), label),
+                        "expert": lambda: ExpertPolicy(horizon),
+                        "zero": ZeroPolicy,
+                    }[name]()
+
+                    def publish(kind, payload, episode, name=policy.name):
+                        if kind == "step":
+                            step_pub.put(encode_step(payload, run, episode, name))
+                        else:
+                            sum_pub.put(encode_summary(payload))
+
+                    harness.publish = publish
+                    for e in range(cfg.episodes):
+                        summary = harness.run_episode(policy, e, run=run)
+                        results.append(summary)
+                        if on_episode is not None:
+                            on_episode(summary)
+            finally:
+                harness.close()
+            time.sleep(0.3)  # let the last publications leave before the session closes
+    finally:
+        if client is not None:
+            client.close()
+    return results
