@@ -105,7 +105,7 @@ def test_cli_modules_import_only_the_standard_library_at_module_level(path):
 
 
 def test_top_level_layout_exists():
-    for name in (*ROOMS, "tests", "docker", "benchmarks", "docs"):
+    for name in (*ROOMS, "tests", "docker", "benchmarks", "studies", "docs"):
         assert (ROOT / name).is_dir(), name
     for name in ("pyproject.toml", "README.md", "Makefile", ".ci/run", "docs/wire.md"):
         assert (ROOT / name).is_file(), name

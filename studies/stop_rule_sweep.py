@@ -2,7 +2,7 @@
 stream (never the held-out one the reports use), in process (no service): how many ticks of
 done >= threshold end a scan. Prints a table.
 
-    .venv/bin/python benchmarks/stop_rule_sweep.py runs/train/memory --episodes 20 \\
+    .venv/bin/python studies/stop_rule_sweep.py runs/train/memory --episodes 20 \\
         --rule done:0.5:2 --rule done:0.5:4 --rule done:0.7:3 --rule both:0.5:3
 
 A rule is STOP_RULE:THRESHOLD:TICKS (client.scan_policy.ScanPolicyConfig stop_rule,

@@ -5,7 +5,7 @@ done probability, |dp|, its tilt from the surface normal (over 15 degrees a tick
 for coverage), the length of the plan still ahead of the probe, the start of a skipped stretch
 behind it (the revisit expert's "gap") and the plan index the probe is at.
 
-    .venv/bin/python benchmarks/trace_closed_loop.py runs/train/coverage --episodes 0-19
+    .venv/bin/python studies/trace_closed_loop.py runs/train/coverage --episodes 0-19
 """
 
 from __future__ import annotations

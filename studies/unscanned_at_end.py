@@ -3,7 +3,7 @@ split, the share of the visible target not yet scanned (`ProbeChannels.unscanned
 preset's radius and at 1.5 x) at the first tick, half way, 5 ticks before the end and at the
 last tick, and the summary over the split. Prints a table.
 
-    .venv/bin/python benchmarks/unscanned_at_end.py runs/data/demos.h5 --split valid
+    .venv/bin/python studies/unscanned_at_end.py runs/data/demos.h5 --split valid
 """
 
 from __future__ import annotations
