@@ -23,7 +23,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-from contract.atomic import atomic_write_bytes, atomic_write_text
+from common.atomic import atomic_write_bytes, atomic_write_text
 from pipeline.closed_loop import Evaluation, ModelSpec, evaluate, gammapilot_command, table
 from pipeline.recipe import Recipe
 
