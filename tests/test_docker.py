@@ -155,3 +155,21 @@ def test_dockerfile_defaults_to_python_slim_and_runs_as_a_non_root_user():
     text = (Path(REPO) / "docker" / "Dockerfile.service").read_text()
     assert "ARG BASE_IMAGE=python:3.11-slim" in text
     assert "USER gammapilot" in text and "HEALTHCHECK" in text and "--no-index" in text
+
+
+def test_the_image_serves_the_shipped_policy_without_a_model_flag(engine, image):
+    from models import shipped_model
+    from service.model import PolicyModel
+
+    env, _ = engine
+    port = free_port()
+    name = f"gammapilot-shipped-{port}"
+    docker(env, "run", "-d", "--name", name, "--network", "host", image, "--listen",
+           endpoint(port), "--metrics-port", "0")
+    try:
+        with PolicyClient(connect=endpoint(port), timeout_s=10.0) as client:
+            card = client.wait_ready(90)
+        assert card["model_version"] == PolicyModel(shipped_model()).model_version
+        assert "serving the shipped model scan-v1" in docker(env, "logs", name).stderr
+    finally:
+        docker(env, "rm", "-f", name, check=False)

@@ -152,3 +152,19 @@ def test_the_pipeline_builds_then_reuses_every_step_and_ships_a_card(tmp_path):
     assert changed.returncode == 1
     assert "train/b: trained with another config than" in changed.stderr
     assert "b.toml" in changed.stderr and "Traceback" not in changed.stderr
+
+
+def test_closed_loop_passes_the_scene_and_mesh_flags_on_to_the_rollout():
+    import argparse
+
+    from pipeline.cli import _scene_args, register
+
+    sub = argparse.ArgumentParser().add_subparsers()
+    register(sub)
+    args = sub.choices["closed-loop"].parse_args(
+        ["--model", "m.onnx", "--mesh", "organ.ply", "--scale", "0.001", "--rotate-deg",
+         "90,0,0", "--max-faces", "5000"])
+    assert _scene_args(args, {}) == ("--mesh", "organ.ply", "--scale", "0.001", "--rotate-deg",
+                                     "90,0,0", "--max-faces", "5000")
+    args = sub.choices["closed-loop"].parse_args(["--model", "m.onnx", "--scene", "3"])
+    assert _scene_args(args, {}) == ("--scene", "3")
