@@ -1,7 +1,12 @@
 """Every `gammapilot` command in README.md and docs/ parses as written (the flags exist and take
 the values shown), and the files the documented pipeline reads are ones a documented command
 (or a default) writes. Running them all takes hours at the documented sizes; parsing them does
-not."""
+not.
+
+docs/results/ holds records of measurements, not how-to: their commands are the recipe at the
+commit each record names and are neither parsed nor run here. What is checked of them is their
+form (question, commit, config, commands, results, conclusion), that the index lists each one,
+and that every link from the manual to a record resolves."""
 
 from __future__ import annotations
 
@@ -14,7 +19,9 @@ import pytest
 import gammapilot
 
 ROOT = Path(__file__).resolve().parents[1]
-DOCS = [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]
+DOCS = [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]  # docs/results/ apart
+RESULTS = ROOT / "docs" / "results"
+RECORDS = sorted(p for p in RESULTS.glob("*.md") if p.name != "README.md")
 
 
 def documented_commands() -> list[tuple[str, str]]:
@@ -62,3 +69,25 @@ def test_what_the_docs_serve_and_train_on_is_what_the_docs_write():
             assert args.model in written, f"{doc}: serves {args.model}, which nothing writes"
         if words[0] == "train" and doc in ("training.md", "README.md"):
             assert args.data in written, f"{doc}: trains on {args.data}, which nothing writes"
+
+
+def test_every_record_is_named_by_date_complete_and_indexed():
+    index = (RESULTS / "README.md").read_text()
+    assert len(RECORDS) > 10
+    for record in RECORDS:
+        assert re.fullmatch(r"\d{4}-\d{2}-[a-z0-9-]+\.md", record.name), record.name
+        text = record.read_text()
+        for part in ("**Question:**", "**Commit:**", "**Config:**", "## Commands", "## Results",
+                     "## Conclusion"):
+            assert part in text, f"{record.name}: no {part}"
+        assert re.search(r"`[0-9a-f]{7,40}`", text.split("## Commands")[0]), (
+            f"{record.name}: its commit is not named")
+        assert f"]({record.name})" in index, f"docs/results/README.md does not list {record.name}"
+
+
+def test_every_link_to_a_doc_or_record_resolves():
+    for doc in [*DOCS, *RECORDS, RESULTS / "README.md"]:
+        for target in re.findall(r"\]\(([^)#\s]+\.md)(?:#[^)]*)?\)", doc.read_text()):
+            if "://" in target:
+                continue
+            assert (doc.parent / target).resolve().is_file(), f"{doc.name}: {target}"

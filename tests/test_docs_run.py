@@ -1,11 +1,14 @@
 """Every command of README.md and docs/ RUNS as written, one after the other, in a fresh working
 directory, in the docs' reading order (README, then the docs as the README's table links them).
+docs/results/ is not read: its records' commands are measurement recipes at the commit each
+names, not how-to, and many take hours (tests/test_docs_commands.py checks the records' form).
 
 Small sizes come from documented flags: each `gammapilot` command gets SMALL's flags for its
 subcommand appended (argparse keeps the last value of a flag, so the documented sizes are
 overridden and everything else, the paths that chain one command to the next included, is as
 written). The services listen on a free port instead of 7447 (`--listen` / `--connect`). The
-only files put there first are the user's meshes the docs name. A command ending in `&` runs
+only file put there first is the user's mesh the docs use, written by docs/sim.md's own Python
+snippet. A command ending in `&` runs
 in the background until its block ends: a service is then stopped with SIGTERM (exit 0), any
 other background command must have finished by itself with exit 0.
 
@@ -56,13 +59,6 @@ NOT_RUN_TLS = "tests/test_tls.py, tests/test_router.py (the hosts' names and the
 SMALL_DEMO = ["DEMO_DEMOS=6", "DEMO_EPOCHS=1", "DEMO_EPISODES=1", "DEMO_DAGGER_EPISODES=1"]
 
 
-# Commands of a run that leaves scene 2 out (docs/closed_loop.md's leave-one-scene-out): at the
-# chain's six demonstrations the validation split holds one, of scene 2, so such a run has
-# nothing to validate on (`train` refuses, naming the split and its scenes). What covers them:
-LOSO2_RUN = "loso2-tilt-1000"
-NOT_RUN_LOSO2 = ("tests/test_dagger.py (DAgger on a run trained with --exclude-scenes 2) and "
-                 "training.md's loso4 commands, run here")
-
 
 def small_flags(words: list[str], port: int) -> list[str]:
     """The flags appended to `gammapilot WORDS...` (WORDS without the program name)."""
@@ -71,8 +67,9 @@ def small_flags(words: list[str], port: int) -> list[str]:
     if sub == "generate":
         # the default image size: the presets' network inputs (64, 128 px) divide it. Six
         # demonstrations: every split holds one, and one of scene 2 in valid is left when scene
-        # 4 is excluded (training.md's loso4); ten made generating and DAgger's fine-tuning on
-        # the training split the chain's largest share
+        # 4 is excluded (training.md's and closed_loop.md's loso4; with scene 2 excluded the
+        # validation split would be empty, so the docs leave scene 4 out); ten made generating
+        # and DAgger's fine-tuning on the training split the chain's largest share
         return [] if words[1:2] == ["merge"] else ["--n-demos", "6", "--preview", "1"]
     if sub == "dagger":
         # the stop refit holds one collection episode out, so it needs two of them
@@ -109,8 +106,6 @@ def plan(line: str, port: int) -> tuple[list[str] | None, bool, str]:
     words = words[:-1] if background else words
     if any(w.startswith("--tls-") for w in words):
         return None, background, NOT_RUN_TLS
-    if words[0] == "gammapilot" and any(LOSO2_RUN in w for w in words):
-        return None, background, NOT_RUN_LOSO2
     if words[0] == "gammapilot":
         return [str(BIN / "gammapilot"), *words[1:], *small_flags(words[1:], port)], \
             background, ""
@@ -134,25 +129,22 @@ def plan(line: str, port: int) -> tuple[list[str] | None, bool, str]:
     pytest.fail(f"a documented line this test neither runs nor names in NOT_RUN: {line}")
 
 
-def write_user_meshes(work: Path) -> None:
-    """The users' meshes the docs name: a bumpy 12 cm patch in millimetres, y up (the docs
-    place it with --scale 0.001 --rotate-deg 90,0,0)."""
-    import numpy as np
-    import trimesh
+USER_MESH = "my_tissue.ply"
 
-    s = np.linspace(-60.0, 60.0, 25)
-    X, Y = np.meshgrid(s, s)
-    H = (8 * np.exp(-((X - 15) ** 2 + (Y + 10) ** 2) / 1250)
-         + 5 * np.exp(-((X + 20) ** 2 + (Y - 20) ** 2) / 800) - 0.002 * (X**2 + Y**2))
-    idx = np.arange(s.size**2).reshape(s.size, s.size)
-    a, b, c, d = idx[:-1, :-1], idx[:-1, 1:], idx[1:, :-1], idx[1:, 1:]
-    faces = np.concatenate([np.stack([a, b, d], -1).reshape(-1, 3),
-                            np.stack([a, d, c], -1).reshape(-1, 3)])
-    # authored y up: (X, H, -Y), which a rotation of 90 degrees about x takes to (X, Y, H)
-    verts = np.stack([X.ravel(), H.ravel() - H.min(), -Y.ravel()], axis=1)
-    mesh = trimesh.Trimesh(verts, faces)
-    for name in ("liver.ply", "my_reconstruction.ply"):
-        mesh.export(work / name)
+
+def user_mesh_snippet() -> str:
+    """docs/sim.md's Python block that writes the user's mesh the docs use (a bumpy 12 cm
+    patch in millimetres, y up: the docs place it with --scale 0.001 --rotate-deg 90,0,0)."""
+    blocks = re.findall(r"```python\n(.*?)```", (ROOT / "docs/sim.md").read_text(), flags=re.S)
+    found = [b for b in blocks if f'.export("{USER_MESH}")' in b]
+    assert len(found) == 1, f"docs/sim.md: one Python block writes {USER_MESH}"
+    return found[0]
+
+
+def write_user_meshes(work: Path) -> None:
+    """The user's mesh the docs name, written by the docs' own snippet in `work`."""
+    subprocess.run([sys.executable, "-c", user_mesh_snippet()], cwd=work, check=True)
+    assert (work / USER_MESH).is_file()
 
 
 def run_bounded(argv: list[str], cwd: Path, env: dict, timeout_s: float):
@@ -181,6 +173,17 @@ def tail(text: str, n: int = 5) -> str:
 
 def test_the_docs_order_names_every_doc():
     assert sorted(ORDER[1:]) == sorted(f"docs/{p.name}" for p in (ROOT / "docs").glob("*.md"))
+
+
+def test_the_docs_mesh_snippet_writes_the_mesh_their_commands_use(tmp_path):
+    """Fast: docs/sim.md's snippet writes a mesh `scene show` can place, and every `--mesh` of
+    the fenced commands is that file."""
+    pytest.importorskip("trimesh")
+    write_user_meshes(tmp_path)
+    meshes = {words[i + 1] for doc in ORDER for block in fenced_lines(ROOT / doc)
+              for line in block for words in [shlex.split(line, comments=True)]
+              for i, w in enumerate(words[:-1]) if w == "--mesh"}
+    assert meshes == {USER_MESH}
 
 
 def test_every_documented_line_is_run_or_named_with_what_covers_it():
@@ -253,5 +256,5 @@ def test_the_documented_commands_run_in_order_from_a_fresh_directory(tmp_path):
     assert len(ran) > 40
     # what the chain was for: a report and the models the docs serve
     for path in ("runs/data/demos.h5", "runs/policy.onnx", "runs/report/report.md",
-                 "runs/models/dagger2.onnx", "demos.h5"):
+                 "runs/models/ensemble.onnx", "runs/models/loso4-dagger.onnx", "demos.h5"):
         assert (work / path).is_file(), path
