@@ -11,7 +11,7 @@ less than wall time (which is printed too). Rows, each timed in blocks taken in 
 branch) in a second worker process, the two workers alternating block by block against one
 service, so both see the same machine:
 
-    .venv/bin/python benchmarks/bench_client_sdk.py --against /work/wt-base [--rounds 20]
+    .venv/bin/python benchmarks/bench_client_sdk.py --against ../base [--rounds 20]
 """
 
 from __future__ import annotations

@@ -4,7 +4,7 @@ scans, by number of sources.
 
     .venv/bin/python benchmarks/bench_counts.py [--episodes 3] [--repeat 3]
 
-Target (issue 13): <= 0.5 ms per tick, so the closed loop through the service keeps >= 50 Hz.
+The counts' bound: <= 0.5 ms per tick, so the closed loop through the service keeps >= 50 Hz.
 Prints a table: sources in the episode, ticks timed, median and p95 ms per tick.
 """
 

@@ -10,7 +10,7 @@ the expert's planned path (what the expert executes in the closed loop, without 
 counts are drawn per tick, and client/localise.py finds what it can (under the target area,
 0.5-3 cm deep). A trial with no node counts the false positives. Prints, per depth (rows) and
 activity (columns): detection %, then the median localisation error [mm] (3-D / x-y) of the
-found nodes; the false positives per episode; the issue's figure (nodes >= 1 MBq at <= 2 cm,
+found nodes; the false positives per episode; the detection figure (nodes >= 1 MBq at <= 2 cm,
 pooled); and the same trials by the scan's shape (one raster line or more) and the node's
 distance to the scanned line, with the found nodes' ambiguity (how far a position about as
 likely lies): why the figure falls short where it does.
@@ -183,7 +183,7 @@ def _by_offset(pool, lines):
 
 
 def _pool(results):
-    """The trials of the issue's figure: nodes of >= 1 MBq at <= 2 cm."""
+    """The trials of the detection figure: nodes of >= 1 MBq at <= 2 cm."""
     return [r for (d, a), rs in results.items() if a >= 1.0 and 0 < d <= 2.0 for r in rs]
 
 

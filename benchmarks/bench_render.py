@@ -4,7 +4,7 @@ for each rendered-tissue face budget side by side (`WorldConfig.tissue_render_fa
     .venv/bin/python benchmarks/bench_render.py [--frames 200] [--size 128] \\
         [--tissue-faces full 5000]
 
-Target (issue 3): <= 15 ms at 128 x 128 on the 2-core machine. The budgets take turns frame by
+The render target: <= 15 ms at 128 x 128 on the 2-core machine. The budgets take turns frame by
 frame (the same jittered camera for each), so a noisy machine slows them alike; beside each
 budget after the first, how its picture differs from the first's: mean |RGB| difference in
 levels of 255, mean depth difference where both see tissue, and the share of pixels whose

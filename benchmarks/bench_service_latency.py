@@ -5,10 +5,10 @@ Rows, each call of each row taken in turn (round-robin, the order rotated every 
 noisy neighbour hits every row alike:
 - in-process onnxruntime (the model alone);
 - raw Zenoh echo: the request's bytes to a bare queryable in its own process, which replies
-  with the same bytes (the issue's figure), and one that replies with a response-sized payload
-  (the bytes the service sends back: the transport the service really uses); both with Zenoh's
-  shared memory off, as `gammapilot serve` has it, and a third row with it on (Zenoh's
-  default, which local peers then use for payloads over 3 KiB);
+  with the same bytes (the floor the overhead target is stated against), and one that replies
+  with a response-sized payload (the bytes the service sends back: the transport the service
+  really uses); both with Zenoh's shared memory off, as `gammapilot serve` has it, and a third
+  row with it on (Zenoh's default, which local peers then use for payloads over 3 KiB);
 - the service, pre-encoded request bytes over a bare session (no client SDK);
 - the service through PolicyClient.predict (encode, spread, decode: what a harness pays).
 
@@ -16,7 +16,7 @@ Each server process gets a client session of its own (a Zenoh client routed thro
 would add a hop). Overhead = service - (in-process + raw echo). Then the service's own steps,
 timed in this process on the same request (encode, decode with validation, the batcher's
 hand-off to a worker thread and back, the response's encode and decode), to account for it.
-Targets (issue 12, item 5): overhead <= 0.2 ms at p50, service p99 <= 1.5 x its p50. On a
+The service latency targets: overhead <= 0.2 ms at p50, service p99 <= 1.5 x its p50. On a
 shared machine the wall times follow the neighbours; the CPU time each server process spends
 per request (from /proc, over the interleaved run, warm-up included) does not, so it is printed
 too: the service's CPU beside the echo's is its own work.

@@ -240,7 +240,7 @@ class ZenohSettings:
     retry_max_ms: int = 500  # the reconnection back-off's ceiling (Zenoh's default grows to 4 s)
     # transport/shared_memory/enabled where the file does not say (None: Zenoh's default, on).
     # The service turns it off: with it on, every local peer's 16 MiB pool stays mapped in the
-    # service after that peer has gone (docs/service.md, Benchmarks)
+    # service after that peer has gone (docs/results/2026-12-service-memory-under-flood.md)
     shared_memory: bool | None = None
 
     def __post_init__(self) -> None:

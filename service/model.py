@@ -70,7 +70,8 @@ class PolicyModel:
         opts.inter_op_num_threads = int(inter_threads)
         # onnxruntime's intra-op threads spin between runs by default: on cores the service
         # shares (the closed loop's harness beside it) that burned 20 ms of CPU a tick, 4x the
-        # model's own, and slowed the tick by a fifth (docs/service.md); spin=True for cores
+        # model's own, and slowed the tick by a fifth
+        # (docs/results/2026-12-closed-loop-tick-rate.md); spin=True for cores
         # of its own
         opts.add_session_config_entry("session.intra_op.allow_spinning", "1" if spin else "0")
         opts.log_severity_level = 3  # onnxruntime's own warnings would break the JSON log lines

@@ -370,7 +370,8 @@ class PolicyService:
     def _release(self, bulk: int) -> None:
         """Give back a bulk request's share of the budget. Once the last has gone and the
         service is idle, the heap's free pages go back to the system (glibc otherwise keeps the
-        megabytes bulk requests and their batches took in its arenas: docs/service.md)."""
+        megabytes bulk requests and their batches took in its arenas:
+        docs/results/2026-12-service-memory-under-flood.md)."""
         if bulk:
             with self._lock:
                 self._bulk_bytes -= bulk

@@ -75,7 +75,7 @@ class IKResult:
 class IKConfig:
     """Differential-IK settings.
 
-    tol_pos_m / tol_rot_rad: success tolerance (the issue's 0.5 mm and 0.5 deg).
+    tol_pos_m / tol_rot_rad: success tolerance (the IK target: 0.5 mm and 0.5 deg).
     stop_pos_m / stop_rot_rad: iterate until this tighter error (or max_iters), so a converged
       answer has margin. dt_s: pseudo time step of one iteration; with the velocity limits it
       bounds each iteration's joint step to v_max * dt_s. posture_cost: weight of the posture

@@ -1,4 +1,4 @@
-"""The architecture's import rules (shared/docs/ARCHITECTURE.md), checked on the source tree."""
+"""The architecture's import rules (which package may import which), checked on the source tree."""
 
 import ast
 import sys

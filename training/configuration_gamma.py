@@ -2,7 +2,9 @@
 
 LeRobot-style split: this file holds only configuration; the network is in modeling_gamma.py.
 Presets: `paper` (ResNet-34 at full width, decoder scaled x4 as the paper, 200 epochs, for a
-GPU), `cpu` (fits the 250-demonstration set into an hour on two CPU cores) and `tiny` (tests).
+GPU), `cpu` (fits the 250-demonstration set into an hour on two CPU cores), `memory` (`cpu`, one
+network, with scan memory and a learned stop), `coverage` (`memory` that also sees what is left
+to scan, over 72 past poses) and `tiny` (tests).
 """
 
 from __future__ import annotations
@@ -204,9 +206,10 @@ class AugmentConfig:
 
 SELECT_BY = ("val_loss", "val_huber", "val_dist_cm")
 
-# Policy options this version removed (off in every preset; docs/training.md has the ablations
-# that found no gain), with the value that meant "off". A stored config may still carry them
-# while off (they then shaped nothing) and they are dropped; one that was on is refused.
+# Policy options this version removed (off in every preset; the ablations that found no gain:
+# docs/results/2026-12-cpu-preset-ablation.md), with the value that meant "off". A stored
+# config may still carry them while off (they then shaped nothing) and they are dropped; one
+# that was on is refused.
 REMOVED_POLICY_SWITCHES: dict[str, Any] = {
     "context_crop_m": 0.0, "mirror_augment": False, "feature_dropout": 0.0,
 }
@@ -306,7 +309,7 @@ class ExperimentConfig:
 
 
 def preset(name: str) -> ExperimentConfig:
-    """The named preset: 'paper', 'cpu' or 'tiny'."""
+    """The named preset: 'paper', 'cpu', 'memory', 'coverage' or 'tiny' (PRESETS)."""
     if name == "paper":
         # ResNet-34 as published (ImageNet-compatible), head scaled up four times, 200 epochs.
         return ExperimentConfig(
@@ -324,7 +327,7 @@ def preset(name: str) -> ExperimentConfig:
         # where the probe looks (plus coordinate channels, each pixel's 3-D point relative to
         # the probe in cm, and a final map that keeps where things are), averages the weights,
         # keeps the checkpoint with the lowest validation distance error and averages three
-        # such networks (docs/training.md has the measurements).
+        # such networks (docs/results/2026-12-cpu-preset-ablation.md has the measurements).
         return ExperimentConfig(
             name="cpu",
             policy=GammaPolicyConfig(
@@ -337,7 +340,7 @@ def preset(name: str) -> ExperimentConfig:
         )
     if name == "memory":
         # The cpu policy with scan memory (48 past poses, 3 ticks apart: 14.4 s) and a learned
-        # stop, one network: what closed loop needs (docs/training.md, "Scan memory").
+        # stop, one network: what closed loop needs (docs/closed_loop.md, "Scan memory").
         base = preset("cpu")
         return ExperimentConfig(
             name="memory",

@@ -1,12 +1,12 @@
 """Refit the learned stop alone, the rest of the network frozen (DAgger's `--fine-tune stop`).
 
 Why a separate fit: the stop head overfits first (the validation stop BCE is lowest at epoch 2
-and rises while the distance error still falls, docs/closed_loop.md), and what it must learn
-most is what the learner's own states look like at the end of a scan and after a skipped
-stretch: DAgger's states. Fine-tuning the whole network on them costs minutes per epoch and
-moves the motion too. With the trunk frozen, the stop head's input (the decoder's pooled
-output and the coverage features, `GammaPolicy.stop_input`) is computed once per sample, and
-the two-layer head trains on it in seconds, with early stopping on held-out states: the
+and rises while the distance error still falls, docs/results/2026-12-coverage-input.md), and
+what it must learn most is what the learner's own states look like at the end of a scan and
+after a skipped stretch: DAgger's states. Fine-tuning the whole network on them costs minutes
+per epoch and moves the motion too. With the trunk frozen, the stop head's input (the decoder's
+pooled output and the coverage features, `GammaPolicy.stop_input`) is computed once per sample,
+and the two-layer head trains on it in seconds, with early stopping on held-out states: the
 validation split's demonstrations plus every `holdout_every`-th added (DAgger) episode.
 
 The result is a run directory like a training run's (checkpoints/epoch_0000 with best.json

@@ -482,7 +482,7 @@ def train(
     Writes to out_dir: checkpoints/ (see training.checkpoint), metrics.jsonl (one line per
     epoch), loss.png. With resume=True continues from checkpoints/last.json.
     `stop_after_epoch` ends the run early (after that epoch's checkpoint) without changing the
-    schedule, for time-boxed sessions continued later with resume=True. `threads` sets torch's
+    schedule, for time-boxed runs continued later with resume=True. `threads` sets torch's
     CPU threads (on a shared machine 1 thread beats 2 contending OpenMP pools).
     `add_train`: more files whose train split joins the training set (DAgger's aggregated
     data); validation stays on `data_path`'s. `init_from`: a checkpoint (run dir or checkpoint
