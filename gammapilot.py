@@ -2,7 +2,7 @@
 
 Each room that offers commands has a `cli.py` with `register(subparsers)`; it must import only
 the standard library at module level, so `gammapilot --help` is fast and works in an image that
-carries a single room (the service container has only `contract` and `service`).
+carries a single room (the service container has only `contract`, `common` and `service`).
 """
 
 from __future__ import annotations
@@ -14,14 +14,16 @@ import importlib.util
 import os
 import sys
 
-ROOMS = ("contract", "sim_harness", "training", "export", "service", "client", "dagger")
+ROOMS = ("contract", "sim_harness", "training", "export", "service", "client", "dagger",
+         "pipeline")
 
 # The optional groups of pyproject.toml (`pip install "gammapilot[GROUP]"`), each as the import
 # names of its distributions (tests/test_install.py keeps this in step with pyproject.toml),
 # and the groups each command needs. A command of no group needs only numpy and safetensors.
 EXTRA_MODULES = {
     "service": ("onnxruntime", "zenoh", "prometheus_client"),
-    "client": ("zenoh", "matplotlib", "shapely", "imageio", "imageio_ffmpeg", "tqdm", "scipy"),
+    "client": ("zenoh",),
+    "metrics": ("zenoh", "matplotlib", "shapely", "imageio", "imageio_ffmpeg", "tqdm", "scipy"),
     "sim": ("pybullet", "pinocchio", "pink", "daqp", "qpsolvers", "trimesh", "rtree",
             "fast_simplification", "scipy", "shapely", "cv2", "h5py", "PIL", "matplotlib",
             "tqdm", "zenoh"),
@@ -31,12 +33,14 @@ EXTRA_MODULES = {
 }
 COMMAND_EXTRAS = {
     "serve": ("service",), "health": ("service",), "router": ("service",),
-    "metrics": ("client",),
+    "metrics": ("metrics",),
     "scene": ("sim",), "generate": ("sim",), "rollout": ("sim",),
     "train": ("train",), "evaluate": ("train",),
     "export": ("export",),
     "dagger": ("sim", "train"),
     "view": ("viz",),
+    "closed-loop": ("service", "metrics", "sim"),
+    "pipeline": ("sim", "train", "export", "service", "metrics"),
 }
 
 

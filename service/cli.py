@@ -9,13 +9,15 @@ DEFAULT_LISTEN = "tcp/127.0.0.1:7447"  # service.config.DEFAULT_LISTEN (not impo
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    from contract.zenoh_config import add_security_arguments
+    from common.zenoh_flags import add_security_arguments
 
     p = sub.add_parser(
         "serve", help="serve an ONNX policy over Zenoh",
         description="Serve an ONNX policy on gammapilot/<ns>/policy/infer (and /info, /alive).",
     )
-    p.add_argument("--model", required=True, help="policy.onnx from `gammapilot export`")
+    p.add_argument("--model", default=None,
+                   help="policy.onnx from `gammapilot export` (default: the shipped scan "
+                   "policy, models/scan-v1.onnx)")
     p.add_argument("--listen", action="append", default=None, metavar="ENDPOINT",
                    help=f"Zenoh endpoint to listen on, repeatable (default {DEFAULT_LISTEN}; "
                    "'none' listens on nothing)")
@@ -147,12 +149,22 @@ def _config(args: argparse.Namespace):
 def _serve(args: argparse.Namespace) -> int:
     import gc
     import signal
+    import sys
     import threading
 
     from service.logs import setup_logging
     from service.server import PolicyService
 
     log = setup_logging(args.log_level)
+    if args.model is None:
+        from models import SHIPPED_NAME, shipped_model
+
+        args.model = str(shipped_model())
+        if not shipped_model().is_file():
+            raise ValueError(f"--model: not given, and the shipped model {args.model} is not "
+                             "installed here; pass --model FILE.onnx")
+        print(f"gammapilot serve: serving the shipped model {SHIPPED_NAME} ({args.model}); "
+              "--model FILE.onnx serves another", file=sys.stderr, flush=True)
     config = config_from_args(args)
     stop = threading.Event()
 
@@ -186,7 +198,7 @@ def _health(args: argparse.Namespace) -> int:
     if args.wait < 0:
         raise ValueError(f"--wait: must be >= 0, got {args.wait}")
 
-    from contract.zenoh_config import settings_from_args
+    from common.zenoh_flags import settings_from_args
 
     settings = settings_from_args(args, connect=tuple(args.connect) if args.connect else None)
     try:
@@ -205,7 +217,7 @@ def _router(args: argparse.Namespace) -> int:
     import signal
     import threading
 
-    from contract.zenoh_config import settings_from_args
+    from common.zenoh_flags import settings_from_args
     from service.logs import setup_logging
     from service.router import ZenohRouter, run_router
 

@@ -13,7 +13,7 @@ in the background until its block ends: a service is then stopped with SIGTERM (
 other background command must have finished by itself with exit 0.
 
 Lines that are not `gammapilot` commands are run where they can be (`torchrun ... -m gammapilot`
-at the small sizes, a benchmark script with `--help`) and otherwise named in NOT_RUN with the
+at the small sizes, a benchmark or study script with `--help`) and otherwise named in NOT_RUN with the
 test that covers them. Marked slow: it trains, exports, serves and rolls out, if at small sizes.
 """
 
@@ -117,11 +117,11 @@ def plan(line: str, port: int) -> tuple[list[str] | None, bool, str]:
     if words[:2] == ["make", "demo"]:
         stamp = BIN.parent / ".gammapilot-installed"
         return ["make", "--no-print-directory", "-f", str(ROOT / "Makefile"), "-o", str(stamp),
-                "demo", f"BIN={BIN}", f"STAMP={stamp}", f"DEMO_PORT={port}", *SMALL_DEMO], \
+                "demo", f"BIN={BIN}", f"STAMP={stamp}", *SMALL_DEMO], \
             background, ""
     if words[0] == "docs/deploy/make-certs.sh":
         return ["bash", str(ROOT / words[0]), *words[1:]], background, ""
-    if words[0] == ".venv/bin/python" and words[1].startswith("benchmarks/"):
+    if words[0] == ".venv/bin/python" and words[1].startswith(("benchmarks/", "studies/")):
         return [sys.executable, str(ROOT / words[1]), "--help"], background, ""
     for prefix, why in NOT_RUN.items():
         if line.lstrip().startswith(prefix) or f"&& {prefix}" in line:
