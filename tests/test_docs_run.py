@@ -13,8 +13,9 @@ in the background until its block ends: a service is then stopped with SIGTERM (
 other background command must have finished by itself with exit 0.
 
 Lines that are not `gammapilot` commands are run where they can be (`torchrun ... -m gammapilot`
-at the small sizes, a benchmark or study script with `--help`) and otherwise named in NOT_RUN with the
-test that covers them. Marked slow: it trains, exports, serves and rolls out, if at small sizes.
+at the small sizes, a benchmark or study script with `--help`) and otherwise named in NOT_RUN
+with the test that covers them. Marked slow: it trains, exports, serves and rolls out, if at
+small sizes.
 """
 
 from __future__ import annotations
