@@ -205,9 +205,10 @@ class AugmentConfig:
 
 SELECT_BY = ("val_loss", "val_huber", "val_dist_cm")
 
-# Policy options this version removed (off in every preset; docs/training.md has the ablations
-# that found no gain), with the value that meant "off". A stored config may still carry them
-# while off (they then shaped nothing) and they are dropped; one that was on is refused.
+# Policy options this version removed (off in every preset; the ablations that found no gain:
+# docs/results/2026-12-cpu-preset-ablation.md), with the value that meant "off". A stored
+# config may still carry them while off (they then shaped nothing) and they are dropped; one
+# that was on is refused.
 REMOVED_POLICY_SWITCHES: dict[str, Any] = {
     "context_crop_m": 0.0, "mirror_augment": False, "feature_dropout": 0.0,
 }
@@ -357,7 +358,8 @@ def _cpu() -> ExperimentConfig:
     # into the image, shows the encoder an 8 cm window centred where the probe looks (plus
     # coordinate channels, each pixel's 3-D point relative to the probe in cm, and a final map
     # that keeps where things are), averages the weights, keeps the checkpoint with the lowest
-    # validation distance error and averages three such networks (docs/training.md).
+    # validation distance error and averages three such networks
+    # (docs/results/2026-12-cpu-preset-ablation.md).
     return ExperimentConfig(
         name="cpu",
         policy=GammaPolicyConfig(
@@ -373,7 +375,7 @@ def _cpu() -> ExperimentConfig:
 @_register("memory", "cpu with scan memory (48 past poses) and a learned stop, one network")
 def _memory() -> ExperimentConfig:
     # The cpu policy with scan memory (48 past poses, 3 ticks apart: 14.4 s) and a learned
-    # stop, one network: what closed loop needs (docs/training.md, "Scan memory").
+    # stop, one network: what closed loop needs (docs/closed_loop.md, "Scan memory").
     base = preset("cpu")
     return ExperimentConfig(
         name="memory",
