@@ -37,7 +37,7 @@ ROOT = Path(__file__).resolve().parents[1]
 BIN = Path(sys.executable).parent
 ORDER = ["README.md", "docs/sim.md", "docs/demonstrations.md", "docs/training.md",
          "docs/service.md", "docs/rollout.md", "docs/radiotracer.md", "docs/closed_loop.md",
-         "docs/wire.md", "docs/errors.md"]
+         "docs/pipeline.md", "docs/wire.md", "docs/errors.md"]
 
 # Not run here, each with what covers it instead.
 NOT_RUN = {
@@ -86,6 +86,11 @@ def small_flags(words: list[str], port: int) -> list[str]:
         "health": connect,
         "metrics": ["--expect", "3", "--timeout-s", "300", *connect],
         "rollout": ["--episodes", "1", *connect],
+        "closed-loop": ["--episodes", "1"],
+        # the recipe's members train their own epochs on the six demonstrations' one
+        "pipeline": ["--set", "generate.n_demos=6", "--set", "generate.preview=1", "--set",
+                     "evaluate.episodes=1", "--set", "evaluate.seeds=[0]", "--set",
+                     "export.samples=2"],
     }.get(sub, [])
 
 
