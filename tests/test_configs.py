@@ -97,3 +97,10 @@ def test_train_takes_a_recipe_file_and_names_the_run_after_it(small_h5, tmp_path
     assert state["config_sha256"] == load_config(str(recipe)).sha256()
     assert gammapilot.main(["train", str(small_h5), "--config", str(tmp_path / "x.toml")]) == 1
     assert "x.toml: no such file" in capsys.readouterr().err
+
+
+def test_the_training_docs_preset_table_lists_the_registry():
+    text = (ROOT / "docs/training.md").read_text()
+    section = text.split("## Presets", 1)[1].split("\n## ", 1)[0]
+    names = [line.split("`")[1] for line in section.splitlines() if line.startswith("| `")]
+    assert names == list(PRESETS)
