@@ -65,6 +65,8 @@ def test_what_the_docs_serve_and_train_on_is_what_the_docs_write():
         words = shlex.split(command)
         args = parser.parse_args(words)
         written.add(getattr(args, "out", None))
+        if words[0] == "pipeline":  # its folder holds the dataset and the model
+            written |= {f"{args.out}/demos.h5", f"{args.out}/model.onnx"}
         if words[0] == "serve":
             assert args.model in written, f"{doc}: serves {args.model}, which nothing writes"
         if words[0] == "train" and doc in ("training.md", "README.md"):

@@ -7,8 +7,9 @@ Small sizes come from documented flags: each `gammapilot` command gets SMALL's f
 subcommand appended (argparse keeps the last value of a flag, so the documented sizes are
 overridden and everything else, the paths that chain one command to the next included, is as
 written). The services listen on a free port instead of 7447 (`--listen` / `--connect`). The
-only file put there first is the user's mesh the docs use, written by docs/sim.md's own Python
-snippet. A command ending in `&` runs
+only files put there first are the repository's configs/ (the recipe files, as in a checkout)
+and the user's mesh the docs use, written by docs/sim.md's own Python snippet. A command ending
+in `&` runs
 in the background until its block ends: a service is then stopped with SIGTERM (exit 0), any
 other background command must have finished by itself with exit 0.
 
@@ -24,6 +25,7 @@ import itertools
 import os
 import re
 import shlex
+import shutil
 import signal
 import socket
 import subprocess
@@ -213,6 +215,7 @@ def test_every_documented_line_is_run_or_named_with_what_covers_it():
 def test_the_documented_commands_run_in_order_from_a_fresh_directory(tmp_path):
     work = tmp_path / "clone"
     work.mkdir()
+    shutil.copytree(ROOT / "configs", work / "configs")
     write_user_meshes(work)
     port = free_port()
     env = {**os.environ, "PATH": f"{BIN}{os.pathsep}{os.environ['PATH']}",
