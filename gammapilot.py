@@ -117,11 +117,11 @@ def build_parser() -> argparse.ArgumentParser:
     commands = _Commands(sub)
     for room in ROOMS:
         try:
-            if importlib.util.find_spec(f"{room}.cli") is None:
+            if importlib.util.find_spec(f"gammapilot.{room}.cli") is None:
                 continue
         except ModuleNotFoundError:  # the room itself is not installed here
             continue
-        importlib.import_module(f"{room}.cli").register(commands)
+        importlib.import_module(f"gammapilot.{room}.cli").register(commands)
     parser.epilog = _epilog(commands.missing)
     parser.missing_commands = commands.missing
     return parser

@@ -13,7 +13,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 from typing import Any
 
-from contract.zenoh_config import DEFAULT_CONNECT, ZenohSettings
+from gammapilot.contract.zenoh_config import DEFAULT_CONNECT, ZenohSettings
 
 
 def split_endpoints(text: str | Sequence[str] | None) -> tuple[str, ...] | None:

@@ -48,7 +48,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def _spec(args: argparse.Namespace) -> int:
-    from contract.spec import PolicySpec
+    from gammapilot.contract.spec import PolicySpec
 
     for flag, least in (("height", 1), ("width", 1), ("horizon", 1), ("history", 0),
                         ("stride", 1)):
@@ -66,9 +66,9 @@ def _example(args: argparse.Namespace) -> int:
 
     import numpy as np
 
-    from contract import ContractError, ErrorCode
-    from contract.spec import example_observation
-    from contract.wire import encode_error, encode_request, encode_response
+    from gammapilot.contract import ContractError, ErrorCode
+    from gammapilot.contract.spec import example_observation
+    from gammapilot.contract.wire import encode_error, encode_request, encode_response
 
     if args.batch < 1:
         raise ValueError(f"--batch must be >= 1, got {args.batch}")
@@ -109,8 +109,8 @@ def _check(args: argparse.Namespace) -> int:
     import sys
     from pathlib import Path
 
-    from contract import ContractError
-    from contract.wire import decode_error, decode_request, decode_response, peek_kind
+    from gammapilot.contract import ContractError
+    from gammapilot.contract.wire import decode_error, decode_request, decode_response, peek_kind
 
     data = Path(args.path).read_bytes()
     kind = args.kind

@@ -22,7 +22,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any, ClassVar
 
-from contract.endpoints import check_endpoints
+from gammapilot.contract.endpoints import check_endpoints
 
 DEFAULT_CONNECT = ("tcp/127.0.0.1:7447",)
 TLS_PROTOCOLS = ("tls", "quic")  # endpoints whose links use transport/link/tls

@@ -48,7 +48,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     d.add_argument("--scenes", default=None,
                    help="built-in scenes of the episodes, e.g. 0,1 (default: the dataset's "
                         "scenes the run was trained on)")
-    from sim_harness.scene_args import add_mesh_arguments
+    from gammapilot.sim_harness.scene_args import add_mesh_arguments
 
     add_mesh_arguments(d, repeat=True)
     d.set_defaults(func=_dagger)
@@ -58,8 +58,12 @@ def _dagger(args: argparse.Namespace) -> int:
     import json
     from pathlib import Path
 
-    from dagger.loop import DaggerConfig, default_workers, run_dagger
-    from sim_harness.scene_args import builtin_scenes, check_distinct_names, mesh_scenes_from_args
+    from gammapilot.dagger.loop import DaggerConfig, default_workers, run_dagger
+    from gammapilot.sim_harness.scene_args import (
+        builtin_scenes,
+        check_distinct_names,
+        mesh_scenes_from_args,
+    )
 
     if not Path(args.data).is_file():
         raise ValueError(f"{args.data}: dataset file not found")

@@ -32,7 +32,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 def _export(args: argparse.Namespace) -> int:
     import json
 
-    from export.onnx_export import export_checkpoint
+    from gammapilot.export.onnx_export import export_checkpoint
 
     if args.samples < 1:
         raise ValueError(f"--samples must be >= 1, got {args.samples}")

@@ -43,7 +43,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="record camera images and write an MP4 per episode (slower)")
     c.add_argument("--scene", default=None,
                    help="only this built-in scene (default: cycle the five)")
-    from sim_harness.scene_args import add_mesh_arguments
+    from gammapilot.sim_harness.scene_args import add_mesh_arguments
 
     add_mesh_arguments(c)
     c.set_defaults(func=_closed_loop)
@@ -91,7 +91,7 @@ def _scene_args(args: argparse.Namespace, parser_defaults: dict) -> tuple[str, .
 def _closed_loop(args: argparse.Namespace) -> int:
     from pathlib import Path
 
-    from pipeline.closed_loop import Evaluation, evaluate, parse_model, table
+    from gammapilot.pipeline.closed_loop import Evaluation, evaluate, parse_model, table
 
     if args.episodes < 1:
         raise ValueError(f"--episodes: must be >= 1, got {args.episodes}")
@@ -102,7 +102,7 @@ def _closed_loop(args: argparse.Namespace) -> int:
         raise ValueError(f"--out {out}: exists and is not a folder")
     models = [parse_model(m) for m in args.model]
     if args.shipped:
-        from models import SHIPPED_NAME, shipped_model
+        from gammapilot.models import SHIPPED_NAME, shipped_model
 
         models.append(parse_model(f"{SHIPPED_NAME}={shipped_model()}:done"))
     if not models:
@@ -122,8 +122,8 @@ def _closed_loop(args: argparse.Namespace) -> int:
 def _pipeline(args: argparse.Namespace) -> int:
     from pathlib import Path
 
-    from pipeline.recipe import load_recipe
-    from pipeline.run import STEPS, Pipeline
+    from gammapilot.pipeline.recipe import load_recipe
+    from gammapilot.pipeline.run import STEPS, Pipeline
 
     recipe = load_recipe(args.recipe, args.set)
     steps = STEPS

@@ -19,7 +19,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from common.atomic import atomic_write_text
+from gammapilot.common.atomic import atomic_write_text
 
 COLUMNS = (("success", "success_rate", "{:.0%}"),
            ("coverage vs expert %", "coverage_vs_expert_pct", "{:.1f}"),

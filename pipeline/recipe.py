@@ -145,7 +145,7 @@ def _check(r: Recipe, where: str) -> None:
     if not e.seeds or not all(isinstance(s, int) and s >= 0 for s in e.seeds):
         raise ValueError(f"{where}: evaluate.seeds must be a list of integers >= 0, got "
                          f"{e.seeds!r}")
-    from pipeline.closed_loop import STOP_RULES
+    from gammapilot.pipeline.closed_loop import STOP_RULES
 
     if e.stop_rule not in STOP_RULES:
         raise ValueError(f"{where}: evaluate.stop_rule must be one of {', '.join(STOP_RULES)}, "

@@ -23,9 +23,15 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-from common.atomic import atomic_write_bytes, atomic_write_text
-from pipeline.closed_loop import Evaluation, ModelSpec, evaluate, gammapilot_command, table
-from pipeline.recipe import Recipe
+from gammapilot.common.atomic import atomic_write_bytes, atomic_write_text
+from gammapilot.pipeline.closed_loop import (
+    Evaluation,
+    ModelSpec,
+    evaluate,
+    gammapilot_command,
+    table,
+)
+from gammapilot.pipeline.recipe import Recipe
 
 STEPS = ("generate", "train", "export", "evaluate", "report")
 CARD_COLUMNS = ("success_rate", "coverage_vs_expert_pct", "contacts", "ends_done",
@@ -83,7 +89,7 @@ class Pipeline:
 
     # -- bookkeeping -------------------------------------------------------------------------
     def _member(self, path: Path) -> Member:
-        from training.config_file import load_config
+        from gammapilot.training.config_file import load_config
 
         cfg = load_config(str(path))
         if self.recipe.train.seed is not None:
@@ -154,7 +160,7 @@ class Pipeline:
         """The generator config JSON `generate` would record for the recipe's flags."""
         import argparse
 
-        from sim_harness.generate_cli import generator_config, register
+        from gammapilot.sim_harness.generate_cli import generator_config, register
 
         sub = argparse.ArgumentParser(prog="gammapilot").add_subparsers()
         register(sub)

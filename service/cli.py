@@ -9,7 +9,7 @@ DEFAULT_LISTEN = "tcp/127.0.0.1:7447"  # service.config.DEFAULT_LISTEN (not impo
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    from common.zenoh_flags import add_security_arguments
+    from gammapilot.common.zenoh_flags import add_security_arguments
 
     p = sub.add_parser(
         "serve", help="serve an ONNX policy over Zenoh",
@@ -119,7 +119,7 @@ def config_from_args(args: argparse.Namespace):
 
 
 def _config(args: argparse.Namespace):
-    from service.config import ServiceConfig, default_instance_name
+    from gammapilot.service.config import ServiceConfig, default_instance_name
 
     file = getattr(args, "zenoh_config", None)
     listen = args.listen
@@ -152,12 +152,12 @@ def _serve(args: argparse.Namespace) -> int:
     import sys
     import threading
 
-    from service.logs import setup_logging
-    from service.server import PolicyService
+    from gammapilot.service.logs import setup_logging
+    from gammapilot.service.server import PolicyService
 
     log = setup_logging(args.log_level)
     if args.model is None:
-        from models import SHIPPED_NAME, shipped_model
+        from gammapilot.models import SHIPPED_NAME, shipped_model
 
         args.model = str(shipped_model())
         if not shipped_model().is_file():
@@ -191,14 +191,14 @@ def _health(args: argparse.Namespace) -> int:
     import json
     import sys
 
-    from service.health import HealthCheckError, fetch_card
+    from gammapilot.service.health import HealthCheckError, fetch_card
 
     if args.timeout <= 0:
         raise ValueError(f"--timeout: must be > 0, got {args.timeout}")
     if args.wait < 0:
         raise ValueError(f"--wait: must be >= 0, got {args.wait}")
 
-    from common.zenoh_flags import settings_from_args
+    from gammapilot.common.zenoh_flags import settings_from_args
 
     settings = settings_from_args(args, connect=tuple(args.connect) if args.connect else None)
     try:
@@ -217,9 +217,9 @@ def _router(args: argparse.Namespace) -> int:
     import signal
     import threading
 
-    from common.zenoh_flags import settings_from_args
-    from service.logs import setup_logging
-    from service.router import ZenohRouter, run_router
+    from gammapilot.common.zenoh_flags import settings_from_args
+    from gammapilot.service.logs import setup_logging
+    from gammapilot.service.router import ZenohRouter, run_router
 
     log = setup_logging(args.log_level)
     stop = threading.Event()

@@ -34,7 +34,7 @@ from typing import Any
 
 import numpy as np
 
-from client.scan_policy import (
+from gammapilot.client.scan_policy import (
     Action,
     Guess,
     PolicyHoldError,
@@ -43,15 +43,21 @@ from client.scan_policy import (
     ScanPolicyConfig,
     ServicePolicy,
 )
-from contract import keys
-from contract.pose import align_sign, apply_delta, quat_rotate
-from contract.spec import DONE_WITHIN_M, PolicySpec, remaining_path_m
-from contract.telemetry import STEP_FLAGS
-from contract.zenoh_config import ZenohSettings
-from sim_harness.collect import COUNT_DRAWS, Episode, GeneratorConfig, draw_episode, world_for
-from sim_harness.radiotracer import ProbeCounter
-from sim_harness.safety import Z_AXIS, SafetyConfig, SafetyFilter
-from sim_harness.scenes import SceneSpec
+from gammapilot.contract import keys
+from gammapilot.contract.pose import align_sign, apply_delta, quat_rotate
+from gammapilot.contract.spec import DONE_WITHIN_M, PolicySpec, remaining_path_m
+from gammapilot.contract.telemetry import STEP_FLAGS
+from gammapilot.contract.zenoh_config import ZenohSettings
+from gammapilot.sim_harness.collect import (
+    COUNT_DRAWS,
+    Episode,
+    GeneratorConfig,
+    draw_episode,
+    world_for,
+)
+from gammapilot.sim_harness.radiotracer import ProbeCounter
+from gammapilot.sim_harness.safety import Z_AXIS, SafetyConfig, SafetyFilter
+from gammapilot.sim_harness.scenes import SceneSpec
 
 HELD_OUT = 1_000_000  # episode seeds start here; demonstration indices stay below
 TRAIN_STREAM = 2_000_000  # DAgger's training draws
@@ -598,7 +604,7 @@ def _axis_hits(world, poses: np.ndarray) -> np.ndarray:
 
 def _resize_camera(ep: Episode, height: int, width: int) -> Episode:
     """The same camera pose and field of view at the size the served model expects."""
-    from sim_harness.camera import Camera
+    from gammapilot.sim_harness.camera import Camera
 
     cam = Camera.from_fov(ep.camera.T_world_cam, ep.camera.fov_deg, width, height)
     return dataclasses.replace(ep, camera=cam)
@@ -650,7 +656,7 @@ def check_model_fits(spec: PolicySpec, gen: GeneratorConfig,
     config `gen` rendered at render_size [px] (height, width; default: gen's image size):
     camera_K (the model's, scaled to the render size, against the episodes' camera),
     standoff_m or image size. A camera_K or standoff_m of None assumes nothing and fits."""
-    from sim_harness.camera import intrinsics_from_fov
+    from gammapilot.sim_harness.camera import intrinsics_from_fov
 
     h, w = render_size or (gen.image_height, gen.image_width)
     if spec.camera_K is not None:
@@ -686,7 +692,7 @@ def _connect_service(connect: Sequence[str], namespace: str, timeout_s: float,
     """(PolicyClient, the served model's PolicySpec); a RuntimeError when none answers.
     `settings`: the rollout's session settings (file, TLS); the client connects only, it does
     not listen."""
-    from client.policy_client import PolicyClient, PolicyClientError, spec_from_info
+    from gammapilot.client.policy_client import PolicyClient, PolicyClientError, spec_from_info
 
     zs = None if settings is None else settings.replace(listen=())
     client = PolicyClient(connect=connect, namespace=namespace, timeout_s=timeout_s,
@@ -760,8 +766,8 @@ def run_rollouts(
     """
     import zenoh
 
-    from contract.telemetry import encode_step, encode_summary
-    from contract.zenoh_config import client_defaults
+    from gammapilot.contract.telemetry import encode_step, encode_summary
+    from gammapilot.contract.zenoh_config import client_defaults
 
     policies = list(policies)
     unknown = set(policies) - set(POLICY_NAMES)

@@ -32,10 +32,10 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="built-in scene index (default: cycle the 5 built-ins); a mesh file here is "
         "read as --mesh FILE",
     )
-    from sim_harness.scene_args import add_mesh_arguments
+    from gammapilot.sim_harness.scene_args import add_mesh_arguments
 
     add_mesh_arguments(r)
-    from common.zenoh_flags import add_endpoint_arguments
+    from gammapilot.common.zenoh_flags import add_endpoint_arguments
 
     add_endpoint_arguments(
         r,
@@ -109,7 +109,7 @@ REQUIRE_WAIT_S = 10.0  # --require-metrics without --wait-metrics-s waits this l
 def episode_scenes(args: argparse.Namespace) -> tuple:
     """The scenes the episodes cycle: --scene N, --mesh FILE with its placement flags (or a
     path given to --scene), or () for the default built-ins."""
-    from sim_harness.scene_args import builtin_scenes, mesh_scenes_from_args
+    from gammapilot.sim_harness.scene_args import builtin_scenes, mesh_scenes_from_args
 
     scene = args.scene
     if scene is not None and args.mesh:
@@ -123,11 +123,11 @@ def _rollout(args: argparse.Namespace) -> int:
     import json
     import time
 
-    from client.scan_policy import ScanPolicyConfig
-    from common.zenoh_flags import client_settings
-    from contract import keys
-    from sim_harness.rollout import RolloutConfig, run_rollouts
-    from sim_harness.scene_args import check_sizes
+    from gammapilot.client.scan_policy import ScanPolicyConfig
+    from gammapilot.common.zenoh_flags import client_settings
+    from gammapilot.contract import keys
+    from gammapilot.sim_harness.rollout import RolloutConfig, run_rollouts
+    from gammapilot.sim_harness.scene_args import check_sizes
 
     check_sizes(args, {"--episodes": ">= 1", "--horizon": ">= 1", "--rate-hz": "> 0",
                        "--timeout-s": "> 0", "--ready-timeout-s": "> 0",

@@ -93,7 +93,7 @@ def mesh_scenes_from_args(args: argparse.Namespace, cache_dir=None) -> tuple:
     import hashlib
     from pathlib import Path
 
-    from sim_harness.scenes import DEFAULT_CACHE, UserMeshConfig, user_scene
+    from gammapilot.sim_harness.scenes import DEFAULT_CACHE, UserMeshConfig, user_scene
 
     meshes = args.mesh or []
     meshes = [meshes] if isinstance(meshes, str) else list(meshes)
@@ -123,7 +123,7 @@ def mesh_scenes_from_args(args: argparse.Namespace, cache_dir=None) -> tuple:
 
 def builtin_scenes(text: str | None, flag: str = "--scenes") -> tuple[int, ...]:
     """'0,1,2' -> (0, 1, 2), each a built-in index; None or '' -> ()."""
-    from sim_harness.scenes import N_BUILTIN
+    from gammapilot.sim_harness.scenes import N_BUILTIN
 
     try:
         scenes = tuple(int(s) for s in (text or "").split(",") if s.strip())
@@ -138,7 +138,7 @@ def builtin_scenes(text: str | None, flag: str = "--scenes") -> tuple[int, ...]:
 
 def check_distinct_names(scenes: tuple) -> None:
     """Refuse two scenes with one name (demonstrations are told apart by it)."""
-    from sim_harness.scenes import scene_name
+    from gammapilot.sim_harness.scenes import scene_name
 
     seen: dict[str, object] = {}
     for s in scenes:

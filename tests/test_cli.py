@@ -7,7 +7,7 @@ import sys
 import pytest
 
 import gammapilot
-from contract.wire import decode_request
+from gammapilot.contract.wire import decode_request
 
 
 def run(*args):
@@ -100,7 +100,7 @@ def test_bad_arguments_fail_with_one_line(bad):
 def test_atomic_writes_get_the_mode_of_a_plain_open(tmp_path):
     import os
 
-    from common.atomic import atomic_write_text
+    from gammapilot.common.atomic import atomic_write_text
 
     atomic_write_text(tmp_path / "a.json", "{}")
     plain = tmp_path / "b.json"

@@ -10,9 +10,9 @@ from pathlib import Path
 import pytest
 
 import gammapilot
-from training.cli import apply_overrides
-from training.config_file import load_config
-from training.configuration_gamma import PRESETS, preset
+from gammapilot.training.cli import apply_overrides
+from gammapilot.training.config_file import load_config
+from gammapilot.training.configuration_gamma import PRESETS, preset
 
 ROOT = Path(__file__).resolve().parents[1]
 CONFIGS = ROOT / "configs"

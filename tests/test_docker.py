@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from client import PolicyClient, ServerError
+from gammapilot.client import PolicyClient, ServerError
 from tests.docker_fixtures import docker
 from tests.onnx_fixtures import MODEL_VERSION, reference_outputs, write_policy_model
 from tests.service_fixtures import REPO, endpoint, free_port, observation
@@ -105,7 +105,7 @@ def test_container_serves_good_and_bad_requests_and_is_healthy(engine, container
         == 0
     )
     assert docker(env, "exec", name, "id", "-u").stdout.strip() != "0"
-    probe = "import importlib.util as u; print(u.find_spec('torch'), u.find_spec('client'))"
+    probe = "import importlib.util as u; print(u.find_spec('torch'), u.find_spec('gammapilot.client'))"
     assert docker(env, "exec", name, "python", "-c", probe).stdout.split() == ["None", "None"]
     metrics = docker(
         env,
@@ -158,8 +158,8 @@ def test_dockerfile_defaults_to_python_slim_and_runs_as_a_non_root_user():
 
 
 def test_the_image_serves_the_shipped_policy_without_a_model_flag(engine, image):
-    from models import shipped_model
-    from service.model import PolicyModel
+    from gammapilot.models import shipped_model
+    from gammapilot.service.model import PolicyModel
 
     env, _ = engine
     port = free_port()

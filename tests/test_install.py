@@ -239,13 +239,13 @@ def test_the_blocker_blocks(tmp_path):
 def test_light_modules_stay_light():
     """health and router need zenoh, not onnxruntime; DAgger's in-process rollouts use
     client.scan_policy without zenoh; the Zenoh config builder imports neither."""
-    code = ("import sys, service.health, service.router, client.scan_policy, "
-            "contract.zenoh_config; print(sorted({'onnxruntime', 'torch', 'prometheus_client'}"
+    code = ("import sys, gammapilot.service.health, gammapilot.service.router, gammapilot.client.scan_policy, "
+            "gammapilot.contract.zenoh_config; print(sorted({'onnxruntime', 'torch', 'prometheus_client'}"
             " & set(sys.modules)))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                          timeout=60, cwd=ROOT)
     assert out.returncode == 0 and out.stdout.strip() == "[]", out.stdout + out.stderr
-    code = "import sys, client.scan_policy, contract.zenoh_config; print('zenoh' in sys.modules)"
+    code = "import sys, gammapilot.client.scan_policy, gammapilot.contract.zenoh_config; print('zenoh' in sys.modules)"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                          timeout=60, cwd=ROOT)
     assert out.stdout.strip() == "False", out.stdout + out.stderr
@@ -401,7 +401,7 @@ def test_each_group_installs_into_a_fresh_venv_and_runs(project_wheel, tmp_path)
             if serve.returncode != 0:
                 failures.append(f"service: serve exited {serve.returncode}: {err[-600:]}")
         elif group == "client":
-            sdk = _sh([bin_ / "python", "-c", "import client.policy_client, client.scan_policy"],
+            sdk = _sh([bin_ / "python", "-c", "import gammapilot.client.policy_client, gammapilot.client.scan_policy"],
                       tmp_path)
             if sdk.returncode != 0:
                 failures.append(f"client: the SDK does not import: {sdk.stderr[-600:]}")

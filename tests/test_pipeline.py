@@ -12,8 +12,8 @@ from pathlib import Path
 
 import pytest
 
-from pipeline.closed_loop import parse_model
-from pipeline.recipe import load_recipe
+from gammapilot.pipeline.closed_loop import parse_model
+from gammapilot.pipeline.recipe import load_recipe
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -157,7 +157,7 @@ def test_the_pipeline_builds_then_reuses_every_step_and_ships_a_card(tmp_path):
 def test_closed_loop_passes_the_scene_and_mesh_flags_on_to_the_rollout():
     import argparse
 
-    from pipeline.cli import _scene_args, register
+    from gammapilot.pipeline.cli import _scene_args, register
 
     sub = argparse.ArgumentParser().add_subparsers()
     register(sub)

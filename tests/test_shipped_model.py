@@ -14,9 +14,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from models import SHIPPED_NAME, shipped_card, shipped_model
-from service.model import PolicyModel
-from training.config_file import load_config
+from gammapilot.models import SHIPPED_NAME, shipped_card, shipped_model
+from gammapilot.service.model import PolicyModel
+from gammapilot.training.config_file import load_config
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -67,7 +67,7 @@ def test_it_answers_rendered_observations_like_the_expert(model, tmp_path):
     subprocess.run([sys.executable, "-m", "gammapilot", "generate", "--n-demos", "3",
                     "--seed", "11", "--out", str(data), "--preview", "0"], cwd=tmp_path,
                    check=True, capture_output=True, timeout=600)
-    from training.dataset import read_wire_samples
+    from gammapilot.training.dataset import read_wire_samples
 
     spec = model.spec
     obs = read_wire_samples(data, "train", 32, seed=0,

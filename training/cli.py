@@ -12,7 +12,7 @@ import json
 def _preset_help() -> str:
     """The registry's presets for --help; the registry module imports only the standard
     library and contract.spec, so `--help` stays light."""
-    from training.configuration_gamma import PRESETS
+    from gammapilot.training.configuration_gamma import PRESETS
 
     return "; ".join(f"{p.name} = {p.summary}" for p in PRESETS.values())
 
@@ -91,7 +91,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def build_config(args: argparse.Namespace):  # -> ExperimentConfig
     """The preset named by --config with the command-line overrides applied."""
-    from training.config_file import load_config
+    from gammapilot.training.config_file import load_config
 
     cfg = load_config(args.config)
     if args.epochs is not None:
@@ -127,7 +127,7 @@ def apply_overrides(cfg, items: list[str]):  # -> ExperimentConfig
     """`KEY=VALUE` pairs (dotted paths into the config dict, VALUE parsed as JSON, else kept as
     a string) applied to `cfg`; the config is rebuilt, so every field is validated again and an
     unknown key is refused by name (training.config_file.set_fields, as for recipe files)."""
-    from training.config_file import parse_set, set_fields
+    from gammapilot.training.config_file import parse_set, set_fields
 
     return set_fields(cfg, parse_set(items), "--set")
 
@@ -135,8 +135,8 @@ def apply_overrides(cfg, items: list[str]):  # -> ExperimentConfig
 def _train(args: argparse.Namespace) -> int:
     from pathlib import Path
 
-    from training.dataset import select_scenes
-    from training.train import train
+    from gammapilot.training.dataset import select_scenes
+    from gammapilot.training.train import train
 
     if not Path(args.data).is_file():
         raise ValueError(f"{args.data}: dataset file not found")
@@ -165,8 +165,8 @@ def _items(text: str | None) -> list[str] | None:
 def _evaluate(args: argparse.Namespace) -> int:
     from pathlib import Path
 
-    from training.checkpoint import read_state, resolve
-    from training.evaluate import evaluate, markdown_report
+    from gammapilot.training.checkpoint import read_state, resolve
+    from gammapilot.training.evaluate import evaluate, markdown_report
 
     if args.max_demos is not None and args.max_demos < 1:
         raise ValueError(f"--max-demos: must be >= 1, got {args.max_demos}")

@@ -22,7 +22,7 @@ import tomllib
 from pathlib import Path
 from typing import Any
 
-from training.configuration_gamma import PRESETS, ExperimentConfig, preset
+from gammapilot.training.configuration_gamma import PRESETS, ExperimentConfig, preset
 
 CONFIG_SUFFIXES = (".toml", ".json")
 

@@ -13,7 +13,7 @@ import json
 from collections.abc import Callable
 from typing import Any
 
-from contract.spec import DONE_WITHIN_M
+from gammapilot.contract.spec import DONE_WITHIN_M
 
 STOP_LABELS = ("window", "soft")  # GammaPolicyConfig.stop_label
 
