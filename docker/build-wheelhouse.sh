@@ -1,13 +1,15 @@
 #!/usr/bin/env bash
 # Make the wheelhouse an image installs from: a wheel of gammapilot that carries only the rooms
-# the image needs (plus the CLI entry point), and wheels of their dependencies for CPython 3.11
-# on x86-64 Linux (the image's Python, whatever Python runs this script).
+# the image needs (as gammapilot.<room>, beside the package gammapilot with the CLI entry
+# point), and wheels of their dependencies for CPython 3.11 on x86-64 Linux (the image's
+# Python, whatever Python runs this script).
 #
 #   docker/build-wheelhouse.sh [OUT_DIR]      (default: wheelhouse/ at the repository root)
 #
-# ROOMS and EXTRAS choose the image: the service (default) carries contract + common + service with
-# the [service] extra; the rollout harness and metrics client image carries
-# ROOMS="contract common sim_harness client" EXTRAS="sim metrics" (no torch in either).
+# ROOMS (folder names) and EXTRAS choose the image: the service (default) carries contract +
+# common + service + models (the shipped policy) with the [service] extra; the rollout harness
+# and metrics client image carries ROOMS="contract common sim_harness client" EXTRAS="sim metrics"
+# (no torch in either).
 set -euo pipefail
 ROOT="$(cd "$(dirname "$0")/.." && pwd)"
 OUT="$(mkdir -p "${1:-$ROOT/wheelhouse}" && cd "${1:-$ROOT/wheelhouse}" && pwd)"
@@ -15,10 +17,26 @@ PY="${PYTHON:-$ROOT/.venv/bin/python}"
 [ -x "$PY" ] || PY=python3
 STAGE="$(mktemp -d)"
 trap 'rm -rf "$STAGE"' EXIT
-ROOMS="${ROOMS:-contract common service}"
+ROOMS="${ROOMS:-contract common service models}"
 EXTRAS="${EXTRAS:-service}"
-cp -r "$ROOT/pyproject.toml" "$ROOT/gammapilot.py" "$STAGE/"
+cp -r "$ROOT/pyproject.toml" "$ROOT/gammapilot" "$STAGE/"
 for room in $ROOMS; do cp -r "$ROOT/$room" "$STAGE/"; done
+# pyproject.toml lists every room as gammapilot.<room> (package list and package-dir, one line
+# each): the staged copy keeps only the rooms staged here.
+"$PY" - "$STAGE/pyproject.toml" $ROOMS <<'PYEOF'
+import re, sys
+path, rooms = sys.argv[1], set(sys.argv[2:])
+section, out = "", []
+for line in open(path).read().splitlines(keepends=True):
+    if line.startswith("["):
+        section = line.strip()
+    m = re.match(r'\s*"gammapilot\.(\w+)"', line)
+    if section in ("[tool.setuptools]", "[tool.setuptools.package-dir]") and m \
+            and m.group(1) not in rooms:
+        continue
+    out.append(line)
+open(path, "w").write("".join(out))
+PYEOF
 [ -f "$ROOT/README.md" ] && cp "$ROOT/README.md" "$STAGE/"
 find "$STAGE" -name __pycache__ -prune -exec rm -rf {} +
 rm -f "$OUT"/gammapilot-*.whl

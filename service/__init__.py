@@ -10,7 +10,8 @@ from __future__ import annotations
 import importlib
 from typing import Any
 
-_WHERE = {"ServiceConfig": "gammapilot.service.config", "ModelLoadError": "gammapilot.service.model",
+_WHERE = {"ServiceConfig": "gammapilot.service.config",
+          "ModelLoadError": "gammapilot.service.model",
           "PolicyModel": "gammapilot.service.model"}
 __all__ = ["ModelLoadError", "PolicyModel", "ServiceConfig"]
 

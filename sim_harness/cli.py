@@ -1,8 +1,8 @@
 """`gammapilot scene ...` and `gammapilot view`: look at the simulated world and the demonstrations
 from the shell (`view`: as a Rerun recording).
 
-Only the standard library is imported at module level (see gammapilot.py); the handlers import
-pybullet and friends when they run.
+Only the standard library is imported at module level (see gammapilot/cli.py); the handlers
+import pybullet and friends when they run.
 """
 
 from __future__ import annotations

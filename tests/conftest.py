@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import importlib.util
 from pathlib import Path
 
 import pytest
@@ -12,6 +13,26 @@ from tests.synthetic_h5 import write_synthetic
 # The tiny models gain nothing from a second thread, and on a shared 2-core machine two OpenMP
 # pools spinning against each other make them many times slower.
 torch.set_num_threads(1)
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def pytest_configure(config):
+    """The code under test is this checkout's: gammapilot comes from here, and so must each
+    room gammapilot.<room>, which an editable install maps to its folders (pyproject's
+    package-dir). An install of another checkout would map the rooms there."""
+    from gammapilot import cli
+
+    wrong = []
+    for name in ("gammapilot", *(f"gammapilot.{room}" for room in cli.ROOMS)):
+        spec = importlib.util.find_spec(name)
+        where = Path(spec.origin).resolve() if spec and spec.origin else None
+        if where is None or not where.is_relative_to(ROOT):
+            wrong.append(f"{name}: {where or 'not installed'}")
+    if wrong:
+        raise pytest.UsageError(
+            f"not this checkout's code ({ROOT}): " + "; ".join(wrong) + ". Install this "
+            "checkout into the venv that runs the tests: pip install -e '.[all,dev]'")
 
 
 @pytest.fixture(scope="session")

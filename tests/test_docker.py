@@ -105,7 +105,8 @@ def test_container_serves_good_and_bad_requests_and_is_healthy(engine, container
         == 0
     )
     assert docker(env, "exec", name, "id", "-u").stdout.strip() != "0"
-    probe = "import importlib.util as u; print(u.find_spec('torch'), u.find_spec('gammapilot.client'))"
+    probe = ("import importlib.util as u; "
+             "print(u.find_spec('torch'), u.find_spec('gammapilot.client'))")
     assert docker(env, "exec", name, "python", "-c", probe).stdout.split() == ["None", "None"]
     metrics = docker(
         env,

@@ -5,6 +5,8 @@ Fast: the CLI runs in subprocesses where a sitecustomize on PYTHONPATH blocks th
 every dependency the group would not install (the other groups' distributions, less what the
 group's own pulls in); each command of the group must start (its --help, and a call that gets
 past its imports to a one-line input error), and each foreign command must name its extra.
+Also fast: the wheel holds the one package gammapilot (the rooms as its subpackages) and,
+installed alone into a fresh venv, nothing else is importable from it.
 Slow: each group installed into a fresh venv from pip's cache/index, its commands run there.
 """
 
@@ -133,7 +135,7 @@ def blocked_for(groups: tuple[str, ...]) -> list[str]:
     extras = pyproject_extras()
     own = closure([r for g in ("base", *groups) for r in extras[g]])
     allowed = group_modules(own) | {m for g in groups for m in gammapilot.EXTRA_MODULES[g]}
-    allowed |= set(sys.stdlib_module_names) | {"gammapilot", *gammapilot.ROOMS}
+    allowed |= set(sys.stdlib_module_names) | {"gammapilot"}  # the rooms are under it
     everything = closure([r for g in (*GROUPS, "viz") for r in extras[g]])
     foreign = group_modules(everything - own)
     foreign |= {m for g in gammapilot.EXTRA_MODULES if g not in groups
@@ -239,13 +241,14 @@ def test_the_blocker_blocks(tmp_path):
 def test_light_modules_stay_light():
     """health and router need zenoh, not onnxruntime; DAgger's in-process rollouts use
     client.scan_policy without zenoh; the Zenoh config builder imports neither."""
-    code = ("import sys, gammapilot.service.health, gammapilot.service.router, gammapilot.client.scan_policy, "
-            "gammapilot.contract.zenoh_config; print(sorted({'onnxruntime', 'torch', 'prometheus_client'}"
-            " & set(sys.modules)))")
+    code = ("import sys, gammapilot.service.health, gammapilot.service.router, "
+            "gammapilot.client.scan_policy, gammapilot.contract.zenoh_config; "
+            "print(sorted({'onnxruntime', 'torch', 'prometheus_client'} & set(sys.modules)))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                          timeout=60, cwd=ROOT)
     assert out.returncode == 0 and out.stdout.strip() == "[]", out.stdout + out.stderr
-    code = "import sys, gammapilot.client.scan_policy, gammapilot.contract.zenoh_config; print('zenoh' in sys.modules)"
+    code = ("import sys, gammapilot.client.scan_policy, gammapilot.contract.zenoh_config; "
+            "print('zenoh' in sys.modules)")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                          timeout=60, cwd=ROOT)
     assert out.stdout.strip() == "False", out.stdout + out.stderr
@@ -340,6 +343,59 @@ def fresh_venv(where: Path, wheel: Path, groups: str) -> Path:
               ROOT)
     assert res.returncode == 0, res.stderr[-3000:]
     return where / "bin"
+
+
+# Run by the fresh venv's python outside the checkout: which of the rooms (argv[1], JSON) are
+# found under gammapilot, which by their bare names, and whether the entry point resolves.
+FIND_ROOMS = """
+import importlib.util, json, sys
+rooms = json.loads(sys.argv[1])
+from gammapilot import main
+print(json.dumps({
+    "namespaced": [r for r in rooms if importlib.util.find_spec("gammapilot." + r)],
+    "bare": [r for r in rooms if importlib.util.find_spec(r)],
+    "main": callable(main),
+    "where": importlib.util.find_spec("gammapilot").origin,
+}))
+"""
+
+
+def test_the_wheel_installs_one_namespace(project_wheel, tmp_path):
+    """The wheel holds the package gammapilot (every module of every room under it, the CLI)
+    and its dist-info, nothing else; installed alone (no dependencies) into a fresh venv, each
+    room is found as gammapilot.<room> from outside the checkout, and none by its bare name."""
+    import zipfile
+
+    rooms = gammapilot.ROOMS
+    names = zipfile.ZipFile(project_wheel).namelist()
+    dist_info = re.compile(r"gammapilot-[^/]+\.dist-info/")
+    assert [n for n in names if not (n.startswith("gammapilot/") or dist_info.match(n))] == []
+    want = {"gammapilot/__init__.py", "gammapilot/__main__.py", "gammapilot/cli.py"}
+    for room in rooms:
+        want |= {f"gammapilot/{p.relative_to(ROOT).as_posix()}"
+                 for p in (ROOT / room).rglob("*.py") if "__pycache__" not in p.parts}
+    assert want - set(names) == set()
+    meta = {n.rpartition("/")[2]: n for n in names if dist_info.match(n)}
+    wheel = zipfile.ZipFile(project_wheel)
+    assert wheel.read(meta["top_level.txt"]).decode().split() == ["gammapilot"]
+    assert "gammapilot = gammapilot:main" in wheel.read(meta["entry_points.txt"]).decode()
+
+    venv = tmp_path / "venv"
+    assert _sh([sys.executable, "-m", "venv", "--without-pip", venv], tmp_path).returncode == 0
+    res = _sh([sys.executable, "-m", "pip", "--python", venv / "bin" / "python", "install",
+               "-q", "--no-deps", "--no-compile", "--disable-pip-version-check", project_wheel],
+              tmp_path, timeout=300)
+    assert res.returncode == 0, res.stderr[-3000:]
+    assert (venv / "bin" / "gammapilot").is_file()
+    env = {k: v for k, v in os.environ.items() if not k.startswith("PYTHON")}
+    out = _sh([venv / "bin" / "python", "-c", FIND_ROOMS, json.dumps(rooms)], tmp_path,
+              timeout=60, env=env)
+    assert out.returncode == 0, out.stderr[-3000:]
+    found = json.loads(out.stdout)
+    assert found["namespaced"] == list(rooms)
+    assert found["bare"] == []
+    assert found["main"] is True
+    assert Path(found["where"]).is_relative_to(venv)
 
 
 @pytest.mark.slow

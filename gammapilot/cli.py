@@ -1,8 +1,10 @@
 """The `gammapilot` command: one entry point whose subcommands come from the installed rooms.
 
-Each room that offers commands has a `cli.py` with `register(subparsers)`; it must import only
-the standard library at module level, so `gammapilot --help` is fast and works in an image that
-carries a single room (the service container has only `contract`, `common` and `service`).
+Each room (the subpackage gammapilot.<room>) that offers commands has a `cli.py` with
+`register(subparsers)`; it must import only the standard library at module level, so
+`gammapilot --help` is fast and works in an image that carries a single room (the service
+container has only `gammapilot.contract`, `gammapilot.common`, `gammapilot.service`
+and `gammapilot.models`).
 """
 
 from __future__ import annotations
