@@ -457,8 +457,8 @@ def test_each_group_installs_into_a_fresh_venv_and_runs(project_wheel, tmp_path)
             if serve.returncode != 0:
                 failures.append(f"service: serve exited {serve.returncode}: {err[-600:]}")
         elif group == "client":
-            sdk = _sh([bin_ / "python", "-c", "import gammapilot.client.policy_client, gammapilot.client.scan_policy"],
-                      tmp_path)
+            sdk = _sh([bin_ / "python", "-c", "import gammapilot.client.policy_client, "
+                       "gammapilot.client.scan_policy"], tmp_path)
             if sdk.returncode != 0:
                 failures.append(f"client: the SDK does not import: {sdk.stderr[-600:]}")
         elif group == "metrics":
