@@ -56,6 +56,8 @@ PROBES = {
     "export": (["/nonexistent/run"], 1, "not a checkpoint folder"),
     "dagger": (["/nonexistent/x.h5", "--init", "/nonexistent/run"], 1, "dataset file not found"),
     "view": (["/nonexistent/x.h5", "--out", "/nonexistent/x.rrd"], 1, "not a readable HDF5"),
+    "closed-loop": (["--model", "/nonexistent/x.onnx"], 1, "does not exist"),
+    "pipeline": (["/nonexistent/recipe.toml"], 1, "no such file"),
 }
 
 BLOCKER = '''\
