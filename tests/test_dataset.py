@@ -148,3 +148,20 @@ def test_scene_selection_names_what_the_file_lacks(three_scenes_h5):
         select_scenes([three_scenes_h5], scenes=[1], exclude=[1])
     with pytest.raises(DatasetFormatError, match="no demonstrations of scenes"):
         read_split(three_scenes_h5, "train", 10, (32, 32), scenes=["liver"])
+
+
+@pytest.mark.parametrize("size, out_hw", [(128, (64, 64)), (128, (32, 32)), (32, (32, 32))])
+def test_decoding_into_the_split_image_is_prepare_image_bit_for_bit(size, out_hw):
+    from gammapilot.training.dataset import decode_into
+    from gammapilot.training.modeling_gamma import prepare_image
+
+    rng = np.random.default_rng(size)
+    rgb = rng.integers(0, 256, (5, size, size, 3), dtype=np.uint8)
+    depth = rng.uniform(0.05, 0.3, (5, size, size)).astype(np.float32)
+    depth[:, :3] = 0.0  # no return
+    mask = rng.integers(0, 2, (5, size, size), dtype=np.uint8)
+    want = prepare_image(torch.from_numpy(rgb), torch.from_numpy(depth), torch.from_numpy(mask),
+                         out_hw).to(torch.float16)
+    got = torch.empty((5, 5, *out_hw), dtype=torch.float16)
+    decode_into(got, rgb, depth, mask, out_hw)
+    assert torch.equal(got.view(torch.int16), want.view(torch.int16))

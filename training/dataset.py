@@ -25,11 +25,12 @@ from typing import Any
 import h5py
 import numpy as np
 import torch
+import torch.nn.functional as F
 
 from gammapilot.contract.pose import n_step_delta
 from gammapilot.contract.spec import DONE_WITHIN_M, PolicySpec, history_indices, remaining_path_m
 from gammapilot.training.configuration_gamma import AugmentConfig
-from gammapilot.training.modeling_gamma import NORM_KEYS, prepare_image
+from gammapilot.training.modeling_gamma import NORM_KEYS
 
 SPLITS = ("train", "valid", "test")
 POSE_STD_FLOOR = 1e-3  # m or quaternion units: a near-constant pose component is not amplified
@@ -173,6 +174,28 @@ def split_demos(path: str | Path, split: str) -> list[str]:
     return sorted(names, key=_natural_key)
 
 
+def decode_into(out: torch.Tensor, rgb: np.ndarray, depth: np.ndarray, mask: np.ndarray,
+                out_hw: tuple[int, int]) -> None:
+    """Frames as `prepare_image` makes them (RGB 0..255, depth m, mask 0..1, average-pooled to
+    `out_hw`), written into `out` [B, 5, h, w] (float16). Each channel group is pooled before
+    it is placed, so the full-size five-channel float32 copy `prepare_image` concatenates is
+    never made; the pooling is per channel, so the values are the same bit for bit
+    (tests/test_dataset.py)."""
+    h, w = rgb.shape[1], rgb.shape[2]
+    if h % out_hw[0] or w % out_hw[1] or h // out_hw[0] != w // out_hw[1]:
+        raise ValueError(f"image {h}x{w} is not an integer multiple (same in both axes) of the "
+                         f"network input {out_hw[0]}x{out_hw[1]}")
+    k = h // out_hw[0]
+
+    def pool(x: torch.Tensor) -> torch.Tensor:
+        return F.avg_pool2d(x, kernel_size=k, stride=k) if k > 1 else x
+
+    out[:, 0:3] = pool(torch.from_numpy(np.ascontiguousarray(rgb)).permute(0, 3, 1, 2)
+                       .to(torch.float32))
+    out[:, 3:4] = pool(torch.from_numpy(np.asarray(depth, dtype=np.float32)).unsqueeze(1))
+    out[:, 4:5] = pool(torch.from_numpy(np.asarray(mask)).to(torch.float32).unsqueeze(1))
+
+
 def read_split(
     path: str | Path,
     split: str,
@@ -206,8 +229,11 @@ def read_split(
         names = names[:max_demos]
     if not names:
         raise DatasetFormatError(f"{path}: split {split!r} is empty")
-    images, poses, actions, demo_idx, ts, dones, sources = [], [], [], [], [], [], []
+    poses, actions, demo_idx, ts, dones, sources = [], [], [], [], [], []
     with open_h5(path) as f:
+        n_total = sum(int(f[f"data/{name}/obs/pose"].shape[0]) for name in names)
+        image = torch.empty((n_total, 5, *out_hw), dtype=torch.float16)
+        at = 0
         bar = tqdm(names, desc=f"load {split}", disable=None if progress else True,
                    unit="demo", leave=False)  # None: off when stderr is not a terminal
         for i, name in enumerate(bar):
@@ -218,16 +244,12 @@ def read_split(
                 n_t = pose.shape[0]
                 if rgb.shape[0] != n_t or depth.shape[0] != n_t or mask.shape[0] != n_t:
                     raise DatasetFormatError(f"{path}: {name}: obs lengths differ")
-                # decode in blocks of frames to bound the float32 peak
+                # decode in blocks of frames to bound the float32 peak, straight into the
+                # preallocated half-precision image
                 for s in range(0, n_t, 256):
                     e = min(n_t, s + 256)
-                    img = prepare_image(
-                        torch.from_numpy(np.ascontiguousarray(rgb[s:e])),
-                        torch.from_numpy(np.asarray(depth[s:e], dtype=np.float32)),
-                        torch.from_numpy(np.asarray(mask[s:e])),
-                        out_hw,
-                    )
-                    images.append(img.to(torch.float16))
+                    decode_into(image[at + s:at + e], rgb[s:e], depth[s:e], mask[s:e], out_hw)
+                at += n_t
             except KeyError as e:
                 raise DatasetFormatError(f"{path}: {name}: missing dataset {e}") from e
             poses.append(pose.astype(np.float32))
@@ -247,7 +269,7 @@ def read_split(
             demo_idx.append(np.full(n_t, i, dtype=np.int64))
             ts.append(np.arange(n_t, dtype=np.int64))
     return SplitData(
-        image=torch.cat(images),
+        image=image,
         pose=torch.from_numpy(np.concatenate(poses)),
         action=torch.from_numpy(np.concatenate(actions)),
         demo=torch.from_numpy(np.concatenate(demo_idx)),
