@@ -176,7 +176,7 @@ CASES = [
     ("train-add-train-missing", "train {h5} --config tiny --add-train absent.h5 --out r",
      "absent.h5: dataset file not found", ("r",)),
     ("train-unknown-config", "train {h5} --config huge --out r",
-     "argument --config: invalid choice: 'huge'", ("r",)),
+     "--config: unknown preset 'huge'", ("r",)),
     ("train-zero-max-demos", "train {h5} --config tiny --max-demos 0 --out r",
      "--max-demos: must be >= 1, got 0", ("r",)),
     ("train-negative-probe-crop", "train {h5} --config tiny --probe-crop-cm -1 --out r",

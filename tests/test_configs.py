@@ -72,7 +72,7 @@ def test_json_recipes_load_like_toml_and_missing_files_are_named(tmp_path):
         load_config(str(tmp_path / "absent.toml"))
     with pytest.raises(ValueError, match="is a folder"):
         load_config(str(tmp_path) + "/")
-    with pytest.raises(ValueError, match="unknown config preset 'nope'"):
+    with pytest.raises(ValueError, match="--config: unknown preset 'nope'"):
         load_config("nope")
 
 

@@ -138,13 +138,13 @@ def _train(args: argparse.Namespace) -> int:
     from gammapilot.training.dataset import select_scenes
     from gammapilot.training.train import train
 
+    cfg = build_config(args)  # a misspelt preset or recipe field first: it names the flag
     if not Path(args.data).is_file():
         raise ValueError(f"{args.data}: dataset file not found")
     for flag in ("max_demos", "threads", "stop_after_epoch"):
         if getattr(args, flag) is not None and getattr(args, flag) < 1:
             raise ValueError(f"--{flag.replace('_', '-')}: must be >= 1, got "
                              f"{getattr(args, flag)}")
-    cfg = build_config(args)
     scenes = select_scenes([args.data, *args.add_train], _items(args.scenes),
                            _items(args.exclude_scenes))
     out = args.out or f"runs/train/{cfg.name}"

@@ -332,7 +332,8 @@ def preset(name: str) -> ExperimentConfig:
     """The named built-in preset, a fresh copy (one of `PRESETS`: paper, cpu, memory,
     coverage, tiny)."""
     if name not in PRESETS:
-        raise ValueError(f"unknown config preset {name!r}; choose one of {', '.join(PRESETS)}")
+        raise ValueError(f"--config: unknown preset {name!r} (choose one of {', '.join(PRESETS)}, "
+                         "or give a .toml/.json recipe file)")
     return PRESETS[name].build()
 
 
