@@ -152,6 +152,9 @@ def main(argv: list[str] | None = None) -> int:
         parser.print_help()
         return 2
     try:
+        from contract.paths import check_outputs
+
+        check_outputs(args)  # before any work: a path that cannot be written writes nothing
         return int(args.func(args) or 0)
     except KeyboardInterrupt:
         _close_progress_bars()

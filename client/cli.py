@@ -67,6 +67,9 @@ def register(sub: argparse._SubParsersAction) -> None:
         "runs/scenes; without them the tissue is left out)",
     )
     m.set_defaults(func=_metrics)
+    from contract.paths import declare_outputs
+
+    declare_outputs(m, files=("rrd",), folders=("out_dir",))
 
 
 def _metrics(args: argparse.Namespace) -> int:

@@ -36,6 +36,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     e.add_argument("--protocol", choices=["1", "2"], default="2",
                    help="the protocol version to write (default 2)")
     e.set_defaults(func=_example)
+    from contract.paths import declare_outputs
+
+    declare_outputs(e, folders=("out_dir",))
     c = wsub.add_parser("check", help="decode a message file and report what it holds")
     c.add_argument("path", help="a request, response or error-reply file")
     c.add_argument(
@@ -105,12 +108,12 @@ def _example(args: argparse.Namespace) -> int:
 def _check(args: argparse.Namespace) -> int:
     import json
     import sys
-    from pathlib import Path
 
     from contract import ContractError
+    from contract.paths import input_file
     from contract.wire import decode_error, decode_request, decode_response, peek_kind
 
-    data = Path(args.path).read_bytes()
+    data = input_file(args.path, "message file").read_bytes()
     kind = args.kind
     if kind == "auto":
         kind = peek_kind(data)

@@ -52,17 +52,20 @@ def register(sub: argparse._SubParsersAction) -> None:
 
     add_mesh_arguments(d, repeat=True)
     d.set_defaults(func=_dagger)
+    from contract.paths import declare_outputs
+
+    declare_outputs(d, folders=("out",))
 
 
 def _dagger(args: argparse.Namespace) -> int:
     import json
     from pathlib import Path
 
+    from contract.paths import input_file
     from dagger.loop import DaggerConfig, default_workers, run_dagger
     from sim_harness.scene_args import builtin_scenes, check_distinct_names, mesh_scenes_from_args
 
-    if not Path(args.data).is_file():
-        raise ValueError(f"{args.data}: dataset file not found")
+    input_file(args.data, "dataset file")
     if not (Path(args.init) / "checkpoints").is_dir():
         raise ValueError(f"--init {args.init}: not a training run directory (no checkpoints/)")
     scenes = builtin_scenes(args.scenes) + mesh_scenes_from_args(args)

@@ -27,6 +27,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--samples", type=int, default=16, help="observations in the parity check")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=_export)
+    from contract.paths import declare_outputs
+
+    declare_outputs(p, files=("out",))
 
 
 def _export(args: argparse.Namespace) -> int:

@@ -180,6 +180,8 @@ def read_evaluation(eval_json: str | Path | None, ck: Path) -> dict[str, Any] | 
     is missing or no JSON object), else the run's or the checkpoint's own when present."""
     if eval_json:
         path = Path(eval_json)
+        if path.is_dir():
+            raise ExportError(f"--eval-json: {path} is a folder, not a JSON file")
         if not path.is_file():
             raise ExportError(f"--eval-json: {path} not found")
     else:

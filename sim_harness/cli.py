@@ -36,6 +36,8 @@ def scene_from_args(args: argparse.Namespace):
 
 
 def register(sub: argparse._SubParsersAction) -> None:
+    from contract.paths import declare_outputs
+
     s = sub.add_parser("scene", help="look at the simulated tissue scenes")
     ssub = s.add_subparsers(dest="scene_command", metavar="ACTION", required=True)
     show = ssub.add_parser(
@@ -59,6 +61,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     show.add_argument("--no-sources", action="store_true",
                       help="do not mark the example sentinel nodes and injection site")
     show.set_defaults(func=_show)
+    declare_outputs(show, files=("out",), folders=("cache_dir",))
 
     from sim_harness import generate_cli, rollout_cli
 
@@ -68,6 +71,8 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def _register_view(sub: argparse._SubParsersAction) -> None:
+    from contract.paths import declare_outputs
+
     v = sub.add_parser(
         "view",
         help="write demonstrations as a Rerun recording (open it with `rerun FILE.rrd`)",
@@ -93,6 +98,7 @@ def _register_view(sub: argparse._SubParsersAction) -> None:
         help="where rebuilt scene meshes are cached (default runs/scenes)",
     )
     v.set_defaults(func=_view)
+    declare_outputs(v, files=("out",), folders=("cache_dir",))
 
 
 def _show(args: argparse.Namespace) -> int:

@@ -186,6 +186,11 @@ def merge(
     inputs = [Path(p) for p in inputs]
     if not inputs:
         raise ValueError("merge: no input files")
+    for path in inputs:  # every input looked at before the output is begun
+        if path.is_dir():
+            raise IsADirectoryError(f"merge: {path}: is a folder, not a shard file")
+        if not path.is_file():
+            raise FileNotFoundError(f"merge: {path}: shard file not found")
     ref: dict[str, Any] | None = None
     splits: dict[str, str] = {}
     shards_in: set[str] = set()
@@ -193,8 +198,6 @@ def merge(
     with atomic_path(out) as tmp, h5py.File(tmp, "w") as dst:
         data = dst.create_group("data")
         for path in inputs:
-            if not path.is_file():
-                raise FileNotFoundError(f"merge: {path} does not exist")
             with _read(path) as src:
                 if "data" not in src:
                     raise ValueError(f"merge: {path} is not a gammapilot dataset (no 'data')")

@@ -57,6 +57,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     g.add_argument("--preview", type=int, default=4, help="demonstrations in the picture")
     g.add_argument("--keep-parts", action="store_true", help="keep the per-demo files")
     g.set_defaults(func=_generate)
+    from contract.paths import declare_outputs
+
+    declare_outputs(g, files=("out",))
 
 
 def _generate(args: argparse.Namespace) -> int:

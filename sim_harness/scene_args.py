@@ -91,8 +91,8 @@ def mesh_scenes_from_args(args: argparse.Namespace, cache_dir=None) -> tuple:
     (a file in millimetres without --scale / --fit-size).
     """
     import hashlib
-    from pathlib import Path
 
+    from contract.paths import input_file
     from sim_harness.scenes import DEFAULT_CACHE, UserMeshConfig, user_scene
 
     meshes = args.mesh or []
@@ -108,9 +108,7 @@ def mesh_scenes_from_args(args: argparse.Namespace, cache_dir=None) -> tuple:
     }
     specs = []
     for mesh in meshes:
-        path = Path(mesh).expanduser()
-        if not path.is_file():
-            raise ValueError(f"--mesh: mesh file not found: {mesh}")
+        path = input_file(mesh, "mesh file", "--mesh")
         spec = UserMeshConfig(
             path=str(path.resolve()),
             sha256=hashlib.sha256(path.read_bytes()).hexdigest(),

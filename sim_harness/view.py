@@ -35,6 +35,7 @@ from client.recording import (
     open_recording,
 )
 from contract.atomic import atomic_path
+from contract.paths import input_file
 from contract.pose import pose_to_matrix
 from sim_harness.dataset import demo_names
 
@@ -52,7 +53,7 @@ def view_demos(
     (atomically); covered area by `rule` (default: the metrics client's). Returns one line
     of figures per demonstration."""
     rule = rule or CoverageRule()
-    h5_path = Path(h5_path)
+    h5_path = input_file(h5_path, "dataset file")
     names = demo_names(h5_path)
     if not names:
         raise ValueError(f"{h5_path}: holds no demonstrations")

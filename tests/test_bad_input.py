@@ -21,6 +21,7 @@ from tests.onnx_fixtures import write_policy_model
 from tests.synthetic_h5 import write_synthetic
 
 ROOT = Path(__file__).resolve().parents[1]
+ADIR = "adir"  # a folder in each case's working folder, where a file belongs
 
 # (id, argv with {placeholders} for the fixture's files, the expected part of the one line,
 #  paths relative to the working folder that must not exist afterwards)
@@ -63,7 +64,7 @@ CASES = [
     ("scene-mesh-is-a-png", "scene show --mesh {png_stl} --cache-dir c --out s.png",
      "png.stl: holds a PNG image, not a mesh", ("s.png",)),
     ("scene-mesh-missing", "scene show --mesh absent.stl --cache-dir c --out s.png",
-     "--mesh: mesh file not found: absent.stl", ("s.png",)),
+     "--mesh absent.stl: mesh file not found", ("s.png",)),
     ("scene-mesh-unknown-format", "scene show --mesh {txt} --cache-dir c --out s.png",
      "unsupported mesh format '.txt'", ("s.png",)),
     ("scene-mesh-without-faces", "scene show --mesh {junk_stl} --cache-dir c --out s.png",
@@ -83,7 +84,7 @@ CASES = [
     ("generate-workers-zero", "generate --n-demos 2 --workers 0 --out s.h5",
      "--workers: must be >= 1, got 0", ("s.h5", "s.h5.parts")),
     ("merge-missing-shard-file", "generate merge {tmp}/absent.h5 --out m.h5",
-     "absent.h5 does not exist", ("m.h5",)),
+     "absent.h5: shard file not found", ("m.h5",)),
     ("merge-corrupt-file", "generate merge {corrupt_h5} --out m.h5",
      "corrupt.h5: not a readable HDF5 file", ("m.h5",)),
     ("merge-nothing", "generate merge --out m.h5", "merge: give the shard files to join",
@@ -120,7 +121,7 @@ CASES = [
     ("rollout-label-of-a-reference", "rollout --label expert",
      "--label: 'expert' is a reference policy's name", ()),
     ("wire-check-missing-file", "wire check absent.safetensors",
-     "No such file or directory: 'absent.safetensors'", ()),
+     "absent.safetensors: message file not found", ()),
     ("wire-example-zero-batch", "wire example --batch 0 --out-dir w",
      "--batch must be >= 1, got 0", ("w",)),
     ("spec-zero-height", "spec --height 0", "--height: must be >= 1, got 0", ()),
@@ -152,7 +153,7 @@ CASES = [
     ("rollout-scale-without-mesh", "rollout --policy zero --no-references --scale 2",
      "--scale given without --mesh FILE", ()),
     ("rollout-mesh-missing", "rollout --policy zero --no-references --mesh absent.ply",
-     "--mesh: mesh file not found: absent.ply", ()),
+     "--mesh absent.ply: mesh file not found", ()),
     ("health-negative-wait", "health --wait -1", "--wait: must be >= 0, got -1.0", ()),
     ("router-listen-not-an-endpoint", "router --listen foo",
      "--listen: 'foo' is not a Zenoh endpoint", ()),
@@ -193,6 +194,43 @@ CASES = [
      "notes.txt is not JSON", ("x.onnx",)),
     ("dagger-init-not-a-run", "dagger {h5} --init nothere --out d",
      "--init nothere: not a training run directory", ("d",)),
+    # output paths, checked before any work (ADIR: a folder in each case's working folder)
+    ("generate-out-is-a-folder", "generate --n-demos 1 --out adir",
+     "--out adir: is a folder; give the file to write", ("adir.parts", "adir/demo_0.h5")),
+    ("generate-out-inside-a-file", "generate --n-demos 1 --out {txt}/s.h5",
+     "--out TMP/notes.txt/s.h5: TMP/notes.txt is a file, not a folder", ()),
+    ("merge-out-is-a-folder", "generate merge {shard0} --out adir",
+     "--out adir: is a folder; give the file to write", ()),
+    ("scene-out-is-a-folder", "scene show --cache-dir c --out adir",
+     "--out adir: is a folder; give the file to write", ("c",)),
+    ("scene-cache-dir-is-a-file", "scene show --cache-dir {txt} --out s.png",
+     "--cache-dir TMP/notes.txt: is a file, not a folder", ("s.png",)),
+    ("view-out-is-a-folder", "view {h5} --out adir",
+     "--out adir: is a folder; give the file to write", ()),
+    ("export-out-is-a-folder", "export {run} --out adir",
+     "--out adir: is a folder; give the file to write", ()),
+    ("train-out-is-a-file", "train {h5} --config tiny --out {txt}",
+     "--out TMP/notes.txt: is a file, not a folder", ()),
+    ("evaluate-out-is-a-file", "evaluate {run} --out {txt}",
+     "--out TMP/notes.txt: is a file, not a folder", ()),
+    ("dagger-out-is-a-file", "dagger {h5} --init {run} --out {txt}",
+     "--out TMP/notes.txt: is a file, not a folder", ()),
+    ("metrics-out-dir-is-a-file", "metrics --out-dir {txt} --timeout-s 2",
+     "--out-dir TMP/notes.txt: is a file, not a folder", ("runs",)),
+    ("metrics-rrd-is-a-folder", "metrics --rrd adir --timeout-s 2",
+     "--rrd adir: is a folder; give the file to write", ("runs",)),
+    ("wire-example-out-dir-is-a-file", "wire example --out-dir {txt}",
+     "--out-dir TMP/notes.txt: is a file, not a folder", ()),
+    # a folder, or nothing, where a file is read
+    ("scene-mesh-is-a-folder", "scene show --mesh adir --cache-dir c --out s.png",
+     "--mesh adir: is a folder, not a mesh file", ("s.png", "c")),
+    ("train-dataset-is-a-folder", "train adir --config tiny --out r",
+     "adir: is a folder, not a dataset file", ("r",)),
+    ("merge-shard-is-a-folder", "generate merge adir --out m.h5",
+     "merge: adir: is a folder, not a shard file", ("m.h5",)),
+    ("wire-check-a-folder", "wire check adir", "adir: is a folder, not a message file", ()),
+    ("view-dataset-missing", "view nothere.h5 --out x.rrd", "nothere.h5: dataset file not found",
+     ("x.rrd",)),
 ]
 
 
@@ -255,7 +293,7 @@ def run_cases(tmp: Path) -> dict[str, tuple[Path, subprocess.CompletedProcess]]:
     def run(case) -> tuple[Path, subprocess.CompletedProcess]:
         name, argv = case[0], case[1].format(**files).split()
         cwd = tmp / "cwd" / name
-        cwd.mkdir(parents=True)
+        (cwd / ADIR).mkdir(parents=True)
         return cwd, gammapilot(argv, cwd)
 
     with cf.ThreadPoolExecutor(2) as pool:
@@ -271,9 +309,11 @@ def test_bad_input_ends_in_one_line_naming_the_problem(results, name, argv, expe
     lines = [line for line in proc.stderr.splitlines() if line.strip()]
     assert len(lines) == 1, proc.stderr
     assert lines[0].startswith(f"gammapilot {command}: error: ")
-    assert expected in lines[0]
+    assert expected.replace("TMP", str(cwd.parent.parent)) in lines[0]
     assert [p for p in absent if (cwd / p).exists()] == []
-
+    left = sorted(p.name for p in cwd.iterdir() if p.name != ADIR)
+    assert left == [], f"left behind in the working folder: {left}"
+    assert list((cwd / ADIR).iterdir()) == []
 
 # the fixture's files as the matrix shows them
 SHOWN_AS = {"tmp": "TMP", "onnx": "policy.onnx", "folder": "folder/", "junk_onnx": "junk.onnx",

@@ -84,7 +84,8 @@ def test_wire_check_reports_a_broken_file_and_exits_non_zero(tmp_path):
 def test_missing_file_is_one_clear_line():
     out = run("wire", "check", "/nonexistent/x.safetensors")
     assert out.returncode == 1
-    assert out.stderr.strip().count("\n") == 0 and "No such file" in out.stderr
+    assert out.stderr.strip().count("\n") == 0
+    assert "x.safetensors: message file not found" in out.stderr
 
 
 @pytest.mark.parametrize("bad", [

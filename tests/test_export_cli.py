@@ -39,14 +39,20 @@ def test_export_of_a_missing_checkpoint_fails_cleanly(tmp_path, capsys):
     assert not (tmp_path / "p.onnx").exists()
 
 
+FOLDER = object()  # a folder where the file belongs
+
+
 @pytest.mark.parametrize(
     ("content", "expected"),
-    [(None, "not found"), ("{not json", "is not JSON"), ("[1, 2]", "holds no JSON object")],
+    [(None, "not found"), ("{not json", "is not JSON"), ("[1, 2]", "holds no JSON object"),
+     (FOLDER, "is a folder, not a JSON file")],
 )
 def test_a_bad_eval_json_is_named_and_nothing_is_written(run, tmp_path, capsys, content,
                                                          expected):
     bad = tmp_path / "eval.json"
-    if content is not None:
+    if content is FOLDER:
+        bad.mkdir()
+    elif content is not None:
         bad.write_text(content)
     out = tmp_path / "p.onnx"
     assert gammapilot.main(["export", str(run), "--out", str(out), "--eval-json", str(bad)]) == 1

@@ -40,7 +40,7 @@ IMPORT_NAME = {
 # CLI knows is here (test_every_command_has_a_probe).
 PROBES = {
     "spec": ([], 0, ""),
-    "wire": (["check", "/nonexistent/x.safetensors"], 1, "No such file"),
+    "wire": (["check", "/nonexistent/x.safetensors"], 1, "message file not found"),
     "serve": (["--model", "/nonexistent/x.onnx", "--metrics-port", "0"], 1, "does not exist"),
     "health": (["--connect", "tcp/127.0.0.1:1", "--timeout", "0.2"], 1, "unhealthy"),
     "router": (["--listen", "tcp/127.0.0.1:99999"], 1, "0..65535"),
@@ -52,7 +52,7 @@ PROBES = {
     "evaluate": (["/nonexistent/run"], 1, "not a checkpoint folder"),
     "export": (["/nonexistent/run"], 1, "not a checkpoint folder"),
     "dagger": (["/nonexistent/x.h5", "--init", "/nonexistent/run"], 1, "dataset file not found"),
-    "view": (["/nonexistent/x.h5", "--out", "/nonexistent/x.rrd"], 1, "not a readable HDF5"),
+    "view": (["/nonexistent/x.h5", "--out", "x.rrd"], 1, "dataset file not found"),
 }
 
 BLOCKER = '''\

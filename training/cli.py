@@ -10,6 +10,8 @@ import json
 
 
 def register(sub: argparse._SubParsersAction) -> None:
+    from contract.paths import declare_outputs
+
     t = sub.add_parser(
         "train", help="train the policy on a demonstrations HDF5 (also under torchrun)",
         description="Train the gamma-probe policy. Under `torchrun --nproc-per-node K -m "
@@ -66,6 +68,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                    "1 is faster on a machine shared with other jobs)")
     t.add_argument("--quiet", action="store_true", help="no progress bar")
     t.set_defaults(func=_train)
+    declare_outputs(t, folders=("out",))
 
     e = sub.add_parser(
         "evaluate", help="open-loop evaluation of a checkpoint: the paper's table + baselines",
@@ -78,6 +81,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     e.add_argument("--max-demos", type=int, help="evaluate at most this many demonstrations")
     e.add_argument("--quiet", action="store_true", help="no progress bar")
     e.set_defaults(func=_evaluate)
+    declare_outputs(e, folders=("out",))
 
 
 def build_config(args: argparse.Namespace):  # -> ExperimentConfig
@@ -160,13 +164,11 @@ def _same_kind(key: str, old, new):
 
 
 def _train(args: argparse.Namespace) -> int:
-    from pathlib import Path
-
+    from contract.paths import input_file
     from training.dataset import select_scenes
     from training.train import train
 
-    if not Path(args.data).is_file():
-        raise ValueError(f"{args.data}: dataset file not found")
+    input_file(args.data, "dataset file")
     for flag in ("max_demos", "threads", "stop_after_epoch"):
         if getattr(args, flag) is not None and getattr(args, flag) < 1:
             raise ValueError(f"--{flag.replace('_', '-')}: must be >= 1, got "
@@ -192,6 +194,7 @@ def _items(text: str | None) -> list[str] | None:
 def _evaluate(args: argparse.Namespace) -> int:
     from pathlib import Path
 
+    from contract.paths import input_file
     from training.checkpoint import read_state, resolve
     from training.evaluate import evaluate, markdown_report
 
@@ -199,8 +202,10 @@ def _evaluate(args: argparse.Namespace) -> int:
         raise ValueError(f"--max-demos: must be >= 1, got {args.max_demos}")
     ck = resolve(args.checkpoint)
     data = args.data or read_state(ck)["dataset"]["path"]
-    if not Path(data).is_file():
-        raise ValueError(f"{data}: dataset file not found (pass --data)")
+    try:
+        input_file(data, "dataset file")
+    except ValueError as e:
+        raise ValueError(f"{e} (pass --data)") from None
     run = Path(args.checkpoint)
     out = args.out or str((run if (run / "checkpoints").is_dir() else ck) / "eval")
     res = evaluate(ck, data, out, args.split, args.device, args.max_demos, not args.quiet)

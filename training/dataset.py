@@ -26,6 +26,7 @@ import h5py
 import numpy as np
 import torch
 
+from contract.paths import input_file
 from contract.pose import n_step_delta
 from contract.spec import DONE_WITHIN_M, PolicySpec, history_indices, remaining_path_m
 from training.configuration_gamma import AugmentConfig
@@ -43,8 +44,10 @@ class DatasetFormatError(ValueError):
 def open_h5(path: str | Path) -> h5py.File:
     """The file opened read-only; DatasetFormatError naming it when it is missing or no HDF5
     file (h5py's own message names neither)."""
-    if not Path(path).is_file():
-        raise DatasetFormatError(f"{path}: dataset file not found")
+    try:
+        input_file(path, "dataset file")
+    except ValueError as e:
+        raise DatasetFormatError(str(e)) from None
     try:
         return h5py.File(path, "r")
     except OSError as e:
