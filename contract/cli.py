@@ -57,11 +57,24 @@ def _spec(args: argparse.Namespace) -> int:
                         ("stride", 1)):
         if getattr(args, flag) < least:
             raise ValueError(f"--{flag}: must be >= {least}, got {getattr(args, flag)}")
+    _check_image_size(args)
     spec = PolicySpec(height=args.height, width=args.width, action_horizon=args.horizon,
                       history_length=args.history, history_stride=args.stride,
                       stop_output=args.stop)
     print(spec.to_json())
     return 0
+
+
+def _check_image_size(args: argparse.Namespace) -> None:
+    """--height and --width within 1 .. MAX_IMAGE_PX."""
+    from contract.spec import MAX_IMAGE_PX
+
+    for flag in ("height", "width"):
+        value = getattr(args, flag)
+        if value < 1:
+            raise ValueError(f"--{flag}: must be >= 1, got {value}")
+        if value > MAX_IMAGE_PX:
+            raise ValueError(f"--{flag}: must be <= {MAX_IMAGE_PX} px, got {value}")
 
 
 def _example(args: argparse.Namespace) -> int:
@@ -71,8 +84,14 @@ def _example(args: argparse.Namespace) -> int:
 
     from contract import ContractError, ErrorCode
     from contract.atomic import atomic_write_bytes
-    from contract.spec import example_observation
-    from contract.wire import encode_error, encode_request, encode_response
+    from contract.spec import PolicySpec, example_observation
+    from contract.wire import (
+        DEFAULT_MAX_BYTES,
+        encode_error,
+        encode_request,
+        encode_response,
+        request_bytes,
+    )
 
     if args.batch < 1:
         raise ValueError(f"--batch must be >= 1, got {args.batch}")
@@ -80,6 +99,14 @@ def _example(args: argparse.Namespace) -> int:
         raise ValueError(f"--history must be >= 0, got {args.history}")
     if args.history and args.protocol == "1":
         raise ValueError("--history needs protocol 2 (protocol 1 has no history tensor)")
+    _check_image_size(args)
+    spec = PolicySpec(height=args.height, width=args.width, history_length=args.history)
+    size = request_bytes(spec, args.batch)
+    if size > DEFAULT_MAX_BYTES:  # before the example takes that much memory
+        raise ValueError(
+            f"--batch {args.batch}: a request of {args.batch} observations of {args.height} x "
+            f"{args.width} (--history {args.history}) takes {size / 2**20:.0f} MiB, over the "
+            f"wire's {DEFAULT_MAX_BYTES // 2**20} MiB payload limit")
     out = Path(args.out_dir)
     obs = example_observation(args.batch, args.height, args.width, args.seed,
                               history_length=args.history)

@@ -55,6 +55,12 @@ def remaining_path_m(positions: np.ndarray) -> np.ndarray:
     return np.concatenate([np.cumsum(seg[::-1])[::-1], [0.0]])
 
 
+# The largest image side the commands take [px]: one observation of 2048 x 2048 is 32 MiB on
+# the wire, half its default payload limit (wire.DEFAULT_MAX_BYTES); a camera of the paper's
+# kind is 128 x 128.
+MAX_IMAGE_PX = 2048
+
+
 @dataclasses.dataclass(frozen=True)
 class PolicySpec:
     """Image size, horizon and tolerances of the observation -> action contract.

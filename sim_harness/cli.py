@@ -108,7 +108,7 @@ def _show(args: argparse.Namespace) -> int:
     from sim_harness.show import ShowConfig, show_scene
     from sim_harness.world import SimWorld, WorldConfig
 
-    check_sizes(args)
+    check_sizes(args, {"--distance": "> 0", "--fov": "in (0, 179)"})
     scene = scene_from_args(args)
     cfg = ShowConfig(
         width=args.width,

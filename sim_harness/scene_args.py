@@ -152,14 +152,18 @@ def check_distinct_names(scenes: tuple) -> None:
 MIN_IMAGE_PX = 8  # smaller renders hold too few pixels of the target to draw an area in
 
 
-_RANGES = {">= 0": lambda v: v >= 0, "> 0": lambda v: v > 0, ">= 1": lambda v: v >= 1}
+_RANGES = {">= 0": lambda v: v >= 0, "> 0": lambda v: v > 0, ">= 1": lambda v: v >= 1,
+           "in (0, 179)": lambda v: 0 < v < 179}  # the last: a field of view [deg]
 
 
 def check_sizes(args: argparse.Namespace, ranges: dict[str, str] | None = None) -> None:
-    """Refuse image sizes below MIN_IMAGE_PX (--image-size, --width, --height) by flag, before
-    a world is built (a 0-pixel camera fails deep inside, a 4-pixel one draws no target), and
-    any flag of `ranges` ({"--episodes": ">= 1", "--rate-hz": "> 0", ...}) outside its range:
-    by the flag's name, not the config field it fills."""
+    """Refuse image sizes (--image-size, --width, --height) below MIN_IMAGE_PX or above
+    contract.spec.MAX_IMAGE_PX by flag, before a world is built (a 0-pixel camera fails deep
+    inside, a 4-pixel one draws no target, a 99999-pixel one takes all the memory there is),
+    and any flag of `ranges` ({"--episodes": ">= 1", "--rate-hz": "> 0", ...}) outside its
+    range: by the flag's name, not the config field it fills."""
+    from contract.spec import MAX_IMAGE_PX
+
     def value_of(flag: str):
         return getattr(args, flag[2:].replace("-", "_"), None)
 
@@ -167,6 +171,8 @@ def check_sizes(args: argparse.Namespace, ranges: dict[str, str] | None = None) 
         value = value_of(flag)
         if value is not None and value < MIN_IMAGE_PX:
             raise ValueError(f"{flag}: must be >= {MIN_IMAGE_PX} px, got {value}")
+        if value is not None and value > MAX_IMAGE_PX:
+            raise ValueError(f"{flag}: must be <= {MAX_IMAGE_PX} px, got {value}")
     for flag, rule in (ranges or {}).items():
         value = value_of(flag)
         if value is not None and not _RANGES[rule](value):

@@ -113,8 +113,10 @@ def build_config(args: argparse.Namespace):  # -> ExperimentConfig
         cfg.policy.ensemble_size = args.ensemble
     if args.select_by is not None:
         cfg.train.select_by = args.select_by
-    if cfg.train.epochs < 1 or cfg.train.batch_size < 1 or cfg.policy.action_horizon < 1:
-        raise ValueError("--epochs, --batch-size and --horizon must be >= 1")
+    for flag, value in (("--epochs", cfg.train.epochs), ("--batch-size", cfg.train.batch_size),
+                        ("--horizon", cfg.policy.action_horizon)):
+        if value < 1:
+            raise ValueError(f"{flag}: must be >= 1, got {value}")
     return apply_overrides(cfg, getattr(args, "set", []) or [])
 
 
