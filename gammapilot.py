@@ -155,29 +155,62 @@ def main(argv: list[str] | None = None) -> int:
         from contract.paths import check_outputs
 
         check_outputs(args)  # before any work: a path that cannot be written writes nothing
-        return int(args.func(args) or 0)
+        code = int(args.func(args) or 0)
+        sys.stdout.flush()  # a closed stdout shows here, not at exit
+        return code
+    except BrokenPipeError as e:
+        if not _stdout_closed():  # another pipe or a socket broke: an error like any other
+            if os.environ.get("GAMMAPILOT_DEBUG"):
+                raise
+            return _fail(args.command, e)
+        # The reader of stdout went away (`gammapilot spec | head -c 10`): end quietly, as a
+        # command killed by SIGPIPE does. Exit 141 (128 + SIGPIPE), not 0: the output was cut
+        # short, and a pipeline under `set -o pipefail` sees it as it sees `yes | head` or
+        # `cat big | head`. stdout goes to devnull so that Python's own flush at exit does
+        # not fail again on the closed pipe.
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+        os.close(devnull)
+        return 141
     except KeyboardInterrupt:
         _close_progress_bars()
         print("gammapilot: interrupted", file=sys.stderr)
         return 130
     except Exception as e:
-        # User-facing failures (bad input, missing file, unreachable service) end in one line;
-        # anything else is a fault of ours, said so, also in one line. GAMMAPILOT_DEBUG=1
-        # shows the traceback.
         if os.environ.get("GAMMAPILOT_DEBUG"):
             raise
-        _close_progress_bars()
-        text = " ".join(str(e).splitlines()) or type(e).__name__
-        if isinstance(e, ModuleNotFoundError) and e.name:
-            top = e.name.split(".")[0]
-            groups = [g for g, mods in EXTRA_MODULES.items() if top in mods]
-            hint = f"; pip install 'gammapilot[{groups[0]}]'" if groups else ""
-            text = f"needs the module {top!r}, which is not installed here{hint}"
-        elif not isinstance(e, ValueError | OSError | RuntimeError):
-            text = (f"internal error: {type(e).__name__}: {text} (GAMMAPILOT_DEBUG=1 shows "
-                    "the traceback)")
-        print(f"gammapilot {args.command}: error: {text}", file=sys.stderr)
-        return 1
+        return _fail(args.command, e)
+
+
+def _stdout_closed() -> bool:
+    """Whether nothing reads stdout any more (a pipe whose reader has gone reports an error
+    condition to poll)."""
+    import select
+
+    try:
+        poll = select.poll()
+        poll.register(sys.stdout.fileno(), select.POLLOUT)
+        return any(events & select.POLLERR for _, events in poll.poll(0))
+    except (AttributeError, OSError, ValueError):  # no poll here, or stdout has no fd
+        return False
+
+
+def _fail(command: str, e: Exception) -> int:
+    """`e` said in one line on stderr; exit status 1. User-facing failures (bad input, missing
+    file, unreachable service) are said as they are; anything else is a fault of ours, said
+    so, also in one line (GAMMAPILOT_DEBUG=1 shows the traceback)."""
+    _close_progress_bars()
+    text = " ".join(str(e).splitlines()) or type(e).__name__
+    if isinstance(e, ModuleNotFoundError) and e.name:
+        top = e.name.split(".")[0]
+        groups = [g for g, mods in EXTRA_MODULES.items() if top in mods]
+        hint = f"; pip install 'gammapilot[{groups[0]}]'" if groups else ""
+        text = f"needs the module {top!r}, which is not installed here{hint}"
+    elif not isinstance(e, ValueError | OSError | RuntimeError):
+        text = (f"internal error: {type(e).__name__}: {text} (GAMMAPILOT_DEBUG=1 shows "
+                "the traceback)")
+    print(f"gammapilot {command}: error: {text}", file=sys.stderr)
+    return 1
 
 
 if __name__ == "__main__":

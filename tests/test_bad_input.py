@@ -334,6 +334,20 @@ def test_bad_input_ends_in_one_line_naming_the_problem(results, name, argv, expe
     assert left == [], f"left behind in the working folder: {left}"
     assert list((cwd / ADIR).iterdir()) == []
 
+
+def test_a_closed_stdout_ends_quietly():
+    """`gammapilot spec | head -c 10`: the reader has gone before the command writes; it ends
+    with no message, exit 141 (128 + SIGPIPE, as a command killed by SIGPIPE)."""
+    read, write = os.pipe()
+    os.close(read)
+    try:
+        proc = subprocess.run([sys.executable, "-m", "gammapilot", "spec"], stdout=write,
+                              stderr=subprocess.PIPE, text=True, timeout=120,
+                              env={**os.environ, "PYTHONPATH": str(ROOT)})
+    finally:
+        os.close(write)
+    assert (proc.returncode, proc.stderr) == (141, "")
+
 # the fixture's files as the matrix shows them
 SHOWN_AS = {"tmp": "TMP", "onnx": "policy.onnx", "folder": "folder/", "junk_onnx": "junk.onnx",
             "png_stl": "png.stl", "junk_stl": "junk.stl", "txt": "notes.txt",
