@@ -7,6 +7,8 @@ and ray-casts onto the tissue for positions, smooth normals and the probe's stan
 
 from __future__ import annotations
 
+import os
+import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -113,6 +115,25 @@ class AxisHit:
     tilt_rad: float
 
 
+def import_pybullet():
+    """The pybullet module, imported without the "pybullet build time: ..." line its C code
+    prints on stderr when it loads: fd 2 points at /dev/null for the import alone. (The one
+    place the project imports pybullet.)"""
+    if "pybullet" in sys.modules:
+        return sys.modules["pybullet"]
+    sys.stderr.flush()
+    saved = os.dup(2)
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    try:
+        os.dup2(devnull, 2)
+        import pybullet
+    finally:
+        os.dup2(saved, 2)
+        os.close(saved)
+        os.close(devnull)
+    return pybullet
+
+
 class SimWorld:
     """A tissue scene and the iiwa14 with the gamma probe in one pybullet DIRECT client.
 
@@ -122,8 +143,7 @@ class SimWorld:
     """
 
     def __init__(self, scene: Scene | SceneSpec | str = 0, config: WorldConfig | None = None):
-        import pybullet as p
-
+        p = import_pybullet()
         self.config = config or WorldConfig()
         self.scene = scene if isinstance(scene, Scene) else load_scene(scene, self.config.cache_dir)
         urdf = write_urdf(

@@ -348,6 +348,16 @@ def test_a_closed_stdout_ends_quietly():
         os.close(write)
     assert (proc.returncode, proc.stderr) == (141, "")
 
+def test_scene_show_says_nothing_on_stderr(tmp_path):
+    """pybullet's "build time" line is not printed."""
+    proc = subprocess.run([sys.executable, "-m", "gammapilot", "scene", "show", "--width", "32",
+                           "--height", "32", "--cache-dir", "cache", "--out", "s.png"],
+                          cwd=tmp_path, capture_output=True, text=True, timeout=600,
+                          env={**os.environ, "PYTHONPATH": str(ROOT), "OMP_NUM_THREADS": "1"})
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stderr == ""
+
+
 # the fixture's files as the matrix shows them
 SHOWN_AS = {"tmp": "TMP", "onnx": "policy.onnx", "folder": "folder/", "junk_onnx": "junk.onnx",
             "png_stl": "png.stl", "junk_stl": "junk.stl", "txt": "notes.txt",
