@@ -19,7 +19,8 @@ def add_scene_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--cache-dir",
         default="runs/scenes",
-        help="where scene OBJ/MTL/PNG files are written (default runs/scenes)",
+        help="where the scene's OBJ/MTL/PNG files and the robot's meshes (under robot/) are "
+        "written (default runs/scenes)",
     )
 
 
@@ -118,7 +119,9 @@ def _show(args: argparse.Namespace) -> int:
         seed=args.seed,
         sources=not args.no_sources,
     )
-    with SimWorld(scene, WorldConfig(cache_dir=args.cache_dir)) as world:
+    # everything the command writes goes under --cache-dir: the scene's files and the robot's
+    world_cfg = WorldConfig(cache_dir=args.cache_dir, robot_cache_dir=f"{args.cache_dir}/robot")
+    with SimWorld(scene, world_cfg) as world:
         summary = show_scene(world, args.out, cfg)
     print(json.dumps(summary))
     return 0

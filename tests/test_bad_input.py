@@ -348,14 +348,19 @@ def test_a_closed_stdout_ends_quietly():
         os.close(write)
     assert (proc.returncode, proc.stderr) == (141, "")
 
-def test_scene_show_says_nothing_on_stderr(tmp_path):
-    """pybullet's "build time" line is not printed."""
+
+def test_scene_show_writes_its_png_and_under_its_cache_dir_only_and_says_nothing_on_stderr(
+        tmp_path):
+    """pybullet's "build time" line is not printed; the robot's meshes go under --cache-dir
+    too, not into the working folder."""
     proc = subprocess.run([sys.executable, "-m", "gammapilot", "scene", "show", "--width", "32",
                            "--height", "32", "--cache-dir", "cache", "--out", "s.png"],
                           cwd=tmp_path, capture_output=True, text=True, timeout=600,
                           env={**os.environ, "PYTHONPATH": str(ROOT), "OMP_NUM_THREADS": "1"})
     assert proc.returncode == 0, proc.stderr
     assert proc.stderr == ""
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["cache", "s.png"]
+    assert (tmp_path / "cache" / "robot").is_dir()
 
 
 # the fixture's files as the matrix shows them
