@@ -39,7 +39,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="how long a summary waits for its episode's late steps [s] (Zenoh orders "
         "messages per key, not across keys)",
     )
-    m.add_argument("--out-dir", default="runs/report", help="report folder")
+    m.add_argument("--out-dir", default="runs/report", help="report folder (default %(default)s)")
     m.add_argument(
         "--footprint-radius-cm",
         type=float,

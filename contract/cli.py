@@ -25,7 +25,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     w = sub.add_parser("wire", help="write example wire messages or check a message file")
     wsub = w.add_subparsers(dest="wire_command", metavar="ACTION", required=True)
     e = wsub.add_parser("example", help="write an example request, response and error reply")
-    e.add_argument("--out-dir", default="runs/wire-examples", help="folder to write into")
+    e.add_argument("--out-dir", default="runs/wire-examples",
+                   help="folder to write into (default %(default)s)")
     e.add_argument("--batch", type=int, default=1, help="batch size B (default 1)")
     e.add_argument("--height", type=int, default=128, help="image height [px]")
     e.add_argument("--width", type=int, default=128, help="image width [px]")

@@ -20,7 +20,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                    "run); several: one ensemble of them (the mean of their predictions, one "
                    "graph), for runs of the same network that differ only in their loss or "
                    "labels (other seeds, stop labels)")
-    p.add_argument("--out", default="runs/policy.onnx", help="ONNX file to write")
+    p.add_argument("--out", default="runs/policy.onnx",
+                   help="ONNX file to write (default %(default)s)")
     p.add_argument("--data", help="HDF5 for the parity check (default: the training file)")
     p.add_argument("--eval-json", help="eval.json whose figures go into the metadata "
                    "(default: <run>/eval/eval.json when present)")

@@ -47,7 +47,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         "colour map and target mask in one PNG",
     )
     add_scene_arguments(show)
-    show.add_argument("--out", default="runs/scene.png", help="PNG to write")
+    show.add_argument("--out", default="runs/scene.png", help="PNG to write (default %(default)s)")
     show.add_argument("--width", type=int, default=128, help="image width [px] (default 128)")
     show.add_argument("--height", type=int, default=128, help="image height [px] (default 128)")
     show.add_argument(

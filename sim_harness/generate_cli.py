@@ -21,7 +21,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     g.add_argument("action", nargs="?", choices=["merge"], help="merge: join shard files")
     g.add_argument("inputs", nargs="*", help="with merge: the shard files to join")
-    g.add_argument("--out", default="runs/data/demos.h5", help="dataset file to write")
+    g.add_argument("--out", default="runs/data/demos.h5",
+                   help="dataset file to write (default %(default)s)")
     g.add_argument("--n-demos", type=int, default=250, help="demonstrations (default 250)")
     g.add_argument(
         "--scenes",

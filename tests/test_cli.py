@@ -107,3 +107,27 @@ def test_atomic_writes_get_the_mode_of_a_plain_open(tmp_path):
     plain = tmp_path / "b.json"
     plain.write_text("{}")
     assert os.stat(tmp_path / "a.json").st_mode == os.stat(plain).st_mode
+
+
+def _parsers(parser):
+    """`parser` and every (sub)command parser below it."""
+    import argparse
+
+    yield parser
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            for sub in action.choices.values():
+                yield from _parsers(sub)
+
+
+def test_every_output_a_command_writes_shows_its_default_in_help():
+    from contract.paths import _OUTPUTS
+
+    checked = []
+    for parser in _parsers(gammapilot.build_parser()):
+        outputs = parser.get_default(_OUTPUTS) or {}
+        for action in parser._actions:
+            if action.dest in outputs and action.default is not None:
+                assert action.default in parser.format_help(), (parser.prog, action.dest)
+                checked.append(f"{parser.prog} --{action.dest}")
+    assert "gammapilot export --out" in checked and len(checked) >= 8, checked
