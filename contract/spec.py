@@ -18,6 +18,7 @@ import dataclasses
 import functools
 import json
 import math
+import sys
 from collections.abc import Mapping
 from typing import Any
 
@@ -323,6 +324,12 @@ def _poses_ok(a: np.ndarray, tol: float) -> bool:
     return float(np.max(np.abs(np.sqrt(np.einsum("...i,...i->...", q, q)) - 1.0))) <= tol
 
 
+def _with_byte_order(dtype: np.dtype) -> str:
+    """'float32 (big-endian)': the dtype's name and its byte order."""
+    order = {"<": "little", ">": "big"}.get(dtype.byteorder, sys.byteorder)  # '=': native
+    return f"{dtype.name} ({order}-endian)"
+
+
 def _check_observation(
     obs: Mapping[str, np.ndarray], spec: PolicySpec | None
 ) -> dict[str, np.ndarray]:
@@ -342,11 +349,13 @@ def _check_observation(
     arrs = {k: np.asarray(obs[k]) for k in keys}
     for key, arr in arrs.items():
         if arr.dtype != OBS_DTYPES[key]:
+            want, got = np.dtype(OBS_DTYPES[key]), arr.dtype
+            if want.name == got.name:  # the same type in the other byte order
+                want_text, got_text = _with_byte_order(want), _with_byte_order(got)
+            else:
+                want_text, got_text = want.name, got.name
             raise ContractError(
-                ErrorCode.BAD_DTYPE,
-                f"expected dtype {np.dtype(OBS_DTYPES[key]).name}, got {arr.dtype.name}",
-                key,
-            )
+                ErrorCode.BAD_DTYPE, f"expected dtype {want_text}, got {got_text}", key)
 
     batched = arrs["pose"].ndim == 2
     if arrs["pose"].ndim not in (1, 2) or arrs["pose"].shape[-1] != POSE_DIM:

@@ -66,6 +66,13 @@ def test_wrong_dtype(key, dtype):
     expect(obs, ErrorCode.BAD_DTYPE, key, match=np.dtype(dtype).name)
 
 
+def test_a_float32_of_the_other_byte_order_is_named_by_it():
+    obs = good()
+    obs["depth"] = obs["depth"].astype(">f4")
+    expect(obs, ErrorCode.BAD_DTYPE, "depth",
+           match="expected dtype float32 (little-endian), got float32 (big-endian)")
+
+
 def test_inconsistent_shapes():
     obs = good()
     obs["mask"] = obs["mask"][:, :8]
