@@ -261,14 +261,12 @@ def run_metrics(
     SIGTERM), then return the collector. The report in `cfg.out_dir` is rewritten each time
     episodes are scored and once more at the end. `ready` (a threading.Event) is set once the
     subscribers are declared."""
-    import zenoh
-
     from contract.zenoh_config import ZenohSettings
 
     stop = threading.Event() if stop is None else stop
     settings = cfg.zenoh_settings or ZenohSettings()
     # a bad endpoint, file or TLS flag fails before any folder is made
-    conf = settings.build(zenoh.Config, "peer", cfg.listen, cfg.connect)
+    conf = settings.build("peer", cfg.listen, cfg.connect)
     recording = None
     if cfg.rrd:  # a missing viz extra fails here, before anything is written
         from client.telemetry_recording import TelemetryRecording

@@ -199,7 +199,7 @@ class PolicyClient:
         settings = zenoh_settings or ZenohSettings()
         if multicast_scouting:
             settings = settings.replace(multicast_scouting=True)
-        conf = settings.build(zenoh.Config, "peer", (), connect)  # ValueError: one line
+        conf = settings.build("peer", (), connect)  # ValueError: one line
         self.connect = tuple(settings.endpoints((), connect)[1])
         self.namespace = keys.check_chunk(namespace, "namespace")
         self.timeout_s = float(timeout_s)

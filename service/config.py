@@ -104,7 +104,7 @@ class ServiceConfig:
                 f"max_queue_delay_ms: must be in [0, 1000], got {self.max_queue_delay_ms!r}"
             )
         defaults = self.zenoh_defaults()  # a bad file or TLS flag fails here, in one line
-        self.zenoh_settings().to_dict(**defaults)
+        self.zenoh_settings().build(**defaults)
         if self.drain_timeout_s < 0:
             raise ValueError(f"drain_timeout_s: must be >= 0, got {self.drain_timeout_s!r}")
 

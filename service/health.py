@@ -46,7 +46,7 @@ def fetch_card(
     deadline = time.monotonic() + wait_s
     settings = connect if isinstance(connect, ZenohSettings) else ZenohSettings(
         connect=tuple(connect))
-    conf = settings.build(zenoh.Config, "peer", (), DEFAULT_CONNECT)  # ValueError: one line
+    conf = settings.build("peer", (), DEFAULT_CONNECT)  # ValueError: one line
     connect = settings.endpoints((), DEFAULT_CONNECT)[1]
     try:
         with zenoh.open(conf) as session:

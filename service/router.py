@@ -45,7 +45,7 @@ class ZenohRouter:
         self._session: zenoh.Session | None = None
 
     def start(self) -> ZenohRouter:
-        conf = self.settings.build(zenoh.Config, "router", DEFAULT_ROUTER_LISTEN, ())
+        conf = self.settings.build("router", DEFAULT_ROUTER_LISTEN, ())
         try:
             self._session = zenoh.open(conf)
         except zenoh.ZError as e:

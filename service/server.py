@@ -136,7 +136,7 @@ class PolicyService:
         settings, defaults = cfg.zenoh_settings(), cfg.zenoh_defaults()
         listen, connect = settings.endpoints(defaults["listen"], defaults["connect"])
         try:
-            self._session = zenoh.open(settings.build(zenoh.Config, **defaults))
+            self._session = zenoh.open(settings.build(**defaults))
         except (zenoh.ZError, ValueError) as e:
             self._batcher.close(0)
             self.metrics.close()

@@ -249,7 +249,7 @@ def _rollout(args: argparse.Namespace) -> int:
     scenes = episode_scenes(args)
     settings = client_settings(args)
     defaults = client_defaults(settings)
-    conf = settings.build(zenoh.Config, **defaults)  # a bad endpoint, file or TLS flag: now
+    conf = settings.build(**defaults)  # a bad endpoint, file or TLS flag: now
     connect = tuple(settings.endpoints(defaults["listen"], defaults["connect"])[1])
     size, horizon, rate_hz = (args.image_size, args.image_size), args.horizon, args.rate_hz
     client, spec = None, None

@@ -41,7 +41,7 @@ class Publisher:
     def __init__(self, port: int, run: str):
         from contract.zenoh_config import ZenohSettings
 
-        self.session = zenoh.open(ZenohSettings(connect=(endpoint(port),)).build(zenoh.Config))
+        self.session = zenoh.open(ZenohSettings(connect=(endpoint(port),)).build())
         block = zenoh.CongestionControl.BLOCK
         self.step = self.session.declare_publisher(keys.rollout_step_key(run=run),
                                                    congestion_control=block)

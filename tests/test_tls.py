@@ -131,7 +131,7 @@ def test_a_router_with_the_documented_access_control(pki, model_path):
 
     def session(name: str, where: str = "certs"):
         return zenoh.open(ZenohSettings(mode="client", connect=(router_at,),
-                                        **tls_fields(pki, name, where)).build(zenoh.Config))
+                                        **tls_fields(pki, name, where)).build())
 
     with router, PolicyService(svc_cfg):
         harness = ZenohSettings(mode="client", connect=(router_at,),
