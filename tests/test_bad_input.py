@@ -400,6 +400,17 @@ BEGIN = "<!-- the matrix: .venv/bin/python -m tests.test_bad_input --write -->"
 END = "<!-- end of the matrix -->"
 
 
+# and says how many cases the matrix holds in these words (`--write` puts the number in)
+COUNT = re.compile(r"drives (\d+) cases")
+
+
+def with_count(text: str) -> str:
+    """docs/errors.md's text saying len(CASES) where it says how many cases there are."""
+    if not COUNT.search(text):
+        raise ValueError(f"{DOC}: no {COUNT.pattern!r} to hold the number of cases")
+    return COUNT.sub(f"drives {len(CASES)} cases", text, count=1)
+
+
 def documented_matrix(text: str) -> str:
     """The matrix docs/errors.md shows (between BEGIN and END)."""
     if BEGIN not in text or END not in text:
@@ -410,7 +421,8 @@ def documented_matrix(text: str) -> str:
 def test_docs_errors_md_shows_what_the_commands_print(results):
     """docs/errors.md's matrix is this run's, line for line: a changed message shows here."""
     tmp = next(iter(results.values()))[0].parent.parent  # the cases run in TMP/cwd/<name>
-    assert documented_matrix(DOC.read_text()) == matrix(results, str(tmp)), (
+    text = DOC.read_text()
+    assert documented_matrix(text) == matrix(results, str(tmp)) and with_count(text) == text, (
         "docs/errors.md's matrix is out of date: run .venv/bin/python -m tests.test_bad_input "
         "--write")
 
@@ -426,7 +438,7 @@ if __name__ == "__main__":  # the matrix, printed or (--write) put into docs/err
         text = DOC.read_text()
         documented_matrix(text)  # the markers must be there
         head, tail = text.split(BEGIN, 1)[0], text.split(END, 1)[1]
-        atomic_write_text(DOC, f"{head}{BEGIN}\n\n{table}\n\n{END}{tail}")
+        atomic_write_text(DOC, with_count(f"{head}{BEGIN}\n\n{table}\n\n{END}{tail}"))
         print(f"wrote the matrix ({len(CASES)} cases) into {DOC}")
     elif sys.argv[1:]:
         raise SystemExit("usage: python -m tests.test_bad_input [--write]")

@@ -192,7 +192,7 @@ def test_every_documented_line_is_run_or_named_with_what_covers_it():
 
 
 # The whole chain at small sizes still generates, trains, runs DAgger and rolls out: an hour or
-# more on the 2-core machine (its commands took 9,914 s under load 8-18, docs/errors.md), many
+# more on the 2-core machine under load (docs/results/2026-12-docs-chain.md), many
 # times the suite's budget. It runs on request only:
 # GAMMAPILOT_DOCS_RUN=1 .venv/bin/python -m pytest tests/test_docs_run.py
 # The bound is two hours: each command has its own (900 s), and on a shared 2-core machine
