@@ -21,6 +21,10 @@ from tests.onnx_fixtures import write_policy_model
 from tests.synthetic_h5 import write_synthetic
 
 ROOT = Path(__file__).resolve().parents[1]
+# The module fixture runs every case (over a hundred processes, two at a time) inside the first
+# test's setup: on a loaded 2-core machine that passes the suite's 600 s per test. Each
+# process keeps its own 600 s bound.
+pytestmark = pytest.mark.timeout(1800)
 ADIR = "adir"  # a folder in each case's working folder, where a file belongs
 
 # (id, argv with {placeholders} for the fixture's files, the expected part of the one line,
