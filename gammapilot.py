@@ -113,11 +113,11 @@ def build_parser() -> argparse.ArgumentParser:
     commands = _Commands(sub)
     for room in ROOMS:
         try:
-            if importlib.util.find_spec(f"{room}.cli") is None:
+            if importlib.util.find_spec(f"gammapilot.{room}.cli") is None:
                 continue
         except ModuleNotFoundError:  # the room itself is not installed here
             continue
-        importlib.import_module(f"{room}.cli").register(commands)
+        importlib.import_module(f"gammapilot.{room}.cli").register(commands)
     parser.epilog = _epilog(commands.missing)
     parser.missing_commands = commands.missing
     return parser
@@ -152,7 +152,7 @@ def main(argv: list[str] | None = None) -> int:
         parser.print_help()
         return 2
     try:
-        from contract.paths import check_outputs
+        from gammapilot.contract.paths import check_outputs
 
         check_outputs(args)  # before any work: a path that cannot be written writes nothing
         code = int(args.func(args) or 0)

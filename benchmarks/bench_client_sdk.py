@@ -37,12 +37,17 @@ def _worker(code: str, port: int) -> None:
 
     sys.path.insert(0, code)  # ahead of it, before the first import of the code under test
 
-    from client import PolicyClient
-    from contract import keys
-    from contract.spec import example_observation
-    from contract.wire import decode_response, encode_request, encode_response, new_request_id
+    from gammapilot.client import PolicyClient
+    from gammapilot.contract import keys
+    from gammapilot.contract.spec import example_observation
+    from gammapilot.contract.wire import (
+        decode_response,
+        encode_request,
+        encode_response,
+        new_request_id,
+    )
 
-    where = Path(sys.modules["client"].__file__).resolve()
+    where = Path(sys.modules["gammapilot.client"].__file__).resolve()
     assert where.is_relative_to(Path(code).resolve()), f"imported {where}, not from {code}"
     with _session(port) as raw, PolicyClient(connect=f"tcp/127.0.0.1:{port}",
                                               timeout_s=5.0) as client:

@@ -25,9 +25,9 @@ def main() -> int:
 
     from tqdm import tqdm
 
-    from sim_harness.collect import GeneratorConfig, draw_episode, world_for
-    from sim_harness.radiotracer import ProbeCounter
-    from sim_harness.rollout import HELD_OUT
+    from gammapilot.sim_harness.collect import GeneratorConfig, draw_episode, world_for
+    from gammapilot.sim_harness.radiotracer import ProbeCounter
+    from gammapilot.sim_harness.rollout import HELD_OUT
 
     gen = GeneratorConfig()
     worlds: dict = {}

@@ -12,8 +12,8 @@ import tempfile
 import time
 from pathlib import Path
 
-from sim_harness.collect import GeneratorConfig
-from sim_harness.generate import generate
+from gammapilot.sim_harness.collect import GeneratorConfig
+from gammapilot.sim_harness.generate import generate
 
 
 def main() -> None:

@@ -22,7 +22,7 @@ import numpy as np
 
 def observation(spec) -> dict[str, np.ndarray]:
     """A batch-1 observation of the spec: a camera-facing probe 15 cm away, a random image."""
-    from contract.spec import example_observation
+    from gammapilot.contract.spec import example_observation
 
     obs = example_observation(1, spec.height, spec.width, 0,
                               history_length=spec.history_length)
@@ -43,7 +43,7 @@ def main() -> int:
 
     import onnxruntime as ort
 
-    from service.model import PolicyModel
+    from gammapilot.service.model import PolicyModel
 
     spec = PolicyModel(args.model, args.threads).spec
     feed = observation(spec)

@@ -53,7 +53,7 @@ class PybulletIK:
             )
 
     def solve(self, target, q_init):
-        from contract.pose import pose_to_pos_quat_xyzw
+        from gammapilot.contract.pose import pose_to_pos_quat_xyzw
 
         self.w.set_joints(q_init)
         pos, q_xyzw = pose_to_pos_quat_xyzw(target)
@@ -64,7 +64,7 @@ class PybulletIK:
 
 
 def errors(kin, q, target):
-    from contract.pose import quat_angle
+    from gammapilot.contract.pose import quat_angle
 
     got = kin.tip_pose(q)
     return float(np.linalg.norm(got[:3] - target[:3])), float(quat_angle(got[3:], target[3:]))
@@ -97,10 +97,10 @@ def main() -> int:
 
     from tqdm import tqdm
 
-    from contract.atomic import atomic_write_text
-    from sim_harness.scenes import N_BUILTIN, builtin_scene
-    from sim_harness.surface import random_probe_poses, tip_pose_over_surface
-    from sim_harness.world import SimWorld, WorldConfig
+    from gammapilot.contract.atomic import atomic_write_text
+    from gammapilot.sim_harness.scenes import N_BUILTIN, builtin_scene
+    from gammapilot.sim_harness.surface import random_probe_poses, tip_pose_over_surface
+    from gammapilot.sim_harness.world import SimWorld, WorldConfig
 
     rows, acc = (
         [],

@@ -12,9 +12,9 @@ import time
 import torch
 from _synthetic import median_train_step_s, synthetic_file
 
-from training.configuration_gamma import preset
-from training.dataset import augment_batch, fit_normalization, read_split
-from training.modeling_gamma import build_policy
+from gammapilot.training.configuration_gamma import preset
+from gammapilot.training.dataset import augment_batch, fit_normalization, read_split
+from gammapilot.training.modeling_gamma import build_policy
 
 
 def main() -> None:

@@ -31,9 +31,9 @@ def trial(world, ep, probe, depth_m, activity_mbq, rng):
     missed), fp (false positives), ambiguity (m: how far a position about as likely lies),
     offset (the node's x-y distance to the nearest point the probe axis met, m) and lines (1:
     a single raster line, the scan under 1 cm wide across its sweep; 2: more)."""
-    from client.localise import Scan, localise, match
-    from contract.gamma import probe_axis
-    from sim_harness.radiotracer import INJECTION, ProbeCounter, _points_in
+    from gammapilot.client.localise import Scan, localise, match
+    from gammapilot.contract.gamma import probe_axis
+    from gammapilot.sim_harness.radiotracer import INJECTION, ProbeCounter, _points_in
 
     src = ep.sources
     keep = [i for i, k in enumerate(src.kind) if k == INJECTION]
@@ -93,8 +93,8 @@ def main() -> int:
 
     from tqdm import tqdm
 
-    from sim_harness.collect import GeneratorConfig, draw_episode, world_for
-    from sim_harness.rollout import HELD_OUT
+    from gammapilot.sim_harness.collect import GeneratorConfig, draw_episode, world_for
+    from gammapilot.sim_harness.rollout import HELD_OUT
 
     gen = GeneratorConfig(seed=args.seed)
     worlds: dict = {}
@@ -193,7 +193,7 @@ def plot(results, depths, activities, path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from contract.atomic import atomic_path
+    from gammapilot.contract.atomic import atomic_path
 
     fig, ax = plt.subplots(1, 3, figsize=(13, 3.8))
     for d in depths:

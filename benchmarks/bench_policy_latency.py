@@ -20,10 +20,10 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import torch
 
-from contract.spec import PolicySpec
-from export.onnx_export import example_inputs, export_model, ort_session, served_spec
-from training.configuration_gamma import preset
-from training.modeling_gamma import ObservationPolicy, build_policy, count_parameters
+from gammapilot.contract.spec import PolicySpec
+from gammapilot.export.onnx_export import example_inputs, export_model, ort_session, served_spec
+from gammapilot.training.configuration_gamma import preset
+from gammapilot.training.modeling_gamma import ObservationPolicy, build_policy, count_parameters
 
 
 def timed(fn, runs: int) -> tuple[float, float]:

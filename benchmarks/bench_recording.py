@@ -29,7 +29,7 @@ CONTROL_HZ = 10.0
 
 def episode(ticks: int, size: int, rng: np.random.Generator) -> tuple[list[bytes], bytes]:
     """Encoded step messages and the summary of one made-up episode."""
-    from contract.telemetry import encode_step, encode_summary
+    from gammapilot.contract.telemetry import encode_step, encode_summary
 
     K = np.array([[size, 0, size / 2], [0, size, size / 2], [0, 0, 1.0]])
     T = np.eye(4)
@@ -63,8 +63,8 @@ def episode(ticks: int, size: int, rng: np.random.Generator) -> tuple[list[bytes
 def run(steps: list[bytes], summary: bytes, folder: Path, record: bool) -> dict[str, float]:
     """One episode through a Collector: wall time per step, and the process's CPU time (the
     recording's background threads included) per tick, at scoring and at closing."""
-    from client.metrics_client import Collector, MetricsConfig
-    from client.telemetry_recording import TelemetryRecording
+    from gammapilot.client.metrics_client import Collector, MetricsConfig
+    from gammapilot.client.telemetry_recording import TelemetryRecording
 
     rrd = folder / f"bench-{time.monotonic_ns()}.rrd"
     recording = TelemetryRecording(rrd, scene_dir=folder) if record else None

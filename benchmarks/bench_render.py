@@ -41,9 +41,14 @@ def main() -> int:
 
     from tqdm import tqdm
 
-    from sim_harness.scenes import builtin_scene, render_mesh
-    from sim_harness.show import ShowConfig, clear_view_camera, example_polygon, place_probe_over
-    from sim_harness.world import SimWorld, WorldConfig
+    from gammapilot.sim_harness.scenes import builtin_scene, render_mesh
+    from gammapilot.sim_harness.show import (
+        ShowConfig,
+        clear_view_camera,
+        example_polygon,
+        place_probe_over,
+    )
+    from gammapilot.sim_harness.world import SimWorld, WorldConfig
 
     rows = []
     for i in args.scenes:

@@ -68,8 +68,8 @@ class _OneByOne:
 
 def _measure(make_policy, gen, episodes, clock: str, server_pid: int | None) -> dict:
     """Run the episodes; ticks, wall and CPU per tick (harness, server) and the parts."""
-    import sim_harness.rollout as R
-    from contract.telemetry import encode_step
+    import gammapilot.sim_harness.rollout as R
+    from gammapilot.contract.telemetry import encode_step
 
     acc = {"ticks": 0, "wall": 0.0, "cpu": 0.0}
     orig_tick = R._EpisodeRun.tick
@@ -111,14 +111,14 @@ def worker(args: argparse.Namespace) -> None:
     """One pass of every row over the episodes, in this process; prints one JSON line."""
     import dataclasses
 
-    from sim_harness.collect import GeneratorConfig
-    from sim_harness.rollout import ExpertPolicy, ServicePolicy
+    from gammapilot.sim_harness.collect import GeneratorConfig
+    from gammapilot.sim_harness.rollout import ExpertPolicy, ServicePolicy
 
     gen = GeneratorConfig()
     out = {"expert (in process)": _measure(lambda: ExpertPolicy(gen.action_horizon), gen,
                                           args.episodes, args.clock, None)}
     if args.model:
-        from client.policy_client import PolicyClient
+        from gammapilot.client.policy_client import PolicyClient
 
         endpoint = f"tcp/127.0.0.1:{free_port()}"
         proc = subprocess.Popen(

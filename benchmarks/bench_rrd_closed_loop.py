@@ -63,11 +63,11 @@ def one_run(harness, episodes: int, mode: str, folder: Path, tag: str,
     figures of this run."""
     import zenoh
 
-    from contract import keys
-    from contract.telemetry import encode_step, encode_summary
-    from contract.zenoh_config import ZenohSettings
-    from sim_harness.rollout import ExpertPolicy
-    from sim_harness.rollout_cli import wait_for_subscriber
+    from gammapilot.contract import keys
+    from gammapilot.contract.telemetry import encode_step, encode_summary
+    from gammapilot.contract.zenoh_config import ZenohSettings
+    from gammapilot.sim_harness.rollout import ExpertPolicy
+    from gammapilot.sim_harness.rollout_cli import wait_for_subscriber
 
     port = free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
@@ -76,7 +76,7 @@ def one_run(harness, episodes: int, mode: str, folder: Path, tag: str,
            "--expect", str(episodes), "--timeout-s", "3600", "--out-dir", str(folder / tag),
            "--no-video", "--run", tag]
     if mode == "rrd":  # the tissue from the scene cache the harness wrote
-        from sim_harness.scenes import DEFAULT_CACHE
+        from gammapilot.sim_harness.scenes import DEFAULT_CACHE
 
         cmd += ["--rrd", str(rrd), "--scene-dir", str(DEFAULT_CACHE.resolve())]
     proc = subprocess.Popen(cmd, cwd=client_repo, stdout=subprocess.DEVNULL,
@@ -147,8 +147,8 @@ def main() -> int:
 
     from tqdm import tqdm
 
-    from sim_harness.collect import GeneratorConfig
-    from sim_harness.rollout import Harness, RolloutConfig
+    from gammapilot.sim_harness.collect import GeneratorConfig
+    from gammapilot.sim_harness.rollout import Harness, RolloutConfig
 
     logging.getLogger("gammapilot").setLevel(logging.WARNING)
     base = GeneratorConfig()

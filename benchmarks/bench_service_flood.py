@@ -55,9 +55,9 @@ def _rss_mb(pid: int) -> float:
 def _flooder(port: int, limit: int, start_at: float, end_at: float, height: int, width: int,
              q) -> None:
     """Alternate the largest valid request under `limit` and garbage 1 MiB over it."""
-    from client import PolicyClient, PolicyClientError, ServerError
-    from contract.spec import example_observation
-    from contract.wire import encode_request
+    from gammapilot.client import PolicyClient, PolicyClientError, ServerError
+    from gammapilot.contract.spec import example_observation
+    from gammapilot.contract.wire import encode_request
 
     n = max(1, limit // len(encode_request(example_observation(1, height, width, 0))))
     big = encode_request(example_observation(n, height, width, 0))
@@ -86,8 +86,8 @@ def _flooder(port: int, limit: int, start_at: float, end_at: float, height: int,
 
 def _good(port: int, start_at: float, end_at: float, height: int, width: int, q) -> None:
     """Batch-1 predictions back to back through the flood; latencies and failures."""
-    from client import PolicyClient
-    from contract.spec import example_observation
+    from gammapilot.client import PolicyClient
+    from gammapilot.contract.spec import example_observation
 
     obs = {k: v[0] for k, v in example_observation(1, height, width, 0).items()}
     lat, failed = [], 0
@@ -106,7 +106,7 @@ def _good(port: int, start_at: float, end_at: float, height: int, width: int, q)
 
 
 def run_row(model: Path, cfg: FloodBenchConfig, flags: str, spec) -> list[object]:
-    from client import PolicyClient
+    from gammapilot.client import PolicyClient
 
     port = free_port()
     extra = flags.split()
@@ -165,7 +165,7 @@ def run_row(model: Path, cfg: FloodBenchConfig, flags: str, spec) -> list[object
 
 
 def _example(spec):
-    from contract.spec import example_observation
+    from gammapilot.contract.spec import example_observation
 
     return example_observation(1, spec.height, spec.width, 0)
 
@@ -191,7 +191,7 @@ def main(argv: list[str] | None = None) -> int:
                              else d.variants)
     cfg = FloodBenchConfig(**args)
 
-    from service.model import PolicyModel
+    from gammapilot.service.model import PolicyModel
 
     model_path = Path(cfg.model) if cfg.model else fixture_model(Path(cfg.out_dir), 0)
     spec = PolicyModel(model_path, intra_threads=1).spec

@@ -135,8 +135,8 @@ def interleaved(calls: dict[str, object], n: int, warmup: int) -> dict[str, list
 
 def handoff_calls(n: int) -> list[float]:
     """The batcher's submit -> worker -> done round trip with a model that does nothing."""
-    from contract.spec import example_observation
-    from service.batcher import MicroBatcher
+    from gammapilot.contract.spec import example_observation
+    from gammapilot.service.batcher import MicroBatcher
 
     obs = example_observation(1, 8, 8, 0)
     batcher = MicroBatcher(lambda o: (o["pose"], o["pose"], None), max_batch=8, workers=2)
@@ -176,11 +176,16 @@ def main(argv: list[str] | None = None) -> int:
     if cfg.n < 10:
         raise SystemExit("bench_service_latency: --n must be >= 10")
 
-    from client import PolicyClient
-    from contract import keys
-    from contract.spec import example_observation
-    from contract.wire import decode_request, decode_response, encode_request, encode_response
-    from service.model import PolicyModel
+    from gammapilot.client import PolicyClient
+    from gammapilot.contract import keys
+    from gammapilot.contract.spec import example_observation
+    from gammapilot.contract.wire import (
+        decode_request,
+        decode_response,
+        encode_request,
+        encode_response,
+    )
+    from gammapilot.service.model import PolicyModel
 
     model_path = Path(cfg.model) if cfg.model else fixture_model(Path(cfg.out_dir),
                                                                  cfg.conv_layers)
@@ -296,7 +301,7 @@ def plot_cdf(samples: dict[str, list[float]], path: Path, title: str) -> Path:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from contract.atomic import atomic_path
+    from gammapilot.contract.atomic import atomic_path
 
     fig, ax = plt.subplots(figsize=(7, 4))
     for label, xs in samples.items():

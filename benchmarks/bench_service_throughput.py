@@ -35,8 +35,8 @@ def _client(port: int, seconds: float, start_at: float, height: int, width: int,
     """One client process: back-to-back predictions until the window closes."""
     import numpy as np
 
-    from client import PolicyClient
-    from contract.spec import example_observation
+    from gammapilot.client import PolicyClient
+    from gammapilot.contract.spec import example_observation
 
     obs = {k: v[0] for k, v in example_observation(1, height, width, 0).items()}
     lat, errors = [], 0
@@ -97,7 +97,7 @@ def main(argv: list[str] | None = None) -> int:
 
     from tqdm import tqdm
 
-    from service.model import PolicyModel
+    from gammapilot.service.model import PolicyModel
 
     model_path = Path(cfg.model) if cfg.model else fixture_model(Path(cfg.out_dir),
                                                                  cfg.conv_layers)

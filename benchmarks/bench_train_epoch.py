@@ -18,10 +18,10 @@ import time
 import torch
 from _synthetic import median_train_step_s, synthetic_file
 
-from training.configuration_gamma import preset
-from training.dataset import fit_normalization, read_split
-from training.modeling_gamma import build_policy, count_parameters
-from training.train import train
+from gammapilot.training.configuration_gamma import preset
+from gammapilot.training.dataset import fit_normalization, read_split
+from gammapilot.training.modeling_gamma import build_policy, count_parameters
+from gammapilot.training.train import train
 
 
 def main() -> None:

@@ -22,8 +22,14 @@ import sys
 
 import numpy as np
 
-from sim_harness.collect import GeneratorConfig
-from sim_harness.rollout import ExpertPolicy, Harness, RolloutConfig, ServicePolicy, ZeroPolicy
+from gammapilot.sim_harness.collect import GeneratorConfig
+from gammapilot.sim_harness.rollout import (
+    ExpertPolicy,
+    Harness,
+    RolloutConfig,
+    ServicePolicy,
+    ZeroPolicy,
+)
 
 _TIMING = ("wall_s", "timing_ms_per_tick")
 
@@ -79,7 +85,7 @@ def main() -> int:
 
 
 def _service_rows(model: str, gen: GeneratorConfig, h: Harness, episodes) -> list[tuple]:
-    from client.policy_client import PolicyClient
+    from gammapilot.client.policy_client import PolicyClient
 
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))

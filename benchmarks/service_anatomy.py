@@ -29,9 +29,9 @@ from service_common import fixture_model, free_port
 def _client(port: int, n: int, ready, go) -> None:
     from bench_service_latency import _get, _session
 
-    from contract import keys
-    from contract.spec import example_observation
-    from contract.wire import encode_request
+    from gammapilot.contract import keys
+    from gammapilot.contract.spec import example_observation
+    from gammapilot.contract.wire import encode_request
 
     req = encode_request(example_observation(1, 128, 128, 0))
     infer = keys.infer_key(keys.DEFAULT_NAMESPACE)
@@ -90,8 +90,8 @@ def _anatomy(tag: str) -> None:
 
 
 def _service(model: Path, port: int, **kw):
-    from service.config import ServiceConfig
-    from service.server import PolicyService
+    from gammapilot.service.config import ServiceConfig
+    from gammapilot.service.server import PolicyService
 
     return PolicyService(ServiceConfig(model=str(model), listen=(f"tcp/127.0.0.1:{port}",),
                                        ort_intra_threads=1, metrics_port=0, **kw))
@@ -124,8 +124,8 @@ def cpu(model: Path, n: int, inline: bool) -> None:
 def memory(model: Path, seconds: float, shared_memory: bool) -> None:
     from bench_service_flood import _flooder, _good
 
-    from client import PolicyClient
-    from contract.spec import example_observation
+    from gammapilot.client import PolicyClient
+    from gammapilot.contract.spec import example_observation
 
     port = free_port()
     cfg_file = None

@@ -35,7 +35,7 @@ def free_port() -> int:
 @contextlib.contextmanager
 def service_process(model: Path, port: int, *extra: str) -> Iterator[subprocess.Popen]:
     """`gammapilot serve` on tcp/127.0.0.1:<port>, ready when entered, SIGTERM on exit."""
-    from client import NoServiceError, PolicyClient
+    from gammapilot.client import NoServiceError, PolicyClient
 
     cmd = [sys.executable, "-m", "gammapilot", "serve", "--model", str(model), "--listen",
            f"tcp/127.0.0.1:{port}", "--metrics-port", "0", "--log-level", "warning", *extra]

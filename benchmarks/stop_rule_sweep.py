@@ -18,8 +18,8 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from dagger.loop import _map, score
-from training.dataset import dataset_attrs
+from gammapilot.dagger.loop import _map, score
+from gammapilot.training.dataset import dataset_attrs
 
 
 def main() -> int:

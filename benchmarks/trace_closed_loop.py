@@ -20,10 +20,10 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from client.metrics import episode_metrics
-from dagger.loop import _WORKER, _harness, _policy
-from sim_harness.rollout import ExpertTracker
-from training.dataset import dataset_attrs
+from gammapilot.client.metrics import episode_metrics
+from gammapilot.dagger.loop import _WORKER, _harness, _policy
+from gammapilot.sim_harness.rollout import ExpertTracker
+from gammapilot.training.dataset import dataset_attrs
 
 
 def episodes(text: str) -> list[int]:

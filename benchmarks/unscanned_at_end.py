@@ -17,9 +17,9 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from training.configuration_gamma import PRESETS, preset
-from training.dataset import camera_intrinsics, dataset_attrs, read_split
-from training.modeling_gamma import build_policy
+from gammapilot.training.configuration_gamma import PRESETS, preset
+from gammapilot.training.dataset import camera_intrinsics, dataset_attrs, read_split
+from gammapilot.training.modeling_gamma import build_policy
 
 
 def main() -> int:

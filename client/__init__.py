@@ -26,5 +26,5 @@ __all__ = [
 
 def __getattr__(name: str) -> Any:
     if name in __all__:
-        return getattr(importlib.import_module("client.policy_client"), name)
-    raise AttributeError(f"module 'client' has no attribute {name!r}")
+        return getattr(importlib.import_module("gammapilot.client.policy_client"), name)
+    raise AttributeError(f"module 'gammapilot.client' has no attribute {name!r}")

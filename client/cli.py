@@ -15,7 +15,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         "standoff, tilt, path length, contacts, holds and success; write report.json, "
         "report.md, a PNG and an MP4 per episode (and with --rrd a Rerun recording).",
     )
-    from contract.zenoh_config import add_endpoint_arguments
+    from gammapilot.contract.zenoh_config import add_endpoint_arguments
 
     add_endpoint_arguments(m, "so rollout harnesses can reach this process", "telemetry namespace")
     m.add_argument("--run", default=None, help="only this run (default: all)")
@@ -67,16 +67,16 @@ def register(sub: argparse._SubParsersAction) -> None:
         "runs/scenes; without them the tissue is left out)",
     )
     m.set_defaults(func=_metrics)
-    from contract.paths import declare_outputs
+    from gammapilot.contract.paths import declare_outputs
 
     declare_outputs(m, files=("rrd",), folders=("out_dir",))
 
 
 def _metrics(args: argparse.Namespace) -> int:
-    from client.metrics import CoverageRule
-    from client.metrics_client import MetricsConfig, run_metrics
-    from client.report import markdown_table
-    from contract.zenoh_config import client_defaults, client_settings
+    from gammapilot.client.metrics import CoverageRule
+    from gammapilot.client.metrics_client import MetricsConfig, run_metrics
+    from gammapilot.client.report import markdown_table
+    from gammapilot.contract.zenoh_config import client_defaults, client_settings
 
     for flag, value, least in (("--expect", args.expect, 0), ("--idle-s", args.idle_s, 0),
                                ("--grace-s", args.grace_s, 0)):

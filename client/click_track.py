@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from contract.atomic import atomic_path
+from gammapilot.contract.atomic import atomic_path
 
 SAMPLE_RATE_HZ = 22_050
 CLICK_S = 0.001  # one click's length [s]

@@ -24,7 +24,7 @@ from typing import Any
 
 import numpy as np
 
-from contract.gamma import ProbeModel, probe_axis
+from gammapilot.contract.gamma import ProbeModel, probe_axis
 
 
 @dataclasses.dataclass(frozen=True)

@@ -15,8 +15,8 @@ import numpy as np
 import shapely
 from shapely.geometry import LineString, Point, Polygon
 
-from contract.pose import angle_error, distance_error
-from contract.telemetry import STEP_FLAGS
+from gammapilot.contract.pose import angle_error, distance_error
+from gammapilot.contract.telemetry import STEP_FLAGS
 
 # report column -> the end reason it counts ("service_lost: <why>" counts as lost)
 END_COUNTS = {"ends_done": "done", "ends_stopped": "stopped", "ends_time_limit": "time_limit",
@@ -89,8 +89,8 @@ def detection_metrics(
     """Localisation of one episode (client.localise): the nodes found from the counts and
     the probe poses, matched to the summary's true nodes. {} when the episode has no counts
     (telemetry version 1, or counts turned off)."""
-    from client.localise import DetectionRule, LocaliseConfig, Scan, localise, match
-    from contract.gamma import ProbeModel
+    from gammapilot.client.localise import DetectionRule, LocaliseConfig, Scan, localise, match
+    from gammapilot.contract.gamma import ProbeModel
 
     rad = summary.get("radiation")
     if not rad or not rad.get("counts") or not steps or any("counts" not in s for s in steps):

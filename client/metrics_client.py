@@ -24,10 +24,10 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from client.metrics import CoverageRule, covered_area, episode_metrics, policy_rows
-from contract import keys
-from contract.errors import ContractError
-from contract.telemetry import decode_step, decode_summary
+from gammapilot.client.metrics import CoverageRule, covered_area, episode_metrics, policy_rows
+from gammapilot.contract import keys
+from gammapilot.contract.errors import ContractError
+from gammapilot.contract.telemetry import decode_step, decode_summary
 
 log = logging.getLogger("gammapilot.metrics")
 _LOG_FIRST = 20  # bad messages logged one by one; after that every _LOG_EVERY-th
@@ -188,7 +188,7 @@ class Collector:
               valid) -> None:
         from shapely.geometry import Polygon
 
-        from client.report import count_rate_map, episode_picture, episode_video
+        from gammapilot.client.report import count_rate_map, episode_picture, episode_video
 
         out = Path(self.cfg.out_dir)
         stem = f"{summary['run']}-{summary['policy']}-ep{summary['episode']}"
@@ -204,7 +204,7 @@ class Collector:
         if self.cfg.click_track and steps and all("counts" in s for s in steps):
             import numpy as np
 
-            from client.click_track import write_click_track
+            from gammapilot.client.click_track import write_click_track
 
             counts = np.array([int(s["counts"][0]) for s in steps])
             rng = np.random.default_rng([int(summary["episode"]), 0xC1C])
@@ -213,7 +213,7 @@ class Collector:
             m["click_track"] = f"{stem}.wav"
 
     def report(self) -> tuple[Path, list[dict[str, Any]]]:
-        from client.report import write_report
+        from gammapilot.client.report import write_report
 
         rows = policy_rows(self.episodes)
         radius = self.episodes[0]["footprint_radius_m"] if self.episodes else float("nan")
@@ -261,7 +261,7 @@ def run_metrics(
     SIGTERM), then return the collector. The report in `cfg.out_dir` is rewritten each time
     episodes are scored and once more at the end. `ready` (a threading.Event) is set once the
     subscribers are declared."""
-    from contract.zenoh_config import ZenohSettings
+    from gammapilot.contract.zenoh_config import ZenohSettings
 
     stop = threading.Event() if stop is None else stop
     settings = cfg.zenoh_settings or ZenohSettings()
@@ -269,7 +269,7 @@ def run_metrics(
     conf = settings.build("peer", cfg.listen, cfg.connect)
     recording = None
     if cfg.rrd:  # a missing viz extra fails here, before anything is written
-        from client.telemetry_recording import TelemetryRecording
+        from gammapilot.client.telemetry_recording import TelemetryRecording
 
         recording = TelemetryRecording(cfg.rrd, cfg.scene_dir)
     try:

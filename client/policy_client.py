@@ -33,10 +33,10 @@ from typing import Any
 import numpy as np
 import zenoh
 
-from contract import keys
-from contract.errors import ContractError, ErrorCode
-from contract.spec import DONE_KEY, PolicySpec
-from contract.wire import (
+from gammapilot.contract import keys
+from gammapilot.contract.errors import ContractError, ErrorCode
+from gammapilot.contract.spec import DONE_KEY, PolicySpec
+from gammapilot.contract.wire import (
     DEFAULT_MAX_BYTES,
     PROTOCOL_VERSION,
     ErrorReply,
@@ -45,7 +45,7 @@ from contract.wire import (
     encode_request,
     new_request_id,
 )
-from contract.zenoh_config import DEFAULT_CONNECT, ZenohSettings
+from gammapilot.contract.zenoh_config import DEFAULT_CONNECT, ZenohSettings
 
 _RETRY_PAUSE_S = 0.02  # between attempts while no replica is reachable
 _SKIP_S = 1.0  # a replica that did not answer is left out this long (its token may linger)

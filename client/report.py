@@ -13,7 +13,7 @@ from typing import Any
 
 import numpy as np
 
-from contract.atomic import atomic_path, atomic_write_text
+from gammapilot.contract.atomic import atomic_path, atomic_write_text
 
 COLUMNS = (
     ("policy", "policy", "{}"),

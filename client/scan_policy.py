@@ -32,9 +32,9 @@ from typing import Any
 
 import numpy as np
 
-from contract.pose import POSE_DIM, quat_normalize, quat_to_matrix
-from contract.spec import HISTORY_KEY, PolicySpec, history_indices
-from contract.surface import surface_normal, turn_onto
+from gammapilot.contract.pose import POSE_DIM, quat_normalize, quat_to_matrix
+from gammapilot.contract.spec import HISTORY_KEY, PolicySpec, history_indices
+from gammapilot.contract.surface import surface_normal, turn_onto
 
 STOP_RULES = ("auto", "done", "motion", "both")
 ORIENTATIONS = ("policy", "surface", "limit")  # ScanPolicyConfig.orientation
@@ -306,7 +306,7 @@ class ServicePolicy(ScanPolicy):
         self, client: Any, spec: PolicySpec | None = None, config: ScanPolicyConfig | None = None
     ):
         if spec is None:
-            from client.policy_client import spec_from_info
+            from gammapilot.client.policy_client import spec_from_info
 
             spec = spec_from_info(client.info())
         super().__init__(spec, config)
@@ -344,8 +344,8 @@ def _now(fn: Callable[..., Any], *args: Any) -> Callable[[], Any]:
 def _client_call(fn: Callable[..., Any], *args: Any) -> Any:
     """fn(*args), the client's failures turned into the scan policy's: a busy or error reply
     holds this tick (PolicyHoldError), anything else ends the scan (PolicyLostError)."""
-    from client.policy_client import PolicyClientError, ServerError
-    from contract.errors import ContractError
+    from gammapilot.client.policy_client import PolicyClientError, ServerError
+    from gammapilot.contract.errors import ContractError
 
     try:
         return fn(*args)

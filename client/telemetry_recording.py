@@ -21,8 +21,8 @@ from typing import Any
 
 import numpy as np
 
-from client.localise import Scan
-from client.recording import (
+from gammapilot.client.localise import Scan
+from gammapilot.client.recording import (
     TIMELINE,
     EpisodeRecording,
     TissueMesh,
@@ -31,7 +31,7 @@ from client.recording import (
     eye_for,
     open_recording,
 )
-from contract.pose import angle_error, distance_error, quat_rotate
+from gammapilot.contract.pose import angle_error, distance_error, quat_rotate
 
 log = logging.getLogger("gammapilot.metrics")
 Key = tuple[str, str, int]  # (run, policy, episode)

@@ -3,7 +3,7 @@
 Every other package imports this one; it depends on numpy and safetensors only.
 """
 
-from contract.errors import ContractError, ErrorCode
-from contract.spec import PolicySpec, validate_observation
+from gammapilot.contract.errors import ContractError, ErrorCode
+from gammapilot.contract.spec import PolicySpec, validate_observation
 
 __all__ = ["ContractError", "ErrorCode", "PolicySpec", "validate_observation"]

@@ -37,7 +37,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     e.add_argument("--protocol", choices=["1", "2"], default="2",
                    help="the protocol version to write (default 2)")
     e.set_defaults(func=_example)
-    from contract.paths import declare_outputs
+    from gammapilot.contract.paths import declare_outputs
 
     declare_outputs(e, folders=("out_dir",))
     c = wsub.add_parser("check", help="decode a message file and report what it holds")
@@ -52,7 +52,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def _spec(args: argparse.Namespace) -> int:
-    from contract.spec import PolicySpec
+    from gammapilot.contract.spec import PolicySpec
 
     for flag, least in (("height", 1), ("width", 1), ("horizon", 1), ("history", 0),
                         ("stride", 1)):
@@ -68,7 +68,7 @@ def _spec(args: argparse.Namespace) -> int:
 
 def _check_image_size(args: argparse.Namespace) -> None:
     """--height and --width within 1 .. MAX_IMAGE_PX."""
-    from contract.spec import MAX_IMAGE_PX
+    from gammapilot.contract.spec import MAX_IMAGE_PX
 
     for flag in ("height", "width"):
         value = getattr(args, flag)
@@ -83,10 +83,10 @@ def _example(args: argparse.Namespace) -> int:
 
     import numpy as np
 
-    from contract import ContractError, ErrorCode
-    from contract.atomic import atomic_write_bytes
-    from contract.spec import PolicySpec, example_observation
-    from contract.wire import (
+    from gammapilot.contract import ContractError, ErrorCode
+    from gammapilot.contract.atomic import atomic_write_bytes
+    from gammapilot.contract.spec import PolicySpec, example_observation
+    from gammapilot.contract.wire import (
         DEFAULT_MAX_BYTES,
         encode_error,
         encode_request,
@@ -137,9 +137,9 @@ def _check(args: argparse.Namespace) -> int:
     import json
     import sys
 
-    from contract import ContractError
-    from contract.paths import input_file
-    from contract.wire import decode_error, decode_request, decode_response, peek_kind
+    from gammapilot.contract import ContractError
+    from gammapilot.contract.paths import input_file
+    from gammapilot.contract.wire import decode_error, decode_request, decode_response, peek_kind
 
     data = input_file(args.path, "message file").read_bytes()
     kind = args.kind

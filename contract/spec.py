@@ -24,8 +24,8 @@ from typing import Any
 
 import numpy as np
 
-from contract.errors import ContractError, ErrorCode
-from contract.pose import POSE_DIM, POSE_LAYOUT
+from gammapilot.contract.errors import ContractError, ErrorCode
+from gammapilot.contract.pose import POSE_DIM, POSE_LAYOUT
 
 OBS_KEYS = ("rgb", "depth", "mask", "pose")  # what every policy needs
 HISTORY_KEY = "history"  # scan memory: only for a spec with history_length > 0

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from contract.pose import quat_multiply, quat_normalize, quat_to_matrix
+from gammapilot.contract.pose import quat_multiply, quat_normalize, quat_to_matrix
 
 
 def surface_normal(depth: np.ndarray, K: np.ndarray, point: np.ndarray,

@@ -36,9 +36,9 @@ from typing import Any
 import numpy as np
 import safetensors.numpy
 
-from contract.errors import ContractError, ErrorCode
-from contract.keys import check_chunk
-from contract.wire import parse_header  # same bounded header checks
+from gammapilot.contract.errors import ContractError, ErrorCode
+from gammapilot.contract.keys import check_chunk
+from gammapilot.contract.wire import parse_header  # same bounded header checks
 
 # Telemetry has its own version, independent of the inference protocol (contract.wire).
 TELEMETRY_PROTOCOL = "2"  # summaries, and steps without depth

@@ -25,9 +25,9 @@ from typing import Any
 
 import numpy as np
 
-from contract.errors import ContractError, ErrorCode
-from contract.pose import POSE_DIM
-from contract.spec import (
+from gammapilot.contract.errors import ContractError, ErrorCode
+from gammapilot.contract.pose import POSE_DIM
+from gammapilot.contract.spec import (
     ACTION_KEYS,
     DONE_KEY,
     HISTORY_KEY,

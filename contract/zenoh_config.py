@@ -23,8 +23,8 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
-from contract.endpoints import check_endpoints
-from contract.paths import input_file
+from gammapilot.contract.endpoints import check_endpoints
+from gammapilot.contract.paths import input_file
 
 DEFAULT_CONNECT = ("tcp/127.0.0.1:7447",)
 TLS_PROTOCOLS = ("tls", "quic")  # endpoints whose links use transport/link/tls

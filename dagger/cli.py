@@ -48,11 +48,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     d.add_argument("--scenes", default=None,
                    help="built-in scenes of the episodes, e.g. 0,1 (default: the dataset's "
                         "scenes the run was trained on)")
-    from sim_harness.scene_args import add_mesh_arguments
+    from gammapilot.sim_harness.scene_args import add_mesh_arguments
 
     add_mesh_arguments(d, repeat=True)
     d.set_defaults(func=_dagger)
-    from contract.paths import declare_outputs
+    from gammapilot.contract.paths import declare_outputs
 
     declare_outputs(d, folders=("out",))
 
@@ -61,9 +61,13 @@ def _dagger(args: argparse.Namespace) -> int:
     import json
     from pathlib import Path
 
-    from contract.paths import input_file
-    from dagger.loop import DaggerConfig, default_workers, run_dagger
-    from sim_harness.scene_args import builtin_scenes, check_distinct_names, mesh_scenes_from_args
+    from gammapilot.contract.paths import input_file
+    from gammapilot.dagger.loop import DaggerConfig, default_workers, run_dagger
+    from gammapilot.sim_harness.scene_args import (
+        builtin_scenes,
+        check_distinct_names,
+        mesh_scenes_from_args,
+    )
 
     input_file(args.data, "dataset file")
     if not (Path(args.init) / "checkpoints").is_dir():

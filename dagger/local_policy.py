@@ -10,10 +10,10 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from client.scan_policy import Guess, ScanPolicy, ScanPolicyConfig
-from contract.spec import PolicySpec
-from training.checkpoint import load_policy
-from training.modeling_gamma import ObservationPolicy, Policy
+from gammapilot.client.scan_policy import Guess, ScanPolicy, ScanPolicyConfig
+from gammapilot.contract.spec import PolicySpec
+from gammapilot.training.checkpoint import load_policy
+from gammapilot.training.modeling_gamma import ObservationPolicy, Policy
 
 
 class TorchPolicy(ScanPolicy):
@@ -29,7 +29,7 @@ class TorchPolicy(ScanPolicy):
     @classmethod
     def from_checkpoint(cls, path: str | Path, config: ScanPolicyConfig | None = None):
         """The best checkpoint of a run directory (or a checkpoint folder)."""
-        from export.onnx_export import served_spec
+        from gammapilot.export.onnx_export import served_spec
 
         model, state = load_policy(path)
         return cls(model, served_spec(model, PolicySpec.from_dict(state["spec"])), config)

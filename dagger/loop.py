@@ -32,10 +32,10 @@ from typing import TYPE_CHECKING, Any
 import h5py
 import numpy as np
 
-from contract.atomic import atomic_path, atomic_write_text
+from gammapilot.contract.atomic import atomic_path, atomic_write_text
 
 if TYPE_CHECKING:
-    from sim_harness.scenes import SceneSpec
+    from gammapilot.sim_harness.scenes import SceneSpec
 
 STATE_FILE = "state.json"  # progress, rewritten after each iteration (resuming reads it)
 RESULT_FILE = "dagger.json"  # written once the loop is complete: iterations, scores, best
@@ -98,8 +98,8 @@ def _worker_init(threads: int = 1) -> None:
 
 
 def _harness(gen_json: str, seed: int, expert: str = "plan"):
-    from sim_harness.collect import GeneratorConfig
-    from sim_harness.rollout import Harness, RolloutConfig
+    from gammapilot.sim_harness.collect import GeneratorConfig
+    from gammapilot.sim_harness.rollout import Harness, RolloutConfig
 
     key = (gen_json, seed, expert)
     if _WORKER.get("harness_key") != key:
@@ -121,8 +121,8 @@ def _harness(gen_json: str, seed: int, expert: str = "plan"):
 def _policy(run: str, stop: dict[str, Any] | None = None):
     """The process's learner for a run, with the step and stop rules `stop`
     (client.scan_policy.ScanPolicyConfig fields; None: the defaults)."""
-    from client.scan_policy import ScanPolicyConfig
-    from dagger.local_policy import TorchPolicy
+    from gammapilot.client.scan_policy import ScanPolicyConfig
+    from gammapilot.dagger.local_policy import TorchPolicy
 
     key = (run, json.dumps(stop, sort_keys=True))
     if _WORKER.get("policy_key") != key:
@@ -135,7 +135,7 @@ def rollout_job(job: dict[str, Any]) -> dict[str, Any]:
     """One episode: {run, gen_json, seed, episode, stream, beta, part (file to record the
     labelled states to, or None), expert (the labelling expert, default "plan")} -> its
     metrics (client.metrics.episode_metrics)."""
-    from client.metrics import episode_metrics
+    from gammapilot.client.metrics import episode_metrics
 
     harness = _harness(job["gen_json"], job["seed"], job.get("expert", "plan"))
     policy = _policy(job["run"], job.get("stop"))
@@ -216,7 +216,7 @@ def dagger_scenes(
     Episodes: `override` when given, else the dataset's scenes less those the initial run was
     not trained on (`run_scenes`, its names; a held-out scene stays held out). Fine-tuning keeps
     the run's filter (None: every scene), widened by the episodes' scenes."""
-    from sim_harness.scenes import scene_name
+    from gammapilot.sim_harness.scenes import scene_name
 
     if override:
         episodes = tuple(override)
@@ -287,11 +287,11 @@ def run_dagger(
 ) -> dict[str, Any]:
     """The whole loop; returns the state written to out/dagger.json at the end (iterations,
     scores, best). Resumable: rerun with the same arguments (progress is in out/state.json)."""
-    from training.checkpoint import read_state, resolve
-    from training.configuration_gamma import ExperimentConfig
-    from training.dataset import dataset_attrs
-    from training.stop_refit import refit_stop
-    from training.train import train
+    from gammapilot.training.checkpoint import read_state, resolve
+    from gammapilot.training.configuration_gamma import ExperimentConfig
+    from gammapilot.training.dataset import dataset_attrs
+    from gammapilot.training.stop_refit import refit_stop
+    from gammapilot.training.train import train
 
     data, init_run, out = Path(data), Path(init_run), Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -407,8 +407,8 @@ def _episode_setup(gen_json: str, run_scenes: list[str] | None,
                    override: Sequence[Any] | None) -> tuple[str, list[str] | None]:
     """The episodes' generator config (JSON) and the fine-tuning's scene filter; each user
     mesh is built here once, so a moved or changed file fails in one line before any work."""
-    from sim_harness.collect import GeneratorConfig
-    from sim_harness.scenes import UserMeshConfig, user_scene
+    from gammapilot.sim_harness.collect import GeneratorConfig
+    from gammapilot.sim_harness.scenes import UserMeshConfig, user_scene
 
     gen = GeneratorConfig.from_json(gen_json)
     episodes, train_scenes = dagger_scenes(gen.scenes, run_scenes, override)

@@ -28,7 +28,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--samples", type=int, default=16, help="observations in the parity check")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=_export)
-    from contract.paths import declare_outputs
+    from gammapilot.contract.paths import declare_outputs
 
     declare_outputs(p, files=("out",))
 
@@ -36,7 +36,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 def _export(args: argparse.Namespace) -> int:
     import json
 
-    from export.onnx_export import export_checkpoint
+    from gammapilot.export.onnx_export import export_checkpoint
 
     if args.samples < 1:
         raise ValueError(f"--samples must be >= 1, got {args.samples}")

@@ -24,12 +24,12 @@ import numpy as np
 import onnx
 import torch
 
-from contract.atomic import atomic_path
-from contract.pose import POSE_LAYOUT
-from contract.spec import PolicySpec
-from training.checkpoint import MODEL_FILE, load_policy
-from training.ensemble import ensemble_of
-from training.modeling_gamma import ObservationPolicy, Policy
+from gammapilot.contract.atomic import atomic_path
+from gammapilot.contract.pose import POSE_LAYOUT
+from gammapilot.contract.spec import PolicySpec
+from gammapilot.training.checkpoint import MODEL_FILE, load_policy
+from gammapilot.training.ensemble import ensemble_of
+from gammapilot.training.modeling_gamma import ObservationPolicy, Policy
 
 OPSET = 18
 PARITY_TOL_M = 1e-4
@@ -285,7 +285,7 @@ def _export_and_compare(model: Policy, spec: PolicySpec, out: str | Path,
     """Write the graph, then its parity against PyTorch on `samples` observations of `data`'s
     (default: the training file's) test split, or synthetic ones; the parity figures and
     `parity_samples`, where they came from."""
-    from training.dataset import read_wire_samples
+    from gammapilot.training.dataset import read_wire_samples
 
     bar.set_postfix_str("dynamo export + onnx.checker")
     export_model(model, spec, out, meta)

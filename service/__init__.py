@@ -10,12 +10,12 @@ from __future__ import annotations
 import importlib
 from typing import Any
 
-_WHERE = {"ServiceConfig": "service.config", "ModelLoadError": "service.model",
-          "PolicyModel": "service.model"}
+_WHERE = {"ServiceConfig": "gammapilot.service.config", "ModelLoadError": "gammapilot.service.model",
+          "PolicyModel": "gammapilot.service.model"}
 __all__ = ["ModelLoadError", "PolicyModel", "ServiceConfig"]
 
 
 def __getattr__(name: str) -> Any:
     if name in _WHERE:
         return getattr(importlib.import_module(_WHERE[name]), name)
-    raise AttributeError(f"module 'service' has no attribute {name!r}")
+    raise AttributeError(f"module 'gammapilot.service' has no attribute {name!r}")

@@ -9,7 +9,7 @@ DEFAULT_LISTEN = "tcp/127.0.0.1:7447"  # service.config.DEFAULT_LISTEN (not impo
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    from contract.zenoh_config import add_security_arguments
+    from gammapilot.contract.zenoh_config import add_security_arguments
 
     p = sub.add_parser(
         "serve", help="serve an ONNX policy over Zenoh",
@@ -117,7 +117,7 @@ def config_from_args(args: argparse.Namespace):
 
 
 def _config(args: argparse.Namespace):
-    from service.config import ServiceConfig, default_instance_name
+    from gammapilot.service.config import ServiceConfig, default_instance_name
 
     file = getattr(args, "zenoh_config", None)
     listen = args.listen
@@ -149,8 +149,8 @@ def _serve(args: argparse.Namespace) -> int:
     import signal
     import threading
 
-    from service.logs import setup_logging
-    from service.server import PolicyService
+    from gammapilot.service.logs import setup_logging
+    from gammapilot.service.server import PolicyService
 
     log = setup_logging(args.log_level)
     config = config_from_args(args)
@@ -179,14 +179,14 @@ def _health(args: argparse.Namespace) -> int:
     import json
     import sys
 
-    from service.health import HealthCheckError, fetch_card
+    from gammapilot.service.health import HealthCheckError, fetch_card
 
     if args.timeout <= 0:
         raise ValueError(f"--timeout: must be > 0, got {args.timeout}")
     if args.wait < 0:
         raise ValueError(f"--wait: must be >= 0, got {args.wait}")
 
-    from contract.zenoh_config import settings_from_args
+    from gammapilot.contract.zenoh_config import settings_from_args
 
     settings = settings_from_args(args, connect=tuple(args.connect) if args.connect else None)
     try:
@@ -205,9 +205,9 @@ def _router(args: argparse.Namespace) -> int:
     import signal
     import threading
 
-    from contract.zenoh_config import settings_from_args
-    from service.logs import setup_logging
-    from service.router import ZenohRouter, run_router
+    from gammapilot.contract.zenoh_config import settings_from_args
+    from gammapilot.service.logs import setup_logging
+    from gammapilot.service.router import ZenohRouter, run_router
 
     log = setup_logging(args.log_level)
     stop = threading.Event()

@@ -8,9 +8,9 @@ import re
 import secrets
 import socket
 
-from contract.endpoints import check_endpoints
-from contract.keys import DEFAULT_NAMESPACE, check_chunk
-from contract.zenoh_config import ZenohSettings
+from gammapilot.contract.endpoints import check_endpoints
+from gammapilot.contract.keys import DEFAULT_NAMESPACE, check_chunk
+from gammapilot.contract.zenoh_config import ZenohSettings
 
 DEFAULT_LISTEN = "tcp/127.0.0.1:7447"
 DEFAULT_METRICS_PORT = 9464  # the port Prometheus' registry lists for OpenTelemetry exporters

@@ -12,8 +12,8 @@ from typing import Any
 
 import zenoh
 
-from contract import keys
-from contract.zenoh_config import ZenohSettings
+from gammapilot.contract import keys
+from gammapilot.contract.zenoh_config import ZenohSettings
 
 DEFAULT_CONNECT = ("tcp/127.0.0.1:7447",)
 

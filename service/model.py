@@ -17,7 +17,7 @@ from typing import Any
 import numpy as np
 import onnxruntime as ort
 
-from contract.spec import DONE_KEY, HISTORY_KEY, PolicySpec
+from gammapilot.contract.spec import DONE_KEY, HISTORY_KEY, PolicySpec
 
 _ORT_TYPES = {"rgb": "tensor(uint8)", "depth": "tensor(float)", "mask": "tensor(uint8)",
               "pose": "tensor(float)", HISTORY_KEY: "tensor(float)"}

@@ -13,9 +13,9 @@ from collections.abc import Sequence
 
 import zenoh
 
-from contract.zenoh_config import ZenohSettings
-from service.errors import ServiceStartError
-from service.errors import first_line as _first_line
+from gammapilot.contract.zenoh_config import ZenohSettings
+from gammapilot.service.errors import ServiceStartError
+from gammapilot.service.errors import first_line as _first_line
 
 log = logging.getLogger("gammapilot.router")
 DEFAULT_ROUTER_LISTEN = ("tcp/127.0.0.1:7447",)

@@ -25,10 +25,10 @@ from typing import Any
 import numpy as np
 import zenoh
 
-from contract import keys
-from contract.errors import ContractError, ErrorCode
-from contract.spec import PolicySpec
-from contract.wire import (
+from gammapilot.contract import keys
+from gammapilot.contract.errors import ContractError, ErrorCode
+from gammapilot.contract.spec import PolicySpec
+from gammapilot.contract.wire import (
     MAX_HEADER_BYTES,
     MAX_ID_CHARS,
     PROTOCOL_VERSION,
@@ -39,12 +39,12 @@ from contract.wire import (
     encode_response,
     request_bytes,
 )
-from service.batcher import BusyError, MicroBatcher, StoppedError
-from service.config import ServiceConfig
-from service.errors import ServiceStartError
-from service.errors import first_line as _first_line
-from service.metrics import ServiceMetrics
-from service.model import PolicyModel
+from gammapilot.service.batcher import BusyError, MicroBatcher, StoppedError
+from gammapilot.service.config import ServiceConfig
+from gammapilot.service.errors import ServiceStartError
+from gammapilot.service.errors import first_line as _first_line
+from gammapilot.service.metrics import ServiceMetrics
+from gammapilot.service.model import PolicyModel
 
 log = logging.getLogger("gammapilot.service")
 

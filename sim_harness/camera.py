@@ -12,7 +12,7 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from contract.pose import matrix_to_pose, pose_compose
+from gammapilot.contract.pose import matrix_to_pose, pose_compose
 
 # OpenCV camera frame -> OpenGL camera frame (y up, looking along -z): flip y and z.
 _CV_TO_GL = np.diag([1.0, -1.0, -1.0, 1.0])

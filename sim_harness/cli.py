@@ -12,7 +12,7 @@ import argparse
 
 def add_scene_arguments(p: argparse.ArgumentParser) -> None:
     """--scene / --mesh, the user-mesh placement flags and --cache-dir."""
-    from sim_harness.scene_args import add_mesh_arguments
+    from gammapilot.sim_harness.scene_args import add_mesh_arguments
 
     p.add_argument("--scene", type=int, default=0, help="built-in scene index 0-4 (default 0)")
     add_mesh_arguments(p)
@@ -26,8 +26,8 @@ def add_scene_arguments(p: argparse.ArgumentParser) -> None:
 
 def scene_from_args(args: argparse.Namespace):
     """The Scene selected by add_scene_arguments' flags."""
-    from sim_harness.scene_args import builtin_scenes, mesh_scenes_from_args
-    from sim_harness.scenes import builtin_scene, user_scene
+    from gammapilot.sim_harness.scene_args import builtin_scenes, mesh_scenes_from_args
+    from gammapilot.sim_harness.scenes import builtin_scene, user_scene
 
     meshes = mesh_scenes_from_args(args, args.cache_dir)
     if meshes:
@@ -37,7 +37,7 @@ def scene_from_args(args: argparse.Namespace):
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    from contract.paths import declare_outputs
+    from gammapilot.contract.paths import declare_outputs
 
     s = sub.add_parser("scene", help="look at the simulated tissue scenes")
     ssub = s.add_subparsers(dest="scene_command", metavar="ACTION", required=True)
@@ -64,7 +64,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     show.set_defaults(func=_show)
     declare_outputs(show, files=("out",), folders=("cache_dir",))
 
-    from sim_harness import generate_cli, rollout_cli
+    from gammapilot.sim_harness import generate_cli, rollout_cli
 
     generate_cli.register(sub)
     rollout_cli.register(sub)
@@ -72,7 +72,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def _register_view(sub: argparse._SubParsersAction) -> None:
-    from contract.paths import declare_outputs
+    from gammapilot.contract.paths import declare_outputs
 
     v = sub.add_parser(
         "view",
@@ -105,9 +105,9 @@ def _register_view(sub: argparse._SubParsersAction) -> None:
 def _show(args: argparse.Namespace) -> int:
     import json
 
-    from sim_harness.scene_args import check_sizes
-    from sim_harness.show import ShowConfig, show_scene
-    from sim_harness.world import SimWorld, WorldConfig
+    from gammapilot.sim_harness.scene_args import check_sizes
+    from gammapilot.sim_harness.show import ShowConfig, show_scene
+    from gammapilot.sim_harness.world import SimWorld, WorldConfig
 
     check_sizes(args, {"--distance": "> 0", "--fov": "in (0, 179)"})
     scene = scene_from_args(args)
@@ -128,10 +128,10 @@ def _show(args: argparse.Namespace) -> int:
 
 
 def _view(args: argparse.Namespace) -> int:
-    from client.recording import import_rerun
+    from gammapilot.client.recording import import_rerun
 
     import_rerun()  # the missing extra is said before the dataset is read
-    from sim_harness.view import format_rows, view_demos
+    from gammapilot.sim_harness.view import format_rows, view_demos
 
     if not str(args.out).endswith(".rrd"):
         raise ValueError(f"--out: a recording ends in .rrd, got {args.out!r}")

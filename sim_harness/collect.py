@@ -17,24 +17,24 @@ from typing import Any
 import numpy as np
 from shapely.geometry import Polygon, box
 
-from sim_harness.camera import Camera
-from sim_harness.dataset import DATASET_VERSION, Demo, split_of
-from sim_harness.expert import (
+from gammapilot.sim_harness.camera import Camera
+from gammapilot.sim_harness.dataset import DATASET_VERSION, Demo, split_of
+from gammapilot.sim_harness.expert import (
     ExpertConfig,
     PathOffTissueError,
     PlannedPath,
     ScanPlane,
     plan_path,
 )
-from sim_harness.planner import (
+from gammapilot.sim_harness.planner import (
     CoverageConfig,
     TargetAreaConfig,
     coverage_path,
     path_length,
     sample_target_area,
 )
-from sim_harness.radiotracer import ProbeCounter, RadiationConfig, Sources, draw_sources
-from sim_harness.scenes import SceneSpec, scene_from_json, scene_to_json
+from gammapilot.sim_harness.radiotracer import ProbeCounter, RadiationConfig, Sources, draw_sources
+from gammapilot.sim_harness.scenes import SceneSpec, scene_from_json, scene_to_json
 
 
 @dataclasses.dataclass(frozen=True)
@@ -208,7 +208,7 @@ class Episode:
 def sample_episode(world, rng: np.random.Generator, cfg: GeneratorConfig) -> Episode:
     """Draw a target area, a camera and the lighting the paper's way, and plan the expert path
     (steps 1-4). Raises RejectedError when the draw cannot be scanned."""
-    from sim_harness.world import Lighting
+    from gammapilot.sim_harness.world import Lighting
 
     lo, hi = world.scene.bounds[0, :2], world.scene.bounds[1, :2]
     inner = box(*(lo + cfg.edge_margin_m), *(hi - cfg.edge_margin_m))
@@ -378,7 +378,7 @@ def demo_counts_rng(seed: int, index: int) -> np.random.Generator:
 
 def world_for(scene: SceneSpec | str, cache: dict[Any, Any]):
     """The process's SimWorld for a scene (built once, then reused)."""
-    from sim_harness.world import SimWorld
+    from gammapilot.sim_harness.world import SimWorld
 
     if scene not in cache:
         cache[scene] = SimWorld(scene)

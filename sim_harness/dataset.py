@@ -32,8 +32,8 @@ from typing import Any
 import h5py
 import numpy as np
 
-from contract.atomic import atomic_path
-from contract.pose import align_sign, make_continuous, n_step_delta
+from gammapilot.contract.atomic import atomic_path
+from gammapilot.contract.pose import align_sign, make_continuous, n_step_delta
 
 DATASET_VERSION = "1"
 SPLITS = ("train", "valid", "test")

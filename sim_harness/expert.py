@@ -13,9 +13,9 @@ from typing import Protocol
 
 import numpy as np
 
-from contract.pose import make_continuous, quat_angle, quat_slerp
-from sim_harness.planner import densify
-from sim_harness.surface import tip_pose_over_surface
+from gammapilot.contract.pose import make_continuous, quat_angle, quat_slerp
+from gammapilot.sim_harness.planner import densify
+from gammapilot.sim_harness.surface import tip_pose_over_surface
 
 UP = np.array([0.0, 0.0, 1.0])
 

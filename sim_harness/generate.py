@@ -20,9 +20,9 @@ from typing import Any
 
 import numpy as np
 
-from contract.atomic import atomic_write_text
-from sim_harness.collect import GeneratorConfig, collect_demo, root_attrs
-from sim_harness.dataset import merge, write_demo_file
+from gammapilot.contract.atomic import atomic_write_text
+from gammapilot.sim_harness.collect import GeneratorConfig, collect_demo, root_attrs
+from gammapilot.sim_harness.dataset import merge, write_demo_file
 
 PAPER_QUARTILES = {
     "trajectory_length_cm": (2.64, 4.82, 9.12),

@@ -29,7 +29,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         default=None,
         help="built-in scenes, e.g. 0,1,2,3 (default: all five, or none when --mesh is given)",
     )
-    from sim_harness.scene_args import add_mesh_arguments
+    from gammapilot.sim_harness.scene_args import add_mesh_arguments
 
     add_mesh_arguments(g, repeat=True)
     g.add_argument("--seed", type=int, default=0, help="dataset seed (default 0)")
@@ -58,7 +58,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     g.add_argument("--preview", type=int, default=4, help="demonstrations in the picture")
     g.add_argument("--keep-parts", action="store_true", help="keep the per-demo files")
     g.set_defaults(func=_generate)
-    from contract.paths import declare_outputs
+    from gammapilot.contract.paths import declare_outputs
 
     declare_outputs(g, files=("out",))
 
@@ -68,16 +68,16 @@ def _generate(args: argparse.Namespace) -> int:
     import json
     from pathlib import Path
 
-    from sim_harness.collect import GeneratorConfig
-    from sim_harness.generate import (
+    from gammapilot.sim_harness.collect import GeneratorConfig
+    from gammapilot.sim_harness.generate import (
         format_stats,
         generate,
         parse_shard,
         preview_path,
         stats_path,
     )
-    from sim_harness.planner import CoverageConfig
-    from sim_harness.scene_args import (
+    from gammapilot.sim_harness.planner import CoverageConfig
+    from gammapilot.sim_harness.scene_args import (
         builtin_scenes,
         check_distinct_names,
         check_sizes,
@@ -86,7 +86,7 @@ def _generate(args: argparse.Namespace) -> int:
 
     out = Path(args.out)
     if args.action == "merge":
-        from sim_harness.dataset import merge
+        from gammapilot.sim_harness.dataset import merge
 
         if not args.inputs:
             raise ValueError("merge: give the shard files to join")
@@ -128,7 +128,7 @@ def _generate(args: argparse.Namespace) -> int:
     print(format_stats(stats))
     print(f"wrote {out}, {stats_path(out)}")
     if args.preview > 0:
-        from sim_harness.preview import write_preview
+        from gammapilot.sim_harness.preview import write_preview
 
         print(f"wrote {write_preview(out, preview_path(out), args.preview)}")
     return 0

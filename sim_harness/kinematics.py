@@ -15,13 +15,13 @@ from pathlib import Path
 import numpy as np
 import pinocchio as pin
 
-from contract.pose import (
+from gammapilot.contract.pose import (
     matrix_to_pose,
     pose_compose,
     pose_inverse,
     pose_to_matrix,
 )
-from sim_harness.robot import HOME_Q, N_JOINTS, TIP_LINK, RobotConfig, write_urdf
+from gammapilot.sim_harness.robot import HOME_Q, N_JOINTS, TIP_LINK, RobotConfig, write_urdf
 
 # Shoulder (joint 2 axis) to wrist centre (joint 6 axis) at full stretch: 0.42 + 0.40 m; fully
 # folded (joint 4 at its 120 deg limit) the two are still sqrt(.42^2 + .40^2 - .42 * .40) apart.

@@ -8,12 +8,12 @@ from pathlib import Path
 
 import numpy as np
 
-from contract.atomic import atomic_path
+from gammapilot.contract.atomic import atomic_path
 
 
 def project_points(points_world: np.ndarray, K: np.ndarray, T_world_cam: np.ndarray) -> np.ndarray:
     """Pixel coordinates [M, 2] (u right, v down) of world points [M, 3]; NaN behind the camera."""
-    from sim_harness.camera import Camera
+    from gammapilot.sim_harness.camera import Camera
 
     uv, z = Camera(K=K, T_world_cam=T_world_cam).project(points_world)
     return np.where((z > 1e-6)[:, None], uv, np.nan)
@@ -22,7 +22,7 @@ def project_points(points_world: np.ndarray, K: np.ndarray, T_world_cam: np.ndar
 def axis_hits(pose_world: np.ndarray, standoff_m: float) -> np.ndarray:
     """Points standoff_m ahead of each tip pose along its axis (tip z): on the tissue when the
     probe holds its standoff."""
-    from contract.pose import quat_rotate
+    from gammapilot.contract.pose import quat_rotate
 
     return pose_world[:, :3] + standoff_m * quat_rotate(pose_world[:, 3:], np.array([0, 0, 1.0]))
 
@@ -43,7 +43,7 @@ def write_preview(dataset: str | Path, out_png: str | Path, n: int = 4) -> Path:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from sim_harness.dataset import demo_names
+    from gammapilot.sim_harness.dataset import demo_names
 
     names = demo_names(dataset)[:n]
     with h5py.File(dataset, "r") as f:  # demo_names above named an unreadable file

@@ -19,7 +19,7 @@ from typing import Any
 
 import numpy as np
 
-from contract.gamma import ProbeModel, probe_axis
+from gammapilot.contract.gamma import ProbeModel, probe_axis
 
 NODE, INJECTION = "node", "injection"
 
@@ -247,7 +247,7 @@ def _inner_stretches(world, a, b, exit_m, entry_m, r, max_crossings: int = 4) ->
 def _hit_fractions(world, origins: np.ndarray, ends: np.ndarray) -> np.ndarray:
     """Fraction of each segment to its first tissue hit (inf: none); plain pybullet ray
     tests, without the smooth normals SimWorld.raycast adds."""
-    from sim_harness.world import _TISSUE_GROUP, MAX_RAYS_PER_CALL
+    from gammapilot.sim_harness.world import _TISSUE_GROUP, MAX_RAYS_PER_CALL
 
     p, cid = world._p, world._cid()
     out = np.full(len(origins), np.inf)

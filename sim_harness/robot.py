@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from contract.atomic import atomic_write_text
+from gammapilot.contract.atomic import atomic_write_text
 
 # Real iiwa14 R820 joint velocity limits [rad/s] (KUKA data sheet); pybullet_data says 10 rad/s.
 IIWA14_VELOCITY_LIMITS = (1.48, 1.48, 1.75, 1.31, 2.27, 2.36, 2.36)

@@ -29,7 +29,7 @@ from typing import Any
 
 import numpy as np
 
-from client.scan_policy import (
+from gammapilot.client.scan_policy import (
     Action,
     Guess,
     PolicyHoldError,
@@ -38,12 +38,18 @@ from client.scan_policy import (
     ScanPolicyConfig,
     ServicePolicy,
 )
-from contract.pose import align_sign, apply_delta, quat_rotate
-from contract.spec import DONE_WITHIN_M, PolicySpec, remaining_path_m
-from contract.telemetry import STEP_FLAGS
-from sim_harness.collect import COUNT_DRAWS, Episode, GeneratorConfig, draw_episode, world_for
-from sim_harness.radiotracer import ProbeCounter
-from sim_harness.safety import Z_AXIS, SafetyConfig, SafetyFilter
+from gammapilot.contract.pose import align_sign, apply_delta, quat_rotate
+from gammapilot.contract.spec import DONE_WITHIN_M, PolicySpec, remaining_path_m
+from gammapilot.contract.telemetry import STEP_FLAGS
+from gammapilot.sim_harness.collect import (
+    COUNT_DRAWS,
+    Episode,
+    GeneratorConfig,
+    draw_episode,
+    world_for,
+)
+from gammapilot.sim_harness.radiotracer import ProbeCounter
+from gammapilot.sim_harness.safety import Z_AXIS, SafetyConfig, SafetyFilter
 
 HELD_OUT = 1_000_000  # episode seeds start here; demonstration indices stay below
 TRAIN_STREAM = 2_000_000  # DAgger's training draws
@@ -589,7 +595,7 @@ def _axis_hits(world, poses: np.ndarray) -> np.ndarray:
 
 def _resize_camera(ep: Episode, height: int, width: int) -> Episode:
     """The same camera pose and field of view at the size the served model expects."""
-    from sim_harness.camera import Camera
+    from gammapilot.sim_harness.camera import Camera
 
     cam = Camera.from_fov(ep.camera.T_world_cam, ep.camera.fov_deg, width, height)
     return dataclasses.replace(ep, camera=cam)

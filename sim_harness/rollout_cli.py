@@ -31,10 +31,10 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="built-in scene index (default: cycle the 5 built-ins); a mesh file here is "
         "read as --mesh FILE",
     )
-    from sim_harness.scene_args import add_mesh_arguments
+    from gammapilot.sim_harness.scene_args import add_mesh_arguments
 
     add_mesh_arguments(r)
-    from contract.zenoh_config import add_endpoint_arguments
+    from gammapilot.contract.zenoh_config import add_endpoint_arguments
 
     add_endpoint_arguments(
         r,
@@ -133,7 +133,7 @@ def wait_for_subscriber(publishers, wait_s: float, require: bool, key: str) -> b
 def episode_scenes(args: argparse.Namespace) -> tuple:
     """The scenes the episodes cycle: --scene N, --mesh FILE with its placement flags (or a
     path given to --scene), or () for the default built-ins."""
-    from sim_harness.scene_args import builtin_scenes, mesh_scenes_from_args
+    from gammapilot.sim_harness.scene_args import builtin_scenes, mesh_scenes_from_args
 
     scene = args.scene
     if scene is not None and args.mesh:
@@ -164,7 +164,7 @@ def check_model_fits(spec, gen, render_size: tuple[int, int] | None = None) -> N
 
     import numpy as np
 
-    from sim_harness.camera import intrinsics_from_fov
+    from gammapilot.sim_harness.camera import intrinsics_from_fov
 
     h, w = render_size or (gen.image_height, gen.image_width)
     if spec.camera_K is not None:
@@ -199,7 +199,7 @@ def _connect_service(args: argparse.Namespace, connect, settings=None):
     """(PolicyClient, the served model's PolicySpec); a RuntimeError when none answers.
     `settings`: the rollout's contract.zenoh_config.ZenohSettings (file, TLS); the client
     connects only, it does not listen."""
-    from client.policy_client import PolicyClient, PolicyClientError, spec_from_info
+    from gammapilot.client.policy_client import PolicyClient, PolicyClientError, spec_from_info
 
     zs = None if settings is None else settings.replace(listen=())
     client = PolicyClient(connect=connect, namespace=args.namespace, timeout_s=args.timeout_s,
@@ -218,13 +218,19 @@ def _rollout(args: argparse.Namespace) -> int:
 
     import zenoh
 
-    from client.scan_policy import ScanPolicyConfig
-    from contract import keys
-    from contract.telemetry import encode_step, encode_summary
-    from contract.zenoh_config import client_defaults, client_settings
-    from sim_harness.collect import GeneratorConfig
-    from sim_harness.rollout import ExpertPolicy, Harness, RolloutConfig, ServicePolicy, ZeroPolicy
-    from sim_harness.scene_args import check_sizes
+    from gammapilot.client.scan_policy import ScanPolicyConfig
+    from gammapilot.contract import keys
+    from gammapilot.contract.telemetry import encode_step, encode_summary
+    from gammapilot.contract.zenoh_config import client_defaults, client_settings
+    from gammapilot.sim_harness.collect import GeneratorConfig
+    from gammapilot.sim_harness.rollout import (
+        ExpertPolicy,
+        Harness,
+        RolloutConfig,
+        ServicePolicy,
+        ZeroPolicy,
+    )
+    from gammapilot.sim_harness.scene_args import check_sizes
 
     check_sizes(args, {"--episodes": ">= 1", "--horizon": ">= 1", "--rate-hz": "> 0",
                        "--timeout-s": "> 0", "--ready-timeout-s": "> 0",

@@ -12,7 +12,7 @@ from typing import Protocol
 
 import numpy as np
 
-from contract.pose import quat_angle, quat_rotate, quat_slerp
+from gammapilot.contract.pose import quat_angle, quat_rotate, quat_slerp
 
 Z_AXIS = np.array([0.0, 0.0, 1.0])
 

@@ -92,8 +92,8 @@ def mesh_scenes_from_args(args: argparse.Namespace, cache_dir=None) -> tuple:
     """
     import hashlib
 
-    from contract.paths import input_file
-    from sim_harness.scenes import DEFAULT_CACHE, UserMeshConfig, user_scene
+    from gammapilot.contract.paths import input_file
+    from gammapilot.sim_harness.scenes import DEFAULT_CACHE, UserMeshConfig, user_scene
 
     meshes = args.mesh or []
     meshes = [meshes] if isinstance(meshes, str) else list(meshes)
@@ -121,7 +121,7 @@ def mesh_scenes_from_args(args: argparse.Namespace, cache_dir=None) -> tuple:
 
 def builtin_scenes(text: str | None, flag: str = "--scenes") -> tuple[int, ...]:
     """'0,1,2' -> (0, 1, 2), each a built-in index; None or '' -> ()."""
-    from sim_harness.scenes import N_BUILTIN
+    from gammapilot.sim_harness.scenes import N_BUILTIN
 
     try:
         scenes = tuple(int(s) for s in (text or "").split(",") if s.strip())
@@ -136,7 +136,7 @@ def builtin_scenes(text: str | None, flag: str = "--scenes") -> tuple[int, ...]:
 
 def check_distinct_names(scenes: tuple) -> None:
     """Refuse two scenes with one name (demonstrations are told apart by it)."""
-    from sim_harness.scenes import scene_name
+    from gammapilot.sim_harness.scenes import scene_name
 
     seen: dict[str, object] = {}
     for s in scenes:
@@ -162,7 +162,7 @@ def check_sizes(args: argparse.Namespace, ranges: dict[str, str] | None = None) 
     inside, a 4-pixel one draws no target, a 99999-pixel one takes all the memory there is),
     and any flag of `ranges` ({"--episodes": ">= 1", "--rate-hz": "> 0", ...}) outside its
     range: by the flag's name, not the config field it fills."""
-    from contract.spec import MAX_IMAGE_PX
+    from gammapilot.contract.spec import MAX_IMAGE_PX
 
     def value_of(flag: str):
         return getattr(args, flag[2:].replace("-", "_"), None)

@@ -16,8 +16,8 @@ from pathlib import Path
 
 import numpy as np
 
-from contract.atomic import atomic_write_bytes, atomic_write_text
-from sim_harness.errors import SceneError
+from gammapilot.contract.atomic import atomic_write_bytes, atomic_write_text
+from gammapilot.sim_harness.errors import SceneError
 
 GENERATOR_VERSION = 2
 N_BUILTIN = 5

@@ -11,11 +11,11 @@ from pathlib import Path
 
 import numpy as np
 
-from contract.atomic import atomic_path
-from sim_harness.camera import Camera
-from sim_harness.kinematics import IKResult
-from sim_harness.surface import tip_pose_over_surface
-from sim_harness.world import Frame, SimWorld
+from gammapilot.contract.atomic import atomic_path
+from gammapilot.sim_harness.camera import Camera
+from gammapilot.sim_harness.kinematics import IKResult
+from gammapilot.sim_harness.surface import tip_pose_over_surface
+from gammapilot.sim_harness.world import Frame, SimWorld
 
 
 @dataclass(frozen=True)
@@ -114,7 +114,7 @@ def _mark_sources(ax, frame: Frame, sources, legend: bool = False) -> None:
     """Sentinel nodes (cyan circles) and the injection site (magenta star), marked at the
     surface point above each (a source seen through the tissue at the camera's slant would
     appear displaced by its depth)."""
-    from sim_harness.radiotracer import INJECTION, NODE
+    from gammapilot.sim_harness.radiotracer import INJECTION, NODE
 
     uv, z = frame.camera.project(sources.surface_world)
     for kind, colour, marker in ((NODE, "cyan", "o"), (INJECTION, "magenta", "*")):
@@ -144,7 +144,7 @@ def show_scene(world: SimWorld, out: str | Path, cfg: ShowConfig | None = None) 
     if cfg.sources:
         from shapely.geometry import Polygon
 
-        from sim_harness.radiotracer import draw_sources
+        from gammapilot.sim_harness.radiotracer import draw_sources
 
         sources = draw_sources(world, Polygon(polygon), np.random.default_rng([cfg.seed, 13]))
     path = save_frame_picture(frame, out, title=world.scene.name, sources=sources)

@@ -117,7 +117,7 @@ def tip_pose_over_surface(
 
     The default x_hint matches HOME_Q, where the tip's x axis points along world -x.
     """
-    from contract.pose import matrix_to_pose
+    from gammapilot.contract.pose import matrix_to_pose
 
     point = np.asarray(point, np.float64)
     n = np.asarray(normal, np.float64)
@@ -152,7 +152,7 @@ def random_probe_poses(
     border. The IK tests and benchmarks draw their "reachable targets over the tissue" here."""
     from scipy.spatial.transform import Rotation
 
-    from contract.pose import matrix_to_pose, pose_to_matrix
+    from gammapilot.contract.pose import matrix_to_pose, pose_to_matrix
 
     rng = np.random.default_rng(seed)
     lo, hi = np.asarray(mesh.bounds)[:, :2] + [[margin_m, margin_m], [-margin_m, -margin_m]]

@@ -25,8 +25,8 @@ from typing import Any
 import h5py
 import numpy as np
 
-from client.metrics import CoverageRule
-from client.recording import (
+from gammapilot.client.metrics import CoverageRule
+from gammapilot.client.recording import (
     EpisodeRecording,
     TissueMesh,
     close_recording,
@@ -34,10 +34,10 @@ from client.recording import (
     eye_for,
     open_recording,
 )
-from contract.atomic import atomic_path
-from contract.paths import input_file
-from contract.pose import pose_to_matrix
-from sim_harness.dataset import demo_names
+from gammapilot.contract.atomic import atomic_path
+from gammapilot.contract.paths import input_file
+from gammapilot.contract.pose import pose_to_matrix
+from gammapilot.sim_harness.dataset import demo_names
 
 log = logging.getLogger("gammapilot.view")
 
@@ -148,7 +148,7 @@ def record_demo(rec, g: h5py.Group, root: str, gen: dict[str, Any], scenes: dict
 def _record_sources(ep: EpisodeRecording, s: h5py.Group) -> None:
     """The demonstration's radiotracer sources (sim_harness/dataset.py's `sources` group),
     nodes marked by the metrics client's detection limit."""
-    from client.localise import DetectionRule
+    from gammapilot.client.localise import DetectionRule
 
     kinds = [k.decode() if isinstance(k, bytes) else str(k) for k in s["kind"][()]]
     activity, depth = s["activity_mbq"][()], s["depth_m"][()]
@@ -166,7 +166,7 @@ def _scene(name: str, gen: dict[str, Any], cache_dir: str | Path):
     """The Scene a demonstration names, rebuilt (or read from the cache); None when the name
     is neither a built-in nor one of the generator config's scenes, or when the sim extra
     (trimesh and friends) is not installed."""
-    from sim_harness.scenes import N_BUILTIN, load_scene, scene_from_json, scene_name
+    from gammapilot.sim_harness.scenes import N_BUILTIN, load_scene, scene_from_json, scene_name
 
     spec = None
     for value in gen.get("scenes", ()):
@@ -189,7 +189,7 @@ def _axis_hits(scene, pose_world: np.ndarray) -> dict[str, np.ndarray]:
     tilt_rad [T] against the smooth normal, hit_world [T, 3] and hit_xy [T, 2]; NaN where it
     misses (as the rollout harness measures them, with trimesh's ray test instead of
     pybullet's)."""
-    from sim_harness.surface import SurfaceModel
+    from gammapilot.sim_harness.surface import SurfaceModel
 
     T = pose_to_matrix(pose_world)
     axis, tip = T[:, :3, 2], T[:, :3, 3]

@@ -14,13 +14,13 @@ from pathlib import Path
 
 import numpy as np
 
-from contract.pose import pose_from_pos_quat_xyzw, pose_to_matrix, pose_to_pos_quat_xyzw
-from sim_harness.camera import Camera
-from sim_harness.errors import WorldError
-from sim_harness.kinematics import Kinematics
-from sim_harness.robot import JOINT_NAMES, N_JOINTS, TIP_LINK, RobotConfig, write_urdf
-from sim_harness.scenes import DEFAULT_CACHE, Scene, SceneSpec, load_scene, render_mesh
-from sim_harness.surface import SurfaceModel, polygon_mask
+from gammapilot.contract.pose import pose_from_pos_quat_xyzw, pose_to_matrix, pose_to_pos_quat_xyzw
+from gammapilot.sim_harness.camera import Camera
+from gammapilot.sim_harness.errors import WorldError
+from gammapilot.sim_harness.kinematics import Kinematics
+from gammapilot.sim_harness.robot import JOINT_NAMES, N_JOINTS, TIP_LINK, RobotConfig, write_urdf
+from gammapilot.sim_harness.scenes import DEFAULT_CACHE, Scene, SceneSpec, load_scene, render_mesh
+from gammapilot.sim_harness.surface import SurfaceModel, polygon_mask
 
 # pybullet's rayTestBatch refuses more than 16,384 rays, and for exactly 16,384 it silently
 # returns only 16,383 results (measured, pybullet 3.2.7): so batches stay one below the limit.

@@ -21,7 +21,7 @@ import numpy as np
 import onnx
 from onnx import TensorProto, helper, numpy_helper
 
-from contract.spec import PolicySpec
+from gammapilot.contract.spec import PolicySpec
 
 _RNG = np.random.default_rng(1234)
 W_POSE = (_RNG.normal(0, 0.1, (7, 7))).astype(np.float32)  # pose [B,7] @ W -> [B,7]

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from contract.spec import example_observation
+from gammapilot.contract.spec import example_observation
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -57,7 +57,7 @@ def gated_service(config):
     reached the model."""
     import threading
 
-    from service.server import PolicyService
+    from gammapilot.service.server import PolicyService
 
     class GatedService(PolicyService):
         def __init__(self, cfg):
@@ -105,7 +105,7 @@ def serve_process(
     model: Path, port: int, *extra: str, ready_timeout_s: float = 30.0
 ) -> Iterator[subprocess.Popen]:
     """`gammapilot serve` in a subprocess, ready (answers info) when entered; stopped on exit."""
-    from service.health import HealthCheckError, fetch_card
+    from gammapilot.service.health import HealthCheckError, fetch_card
 
     proc = subprocess.Popen(
         serve_command(model, port, *extra),

@@ -15,7 +15,7 @@ from pathlib import Path
 import h5py
 import numpy as np
 
-from contract.pose import n_step_delta, quat_multiply
+from gammapilot.contract.pose import n_step_delta, quat_multiply
 
 
 def _rotz(angle: np.ndarray) -> np.ndarray:

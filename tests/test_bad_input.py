@@ -434,7 +434,7 @@ def test_docs_errors_md_shows_what_the_commands_print(results):
 if __name__ == "__main__":  # the matrix, printed or (--write) put into docs/errors.md
     import tempfile
 
-    from contract.atomic import atomic_write_text
+    from gammapilot.contract.atomic import atomic_write_text
 
     with tempfile.TemporaryDirectory() as d:
         table = matrix(run_cases(Path(d)), d)

@@ -11,8 +11,8 @@ import threading
 import numpy as np
 import pytest
 
-from contract.spec import example_observation
-from service.batcher import BusyError, MicroBatcher, StoppedError
+from gammapilot.contract.spec import example_observation
+from gammapilot.service.batcher import BusyError, MicroBatcher, StoppedError
 from tests.service_fixtures import WAIT_S, batch, wait_until
 
 

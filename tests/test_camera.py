@@ -3,8 +3,8 @@
 import numpy as np
 import pytest
 
-from contract.pose import pose_compose, pose_inverse, quat_angle
-from sim_harness.camera import Camera, intrinsics_from_fov, look_at_matrix
+from gammapilot.contract.pose import pose_compose, pose_inverse, quat_angle
+from gammapilot.sim_harness.camera import Camera, intrinsics_from_fov, look_at_matrix
 
 
 def test_intrinsics_from_fov_follow_the_pinhole_formula_with_centred_pixels():
@@ -108,7 +108,7 @@ def test_what_the_loop_asks_every_tick_is_computed_once_and_never_served_stale()
     """pose_in_camera / pose_in_world / back_project keep what depends only on the camera;
     the answers are change_frame's and the plain formula's, bit for bit, and a camera whose
     arrays are changed in place answers for the new values."""
-    from contract.pose import change_frame
+    from gammapilot.contract.pose import change_frame
 
     cam = Camera.look_at([0.1, -0.2, 0.3], [0.0, 0.0, 0.0], width=32, height=24)
     rng = np.random.default_rng(1)

@@ -9,15 +9,15 @@ import pytest
 import torch
 from safetensors.torch import load_file
 
-from training.checkpoint import (
+from gammapilot.training.checkpoint import (
     CheckpointError,
     load_policy,
     optimizer_from_flat,
     optimizer_to_flat,
     resolve,
 )
-from training.configuration_gamma import preset
-from training.train import train
+from gammapilot.training.configuration_gamma import preset
+from gammapilot.training.train import train
 
 
 def test_optimizer_state_round_trips_through_flat_tensors():

@@ -7,7 +7,7 @@ import sys
 import pytest
 
 import gammapilot
-from contract.wire import decode_request
+from gammapilot.contract.wire import decode_request
 
 
 def run(*args):
@@ -101,7 +101,7 @@ def test_bad_arguments_fail_with_one_line(bad):
 def test_atomic_writes_get_the_mode_of_a_plain_open(tmp_path):
     import os
 
-    from contract.atomic import atomic_write_text
+    from gammapilot.contract.atomic import atomic_write_text
 
     atomic_write_text(tmp_path / "a.json", "{}")
     plain = tmp_path / "b.json"
@@ -121,7 +121,7 @@ def _parsers(parser):
 
 
 def test_every_output_a_command_writes_shows_its_default_in_help():
-    from contract.paths import _OUTPUTS
+    from gammapilot.contract.paths import _OUTPUTS
 
     checked = []
     for parser in _parsers(gammapilot.build_parser()):

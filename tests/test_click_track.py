@@ -6,13 +6,13 @@ import wave
 import numpy as np
 import pytest
 
-from client.click_track import (
+from gammapilot.client.click_track import (
     SAMPLE_RATE_HZ,
     click_samples,
     read_click_starts,
     write_click_track,
 )
-from contract.gamma import ProbeModel
+from gammapilot.contract.gamma import ProbeModel
 
 
 def pass_over_node(activity_mbq, background_cps=2.0, seed=0):
@@ -60,7 +60,7 @@ def test_the_wav_holds_one_onset_per_count_at_a_low_rate(tmp_path):
 
 
 def test_at_a_high_rate_the_track_is_louder_where_the_counts_are():
-    from client.click_track import click_waveform
+    from gammapilot.client.click_track import click_waveform
 
     counts = pass_over_node(4.0)
     starts = click_samples(counts, 0.1, np.random.default_rng(3))
@@ -89,7 +89,7 @@ def _episode_with_counts(counts):
 
 
 def test_the_metrics_client_writes_the_track_only_when_asked(tmp_path):
-    from client.metrics_client import Collector, MetricsConfig
+    from gammapilot.client.metrics_client import Collector, MetricsConfig
 
     counts = pass_over_node(0.02)[:41]
     summ, steps = _episode_with_counts(counts)

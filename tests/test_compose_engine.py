@@ -23,9 +23,9 @@ import urllib.request
 import numpy as np
 import pytest
 
-from client import PolicyClient
-from contract.spec import PolicySpec
-from service.health import HealthCheckError, fetch_card
+from gammapilot.client import PolicyClient
+from gammapilot.contract.spec import PolicySpec
+from gammapilot.service.health import HealthCheckError, fetch_card
 from tests.docker_fixtures import docker, missing
 from tests.onnx_fixtures import reference_outputs, write_policy_model
 from tests.service_fixtures import REPO, endpoint, free_port, observation, wait_until

@@ -7,7 +7,7 @@ import json
 
 import pytest
 
-from training.configuration_gamma import (
+from gammapilot.training.configuration_gamma import (
     PRESETS,
     REMOVED_POLICY_SETTINGS,
     REMOVED_POLICY_SWITCHES,
@@ -67,7 +67,7 @@ def test_the_removed_context_windows_settings_are_dropped_while_the_window_was_o
 
 def test_flags_and_overrides_can_no_longer_set_a_removed_option():
     import gammapilot
-    from training.cli import apply_overrides
+    from gammapilot.training.cli import apply_overrides
 
     with pytest.raises(ValueError, match="no such config field"):
         apply_overrides(preset("cpu"), ["policy.mirror_augment=false"])

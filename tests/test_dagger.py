@@ -9,12 +9,12 @@ import h5py
 import numpy as np
 import pytest
 
-from dagger.loop import DaggerConfig, dagger_scenes, run_dagger
-from sim_harness.collect import GeneratorConfig
-from sim_harness.generate import generate
-from training.configuration_gamma import preset
-from training.dataset import read_split, split_demos
-from training.train import train
+from gammapilot.dagger.loop import DaggerConfig, dagger_scenes, run_dagger
+from gammapilot.sim_harness.collect import GeneratorConfig
+from gammapilot.sim_harness.generate import generate
+from gammapilot.training.configuration_gamma import preset
+from gammapilot.training.dataset import read_split, split_demos
+from gammapilot.training.train import train
 
 pytestmark = pytest.mark.slow
 
@@ -118,13 +118,13 @@ def test_other_arguments_in_the_same_folder_are_refused(trained):
 
 
 def test_export_of_a_dagger_folder_takes_its_best_iteration(trained, tmp_path):
-    from export.onnx_export import export_checkpoint
+    from gammapilot.export.onnx_export import export_checkpoint
 
     res = export_checkpoint(trained["tmp"] / "out", tmp_path / "p.onnx")
     best = trained["state"]["best"]["run"]
     meta = json.loads(json.dumps(res))
     assert meta["delta_max_abs_diff"] < 1e-4 and "done_max_abs_diff" in meta
-    from training.checkpoint import read_state, resolve
+    from gammapilot.training.checkpoint import read_state, resolve
 
     want = read_state(resolve(best, "best"))
     import onnx
@@ -134,7 +134,7 @@ def test_export_of_a_dagger_folder_takes_its_best_iteration(trained, tmp_path):
 
 
 def test_episodes_keep_a_held_out_scene_held_out_and_fine_tuning_keeps_the_filter():
-    from sim_harness.scenes import UserMeshConfig
+    from gammapilot.sim_harness.scenes import UserMeshConfig
 
     liver = UserMeshConfig(path="/data/liver.ply", scale=0.001)
     assert dagger_scenes((0, 1, 2), None) == ((0, 1, 2), None)

@@ -7,9 +7,9 @@ import numpy as np
 import pytest
 import torch
 
-from contract.pose import n_step_delta
-from training.configuration_gamma import AugmentConfig
-from training.dataset import (
+from gammapilot.contract.pose import n_step_delta
+from gammapilot.training.configuration_gamma import AugmentConfig
+from gammapilot.training.dataset import (
     DatasetFormatError,
     augment_batch,
     camera_intrinsics,

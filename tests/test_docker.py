@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from client import PolicyClient, ServerError
+from gammapilot.client import PolicyClient, ServerError
 from tests.docker_fixtures import docker
 from tests.onnx_fixtures import MODEL_VERSION, reference_outputs, write_policy_model
 from tests.service_fixtures import REPO, endpoint, free_port, observation
@@ -105,7 +105,7 @@ def test_container_serves_good_and_bad_requests_and_is_healthy(engine, container
         == 0
     )
     assert docker(env, "exec", name, "id", "-u").stdout.strip() != "0"
-    probe = "import importlib.util as u; print(u.find_spec('torch'), u.find_spec('client'))"
+    probe = "import importlib.util as u; print(u.find_spec('torch'), u.find_spec('gammapilot.client'))"
     assert docker(env, "exec", name, "python", "-c", probe).stdout.split() == ["None", "None"]
     metrics = docker(
         env,

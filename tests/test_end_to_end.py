@@ -10,7 +10,7 @@ import sys
 import numpy as np
 import pytest
 
-from contract.spec import PolicySpec
+from gammapilot.contract.spec import PolicySpec
 from tests.onnx_fixtures import write_policy_model
 from tests.service_fixtures import REPO, endpoint, free_port, serve_process
 
@@ -99,9 +99,9 @@ def test_service_rollout_and_metrics_as_separate_processes(model, tmp_path, sim_
 
 
 def test_a_killed_service_aborts_the_episode_cleanly(model):
-    from client.policy_client import PolicyClient
-    from sim_harness.collect import GeneratorConfig
-    from sim_harness.rollout import Harness, RolloutConfig, ServicePolicy
+    from gammapilot.client.policy_client import PolicyClient
+    from gammapilot.sim_harness.collect import GeneratorConfig
+    from gammapilot.sim_harness.rollout import Harness, RolloutConfig, ServicePolicy
 
     port = free_port()
     gen = GeneratorConfig(image_height=SIZE, image_width=SIZE)

@@ -11,12 +11,12 @@ import numpy as np
 import pytest
 import torch
 
-from export.onnx_export import export_checkpoint, ort_session
-from training.checkpoint import CheckpointError, load_policy
-from training.configuration_gamma import preset
-from training.dataset import read_wire_samples
-from training.ensemble import ensemble_of
-from training.train import train
+from gammapilot.export.onnx_export import export_checkpoint, ort_session
+from gammapilot.training.checkpoint import CheckpointError, load_policy
+from gammapilot.training.configuration_gamma import preset
+from gammapilot.training.dataset import read_wire_samples
+from gammapilot.training.ensemble import ensemble_of
+from gammapilot.training.train import train
 
 
 def _cfg(**policy):

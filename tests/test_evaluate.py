@@ -7,9 +7,9 @@ import json
 import numpy as np
 import pytest
 
-from training.configuration_gamma import preset
-from training.evaluate import PAPER, evaluate, open_loop_metrics
-from training.train import train
+from gammapilot.training.configuration_gamma import preset
+from gammapilot.training.evaluate import PAPER, evaluate, open_loop_metrics
+from gammapilot.training.train import train
 
 
 def test_metrics_on_known_errors():

@@ -3,14 +3,14 @@
 import numpy as np
 import pytest
 
-from contract.pose import quat_angle, quat_rotate
-from sim_harness.expert import (
+from gammapilot.contract.pose import quat_angle, quat_rotate
+from gammapilot.sim_harness.expert import (
     ExpertConfig,
     PathOffTissueError,
     ScanPlane,
     plan_path,
 )
-from sim_harness.planner import coverage_path, sample_target_area
+from gammapilot.sim_harness.planner import coverage_path, sample_target_area
 
 
 class WavySurface:

@@ -7,8 +7,8 @@ import json
 import pytest
 
 import gammapilot
-from training.configuration_gamma import preset
-from training.train import train
+from gammapilot.training.configuration_gamma import preset
+from gammapilot.training.train import train
 
 
 @pytest.fixture(scope="module")
@@ -68,9 +68,9 @@ def test_the_model_card_and_info_carry_no_path_of_the_training_machine(run, smal
     and never the folders they were in."""
     import shutil
 
-    from export.onnx_export import export_checkpoint
-    from service.model import PolicyModel
-    from training.evaluate import evaluate
+    from gammapilot.export.onnx_export import export_checkpoint
+    from gammapilot.service.model import PolicyModel
+    from gammapilot.training.evaluate import evaluate
 
     extra = tmp_path / "machine" / "dagger" / "extra.h5"
     extra.parent.mkdir(parents=True)

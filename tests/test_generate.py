@@ -9,10 +9,10 @@ import numpy as np
 import pytest
 
 import gammapilot
-from contract.pose import change_frame, quat_angle, quat_rotate
-from sim_harness.collect import GeneratorConfig, collect_demo
-from sim_harness.dataset import demo_names, merge
-from sim_harness.generate import format_stats, generate, part_path, stats_path
+from gammapilot.contract.pose import change_frame, quat_angle, quat_rotate
+from gammapilot.sim_harness.collect import GeneratorConfig, collect_demo
+from gammapilot.sim_harness.dataset import demo_names, merge
+from gammapilot.sim_harness.generate import format_stats, generate, part_path, stats_path
 
 SMALL = GeneratorConfig(n_demos=3, scenes=(0, 2), image_height=32, image_width=32)
 pytestmark = pytest.mark.usefixtures("in_sim_cache_dir")  # caches under tmp, not runs/
@@ -71,7 +71,7 @@ def test_camera_frame_poses_agree_with_world_poses(dataset):
 
 
 def test_planned_tip_holds_3cm_and_is_perpendicular(dataset):
-    from sim_harness.world import SimWorld
+    from gammapilot.sim_harness.world import SimWorld
 
     path, _ = dataset
     with h5py.File(path, "r") as f:
@@ -195,7 +195,7 @@ def test_cli_rejects_a_bad_shard():
 
 
 def test_visible_target_estimate_matches_the_rendered_mask_when_nothing_is_in_front():
-    from sim_harness.collect import sample_episode, visible_pixels, world_for
+    from gammapilot.sim_harness.collect import sample_episode, visible_pixels, world_for
 
     gen = dataclasses.replace(SMALL, image_height=96, image_width=96)
     world = world_for(0, {})

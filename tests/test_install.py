@@ -224,13 +224,13 @@ def test_the_blocker_blocks(tmp_path):
 def test_light_modules_stay_light():
     """health and router need zenoh, not onnxruntime; DAgger's in-process rollouts use
     client.scan_policy without zenoh; the Zenoh config builder imports neither."""
-    code = ("import sys, service.health, service.router, client.scan_policy, "
-            "contract.zenoh_config; print(sorted({'onnxruntime', 'torch', 'prometheus_client'}"
+    code = ("import sys, gammapilot.service.health, gammapilot.service.router, gammapilot.client.scan_policy, "
+            "gammapilot.contract.zenoh_config; print(sorted({'onnxruntime', 'torch', 'prometheus_client'}"
             " & set(sys.modules)))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                          timeout=60, cwd=ROOT)
     assert out.returncode == 0 and out.stdout.strip() == "[]", out.stdout + out.stderr
-    code = "import sys, client.scan_policy, contract.zenoh_config; print('zenoh' in sys.modules)"
+    code = "import sys, gammapilot.client.scan_policy, gammapilot.contract.zenoh_config; print('zenoh' in sys.modules)"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                          timeout=60, cwd=ROOT)
     assert out.stdout.strip() == "False", out.stdout + out.stderr

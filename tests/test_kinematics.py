@@ -4,11 +4,11 @@ import numpy as np
 import pybullet as p
 import pytest
 
-from contract.pose import pose_from_pos_quat_xyzw, quat_angle
-from sim_harness.kinematics import IKError, IKStatus, Kinematics
-from sim_harness.robot import HOME_Q, RobotConfig, write_urdf
-from sim_harness.scenes import builtin_scene
-from sim_harness.surface import SurfaceModel, random_probe_poses, tip_pose_over_surface
+from gammapilot.contract.pose import pose_from_pos_quat_xyzw, quat_angle
+from gammapilot.sim_harness.kinematics import IKError, IKStatus, Kinematics
+from gammapilot.sim_harness.robot import HOME_Q, RobotConfig, write_urdf
+from gammapilot.sim_harness.scenes import builtin_scene
+from gammapilot.sim_harness.surface import SurfaceModel, random_probe_poses, tip_pose_over_surface
 
 
 @pytest.fixture(scope="module")
@@ -26,7 +26,7 @@ def test_pinocchio_fk_matches_pybullet_over_1000_random_configurations(kin):
     k = Kinematics(cfg, urdf_path=kin.urdf_path)
     cid = p.connect(p.DIRECT)
     try:
-        from contract.pose import pose_to_pos_quat_xyzw
+        from gammapilot.contract.pose import pose_to_pos_quat_xyzw
 
         pos, q_xyzw = pose_to_pos_quat_xyzw(k.T_world_base)
         rid = p.loadURDF(

@@ -5,9 +5,9 @@ found, missed and false nodes."""
 import numpy as np
 import pytest
 
-from client.localise import DetectionRule, Found, LocaliseConfig, Scan, localise, match
-from client.metrics import detection_row
-from contract.gamma import ProbeModel
+from gammapilot.client.localise import DetectionRule, Found, LocaliseConfig, Scan, localise, match
+from gammapilot.client.metrics import detection_row
+from gammapilot.contract.gamma import ProbeModel
 
 PROBE = ProbeModel()
 
@@ -125,7 +125,7 @@ def test_detection_searches_under_the_summary_target_area_only():
     no node, and whatever is found lies under that area. (A single raster line would not do
     for the first half: along one line the node's offset to the side trades against its depth,
     test_a_single_line_reports_how_far_to_the_side_the_node_may_lie.)"""
-    from client.metrics import detection_metrics
+    from gammapilot.client.metrics import detection_metrics
     from tests.test_metrics import summary
 
     node = np.array([0.02, 0.02, -0.01])

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from shapely.geometry import Polygon
 
-from client.metrics import (
+from gammapilot.client.metrics import (
     CoverageRule,
     coverage,
     covered_area,
@@ -146,13 +146,13 @@ def test_an_episode_that_runs_into_the_time_limit_is_not_a_success():
 
 
 def _collector(tmp_path, grace_s=2.0):
-    from client.metrics_client import Collector, MetricsConfig
+    from gammapilot.client.metrics_client import Collector, MetricsConfig
 
     return Collector(MetricsConfig(out_dir=str(tmp_path), video=False, grace_s=grace_s))
 
 
 def _encoded_steps(n):
-    from contract.telemetry import encode_step
+    from gammapilot.contract.telemetry import encode_step
 
     out = []
     for s in steps_along(np.linspace(0, 0.04, n), 0.02):
@@ -163,7 +163,7 @@ def _encoded_steps(n):
 
 
 def test_a_summary_that_overtakes_its_last_steps_waits_for_them(tmp_path):
-    from contract.telemetry import encode_summary
+    from gammapilot.contract.telemetry import encode_summary
 
     c = _collector(tmp_path)
     steps = _encoded_steps(41)
@@ -179,7 +179,7 @@ def test_a_summary_that_overtakes_its_last_steps_waits_for_them(tmp_path):
 
 
 def test_a_lost_step_is_scored_after_the_grace_time_and_late_ones_are_counted(tmp_path):
-    from contract.telemetry import encode_summary
+    from gammapilot.contract.telemetry import encode_summary
 
     c = _collector(tmp_path, grace_s=1.0)
     steps = _encoded_steps(41)
@@ -194,8 +194,8 @@ def test_a_lost_step_is_scored_after_the_grace_time_and_late_ones_are_counted(tm
 
 
 def test_invented_episodes_and_duplicate_summaries_are_bounded_and_counted(tmp_path):
-    from client.metrics_client import Collector, MetricsConfig
-    from contract.telemetry import encode_step, encode_summary
+    from gammapilot.client.metrics_client import Collector, MetricsConfig
+    from gammapilot.contract.telemetry import encode_step, encode_summary
 
     c = Collector(MetricsConfig(out_dir=str(tmp_path), video=False, max_open_episodes=2,
                                 max_steps_per_episode=3))

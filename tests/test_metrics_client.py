@@ -14,11 +14,11 @@ import numpy as np
 import pytest
 import zenoh
 
-from client.metrics import episode_metrics
-from client.metrics_client import MetricsConfig, run_metrics
-from contract import keys
-from contract.errors import ContractError
-from contract.telemetry import decode_step, decode_summary, encode_step, encode_summary
+from gammapilot.client.metrics import episode_metrics
+from gammapilot.client.metrics_client import MetricsConfig, run_metrics
+from gammapilot.contract import keys
+from gammapilot.contract.errors import ContractError
+from gammapilot.contract.telemetry import decode_step, decode_summary, encode_step, encode_summary
 from tests.service_fixtures import REPO, end_process, endpoint, free_port, wait_until
 from tests.test_metrics import steps_along, summary
 
@@ -39,7 +39,7 @@ class Publisher:
     run key with congestion control BLOCK (nothing dropped on the way)."""
 
     def __init__(self, port: int, run: str):
-        from contract.zenoh_config import ZenohSettings
+        from gammapilot.contract.zenoh_config import ZenohSettings
 
         self.session = zenoh.open(ZenohSettings(connect=(endpoint(port),)).build())
         block = zenoh.CongestionControl.BLOCK

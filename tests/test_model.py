@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from contract.spec import PolicySpec, example_observation
-from service.model import ModelLoadError, PolicyModel
+from gammapilot.contract.spec import PolicySpec, example_observation
+from gammapilot.service.model import ModelLoadError, PolicyModel
 from tests.onnx_fixtures import (
     MODEL_VERSION,
     reference_done,

@@ -7,8 +7,8 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from training.configuration_gamma import GammaPolicyConfig, preset
-from training.modeling_gamma import (
+from gammapilot.training.configuration_gamma import GammaPolicyConfig, preset
+from gammapilot.training.modeling_gamma import (
     GammaEnsemble,
     GammaPolicy,
     ObservationPolicy,
@@ -153,7 +153,7 @@ def test_observation_policy_takes_the_wire_observation():
 def test_probe_channels_peak_where_the_camera_projects_the_tip_and_its_axis_point():
     """Two blobs at the pinhole projections of the tip and of the point 3 cm along the probe
     axis, at the network's resolution (the 128 px camera image pooled 2 x 2 to 64 px)."""
-    from sim_harness.camera import Camera
+    from gammapilot.sim_harness.camera import Camera
 
     cfg = GammaPolicyConfig(input_height=64, input_width=64, probe_channels=True)
     m = GammaPolicy(cfg)
@@ -163,8 +163,8 @@ def test_probe_channels_peak_where_the_camera_projects_the_tip_and_its_axis_poin
     a = 0.4
     pose = torch.tensor([[0.02, -0.01, 0.10, np.cos(a / 2), 0.0, np.sin(a / 2), 0.0]])
     axis = np.array([np.sin(a), 0.0, np.cos(a)])
-    from contract.pose import quat_to_matrix
-    from training.modeling_gamma import quat_z_axis
+    from gammapilot.contract.pose import quat_to_matrix
+    from gammapilot.training.modeling_gamma import quat_z_axis
 
     q = F.normalize(torch.randn(16, 4, generator=torch.Generator().manual_seed(2)))
     np.testing.assert_allclose(quat_z_axis(q).numpy(), quat_to_matrix(q.numpy())[..., :, 2],

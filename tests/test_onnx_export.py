@@ -9,13 +9,13 @@ import onnx
 import pytest
 import torch
 
-from contract.spec import PolicySpec
-from export.onnx_export import PARITY_TOL_M, export_checkpoint, ort_session, parity
-from training.checkpoint import load_policy
-from training.configuration_gamma import preset
-from training.dataset import camera_intrinsics, read_wire_samples
-from training.evaluate import evaluate
-from training.train import train
+from gammapilot.contract.spec import PolicySpec
+from gammapilot.export.onnx_export import PARITY_TOL_M, export_checkpoint, ort_session, parity
+from gammapilot.training.checkpoint import load_policy
+from gammapilot.training.configuration_gamma import preset
+from gammapilot.training.dataset import camera_intrinsics, read_wire_samples
+from gammapilot.training.evaluate import evaluate
+from gammapilot.training.train import train
 
 
 @pytest.fixture(scope="module")

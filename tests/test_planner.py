@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 from shapely.geometry import Point, Polygon
 
-from sim_harness.planner import (
+from gammapilot.sim_harness.planner import (
     CoverageConfig,
     TargetAreaConfig,
     coverage_path,

@@ -9,18 +9,18 @@ import time
 import numpy as np
 import pytest
 
-from client import (
+from gammapilot.client import (
     NoServiceError,
     PolicyClient,
     PolicyClientError,
     ServerError,
     ServiceTimeoutError,
 )
-from client.policy_client import Prediction, spec_from_info
-from contract.errors import ContractError
-from contract.spec import PolicySpec, example_observation
-from service.config import ServiceConfig
-from service.server import PolicyService
+from gammapilot.client.policy_client import Prediction, spec_from_info
+from gammapilot.contract.errors import ContractError
+from gammapilot.contract.spec import PolicySpec, example_observation
+from gammapilot.service.config import ServiceConfig
+from gammapilot.service.server import PolicyService
 from tests.onnx_fixtures import MODEL_VERSION, reference_done, reference_outputs, write_policy_model
 from tests.service_fixtures import (
     WAIT_S,
@@ -320,7 +320,7 @@ def test_submit_sends_now_and_its_result_is_what_predict_answers(model_path):
 def test_replicas_and_their_keys_follow_the_liveliness_tokens():
     import zenoh
 
-    from contract import keys
+    from gammapilot.contract import keys
 
     class Token:  # what a liveliness sample tells _on_alive
         def __init__(self, name, kind):

@@ -6,7 +6,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
-from contract import pose as P
+from gammapilot.contract import pose as P
 
 finite = st.floats(-1.0, 1.0, allow_nan=False, allow_infinity=False)
 

@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 from shapely.geometry import Polygon
 
-from contract.gamma import ProbeModel, decay_factor, half_value_layer_m, probe_axis
-from sim_harness.radiotracer import (
+from gammapilot.contract.gamma import ProbeModel, decay_factor, half_value_layer_m, probe_axis
+from gammapilot.sim_harness.radiotracer import (
     INJECTION,
     NODE,
     ProbeCounter,
@@ -19,8 +19,8 @@ from sim_harness.radiotracer import (
     draw_sources,
     tissue_path_m,
 )
-from sim_harness.scenes import UserMeshConfig
-from sim_harness.surface import tip_pose_over_surface
+from gammapilot.sim_harness.scenes import UserMeshConfig
+from gammapilot.sim_harness.surface import tip_pose_over_surface
 
 pytestmark = pytest.mark.usefixtures("in_sim_cache_dir")
 PROBE = ProbeModel()
@@ -102,7 +102,7 @@ def test_probe_axis_of_a_perpendicular_pose_is_the_inward_normal():
 @pytest.fixture(scope="module")
 def flat_world(in_sim_cache_dir):
     """A flat 20 x 20 cm tissue at z = 0 (a user mesh)."""
-    from sim_harness.world import SimWorld
+    from gammapilot.sim_harness.world import SimWorld
 
     path = in_sim_cache_dir / "flat.obj"
     path.write_text("v -0.1 -0.1 0\nv 0.1 -0.1 0\nv 0.1 0.1 0\nv -0.1 0.1 0\nf 1 2 3\nf 1 3 4\n")
@@ -132,7 +132,7 @@ def test_the_tissue_path_is_ray_cast_through_the_mesh(flat_world):
 
 
 def test_a_fold_between_source_and_probe_counts_both_stretches_of_tissue(in_sim_cache_dir):
-    from sim_harness.world import SimWorld
+    from gammapilot.sim_harness.world import SimWorld
 
     # two flat sheets, z = 0 and z = 0.02: the upper one is a second layer of tissue; a
     # closed box of tissue between z = 0.03 and 0.04 lies on the way

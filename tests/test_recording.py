@@ -64,8 +64,8 @@ class Recording:
 @pytest.fixture(scope="module")
 def generated(tmp_path_factory, in_sim_cache_dir):
     """Two real demonstrations (scenes 0 and 2) at 32 x 32 and the recording of both."""
-    from sim_harness.collect import GeneratorConfig
-    from sim_harness.generate import generate
+    from gammapilot.sim_harness.collect import GeneratorConfig
+    from gammapilot.sim_harness.generate import generate
 
     folder = tmp_path_factory.mktemp("view")
     h5 = folder / "demos.h5"
@@ -142,7 +142,7 @@ def last_points(rec: Recording, root: str, component: str = "Points3D:positions"
 def test_a_demonstration_recording_holds_its_counts_count_rate_map_and_nodes(generated):
     import h5py
 
-    from client.recording import INFERNO
+    from gammapilot.client.recording import INFERNO
 
     h5, rec = generated
     with h5py.File(h5) as f:
@@ -202,7 +202,7 @@ def test_without_rerun_the_commands_say_which_extra_to_install(tmp_path, capsys,
 def log_per_tick(rec, ep, tick, pose, rgb, depth, mask, expert, pred, series):
     """What EpisodeRecording.tick wrote before ticks were batched: one rr.log per entity and
     tick (the reference the batched messages are held to)."""
-    from client.recording import COLOURS, PATH_CHUNK, SERIES
+    from gammapilot.client.recording import COLOURS, PATH_CHUNK, SERIES
 
     rec.set_time("tick", sequence=tick)
     q = pose[3:7]
@@ -233,7 +233,12 @@ def test_ticks_sent_in_batches_hold_what_logging_each_tick_held(tmp_path):
     the same entities, each at the same ticks with the same values, across a path-chunk
     boundary, with cleared motions, NaN gaps, a series some ticks lack and images of two
     sizes; nothing is written before a batch is full or `flush` is called."""
-    from client.recording import PATH_CHUNK, EpisodeRecording, close_recording, open_recording
+    from gammapilot.client.recording import (
+        PATH_CHUNK,
+        EpisodeRecording,
+        close_recording,
+        open_recording,
+    )
 
     rng = np.random.default_rng(3)
     T_world_cam = np.eye(4)
@@ -294,8 +299,8 @@ def test_the_metrics_clients_recording_sends_held_ticks_when_idle(tmp_path, monk
     """TelemetryRecording holds ticks until a batch fills, FLUSH_S passes or `poll` (the
     metrics client found no message): before poll a reader of the open file sees none of
     them, after it all."""
-    import client.telemetry_recording as telemetry_recording
-    from contract.telemetry import decode_step, encode_step
+    import gammapilot.client.telemetry_recording as telemetry_recording
+    from gammapilot.contract.telemetry import decode_step, encode_step
     from tests.test_metrics_client import real_episode
 
     monkeypatch.setattr(telemetry_recording, "FLUSH_S", 1e9)  # only a full batch or poll
@@ -328,11 +333,11 @@ def test_the_metrics_clients_recording_sends_held_ticks_when_idle(tmp_path, monk
 def rollout(tmp_path_factory, in_sim_cache_dir):
     """One expert episode of the closed loop, its telemetry fed to a metrics Collector that
     records it; the recording is read once while still open (live), then after closing."""
-    from client.metrics_client import Collector, MetricsConfig
-    from client.telemetry_recording import TelemetryRecording
-    from contract.telemetry import decode_step, encode_step, encode_summary
-    from sim_harness.collect import GeneratorConfig
-    from sim_harness.rollout import ExpertPolicy, Harness, RolloutConfig
+    from gammapilot.client.metrics_client import Collector, MetricsConfig
+    from gammapilot.client.telemetry_recording import TelemetryRecording
+    from gammapilot.contract.telemetry import decode_step, encode_step, encode_summary
+    from gammapilot.sim_harness.collect import GeneratorConfig
+    from gammapilot.sim_harness.rollout import ExpertPolicy, Harness, RolloutConfig
 
     folder = tmp_path_factory.mktemp("rollout")
     out = folder / "rollout.rrd"
@@ -449,7 +454,7 @@ def test_a_reader_follows_the_recording_while_the_metrics_client_writes_it(tmp_p
     import os
     import subprocess
 
-    from contract.telemetry import encode_step, encode_summary
+    from gammapilot.contract.telemetry import encode_step, encode_summary
     from tests.service_fixtures import REPO, end_process, endpoint, free_port, wait_until
     from tests.test_metrics_client import Publisher, real_episode
 

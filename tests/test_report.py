@@ -5,7 +5,7 @@ import math
 
 import numpy as np
 
-from client.report import (
+from gammapilot.client.report import (
     COLUMNS,
     VIDEO_MARKS,
     episode_picture,

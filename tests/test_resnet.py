@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 import torch
 
-from training.resnet import (
+from gammapilot.training.resnet import (
     PretrainedWeightsError,
     ResNetEncoder,
     inflate_conv1,

@@ -7,7 +7,7 @@ import pinocchio as pin
 import pybullet as p
 import pytest
 
-from sim_harness.robot import (
+from gammapilot.sim_harness.robot import (
     IIWA14_VELOCITY_LIMITS,
     JOINT_NAMES,
     TIP_LINK,

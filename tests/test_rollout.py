@@ -7,13 +7,13 @@ import dataclasses
 import numpy as np
 import pytest
 
-from client.metrics import episode_metrics
-from client.scan_policy import Guess, ScanPolicy, ScanPolicyConfig
-from contract.pose import quat_rotate
-from contract.spec import PolicySpec
-from contract.telemetry import STEP_KEYS
-from sim_harness.collect import GeneratorConfig
-from sim_harness.rollout import (
+from gammapilot.client.metrics import episode_metrics
+from gammapilot.client.scan_policy import Guess, ScanPolicy, ScanPolicyConfig
+from gammapilot.contract.pose import quat_rotate
+from gammapilot.contract.spec import PolicySpec
+from gammapilot.contract.telemetry import STEP_KEYS
+from gammapilot.sim_harness.collect import GeneratorConfig
+from gammapilot.sim_harness.rollout import (
     HELD_OUT,
     STREAMS,
     TRAIN_STREAM,
@@ -25,7 +25,7 @@ from sim_harness.rollout import (
     TickRecord,
     ZeroPolicy,
 )
-from sim_harness.safety import SafetyConfig
+from gammapilot.sim_harness.safety import SafetyConfig
 
 GEN = GeneratorConfig(image_height=32, image_width=32)
 pytestmark = pytest.mark.usefixtures("in_sim_cache_dir")  # caches under tmp, not runs/
@@ -64,7 +64,7 @@ def test_zero_policy_stops_at_once_and_covers_much_less():
 
 
 def test_held_out_episodes_differ_from_demonstrations():
-    from sim_harness.collect import sample_episode, world_for
+    from gammapilot.sim_harness.collect import sample_episode, world_for
 
     h = Harness(GEN, RolloutConfig())
     _, ep = h.draw(0)
@@ -179,7 +179,7 @@ def test_the_expert_done_label_is_true_only_at_the_end_of_the_plan():
         _, ep = h.draw(0)
     finally:
         h.close()
-    from sim_harness.rollout import ExpertTracker
+    from gammapilot.sim_harness.rollout import ExpertTracker
 
     planned = ep.planned.pose_world
     tracker = ExpertTracker(ep, GEN.action_horizon)
@@ -199,7 +199,7 @@ def test_the_revisit_expert_sends_the_probe_back_to_a_skipped_stretch():
         ep = max((h.draw(e)[1] for e in range(8)), key=lambda e: len(e.planned.pose_world))
     finally:
         h.close()
-    from sim_harness.rollout import ExpertTracker
+    from gammapilot.sim_harness.rollout import ExpertTracker
 
     planned = ep.planned.pose_world
     n = len(planned)

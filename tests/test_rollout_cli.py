@@ -6,11 +6,15 @@ import dataclasses
 
 import pytest
 
-from contract.spec import PolicySpec
-from sim_harness.camera import intrinsics_from_fov
-from sim_harness.collect import CameraRule, GeneratorConfig
-from sim_harness.expert import ExpertConfig
-from sim_harness.rollout_cli import ModelMismatchError, check_model_fits, wait_for_subscriber
+from gammapilot.contract.spec import PolicySpec
+from gammapilot.sim_harness.camera import intrinsics_from_fov
+from gammapilot.sim_harness.collect import CameraRule, GeneratorConfig
+from gammapilot.sim_harness.expert import ExpertConfig
+from gammapilot.sim_harness.rollout_cli import (
+    ModelMismatchError,
+    check_model_fits,
+    wait_for_subscriber,
+)
 
 GEN = GeneratorConfig(image_height=64, image_width=64)
 

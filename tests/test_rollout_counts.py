@@ -7,9 +7,9 @@ import dataclasses
 import numpy as np
 import pytest
 
-from contract.telemetry import decode_step, decode_summary, encode_step, encode_summary
-from sim_harness.collect import GeneratorConfig
-from sim_harness.rollout import Harness, RolloutConfig, ZeroPolicy
+from gammapilot.contract.telemetry import decode_step, decode_summary, encode_step, encode_summary
+from gammapilot.sim_harness.collect import GeneratorConfig
+from gammapilot.sim_harness.rollout import Harness, RolloutConfig, ZeroPolicy
 
 GEN = GeneratorConfig(image_height=16, image_width=16)
 QUIET = RolloutConfig(telemetry_images=False)
@@ -50,8 +50,8 @@ def test_counts_are_published_every_tick_and_reproducible_from_the_seed(harness)
 
 def test_the_counts_follow_the_expected_rate_at_the_held_pose(harness):
     # the zero policy holds the first pose: the counts' mean is the rate there times dt
-    from contract.gamma import ProbeModel
-    from sim_harness.radiotracer import ProbeCounter, Sources
+    from gammapilot.contract.gamma import ProbeModel
+    from gammapilot.sim_harness.radiotracer import ProbeCounter, Sources
 
     s, _, recs = run(harness)
     src = s["radiation"]["sources"]

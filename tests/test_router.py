@@ -13,11 +13,11 @@ import sys
 import numpy as np
 import pytest
 
-from client import PolicyClient
-from service.config import ServiceConfig
-from service.health import HealthCheckError, fetch_card
-from service.router import ZenohRouter
-from service.server import PolicyService, ServiceStartError
+from gammapilot.client import PolicyClient
+from gammapilot.service.config import ServiceConfig
+from gammapilot.service.health import HealthCheckError, fetch_card
+from gammapilot.service.router import ZenohRouter
+from gammapilot.service.server import PolicyService, ServiceStartError
 from tests.onnx_fixtures import reference_outputs, write_policy_model
 from tests.service_fixtures import REPO, WAIT_S, endpoint, free_port, observation, wait_until
 

@@ -6,8 +6,8 @@ import math
 import numpy as np
 import pytest
 
-from contract.pose import quat_angle
-from sim_harness.safety import Clamps, SafetyConfig, SafetyFilter, limit_step
+from gammapilot.contract.pose import quat_angle
+from gammapilot.sim_harness.safety import Clamps, SafetyConfig, SafetyFilter, limit_step
 
 DOWN = np.array([0.0, 1.0, 0.0, 0.0])  # tip z axis along world -z: the probe points down
 

@@ -13,13 +13,13 @@ import onnx
 import pytest
 import torch
 
-from contract.spec import DONE_WITHIN_M, PolicySpec, history_indices, remaining_path_m
-from export.onnx_export import PARITY_TOL_DONE, export_checkpoint, ort_session
-from training.cli import apply_overrides
-from training.configuration_gamma import preset
-from training.dataset import DatasetFormatError, read_split
-from training.modeling_gamma import GammaPolicy, ProbeChannels
-from training.train import train
+from gammapilot.contract.spec import DONE_WITHIN_M, PolicySpec, history_indices, remaining_path_m
+from gammapilot.export.onnx_export import PARITY_TOL_DONE, export_checkpoint, ort_session
+from gammapilot.training.cli import apply_overrides
+from gammapilot.training.configuration_gamma import preset
+from gammapilot.training.dataset import DatasetFormatError, read_split
+from gammapilot.training.modeling_gamma import GammaPolicy, ProbeChannels
+from gammapilot.training.train import train
 
 L, STRIDE = 4, 2
 
@@ -102,8 +102,8 @@ def test_unscanned_marks_the_target_within_the_footprint_of_any_look_point_as_do
 def test_train_offers_every_preset():
     import argparse
 
-    from training.cli import register
-    from training.configuration_gamma import PRESETS
+    from gammapilot.training.cli import register
+    from gammapilot.training.configuration_gamma import PRESETS
 
     sub = argparse.ArgumentParser().add_subparsers()
     register(sub)

@@ -6,7 +6,7 @@ import dataclasses
 import numpy as np
 import pytest
 
-from client.scan_policy import (
+from gammapilot.client.scan_policy import (
     Action,
     Guess,
     PolicyLostError,
@@ -14,7 +14,7 @@ from client.scan_policy import (
     ScanPolicyConfig,
     ServicePolicy,
 )
-from contract.spec import HISTORY_KEY, PolicySpec, history_indices
+from gammapilot.contract.spec import HISTORY_KEY, PolicySpec, history_indices
 
 L, STRIDE = 3, 2
 
@@ -191,8 +191,8 @@ def test_service_policy_sends_history_and_reads_done_where_the_reply_has_it():
 
 
 def test_service_policy_holds_on_an_error_reply_and_is_lost_without_a_service():
-    from client.policy_client import NoServiceError, ServerError
-    from contract.wire import ErrorReply
+    from gammapilot.client.policy_client import NoServiceError, ServerError
+    from gammapilot.contract.wire import ErrorReply
 
     busy = ServerError(ErrorReply(code="busy", message="queue full", field="", request_id="x"))
     ok = Pred(np.zeros(7, np.float32), np.zeros(7, np.float32))
@@ -226,8 +226,8 @@ class Submitting(StandIn):
 
 
 def test_request_action_sends_at_once_and_decides_as_select_action_does():
-    from client.policy_client import NoServiceError, ServerError
-    from contract.wire import ErrorReply
+    from gammapilot.client.policy_client import NoServiceError, ServerError
+    from gammapilot.contract.wire import ErrorReply
 
     busy = ServerError(ErrorReply(code="busy", message="queue full", field="", request_id="x"))
     answers = [Pred(np.full(7, 0.01 * i, np.float32), np.ones(7, np.float32)) for i in range(4)]

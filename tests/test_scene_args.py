@@ -10,8 +10,8 @@ import pytest
 import trimesh
 
 import gammapilot
-from sim_harness.collect import GeneratorConfig
-from sim_harness.scenes import UserMeshConfig
+from gammapilot.sim_harness.collect import GeneratorConfig
+from gammapilot.sim_harness.scenes import UserMeshConfig
 
 
 def write_bumps(path, width_mm: float = 120.0, n: int = 25):
@@ -73,9 +73,9 @@ def test_rollout_runs_the_expert_on_the_same_mesh(mesh_dataset, capsys):
 
 
 def test_dagger_episodes_rebuild_the_datasets_mesh(mesh_dataset):
-    from dagger.loop import _episode_setup
-    from sim_harness.rollout import Harness, RolloutConfig
-    from training.dataset import dataset_attrs
+    from gammapilot.dagger.loop import _episode_setup
+    from gammapilot.sim_harness.rollout import Harness, RolloutConfig
+    from gammapilot.training.dataset import dataset_attrs
 
     _, data = mesh_dataset
     gen_json, train_scenes = _episode_setup(

@@ -5,8 +5,8 @@ import pytest
 import trimesh
 from PIL import Image
 
-from sim_harness.errors import SceneError
-from sim_harness.scenes import (
+from gammapilot.sim_harness.errors import SceneError
+from gammapilot.sim_harness.scenes import (
     N_BUILTIN,
     TissueParams,
     UserMeshConfig,

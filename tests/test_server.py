@@ -10,11 +10,11 @@ import numpy as np
 import pytest
 import safetensors.numpy
 
-from client import NoServiceError, PolicyClient, ServerError, spec_from_info
-from contract.spec import PolicySpec, example_observation
-from contract.wire import decode_response, encode_request
-from service.config import ServiceConfig
-from service.server import PolicyService, ServiceStartError
+from gammapilot.client import NoServiceError, PolicyClient, ServerError, spec_from_info
+from gammapilot.contract.spec import PolicySpec, example_observation
+from gammapilot.contract.wire import decode_response, encode_request
+from gammapilot.service.config import ServiceConfig
+from gammapilot.service.server import PolicyService, ServiceStartError
 from tests.onnx_fixtures import MODEL_VERSION, reference_done, reference_outputs, write_policy_model
 from tests.service_fixtures import (
     WAIT_S,
@@ -482,7 +482,7 @@ def test_info_card_says_what_to_send(memory_running, running):
 
 
 def test_the_default_request_limit_is_four_largest_batches_of_the_models_spec(model_path):
-    from contract.wire import default_request_limit, request_bytes
+    from gammapilot.contract.wire import default_request_limit, request_bytes
 
     port = free_port()
     with (

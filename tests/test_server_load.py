@@ -20,11 +20,11 @@ import safetensors.numpy
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from client import NoServiceError, PolicyClient, ServerError, ServiceTimeoutError
-from contract.errors import ErrorCode
-from contract.wire import encode_request
-from service.config import ServiceConfig
-from service.server import PolicyService
+from gammapilot.client import NoServiceError, PolicyClient, ServerError, ServiceTimeoutError
+from gammapilot.contract.errors import ErrorCode
+from gammapilot.contract.wire import encode_request
+from gammapilot.service.config import ServiceConfig
+from gammapilot.service.server import PolicyService
 from tests.onnx_fixtures import reference_outputs, write_policy_model
 from tests.service_fixtures import (
     batch,

@@ -11,7 +11,7 @@ import sys
 
 import pytest
 
-from client import PolicyClient
+from gammapilot.client import PolicyClient
 from tests.onnx_fixtures import write_policy_model
 from tests.service_fixtures import REPO, endpoint, free_port, serve_command, serve_process
 

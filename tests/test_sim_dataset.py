@@ -4,8 +4,8 @@ import h5py
 import numpy as np
 import pytest
 
-from contract.pose import n_step_delta
-from sim_harness.dataset import (
+from gammapilot.contract.pose import n_step_delta
+from gammapilot.sim_harness.dataset import (
     SPLITS,
     Demo,
     demo_names,

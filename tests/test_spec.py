@@ -5,8 +5,8 @@ import json
 import numpy as np
 import pytest
 
-from contract.errors import ContractError, ErrorCode
-from contract.spec import (
+from gammapilot.contract.errors import ContractError, ErrorCode
+from gammapilot.contract.spec import (
     PolicySpec,
     example_observation,
     history_indices,
@@ -235,7 +235,7 @@ def _variants(spec):
                                   PolicySpec(height=16, width=20, max_depth_m=0.11),
                                   PolicySpec(height=8, width=8, history_length=4)])
 def test_the_fast_path_accepts_only_what_the_full_check_accepts_and_returns_the_same(spec):
-    from contract.spec import _check_observation, _plainly_valid
+    from gammapilot.contract.spec import _check_observation, _plainly_valid
 
     taken = 0
     for obs in _variants(spec):

@@ -11,14 +11,14 @@ import numpy as np
 import pytest
 import torch
 
-from dagger.loop import DaggerConfig, run_dagger
-from sim_harness.collect import GeneratorConfig
-from sim_harness.generate import generate
-from training.checkpoint import CheckpointError, load_policy
-from training.configuration_gamma import preset
-from training.dataset import read_split
-from training.stop_refit import StopRefitConfig, fit_head, holdout_samples, refit_stop
-from training.train import train
+from gammapilot.dagger.loop import DaggerConfig, run_dagger
+from gammapilot.sim_harness.collect import GeneratorConfig
+from gammapilot.sim_harness.generate import generate
+from gammapilot.training.checkpoint import CheckpointError, load_policy
+from gammapilot.training.configuration_gamma import preset
+from gammapilot.training.dataset import read_split
+from gammapilot.training.stop_refit import StopRefitConfig, fit_head, holdout_samples, refit_stop
+from gammapilot.training.train import train
 
 pytestmark = pytest.mark.slow
 
@@ -64,7 +64,7 @@ def test_the_dagger_iteration_changes_only_the_stop_head(collected):
 
 
 def test_the_refitted_run_exports_with_parity(collected, tmp_path):
-    from export.onnx_export import export_checkpoint
+    from gammapilot.export.onnx_export import export_checkpoint
 
     res = export_checkpoint(collected["state"]["iterations"][1]["run"], tmp_path / "p.onnx")
     assert res["delta_max_abs_diff"] < 1e-4 and res["done_max_abs_diff"] < 1e-4

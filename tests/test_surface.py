@@ -10,11 +10,11 @@ import math
 import numpy as np
 import pytest
 
-from client.scan_policy import Guess, ScanPolicy, ScanPolicyConfig
-from contract.pose import apply_delta, quat_multiply, quat_to_matrix
-from contract.spec import PolicySpec
-from contract.surface import surface_normal, turn_onto
-from sim_harness.rollout import ExpertPolicy
+from gammapilot.client.scan_policy import Guess, ScanPolicy, ScanPolicyConfig
+from gammapilot.contract.pose import apply_delta, quat_multiply, quat_to_matrix
+from gammapilot.contract.spec import PolicySpec
+from gammapilot.contract.surface import surface_normal, turn_onto
+from gammapilot.sim_harness.rollout import ExpertPolicy
 
 SIZE = 128
 K = np.array([[110.0, 0.0, 63.5], [0.0, 110.0, 63.5], [0.0, 0.0, 1.0]])

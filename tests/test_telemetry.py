@@ -5,8 +5,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from contract.errors import ContractError, ErrorCode
-from contract.telemetry import (
+from gammapilot.contract.errors import ContractError, ErrorCode
+from gammapilot.contract.telemetry import (
     STEP_FLAGS,
     SUMMARY_SCHEMA,
     decode_step,
@@ -186,7 +186,7 @@ def test_documented_nan_values_pass_and_step_metadata_is_checked():
 
 def radiation(**sources):
     """A version-2 summary's radiation object: one node and the injection site."""
-    from contract.gamma import ProbeModel
+    from gammapilot.contract.gamma import ProbeModel
 
     src = {"position_world": [[0, 0, -0.01], [0.05, 0, -0.02]],
            "surface_world": [[0, 0, 0], [0.05, 0, 0]], "normal_world": [[0, 0, 1], [0, 0, 1]],

@@ -10,10 +10,10 @@ import numpy as np
 import pytest
 import torch
 
-from contract.pose import quat_angle
-from training.configuration_gamma import AugmentConfig, GammaPolicyConfig
-from training.dataset import perturb_pose
-from training.modeling_gamma import ProbeChannels
+from gammapilot.contract.pose import quat_angle
+from gammapilot.training.configuration_gamma import AugmentConfig, GammaPolicyConfig
+from gammapilot.training.dataset import perturb_pose
+from gammapilot.training.modeling_gamma import ProbeChannels
 
 SIZE = 64
 

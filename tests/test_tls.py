@@ -19,14 +19,14 @@ import numpy as np
 import pytest
 import zenoh
 
-from client import NoServiceError, PolicyClient, ServiceTimeoutError
-from contract import keys
-from contract.spec import PolicySpec
-from contract.zenoh_config import ZenohSettings
-from service.config import ServiceConfig
-from service.health import HealthCheckError, fetch_card
-from service.router import ZenohRouter
-from service.server import PolicyService
+from gammapilot.client import NoServiceError, PolicyClient, ServiceTimeoutError
+from gammapilot.contract import keys
+from gammapilot.contract.spec import PolicySpec
+from gammapilot.contract.zenoh_config import ZenohSettings
+from gammapilot.service.config import ServiceConfig
+from gammapilot.service.health import HealthCheckError, fetch_card
+from gammapilot.service.router import ZenohRouter
+from gammapilot.service.server import PolicyService
 from tests.onnx_fixtures import reference_outputs, write_policy_model
 from tests.service_fixtures import REPO, WAIT_S, free_port, observation, wait_until
 

@@ -15,11 +15,11 @@ import pytest
 import torch
 from safetensors.torch import load_file
 
-from training.checkpoint import CheckpointError, load_policy
-from training.configuration_gamma import preset
-from training.dataset import read_split
-from training.evaluate import evaluate_model
-from training.train import lr_factor, train
+from gammapilot.training.checkpoint import CheckpointError, load_policy
+from gammapilot.training.configuration_gamma import preset
+from gammapilot.training.dataset import read_split
+from gammapilot.training.evaluate import evaluate_model
+from gammapilot.training.train import lr_factor, train
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -166,9 +166,9 @@ def test_a_run_with_an_ema_and_crop_jitter_also_resumes_exactly(small_h5, tmp_pa
 
 
 def test_validation_runs_each_network_once_per_batch_and_scores_the_ensembles_mean(small_h5):
-    from training.dataset import fit_normalization
-    from training.modeling_gamma import build_policy
-    from training.train import DistInfo, validate
+    from gammapilot.training.dataset import fit_normalization
+    from gammapilot.training.modeling_gamma import build_policy
+    from gammapilot.training.train import DistInfo, validate
 
     torch.manual_seed(0)
     cfg = preset("tiny").policy
@@ -244,7 +244,7 @@ def test_runs_under_torchrun_with_two_cpu_processes(small_h5, tmp_path):
 
 
 def test_device_auto_picks_cuda_only_when_present():
-    from training.train import pick_device
+    from gammapilot.training.train import pick_device
 
     want = "cuda" if torch.cuda.is_available() else "cpu"
     assert pick_device("auto").type == want
@@ -255,7 +255,7 @@ def test_device_auto_picks_cuda_only_when_present():
 
 def test_train_flags_override_the_preset_and_bad_values_are_refused():
     import gammapilot
-    from training.cli import build_config
+    from gammapilot.training.cli import build_config
 
     parser = gammapilot.build_parser()
     args = parser.parse_args(["train", "d.h5", "--config", "cpu", "--ensemble", "3",

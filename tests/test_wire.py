@@ -10,10 +10,15 @@ import safetensors.numpy
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from contract import wire
-from contract.errors import ContractError, ErrorCode
-from contract.spec import PolicySpec, example_observation
-from contract.wire import decode_request, decode_response, encode_request, encode_response
+from gammapilot.contract import wire
+from gammapilot.contract.errors import ContractError, ErrorCode
+from gammapilot.contract.spec import PolicySpec, example_observation
+from gammapilot.contract.wire import (
+    decode_request,
+    decode_response,
+    encode_request,
+    encode_response,
+)
 
 H, W = 12, 16
 

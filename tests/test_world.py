@@ -5,12 +5,12 @@ import numpy as np
 import pytest
 from scipy.ndimage import binary_erosion
 
-from contract.pose import pose_to_matrix, quat_angle
-from sim_harness.camera import Camera
-from sim_harness.errors import WorldError
-from sim_harness.scenes import N_BUILTIN, builtin_scene
-from sim_harness.surface import tip_pose_over_surface
-from sim_harness.world import MAX_RAYS_PER_CALL, SimWorld, WorldConfig
+from gammapilot.contract.pose import pose_to_matrix, quat_angle
+from gammapilot.sim_harness.camera import Camera
+from gammapilot.sim_harness.errors import WorldError
+from gammapilot.sim_harness.scenes import N_BUILTIN, builtin_scene
+from gammapilot.sim_harness.surface import tip_pose_over_surface
+from gammapilot.sim_harness.world import MAX_RAYS_PER_CALL, SimWorld, WorldConfig
 
 
 def _config(cache, **kw):
@@ -206,10 +206,10 @@ def test_render_options_and_errors(world, cache):
 EGL_CHECK = """
 import json, sys
 import numpy as np
-from sim_harness.camera import Camera
-from sim_harness.errors import WorldError
-from sim_harness.scenes import builtin_scene
-from sim_harness.world import SimWorld, WorldConfig
+from gammapilot.sim_harness.camera import Camera
+from gammapilot.sim_harness.errors import WorldError
+from gammapilot.sim_harness.scenes import builtin_scene
+from gammapilot.sim_harness.world import SimWorld, WorldConfig
 cache = sys.argv[1]
 try:
     w = SimWorld(builtin_scene(1, cache), WorldConfig(cache_dir=cache, robot_cache_dir=cache,
@@ -228,7 +228,7 @@ print(json.dumps({"tissue": float(f.tissue.mean()), "median": float(np.nanmedian
 
 
 def test_the_rendered_tissue_is_coarser_and_the_same_picture(cache, world):
-    from sim_harness.scenes import render_mesh
+    from gammapilot.sim_harness.scenes import render_mesh
 
     scene = world.scene
     shown = render_mesh(scene, world.config.tissue_render_faces)
@@ -253,7 +253,7 @@ def test_the_rendered_tissue_is_coarser_and_the_same_picture(cache, world):
 def test_a_users_mesh_renders_decimated_with_its_uvs(tmp_path):
     import trimesh
 
-    from sim_harness.scenes import (
+    from gammapilot.sim_harness.scenes import (
         UserMeshConfig,
         builtin_params,
         load_scene,
@@ -291,7 +291,7 @@ def test_egl_renderer_where_available_gives_the_same_geometry(cache):
 
 
 def test_frame_observation_passes_the_contract_validator(world):
-    from contract.spec import PolicySpec, validate_observation
+    from gammapilot.contract.spec import PolicySpec, validate_observation
 
     world.set_joints(world.kin.home_q)
     cam = world.default_camera()

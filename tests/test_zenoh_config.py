@@ -4,7 +4,7 @@
 import pytest
 import zenoh
 
-from contract.zenoh_config import (
+from gammapilot.contract.zenoh_config import (
     ZenohSettings,
     client_defaults,
     config_value,
@@ -70,7 +70,7 @@ def test_defaults_when_nothing_is_given():
 
 
 def test_the_service_has_shared_memory_off_unless_its_file_turns_it_on(tmp_path):
-    from service.config import ServiceConfig
+    from gammapilot.service.config import ServiceConfig
 
     def shm(**kw):
         conf = ServiceConfig(**kw).zenoh_settings().build("peer", [], [])
@@ -166,7 +166,7 @@ def test_every_command_that_opens_a_session_takes_the_security_flags(command):
 
 def test_serve_flags_reach_the_service_config(tmp_path):
     import gammapilot
-    from service.cli import config_from_args
+    from gammapilot.service.cli import config_from_args
 
     for name in ("ca.pem", "me.pem", "me.key"):
         (tmp_path / name).write_text("x")

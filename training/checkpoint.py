@@ -16,9 +16,9 @@ from typing import Any
 import torch
 from safetensors.torch import load_file, save_file
 
-from contract.atomic import atomic_path, atomic_write_text
-from training.configuration_gamma import ExperimentConfig
-from training.modeling_gamma import Policy, build_policy
+from gammapilot.contract.atomic import atomic_path, atomic_write_text
+from gammapilot.training.configuration_gamma import ExperimentConfig
+from gammapilot.training.modeling_gamma import Policy, build_policy
 
 MODEL_FILE = "model.safetensors"  # the weights to use (the EMA when the run keeps one)
 TRAIN_MODEL_FILE = "train_model.safetensors"  # the raw training weights, with an EMA only

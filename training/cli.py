@@ -10,7 +10,7 @@ import json
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    from contract.paths import declare_outputs
+    from gammapilot.contract.paths import declare_outputs
 
     t = sub.add_parser(
         "train", help="train the policy on a demonstrations HDF5 (also under torchrun)",
@@ -86,7 +86,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def build_config(args: argparse.Namespace):  # -> ExperimentConfig
     """The preset named by --config with the command-line overrides applied."""
-    from training.configuration_gamma import preset
+    from gammapilot.training.configuration_gamma import preset
 
     cfg = preset(args.config)
     if args.epochs is not None:
@@ -124,7 +124,7 @@ def apply_overrides(cfg, items: list[str]):  # -> ExperimentConfig
     """`KEY=VALUE` pairs (dotted paths into the config dict, VALUE parsed as JSON, else kept as
     a string) applied to `cfg`; the config is rebuilt, so every field is validated again and an
     unknown key is refused by name."""
-    from training.configuration_gamma import ExperimentConfig
+    from gammapilot.training.configuration_gamma import ExperimentConfig
 
     d = cfg.to_dict()
     for item in items:
@@ -166,9 +166,9 @@ def _same_kind(key: str, old, new):
 
 
 def _train(args: argparse.Namespace) -> int:
-    from contract.paths import input_file
-    from training.dataset import select_scenes
-    from training.train import train
+    from gammapilot.contract.paths import input_file
+    from gammapilot.training.dataset import select_scenes
+    from gammapilot.training.train import train
 
     input_file(args.data, "dataset file")
     for flag in ("max_demos", "threads", "stop_after_epoch"):
@@ -196,9 +196,9 @@ def _items(text: str | None) -> list[str] | None:
 def _evaluate(args: argparse.Namespace) -> int:
     from pathlib import Path
 
-    from contract.paths import input_file
-    from training.checkpoint import read_state, resolve
-    from training.evaluate import evaluate, markdown_report
+    from gammapilot.contract.paths import input_file
+    from gammapilot.training.checkpoint import read_state, resolve
+    from gammapilot.training.evaluate import evaluate, markdown_report
 
     if args.max_demos is not None and args.max_demos < 1:
         raise ValueError(f"--max-demos: must be >= 1, got {args.max_demos}")

@@ -12,7 +12,7 @@ import hashlib
 import json
 from typing import Any
 
-from contract.spec import DONE_WITHIN_M
+from gammapilot.contract.spec import DONE_WITHIN_M
 
 STOP_LABELS = ("window", "soft")  # GammaPolicyConfig.stop_label
 

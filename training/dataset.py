@@ -26,11 +26,11 @@ import h5py
 import numpy as np
 import torch
 
-from contract.paths import input_file
-from contract.pose import n_step_delta
-from contract.spec import DONE_WITHIN_M, PolicySpec, history_indices, remaining_path_m
-from training.configuration_gamma import AugmentConfig
-from training.modeling_gamma import NORM_KEYS, prepare_image
+from gammapilot.contract.paths import input_file
+from gammapilot.contract.pose import n_step_delta
+from gammapilot.contract.spec import DONE_WITHIN_M, PolicySpec, history_indices, remaining_path_m
+from gammapilot.training.configuration_gamma import AugmentConfig
+from gammapilot.training.modeling_gamma import NORM_KEYS, prepare_image
 
 SPLITS = ("train", "valid", "test")
 POSE_STD_FLOOR = 1e-3  # m or quaternion units: a near-constant pose component is not amplified

@@ -17,9 +17,9 @@ from typing import Any
 
 import numpy as np
 
-from training.checkpoint import CheckpointError, load_policy
-from training.configuration_gamma import ExperimentConfig
-from training.modeling_gamma import GammaEnsemble, GammaPolicy
+from gammapilot.training.checkpoint import CheckpointError, load_policy
+from gammapilot.training.configuration_gamma import ExperimentConfig
+from gammapilot.training.modeling_gamma import GammaEnsemble, GammaPolicy
 
 # GammaPolicyConfig fields that change only the training loss or its labels: members may differ
 # in these (the ensemble's config keeps the first member's values; state["members"] has each)

@@ -15,11 +15,11 @@ from typing import Any
 import numpy as np
 import torch
 
-from contract.atomic import atomic_path, atomic_write_text
-from contract.pose import angle_error, distance_error
-from training.checkpoint import load_policy
-from training.dataset import SplitData, read_split
-from training.modeling_gamma import Policy
+from gammapilot.contract.atomic import atomic_path, atomic_write_text
+from gammapilot.contract.pose import angle_error, distance_error
+from gammapilot.training.checkpoint import load_policy
+from gammapilot.training.dataset import SplitData, read_split
+from gammapilot.training.modeling_gamma import Policy
 
 # The paper's reported figures (cm, deg), for the side-by-side table.
 PAPER = {"rmse_x_cm": 1.25, "rmse_y_cm": 1.29, "rmse_z_cm": 1.24, "dist_mean_cm": 1.69,
@@ -181,7 +181,7 @@ def evaluate(
     progress: bool = True,
 ) -> dict[str, Any]:
     """Evaluate a checkpoint on a split; writes eval.json, eval.md and trajectories.png."""
-    from training.train import pick_device
+    from gammapilot.training.train import pick_device
 
     model, state = load_policy(checkpoint)
     cfg = model.config

@@ -18,8 +18,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from training.configuration_gamma import GammaPolicyConfig
-from training.resnet import ResNetEncoder
+from gammapilot.training.configuration_gamma import GammaPolicyConfig
+from gammapilot.training.resnet import ResNetEncoder
 
 IMAGE_CHANNELS = 5  # R, G, B, depth [m], mask
 POSE_DIM = 7

@@ -27,10 +27,10 @@ import torch
 import torch.nn.functional as F
 from tqdm import tqdm
 
-from contract.atomic import atomic_path, atomic_write_text
-from training import checkpoint as ckpt
-from training.dataset import SplitData
-from training.modeling_gamma import GammaEnsemble, GammaPolicy, Policy
+from gammapilot.contract.atomic import atomic_path, atomic_write_text
+from gammapilot.training import checkpoint as ckpt
+from gammapilot.training.dataset import SplitData
+from gammapilot.training.modeling_gamma import GammaEnsemble, GammaPolicy, Policy
 
 RESULT_FILE = "stop_refit.json"
 
@@ -146,7 +146,7 @@ def refit_stop(
     """Refit `init_run`'s stop head(s) on the training split plus `add_train` (DAgger files),
     the rest frozen; write the run to `out` (refused when it holds checkpoints). Returns the
     summary stored in out/stop_refit.json."""
-    from training.train import check_run_dir, load_splits
+    from gammapilot.training.train import check_run_dir, load_splits
 
     out = Path(out)
     check_run_dir(out, resume=False)

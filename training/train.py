@@ -24,11 +24,11 @@ import torch
 import torch.distributed as dist
 from tqdm import tqdm
 
-from contract.atomic import atomic_path
-from contract.spec import PolicySpec
-from training import checkpoint as ckpt
-from training.configuration_gamma import ExperimentConfig, GammaPolicyConfig
-from training.dataset import (
+from gammapilot.contract.atomic import atomic_path
+from gammapilot.contract.spec import PolicySpec
+from gammapilot.training import checkpoint as ckpt
+from gammapilot.training.configuration_gamma import ExperimentConfig, GammaPolicyConfig
+from gammapilot.training.dataset import (
     SplitData,
     augment_batch,
     camera_intrinsics,
@@ -40,8 +40,8 @@ from training.dataset import (
     scene_names,
     spec_from_file,
 )
-from training.modeling_gamma import Policy, build_policy, count_parameters
-from training.resnet import load_torchvision_weights
+from gammapilot.training.modeling_gamma import Policy, build_policy, count_parameters
+from gammapilot.training.resnet import load_torchvision_weights
 
 METRICS_FILE = "metrics.jsonl"
 
