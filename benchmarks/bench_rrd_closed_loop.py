@@ -63,9 +63,9 @@ def one_run(harness, episodes: int, mode: str, folder: Path, tag: str,
     figures of this run."""
     import zenoh
 
+    from gammapilot.common.zenoh_config import ZenohSettings
     from gammapilot.contract import keys
     from gammapilot.contract.telemetry import encode_step, encode_summary
-    from gammapilot.contract.zenoh_config import ZenohSettings
     from gammapilot.sim_harness.rollout import ExpertPolicy, wait_for_subscriber
 
     port = free_port()

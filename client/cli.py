@@ -39,7 +39,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="how long a summary waits for its episode's late steps [s] (Zenoh orders "
         "messages per key, not across keys)",
     )
-    m.add_argument("--out-dir", default="runs/report", help="report folder")
+    m.add_argument("--out-dir", default="runs/report", help="report folder (default %(default)s)")
     m.add_argument(
         "--footprint-radius-cm",
         type=float,
@@ -67,14 +67,17 @@ def register(sub: argparse._SubParsersAction) -> None:
         "runs/scenes; without them the tissue is left out)",
     )
     m.set_defaults(func=_metrics)
+    from gammapilot.contract.paths import declare_outputs
+
+    declare_outputs(m, files=("rrd",), folders=("out_dir",))
 
 
 def _metrics(args: argparse.Namespace) -> int:
     from gammapilot.client.metrics import CoverageRule
     from gammapilot.client.metrics_client import MetricsConfig, run_metrics
     from gammapilot.client.report import markdown_table
+    from gammapilot.common.zenoh_config import client_defaults
     from gammapilot.common.zenoh_flags import client_settings
-    from gammapilot.contract.zenoh_config import client_defaults
 
     for flag, value, least in (("--expect", args.expect, 0), ("--idle-s", args.idle_s, 0),
                                ("--grace-s", args.grace_s, 0)):

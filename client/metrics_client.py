@@ -41,7 +41,7 @@ class MetricsConfig:
 
     connect: Sequence[str] = ("tcp/127.0.0.1:7447",)
     listen: Sequence[str] = ()
-    # the session's settings (contract.zenoh_config: --zenoh-config, TLS); their endpoints,
+    # the session's settings (common.zenoh_config: --zenoh-config, TLS); their endpoints,
     # where given, replace connect and listen
     zenoh_settings: Any = None
     namespace: str = keys.DEFAULT_NAMESPACE
@@ -261,14 +261,13 @@ def run_metrics(
     SIGTERM), then return the collector. The report in `cfg.out_dir` is rewritten each time
     episodes are scored and once more at the end. `ready` (a threading.Event) is set once the
     subscribers are declared."""
-    import zenoh
 
-    from gammapilot.contract.zenoh_config import ZenohSettings
+    from gammapilot.common.zenoh_config import ZenohSettings
 
     stop = threading.Event() if stop is None else stop
     settings = cfg.zenoh_settings or ZenohSettings()
     # a bad endpoint, file or TLS flag fails before any folder is made
-    conf = settings.build(zenoh.Config, "peer", cfg.listen, cfg.connect)
+    conf = settings.build("peer", cfg.listen, cfg.connect)
     recording = None
     if cfg.rrd:  # a missing viz extra fails here, before anything is written
         from gammapilot.client.telemetry_recording import TelemetryRecording

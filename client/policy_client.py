@@ -33,6 +33,7 @@ from typing import Any
 import numpy as np
 import zenoh
 
+from gammapilot.common.zenoh_config import DEFAULT_CONNECT, ZenohSettings
 from gammapilot.contract import keys
 from gammapilot.contract.errors import ContractError, ErrorCode
 from gammapilot.contract.spec import DONE_KEY, PolicySpec
@@ -45,7 +46,6 @@ from gammapilot.contract.wire import (
     encode_request,
     new_request_id,
 )
-from gammapilot.contract.zenoh_config import DEFAULT_CONNECT, ZenohSettings
 
 _RETRY_PAUSE_S = 0.02  # between attempts while no replica is reachable
 _SKIP_S = 1.0  # a replica that did not answer is left out this long (its token may linger)
@@ -178,7 +178,7 @@ class PolicyClient:
     [s]. `spec`: checks observations locally before sending (default: shape-agnostic checks;
     the service checks against its model's spec either way). `spread`: send requests to the
     replicas' own keys in turn (False: always the shared key, Zenoh's nearest replica).
-    `zenoh_settings`: the session's settings (contract.zenoh_config: --zenoh-config, TLS; their
+    `zenoh_settings`: the session's settings (common.zenoh_config: --zenoh-config, TLS; their
     endpoints, where given, replace `connect`).
     """
 
@@ -199,7 +199,7 @@ class PolicyClient:
         settings = zenoh_settings or ZenohSettings()
         if multicast_scouting:
             settings = settings.replace(multicast_scouting=True)
-        conf = settings.build(zenoh.Config, "peer", (), connect)  # ValueError: one line
+        conf = settings.build("peer", (), connect)  # ValueError: one line
         self.connect = tuple(settings.endpoints((), connect)[1])
         self.namespace = keys.check_chunk(namespace, "namespace")
         self.timeout_s = float(timeout_s)

@@ -1,10 +1,10 @@
 """The Zenoh command-line flags every command that opens a session shares (serve, health,
-router, metrics, rollout), and the contract.zenoh_config.ZenohSettings they give.
+router, metrics, rollout), and the common.zenoh_config.ZenohSettings they give.
 
 Here rather than in one room's cli.py because the service's commands and the client-side ones
 (metrics in client/, rollout in sim_harness/) need the same flags and none of those rooms may
 import another's (tests/test_layout.py); here rather than in contract/ because flags are the
-command line's, not the wire's. It imports the standard library and contract.zenoh_config only:
+command line's, not the wire's. It imports the standard library and common.zenoh_config only:
 `gammapilot --help` imports it while building its parser.
 """
 
@@ -13,7 +13,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 from typing import Any
 
-from gammapilot.contract.zenoh_config import DEFAULT_CONNECT, ZenohSettings
+from gammapilot.common.zenoh_config import DEFAULT_CONNECT, ZenohSettings
 
 
 def split_endpoints(text: str | Sequence[str] | None) -> tuple[str, ...] | None:

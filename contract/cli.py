@@ -25,7 +25,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     w = sub.add_parser("wire", help="write example wire messages or check a message file")
     wsub = w.add_subparsers(dest="wire_command", metavar="ACTION", required=True)
     e = wsub.add_parser("example", help="write an example request, response and error reply")
-    e.add_argument("--out-dir", default="runs/wire-examples", help="folder to write into")
+    e.add_argument("--out-dir", default="runs/wire-examples",
+                   help="folder to write into (default %(default)s)")
     e.add_argument("--batch", type=int, default=1, help="batch size B (default 1)")
     e.add_argument("--height", type=int, default=128, help="image height [px]")
     e.add_argument("--width", type=int, default=128, help="image width [px]")
@@ -36,6 +37,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     e.add_argument("--protocol", choices=["1", "2"], default="2",
                    help="the protocol version to write (default 2)")
     e.set_defaults(func=_example)
+    from gammapilot.contract.paths import declare_outputs
+
+    declare_outputs(e, folders=("out_dir",))
     c = wsub.add_parser("check", help="decode a message file and report what it holds")
     c.add_argument("path", help="a request, response or error-reply file")
     c.add_argument(
@@ -54,11 +58,24 @@ def _spec(args: argparse.Namespace) -> int:
                         ("stride", 1)):
         if getattr(args, flag) < least:
             raise ValueError(f"--{flag}: must be >= {least}, got {getattr(args, flag)}")
+    _check_image_size(args)
     spec = PolicySpec(height=args.height, width=args.width, action_horizon=args.horizon,
                       history_length=args.history, history_stride=args.stride,
                       stop_output=args.stop)
     print(spec.to_json())
     return 0
+
+
+def _check_image_size(args: argparse.Namespace) -> None:
+    """--height and --width within 1 .. MAX_IMAGE_PX."""
+    from gammapilot.contract.spec import MAX_IMAGE_PX
+
+    for flag in ("height", "width"):
+        value = getattr(args, flag)
+        if value < 1:
+            raise ValueError(f"--{flag}: must be >= 1, got {value}")
+        if value > MAX_IMAGE_PX:
+            raise ValueError(f"--{flag}: must be <= {MAX_IMAGE_PX} px, got {value}")
 
 
 def _example(args: argparse.Namespace) -> int:
@@ -67,8 +84,14 @@ def _example(args: argparse.Namespace) -> int:
     import numpy as np
 
     from gammapilot.contract import ContractError, ErrorCode
-    from gammapilot.contract.spec import example_observation
-    from gammapilot.contract.wire import encode_error, encode_request, encode_response
+    from gammapilot.contract.spec import PolicySpec, example_observation
+    from gammapilot.contract.wire import (
+        DEFAULT_MAX_BYTES,
+        encode_error,
+        encode_request,
+        encode_response,
+        request_bytes,
+    )
 
     if args.batch < 1:
         raise ValueError(f"--batch must be >= 1, got {args.batch}")
@@ -76,6 +99,14 @@ def _example(args: argparse.Namespace) -> int:
         raise ValueError(f"--history must be >= 0, got {args.history}")
     if args.history and args.protocol == "1":
         raise ValueError("--history needs protocol 2 (protocol 1 has no history tensor)")
+    _check_image_size(args)
+    spec = PolicySpec(height=args.height, width=args.width, history_length=args.history)
+    size = request_bytes(spec, args.batch)
+    if size > DEFAULT_MAX_BYTES:  # before the example takes that much memory
+        raise ValueError(
+            f"--batch {args.batch}: a request of {args.batch} observations of {args.height} x "
+            f"{args.width} (--history {args.history}) takes {size / 2**20:.0f} MiB, over the "
+            f"wire's {DEFAULT_MAX_BYTES // 2**20} MiB payload limit")
     out = Path(args.out_dir)
     obs = example_observation(args.batch, args.height, args.width, args.seed,
                               history_length=args.history)
@@ -107,12 +138,12 @@ def _example(args: argparse.Namespace) -> int:
 def _check(args: argparse.Namespace) -> int:
     import json
     import sys
-    from pathlib import Path
 
     from gammapilot.contract import ContractError
+    from gammapilot.contract.paths import input_file
     from gammapilot.contract.wire import decode_error, decode_request, decode_response, peek_kind
 
-    data = Path(args.path).read_bytes()
+    data = input_file(args.path, "message file").read_bytes()
     kind = args.kind
     if kind == "auto":
         kind = peek_kind(data)

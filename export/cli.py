@@ -20,13 +20,17 @@ def register(sub: argparse._SubParsersAction) -> None:
                    "run); several: one ensemble of them (the mean of their predictions, one "
                    "graph), for runs of the same network that differ only in their loss or "
                    "labels (other seeds, stop labels)")
-    p.add_argument("--out", default="runs/policy.onnx", help="ONNX file to write")
+    p.add_argument("--out", default="runs/policy.onnx",
+                   help="ONNX file to write (default %(default)s)")
     p.add_argument("--data", help="HDF5 for the parity check (default: the training file)")
     p.add_argument("--eval-json", help="eval.json whose figures go into the metadata "
                    "(default: <run>/eval/eval.json when present)")
     p.add_argument("--samples", type=int, default=16, help="observations in the parity check")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=_export)
+    from gammapilot.contract.paths import declare_outputs
+
+    declare_outputs(p, files=("out",))
 
 
 def _export(args: argparse.Namespace) -> int:

@@ -8,9 +8,9 @@ import re
 import secrets
 import socket
 
+from gammapilot.common.zenoh_config import ZenohSettings
 from gammapilot.contract.endpoints import check_endpoints
 from gammapilot.contract.keys import DEFAULT_NAMESPACE, check_chunk
-from gammapilot.contract.zenoh_config import ZenohSettings
 
 DEFAULT_LISTEN = "tcp/127.0.0.1:7447"
 DEFAULT_METRICS_PORT = 9464  # the port Prometheus' registry lists for OpenTelemetry exporters
@@ -104,12 +104,12 @@ class ServiceConfig:
                 f"max_queue_delay_ms: must be in [0, 1000], got {self.max_queue_delay_ms!r}"
             )
         defaults = self.zenoh_defaults()  # a bad file or TLS flag fails here, in one line
-        self.zenoh_settings().to_dict(**defaults)
+        self.zenoh_settings().build(**defaults)
         if self.drain_timeout_s < 0:
             raise ValueError(f"drain_timeout_s: must be >= 0, got {self.drain_timeout_s!r}")
 
     def zenoh_settings(self) -> ZenohSettings:
-        """The replica's Zenoh session settings (contract.zenoh_config builds the config):
+        """The replica's Zenoh session settings (common.zenoh_config builds the config):
         in client mode it listens on nothing unless told."""
         listen = self.listen
         if self.mode == "client" and listen in (None, (DEFAULT_LISTEN,)):

@@ -12,8 +12,8 @@ from typing import Any
 
 import zenoh
 
+from gammapilot.common.zenoh_config import ZenohSettings
 from gammapilot.contract import keys
-from gammapilot.contract.zenoh_config import ZenohSettings
 
 DEFAULT_CONNECT = ("tcp/127.0.0.1:7447",)
 
@@ -46,7 +46,7 @@ def fetch_card(
     deadline = time.monotonic() + wait_s
     settings = connect if isinstance(connect, ZenohSettings) else ZenohSettings(
         connect=tuple(connect))
-    conf = settings.build(zenoh.Config, "peer", (), DEFAULT_CONNECT)  # ValueError: one line
+    conf = settings.build("peer", (), DEFAULT_CONNECT)  # ValueError: one line
     connect = settings.endpoints((), DEFAULT_CONNECT)[1]
     try:
         with zenoh.open(conf) as session:

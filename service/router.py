@@ -13,7 +13,7 @@ from collections.abc import Sequence
 
 import zenoh
 
-from gammapilot.contract.zenoh_config import ZenohSettings
+from gammapilot.common.zenoh_config import ZenohSettings
 from gammapilot.service.errors import ServiceStartError
 from gammapilot.service.errors import first_line as _first_line
 
@@ -45,7 +45,7 @@ class ZenohRouter:
         self._session: zenoh.Session | None = None
 
     def start(self) -> ZenohRouter:
-        conf = self.settings.build(zenoh.Config, "router", DEFAULT_ROUTER_LISTEN, ())
+        conf = self.settings.build("router", DEFAULT_ROUTER_LISTEN, ())
         try:
             self._session = zenoh.open(conf)
         except zenoh.ZError as e:

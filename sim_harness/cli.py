@@ -19,7 +19,8 @@ def add_scene_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--cache-dir",
         default="runs/scenes",
-        help="where scene OBJ/MTL/PNG files are written (default runs/scenes)",
+        help="where the scene's OBJ/MTL/PNG files and the robot's meshes (under robot/) are "
+        "written (default runs/scenes)",
     )
 
 
@@ -36,6 +37,8 @@ def scene_from_args(args: argparse.Namespace):
 
 
 def register(sub: argparse._SubParsersAction) -> None:
+    from gammapilot.contract.paths import declare_outputs
+
     s = sub.add_parser("scene", help="look at the simulated tissue scenes")
     ssub = s.add_subparsers(dest="scene_command", metavar="ACTION", required=True)
     show = ssub.add_parser(
@@ -44,7 +47,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         "colour map and target mask in one PNG",
     )
     add_scene_arguments(show)
-    show.add_argument("--out", default="runs/scene.png", help="PNG to write")
+    show.add_argument("--out", default="runs/scene.png", help="PNG to write (default %(default)s)")
     show.add_argument("--width", type=int, default=128, help="image width [px] (default 128)")
     show.add_argument("--height", type=int, default=128, help="image height [px] (default 128)")
     show.add_argument(
@@ -59,6 +62,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     show.add_argument("--no-sources", action="store_true",
                       help="do not mark the example sentinel nodes and injection site")
     show.set_defaults(func=_show)
+    declare_outputs(show, files=("out",), folders=("cache_dir",))
 
     from gammapilot.sim_harness import generate_cli, rollout_cli
 
@@ -68,6 +72,8 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def _register_view(sub: argparse._SubParsersAction) -> None:
+    from gammapilot.contract.paths import declare_outputs
+
     v = sub.add_parser(
         "view",
         help="write demonstrations as a Rerun recording (open it with `rerun FILE.rrd`)",
@@ -93,6 +99,7 @@ def _register_view(sub: argparse._SubParsersAction) -> None:
         help="where rebuilt scene meshes are cached (default runs/scenes)",
     )
     v.set_defaults(func=_view)
+    declare_outputs(v, files=("out",), folders=("cache_dir",))
 
 
 def _show(args: argparse.Namespace) -> int:
@@ -102,7 +109,7 @@ def _show(args: argparse.Namespace) -> int:
     from gammapilot.sim_harness.show import ShowConfig, show_scene
     from gammapilot.sim_harness.world import SimWorld, WorldConfig
 
-    check_sizes(args)
+    check_sizes(args, {"--distance": "> 0", "--fov": "in (0, 179)"})
     scene = scene_from_args(args)
     cfg = ShowConfig(
         width=args.width,
@@ -112,7 +119,9 @@ def _show(args: argparse.Namespace) -> int:
         seed=args.seed,
         sources=not args.no_sources,
     )
-    with SimWorld(scene, WorldConfig(cache_dir=args.cache_dir)) as world:
+    # everything the command writes goes under --cache-dir: the scene's files and the robot's
+    world_cfg = WorldConfig(cache_dir=args.cache_dir, robot_cache_dir=f"{args.cache_dir}/robot")
+    with SimWorld(scene, world_cfg) as world:
         summary = show_scene(world, args.out, cfg)
     print(json.dumps(summary))
     return 0

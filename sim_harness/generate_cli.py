@@ -21,7 +21,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     g.add_argument("action", nargs="?", choices=["merge"], help="merge: join shard files")
     g.add_argument("inputs", nargs="*", help="with merge: the shard files to join")
-    g.add_argument("--out", default="runs/data/demos.h5", help="dataset file to write")
+    g.add_argument("--out", default="runs/data/demos.h5",
+                   help="dataset file to write (default %(default)s)")
     g.add_argument("--n-demos", type=int, default=250, help="demonstrations (default 250)")
     g.add_argument(
         "--scenes",
@@ -57,6 +58,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     g.add_argument("--preview", type=int, default=4, help="demonstrations in the picture")
     g.add_argument("--keep-parts", action="store_true", help="keep the per-demo files")
     g.set_defaults(func=_generate)
+    from gammapilot.contract.paths import declare_outputs
+
+    declare_outputs(g, files=("out",))
 
 
 def _generate(args: argparse.Namespace) -> int:

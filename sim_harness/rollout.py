@@ -43,11 +43,11 @@ from gammapilot.client.scan_policy import (
     ScanPolicyConfig,
     ServicePolicy,
 )
+from gammapilot.common.zenoh_config import ZenohSettings
 from gammapilot.contract import keys
 from gammapilot.contract.pose import align_sign, apply_delta, quat_rotate
 from gammapilot.contract.spec import DONE_WITHIN_M, PolicySpec, remaining_path_m
 from gammapilot.contract.telemetry import STEP_FLAGS
-from gammapilot.contract.zenoh_config import ZenohSettings
 from gammapilot.sim_harness.collect import (
     COUNT_DRAWS,
     Episode,
@@ -766,8 +766,8 @@ def run_rollouts(
     """
     import zenoh
 
+    from gammapilot.common.zenoh_config import client_defaults
     from gammapilot.contract.telemetry import encode_step, encode_summary
-    from gammapilot.contract.zenoh_config import client_defaults
 
     policies = list(policies)
     unknown = set(policies) - set(POLICY_NAMES)

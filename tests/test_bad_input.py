@@ -21,6 +21,11 @@ from tests.onnx_fixtures import write_policy_model
 from tests.synthetic_h5 import write_synthetic
 
 ROOT = Path(__file__).resolve().parents[1]
+# The module fixture runs every case (over a hundred processes, two at a time) inside the first
+# test's setup: on a loaded 2-core machine that passes the suite's 600 s per test. Each
+# process keeps its own 600 s bound.
+pytestmark = pytest.mark.timeout(1800)
+ADIR = "adir"  # a folder in each case's working folder, where a file belongs
 
 # (id, argv with {placeholders} for the fixture's files, the expected part of the one line,
 #  paths relative to the working folder that must not exist afterwards)
@@ -63,7 +68,7 @@ CASES = [
     ("scene-mesh-is-a-png", "scene show --mesh {png_stl} --cache-dir c --out s.png",
      "png.stl: holds a PNG image, not a mesh", ("s.png",)),
     ("scene-mesh-missing", "scene show --mesh absent.stl --cache-dir c --out s.png",
-     "--mesh: mesh file not found: absent.stl", ("s.png",)),
+     "--mesh absent.stl: mesh file not found", ("s.png",)),
     ("scene-mesh-unknown-format", "scene show --mesh {txt} --cache-dir c --out s.png",
      "unsupported mesh format '.txt'", ("s.png",)),
     ("scene-mesh-without-faces", "scene show --mesh {junk_stl} --cache-dir c --out s.png",
@@ -83,7 +88,7 @@ CASES = [
     ("generate-workers-zero", "generate --n-demos 2 --workers 0 --out s.h5",
      "--workers: must be >= 1, got 0", ("s.h5", "s.h5.parts")),
     ("merge-missing-shard-file", "generate merge {tmp}/absent.h5 --out m.h5",
-     "absent.h5 does not exist", ("m.h5",)),
+     "absent.h5: shard file not found", ("m.h5",)),
     ("merge-corrupt-file", "generate merge {corrupt_h5} --out m.h5",
      "corrupt.h5: not a readable HDF5 file", ("m.h5",)),
     ("merge-nothing", "generate merge --out m.h5", "merge: give the shard files to join",
@@ -93,7 +98,7 @@ CASES = [
     ("train-missing-dataset", "train absent.h5 --config tiny --out r",
      "absent.h5: dataset file not found", ("r",)),
     ("train-zero-epochs", "train {corrupt_h5} --config tiny --epochs 0 --out r",
-     "--epochs, --batch-size and --horizon must be >= 1", ("r",)),
+     "--epochs: must be >= 1, got 0", ("r",)),
     ("train-unknown-set-field", "train {corrupt_h5} --config tiny --set train.nope=1 --out r",
      "--set train.nope: no such config field", ("r",)),
     ("evaluate-not-a-run", "evaluate {folder}", "folder: not a checkpoint folder", ()),
@@ -120,7 +125,7 @@ CASES = [
     ("rollout-label-of-a-reference", "rollout --label expert",
      "--label: 'expert' is a reference policy's name", ()),
     ("wire-check-missing-file", "wire check absent.safetensors",
-     "No such file or directory: 'absent.safetensors'", ()),
+     "absent.safetensors: message file not found", ()),
     ("wire-example-zero-batch", "wire example --batch 0 --out-dir w",
      "--batch must be >= 1, got 0", ("w",)),
     ("spec-zero-height", "spec --height 0", "--height: must be >= 1, got 0", ()),
@@ -152,7 +157,7 @@ CASES = [
     ("rollout-scale-without-mesh", "rollout --policy zero --no-references --scale 2",
      "--scale given without --mesh FILE", ()),
     ("rollout-mesh-missing", "rollout --policy zero --no-references --mesh absent.ply",
-     "--mesh: mesh file not found: absent.ply", ()),
+     "--mesh absent.ply: mesh file not found", ()),
     ("health-negative-wait", "health --wait -1", "--wait: must be >= 0, got -1.0", ()),
     ("router-listen-not-an-endpoint", "router --listen foo",
      "--listen: 'foo' is not a Zenoh endpoint", ()),
@@ -193,6 +198,62 @@ CASES = [
      "notes.txt is not JSON", ("x.onnx",)),
     ("dagger-init-not-a-run", "dagger {h5} --init nothere --out d",
      "--init nothere: not a training run directory", ("d",)),
+    # output paths, checked before any work (ADIR: a folder in each case's working folder)
+    ("generate-out-is-a-folder", "generate --n-demos 1 --out adir",
+     "--out adir: is a folder; give the file to write", ("adir.parts", "adir/demo_0.h5")),
+    ("generate-out-inside-a-file", "generate --n-demos 1 --out {txt}/s.h5",
+     "--out TMP/notes.txt/s.h5: TMP/notes.txt is a file, not a folder", ()),
+    ("merge-out-is-a-folder", "generate merge {shard0} --out adir",
+     "--out adir: is a folder; give the file to write", ()),
+    ("scene-out-is-a-folder", "scene show --cache-dir c --out adir",
+     "--out adir: is a folder; give the file to write", ("c",)),
+    ("scene-cache-dir-is-a-file", "scene show --cache-dir {txt} --out s.png",
+     "--cache-dir TMP/notes.txt: is a file, not a folder", ("s.png",)),
+    ("view-out-is-a-folder", "view {h5} --out adir",
+     "--out adir: is a folder; give the file to write", ()),
+    ("export-out-is-a-folder", "export {run} --out adir",
+     "--out adir: is a folder; give the file to write", ()),
+    ("train-out-is-a-file", "train {h5} --config tiny --out {txt}",
+     "--out TMP/notes.txt: is a file, not a folder", ()),
+    ("evaluate-out-is-a-file", "evaluate {run} --out {txt}",
+     "--out TMP/notes.txt: is a file, not a folder", ()),
+    ("dagger-out-is-a-file", "dagger {h5} --init {run} --out {txt}",
+     "--out TMP/notes.txt: is a file, not a folder", ()),
+    ("metrics-out-dir-is-a-file", "metrics --out-dir {txt} --timeout-s 2",
+     "--out-dir TMP/notes.txt: is a file, not a folder", ("runs",)),
+    ("metrics-rrd-is-a-folder", "metrics --rrd adir --timeout-s 2",
+     "--rrd adir: is a folder; give the file to write", ("runs",)),
+    ("wire-example-out-dir-is-a-file", "wire example --out-dir {txt}",
+     "--out-dir TMP/notes.txt: is a file, not a folder", ()),
+    # sizes bounded above as well as below
+    ("scene-image-too-large", "scene show --width 99999 --cache-dir c --out s.png",
+     "--width: must be <= 2048 px, got 99999", ("s.png", "c")),
+    ("generate-image-size-too-large", "generate --n-demos 1 --image-size 4096 --out s.h5",
+     "--image-size: must be <= 2048 px, got 4096", ("s.h5", "s.h5.parts")),
+    ("rollout-image-too-large", "rollout --policy zero --no-references --image-size 99999",
+     "--image-size: must be <= 2048 px, got 99999", ()),
+    ("spec-width-too-large", "spec --width 99999", "--width: must be <= 2048 px, got 99999", ()),
+    ("wire-example-height-too-large", "wire example --height 99999 --out-dir w",
+     "--height: must be <= 2048 px, got 99999", ("w",)),
+    ("wire-example-batch-too-large", "wire example --batch 100000 --out-dir w",
+     "--batch 100000: a request of 100000 observations of 128 x 128", ("w",)),
+    # ranges named by the flag and the value
+    ("scene-negative-fov", "scene show --fov -10 --cache-dir c --out s.png",
+     "--fov: must be in (0, 179), got -10", ("s.png", "c")),
+    ("scene-zero-distance", "scene show --distance 0 --cache-dir c --out s.png",
+     "--distance: must be > 0, got 0", ("s.png", "c")),
+    ("train-negative-batch-size", "train {corrupt_h5} --config tiny --batch-size -2 --out r",
+     "--batch-size: must be >= 1, got -2", ("r",)),
+    # a folder, or nothing, where a file is read
+    ("scene-mesh-is-a-folder", "scene show --mesh adir --cache-dir c --out s.png",
+     "--mesh adir: is a folder, not a mesh file", ("s.png", "c")),
+    ("train-dataset-is-a-folder", "train adir --config tiny --out r",
+     "adir: is a folder, not a dataset file", ("r",)),
+    ("merge-shard-is-a-folder", "generate merge adir --out m.h5",
+     "merge: adir: is a folder, not a shard file", ("m.h5",)),
+    ("wire-check-a-folder", "wire check adir", "adir: is a folder, not a message file", ()),
+    ("view-dataset-missing", "view nothere.h5 --out x.rrd", "nothere.h5: dataset file not found",
+     ("x.rrd",)),
 ]
 
 
@@ -255,7 +316,7 @@ def run_cases(tmp: Path) -> dict[str, tuple[Path, subprocess.CompletedProcess]]:
     def run(case) -> tuple[Path, subprocess.CompletedProcess]:
         name, argv = case[0], case[1].format(**files).split()
         cwd = tmp / "cwd" / name
-        cwd.mkdir(parents=True)
+        (cwd / ADIR).mkdir(parents=True)
         return cwd, gammapilot(argv, cwd)
 
     with cf.ThreadPoolExecutor(2) as pool:
@@ -271,8 +332,39 @@ def test_bad_input_ends_in_one_line_naming_the_problem(results, name, argv, expe
     lines = [line for line in proc.stderr.splitlines() if line.strip()]
     assert len(lines) == 1, proc.stderr
     assert lines[0].startswith(f"gammapilot {command}: error: ")
-    assert expected in lines[0]
+    assert expected.replace("TMP", str(cwd.parent.parent)) in lines[0]
     assert [p for p in absent if (cwd / p).exists()] == []
+    left = sorted(p.name for p in cwd.iterdir() if p.name != ADIR)
+    assert left == [], f"left behind in the working folder: {left}"
+    assert list((cwd / ADIR).iterdir()) == []
+
+
+def test_a_closed_stdout_ends_quietly():
+    """`gammapilot spec | head -c 10`: the reader has gone before the command writes; it ends
+    with no message, exit 141 (128 + SIGPIPE, as a command killed by SIGPIPE)."""
+    read, write = os.pipe()
+    os.close(read)
+    try:
+        proc = subprocess.run([sys.executable, "-m", "gammapilot", "spec"], stdout=write,
+                              stderr=subprocess.PIPE, text=True, timeout=120,
+                              env={**os.environ, "PYTHONPATH": str(ROOT)})
+    finally:
+        os.close(write)
+    assert (proc.returncode, proc.stderr) == (141, "")
+
+
+def test_scene_show_writes_its_png_and_under_its_cache_dir_only_and_says_nothing_on_stderr(
+        tmp_path):
+    """pybullet's "build time" line is not printed; the robot's meshes go under --cache-dir
+    too, not into the working folder."""
+    proc = subprocess.run([sys.executable, "-m", "gammapilot", "scene", "show", "--width", "32",
+                           "--height", "32", "--cache-dir", "cache", "--out", "s.png"],
+                          cwd=tmp_path, capture_output=True, text=True, timeout=600,
+                          env={**os.environ, "PYTHONPATH": str(ROOT), "OMP_NUM_THREADS": "1"})
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stderr == ""
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["cache", "s.png"]
+    assert (tmp_path / "cache" / "robot").is_dir()
 
 
 # the fixture's files as the matrix shows them
@@ -312,6 +404,17 @@ BEGIN = "<!-- the matrix: .venv/bin/python -m tests.test_bad_input --write -->"
 END = "<!-- end of the matrix -->"
 
 
+# and says how many cases the matrix holds in these words (`--write` puts the number in)
+COUNT = re.compile(r"drives (\d+) cases")
+
+
+def with_count(text: str) -> str:
+    """docs/errors.md's text saying len(CASES) where it says how many cases there are."""
+    if not COUNT.search(text):
+        raise ValueError(f"{DOC}: no {COUNT.pattern!r} to hold the number of cases")
+    return COUNT.sub(f"drives {len(CASES)} cases", text, count=1)
+
+
 def documented_matrix(text: str) -> str:
     """The matrix docs/errors.md shows (between BEGIN and END)."""
     if BEGIN not in text or END not in text:
@@ -322,7 +425,8 @@ def documented_matrix(text: str) -> str:
 def test_docs_errors_md_shows_what_the_commands_print(results):
     """docs/errors.md's matrix is this run's, line for line: a changed message shows here."""
     tmp = next(iter(results.values()))[0].parent.parent  # the cases run in TMP/cwd/<name>
-    assert documented_matrix(DOC.read_text()) == matrix(results, str(tmp)), (
+    text = DOC.read_text()
+    assert documented_matrix(text) == matrix(results, str(tmp)) and with_count(text) == text, (
         "docs/errors.md's matrix is out of date: run .venv/bin/python -m tests.test_bad_input "
         "--write")
 
@@ -338,7 +442,7 @@ if __name__ == "__main__":  # the matrix, printed or (--write) put into docs/err
         text = DOC.read_text()
         documented_matrix(text)  # the markers must be there
         head, tail = text.split(BEGIN, 1)[0], text.split(END, 1)[1]
-        atomic_write_text(DOC, f"{head}{BEGIN}\n\n{table}\n\n{END}{tail}")
+        atomic_write_text(DOC, with_count(f"{head}{BEGIN}\n\n{table}\n\n{END}{tail}"))
         print(f"wrote the matrix ({len(CASES)} cases) into {DOC}")
     elif sys.argv[1:]:
         raise SystemExit("usage: python -m tests.test_bad_input [--write]")

@@ -43,7 +43,7 @@ IMPORT_NAME = {
 # CLI knows is here (test_every_command_has_a_probe).
 PROBES = {
     "spec": ([], 0, ""),
-    "wire": (["check", "/nonexistent/x.safetensors"], 1, "No such file"),
+    "wire": (["check", "/nonexistent/x.safetensors"], 1, "message file not found"),
     "serve": (["--model", "/nonexistent/x.onnx", "--metrics-port", "0"], 1, "does not exist"),
     "health": (["--connect", "tcp/127.0.0.1:1", "--timeout", "0.2"], 1, "unhealthy"),
     "router": (["--listen", "tcp/127.0.0.1:99999"], 1, "0..65535"),
@@ -55,7 +55,7 @@ PROBES = {
     "evaluate": (["/nonexistent/run"], 1, "not a checkpoint folder"),
     "export": (["/nonexistent/run"], 1, "not a checkpoint folder"),
     "dagger": (["/nonexistent/x.h5", "--init", "/nonexistent/run"], 1, "dataset file not found"),
-    "view": (["/nonexistent/x.h5", "--out", "/nonexistent/x.rrd"], 1, "not a readable HDF5"),
+    "view": (["/nonexistent/x.h5", "--out", "x.rrd"], 1, "dataset file not found"),
     "closed-loop": (["--model", "/nonexistent/x.onnx"], 1, "does not exist"),
     "pipeline": (["/nonexistent/recipe.toml"], 1, "no such file"),
 }
@@ -244,12 +244,12 @@ def test_light_modules_stay_light():
     """health and router need zenoh, not onnxruntime; DAgger's in-process rollouts use
     client.scan_policy without zenoh; the Zenoh config builder imports neither."""
     code = ("import sys, gammapilot.service.health, gammapilot.service.router, "
-            "gammapilot.client.scan_policy, gammapilot.contract.zenoh_config; "
+            "gammapilot.client.scan_policy, gammapilot.common.zenoh_config; "
             "print(sorted({'onnxruntime', 'torch', 'prometheus_client'} & set(sys.modules)))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                          timeout=60, cwd=ROOT)
     assert out.returncode == 0 and out.stdout.strip() == "[]", out.stdout + out.stderr
-    code = ("import sys, gammapilot.client.scan_policy, gammapilot.contract.zenoh_config; "
+    code = ("import sys, gammapilot.client.scan_policy, gammapilot.common.zenoh_config; "
             "print('zenoh' in sys.modules)")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                          timeout=60, cwd=ROOT)

@@ -157,9 +157,10 @@ def test_rooms_are_layered_without_cycles():
             del left[room]
 
 
-def test_common_depends_on_the_standard_library_and_contract_only():
-    # every image carries common/, the service's included
-    allowed = set(sys.stdlib_module_names) | {"contract", "common"}
+def test_common_depends_on_the_standard_library_contract_and_zenoh_only():
+    # every image carries common/, the service's included; zenoh is imported only where a
+    # session is built (common/zenoh_config.py), in images that open one
+    allowed = set(sys.stdlib_module_names) | {"contract", "common", "zenoh"}
     bad = [
         f"{p.relative_to(ROOT)}: {n}"
         for p in room_files("common")

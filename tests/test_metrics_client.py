@@ -39,9 +39,9 @@ class Publisher:
     run key with congestion control BLOCK (nothing dropped on the way)."""
 
     def __init__(self, port: int, run: str):
-        from gammapilot.contract.zenoh_config import ZenohSettings
+        from gammapilot.common.zenoh_config import ZenohSettings
 
-        self.session = zenoh.open(ZenohSettings(connect=(endpoint(port),)).build(zenoh.Config))
+        self.session = zenoh.open(ZenohSettings(connect=(endpoint(port),)).build())
         block = zenoh.CongestionControl.BLOCK
         self.step = self.session.declare_publisher(keys.rollout_step_key(run=run),
                                                    congestion_control=block)

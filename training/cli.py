@@ -18,6 +18,8 @@ def _preset_help() -> str:
 
 
 def register(sub: argparse._SubParsersAction) -> None:
+    from gammapilot.contract.paths import declare_outputs
+
     t = sub.add_parser(
         "train", help="train the policy on a demonstrations HDF5 (also under torchrun)",
         description="Train the gamma-probe policy. Under `torchrun --nproc-per-node K -m "
@@ -75,6 +77,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                    "1 is faster on a machine shared with other jobs)")
     t.add_argument("--quiet", action="store_true", help="no progress bar")
     t.set_defaults(func=_train)
+    declare_outputs(t, folders=("out",))
 
     e = sub.add_parser(
         "evaluate", help="open-loop evaluation of a checkpoint: the paper's table + baselines",
@@ -87,6 +90,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     e.add_argument("--max-demos", type=int, help="evaluate at most this many demonstrations")
     e.add_argument("--quiet", action="store_true", help="no progress bar")
     e.set_defaults(func=_evaluate)
+    declare_outputs(e, folders=("out",))
 
 
 def build_config(args: argparse.Namespace):  # -> ExperimentConfig
@@ -118,8 +122,10 @@ def build_config(args: argparse.Namespace):  # -> ExperimentConfig
         cfg.policy.ensemble_size = args.ensemble
     if args.select_by is not None:
         cfg.train.select_by = args.select_by
-    if cfg.train.epochs < 1 or cfg.train.batch_size < 1 or cfg.policy.action_horizon < 1:
-        raise ValueError("--epochs, --batch-size and --horizon must be >= 1")
+    for flag, value in (("--epochs", cfg.train.epochs), ("--batch-size", cfg.train.batch_size),
+                        ("--horizon", cfg.policy.action_horizon)):
+        if value < 1:
+            raise ValueError(f"{flag}: must be >= 1, got {value}")
     return apply_overrides(cfg, getattr(args, "set", []) or [])
 
 
@@ -133,14 +139,13 @@ def apply_overrides(cfg, items: list[str]):  # -> ExperimentConfig
 
 
 def _train(args: argparse.Namespace) -> int:
-    from pathlib import Path
-
+    from gammapilot.contract.paths import input_file
     from gammapilot.training.dataset import select_scenes
     from gammapilot.training.train import train
 
+
     cfg = build_config(args)  # a misspelt preset or recipe field first: it names the flag
-    if not Path(args.data).is_file():
-        raise ValueError(f"{args.data}: dataset file not found")
+    input_file(args.data, "dataset file")
     for flag in ("max_demos", "threads", "stop_after_epoch"):
         if getattr(args, flag) is not None and getattr(args, flag) < 1:
             raise ValueError(f"--{flag.replace('_', '-')}: must be >= 1, got "
@@ -165,6 +170,7 @@ def _items(text: str | None) -> list[str] | None:
 def _evaluate(args: argparse.Namespace) -> int:
     from pathlib import Path
 
+    from gammapilot.contract.paths import input_file
     from gammapilot.training.checkpoint import read_state, resolve
     from gammapilot.training.evaluate import evaluate, markdown_report
 
@@ -172,8 +178,10 @@ def _evaluate(args: argparse.Namespace) -> int:
         raise ValueError(f"--max-demos: must be >= 1, got {args.max_demos}")
     ck = resolve(args.checkpoint)
     data = args.data or read_state(ck)["dataset"]["path"]
-    if not Path(data).is_file():
-        raise ValueError(f"{data}: dataset file not found (pass --data)")
+    try:
+        input_file(data, "dataset file")
+    except ValueError as e:
+        raise ValueError(f"{e} (pass --data)") from None
     run = Path(args.checkpoint)
     out = args.out or str((run if (run / "checkpoints").is_dir() else ck) / "eval")
     res = evaluate(ck, data, out, args.split, args.device, args.max_demos, not args.quiet)
