@@ -81,7 +81,7 @@ def one_run(harness, episodes: int, mode: str, folder: Path, tag: str,
     proc = subprocess.Popen(cmd, cwd=client_repo, stdout=subprocess.DEVNULL,
                             env={**os.environ, "PYTHONUNBUFFERED": "1"})
     try:
-        conf = ZenohSettings(connect=(endpoint,)).build(zenoh.Config)
+        conf = ZenohSettings(connect=(endpoint,)).build()
         with zenoh.open(conf) as session:
             block = zenoh.CongestionControl.BLOCK
             step_pub = session.declare_publisher(keys.rollout_step_key(run=tag),

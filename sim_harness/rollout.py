@@ -781,7 +781,7 @@ def run_rollouts(
     scan = scan or ScanPolicyConfig()
     settings = zenoh_settings or ZenohSettings()
     defaults = client_defaults(settings)
-    conf = settings.build(zenoh.Config, **defaults)  # a bad endpoint, file or TLS flag: now
+    conf = settings.build(**defaults)  # a bad endpoint, file or TLS flag: now
     connect = tuple(settings.endpoints(defaults["listen"], defaults["connect"])[1])
     size = (image_size, image_size)
     client, spec = None, None
