@@ -155,8 +155,8 @@ def print_tables(results, depths, activities) -> None:
     if not pool:
         return
     fp = np.mean([r["fp"] for r in pool] + [r["fp"] for r in results[(0.0, 0.0)]])
-    print(f"\nthe detection target's pool, nodes >= 1 MBq at <= 2 cm ({len(pool)} trials): detection "
-          f"{_det(pool):.1f} %, median error {_median(pool, 'err'):.1f} mm 3-D "
+    print(f"\nthe detection target's pool, nodes >= 1 MBq at <= 2 cm ({len(pool)} trials): "
+          f"detection {_det(pool):.1f} %, median error {_median(pool, 'err'):.1f} mm 3-D "
           f"({_median(pool, 'lat'):.1f} x-y), {fp:.2f} false positives per episode "
           "(with and without a node)")
     print("\nwhy, by the scan's shape and the node's offset from it (x-y distance to the "
