@@ -1,5 +1,6 @@
 """`gammapilot metrics`: the closed-loop report from rollout telemetry. Standard library only at
-module level."""
+module level.
+"""
 
 from __future__ import annotations
 

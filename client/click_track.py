@@ -28,7 +28,8 @@ ONSET_LEVEL = CLICK_AMPLITUDE / 4  # read_click_starts: a click starts where the
 def click_samples(counts: np.ndarray, dt: float, rng: np.random.Generator,
                   sample_rate_hz: int = SAMPLE_RATE_HZ) -> np.ndarray:
     """The sample index [sum(counts)] (sorted) where each click starts: counts [T] per tick of
-    dt [s], each tick's clicks uniform within it."""
+    dt [s], each tick's clicks uniform within it.
+    """
     counts = np.asarray(counts)
     if counts.ndim != 1:
         raise ValueError(f"counts: need one value per tick [T], got shape {counts.shape}")
@@ -47,7 +48,8 @@ def click_samples(counts: np.ndarray, dt: float, rng: np.random.Generator,
 def click_waveform(starts: np.ndarray, n_samples: int,
                    sample_rate_hz: int = SAMPLE_RATE_HZ) -> np.ndarray:
     """int16 samples [n_samples]: a click (a decaying pulse, its first sample at the full
-    click amplitude) at each start index, overlapping clicks summed and clipped."""
+    click amplitude) at each start index, overlapping clicks summed and clipped.
+    """
     k = max(1, round(CLICK_S * sample_rate_hz))
     click = CLICK_AMPLITUDE * np.exp(-np.arange(k) / (CLICK_DECAY_S * sample_rate_hz))
     x = np.zeros(n_samples + k)
@@ -61,7 +63,8 @@ def write_click_track(path: str | Path, counts: np.ndarray, dt: float,
                       rng: np.random.Generator,
                       sample_rate_hz: int = SAMPLE_RATE_HZ) -> int:
     """Write the click track of counts [T] per tick of dt [s] to a mono 16-bit WAV (atomic),
-    as long as the episode; returns the number of clicks (= sum(counts))."""
+    as long as the episode; returns the number of clicks (= sum(counts)).
+    """
     starts = click_samples(counts, dt, rng, sample_rate_hz)
     pcm = click_waveform(starts, round(len(counts) * dt * sample_rate_hz), sample_rate_hz)
     with atomic_path(path) as tmp, wave.open(str(tmp), "wb") as w:
@@ -75,7 +78,8 @@ def write_click_track(path: str | Path, counts: np.ndarray, dt: float,
 def read_click_starts(path: str | Path) -> tuple[np.ndarray, int]:
     """Click onsets read back from a WAV written here, (sample indices, sample rate): where
     the track rises past ONSET_LEVEL. A click stays above it for CLICK_DECAY_S * ln 4 (0.2 ms):
-    a second click starting within that of the first merges with it."""
+    a second click starting within that of the first merges with it.
+    """
     with wave.open(str(path), "rb") as w:
         rate = w.getframerate()
         x = np.frombuffer(w.readframes(w.getnframes()), "<i2").astype(float) / 32767

@@ -70,7 +70,8 @@ class ProbeModel:
     def angular_response(self, cos_theta: np.ndarray) -> np.ndarray:
         """g(theta) in [shield_transmission, 1] from cos(theta) [...]: exp(-4 ln2 theta^2 /
         FWHM^2), 1/2 at theta = FWHM / 2, never below the shield's transmission (behind the
-        face, theta > 90 deg, only the shield's transmission)."""
+        face, theta > 90 deg, only the shield's transmission).
+        """
         theta = np.arccos(np.clip(cos_theta, -1.0, 1.0))
         fwhm = math.radians(self.fwhm_deg)
         g = np.exp(-4.0 * LN2 * (theta / fwhm) ** 2)
@@ -106,7 +107,8 @@ class ProbeModel:
         """Rate from a uniform activity concentration filling the half-space in front of the
         face [cps]: S c r0^2 Omega_eff / mu, independent of the standoff (each shell's volume
         grows as r^2 and the inverse square cancels it; the tissue attenuates along the
-        depth). A flat tissue below a perpendicular probe; with mu = 0 it diverges (inf)."""
+        depth). A flat tissue below a perpendicular probe; with mu = 0 it diverges (inf).
+        """
         if self.mu_per_m == 0:
             return math.inf
         return (self.sensitivity_cps_per_mbq * concentration_mbq_per_m3
@@ -125,7 +127,8 @@ def half_value_layer_m(mu_per_m: float) -> float:
 
 def probe_axis(pose: np.ndarray) -> np.ndarray:
     """The probe axis (the tip frame's z, out of the face) [..., 3] of poses [..., 7]
-    (scalar-first unit quaternions): the rotation matrix's third column."""
+    (scalar-first unit quaternions): the rotation matrix's third column.
+    """
     q = np.asarray(pose, np.float64)[..., 3:7]
     q = q / np.linalg.norm(q, axis=-1, keepdims=True)
     w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]

@@ -33,7 +33,8 @@ class LocaliseConfig:
     scanned surface and this far beyond it; depths below it). threshold: 2 ln(likelihood
     ratio) a node must add to be found (25: chance only ~1e-6 per candidate, and the scan has
     some hundreds of them). max_nodes: at most this many are sought. min_separation_m: a new
-    node this close to a found one is the same node (model mismatch of a strong source)."""
+    node this close to a found one is the same node (model mismatch of a strong source).
+    """
 
     grid_step_m: float = 0.004
     margin_m: float = 0.01
@@ -79,7 +80,8 @@ class LocaliseConfig:
 @dataclasses.dataclass(frozen=True)
 class DetectionRule:
     """Which true nodes a scan should find (the "detection limit"): at least min_activity_mbq
-    and at most max_depth_m deep; a found node within match_radius_m of a true one is it."""
+    and at most max_depth_m deep; a found node within match_radius_m of a true one is it.
+    """
 
     min_activity_mbq: float = 1.0
     max_depth_m: float = 0.02
@@ -94,7 +96,8 @@ class DetectionRule:
 @dataclasses.dataclass
 class Scan:
     """What the probe did: face positions [T, 3], unit axes [T, 3], the surface points the
-    axis hit [T, 3] (NaN: it missed), counts [T], the tick dt [s]."""
+    axis hit [T, 3] (NaN: it missed), counts [T], the tick dt [s].
+    """
 
     face: np.ndarray
     axis: np.ndarray
@@ -110,7 +113,8 @@ class Scan:
     def from_steps(cls, steps: Sequence[Mapping[str, np.ndarray]],
                    control_rate_hz: float) -> Scan:
         """The scan of telemetry steps in tick order (tip_pose_world, standoff_m, counts):
-        the probe face at the tip, the surface point standoff_m along its axis."""
+        the probe face at the tip, the surface point standoff_m along its axis.
+        """
         poses = np.stack([np.asarray(s["tip_pose_world"], float) for s in steps])
         standoff = np.array([float(s["standoff_m"][0]) for s in steps])
         axis = probe_axis(poses)
@@ -128,7 +132,8 @@ def tissue_path_estimate(scan: Scan, src: np.ndarray, plane_point: np.ndarray | 
                          plane_normal: np.ndarray | None = None) -> np.ndarray:
     """Estimated path through tissue [T, S] from sources [S, 3] to every face: the line's
     stretch below a plane through the nearest scanned surface point (or the given plane,
-    [S, 3] each), never longer than the line."""
+    [S, 3] each), never longer than the line.
+    """
     src = np.asarray(src, float).reshape(-1, 3)
     if plane_point is None:
         if not len(scan._surf):
@@ -159,7 +164,8 @@ def fit_amplitudes(counts: np.ndarray, F: np.ndarray, iterations: int = 80,
                    init: np.ndarray | None = None, upper: np.ndarray | None = None) -> np.ndarray:
     """Non-negative amplitudes [..., J] maximising the Poisson likelihood of counts [T] under
     lam = theta @ F, F [..., J, T] (EM: multiplicative updates keep them >= 0), each at most
-    `upper` [J] (inf: unbounded; clipped after every update)."""
+    `upper` [J] (inf: unbounded; clipped after every update).
+    """
     F = np.asarray(F, float)
     denom = np.maximum(F.sum(-1), 1e-30)
     theta = np.ones(F.shape[:-1]) if init is None else np.array(init, float)
@@ -177,7 +183,8 @@ class Found:
     """One found node: position [3] (world, m: the estimate reported, LocaliseConfig.position),
     activity [MBq], its 2 ln likelihood ratio, how far (x-y, m) a position about as likely
     lies (LocaliseConfig.ambiguity_2dll), and the maximum-likelihood position the fit uses
-    (fit_position [3]; None: position)."""
+    (fit_position [3]; None: position).
+    """
 
     position: np.ndarray
     activity_mbq: float
@@ -201,7 +208,8 @@ def localise(scan: Scan, probe: ProbeModel, injection: Mapping[str, Any] | None 
 
     Every candidate is scored with all amplitudes (background, injection site, the nodes found
     so far and its own) fitted again: the node's counts are not left to the background or the
-    injection site first."""
+    injection site first.
+    """
     if cfg.position not in ("mean", "mle"):
         raise ValueError(f"LocaliseConfig.position: mean or mle, got {cfg.position!r}")
     counts = np.asarray(scan.counts, float)
@@ -279,7 +287,8 @@ def _node_lrs(scan: Scan, probe: ProbeModel, counts: np.ndarray, fixed: list[np.
               ) -> tuple[float, list[float]]:
     """The log-likelihood of the fit with all nodes at pos [K][3], and each node's 2 ln
     likelihood ratio: that fit against the fit without it (every other amplitude fitted
-    again)."""
+    again).
+    """
     Fn = [templates(scan, probe, p[None])[0] for p in pos]
 
     def ll(F):
@@ -296,7 +305,8 @@ def _refit_jointly(scan: Scan, probe: ProbeModel, counts: np.ndarray, fixed: lis
                    region=None) -> list[np.ndarray]:
     """The nodes' positions [K][3] fitted together (Nelder-Mead over every node's x-y and
     depth below the scanned surface, within the same bounds as _refine; all amplitudes
-    fitted again at every step), from pos."""
+    fitted again at every step), from pos.
+    """
     from scipy.optimize import minimize
 
     where = _placement(scan, cfg, region)
@@ -322,7 +332,8 @@ def _placement(scan: Scan, cfg: LocaliseConfig, region=None):
     """Parameters [K, 3] (x, y, depth below the scanned surface) -> node positions [K, 3], held
     within the bounds a fit searches: x-y inside the target area (or else the scanned box
     widened by cfg.margin_m: the scan says nothing of what lies beyond the searched region),
-    the depth within cfg.depth_range_m (a node lies in the tissue)."""
+    the depth within cfg.depth_range_m (a node lies in the tissue).
+    """
     lo = scan._surf[:, :2].min(0) - cfg.margin_m
     hi = scan._surf[:, :2].max(0) + cfg.margin_m
     dmin, dmax = cfg.depth_range_m
@@ -346,7 +357,8 @@ def joint_fit(counts: np.ndarray, F0: np.ndarray, theta0: np.ndarray, Fc: np.nda
               ) -> tuple[np.ndarray, np.ndarray]:
     """Log-likelihood [C] and amplitudes [C, J + 1] of the model F0 [J, T] plus one more
     source of template Fc[c] [T] each, every amplitude fitted again (EM from the fit without
-    it, theta0 [J], and the new amplitude's own best guess on top of it)."""
+    it, theta0 [J], and the new amplitude's own best guess on top of it).
+    """
     lam0 = np.maximum(theta0 @ F0, 1e-12)
     ll = np.empty(len(Fc))
     th = np.empty((len(Fc), len(F0) + 1))
@@ -370,7 +382,8 @@ def _ambiguity(scan: Scan, probe: ProbeModel, counts: np.ndarray, F0: np.ndarray
     ambiguity_depth_step_m), each point's likelihood with its own amplitude fitted on top of
     the others' (F0 [J, T], fitted with x). The reach: the farthest x-y point whose likelihood,
     best over the depths, is within ambiguity_2dll of x's. The mean: over the whole map (a
-    uniform prior), x-y and depth, placed below the scanned surface and kept under the area."""
+    uniform prior), x-y and depth, placed below the scanned surface and kept under the area.
+    """
     F = np.concatenate([F0, templates(scan, probe, x[None])])
     theta = fit_amplitudes(counts, F, 2 * cfg.em_iterations, upper=upper)
     lam0 = np.maximum(theta[:-1] @ F0, 1e-12)
@@ -400,7 +413,8 @@ def _ambiguity(scan: Scan, probe: ProbeModel, counts: np.ndarray, F0: np.ndarray
 
 def _inside(region, xy: np.ndarray) -> np.ndarray:
     """x-y [2] kept under the region (its nearest boundary point when outside; as it is when
-    there is no region)."""
+    there is no region).
+    """
     if region is None:
         return xy
     import shapely
@@ -414,7 +428,8 @@ def _inside(region, xy: np.ndarray) -> np.ndarray:
 
 def _separated_best(grid: np.ndarray, score: np.ndarray, k: int, sep: float) -> list[int]:
     """Indices of the k best candidates [C, 3] by score, each at least sep from the others
-    kept."""
+    kept.
+    """
     out: list[int] = []
     for c in np.argsort(-score):
         if all(np.linalg.norm(grid[c] - grid[o]) >= sep for o in out):
@@ -426,7 +441,8 @@ def _separated_best(grid: np.ndarray, score: np.ndarray, k: int, sep: float) -> 
 
 def _region(region_xy, cfg: LocaliseConfig):
     """The searched outline as a shapely polygon (the target area, region_margin_m wider), or
-    None where the episode names none."""
+    None where the episode names none.
+    """
     if region_xy is None:
         return None
     from shapely.geometry import Polygon
@@ -440,7 +456,8 @@ def _region(region_xy, cfg: LocaliseConfig):
 def _candidates(scan: Scan, cfg: LocaliseConfig, region=None) -> np.ndarray:
     """Candidate positions [C, 3]: an x-y grid over the target area (region) or else over the
     scanned surface and margin_m beyond it, each depth below the plane of its nearest surface
-    sample."""
+    sample.
+    """
     surf = scan._surf
     if not len(surf):
         return np.zeros((0, 3))
@@ -464,7 +481,8 @@ def _candidates(scan: Scan, cfg: LocaliseConfig, region=None) -> np.ndarray:
 
 def below_surface(scan: Scan, xy: np.ndarray, depth_m: np.ndarray) -> np.ndarray:
     """Points [N, 3] depth_m [N] below the scanned surface at x-y [N, 2]: on the plane of the
-    nearest surface sample (normal to that tick's axis), then along its inward normal."""
+    nearest surface sample (normal to that tick's axis), then along its inward normal.
+    """
     surf, normal = scan._surf, scan._normal
     k = np.argmin(((surf[None, :, :2] - xy[:, None]) ** 2).sum(-1), axis=1)
     q, n = surf[k], normal[k]
@@ -475,7 +493,8 @@ def below_surface(scan: Scan, xy: np.ndarray, depth_m: np.ndarray) -> np.ndarray
 def _profile_amplitudes(counts: np.ndarray, lam0: np.ndarray, F: np.ndarray,
                         iterations: int = 12) -> np.ndarray:
     """The amplitude a >= 0 [C] of F [C, T] on top of the rate lam0 [T] that maximises the
-    Poisson likelihood (Newton from the least-squares guess)."""
+    Poisson likelihood (Newton from the least-squares guess).
+    """
     a = np.maximum((counts - lam0).clip(0) @ F.T / np.maximum((F**2).sum(-1), 1e-30), 0.0)
     for _ in range(iterations):
         lam = lam0 + a[:, None] * F
@@ -491,7 +510,8 @@ def _refine(scan: Scan, probe: ProbeModel, counts: np.ndarray, F0: np.ndarray,
     """The candidate's position refined by Nelder-Mead on the likelihood with every amplitude
     fitted again, over x-y (within the target area, or else the searched box) and the depth
     below the scanned surface (within cfg.depth_range_m: a node lies in the tissue): (position
-    [3], its activity, log-likelihood)."""
+    [3], its activity, log-likelihood).
+    """
     from scipy.optimize import minimize
 
     place = _placement(scan, cfg, region)
@@ -519,7 +539,8 @@ def match(found: Sequence[Found], nodes: np.ndarray, activity: np.ndarray, depth
           rule: DetectionRule = DetectionRule()) -> dict[str, Any]:
     """Found nodes against the true ones [N, 3] (greedy, nearest pairs first, within the match
     radius): per true node whether it was found and the error [mm] (3-D and in x-y); found
-    ones that match none are false positives."""
+    ones that match none are false positives.
+    """
     nodes = np.asarray(nodes, float).reshape(-1, 3)
     pairs = sorted((float(np.linalg.norm(f.position - p)), i, j)
                    for i, f in enumerate(found) for j, p in enumerate(nodes))

@@ -32,7 +32,8 @@ def end_counts(end_reasons: Sequence[str]) -> dict[str, int]:
 class CoverageRule:
     """What counts as scanned: within `footprint_radius_m` of the probe axis' hit point, while
     the standoff is standoff_target ± standoff_tol_m and the tilt at most max_tilt_rad.
-    footprint_radius_m None: half the swath spacing of the episode."""
+    footprint_radius_m None: half the swath spacing of the episode.
+    """
 
     footprint_radius_m: float | None = None
     standoff_tol_m: float = 0.01
@@ -88,7 +89,8 @@ def detection_metrics(
 ) -> dict[str, Any]:
     """Localisation of one episode (client.localise): the nodes found from the counts and
     the probe poses, matched to the summary's true nodes. {} when the episode has no counts
-    (telemetry version 1, or counts turned off)."""
+    (telemetry version 1, or counts turned off).
+    """
     from gammapilot.client.gamma import ProbeModel
     from gammapilot.client.localise import DetectionRule, LocaliseConfig, Scan, localise, match
 
@@ -122,7 +124,8 @@ def episode_metrics(
     detection: Any = None,
 ) -> dict[str, Any]:
     """Metrics of one episode from its step tensors (in tick order) and its summary; with
-    counts, also what localisation found (detection_metrics, `detection` its DetectionRule)."""
+    counts, also what localisation found (detection_metrics, `detection` its DetectionRule).
+    """
     radius = rule.footprint_radius_m or summary["swath_spacing_m"] / 2
     target = float(summary["standoff_target_m"])
     polygon = summary["polygon_xy"]
@@ -207,7 +210,8 @@ def episode_metrics(
 def detection_row(es: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
     """A policy's detection figures over the episodes that had counts: detection rate (of
     nodes above the detection limit), median localisation error of those found [mm], false
-    positives per episode, and the share of episodes that found every detectable node."""
+    positives per episode, and the share of episodes that found every detectable node.
+    """
     es = [e for e in es if "nodes_detectable" in e]
     if not es:
         return {}
@@ -230,7 +234,8 @@ def detection_row(es: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
 
 def policy_rows(episodes: Sequence[Mapping[str, Any]]) -> list[dict[str, Any]]:
     """One row per policy: means over its episodes (reports print cm and degrees), and how
-    many ended each way (END_COUNTS)."""
+    many ended each way (END_COUNTS).
+    """
     rows = []
     for policy in sorted({e["policy"] for e in episodes}, key=_policy_order):
         es = [e for e in episodes if e["policy"] == policy]

@@ -37,7 +37,8 @@ _LOG_EVERY = 1000
 @dataclasses.dataclass
 class MetricsConfig:
     """Where to listen and what to wait for. expect: episode summaries to wait for (0: until
-    timeout_s); idle_s: stop this long after the last message once one has arrived."""
+    timeout_s); idle_s: stop this long after the last message once one has arrived.
+    """
 
     connect: Sequence[str] = ("tcp/127.0.0.1:7447",)
     listen: Sequence[str] = ()
@@ -69,7 +70,8 @@ class MetricsConfig:
 class Collector:
     """Accumulates decoded steps per episode and turns each summary into metrics (+ picture
     and video) once the ticks the summary announces have arrived, or `cfg.grace_s` after it
-    arrived (what never came is reported as lost)."""
+    arrived (what never came is reported as lost).
+    """
 
     def __init__(self, cfg: MetricsConfig, recording: Any = None):
         self.cfg = cfg
@@ -152,7 +154,8 @@ class Collector:
 
     def flush(self, now: float | None = None, force: bool = False) -> list[dict[str, Any]]:
         """Score every parked summary whose steps are all in, whose grace time is over, or
-        all of them (`force`); returns the new episodes' metrics."""
+        all of them (`force`); returns the new episodes' metrics.
+        """
         now = time.monotonic() if now is None else now
         scored = []
         for key, (summary, arrived) in list(self.pending.items()):
@@ -260,8 +263,8 @@ def run_metrics(
     """Subscribe, collect until `expect` summaries (or timeout / idle / `stop` set / SIGINT or
     SIGTERM), then return the collector. The report in `cfg.out_dir` is rewritten each time
     episodes are scored and once more at the end. `ready` (a threading.Event) is set once the
-    subscribers are declared."""
-
+    subscribers are declared.
+    """
     from gammapilot.common.zenoh_config import ZenohSettings
 
     stop = threading.Event() if stop is None else stop
@@ -347,7 +350,8 @@ def _collect(cfg: MetricsConfig, conf: Any, collector: Collector, stop: threadin
 @contextlib.contextmanager
 def _stop_on_signals(stop: threading.Event):
     """SIGINT and SIGTERM set `stop` (the loop then writes the report and returns) while the
-    block runs; only in the main thread, where Python delivers signals."""
+    block runs; only in the main thread, where Python delivers signals.
+    """
     if threading.current_thread() is not threading.main_thread():
         yield
         return

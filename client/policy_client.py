@@ -111,7 +111,8 @@ class Prediction:
             ) -> Prediction:
         """Prediction(...) as the frozen dataclass's __init__ builds it, the fields set in one
         update of the instance's __dict__ instead of one object.__setattr__ each (one is
-        built per request; the class has no __post_init__ to skip)."""
+        built per request; the class has no __post_init__ to skip).
+        """
         pred = object.__new__(cls)
         pred.__dict__.update(delta=delta, std=std, model_version=model_version,
                              latency_s=latency_s, request_id=request_id, done=done,
@@ -136,7 +137,8 @@ class _Sent:
 
 class PendingPrediction:
     """A request PolicyClient.submit sent: `result()` waits for its Prediction (once; later
-    calls give the same Prediction or raise the same error)."""
+    calls give the same Prediction or raise the same error).
+    """
 
     def __init__(self, client: PolicyClient, sent: _Sent) -> None:
         self._client, self._sent = client, sent
@@ -248,7 +250,8 @@ class PolicyClient:
 
     def predict(self, obs: Mapping[str, np.ndarray], timeout_s: float | None = None) -> Prediction:
         """One observation (rgb [H,W,3], depth [H,W], mask [H,W], pose [7], and history [L,7]
-        for a model with scan memory) -> delta/std [7], done a float (or None)."""
+        for a model with scan memory) -> delta/std [7], done a float (or None).
+        """
         if _ndim(obs.get("pose")) != 1:
             raise ValueError("predict takes one observation (pose [7]); use predict_batch")
         return self._predict(obs, timeout_s, single=True)
@@ -279,7 +282,8 @@ class PolicyClient:
         waits for the answer and gives what `predict` would have (raising what it raises),
         so the caller can work while the service computes. The request goes where predict's
         would; a replica that does not answer is left for the next, then the shared key, as
-        predict does, all within `timeout_s` of the sending."""
+        predict does, all within `timeout_s` of the sending.
+        """
         if _ndim(obs.get("pose")) != 1:
             raise ValueError("submit takes one observation (pose [7])")
         if self._session is None:
@@ -322,7 +326,8 @@ class PolicyClient:
     def _prediction(self, data: bytes, rid: str, obs: Mapping[str, np.ndarray], latency: float,
                     replica: str | None, single: bool) -> Prediction:
         """The decoded, checked response to request `rid`: batched, or `single` (one
-        observation sent: delta/std [7], done a float)."""
+        observation sent: delta/std [7], done a float).
+        """
         try:  # the arrays and fields alone: a Response would be built only to be taken apart
             arrays, res_id, model_version, _ = decode_response_parts(
                 data, max_bytes=self.max_response_bytes)
@@ -377,7 +382,8 @@ class PolicyClient:
 
     def known_replicas(self) -> list[str]:
         """The replicas this client currently spreads requests over (from their liveliness
-        tokens; empty with spread=False)."""
+        tokens; empty with spread=False).
+        """
         with self._lock:
             return list(self._order)
 
@@ -415,7 +421,8 @@ class PolicyClient:
     def _pick(self, tried: Collection[str]) -> tuple[str | None, str | None]:
         """(name, infer key) of the live replica (not in `tried`, not skipped) with the fewest
         requests of ours outstanding, in turn among equals, or (None, None); counted as
-        outstanding until `_release`."""
+        outstanding until `_release`.
+        """
         now = time.monotonic()
         with self._lock:
             best, low = [], None  # one pass over the names in order (per request: no sorts)
@@ -447,7 +454,8 @@ class PolicyClient:
         """One query: (reply bytes, the replica that answered or None). With `spread`, to the
         chosen replica's own key first, then the others', then the shared key; retried while
         no replica is reachable or a replica is shutting down. `deadline` (time.monotonic)
-        and `budget` [s]: a query already under way (submit), else timeout_s from now."""
+        and `budget` [s]: a query already under way (submit), else timeout_s from now.
+        """
         if self._session is None:
             raise PolicyClientError("the client is closed")
         if deadline is None or budget is None:
@@ -483,7 +491,8 @@ class PolicyClient:
     def _query(self, key: str, payload: bytes | None, deadline: float, budget: float):
         """The ok reply's bytes, or None when nothing answered or the replica is shutting down
         (the request did not run: try again). Raises ServiceTimeoutError when a replica took
-        the query but did not answer in time, ServerError for the service's own errors."""
+        the query but did not answer in time, ServerError for the service's own errors.
+        """
         left = deadline - time.monotonic()
         return self._replies(self._session.get(key, payload=payload, timeout=max(left, 0.001)),
                              key, budget)

@@ -117,7 +117,8 @@ def import_rerun():
 def open_recording(path: str | Path, application_id: str = "gammapilot",
                    recording_id: str | None = None):
     """A RecordingStream that writes to `path` as data is logged (a viewer can follow the
-    file while it grows), with only the `tick` timeline (no wall-clock `log_time`)."""
+    file while it grows), with only the `tick` timeline (no wall-clock `log_time`).
+    """
     rr = import_rerun()
     Path(path).parent.mkdir(parents=True, exist_ok=True)
     rec = rr.RecordingStream(application_id, recording_id=recording_id)
@@ -136,7 +137,8 @@ def close_recording(rec) -> None:
 class TissueMesh:
     """The tissue in world coordinates [m]: vertices [V,3], triangle indices [F,3], and when
     known vertex normals [V,3], texture coordinates [V,2] (OpenGL: v up) and the texture image
-    (uint8 [H,W,3]); else one colour (RGBA in [0,1])."""
+    (uint8 [H,W,3]); else one colour (RGBA in [0,1]).
+    """
 
     vertices: np.ndarray
     faces: np.ndarray
@@ -168,7 +170,8 @@ class TissueMesh:
 class HeightMap:
     """z of the tissue's top surface over world x-y, from its vertices: the highest vertex in
     each cell of a grid about as fine as the mesh, empty cells filled from their neighbours.
-    Good to a fraction of a millimetre on a smooth patch: enough to draw lines onto it."""
+    Good to a fraction of a millimetre on a smooth patch: enough to draw lines onto it.
+    """
 
     def __init__(self, vertices: np.ndarray, cell_m: float | None = None):
         v = np.asarray(vertices, np.float64)
@@ -233,7 +236,8 @@ class _Tick:
 class EpisodeRecording:
     """One episode in a recording stream, under `root`. Log the scene once (`scene`,
     `camera`), then each tick (`tick`; sent `batch_ticks` at a time, and by `flush`), then,
-    when known, the covered area (`coverage`). Call `flush` after the last tick."""
+    when known, the covered area (`coverage`). Call `flush` after the last tick.
+    """
 
     def __init__(self, rec, root: str, batch_ticks: int | None = None):
         self.rr = import_rerun()
@@ -267,7 +271,8 @@ class EpisodeRecording:
     ) -> None:
         """The static scene: world axes, tissue, target polygon (lifted onto the tissue;
         without a mesh, onto the nearest of `reference_points` or given as polygon_world),
-        planned tip path, and the probe axis drawn in the tip frame."""
+        planned tip path, and the probe axis drawn in the tip frame.
+        """
         rr = self.rr
         self.standoff_target_m = float(standoff_target_m)
         self._log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
@@ -310,7 +315,8 @@ class EpisodeRecording:
 
     def surface_z(self, xy: np.ndarray, reference_points: np.ndarray | None = None) -> np.ndarray:
         """z [N] just above the tissue at xy [N, 2]: from the mesh; without one, the z of the
-        nearest reference point (e.g. where the probe axis met the tissue), else 0."""
+        nearest reference point (e.g. where the probe axis met the tissue), else 0.
+        """
         xy = np.asarray(xy, np.float64).reshape(-1, 2)
         if self.height is not None:
             return self.height(xy) + LIFT_M
@@ -325,7 +331,8 @@ class EpisodeRecording:
     def camera(self, K: np.ndarray, T_world_cam: np.ndarray, width: int, height: int,
                static: bool = True) -> None:
         """The camera's pose (OpenCV axes: x right, y down, z forward) and its pinhole, drawn
-        as a frustum in the 3-D view."""
+        as a frustum in the 3-D view.
+        """
         rr = self.rr
         T = np.asarray(T_world_cam, np.float64)
         self.T_world_cam = T
@@ -359,7 +366,8 @@ class EpisodeRecording:
         so far, the camera's images, the motions (the position part of each N-step delta,
         camera frame, drawn from the tip in the world) and scalar series in SI units (SERIES'
         names, converted here; a NaN is logged as a gap). Held until `flush` (by itself every
-        `batch_ticks` ticks), which sends the held ticks in one columnar message per entity."""
+        `batch_ticks` ticks), which sends the held ticks in one columnar message per entity.
+        """
         self.rec.set_time(TIMELINE, sequence=int(tick))  # what is logged next goes at this tick
         pose = np.array(tip_pose_world, np.float64)
         self._path.append(pose[:3].astype(np.float32))
@@ -388,7 +396,8 @@ class EpisodeRecording:
 
     def flush(self) -> None:
         """Send the ticks held since the last flush: per entity one `send_columns` message
-        (its rows at their ticks), the same data `rr.log` per tick would have written."""
+        (its rows at their ticks), the same data `rr.log` per tick would have written.
+        """
         rows, self._held = self._held, []
         if not rows:
             return
@@ -473,7 +482,8 @@ class EpisodeRecording:
         points, as client.metrics.covered_area counts it): its outline on the tissue, its
         area and, with the target polygon, the share of the target covered. May be logged
         after the ticks themselves (Rerun places data at any tick). Returns the final
-        figures (covered_cm2, coverage_pct)."""
+        figures (covered_cm2, coverage_pct).
+        """
         import shapely
         from shapely.geometry import Point, Polygon
 
@@ -529,7 +539,8 @@ class EpisodeRecording:
         one) coloured by that tick's count rate [cps] on the episode's scale (inferno, 0 to
         its highest rate), each tick showing every dot so far (entities count_rate/<k> of
         PATH_CHUNK dots each, one message per entity), and the rate as the count_rate_cps
-        series. May be logged after the ticks themselves. Returns the highest rate."""
+        series. May be logged after the ticks themselves. Returns the highest rate.
+        """
         rr = self.rr
         ticks = np.asarray([int(t) for t in ticks])
         rate = np.asarray(rate_cps, float)
@@ -567,7 +578,8 @@ class EpisodeRecording:
         activity and depth; dimmer when below the detection limit, `detectable` per node)
         with a line up to the surface point above each (`surface_world`), so the mesh does
         not hide where they are, the injection site and, when the counts were localised, the
-        nodes found."""
+        nodes found.
+        """
         rr = self.rr
         pos = np.asarray(position_world, float).reshape(-1, 3)
         nodes = [i for i, k in enumerate(kinds) if k == "node"]
@@ -614,7 +626,8 @@ def eye_for(T_world_cam: np.ndarray, target_m: np.ndarray, turn_deg: float = 55.
             back: float = 1.4):
     """A 3-D view's eye (position, look target): the scene's camera turned `turn_deg` about the
     vertical through `target_m` and `back` times as far, so the camera's frustum, the probe and
-    the paths are seen from the side rather than through the camera's image."""
+    the paths are seen from the side rather than through the camera's image.
+    """
     cam = np.asarray(T_world_cam, float)[:3, 3]
     target = np.asarray(target_m, float)
     a = math.radians(turn_deg)
@@ -629,7 +642,8 @@ def episode_blueprint(roots: Sequence[str], eyes: Mapping[str, tuple] | None = N
     `eye_for`), the camera's RGB with the target mask and its depth, and the series (standoff
     and tilt; distance and angle error when `errors`, i.e. a policy predicted; coverage). The
     depth image stays out of the 3-D view, where Rerun would draw it as a point cloud over the
-    tissue."""
+    tissue.
+    """
     import rerun.blueprint as rrb
 
     tabs = []

@@ -1,7 +1,8 @@
 """The rollout report: JSON and Markdown tables with a row per policy (its means, and how its
 episodes ended), a picture per episode (target polygon, covered area shaded, executed path over
 the expert's) and a video of the camera view with the target mask and the predicted motion drawn
-in."""
+in.
+"""
 
 from __future__ import annotations
 
@@ -117,7 +118,8 @@ def count_rate_map(path: str | Path, summary: Mapping[str, Any], steps,
                    metrics: Mapping[str, Any]) -> Path | None:
     """Top view of the count rate [cps] where the probe axis met the tissue, with the target
     area, the true nodes (sized by activity, the detectable ones filled) and the found ones;
-    None without counts."""
+    None without counts.
+    """
     if not steps or "counts" not in steps[0] or "nodes" not in metrics:
         return None
     import matplotlib
@@ -183,7 +185,8 @@ def episode_picture(
 ) -> Path:
     """Top view: polygon, what counts as covered (the footprint inside the polygon) shaded, the
     footprint outside it in grey, executed path over the expert's; the legend below the axes,
-    off the data."""
+    off the data.
+    """
     import matplotlib
 
     matplotlib.use("Agg")
@@ -242,7 +245,8 @@ _LEGEND_ROW_PX = 14
 
 def _legend_strip(width: int):
     """The strip under each frame that names the marks in their colours, in as many rows as
-    the width needs; its height a multiple of 16 (the codec's block size)."""
+    the width needs; its height a multiple of 16 (the codec's block size).
+    """
     from PIL import Image, ImageDraw
 
     measure = ImageDraw.Draw(Image.new("RGB", (1, 1)))
@@ -263,7 +267,8 @@ def _legend_strip(width: int):
 
 def _rate_bar(draw, width: int, height: int, rate_cps: float, peak_cps: float) -> None:
     """The probe's count rate as a bar along the right edge (full height: the episode's
-    peak), its value written above it."""
+    peak), its value written above it.
+    """
     h = round((height - 20) * min(rate_cps / peak_cps, 1.0))
     draw.rectangle([width - 10, 16, width - 3, height - 4], outline=(120, 120, 120))
     if h > 0:
@@ -275,7 +280,8 @@ def episode_video(path: str | Path, steps, fps: float, scale: int = 3) -> Path |
     """MP4 of the camera view: mask tinted, the tip, the predicted motion (red arrow, dp over
     N ticks) and the expert's (yellow), the probe's count rate as a bar on the right (with
     counts), with a legend strip under the image naming them. None when the telemetry carried
-    no images."""
+    no images.
+    """
     if not steps or "rgb" not in steps[0]:
         return None
     import imageio.v3 as iio

@@ -92,7 +92,8 @@ class ScanPolicyConfig:
 @dataclasses.dataclass(frozen=True)
 class Guess:
     """What a policy's model answered for one observation: delta [7] (camera frame, p_{t+N} -
-    p_t), its std [7] or None, and done in [0, 1] or None (no learned stop)."""
+    p_t), its std [7] or None, and done in [0, 1] or None (no learned stop).
+    """
 
     delta: np.ndarray
     std: np.ndarray | None = None
@@ -129,7 +130,8 @@ Answer = Callable[[], Guess]  # the model's answer, when asked for (raises as pr
 
 class PendingAction:
     """This tick's action while the model thinks: `result()` waits for the answer, applies
-    the scan policy's rules and returns the Action (the same object on every call)."""
+    the scan policy's rules and returns the Action (the same object on every call).
+    """
 
     def __init__(self, policy: ScanPolicy, obs: Mapping[str, np.ndarray], answer: Answer):
         self._policy, self._obs, self._answer = policy, obs, answer
@@ -165,7 +167,8 @@ class ScanPolicy:
     """Base of every scan policy: subclasses give `predict(obs) -> Guess` (and may give
     `predict_async`, which asks now and answers later); this class holds the scan memory and
     the step and stop rules. `spec`: the model's contract (horizon N, history_length,
-    history_stride, stop_output)."""
+    history_stride, stop_output).
+    """
 
     name = "policy"
 
@@ -184,7 +187,8 @@ class ScanPolicy:
 
     def reset(self, episode: Any = None) -> None:
         """Start a scan: forget the poses seen and the stop counts. `episode`: what a
-        simulated scan knows beyond the observation (the harness's expert uses its plan)."""
+        simulated scan knows beyond the observation (the harness's expert uses its plan).
+        """
         self._poses = []
         self._done_run = 0
         self._still_run = 0
@@ -192,14 +196,16 @@ class ScanPolicy:
 
     def select_action(self, obs: Mapping[str, np.ndarray]) -> Action:
         """This tick's Action for an observation (rgb, depth, mask, pose [7], camera frame).
-        Raises PolicyLostError when the policy can no longer answer."""
+        Raises PolicyLostError when the policy can no longer answer.
+        """
         return self.request_action(obs).result()
 
     def request_action(self, obs: Mapping[str, np.ndarray]) -> PendingAction:
         """Start this tick's decision: the observation joins the scan memory and the model is
         asked (a ServicePolicy sends its request and returns at once); the PendingAction's
         `result()` gives the Action select_action would have. The previous tick's must have
-        been taken first (the stop counts go tick by tick)."""
+        been taken first (the stop counts go tick by tick).
+        """
         if self._pending is not None and not self._pending.done:
             raise RuntimeError("request_action: take the previous tick's result() first")
         self._poses.append(np.asarray(obs["pose"], np.float32).reshape(POSE_DIM).copy())
@@ -211,13 +217,15 @@ class ScanPolicy:
 
     def predict_async(self, obs: Mapping[str, np.ndarray]) -> Answer:
         """Ask the model now, hear it later: a callable that returns predict(obs)'s Guess (or
-        raises what predict raised). Here predict runs at once; ServicePolicy sends."""
+        raises what predict raised). Here predict runs at once; ServicePolicy sends.
+        """
         return _now(self.predict, obs)
 
     def orient(self, obs: Mapping[str, np.ndarray], guess: Guess) -> Guess:
         """`guess` with its target orientation (pose + delta) turned so the probe axis lies on
         the surface normal where the probe looks now (orientation "surface"), or within
-        tilt_limit_deg of it (orientation "limit")."""
+        tilt_limit_deg of it (orientation "limit").
+        """
         delta = np.asarray(guess.delta, np.float64)
         if delta.shape != (POSE_DIM,) or not np.all(np.isfinite(delta)):
             return guess  # decide() holds on it
@@ -298,7 +306,8 @@ class ScanPolicy:
 class ServicePolicy(ScanPolicy):
     """The learned policy behind the Zenoh inference service, through client.PolicyClient
     (anything with `predict(obs) -> Prediction` and `info()`). `spec`: the served model's
-    (None: read from the service's info card now)."""
+    (None: read from the service's info card now).
+    """
 
     name = "service"
 
@@ -318,7 +327,8 @@ class ServicePolicy(ScanPolicy):
 
     def predict_async(self, obs: Mapping[str, np.ndarray]) -> Answer:
         """The request goes out now (the client's `submit`), the answer is read when asked
-        for; a client without `submit` is asked at once (predict)."""
+        for; a client without `submit` is asked at once (predict).
+        """
         submit = getattr(self.client, "submit", None)
         if submit is None:
             return super().predict_async(obs)
@@ -343,7 +353,8 @@ def _now(fn: Callable[..., Any], *args: Any) -> Callable[[], Any]:
 
 def _client_call(fn: Callable[..., Any], *args: Any) -> Any:
     """fn(*args), the client's failures turned into the scan policy's: a busy or error reply
-    holds this tick (PolicyHoldError), anything else ends the scan (PolicyLostError)."""
+    holds this tick (PolicyHoldError), anything else ends the scan (PolicyLostError).
+    """
     from gammapilot.client.policy_client import PolicyClientError, ServerError
     from gammapilot.contract.errors import ContractError
 

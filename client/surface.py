@@ -18,7 +18,8 @@ def surface_normal(depth: np.ndarray, K: np.ndarray, point: np.ndarray,
                    window_m: float = 0.003) -> np.ndarray | None:
     """The unit normal into the tissue (away from the camera) of the plane z = a x + b y + c
     fitted by weighted least squares to the depth's 3-D points, weighted by a Gaussian
-    `window_m` wide around `point` [3]; None where too few returns lie near it."""
+    `window_m` wide around `point` [3]; None where too few returns lie near it.
+    """
     depth = np.asarray(depth, np.float64)
     h, w = depth.shape
     u, v = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
@@ -42,7 +43,8 @@ def turn_onto(q: np.ndarray, normal: np.ndarray, within_rad: float = 0.0) -> np.
     """The orientation q (w, x, y, z) turned by the smallest rotation that takes its z axis (the
     probe axis) onto `normal`: the roll about the axis is kept. With `within_rad` > 0 the axis
     is turned only as far as brings it within that angle of the normal (q unchanged where it is
-    already within): the client's `orientation="limit"`."""
+    already within): the client's `orientation="limit"`.
+    """
     q = quat_normalize(np.asarray(q, np.float64))
     axis = quat_to_matrix(q)[:, 2]
     n = np.asarray(normal, np.float64) / np.linalg.norm(normal)

@@ -54,7 +54,8 @@ class TelemetryRecording:
     `on_scored` once per scored episode, `poll` when no telemetry came for a while, `close` at
     the end. Steps are held and sent in batches (EpisodeRecording.flush): a batch of
     BATCH_TICKS ticks, or what came in FLUSH_S, or what came before a pause (`poll`); a
-    reader following the file sees each tick within about FLUSH_S plus Rerun's own 0.2 s."""
+    reader following the file sees each tick within about FLUSH_S plus Rerun's own 0.2 s.
+    """
 
     def __init__(self, path: str | Path, scene_dir: str | Path = "runs/scenes"):
         self.path = Path(path)
@@ -114,7 +115,8 @@ class TelemetryRecording:
     def on_scored(self, summary: Mapping[str, Any], steps: Sequence[Mapping[str, np.ndarray]],
                   metrics: Mapping[str, Any], valid: np.ndarray) -> None:
         """The episode's static scene and its covered area (steps in tick order; valid: the
-        ticks that count as scanned)."""
+        ticks that count as scanned).
+        """
         key = (summary["run"], summary["policy"], int(summary["episode"]))
         # done with it afterwards: the collector records no steps of a scored episode
         ep = self.episodes.pop(key, None) or EpisodeRecording(self.rec, episode_root(key))
@@ -168,7 +170,8 @@ def _size_from_K(K: np.ndarray) -> tuple[int, int]:
 
 def _axis_points(steps: Sequence[Mapping[str, np.ndarray]]) -> np.ndarray:
     """Where the probe axis met the tissue in 3-D: tip + standoff along the tip's z [N, 3]
-    (NaN where it missed); the surface without a mesh."""
+    (NaN where it missed); the surface without a mesh.
+    """
     if not steps:
         return np.zeros((0, 3))
     pose = np.stack([np.asarray(s["tip_pose_world"], float) for s in steps])
@@ -180,7 +183,8 @@ def _axis_points(steps: Sequence[Mapping[str, np.ndarray]]) -> np.ndarray:
 def cached_scene_mesh(scene_dir: str | Path, scene: str) -> TissueMesh | None:
     """The tissue mesh the harness cached for `scene` (tissue_<i>, or a user mesh's stem) under
     scene_dir (sim_harness/scenes.py writes <name>_<hash>/ or user_<stem>_<hash>/ with an OBJ);
-    the newest if several; None when there is none or trimesh is missing."""
+    the newest if several; None when there is none or trimesh is missing.
+    """
     folders = [d for pattern in (f"{scene}_*", f"user_{scene}_*")
                for d in Path(scene_dir).glob(pattern) if (d / "scene.json").is_file()]
     if not folders:

@@ -36,13 +36,15 @@ _OPTION = "--zenoh-config"
 
 def config_value(conf: Any, key: str) -> Any:
     """The value at `key` ("transport/link/tls") of a zenoh.Config, as Python data (a key
-    no one has set holds Zenoh's default, often None)."""
+    no one has set holds Zenoh's default, often None).
+    """
     return json.loads(conf.get_json(key))
 
 
 def zenoh_reason(error: Exception) -> str:
     """Zenoh's message for `error` in one line: the line and column when it gives them,
-    without the Rust source locations it appends."""
+    without the Rust source locations it appends.
+    """
     text = re.sub(r" at /\S+\.rs:\d+\.?", "", " ".join(str(error).split()))
     syntax = re.match(r"--> (\d+):(\d+) .*?= (.*)$", text)  # the JSON5 parser's
     if syntax:
@@ -56,7 +58,8 @@ def zenoh_reason(error: Exception) -> str:
 
 def read_config_file(path: str, option: str = _OPTION) -> tuple[Any, Callable[[str], bool]]:
     """(the zenoh.Config Zenoh reads from file `path`, whether the file itself sets a key);
-    a ValueError naming `option` and the file when it is missing or Zenoh refuses it."""
+    a ValueError naming `option` and the file when it is missing or Zenoh refuses it.
+    """
     import zenoh
 
     file = input_file(path, "Zenoh configuration file", option)
@@ -73,7 +76,8 @@ def _sets(zenoh: Any, file: Path, conf: Any) -> Callable[[str], bool]:
     fills every key a file leaves out with its own default, so its Config cannot tell. A
     JSON5 (or JSON) file's text is read, by Zenoh's own parser, as the free-form `metadata`
     section of a second configuration: that is the file as written. A YAML file sets what
-    differs from Zenoh's defaults."""
+    differs from Zenoh's defaults.
+    """
     try:
         text = file.read_text(encoding="utf-8").lstrip("\ufeff")
         written = config_value(zenoh.Config.from_json5("{metadata: " + text + "\n}"),
@@ -106,7 +110,8 @@ class ZenohSettings:
     """How to open one Zenoh session. A field left None is not given: the file's value, else
     the default (mode peer, the command's default endpoints). `tls_*` and `mtls` are the short
     form of Zenoh's transport/link/tls (one certificate and key for both the listening and the
-    connecting side of this process)."""
+    connecting side of this process).
+    """
 
     mode: str | None = None
     listen: tuple[str, ...] | None = None
@@ -145,7 +150,8 @@ class ZenohSettings:
         then this command's defaults (`mode`, `listen`, `connect`) and gammapilot's where the
         file does not say, then the command line over both. A bad combination (a TLS flag
         without a tls/ endpoint, a certificate without its key, a file that is not there or
-        that Zenoh refuses) is a ValueError that names the flag or the file."""
+        that Zenoh refuses) is a ValueError that names the flag or the file.
+        """
         import zenoh
 
         if self.config_file:
@@ -228,7 +234,8 @@ class ZenohSettings:
 
 def _insert(conf: Any, key: str, value: Any, source: str) -> None:
     """`value` at `key` of zenoh.Config `conf`; Zenoh's refusal is a ValueError naming
-    `source` (the flag, or where the value came from)."""
+    `source` (the flag, or where the value came from).
+    """
     try:
         conf.insert_json5(key, json.dumps(value))
     except Exception as e:  # zenoh.ZError
@@ -251,7 +258,8 @@ def _for_mode(endpoints: Any, mode: Any) -> list:
 def client_defaults(settings: ZenohSettings) -> dict[str, Any]:
     """The defaults of a client-side session (pass them to build()): peer mode, connect to the
     service's default endpoint, listen on an ephemeral loopback port of the first connect
-    endpoint's protocol (tls/ under TLS, so that a peer reaching this one authenticates too)."""
+    endpoint's protocol (tls/ under TLS, so that a peer reaching this one authenticates too).
+    """
     _, connect = ZenohSettings(config_file=settings.config_file,
                                connect=settings.connect).endpoints((), DEFAULT_CONNECT)
     first = connect[0] if connect and isinstance(connect[0], str) else DEFAULT_CONNECT[0]

@@ -18,7 +18,8 @@ from gammapilot.common.zenoh_config import DEFAULT_CONNECT, ZenohSettings
 
 def split_endpoints(text: str | Sequence[str] | None) -> tuple[str, ...] | None:
     """'a,b' or ['a', 'b'] (items may hold commas too) -> ('a', 'b'); None -> None (not
-    given); '' -> ()."""
+    given); '' -> ().
+    """
     if text is None:
         return None
     items = [text] if isinstance(text, str) else list(text)
@@ -44,7 +45,8 @@ def add_security_arguments(parser: Any) -> None:
 
 def settings_from_args(args: Any, **fields: Any) -> ZenohSettings:
     """ZenohSettings from add_security_arguments' flags, plus `fields` (mode, listen,
-    connect, multicast_scouting as the command read them; None: not given)."""
+    connect, multicast_scouting as the command read them; None: not given).
+    """
     return ZenohSettings(
         config_file=getattr(args, "zenoh_config", None), tls_ca=getattr(args, "tls_ca", None),
         tls_cert=getattr(args, "tls_cert", None), tls_key=getattr(args, "tls_key", None),
@@ -55,7 +57,8 @@ def settings_from_args(args: Any, **fields: Any) -> ZenohSettings:
 def add_endpoint_arguments(parser: Any, listen_help: str, namespace_help: str) -> None:
     """--connect, --listen, --namespace and the security flags of client-side commands
     (metrics, rollout): they connect to the service or a router and listen on an ephemeral
-    loopback port so that peers (harness, metrics client) reach each other."""
+    loopback port so that peers (harness, metrics client) reach each other.
+    """
     parser.add_argument(
         "--connect", default=None,
         help="Zenoh endpoints to connect to (comma; default the service's, "

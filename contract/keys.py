@@ -24,7 +24,8 @@ def infer_key(namespace: str = DEFAULT_NAMESPACE) -> str:
 
 def replica_infer_key(namespace: str = DEFAULT_NAMESPACE, instance: str | None = None) -> str:
     """Queryable of one replica (the same protocol as `infer_key`), so a client can choose the
-    replica; instance None: the wildcard over all of them."""
+    replica; instance None: the wildcard over all of them.
+    """
     ns = check_chunk(namespace, "namespace")
     inst = "*" if instance is None else check_chunk(instance, "instance")
     return f"gammapilot/{ns}/policy/replica/{inst}/infer"

@@ -194,7 +194,8 @@ def quat_slerp(q0: np.ndarray, q1: np.ndarray, s: np.ndarray | float) -> np.ndar
 def align_sign(pose_or_q: np.ndarray, reference: np.ndarray | None = None) -> np.ndarray:
     """The same orientation with the quaternion sign chosen by the convention the datasets
     use: <q, q_reference> >= 0 when a reference is given (continuity with the previous tick),
-    else qw >= 0 (the first tick). Works on quaternions [..., 4] or poses [..., 7]."""
+    else qw >= 0 (the first tick). Works on quaternions [..., 4] or poses [..., 7].
+    """
     a = _as_float(pose_or_q).copy()
     if a.shape[-1] not in (4, POSE_DIM):
         raise ValueError(f"expected quaternions [..., 4] or poses [..., 7], got {a.shape}")

@@ -38,7 +38,8 @@ ACTION_DTYPES = {"delta": np.float32, "std": np.float32, DONE_KEY: np.float32}
 
 def history_indices(t: np.ndarray | int, length: int, stride: int) -> np.ndarray:
     """Tick indices [..., L] of the history at tick(s) t: entry j is max(t - (L - j) * stride,
-    0), oldest first (the last is `stride` ticks ago); before tick 0 the start repeats."""
+    0), oldest first (the last is `stride` ticks ago); before tick 0 the start repeats.
+    """
     t = np.asarray(t, np.int64)
     back = (length - np.arange(length, dtype=np.int64)) * int(stride)
     return np.maximum(t[..., None] - back, 0)
@@ -179,7 +180,8 @@ _NORM_MARGIN = 1e-9  # the fast path's quaternion norms round apart from _check_
 @functools.lru_cache(maxsize=32)
 def _sample_layout(spec: PolicySpec) -> tuple[tuple[str, np.dtype, tuple[int, ...]], ...]:
     """(key, dtype, per-sample shape) of every observation key of `spec`, in its key order
-    (PolicySpec is frozen and hashable: a spec with other fields is another entry)."""
+    (PolicySpec is frozen and hashable: a spec with other fields is another entry).
+    """
     shapes = spec.obs_shapes()
     return tuple((k, _DTYPES[k], shapes[k]) for k in spec.obs_keys)
 
@@ -203,7 +205,8 @@ def _layout_for(spec: PolicySpec) -> tuple[tuple[str, np.dtype, tuple[int, ...]]
 def _sized_layout(h: int, w: int, length: int
                   ) -> tuple[tuple[str, np.dtype, tuple[int, ...]], ...]:
     """The layout of an observation of h x w images and `length` history poses (0: none),
-    built once per size rather than per observation."""
+    built once per size rather than per observation.
+    """
     layout = (("rgb", _DTYPES["rgb"], (h, w, 3)), ("depth", _DTYPES["depth"], (h, w)),
               ("mask", _DTYPES["mask"], (h, w)), ("pose", _DTYPES["pose"], _POSE_SHAPE))
     if not length:
@@ -214,7 +217,8 @@ def _sized_layout(h: int, w: int, length: int
 def _layout_of(obs: Mapping[str, np.ndarray], single: bool
                ) -> tuple[tuple[str, np.dtype, tuple[int, ...]], ...] | None:
     """The layout `obs` must have without a spec (image size from its depth, history length
-    from its history), or None where those two cannot say."""
+    from its history), or None where those two cannot say.
+    """
     depth, hist = obs.get("depth"), obs.get(HISTORY_KEY)
     rank = 2 if single else 3
     if type(depth) is not np.ndarray or depth.ndim != rank:
@@ -265,7 +269,8 @@ def _plainly_valid(
     obs: Mapping[str, np.ndarray], spec: PolicySpec | None
 ) -> dict[str, np.ndarray] | None:
     """The observation batched, as `_check_observation` returns it (same keys in the same
-    order, same arrays), when `plain_sizes` finds it plainly valid; else None."""
+    order, same arrays), when `plain_sizes` finds it plainly valid; else None.
+    """
     sizes = plain_sizes(obs, spec)
     if sizes is None:
         return None
@@ -294,7 +299,8 @@ def _depth_bits_limit(max_depth_m: float) -> int:
 
 def _values_ok(arrs: Mapping[str, np.ndarray], limits: PolicySpec) -> bool:
     """No value `_check_observation` would refuse: depth finite in [0, max_depth_m], mask in
-    {0, 1}, poses finite with unit quaternions."""
+    {0, 1}, poses finite with unit quaternions.
+    """
     # The largest value as a.item(a.argmax()), not a.max(): the same number, but max goes
     # through numpy's ufunc reduction (type resolution, an iterator) and argmax through the
     # dtype's own loop, far less code; on the client each check follows a round trip, which
@@ -334,7 +340,8 @@ def _check_observation(
     obs: Mapping[str, np.ndarray], spec: PolicySpec | None
 ) -> dict[str, np.ndarray]:
     """validate_observation's every check in turn, raising the first that fails (the
-    reference: `_plainly_valid` only spares a valid observation this walk)."""
+    reference: `_plainly_valid` only spares a valid observation this walk).
+    """
     limits = spec or _DEFAULT_LIMITS
     # Without a spec, history is optional; with one, it is required exactly when the spec has
     # scan memory (a memory-less model refuses it as unknown).

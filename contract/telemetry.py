@@ -90,7 +90,8 @@ MAX_COORD_M = 1000.0  # any position or length [m]
 class Range:
     """Allowed values of a number or of every element of a tensor: within [lo, hi] where
     finite; nan: NaN allowed (a documented "none", e.g. the probe axis misses the tissue);
-    inf: +-Inf allowed too (a broken prediction is recorded as it came)."""
+    inf: +-Inf allowed too (a broken prediction is recorded as it came).
+    """
 
     lo: float = -math.inf
     hi: float = math.inf
@@ -124,7 +125,8 @@ class Field:
     """One summary field: kind "chunk" (a key-expression chunk), "text" (a string of at most
     `max_len` characters), "int", "number" (int or float, never bool), "numbers" (a list of
     them, at most max_len) or "points" (a list of `dim`-vectors, between min_len and max_len
-    of them); numbers lie in `range`."""
+    of them); numbers lie in `range`.
+    """
 
     kind: str
     range: Range = Range()
@@ -159,7 +161,8 @@ SUMMARY_SCHEMA = {
 
 def encode_step(tensors: Mapping[str, np.ndarray], run: str, episode: int, policy: str) -> bytes:
     """A step message; tensors must hold every STEP_KEYS entry (and may hold rgb, mask, counts,
-    depth), written in the lowest version that holds them (TELEMETRY_PROTOCOL at least)."""
+    depth), written in the lowest version that holds them (TELEMETRY_PROTOCOL at least).
+    """
     missing = [k for k in STEP_KEYS if k not in tensors]
     if missing:
         raise ContractError(ErrorCode.MISSING_FIELD, "telemetry tensor is missing", missing[0])
@@ -184,7 +187,6 @@ def encode_step(tensors: Mapping[str, np.ndarray], run: str, episode: int, polic
 
 def decode_step(data: Any) -> tuple[dict[str, np.ndarray], dict[str, str]]:
     """(tensors, metadata) of a step message; raises ContractError on anything else."""
-
     try:
         raw, header, meta = parse_header(data, MAX_TELEMETRY_BYTES)
         if meta.get("protocol") not in READ_PROTOCOLS:
@@ -264,7 +266,8 @@ def _chunk(key: str, value: Any) -> None:
 
 def check_range(key: str, values: Any, rng: Range) -> None:
     """Raise ContractError (non_finite / bad_value, naming `key`) unless every element of
-    `values` lies in `rng`."""
+    `values` lies in `rng`.
+    """
     try:
         arr = np.asarray(values, dtype=np.float64)
     except (OverflowError, TypeError, ValueError):
@@ -299,7 +302,8 @@ def encode_summary(summary: Mapping[str, Any]) -> bytes:
 
 def decode_summary(data: Any) -> dict[str, Any]:
     """The summary's JSON object, checked against SUMMARY_SCHEMA; raises ContractError on
-    anything else (never another exception)."""
+    anything else (never another exception).
+    """
     try:
         raw = bytes(data)
     except Exception:
@@ -352,7 +356,8 @@ _PROBE_SCHEMA = {
 
 def check_radiation(value: Any) -> None:
     """Raise ContractError (naming `radiation.<field>`) unless value is a radiation object of
-    the schema above, its per-source lists all of one length."""
+    the schema above, its per-source lists all of one length.
+    """
     if not isinstance(value, dict):
         raise ContractError(ErrorCode.BAD_DTYPE, "must be an object", "radiation")
     for part, schema in (("sources", _SOURCES_SCHEMA), ("probe", _PROBE_SCHEMA)):

@@ -48,7 +48,8 @@ REQUEST_LIMIT_BATCHES = 4  # the derived request limit: this many largest batche
 
 def request_bytes(spec: PolicySpec, batch: int) -> int:
     """An upper bound on the size of a valid request of `batch` observations for `spec`
-    [bytes]: the tensors' bytes plus the length prefix and the largest header allowed."""
+    [bytes]: the tensors' bytes plus the length prefix and the largest header allowed.
+    """
     per_sample = sum(
         int(np.prod(shape)) * np.dtype(OBS_DTYPES[k]).itemsize
         for k, shape in spec.obs_shapes().items()
@@ -58,7 +59,8 @@ def request_bytes(spec: PolicySpec, batch: int) -> int:
 
 def default_request_limit(spec: PolicySpec, max_batch: int) -> int:
     """The service's request limit when none is given [bytes]: REQUEST_LIMIT_BATCHES times a
-    request of `max_batch` observations (a 128 x 128 model batching 8: 4.3 MB, not 64 MiB)."""
+    request of `max_batch` observations (a 128 x 128 model batching 8: 4.3 MB, not 64 MiB).
+    """
     return REQUEST_LIMIT_BATCHES * request_bytes(spec, max_batch)
 _ST_DTYPES = {"U8": np.uint8, "F32": np.float32}  # the only dtypes the protocol uses
 _ST_NAME = {np.dtype(v): k for k, v in _ST_DTYPES.items()}
@@ -85,7 +87,8 @@ class Request:
 @dataclasses.dataclass(frozen=True)
 class Response:
     """A decoded inference response: delta and std, float32 [B, 7], metres and unitless quat;
-    done, float32 [B] in [0, 1], the learned stop (None: protocol 1, or a model without one)."""
+    done, float32 [B] in [0, 1], the learned stop (None: protocol 1, or a model without one).
+    """
 
     delta: np.ndarray
     std: np.ndarray
@@ -122,7 +125,8 @@ _LITTLE_ENDIAN = ("<", "|") + (("=",) if _NATIVE_IS_LITTLE else ())
 
 def _wire_array(v: Any) -> np.ndarray:
     """`v` as a little-endian C-contiguous array; one that already is, as it usually is,
-    passes through without np.ascontiguousarray's dtype round."""
+    passes through without np.ascontiguousarray's dtype round.
+    """
     a = v if type(v) is np.ndarray else np.asarray(v)
     if a.flags.c_contiguous and a.dtype.byteorder in _LITTLE_ENDIAN:
         return a
@@ -133,7 +137,8 @@ def _wire_array(v: Any) -> np.ndarray:
 def _tensor_entries(layout: tuple[tuple[str, str, tuple[int, ...], int], ...]) -> str:
     """The header's JSON after `__metadata__`, one `,"key":{...}` per tensor (key, wire
     dtype, shape, bytes) back to back in key order: the same text json.dumps writes for the
-    whole header, kept per layout because a client's requests repeat theirs call after call."""
+    whole header, kept per layout because a client's requests repeat theirs call after call.
+    """
     parts, offset = [], 0
     for key, st, shape, nbytes in layout:
         entry = {"dtype": st, "shape": list(shape), "data_offsets": [offset, offset + nbytes]}
@@ -144,7 +149,8 @@ def _tensor_entries(layout: tuple[tuple[str, str, tuple[int, ...], int], ...]) -
 
 def _meta_json(metadata: Mapping[str, str]) -> str:
     """`_JSON.encode(dict(metadata))`, the same text: for strings alone it is each key and value
-    through the encoder's own string escape, joined, without building an encoder a call."""
+    through the encoder's own string escape, joined, without building an encoder a call.
+    """
     if not all(type(k) is str and type(v) is str for k, v in metadata.items()):
         return _JSON.encode(dict(metadata))
     return "{" + ",".join([_JSON_STR(k) + ":" + _JSON_STR(v) for k, v in metadata.items()]) + "}"
@@ -153,7 +159,8 @@ def _meta_json(metadata: Mapping[str, str]) -> str:
 def _assemble(meta_json: str, entries: str, arrays: list[np.ndarray]) -> bytes:
     """The message: length, header (`__metadata__`, then the tensor entries), padded with
     spaces to 8 bytes, then the arrays' bytes in the entries' order. bytes.join takes the
-    (C-contiguous, little-endian) arrays' buffers as they are: one copy of each."""
+    (C-contiguous, little-endian) arrays' buffers as they are: one copy of each.
+    """
     text = ('{"__metadata__":' + meta_json + entries + "}").encode("utf-8")
     text += b" " * (-len(text) % 8)
     return b"".join([struct.pack("<Q", len(text)), text, *arrays])
@@ -161,7 +168,8 @@ def _assemble(meta_json: str, entries: str, arrays: list[np.ndarray]) -> bytes:
 
 def _encode(tensors: Mapping[str, np.ndarray], metadata: Mapping[str, str]) -> bytes:
     """A safetensors buffer, written here in one copy (safetensors.numpy.save copies each
-    tensor twice): the header lists the tensors in key order, padded with spaces to 8 bytes."""
+    tensor twice): the header lists the tensors in key order, padded with spaces to 8 bytes.
+    """
     names = sorted(tensors)
     arrays = [_wire_array(tensors[k]) for k in names]
     layout = []
@@ -181,7 +189,8 @@ _REQUEST_ORDER = (tuple(sorted(OBS_KEYS)), tuple(sorted((*OBS_KEYS, HISTORY_KEY)
 @functools.lru_cache(maxsize=64)
 def _request_entries(batch: int, height: int, width: int, length: int) -> str:
     """The tensor entries `_encode` writes for a plainly valid request of these sizes
-    (length 0: no history): the header is a function of the four, so it is kept per four."""
+    (length 0: no history): the header is a function of the four, so it is kept per four.
+    """
     shapes = {"rgb": (batch, height, width, 3), "depth": (batch, height, width),
               "mask": (batch, height, width), "pose": (batch, POSE_DIM),
               HISTORY_KEY: (batch, length, POSE_DIM)}
@@ -196,7 +205,8 @@ def _encode_plain(obs: Mapping[str, np.ndarray], sizes: tuple[int, int, int, int
     """The request `_encode` writes for an observation `plain_sizes` passed (its sizes), from
     the caller's arrays as they are (a single observation's bytes are its batch of one's),
     with the header's entries from `_request_entries`; None where an array is not
-    C-contiguous or this machine is big-endian (then `_encode` turns them as it must)."""
+    C-contiguous or this machine is big-endian (then `_encode` turns them as it must).
+    """
     if not _NATIVE_IS_LITTLE:
         return None
     try:
@@ -315,7 +325,8 @@ def parse_header(data: Any, max_bytes: int) -> tuple[bytes, dict[str, Any], dict
     """Size checks and header parse; returns (bytes, tensor entries, metadata).
 
     The tensor entries may be shared with earlier calls (see `_HeaderCache`): read them, do
-    not change them."""
+    not change them.
+    """
     data, header, meta, _ = _parse(data, max_bytes)
     return data, header, meta
 
@@ -323,7 +334,8 @@ def parse_header(data: Any, max_bytes: int) -> tuple[bytes, dict[str, Any], dict
 class _Known:
     """A header seen before, less its request id: its tensor entries, its metadata (request
     id aside) and, once decoded as such, the response layout it holds or the request checks
-    it passed (both functions of the header alone, given the request's spec)."""
+    it passed (both functions of the header alone, given the request's spec).
+    """
 
     __slots__ = ("header", "meta", "request_checks", "response_plan")
 
@@ -470,7 +482,8 @@ def _spans(header: Mapping[str, Any]
            ) -> tuple[tuple[tuple[int, int, str, np.dtype, list[int]], ...], int]:
     """The checks safetensors makes of a header's tensor entries (known dtypes, whole
     non-negative dimensions, each tensor's bytes equal to its shape's, tensors back to back):
-    (begin, end, key, dtype, shape) of each in data order, and where the last ends."""
+    (begin, end, key, dtype, shape) of each in data order, and where the last ends.
+    """
     spans = []
     for key, entry in header.items():
         dtype, shape, offsets = entry.get("dtype"), entry["shape"], entry.get("data_offsets")
@@ -501,7 +514,8 @@ def _spans(header: Mapping[str, Any]
 def _views(data: bytes, spans: tuple[tuple[int, int, str, np.dtype, list[int]], ...],
            end: int) -> dict[str, np.ndarray]:
     """The tensors at `spans` (`_spans`) as read-only views into `data` (no copy), once the
-    tensors are seen to cover the data section exactly."""
+    tensors are seen to cover the data section exactly.
+    """
     (n,) = struct.unpack("<Q", data[:8])
     start, size = 8 + n, len(data) - 8 - n
     if end != size:
@@ -515,7 +529,8 @@ def _views(data: bytes, spans: tuple[tuple[int, int, str, np.dtype, list[int]], 
 def _load(data: bytes, header: Mapping[str, Any]) -> dict[str, np.ndarray]:
     """The tensors of a parsed message as read-only views into `data` (no copy), after the
     checks safetensors makes: known dtypes, whole non-negative dimensions, each tensor's bytes
-    equal to its shape's, tensors back to back covering the data section exactly."""
+    equal to its shape's, tensors back to back covering the data section exactly.
+    """
     return _views(data, *_spans(header))
 
 
@@ -523,7 +538,8 @@ def _request_checks(header: Mapping[str, Any], spec: PolicySpec | None, version:
                     ) -> tuple[tuple[tuple[int, int, str, np.dtype, list[int]], ...], int]:
     """decode_request's checks of a request's header for `spec` (raises as they fail, in
     turn), then its spans (`_spans`): all a function of the header, the spec and the version,
-    so a header seen before (`_Known`) keeps what they gave for its spec."""
+    so a header seen before (`_Known`) keeps what they gave for its spec.
+    """
     memory = spec is not None and spec.history_length > 0
     optional, why = {}, {}
     if version == "1":
@@ -591,7 +607,8 @@ def _response_layout(batch: int, done: bool
                      ) -> tuple[dict[str, Any], tuple[tuple[str, slice, tuple[int, ...]], ...]]:
     """The tensor entries encode_response writes for `batch` predictions (with done or not):
     delta [B, 7], done [B], std [B, 7], all F32, back to back in key order; and where each
-    lies among the data section's floats."""
+    lies among the data section's floats.
+    """
     entries, places, offset = {}, [], 0
     for key in sorted(ACTION_KEYS + ((DONE_KEY,) if done else ())):
         shape = (batch,) if key == DONE_KEY else (batch, POSE_DIM)
@@ -608,7 +625,8 @@ def _written_plan(header: Mapping[str, Any], version: str
     """Where each array lies among the data section's floats, and how many floats there are,
     when a response's tensor entries are exactly those encode_response writes, which every
     check of decode_response's passes; else None. One dict comparison in place of the walk
-    through each entry (the client decodes a response per request)."""
+    through each entry (the client decodes a response per request).
+    """
     delta = header.get("delta")
     batch = delta["shape"][0] if isinstance(delta, dict) and delta["shape"] else None
     if type(batch) is not int or batch < 0:
@@ -625,7 +643,8 @@ def _as_written(data: bytes, header: Mapping[str, Any], version: str, known: _Kn
                 ) -> dict[str, np.ndarray] | None:
     """A response's arrays (copied, writable) when its entries are those encode_response
     writes (`_written_plan`) and fill the data section; else None. A header seen before
-    (`known`) keeps its plan, so a client's responses are compared once, not each time."""
+    (`known`) keeps its plan, so a client's responses are compared once, not each time.
+    """
     if known is None:
         plan = _written_plan(header, version)
     else:
@@ -650,7 +669,8 @@ def decode_response_parts(data: Any, max_bytes: int = DEFAULT_MAX_BYTES
                           ) -> tuple[dict[str, np.ndarray], str, str, str]:
     """decode_response's contents without the Response: (arrays: delta, std and done if
     there, request_id, model_version, protocol). For the client, which builds a Prediction
-    from them; raises ContractError (never anything else)."""
+    from them; raises ContractError (never anything else).
+    """
     try:
         data, header, meta, known = _parse(data, max_bytes)
         rid, version = _check_meta(meta, "response")

@@ -1,5 +1,6 @@
 """`gammapilot dagger`: DAgger iterations on top of a trained run. Standard library only at
-module level."""
+module level.
+"""
 
 from __future__ import annotations
 

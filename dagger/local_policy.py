@@ -1,6 +1,7 @@
 """The learned policy run in-process with PyTorch, as a client-side scan policy: DAgger rolls
 out hundreds of episodes and needs no service for it (the same step, stop and memory rules as
-`client.scan_policy.ServicePolicy`, only the model call differs)."""
+`client.scan_policy.ServicePolicy`, only the model call differs).
+"""
 
 from __future__ import annotations
 

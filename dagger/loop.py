@@ -46,7 +46,8 @@ FINE_TUNE = ("network", "stop")  # DaggerConfig.fine_tune
 class DaggerConfig:
     """The loop's sizes. beta_i = beta0 ** i; `epochs`: fine-tuning epochs per iteration at
     `lr_scale` times the run's learning rate. `scenes`: the episodes' scenes (built-in indices,
-    placed user meshes) instead of the dataset's (see `dagger_scenes`)."""
+    placed user meshes) instead of the dataset's (see `dagger_scenes`).
+    """
 
     iterations: int = 2
     episodes: int = 40  # training-stream episodes per iteration
@@ -120,7 +121,8 @@ def _harness(gen_json: str, seed: int, expert: str = "plan"):
 
 def _policy(run: str, stop: dict[str, Any] | None = None):
     """The process's learner for a run, with the step and stop rules `stop`
-    (client.scan_policy.ScanPolicyConfig fields; None: the defaults)."""
+    (client.scan_policy.ScanPolicyConfig fields; None: the defaults).
+    """
     from gammapilot.client.scan_policy import ScanPolicyConfig
     from gammapilot.dagger.local_policy import TorchPolicy
 
@@ -134,7 +136,8 @@ def _policy(run: str, stop: dict[str, Any] | None = None):
 def rollout_job(job: dict[str, Any]) -> dict[str, Any]:
     """One episode: {run, gen_json, seed, episode, stream, beta, part (file to record the
     labelled states to, or None), expert (the labelling expert, default "plan")} -> its
-    metrics (client.metrics.episode_metrics)."""
+    metrics (client.metrics.episode_metrics).
+    """
     from gammapilot.client.metrics import episode_metrics
 
     harness = _harness(job["gen_json"], job["seed"], job.get("expert", "plan"))
@@ -160,7 +163,8 @@ def write_part(path: str | Path, records: Sequence[Any], summary: dict[str, Any]
     """The visited states of one episode and their expert labels, as one demonstration
     (group `demo`), atomically: obs/rgb, depth, mask, pose (what the learner saw), actions
     (the expert's dp from each state, attribute action_horizon), dones and left_m (the plan
-    left behind each stop label, infinite while a stretch is skipped: the soft label's input)."""
+    left behind each stop label, infinite while a stretch is skipped: the soft label's input).
+    """
     obs = {k: np.stack([r.obs[k] for r in records]) for k in ("rgb", "depth", "mask", "pose")}
     with atomic_path(path) as tmp, h5py.File(tmp, "w") as f:
         g = f.create_group("demo")
@@ -186,7 +190,8 @@ def write_part(path: str | Path, records: Sequence[Any], summary: dict[str, Any]
 
 def merge_parts(parts: Sequence[Path], out: Path, root_attrs: dict[str, Any]) -> int:
     """One iteration's parts -> a demonstrations file (data/demo_k, mask/train), atomically;
-    returns the number of states."""
+    returns the number of states.
+    """
     total = 0
     with atomic_path(out) as tmp, h5py.File(tmp, "w") as f:
         data = f.create_group("data")
@@ -215,7 +220,8 @@ def dagger_scenes(
 
     Episodes: `override` when given, else the dataset's scenes less those the initial run was
     not trained on (`run_scenes`, its names; a held-out scene stays held out). Fine-tuning keeps
-    the run's filter (None: every scene), widened by the episodes' scenes."""
+    the run's filter (None: every scene), widened by the episodes' scenes.
+    """
     from gammapilot.sim_harness.scenes import scene_name
 
     if override:
@@ -233,7 +239,8 @@ def dagger_scenes(
 
 def _map(jobs: list[dict[str, Any]], workers: int, desc: str, progress: bool):
     """Run rollout jobs in `workers` spawned processes (pybullet and torch keep their state
-    per process), in order, with a progress bar."""
+    per process), in order, with a progress bar.
+    """
     from tqdm import tqdm
 
     bar = tqdm(total=len(jobs), desc=desc, unit="episode", leave=False,
@@ -286,7 +293,8 @@ def run_dagger(
     progress: bool = True, log: Callable[[str], None] = print,
 ) -> dict[str, Any]:
     """The whole loop; returns the state written to out/dagger.json at the end (iterations,
-    scores, best). Resumable: rerun with the same arguments (progress is in out/state.json)."""
+    scores, best). Resumable: rerun with the same arguments (progress is in out/state.json).
+    """
     from gammapilot.training.checkpoint import read_state, resolve
     from gammapilot.training.configuration_gamma import ExperimentConfig
     from gammapilot.training.dataset import dataset_attrs
@@ -406,7 +414,8 @@ def run_dagger(
 def _episode_setup(gen_json: str, run_scenes: list[str] | None,
                    override: Sequence[Any] | None) -> tuple[str, list[str] | None]:
     """The episodes' generator config (JSON) and the fine-tuning's scene filter; each user
-    mesh is built here once, so a moved or changed file fails in one line before any work."""
+    mesh is built here once, so a moved or changed file fails in one line before any work.
+    """
     from gammapilot.sim_harness.collect import GeneratorConfig
     from gammapilot.sim_harness.scenes import UserMeshConfig, user_scene
 

@@ -42,7 +42,8 @@ class ExportError(RuntimeError):
 
 def model_version(checkpoint_dir: str | Path, members: list[str | Path] | None = None) -> str:
     """First 12 hex digits of the SHA-256 of the weights file; of an ensemble put together
-    from several runs (`members`: their checkpoint folders), of their files' digests in order."""
+    from several runs (`members`: their checkpoint folders), of their files' digests in order.
+    """
     if members:
         digests = b"".join(hashlib.sha256((Path(m) / MODEL_FILE).read_bytes()).digest()
                            for m in members)
@@ -72,7 +73,8 @@ def example_inputs(spec: PolicySpec, batch: int = 2, seed: int = 0) -> tuple[tor
 
 def served_spec(model: Policy, spec: PolicySpec) -> PolicySpec:
     """The checkpoint's spec completed from the policy itself: memory, stop and the camera K
-    its probe channels project with (checkpoints from before these fields lack them)."""
+    its probe channels project with (checkpoints from before these fields lack them).
+    """
     c = model.config
     K = (model.probe.camera_K((spec.height, spec.width)).round(9).tolist()
          if model.probe is not None else None)
@@ -84,7 +86,8 @@ def export_model(
 ) -> onnx.ModelProto:
     """Export the wire-interface graph of `model` to `target` (atomically); returns the proto.
     The graph's encoder stems take zero channels up to a multiple of 8 (`pad_stem`: the same
-    values, a faster convolution in onnxruntime); `model` itself is left as it is."""
+    values, a faster convolution in onnxruntime); `model` itself is left as it is.
+    """
     model = copy.deepcopy(model)
     for encoder in model.encoders():
         encoder.pad_stem()
@@ -133,7 +136,8 @@ def _keys(model: Policy) -> PolicySpec:
 @torch.no_grad()
 def torch_predict(model: Policy, obs: dict[str, np.ndarray]) -> tuple[np.ndarray, ...]:
     """PyTorch reference on a wire observation batch (same preprocessing as the graph):
-    delta, std (and done with a stop head)."""
+    delta, std (and done with a stop head).
+    """
     wrapper = ObservationPolicy(model).eval()
     outs = wrapper(*(torch.from_numpy(np.ascontiguousarray(obs[k]))
                      for k in _keys(model).obs_keys))
@@ -151,7 +155,8 @@ def parity(session: Any, model: Policy, obs: dict[str, np.ndarray]) -> dict[str,
 
 def resolve_run(path: str | Path) -> Path:
     """A run directory or checkpoint folder as given, or for a DAgger folder (one holding
-    dagger.json) the run of its best iteration."""
+    dagger.json) the run of its best iteration.
+    """
     path = Path(path)
     state_file = path / "dagger.json"
     if state_file.is_file():
@@ -164,7 +169,8 @@ def resolve_run(path: str | Path) -> Path:
 
 def card_dataset(record: dict[str, Any]) -> dict[str, Any]:
     """The checkpoint's dataset record as the model card shows it: file names and hashes, no
-    paths of the training machine (the card travels with the model, to `info` on the wire)."""
+    paths of the training machine (the card travels with the model, to `info` on the wire).
+    """
     def name(p: Any) -> str | None:
         return None if p is None else Path(str(p)).name
 
@@ -177,7 +183,8 @@ def card_dataset(record: dict[str, Any]) -> dict[str, Any]:
 
 def read_evaluation(eval_json: str | Path | None, ck: Path) -> dict[str, Any] | None:
     """The eval.json whose figures go into the card: `eval_json` (ExportError naming it when it
-    is missing or no JSON object), else the run's or the checkpoint's own when present."""
+    is missing or no JSON object), else the run's or the checkpoint's own when present.
+    """
     if eval_json:
         path = Path(eval_json)
         if path.is_dir():
@@ -284,7 +291,8 @@ def _export_and_compare(model: Policy, spec: PolicySpec, out: str | Path,
                         samples: int, bar: Any) -> dict[str, Any]:
     """Write the graph, then its parity against PyTorch on `samples` observations of `data`'s
     (default: the training file's) test split, or synthetic ones; the parity figures and
-    `parity_samples`, where they came from."""
+    `parity_samples`, where they came from.
+    """
     from gammapilot.training.dataset import read_wire_samples
 
     bar.set_postfix_str("dynamo export + onnx.checker")

@@ -66,7 +66,8 @@ def install_hint(command: str) -> str:
 
 class _Commands:
     """What a room's register() sees as `sub`: commands whose groups are installed go to the
-    real subparsers; the others are built on a parser that is thrown away, and remembered."""
+    real subparsers; the others are built on a parser that is thrown away, and remembered.
+    """
 
     def __init__(self, sub: argparse._SubParsersAction) -> None:
         self._sub = sub
@@ -131,7 +132,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 def _close_progress_bars() -> None:
     """Clear the progress bars an exception left open (the traceback keeps their loops
-    alive), so the error line starts a line of its own instead of ending a bar's."""
+    alive), so the error line starts a line of its own instead of ending a bar's.
+    """
     tqdm = sys.modules.get("tqdm")  # never imported here: the service image has no tqdm
     for bar in list(getattr(getattr(tqdm, "tqdm", None), "_instances", ())):
         bar.leave = False
@@ -190,7 +192,8 @@ def main(argv: list[str] | None = None) -> int:
 
 def _stdout_closed() -> bool:
     """Whether nothing reads stdout any more (a pipe whose reader has gone reports an error
-    condition to poll)."""
+    condition to poll).
+    """
     import select
 
     try:
@@ -204,7 +207,8 @@ def _stdout_closed() -> bool:
 def _fail(command: str, e: Exception) -> int:
     """`e` said in one line on stderr; exit status 1. User-facing failures (bad input, missing
     file, unreachable service) are said as they are; anything else is a fault of ours, said
-    so, also in one line (GAMMAPILOT_DEBUG=1 shows the traceback)."""
+    so, also in one line (GAMMAPILOT_DEBUG=1 shows the traceback).
+    """
     _close_progress_bars()
     text = " ".join(str(e).splitlines()) or type(e).__name__
     if isinstance(e, ModuleNotFoundError) and e.name:

@@ -1,3 +1,4 @@
 """From nothing to a scored policy: the closed-loop evaluation command and the pipeline that
 generates, trains, exports and evaluates from one recipe file. Each step runs a `gammapilot`
-command in its own process, as a user would; this package only orchestrates them."""
+command in its own process, as a user would; this package only orchestrates them.
+"""

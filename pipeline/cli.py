@@ -1,5 +1,6 @@
 """`gammapilot closed-loop` and `gammapilot pipeline`. Standard library only at module level
-(see gammapilot.py); the handlers import the rest when they run."""
+(see gammapilot.py); the handlers import the rest when they run.
+"""
 
 from __future__ import annotations
 

@@ -40,7 +40,8 @@ REFERENCES = ("expert", "zero")
 @dataclasses.dataclass(frozen=True)
 class ModelSpec:
     """One policy to roll out: its label in the table, the ONNX file, and how the client runs
-    it (`gammapilot rollout --stop-rule/--orientation/--done-threshold/--done-ticks`)."""
+    it (`gammapilot rollout --stop-rule/--orientation/--done-threshold/--done-ticks`).
+    """
 
     label: str
     path: Path
@@ -52,7 +53,8 @@ class ModelSpec:
 def parse_model(text: str) -> ModelSpec:
     """LABEL=PATH[:RULE[:ORIENTATION[:THRESHOLD[:TICKS]]]], e.g. `scan=models/scan-v1.onnx:done`
     or `tuned=runs/policy.onnx:done:policy:0.35:2`; a bare PATH takes the file's stem as label.
-    ValueError naming --model and the field otherwise."""
+    ValueError naming --model and the field otherwise.
+    """
     label, sep, rest = text.partition("=")
     if not sep:
         label, rest = Path(text.split(":")[0]).stem, text
@@ -133,7 +135,8 @@ def table(rows: list[dict[str, Any]]) -> str:
 @dataclasses.dataclass
 class Evaluation:
     """What `evaluate` rolls out: the episodes (held out of every dataset of `seed`), where,
-    and how patiently."""
+    and how patiently.
+    """
 
     episodes: int = 50
     seed: int = 0
@@ -146,7 +149,8 @@ class Evaluation:
 def run_model(model: ModelSpec, ev: Evaluation, out: Path, refs: bool,
               log: Path | None = None) -> list[dict[str, Any]]:
     """Serve one model, roll it out, collect its report (under out/<label>); returns the
-    report's policy rows. RuntimeError naming the step that failed."""
+    report's policy rows. RuntimeError naming the step that failed.
+    """
     port = free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
@@ -205,7 +209,8 @@ def run_model(model: ModelSpec, ev: Evaluation, out: Path, refs: bool,
 def evaluate(models: list[ModelSpec], ev: Evaluation, out: str | Path,
              echo: bool = True) -> list[dict[str, Any]]:
     """Each model on the same held-out episodes, then the references; writes out/table.md and
-    out/table.json (the rows) and returns the rows, models first."""
+    out/table.json (the rows) and returns the rows, models first.
+    """
     if not models:
         raise ValueError("--model: give at least one model")
     labels = [m.label for m in models]

@@ -1,6 +1,7 @@
 """The pipeline's recipe file (TOML): what to generate, which members to train, how to
 evaluate. configs/scan.toml is the shipped policy's; `gammapilot pipeline --set` changes a
-field for one run (e.g. `--set train.seed=1` for another training seed)."""
+field for one run (e.g. `--set train.seed=1` for another training seed).
+"""
 
 from __future__ import annotations
 
@@ -15,7 +16,8 @@ from typing import Any
 @dataclasses.dataclass
 class TrainStep:
     """How the members train: torch threads each (side by side while the cores allow: two on
-    two cores, one thread each), and an optional training seed that replaces every member's."""
+    two cores, one thread each), and an optional training seed that replaces every member's.
+    """
 
     threads: int = 1
     parallel: int = 0  # members at once; 0: cores // threads
@@ -25,7 +27,8 @@ class TrainStep:
 @dataclasses.dataclass
 class EvaluateStep:
     """The closed-loop evaluation: held-out episodes of each seed's stream, through the
-    service, with the stop rule the members were trained for."""
+    service, with the stop rule the members were trained for.
+    """
 
     episodes: int = 50
     seeds: list[int] = dataclasses.field(default_factory=lambda: [0])
@@ -37,7 +40,8 @@ class EvaluateStep:
 @dataclasses.dataclass
 class Recipe:
     """One policy from nothing: `generate` flags, member config files (relative to the recipe
-    file), training, export and evaluation settings."""
+    file), training, export and evaluation settings.
+    """
 
     name: str
     path: Path
@@ -77,7 +81,8 @@ def _section(cls: type, where: str, values: Any) -> Any:
 
 def load_recipe(path: str | Path, overrides: list[str] = ()) -> Recipe:
     """The recipe file with `SECTION.FIELD=VALUE` overrides (VALUE as JSON, else a string);
-    ValueError naming the file and the field for anything unknown or out of range."""
+    ValueError naming the file and the field for anything unknown or out of range.
+    """
     path = Path(path)
     if path.is_dir():
         raise ValueError(f"recipe {path}: is a folder; give the .toml file (e.g. "

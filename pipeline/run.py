@@ -104,7 +104,8 @@ class Pipeline:
 
     def _timed(self, step: str, fn: Callable[[], str]) -> None:
         """Run a step and print its wall time; a step that only reused its output keeps the
-        wall time of the run that made it (the card reports what building it cost)."""
+        wall time of the run that made it (the card reports what building it cost).
+        """
         t0 = time.monotonic()
         self.echo(f"pipeline: {step} ...")
         what = fn()
@@ -119,7 +120,8 @@ class Pipeline:
 
     def _run(self, args: list[str], log: Path | None = None) -> None:
         """One gammapilot command; its output to the terminal, or to `log` (then named in the
-        error when it fails)."""
+        error when it fails).
+        """
         env = {**os.environ, "PYTHONUNBUFFERED": "1"}
         if log is None:
             code = subprocess.run(gammapilot_command(*args), env=env).returncode
@@ -194,7 +196,8 @@ class Pipeline:
 
     def member_state(self, m: Member) -> tuple[str, int]:
         """('done' | 'partial' | 'new', last epoch) of a member's run; PipelineError when the
-        folder holds another config's or another dataset's run."""
+        folder holds another config's or another dataset's run.
+        """
         last = m.run_dir / "checkpoints" / "last.json"
         if not last.is_file():
             if (m.run_dir / "checkpoints").exists() and any((m.run_dir / "checkpoints").iterdir()):

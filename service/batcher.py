@@ -62,7 +62,8 @@ class _Item:
 
     def joins(self, other: _Item) -> bool:
         """Whether `other` can share a model call with this one: same keys, same per-sample
-        shapes and dtypes."""
+        shapes and dtypes.
+        """
         if self.obs.keys() != other.obs.keys():
             return False
         return all(
@@ -201,7 +202,8 @@ class MicroBatcher:
 
     def _take_batch(self) -> list[_Item] | None:
         """Block for the first request (and free capacity: inline runs count against the
-        workers), then gather more until full or the delay is spent."""
+        workers), then gather more until full or the delay is spent.
+        """
         with self._cond:
             while not self._queue or self._calls >= self.workers:
                 if self._closing:

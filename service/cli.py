@@ -1,5 +1,6 @@
 """`gammapilot serve`, `gammapilot health` and `gammapilot router`: run the inference service,
-check that it answers, run a Zenoh router for a deployment over several machines."""
+check that it answers, run a Zenoh router for a deployment over several machines.
+"""
 
 from __future__ import annotations
 
@@ -107,7 +108,8 @@ _FLAG_OF_FIELD = {"ort_intra_threads": "--ort-threads", "max_request_bytes": "--
 
 def config_from_args(args: argparse.Namespace):
     """The ServiceConfig that `gammapilot serve` flags describe; a bad value is a ValueError
-    that names the flag (ServiceConfig's own message names the field)."""
+    that names the flag (ServiceConfig's own message names the field).
+    """
     try:
         return _config(args)
     except ValueError as e:

@@ -110,7 +110,8 @@ class ServiceConfig:
 
     def zenoh_settings(self) -> ZenohSettings:
         """The replica's Zenoh session settings (common.zenoh_config builds the config):
-        in client mode it listens on nothing unless told."""
+        in client mode it listens on nothing unless told.
+        """
         listen = self.listen
         if self.mode == "client" and listen in (None, (DEFAULT_LISTEN,)):
             listen = ()

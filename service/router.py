@@ -32,7 +32,8 @@ class ZenohRouter:
         settings: ZenohSettings | None = None,
     ) -> None:
         """`settings` (--zenoh-config, TLS, and endpoints where given) replace listen, connect
-        and multicast_scouting; the mode is always router."""
+        and multicast_scouting; the mode is always router.
+        """
         if settings is None:
             settings = ZenohSettings(listen=None if listen is None else tuple(listen),
                                      connect=None if connect is None else tuple(connect),

@@ -204,7 +204,8 @@ class PolicyService:
     def _declare_infer(self, key: str, reply_key: str | None):
         """An infer queryable: with `direct_callback`, its callback runs on Zenoh's receiving
         thread (decode there, the model on a worker); else two threads of ours take its queries
-        from a channel (one may run a lone request inline while the other takes the next)."""
+        from a channel (one may run a lone request inline while the other takes the next).
+        """
         s = self._session
         if self.config.direct_callback:
             try:
@@ -353,7 +354,8 @@ class PolicyService:
 
     def _admit(self, size: int) -> int:
         """The bytes a request of `size` holds of the bulk budget (0: not bulk); raises busy
-        when a bulk request would overrun the budget while others hold it."""
+        when a bulk request would overrun the budget while others hold it.
+        """
         if size <= self.full_batch_bytes:
             return 0
         with self._lock:
@@ -371,7 +373,8 @@ class PolicyService:
         """Give back a bulk request's share of the budget. Once the last has gone and the
         service is idle, the heap's free pages go back to the system (glibc otherwise keeps the
         megabytes bulk requests and their batches took in its arenas:
-        docs/results/2026-12-service-memory-under-flood.md)."""
+        docs/results/2026-12-service-memory-under-flood.md).
+        """
         if bulk:
             with self._lock:
                 self._bulk_bytes -= bulk
@@ -431,7 +434,8 @@ class PolicyService:
 def needs(spec: PolicySpec) -> dict[str, Any]:
     """What a client must send and may expect, for the info card: the observation keys, the
     scan memory (L, stride), whether `done` comes back, and the camera and probe the model
-    assumes (None: any)."""
+    assumes (None: any).
+    """
     return {
         "observation": list(spec.obs_keys),
         "history_length": spec.history_length,

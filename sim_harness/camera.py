@@ -156,7 +156,8 @@ class Camera:
     def pose_in_camera(self, pose_world: np.ndarray) -> np.ndarray:
         """World poses [..., 7] expressed in the camera frame (the paper's p_t); the quaternion
         sign follows the input's, so a sign-continuous trajectory stays continuous.
-        (contract.pose.change_frame with the inverse of T_world_cam, its pose computed once.)"""
+        (contract.pose.change_frame with the inverse of T_world_cam, its pose computed once.)
+        """
         cam_world = self._cached("cam_world",
                                  lambda: matrix_to_pose(np.linalg.inv(self.T_world_cam)))
         return pose_compose(cam_world, pose_world)

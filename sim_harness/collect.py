@@ -42,7 +42,8 @@ class CameraRule:
     """The demonstration camera (the paper's rule): it looks at the target area's centre from a
     distance at which the area fills `fill_share` of the image, tilted `tilt_deg` from vertical
     on the side away from the robot, with small random tilt, azimuth and roll about the optical
-    axis (a laparoscope keeps the horizon roughly level). Angles in degrees, distances in m."""
+    axis (a laparoscope keeps the horizon roughly level). Angles in degrees, distances in m.
+    """
 
     fov_deg: float = 60.0
     fill_share: float = 0.06
@@ -66,7 +67,8 @@ class AppearanceRule:
 class GeneratorConfig:
     """Everything that decides a dataset. Defaults: the paper's 250 demonstrations from five
     scenes at 10 Hz, 128 x 128 images, N = 10. Demonstration i is made on scenes[i % len]: a
-    built-in index or a placed user mesh (`UserMeshConfig`, stored in full in the JSON)."""
+    built-in index or a placed user mesh (`UserMeshConfig`, stored in full in the JSON).
+    """
 
     n_demos: int = 250
     scenes: tuple[SceneSpec, ...] = (0, 1, 2, 3, 4)
@@ -207,7 +209,8 @@ class Episode:
 
 def sample_episode(world, rng: np.random.Generator, cfg: GeneratorConfig) -> Episode:
     """Draw a target area, a camera and the lighting the paper's way, and plan the expert path
-    (steps 1-4). Raises RejectedError when the draw cannot be scanned."""
+    (steps 1-4). Raises RejectedError when the draw cannot be scanned.
+    """
     from gammapilot.sim_harness.world import Lighting
 
     lo, hi = world.scene.bounds[0, :2], world.scene.bounds[1, :2]
@@ -263,7 +266,8 @@ def start_configuration(world, episode: Episode) -> np.ndarray:
 def track_expert(world, episode: Episode, cfg: GeneratorConfig, record: bool = True):
     """Follow the plan with IK at the control rate; with `record`, render and record each
     tick. Raises RejectedError on an unreachable waypoint, a joint speed over its limit, or
-    contact with the tissue. Returns the recorded arrays (empty without `record`)."""
+    contact with the tissue. Returns the recorded arrays (empty without `record`).
+    """
     kin = world.kin
     dt = 1.0 / cfg.expert.control_rate_hz
     planned = episode.planned
@@ -295,7 +299,8 @@ def track_expert(world, episode: Episode, cfg: GeneratorConfig, record: bool = T
 
 def visible_pixels(episode: Episode) -> float:
     """Pixels the target area would cover in the image with nothing in front of it: the
-    polygon's corners on the tissue, projected (relief inside the polygon ignored)."""
+    polygon's corners on the tissue, projected (relief inside the polygon ignored).
+    """
     cam = episode.camera
     uv, z = cam.project(episode.polygon_world)
     if np.any(z <= 0):
@@ -305,7 +310,8 @@ def visible_pixels(episode: Episode) -> float:
 
 def draw_episode(world, rng: np.random.Generator, cfg: GeneratorConfig, record: bool = True):
     """Draw until an episode can be executed by the expert; returns (episode, recording,
-    rejection counts). Raises RuntimeError after cfg.max_attempts draws."""
+    rejection counts). Raises RuntimeError after cfg.max_attempts draws.
+    """
     rejected: collections.Counter[str] = collections.Counter()
     for _ in range(cfg.max_attempts):
         try:
@@ -323,7 +329,8 @@ def draw_episode(world, rng: np.random.Generator, cfg: GeneratorConfig, record: 
 
 def collect_demo(index: int, cfg: GeneratorConfig, cache: dict[int, Any]) -> tuple[Demo, dict]:
     """Demonstration `index` of the dataset cfg describes; `cache` keeps one SimWorld per scene
-    for this process."""
+    for this process.
+    """
     if not 0 <= index < cfg.n_demos:
         raise ValueError(f"index: {index} is outside 0..{cfg.n_demos - 1}")
     world = world_for(cfg.scenes[index % len(cfg.scenes)], cache)

@@ -74,7 +74,8 @@ class Demo:
 
 def split_of(index: int, total: int, seed: int, proportions: Sequence[int] = PAPER_SPLIT) -> str:
     """The split of demonstration `index` out of `total`: a seeded permutation cut in the
-    paper's proportions, so it depends only on (seed, total, index), never on workers/shards."""
+    paper's proportions, so it depends only on (seed, total, index), never on workers/shards.
+    """
     if not 0 <= index < total:
         raise ValueError(f"index: {index} is outside 0..{total - 1}")
     order = np.random.default_rng([seed, 7919]).permutation(total)
@@ -242,7 +243,8 @@ def _check_complete(
     names: Iterable[str], shared: Mapping[str, Any], shard: tuple[int, int], shards_in: set[str]
 ) -> None:
     """Refuse a merge that lacks demonstrations of its generator config (its n_demos; a config
-    without one, as in hand-made files, is not checked), naming the missing shards."""
+    without one, as in hand-made files, is not checked), naming the missing shards.
+    """
     try:
         n_demos = int(json.loads(_plain(shared).get("generator_config") or "{}")["n_demos"])
     except (KeyError, TypeError, ValueError):

@@ -25,7 +25,8 @@ class Surface(Protocol):
 
     def project_down(self, xy_world: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Cast vertical rays down at xy [M, 2]; returns hit points [M, 3], unit smooth normals
-        [M, 3] (pointing out of the tissue, up-ish) and a hit mask [M]."""
+        [M, 3] (pointing out of the tissue, up-ish) and a hit mask [M].
+        """
         ...
 
 

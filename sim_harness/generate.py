@@ -165,7 +165,8 @@ def preview_path(out: Path) -> Path:
 
 def statistics(infos: Sequence[dict[str, Any]]) -> dict[str, Any]:
     """Quartiles of trajectory length [cm] and coverage area [cm²] beside the paper's, and the
-    rejection counts."""
+    rejection counts.
+    """
     lengths = 100.0 * np.array([i["path_length_m"] for i in infos])
     areas = 1e4 * np.array([i["area_m2"] for i in infos])
     out: dict[str, Any] = {"demonstrations": len(infos)}

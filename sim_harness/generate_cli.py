@@ -100,7 +100,8 @@ def _generate(args: argparse.Namespace) -> int:
 
 def generator_config(args: argparse.Namespace):  # -> sim_harness.collect.GeneratorConfig
     """The generator config `generate`'s flags describe (checked: sizes, scenes, meshes); the
-    pipeline compares it with what a dataset records to decide whether to reuse it."""
+    pipeline compares it with what a dataset records to decide whether to reuse it.
+    """
     import dataclasses
 
     from gammapilot.sim_harness.collect import GeneratorConfig

@@ -44,7 +44,8 @@ class TargetAreaConfig:
 class CoverageConfig:
     """Step 2: raster lines at `spacing_m`; `cover` 'clipped' (lines clipped to the polygon,
     the paper's planner) or 'full' (each line spans the polygon within its band, so every point
-    of the area is within half a spacing of the path); `angle_deg` turns the sweep direction."""
+    of the area is within half a spacing of the path); `angle_deg` turns the sweep direction.
+    """
 
     spacing_m: float = 0.022
     cover: Cover = "clipped"
@@ -115,7 +116,8 @@ def raster_lines(polygon: Polygon, cfg: CoverageConfig = CoverageConfig()) -> li
 
 def coverage_path(polygon: Polygon, cfg: CoverageConfig = CoverageConfig()) -> np.ndarray:
     """Step 2: the waypoints [M, 2] of the boustrophedon path (line ends; transitions between
-    lines are the straight moves from one line's end to the next line's start)."""
+    lines are the straight moves from one line's end to the next line's start).
+    """
     pts = np.concatenate(raster_lines(polygon, cfg), axis=0)
     keep = np.ones(len(pts), bool)
     keep[1:] = np.linalg.norm(np.diff(pts, axis=0), axis=1) > 1e-9  # a line that is one point

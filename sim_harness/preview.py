@@ -1,5 +1,6 @@
 """Pictures of demonstrations: the first frame with the target mask and the planned path drawn
-into the image, as in the paper's Fig. 1c."""
+into the image, as in the paper's Fig. 1c.
+"""
 
 from __future__ import annotations
 
@@ -21,7 +22,8 @@ def project_points(points_world: np.ndarray, K: np.ndarray, T_world_cam: np.ndar
 
 def axis_hits(pose_world: np.ndarray, standoff_m: float) -> np.ndarray:
     """Points standoff_m ahead of each tip pose along its axis (tip z): on the tissue when the
-    probe holds its standoff."""
+    probe holds its standoff.
+    """
     from gammapilot.contract.pose import quat_rotate
 
     return pose_world[:, :3] + standoff_m * quat_rotate(pose_world[:, 3:], np.array([0, 0, 1.0]))

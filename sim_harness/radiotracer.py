@@ -29,7 +29,8 @@ class SourceConfig:
     """How sources are drawn (ranges are [low, high]; m, MBq). n_nodes: 0 to 3 nodes, each
     under a uniform point of the target area, depth_m below the surface along the inward
     normal, at least node_spacing_m apart; the injection site injection_distance_m outside the
-    target area's edge, on the tissue; background a uniform concentration [MBq/m^3]."""
+    target area's edge, on the tissue; background a uniform concentration [MBq/m^3].
+    """
 
     n_nodes: tuple[int, int] = (0, 3)
     depth_m: tuple[float, float] = (0.005, 0.03)
@@ -57,7 +58,8 @@ class SourceConfig:
 @dataclasses.dataclass(frozen=True)
 class RadiationConfig:
     """Sources, the probe's response and whether counts are simulated at all (counts=False:
-    sources are still drawn and recorded, no counts)."""
+    sources are still drawn and recorded, no counts).
+    """
 
     sources: SourceConfig = dataclasses.field(default_factory=SourceConfig)
     probe: ProbeModel = dataclasses.field(default_factory=ProbeModel)
@@ -129,7 +131,8 @@ def _points_in(polygon, rng: np.random.Generator, n: int) -> np.ndarray:
 def draw_sources(world, polygon, rng: np.random.Generator,
                  cfg: RadiationConfig = RadiationConfig()) -> Sources:
     """The sources of one episode over its target polygon (world x-y, shapely), on the
-    world's tissue. Draws from rng only (the caller gives the episode's own stream)."""
+    world's tissue. Draws from rng only (the caller gives the episode's own stream).
+    """
     s = cfg.sources
     n_want = int(rng.integers(s.n_nodes[0], s.n_nodes[1] + 1))
     pos, surf, nrm, depth, act, kind = [], [], [], [], [], []
@@ -164,7 +167,8 @@ def draw_sources(world, polygon, rng: np.random.Generator,
 def _injection_site(world, polygon, rng: np.random.Generator, s: SourceConfig):
     """(surface point, normal, depth, activity) of the injection site: injection_distance_m
     beyond the target area's supporting line in a random direction, on the tissue; None when 20
-    directions all miss the tissue."""
+    directions all miss the tissue.
+    """
     c = np.array(polygon.centroid.coords[0])
     corners = np.asarray(polygon.exterior.coords)[:-1]
     for _ in range(20):
@@ -214,7 +218,8 @@ def tissue_path_m(world, sources_world: np.ndarray, points_world: np.ndarray) ->
 def _inner_stretches(world, a, b, exit_m, entry_m, r, max_crossings: int = 4) -> np.ndarray:
     """Tissue length between the first exit and the last crossing (measured from a) [m]:
     walking on from a + exit, each hit toggles outside / inside; the last crossing, at
-    entry_m (where the line from b first meets the tissue), leaves the tissue."""
+    entry_m (where the line from b first meets the tissue), leaves the tissue.
+    """
     eps = 1e-5
     u = (b - a) / np.maximum(r, 1e-12)[:, None]
     extra = np.zeros(len(a))
@@ -246,7 +251,8 @@ def _inner_stretches(world, a, b, exit_m, entry_m, r, max_crossings: int = 4) ->
 
 def _hit_fractions(world, origins: np.ndarray, ends: np.ndarray) -> np.ndarray:
     """Fraction of each segment to its first tissue hit (inf: none); plain pybullet ray
-    tests, without the smooth normals SimWorld.raycast adds."""
+    tests, without the smooth normals SimWorld.raycast adds.
+    """
     from gammapilot.sim_harness.world import _TISSUE_GROUP, MAX_RAYS_PER_CALL
 
     p, cid = world._p, world._cid()
@@ -266,7 +272,8 @@ def _hit_fractions(world, origins: np.ndarray, ends: np.ndarray) -> np.ndarray:
 
 class ProbeCounter:
     """The probe's expected rate and Poisson counts at the control rate over one episode's
-    sources (the tissue paths ray-cast at every pose asked for)."""
+    sources (the tissue paths ray-cast at every pose asked for).
+    """
 
     def __init__(self, world, sources: Sources, probe: ProbeModel, rate_hz: float,
                  rng: np.random.Generator):

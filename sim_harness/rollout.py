@@ -77,7 +77,8 @@ __all__ = [
 @dataclasses.dataclass(frozen=True)
 class RolloutConfig:
     """Closed-loop settings. Units: s. The step and stop rules belong to the policy
-    (client.scan_policy.ScanPolicyConfig), the clamps to `safety`."""
+    (client.scan_policy.ScanPolicyConfig), the clamps to `safety`.
+    """
 
     episodes: int = 3
     seed: int = 0  # the dataset's seed: episodes use the other streams of the same seed
@@ -110,7 +111,8 @@ class ExpertTracker:
     has passed within `covered_m` of. When a stretch of at least `gap_m` of the plan behind
     the tip was never passed (a skipped line, a premature turn), the dp heads back to that
     stretch's start, at the plan's own N-step length, and the scan is not done until no such
-    stretch is left; the plan alone would tell a state that skipped a line to go on."""
+    stretch is left; the plan alone would tell a state that skipped a line to go on.
+    """
 
     def __init__(self, episode: Episode, horizon: int, revisit: bool = False,
                  covered_m: float = 0.0165, gap_m: float = 0.01):
@@ -147,7 +149,8 @@ class ExpertTracker:
 
     def gap(self) -> int | None:
         """With `revisit`: the first planned point of the first stretch behind the tip (before
-        the located point) at least `gap_m` long that the tip never passed; else None."""
+        the located point) at least `gap_m` long that the tip never passed; else None.
+        """
         if not self.revisit:
             return None
         missed = ~self.covered[: self.k]
@@ -163,7 +166,8 @@ class ExpertTracker:
 
     def delta(self, tip_pose_world: np.ndarray, pose_cam: np.ndarray | None = None) -> np.ndarray:
         """dp from the current tip pose; pose_cam is that pose in the camera frame with the
-        sign the policy saw (default: computed, qw >= 0), so p_t + dp reaches the target."""
+        sign the policy saw (default: computed, qw >= 0), so p_t + dp reaches the target.
+        """
         k = self.locate(tip_pose_world)
         g = self.gap()
         target = self.planned[g if g is not None else min(k + self.n, len(self.planned) - 1)]
@@ -185,19 +189,22 @@ class ExpertTracker:
 
     def done_label(self, tip_pose_world: np.ndarray | None = None) -> bool:
         """The learned stop's label: less than DONE_WITHIN_M of the planned path is left (and
-        with `revisit`, no stretch of it was skipped)."""
+        with `revisit`, no stretch of it was skipped).
+        """
         return self.remaining_m(tip_pose_world) < DONE_WITHIN_M and self.gap() is None
 
     def left_label_m(self) -> float:
         """What the stop label reads, as a distance: the planned path left from the last
         located point, infinite while a stretch is skipped (the graded "soft" label of
-        GammaPolicyConfig.stop_label is 0.5 ** (left / DONE_WITHIN_M))."""
+        GammaPolicyConfig.stop_label is 0.5 ** (left / DONE_WITHIN_M)).
+        """
         return self.remaining_m() if self.gap() is None else math.inf
 
 
 class ExpertPolicy(ScanPolicy):
     """The planner itself, in the loop: the upper bound. Its done is the stop label (1 where
-    less than DONE_WITHIN_M of the plan is left), so it stops by the learner's rule."""
+    less than DONE_WITHIN_M of the plan is left), so it stops by the learner's rule.
+    """
 
     name = "expert"
 
@@ -268,7 +275,8 @@ class TickRecord:
 
     def to_telemetry(self, images: bool = True, depth: bool = False) -> dict[str, np.ndarray]:
         """The step message's tensors (contract.telemetry STEP_SPEC), rgb and mask with
-        images, the depth image with depth."""
+        images, the depth image with depth.
+        """
         tensors = {
             "tick": np.array([self.tick], np.int64),
             "time_s": np.array([self.time_s]),
@@ -334,7 +342,8 @@ class _EpisodeRun:
 
     def observe(self, tick: int) -> _Seen:
         """Render and read the tip pose (the demonstrations' sign convention: first qw >= 0,
-        then sign-continuous)."""
+        then sign-continuous).
+        """
         world, ep = self.world, self.ep
         world.set_joints(self.q)
         t0 = time.perf_counter()
@@ -349,7 +358,8 @@ class _EpisodeRun:
 
     def sense(self, seen: _Seen) -> None:
         """What the state shows beside the image: contact, the probe axis on the tissue, the
-        probe's counts over this tick."""
+        probe's counts over this tick.
+        """
         t0 = time.perf_counter()
         seen.flags["contact"] = self.world.tissue_distance(0.01) <= 0.0
         seen.axis = self.world.axis_hit(seen.tip)
@@ -359,7 +369,8 @@ class _EpisodeRun:
     def decide(self, seen: _Seen) -> tuple[Action, Action, str]:
         """(the policy's action, the expert's, which is executed). The policy is asked every
         tick, so its memory stays continuous; while it answers (a ServicePolicy's request is
-        out) the harness senses and asks the expert. Raises PolicyLostError."""
+        out) the harness senses and asks the expert. Raises PolicyLostError.
+        """
         t0 = time.perf_counter()
         pending = self.policy.request_action(seen.obs)
         asked = time.perf_counter() - t0
@@ -384,7 +395,8 @@ class _EpisodeRun:
 
     def actuate(self, seen: _Seen, chosen: Action) -> None:
         """Move toward apply_delta(pose, step) through the safety filter and IK (a held action
-        or an IK failure holds position)."""
+        or an IK failure holds position).
+        """
         if chosen.held:
             return
         t0 = time.perf_counter()
@@ -450,7 +462,8 @@ class _EpisodeRun:
 
 class Harness:
     """Runs episodes of a scan policy on one world per scene; `publish(kind, payload, episode)`
-    is called with every step's tensors and every summary (telemetry), or nothing when None."""
+    is called with every step's tensors and every summary (telemetry), or nothing when None.
+    """
 
     DRAWS_KEPT = 64  # episodes remembered by draw(): every policy of a rollout runs them
 
@@ -467,7 +480,8 @@ class Harness:
         """The world and the episode of draw `episode` of a seed stream (the expert can
         execute it). A draw is a function of its seed, scene and the generator config, so
         the last DRAWS_KEPT are kept: the next policy on the same episode skips the expert's
-        tracking (about a second each)."""
+        tracking (about a second each).
+        """
         if stream not in STREAMS:
             raise ValueError(f"stream: must be one of {sorted(STREAMS)}, got {stream!r}")
         scene = self.gen.scenes[episode % len(self.gen.scenes)] if scene is None else scene
@@ -580,7 +594,8 @@ class Harness:
 def episode_counter(gen: GeneratorConfig, world, ep: Episode, seed: int, stream: str,
                     episode: int) -> ProbeCounter | None:
     """The probe's counter of an episode (its Poisson draws from rng([seed, stream + e, 13]));
-    None when the generator config turns counts off."""
+    None when the generator config turns counts off.
+    """
     if not gen.radiation.counts or ep.sources is None:
         return None
     rng = np.random.default_rng([seed, STREAMS[stream] + episode, COUNT_DRAWS])
@@ -619,7 +634,8 @@ REFERENCE_POLICIES = ("expert", "zero")
 def wait_for_subscriber(publishers, wait_s: float, require: bool, key: str) -> bool:
     """Wait up to wait_s [s] for every publisher to be routed to a subscriber (or the first
     ticks are lost); whether they are. None by then: RuntimeError with `require`, else a warning
-    on stderr when there was a wait (without one, discovery has had no time to happen)."""
+    on stderr when there was a wait (without one, discovery has had no time to happen).
+    """
     def matched() -> bool:
         return all(p.matching_status.matching for p in publishers)
 
@@ -640,7 +656,8 @@ def wait_for_subscriber(publishers, wait_s: float, require: bool, key: str) -> b
 
 class ModelMismatchError(ValueError):
     """The served model assumes another camera or probe than the episodes have; `field`,
-    `model` and `episodes` hold what differs."""
+    `model` and `episodes` hold what differs.
+    """
 
     def __init__(self, field: str, model: str, episodes: str) -> None:
         self.field, self.model, self.episodes = field, model, episodes
@@ -655,7 +672,8 @@ def check_model_fits(spec: PolicySpec, gen: GeneratorConfig,
     """Refuse (ModelMismatchError) a model whose spec differs from the episodes of generator
     config `gen` rendered at render_size [px] (height, width; default: gen's image size):
     camera_K (the model's, scaled to the render size, against the episodes' camera),
-    standoff_m or image size. A camera_K or standoff_m of None assumes nothing and fits."""
+    standoff_m or image size. A camera_K or standoff_m of None assumes nothing and fits.
+    """
     from gammapilot.sim_harness.camera import intrinsics_from_fov
 
     h, w = render_size or (gen.image_height, gen.image_width)
@@ -691,7 +709,8 @@ def _connect_service(connect: Sequence[str], namespace: str, timeout_s: float,
                      ready_timeout_s: float, settings: ZenohSettings | None = None):
     """(PolicyClient, the served model's PolicySpec); a RuntimeError when none answers.
     `settings`: the rollout's session settings (file, TLS); the client connects only, it does
-    not listen."""
+    not listen.
+    """
     from gammapilot.client.policy_client import PolicyClient, PolicyClientError, spec_from_info
 
     zs = None if settings is None else settings.replace(listen=())

@@ -1,6 +1,7 @@
 """`gammapilot rollout`: closed-loop episodes through the inference service (and the expert and
 zero references), published as telemetry on Zenoh. The command maps its flags to
-sim_harness.rollout.run_rollouts, which runs them. Standard library only at module level."""
+sim_harness.rollout.run_rollouts, which runs them. Standard library only at module level.
+"""
 
 from __future__ import annotations
 
@@ -108,7 +109,8 @@ REQUIRE_WAIT_S = 10.0  # --require-metrics without --wait-metrics-s waits this l
 
 def episode_scenes(args: argparse.Namespace) -> tuple:
     """The scenes the episodes cycle: --scene N, --mesh FILE with its placement flags (or a
-    path given to --scene), or () for the default built-ins."""
+    path given to --scene), or () for the default built-ins.
+    """
     from gammapilot.sim_harness.scene_args import builtin_scenes, mesh_scenes_from_args
 
     scene = args.scene

@@ -46,7 +46,8 @@ class Tissue(Protocol):
     def project_down(self, xy_world: np.ndarray, normals: bool = True
                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Vertical rays down at xy [M, 2]: hit points [M, 3], normals [M, 3] (the filter
-        reads none and asks for none: normals=False), hit mask [M]."""
+        reads none and asks for none: normals=False), hit mask [M].
+        """
         ...
 
     def standoff(self, tip_pose_world: np.ndarray) -> float:
@@ -65,7 +66,8 @@ class Clamps:
 
 def limit_step(now: np.ndarray, target: np.ndarray, max_m: float, max_rad: float):
     """(target, clamped): target [7] moved at most max_m and turned at most max_rad from now
-    [7] (translation scaled back along the step, orientation slerped toward the target)."""
+    [7] (translation scaled back along the step, orientation slerped toward the target).
+    """
     out = np.array(target, np.float64)
     step = out[:3] - now[:3]
     length = float(np.linalg.norm(step))
@@ -81,7 +83,8 @@ def limit_step(now: np.ndarray, target: np.ndarray, max_m: float, max_rad: float
 
 class SafetyFilter:
     """The clamps for one tissue patch: `filter(now, target)` returns the pose to command and
-    which clamps acted. bounds_xy [2, 2]: the patch's (min, max) x-y [m]."""
+    which clamps acted. bounds_xy [2, 2]: the patch's (min, max) x-y [m].
+    """
 
     def __init__(self, config: SafetyConfig, tissue: Tissue, bounds_xy: np.ndarray):
         self.config = config
@@ -98,7 +101,8 @@ class SafetyFilter:
 
     def limit_workspace(self, target: np.ndarray) -> tuple[np.ndarray, bool]:
         """(target, clamped): x-y inside the bounds plus the margin, at most max_height_m above
-        the tissue under it."""
+        the tissue under it.
+        """
         cfg, out = self.config, np.array(target, np.float64)
         xy = np.clip(out[:2], self.bounds_xy[0] - cfg.workspace_margin_m,
                      self.bounds_xy[1] + cfg.workspace_margin_m)
@@ -112,7 +116,8 @@ class SafetyFilter:
 
     def limit_standoff(self, target: np.ndarray) -> tuple[np.ndarray, bool]:
         """(target, clamped): backed off along the probe axis to min_standoff_m from the tissue
-        (measured along the axis; where the axis misses the tissue, vertically)."""
+        (measured along the axis; where the axis misses the tissue, vertically).
+        """
         out = np.array(target, np.float64)
         standoff = self.tissue.standoff(out)
         if not np.isfinite(standoff):

@@ -161,7 +161,8 @@ def check_sizes(args: argparse.Namespace, ranges: dict[str, str] | None = None) 
     contract.spec.MAX_IMAGE_PX by flag, before a world is built (a 0-pixel camera fails deep
     inside, a 4-pixel one draws no target, a 99999-pixel one takes all the memory there is),
     and any flag of `ranges` ({"--episodes": ">= 1", "--rate-hz": "> 0", ...}) outside its
-    range: by the flag's name, not the config field it fills."""
+    range: by the flag's name, not the config field it fills.
+    """
     from gammapilot.contract.spec import MAX_IMAGE_PX
 
     def value_of(flag: str):

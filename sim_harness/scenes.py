@@ -286,7 +286,8 @@ def tissue_texture(p: TissueParams, height: _HeightField) -> np.ndarray:
 def tissue_mesh(p: TissueParams, resolution: int | None = None):
     """The patch as a textured trimesh (vertex UVs, smooth normals) and its texture image.
     resolution: vertices per side of the mesh when not p.resolution (the relief is still fitted
-    on p.resolution's grid, so a coarser mesh samples the same surface: the render mesh)."""
+    on p.resolution's grid, so a coarser mesh samples the same surface: the render mesh).
+    """
     import trimesh
     from PIL import Image
 
@@ -406,7 +407,8 @@ def render_mesh(scene: Scene, max_faces: int | None) -> Path:
     scene's own mesh). Rays, collisions and the surface model keep the full mesh; only the
     image sees this one. A built-in scene is sampled again on a coarser grid of the same
     relief (exact UVs); a user mesh is decimated like the face budget's (`_simplify`, UVs
-    carried over). Written beside the scene's files on first use."""
+    carried over). Written beside the scene's files on first use.
+    """
     if max_faces is None or len(scene.mesh.faces) <= max_faces:
         return scene.obj_path
     stem = f"{scene.obj_path.stem}_render{max_faces}"
@@ -564,7 +566,8 @@ def load_scene(
     user: UserMeshConfig | None = None,
 ) -> Scene:
     """A built-in scene by index (int or digit string), or a user mesh by config or path (a
-    bare path takes the default placement)."""
+    bare path takes the default placement).
+    """
     if isinstance(scene, UserMeshConfig):
         user = scene
     if user is not None:

@@ -72,7 +72,8 @@ def clear_view_camera(world: SimWorld, cfg: ShowConfig) -> Camera:
 
 def save_frame_picture(frame: Frame, out: str | Path, title: str = "", sources=None) -> Path:
     """Write RGB | depth | mask overlay side by side as a PNG (atomically); with `sources`
-    (sim_harness.radiotracer.Sources) their projections marked on the RGB and the overlay."""
+    (sim_harness.radiotracer.Sources) their projections marked on the RGB and the overlay.
+    """
     import matplotlib
 
     matplotlib.use("Agg")
@@ -113,7 +114,8 @@ def save_frame_picture(frame: Frame, out: str | Path, title: str = "", sources=N
 def _mark_sources(ax, frame: Frame, sources, legend: bool = False) -> None:
     """Sentinel nodes (cyan circles) and the injection site (magenta star), marked at the
     surface point above each (a source seen through the tissue at the camera's slant would
-    appear displaced by its depth)."""
+    appear displaced by its depth).
+    """
     from gammapilot.sim_harness.radiotracer import INJECTION, NODE
 
     uv, z = frame.camera.project(sources.surface_world)

@@ -60,7 +60,8 @@ class SurfaceModel:
 
     def _candidates(self, points: np.ndarray, idx: np.ndarray):
         """Best triangle among the candidates idx [N, k]: (triangle [N], barycentric [N, 3],
-        distance off it [N] in m: to its plane plus how far outside its edges)."""
+        distance off it [N] in m: to its plane plus how far outside its edges).
+        """
         a, b, c = self._tri[idx, 0], self._tri[idx, 1], self._tri[idx, 2]
         v0, v1, v2 = b - a, c - a, points[:, None, :] - a
         d00, d01, d11 = (v0 * v0).sum(-1), (v0 * v1).sum(-1), (v1 * v1).sum(-1)
@@ -149,7 +150,8 @@ def random_probe_poses(
     """n tip poses [n, 7] over random points of the mesh (uniform by area): the probe axis along
     the inward smooth normal tilted by up to tilt_deg, the tip standoff_m (uniform in the range)
     from the surface, any rotation about the axis. margin_m drops points that close to the x-y
-    border. The IK tests and benchmarks draw their "reachable targets over the tissue" here."""
+    border. The IK tests and benchmarks draw their "reachable targets over the tissue" here.
+    """
     from scipy.spatial.transform import Rotation
 
     from gammapilot.contract.pose import matrix_to_pose, pose_to_matrix

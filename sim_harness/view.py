@@ -51,7 +51,8 @@ def view_demos(
 ) -> list[dict[str, Any]]:
     """Write demonstrations `demos` (indices; default the first) of the dataset to `out`
     (atomically); covered area by `rule` (default: the metrics client's). Returns one line
-    of figures per demonstration."""
+    of figures per demonstration.
+    """
     rule = rule or CoverageRule()
     h5_path = input_file(h5_path, "dataset file")
     names = demo_names(h5_path)
@@ -147,7 +148,8 @@ def record_demo(rec, g: h5py.Group, root: str, gen: dict[str, Any], scenes: dict
 
 def _record_sources(ep: EpisodeRecording, s: h5py.Group) -> None:
     """The demonstration's radiotracer sources (sim_harness/dataset.py's `sources` group),
-    nodes marked by the metrics client's detection limit."""
+    nodes marked by the metrics client's detection limit.
+    """
     from gammapilot.client.localise import DetectionRule
 
     kinds = [k.decode() if isinstance(k, bytes) else str(k) for k in s["kind"][()]]
@@ -165,7 +167,8 @@ _SERIES_OF = {"standoff_m": "standoff_cm", "tilt_rad": "tilt_deg", "counts": "ga
 def _scene(name: str, gen: dict[str, Any], cache_dir: str | Path):
     """The Scene a demonstration names, rebuilt (or read from the cache); None when the name
     is neither a built-in nor one of the generator config's scenes, or when the sim extra
-    (trimesh and friends) is not installed."""
+    (trimesh and friends) is not installed.
+    """
     from gammapilot.sim_harness.scenes import N_BUILTIN, load_scene, scene_from_json, scene_name
 
     spec = None
@@ -188,7 +191,8 @@ def _axis_hits(scene, pose_world: np.ndarray) -> dict[str, np.ndarray]:
     """Where each pose's probe axis (tip z) meets the tissue: standoff_m [T] along the axis,
     tilt_rad [T] against the smooth normal, hit_world [T, 3] and hit_xy [T, 2]; NaN where it
     misses (as the rollout harness measures them, with trimesh's ray test instead of
-    pybullet's)."""
+    pybullet's).
+    """
     from gammapilot.sim_harness.surface import SurfaceModel
 
     T = pose_to_matrix(pose_world)

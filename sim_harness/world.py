@@ -38,7 +38,8 @@ class WorldConfig:
     tissue_render_faces: the most triangles of the tissue as rendered (scenes.render_mesh; None:
     the scene's own mesh); rays, collisions and the surface model keep the full mesh. The
     TinyRenderer frame costs about a quarter microsecond a triangle: a built-in patch's 18,050
-    take 4 ms of a 10 ms frame."""
+    take 4 ms of a 10 ms frame.
+    """
 
     robot: RobotConfig = field(default_factory=RobotConfig)
     cache_dir: str = str(DEFAULT_CACHE)
@@ -63,7 +64,8 @@ class Lighting:
 class Frame:
     """One rendered image. rgb uint8 [H, W, 3]; depth float32 [H, W] metres along the optical
     axis, 0 = no return; mask uint8 [H, W] target area (all 0 without a polygon); tissue bool
-    [H, W]: pixels that see the tissue; camera: intrinsics K and T_world_cam of this image."""
+    [H, W]: pixels that see the tissue; camera: intrinsics K and T_world_cam of this image.
+    """
 
     rgb: np.ndarray
     depth: np.ndarray
@@ -81,7 +83,8 @@ class Frame:
 
     def observation(self, tip_pose_world: np.ndarray) -> dict[str, np.ndarray]:
         """The policy's observation (contract OBS_KEYS and dtypes): this image and the tip
-        pose expressed in this camera's frame (the paper's p_t)."""
+        pose expressed in this camera's frame (the paper's p_t).
+        """
         pose = self.camera.pose_in_camera(np.asarray(tip_pose_world, np.float64))
         return {
             "rgb": self.rgb,
@@ -95,7 +98,8 @@ class Frame:
 class RayHits:
     """Ray-cast results for N rays. hit bool [N]; position [N, 3] [m] and normal [N, 3] (smooth,
     unit, turned toward the ray origin) are NaN where hit is False; distance [N] [m] from the
-    ray origin (NaN without a hit)."""
+    ray origin (NaN without a hit).
+    """
 
     hit: np.ndarray
     position: np.ndarray
@@ -107,7 +111,8 @@ class RayHits:
 class AxisHit:
     """Where the probe axis meets the tissue: standoff_m [m] from the tip along the axis
     (negative: the tip is inside), position [3] and smooth normal [3] (world), tilt_rad of the
-    axis against the normal; NaN where the axis misses."""
+    axis against the normal; NaN where the axis misses.
+    """
 
     standoff_m: float
     position: np.ndarray
@@ -118,7 +123,8 @@ class AxisHit:
 def import_pybullet():
     """The pybullet module, imported without the "pybullet build time: ..." line its C code
     prints on stderr when it loads: fd 2 points at /dev/null for the import alone. (The one
-    place the project imports pybullet.)"""
+    place the project imports pybullet.)
+    """
     if "pybullet" in sys.modules:
         return sys.modules["pybullet"]
     sys.stderr.flush()
@@ -273,7 +279,8 @@ class SimWorld:
 
     def tissue_distance(self, max_distance_m: float = 0.05) -> float:
         """Smallest distance between any robot link and the tissue [m] (<= 0: contact);
-        max_distance_m when nothing is closer than that."""
+        max_distance_m when nothing is closer than that.
+        """
         pts = self._p.getClosestPoints(
             self.robot_id, self.tissue_id, max_distance_m, physicsClientId=self._cid()
         )
@@ -324,7 +331,8 @@ class SimWorld:
     def project_to_surface(self, points_xy: np.ndarray, height_m: float = 0.5,
                            normals: bool = True) -> RayHits:
         """Drop points given in the tissue's x-y parameterisation [N, 2] onto the surface
-        (vertical rays from height_m above the scene's top); normals as in raycast."""
+        (vertical rays from height_m above the scene's top); normals as in raycast.
+        """
         xy = np.atleast_2d(np.asarray(points_xy, np.float64))
         top = self.scene.bounds[1, 2] + height_m
         bottom = self.scene.bounds[0, 2] - height_m
@@ -336,7 +344,8 @@ class SimWorld:
                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Vertical rays down at xy [M, 2]: hit points [M, 3], unit smooth normals [M, 3]
         (out of the tissue, up-ish; NaN with normals=False) and a hit mask [M] (the expert
-        planner's Surface)."""
+        planner's Surface).
+        """
         h = self.project_to_surface(xy_world, normals=normals)
         return h.position, h.normal, h.hit
 
@@ -371,7 +380,8 @@ class SimWorld:
     def _axis_ray(self, tip_pose_world: np.ndarray | None, back_m: float, max_m: float,
                   normals: bool) -> tuple[np.ndarray, RayHits]:
         """(probe axis [3], the hit of the ray along it from back_m behind the tip to max_m
-        beyond)."""
+        beyond).
+        """
         T = pose_to_matrix(self.tip_pose() if tip_pose_world is None else tip_pose_world)
         axis, tip = T[:3, 2], T[:3, 3]
         return axis, self.raycast((tip - back_m * axis)[None], (tip + max_m * axis)[None],
@@ -440,7 +450,8 @@ class SimWorld:
         horizon level. azimuth_deg: where the camera stands around the target, measured about
         world z from the direction pointing away from the robot base (0: facing the robot,
         which puts the wrist in front of the lens when the probe tilts toward the camera; the
-        default 75 looks from the side, the arm entering the image from one side)."""
+        default 75 looks from the side, the arm entering the image from one side).
+        """
         target = self.scene.center.copy()
         target[2] = self.scene.bounds[1, 2]
         base = np.asarray(self.config.robot.base_position_m, np.float64)

@@ -66,7 +66,8 @@ def save_checkpoint(
 ) -> Path:
     """Write checkpoints/epoch_<epoch>/ and move last.json onto it; returns the folder. With an
     `ema`, model.safetensors holds the EMA (what evaluation and export use) and the training
-    weights go to train_model.safetensors (what --resume continues from)."""
+    weights go to train_model.safetensors (what --resume continues from).
+    """
     ck = Path(run_dir) / "checkpoints" / f"epoch_{epoch:04d}"
     ck.mkdir(parents=True, exist_ok=True)
     meta = {"config": json.dumps(state["config"], sort_keys=True)}
@@ -124,7 +125,8 @@ def read_state(ck: Path) -> dict[str, Any]:
 
 def stored_config(state: dict[str, Any], ck: Path) -> ExperimentConfig:
     """The config of a checkpoint's state.json as this version reads it (options it removed
-    dropped while off, see ExperimentConfig.from_dict); CheckpointError when it cannot."""
+    dropped while off, see ExperimentConfig.from_dict); CheckpointError when it cannot.
+    """
     try:
         return ExperimentConfig.from_dict(state["config"])
     except (KeyError, TypeError, ValueError) as e:
@@ -151,7 +153,8 @@ def load_training_state(
     ema: Policy | None = None,
 ) -> dict[str, Any]:
     """Restore model (and EMA), optimiser and schedule in place from a checkpoint folder for
-    --resume."""
+    --resume.
+    """
     state = read_state(ck)
     if ema is not None:
         if not (ck / TRAIN_MODEL_FILE).is_file():

@@ -11,7 +11,8 @@ import json
 
 def _preset_help() -> str:
     """The registry's presets for --help; the registry module imports only the standard
-    library and contract.spec, so `--help` stays light."""
+    library and contract.spec, so `--help` stays light.
+    """
     from gammapilot.training.configuration_gamma import PRESETS
 
     return "; ".join(f"{p.name} = {p.summary}" for p in PRESETS.values())
@@ -132,7 +133,8 @@ def build_config(args: argparse.Namespace):  # -> ExperimentConfig
 def apply_overrides(cfg, items: list[str]):  # -> ExperimentConfig
     """`KEY=VALUE` pairs (dotted paths into the config dict, VALUE parsed as JSON, else kept as
     a string) applied to `cfg`; the config is rebuilt, so every field is validated again and an
-    unknown key is refused by name (training.config_file.set_fields, as for recipe files)."""
+    unknown key is refused by name (training.config_file.set_fields, as for recipe files).
+    """
     from gammapilot.training.config_file import parse_set, set_fields
 
     return set_fields(cfg, parse_set(items), "--set")

@@ -72,7 +72,8 @@ def load_config(name_or_path: str) -> ExperimentConfig:
 
 def flatten(table: dict[str, Any], prefix: str = "") -> list[tuple[str, Any]]:
     """Nested sections as dotted keys: {"train": {"augment": {"x": 1}}} -> [("train.augment.x",
-    1)]. A section is a table; a list stays a value."""
+    1)]. A section is a table; a list stays a value.
+    """
     out: list[tuple[str, Any]] = []
     for key, value in table.items():
         path = f"{prefix}{key}"
@@ -102,7 +103,8 @@ def set_fields(cfg: ExperimentConfig, items: list[tuple[str, Any]],
                source: str = "--set") -> ExperimentConfig:
     """`cfg` with each dotted field set; the config is rebuilt, so every field is validated
     again. An unknown key, a section given a value or a value of another kind is refused,
-    naming `source` and the field."""
+    naming `source` and the field.
+    """
     d = cfg.to_dict()
     for key, value in items:
         node, parts = d, key.split(".")
@@ -123,7 +125,8 @@ def set_fields(cfg: ExperimentConfig, items: list[tuple[str, Any]],
 
 def same_kind(where: str, old: Any, new: Any) -> Any:
     """`new` for a field that held `old`: a number for a number (an int stays an int), a
-    flag for a flag, a list for a list; else a ValueError naming `where`."""
+    flag for a flag, a list for a list; else a ValueError naming `where`.
+    """
     def kind(v: Any) -> str:
         if isinstance(v, bool):
             return "true or false"

@@ -162,7 +162,8 @@ class GammaPolicyConfig:
 
     def spec_fields(self) -> dict[str, Any]:
         """What the served contract.spec.PolicySpec takes from the policy: its scan memory and
-        whether it returns a stop."""
+        whether it returns a stop.
+        """
         return {"history_length": self.history_length, "history_stride": self.history_stride,
                 "stop_output": self.stop_head}
 
@@ -231,7 +232,8 @@ class RemovedOptionError(ValueError):
 
 def drop_removed_options(policy: dict[str, Any]) -> dict[str, Any]:
     """A stored policy config without the options this version removed (REMOVED_POLICY_*);
-    RemovedOptionError for one that was on."""
+    RemovedOptionError for one that was on.
+    """
     out = dict(policy)
     for name, off in REMOVED_POLICY_SWITCHES.items():
         if name in out and out.pop(name) != off:
@@ -289,7 +291,8 @@ class ExperimentConfig:
         """The config a checkpoint stored; a key this version does not know (a checkpoint
         from a newer or a development version) is refused by name, options it removed are
         dropped while off (`drop_removed_options`). The result's `sha256` is that of the same
-        config written by this version."""
+        config written by this version.
+        """
 
         def build(kind: type, section: str, values: dict[str, Any]) -> Any:
             unknown = sorted(set(values) - {f.name for f in dataclasses.fields(kind)})
@@ -330,7 +333,8 @@ def _register(name: str, summary: str):
 
 def preset(name: str) -> ExperimentConfig:
     """The named built-in preset, a fresh copy (one of `PRESETS`: paper, cpu, memory,
-    coverage, tiny)."""
+    coverage, tiny).
+    """
     if name not in PRESETS:
         raise ValueError(f"--config: unknown preset {name!r} (choose one of {', '.join(PRESETS)}, "
                          "or give a .toml/.json recipe file)")

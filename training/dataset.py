@@ -44,7 +44,8 @@ class DatasetFormatError(ValueError):
 
 def open_h5(path: str | Path) -> h5py.File:
     """The file opened read-only; DatasetFormatError naming it when it is missing or no HDF5
-    file (h5py's own message names neither)."""
+    file (h5py's own message names neither).
+    """
     try:
         input_file(path, "dataset file")
     except ValueError as e:
@@ -63,7 +64,8 @@ class SplitData:
     """One split in memory. image: float16 [S, 5, h, w] raw units (RGB 0..255, depth m, mask
     0..1); pose, action: float32 [S, 7]; done: float32 [S] in {0, 1}; demo/t: int64 [S] (index
     into `demos`, time step); start: int64 [D], each demonstration's first sample; source: per
-    demonstration "expert" or "dagger"."""
+    demonstration "expert" or "dagger".
+    """
 
     image: torch.Tensor
     pose: torch.Tensor
@@ -90,7 +92,8 @@ class SplitData:
 
     def batch(self, idx: torch.Tensor) -> dict[str, torch.Tensor]:
         """Samples at `idx` as a float32 batch {"image", "pose", "action", "done"}, and
-        "history" with scan memory."""
+        "history" with scan memory.
+        """
         out = {
             "image": self.image[idx].to(torch.float32),
             "pose": self.pose[idx],
@@ -142,7 +145,8 @@ def spec_from_file(path: str | Path, action_horizon: int | None = None) -> Polic
 
 def camera_intrinsics(path: str | Path, rtol: float = 1e-6) -> np.ndarray:
     """The K [3, 3] every demonstration's camera shares; an error if they differ (a policy that
-    draws the probe into the image is tied to one camera, as the service's wire format is)."""
+    draws the probe into the image is tied to one camera, as the service's wire format is).
+    """
     with open_h5(path) as f:
         if "data" not in f:
             raise DatasetFormatError(f"{path}: no 'data' group; not a demonstrations file")
@@ -183,7 +187,8 @@ def decode_into(out: torch.Tensor, rgb: np.ndarray, depth: np.ndarray, mask: np.
     `out_hw`), written into `out` [B, 5, h, w] (float16). Each channel group is pooled before
     it is placed, so the full-size five-channel float32 copy `prepare_image` concatenates is
     never made; the pooling is per channel, so the values are the same bit for bit
-    (tests/test_dataset.py)."""
+    (tests/test_dataset.py).
+    """
     h, w = rgb.shape[1], rgb.shape[2]
     if h % out_hw[0] or w % out_hw[1] or h // out_hw[0] != w // out_hw[1]:
         raise ValueError(f"image {h}x{w} is not an integer multiple (same in both axes) of the "
@@ -290,7 +295,8 @@ def read_split(
 
 def concat_splits(parts: list[SplitData]) -> SplitData:
     """Several files' samples of one split as one (DAgger's aggregated training set); the
-    demonstration names are prefixed with their part's index when there are several."""
+    demonstration names are prefixed with their part's index when there are several.
+    """
     if len(parts) == 1:
         return parts[0]
     first = parts[0]
@@ -315,7 +321,8 @@ def _stored_labels(path, name: str, g, action_horizon: int, n_t: int,
     """A DAgger demonstration's own labels: the expert's dp (for the horizon it was recorded
     with, which must be the one asked for) and done, from `actions` and `dones`; with
     `soft_within_m` the graded label 0.5 ** (left_m / soft_within_m) where the file records
-    `left_m` (files collected before it existed keep their 0/1 labels)."""
+    `left_m` (files collected before it existed keep their 0/1 labels).
+    """
     n_file = int(g["actions"].attrs.get("action_horizon", -1)) if "actions" in g else -1
     if n_file != action_horizon:
         raise DatasetFormatError(
@@ -369,7 +376,8 @@ def augment_batch(
     batch: dict[str, torch.Tensor], cfg: AugmentConfig, generator: torch.Generator
 ) -> dict[str, torch.Tensor]:
     """Colour jitter (brightness, contrast), depth noise and crop jitter per sample; training
-    only."""
+    only.
+    """
     if not cfg.enabled:
         return batch
     img = batch["image"].clone()
@@ -402,7 +410,8 @@ def perturb_pose(pose: torch.Tensor, action: torch.Tensor, cfg: AugmentConfig,
     """AugmentConfig's pose noise: {"pose", "action"} with a share pose_noise_p of the samples
     turned about the tip (random axis, angle uniform up to pose_tilt_deg) and shifted (up to
     pose_shift_m per axis), each label the delta from its new pose to the same target pose
-    (pose + action: the N-step delta is a difference of components, contract.pose)."""
+    (pose + action: the N-step delta is a difference of components, contract.pose).
+    """
     b = pose.shape[0]
     pick = (torch.rand(b, generator=generator) < cfg.pose_noise_p).to(pose.dtype)
     axis = torch.randn(b, 3, generator=generator, dtype=pose.dtype)
@@ -420,7 +429,8 @@ def perturb_pose(pose: torch.Tensor, action: torch.Tensor, cfg: AugmentConfig,
 
 def _quat_mul(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     """Hamilton product of quaternions [B, 4] (w, x, y, z); contract.pose.quat_multiply's twin
-    for torch batches."""
+    for torch batches.
+    """
     aw, ax, ay, az = a.unbind(1)
     bw, bx, by, bz = b.unbind(1)
     return torch.stack([aw * bw - ax * bx - ay * by - az * bz,
@@ -444,7 +454,8 @@ def read_wire_samples(
 ) -> dict[str, np.ndarray]:
     """`count` observations of a split exactly as the wire carries them (batched rgb uint8,
     depth float32 m, mask uint8, pose float32, and with history=(L, stride) > 0 the history
-    float32 [B, L, 7]) plus their labels `action` for N from the file."""
+    float32 [B, L, 7]) plus their labels `action` for N from the file.
+    """
     rng = np.random.default_rng(seed)
     names = split_demos(path, split)
     n_file = int(dataset_attrs(path).get("action_horizon", 10))
@@ -467,7 +478,8 @@ def read_wire_samples(
 
 def scene_names(scenes: list[str | int]) -> list[str]:
     """Scene names as demonstrations carry them (attribute `scene`): a built-in index i (int or
-    digits) is "tissue_<i>", a name stays itself."""
+    digits) is "tissue_<i>", a name stays itself.
+    """
     out = []
     for s in scenes:
         text = str(s).strip()
@@ -484,7 +496,8 @@ def demo_scenes(path: str | Path) -> dict[str, str]:
 def select_scenes(paths: list[str | Path], scenes: list[str | int] | None = None,
                   exclude: list[str | int] | None = None) -> list[str] | None:
     """The scene names to train on: `scenes` (default: every scene in the files) less
-    `exclude`; None when neither is given. Refuses a scene none of the files holds."""
+    `exclude`; None when neither is given. Refuses a scene none of the files holds.
+    """
     if scenes is None and not exclude:
         return None
     held = sorted({s for p in paths for s in demo_scenes(p).values()}, key=_natural_key)

@@ -36,7 +36,8 @@ def ensemble_of(paths: list[str | Path]) -> tuple[GammaEnsemble, dict[str, Any]]
     """The runs (or checkpoint folders) at `paths` as one GammaEnsemble (eval mode) and the
     state its export reads: the first member's, with ensemble_size set, the config's hash
     recomputed and `members` (each run's checkpoint, config hash and loss-only settings).
-    CheckpointError names the member and the field where they cannot be combined."""
+    CheckpointError names the member and the field where they cannot be combined.
+    """
     if len(paths) < 2:
         raise CheckpointError(f"an ensemble needs at least 2 runs, got {len(paths)}")
     loaded = [load_policy(p) for p in paths]

@@ -31,7 +31,8 @@ def predict_split(
     model: Policy, data: SplitData, device: torch.device | str = "cpu", batch_size: int = 256
 ) -> tuple[np.ndarray, np.ndarray]:
     """Predicted delta and std [S, 7] (float64) for every sample of a split, in order, and the
-    done probability [S] (None without a stop head)."""
+    done probability [S] (None without a stop head).
+    """
     model.eval().to(device)
     deltas, stds, dones = [], [], []
     for s in range(0, len(data), batch_size):
@@ -85,7 +86,8 @@ def evaluate_model(
 def stop_metrics(done: np.ndarray, data: SplitData, threshold: float = 0.5) -> dict[str, float]:
     """The learned stop against its labels: accuracy, precision and recall of done > threshold
     per sample, and per demonstration how many ticks before (-) or after (+) its labelled end
-    the prediction first says done (a premature stop ends a scan early)."""
+    the prediction first says done (a premature stop ends a scan early).
+    """
     said, true = done > threshold, data.done.numpy() > 0.5
     tp = float(np.sum(said & true))
     first = []
@@ -137,7 +139,8 @@ def markdown_report(res: dict[str, Any], title: str) -> str:
 
 def plot_trajectories(data: SplitData, pred: np.ndarray, target: Path, n_demos: int = 4) -> None:
     """Paper Fig. 2 (right)-like: per demo, the ground-truth path (camera x-y, cm), current
-    positions and the predicted next positions p_t + dp_pred joined to them."""
+    positions and the predicted next positions p_t + dp_pred joined to them.
+    """
     import matplotlib
 
     matplotlib.use("Agg")

@@ -76,7 +76,8 @@ class ResNeXtBlock1d(nn.Module):
 
 def quat_z_axis(q: torch.Tensor) -> torch.Tensor:
     """Third column of the rotation of unit quaternions [..., 4] (w, x, y, z): the probe axis.
-    The torch twin of `contract.pose.quat_to_matrix(q)[..., :, 2]`, needed inside the graph."""
+    The torch twin of `contract.pose.quat_to_matrix(q)[..., :, 2]`, needed inside the graph.
+    """
     w, x, y, z = q.unbind(-1)
     return torch.stack(
         [2 * (x * z + w * y), 2 * (y * z - w * x), 1 - 2 * (x * x + y * y)], dim=-1
@@ -104,7 +105,8 @@ class ProbeChannels(nn.Module):
 
     def set_camera(self, K: np.ndarray, image_hw: tuple[int, int]) -> None:
         """Install the camera's K [3, 3] for images of `image_hw` (the dataset/wire size); the
-        network sees them average-pooled by k, so pixel centre u maps to (u - (k - 1) / 2) / k."""
+        network sees them average-pooled by k, so pixel centre u maps to (u - (k - 1) / 2) / k.
+        """
         K = np.asarray(K, np.float64)
         if K.shape != (3, 3) or not np.all(np.isfinite(K)) or K[0, 0] <= 0 or K[1, 1] <= 0:
             raise ValueError(f"camera K must be a finite 3x3 with fx, fy > 0, got {K.tolist()}")
@@ -130,7 +132,8 @@ class ProbeChannels(nn.Module):
 
     def _project(self, p: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """Points [B, 3] in the camera frame -> pixel u, v [B] and depth z [B] (a point behind
-        the camera is projected from the 1 mm plane, far outside the image)."""
+        the camera is projected from the 1 mm plane, far outside the image).
+        """
         zc = p[:, 2].clamp(min=1e-3)
         u = self.K_net[0, 0] * p[:, 0] / zc + self.K_net[0, 2]
         v = self.K_net[1, 1] * p[:, 1] / zc + self.K_net[1, 2]
@@ -151,7 +154,8 @@ class ProbeChannels(nn.Module):
 
     def points_map(self, depth: torch.Tensor, pose: torch.Tensor) -> torch.Tensor:
         """Depth [B, h, w] (m, 0: no return) and poses [B, 7] -> [B, 3, h, w]: every pixel's
-        3-D point minus the probe's axis point, in cm (camera frame); 0 where depth is 0."""
+        3-D point minus the probe's axis point, in cm (camera frame); 0 where depth is 0.
+        """
         _, look = self.points(pose)
         x = (self.grid_u[None, None, :] - self.K_net[0, 2]) / self.K_net[0, 0] * depth
         y = (self.grid_v[None, :, None] - self.K_net[1, 2]) / self.K_net[1, 1] * depth
@@ -162,7 +166,8 @@ class ProbeChannels(nn.Module):
         """Past poses [B, L, 7] (camera frame, oldest first) -> [B, 2, h, w] in [0, 1]:
         "visited", the max over the past look points of a Gaussian `sigma_m` wide on the tissue
         (its pixel width from K and each point's depth), and "recent", the same with entry j
-        weighted (j + 1) / L, so the newest is brightest and the direction of travel shows."""
+        weighted (j + 1) / L, so the newest is brightest and the direction of travel shows.
+        """
         b, n = history.shape[0], history.shape[1]
         _, look = self.points(history.reshape(b * n, 7))
         u, v, zc = self._project(look)
@@ -194,7 +199,8 @@ class ProbeChannels(nn.Module):
         edge left by the raster's clipped line ends counts as done there, a missing line does
         not), the visible target's area (cm^2; the arm hides part of it), and the unscanned
         area's centroid relative to where the probe looks (cm, camera frame; 0 when nothing is
-        left). A stop and a direction need the whole area, which the probe crop does not show."""
+        left). A stop and a direction need the whole area, which the probe crop does not show.
+        """
         b, n = history.shape[0], history.shape[1] + 1
         _, look = self.points(torch.cat([history, pose[:, None]], dim=1).reshape(b * n, 7))
         look = look.view(b, n, 3)
@@ -230,7 +236,8 @@ class ProbeChannels(nn.Module):
         The normal is that of the plane z = a x + b y + c fitted (weighted least squares, a
         Gaussian window_m wide around the look point) to the back-projected depth: a 2 x 2
         system solved in closed form, because no linear-algebra solver exports to ONNX. With
-        no depth return near the look point the normal falls back to the probe axis (tilt 0)."""
+        no depth return near the look point the normal falls back to the probe axis (tilt 0).
+        """
         tip, look = self.points(pose)
         axis = (look - tip) / self.reach_m
         x = (self.grid_u[None, None, :] - self.K_net[0, 2]) / self.K_net[0, 0] * depth
@@ -276,7 +283,8 @@ class ProbeChannels(nn.Module):
         the image reads 0 (the normalised mean). Centring and metric scale make the mask's
         geometry relative to the probe the same wherever the camera stood. `jitter` [B, 3]
         (training augmentation): centre offset in fractions of the half window (u, v) and log
-        scale."""
+        scale.
+        """
         _, look = self.points(pose)
         u, v, zc = self._project(look)
         h, w = len(self.grid_v), len(self.grid_u)
@@ -309,7 +317,8 @@ Prediction = tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]  # delta, st
 class _SharedPolicy(nn.Module):
     """What one network and an ensemble share: the config, the normalisation statistics in
     buffers (fitted on the training split), the camera the probe channels project with, and
-    the step from normalised heads to a prediction in metres."""
+    the step from normalised heads to a prediction in metres.
+    """
 
     def __init__(self, config: GammaPolicyConfig) -> None:
         super().__init__()
@@ -363,7 +372,8 @@ class _SharedPolicy(nn.Module):
         self, mean: torch.Tensor, logvar: torch.Tensor, done: torch.Tensor | None
     ) -> Prediction:
         """Normalised heads -> delta [B, 7] (metres / quaternion units, camera frame), its
-        standard deviation [B, 7] and the done probability [B] (None without a stop head)."""
+        standard deviation [B, 7] and the done probability [B] (None without a stop head).
+        """
         delta = mean * self.action_std + self.action_mean
         std = torch.exp(0.5 * logvar) * self.action_std
         return delta, std, (torch.sigmoid(done) if done is not None else None)
@@ -373,7 +383,8 @@ class _SharedPolicy(nn.Module):
     ) -> Prediction:
         """Raw image [B, 5, h, w], pose [B, 7] (and history [B, L, 7]) -> delta [B, 7] (metres
         / quaternion units, camera frame), its standard deviation [B, 7] and the probability
-        [B] that the scan is done (None without a stop head)."""
+        [B] that the scan is done (None without a stop head).
+        """
         return self._prediction(*self.heads(image, pose, history=history))
 
     def predict(
@@ -393,7 +404,8 @@ class _SharedPolicy(nn.Module):
         self, batch: Mapping[str, torch.Tensor]
     ) -> tuple[torch.Tensor, dict[str, float]]:
         """Training step: batch {"image", "pose", "action"} (with scan memory "history", with a
-        stop head "done" [B] in {0, 1}) -> (loss, logs of its terms)."""
+        stop head "done" [B] in {0, 1}) -> (loss, logs of its terms).
+        """
         loss, logs, _ = self._loss_and_heads(batch)
         return loss, logs
 
@@ -401,14 +413,16 @@ class _SharedPolicy(nn.Module):
         self, batch: Mapping[str, torch.Tensor]
     ) -> tuple[torch.Tensor, dict[str, float], Prediction]:
         """`forward`'s (loss, logs) and `predict_all`'s (delta, std, done) on the batch's
-        observations, from one forward (validation)."""
+        observations, from one forward (validation).
+        """
         loss, logs, heads = self._loss_and_heads(batch)
         return loss, logs, self._prediction(*heads)
 
 
 class GammaPolicy(_SharedPolicy):
     """One network: observation (image, pose) -> Gaussian over the N-step pose delta, per pose
-    component (and with a stop head the logit of "the scan is done")."""
+    component (and with a stop head the logit of "the scan is done").
+    """
 
     def __init__(self, config: GammaPolicyConfig) -> None:
         if config.ensemble_size != 1:
@@ -470,7 +484,8 @@ class GammaPolicy(_SharedPolicy):
         """Raw image [B, 5, h, w] -> the encoder's input (normalised, the chosen channels, the
         drawn probe, 3-D points, history and still-to-scan channels, the probe crop and the
         coordinates) and the features computed in the graph [B, n_features] (coverage, then
-        tilt; None without either)."""
+        tilt; None without either).
+        """
         c = self.config
         feats = None
         x = (image - self.image_mean[None, :, None, None]) / self.image_std[None, :, None, None]
@@ -504,7 +519,8 @@ class GammaPolicy(_SharedPolicy):
         history: torch.Tensor | None = None,
     ) -> tuple[torch.Tensor, torch.Tensor | None]:
         """Everything before the heads: the decoder's pooled output z [B, channels] and the
-        features computed in the graph [B, n_features] (None without coverage or tilt input)."""
+        features computed in the graph [B, n_features] (None without coverage or tilt input).
+        """
         c = self.config
         if c.history_length and (history is None or history.shape[1:] != (c.history_length, 7)):
             got = None if history is None else tuple(history.shape)
@@ -529,7 +545,8 @@ class GammaPolicy(_SharedPolicy):
     ) -> Heads:
         """Raw image [B, 5, h, w], pose [B, 7] and (with scan memory) history [B, L, 7] ->
         (mean, logvar) [B, 7] in normalised units and the stop logit [B] (None without a stop
-        head). crop_jitter: training augmentation of the probe crop (see ProbeChannels.crop)."""
+        head). crop_jitter: training augmentation of the probe crop (see ProbeChannels.crop).
+        """
         c = self.config
         z, feats = self.trunk(image, pose, crop_jitter, history)
         t, r = self.translation_head(z), self.rotation_head(z)
@@ -572,7 +589,8 @@ class GammaEnsemble(_SharedPolicy):
 
     The statistics and the camera are installed here and in every member, so the state dict
     keeps the layout checkpoints have always had: these buffers at the top level, each member
-    whole under `members.<i>.`."""
+    whole under `members.<i>.`.
+    """
 
     def __init__(self, config: GammaPolicyConfig) -> None:
         if config.ensemble_size < 2:
@@ -597,7 +615,8 @@ class GammaEnsemble(_SharedPolicy):
 
     def _combine(self, outs: list[Heads]) -> Heads:
         """Members' heads -> the mixture's: mean of means, log of (mean variance + variance of
-        the means), and the members' mean done probability as a logit."""
+        the means), and the members' mean done probability as a logit.
+        """
         means = torch.stack([o[0] for o in outs])
         var = torch.stack([o[1].exp() for o in outs]).mean(0) + means.var(0, correction=0)
         done = None
@@ -617,7 +636,8 @@ class GammaEnsemble(_SharedPolicy):
         self, batch: Mapping[str, torch.Tensor]
     ) -> tuple[torch.Tensor, dict[str, float], Heads]:
         """The mean of the members' own losses and logs (each fits the labels alone, so they
-        stay different; not the loss of their average) and the mixture of their heads."""
+        stay different; not the loss of their average) and the mixture of their heads.
+        """
         parts = [m._loss_and_heads(batch) for m in self.members]
         logs = {k: sum(p[1][k] for p in parts) / len(parts) for k in parts[0][1]}
         loss = sum(p[0] for p in parts) / len(parts)
@@ -634,7 +654,8 @@ def build_policy(config: GammaPolicyConfig) -> Policy:
 
 class ObservationPolicy(nn.Module):
     """The wire interface: (rgb uint8, depth m, mask uint8, pose, and with scan memory history)
-    -> (delta m, std, and with a stop head done in [0, 1]); exported."""
+    -> (delta m, std, and with a stop head done in [0, 1]); exported.
+    """
 
     def __init__(self, policy: Policy) -> None:
         super().__init__()

@@ -104,7 +104,8 @@ class ResNetEncoder(nn.Module):
         """For export, not training: append zero input channels up to a multiple of `multiple`
         and extend the stem's weights with zeros to match. The same values; onnxruntime's
         blocked (NCHWc) convolution then takes the stem, which it does not at an odd channel
-        count: a 15-channel 64 x 64 stem ran 0.86 ms, padded to 16 0.45 ms (one thread)."""
+        count: a 15-channel 64 x 64 stem ran 0.86 ms, padded to 16 0.45 ms (one thread).
+        """
         extra = -self.conv1.in_channels % multiple
         if not extra or self.stem_pad:
             return
@@ -157,7 +158,8 @@ def read_state_dict(path: str | Path) -> dict[str, torch.Tensor]:
 def inflate_conv1(weight_rgb: torch.Tensor, in_channels: int) -> torch.Tensor:
     """Inflate conv1 from 3 to `in_channels` inputs: RGB filters kept, extra channels get the
     mean of the RGB filters, and the whole kernel is rescaled by 3/in_channels so the response
-    to an input of similar statistics keeps its magnitude."""
+    to an input of similar statistics keeps its magnitude.
+    """
     if weight_rgb.shape[1] != 3:
         raise PretrainedWeightsError(
             f"conv1.weight: expected 3 input channels, got {tuple(weight_rgb.shape)}"

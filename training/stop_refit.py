@@ -39,7 +39,8 @@ RESULT_FILE = "stop_refit.json"
 class StopRefitConfig:
     """The head's fit: Adam at `lr` with `weight_decay`, minibatches of `batch_size`, at most
     `epochs` passes, stopped after `patience` passes without a lower held-out BCE (the best
-    is kept). `holdout_every`: every k-th added demonstration is held out (k >= 2)."""
+    is kept). `holdout_every`: every k-th added demonstration is held out (k >= 2).
+    """
 
     epochs: int = 300
     patience: int = 30
@@ -74,7 +75,8 @@ def members(model: Policy) -> list[GammaPolicy]:
 def stop_inputs(nets: Sequence[GammaPolicy], data: SplitData, batch_size: int = 128,
                 progress: bool = False, desc: str = "stop inputs") -> list[torch.Tensor]:
     """Each network's stop-head input for every sample of `data` ([S, F] per network), in
-    eval mode: one forward pass of the trunk over the split."""
+    eval mode: one forward pass of the trunk over the split.
+    """
     for m in nets:
         m.eval()
     out: list[list[torch.Tensor]] = [[] for _ in nets]
@@ -98,7 +100,8 @@ def fit_head(head: torch.nn.Module, x_train: torch.Tensor, y_train: torch.Tensor
              ) -> tuple[torch.nn.Module, list[dict[str, float]]]:
     """Fit `head` (a copy; the argument is untouched) on (x_train, y_train), early-stopped on
     the held-out BCE; returns the best head (the start when nothing beats it) and the curve
-    (epoch 0: the start)."""
+    (epoch 0: the start).
+    """
     gen = torch.Generator().manual_seed(cfg.seed)
     head = copy.deepcopy(head).train()
     opt = torch.optim.AdamW(head.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
@@ -127,7 +130,8 @@ def fit_head(head: torch.nn.Module, x_train: torch.Tensor, y_train: torch.Tensor
 
 def holdout_samples(data: SplitData, every: int) -> torch.Tensor:
     """[S] bool: the samples of every `every`-th added (non-expert) demonstration, or of the
-    last one when there are fewer than `every` (ValueError with fewer than two)."""
+    last one when there are fewer than `every` (ValueError with fewer than two).
+    """
     added = [i for i, src in enumerate(data.source) if src != "expert"]
     if len(added) < 2:
         raise ValueError(f"refit_stop: {len(added)} added demonstrations; the stop refit needs "
@@ -145,7 +149,8 @@ def refit_stop(
 ) -> dict[str, Any]:
     """Refit `init_run`'s stop head(s) on the training split plus `add_train` (DAgger files),
     the rest frozen; write the run to `out` (refused when it holds checkpoints). Returns the
-    summary stored in out/stop_refit.json."""
+    summary stored in out/stop_refit.json.
+    """
     from gammapilot.training.train import check_run_dir, load_splits
 
     out = Path(out)

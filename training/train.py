@@ -99,7 +99,8 @@ def validate(
     model: Policy, data: SplitData, device: torch.device, info: DistInfo, batch_size: int
 ) -> dict[str, float]:
     """Mean validation loss terms and mean distance error [cm] (of an ensemble's mean
-    prediction) over the split (all ranks); one forward per batch."""
+    prediction) over the split (all ranks); one forward per batch.
+    """
     model.eval()
     idx = torch.arange(info.rank, len(data), info.world)
     sums = torch.zeros(8, dtype=torch.float64)
@@ -125,7 +126,8 @@ def validate(
 @torch.no_grad()
 def update_ema(ema: torch.nn.Module, model: torch.nn.Module, decay: float, step: int) -> None:
     """ema <- d * ema + (1 - d) * model for parameters and float buffers (BatchNorm's running
-    statistics), d = min(decay, (1 + step) / (10 + step)); integer buffers are copied."""
+    statistics), d = min(decay, (1 + step) / (10 + step)); integer buffers are copied.
+    """
     d = min(decay, (1.0 + step) / (10.0 + step))
     for e, m in zip(ema.parameters(), model.parameters(), strict=True):
         e.lerp_(m, 1.0 - d)
@@ -139,7 +141,8 @@ def update_ema(ema: torch.nn.Module, model: torch.nn.Module, decay: float, step:
 def plot_losses(metrics: list[dict[str, Any]], target: Path) -> None:
     """Training and validation loss per epoch (PNG). Epochs are whole numbers on the x axis,
     which spans at least three (a run of one epoch is a point, not ticks 0.96-1.04); the
-    distance axis starts at 0."""
+    distance axis starts at 0.
+    """
     import matplotlib
 
     matplotlib.use("Agg")
@@ -179,7 +182,8 @@ def _read_metrics(path: Path, upto_epoch: int) -> list[dict[str, Any]]:
 def model_spec(data_path: str | Path, pc: GammaPolicyConfig) -> PolicySpec:
     """The spec a policy of config `pc` trained on this file serves: the file's image size and
     rate, the policy's horizon, memory and stop, the camera K it projects with (policies that
-    draw into the image) and the expert's standoff."""
+    draw into the image) and the expert's standoff.
+    """
     spec = spec_from_file(data_path, pc.action_horizon)
     expert = dataset_attrs(data_path).get("generator_config", {}).get("expert", {})
     return dataclasses.replace(
@@ -191,7 +195,8 @@ def model_spec(data_path: str | Path, pc: GammaPolicyConfig) -> PolicySpec:
 
 def setup_device(device: str, threads: int | None) -> tuple[torch.device, DistInfo]:
     """This rank's device (under torchrun one GPU per rank) and process group, and torch's CPU
-    threads: `threads`, else the cores shared out among CPU ranks."""
+    threads: `threads`, else the cores shared out among CPU ranks.
+    """
     dev = pick_device(device)
     info = init_distributed(dev)
     if dev.type == "cuda" and info.world > 1:
@@ -221,7 +226,8 @@ def load_splits(
 ) -> tuple[SplitData, SplitData]:
     """The training set (the train splits of `data_path` and of each `add_train` file) and
     `data_path`'s validation split, at the policy's image size, horizon and scan memory, of
-    the demonstrations of `scenes` only (None: all)."""
+    the demonstrations of `scenes` only (None: all).
+    """
     hw, hist = pc.image_hw, (pc.history_length, pc.history_stride)
     train_data = concat_splits([
         read_split(p, "train", pc.action_horizon, hw, max_demos, progress, history=hist,
@@ -239,7 +245,8 @@ def build_model(
 ) -> tuple[Policy, dict[str, np.ndarray]]:
     """The policy to train and its normalisation statistics: fitted on the training set, or
     `init_from`'s weights with its statistics (they were fitted to each other); the file's
-    camera when the policy projects; `pretrained` ImageNet weights in every encoder."""
+    camera when the policy projects; `pretrained` ImageNet weights in every encoder.
+    """
     stats = fit_normalization(train_data)
     model = build_policy(pc)
     start = None
@@ -267,7 +274,8 @@ def build_model(
 class Trainer:
     """One rank's part of a training run. Built once (device, data, model, optimiser,
     schedule, EMA, resumed state), then `run` goes epoch by epoch: `train_epoch`, `validate`
-    and, on the main rank, `save_epoch`. `train` is the usual way in."""
+    and, on the main rank, `save_epoch`. `train` is the usual way in.
+    """
 
     def __init__(
         self, data_path: str | Path, out_dir: str | Path, cfg: ExperimentConfig, *,
@@ -299,7 +307,8 @@ class Trainer:
 
     def _build_optimisation(self) -> None:
         """The model on its device (in DDP across ranks), its EMA copy, AdamW and the warm-up +
-        cosine schedule over the whole run."""
+        cosine schedule over the whole run.
+        """
         tc, info = self.cfg.train, self.info
         self.model.to(self.dev)
         self.net: torch.nn.Module = self.model
@@ -320,7 +329,8 @@ class Trainer:
 
     def _resume(self) -> tuple[int, float]:
         """Model, EMA, optimiser and schedule from the last checkpoint; returns the first
-        epoch still to run and the best validation figure so far."""
+        epoch still to run and the best validation figure so far.
+        """
         ck = ckpt.resolve(self.out, "last")
         prev = ckpt.read_state(ck)
         # the stored config read as this version reads it (an old run's removed options
@@ -384,7 +394,8 @@ class Trainer:
 
     def train_epoch(self, epoch: int) -> dict[str, float]:
         """One pass over this rank's share of an order drawn from (seed, epoch), augmented
-        from (seed, epoch, rank); the mean loss terms over all ranks."""
+        from (seed, epoch, rank); the mean loss terms over all ranks.
+        """
         tc, info = self.cfg.train, self.info
         self.net.train()
         g = torch.Generator().manual_seed(tc.seed * 1_000_003 + epoch)
@@ -409,7 +420,8 @@ class Trainer:
 
     def save_epoch(self, epoch: int, row: dict[str, Any], improved: bool) -> None:
         """The main rank's record of an epoch: its checkpoint (best.json moved onto it when
-        it improved, folders no pointer needs pruned), its metrics row, the loss plot."""
+        it improved, folders no pointer needs pruned), its metrics row, the loss plot.
+        """
         sel = self.cfg.train.select_by
         ckpt.save_checkpoint(self.out, epoch, self.model, self.opt, self.sched,
                              {**self.base_state, "best_val": self.best_val, "metrics": row},
@@ -446,7 +458,8 @@ class Trainer:
 
     def run(self, stop_after_epoch: int | None = None) -> dict[str, Any]:
         """The epochs not yet done, up to the config's last (or `stop_after_epoch`); returns
-        the last epoch's row with the best validation figure and the run directory."""
+        the last epoch's row with the best validation figure and the run directory.
+        """
         tc = self.cfg.train
         summary: dict[str, Any] = dict(self.history[-1]) if self.history else {}
         if self.start_epoch > tc.epochs and self.show:
