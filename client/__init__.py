@@ -1,6 +1,8 @@
-"""Clients of the gammapilot service: PolicyClient (inference over Zenoh), the scan policy a
-robot's loop runs (`client.scan_policy`: reset / select_action, holding the scan memory and the
-step and stop rules) and the metrics client (rollout telemetry -> report).
+"""Clients of the gammapilot service: the inference client, the scan policy and the metrics client.
+
+PolicyClient does inference over Zenoh; the scan policy a robot's loop runs
+(`client.scan_policy`: reset / select_action) holds the scan memory and the step and stop
+rules; the metrics client turns rollout telemetry into a report.
 
 Imports contract, common and zenoh only; the rollout harness and the metrics client build on
 it. The names below load on first use, so `client.scan_policy` (numpy only) works where zenoh is

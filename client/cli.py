@@ -1,5 +1,6 @@
-"""`gammapilot metrics`: the closed-loop report from rollout telemetry. Standard library only at
-module level.
+"""`gammapilot metrics`: the closed-loop report from rollout telemetry.
+
+Standard library only at module level.
 """
 
 from __future__ import annotations
@@ -8,6 +9,7 @@ import argparse
 
 
 def register(sub: argparse._SubParsersAction) -> None:
+    """Add the `metrics` subcommand to the CLI's subparsers."""
     m = sub.add_parser(
         "metrics",
         help="listen to rollout telemetry and write the closed-loop report",

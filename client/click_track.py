@@ -1,5 +1,7 @@
-"""The probe's audible click track: a WAV with one click per count, as a gamma probe's
-loudspeaker sounds it (surgeons find the node by ear: the click rate rises over it).
+"""The probe's audible click track: a WAV with one click per count.
+
+A gamma probe's loudspeaker sounds it so (surgeons find the node by ear: the click rate rises
+over it).
 
 Each tick's counts (telemetry version 2) are placed at uniform random times within that tick:
 given the number of events of a Poisson process in an interval, their times are uniform in it,
@@ -27,8 +29,9 @@ ONSET_LEVEL = CLICK_AMPLITUDE / 4  # read_click_starts: a click starts where the
 
 def click_samples(counts: np.ndarray, dt: float, rng: np.random.Generator,
                   sample_rate_hz: int = SAMPLE_RATE_HZ) -> np.ndarray:
-    """The sample index [sum(counts)] (sorted) where each click starts: counts [T] per tick of
-    dt [s], each tick's clicks uniform within it.
+    """Return the sample index [sum(counts)] (sorted) where each click starts.
+
+    counts [T] per tick of dt [s]; each tick's clicks are uniform within it.
     """
     counts = np.asarray(counts)
     if counts.ndim != 1:
@@ -47,8 +50,10 @@ def click_samples(counts: np.ndarray, dt: float, rng: np.random.Generator,
 
 def click_waveform(starts: np.ndarray, n_samples: int,
                    sample_rate_hz: int = SAMPLE_RATE_HZ) -> np.ndarray:
-    """int16 samples [n_samples]: a click (a decaying pulse, its first sample at the full
-    click amplitude) at each start index, overlapping clicks summed and clipped.
+    """Return int16 samples [n_samples] with a click at each start index.
+
+    A click is a decaying pulse, its first sample at the full click amplitude; overlapping
+    clicks are summed and clipped.
     """
     k = max(1, round(CLICK_S * sample_rate_hz))
     click = CLICK_AMPLITUDE * np.exp(-np.arange(k) / (CLICK_DECAY_S * sample_rate_hz))
@@ -62,8 +67,9 @@ def click_waveform(starts: np.ndarray, n_samples: int,
 def write_click_track(path: str | Path, counts: np.ndarray, dt: float,
                       rng: np.random.Generator,
                       sample_rate_hz: int = SAMPLE_RATE_HZ) -> int:
-    """Write the click track of counts [T] per tick of dt [s] to a mono 16-bit WAV (atomic),
-    as long as the episode; returns the number of clicks (= sum(counts)).
+    """Write the click track of counts [T] per tick of dt [s] to a mono 16-bit WAV (atomic).
+
+    The track is as long as the episode; returns the number of clicks (= sum(counts)).
     """
     starts = click_samples(counts, dt, rng, sample_rate_hz)
     pcm = click_waveform(starts, round(len(counts) * dt * sample_rate_hz), sample_rate_hz)
@@ -76,9 +82,11 @@ def write_click_track(path: str | Path, counts: np.ndarray, dt: float,
 
 
 def read_click_starts(path: str | Path) -> tuple[np.ndarray, int]:
-    """Click onsets read back from a WAV written here, (sample indices, sample rate): where
-    the track rises past ONSET_LEVEL. A click stays above it for CLICK_DECAY_S * ln 4 (0.2 ms):
-    a second click starting within that of the first merges with it.
+    """Read click onsets back from a WAV written here: (sample indices, sample rate).
+
+    An onset is where the track rises past ONSET_LEVEL. A click stays above it for
+    CLICK_DECAY_S * ln 4 (0.2 ms): a second click starting within that of the first merges with
+    it.
     """
     with wave.open(str(path), "rb") as w:
         rate = w.getframerate()

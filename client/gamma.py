@@ -1,5 +1,6 @@
-"""The gamma probe's response: expected count rate from point sources of Tc-99m, shared by the
-simulator (sim_harness/radiotracer.py, which draws the counts) and the localiser
+"""The gamma probe's response: expected count rate from point sources of Tc-99m.
+
+Shared by the simulator (sim_harness/radiotracer.py, which draws the counts) and the localiser
 (client/localise.py, which fits the same model to the counts to find the nodes). Pure numpy.
 
 It lives in client/ because both need it and only one direction of import is allowed:
@@ -29,8 +30,10 @@ MU_SOFT_TISSUE_PER_M = 15.0  # 0.15 /cm at 140 keV: half-value layer ln 2 / mu =
 
 @dataclasses.dataclass(frozen=True)
 class ProbeModel:
-    """The probe's response (defaults: a probe vendor's published performance criteria; the
-    SENSEI probe's own figures are not published).
+    """The probe's response.
+
+    Defaults: a probe vendor's published performance criteria; the SENSEI probe's own figures
+    are not published.
 
     sensitivity_cps_per_mbq: on the axis, in air, at reference_distance_m from the face (the
     criterion "> 5,000 cps/MBq" names no distance; taking it at 1 cm is the conservative
@@ -60,17 +63,20 @@ class ProbeModel:
             raise ValueError(f"mu_per_m: must be >= 0, got {self.mu_per_m}")
 
     def to_dict(self) -> dict[str, float]:
+        """Return the model as a plain dict of its fields."""
         return dataclasses.asdict(self)
 
     @classmethod
     def from_dict(cls, d: Mapping[str, Any]) -> ProbeModel:
+        """Build a model from `to_dict`'s output; unknown keys are ignored, missing ones default."""
         names = {f.name for f in dataclasses.fields(cls)}
         return cls(**{k: float(v) for k, v in d.items() if k in names})
 
     def angular_response(self, cos_theta: np.ndarray) -> np.ndarray:
-        """g(theta) in [shield_transmission, 1] from cos(theta) [...]: exp(-4 ln2 theta^2 /
-        FWHM^2), 1/2 at theta = FWHM / 2, never below the shield's transmission (behind the
-        face, theta > 90 deg, only the shield's transmission).
+        """Return g(theta) in [shield_transmission, 1] from cos(theta) [...].
+
+        g = exp(-4 ln2 theta^2 / FWHM^2), 1/2 at theta = FWHM / 2, never below the shield's
+        transmission (behind the face, theta > 90 deg, only the shield's transmission).
         """
         theta = np.arccos(np.clip(cos_theta, -1.0, 1.0))
         fwhm = math.radians(self.fwhm_deg)
@@ -97,17 +103,19 @@ class ProbeModel:
         return self.sensitivity_cps_per_mbq * self.angular_response(cos) * geometric * atten
 
     def effective_solid_angle_sr(self) -> float:
-        """The integral of g over the hemisphere in front of the face [sr]."""
+        """Return the integral of g over the hemisphere in front of the face [sr]."""
         theta = np.linspace(0.0, math.pi / 2, 4001)
         g = self.angular_response(np.cos(theta))
         f = g * np.sin(theta)
         return float(2 * math.pi * np.sum((f[1:] + f[:-1]) / 2 * np.diff(theta)))
 
     def background_cps(self, concentration_mbq_per_m3: float) -> float:
-        """Rate from a uniform activity concentration filling the half-space in front of the
-        face [cps]: S c r0^2 Omega_eff / mu, independent of the standoff (each shell's volume
-        grows as r^2 and the inverse square cancels it; the tissue attenuates along the
-        depth). A flat tissue below a perpendicular probe; with mu = 0 it diverges (inf).
+        """Return the rate from a uniform activity concentration in front of the face [cps].
+
+        The concentration fills the half-space in front of the face: S c r0^2 Omega_eff / mu,
+        independent of the standoff (each shell's volume grows as r^2 and the inverse square cancels
+        it; the tissue attenuates along the depth). A flat tissue below a perpendicular probe; with
+        mu = 0 it diverges (inf).
         """
         if self.mu_per_m == 0:
             return math.inf
@@ -126,8 +134,9 @@ def half_value_layer_m(mu_per_m: float) -> float:
 
 
 def probe_axis(pose: np.ndarray) -> np.ndarray:
-    """The probe axis (the tip frame's z, out of the face) [..., 3] of poses [..., 7]
-    (scalar-first unit quaternions): the rotation matrix's third column.
+    """Return the probe axis (the tip frame's z, out of the face) [..., 3] of poses [..., 7].
+
+    Poses carry scalar-first unit quaternions; the axis is the rotation matrix's third column.
     """
     q = np.asarray(pose, np.float64)[..., 3:7]
     q = q / np.linalg.norm(q, axis=-1, keepdims=True)

@@ -1,7 +1,9 @@
-"""Hot-spot localisation from one episode's counts and probe poses: a maximum-likelihood fit of
-the probe's response model (client/gamma.py) to the Poisson counts, one node at a time, each
-kept when the likelihood-ratio test against the model without it says so; then the found nodes
-are matched to the true ones. Pure numpy (+ scipy's Nelder-Mead); the metrics client calls it.
+"""Hot-spot localisation from one episode's counts and probe poses.
+
+A maximum-likelihood fit of the probe's response model (client/gamma.py) to the Poisson
+counts, one node at a time, each kept when the likelihood-ratio test against the model without
+it says so; then the found nodes are matched to the true ones. Pure numpy (+ scipy's
+Nelder-Mead); the metrics client calls it.
 
 The fitted model: rate_t = b + a_inj f_inj(t) + sum_k a_k f(x_k, t); b the background [cps],
 a the activities [MBq], f the response per MBq. The injection site's position is known (it is
@@ -29,7 +31,9 @@ from gammapilot.client.gamma import ProbeModel, probe_axis
 
 @dataclasses.dataclass(frozen=True)
 class LocaliseConfig:
-    """grid_step_m / margin_m / depths_m: the candidate positions searched (x-y grid over the
+    """Settings of the localisation: the candidates searched, the threshold, the node limits.
+
+    grid_step_m / margin_m / depths_m: the candidate positions searched (x-y grid over the
     scanned surface and this far beyond it; depths below it). threshold: 2 ln(likelihood
     ratio) a node must add to be found (25: chance only ~1e-6 per candidate, and the scan has
     some hundreds of them). max_nodes: at most this many are sought. min_separation_m: a new
@@ -79,8 +83,10 @@ class LocaliseConfig:
 
 @dataclasses.dataclass(frozen=True)
 class DetectionRule:
-    """Which true nodes a scan should find (the "detection limit"): at least min_activity_mbq
-    and at most max_depth_m deep; a found node within match_radius_m of a true one is it.
+    """Which true nodes a scan should find (the "detection limit").
+
+    At least min_activity_mbq and at most max_depth_m deep; a found node within match_radius_m
+    of a true one is it.
     """
 
     min_activity_mbq: float = 1.0
@@ -95,8 +101,10 @@ class DetectionRule:
 
 @dataclasses.dataclass
 class Scan:
-    """What the probe did: face positions [T, 3], unit axes [T, 3], the surface points the
-    axis hit [T, 3] (NaN: it missed), counts [T], the tick dt [s].
+    """What the probe did over one episode.
+
+    Face positions [T, 3], unit axes [T, 3], the surface points the axis hit [T, 3] (NaN: it
+    missed), counts [T], the tick dt [s].
     """
 
     face: np.ndarray
@@ -112,8 +120,9 @@ class Scan:
     @classmethod
     def from_steps(cls, steps: Sequence[Mapping[str, np.ndarray]],
                    control_rate_hz: float) -> Scan:
-        """The scan of telemetry steps in tick order (tip_pose_world, standoff_m, counts):
-        the probe face at the tip, the surface point standoff_m along its axis.
+        """Build the scan of telemetry steps in tick order (tip_pose_world, standoff_m, counts).
+
+        The probe face is at the tip, the surface point standoff_m along its axis.
         """
         poses = np.stack([np.asarray(s["tip_pose_world"], float) for s in steps])
         standoff = np.array([float(s["standoff_m"][0]) for s in steps])
@@ -130,9 +139,10 @@ class Scan:
 
 def tissue_path_estimate(scan: Scan, src: np.ndarray, plane_point: np.ndarray | None = None,
                          plane_normal: np.ndarray | None = None) -> np.ndarray:
-    """Estimated path through tissue [T, S] from sources [S, 3] to every face: the line's
-    stretch below a plane through the nearest scanned surface point (or the given plane,
-    [S, 3] each), never longer than the line.
+    """Estimate the path through tissue [T, S] [m] from sources [S, 3] to every face.
+
+    The line's stretch below a plane through the nearest scanned surface point (or the given
+    plane, [S, 3] each), never longer than the line.
     """
     src = np.asarray(src, float).reshape(-1, 3)
     if plane_point is None:
@@ -149,7 +159,7 @@ def tissue_path_estimate(scan: Scan, src: np.ndarray, plane_point: np.ndarray | 
 
 
 def templates(scan: Scan, probe: ProbeModel, src: np.ndarray, **plane) -> np.ndarray:
-    """Expected counts per tick per MBq [S, T] of sources [S, 3]."""
+    """Return the expected counts per tick per MBq [S, T] of sources [S, 3]."""
     path = tissue_path_estimate(scan, src, **plane)
     return (probe.unit_rate_cps(scan.face, scan.axis, src, path) * scan.dt).T
 
@@ -162,9 +172,10 @@ def log_likelihood(counts: np.ndarray, lam: np.ndarray) -> np.ndarray:
 
 def fit_amplitudes(counts: np.ndarray, F: np.ndarray, iterations: int = 80,
                    init: np.ndarray | None = None, upper: np.ndarray | None = None) -> np.ndarray:
-    """Non-negative amplitudes [..., J] maximising the Poisson likelihood of counts [T] under
-    lam = theta @ F, F [..., J, T] (EM: multiplicative updates keep them >= 0), each at most
-    `upper` [J] (inf: unbounded; clipped after every update).
+    """Return non-negative amplitudes [..., J] maximising the Poisson likelihood of counts [T].
+
+    Under lam = theta @ F, F [..., J, T] (EM: multiplicative updates keep them >= 0), each at
+    most `upper` [J] (inf: unbounded; clipped after every update).
     """
     F = np.asarray(F, float)
     denom = np.maximum(F.sum(-1), 1e-30)
@@ -180,9 +191,11 @@ def fit_amplitudes(counts: np.ndarray, F: np.ndarray, iterations: int = 80,
 
 @dataclasses.dataclass
 class Found:
-    """One found node: position [3] (world, m: the estimate reported, LocaliseConfig.position),
-    activity [MBq], its 2 ln likelihood ratio, how far (x-y, m) a position about as likely
-    lies (LocaliseConfig.ambiguity_2dll), and the maximum-likelihood position the fit uses
+    """One found node: its position, activity, likelihood ratio and ambiguity.
+
+    position [3] (world, m: the estimate reported, LocaliseConfig.position), activity [MBq], its
+    2 ln likelihood ratio, how far (x-y, m) a position about as likely lies
+    (LocaliseConfig.ambiguity_2dll), and the maximum-likelihood position the fit uses
     (fit_position [3]; None: position).
     """
 
@@ -202,9 +215,10 @@ def localise(scan: Scan, probe: ProbeModel, injection: Mapping[str, Any] | None 
              cfg: LocaliseConfig = LocaliseConfig(),
              region_xy: Sequence[Sequence[float]] | None = None
              ) -> tuple[list[Found], dict[str, float]]:
-    """The nodes the counts show, strongest first, and the fit's figures (background cps,
-    injection activity, the last candidate's likelihood ratio). region_xy: the target area's
-    outline (world x-y) when known: nodes are sought under it only.
+    """Find the nodes the counts show, strongest first, and the fit's figures.
+
+    The figures: background cps, injection activity, the last candidate's likelihood ratio.
+    region_xy: the target area's outline (world x-y) when known: nodes are sought under it only.
 
     Every candidate is scored with all amplitudes (background, injection site, the nodes found
     so far and its own) fitted again: the node's counts are not left to the background or the
@@ -285,9 +299,10 @@ def localise(scan: Scan, probe: ProbeModel, injection: Mapping[str, Any] | None 
 def _node_lrs(scan: Scan, probe: ProbeModel, counts: np.ndarray, fixed: list[np.ndarray],
               pos: Sequence[np.ndarray], upper: np.ndarray, cfg: LocaliseConfig
               ) -> tuple[float, list[float]]:
-    """The log-likelihood of the fit with all nodes at pos [K][3], and each node's 2 ln
-    likelihood ratio: that fit against the fit without it (every other amplitude fitted
-    again).
+    """Return the fit's log-likelihood with all nodes at pos [K][3], and each node's 2 ln LR.
+
+    Each node's likelihood ratio: that fit against the fit without it (every other amplitude
+    fitted again).
     """
     Fn = [templates(scan, probe, p[None])[0] for p in pos]
 
@@ -303,9 +318,10 @@ def _node_lrs(scan: Scan, probe: ProbeModel, counts: np.ndarray, fixed: list[np.
 def _refit_jointly(scan: Scan, probe: ProbeModel, counts: np.ndarray, fixed: list[np.ndarray],
                    pos: Sequence[np.ndarray], upper: np.ndarray, cfg: LocaliseConfig,
                    region=None) -> list[np.ndarray]:
-    """The nodes' positions [K][3] fitted together (Nelder-Mead over every node's x-y and
-    depth below the scanned surface, within the same bounds as _refine; all amplitudes
-    fitted again at every step), from pos.
+    """Fit the nodes' positions [K][3] together, from pos.
+
+    Nelder-Mead over every node's x-y and depth below the scanned surface, within the same bounds
+    as _refine; all amplitudes fitted again at every step.
     """
     from scipy.optimize import minimize
 
@@ -329,10 +345,12 @@ def _refit_jointly(scan: Scan, probe: ProbeModel, counts: np.ndarray, fixed: lis
 
 
 def _placement(scan: Scan, cfg: LocaliseConfig, region=None):
-    """Parameters [K, 3] (x, y, depth below the scanned surface) -> node positions [K, 3], held
-    within the bounds a fit searches: x-y inside the target area (or else the scanned box
-    widened by cfg.margin_m: the scan says nothing of what lies beyond the searched region),
-    the depth within cfg.depth_range_m (a node lies in the tissue).
+    """Return the map from parameters [K, 3] (x, y, depth) to node positions [K, 3].
+
+    Depth is below the scanned surface. The positions are held within the bounds a fit searches:
+    x-y inside the target area (or else the scanned box widened by cfg.margin_m: the scan says
+    nothing of what lies beyond the searched region), the depth within cfg.depth_range_m (a
+    node lies in the tissue).
     """
     lo = scan._surf[:, :2].min(0) - cfg.margin_m
     hi = scan._surf[:, :2].max(0) + cfg.margin_m
@@ -347,7 +365,7 @@ def _placement(scan: Scan, cfg: LocaliseConfig, region=None):
 
 
 def _parameters(scan: Scan, x: np.ndarray) -> np.ndarray:
-    """A position [3] -> the parameters _placement takes: x, y, depth below the surface."""
+    """Return the parameters _placement takes for a position [3]: x, y, depth below the surface."""
     top = below_surface(scan, x[None, :2], np.zeros(1))[0]
     return np.array([x[0], x[1], float(np.linalg.norm(top - x))])
 
@@ -355,9 +373,11 @@ def _parameters(scan: Scan, x: np.ndarray) -> np.ndarray:
 def joint_fit(counts: np.ndarray, F0: np.ndarray, theta0: np.ndarray, Fc: np.ndarray,
               upper: np.ndarray, iterations: int, chunk: int = 512
               ) -> tuple[np.ndarray, np.ndarray]:
-    """Log-likelihood [C] and amplitudes [C, J + 1] of the model F0 [J, T] plus one more
-    source of template Fc[c] [T] each, every amplitude fitted again (EM from the fit without
-    it, theta0 [J], and the new amplitude's own best guess on top of it).
+    """Fit one more source per candidate: log-likelihood [C] and amplitudes [C, J + 1].
+
+    The model is F0 [J, T] plus one more source of template Fc[c] [T] each, every amplitude
+    fitted again (EM from the fit without it, theta0 [J], and the new amplitude's own best
+    guess on top of it).
     """
     lam0 = np.maximum(theta0 @ F0, 1e-12)
     ll = np.empty(len(Fc))
@@ -376,8 +396,9 @@ def joint_fit(counts: np.ndarray, F0: np.ndarray, theta0: np.ndarray, Fc: np.nda
 def _ambiguity(scan: Scan, probe: ProbeModel, counts: np.ndarray, F0: np.ndarray,
                x: np.ndarray, upper: np.ndarray, cfg: LocaliseConfig, region=None
                ) -> tuple[float, np.ndarray]:
-    """How far [m] in x-y from the found node x a position about as likely lies, and the
-    likelihood-weighted mean position [3]. The map: a 2 mm x-y grid centred on x (within
+    """Return how far [m] in x-y a position about as likely as x lies, and the mean position.
+
+    The mean is likelihood-weighted [3]. The map: a 2 mm x-y grid centred on x (within
     ambiguity_reach_m, under the target area where known) times the depths (every
     ambiguity_depth_step_m), each point's likelihood with its own amplitude fitted on top of
     the others' (F0 [J, T], fitted with x). The reach: the farthest x-y point whose likelihood,
@@ -412,8 +433,9 @@ def _ambiguity(scan: Scan, probe: ProbeModel, counts: np.ndarray, F0: np.ndarray
 
 
 def _inside(region, xy: np.ndarray) -> np.ndarray:
-    """x-y [2] kept under the region (its nearest boundary point when outside; as it is when
-    there is no region).
+    """Keep x-y [2] under the region.
+
+    Its nearest boundary point when outside; as it is when there is no region.
     """
     if region is None:
         return xy
@@ -427,9 +449,7 @@ def _inside(region, xy: np.ndarray) -> np.ndarray:
 
 
 def _separated_best(grid: np.ndarray, score: np.ndarray, k: int, sep: float) -> list[int]:
-    """Indices of the k best candidates [C, 3] by score, each at least sep from the others
-    kept.
-    """
+    """Return the indices of the k best candidates [C, 3] by score, each sep from those kept."""
     out: list[int] = []
     for c in np.argsort(-score):
         if all(np.linalg.norm(grid[c] - grid[o]) >= sep for o in out):
@@ -440,8 +460,9 @@ def _separated_best(grid: np.ndarray, score: np.ndarray, k: int, sep: float) -> 
 
 
 def _region(region_xy, cfg: LocaliseConfig):
-    """The searched outline as a shapely polygon (the target area, region_margin_m wider), or
-    None where the episode names none.
+    """Return the searched outline as a shapely polygon, or None where the episode names none.
+
+    The outline is the target area, region_margin_m wider.
     """
     if region_xy is None:
         return None
@@ -454,9 +475,10 @@ def _region(region_xy, cfg: LocaliseConfig):
 
 
 def _candidates(scan: Scan, cfg: LocaliseConfig, region=None) -> np.ndarray:
-    """Candidate positions [C, 3]: an x-y grid over the target area (region) or else over the
-    scanned surface and margin_m beyond it, each depth below the plane of its nearest surface
-    sample.
+    """Return candidate positions [C, 3].
+
+    An x-y grid over the target area (region) or else over the scanned surface and margin_m
+    beyond it, each depth below the plane of its nearest surface sample.
     """
     surf = scan._surf
     if not len(surf):
@@ -480,8 +502,10 @@ def _candidates(scan: Scan, cfg: LocaliseConfig, region=None) -> np.ndarray:
 
 
 def below_surface(scan: Scan, xy: np.ndarray, depth_m: np.ndarray) -> np.ndarray:
-    """Points [N, 3] depth_m [N] below the scanned surface at x-y [N, 2]: on the plane of the
-    nearest surface sample (normal to that tick's axis), then along its inward normal.
+    """Return points [N, 3] depth_m [N] below the scanned surface at x-y [N, 2].
+
+    On the plane of the nearest surface sample (normal to that tick's axis), then along its
+    inward normal.
     """
     surf, normal = scan._surf, scan._normal
     k = np.argmin(((surf[None, :, :2] - xy[:, None]) ** 2).sum(-1), axis=1)
@@ -492,8 +516,9 @@ def below_surface(scan: Scan, xy: np.ndarray, depth_m: np.ndarray) -> np.ndarray
 
 def _profile_amplitudes(counts: np.ndarray, lam0: np.ndarray, F: np.ndarray,
                         iterations: int = 12) -> np.ndarray:
-    """The amplitude a >= 0 [C] of F [C, T] on top of the rate lam0 [T] that maximises the
-    Poisson likelihood (Newton from the least-squares guess).
+    """Return the amplitude a >= 0 [C] of F [C, T] on top of lam0 [T] maximising the likelihood.
+
+    The Poisson likelihood; Newton from the least-squares guess.
     """
     a = np.maximum((counts - lam0).clip(0) @ F.T / np.maximum((F**2).sum(-1), 1e-30), 0.0)
     for _ in range(iterations):
@@ -507,10 +532,11 @@ def _profile_amplitudes(counts: np.ndarray, lam0: np.ndarray, F: np.ndarray,
 def _refine(scan: Scan, probe: ProbeModel, counts: np.ndarray, F0: np.ndarray,
             theta0: np.ndarray, x0: np.ndarray, upper: np.ndarray, cfg: LocaliseConfig,
             region=None):
-    """The candidate's position refined by Nelder-Mead on the likelihood with every amplitude
-    fitted again, over x-y (within the target area, or else the searched box) and the depth
-    below the scanned surface (within cfg.depth_range_m: a node lies in the tissue): (position
-    [3], its activity, log-likelihood).
+    """Refine the candidate's position by Nelder-Mead on the likelihood.
+
+    Every amplitude is fitted again, over x-y (within the target area, or else the searched box)
+    and the depth below the scanned surface (within cfg.depth_range_m: a node lies in the
+    tissue). Returns (position [3], its activity, log-likelihood).
     """
     from scipy.optimize import minimize
 
@@ -537,9 +563,10 @@ def _refine(scan: Scan, probe: ProbeModel, counts: np.ndarray, F0: np.ndarray,
 
 def match(found: Sequence[Found], nodes: np.ndarray, activity: np.ndarray, depth: np.ndarray,
           rule: DetectionRule = DetectionRule()) -> dict[str, Any]:
-    """Found nodes against the true ones [N, 3] (greedy, nearest pairs first, within the match
-    radius): per true node whether it was found and the error [mm] (3-D and in x-y); found
-    ones that match none are false positives.
+    """Match found nodes against the true ones [N, 3] (greedy, nearest pairs first).
+
+    Within the match radius: per true node whether it was found and the error [mm] (3-D and in
+    x-y); found ones that match none are false positives.
     """
     nodes = np.asarray(nodes, float).reshape(-1, 3)
     pairs = sorted((float(np.linalg.norm(f.position - p)), i, j)

@@ -1,7 +1,8 @@
-"""Closed-loop metrics from rollout telemetry: the paper's errors per tick, and per episode the
-coverage of the target area, standoff and tilt, path length, duration, contacts, holds and
-success. Pure functions over the decoded messages; client/metrics_client.py does the Zenoh and
-the report.
+"""Closed-loop metrics from rollout telemetry: errors per tick, coverage and more per episode.
+
+The paper's errors per tick, and per episode the coverage of the target area, standoff and
+tilt, path length, duration, contacts, holds and success. Pure functions over the decoded
+messages; client/metrics_client.py does the Zenoh and the report.
 """
 
 from __future__ import annotations
@@ -30,9 +31,11 @@ def end_counts(end_reasons: Sequence[str]) -> dict[str, int]:
 
 @dataclasses.dataclass(frozen=True)
 class CoverageRule:
-    """What counts as scanned: within `footprint_radius_m` of the probe axis' hit point, while
-    the standoff is standoff_target ± standoff_tol_m and the tilt at most max_tilt_rad.
-    footprint_radius_m None: half the swath spacing of the episode.
+    """What counts as scanned: near the probe axis' hit point, at the right standoff and tilt.
+
+    Within `footprint_radius_m` of the hit point, while the standoff is standoff_target ±
+    standoff_tol_m and the tilt at most max_tilt_rad. footprint_radius_m None: half the swath
+    spacing of the episode.
     """
 
     footprint_radius_m: float | None = None
@@ -48,7 +51,7 @@ class CoverageRule:
 
 
 def covered_area(hits_xy: np.ndarray, valid: np.ndarray, radius_m: float):
-    """The area swept by a disc of radius_m along the hit points, over runs of valid ticks."""
+    """Return the area swept by a disc of radius_m [m] along the hit points, over valid runs."""
     pieces = []
     run: list[np.ndarray] = []
     for p, ok in zip(np.asarray(hits_xy, float), np.asarray(valid, bool), strict=True):
@@ -76,6 +79,7 @@ def coverage(polygon_xy: Sequence[Sequence[float]], covered) -> float:
 
 
 def path_length_m(points: np.ndarray) -> float:
+    """Return the length [m] of a polyline [N, 3] [m], skipping non-finite points."""
     pts = np.asarray(points, float)
     pts = pts[np.all(np.isfinite(pts), axis=1)]
     return float(np.linalg.norm(np.diff(pts, axis=0), axis=1).sum()) if len(pts) > 1 else 0.0
@@ -87,9 +91,10 @@ def detection_metrics(
     rule: Any = None,
     cfg: Any = None,
 ) -> dict[str, Any]:
-    """Localisation of one episode (client.localise): the nodes found from the counts and
-    the probe poses, matched to the summary's true nodes. {} when the episode has no counts
-    (telemetry version 1, or counts turned off).
+    """Localise the nodes of one episode (client.localise) and match them to the true ones.
+
+    The nodes are found from the counts and the probe poses, matched to the summary's true
+    nodes. {} when the episode has no counts (telemetry version 1, or counts turned off).
     """
     from gammapilot.client.gamma import ProbeModel
     from gammapilot.client.localise import DetectionRule, LocaliseConfig, Scan, localise, match
@@ -123,8 +128,10 @@ def episode_metrics(
     rule: CoverageRule = CoverageRule(),
     detection: Any = None,
 ) -> dict[str, Any]:
-    """Metrics of one episode from its step tensors (in tick order) and its summary; with
-    counts, also what localisation found (detection_metrics, `detection` its DetectionRule).
+    """Return the metrics of one episode from its step tensors (in tick order) and its summary.
+
+    With counts, also what localisation found (detection_metrics, `detection` its
+    DetectionRule).
     """
     radius = rule.footprint_radius_m or summary["swath_spacing_m"] / 2
     target = float(summary["standoff_target_m"])
@@ -208,9 +215,11 @@ def episode_metrics(
 
 
 def detection_row(es: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
-    """A policy's detection figures over the episodes that had counts: detection rate (of
-    nodes above the detection limit), median localisation error of those found [mm], false
-    positives per episode, and the share of episodes that found every detectable node.
+    """Return a policy's detection figures over the episodes that had counts.
+
+    Detection rate (of nodes above the detection limit), median localisation error of those
+    found [mm], false positives per episode, and the share of episodes that found every
+    detectable node.
     """
     es = [e for e in es if "nodes_detectable" in e]
     if not es:
@@ -233,8 +242,9 @@ def detection_row(es: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
 
 
 def policy_rows(episodes: Sequence[Mapping[str, Any]]) -> list[dict[str, Any]]:
-    """One row per policy: means over its episodes (reports print cm and degrees), and how
-    many ended each way (END_COUNTS).
+    """Return one row per policy: means over its episodes, and how many ended each way.
+
+    Reports print cm and degrees; the end counts are END_COUNTS.
     """
     rows = []
     for policy in sorted({e["policy"] for e in episodes}, key=_policy_order):

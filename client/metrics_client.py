@@ -1,5 +1,7 @@
-"""`gammapilot metrics`: subscribe to rollout telemetry (possibly from another machine), compute
-the closed-loop metrics per episode and write the report.
+"""`gammapilot metrics`: score rollout telemetry per episode and write the report.
+
+It subscribes to rollout telemetry (possibly from another machine) and computes the
+closed-loop metrics per episode.
 
 Anyone on the Zenoh network can publish on the telemetry keys, so nothing a message holds may
 stop the client: every message is checked against contract/telemetry.py's schema, a bad one is
@@ -36,8 +38,10 @@ _LOG_EVERY = 1000
 
 @dataclasses.dataclass
 class MetricsConfig:
-    """Where to listen and what to wait for. expect: episode summaries to wait for (0: until
-    timeout_s); idle_s: stop this long after the last message once one has arrived.
+    """Where to listen and what to wait for.
+
+    expect: episode summaries to wait for (0: until timeout_s); idle_s: stop this long after the
+    last message once one has arrived.
     """
 
     connect: Sequence[str] = ("tcp/127.0.0.1:7447",)
@@ -68,9 +72,10 @@ class MetricsConfig:
 
 
 class Collector:
-    """Accumulates decoded steps per episode and turns each summary into metrics (+ picture
-    and video) once the ticks the summary announces have arrived, or `cfg.grace_s` after it
-    arrived (what never came is reported as lost).
+    """Accumulates decoded steps per episode and turns each summary into metrics.
+
+    Also a picture and a video, once the ticks the summary announces have arrived, or
+    `cfg.grace_s` after it arrived (what never came is reported as lost).
     """
 
     def __init__(self, cfg: MetricsConfig, recording: Any = None):
@@ -91,6 +96,7 @@ class Collector:
         self.unscorable: list[dict[str, Any]] = []  # valid summaries whose scoring failed
 
     def on_message(self, kind: str, payload: bytes) -> None:
+        """Take one telemetry message: a step (`kind` "step") or a summary."""
         (self.on_step if kind == "step" else self.on_summary)(payload)
 
     def _bad(self, kind: str, error: ContractError) -> None:
@@ -103,6 +109,7 @@ class Collector:
                         extra={"code": code, "field": error.field})
 
     def on_step(self, payload: bytes) -> None:
+        """Decode a step message and keep its tensors for its episode; count a bad one."""
         try:
             tensors, meta = decode_step(payload)
         except ContractError as e:
@@ -153,8 +160,9 @@ class Collector:
         self.pending[key] = (summary, time.monotonic() if now is None else now)
 
     def flush(self, now: float | None = None, force: bool = False) -> list[dict[str, Any]]:
-        """Score every parked summary whose steps are all in, whose grace time is over, or
-        all of them (`force`); returns the new episodes' metrics.
+        """Score every parked summary whose steps are all in or whose grace time is over.
+
+        With `force`, all of them; returns the new episodes' metrics.
         """
         now = time.monotonic() if now is None else now
         scored = []
@@ -216,6 +224,7 @@ class Collector:
             m["click_track"] = f"{stem}.wav"
 
     def report(self) -> tuple[Path, list[dict[str, Any]]]:
+        """Write the report of the episodes scored so far; return its Markdown file and the rows."""
         from gammapilot.client.report import write_report
 
         rows = policy_rows(self.episodes)
@@ -260,10 +269,11 @@ def run_metrics(
     progress: bool = True,
     stop: threading.Event | None = None,
 ) -> Collector:
-    """Subscribe, collect until `expect` summaries (or timeout / idle / `stop` set / SIGINT or
-    SIGTERM), then return the collector. The report in `cfg.out_dir` is rewritten each time
-    episodes are scored and once more at the end. `ready` (a threading.Event) is set once the
-    subscribers are declared.
+    """Subscribe and collect until `expect` summaries, then return the collector.
+
+    Collection also ends on timeout, idle, `stop` set, SIGINT or SIGTERM. The report in
+    `cfg.out_dir` is rewritten each time episodes are scored and once more at the end. `ready`
+    (a threading.Event) is set once the subscribers are declared.
     """
     from gammapilot.common.zenoh_config import ZenohSettings
 
@@ -349,8 +359,10 @@ def _collect(cfg: MetricsConfig, conf: Any, collector: Collector, stop: threadin
 
 @contextlib.contextmanager
 def _stop_on_signals(stop: threading.Event):
-    """SIGINT and SIGTERM set `stop` (the loop then writes the report and returns) while the
-    block runs; only in the main thread, where Python delivers signals.
+    """Make SIGINT and SIGTERM set `stop` while the block runs.
+
+    The loop then writes the report and returns. Only in the main thread, where Python delivers
+    signals.
     """
     if threading.current_thread() is not threading.main_thread():
         yield

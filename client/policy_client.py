@@ -52,7 +52,7 @@ _SKIP_S = 1.0  # a replica that did not answer is left out this long (its token 
 
 
 def _ndim(a: Any) -> int:
-    """np.ndim(a), with an array's own ndim read directly (np.ndim is a Python-level call)."""
+    """Return np.ndim(a), an array's own ndim read directly (np.ndim is a Python-level call)."""
     return a.ndim if type(a) is np.ndarray else np.ndim(a)
 
 
@@ -78,10 +78,12 @@ class ServerError(PolicyClientError):
 
     @property
     def code(self) -> str:
+        """The error's code (contract.errors.ErrorCode value)."""
         return self.error.code
 
     @property
     def field(self) -> str:
+        """The observation field the error names ("" when none)."""
         return self.error.field
 
 
@@ -109,9 +111,11 @@ class Prediction:
     def _of(cls, delta: np.ndarray, std: np.ndarray, model_version: str, latency_s: float,
             request_id: str, done: float | np.ndarray | None, replica: str | None
             ) -> Prediction:
-        """Prediction(...) as the frozen dataclass's __init__ builds it, the fields set in one
-        update of the instance's __dict__ instead of one object.__setattr__ each (one is
-        built per request; the class has no __post_init__ to skip).
+        """Build Prediction(...) as the frozen dataclass's __init__ builds it, but faster.
+
+        The fields are set in one update of the instance's __dict__ instead of one
+        object.__setattr__ each (one is built per request; the class has no __post_init__ to
+        skip).
         """
         pred = object.__new__(cls)
         pred.__dict__.update(delta=delta, std=std, model_version=model_version,
@@ -136,8 +140,9 @@ class _Sent:
 
 
 class PendingPrediction:
-    """A request PolicyClient.submit sent: `result()` waits for its Prediction (once; later
-    calls give the same Prediction or raise the same error).
+    """A request PolicyClient.submit sent: `result()` waits for its Prediction.
+
+    It waits once; later calls give the same Prediction or raise the same error.
     """
 
     def __init__(self, client: PolicyClient, sent: _Sent) -> None:
@@ -146,7 +151,7 @@ class PendingPrediction:
         self._error: BaseException | None = None
 
     def result(self) -> Prediction:
-        """What predict would have returned (latency: from sending to the answer read)."""
+        """Return what predict would have returned (latency: from sending to the answer read)."""
         if self._error is not None:
             raise self._error
         if self._pred is None:
@@ -159,10 +164,13 @@ class PendingPrediction:
 
 
 def spec_from_info(info: Mapping[str, Any]) -> PolicySpec:
-    """The model's PolicySpec from its info card (`PolicyClient.info()`): image size, horizon,
-    scan memory (history_length, history_stride), learned stop, camera_K, standoff_m.
+    """Return the model's PolicySpec from its info card (`PolicyClient.info()`).
 
-    Raises PolicyClientError when the card has no valid spec.
+    Image size, horizon, scan memory (history_length, history_stride), learned stop, camera_K,
+    standoff_m. Raises PolicyClientError when the card has no valid spec.
+
+    Args:
+        info: The card `PolicyClient.info()` returns (JSON object).
     """
     raw = info.get("spec") if isinstance(info, Mapping) else None
     if not isinstance(raw, Mapping):
@@ -233,6 +241,7 @@ class PolicyClient:
     # --- lifecycle --------------------------------------------------------------------------
 
     def close(self) -> None:
+        """Close the Zenoh session (and the liveliness subscriber); later calls fail."""
         if self._session is not None:
             if self._alive_sub is not None:
                 self._alive_sub.undeclare()
@@ -249,8 +258,16 @@ class PolicyClient:
     # --- calls ------------------------------------------------------------------------------
 
     def predict(self, obs: Mapping[str, np.ndarray], timeout_s: float | None = None) -> Prediction:
-        """One observation (rgb [H,W,3], depth [H,W], mask [H,W], pose [7], and history [L,7]
-        for a model with scan memory) -> delta/std [7], done a float (or None).
+        """Predict the action for one observation.
+
+        Args:
+            obs: One observation: rgb uint8 [H, W, 3], depth float32 [H, W] [m], mask uint8
+                [H, W], pose float32 [7] (position [m], camera frame), and history [L, 7] for a
+                model with scan memory.
+            timeout_s: The most the call may take [s]; None: the client's timeout_s.
+
+        Returns:
+            A Prediction: delta/std [7] (translation [m]), done a float (or None).
         """
         if _ndim(obs.get("pose")) != 1:
             raise ValueError("predict takes one observation (pose [7]); use predict_batch")
@@ -259,12 +276,19 @@ class PolicyClient:
     def predict_batch(
         self, obs: Mapping[str, np.ndarray], timeout_s: float | None = None
     ) -> Prediction:
-        """A batch (leading B axis on every key, history [B, L, 7] with scan memory) ->
-        delta/std [B, 7], done [B] (or None).
+        """Predict the actions for a batch of observations.
 
         Sent in protocol 2, history included when the observation has it. Raises ContractError
         (a ValueError) for an observation that breaks the spec, before anything is sent;
         ServerError, ServiceTimeoutError or NoServiceError otherwise.
+
+        Args:
+            obs: A batch: the keys of `predict` with a leading B axis on every key (history
+                [B, L, 7] with scan memory).
+            timeout_s: The most the call may take [s]; None: the client's timeout_s.
+
+        Returns:
+            A Prediction: delta/std [B, 7] (translation [m]), done [B] (or None).
         """
         return self._predict(obs, timeout_s, single=False)
 
@@ -278,11 +302,17 @@ class PolicyClient:
 
     def submit(self, obs: Mapping[str, np.ndarray], timeout_s: float | None = None
                ) -> PendingPrediction:
-        """Send one observation now and return at once; the PendingPrediction's `result()`
-        waits for the answer and gives what `predict` would have (raising what it raises),
-        so the caller can work while the service computes. The request goes where predict's
-        would; a replica that does not answer is left for the next, then the shared key, as
-        predict does, all within `timeout_s` of the sending.
+        """Send one observation now and return at once.
+
+        The PendingPrediction's `result()` waits for the answer and gives what `predict` would
+        have (raising what it raises), so the caller can work while the service computes. The
+        request goes where predict's would; a replica that does not answer is left for the next,
+        then the shared key, as predict does.
+
+        Args:
+            obs: One observation, as for `predict`.
+            timeout_s: The most the request may take from its sending [s]; None: the client's
+                timeout_s.
         """
         if _ndim(obs.get("pose")) != 1:
             raise ValueError("submit takes one observation (pose [7])")
@@ -305,7 +335,7 @@ class PolicyClient:
                                              budget, t0))
 
     def _finish(self, sent: _Sent) -> Prediction:
-        """The answer to a submitted request (PendingPrediction.result)."""
+        """Return the answer to a submitted request (PendingPrediction.result)."""
         answered = False
         try:
             data = self._replies(sent.replies, sent.key, sent.budget)
@@ -325,8 +355,9 @@ class PolicyClient:
 
     def _prediction(self, data: bytes, rid: str, obs: Mapping[str, np.ndarray], latency: float,
                     replica: str | None, single: bool) -> Prediction:
-        """The decoded, checked response to request `rid`: batched, or `single` (one
-        observation sent: delta/std [7], done a float).
+        """Decode and check the response to request `rid`.
+
+        Batched, or `single` (one observation sent: delta/std [7], done a float).
         """
         try:  # the arrays and fields alone: a Response would be built only to be taken apart
             arrays, res_id, model_version, _ = decode_response_parts(
@@ -347,7 +378,11 @@ class PolicyClient:
         return Prediction._of(delta, std, model_version, latency, rid, done, replica)
 
     def info(self, timeout_s: float | None = None) -> dict[str, Any]:
-        """The model card of a replica: ONNX metadata, spec, version, uptime, counters."""
+        """Return the model card of a replica: ONNX metadata, spec, version, uptime, counters.
+
+        Args:
+            timeout_s: The most the call may take [s]; None: the client's timeout_s.
+        """
         data, _ = self._call(self._info_key, None, timeout_s)
         try:
             card = json.loads(data)
@@ -358,7 +393,11 @@ class PolicyClient:
         return card
 
     def model_spec(self, timeout_s: float | None = None) -> PolicySpec:
-        """The served model's PolicySpec, from a replica's info card (see `spec_from_info`)."""
+        """Return the served model's PolicySpec, from a replica's info card (see `spec_from_info`).
+
+        Args:
+            timeout_s: The most the call may take [s]; None: the client's timeout_s.
+        """
         return spec_from_info(self.info(timeout_s))
 
     def send_raw(self, payload: bytes, timeout_s: float | None = None) -> bytes:
@@ -366,11 +405,19 @@ class PolicyClient:
 
         For testing a service (or another language's encoder) with arbitrary payloads; raises
         ServerError with the service's structured error like `predict_batch`.
+
+        Args:
+            payload: The request message, as bytes.
+            timeout_s: The most the call may take [s]; None: the client's timeout_s.
         """
         return self._call(self._infer_key, bytes(payload), timeout_s)[0]
 
     def replicas(self, timeout_s: float = 0.5) -> list[str]:
-        """Instance names of the replicas whose liveliness tokens this client sees."""
+        """Return the instance names of the replicas whose liveliness tokens this client sees.
+
+        Args:
+            timeout_s: How long to collect liveliness replies [s].
+        """
         prefix = keys.alive_key(self.namespace, None)[:-1]
         names = set()
         for reply in self._session.liveliness().get(
@@ -381,14 +428,19 @@ class PolicyClient:
         return sorted(names)
 
     def known_replicas(self) -> list[str]:
-        """The replicas this client currently spreads requests over (from their liveliness
-        tokens; empty with spread=False).
+        """Return the replicas this client currently spreads requests over.
+
+        From their liveliness tokens; empty with spread=False.
         """
         with self._lock:
             return list(self._order)
 
     def wait_ready(self, timeout_s: float = 30.0) -> dict[str, Any]:
-        """Block until a replica answers `info`; returns its card. Raises NoServiceError."""
+        """Block until a replica answers `info`; return its card. Raises NoServiceError.
+
+        Args:
+            timeout_s: How long to wait for an answer [s].
+        """
         deadline = time.monotonic() + timeout_s
         while True:
             left = deadline - time.monotonic()
@@ -404,7 +456,7 @@ class PolicyClient:
     # --- transport --------------------------------------------------------------------------
 
     def _on_alive(self, sample: zenoh.Sample) -> None:
-        """Liveliness: PUT, a replica came up; DELETE, it went away (Zenoh's callback thread)."""
+        """Track replicas: PUT, one came up; DELETE, it went away (on Zenoh's callback thread)."""
         name = keys.instance_of(sample.key_expr)
         try:
             key = keys.replica_infer_key(self.namespace, name)
@@ -419,9 +471,10 @@ class PolicyClient:
             self._order = tuple(sorted(self._live))
 
     def _pick(self, tried: Collection[str]) -> tuple[str | None, str | None]:
-        """(name, infer key) of the live replica (not in `tried`, not skipped) with the fewest
-        requests of ours outstanding, in turn among equals, or (None, None); counted as
-        outstanding until `_release`.
+        """Pick the live replica with the fewest requests of ours outstanding: (name, infer key).
+
+        Not in `tried`, not skipped, in turn among equals; (None, None) when there is none. The
+        pick is counted as outstanding until `_release`.
         """
         now = time.monotonic()
         with self._lock:
@@ -451,10 +504,12 @@ class PolicyClient:
         self, key: str, payload: bytes | None, timeout_s: float | None, spread: bool = False,
         deadline: float | None = None, budget: float | None = None,
     ) -> tuple[bytes, str | None]:
-        """One query: (reply bytes, the replica that answered or None). With `spread`, to the
-        chosen replica's own key first, then the others', then the shared key; retried while
-        no replica is reachable or a replica is shutting down. `deadline` (time.monotonic)
-        and `budget` [s]: a query already under way (submit), else timeout_s from now.
+        """Run one query: return (reply bytes, the replica that answered or None).
+
+        With `spread`, to the chosen replica's own key first, then the others', then the shared
+        key; retried while no replica is reachable or a replica is shutting down. `deadline`
+        (time.monotonic) and `budget` [s]: a query already under way (submit), else timeout_s
+        from now.
         """
         if self._session is None:
             raise PolicyClientError("the client is closed")
@@ -489,16 +544,17 @@ class PolicyClient:
             time.sleep(_RETRY_PAUSE_S)
 
     def _query(self, key: str, payload: bytes | None, deadline: float, budget: float):
-        """The ok reply's bytes, or None when nothing answered or the replica is shutting down
-        (the request did not run: try again). Raises ServiceTimeoutError when a replica took
-        the query but did not answer in time, ServerError for the service's own errors.
+        """Return the ok reply's bytes, or None when nothing answered or the replica is closing.
+
+        None means the request did not run: try again. Raises ServiceTimeoutError when a replica
+        took the query but did not answer in time, ServerError for the service's own errors.
         """
         left = deadline - time.monotonic()
         return self._replies(self._session.get(key, payload=payload, timeout=max(left, 0.001)),
                              key, budget)
 
     def _replies(self, replies: Any, key: str, budget: float) -> bytes | None:
-        """The ok reply's bytes among a query's replies (see _query)."""
+        """Return the ok reply's bytes among a query's replies (see _query)."""
         got_timeout = False
         for reply in replies:
             ok = reply.ok  # (each read of it builds a Sample)

@@ -1,5 +1,7 @@
-"""Rerun recordings of scans (`.rrd`, open with `rerun FILE.rrd`): one episode's tissue, target,
-probe, camera, motions and errors in 3-D, on one timeline, `tick`, at the control rate.
+"""Rerun recordings of scans (`.rrd`, open with `rerun FILE.rrd`) on a timeline of ticks.
+
+One episode's tissue, target, probe, camera, motions and errors in 3-D, on one timeline,
+`tick`, at the control rate.
 
 `gammapilot view` writes demonstrations (sim_harness/view.py), `gammapilot metrics --rrd` rollouts
 as their telemetry arrives (client/telemetry_recording.py); both go through `EpisodeRecording`, so a
@@ -104,7 +106,7 @@ class RerunMissingError(RuntimeError):
 
 
 def import_rerun():
-    """The rerun module, or RerunMissingError saying how to get it."""
+    """Import rerun, or raise RerunMissingError saying how to get it."""
     try:
         import rerun
     except ImportError:
@@ -116,8 +118,10 @@ def import_rerun():
 
 def open_recording(path: str | Path, application_id: str = "gammapilot",
                    recording_id: str | None = None):
-    """A RecordingStream that writes to `path` as data is logged (a viewer can follow the
-    file while it grows), with only the `tick` timeline (no wall-clock `log_time`).
+    """Open a RecordingStream that writes to `path` as data is logged.
+
+    A viewer can follow the file while it grows; only the `tick` timeline is kept (no
+    wall-clock `log_time`).
     """
     rr = import_rerun()
     Path(path).parent.mkdir(parents=True, exist_ok=True)
@@ -135,9 +139,11 @@ def close_recording(rec) -> None:
 
 @dataclasses.dataclass
 class TissueMesh:
-    """The tissue in world coordinates [m]: vertices [V,3], triangle indices [F,3], and when
-    known vertex normals [V,3], texture coordinates [V,2] (OpenGL: v up) and the texture image
-    (uint8 [H,W,3]); else one colour (RGBA in [0,1]).
+    """The tissue in world coordinates [m], with its texture or one colour.
+
+    Vertices [V,3], triangle indices [F,3], and when known vertex normals [V,3], texture
+    coordinates [V,2] (OpenGL: v up) and the texture image (uint8 [H,W,3]); else one colour
+    (RGBA in [0,1]).
     """
 
     vertices: np.ndarray
@@ -168,9 +174,11 @@ class TissueMesh:
 
 
 class HeightMap:
-    """z of the tissue's top surface over world x-y, from its vertices: the highest vertex in
-    each cell of a grid about as fine as the mesh, empty cells filled from their neighbours.
-    Good to a fraction of a millimetre on a smooth patch: enough to draw lines onto it.
+    """z of the tissue's top surface over world x-y, from its vertices.
+
+    The highest vertex in each cell of a grid about as fine as the mesh, empty cells filled from
+    their neighbours. Good to a fraction of a millimetre on a smooth patch: enough to draw lines
+    onto it.
     """
 
     def __init__(self, vertices: np.ndarray, cell_m: float | None = None):
@@ -199,13 +207,13 @@ class HeightMap:
         return np.clip(ij, 0, np.asarray(shape) - 1)
 
     def __call__(self, xy: np.ndarray) -> np.ndarray:
-        """z [N] at points xy [N, 2] (clamped to the mesh's extent)."""
+        """Return z [N] [m] at points xy [N, 2] [m] (clamped to the mesh's extent)."""
         ij = self._cells(np.asarray(xy, np.float64).reshape(-1, 2), self.z.shape)
         return self.z[ij[:, 0], ij[:, 1]]
 
 
 def densify(points: np.ndarray, step_m: float, closed: bool = False) -> np.ndarray:
-    """The polyline [N, D] with points inserted so no segment is longer than step_m in x-y."""
+    """Return the polyline [N, D] with points inserted so no segment is over step_m [m] in x-y."""
     p = np.asarray(points, np.float64)
     if closed and len(p) > 1 and not np.allclose(p[0], p[-1]):
         p = np.vstack([p, p[:1]])
@@ -234,9 +242,11 @@ class _Tick:
 
 
 class EpisodeRecording:
-    """One episode in a recording stream, under `root`. Log the scene once (`scene`,
-    `camera`), then each tick (`tick`; sent `batch_ticks` at a time, and by `flush`), then,
-    when known, the covered area (`coverage`). Call `flush` after the last tick.
+    """One episode in a recording stream, under `root`.
+
+    Log the scene once (`scene`, `camera`), then each tick (`tick`; sent `batch_ticks` at a
+    time, and by `flush`), then, when known, the covered area (`coverage`). Call `flush` after
+    the last tick.
     """
 
     def __init__(self, rec, root: str, batch_ticks: int | None = None):
@@ -251,7 +261,7 @@ class EpisodeRecording:
         self._held: list[_Tick] = []  # ticks not yet sent (tick, then flush)
 
     def path(self, name: str) -> str:
-        """The full entity path of ENTITIES[name] (or of a series name)."""
+        """Return the full entity path of ENTITIES[name] (or of a series name)."""
         sub = ENTITIES.get(name) or f"{ENTITIES['series']}/{name}"
         return f"{self.root}/{sub}"
 
@@ -269,9 +279,10 @@ class EpisodeRecording:
         standoff_target_m: float = 0.03,
         reference_points: np.ndarray | None = None,
     ) -> None:
-        """The static scene: world axes, tissue, target polygon (lifted onto the tissue;
-        without a mesh, onto the nearest of `reference_points` or given as polygon_world),
-        planned tip path, and the probe axis drawn in the tip frame.
+        """Log the static scene: world axes, tissue, target polygon, planned tip path, probe axis.
+
+        The target polygon is lifted onto the tissue (without a mesh, onto the nearest of
+        `reference_points`, or given as polygon_world); the probe axis is drawn in the tip frame.
         """
         rr = self.rr
         self.standoff_target_m = float(standoff_target_m)
@@ -314,8 +325,10 @@ class EpisodeRecording:
             np.float32)
 
     def surface_z(self, xy: np.ndarray, reference_points: np.ndarray | None = None) -> np.ndarray:
-        """z [N] just above the tissue at xy [N, 2]: from the mesh; without one, the z of the
-        nearest reference point (e.g. where the probe axis met the tissue), else 0.
+        """Return z [N] just above the tissue at xy [N, 2].
+
+        From the mesh; without one, the z of the nearest reference point (e.g. where the probe axis
+        met the tissue), else 0.
         """
         xy = np.asarray(xy, np.float64).reshape(-1, 2)
         if self.height is not None:
@@ -330,8 +343,9 @@ class EpisodeRecording:
 
     def camera(self, K: np.ndarray, T_world_cam: np.ndarray, width: int, height: int,
                static: bool = True) -> None:
-        """The camera's pose (OpenCV axes: x right, y down, z forward) and its pinhole, drawn
-        as a frustum in the 3-D view.
+        """Log the camera's pose (OpenCV axes: x right, y down, z forward) and its pinhole.
+
+        Drawn as a frustum in the 3-D view.
         """
         rr = self.rr
         T = np.asarray(T_world_cam, np.float64)
@@ -347,6 +361,7 @@ class EpisodeRecording:
                   static=True)
 
     def note(self, text: str, static: bool = False) -> None:
+        """Log a line of text under the episode's notes."""
         self._log("notes", self.rr.TextLog(text), static=static)
 
     # --- every tick --------------------------------------------------------------------------
@@ -362,11 +377,13 @@ class EpisodeRecording:
         pred_delta_cam: np.ndarray | None = None,
         series: Mapping[str, float] | None = None,
     ) -> None:
-        """One tick: the tip frame (x, y, z, qw, qx, qy, qz in the world), the executed path
-        so far, the camera's images, the motions (the position part of each N-step delta,
-        camera frame, drawn from the tip in the world) and scalar series in SI units (SERIES'
-        names, converted here; a NaN is logged as a gap). Held until `flush` (by itself every
-        `batch_ticks` ticks), which sends the held ticks in one columnar message per entity.
+        """Log one tick: the tip frame, the path so far, the camera's images, motions and series.
+
+        The tip frame is (x, y, z, qw, qx, qy, qz) in the world; the motions are the position part
+        of each N-step delta, camera frame, drawn from the tip in the world; scalar series are in
+        SI units (SERIES' names, converted here; a NaN is logged as a gap). Held until `flush` (by
+        itself every `batch_ticks` ticks), which sends the held ticks in one columnar message per
+        entity.
         """
         self.rec.set_time(TIMELINE, sequence=int(tick))  # what is logged next goes at this tick
         pose = np.array(tip_pose_world, np.float64)
@@ -395,8 +412,10 @@ class EpisodeRecording:
         return len(self._held)
 
     def flush(self) -> None:
-        """Send the ticks held since the last flush: per entity one `send_columns` message
-        (its rows at their ticks), the same data `rr.log` per tick would have written.
+        """Send the ticks held since the last flush.
+
+        Per entity one `send_columns` message (its rows at their ticks), the same data `rr.log` per
+        tick would have written.
         """
         rows, self._held = self._held, []
         if not rows:
@@ -478,11 +497,11 @@ class EpisodeRecording:
         polygon_xy: np.ndarray | None = None,
         reference_points: np.ndarray | None = None,
     ) -> dict[str, float]:
-        """The covered area tick by tick (a disc of radius_m swept along the valid hit
-        points, as client.metrics.covered_area counts it): its outline on the tissue, its
-        area and, with the target polygon, the share of the target covered. May be logged
-        after the ticks themselves (Rerun places data at any tick). Returns the final
-        figures (covered_cm2, coverage_pct).
+        """Log the covered area tick by tick; return the final figures (covered_cm2, coverage_pct).
+
+        A disc of radius_m swept along the valid hit points, as client.metrics.covered_area counts
+        it: its outline on the tissue, its area and, with the target polygon, the share of the
+        target covered. May be logged after the ticks themselves (Rerun places data at any tick).
         """
         import shapely
         from shapely.geometry import Point, Polygon
@@ -534,12 +553,13 @@ class EpisodeRecording:
 
     def count_rate(self, ticks: Sequence[int], surface_world: np.ndarray,
                    rate_cps: np.ndarray) -> dict[str, float]:
-        """The count-rate map over the tissue, tick by tick: a dot where the probe axis met
-        the tissue (surface_world [T, 3], NaN: it missed; lifted onto the mesh when there is
-        one) coloured by that tick's count rate [cps] on the episode's scale (inferno, 0 to
-        its highest rate), each tick showing every dot so far (entities count_rate/<k> of
-        PATH_CHUNK dots each, one message per entity), and the rate as the count_rate_cps
-        series. May be logged after the ticks themselves. Returns the highest rate.
+        """Log the count-rate map over the tissue tick by tick; return the highest rate.
+
+        A dot where the probe axis met the tissue (surface_world [T, 3], NaN: it missed; lifted
+        onto the mesh when there is one) coloured by that tick's count rate [cps] on the episode's
+        scale (inferno, 0 to its highest rate), each tick showing every dot so far (entities
+        count_rate/<k> of PATH_CHUNK dots each, one message per entity), and the rate as the
+        count_rate_cps series. May be logged after the ticks themselves.
         """
         rr = self.rr
         ticks = np.asarray([int(t) for t in ticks])
@@ -574,11 +594,12 @@ class EpisodeRecording:
                 detectable: Sequence[bool] | None = None,
                 found_world: np.ndarray | None = None,
                 found_activity_mbq: Sequence[float] | None = None) -> None:
-        """The radio-labelled sources in the tissue (static): the true nodes (labelled with
-        activity and depth; dimmer when below the detection limit, `detectable` per node)
-        with a line up to the surface point above each (`surface_world`), so the mesh does
-        not hide where they are, the injection site and, when the counts were localised, the
-        nodes found.
+        """Log the radio-labelled sources in the tissue (static).
+
+        The true nodes (labelled with activity and depth; dimmer when below the detection limit,
+        `detectable` per node) with a line up to the surface point above each (`surface_world`),
+        so the mesh does not hide where they are, the injection site and, when the counts were
+        localised, the nodes found.
         """
         rr = self.rr
         pos = np.asarray(position_world, float).reshape(-1, 3)
@@ -624,9 +645,11 @@ class EpisodeRecording:
 
 def eye_for(T_world_cam: np.ndarray, target_m: np.ndarray, turn_deg: float = 55.0,
             back: float = 1.4):
-    """A 3-D view's eye (position, look target): the scene's camera turned `turn_deg` about the
-    vertical through `target_m` and `back` times as far, so the camera's frustum, the probe and
-    the paths are seen from the side rather than through the camera's image.
+    """Return a 3-D view's eye (position, look target) beside the scene's camera.
+
+    The camera turned `turn_deg` about the vertical through `target_m` and `back` times as far,
+    so the camera's frustum, the probe and the paths are seen from the side rather than through
+    the camera's image.
     """
     cam = np.asarray(T_world_cam, float)[:3, 3]
     target = np.asarray(target_m, float)
@@ -638,11 +661,12 @@ def eye_for(T_world_cam: np.ndarray, target_m: np.ndarray, turn_deg: float = 55.
 
 def episode_blueprint(roots: Sequence[str], eyes: Mapping[str, tuple] | None = None,
                       errors: bool = True):
-    """The viewer's layout: a tab per episode with the 3-D scene (its eye from `eyes`, see
-    `eye_for`), the camera's RGB with the target mask and its depth, and the series (standoff
-    and tilt; distance and angle error when `errors`, i.e. a policy predicted; coverage). The
-    depth image stays out of the 3-D view, where Rerun would draw it as a point cloud over the
-    tissue.
+    """Return the viewer's layout: a tab per episode.
+
+    Each tab has the 3-D scene (its eye from `eyes`, see `eye_for`), the camera's RGB with the
+    target mask and its depth, and the series (standoff and tilt; distance and angle error when
+    `errors`, i.e. a policy predicted; coverage). The depth image stays out of the 3-D view,
+    where Rerun would draw it as a point cloud over the tissue.
     """
     import rerun.blueprint as rrb
 

@@ -1,7 +1,8 @@
-"""The rollout report: JSON and Markdown tables with a row per policy (its means, and how its
-episodes ended), a picture per episode (target polygon, covered area shaded, executed path over
-the expert's) and a video of the camera view with the target mask and the predicted motion drawn
-in.
+"""The rollout report: tables per policy, a picture per episode and a video of the camera view.
+
+JSON and Markdown tables with a row per policy (its means, and how its episodes ended), a
+picture per episode (target polygon, covered area shaded, executed path over the expert's)
+and a video of the camera view with the target mask and the predicted motion drawn in.
 """
 
 from __future__ import annotations
@@ -52,6 +53,7 @@ def _fmt(fmt: str, v: Any) -> str:
 
 
 def markdown_table(rows: Sequence[Mapping[str, Any]]) -> str:
+    """Format the policy rows as the report's Markdown table (COLUMNS)."""
     head = "| " + " | ".join(c[1] for c in COLUMNS) + " |"
     sep = "|" + "|".join("---" for _ in COLUMNS) + "|"
     body = ["| " + " | ".join(_fmt(c[2], r.get(c[0], math.nan)) for c in COLUMNS) + " |"
@@ -106,7 +108,7 @@ def write_report(
 
 
 def _detection_cells(e: Mapping[str, Any]) -> str:
-    """The episode table's localisation cells (n/a without counts)."""
+    """Format the episode table's localisation cells (n/a without counts)."""
     if "nodes" not in e:
         return " | ".join(["n/a"] * 5)
     errors = ", ".join("-" if x is None else f"{x:.1f}" for x in e["localisation_errors_mm"])
@@ -116,9 +118,10 @@ def _detection_cells(e: Mapping[str, Any]) -> str:
 
 def count_rate_map(path: str | Path, summary: Mapping[str, Any], steps,
                    metrics: Mapping[str, Any]) -> Path | None:
-    """Top view of the count rate [cps] where the probe axis met the tissue, with the target
-    area, the true nodes (sized by activity, the detectable ones filled) and the found ones;
-    None without counts.
+    """Draw a top view of the count rate [cps] where the probe axis met the tissue.
+
+    With the target area, the true nodes (sized by activity, the detectable ones filled) and the
+    found ones; None without counts.
     """
     if not steps or "counts" not in steps[0] or "nodes" not in metrics:
         return None
@@ -160,7 +163,7 @@ def count_rate_map(path: str | Path, summary: Mapping[str, Any], steps,
 
 
 def _save_with_legend_below(fig: Any, ax: Any, path: str | Path) -> Path:
-    """An episode map's legend below its axes (off the data), written atomically as PNG."""
+    """Put an episode map's legend below its axes (off the data) and write it atomically as PNG."""
     import matplotlib.pyplot as plt
 
     ax.legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.14), ncol=2,
@@ -183,9 +186,11 @@ def _jsonable(v: Any) -> Any:
 def episode_picture(
     path: str | Path, summary: Mapping[str, Any], steps, covered, metrics: Mapping[str, Any]
 ) -> Path:
-    """Top view: polygon, what counts as covered (the footprint inside the polygon) shaded, the
-    footprint outside it in grey, executed path over the expert's; the legend below the axes,
-    off the data.
+    """Draw a top view of the episode: polygon, covered area, executed and expert paths.
+
+    What counts as covered (the footprint inside the polygon) is shaded, the footprint outside
+    it in grey, the executed path drawn over the expert's; the legend below the axes, off the
+    data.
     """
     import matplotlib
 
@@ -244,8 +249,9 @@ _LEGEND_ROW_PX = 14
 
 
 def _legend_strip(width: int):
-    """The strip under each frame that names the marks in their colours, in as many rows as
-    the width needs; its height a multiple of 16 (the codec's block size).
+    """Draw the strip under each frame that names the marks in their colours.
+
+    In as many rows as the width needs; its height a multiple of 16 (the codec's block size).
     """
     from PIL import Image, ImageDraw
 
@@ -266,8 +272,9 @@ def _legend_strip(width: int):
 
 
 def _rate_bar(draw, width: int, height: int, rate_cps: float, peak_cps: float) -> None:
-    """The probe's count rate as a bar along the right edge (full height: the episode's
-    peak), its value written above it.
+    """Draw the probe's count rate as a bar along the right edge, its value above it.
+
+    Full height is the episode's peak rate.
     """
     h = round((height - 20) * min(rate_cps / peak_cps, 1.0))
     draw.rectangle([width - 10, 16, width - 3, height - 4], outline=(120, 120, 120))
@@ -277,10 +284,11 @@ def _rate_bar(draw, width: int, height: int, rate_cps: float, peak_cps: float) -
 
 
 def episode_video(path: str | Path, steps, fps: float, scale: int = 3) -> Path | None:
-    """MP4 of the camera view: mask tinted, the tip, the predicted motion (red arrow, dp over
-    N ticks) and the expert's (yellow), the probe's count rate as a bar on the right (with
-    counts), with a legend strip under the image naming them. None when the telemetry carried
-    no images.
+    """Write an MP4 of the camera view with the mask, the tip, the motions and the count rate.
+
+    Mask tinted, the tip, the predicted motion (red arrow, dp over N ticks) and the expert's
+    (yellow), the probe's count rate as a bar on the right (with counts), with a legend strip
+    under the image naming them. None when the telemetry carried no images.
     """
     if not steps or "rgb" not in steps[0]:
         return None

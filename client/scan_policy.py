@@ -1,6 +1,7 @@
-"""The client-side scan policy: one object, the same in the sim harness and in a real robot's
-loop, that decides what to execute: `reset()` at the start of a scan, `select_action(obs)` each
-tick. It keeps the scan memory, applies the step rule and the stop rule.
+"""The client-side scan policy: what to execute each tick, in the sim harness or a robot's loop.
+
+One object, the same in both, decides: `reset()` at the start of a scan, `select_action(obs)`
+each tick. It keeps the scan memory, applies the step rule and the stop rule.
 
     policy = ServicePolicy(client, spec)
     policy.reset()
@@ -91,8 +92,10 @@ class ScanPolicyConfig:
 
 @dataclasses.dataclass(frozen=True)
 class Guess:
-    """What a policy's model answered for one observation: delta [7] (camera frame, p_{t+N} -
-    p_t), its std [7] or None, and done in [0, 1] or None (no learned stop).
+    """What a policy's model answered for one observation.
+
+    delta [7] (camera frame, p_{t+N} - p_t; translation [m]), its std [7] or None, and done in
+    [0, 1] or None (no learned stop).
     """
 
     delta: np.ndarray
@@ -129,8 +132,10 @@ Answer = Callable[[], Guess]  # the model's answer, when asked for (raises as pr
 
 
 class PendingAction:
-    """This tick's action while the model thinks: `result()` waits for the answer, applies
-    the scan policy's rules and returns the Action (the same object on every call).
+    """This tick's action while the model thinks.
+
+    `result()` waits for the answer, applies the scan policy's rules and returns the Action (the
+    same object on every call).
     """
 
     def __init__(self, policy: ScanPolicy, obs: Mapping[str, np.ndarray], answer: Answer):
@@ -144,7 +149,7 @@ class PendingAction:
         return self._action is not None or self._lost is not None
 
     def result(self) -> Action:
-        """The Action (raises PolicyLostError when the policy can no longer answer)."""
+        """Return the Action (raises PolicyLostError when the policy can no longer answer)."""
         if self._lost is not None:
             raise self._lost
         if self._action is None:
@@ -164,10 +169,11 @@ class PendingAction:
 
 
 class ScanPolicy:
-    """Base of every scan policy: subclasses give `predict(obs) -> Guess` (and may give
-    `predict_async`, which asks now and answers later); this class holds the scan memory and
-    the step and stop rules. `spec`: the model's contract (horizon N, history_length,
-    history_stride, stop_output).
+    """Base of every scan policy: the scan memory and the step and stop rules.
+
+    Subclasses give `predict(obs) -> Guess` (and may give `predict_async`, which asks now and
+    answers later). `spec`: the model's contract (horizon N, history_length, history_stride,
+    stop_output).
     """
 
     name = "policy"
@@ -186,8 +192,11 @@ class ScanPolicy:
     # --- the interface ----------------------------------------------------------------------
 
     def reset(self, episode: Any = None) -> None:
-        """Start a scan: forget the poses seen and the stop counts. `episode`: what a
-        simulated scan knows beyond the observation (the harness's expert uses its plan).
+        """Start a scan: forget the poses seen and the stop counts.
+
+        Args:
+            episode: What a simulated scan knows beyond the observation (the harness's expert
+                uses its plan); None on a robot.
         """
         self._poses = []
         self._done_run = 0
@@ -195,16 +204,26 @@ class ScanPolicy:
         self._pending = None
 
     def select_action(self, obs: Mapping[str, np.ndarray]) -> Action:
-        """This tick's Action for an observation (rgb, depth, mask, pose [7], camera frame).
+        """Return this tick's Action for an observation.
+
         Raises PolicyLostError when the policy can no longer answer.
+
+        Args:
+            obs: rgb uint8 [H, W, 3], depth float32 [H, W] [m], mask uint8 [H, W] and the tip
+                pose float32 [7] (position [m]) in the camera frame.
         """
         return self.request_action(obs).result()
 
     def request_action(self, obs: Mapping[str, np.ndarray]) -> PendingAction:
-        """Start this tick's decision: the observation joins the scan memory and the model is
-        asked (a ServicePolicy sends its request and returns at once); the PendingAction's
-        `result()` gives the Action select_action would have. The previous tick's must have
-        been taken first (the stop counts go tick by tick).
+        """Start this tick's decision and return it pending.
+
+        The observation joins the scan memory and the model is asked (a ServicePolicy sends its
+        request and returns at once); the PendingAction's `result()` gives the Action
+        select_action would have. The previous tick's must have been taken first (the stop counts
+        go tick by tick).
+
+        Args:
+            obs: The observation, as for `select_action`.
         """
         if self._pending is not None and not self._pending.done:
             raise RuntimeError("request_action: take the previous tick's result() first")
@@ -216,15 +235,23 @@ class ScanPolicy:
         return self._pending
 
     def predict_async(self, obs: Mapping[str, np.ndarray]) -> Answer:
-        """Ask the model now, hear it later: a callable that returns predict(obs)'s Guess (or
-        raises what predict raised). Here predict runs at once; ServicePolicy sends.
+        """Ask the model now, hear it later.
+
+        Returns a callable that returns predict(obs)'s Guess (or raises what predict raised). Here
+        predict runs at once; ServicePolicy sends.
         """
         return _now(self.predict, obs)
 
     def orient(self, obs: Mapping[str, np.ndarray], guess: Guess) -> Guess:
-        """`guess` with its target orientation (pose + delta) turned so the probe axis lies on
-        the surface normal where the probe looks now (orientation "surface"), or within
-        tilt_limit_deg of it (orientation "limit").
+        """Return `guess` with its target orientation turned onto the surface normal.
+
+        The target orientation (pose + delta) is turned so the probe axis lies on the surface normal
+        where the probe looks now (orientation "surface"), or within tilt_limit_deg of it
+        (orientation "limit").
+
+        Args:
+            obs: The observation (its depth [m] and pose are used).
+            guess: The model's answer for it.
         """
         delta = np.asarray(guess.delta, np.float64)
         if delta.shape != (POSE_DIM,) or not np.all(np.isfinite(delta)):
@@ -243,7 +270,7 @@ class ScanPolicy:
         return dataclasses.replace(guess, delta=np.concatenate([delta[:3], target - pose[3:]]))
 
     def predict(self, obs: Mapping[str, np.ndarray]) -> Guess:
-        """The model's answer for one observation (with `history` when the spec has memory)."""
+        """Return the model's answer for one observation (`history` too when the spec has one)."""
         raise NotImplementedError
 
     # --- scan memory ------------------------------------------------------------------------
@@ -254,7 +281,7 @@ class ScanPolicy:
         return len(self._poses) - 1
 
     def history(self) -> np.ndarray:
-        """float32 [L, 7]: the poses seen at history_indices(tick, L, stride), oldest first."""
+        """Return the poses seen at history_indices(tick, L, stride) [L, 7], oldest first."""
         if not self._poses:
             raise RuntimeError("history: no observation since reset")
         idx = history_indices(self.tick, self.spec.history_length, self.spec.history_stride)
@@ -268,11 +295,11 @@ class ScanPolicy:
         return self.config.step_fraction or 1.0 / self.spec.action_horizon
 
     def step_of(self, delta: np.ndarray) -> np.ndarray:
-        """The step rule: what one tick executes of an N-step delta [7]."""
+        """Apply the step rule: return what one tick executes of an N-step delta [7]."""
         return self.step_fraction * np.asarray(delta, np.float64)
 
     def decide(self, guess: Guess) -> Action:
-        """The step and stop rules applied to one answer (counts carry across ticks)."""
+        """Apply the step and stop rules to one answer (counts carry across ticks)."""
         delta = np.asarray(guess.delta, np.float64)
         if delta.shape != (POSE_DIM,) or not np.all(np.isfinite(delta)):
             shown = delta if delta.shape == (POSE_DIM,) else np.full(POSE_DIM, np.nan)
@@ -291,7 +318,7 @@ class ScanPolicy:
         return Action(self.step_of(delta), delta, done, bool(reason), reason, std)
 
     def _rules(self, done: float | None) -> tuple[bool, bool]:
-        """(learned stop on, motion rule on) for this answer."""
+        """Return (learned stop on, motion rule on) for this answer."""
         rule = self.config.stop_rule
         if rule == "auto":
             has_done = done is not None or self.spec.stop_output
@@ -304,9 +331,10 @@ class ScanPolicy:
 
 
 class ServicePolicy(ScanPolicy):
-    """The learned policy behind the Zenoh inference service, through client.PolicyClient
-    (anything with `predict(obs) -> Prediction` and `info()`). `spec`: the served model's
-    (None: read from the service's info card now).
+    """The learned policy behind the Zenoh inference service, through client.PolicyClient.
+
+    The client is anything with `predict(obs) -> Prediction` and `info()`. `spec`: the served
+    model's (None: read from the service's info card now).
     """
 
     name = "service"
@@ -322,12 +350,14 @@ class ServicePolicy(ScanPolicy):
         self.client = client
 
     def predict(self, obs: Mapping[str, np.ndarray]) -> Guess:
+        """Return the service's answer for one observation (its spec's keys only)."""
         query = {k: obs[k] for k in self.spec.obs_keys}
         return _guess(_client_call(self.client.predict, query))
 
     def predict_async(self, obs: Mapping[str, np.ndarray]) -> Answer:
-        """The request goes out now (the client's `submit`), the answer is read when asked
-        for; a client without `submit` is asked at once (predict).
+        """Send the request now (the client's `submit`); the answer is read when asked for.
+
+        A client without `submit` is asked at once (predict).
         """
         submit = getattr(self.client, "submit", None)
         if submit is None:
@@ -338,7 +368,7 @@ class ServicePolicy(ScanPolicy):
 
 
 def _now(fn: Callable[..., Any], *args: Any) -> Callable[[], Any]:
-    """fn(*args) run now, its value (or its PolicyHoldError / PolicyLostError) given later."""
+    """Run fn(*args) now; return a callable giving its value (or its PolicyHold/LostError)."""
     try:
         value = fn(*args)
     except (PolicyHoldError, PolicyLostError) as e:
@@ -352,8 +382,10 @@ def _now(fn: Callable[..., Any], *args: Any) -> Callable[[], Any]:
 
 
 def _client_call(fn: Callable[..., Any], *args: Any) -> Any:
-    """fn(*args), the client's failures turned into the scan policy's: a busy or error reply
-    holds this tick (PolicyHoldError), anything else ends the scan (PolicyLostError).
+    """Call fn(*args), the client's failures turned into the scan policy's.
+
+    A busy or error reply holds this tick (PolicyHoldError), anything else ends the scan
+    (PolicyLostError).
     """
     from gammapilot.client.policy_client import PolicyClientError, ServerError
     from gammapilot.contract.errors import ContractError
@@ -367,7 +399,7 @@ def _client_call(fn: Callable[..., Any], *args: Any) -> Any:
 
 
 def _guess(pred: Any) -> Guess:
-    """A client Prediction as a Guess (done None: protocol 1, or a model without a stop)."""
+    """Convert a client Prediction to a Guess (done None: protocol 1, or a model without a stop)."""
     done = getattr(pred, "done", None)
     return Guess(
         np.asarray(pred.delta, np.float64),

@@ -1,8 +1,9 @@
-"""The tissue's surface normal where the probe looks, from a depth image (numpy), and the turn
-that makes the probe perpendicular to it (or brings it within a tilt limit): what the client's
-`orientation="surface"` and `"limit"` step rules use (client.scan_policy). The policy graph has
-the torch twin (training.modeling_gamma `ProbeChannels.tilt`): the same weighted plane fit,
-inside ONNX.
+"""The tissue's surface normal where the probe looks, from a depth image, and the turn onto it.
+
+The turn makes the probe perpendicular to it (or brings it within a tilt limit): what the
+client's `orientation="surface"` and `"limit"` step rules use (client.scan_policy). Pure
+numpy. The policy graph has the torch twin (training.modeling_gamma `ProbeChannels.tilt`):
+the same weighted plane fit, inside ONNX.
 
 Camera frame (x right, y down, z forward); depth in m (0: no return); K [3, 3] of the image.
 """
@@ -16,9 +17,11 @@ from gammapilot.contract.pose import quat_multiply, quat_normalize, quat_to_matr
 
 def surface_normal(depth: np.ndarray, K: np.ndarray, point: np.ndarray,
                    window_m: float = 0.003) -> np.ndarray | None:
-    """The unit normal into the tissue (away from the camera) of the plane z = a x + b y + c
-    fitted by weighted least squares to the depth's 3-D points, weighted by a Gaussian
-    `window_m` wide around `point` [3]; None where too few returns lie near it.
+    """Return the unit normal into the tissue (away from the camera) around `point`, or None.
+
+    The normal of the plane z = a x + b y + c fitted by weighted least squares to the depth's 3-D
+    points, weighted by a Gaussian `window_m` wide around `point` [3]; None where too few returns
+    lie near it.
     """
     depth = np.asarray(depth, np.float64)
     h, w = depth.shape
@@ -40,10 +43,11 @@ def surface_normal(depth: np.ndarray, K: np.ndarray, point: np.ndarray,
 
 
 def turn_onto(q: np.ndarray, normal: np.ndarray, within_rad: float = 0.0) -> np.ndarray:
-    """The orientation q (w, x, y, z) turned by the smallest rotation that takes its z axis (the
-    probe axis) onto `normal`: the roll about the axis is kept. With `within_rad` > 0 the axis
-    is turned only as far as brings it within that angle of the normal (q unchanged where it is
-    already within): the client's `orientation="limit"`.
+    """Turn the orientation q (w, x, y, z) so its z axis (the probe axis) lies on `normal`.
+
+    By the smallest rotation that does it: the roll about the axis is kept. With `within_rad`
+    > 0 the axis is turned only as far as brings it within that angle of the normal (q unchanged
+    where it is already within): the client's `orientation="limit"`.
     """
     q = quat_normalize(np.asarray(q, np.float64))
     axis = quat_to_matrix(q)[:, 2]

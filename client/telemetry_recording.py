@@ -1,5 +1,6 @@
-"""`gammapilot metrics --rrd FILE`: rollout telemetry into a Rerun recording as it arrives, one
-tab per episode (`<run>/<policy>/ep<i>`), in the entities of client/recording.py.
+"""`gammapilot metrics --rrd FILE`: rollout telemetry into a Rerun recording as it arrives.
+
+One tab per episode (`<run>/<policy>/ep<i>`), in the entities of client/recording.py.
 
 Each step is logged when the metrics client has decoded it: tip frame, executed path, camera
 with RGB and mask (when the harness sends images) and depth (`rollout --depth`), the policy's
@@ -45,16 +46,19 @@ FLUSH_S = 0.5
 
 
 def episode_root(key: Key) -> str:
+    """Return the entity root of an episode (run, policy, episode): <run>/<policy>/ep<i>."""
     run, policy, episode = key
     return f"{run}/{policy}/ep{int(episode)}"
 
 
 class TelemetryRecording:
-    """The recording the metrics client writes: `on_step` for every accepted step,
-    `on_scored` once per scored episode, `poll` when no telemetry came for a while, `close` at
-    the end. Steps are held and sent in batches (EpisodeRecording.flush): a batch of
-    BATCH_TICKS ticks, or what came in FLUSH_S, or what came before a pause (`poll`); a
-    reader following the file sees each tick within about FLUSH_S plus Rerun's own 0.2 s.
+    """The recording the metrics client writes.
+
+    `on_step` for every accepted step, `on_scored` once per scored episode, `poll` when no
+    telemetry came for a while, `close` at the end. Steps are held and sent in batches
+    (EpisodeRecording.flush): a batch of BATCH_TICKS ticks, or what came in FLUSH_S, or what
+    came before a pause (`poll`); a reader following the file sees each tick within about
+    FLUSH_S plus Rerun's own 0.2 s.
     """
 
     def __init__(self, path: str | Path, scene_dir: str | Path = "runs/scenes"):
@@ -69,6 +73,7 @@ class TelemetryRecording:
         self._held_since: float | None = None  # when the oldest tick not yet sent arrived
 
     def on_step(self, key: Key, tensors: Mapping[str, np.ndarray]) -> None:
+        """Log an accepted step of episode `key` (held until the next batch is sent)."""
         ep = self.episodes.get(key)
         if ep is None:
             ep = self.episodes[key] = EpisodeRecording(self.rec, episode_root(key))
@@ -114,8 +119,9 @@ class TelemetryRecording:
 
     def on_scored(self, summary: Mapping[str, Any], steps: Sequence[Mapping[str, np.ndarray]],
                   metrics: Mapping[str, Any], valid: np.ndarray) -> None:
-        """The episode's static scene and its covered area (steps in tick order; valid: the
-        ticks that count as scanned).
+        """Log the episode's static scene and its covered area.
+
+        steps are in tick order; valid: the ticks that count as scanned.
         """
         key = (summary["run"], summary["policy"], int(summary["episode"]))
         # done with it afterwards: the collector records no steps of a scored episode
@@ -156,6 +162,7 @@ class TelemetryRecording:
         return self._meshes[scene]
 
     def close(self) -> None:
+        """Send what is held and close the recording file."""
         try:  # the file is closed (footer, index) even if the last batch fails
             self.flush()
         finally:
@@ -169,8 +176,9 @@ def _size_from_K(K: np.ndarray) -> tuple[int, int]:
 
 
 def _axis_points(steps: Sequence[Mapping[str, np.ndarray]]) -> np.ndarray:
-    """Where the probe axis met the tissue in 3-D: tip + standoff along the tip's z [N, 3]
-    (NaN where it missed); the surface without a mesh.
+    """Return where the probe axis met the tissue in 3-D: tip + standoff along the tip's z [N, 3].
+
+    NaN where it missed; the surface without a mesh.
     """
     if not steps:
         return np.zeros((0, 3))
@@ -181,9 +189,11 @@ def _axis_points(steps: Sequence[Mapping[str, np.ndarray]]) -> np.ndarray:
 
 
 def cached_scene_mesh(scene_dir: str | Path, scene: str) -> TissueMesh | None:
-    """The tissue mesh the harness cached for `scene` (tissue_<i>, or a user mesh's stem) under
-    scene_dir (sim_harness/scenes.py writes <name>_<hash>/ or user_<stem>_<hash>/ with an OBJ);
-    the newest if several; None when there is none or trimesh is missing.
+    """Return the tissue mesh the harness cached for `scene`, or None.
+
+    The scene is tissue_<i>, or a user mesh's stem, under scene_dir (sim_harness/scenes.py
+    writes <name>_<hash>/ or user_<stem>_<hash>/ with an OBJ); the newest if several; None when
+    there is none or trimesh is missing.
     """
     folders = [d for pattern in (f"{scene}_*", f"user_{scene}_*")
                for d in Path(scene_dir).glob(pattern) if (d / "scene.json").is_file()]

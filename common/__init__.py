@@ -1,5 +1,6 @@
-"""What several rooms share that is neither the contract nor any one room's own: atomic file
-writes (common.atomic) and the Zenoh command-line flags (common.zenoh_flags).
+"""What several rooms share that is neither the contract nor any one room's own.
+
+Atomic file writes (common.atomic) and the Zenoh command-line flags (common.zenoh_flags).
 
 A room of its own because the layering forces it: the rooms that write files (sim_harness,
 training, export, client, dagger) and the ones whose commands open Zenoh sessions (service,

@@ -1,5 +1,7 @@
-"""The one builder of every gammapilot Zenoh session's configuration (serve, health, router,
-metrics, rollout, PolicyClient); common/zenoh_flags.py holds the command-line flags that fill it.
+"""The one builder of every gammapilot Zenoh session's configuration.
+
+The sessions are serve, health, router, metrics, rollout and PolicyClient;
+common/zenoh_flags.py holds the command-line flags that fill it.
 
 Standard library only at module level: it is imported while `gammapilot --help` builds its
 parser, in installs that lack zenoh. zenoh is imported, and `--zenoh-config FILE` read (by
@@ -35,15 +37,17 @@ _OPTION = "--zenoh-config"
 # --- Zenoh's configuration ------------------------------------------------------------------
 
 def config_value(conf: Any, key: str) -> Any:
-    """The value at `key` ("transport/link/tls") of a zenoh.Config, as Python data (a key
-    no one has set holds Zenoh's default, often None).
+    """Return the value at `key` ("transport/link/tls") of a zenoh.Config, as Python data.
+
+    A key no one has set holds Zenoh's default, often None.
     """
     return json.loads(conf.get_json(key))
 
 
 def zenoh_reason(error: Exception) -> str:
-    """Zenoh's message for `error` in one line: the line and column when it gives them,
-    without the Rust source locations it appends.
+    """Return Zenoh's message for `error` in one line.
+
+    With the line and column when it gives them, without the Rust source locations it appends.
     """
     text = re.sub(r" at /\S+\.rs:\d+\.?", "", " ".join(str(error).split()))
     syntax = re.match(r"--> (\d+):(\d+) .*?= (.*)$", text)  # the JSON5 parser's
@@ -57,8 +61,9 @@ def zenoh_reason(error: Exception) -> str:
 
 
 def read_config_file(path: str, option: str = _OPTION) -> tuple[Any, Callable[[str], bool]]:
-    """(the zenoh.Config Zenoh reads from file `path`, whether the file itself sets a key);
-    a ValueError naming `option` and the file when it is missing or Zenoh refuses it.
+    """Read a Zenoh configuration file: (its zenoh.Config, whether the file itself sets a key).
+
+    Raises ValueError naming `option` and the file when it is missing or Zenoh refuses it.
     """
     import zenoh
 
@@ -72,8 +77,9 @@ def read_config_file(path: str, option: str = _OPTION) -> tuple[Any, Callable[[s
 
 
 def _sets(zenoh: Any, file: Path, conf: Any) -> Callable[[str], bool]:
-    """Whether `file` itself sets a key, so that it wins over this project's defaults: Zenoh
-    fills every key a file leaves out with its own default, so its Config cannot tell. A
+    """Return whether `file` itself sets a key, so that it wins over this project's defaults.
+
+    Zenoh fills every key a file leaves out with its own default, so its Config cannot tell. A
     JSON5 (or JSON) file's text is read, by Zenoh's own parser, as the free-form `metadata`
     section of a second configuration: that is the file as written. A YAML file sets what
     differs from Zenoh's defaults.
@@ -102,15 +108,18 @@ def _lookup(conf: dict, key: str) -> tuple[bool, Any]:
 # --- settings -------------------------------------------------------------------------------
 
 def protocol_of(endpoint: str) -> str:
+    """Return an endpoint's protocol, lower case: "tcp" for "tcp/127.0.0.1:7447"."""
     return endpoint.split("/", 1)[0].lower()
 
 
 @dataclasses.dataclass(frozen=True)
 class ZenohSettings:
-    """How to open one Zenoh session. A field left None is not given: the file's value, else
-    the default (mode peer, the command's default endpoints). `tls_*` and `mtls` are the short
-    form of Zenoh's transport/link/tls (one certificate and key for both the listening and the
-    connecting side of this process).
+    """How to open one Zenoh session.
+
+    A field left None is not given: the file's value, else the default (mode peer, the
+    command's default endpoints). `tls_*` and `mtls` are the short form of Zenoh's
+    transport/link/tls (one certificate and key for both the listening and the connecting side
+    of this process).
     """
 
     mode: str | None = None
@@ -138,19 +147,23 @@ class ZenohSettings:
 
     @property
     def uses_tls(self) -> bool:
+        """Tell whether any TLS setting is given."""
         return bool(self.tls_ca or self.tls_cert or self.tls_key or self.mtls)
 
     def replace(self, **changes: Any) -> ZenohSettings:
+        """Return a copy with `changes` applied (`dataclasses.replace`)."""
         return dataclasses.replace(self, **changes)
 
     def build(
         self, mode: str = "peer", listen: Sequence[str] = (), connect: Sequence[str] = ()
     ) -> Any:
-        """The zenoh.Config of a session: Zenoh's reading of the file (else Zenoh's defaults),
-        then this command's defaults (`mode`, `listen`, `connect`) and gammapilot's where the
-        file does not say, then the command line over both. A bad combination (a TLS flag
-        without a tls/ endpoint, a certificate without its key, a file that is not there or
-        that Zenoh refuses) is a ValueError that names the flag or the file.
+        """Build the zenoh.Config of a session.
+
+        Zenoh's reading of the file (else Zenoh's defaults), then this command's defaults (`mode`,
+        `listen`, `connect`) and gammapilot's where the file does not say, then the command line
+        over both. A bad combination (a TLS flag without a tls/ endpoint, a certificate without its
+        key, a file that is not there or that Zenoh refuses) is a ValueError that names the flag or
+        the file.
         """
         import zenoh
 
@@ -233,8 +246,9 @@ class ZenohSettings:
 
 
 def _insert(conf: Any, key: str, value: Any, source: str) -> None:
-    """`value` at `key` of zenoh.Config `conf`; Zenoh's refusal is a ValueError naming
-    `source` (the flag, or where the value came from).
+    """Insert `value` at `key` of zenoh.Config `conf`.
+
+    Zenoh's refusal is a ValueError naming `source` (the flag, or where the value came from).
     """
     try:
         conf.insert_json5(key, json.dumps(value))
@@ -256,9 +270,11 @@ def _for_mode(endpoints: Any, mode: Any) -> list:
 
 
 def client_defaults(settings: ZenohSettings) -> dict[str, Any]:
-    """The defaults of a client-side session (pass them to build()): peer mode, connect to the
-    service's default endpoint, listen on an ephemeral loopback port of the first connect
-    endpoint's protocol (tls/ under TLS, so that a peer reaching this one authenticates too).
+    """Return the defaults of a client-side session (pass them to build()).
+
+    Peer mode, connect to the service's default endpoint, listen on an ephemeral loopback port
+    of the first connect endpoint's protocol (tls/ under TLS, so that a peer reaching this one
+    authenticates too).
     """
     _, connect = ZenohSettings(config_file=settings.config_file,
                                connect=settings.connect).endpoints((), DEFAULT_CONNECT)

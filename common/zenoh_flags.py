@@ -1,5 +1,7 @@
-"""The Zenoh command-line flags every command that opens a session shares (serve, health,
-router, metrics, rollout), and the common.zenoh_config.ZenohSettings they give.
+"""The Zenoh command-line flags every command that opens a session shares, and their settings.
+
+The commands are serve, health, router, metrics and rollout; the flags give a
+common.zenoh_config.ZenohSettings.
 
 Here rather than in one room's cli.py because the service's commands and the client-side ones
 (metrics in client/, rollout in sim_harness/) need the same flags and none of those rooms may
@@ -17,8 +19,9 @@ from gammapilot.common.zenoh_config import DEFAULT_CONNECT, ZenohSettings
 
 
 def split_endpoints(text: str | Sequence[str] | None) -> tuple[str, ...] | None:
-    """'a,b' or ['a', 'b'] (items may hold commas too) -> ('a', 'b'); None -> None (not
-    given); '' -> ().
+    """Split endpoints: 'a,b' or ['a', 'b'] (items may hold commas too) -> ('a', 'b').
+
+    None -> None (not given); '' -> ().
     """
     if text is None:
         return None
@@ -44,8 +47,10 @@ def add_security_arguments(parser: Any) -> None:
 
 
 def settings_from_args(args: Any, **fields: Any) -> ZenohSettings:
-    """ZenohSettings from add_security_arguments' flags, plus `fields` (mode, listen,
-    connect, multicast_scouting as the command read them; None: not given).
+    """Return ZenohSettings from add_security_arguments' flags, plus `fields`.
+
+    `fields`: mode, listen, connect, multicast_scouting as the command read them (None: not
+    given).
     """
     return ZenohSettings(
         config_file=getattr(args, "zenoh_config", None), tls_ca=getattr(args, "tls_ca", None),
@@ -55,9 +60,10 @@ def settings_from_args(args: Any, **fields: Any) -> ZenohSettings:
 
 
 def add_endpoint_arguments(parser: Any, listen_help: str, namespace_help: str) -> None:
-    """--connect, --listen, --namespace and the security flags of client-side commands
-    (metrics, rollout): they connect to the service or a router and listen on an ephemeral
-    loopback port so that peers (harness, metrics client) reach each other.
+    """Add --connect, --listen, --namespace and the security flags of client-side commands.
+
+    The commands (metrics, rollout) connect to the service or a router and listen on an
+    ephemeral loopback port so that peers (harness, metrics client) reach each other.
     """
     parser.add_argument(
         "--connect", default=None,
@@ -74,7 +80,7 @@ def add_endpoint_arguments(parser: Any, listen_help: str, namespace_help: str) -
 
 
 def client_settings(args: Any) -> ZenohSettings:
-    """The settings of a client-side command (add_endpoint_arguments' flags)."""
+    """Return the settings of a client-side command (add_endpoint_arguments' flags)."""
     listen = args.listen
     if listen is not None and listen.strip().lower() == "none":
         listen = ""

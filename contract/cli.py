@@ -12,6 +12,7 @@ import argparse
 
 
 def register(sub: argparse._SubParsersAction) -> None:
+    """Add the `spec` and `wire` subcommands to the CLI's subparsers."""
     p = sub.add_parser("spec", help="print the observation/action spec as JSON")
     p.add_argument("--height", type=int, default=128, help="image height [px] (default 128)")
     p.add_argument("--width", type=int, default=128, help="image width [px] (default 128)")

@@ -1,5 +1,7 @@
-"""Zenoh endpoint strings checked before Zenoh sees them, so a typo ends in one line that names
-the option (Zenoh's own error is a JSON5 parse trace that names neither).
+"""Zenoh endpoint strings checked before Zenoh sees them.
+
+A typo ends in one line that names the option (Zenoh's own error is a JSON5 parse trace that
+names neither).
 """
 
 from __future__ import annotations
@@ -15,8 +17,10 @@ _PORT = re.compile(r"^(?P<host>\[[0-9A-Fa-f:.%\w]+\]|[^:\[\]]+):(?P<port>\d{1,5}
 
 
 def check_endpoint(endpoint: str, option: str) -> str:
-    """`endpoint` when it has Zenoh's form <protocol>/<address> (host:port with a port in
-    0..65535 for tcp, udp, tls, quic and ws); otherwise ValueError naming `option`.
+    """Return `endpoint` when it has Zenoh's form <protocol>/<address>.
+
+    The address is host:port with a port in 0..65535 for tcp, udp, tls, quic and ws; any other
+    endpoint raises ValueError naming `option`.
     """
     m = _FORM.match(endpoint) if isinstance(endpoint, str) else None
     if m is None:

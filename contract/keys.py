@@ -9,7 +9,11 @@ _CHUNK = re.compile(r"^[A-Za-z0-9_.\-]{1,64}$")
 
 
 def check_chunk(value: str, what: str) -> str:
-    """A namespace, instance or run name: 1-64 of [A-Za-z0-9_.-], so no wildcards or slashes."""
+    """Return `value` if it is a valid namespace, instance or run name, else raise ValueError.
+
+    A valid name is 1-64 of [A-Za-z0-9_.-], so no wildcards or slashes; `what` names it in the
+    error.
+    """
     if not isinstance(value, str) or not _CHUNK.match(value):
         raise ValueError(
             f"{what}: {value!r} must be 1-64 characters of letters, digits, '_', '.', '-'"
@@ -23,8 +27,9 @@ def infer_key(namespace: str = DEFAULT_NAMESPACE) -> str:
 
 
 def replica_infer_key(namespace: str = DEFAULT_NAMESPACE, instance: str | None = None) -> str:
-    """Queryable of one replica (the same protocol as `infer_key`), so a client can choose the
-    replica; instance None: the wildcard over all of them.
+    """Return the queryable key of one replica (the same protocol as `infer_key`).
+
+    A client can so choose the replica; instance None: the wildcard over all of them.
     """
     ns = check_chunk(namespace, "namespace")
     inst = "*" if instance is None else check_chunk(instance, "instance")
@@ -32,7 +37,7 @@ def replica_infer_key(namespace: str = DEFAULT_NAMESPACE, instance: str | None =
 
 
 def instance_of(key_expr: str) -> str:
-    """The instance name in a liveliness (`alive_key`) key expression: its last chunk."""
+    """Return the instance name in a liveliness (`alive_key`) key expression: its last chunk."""
     return str(key_expr).rsplit("/", 1)[-1]
 
 

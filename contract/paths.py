@@ -20,16 +20,18 @@ _OUTPUTS = "_output_paths"  # the parser default that holds a command's declared
 
 def declare_outputs(parser: argparse.ArgumentParser, files: tuple[str, ...] = (),
                     folders: tuple[str, ...] = ()) -> None:
-    """Name the options (by dest, e.g. "out", "cache_dir") whose values this command writes:
-    `files` as one file each, `folders` as a folder it writes into.
+    """Name the options whose values this command writes, by dest (e.g. "out", "cache_dir").
+
+    `files` are written as one file each, `folders` are folders the command writes into.
     """
     parser.set_defaults(**{_OUTPUTS: {**dict.fromkeys(files, "file"),
                                       **dict.fromkeys(folders, "folder")}})
 
 
 def check_outputs(args: argparse.Namespace) -> None:
-    """Refuse (ValueError, naming the flag and the path) any declared output of `args` that
-    cannot be written; an option left at None is not checked.
+    """Refuse any declared output of `args` that cannot be written.
+
+    Raises ValueError naming the flag and the path; an option left at None is not checked.
     """
     for dest, kind in getattr(args, _OUTPUTS, {}).items():
         value = getattr(args, dest, None)
@@ -43,8 +45,10 @@ def check_outputs(args: argparse.Namespace) -> None:
 
 
 def check_output_file(path: str | os.PathLike[str], flag: str) -> None:
-    """`path` can be written as a file: it is not a folder, and its nearest existing parent
-    is a writable folder (missing folders between are made when the file is written).
+    """Check that `path` can be written as a file, else raise ValueError naming `flag`.
+
+    It must not be a folder, and its nearest existing parent must be a writable folder (missing
+    folders between are made when the file is written).
     """
     p = Path(path)
     if p.is_dir():
@@ -75,8 +79,10 @@ def _check_parent(parent: Path, flag: str, path: str | os.PathLike[str]) -> None
 
 
 def input_file(path: str | os.PathLike[str], what: str, flag: str | None = None) -> Path:
-    """`path` as a Path when it is a file to read; else a ValueError naming the flag (when
-    given) and the path: "<flag> <path>: <what> not found", or that it is a folder.
+    """Return `path` as a Path when it is a file to read.
+
+    Else raise ValueError naming the flag (when given) and the path: "<flag> <path>: <what> not
+    found", or that it is a folder.
     """
     p = Path(path).expanduser()
     where = f"{flag} {path}" if flag else f"{path}"

@@ -31,28 +31,45 @@ def _check_last(a: np.ndarray, n: int, name: str) -> None:
 
 
 def quat_xyzw_to_wxyz(q_xyzw: np.ndarray) -> np.ndarray:
-    """Scalar-last (pybullet, Pinocchio) to scalar-first (this project) quaternion, [..., 4]."""
+    """Convert scalar-last (pybullet, Pinocchio) quaternions to scalar-first (this project).
+
+    Args:
+        q_xyzw: Quaternions [..., 4] as (qx, qy, qz, qw).
+    """
     q = _as_float(q_xyzw)
     _check_last(q, 4, "q_xyzw")
     return np.concatenate([q[..., 3:4], q[..., 0:3]], axis=-1)
 
 
 def quat_wxyz_to_xyzw(q_wxyz: np.ndarray) -> np.ndarray:
-    """Scalar-first (this project) to scalar-last (pybullet, Pinocchio) quaternion, [..., 4]."""
+    """Convert scalar-first (this project) quaternions to scalar-last (pybullet, Pinocchio).
+
+    Args:
+        q_wxyz: Quaternions [..., 4] as (qw, qx, qy, qz).
+    """
     q = _as_float(q_wxyz)
     _check_last(q, 4, "q_wxyz")
     return np.concatenate([q[..., 1:4], q[..., 0:1]], axis=-1)
 
 
 def pose_from_pos_quat_xyzw(pos_m: np.ndarray, q_xyzw: np.ndarray) -> np.ndarray:
-    """Build p = (x, y, z, qw, qx, qy, qz) from a position [m] and a scalar-last quaternion."""
+    """Build p = (x, y, z, qw, qx, qy, qz) from a position and a scalar-last quaternion.
+
+    Args:
+        pos_m: Positions [..., 3] [m].
+        q_xyzw: Quaternions [..., 4], scalar-last (pybullet's order).
+    """
     pos = _as_float(pos_m)
     _check_last(pos, 3, "pos_m")
     return np.concatenate([pos, quat_xyzw_to_wxyz(q_xyzw)], axis=-1)
 
 
 def pose_to_pos_quat_xyzw(pose: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Split a pose into a position [m] and a scalar-last quaternion (pybullet's order)."""
+    """Split a pose into a position [m] and a scalar-last quaternion (pybullet's order).
+
+    Args:
+        pose: Poses [..., 7] (x, y, z [m], qw, qx, qy, qz).
+    """
     p = _as_float(pose)
     _check_last(p, POSE_DIM, "pose")
     return p[..., :3].copy(), quat_wxyz_to_xyzw(p[..., 3:])
@@ -62,7 +79,7 @@ def pose_to_pos_quat_xyzw(pose: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 def quat_normalize(q: np.ndarray) -> np.ndarray:
-    """Unit quaternion along the last axis; raises on a zero-norm quaternion."""
+    """Return unit quaternions along the last axis; raise ValueError on a zero-norm one."""
     q = _as_float(q)
     n = np.linalg.norm(q, axis=-1, keepdims=True)
     if np.any(n < 1e-12):
@@ -71,13 +88,13 @@ def quat_normalize(q: np.ndarray) -> np.ndarray:
 
 
 def quat_conjugate(q: np.ndarray) -> np.ndarray:
-    """Conjugate (the inverse of a unit quaternion), scalar-first."""
+    """Return the conjugate (the inverse of a unit quaternion), scalar-first."""
     q = _as_float(q)
     return q * np.array([1.0, -1.0, -1.0, -1.0], dtype=q.dtype)
 
 
 def quat_multiply(q1: np.ndarray, q2: np.ndarray) -> np.ndarray:
-    """Hamilton product q1 * q2 (apply q2 first, then q1), scalar-first, broadcasting."""
+    """Return the Hamilton product q1 * q2 (q2 first, then q1), scalar-first, broadcasting."""
     q1, q2 = _as_float(q1), _as_float(q2)
     w1, x1, y1, z1 = np.moveaxis(q1, -1, 0)
     w2, x2, y2, z2 = np.moveaxis(q2, -1, 0)
@@ -98,7 +115,7 @@ def quat_rotate(q: np.ndarray, v: np.ndarray) -> np.ndarray:
 
 
 def quat_to_matrix(q: np.ndarray) -> np.ndarray:
-    """Rotation matrices [..., 3, 3] from quaternions [..., 4] (scalar-first; normalised here)."""
+    """Return rotation matrices [..., 3, 3] of quaternions [..., 4] (scalar-first, normalised)."""
     q = quat_normalize(q)
     w, x, y, z = np.moveaxis(q, -1, 0)
     rows = [
@@ -112,7 +129,7 @@ def quat_to_matrix(q: np.ndarray) -> np.ndarray:
 
 
 def matrix_to_quat(R: np.ndarray) -> np.ndarray:
-    """Unit quaternions [..., 4] (scalar-first, qw >= 0) from rotation matrices [..., 3, 3].
+    """Return unit quaternions [..., 4] (scalar-first, qw >= 0) from rotation matrices [..., 3, 3].
 
     Shepperd's method: of the four algebraically equal formulas, use the one whose divisor
     (4·max(qw², qx², qy², qz²)) is largest, so precision holds for every rotation.
@@ -170,13 +187,19 @@ def matrix_to_quat(R: np.ndarray) -> np.ndarray:
 
 
 def quat_angle(q1: np.ndarray, q2: np.ndarray) -> np.ndarray:
-    """Direct angle between orientations [rad]: 2·acos(|<q1, q2>|), in [0, pi]."""
+    """Return the direct angle between orientations [rad]: 2·acos(|<q1, q2>|), in [0, pi]."""
     d = np.abs(np.sum(quat_normalize(q1) * quat_normalize(q2), axis=-1))
     return 2.0 * np.arccos(np.clip(d, 0.0, 1.0))
 
 
 def quat_slerp(q0: np.ndarray, q1: np.ndarray, s: np.ndarray | float) -> np.ndarray:
-    """Spherical linear interpolation from q0 (s=0) to q1 (s=1) along the shorter arc."""
+    """Interpolate spherically from q0 (s=0) to q1 (s=1) along the shorter arc.
+
+    Args:
+        q0: Start quaternions [..., 4], scalar-first.
+        q1: End quaternions [..., 4], scalar-first.
+        s: Interpolation fraction in [0, 1] (unitless), broadcast against the quaternions.
+    """
     q0, q1 = quat_normalize(q0), quat_normalize(q1)
     s = np.asarray(s, dtype=np.float64)[..., None]
     dot = np.sum(q0 * q1, axis=-1, keepdims=True)
@@ -192,9 +215,14 @@ def quat_slerp(q0: np.ndarray, q1: np.ndarray, s: np.ndarray | float) -> np.ndar
 
 
 def align_sign(pose_or_q: np.ndarray, reference: np.ndarray | None = None) -> np.ndarray:
-    """The same orientation with the quaternion sign chosen by the convention the datasets
-    use: <q, q_reference> >= 0 when a reference is given (continuity with the previous tick),
-    else qw >= 0 (the first tick). Works on quaternions [..., 4] or poses [..., 7].
+    """Return the same orientation with the quaternion sign the datasets use.
+
+    The sign makes <q, q_reference> >= 0 when a reference is given (continuity with the previous
+    tick), else qw >= 0 (the first tick).
+
+    Args:
+        pose_or_q: Quaternions [..., 4] or poses [..., 7] (position [m] first).
+        reference: Quaternions or poses of the same layout to be continuous with, or None.
     """
     a = _as_float(pose_or_q).copy()
     if a.shape[-1] not in (4, POSE_DIM):
@@ -213,6 +241,10 @@ def make_continuous(q_seq: np.ndarray, axis: int = -2) -> np.ndarray:
 
     q and -q are the same orientation; element-wise deltas are only meaningful without jumps.
     The first quaternion keeps its sign. Works equally on full poses [..., T, 7].
+
+    Args:
+        q_seq: Quaternions [..., T, 4] or poses [..., T, 7].
+        axis: The sequence (time) axis of `q_seq`; the last axis is the quaternion or pose.
     """
     a = _as_float(q_seq).copy()
     if a.shape[-1] not in (4, POSE_DIM):
@@ -231,7 +263,7 @@ def make_continuous(q_seq: np.ndarray, axis: int = -2) -> np.ndarray:
 
 
 def pose_to_matrix(pose: np.ndarray) -> np.ndarray:
-    """4x4 homogeneous transforms [..., 4, 4] from poses [..., 7]."""
+    """Return 4x4 homogeneous transforms [..., 4, 4] of poses [..., 7] (translation [m])."""
     p = _as_float(pose)
     _check_last(p, POSE_DIM, "pose")
     T = np.zeros(p.shape[:-1] + (4, 4), dtype=p.dtype)
@@ -242,7 +274,7 @@ def pose_to_matrix(pose: np.ndarray) -> np.ndarray:
 
 
 def matrix_to_pose(T: np.ndarray) -> np.ndarray:
-    """Poses [..., 7] (qw >= 0) from 4x4 homogeneous transforms [..., 4, 4]."""
+    """Return poses [..., 7] (qw >= 0) of 4x4 homogeneous transforms [..., 4, 4]."""
     T = _as_float(T)
     if T.shape[-2:] != (4, 4):
         raise ValueError(f"T: expected [..., 4, 4], got shape {T.shape}")
@@ -250,7 +282,12 @@ def matrix_to_pose(T: np.ndarray) -> np.ndarray:
 
 
 def pose_compose(pose_a_b: np.ndarray, pose_b_c: np.ndarray) -> np.ndarray:
-    """pose_a_c = pose_a_b ∘ pose_b_c (frame c expressed in frame a)."""
+    """Compose poses: pose_a_c = pose_a_b ∘ pose_b_c (frame c expressed in frame a).
+
+    Args:
+        pose_a_b: Poses [..., 7] of frame b in frame a (position [m]).
+        pose_b_c: Poses [..., 7] of frame c in frame b (position [m]).
+    """
     ab, bc = _as_float(pose_a_b), _as_float(pose_b_c)
     _check_last(ab, POSE_DIM, "pose_a_b")
     _check_last(bc, POSE_DIM, "pose_b_c")
@@ -260,7 +297,7 @@ def pose_compose(pose_a_b: np.ndarray, pose_b_c: np.ndarray) -> np.ndarray:
 
 
 def pose_inverse(pose_a_b: np.ndarray) -> np.ndarray:
-    """pose_b_a from pose_a_b."""
+    """Invert poses: pose_b_a from pose_a_b [..., 7] (position [m])."""
     ab = _as_float(pose_a_b)
     _check_last(ab, POSE_DIM, "pose_a_b")
     q_inv = quat_conjugate(quat_normalize(ab[..., 3:]))
@@ -272,6 +309,10 @@ def change_frame(pose_b: np.ndarray, T_a_b: np.ndarray) -> np.ndarray:
 
     Example: pose_cam = change_frame(pose_world, T_cam_world). The quaternion sign follows the
     input's (no canonicalisation), so a sign-continuous trajectory stays sign-continuous.
+
+    Args:
+        pose_b: Poses [..., 7] in frame b (position [m]).
+        T_a_b: Frame b in frame a: a 4x4 homogeneous transform (translation [m]) or a pose [7].
     """
     T = _as_float(T_a_b)
     pose_a_b = matrix_to_pose(T) if T.shape[-2:] == (4, 4) else T
@@ -282,10 +323,14 @@ def change_frame(pose_b: np.ndarray, T_a_b: np.ndarray) -> np.ndarray:
 
 
 def n_step_delta(traj: np.ndarray, n: int) -> np.ndarray:
-    """N-step deltas dp_t = p_{min(t+N, T-1)} - p_t along a trajectory [..., T, 7].
+    """Return N-step deltas dp_t = p_{min(t+N, T-1)} - p_t along a trajectory [..., T, 7].
 
     The last pose is repeated past the end, so the end of a scan asks for no motion. The
     quaternions are made sign-continuous first, so a sign flip never shows as a large delta.
+
+    Args:
+        traj: Poses [..., T, 7] (position [m]), one per tick.
+        n: The horizon N [ticks].
     """
     if n < 1:
         raise ValueError(f"n: the action horizon must be >= 1, got {n}")
@@ -299,7 +344,12 @@ def n_step_delta(traj: np.ndarray, n: int) -> np.ndarray:
 
 
 def apply_delta(pose: np.ndarray, delta: np.ndarray) -> np.ndarray:
-    """p_hat = p_t + dp with the quaternion renormalised (the paper's action, applied)."""
+    """Return p_hat = p_t + dp with the quaternion renormalised (the paper's action, applied).
+
+    Args:
+        pose: Poses p_t [..., 7] (position [m]).
+        delta: Deltas dp [..., 7] (translation [m], quaternion difference unitless).
+    """
     p, d = _as_float(pose), _as_float(delta)
     _check_last(p, POSE_DIM, "pose")
     _check_last(d, POSE_DIM, "delta")
@@ -308,16 +358,26 @@ def apply_delta(pose: np.ndarray, delta: np.ndarray) -> np.ndarray:
 
 
 def distance_error(delta_pred: np.ndarray, delta_true: np.ndarray) -> np.ndarray:
-    """Euclidean distance between predicted and true translation deltas [m]."""
+    """Return the Euclidean distance between predicted and true translation deltas [m].
+
+    Args:
+        delta_pred: Predicted deltas [..., 7] (translation [m] first).
+        delta_true: True deltas [..., 7] (translation [m] first).
+    """
     dp, dt = _as_float(delta_pred), _as_float(delta_true)
     return np.linalg.norm(dp[..., :3] - dt[..., :3], axis=-1)
 
 
 def angle_error(pose_t: np.ndarray, delta_pred: np.ndarray, delta_true: np.ndarray) -> np.ndarray:
-    """The paper's direct angle error [rad] between q_t + dq_pred and q_t + dq_true.
+    """Return the paper's direct angle error [rad] between q_t + dq_pred and q_t + dq_true.
 
     q_pred = normalise(q_t + dq_pred), q_true = normalise(q_t + dq_true); error
     2·acos(|<q_pred, q_true>|), in [0, pi].
+
+    Args:
+        pose_t: Current poses [..., 7] (only the quaternion is used).
+        delta_pred: Predicted deltas [..., 7] (only the quaternion part is used).
+        delta_true: True deltas [..., 7] (only the quaternion part is used).
     """
     q_t = _as_float(pose_t)[..., 3:]
     q_pred = _as_float(delta_pred)[..., 3:] + q_t

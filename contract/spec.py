@@ -37,8 +37,15 @@ ACTION_DTYPES = {"delta": np.float32, "std": np.float32, DONE_KEY: np.float32}
 
 
 def history_indices(t: np.ndarray | int, length: int, stride: int) -> np.ndarray:
-    """Tick indices [..., L] of the history at tick(s) t: entry j is max(t - (L - j) * stride,
-    0), oldest first (the last is `stride` ticks ago); before tick 0 the start repeats.
+    """Return the tick indices [..., L] of the history at tick(s) t, oldest first.
+
+    Entry j is max(t - (L - j) * stride, 0) (the last is `stride` ticks ago); before tick 0 the
+    start repeats.
+
+    Args:
+        t: The current tick(s) [ticks], any shape.
+        length: The history length L [entries].
+        stride: Ticks between history entries [ticks].
     """
     t = np.asarray(t, np.int64)
     back = (length - np.arange(length, dtype=np.int64)) * int(stride)
@@ -51,7 +58,11 @@ DONE_WITHIN_M = 0.003
 
 
 def remaining_path_m(positions: np.ndarray) -> np.ndarray:
-    """[T] path length [m] left from each point of a path [T, 3] to its end."""
+    """Return the path length [m] left from each point of a path to its end, [T].
+
+    Args:
+        positions: Points along the path [T, 3] [m].
+    """
     p = np.asarray(positions, np.float64)
     seg = np.linalg.norm(np.diff(p, axis=0), axis=1)
     return np.concatenate([np.cumsum(seg[::-1])[::-1], [0.0]])
@@ -116,10 +127,11 @@ class PolicySpec:
 
     @property
     def image_shape(self) -> tuple[int, int]:
+        """The image size (height, width) [px]."""
         return (self.height, self.width)
 
     def obs_shapes(self) -> dict[str, tuple[int, ...]]:
-        """Per-sample shapes (no batch axis) of each observation key."""
+        """Return the per-sample shapes (no batch axis) of each observation key."""
         h, w = self.height, self.width
         shapes = {"rgb": (h, w, 3), "depth": (h, w), "mask": (h, w), "pose": (POSE_DIM,)}
         if self.history_length:
@@ -127,7 +139,7 @@ class PolicySpec:
         return shapes
 
     def to_dict(self) -> dict[str, Any]:
-        """JSON-ready description, with dtypes and units, for model cards and ONNX metadata."""
+        """Return a JSON-ready description, with dtypes and units, for cards and ONNX metadata."""
         d = dataclasses.asdict(self)
         d["pose_layout"] = list(POSE_LAYOUT)
         d["units"] = {"position": "m", "depth": "m", "time": "s", "angle": "rad"}
@@ -145,11 +157,12 @@ class PolicySpec:
         return d
 
     def to_json(self) -> str:
+        """Return `to_dict` as JSON text with sorted keys."""
         return json.dumps(self.to_dict(), sort_keys=True)
 
     @classmethod
     def from_dict(cls, d: Mapping[str, Any]) -> PolicySpec:
-        """Inverse of to_dict; unknown keys (the derived description) are ignored."""
+        """Build a spec from `to_dict`'s output; unknown (derived) keys are ignored."""
         names = {f.name for f in dataclasses.fields(cls)}
         return cls(**{k: v for k, v in d.items() if k in names})
 
@@ -166,6 +179,13 @@ def validate_observation(
     the spec's; without, any size consistent across keys. Raises ContractError naming the field
     and the problem: missing or unknown key, dtype, shape, NaN/Inf, mask outside {0, 1},
     negative or absurd depth, quaternion norm far from 1.
+
+    Args:
+        obs: rgb uint8 [(B,) H, W, 3], depth float32 [(B,) H, W] [m], mask uint8 [(B,) H, W],
+            pose float32 [(B,) 7] (position [m], camera frame), and history float32
+            [(B,) L, 7] for a spec with scan memory.
+        spec: The model's spec (image size [px], history length, depth limit [m]), or None
+            for the default limits.
     """
     batched = _plainly_valid(obs, spec)
     return batched if batched is not None else _check_observation(obs, spec)
@@ -179,8 +199,9 @@ _NORM_MARGIN = 1e-9  # the fast path's quaternion norms round apart from _check_
 
 @functools.lru_cache(maxsize=32)
 def _sample_layout(spec: PolicySpec) -> tuple[tuple[str, np.dtype, tuple[int, ...]], ...]:
-    """(key, dtype, per-sample shape) of every observation key of `spec`, in its key order
-    (PolicySpec is frozen and hashable: a spec with other fields is another entry).
+    """Return (key, dtype, per-sample shape) of every observation key of `spec`, in key order.
+
+    Kept per spec (PolicySpec is frozen and hashable: a spec with other fields is another entry).
     """
     shapes = spec.obs_shapes()
     return tuple((k, _DTYPES[k], shapes[k]) for k in spec.obs_keys)
@@ -204,8 +225,9 @@ def _layout_for(spec: PolicySpec) -> tuple[tuple[str, np.dtype, tuple[int, ...]]
 @functools.lru_cache(maxsize=32)
 def _sized_layout(h: int, w: int, length: int
                   ) -> tuple[tuple[str, np.dtype, tuple[int, ...]], ...]:
-    """The layout of an observation of h x w images and `length` history poses (0: none),
-    built once per size rather than per observation.
+    """Return the layout of an observation of h x w images and `length` history poses (0: none).
+
+    Built once per size rather than per observation.
     """
     layout = (("rgb", _DTYPES["rgb"], (h, w, 3)), ("depth", _DTYPES["depth"], (h, w)),
               ("mask", _DTYPES["mask"], (h, w)), ("pose", _DTYPES["pose"], _POSE_SHAPE))
@@ -216,8 +238,10 @@ def _sized_layout(h: int, w: int, length: int
 
 def _layout_of(obs: Mapping[str, np.ndarray], single: bool
                ) -> tuple[tuple[str, np.dtype, tuple[int, ...]], ...] | None:
-    """The layout `obs` must have without a spec (image size from its depth, history length
-    from its history), or None where those two cannot say.
+    """Return the layout `obs` must have without a spec, or None where it cannot be told.
+
+    The image size comes from its depth, the history length from its history; None where those
+    two cannot say.
     """
     depth, hist = obs.get("depth"), obs.get(HISTORY_KEY)
     rank = 2 if single else 3
@@ -233,10 +257,12 @@ def _layout_of(obs: Mapping[str, np.ndarray], single: bool
 
 def plain_sizes(obs: Mapping[str, np.ndarray], spec: PolicySpec | None
                 ) -> tuple[int, int, int, int] | None:
-    """(B, H, W, L) of a plainly valid observation (B = 1 for a single one, L = 0 without
-    history): numpy arrays of exactly the keys, dtypes and shapes required and values inside
-    the limits. None otherwise: then `_check_observation` decides (and names what is wrong),
-    so every refusal and its message come from one place.
+    """Return (B, H, W, L) of a plainly valid observation, else None.
+
+    B = 1 for a single observation, L = 0 without history. Plainly valid: numpy arrays of exactly
+    the keys, dtypes and shapes required and values inside the limits. Otherwise
+    `_check_observation` decides (and names what is wrong), so every refusal and its message
+    come from one place.
 
     What this accepts `_check_observation` accepts too; it is the path every valid request
     takes on the client and the service, so it looks at each key once, against a layout
@@ -268,8 +294,9 @@ def plain_sizes(obs: Mapping[str, np.ndarray], spec: PolicySpec | None
 def _plainly_valid(
     obs: Mapping[str, np.ndarray], spec: PolicySpec | None
 ) -> dict[str, np.ndarray] | None:
-    """The observation batched, as `_check_observation` returns it (same keys in the same
-    order, same arrays), when `plain_sizes` finds it plainly valid; else None.
+    """Return the observation batched when `plain_sizes` finds it plainly valid, else None.
+
+    Batched as `_check_observation` returns it: the same keys in the same order, the same arrays.
     """
     sizes = plain_sizes(obs, spec)
     if sizes is None:
@@ -282,7 +309,7 @@ def _plainly_valid(
 
 @functools.lru_cache(maxsize=8)
 def _depth_bits_limit(max_depth_m: float) -> int:
-    """The bits of the largest float32 <= max_depth_m, as a uint32 (-1: none can pass).
+    """Return the bits of the largest float32 <= max_depth_m, as a uint32 (-1: none can pass).
 
     Float32 values from +0 up compare as their bits do, read as uint32; a negative value (sign
     bit set), an infinity or a NaN (exponent all ones) reads larger than any finite limit's
@@ -298,8 +325,10 @@ def _depth_bits_limit(max_depth_m: float) -> int:
 
 
 def _values_ok(arrs: Mapping[str, np.ndarray], limits: PolicySpec) -> bool:
-    """No value `_check_observation` would refuse: depth finite in [0, max_depth_m], mask in
-    {0, 1}, poses finite with unit quaternions.
+    """Tell whether `_check_observation` would refuse no value of `arrs`.
+
+    That is: depth finite in [0, max_depth_m], mask in {0, 1}, poses finite with unit
+    quaternions.
     """
     # The largest value as a.item(a.argmax()), not a.max(): the same number, but max goes
     # through numpy's ufunc reduction (type resolution, an iterator) and argmax through the
@@ -316,7 +345,7 @@ def _values_ok(arrs: Mapping[str, np.ndarray], limits: PolicySpec) -> bool:
 
 
 def _poses_ok(a: np.ndarray, tol: float) -> bool:
-    """Every pose of `a` [..., 7] finite, its quaternion's norm within `tol` of 1."""
+    """Tell whether every pose of `a` [..., 7] is finite, its quaternion norm within `tol` of 1."""
     if a.size == POSE_DIM:
         # One pose, the usual request: plain floats cost a fraction of numpy's per-call
         # overhead. A sum of float32 values cannot overflow in float64, so it is finite
@@ -331,7 +360,7 @@ def _poses_ok(a: np.ndarray, tol: float) -> bool:
 
 
 def _with_byte_order(dtype: np.dtype) -> str:
-    """'float32 (big-endian)': the dtype's name and its byte order."""
+    """Return the dtype's name and its byte order, e.g. 'float32 (big-endian)'."""
     order = {"<": "little", ">": "big"}.get(dtype.byteorder, sys.byteorder)  # '=': native
     return f"{dtype.name} ({order}-endian)"
 
@@ -339,8 +368,9 @@ def _with_byte_order(dtype: np.dtype) -> str:
 def _check_observation(
     obs: Mapping[str, np.ndarray], spec: PolicySpec | None
 ) -> dict[str, np.ndarray]:
-    """validate_observation's every check in turn, raising the first that fails (the
-    reference: `_plainly_valid` only spares a valid observation this walk).
+    """Run every check of validate_observation in turn, raising the first that fails.
+
+    This is the reference: `_plainly_valid` only spares a valid observation this walk.
     """
     limits = spec or _DEFAULT_LIMITS
     # Without a spec, history is optional; with one, it is required exactly when the spec has
@@ -436,10 +466,18 @@ def _check_observation(
 def example_observation(
     batch: int = 1, height: int = 128, width: int = 128, seed: int = 0, history_length: int = 0
 ) -> dict[str, np.ndarray]:
-    """A valid, batched observation: random RGB, depth about 10 cm, a disc mask, a unit pose,
-    and with `history_length` a history of small steps back from the pose.
+    """Return a valid, batched observation of random content.
 
-    For examples and tests of code that moves observations around (wire, service, client).
+    Random RGB, depth about 10 cm, a disc mask, a unit pose, and with `history_length` a history
+    of small steps back from the pose. For examples and tests of code that moves observations
+    around (wire, service, client).
+
+    Args:
+        batch: The batch size B.
+        height: Image height [px].
+        width: Image width [px].
+        seed: Seed of the random generator.
+        history_length: Number of history poses L (0: no history key).
     """
     rng = np.random.default_rng(seed)
     yy, xx = np.mgrid[0:height, 0:width]

@@ -1,5 +1,7 @@
-"""Rollout telemetry: one message per closed-loop tick (safetensors) and one episode summary
-(JSON), published by the harness and read by the metrics client, possibly on another machine.
+"""Rollout telemetry: one message per closed-loop tick and one episode summary.
+
+The step message is safetensors, the summary JSON; the harness publishes them and the metrics
+client reads them, possibly on another machine.
 
 Step message tensors (float64 unless noted): tick int64 [1]; time_s [1]; tip_pose_world [7];
 tip_pose_cam [7]; pred_delta float32 [7] (the policy's dp, camera frame); expert_delta [7] (the
@@ -88,9 +90,10 @@ MAX_COORD_M = 1000.0  # any position or length [m]
 
 @dataclasses.dataclass(frozen=True)
 class Range:
-    """Allowed values of a number or of every element of a tensor: within [lo, hi] where
-    finite; nan: NaN allowed (a documented "none", e.g. the probe axis misses the tissue);
-    inf: +-Inf allowed too (a broken prediction is recorded as it came).
+    """Allowed values of a number or of every element of a tensor.
+
+    Values lie within [lo, hi] where finite; nan: NaN allowed (a documented "none", e.g. the probe
+    axis misses the tissue); inf: +-Inf allowed too (a broken prediction is recorded as it came).
     """
 
     lo: float = -math.inf
@@ -122,10 +125,12 @@ _INDEX = re.compile(r"^[0-9]{1,10}$")
 
 @dataclasses.dataclass(frozen=True)
 class Field:
-    """One summary field: kind "chunk" (a key-expression chunk), "text" (a string of at most
-    `max_len` characters), "int", "number" (int or float, never bool), "numbers" (a list of
-    them, at most max_len) or "points" (a list of `dim`-vectors, between min_len and max_len
-    of them); numbers lie in `range`.
+    """One summary field: its kind, its length limits and the range of its numbers.
+
+    Kind "chunk" (a key-expression chunk), "text" (a string of at most `max_len` characters),
+    "int", "number" (int or float, never bool), "numbers" (a list of them, at most max_len) or
+    "points" (a list of `dim`-vectors, between min_len and max_len of them); numbers lie in
+    `range`.
     """
 
     kind: str
@@ -160,8 +165,10 @@ SUMMARY_SCHEMA = {
 
 
 def encode_step(tensors: Mapping[str, np.ndarray], run: str, episode: int, policy: str) -> bytes:
-    """A step message; tensors must hold every STEP_KEYS entry (and may hold rgb, mask, counts,
-    depth), written in the lowest version that holds them (TELEMETRY_PROTOCOL at least).
+    """Encode a step message from its tensors and metadata.
+
+    `tensors` must hold every STEP_KEYS entry (and may hold rgb, mask, counts, depth); the
+    message is written in the lowest version that holds them (TELEMETRY_PROTOCOL at least).
     """
     missing = [k for k in STEP_KEYS if k not in tensors]
     if missing:
@@ -265,8 +272,9 @@ def _chunk(key: str, value: Any) -> None:
 
 
 def check_range(key: str, values: Any, rng: Range) -> None:
-    """Raise ContractError (non_finite / bad_value, naming `key`) unless every element of
-    `values` lies in `rng`.
+    """Raise ContractError unless every element of `values` lies in `rng`.
+
+    The error is non_finite or bad_value and names `key`.
     """
     try:
         arr = np.asarray(values, dtype=np.float64)
@@ -291,18 +299,20 @@ def _check_shape(key: str, shape: tuple, want: tuple) -> None:
 
 
 def flags_dict(flags: np.ndarray) -> dict[str, bool]:
+    """Return the step flags as a dict {STEP_FLAGS name: bool}."""
     return {name: bool(v) for name, v in zip(STEP_FLAGS, np.asarray(flags), strict=True)}
 
 
 def encode_summary(summary: Mapping[str, Any]) -> bytes:
-    """An episode summary: UTF-8 JSON with protocol and kind added."""
+    """Encode an episode summary: UTF-8 JSON with protocol and kind added."""
     body = {**summary, "protocol": TELEMETRY_PROTOCOL, "kind": "rollout_summary"}
     return json.dumps(body, allow_nan=True).encode("utf-8")
 
 
 def decode_summary(data: Any) -> dict[str, Any]:
-    """The summary's JSON object, checked against SUMMARY_SCHEMA; raises ContractError on
-    anything else (never another exception).
+    """Decode an episode summary's JSON object, checked against SUMMARY_SCHEMA.
+
+    Raises ContractError on anything else (never another exception).
     """
     try:
         raw = bytes(data)
@@ -355,8 +365,9 @@ _PROBE_SCHEMA = {
 
 
 def check_radiation(value: Any) -> None:
-    """Raise ContractError (naming `radiation.<field>`) unless value is a radiation object of
-    the schema above, its per-source lists all of one length.
+    """Raise ContractError (naming `radiation.<field>`) unless `value` is a radiation object.
+
+    A radiation object follows the schema above, its per-source lists all of one length.
     """
     if not isinstance(value, dict):
         raise ContractError(ErrorCode.BAD_DTYPE, "must be an object", "radiation")

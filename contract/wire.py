@@ -47,8 +47,10 @@ REQUEST_LIMIT_BATCHES = 4  # the derived request limit: this many largest batche
 
 
 def request_bytes(spec: PolicySpec, batch: int) -> int:
-    """An upper bound on the size of a valid request of `batch` observations for `spec`
-    [bytes]: the tensors' bytes plus the length prefix and the largest header allowed.
+    """Return an upper bound on the size of a valid request [bytes].
+
+    The bound is the tensors' bytes plus the length prefix and the largest header allowed, for
+    `batch` observations of `spec`.
     """
     per_sample = sum(
         int(np.prod(shape)) * np.dtype(OBS_DTYPES[k]).itemsize
@@ -58,8 +60,10 @@ def request_bytes(spec: PolicySpec, batch: int) -> int:
 
 
 def default_request_limit(spec: PolicySpec, max_batch: int) -> int:
-    """The service's request limit when none is given [bytes]: REQUEST_LIMIT_BATCHES times a
-    request of `max_batch` observations (a 128 x 128 model batching 8: 4.3 MB, not 64 MiB).
+    """Return the service's request limit when none is given [bytes].
+
+    REQUEST_LIMIT_BATCHES times a request of `max_batch` observations (a 128 x 128 model
+    batching 8: 4.3 MB, not 64 MiB).
     """
     return REQUEST_LIMIT_BATCHES * request_bytes(spec, max_batch)
 _ST_DTYPES = {"U8": np.uint8, "F32": np.float32}  # the only dtypes the protocol uses
@@ -81,13 +85,16 @@ class Request:
 
     @property
     def batch_size(self) -> int:
+        """The batch size B (the leading axis of every observation key)."""
         return int(self.obs["pose"].shape[0])
 
 
 @dataclasses.dataclass(frozen=True)
 class Response:
-    """A decoded inference response: delta and std, float32 [B, 7], metres and unitless quat;
-    done, float32 [B] in [0, 1], the learned stop (None: protocol 1, or a model without one).
+    """A decoded inference response: delta, std and, with a learned stop, done.
+
+    delta and std are float32 [B, 7], metres and unitless quaternion; done is float32 [B] in
+    [0, 1], the learned stop (None: protocol 1, or a model without one).
     """
 
     delta: np.ndarray
@@ -124,8 +131,10 @@ _LITTLE_ENDIAN = ("<", "|") + (("=",) if _NATIVE_IS_LITTLE else ())
 
 
 def _wire_array(v: Any) -> np.ndarray:
-    """`v` as a little-endian C-contiguous array; one that already is, as it usually is,
-    passes through without np.ascontiguousarray's dtype round.
+    """Return `v` as a little-endian C-contiguous array.
+
+    One that already is, as it usually is, passes through without np.ascontiguousarray's dtype
+    round.
     """
     a = v if type(v) is np.ndarray else np.asarray(v)
     if a.flags.c_contiguous and a.dtype.byteorder in _LITTLE_ENDIAN:
@@ -135,9 +144,11 @@ def _wire_array(v: Any) -> np.ndarray:
 
 @functools.lru_cache(maxsize=64)
 def _tensor_entries(layout: tuple[tuple[str, str, tuple[int, ...], int], ...]) -> str:
-    """The header's JSON after `__metadata__`, one `,"key":{...}` per tensor (key, wire
-    dtype, shape, bytes) back to back in key order: the same text json.dumps writes for the
-    whole header, kept per layout because a client's requests repeat theirs call after call.
+    """Return the header's JSON after `__metadata__`, one `,"key":{...}` per tensor.
+
+    The entries (key, wire dtype, shape, bytes) come back to back in key order: the same text
+    json.dumps writes for the whole header, kept per layout because a client's requests repeat
+    theirs call after call.
     """
     parts, offset = [], 0
     for key, st, shape, nbytes in layout:
@@ -148,8 +159,10 @@ def _tensor_entries(layout: tuple[tuple[str, str, tuple[int, ...], int], ...]) -
 
 
 def _meta_json(metadata: Mapping[str, str]) -> str:
-    """`_JSON.encode(dict(metadata))`, the same text: for strings alone it is each key and value
-    through the encoder's own string escape, joined, without building an encoder a call.
+    """Return `_JSON.encode(dict(metadata))`, the same text, built faster.
+
+    For strings alone it is each key and value through the encoder's own string escape, joined,
+    without building an encoder a call.
     """
     if not all(type(k) is str and type(v) is str for k, v in metadata.items()):
         return _JSON.encode(dict(metadata))
@@ -157,9 +170,11 @@ def _meta_json(metadata: Mapping[str, str]) -> str:
 
 
 def _assemble(meta_json: str, entries: str, arrays: list[np.ndarray]) -> bytes:
-    """The message: length, header (`__metadata__`, then the tensor entries), padded with
-    spaces to 8 bytes, then the arrays' bytes in the entries' order. bytes.join takes the
-    (C-contiguous, little-endian) arrays' buffers as they are: one copy of each.
+    """Assemble the message from the header's parts and the arrays.
+
+    Length, header (`__metadata__`, then the tensor entries), padded with spaces to 8 bytes,
+    then the arrays' bytes in the entries' order. bytes.join takes the (C-contiguous,
+    little-endian) arrays' buffers as they are: one copy of each.
     """
     text = ('{"__metadata__":' + meta_json + entries + "}").encode("utf-8")
     text += b" " * (-len(text) % 8)
@@ -167,8 +182,10 @@ def _assemble(meta_json: str, entries: str, arrays: list[np.ndarray]) -> bytes:
 
 
 def _encode(tensors: Mapping[str, np.ndarray], metadata: Mapping[str, str]) -> bytes:
-    """A safetensors buffer, written here in one copy (safetensors.numpy.save copies each
-    tensor twice): the header lists the tensors in key order, padded with spaces to 8 bytes.
+    """Return a safetensors buffer, written here in one copy.
+
+    safetensors.numpy.save copies each tensor twice; the header lists the tensors in key order,
+    padded with spaces to 8 bytes.
     """
     names = sorted(tensors)
     arrays = [_wire_array(tensors[k]) for k in names]
@@ -188,8 +205,9 @@ _REQUEST_ORDER = (tuple(sorted(OBS_KEYS)), tuple(sorted((*OBS_KEYS, HISTORY_KEY)
 
 @functools.lru_cache(maxsize=64)
 def _request_entries(batch: int, height: int, width: int, length: int) -> str:
-    """The tensor entries `_encode` writes for a plainly valid request of these sizes
-    (length 0: no history): the header is a function of the four, so it is kept per four.
+    """Return the tensor entries `_encode` writes for a plainly valid request of these sizes.
+
+    length 0: no history. The header is a function of the four sizes, so it is kept per four.
     """
     shapes = {"rgb": (batch, height, width, 3), "depth": (batch, height, width),
               "mask": (batch, height, width), "pose": (batch, POSE_DIM),
@@ -202,10 +220,12 @@ def _request_entries(batch: int, height: int, width: int, length: int) -> str:
 
 def _encode_plain(obs: Mapping[str, np.ndarray], sizes: tuple[int, int, int, int],
                   meta_json: str) -> bytes | None:
-    """The request `_encode` writes for an observation `plain_sizes` passed (its sizes), from
-    the caller's arrays as they are (a single observation's bytes are its batch of one's),
-    with the header's entries from `_request_entries`; None where an array is not
-    C-contiguous or this machine is big-endian (then `_encode` turns them as it must).
+    """Encode the request `_encode` writes for an observation `plain_sizes` passed, or None.
+
+    `sizes` are the observation's sizes. The bytes come from the caller's arrays as they are (a
+    single observation's bytes are its batch of one's), with the header's entries from
+    `_request_entries`; None where an array is not C-contiguous or this machine is big-endian
+    (then `_encode` turns them as it must).
     """
     if not _NATIVE_IS_LITTLE:
         return None
@@ -270,7 +290,7 @@ def encode_request(
 
 
 def _check_actions(arrays: Mapping[str, np.ndarray]) -> None:
-    """delta and std [B, 7] with one B, done (if there) [B]."""
+    """Check that delta and std are [B, 7] with one B, and done (if there) [B]."""
     for k in ACTION_KEYS:
         a = arrays[k]
         if a.ndim != 2 or a.shape[1] != POSE_DIM:
@@ -313,7 +333,7 @@ def encode_response(
 
 
 def encode_error(error: ContractError, request_id: str = "") -> bytes:
-    """An error reply: UTF-8 JSON {protocol, code, field, message, request_id}."""
+    """Encode an error reply: UTF-8 JSON {protocol, code, field, message, request_id}."""
     body = {"protocol": PROTOCOL_VERSION, **error.to_dict(), "request_id": str(request_id)[:128]}
     return json.dumps(body).encode("utf-8")
 
@@ -332,9 +352,11 @@ def parse_header(data: Any, max_bytes: int) -> tuple[bytes, dict[str, Any], dict
 
 
 class _Known:
-    """A header seen before, less its request id: its tensor entries, its metadata (request
-    id aside) and, once decoded as such, the response layout it holds or the request checks
-    it passed (both functions of the header alone, given the request's spec).
+    """A header seen before, less its request id, and what was learnt from it.
+
+    Its tensor entries, its metadata (request id aside) and, once decoded as such, the response
+    layout it holds or the request checks it passed (both functions of the header alone, given
+    the request's spec).
     """
 
     __slots__ = ("header", "meta", "request_checks", "response_plan")
@@ -368,7 +390,7 @@ class _HeaderCache:
 
     @classmethod
     def split(cls, text: bytes) -> tuple[bytes, str] | None:
-        """(A + B, the id) for a header whose id may be cut out, else None."""
+        """Return (A + B, the id) for a header whose id may be cut out, else None."""
         i = text.find(cls.MARK)
         if i < 0:
             return None
@@ -480,9 +502,11 @@ def _check_entries(
 
 def _spans(header: Mapping[str, Any]
            ) -> tuple[tuple[tuple[int, int, str, np.dtype, list[int]], ...], int]:
-    """The checks safetensors makes of a header's tensor entries (known dtypes, whole
-    non-negative dimensions, each tensor's bytes equal to its shape's, tensors back to back):
-    (begin, end, key, dtype, shape) of each in data order, and where the last ends.
+    """Make the checks safetensors makes of a header's tensor entries and return their spans.
+
+    The checks: known dtypes, whole non-negative dimensions, each tensor's bytes equal to its
+    shape's, tensors back to back. Returns (begin, end, key, dtype, shape) of each in data
+    order, and where the last ends.
     """
     spans = []
     for key, entry in header.items():
@@ -513,8 +537,9 @@ def _spans(header: Mapping[str, Any]
 
 def _views(data: bytes, spans: tuple[tuple[int, int, str, np.dtype, list[int]], ...],
            end: int) -> dict[str, np.ndarray]:
-    """The tensors at `spans` (`_spans`) as read-only views into `data` (no copy), once the
-    tensors are seen to cover the data section exactly.
+    """Return the tensors at `spans` (`_spans`) as read-only views into `data` (no copy).
+
+    Only once the tensors are seen to cover the data section exactly.
     """
     (n,) = struct.unpack("<Q", data[:8])
     start, size = 8 + n, len(data) - 8 - n
@@ -527,18 +552,22 @@ def _views(data: bytes, spans: tuple[tuple[int, int, str, np.dtype, list[int]], 
 
 
 def _load(data: bytes, header: Mapping[str, Any]) -> dict[str, np.ndarray]:
-    """The tensors of a parsed message as read-only views into `data` (no copy), after the
-    checks safetensors makes: known dtypes, whole non-negative dimensions, each tensor's bytes
-    equal to its shape's, tensors back to back covering the data section exactly.
+    """Return the tensors of a parsed message as read-only views into `data` (no copy).
+
+    After the checks safetensors makes: known dtypes, whole non-negative dimensions, each
+    tensor's bytes equal to its shape's, tensors back to back covering the data section
+    exactly.
     """
     return _views(data, *_spans(header))
 
 
 def _request_checks(header: Mapping[str, Any], spec: PolicySpec | None, version: str
                     ) -> tuple[tuple[tuple[int, int, str, np.dtype, list[int]], ...], int]:
-    """decode_request's checks of a request's header for `spec` (raises as they fail, in
-    turn), then its spans (`_spans`): all a function of the header, the spec and the version,
-    so a header seen before (`_Known`) keeps what they gave for its spec.
+    """Run decode_request's checks of a request's header for `spec`, then return its spans.
+
+    The checks raise as they fail, in turn; the spans are `_spans`'. All are a function of the
+    header, the spec and the version, so a header seen before (`_Known`) keeps what they gave
+    for its spec.
     """
     memory = spec is not None and spec.history_length > 0
     optional, why = {}, {}
@@ -605,9 +634,10 @@ def decode_request(
 @functools.lru_cache(maxsize=64)
 def _response_layout(batch: int, done: bool
                      ) -> tuple[dict[str, Any], tuple[tuple[str, slice, tuple[int, ...]], ...]]:
-    """The tensor entries encode_response writes for `batch` predictions (with done or not):
-    delta [B, 7], done [B], std [B, 7], all F32, back to back in key order; and where each
-    lies among the data section's floats.
+    """Return the tensor entries encode_response writes for `batch` predictions, and their slices.
+
+    With done or not: delta [B, 7], done [B], std [B, 7], all F32, back to back in key order;
+    and where each lies among the data section's floats.
     """
     entries, places, offset = {}, [], 0
     for key in sorted(ACTION_KEYS + ((DONE_KEY,) if done else ())):
@@ -622,8 +652,9 @@ def _response_layout(batch: int, done: bool
 
 def _written_plan(header: Mapping[str, Any], version: str
                   ) -> tuple[tuple[tuple[str, slice, tuple[int, ...]], ...], int] | None:
-    """Where each array lies among the data section's floats, and how many floats there are,
-    when a response's tensor entries are exactly those encode_response writes, which every
+    """Return where each array lies among the data section's floats, and how many there are.
+
+    Only when a response's tensor entries are exactly those encode_response writes, which every
     check of decode_response's passes; else None. One dict comparison in place of the walk
     through each entry (the client decodes a response per request).
     """
@@ -641,9 +672,11 @@ def _written_plan(header: Mapping[str, Any], version: str
 
 def _as_written(data: bytes, header: Mapping[str, Any], version: str, known: _Known | None
                 ) -> dict[str, np.ndarray] | None:
-    """A response's arrays (copied, writable) when its entries are those encode_response
-    writes (`_written_plan`) and fill the data section; else None. A header seen before
-    (`known`) keeps its plan, so a client's responses are compared once, not each time.
+    """Return a response's arrays (copied, writable) when written as encode_response writes them.
+
+    That is, when its entries are those encode_response writes (`_written_plan`) and fill the
+    data section; else None. A header seen before (`known`) keeps its plan, so a client's
+    responses are compared once, not each time.
     """
     if known is None:
         plan = _written_plan(header, version)
@@ -667,9 +700,10 @@ def _as_written(data: bytes, header: Mapping[str, Any], version: str, known: _Kn
 
 def decode_response_parts(data: Any, max_bytes: int = DEFAULT_MAX_BYTES
                           ) -> tuple[dict[str, np.ndarray], str, str, str]:
-    """decode_response's contents without the Response: (arrays: delta, std and done if
-    there, request_id, model_version, protocol). For the client, which builds a Prediction
-    from them; raises ContractError (never anything else).
+    """Decode a response's contents without building the Response.
+
+    Returns (arrays: delta, std and done if there, request_id, model_version, protocol). For the
+    client, which builds a Prediction from them; raises ContractError (never anything else).
     """
     try:
         data, header, meta, known = _parse(data, max_bytes)

@@ -1,5 +1,6 @@
-"""`gammapilot dagger`: DAgger iterations on top of a trained run. Standard library only at
-module level.
+"""`gammapilot dagger`: DAgger iterations on top of a trained run.
+
+Standard library only at module level.
 """
 
 from __future__ import annotations
@@ -8,6 +9,7 @@ import argparse
 
 
 def register(sub: argparse._SubParsersAction) -> None:
+    """Add the `dagger` subcommand to the CLI's subparsers."""
     d = sub.add_parser(
         "dagger",
         help="improve a trained policy with DAgger (expert-labelled on-policy states)",

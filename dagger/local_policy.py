@@ -1,6 +1,7 @@
-"""The learned policy run in-process with PyTorch, as a client-side scan policy: DAgger rolls
-out hundreds of episodes and needs no service for it (the same step, stop and memory rules as
-`client.scan_policy.ServicePolicy`, only the model call differs).
+"""The learned policy run in-process with PyTorch, as a client-side scan policy.
+
+DAgger rolls out hundreds of episodes and needs no service for it (the same step, stop and
+memory rules as `client.scan_policy.ServicePolicy`, only the model call differs).
 """
 
 from __future__ import annotations
@@ -29,7 +30,7 @@ class TorchPolicy(ScanPolicy):
 
     @classmethod
     def from_checkpoint(cls, path: str | Path, config: ScanPolicyConfig | None = None):
-        """The best checkpoint of a run directory (or a checkpoint folder)."""
+        """Load the best checkpoint of a run directory (or a checkpoint folder)."""
         from gammapilot.export.onnx_export import served_spec
 
         model, state = load_policy(path)
@@ -37,6 +38,7 @@ class TorchPolicy(ScanPolicy):
 
     @torch.no_grad()
     def predict(self, obs: Mapping[str, np.ndarray]) -> Guess:
+        """Return the PyTorch model's answer for one observation."""
         args = [torch.from_numpy(np.ascontiguousarray(obs[k]))[None] for k in self.spec.obs_keys]
         out = self.wrapper(*args)
         done = float(out[2][0]) if len(out) > 2 else None

@@ -44,9 +44,11 @@ FINE_TUNE = ("network", "stop")  # DaggerConfig.fine_tune
 
 @dataclasses.dataclass(frozen=True)
 class DaggerConfig:
-    """The loop's sizes. beta_i = beta0 ** i; `epochs`: fine-tuning epochs per iteration at
-    `lr_scale` times the run's learning rate. `scenes`: the episodes' scenes (built-in indices,
-    placed user meshes) instead of the dataset's (see `dagger_scenes`).
+    """The loop's sizes.
+
+    beta_i = beta0 ** i; `epochs`: fine-tuning epochs per iteration at `lr_scale` times the
+    run's learning rate. `scenes`: the episodes' scenes (built-in indices, placed user meshes)
+    instead of the dataset's (see `dagger_scenes`).
     """
 
     iterations: int = 2
@@ -84,6 +86,7 @@ class DaggerConfig:
             raise ValueError("scenes: at least one scene, or None for the dataset's")
 
     def beta(self, iteration: int) -> float:
+        """Return beta0 ** iteration: the probability that a tick executes the expert's action."""
         return float(self.beta0**iteration)
 
 
@@ -120,8 +123,9 @@ def _harness(gen_json: str, seed: int, expert: str = "plan"):
 
 
 def _policy(run: str, stop: dict[str, Any] | None = None):
-    """The process's learner for a run, with the step and stop rules `stop`
-    (client.scan_policy.ScanPolicyConfig fields; None: the defaults).
+    """Return the process's learner for a run, with the step and stop rules `stop`.
+
+    `stop` holds client.scan_policy.ScanPolicyConfig fields; None: the defaults.
     """
     from gammapilot.client.scan_policy import ScanPolicyConfig
     from gammapilot.dagger.local_policy import TorchPolicy
@@ -134,9 +138,10 @@ def _policy(run: str, stop: dict[str, Any] | None = None):
 
 
 def rollout_job(job: dict[str, Any]) -> dict[str, Any]:
-    """One episode: {run, gen_json, seed, episode, stream, beta, part (file to record the
-    labelled states to, or None), expert (the labelling expert, default "plan")} -> its
-    metrics (client.metrics.episode_metrics).
+    """Roll out one episode and return its metrics (client.metrics.episode_metrics).
+
+    The job: {run, gen_json, seed, episode, stream, beta, part (file to record the labelled
+    states to, or None), expert (the labelling expert, default "plan")}.
     """
     from gammapilot.client.metrics import episode_metrics
 
@@ -160,10 +165,11 @@ def rollout_job(job: dict[str, Any]) -> dict[str, Any]:
 
 def write_part(path: str | Path, records: Sequence[Any], summary: dict[str, Any],
                job: dict[str, Any]) -> None:
-    """The visited states of one episode and their expert labels, as one demonstration
-    (group `demo`), atomically: obs/rgb, depth, mask, pose (what the learner saw), actions
-    (the expert's dp from each state, attribute action_horizon), dones and left_m (the plan
-    left behind each stop label, infinite while a stretch is skipped: the soft label's input).
+    """Write the visited states of one episode and their expert labels as one demonstration.
+
+    Group `demo`, atomically: obs/rgb, depth, mask, pose (what the learner saw), actions (the
+    expert's dp from each state, attribute action_horizon), dones and left_m (the plan left
+    behind each stop label, infinite while a stretch is skipped: the soft label's input).
     """
     obs = {k: np.stack([r.obs[k] for r in records]) for k in ("rgb", "depth", "mask", "pose")}
     with atomic_path(path) as tmp, h5py.File(tmp, "w") as f:
@@ -189,8 +195,9 @@ def write_part(path: str | Path, records: Sequence[Any], summary: dict[str, Any]
 
 
 def merge_parts(parts: Sequence[Path], out: Path, root_attrs: dict[str, Any]) -> int:
-    """One iteration's parts -> a demonstrations file (data/demo_k, mask/train), atomically;
-    returns the number of states.
+    """Merge one iteration's parts into a demonstrations file (data/demo_k, mask/train).
+
+    Atomically; returns the number of states.
     """
     total = 0
     with atomic_path(out) as tmp, h5py.File(tmp, "w") as f:
@@ -216,7 +223,7 @@ def dagger_scenes(
     dataset_scenes: Sequence[Any], run_scenes: Sequence[str] | None,
     override: Sequence[Any] | None = None,
 ) -> tuple[tuple[Any, ...], list[str] | None]:
-    """(the scenes the episodes cycle, the scene filter of the fine-tuning).
+    """Return (the scenes the episodes cycle, the scene filter of the fine-tuning).
 
     Episodes: `override` when given, else the dataset's scenes less those the initial run was
     not trained on (`run_scenes`, its names; a held-out scene stays held out). Fine-tuning keeps
@@ -238,8 +245,9 @@ def dagger_scenes(
 
 
 def _map(jobs: list[dict[str, Any]], workers: int, desc: str, progress: bool):
-    """Run rollout jobs in `workers` spawned processes (pybullet and torch keep their state
-    per process), in order, with a progress bar.
+    """Run rollout jobs in `workers` spawned processes, in order, with a progress bar.
+
+    Processes because pybullet and torch keep their state per process.
     """
     from tqdm import tqdm
 
@@ -292,8 +300,10 @@ def run_dagger(
     data: str | Path, init_run: str | Path, out: str | Path, cfg: DaggerConfig,
     progress: bool = True, log: Callable[[str], None] = print,
 ) -> dict[str, Any]:
-    """The whole loop; returns the state written to out/dagger.json at the end (iterations,
-    scores, best). Resumable: rerun with the same arguments (progress is in out/state.json).
+    """Run the whole loop; return the state written to out/dagger.json at the end.
+
+    The state: iterations, scores, best. Resumable: rerun with the same arguments (progress is
+    in out/state.json).
     """
     from gammapilot.training.checkpoint import read_state, resolve
     from gammapilot.training.configuration_gamma import ExperimentConfig
@@ -413,8 +423,10 @@ def run_dagger(
 
 def _episode_setup(gen_json: str, run_scenes: list[str] | None,
                    override: Sequence[Any] | None) -> tuple[str, list[str] | None]:
-    """The episodes' generator config (JSON) and the fine-tuning's scene filter; each user
-    mesh is built here once, so a moved or changed file fails in one line before any work.
+    """Return the episodes' generator config (JSON) and the fine-tuning's scene filter.
+
+    Each user mesh is built here once, so a moved or changed file fails in one line before any
+    work.
     """
     from gammapilot.sim_harness.collect import GeneratorConfig
     from gammapilot.sim_harness.scenes import UserMeshConfig, user_scene
@@ -430,7 +442,7 @@ def _episode_setup(gen_json: str, run_scenes: list[str] | None,
 
 
 def plot_iterations(iterations: Sequence[dict[str, Any]], target: Path) -> None:
-    """Validation success and coverage per DAgger iteration (PNG)."""
+    """Plot validation success and coverage per DAgger iteration (PNG)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -456,4 +468,5 @@ def plot_iterations(iterations: Sequence[dict[str, Any]], target: Path) -> None:
 
 
 def default_workers() -> int:
+    """Return the default number of rollout processes: the cores, at most 2."""
     return max(1, min(2, os.cpu_count() or 1))

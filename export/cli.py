@@ -9,6 +9,7 @@ import argparse
 
 
 def register(sub: argparse._SubParsersAction) -> None:
+    """Add the `export` subcommand to the CLI's subparsers."""
     p = sub.add_parser(
         "export", help="export a checkpoint to ONNX (wire interface, normalisation folded in)",
         description="Export with the torch dynamo exporter (opset 18, dynamic batch), check the "

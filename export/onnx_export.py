@@ -41,8 +41,10 @@ class ExportError(RuntimeError):
 
 
 def model_version(checkpoint_dir: str | Path, members: list[str | Path] | None = None) -> str:
-    """First 12 hex digits of the SHA-256 of the weights file; of an ensemble put together
-    from several runs (`members`: their checkpoint folders), of their files' digests in order.
+    """Return the first 12 hex digits of the SHA-256 of the weights file.
+
+    For an ensemble put together from several runs (`members`: their checkpoint folders), of
+    their files' digests in order.
     """
     if members:
         digests = b"".join(hashlib.sha256((Path(m) / MODEL_FILE).read_bytes()).digest()
@@ -72,8 +74,10 @@ def example_inputs(spec: PolicySpec, batch: int = 2, seed: int = 0) -> tuple[tor
 
 
 def served_spec(model: Policy, spec: PolicySpec) -> PolicySpec:
-    """The checkpoint's spec completed from the policy itself: memory, stop and the camera K
-    its probe channels project with (checkpoints from before these fields lack them).
+    """Return the checkpoint's spec completed from the policy itself.
+
+    Memory, stop and the camera K its probe channels project with (checkpoints from before
+    these fields lack them).
     """
     c = model.config
     K = (model.probe.camera_K((spec.height, spec.width)).round(9).tolist()
@@ -84,7 +88,8 @@ def served_spec(model: Policy, spec: PolicySpec) -> PolicySpec:
 def export_model(
     model: Policy, spec: PolicySpec, target: str | Path, metadata: dict[str, str]
 ) -> onnx.ModelProto:
-    """Export the wire-interface graph of `model` to `target` (atomically); returns the proto.
+    """Export the wire-interface graph of `model` to `target` (atomically); return the proto.
+
     The graph's encoder stems take zero channels up to a multiple of 8 (`pad_stem`: the same
     values, a faster convolution in onnxruntime); `model` itself is left as it is.
     """
@@ -120,6 +125,7 @@ def export_model(
 
 
 def ort_session(path: str | Path, threads: int = 2):
+    """Open an onnxruntime CPU session on `path` with `threads` intra-op threads."""
     import onnxruntime as ort
 
     so = ort.SessionOptions()
@@ -129,14 +135,15 @@ def ort_session(path: str | Path, threads: int = 2):
 
 
 def _keys(model: Policy) -> PolicySpec:
-    """A spec whose obs_keys / action_keys are the policy's graph inputs / outputs."""
+    """Return a spec whose obs_keys / action_keys are the policy's graph inputs / outputs."""
     return PolicySpec(**model.config.spec_fields())
 
 
 @torch.no_grad()
 def torch_predict(model: Policy, obs: dict[str, np.ndarray]) -> tuple[np.ndarray, ...]:
-    """PyTorch reference on a wire observation batch (same preprocessing as the graph):
-    delta, std (and done with a stop head).
+    """Run the PyTorch reference on a wire observation batch: delta, std (and done).
+
+    Same preprocessing as the graph; done with a stop head only.
     """
     wrapper = ObservationPolicy(model).eval()
     outs = wrapper(*(torch.from_numpy(np.ascontiguousarray(obs[k]))
@@ -154,8 +161,9 @@ def parity(session: Any, model: Policy, obs: dict[str, np.ndarray]) -> dict[str,
 
 
 def resolve_run(path: str | Path) -> Path:
-    """A run directory or checkpoint folder as given, or for a DAgger folder (one holding
-    dagger.json) the run of its best iteration.
+    """Return a run directory or checkpoint folder as given, or a DAgger folder's best run.
+
+    A DAgger folder is one holding dagger.json; its best iteration's run is returned.
     """
     path = Path(path)
     state_file = path / "dagger.json"
@@ -168,8 +176,10 @@ def resolve_run(path: str | Path) -> Path:
 
 
 def card_dataset(record: dict[str, Any]) -> dict[str, Any]:
-    """The checkpoint's dataset record as the model card shows it: file names and hashes, no
-    paths of the training machine (the card travels with the model, to `info` on the wire).
+    """Return the checkpoint's dataset record as the model card shows it.
+
+    File names and hashes, no paths of the training machine (the card travels with the model,
+    to `info` on the wire).
     """
     def name(p: Any) -> str | None:
         return None if p is None else Path(str(p)).name
@@ -182,8 +192,10 @@ def card_dataset(record: dict[str, Any]) -> dict[str, Any]:
 
 
 def read_evaluation(eval_json: str | Path | None, ck: Path) -> dict[str, Any] | None:
-    """The eval.json whose figures go into the card: `eval_json` (ExportError naming it when it
-    is missing or no JSON object), else the run's or the checkpoint's own when present.
+    """Return the eval.json whose figures go into the card, or None.
+
+    `eval_json` (ExportError naming it when it is missing or no JSON object), else the run's or
+    the checkpoint's own when present.
     """
     if eval_json:
         path = Path(eval_json)
@@ -209,6 +221,7 @@ def read_evaluation(eval_json: str | Path | None, ck: Path) -> dict[str, Any] | 
 
 def build_metadata(state: dict[str, Any], ck: Path, spec: PolicySpec,
                    evaluation: dict[str, Any] | None) -> dict[str, str]:
+    """Return the ONNX metadata of an export: spec, model version, package and card fields."""
     try:
         pkg = importlib.metadata.version("gammapilot")
     except importlib.metadata.PackageNotFoundError:
@@ -249,9 +262,11 @@ def export_checkpoint(
     samples: int = 16,
     progress: bool = False,
 ) -> dict[str, Any]:
-    """Checkpoint (run dir or checkpoint folder) -> ONNX file, parity-checked; returns a summary.
-    A list of several: one ensemble of them, their mean (training.ensemble; the card's
-    evaluation only from `eval_json`, no member's own figures stand for the ensemble's).
+    """Export a checkpoint (run dir or checkpoint folder) to an ONNX file, parity-checked.
+
+    Returns a summary. A list of several: one ensemble of them, their mean (training.ensemble;
+    the card's evaluation only from `eval_json`, no member's own figures stand for the
+    ensemble's).
 
     Parity is checked on `samples` observations of the dataset's test split when `data` (or the
     training file recorded in the checkpoint) exists, else on synthetic observations; raises
@@ -289,9 +304,10 @@ def export_checkpoint(
 def _export_and_compare(model: Policy, spec: PolicySpec, out: str | Path,
                         meta: dict[str, str], state: dict[str, Any], data: str | Path | None,
                         samples: int, bar: Any) -> dict[str, Any]:
-    """Write the graph, then its parity against PyTorch on `samples` observations of `data`'s
-    (default: the training file's) test split, or synthetic ones; the parity figures and
-    `parity_samples`, where they came from.
+    """Write the graph, then check its parity against PyTorch on `samples` observations.
+
+    The observations are of `data`'s (default: the training file's) test split, or synthetic
+    ones; returns the parity figures and `parity_samples`, where they came from.
     """
     from gammapilot.training.dataset import read_wire_samples
 

@@ -54,19 +54,22 @@ def _importable(module: str) -> bool:
 
 
 def missing_modules(command: str) -> list[str]:
-    """The modules `command` needs that cannot be imported here (none: it can run)."""
+    """Return the modules `command` needs that cannot be imported here (none: it can run)."""
     needed = dict.fromkeys(m for g in COMMAND_EXTRAS.get(command, ()) for m in EXTRA_MODULES[g])
     return [m for m in needed if not _importable(m)]
 
 
 def install_hint(command: str) -> str:
+    """Return the pip command that installs the extras `command` needs."""
     groups = ",".join(COMMAND_EXTRAS.get(command, ()))
     return f"pip install 'gammapilot[{groups}]'"
 
 
 class _Commands:
-    """What a room's register() sees as `sub`: commands whose groups are installed go to the
-    real subparsers; the others are built on a parser that is thrown away, and remembered.
+    """What a room's register() sees as `sub`.
+
+    Commands whose groups are installed go to the real subparsers; the others are built on a
+    parser that is thrown away, and remembered.
     """
 
     def __init__(self, sub: argparse._SubParsersAction) -> None:
@@ -109,6 +112,7 @@ class _Parser(argparse.ArgumentParser):
 
 
 def build_parser() -> argparse.ArgumentParser:
+    """Build the `gammapilot` parser from every installed room's register()."""
     parser = _Parser(
         prog="gammapilot",
         description="Automated drop-in gamma probe scanning: simulate, learn, export, serve, "
@@ -131,8 +135,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _close_progress_bars() -> None:
-    """Clear the progress bars an exception left open (the traceback keeps their loops
-    alive), so the error line starts a line of its own instead of ending a bar's.
+    """Clear the progress bars an exception left open (the traceback keeps their loops alive).
+
+    So the error line starts a line of its own instead of ending a bar's.
     """
     tqdm = sys.modules.get("tqdm")  # never imported here: the service image has no tqdm
     for bar in list(getattr(getattr(tqdm, "tqdm", None), "_instances", ())):
@@ -141,11 +146,12 @@ def _close_progress_bars() -> None:
 
 
 def _command_of(argv: list[str]) -> str | None:
-    """The subcommand argv names (top-level options are flags without values)."""
+    """Return the subcommand argv names (top-level options are flags without values)."""
     return next((a for a in argv if not a.startswith("-")), None)
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Run the `gammapilot` command line; return the exit status."""
     parser = build_parser()
     argv = sys.argv[1:] if argv is None else list(argv)
     command = _command_of(argv)
@@ -191,8 +197,9 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _stdout_closed() -> bool:
-    """Whether nothing reads stdout any more (a pipe whose reader has gone reports an error
-    condition to poll).
+    """Tell whether nothing reads stdout any more.
+
+    A pipe whose reader has gone reports an error condition to poll.
     """
     import select
 
@@ -205,9 +212,11 @@ def _stdout_closed() -> bool:
 
 
 def _fail(command: str, e: Exception) -> int:
-    """`e` said in one line on stderr; exit status 1. User-facing failures (bad input, missing
-    file, unreachable service) are said as they are; anything else is a fault of ours, said
-    so, also in one line (GAMMAPILOT_DEBUG=1 shows the traceback).
+    """Say `e` in one line on stderr; return exit status 1.
+
+    User-facing failures (bad input, missing file, unreachable service) are said as they are;
+    anything else is a fault of ours, said so, also in one line (GAMMAPILOT_DEBUG=1 shows the
+    traceback).
     """
     _close_progress_bars()
     text = " ".join(str(e).splitlines()) or type(e).__name__

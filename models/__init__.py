@@ -14,10 +14,10 @@ SHIPPED_NAME = "scan-v1"
 
 
 def shipped_model() -> Path:
-    """The shipped ONNX file (in the checkout's models/ folder, or the installed package)."""
+    """Return the shipped ONNX file (in the checkout's models/ folder, or the installed package)."""
     return Path(__file__).with_name(f"{SHIPPED_NAME}.onnx")
 
 
 def shipped_card() -> dict[str, Any]:
-    """The shipped model's card: recipe, dataset, commit and closed-loop figures."""
+    """Return the shipped model's card: recipe, dataset, commit and closed-loop figures."""
     return json.loads(shipped_model().with_suffix(".card.json").read_text())

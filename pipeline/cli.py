@@ -1,5 +1,7 @@
-"""`gammapilot closed-loop` and `gammapilot pipeline`. Standard library only at module level
-(see gammapilot.py); the handlers import the rest when they run.
+"""`gammapilot closed-loop` and `gammapilot pipeline`.
+
+Standard library only at module level (see gammapilot.py); the handlers import the rest when
+they run.
 """
 
 from __future__ import annotations
@@ -9,6 +11,7 @@ import json
 
 
 def register(sub: argparse._SubParsersAction) -> None:
+    """Add the `closed-loop` and `pipeline` subcommands to the CLI's subparsers."""
     c = sub.add_parser(
         "closed-loop",
         help="score exported policies in closed loop through the service, on the same "
@@ -77,7 +80,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def _scene_args(args: argparse.Namespace, parser_defaults: dict) -> tuple[str, ...]:
-    """The rollout flags for --scene / --mesh and the placement flags that were given."""
+    """Return the rollout flags for --scene / --mesh and the placement flags that were given."""
     out: list[str] = []
     for dest in ("scene", "mesh", "scale", "fit_size", "rotate_deg", "offset", "max_faces"):
         value = getattr(args, dest, None)

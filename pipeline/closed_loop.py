@@ -1,5 +1,6 @@
-"""Closed-loop evaluation of exported policies through the inference service, as a user runs
-them: for each model, `gammapilot serve` in its own process, `gammapilot metrics` listening and
+"""Closed-loop evaluation of exported policies through the inference service, as a user runs it.
+
+For each model, `gammapilot serve` in its own process, `gammapilot metrics` listening and
 `gammapilot rollout` on the same held-out episodes (the expert and zero references once, beside
 the first model). One table: success, coverage against the expert, errors, time, how each
 episode ended and, from the probe's counts, the nodes found (>= 1 MBq at <= 2 cm), the median
@@ -39,8 +40,10 @@ REFERENCES = ("expert", "zero")
 
 @dataclasses.dataclass(frozen=True)
 class ModelSpec:
-    """One policy to roll out: its label in the table, the ONNX file, and how the client runs
-    it (`gammapilot rollout --stop-rule/--orientation/--done-threshold/--done-ticks`).
+    """One policy to roll out: its label in the table, the ONNX file, and how the client runs it.
+
+    The client's options are `gammapilot rollout`'s --stop-rule, --orientation,
+    --done-threshold and --done-ticks.
     """
 
     label: str
@@ -51,9 +54,15 @@ class ModelSpec:
 
 
 def parse_model(text: str) -> ModelSpec:
-    """LABEL=PATH[:RULE[:ORIENTATION[:THRESHOLD[:TICKS]]]], e.g. `scan=models/scan-v1.onnx:done`
-    or `tuned=runs/policy.onnx:done:policy:0.35:2`; a bare PATH takes the file's stem as label.
-    ValueError naming --model and the field otherwise.
+    """Parse a --model value into a ModelSpec.
+
+    Raises ValueError naming --model and the field otherwise.
+
+    Args:
+        text: LABEL=PATH[:RULE[:ORIENTATION[:THRESHOLD[:TICKS]]]], e.g.
+            `scan=models/scan-v1.onnx:done` or `tuned=runs/policy.onnx:done:policy:0.35:2`; a
+            bare PATH takes the file's stem as label. THRESHOLD is a probability in (0, 1],
+            TICKS a count of ticks, ORIENTATION may be limitDEG (a tilt limit [deg]).
     """
     label, sep, rest = text.partition("=")
     if not sep:
@@ -107,12 +116,12 @@ def parse_model(text: str) -> ModelSpec:
 
 
 def gammapilot_command(*args: str) -> list[str]:
-    """`gammapilot ARGS` with this interpreter (the same installation, venv or not)."""
+    """Return `gammapilot ARGS` with this interpreter (the same installation, venv or not)."""
     return [sys.executable, "-m", "gammapilot", *args]
 
 
 def free_port() -> int:
-    """A TCP port free on 127.0.0.1 now (the service binds it a moment later)."""
+    """Return a TCP port free on 127.0.0.1 now (the service binds it a moment later)."""
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
@@ -123,7 +132,11 @@ def _finite(v: Any) -> bool:
 
 
 def table(rows: list[dict[str, Any]]) -> str:
-    """The rows of report.json's `policies` as one Markdown table."""
+    """Format the rows of report.json's `policies` as one Markdown table.
+
+    Args:
+        rows: The policy rows (policy, episodes and the COLUMNS' figures).
+    """
     head = "| policy | episodes | " + " | ".join(c[0] for c in COLUMNS) + " |"
     lines = [head, "|" + "---|" * (len(COLUMNS) + 2)]
     for r in rows:
@@ -134,8 +147,10 @@ def table(rows: list[dict[str, Any]]) -> str:
 
 @dataclasses.dataclass
 class Evaluation:
-    """What `evaluate` rolls out: the episodes (held out of every dataset of `seed`), where,
-    and how patiently.
+    """What `evaluate` rolls out: the episodes, where, and how patiently.
+
+    The episodes are held out of every dataset of `seed`; query_timeout_s is the most one
+    inference query may take [s].
     """
 
     episodes: int = 50
@@ -148,8 +163,16 @@ class Evaluation:
 
 def run_model(model: ModelSpec, ev: Evaluation, out: Path, refs: bool,
               log: Path | None = None) -> list[dict[str, Any]]:
-    """Serve one model, roll it out, collect its report (under out/<label>); returns the
-    report's policy rows. RuntimeError naming the step that failed.
+    """Serve one model, roll it out, collect its report (under out/<label>).
+
+    Returns the report's policy rows. Raises RuntimeError naming the step that failed.
+
+    Args:
+        model: The policy to roll out.
+        ev: The episodes and settings.
+        out: The folder the model's report goes under.
+        refs: Roll out the expert and zero references too.
+        log: The commands' log file (default out/<label>/closed_loop.log).
     """
     port = free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
@@ -208,8 +231,15 @@ def run_model(model: ModelSpec, ev: Evaluation, out: Path, refs: bool,
 
 def evaluate(models: list[ModelSpec], ev: Evaluation, out: str | Path,
              echo: bool = True) -> list[dict[str, Any]]:
-    """Each model on the same held-out episodes, then the references; writes out/table.md and
-    out/table.json (the rows) and returns the rows, models first.
+    """Roll out each model on the same held-out episodes, then the references.
+
+    Writes out/table.md and out/table.json (the rows) and returns the rows, models first.
+
+    Args:
+        models: The policies, each with a label of its own.
+        ev: The episodes and settings.
+        out: The folder to write into.
+        echo: Print each model's row as it is done.
     """
     if not models:
         raise ValueError("--model: give at least one model")

@@ -1,6 +1,7 @@
-"""The pipeline's recipe file (TOML): what to generate, which members to train, how to
-evaluate. configs/scan.toml is the shipped policy's; `gammapilot pipeline --set` changes a
-field for one run (e.g. `--set train.seed=1` for another training seed).
+"""The pipeline's recipe file (TOML): what to generate, which members to train, how to evaluate.
+
+configs/scan.toml is the shipped policy's; `gammapilot pipeline --set` changes a field for
+one run (e.g. `--set train.seed=1` for another training seed).
 """
 
 from __future__ import annotations
@@ -15,8 +16,10 @@ from typing import Any
 
 @dataclasses.dataclass
 class TrainStep:
-    """How the members train: torch threads each (side by side while the cores allow: two on
-    two cores, one thread each), and an optional training seed that replaces every member's.
+    """How the members train: torch threads each, and an optional training seed.
+
+    They train side by side while the cores allow (two on two cores, one thread each); the seed
+    replaces every member's.
     """
 
     threads: int = 1
@@ -26,8 +29,9 @@ class TrainStep:
 
 @dataclasses.dataclass
 class EvaluateStep:
-    """The closed-loop evaluation: held-out episodes of each seed's stream, through the
-    service, with the stop rule the members were trained for.
+    """The closed-loop evaluation: held-out episodes of each seed's stream, through the service.
+
+    With the stop rule the members were trained for.
     """
 
     episodes: int = 50
@@ -39,8 +43,10 @@ class EvaluateStep:
 
 @dataclasses.dataclass
 class Recipe:
-    """One policy from nothing: `generate` flags, member config files (relative to the recipe
-    file), training, export and evaluation settings.
+    """One policy from nothing.
+
+    `generate` flags, member config files (relative to the recipe file), training, export and
+    evaluation settings.
     """
 
     name: str
@@ -52,6 +58,7 @@ class Recipe:
     export_samples: int = 16
 
     def to_dict(self) -> dict[str, Any]:
+        """Return the recipe as a plain dict (the member files as strings)."""
         return {"name": self.name, "generate": self.generate,
                 "members": [str(m) for m in self.members],
                 "train": dataclasses.asdict(self.train),
@@ -59,6 +66,7 @@ class Recipe:
                 "export": {"samples": self.export_samples}}
 
     def sha256(self) -> str:
+        """Return the SHA-256 of the recipe's sorted JSON, hex."""
         return hashlib.sha256(json.dumps(self.to_dict(), sort_keys=True).encode()).hexdigest()
 
 
@@ -80,8 +88,9 @@ def _section(cls: type, where: str, values: Any) -> Any:
 
 
 def load_recipe(path: str | Path, overrides: list[str] = ()) -> Recipe:
-    """The recipe file with `SECTION.FIELD=VALUE` overrides (VALUE as JSON, else a string);
-    ValueError naming the file and the field for anything unknown or out of range.
+    """Read the recipe file with `SECTION.FIELD=VALUE` overrides (VALUE as JSON, else a string).
+
+    Raises ValueError naming the file and the field for anything unknown or out of range.
     """
     path = Path(path)
     if path.is_dir():

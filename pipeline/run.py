@@ -1,6 +1,7 @@
-"""`gammapilot pipeline RECIPE --out DIR`: demonstrations -> the members' training -> the
-ensemble's export -> closed-loop evaluation -> report and model card, each step a `gammapilot`
-command in its own process.
+"""`gammapilot pipeline RECIPE --out DIR`: from demonstrations to a report and a model card.
+
+Demonstrations -> the members' training -> the ensemble's export -> closed-loop evaluation ->
+report and model card, each step a `gammapilot` command in its own process.
 
 Every step's output is reused when it is present and was made from the same inputs (the
 dataset's generator config; a member's config hash, dataset hash and last epoch; the export's
@@ -43,6 +44,7 @@ class PipelineError(RuntimeError):
 
 
 def file_sha256(path: Path, chunk: int = 1 << 22) -> str:
+    """Return the SHA-256 of a file, hex, read `chunk` bytes at a time."""
     h = hashlib.sha256()
     with open(path, "rb") as f:
         while block := f.read(chunk):
@@ -51,6 +53,7 @@ def file_sha256(path: Path, chunk: int = 1 << 22) -> str:
 
 
 def fmt_time(seconds: float) -> str:
+    """Format a duration [s] as "M min SS s", or "S s" under a minute."""
     m, s = divmod(round(seconds), 60)
     return f"{m} min {s:02d} s" if m else f"{s} s"
 
@@ -103,8 +106,10 @@ class Pipeline:
                           + "\n")
 
     def _timed(self, step: str, fn: Callable[[], str]) -> None:
-        """Run a step and print its wall time; a step that only reused its output keeps the
-        wall time of the run that made it (the card reports what building it cost).
+        """Run a step and print its wall time.
+
+        A step that only reused its output keeps the wall time of the run that made it (the card
+        reports what building it cost).
         """
         t0 = time.monotonic()
         self.echo(f"pipeline: {step} ...")
@@ -119,8 +124,9 @@ class Pipeline:
         self.echo(f"pipeline: {step}: {what} ({fmt_time(wall)})")
 
     def _run(self, args: list[str], log: Path | None = None) -> None:
-        """One gammapilot command; its output to the terminal, or to `log` (then named in the
-        error when it fails).
+        """Run one gammapilot command, its output to the terminal or to `log`.
+
+        With a `log`, the log is named in the error when the command fails.
         """
         env = {**os.environ, "PYTHONUNBUFFERED": "1"}
         if log is None:
@@ -135,7 +141,7 @@ class Pipeline:
                                 f"{where}")
 
     def dataset_sha256(self) -> str:
-        """The dataset's hash, cached in steps.json by size and modification time."""
+        """Return the dataset's hash, cached in steps.json by size and modification time."""
         st = self.data.stat()
         key = [st.st_size, st.st_mtime_ns]
         cached = self.steps.get("generate", {})
@@ -147,6 +153,7 @@ class Pipeline:
 
     # -- the steps ---------------------------------------------------------------------------
     def generate_args(self) -> list[str]:
+        """Return the `gammapilot generate` arguments the recipe's flags give."""
         args = ["generate", "--out", str(self.data)]
         for key, value in self.recipe.generate.items():
             flag = "--" + key.replace("_", "-")
@@ -159,7 +166,7 @@ class Pipeline:
         return args
 
     def expected_generator_config(self) -> str:
-        """The generator config JSON `generate` would record for the recipe's flags."""
+        """Return the generator config JSON `generate` would record for the recipe's flags."""
         import argparse
 
         from gammapilot.sim_harness.generate_cli import generator_config, register
@@ -176,6 +183,7 @@ class Pipeline:
         return generator_config(args).to_json()
 
     def generate(self) -> str:
+        """Generate the dataset, or reuse one made with the same config; return what was done."""
         expected = json.loads(self.expected_generator_config())
         if self.data.is_file():
             import h5py
@@ -195,8 +203,9 @@ class Pipeline:
         return f"made {self.data} (sha256 {self.dataset_sha256()[:12]})"
 
     def member_state(self, m: Member) -> tuple[str, int]:
-        """('done' | 'partial' | 'new', last epoch) of a member's run; PipelineError when the
-        folder holds another config's or another dataset's run.
+        """Return ('done' | 'partial' | 'new', last epoch) of a member's run.
+
+        Raises PipelineError when the folder holds another config's or another dataset's run.
         """
         last = m.run_dir / "checkpoints" / "last.json"
         if not last.is_file():
@@ -218,6 +227,7 @@ class Pipeline:
         return ("done" if int(ptr["epoch"]) >= m.epochs else "partial"), int(ptr["epoch"])
 
     def train_args(self, m: Member, resume: bool) -> list[str]:
+        """Return the `gammapilot train` arguments of a member (with --resume to continue one)."""
         t = self.recipe.train
         return ["train", str(self.data), "--config", str(m.config_file), "--out",
                 str(m.run_dir), "--threads", str(t.threads), "--quiet",
@@ -225,6 +235,7 @@ class Pipeline:
                 *(["--resume"] if resume else [])]
 
     def train(self) -> str:
+        """Train the members not yet done, side by side as the cores allow; return what was done."""
         todo = []
         for m in self.members:
             state, epoch = self.member_state(m)
@@ -285,7 +296,7 @@ class Pipeline:
             return 0
 
     def export_inputs(self) -> dict[str, Any]:
-        """What the export is made from: each member's last epoch pointer and best weights."""
+        """Return the export's inputs: each member's best checkpoint and its weights' SHA-256."""
         out = {}
         for m in self.members:
             best = json.loads((m.run_dir / "checkpoints" / "best.json").read_text())
@@ -295,6 +306,7 @@ class Pipeline:
         return out
 
     def export(self) -> str:
+        """Export the members as one ensemble, or reuse an export of the same inputs."""
         inputs = self.export_inputs()
         rec = self.steps.get("export", {})
         if (self.model.is_file() and rec.get("inputs") == inputs
@@ -309,6 +321,7 @@ class Pipeline:
         return f"wrote {self.model} ({self.model.stat().st_size / 1e6:.1f} MB)"
 
     def evaluate(self) -> str:
+        """Evaluate the model closed loop on each seed, reusing evaluations of the same settings."""
         ev = self.recipe.evaluate
         sha = file_sha256(self.model)
         got = []
@@ -338,7 +351,7 @@ class Pipeline:
         return "; ".join(got)
 
     def card(self) -> dict[str, Any]:
-        """The model card: what the model is, how it was made, what it achieves."""
+        """Return the model card: what the model is, how it was made, what it achieves."""
         import h5py
 
         with h5py.File(self.data, "r") as f:
@@ -378,6 +391,7 @@ class Pipeline:
         }
 
     def report(self) -> str:
+        """Write card.json and report.md; return what was written."""
         card = self.card()
         atomic_write_text(self.out / "card.json", json.dumps(card, indent=1, sort_keys=True)
                           + "\n")
@@ -385,6 +399,7 @@ class Pipeline:
         return f"wrote {self.out / 'card.json'}, {self.out / 'report.md'}"
 
     def run(self, steps: tuple[str, ...] = STEPS) -> None:
+        """Run the given steps in the pipeline's order, each timed."""
         self.out.mkdir(parents=True, exist_ok=True)
         t0 = time.monotonic()
         for step in STEPS:
@@ -407,7 +422,7 @@ class Pipeline:
 
 
 def _repo_path(p: Path) -> str:
-    """A path as the repository names it (relative to the checkout), else as given."""
+    """Return a path as the repository names it (relative to the checkout), else as given."""
     p = Path(p).resolve()
     for parent in p.parents:
         if (parent / ".git").exists():
@@ -416,7 +431,7 @@ def _repo_path(p: Path) -> str:
 
 
 def card_markdown(card: dict[str, Any], out: Path | None) -> str:
-    """The card as a page a person reads: what, how made, what it achieves."""
+    """Format the card as a page a person reads: what, how made, what it achieves."""
     gen = card["dataset"]["generator_config"]
     lines = [f"# {card['name']}", "",
              f"An ensemble of {len(card['members'])} networks exported as one ONNX graph "

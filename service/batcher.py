@@ -61,8 +61,9 @@ class _Item:
         return int(self.obs["pose"].shape[0])
 
     def joins(self, other: _Item) -> bool:
-        """Whether `other` can share a model call with this one: same keys, same per-sample
-        shapes and dtypes.
+        """Tell whether `other` can share a model call with this one.
+
+        Same keys, same per-sample shapes and dtypes.
         """
         if self.obs.keys() != other.obs.keys():
             return False
@@ -168,6 +169,7 @@ class MicroBatcher:
     # --- shutdown ---------------------------------------------------------------------------
 
     def stop_accepting(self) -> None:
+        """Refuse new requests (StoppedError) from now on; those accepted are still answered."""
         with self._cond:
             self._accepting = False
 
@@ -201,8 +203,9 @@ class MicroBatcher:
     # --- workers ----------------------------------------------------------------------------
 
     def _take_batch(self) -> list[_Item] | None:
-        """Block for the first request (and free capacity: inline runs count against the
-        workers), then gather more until full or the delay is spent.
+        """Block for the first request, then gather more until full or the delay is spent.
+
+        The first also waits for free capacity: inline runs count against the workers.
         """
         with self._cond:
             while not self._queue or self._calls >= self.workers:
@@ -243,7 +246,7 @@ class MicroBatcher:
                 self._finished(n)
 
     def _finished(self, n: int, inline: bool = False) -> None:
-        """A model call of `n` requests is answered: capacity back, drainers told, on_idle."""
+        """Mark a model call of `n` requests answered: capacity back, drainers told, on_idle."""
         with self._cond:
             self._in_flight -= n
             self._calls -= 1

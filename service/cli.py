@@ -1,5 +1,7 @@
-"""`gammapilot serve`, `gammapilot health` and `gammapilot router`: run the inference service,
-check that it answers, run a Zenoh router for a deployment over several machines.
+"""`gammapilot serve`, `gammapilot health` and `gammapilot router`.
+
+Run the inference service, check that it answers, run a Zenoh router for a deployment over
+several machines.
 """
 
 from __future__ import annotations
@@ -10,6 +12,7 @@ DEFAULT_LISTEN = "tcp/127.0.0.1:7447"  # service.config.DEFAULT_LISTEN (not impo
 
 
 def register(sub: argparse._SubParsersAction) -> None:
+    """Add the `serve`, `health` and `router` subcommands to the CLI's subparsers."""
     from gammapilot.common.zenoh_flags import add_security_arguments
 
     p = sub.add_parser(
@@ -107,8 +110,10 @@ _FLAG_OF_FIELD = {"ort_intra_threads": "--ort-threads", "max_request_bytes": "--
 
 
 def config_from_args(args: argparse.Namespace):
-    """The ServiceConfig that `gammapilot serve` flags describe; a bad value is a ValueError
-    that names the flag (ServiceConfig's own message names the field).
+    """Return the ServiceConfig that `gammapilot serve` flags describe.
+
+    A bad value is a ValueError that names the flag (ServiceConfig's own message names the
+    field).
     """
     try:
         return _config(args)

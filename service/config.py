@@ -109,8 +109,9 @@ class ServiceConfig:
             raise ValueError(f"drain_timeout_s: must be >= 0, got {self.drain_timeout_s!r}")
 
     def zenoh_settings(self) -> ZenohSettings:
-        """The replica's Zenoh session settings (common.zenoh_config builds the config):
-        in client mode it listens on nothing unless told.
+        """Return the replica's Zenoh session settings (common.zenoh_config builds the config).
+
+        In client mode it listens on nothing unless told.
         """
         listen = self.listen
         if self.mode == "client" and listen in (None, (DEFAULT_LISTEN,)):
@@ -124,5 +125,5 @@ class ServiceConfig:
         )
 
     def zenoh_defaults(self) -> dict:
-        """What the session gets where neither these settings nor the file say."""
+        """Return what the session gets where neither these settings nor the file say."""
         return {"mode": "peer", "listen": (DEFAULT_LISTEN,), "connect": ()}

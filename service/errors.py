@@ -8,7 +8,7 @@ class ServiceStartError(RuntimeError):
 
 
 def first_line(e: BaseException) -> str:
-    """The first line of an exception's text, without zenoh's Rust source location."""
+    """Return the first line of an exception's text, without zenoh's Rust source location."""
     text = str(e).strip()
     line = text.splitlines()[0] if text else type(e).__name__
     cut = line.find(" at /")  # zenoh appends the Rust source location

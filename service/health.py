@@ -27,13 +27,18 @@ def fetch_card(
     namespace: str = keys.DEFAULT_NAMESPACE, timeout_s: float = 3.0, wait_s: float = 0.0,
     instance: str | None = None,
 ) -> dict[str, Any]:
-    """The model card of one replica reachable through `connect` (endpoints, or the
-    ZenohSettings of the session: --zenoh-config, TLS); raises HealthCheckError.
+    """Fetch the model card of one replica reachable through `connect`.
 
-    `timeout_s` bounds one query [s]; with `wait_s` > 0 the check is retried until a replica
-    answers or `wait_s` seconds have passed (for scripts that just started a service).
-    `instance`: only that replica's card counts (every replica is asked), so a replica's own
-    check through a router does not pass on a sibling's answer.
+    Raises HealthCheckError.
+
+    Args:
+        connect: Endpoints, or the ZenohSettings of the session (--zenoh-config, TLS).
+        namespace: The service's Zenoh namespace.
+        timeout_s: Bounds one query [s].
+        wait_s: With wait_s > 0 the check is retried until a replica answers or wait_s seconds
+            have passed (for scripts that just started a service) [s].
+        instance: Only that replica's card counts (every replica is asked), so a replica's own
+            check through a router does not pass on a sibling's answer.
     """
     key = keys.info_key(namespace)
     if instance is not None:
@@ -79,7 +84,7 @@ def fetch_card(
 
 
 def _instance_of(reply: Any) -> str | None:
-    """The instance named in a reply's model card (None: an error reply or no card)."""
+    """Return the instance named in a reply's model card (None: an error reply or no card)."""
     if reply.ok is None:
         return None
     try:

@@ -44,9 +44,11 @@ class ServiceMetrics:
 
     @property
     def port(self) -> int | None:
+        """The port the metrics endpoint listens on (None: not serving)."""
         return None if self._server is None else int(self._server.server_address[1])
 
     def close(self) -> None:
+        """Stop serving the metrics endpoint."""
         if self._server is not None:
             self._server.shutdown()
             self._server.server_close()

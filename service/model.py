@@ -42,7 +42,7 @@ def _file_version(path: Path) -> str:
 
 
 def _dims_match(declared: list[Any], expected: tuple[int, ...]) -> bool:
-    """Declared dims after the batch axis equal `expected`; symbolic dims are accepted."""
+    """Tell whether declared dims after the batch axis equal `expected` (symbolic dims pass)."""
     if len(declared) != len(expected) + 1:
         return False
     pairs = zip(declared[1:], expected, strict=True)
@@ -53,6 +53,12 @@ class PolicyModel:
     """An onnxruntime session for a gammapilot policy; `run` is thread-safe.
 
     Raises ModelLoadError with one clear sentence when the file or its interface is wrong.
+
+    Args:
+        path: The .onnx file.
+        intra_threads: onnxruntime's intra-op threads (0: onnxruntime's default).
+        inter_threads: onnxruntime's inter-op threads.
+        spin: Let the intra-op threads spin between runs (for cores of the service's own).
     """
 
     def __init__(self, path: str | Path, intra_threads: int = 0, inter_threads: int = 1,
@@ -140,9 +146,17 @@ class PolicyModel:
     def run(
         self, obs: dict[str, np.ndarray]
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
-        """Batched observation (validated) -> (delta [B,7], std [B,7], done [B] or None) float32.
+        """Run the model on a batched, validated observation.
 
         done is None for a model without a learned stop (spec stop_output false).
+
+        Args:
+            obs: rgb uint8 [B, H, W, 3], depth float32 [B, H, W] [m], mask uint8 [B, H, W], pose
+                float32 [B, 7] (position [m], camera frame), and history float32 [B, L, 7] with
+                scan memory.
+
+        Returns:
+            (delta [B, 7], std [B, 7], done [B] or None), float32; delta's translation in [m].
         """
         keys = self.spec.action_keys
         out = self.session.run(list(keys), {k: obs[k] for k in self.spec.obs_keys})
@@ -151,7 +165,7 @@ class PolicyModel:
         return delta, std, done
 
     def card(self) -> dict[str, Any]:
-        """The static part of the model card: file, version, spec, ONNX metadata, I/O."""
+        """Return the static part of the model card: file, version, spec, ONNX metadata, I/O."""
         meta = self.session.get_modelmeta()
         return {
             "model_file": self.path.name,

@@ -1,5 +1,6 @@
-"""`gammapilot router`: a Zenoh router opened by zenoh-python itself (mode "router"), so a
-deployment over several machines needs nothing but pip (no zenohd binary ships on PyPI).
+"""`gammapilot router`: a Zenoh router opened by zenoh-python itself (mode "router").
+
+A deployment over several machines so needs nothing but pip (no zenohd binary ships on PyPI).
 
 Replicas (`gammapilot serve --mode client --connect <router>`), harnesses, metrics clients and
 other routers connect to it; it routes queries, publications and liveliness between them.
@@ -31,8 +32,10 @@ class ZenohRouter:
         multicast_scouting: bool = False,
         settings: ZenohSettings | None = None,
     ) -> None:
-        """`settings` (--zenoh-config, TLS, and endpoints where given) replace listen, connect
-        and multicast_scouting; the mode is always router.
+        """Set up the router's settings; the mode is always router.
+
+        `settings` (--zenoh-config, TLS, and endpoints where given) replace listen, connect and
+        multicast_scouting.
         """
         if settings is None:
             settings = ZenohSettings(listen=None if listen is None else tuple(listen),
@@ -46,6 +49,7 @@ class ZenohRouter:
         self._session: zenoh.Session | None = None
 
     def start(self) -> ZenohRouter:
+        """Open the router session; raise ServiceStartError when it cannot be opened."""
         conf = self.settings.build("router", DEFAULT_ROUTER_LISTEN, ())
         try:
             self._session = zenoh.open(conf)
@@ -60,9 +64,11 @@ class ZenohRouter:
 
     @property
     def zid(self) -> str:
+        """The router's Zenoh id."""
         return "" if self._session is None else str(self._session.info.zid())
 
     def stop(self) -> None:
+        """Close the router session."""
         if self._session is not None:
             self._session.close()
             self._session = None

@@ -109,6 +109,7 @@ class PolicyService:
     # --- lifecycle --------------------------------------------------------------------------
 
     def start(self) -> PolicyService:
+        """Start the metrics endpoint, Zenoh session, queryables and liveliness token; return it."""
         cfg = self.config
         if cfg.metrics_port:
             try:
@@ -202,9 +203,11 @@ class PolicyService:
         self.stop()
 
     def _declare_infer(self, key: str, reply_key: str | None):
-        """An infer queryable: with `direct_callback`, its callback runs on Zenoh's receiving
-        thread (decode there, the model on a worker); else two threads of ours take its queries
-        from a channel (one may run a lone request inline while the other takes the next).
+        """Declare an infer queryable.
+
+        With `direct_callback`, its callback runs on Zenoh's receiving thread (decode there, the
+        model on a worker); else two threads of ours take its queries from a channel (one may run a
+        lone request inline while the other takes the next).
         """
         s = self._session
         if self.config.direct_callback:
@@ -225,7 +228,7 @@ class PolicyService:
         return queryable
 
     def _receive(self, queryable, reply_key: str | None) -> None:
-        """A receiving thread: each query of the channel in turn, until the session closes."""
+        """Run a receiving thread: each query of the channel in turn, until the session closes."""
         while True:
             try:
                 query = queryable.recv()
@@ -239,11 +242,12 @@ class PolicyService:
     # --- state ------------------------------------------------------------------------------
 
     def counts(self) -> dict[str, int]:
+        """Return a copy of the request counters (ok, error, busy, bulk_busy, samples, batches)."""
         with self._lock:
             return dict(self._counts)
 
     def card(self) -> dict[str, Any]:
-        """The model card answered on the info key."""
+        """Return the model card answered on the info key."""
         cfg = self.config
         return {
             **self.model.card(),
@@ -282,7 +286,7 @@ class PolicyService:
             self._counts["samples"] += n
 
     def _count(self, status: str) -> None:
-        """Counted before the reply goes out, so a caller never sees counters lag its answer."""
+        """Count a reply of `status`, before it goes out, so a caller never sees counters lag it."""
         child = self._status_counters.get(status)
         if child is None:
             child = self._status_counters[status] = self.metrics.requests.labels(status=status)
@@ -310,7 +314,7 @@ class PolicyService:
                     ContractError(ErrorCode.INTERNAL, "could not build the model card")))
 
     def _on_infer(self, query: zenoh.Query, reply_key: str | None = None) -> None:
-        """A request on the shared infer key, or (reply_key) on this replica's own key."""
+        """Answer a request on the shared infer key, or (reply_key) on this replica's own key."""
         t0 = time.perf_counter()
         rid = ""
         try:
@@ -353,8 +357,9 @@ class PolicyService:
             self._reply_error(query, ContractError(ErrorCode.INTERNAL, "internal error"), rid, t0)
 
     def _admit(self, size: int) -> int:
-        """The bytes a request of `size` holds of the bulk budget (0: not bulk); raises busy
-        when a bulk request would overrun the budget while others hold it.
+        """Return the bytes a request of `size` holds of the bulk budget (0: not bulk).
+
+        Raises busy when a bulk request would overrun the budget while others hold it.
         """
         if size <= self.full_batch_bytes:
             return 0
@@ -370,9 +375,10 @@ class PolicyService:
             f"{self.bulk_budget_bytes} bytes allowed; retry later")
 
     def _release(self, bulk: int) -> None:
-        """Give back a bulk request's share of the budget. Once the last has gone and the
-        service is idle, the heap's free pages go back to the system (glibc otherwise keeps the
-        megabytes bulk requests and their batches took in its arenas:
+        """Give back a bulk request's share of the budget.
+
+        Once the last has gone and the service is idle, the heap's free pages go back to the system
+        (glibc otherwise keeps the megabytes bulk requests and their batches took in its arenas:
         docs/results/2026-12-service-memory-under-flood.md).
         """
         if bulk:
@@ -432,9 +438,10 @@ class PolicyService:
 
 
 def needs(spec: PolicySpec) -> dict[str, Any]:
-    """What a client must send and may expect, for the info card: the observation keys, the
-    scan memory (L, stride), whether `done` comes back, and the camera and probe the model
-    assumes (None: any).
+    """Return what a client must send and may expect, for the info card.
+
+    The observation keys, the scan memory (L, stride), whether `done` comes back, and the camera
+    and probe the model assumes (None: any).
     """
     return {
         "observation": list(spec.obs_keys),
@@ -449,7 +456,7 @@ def needs(spec: PolicySpec) -> dict[str, Any]:
 
 
 def _peek_request_id(data: bytes) -> str:
-    """The request_id in a safetensors header's metadata, or "" (never raises)."""
+    """Return the request_id in a safetensors header's metadata, or "" (never raises)."""
     try:
         (n,) = struct.unpack("<Q", data[:8])
         if n > MAX_HEADER_BYTES:

@@ -19,7 +19,13 @@ _CV_TO_GL = np.diag([1.0, -1.0, -1.0, 1.0])
 
 
 def intrinsics_from_fov(fov_deg: float, width: int, height: int) -> np.ndarray:
-    """K [3, 3] for a vertical field of view [deg], square pixels, centred principal point."""
+    """Return K [3, 3] for a vertical field of view, square pixels and a centred principal point.
+
+    Args:
+        fov_deg: Vertical field of view [deg], in (0, 179).
+        width: Image width [px].
+        height: Image height [px].
+    """
     if not 0.0 < fov_deg < 179.0:
         raise ValueError(f"fov_deg must lie in (0, 179), got {fov_deg}")
     fy = (height / 2.0) / np.tan(np.radians(fov_deg) / 2.0)
@@ -29,11 +35,15 @@ def intrinsics_from_fov(fov_deg: float, width: int, height: int) -> np.ndarray:
 def look_at_matrix(
     eye: np.ndarray, target: np.ndarray, up: np.ndarray = (0.0, 0.0, 1.0), roll_deg: float = 0.0
 ) -> np.ndarray:
-    """T_world_cam [4, 4] (OpenCV) for a camera at eye [m] looking at target [m].
+    """Return T_world_cam [4, 4] (OpenCV) for a camera at `eye` looking at `target`.
 
-    up: world direction that appears toward the top of the image (image -y); when it is
-    parallel to the viewing direction, world +y is used instead... then world +x. roll_deg:
-    rotation about the optical axis [deg], positive turns the image content clockwise.
+    Args:
+        eye: Camera position in the world [3] [m].
+        target: Point the optical axis passes through [3] [m].
+        up: World direction that appears toward the top of the image (image -y); when it is
+            parallel to the viewing direction, world +y is used instead, then world +x.
+        roll_deg: Rotation about the optical axis [deg]; positive turns the image content
+            clockwise.
     """
     eye, target = np.asarray(eye, np.float64), np.asarray(target, np.float64)
     f = target - eye
@@ -88,7 +98,7 @@ class Camera:
         object.__setattr__(self, "_derived", {})
 
     def _cached(self, name: str, make):
-        """make() once per value of K, T_world_cam and the image size."""
+        """Return make(), called once per value of K, T_world_cam and the image size."""
         key = (name, self.K.tobytes(), self.T_world_cam.tobytes(), self.width, self.height)
         got = self._derived.get(key)
         if got is None:
@@ -108,7 +118,15 @@ class Camera:
         height: int = 128,
         **kw,
     ) -> Camera:
-        """A camera at T_world_cam with a vertical field of view [deg]."""
+        """Build a camera at T_world_cam with a vertical field of view.
+
+        Args:
+            T_world_cam: Camera pose in the world [4, 4], OpenCV frame (translation [m]).
+            fov_deg: Vertical field of view [deg].
+            width: Image width [px].
+            height: Image height [px].
+            **kw: Further Camera fields (near_m, far_m [m]).
+        """
         return cls(
             K=intrinsics_from_fov(fov_deg, width, height),
             T_world_cam=T_world_cam,
@@ -129,11 +147,22 @@ class Camera:
         height: int = 128,
         **kw,
     ) -> Camera:
-        """A camera at eye [m] looking at target [m] (see look_at_matrix)."""
+        """Build a camera at `eye` looking at `target` (see look_at_matrix).
+
+        Args:
+            eye: Camera position in the world [3] [m].
+            target: Point the optical axis passes through [3] [m].
+            up: World direction toward the top of the image.
+            roll_deg: Rotation about the optical axis [deg].
+            fov_deg: Vertical field of view [deg].
+            width: Image width [px].
+            height: Image height [px].
+            **kw: Further Camera fields (near_m, far_m [m]).
+        """
         return cls.from_fov(look_at_matrix(eye, target, up, roll_deg), fov_deg, width, height, **kw)
 
     def with_pose(self, T_world_cam: np.ndarray) -> Camera:
-        """The same camera moved to T_world_cam."""
+        """Return the same camera moved to T_world_cam [4, 4] (translation [m])."""
         return replace(self, T_world_cam=np.asarray(T_world_cam, np.float64))
 
     # --- frames -----------------------------------------------------------------------------
@@ -149,41 +178,52 @@ class Camera:
         return float(np.degrees(2 * np.arctan((self.height / 2) / self.K[1, 1])))
 
     def world_to_cam(self, points_world: np.ndarray) -> np.ndarray:
-        """Points [..., 3] from the world into the camera frame."""
+        """Transform points [..., 3] [m] from the world into the camera frame."""
         T = np.linalg.inv(self.T_world_cam)
         return np.asarray(points_world) @ T[:3, :3].T + T[:3, 3]
 
     def pose_in_camera(self, pose_world: np.ndarray) -> np.ndarray:
-        """World poses [..., 7] expressed in the camera frame (the paper's p_t); the quaternion
-        sign follows the input's, so a sign-continuous trajectory stays continuous.
-        (contract.pose.change_frame with the inverse of T_world_cam, its pose computed once.)
+        """Express world poses [..., 7] in the camera frame (the paper's p_t).
+
+        The quaternion sign follows the input's, so a sign-continuous trajectory stays continuous
+        (contract.pose.change_frame with the inverse of T_world_cam, its pose computed once).
+
+        Args:
+            pose_world: Poses [..., 7] in the world (position [m]).
         """
         cam_world = self._cached("cam_world",
                                  lambda: matrix_to_pose(np.linalg.inv(self.T_world_cam)))
         return pose_compose(cam_world, pose_world)
 
     def pose_in_world(self, pose_cam: np.ndarray) -> np.ndarray:
-        """Camera-frame poses [..., 7] expressed in the world (sign follows the input's)."""
+        """Express camera-frame poses [..., 7] (position [m]) in the world (sign kept)."""
         return pose_compose(self._cached("world_cam", lambda: matrix_to_pose(self.T_world_cam)),
                             pose_cam)
 
     def project(self, points_world: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Pixel coordinates (u, v) [..., 2] and depth z [m] [...] of world points."""
+        """Project world points: pixel coordinates (u, v) [..., 2] [px] and depth z [...] [m].
+
+        Args:
+            points_world: Points [..., 3] in the world [m].
+        """
         pc = self.world_to_cam(points_world)
         z = pc[..., 2]
         uv = (pc[..., :2] / z[..., None]) * self.K[[0, 1], [0, 1]] + self.K[:2, 2]
         return uv, z
 
     def pixel_grid(self) -> tuple[np.ndarray, np.ndarray]:
-        """u, v pixel-centre coordinates, each [H, W]."""
+        """Return the u, v pixel-centre coordinates [px], each [H, W]."""
         return np.meshgrid(
             np.arange(self.width, dtype=np.float64), np.arange(self.height, dtype=np.float64)
         )
 
     def back_project(self, depth_m: np.ndarray) -> np.ndarray:
-        """World points [H, W, 3] of every pixel from a depth image [H, W] (z along the axis).
+        """Return the world points [H, W, 3] [m] of every pixel of a depth image.
 
         Pixels with depth 0 come back as NaN.
+
+        Args:
+            depth_m: Depth image [H, W] along the optical axis (camera z) [m]; 0: no return.
         """
         x, y = self._cached("rays", self._normalised_grid)
         z = np.where(depth_m > 0, depth_m, np.nan).astype(np.float64)
@@ -191,12 +231,12 @@ class Camera:
         return pc @ self.T_world_cam[:3, :3].T + self.T_world_cam[:3, 3]
 
     def _normalised_grid(self) -> tuple[np.ndarray, np.ndarray]:
-        """(u - cx) / fx and (v - cy) / fy at every pixel centre, each [H, W]."""
+        """Return (u - cx) / fx and (v - cy) / fy at every pixel centre, each [H, W]."""
         u, v = self.pixel_grid()
         return (u - self.K[0, 2]) / self.K[0, 0], (v - self.K[1, 2]) / self.K[1, 1]
 
     def pixel_rays_world(self) -> tuple[np.ndarray, np.ndarray]:
-        """Ray origin [3] and unit directions [H, W, 3] through every pixel centre, in the world."""
+        """Return the ray origin [3] [m] and unit directions [H, W, 3] through each pixel centre."""
         u, v = self.pixel_grid()
         d = np.stack(
             [(u - self.K[0, 2]) / self.K[0, 0], (v - self.K[1, 2]) / self.K[1, 1], np.ones_like(u)],
@@ -208,14 +248,15 @@ class Camera:
     # --- pybullet ---------------------------------------------------------------------------
 
     def view_matrix(self) -> list[float]:
-        """pybullet view matrix (world -> OpenGL camera), column-major, 16 floats."""
+        """Return the pybullet view matrix (world -> OpenGL camera), column-major, 16 floats."""
         V = np.linalg.inv(self.T_world_cam @ _CV_TO_GL)
         return V.T.reshape(-1).tolist()
 
     def projection_matrix(self, renderer: str = "tiny") -> list[float]:
-        """pybullet projection matrix built from K (not from a field of view), column-major.
+        """Return the pybullet projection matrix built from K (no field of view), column-major.
 
-        renderer: "tiny" (TinyRenderer) or "egl" (OpenGL); they sample pixels differently.
+        Args:
+            renderer: "tiny" (TinyRenderer) or "egl" (OpenGL); they sample pixels differently.
         """
         W, H, n, f = self.width, self.height, self.near_m, self.far_m
         fx, fy, cx, cy = self.K[0, 0], self.K[1, 1], self.K[0, 2], self.K[1, 2]
@@ -241,9 +282,12 @@ class Camera:
         return P.T.reshape(-1).tolist()
 
     def depth_from_buffer(self, buffer: np.ndarray) -> np.ndarray:
-        """Metric depth along the optical axis [m] from pybullet's depth buffer d in [0, 1].
+        """Convert pybullet's depth buffer d in [0, 1] to metric depth along the optical axis [m].
 
         z = far * near / (far - (far - near) * d); pixels at the far plane (no return) read 0.
+
+        Args:
+            buffer: pybullet's depth buffer [H, W] (unitless, in [0, 1]).
         """
         d = np.asarray(buffer, np.float64)
         n, f = self.near_m, self.far_m
@@ -251,7 +295,7 @@ class Camera:
         return np.where(d >= 1.0 - 1e-7, 0.0, z).astype(np.float32)
 
     def to_dict(self) -> dict:
-        """JSON-able description (K, T_world_cam, size, clipping)."""
+        """Return a JSON-able description (K, T_world_cam, size, clipping)."""
         return {
             "K": self.K.tolist(),
             "T_world_cam": self.T_world_cam.tolist(),
@@ -263,6 +307,7 @@ class Camera:
 
     @classmethod
     def from_dict(cls, d: dict) -> Camera:
+        """Build a camera from `to_dict`'s output."""
         return cls(
             K=np.asarray(d["K"]),
             T_world_cam=np.asarray(d["T_world_cam"]),

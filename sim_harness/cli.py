@@ -1,8 +1,7 @@
-"""`gammapilot scene ...` and `gammapilot view`: look at the simulated world and the demonstrations
-from the shell (`view`: as a Rerun recording).
+"""`gammapilot scene ...` and `gammapilot view`: the simulated world and demonstrations, shown.
 
-Only the standard library is imported at module level (see gammapilot/cli.py); the handlers
-import pybullet and friends when they run.
+`view` writes a Rerun recording. Only the standard library is imported at module level (see
+gammapilot/cli.py); the handlers import pybullet and friends when they run.
 """
 
 from __future__ import annotations
@@ -25,7 +24,7 @@ def add_scene_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def scene_from_args(args: argparse.Namespace):
-    """The Scene selected by add_scene_arguments' flags."""
+    """Return the Scene selected by add_scene_arguments' flags."""
     from gammapilot.sim_harness.scene_args import builtin_scenes, mesh_scenes_from_args
     from gammapilot.sim_harness.scenes import builtin_scene, user_scene
 
@@ -37,6 +36,7 @@ def scene_from_args(args: argparse.Namespace):
 
 
 def register(sub: argparse._SubParsersAction) -> None:
+    """Add the `scene` and `view` subcommands to the CLI's subparsers."""
     from gammapilot.contract.paths import declare_outputs
 
     s = sub.add_parser("scene", help="look at the simulated tissue scenes")

@@ -1,5 +1,7 @@
-"""Demonstration collection: sample a target area and a camera the paper's way, plan the
-expert path, follow it with Pinocchio IK at the control rate and record every tick.
+"""Demonstration collection: sample a target area and a camera, plan and follow the expert path.
+
+Sampling follows the paper; the expert path is followed with Pinocchio IK at the control rate
+and every tick is recorded.
 
 A demonstration depends only on (seed, index). One that cannot be executed (target off the
 tissue, unreachable, probe touching the tissue) is rejected and resampled; the reasons are
@@ -39,10 +41,12 @@ from gammapilot.sim_harness.scenes import SceneSpec, scene_from_json, scene_to_j
 
 @dataclasses.dataclass(frozen=True)
 class CameraRule:
-    """The demonstration camera (the paper's rule): it looks at the target area's centre from a
-    distance at which the area fills `fill_share` of the image, tilted `tilt_deg` from vertical
-    on the side away from the robot, with small random tilt, azimuth and roll about the optical
-    axis (a laparoscope keeps the horizon roughly level). Angles in degrees, distances in m.
+    """The demonstration camera (the paper's rule), placed relative to the target area.
+
+    It looks at the target area's centre from a distance at which the area fills `fill_share` of
+    the image, tilted `tilt_deg` from vertical on the side away from the robot, with small random
+    tilt, azimuth and roll about the optical axis (a laparoscope keeps the horizon roughly
+    level). Angles in degrees, distances in m.
     """
 
     fov_deg: float = 60.0
@@ -65,9 +69,11 @@ class AppearanceRule:
 
 @dataclasses.dataclass(frozen=True)
 class GeneratorConfig:
-    """Everything that decides a dataset. Defaults: the paper's 250 demonstrations from five
-    scenes at 10 Hz, 128 x 128 images, N = 10. Demonstration i is made on scenes[i % len]: a
-    built-in index or a placed user mesh (`UserMeshConfig`, stored in full in the JSON).
+    """Everything that decides a dataset.
+
+    Defaults: the paper's 250 demonstrations from five scenes at 10 Hz, 128 x 128 images,
+    N = 10. Demonstration i is made on scenes[i % len]: a built-in index or a placed user mesh
+    (`UserMeshConfig`, stored in full in the JSON).
     """
 
     n_demos: int = 250
@@ -96,10 +102,12 @@ class GeneratorConfig:
             raise ValueError(f"action_horizon: must be >= 1, got {self.action_horizon}")
 
     def to_json(self) -> str:
+        """Return the config as JSON text with sorted keys."""
         return json.dumps(dataclasses.asdict(self), sort_keys=True)
 
     @classmethod
     def from_json(cls, text: str) -> GeneratorConfig:
+        """Read a config back from `to_json`'s text."""
         d = json.loads(text)
         nested = {
             "target": TargetAreaConfig,
@@ -121,7 +129,7 @@ class GeneratorConfig:
 
 
 def root_attrs(cfg: GeneratorConfig) -> dict[str, Any]:
-    """The `data` group's attributes for a dataset generated with cfg."""
+    """Return the `data` group's attributes for a dataset generated with cfg."""
     env_args = {
         "env_name": "gammapilot-sim",
         "type": "pybullet",
@@ -162,7 +170,15 @@ def camera_distance_m(area_m2: float, rule: CameraRule) -> float:
 def place_camera(
     world, target_point: np.ndarray, area_m2: float, cfg: GeneratorConfig, rng: np.random.Generator
 ) -> tuple[Camera, dict[str, float]]:
-    """The demonstration camera for a target area centred at target_point."""
+    """Place the demonstration camera for a target area centred at target_point.
+
+    Args:
+        world: The SimWorld of the scene.
+        target_point: Centre of the target area on the tissue [3] [m].
+        area_m2: Area of the target [m²].
+        cfg: The generator config (its camera rule).
+        rng: The episode's random stream.
+    """
     rule = cfg.camera
     base = np.asarray(world.config.robot.base_position_m, float)
     away = target_point[:2] - base[:2]
@@ -208,8 +224,9 @@ class Episode:
 
 
 def sample_episode(world, rng: np.random.Generator, cfg: GeneratorConfig) -> Episode:
-    """Draw a target area, a camera and the lighting the paper's way, and plan the expert path
-    (steps 1-4). Raises RejectedError when the draw cannot be scanned.
+    """Draw a target area, a camera and the lighting the paper's way, and plan the expert path.
+
+    Steps 1-4. Raises RejectedError when the draw cannot be scanned.
     """
     from gammapilot.sim_harness.world import Lighting
 
@@ -264,9 +281,10 @@ def start_configuration(world, episode: Episode) -> np.ndarray:
 
 
 def track_expert(world, episode: Episode, cfg: GeneratorConfig, record: bool = True):
-    """Follow the plan with IK at the control rate; with `record`, render and record each
-    tick. Raises RejectedError on an unreachable waypoint, a joint speed over its limit, or
-    contact with the tissue. Returns the recorded arrays (empty without `record`).
+    """Follow the plan with IK at the control rate; with `record`, render and record each tick.
+
+    Raises RejectedError on an unreachable waypoint, a joint speed over its limit, or contact
+    with the tissue. Returns the recorded arrays (empty without `record`).
     """
     kin = world.kin
     dt = 1.0 / cfg.expert.control_rate_hz
@@ -298,8 +316,9 @@ def track_expert(world, episode: Episode, cfg: GeneratorConfig, record: bool = T
 
 
 def visible_pixels(episode: Episode) -> float:
-    """Pixels the target area would cover in the image with nothing in front of it: the
-    polygon's corners on the tissue, projected (relief inside the polygon ignored).
+    """Return the pixels the target area would cover in the image with nothing in front of it.
+
+    The polygon's corners on the tissue, projected (relief inside the polygon ignored).
     """
     cam = episode.camera
     uv, z = cam.project(episode.polygon_world)
@@ -309,8 +328,10 @@ def visible_pixels(episode: Episode) -> float:
 
 
 def draw_episode(world, rng: np.random.Generator, cfg: GeneratorConfig, record: bool = True):
-    """Draw until an episode can be executed by the expert; returns (episode, recording,
-    rejection counts). Raises RuntimeError after cfg.max_attempts draws.
+    """Draw until the expert can execute an episode.
+
+    Returns (episode, recording, rejection counts). Raises RuntimeError after cfg.max_attempts
+    draws.
     """
     rejected: collections.Counter[str] = collections.Counter()
     for _ in range(cfg.max_attempts):
@@ -328,8 +349,9 @@ def draw_episode(world, rng: np.random.Generator, cfg: GeneratorConfig, record: 
 
 
 def collect_demo(index: int, cfg: GeneratorConfig, cache: dict[int, Any]) -> tuple[Demo, dict]:
-    """Demonstration `index` of the dataset cfg describes; `cache` keeps one SimWorld per scene
-    for this process.
+    """Make demonstration `index` of the dataset cfg describes.
+
+    `cache` keeps one SimWorld per scene for this process.
     """
     if not 0 <= index < cfg.n_demos:
         raise ValueError(f"index: {index} is outside 0..{cfg.n_demos - 1}")
@@ -379,12 +401,12 @@ COUNT_DRAWS = 13  # third seed word of the Poisson draws of the probe's counts
 
 
 def demo_counts_rng(seed: int, index: int) -> np.random.Generator:
-    """The Poisson draws of demonstration `index`'s counts: rng([seed, index, 13])."""
+    """Return the random stream of demonstration `index`'s counts: rng([seed, index, 13])."""
     return np.random.default_rng([seed, index, COUNT_DRAWS])
 
 
 def world_for(scene: SceneSpec | str, cache: dict[Any, Any]):
-    """The process's SimWorld for a scene (built once, then reused)."""
+    """Return the process's SimWorld for a scene (built once, then reused)."""
     from gammapilot.sim_harness.world import SimWorld
 
     if scene not in cache:

@@ -65,16 +65,20 @@ class Demo:
 
     @property
     def name(self) -> str:
+        """The demonstration's group name, demo_<index>."""
         return f"demo_{self.index}"
 
     @property
     def num_samples(self) -> int:
+        """The number of recorded ticks T."""
         return len(self.time_s)
 
 
 def split_of(index: int, total: int, seed: int, proportions: Sequence[int] = PAPER_SPLIT) -> str:
-    """The split of demonstration `index` out of `total`: a seeded permutation cut in the
-    paper's proportions, so it depends only on (seed, total, index), never on workers/shards.
+    """Return the split of demonstration `index` out of `total`.
+
+    A seeded permutation cut in the paper's proportions, so it depends only on (seed, total,
+    index), never on workers or shards.
     """
     if not 0 <= index < total:
         raise ValueError(f"index: {index} is outside 0..{total - 1}")
@@ -232,7 +236,7 @@ def merge(
 
 
 def _read(path: Path) -> h5py.File:
-    """An HDF5 file opened read-only; a ValueError naming it when it is not one."""
+    """Open an HDF5 file read-only; raise ValueError naming it when it is not one."""
     try:
         return h5py.File(path, "r")
     except OSError as e:
@@ -242,8 +246,10 @@ def _read(path: Path) -> h5py.File:
 def _check_complete(
     names: Iterable[str], shared: Mapping[str, Any], shard: tuple[int, int], shards_in: set[str]
 ) -> None:
-    """Refuse a merge that lacks demonstrations of its generator config (its n_demos; a config
-    without one, as in hand-made files, is not checked), naming the missing shards.
+    """Refuse a merge that lacks demonstrations of its generator config, naming the missing shards.
+
+    The count is the config's n_demos; a config without one, as in hand-made files, is not
+    checked.
     """
     try:
         n_demos = int(json.loads(_plain(shared).get("generator_config") or "{}")["n_demos"])

@@ -1,5 +1,7 @@
-"""The paper's expert, steps 3-4: project the 2-D coverage path onto the tissue, offset it 3 cm
-along the surface normal with the probe axis on the inward normal, and time-parameterise it.
+"""The paper's expert, steps 3-4: the 2-D coverage path laid on the tissue and timed.
+
+The path is projected onto the tissue, offset 3 cm along the surface normal with the probe
+axis on the inward normal, and time-parameterised.
 
 The scan plane is horizontal (the tissue patch lies roughly in the world x-y plane, z up) with
 axes u, v that follow the demonstration camera's image axes as they fall on the tissue, so the
@@ -24,8 +26,10 @@ class Surface(Protocol):
     """What the expert needs of a tissue scene."""
 
     def project_down(self, xy_world: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Cast vertical rays down at xy [M, 2]; returns hit points [M, 3], unit smooth normals
-        [M, 3] (pointing out of the tissue, up-ish) and a hit mask [M].
+        """Cast vertical rays down at xy [M, 2] [m].
+
+        Returns hit points [M, 3] [m], unit smooth normals [M, 3] (pointing out of the tissue,
+        up-ish) and a hit mask [M].
         """
         ...
 
@@ -50,10 +54,12 @@ class ScanPlane:
         return cls(np.asarray(origin_xy, float), u[:2], v[:2])
 
     def to_world_xy(self, uv: np.ndarray) -> np.ndarray:
+        """Map scan-plane coordinates uv [..., 2] [m] to world x-y [..., 2] [m]."""
         uv = np.asarray(uv, float)
         return self.origin_xy + uv[..., :1] * self.u_axis + uv[..., 1:2] * self.v_axis
 
     def to_uv(self, xy: np.ndarray) -> np.ndarray:
+        """Map world x-y [..., 2] [m] to scan-plane coordinates uv [..., 2] [m]."""
         d = np.asarray(xy, float) - self.origin_xy
         return np.stack([d @ self.u_axis, d @ self.v_axis], axis=-1)
 
@@ -106,6 +112,7 @@ class PlannedPath:
 
     @property
     def duration_s(self) -> float:
+        """The path's duration [s]."""
         return float(self.time_s[-1])
 
 
@@ -116,10 +123,15 @@ def plan_path(
     cfg: ExpertConfig = ExpertConfig(),
     heading_world: np.ndarray | None = None,
 ) -> PlannedPath:
-    """Steps 3-4 for a 2-D coverage path [M, 2] (scan plane, m).
+    """Run steps 3-4 for a 2-D coverage path.
 
-    heading_world: the direction the tip's x axis is kept closest to (default: the scan
-    plane's u axis); the collector passes the robot's natural wrist heading.
+    Args:
+        path_uv: The coverage path [M, 2] in the scan plane [m].
+        plane: The scan plane the path lies in.
+        surface: The tissue, for projection and normals.
+        cfg: The expert's settings (standoff [m], speed [m/s], control rate [Hz]).
+        heading_world: The direction the tip's x axis is kept closest to (default: the scan
+            plane's u axis); the collector passes the robot's natural wrist heading.
     """
     fine_uv = densify(np.asarray(path_uv, float), cfg.sample_step_m)
     pts, normals, hit = surface.project_down(plane.to_world_xy(fine_uv))

@@ -44,10 +44,12 @@ def parse_shard(text: str | None) -> tuple[int, int]:
 
 
 def parts_dir(out: Path) -> Path:
+    """Return the folder the per-demonstration files of `out` are written to."""
     return out.with_name(out.name + ".parts")
 
 
 def part_path(out: Path, index: int) -> Path:
+    """Return the file of demonstration `index` among the parts of `out`."""
     return parts_dir(out) / f"demo_{index:05d}.h5"
 
 
@@ -151,21 +153,24 @@ def generate(
 
 
 def _held_parts(parts: Path) -> list[Path]:
-    """The demonstration files already in a parts folder."""
+    """Return the demonstration files already in a parts folder."""
     return sorted(parts.glob("demo_*.h5"))
 
 
 def stats_path(out: Path) -> Path:
+    """Return the statistics file written beside the dataset `out`."""
     return out.with_name(out.stem + ".stats.json")
 
 
 def preview_path(out: Path) -> Path:
+    """Return the preview picture written beside the dataset `out`."""
     return out.with_name(out.stem + ".preview.png")
 
 
 def statistics(infos: Sequence[dict[str, Any]]) -> dict[str, Any]:
-    """Quartiles of trajectory length [cm] and coverage area [cm²] beside the paper's, and the
-    rejection counts.
+    """Return quartiles of trajectory length [cm] and coverage area [cm²], and rejection counts.
+
+    The quartiles stand beside the paper's.
     """
     lengths = 100.0 * np.array([i["path_length_m"] for i in infos])
     areas = 1e4 * np.array([i["area_m2"] for i in infos])
@@ -188,7 +193,7 @@ def statistics(infos: Sequence[dict[str, Any]]) -> dict[str, Any]:
 
 
 def format_stats(stats: dict[str, Any]) -> str:
-    """The quartile table a person reads after a run."""
+    """Format the quartile table a person reads after a run."""
     rows = [(f"{label} {who}", stats[key][who])
             for key, label in (("trajectory_length_cm", "trajectory length [cm]"),
                                ("coverage_area_cm2", "coverage area [cm²]"))

@@ -9,6 +9,7 @@ import argparse
 
 
 def register(sub: argparse._SubParsersAction) -> None:
+    """Add the `generate` subcommand to the CLI's subparsers."""
     g = sub.add_parser(
         "generate",
         help="generate expert demonstrations into an HDF5 dataset (or: generate merge ...)",
@@ -99,8 +100,9 @@ def _generate(args: argparse.Namespace) -> int:
 
 
 def generator_config(args: argparse.Namespace):  # -> sim_harness.collect.GeneratorConfig
-    """The generator config `generate`'s flags describe (checked: sizes, scenes, meshes); the
-    pipeline compares it with what a dataset records to decide whether to reuse it.
+    """Return the generator config `generate`'s flags describe (sizes, scenes, meshes checked).
+
+    The pipeline compares it with what a dataset records to decide whether to reuse it.
     """
     import dataclasses
 

@@ -62,6 +62,7 @@ class IKResult:
 
     @property
     def ok(self) -> bool:
+        """Whether the solve converged."""
         return self.status is IKStatus.CONVERGED
 
     def raise_for_status(self) -> IKResult:
@@ -122,29 +123,44 @@ class Kinematics:
     # --- forward kinematics ------------------------------------------------------------------
 
     def tip_pose(self, q: np.ndarray) -> np.ndarray:
-        """Tip pose in the world for one configuration q [7] (rad)."""
+        """Return the tip pose [7] in the world for one configuration.
+
+        Args:
+            q: Joint positions [7] [rad].
+        """
         return pose_compose(self.T_world_base, self.tip_pose_base(q))
 
     def tip_pose_base(self, q: np.ndarray) -> np.ndarray:
-        """Tip pose in the robot base frame."""
+        """Return the tip pose [7] in the robot base frame for joint positions q [7] [rad]."""
         pin.framesForwardKinematics(self.model, self.data, np.asarray(q, dtype=np.float64))
         return matrix_to_pose(self.data.oMf[self.tip_frame_id].homogeneous)
 
     def tip_poses(self, qs: np.ndarray) -> np.ndarray:
-        """Tip poses in the world for configurations qs [N, 7] -> [N, 7]."""
+        """Return tip poses [N, 7] in the world for configurations qs [N, 7] [rad]."""
         return np.stack([self.tip_pose(q) for q in np.asarray(qs)])
 
     def within_limits(self, q: np.ndarray, tol: float = 1e-9) -> bool:
-        """True when q lies within the position limits."""
+        """Tell whether q lies within the position limits.
+
+        Args:
+            q: Joint positions [7] [rad].
+            tol: Allowed excess beyond each limit [rad].
+        """
         q = np.asarray(q)
         return bool(np.all(q >= self.q_lower - tol) and np.all(q <= self.q_upper + tol))
 
     def random_configurations(self, n: int, rng: np.random.Generator) -> np.ndarray:
-        """n configurations drawn uniformly within the joint limits [n, 7]."""
+        """Draw n configurations [n, 7] [rad] uniformly within the joint limits."""
         return rng.uniform(self.q_lower, self.q_upper, size=(n, N_JOINTS))
 
     def limit_step(self, q_from: np.ndarray, q_to: np.ndarray, dt_s: float) -> np.ndarray:
-        """q_to, moved back toward q_from so no joint exceeds its velocity limit over dt_s."""
+        """Return q_to, moved back toward q_from so no joint exceeds its velocity limit over dt_s.
+
+        Args:
+            q_from: Current joint positions [7] [rad].
+            q_to: Wanted joint positions [7] [rad].
+            dt_s: The time the step takes [s].
+        """
         step = np.asarray(q_to) - np.asarray(q_from)
         scale = np.max(np.abs(step) / (self.v_max * dt_s))
         return np.asarray(q_from) + (step / scale if scale > 1.0 else step)
@@ -159,7 +175,11 @@ class Kinematics:
         return pos, rot
 
     def out_of_reach(self, target_pose_world: np.ndarray) -> bool:
-        """Cheap necessary test: can the wrist centre get to where this tip pose needs it?"""
+        """Tell whether the wrist centre cannot get to where this tip pose needs it (a cheap test).
+
+        Args:
+            target_pose_world: The tip pose [7] in the world (position [m]).
+        """
         T = pose_to_matrix(pose_compose(self._pose_base_world, target_pose_world))
         wrist = T[:3, 3] - T[:3, 2] * (self.config.probe.tip_offset_m + 0.081)
         d = float(np.linalg.norm(wrist - [0.0, 0.0, _SHOULDER_Z_M]))
@@ -172,12 +192,17 @@ class Kinematics:
         config: IKConfig | None = None,
         q_posture: np.ndarray | None = None,
     ) -> IKResult:
-        """Joint configuration that puts the tip at target_pose_world.
+        """Find the joint configuration that puts the tip at target_pose_world.
 
-        q_init: start (warm start from the current configuration when tracking); default HOME_Q.
-        q_posture: posture the null space is pulled toward; default HOME_Q.
         Returns an IKResult; check .ok (or call .raise_for_status()). Never raises for an
         unreachable target.
+
+        Args:
+            target_pose_world: The tip pose [7] in the world (position [m]).
+            q_init: Start joint positions [7] [rad] (a warm start from the current configuration
+                when tracking); default HOME_Q.
+            config: IK settings (tolerances [m], [rad]); default IKConfig().
+            q_posture: Joint positions [7] [rad] the null space is pulled toward; default HOME_Q.
         """
         cfg = config or IKConfig()
         q0 = np.clip(

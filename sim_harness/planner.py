@@ -42,9 +42,11 @@ class TargetAreaConfig:
 
 @dataclasses.dataclass(frozen=True)
 class CoverageConfig:
-    """Step 2: raster lines at `spacing_m`; `cover` 'clipped' (lines clipped to the polygon,
-    the paper's planner) or 'full' (each line spans the polygon within its band, so every point
-    of the area is within half a spacing of the path); `angle_deg` turns the sweep direction.
+    """Step 2: raster lines `spacing_m` apart over the target polygon.
+
+    `cover` 'clipped' (lines clipped to the polygon, the paper's planner) or 'full' (each line
+    spans the polygon within its band, so every point of the area is within half a spacing of
+    the path); `angle_deg` turns the sweep direction.
     """
 
     spacing_m: float = 0.022
@@ -77,7 +79,7 @@ def _rotate(points: np.ndarray, angle_rad: float) -> np.ndarray:
 
 
 def raster_lines(polygon: Polygon, cfg: CoverageConfig = CoverageConfig()) -> list[np.ndarray]:
-    """The raster segments, top to bottom, each [2, 2] (start, end) in boustrophedon order."""
+    """Return the raster segments, top to bottom, each [2, 2] (start, end), boustrophedon."""
     if polygon.is_empty or polygon.area <= 0:
         raise ValueError("polygon: the target area is empty")
     angle = math.radians(cfg.angle_deg)
@@ -115,8 +117,10 @@ def raster_lines(polygon: Polygon, cfg: CoverageConfig = CoverageConfig()) -> li
 
 
 def coverage_path(polygon: Polygon, cfg: CoverageConfig = CoverageConfig()) -> np.ndarray:
-    """Step 2: the waypoints [M, 2] of the boustrophedon path (line ends; transitions between
-    lines are the straight moves from one line's end to the next line's start).
+    """Step 2: return the waypoints [M, 2] of the boustrophedon path.
+
+    The waypoints are line ends; transitions between lines are the straight moves from one
+    line's end to the next line's start.
     """
     pts = np.concatenate(raster_lines(polygon, cfg), axis=0)
     keep = np.ones(len(pts), bool)

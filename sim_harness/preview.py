@@ -1,5 +1,6 @@
-"""Pictures of demonstrations: the first frame with the target mask and the planned path drawn
-into the image, as in the paper's Fig. 1c.
+"""Pictures of demonstrations, as in the paper's Fig. 1c.
+
+The first frame, with the target mask and the planned path drawn into the image.
 """
 
 from __future__ import annotations
@@ -21,8 +22,9 @@ def project_points(points_world: np.ndarray, K: np.ndarray, T_world_cam: np.ndar
 
 
 def axis_hits(pose_world: np.ndarray, standoff_m: float) -> np.ndarray:
-    """Points standoff_m ahead of each tip pose along its axis (tip z): on the tissue when the
-    probe holds its standoff.
+    """Return points standoff_m [m] ahead of each tip pose along its axis (tip z).
+
+    They lie on the tissue when the probe holds its standoff.
     """
     from gammapilot.contract.pose import quat_rotate
 
@@ -38,7 +40,7 @@ def overlay_mask(rgb: np.ndarray, mask: np.ndarray, colour=(0, 255, 120), alpha=
 
 
 def write_preview(dataset: str | Path, out_png: str | Path, n: int = 4) -> Path:
-    """A row of up to n demonstrations' first frames with the mask and the planned path."""
+    """Write a row of up to n demonstrations' first frames with the mask and the planned path."""
     import h5py
     import matplotlib
 

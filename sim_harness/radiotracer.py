@@ -1,7 +1,8 @@
-"""The simulated radiotracer and the probe's counts: sentinel nodes under the target area, an
-injection site beside it and a uniform body background (drawn from an episode's seed), and the
-Poisson counts the probe records each tick (client/gamma.py's response model, the path
-through tissue ray-cast through the scene's mesh).
+"""The simulated radiotracer and the probe's counts.
+
+Sentinel nodes under the target area, an injection site beside it and a uniform body
+background (drawn from an episode's seed), and the Poisson counts the probe records each tick
+(client/gamma.py's response model, the path through tissue ray-cast through the scene's mesh).
 
 The activities follow a SENSEI study's protocol: 240 MBq of Tc-99m nanocolloid injected; the
 scan 2-6 h later (decay to 79-50 %). Sentinel nodes take up about 1 % of the dose, from 0.2 to
@@ -26,10 +27,12 @@ NODE, INJECTION = "node", "injection"
 
 @dataclasses.dataclass(frozen=True)
 class SourceConfig:
-    """How sources are drawn (ranges are [low, high]; m, MBq). n_nodes: 0 to 3 nodes, each
-    under a uniform point of the target area, depth_m below the surface along the inward
-    normal, at least node_spacing_m apart; the injection site injection_distance_m outside the
-    target area's edge, on the tissue; background a uniform concentration [MBq/m^3].
+    """How sources are drawn (ranges are [low, high]; m, MBq).
+
+    n_nodes: 0 to 3 nodes, each under a uniform point of the target area, depth_m below the
+    surface along the inward normal, at least node_spacing_m apart; the injection site
+    injection_distance_m outside the target area's edge, on the tissue; background a uniform
+    concentration [MBq/m^3].
     """
 
     n_nodes: tuple[int, int] = (0, 3)
@@ -57,8 +60,9 @@ class SourceConfig:
 
 @dataclasses.dataclass(frozen=True)
 class RadiationConfig:
-    """Sources, the probe's response and whether counts are simulated at all (counts=False:
-    sources are still drawn and recorded, no counts).
+    """Sources, the probe's response and whether counts are simulated at all.
+
+    counts=False: sources are still drawn and recorded, no counts.
     """
 
     sources: SourceConfig = dataclasses.field(default_factory=SourceConfig)
@@ -67,6 +71,7 @@ class RadiationConfig:
 
     @classmethod
     def from_dict(cls, d: Mapping[str, Any]) -> RadiationConfig:
+        """Build a config from its `dataclasses.asdict` form (missing parts take the defaults)."""
         src = {k: tuple(v) if isinstance(v, list) else v for k, v in d.get("sources", {}).items()}
         return cls(SourceConfig(**src), ProbeModel.from_dict(d.get("probe", {})),
                    bool(d.get("counts", True)))
@@ -115,7 +120,7 @@ def _empty3() -> np.ndarray:
 
 
 def _points_in(polygon, rng: np.random.Generator, n: int) -> np.ndarray:
-    """n points uniform in a shapely polygon (rejection from its bounding box)."""
+    """Draw n points uniform in a shapely polygon (rejection from its bounding box)."""
     import shapely
 
     x0, y0, x1, y1 = polygon.bounds
@@ -130,8 +135,10 @@ def _points_in(polygon, rng: np.random.Generator, n: int) -> np.ndarray:
 
 def draw_sources(world, polygon, rng: np.random.Generator,
                  cfg: RadiationConfig = RadiationConfig()) -> Sources:
-    """The sources of one episode over its target polygon (world x-y, shapely), on the
-    world's tissue. Draws from rng only (the caller gives the episode's own stream).
+    """Draw the sources of one episode over its target polygon, on the world's tissue.
+
+    The polygon is in world x-y (shapely). Draws from rng only (the caller gives the episode's
+    own stream).
     """
     s = cfg.sources
     n_want = int(rng.integers(s.n_nodes[0], s.n_nodes[1] + 1))
@@ -165,9 +172,10 @@ def draw_sources(world, polygon, rng: np.random.Generator,
 
 
 def _injection_site(world, polygon, rng: np.random.Generator, s: SourceConfig):
-    """(surface point, normal, depth, activity) of the injection site: injection_distance_m
-    beyond the target area's supporting line in a random direction, on the tissue; None when 20
-    directions all miss the tissue.
+    """Return (surface point, normal, depth, activity) of the injection site, or None.
+
+    The site lies injection_distance_m beyond the target area's supporting line in a random
+    direction, on the tissue; None when 20 directions all miss the tissue.
     """
     c = np.array(polygon.centroid.coords[0])
     corners = np.asarray(polygon.exterior.coords)[:-1]
@@ -189,8 +197,10 @@ def _injection_site(world, polygon, rng: np.random.Generator, s: SourceConfig):
 
 
 def tissue_path_m(world, sources_world: np.ndarray, points_world: np.ndarray) -> np.ndarray:
-    """Path length through tissue [T, S] [m] of the straight line from each source [S, 3] (in
-    the tissue) to each point [T, 3], ray-cast through the world's tissue mesh.
+    """Return the path length through tissue [T, S] [m] from each source to each point.
+
+    The straight line from each source [S, 3] (in the tissue) to each point [T, 3] is ray-cast
+    through the world's tissue mesh.
 
     One batch of rays both ways: from the source the first hit is where the line leaves the
     tissue, from the point the first hit is where it last enters; where the two agree (one
@@ -216,9 +226,10 @@ def tissue_path_m(world, sources_world: np.ndarray, points_world: np.ndarray) ->
 
 
 def _inner_stretches(world, a, b, exit_m, entry_m, r, max_crossings: int = 4) -> np.ndarray:
-    """Tissue length between the first exit and the last crossing (measured from a) [m]:
-    walking on from a + exit, each hit toggles outside / inside; the last crossing, at
-    entry_m (where the line from b first meets the tissue), leaves the tissue.
+    """Return the tissue length between the first exit and the last crossing (from a) [m].
+
+    Walking on from a + exit, each hit toggles outside / inside; the last crossing, at entry_m
+    (where the line from b first meets the tissue), leaves the tissue.
     """
     eps = 1e-5
     u = (b - a) / np.maximum(r, 1e-12)[:, None]
@@ -250,8 +261,9 @@ def _inner_stretches(world, a, b, exit_m, entry_m, r, max_crossings: int = 4) ->
 
 
 def _hit_fractions(world, origins: np.ndarray, ends: np.ndarray) -> np.ndarray:
-    """Fraction of each segment to its first tissue hit (inf: none); plain pybullet ray
-    tests, without the smooth normals SimWorld.raycast adds.
+    """Return the fraction of each segment to its first tissue hit (inf: none).
+
+    Plain pybullet ray tests, without the smooth normals SimWorld.raycast adds.
     """
     from gammapilot.sim_harness.world import _TISSUE_GROUP, MAX_RAYS_PER_CALL
 
@@ -271,8 +283,9 @@ def _hit_fractions(world, origins: np.ndarray, ends: np.ndarray) -> np.ndarray:
 
 
 class ProbeCounter:
-    """The probe's expected rate and Poisson counts at the control rate over one episode's
-    sources (the tissue paths ray-cast at every pose asked for).
+    """The probe's expected rate and Poisson counts over one episode's sources.
+
+    At the control rate; the tissue paths are ray-cast at every pose asked for.
     """
 
     def __init__(self, world, sources: Sources, probe: ProbeModel, rate_hz: float,
@@ -281,7 +294,10 @@ class ProbeCounter:
         self.dt = 1.0 / rate_hz
 
     def expected_cps(self, tip_pose_world: np.ndarray) -> np.ndarray:
-        """Expected rate [cps] at tip poses [T, 7] (or [7]: a [1] array), background included."""
+        """Return the expected rate [cps] at tip poses [T, 7] (or [7]: a [1] array).
+
+        The background is included.
+        """
         poses = np.asarray(tip_pose_world, float).reshape(-1, 7)
         rate = np.full(len(poses), self.sources.background_cps)
         if not len(self.sources.kind):
@@ -292,5 +308,5 @@ class ProbeCounter:
         return rate + unit @ self.sources.activity_mbq
 
     def counts(self, tip_pose_world: np.ndarray) -> np.ndarray:
-        """Counts over one tick [T] (int64) at each pose: Poisson(rate * dt)."""
+        """Draw the counts over one tick [T] (int64) at each pose: Poisson(rate * dt)."""
         return self.rng.poisson(self.expected_cps(tip_pose_world) * self.dt).astype(np.int64)

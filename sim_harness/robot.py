@@ -74,7 +74,7 @@ def pybullet_iiwa_urdf() -> Path:
 
 
 def _cylinder_link(name: str, length: float, radius: float, rgba: str) -> ET.Element:
-    """A link whose cylinder spans z in [0, length] of its own frame, with a small inertia."""
+    """Return a link whose cylinder spans z in [0, length] of its frame, with a small inertia."""
     link = ET.Element("link", name=name)
     inertial = ET.SubElement(link, "inertial")
     ET.SubElement(inertial, "origin", xyz=f"0 0 {length / 2:.6f}", rpy="0 0 0")
@@ -113,7 +113,7 @@ def _fixed_joint(name: str, parent: str, child: str, z: float) -> ET.Element:
 
 
 def urdf_text(probe: ProbeConfig | None = None, visual_mesh_dir: Path | None = None) -> str:
-    """The wrapped iiwa14 + probe URDF as text (deterministic for a given ProbeConfig).
+    """Return the wrapped iiwa14 + probe URDF as text (deterministic for a given ProbeConfig).
 
     visual_mesh_dir: where lighter copies of the link visual meshes lie (same file names, see
     write_urdf); collision meshes always stay pybullet_data's.
@@ -221,5 +221,5 @@ def write_urdf(
 
 
 def robot_config_dict(cfg: RobotConfig) -> dict:
-    """A JSON-able description of the robot configuration (for dataset attributes)."""
+    """Return a JSON-able description of the robot configuration (for dataset attributes)."""
     return asdict(cfg)

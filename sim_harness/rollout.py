@@ -1,6 +1,8 @@
-"""The closed-loop rollout harness: render, ask a scan policy (client.scan_policy) for this
-tick's action, pass it through the safety filter and Pinocchio IK; every tick is published on
-Zenoh and may be handed to a recorder (DAgger).
+"""The closed-loop rollout harness: render, ask a scan policy, filter its action, move the robot.
+
+The scan policy (client.scan_policy) gives this tick's action; it passes through the safety
+filter and Pinocchio IK. Every tick is published on Zenoh and may be handed to a recorder
+(DAgger).
 
 Episodes are drawn exactly as the generator draws demonstrations (scene, target area, camera,
 lighting) but from other seed streams: episode e of stream "held_out" uses rng([seed, HELD_OUT
@@ -76,8 +78,10 @@ __all__ = [
 
 @dataclasses.dataclass(frozen=True)
 class RolloutConfig:
-    """Closed-loop settings. Units: s. The step and stop rules belong to the policy
-    (client.scan_policy.ScanPolicyConfig), the clamps to `safety`.
+    """Closed-loop settings. Units: s.
+
+    The step and stop rules belong to the policy (client.scan_policy.ScanPolicyConfig), the
+    clamps to `safety`.
     """
 
     episodes: int = 3
@@ -103,9 +107,11 @@ class RolloutConfig:
 
 
 class ExpertTracker:
-    """The expert's dp from the current state: the nearest point of the planned path (searched
-    forward from the last one, so crossings and turns do not send it back), N ticks ahead,
-    expressed as a camera-frame delta from the current pose; and its stop label there.
+    """The expert's dp from the current state, and its stop label there.
+
+    The dp heads for the nearest point of the planned path (searched forward from the last one,
+    so crossings and turns do not send it back), N ticks ahead, expressed as a camera-frame delta
+    from the current pose.
 
     `revisit` (DAgger's relabelling): the tracker also remembers which planned points the tip
     has passed within `covered_m` of. When a stretch of at least `gap_m` of the plan behind
@@ -132,7 +138,7 @@ class ExpertTracker:
                                                                       axis=1))])
 
     def locate(self, tip_pose_world: np.ndarray) -> int:
-        """The index of the planned point the tip is at (and remember it)."""
+        """Return the index of the planned point the tip is at (and remember it)."""
         tip = np.asarray(tip_pose_world, np.float64)
         if self._located is not None and np.array_equal(tip, self._located):
             return self.k  # the same state again: no second step of the forward search
@@ -148,8 +154,10 @@ class ExpertTracker:
         return k
 
     def gap(self) -> int | None:
-        """With `revisit`: the first planned point of the first stretch behind the tip (before
-        the located point) at least `gap_m` long that the tip never passed; else None.
+        """Return the first planned point of the first skipped stretch behind the tip, else None.
+
+        With `revisit` only: a stretch behind the tip (before the located point) at least `gap_m`
+        long that the tip never passed.
         """
         if not self.revisit:
             return None
@@ -165,8 +173,12 @@ class ExpertTracker:
         return None
 
     def delta(self, tip_pose_world: np.ndarray, pose_cam: np.ndarray | None = None) -> np.ndarray:
-        """dp from the current tip pose; pose_cam is that pose in the camera frame with the
-        sign the policy saw (default: computed, qw >= 0), so p_t + dp reaches the target.
+        """Return the expert's dp [7] from the current tip pose, so p_t + dp reaches the target.
+
+        Args:
+            tip_pose_world: The tip pose [7] in the world (position [m]).
+            pose_cam: That pose in the camera frame with the sign the policy saw (default:
+                computed, qw >= 0).
         """
         k = self.locate(tip_pose_world)
         g = self.gap()
@@ -188,22 +200,26 @@ class ExpertTracker:
         return float(self._remaining_m[k])
 
     def done_label(self, tip_pose_world: np.ndarray | None = None) -> bool:
-        """The learned stop's label: less than DONE_WITHIN_M of the planned path is left (and
-        with `revisit`, no stretch of it was skipped).
+        """Return the learned stop's label: whether less than DONE_WITHIN_M of the plan is left.
+
+        With `revisit`, also no stretch of it may have been skipped.
         """
         return self.remaining_m(tip_pose_world) < DONE_WITHIN_M and self.gap() is None
 
     def left_label_m(self) -> float:
-        """What the stop label reads, as a distance: the planned path left from the last
-        located point, infinite while a stretch is skipped (the graded "soft" label of
-        GammaPolicyConfig.stop_label is 0.5 ** (left / DONE_WITHIN_M)).
+        """Return what the stop label reads, as a distance [m].
+
+        The planned path left from the last located point, infinite while a stretch is skipped (the
+        graded "soft" label of GammaPolicyConfig.stop_label is 0.5 ** (left / DONE_WITHIN_M)).
         """
         return self.remaining_m() if self.gap() is None else math.inf
 
 
 class ExpertPolicy(ScanPolicy):
-    """The planner itself, in the loop: the upper bound. Its done is the stop label (1 where
-    less than DONE_WITHIN_M of the plan is left), so it stops by the learner's rule.
+    """The planner itself, in the loop: the upper bound.
+
+    Its done is the stop label (1 where less than DONE_WITHIN_M of the plan is left), so it stops
+    by the learner's rule.
     """
 
     name = "expert"
@@ -217,12 +233,14 @@ class ExpertPolicy(ScanPolicy):
         self.revisit = revisit  # see ExpertTracker
 
     def reset(self, episode: Episode | None = None) -> None:
+        """Start an episode: track its planned path (the expert needs the episode)."""
         if episode is None:
             raise ValueError("ExpertPolicy.reset: the expert needs the episode (its plan)")
         super().reset()
         self.tracker = ExpertTracker(episode, self.spec.action_horizon, self.revisit)
 
     def predict(self, obs: Mapping[str, np.ndarray]) -> Guess:
+        """Return the expert's dp toward the plan and its stop label."""
         pose_cam = np.asarray(obs["pose"], np.float64)
         tip_world = self.tracker.camera.pose_in_world(pose_cam)
         delta = self.tracker.delta(tip_world, pose_cam)
@@ -235,6 +253,7 @@ class ZeroPolicy(ScanPolicy):
     name = "zero"
 
     def predict(self, obs: Mapping[str, np.ndarray]) -> Guess:
+        """Return a zero delta."""
         return Guess(np.zeros(7))
 
 
@@ -274,8 +293,9 @@ class TickRecord:
     expert_left_m: float = math.inf  # the plan left behind the stop label (ExpertTracker)
 
     def to_telemetry(self, images: bool = True, depth: bool = False) -> dict[str, np.ndarray]:
-        """The step message's tensors (contract.telemetry STEP_SPEC), rgb and mask with
-        images, the depth image with depth.
+        """Return the step message's tensors (contract.telemetry STEP_SPEC).
+
+        rgb and mask come with `images`, the depth image with `depth`.
         """
         tensors = {
             "tick": np.array([self.tick], np.int64),
@@ -341,8 +361,9 @@ class _EpisodeRun:
         self.counter = episode_counter(gen, world, ep, cfg.seed, stream, episode)
 
     def observe(self, tick: int) -> _Seen:
-        """Render and read the tip pose (the demonstrations' sign convention: first qw >= 0,
-        then sign-continuous).
+        """Render and read the tip pose.
+
+        The pose follows the demonstrations' sign convention: first qw >= 0, then sign-continuous.
         """
         world, ep = self.world, self.ep
         world.set_joints(self.q)
@@ -357,8 +378,9 @@ class _EpisodeRun:
         return _Seen(tick, obs, tip, pose_cam, {f: False for f in STEP_FLAGS})
 
     def sense(self, seen: _Seen) -> None:
-        """What the state shows beside the image: contact, the probe axis on the tissue, the
-        probe's counts over this tick.
+        """Sense what the state shows beside the image.
+
+        Contact, the probe axis on the tissue, the probe's counts over this tick.
         """
         t0 = time.perf_counter()
         seen.flags["contact"] = self.world.tissue_distance(0.01) <= 0.0
@@ -367,9 +389,11 @@ class _EpisodeRun:
         seen.counts = self.count(seen.tip)
 
     def decide(self, seen: _Seen) -> tuple[Action, Action, str]:
-        """(the policy's action, the expert's, which is executed). The policy is asked every
-        tick, so its memory stays continuous; while it answers (a ServicePolicy's request is
-        out) the harness senses and asks the expert. Raises PolicyLostError.
+        """Return (the policy's action, the expert's, which one is executed).
+
+        The policy is asked every tick, so its memory stays continuous; while it answers (a
+        ServicePolicy's request is out) the harness senses and asks the expert. Raises
+        PolicyLostError.
         """
         t0 = time.perf_counter()
         pending = self.policy.request_action(seen.obs)
@@ -387,15 +411,16 @@ class _EpisodeRun:
         return action, expert, executed
 
     def step_of(self, action: Action, expert: Action, executed: str) -> Action:
-        """The executed action: the policy's, or the expert's delta under its step rule."""
+        """Return the executed action: the policy's, or the expert's delta under its step rule."""
         if executed == "policy":
             return action
         step_rule = getattr(self.policy, "step_of", self.expert.step_of)
         return dataclasses.replace(expert, step=step_rule(expert.delta))
 
     def actuate(self, seen: _Seen, chosen: Action) -> None:
-        """Move toward apply_delta(pose, step) through the safety filter and IK (a held action
-        or an IK failure holds position).
+        """Move toward apply_delta(pose, step) through the safety filter and IK.
+
+        A held action or an IK failure holds position.
         """
         if chosen.held:
             return
@@ -443,7 +468,7 @@ class _EpisodeRun:
         return rec
 
     def count(self, tip_pose_world: np.ndarray) -> int | None:
-        """The probe's counts over this tick at this pose (None without a counter)."""
+        """Return the probe's counts over this tick at this pose (None without a counter)."""
         if self.counter is None:
             return None
         t0 = time.perf_counter()
@@ -461,8 +486,10 @@ class _EpisodeRun:
 
 
 class Harness:
-    """Runs episodes of a scan policy on one world per scene; `publish(kind, payload, episode)`
-    is called with every step's tensors and every summary (telemetry), or nothing when None.
+    """Runs episodes of a scan policy on one world per scene.
+
+    `publish(kind, payload, episode)` is called with every step's tensors and every summary
+    (telemetry), or nothing when None.
     """
 
     DRAWS_KEPT = 64  # episodes remembered by draw(): every policy of a rollout runs them
@@ -477,10 +504,11 @@ class Harness:
     def draw(
         self, episode: int, scene: int | str | None = None, stream: str = "held_out"
     ) -> tuple[Any, Episode]:
-        """The world and the episode of draw `episode` of a seed stream (the expert can
-        execute it). A draw is a function of its seed, scene and the generator config, so
-        the last DRAWS_KEPT are kept: the next policy on the same episode skips the expert's
-        tracking (about a second each).
+        """Return the world and the episode of draw `episode` of a seed stream.
+
+        The expert can execute it. A draw is a function of its seed, scene and the generator
+        config, so the last DRAWS_KEPT are kept: the next policy on the same episode skips the
+        expert's tracking (about a second each).
         """
         if stream not in STREAMS:
             raise ValueError(f"stream: must be one of {sorted(STREAMS)}, got {stream!r}")
@@ -585,6 +613,7 @@ class Harness:
         }
 
     def close(self) -> None:
+        """Close every world and forget the kept draws."""
         for w in self._worlds.values():
             w.close()
         self._worlds.clear()
@@ -593,8 +622,9 @@ class Harness:
 
 def episode_counter(gen: GeneratorConfig, world, ep: Episode, seed: int, stream: str,
                     episode: int) -> ProbeCounter | None:
-    """The probe's counter of an episode (its Poisson draws from rng([seed, stream + e, 13]));
-    None when the generator config turns counts off.
+    """Return the probe's counter of an episode, or None when the config turns counts off.
+
+    Its Poisson draws come from rng([seed, stream + e, 13]).
     """
     if not gen.radiation.counts or ep.sources is None:
         return None
@@ -603,7 +633,7 @@ def episode_counter(gen: GeneratorConfig, world, ep: Episode, seed: int, stream:
 
 
 def radiation_summary(gen: GeneratorConfig, ep: Episode) -> dict[str, Any]:
-    """The summary's `radiation` entry (contract.telemetry.check_radiation), or nothing."""
+    """Return the summary's `radiation` entry (contract.telemetry.check_radiation), or nothing."""
     if ep.sources is None:
         return {}
     return {"radiation": {"sources": ep.sources.to_dict(), "probe": gen.radiation.probe.to_dict(),
@@ -618,7 +648,7 @@ def _axis_hits(world, poses: np.ndarray) -> np.ndarray:
 
 
 def _resize_camera(ep: Episode, height: int, width: int) -> Episode:
-    """The same camera pose and field of view at the size the served model expects."""
+    """Return the episode with the same camera pose and field of view at the model's size."""
     from gammapilot.sim_harness.camera import Camera
 
     cam = Camera.from_fov(ep.camera.T_world_cam, ep.camera.fov_deg, width, height)
@@ -632,9 +662,11 @@ REFERENCE_POLICIES = ("expert", "zero")
 
 
 def wait_for_subscriber(publishers, wait_s: float, require: bool, key: str) -> bool:
-    """Wait up to wait_s [s] for every publisher to be routed to a subscriber (or the first
-    ticks are lost); whether they are. None by then: RuntimeError with `require`, else a warning
-    on stderr when there was a wait (without one, discovery has had no time to happen).
+    """Wait up to wait_s [s] for every publisher to be routed to a subscriber; return whether.
+
+    Without a subscriber the first ticks are lost. None by then: RuntimeError with `require`,
+    else a warning on stderr when there was a wait (without one, discovery has had no time to
+    happen).
     """
     def matched() -> bool:
         return all(p.matching_status.matching for p in publishers)
@@ -655,8 +687,9 @@ def wait_for_subscriber(publishers, wait_s: float, require: bool, key: str) -> b
 
 
 class ModelMismatchError(ValueError):
-    """The served model assumes another camera or probe than the episodes have; `field`,
-    `model` and `episodes` hold what differs.
+    """The served model assumes another camera or probe than the episodes have.
+
+    `field`, `model` and `episodes` hold what differs.
     """
 
     def __init__(self, field: str, model: str, episodes: str) -> None:
@@ -669,10 +702,12 @@ class ModelMismatchError(ValueError):
 
 def check_model_fits(spec: PolicySpec, gen: GeneratorConfig,
                      render_size: tuple[int, int] | None = None) -> None:
-    """Refuse (ModelMismatchError) a model whose spec differs from the episodes of generator
-    config `gen` rendered at render_size [px] (height, width; default: gen's image size):
-    camera_K (the model's, scaled to the render size, against the episodes' camera),
-    standoff_m or image size. A camera_K or standoff_m of None assumes nothing and fits.
+    """Refuse (ModelMismatchError) a model whose spec differs from the episodes.
+
+    The episodes are those of generator config `gen` rendered at render_size [px] (height,
+    width; default: gen's image size). Compared: camera_K (the model's, scaled to the render
+    size, against the episodes' camera), standoff_m and image size. A camera_K or standoff_m
+    of None assumes nothing and fits.
     """
     from gammapilot.sim_harness.camera import intrinsics_from_fov
 
@@ -707,9 +742,10 @@ def _named(policy: ScanPolicy, name: str) -> ScanPolicy:
 
 def _connect_service(connect: Sequence[str], namespace: str, timeout_s: float,
                      ready_timeout_s: float, settings: ZenohSettings | None = None):
-    """(PolicyClient, the served model's PolicySpec); a RuntimeError when none answers.
-    `settings`: the rollout's session settings (file, TLS); the client connects only, it does
-    not listen.
+    """Connect to the service: return (PolicyClient, the served model's PolicySpec).
+
+    Raises RuntimeError when none answers. `settings`: the rollout's session settings (file,
+    TLS); the client connects only, it does not listen.
     """
     from gammapilot.client.policy_client import PolicyClient, PolicyClientError, spec_from_info
 
@@ -743,8 +779,9 @@ def run_rollouts(
     counts: bool = True,
     on_episode: Callable[[dict[str, Any]], None] | None = None,
 ) -> list[dict[str, Any]]:
-    """Closed-loop episodes of each policy in turn on the same held-out episodes, every tick
-    and summary published as telemetry on Zenoh (what `gammapilot rollout` runs).
+    """Run closed-loop episodes of each policy in turn on the same held-out episodes.
+
+    Every tick and summary is published as telemetry on Zenoh (what `gammapilot rollout` runs).
 
     Args:
         policies: names among "service" (the learned policy through the inference service),

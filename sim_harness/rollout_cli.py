@@ -1,6 +1,8 @@
-"""`gammapilot rollout`: closed-loop episodes through the inference service (and the expert and
-zero references), published as telemetry on Zenoh. The command maps its flags to
-sim_harness.rollout.run_rollouts, which runs them. Standard library only at module level.
+"""`gammapilot rollout`: closed-loop episodes through the inference service, as telemetry.
+
+The expert and zero references run too; everything is published as telemetry on Zenoh. The
+command maps its flags to sim_harness.rollout.run_rollouts, which runs them. Standard
+library only at module level.
 """
 
 from __future__ import annotations
@@ -9,6 +11,7 @@ import argparse
 
 
 def register(sub: argparse._SubParsersAction) -> None:
+    """Add the `rollout` subcommand to the CLI's subparsers."""
     r = sub.add_parser(
         "rollout",
         help="run closed-loop scanning episodes and publish their telemetry",
@@ -108,8 +111,9 @@ REQUIRE_WAIT_S = 10.0  # --require-metrics without --wait-metrics-s waits this l
 
 
 def episode_scenes(args: argparse.Namespace) -> tuple:
-    """The scenes the episodes cycle: --scene N, --mesh FILE with its placement flags (or a
-    path given to --scene), or () for the default built-ins.
+    """Return the scenes the episodes cycle, or () for the default built-ins.
+
+    From --scene N, or --mesh FILE with its placement flags (or a path given to --scene).
     """
     from gammapilot.sim_harness.scene_args import builtin_scenes, mesh_scenes_from_args
 

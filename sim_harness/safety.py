@@ -1,7 +1,8 @@
-"""The safety filter between a policy's target pose and the robot: per tick at most max_step_m
-and max_step_rad of motion, inside the workspace (the patch's x-y bounds plus a margin, at most
-max_height_m above the tissue), and never closer than min_standoff_m to the tissue along the
-probe axis. World frame; units m, rad.
+"""The safety filter between a policy's target pose and the robot.
+
+Per tick at most max_step_m and max_step_rad of motion, inside the workspace (the patch's x-y
+bounds plus a margin, at most max_height_m above the tissue), and never closer than
+min_standoff_m to the tissue along the probe axis. World frame; units m, rad.
 """
 
 from __future__ import annotations
@@ -45,8 +46,10 @@ class Tissue(Protocol):
 
     def project_down(self, xy_world: np.ndarray, normals: bool = True
                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Vertical rays down at xy [M, 2]: hit points [M, 3], normals [M, 3] (the filter
-        reads none and asks for none: normals=False), hit mask [M].
+        """Cast vertical rays down at xy [M, 2] [m].
+
+        Returns hit points [M, 3], normals [M, 3] (the filter reads none and asks for none:
+        normals=False) and a hit mask [M].
         """
         ...
 
@@ -65,8 +68,10 @@ class Clamps:
 
 
 def limit_step(now: np.ndarray, target: np.ndarray, max_m: float, max_rad: float):
-    """(target, clamped): target [7] moved at most max_m and turned at most max_rad from now
-    [7] (translation scaled back along the step, orientation slerped toward the target).
+    """Return (target, clamped): target [7] limited to a step from now [7].
+
+    The target is moved at most max_m [m] and turned at most max_rad [rad] from now
+    (translation scaled back along the step, orientation slerped toward the target).
     """
     out = np.array(target, np.float64)
     step = out[:3] - now[:3]
@@ -82,8 +87,10 @@ def limit_step(now: np.ndarray, target: np.ndarray, max_m: float, max_rad: float
 
 
 class SafetyFilter:
-    """The clamps for one tissue patch: `filter(now, target)` returns the pose to command and
-    which clamps acted. bounds_xy [2, 2]: the patch's (min, max) x-y [m].
+    """The clamps for one tissue patch.
+
+    `filter(now, target)` returns the pose to command and which clamps acted. bounds_xy
+    [2, 2]: the patch's (min, max) x-y [m].
     """
 
     def __init__(self, config: SafetyConfig, tissue: Tissue, bounds_xy: np.ndarray):
@@ -92,7 +99,7 @@ class SafetyFilter:
         self.bounds_xy = np.asarray(bounds_xy, np.float64)[:, :2]
 
     def filter(self, now: np.ndarray, target: np.ndarray) -> tuple[np.ndarray, Clamps]:
-        """The commanded pose [7] for a target [7] from the current tip pose now [7]."""
+        """Return the commanded pose [7] for a target [7] from the current tip pose now [7]."""
         cfg = self.config
         out, step = limit_step(now, target, cfg.max_step_m, cfg.max_step_rad)
         out, workspace = self.limit_workspace(out)
@@ -100,8 +107,9 @@ class SafetyFilter:
         return out, Clamps(step, workspace, standoff)
 
     def limit_workspace(self, target: np.ndarray) -> tuple[np.ndarray, bool]:
-        """(target, clamped): x-y inside the bounds plus the margin, at most max_height_m above
-        the tissue under it.
+        """Return (target, clamped), the target kept inside the workspace.
+
+        x-y inside the bounds plus the margin, at most max_height_m above the tissue under it.
         """
         cfg, out = self.config, np.array(target, np.float64)
         xy = np.clip(out[:2], self.bounds_xy[0] - cfg.workspace_margin_m,
@@ -115,8 +123,10 @@ class SafetyFilter:
         return out, clamped
 
     def limit_standoff(self, target: np.ndarray) -> tuple[np.ndarray, bool]:
-        """(target, clamped): backed off along the probe axis to min_standoff_m from the tissue
-        (measured along the axis; where the axis misses the tissue, vertically).
+        """Return (target, clamped), the target backed off along the probe axis to min_standoff_m.
+
+        The standoff is measured from the tissue along the axis; where the axis misses the tissue,
+        vertically.
         """
         out = np.array(target, np.float64)
         standoff = self.tissue.standoff(out)

@@ -1,5 +1,7 @@
-"""The user-mesh flags every command that builds worlds shares (`scene show`, `generate`,
-`rollout`, `dagger`), and the one function that turns them into scene specs.
+"""The user-mesh flags every command that builds worlds shares, and their scene specs.
+
+The commands are `scene show`, `generate`, `rollout` and `dagger`; one function turns the
+flags into scene specs.
 
 Standard library only at module level (the cli modules import it when they register).
 """
@@ -82,9 +84,10 @@ def add_mesh_arguments(p: argparse.ArgumentParser, repeat: bool = False) -> None
 
 
 def mesh_scenes_from_args(args: argparse.Namespace, cache_dir=None) -> tuple:
-    """The user meshes add_mesh_arguments' flags name, as placed-mesh scene specs
-    (`sim_harness.scenes.UserMeshConfig`: absolute path, placement, the file's sha256), each
-    built once into cache_dir (default the worlds' cache, so they find it ready).
+    """Return the user meshes add_mesh_arguments' flags name, as placed-mesh scene specs.
+
+    The specs are `sim_harness.scenes.UserMeshConfig` (absolute path, placement, the file's
+    sha256), each built once into cache_dir (default the worlds' cache, so they find it ready).
 
     Raises ValueError (SceneError) in one line for a placement flag without --mesh, a missing
     or unreadable file, a bad placement value, or a mesh outside 1 cm .. 2 m after scaling
@@ -157,11 +160,13 @@ _RANGES = {">= 0": lambda v: v >= 0, "> 0": lambda v: v > 0, ">= 1": lambda v: v
 
 
 def check_sizes(args: argparse.Namespace, ranges: dict[str, str] | None = None) -> None:
-    """Refuse image sizes (--image-size, --width, --height) below MIN_IMAGE_PX or above
-    contract.spec.MAX_IMAGE_PX by flag, before a world is built (a 0-pixel camera fails deep
-    inside, a 4-pixel one draws no target, a 99999-pixel one takes all the memory there is),
-    and any flag of `ranges` ({"--episodes": ">= 1", "--rate-hz": "> 0", ...}) outside its
-    range: by the flag's name, not the config field it fills.
+    """Refuse out-of-range image sizes and flags by the flag's name, before a world is built.
+
+    Image sizes (--image-size, --width, --height) below MIN_IMAGE_PX or above
+    contract.spec.MAX_IMAGE_PX are refused (a 0-pixel camera fails deep inside, a 4-pixel one
+    draws no target, a 99999-pixel one takes all the memory there is), and so is any flag of
+    `ranges` ({"--episodes": ">= 1", "--rate-hz": "> 0", ...}) outside its range: by the flag's
+    name, not the config field it fills.
     """
     from gammapilot.contract.spec import MAX_IMAGE_PX
 

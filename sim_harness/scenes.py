@@ -86,7 +86,7 @@ class UserMeshConfig:
 
     @classmethod
     def from_dict(cls, d: dict) -> UserMeshConfig:
-        """The config `dataclasses.asdict` wrote (lists back to tuples)."""
+        """Build the config `dataclasses.asdict` wrote (lists back to tuples)."""
         d = dict(d)
         for key in ("rotate_deg", "offset_m"):
             if key in d:
@@ -98,7 +98,7 @@ SceneSpec = int | UserMeshConfig  # what builds a world: a built-in index or a p
 
 
 def scene_name(spec: SceneSpec | str) -> str:
-    """The name demonstrations of this scene carry: tissue_<i>, or the mesh file's stem."""
+    """Return the name demonstrations of this scene carry: tissue_<i>, or the mesh file's stem."""
     if isinstance(spec, UserMeshConfig):
         return spec.name
     if isinstance(spec, int) or (isinstance(spec, str) and spec.isdigit()):
@@ -107,14 +107,14 @@ def scene_name(spec: SceneSpec | str) -> str:
 
 
 def scene_from_json(value: int | str | dict) -> SceneSpec | str:
-    """A scene as GeneratorConfig's JSON holds it: an index, a placed mesh (dict) or a path."""
+    """Read a scene as GeneratorConfig's JSON holds it: an index, a placed mesh (dict) or a path."""
     if isinstance(value, dict):
         return UserMeshConfig.from_dict(value)
     return value
 
 
 def scene_to_json(spec: SceneSpec | str) -> int | str | dict:
-    """The JSON form scene_from_json reads back."""
+    """Return the JSON form scene_from_json reads back."""
     return asdict(spec) if isinstance(spec, UserMeshConfig) else spec
 
 
@@ -251,7 +251,7 @@ def _draw_vessels(rng: np.random.Generator, img: np.ndarray, n_trees: int) -> No
 
 
 def tissue_texture(p: TissueParams, height: _HeightField) -> np.ndarray:
-    """An RGB uint8 texture [texture_px, texture_px, 3]: tissue tones, fat, vessels, creases.
+    """Paint an RGB uint8 texture [texture_px, texture_px, 3]: tissue tones, fat, vessels, creases.
 
     Row 0 is the patch's +y edge and column 0 its -x edge (OBJ's v runs upward).
     """
@@ -284,7 +284,8 @@ def tissue_texture(p: TissueParams, height: _HeightField) -> np.ndarray:
 
 
 def tissue_mesh(p: TissueParams, resolution: int | None = None):
-    """The patch as a textured trimesh (vertex UVs, smooth normals) and its texture image.
+    """Return the patch as a textured trimesh (vertex UVs, smooth normals) and its texture image.
+
     resolution: vertices per side of the mesh when not p.resolution (the relief is still fitted
     on p.resolution's grid, so a coarser mesh samples the same surface: the render mesh).
     """
@@ -403,9 +404,10 @@ def builtin_scene(
 
 
 def render_mesh(scene: Scene, max_faces: int | None) -> Path:
-    """The file pybullet renders the scene's tissue from: at most max_faces triangles (None: the
-    scene's own mesh). Rays, collisions and the surface model keep the full mesh; only the
-    image sees this one. A built-in scene is sampled again on a coarser grid of the same
+    """Return the file pybullet renders the scene's tissue from: at most max_faces triangles.
+
+    None: the scene's own mesh. Rays, collisions and the surface model keep the full mesh; only
+    the image sees this one. A built-in scene is sampled again on a coarser grid of the same
     relief (exact UVs); a user mesh is decimated like the face budget's (`_simplify`, UVs
     carried over). Written beside the scene's files on first use.
     """
@@ -441,7 +443,7 @@ _NOT_MESH_MAGIC = {b"\x89PNG\r\n\x1a\n": "a PNG image", b"\xff\xd8\xff": "a JPEG
 
 
 def _not_a_mesh(content: bytes) -> str | None:
-    """What the bytes are when their signature says they are no mesh, else None."""
+    """Return what the bytes are when their signature says they are no mesh, else None."""
     return next((kind for magic, kind in _NOT_MESH_MAGIC.items() if content.startswith(magic)),
                 None)
 
@@ -454,12 +456,12 @@ def _validate(mesh, path: Path) -> None:
 
 
 def user_scene(cfg: UserMeshConfig, cache_dir: str | Path = DEFAULT_CACHE) -> Scene:
-    """A user's mesh (OBJ / PLY / GLB / glTF / STL / OFF), placed and converted to a textured
-    OBJ in cache_dir.
+    """Place a user's mesh and convert it to a textured OBJ in cache_dir.
 
-    Raises SceneError for a missing or unreadable file (one that holds an image or an archive
-    under a mesh's name is named as such), no faces, non-finite vertices, or a size
-    outside 1 cm .. 2 m after scaling (with a hint to use scale / fit_size_m).
+    Reads OBJ / PLY / GLB / glTF / STL / OFF. Raises SceneError for a missing or unreadable file
+    (one that holds an image or an archive under a mesh's name is named as such), no faces,
+    non-finite vertices, or a size outside 1 cm .. 2 m after scaling (with a hint to use scale
+    / fit_size_m).
     """
     import trimesh
 
@@ -565,8 +567,9 @@ def load_scene(
     cache_dir: str | Path = DEFAULT_CACHE,
     user: UserMeshConfig | None = None,
 ) -> Scene:
-    """A built-in scene by index (int or digit string), or a user mesh by config or path (a
-    bare path takes the default placement).
+    """Load a built-in scene by index (int or digit string), or a user mesh by config or path.
+
+    A bare path takes the default placement.
     """
     if isinstance(scene, UserMeshConfig):
         user = scene

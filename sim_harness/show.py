@@ -54,7 +54,7 @@ def place_probe_over(world: SimWorld, xy: np.ndarray, standoff_m: float) -> IKRe
 
 
 def clear_view_camera(world: SimWorld, cfg: ShowConfig) -> Camera:
-    """The default camera from whichever side shows the most tissue past the arm.
+    """Return the default camera from whichever side shows the most tissue past the arm.
 
     A probe perpendicular to a steep fold leans its wrist toward one side; a laparoscope there
     would look at the arm. Small test renders (48 x 48) at a few azimuths pick the clear side.
@@ -71,8 +71,10 @@ def clear_view_camera(world: SimWorld, cfg: ShowConfig) -> Camera:
 
 
 def save_frame_picture(frame: Frame, out: str | Path, title: str = "", sources=None) -> Path:
-    """Write RGB | depth | mask overlay side by side as a PNG (atomically); with `sources`
-    (sim_harness.radiotracer.Sources) their projections marked on the RGB and the overlay.
+    """Write RGB | depth | mask overlay side by side as a PNG (atomically).
+
+    With `sources` (sim_harness.radiotracer.Sources), their projections are marked on the RGB
+    and the overlay.
     """
     import matplotlib
 
@@ -112,9 +114,10 @@ def save_frame_picture(frame: Frame, out: str | Path, title: str = "", sources=N
 
 
 def _mark_sources(ax, frame: Frame, sources, legend: bool = False) -> None:
-    """Sentinel nodes (cyan circles) and the injection site (magenta star), marked at the
-    surface point above each (a source seen through the tissue at the camera's slant would
-    appear displaced by its depth).
+    """Mark the sentinel nodes (cyan circles) and the injection site (magenta star).
+
+    Each is marked at the surface point above it (a source seen through the tissue at the
+    camera's slant would appear displaced by its depth).
     """
     from gammapilot.sim_harness.radiotracer import INJECTION, NODE
 

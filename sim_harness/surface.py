@@ -31,7 +31,7 @@ class SurfaceModel:
         self._tree = cKDTree(self._tri.mean(axis=1))
 
     def smooth_normals(self, points: np.ndarray) -> np.ndarray:
-        """Unit normals [N, 3] at points [N, 3] on (or very near) the surface.
+        """Return unit normals [N, 3] at points [N, 3] on (or very near) the surface.
 
         Barycentric interpolation of the vertex normals over the triangle under each point;
         the orientation is the mesh's (for the built-in patches: +z side, away from the organ).
@@ -59,8 +59,10 @@ class SurfaceModel:
         return np.where(norm > 1e-9, n / np.maximum(norm, 1e-12), self._face_normals[tri])
 
     def _candidates(self, points: np.ndarray, idx: np.ndarray):
-        """Best triangle among the candidates idx [N, k]: (triangle [N], barycentric [N, 3],
-        distance off it [N] in m: to its plane plus how far outside its edges).
+        """Return the best triangle among the candidates idx [N, k].
+
+        Returns (triangle [N], barycentric [N, 3], distance off it [N] in m: to its plane plus how
+        far outside its edges).
         """
         a, b, c = self._tri[idx, 0], self._tri[idx, 1], self._tri[idx, 2]
         v0, v1, v2 = b - a, c - a, points[:, None, :] - a
@@ -112,9 +114,11 @@ def tip_pose_over_surface(
     standoff_m: float = 0.03,
     x_hint: np.ndarray = (-1.0, 0.0, 0.0),
 ) -> np.ndarray:
-    """Probe tip pose perpendicular to the surface: standoff_m along the normal from point, with
-    the probe axis (tip z) along the inward normal; tip x is x_hint made perpendicular to the
-    axis (so neighbouring poses do not spin about the axis). Vectorised: [..., 3] -> [..., 7].
+    """Return the probe tip pose perpendicular to the surface at `point`.
+
+    The tip is standoff_m along the normal from point, with the probe axis (tip z) along the
+    inward normal; tip x is x_hint made perpendicular to the axis (so neighbouring poses do not
+    spin about the axis). Vectorised: [..., 3] -> [..., 7].
 
     The default x_hint matches HOME_Q, where the tip's x axis points along world -x.
     """
@@ -147,10 +151,12 @@ def random_probe_poses(
     tilt_deg: float = 15.0,
     margin_m: float = 0.0,
 ) -> np.ndarray:
-    """n tip poses [n, 7] over random points of the mesh (uniform by area): the probe axis along
-    the inward smooth normal tilted by up to tilt_deg, the tip standoff_m (uniform in the range)
-    from the surface, any rotation about the axis. margin_m drops points that close to the x-y
-    border. The IK tests and benchmarks draw their "reachable targets over the tissue" here.
+    """Draw n tip poses [n, 7] over random points of the mesh (uniform by area).
+
+    The probe axis lies along the inward smooth normal tilted by up to tilt_deg, the tip
+    standoff_m (uniform in the range) from the surface, any rotation about the axis. margin_m
+    drops points that close to the x-y border. The IK tests and benchmarks draw their
+    "reachable targets over the tissue" here.
     """
     from scipy.spatial.transform import Rotation
 

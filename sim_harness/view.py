@@ -1,5 +1,6 @@
-"""`gammapilot view`: demonstrations of a dataset as a Rerun recording (open with
-`rerun FILE.rrd`), one tab per demonstration, in the same entities as a rollout's
+"""`gammapilot view`: demonstrations of a dataset as a Rerun recording.
+
+Open it with `rerun FILE.rrd`: one tab per demonstration, in the same entities as a rollout's
 (client/recording.py).
 
 The tissue is rebuilt from the scene the demonstration names (a built-in index, or a user mesh
@@ -49,9 +50,10 @@ def view_demos(
     cache_dir: str | Path = "runs/scenes",
     rule: CoverageRule | None = None,
 ) -> list[dict[str, Any]]:
-    """Write demonstrations `demos` (indices; default the first) of the dataset to `out`
-    (atomically); covered area by `rule` (default: the metrics client's). Returns one line
-    of figures per demonstration.
+    """Write demonstrations `demos` (indices; default the first) of the dataset to `out`.
+
+    Written atomically; covered area by `rule` (default: the metrics client's). Returns one
+    line of figures per demonstration.
     """
     rule = rule or CoverageRule()
     h5_path = input_file(h5_path, "dataset file")
@@ -79,7 +81,7 @@ def view_demos(
 
 
 def _eye(g: h5py.Group):
-    """The 3-D view's eye: behind the demonstration's camera, looking at the target's middle."""
+    """Return the 3-D view's eye: behind the camera, looking at the target's middle."""
     target = (np.mean(g["target_polygon_world"][()], axis=0) if "target_polygon_world" in g
               else np.asarray(g["obs/pose_world"][0, :3]))
     return eye_for(g["camera/T_world_cam"][()], target)
@@ -147,8 +149,9 @@ def record_demo(rec, g: h5py.Group, root: str, gen: dict[str, Any], scenes: dict
 
 
 def _record_sources(ep: EpisodeRecording, s: h5py.Group) -> None:
-    """The demonstration's radiotracer sources (sim_harness/dataset.py's `sources` group),
-    nodes marked by the metrics client's detection limit.
+    """Record the demonstration's radiotracer sources (sim_harness/dataset.py's `sources` group).
+
+    Nodes are marked by the metrics client's detection limit.
     """
     from gammapilot.client.localise import DetectionRule
 
@@ -165,9 +168,10 @@ _SERIES_OF = {"standoff_m": "standoff_cm", "tilt_rad": "tilt_deg", "counts": "ga
 
 
 def _scene(name: str, gen: dict[str, Any], cache_dir: str | Path):
-    """The Scene a demonstration names, rebuilt (or read from the cache); None when the name
-    is neither a built-in nor one of the generator config's scenes, or when the sim extra
-    (trimesh and friends) is not installed.
+    """Return the Scene a demonstration names, rebuilt (or read from the cache), or None.
+
+    None when the name is neither a built-in nor one of the generator config's scenes, or when
+    the sim extra (trimesh and friends) is not installed.
     """
     from gammapilot.sim_harness.scenes import N_BUILTIN, load_scene, scene_from_json, scene_name
 
@@ -188,10 +192,11 @@ def _scene(name: str, gen: dict[str, Any], cache_dir: str | Path):
 
 
 def _axis_hits(scene, pose_world: np.ndarray) -> dict[str, np.ndarray]:
-    """Where each pose's probe axis (tip z) meets the tissue: standoff_m [T] along the axis,
-    tilt_rad [T] against the smooth normal, hit_world [T, 3] and hit_xy [T, 2]; NaN where it
-    misses (as the rollout harness measures them, with trimesh's ray test instead of
-    pybullet's).
+    """Return where each pose's probe axis (tip z) meets the tissue.
+
+    standoff_m [T] along the axis, tilt_rad [T] against the smooth normal, hit_world [T, 3] and
+    hit_xy [T, 2]; NaN where it misses (as the rollout harness measures them, with trimesh's ray
+    test instead of pybullet's).
     """
     from gammapilot.sim_harness.surface import SurfaceModel
 
@@ -219,7 +224,7 @@ def _axis_hits(scene, pose_world: np.ndarray) -> dict[str, np.ndarray]:
 
 
 def format_rows(rows: Sequence[dict[str, Any]]) -> str:
-    """A line per demonstration for the terminal."""
+    """Format a line per demonstration for the terminal."""
     lines = []
     for r in rows:
         extra = ""

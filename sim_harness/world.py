@@ -32,7 +32,9 @@ BACKGROUND_RGB = (18, 8, 8)
 
 @dataclass(frozen=True)
 class WorldConfig:
-    """How the world is built. renderer: "tiny" (CPU, default) or "egl" (where a GPU driver is).
+    """How the world is built.
+
+    renderer: "tiny" (CPU, default) or "egl" (where a GPU driver is).
     robot_visual_fraction: share of the arm's visual-mesh faces kept for rendering (1.0: the
     full pybullet_data meshes); kinematics and collisions do not depend on it.
     tissue_render_faces: the most triangles of the tissue as rendered (scenes.render_mesh; None:
@@ -62,9 +64,11 @@ class Lighting:
 
 @dataclass
 class Frame:
-    """One rendered image. rgb uint8 [H, W, 3]; depth float32 [H, W] metres along the optical
-    axis, 0 = no return; mask uint8 [H, W] target area (all 0 without a polygon); tissue bool
-    [H, W]: pixels that see the tissue; camera: intrinsics K and T_world_cam of this image.
+    """One rendered image, with its camera.
+
+    rgb uint8 [H, W, 3]; depth float32 [H, W] metres along the optical axis, 0 = no return; mask
+    uint8 [H, W] target area (all 0 without a polygon); tissue bool [H, W]: pixels that see the
+    tissue; camera: intrinsics K and T_world_cam of this image.
     """
 
     rgb: np.ndarray
@@ -75,15 +79,18 @@ class Frame:
 
     @property
     def K(self) -> np.ndarray:
+        """The camera intrinsics K [3, 3] [px]."""
         return self.camera.K
 
     @property
     def T_world_cam(self) -> np.ndarray:
+        """The camera pose T_world_cam [4, 4] (OpenCV frame, translation [m])."""
         return self.camera.T_world_cam
 
     def observation(self, tip_pose_world: np.ndarray) -> dict[str, np.ndarray]:
-        """The policy's observation (contract OBS_KEYS and dtypes): this image and the tip
-        pose expressed in this camera's frame (the paper's p_t).
+        """Return the policy's observation (contract OBS_KEYS and dtypes).
+
+        This image and the tip pose expressed in this camera's frame (the paper's p_t).
         """
         pose = self.camera.pose_in_camera(np.asarray(tip_pose_world, np.float64))
         return {
@@ -96,9 +103,10 @@ class Frame:
 
 @dataclass
 class RayHits:
-    """Ray-cast results for N rays. hit bool [N]; position [N, 3] [m] and normal [N, 3] (smooth,
-    unit, turned toward the ray origin) are NaN where hit is False; distance [N] [m] from the
-    ray origin (NaN without a hit).
+    """Ray-cast results for N rays.
+
+    hit bool [N]; position [N, 3] [m] and normal [N, 3] (smooth, unit, turned toward the ray
+    origin) are NaN where hit is False; distance [N] [m] from the ray origin (NaN without a hit).
     """
 
     hit: np.ndarray
@@ -109,9 +117,11 @@ class RayHits:
 
 @dataclass
 class AxisHit:
-    """Where the probe axis meets the tissue: standoff_m [m] from the tip along the axis
-    (negative: the tip is inside), position [3] and smooth normal [3] (world), tilt_rad of the
-    axis against the normal; NaN where the axis misses.
+    """Where the probe axis meets the tissue.
+
+    standoff_m [m] from the tip along the axis (negative: the tip is inside), position [3] and
+    smooth normal [3] (world), tilt_rad of the axis against the normal; NaN where the axis
+    misses.
     """
 
     standoff_m: float
@@ -121,9 +131,10 @@ class AxisHit:
 
 
 def import_pybullet():
-    """The pybullet module, imported without the "pybullet build time: ..." line its C code
-    prints on stderr when it loads: fd 2 points at /dev/null for the import alone. (The one
-    place the project imports pybullet.)
+    """Import pybullet without the "pybullet build time: ..." line its C code prints on stderr.
+
+    fd 2 points at /dev/null for the import alone. (The one place the project imports
+    pybullet.)
     """
     if "pybullet" in sys.modules:
         return sys.modules["pybullet"]
@@ -257,7 +268,7 @@ class SimWorld:
             self._p.resetJointState(self.robot_id, j, float(qi), physicsClientId=cid)
 
     def joints(self) -> np.ndarray:
-        """Current joint positions [7] (rad)."""
+        """Return the current joint positions [7] [rad]."""
         cid = self._cid()
         return np.array(
             [
@@ -278,8 +289,9 @@ class SimWorld:
         return self.link_pose(self.tip_link)
 
     def tissue_distance(self, max_distance_m: float = 0.05) -> float:
-        """Smallest distance between any robot link and the tissue [m] (<= 0: contact);
-        max_distance_m when nothing is closer than that.
+        """Return the smallest distance between any robot link and the tissue [m] (<= 0: contact).
+
+        max_distance_m [m] when nothing is closer than that.
         """
         pts = self._p.getClosestPoints(
             self.robot_id, self.tissue_id, max_distance_m, physicsClientId=self._cid()
@@ -330,8 +342,9 @@ class SimWorld:
 
     def project_to_surface(self, points_xy: np.ndarray, height_m: float = 0.5,
                            normals: bool = True) -> RayHits:
-        """Drop points given in the tissue's x-y parameterisation [N, 2] onto the surface
-        (vertical rays from height_m above the scene's top); normals as in raycast.
+        """Drop points given in the tissue's x-y parameterisation [N, 2] onto the surface.
+
+        Vertical rays from height_m [m] above the scene's top; normals as in raycast.
         """
         xy = np.atleast_2d(np.asarray(points_xy, np.float64))
         top = self.scene.bounds[1, 2] + height_m
@@ -342,9 +355,10 @@ class SimWorld:
 
     def project_down(self, xy_world: np.ndarray, normals: bool = True
                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Vertical rays down at xy [M, 2]: hit points [M, 3], unit smooth normals [M, 3]
-        (out of the tissue, up-ish; NaN with normals=False) and a hit mask [M] (the expert
-        planner's Surface).
+        """Cast vertical rays down at xy [M, 2] [m] (the expert planner's Surface).
+
+        Returns hit points [M, 3], unit smooth normals [M, 3] (out of the tissue, up-ish; NaN with
+        normals=False) and a hit mask [M].
         """
         h = self.project_to_surface(xy_world, normals=normals)
         return h.position, h.normal, h.hit
@@ -379,8 +393,9 @@ class SimWorld:
 
     def _axis_ray(self, tip_pose_world: np.ndarray | None, back_m: float, max_m: float,
                   normals: bool) -> tuple[np.ndarray, RayHits]:
-        """(probe axis [3], the hit of the ray along it from back_m behind the tip to max_m
-        beyond).
+        """Return (probe axis [3], the hit of the ray along it).
+
+        The ray runs from back_m behind the tip to max_m beyond [m].
         """
         T = pose_to_matrix(self.tip_pose() if tip_pose_world is None else tip_pose_world)
         axis, tip = T[:3, 2], T[:3, 3]
@@ -446,11 +461,18 @@ class SimWorld:
         tilt_deg: float = 35.0,
         azimuth_deg: float = 75.0,
     ) -> Camera:
-        """A camera looking at the scene centre from distance_m, tilted tilt_deg from vertical,
-        horizon level. azimuth_deg: where the camera stands around the target, measured about
-        world z from the direction pointing away from the robot base (0: facing the robot,
-        which puts the wrist in front of the lens when the probe tilts toward the camera; the
-        default 75 looks from the side, the arm entering the image from one side).
+        """Return a camera looking at the scene centre from distance_m, horizon level.
+
+        Args:
+            distance_m: Distance from the scene centre [m].
+            width: Image width [px].
+            height: Image height [px].
+            fov_deg: Vertical field of view [deg].
+            tilt_deg: Tilt from vertical [deg].
+            azimuth_deg: Where the camera stands around the target [deg], measured about world z
+                from the direction pointing away from the robot base (0: facing the robot, which
+                puts the wrist in front of the lens when the probe tilts toward the camera; the
+                default 75 looks from the side, the arm entering the image from one side).
         """
         target = self.scene.center.copy()
         target[2] = self.scene.bounds[1, 2]
@@ -467,6 +489,7 @@ class SimWorld:
 
     @property
     def urdf_path(self) -> Path:
+        """The URDF file the robot was loaded from."""
         return self.kin.urdf_path
 
 

@@ -48,6 +48,7 @@ def optimizer_to_flat(opt: torch.optim.Optimizer) -> tuple[dict[str, torch.Tenso
 def optimizer_from_flat(
     opt: torch.optim.Optimizer, tensors: dict[str, torch.Tensor], groups: list
 ) -> None:
+    """Load an optimizer's state from `optimizer_to_flat`'s (tensors, param_groups), in place."""
     state: dict[int, dict[str, torch.Tensor]] = {}
     for name, v in tensors.items():
         _, pid, key = name.split(".", 2)
@@ -64,9 +65,10 @@ def save_checkpoint(
     state: dict[str, Any],
     ema: Policy | None = None,
 ) -> Path:
-    """Write checkpoints/epoch_<epoch>/ and move last.json onto it; returns the folder. With an
-    `ema`, model.safetensors holds the EMA (what evaluation and export use) and the training
-    weights go to train_model.safetensors (what --resume continues from).
+    """Write checkpoints/epoch_<epoch>/ and move last.json onto it; return the folder.
+
+    With an `ema`, model.safetensors holds the EMA (what evaluation and export use) and the
+    training weights go to train_model.safetensors (what --resume continues from).
     """
     ck = Path(run_dir) / "checkpoints" / f"epoch_{epoch:04d}"
     ck.mkdir(parents=True, exist_ok=True)
@@ -84,6 +86,7 @@ def save_checkpoint(
 
 
 def mark_best(run_dir: Path, epoch: int, metric: str, value: float) -> None:
+    """Point best.json at epoch `epoch`, with the figure `metric` = `value` it was chosen by."""
     ck = Path(run_dir) / "checkpoints"
     atomic_write_text(ck / "best.json", json.dumps(
         {"epoch": epoch, "dir": f"epoch_{epoch:04d}", "select_by": metric, metric: value}))
@@ -102,7 +105,7 @@ def prune(run_dir: Path) -> None:
 
 
 def resolve(path: str | Path, which: str = "best") -> Path:
-    """A checkpoint folder from a run directory (its best or last), or a checkpoint folder."""
+    """Return a checkpoint folder from a run directory (its best or last), or the folder given."""
     p = Path(path)
     if (p / MODEL_FILE).is_file() and (p / STATE_FILE).is_file():
         return p
@@ -117,6 +120,7 @@ def resolve(path: str | Path, which: str = "best") -> Path:
 
 
 def read_state(ck: Path) -> dict[str, Any]:
+    """Read a checkpoint folder's state.json; raise CheckpointError when it cannot be read."""
     try:
         return json.loads((Path(ck) / STATE_FILE).read_text())
     except (OSError, json.JSONDecodeError) as e:
@@ -124,8 +128,10 @@ def read_state(ck: Path) -> dict[str, Any]:
 
 
 def stored_config(state: dict[str, Any], ck: Path) -> ExperimentConfig:
-    """The config of a checkpoint's state.json as this version reads it (options it removed
-    dropped while off, see ExperimentConfig.from_dict); CheckpointError when it cannot.
+    """Return the config of a checkpoint's state.json as this version reads it.
+
+    Options it removed are dropped while off (see ExperimentConfig.from_dict); CheckpointError
+    when it cannot be read.
     """
     try:
         return ExperimentConfig.from_dict(state["config"])
@@ -152,8 +158,9 @@ def load_training_state(
     scheduler: torch.optim.lr_scheduler.LRScheduler,
     ema: Policy | None = None,
 ) -> dict[str, Any]:
-    """Restore model (and EMA), optimiser and schedule in place from a checkpoint folder for
-    --resume.
+    """Restore model (and EMA), optimiser and schedule in place from a checkpoint folder.
+
+    For --resume.
     """
     state = read_state(ck)
     if ema is not None:

@@ -10,8 +10,10 @@ import json
 
 
 def _preset_help() -> str:
-    """The registry's presets for --help; the registry module imports only the standard
-    library and contract.spec, so `--help` stays light.
+    """Return the registry's presets for --help.
+
+    The registry module imports only the standard library and contract.spec, so `--help` stays
+    light.
     """
     from gammapilot.training.configuration_gamma import PRESETS
 
@@ -19,6 +21,7 @@ def _preset_help() -> str:
 
 
 def register(sub: argparse._SubParsersAction) -> None:
+    """Add the `train` and `evaluate` subcommands to the CLI's subparsers."""
     from gammapilot.contract.paths import declare_outputs
 
     t = sub.add_parser(
@@ -95,7 +98,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def build_config(args: argparse.Namespace):  # -> ExperimentConfig
-    """The preset named by --config with the command-line overrides applied."""
+    """Return the preset named by --config with the command-line overrides applied."""
     from gammapilot.training.config_file import load_config
 
     cfg = load_config(args.config)
@@ -131,9 +134,11 @@ def build_config(args: argparse.Namespace):  # -> ExperimentConfig
 
 
 def apply_overrides(cfg, items: list[str]):  # -> ExperimentConfig
-    """`KEY=VALUE` pairs (dotted paths into the config dict, VALUE parsed as JSON, else kept as
-    a string) applied to `cfg`; the config is rebuilt, so every field is validated again and an
-    unknown key is refused by name (training.config_file.set_fields, as for recipe files).
+    """Return `cfg` with `KEY=VALUE` pairs applied.
+
+    KEY is a dotted path into the config dict, VALUE parsed as JSON, else kept as a string. The
+    config is rebuilt, so every field is validated again and an unknown key is refused by name
+    (training.config_file.set_fields, as for recipe files).
     """
     from gammapilot.training.config_file import parse_set, set_fields
 

@@ -34,7 +34,7 @@ def is_config_file(name_or_path: str) -> bool:
 
 
 def read_config_file(path: str | Path) -> dict[str, Any]:
-    """The table a TOML or JSON recipe file holds; ValueError naming the file otherwise."""
+    """Return the table a TOML or JSON recipe file holds; else raise ValueError naming the file."""
     path = Path(path)
     if path.is_dir():
         raise ValueError(f"--config {path}: is a folder; give a .toml or .json recipe file")
@@ -54,7 +54,7 @@ def read_config_file(path: str | Path) -> dict[str, Any]:
 
 
 def load_config(name_or_path: str) -> ExperimentConfig:
-    """A built-in preset by name, or a recipe file (its `base` preset with its fields set)."""
+    """Load a built-in preset by name, or a recipe file (its `base` preset with its fields set)."""
     if not is_config_file(name_or_path):
         return preset(name_or_path)
     path = Path(name_or_path)
@@ -71,8 +71,10 @@ def load_config(name_or_path: str) -> ExperimentConfig:
 
 
 def flatten(table: dict[str, Any], prefix: str = "") -> list[tuple[str, Any]]:
-    """Nested sections as dotted keys: {"train": {"augment": {"x": 1}}} -> [("train.augment.x",
-    1)]. A section is a table; a list stays a value.
+    """Flatten nested sections into dotted keys.
+
+    {"train": {"augment": {"x": 1}}} -> [("train.augment.x", 1)]. A section is a table; a list
+    stays a value.
     """
     out: list[tuple[str, Any]] = []
     for key, value in table.items():
@@ -101,9 +103,10 @@ def parse_set(items: list[str]) -> list[tuple[str, Any]]:
 
 def set_fields(cfg: ExperimentConfig, items: list[tuple[str, Any]],
                source: str = "--set") -> ExperimentConfig:
-    """`cfg` with each dotted field set; the config is rebuilt, so every field is validated
-    again. An unknown key, a section given a value or a value of another kind is refused,
-    naming `source` and the field.
+    """Return `cfg` with each dotted field set.
+
+    The config is rebuilt, so every field is validated again. An unknown key, a section given a
+    value or a value of another kind is refused, naming `source` and the field.
     """
     d = cfg.to_dict()
     for key, value in items:
@@ -124,8 +127,10 @@ def set_fields(cfg: ExperimentConfig, items: list[tuple[str, Any]],
 
 
 def same_kind(where: str, old: Any, new: Any) -> Any:
-    """`new` for a field that held `old`: a number for a number (an int stays an int), a
-    flag for a flag, a list for a list; else a ValueError naming `where`.
+    """Return `new` for a field that held `old`, if it is of the same kind.
+
+    A number for a number (an int stays an int), a flag for a flag, a list for a list; else a
+    ValueError naming `where`.
     """
     def kind(v: Any) -> str:
         if isinstance(v, bool):

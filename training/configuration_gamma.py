@@ -161,13 +161,19 @@ class GammaPolicyConfig:
                     or self.history_length or self.tilt_input)
 
     def spec_fields(self) -> dict[str, Any]:
-        """What the served contract.spec.PolicySpec takes from the policy: its scan memory and
-        whether it returns a stop.
+        """Return what the served contract.spec.PolicySpec takes from the policy.
+
+        Its scan memory and whether it returns a stop.
         """
         return {"history_length": self.history_length, "history_stride": self.history_stride,
                 "stop_output": self.stop_head}
 
     def scaled(self, width: int) -> int:
+        """Return a channel count scaled by decoder_scale (at least 1).
+
+        Args:
+            width: The unscaled number of channels.
+        """
         return max(1, round(width * self.decoder_scale))
 
 
@@ -231,8 +237,12 @@ class RemovedOptionError(ValueError):
 
 
 def drop_removed_options(policy: dict[str, Any]) -> dict[str, Any]:
-    """A stored policy config without the options this version removed (REMOVED_POLICY_*);
-    RemovedOptionError for one that was on.
+    """Return a stored policy config without the options this version removed.
+
+    Those are REMOVED_POLICY_*; raises RemovedOptionError for one that was on.
+
+    Args:
+        policy: The stored config's `policy` section.
     """
     out = dict(policy)
     for name, off in REMOVED_POLICY_SWITCHES.items():
@@ -278,20 +288,27 @@ class ExperimentConfig:
     train: TrainConfig = dataclasses.field(default_factory=TrainConfig)
 
     def to_dict(self) -> dict[str, Any]:
+        """Return the config as a plain dict (`dataclasses.asdict`)."""
         return dataclasses.asdict(self)
 
     def to_json(self) -> str:
+        """Return the config as JSON text with sorted keys."""
         return json.dumps(self.to_dict(), sort_keys=True)
 
     def sha256(self) -> str:
+        """Return the SHA-256 of `to_json`, hex: the config's identity in checkpoints and cards."""
         return hashlib.sha256(self.to_json().encode()).hexdigest()
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> ExperimentConfig:
-        """The config a checkpoint stored; a key this version does not know (a checkpoint
-        from a newer or a development version) is refused by name, options it removed are
-        dropped while off (`drop_removed_options`). The result's `sha256` is that of the same
-        config written by this version.
+        """Build the config a checkpoint stored.
+
+        A key this version does not know (a checkpoint from a newer or a development version) is
+        refused by name, options it removed are dropped while off (`drop_removed_options`). The
+        result's `sha256` is that of the same config written by this version.
+
+        Args:
+            d: The stored config, as `to_dict` writes it.
         """
 
         def build(kind: type, section: str, values: dict[str, Any]) -> Any:
@@ -332,8 +349,10 @@ def _register(name: str, summary: str):
 
 
 def preset(name: str) -> ExperimentConfig:
-    """The named built-in preset, a fresh copy (one of `PRESETS`: paper, cpu, memory,
-    coverage, tiny).
+    """Return the named built-in preset, a fresh copy.
+
+    Args:
+        name: One of `PRESETS`: paper, cpu, memory, coverage, tiny.
     """
     if name not in PRESETS:
         raise ValueError(f"--config: unknown preset {name!r} (choose one of {', '.join(PRESETS)}, "

@@ -43,8 +43,10 @@ class DatasetFormatError(ValueError):
 
 
 def open_h5(path: str | Path) -> h5py.File:
-    """The file opened read-only; DatasetFormatError naming it when it is missing or no HDF5
-    file (h5py's own message names neither).
+    """Open the file read-only.
+
+    Raises DatasetFormatError naming it when it is missing or no HDF5 file (h5py's own message
+    names neither).
     """
     try:
         input_file(path, "dataset file")
@@ -61,10 +63,12 @@ def open_h5(path: str | Path) -> h5py.File:
 
 @dataclasses.dataclass
 class SplitData:
-    """One split in memory. image: float16 [S, 5, h, w] raw units (RGB 0..255, depth m, mask
-    0..1); pose, action: float32 [S, 7]; done: float32 [S] in {0, 1}; demo/t: int64 [S] (index
-    into `demos`, time step); start: int64 [D], each demonstration's first sample; source: per
-    demonstration "expert" or "dagger".
+    """One split in memory.
+
+    image: float16 [S, 5, h, w] raw units (RGB 0..255, depth m, mask 0..1); pose, action:
+    float32 [S, 7]; done: float32 [S] in {0, 1}; demo/t: int64 [S] (index into `demos`, time
+    step); start: int64 [D], each demonstration's first sample; source: per demonstration
+    "expert" or "dagger".
     """
 
     image: torch.Tensor
@@ -91,8 +95,9 @@ class SplitData:
         return self.pose[torch.from_numpy(rows)]
 
     def batch(self, idx: torch.Tensor) -> dict[str, torch.Tensor]:
-        """Samples at `idx` as a float32 batch {"image", "pose", "action", "done"}, and
-        "history" with scan memory.
+        """Return the samples at `idx` as a float32 batch {"image", "pose", "action", "done"}.
+
+        With scan memory, "history" too.
         """
         out = {
             "image": self.image[idx].to(torch.float32),
@@ -112,7 +117,7 @@ def _natural_key(name: str) -> tuple[str, int]:
 
 
 def dataset_attrs(path: str | Path) -> dict[str, Any]:
-    """The root `data` attributes (env_args and generator_config parsed from JSON)."""
+    """Return the root `data` attributes (env_args and generator_config parsed from JSON)."""
     with open_h5(path) as f:
         if "data" not in f:
             raise DatasetFormatError(f"{path}: no 'data' group; not a demonstrations file")
@@ -130,7 +135,7 @@ def dataset_attrs(path: str | Path) -> dict[str, Any]:
 
 
 def spec_from_file(path: str | Path, action_horizon: int | None = None) -> PolicySpec:
-    """The PolicySpec the file was recorded at (image size, control rate); N overridable."""
+    """Return the PolicySpec the file was recorded at (image size, control rate); N overridable."""
     a = dataset_attrs(path)
     try:
         return PolicySpec(
@@ -144,8 +149,10 @@ def spec_from_file(path: str | Path, action_horizon: int | None = None) -> Polic
 
 
 def camera_intrinsics(path: str | Path, rtol: float = 1e-6) -> np.ndarray:
-    """The K [3, 3] every demonstration's camera shares; an error if they differ (a policy that
-    draws the probe into the image is tied to one camera, as the service's wire format is).
+    """Return the K [3, 3] every demonstration's camera shares; raise if they differ.
+
+    A policy that draws the probe into the image is tied to one camera, as the service's wire
+    format is.
     """
     with open_h5(path) as f:
         if "data" not in f:
@@ -183,11 +190,12 @@ def split_demos(path: str | Path, split: str) -> list[str]:
 
 def decode_into(out: torch.Tensor, rgb: np.ndarray, depth: np.ndarray, mask: np.ndarray,
                 out_hw: tuple[int, int]) -> None:
-    """Frames as `prepare_image` makes them (RGB 0..255, depth m, mask 0..1, average-pooled to
-    `out_hw`), written into `out` [B, 5, h, w] (float16). Each channel group is pooled before
-    it is placed, so the full-size five-channel float32 copy `prepare_image` concatenates is
-    never made; the pooling is per channel, so the values are the same bit for bit
-    (tests/test_dataset.py).
+    """Write frames as `prepare_image` makes them into `out` [B, 5, h, w] (float16).
+
+    RGB 0..255, depth m, mask 0..1, average-pooled to `out_hw`. Each channel group is pooled
+    before it is placed, so the full-size five-channel float32 copy `prepare_image`
+    concatenates is never made; the pooling is per channel, so the values are the same bit for
+    bit (tests/test_dataset.py).
     """
     h, w = rgb.shape[1], rgb.shape[2]
     if h % out_hw[0] or w % out_hw[1] or h // out_hw[0] != w // out_hw[1]:
@@ -294,8 +302,9 @@ def read_split(
 
 
 def concat_splits(parts: list[SplitData]) -> SplitData:
-    """Several files' samples of one split as one (DAgger's aggregated training set); the
-    demonstration names are prefixed with their part's index when there are several.
+    """Join several files' samples of one split into one (DAgger's aggregated training set).
+
+    The demonstration names are prefixed with their part's index when there are several.
     """
     if len(parts) == 1:
         return parts[0]
@@ -318,10 +327,12 @@ def concat_splits(parts: list[SplitData]) -> SplitData:
 
 def _stored_labels(path, name: str, g, action_horizon: int, n_t: int,
                    soft_within_m: float | None = None):
-    """A DAgger demonstration's own labels: the expert's dp (for the horizon it was recorded
-    with, which must be the one asked for) and done, from `actions` and `dones`; with
-    `soft_within_m` the graded label 0.5 ** (left_m / soft_within_m) where the file records
-    `left_m` (files collected before it existed keep their 0/1 labels).
+    """Return a DAgger demonstration's own labels: the expert's dp and done.
+
+    The dp is for the horizon it was recorded with, which must be the one asked for; both come
+    from `actions` and `dones`. With `soft_within_m`, done is the graded label
+    0.5 ** (left_m / soft_within_m) where the file records `left_m` (files collected before it
+    existed keep their 0/1 labels).
     """
     n_file = int(g["actions"].attrs.get("action_horizon", -1)) if "actions" in g else -1
     if n_file != action_horizon:
@@ -375,8 +386,9 @@ def fit_normalization(train: SplitData) -> dict[str, np.ndarray]:
 def augment_batch(
     batch: dict[str, torch.Tensor], cfg: AugmentConfig, generator: torch.Generator
 ) -> dict[str, torch.Tensor]:
-    """Colour jitter (brightness, contrast), depth noise and crop jitter per sample; training
-    only.
+    """Apply colour jitter (brightness, contrast), depth noise and crop jitter per sample.
+
+    Training only.
     """
     if not cfg.enabled:
         return batch
@@ -407,10 +419,12 @@ def augment_batch(
 
 def perturb_pose(pose: torch.Tensor, action: torch.Tensor, cfg: AugmentConfig,
                  generator: torch.Generator) -> dict[str, torch.Tensor]:
-    """AugmentConfig's pose noise: {"pose", "action"} with a share pose_noise_p of the samples
-    turned about the tip (random axis, angle uniform up to pose_tilt_deg) and shifted (up to
-    pose_shift_m per axis), each label the delta from its new pose to the same target pose
-    (pose + action: the N-step delta is a difference of components, contract.pose).
+    """Apply AugmentConfig's pose noise: return {"pose", "action"}.
+
+    A share pose_noise_p of the samples is turned about the tip (random axis, angle uniform up
+    to pose_tilt_deg) and shifted (up to pose_shift_m per axis), each label the delta from its
+    new pose to the same target pose (pose + action: the N-step delta is a difference of
+    components, contract.pose).
     """
     b = pose.shape[0]
     pick = (torch.rand(b, generator=generator) < cfg.pose_noise_p).to(pose.dtype)
@@ -428,8 +442,9 @@ def perturb_pose(pose: torch.Tensor, action: torch.Tensor, cfg: AugmentConfig,
 
 
 def _quat_mul(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
-    """Hamilton product of quaternions [B, 4] (w, x, y, z); contract.pose.quat_multiply's twin
-    for torch batches.
+    """Return the Hamilton product of quaternions [B, 4] (w, x, y, z).
+
+    contract.pose.quat_multiply's twin for torch batches.
     """
     aw, ax, ay, az = a.unbind(1)
     bw, bx, by, bz = b.unbind(1)
@@ -452,9 +467,10 @@ def read_wire_samples(
     path: str | Path, split: str = "test", count: int = 8, seed: int = 0,
     history: tuple[int, int] = (0, 1),
 ) -> dict[str, np.ndarray]:
-    """`count` observations of a split exactly as the wire carries them (batched rgb uint8,
-    depth float32 m, mask uint8, pose float32, and with history=(L, stride) > 0 the history
-    float32 [B, L, 7]) plus their labels `action` for N from the file.
+    """Read `count` observations of a split exactly as the wire carries them, with labels.
+
+    Batched rgb uint8, depth float32 m, mask uint8, pose float32, and with history=(L, stride)
+    > 0 the history float32 [B, L, 7]; plus their labels `action` for N from the file.
     """
     rng = np.random.default_rng(seed)
     names = split_demos(path, split)
@@ -477,8 +493,9 @@ def read_wire_samples(
 
 
 def scene_names(scenes: list[str | int]) -> list[str]:
-    """Scene names as demonstrations carry them (attribute `scene`): a built-in index i (int or
-    digits) is "tissue_<i>", a name stays itself.
+    """Return scene names as demonstrations carry them (attribute `scene`).
+
+    A built-in index i (int or digits) is "tissue_<i>", a name stays itself.
     """
     out = []
     for s in scenes:
@@ -495,8 +512,10 @@ def demo_scenes(path: str | Path) -> dict[str, str]:
 
 def select_scenes(paths: list[str | Path], scenes: list[str | int] | None = None,
                   exclude: list[str | int] | None = None) -> list[str] | None:
-    """The scene names to train on: `scenes` (default: every scene in the files) less
-    `exclude`; None when neither is given. Refuses a scene none of the files holds.
+    """Return the scene names to train on, or None when neither list is given.
+
+    `scenes` (default: every scene in the files) less `exclude`. Refuses a scene none of the
+    files holds.
     """
     if scenes is None and not exclude:
         return None

@@ -1,5 +1,6 @@
-"""Several trained runs as one ensemble: the mean of their predictions, one ONNX graph
-(`gammapilot export RUN RUN ...`).
+"""Several trained runs as one ensemble: the mean of their predictions, one ONNX graph.
+
+Made by `gammapilot export RUN RUN ...`.
 
 `GammaEnsemble` trains its members together; this puts together members trained apart (other
 seeds, other stop labels), the deep-ensemble recipe. Members must be the same network reading
@@ -33,10 +34,11 @@ def _differences(first: dict[str, Any], other: dict[str, Any]) -> list[str]:
 
 
 def ensemble_of(paths: list[str | Path]) -> tuple[GammaEnsemble, dict[str, Any]]:
-    """The runs (or checkpoint folders) at `paths` as one GammaEnsemble (eval mode) and the
-    state its export reads: the first member's, with ensemble_size set, the config's hash
-    recomputed and `members` (each run's checkpoint, config hash and loss-only settings).
-    CheckpointError names the member and the field where they cannot be combined.
+    """Combine the runs (or checkpoint folders) at `paths` into one GammaEnsemble (eval mode).
+
+    Also returns the state its export reads: the first member's, with ensemble_size set, the
+    config's hash recomputed and `members` (each run's checkpoint, config hash and loss-only
+    settings). CheckpointError names the member and the field where they cannot be combined.
     """
     if len(paths) < 2:
         raise CheckpointError(f"an ensemble needs at least 2 runs, got {len(paths)}")

@@ -30,8 +30,10 @@ PAPER = {"rmse_x_cm": 1.25, "rmse_y_cm": 1.29, "rmse_z_cm": 1.24, "dist_mean_cm"
 def predict_split(
     model: Policy, data: SplitData, device: torch.device | str = "cpu", batch_size: int = 256
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Predicted delta and std [S, 7] (float64) for every sample of a split, in order, and the
-    done probability [S] (None without a stop head).
+    """Predict every sample of a split, in order.
+
+    Returns the delta and std [S, 7] (float64) and the done probability [S] (None without a
+    stop head).
     """
     model.eval().to(device)
     deltas, stds, dones = [], [], []
@@ -49,7 +51,7 @@ def predict_split(
 
 
 def open_loop_metrics(pose: np.ndarray, pred: np.ndarray, true: np.ndarray) -> dict[str, float]:
-    """The paper's figures for predictions `pred` vs labels `true` [S, 7] at poses `pose`."""
+    """Return the paper's figures for predictions `pred` vs labels `true` [S, 7] at poses `pose`."""
     pose, pred, true = (np.asarray(a, dtype=np.float64) for a in (pose, pred, true))
     rmse = np.sqrt(np.mean((pred[:, :3] - true[:, :3]) ** 2, axis=0)) * 100.0
     dist = distance_error(pred, true) * 100.0
@@ -84,9 +86,11 @@ def evaluate_model(
 
 
 def stop_metrics(done: np.ndarray, data: SplitData, threshold: float = 0.5) -> dict[str, float]:
-    """The learned stop against its labels: accuracy, precision and recall of done > threshold
-    per sample, and per demonstration how many ticks before (-) or after (+) its labelled end
-    the prediction first says done (a premature stop ends a scan early).
+    """Score the learned stop against its labels.
+
+    Accuracy, precision and recall of done > threshold per sample, and per demonstration how
+    many ticks before (-) or after (+) its labelled end the prediction first says done (a
+    premature stop ends a scan early).
     """
     said, true = done > threshold, data.done.numpy() > 0.5
     tp = float(np.sum(said & true))
@@ -114,6 +118,7 @@ ROWS = (
 
 
 def markdown_report(res: dict[str, Any], title: str) -> str:
+    """Format an evaluation's results as the Markdown report, under the heading `title`."""
     def cell(m: dict[str, float], k: str, sd: str | None) -> str:
         return f"{m[k]:.2f} ± {m[sd]:.2f}" if sd else f"{m[k]:.2f}"
 
@@ -138,8 +143,10 @@ def markdown_report(res: dict[str, Any], title: str) -> str:
 
 
 def plot_trajectories(data: SplitData, pred: np.ndarray, target: Path, n_demos: int = 4) -> None:
-    """Paper Fig. 2 (right)-like: per demo, the ground-truth path (camera x-y, cm), current
-    positions and the predicted next positions p_t + dp_pred joined to them.
+    """Plot per demo the ground-truth path and the predicted next positions (paper Fig. 2, right).
+
+    The path is in camera x-y [cm]; current positions and the predicted next positions
+    p_t + dp_pred are joined to them.
     """
     import matplotlib
 

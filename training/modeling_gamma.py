@@ -69,14 +69,17 @@ class ResNeXtBlock1d(nn.Module):
         self.bn3 = nn.BatchNorm1d(channels)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """Apply the block to features [B, channels, L]."""
         out = F.relu(self.bn1(self.conv1(x)))
         out = F.relu(self.bn2(self.conv2(out)))
         return F.relu(self.bn3(self.conv3(out)) + x)
 
 
 def quat_z_axis(q: torch.Tensor) -> torch.Tensor:
-    """Third column of the rotation of unit quaternions [..., 4] (w, x, y, z): the probe axis.
-    The torch twin of `contract.pose.quat_to_matrix(q)[..., :, 2]`, needed inside the graph.
+    """Return the third column of the rotation of unit quaternions [..., 4]: the probe axis.
+
+    Quaternions are (w, x, y, z). The torch twin of `contract.pose.quat_to_matrix(q)[..., :, 2]`,
+    needed inside the graph.
     """
     w, x, y, z = q.unbind(-1)
     return torch.stack(
@@ -85,8 +88,10 @@ def quat_z_axis(q: torch.Tensor) -> torch.Tensor:
 
 
 class ProbeChannels(nn.Module):
-    """Two image channels drawn from the pose: Gaussian blobs where the probe tip and the point
-    `reach_m` along its axis (where it looks at the tissue) project into the image.
+    """Two image channels drawn from the pose, where the probe and its look point project.
+
+    Gaussian blobs where the probe tip and the point `reach_m` along its axis (where it looks at
+    the tissue) project into the image.
 
     The paper fuses pose and image only after global pooling, which throws away where in the
     image the probe is; on our data that policy memorises scenes (validation error flat from
@@ -104,8 +109,9 @@ class ProbeChannels(nn.Module):
         self.register_buffer("grid_v", torch.arange(height, dtype=torch.float32), persistent=False)
 
     def set_camera(self, K: np.ndarray, image_hw: tuple[int, int]) -> None:
-        """Install the camera's K [3, 3] for images of `image_hw` (the dataset/wire size); the
-        network sees them average-pooled by k, so pixel centre u maps to (u - (k - 1) / 2) / k.
+        """Install the camera's K [3, 3] for images of `image_hw` (the dataset/wire size).
+
+        The network sees them average-pooled by k, so pixel centre u maps to (u - (k - 1) / 2) / k.
         """
         K = np.asarray(K, np.float64)
         if K.shape != (3, 3) or not np.all(np.isfinite(K)) or K[0, 0] <= 0 or K[1, 1] <= 0:
@@ -122,7 +128,7 @@ class ProbeChannels(nn.Module):
         self.K_net.copy_(torch.as_tensor(Kn, dtype=torch.float32))
 
     def camera_K(self, image_hw: tuple[int, int]) -> np.ndarray:
-        """The camera K [3, 3] for images of `image_hw` (the wire size): `set_camera` undone."""
+        """Return the camera K [3, 3] for images of `image_hw` (wire size): set_camera undone."""
         k = image_hw[0] / len(self.grid_v)
         Kn = self.K_net.detach().cpu().double().numpy()
         K = Kn.copy()
@@ -131,8 +137,9 @@ class ProbeChannels(nn.Module):
         return K
 
     def _project(self, p: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """Points [B, 3] in the camera frame -> pixel u, v [B] and depth z [B] (a point behind
-        the camera is projected from the 1 mm plane, far outside the image).
+        """Project points [B, 3] in the camera frame to pixel u, v [B] and depth z [B].
+
+        A point behind the camera is projected from the 1 mm plane, far outside the image.
         """
         zc = p[:, 2].clamp(min=1e-3)
         u = self.K_net[0, 0] * p[:, 0] / zc + self.K_net[0, 2]
@@ -153,8 +160,10 @@ class ProbeChannels(nn.Module):
         return tip, tip + self.reach_m * axis
 
     def points_map(self, depth: torch.Tensor, pose: torch.Tensor) -> torch.Tensor:
-        """Depth [B, h, w] (m, 0: no return) and poses [B, 7] -> [B, 3, h, w]: every pixel's
-        3-D point minus the probe's axis point, in cm (camera frame); 0 where depth is 0.
+        """Map every pixel's 3-D point relative to the probe's axis point: [B, 3, h, w] [cm].
+
+        From depth [B, h, w] (m, 0: no return) and poses [B, 7]: each point minus the axis point,
+        camera frame; 0 where depth is 0.
         """
         _, look = self.points(pose)
         x = (self.grid_u[None, None, :] - self.K_net[0, 2]) / self.K_net[0, 0] * depth
@@ -163,7 +172,8 @@ class ProbeChannels(nn.Module):
         return pts * (100.0 * (depth > 0)[:, None])
 
     def history_map(self, history: torch.Tensor, sigma_m: float) -> torch.Tensor:
-        """Past poses [B, L, 7] (camera frame, oldest first) -> [B, 2, h, w] in [0, 1]:
+        """Draw past poses [B, L, 7] (camera frame, oldest first) as maps [B, 2, h, w] in [0, 1].
+
         "visited", the max over the past look points of a Gaussian `sigma_m` wide on the tissue
         (its pixel width from K and each point's depth), and "recent", the same with entry j
         weighted (j + 1) / L, so the newest is brightest and the direction of travel shows.
@@ -188,7 +198,7 @@ class ProbeChannels(nn.Module):
         self, depth: torch.Tensor, mask: torch.Tensor, pose: torch.Tensor,
         history: torch.Tensor, radius_m: float, soft_m: float = 0.002,
     ) -> tuple[torch.Tensor, torch.Tensor]:
-        """What of the target area is still to scan, from the whole image (not the crop).
+        """Return what of the target area is still to scan, from the whole image (not the crop).
 
         Depth [B, h, w] (m, 0: no return), mask [B, h, w] in [0, 1], the pose [B, 7] and the
         history [B, L, 7] -> (map [B, 1, h, w], features [B, COVERAGE_FEATURES]). A target pixel
@@ -228,10 +238,11 @@ class ProbeChannels(nn.Module):
         return left.view_as(depth)[:, None], feats
 
     def tilt(self, depth: torch.Tensor, pose: torch.Tensor, window_m: float) -> torch.Tensor:
-        """How the probe stands on the tissue: depth [B, h, w] (m, 0: no return) and the pose
-        [B, 7] -> [B, TILT_FEATURES]: the unit surface normal into the tissue where the probe
-        looks, the probe axis, their cross product (its length the sine of the tilt, its
-        direction the axis to turn about) and their cosine; camera frame.
+        """Describe how the probe stands on the tissue: [B, TILT_FEATURES], camera frame.
+
+        From depth [B, h, w] (m, 0: no return) and the pose [B, 7]: the unit surface normal into
+        the tissue where the probe looks, the probe axis, their cross product (its length the sine
+        of the tilt, its direction the axis to turn about) and their cosine.
 
         The normal is that of the plane z = a x + b y + c fitted (weighted least squares, a
         Gaussian window_m wide around the look point) to the back-projected depth: a 2 x 2
@@ -278,12 +289,13 @@ class ProbeChannels(nn.Module):
         out_hw: tuple[int, int] | None = None,
         jitter: torch.Tensor | None = None,
     ) -> torch.Tensor:
-        """Resample image [B, C, h, w] to `out_hw` (default h, w) showing a window `size_m` wide
-        (at the axis point's depth) centred on where the probe axis meets the tissue; outside
-        the image reads 0 (the normalised mean). Centring and metric scale make the mask's
-        geometry relative to the probe the same wherever the camera stood. `jitter` [B, 3]
-        (training augmentation): centre offset in fractions of the half window (u, v) and log
-        scale.
+        """Resample image [B, C, h, w] to a window `size_m` wide around where the probe looks.
+
+        The output is `out_hw` (default h, w), the window measured at the axis point's depth and
+        centred on where the probe axis meets the tissue; outside the image reads 0 (the
+        normalised mean). Centring and metric scale make the mask's geometry relative to the probe
+        the same wherever the camera stood. `jitter` [B, 3] (training augmentation): centre offset
+        in fractions of the half window (u, v) and log scale.
         """
         _, look = self.points(pose)
         u, v, zc = self._project(look)
@@ -315,9 +327,11 @@ Prediction = tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]  # delta, st
 
 
 class _SharedPolicy(nn.Module):
-    """What one network and an ensemble share: the config, the normalisation statistics in
-    buffers (fitted on the training split), the camera the probe channels project with, and
-    the step from normalised heads to a prediction in metres.
+    """What one network and an ensemble share.
+
+    The config, the normalisation statistics in buffers (fitted on the training split), the
+    camera the probe channels project with, and the step from normalised heads to a prediction
+    in metres.
     """
 
     def __init__(self, config: GammaPolicyConfig) -> None:
@@ -344,7 +358,7 @@ class _SharedPolicy(nn.Module):
             buf.copy_(v)
 
     def set_camera(self, K: np.ndarray, image_hw: tuple[int, int]) -> None:
-        """The camera the probe channels project with (required when the config has them)."""
+        """Install the camera the probe channels project with (needed when the config has them)."""
         if self.probe is None:
             raise ValueError("this policy's config has no probe channels or crop; it needs no "
                              "camera")
@@ -371,8 +385,10 @@ class _SharedPolicy(nn.Module):
     def _prediction(
         self, mean: torch.Tensor, logvar: torch.Tensor, done: torch.Tensor | None
     ) -> Prediction:
-        """Normalised heads -> delta [B, 7] (metres / quaternion units, camera frame), its
-        standard deviation [B, 7] and the done probability [B] (None without a stop head).
+        """Turn normalised heads into a Prediction.
+
+        delta [B, 7] (metres / quaternion units, camera frame), its standard deviation [B, 7] and
+        the done probability [B] (None without a stop head).
         """
         delta = mean * self.action_std + self.action_mean
         std = torch.exp(0.5 * logvar) * self.action_std
@@ -381,9 +397,10 @@ class _SharedPolicy(nn.Module):
     def predict_all(
         self, image: torch.Tensor, pose: torch.Tensor, history: torch.Tensor | None = None
     ) -> Prediction:
-        """Raw image [B, 5, h, w], pose [B, 7] (and history [B, L, 7]) -> delta [B, 7] (metres
-        / quaternion units, camera frame), its standard deviation [B, 7] and the probability
-        [B] that the scan is done (None without a stop head).
+        """Predict from a raw image [B, 5, h, w], pose [B, 7] (and history [B, L, 7]).
+
+        Returns delta [B, 7] (metres / quaternion units, camera frame), its standard deviation
+        [B, 7] and the probability [B] that the scan is done (None without a stop head).
         """
         return self._prediction(*self.heads(image, pose, history=history))
 
@@ -397,14 +414,16 @@ class _SharedPolicy(nn.Module):
     def _loss_and_heads(
         self, batch: Mapping[str, torch.Tensor]
     ) -> tuple[torch.Tensor, dict[str, float], Heads]:
-        """The hybrid loss, its logs and the heads they were computed from."""
+        """Return the hybrid loss, its logs and the heads they were computed from."""
         raise NotImplementedError
 
     def forward(
         self, batch: Mapping[str, torch.Tensor]
     ) -> tuple[torch.Tensor, dict[str, float]]:
-        """Training step: batch {"image", "pose", "action"} (with scan memory "history", with a
-        stop head "done" [B] in {0, 1}) -> (loss, logs of its terms).
+        """Run a training step: return (loss, logs of its terms).
+
+        The batch holds {"image", "pose", "action"} (with scan memory "history", with a stop head
+        "done" [B] in {0, 1}).
         """
         loss, logs, _ = self._loss_and_heads(batch)
         return loss, logs
@@ -412,16 +431,19 @@ class _SharedPolicy(nn.Module):
     def loss_and_prediction(
         self, batch: Mapping[str, torch.Tensor]
     ) -> tuple[torch.Tensor, dict[str, float], Prediction]:
-        """`forward`'s (loss, logs) and `predict_all`'s (delta, std, done) on the batch's
-        observations, from one forward (validation).
+        """Return `forward`'s (loss, logs) and `predict_all`'s (delta, std, done) on the batch.
+
+        From one forward over the batch's observations (validation).
         """
         loss, logs, heads = self._loss_and_heads(batch)
         return loss, logs, self._prediction(*heads)
 
 
 class GammaPolicy(_SharedPolicy):
-    """One network: observation (image, pose) -> Gaussian over the N-step pose delta, per pose
-    component (and with a stop head the logit of "the scan is done").
+    """One network: observation (image, pose) -> Gaussian over the N-step pose delta.
+
+    The Gaussian is per pose component (and with a stop head the network also gives the logit
+    of "the scan is done").
     """
 
     def __init__(self, config: GammaPolicyConfig) -> None:
@@ -474,17 +496,18 @@ class GammaPolicy(_SharedPolicy):
             )
 
     def encoders(self) -> list[ResNetEncoder]:
-        """The ResNet encoder (a list, as an ensemble's), for ImageNet weights."""
+        """Return the ResNet encoder (a list, as an ensemble's), for ImageNet weights."""
         return [self.encoder]
 
     def _input_image(
         self, image: torch.Tensor, pose: torch.Tensor, crop_jitter: torch.Tensor | None,
         history: torch.Tensor | None,
     ) -> tuple[torch.Tensor, torch.Tensor | None]:
-        """Raw image [B, 5, h, w] -> the encoder's input (normalised, the chosen channels, the
-        drawn probe, 3-D points, history and still-to-scan channels, the probe crop and the
-        coordinates) and the features computed in the graph [B, n_features] (coverage, then
-        tilt; None without either).
+        """Turn a raw image [B, 5, h, w] into the encoder's input and the graph's features.
+
+        The input: normalised, the chosen channels, the drawn probe, 3-D points, history and
+        still-to-scan channels, the probe crop and the coordinates. The features computed in the
+        graph [B, n_features]: coverage, then tilt; None without either.
         """
         c = self.config
         feats = None
@@ -518,8 +541,10 @@ class GammaPolicy(_SharedPolicy):
         self, image: torch.Tensor, pose: torch.Tensor, crop_jitter: torch.Tensor | None = None,
         history: torch.Tensor | None = None,
     ) -> tuple[torch.Tensor, torch.Tensor | None]:
-        """Everything before the heads: the decoder's pooled output z [B, channels] and the
-        features computed in the graph [B, n_features] (None without coverage or tilt input).
+        """Run everything before the heads.
+
+        Returns the decoder's pooled output z [B, channels] and the features computed in the graph
+        [B, n_features] (None without coverage or tilt input).
         """
         c = self.config
         if c.history_length and (history is None or history.shape[1:] != (c.history_length, 7)):
@@ -536,16 +561,18 @@ class GammaPolicy(_SharedPolicy):
 
     @staticmethod
     def stop_input(z: torch.Tensor, feats: torch.Tensor | None) -> torch.Tensor:
-        """What the stop head reads: z, and the graph's features when the policy has them."""
+        """Return what the stop head reads: z, and the graph's features when the policy has them."""
         return z if feats is None else torch.cat([z, feats], dim=1)
 
     def heads(
         self, image: torch.Tensor, pose: torch.Tensor, crop_jitter: torch.Tensor | None = None,
         history: torch.Tensor | None = None,
     ) -> Heads:
-        """Raw image [B, 5, h, w], pose [B, 7] and (with scan memory) history [B, L, 7] ->
-        (mean, logvar) [B, 7] in normalised units and the stop logit [B] (None without a stop
-        head). crop_jitter: training augmentation of the probe crop (see ProbeChannels.crop).
+        """Return the heads for a raw image [B, 5, h, w], pose [B, 7] and history [B, L, 7].
+
+        History only with scan memory. Returns (mean, logvar) [B, 7] in normalised units and the
+        stop logit [B] (None without a stop head). crop_jitter: training augmentation of the probe
+        crop (see ProbeChannels.crop).
         """
         c = self.config
         z, feats = self.trunk(image, pose, crop_jitter, history)
@@ -561,7 +588,7 @@ class GammaPolicy(_SharedPolicy):
     def _loss_and_heads(
         self, batch: Mapping[str, torch.Tensor]
     ) -> tuple[torch.Tensor, dict[str, float], Heads]:
-        """The hybrid loss, its terms and the heads they were computed from."""
+        """Return the hybrid loss, its terms and the heads they were computed from."""
         pose, action = batch["pose"], batch["action"]
         mean, logvar, done = self.heads(batch["image"], pose, batch.get("crop_jitter"),
                                         batch.get("history"))
@@ -583,9 +610,11 @@ class GammaPolicy(_SharedPolicy):
 
 
 class GammaEnsemble(_SharedPolicy):
-    """`ensemble_size` independently initialised GammaPolicy members, each trained on its own
-    loss (so they stay different); it predicts their mean with the mixture's variance (mean of
-    the members' variances plus the variance of their means), one graph in ONNX.
+    """`ensemble_size` independently initialised GammaPolicy members, one graph in ONNX.
+
+    Each member is trained on its own loss (so they stay different); the ensemble predicts their
+    mean with the mixture's variance (mean of the members' variances plus the variance of their
+    means).
 
     The statistics and the camera are installed here and in every member, so the state dict
     keeps the layout checkpoints have always had: these buffers at the top level, each member
@@ -600,11 +629,13 @@ class GammaEnsemble(_SharedPolicy):
         self.members = nn.ModuleList(GammaPolicy(single) for _ in range(config.ensemble_size))
 
     def set_normalization(self, stats: Mapping[str, np.ndarray | torch.Tensor]) -> None:
+        """Install the normalisation statistics here and in every member."""
         super().set_normalization(stats)
         for m in self.members:
             m.set_normalization(stats)
 
     def set_camera(self, K: np.ndarray, image_hw: tuple[int, int]) -> None:
+        """Install the camera here and in every member."""
         super().set_camera(K, image_hw)
         for m in self.members:
             m.set_camera(K, image_hw)
@@ -614,8 +645,10 @@ class GammaEnsemble(_SharedPolicy):
         return [m.encoder for m in self.members]
 
     def _combine(self, outs: list[Heads]) -> Heads:
-        """Members' heads -> the mixture's: mean of means, log of (mean variance + variance of
-        the means), and the members' mean done probability as a logit.
+        """Combine members' heads into the mixture's.
+
+        Mean of means, log of (mean variance + variance of the means), and the members' mean done
+        probability as a logit.
         """
         means = torch.stack([o[0] for o in outs])
         var = torch.stack([o[1].exp() for o in outs]).mean(0) + means.var(0, correction=0)
@@ -629,14 +662,16 @@ class GammaEnsemble(_SharedPolicy):
         self, image: torch.Tensor, pose: torch.Tensor, crop_jitter: torch.Tensor | None = None,
         history: torch.Tensor | None = None,
     ) -> Heads:
-        """The mixture of the members' `GammaPolicy.heads`."""
+        """Return the mixture of the members' `GammaPolicy.heads`."""
         return self._combine([m.heads(image, pose, crop_jitter, history) for m in self.members])
 
     def _loss_and_heads(
         self, batch: Mapping[str, torch.Tensor]
     ) -> tuple[torch.Tensor, dict[str, float], Heads]:
-        """The mean of the members' own losses and logs (each fits the labels alone, so they
-        stay different; not the loss of their average) and the mixture of their heads.
+        """Return the mean of the members' own losses and logs, and the mixture of their heads.
+
+        Each member fits the labels alone, so they stay different; this is not the loss of their
+        average.
         """
         parts = [m._loss_and_heads(batch) for m in self.members]
         logs = {k: sum(p[1][k] for p in parts) / len(parts) for k in parts[0][1]}
@@ -648,13 +683,15 @@ Policy = GammaPolicy | GammaEnsemble  # what build_policy returns
 
 
 def build_policy(config: GammaPolicyConfig) -> Policy:
-    """The policy a config describes: one network, or an ensemble of `ensemble_size`."""
+    """Build the policy a config describes: one network, or an ensemble of `ensemble_size`."""
     return GammaEnsemble(config) if config.ensemble_size > 1 else GammaPolicy(config)
 
 
 class ObservationPolicy(nn.Module):
-    """The wire interface: (rgb uint8, depth m, mask uint8, pose, and with scan memory history)
-    -> (delta m, std, and with a stop head done in [0, 1]); exported.
+    """The wire interface, exported: observation tensors in, the prediction out.
+
+    (rgb uint8, depth m, mask uint8, pose, and with scan memory history) -> (delta m, std, and
+    with a stop head done in [0, 1]).
     """
 
     def __init__(self, policy: Policy) -> None:
@@ -666,6 +703,7 @@ class ObservationPolicy(nn.Module):
         self, rgb: torch.Tensor, depth: torch.Tensor, mask: torch.Tensor, pose: torch.Tensor,
         history: torch.Tensor | None = None,
     ) -> tuple[torch.Tensor, ...]:
+        """Predict from wire tensors: (delta, std), and done with a stop head."""
         image = prepare_image(rgb, depth, mask, self.out_hw)
         hist = history.to(torch.float32) if history is not None else None
         delta, std, done = self.policy.predict_all(image, pose.to(torch.float32), hist)
@@ -673,4 +711,5 @@ class ObservationPolicy(nn.Module):
 
 
 def count_parameters(model: nn.Module) -> int:
+    """Return the number of parameters of `model`."""
     return sum(p.numel() for p in model.parameters())

@@ -41,6 +41,7 @@ class BasicBlock(nn.Module):
             )
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """Apply the block to a feature map [B, C, H, W]."""
         identity = x if self.downsample is None else self.downsample(x)
         out = self.relu(self.bn1(self.conv1(x)))
         out = self.bn2(self.conv2(out))
@@ -101,10 +102,12 @@ class ResNetEncoder(nn.Module):
                 nn.init.zeros_(m.bias)
 
     def pad_stem(self, multiple: int = 8) -> None:
-        """For export, not training: append zero input channels up to a multiple of `multiple`
-        and extend the stem's weights with zeros to match. The same values; onnxruntime's
-        blocked (NCHWc) convolution then takes the stem, which it does not at an odd channel
-        count: a 15-channel 64 x 64 stem ran 0.86 ms, padded to 16 0.45 ms (one thread).
+        """Pad the stem's input channels with zeros up to a multiple of `multiple`, for export.
+
+        Not for training: the stem's weights are extended with zeros to match, so the values stay
+        the same; onnxruntime's blocked (NCHWc) convolution then takes the stem, which it does not
+        at an odd channel count: a 15-channel 64 x 64 stem ran 0.86 ms, padded to 16 0.45 ms (one
+        thread).
         """
         extra = -self.conv1.in_channels % multiple
         if not extra or self.stem_pad:
@@ -118,6 +121,7 @@ class ResNetEncoder(nn.Module):
         self.conv1, self.stem_pad = new.to(old.weight.device), extra
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """Encode images [B, C, H, W] into features [B, F]."""
         if self.stem_pad:
             x = nn.functional.pad(x, (0, 0, 0, 0, 0, self.stem_pad))
         x = self.maxpool(self.relu(self.bn1(self.conv1(x))))
@@ -156,9 +160,11 @@ def read_state_dict(path: str | Path) -> dict[str, torch.Tensor]:
 
 
 def inflate_conv1(weight_rgb: torch.Tensor, in_channels: int) -> torch.Tensor:
-    """Inflate conv1 from 3 to `in_channels` inputs: RGB filters kept, extra channels get the
-    mean of the RGB filters, and the whole kernel is rescaled by 3/in_channels so the response
-    to an input of similar statistics keeps its magnitude.
+    """Inflate conv1 from 3 to `in_channels` inputs.
+
+    RGB filters kept, extra channels get the mean of the RGB filters, and the whole kernel is
+    rescaled by 3/in_channels so the response to an input of similar statistics keeps its
+    magnitude.
     """
     if weight_rgb.shape[1] != 3:
         raise PretrainedWeightsError(

@@ -37,9 +37,11 @@ RESULT_FILE = "stop_refit.json"
 
 @dataclasses.dataclass(frozen=True)
 class StopRefitConfig:
-    """The head's fit: Adam at `lr` with `weight_decay`, minibatches of `batch_size`, at most
-    `epochs` passes, stopped after `patience` passes without a lower held-out BCE (the best
-    is kept). `holdout_every`: every k-th added demonstration is held out (k >= 2).
+    """The head's fit: Adam, minibatches, early stopping on the held-out BCE.
+
+    Adam at `lr` with `weight_decay`, minibatches of `batch_size`, at most `epochs` passes,
+    stopped after `patience` passes without a lower held-out BCE (the best is kept).
+    `holdout_every`: every k-th added demonstration is held out (k >= 2).
     """
 
     epochs: int = 300
@@ -64,7 +66,7 @@ class StopRefitConfig:
 
 
 def members(model: Policy) -> list[GammaPolicy]:
-    """The networks whose stop heads are fitted: the policy itself or each ensemble member."""
+    """Return the networks whose stop heads are fitted: the policy or each ensemble member."""
     nets = list(model.members) if isinstance(model, GammaEnsemble) else [model]
     if any(m.stop_head is None for m in nets):
         raise ValueError("this policy has no stop head (train it with policy.stop_head=true)")
@@ -74,8 +76,9 @@ def members(model: Policy) -> list[GammaPolicy]:
 @torch.no_grad()
 def stop_inputs(nets: Sequence[GammaPolicy], data: SplitData, batch_size: int = 128,
                 progress: bool = False, desc: str = "stop inputs") -> list[torch.Tensor]:
-    """Each network's stop-head input for every sample of `data` ([S, F] per network), in
-    eval mode: one forward pass of the trunk over the split.
+    """Return each network's stop-head input for every sample of `data` ([S, F] per network).
+
+    In eval mode: one forward pass of the trunk over the split.
     """
     for m in nets:
         m.eval()
@@ -98,9 +101,10 @@ def _bce(head: torch.nn.Module, x: torch.Tensor, y: torch.Tensor) -> float:
 def fit_head(head: torch.nn.Module, x_train: torch.Tensor, y_train: torch.Tensor,
              x_hold: torch.Tensor, y_hold: torch.Tensor, cfg: StopRefitConfig,
              ) -> tuple[torch.nn.Module, list[dict[str, float]]]:
-    """Fit `head` (a copy; the argument is untouched) on (x_train, y_train), early-stopped on
-    the held-out BCE; returns the best head (the start when nothing beats it) and the curve
-    (epoch 0: the start).
+    """Fit `head` (a copy; the argument is untouched) on (x_train, y_train).
+
+    Early-stopped on the held-out BCE; returns the best head (the start when nothing beats it)
+    and the curve (epoch 0: the start).
     """
     gen = torch.Generator().manual_seed(cfg.seed)
     head = copy.deepcopy(head).train()
@@ -129,8 +133,9 @@ def fit_head(head: torch.nn.Module, x_train: torch.Tensor, y_train: torch.Tensor
 
 
 def holdout_samples(data: SplitData, every: int) -> torch.Tensor:
-    """[S] bool: the samples of every `every`-th added (non-expert) demonstration, or of the
-    last one when there are fewer than `every` (ValueError with fewer than two).
+    """Return [S] bool: the samples of every `every`-th added (non-expert) demonstration.
+
+    Or of the last one when there are fewer than `every` (ValueError with fewer than two).
     """
     added = [i for i, src in enumerate(data.source) if src != "expert"]
     if len(added) < 2:
@@ -147,9 +152,10 @@ def refit_stop(
     scenes: Sequence[str | int] | None = None, progress: bool = True,
     threads: int | None = None, log: Callable[[str], None] = print,
 ) -> dict[str, Any]:
-    """Refit `init_run`'s stop head(s) on the training split plus `add_train` (DAgger files),
-    the rest frozen; write the run to `out` (refused when it holds checkpoints). Returns the
-    summary stored in out/stop_refit.json.
+    """Refit `init_run`'s stop head(s) on the training split plus `add_train` (DAgger files).
+
+    The rest is frozen; the run is written to `out` (refused when it holds checkpoints).
+    Returns the summary stored in out/stop_refit.json.
     """
     from gammapilot.training.train import check_run_dir, load_splits
 
@@ -192,7 +198,7 @@ def refit_stop(
 
 
 def _split_bce(model: Policy, xs: list[torch.Tensor], y: torch.Tensor) -> float:
-    """The policy's (an ensemble's mean probability) stop BCE on precomputed inputs."""
+    """Return the policy's stop BCE on precomputed inputs (an ensemble's mean probability)."""
     with torch.no_grad():
         p = torch.stack([torch.sigmoid(m.stop_head(x)[:, 0])
                          for m, x in zip(members(model), xs, strict=True)]).mean(0)
@@ -201,7 +207,7 @@ def _split_bce(model: Policy, xs: list[torch.Tensor], y: torch.Tensor) -> float:
 
 def _write_run(out: Path, model: Policy, init_state: dict[str, Any], summary: dict[str, Any],
                train_data: SplitData) -> None:
-    """The refitted policy as a one-checkpoint run (pointers written last)."""
+    """Write the refitted policy as a one-checkpoint run (pointers written last)."""
     ck = out / "checkpoints" / "epoch_0000"
     ck.mkdir(parents=True, exist_ok=True)
     state = {k: v for k, v in init_state.items() if k != "checkpoint_dir"}
@@ -221,7 +227,7 @@ def _write_run(out: Path, model: Policy, init_state: dict[str, Any], summary: di
 
 
 def plot_refit(curves: Sequence[Sequence[dict[str, float]]], target: Path) -> None:
-    """The fit's training and held-out BCE per pass, one line pair per network (PNG)."""
+    """Plot the fit's training and held-out BCE per pass, one line pair per network (PNG)."""
     import matplotlib
 
     matplotlib.use("Agg")

@@ -58,12 +58,14 @@ def pick_device(name: str) -> torch.device:
 
 @dataclasses.dataclass
 class DistInfo:
+    """This process's place in a torchrun job: its rank, the number of ranks, its local rank."""
     rank: int = 0
     world: int = 1
     local_rank: int = 0
 
     @property
     def main(self) -> bool:
+        """Whether this is the main rank (rank 0), which writes checkpoints and logs."""
         return self.rank == 0
 
 
@@ -98,8 +100,9 @@ def _reduce(values: torch.Tensor, info: DistInfo, device: torch.device) -> torch
 def validate(
     model: Policy, data: SplitData, device: torch.device, info: DistInfo, batch_size: int
 ) -> dict[str, float]:
-    """Mean validation loss terms and mean distance error [cm] (of an ensemble's mean
-    prediction) over the split (all ranks); one forward per batch.
+    """Return mean validation loss terms and mean distance error [cm] over the split.
+
+    Of an ensemble's mean prediction, over all ranks; one forward per batch.
     """
     model.eval()
     idx = torch.arange(info.rank, len(data), info.world)
@@ -125,8 +128,10 @@ def validate(
 
 @torch.no_grad()
 def update_ema(ema: torch.nn.Module, model: torch.nn.Module, decay: float, step: int) -> None:
-    """ema <- d * ema + (1 - d) * model for parameters and float buffers (BatchNorm's running
-    statistics), d = min(decay, (1 + step) / (10 + step)); integer buffers are copied.
+    """Update the EMA in place: ema <- d * ema + (1 - d) * model.
+
+    For parameters and float buffers (BatchNorm's running statistics), with
+    d = min(decay, (1 + step) / (10 + step)); integer buffers are copied.
     """
     d = min(decay, (1.0 + step) / (10.0 + step))
     for e, m in zip(ema.parameters(), model.parameters(), strict=True):
@@ -139,9 +144,10 @@ def update_ema(ema: torch.nn.Module, model: torch.nn.Module, decay: float, step:
 
 
 def plot_losses(metrics: list[dict[str, Any]], target: Path) -> None:
-    """Training and validation loss per epoch (PNG). Epochs are whole numbers on the x axis,
-    which spans at least three (a run of one epoch is a point, not ticks 0.96-1.04); the
-    distance axis starts at 0.
+    """Plot training and validation loss per epoch (PNG).
+
+    Epochs are whole numbers on the x axis, which spans at least three (a run of one epoch is a
+    point, not ticks 0.96-1.04); the distance axis starts at 0.
     """
     import matplotlib
 
@@ -180,9 +186,10 @@ def _read_metrics(path: Path, upto_epoch: int) -> list[dict[str, Any]]:
 
 
 def model_spec(data_path: str | Path, pc: GammaPolicyConfig) -> PolicySpec:
-    """The spec a policy of config `pc` trained on this file serves: the file's image size and
-    rate, the policy's horizon, memory and stop, the camera K it projects with (policies that
-    draw into the image) and the expert's standoff.
+    """Return the spec a policy of config `pc` trained on this file serves.
+
+    The file's image size and rate, the policy's horizon, memory and stop, the camera K it
+    projects with (policies that draw into the image) and the expert's standoff.
     """
     spec = spec_from_file(data_path, pc.action_horizon)
     expert = dataset_attrs(data_path).get("generator_config", {}).get("expert", {})
@@ -194,8 +201,10 @@ def model_spec(data_path: str | Path, pc: GammaPolicyConfig) -> PolicySpec:
 
 
 def setup_device(device: str, threads: int | None) -> tuple[torch.device, DistInfo]:
-    """This rank's device (under torchrun one GPU per rank) and process group, and torch's CPU
-    threads: `threads`, else the cores shared out among CPU ranks.
+    """Set up this rank's device, its process group and torch's CPU threads.
+
+    One GPU per rank under torchrun; the threads are `threads`, else the cores shared out among
+    CPU ranks.
     """
     dev = pick_device(device)
     info = init_distributed(dev)
@@ -210,7 +219,7 @@ def setup_device(device: str, threads: int | None) -> tuple[torch.device, DistIn
 
 
 def check_run_dir(out: Path, resume: bool) -> None:
-    """A new run needs a directory without checkpoints, --resume one with them."""
+    """Check the run directory: a new run needs one without checkpoints, --resume one with them."""
     last_ptr = out / "checkpoints" / "last.json"
     if last_ptr.is_file() and not resume:
         raise ckpt.CheckpointError(
@@ -224,9 +233,11 @@ def load_splits(
     data_path: str | Path, add_train: list[str | Path], pc: GammaPolicyConfig,
     max_demos: int | None, progress: bool, scenes: Sequence[str | int] | None = None,
 ) -> tuple[SplitData, SplitData]:
-    """The training set (the train splits of `data_path` and of each `add_train` file) and
-    `data_path`'s validation split, at the policy's image size, horizon and scan memory, of
-    the demonstrations of `scenes` only (None: all).
+    """Load the training set and the validation split.
+
+    The training set is the train splits of `data_path` and of each `add_train` file; the
+    validation split is `data_path`'s. Both at the policy's image size, horizon and scan
+    memory, of the demonstrations of `scenes` only (None: all).
     """
     hw, hist = pc.image_hw, (pc.history_length, pc.history_stride)
     train_data = concat_splits([
@@ -243,9 +254,11 @@ def build_model(
     pc: GammaPolicyConfig, train_data: SplitData, data_path: str | Path,
     wire_hw: tuple[int, int], init_from: str | Path | None = None, pretrained: str | None = None,
 ) -> tuple[Policy, dict[str, np.ndarray]]:
-    """The policy to train and its normalisation statistics: fitted on the training set, or
-    `init_from`'s weights with its statistics (they were fitted to each other); the file's
-    camera when the policy projects; `pretrained` ImageNet weights in every encoder.
+    """Build the policy to train and its normalisation statistics.
+
+    The statistics are fitted on the training set, or come with `init_from`'s weights (they
+    were fitted to each other); the file's camera when the policy projects; `pretrained`
+    ImageNet weights in every encoder.
     """
     stats = fit_normalization(train_data)
     model = build_policy(pc)
@@ -272,9 +285,11 @@ def build_model(
 
 
 class Trainer:
-    """One rank's part of a training run. Built once (device, data, model, optimiser,
-    schedule, EMA, resumed state), then `run` goes epoch by epoch: `train_epoch`, `validate`
-    and, on the main rank, `save_epoch`. `train` is the usual way in.
+    """One rank's part of a training run.
+
+    Built once (device, data, model, optimiser, schedule, EMA, resumed state), then `run` goes
+    epoch by epoch: `train_epoch`, `validate` and, on the main rank, `save_epoch`. `train` is
+    the usual way in.
     """
 
     def __init__(
@@ -306,8 +321,9 @@ class Trainer:
         self.base_state = self._base_state(stats, list(add_train), init_from)
 
     def _build_optimisation(self) -> None:
-        """The model on its device (in DDP across ranks), its EMA copy, AdamW and the warm-up +
-        cosine schedule over the whole run.
+        """Set up the model on its device (in DDP across ranks), its EMA, AdamW and the schedule.
+
+        The schedule is a warm-up + cosine over the whole run.
         """
         tc, info = self.cfg.train, self.info
         self.model.to(self.dev)
@@ -328,8 +344,9 @@ class Trainer:
                                                        lambda s: lr_factor(s, total, warm))
 
     def _resume(self) -> tuple[int, float]:
-        """Model, EMA, optimiser and schedule from the last checkpoint; returns the first
-        epoch still to run and the best validation figure so far.
+        """Restore model, EMA, optimiser and schedule from the last checkpoint.
+
+        Returns the first epoch still to run and the best validation figure so far.
         """
         ck = ckpt.resolve(self.out, "last")
         prev = ckpt.read_state(ck)
@@ -350,7 +367,7 @@ class Trainer:
         return prev["epoch"] + 1, prev["best_val"]
 
     def _start_metrics(self) -> list[dict[str, Any]]:
-        """The main rank's metrics rows of the epochs done, metrics.jsonl cut back to them."""
+        """Return the main rank's metrics rows of the epochs done, cutting metrics.jsonl to them."""
         if not self.info.main:
             return []
         path = self.out / METRICS_FILE
@@ -361,7 +378,7 @@ class Trainer:
 
     def _base_state(self, stats: dict[str, np.ndarray], add_train: list[str | Path],
                     init_from: str | Path | None) -> dict[str, Any]:
-        """What every checkpoint's state.json records of the run besides its epoch."""
+        """Return what every checkpoint's state.json records of the run besides its epoch."""
         cfg, data_path = self.cfg, self.data_path
         return {
             "config": cfg.to_dict(), "config_sha256": cfg.sha256(), "spec": self.spec.to_dict(),
@@ -393,8 +410,9 @@ class Trainer:
         return logs
 
     def train_epoch(self, epoch: int) -> dict[str, float]:
-        """One pass over this rank's share of an order drawn from (seed, epoch), augmented
-        from (seed, epoch, rank); the mean loss terms over all ranks.
+        """Run one pass over this rank's share of an order drawn from (seed, epoch).
+
+        Augmented from (seed, epoch, rank); returns the mean loss terms over all ranks.
         """
         tc, info = self.cfg.train, self.info
         self.net.train()
@@ -419,8 +437,10 @@ class Trainer:
                 "train_nll": float(sums[2]) / n, "train_quat_norm": float(sums[3]) / n}
 
     def save_epoch(self, epoch: int, row: dict[str, Any], improved: bool) -> None:
-        """The main rank's record of an epoch: its checkpoint (best.json moved onto it when
-        it improved, folders no pointer needs pruned), its metrics row, the loss plot.
+        """Record an epoch on the main rank: its checkpoint, its metrics row, the loss plot.
+
+        best.json is moved onto the checkpoint when it improved, and folders no pointer needs are
+        pruned.
         """
         sel = self.cfg.train.select_by
         ckpt.save_checkpoint(self.out, epoch, self.model, self.opt, self.sched,
@@ -457,8 +477,9 @@ class Trainer:
         return row
 
     def run(self, stop_after_epoch: int | None = None) -> dict[str, Any]:
-        """The epochs not yet done, up to the config's last (or `stop_after_epoch`); returns
-        the last epoch's row with the best validation figure and the run directory.
+        """Run the epochs not yet done, up to the config's last (or `stop_after_epoch`).
+
+        Returns the last epoch's row with the best validation figure and the run directory.
         """
         tc = self.cfg.train
         summary: dict[str, Any] = dict(self.history[-1]) if self.history else {}
