@@ -129,7 +129,6 @@ def _pipeline(args: argparse.Namespace) -> int:
     from gammapilot.pipeline.recipe import load_recipe
     from gammapilot.pipeline.run import STEPS, Pipeline
 
-    recipe = load_recipe(args.recipe, args.set)
     steps = STEPS
     if args.steps is not None:
         steps = tuple(s.strip() for s in args.steps.split(",") if s.strip())
@@ -137,11 +136,15 @@ def _pipeline(args: argparse.Namespace) -> int:
         if bad or not steps:
             raise ValueError(f"--steps: {', '.join(bad) or 'none given'}: choose from "
                              f"{', '.join(STEPS)}")
-    out = Path(args.out or f"runs/{recipe.name}")
-    if out.exists() and not out.is_dir():
-        raise ValueError(f"--out {out}: exists and is not a folder")
+    for flag, value in (("--out", args.out), ("--ship", args.ship)):
+        if value is not None and Path(value).exists() and (flag == "--out") != Path(
+                value).is_dir():
+            raise ValueError(f"{flag} {value}: exists and is not a "
+                             f"{'folder' if flag == '--out' else 'file'}")
     if args.ship is not None and Path(args.ship).suffix != ".onnx":
         raise ValueError(f"--ship {args.ship}: give the .onnx file to write")
+    recipe = load_recipe(args.recipe, args.set)
+    out = Path(args.out or f"runs/{recipe.name}")
     pipe = Pipeline(recipe, out, progress=not args.quiet)
     pipe.run(steps)
     if args.ship:
