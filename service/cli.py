@@ -156,7 +156,6 @@ def _config(args: argparse.Namespace):
 def _serve(args: argparse.Namespace) -> int:
     import gc
     import signal
-    import sys
     import threading
 
     from gammapilot.service.logs import setup_logging
@@ -170,8 +169,9 @@ def _serve(args: argparse.Namespace) -> int:
         if not shipped_model().is_file():
             raise ValueError(f"--model: not given, and the shipped model {args.model} is not "
                              "installed here; pass --model FILE.onnx")
-        print(f"gammapilot serve: serving the shipped model {SHIPPED_NAME} ({args.model}); "
-              "--model FILE.onnx serves another", file=sys.stderr, flush=True)
+        # one JSON log line like every other (a container's log stays machine-readable)
+        log.info("serving the shipped model; --model FILE.onnx serves another",
+                 extra={"model_name": SHIPPED_NAME, "model": args.model})
     config = config_from_args(args)
     stop = threading.Event()
 

@@ -171,6 +171,8 @@ def test_the_image_serves_the_shipped_policy_without_a_model_flag(engine, image)
         with PolicyClient(connect=endpoint(port), timeout_s=10.0) as client:
             card = client.wait_ready(90)
         assert card["model_version"] == PolicyModel(shipped_model()).model_version
-        assert "serving the shipped model scan-v1" in docker(env, "logs", name).stderr
+        records = [json.loads(line) for line in docker(env, "logs", name).stderr.splitlines()
+                   if line.strip()]
+        assert any(r.get("model_name") == "scan-v1" and "shipped" in r["msg"] for r in records)
     finally:
         docker(env, "rm", "-f", name, check=False)

@@ -78,3 +78,29 @@ def test_it_answers_rendered_observations_like_the_expert(model, tmp_path):
     err = np.linalg.norm(delta[:, :3] - obs["action"][:, :3], axis=1).mean()
     zero = np.linalg.norm(obs["action"][:, :3], axis=1).mean()
     assert err < 0.8 * zero, (err, zero)  # well under a probe that never moves
+
+
+def test_serve_without_a_model_serves_the_shipped_one_and_says_so(model):
+    import os
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    proc = subprocess.Popen([sys.executable, "-m", "gammapilot", "serve", "--listen",
+                             f"tcp/127.0.0.1:{port}", "--metrics-port", "0"],
+                            stderr=subprocess.PIPE, text=True,
+                            env={**os.environ, "PYTHONUNBUFFERED": "1"})
+    records = []
+    try:
+        for line in proc.stderr:  # JSON log lines, until the service says it started
+            records.append(json.loads(line))
+            if records[-1]["msg"] in ("service started", "service failed to start") \
+                    or len(records) > 20:
+                break
+    finally:
+        proc.terminate()
+        proc.wait(timeout=60)
+    assert records[0]["model_name"] == SHIPPED_NAME and "shipped" in records[0]["msg"]
+    assert records[-1]["msg"] == "service started"
+    assert records[-1]["model_version"] == model.model_version
