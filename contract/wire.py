@@ -85,7 +85,7 @@ class Request:
 
     @property
     def batch_size(self) -> int:
-        """The batch size B (the leading axis of every observation key)."""
+        """Return the number of observations in the request (every key's leading axis)."""
         return int(self.obs["pose"].shape[0])
 
 

@@ -79,12 +79,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=_pipeline)
 
 
-def _scene_args(args: argparse.Namespace, parser_defaults: dict) -> tuple[str, ...]:
+def _scene_args(args: argparse.Namespace) -> tuple[str, ...]:
     """Return the rollout flags for --scene / --mesh and the placement flags that were given."""
     out: list[str] = []
     for dest in ("scene", "mesh", "scale", "fit_size", "rotate_deg", "offset", "max_faces"):
         value = getattr(args, dest, None)
-        if value is None or value == parser_defaults.get(dest):
+        if value is None:  # every one of these flags defaults to None: not given
             continue
         if isinstance(value, list | tuple):
             value = ",".join(f"{v:g}" if isinstance(v, float) else str(v) for v in value)
@@ -115,7 +115,7 @@ def _closed_loop(args: argparse.Namespace) -> int:
         raise ValueError(f"--mesh {args.mesh}: " + ("is a folder; give the mesh file"
                          if Path(args.mesh).is_dir() else "mesh file not found"))
     ev = Evaluation(episodes=args.episodes, seed=args.seed, references=not args.no_references,
-                    scene_args=_scene_args(args, {}), query_timeout_s=args.query_timeout_s,
+                    scene_args=_scene_args(args), query_timeout_s=args.query_timeout_s,
                     video=args.video)
     rows = evaluate(models, ev, out)
     print(table(rows))

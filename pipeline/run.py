@@ -14,7 +14,6 @@ DIR/steps.json records each step's inputs, outputs and wall time.
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import json
 import os
 import shutil
@@ -25,6 +24,7 @@ from pathlib import Path
 from typing import Any
 
 from gammapilot.common.atomic import atomic_write_bytes, atomic_write_text
+from gammapilot.common.digest import file_sha256
 from gammapilot.pipeline.closed_loop import (
     Evaluation,
     ModelSpec,
@@ -41,15 +41,6 @@ CARD_COLUMNS = ("success_rate", "coverage_vs_expert_pct", "contacts", "ends_done
 
 class PipelineError(RuntimeError):
     """A step failed or its folder holds another recipe's output."""
-
-
-def file_sha256(path: Path, chunk: int = 1 << 22) -> str:
-    """Return the SHA-256 of a file, hex, read `chunk` bytes at a time."""
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        while block := f.read(chunk):
-            h.update(block)
-    return h.hexdigest()
 
 
 def fmt_time(seconds: float) -> str:
@@ -105,22 +96,17 @@ class Pipeline:
         atomic_write_text(self.steps_file, json.dumps(self.steps, indent=1, sort_keys=True)
                           + "\n")
 
-    def _timed(self, step: str, fn: Callable[[], str]) -> None:
+    def _timed(self, step: str, fn: Callable[[], tuple[str, bool]]) -> None:
         """Run a step and print its wall time.
 
-        A step that only reused its output keeps the wall time of the run that made it (the card
-        reports what building it cost).
+        A step returns what it did and whether it made anything; one that only reused its output
+        keeps the wall time of the run that made it (the card reports what building it cost).
         """
         t0 = time.monotonic()
         self.echo(f"pipeline: {step} ...")
-        what = fn()
+        what, made = fn()
         wall = time.monotonic() - t0
-        reused = all(part.strip().startswith(("reused", "seed")) and "reused" in part
-                     for part in what.split(";"))
-        if reused and step != "report":
-            self._record(step, result=what)
-        else:
-            self._record(step, wall_s=round(wall, 1), result=what)
+        self._record(step, result=what, **({"wall_s": round(wall, 1)} if made else {}))
         self.echo(f"pipeline: {step}: {what} ({fmt_time(wall)})")
 
     def _run(self, args: list[str], log: Path | None = None) -> None:
@@ -182,8 +168,8 @@ class Pipeline:
                              ) from None
         return generator_config(args).to_json()
 
-    def generate(self) -> str:
-        """Generate the dataset, or reuse one made with the same config; return what was done."""
+    def generate(self) -> tuple[str, bool]:
+        """Generate the dataset, or reuse one made with the same config."""
         expected = json.loads(self.expected_generator_config())
         if self.data.is_file():
             import h5py
@@ -197,10 +183,9 @@ class Pipeline:
                 raise PipelineError(f"{self.data} was generated with another config (differs in"
                                     f" {', '.join(diff) or 'everything'}); remove it or choose "
                                     "another --out")
-            sha = self.dataset_sha256()
-            return f"reused {self.data} (sha256 {sha[:12]})"
+            return f"reused {self.data} (sha256 {self.dataset_sha256()[:12]})", False
         self._run(self.generate_args())
-        return f"made {self.data} (sha256 {self.dataset_sha256()[:12]})"
+        return f"made {self.data} (sha256 {self.dataset_sha256()[:12]})", True
 
     def member_state(self, m: Member) -> tuple[str, int]:
         """Return ('done' | 'partial' | 'new', last epoch) of a member's run.
@@ -211,7 +196,7 @@ class Pipeline:
         if not last.is_file():
             if (m.run_dir / "checkpoints").exists() and any((m.run_dir / "checkpoints").iterdir()):
                 raise PipelineError(f"{m.run_dir}: holds checkpoints without last.json; "
-                                        "remove the folder to train it again")
+                                    "remove the folder to train it again")
             return "new", 0
         ptr = json.loads(last.read_text())
         state = json.loads((m.run_dir / "checkpoints" / ptr["dir"] / "state.json").read_text())
@@ -234,15 +219,15 @@ class Pipeline:
                 *(["--seed", str(t.seed)] if t.seed is not None else []),
                 *(["--resume"] if resume else [])]
 
-    def train(self) -> str:
-        """Train the members not yet done, side by side as the cores allow; return what was done."""
+    def train(self) -> tuple[str, bool]:
+        """Train the members not yet done, side by side as the cores allow."""
         todo = []
         for m in self.members:
             state, epoch = self.member_state(m)
             if state != "done":
                 todo.append((m, state == "partial", epoch))
         if not todo:
-            return f"reused {len(self.members)} member run(s) under {self.out / 'train'}"
+            return f"reused {len(self.members)} member run(s) under {self.out / 'train'}", False
         t = self.recipe.train
         at_once = t.parallel or max(1, (os.cpu_count() or 1) // t.threads)
         total = sum(m.epochs for m in self.members)
@@ -285,7 +270,7 @@ class Pipeline:
             bar.close()
         if failed:
             raise PipelineError(f"training failed: {'; '.join(failed)}")
-        return f"trained {', '.join(m.name for m, _, _ in todo)}"
+        return f"trained {', '.join(m.name for m, _, _ in todo)}", True
 
     @staticmethod
     def _epochs_done(m: Member) -> int:
@@ -305,26 +290,25 @@ class Pipeline:
         out["samples"] = self.recipe.export_samples
         return out
 
-    def export(self) -> str:
+    def export(self) -> tuple[str, bool]:
         """Export the members as one ensemble, or reuse an export of the same inputs."""
         inputs = self.export_inputs()
         rec = self.steps.get("export", {})
         if (self.model.is_file() and rec.get("inputs") == inputs
                 and rec.get("model_sha256") == file_sha256(self.model)):
-            return f"reused {self.model}"
+            return f"reused {self.model}", False
         self._run(["export", *[str(m.run_dir) for m in self.members], "--out", str(self.model),
                    "--samples", str(self.recipe.export_samples), "--quiet"],
                   log=self.out / "export.log")
-        parity = self.out / "export.log"
         self._record("export", inputs=inputs, model_sha256=file_sha256(self.model),
-                     parity=parity.read_text().strip().splitlines()[-1])
-        return f"wrote {self.model} ({self.model.stat().st_size / 1e6:.1f} MB)"
+                     parity=(self.out / "export.log").read_text().strip().splitlines()[-1])
+        return f"wrote {self.model} ({self.model.stat().st_size / 1e6:.1f} MB)", True
 
-    def evaluate(self) -> str:
+    def evaluate(self) -> tuple[str, bool]:
         """Evaluate the model closed loop on each seed, reusing evaluations of the same settings."""
         ev = self.recipe.evaluate
         sha = file_sha256(self.model)
-        got = []
+        got, made = [], False
         for seed in ev.seeds:
             folder = self.out / "closed_loop" / f"seed-{seed}"
             key = {"model_sha256": sha, "episodes": ev.episodes, "seed": seed,
@@ -343,12 +327,12 @@ class Pipeline:
                                        query_timeout_s=ev.query_timeout_s),
                             folder, echo=False)
             self.echo(table(rows))
-            all_eval = dict(self.steps.get("evaluate", {}))
-            all_eval[f"seed-{seed}"] = {"key": key, "wall_s": round(time.monotonic() - t0, 1)}
-            self._record("evaluate", **all_eval)
+            self._record("evaluate", **{f"seed-{seed}": {
+                "key": key, "wall_s": round(time.monotonic() - t0, 1)}})
             mine = next(r for r in rows if r["policy"] == self.recipe.name)
             got.append(f"seed {seed}: {mine['success_rate']:.0%} success")
-        return "; ".join(got)
+            made = True
+        return "; ".join(got), made
 
     def card(self) -> dict[str, Any]:
         """Return the model card: what the model is, how it was made, what it achieves."""
@@ -390,13 +374,13 @@ class Pipeline:
                             if "wall_s" in self.steps.get(k, {}) and k != "report"},
         }
 
-    def report(self) -> str:
-        """Write card.json and report.md; return what was written."""
+    def report(self) -> tuple[str, bool]:
+        """Write card.json and report.md (always: they read the other steps' records)."""
         card = self.card()
         atomic_write_text(self.out / "card.json", json.dumps(card, indent=1, sort_keys=True)
                           + "\n")
         atomic_write_text(self.out / "report.md", card_markdown(card, self.out))
-        return f"wrote {self.out / 'card.json'}, {self.out / 'report.md'}"
+        return f"wrote {self.out / 'card.json'}, {self.out / 'report.md'}", True
 
     def run(self, steps: tuple[str, ...] = STEPS) -> None:
         """Run the given steps in the pipeline's order, each timed."""

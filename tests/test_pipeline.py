@@ -164,7 +164,7 @@ def test_closed_loop_passes_the_scene_and_mesh_flags_on_to_the_rollout():
     args = sub.choices["closed-loop"].parse_args(
         ["--model", "m.onnx", "--mesh", "organ.ply", "--scale", "0.001", "--rotate-deg",
          "90,0,0", "--max-faces", "5000"])
-    assert _scene_args(args, {}) == ("--mesh", "organ.ply", "--scale", "0.001", "--rotate-deg",
+    assert _scene_args(args) == ("--mesh", "organ.ply", "--scale", "0.001", "--rotate-deg",
                                      "90,0,0", "--max-faces", "5000")
     args = sub.choices["closed-loop"].parse_args(["--model", "m.onnx", "--scene", "3"])
-    assert _scene_args(args, {}) == ("--scene", "3")
+    assert _scene_args(args) == ("--scene", "3")

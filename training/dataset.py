@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
-import hashlib
 import json
 import math
 import re
@@ -31,7 +30,7 @@ from gammapilot.contract.paths import input_file
 from gammapilot.contract.pose import n_step_delta
 from gammapilot.contract.spec import DONE_WITHIN_M, PolicySpec, history_indices, remaining_path_m
 from gammapilot.training.configuration_gamma import AugmentConfig
-from gammapilot.training.modeling_gamma import NORM_KEYS
+from gammapilot.training.modeling_gamma import NORM_KEYS, pool_factor
 
 SPLITS = ("train", "valid", "test")
 POSE_STD_FLOOR = 1e-3  # m or quaternion units: a near-constant pose component is not amplified
@@ -197,11 +196,7 @@ def decode_into(out: torch.Tensor, rgb: np.ndarray, depth: np.ndarray, mask: np.
     concatenates is never made; the pooling is per channel, so the values are the same bit for
     bit (tests/test_dataset.py).
     """
-    h, w = rgb.shape[1], rgb.shape[2]
-    if h % out_hw[0] or w % out_hw[1] or h // out_hw[0] != w // out_hw[1]:
-        raise ValueError(f"image {h}x{w} is not an integer multiple (same in both axes) of the "
-                         f"network input {out_hw[0]}x{out_hw[1]}")
-    k = h // out_hw[0]
+    k = pool_factor(rgb.shape[1], rgb.shape[2], out_hw)
 
     def pool(x: torch.Tensor) -> torch.Tensor:
         return F.avg_pool2d(x, kernel_size=k, stride=k) if k > 1 else x
@@ -452,15 +447,6 @@ def _quat_mul(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
                         aw * bx + ax * bw + ay * bz - az * by,
                         aw * by - ax * bz + ay * bw + az * bx,
                         aw * bz + ax * by - ay * bx + az * bw], dim=1)
-
-
-def file_sha256(path: str | Path, chunk: int = 1 << 22) -> str:
-    """SHA-256 of a file's bytes (identifies the dataset a model was trained on)."""
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        while block := f.read(chunk):
-            h.update(block)
-    return h.hexdigest()
 
 
 def read_wire_samples(

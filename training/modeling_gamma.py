@@ -28,6 +28,20 @@ TILT_FEATURES = 10  # ProbeChannels.tilt: surface normal, probe axis, their cros
 NORM_KEYS = ("image_mean", "image_std", "pose_mean", "pose_std", "action_mean", "action_std")
 
 
+def pool_factor(h: int, w: int, out_hw: tuple[int, int]) -> int:
+    """Return the factor an h x w image is average-pooled by to reach `out_hw` [px].
+
+    ValueError unless both sides are the same integer multiple of the network input's.
+    """
+    oh, ow = out_hw
+    if h % oh or w % ow or h // oh != w // ow:
+        raise ValueError(
+            f"image {h}x{w} is not an integer multiple (same in both axes) of the network "
+            f"input {oh}x{ow}"
+        )
+    return h // oh
+
+
 def prepare_image(
     rgb: torch.Tensor, depth: torch.Tensor, mask: torch.Tensor, out_hw: tuple[int, int]
 ) -> torch.Tensor:
@@ -37,13 +51,7 @@ def prepare_image(
     H, W must be integer multiples of out_hw; the image is average-pooled by that factor (the
     same op in training, evaluation and the ONNX graph, so the three agree exactly).
     """
-    h, w = int(rgb.shape[1]), int(rgb.shape[2])
-    oh, ow = out_hw
-    if h % oh or w % ow or h // oh != w // ow:
-        raise ValueError(
-            f"image {h}x{w} is not an integer multiple (same in both axes) of the network "
-            f"input {oh}x{ow}"
-        )
+    k = pool_factor(int(rgb.shape[1]), int(rgb.shape[2]), out_hw)
     x = torch.cat(
         [
             rgb.permute(0, 3, 1, 2).to(torch.float32),
@@ -52,7 +60,6 @@ def prepare_image(
         ],
         dim=1,
     )
-    k = h // oh
     return F.avg_pool2d(x, kernel_size=k, stride=k) if k > 1 else x
 
 

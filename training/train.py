@@ -25,6 +25,7 @@ import torch.distributed as dist
 from tqdm import tqdm
 
 from gammapilot.common.atomic import atomic_path
+from gammapilot.common.digest import file_sha256
 from gammapilot.contract.spec import PolicySpec
 from gammapilot.training import checkpoint as ckpt
 from gammapilot.training.configuration_gamma import ExperimentConfig, GammaPolicyConfig
@@ -34,7 +35,6 @@ from gammapilot.training.dataset import (
     camera_intrinsics,
     concat_splits,
     dataset_attrs,
-    file_sha256,
     fit_normalization,
     read_split,
     scene_names,
