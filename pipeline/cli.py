@@ -36,6 +36,10 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="held-out episodes per policy (default 50: 10 per built-in scene)")
     c.add_argument("--seed", type=int, default=0,
                    help="the episode stream's seed (default 0; held out of every dataset)")
+    c.add_argument("--stream", choices=["held_out", "valid"], default="held_out",
+                   help="held_out (default: the draws no dataset holds, what the README's "
+                   "table scores) or valid (the validation demonstrations' episodes: compare "
+                   "and tune on these, never on the held-out ones)")
     c.add_argument("--out", default="runs/closed_loop", help="report folder (default "
                    "runs/closed_loop)")
     c.add_argument("--no-references", action="store_true",
@@ -114,7 +118,8 @@ def _closed_loop(args: argparse.Namespace) -> int:
     if args.mesh is not None and not Path(args.mesh).is_file():
         raise ValueError(f"--mesh {args.mesh}: " + ("is a folder; give the mesh file"
                          if Path(args.mesh).is_dir() else "mesh file not found"))
-    ev = Evaluation(episodes=args.episodes, seed=args.seed, references=not args.no_references,
+    ev = Evaluation(episodes=args.episodes, seed=args.seed, stream=args.stream,
+                    references=not args.no_references,
                     scene_args=_scene_args(args), query_timeout_s=args.query_timeout_s,
                     video=args.video)
     rows = evaluate(models, ev, out)

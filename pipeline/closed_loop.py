@@ -156,6 +156,7 @@ class Evaluation:
     episodes: int = 50
     seed: int = 0
     references: bool = True
+    stream: str = "held_out"  # rollout --stream: "valid" to tune, never the held-out draws
     scene_args: tuple[str, ...] = ()  # rollout's --scene / --mesh and placement flags
     query_timeout_s: float = 10.0
     video: bool = False
@@ -199,9 +200,9 @@ def run_model(model: ModelSpec, ev: Evaluation, out: Path, refs: bool,
                                *([] if ev.video else ["--no-video"])),
             env=env, stdout=logf, stderr=logf)
         args = ["rollout", "--episodes", str(ev.episodes), "--connect", endpoint, "--seed",
-                str(ev.seed), "--wait-metrics-s", "30", "--require-metrics", "--label",
-                model.label, "--stop-rule", model.stop_rule, "--orientation",
-                model.orientation, "--run", "closed-loop", "--timeout-s",
+                str(ev.seed), "--stream", ev.stream, "--wait-metrics-s", "30",
+                "--require-metrics", "--label", model.label, "--stop-rule", model.stop_rule,
+                "--orientation", model.orientation, "--run", "closed-loop", "--timeout-s",
                 str(ev.query_timeout_s), *model.rollout_args, *ev.scene_args,
                 *([] if ev.video else ["--no-images"]), *([] if refs else ["--no-references"])]
         # the rollout's progress bar goes to the terminal; its stdout lines to the log
@@ -262,7 +263,8 @@ def evaluate(models: list[ModelSpec], ev: Evaluation, out: str | Path,
     text = table(rows)
     atomic_write_text(out / "table.md", text + "\n")
     atomic_write_text(out / "table.json", json.dumps(
-        {"episodes": ev.episodes, "seed": ev.seed, "scene_args": list(ev.scene_args),
+        {"episodes": ev.episodes, "seed": ev.seed, "stream": ev.stream,
+         "scene_args": list(ev.scene_args),
          "models": [{"label": m.label, "path": str(m.path), "stop_rule": m.stop_rule,
                      "orientation": m.orientation, "rollout_args": list(m.rollout_args)}
                     for m in models],

@@ -96,8 +96,13 @@ class RolloutConfig:
     # planned raster from the nearest point; "revisit" also goes back to skipped stretches
     # (ExpertTracker; DAgger's relabelling)
     expert: str = "plan"
+    # which draws the episodes are: "held_out" (what reports score), "valid" (the dataset's
+    # validation demonstrations' episodes: tune on these) or "train"
+    stream: str = "held_out"
 
     def __post_init__(self) -> None:
+        if self.stream not in STREAMS:
+            raise ValueError(f"stream: one of {', '.join(STREAMS)}, got {self.stream!r}")
         if self.expert not in ("plan", "revisit"):
             raise ValueError(f"expert: 'plan' or 'revisit', got {self.expert!r}")
         if self.episodes < 1:
@@ -884,7 +889,7 @@ def run_rollouts(
 
                     harness.publish = publish
                     for e in range(cfg.episodes):
-                        summary = harness.run_episode(policy, e, run=run)
+                        summary = harness.run_episode(policy, e, run=run, stream=cfg.stream)
                         results.append(summary)
                         if on_episode is not None:
                             on_episode(summary)

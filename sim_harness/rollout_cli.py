@@ -30,6 +30,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     r.add_argument("--episodes", type=int, default=3, help="episodes per policy (default 3)")
     r.add_argument("--seed", type=int, default=0, help="dataset seed; episodes are held out")
+    from gammapilot.sim_harness.rollout import STREAMS
+
+    r.add_argument("--stream", choices=list(STREAMS), default="held_out",
+                   help="the seed's episode draws: held_out (default; what reports score), "
+                   "valid (the validation demonstrations' episodes: tune on these) or train")
     r.add_argument(
         "--scene",
         default=None,
@@ -160,7 +165,7 @@ def _rollout(args: argparse.Namespace) -> int:
     summaries = run_rollouts(
         policies,
         run=run,
-        rollout=RolloutConfig(episodes=args.episodes, seed=args.seed,
+        rollout=RolloutConfig(episodes=args.episodes, seed=args.seed, stream=args.stream,
                               telemetry_images=not args.no_images, telemetry_depth=args.depth),
         scenes=scenes,
         scan=scan_cfg,

@@ -53,9 +53,11 @@ BEFORE_REFACTOR = {
     "ensemble of 2": {"train_loss": 0.2821519399682681, "val_loss": 0.3959133177995682,
                       "val_dist_cm": 2.2122380137443542},
     # re-recorded when the history map became separable (the same Gaussians, float rounding
-    # of exp(a) * exp(b) against exp(a + b): train_loss 0.569391 before)
-    "memory + stop": {"train_loss": 0.5694525003433227, "val_loss": 0.6617183685302734,
-                      "val_dist_cm": 2.188512831926346, "val_stop_bce": 0.549810528755188,
+    # of exp(a) * exp(b) against exp(a + b): train_loss 0.569391 before), and again when the
+    # training step took channels-last convolution weights (oneDNN's other summation order:
+    # val_dist_cm 2.188513 before, the tiny and ensemble rows moved by less than 1e-5)
+    "memory + stop": {"train_loss": 0.5693908770879109, "val_loss": 0.6617118120193481,
+                      "val_dist_cm": 2.189061939716339, "val_stop_bce": 0.5497843027114868,
                       "val_done_acc": 0.95},
 }
 

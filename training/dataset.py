@@ -83,6 +83,9 @@ class SplitData:
     source: list[str] = dataclasses.field(default_factory=list)
     history_length: int = 0  # > 0: batches carry "history" [B, L, 7]
     history_stride: int = 1
+    # float32 [S, 2, h, w]: each sample's history drawn as the policy draws it, computed once
+    # (training.train.cache_history_maps); batches then carry "history_map" too
+    history_maps: torch.Tensor | None = None
 
     def __len__(self) -> int:
         return int(self.pose.shape[0])
@@ -107,6 +110,8 @@ class SplitData:
             out["done"] = self.done[idx]
         if self.history_length:
             out["history"] = self.history(idx)
+        if self.history_maps is not None:
+            out["history_map"] = self.history_maps[idx]
         return out
 
 

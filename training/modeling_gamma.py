@@ -224,11 +224,14 @@ class ProbeChannels(nn.Module):
         x = (self.grid_u[None, None, :] - self.K_net[0, 2]) / self.K_net[0, 0] * depth
         y = (self.grid_v[None, :, None] - self.K_net[1, 2]) / self.K_net[1, 1] * depth
         pts = torch.stack([x, y, depth], dim=-1).flatten(1, 2)  # [B, hw, 3]
-        # squared distances through one matmul ([B, hw, n], no [B, hw, n, 3] difference), the
-        # look points on the last axis (reduced there: see history_map)
-        d2 = ((pts**2).sum(-1)[:, :, None] + (look**2).sum(-1)[:, None, :]
-              - 2 * pts @ look.transpose(1, 2))
-        dmin = d2.amin(dim=-1).clamp(min=0).sqrt()  # [B, hw]
+        # squared distances |p|^2 + |l|^2 - 2 p.l: the part that varies with the look point l
+        # as one matmul of [p, 1] with [-2 l, |l|^2] ([B, hw, n], no [B, hw, n, 3] difference
+        # and one pass over it besides the min), |p|^2 added after the min; the look points on
+        # the last axis (reduced there: see history_map)
+        ones = torch.ones_like(pts[:, :, :1])
+        rhs = torch.cat([-2 * look, (look**2).sum(-1, keepdim=True)], dim=-1)  # [B, n, 4]
+        part = torch.cat([pts, ones], dim=-1) @ rhs.transpose(1, 2)  # [B, hw, n]
+        dmin = ((pts**2).sum(-1) + part.amin(dim=-1)).clamp(min=0).sqrt()  # [B, hw]
         target = (mask * (depth > 0)).flatten(1)
         pixel_m2 = (depth**2).flatten(1) / (self.K_net[0, 0] * self.K_net[1, 1])
         a_target = (target * pixel_m2).sum(1)
@@ -330,6 +333,7 @@ class ProbeChannels(nn.Module):
 
 
 Heads = tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]  # mean, logvar, stop logit
+Inputs = tuple[torch.Tensor, torch.Tensor | None]  # the encoder's input, the graph's features
 Prediction = tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]  # delta, std, done prob.
 
 
@@ -506,17 +510,29 @@ class GammaPolicy(_SharedPolicy):
         """Return the ResNet encoder (a list, as an ensemble's), for ImageNet weights."""
         return [self.encoder]
 
-    def _input_image(
-        self, image: torch.Tensor, pose: torch.Tensor, crop_jitter: torch.Tensor | None,
-        history: torch.Tensor | None,
-    ) -> tuple[torch.Tensor, torch.Tensor | None]:
+    def prepare(
+        self, image: torch.Tensor, pose: torch.Tensor, crop_jitter: torch.Tensor | None = None,
+        history: torch.Tensor | None = None, history_map: torch.Tensor | None = None,
+    ) -> Inputs:
         """Turn a raw image [B, 5, h, w] into the encoder's input and the graph's features.
 
         The input: normalised, the chosen channels, the drawn probe, 3-D points, history and
         still-to-scan channels, the probe crop and the coordinates. The features computed in the
-        graph [B, n_features]: coverage, then tilt; None without either.
+        graph [B, n_features]: coverage, then tilt; None without either. Nothing here has
+        weights, so an ensemble's members share one (`GammaEnsemble.heads`).
+
+        Args:
+            image: The raw image [B, 5, h, w] (RGB 0..255, depth m, mask 0..1).
+            pose: The tip pose [B, 7], camera frame.
+            crop_jitter: The probe crop's training augmentation [B, 3], or None.
+            history: The past poses [B, L, 7] (scan memory), or None.
+            history_map: `ProbeChannels.history_map` of `history`, when computed beforehand
+                (training caches it: no augmentation changes it); None computes it here.
         """
         c = self.config
+        if c.history_length and (history is None or history.shape[1:] != (c.history_length, 7)):
+            got = None if history is None else tuple(history.shape)
+            raise ValueError(f"this policy needs history [B, {c.history_length}, 7], got {got}")
         feats = None
         x = (image - self.image_mean[None, :, None, None]) / self.image_std[None, :, None, None]
         if not self.all_inputs:
@@ -526,7 +542,9 @@ class GammaPolicy(_SharedPolicy):
         if c.xyz_channels:
             x = torch.cat([x, self.probe.points_map(image[:, 3], pose)], dim=1)
         if c.history_length:
-            x = torch.cat([x, self.probe.history_map(history, c.history_sigma_m)], dim=1)
+            if history_map is None:
+                history_map = self.history_map(history)
+            x = torch.cat([x, history_map], dim=1)
         if c.coverage_input:
             left, raw = self.probe.unscanned(image[:, 3], image[:, 4], pose, history,
                                              c.coverage_radius_m)
@@ -544,20 +562,28 @@ class GammaPolicy(_SharedPolicy):
             x = torch.cat([x, self.coords.expand(x.shape[0], -1, -1, -1)], dim=1)
         return x, feats
 
+    def history_map(self, history: torch.Tensor) -> torch.Tensor:
+        """Draw past poses [B, L, 7] as `prepare` does: the two scan-memory channels."""
+        return self.probe.history_map(history, self.config.history_sigma_m)
+
+    def prepare_batch(self, batch: Mapping[str, torch.Tensor]) -> Inputs:
+        """`prepare` a training or validation batch (its optional keys as they are)."""
+        return self.prepare(batch["image"], batch["pose"], batch.get("crop_jitter"),
+                            batch.get("history"), batch.get("history_map"))
+
     def trunk(
         self, image: torch.Tensor, pose: torch.Tensor, crop_jitter: torch.Tensor | None = None,
-        history: torch.Tensor | None = None,
+        history: torch.Tensor | None = None, prepared: Inputs | None = None,
     ) -> tuple[torch.Tensor, torch.Tensor | None]:
         """Run everything before the heads.
 
         Returns the decoder's pooled output z [B, channels] and the features computed in the graph
-        [B, n_features] (None without coverage or tilt input).
+        [B, n_features] (None without coverage or tilt input). `prepared`: `prepare`'s output
+        for these inputs, when already computed (the image, crop_jitter and history are then
+        not read).
         """
-        c = self.config
-        if c.history_length and (history is None or history.shape[1:] != (c.history_length, 7)):
-            got = None if history is None else tuple(history.shape)
-            raise ValueError(f"this policy needs history [B, {c.history_length}, 7], got {got}")
-        x, feats = self._input_image(image, pose, crop_jitter, history)
+        x, feats = prepared if prepared is not None else self.prepare(image, pose, crop_jitter,
+                                                                      history)
         p = (pose - self.pose_mean) / self.pose_std
         parts = [self.encoder(x), self.pose_encoder(p)]
         if self.coverage_encoder is not None:
@@ -573,16 +599,16 @@ class GammaPolicy(_SharedPolicy):
 
     def heads(
         self, image: torch.Tensor, pose: torch.Tensor, crop_jitter: torch.Tensor | None = None,
-        history: torch.Tensor | None = None,
+        history: torch.Tensor | None = None, prepared: Inputs | None = None,
     ) -> Heads:
         """Return the heads for a raw image [B, 5, h, w], pose [B, 7] and history [B, L, 7].
 
         History only with scan memory. Returns (mean, logvar) [B, 7] in normalised units and the
         stop logit [B] (None without a stop head). crop_jitter: training augmentation of the probe
-        crop (see ProbeChannels.crop).
+        crop (see ProbeChannels.crop). prepared: see `trunk`.
         """
         c = self.config
-        z, feats = self.trunk(image, pose, crop_jitter, history)
+        z, feats = self.trunk(image, pose, crop_jitter, history, prepared)
         t, r = self.translation_head(z), self.rotation_head(z)
         mean = torch.cat([t[:, :3], r[:, :4]], dim=1)
         logvar = torch.cat([t[:, 3:], r[:, 4:]], dim=1)
@@ -593,12 +619,16 @@ class GammaPolicy(_SharedPolicy):
         return mean, logvar, done
 
     def _loss_and_heads(
-        self, batch: Mapping[str, torch.Tensor]
+        self, batch: Mapping[str, torch.Tensor], prepared: Inputs | None = None,
     ) -> tuple[torch.Tensor, dict[str, float], Heads]:
-        """Return the hybrid loss, its terms and the heads they were computed from."""
+        """Return the hybrid loss, its terms and the heads they were computed from.
+
+        `prepared`: `prepare_batch(batch)` when already computed (an ensemble's members share it).
+        """
         pose, action = batch["pose"], batch["action"]
-        mean, logvar, done = self.heads(batch["image"], pose, batch.get("crop_jitter"),
-                                        batch.get("history"))
+        if prepared is None:
+            prepared = self.prepare_batch(batch)
+        mean, logvar, done = self.heads(batch["image"], pose, prepared=prepared)
         target = (action - self.action_mean) / self.action_std
         c = self.config
         huber = F.huber_loss(mean, target, delta=c.huber_delta)
@@ -647,6 +677,10 @@ class GammaEnsemble(_SharedPolicy):
         for m in self.members:
             m.set_camera(K, image_hw)
 
+    def history_map(self, history: torch.Tensor) -> torch.Tensor:
+        """Draw past poses [B, L, 7] as the members' shared `prepare` does."""
+        return self.members[0].history_map(history)
+
     def encoders(self) -> list[ResNetEncoder]:
         """Each member's ResNet encoder, for ImageNet weights."""
         return [m.encoder for m in self.members]
@@ -669,8 +703,14 @@ class GammaEnsemble(_SharedPolicy):
         self, image: torch.Tensor, pose: torch.Tensor, crop_jitter: torch.Tensor | None = None,
         history: torch.Tensor | None = None,
     ) -> Heads:
-        """Return the mixture of the members' `GammaPolicy.heads`."""
-        return self._combine([m.heads(image, pose, crop_jitter, history) for m in self.members])
+        """Return the mixture of the members' `GammaPolicy.heads`.
+
+        The members read one `prepare` (the drawn channels, the coverage and tilt features and
+        the crop: no weights, the same config and buffers), not one each: in the exported graph
+        this was most of an ensemble's time.
+        """
+        prepared = self.members[0].prepare(image, pose, crop_jitter, history)
+        return self._combine([m.heads(image, pose, prepared=prepared) for m in self.members])
 
     def _loss_and_heads(
         self, batch: Mapping[str, torch.Tensor]
@@ -680,7 +720,8 @@ class GammaEnsemble(_SharedPolicy):
         Each member fits the labels alone, so they stay different; this is not the loss of their
         average.
         """
-        parts = [m._loss_and_heads(batch) for m in self.members]
+        prepared = self.members[0].prepare_batch(batch)  # shared, as in `heads`
+        parts = [m._loss_and_heads(batch, prepared) for m in self.members]
         logs = {k: sum(p[1][k] for p in parts) / len(parts) for k in parts[0][1]}
         loss = sum(p[0] for p in parts) / len(parts)
         return loss, logs, self._combine([p[2] for p in parts])

@@ -250,6 +250,27 @@ def load_splits(
     return train_data, valid_data
 
 
+@torch.no_grad()
+def cache_history_maps(model: Policy, data: SplitData, progress: bool = False,
+                       chunk: int = 256) -> None:
+    """Draw every sample's scan memory once, as the policy would in each step, into `data`.
+
+    No augmentation changes the past poses, so the two history channels of a sample are the
+    same in every epoch: computed here once (float32, [S, 2, h, w]; bit for bit what the step
+    would draw) instead of in every training and validation step, where they were a fifth of
+    the step's time. Does nothing for a policy without scan memory.
+    """
+    if not model.config.history_length:
+        return
+    h, w = model.config.image_hw
+    maps = torch.empty((len(data), 2, h, w), dtype=torch.float32)
+    for s in tqdm(range(0, len(data), chunk), desc=f"draw {data.split} history",
+                  disable=None if progress else True, leave=False, unit="chunk"):
+        idx = torch.arange(s, min(len(data), s + chunk))
+        maps[s:s + len(idx)] = model.history_map(data.history(idx))
+    data.history_maps = maps
+
+
 def build_model(
     pc: GammaPolicyConfig, train_data: SplitData, data_path: str | Path,
     wire_hw: tuple[int, int], init_from: str | Path | None = None, pretrained: str | None = None,
@@ -315,6 +336,8 @@ class Trainer:
         self.model, stats = build_model(cfg.policy, self.train_data, data_path,
                                         (self.spec.height, self.spec.width), init_from,
                                         pretrained)
+        for split in (self.train_data, self.valid_data):
+            cache_history_maps(self.model, split, self.show)
         self._build_optimisation()
         self.start_epoch, self.best_val = self._resume() if resume else (1, math.inf)
         self.history = self._start_metrics()
@@ -326,7 +349,10 @@ class Trainer:
         The schedule is a warm-up + cosine over the whole run.
         """
         tc, info = self.cfg.train, self.info
-        self.model.to(self.dev)
+        # channels-last convolution weights: a quarter less time for the encoder's forward and
+        # backward on CPU (oneDNN's layout; contiguous input), the same on CUDA; checkpoints
+        # store them contiguous
+        self.model.to(self.dev, memory_format=torch.channels_last)
         self.net: torch.nn.Module = self.model
         if info.world > 1:
             self.net = torch.nn.parallel.DistributedDataParallel(
