@@ -309,7 +309,7 @@ def _export_and_compare(model: Policy, spec: PolicySpec, out: str | Path,
     The observations are of `data`'s (default: the training file's) test split, or synthetic
     ones; returns the parity figures and `parity_samples`, where they came from.
     """
-    from gammapilot.training.dataset import read_wire_samples
+    from gammapilot.training.dataset import read_wire_samples, split_demos
 
     bar.set_postfix_str("dynamo export + onnx.checker")
     export_model(model, spec, out, meta)
@@ -317,9 +317,11 @@ def _export_and_compare(model: Policy, spec: PolicySpec, out: str | Path,
     bar.set_postfix_str("parity samples")
     data = Path(data) if data else Path(state["dataset"]["path"])
     if data.is_file():
-        obs = read_wire_samples(data, "test", samples, history=(spec.history_length,
-                                                                spec.history_stride))
-        source = f"{data} (test split)"
+        # the test split; a dataset made without one (generate --splits) gives its valid split
+        split = "test" if split_demos(data, "test") else "valid"
+        obs = read_wire_samples(data, split, samples, history=(spec.history_length,
+                                                               spec.history_stride))
+        source = f"{data} ({split} split)"
     else:
         obs = dict(zip(spec.obs_keys, (t.numpy() for t in example_inputs(spec, samples)),
                        strict=True))

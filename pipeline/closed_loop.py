@@ -160,6 +160,7 @@ class Evaluation:
     scene_args: tuple[str, ...] = ()  # rollout's --scene / --mesh and placement flags
     query_timeout_s: float = 10.0
     video: bool = False
+    progress: bool = True  # the rollout's progress bar on the terminal (else into the log)
 
 
 def run_model(model: ModelSpec, ev: Evaluation, out: Path, refs: bool,
@@ -206,7 +207,8 @@ def run_model(model: ModelSpec, ev: Evaluation, out: Path, refs: bool,
                 str(ev.query_timeout_s), *model.rollout_args, *ev.scene_args,
                 *([] if ev.video else ["--no-images"]), *([] if refs else ["--no-references"])]
         # the rollout's progress bar goes to the terminal; its stdout lines to the log
-        rollout = subprocess.run(gammapilot_command(*args), env=env, stdout=logf)
+        rollout = subprocess.run(gammapilot_command(*args), env=env, stdout=logf,
+                                 stderr=None if ev.progress else logf)
         if rollout.returncode != 0:
             raise RuntimeError(f"{model.label}: the rollout failed (exit {rollout.returncode}; "
                                f"see {logf.name})")

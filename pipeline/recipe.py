@@ -31,7 +31,9 @@ class TrainStep:
 class EvaluateStep:
     """The closed-loop evaluation: held-out episodes of each seed's stream, through the service.
 
-    With the stop rule the members were trained for.
+    With the stop rule the members were trained for. The seeds run side by side while the
+    cores allow (each evaluation keeps about one core busy: the rollout and the service take
+    turns); the episodes and their results do not depend on it.
     """
 
     episodes: int = 50
@@ -39,6 +41,7 @@ class EvaluateStep:
     stop_rule: str = "done"
     query_timeout_s: float = 10.0
     references: bool = True
+    parallel: int = 0  # seeds at once; 0: one per core
 
 
 @dataclasses.dataclass
@@ -150,8 +153,8 @@ def load_recipe(path: str | Path, overrides: list[str] = ()) -> Recipe:
 def _check(r: Recipe, where: str) -> None:
     t, e = r.train, r.evaluate
     for name, v, lo in (("train.threads", t.threads, 1), ("train.parallel", t.parallel, 0),
-                        ("evaluate.episodes", e.episodes, 1), ("export.samples",
-                                                               r.export_samples, 1)):
+                        ("evaluate.episodes", e.episodes, 1), ("evaluate.parallel", e.parallel, 0),
+                        ("export.samples", r.export_samples, 1)):
         if not isinstance(v, int) or isinstance(v, bool) or v < lo:
             raise ValueError(f"{where}: {name} must be an integer >= {lo}, got {v!r}")
     if t.seed is not None and (not isinstance(t.seed, int) or t.seed < 0):

@@ -20,6 +20,7 @@ import shutil
 import subprocess
 import time
 from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor, as_completed
 from pathlib import Path
 from typing import Any
 
@@ -305,10 +306,15 @@ class Pipeline:
         return f"wrote {self.model} ({self.model.stat().st_size / 1e6:.1f} MB)", True
 
     def evaluate(self) -> tuple[str, bool]:
-        """Evaluate the model closed loop on each seed, reusing evaluations of the same settings."""
+        """Evaluate the model closed loop on each seed, reusing evaluations of the same settings.
+
+        The seeds not yet evaluated run side by side while the cores allow (each in threads of
+        its own: the work is in the service, rollout and metrics processes they start).
+        """
         ev = self.recipe.evaluate
         sha = file_sha256(self.model)
-        got, made = [], False
+        got: dict[int, str] = {}
+        todo: list[tuple[int, Path, dict[str, Any]]] = []
         for seed in ev.seeds:
             folder = self.out / "closed_loop" / f"seed-{seed}"
             key = {"model_sha256": sha, "episodes": ev.episodes, "seed": seed,
@@ -316,23 +322,39 @@ class Pipeline:
                    "query_timeout_s": ev.query_timeout_s}
             rec = self.steps.get("evaluate", {}).get(f"seed-{seed}", {})
             if rec.get("key") == key and (folder / "table.json").is_file():
-                got.append(f"seed {seed} reused")
+                got[seed] = f"seed {seed} reused"
                 continue
             if folder.exists():
                 shutil.rmtree(folder)  # an evaluation of another model: made again
+            todo.append((seed, folder, key))
+
+        def one(seed: int, folder: Path, progress: bool) -> tuple[list[dict[str, Any]], float]:
             t0 = time.monotonic()
             rows = evaluate([ModelSpec(self.recipe.name, self.model, ev.stop_rule)],
                             Evaluation(episodes=ev.episodes, seed=seed,
                                        references=ev.references,
-                                       query_timeout_s=ev.query_timeout_s),
+                                       query_timeout_s=ev.query_timeout_s,
+                                       progress=progress and self.progress),
                             folder, echo=False)
-            self.echo(table(rows))
-            self._record("evaluate", **{f"seed-{seed}": {
-                "key": key, "wall_s": round(time.monotonic() - t0, 1)}})
-            mine = next(r for r in rows if r["policy"] == self.recipe.name)
-            got.append(f"seed {seed}: {mine['success_rate']:.0%} success")
-            made = True
-        return "; ".join(got), made
+            return rows, time.monotonic() - t0
+
+        at_once = min(len(todo), ev.parallel or (os.cpu_count() or 1)) or 1
+        if at_once > 1:
+            self.echo(f"pipeline: evaluate seeds {', '.join(str(s) for s, _, _ in todo)}, "
+                      f"{at_once} at once")
+        with ThreadPoolExecutor(max_workers=at_once) as pool:
+            # one progress bar on the terminal: the first evaluation's
+            futures = {pool.submit(one, seed, folder, i == 0): (seed, key)
+                       for i, (seed, folder, key) in enumerate(todo)}
+            for fut in as_completed(futures):
+                seed, key = futures[fut]
+                rows, wall = fut.result()
+                self.echo(f"seed {seed}:\n{table(rows)}")
+                self._record("evaluate", **{f"seed-{seed}": {"key": key,
+                                                             "wall_s": round(wall, 1)}})
+                mine = next(r for r in rows if r["policy"] == self.recipe.name)
+                got[seed] = f"seed {seed}: {mine['success_rate']:.0%} success"
+        return "; ".join(got[s] for s in ev.seeds), bool(todo)
 
     def card(self) -> dict[str, Any]:
         """Return the model card: what the model is, how it was made, what it achieves."""

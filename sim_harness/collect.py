@@ -20,7 +20,7 @@ import numpy as np
 from shapely.geometry import Polygon, box
 
 from gammapilot.sim_harness.camera import Camera
-from gammapilot.sim_harness.dataset import DATASET_VERSION, Demo, split_of
+from gammapilot.sim_harness.dataset import DATASET_VERSION, SPLITS, Demo, split_of
 from gammapilot.sim_harness.expert import (
     ExpertConfig,
     PathOffTissueError,
@@ -73,7 +73,9 @@ class GeneratorConfig:
 
     Defaults: the paper's 250 demonstrations from five scenes at 10 Hz, 128 x 128 images,
     N = 10. Demonstration i is made on scenes[i % len]: a built-in index or a placed user mesh
-    (`UserMeshConfig`, stored in full in the JSON).
+    (`UserMeshConfig`, stored in full in the JSON). `splits`: make only the demonstrations of
+    these splits (`split_of` of the whole draw of n_demos), e.g. ("train", "valid") when nothing
+    will read the test split: the same demonstrations of those splits, the others not made.
     """
 
     n_demos: int = 250
@@ -92,8 +94,14 @@ class GeneratorConfig:
     camera: CameraRule = dataclasses.field(default_factory=CameraRule)
     appearance: AppearanceRule = dataclasses.field(default_factory=AppearanceRule)
     radiation: RadiationConfig = dataclasses.field(default_factory=RadiationConfig)
+    splits: tuple[str, ...] = SPLITS
 
     def __post_init__(self) -> None:
+        object.__setattr__(self, "splits", tuple(self.splits))  # JSON gives a list
+        if (not self.splits or not set(self.splits) <= set(SPLITS)
+                or len(set(self.splits)) != len(self.splits)):
+            raise ValueError(f"splits: distinct names from {', '.join(SPLITS)}, got "
+                             f"{', '.join(self.splits) or 'none'}")
         if self.n_demos < 1:
             raise ValueError(f"n_demos: must be >= 1, got {self.n_demos}")
         if not self.scenes:
@@ -102,8 +110,19 @@ class GeneratorConfig:
             raise ValueError(f"action_horizon: must be >= 1, got {self.action_horizon}")
 
     def to_json(self) -> str:
-        """Return the config as JSON text with sorted keys."""
-        return json.dumps(dataclasses.asdict(self), sort_keys=True)
+        """Return the config as JSON text with sorted keys.
+
+        `splits` appears only when it leaves a split out, so the datasets made before it
+        existed (every split) keep the config text they recorded.
+        """
+        d = dataclasses.asdict(self)
+        if self.splits == SPLITS:
+            del d["splits"]
+        return json.dumps(d, sort_keys=True)
+
+    def makes(self, index: int) -> bool:
+        """Whether demonstration `index` of the draw is made (its split is one of `splits`)."""
+        return self.splits == SPLITS or split_of(index, self.n_demos, self.seed) in self.splits
 
     @classmethod
     def from_json(cls, text: str) -> GeneratorConfig:

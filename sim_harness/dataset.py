@@ -248,16 +248,19 @@ def _check_complete(
 ) -> None:
     """Refuse a merge that lacks demonstrations of its generator config, naming the missing shards.
 
-    The count is the config's n_demos; a config without one, as in hand-made files, is not
-    checked.
+    The count is the config's n_demos (those of its `splits`); a config without one, as in
+    hand-made files, is not checked.
     """
     try:
-        n_demos = int(json.loads(_plain(shared).get("generator_config") or "{}")["n_demos"])
+        gen = json.loads(_plain(shared).get("generator_config") or "{}")
+        n_demos = int(gen["n_demos"])
     except (KeyError, TypeError, ValueError):
         return
     i, n = shard
+    made = set(gen.get("splits", SPLITS))
     have = {int(name.split("_")[1]) for name in names}
-    missing = [k for k in range(i, n_demos, n) if k not in have]
+    missing = [k for k in range(i, n_demos, n) if k not in have
+               and (made == set(SPLITS) or split_of(k, n_demos, int(gen.get("seed", 0))) in made)]
     if not missing:
         return
     counts = {int(s.split("/")[1]) for s in shards_in}

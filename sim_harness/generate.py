@@ -91,7 +91,7 @@ def generate(
     if workers < 1:
         raise ValueError(f"--workers: must be >= 1, got {workers}")
     i_shard, n_shard = shard
-    indices = [i for i in range(cfg.n_demos) if i % n_shard == i_shard]
+    indices = [i for i in range(cfg.n_demos) if i % n_shard == i_shard and cfg.makes(i)]
     parts = parts_dir(out)
     parts.mkdir(parents=True, exist_ok=True)
     cfg_file = parts / "generator_config.json"

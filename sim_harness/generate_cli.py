@@ -34,6 +34,11 @@ def register(sub: argparse._SubParsersAction) -> None:
 
     add_mesh_arguments(g, repeat=True)
     g.add_argument("--seed", type=int, default=0, help="dataset seed (default 0)")
+    g.add_argument("--splits", default=None, metavar="SPLIT,...",
+                   help="make only the demonstrations of these splits of the --n-demos draw "
+                   "(train, valid, test; default all), e.g. train,valid when nothing will read "
+                   "the test split: the same train and valid demonstrations, in 64 %% of the "
+                   "time")
     g.add_argument("--workers", type=int, default=1, help="parallel processes (default 1)")
     g.add_argument("--shard", default=None, help="i/n: make only shard i of n (0-based)")
     g.add_argument("--image-size", type=int, default=128, help="square image side [px]")
@@ -142,5 +147,20 @@ def generator_config(args: argparse.Namespace):  # -> sim_harness.collect.Genera
             base.expert, speed_m_s=args.speed_cm_s / 100, control_rate_hz=args.rate_hz
         ),
         radiation=dataclasses.replace(base.radiation, counts=not args.no_counts),
+        splits=_splits(args.splits),
     )
     return cfg
+
+
+def _splits(text: str | None) -> tuple[str, ...]:
+    """Return the splits --splits names, in the draw's order (None: every split)."""
+    from gammapilot.sim_harness.dataset import SPLITS
+
+    if text is None:
+        return SPLITS
+    names = tuple(s.strip() for s in text.split(",") if s.strip())
+    bad = [s for s in names if s not in SPLITS]
+    if bad or not names:
+        raise ValueError(f"--splits: a comma list of {', '.join(SPLITS)}, got {text!r}")
+    # in the draw's order, so the same set gives the same config
+    return tuple(s for s in SPLITS if s in names)

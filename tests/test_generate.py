@@ -107,6 +107,29 @@ def test_shards_merged_equal_the_single_run(dataset, tmp_path):
     assert contents(merged) == contents(path)
 
 
+def test_splits_make_the_same_demonstrations_of_those_splits_and_no_others(dataset, tmp_path):
+    path, _ = dataset
+    cfg = dataclasses.replace(SMALL, splits=("train", "valid"))
+    some = tmp_path / "some.h5"
+    stats = generate(cfg, some, progress=False)
+    assert stats["splits"] == {"train": 1, "valid": 1, "test": 0}
+    full = {n: split for split in ("train", "valid", "test") for n in demo_names(path, split)}
+    kept = demo_names(some)
+    assert sorted(full[n] for n in kept) == ["train", "valid"] and demo_names(some, "test") == []
+    mine, theirs = contents(some), contents(path)
+    for name in kept:  # each kept demonstration bit for bit the full draw's
+        prefix = f"data/{name}"
+        assert {k: v for k, v in mine.items() if k.startswith(prefix)} == {
+            k: v for k, v in theirs.items() if k.startswith(prefix)}
+    with h5py.File(some) as f:
+        assert json.loads(f["data"].attrs["generator_config"])["splits"] == ["train", "valid"]
+    with h5py.File(path) as f:  # a config of every split records none (older datasets' text)
+        assert "splits" not in json.loads(f["data"].attrs["generator_config"])
+    assert GeneratorConfig.from_json(cfg.to_json()) == cfg
+    with pytest.raises(ValueError, match="splits: distinct names from train, valid, test"):
+        GeneratorConfig(splits=("train", "tset"))
+
+
 def test_a_killed_run_resumes_from_the_demonstrations_it_finished(dataset, tmp_path):
     path, _ = dataset
     out = tmp_path / "resumed.h5"

@@ -14,6 +14,7 @@ import pytest
 
 from gammapilot.pipeline.closed_loop import parse_model
 from gammapilot.pipeline.recipe import load_recipe
+from gammapilot.pipeline.run import CARD_COLUMNS
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -146,6 +147,19 @@ def test_the_pipeline_builds_then_reuses_every_step_and_ships_a_card(tmp_path):
                          cwd=tmp_path)
     assert rerun.returncode == 0, rerun.stderr
     assert (twin / "model.onnx").read_bytes() == (out / "model.onnx").read_bytes()
+
+    # two seeds side by side: seed 0's rows are those of the evaluation that ran alone
+    both = run_pipeline(str(recipe), "--out", str(twin), "--steps", "evaluate", "--set",
+                        "evaluate.seeds=[1, 0]", "--set", "evaluate.parallel=2", cwd=tmp_path)
+    assert both.returncode == 0, both.stdout + both.stderr
+    assert "pipeline: evaluate seeds 1, 0, 2 at once" in both.stdout, both.stdout
+    assert "pipeline: evaluate: seed 1:" in both.stdout and ("; seed 0:" in both.stdout)
+
+    def figures(folder: Path) -> str:
+        rows = json.loads((folder / "closed_loop/seed-0/table.json").read_text())["rows"]
+        return json.dumps([{k: r[k] for k in CARD_COLUMNS} for r in rows])
+
+    assert figures(twin) == figures(out)
 
     (tmp_path / "b.toml").write_text(MEMBER.format(name="b", within=0.009))
     changed = run_pipeline(str(recipe), "--out", str(out), cwd=tmp_path)
