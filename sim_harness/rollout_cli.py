@@ -161,7 +161,8 @@ def _rollout(args: argparse.Namespace) -> int:
         field, _, problem = str(e).partition(":")
         raise ValueError(f"--{field.replace('_', '-')}:{problem}") from None
     scenes = episode_scenes(args)
-    shown = ("policy", "episode", "scene", "ticks", "end_reason", "holds_ik", "contacts")
+    shown = ("policy", "episode", "stream", "scene", "ticks", "end_reason", "holds_ik",
+             "contacts")
     summaries = run_rollouts(
         policies,
         run=run,

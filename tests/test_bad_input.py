@@ -87,6 +87,8 @@ CASES = [
      "--shard: need 0 <= i < n, got '3/2'", ("s.h5", "s.h5.parts")),
     ("generate-workers-zero", "generate --n-demos 2 --workers 0 --out s.h5",
      "--workers: must be >= 1, got 0", ("s.h5", "s.h5.parts")),
+    ("generate-unknown-split", "generate --n-demos 2 --splits train,tset --out s.h5",
+     "--splits: a comma list of train, valid, test, got 'train,tset'", ("s.h5", "s.h5.parts")),
     ("merge-missing-shard-file", "generate merge {tmp}/absent.h5 --out m.h5",
      "absent.h5: shard file not found", ("m.h5",)),
     ("merge-corrupt-file", "generate merge {corrupt_h5} --out m.h5",

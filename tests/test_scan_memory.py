@@ -62,6 +62,31 @@ def test_history_map_marks_visited_points_and_their_recency():
     assert vals[-1] / vals[0] == pytest.approx(4.0, rel=0.1)
 
 
+def test_the_running_max_history_map_is_the_graphs_bit_for_bit():
+    probe = camera_probe()
+    g = torch.Generator().manual_seed(0)
+    hist = torch.stack([pose_at(*(0.08 * torch.rand(2, generator=g) - 0.04).tolist())
+                        for _ in range(6 * 9)]).view(6, 9, 7)
+    assert torch.equal(probe.history_map(hist, 0.004, running_max=True),
+                       probe.history_map(hist, 0.004))
+
+
+def test_training_draws_each_samples_history_once_as_the_step_would(learn_h5):
+    from gammapilot.training.train import build_model, cache_history_maps
+
+    cfg = memory_config()
+    data = read_split(learn_h5, "train", 10, (32, 32), history=(L, STRIDE))
+    model, _ = build_model(cfg.policy, data, learn_h5, (32, 32))
+    cache_history_maps(model, data, chunk=7)  # chunks that do not divide the split
+    idx = torch.tensor([0, 5, len(data) - 1])
+    batch = data.batch(idx)
+    assert torch.equal(batch["history_map"], model.history_map(batch["history"]))
+    with torch.no_grad():
+        cached = model(batch)[0]
+        drawn = model({k: v for k, v in batch.items() if k != "history_map"})[0]
+    assert float(cached) == float(drawn)
+
+
 def test_unscanned_marks_the_target_within_the_footprint_of_any_look_point_as_done():
     size, z = 64, 0.15
     probe = ProbeChannels(size, size, 1.5, 0.03)

@@ -72,6 +72,19 @@ def test_rollout_runs_the_expert_on_the_same_mesh(mesh_dataset, capsys):
     assert line["scene"] == "bumps" and line["end_reason"] == "done" and line["contacts"] == 0
 
 
+def test_rollout_stream_valid_draws_other_episodes_than_the_held_out_ones(capsys):
+    lines = {}
+    for stream in ("held_out", "valid"):
+        rc = gammapilot.main(["rollout", "--policy", "expert", "--no-references", "--episodes",
+                              "1", "--stream", stream, "--image-size", "32", "--connect", "",
+                              "--no-images"])
+        assert rc == 0
+        lines[stream] = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert lines["valid"]["stream"] == "valid" and lines["held_out"]["stream"] == "held_out"
+    assert lines["valid"]["ticks"] != lines["held_out"]["ticks"]  # another draw of scene 0
+    assert lines["valid"]["end_reason"] == "done"
+
+
 def test_dagger_episodes_rebuild_the_datasets_mesh(mesh_dataset):
     from gammapilot.dagger.loop import _episode_setup
     from gammapilot.sim_harness.rollout import Harness, RolloutConfig

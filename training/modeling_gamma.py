@@ -178,12 +178,17 @@ class ProbeChannels(nn.Module):
         pts = torch.stack([x, y, depth], dim=1) - look[:, :, None, None]
         return pts * (100.0 * (depth > 0)[:, None])
 
-    def history_map(self, history: torch.Tensor, sigma_m: float) -> torch.Tensor:
+    def history_map(self, history: torch.Tensor, sigma_m: float,
+                    running_max: bool = False) -> torch.Tensor:
         """Draw past poses [B, L, 7] (camera frame, oldest first) as maps [B, 2, h, w] in [0, 1].
 
         "visited", the max over the past look points of a Gaussian `sigma_m` wide on the tissue
         (its pixel width from K and each point's depth), and "recent", the same with entry j
         weighted (j + 1) / L, so the newest is brightest and the direction of travel shows.
+        `running_max`: take the max point by point into [B, h, w] instead of over one
+        [B, h, w, L] product: the same values bit for bit (a max of the same products), a
+        third of the time in eager PyTorch (no 300 MB intermediate for 256 samples), but 2 L
+        nodes in an exported graph, so only for computing maps outside one (training's cache).
         """
         b, n = history.shape[0], history.shape[1]
         _, look = self.points(history.reshape(b * n, 7))
@@ -197,6 +202,14 @@ class ProbeChannels(nn.Module):
         dv = (self.grid_v[None, :, None] - v.view(b, 1, n)) ** 2  # [B, h, L]
         ev, eu = torch.exp(-dv / (2 * sig**2)), torch.exp(-du / (2 * sig**2))
         w = torch.arange(1, n + 1, dtype=ev.dtype, device=ev.device).view(1, 1, n) / n
+        if running_max:
+            evw = ev * w
+            visited = ev.new_zeros((b, ev.shape[1], eu.shape[1]))  # every product is >= 0
+            recent = torch.zeros_like(visited)
+            for j in range(n):
+                torch.maximum(visited, ev[:, :, j, None] * eu[:, None, :, j], out=visited)
+                torch.maximum(recent, evw[:, :, j, None] * eu[:, None, :, j], out=recent)
+            return torch.stack([visited, recent], dim=1)
         visited = (ev[:, :, None, :] * eu[:, None, :, :]).amax(dim=-1)  # [B, h, w]
         recent = ((ev * w)[:, :, None, :] * eu[:, None, :, :]).amax(dim=-1)
         return torch.stack([visited, recent], dim=1)
@@ -562,9 +575,12 @@ class GammaPolicy(_SharedPolicy):
             x = torch.cat([x, self.coords.expand(x.shape[0], -1, -1, -1)], dim=1)
         return x, feats
 
-    def history_map(self, history: torch.Tensor) -> torch.Tensor:
-        """Draw past poses [B, L, 7] as `prepare` does: the two scan-memory channels."""
-        return self.probe.history_map(history, self.config.history_sigma_m)
+    def history_map(self, history: torch.Tensor, running_max: bool = False) -> torch.Tensor:
+        """Draw past poses [B, L, 7] as `prepare` does: the two scan-memory channels.
+
+        `running_max`: see `ProbeChannels.history_map` (the same values, faster outside a graph).
+        """
+        return self.probe.history_map(history, self.config.history_sigma_m, running_max)
 
     def prepare_batch(self, batch: Mapping[str, torch.Tensor]) -> Inputs:
         """`prepare` a training or validation batch (its optional keys as they are)."""
@@ -677,9 +693,9 @@ class GammaEnsemble(_SharedPolicy):
         for m in self.members:
             m.set_camera(K, image_hw)
 
-    def history_map(self, history: torch.Tensor) -> torch.Tensor:
+    def history_map(self, history: torch.Tensor, running_max: bool = False) -> torch.Tensor:
         """Draw past poses [B, L, 7] as the members' shared `prepare` does."""
-        return self.members[0].history_map(history)
+        return self.members[0].history_map(history, running_max)
 
     def encoders(self) -> list[ResNetEncoder]:
         """Each member's ResNet encoder, for ImageNet weights."""

@@ -267,7 +267,7 @@ def cache_history_maps(model: Policy, data: SplitData, progress: bool = False,
     for s in tqdm(range(0, len(data), chunk), desc=f"draw {data.split} history",
                   disable=None if progress else True, leave=False, unit="chunk"):
         idx = torch.arange(s, min(len(data), s + chunk))
-        maps[s:s + len(idx)] = model.history_map(data.history(idx))
+        maps[s:s + len(idx)] = model.history_map(data.history(idx), running_max=True)
     data.history_maps = maps
 
 
