@@ -59,11 +59,15 @@ class Recipe:
     train: TrainStep
     evaluate: EvaluateStep
     export_samples: int = 16
+    # each member's own training seed ([[members]] seed = N; None: the file's, or [train] seed)
+    member_seeds: list[int | None] = dataclasses.field(default_factory=list)
 
     def to_dict(self) -> dict[str, Any]:
         """Return the recipe as a plain dict (the member files as strings)."""
+        seeds = self.member_seeds or [None] * len(self.members)
         return {"name": self.name, "generate": self.generate,
-                "members": [str(m) for m in self.members],
+                "members": [str(m) if s is None else f"{m} (seed {s})"
+                            for m, s in zip(self.members, seeds, strict=True)],
                 "train": dataclasses.asdict(self.train),
                 "evaluate": dataclasses.asdict(self.evaluate),
                 "export": {"samples": self.export_samples}}
@@ -125,10 +129,14 @@ def load_recipe(path: str | Path, overrides: list[str] = ()) -> Recipe:
     where = f"recipe {path}"
     members = table.get("members")
     if not isinstance(members, list) or not members or not all(
-            isinstance(m, dict) and set(m) == {"config"} and isinstance(m["config"], str)
+            isinstance(m, dict) and "config" in m and set(m) <= {"config", "seed"}
+            and isinstance(m["config"], str)
+            and (not isinstance(m.get("seed", 0), bool) and isinstance(m.get("seed", 0), int)
+                 and m.get("seed", 0) >= 0)
             for m in members):
         raise ValueError(f"{where}: [[members]]: one or more tables, each with config = "
-                         "\"FILE\" (a training recipe, relative to this file)")
+                         "\"FILE\" (a training recipe, relative to this file) and optionally "
+                         "seed = N (its training seed, an integer >= 0)")
     member_paths = [(path.parent / m["config"]) for m in members]
     for m in member_paths:
         if not m.is_file():
@@ -145,6 +153,7 @@ def load_recipe(path: str | Path, overrides: list[str] = ()) -> Recipe:
         train=_section(TrainStep, f"{where}: [train]", table.get("train", {})),
         evaluate=_section(EvaluateStep, f"{where}: [evaluate]", table.get("evaluate", {})),
         export_samples=int(export.get("samples", 16)),
+        member_seeds=[m.get("seed") for m in members],
     )
     _check(recipe, where)
     return recipe

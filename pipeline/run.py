@@ -59,6 +59,7 @@ class Member:
     config_sha256: str
     epochs: int
     run_dir: Path
+    seed: int = 0  # its training seed
 
 
 class Pipeline:
@@ -76,21 +77,30 @@ class Pipeline:
                 self.steps = json.loads(self.steps_file.read_text())
             except json.JSONDecodeError:
                 self.steps = {}  # a record is only a cache of what the files say; rebuilt
-        self.members = [self._member(p) for p in recipe.members]
+        seeds = recipe.member_seeds or [None] * len(recipe.members)
+        self.members = [self._member(p, s) for p, s in zip(recipe.members, seeds, strict=True)]
         names = [m.name for m in self.members]
         if len(set(names)) != len(names):
             raise ValueError(f"recipe {recipe.path}: members must have distinct names, got "
                              f"{', '.join(names)}")
 
     # -- bookkeeping -------------------------------------------------------------------------
-    def _member(self, path: Path) -> Member:
+    def _member(self, path: Path, seed: int | None = None) -> Member:
+        """Return the member of `path`'s training recipe.
+
+        With its own `seed` it is named <config name>-seed<N>; without one it takes the recipe's
+        [train] seed when given, else the file's.
+        """
         from gammapilot.training.config_file import load_config
 
         cfg = load_config(str(path))
-        if self.recipe.train.seed is not None:
+        name = cfg.name
+        if seed is not None:
+            cfg.train.seed, name = seed, f"{cfg.name}-seed{seed}"
+        elif self.recipe.train.seed is not None:
             cfg.train.seed = self.recipe.train.seed
-        return Member(cfg.name, path, cfg.sha256(), cfg.train.epochs,
-                      self.out / "train" / cfg.name)
+        return Member(name, path, cfg.sha256(), cfg.train.epochs, self.out / "train" / name,
+                      cfg.train.seed)
 
     def _record(self, step: str, **info: Any) -> None:
         self.steps[step] = {**self.steps.get(step, {}), **info}
@@ -217,7 +227,7 @@ class Pipeline:
         t = self.recipe.train
         return ["train", str(self.data), "--config", str(m.config_file), "--out",
                 str(m.run_dir), "--threads", str(t.threads), "--quiet",
-                *(["--seed", str(t.seed)] if t.seed is not None else []),
+                "--seed", str(m.seed),
                 *(["--resume"] if resume else [])]
 
     def train(self) -> tuple[str, bool]:
@@ -385,7 +395,7 @@ class Pipeline:
                        **self.recipe.to_dict(),
                        "members": [_repo_path(p) for p in self.recipe.members]},
             "members": [{"name": m.name, "config": _repo_path(m.config_file),
-                         "config_sha256": m.config_sha256, "epochs": m.epochs}
+                         "config_sha256": m.config_sha256, "epochs": m.epochs, "seed": m.seed}
                         for m in self.members],
             "dataset": {"file": self.data.name, "sha256": self.dataset_sha256(),
                         "generator_config": gen},

@@ -67,11 +67,29 @@ def test_the_shipped_recipe_loads_with_its_two_members():
     (('config = "b.toml"', 'config = "c.toml"'), "member config .*c.toml does not exist"),
     (("[[members]]\nconfig = \"a.toml\"\n[[members]]\nconfig = \"b.toml\"\n", ""),
      r"\[\[members\]\]: one or more tables"),
+    (('config = "b.toml"', 'config = "b.toml"\nseed = -1'), r"seed = N \(its training seed"),
+    (('config = "b.toml"', 'config = "b.toml"\nsed = 1'), r"\[\[members\]\]: one or more"),
 ])
 def test_a_bad_recipe_is_refused_naming_the_field(tmp_path, change, message):
     path = write_recipe(tmp_path, RECIPE.replace(*change))
     with pytest.raises(ValueError, match=message):
         load_recipe(path)
+
+
+def test_members_with_their_own_seeds_are_runs_of_their_own(tmp_path):
+    from gammapilot.pipeline.run import Pipeline
+    from gammapilot.training.config_file import load_config
+
+    four = RECIPE.replace('[[members]]\nconfig = "b.toml"\n', '[[members]]\nconfig = "b.toml"\n'
+                          '[[members]]\nconfig = "a.toml"\nseed = 1\n')
+    p = Pipeline(load_recipe(write_recipe(tmp_path, four)), tmp_path / "out")
+    assert [(m.name, m.seed) for m in p.members] == [("a", 0), ("b", 0), ("a-seed1", 1)]
+    seeded = load_config(str(tmp_path / "a.toml"))
+    seeded.train.seed = 1
+    assert p.members[2].config_sha256 == seeded.sha256() != p.members[0].config_sha256
+    assert p.train_args(p.members[2], False)[-2:] == ["--seed", "1"]
+    assert "a.toml (seed 1)" in p.recipe.to_dict()["members"][2]
+    assert load_recipe(ROOT / "configs/scan-x4.toml").member_seeds == [0, 0, 1, 1]
 
 
 def test_set_changes_a_field_and_refuses_an_unknown_section(tmp_path):
