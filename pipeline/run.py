@@ -372,6 +372,7 @@ class Pipeline:
 
         with h5py.File(self.data, "r") as f:
             gen = json.loads(f["data"].attrs["generator_config"])
+            splits = {s: len(f["mask"][s]) for s in f["mask"]}
         figures = {}
         for seed in self.recipe.evaluate.seeds:
             rows = json.loads((self.out / "closed_loop" / f"seed-{seed}" / "table.json"
@@ -398,7 +399,7 @@ class Pipeline:
                          "config_sha256": m.config_sha256, "epochs": m.epochs, "seed": m.seed}
                         for m in self.members],
             "dataset": {"file": self.data.name, "sha256": self.dataset_sha256(),
-                        "generator_config": gen},
+                        "generator_config": gen, "splits": splits},
             "commit": commit + ("+dirty" if dirty else "") if commit else "unknown",
             "closed_loop": figures,
             "stop_rule": self.recipe.evaluate.stop_rule,
@@ -454,11 +455,15 @@ def card_markdown(card: dict[str, Any], out: Path | None) -> str:
              f"({card['size_bytes'] / 1e6:.1f} MB, sha256 {card['model_sha256'][:12]}), "
              f"built by `gammapilot pipeline {card['recipe']['file']}` at commit "
              f"{card['commit'][:12]}.", "",
-             "| member | recipe | config sha256 | epochs |", "|---|---|---|---|"]
-    lines += [f"| {m['name']} | {m['config']} | {m['config_sha256'][:12]} | {m['epochs']} |"
-              for m in card["members"]]
-    lines += ["", f"Trained on {gen.get('n_demos')} expert demonstrations (generator seed "
-              f"{gen.get('seed')}, dataset sha256 {card['dataset']['sha256'][:12]}).", "",
+             "| member | recipe | config sha256 | epochs | seed |", "|---|---|---|---|---|"]
+    lines += [f"| {m['name']} | {m['config']} | {m['config_sha256'][:12]} | {m['epochs']} | "
+              f"{m.get('seed', '')} |" for m in card["members"]]
+    splits = card["dataset"].get("splits", {})
+    made = (f"the {splits['train']} training demonstrations ({splits.get('valid', 0)} more for "
+            "validation) of " if splits.get("train") else "")
+    lines += ["", f"Trained on {made}a draw of {gen.get('n_demos')} expert demonstrations "
+              f"(generator seed {gen.get('seed')}, dataset sha256 "
+              f"{card['dataset']['sha256'][:12]}).", "",
               f"## Closed loop through the service (stop rule `{card['stop_rule']}`)", "",
               "| held-out episodes | policy | episodes | success | coverage vs expert % | "
               "contacts | done | time limit | dist. err. cm | tilt deg | nodes found |",

@@ -30,9 +30,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     r.add_argument("--episodes", type=int, default=3, help="episodes per policy (default 3)")
     r.add_argument("--seed", type=int, default=0, help="dataset seed; episodes are held out")
-    from gammapilot.sim_harness.rollout import STREAMS
-
-    r.add_argument("--stream", choices=list(STREAMS), default="held_out",
+    # sim_harness.rollout.STREAMS' names (not imported: the parser is built without the sim
+    # group's modules; tests/test_rollout.py checks they agree)
+    r.add_argument("--stream", choices=list(STREAM_NAMES), default="held_out",
                    help="the seed's episode draws: held_out (default; what reports score), "
                    "valid (the validation demonstrations' episodes: tune on these) or train")
     r.add_argument(
@@ -113,6 +113,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 REQUIRE_WAIT_S = 10.0  # --require-metrics without --wait-metrics-s waits this long [s]
+STREAM_NAMES = ("held_out", "valid", "train")  # --stream: sim_harness.rollout.STREAMS' keys
 
 
 def episode_scenes(args: argparse.Namespace) -> tuple:

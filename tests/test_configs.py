@@ -16,7 +16,18 @@ from gammapilot.training.configuration_gamma import PRESETS, preset
 
 ROOT = Path(__file__).resolve().parents[1]
 CONFIGS = ROOT / "configs"
-TRAINING_RECIPES = sorted(p for p in CONFIGS.glob("*.toml") if p.name != "scan.toml")
+# the pipeline recipes (scan.toml, scan-x4.toml) name members; the others are training recipes
+PIPELINE_RECIPES = sorted(p for p in CONFIGS.glob("*.toml") if "[[members]]" in p.read_text())
+TRAINING_RECIPES = sorted(set(CONFIGS.glob("*.toml")) - set(PIPELINE_RECIPES))
+
+
+@pytest.mark.parametrize("path", PIPELINE_RECIPES, ids=lambda p: p.name)
+def test_every_pipeline_recipe_loads_with_members_that_exist(path):
+    from gammapilot.pipeline.recipe import load_recipe
+
+    recipe = load_recipe(path)
+    assert recipe.name == path.stem or path.name == "scan.toml"  # scan.toml builds scan-v1
+    assert all(m.is_file() for m in recipe.members) and len(recipe.members) >= 2
 
 
 @pytest.mark.parametrize("path", TRAINING_RECIPES, ids=lambda p: p.name)

@@ -241,6 +241,12 @@ def test_the_revisit_expert_sends_the_probe_back_to_a_skipped_stretch():
     assert revisit.gap() is None and revisit.done_label()
 
 
+def test_the_rollout_command_offers_every_stream():
+    from gammapilot.sim_harness.rollout_cli import STREAM_NAMES
+
+    assert set(STREAM_NAMES) == set(STREAMS)
+
+
 def test_streams_draw_different_episodes_and_are_reproducible():
     assert len({HELD_OUT, TRAIN_STREAM, VALID_STREAM}) == 3 and set(STREAMS) == {
         "held_out", "train", "valid"}

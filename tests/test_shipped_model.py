@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 
 from gammapilot.models import SHIPPED_NAME, shipped_card, shipped_model
+from gammapilot.pipeline.recipe import load_recipe
 from gammapilot.service.model import PolicyModel
 from gammapilot.training.config_file import load_config
 
@@ -33,9 +34,13 @@ def test_the_card_hashes_the_shipped_file_and_names_files_that_exist():
     assert card["model_sha256"] == hashlib.sha256(data).hexdigest()
     assert card["size_bytes"] == len(data)
     assert (ROOT / card["recipe"]["file"]).is_file()
+    # the recipe file as it is now is the recipe that built the model
+    assert load_recipe(ROOT / card["recipe"]["file"]).sha256() == card["recipe"]["sha256"]
     for m in card["members"]:
         assert (ROOT / m["config"]).is_file()
-        assert load_config(str(ROOT / m["config"])).sha256() == m["config_sha256"]
+        cfg = load_config(str(ROOT / m["config"]))
+        cfg.train.seed = m.get("seed", cfg.train.seed)  # a member's own seed, when it gave one
+        assert cfg.sha256() == m["config_sha256"]
     assert len(card["commit"].split("+")[0]) == 40
     for stream in ("seed-0", "seed-1"):
         rows = card["closed_loop"][stream]

@@ -722,8 +722,8 @@ class GammaEnsemble(_SharedPolicy):
         """Return the mixture of the members' `GammaPolicy.heads`.
 
         The members read one `prepare` (the drawn channels, the coverage and tilt features and
-        the crop: no weights, the same config and buffers), not one each: in the exported graph
-        this was most of an ensemble's time.
+        the crop: no weights, the same config and buffers), computed once rather than once per
+        member (in the exported graph too).
         """
         prepared = self.members[0].prepare(image, pose, crop_jitter, history)
         return self._combine([m.heads(image, pose, prepared=prepared) for m in self.members])
