@@ -9,6 +9,7 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
+import os
 import tomllib
 from pathlib import Path
 from typing import Any
@@ -63,10 +64,18 @@ class Recipe:
     member_seeds: list[int | None] = dataclasses.field(default_factory=list)
 
     def to_dict(self) -> dict[str, Any]:
-        """Return the recipe as a plain dict (the member files as strings)."""
+        """Return the recipe as a plain dict (the member files as the recipe names them).
+
+        The members relative to the recipe's folder, as written in it, so the hash does not
+        depend on where the recipe was read from.
+        """
         seeds = self.member_seeds or [None] * len(self.members)
+
+        def named(m: Path) -> str:
+            return os.path.relpath(m, self.path.parent)
+
         return {"name": self.name, "generate": self.generate,
-                "members": [str(m) if s is None else f"{m} (seed {s})"
+                "members": [named(m) if s is None else f"{named(m)} (seed {s})"
                             for m, s in zip(self.members, seeds, strict=True)],
                 "train": dataclasses.asdict(self.train),
                 "evaluate": dataclasses.asdict(self.evaluate),
