@@ -98,10 +98,7 @@ def main() -> None:
     x, _ = model.prepare_batch(cached)
     depth = cached["image"][:, 3]
     h, w = depth.shape[1:]
-    us = (torch.arange(w, dtype=torch.float32) - probe.K_net[0, 2]) / probe.K_net[0, 0]
-    vs = (torch.arange(h, dtype=torch.float32) - probe.K_net[1, 2]) / probe.K_net[1, 1]
-    pts = torch.stack([us[None, None, :] * depth, vs[None, :, None] * depth, depth],
-                      dim=-1).flatten(1, 2)
+    pts = probe.pixel_points(depth)
     n = hist.shape[1] + 1
     _, look = probe.points(torch.cat([hist, cached["pose"][:, None]], 1).reshape(-1, 7))
     look = look.view(len(idx), n, 3)

@@ -36,7 +36,10 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="held-out episodes per policy (default 50: 10 per built-in scene)")
     c.add_argument("--seed", type=int, default=0,
                    help="the episode stream's seed (default 0; held out of every dataset)")
-    c.add_argument("--stream", choices=["held_out", "valid"], default="held_out",
+    from gammapilot.sim_harness.rollout_cli import STREAM_NAMES
+
+    c.add_argument("--stream", choices=[s for s in STREAM_NAMES if s != "train"],
+                   default="held_out",
                    help="held_out (default: the draws no dataset holds, what the README's "
                    "table scores) or valid (the validation demonstrations' episodes: compare "
                    "and tune on these, never on the held-out ones)")

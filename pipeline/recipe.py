@@ -63,20 +63,21 @@ class Recipe:
     # each member's own training seed ([[members]] seed = N; None: the file's, or [train] seed)
     member_seeds: list[int | None] = dataclasses.field(default_factory=list)
 
+    def __post_init__(self) -> None:
+        self.member_seeds = list(self.member_seeds) or [None] * len(self.members)
+
     def to_dict(self) -> dict[str, Any]:
         """Return the recipe as a plain dict (the member files as the recipe names them).
 
         The members relative to the recipe's folder, as written in it, so the hash does not
         depend on where the recipe was read from.
         """
-        seeds = self.member_seeds or [None] * len(self.members)
-
         def named(m: Path) -> str:
             return os.path.relpath(m, self.path.parent)
 
         return {"name": self.name, "generate": self.generate,
                 "members": [named(m) if s is None else f"{named(m)} (seed {s})"
-                            for m, s in zip(self.members, seeds, strict=True)],
+                            for m, s in zip(self.members, self.member_seeds, strict=True)],
                 "train": dataclasses.asdict(self.train),
                 "evaluate": dataclasses.asdict(self.evaluate),
                 "export": {"samples": self.export_samples}}

@@ -77,8 +77,8 @@ class Pipeline:
                 self.steps = json.loads(self.steps_file.read_text())
             except json.JSONDecodeError:
                 self.steps = {}  # a record is only a cache of what the files say; rebuilt
-        seeds = recipe.member_seeds or [None] * len(recipe.members)
-        self.members = [self._member(p, s) for p, s in zip(recipe.members, seeds, strict=True)]
+        self.members = [self._member(p, s)
+                        for p, s in zip(recipe.members, recipe.member_seeds, strict=True)]
         names = [m.name for m in self.members]
         if len(set(names)) != len(names):
             raise ValueError(f"recipe {recipe.path}: members must have distinct names, got "

@@ -20,7 +20,7 @@ import numpy as np
 from shapely.geometry import Polygon, box
 
 from gammapilot.sim_harness.camera import Camera
-from gammapilot.sim_harness.dataset import DATASET_VERSION, SPLITS, Demo, split_of
+from gammapilot.sim_harness.dataset import DATASET_VERSION, SPLITS, Demo, in_splits, split_of
 from gammapilot.sim_harness.expert import (
     ExpertConfig,
     PathOffTissueError,
@@ -122,7 +122,7 @@ class GeneratorConfig:
 
     def makes(self, index: int) -> bool:
         """Whether demonstration `index` of the draw is made (its split is one of `splits`)."""
-        return self.splits == SPLITS or split_of(index, self.n_demos, self.seed) in self.splits
+        return in_splits(index, self.n_demos, self.seed, self.splits)
 
     @classmethod
     def from_json(cls, text: str) -> GeneratorConfig:

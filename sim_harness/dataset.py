@@ -95,6 +95,11 @@ def split_of(index: int, total: int, seed: int, proportions: Sequence[int] = PAP
     return "valid" if rank < n_train + n_valid else "test"
 
 
+def in_splits(index: int, total: int, seed: int, splits: Sequence[str]) -> bool:
+    """Whether demonstration `index` of the draw belongs to one of `splits` (all: always)."""
+    return set(splits) >= set(SPLITS) or split_of(index, total, seed) in splits
+
+
 def _root_attrs(f: h5py.File, attrs: Mapping[str, Any]) -> None:
     data = f.require_group("data")
     for k, v in attrs.items():
@@ -257,10 +262,10 @@ def _check_complete(
     except (KeyError, TypeError, ValueError):
         return
     i, n = shard
-    made = set(gen.get("splits", SPLITS))
+    made, seed = gen.get("splits", SPLITS), int(gen.get("seed", 0))
     have = {int(name.split("_")[1]) for name in names}
-    missing = [k for k in range(i, n_demos, n) if k not in have
-               and (made == set(SPLITS) or split_of(k, n_demos, int(gen.get("seed", 0))) in made)]
+    missing = [k for k in range(i, n_demos, n)
+               if k not in have and in_splits(k, n_demos, seed, made)]
     if not missing:
         return
     counts = {int(s.split("/")[1]) for s in shards_in}

@@ -178,6 +178,12 @@ class ProbeChannels(nn.Module):
         pts = torch.stack([x, y, depth], dim=1) - look[:, :, None, None]
         return pts * (100.0 * (depth > 0)[:, None])
 
+    def pixel_points(self, depth: torch.Tensor) -> torch.Tensor:
+        """Back-project depth [B, h, w] (m) with K: every pixel's 3-D point [B, h * w, 3] [m]."""
+        x = (self.grid_u[None, None, :] - self.K_net[0, 2]) / self.K_net[0, 0] * depth
+        y = (self.grid_v[None, :, None] - self.K_net[1, 2]) / self.K_net[1, 1] * depth
+        return torch.stack([x, y, depth], dim=-1).flatten(1, 2)
+
     def history_map(self, history: torch.Tensor, sigma_m: float,
                     running_max: bool = False) -> torch.Tensor:
         """Draw past poses [B, L, 7] (camera frame, oldest first) as maps [B, 2, h, w] in [0, 1].
@@ -234,9 +240,7 @@ class ProbeChannels(nn.Module):
         b, n = history.shape[0], history.shape[1] + 1
         _, look = self.points(torch.cat([history, pose[:, None]], dim=1).reshape(b * n, 7))
         look = look.view(b, n, 3)
-        x = (self.grid_u[None, None, :] - self.K_net[0, 2]) / self.K_net[0, 0] * depth
-        y = (self.grid_v[None, :, None] - self.K_net[1, 2]) / self.K_net[1, 1] * depth
-        pts = torch.stack([x, y, depth], dim=-1).flatten(1, 2)  # [B, hw, 3]
+        pts = self.pixel_points(depth)  # [B, hw, 3]
         # squared distances |p|^2 + |l|^2 - 2 p.l: the part that varies with the look point l
         # as one matmul of [p, 1] with [-2 l, |l|^2] ([B, hw, n], no [B, hw, n, 3] difference
         # and one pass over it besides the min), |p|^2 added after the min; the look points on
@@ -274,9 +278,7 @@ class ProbeChannels(nn.Module):
         """
         tip, look = self.points(pose)
         axis = (look - tip) / self.reach_m
-        x = (self.grid_u[None, None, :] - self.K_net[0, 2]) / self.K_net[0, 0] * depth
-        y = (self.grid_v[None, :, None] - self.K_net[1, 2]) / self.K_net[1, 1] * depth
-        pts = torch.stack([x, y, depth], dim=-1).flatten(1, 2)  # [B, hw, 3]
+        pts = self.pixel_points(depth)  # [B, hw, 3]
         d2 = ((pts - look[:, None, :]) ** 2).sum(-1)
         w = torch.exp(-d2 / (2 * window_m**2)) * (depth > 0).flatten(1)
         sw = w.sum(1, keepdim=True).clamp(min=1e-9)
