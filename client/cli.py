@@ -7,6 +7,9 @@ from __future__ import annotations
 
 import argparse
 
+# which episodes get their top view and count-rate map (MetricsConfig.pictures)
+PICTURES = ("all", "failed", "none")
+
 
 def register(sub: argparse._SubParsersAction) -> None:
     """Add the `metrics` subcommand to the CLI's subparsers."""
@@ -50,6 +53,10 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="probe footprint radius (default: half the swath spacing)",
     )
     m.add_argument("--no-video", action="store_true", help="skip the MP4s")
+    m.add_argument("--pictures", choices=PICTURES, default="all",
+                   help="which episodes get their top view and count-rate map (two PNGs, about "
+                   "half a second of CPU an episode): all (default), failed (the episodes "
+                   "that did not succeed) or none")
     m.add_argument(
         "--click-track",
         action="store_true",
@@ -107,6 +114,7 @@ def _metrics(args: argparse.Namespace) -> int:
         grace_s=args.grace_s,
         out_dir=args.out_dir,
         video=not args.no_video,
+        pictures=args.pictures,
         click_track=args.click_track,
         rule=CoverageRule(footprint_radius_m=radius),
         rrd=args.rrd,

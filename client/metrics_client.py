@@ -26,6 +26,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+from gammapilot.client.cli import PICTURES
 from gammapilot.client.metrics import CoverageRule, covered_area, episode_metrics, policy_rows
 from gammapilot.contract import keys
 from gammapilot.contract.errors import ContractError
@@ -56,6 +57,9 @@ class MetricsConfig:
     idle_s: float = 0.0
     out_dir: str = "runs/report"
     video: bool = True
+    # the episode's top view and count-rate map (two PNGs, about half a second of CPU per
+    # episode): "all", "failed" (the episodes that did not succeed) or "none" (PICTURES)
+    pictures: str = "all"
     # the probe's audible click track (client/click_track.py) as <stem>.wav beside the video,
     # for episodes with counts
     click_track: bool = False
@@ -69,6 +73,10 @@ class MetricsConfig:
     rule: CoverageRule = dataclasses.field(default_factory=CoverageRule)
     rrd: str | None = None  # a Rerun recording written live (needs the viz extra)
     scene_dir: str = "runs/scenes"  # where the recording looks for the harness's tissue meshes
+
+    def __post_init__(self) -> None:
+        if self.pictures not in PICTURES:
+            raise ValueError(f"pictures: one of {', '.join(PICTURES)}, got {self.pictures!r}")
 
 
 class Collector:
@@ -203,12 +211,14 @@ class Collector:
 
         out = Path(self.cfg.out_dir)
         stem = f"{summary['run']}-{summary['policy']}-ep{summary['episode']}"
-        hits = [s["hit_xy"] for s in steps]
-        covered = covered_area(hits, valid, m["footprint_radius_m"]) if steps else None
-        episode_picture(out / f"{stem}.png", summary, steps, covered or Polygon(), m)
-        m["picture"] = f"{stem}.png"
-        if count_rate_map(out / f"{stem}-counts.png", summary, steps, m):
-            m["count_map"] = f"{stem}-counts.png"
+        pictures = self.cfg.pictures
+        if pictures == "all" or (pictures == "failed" and not m["success"]):
+            hits = [s["hit_xy"] for s in steps]
+            covered = covered_area(hits, valid, m["footprint_radius_m"]) if steps else None
+            episode_picture(out / f"{stem}.png", summary, steps, covered or Polygon(), m)
+            m["picture"] = f"{stem}.png"
+            if count_rate_map(out / f"{stem}-counts.png", summary, steps, m):
+                m["count_map"] = f"{stem}-counts.png"
         if self.cfg.video:
             v = episode_video(out / f"{stem}.mp4", steps, float(summary["control_rate_hz"]))
             m["video"] = f"{stem}.mp4" if v else None

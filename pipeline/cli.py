@@ -52,6 +52,12 @@ def register(sub: argparse._SubParsersAction) -> None:
                    "this loses the episode)")
     c.add_argument("--video", action="store_true",
                    help="record camera images and write an MP4 per episode (slower)")
+    from gammapilot.client.cli import PICTURES
+
+    c.add_argument("--pictures", choices=PICTURES, default="all",
+                   help="which episodes get their top view and count-rate map in the reports: "
+                   "all (default), failed (those that did not succeed; the pipeline's choice, "
+                   "a third of the evaluation's CPU saved) or none")
     c.add_argument("--scene", default=None,
                    help="only this built-in scene (default: cycle the five)")
     from gammapilot.sim_harness.scene_args import add_mesh_arguments
@@ -124,7 +130,7 @@ def _closed_loop(args: argparse.Namespace) -> int:
     ev = Evaluation(episodes=args.episodes, seed=args.seed, stream=args.stream,
                     references=not args.no_references,
                     scene_args=_scene_args(args), query_timeout_s=args.query_timeout_s,
-                    video=args.video)
+                    video=args.video, pictures=args.pictures)
     rows = evaluate(models, ev, out)
     print(table(rows))
     print(f"wrote {out / 'table.md'}, {out / 'table.json'}; reports under {out}/<label>/report")

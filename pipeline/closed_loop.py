@@ -160,6 +160,7 @@ class Evaluation:
     scene_args: tuple[str, ...] = ()  # rollout's --scene / --mesh and placement flags
     query_timeout_s: float = 10.0
     video: bool = False
+    pictures: str = "all"  # metrics --pictures: which episodes get their PNGs
     progress: bool = True  # the rollout's progress bar on the terminal (else into the log)
 
 
@@ -198,7 +199,7 @@ def run_model(model: ModelSpec, ev: Evaluation, out: Path, refs: bool,
         metrics = subprocess.Popen(
             gammapilot_command("metrics", "--connect", endpoint, "--expect", str(expect),
                                "--timeout-s", "7200", "--out-dir", str(report / "report"),
-                               *([] if ev.video else ["--no-video"])),
+                               "--pictures", ev.pictures, *([] if ev.video else ["--no-video"])),
             env=env, stdout=logf, stderr=logf)
         args = ["rollout", "--episodes", str(ev.episodes), "--connect", endpoint, "--seed",
                 str(ev.seed), "--stream", ev.stream, "--wait-metrics-s", "30",

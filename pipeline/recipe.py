@@ -43,6 +43,9 @@ class EvaluateStep:
     query_timeout_s: float = 10.0
     references: bool = True
     parallel: int = 0  # seeds at once; 0: one per core
+    # which episodes get their PNGs in the reports (metrics --pictures): the failures, a third
+    # of the evaluation's CPU saved against "all"; no effect on the figures
+    pictures: str = "failed"
 
 
 @dataclasses.dataclass
@@ -75,11 +78,15 @@ class Recipe:
         def named(m: Path) -> str:
             return os.path.relpath(m, self.path.parent)
 
+        evaluate = dataclasses.asdict(self.evaluate)
+        if self.evaluate.pictures == EvaluateStep.pictures:
+            del evaluate["pictures"]  # as the recipes written before it was an option hash
+
         return {"name": self.name, "generate": self.generate,
                 "members": [named(m) if s is None else f"{named(m)} (seed {s})"
                             for m, s in zip(self.members, self.member_seeds, strict=True)],
                 "train": dataclasses.asdict(self.train),
-                "evaluate": dataclasses.asdict(self.evaluate),
+                "evaluate": evaluate,
                 "export": {"samples": self.export_samples}}
 
     def sha256(self) -> str:
@@ -181,7 +188,12 @@ def _check(r: Recipe, where: str) -> None:
     if not e.seeds or not all(isinstance(s, int) and s >= 0 for s in e.seeds):
         raise ValueError(f"{where}: evaluate.seeds must be a list of integers >= 0, got "
                          f"{e.seeds!r}")
+    from gammapilot.client.cli import PICTURES
     from gammapilot.pipeline.closed_loop import STOP_RULES
+
+    if e.pictures not in PICTURES:
+        raise ValueError(f"{where}: evaluate.pictures must be one of {', '.join(PICTURES)}, "
+                         f"got {e.pictures!r}")
 
     if e.stop_rule not in STOP_RULES:
         raise ValueError(f"{where}: evaluate.stop_rule must be one of {', '.join(STOP_RULES)}, "

@@ -344,6 +344,7 @@ class Pipeline:
                             Evaluation(episodes=ev.episodes, seed=seed,
                                        references=ev.references,
                                        query_timeout_s=ev.query_timeout_s,
+                                       pictures=ev.pictures,
                                        progress=progress and self.progress),
                             folder, echo=False)
             return rows, time.monotonic() - t0

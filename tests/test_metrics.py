@@ -178,6 +178,30 @@ def test_a_summary_that_overtakes_its_last_steps_waits_for_them(tmp_path):
     assert (tmp_path / "r-service-ep0.png").stat().st_size > 1000
 
 
+@pytest.mark.parametrize("pictures", ["failed", "none"])
+def test_pictures_failed_draws_only_the_episodes_that_did_not_succeed(tmp_path, pictures):
+    from gammapilot.client.metrics_client import Collector, MetricsConfig
+    from gammapilot.contract.telemetry import encode_step, encode_summary
+
+    c = Collector(MetricsConfig(out_dir=str(tmp_path), video=False, pictures=pictures))
+    for ep, end in ((0, "stopped"), (1, "time_limit")):
+        for s in steps_along(np.linspace(0, 0.04, 41), 0.02):
+            s = {**s, "K": np.eye(3), "T_world_cam": np.eye(4), "tick": s["tick"].astype(
+                np.int64)}
+            c.on_message("step", encode_step(s, "r", ep, "service"))
+        c.on_message("summary", encode_summary(summary(episode=ep, end_reason=end)))
+    ok, failed = sorted(c.flush(), key=lambda m: m["episode"])
+    assert ok["success"] and not failed["success"]
+    assert ok["picture"] is None and not (tmp_path / "r-service-ep0.png").exists()
+    if pictures == "failed":
+        assert failed["picture"] == "r-service-ep1.png"
+        assert (tmp_path / "r-service-ep1.png").stat().st_size > 1000
+    else:
+        assert failed["picture"] is None and not list(tmp_path.glob("*.png"))
+    with pytest.raises(ValueError, match="pictures: one of all, failed, none"):
+        MetricsConfig(pictures="some")
+
+
 def test_a_lost_step_is_scored_after_the_grace_time_and_late_ones_are_counted(tmp_path):
     from gammapilot.contract.telemetry import encode_summary
 

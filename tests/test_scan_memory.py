@@ -71,6 +71,22 @@ def test_the_running_max_history_map_is_the_graphs_bit_for_bit():
                        probe.history_map(hist, 0.004))
 
 
+def test_the_chunked_coverage_distances_are_the_graphs_bit_for_bit():
+    probe = camera_probe()
+    g = torch.Generator().manual_seed(1)
+    b = 2 * probe.COVERAGE_CHUNK + 3  # a last chunk shorter than the others
+    poses = torch.stack([pose_at(*(0.08 * torch.rand(2, generator=g) - 0.04).tolist())
+                         for _ in range(b * 10)]).view(b, 10, 7)
+    h, w = len(probe.grid_v), len(probe.grid_u)
+    depth = 0.15 + 0.02 * torch.rand(b, h, w, generator=g)
+    depth[:, :3] = 0.0  # rows without a return
+    mask = (torch.rand(b, h, w, generator=g) > 0.3).float()
+    args = (depth, mask, poses[:, -1], poses[:, :-1], 0.005)
+    whole, chunked = probe.unscanned(*args), probe.unscanned(*args, chunked=True)
+    assert float(whole[1][:, 0].min()) < 1.0  # the look points scanned part of the target
+    assert all(torch.equal(a, c) for a, c in zip(whole, chunked, strict=True))
+
+
 def test_training_draws_each_samples_history_once_as_the_step_would(learn_h5):
     from gammapilot.training.train import build_model, cache_history_maps
 

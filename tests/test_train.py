@@ -92,6 +92,30 @@ def test_each_epoch_is_logged_and_checkpointed_and_best_is_kept(small_h5, tmp_pa
         train(small_h5, run, tiny(3), device="cpu", progress=False)
 
 
+def test_validate_every_skips_validation_but_not_the_weights_or_the_last_epoch(small_h5,
+                                                                              tmp_path):
+    every = tiny(3)
+    every.train.validate_every = 2
+    assert preset("tiny").sha256() == tiny(3).sha256() != every.sha256()
+    assert "validate_every" not in json.dumps(tiny(3).to_dict())  # old configs keep their hash
+    train(small_h5, tmp_path / "all", tiny(3), device="cpu", progress=False)
+    train(small_h5, tmp_path / "every", every, device="cpu", progress=False)
+    rows = [json.loads(x) for x in (tmp_path / "every/metrics.jsonl").read_text().splitlines()]
+    assert [r["epoch"] for r in rows if "val_loss" in r] == [2, 3]  # every 2nd, and the last
+    assert "val_dist_cm" not in rows[0] and rows[0]["train_loss"] > 0
+    best = json.loads((tmp_path / "every/checkpoints/best.json").read_text())
+    assert best["epoch"] == min(rows[1:], key=lambda r: r["val_loss"])["epoch"]
+    a = load_file(str(tmp_path / "all/checkpoints/epoch_0003/model.safetensors"))
+    b = load_file(str(tmp_path / "every/checkpoints/epoch_0003/model.safetensors"))
+    for k in a:  # validating does not touch the training: the same weights bit for bit
+        torch.testing.assert_close(a[k], b[k], rtol=0, atol=0, msg=k)
+    # a run stopped early validates its last epoch, so it keeps a best checkpoint
+    train(small_h5, tmp_path / "stopped", every, device="cpu", progress=False, stop_after_epoch=1)
+    assert json.loads((tmp_path / "stopped/checkpoints/best.json").read_text())["epoch"] == 1
+    with pytest.raises(ValueError, match="validate_every"):
+        type(every.train)(validate_every=0)
+
+
 def test_resume_refuses_another_dataset_naming_both(small_h5, learn_h5, tmp_path):
     run = tmp_path / "run"
     train(small_h5, run, tiny(2), device="cpu", progress=False, stop_after_epoch=1)

@@ -17,6 +17,7 @@ the flags it replaces give the same config and the same config hash.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import tomllib
 from pathlib import Path
@@ -108,7 +109,7 @@ def set_fields(cfg: ExperimentConfig, items: list[tuple[str, Any]],
     The config is rebuilt, so every field is validated again. An unknown key, a section given a
     value or a value of another kind is refused, naming `source` and the field.
     """
-    d = cfg.to_dict()
+    d = dataclasses.asdict(cfg)  # every field (to_dict leaves out some at their default)
     for key, value in items:
         node, parts = d, key.split(".")
         for part in parts[:-1]:

@@ -268,6 +268,10 @@ class TrainConfig:
     # Validation figure that picks the best checkpoint (lower is better). The loss includes the
     # NLL, which grows as the predicted variance turns overconfident; val_dist_cm is the task's.
     select_by: str = "val_loss"
+    # validate every k-th epoch and the last; the best checkpoint is chosen among those. A
+    # recipe whose last epoch is always its best (the shipped one's, in every training of
+    # record) sets its epoch count here and pays for one validation instead of one per epoch
+    validate_every: int = 1
     # > 0: keep an exponential moving average of the weights (decay per step, warmed up as
     # min(decay, (1 + step) / (10 + step))); validation, checkpoints' model and export use it
     ema_decay: float = 0.0
@@ -277,6 +281,13 @@ class TrainConfig:
             raise ValueError(f"ema_decay: in [0, 1), got {self.ema_decay!r}")
         if self.select_by not in SELECT_BY:
             raise ValueError(f"select_by: one of {', '.join(SELECT_BY)}, got {self.select_by!r}")
+        if not (isinstance(self.validate_every, int) and self.validate_every >= 1):
+            raise ValueError(f"validate_every: an integer >= 1 (epochs), got "
+                             f"{self.validate_every!r}")
+
+    def validates(self, epoch: int) -> bool:
+        """Whether epoch `epoch` (from 1) is validated: every `validate_every`-th, and the last."""
+        return epoch % self.validate_every == 0 or epoch == self.epochs
 
 
 @dataclasses.dataclass
@@ -288,8 +299,15 @@ class ExperimentConfig:
     train: TrainConfig = dataclasses.field(default_factory=TrainConfig)
 
     def to_dict(self) -> dict[str, Any]:
-        """Return the config as a plain dict (`dataclasses.asdict`)."""
-        return dataclasses.asdict(self)
+        """Return the config as a plain dict (`dataclasses.asdict`).
+
+        `train.validate_every` appears only when it is not 1, so the configs written before it
+        existed keep their text and `sha256` (the shipped model's card names them).
+        """
+        d = dataclasses.asdict(self)
+        if self.train.validate_every == 1:
+            del d["train"]["validate_every"]
+        return d
 
     def to_json(self) -> str:
         """Return the config as JSON text with sorted keys."""

@@ -108,6 +108,8 @@ class ProbeChannels(nn.Module):
     `K_net` is K at the network input's resolution (see `set_camera`).
     """
 
+    COVERAGE_CHUNK = 4  # samples per product in `unscanned(chunked=True)`: 4.7 MB at 64 x 64
+
     def __init__(self, height: int, width: int, sigma_px: float, reach_m: float) -> None:
         super().__init__()
         self.sigma_px, self.reach_m = float(sigma_px), float(reach_m)
@@ -223,6 +225,7 @@ class ProbeChannels(nn.Module):
     def unscanned(
         self, depth: torch.Tensor, mask: torch.Tensor, pose: torch.Tensor,
         history: torch.Tensor, radius_m: float, soft_m: float = 0.002,
+        chunked: bool = False,
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """Return what of the target area is still to scan, from the whole image (not the crop).
 
@@ -236,6 +239,10 @@ class ProbeChannels(nn.Module):
         not), the visible target's area (cm^2; the arm hides part of it), and the unscanned
         area's centroid relative to where the probe looks (cm, camera frame; 0 when nothing is
         left). A stop and a direction need the whole area, which the probe crop does not show.
+        `chunked`: take the nearest look point's distance a few samples at a time: the same
+        values bit for bit (each is the same 4-term product), a quarter of the time in eager
+        PyTorch (the [B, hw, n] products stay in cache instead of 75 MB for 64 samples), but a
+        loop an exported graph would unroll, so only for training and validation batches.
         """
         b, n = history.shape[0], history.shape[1] + 1
         _, look = self.points(torch.cat([history, pose[:, None]], dim=1).reshape(b * n, 7))
@@ -247,8 +254,15 @@ class ProbeChannels(nn.Module):
         # the last axis (reduced there: see history_map)
         ones = torch.ones_like(pts[:, :, :1])
         rhs = torch.cat([-2 * look, (look**2).sum(-1, keepdim=True)], dim=-1)  # [B, n, 4]
-        part = torch.cat([pts, ones], dim=-1) @ rhs.transpose(1, 2)  # [B, hw, n]
-        dmin = ((pts**2).sum(-1) + part.amin(dim=-1)).clamp(min=0).sqrt()  # [B, hw]
+        lhs, rhs = torch.cat([pts, ones], dim=-1), rhs.transpose(1, 2)
+        if chunked:
+            near = lhs.new_empty(lhs.shape[:2])
+            k = self.COVERAGE_CHUNK
+            for s in range(0, b, k):
+                torch.amin(torch.bmm(lhs[s:s + k], rhs[s:s + k]), dim=-1, out=near[s:s + k])
+        else:
+            near = (lhs @ rhs).amin(dim=-1)  # [B, hw, n] -> [B, hw]
+        dmin = ((pts**2).sum(-1) + near).clamp(min=0).sqrt()  # [B, hw]
         target = (mask * (depth > 0)).flatten(1)
         pixel_m2 = (depth**2).flatten(1) / (self.K_net[0, 0] * self.K_net[1, 1])
         a_target = (target * pixel_m2).sum(1)
@@ -528,6 +542,7 @@ class GammaPolicy(_SharedPolicy):
     def prepare(
         self, image: torch.Tensor, pose: torch.Tensor, crop_jitter: torch.Tensor | None = None,
         history: torch.Tensor | None = None, history_map: torch.Tensor | None = None,
+        chunked: bool = False,
     ) -> Inputs:
         """Turn a raw image [B, 5, h, w] into the encoder's input and the graph's features.
 
@@ -543,6 +558,8 @@ class GammaPolicy(_SharedPolicy):
             history: The past poses [B, L, 7] (scan memory), or None.
             history_map: `ProbeChannels.history_map` of `history`, when computed beforehand
                 (training caches it: no augmentation changes it); None computes it here.
+            chunked: The coverage distances a few samples at a time
+                (`ProbeChannels.unscanned`; `prepare_batch` does, an exported graph does not).
         """
         c = self.config
         if c.history_length and (history is None or history.shape[1:] != (c.history_length, 7)):
@@ -562,7 +579,7 @@ class GammaPolicy(_SharedPolicy):
             x = torch.cat([x, history_map], dim=1)
         if c.coverage_input:
             left, raw = self.probe.unscanned(image[:, 3], image[:, 4], pose, history,
-                                             c.coverage_radius_m)
+                                             c.coverage_radius_m, chunked=chunked)
             x = torch.cat([x, left], dim=1)
             # to O(1) scale: shares as they are, areas as log(1 + cm^2), the centroid in dm
             feats = torch.cat([raw[:, 0:1], torch.log1p(raw[:, 1:2]), raw[:, 2:3],
@@ -585,9 +602,9 @@ class GammaPolicy(_SharedPolicy):
         return self.probe.history_map(history, self.config.history_sigma_m, running_max)
 
     def prepare_batch(self, batch: Mapping[str, torch.Tensor]) -> Inputs:
-        """`prepare` a training or validation batch (its optional keys as they are)."""
+        """`prepare` a training or validation batch (its optional keys as they are; chunked)."""
         return self.prepare(batch["image"], batch["pose"], batch.get("crop_jitter"),
-                            batch.get("history"), batch.get("history_map"))
+                            batch.get("history"), batch.get("history_map"), chunked=True)
 
     def trunk(
         self, image: torch.Tensor, pose: torch.Tensor, crop_jitter: torch.Tensor | None = None,

@@ -156,14 +156,16 @@ def plot_losses(metrics: list[dict[str, Any]], target: Path) -> None:
     from matplotlib.ticker import MaxNLocator
 
     ep = [m["epoch"] for m in metrics]
+    val = [m for m in metrics if "val_loss" in m]  # the validated epochs (validate_every)
+    val_ep = [m["epoch"] for m in val]
     fig, ax = plt.subplots(1, 2, figsize=(10, 4))
     ax[0].plot(ep, [m["train_loss"] for m in metrics], "o-", label="train")
-    ax[0].plot(ep, [m["val_loss"] for m in metrics], "s-", label="validation")
+    ax[0].plot(val_ep, [m["val_loss"] for m in val], "s-", label="validation")
     ax[0].set_xlabel("epoch")
     ax[0].set_ylabel("hybrid loss")
     ax[0].legend()
     ax[0].grid(alpha=0.3)
-    ax[1].plot(ep, [m["val_dist_cm"] for m in metrics], "s-", color="C2")
+    ax[1].plot(val_ep, [m["val_dist_cm"] for m in val], "s-", color="C2")
     ax[1].set_xlabel("epoch")
     ax[1].set_ylabel("validation distance error [cm]")
     ax[1].grid(alpha=0.3)
@@ -480,22 +482,30 @@ class Trainer:
             f.write(json.dumps(row) + "\n")
         plot_losses(self.history, self.out / "loss.png")
         if self.show:
-            tqdm.write(
-                f"epoch {epoch}: train {row['train_loss']:.4f}  val {row['val_loss']:.4f}  "
-                f"val dist {row['val_dist_cm']:.2f} cm  ({row['epoch_time_s']:.1f} s)"
-            )
+            val = (f"val {row['val_loss']:.4f}  val dist {row['val_dist_cm']:.2f} cm"
+                   if "val_loss" in row else "not validated (validate_every)")
+            tqdm.write(f"epoch {epoch}: train {row['train_loss']:.4f}  {val}  "
+                       f"({row['epoch_time_s']:.1f} s)")
 
-    def run_epoch(self, epoch: int) -> dict[str, Any]:
-        """Train, validate (the EMA when the run keeps one) and record; the metrics row."""
+    def run_epoch(self, epoch: int, final: bool = False) -> dict[str, Any]:
+        """Train, validate and record one epoch; the metrics row.
+
+        Validates the EMA when the run keeps one, on the epochs `TrainConfig.validates` names
+        and on a `final` one (where a run stops early: it keeps a best checkpoint); a row
+        without validation figures otherwise.
+        """
         t0 = time.perf_counter()
         tc = self.cfg.train
         train_logs = self.train_epoch(epoch)
-        scored = self.ema if self.ema is not None else self.model
-        val = validate(scored, self.valid_data, self.dev, self.info, max(64, tc.batch_size))
+        val: dict[str, float] = {}
+        if final or tc.validates(epoch):
+            scored = self.ema if self.ema is not None else self.model
+            val = validate(scored, self.valid_data, self.dev, self.info, max(64, tc.batch_size))
         row = {"epoch": epoch, **train_logs, **val, "lr": self.sched.get_last_lr()[0],
                "epoch_time_s": time.perf_counter() - t0}
-        improved = val[tc.select_by] < self.best_val
-        self.best_val = min(self.best_val, val[tc.select_by])
+        improved = bool(val) and val[tc.select_by] < self.best_val
+        if val:
+            self.best_val = min(self.best_val, val[tc.select_by])
         if self.info.main:
             self.save_epoch(epoch, row, improved)
         if self.info.world > 1:
@@ -511,8 +521,9 @@ class Trainer:
         summary: dict[str, Any] = dict(self.history[-1]) if self.history else {}
         if self.start_epoch > tc.epochs and self.show:
             tqdm.write(f"{self.out}: already trained to epoch {tc.epochs}; nothing to do")
-        for epoch in range(self.start_epoch, min(tc.epochs, stop_after_epoch or tc.epochs) + 1):
-            row = self.run_epoch(epoch)
+        last = min(tc.epochs, stop_after_epoch or tc.epochs)
+        for epoch in range(self.start_epoch, last + 1):
+            row = self.run_epoch(epoch, final=epoch == last)
             summary = {**row, "best_val": self.best_val, "select_by": tc.select_by}
         if self.info.world > 1:
             dist.destroy_process_group()
