@@ -10,7 +10,8 @@ train` builds it. Rows, each timed in every round, rounds interleaved:
 - the parts: the history map over one [B, h, w, L] product (the graph's) and by a running max
   (the cache's), the coverage map's look-point distances as a broadcast sum plus a matmul
   against one augmented matmul (`ProbeChannels.unscanned`), and the encoder's forward and
-  backward in both layouts.
+  backward in both layouts, and the coverage map over the whole batch against a few samples
+  at a time (`unscanned(chunked=True)`, what training and validation run).
 
 Prints ms per batch (median over rounds) and the checks that the variants agree.
 
@@ -103,6 +104,8 @@ def main() -> None:
     _, look = probe.points(torch.cat([hist, cached["pose"][:, None]], 1).reshape(-1, 7))
     look = look.view(len(idx), n, 3)
 
+    cover = (depth, cached["image"][:, 4], cached["pose"], hist, pc.coverage_radius_m)
+
     def encoder(m, inp):
         m.encoder(inp).sum().backward()
 
@@ -121,6 +124,10 @@ def main() -> None:
             lambda: _timed(lambda: _distances_sum_matmul(pts, look)),
         "coverage distances: one augmented matmul":
             lambda: _timed(lambda: _distances_augmented(pts, look)),
+        "coverage map: the whole batch at once (the graph's)":
+            lambda: _timed(lambda: probe.unscanned(*cover)),
+        "coverage map: 4 samples at a time (train's)":
+            lambda: _timed(lambda: probe.unscanned(*cover, chunked=True)),
         "encoder forward + backward, contiguous weights":
             lambda: _timed(lambda: encoder(contiguous, x)),
         "encoder forward + backward, channels-last weights":
@@ -132,6 +139,8 @@ def main() -> None:
                                 probe.history_map(hist, pc.history_sigma_m, True))
         dist_diff = float((_distances_sum_matmul(pts, look)
                            - _distances_augmented(pts, look)).abs().max())
+        same_cover = all(torch.equal(a, b) for a, b in zip(
+            probe.unscanned(*cover), probe.unscanned(*cover, chunked=True), strict=True))
     for fn in rows.values():  # warm-up: allocators, oneDNN's kernels
         fn()
     for _ in range(args.rounds):
@@ -143,7 +152,7 @@ def main() -> None:
     for name, t in times.items():
         print(f"{name:58s} {1000 * statistics.median(t):9.1f}")
     print(f"history maps equal bit for bit: {same_maps}; coverage distances max difference "
-          f"{dist_diff:.2e} m^2")
+          f"{dist_diff:.2e} m^2; coverage maps chunked equal bit for bit: {same_cover}")
 
 
 if __name__ == "__main__":

@@ -351,8 +351,8 @@ class Pipeline:
 
         at_once = min(len(todo), ev.parallel or (os.cpu_count() or 1)) or 1
         if at_once > 1:
-            self.echo(f"pipeline: evaluate seeds {', '.join(str(s) for s, _, _ in todo)}, "
-                      f"{at_once} at once")
+            self.echo(f"pipeline: evaluate seeds {', '.join(str(s) for s, _, _ in todo)} side "
+                      f"by side ({at_once} at once)")
         with ThreadPoolExecutor(max_workers=at_once) as pool:
             # one progress bar on the terminal: the first evaluation's
             futures = {pool.submit(one, seed, folder, i == 0): (seed, key)

@@ -178,6 +178,9 @@ CASES = [
      "--set: expected KEY=VALUE, got 'train.epochs'", ("r",)),
     ("train-set-a-word-for-a-number", "train {h5} --config tiny --set train.epochs=x --out r",
      '--set train.epochs: expected a number, got "x"', ("r",)),
+    ("train-validate-every-zero",
+     "train {h5} --config tiny --set train.validate_every=0 --out r",
+     "validate_every: an integer >= 1 (epochs), got 0", ("r",)),
     ("train-init-from-nothing", "train {h5} --config tiny --init-from nothere --out r",
      "nothere: not a checkpoint folder or a run directory", ("r",)),
     ("train-add-train-missing", "train {h5} --config tiny --add-train absent.h5 --out r",
@@ -246,6 +249,8 @@ CASES = [
      "--model m: TMP/absent.onnx does not exist", ("cl",)),
     ("closed-loop-bad-stop-rule", "closed-loop --model m={junk_onnx}:never --out cl",
      "--model m: the stop rule must be one of auto, done, motion, both", ("cl",)),
+    ("closed-loop-unknown-pictures", "closed-loop --model m={onnx} --pictures some --out cl",
+     "argument --pictures: invalid choice: 'some'", ("cl",)),
     # sizes bounded above as well as below
     ("scene-image-too-large", "scene show --width 99999 --cache-dir c --out s.png",
      "--width: must be <= 2048 px, got 99999", ("s.png", "c")),

@@ -40,7 +40,7 @@ def test_every_training_recipe_loads_and_is_named_after_its_file(path):
 def test_the_shipped_members_are_the_documented_set_flags():
     flags = ["policy.stop_label=soft", "policy.tilt_input=true",
              "train.augment.pose_tilt_deg=25", "train.augment.pose_shift_m=0.003",
-             "train.epochs=3", "train.validate_every=3"]
+             "train.epochs=3"]
     for name, within in (("scan-stop3", 0.003), ("scan-stop6", 0.006)):
         by_flags = apply_overrides(preset("coverage"), [*flags, f"policy.stop_within_m={within}",
                                                         f"name={name}"])

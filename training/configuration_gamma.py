@@ -268,9 +268,9 @@ class TrainConfig:
     # Validation figure that picks the best checkpoint (lower is better). The loss includes the
     # NLL, which grows as the predicted variance turns overconfident; val_dist_cm is the task's.
     select_by: str = "val_loss"
-    # validate every k-th epoch and the last; the best checkpoint is chosen among those. A
-    # recipe whose last epoch is always its best (the shipped one's, in every training of
-    # record) sets its epoch count here and pays for one validation instead of one per epoch
+    # validate every k-th epoch and the last; the best checkpoint is chosen among those (the
+    # weights do not depend on it). A recipe whose last epoch is always its best can set its
+    # epoch count here and pay for one validation instead of one per epoch
     validate_every: int = 1
     # > 0: keep an exponential moving average of the weights (decay per step, warmed up as
     # min(decay, (1 + step) / (10 + step))); validation, checkpoints' model and export use it

@@ -1,0 +1,138 @@
+"""What a second look buys: node detection from the expert's raster alone, and with the
+count-aware refine moves of sim_harness/refine.py (a crossing pass or a dwell over each
+candidate the counts leave open), on the same held-out episodes and the same counts.
+
+    .venv/bin/python benchmarks/bench_refine.py [--episodes 50] [--moves none cross dwell]
+
+Held-out episodes as `gammapilot rollout` draws them (seed 0: scene, target area, camera and
+the radiotracer's 0-3 nodes beside the injection site). The probe follows the expert's planned
+path (what it executes in the closed loop, without rendering); its counts are drawn per tick
+from the episode's count stream, the raster's the same for every move; an extension's
+continue that stream. client/localise.py finds the nodes from the whole scan, as the metrics
+client does. Prints per move: the detectable nodes (>= 1 MBq at <= 2 cm) found, the median
+localisation error of those, the false positives per episode, the episodes with every
+detectable node found, the refine moves made and the time they add against the raster's.
+Robot reachability of the extension is not checked here (the raster's is).
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import numpy as np
+
+
+def scan_of(planned, counter, dt: float):
+    """The scan (client.localise.Scan) of the probe following `planned`, its counts drawn."""
+    from gammapilot.client.gamma import probe_axis
+    from gammapilot.client.localise import Scan
+
+    poses = planned.pose_world
+    return Scan(poses[:, :3], probe_axis(poses), planned.surface_world, counter.counts(poses), dt)
+
+
+def episode(world, ep, gen, seed: int, e: int, moves: list[str], cfg_kw: dict) -> dict:
+    """One episode's figures per move (found, errors, false positives, moves, added time)."""
+    from gammapilot.client.localise import LocaliseConfig, Scan, localise, match
+    from gammapilot.sim_harness.collect import COUNT_DRAWS
+    from gammapilot.sim_harness.radiotracer import INJECTION, ProbeCounter
+    from gammapilot.sim_harness.refine import RefineConfig, extension, joined, open_candidates
+    from gammapilot.sim_harness.rollout import STREAMS
+
+    src = ep.sources
+    nodes = [i for i, k in enumerate(src.kind) if k == "node"]
+    inj = [i for i, k in enumerate(src.kind) if k == INJECTION]
+    injection = ({"position": src.position_world[inj[0]], "surface": src.surface_world[inj[0]],
+                  "normal": src.normal_world[inj[0]]} if inj else None)
+    region = np.asarray(ep.polygon.exterior.coords)
+    probe, rate = gen.radiation.probe, gen.expert.control_rate_hz
+    base = np.asarray(world.config.robot.base_position_m, float)
+    c = np.asarray(ep.polygon.centroid.coords[0])
+    heading = np.array([*(base[:2] - c) / np.linalg.norm(base[:2] - c), 0.0])
+    out = {}
+    for move in moves:
+        counter = ProbeCounter(world, src, probe, rate, np.random.default_rng(
+            [seed, STREAMS["held_out"] + e, COUNT_DRAWS]))
+        raster = scan_of(ep.planned, counter, 1.0 / rate)
+        cfg = RefineConfig(move=move, **cfg_kw)
+        t0 = time.perf_counter()
+        targets = ([] if move == "none" else
+                   open_candidates(raster, probe, injection, region,
+                                   LocaliseConfig().threshold, cfg))
+        ext = extension(ep.planned, ep.plane, world, targets, cfg, gen.expert, heading,
+                        gen.coverage.angle_deg)
+        plan_s = time.perf_counter() - t0
+        scan = raster
+        if ext is not None:
+            more = scan_of(ext, counter, 1.0 / rate)
+            scan = Scan(np.concatenate([raster.face, more.face]),
+                        np.concatenate([raster.axis, more.axis]),
+                        np.concatenate([raster.surface, more.surface]),
+                        np.concatenate([raster.counts, more.counts]), raster.dt)
+        found, _ = localise(scan, probe, injection, region_xy=region)
+        m = match(found, src.position_world[nodes], src.activity_mbq[nodes], src.depth_m[nodes])
+        added = 0.0 if ext is None else float(ext.time_s[-1] - ep.planned.time_s[-1])
+        out[move] = {**m, "moves": len(targets) if ext is not None else 0, "added_s": added,
+                     "raster_s": float(ep.planned.duration_s), "plan_s": plan_s,
+                     "ticks": len(joined(ep.planned, ext).time_s)}
+    return out
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--episodes", type=int, default=50,
+                    help="held-out episodes (cycling the five built-in scenes; default 50)")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--moves", nargs="+", default=["none", "cross", "dwell"],
+                    help="refine moves to compare (none: the raster alone)")
+    ap.add_argument("--open-lr", type=float, default=9.0)
+    ap.add_argument("--ambiguity-mm", type=float, default=4.0)
+    ap.add_argument("--cross-half-cm", type=float, default=2.0)
+    ap.add_argument("--dwell-s", type=float, default=3.0)
+    args = ap.parse_args()
+
+    from tqdm import tqdm
+
+    from gammapilot.sim_harness.collect import GeneratorConfig, draw_episode, world_for
+    from gammapilot.sim_harness.refine import MOVES
+    from gammapilot.sim_harness.rollout import HELD_OUT
+
+    bad = [m for m in args.moves if m not in MOVES]
+    if bad or args.episodes < 1:
+        ap.error(f"--moves: one or more of {', '.join(MOVES)}; --episodes >= 1")
+    cfg_kw = {"open_lr": args.open_lr, "ambiguity_m": args.ambiguity_mm / 1000,
+              "cross_half_m": args.cross_half_cm / 100, "dwell_s": args.dwell_s}
+    gen = GeneratorConfig(seed=args.seed)
+    worlds: dict = {}
+    rows: dict[str, list[dict]] = {m: [] for m in args.moves}
+    try:
+        for e in tqdm(range(args.episodes), desc="episodes"):
+            world = world_for(gen.scenes[e % len(gen.scenes)], worlds)
+            ep, _, _ = draw_episode(world, np.random.default_rng([args.seed, HELD_OUT + e]), gen,
+                                    record=False)
+            for move, r in episode(world, ep, gen, args.seed, e, args.moves, cfg_kw).items():
+                rows[move].append(r)
+    finally:
+        for w in worlds.values():
+            w.close()
+    print(f"{args.episodes} held-out episodes of seed {args.seed}; nodes >= 1 MBq at <= 2 cm")
+    print("| move | detectable nodes found | median error mm | false pos./ep. | episodes all "
+          "found | moves/ep. | added time % of the raster's |")
+    print("|---|---|---|---|---|---|---|")
+    for move, rs in rows.items():
+        det = sum(r["nodes_detectable"] for r in rs)
+        got = sum(r["detectable_found"] for r in rs)
+        errs = [x for r in rs for x, d in zip(r["localisation_errors_mm"], r["detectable"],
+                                             strict=True) if d and x is not None]
+        fp = np.mean([r["false_positives"] for r in rs])
+        allf = np.mean([r["all_detectable_found"] for r in rs])
+        added = 100 * sum(r["added_s"] for r in rs) / sum(r["raster_s"] for r in rs)
+        print(f"| {move} | {got} of {det} ({100 * got / max(det, 1):.0f} %) | "
+              f"{np.median(errs) if errs else float('nan'):.1f} | {fp:.2f} | {100 * allf:.0f} % | "
+              f"{np.mean([r['moves'] for r in rs]):.2f} | {added:.0f} |")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

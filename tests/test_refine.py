@@ -1,0 +1,107 @@
+"""The count-aware refine moves: a node one raster line leaves open gets a crossing pass over
+its estimate, planned on the tissue after the raster, and the second line of sight decides it."""
+
+import numpy as np
+import pytest
+
+from gammapilot.client.gamma import ProbeModel
+from gammapilot.client.localise import LocaliseConfig, Scan, localise
+from gammapilot.sim_harness.expert import ExpertConfig, ScanPlane, plan_path
+from gammapilot.sim_harness.refine import RefineConfig, extension, joined, open_candidates
+
+PROBE = ProbeModel()
+EXPERT = ExpertConfig()
+PLANE = ScanPlane(np.zeros(2), np.array([1.0, 0.0]), np.array([0.0, 1.0]))  # u = x, v = y
+HEADING = np.array([1.0, 0.0, 0.0])
+
+
+class Flat:
+    """Flat tissue at z = 0, `half_m` wide around the origin in x and y."""
+
+    def __init__(self, half_m: float = 0.1):
+        self.half_m = half_m
+
+    def project_down(self, xy):
+        xy = np.asarray(xy, float)
+        hit = np.all(np.abs(xy) <= self.half_m, axis=1)
+        return (np.column_stack([xy, np.zeros(len(xy))]), np.tile([0, 0, 1.0], (len(xy), 1)),
+                hit)
+
+
+def raster(surface=None):
+    """One raster line along x at y = 0, 6 cm: what a thin target area gets."""
+    return plan_path(np.array([[-0.03, 0.0], [0.03, 0.0]]), PLANE, surface or Flat(), EXPERT,
+                     HEADING)
+
+
+def counted(planned, node, activity=2.0, seed=0) -> Scan:
+    """The scan of a probe following `planned` over a node at `node`, counts drawn from the
+    model (background 2 cps) with the exact tissue path."""
+    face = planned.pose_world[:, :3]
+    axis = np.tile([0, 0, -1.0], (len(face), 1))
+    node = np.asarray(node, float)
+    r = np.linalg.norm(face - node, axis=1)
+    path = -node[2] * r / (face[:, 2] - node[2])
+    rate = 2.0 + activity * PROBE.unit_rate_cps(face, axis, node[None], path[:, None])[:, 0]
+    counts = np.random.default_rng(seed).poisson(rate * 0.1)
+    return Scan(face, axis, planned.surface_world, counts, 0.1)
+
+
+def test_a_crossing_pass_runs_across_the_raster_through_the_target_after_it():
+    planned = raster()
+    target = np.array([0.01, 0.008])
+    ext = extension(planned, PLANE, Flat(), [target], RefineConfig(), EXPERT, HEADING)
+    dt = 1 / EXPERT.control_rate_hz
+    assert ext.time_s[0] == pytest.approx(planned.time_s[-1] + dt)
+    assert np.all(np.diff(ext.time_s) > 0)
+    surf = ext.surface_world[:, :2]
+    # the pass spans 2 cm to each side of the target, across the raster (along y)
+    on_pass = np.abs(surf[:, 0] - target[0]) < 1e-6
+    assert np.ptp(surf[on_pass, 1]) == pytest.approx(0.04, abs=1e-3)
+    assert np.min(np.linalg.norm(surf - target, axis=1)) < 0.001
+    # at the standoff, pointing down, sign-continuous with the raster
+    assert np.allclose(ext.pose_world[:, 2], EXPERT.standoff_m, atol=1e-9)
+    q = np.concatenate([planned.pose_world[-1:, 3:], ext.pose_world[:, 3:]])
+    assert np.all(np.sum(q[1:] * q[:-1], axis=1) > 0)
+    whole = joined(planned, ext)
+    assert len(whole.time_s) == len(planned.time_s) + len(ext.time_s)
+
+
+def test_a_dwell_holds_over_the_target_and_a_pass_off_the_tissue_is_shortened_or_dropped():
+    planned = raster()
+    target = np.array([0.0, 0.005])
+    dwell = extension(planned, PLANE, Flat(), [target], RefineConfig(move="dwell", dwell_s=2.0),
+                      EXPERT, HEADING)
+    tail = dwell.surface_world[-21:, :2]
+    assert np.allclose(tail, target, atol=1e-9)  # 2 s at 10 Hz, and the tick that arrived
+    narrow = Flat(0.04)  # the tissue ends 4 cm out: a 2 cm pass at y = 0.025 leaves it
+    shortened = extension(planned, PLANE, narrow, [np.array([0.0, 0.025])], RefineConfig(),
+                          EXPERT, HEADING)
+    surf = shortened.surface_world[:, :2]
+    assert np.ptp(surf[np.abs(surf[:, 0]) < 1e-6, 1]) == pytest.approx(0.02, abs=1e-3)
+    assert extension(planned, PLANE, narrow, [np.array([0.0, 0.039])], RefineConfig(),
+                     EXPERT, HEADING) is None
+    assert extension(planned, PLANE, Flat(), [], RefineConfig(), EXPERT, HEADING) is None
+
+
+def test_the_second_line_of_sight_decides_a_node_one_raster_line_leaves_open():
+    node = np.array([0.008, 0.009, -0.012])  # 9 mm beside the line, 1.2 cm deep
+    planned = raster()
+    line = counted(planned, node)
+    cfg = RefineConfig()
+    targets = open_candidates(line, PROBE, None, None, LocaliseConfig().threshold, cfg)
+    assert len(targets) == 1  # found, but where beside the line is open
+    (before,), _ = localise(line, PROBE)
+    ext = extension(planned, PLANE, Flat(), targets, cfg, EXPERT, HEADING)
+    both = counted(joined(planned, ext), node)
+    (after,), _ = localise(both, PROBE)
+    assert after.ambiguity_m < 0.5 * before.ambiguity_m, (before.ambiguity_m, after.ambiguity_m)
+    assert np.linalg.norm(after.position - node) < 0.004
+    assert np.linalg.norm(after.position - node) < np.linalg.norm(before.position - node)
+
+
+def test_bad_settings_are_refused_by_name():
+    with pytest.raises(ValueError, match="move: one of none, cross, dwell"):
+        RefineConfig(move="spiral")
+    with pytest.raises(ValueError, match="cross_half_m"):
+        RefineConfig(cross_half_m=0)
