@@ -32,12 +32,13 @@ def scan_of(planned, counter, dt: float):
     return Scan(poses[:, :3], probe_axis(poses), planned.surface_world, counter.counts(poses), dt)
 
 
-def episode(world, ep, gen, seed: int, e: int, moves: list[str], cfg_kw: dict) -> dict:
+def episode(world, ep, gen, seed: int, stream: str, e: int, moves: list[str],
+            cfg_kw: dict) -> dict:
     """One episode's figures per move (found, errors, false positives, moves, added time)."""
-    from gammapilot.client.localise import LocaliseConfig, Scan, localise, match
+    from gammapilot.client.localise import LocaliseConfig, localise, match
     from gammapilot.sim_harness.collect import COUNT_DRAWS
     from gammapilot.sim_harness.radiotracer import INJECTION, ProbeCounter
-    from gammapilot.sim_harness.refine import RefineConfig, extension, joined, open_candidates
+    from gammapilot.sim_harness.refine import RefineConfig, refine
     from gammapilot.sim_harness.rollout import STREAMS
 
     src = ep.sources
@@ -53,29 +54,19 @@ def episode(world, ep, gen, seed: int, e: int, moves: list[str], cfg_kw: dict) -
     out = {}
     for move in moves:
         counter = ProbeCounter(world, src, probe, rate, np.random.default_rng(
-            [seed, STREAMS["held_out"] + e, COUNT_DRAWS]))
+            [seed, STREAMS[stream] + e, COUNT_DRAWS]))
         raster = scan_of(ep.planned, counter, 1.0 / rate)
-        cfg = RefineConfig(move=move, **cfg_kw)
         t0 = time.perf_counter()
-        targets = ([] if move == "none" else
-                   open_candidates(raster, probe, injection, region,
-                                   LocaliseConfig().threshold, cfg))
-        ext = extension(ep.planned, ep.plane, world, targets, cfg, gen.expert, heading,
-                        gen.coverage.angle_deg)
+        measure = lambda p, c=counter: scan_of(p, c, 1.0 / rate)  # noqa: E731
+        path, scan, made = refine(ep.planned, raster, measure, ep.plane, world, probe,
+                                  injection, region, LocaliseConfig().threshold,
+                                  RefineConfig(move=move, **cfg_kw), gen.expert, heading,
+                                  gen.coverage.angle_deg)
         plan_s = time.perf_counter() - t0
-        scan = raster
-        if ext is not None:
-            more = scan_of(ext, counter, 1.0 / rate)
-            scan = Scan(np.concatenate([raster.face, more.face]),
-                        np.concatenate([raster.axis, more.axis]),
-                        np.concatenate([raster.surface, more.surface]),
-                        np.concatenate([raster.counts, more.counts]), raster.dt)
         found, _ = localise(scan, probe, injection, region_xy=region)
         m = match(found, src.position_world[nodes], src.activity_mbq[nodes], src.depth_m[nodes])
-        added = 0.0 if ext is None else float(ext.time_s[-1] - ep.planned.time_s[-1])
-        out[move] = {**m, "moves": len(targets) if ext is not None else 0, "added_s": added,
-                     "raster_s": float(ep.planned.duration_s), "plan_s": plan_s,
-                     "ticks": len(joined(ep.planned, ext).time_s)}
+        out[move] = {**m, "moves": sum(made), "added_s": path.duration_s - ep.planned.duration_s,
+                     "raster_s": float(ep.planned.duration_s), "plan_s": plan_s}
     return out
 
 
@@ -84,39 +75,47 @@ def main() -> int:
     ap.add_argument("--episodes", type=int, default=50,
                     help="held-out episodes (cycling the five built-in scenes; default 50)")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--stream", choices=["held_out", "valid"], default="held_out",
+                    help="held_out (default) or valid: tune the settings there, never on the "
+                    "held-out episodes")
     ap.add_argument("--moves", nargs="+", default=["none", "cross", "dwell"],
                     help="refine moves to compare (none: the raster alone)")
     ap.add_argument("--open-lr", type=float, default=9.0)
     ap.add_argument("--ambiguity-mm", type=float, default=4.0)
-    ap.add_argument("--cross-half-cm", type=float, default=2.0)
+    ap.add_argument("--cross-half-cm", type=float, default=3.0)
     ap.add_argument("--dwell-s", type=float, default=3.0)
+    ap.add_argument("--rounds", type=int, default=1, help="localise and look again at most this "
+                    "many times (default 1)")
     args = ap.parse_args()
 
     from tqdm import tqdm
 
     from gammapilot.sim_harness.collect import GeneratorConfig, draw_episode, world_for
     from gammapilot.sim_harness.refine import MOVES
-    from gammapilot.sim_harness.rollout import HELD_OUT
+    from gammapilot.sim_harness.rollout import STREAMS
 
     bad = [m for m in args.moves if m not in MOVES]
     if bad or args.episodes < 1:
         ap.error(f"--moves: one or more of {', '.join(MOVES)}; --episodes >= 1")
     cfg_kw = {"open_lr": args.open_lr, "ambiguity_m": args.ambiguity_mm / 1000,
-              "cross_half_m": args.cross_half_cm / 100, "dwell_s": args.dwell_s}
+              "cross_half_m": args.cross_half_cm / 100, "dwell_s": args.dwell_s,
+              "rounds": args.rounds}
     gen = GeneratorConfig(seed=args.seed)
     worlds: dict = {}
     rows: dict[str, list[dict]] = {m: [] for m in args.moves}
     try:
-        for e in tqdm(range(args.episodes), desc="episodes"):
+        for e in tqdm(range(args.episodes), desc="episodes", disable=None):  # off in a log
             world = world_for(gen.scenes[e % len(gen.scenes)], worlds)
-            ep, _, _ = draw_episode(world, np.random.default_rng([args.seed, HELD_OUT + e]), gen,
-                                    record=False)
-            for move, r in episode(world, ep, gen, args.seed, e, args.moves, cfg_kw).items():
+            ep, _, _ = draw_episode(world, np.random.default_rng(
+                [args.seed, STREAMS[args.stream] + e]), gen, record=False)
+            for move, r in episode(world, ep, gen, args.seed, args.stream, e, args.moves,
+                                   cfg_kw).items():
                 rows[move].append(r)
     finally:
         for w in worlds.values():
             w.close()
-    print(f"{args.episodes} held-out episodes of seed {args.seed}; nodes >= 1 MBq at <= 2 cm")
+    print(f"{args.episodes} episodes of seed {args.seed}'s {args.stream} stream; refine "
+          f"settings {cfg_kw}; nodes >= 1 MBq at <= 2 cm")
     print("| move | detectable nodes found | median error mm | false pos./ep. | episodes all "
           "found | moves/ep. | added time % of the raster's |")
     print("|---|---|---|---|---|---|---|")

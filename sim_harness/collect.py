@@ -375,6 +375,7 @@ def collect_demo(index: int, cfg: GeneratorConfig, cache: dict[int, Any]) -> tup
     if not 0 <= index < cfg.n_demos:
         raise ValueError(f"index: {index} is outside 0..{cfg.n_demos - 1}")
     world = world_for(cfg.scenes[index % len(cfg.scenes)], cache)
+    world.reset_renderer()  # the same frames whichever demonstrations the worker made before
     rng = np.random.default_rng([cfg.seed, index])
     try:
         ep, rec, rejected = draw_episode(world, rng, cfg, record=True)

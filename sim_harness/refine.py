@@ -39,17 +39,20 @@ class RefineConfig:
     move: str = "cross"
     open_lr: float = 9.0  # 2 ln LR from which a candidate is "may be there" (chance ~1e-2 each)
     ambiguity_m: float = 0.004  # a found node this ambiguous is looked at again
-    cross_half_m: float = 0.02  # a crossing pass reaches this far to each side of the estimate
+    # a crossing pass reaches this far to each side of the estimate (3 cm: chosen on the
+    # validation stream against 2 and 4, docs/results/2026-12-count-aware-refine.md)
+    cross_half_m: float = 0.03
     dwell_s: float = 3.0
-    max_moves: int = 3
+    max_moves: int = 3  # per round
+    rounds: int = 1  # localise, look again, localise ...: at most this many times
 
     def __post_init__(self) -> None:
         if self.move not in MOVES:
             raise ValueError(f"move: one of {', '.join(MOVES)}, got {self.move!r}")
         if not (self.open_lr > 0 and self.ambiguity_m >= 0 and self.cross_half_m > 0
-                and self.dwell_s > 0 and self.max_moves >= 0):
+                and self.dwell_s > 0 and self.max_moves >= 0 and self.rounds >= 1):
             raise ValueError("open_lr, cross_half_m and dwell_s must be > 0, ambiguity_m and "
-                             "max_moves >= 0")
+                             "max_moves >= 0, rounds >= 1")
 
 
 def open_candidates(scan, probe, injection, region_xy, threshold: float,
@@ -132,3 +135,34 @@ def joined(planned: PlannedPath, ext: PlannedPath | None) -> PlannedPath:
         return planned
     return PlannedPath(*(np.concatenate([getattr(planned, f.name), getattr(ext, f.name)])
                          for f in dataclasses.fields(PlannedPath)))
+
+
+def concat_scans(a, b):
+    """Return scan `a` followed by scan `b` (client.localise.Scan, the same tick dt)."""
+    from gammapilot.client.localise import Scan
+
+    return Scan(*(np.concatenate([getattr(a, k), getattr(b, k)])
+                  for k in ("face", "axis", "surface", "counts")), a.dt)
+
+
+def refine(planned: PlannedPath, scan, measure, plane, surface, probe, injection, region_xy,
+           threshold: float, cfg: RefineConfig, expert: ExpertConfig, heading_world: np.ndarray,
+           raster_angle_deg: float = 0.0) -> tuple[PlannedPath, object, list[int]]:
+    """Look again where the counts leave a node open, up to `cfg.rounds` times.
+
+    `scan` is what the probe measured along `planned`; `measure(path)` returns the scan of a
+    planned extension (the probe following it, its counts drawn). Each round localises the
+    whole scan so far (`open_candidates`), plans the moves over what is open (`extension`)
+    and measures them; it stops when nothing is open or no move fits on the tissue.
+    Returns the whole path, the whole scan and the moves made in each round.
+    """
+    moves: list[int] = []
+    for _ in range(cfg.rounds if cfg.move != "none" else 0):
+        targets = open_candidates(scan, probe, injection, region_xy, threshold, cfg)
+        ext = extension(planned, plane, surface, targets, cfg, expert, heading_world,
+                        raster_angle_deg)
+        if ext is None:
+            break
+        planned, scan = joined(planned, ext), concat_scans(scan, measure(ext))
+        moves.append(len(targets))
+    return planned, scan, moves

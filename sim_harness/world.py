@@ -452,6 +452,17 @@ class SimWorld:
             mask = polygon_mask(camera.back_project(depth), tissue & (depth > 0), polygon_xy)
         return Frame(rgb=rgb, depth=depth, mask=mask, tissue=tissue, camera=camera)
 
+    def reset_renderer(self) -> None:
+        """Render one fixed 8 x 8 frame, so the next frame does not depend on the last one.
+
+        pybullet's TinyRenderer carries state from one `getCameraImage` call to the next: a
+        frame can differ by one level in a few pixels with the camera, light or colour of the
+        call before it (checked: the same joints, camera and light give other pixels after
+        another scan's frames, the same ones after this fixed frame). A demonstration starts
+        with it, so what it records does not depend on what its worker made before.
+        """
+        self.render(self.default_camera(width=8, height=8), None, Lighting(), (1.0, 1.0, 1.0))
+
     def default_camera(
         self,
         distance_m: float = 0.18,

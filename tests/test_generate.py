@@ -183,6 +183,21 @@ def test_merge_of_shards_refuses_a_missing_shard_by_name(tmp_path):
     assert not out.exists()
 
 
+def test_a_demonstration_records_the_same_frames_whatever_its_worker_made_before():
+    # pybullet's renderer remembers its last call: without SimWorld.reset_renderer a scan's
+    # pixels could differ by one level after another scan of the same scene (a pool's workers
+    # take demonstrations in no fixed order)
+    # (demonstration 28 of the shipped recipe's draw after 23, both of scene 3: 70 of its
+    # frames had a pixel one level off without the reset)
+    cfg = GeneratorConfig(n_demos=1000)
+    alone, _ = collect_demo(28, cfg, {})
+    cache = {}
+    collect_demo(23, cfg, cache)
+    after, _ = collect_demo(28, cfg, cache)
+    assert np.array_equal(alone.pose_world, after.pose_world)
+    assert np.array_equal(alone.rgb, after.rgb)
+
+
 def test_unexecutable_draws_are_rejected_and_counted():
     # Large areas near the patch edge: many draws leave the tissue and are drawn again.
     cfg = dataclasses.replace(

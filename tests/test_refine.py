@@ -7,7 +7,13 @@ import pytest
 from gammapilot.client.gamma import ProbeModel
 from gammapilot.client.localise import LocaliseConfig, Scan, localise
 from gammapilot.sim_harness.expert import ExpertConfig, ScanPlane, plan_path
-from gammapilot.sim_harness.refine import RefineConfig, extension, joined, open_candidates
+from gammapilot.sim_harness.refine import (
+    RefineConfig,
+    extension,
+    joined,
+    open_candidates,
+    refine,
+)
 
 PROBE = ProbeModel()
 EXPERT = ExpertConfig()
@@ -50,7 +56,8 @@ def counted(planned, node, activity=2.0, seed=0) -> Scan:
 def test_a_crossing_pass_runs_across_the_raster_through_the_target_after_it():
     planned = raster()
     target = np.array([0.01, 0.008])
-    ext = extension(planned, PLANE, Flat(), [target], RefineConfig(), EXPERT, HEADING)
+    ext = extension(planned, PLANE, Flat(), [target], RefineConfig(cross_half_m=0.02), EXPERT,
+                    HEADING)
     dt = 1 / EXPERT.control_rate_hz
     assert ext.time_s[0] == pytest.approx(planned.time_s[-1] + dt)
     assert np.all(np.diff(ext.time_s) > 0)
@@ -75,12 +82,13 @@ def test_a_dwell_holds_over_the_target_and_a_pass_off_the_tissue_is_shortened_or
     tail = dwell.surface_world[-21:, :2]
     assert np.allclose(tail, target, atol=1e-9)  # 2 s at 10 Hz, and the tick that arrived
     narrow = Flat(0.04)  # the tissue ends 4 cm out: a 2 cm pass at y = 0.025 leaves it
-    shortened = extension(planned, PLANE, narrow, [np.array([0.0, 0.025])], RefineConfig(),
-                          EXPERT, HEADING)
+    two = RefineConfig(cross_half_m=0.02)
+    shortened = extension(planned, PLANE, narrow, [np.array([0.0, 0.025])], two, EXPERT,
+                          HEADING)
     surf = shortened.surface_world[:, :2]
     assert np.ptp(surf[np.abs(surf[:, 0]) < 1e-6, 1]) == pytest.approx(0.02, abs=1e-3)
-    assert extension(planned, PLANE, narrow, [np.array([0.0, 0.039])], RefineConfig(),
-                     EXPERT, HEADING) is None
+    assert extension(planned, PLANE, narrow, [np.array([0.0, 0.039])], two, EXPERT,
+                     HEADING) is None
     assert extension(planned, PLANE, Flat(), [], RefineConfig(), EXPERT, HEADING) is None
 
 
@@ -98,6 +106,22 @@ def test_the_second_line_of_sight_decides_a_node_one_raster_line_leaves_open():
     assert after.ambiguity_m < 0.5 * before.ambiguity_m, (before.ambiguity_m, after.ambiguity_m)
     assert np.linalg.norm(after.position - node) < 0.004
     assert np.linalg.norm(after.position - node) < np.linalg.norm(before.position - node)
+
+
+def test_refine_looks_again_until_nothing_is_open():
+    node = np.array([0.008, 0.009, -0.012])
+    planned = raster()
+    cfg = RefineConfig(rounds=3)
+    path, scan, moves = refine(planned, counted(planned, node, seed=1),
+                               lambda p: counted(p, node, seed=2), PLANE, Flat(), PROBE, None,
+                               None, LocaliseConfig().threshold, cfg, EXPERT, HEADING)
+    assert moves == [1]  # one crossing pass decides it: no second round
+    assert len(scan.counts) == len(path.time_s) > len(planned.time_s)
+    (found,), _ = localise(scan, PROBE)
+    assert np.linalg.norm(found.position - node) < 0.004
+    same, _, none = refine(planned, counted(planned, node), None, PLANE, Flat(), PROBE, None,
+                           None, 25.0, RefineConfig(move="none"), EXPERT, HEADING)
+    assert same is planned and none == []
 
 
 def test_bad_settings_are_refused_by_name():
