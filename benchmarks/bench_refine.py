@@ -37,20 +37,16 @@ def episode(world, ep, gen, seed: int, stream: str, e: int, moves: list[str],
     """One episode's figures per move (found, errors, false positives, moves, added time)."""
     from gammapilot.client.localise import LocaliseConfig, localise, match
     from gammapilot.sim_harness.collect import COUNT_DRAWS
-    from gammapilot.sim_harness.radiotracer import INJECTION, ProbeCounter
-    from gammapilot.sim_harness.refine import RefineConfig, refine
+    from gammapilot.sim_harness.radiotracer import ProbeCounter
+    from gammapilot.sim_harness.refine import RefineConfig, expert_heading, injection_of, refine
     from gammapilot.sim_harness.rollout import STREAMS
 
     src = ep.sources
     nodes = [i for i, k in enumerate(src.kind) if k == "node"]
-    inj = [i for i, k in enumerate(src.kind) if k == INJECTION]
-    injection = ({"position": src.position_world[inj[0]], "surface": src.surface_world[inj[0]],
-                  "normal": src.normal_world[inj[0]]} if inj else None)
+    injection = injection_of(src)
     region = np.asarray(ep.polygon.exterior.coords)
     probe, rate = gen.radiation.probe, gen.expert.control_rate_hz
-    base = np.asarray(world.config.robot.base_position_m, float)
-    c = np.asarray(ep.polygon.centroid.coords[0])
-    heading = np.array([*(base[:2] - c) / np.linalg.norm(base[:2] - c), 0.0])
+    heading = expert_heading(world, ep.polygon)
     out = {}
     for move in moves:
         counter = ProbeCounter(world, src, probe, rate, np.random.default_rng(

@@ -36,6 +36,7 @@ from gammapilot.sim_harness.planner import (
     sample_target_area,
 )
 from gammapilot.sim_harness.radiotracer import ProbeCounter, RadiationConfig, Sources, draw_sources
+from gammapilot.sim_harness.refine import RefineConfig, expert_heading
 from gammapilot.sim_harness.scenes import SceneSpec, scene_from_json, scene_to_json
 
 
@@ -95,6 +96,9 @@ class GeneratorConfig:
     appearance: AppearanceRule = dataclasses.field(default_factory=AppearanceRule)
     radiation: RadiationConfig = dataclasses.field(default_factory=RadiationConfig)
     splits: tuple[str, ...] = SPLITS
+    # the expert's second look after the raster where its counts leave a node open
+    # (sim_harness/refine.py); "none": the paper's raster alone
+    refine: RefineConfig = dataclasses.field(default_factory=lambda: RefineConfig(move="none"))
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "splits", tuple(self.splits))  # JSON gives a list
@@ -112,12 +116,14 @@ class GeneratorConfig:
     def to_json(self) -> str:
         """Return the config as JSON text with sorted keys.
 
-        `splits` appears only when it leaves a split out, so the datasets made before it
-        existed (every split) keep the config text they recorded.
+        `splits` appears only when it leaves a split out, and `refine` only when it is on, so
+        the datasets made before they existed keep the config text they recorded.
         """
         d = dataclasses.asdict(self)
         if self.splits == SPLITS:
             del d["splits"]
+        if self.refine.move == "none":
+            del d["refine"]
         return json.dumps(d, sort_keys=True)
 
     def makes(self, index: int) -> bool:
@@ -144,6 +150,8 @@ class GeneratorConfig:
         d["scenes"] = tuple(scene_from_json(s) for s in d.get("scenes", (0,)))
         if "radiation" in d:
             d["radiation"] = RadiationConfig.from_dict(d["radiation"])
+        if "refine" in d:
+            d["refine"] = RefineConfig(**d["refine"])
         return cls(**d)
 
 
@@ -270,10 +278,9 @@ def sample_episode(world, rng: np.random.Generator, cfg: GeneratorConfig) -> Epi
     plane = ScanPlane.from_camera(camera.T_world_cam, c)
     poly_uv = Polygon(plane.to_uv(np.asarray(poly.exterior.coords)))
     path_uv = coverage_path(poly_uv, cfg.coverage)
-    base = np.asarray(world.config.robot.base_position_m, float)
-    heading = np.array([*(base[:2] - c) / np.linalg.norm(base[:2] - c), 0.0])
     try:
-        planned = plan_path(path_uv, plane, world, cfg.expert, heading_world=heading)
+        planned = plan_path(path_uv, plane, world, cfg.expert,
+                            heading_world=expert_heading(world, poly))
     except PathOffTissueError as e:
         raise RejectedError("off_tissue", str(e)) from None
     info = {
@@ -346,25 +353,61 @@ def visible_pixels(episode: Episode) -> float:
     return float(Polygon(uv).buffer(0).area)
 
 
-def draw_episode(world, rng: np.random.Generator, cfg: GeneratorConfig, record: bool = True):
+def draw_episode(world, rng: np.random.Generator, cfg: GeneratorConfig, record: bool = True,
+                 counts_rng: np.random.Generator | None = None):
     """Draw until the expert can execute an episode.
 
     Returns (episode, recording, rejection counts). Raises RuntimeError after cfg.max_attempts
-    draws.
+    draws. With `cfg.refine` on, the expert's plan is the raster followed by its refine moves,
+    decided from the counts along the raster drawn from `counts_rng` (the episode's count
+    stream; None: cfg.seed's first); where the arm cannot follow the moves, the raster alone
+    (`episode.info["refine"]` says which).
     """
     rejected: collections.Counter[str] = collections.Counter()
+    refine = cfg.refine.move != "none"
     for _ in range(cfg.max_attempts):
         try:
             episode = sample_episode(world, rng, cfg)
-            recording = track_expert(world, episode, cfg, record)
+            recording = track_expert(world, episode, cfg, record and not refine)
         except RejectedError as r:
             rejected[r.reason] += 1
             continue
         # The sources come from a child of the draw's stream: the same for a demonstration and
         # for a rollout of the same draw, and the stream itself is left as it was.
         episode.sources = draw_sources(world, episode.polygon, rng.spawn(1)[0], cfg.radiation)
+        if refine:
+            counts_rng = counts_rng or np.random.default_rng([cfg.seed, 0, COUNT_DRAWS])
+            episode, recording = _with_refine_moves(world, episode, cfg, record, counts_rng)
         return episode, recording, dict(rejected)
     raise RuntimeError(f"no executable draw in {cfg.max_attempts} attempts ({dict(rejected)})")
+
+
+def _with_refine_moves(world, episode: Episode, cfg: GeneratorConfig, record: bool,
+                       counts_rng: np.random.Generator):
+    """Return the episode with its refine moves planned after the raster, and its recording.
+
+    The raster's info gains `raster_ticks` (the ticks before the moves: the rest is the
+    refining phase), `refine_moves` and `refine` ("planned", "none open", or "unreachable":
+    the arm could not follow the moves, so the raster alone).
+    """
+    from gammapilot.sim_harness.refine import plan_refinement
+
+    ext, moves = plan_refinement(world, episode, cfg, counts_rng)
+    raster = episode.planned
+    info = {**episode.info, "raster_ticks": len(raster.time_s), "refine_moves": 0,
+            "refine": "none open"}
+    if ext is not None:
+        longer = dataclasses.replace(episode, planned=ext)
+        try:
+            recording = track_expert(world, longer, cfg, record)
+        except RejectedError:
+            info["refine"] = "unreachable"
+        else:
+            longer.info = {**info, "refine_moves": moves, "refine": "planned",
+                           "duration_s": ext.duration_s}
+            return longer, recording
+    episode.info = info
+    return episode, track_expert(world, episode, cfg, record)
 
 
 def collect_demo(index: int, cfg: GeneratorConfig, cache: dict[int, Any]) -> tuple[Demo, dict]:
@@ -378,7 +421,8 @@ def collect_demo(index: int, cfg: GeneratorConfig, cache: dict[int, Any]) -> tup
     world.reset_renderer()  # the same frames whichever demonstrations the worker made before
     rng = np.random.default_rng([cfg.seed, index])
     try:
-        ep, rec, rejected = draw_episode(world, rng, cfg, record=True)
+        ep, rec, rejected = draw_episode(world, rng, cfg, record=True,
+                                         counts_rng=demo_counts_rng(cfg.seed, index))
     except RuntimeError as e:
         raise RuntimeError(f"demonstration {index}: {e}") from None
     info = {

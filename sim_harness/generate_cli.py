@@ -61,6 +61,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     g.add_argument("--no-counts", action="store_true",
                    help="do not simulate the gamma probe's counts (the sources are still drawn "
                    "and recorded)")
+    g.add_argument("--refine", choices=("none", "cross", "dwell"), default="none",
+                   help="the expert's second look after the raster where its counts leave a "
+                   "node open: cross (a pass across the raster through each), dwell, or none "
+                   "(default: the paper's raster alone); docs/radiotracer.md")
     g.add_argument("--preview", type=int, default=4, help="demonstrations in the picture")
     g.add_argument("--keep-parts", action="store_true", help="keep the per-demo files")
     g.set_defaults(func=_generate)
@@ -148,7 +152,10 @@ def generator_config(args: argparse.Namespace):  # -> sim_harness.collect.Genera
         ),
         radiation=dataclasses.replace(base.radiation, counts=not args.no_counts),
         splits=_splits(args.splits),
+        refine=dataclasses.replace(base.refine, move=args.refine),
     )
+    if args.refine != "none" and args.no_counts:
+        raise ValueError("--refine: the second look decides from the counts; drop --no-counts")
     return cfg
 
 

@@ -166,3 +166,52 @@ def refine(planned: PlannedPath, scan, measure, plane, surface, probe, injection
         planned, scan = joined(planned, ext), concat_scans(scan, measure(ext))
         moves.append(len(targets))
     return planned, scan, moves
+
+
+def plan_refinement(world, episode, gen, counts_rng: np.random.Generator
+                    ) -> tuple[PlannedPath | None, int]:
+    """Plan an episode's refine moves after its raster: (the whole plan, moves) or (None, 0).
+
+    The probe's counts along the planned raster are drawn from `counts_rng` (the episode's count
+    stream, so the decision sees what the probe will count there), localised with the
+    injection site known (as the metrics client does) and the moves planned over what is
+    left open (`gen.refine`, one round: the plan is made before the arm moves).
+    """
+    from gammapilot.client.gamma import probe_axis
+    from gammapilot.client.localise import LocaliseConfig, Scan
+    from gammapilot.sim_harness.radiotracer import ProbeCounter
+
+    cfg: RefineConfig = gen.refine
+    src, planned = episode.sources, episode.planned
+    if cfg.move == "none" or src is None:
+        return None, 0
+    rate = gen.expert.control_rate_hz
+    counter = ProbeCounter(world, src, gen.radiation.probe, rate, counts_rng)
+    poses = planned.pose_world
+    scan = Scan(poses[:, :3], probe_axis(poses), planned.surface_world, counter.counts(poses),
+                1.0 / rate)
+    region = np.asarray(episode.polygon.exterior.coords)
+    targets = open_candidates(scan, gen.radiation.probe, injection_of(src), region,
+                              LocaliseConfig().threshold, cfg)
+    ext = extension(planned, episode.plane, world, targets, cfg, gen.expert,
+                    expert_heading(world, episode.polygon), gen.coverage.angle_deg)
+    return (None, 0) if ext is None else (joined(planned, ext), len(targets))
+
+
+def expert_heading(world, polygon) -> np.ndarray:
+    """Return the direction [3] the tip's x axis keeps: from the area's centre to the robot."""
+    base = np.asarray(world.config.robot.base_position_m, float)
+    c = np.asarray(polygon.centroid.coords[0])
+    return np.array([*(base[:2] - c) / np.linalg.norm(base[:2] - c), 0.0])
+
+
+def injection_of(sources) -> dict[str, np.ndarray] | None:
+    """Return the injection site as `client.localise.localise` takes it (the surgeon knows it)."""
+    from gammapilot.sim_harness.radiotracer import INJECTION
+
+    inj = [i for i, k in enumerate(sources.kind) if k == INJECTION]
+    if not inj:
+        return None
+    i = inj[0]
+    return {"position": sources.position_world[i], "surface": sources.surface_world[i],
+            "normal": sources.normal_world[i]}

@@ -128,6 +128,8 @@ class ExpertTracker:
     def __init__(self, episode: Episode, horizon: int, revisit: bool = False,
                  covered_m: float = 0.0165, gap_m: float = 0.01):
         self.planned = episode.planned.pose_world
+        # where the refine passes begin (GeneratorConfig.refine; the plan's end without them)
+        self.refine_from = int(episode.info.get("raster_ticks", len(self.planned)))
         self.camera = episode.camera
         self.n = horizon
         self.k = 0
@@ -151,6 +153,12 @@ class ExpertTracker:
         lo, hi = max(self.k - self.n, 0), min(self.k + 3 * self.n + 1, len(pos))
         d = np.linalg.norm(pos[lo:hi] - tip[:3], axis=1)
         k = lo + int(np.argmin(d))
+        if hi > self.refine_from:
+            # the refine passes may come back near themselves (a pass on a steep slope that
+            # ends where it turned): there, of points about as near (10 um), the furthest
+            # along, or the tip at the plan's end would be taken for a point before it (the
+            # raster keeps the first, as its labels always did)
+            k = lo + int(np.flatnonzero(d <= d.min() + 1e-5)[-1])
         d_all = np.linalg.norm(pos - tip[:3], axis=1)
         if d.min() > d_all.min() + 0.01:  # far off the window: relocate anywhere on the path
             k = int(np.argmin(d_all))
@@ -523,7 +531,9 @@ class Harness:
         ep = self._draws.pop(key, None)
         if ep is None:
             rng = np.random.default_rng([self.cfg.seed, STREAMS[stream] + episode])
-            ep, _, _ = draw_episode(world, rng, self.gen, record=False)
+            counts = np.random.default_rng([self.cfg.seed, STREAMS[stream] + episode,
+                                            COUNT_DRAWS])  # episode_counter's stream
+            ep, _, _ = draw_episode(world, rng, self.gen, record=False, counts_rng=counts)
         self._draws[key] = ep  # the newest last: the oldest goes first
         while len(self._draws) > self.DRAWS_KEPT:
             del self._draws[next(iter(self._draws))]
@@ -782,6 +792,7 @@ def run_rollouts(
     horizon: int = 10,
     rate_hz: float = 10.0,
     counts: bool = True,
+    refine: str = "none",
     on_episode: Callable[[dict[str, Any]], None] | None = None,
 ) -> list[dict[str, Any]]:
     """Run closed-loop episodes of each policy in turn on the same held-out episodes.
@@ -812,6 +823,7 @@ def run_rollouts(
         horizon: the action horizon N [ticks] without a service (with one, its model's).
         rate_hz: the control rate [Hz] without a service (with one, its model's).
         counts: simulate the gamma probe's counts (the sources are drawn either way).
+        refine: the expert's plan with its refine moves ("cross", "dwell"; GeneratorConfig's).
         on_episode: called with each episode's summary as it ends (progress).
 
     Returns:
@@ -862,7 +874,10 @@ def run_rollouts(
             action_horizon=horizon,
             expert=dataclasses.replace(base.expert, control_rate_hz=rate_hz),
             radiation=dataclasses.replace(base.radiation, counts=counts),
+            refine=dataclasses.replace(base.refine, move=refine),
         )
+        if refine != "none" and not counts:
+            raise ValueError("refine: the second look decides from the counts; they are off")
         if spec is not None:
             check_model_fits(spec, gen)
         with zenoh.open(conf) as session:

@@ -89,6 +89,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     r.add_argument("--no-counts", action="store_true",
                    help="do not simulate the gamma probe's counts (telemetry without them; the "
                    "sources are still drawn and in the summary)")
+    r.add_argument("--refine", choices=("none", "cross", "dwell"), default="none",
+                   help="the expert's plan with its second look after the raster where the "
+                   "counts leave a node open (generate --refine; default none); the time "
+                   "limit follows the longer plan")
     r.add_argument("--stop-rule", default="auto", choices=["auto", "done", "motion", "both"],
                    help="how the learned policy ends a scan: done (its learned stop), motion "
                         "(|dp| < 1.5 mm for 5 ticks), both, or auto (done when the model has "
@@ -182,6 +186,7 @@ def _rollout(args: argparse.Namespace) -> int:
         horizon=args.horizon,
         rate_hz=args.rate_hz,
         counts=not args.no_counts,
+        refine=args.refine,
         on_episode=lambda s: print(json.dumps({k: s[k] for k in shown}), flush=True),
     )
     aborted = sum(s["end_reason"].startswith("service_lost") for s in summaries)

@@ -198,6 +198,25 @@ def test_a_demonstration_records_the_same_frames_whatever_its_worker_made_before
     assert np.array_equal(alone.rgb, after.rgb)
 
 
+def test_with_refine_the_expert_looks_again_after_its_raster_and_records_it():
+    from gammapilot.sim_harness.refine import RefineConfig
+
+    plain = GeneratorConfig(n_demos=20, image_height=32, image_width=32)
+    assert "refine" not in plain.to_json()  # the datasets made before it keep their config
+    cfg = dataclasses.replace(plain, refine=RefineConfig(move="cross"))
+    assert GeneratorConfig.from_json(cfg.to_json()) == cfg
+    raster, _ = collect_demo(2, plain, {})
+    demo, info = collect_demo(2, cfg, {})
+    assert info["refine"] == "planned" and info["refine_moves"] == 1
+    n = info["raster_ticks"]
+    assert n == len(raster.time_s) < len(demo.time_s) == len(demo.rgb) == len(demo.counts)
+    # the raster is the plain demonstration's, tick for tick; then the pass over the tissue
+    assert np.array_equal(demo.pose_world[:n], raster.pose_world)
+    assert np.array_equal(demo.rgb[:n], raster.rgb)
+    assert np.all(np.diff(demo.time_s) > 0)
+    assert np.ptp(demo.planned_path_world[n:, :2], axis=0).max() > 0.02
+
+
 def test_unexecutable_draws_are_rejected_and_counted():
     # Large areas near the patch edge: many draws leave the tissue and are drawn again.
     cfg = dataclasses.replace(

@@ -170,7 +170,7 @@ def test_the_pipeline_builds_then_reuses_every_step_and_ships_a_card(tmp_path):
     both = run_pipeline(str(recipe), "--out", str(twin), "--steps", "evaluate", "--set",
                         "evaluate.seeds=[1, 0]", "--set", "evaluate.parallel=2", cwd=tmp_path)
     assert both.returncode == 0, both.stdout + both.stderr
-    assert "pipeline: evaluate seeds 1, 0, 2 at once" in both.stdout, both.stdout
+    assert "pipeline: evaluate seeds 1, 0 side by side (2 at once)" in both.stdout, both.stdout
     assert "pipeline: evaluate: seed 1:" in both.stdout and ("; seed 0:" in both.stdout)
 
     def figures(folder: Path) -> str:

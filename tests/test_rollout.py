@@ -193,6 +193,34 @@ def test_the_expert_done_label_is_true_only_at_the_end_of_the_plan():
     assert 2 <= len(planned) - first <= 4
 
 
+def test_a_plan_that_ends_where_it_turned_back_is_done_at_its_end():
+    # a refine pass on a steep slope can end 0.5 mm from a point a few ticks before its end:
+    # the tracker takes the later of two about as near points, so the expert ends the scan
+    import dataclasses
+
+    from gammapilot.sim_harness.expert import PlannedPath
+    from gammapilot.sim_harness.rollout import ExpertTracker
+
+    h = Harness(GEN, QUIET)
+    try:
+        _, ep = h.draw(0)
+    finally:
+        h.close()
+    plan = ep.planned
+    back = plan.pose_world[-6:-1][::-1].copy()  # 5 ticks back along the way it came
+    poses = np.concatenate([plan.pose_world, back])
+    dt = plan.time_s[1] - plan.time_s[0]
+    times = np.concatenate([plan.time_s, plan.time_s[-1] + dt * np.arange(1, 6)])
+    looped = dataclasses.replace(ep, planned=PlannedPath(
+        times, poses, np.concatenate([plan.surface_world, plan.surface_world[-6:-1][::-1]]),
+        np.concatenate([plan.normal_world, plan.normal_world[-6:-1][::-1]])),
+        info={**ep.info, "raster_ticks": len(plan.time_s)})  # the way back: a refine pass
+    tracker = ExpertTracker(looped, GEN.action_horizon)
+    for p in poses:  # the tip follows the plan to its end
+        tracker.locate(p)
+    assert tracker.k == len(poses) - 1 and tracker.done_label()
+
+
 def test_the_revisit_expert_sends_the_probe_back_to_a_skipped_stretch():
     h = Harness(GEN, QUIET)
     try:  # the longest plan of a few draws (a short one has nothing to skip)
