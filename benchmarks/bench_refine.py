@@ -74,8 +74,10 @@ def main() -> int:
     ap.add_argument("--stream", choices=["held_out", "valid"], default="held_out",
                     help="held_out (default) or valid: tune the settings there, never on the "
                     "held-out episodes")
-    ap.add_argument("--moves", nargs="+", default=["none", "cross", "dwell"],
-                    help="refine moves to compare (none: the raster alone)")
+    from gammapilot.sim_harness.refine import MOVES
+
+    ap.add_argument("--moves", nargs="+", default=list(MOVES), choices=MOVES,
+                    help="refine moves to compare (none: the raster alone; default all)")
     ap.add_argument("--open-lr", type=float, default=9.0)
     ap.add_argument("--ambiguity-mm", type=float, default=4.0)
     ap.add_argument("--cross-half-cm", type=float, default=3.0)
@@ -87,12 +89,10 @@ def main() -> int:
     from tqdm import tqdm
 
     from gammapilot.sim_harness.collect import GeneratorConfig, draw_episode, world_for
-    from gammapilot.sim_harness.refine import MOVES
     from gammapilot.sim_harness.rollout import STREAMS
 
-    bad = [m for m in args.moves if m not in MOVES]
-    if bad or args.episodes < 1:
-        ap.error(f"--moves: one or more of {', '.join(MOVES)}; --episodes >= 1")
+    if args.episodes < 1:
+        ap.error(f"--episodes: must be >= 1, got {args.episodes}")
     cfg_kw = {"open_lr": args.open_lr, "ambiguity_m": args.ambiguity_mm / 1000,
               "cross_half_m": args.cross_half_cm / 100, "dwell_s": args.dwell_s,
               "rounds": args.rounds}

@@ -7,6 +7,9 @@ from __future__ import annotations
 
 import argparse
 
+# --refine: sim_harness.refine.MOVES (that module needs numpy; a test checks they agree)
+REFINE_MOVES = ("none", "cross", "dwell")
+
 
 def register(sub: argparse._SubParsersAction) -> None:
     """Add the `generate` subcommand to the CLI's subparsers."""
@@ -61,7 +64,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     g.add_argument("--no-counts", action="store_true",
                    help="do not simulate the gamma probe's counts (the sources are still drawn "
                    "and recorded)")
-    g.add_argument("--refine", choices=("none", "cross", "dwell"), default="none",
+    g.add_argument("--refine", choices=REFINE_MOVES, default="none",
                    help="the expert's second look after the raster where its counts leave a "
                    "node open: cross (a pass across the raster through each), dwell, or none "
                    "(default: the paper's raster alone); docs/radiotracer.md")

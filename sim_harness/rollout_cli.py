@@ -89,7 +89,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     r.add_argument("--no-counts", action="store_true",
                    help="do not simulate the gamma probe's counts (telemetry without them; the "
                    "sources are still drawn and in the summary)")
-    r.add_argument("--refine", choices=("none", "cross", "dwell"), default="none",
+    from gammapilot.sim_harness.generate_cli import REFINE_MOVES
+
+    r.add_argument("--refine", choices=REFINE_MOVES, default="none",
                    help="the expert's plan with its second look after the raster where the "
                    "counts leave a node open (generate --refine; default none); the time "
                    "limit follows the longer plan")

@@ -124,6 +124,13 @@ def test_refine_looks_again_until_nothing_is_open():
     assert same is planned and none == []
 
 
+def test_the_commands_offer_the_moves_the_planner_knows():
+    from gammapilot.sim_harness.generate_cli import REFINE_MOVES
+    from gammapilot.sim_harness.refine import MOVES
+
+    assert REFINE_MOVES == MOVES
+
+
 def test_bad_settings_are_refused_by_name():
     with pytest.raises(ValueError, match="move: one of none, cross, dwell"):
         RefineConfig(move="spiral")
