@@ -23,23 +23,19 @@ import time
 import numpy as np
 
 
-def scan_of(planned, counter, dt: float):
-    """The scan (client.localise.Scan) of the probe following `planned`, its counts drawn."""
-    from gammapilot.client.gamma import probe_axis
-    from gammapilot.client.localise import Scan
-
-    poses = planned.pose_world
-    return Scan(poses[:, :3], probe_axis(poses), planned.surface_world, counter.counts(poses), dt)
-
-
 def episode(world, ep, gen, seed: int, stream: str, e: int, moves: list[str],
             cfg_kw: dict) -> dict:
     """One episode's figures per move (found, errors, false positives, moves, added time)."""
     from gammapilot.client.localise import LocaliseConfig, localise, match
-    from gammapilot.sim_harness.collect import COUNT_DRAWS
     from gammapilot.sim_harness.radiotracer import ProbeCounter
-    from gammapilot.sim_harness.refine import RefineConfig, expert_heading, injection_of, refine
-    from gammapilot.sim_harness.rollout import STREAMS
+    from gammapilot.sim_harness.refine import (
+        RefineConfig,
+        expert_heading,
+        injection_of,
+        planned_scan,
+        refine,
+    )
+    from gammapilot.sim_harness.rollout import episode_counts_rng
 
     src = ep.sources
     nodes = [i for i, k in enumerate(src.kind) if k == "node"]
@@ -49,11 +45,10 @@ def episode(world, ep, gen, seed: int, stream: str, e: int, moves: list[str],
     heading = expert_heading(world, ep.polygon)
     out = {}
     for move in moves:
-        counter = ProbeCounter(world, src, probe, rate, np.random.default_rng(
-            [seed, STREAMS[stream] + e, COUNT_DRAWS]))
-        raster = scan_of(ep.planned, counter, 1.0 / rate)
+        counter = ProbeCounter(world, src, probe, rate, episode_counts_rng(seed, stream, e))
+        raster = planned_scan(ep.planned, counter, 1.0 / rate)
         t0 = time.perf_counter()
-        measure = lambda p, c=counter: scan_of(p, c, 1.0 / rate)  # noqa: E731
+        measure = lambda p, c=counter: planned_scan(p, c, 1.0 / rate)  # noqa: E731
         path, scan, made = refine(ep.planned, raster, measure, ep.plane, world, probe,
                                   injection, region, LocaliseConfig().threshold,
                                   RefineConfig(move=move, **cfg_kw), gen.expert, heading,

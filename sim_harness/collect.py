@@ -368,6 +368,8 @@ def draw_episode(world, rng: np.random.Generator, cfg: GeneratorConfig, record: 
     for _ in range(cfg.max_attempts):
         try:
             episode = sample_episode(world, rng, cfg)
+            # with refine, the raster is checked here without recording (the same draws are
+            # accepted as without it) and recorded once, with the moves, when they are known
             recording = track_expert(world, episode, cfg, record and not refine)
         except RejectedError as r:
             rejected[r.reason] += 1

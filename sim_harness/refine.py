@@ -95,9 +95,11 @@ def extension(planned: PlannedPath, plane, surface, targets_xy: list[np.ndarray]
     across = np.array([-math.sin(angle), math.cos(angle)])  # the raster lines run along u
     dt = 1.0 / expert.control_rate_hz
     at, pieces, t0 = end_uv, [], planned.duration_s
+    # a pass that leaves the tissue is tried at half its reach; a dwell has no reach
+    reaches = (cfg.cross_half_m, cfg.cross_half_m / 2) if cfg.move == "cross" else (0.0,)
     for xy in _order_nearest_first(end_uv, [plane.to_uv(t) for t in targets_xy]):
         leg = None
-        for reach in (cfg.cross_half_m, cfg.cross_half_m / 2):
+        for reach in reaches:
             if cfg.move == "cross":
                 a, b = xy - reach * across, xy + reach * across
                 if np.linalg.norm(b - at) < np.linalg.norm(a - at):
@@ -135,6 +137,18 @@ def joined(planned: PlannedPath, ext: PlannedPath | None) -> PlannedPath:
         return planned
     return PlannedPath(*(np.concatenate([getattr(planned, f.name), getattr(ext, f.name)])
                          for f in dataclasses.fields(PlannedPath)))
+
+
+def planned_scan(planned: PlannedPath, counter, dt: float):
+    """Return the scan (client.localise.Scan) of the probe following `planned`, counts drawn.
+
+    `counter` a sim_harness.radiotracer.ProbeCounter (its stream goes on), dt the tick [s].
+    """
+    from gammapilot.client.gamma import probe_axis
+    from gammapilot.client.localise import Scan
+
+    poses = planned.pose_world
+    return Scan(poses[:, :3], probe_axis(poses), planned.surface_world, counter.counts(poses), dt)
 
 
 def concat_scans(a, b):
@@ -177,8 +191,7 @@ def plan_refinement(world, episode, gen, counts_rng: np.random.Generator
     injection site known (as the metrics client does) and the moves planned over what is
     left open (`gen.refine`, one round: the plan is made before the arm moves).
     """
-    from gammapilot.client.gamma import probe_axis
-    from gammapilot.client.localise import LocaliseConfig, Scan
+    from gammapilot.client.localise import LocaliseConfig
     from gammapilot.sim_harness.radiotracer import ProbeCounter
 
     cfg: RefineConfig = gen.refine
@@ -186,10 +199,8 @@ def plan_refinement(world, episode, gen, counts_rng: np.random.Generator
     if cfg.move == "none" or src is None:
         return None, 0
     rate = gen.expert.control_rate_hz
-    counter = ProbeCounter(world, src, gen.radiation.probe, rate, counts_rng)
-    poses = planned.pose_world
-    scan = Scan(poses[:, :3], probe_axis(poses), planned.surface_world, counter.counts(poses),
-                1.0 / rate)
+    scan = planned_scan(planned, ProbeCounter(world, src, gen.radiation.probe, rate, counts_rng),
+                        1.0 / rate)
     region = np.asarray(episode.polygon.exterior.coords)
     targets = open_candidates(scan, gen.radiation.probe, injection_of(src), region,
                               LocaliseConfig().threshold, cfg)

@@ -531,9 +531,8 @@ class Harness:
         ep = self._draws.pop(key, None)
         if ep is None:
             rng = np.random.default_rng([self.cfg.seed, STREAMS[stream] + episode])
-            counts = np.random.default_rng([self.cfg.seed, STREAMS[stream] + episode,
-                                            COUNT_DRAWS])  # episode_counter's stream
-            ep, _, _ = draw_episode(world, rng, self.gen, record=False, counts_rng=counts)
+            ep, _, _ = draw_episode(world, rng, self.gen, record=False,
+                                    counts_rng=episode_counts_rng(self.cfg.seed, stream, episode))
         self._draws[key] = ep  # the newest last: the oldest goes first
         while len(self._draws) > self.DRAWS_KEPT:
             del self._draws[next(iter(self._draws))]
@@ -643,8 +642,13 @@ def episode_counter(gen: GeneratorConfig, world, ep: Episode, seed: int, stream:
     """
     if not gen.radiation.counts or ep.sources is None:
         return None
-    rng = np.random.default_rng([seed, STREAMS[stream] + episode, COUNT_DRAWS])
-    return ProbeCounter(world, ep.sources, gen.radiation.probe, gen.expert.control_rate_hz, rng)
+    return ProbeCounter(world, ep.sources, gen.radiation.probe, gen.expert.control_rate_hz,
+                        episode_counts_rng(seed, stream, episode))
+
+
+def episode_counts_rng(seed: int, stream: str, episode: int) -> np.random.Generator:
+    """Return the random stream of a rollout episode's counts: rng([seed, stream + e, 13])."""
+    return np.random.default_rng([seed, STREAMS[stream] + episode, COUNT_DRAWS])
 
 
 def radiation_summary(gen: GeneratorConfig, ep: Episode) -> dict[str, Any]:

@@ -173,13 +173,19 @@ def test_a_learned_stop_ends_the_scan_as_done_after_done_ticks():
     assert s["end_reason"] == "stopped" and s["ticks"] == 5
 
 
-def test_the_expert_done_label_is_true_only_at_the_end_of_the_plan():
+def first_episode():
+    """Held-out episode 0 as the harness draws it."""
     h = Harness(GEN, QUIET)
     try:
-        _, ep = h.draw(0)
+        return h.draw(0)[1]
     finally:
         h.close()
+
+
+def test_the_expert_done_label_is_true_only_at_the_end_of_the_plan():
     from gammapilot.sim_harness.rollout import ExpertTracker
+
+    ep = first_episode()
 
     planned = ep.planned.pose_world
     tracker = ExpertTracker(ep, GEN.action_horizon)
@@ -201,11 +207,7 @@ def test_a_plan_that_ends_where_it_turned_back_is_done_at_its_end():
     from gammapilot.sim_harness.expert import PlannedPath
     from gammapilot.sim_harness.rollout import ExpertTracker
 
-    h = Harness(GEN, QUIET)
-    try:
-        _, ep = h.draw(0)
-    finally:
-        h.close()
+    ep = first_episode()
     plan = ep.planned
     back = plan.pose_world[-6:-1][::-1].copy()  # 5 ticks back along the way it came
     poses = np.concatenate([plan.pose_world, back])
