@@ -19,11 +19,17 @@ $(STAMP): pyproject.toml constraints.txt
 
 install: $(STAMP)
 
+# LeRobot's own venv (its torch and torchvision pins clash with ours), in which
+# tests/test_lerobot_reader.py reads `gammapilot dataset export`'s folders with LeRobot itself
+LEROBOT_VENV := .venv-lerobot
+$(LEROBOT_VENV)/.installed: tests/lerobot/build-venv.sh tests/lerobot/constraints.txt
+	bash tests/lerobot/build-venv.sh $(LEROBOT_VENV)
+
 lint: $(STAMP)
 	$(BIN)/ruff check .
 
 # pytest exits 5 when it collected nothing: that is a failure here, not a pass.
-test: $(STAMP) lint
+test: $(STAMP) $(LEROBOT_VENV)/.installed lint
 	@$(BIN)/python -m pytest; rc=$$?; \
 	if [ $$rc -eq 5 ]; then echo "make test: no tests were collected" >&2; exit 1; fi; exit $$rc
 

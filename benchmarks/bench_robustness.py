@@ -57,7 +57,7 @@ def score(model, name: str, level: str, args, out: Path) -> list[dict]:
                     references=not args.no_expert, reference_policies=("expert",),
                     pictures="none",
                     perturb=tuple(spec), progress=False, query_timeout_s=args.query_timeout_s,
-                    step_anchor=args.step_anchor)
+                    step_anchor=args.step_anchor, workers=args.workers)
     rows = evaluate([model], ev, folder, echo=False)
     atomic_write_text(stored, json.dumps(want, indent=1, sort_keys=True) + "\n")
     return rows
@@ -140,6 +140,9 @@ def main(argv: list[str] | None = None) -> int:
                    "starts at the last commanded target; pose: the paper's rule)")
     p.add_argument("--no-expert", action="store_true",
                    help="no expert row (half the time; the expert sees no image)")
+    p.add_argument("--workers", type=int, default=1,
+                   help="closed-loop --workers: episodes at once against the one service (the "
+                   "same summaries as one at a time; default 1)")
     p.add_argument("--query-timeout-s", type=float, default=10.0,
                    help="per-query timeout of the rollout [s] (default 10)")
     p.add_argument("--out", default="runs/robustness", help="folder (default runs/robustness)")

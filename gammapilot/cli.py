@@ -32,6 +32,7 @@ EXTRA_MODULES = {
     "train": ("torch", "h5py", "matplotlib", "tqdm"),
     "export": ("torch", "onnx", "onnxscript", "onnxruntime", "h5py", "tqdm"),
     "viz": ("rerun", "h5py", "shapely"),  # Rerun recordings: in no image, not in `all`
+    "lerobot": ("pyarrow", "h5py", "imageio_ffmpeg", "PIL", "tqdm"),
 }
 COMMAND_EXTRAS = {
     "serve": ("service",), "health": ("service",), "router": ("service",),
@@ -41,6 +42,7 @@ COMMAND_EXTRAS = {
     "export": ("export",),
     "dagger": ("sim", "train"),
     "view": ("viz",),
+    "dataset": ("lerobot",),
     "closed-loop": ("service", "metrics", "sim"),
     "pipeline": ("sim", "train", "export", "service", "metrics"),
 }

@@ -65,9 +65,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     declare_outputs(show, files=("out",), folders=("cache_dir",))
     _register_family(ssub)
 
-    from gammapilot.sim_harness import generate_cli, rollout_cli
+    from gammapilot.sim_harness import dataset_cli, generate_cli, rollout_cli
 
     generate_cli.register(sub)
+    dataset_cli.register(sub)
     rollout_cli.register(sub)
     _register_view(sub)
 
