@@ -45,8 +45,8 @@ import io
 import json
 import os
 import shutil
-import tempfile
 import time
+import uuid
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -155,7 +155,7 @@ def _hf_feature(ft: Mapping[str, Any]) -> dict[str, Any]:
         return {"dtype": ft["dtype"], "_type": "Value"}
     if len(shape) == 1:
         return {"feature": {"dtype": ft["dtype"], "_type": "Value"}, "length": shape[0],
-                "_type": "Sequence"}
+                "_type": "List"}
     return {"shape": shape, "dtype": ft["dtype"], "_type": f"Array{len(shape)}D"}
 
 
@@ -435,7 +435,10 @@ def _fresh_folder(out: Path) -> Path:
         raise LeRobotFormatError(f"{out}: exists and is not an empty folder; remove it or choose "
                                  "another --out")
     out.parent.mkdir(parents=True, exist_ok=True)
-    return Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".tmp", dir=out.parent))
+    # mkdir, not tempfile.mkdtemp: the folder gets the umask's mode (mkdtemp's is private)
+    tmp = out.parent / f".{out.name}.{os.getpid()}.{uuid.uuid4().hex[:8]}.tmp"
+    tmp.mkdir()
+    return tmp
 
 
 def export_lerobot(h5_path: str | Path, out: str | Path, opts: ExportOptions | None = None,
@@ -477,9 +480,10 @@ def export_lerobot(h5_path: str | Path, out: str | Path, opts: ExportOptions | N
             for ep, (split, name) in enumerate(demos):
                 g = f["data"][name]
                 cols = _episode_columns(g)
-                if "observation.counts" in features and "observation.counts" not in cols:
-                    raise LeRobotFormatError(f"{h5_path}: {name} has no counts while "
-                                             f"{demos[0][1]} has")
+                if ("observation.counts" in cols) != ("observation.counts" in features):
+                    raise LeRobotFormatError(
+                        f"{h5_path}: {name} {'has' if 'observation.counts' in cols else 'lacks'}"
+                        f" obs/counts, {demos[0][1]} does not: one feature set for all")
                 n = len(cols["observation.state"])
                 if writer is None or writer_path.stat().st_size / 1e6 >= opts.data_file_mb:
                     if writer is not None:
@@ -523,7 +527,8 @@ def export_lerobot(h5_path: str | Path, out: str | Path, opts: ExportOptions | N
             writer.close()
             video.close()
             features[RGB]["info"] = _video_info(video.path, fps)
-            _write_meta(tmp, features, attrs, demos, rows, ep_stats, sidecar_eps, fps, index)
+            _write_meta(tmp, features, attrs, demos, rows, ep_stats, sidecar_eps, fps, index,
+                        opts)
             if out.exists():
                 out.rmdir()  # empty: _fresh_folder refused anything else
             os.replace(tmp, out)
@@ -593,10 +598,16 @@ def _video_info(path: Path, fps: float) -> dict[str, Any]:
             "video.channels": 3, "has_audio": False}
 
 
+def _number(x: float) -> int | float:
+    """Return x as an int when it is whole (LeRobot's info.json has 10, not 10.0)."""
+    return int(x) if float(x).is_integer() else float(x)
+
+
 def _write_meta(root: Path, features: dict[str, dict[str, Any]], attrs: Mapping[str, Any],
                 demos: Sequence[tuple[str, str]], rows: list[dict[str, Any]],
                 ep_stats: list[dict[str, dict[str, np.ndarray]]],
-                sidecar_eps: list[dict[str, Any]], fps: float, frames: int) -> None:
+                sidecar_eps: list[dict[str, Any]], fps: float, frames: int,
+                opts: ExportOptions) -> None:
     """meta/: info.json, stats.json, tasks.parquet, the episodes' parquet and our sidecar."""
     import pyarrow as pa
     import pyarrow.parquet as pq
@@ -628,8 +639,9 @@ def _write_meta(root: Path, features: dict[str, dict[str, Any]], attrs: Mapping[
     info = {
         "codebase_version": CODEBASE_VERSION, "robot_type": ROBOT_TYPE,
         "total_episodes": len(demos), "total_frames": frames, "total_tasks": 1,
-        "chunks_size": CHUNK_SIZE, "data_files_size_in_mb": 100, "video_files_size_in_mb": 200,
-        "fps": int(fps) if float(fps).is_integer() else fps,
+        "chunks_size": CHUNK_SIZE, "data_files_size_in_mb": _number(opts.data_file_mb),
+        "video_files_size_in_mb": _number(opts.video_file_mb),
+        "fps": _number(fps),
         "splits": _split_ranges(demos), "data_path": DATA_PATH, "video_path": VIDEO_PATH,
         "features": features,
     }

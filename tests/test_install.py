@@ -28,7 +28,7 @@ from packaging.requirements import Requirement
 import gammapilot
 
 ROOT = Path(__file__).resolve().parents[1]
-GROUPS = ("service", "client", "metrics", "sim", "train", "export")
+GROUPS = ("service", "client", "metrics", "sim", "train", "export", "lerobot")
 
 # distribution -> import name, where they differ (checked against pyproject.toml below)
 IMPORT_NAME = {
@@ -58,6 +58,7 @@ PROBES = {
     "view": (["/nonexistent/x.h5", "--out", "x.rrd"], 1, "dataset file not found"),
     "closed-loop": (["--model", "/nonexistent/x.onnx"], 1, "does not exist"),
     "pipeline": (["/nonexistent/recipe.toml"], 1, "no such file"),
+    "dataset": (["export", "/nonexistent/x.h5", "--out", "x"], 1, "dataset file not found"),
 }
 
 BLOCKER = '''\
