@@ -206,3 +206,18 @@ def test_decoding_into_the_split_image_is_prepare_image_bit_for_bit(size, out_hw
     got = torch.empty((5, 5, *out_hw), dtype=torch.float16)
     decode_into(got, rgb, depth, mask, out_hw)
     assert torch.equal(got.view(torch.int16), want.view(torch.int16))
+
+
+def test_calibration_error_moves_the_past_poses_and_the_scan_memory_is_drawn_again(small_h5):
+    data = read_split(small_h5, "valid", 10, (32, 32), history=(4, 2))
+    b = data.batch(torch.arange(8))
+    b["history_map"] = torch.zeros(8, 2, 32, 32)  # as cache_history_maps leaves it
+    plain = AugmentConfig(brightness=0.0, contrast=0.0, depth_noise_m=0.0)
+    g = torch.Generator().manual_seed(0)
+    assert "history_map" in augment_batch(b, plain, g)  # off by default: the cache is kept
+    out = augment_batch(b, dataclasses.replace(plain, calib_mm=5.0, calib_deg=1.0, calib_p=1.0),
+                        g)
+    assert "history_map" not in out
+    assert (out["history"] != b["history"]).any(dim=-1).all()  # every past pose told anew
+    assert (out["pose"] != b["pose"]).any(dim=1).all()
+    torch.testing.assert_close(out["image"], b["image"])  # the image is the truth

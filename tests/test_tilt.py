@@ -12,7 +12,7 @@ import torch
 
 from gammapilot.contract.pose import quat_angle
 from gammapilot.training.configuration_gamma import AugmentConfig, GammaPolicyConfig
-from gammapilot.training.dataset import perturb_pose
+from gammapilot.training.dataset import miscalibrate, perturb_pose
 from gammapilot.training.modeling_gamma import ProbeChannels
 
 SIZE = 64
@@ -111,6 +111,43 @@ def test_pose_noise_turns_and_shifts_within_bounds_and_keeps_the_target():
     same = perturb_pose(pose, action, AugmentConfig(pose_tilt_deg=25.0, pose_noise_p=0.0),
                         torch.Generator().manual_seed(0))
     torch.testing.assert_close(same["pose"], pose)
+
+
+def test_calibration_error_moves_every_pose_rigidly_and_the_label_with_the_target():
+    pose, action = _poses(3000)
+    g = torch.Generator().manual_seed(1)
+    history = pose[:, None] + torch.randn(3000, 4, 7, generator=g) * 0.01
+    history[..., 3:] = history[..., 3:] / history[..., 3:].norm(dim=-1, keepdim=True)
+    cfg = AugmentConfig(calib_mm=5.0, calib_deg=1.0, calib_p=0.5)
+    out = miscalibrate(pose.double(), action.double(), history.double(), cfg,
+                       torch.Generator().manual_seed(0))
+    new, hist = out["pose"], out["history"]
+    # one rigid motion per sample: distances between the pose and its past poses are kept
+    hist0, pose0, act0 = history.double(), pose.double(), action.double()
+    d_old = (hist0[..., :3] - pose0[:, None, :3]).norm(dim=-1)
+    d_new = (hist[..., :3] - new[:, None, :3]).norm(dim=-1)
+    torch.testing.assert_close(d_new, d_old, atol=1e-12, rtol=0)
+    turned = np.degrees(quat_angle(pose0[:, 3:].numpy(), new[:, 3:].numpy()))
+    moved = (new != pose0).any(dim=1).numpy()
+    assert 0.45 < moved.mean() < 0.55 and turned.max() <= 1.0 + 1e-6
+    # the label still reaches the same point of the tissue, told in the moved frame: the
+    # target (pose + label) moved with the past poses (the same distances to each) and keeps
+    # its turn from the pose
+    target0, target = pose0 + act0, new + out["action"]
+    torch.testing.assert_close((hist[..., :3] - target[:, None, :3]).norm(dim=-1),
+                               (hist0[..., :3] - target0[:, None, :3]).norm(dim=-1),
+                               atol=1e-12, rtol=0)
+    np.testing.assert_allclose(quat_angle(new[:, 3:].numpy(), target[:, 3:].numpy()),
+                               quat_angle(pose0[:, 3:].numpy(), target0[:, 3:].numpy()),
+                               atol=1e-7)
+    # a sample left alone keeps its pose, past poses and label exactly
+    keep = torch.from_numpy(~moved)
+    torch.testing.assert_close(new[keep], pose0[keep])
+    torch.testing.assert_close(out["action"][keep], act0[keep])
+    torch.testing.assert_close(hist[keep], hist0[keep])
+    # the shift: up to calib_mm beyond what the turn about the camera's origin moves
+    assert (new[:, :3] - pose0[:, :3]).norm(dim=1).max() <= 0.005 + np.radians(1.0) * (
+        pose0[:, :3].norm(dim=1).max()) + 1e-9
 
 
 def test_bad_pose_noise_and_tilt_settings_name_the_setting():

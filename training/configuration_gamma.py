@@ -211,6 +211,13 @@ class AugmentConfig:
     blur_p: float = 0.5
     glare: float = 0.0
     depth_holes: float = 0.0
+    # a camera pose the robot believes that is off (sim_harness.perturbation's extrinsics): for
+    # a share calib_p of the samples, the pose, the past poses and the label are told in a
+    # camera frame moved by up to calib_mm and turned by up to calib_deg (random directions)
+    # while the image stays: the policy learns to place the probe by what it sees
+    calib_mm: float = 0.0
+    calib_deg: float = 0.0
+    calib_p: float = 0.5
 
     def __post_init__(self) -> None:
         for name in ("colour_cast", "glare", "depth_holes", "blur_p"):
@@ -223,10 +230,16 @@ class AugmentConfig:
                              f"{self.pose_tilt_deg!r}, {self.pose_shift_m!r}")
         if not 0 <= self.pose_noise_p <= 1:
             raise ValueError(f"pose_noise_p: must be in [0, 1], got {self.pose_noise_p!r}")
+        if not 0 <= self.calib_mm <= 50 or not 0 <= self.calib_deg <= 10:
+            raise ValueError(f"calib_mm must be in [0, 50] and calib_deg in [0, 10], got "
+                             f"{self.calib_mm!r}, {self.calib_deg!r}")
+        if not 0 <= self.calib_p <= 1:
+            raise ValueError(f"calib_p: must be in [0, 1], got {self.calib_p!r}")
 
 
 # AugmentConfig fields added after configs were shipped: left out of to_dict at their defaults
-ADDED_AUGMENTS = ("colour_cast", "blur_px", "blur_p", "glare", "depth_holes")
+ADDED_AUGMENTS = ("colour_cast", "blur_px", "blur_p", "glare", "depth_holes", "calib_mm",
+                  "calib_deg", "calib_p")
 SELECT_BY = ("val_loss", "val_huber", "val_dist_cm")
 
 # Policy options this version removed (off in every preset; the ablations that found no gain:

@@ -421,6 +421,11 @@ def augment_batch(
     out = {**batch, "image": img}
     if cfg.pose_tilt_deg > 0 or cfg.pose_shift_m > 0:
         out.update(perturb_pose(batch["pose"], batch["action"], cfg, generator))
+    if cfg.calib_mm > 0 or cfg.calib_deg > 0:
+        out.update(miscalibrate(out["pose"], out["action"], out.get("history"), cfg, generator))
+        # the scan memory is drawn again from the moved past poses (the cached maps are the
+        # recorded ones'): a fifth more step time while this augmentation is on
+        out.pop("history_map", None)
     if cfg.crop_shift > 0 or cfg.crop_scale > 0:
         # per sample: window centre offset (fractions of the half window) and log scale, used
         # by a policy with a probe crop; the probe channels move with the view, so the label
@@ -496,6 +501,54 @@ def perturb_pose(pose: torch.Tensor, action: torch.Tensor, cfg: AugmentConfig,
         cfg.pose_shift_m * pick[:, None])
     new = torch.cat([pose[:, :3] + shift, q], dim=1)
     return {"pose": new, "action": pose + action - new}
+
+
+def miscalibrate(pose: torch.Tensor, action: torch.Tensor, history: torch.Tensor | None,
+                 cfg: AugmentConfig, generator: torch.Generator) -> dict[str, torch.Tensor]:
+    """Apply AugmentConfig's camera pose error: return {"pose", "action"} (and "history").
+
+    For a share calib_p of the samples, every pose is told in a camera frame that is off by a
+    rigid motion (a turn of up to calib_deg about the camera's origin, then a shift of up to
+    calib_mm, random directions): p' = (R p + t, q_err q). The label moves with the target,
+    so it stays the delta to the same point of the tissue: dp' = (R dp_xyz, q_err dq) (the
+    quaternion product is linear in each factor). The image is not moved: it is the truth.
+    """
+    b = pose.shape[0]
+    pick = (torch.rand(b, generator=generator) < cfg.calib_p).to(pose.dtype)
+    axis = torch.randn(b, 3, generator=generator, dtype=pose.dtype)
+    axis = axis / axis.norm(dim=1, keepdim=True).clamp(min=1e-9)
+    half = torch.rand(b, generator=generator, dtype=pose.dtype) * pick * (
+        math.radians(cfg.calib_deg) / 2)
+    q_err = torch.cat([torch.cos(half)[:, None], torch.sin(half)[:, None] * axis], dim=1)
+    way = torch.randn(b, 3, generator=generator, dtype=pose.dtype)
+    way = way / way.norm(dim=1, keepdim=True).clamp(min=1e-9)
+    shift = way * (torch.rand(b, 1, generator=generator, dtype=pose.dtype)
+                   * cfg.calib_mm / 1000.0 * pick[:, None])
+    rot = _quat_matrix(q_err)  # [B, 3, 3]
+
+    def moved(p: torch.Tensor) -> torch.Tensor:  # [B, ..., 7], the same error per sample
+        lead = p.shape[1:-1]
+        flat = p.reshape(b, -1, 7)
+        xyz = torch.einsum("bij,bnj->bni", rot, flat[..., :3]) + shift[:, None]
+        q = _quat_mul(q_err[:, None].expand(-1, flat.shape[1], -1).reshape(-1, 4),
+                      flat[..., 3:].reshape(-1, 4)).reshape(b, -1, 4)
+        return torch.cat([xyz, q], dim=-1).reshape(b, *lead, 7)
+
+    out = {"pose": moved(pose[:, None])[:, 0],
+           "action": torch.cat([torch.einsum("bij,bj->bi", rot, action[:, :3]),
+                                _quat_mul(q_err, action[:, 3:])], dim=1)}
+    if history is not None:
+        out["history"] = moved(history)
+    return out
+
+
+def _quat_matrix(q: torch.Tensor) -> torch.Tensor:
+    """Return the rotation matrices [B, 3, 3] of unit quaternions [B, 4] (w, x, y, z)."""
+    w, x, y, z = q.unbind(1)
+    return torch.stack([
+        1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
+        2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
+        2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], dim=1).reshape(-1, 3, 3)
 
 
 def _quat_mul(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
