@@ -17,12 +17,14 @@ disk, so LeRobot's own `LeRobotDataset(repo_id, root=DIR)` reads it offline:
 The frame's features (per tick of a demonstration):
   observation.images.rgb   video [H, W, 3] (AV1 as LeRobot encodes it; lossy)
   observation.images.mask  image [H, W, 1], the target-area mask 0/1 (PNG; lossless)
-  observation.depth        float32 [H, W] m, 0 where no return (lossless)
+  observation.depth        float32 [1, H, W] m, 0 where no return (lossless)
   observation.state        float32 [7], the tip pose in the camera frame (x, y, z, qw, qx, qy, qz)
+and, where the dataset has them (`generate`'s have all; DAgger's aggregated sets lack the
+joints and the time):
   observation.pose_world   float64 [7], the tip pose in the world frame
   observation.joints       float64 [7] rad
-  observation.counts       int64 [1], the gamma probe's counts this tick (when recorded)
   observation.time         float64 [1] s, the tick's time as recorded
+  observation.counts       int64 [1], the gamma probe's counts this tick
   action                   float32 [7], the N-step pose delta p_{t+N} - p_t (the wire's action)
   action.tick              float32 [7], the per-tick delta p_{t+1} - p_t
 and LeRobot's own timestamp, frame_index, episode_index, index and task_index. Episodes are
@@ -105,8 +107,23 @@ class LeRobotFormatError(ValueError):
 # the features
 
 
-def frame_features(h: int, w: int, has_counts: bool) -> dict[str, dict[str, Any]]:
-    """Return info.json's `features` for H x W images: ours, then LeRobot's own five."""
+# The per-tick arrays that are frame features when a dataset has them (generate's have all;
+# DAgger's aggregated sets lack joints and time): HDF5 path -> (feature, dtype, shape, names)
+OPTIONAL = {
+    "obs/pose_world": ("observation.pose_world", "float64", [7], list(POSE_LAYOUT)),
+    "obs/joints": ("observation.joints", "float64", [7], list(_JOINTS)),
+    "obs/time": ("observation.time", "float64", [1], None),
+    "obs/counts": ("observation.counts", "int64", [1], None),
+}
+REQUIRED = ("obs/rgb", "obs/mask", "obs/depth", "obs/pose", "actions")
+
+
+def frame_features(h: int, w: int, optional: Sequence[str] = tuple(OPTIONAL),
+                   ) -> dict[str, dict[str, Any]]:
+    """Return info.json's `features` for H x W images: ours, then LeRobot's own five.
+
+    `optional`: the OPTIONAL arrays (HDF5 paths) the dataset has.
+    """
     pose = list(POSE_LAYOUT)
     delta = [f"d{n}" for n in pose]
     hwc = ["height", "width", "channels"]
@@ -115,14 +132,12 @@ def frame_features(h: int, w: int, has_counts: bool) -> dict[str, dict[str, Any]
         MASK: {"dtype": "image", "shape": [h, w, 1], "names": hwc},
         DEPTH: {"dtype": "float32", "shape": [1, h, w], "names": ["channels", "height", "width"]},
         "observation.state": {"dtype": "float32", "shape": [7], "names": pose},
-        "observation.pose_world": {"dtype": "float64", "shape": [7], "names": pose},
-        "observation.joints": {"dtype": "float64", "shape": [7], "names": list(_JOINTS)},
-        "observation.time": {"dtype": "float64", "shape": [1], "names": None},
-        "action": {"dtype": "float32", "shape": [7], "names": delta},
-        "action.tick": {"dtype": "float32", "shape": [7], "names": delta},
     }
-    if has_counts:
-        feats["observation.counts"] = {"dtype": "int64", "shape": [1], "names": None}
+    for path, (key, dtype, shape, names) in OPTIONAL.items():
+        if path in optional:
+            feats[key] = {"dtype": dtype, "shape": shape, "names": names}
+    feats["action"] = {"dtype": "float32", "shape": [7], "names": delta}
+    feats["action.tick"] = {"dtype": "float32", "shape": [7], "names": delta}
     for name, dtype in (("timestamp", "float32"), ("frame_index", "int64"),
                         ("episode_index", "int64"), ("index", "int64"), ("task_index", "int64")):
         feats[name] = {"dtype": dtype, "shape": [1], "names": None}
@@ -349,26 +364,26 @@ class _VideoFile:
             p.unlink()
 
 
+def _optional_in(g: h5py.Group) -> list[str]:
+    """Return the OPTIONAL arrays a demonstration group has."""
+    return [p for p in OPTIONAL if p in g]
+
+
 def _episode_columns(g: h5py.Group) -> dict[str, np.ndarray]:
     """Return a demonstration's frames as the features' arrays (images uint8 [T, H, W, C])."""
-    missing = [p for p in FRAME_ARRAYS if p != "obs/counts" and p not in g]
+    missing = [p for p in REQUIRED if p not in g]
     if missing:
         raise LeRobotFormatError(f"{g.file.filename}: {g.name} lacks {', '.join(missing)}")
-    obs = g["obs"]
-    pose = obs["pose"][()]
+    pose = g["obs/pose"][()]
     cols = {
-        RGB: obs["rgb"][()],
-        MASK: obs["mask"][()][..., None],
-        DEPTH: obs["depth"][()][:, None],
+        RGB: g["obs/rgb"][()],
+        MASK: g["obs/mask"][()][..., None],
+        DEPTH: g["obs/depth"][()][:, None],
         "observation.state": pose,
-        "observation.pose_world": obs["pose_world"][()],
-        "observation.joints": obs["joints"][()],
-        "observation.time": obs["time"][()],
+        **{OPTIONAL[p][0]: g[p][()] for p in _optional_in(g)},
         "action": g["actions"][()],
         "action.tick": n_step_delta(pose.astype(np.float64), 1).astype(np.float32),
     }
-    if "counts" in obs:
-        cols["observation.counts"] = obs["counts"][()]
     if cols[MASK].max(initial=0) > 1:
         raise LeRobotFormatError(f"{g.file.filename}: {g.name}/obs/mask holds values above 1; "
                                  "the target mask is 0/1")
@@ -378,10 +393,8 @@ def _episode_columns(g: h5py.Group) -> dict[str, np.ndarray]:
 # a demonstration's per-tick arrays, each a frame feature; everything else in its group goes
 # to the sidecar as it is
 FRAME_ARRAYS = {"obs/rgb": RGB, "obs/mask": MASK, "obs/depth": DEPTH,
-                "obs/pose": "observation.state",
-                "obs/pose_world": "observation.pose_world", "obs/joints": "observation.joints",
-                "obs/time": "observation.time", "obs/counts": "observation.counts",
-                "actions": "action"}
+                "obs/pose": "observation.state", "actions": "action",
+                **{path: spec[0] for path, spec in OPTIONAL.items()}}
 
 
 def _episode_record(g: h5py.Group) -> dict[str, Any]:
@@ -469,7 +482,8 @@ def export_lerobot(h5_path: str | Path, out: str | Path, opts: ExportOptions | N
         fps = float(attrs.get("control_rate_hz", 10.0))
         g0 = f["data"][demos[0][1]]
         _t, h, w = g0["obs/depth"].shape
-        features = frame_features(h, w, has_counts="counts" in g0["obs"])
+        optional = _optional_in(g0)
+        features = frame_features(h, w, optional)
         schema = _schema(features)
         tmp = _fresh_folder(out)
         try:
@@ -480,10 +494,11 @@ def export_lerobot(h5_path: str | Path, out: str | Path, opts: ExportOptions | N
             for ep, (split, name) in enumerate(demos):
                 g = f["data"][name]
                 cols = _episode_columns(g)
-                if ("observation.counts" in cols) != ("observation.counts" in features):
+                if _optional_in(g) != optional:
                     raise LeRobotFormatError(
-                        f"{h5_path}: {name} {'has' if 'observation.counts' in cols else 'lacks'}"
-                        f" obs/counts, {demos[0][1]} does not: one feature set for all")
+                        f"{h5_path}: {name} has {', '.join(_optional_in(g)) or 'none'} of "
+                        f"{', '.join(OPTIONAL)}, {demos[0][1]} {', '.join(optional) or 'none'}: "
+                        "a LeRobot dataset has one feature set for every episode")
                 n = len(cols["observation.state"])
                 if writer is None or writer_path.stat().st_size / 1e6 >= opts.data_file_mb:
                     if writer is not None:
@@ -528,7 +543,7 @@ def export_lerobot(h5_path: str | Path, out: str | Path, opts: ExportOptions | N
             video.close()
             features[RGB]["info"] = _video_info(video.path, fps)
             _write_meta(tmp, features, attrs, demos, rows, ep_stats, sidecar_eps, fps, index,
-                        opts)
+                        opts, sorted(f["mask"]))
             if out.exists():
                 out.rmdir()  # empty: _fresh_folder refused anything else
             os.replace(tmp, out)
@@ -607,7 +622,7 @@ def _write_meta(root: Path, features: dict[str, dict[str, Any]], attrs: Mapping[
                 demos: Sequence[tuple[str, str]], rows: list[dict[str, Any]],
                 ep_stats: list[dict[str, dict[str, np.ndarray]]],
                 sidecar_eps: list[dict[str, Any]], fps: float, frames: int,
-                opts: ExportOptions) -> None:
+                opts: ExportOptions, split_lists: list[str]) -> None:
     """meta/: info.json, stats.json, tasks.parquet, the episodes' parquet and our sidecar."""
     import pyarrow as pa
     import pyarrow.parquet as pq
@@ -650,7 +665,7 @@ def _write_meta(root: Path, features: dict[str, dict[str, Any]], attrs: Mapping[
                                                 indent=4) + "\n")
     (root / SIDECAR).write_text(json.dumps(
         {"format": "gammapilot-lerobot-sidecar", "version": 1, "dataset_attrs": attrs,
-         "episodes": sidecar_eps}, indent=1) + "\n")
+         "split_lists": split_lists, "episodes": sidecar_eps}, indent=1) + "\n")
 
 
 # ---------------------------------------------------------------------------------------------
@@ -757,6 +772,8 @@ def import_lerobot(folder: str | Path, out: str | Path,
             if progress is not None:
                 progress(ep["length"])
         _write_masks(dst, splits)
+        for split in set(dst["mask"]) - set(side.get("split_lists", SPLIT_ORDER)):
+            del dst["mask"][split]  # a file that had no list of that split (DAgger's)
     return {s: sum(1 for v in splits.values() if v == s) for s in SPLIT_ORDER}
 
 
@@ -788,13 +805,11 @@ def _write_episode(data: h5py.Group, rec: Mapping[str, Any], rows, rgb: np.ndarr
     mask = np.stack([np.asarray(Image.open(io.BytesIO(m["bytes"]))) > 127
                      for m in rows.column(MASK).to_pylist()]).astype(np.uint8)
     obs.create_dataset("mask", data=mask, chunks=(1, h, w), **img)
-    vectors = {"obs/pose": np.float32, "obs/pose_world": np.float64, "obs/joints": np.float64,
-               "actions": np.float32}
-    for path, dtype in vectors.items():
-        g.create_dataset(path, data=_column(rows, FRAME_ARRAYS[path], dtype, (7,)))
-    g.create_dataset("obs/time", data=_column(rows, "observation.time", np.float64, (1,)))
-    if "observation.counts" in rows.column_names:
-        g.create_dataset("obs/counts", data=_column(rows, "observation.counts", np.int64, (1,)))
+    g.create_dataset("obs/pose", data=_column(rows, "observation.state", np.float32, (7,)))
+    g.create_dataset("actions", data=_column(rows, "action", np.float32, (7,)))
+    for path, (key, dtype, shape, _names) in OPTIONAL.items():
+        if key in rows.column_names:
+            g.create_dataset(path, data=_column(rows, key, np.dtype(dtype), tuple(shape)))
     for path, a in rec["arrays"].items():
         dtype = np.dtype(a["dtype"])
         x = (np.array([v.encode() for v in np.ravel(a["data"])], dtype)

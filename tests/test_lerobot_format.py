@@ -183,3 +183,25 @@ def test_cli_export_prints_sizes_and_the_round_trip(demos, tmp_path, capsys):
     assert gammapilot.main(["dataset", "import", str(tmp_path / "d"), "--out",
                             str(tmp_path / "b.h5"), "--quiet"]) == 0
     assert gammapilot.main(["dataset", "compare", str(demos), str(tmp_path / "b.h5")]) == 0
+
+
+def test_a_dagger_set_without_joints_and_time_round_trips_with_its_own_arrays(tmp_path):
+    src = write_synthetic(tmp_path / "d.h5", n_demos=4, steps=6, size=16, seed=7)
+    with h5py.File(src, "r+") as f:  # as dagger.py aggregates: no joints or time, one split
+        for name in f["data"]:
+            g = f["data"][name]
+            del g["obs/joints"], g["obs/time"]
+            g.create_dataset("dones", data=np.arange(6) > 3)
+            g.create_dataset("executed", data=np.array([b"policy", b"expert"] * 3, "S6"))
+        del f["mask/valid"], f["mask/test"], f["mask/train"]
+        f["mask/train"] = np.array([n.encode() for n in sorted(f["data"])], "S")
+    out = tmp_path / "lr"
+    export_lerobot(src, out)
+    info = json.loads((out / "meta/info.json").read_text())
+    assert "observation.joints" not in info["features"] and info["splits"] == {"train": "0:4"}
+    import_lerobot(out, tmp_path / "back.h5")
+    assert compare_datasets(src, tmp_path / "back.h5")[0] == []
+    with h5py.File(src, "r+") as f:  # one episode with joints, the others without: refused
+        f["data/demo_2/obs/joints"] = np.zeros((6, 7))
+    with pytest.raises(LeRobotFormatError, match="one feature set for every episode"):
+        export_lerobot(src, tmp_path / "lr2")
