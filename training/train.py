@@ -257,7 +257,8 @@ def cache_history_maps(model: Policy, data: SplitData, progress: bool = False,
                        chunk: int = 256) -> None:
     """Draw every sample's scan memory once, as the policy would in each step, into `data`.
 
-    No augmentation changes the past poses, so the two history channels of a sample are the
+    No augmentation but `calib_*` changes the past poses (with it on, augment_batch drops these
+    maps and the step draws them), so the two history channels of a sample are the
     same in every epoch: computed here once (float32, [S, 2, h, w]; bit for bit what the step
     would draw) instead of in every training and validation step, where they were a fifth of
     the step's time. Does nothing for a policy without scan memory.
