@@ -72,7 +72,8 @@ SPLIT_ORDER = ("train", "valid", "test")
 QUANTILES = (0.01, 0.10, 0.50, 0.90, 0.99)
 _JOINTS = tuple(f"joint_{i}" for i in range(1, 8))
 
-__all__ = ["ExportOptions", "export_lerobot", "import_lerobot"]
+__all__ = ["ExportOptions", "LeRobotFormatError", "compare_datasets", "export_lerobot",
+           "import_lerobot"]
 
 
 @dataclasses.dataclass
