@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import subprocess
 from pathlib import Path
 
@@ -103,3 +104,28 @@ def test_lerobot_reads_the_export_and_gives_our_frames_back(export):
                 if not pads[k]:
                     past = np.asarray(row["rgb_history"][k]).transpose(1, 2, 0) * 255
                     assert np.abs(past - g["obs/rgb"][t - back]).mean() < 6
+
+
+def test_lerobots_own_training_script_trains_act_on_the_export(export):
+    _demos, out, work = export
+    env = {**os.environ, "HF_HOME": str(work / "hf"), "HF_HUB_OFFLINE": "1",
+           "HF_DATASETS_OFFLINE": "1"}
+    env.pop("PYTHONPATH", None)
+    run_dir = work / "act"
+    run = subprocess.run(
+        [str(PYTHON), str(ROOT / "tests/lerobot/train_with_lerobot.py"),
+         "--dataset.repo_id=local/probe_scan", f"--dataset.root={out}",
+         "--dataset.video_backend=pyav", "--policy.type=act", "--policy.device=cpu",
+         "--policy.push_to_hub=false", "--policy.pretrained_backbone_weights=null",
+         "--policy.chunk_size=10", "--policy.n_action_steps=10", "--policy.dim_model=64",
+         "--policy.dim_feedforward=128", "--batch_size=2", "--steps=2", "--num_workers=0",
+         "--log_freq=1", "--save_freq=2", "--eval_freq=0", "--wandb.enable=false",
+         f"--output_dir={run_dir}"],
+        capture_output=True, text=True, env=env, cwd=work, timeout=600)
+    assert run.returncode == 0, run.stderr[-3000:]
+    losses = [float(m) for m in re.findall(r" loss:([0-9.]+)", run.stdout + run.stderr)]
+    assert len(losses) == 2 and all(np.isfinite(losses))
+    config = json.loads((run_dir / "checkpoints/last/pretrained_model/config.json").read_text())
+    assert {RGB, MASK, "observation.state"} <= set(config["input_features"])
+    assert "action" in config["output_features"]
+    assert (run_dir / "checkpoints/last/pretrained_model/model.safetensors").stat().st_size > 0
