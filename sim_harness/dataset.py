@@ -282,15 +282,19 @@ def _check_complete(
     )
 
 
+def plain_value(v: Any) -> Any:
+    """Return an HDF5 attribute's value as plain Python (numpy scalars, bytes, arrays)."""
+    if isinstance(v, np.generic):
+        return v.item()
+    if isinstance(v, bytes):
+        return v.decode()
+    if isinstance(v, np.ndarray):
+        return v.tolist()
+    return v
+
+
 def _plain(d: Mapping[str, Any]) -> dict[str, Any]:
-    out = {}
-    for k, v in d.items():
-        if isinstance(v, np.generic):
-            v = v.item()
-        elif isinstance(v, bytes):
-            v = v.decode()
-        out[k] = v
-    return out
+    return {k: plain_value(v) for k, v in d.items()}
 
 
 def demo_names(path: str | Path, split: str | None = None) -> list[str]:

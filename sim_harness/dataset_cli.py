@@ -84,11 +84,14 @@ def _bar(total: int, desc: str, quiet: bool):
 
 
 def _frames_of(path: str, splits: tuple[str, ...]) -> int:
+    """Return the frames an export of these splits holds (the progress bar's total)."""
     import h5py
 
+    from gammapilot.sim_harness.lerobot_format import ordered_demos
+
     with h5py.File(path, "r") as f:
-        names = {n.decode() for s in splits if s in f.get("mask", {}) for n in f["mask"][s][()]}
-        return sum(int(f["data"][n].attrs["num_samples"]) for n in names if n in f["data"])
+        return sum(int(f["data"][n].attrs["num_samples"]) for _s, n in ordered_demos(f, splits)
+                   if n in f["data"])
 
 
 def _export(args: argparse.Namespace) -> int:

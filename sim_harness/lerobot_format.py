@@ -57,6 +57,7 @@ import h5py
 import numpy as np
 
 from gammapilot.contract.pose import POSE_LAYOUT, n_step_delta
+from gammapilot.sim_harness.dataset import _plain, plain_value
 
 CODEBASE_VERSION = "v3.0"
 TASK = ("Scan the target area with the drop-in gamma probe, 3 cm above the tissue and "
@@ -406,12 +407,12 @@ def _episode_record(g: h5py.Group) -> dict[str, Any]:
     action_horizon, the sources' background).
     """
     rec: dict[str, Any] = {"name": g.name.rsplit("/", 1)[-1],
-                           "attrs": {k: _plain(v) for k, v in g.attrs.items()},
+                           "attrs": _plain(g.attrs),
                            "arrays": {}, "member_attrs": {}}
 
     def visit(path: str, obj) -> None:
         if obj.attrs:
-            rec["member_attrs"][path] = {k: _plain(v) for k, v in obj.attrs.items()}
+            rec["member_attrs"][path] = _plain(obj.attrs)
         if isinstance(obj, h5py.Dataset) and path not in FRAME_ARRAYS:
             x = obj[()]
             rec["arrays"][path] = {"dtype": x.dtype.str, "shape": list(x.shape),
@@ -422,17 +423,7 @@ def _episode_record(g: h5py.Group) -> dict[str, Any]:
     return rec
 
 
-def _plain(v: Any) -> Any:
-    if isinstance(v, np.generic):
-        return v.item()
-    if isinstance(v, bytes):
-        return v.decode()
-    if isinstance(v, np.ndarray):
-        return v.tolist()
-    return v
-
-
-def _ordered_demos(f: h5py.File, splits: Sequence[str]) -> list[tuple[str, str]]:
+def ordered_demos(f: h5py.File, splits: Sequence[str]) -> list[tuple[str, str]]:
     """(split, name) of the demonstrations to export: by split, then by index."""
     out = []
     for split in SPLIT_ORDER:
@@ -475,8 +466,8 @@ def export_lerobot(h5_path: str | Path, out: str | Path, opts: ExportOptions | N
     with f:
         if "data" not in f or "mask" not in f:
             raise LeRobotFormatError(f"{h5_path}: not a gammapilot dataset (no 'data' or 'mask')")
-        attrs = {k: _plain(v) for k, v in f["data"].attrs.items()}
-        demos = _ordered_demos(f, opts.splits)
+        attrs = _plain(f["data"].attrs)
+        demos = ordered_demos(f, opts.splits)
         if not demos:
             raise LeRobotFormatError(f"{h5_path}: no demonstrations in the splits "
                                      f"{', '.join(opts.splits)}")
@@ -869,7 +860,7 @@ def compare_datasets(a: str | Path, b: str | Path, lossy: Sequence[str] = ("obs/
                 if subset and path == "data" and k == "total":
                     continue
                 va, vb = oa.attrs.get(k), ob.attrs.get(k)
-                if _plain(va) != _plain(vb):
+                if plain_value(va) != plain_value(vb):
                     diffs.append(Difference(f"{path}@{k}", False, f"{va!r} != {vb!r}"))
             if not isinstance(oa, h5py.Dataset):
                 continue

@@ -52,13 +52,17 @@ def export(tmp_path_factory):
     return demos, out, work
 
 
-def read(out: Path, work: Path, frames: list[int]) -> dict:
+def lerobot(script: str, args: list[str], work: Path) -> subprocess.CompletedProcess:
+    """Run tests/lerobot/SCRIPT in LeRobot's venv, offline, its caches under `work`."""
     env = {**os.environ, "HF_HOME": str(work / "hf"), "HF_HUB_OFFLINE": "1",
            "HF_DATASETS_OFFLINE": "1"}
     env.pop("PYTHONPATH", None)
-    run = subprocess.run([str(PYTHON), str(ROOT / "tests/lerobot/read_with_lerobot.py"),
-                          str(out), *map(str, frames)], capture_output=True, text=True,
-                         env=env, cwd=work, timeout=600)
+    return subprocess.run([str(PYTHON), str(ROOT / "tests/lerobot" / script), *args],
+                          capture_output=True, text=True, env=env, cwd=work, timeout=600)
+
+
+def read(out: Path, work: Path, frames: list[int]) -> dict:
+    run = lerobot("read_with_lerobot.py", [str(out), *map(str, frames)], work)
     assert run.returncode == 0, run.stderr[-3000:]
     return json.loads(run.stdout.splitlines()[-1])
 
@@ -108,20 +112,15 @@ def test_lerobot_reads_the_export_and_gives_our_frames_back(export):
 
 def test_lerobots_own_training_script_trains_act_on_the_export(export):
     _demos, out, work = export
-    env = {**os.environ, "HF_HOME": str(work / "hf"), "HF_HUB_OFFLINE": "1",
-           "HF_DATASETS_OFFLINE": "1"}
-    env.pop("PYTHONPATH", None)
     run_dir = work / "act"
-    run = subprocess.run(
-        [str(PYTHON), str(ROOT / "tests/lerobot/train_with_lerobot.py"),
-         "--dataset.repo_id=local/probe_scan", f"--dataset.root={out}",
-         "--dataset.video_backend=pyav", "--policy.type=act", "--policy.device=cpu",
-         "--policy.push_to_hub=false", "--policy.pretrained_backbone_weights=null",
-         "--policy.chunk_size=10", "--policy.n_action_steps=10", "--policy.dim_model=64",
-         "--policy.dim_feedforward=128", "--batch_size=2", "--steps=2", "--num_workers=0",
-         "--log_freq=1", "--save_freq=2", "--eval_freq=0", "--wandb.enable=false",
-         f"--output_dir={run_dir}"],
-        capture_output=True, text=True, env=env, cwd=work, timeout=600)
+    run = lerobot("train_with_lerobot.py", [
+        "--dataset.repo_id=local/probe_scan", f"--dataset.root={out}",
+        "--dataset.video_backend=pyav", "--policy.type=act", "--policy.device=cpu",
+        "--policy.push_to_hub=false", "--policy.pretrained_backbone_weights=null",
+        "--policy.chunk_size=10", "--policy.n_action_steps=10", "--policy.dim_model=64",
+        "--policy.dim_feedforward=128", "--batch_size=2", "--steps=2", "--num_workers=0",
+        "--log_freq=1", "--save_freq=2", "--eval_freq=0", "--wandb.enable=false",
+        f"--output_dir={run_dir}"], work)
     assert run.returncode == 0, run.stderr[-3000:]
     losses = [float(m) for m in re.findall(r" loss:([0-9.]+)", run.stdout + run.stderr)]
     assert len(losses) == 2 and all(np.isfinite(losses))

@@ -489,12 +489,7 @@ def perturb_pose(pose: torch.Tensor, action: torch.Tensor, cfg: AugmentConfig,
     components, contract.pose).
     """
     b = pose.shape[0]
-    pick = (torch.rand(b, generator=generator) < cfg.pose_noise_p).to(pose.dtype)
-    axis = torch.randn(b, 3, generator=generator, dtype=pose.dtype)
-    axis = axis / axis.norm(dim=1, keepdim=True).clamp(min=1e-9)
-    half = torch.rand(b, generator=generator, dtype=pose.dtype) * pick * (
-        math.radians(cfg.pose_tilt_deg) / 2)
-    turn = torch.cat([torch.cos(half)[:, None], torch.sin(half)[:, None] * axis], dim=1)
+    pick, turn = _random_turns(b, cfg.pose_noise_p, cfg.pose_tilt_deg, generator, pose.dtype)
     q = _quat_mul(turn, pose[:, 3:])  # turned in the camera frame, about the tip
     q = torch.where(((q * pose[:, 3:]).sum(1, keepdim=True) < 0), -q, q)  # the pose's sign
     shift = (torch.rand(b, 3, generator=generator, dtype=pose.dtype) * 2 - 1) * (
@@ -514,14 +509,8 @@ def miscalibrate(pose: torch.Tensor, action: torch.Tensor, history: torch.Tensor
     quaternion product is linear in each factor). The image is not moved: it is the truth.
     """
     b = pose.shape[0]
-    pick = (torch.rand(b, generator=generator) < cfg.calib_p).to(pose.dtype)
-    axis = torch.randn(b, 3, generator=generator, dtype=pose.dtype)
-    axis = axis / axis.norm(dim=1, keepdim=True).clamp(min=1e-9)
-    half = torch.rand(b, generator=generator, dtype=pose.dtype) * pick * (
-        math.radians(cfg.calib_deg) / 2)
-    q_err = torch.cat([torch.cos(half)[:, None], torch.sin(half)[:, None] * axis], dim=1)
-    way = torch.randn(b, 3, generator=generator, dtype=pose.dtype)
-    way = way / way.norm(dim=1, keepdim=True).clamp(min=1e-9)
+    pick, q_err = _random_turns(b, cfg.calib_p, cfg.calib_deg, generator, pose.dtype)
+    way = _unit_vectors(b, generator, pose.dtype)  # drawn before the length, as always
     shift = way * (torch.rand(b, 1, generator=generator, dtype=pose.dtype)
                    * cfg.calib_mm / 1000.0 * pick[:, None])
     rot = _quat_matrix(q_err)  # [B, 3, 3]
@@ -540,6 +529,25 @@ def miscalibrate(pose: torch.Tensor, action: torch.Tensor, history: torch.Tensor
     if history is not None:
         out["history"] = moved(history)
     return out
+
+
+def _unit_vectors(b: int, generator: torch.Generator, dtype: torch.dtype) -> torch.Tensor:
+    """Return b directions [B, 3], uniform on the sphere."""
+    v = torch.randn(b, 3, generator=generator, dtype=dtype)
+    return v / v.norm(dim=1, keepdim=True).clamp(min=1e-9)
+
+
+def _random_turns(b: int, share: float, max_deg: float, generator: torch.Generator,
+                  dtype: torch.dtype) -> tuple[torch.Tensor, torch.Tensor]:
+    """Return (pick [B] 0/1, turns [B, 4] as quaternions).
+
+    A share of the samples is picked; each picked one is turned about a random axis by an
+    angle uniform up to max_deg, the others not at all.
+    """
+    pick = (torch.rand(b, generator=generator) < share).to(dtype)
+    axis = _unit_vectors(b, generator, dtype)
+    half = torch.rand(b, generator=generator, dtype=dtype) * pick * (math.radians(max_deg) / 2)
+    return pick, torch.cat([torch.cos(half)[:, None], torch.sin(half)[:, None] * axis], dim=1)
 
 
 def _quat_matrix(q: torch.Tensor) -> torch.Tensor:
