@@ -7,8 +7,11 @@ train` builds it. Rows, each timed in every round, rounds interleaved:
 - the step with the history channels drawn in the step and contiguous weights;
 - the same with the history drawn once beforehand (`training.train.cache_history_maps`);
 - that with channels-last convolution weights: what `gammapilot train` runs;
-- the parts: the history map over one [B, h, w, L] product (the graph's) and by a running max
-  (the cache's), the coverage map's look-point distances as a broadcast sum plus a matmul
+- the parts: the history map over one [B, h, w, L] product (the graph's), by a running max
+  over every entry (the same work as a history without a repeated start: the previous cache)
+  and by the running max that draws a repeated start once (the cache's), AdamW's update
+  as PyTorch's for-loop (its CPU default) and multi-tensor (`foreach`, train's), the
+  coverage map's look-point distances as a broadcast sum plus a matmul
   against one augmented matmul (`ProbeChannels.unscanned`), and the encoder's forward and
   backward in both layouts, and the coverage map over the whole batch against a few samples
   at a time (`unscanned(chunked=True)`, what training and validation run).
@@ -31,6 +34,7 @@ from _synthetic import synthetic_file
 
 from gammapilot.training.config_file import load_config
 from gammapilot.training.dataset import augment_batch, read_split
+from gammapilot.training.modeling_gamma import leading_run
 from gammapilot.training.train import build_model, cache_history_maps, model_spec
 
 
@@ -93,8 +97,15 @@ def main() -> None:
     drawn = {k: v for k, v in cached.items() if k != "history_map"}
     contiguous = model
     channels_last = copy.deepcopy(model).to(memory_format=torch.channels_last)
-    opts = {id(m): torch.optim.AdamW(m.parameters(), lr=1e-6)
+    opts = {id(m): torch.optim.AdamW(m.parameters(), lr=1e-6, foreach=True)
             for m in (contiguous, channels_last)}
+    # the update alone, on the gradients of one step: for-loop against multi-tensor
+    _step_s(channels_last, opts[id(channels_last)], cached)
+    updates = {fe: torch.optim.AdamW(copy.deepcopy(channels_last).parameters(), lr=1e-6,
+                                     foreach=fe) for fe in (False, True)}
+    for fe, o in updates.items():
+        for q, src in zip(o.param_groups[0]["params"], channels_last.parameters(), strict=True):
+            q.grad = src.grad.clone()
     probe, hist = model.probe, cached["history"]
     x, _ = model.prepare_batch(cached)
     depth = cached["image"][:, 3]
@@ -103,6 +114,10 @@ def main() -> None:
     n = hist.shape[1] + 1
     _, look = probe.points(torch.cat([hist, cached["pose"][:, None]], 1).reshape(-1, 7))
     look = look.view(len(idx), n, 3)
+    # the same poses with no two leading entries alike: every entry drawn, as before the
+    # cache skipped a repeated start
+    distinct = hist + 1e-7 * torch.arange(hist.shape[1])[None, :, None]
+    repeats = leading_run(hist).float().mean().item()
 
     cover = (depth, cached["image"][:, 4], cached["pose"], hist, pc.coverage_radius_m)
 
@@ -114,12 +129,18 @@ def main() -> None:
             lambda: _step_s(contiguous, opts[id(contiguous)], drawn),
         "step: history drawn once, contiguous weights":
             lambda: _step_s(contiguous, opts[id(contiguous)], cached),
-        "step: history drawn once, channels-last weights (train)":
+        "step: history drawn once, channels-last weights (train's)":
             lambda: _step_s(channels_last, opts[id(channels_last)], cached),
         "history map: one [B,h,w,L] product (the graph's)":
             lambda: _timed(lambda: probe.history_map(hist, pc.history_sigma_m)),
-        "history map: running max (the cache's)":
+        "history map: running max over every entry (previous cache)":
+            lambda: _timed(lambda: probe.history_map(distinct, pc.history_sigma_m, True)),
+        "history map: running max, a repeated start once (the cache's)":
             lambda: _timed(lambda: probe.history_map(hist, pc.history_sigma_m, True)),
+        "AdamW update: for-loop (PyTorch's CPU default)":
+            lambda: _timed(updates[False].step),
+        "AdamW update: multi-tensor (train's)":
+            lambda: _timed(updates[True].step),
         "coverage distances: broadcast sum + matmul":
             lambda: _timed(lambda: _distances_sum_matmul(pts, look)),
         "coverage distances: one augmented matmul":
@@ -148,9 +169,10 @@ def main() -> None:
             times[name].append(fn())
     print(f"config {args.config}, data {data_path}, batch {len(idx)}, images {h}x{w}, "
           f"{hist.shape[1]} past poses, 1 thread, {args.rounds} interleaved rounds")
-    print(f"{'what':58s} {'ms/batch':>9s}")
+    print(f"a batch's histories start with {repeats:.1f} of {hist.shape[1]} entries alike")
+    print(f"{'what':62s} {'ms/batch':>9s}")
     for name, t in times.items():
-        print(f"{name:58s} {1000 * statistics.median(t):9.1f}")
+        print(f"{name:62s} {1000 * statistics.median(t):9.1f}")
     print(f"history maps equal bit for bit: {same_maps}; coverage distances max difference "
           f"{dist_diff:.2e} m^2; coverage maps chunked equal bit for bit: {same_cover}")
 

@@ -71,6 +71,22 @@ def test_the_running_max_history_map_is_the_graphs_bit_for_bit():
                        probe.history_map(hist, 0.004))
 
 
+def test_the_running_max_draws_a_repeated_start_once_and_is_still_the_graphs_bit_for_bit():
+    from gammapilot.training.modeling_gamma import leading_run
+
+    probe = camera_probe()
+    g = torch.Generator().manual_seed(2)
+    n = 12
+    hist = torch.stack([pose_at(*(0.08 * torch.rand(2, generator=g) - 0.04).tolist())
+                        for _ in range(7 * n)]).view(7, n, 7)
+    for row, repeats in enumerate([n, n - 1, 5, 1, 0, 3, 8]):  # a scan's first ticks repeat
+        hist[row, :repeats] = hist[row, repeats if repeats < n else n - 1]
+    assert leading_run(hist).tolist() == [n, n, 6, 2, 1, 4, 9]
+    fast = probe.history_map(hist, 0.004, running_max=True)
+    assert torch.equal(fast, probe.history_map(hist, 0.004))
+    assert float(fast[0, 0].max()) > 0.5  # a row of one pose still marks it
+
+
 def test_the_chunked_coverage_distances_are_the_graphs_bit_for_bit():
     probe = camera_probe()
     g = torch.Generator().manual_seed(1)

@@ -293,3 +293,30 @@ def test_train_flags_override_the_preset_and_bad_values_are_refused():
                        (["--probe-crop-cm", "-1"], "--probe-crop-cm")):
         with pytest.raises(ValueError, match=match):
             build_config(parser.parse_args(["train", "d.h5", *bad]))
+
+
+def test_the_multi_tensor_adamw_training_uses_is_the_for_loops_bit_for_bit():
+    # train.py asks for foreach=True (PyTorch's CPU default is the for-loop) for its speed,
+    # on the promise that the weights stay the same
+    from gammapilot.training.modeling_gamma import build_policy
+
+    torch.manual_seed(0)
+    start = build_policy(tiny(1).policy)
+    nets = [build_policy(tiny(1).policy) for _ in range(2)]
+    opts = []
+    for net, fe in zip(nets, (False, True), strict=True):
+        net.load_state_dict(start.state_dict())
+        opts.append(torch.optim.AdamW(net.parameters(), lr=1e-3, weight_decay=1e-2,
+                                      foreach=fe))
+    g = torch.Generator().manual_seed(1)
+    for _ in range(3):
+        grads = [torch.randn(p.shape, generator=g) for p in start.parameters()]
+        for net, opt in zip(nets, opts, strict=True):
+            for p, gr in zip(net.parameters(), grads, strict=True):
+                p.grad = gr.clone()
+            opt.step()
+    moved = [not torch.equal(a, b) for a, b in zip(start.parameters(), nets[1].parameters(),
+                                                   strict=True)]
+    assert all(moved)
+    assert all(torch.equal(a, b) for a, b in zip(nets[0].parameters(), nets[1].parameters(),
+                                                 strict=True))

@@ -63,6 +63,15 @@ def prepare_image(
     return F.avg_pool2d(x, kernel_size=k, stride=k) if k > 1 else x
 
 
+def leading_run(history: torch.Tensor) -> torch.Tensor:
+    """How many leading entries of each history [B, L, 7] are its first pose: int64 [B].
+
+    Before a demonstration's first tick its history repeats that tick's pose
+    (contract.spec.history_indices), so early in a scan most entries are one pose.
+    """
+    return (history == history[:, :1]).all(-1).to(torch.int64).cumprod(1).sum(1)
+
+
 class ResNeXtBlock1d(nn.Module):
     """1-D ResNeXt bottleneck: 1x1 conv, grouped 3-tap conv, 1x1 conv, residual."""
 
@@ -211,16 +220,40 @@ class ProbeChannels(nn.Module):
         ev, eu = torch.exp(-dv / (2 * sig**2)), torch.exp(-du / (2 * sig**2))
         w = torch.arange(1, n + 1, dtype=ev.dtype, device=ev.device).view(1, 1, n) / n
         if running_max:
-            evw = ev * w
-            visited = ev.new_zeros((b, ev.shape[1], eu.shape[1]))  # every product is >= 0
-            recent = torch.zeros_like(visited)
-            for j in range(n):
-                torch.maximum(visited, ev[:, :, j, None] * eu[:, None, :, j], out=visited)
-                torch.maximum(recent, evw[:, :, j, None] * eu[:, None, :, j], out=recent)
-            return torch.stack([visited, recent], dim=1)
+            return self._running_max(history, ev, eu, w)
         visited = (ev[:, :, None, :] * eu[:, None, :, :]).amax(dim=-1)  # [B, h, w]
         recent = ((ev * w)[:, :, None, :] * eu[:, None, :, :]).amax(dim=-1)
         return torch.stack([visited, recent], dim=1)
+
+    @staticmethod
+    def _running_max(history: torch.Tensor, ev: torch.Tensor, eu: torch.Tensor,
+                     w: torch.Tensor) -> torch.Tensor:
+        """history_map's maxima point by point, each row's repeated leading entries drawn once.
+
+        Before a demonstration's first tick the history repeats its first pose
+        (contract.spec.history_indices), so most of a row's L entries are one pose: its
+        products are the same in "visited" and scaled by a smaller weight in "recent", so only
+        the last of them can be a maximum and the others are skipped, which leaves every value
+        the same bit for bit (a product of non-negative floats rounds monotonically in each
+        factor). Rows are taken in the order of their first drawn entry, so the rows that draw
+        entry j are a prefix.
+        """
+        b, n = history.shape[0], history.shape[1]
+        first, order = torch.sort(leading_run(history) - 1, stable=True)  # its last entry
+        draws = torch.searchsorted(first, torch.arange(n), right=True).tolist()
+        ev, eu = ev[order], eu[order]
+        evw = ev * w
+        visited = ev.new_zeros((b, ev.shape[1], eu.shape[1]))  # every product is >= 0
+        recent = torch.zeros_like(visited)
+        for j, m in enumerate(draws):
+            if m:
+                torch.maximum(visited[:m], ev[:m, :, j, None] * eu[:m, None, :, j],
+                              out=visited[:m])
+                torch.maximum(recent[:m], evw[:m, :, j, None] * eu[:m, None, :, j],
+                              out=recent[:m])
+        out = torch.empty((b, 2, *visited.shape[1:]), dtype=visited.dtype)
+        out[order] = torch.stack([visited, recent], dim=1)
+        return out
 
     def unscanned(
         self, depth: torch.Tensor, mask: torch.Tensor, pose: torch.Tensor,
@@ -569,24 +602,26 @@ class GammaPolicy(_SharedPolicy):
         x = (image - self.image_mean[None, :, None, None]) / self.image_std[None, :, None, None]
         if not self.all_inputs:
             x = x.index_select(1, self.image_inputs)
+        channels = [x]  # joined by one concatenation (each one copies every channel so far)
         if c.probe_channels:
-            x = torch.cat([x, self.probe(pose)], dim=1)
+            channels.append(self.probe(pose))
         if c.xyz_channels:
-            x = torch.cat([x, self.probe.points_map(image[:, 3], pose)], dim=1)
+            channels.append(self.probe.points_map(image[:, 3], pose))
         if c.history_length:
             if history_map is None:
                 history_map = self.history_map(history)
-            x = torch.cat([x, history_map], dim=1)
+            channels.append(history_map)
         if c.coverage_input:
             left, raw = self.probe.unscanned(image[:, 3], image[:, 4], pose, history,
                                              c.coverage_radius_m, chunked=chunked)
-            x = torch.cat([x, left], dim=1)
+            channels.append(left)
             # to O(1) scale: shares as they are, areas as log(1 + cm^2), the centroid in dm
             feats = torch.cat([raw[:, 0:1], torch.log1p(raw[:, 1:2]), raw[:, 2:3],
                                torch.log1p(raw[:, 3:5]), raw[:, 5:] / 10], dim=1)
         if c.tilt_input:  # O(1) already: unit vectors, a sine and a cosine
             tilt = self.probe.tilt(image[:, 3], pose, c.tilt_window_m)
             feats = tilt if feats is None else torch.cat([feats, tilt], dim=1)
+        x = torch.cat(channels, dim=1) if len(channels) > 1 else x
         if c.probe_crop_m > 0:
             x = self.probe.crop(x, pose, c.probe_crop_m, (c.input_height, c.input_width),
                                 crop_jitter)

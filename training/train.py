@@ -364,8 +364,10 @@ class Trainer:
         if tc.ema_decay > 0:
             self.ema = copy.deepcopy(self.model).eval()
             self.ema.requires_grad_(False)
+        # the multi-tensor update: the for-loop's values bit for bit (tests/test_train.py),
+        # half its time on CPU, where PyTorch does not choose it by itself
         self.opt = torch.optim.AdamW(self.model.parameters(), lr=tc.lr,
-                                     weight_decay=tc.weight_decay)
+                                     weight_decay=tc.weight_decay, foreach=True)
         self.per_rank = len(self.train_data) // info.world
         self.steps_per_epoch = max(1, math.ceil(self.per_rank / tc.batch_size))
         total, warm = self.steps_per_epoch * tc.epochs, self.steps_per_epoch * tc.warmup_epochs
