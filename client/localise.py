@@ -2,8 +2,8 @@
 
 A maximum-likelihood fit of the probe's response model (client/gamma.py) to the Poisson
 counts, one node at a time, each kept when the likelihood-ratio test against the model without
-it says so; then the found nodes are matched to the true ones. Pure numpy (+ scipy's
-Nelder-Mead); the metrics client calls it.
+it says so; then the found nodes are matched to the true ones. numpy, scipy's Nelder-Mead and
+two fits compiled by numba; the metrics client calls it.
 
 The fitted model: rate_t = b + a_inj f_inj(t) + sum_k a_k f(x_k, t); b the background [cps],
 a the activities [MBq], f the response per MBq. The injection site's position is known (it is
@@ -178,15 +178,16 @@ def fit_amplitudes(counts: np.ndarray, F: np.ndarray, iterations: int = 80,
     most `upper` [J] (inf: unbounded; clipped after every update).
     """
     F = np.asarray(F, float)
-    denom = np.maximum(F.sum(-1), 1e-30)
     theta = np.ones(F.shape[:-1]) if init is None else np.array(init, float)
-    theta = np.maximum(theta, 1e-9)
-    for _ in range(iterations):
-        lam = np.maximum(np.einsum("...j,...jt->...t", theta, F), 1e-12)
-        theta = theta * np.einsum("...jt,...t->...j", F, counts / lam) / denom
-        if upper is not None:
-            theta = np.minimum(theta, upper[: theta.shape[-1]])
-    return theta
+    theta = np.maximum(np.broadcast_to(theta, F.shape[:-1]), 1e-9)
+    j = F.shape[-2]
+    cap = np.full(j, np.inf) if upper is None else np.asarray(upper, float)[:j]
+    from gammapilot.client._fits import em
+
+    flat = np.ascontiguousarray(theta.reshape(-1, j))
+    em(np.ascontiguousarray(counts, float), np.ascontiguousarray(F.reshape(-1, j, F.shape[-1])),
+        flat, cap, int(iterations))
+    return flat.reshape(theta.shape)
 
 
 @dataclasses.dataclass
@@ -357,8 +358,7 @@ def _placement(scan: Scan, cfg: LocaliseConfig, region=None):
     dmin, dmax = cfg.depth_range_m
 
     def where(p: np.ndarray) -> np.ndarray:
-        xy = np.clip(p[:, :2], lo, hi) if region is None else np.array(
-            [_inside(region, q) for q in p[:, :2]])
+        xy = np.clip(p[:, :2], lo, hi) if region is None else _inside_all(region, p[:, :2])
         return below_surface(scan, xy, np.clip(p[:, 2], dmin, dmax))
 
     return where
@@ -448,6 +448,16 @@ def _inside(region, xy: np.ndarray) -> np.ndarray:
     return np.array(b.interpolate(b.project(Point(xy))).coords[0])
 
 
+def _inside_all(region, xy: np.ndarray) -> np.ndarray:
+    """_inside for every x-y [N, 2]: one containment test for all, a projection for those out."""
+    import shapely
+
+    out = np.array(xy, float)
+    for i in np.flatnonzero(~shapely.contains_xy(region, out[:, 0], out[:, 1])):
+        out[i] = _inside(region, out[i])
+    return out
+
+
 def _separated_best(grid: np.ndarray, score: np.ndarray, k: int, sep: float) -> list[int]:
     """Return the indices of the k best candidates [C, 3] by score, each sep from those kept."""
     out: list[int] = []
@@ -520,12 +530,12 @@ def _profile_amplitudes(counts: np.ndarray, lam0: np.ndarray, F: np.ndarray,
 
     The Poisson likelihood; Newton from the least-squares guess.
     """
-    a = np.maximum((counts - lam0).clip(0) @ F.T / np.maximum((F**2).sum(-1), 1e-30), 0.0)
-    for _ in range(iterations):
-        lam = lam0 + a[:, None] * F
-        g = (counts * F / lam).sum(-1) - F.sum(-1)
-        h = -(counts * F**2 / lam**2).sum(-1)
-        a = np.maximum(a - g / np.minimum(h, -1e-30), 0.0)
+    from gammapilot.client._fits import newton
+
+    F = np.ascontiguousarray(F, float)
+    a = np.empty(len(F))
+    newton(np.ascontiguousarray(counts, float), np.ascontiguousarray(lam0, float), F, a,
+            int(iterations))
     return a
 
 

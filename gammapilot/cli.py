@@ -25,10 +25,11 @@ ROOMS = ("contract", "sim_harness", "training", "export", "service", "client", "
 EXTRA_MODULES = {
     "service": ("onnxruntime", "zenoh", "prometheus_client"),
     "client": ("zenoh",),
-    "metrics": ("zenoh", "matplotlib", "shapely", "imageio", "imageio_ffmpeg", "tqdm", "scipy"),
+    "metrics": ("zenoh", "matplotlib", "shapely", "imageio", "imageio_ffmpeg", "tqdm", "scipy",
+                "numba"),
     "sim": ("pybullet", "pinocchio", "pink", "daqp", "qpsolvers", "trimesh", "rtree",
             "fast_simplification", "scipy", "shapely", "cv2", "h5py", "PIL", "matplotlib",
-            "tqdm", "zenoh", "gymnasium"),
+            "tqdm", "zenoh", "gymnasium", "numba"),
     "train": ("torch", "h5py", "matplotlib", "tqdm"),
     "export": ("torch", "onnx", "onnxscript", "onnxruntime", "h5py", "tqdm"),
     "viz": ("rerun", "h5py", "shapely"),  # Rerun recordings: in no image, not in `all`

@@ -195,3 +195,44 @@ def test_a_bright_single_node_is_not_split_in_two():
         found, _ = localise(raster_scan((0.004, -0.006, -0.01), activity=8.0, seed=seed), PROBE)
         assert len(found) == 1, [f.position for f in found]
         assert np.linalg.norm(found[0].position - (0.004, -0.006, -0.01)) < 0.004
+
+
+def _em_numpy(counts, F, iterations, init, upper):
+    """The EM update as numpy writes it (the reference the compiled fit follows)."""
+    theta = np.maximum(np.array(init, float), 1e-9)
+    denom = np.maximum(F.sum(-1), 1e-30)
+    for _ in range(iterations):
+        lam = np.maximum(np.einsum("...j,...jt->...t", theta, F), 1e-12)
+        theta = np.minimum(theta * np.einsum("...jt,...t->...j", F, counts / lam) / denom,
+                           upper[: theta.shape[-1]])
+    return theta
+
+
+def _newton_numpy(counts, lam0, F, iterations=12):
+    a = np.maximum((counts - lam0).clip(0) @ F.T / np.maximum((F**2).sum(-1), 1e-30), 0.0)
+    for _ in range(iterations):
+        lam = lam0 + a[:, None] * F
+        g = (counts * F / lam).sum(-1) - F.sum(-1)
+        a = np.maximum(a - g / np.minimum(-(counts * F**2 / lam**2).sum(-1), -1e-30), 0.0)
+    return a
+
+
+def test_the_compiled_fits_are_the_numpy_updates_to_rounding():
+    from gammapilot.client.localise import _profile_amplitudes, fit_amplitudes
+
+    rng = np.random.default_rng(0)
+    t = 240
+    F = rng.random((5, t)) * np.array([0.1, 0.5, 2.0, 0.01, 3.0])[:, None]
+    counts = rng.poisson(F.T @ np.array([3.0, 1.0, 2.0, 0.0, 5.0])).astype(float)
+    upper = np.array([0.3, 240.0, np.inf, np.inf, np.inf, np.inf])  # a cap on the first
+    got = fit_amplitudes(counts, F, 80, upper=upper)
+    want = _em_numpy(counts, F, 80, np.ones(5), upper)
+    assert np.all(got <= upper[:5]) and got[4] > 1.0
+    np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-300)
+    batch, init = rng.random((30, 4, t)), rng.random((30, 4))  # one fit per candidate
+    np.testing.assert_allclose(fit_amplitudes(counts, batch, 40, init=init, upper=upper),
+                               _em_numpy(counts, batch, 40, init, upper), rtol=1e-12)
+    lam0 = 0.7 * F.T @ np.array([3.0, 1.0, 2.0, 0.0, 5.0]) + 1e-3
+    cand = rng.random((50, t))
+    np.testing.assert_allclose(_profile_amplitudes(counts, lam0, cand),
+                               _newton_numpy(counts, lam0, cand), rtol=1e-12, atol=1e-15)
