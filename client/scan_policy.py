@@ -295,6 +295,11 @@ class ScanPolicy:
         """Return the model's answer for one observation (`history` too when the spec has one)."""
         raise NotImplementedError
 
+    def reads_images(self) -> bool:
+        """Whether select_action reads the observation's images (rgb, depth, mask), not only its
+        pose. A harness may render none for a policy that does not."""
+        return True
+
     # --- scan memory ------------------------------------------------------------------------
 
     @property

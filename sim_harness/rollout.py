@@ -256,6 +256,10 @@ class ExpertPolicy(ScanPolicy):
         super().reset()
         self.tracker = ExpertTracker(episode, self.spec.action_horizon, self.revisit)
 
+    def reads_images(self) -> bool:
+        """The expert reads the pose alone (and its plan)."""
+        return False
+
     def predict(self, obs: Mapping[str, np.ndarray]) -> Guess:
         """Return the expert's dp toward the plan and its stop label."""
         pose_cam = np.asarray(obs["pose"], np.float64)
@@ -268,6 +272,10 @@ class ZeroPolicy(ScanPolicy):
     """Never moves: the lower bound (it stops by the motion rule)."""
 
     name = "zero"
+
+    def reads_images(self) -> bool:
+        """No image, unless its orientation rule turns the probe onto the surface (depth)."""
+        return self.config.orientation in ("surface", "limit")
 
     def predict(self, obs: Mapping[str, np.ndarray]) -> Guess:
         """Return a zero delta."""
@@ -393,6 +401,12 @@ class _EpisodeRun:
         self.timing = {"render": 0.0, "policy": 0.0, "ik": 0.0, "safety": 0.0, "telemetry": 0.0,
                        "checks": 0.0, "expert": 0.0}
         self.counter = episode_counter(gen, world, ep, cfg.seed, stream, episode)
+        # a policy that reads no image (the expert, the zero reference) gets none rendered,
+        # unless the telemetry, a recorder or a perturbation takes the frames: the same
+        # episode, a fifth of its CPU time
+        self.renders = (policy.reads_images() or recorder is not None
+                        or self.perturber is not None or cfg.telemetry_images
+                        or cfg.telemetry_depth)
 
     def observe(self, tick: int) -> _Seen:
         """Render and read the tip pose.
@@ -408,10 +422,15 @@ class _EpisodeRun:
             self.told_t = pert.shifted(self.told_camera, self.base_offset)
             self.render_t = (pert.shifted(self.render_camera, self.base_offset)
                              if pert.p.breath_camera == "robot" else self.render_camera)
+        tip = world.tip_pose()
+        if not self.renders:
+            pose_cam = align_sign(self.told_t.pose_in_camera(tip), self.prev_cam)
+            self.prev_cam = pose_cam
+            return _Seen(tick, {"pose": pose_cam.astype(np.float32)}, tip, pose_cam,
+                         {f: False for f in STEP_FLAGS})
         t0 = time.perf_counter()
         frame = world.render(self.render_t, ep.polygon, ep.light, ep.tint_rgb)
         self.timing["render"] += time.perf_counter() - t0
-        tip = world.tip_pose()
         rgb, depth, told = frame.rgb, frame.depth, tip
         if self.perturber is not None:
             t0 = time.perf_counter()

@@ -55,6 +55,22 @@ def test_expert_in_the_loop_covers_what_its_plan_covers(episode):
     assert m["distance_error_m"] < 1e-6  # its prediction is the expert's dp
 
 
+def test_the_expert_runs_without_rendering_and_scans_as_with_the_frames():
+    blind, blind_steps = run(ExpertPolicy(GEN.action_horizon), 1)
+    seen, seen_steps = run(ExpertPolicy(GEN.action_horizon), 1,
+                           cfg=RolloutConfig(telemetry_images=True))
+    assert blind["timing_ms_per_tick"]["render"] == 0.0 < seen["timing_ms_per_tick"]["render"]
+    assert "rgb" not in blind_steps[0] and "rgb" in seen_steps[0]
+    assert blind["ticks"] == seen["ticks"] > 20
+    for a, b in zip(blind_steps, seen_steps, strict=True):
+        for key in ("tip_pose_world", "tip_pose_cam", "expert_delta", "flags", "counts"):
+            assert np.array_equal(a[key], b[key]), key
+    # a learned policy reads the camera: rendered with the telemetry's images off
+    learned, _ = run(NaNs(), cfg=RolloutConfig(telemetry_images=False, time_limit_factor=0.1))
+    assert learned["timing_ms_per_tick"]["render"] > 0.0
+    assert not ZeroPolicy().reads_images()
+
+
 def test_zero_policy_stops_at_once_and_covers_much_less():
     s, steps = run(ZeroPolicy())
     m = episode_metrics(steps, s)
