@@ -103,7 +103,7 @@ def main() -> None:
     _step_s(channels_last, opts[id(channels_last)], cached)
     updates = {fe: torch.optim.AdamW(copy.deepcopy(channels_last).parameters(), lr=1e-6,
                                      foreach=fe) for fe in (False, True)}
-    for fe, o in updates.items():
+    for o in updates.values():
         for q, src in zip(o.param_groups[0]["params"], channels_last.parameters(), strict=True):
             q.grad = src.grad.clone()
     probe, hist = model.probe, cached["history"]

@@ -296,8 +296,10 @@ class ScanPolicy:
         raise NotImplementedError
 
     def reads_images(self) -> bool:
-        """Whether select_action reads the observation's images (rgb, depth, mask), not only its
-        pose. A harness may render none for a policy that does not."""
+        """Whether select_action reads the observation's images (rgb, depth, mask).
+
+        Not only its pose: a harness may render none for a policy that does not.
+        """
         return True
 
     # --- scan memory ------------------------------------------------------------------------

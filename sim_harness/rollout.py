@@ -257,7 +257,7 @@ class ExpertPolicy(ScanPolicy):
         self.tracker = ExpertTracker(episode, self.spec.action_horizon, self.revisit)
 
     def reads_images(self) -> bool:
-        """The expert reads the pose alone (and its plan)."""
+        """Return False: the expert reads the pose alone (and its plan)."""
         return False
 
     def predict(self, obs: Mapping[str, np.ndarray]) -> Guess:
@@ -274,7 +274,7 @@ class ZeroPolicy(ScanPolicy):
     name = "zero"
 
     def reads_images(self) -> bool:
-        """No image, unless its orientation rule turns the probe onto the surface (depth)."""
+        """Return whether its orientation rule turns the probe onto the surface (the depth)."""
         return self.config.orientation in ("surface", "limit")
 
     def predict(self, obs: Mapping[str, np.ndarray]) -> Guess:
