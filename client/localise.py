@@ -177,7 +177,8 @@ def fit_amplitudes(counts: np.ndarray, F: np.ndarray, iterations: int = 80,
     Under lam = theta @ F, F [..., J, T] (EM: multiplicative updates keep them >= 0), each at
     most `upper` [J] (inf: unbounded; clipped after every update).
     """
-    F = np.asarray(F, float)
+    F, counts = np.asarray(F, float), np.asarray(counts, float)
+    _same_ticks(counts, F)
     theta = np.ones(F.shape[:-1]) if init is None else np.array(init, float)
     theta = np.maximum(np.broadcast_to(theta, F.shape[:-1]), 1e-9)
     j = F.shape[-2]
@@ -185,9 +186,19 @@ def fit_amplitudes(counts: np.ndarray, F: np.ndarray, iterations: int = 80,
     from gammapilot.client._fits import em
 
     flat = np.ascontiguousarray(theta.reshape(-1, j))
-    em(np.ascontiguousarray(counts, float), np.ascontiguousarray(F.reshape(-1, j, F.shape[-1])),
-        flat, cap, int(iterations))
+    em(np.ascontiguousarray(counts), np.ascontiguousarray(F.reshape(-1, j, F.shape[-1])), flat,
+       cap, int(iterations))
     return flat.reshape(theta.shape)
+
+
+def _same_ticks(counts: np.ndarray, F: np.ndarray) -> None:
+    """Refuse templates F [..., T] for another number of ticks than counts [T].
+
+    The compiled fits do not check their indices.
+    """
+    if counts.ndim != 1 or F.shape[-1] != len(counts):
+        raise ValueError(f"counts [T] and templates [..., T] must share T, got counts "
+                         f"{counts.shape} and templates {F.shape}")
 
 
 @dataclasses.dataclass
@@ -532,10 +543,11 @@ def _profile_amplitudes(counts: np.ndarray, lam0: np.ndarray, F: np.ndarray,
     """
     from gammapilot.client._fits import newton
 
-    F = np.ascontiguousarray(F, float)
+    F, counts = np.ascontiguousarray(F, float), np.ascontiguousarray(counts, float)
+    _same_ticks(counts, F)
+    lam0 = np.ascontiguousarray(np.broadcast_to(lam0, counts.shape), float)
     a = np.empty(len(F))
-    newton(np.ascontiguousarray(counts, float), np.ascontiguousarray(lam0, float), F, a,
-            int(iterations))
+    newton(counts, lam0, F.reshape(-1, len(counts)), a, int(iterations))
     return a
 
 

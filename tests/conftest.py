@@ -20,7 +20,15 @@ ROOT = Path(__file__).resolve().parents[1]
 def pytest_configure(config):
     """The code under test is this checkout's: gammapilot comes from here, and so must each
     room gammapilot.<room>, which an editable install maps to its folders (pyproject's
-    package-dir). An install of another checkout would map the rooms there."""
+    package-dir). An install of another checkout would map the rooms there.
+
+    numba's compiled fits (client/_fits.py) are cached under a temporary folder, not beside
+    the source (the tests' subprocesses inherit it).
+    """
+    import os
+    import tempfile
+
+    os.environ.setdefault("NUMBA_CACHE_DIR", tempfile.mkdtemp(prefix="gammapilot-numba-"))
     from gammapilot import cli
 
     wrong = []

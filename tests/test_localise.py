@@ -236,3 +236,12 @@ def test_the_compiled_fits_are_the_numpy_updates_to_rounding():
     cand = rng.random((50, t))
     np.testing.assert_allclose(_profile_amplitudes(counts, lam0, cand),
                                _newton_numpy(counts, lam0, cand), rtol=1e-12, atol=1e-15)
+
+
+def test_the_fits_refuse_templates_of_another_length_than_the_counts():
+    from gammapilot.client.localise import _profile_amplitudes, fit_amplitudes
+
+    with pytest.raises(ValueError, match="must share T"):
+        fit_amplitudes(np.ones(10), np.ones((2, 9)))
+    with pytest.raises(ValueError, match="must share T"):
+        _profile_amplitudes(np.ones(10), np.ones(10), np.ones((3, 11)))
