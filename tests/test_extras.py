@@ -32,11 +32,11 @@ def test_the_images_install_no_viz():
 
 def test_the_client_sdk_group_is_zenoh_alone_and_the_metrics_client_has_its_own():
     # a robot's code installs gammapilot[client] for PolicyClient and the scan policy; the
-    # report's plotting, geometry and video stack is the metrics group's
+    # report's plotting, geometry, video and localisation stack is the metrics group's
     assert EXTRAS["client"] == ["eclipse-zenoh>=1.0,<2"]
     names = {re.match(r"[A-Za-z0-9_.\-]+", d).group(0) for d in EXTRAS["metrics"]}
     assert names == {"eclipse-zenoh", "matplotlib", "shapely", "imageio", "imageio-ffmpeg",
-                     "tqdm", "scipy"}
+                     "tqdm", "scipy", "numba"}
 
 
 def test_all_holds_every_deployable_group():
