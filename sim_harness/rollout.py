@@ -403,7 +403,7 @@ class _EpisodeRun:
         self.counter = episode_counter(gen, world, ep, cfg.seed, stream, episode)
         # a policy that reads no image (the expert, the zero reference) gets none rendered,
         # unless the telemetry, a recorder or a perturbation takes the frames: the same
-        # episode, a fifth of its CPU time
+        # episode without most of its CPU time
         self.renders = (policy.reads_images() or recorder is not None
                         or self.perturber is not None or cfg.telemetry_images
                         or cfg.telemetry_depth)

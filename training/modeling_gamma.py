@@ -240,7 +240,7 @@ class ProbeChannels(nn.Module):
         """
         b, n = history.shape[0], history.shape[1]
         first, order = torch.sort(leading_run(history) - 1, stable=True)  # its last entry
-        draws = torch.searchsorted(first, torch.arange(n), right=True).tolist()
+        draws = torch.searchsorted(first, torch.arange(n, device=first.device), right=True).tolist()
         ev, eu = ev[order], eu[order]
         evw = ev * w
         visited = ev.new_zeros((b, ev.shape[1], eu.shape[1]))  # every product is >= 0
@@ -251,7 +251,7 @@ class ProbeChannels(nn.Module):
                               out=visited[:m])
                 torch.maximum(recent[:m], evw[:m, :, j, None] * eu[:m, None, :, j],
                               out=recent[:m])
-        out = torch.empty((b, 2, *visited.shape[1:]), dtype=visited.dtype)
+        out = visited.new_empty((b, 2, *visited.shape[1:]))
         out[order] = torch.stack([visited, recent], dim=1)
         return out
 

@@ -364,8 +364,8 @@ class Trainer:
         if tc.ema_decay > 0:
             self.ema = copy.deepcopy(self.model).eval()
             self.ema.requires_grad_(False)
-        # the multi-tensor update: the for-loop's values bit for bit (tests/test_train.py),
-        # half its time on CPU, where PyTorch does not choose it by itself
+        # the multi-tensor update: the for-loop's values bit for bit (tests/test_train.py) in
+        # less time on CPU, where PyTorch does not choose it by itself
         self.opt = torch.optim.AdamW(self.model.parameters(), lr=tc.lr,
                                      weight_decay=tc.weight_decay, foreach=True)
         self.per_rank = len(self.train_data) // info.world
