@@ -25,15 +25,29 @@ import itertools
 import numpy as np
 
 
-def trial(world, ep, probe, depth_m, activity_mbq, rng):
-    """One node (none when activity is 0) under this episode's target area, the expert's scan
-    over it, localised: a dict with found (bool), err / lat (3-D / x-y error, m; NaN when
-    missed), fp (false positives), ambiguity (m: how far a position about as likely lies),
-    offset (the node's x-y distance to the nearest point the probe axis met, m) and lines (1:
-    a single raster line, the scan under 1 cm wide across its sweep; 2: more)."""
-    from gammapilot.client.gamma import probe_axis
-    from gammapilot.client.localise import Scan, localise, match
+def trial(world, ep, gen, depth_m, activity_mbq, rng, moves=("none",), refine_kw=None,
+          pair_m=None):
+    """One node (none when activity is 0; two, `pair_m` apart, when given) under this
+    episode's target area, the expert's scan over it (the raster, then each refine move of
+    `moves`, the raster's counts the same for each), localised: per move a dict with found
+    (the share of the nodes found), err / lat (3-D / x-y error, mm, the found nodes' mean;
+    NaN when none), fp (false positives), ambiguity (mm: how far a position about as likely
+    lies), offset (the first node's
+    x-y distance to the nearest point the probe axis met, m), lines (1: a single raster line,
+    the scan under 1 cm wide across its sweep; 2: more), ticks (the raster's), scan_ticks
+    (the whole scan's) and crb / crb_lat (the Cramer-Rao bound on the nodes' 3-D / x-y
+    position from the whole scan, RMS, mm; inf: the scan does not constrain it). None when a
+    node's point misses the tissue."""
+    import copy
+
+    from gammapilot.client.localise import LocaliseConfig, localise, match, position_bound
     from gammapilot.sim_harness.radiotracer import INJECTION, ProbeCounter, _points_in
+    from gammapilot.sim_harness.refine import (
+        RefineConfig,
+        expert_heading,
+        planned_scan,
+        refine,
+    )
 
     src = ep.sources
     keep = [i for i, k in enumerate(src.kind) if k == INJECTION]
@@ -41,35 +55,69 @@ def trial(world, ep, probe, depth_m, activity_mbq, rng):
                                         src.normal_world))
     depth, act, kind = src.depth_m[keep], src.activity_mbq[keep], [INJECTION] * len(keep)
     if activity_mbq > 0:
-        p, n, hit = world.project_down(_points_in(ep.polygon, rng, 1))
-        if not hit[0]:
+        xy = _points_in(ep.polygon, rng, 1)
+        if pair_m is not None and len(xy):
+            phi = rng.uniform(0, 2 * np.pi)
+            xy = np.vstack([xy, xy[0] + pair_m * np.array([np.cos(phi), np.sin(phi)])])
+        p, n, hit = world.project_down(xy)
+        if not len(xy) or not hit.all():
             return None
         pos = np.vstack([pos, p - depth_m * n])
         surf, nrm = np.vstack([surf, p]), np.vstack([nrm, n])
-        depth, act = np.append(depth, depth_m), np.append(act, activity_mbq)
-        kind.append("node")
+        depth = np.append(depth, np.full(len(p), depth_m))
+        act = np.append(act, np.full(len(p), activity_mbq))
+        kind += ["node"] * len(p)
     sources = dataclasses.replace(src, position_world=pos, surface_world=surf, normal_world=nrm,
                                   depth_m=depth, activity_mbq=act, kind=tuple(kind))
-    poses = ep.planned.pose_world
-    counts = ProbeCounter(world, sources, probe, 10.0, rng).counts(poses)
-    scan = Scan(poses[:, :3], probe_axis(poses), ep.planned.surface_world, counts, 0.1)
+    probe, rate = gen.radiation.probe, gen.expert.control_rate_hz
     injection = ({"position": pos[0], "surface": surf[0], "normal": nrm[0]} if keep else None)
-    found, _ = localise(scan, probe, injection,
-                        region_xy=np.asarray(ep.polygon.exterior.coords))
+    region = np.asarray(ep.polygon.exterior.coords)
     nodes = [i for i, k in enumerate(kind) if k == "node"]
-    m = match(found, pos[nodes], act[nodes], depth[nodes])
     hits = ep.planned.surface_world[np.all(np.isfinite(ep.planned.surface_world), axis=1), :2]
-    out = {"fp": m["false_positives"], "lines": 1 if _width_across(hits) < 0.01 else 2,
-           "ticks": len(poses), "found": False, "err": np.nan, "lat": np.nan,
-           "ambiguity": np.nan, "offset": np.nan}
-    if nodes:
-        out["offset"] = float(np.min(np.linalg.norm(hits - pos[nodes[0], :2], axis=1)))
-        err, lat = m["localisation_errors_mm"][0], m["lateral_errors_mm"][0]
-        if err is not None:
-            i = min(range(len(found)), key=lambda k: np.linalg.norm(found[k].position
-                                                                    - pos[nodes[0]]))
-            out.update(found=True, err=err, lat=lat, ambiguity=1000 * found[i].ambiguity_m)
+    out = {}
+    for move in moves:
+        counter = ProbeCounter(world, sources, probe, rate, copy.deepcopy(rng))
+        raster = planned_scan(ep.planned, counter, 1.0 / rate)
+        path, scan, _ = refine(
+            ep.planned, raster, lambda p, c=counter: planned_scan(p, c, 1.0 / rate), ep.plane,
+            world, probe, injection, region, LocaliseConfig().threshold,
+            RefineConfig(move=move, **(refine_kw or {})), gen.expert,
+            expert_heading(world, ep.polygon), gen.coverage.angle_deg)
+        found, _ = localise(scan, probe, injection, region_xy=region)
+        m = match(found, pos[nodes], act[nodes], depth[nodes])
+        r = {"fp": m["false_positives"], "lines": 1 if _width_across(hits) < 0.01 else 2,
+             "ticks": len(ep.planned.time_s), "scan_ticks": len(path.time_s), "found": False,
+             "err": np.nan, "lat": np.nan, "ambiguity": np.nan, "offset": np.nan,
+             "crb": np.nan, "crb_lat": np.nan}
+        if nodes:
+            r["offset"] = float(np.min(np.linalg.norm(hits - pos[nodes[0], :2], axis=1)))
+            fixed, amp = [np.full(len(scan.counts), scan.dt)], [sources.background_cps]
+            if injection is not None:
+                fixed.append(_injection_template(scan, probe, injection))
+                amp.append(act[0])
+            cov = position_bound(scan, probe, pos[nodes], act[nodes], np.stack(fixed),
+                                 np.array(amp))
+            r["crb"] = float(np.mean(1000 * np.sqrt(np.trace(cov, axis1=1, axis2=2))))
+            r["crb_lat"] = float(np.mean(1000 * np.sqrt(cov[:, 0, 0] + cov[:, 1, 1])))
+            got = [j for j, x in enumerate(m["localisation_errors_mm"]) if x is not None]
+            if got:  # found: the share of the nodes found; errors: their mean
+                near = [min(range(len(found)), key=lambda k, j=j: np.linalg.norm(
+                    found[k].position - pos[nodes[j]])) for j in got]
+                r.update(found=len(got) / len(nodes),
+                         err=float(np.mean([m["localisation_errors_mm"][j] for j in got])),
+                         lat=float(np.mean([m["lateral_errors_mm"][j] for j in got])),
+                         ambiguity=float(np.mean([1000 * found[k].ambiguity_m for k in near])))
+        out[move] = r
     return out
+
+
+def _injection_template(scan, probe, injection) -> np.ndarray:
+    """The injection site's template [T] as the localiser models it (its plane known)."""
+    from gammapilot.client.localise import templates
+
+    return templates(scan, probe, injection["position"][None],
+                     plane_point=injection["surface"][None],
+                     plane_normal=injection["normal"][None])[0]
 
 
 def _width_across(xy: np.ndarray) -> float:
@@ -88,39 +136,90 @@ def main() -> int:
     ap.add_argument("--depths-cm", type=float, nargs="*", default=[0.5, 1.0, 2.0, 3.0])
     ap.add_argument("--activities-mbq", type=float, nargs="*", default=[0.25, 0.5, 1.0, 2.0, 4.0])
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--stream", choices=["held_out", "valid"], default="held_out",
+                    help="the episodes: held_out (default) or valid (tune settings there)")
+    from gammapilot.sim_harness.refine import MOVES
+
+    ap.add_argument("--moves", nargs="+", default=["none"], choices=MOVES,
+                    help="the expert's scan: none (the raster alone, default) and/or the "
+                    "count-aware expert's refine moves (sim_harness/refine.py) after it, on the "
+                    "same trials and raster counts")
+    ap.add_argument("--cross-half-cm", type=float, default=None,
+                    help="a crossing pass's reach to each side (default: RefineConfig's)")
+    ap.add_argument("--min-gain-nats", type=float, default=None,
+                    help="move gain: the least expected information gain a move is taken for "
+                    "(default: RefineConfig's)")
+    ap.add_argument("--resolution-mm", type=float, default=None,
+                    help="move gain: what is worth knowing of a position (default: "
+                    "RefineConfig's)")
+    ap.add_argument("--pair-cm", type=float, nargs=2, default=None, metavar=("LOW", "HIGH"),
+                    help="two nodes per trial instead of one, this far apart (uniform; the "
+                    "second in a uniform direction from the first, on the tissue)")
     ap.add_argument("--plot", default=None, help="also write the curves to this PNG")
     args = ap.parse_args()
 
     from tqdm import tqdm
 
     from gammapilot.sim_harness.collect import GeneratorConfig, draw_episode, world_for
-    from gammapilot.sim_harness.rollout import HELD_OUT
+    from gammapilot.sim_harness.rollout import STREAMS
 
     gen = GeneratorConfig(seed=args.seed)
+    refine_kw = ({} if args.cross_half_cm is None
+                 else {"cross_half_m": args.cross_half_cm / 100})
+    if args.min_gain_nats is not None:
+        refine_kw["min_gain_nats"] = args.min_gain_nats
+    if args.resolution_mm is not None:
+        refine_kw["resolution_m"] = args.resolution_mm / 1000
     worlds: dict = {}
     cells = [(d, a) for d in args.depths_cm for a in args.activities_mbq] + [(0.0, 0.0)]
-    results: dict = {c: [] for c in cells}
+    results: dict = {m: {c: [] for c in cells} for m in args.moves}
     try:
         eps = []
         for e in range(args.episodes):
             world = world_for(gen.scenes[e % len(gen.scenes)], worlds)
-            ep, _, _ = draw_episode(world, np.random.default_rng([args.seed, HELD_OUT + e]), gen,
-                                    record=False)
+            ep, _, _ = draw_episode(
+                world, np.random.default_rng([args.seed, STREAMS[args.stream] + e]), gen,
+                record=False)
             eps.append((world, ep))
         for k, (d, a) in enumerate(tqdm(cells, desc="depth x activity")):
             for e, (world, ep) in enumerate(eps):
-                r = trial(world, ep, gen.radiation.probe, d / 100, a,
-                          np.random.default_rng([args.seed, e, k]))
-                if r is not None:
-                    results[(d, a)].append(r)
+                rng = np.random.default_rng([args.seed, e, k])
+                pair = None if args.pair_cm is None else rng.uniform(*args.pair_cm) / 100
+                r = trial(world, ep, gen, d / 100, a, rng, args.moves, refine_kw, pair)
+                for move, rm in (r or {}).items():
+                    results[move][(d, a)].append(rm)
     finally:
         for w in worlds.values():
             w.close()
-    print_tables(results, args.depths_cm, args.activities_mbq)
+    what = "two nodes" if args.pair_cm else "one node"
+    for move, res in results.items():
+        print(f"\n== {what} per trial; the expert's scan with refine moves: {move} ==")
+        print_tables(res, args.depths_cm, args.activities_mbq)
+    if len(results) > 1:
+        print_comparison(results)
     if args.plot:
-        plot(results, args.depths_cm, args.activities_mbq, args.plot)
+        plot(results, args.depths_cm, args.activities_mbq, args.plot, what)
         print(f"wrote {args.plot}")
     return 0
+
+
+def print_comparison(results) -> None:
+    """The detection figure's pool side by side: one row per move (the same trials)."""
+    print("\nthe pool (nodes >= 1 MBq at <= 2 cm), the same trials and raster counts per move:")
+    print("| move | trials | detection % | one line | >= 2 lines | median error mm (3-D / x-y) "
+          "| median Cramer-Rao bound mm (3-D / x-y) | false pos./ep. | median scan time x "
+          "the raster's |")
+    print("|---|---|---|---|---|---|---|---|---|")
+    for move, res in results.items():
+        pool = _pool(res)
+        fp = np.mean([r["fp"] for r in pool] + [r["fp"] for r in res[(0.0, 0.0)]])
+        one = [r for r in pool if r["lines"] == 1]
+        more = [r for r in pool if r["lines"] == 2]
+        ratio = np.median([r["scan_ticks"] / r["ticks"] for r in pool])
+        print(f"| {move} | {len(pool)} | {_det(pool):.1f} | {_det(one):.1f} | {_det(more):.1f} | "
+              f"{_median(pool, 'err'):.1f} / {_median(pool, 'lat'):.1f} | "
+              f"{_median(pool, 'crb'):.1f} / {_median(pool, 'crb_lat'):.1f} | {fp:.2f} | "
+              f"{ratio:.2f} |")
 
 
 def _det(rs) -> float:
@@ -148,6 +247,13 @@ def print_tables(results, depths, activities) -> None:
         cells = [f"{_median(results[(d, a)], 'err'):.1f} / {_median(results[(d, a)], 'lat'):.1f}"
                  if any(r["found"] for r in results[(d, a)]) else "-" for a in activities]
         print(f"{d:8.1f} " + "".join(f"{c:>14s}" for c in cells))
+    print("median Cramer-Rao bound mm (RMS 3-D / x-y) of the same found nodes, from their scan:")
+    print(head)
+    for d in depths:
+        cells = [f"{_median(results[(d, a)], 'crb'):.1f} / "
+                 f"{_median(results[(d, a)], 'crb_lat'):.1f}"
+                 if any(r["found"] for r in results[(d, a)]) else "-" for a in activities]
+        print(f"{d:8.1f} " + "".join(f"{c:>14s}" for c in cells))
     fp_node = np.mean([r["fp"] for c, rs in results.items() if c != (0.0, 0.0) for r in rs])
     fp_none = np.mean([r["fp"] for r in results[(0.0, 0.0)]])
     print(f"false positives per episode: {fp_none:.2f} without a node, {fp_node:.2f} beside one")
@@ -173,7 +279,8 @@ def print_tables(results, depths, activities) -> None:
         if rs:
             print(f"{name}: {len(rs)} trials ({100 * len(rs) / len(pool):.0f} %), detection "
                   f"{_det(rs):.1f} %, median error {_median(rs, 'err'):.1f} mm, median scan "
-                  f"{np.median([r['ticks'] for r in rs]) / 10:.1f} s")
+                  f"{np.median([r['scan_ticks'] for r in rs]) / 10:.1f} s (its raster "
+                  f"{np.median([r['ticks'] for r in rs]) / 10:.1f} s)")
 
 
 def _by_offset(pool, lines):
@@ -187,7 +294,9 @@ def _pool(results):
     return [r for (d, a), rs in results.items() if a >= 1.0 and 0 < d <= 2.0 for r in rs]
 
 
-def plot(results, depths, activities, path) -> None:
+def plot(results, depths, activities, path, what="one node") -> None:
+    """Detection and error against activity per depth (a line style per move, the last move's
+    Cramer-Rao bound as the error's floor), and detection by the node's offset from the line."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -195,34 +304,43 @@ def plot(results, depths, activities, path) -> None:
 
     from gammapilot.common.atomic import atomic_path
 
-    fig, ax = plt.subplots(1, 3, figsize=(13, 3.8))
-    for d in depths:
-        ax[0].plot(activities, [_det(results[(d, a)]) for a in activities], "o-",
-                   label=f"{d:g} cm deep")
-        ax[1].plot(activities, [_median(results[(d, a)], "err") for a in activities], "o-",
-                   label=f"{d:g} cm deep")
+    fig, ax = plt.subplots(1, 3, figsize=(14, 4.2))
+    styles = dict(zip(results, ("o-", "s--", "^-.", "d:"), strict=False))
+    colours = {d: f"C{i}" for i, d in enumerate(depths)}
+    last = list(results)[-1]
+    for move, res in results.items():
+        for d in depths:
+            kw = {"color": colours[d], "label": f"{d:g} cm deep, {move}"}
+            ax[0].plot(activities, [_det(res[(d, a)]) for a in activities], styles[move], **kw)
+            ax[1].plot(activities, [_median(res[(d, a)], "err") for a in activities],
+                       styles[move], **kw)
+            if move == last:
+                ax[1].plot(activities, [_median(res[(d, a)], "crb") for a in activities], ":",
+                           color=colours[d], lw=1, label=f"{d:g} cm, Cramer-Rao bound ({move})")
     for a, label in zip(ax[:2], ("detection [%]", "median 3-D localisation error [mm]"),
                         strict=True):
         a.set_xscale("log")
         a.set_xlabel("node activity [MBq]")
         a.set_ylabel(label)
         a.grid(alpha=0.3)
-    ax[0].legend(fontsize=8)
-    pool = _pool(results)
+    ax[1].set_yscale("log")
+    ax[0].legend(fontsize=6)
+    ax[1].legend(fontsize=6)
     mid = [(lo + hi) / 2 for lo, hi in itertools.pairwise(OFFSET_BINS_MM)]
-    for lines, name in ((1, "one raster line"), (2, ">= 2 raster lines")):
-        bins = [rs for _, _, rs in _by_offset(pool, lines)]
-        det, err = [_det(rs) for rs in bins], [_median(rs, "err") for rs in bins]
-        ax[2].plot(mid, det, "o-", label=f"detection, {name}")
-        ax[2].plot(mid, err, "s--", label=f"median error mm, {name}")
+    for move, res in results.items():
+        pool = _pool(res)
+        for lines, name in ((1, "one raster line"), (2, ">= 2 raster lines")):
+            det = [_det(rs) for _, _, rs in _by_offset(pool, lines)]
+            ax[2].plot(mid, det, styles[move], color="C0" if lines == 1 else "C1",
+                       label=f"{name}, {move}")
     ax[2].axhline(95, color="grey", lw=0.8, ls=":")
-    ax[2].axhline(5, color="grey", lw=0.8, ls=":")
-    ax[2].set_xlabel("node's x-y distance to the scanned line [mm]")
-    ax[2].set_ylabel("detection [%] / error [mm]")
+    ax[2].set_xlabel("node's x-y distance to the raster [mm]")
+    ax[2].set_ylabel("detection [%]")
     ax[2].set_title(">= 1 MBq, <= 2 cm deep", fontsize=9)
     ax[2].grid(alpha=0.3)
     ax[2].legend(fontsize=7)
-    fig.suptitle("the expert's scan: the physics limit", fontsize=10)
+    fig.suptitle(f"the expert's scan, {what} per trial: the physics limit (refine moves: "
+                 f"{', '.join(results)})", fontsize=10)
     fig.tight_layout()
     with atomic_path(path) as tmp:
         fig.savefig(tmp, format="png", dpi=100)

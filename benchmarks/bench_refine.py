@@ -77,6 +77,16 @@ def main() -> int:
     ap.add_argument("--ambiguity-mm", type=float, default=4.0)
     ap.add_argument("--cross-half-cm", type=float, default=3.0)
     ap.add_argument("--dwell-s", type=float, default=3.0)
+    ap.add_argument("--reaches-cm", type=float, nargs="+", default=[1.0, 2.0, 3.0],
+                    help="move gain: the crossing passes' reaches it weighs (default 1 2 3)")
+    ap.add_argument("--min-gain-nats", type=float, default=None,
+                    help="move gain: the least expected information gain a move is taken for "
+                    "(default: RefineConfig's)")
+    ap.add_argument("--resolution-mm", type=float, default=None,
+                    help="move gain: what is worth knowing of a position (default: "
+                    "RefineConfig's)")
+    ap.add_argument("--gain-options", nargs="+", default=["cross"],
+                    choices=["cross", "dwell"], help="move gain: the kinds of move it weighs")
     ap.add_argument("--rounds", type=int, default=1, help="localise and look again at most this "
                     "many times (default 1)")
     args = ap.parse_args()
@@ -90,7 +100,12 @@ def main() -> int:
         ap.error(f"--episodes: must be >= 1, got {args.episodes}")
     cfg_kw = {"open_lr": args.open_lr, "ambiguity_m": args.ambiguity_mm / 1000,
               "cross_half_m": args.cross_half_cm / 100, "dwell_s": args.dwell_s,
-              "rounds": args.rounds}
+              "rounds": args.rounds, "reaches_m": tuple(r / 100 for r in args.reaches_cm),
+              "gain_options": tuple(args.gain_options)}
+    if args.min_gain_nats is not None:
+        cfg_kw["min_gain_nats"] = args.min_gain_nats
+    if args.resolution_mm is not None:
+        cfg_kw["resolution_m"] = args.resolution_mm / 1000
     gen = GeneratorConfig(seed=args.seed)
     worlds: dict = {}
     rows: dict[str, list[dict]] = {m: [] for m in args.moves}

@@ -170,6 +170,60 @@ def log_likelihood(counts: np.ndarray, lam: np.ndarray) -> np.ndarray:
     return (counts * np.log(lam) - lam).sum(-1)
 
 
+def fisher_information(scan: Scan, probe: ProbeModel, nodes: np.ndarray,
+                       activity_mbq: np.ndarray, fixed: np.ndarray, fixed_amplitudes: np.ndarray,
+                       step_m: float = 2e-4) -> np.ndarray:
+    """Return the Fisher information [P, P] of the scan's counts about the model's parameters.
+
+    The model (the localiser's own): counts Poisson with mean fixed_amplitudes @ fixed [J, T]
+    (the background's and the injection site's templates) plus, per node, activity_mbq[n] *
+    templates(nodes[n]). The parameters, in order: the J fixed amplitudes, then per node its
+    log activity and its x, y, z [mm] (units that keep the matrix well conditioned). The
+    information sum_t grad(lam_t) grad(lam_t)^T / lam_t; the templates' derivatives are central
+    differences `step_m` apart. Information adds over ticks: two scans' sum is their union's.
+    """
+    nodes = np.asarray(nodes, float).reshape(-1, 3)
+    act = np.asarray(activity_mbq, float).reshape(-1)
+    fixed = np.asarray(fixed, float).reshape(-1, len(scan.counts))
+    F = templates(scan, probe, nodes) if len(nodes) else np.zeros((0, len(scan.counts)))
+    lam = np.maximum(np.asarray(fixed_amplitudes, float) @ fixed + act @ F, 1e-12)
+    cols = list(fixed)
+    for n in range(len(nodes)):
+        cols.append(act[n] * F[n])  # d lam / d ln(activity)
+        for k in range(3):
+            d = np.zeros(3)
+            d[k] = step_m
+            up, dn = templates(scan, probe, np.stack([nodes[n] + d, nodes[n] - d]))
+            cols.append(act[n] * (up - dn) / (2000 * step_m))  # per mm
+    J = np.stack(cols)  # [P, T]: d lam_t / d parameter
+    return (J / lam) @ J.T
+
+
+def position_bound(scan: Scan, probe: ProbeModel, nodes: np.ndarray, activity_mbq: np.ndarray,
+                   fixed: np.ndarray, fixed_amplitudes: np.ndarray, step_m: float = 2e-4
+                   ) -> np.ndarray:
+    """Return the Cramer-Rao bound on the nodes' positions [N, 3, 3] (covariance, m^2).
+
+    What no unbiased estimator can beat from this scan's ticks under the localiser's model
+    (`fisher_information`: every position and amplitude a parameter): the inverse
+    information's position blocks. A position the scan does not constrain (no counts from
+    it) has an infinite bound.
+    """
+    n_nodes = len(np.asarray(nodes).reshape(-1, 3))
+    info = fisher_information(scan, probe, nodes, activity_mbq, fixed, fixed_amplitudes, step_m)
+    out = np.full((n_nodes, 3, 3), np.inf)
+    try:
+        cov = np.linalg.inv(info)
+    except np.linalg.LinAlgError:
+        return out
+    j = len(info) - 4 * n_nodes
+    for n in range(n_nodes):
+        block = cov[j + 4 * n + 1:j + 4 * n + 4, j + 4 * n + 1:j + 4 * n + 4]
+        if np.all(np.isfinite(block)) and np.all(np.linalg.eigvalsh(block) > 0):
+            out[n] = 1e-6 * block  # mm^2 -> m^2
+    return out
+
+
 def fit_amplitudes(counts: np.ndarray, F: np.ndarray, iterations: int = 80,
                    init: np.ndarray | None = None, upper: np.ndarray | None = None) -> np.ndarray:
     """Return non-negative amplitudes [..., J] maximising the Poisson likelihood of counts [T].

@@ -116,14 +116,18 @@ class GeneratorConfig:
     def to_json(self) -> str:
         """Return the config as JSON text with sorted keys.
 
-        `splits` appears only when it leaves a split out, and `refine` only when it is on, so
-        the datasets made before they existed keep the config text they recorded.
+        `splits` appears only when it leaves a split out, `refine` only when it is on and its
+        information-gain settings only with move "gain", so the datasets made before they
+        existed keep the config text they recorded.
         """
         d = dataclasses.asdict(self)
         if self.splits == SPLITS:
             del d["splits"]
         if self.refine.move == "none":
             del d["refine"]
+        elif self.refine.move != "gain":
+            for key in GAIN_KEYS:
+                del d["refine"][key]
         return json.dumps(d, sort_keys=True)
 
     def makes(self, index: int) -> bool:
@@ -151,8 +155,13 @@ class GeneratorConfig:
         if "radiation" in d:
             d["radiation"] = RadiationConfig.from_dict(d["radiation"])
         if "refine" in d:
-            d["refine"] = RefineConfig(**d["refine"])
+            d["refine"] = RefineConfig(**{k: tuple(v) if isinstance(v, list) else v
+                                          for k, v in d["refine"].items()})
         return cls(**d)
+
+
+# RefineConfig's settings of move "gain" alone (GeneratorConfig.to_json leaves them out else)
+GAIN_KEYS = ("reaches_m", "min_gain_nats", "gain_options", "resolution_m")
 
 
 def root_attrs(cfg: GeneratorConfig) -> dict[str, Any]:

@@ -8,7 +8,7 @@ from __future__ import annotations
 import argparse
 
 # --refine: sim_harness.refine.MOVES (that module needs numpy; a test checks they agree)
-REFINE_MOVES = ("none", "cross", "dwell")
+REFINE_MOVES = ("none", "cross", "dwell", "gain")
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -66,7 +66,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                    "and recorded)")
     g.add_argument("--refine", choices=REFINE_MOVES, default="none",
                    help="the expert's second look after the raster where its counts leave a "
-                   "node open: cross (a pass across the raster through each), dwell, or none "
+                   "node open: cross (a pass across the raster through each), dwell, gain "
+                   "(each move chosen by its expected information per second), or none "
                    "(default: the paper's raster alone); docs/radiotracer.md")
     g.add_argument("--preview", type=int, default=4, help="demonstrations in the picture")
     g.add_argument("--keep-parts", action="store_true", help="keep the per-demo files")

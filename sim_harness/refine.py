@@ -29,7 +29,7 @@ import numpy as np
 from gammapilot.contract.pose import make_continuous
 from gammapilot.sim_harness.expert import ExpertConfig, PathOffTissueError, PlannedPath, plan_path
 
-MOVES = ("none", "cross", "dwell")
+MOVES = ("none", "cross", "dwell", "gain")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -45,14 +45,27 @@ class RefineConfig:
     dwell_s: float = 3.0
     max_moves: int = 3  # per round
     rounds: int = 1  # localise, look again, localise ...: at most this many times
+    # move "gain": per candidate the option of most expected information per second (crossing
+    # passes of each reach, the dwell), taken when it gains at least min_gain_nats
+    reaches_m: tuple[float, ...] = (0.01, 0.02, 0.03)
+    min_gain_nats: float = 0.5
+    gain_options: tuple[str, ...] = ("cross",)
+    # what is worth knowing of a node's position (information beyond it is not worth the
+    # probe's time: its variance is added to the posterior's before the gain is taken)
+    resolution_m: float = 0.001
 
     def __post_init__(self) -> None:
         if self.move not in MOVES:
             raise ValueError(f"move: one of {', '.join(MOVES)}, got {self.move!r}")
         if not (self.open_lr > 0 and self.ambiguity_m >= 0 and self.cross_half_m > 0
-                and self.dwell_s > 0 and self.max_moves >= 0 and self.rounds >= 1):
-            raise ValueError("open_lr, cross_half_m and dwell_s must be > 0, ambiguity_m and "
-                             "max_moves >= 0, rounds >= 1")
+                and self.dwell_s > 0 and self.max_moves >= 0 and self.rounds >= 1
+                and self.reaches_m and all(r > 0 for r in self.reaches_m)
+                and self.min_gain_nats >= 0 and self.resolution_m > 0):
+            raise ValueError("open_lr, cross_half_m, dwell_s, reaches_m and resolution_m must be "
+                             "> 0, "
+                             "ambiguity_m, max_moves and min_gain_nats >= 0, rounds >= 1")
+        if not self.gain_options or not set(self.gain_options) <= {"cross", "dwell"}:
+            raise ValueError(f"gain_options: some of cross, dwell, got {self.gain_options!r}")
 
 
 def open_candidates(scan, probe, injection, region_xy, threshold: float,
@@ -79,6 +92,59 @@ def _order_nearest_first(start: np.ndarray, targets: list[np.ndarray]) -> list[n
     return out
 
 
+def _leg(at: np.ndarray, xy: np.ndarray, kind: str, reach: float, plane, surface,
+         expert: ExpertConfig, heading_world: np.ndarray, across: np.ndarray):
+    """Plan one move from `at` (uv) over the estimate `xy` (uv); None where it leaves the tissue.
+
+    Returns (time_s, pose, surface, normal) of its ticks after `at`'s, time_s in the leg's own
+    clock (which starts at `at`).
+    kind "cross": to the nearer end of a line `reach` to each side of `xy` along `across`, then
+    along it to the other end; "dwell": to `xy`, then `expert`'s ticks of `dwell_s` there
+    (`reach` is then the dwell's duration [s]).
+    """
+    if kind == "cross":
+        a, b = xy - reach * across, xy + reach * across
+        if np.linalg.norm(b - at) < np.linalg.norm(a - at):
+            a, b = b, a
+        uv = np.stack([at, a, b])
+    else:
+        uv = np.stack([at, xy])
+    try:
+        leg = plan_path(uv, plane, surface, expert, heading_world=heading_world)
+    except PathOffTissueError:
+        return None
+    if len(leg.time_s) < 2:
+        return None
+    keep = slice(1, None)  # its first pose is where the previous piece ended
+    times = leg.time_s[keep]
+    parts = [leg.pose_world[keep], leg.surface_world[keep], leg.normal_world[keep]]
+    if kind == "dwell":
+        dt = 1.0 / expert.control_rate_hz
+        n = max(1, round(reach * expert.control_rate_hz))
+        times = np.concatenate([times, times[-1] + dt * np.arange(1, n + 1)])
+        parts = [np.concatenate([q, np.repeat(q[-1:], n, axis=0)]) for q in parts]
+    return (times, *parts)
+
+
+def _across(raster_angle_deg: float) -> np.ndarray:
+    """Return the uv direction across the raster's lines (they run along u, turned by the angle)."""
+    angle = math.radians(raster_angle_deg)
+    return np.array([-math.sin(angle), math.cos(angle)])
+
+
+def _assemble(planned: PlannedPath, legs: list, dt: float) -> PlannedPath | None:
+    """Join the legs (each in its own clock) after `planned` in time: the extension alone."""
+    if not legs:
+        return None
+    t0, pieces = planned.duration_s, []
+    for times, *parts in legs:
+        pieces.append((t0 + dt + times - times[0], *parts))
+        t0 = float(pieces[-1][0][-1])
+    time_s, pose, surf, nrm = (np.concatenate([p[i] for p in pieces]) for i in range(4))
+    quats = make_continuous(np.concatenate([planned.pose_world[-1:, 3:], pose[:, 3:]]))[1:]
+    return PlannedPath(time_s, np.concatenate([pose[:, :3], quats], axis=1), surf, nrm)
+
+
 def extension(planned: PlannedPath, plane, surface, targets_xy: list[np.ndarray],
               cfg: RefineConfig, expert: ExpertConfig, heading_world: np.ndarray,
               raster_angle_deg: float = 0.0) -> PlannedPath | None:
@@ -88,47 +154,176 @@ def extension(planned: PlannedPath, plane, surface, targets_xy: list[np.ndarray]
     sign-continuous with the raster's). A move whose path leaves the tissue is tried at half
     its reach, then dropped.
     """
-    if cfg.move == "none" or not targets_xy:
+    if cfg.move in ("none", "gain") or not targets_xy:
         return None
-    end_uv = plane.to_uv(planned.surface_world[-1, :2])
-    angle = math.radians(raster_angle_deg)
-    across = np.array([-math.sin(angle), math.cos(angle)])  # the raster lines run along u
-    dt = 1.0 / expert.control_rate_hz
-    at, pieces, t0 = end_uv, [], planned.duration_s
+    at = plane.to_uv(planned.surface_world[-1, :2])
+    across = _across(raster_angle_deg)
     # a pass that leaves the tissue is tried at half its reach; a dwell has no reach
-    reaches = (cfg.cross_half_m, cfg.cross_half_m / 2) if cfg.move == "cross" else (0.0,)
-    for xy in _order_nearest_first(end_uv, [plane.to_uv(t) for t in targets_xy]):
-        leg = None
+    reaches = (cfg.cross_half_m, cfg.cross_half_m / 2) if cfg.move == "cross" else (cfg.dwell_s,)
+    legs = []
+    for xy in _order_nearest_first(at, [plane.to_uv(t) for t in targets_xy]):
         for reach in reaches:
-            if cfg.move == "cross":
-                a, b = xy - reach * across, xy + reach * across
-                if np.linalg.norm(b - at) < np.linalg.norm(a - at):
-                    a, b = b, a
-                uv = np.stack([at, a, b])
-            else:
-                uv = np.stack([at, xy])
-            try:
-                leg = plan_path(uv, plane, surface, expert, heading_world=heading_world)
-            except PathOffTissueError:
-                continue
+            leg = _leg(at, xy, cfg.move, reach, plane, surface, expert, heading_world, across)
+            if leg is not None:
+                legs.append(leg)
+                at = plane.to_uv(leg[2][-1, :2])
+                break
+    return _assemble(planned, legs, 1.0 / expert.control_rate_hz)
+
+
+# What is known of a node before it is measured, as information on the parameters
+# fisher_information gives per node (log activity, x, y, z [mm]): the standard deviations of
+# SourceConfig's draws (log-uniform 0.2-4 MBq: 0.86; the depth uniform over 0.5-3 cm: 7.2 mm)
+# and, in x-y, of a uniform spread over the localiser's 2 cm ambiguity reach (11.5 mm). It
+# keeps a direction one raster line leaves open finite, so a second look's gain is too.
+PRIOR_SD = (0.86, 11.5, 11.5, 7.2)
+# What is worth knowing of a node's activity: to 10 % (its position's: RefineConfig).
+ACTIVITY_RESOLUTION = 0.1
+
+
+def _node_block(info: np.ndarray, k: int, n_nodes: int) -> np.ndarray:
+    """Return the information [4, 4] on node k's parameters, every other one unknown (Schur)."""
+    i = len(info) - 4 * n_nodes + 4 * k
+    own = np.arange(i, i + 4)
+    rest = np.setdiff1d(np.arange(len(info)), own)
+    b = info[np.ix_(own, rest)]
+    return info[np.ix_(own, own)] - b @ np.linalg.pinv(info[np.ix_(rest, rest)]) @ b.T
+
+
+def _gain_nats(before: np.ndarray, after: np.ndarray, resolution_m: float) -> float:
+    """Return the expected useful information gain [nats] on a node from `before` to `after`.
+
+    Its information blocks, each with the prior's added (PRIOR_SD), inverted, and the
+    resolution's variance added (ACTIVITY_RESOLUTION, `resolution_m` in position): half the
+    log-volume ratio of the two (Gaussian) posteriors so floored.
+    """
+    prior = np.diag(1.0 / np.square(PRIOR_SD))
+    floor = np.diag(np.square([ACTIVITY_RESOLUTION] + [1000 * resolution_m] * 3))
+    vol = [np.linalg.slogdet(np.linalg.inv(b + prior) + floor)[1] for b in (before, after)]
+    return 0.5 * float(vol[0] - vol[1])
+
+
+def _probe_scan(pose: np.ndarray, surface_pts: np.ndarray, dt: float):
+    """Return the scan (no counts) of a planned stretch: the ticks whose information it holds."""
+    from gammapilot.client.gamma import probe_axis
+    from gammapilot.client.localise import Scan
+
+    return Scan(pose[:, :3], probe_axis(pose), surface_pts, np.zeros(len(pose)), dt)
+
+
+def gain_extension(planned: PlannedPath, scan, plane, surface, probe, injection, region_xy,
+                   cfg: RefineConfig, expert: ExpertConfig, heading_world: np.ndarray,
+                   raster_angle_deg: float = 0.0) -> tuple[PlannedPath | None, int]:
+    """Plan the moves of most expected information per second after `planned` (move "gain").
+
+    The candidates: every node the counts so far show at `cfg.open_lr` (client.localise),
+    at their fitted positions and amplitudes. The options per candidate: a crossing pass of
+    each reach of `cfg.reaches_m` across the raster through its estimate, and a dwell over
+    it (`cfg.dwell_s`), each with its transit from where the probe is. An option's value: the
+    expected information gain on the candidate's parameters (log activity, position; every
+    other amplitude and node unknown too) from the Fisher information of its ticks under the
+    fitted model, with the prior (PRIOR_SD); its cost: its duration. Greedily, the option of
+    most gain per second over all candidates is taken (at least `cfg.min_gain_nats`), its
+    information added, and so on while any is worth it, each candidate looked at once,
+    at most `cfg.max_moves`. Returns the extension (or None) and the moves.
+    """
+    from gammapilot.client.localise import (
+        LocaliseConfig,
+        below_surface,
+        fisher_information,
+        localise,
+        templates,
+    )
+
+    found, fit = localise(scan, probe, injection, LocaliseConfig(threshold=cfg.open_lr),
+                          region_xy=region_xy)
+    if not found:
+        return None, 0
+    nodes = np.stack([f.mle for f in found])
+    act = np.array([max(f.activity_mbq, 1e-3) for f in found])
+    amps = [fit["background_cps"]] + ([fit["injection_mbq"]] if injection is not None else [])
+
+    def information(sc, at_nodes) -> np.ndarray:
+        fixed = [np.full(len(sc.counts), sc.dt)]
+        if injection is not None:
+            fixed.append(templates(sc, probe, injection["position"][None],
+                                   plane_point=injection["surface"][None],
+                                   plane_normal=injection["normal"][None])[0])
+        return fisher_information(sc, probe, at_nodes, act, np.stack(fixed), np.array(amps))
+
+    across = _across(raster_angle_deg)
+    # where each candidate may be: its fitted position and, where the counts leave it
+    # ambiguous, as far to either side across the raster (the ridge one line leaves), at its
+    # depth; a move's gain is the mean over these (the posterior's spread, coarsely)
+    hyps = []
+    for k, f in enumerate(found):
+        depth = float(np.linalg.norm(below_surface(scan, f.mle[None, :2], np.zeros(1))[0]
+                                     - f.mle))
+        uv = plane.to_uv(f.mle[:2])
+        sides = [uv + s * f.ambiguity_m * across for s in (-1, 1)] if f.ambiguity_m > 0.002 \
+            else []
+        pts = [f.mle] + [below_surface(scan, plane.to_world_xy(q[None]), np.array([depth]))[0]
+                         for q in sides]
+        hyps.append([np.vstack([nodes[:k], p[None], nodes[k + 1:]]) for p in pts])
+    dt = 1.0 / expert.control_rate_hz
+    bases = [[information(scan, h) for h in hk] for hk in hyps]
+    at = plane.to_uv(planned.surface_world[-1, :2])
+    options = ([("cross", r) for r in cfg.reaches_m] if "cross" in cfg.gain_options else []) \
+        + ([("dwell", cfg.dwell_s)] if "dwell" in cfg.gain_options else [])
+    left, legs = list(range(len(found))), []
+    while left and len(legs) < cfg.max_moves:
+        best = None  # (gain per second, candidate, leg)
+        for k in left:
+            xy = plane.to_uv(found[k].position[:2])  # the estimate reported: the map's mean
+            # a pass shorter than where the node may be leaves part of it unseen (the
+            # localiser searches within LocaliseConfig.margin_m of the scanned surface)
+            wide = [r for r in cfg.reaches_m if r >= found[k].ambiguity_m] or [max(cfg.reaches_m)]
+            for kind, reach in [o for o in options if o[0] == "dwell" or o[1] in wide]:
+                leg = _leg(at, xy, kind, reach, plane, surface, expert, heading_world, across)
+                if leg is None:
+                    continue
+                sc = _probe_scan(leg[1], leg[2], dt)
+                gain = float(np.mean([
+                    _gain_nats(_node_block(b, k, len(found)),
+                               _node_block(b + information(sc, h), k, len(found)),
+                               cfg.resolution_m)
+                    for h, b in zip(hyps[k], bases[k], strict=True)]))
+                rate = gain / float(leg[0][-1])  # its clock starts where the probe is
+                import os
+                if os.environ.get("REFINE_DEBUG"):
+                    print(f"  cand {k} lr={found[k].lr:.0f} amb={1000*found[k].ambiguity_m:.0f} a={act[k]:.2f} {kind} {reach} gain={gain:.2f} t={leg[0][-1]:.1f} rate={rate:.2f}")
+                if gain >= cfg.min_gain_nats and (best is None or rate > best[0]):
+                    best = (rate, k, leg)
+        if best is None:
             break
-        if leg is None or len(leg.time_s) < 2:
-            continue
-        keep = slice(1, None)  # its first pose is where the previous piece ended
-        times = leg.time_s[keep]
-        parts = [leg.pose_world[keep], leg.surface_world[keep], leg.normal_world[keep]]
-        if cfg.move == "dwell":
-            n = max(1, round(cfg.dwell_s * expert.control_rate_hz))
-            times = np.concatenate([times, times[-1] + dt * np.arange(1, n + 1)])
-            parts = [np.concatenate([p, np.repeat(p[-1:], n, axis=0)]) for p in parts]
-        pieces.append((t0 + dt + times - times[0], *parts))
-        t0 = float(pieces[-1][0][-1])
-        at = plane.to_uv(parts[1][-1, :2])
-    if not pieces:
-        return None
-    time_s, pose, surf, nrm = (np.concatenate([p[i] for p in pieces]) for i in range(4))
-    quats = make_continuous(np.concatenate([planned.pose_world[-1:, 3:], pose[:, 3:]]))[1:]
-    return PlannedPath(time_s, np.concatenate([pose[:, :3], quats], axis=1), surf, nrm)
+        _, k, leg = best
+        legs.append(leg)
+        sc = _probe_scan(leg[1], leg[2], dt)
+        bases = [[b + information(sc, h) for h, b in zip(hk, bk, strict=True)]
+                 for hk, bk in zip(hyps, bases, strict=True)]
+        at = plane.to_uv(leg[2][-1, :2])
+        left.remove(k)
+    return _assemble(planned, legs, dt), len(legs)
+
+
+def plan_moves(planned: PlannedPath, scan, plane, surface, probe, injection, region_xy,
+               threshold: float, cfg: RefineConfig, expert: ExpertConfig,
+               heading_world: np.ndarray, raster_angle_deg: float = 0.0
+               ) -> tuple[PlannedPath | None, int]:
+    """Plan one round of refine moves after `planned`: (the extension or None, the moves).
+
+    From `scan`, what the probe measured along `planned`. By rule (`cross`, `dwell`: every open
+    candidate) or by expected information gain (`gain`).
+    """
+    if cfg.move == "gain":
+        return gain_extension(planned, scan, plane, surface, probe, injection, region_xy, cfg,
+                              expert, heading_world, raster_angle_deg)
+    if cfg.move == "none":
+        return None, 0
+    targets = open_candidates(scan, probe, injection, region_xy, threshold, cfg)
+    ext = extension(planned, plane, surface, targets, cfg, expert, heading_world,
+                    raster_angle_deg)
+    return ext, len(targets)
 
 
 def joined(planned: PlannedPath, ext: PlannedPath | None) -> PlannedPath:
@@ -172,13 +367,12 @@ def refine(planned: PlannedPath, scan, measure, plane, surface, probe, injection
     """
     moves: list[int] = []
     for _ in range(cfg.rounds if cfg.move != "none" else 0):
-        targets = open_candidates(scan, probe, injection, region_xy, threshold, cfg)
-        ext = extension(planned, plane, surface, targets, cfg, expert, heading_world,
-                        raster_angle_deg)
+        ext, n = plan_moves(planned, scan, plane, surface, probe, injection, region_xy,
+                            threshold, cfg, expert, heading_world, raster_angle_deg)
         if ext is None:
             break
         planned, scan = joined(planned, ext), concat_scans(scan, measure(ext))
-        moves.append(len(targets))
+        moves.append(n)
     return planned, scan, moves
 
 
@@ -202,11 +396,11 @@ def plan_refinement(world, episode, gen, counts_rng: np.random.Generator
     scan = planned_scan(planned, ProbeCounter(world, src, gen.radiation.probe, rate, counts_rng),
                         1.0 / rate)
     region = np.asarray(episode.polygon.exterior.coords)
-    targets = open_candidates(scan, gen.radiation.probe, injection_of(src), region,
-                              LocaliseConfig().threshold, cfg)
-    ext = extension(planned, episode.plane, world, targets, cfg, gen.expert,
-                    expert_heading(world, episode.polygon), gen.coverage.angle_deg)
-    return (None, 0) if ext is None else (joined(planned, ext), len(targets))
+    ext, moves = plan_moves(planned, scan, episode.plane, world, gen.radiation.probe,
+                            injection_of(src), region, LocaliseConfig().threshold, cfg,
+                            gen.expert, expert_heading(world, episode.polygon),
+                            gen.coverage.angle_deg)
+    return (None, 0) if ext is None else (joined(planned, ext), moves)
 
 
 def expert_heading(world, polygon) -> np.ndarray:

@@ -205,6 +205,9 @@ def test_with_refine_the_expert_looks_again_after_its_raster_and_records_it():
     assert "refine" not in plain.to_json()  # the datasets made before it keep their config
     cfg = dataclasses.replace(plain, refine=RefineConfig(move="cross"))
     assert GeneratorConfig.from_json(cfg.to_json()) == cfg
+    assert "reaches_m" not in cfg.to_json()  # the gain planner's settings: only with it
+    gain = dataclasses.replace(plain, refine=RefineConfig(move="gain", reaches_m=(0.02, 0.03)))
+    assert GeneratorConfig.from_json(gain.to_json()) == gain
     raster, _ = collect_demo(2, plain, {})
     demo, info = collect_demo(2, cfg, {})
     assert info["refine"] == "planned" and info["refine_moves"] == 1

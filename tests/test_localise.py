@@ -245,3 +245,45 @@ def test_the_fits_refuse_templates_of_another_length_than_the_counts():
         fit_amplitudes(np.ones(10), np.ones((2, 9)))
     with pytest.raises(ValueError, match="must share T"):
         _profile_amplitudes(np.ones(10), np.ones(10), np.ones((3, 11)))
+
+
+def _bound(scan, node, activity=2.0, background_cps=2.0):
+    from gammapilot.client.localise import position_bound
+
+    fixed = np.full((1, len(scan.counts)), scan.dt)
+    return position_bound(scan, PROBE, np.array([node]), np.array([activity]), fixed,
+                          np.array([background_cps]))[0]
+
+
+def test_the_localiser_comes_near_the_cramer_rao_bound_and_cannot_beat_it():
+    node = np.array([0.004, -0.006, -0.01])
+    cov = _bound(raster_scan(node), node)
+    bound = np.sqrt(np.trace(cov))
+    assert 1e-4 < bound < 3e-3  # a few millimetres at most from a 5-line raster at 2 MBq
+    errs = []
+    for seed in range(12):
+        (f,), _ = localise(raster_scan(node, seed=seed), PROBE, cfg=LocaliseConfig(position="mle"))
+        errs.append(f.position - node)
+    rms = float(np.sqrt(np.mean(np.sum(np.square(errs), axis=1))))
+    assert 0.6 * bound < rms < 3.0 * bound, (rms, bound)
+    # four times the activity: about half the bound (the background is small beside the node)
+    assert np.sqrt(np.trace(_bound(raster_scan(node), node, activity=8.0))) < 0.6 * bound
+
+
+def test_one_line_leaves_the_side_and_depth_to_the_bound_and_information_adds_over_ticks():
+    from gammapilot.client.localise import fisher_information
+
+    scan = raster_scan()
+    node = np.array([0.0, 0.004, -0.01])
+    line = np.abs(scan.face[:, 1]) < 1e-9  # the middle line alone (y = 0)
+    one = Scan(*(a[line] for a in (scan.face, scan.axis, scan.surface, scan.counts)), 0.1)
+    wide, narrow = _bound(scan, node), _bound(one, node)
+    assert np.sqrt(narrow[1, 1]) > 10 * np.sqrt(wide[1, 1])  # the side: open on one line
+    assert np.sqrt(narrow[0, 0]) < 2 * np.sqrt(wide[0, 0])  # along the line: about as known
+    rest = Scan(*(a[~line] for a in (scan.face, scan.axis, scan.surface, scan.counts)), 0.1)
+
+    def info(s):
+        return fisher_information(s, PROBE, node[None], np.array([2.0]),
+                                  np.full((1, len(s.counts)), s.dt), np.array([2.0]))
+
+    assert np.allclose(info(one) + info(rest), info(scan), rtol=1e-9)

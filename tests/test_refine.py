@@ -136,3 +136,41 @@ def test_bad_settings_are_refused_by_name():
         RefineConfig(move="spiral")
     with pytest.raises(ValueError, match="cross_half_m"):
         RefineConfig(cross_half_m=0)
+
+
+def three_lines():
+    """Three raster lines 1 cm apart across the node: what a wide target area gets."""
+    return plan_path(np.array([[-0.03, 0.0], [0.03, 0.0], [0.03, 0.01], [-0.03, 0.01],
+                               [-0.03, 0.02], [0.03, 0.02]]), PLANE, Flat(), EXPERT, HEADING)
+
+
+def test_the_gain_planner_looks_again_where_one_line_leaves_a_node_open_and_not_where_three_decide():
+    from gammapilot.sim_harness.refine import gain_extension
+
+    node = np.array([0.008, 0.009, -0.012])
+    cfg = RefineConfig(move="gain")
+    planned = raster()
+    line = counted(planned, node)
+    (before,), _ = localise(line, PROBE)
+    ext, moves = gain_extension(planned, line, PLANE, Flat(), PROBE, None, None, cfg, EXPERT,
+                                HEADING)
+    assert moves == 1
+    # a pass at least as wide as where the node may be (its ambiguity, ~2 cm to the side)
+    surf = ext.surface_world[:, :2]
+    across = surf[np.abs(surf[:, 0] - surf[-1, 0]) < 1e-6, 1]
+    assert np.ptp(across) >= 2 * min(before.ambiguity_m, max(cfg.reaches_m)) - 1e-3
+    (after,), _ = localise(counted(joined(planned, ext), node), PROBE)
+    assert np.linalg.norm(after.position - node) < 0.004
+    for activity in (1.0, 4.0):  # three lines: the node is decided, no move is worth its time
+        wide = three_lines()
+        assert gain_extension(wide, counted(wide, node, activity), PLANE, Flat(), PROBE, None,
+                              None, cfg, EXPERT, HEADING) == (None, 0)
+
+
+def test_the_gain_planners_threshold_and_options_are_checked():
+    with pytest.raises(ValueError, match="min_gain_nats"):
+        RefineConfig(move="gain", min_gain_nats=-1)
+    with pytest.raises(ValueError, match="reaches_m"):
+        RefineConfig(move="gain", reaches_m=())
+    with pytest.raises(ValueError, match="gain_options"):
+        RefineConfig(move="gain", gain_options=("spiral",))
