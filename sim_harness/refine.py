@@ -289,9 +289,6 @@ def gain_extension(planned: PlannedPath, scan, plane, surface, probe, injection,
                                cfg.resolution_m)
                     for h, b in zip(hyps[k], bases[k], strict=True)]))
                 rate = gain / float(leg[0][-1])  # its clock starts where the probe is
-                import os
-                if os.environ.get("REFINE_DEBUG"):
-                    print(f"  cand {k} lr={found[k].lr:.0f} amb={1000*found[k].ambiguity_m:.0f} a={act[k]:.2f} {kind} {reach} gain={gain:.2f} t={leg[0][-1]:.1f} rate={rate:.2f}")
                 if gain >= cfg.min_gain_nats and (best is None or rate > best[0]):
                     best = (rate, k, leg)
         if best is None:
