@@ -17,6 +17,13 @@ estimate, `cross_half_m` to each side: the second line of sight), or a dwell ove
 from where the raster ended; a move whose path leaves the tissue is shortened, then dropped.
 The extension is planned like the raster (steps 3-4: the standoff along the surface normal,
 the expert's speed and angular-rate bounds) and joined to it in time.
+
+Move "gain" chooses instead of following one rule: every candidate at `open_lr`, every
+crossing pass of `reaches_m` (and the dwell where `gain_options` has it), valued by the
+expected information its ticks would give on the candidate (the Fisher information of the
+localiser's model, client.localise.fisher_information, with a prior and a resolution floor)
+per second of probe time; the best is taken while it gains `min_gain_nats` (a D-optimal
+design, after the information-driven search of Ristic, Morelande and Gunatilaka, 2010).
 """
 
 from __future__ import annotations
@@ -217,15 +224,19 @@ def gain_extension(planned: PlannedPath, scan, plane, surface, probe, injection,
     """Plan the moves of most expected information per second after `planned` (move "gain").
 
     The candidates: every node the counts so far show at `cfg.open_lr` (client.localise),
-    at their fitted positions and amplitudes. The options per candidate: a crossing pass of
-    each reach of `cfg.reaches_m` across the raster through its estimate, and a dwell over
-    it (`cfg.dwell_s`), each with its transit from where the probe is. An option's value: the
-    expected information gain on the candidate's parameters (log activity, position; every
-    other amplitude and node unknown too) from the Fisher information of its ticks under the
-    fitted model, with the prior (PRIOR_SD); its cost: its duration. Greedily, the option of
-    most gain per second over all candidates is taken (at least `cfg.min_gain_nats`), its
-    information added, and so on while any is worth it, each candidate looked at once,
-    at most `cfg.max_moves`. Returns the extension (or None) and the moves.
+    at their fitted positions and amplitudes. The options per candidate (`cfg.gain_options`):
+    a crossing pass of each reach of `cfg.reaches_m` at least as wide as the candidate's
+    ambiguity, across the raster through its estimate, and a dwell over it (`cfg.dwell_s`),
+    each with its transit from where the probe is. An option's value: the expected useful
+    information gain on the candidate's parameters (log activity, position; every other
+    amplitude and node unknown too) from the Fisher information of its ticks under the fitted
+    model, with the prior (PRIOR_SD) and floored at `cfg.resolution_m` (`_gain_nats`),
+    averaged over where the candidate may be (its fitted position and, when ambiguous, as far
+    to either side across the raster); its cost: its duration. Greedily, the option of most
+    gain per second over all candidates is taken (when it gains at least
+    `cfg.min_gain_nats`), its information added, and so on while any is worth it, each
+    candidate looked at once, at most `cfg.max_moves`. Returns the extension (or None) and
+    the moves.
     """
     from gammapilot.client.localise import (
         LocaliseConfig,

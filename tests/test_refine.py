@@ -144,7 +144,7 @@ def three_lines():
                                [-0.03, 0.02], [0.03, 0.02]]), PLANE, Flat(), EXPERT, HEADING)
 
 
-def test_the_gain_planner_looks_again_where_one_line_leaves_a_node_open_and_not_where_three_decide():
+def test_the_gain_planner_looks_again_where_one_line_leaves_a_node_open_not_where_three_decide():
     from gammapilot.sim_harness.refine import gain_extension
 
     node = np.array([0.008, 0.009, -0.012])
