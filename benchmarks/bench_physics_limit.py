@@ -295,37 +295,46 @@ def _pool(results):
 
 
 def plot(results, depths, activities, path, what="one node") -> None:
-    """Detection and error against activity per depth (a line style per move, the last move's
-    Cramer-Rao bound as the error's floor), and detection by the node's offset from the line."""
+    """Detection and error against activity per depth (a colour per depth, a line style per
+    move, the last move's Cramer-Rao bound as the error's floor), and detection by the node's
+    offset from the raster."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    from matplotlib.lines import Line2D
 
     from gammapilot.common.atomic import atomic_path
 
-    fig, ax = plt.subplots(1, 3, figsize=(14, 4.2))
+    fig, ax = plt.subplots(1, 3, figsize=(14, 4.4))
     styles = dict(zip(results, ("o-", "s--", "^-.", "d:"), strict=False))
     colours = {d: f"C{i}" for i, d in enumerate(depths)}
     last = list(results)[-1]
     for move, res in results.items():
         for d in depths:
-            kw = {"color": colours[d], "label": f"{d:g} cm deep, {move}"}
-            ax[0].plot(activities, [_det(res[(d, a)]) for a in activities], styles[move], **kw)
+            ax[0].plot(activities, [_det(res[(d, a)]) for a in activities], styles[move],
+                       color=colours[d])
             ax[1].plot(activities, [_median(res[(d, a)], "err") for a in activities],
-                       styles[move], **kw)
+                       styles[move], color=colours[d])
             if move == last:
                 ax[1].plot(activities, [_median(res[(d, a)], "crb") for a in activities], ":",
-                           color=colours[d], lw=1, label=f"{d:g} cm, Cramer-Rao bound ({move})")
+                           color=colours[d], lw=1)
     for a, label in zip(ax[:2], ("detection [%]", "median 3-D localisation error [mm]"),
                         strict=True):
         a.set_xscale("log")
+        a.set_xticks(activities, [f"{x:g}" for x in activities])
+        a.minorticks_off()
         a.set_xlabel("node activity [MBq]")
         a.set_ylabel(label)
         a.grid(alpha=0.3)
     ax[1].set_yscale("log")
-    ax[0].legend(fontsize=6)
-    ax[1].legend(fontsize=6)
+    ax[1].set_yticks([1, 2, 3, 5, 10, 20], ["1", "2", "3", "5", "10", "20"])
+    depth_keys = [Line2D([], [], color=colours[d], label=f"{d:g} cm deep") for d in depths]
+    move_keys = [Line2D([], [], color="k", ls=styles[m][1:], marker=styles[m][0],
+                        label=f"refine: {m}") for m in results]
+    ax[0].legend(handles=depth_keys + move_keys, fontsize=7)
+    ax[1].legend(handles=move_keys + [Line2D([], [], color="k", ls=":", lw=1,
+                                             label=f"Cramer-Rao bound ({last})")], fontsize=7)
     mid = [(lo + hi) / 2 for lo, hi in itertools.pairwise(OFFSET_BINS_MM)]
     for move, res in results.items():
         pool = _pool(res)
@@ -339,8 +348,8 @@ def plot(results, depths, activities, path, what="one node") -> None:
     ax[2].set_title(">= 1 MBq, <= 2 cm deep", fontsize=9)
     ax[2].grid(alpha=0.3)
     ax[2].legend(fontsize=7)
-    fig.suptitle(f"the expert's scan, {what} per trial: the physics limit (refine moves: "
-                 f"{', '.join(results)})", fontsize=10)
+    fig.suptitle(f"the expert's scan, {what} per trial, after its raster: detection and "
+                 "error by refine move", fontsize=10)
     fig.tight_layout()
     with atomic_path(path) as tmp:
         fig.savefig(tmp, format="png", dpi=100)
