@@ -11,8 +11,9 @@ from the episode's count stream, the raster's the same for every move; an extens
 continue that stream. client/localise.py finds the nodes from the whole scan, as the metrics
 client does. Prints per move: the detectable nodes (>= 1 MBq at <= 2 cm) found, the median
 localisation error of those, the false positives per episode, the episodes with every
-detectable node found, the refine moves made and the time they add against the raster's.
-Robot reachability of the extension is not checked here (the raster's is).
+detectable node found, the refine moves made, the time they add against the raster's and the
+CPU time of deciding and planning them (the refine rounds: localising, weighing, planning; on
+this machine, beside whatever else runs). Robot reachability of the extension is not checked here (the raster's is).
 """
 
 from __future__ import annotations
@@ -123,8 +124,8 @@ def main() -> int:
     print(f"{args.episodes} episodes of seed {args.seed}'s {args.stream} stream; refine "
           f"settings {cfg_kw}; nodes >= 1 MBq at <= 2 cm")
     print("| move | detectable nodes found | median error mm | false pos./ep. | episodes all "
-          "found | moves/ep. | added time % of the raster's |")
-    print("|---|---|---|---|---|---|---|")
+          "found | moves/ep. | added time % of the raster's | planning s/ep. (median) |")
+    print("|---|---|---|---|---|---|---|---|")
     for move, rs in rows.items():
         det = sum(r["nodes_detectable"] for r in rs)
         got = sum(r["detectable_found"] for r in rs)
@@ -135,7 +136,8 @@ def main() -> int:
         added = 100 * sum(r["added_s"] for r in rs) / sum(r["raster_s"] for r in rs)
         print(f"| {move} | {got} of {det} ({100 * got / max(det, 1):.0f} %) | "
               f"{np.median(errs) if errs else float('nan'):.1f} | {fp:.2f} | {100 * allf:.0f} % | "
-              f"{np.mean([r['moves'] for r in rs]):.2f} | {added:.0f} |")
+              f"{np.mean([r['moves'] for r in rs]):.2f} | {added:.0f} | "
+              f"{np.median([r['plan_s'] for r in rs]):.2f} |")
     return 0
 
 
