@@ -13,7 +13,8 @@ client does. Prints per move: the detectable nodes (>= 1 MBq at <= 2 cm) found, 
 localisation error of those, the false positives per episode, the episodes with every
 detectable node found, the refine moves made, the time they add against the raster's and the
 CPU time of deciding and planning them (the refine rounds: localising, weighing, planning; on
-this machine, beside whatever else runs). Robot reachability of the extension is not checked here (the raster's is).
+this machine, beside whatever else runs). Robot reachability of the extension is not checked
+here (the raster's is).
 """
 
 from __future__ import annotations
