@@ -69,8 +69,7 @@ class RefineConfig:
                 and self.reaches_m and all(r > 0 for r in self.reaches_m)
                 and self.min_gain_nats >= 0 and self.resolution_m > 0):
             raise ValueError("open_lr, cross_half_m, dwell_s, reaches_m and resolution_m must be "
-                             "> 0, "
-                             "ambiguity_m, max_moves and min_gain_nats >= 0, rounds >= 1")
+                             "> 0, ambiguity_m, max_moves and min_gain_nats >= 0, rounds >= 1")
         if not self.gain_options or not set(self.gain_options) <= {"cross", "dwell"}:
             raise ValueError(f"gain_options: some of cross, dwell, got {self.gain_options!r}")
 
@@ -104,10 +103,9 @@ def _leg(at: np.ndarray, xy: np.ndarray, kind: str, reach: float, plane, surface
     """Plan one move from `at` (uv) over the estimate `xy` (uv); None where it leaves the tissue.
 
     Returns (time_s, pose, surface, normal) of its ticks after `at`'s, time_s in the leg's own
-    clock (which starts at `at`).
-    kind "cross": to the nearer end of a line `reach` to each side of `xy` along `across`, then
-    along it to the other end; "dwell": to `xy`, then `expert`'s ticks of `dwell_s` there
-    (`reach` is then the dwell's duration [s]).
+    clock (which starts at `at`). Kind "cross": to the nearer end of a line `reach` to each
+    side of `xy` along `across`, then along it to the other end; "dwell": to `xy`, then
+    `reach` seconds of ticks there.
     """
     if kind == "cross":
         a, b = xy - reach * across, xy + reach * across
