@@ -146,6 +146,9 @@ def main() -> int:
                     "same trials and raster counts")
     ap.add_argument("--cross-half-cm", type=float, default=None,
                     help="a crossing pass's reach to each side (default: RefineConfig's)")
+    ap.add_argument("--open-lr", type=float, default=None,
+                    help="the 2 ln LR from which a candidate is looked at again (default: "
+                    "RefineConfig's)")
     ap.add_argument("--min-gain-nats", type=float, default=None,
                     help="move gain: the least expected information gain a move is taken for "
                     "(default: RefineConfig's)")
@@ -168,6 +171,8 @@ def main() -> int:
                  else {"cross_half_m": args.cross_half_cm / 100})
     if args.min_gain_nats is not None:
         refine_kw["min_gain_nats"] = args.min_gain_nats
+    if args.open_lr is not None:
+        refine_kw["open_lr"] = args.open_lr
     if args.resolution_mm is not None:
         refine_kw["resolution_m"] = args.resolution_mm / 1000
     worlds: dict = {}
