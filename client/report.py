@@ -176,6 +176,10 @@ def count_rate_map(path: str | Path, summary: Mapping[str, Any], steps,
         ax.annotate(f"{src['activity_mbq'][i]:.1f} MBq\n{100 * src['depth_m'][i]:.1f} cm",
                     (x, y), fontsize=6, color="tab:cyan", xytext=(5, 5),
                     textcoords="offset points")
+    _, passes = _plan_parts(summary, np.asarray(summary["planned_hits_xy"], float) * 100)
+    if len(passes):
+        ax.plot(passes[:, 0], passes[:, 1], ":", color="tab:purple", lw=1.0,
+                label="expert's refine passes (plan)")
     found = np.asarray(metrics["found_world"], float).reshape(-1, 3) * 100
     if len(found):
         ax.plot(found[:, 0], found[:, 1], "x", color="lime", ms=9, mew=2, label="found")
@@ -209,6 +213,19 @@ def _jsonable(v: Any) -> Any:
     raise TypeError(f"not JSON: {type(v).__name__}")
 
 
+def _plan_parts(summary: Mapping[str, Any], planned: np.ndarray
+                ) -> tuple[np.ndarray, np.ndarray]:
+    """Split the expert plan's points [T, 2] into its raster and its refine passes.
+
+    At the summary's planned_raster_ticks (the passes join the raster's last point); the whole
+    plan is the raster where the summary does not say.
+    """
+    n = int(summary.get("planned_raster_ticks", len(planned)))
+    if n >= len(planned):
+        return planned, planned[:0]
+    return planned[:n], planned[max(n - 1, 0):]
+
+
 def episode_picture(
     path: str | Path, summary: Mapping[str, Any], steps, covered, metrics: Mapping[str, Any]
 ) -> Path:
@@ -237,7 +254,11 @@ def episode_picture(
     ax.fill([], [], color="0.5", alpha=0.15, label="footprint outside (not counted)")
     ax.plot(poly[:, 0], poly[:, 1], "k-", lw=1.5, label="target area")
     planned = np.asarray(summary["planned_hits_xy"], float) * 100
-    ax.plot(planned[:, 0], planned[:, 1], "--", color="tab:orange", lw=1.2, label="expert plan")
+    raster, passes = _plan_parts(summary, planned)
+    ax.plot(raster[:, 0], raster[:, 1], "--", color="tab:orange", lw=1.2, label="expert plan")
+    if len(passes):
+        ax.plot(passes[:, 0], passes[:, 1], ":", color="tab:purple", lw=1.4,
+                label="expert's refine passes")
     if steps:
         hits = np.stack([s["hit_xy"] for s in steps]) * 100
         ax.plot(hits[:, 0], hits[:, 1], "-", color="tab:blue", lw=1.2,

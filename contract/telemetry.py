@@ -162,6 +162,12 @@ SUMMARY_SCHEMA = {
     "time_limit_s": Field("number", Range(0, 1e7)),
     "control_rate_hz": Field("number", Range(1e-3, 1e4)),
 }
+# Fields a summary may lack (the harness's older summaries do), checked where present:
+# planned_raster_ticks, the expert plan's ticks before its refine passes (all of them when it
+# has none; sim_harness/refine.py), which the report's pictures draw apart.
+OPTIONAL_SUMMARY_SCHEMA = {
+    "planned_raster_ticks": Field("int", Range(0, _MAX_POINTS)),
+}
 
 
 def encode_step(tensors: Mapping[str, np.ndarray], run: str, episode: int, policy: str) -> bytes:
@@ -332,6 +338,9 @@ def decode_summary(data: Any) -> dict[str, Any]:
         if key not in body:
             raise ContractError(ErrorCode.MISSING_FIELD, "summary field is missing", key)
         check_summary_field(key, body[key], field)
+    for key, field in OPTIONAL_SUMMARY_SCHEMA.items():
+        if key in body:
+            check_summary_field(key, body[key], field)
     if "radiation" in body:
         if body["protocol"] == "1":
             raise ContractError(ErrorCode.UNKNOWN_FIELD, "not in telemetry version 1",

@@ -717,6 +717,7 @@ class Harness:
             "polygon_xy": np.asarray(ep.polygon.exterior.coords).tolist(),
             "planned_hits_xy": _axis_hits(world, ep.planned.pose_world).tolist(),
             "planned_tip_path_world": ep.planned.pose_world[:, :3].tolist(),
+            "planned_raster_ticks": int(ep.info.get("raster_ticks", len(ep.planned.time_s))),
             "expert_path_length_m": float(ep.info["path_length_m"]),
             "standoff_target_m": gen.expert.standoff_m,
             "swath_spacing_m": gen.coverage.spacing_m,

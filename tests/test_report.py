@@ -80,3 +80,21 @@ def test_the_picture_shades_only_the_footprint_inside_the_target(tmp_path):
     green = (np.abs(img - [177, 219, 177]).sum(axis=2) < 25).sum()  # tab:green at alpha 0.35
     grey = (np.abs(img - [236, 236, 236]).sum(axis=2) < 6).sum()  # grey at alpha 0.15
     assert green > 200 and grey > 200
+
+
+def test_the_pictures_draw_the_expert_plans_refine_passes_apart(tmp_path):
+    from PIL import Image
+    from shapely.geometry import Polygon
+
+    square = [(0, 0), (0.04, 0), (0.04, 0.04), (0, 0.04), (0, 0)]
+    plan = [[0.0, 0.01], [0.04, 0.01], [0.02, 0.0], [0.02, 0.04]]  # a line, then a pass across
+    metrics = {"coverage": 0.5, "expert_coverage": 1.0}
+
+    def purple(summary):
+        img = np.asarray(Image.open(episode_picture(tmp_path / "e.png", summary, [], Polygon(),
+                                                    metrics)).convert("RGB")).astype(int)
+        return int((np.abs(img - [148, 103, 189]).sum(axis=2) < 40).sum())  # tab:purple
+
+    plain = {"policy": "expert", "episode": 0, "polygon_xy": square, "planned_hits_xy": plan}
+    assert purple(plain) == purple({**plain, "planned_raster_ticks": 4}) < 10  # all raster
+    assert purple({**plain, "planned_raster_ticks": 2}) > 100  # a 4 cm dotted pass, its key

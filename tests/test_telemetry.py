@@ -124,12 +124,24 @@ def test_well_formed_messages_with_wrong_shapes_or_dtypes_are_rejected(key, valu
         ("standoff_target_m", float("inf"), ErrorCode.NON_FINITE),
         ("control_rate_hz", "10", ErrorCode.BAD_DTYPE),
         ("duration_s", -0.1, ErrorCode.BAD_VALUE),
+        ("planned_raster_ticks", 2.5, ErrorCode.BAD_DTYPE),  # optional, checked where present
+        ("planned_raster_ticks", -1, ErrorCode.BAD_VALUE),
     ],
 )
 def test_summary_fields_of_the_wrong_type_or_range_are_refused(field, value, code):
     with pytest.raises(ContractError) as info:
         decode_summary(encode_summary(summary(**{field: value})))
     assert (info.value.code, info.value.field) == (code, field)
+
+
+def test_the_optional_summary_fields_may_be_left_out():
+    from gammapilot.contract.telemetry import OPTIONAL_SUMMARY_SCHEMA
+
+    body = summary()
+    assert not set(OPTIONAL_SUMMARY_SCHEMA) & set(body)
+    assert decode_summary(encode_summary(body))["run"] == body["run"]
+    assert decode_summary(encode_summary({**body, "planned_raster_ticks": 3}))[
+        "planned_raster_ticks"] == 3
 
 
 @pytest.mark.parametrize("field", sorted(SUMMARY_SCHEMA))
