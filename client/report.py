@@ -196,7 +196,7 @@ def _save_with_legend_below(fig: Any, ax: Any, path: str | Path) -> Path:
     """Put an episode map's legend below its axes (off the data) and write it atomically as PNG."""
     import matplotlib.pyplot as plt
 
-    ax.legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.14), ncol=2,
+    ax.legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.2), ncol=2,
               frameon=False)
     fig.tight_layout()
     with atomic_path(path) as tmp:
