@@ -57,8 +57,7 @@ def trial(world, ep, gen, depth_m, activity_mbq, rng, moves=("none",), refine_kw
     if activity_mbq > 0:
         xy = _points_in(ep.polygon, rng, 1)
         if pair_m is not None and len(xy):
-            phi = rng.uniform(0, 2 * np.pi)
-            xy = np.vstack([xy, xy[0] + pair_m * np.array([np.cos(phi), np.sin(phi)])])
+            xy = _pair_in(ep.polygon, xy[0], pair_m, rng)
         p, n, hit = world.project_down(xy)
         if not len(xy) or not hit.all():
             return None
@@ -111,6 +110,19 @@ def trial(world, ep, gen, depth_m, activity_mbq, rng, moves=("none",), refine_kw
     return out
 
 
+def _pair_in(polygon, first: np.ndarray, distance_m: float, rng) -> np.ndarray:
+    """Return [2, 2]: `first` and a point `distance_m` from it in a uniform direction, both
+    under the target area (as the episodes draw their nodes); [0, 2] when 20 directions miss."""
+    import shapely
+
+    for _ in range(20):
+        phi = rng.uniform(0, 2 * np.pi)
+        second = first + distance_m * np.array([np.cos(phi), np.sin(phi)])
+        if shapely.contains_xy(polygon, second[0], second[1]):
+            return np.vstack([first, second])
+    return np.zeros((0, 2))
+
+
 def _injection_template(scan, probe, injection) -> np.ndarray:
     """The injection site's template [T] as the localiser models it (its plane known)."""
     from gammapilot.client.localise import templates
@@ -157,7 +169,7 @@ def main() -> int:
                     "RefineConfig's)")
     ap.add_argument("--pair-cm", type=float, nargs=2, default=None, metavar=("LOW", "HIGH"),
                     help="two nodes per trial instead of one, this far apart (uniform; the "
-                    "second in a uniform direction from the first, on the tissue)")
+                    "second in a uniform direction from the first, both under the target area)")
     ap.add_argument("--plot", default=None, help="also write the curves to this PNG")
     args = ap.parse_args()
 
