@@ -59,7 +59,28 @@ def episode(world, ep, gen, seed: int, stream: str, e: int, moves: list[str],
         found, _ = localise(scan, probe, injection, region_xy=region)
         m = match(found, src.position_world[nodes], src.activity_mbq[nodes], src.depth_m[nodes])
         out[move] = {**m, "moves": sum(made), "added_s": path.duration_s - ep.planned.duration_s,
-                     "raster_s": float(ep.planned.duration_s), "plan_s": plan_s}
+                     "raster_s": float(ep.planned.duration_s), "plan_s": plan_s,
+                     "missed": _missed(src, nodes, m, injection, found)}
+    return out
+
+
+def _missed(src, nodes, m, injection, found) -> list[dict]:
+    """The detectable nodes a scan missed, each with what may hide it: the nearest other node,
+    the injection site and the nearest found node (x-y distances, mm)."""
+    pos = src.position_world[nodes]
+    out = []
+    for j, (err, det) in enumerate(zip(m["localisation_errors_mm"], m["detectable"],
+                                       strict=True)):
+        if not det or err is not None:
+            continue
+        def xy_mm(q, j=j):
+            return float(1000 * np.linalg.norm(np.asarray(q)[:2] - pos[j, :2]))
+        out.append({"activity_mbq": float(src.activity_mbq[nodes[j]]),
+                    "depth_mm": float(1000 * src.depth_m[nodes[j]]),
+                    "other_node_mm": min((xy_mm(pos[k]) for k in range(len(pos)) if k != j),
+                                         default=None),
+                    "injection_mm": None if injection is None else xy_mm(injection["position"]),
+                    "found_mm": min((xy_mm(f.position) for f in found), default=None)})
     return out
 
 
@@ -89,6 +110,9 @@ def main() -> int:
                     "RefineConfig's)")
     ap.add_argument("--gain-options", nargs="+", default=["cross"],
                     choices=["cross", "dwell"], help="move gain: the kinds of move it weighs")
+    ap.add_argument("--misses", action="store_true",
+                    help="also list each missed detectable node with the nearest other node, "
+                    "the injection site and the nearest found node")
     ap.add_argument("--rounds", type=int, default=1, help="localise and look again at most this "
                     "many times (default 1)")
     args = ap.parse_args()
@@ -139,6 +163,19 @@ def main() -> int:
               f"{np.median(errs) if errs else float('nan'):.1f} | {fp:.2f} | {100 * allf:.0f} % | "
               f"{np.mean([r['moves'] for r in rs]):.2f} | {added:.0f} | "
               f"{np.median([r['plan_s'] for r in rs]):.2f} |")
+    if args.misses:
+        for move, rs in rows.items():
+            missed = [x for r in rs for x in r["missed"]]
+            near = sum(1 for x in missed if x["other_node_mm"] is not None
+                       and x["other_node_mm"] < 25)
+            print(f"\n{move}: {len(missed)} detectable nodes missed, {near} of them within "
+                  "25 mm of another node (x-y mm; MBq, depth mm):")
+            for x in missed:
+                f = {k: "-" if v is None else f"{v:.0f}" for k, v in x.items()
+                     if k.endswith("_mm") and k != "depth_mm"}
+                print(f"  {x['activity_mbq']:.2f} MBq at {x['depth_mm']:.0f} mm: another node "
+                      f"{f['other_node_mm']}, injection {f['injection_mm']}, nearest found "
+                      f"{f['found_mm']}")
     return 0
 
 
