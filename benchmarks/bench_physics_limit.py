@@ -23,6 +23,7 @@ import dataclasses
 import itertools
 
 import numpy as np
+from _refine_args import add_refine_arguments, refine_settings
 
 
 def trial(world, ep, gen, depth_m, activity_mbq, rng, moves=("none",), refine_kw=None,
@@ -40,7 +41,13 @@ def trial(world, ep, gen, depth_m, activity_mbq, rng, moves=("none",), refine_kw
     node's point misses the tissue."""
     import copy
 
-    from gammapilot.client.localise import LocaliseConfig, localise, match, position_bound
+    from gammapilot.client.localise import (
+        LocaliseConfig,
+        injection_template,
+        localise,
+        match,
+        position_bound,
+    )
     from gammapilot.sim_harness.radiotracer import INJECTION, ProbeCounter, _points_in
     from gammapilot.sim_harness.refine import (
         RefineConfig,
@@ -92,7 +99,7 @@ def trial(world, ep, gen, depth_m, activity_mbq, rng, moves=("none",), refine_kw
             r["offset"] = float(np.min(np.linalg.norm(hits - pos[nodes[0], :2], axis=1)))
             fixed, amp = [np.full(len(scan.counts), scan.dt)], [sources.background_cps]
             if injection is not None:
-                fixed.append(_injection_template(scan, probe, injection))
+                fixed.append(injection_template(scan, probe, injection))
                 amp.append(act[0])
             cov = position_bound(scan, probe, pos[nodes], act[nodes], np.stack(fixed),
                                  np.array(amp))
@@ -123,15 +130,6 @@ def _pair_in(polygon, first: np.ndarray, distance_m: float, rng) -> np.ndarray:
     return np.zeros((0, 2))
 
 
-def _injection_template(scan, probe, injection) -> np.ndarray:
-    """The injection site's template [T] as the localiser models it (its plane known)."""
-    from gammapilot.client.localise import templates
-
-    return templates(scan, probe, injection["position"][None],
-                     plane_point=injection["surface"][None],
-                     plane_normal=injection["normal"][None])[0]
-
-
 def _width_across(xy: np.ndarray) -> float:
     """Extent [m] of points [N, 2] across their main direction (a single raster line: ~0)."""
     if len(xy) < 2:
@@ -156,17 +154,7 @@ def main() -> int:
                     help="the expert's scan: none (the raster alone, default) and/or the "
                     "count-aware expert's refine moves (sim_harness/refine.py) after it, on the "
                     "same trials and raster counts")
-    ap.add_argument("--cross-half-cm", type=float, default=None,
-                    help="a crossing pass's reach to each side (default: RefineConfig's)")
-    ap.add_argument("--open-lr", type=float, default=None,
-                    help="the 2 ln LR from which a candidate is looked at again (default: "
-                    "RefineConfig's)")
-    ap.add_argument("--min-gain-nats", type=float, default=None,
-                    help="move gain: the least expected information gain a move is taken for "
-                    "(default: RefineConfig's)")
-    ap.add_argument("--resolution-mm", type=float, default=None,
-                    help="move gain: what is worth knowing of a position (default: "
-                    "RefineConfig's)")
+    add_refine_arguments(ap)
     ap.add_argument("--pair-cm", type=float, nargs=2, default=None, metavar=("LOW", "HIGH"),
                     help="two nodes per trial instead of one, this far apart (uniform; the "
                     "second in a uniform direction from the first, both under the target area)")
@@ -179,14 +167,7 @@ def main() -> int:
     from gammapilot.sim_harness.rollout import STREAMS
 
     gen = GeneratorConfig(seed=args.seed)
-    refine_kw = ({} if args.cross_half_cm is None
-                 else {"cross_half_m": args.cross_half_cm / 100})
-    if args.min_gain_nats is not None:
-        refine_kw["min_gain_nats"] = args.min_gain_nats
-    if args.open_lr is not None:
-        refine_kw["open_lr"] = args.open_lr
-    if args.resolution_mm is not None:
-        refine_kw["resolution_m"] = args.resolution_mm / 1000
+    refine_kw = refine_settings(args)
     worlds: dict = {}
     cells = [(d, a) for d in args.depths_cm for a in args.activities_mbq] + [(0.0, 0.0)]
     results: dict = {m: {c: [] for c in cells} for m in args.moves}

@@ -23,6 +23,7 @@ import argparse
 import time
 
 import numpy as np
+from _refine_args import add_refine_arguments, refine_settings
 
 
 def episode(world, ep, gen, seed: int, stream: str, e: int, moves: list[str],
@@ -96,25 +97,10 @@ def main() -> int:
 
     ap.add_argument("--moves", nargs="+", default=list(MOVES), choices=MOVES,
                     help="refine moves to compare (none: the raster alone; default all)")
-    ap.add_argument("--open-lr", type=float, default=9.0)
-    ap.add_argument("--ambiguity-mm", type=float, default=4.0)
-    ap.add_argument("--cross-half-cm", type=float, default=3.0)
-    ap.add_argument("--dwell-s", type=float, default=3.0)
-    ap.add_argument("--reaches-cm", type=float, nargs="+", default=[1.0, 2.0, 3.0],
-                    help="move gain: the crossing passes' reaches it weighs (default 1 2 3)")
-    ap.add_argument("--min-gain-nats", type=float, default=None,
-                    help="move gain: the least expected information gain a move is taken for "
-                    "(default: RefineConfig's)")
-    ap.add_argument("--resolution-mm", type=float, default=None,
-                    help="move gain: what is worth knowing of a position (default: "
-                    "RefineConfig's)")
-    ap.add_argument("--gain-options", nargs="+", default=["cross"],
-                    choices=["cross", "dwell"], help="move gain: the kinds of move it weighs")
+    add_refine_arguments(ap)
     ap.add_argument("--misses", action="store_true",
                     help="also list each missed detectable node with the nearest other node, "
                     "the injection site and the nearest found node")
-    ap.add_argument("--rounds", type=int, default=1, help="localise and look again at most this "
-                    "many times (default 1)")
     args = ap.parse_args()
 
     from tqdm import tqdm
@@ -124,14 +110,7 @@ def main() -> int:
 
     if args.episodes < 1:
         ap.error(f"--episodes: must be >= 1, got {args.episodes}")
-    cfg_kw = {"open_lr": args.open_lr, "ambiguity_m": args.ambiguity_mm / 1000,
-              "cross_half_m": args.cross_half_cm / 100, "dwell_s": args.dwell_s,
-              "rounds": args.rounds, "reaches_m": tuple(r / 100 for r in args.reaches_cm),
-              "gain_options": tuple(args.gain_options)}
-    if args.min_gain_nats is not None:
-        cfg_kw["min_gain_nats"] = args.min_gain_nats
-    if args.resolution_mm is not None:
-        cfg_kw["resolution_m"] = args.resolution_mm / 1000
+    cfg_kw = refine_settings(args)
     gen = GeneratorConfig(seed=args.seed)
     worlds: dict = {}
     rows: dict[str, list[dict]] = {m: [] for m in args.moves}

@@ -164,6 +164,17 @@ def templates(scan: Scan, probe: ProbeModel, src: np.ndarray, **plane) -> np.nda
     return (probe.unit_rate_cps(scan.face, scan.axis, src, path) * scan.dt).T
 
 
+def injection_template(scan: Scan, probe: ProbeModel, injection: Mapping[str, Any]) -> np.ndarray:
+    """Return the injection site's expected counts per tick per MBq [T].
+
+    `injection` as localise takes it (position, the surface point above it and its normal):
+    its tissue is below that known plane, not the scan's nearest surface point.
+    """
+    return templates(scan, probe, np.asarray(injection["position"], float)[None],
+                     plane_point=np.asarray(injection["surface"], float)[None],
+                     plane_normal=np.asarray(injection["normal"], float)[None])[0]
+
+
 def log_likelihood(counts: np.ndarray, lam: np.ndarray) -> np.ndarray:
     """Poisson log-likelihood over the last axis, without the log(n!) term."""
     lam = np.maximum(lam, 1e-12)
@@ -295,9 +306,7 @@ def localise(scan: Scan, probe: ProbeModel, injection: Mapping[str, Any] | None 
     counts = np.asarray(scan.counts, float)
     fixed = [np.full(len(counts), scan.dt)]  # background: b [cps] * dt per tick
     if injection is not None:
-        fixed.append(templates(scan, probe, injection["position"][None],
-                               plane_point=injection["surface"][None],
-                               plane_normal=injection["normal"][None])[0])
+        fixed.append(injection_template(scan, probe, injection))
     bounds = [cfg.max_background_cps] + ([cfg.max_injection_mbq] if injection else [])
     upper = np.array(bounds + [np.inf] * (cfg.max_nodes + 1))
     region = _region(region_xy, cfg)

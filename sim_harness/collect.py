@@ -36,7 +36,7 @@ from gammapilot.sim_harness.planner import (
     sample_target_area,
 )
 from gammapilot.sim_harness.radiotracer import ProbeCounter, RadiationConfig, Sources, draw_sources
-from gammapilot.sim_harness.refine import RefineConfig, expert_heading
+from gammapilot.sim_harness.refine import GAIN_KEYS, RefineConfig, expert_heading
 from gammapilot.sim_harness.scenes import SceneSpec, scene_from_json, scene_to_json
 
 
@@ -158,10 +158,6 @@ class GeneratorConfig:
             d["refine"] = RefineConfig(**{k: tuple(v) if isinstance(v, list) else v
                                           for k, v in d["refine"].items()})
         return cls(**d)
-
-
-# RefineConfig's settings of move "gain" alone (GeneratorConfig.to_json leaves them out else)
-GAIN_KEYS = ("reaches_m", "min_gain_nats", "gain_options", "resolution_m")
 
 
 def root_attrs(cfg: GeneratorConfig) -> dict[str, Any]:

@@ -37,6 +37,8 @@ from gammapilot.contract.pose import make_continuous
 from gammapilot.sim_harness.expert import ExpertConfig, PathOffTissueError, PlannedPath, plan_path
 
 MOVES = ("none", "cross", "dwell", "gain")
+# RefineConfig's settings of move "gain" alone (GeneratorConfig.to_json leaves them out else)
+GAIN_KEYS = ("reaches_m", "min_gain_nats", "gain_options", "resolution_m")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -240,8 +242,8 @@ def gain_extension(planned: PlannedPath, scan, plane, surface, probe, injection,
         LocaliseConfig,
         below_surface,
         fisher_information,
+        injection_template,
         localise,
-        templates,
     )
 
     found, fit = localise(scan, probe, injection, LocaliseConfig(threshold=cfg.open_lr),
@@ -255,9 +257,7 @@ def gain_extension(planned: PlannedPath, scan, plane, surface, probe, injection,
     def information(sc, at_nodes) -> np.ndarray:
         fixed = [np.full(len(sc.counts), sc.dt)]
         if injection is not None:
-            fixed.append(templates(sc, probe, injection["position"][None],
-                                   plane_point=injection["surface"][None],
-                                   plane_normal=injection["normal"][None])[0])
+            fixed.append(injection_template(sc, probe, injection))
         return fisher_information(sc, probe, at_nodes, act, np.stack(fixed), np.array(amps))
 
     across = _across(raster_angle_deg)

@@ -1,0 +1,44 @@
+"""Shared by the refine benchmarks: the command-line flags of sim_harness.refine.RefineConfig.
+
+Every flag defaults to RefineConfig's own value; `refine_settings` turns the parsed flags into
+RefineConfig's keyword arguments (in its units: m, not the flags' cm and mm).
+"""
+
+from __future__ import annotations
+
+import argparse
+
+
+def add_refine_arguments(ap: argparse.ArgumentParser) -> None:
+    """Add the refine settings' flags (all but `move`, which each benchmark takes its way)."""
+    from gammapilot.sim_harness.refine import RefineConfig
+
+    d = RefineConfig()
+    ap.add_argument("--open-lr", type=float, default=d.open_lr,
+                    help=f"the 2 ln LR from which a candidate is looked at again "
+                    f"(default {d.open_lr:g})")
+    ap.add_argument("--ambiguity-mm", type=float, default=1000 * d.ambiguity_m,
+                    help="move cross: a found node this ambiguous is looked at again")
+    ap.add_argument("--cross-half-cm", type=float, default=100 * d.cross_half_m,
+                    help="move cross: a crossing pass's reach to each side")
+    ap.add_argument("--dwell-s", type=float, default=d.dwell_s)
+    ap.add_argument("--rounds", type=int, default=d.rounds,
+                    help="localise and look again at most this many times")
+    ap.add_argument("--reaches-cm", type=float, nargs="+",
+                    default=[100 * r for r in d.reaches_m],
+                    help="move gain: the crossing passes' reaches it weighs")
+    ap.add_argument("--min-gain-nats", type=float, default=d.min_gain_nats,
+                    help="move gain: the least expected information gain a move is taken for")
+    ap.add_argument("--resolution-mm", type=float, default=1000 * d.resolution_m,
+                    help="move gain: what is worth knowing of a position")
+    ap.add_argument("--gain-options", nargs="+", default=list(d.gain_options),
+                    choices=["cross", "dwell"], help="move gain: the kinds of move it weighs")
+
+
+def refine_settings(args: argparse.Namespace) -> dict:
+    """RefineConfig's keyword arguments (but `move`) from the flags of add_refine_arguments."""
+    return {"open_lr": args.open_lr, "ambiguity_m": args.ambiguity_mm / 1000,
+            "cross_half_m": args.cross_half_cm / 100, "dwell_s": args.dwell_s,
+            "rounds": args.rounds, "reaches_m": tuple(r / 100 for r in args.reaches_cm),
+            "min_gain_nats": args.min_gain_nats, "resolution_m": args.resolution_mm / 1000,
+            "gain_options": tuple(args.gain_options)}
