@@ -14,6 +14,7 @@ SPLITS = ("train", "valid", "test")
 def register(sub: argparse._SubParsersAction) -> None:
     """Add the `dataset` subcommand (export, import, compare) to the CLI's subparsers."""
     from gammapilot.contract.paths import declare_outputs
+    from gammapilot.sim_harness.lerobot_format import ACTION_LAYOUTS
 
     d = sub.add_parser(
         "dataset",
@@ -38,6 +39,11 @@ def register(sub: argparse._SubParsersAction) -> None:
                    "be empty)")
     e.add_argument("--splits", default=",".join(SPLITS), metavar="SPLIT,...",
                    help="the splits to export, in this order (default %(default)s)")
+    e.add_argument("--action", choices=ACTION_LAYOUTS, default="delta",
+                   help="what LeRobot's `action` holds, i.e. what a LeRobot policy trained on the "
+                   "folder outputs: the N-step delta (default, the wire's), the per-tick delta, "
+                   "or either with the stop label appended (+done: 8 components, so the policy "
+                   "can end the scan)")
     e.add_argument("--vcodec", default="libsvtav1",
                    help="ffmpeg video encoder (default libsvtav1, LeRobot's; libx264 also works)")
     e.add_argument("--crf", type=int, default=30,
@@ -109,7 +115,7 @@ def _export(args: argparse.Namespace) -> int:
     if not Path(args.dataset).is_file():
         raise FileNotFoundError(f"{args.dataset}: dataset file not found")
     splits = _splits(args.splits)
-    opts = ExportOptions(vcodec=args.vcodec, crf=args.crf, splits=splits)
+    opts = ExportOptions(vcodec=args.vcodec, crf=args.crf, splits=splits, action=args.action)
     with _bar(_frames_of(args.dataset, splits), "export", args.quiet) as bar:
         s = export_lerobot(args.dataset, args.out, opts, progress=bar.update)
     h5 = os.path.getsize(args.dataset)

@@ -26,7 +26,10 @@ rule, client.metrics.CoverageRule); the rewards of an episode add up to its cove
 shaping. `terminated` when the stop rule ends the scan, `truncated` at the time limit (twice
 the expert's duration). `info`: tick, end_reason ("" while it runs), coverage, contacts so far,
 counts, flags of the tick, the expert's delta and done label from that state, and at the end
-the harness's episode summary.
+the harness's episode summary; with `metrics=True` also, at the end, the episode's metrics as
+`gammapilot metrics` scores a rollout (client.metrics.episode_metrics: success, coverage
+against the expert's, tilt, end reason and, from the counts, the nodes found), so a policy run
+through the env gets the closed-loop table's row (client.metrics.policy_rows).
 
 `reset(seed=k)` starts episode k of the stream (each episode a function of its index, as the
 harness's); without a seed, the next episode in order. `render()` gives the camera image.
@@ -42,7 +45,7 @@ import numpy as np
 from gymnasium import spaces
 from shapely.geometry import LineString, Point
 
-from gammapilot.client.metrics import CoverageRule, coverage
+from gammapilot.client.metrics import CoverageRule, coverage, episode_metrics
 from gammapilot.client.scan_policy import Guess, ScanPolicy, ScanPolicyConfig
 from gammapilot.contract.spec import PolicySpec, history_indices
 from gammapilot.sim_harness.collect import GeneratorConfig
@@ -87,6 +90,7 @@ class ProbeScanEnv(gym.Env):
         history_length: L past poses in the observation (0: none), every history_stride ticks.
         counts: The probe's counts in the observation.
         scan: The step and stop rules (client.scan_policy.ScanPolicyConfig).
+        metrics: Score each episode as `gammapilot metrics` does (info["metrics"] at its end).
         render_mode: "rgb_array" (render() returns the camera image) or None.
     """
 
@@ -96,7 +100,8 @@ class ProbeScanEnv(gym.Env):
                  stream: str = "held_out", image_size: int = 128, horizon: int = 10,
                  rate_hz: float = 10.0, action: str = "delta", perturb: str | None = None,
                  history_length: int = 0, history_stride: int = 1, counts: bool = False,
-                 scan: ScanPolicyConfig | None = None, render_mode: str | None = None):
+                 scan: ScanPolicyConfig | None = None, metrics: bool = False,
+                 render_mode: str | None = None):
         if stream not in STREAMS:
             raise ValueError(f"stream: one of {', '.join(STREAMS)}, got {stream!r}")
         if action not in ACTIONS:
@@ -125,8 +130,9 @@ class ProbeScanEnv(gym.Env):
                                       history_stride=history_stride, height=image_size,
                                       width=image_size, control_rate_hz=rate_hz)
         self.scan = scan or ScanPolicyConfig()
-        self.with_counts = counts
+        self.with_counts, self.with_metrics = counts, metrics
         self.rule = CoverageRule()
+        self._steps: list[dict[str, np.ndarray]] = []
         self.harness = Harness(self.gen, self.cfg)
         self.metadata = {**self.metadata, "render_fps": rate_hz}
         h = w = image_size
@@ -170,6 +176,7 @@ class ProbeScanEnv(gym.Env):
         self._counts = 0
         self._tick = 0
         self._poses: list[np.ndarray] = []
+        self._steps = []
         self._seen = self._loop.observe(0)
         return self._observation(), {"episode": int(episode), "tick": 0,
                                      "scene": self._loop.world.scene.name}
@@ -188,6 +195,8 @@ class ProbeScanEnv(gym.Env):
         reward = self._cover(rec)
         self._contacts += int(rec.flags["contact"])
         self._counts = 0 if rec.counts is None else int(rec.counts)
+        if self.with_metrics:
+            self._steps.append(rec.to_telemetry(images=False))
         terminated = bool(rec.stop_reason)
         truncated = not terminated and self._tick >= self._loop.limit_ticks
         info = {"tick": rec.tick, "end_reason": rec.stop_reason, "coverage": self._coverage,
@@ -198,6 +207,9 @@ class ProbeScanEnv(gym.Env):
             end = rec.stop_reason or "time_limit"
             info["end_reason"] = end
             info["summary"] = self.harness.end(self._loop, "gym", end, self._tick)
+            if self.with_metrics:
+                info["metrics"] = episode_metrics(self._steps, info["summary"], self.rule)
+                self._steps = []
             obs = self._observation()  # the last state's (no next tick is rendered)
             self._loop = None
             return obs, reward, terminated, truncated, info

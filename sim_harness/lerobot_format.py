@@ -27,6 +27,13 @@ joints and the time):
   observation.counts       int64 [1], the gamma probe's counts this tick
   action                   float32 [7], the N-step pose delta p_{t+N} - p_t (the wire's action)
   action.tick              float32 [7], the per-tick delta p_{t+1} - p_t
+  action.done              float32 [1], the stop label: 1 where less than DONE_WITHIN_M of the
+                           demonstration's path is left (what the learned stop is trained on;
+                           a DAgger demonstration's own `dones`)
+`ExportOptions.action` (`--action`) chooses what LeRobot's `action` holds, i.e. what a LeRobot
+policy trained on the folder outputs: "delta" (above), "tick" (the per-tick delta), or either
+with the stop label appended ("delta+done", "tick+done": float32 [8], so that the policy can end
+the scan as the environment's `done` asks). The N-step delta is then also `action.delta`.
 and LeRobot's own timestamp, frame_index, episode_index, index and task_index. Episodes are
 ordered by split (train, valid, test, each by demonstration index), so info.json's `splits`
 gives each split as a range of episodes as LeRobot's are given.
@@ -57,6 +64,7 @@ import h5py
 import numpy as np
 
 from gammapilot.contract.pose import POSE_LAYOUT, n_step_delta
+from gammapilot.contract.spec import DONE_WITHIN_M, remaining_path_m
 from gammapilot.sim_harness.dataset import _plain, plain_value
 
 CODEBASE_VERSION = "v3.0"
@@ -72,9 +80,10 @@ RGB, MASK, DEPTH = "observation.images.rgb", "observation.images.mask", "observa
 SPLIT_ORDER = ("train", "valid", "test")
 QUANTILES = (0.01, 0.10, 0.50, 0.90, 0.99)
 _JOINTS = tuple(f"joint_{i}" for i in range(1, 8))
+ACTION_LAYOUTS = ("delta", "tick", "delta+done", "tick+done")  # what LeRobot's `action` holds
 
-__all__ = ["ExportOptions", "LeRobotFormatError", "compare_datasets", "export_lerobot",
-           "import_lerobot"]
+__all__ = ["ACTION_LAYOUTS", "ExportOptions", "LeRobotFormatError", "compare_datasets",
+           "export_lerobot", "import_lerobot"]
 
 
 @dataclasses.dataclass
@@ -87,8 +96,11 @@ class ExportOptions:
     crf: int = 30  # LeRobot's default quality
     gop: int = 2  # a key frame every 2 frames (LeRobot's g=2: random access is cheap)
     splits: tuple[str, ...] = SPLIT_ORDER
+    action: str = "delta"  # what LeRobot's `action` holds: one of ACTION_LAYOUTS
 
     def __post_init__(self) -> None:
+        if self.action not in ACTION_LAYOUTS:
+            raise ValueError(f"action: one of {', '.join(ACTION_LAYOUTS)}, got {self.action!r}")
         if self.data_file_mb <= 0 or self.video_file_mb <= 0:
             raise ValueError("data_file_mb and video_file_mb must be > 0")
         if not 0 <= self.crf <= 63:
@@ -121,10 +133,11 @@ REQUIRED = ("obs/rgb", "obs/mask", "obs/depth", "obs/pose", "actions")
 
 
 def frame_features(h: int, w: int, optional: Sequence[str] = tuple(OPTIONAL),
-                   ) -> dict[str, dict[str, Any]]:
+                   action: str = "delta") -> dict[str, dict[str, Any]]:
     """Return info.json's `features` for H x W images: ours, then LeRobot's own five.
 
-    `optional`: the OPTIONAL arrays (HDF5 paths) the dataset has.
+    `optional`: the OPTIONAL arrays (HDF5 paths) the dataset has; `action`: what LeRobot's
+    `action` holds (ACTION_LAYOUTS).
     """
     pose = list(POSE_LAYOUT)
     delta = [f"d{n}" for n in pose]
@@ -138,8 +151,12 @@ def frame_features(h: int, w: int, optional: Sequence[str] = tuple(OPTIONAL),
     for path, (key, dtype, shape, names) in OPTIONAL.items():
         if path in optional:
             feats[key] = {"dtype": dtype, "shape": shape, "names": names}
-    feats["action"] = {"dtype": "float32", "shape": [7], "names": delta}
+    main = delta + (["done"] if action.endswith("+done") else [])
+    feats["action"] = {"dtype": "float32", "shape": [len(main)], "names": main}
+    if not action.startswith("delta"):
+        feats["action.delta"] = {"dtype": "float32", "shape": [7], "names": delta}
     feats["action.tick"] = {"dtype": "float32", "shape": [7], "names": delta}
+    feats["action.done"] = {"dtype": "float32", "shape": [1], "names": None}
     for name, dtype in (("timestamp", "float32"), ("frame_index", "int64"),
                         ("episode_index", "int64"), ("index", "int64"), ("task_index", "int64")):
         feats[name] = {"dtype": dtype, "shape": [1], "names": None}
@@ -371,8 +388,23 @@ def _optional_in(g: h5py.Group) -> list[str]:
     return [p for p in OPTIONAL if p in g]
 
 
-def _episode_columns(g: h5py.Group) -> dict[str, np.ndarray]:
-    """Return a demonstration's frames as the features' arrays (images uint8 [T, H, W, C])."""
+def stop_label(g: h5py.Group) -> np.ndarray:
+    """Return a demonstration's stop label, float32 [T] in {0, 1}.
+
+    Its own `dones` where it has them (DAgger's), else 1 where less than DONE_WITHIN_M of its
+    path is left: the label training.dataset gives the learned stop.
+    """
+    if "dones" in g:
+        return (np.asarray(g["dones"][()], np.float64) > 0.5).astype(np.float32)
+    pose = np.asarray(g["obs/pose"][()], np.float64)
+    return (remaining_path_m(pose[:, :3]) < DONE_WITHIN_M).astype(np.float32)
+
+
+def _episode_columns(g: h5py.Group, action: str = "delta") -> dict[str, np.ndarray]:
+    """Return a demonstration's frames as the features' arrays (images uint8 [T, H, W, C]).
+
+    `action`: what LeRobot's `action` holds (ACTION_LAYOUTS).
+    """
     missing = [p for p in REQUIRED if p not in g]
     if missing:
         raise LeRobotFormatError(f"{g.file.filename}: {g.name} lacks {', '.join(missing)}")
@@ -383,9 +415,17 @@ def _episode_columns(g: h5py.Group) -> dict[str, np.ndarray]:
         DEPTH: g["obs/depth"][()][:, None],
         "observation.state": pose,
         **{OPTIONAL[p][0]: g[p][()] for p in _optional_in(g)},
-        "action": g["actions"][()],
-        "action.tick": n_step_delta(pose.astype(np.float64), 1).astype(np.float32),
     }
+    n_step = np.asarray(g["actions"][()], np.float32)
+    tick = n_step_delta(pose.astype(np.float64), 1).astype(np.float32)
+    done = stop_label(g)
+    main = n_step if action.startswith("delta") else tick
+    cols["action"] = (np.concatenate([main, done[:, None]], axis=1)
+                      if action.endswith("+done") else main)
+    if not action.startswith("delta"):
+        cols["action.delta"] = n_step
+    cols["action.tick"] = tick
+    cols["action.done"] = done
     if cols[MASK].max(initial=0) > 1:
         raise LeRobotFormatError(f"{g.file.filename}: {g.name}/obs/mask holds values above 1; "
                                  "the target mask is 0/1")
@@ -475,7 +515,7 @@ def export_lerobot(h5_path: str | Path, out: str | Path, opts: ExportOptions | N
         g0 = f["data"][demos[0][1]]
         _t, h, w = g0["obs/depth"].shape
         optional = _optional_in(g0)
-        features = frame_features(h, w, optional)
+        features = frame_features(h, w, optional, opts.action)
         schema = _schema(features)
         tmp = _fresh_folder(out)
         try:
@@ -485,7 +525,7 @@ def export_lerobot(h5_path: str | Path, out: str | Path, opts: ExportOptions | N
             index = 0
             for ep, (split, name) in enumerate(demos):
                 g = f["data"][name]
-                cols = _episode_columns(g)
+                cols = _episode_columns(g, opts.action)
                 if _optional_in(g) != optional:
                     raise LeRobotFormatError(
                         f"{h5_path}: {name} has {', '.join(_optional_in(g)) or 'none'} of "
@@ -656,7 +696,8 @@ def _write_meta(root: Path, features: dict[str, dict[str, Any]], attrs: Mapping[
     (meta / "stats.json").write_text(json.dumps(_jsonable(aggregate_stats(ep_stats)),
                                                 indent=4) + "\n")
     (root / SIDECAR).write_text(json.dumps(
-        {"format": "gammapilot-lerobot-sidecar", "version": 1, "dataset_attrs": attrs,
+        {"format": "gammapilot-lerobot-sidecar", "version": 1, "action": opts.action,
+         "dataset_attrs": attrs,
          "split_lists": split_lists, "episodes": sidecar_eps}, indent=1) + "\n")
 
 
@@ -713,7 +754,12 @@ def import_lerobot(folder: str | Path, out: str | Path,
     side = _read_json(folder / SIDECAR, "written by `gammapilot dataset export`: import needs "
                       "the cameras, target areas and plans it holds")
     feats = info["features"]
-    missing = [k for k in (RGB, MASK, DEPTH, "observation.state", "action") if k not in feats]
+    layout = side.get("action", "delta")
+    if layout not in ACTION_LAYOUTS:
+        raise LeRobotFormatError(f"{folder}: {SIDECAR} names the action {layout!r}; this reads "
+                                 f"{', '.join(ACTION_LAYOUTS)}")
+    n_step_key = "action" if layout.startswith("delta") else "action.delta"
+    missing = [k for k in (RGB, MASK, DEPTH, "observation.state", n_step_key) if k not in feats]
     if missing:
         raise LeRobotFormatError(f"{folder}: features missing: {', '.join(missing)}")
     h, w, _c = feats[RGB]["shape"]
@@ -759,7 +805,7 @@ def import_lerobot(folder: str | Path, out: str | Path,
                 next(frames)
             rgb = np.stack([next(frames) for _ in range(ep["length"])])
             at = start + ep["length"]
-            _write_episode(data, rec, rows, rgb, _IMG)
+            _write_episode(data, rec, rows, rgb, _IMG, n_step_key, feats[n_step_key]["shape"][0])
             splits[rec["name"]] = rec["split"]
             if progress is not None:
                 progress(ep["length"])
@@ -782,8 +828,11 @@ def _column(rows, key: str, dtype, shape: tuple[int, ...]) -> np.ndarray:
 
 
 def _write_episode(data: h5py.Group, rec: Mapping[str, Any], rows, rgb: np.ndarray,
-                   img: Mapping[str, Any]) -> None:
-    """One demonstration group in sim_harness/dataset.py's layout, from its frames and record."""
+                   img: Mapping[str, Any], n_step_key: str = "action", width: int = 7) -> None:
+    """One demonstration group in sim_harness/dataset.py's layout, from its frames and record.
+
+    `n_step_key`: the column holding the N-step delta in its first 7 of `width` components.
+    """
     from PIL import Image
 
     g = data.create_group(rec["name"])
@@ -798,7 +847,8 @@ def _write_episode(data: h5py.Group, rec: Mapping[str, Any], rows, rgb: np.ndarr
                      for m in rows.column(MASK).to_pylist()]).astype(np.uint8)
     obs.create_dataset("mask", data=mask, chunks=(1, h, w), **img)
     g.create_dataset("obs/pose", data=_column(rows, "observation.state", np.float32, (7,)))
-    g.create_dataset("actions", data=_column(rows, "action", np.float32, (7,)))
+    n_step = _column(rows, n_step_key, np.float32, (width,))
+    g.create_dataset("actions", data=np.ascontiguousarray(n_step[:, :7]))
     for path, (key, dtype, shape, _names) in OPTIONAL.items():
         if key in rows.column_names:
             g.create_dataset(path, data=_column(rows, key, np.dtype(dtype), tuple(shape)))

@@ -50,7 +50,7 @@ def test_it_passes_gymnasiums_checker_with_history_and_counts():
 
 
 def test_the_expert_through_the_env_scans_as_through_the_harness():
-    env = small()
+    env = small(metrics=True)
     try:
         poses, rewards, info = expert_episode(env, seed=1)
     finally:
@@ -71,8 +71,13 @@ def test_the_expert_through_the_env_scans_as_through_the_harness():
     assert diff < 1e-6, diff
     # the rewards add up to the coverage, which is the report's within its polygon rounding
     assert sum(rewards) == pytest.approx(info["coverage"], abs=1e-9)
-    assert info["coverage"] == pytest.approx(episode_metrics(steps, summary)["coverage"],
-                                             abs=0.01)
+    scored = episode_metrics(steps, summary)
+    assert info["coverage"] == pytest.approx(scored["coverage"], abs=0.01)
+    # the env's own score of the episode is the metrics client's of the harness's telemetry
+    for key in ("coverage", "coverage_vs_expert", "success", "mean_tilt_rad", "end_reason",
+                "nodes_detectable", "detectable_found", "false_positives"):
+        assert info["metrics"][key] == pytest.approx(scored[key]), key
+    assert info["metrics"]["success"] is True
     assert min(rewards) >= 0 and info["contacts"] == 0
 
 

@@ -119,6 +119,35 @@ def test_stats_are_the_features_own(demos, exported):
     assert {"q01", "q10", "q50", "q90", "q99"} <= set(stats["action"])
 
 
+@pytest.mark.parametrize("layout", ["tick+done", "delta+done"])
+def test_an_action_with_the_stop_label_holds_the_chosen_delta_and_the_label_and_round_trips(
+        demos, tmp_path, layout):
+    from gammapilot.contract.pose import n_step_delta
+    from gammapilot.contract.spec import DONE_WITHIN_M, remaining_path_m
+
+    out = tmp_path / "lr"
+    export_lerobot(demos, out, ExportOptions(action=layout))
+    info = json.loads((out / "meta/info.json").read_text())
+    assert info["features"]["action"]["shape"] == [8]
+    assert info["features"]["action"]["names"][-1] == "done"
+    assert ("action.delta" in info["features"]) == (layout == "tick+done")
+    side = json.loads((out / SIDECAR).read_text())
+    assert side["action"] == layout
+    table = pq.read_table(out / "data/chunk-000/file-000.parquet")
+    action = np.stack(table.column("action").to_numpy(zero_copy_only=False))
+    with h5py.File(demos) as f:
+        g = f["data"][side["episodes"][0]["name"]]
+        n, pose = len(g["obs/pose"]), g["obs/pose"][()].astype(np.float64)
+        done = remaining_path_m(pose[:, :3]) < DONE_WITHIN_M
+        want = (n_step_delta(pose, 1) if layout == "tick+done" else g["actions"][()])
+    assert np.array_equal(action[:n, :7], np.float32(want))
+    assert np.array_equal(action[:n, 7], done.astype(np.float32))
+    assert 0 < action[:n, 7].sum() < n  # the scan's last stretch, not all of it
+    assert np.array_equal(table.column("action.done").to_numpy()[:n], done.astype(np.float32))
+    import_lerobot(out, tmp_path / "back.h5")
+    assert compare_datasets(demos, tmp_path / "back.h5")[0] == []
+
+
 def test_small_file_sizes_split_data_and_video_into_files_and_still_round_trip(demos, tmp_path):
     out = tmp_path / "many"
     export_lerobot(demos, out, ExportOptions(data_file_mb=0.05, video_file_mb=0.01))
@@ -167,6 +196,12 @@ def test_bad_input_is_refused_by_name_and_leaves_nothing(tmp_path):
     plain = tmp_path / "plain"
     export_lerobot(write_synthetic(tmp_path / "t.h5", n_demos=3, steps=4, size=16, seed=6),
                    plain)
+    side = json.loads((plain / SIDECAR).read_text())
+    (plain / SIDECAR).write_text(json.dumps({**side, "action": "joints"}))
+    with pytest.raises(LeRobotFormatError, match="names the action 'joints'"):
+        import_lerobot(plain, tmp_path / "x.h5")
+    with pytest.raises(ValueError, match="action: one of delta, tick"):
+        ExportOptions(action="joints")
     (plain / SIDECAR).unlink()
     with pytest.raises(LeRobotFormatError, match=r"meta/gammapilot\.json"):
         import_lerobot(plain, tmp_path / "x.h5")
@@ -199,6 +234,8 @@ def test_a_dagger_set_without_joints_and_time_round_trips_with_its_own_arrays(tm
     export_lerobot(src, out)
     info = json.loads((out / "meta/info.json").read_text())
     assert "observation.joints" not in info["features"] and info["splits"] == {"train": "0:4"}
+    done = pq.read_table(out / "data/chunk-000/file-000.parquet").column("action.done")
+    assert np.array_equal(done.to_numpy()[:6], np.float32(np.arange(6) > 3))  # its own dones
     import_lerobot(out, tmp_path / "back.h5")
     assert compare_datasets(src, tmp_path / "back.h5")[0] == []
     with h5py.File(src, "r+") as f:  # one episode with joints, the others without: refused

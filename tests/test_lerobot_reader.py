@@ -110,8 +110,12 @@ def test_lerobot_reads_the_export_and_gives_our_frames_back(export):
                     assert np.abs(past - g["obs/rgb"][t - back]).mean() < 6
 
 
-def test_lerobots_own_training_script_trains_act_on_the_export(export):
-    _demos, out, work = export
+@pytest.fixture(scope="module")
+def trained(export):
+    """ACT trained 2 steps by LeRobot's own script on an export whose action is tick+done."""
+    demos, _out, work = export
+    out = work / "probe_scan_tick_done"
+    export_lerobot(demos, out, ExportOptions(action="tick+done"))
     run_dir = work / "act"
     run = lerobot("train_with_lerobot.py", [
         "--dataset.repo_id=local/probe_scan", f"--dataset.root={out}",
@@ -121,10 +125,48 @@ def test_lerobots_own_training_script_trains_act_on_the_export(export):
         "--policy.dim_feedforward=128", "--batch_size=2", "--steps=2", "--num_workers=0",
         "--log_freq=1", "--save_freq=2", "--eval_freq=0", "--wandb.enable=false",
         f"--output_dir={run_dir}"], work)
+    return run, run_dir
+
+
+def test_lerobots_own_training_script_trains_act_on_the_export(trained):
+    run, run_dir = trained
     assert run.returncode == 0, run.stderr[-3000:]
     losses = [float(m) for m in re.findall(r" loss:([0-9.]+)", run.stdout + run.stderr)]
     assert len(losses) == 2 and all(np.isfinite(losses))
     config = json.loads((run_dir / "checkpoints/last/pretrained_model/config.json").read_text())
     assert {RGB, MASK, "observation.state"} <= set(config["input_features"])
-    assert "action" in config["output_features"]
+    assert config["output_features"]["action"]["shape"] == [8]  # the per-tick delta and done
     assert (run_dir / "checkpoints/last/pretrained_model/model.safetensors").stat().st_size > 0
+
+
+def test_the_trained_policy_scans_in_the_gymnasium_env_through_lerobots_own_inference(trained):
+    import gymnasium as gym
+
+    from gammapilot.sim_harness import gym_env
+    from gammapilot.sim_harness.lerobot_policy import LeRobotPolicy
+
+    run, run_dir = trained
+    assert run.returncode == 0, run.stderr[-3000:]
+    with LeRobotPolicy(run_dir / "checkpoints/last/pretrained_model", PYTHON) as policy:
+        # the export's layout read back through the checkpoint's training config
+        assert policy.layout == "tick+done" and policy.env_action == "step"
+        assert policy.info["type"] == "act" and policy.info["action_dim"] == 8
+        env = gym.make(gym_env.ENV_ID, image_size=64, action=policy.env_action, metrics=True)
+        try:
+            obs, _ = env.reset(seed=0)
+            policy.reset()
+            first = policy.act(obs)
+            policy.reset()  # the queue emptied: the same observation gives the same action
+            assert np.array_equal(policy.act(obs)["delta"], first["delta"])
+            assert env.action_space.contains(first)
+            ticks = 0
+            while True:
+                obs, _r, terminated, truncated, info = env.step(policy.act(obs))
+                ticks += 1
+                if terminated or truncated:
+                    break
+        finally:
+            env.close()
+    assert ticks == info["summary"]["ticks"] and info["end_reason"] in ("done", "time_limit")
+    assert info["metrics"]["contacts"] == 0  # the safety filter, whatever two steps learnt
+    assert 0 <= info["metrics"]["coverage_vs_expert"] <= 1.2
