@@ -9,12 +9,14 @@ import argparse
 import sys
 
 SPLITS = ("train", "valid", "test")
+# what LeRobot's `action` holds in an export (lerobot_format takes it from here: this module
+# stays importable where the export's dependencies are not installed)
+ACTION_LAYOUTS = ("delta", "tick", "delta+done", "tick+done")
 
 
 def register(sub: argparse._SubParsersAction) -> None:
     """Add the `dataset` subcommand (export, import, compare) to the CLI's subparsers."""
     from gammapilot.contract.paths import declare_outputs
-    from gammapilot.sim_harness.lerobot_format import ACTION_LAYOUTS
 
     d = sub.add_parser(
         "dataset",

@@ -66,6 +66,7 @@ import numpy as np
 from gammapilot.contract.pose import POSE_LAYOUT, n_step_delta
 from gammapilot.contract.spec import DONE_WITHIN_M, remaining_path_m
 from gammapilot.sim_harness.dataset import _plain, plain_value
+from gammapilot.sim_harness.dataset_cli import ACTION_LAYOUTS  # what LeRobot's `action` holds
 
 CODEBASE_VERSION = "v3.0"
 TASK = ("Scan the target area with the drop-in gamma probe, 3 cm above the tissue and "
@@ -80,7 +81,6 @@ RGB, MASK, DEPTH = "observation.images.rgb", "observation.images.mask", "observa
 SPLIT_ORDER = ("train", "valid", "test")
 QUANTILES = (0.01, 0.10, 0.50, 0.90, 0.99)
 _JOINTS = tuple(f"joint_{i}" for i in range(1, 8))
-ACTION_LAYOUTS = ("delta", "tick", "delta+done", "tick+done")  # what LeRobot's `action` holds
 
 __all__ = ["ACTION_LAYOUTS", "ExportOptions", "LeRobotFormatError", "compare_datasets",
            "export_lerobot", "import_lerobot"]

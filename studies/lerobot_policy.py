@@ -20,7 +20,12 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from gammapilot.sim_harness.lerobot_policy import DEFAULT_PYTHON, ENV_ACTION, LeRobotPolicy
+from gammapilot.sim_harness.lerobot_policy import (
+    DEFAULT_PYTHON,
+    ENV_ACTION,
+    LeRobotPolicy,
+    LeRobotPolicyError,
+)
 
 
 def run(env, act, reset, episodes: list[int], label: str, bar) -> tuple[list[dict], int, float]:
@@ -55,11 +60,22 @@ def main() -> int:
                     help="episode stream (default held_out)")
     ap.add_argument("--label", default="lerobot", help="the policy's row label")
     ap.add_argument("--expert", action="store_true", help="also the expert, same episodes")
+    ap.add_argument("--stop-rule", default="auto", choices=["auto", "done", "motion", "both"],
+                    help="the client's stop rule, as `gammapilot rollout --stop-rule` (default "
+                    "auto: the learned stop, the action's done)")
+    ap.add_argument("--done-threshold", type=float, default=0.5,
+                    help="the learned stop's threshold (default 0.5, for 2 ticks)")
     ap.add_argument("--device", default="cpu", help="torch device of the policy (default cpu)")
     ap.add_argument("--out", default=None, help="folder for episodes.json and table.md")
     args = ap.parse_args()
     if args.episodes < 1:
         ap.error(f"--episodes: must be >= 1, got {args.episodes}")
+    from gammapilot.client.scan_policy import ScanPolicyConfig
+
+    try:
+        scan = ScanPolicyConfig(stop_rule=args.stop_rule, done_threshold=args.done_threshold)
+    except ValueError as e:
+        ap.error(f"--done-threshold: {e}")
 
     import gymnasium as gym
     from tqdm import tqdm
@@ -73,7 +89,8 @@ def main() -> int:
     results, speed = [], []
     with LeRobotPolicy(args.pretrained, args.python, args.action, args.device) as policy:
         env = gym.make(gym_env.ENV_ID, seed=args.seed, stream=args.stream,
-                       action=policy.env_action, metrics=True)
+                       action=policy.env_action, metrics=True,
+                       scan=scan)
         try:
             total = len(episodes) * (2 if args.expert else 1)
             with tqdm(total=total, unit="episode", disable=not sys.stderr.isatty()) as bar:
@@ -89,7 +106,8 @@ def main() -> int:
             env.close()
     rows = policy_rows(results)
     text = (f"{args.stream} episodes 0-{args.episodes - 1} of seed {args.seed} through "
-            f"{gym_env.ENV_ID} (action {policy.env_action}, layout {policy.layout}); "
+            f"{gym_env.ENV_ID} (action {policy.env_action}, layout {policy.layout}, stop rule "
+            f"{args.stop_rule}, done threshold {args.done_threshold:g}); "
             f"{args.label}: {args.pretrained}\n\n" + table(rows) + "\n\n"
             + "\n".join(f"{name}: {n} ticks in {wall:.0f} s ({n / wall:.1f} Hz)"
                         for name, n, wall in speed) + "\n")
@@ -103,4 +121,7 @@ def main() -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    try:
+        sys.exit(main())
+    except LeRobotPolicyError as e:
+        sys.exit(f"lerobot_policy.py: error: {e}")
