@@ -100,10 +100,13 @@ class LeRobotPolicy:
         action: The export's `--action` layout the policy was trained on ("delta", "tick",
             "delta+done", "tick+done"); None reads it from the checkpoint's training config.
         device: torch's device for the policy ("cpu", "cuda").
+        overrides: The policy config's fields to set at inference, e.g. ACT's temporal
+            ensembling, {"n_action_steps": 1, "temporal_ensemble_coeff": 0.01}.
     """
 
     def __init__(self, pretrained: str | Path, python: str | Path = DEFAULT_PYTHON,
-                 action: str | None = None, device: str = "cpu"):
+                 action: str | None = None, device: str = "cpu",
+                 overrides: Mapping[str, Any] | None = None):
         pretrained = Path(pretrained)
         if not (pretrained / "config.json").is_file():
             raise LeRobotPolicyError(f"{pretrained}: not a LeRobot checkpoint (no config.json); "
@@ -125,7 +128,8 @@ class LeRobotPolicy:
         env = {**os.environ, "HF_HUB_OFFLINE": "1", "HF_DATASETS_OFFLINE": "1"}
         env.pop("PYTHONPATH", None)
         self._proc = subprocess.Popen(
-            [str(python), str(Path(__file__).resolve()), str(pretrained), device],
+            [str(python), str(Path(__file__).resolve()), str(pretrained), device,
+             json.dumps(dict(overrides or {}))],
             stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=self._log, env=env)
         self.info = self._reply("start")
         dim = int(self.info["action_dim"])
@@ -198,7 +202,7 @@ class LeRobotPolicy:
 # the child: run in LeRobot's venv as `python lerobot_policy.py PRETRAINED DEVICE`
 
 
-def _serve(pretrained: str, device: str) -> None:
+def _serve(pretrained: str, device: str, overrides: Mapping[str, Any]) -> None:
     # the protocol owns the real stdout; whatever the libraries print goes to stderr
     out = os.fdopen(os.dup(1), "wb")
     os.dup2(2, 1)
@@ -217,6 +221,11 @@ def _serve(pretrained: str, device: str) -> None:
     try:
         cfg = PreTrainedConfig.from_pretrained(pretrained)
         cfg.device = device
+        for key, value in overrides.items():
+            if not hasattr(cfg, key):
+                raise ValueError(f"the {cfg.type} config has no field {key!r}")
+            setattr(cfg, key, value)
+        cfg.__post_init__()  # the config's own checks of the fields set
         policy = get_policy_class(cfg.type).from_pretrained(pretrained, config=cfg)
         policy.eval()
         pre, post = make_pre_post_processors(
@@ -233,7 +242,7 @@ def _serve(pretrained: str, device: str) -> None:
     except Exception as e:  # reported to the parent, which raises
         reply({"ok": False, "error": f"{type(e).__name__}: {e}"})
         return
-    reply({"ok": True, "type": cfg.type, "inputs": inputs,
+    reply({"ok": True, "type": cfg.type, "inputs": inputs, "overrides": dict(overrides),
            "action_dim": int(action_ft.shape[0])})
 
     def tensor(name: str, x: np.ndarray) -> torch.Tensor:
@@ -269,6 +278,7 @@ def _serve(pretrained: str, device: str) -> None:
 
 
 if __name__ == "__main__":
-    if len(sys.argv) != 3:
-        sys.exit("usage: python lerobot_policy.py PRETRAINED DEVICE (run by LeRobotPolicy)")
-    _serve(sys.argv[1], sys.argv[2])
+    if len(sys.argv) != 4:
+        sys.exit("usage: python lerobot_policy.py PRETRAINED DEVICE OVERRIDES_JSON (run by "
+                 "LeRobotPolicy)")
+    _serve(sys.argv[1], sys.argv[2], json.loads(sys.argv[3]))

@@ -65,6 +65,9 @@ def main() -> int:
                     "auto: the learned stop, the action's done)")
     ap.add_argument("--done-threshold", type=float, default=0.5,
                     help="the learned stop's threshold (default 0.5, for 2 ticks)")
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                    help="a policy config field at inference, VALUE as JSON (e.g. ACT's temporal "
+                    "ensembling: --set n_action_steps=1 --set temporal_ensemble_coeff=0.01)")
     ap.add_argument("--device", default="cpu", help="torch device of the policy (default cpu)")
     ap.add_argument("--out", default=None, help="folder for episodes.json and table.md")
     args = ap.parse_args()
@@ -72,6 +75,15 @@ def main() -> int:
         ap.error(f"--episodes: must be >= 1, got {args.episodes}")
     from gammapilot.client.scan_policy import ScanPolicyConfig
 
+    overrides = {}
+    for item in args.set:
+        key, sep, value = item.partition("=")
+        if not sep or not key:
+            ap.error(f"--set: expected KEY=VALUE, got {item!r}")
+        try:
+            overrides[key] = json.loads(value)
+        except ValueError:
+            ap.error(f"--set {key}: the value is not JSON: {value!r}")
     try:
         scan = ScanPolicyConfig(stop_rule=args.stop_rule, done_threshold=args.done_threshold)
     except ValueError as e:
@@ -87,7 +99,8 @@ def main() -> int:
 
     episodes = list(range(args.episodes))
     results, speed = [], []
-    with LeRobotPolicy(args.pretrained, args.python, args.action, args.device) as policy:
+    with LeRobotPolicy(args.pretrained, args.python, args.action, args.device,
+                       overrides) as policy:
         env = gym.make(gym_env.ENV_ID, seed=args.seed, stream=args.stream,
                        action=policy.env_action, metrics=True,
                        scan=scan)
@@ -107,7 +120,8 @@ def main() -> int:
     rows = policy_rows(results)
     text = (f"{args.stream} episodes 0-{args.episodes - 1} of seed {args.seed} through "
             f"{gym_env.ENV_ID} (action {policy.env_action}, layout {policy.layout}, stop rule "
-            f"{args.stop_rule}, done threshold {args.done_threshold:g}); "
+            f"{args.stop_rule}, done threshold {args.done_threshold:g}"
+            + "".join(f", {k}={json.dumps(v)}" for k, v in overrides.items()) + "); "
             f"{args.label}: {args.pretrained}\n\n" + table(rows) + "\n\n"
             + "\n".join(f"{name}: {n} ticks in {wall:.0f} s ({n / wall:.1f} Hz)"
                         for name, n, wall in speed) + "\n")
