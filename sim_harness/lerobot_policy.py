@@ -131,13 +131,16 @@ class LeRobotPolicy:
             [str(python), str(Path(__file__).resolve()), str(pretrained), device,
              json.dumps(dict(overrides or {}))],
             stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=self._log, env=env)
-        self.info = self._reply("start")
-        dim = int(self.info["action_dim"])
-        want = 8 if layout.endswith("+done") else 7
-        if dim != want:
+        try:
+            self.info = self._reply("start")
+            dim = int(self.info["action_dim"])
+            want = 8 if layout.endswith("+done") else 7
+            if dim != want:
+                raise LeRobotPolicyError(f"{pretrained}: the policy's action has {dim} "
+                                         f"components; the layout {layout!r} has {want}")
+        except BaseException:
             self.close()
-            raise LeRobotPolicyError(f"{pretrained}: the policy's action has {dim} components; "
-                                     f"the layout {layout!r} has {want}")
+            raise
 
     def reset(self) -> None:
         """Start a new episode: the policy's action queue (or ensemble) emptied."""

@@ -76,3 +76,6 @@ def test_a_checkpoint_lerobot_cannot_load_is_reported_with_lerobots_reason(tmp_p
     (tmp_path / "config.json").write_text(json.dumps({"type": "no_such_policy"}))
     with pytest.raises(LeRobotPolicyError, match=r"failed at start: .*no_such_policy"):
         LeRobotPolicy(tmp_path, python=PYTHON, action="delta")
+    with pytest.raises(LeRobotPolicyError, match="failed at start"):  # a torn config file
+        (tmp_path / "config.json").write_text('{"type": "act", ')
+        LeRobotPolicy(tmp_path, python=PYTHON, action="delta")
