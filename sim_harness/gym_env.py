@@ -48,6 +48,7 @@ from shapely.geometry import LineString, Point
 from gammapilot.client.metrics import CoverageRule, coverage, episode_metrics
 from gammapilot.client.scan_policy import Guess, ScanPolicy, ScanPolicyConfig
 from gammapilot.contract.spec import PolicySpec, history_indices
+from gammapilot.sim_harness.camera import intrinsics_from_fov
 from gammapilot.sim_harness.collect import GeneratorConfig
 from gammapilot.sim_harness.perturbation import parse_perturbation
 from gammapilot.sim_harness.rollout import STREAMS, Harness, RolloutConfig
@@ -125,10 +126,13 @@ class ProbeScanEnv(gym.Env):
         self.cfg = RolloutConfig(seed=seed, stream=stream, telemetry_images=False,
                                  perturbation=parse_perturbation([perturb] if perturb else []))
         self.stream, self.action_kind, self.render_mode = stream, action, render_mode
-        self.spec_policy = PolicySpec(action_horizon=horizon, stop_output=True,
-                                      history_length=history_length,
-                                      history_stride=history_stride, height=image_size,
-                                      width=image_size, control_rate_hz=rate_hz)
+        # the camera's K and the standoff as a model card names them: the client's surface
+        # and tilt-limit orientation rules (ScanPolicyConfig.orientation) fit the normal with K
+        self.spec_policy = PolicySpec(
+            action_horizon=horizon, stop_output=True, history_length=history_length,
+            history_stride=history_stride, height=image_size, width=image_size,
+            control_rate_hz=rate_hz, standoff_m=self.gen.expert.standoff_m,
+            camera_K=intrinsics_from_fov(self.gen.camera.fov_deg, image_size, image_size))
         self.scan = scan or ScanPolicyConfig()
         self.with_counts, self.with_metrics = counts, metrics
         self.rule = CoverageRule()

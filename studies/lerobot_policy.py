@@ -65,6 +65,11 @@ def main() -> int:
                     "auto: the learned stop, the action's done)")
     ap.add_argument("--done-threshold", type=float, default=0.5,
                     help="the learned stop's threshold (default 0.5, for 2 ticks)")
+    ap.add_argument("--orientation", default="policy", choices=["policy", "surface", "limit"],
+                    help="the client's orientation rule, as `gammapilot rollout --orientation` "
+                    "(default policy: the policy's rotation as it is)")
+    ap.add_argument("--tilt-limit-deg", type=float, default=10.0,
+                    help="the limit rule's tilt from the surface normal (default 10)")
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                     help="a policy config field at inference, VALUE as JSON (e.g. ACT's temporal "
                     "ensembling: --set n_action_steps=1 --set temporal_ensemble_coeff=0.01)")
@@ -85,9 +90,11 @@ def main() -> int:
         except ValueError:
             ap.error(f"--set {key}: the value is not JSON: {value!r}")
     try:
-        scan = ScanPolicyConfig(stop_rule=args.stop_rule, done_threshold=args.done_threshold)
+        scan = ScanPolicyConfig(stop_rule=args.stop_rule, done_threshold=args.done_threshold,
+                                orientation=args.orientation,
+                                tilt_limit_deg=args.tilt_limit_deg)
     except ValueError as e:
-        ap.error(f"--done-threshold: {e}")
+        ap.error(str(e))
 
     import gymnasium as gym
     from tqdm import tqdm
@@ -120,7 +127,9 @@ def main() -> int:
     rows = policy_rows(results)
     text = (f"{args.stream} episodes 0-{args.episodes - 1} of seed {args.seed} through "
             f"{gym_env.ENV_ID} (action {policy.env_action}, layout {policy.layout}, stop rule "
-            f"{args.stop_rule}, done threshold {args.done_threshold:g}"
+            f"{args.stop_rule}, done threshold {args.done_threshold:g}, orientation "
+            f"{args.orientation}"
+            + (f" {args.tilt_limit_deg:g} deg" if args.orientation == "limit" else "")
             + "".join(f", {k}={json.dumps(v)}" for k, v in overrides.items()) + "); "
             f"{args.label}: {args.pretrained}\n\n" + table(rows) + "\n\n"
             + "\n".join(f"{name}: {n} ticks in {wall:.0f} s ({n / wall:.1f} Hz)"

@@ -160,3 +160,25 @@ def test_an_async_vector_env_steps_two_episodes_in_two_processes():
         assert reward.shape == (2,) and not terminated.any() and not truncated.any()
     finally:
         envs.close()
+
+
+def test_the_clients_tilt_limit_holds_a_policy_that_leans_in_the_env():
+    """The env's spec carries the camera K, so the client's orientation rules fit the normal."""
+    from gammapilot.client.scan_policy import ScanPolicyConfig
+
+    tilt = {}
+    for rule in ("policy", "limit"):
+        env = small(metrics=True, scan=ScanPolicyConfig(orientation=rule, tilt_limit_deg=5.0))
+        try:
+            env.reset(seed=0)
+            while True:  # the expert's action leaning the probe about x every tick
+                a = env.unwrapped.expert_action()
+                delta = a["delta"].copy()
+                delta[4] += 0.3
+                *_, terminated, truncated, info = env.step({"delta": delta, "done": a["done"]})
+                if terminated or truncated:
+                    break
+        finally:
+            env.close()
+        tilt[rule] = np.degrees(info["metrics"]["mean_tilt_rad"])
+    assert tilt["policy"] > 10 and tilt["limit"] < 5.5, tilt
