@@ -42,11 +42,17 @@ from typing import IO, Any
 
 import numpy as np
 
+try:  # in this project's venv; the child in LeRobot's venv needs none of it
+    from gammapilot.sim_harness.dataset_cli import ACTION_LAYOUTS
+except ImportError:
+    ACTION_LAYOUTS = ()
+
 OBS_KEYS = ("rgb", "mask", "depth", "pose")
 FEATURE_OF = {"observation.images.rgb": "rgb", "observation.images.mask": "mask",
               "observation.depth": "depth", "observation.state": "pose"}
 DEFAULT_PYTHON = ".venv-lerobot/bin/python"  # the venv tests/lerobot/build-venv.sh builds
-ENV_ACTION = {"delta": "delta", "delta+done": "delta", "tick": "step", "tick+done": "step"}
+# the env's action kind of each export layout: the N-step delta, or the per-tick step
+ENV_ACTION = {k: "delta" if k.startswith("delta") else "step" for k in ACTION_LAYOUTS}
 
 __all__ = ["ENV_ACTION", "LeRobotPolicy", "LeRobotPolicyError", "export_action_layout"]
 

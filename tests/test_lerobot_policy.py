@@ -3,9 +3,7 @@ before it starts LeRobot's process, and a checkpoint LeRobot cannot load reporte
 policy scanning in the env is tests/test_lerobot_reader.py's (it trains one)."""
 
 import json
-import os
 import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -17,9 +15,7 @@ from gammapilot.sim_harness.lerobot_policy import (
     _write_array,
     export_action_layout,
 )
-
-ROOT = Path(__file__).resolve().parents[1]
-PYTHON = Path(os.environ.get("GAMMAPILOT_LEROBOT_PYTHON", ROOT / ".venv-lerobot/bin/python"))
+from tests.test_lerobot_reader import PYTHON  # LeRobot's venv, as the reader's tests find it
 
 
 def test_arrays_cross_a_stream_as_npy_without_pickles():
