@@ -11,7 +11,7 @@ import argparse
 
 def add_refine_arguments(ap: argparse.ArgumentParser) -> None:
     """Add the refine settings' flags (all but `move`, which each benchmark takes its way)."""
-    from gammapilot.sim_harness.refine import RefineConfig
+    from gammapilot.sim_harness.refine import GAIN_OPTIONS, RefineConfig
 
     d = RefineConfig()
     ap.add_argument("--open-lr", type=float, default=d.open_lr,
@@ -32,7 +32,12 @@ def add_refine_arguments(ap: argparse.ArgumentParser) -> None:
     ap.add_argument("--resolution-mm", type=float, default=1000 * d.resolution_m,
                     help="move gain: what is worth knowing of a position")
     ap.add_argument("--gain-options", nargs="+", default=list(d.gain_options),
-                    choices=["cross", "dwell"], help="move gain: the kinds of move it weighs")
+                    choices=GAIN_OPTIONS, help="move gain: the kinds of move it weighs (cross: "
+                    "a crossing pass; dwell; near: a crossing pass at --near-standoff-cm; along: "
+                    "a pass along the raster's lines there)")
+    ap.add_argument("--near-standoff-cm", type=float, default=100 * d.near_standoff_m,
+                    help="move gain: the standoff of its near and along passes (at least the "
+                    "safety filter's 1 cm)")
 
 
 def refine_settings(args: argparse.Namespace) -> dict:
@@ -41,4 +46,5 @@ def refine_settings(args: argparse.Namespace) -> dict:
             "cross_half_m": args.cross_half_cm / 100, "dwell_s": args.dwell_s,
             "rounds": args.rounds, "reaches_m": tuple(r / 100 for r in args.reaches_cm),
             "min_gain_nats": args.min_gain_nats, "resolution_m": args.resolution_mm / 1000,
-            "gain_options": tuple(args.gain_options)}
+            "gain_options": tuple(args.gain_options),
+            "near_standoff_m": args.near_standoff_cm / 100}

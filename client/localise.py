@@ -79,6 +79,13 @@ class LocaliseConfig:
     # candidate within min_separation_m of one): two nodes 1-2 cm apart first show as one
     # deeper node between them.
     joint_refit: bool = True
+    # After the search, each found node split in two, split_m apart (x-y, in split_directions
+    # directions; 0: off), every node's position fitted again together; the split kept when
+    # its fit passes the test against the nodes without it and each node its own (a pair 1-2
+    # cm apart that shows as one node between them leaves the search's residual below the
+    # threshold where the pair's own fit is well above it). Needs joint_refit.
+    split_m: float = 0.0
+    split_directions: int = 4
 
 
 @dataclasses.dataclass(frozen=True)
@@ -353,6 +360,8 @@ def localise(scan: Scan, probe: ProbeModel, injection: Mapping[str, Any] | None 
         if last_lr < cfg.threshold or close or min(lrs) < cfg.threshold:
             break  # the residual of a node already found (or noise), not another one
         found = [Found(p, 0.0, lr, 0.0, p) for p, lr in zip(pos, lrs, strict=True)]
+    if cfg.joint_refit and cfg.split_m > 0 and found:
+        found = _split(scan, probe, counts, fixed, found, upper, cfg, region)
     if cfg.joint_refit:  # each node's ambiguity and mean position beside the others
         for k, f in enumerate(found):
             Fk = np.stack(fixed + [templates(scan, probe, g.mle[None])[0]
@@ -388,6 +397,44 @@ def _node_lrs(scan: Scan, probe: ProbeModel, counts: np.ndarray, fixed: list[np.
 
     full = ll(fixed + Fn)
     return full, [2 * (full - ll(fixed + Fn[:k] + Fn[k + 1:])) for k in range(len(pos))]
+
+
+def _split(scan: Scan, probe: ProbeModel, counts: np.ndarray, fixed: list[np.ndarray],
+           found: list[Found], upper: np.ndarray, cfg: LocaliseConfig, region=None
+           ) -> list[Found]:
+    """Return the found nodes with each split in two where the counts say it is two.
+
+    Each node in turn (strongest first, while fewer than max_nodes): its two halves started
+    cfg.split_m apart in x-y about it, in cfg.split_directions directions, at its depth, every
+    node fitted again together (_refit_jointly); the best split kept when it adds
+    cfg.threshold to the fit of the nodes as they were, each node passes its own test and none
+    lies within min_separation_m of another.
+    """
+    pos = [f.mle for f in found]
+    lrs = [f.lr for f in found]
+    ll0, _ = _node_lrs(scan, probe, counts, fixed, pos, upper, cfg)
+    k = 0
+    while k < len(pos) and len(pos) < cfg.max_nodes:
+        x = _parameters(scan, pos[k])
+        best = None
+        for phi in np.pi * np.arange(cfg.split_directions) / cfg.split_directions:
+            d = 0.5 * cfg.split_m * np.array([np.cos(phi), np.sin(phi)])
+            halves = [below_surface(scan, (x[:2] + s * d)[None], x[2:3])[0] for s in (-1, 1)]
+            start = pos[:k] + halves + pos[k + 1:]
+            new = _refit_jointly(scan, probe, counts, fixed, start, upper, cfg, region)
+            ll1, new_lrs = _node_lrs(scan, probe, counts, fixed, new, upper, cfg)
+            close = any(np.linalg.norm(p - q) < cfg.min_separation_m
+                        for i, p in enumerate(new) for q in new[:i])
+            if (2 * (ll1 - ll0) >= cfg.threshold and min(new_lrs) >= cfg.threshold
+                    and not close and (best is None or ll1 > best[0])):
+                best = (ll1, new, new_lrs)
+        if best is None:
+            k += 1
+            continue
+        ll0, pos, lrs = best  # the node split: its halves are tried again in their turn
+    if len(pos) == len(found):
+        return found
+    return [Found(p, 0.0, lr, 0.0, p) for p, lr in zip(pos, lrs, strict=True)]
 
 
 def _refit_jointly(scan: Scan, probe: ProbeModel, counts: np.ndarray, fixed: list[np.ndarray],

@@ -19,7 +19,8 @@ The extension is planned like the raster (steps 3-4: the standoff along the surf
 the expert's speed and angular-rate bounds) and joined to it in time.
 
 Move "gain" chooses instead of following one rule: every candidate at `open_lr`, every
-crossing pass of `reaches_m` (and the dwell where `gain_options` has it), valued by the
+crossing pass of `reaches_m` (and, where `gain_options` has them, the dwell, the same pass at
+`near_standoff_m` and a pass along the raster's lines there), valued by the
 expected information its ticks would give on the candidate (the Fisher information of the
 localiser's model, client.localise.fisher_information, with a prior and a resolution floor)
 per second of probe time; the best is taken while it gains `min_gain_nats` (a D-optimal
@@ -38,7 +39,10 @@ from gammapilot.sim_harness.expert import ExpertConfig, PathOffTissueError, Plan
 
 MOVES = ("none", "cross", "dwell", "gain")
 # RefineConfig's settings of move "gain" alone (GeneratorConfig.to_json leaves them out else)
-GAIN_KEYS = ("reaches_m", "min_gain_nats", "gain_options", "resolution_m")
+GAIN_KEYS = ("reaches_m", "min_gain_nats", "gain_options", "resolution_m", "near_standoff_m")
+# the moves move "gain" weighs: a crossing pass at the scan's standoff, a dwell, a crossing
+# pass nearer the tissue, a pass along the raster's lines nearer the tissue
+GAIN_OPTIONS = ("cross", "dwell", "near", "along")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -54,11 +58,19 @@ class RefineConfig:
     dwell_s: float = 3.0
     max_moves: int = 3  # per round
     rounds: int = 1  # localise, look again, localise ...: at most this many times
-    # move "gain": per candidate the option of most expected information per second (crossing
-    # passes of each reach, the dwell), taken when it gains at least min_gain_nats
+    # move "gain": per candidate the option of most expected information per second (passes
+    # of each reach: GAIN_OPTIONS), taken when it gains at least min_gain_nats. The passes
+    # nearer the tissue are what pays: on the validation stream two nodes 1-2 cm apart 61 ->
+    # 79 % found, single nodes as often at 1.4 mm against 2.0 (the dwell: no gain;
+    # docs/results/2026-12-near-passes-and-split.md)
     reaches_m: tuple[float, ...] = (0.01, 0.02, 0.03)
     min_gain_nats: float = 0.5
-    gain_options: tuple[str, ...] = ("cross",)
+    gain_options: tuple[str, ...] = ("cross", "near", "along")
+    # the standoff of a "near" pass (across the raster) or a "along" one (along its lines)
+    # over the estimate: half the scan's 3 cm, twice the counts' spatial resolution; the
+    # probe goes down to it along the normal before the pass and back up after it, and
+    # stays beyond the safety filter's 1 cm (sim_harness.safety.SafetyConfig.min_standoff_m)
+    near_standoff_m: float = 0.015
     # what is worth knowing of a node's position (information beyond it is not worth the
     # probe's time: its variance is added to the posterior's before the gain is taken)
     resolution_m: float = 0.001
@@ -72,8 +84,15 @@ class RefineConfig:
                 and self.min_gain_nats >= 0 and self.resolution_m > 0):
             raise ValueError("open_lr, cross_half_m, dwell_s, reaches_m and resolution_m must be "
                              "> 0, ambiguity_m, max_moves and min_gain_nats >= 0, rounds >= 1")
-        if not self.gain_options or not set(self.gain_options) <= {"cross", "dwell"}:
-            raise ValueError(f"gain_options: some of cross, dwell, got {self.gain_options!r}")
+        if not self.gain_options or not set(self.gain_options) <= set(GAIN_OPTIONS):
+            raise ValueError(f"gain_options: some of {', '.join(GAIN_OPTIONS)}, got "
+                             f"{self.gain_options!r}")
+        from gammapilot.sim_harness.safety import SafetyConfig
+
+        floor = SafetyConfig().min_standoff_m
+        if not floor <= self.near_standoff_m:
+            raise ValueError(f"near_standoff_m: at least the safety filter's {floor:g} m, got "
+                             f"{self.near_standoff_m!r}")
 
 
 def open_candidates(scan, probe, injection, region_xy, threshold: float,
@@ -101,23 +120,31 @@ def _order_nearest_first(start: np.ndarray, targets: list[np.ndarray]) -> list[n
 
 
 def _leg(at: np.ndarray, xy: np.ndarray, kind: str, reach: float, plane, surface,
-         expert: ExpertConfig, heading_world: np.ndarray, across: np.ndarray):
+         expert: ExpertConfig, heading_world: np.ndarray, across: np.ndarray,
+         from_standoff_m: float | None = None, near_standoff_m: float | None = None):
     """Plan one move from `at` (uv) over the estimate `xy` (uv); None where it leaves the tissue.
 
     Returns (time_s, pose, surface, normal) of its ticks after `at`'s, time_s in the leg's own
     clock (which starts at `at`). Kind "cross": to the nearer end of a line `reach` to each
-    side of `xy` along `across`, then along it to the other end; "dwell": to `xy`, then
-    `reach` seconds of ticks there.
+    side of `xy` along `across`, then along it to the other end; "near": the same at
+    `near_standoff_m`; "along": that, the line along the raster's lines (perpendicular to
+    `across`); "dwell": to `xy`, then `reach` seconds of ticks there. Where the probe is at
+    another standoff (`from_standoff_m`, the previous leg's; None: the expert's), the leg
+    begins with the move to its own along the normal at `at`, at the expert's speed.
     """
-    if kind == "cross":
-        a, b = xy - reach * across, xy + reach * across
+    standoff = near_standoff_m if kind in ("near", "along") else expert.standoff_m
+    if kind != "dwell":
+        d = np.array([across[1], -across[0]]) if kind == "along" else across
+        a, b = xy - reach * d, xy + reach * d
         if np.linalg.norm(b - at) < np.linalg.norm(a - at):
             a, b = b, a
         uv = np.stack([at, a, b])
     else:
         uv = np.stack([at, xy])
+    cfg = expert if standoff == expert.standoff_m else dataclasses.replace(expert,
+                                                                          standoff_m=standoff)
     try:
-        leg = plan_path(uv, plane, surface, expert, heading_world=heading_world)
+        leg = plan_path(uv, plane, surface, cfg, heading_world=heading_world)
     except PathOffTissueError:
         return None
     if len(leg.time_s) < 2:
@@ -125,8 +152,20 @@ def _leg(at: np.ndarray, xy: np.ndarray, kind: str, reach: float, plane, surface
     keep = slice(1, None)  # its first pose is where the previous piece ended
     times = leg.time_s[keep]
     parts = [leg.pose_world[keep], leg.surface_world[keep], leg.normal_world[keep]]
+    dt = 1.0 / expert.control_rate_hz
+    start = expert.standoff_m if from_standoff_m is None else from_standoff_m
+    if not math.isclose(start, standoff, abs_tol=1e-6):
+        # to the leg's standoff along the normal at `at`, at the expert's speed, its first
+        # pose's orientation kept (both standoffs lie on the same normal)
+        n = max(1, math.ceil(abs(standoff - start) / (expert.speed_m_s * dt)))
+        s_k = start + (standoff - start) * np.arange(1, n + 1) / n
+        p0, n0 = leg.surface_world[0], leg.normal_world[0]
+        pose = np.column_stack([p0 + s_k[:, None] * n0, np.repeat(leg.pose_world[:1, 3:], n, 0)])
+        times = np.concatenate([dt * np.arange(1, n + 1), times + n * dt])
+        parts = [np.concatenate([pose, parts[0]]),
+                 np.concatenate([np.repeat(p0[None], n, 0), parts[1]]),
+                 np.concatenate([np.repeat(n0[None], n, 0), parts[2]])]
     if kind == "dwell":
-        dt = 1.0 / expert.control_rate_hz
         n = max(1, round(reach * expert.control_rate_hz))
         times = np.concatenate([times, times[-1] + dt * np.arange(1, n + 1)])
         parts = [np.concatenate([q, np.repeat(q[-1:], n, axis=0)]) for q in parts]
@@ -226,8 +265,11 @@ def gain_extension(planned: PlannedPath, scan, plane, surface, probe, injection,
     The candidates: every node the counts so far show at `cfg.open_lr` (client.localise),
     at their fitted positions and amplitudes. The options per candidate (`cfg.gain_options`):
     a crossing pass of each reach of `cfg.reaches_m` at least as wide as the candidate's
-    ambiguity, across the raster through its estimate, and a dwell over it (`cfg.dwell_s`),
-    each with its transit from where the probe is. An option's value: the expected useful
+    ambiguity, across the raster through its estimate, a dwell over it (`cfg.dwell_s`), the
+    crossing pass nearer the tissue ("near") and one along the raster's lines there
+    ("along", both at `cfg.near_standoff_m`: the probe goes down to it along the normal
+    before, and back up for a move at the scan's standoff after), each with its transit from
+    where the probe is. An option's value: the expected useful
     information gain on the candidate's parameters (log activity, position; every other
     amplitude and node unknown too) from the Fisher information of its ticks under the fitted
     model, with the prior (PRIOR_SD) and floored at `cfg.resolution_m` (`_gain_nats`),
@@ -277,9 +319,10 @@ def gain_extension(planned: PlannedPath, scan, plane, surface, probe, injection,
     dt = 1.0 / expert.control_rate_hz
     bases = [[information(scan, h) for h in hk] for hk in hyps]
     at = plane.to_uv(planned.surface_world[-1, :2])
-    options = ([("cross", r) for r in cfg.reaches_m] if "cross" in cfg.gain_options else []) \
+    options = [(kind, r) for kind in ("cross", "near", "along") if kind in cfg.gain_options
+               for r in cfg.reaches_m] \
         + ([("dwell", cfg.dwell_s)] if "dwell" in cfg.gain_options else [])
-    left, legs = list(range(len(found))), []
+    left, legs, standoff = list(range(len(found))), [], expert.standoff_m
     while left and len(legs) < cfg.max_moves:
         best = None  # (gain per second, candidate, leg)
         for k in left:
@@ -288,7 +331,8 @@ def gain_extension(planned: PlannedPath, scan, plane, surface, probe, injection,
             # localiser searches within LocaliseConfig.margin_m of the scanned surface)
             wide = [r for r in cfg.reaches_m if r >= found[k].ambiguity_m] or [max(cfg.reaches_m)]
             for kind, reach in [o for o in options if o[0] == "dwell" or o[1] in wide]:
-                leg = _leg(at, xy, kind, reach, plane, surface, expert, heading_world, across)
+                leg = _leg(at, xy, kind, reach, plane, surface, expert, heading_world, across,
+                           standoff, cfg.near_standoff_m)
                 if leg is None:
                     continue
                 sc = _probe_scan(leg[1], leg[2], dt)
@@ -299,10 +343,11 @@ def gain_extension(planned: PlannedPath, scan, plane, surface, probe, injection,
                     for h, b in zip(hyps[k], bases[k], strict=True)]))
                 rate = gain / float(leg[0][-1])  # its clock starts where the probe is
                 if gain >= cfg.min_gain_nats and (best is None or rate > best[0]):
-                    best = (rate, k, leg)
+                    best = (rate, k, leg, kind)
         if best is None:
             break
-        _, k, leg = best
+        _, k, leg, kind = best
+        standoff = cfg.near_standoff_m if kind in ("near", "along") else expert.standoff_m
         legs.append(leg)
         sc = _probe_scan(leg[1], leg[2], dt)
         bases = [[b + information(sc, h) for h, b in zip(hk, bk, strict=True)]

@@ -287,3 +287,27 @@ def test_one_line_leaves_the_side_and_depth_to_the_bound_and_information_adds_ov
                                   np.full((1, len(s.counts)), s.dt), np.array([2.0]))
 
     assert np.allclose(info(one) + info(rest), info(scan), rtol=1e-9)
+
+
+@pytest.mark.parametrize("depth, seed", [(0.008, 3), (0.012, 0)])
+def test_a_pair_the_search_finds_as_one_node_is_split_in_two(depth, seed):
+    """Two nodes 12 mm apart: the search's residual beside the first node found stays below
+    the threshold, the split's fit of the two is well above it."""
+    pair = np.array([(-0.006, 0.004, -depth), (0.006, 0.004, -depth)])
+    scan = raster_scan_of(pair, seed=seed)
+    one, _ = localise(scan, PROBE)
+    two, _ = localise(scan, PROBE, cfg=LocaliseConfig(split_m=0.015))
+    assert len(one) == 1
+    m = match(two, pair, np.full(2, 2.0), np.full(2, depth))
+    assert len(two) == 2 and m["nodes_found"] == 2, m["found_world"]
+    assert max(m["localisation_errors_mm"]) < 6, m["localisation_errors_mm"]
+    assert all(f.lr >= LocaliseConfig().threshold for f in two)
+
+
+def test_the_split_leaves_a_bright_single_node_and_background_alone():
+    cfg = LocaliseConfig(split_m=0.015)
+    for seed in range(2):
+        found, _ = localise(raster_scan((0.004, -0.006, -0.01), activity=8.0, seed=seed), PROBE,
+                            cfg=cfg)
+        assert len(found) == 1, [f.position for f in found]
+    assert localise(raster_scan(None), PROBE, cfg=cfg)[0] == []

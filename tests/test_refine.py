@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from gammapilot.client.gamma import ProbeModel
-from gammapilot.client.localise import LocaliseConfig, Scan, localise
+from gammapilot.client.localise import LocaliseConfig, Scan, localise, position_bound
 from gammapilot.sim_harness.expert import ExpertConfig, ScanPlane, plan_path
 from gammapilot.sim_harness.refine import (
     RefineConfig,
@@ -148,7 +148,7 @@ def test_the_gain_planner_looks_again_where_one_line_leaves_a_node_open_not_wher
     from gammapilot.sim_harness.refine import gain_extension
 
     node = np.array([0.008, 0.009, -0.012])
-    cfg = RefineConfig(move="gain")
+    cfg = RefineConfig(move="gain", gain_options=("cross",))
     planned = raster()
     line = counted(planned, node)
     (before,), _ = localise(line, PROBE)
@@ -174,3 +174,68 @@ def test_the_gain_planners_threshold_and_options_are_checked():
         RefineConfig(move="gain", reaches_m=())
     with pytest.raises(ValueError, match="gain_options"):
         RefineConfig(move="gain", gain_options=("spiral",))
+
+
+def test_a_near_pass_goes_down_along_the_normal_passes_nearer_and_comes_back_up():
+    from gammapilot.sim_harness.refine import _across, _leg
+
+    cfg = RefineConfig(move="gain")
+    planned = raster()
+    at = planned.surface_world[-1, :2]
+    dt = 1 / EXPERT.control_rate_hz
+    near = _leg(at, np.array([0.0, 0.005]), "near", 0.02, PLANE, Flat(), EXPERT, HEADING,
+                _across(0.0), None, cfg.near_standoff_m)
+    times, pose, surf, _ = near
+    z = pose[:, 2]
+    # straight down at the raster's end, never faster than the expert's speed, then the pass
+    # across (along y) at the near standoff
+    assert z[0] < EXPERT.standoff_m and np.allclose(pose[z > cfg.near_standoff_m + 1e-9, :2], at)
+    step = np.linalg.norm(np.diff(np.vstack([planned.pose_world[-1:, :3], pose[:, :3]]), axis=0),
+                          axis=1)
+    assert step.max() <= EXPERT.speed_m_s * dt * (1 + 1e-6)
+    assert np.all(np.diff(times) > 0)
+    low = np.isclose(z, cfg.near_standoff_m)
+    on_pass = low & (np.abs(surf[:, 0]) < 1e-6)
+    assert np.ptp(surf[on_pass, 1]) == pytest.approx(0.04, abs=1e-3)
+    assert z.min() == pytest.approx(cfg.near_standoff_m)
+    # a pass along the raster's lines (along x) at the near standoff
+    along = _leg(at, np.array([0.0, 0.005]), "along", 0.02, PLANE, Flat(), EXPERT, HEADING,
+                 _across(0.0), cfg.near_standoff_m, cfg.near_standoff_m)
+    assert np.allclose(along[1][:, 2], cfg.near_standoff_m)  # already down: no descent
+    s = along[2][np.isclose(along[2][:, 1], 0.005), 0]
+    assert np.ptp(s) == pytest.approx(0.04, abs=1e-3)
+    # from the near standoff a move at the scan's goes back up first
+    up = _leg(along[2][-1, :2], np.array([0.01, 0.0]), "cross", 0.01, PLANE, Flat(), EXPERT,
+              HEADING, _across(0.0), cfg.near_standoff_m, cfg.near_standoff_m)
+    assert up[1][0, 2] > cfg.near_standoff_m and np.isclose(up[1][-1, 2], EXPERT.standoff_m)
+    assert np.all(np.diff(up[1][:, 2]) >= -1e-12)
+
+
+def test_the_gain_planner_takes_near_passes_where_they_tell_more_and_they_decide_the_node():
+    from gammapilot.sim_harness.refine import gain_extension
+
+    node = np.array([0.008, 0.009, -0.012])
+    planned = raster()
+    line = counted(planned, node)
+    far = RefineConfig(move="gain", gain_options=("cross",))
+    near = RefineConfig(move="gain")  # the default weighs the near passes too
+    ext_far, _ = gain_extension(planned, line, PLANE, Flat(), PROBE, None, None, far, EXPERT,
+                                HEADING)
+    ext, moves = gain_extension(planned, line, PLANE, Flat(), PROBE, None, None, near, EXPERT,
+                                HEADING)
+    assert moves == 1
+    assert ext.pose_world[:, 2].min() == pytest.approx(near.near_standoff_m)
+    bounds = []  # the Cramer-Rao bound's 3-D RMS on the node from the whole scan
+    for e in (ext_far, ext):
+        scan = counted(joined(planned, e), node, seed=3)
+        cov = position_bound(scan, PROBE, node[None], np.array([2.0]),
+                             np.full((1, len(scan.counts)), scan.dt), np.array([2.0]))
+        bounds.append(float(np.sqrt(np.trace(cov[0]))))
+    (after,), _ = localise(scan, PROBE)
+    assert np.linalg.norm(after.position - node) < 0.004
+    assert bounds[1] < 0.8 * bounds[0], bounds
+
+
+def test_a_near_standoff_inside_the_safety_filters_is_refused():
+    with pytest.raises(ValueError, match="near_standoff_m: at least the safety filter's 0.01 m"):
+        RefineConfig(move="gain", near_standoff_m=0.005)
