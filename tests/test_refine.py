@@ -237,5 +237,5 @@ def test_the_gain_planner_takes_near_passes_where_they_tell_more_and_they_decide
 
 
 def test_a_near_standoff_inside_the_safety_filters_is_refused():
-    with pytest.raises(ValueError, match="near_standoff_m: at least the safety filter's 0.01 m"):
+    with pytest.raises(ValueError, match=r"near_standoff_m: at least the safety filter.s 0\.01 m"):
         RefineConfig(move="gain", near_standoff_m=0.005)
