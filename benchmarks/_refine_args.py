@@ -35,6 +35,12 @@ def add_refine_arguments(ap: argparse.ArgumentParser) -> None:
                     choices=GAIN_OPTIONS, help="move gain: the kinds of move it weighs (cross: "
                     "a crossing pass; dwell; near: a crossing pass at --near-standoff-cm; along: "
                     "a pass along the raster's lines there)")
+    ap.add_argument("--search-passes", type=int, default=d.search_passes,
+                    help="move gain: at most this many passes along the lines, nearer the "
+                    "tissue, over where the scan would not see a node at the detection limit "
+                    f"(default {d.search_passes})")
+    ap.add_argument("--search-lr", type=float, default=d.search_lr,
+                    help="move gain: 'would not see': its expected 2 ln LR below this")
     ap.add_argument("--near-standoff-cm", type=float, default=100 * d.near_standoff_m,
                     help="move gain: the standoff of its near and along passes (at least the "
                     "safety filter's 1 cm)")
@@ -47,4 +53,23 @@ def refine_settings(args: argparse.Namespace) -> dict:
             "rounds": args.rounds, "reaches_m": tuple(r / 100 for r in args.reaches_cm),
             "min_gain_nats": args.min_gain_nats, "resolution_m": args.resolution_mm / 1000,
             "gain_options": tuple(args.gain_options),
-            "near_standoff_m": args.near_standoff_cm / 100}
+            "near_standoff_m": args.near_standoff_cm / 100,
+            "search_passes": args.search_passes, "search_lr": args.search_lr}
+
+
+def add_split_argument(ap: argparse.ArgumentParser) -> None:
+    """Add --split-mm: the report's localisation of the whole scan with LocaliseConfig.split_m."""
+    ap.add_argument("--split-mm", type=float, default=0.0,
+                    help="the localisation of the whole scan (the report's) also tries each "
+                    "found node as two this far apart, kept where the counts say so "
+                    "(client.localise.LocaliseConfig.split_m; default 0: off, as the metrics "
+                    "client localises)")
+
+
+def localise_settings(args: argparse.Namespace):
+    """The report's LocaliseConfig from the flag of add_split_argument."""
+    from gammapilot.client.localise import LocaliseConfig
+
+    if args.split_mm < 0:
+        raise SystemExit(f"--split-mm: must be >= 0, got {args.split_mm:g}")
+    return LocaliseConfig(split_m=args.split_mm / 1000)

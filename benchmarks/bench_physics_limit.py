@@ -23,11 +23,16 @@ import dataclasses
 import itertools
 
 import numpy as np
-from _refine_args import add_refine_arguments, refine_settings
+from _refine_args import (
+    add_refine_arguments,
+    add_split_argument,
+    localise_settings,
+    refine_settings,
+)
 
 
 def trial(world, ep, gen, depth_m, activity_mbq, rng, moves=("none",), refine_kw=None,
-          pair_m=None):
+          pair_m=None, report=None):
     """One node (none when activity is 0; two, `pair_m` apart, when given) under this
     episode's target area, the expert's scan over it (the raster, then each refine move of
     `moves`, the raster's counts the same for each), localised: per move a dict with found
@@ -38,7 +43,8 @@ def trial(world, ep, gen, depth_m, activity_mbq, rng, moves=("none",), refine_kw
     the scan under 1 cm wide across its sweep; 2: more), ticks (the raster's), scan_ticks
     (the whole scan's) and crb / crb_lat (the Cramer-Rao bound on the nodes' 3-D / x-y
     position from the whole scan, RMS, mm; inf: the scan does not constrain it). None when a
-    node's point misses the tissue."""
+    node's point misses the tissue. report: the LocaliseConfig of the whole scan's
+    localisation (default LocaliseConfig())."""
     import copy
 
     from gammapilot.client.localise import (
@@ -89,7 +95,7 @@ def trial(world, ep, gen, depth_m, activity_mbq, rng, moves=("none",), refine_kw
             world, probe, injection, region, LocaliseConfig().threshold,
             RefineConfig(move=move, **(refine_kw or {})), gen.expert,
             expert_heading(world, ep.polygon), gen.coverage.angle_deg)
-        found, _ = localise(scan, probe, injection, region_xy=region)
+        found, _ = localise(scan, probe, injection, report or LocaliseConfig(), region_xy=region)
         m = match(found, pos[nodes], act[nodes], depth[nodes])
         r = {"fp": m["false_positives"], "lines": 1 if _width_across(hits) < 0.01 else 2,
              "ticks": len(ep.planned.time_s), "scan_ticks": len(path.time_s), "found": False,
@@ -158,6 +164,7 @@ def main() -> int:
     ap.add_argument("--pair-cm", type=float, nargs=2, default=None, metavar=("LOW", "HIGH"),
                     help="two nodes per trial instead of one, this far apart (uniform; the "
                     "second in a uniform direction from the first, both under the target area)")
+    add_split_argument(ap)
     ap.add_argument("--plot", default=None, help="also write the curves to this PNG")
     args = ap.parse_args()
 
@@ -168,6 +175,7 @@ def main() -> int:
 
     gen = GeneratorConfig(seed=args.seed)
     refine_kw = refine_settings(args)
+    report = localise_settings(args)
     worlds: dict = {}
     cells = [(d, a) for d in args.depths_cm for a in args.activities_mbq] + [(0.0, 0.0)]
     results: dict = {m: {c: [] for c in cells} for m in args.moves}
@@ -183,7 +191,7 @@ def main() -> int:
             for e, (world, ep) in enumerate(eps):
                 rng = np.random.default_rng([args.seed, e, k])
                 pair = None if args.pair_cm is None else rng.uniform(*args.pair_cm) / 100
-                r = trial(world, ep, gen, d / 100, a, rng, args.moves, refine_kw, pair)
+                r = trial(world, ep, gen, d / 100, a, rng, args.moves, refine_kw, pair, report)
                 for move, rm in (r or {}).items():
                     results[move][(d, a)].append(rm)
     finally:

@@ -23,12 +23,20 @@ import argparse
 import time
 
 import numpy as np
-from _refine_args import add_refine_arguments, refine_settings
+from _refine_args import (
+    add_refine_arguments,
+    add_split_argument,
+    localise_settings,
+    refine_settings,
+)
 
 
 def episode(world, ep, gen, seed: int, stream: str, e: int, moves: list[str],
-            cfg_kw: dict) -> dict:
-    """One episode's figures per move (found, errors, false positives, moves, added time)."""
+            cfg_kw: dict, report=None) -> dict:
+    """One episode's figures per move (found, errors, false positives, moves, added time).
+
+    report: the LocaliseConfig of the whole scan's localisation (default LocaliseConfig()).
+    """
     from gammapilot.client.localise import LocaliseConfig, localise, match
     from gammapilot.sim_harness.radiotracer import ProbeCounter
     from gammapilot.sim_harness.refine import (
@@ -57,7 +65,7 @@ def episode(world, ep, gen, seed: int, stream: str, e: int, moves: list[str],
                                   RefineConfig(move=move, **cfg_kw), gen.expert, heading,
                                   gen.coverage.angle_deg)
         plan_s = time.perf_counter() - t0
-        found, _ = localise(scan, probe, injection, region_xy=region)
+        found, _ = localise(scan, probe, injection, report or LocaliseConfig(), region_xy=region)
         m = match(found, src.position_world[nodes], src.activity_mbq[nodes], src.depth_m[nodes])
         out[move] = {**m, "moves": sum(made), "added_s": path.duration_s - ep.planned.duration_s,
                      "raster_s": float(ep.planned.duration_s), "plan_s": plan_s,
@@ -98,6 +106,7 @@ def main() -> int:
     ap.add_argument("--moves", nargs="+", default=list(MOVES), choices=MOVES,
                     help="refine moves to compare (none: the raster alone; default all)")
     add_refine_arguments(ap)
+    add_split_argument(ap)
     ap.add_argument("--misses", action="store_true",
                     help="also list each missed detectable node with the nearest other node, "
                     "the injection site and the nearest found node")
@@ -111,6 +120,7 @@ def main() -> int:
     if args.episodes < 1:
         ap.error(f"--episodes: must be >= 1, got {args.episodes}")
     cfg_kw = refine_settings(args)
+    report = localise_settings(args)
     gen = GeneratorConfig(seed=args.seed)
     worlds: dict = {}
     rows: dict[str, list[dict]] = {m: [] for m in args.moves}
@@ -120,13 +130,13 @@ def main() -> int:
             ep, _, _ = draw_episode(world, np.random.default_rng(
                 [args.seed, STREAMS[args.stream] + e]), gen, record=False)
             for move, r in episode(world, ep, gen, args.seed, args.stream, e, args.moves,
-                                   cfg_kw).items():
+                                   cfg_kw, report).items():
                 rows[move].append(r)
     finally:
         for w in worlds.values():
             w.close()
     print(f"{args.episodes} episodes of seed {args.seed}'s {args.stream} stream; refine "
-          f"settings {cfg_kw}; nodes >= 1 MBq at <= 2 cm")
+          f"settings {cfg_kw}; split {args.split_mm:g} mm; nodes >= 1 MBq at <= 2 cm")
     print("| move | detectable nodes found | median error mm | false pos./ep. | episodes all "
           "found | moves/ep. | added time % of the raster's | planning s/ep. (median) |")
     print("|---|---|---|---|---|---|---|---|")

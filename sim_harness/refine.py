@@ -39,7 +39,8 @@ from gammapilot.sim_harness.expert import ExpertConfig, PathOffTissueError, Plan
 
 MOVES = ("none", "cross", "dwell", "gain")
 # RefineConfig's settings of move "gain" alone (GeneratorConfig.to_json leaves them out else)
-GAIN_KEYS = ("reaches_m", "min_gain_nats", "gain_options", "resolution_m", "near_standoff_m")
+GAIN_KEYS = ("reaches_m", "min_gain_nats", "gain_options", "resolution_m", "near_standoff_m",
+             "search_passes", "search_lr")
 # the moves move "gain" weighs: a crossing pass at the scan's standoff, a dwell, a crossing
 # pass nearer the tissue, a pass along the raster's lines nearer the tissue
 GAIN_OPTIONS = ("cross", "dwell", "near", "along")
@@ -59,18 +60,28 @@ class RefineConfig:
     max_moves: int = 3  # per round
     rounds: int = 1  # localise, look again, localise ...: at most this many times
     # move "gain": per candidate the option of most expected information per second (passes
-    # of each reach: GAIN_OPTIONS), taken when it gains at least min_gain_nats. The passes
-    # nearer the tissue are what pays: on the validation stream two nodes 1-2 cm apart 61 ->
-    # 79 % found, single nodes as often at 1.4 mm against 2.0 (the dwell: no gain;
-    # docs/results/2026-12-near-passes-and-split.md)
+    # of each reach: GAIN_OPTIONS), taken when it gains at least min_gain_nats. The crossing
+    # pass nearer the tissue is what pays: on the validation stream two nodes 1-2 cm apart
+    # 61 -> 80 % found; the scan's own standoff or a pass along the lines beside it found no
+    # more (along: quicker, fewer found on single lines), the dwell none
+    # (docs/results/2026-12-near-passes-and-split.md)
     reaches_m: tuple[float, ...] = (0.01, 0.02, 0.03)
     min_gain_nats: float = 0.5
-    gain_options: tuple[str, ...] = ("cross", "near", "along")
+    gain_options: tuple[str, ...] = ("near",)
     # the standoff of a "near" pass (across the raster) or a "along" one (along its lines)
     # over the estimate: half the scan's 3 cm, twice the counts' spatial resolution; the
     # probe goes down to it along the normal before the pass and back up after it, and
     # stays beyond the safety filter's 1 cm (sim_harness.safety.SafetyConfig.min_standoff_m)
     near_standoff_m: float = 0.015
+    # move "gain": after the candidates' moves, where the scan so far would not see a node at
+    # the detection limit (client.localise.DetectionRule: its least activity at its greatest
+    # depth, under the target area), a pass along the raster's lines over those points at
+    # near_standoff_m (a search: beside the injection site's tail one raster line cannot
+    # tell a faint node from it). "Would not see": the expected 2 ln likelihood ratio of
+    # such a node below search_lr, with the background's and the injection site's
+    # amplitudes unknown too (the localiser fits them). At most search_passes of them.
+    search_passes: int = 0
+    search_lr: float = 25.0
     # what is worth knowing of a node's position (information beyond it is not worth the
     # probe's time: its variance is added to the posterior's before the gain is taken)
     resolution_m: float = 0.001
@@ -81,9 +92,11 @@ class RefineConfig:
         if not (self.open_lr > 0 and self.ambiguity_m >= 0 and self.cross_half_m > 0
                 and self.dwell_s > 0 and self.max_moves >= 0 and self.rounds >= 1
                 and self.reaches_m and all(r > 0 for r in self.reaches_m)
-                and self.min_gain_nats >= 0 and self.resolution_m > 0):
-            raise ValueError("open_lr, cross_half_m, dwell_s, reaches_m and resolution_m must be "
-                             "> 0, ambiguity_m, max_moves and min_gain_nats >= 0, rounds >= 1")
+                and self.min_gain_nats >= 0 and self.resolution_m > 0
+                and self.search_passes >= 0 and self.search_lr > 0):
+            raise ValueError("open_lr, cross_half_m, dwell_s, reaches_m, resolution_m and "
+                             "search_lr must be > 0, ambiguity_m, max_moves, min_gain_nats and "
+                             "search_passes >= 0, rounds >= 1")
         if not self.gain_options or not set(self.gain_options) <= set(GAIN_OPTIONS):
             raise ValueError(f"gain_options: some of {', '.join(GAIN_OPTIONS)}, got "
                              f"{self.gain_options!r}")
@@ -290,11 +303,16 @@ def gain_extension(planned: PlannedPath, scan, plane, surface, probe, injection,
 
     found, fit = localise(scan, probe, injection, LocaliseConfig(threshold=cfg.open_lr),
                           region_xy=region_xy)
+    amps = [fit["background_cps"]] + ([fit["injection_mbq"]] if injection is not None else [])
     if not found:
-        return None, 0
+        if not cfg.search_passes:
+            return None, 0
+        legs = _search_legs(scan, [], plane.to_uv(planned.surface_world[-1, :2]),
+                            expert.standoff_m, plane, surface, probe, injection, amps,
+                            region_xy, cfg, expert, heading_world, _across(raster_angle_deg))
+        return _assemble(planned, legs, 1.0 / expert.control_rate_hz), len(legs)
     nodes = np.stack([f.mle for f in found])
     act = np.array([max(f.activity_mbq, 1e-3) for f in found])
-    amps = [fit["background_cps"]] + ([fit["injection_mbq"]] if injection is not None else [])
 
     def information(sc, at_nodes) -> np.ndarray:
         fixed = [np.full(len(sc.counts), sc.dt)]
@@ -354,7 +372,90 @@ def gain_extension(planned: PlannedPath, scan, plane, surface, probe, injection,
                  for hk, bk in zip(hyps, bases, strict=True)]
         at = plane.to_uv(leg[2][-1, :2])
         left.remove(k)
+    if cfg.search_passes:
+        legs += _search_legs(scan, [_probe_scan(q[1], q[2], dt) for q in legs], at, standoff,
+                             plane, surface, probe, injection, amps, region_xy, cfg, expert,
+                             heading_world, across)
     return _assemble(planned, legs, dt), len(legs)
+
+
+def _amplitude_information(sc, probe, injection, amps, pts: np.ndarray, activity_mbq: float):
+    """Return the Fisher information of scan sc's ticks on the amplitudes.
+
+    Of the background and injection site (J = 1 or 2) and, one at a time, of a node at each
+    of pts [M, 3]: (I_fixed [J, J], I_cross [M, J], I_node [M]), the node's in units of
+    `activity_mbq`, at the mean counts of the fitted background and injection site (`amps`)
+    alone: a node near the detection limit barely changes them. Information adds over scans.
+    """
+    from gammapilot.client.localise import injection_template, templates
+
+    fixed = [np.full(len(sc.counts), sc.dt)]
+    if injection is not None:
+        fixed.append(injection_template(sc, probe, injection))
+    fixed = np.stack(fixed)
+    lam0 = np.maximum(np.array(amps) @ fixed, 1e-12)
+    f = activity_mbq * templates(sc, probe, pts)
+    return (fixed / lam0) @ fixed.T, (f / lam0) @ fixed.T, ((f * f) / lam0).sum(-1)
+
+
+def _expected_lr(info) -> np.ndarray:
+    """Return the expected 2 ln LR [M] of the nodes of `_amplitude_information`.
+
+    Its information summed over scans: the node's information with the background's and the
+    injection site's amplitudes unknown too (Schur complement), a node's amplitude of 1 in its
+    units squared.
+    """
+    fixed, cross, node = info
+    return node - np.einsum("mj,jk,mk->m", cross, np.linalg.pinv(fixed), cross)
+
+
+def _search_legs(scan, taken, at, standoff, plane, surface, probe, injection, amps, region_xy,
+                 cfg: RefineConfig, expert: ExpertConfig, heading_world, across) -> list:
+    """Plan the search passes of move "gain" (RefineConfig.search_passes) from `at` (uv).
+
+    The points under the target area at the detection limit's depth whose expected 2 ln LR
+    from the scan (and the moves `taken`; `_expected_lr`) stays below cfg.search_lr: a pass
+    along the raster's lines at cfg.near_standoff_m through their middle, reaching over
+    them, then the points it leaves blind, and so on.
+    """
+    from gammapilot.client.localise import DetectionRule, LocaliseConfig, _candidates, _region
+
+    rule = DetectionRule()
+    depth = rule.max_depth_m
+    pts = _candidates(scan, LocaliseConfig(depths_m=(depth,)),
+                      _region(region_xy, LocaliseConfig()))
+    if not len(pts):
+        return []
+    def information(sc):
+        return _amplitude_information(sc, probe, injection, amps, pts, rule.min_activity_mbq)
+
+    info = information(scan)
+    for sc in taken:
+        info = tuple(a + b for a, b in zip(info, information(sc), strict=True))
+    along = np.array([across[1], -across[0]])
+    dt = 1.0 / expert.control_rate_hz
+    legs = []
+    while len(legs) < cfg.search_passes:
+        blind = _expected_lr(info) < cfg.search_lr
+        if not blind.any():
+            break
+        uv = plane.to_uv(pts[blind, :2])
+        s = uv @ along
+        centre = uv.mean(0) - (s.mean() - 0.5 * (s.min() + s.max())) * along
+        reach = max(0.5 * float(np.ptp(s)), min(cfg.reaches_m))
+        leg = None
+        for r in (reach, reach / 2):
+            leg = _leg(at, centre, "along", r, plane, surface, expert, heading_world, across,
+                       standoff, cfg.near_standoff_m)
+            if leg is not None:
+                break
+        if leg is None:
+            break
+        legs.append(leg)
+        info = tuple(a + b for a, b in zip(info, information(_probe_scan(leg[1], leg[2], dt)),
+                                           strict=True))
+        at, standoff = plane.to_uv(leg[2][-1, :2]), cfg.near_standoff_m
+    return legs
 
 
 def plan_moves(planned: PlannedPath, scan, plane, surface, probe, injection, region_xy,

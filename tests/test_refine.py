@@ -239,3 +239,42 @@ def test_the_gain_planner_takes_near_passes_where_they_tell_more_and_they_decide
 def test_a_near_standoff_inside_the_safety_filters_is_refused():
     with pytest.raises(ValueError, match=r"near_standoff_m: at least the safety filter.s 0\.01 m"):
         RefineConfig(move="gain", near_standoff_m=0.005)
+
+
+def test_the_search_passes_over_where_one_line_would_not_see_a_node_at_the_detection_limit():
+    """Beside the injection site's tail a single line cannot tell a faint node from it: the
+    search passes nearer the tissue over those points and leaves far fewer of them blind."""
+    from gammapilot.client.localise import DetectionRule, LocaliseConfig, _candidates, _region
+    from gammapilot.sim_harness.refine import _amplitude_information, _expected_lr, gain_extension
+
+    site = np.array([0.04, 0.0, -0.01])  # 1 cm beyond the line's end, 50 MBq
+    injection = {"position": site, "surface": np.array([0.04, 0.0, 0.0]),
+                 "normal": np.array([0.0, 0.0, 1.0])}
+    area = [(-0.03, -0.012), (0.03, -0.012), (0.03, 0.012), (-0.03, 0.012)]
+    cfg = RefineConfig(move="gain", search_passes=1)
+    planned = raster()
+    scan = counted(planned, site, activity=50.0)  # the site and background, no node
+    args = (PLANE, Flat(), PROBE, injection, area)
+    assert gain_extension(planned, scan, *args, RefineConfig(move="gain"), EXPERT,
+                          HEADING) == (None, 0)  # nothing open and no search: nothing to do
+    ext, moves = gain_extension(planned, scan, *args, cfg, EXPERT, HEADING)
+    assert moves == 1
+    low = np.isclose(ext.pose_world[:, 2], cfg.near_standoff_m)
+    assert low.sum() > 15 and np.ptp(ext.surface_world[low, 0]) > 0.015  # along the line
+    assert np.ptp(ext.surface_world[low, 1]) < 1e-6
+    rule = DetectionRule()
+    pts = _candidates(scan, LocaliseConfig(depths_m=(rule.max_depth_m,)),
+                      _region(area, LocaliseConfig()))
+
+    def blind(sc):
+        info = _amplitude_information(sc, PROBE, injection, [2.0, 50.0], pts,
+                                      rule.min_activity_mbq)
+        return int((_expected_lr(info) < cfg.search_lr).sum())
+
+    whole = counted(joined(planned, ext), site, activity=50.0)
+    assert blind(scan) >= 10 and blind(whole) < 0.5 * blind(scan), (blind(scan), blind(whole))
+    # three lines see the whole area: no search
+    wide = three_lines()
+    area3 = [(-0.03, -0.002), (0.03, -0.002), (0.03, 0.022), (-0.03, 0.022)]
+    assert gain_extension(wide, counted(wide, np.zeros(3), activity=0.0), PLANE, Flat(), PROBE,
+                          None, area3, cfg, EXPERT, HEADING) == (None, 0)
