@@ -137,6 +137,10 @@ def episode_metrics(
     target = float(summary["standoff_target_m"])
     polygon = summary["polygon_xy"]
     planned = np.asarray(summary["planned_hits_xy"], float)
+    # the reference: the expert's planned raster (the paper's task); refine passes after it
+    # (planned_raster_ticks on) are second looks, some nearer the tissue than the coverage
+    # rule's standoff band, and not part of what a scan must cover
+    planned = planned[: int(summary.get("planned_raster_ticks", len(planned)))]
     expert_cov = coverage(polygon, covered_area(planned, np.ones(len(planned), bool), radius))
     out: dict[str, Any] = {
         "run": summary["run"],

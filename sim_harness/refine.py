@@ -64,7 +64,7 @@ class RefineConfig:
     # pass nearer the tissue is what pays: on the validation stream two nodes 1-2 cm apart
     # 61 -> 80 % found; the scan's own standoff or a pass along the lines beside it found no
     # more (along: quicker, fewer found on single lines), the dwell none
-    # (docs/results/2026-12-near-passes-and-split.md)
+    # (docs/results/2026-12-near-passes-and-search.md)
     reaches_m: tuple[float, ...] = (0.01, 0.02, 0.03)
     min_gain_nats: float = 0.5
     gain_options: tuple[str, ...] = ("near",)
@@ -80,7 +80,9 @@ class RefineConfig:
     # tell a faint node from it). "Would not see": the expected 2 ln likelihood ratio of
     # such a node below search_lr, with the background's and the injection site's
     # amplitudes unknown too (the localiser fits them). At most search_passes of them.
-    search_passes: int = 0
+    # (validation stream, one node per trial: 94.4 -> 100 % found, single lines 90.7 -> 100 %,
+    # the median scan of two or more lines 13.8 -> 16.1 s)
+    search_passes: int = 1
     search_lr: float = 25.0
     # what is worth knowing of a node's position (information beyond it is not worth the
     # probe's time: its variance is added to the posterior's before the gain is taken)

@@ -236,3 +236,23 @@ def test_invented_episodes_and_duplicate_summaries_are_bounded_and_counted(tmp_p
     c.on_message("summary", encode_summary(summary(ticks=3)))  # the same episode again
     assert c.duplicate_summaries == 1
     assert len(c.flush()) == 1 and c.flush(force=True) == []
+
+
+def test_the_expert_reference_is_its_planned_raster_not_its_refine_passes():
+    """A refine pass after the raster (planned_raster_ticks on) nearer the tissue than the
+    coverage rule's band covers nothing the executed scan can count; the reference is the
+    raster's coverage, so the executed raster matches it."""
+    raster = [[x, 0.02] for x in np.linspace(0, 0.04, 41)]
+    passes = [[0.02, y] for y in np.linspace(0.0, 0.04, 41)]  # across: another band
+    executed = steps_along(np.linspace(0, 0.04, 41), 0.02) + [
+        {**s, "hit_xy": np.array([0.02, y])}
+        for s, y in zip(steps_along(np.full(41, 0.02), 0.0, standoff=0.015),
+                        np.linspace(0.0, 0.04, 41), strict=True)]
+    both = summary(planned_hits_xy=raster + passes, ticks=82, planned_raster_ticks=41)
+    whole = episode_metrics(executed, both)
+    assert whole["expert_coverage"] == pytest.approx(0.5, abs=0.01)
+    assert whole["coverage_vs_expert"] == pytest.approx(1.0, abs=0.01) and whole["success"]
+    assert whole["uncounted_share"] == pytest.approx(0.5)
+    # without the marker the whole plan is the reference (a plan with no refine passes)
+    old = episode_metrics(executed, {**both, "planned_raster_ticks": 82})
+    assert old["expert_coverage"] > 0.6 and not old["success"]

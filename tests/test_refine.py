@@ -251,12 +251,12 @@ def test_the_search_passes_over_where_one_line_would_not_see_a_node_at_the_detec
     injection = {"position": site, "surface": np.array([0.04, 0.0, 0.0]),
                  "normal": np.array([0.0, 0.0, 1.0])}
     area = [(-0.03, -0.012), (0.03, -0.012), (0.03, 0.012), (-0.03, 0.012)]
-    cfg = RefineConfig(move="gain", search_passes=1)
+    cfg = RefineConfig(move="gain")  # one search pass by default
     planned = raster()
     scan = counted(planned, site, activity=50.0)  # the site and background, no node
     args = (PLANE, Flat(), PROBE, injection, area)
-    assert gain_extension(planned, scan, *args, RefineConfig(move="gain"), EXPERT,
-                          HEADING) == (None, 0)  # nothing open and no search: nothing to do
+    assert gain_extension(planned, scan, *args, RefineConfig(move="gain", search_passes=0),
+                          EXPERT, HEADING) == (None, 0)  # nothing open, no search: nothing to do
     ext, moves = gain_extension(planned, scan, *args, cfg, EXPERT, HEADING)
     assert moves == 1
     low = np.isclose(ext.pose_world[:, 2], cfg.near_standoff_m)
