@@ -41,6 +41,9 @@ def add_refine_arguments(ap: argparse.ArgumentParser) -> None:
                     f"(default {d.search_passes})")
     ap.add_argument("--search-lr", type=float, default=d.search_lr,
                     help="move gain: 'would not see': its expected 2 ln LR below this")
+    ap.add_argument("--transit-speed-cm-s", type=float, default=100 * d.transit_speed_m_s,
+                    help="move gain: the speed between passes (to a pass, down and up; 0: the "
+                    "expert's 1 cm/s)")
     ap.add_argument("--near-standoff-cm", type=float, default=100 * d.near_standoff_m,
                     help="move gain: the standoff of its near and along passes (at least the "
                     "safety filter's 1 cm)")
@@ -54,7 +57,8 @@ def refine_settings(args: argparse.Namespace) -> dict:
             "min_gain_nats": args.min_gain_nats, "resolution_m": args.resolution_mm / 1000,
             "gain_options": tuple(args.gain_options),
             "near_standoff_m": args.near_standoff_cm / 100,
-            "search_passes": args.search_passes, "search_lr": args.search_lr}
+            "search_passes": args.search_passes, "search_lr": args.search_lr,
+            "transit_speed_m_s": args.transit_speed_cm_s / 100}
 
 
 def add_split_argument(ap: argparse.ArgumentParser) -> None:

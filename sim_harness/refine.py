@@ -40,7 +40,7 @@ from gammapilot.sim_harness.expert import ExpertConfig, PathOffTissueError, Plan
 MOVES = ("none", "cross", "dwell", "gain")
 # RefineConfig's settings of move "gain" alone (GeneratorConfig.to_json leaves them out else)
 GAIN_KEYS = ("reaches_m", "min_gain_nats", "gain_options", "resolution_m", "near_standoff_m",
-             "search_passes", "search_lr")
+             "search_passes", "search_lr", "transit_speed_m_s")
 # the moves move "gain" weighs: a crossing pass at the scan's standoff, a dwell, a crossing
 # pass nearer the tissue, a pass along the raster's lines nearer the tissue
 GAIN_OPTIONS = ("cross", "dwell", "near", "along")
@@ -84,6 +84,13 @@ class RefineConfig:
     # the median scan of two or more lines 13.8 -> 16.1 s)
     search_passes: int = 1
     search_lr: float = 25.0
+    # the speed of the moves between passes (to a pass's start, down to and up from its
+    # standoff; the passes themselves at the expert's speed, ExpertConfig.speed_m_s); 0: the
+    # expert's. The safety filter's step clamp (5 mm a tick at 10 Hz) bounds it. 3 cm/s on
+    # the validation stream: single nodes as often found in 10.8 s against 13.0 (one line),
+    # the closed-loop draw's added time 122 -> 96 %, but 71 of its 78 nodes against 73: not
+    # the default (docs/results/2026-12-near-passes-and-search.md)
+    transit_speed_m_s: float = 0.0
     # what is worth knowing of a node's position (information beyond it is not worth the
     # probe's time: its variance is added to the posterior's before the gain is taken)
     resolution_m: float = 0.001
@@ -95,10 +102,11 @@ class RefineConfig:
                 and self.dwell_s > 0 and self.max_moves >= 0 and self.rounds >= 1
                 and self.reaches_m and all(r > 0 for r in self.reaches_m)
                 and self.min_gain_nats >= 0 and self.resolution_m > 0
-                and self.search_passes >= 0 and self.search_lr > 0):
+                and self.search_passes >= 0 and self.search_lr > 0
+                and self.transit_speed_m_s >= 0):
             raise ValueError("open_lr, cross_half_m, dwell_s, reaches_m, resolution_m and "
-                             "search_lr must be > 0, ambiguity_m, max_moves, min_gain_nats and "
-                             "search_passes >= 0, rounds >= 1")
+                             "search_lr must be > 0, ambiguity_m, max_moves, min_gain_nats, "
+                             "search_passes and transit_speed_m_s >= 0, rounds >= 1")
         if not self.gain_options or not set(self.gain_options) <= set(GAIN_OPTIONS):
             raise ValueError(f"gain_options: some of {', '.join(GAIN_OPTIONS)}, got "
                              f"{self.gain_options!r}")
@@ -134,9 +142,19 @@ def _order_nearest_first(start: np.ndarray, targets: list[np.ndarray]) -> list[n
     return out
 
 
+def _then(first: PlannedPath, second: PlannedPath) -> PlannedPath:
+    """Return `first` followed by `second` (which starts where `first` ends) in time."""
+    t = np.concatenate([first.time_s, first.time_s[-1] + second.time_s[1:]])
+    pose = np.concatenate([first.pose_world, second.pose_world[1:]])
+    pose[:, 3:] = make_continuous(pose[:, 3:])
+    return PlannedPath(t, pose, np.concatenate([first.surface_world, second.surface_world[1:]]),
+                       np.concatenate([first.normal_world, second.normal_world[1:]]))
+
+
 def _leg(at: np.ndarray, xy: np.ndarray, kind: str, reach: float, plane, surface,
          expert: ExpertConfig, heading_world: np.ndarray, across: np.ndarray,
-         from_standoff_m: float | None = None, near_standoff_m: float | None = None):
+         from_standoff_m: float | None = None, near_standoff_m: float | None = None,
+         transit_speed_m_s: float = 0.0):
     """Plan one move from `at` (uv) over the estimate `xy` (uv); None where it leaves the tissue.
 
     Returns (time_s, pose, surface, normal) of its ticks after `at`'s, time_s in the leg's own
@@ -145,7 +163,9 @@ def _leg(at: np.ndarray, xy: np.ndarray, kind: str, reach: float, plane, surface
     `near_standoff_m`; "along": that, the line along the raster's lines (perpendicular to
     `across`); "dwell": to `xy`, then `reach` seconds of ticks there. Where the probe is at
     another standoff (`from_standoff_m`, the previous leg's; None: the expert's), the leg
-    begins with the move to its own along the normal at `at`, at the expert's speed.
+    begins with the move to its own along the normal at `at`. That move and the transit to
+    the pass's start (or the dwell's point) at `transit_speed_m_s` (0: the expert's speed);
+    the pass itself at the expert's.
     """
     standoff = near_standoff_m if kind in ("near", "along") else expert.standoff_m
     if kind != "dwell":
@@ -158,8 +178,15 @@ def _leg(at: np.ndarray, xy: np.ndarray, kind: str, reach: float, plane, surface
         uv = np.stack([at, xy])
     cfg = expert if standoff == expert.standoff_m else dataclasses.replace(expert,
                                                                           standoff_m=standoff)
+    fast = cfg if not transit_speed_m_s else dataclasses.replace(cfg,
+                                                                speed_m_s=transit_speed_m_s)
     try:
-        leg = plan_path(uv, plane, surface, cfg, heading_world=heading_world)
+        if fast is cfg or kind == "dwell" or np.linalg.norm(uv[1] - uv[0]) < 1e-6:
+            leg = plan_path(uv, plane, surface, fast if kind == "dwell" else cfg,
+                            heading_world=heading_world)
+        else:  # to the pass's start at the transit speed, the pass at the expert's
+            leg = _then(plan_path(uv[:2], plane, surface, fast, heading_world=heading_world),
+                        plan_path(uv[1:], plane, surface, cfg, heading_world=heading_world))
     except PathOffTissueError:
         return None
     if len(leg.time_s) < 2:
@@ -170,9 +197,9 @@ def _leg(at: np.ndarray, xy: np.ndarray, kind: str, reach: float, plane, surface
     dt = 1.0 / expert.control_rate_hz
     start = expert.standoff_m if from_standoff_m is None else from_standoff_m
     if not math.isclose(start, standoff, abs_tol=1e-6):
-        # to the leg's standoff along the normal at `at`, at the expert's speed, its first
+        # to the leg's standoff along the normal at `at`, at the transit speed, its first
         # pose's orientation kept (both standoffs lie on the same normal)
-        n = max(1, math.ceil(abs(standoff - start) / (expert.speed_m_s * dt)))
+        n = max(1, math.ceil(abs(standoff - start) / (fast.speed_m_s * dt)))
         s_k = start + (standoff - start) * np.arange(1, n + 1) / n
         p0, n0 = leg.surface_world[0], leg.normal_world[0]
         pose = np.column_stack([p0 + s_k[:, None] * n0, np.repeat(leg.pose_world[:1, 3:], n, 0)])
@@ -352,7 +379,7 @@ def gain_extension(planned: PlannedPath, scan, plane, surface, probe, injection,
             wide = [r for r in cfg.reaches_m if r >= found[k].ambiguity_m] or [max(cfg.reaches_m)]
             for kind, reach in [o for o in options if o[0] == "dwell" or o[1] in wide]:
                 leg = _leg(at, xy, kind, reach, plane, surface, expert, heading_world, across,
-                           standoff, cfg.near_standoff_m)
+                           standoff, cfg.near_standoff_m, cfg.transit_speed_m_s)
                 if leg is None:
                     continue
                 sc = _probe_scan(leg[1], leg[2], dt)
@@ -448,7 +475,7 @@ def _search_legs(scan, taken, at, standoff, plane, surface, probe, injection, am
         leg = None
         for r in (reach, reach / 2):
             leg = _leg(at, centre, "along", r, plane, surface, expert, heading_world, across,
-                       standoff, cfg.near_standoff_m)
+                       standoff, cfg.near_standoff_m, cfg.transit_speed_m_s)
             if leg is not None:
                 break
         if leg is None:

@@ -278,3 +278,23 @@ def test_the_search_passes_over_where_one_line_would_not_see_a_node_at_the_detec
     area3 = [(-0.03, -0.002), (0.03, -0.002), (0.03, 0.022), (-0.03, 0.022)]
     assert gain_extension(wide, counted(wide, np.zeros(3), activity=0.0), PLANE, Flat(), PROBE,
                           None, area3, cfg, EXPERT, HEADING) == (None, 0)
+
+
+def test_the_moves_between_passes_go_at_the_transit_speed_and_the_pass_at_the_experts():
+    from gammapilot.sim_harness.refine import _across, _leg
+
+    planned = raster()
+    at = planned.surface_world[-1, :2]  # (0.03, 0): the pass across x = 0 starts 3 cm away
+    dt = 1 / EXPERT.control_rate_hz
+    args = (at, np.array([0.0, 0.005]), "near", 0.02, PLANE, Flat(), EXPERT, HEADING,
+            _across(0.0), None, 0.015)
+    slow, fast = _leg(*args), _leg(*args, 0.03)
+    assert fast[0][-1] < slow[0][-1] - 2.0  # 3 cm of transit and 1.5 cm down, 3x as fast
+    for times, pose, surf, _ in (slow, fast):
+        assert np.all(np.diff(times) > 0)
+        on_pass = np.isclose(pose[:, 2], 0.015) & (np.abs(surf[:, 0]) < 1e-6)
+        step = np.linalg.norm(np.diff(pose[on_pass, :3], axis=0), axis=1)
+        assert step.max() <= EXPERT.speed_m_s * dt * (1 + 1e-6)  # the pass at 1 cm/s
+        assert np.ptp(surf[on_pass, 1]) == pytest.approx(0.04, abs=1e-3)
+    steps = np.linalg.norm(np.diff(fast[1][:, :3], axis=0), axis=1)
+    assert steps.max() <= 0.03 * dt * (1 + 1e-6) and steps.max() > 2 * EXPERT.speed_m_s * dt
