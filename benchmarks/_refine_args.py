@@ -50,7 +50,21 @@ def add_refine_arguments(ap: argparse.ArgumentParser) -> None:
 
 
 def refine_settings(args: argparse.Namespace) -> dict:
-    """RefineConfig's keyword arguments (but `move`) from the flags of add_refine_arguments."""
+    """RefineConfig's keyword arguments (but `move`) from the flags of add_refine_arguments.
+
+    Settings RefineConfig refuses end the command with its message (exit status 1).
+    """
+    from gammapilot.sim_harness.refine import RefineConfig
+
+    kw = _settings(args)
+    try:
+        RefineConfig(move="gain", **kw)
+    except ValueError as e:
+        raise SystemExit(f"error: refine settings: {e}") from None
+    return kw
+
+
+def _settings(args: argparse.Namespace) -> dict:
     return {"open_lr": args.open_lr, "ambiguity_m": args.ambiguity_mm / 1000,
             "cross_half_m": args.cross_half_cm / 100, "dwell_s": args.dwell_s,
             "rounds": args.rounds, "reaches_m": tuple(r / 100 for r in args.reaches_cm),
@@ -75,5 +89,5 @@ def localise_settings(args: argparse.Namespace):
     from gammapilot.client.localise import LocaliseConfig
 
     if args.split_mm < 0:
-        raise SystemExit(f"--split-mm: must be >= 0, got {args.split_mm:g}")
+        raise SystemExit(f"error: --split-mm: must be >= 0, got {args.split_mm:g}")
     return LocaliseConfig(split_m=args.split_mm / 1000)

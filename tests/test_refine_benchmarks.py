@@ -1,0 +1,34 @@
+"""The refine benchmarks: bad settings end them with the setting named, and a one-episode run
+prints the comparison table with the count-aware expert's row."""
+
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def run(script: str, *args: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, str(ROOT / "benchmarks" / script), *args],
+                          capture_output=True, text=True, timeout=600, cwd=ROOT)
+
+
+@pytest.mark.parametrize("script, args, message", [
+    ("bench_refine.py", ["--near-standoff-cm", "0.5"],
+     "refine settings: near_standoff_m: at least the safety filter's 0.01 m"),
+    ("bench_physics_limit.py", ["--search-passes", "-1"], "search_passes"),
+    ("bench_physics_limit.py", ["--split-mm", "-1"], "--split-mm: must be >= 0"),
+])
+def test_bad_refine_settings_end_the_benchmark_with_the_setting_named(script, args, message):
+    r = run(script, "--episodes", "1", *args)
+    assert r.returncode != 0 and message in r.stderr, r.stderr[-2000:]
+
+
+def test_one_episode_prints_the_raster_and_the_count_aware_rows():
+    r = run("bench_refine.py", "--episodes", "1", "--moves", "none", "gain", "--split-mm", "15")
+    assert r.returncode == 0, r.stderr[-2000:]
+    rows = [line for line in r.stdout.splitlines() if line.startswith(("| none", "| gain"))]
+    assert len(rows) == 2, r.stdout
+    assert "'gain_options': ('near',)" in r.stdout and "split 15 mm" in r.stdout
