@@ -34,7 +34,10 @@ def add_refine_arguments(ap: argparse.ArgumentParser) -> None:
     ap.add_argument("--gain-options", nargs="+", default=list(d.gain_options),
                     choices=GAIN_OPTIONS, help="move gain: the kinds of move it weighs (cross: "
                     "a crossing pass; dwell; near: a crossing pass at --near-standoff-cm; along: "
-                    "a pass along the raster's lines there)")
+                    "a pass along the raster's lines there; tilt: a crossing pass there and back, "
+                    "the probe tilted to either side)")
+    ap.add_argument("--tilt-deg", type=float, default=d.tilt_deg,
+                    help="move gain: the tilt option's tilt to either side")
     ap.add_argument("--search-passes", type=int, default=d.search_passes,
                     help="move gain: at most this many passes along the lines, nearer the "
                     "tissue, over where the scan would not see a node at the detection limit "
@@ -72,7 +75,7 @@ def _settings(args: argparse.Namespace) -> dict:
             "gain_options": tuple(args.gain_options),
             "near_standoff_m": args.near_standoff_cm / 100,
             "search_passes": args.search_passes, "search_lr": args.search_lr,
-            "transit_speed_m_s": args.transit_speed_cm_s / 100}
+            "transit_speed_m_s": args.transit_speed_cm_s / 100, "tilt_deg": args.tilt_deg}
 
 
 def add_split_argument(ap: argparse.ArgumentParser) -> None:

@@ -40,10 +40,11 @@ from gammapilot.sim_harness.expert import ExpertConfig, PathOffTissueError, Plan
 MOVES = ("none", "cross", "dwell", "gain")
 # RefineConfig's settings of move "gain" alone (GeneratorConfig.to_json leaves them out else)
 GAIN_KEYS = ("reaches_m", "min_gain_nats", "gain_options", "resolution_m", "near_standoff_m",
-             "search_passes", "search_lr", "transit_speed_m_s")
+             "search_passes", "search_lr", "transit_speed_m_s", "tilt_deg")
 # the moves move "gain" weighs: a crossing pass at the scan's standoff, a dwell, a crossing
-# pass nearer the tissue, a pass along the raster's lines nearer the tissue
-GAIN_OPTIONS = ("cross", "dwell", "near", "along")
+# pass nearer the tissue, a pass along the raster's lines nearer the tissue, a crossing pass
+# there and back at the scan's standoff with the probe tilted to either side
+GAIN_OPTIONS = ("cross", "dwell", "near", "along", "tilt")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -73,6 +74,9 @@ class RefineConfig:
     # probe goes down to it along the normal before the pass and back up after it, and
     # stays beyond the safety filter's 1 cm (sim_harness.safety.SafetyConfig.min_standoff_m)
     near_standoff_m: float = 0.015
+    # the "tilt" option's tilt about the pass's direction, each way (within the safety
+    # filter's reach of orientation: the probe turns at the expert's angular rate)
+    tilt_deg: float = 30.0
     # move "gain": after the candidates' moves, where the scan so far would not see a node at
     # the detection limit (client.localise.DetectionRule: its least activity at its greatest
     # depth, under the target area), a pass along the raster's lines over those points at
@@ -103,10 +107,11 @@ class RefineConfig:
                 and self.reaches_m and all(r > 0 for r in self.reaches_m)
                 and self.min_gain_nats >= 0 and self.resolution_m > 0
                 and self.search_passes >= 0 and self.search_lr > 0
-                and self.transit_speed_m_s >= 0):
+                and self.transit_speed_m_s >= 0 and 0 < self.tilt_deg <= 45):
             raise ValueError("open_lr, cross_half_m, dwell_s, reaches_m, resolution_m and "
                              "search_lr must be > 0, ambiguity_m, max_moves, min_gain_nats, "
-                             "search_passes and transit_speed_m_s >= 0, rounds >= 1")
+                             "search_passes and transit_speed_m_s >= 0, rounds >= 1, "
+                             "0 < tilt_deg <= 45")
         if not self.gain_options or not set(self.gain_options) <= set(GAIN_OPTIONS):
             raise ValueError(f"gain_options: some of {', '.join(GAIN_OPTIONS)}, got "
                              f"{self.gain_options!r}")
@@ -151,21 +156,90 @@ def _then(first: PlannedPath, second: PlannedPath) -> PlannedPath:
                        np.concatenate([first.normal_world, second.normal_world[1:]]))
 
 
+def _tilted_poses(points: np.ndarray, normals: np.ndarray, tangents: np.ndarray,
+                  angles: np.ndarray, standoff_m: float, heading_world) -> np.ndarray:
+    """Return the poses [K, 7] pointing at surface points [K, 3] from `standoff_m`.
+
+    Along their normals turned by `angles` [K] (rad) about the tangents [K, 3] (Rodrigues; the
+    tangent made perpendicular to the normal).
+    """
+    from gammapilot.sim_harness.surface import tip_pose_over_surface
+
+    t = tangents - np.sum(tangents * normals, axis=1, keepdims=True) * normals
+    t /= np.maximum(np.linalg.norm(t, axis=1, keepdims=True), 1e-12)
+    a = np.asarray(angles, float)[:, None]
+    turned = np.cos(a) * normals + np.sin(a) * np.cross(t, normals)
+    return tip_pose_over_surface(points, turned, standoff_m, x_hint=heading_world)
+
+
+def _tilted(uv: np.ndarray, plane, surface, cfg: ExpertConfig, fast: ExpertConfig,
+            heading_world, tilt_deg: float) -> PlannedPath:
+    """Plan the "tilt" move over uv = (at, a, b) [3, 2].
+
+    To a (at `fast`'s speed), the probe turned `tilt_deg` about the pass's direction, a to b,
+    turned to the other side, b to a, upright again; the passes at cfg's speed, the turns about
+    the surface point pointed at, at cfg's angular rate. Ticks dt apart, the first at `at`.
+    """
+    dt = 1.0 / cfg.control_rate_hz
+    tilt = math.radians(tilt_deg)
+    step = cfg.max_angular_rate_rad_s * dt
+
+    def ramp(a0: float, a1: float) -> np.ndarray:
+        n = max(1, math.ceil(abs(a1 - a0) / step))
+        return a0 + (a1 - a0) * np.arange(1, n + 1) / n
+
+    def plan(path_uv, c):
+        return plan_path(path_uv, plane, surface, c, heading_world=heading_world)
+
+    def along(path: PlannedPath, k: slice, angles) -> tuple:
+        p, n = path.surface_world, path.normal_world
+        t = np.gradient(p, axis=0) if len(p) > 1 else np.zeros_like(p)
+        return p[k], n[k], t[k], angles
+
+    def turn(path: PlannedPath, k: int, angles: np.ndarray) -> tuple:
+        p, n, t, _ = along(path, slice(None), None)
+        m = len(angles)
+        return (np.repeat(p[k][None], m, 0), np.repeat(n[k][None], m, 0),
+                np.repeat(t[k][None], m, 0), angles)
+
+    out, back = plan(uv[1:], cfg), plan(uv[[2, 1]], cfg)
+    first = plan(uv[:2], fast) if np.linalg.norm(uv[1] - uv[0]) >= 1e-6 else None
+    pieces = [along(out, slice(1, None), np.full(len(out.time_s) - 1, tilt)),
+              turn(out, -1, ramp(tilt, -tilt)),
+              along(back, slice(1, None), np.full(len(back.time_s) - 1, tilt)),
+              turn(back, -1, ramp(tilt, 0.0))]
+    pieces.insert(0, turn(out, 0, ramp(0.0, tilt)))
+    pts, nrm, tan, ang = (np.concatenate([q[i] for q in pieces]) for i in range(4))
+    pose = _tilted_poses(pts, nrm, tan, ang, cfg.standoff_m, heading_world)
+    if first is None:
+        pose = np.concatenate([out.pose_world[:1], pose])
+        pts, nrm = np.concatenate([out.surface_world[:1], pts]), np.concatenate(
+            [out.normal_world[:1], nrm])
+    else:
+        pose = np.concatenate([first.pose_world, pose])
+        pts = np.concatenate([first.surface_world, pts])
+        nrm = np.concatenate([first.normal_world, nrm])
+    pose[:, 3:] = make_continuous(pose[:, 3:])
+    return PlannedPath(dt * np.arange(len(pose)), pose, pts, nrm)
+
+
 def _leg(at: np.ndarray, xy: np.ndarray, kind: str, reach: float, plane, surface,
          expert: ExpertConfig, heading_world: np.ndarray, across: np.ndarray,
          from_standoff_m: float | None = None, near_standoff_m: float | None = None,
-         transit_speed_m_s: float = 0.0):
+         transit_speed_m_s: float = 0.0, tilt_deg: float = 30.0):
     """Plan one move from `at` (uv) over the estimate `xy` (uv); None where it leaves the tissue.
 
     Returns (time_s, pose, surface, normal) of its ticks after `at`'s, time_s in the leg's own
     clock (which starts at `at`). Kind "cross": to the nearer end of a line `reach` to each
     side of `xy` along `across`, then along it to the other end; "near": the same at
     `near_standoff_m`; "along": that, the line along the raster's lines (perpendicular to
-    `across`); "dwell": to `xy`, then `reach` seconds of ticks there. Where the probe is at
-    another standoff (`from_standoff_m`, the previous leg's; None: the expert's), the leg
-    begins with the move to its own along the normal at `at`. That move and the transit to
-    the pass's start (or the dwell's point) at `transit_speed_m_s` (0: the expert's speed);
-    the pass itself at the expert's.
+    `across`); "dwell": to `xy`, then `reach` seconds of ticks there; "tilt": the crossing
+    pass there and back, the probe tilted `tilt_deg` about the pass's direction one way, then
+    the other, turning at the expert's angular rate about the surface point it points at.
+    Where the probe is at another standoff (`from_standoff_m`, the previous leg's; None: the
+    expert's), the leg begins with the move to its own along the normal at `at`. That move
+    and the transit to the pass's start (or the dwell's point) at `transit_speed_m_s` (0: the
+    expert's speed); the pass itself at the expert's.
     """
     standoff = near_standoff_m if kind in ("near", "along") else expert.standoff_m
     if kind != "dwell":
@@ -181,7 +255,9 @@ def _leg(at: np.ndarray, xy: np.ndarray, kind: str, reach: float, plane, surface
     fast = cfg if not transit_speed_m_s else dataclasses.replace(cfg,
                                                                 speed_m_s=transit_speed_m_s)
     try:
-        if fast is cfg or kind == "dwell" or np.linalg.norm(uv[1] - uv[0]) < 1e-6:
+        if kind == "tilt":
+            leg = _tilted(uv, plane, surface, cfg, fast, heading_world, tilt_deg)
+        elif fast is cfg or kind == "dwell" or np.linalg.norm(uv[1] - uv[0]) < 1e-6:
             leg = plan_path(uv, plane, surface, fast if kind == "dwell" else cfg,
                             heading_world=heading_world)
         else:  # to the pass's start at the transit speed, the pass at the expert's
@@ -366,8 +442,8 @@ def gain_extension(planned: PlannedPath, scan, plane, surface, probe, injection,
     dt = 1.0 / expert.control_rate_hz
     bases = [[information(scan, h) for h in hk] for hk in hyps]
     at = plane.to_uv(planned.surface_world[-1, :2])
-    options = [(kind, r) for kind in ("cross", "near", "along") if kind in cfg.gain_options
-               for r in cfg.reaches_m] \
+    options = [(kind, r) for kind in ("cross", "near", "along", "tilt")
+               if kind in cfg.gain_options for r in cfg.reaches_m] \
         + ([("dwell", cfg.dwell_s)] if "dwell" in cfg.gain_options else [])
     left, legs, standoff = list(range(len(found))), [], expert.standoff_m
     while left and len(legs) < cfg.max_moves:
@@ -379,7 +455,8 @@ def gain_extension(planned: PlannedPath, scan, plane, surface, probe, injection,
             wide = [r for r in cfg.reaches_m if r >= found[k].ambiguity_m] or [max(cfg.reaches_m)]
             for kind, reach in [o for o in options if o[0] == "dwell" or o[1] in wide]:
                 leg = _leg(at, xy, kind, reach, plane, surface, expert, heading_world, across,
-                           standoff, cfg.near_standoff_m, cfg.transit_speed_m_s)
+                           standoff, cfg.near_standoff_m, cfg.transit_speed_m_s,
+                           cfg.tilt_deg)
                 if leg is None:
                     continue
                 sc = _probe_scan(leg[1], leg[2], dt)

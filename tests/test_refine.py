@@ -298,3 +298,31 @@ def test_the_moves_between_passes_go_at_the_transit_speed_and_the_pass_at_the_ex
         assert np.ptp(surf[on_pass, 1]) == pytest.approx(0.04, abs=1e-3)
     steps = np.linalg.norm(np.diff(fast[1][:, :3], axis=0), axis=1)
     assert steps.max() <= 0.03 * dt * (1 + 1e-6) and steps.max() > 2 * EXPERT.speed_m_s * dt
+
+
+def test_a_tilted_pass_crosses_there_and_back_tilted_to_either_side_turning_at_the_rate():
+    from gammapilot.client.gamma import probe_axis
+    from gammapilot.sim_harness.refine import _across, _leg
+
+    cfg = RefineConfig(move="gain", gain_options=("tilt",))
+    planned = raster()
+    times, pose, surf, _ = _leg(planned.surface_world[-1, :2], np.array([0.0, 0.005]), "tilt",
+                                0.02, PLANE, Flat(), EXPERT, HEADING, _across(0.0), None,
+                                cfg.near_standoff_m, 0.0, cfg.tilt_deg)
+    axis = probe_axis(pose)
+    tilt = np.degrees(np.arccos(np.clip(-axis[:, 2], -1.0, 1.0)))
+    assert tilt.max() == pytest.approx(cfg.tilt_deg, abs=0.1)
+    # the pass runs along y over x = 0; tilted about it, toward -x one way and +x the other
+    full = tilt > cfg.tilt_deg - 0.1
+    assert np.ptp(surf[full, 1]) == pytest.approx(0.04, abs=1e-3)
+    assert axis[full, 0].min() < -0.49 and axis[full, 0].max() > 0.49
+    assert tilt[-1] < 1e-6  # upright again at the end
+    # always the scan's standoff from the point it points at; never turning faster than the
+    # expert's angular rate
+    assert np.allclose(np.linalg.norm(pose[:, :3] - surf, axis=1), EXPERT.standoff_m)
+    dq = 2 * np.arccos(np.clip(np.abs(np.sum(pose[1:, 3:] * pose[:-1, 3:], axis=1)), 0, 1))
+    dt = 1 / EXPERT.control_rate_hz
+    assert dq.max() <= EXPERT.max_angular_rate_rad_s * dt * (1 + 1e-6)
+    assert np.all(np.diff(times) > 0)
+    with pytest.raises(ValueError, match="tilt_deg"):
+        RefineConfig(move="gain", tilt_deg=60)
