@@ -69,7 +69,24 @@ def episode(world, ep, gen, seed: int, stream: str, e: int, moves: list[str],
         m = match(found, src.position_world[nodes], src.activity_mbq[nodes], src.depth_m[nodes])
         out[move] = {**m, "moves": sum(made), "added_s": path.duration_s - ep.planned.duration_s,
                      "raster_s": float(ep.planned.duration_s), "plan_s": plan_s,
-                     "missed": _missed(src, nodes, m, injection, found)}
+                     "missed": _missed(src, nodes, m, injection, found),
+                     "false": _false(src, nodes, m, injection, found)}
+    return out
+
+
+def _false(src, nodes, m, injection, found) -> list[dict]:
+    """Per false positive: its 2 ln LR, activity, ambiguity and x-y distances (mm) to the
+    injection site and the nearest true node (None: none)."""
+    out = []
+    for i in m["false_positive_index"]:
+        f = found[i]
+        xy = np.asarray(f.position[:2])
+        near = [float(np.linalg.norm(src.position_world[j, :2] - xy)) for j in nodes]
+        out.append({"lr": f.lr, "activity_mbq": f.activity_mbq,
+                    "ambiguity_mm": 1000 * f.ambiguity_m,
+                    "injection_mm": None if injection is None else 1000 * float(
+                        np.linalg.norm(np.asarray(injection["position"])[:2] - xy)),
+                    "node_mm": 1000 * min(near) if near else None})
     return out
 
 
@@ -110,6 +127,9 @@ def main() -> int:
     ap.add_argument("--misses", action="store_true",
                     help="also list each missed detectable node with the nearest other node, "
                     "the injection site and the nearest found node")
+    ap.add_argument("--false-positives", action="store_true",
+                    help="also list each false positive with its 2 ln LR, activity, ambiguity "
+                    "and its distances to the injection site and the nearest true node")
     args = ap.parse_args()
 
     from tqdm import tqdm
@@ -165,6 +185,16 @@ def main() -> int:
                 print(f"  {x['activity_mbq']:.2f} MBq at {x['depth_mm']:.0f} mm: another node "
                       f"{f['other_node_mm']}, injection {f['injection_mm']}, nearest found "
                       f"{f['found_mm']}")
+    if args.false_positives:
+        for move, rs in rows.items():
+            fps = [x for r in rs for x in r["false"]]
+            print(f"\n{move}: {len(fps)} false positives (x-y mm; beyond the match radius of "
+                  "every true node, or a second find of one):")
+            for x in fps:
+                f = {k: "-" if x[k] is None else f"{x[k]:.0f}" for k in ("injection_mm", "node_mm")}
+                print(f"  2 ln LR {x['lr']:.0f}, {x['activity_mbq']:.2f} MBq, ambiguity "
+                      f"{x['ambiguity_mm']:.0f} mm: injection {f['injection_mm']}, nearest node "
+                      f"{f['node_mm']}")
     return 0
 
 

@@ -698,7 +698,8 @@ def match(found: Sequence[Found], nodes: np.ndarray, activity: np.ndarray, depth
     """Match found nodes against the true ones [N, 3] (greedy, nearest pairs first).
 
     Within the match radius: per true node whether it was found and the error [mm] (3-D and in
-    x-y); found ones that match none are false positives.
+    x-y); found ones that match none are false positives (their indices in `found`:
+    false_positive_index).
     """
     nodes = np.asarray(nodes, float).reshape(-1, 3)
     pairs = sorted((float(np.linalg.norm(f.position - p)), i, j)
@@ -716,6 +717,7 @@ def match(found: Sequence[Found], nodes: np.ndarray, activity: np.ndarray, depth
         "detectable_found": int(sum(1 for j in used_n if detectable[j])),
         "all_detectable_found": all(j in used_n for j in range(len(nodes)) if detectable[j]),
         "false_positives": len(found) - len(used_f),
+        "false_positive_index": [i for i in range(len(found)) if i not in used_f],
         "localisation_errors_mm": [round(1000 * err[j][0], 3) if j in err else None
                                    for j in range(len(nodes))],
         "lateral_errors_mm": [round(1000 * err[j][1], 3) if j in err else None

@@ -54,6 +54,7 @@ def test_matching_counts_found_missed_and_false_nodes():
               DetectionRule())
     assert m["nodes"] == 3 and m["nodes_detectable"] == 1  # 0.5 MBq, 2.5 cm: below the limit
     assert m["nodes_found"] == 1 and m["false_positives"] == 1 and m["all_detectable_found"]
+    assert m["false_positive_index"] == [1]
     assert m["localisation_errors_mm"][0] == pytest.approx(np.hypot(2, 1), abs=1e-3)
     assert m["lateral_errors_mm"][0] == pytest.approx(2.0, abs=1e-3)
     assert m["localisation_errors_mm"][1:] == [None, None]

@@ -32,3 +32,17 @@ def test_one_episode_prints_the_raster_and_the_count_aware_rows():
     rows = [line for line in r.stdout.splitlines() if line.startswith(("| none", "| gain"))]
     assert len(rows) == 2, r.stdout
     assert "'gain_options': ('near',)" in r.stdout and "split 15 mm" in r.stdout
+
+
+def test_the_false_positives_are_listed_with_where_they_lie():
+    # the raster alone on the first 12 validation episodes: two false positives
+    r = run("bench_refine.py", "--stream", "valid", "--episodes", "12", "--moves", "none",
+            "--false-positives")
+    assert r.returncode == 0, r.stderr[-2000:]
+    table = next(line for line in r.stdout.splitlines() if line.startswith("| none"))
+    fp_per_episode = float(table.split("|")[4])
+    listed = [line for line in r.stdout.splitlines() if line.startswith("  2 ln LR")]
+    head = next(line for line in r.stdout.splitlines() if line.startswith("none: "))
+    assert len(listed) >= 1
+    assert int(head.split()[1]) == len(listed) == round(12 * fp_per_episode)
+    assert all("injection " in line and "nearest node " in line for line in listed)
