@@ -191,34 +191,31 @@ def _tilted(uv: np.ndarray, plane, surface, cfg: ExpertConfig, fast: ExpertConfi
     def plan(path_uv, c):
         return plan_path(path_uv, plane, surface, c, heading_world=heading_world)
 
-    def along(path: PlannedPath, k: slice, angles) -> tuple:
-        p, n = path.surface_world, path.normal_world
-        t = np.gradient(p, axis=0) if len(p) > 1 else np.zeros_like(p)
-        return p[k], n[k], t[k], angles
+    def tilted(path: PlannedPath, ticks, angles) -> tuple:
+        """Return the ticks of `path` (points, normals, tangents along it), their angles."""
+        tangents = np.gradient(path.surface_world, axis=0)
+        k = np.atleast_1d(np.arange(len(path.time_s))[ticks])
+        return path.surface_world[k], path.normal_world[k], tangents[k], np.broadcast_to(
+            angles, k.shape)
 
     def turn(path: PlannedPath, k: int, angles: np.ndarray) -> tuple:
-        p, n, t, _ = along(path, slice(None), None)
-        m = len(angles)
-        return (np.repeat(p[k][None], m, 0), np.repeat(n[k][None], m, 0),
-                np.repeat(t[k][None], m, 0), angles)
+        """Turn through `angles` at tick k of `path`, about the point it points at."""
+        return tilted(path, np.full(len(angles), k), angles)
 
     out, back = plan(uv[1:], cfg), plan(uv[[2, 1]], cfg)
-    first = plan(uv[:2], fast) if np.linalg.norm(uv[1] - uv[0]) >= 1e-6 else None
-    pieces = [along(out, slice(1, None), np.full(len(out.time_s) - 1, tilt)),
-              turn(out, -1, ramp(tilt, -tilt)),
-              along(back, slice(1, None), np.full(len(back.time_s) - 1, tilt)),
+    # upright at a, turned one way, a to b, turned to the other side (+tilt about the way
+    # back's own direction), b to a, upright again
+    pieces = [turn(out, 0, ramp(0.0, tilt)), tilted(out, slice(1, None), tilt),
+              turn(out, -1, ramp(tilt, -tilt)), tilted(back, slice(1, None), tilt),
               turn(back, -1, ramp(tilt, 0.0))]
-    pieces.insert(0, turn(out, 0, ramp(0.0, tilt)))
     pts, nrm, tan, ang = (np.concatenate([q[i] for q in pieces]) for i in range(4))
     pose = _tilted_poses(pts, nrm, tan, ang, cfg.standoff_m, heading_world)
-    if first is None:
-        pose = np.concatenate([out.pose_world[:1], pose])
-        pts, nrm = np.concatenate([out.surface_world[:1], pts]), np.concatenate(
-            [out.normal_world[:1], nrm])
-    else:
-        pose = np.concatenate([first.pose_world, pose])
-        pts = np.concatenate([first.surface_world, pts])
-        nrm = np.concatenate([first.normal_world, nrm])
+    # before them: the transit to a (its first tick at `at`), or a itself upright
+    start = plan(uv[:2], fast) if np.linalg.norm(uv[1] - uv[0]) >= 1e-6 else PlannedPath(
+        out.time_s[:1], out.pose_world[:1], out.surface_world[:1], out.normal_world[:1])
+    pose = np.concatenate([start.pose_world, pose])
+    pts = np.concatenate([start.surface_world, pts])
+    nrm = np.concatenate([start.normal_world, nrm])
     pose[:, 3:] = make_continuous(pose[:, 3:])
     return PlannedPath(dt * np.arange(len(pose)), pose, pts, nrm)
 
@@ -402,7 +399,6 @@ def gain_extension(planned: PlannedPath, scan, plane, surface, probe, injection,
         LocaliseConfig,
         below_surface,
         fisher_information,
-        injection_template,
         localise,
     )
 
@@ -420,10 +416,8 @@ def gain_extension(planned: PlannedPath, scan, plane, surface, probe, injection,
     act = np.array([max(f.activity_mbq, 1e-3) for f in found])
 
     def information(sc, at_nodes) -> np.ndarray:
-        fixed = [np.full(len(sc.counts), sc.dt)]
-        if injection is not None:
-            fixed.append(injection_template(sc, probe, injection))
-        return fisher_information(sc, probe, at_nodes, act, np.stack(fixed), np.array(amps))
+        return fisher_information(sc, probe, at_nodes, act, _fixed_templates(sc, probe, injection),
+                                  np.array(amps))
 
     across = _across(raster_angle_deg)
     # where each candidate may be: its fitted position and, where the counts leave it
@@ -485,6 +479,19 @@ def gain_extension(planned: PlannedPath, scan, plane, surface, probe, injection,
     return _assemble(planned, legs, dt), len(legs)
 
 
+def _fixed_templates(sc, probe, injection) -> np.ndarray:
+    """Return the background's and (where known) the injection site's templates [J, T].
+
+    Of scan sc: the localiser's model without its nodes.
+    """
+    from gammapilot.client.localise import injection_template
+
+    fixed = [np.full(len(sc.counts), sc.dt)]
+    if injection is not None:
+        fixed.append(injection_template(sc, probe, injection))
+    return np.stack(fixed)
+
+
 def _amplitude_information(sc, probe, injection, amps, pts: np.ndarray, activity_mbq: float):
     """Return the Fisher information of scan sc's ticks on the amplitudes.
 
@@ -493,12 +500,9 @@ def _amplitude_information(sc, probe, injection, amps, pts: np.ndarray, activity
     `activity_mbq`, at the mean counts of the fitted background and injection site (`amps`)
     alone: a node near the detection limit barely changes them. Information adds over scans.
     """
-    from gammapilot.client.localise import injection_template, templates
+    from gammapilot.client.localise import templates
 
-    fixed = [np.full(len(sc.counts), sc.dt)]
-    if injection is not None:
-        fixed.append(injection_template(sc, probe, injection))
-    fixed = np.stack(fixed)
+    fixed = _fixed_templates(sc, probe, injection)
     lam0 = np.maximum(np.array(amps) @ fixed, 1e-12)
     f = activity_mbq * templates(sc, probe, pts)
     return (fixed / lam0) @ fixed.T, (f / lam0) @ fixed.T, ((f * f) / lam0).sum(-1)
