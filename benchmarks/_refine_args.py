@@ -44,6 +44,12 @@ def add_refine_arguments(ap: argparse.ArgumentParser) -> None:
                     f"(default {d.search_passes})")
     ap.add_argument("--search-lr", type=float, default=d.search_lr,
                     help="move gain: 'would not see': its expected 2 ln LR below this")
+    ap.add_argument("--decide-lr", type=float, default=d.decide_lr,
+                    help="move gain: a candidate at least this sure (2 ln LR), and no more "
+                    "ambiguous than --decide-ambiguity-mm, gets no move (0: none, every "
+                    f"one is weighed; default {d.decide_lr:g})")
+    ap.add_argument("--decide-ambiguity-mm", type=float, default=1000 * d.decide_ambiguity_m,
+                    help="move gain: see --decide-lr")
     ap.add_argument("--transit-speed-cm-s", type=float, default=100 * d.transit_speed_m_s,
                     help="move gain: the speed between passes (to a pass, down and up; 0: the "
                     "expert's 1 cm/s)")
@@ -75,6 +81,7 @@ def _settings(args: argparse.Namespace) -> dict:
             "gain_options": tuple(args.gain_options),
             "near_standoff_m": args.near_standoff_cm / 100,
             "search_passes": args.search_passes, "search_lr": args.search_lr,
+            "decide_lr": args.decide_lr, "decide_ambiguity_m": args.decide_ambiguity_mm / 1000,
             "transit_speed_m_s": args.transit_speed_cm_s / 100, "tilt_deg": args.tilt_deg}
 
 

@@ -9,6 +9,15 @@ import argparse
 
 # --refine: sim_harness.refine.MOVES (that module needs numpy; a test checks they agree)
 REFINE_MOVES = ("none", "cross", "dwell", "gain")
+REFINE_SET_HELP = ("a refine setting (sim_harness.refine.RefineConfig's field, VALUE as JSON), "
+                   "e.g. --refine-set transit_speed_m_s=0.03 --refine-set "
+                   "'gain_options=[\"near\",\"along\"]'; repeatable")
+
+
+def add_refine_set_argument(ap: argparse.ArgumentParser) -> None:
+    """Add --refine-set KEY=VALUE (sim_harness.refine.with_settings reads them)."""
+    ap.add_argument("--refine-set", action="append", default=[], metavar="KEY=VALUE",
+                    help=REFINE_SET_HELP)
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -69,6 +78,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                    "node open: cross (a pass across the raster through each), dwell, gain "
                    "(each move chosen by its expected information per second), or none "
                    "(default: the paper's raster alone); docs/radiotracer.md")
+    add_refine_set_argument(g)
     g.add_argument("--preview", type=int, default=4, help="demonstrations in the picture")
     g.add_argument("--keep-parts", action="store_true", help="keep the per-demo files")
     g.set_defaults(func=_generate)
@@ -156,11 +166,22 @@ def generator_config(args: argparse.Namespace):  # -> sim_harness.collect.Genera
         ),
         radiation=dataclasses.replace(base.radiation, counts=not args.no_counts),
         splits=_splits(args.splits),
-        refine=dataclasses.replace(base.refine, move=args.refine),
+        refine=refine_config(args.refine, args.refine_set),
     )
     if args.refine != "none" and args.no_counts:
         raise ValueError("--refine: the second look decides from the counts; drop --no-counts")
     return cfg
+
+
+def refine_config(move: str, items: list[str]):
+    """Return the RefineConfig of --refine `move` and its --refine-set `items`.
+
+    Bad settings: a ValueError naming the flag and the field.
+    """
+    from gammapilot.common.settings import parse_set
+    from gammapilot.sim_harness.refine import RefineConfig, with_settings
+
+    return with_settings(RefineConfig(move=move), parse_set(items, "--refine-set"))
 
 
 def _splits(text: str | None) -> tuple[str, ...]:

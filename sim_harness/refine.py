@@ -40,7 +40,8 @@ from gammapilot.sim_harness.expert import ExpertConfig, PathOffTissueError, Plan
 MOVES = ("none", "cross", "dwell", "gain")
 # RefineConfig's settings of move "gain" alone (GeneratorConfig.to_json leaves them out else)
 GAIN_KEYS = ("reaches_m", "min_gain_nats", "gain_options", "resolution_m", "near_standoff_m",
-             "search_passes", "search_lr", "transit_speed_m_s", "tilt_deg")
+             "search_passes", "search_lr", "transit_speed_m_s", "tilt_deg", "decide_lr",
+             "decide_ambiguity_m")
 # the moves move "gain" weighs: a crossing pass at the scan's standoff, a dwell, a crossing
 # pass nearer the tissue, a pass along the raster's lines nearer the tissue, a crossing pass
 # there and back at the scan's standoff with the probe tilted to either side
@@ -98,6 +99,12 @@ class RefineConfig:
     # what is worth knowing of a node's position (information beyond it is not worth the
     # probe's time: its variance is added to the posterior's before the gain is taken)
     resolution_m: float = 0.001
+    # move "gain": a candidate is decided, and given no move, when its 2 ln LR is at least
+    # decide_lr and its ambiguity (client.localise.Found.ambiguity_m, on the localiser's 2 mm
+    # grid) at most decide_ambiguity_m: a node clearly there, its place known; decide_lr 0:
+    # none is, every candidate is weighed
+    decide_lr: float = 0.0
+    decide_ambiguity_m: float = 0.004
 
     def __post_init__(self) -> None:
         if self.move not in MOVES:
@@ -107,9 +114,11 @@ class RefineConfig:
                 and self.reaches_m and all(r > 0 for r in self.reaches_m)
                 and self.min_gain_nats >= 0 and self.resolution_m > 0
                 and self.search_passes >= 0 and self.search_lr > 0
-                and self.transit_speed_m_s >= 0 and 0 < self.tilt_deg <= 45):
-            raise ValueError("open_lr, cross_half_m, dwell_s, reaches_m, resolution_m and "
+                and self.transit_speed_m_s >= 0 and 0 < self.tilt_deg <= 45
+                and self.decide_lr >= 0 and self.decide_ambiguity_m >= 0):
+            raise ValueError("open_lr, cross_half_m, dwell_s, reaches_m, resolution_m, "
                              "search_lr must be > 0, ambiguity_m, max_moves, min_gain_nats, "
+                             "decide_lr, decide_ambiguity_m, "
                              "search_passes and transit_speed_m_s >= 0, rounds >= 1, "
                              "0 < tilt_deg <= 45")
         if not self.gain_options or not set(self.gain_options) <= set(GAIN_OPTIONS):
@@ -121,6 +130,34 @@ class RefineConfig:
         if not floor <= self.near_standoff_m:
             raise ValueError(f"near_standoff_m: at least the safety filter's {floor:g} m, got "
                              f"{self.near_standoff_m!r}")
+
+
+def with_settings(cfg: RefineConfig, items, flag: str = "--refine-set") -> RefineConfig:
+    """Return `cfg` with each (field, value) of `items` set (`--refine-set KEY=VALUE`).
+
+    Values as common.settings.parse_set gives them (JSON: numbers, lists for the tuples,
+    strings). An unknown field, `move` (the --refine flag's), a value of another kind or
+    settings RefineConfig refuses are a ValueError naming `flag` and the field.
+    """
+    from gammapilot.common.settings import same_kind
+
+    fields = {f.name for f in dataclasses.fields(RefineConfig)} - {"move"}
+    changes = {}
+    for key, value in items:
+        if key == "move":
+            raise ValueError(f"{flag} move: the move is --refine's")
+        if key not in fields:
+            raise ValueError(f"{flag} {key}: no such refine setting; one of "
+                             f"{', '.join(sorted(fields))}")
+        old = getattr(cfg, key)
+        new = same_kind(f"{flag} {key}", old, value)
+        if isinstance(old, tuple):  # each element of the kind of the default's
+            new = tuple(same_kind(f"{flag} {key}[{i}]", old[0], v) for i, v in enumerate(new))
+        changes[key] = new
+    try:
+        return dataclasses.replace(cfg, **changes)
+    except (TypeError, ValueError) as e:
+        raise ValueError(f"{flag}: {e}") from None
 
 
 def open_candidates(scan, probe, injection, region_xy, threshold: float,
@@ -392,8 +429,9 @@ def gain_extension(planned: PlannedPath, scan, plane, surface, probe, injection,
     to either side across the raster); its cost: its duration. Greedily, the option of most
     gain per second over all candidates is taken (when it gains at least
     `cfg.min_gain_nats`), its information added, and so on while any is worth it, each
-    candidate looked at once, at most `cfg.max_moves`. Returns the extension (or None) and
-    the moves.
+    candidate looked at once, at most `cfg.max_moves`; a decided candidate
+    (`cfg.decide_lr`, `cfg.decide_ambiguity_m`) is not looked at, its counts still in the
+    model. Returns the extension (or None) and the moves.
     """
     from gammapilot.client.localise import (
         LocaliseConfig,
@@ -439,7 +477,10 @@ def gain_extension(planned: PlannedPath, scan, plane, surface, probe, injection,
     options = [(kind, r) for kind in ("cross", "near", "along", "tilt")
                if kind in cfg.gain_options for r in cfg.reaches_m] \
         + ([("dwell", cfg.dwell_s)] if "dwell" in cfg.gain_options else [])
-    left, legs, standoff = list(range(len(found))), [], expert.standoff_m
+    left = [k for k, f in enumerate(found)
+            if not (cfg.decide_lr and f.lr >= cfg.decide_lr
+                    and f.ambiguity_m <= cfg.decide_ambiguity_m)]
+    legs, standoff = [], expert.standoff_m
     while left and len(legs) < cfg.max_moves:
         best = None  # (gain per second, candidate, leg)
         for k in left:

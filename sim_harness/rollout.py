@@ -1063,6 +1063,7 @@ def run_rollouts(
     rate_hz: float = 10.0,
     counts: bool = True,
     refine: str = "none",
+    refine_settings: Sequence[tuple[str, Any]] = (),
     on_episode: Callable[[dict[str, Any]], None] | None = None,
     workers: int = 1,
 ) -> list[dict[str, Any]]:
@@ -1094,7 +1095,10 @@ def run_rollouts(
         horizon: the action horizon N [ticks] without a service (with one, its model's).
         rate_hz: the control rate [Hz] without a service (with one, its model's).
         counts: simulate the gamma probe's counts (the sources are drawn either way).
-        refine: the expert's plan with its refine moves ("cross", "dwell"; GeneratorConfig's).
+        refine: the expert's plan with its refine moves (sim_harness.refine.MOVES;
+            GeneratorConfig's).
+        refine_settings: (RefineConfig field, value) pairs for those moves
+            (sim_harness.refine.with_settings; `rollout --refine-set`).
         on_episode: called with each episode's summary as it ends (progress; in the
             serial order).
         workers: episodes run at once, each in a process of its own with its own session,
@@ -1115,6 +1119,7 @@ def run_rollouts(
     import zenoh
 
     from gammapilot.common.zenoh_config import client_defaults
+    from gammapilot.sim_harness.refine import with_settings
 
     if not isinstance(workers, int) or workers < 1:
         raise ValueError(f"workers: must be an integer >= 1, got {workers!r}")
@@ -1150,7 +1155,8 @@ def run_rollouts(
             action_horizon=horizon,
             expert=dataclasses.replace(base.expert, control_rate_hz=rate_hz),
             radiation=dataclasses.replace(base.radiation, counts=counts),
-            refine=dataclasses.replace(base.refine, move=refine),
+            refine=with_settings(dataclasses.replace(base.refine, move=refine),
+                                 refine_settings),
         )
         if refine != "none" and not counts:
             raise ValueError("refine: the second look decides from the counts; they are off")

@@ -93,12 +93,13 @@ def register(sub: argparse._SubParsersAction) -> None:
     r.add_argument("--no-counts", action="store_true",
                    help="do not simulate the gamma probe's counts (telemetry without them; the "
                    "sources are still drawn and in the summary)")
-    from gammapilot.sim_harness.generate_cli import REFINE_MOVES
+    from gammapilot.sim_harness.generate_cli import REFINE_MOVES, add_refine_set_argument
 
     r.add_argument("--refine", choices=REFINE_MOVES, default="none",
                    help="the expert's plan with its second look after the raster where the "
                    "counts leave a node open (generate --refine; default none); the time "
                    "limit follows the longer plan")
+    add_refine_set_argument(r)
     from gammapilot.sim_harness.perturbation import add_perturb_argument
 
     add_perturb_argument(r)
@@ -155,8 +156,10 @@ def _rollout(args: argparse.Namespace) -> int:
     import time
 
     from gammapilot.client.scan_policy import ScanPolicyConfig
+    from gammapilot.common.settings import parse_set
     from gammapilot.common.zenoh_flags import client_settings
     from gammapilot.contract import keys
+    from gammapilot.sim_harness.generate_cli import refine_config
     from gammapilot.sim_harness.perturbation import parse_perturbation
     from gammapilot.sim_harness.rollout import RolloutConfig, run_rollouts
     from gammapilot.sim_harness.scene_args import check_sizes
@@ -185,6 +188,7 @@ def _rollout(args: argparse.Namespace) -> int:
         raise ValueError(f"--{field.replace('_', '-')}:{problem}") from None
     scenes = episode_scenes(args)
     perturbation = parse_perturbation(args.perturb)
+    refine_config(args.refine, args.refine_set)  # bad settings refused before any session
     shown = ("policy", "episode", "stream", "scene", "ticks", "end_reason", "holds_ik",
              "contacts")
     summaries = run_rollouts(
@@ -207,6 +211,7 @@ def _rollout(args: argparse.Namespace) -> int:
         rate_hz=args.rate_hz,
         counts=not args.no_counts,
         refine=args.refine,
+        refine_settings=parse_set(args.refine_set, "--refine-set"),
         workers=args.workers,
         on_episode=lambda s: print(json.dumps({k: s[k] for k in shown}), flush=True),
     )

@@ -167,6 +167,47 @@ def test_the_gain_planner_looks_again_where_one_line_leaves_a_node_open_not_wher
                               None, cfg, EXPERT, HEADING) == (None, 0)
 
 
+def test_refine_settings_from_the_command_line_are_set_by_kind_and_refused_by_name():
+    from gammapilot.common.settings import parse_set
+    from gammapilot.sim_harness.refine import with_settings
+
+    cfg = with_settings(RefineConfig(move="gain"), parse_set([
+        'gain_options=["near","along"]', "reaches_m=[1,2]", "search_passes=0",
+        "transit_speed_m_s=0.03", "decide_lr=100"]))
+    assert cfg.gain_options == ("near", "along") and cfg.reaches_m == (1.0, 2.0)
+    assert cfg.search_passes == 0 and cfg.transit_speed_m_s == 0.03 and cfg.decide_lr == 100
+    assert cfg.move == "gain"
+    for item, message in [("searches=1", "searches: no such refine setting"),
+                          ('move="cross"', "move: the move is --refine's"),
+                          ("search_passes=1.5", "search_passes: expected a whole number"),
+                          ('reaches_m=[0.01,"a"]', r"reaches_m\[1\]: expected a number"),
+                          ("gain_options=3", "gain_options: expected a list"),
+                          ("tilt_deg=60", "0 < tilt_deg <= 45")]:
+        with pytest.raises(ValueError, match=message):
+            with_settings(RefineConfig(move="gain"), parse_set([item]))
+
+
+def test_a_decided_candidate_gets_no_move_an_undecided_one_does():
+    from gammapilot.sim_harness.refine import gain_extension
+
+    wide = three_lines()  # a node 2 cm deep under them: clearly there, its place known
+    scan = counted(wide, np.array([0.01, 0.005, -0.02]), activity=2.0)
+    (f,), _ = localise(scan, PROBE)
+    assert f.lr > 100 and f.ambiguity_m <= RefineConfig().decide_ambiguity_m
+    weigh = RefineConfig(move="gain", search_passes=0)
+    decide = RefineConfig(move="gain", search_passes=0, decide_lr=100)
+    args = (PLANE, Flat(), PROBE, None, None)
+    # its place to a millimetre is worth a near pass's time to the weighing; not once decided
+    assert gain_extension(wide, scan, *args, weigh, EXPERT, HEADING)[1] == 1
+    assert gain_extension(wide, scan, *args, decide, EXPERT, HEADING) == (None, 0)
+    # beside one line a node stays open (its ambiguity): it is looked at whatever decide_lr
+    planned = raster()
+    line = counted(planned, np.array([0.008, 0.009, -0.012]))
+    (f,), _ = localise(line, PROBE)
+    assert f.lr > 100 and f.ambiguity_m > decide.decide_ambiguity_m
+    assert gain_extension(planned, line, *args, decide, EXPERT, HEADING)[1] == 1
+
+
 def test_the_gain_planners_threshold_and_options_are_checked():
     with pytest.raises(ValueError, match="min_gain_nats"):
         RefineConfig(move="gain", min_gain_nats=-1)

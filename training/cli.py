@@ -140,7 +140,8 @@ def apply_overrides(cfg, items: list[str]):  # -> ExperimentConfig
     config is rebuilt, so every field is validated again and an unknown key is refused by name
     (training.config_file.set_fields, as for recipe files).
     """
-    from gammapilot.training.config_file import parse_set, set_fields
+    from gammapilot.common.settings import parse_set
+    from gammapilot.training.config_file import set_fields
 
     return set_fields(cfg, parse_set(items), "--set")
 

@@ -23,6 +23,7 @@ import tomllib
 from pathlib import Path
 from typing import Any
 
+from gammapilot.common.settings import same_kind
 from gammapilot.training.configuration_gamma import PRESETS, ExperimentConfig, preset
 
 CONFIG_SUFFIXES = (".toml", ".json")
@@ -87,21 +88,6 @@ def flatten(table: dict[str, Any], prefix: str = "") -> list[tuple[str, Any]]:
     return out
 
 
-def parse_set(items: list[str]) -> list[tuple[str, Any]]:
-    """`KEY=VALUE` strings (VALUE as JSON, else kept as a string) as key, value pairs."""
-    out = []
-    for item in items:
-        key, sep, raw = item.partition("=")
-        if not sep or not key:
-            raise ValueError(f"--set: expected KEY=VALUE, got {item!r}")
-        try:
-            value = json.loads(raw)
-        except json.JSONDecodeError:
-            value = raw
-        out.append((key, value))
-    return out
-
-
 def set_fields(cfg: ExperimentConfig, items: list[tuple[str, Any]],
                source: str = "--set") -> ExperimentConfig:
     """Return `cfg` with each dotted field set.
@@ -125,28 +111,3 @@ def set_fields(cfg: ExperimentConfig, items: list[tuple[str, Any]],
         return ExperimentConfig.from_dict(d)
     except (TypeError, ValueError) as e:
         raise ValueError(f"{source}: {e}") from None
-
-
-def same_kind(where: str, old: Any, new: Any) -> Any:
-    """Return `new` for a field that held `old`, if it is of the same kind.
-
-    A number for a number (an int stays an int), a flag for a flag, a list for a list; else a
-    ValueError naming `where`.
-    """
-    def kind(v: Any) -> str:
-        if isinstance(v, bool):
-            return "true or false"
-        if isinstance(v, int | float):
-            return "a number"
-        return {str: "a string", list: "a list", tuple: "a list",
-                dict: "a section"}.get(type(v), "")
-
-    if old is None or new is None or kind(old) == kind(new):
-        if isinstance(old, float) and isinstance(new, int) and not isinstance(new, bool):
-            return float(new)  # 25 and 25.0 are one config, with one hash
-        if isinstance(old, int) and not isinstance(old, bool) and isinstance(new, float):
-            if not new.is_integer():
-                raise ValueError(f"{where}: expected a whole number, got {new!r}")
-            return int(new)
-        return new
-    raise ValueError(f"{where}: expected {kind(old)}, got {json.dumps(new)}")
