@@ -286,7 +286,14 @@ def print_tables(results, depths, activities) -> None:
             print(f"{name}: {len(rs)} trials ({100 * len(rs) / len(pool):.0f} %), detection "
                   f"{_det(rs):.1f} %, median error {_median(rs, 'err'):.1f} mm, median scan "
                   f"{np.median([r['scan_ticks'] for r in rs]) / 10:.1f} s (its raster "
-                  f"{np.median([r['ticks'] for r in rs]) / 10:.1f} s)")
+                  f"{np.median([r['ticks'] for r in rs]) / 10:.1f} s), median "
+                  f"{np.median([r['scan_ticks'] / r['ticks'] for r in rs]):.2f} x its raster, "
+                  f"{_share_within(rs, 1.3):.0f} % of them within 1.3 x")
+
+
+def _share_within(rs, factor: float) -> float:
+    """Return the % of trials rs whose scan took at most `factor` times its raster's ticks."""
+    return 100 * float(np.mean([r["scan_ticks"] <= factor * r["ticks"] for r in rs]))
 
 
 def _by_offset(pool, lines):

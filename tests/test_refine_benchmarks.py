@@ -46,3 +46,16 @@ def test_the_false_positives_are_listed_with_where_they_lie():
     assert len(listed) >= 1
     assert int(head.split()[1]) == len(listed) == round(12 * fp_per_episode)
     assert all("injection " in line and "nearest node " in line for line in listed)
+
+
+def test_the_physics_limit_prints_each_shapes_time_against_its_raster():
+    r = run("bench_physics_limit.py", "--stream", "valid", "--episodes", "2", "--depths-cm", "1",
+            "--activities-mbq", "2", "--moves", "none", "gain")
+    assert r.returncode == 0, r.stderr[-2000:]
+    shapes = [line for line in r.stdout.splitlines() if line.startswith(("one line:", ">= 2"))]
+    assert shapes, r.stdout
+    ratios = [float(line.split("median ")[-1].split(" x")[0]) for line in shapes]
+    within = [float(line.split("raster, ")[1].split(" %")[0]) for line in shapes]
+    half = len(shapes) // 2  # the raster's lines first, then the count-aware expert's
+    assert ratios[:half] == [1.0] * half and within[:half] == [100.0] * half
+    assert all(x > 1.0 for x in ratios[half:]), shapes  # the passes take their time
