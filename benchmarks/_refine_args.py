@@ -50,6 +50,10 @@ def add_refine_arguments(ap: argparse.ArgumentParser) -> None:
                     f"one is weighed; default {d.decide_lr:g})")
     ap.add_argument("--decide-ambiguity-mm", type=float, default=1000 * d.decide_ambiguity_m,
                     help="move gain: see --decide-lr")
+    ap.add_argument("--budget-x", type=float, default=d.budget_x,
+                    help="move gain: the whole scan at most this many times the raster's "
+                    "duration, moves that would end later not taken (0: no budget; default "
+                    f"{d.budget_x:g})")
     ap.add_argument("--transit-speed-cm-s", type=float, default=100 * d.transit_speed_m_s,
                     help="move gain: the speed between passes (to a pass, down and up; 0: the "
                     "expert's 1 cm/s)")
@@ -82,6 +86,7 @@ def _settings(args: argparse.Namespace) -> dict:
             "near_standoff_m": args.near_standoff_cm / 100,
             "search_passes": args.search_passes, "search_lr": args.search_lr,
             "decide_lr": args.decide_lr, "decide_ambiguity_m": args.decide_ambiguity_mm / 1000,
+            "budget_x": args.budget_x,
             "transit_speed_m_s": args.transit_speed_cm_s / 100, "tilt_deg": args.tilt_deg}
 
 

@@ -41,7 +41,7 @@ MOVES = ("none", "cross", "dwell", "gain")
 # RefineConfig's settings of move "gain" alone (GeneratorConfig.to_json leaves them out else)
 GAIN_KEYS = ("reaches_m", "min_gain_nats", "gain_options", "resolution_m", "near_standoff_m",
              "search_passes", "search_lr", "transit_speed_m_s", "tilt_deg", "decide_lr",
-             "decide_ambiguity_m")
+             "decide_ambiguity_m", "budget_x")
 # the moves move "gain" weighs: a crossing pass at the scan's standoff, a dwell, a crossing
 # pass nearer the tissue, a pass along the raster's lines nearer the tissue, a crossing pass
 # there and back at the scan's standoff with the probe tilted to either side
@@ -105,6 +105,10 @@ class RefineConfig:
     # none is, every candidate is weighed
     decide_lr: float = 0.0
     decide_ambiguity_m: float = 0.004
+    # move "gain": the whole scan (raster and moves) takes at most budget_x times the
+    # raster's duration: a move (or search pass) that would end later is not taken; 0: no
+    # budget (the moves end when nothing is worth its time)
+    budget_x: float = 0.0
 
     def __post_init__(self) -> None:
         if self.move not in MOVES:
@@ -115,12 +119,13 @@ class RefineConfig:
                 and self.min_gain_nats >= 0 and self.resolution_m > 0
                 and self.search_passes >= 0 and self.search_lr > 0
                 and self.transit_speed_m_s >= 0 and 0 < self.tilt_deg <= 45
-                and self.decide_lr >= 0 and self.decide_ambiguity_m >= 0):
+                and self.decide_lr >= 0 and self.decide_ambiguity_m >= 0
+                and (self.budget_x == 0 or self.budget_x >= 1)):
             raise ValueError("open_lr, cross_half_m, dwell_s, reaches_m, resolution_m, "
                              "search_lr must be > 0, ambiguity_m, max_moves, min_gain_nats, "
                              "decide_lr, decide_ambiguity_m, "
                              "search_passes and transit_speed_m_s >= 0, rounds >= 1, "
-                             "0 < tilt_deg <= 45")
+                             "0 < tilt_deg <= 45, budget_x 0 (none) or >= 1")
         if not self.gain_options or not set(self.gain_options) <= set(GAIN_OPTIONS):
             raise ValueError(f"gain_options: some of {', '.join(GAIN_OPTIONS)}, got "
                              f"{self.gain_options!r}")
@@ -429,7 +434,8 @@ def gain_extension(planned: PlannedPath, scan, plane, surface, probe, injection,
     to either side across the raster); its cost: its duration. Greedily, the option of most
     gain per second over all candidates is taken (when it gains at least
     `cfg.min_gain_nats`), its information added, and so on while any is worth it, each
-    candidate looked at once, at most `cfg.max_moves`; a decided candidate
+    candidate looked at once, at most `cfg.max_moves`, and each move (and search pass) only
+    while it ends within the time budget (`cfg.budget_x`); a decided candidate
     (`cfg.decide_lr`, `cfg.decide_ambiguity_m`) is not looked at, its counts still in the
     model. Returns the extension (or None) and the moves.
     """
@@ -448,7 +454,8 @@ def gain_extension(planned: PlannedPath, scan, plane, surface, probe, injection,
             return None, 0
         legs = _search_legs(scan, [], plane.to_uv(planned.surface_world[-1, :2]),
                             expert.standoff_m, plane, surface, probe, injection, amps,
-                            region_xy, cfg, expert, heading_world, _across(raster_angle_deg))
+                            region_xy, cfg, expert, heading_world, _across(raster_angle_deg),
+                            _budget_s(planned, cfg, expert))
         return _assemble(planned, legs, 1.0 / expert.control_rate_hz), len(legs)
     nodes = np.stack([f.mle for f in found])
     act = np.array([max(f.activity_mbq, 1e-3) for f in found])
@@ -480,7 +487,7 @@ def gain_extension(planned: PlannedPath, scan, plane, surface, probe, injection,
     left = [k for k, f in enumerate(found)
             if not (cfg.decide_lr and f.lr >= cfg.decide_lr
                     and f.ambiguity_m <= cfg.decide_ambiguity_m)]
-    legs, standoff = [], expert.standoff_m
+    legs, standoff, budget_s = [], expert.standoff_m, _budget_s(planned, cfg, expert)
     while left and len(legs) < cfg.max_moves:
         best = None  # (gain per second, candidate, leg)
         for k in left:
@@ -492,7 +499,7 @@ def gain_extension(planned: PlannedPath, scan, plane, surface, probe, injection,
                 leg = _leg(at, xy, kind, reach, plane, surface, expert, heading_world, across,
                            standoff, cfg.near_standoff_m, cfg.transit_speed_m_s,
                            cfg.tilt_deg)
-                if leg is None:
+                if leg is None or len(leg[0]) * dt > budget_s:
                     continue
                 sc = _probe_scan(leg[1], leg[2], dt)
                 gain = float(np.mean([
@@ -508,6 +515,7 @@ def gain_extension(planned: PlannedPath, scan, plane, surface, probe, injection,
         _, k, leg, kind = best
         standoff = cfg.near_standoff_m if kind in ("near", "along") else expert.standoff_m
         legs.append(leg)
+        budget_s -= len(leg[0]) * dt
         sc = _probe_scan(leg[1], leg[2], dt)
         bases = [[b + information(sc, h) for h, b in zip(hk, bk, strict=True)]
                  for hk, bk in zip(hyps, bases, strict=True)]
@@ -516,8 +524,15 @@ def gain_extension(planned: PlannedPath, scan, plane, surface, probe, injection,
     if cfg.search_passes:
         legs += _search_legs(scan, [_probe_scan(q[1], q[2], dt) for q in legs], at, standoff,
                              plane, surface, probe, injection, amps, region_xy, cfg, expert,
-                             heading_world, across)
+                             heading_world, across, budget_s)
     return _assemble(planned, legs, dt), len(legs)
+
+
+def _budget_s(planned: PlannedPath, cfg: RefineConfig, expert: ExpertConfig) -> float:
+    """Return the seconds the moves may take after `planned` (RefineConfig.budget_x; inf: none)."""
+    if not cfg.budget_x:
+        return math.inf
+    return (cfg.budget_x - 1.0) * len(planned.time_s) / expert.control_rate_hz
 
 
 def _fixed_templates(sc, probe, injection) -> np.ndarray:
@@ -561,13 +576,15 @@ def _expected_lr(info) -> np.ndarray:
 
 
 def _search_legs(scan, taken, at, standoff, plane, surface, probe, injection, amps, region_xy,
-                 cfg: RefineConfig, expert: ExpertConfig, heading_world, across) -> list:
+                 cfg: RefineConfig, expert: ExpertConfig, heading_world, across,
+                 budget_s: float = math.inf) -> list:
     """Plan the search passes of move "gain" (RefineConfig.search_passes) from `at` (uv).
 
     The points under the target area at the detection limit's depth whose expected 2 ln LR
     from the scan (and the moves `taken`; `_expected_lr`) stays below cfg.search_lr: a pass
     along the raster's lines at cfg.near_standoff_m through their middle, reaching over
-    them, then the points it leaves blind, and so on.
+    them (or half as far, where that leaves the tissue or takes more than `budget_s`
+    seconds), then the points it leaves blind, and so on while the passes fit in `budget_s`.
     """
     from gammapilot.client.localise import DetectionRule, LocaliseConfig, _candidates, _region
 
@@ -598,11 +615,14 @@ def _search_legs(scan, taken, at, standoff, plane, surface, probe, injection, am
         for r in (reach, reach / 2):
             leg = _leg(at, centre, "along", r, plane, surface, expert, heading_world, across,
                        standoff, cfg.near_standoff_m, cfg.transit_speed_m_s)
+            if leg is not None and len(leg[0]) * dt > budget_s:
+                leg = None
             if leg is not None:
                 break
         if leg is None:
             break
         legs.append(leg)
+        budget_s -= len(leg[0]) * dt
         info = tuple(a + b for a, b in zip(info, information(_probe_scan(leg[1], leg[2], dt)),
                                            strict=True))
         at, standoff = plane.to_uv(leg[2][-1, :2]), cfg.near_standoff_m

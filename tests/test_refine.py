@@ -208,6 +208,25 @@ def test_a_decided_candidate_gets_no_move_an_undecided_one_does():
     assert gain_extension(planned, line, *args, decide, EXPERT, HEADING)[1] == 1
 
 
+def test_the_moves_end_within_the_time_budget():
+    from gammapilot.sim_harness.refine import gain_extension
+
+    planned = raster()  # 6 s of raster; a node beside it that one line leaves open
+    line = counted(planned, np.array([0.008, 0.009, -0.012]))
+    args = (PLANE, Flat(), PROBE, None, None)
+    free, n_free = gain_extension(planned, line, *args, RefineConfig(move="gain"), EXPERT,
+                                  HEADING)
+    raster_s, free_s = len(planned.time_s) * 0.1, len(free.time_s) * 0.1
+    assert n_free == 1 and raster_s < free_s < 2 * raster_s  # a near pass of 8.1 s
+    for budget_x, moves in ((1.2, 0), (2.0, 0), (3.0, 1)):  # 1.2 and 6.1 s: it does not fit
+        ext, n = gain_extension(planned, line, *args, RefineConfig(move="gain", budget_x=budget_x),
+                                EXPERT, HEADING)
+        took = 0.0 if ext is None else len(ext.time_s) * 0.1
+        assert n == moves and took <= (budget_x - 1) * raster_s + 1e-9, (budget_x, took)
+    with pytest.raises(ValueError, match="budget_x 0"):
+        RefineConfig(move="gain", budget_x=0.5)
+
+
 def test_the_gain_planners_threshold_and_options_are_checked():
     with pytest.raises(ValueError, match="min_gain_nats"):
         RefineConfig(move="gain", min_gain_nats=-1)
