@@ -37,7 +37,8 @@ import sys
 import time
 from pathlib import Path
 
-PARTS = ("render", "policy", "expert", "checks", "counts", "safety", "ik", "telemetry")
+PARTS = ("render", "policy", "expert", "checks", "counts", "posterior", "safety", "ik",
+         "telemetry")
 HERE = Path(__file__).resolve()
 
 
@@ -66,7 +67,8 @@ class _OneByOne:
         return self._client.info()
 
 
-def _measure(make_policy, gen, episodes, clock: str, server_pid: int | None) -> dict:
+def _measure(make_policy, gen, episodes, clock: str, server_pid: int | None,
+             posterior: bool = False) -> dict:
     """Run the episodes; ticks, wall and CPU per tick (harness, server) and the parts."""
     import gammapilot.sim_harness.rollout as R
     from gammapilot.contract.telemetry import encode_step
@@ -86,7 +88,8 @@ def _measure(make_policy, gen, episodes, clock: str, server_pid: int | None) -> 
     def publish(kind, payload, episode):
         return encode_step(payload, "bench", episode, "x") if kind == "step" else None
 
-    harness = R.Harness(gen, R.RolloutConfig(), publish)
+    harness = R.Harness(gen, R.RolloutConfig(posterior=True) if posterior else R.RolloutConfig(),
+                        publish)
     for e in episodes:
         harness.draw(e)  # built before the timing (a checkout that keeps no draws re-draws)
     parts: dict[str, float] = {}
@@ -115,8 +118,14 @@ def worker(args: argparse.Namespace) -> None:
     from gammapilot.sim_harness.rollout import ExpertPolicy, ServicePolicy
 
     gen = GeneratorConfig()
-    out = {"expert (in process)": _measure(lambda: ExpertPolicy(gen.action_horizon), gen,
-                                          args.episodes, args.clock, None)}
+    variants = [False, True] if args.posterior else [False]
+
+    def named(row: str, posterior: bool) -> str:
+        return f"{row} + posterior" if posterior else row
+
+    out = {named("expert (in process)", p): _measure(lambda: ExpertPolicy(gen.action_horizon),
+                                                     gen, args.episodes, args.clock, None, p)
+           for p in variants}
     if args.model:
         from gammapilot.client.policy_client import PolicyClient
 
@@ -135,7 +144,9 @@ def worker(args: argparse.Namespace) -> None:
                 rows = {"service": lambda: ServicePolicy(client),
                         "service, one by one": lambda: ServicePolicy(_OneByOne(client))}
                 for name, make in rows.items():
-                    out[name] = _measure(make, g, args.episodes, args.clock, proc.pid)
+                    for p in variants:  # with and without, side by side in this pass
+                        out[named(name, p)] = _measure(make, g, args.episodes, args.clock,
+                                                       proc.pid, p)
         finally:
             proc.terminate()
             proc.wait(10)
@@ -148,6 +159,8 @@ def _run_pass(tree: Path | None, args: argparse.Namespace) -> dict:
     if args.model:
         cmd += ["--model", str(Path(args.model).resolve())]
     cmd += [f"--serve-arg={a}" for a in args.serve_arg]
+    if args.posterior:
+        cmd.append("--posterior")
     env = dict(os.environ)
     if tree is not None:
         env["PYTHONPATH"] = str(tree) + os.pathsep + env.get("PYTHONPATH", "")
@@ -172,6 +185,9 @@ def main() -> None:
                     help="what the per-part columns measure (default wall)")
     ap.add_argument("--serve-arg", action="append", default=[], metavar="FLAG",
                     help="an extra `gammapilot serve` flag (repeat; write --serve-arg=--flag)")
+    ap.add_argument("--posterior", action="store_true",
+                    help="also each row with the node posterior updated every tick "
+                    "(RolloutConfig.posterior; its part: posterior)")
     ap.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.worker:
@@ -202,20 +218,22 @@ def _print(totals: dict, args: argparse.Namespace, compared: bool) -> None:
     load = " ".join(f"{x:.1f}" for x in os.getloadavg())
     print(f"cores: {os.cpu_count()}, episodes {args.episodes}, {args.rounds} round(s), "
           f"parts: {args.clock} clock, load average at the end {load}")
+    w = max([22, *(len(row) for _, row in totals)])
     head = (f"{'code':10s} " if compared else "") + (
-        f"{'policy':22s} {'ticks':>5s} {'Hz':>6s} {'ms/tick':>7s} {'CPU ms':>7s} "
-        f"{'svc CPU':>7s} " + " ".join(f"{c:>7s}" for c in (*PARTS, "other")))
+        f"{'policy':{w}s} {'ticks':>5s} {'Hz':>6s} {'ms/tick':>7s} {'CPU ms':>7s} "
+        f"{'svc CPU':>7s} " + " ".join(f"{c:>{max(7, len(c))}s}" for c in (*PARTS, "other")))
     print(head)
     for (label, row), t in totals.items():
         n = max(t["ticks"], 1)
         ms = 1000 * t["wall"] / n
         parts = {k: v / n for k, v in t["parts"].items()}
-        shown = [f"{parts[c]:7.2f}" if c in parts else f"{'-':>7s}" for c in PARTS]
+        shown = [f"{parts[c]:{max(7, len(c))}.2f}" if c in parts else f"{'-':>{max(7, len(c))}s}"
+                 for c in PARTS]
         other = (1000 * (t["wall"] if args.clock == "wall" else t["cpu"]) / n
                  - sum(parts.get(c, 0.0) for c in PARTS))
         svc = f"{1000 * t['server_cpu'] / n:7.2f}" if t["server_cpu"] else f"{'-':>7s}"
         print((f"{label:10s} " if compared else "")
-              + f"{row:22s} {t['ticks']:5d} {1000 / ms:6.1f} {ms:7.2f} "
+              + f"{row:{w}s} {t['ticks']:5d} {1000 / ms:6.1f} {ms:7.2f} "
               f"{1000 * t['cpu'] / n:7.2f} {svc} " + " ".join(shown) + f" {other:7.2f}")
     print("(ms per tick; Hz and ms/tick: wall clock over the ticks; CPU ms: the harness "
           "process; svc CPU: the service process)")

@@ -36,6 +36,7 @@ from typing import Any
 
 import numpy as np
 
+from gammapilot.client.gamma import probe_axis
 from gammapilot.client.scan_policy import (
     Action,
     Guess,
@@ -103,6 +104,9 @@ class RolloutConfig:
     stream: str = "held_out"
     # what a real robot sees that the simulator does not (sim_harness.perturb; default: none)
     perturbation: Perturbation = dataclasses.field(default_factory=Perturbation)
+    # keep client.posterior.NodePosterior over the target area, updated from every tick's
+    # counts (timed as the part "posterior"; its last state in the summary's `posterior`)
+    posterior: bool = False
 
     def __post_init__(self) -> None:
         if self.stream not in STREAMS:
@@ -401,6 +405,8 @@ class _EpisodeRun:
         self.timing = {"render": 0.0, "policy": 0.0, "ik": 0.0, "safety": 0.0, "telemetry": 0.0,
                        "checks": 0.0, "expert": 0.0}
         self.counter = episode_counter(gen, world, ep, cfg.seed, stream, episode)
+        self.posterior = (episode_posterior(gen, world, ep)
+                          if cfg.posterior and self.counter is not None else None)
         # a policy that reads no image (the expert, the zero reference) gets none rendered,
         # unless the telemetry, a recorder or a perturbation takes the frames: the same
         # episode without most of its CPU time
@@ -556,7 +562,13 @@ class _EpisodeRun:
             return None
         t0 = time.perf_counter()
         n = int(self.counter.counts(tip_pose_world)[0])
-        self.timing["counts"] = self.timing.get("counts", 0.0) + time.perf_counter() - t0
+        t1 = time.perf_counter()
+        self.timing["counts"] = self.timing.get("counts", 0.0) + t1 - t0
+        if self.posterior is not None:  # what the counts so far say, this tick's added
+            self.posterior.update(tip_pose_world[None, :3], probe_axis(tip_pose_world[None]),
+                                  [n], self.dt)
+            self.timing["posterior"] = (self.timing.get("posterior", 0.0)
+                                        + time.perf_counter() - t1)
         return n
 
     def tick(self, tick: int) -> TickRecord:
@@ -726,6 +738,7 @@ class Harness:
             "timing_ms_per_tick": {k: 1000 * v / max(ticks, 1) for k, v in loop.timing.items()},
             **radiation_summary(gen, ep),
             **perturbation_summary(loop.perturber),
+            **({"posterior": loop.posterior.summary()} if loop.posterior is not None else {}),
         }
 
     def close(self) -> None:
@@ -746,6 +759,36 @@ def episode_counter(gen: GeneratorConfig, world, ep: Episode, seed: int, stream:
         return None
     return ProbeCounter(world, ep.sources, gen.radiation.probe, gen.expert.control_rate_hz,
                         episode_counts_rng(seed, stream, episode))
+
+
+def episode_posterior(gen: GeneratorConfig, world, ep: Episode, grid_step_m: float | None = None):
+    """Return the episode's client.posterior.NodePosterior over its target area.
+
+    Its grid (PosteriorConfig's step, or `grid_step_m`) projected onto the tissue (the points
+    off it left out), the node's depths and
+    activities, the background's and the injection site's values spanning the ranges the
+    episodes draw (gen.radiation.sources), the injection site known (as the localiser has it).
+    """
+    from gammapilot.client.posterior import NodePosterior, PosteriorConfig, grid_xy
+    from gammapilot.sim_harness.refine import injection_of
+
+    src = gen.radiation.sources
+    probe = gen.radiation.probe
+    base = PosteriorConfig() if grid_step_m is None else PosteriorConfig(grid_step_m=grid_step_m)
+    cfg = dataclasses.replace(
+        base,
+        depths_m=tuple(float(d) for d in np.linspace(*src.depth_m, len(base.depths_m))),
+        activities_mbq=tuple(float(a) for a in np.geomspace(*src.node_activity_mbq,
+                                                            len(base.activities_mbq))),
+        background_cps=tuple(probe.background_cps(c) for c in
+                             np.linspace(*src.background_mbq_per_m3, len(base.background_cps))),
+        injection_mbq=tuple(float(a) for a in np.linspace(*src.injection_activity_mbq,
+                                                          len(base.injection_mbq))))
+    xy = grid_xy(np.asarray(ep.polygon.exterior.coords), cfg.grid_step_m)
+    pts, nrm, hit = world.project_down(xy)
+    if not hit.any():
+        raise ValueError("posterior: the target area's grid misses the tissue")
+    return NodePosterior(pts[hit], nrm[hit], probe, cfg, injection_of(ep.sources))
 
 
 def episode_counts_rng(seed: int, stream: str, episode: int) -> np.random.Generator:

@@ -100,6 +100,11 @@ def register(sub: argparse._SubParsersAction) -> None:
                    "counts leave a node open (generate --refine; default none); the time "
                    "limit follows the longer plan")
     add_refine_set_argument(r)
+    r.add_argument("--posterior", action="store_true",
+                   help="keep the posterior over where a node lies (client/posterior.py), "
+                   "updated from every tick's counts; its last state in each summary's "
+                   "`posterior` (p_present, the mean position, the spread) and its cost per "
+                   "tick in `timing_ms_per_tick`")
     from gammapilot.sim_harness.perturbation import add_perturb_argument
 
     add_perturb_argument(r)
@@ -189,6 +194,8 @@ def _rollout(args: argparse.Namespace) -> int:
     scenes = episode_scenes(args)
     perturbation = parse_perturbation(args.perturb)
     refine_config(args.refine, args.refine_set)  # bad settings refused before any session
+    if args.posterior and args.no_counts:
+        raise ValueError("--posterior: it is updated from the counts; drop --no-counts")
     shown = ("policy", "episode", "stream", "scene", "ticks", "end_reason", "holds_ik",
              "contacts")
     summaries = run_rollouts(
@@ -196,7 +203,7 @@ def _rollout(args: argparse.Namespace) -> int:
         run=run,
         rollout=RolloutConfig(episodes=args.episodes, seed=args.seed, stream=args.stream,
                               telemetry_images=not args.no_images, telemetry_depth=args.depth,
-                              perturbation=perturbation),
+                              perturbation=perturbation, posterior=args.posterior),
         scenes=scenes,
         scan=scan_cfg,
         label=label,
