@@ -9,10 +9,10 @@ expert's whole plan) without rendering, its counts drawn per tick from the episo
 stream, and client/posterior.py's posterior (built as `gammapilot rollout --posterior` builds
 it: sim_harness.rollout.episode_posterior) is updated tick by tick. Per episode kind (a
 detectable node, >= 1 MBq at <= 2 cm; only fainter or deeper nodes; none): the share whose
-posterior says a node is there (p_present >= 0.5), beside the share where the localiser,
-fitting the whole scan afterwards, finds one; the x-y distance from the posterior's mean to
-the nearest detectable node; and the CPU time of an update (time.process_time, per tick, on
-this machine beside whatever else runs). A progress bar on stderr.
+posterior says a node is there (p_present >= 0.5, and >= 0.95), beside the share where the
+localiser, fitting the whole scan afterwards, finds one; the x-y distance from the
+posterior's mean to the nearest detectable node; and the CPU time of an update
+(time.process_time, per tick, on this machine beside whatever else runs). A progress bar on stderr.
 """
 
 from __future__ import annotations
@@ -96,19 +96,19 @@ def main() -> int:
             w.close()
     print(f"\n{len(rows)} {args.stream} episodes, the expert's plan: {args.refine}, grid "
           f"{args.grid_mm:g} mm")
-    print("| episodes | n | posterior: a node (p >= 0.5) | localiser: a node found | "
-          "median x-y error of the posterior mean mm |")
-    print("|---|---|---|---|---|")
+    print("| episodes | n | posterior: a node (p >= 0.5) | (p >= 0.95) | localiser: a node "
+          "found | median x-y error of the posterior mean mm |")
+    print("|---|---|---|---|---|---|")
     for kind in ("a detectable node", "only fainter nodes", "no node"):
         rs = [r for r in rows if r["kind"] == kind]
         if not rs:
             continue
         err = [r["err_m"] for r in rs if np.isfinite(r["err_m"])]
-        print(f"| {kind} | {len(rs)} | {100 * np.mean([r['p'] >= 0.5 for r in rs]):.0f} % | "
-              f"{100 * np.mean([r['localised'] for r in rs]):.0f} % | "
-              f"{1000 * np.median(err):.1f} |" if err else
-              f"| {kind} | {len(rs)} | {100 * np.mean([r['p'] >= 0.5 for r in rs]):.0f} % | "
-              f"{100 * np.mean([r['localised'] for r in rs]):.0f} % | - |")
+        shares = [100 * np.mean([r["p"] >= 0.5 for r in rs]),
+                  100 * np.mean([r["p"] >= 0.95 for r in rs]),
+                  100 * np.mean([r["localised"] for r in rs])]
+        print(f"| {kind} | {len(rs)} | " + " | ".join(f"{x:.0f} %" for x in shares)
+              + (f" | {1000 * np.median(err):.1f} |" if err else " | - |"))
     ms = np.concatenate([r["ms"] for r in rows])
     hyp = [r["hypotheses"] for r in rows]
     print(f"\nhypotheses per episode: median {np.median(hyp):.0f}, max {max(hyp)}; CPU per "

@@ -59,3 +59,16 @@ def test_the_physics_limit_prints_each_shapes_time_against_its_raster():
     half = len(shapes) // 2  # the raster's lines first, then the count-aware expert's
     assert ratios[:half] == [1.0] * half and within[:half] == [100.0] * half
     assert all(x > 1.0 for x in ratios[half:]), shapes  # the passes take their time
+
+
+def test_the_posterior_benchmark_prints_its_verdicts_and_cost_per_tick():
+    r = run("bench_posterior.py", "--episodes", "4")
+    assert r.returncode == 0, r.stderr[-2000:]
+    rows = [line.split("|") for line in r.stdout.splitlines()
+            if line.startswith(("| a detectable", "| only", "| no node"))]
+    assert sum(int(row[2]) for row in rows) == 4
+    detectable = next(row for row in rows if row[1].strip() == "a detectable node")
+    assert detectable[3].strip() == "100 %"  # the first held-out episodes' nodes: all seen
+    cost = next(line for line in r.stdout.splitlines() if line.startswith("hypotheses"))
+    assert float(cost.split("median ")[-1].split(" ms")[0]) > 0
+    assert run("bench_posterior.py", "--episodes", "0").returncode != 0
