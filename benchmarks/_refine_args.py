@@ -97,6 +97,10 @@ def add_split_argument(ap: argparse.ArgumentParser) -> None:
                     "found node as two this far apart, kept where the counts say so "
                     "(client.localise.LocaliseConfig.split_m; default 0: off, as the metrics "
                     "client localises)")
+    ap.add_argument("--separation-xy", action="store_true",
+                    help="the localisation of the whole scan takes a node within "
+                    "LocaliseConfig.min_separation_m of another in x-y, at any depth, for "
+                    "that node (LocaliseConfig.separation_xy; default: in 3-D)")
 
 
 def localise_settings(args: argparse.Namespace):
@@ -105,4 +109,4 @@ def localise_settings(args: argparse.Namespace):
 
     if args.split_mm < 0:
         raise SystemExit(f"error: --split-mm: must be >= 0, got {args.split_mm:g}")
-    return LocaliseConfig(split_m=args.split_mm / 1000)
+    return LocaliseConfig(split_m=args.split_mm / 1000, separation_xy=args.separation_xy)

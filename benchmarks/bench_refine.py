@@ -156,7 +156,8 @@ def main() -> int:
         for w in worlds.values():
             w.close()
     print(f"{args.episodes} episodes of seed {args.seed}'s {args.stream} stream; refine "
-          f"settings {cfg_kw}; split {args.split_mm:g} mm; nodes >= 1 MBq at <= 2 cm")
+          f"settings {cfg_kw}; split {args.split_mm:g} mm; separation "
+          f"{'x-y' if args.separation_xy else '3-D'}; nodes >= 1 MBq at <= 2 cm")
     print("| move | detectable nodes found | median error mm | false pos./ep. | episodes all "
           "found | moves/ep. | added time % of the raster's | planning s/ep. (median) |")
     print("|---|---|---|---|---|---|---|---|")

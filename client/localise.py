@@ -46,6 +46,10 @@ class LocaliseConfig:
     threshold: float = 25.0
     max_nodes: int = 4
     min_separation_m: float = 0.012
+    # min_separation_m measured in x-y only: a node found under or over another one, at
+    # another depth, is that node (the residual a strong node leaves near the probe), not a
+    # second one (False: in 3-D, as before)
+    separation_xy: bool = False
     em_iterations: int = 80
     # What is known of where a node can be: 0.5-3 cm below the surface along the inward
     # normal (the anatomy's range, sim_harness SourceConfig.depth_m), and, where the episode
@@ -336,7 +340,7 @@ def localise(scan: Scan, probe: ProbeModel, injection: Mapping[str, Any] | None 
         if last_lr < cfg.threshold and not (cfg.joint_refit and found):
             break
         if not cfg.joint_refit:
-            if any(np.linalg.norm(x - f.mle) < cfg.min_separation_m for f in found):
+            if _too_close([f.mle for f in found] + [x], cfg):
                 break  # the residual of a node already found, not another one
             reach, mean = _ambiguity(scan, probe, counts, F0, x, upper, cfg, region)
             found.append(Found(mean if cfg.position == "mean" else x, a, last_lr, reach, x))
@@ -355,8 +359,7 @@ def localise(scan: Scan, probe: ProbeModel, injection: Mapping[str, Any] | None 
         ll1, lrs = _node_lrs(scan, probe, counts, fixed, pos, upper, cfg)
         if found:
             last_lr = 2 * (ll1 - ll0)
-        close = any(np.linalg.norm(p - q) < cfg.min_separation_m
-                    for i, p in enumerate(pos) for q in pos[:i])
+        close = _too_close(pos, cfg)
         if last_lr < cfg.threshold or close or min(lrs) < cfg.threshold:
             break  # the residual of a node already found (or noise), not another one
         found = [Found(p, 0.0, lr, 0.0, p) for p, lr in zip(pos, lrs, strict=True)]
@@ -399,6 +402,16 @@ def _node_lrs(scan: Scan, probe: ProbeModel, counts: np.ndarray, fixed: list[np.
     return full, [2 * (full - ll(fixed + Fn[:k] + Fn[k + 1:])) for k in range(len(pos))]
 
 
+def _too_close(pos: Sequence[np.ndarray], cfg: LocaliseConfig) -> bool:
+    """Return whether any two of the positions lie within cfg.min_separation_m.
+
+    In 3-D, or in x-y with cfg.separation_xy.
+    """
+    dims = slice(0, 2) if cfg.separation_xy else slice(0, 3)
+    return any(np.linalg.norm(p[dims] - q[dims]) < cfg.min_separation_m
+               for i, p in enumerate(pos) for q in pos[:i])
+
+
 def _split(scan: Scan, probe: ProbeModel, counts: np.ndarray, fixed: list[np.ndarray],
            found: list[Found], upper: np.ndarray, cfg: LocaliseConfig, region=None
            ) -> list[Found]:
@@ -423,8 +436,7 @@ def _split(scan: Scan, probe: ProbeModel, counts: np.ndarray, fixed: list[np.nda
             start = pos[:k] + halves + pos[k + 1:]
             new = _refit_jointly(scan, probe, counts, fixed, start, upper, cfg, region)
             ll1, new_lrs = _node_lrs(scan, probe, counts, fixed, new, upper, cfg)
-            close = any(np.linalg.norm(p - q) < cfg.min_separation_m
-                        for i, p in enumerate(new) for q in new[:i])
+            close = _too_close(new, cfg)
             if (2 * (ll1 - ll0) >= cfg.threshold and min(new_lrs) >= cfg.threshold
                     and not close and (best is None or ll1 > best[0])):
                 best = (ll1, new, new_lrs)

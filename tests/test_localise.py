@@ -312,3 +312,15 @@ def test_the_split_leaves_a_bright_single_node_and_background_alone():
                             cfg=cfg)
         assert len(found) == 1, [f.position for f in found]
     assert localise(raster_scan(None), PROBE, cfg=cfg)[0] == []
+
+
+def test_in_x_y_separation_a_node_stacked_over_another_is_taken_for_it():
+    # 1 cm apart in x-y, 0.5 and 2.5 cm deep: 2.2 cm apart in 3-D, both found there; with
+    # separation_xy (min_separation_m 1.2 cm in x-y) the second is that node's residual
+    stacked = np.array([(0.0, -0.01, -0.005), (0.0, 0.0, -0.025)])
+    scan = raster_scan_of(stacked, activity=3.0)
+    found_3d, _ = localise(scan, PROBE)
+    found_xy, _ = localise(scan, PROBE, cfg=LocaliseConfig(separation_xy=True))
+    assert len(found_3d) == 2 and match(found_3d, stacked, np.full(2, 3.0),
+                                        np.array([0.005, 0.025]))["nodes_found"] == 2
+    assert len(found_xy) == 1, [f.position for f in found_xy]
