@@ -147,7 +147,8 @@ def count_rate_map(path: str | Path, summary: Mapping[str, Any], steps,
     """Draw a top view of the count rate [cps] where the probe axis met the tissue.
 
     With the target area, the true nodes (sized by activity, the detectable ones filled) and the
-    found ones; None without counts.
+    found ones, and where the summary holds the node posterior (`rollout --posterior`) its
+    probability of a node and, when at least 1/2, its mean and spread; None without counts.
     """
     if not steps or "counts" not in steps[0] or "nodes" not in metrics:
         return None
@@ -183,11 +184,19 @@ def count_rate_map(path: str | Path, summary: Mapping[str, Any], steps,
     found = np.asarray(metrics["found_world"], float).reshape(-1, 3) * 100
     if len(found):
         ax.plot(found[:, 0], found[:, 1], "x", color="lime", ms=9, mew=2, label="found")
+    post = summary.get("posterior")  # `rollout --posterior`: its state at the scan's end
+    if post and post["p_present"] >= 0.5:
+        mx, my = np.asarray(post["mean_world_m"][:2], float) * 100
+        ax.add_patch(plt.Circle((mx, my), max(100 * post["spread_xy_m"], 0.2), fill=False,
+                                color="magenta", lw=1.2, ls="--"))
+        ax.plot([mx], [my], "+", color="magenta", ms=10, mew=2,
+                label="posterior's mean (circle: its spread)")
     ax.set_aspect("equal")
     ax.set_xlabel("world x [cm]")
     ax.set_ylabel("world y [cm]")
     ax.set_title(f"{summary['policy']} episode {summary['episode']}: {metrics['nodes_found']} of "
-                 f"{metrics['nodes']} nodes found, {metrics['false_positives']} false pos.",
+                 f"{metrics['nodes']} nodes found, {metrics['false_positives']} false pos."
+                 + (f"\nposterior: a node with p = {post['p_present']:.2f}" if post else ""),
                  fontsize=9)
     return _save_with_legend_below(fig, ax, path)
 

@@ -98,3 +98,29 @@ def test_the_pictures_draw_the_expert_plans_refine_passes_apart(tmp_path):
     plain = {"policy": "expert", "episode": 0, "polygon_xy": square, "planned_hits_xy": plan}
     assert purple(plain) == purple({**plain, "planned_raster_ticks": 4}) < 10  # all raster
     assert purple({**plain, "planned_raster_ticks": 2}) > 100  # a 4 cm dotted pass, its key
+
+
+def test_the_count_rate_map_marks_the_posteriors_mean_where_it_says_a_node_is(tmp_path):
+    from PIL import Image
+
+    from gammapilot.client.report import count_rate_map
+
+    square = [(0, 0), (0.04, 0), (0.04, 0.04), (0, 0.04), (0, 0)]
+    steps = [{"hit_xy": np.array([0.005 * k, 0.01]), "counts": np.array([k % 3])}
+             for k in range(9)]
+    plain = {"policy": "expert", "episode": 0, "polygon_xy": square, "control_rate_hz": 10.0,
+             "planned_hits_xy": [[0.0, 0.01], [0.04, 0.01]],
+             "radiation": {"sources": {"kind": ["node"], "position_world": [[0.01, 0.03, -0.01]],
+                                       "activity_mbq": [1.0], "depth_m": [0.01]}}}
+    metrics = {"nodes": 1, "detectable": [True], "found_world": [], "nodes_found": 0,
+               "false_positives": 0}
+
+    def magenta(summary):
+        path = count_rate_map(tmp_path / "c.png", summary, steps, metrics)
+        img = np.asarray(Image.open(path).convert("RGB")).astype(int)
+        return int((np.abs(img - [255, 0, 255]).sum(axis=2) < 60).sum())
+
+    post = {"p_present": 0.99, "mean_world_m": [0.03, 0.03, -0.01], "spread_xy_m": 0.003}
+    assert magenta(plain) == 0
+    assert magenta({**plain, "posterior": post}) > 50  # its mark, its circle and their key
+    assert magenta({**plain, "posterior": {**post, "p_present": 0.1}}) == 0  # no node: no mark
