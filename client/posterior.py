@@ -155,6 +155,33 @@ class NodePosterior:
             self._ll1 += c * np.log(lam1) - lam1
         self.ticks += len(counts)
 
+    def track(self, face: np.ndarray, axis: np.ndarray, counts: Sequence[float] | np.ndarray,
+              dt: float) -> dict[str, np.ndarray]:
+        """Add the ticks one at a time; return the posterior after each ([T] arrays).
+
+        p_present [T], mean_world_m [T, 3] (given a node), spread_xy_m [T]: what a learner
+        sees of the counts so far at each tick (as `update`, tick by tick; the same checks).
+        """
+        face = np.asarray(face, float).reshape(-1, 3)
+        axis = np.asarray(axis, float).reshape(-1, 3)
+        counts = np.asarray(counts, float).reshape(-1)
+        if not (len(face) == len(axis) == len(counts)):
+            raise ValueError(f"face, axis, counts: one per tick, got {len(face)}, {len(axis)}, "
+                             f"{len(counts)}")
+        out = {"p_present": np.zeros(len(counts)), "mean_world_m": np.zeros((len(counts), 3)),
+               "spread_xy_m": np.zeros(len(counts))}
+        for t in range(len(counts)):
+            self.update(face[t], axis[t], counts[t : t + 1], dt)
+            out["p_present"][t] = self.p_present
+            out["mean_world_m"][t], out["spread_xy_m"][t] = self._moments()
+        return out
+
+    def _moments(self) -> tuple[np.ndarray, float]:
+        """Return the mean position [3] given a node and its x-y spread (RMS distance, m)."""
+        w = self.position_weights()
+        mean = w @ self.points
+        return mean, float(np.sqrt(w @ ((self.points[:, :2] - mean[:2]) ** 2).sum(1)))
+
     def _log_evidence(self) -> tuple[float, float]:
         """Return log p(counts | no node) and log p(counts | a node), the priors uniform."""
         return (_logmeanexp(self._ll0.ravel()), _logmeanexp(self._ll1.ravel()))
@@ -183,9 +210,7 @@ class NodePosterior:
         ticks, p_present, and given a node: its mean position (world, m), its x-y spread (RMS
         of the x-y distance to the mean, m), the most likely grid point and its probability.
         """
-        w = self.position_weights()
-        mean = w @ self.points
-        spread = float(np.sqrt(w @ ((self.points[:, :2] - mean[:2]) ** 2).sum(1)))
+        mean, spread = self._moments()
         xy = self.map_xy()
         k = int(np.argmax(xy))
         return {"ticks": self.ticks, "p_present": round(self.p_present, 6),

@@ -99,6 +99,9 @@ class GeneratorConfig:
     # the expert's second look after the raster where its counts leave a node open
     # (sim_harness/refine.py); "none": the paper's raster alone
     refine: RefineConfig = dataclasses.field(default_factory=lambda: RefineConfig(move="none"))
+    # record the node posterior (client/posterior.py) after every tick's counts: obs/posterior_p,
+    # obs/posterior_mean_world, obs/posterior_spread_m (what a count-aware learner may read)
+    posterior: bool = False
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "splits", tuple(self.splits))  # JSON gives a list
@@ -112,17 +115,21 @@ class GeneratorConfig:
             raise ValueError("scenes: at least one scene is needed")
         if self.action_horizon < 1:
             raise ValueError(f"action_horizon: must be >= 1, got {self.action_horizon}")
+        if self.posterior and not self.radiation.counts:
+            raise ValueError("posterior: it is made from the counts; they are off")
 
     def to_json(self) -> str:
         """Return the config as JSON text with sorted keys.
 
         `splits` appears only when it leaves a split out, `refine` only when it is on and its
-        information-gain settings only with move "gain", so the datasets made before they
-        existed keep the config text they recorded.
+        information-gain settings only with move "gain", `posterior` only when on, so the
+        datasets made before they existed keep the config text they recorded.
         """
         d = dataclasses.asdict(self)
         if self.splits == SPLITS:
             del d["splits"]
+        if not self.posterior:
+            del d["posterior"]
         if self.refine.move == "none":
             del d["refine"]
         elif self.refine.move != "gain":
@@ -445,6 +452,14 @@ def collect_demo(index: int, cfg: GeneratorConfig, cache: dict[int, Any]) -> tup
         counter = ProbeCounter(world, ep.sources, cfg.radiation.probe,
                                cfg.expert.control_rate_hz, demo_counts_rng(cfg.seed, index))
         counts = counter.counts(rec["pose_world"])
+    posterior = None
+    if cfg.posterior and counts is not None:
+        from gammapilot.client.gamma import probe_axis
+        from gammapilot.sim_harness.refine import episode_posterior
+
+        poses = np.asarray(rec["pose_world"], float)
+        posterior = episode_posterior(cfg, world, ep).track(
+            poses[:, :3], probe_axis(poses), counts, 1.0 / cfg.expert.control_rate_hz)
     poly_xy = np.asarray(ep.polygon.exterior.coords)[:-1]
     demo = Demo(
         index=index,
@@ -464,6 +479,7 @@ def collect_demo(index: int, cfg: GeneratorConfig, cache: dict[int, Any]) -> tup
         demo_config=info,
         counts=counts,
         sources=ep.sources,
+        posterior=posterior,
     )
     return demo, info
 

@@ -12,6 +12,9 @@ Layout (plain h5py can read it):
     target_polygon float64 [P,2] (world x-y, m), target_polygon_world float64 [P,3],
     planned_path_world float64 [M,7]
     obs/counts int64 [T] (the gamma probe's counts per tick; absent when counts are off)
+    obs/posterior_p float64 [T], obs/posterior_mean_world float64 [T,3] m,
+      obs/posterior_spread_m float64 [T] (generate --posterior: client/posterior.py's node
+      posterior after each tick's counts: p of a node, its mean given one, its x-y spread)
     sources/position_world, surface_world, normal_world float64 [S,3], depth_m, activity_mbq
       float64 [S], kind bytes [S] ("node" | "injection"); attrs background_mbq_per_m3,
       background_cps (the radiotracer of sim_harness/radiotracer.py)
@@ -36,6 +39,9 @@ from gammapilot.common.atomic import atomic_path
 from gammapilot.contract.pose import align_sign, make_continuous, n_step_delta
 
 DATASET_VERSION = "1"
+# Demo.posterior's arrays and their datasets under obs/
+POSTERIOR_DATASETS = {"p_present": "posterior_p", "mean_world_m": "posterior_mean_world",
+                      "spread_xy_m": "posterior_spread_m"}
 SPLITS = ("train", "valid", "test")
 PAPER_SPLIT = (120, 40, 90)  # the paper's demonstrations per split, out of 250
 _IMG = {"compression": "gzip", "compression_opts": 4}
@@ -62,6 +68,9 @@ class Demo:
     demo_config: dict[str, Any] = dataclasses.field(default_factory=dict)
     counts: np.ndarray | None = None  # int64 [T] the probe's counts per tick
     sources: Any = None  # sim_harness.radiotracer.Sources
+    # client.posterior.NodePosterior.track's arrays: p_present [T], mean_world_m [T,3],
+    # spread_xy_m [T] (None: not recorded)
+    posterior: dict[str, np.ndarray] | None = None
 
     @property
     def name(self) -> str:
@@ -146,6 +155,9 @@ def write_demo_file(path: str | Path, demo: Demo, root_attrs: Mapping[str, Any],
         g.create_dataset("planned_path_world", data=np.asarray(demo.planned_path_world, np.float64))
         if demo.counts is not None:
             obs.create_dataset("counts", data=np.asarray(demo.counts, np.int64))
+        if demo.posterior is not None:
+            for key, name in POSTERIOR_DATASETS.items():
+                obs.create_dataset(name, data=np.asarray(demo.posterior[key], np.float64))
         if demo.sources is not None:
             _write_sources(g.create_group("sources"), demo.sources)
         _write_masks(f, {demo.name: g.attrs["split"]})

@@ -79,6 +79,10 @@ def register(sub: argparse._SubParsersAction) -> None:
                    "(each move chosen by its expected information per second), or none "
                    "(default: the paper's raster alone); docs/radiotracer.md")
     add_refine_set_argument(g)
+    g.add_argument("--posterior", action="store_true",
+                   help="also record the node posterior after every tick's counts "
+                   "(client/posterior.py: obs/posterior_p, obs/posterior_mean_world, "
+                   "obs/posterior_spread_m): what a count-aware learner may read")
     g.add_argument("--preview", type=int, default=4, help="demonstrations in the picture")
     g.add_argument("--keep-parts", action="store_true", help="keep the per-demo files")
     g.set_defaults(func=_generate)
@@ -167,9 +171,12 @@ def generator_config(args: argparse.Namespace):  # -> sim_harness.collect.Genera
         radiation=dataclasses.replace(base.radiation, counts=not args.no_counts),
         splits=_splits(args.splits),
         refine=refine_config(args.refine, args.refine_set),
+        posterior=args.posterior and not args.no_counts,
     )
     if args.refine != "none" and args.no_counts:
         raise ValueError("--refine: the second look decides from the counts; drop --no-counts")
+    if args.posterior and args.no_counts:
+        raise ValueError("--posterior: it is made from the counts; drop --no-counts")
     return cfg
 
 

@@ -743,3 +743,35 @@ def injection_of(sources) -> dict[str, np.ndarray] | None:
     i = inj[0]
     return {"position": sources.position_world[i], "surface": sources.surface_world[i],
             "normal": sources.normal_world[i]}
+
+
+def episode_posterior(gen, world, ep, grid_step_m: float | None = None):
+    """Return the episode's client.posterior.NodePosterior over its target area.
+
+    Of a sim_harness.collect.GeneratorConfig `gen` (its radiation's sources and probe), the
+    world and the episode (its polygon and sources).
+
+    Its grid (PosteriorConfig's step, or `grid_step_m`) projected onto the tissue (the points
+    off it left out), the node's depths and
+    activities, the background's and the injection site's values spanning the ranges the
+    episodes draw (gen.radiation.sources), the injection site known (as the localiser has it).
+    """
+    from gammapilot.client.posterior import NodePosterior, PosteriorConfig, grid_xy
+
+    src = gen.radiation.sources
+    probe = gen.radiation.probe
+    base = PosteriorConfig() if grid_step_m is None else PosteriorConfig(grid_step_m=grid_step_m)
+    cfg = dataclasses.replace(
+        base,
+        depths_m=tuple(float(d) for d in np.linspace(*src.depth_m, len(base.depths_m))),
+        activities_mbq=tuple(float(a) for a in np.geomspace(*src.node_activity_mbq,
+                                                            len(base.activities_mbq))),
+        background_cps=tuple(probe.background_cps(c) for c in
+                             np.linspace(*src.background_mbq_per_m3, len(base.background_cps))),
+        injection_mbq=tuple(float(a) for a in np.linspace(*src.injection_activity_mbq,
+                                                          len(base.injection_mbq))))
+    xy = grid_xy(np.asarray(ep.polygon.exterior.coords), cfg.grid_step_m)
+    pts, nrm, hit = world.project_down(xy)
+    if not hit.any():
+        raise ValueError("posterior: the target area's grid misses the tissue")
+    return NodePosterior(pts[hit], nrm[hit], probe, cfg, injection_of(ep.sources))

@@ -61,6 +61,7 @@ from gammapilot.sim_harness.collect import (
 from gammapilot.sim_harness.perturbation import Perturbation
 from gammapilot.sim_harness.perturber import EpisodePerturber
 from gammapilot.sim_harness.radiotracer import ProbeCounter
+from gammapilot.sim_harness.refine import episode_posterior
 from gammapilot.sim_harness.safety import Z_AXIS, SafetyConfig, SafetyFilter
 from gammapilot.sim_harness.scenes import SceneSpec
 
@@ -759,36 +760,6 @@ def episode_counter(gen: GeneratorConfig, world, ep: Episode, seed: int, stream:
         return None
     return ProbeCounter(world, ep.sources, gen.radiation.probe, gen.expert.control_rate_hz,
                         episode_counts_rng(seed, stream, episode))
-
-
-def episode_posterior(gen: GeneratorConfig, world, ep: Episode, grid_step_m: float | None = None):
-    """Return the episode's client.posterior.NodePosterior over its target area.
-
-    Its grid (PosteriorConfig's step, or `grid_step_m`) projected onto the tissue (the points
-    off it left out), the node's depths and
-    activities, the background's and the injection site's values spanning the ranges the
-    episodes draw (gen.radiation.sources), the injection site known (as the localiser has it).
-    """
-    from gammapilot.client.posterior import NodePosterior, PosteriorConfig, grid_xy
-    from gammapilot.sim_harness.refine import injection_of
-
-    src = gen.radiation.sources
-    probe = gen.radiation.probe
-    base = PosteriorConfig() if grid_step_m is None else PosteriorConfig(grid_step_m=grid_step_m)
-    cfg = dataclasses.replace(
-        base,
-        depths_m=tuple(float(d) for d in np.linspace(*src.depth_m, len(base.depths_m))),
-        activities_mbq=tuple(float(a) for a in np.geomspace(*src.node_activity_mbq,
-                                                            len(base.activities_mbq))),
-        background_cps=tuple(probe.background_cps(c) for c in
-                             np.linspace(*src.background_mbq_per_m3, len(base.background_cps))),
-        injection_mbq=tuple(float(a) for a in np.linspace(*src.injection_activity_mbq,
-                                                          len(base.injection_mbq))))
-    xy = grid_xy(np.asarray(ep.polygon.exterior.coords), cfg.grid_step_m)
-    pts, nrm, hit = world.project_down(xy)
-    if not hit.any():
-        raise ValueError("posterior: the target area's grid misses the tissue")
-    return NodePosterior(pts[hit], nrm[hit], probe, cfg, injection_of(ep.sources))
 
 
 def episode_counts_rng(seed: int, stream: str, episode: int) -> np.random.Generator:

@@ -182,6 +182,8 @@ CASES = [
     ("rollout-posterior-without-counts",
      "rollout --policy expert --no-references --posterior --no-counts",
      "--posterior: it is updated from the counts; drop --no-counts", ()),
+    ("generate-posterior-without-counts", "generate --posterior --no-counts --out s.h5",
+     "--posterior: it is made from the counts; drop --no-counts", ("s.h5",)),
     ("generate-refine-set-inside-the-safety-filter",
      "generate --refine gain --refine-set near_standoff_m=0.005 --out s.h5",
      "--refine-set: near_standoff_m: at least the safety filter's 0.01 m", ("s.h5",)),

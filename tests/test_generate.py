@@ -288,3 +288,39 @@ def test_demonstrations_record_their_sources_and_counts(dataset):
             assert src["position_world"].shape == (len(kinds), 3)
             recorded = json.loads(g.attrs["demo_config"])["sources"]
             assert np.allclose(recorded["position_world"], src["position_world"][()], atol=1e-6)
+
+
+def test_with_posterior_each_tick_records_what_the_counts_so_far_say(tmp_path):
+    from gammapilot.sim_harness.radiotracer import RadiationConfig
+
+    plain = GeneratorConfig(n_demos=4, scenes=(1,), image_height=24, image_width=24)
+    assert "posterior" not in plain.to_json()  # the datasets made before it keep their config
+    cfg = dataclasses.replace(plain, posterior=True)
+    assert GeneratorConfig.from_json(cfg.to_json()) == cfg
+    with pytest.raises(ValueError, match="posterior: it is made from the counts"):
+        dataclasses.replace(plain, posterior=True, radiation=RadiationConfig(counts=False))
+    out = tmp_path / "p.h5"
+    assert gammapilot.main(["generate", "--n-demos", "4", "--scenes", "1", "--image-size", "24",
+                            "--preview", "0", "--posterior", "--out", str(out)]) == 0
+    checked = 0
+    with h5py.File(out, "r") as f:
+        for name in demo_names(out):
+            obs = f[f"data/{name}/obs"]
+            t = len(obs["counts"])
+            p, mean, spread = (obs[k][()] for k in ("posterior_p", "posterior_mean_world",
+                                                    "posterior_spread_m"))
+            assert p.shape == (t,) and mean.shape == (t, 3) and spread.shape == (t,)
+            assert np.all((p >= 0) & (p <= 1)) and np.all(spread >= 0)
+            src = f[f"data/{name}/sources"]
+            kinds = [k.decode() for k in src["kind"][()]]
+            nodes = [i for i, k in enumerate(kinds) if k == "node"]
+            bright = [i for i in nodes if src["activity_mbq"][i] >= 1.0
+                      and src["depth_m"][i] <= 0.02]
+            if bright:  # a detectable node under the area: the posterior finds it by the end
+                assert p[-1] > 0.95
+                d = np.linalg.norm(src["position_world"][()][bright, :2] - mean[-1, :2], axis=1)
+                assert d.min() < 0.01, d
+                checked += 1
+    assert checked >= 1  # demo_2 holds a 1.4 MBq node 0.7 cm deep
+    assert gammapilot.main(["generate", "--n-demos", "1", "--posterior", "--no-counts",
+                            "--out", str(tmp_path / "q.h5")]) == 1
