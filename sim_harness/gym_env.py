@@ -90,6 +90,9 @@ class ProbeScanEnv(gym.Env):
         perturb: A `--perturb` spec (e.g. "depth_noise:mid,latency_ms=80"), or None.
         history_length: L past poses in the observation (0: none), every history_stride ticks.
         counts: The probe's counts in the observation.
+        posterior: The node posterior after the counts so far in the observation
+            (client/posterior.py, updated every tick): p of a node under the target area,
+            its mean's x-y spread [m] and its mean in the camera frame [m], float32 [5].
         scan: The step and stop rules (client.scan_policy.ScanPolicyConfig).
         metrics: Score each episode as `gammapilot metrics` does (info["metrics"] at its end).
         render_mode: "rgb_array" (render() returns the camera image) or None.
@@ -102,7 +105,7 @@ class ProbeScanEnv(gym.Env):
                  rate_hz: float = 10.0, action: str = "delta", perturb: str | None = None,
                  history_length: int = 0, history_stride: int = 1, counts: bool = False,
                  scan: ScanPolicyConfig | None = None, metrics: bool = False,
-                 render_mode: str | None = None):
+                 render_mode: str | None = None, posterior: bool = False):
         if stream not in STREAMS:
             raise ValueError(f"stream: one of {', '.join(STREAMS)}, got {stream!r}")
         if action not in ACTIONS:
@@ -124,7 +127,8 @@ class ProbeScanEnv(gym.Env):
             action_horizon=horizon,
             expert=dataclasses.replace(base.expert, control_rate_hz=rate_hz))
         self.cfg = RolloutConfig(seed=seed, stream=stream, telemetry_images=False,
-                                 perturbation=parse_perturbation([perturb] if perturb else []))
+                                 perturbation=parse_perturbation([perturb] if perturb else []),
+                                 posterior=posterior)
         self.stream, self.action_kind, self.render_mode = stream, action, render_mode
         # the camera's K and the standoff as a model card names them: the client's surface
         # and tilt-limit orientation rules (ScanPolicyConfig.orientation) fit the normal with K
@@ -152,6 +156,10 @@ class ProbeScanEnv(gym.Env):
                                         np.float32)
         if counts:
             obs["counts"] = spaces.Box(0, np.iinfo(np.int64).max, (1,), np.int64)
+        if posterior:
+            obs["posterior"] = spaces.Box(np.array([0, 0, *(3 * [-POSE_BOUND])], np.float32),
+                                          np.array([1, *(4 * [POSE_BOUND])], np.float32),
+                                          dtype=np.float32)
         self.observation_space = spaces.Dict(obs)
         self.action_space = spaces.Dict({
             "delta": spaces.Box(-DELTA_BOUND, DELTA_BOUND, (7,), np.float32),
@@ -262,7 +270,21 @@ class ProbeScanEnv(gym.Env):
             out["history"] = np.stack([self._poses[i] for i in idx]).astype(np.float32)
         if self.with_counts:
             out["counts"] = np.array([self._counts], np.int64)
+        if self.cfg.posterior:
+            out["posterior"] = self._posterior()
         return out
+
+    def _posterior(self) -> np.ndarray:
+        """Return the observation's posterior [5]: p, spread, the mean in the told camera frame.
+
+        Zeros where the episode has no counter (no sources drawn).
+        """
+        if self._loop.posterior is None:
+            return np.zeros(5, np.float32)
+        s = self._loop.posterior.summary()
+        T = np.asarray(self._loop.told_t.T_world_cam, np.float64)
+        mean_cam = T[:3, :3].T @ (np.asarray(s["mean_world_m"], np.float64) - T[:3, 3])
+        return np.array([s["p_present"], s["spread_xy_m"], *mean_cam], np.float32)
 
     def _cover(self, rec) -> float:
         """Add this tick's footprint to the covered area; return the coverage gained."""

@@ -182,3 +182,32 @@ def test_the_clients_tilt_limit_holds_a_policy_that_leans_in_the_env():
             env.close()
         tilt[rule] = np.degrees(info["metrics"]["mean_tilt_rad"])
     assert tilt["policy"] > 10 and tilt["limit"] < 5.5, tilt
+
+
+def test_the_posterior_in_the_observation_finds_the_node_the_expert_scans_over():
+    env = small(posterior=True)
+    try:
+        check_env(env.unwrapped)
+        obs, _ = env.reset(seed=1)  # held-out episode 1: a 1.5 MBq node 0.7 cm deep
+        assert env.observation_space.contains(obs)
+        assert obs["posterior"][0] == pytest.approx(0.5)  # before any count: the prior
+        inner = env.unwrapped
+        while True:
+            obs, _, terminated, truncated, info = env.step(inner.expert_action())
+            if terminated or truncated:
+                break
+        assert env.observation_space.contains(obs)
+        p, spread, mean_cam = obs["posterior"][0], obs["posterior"][1], obs["posterior"][2:]
+        post = info["summary"]["posterior"]
+        assert p == pytest.approx(post["p_present"]) and p > 0.95
+        # unperturbed, the camera the policy is told of is the episode's own
+        T = np.asarray(inner.harness.draw(1)[1].camera.T_world_cam)
+        world = T[:3, :3] @ mean_cam + T[:3, 3]
+        np.testing.assert_allclose(world, post["mean_world_m"], atol=1e-5)
+        src = info["summary"]["radiation"]["sources"]
+        bright = [np.asarray(src["position_world"][i][:2]) for i, k in enumerate(src["kind"])
+                  if k == "node" and src["activity_mbq"][i] >= 1 and src["depth_m"][i] <= 0.02]
+        assert min(np.linalg.norm(b - world[:2]) for b in bright) < 0.01
+        assert spread >= 0
+    finally:
+        env.close()
