@@ -127,18 +127,28 @@ class NodePosterior:
         Counts must be finite and >= 0, dt > 0; a ValueError names the problem and changes
         nothing.
         """
-        face = np.asarray(face, float).reshape(-1, 3)
-        axis = np.asarray(axis, float).reshape(-1, 3)
-        counts = np.asarray(counts, float).reshape(-1)
-        if not (len(face) == len(axis) == len(counts)):
-            raise ValueError(f"face, axis, counts: one per tick, got {len(face)}, {len(axis)}, "
-                             f"{len(counts)}")
-        if not (np.all(np.isfinite(counts)) and np.all(counts >= 0)):
-            raise ValueError("counts: must be finite and >= 0")
-        if not dt > 0:
-            raise ValueError(f"dt: must be > 0, got {dt!r}")
-        if not (np.all(np.isfinite(face)) and np.all(np.isfinite(axis))):
-            raise ValueError("face and axis: must be finite")
+        self._add(*_checked_ticks(face, axis, counts, dt), dt)
+
+    def track(self, face: np.ndarray, axis: np.ndarray, counts: Sequence[float] | np.ndarray,
+              dt: float) -> dict[str, np.ndarray]:
+        """Add the ticks one at a time; return the posterior after each ([T] arrays).
+
+        p_present [T], mean_world_m [T, 3] (given a node), spread_xy_m [T]: what a learner
+        sees of the counts so far at each tick. The same checks as `update`, on every tick
+        before the first is added.
+        """
+        face, axis, counts = _checked_ticks(face, axis, counts, dt)
+        out = {"p_present": np.zeros(len(counts)), "mean_world_m": np.zeros((len(counts), 3)),
+               "spread_xy_m": np.zeros(len(counts))}
+        for t in range(len(counts)):
+            self._add(face[t : t + 1], axis[t : t + 1], counts[t : t + 1], dt)
+            out["p_present"][t] = self.p_present
+            out["mean_world_m"][t], out["spread_xy_m"][t] = self._moments(
+                self.position_weights())
+        return out
+
+    def _add(self, face: np.ndarray, axis: np.ndarray, counts: np.ndarray, dt: float) -> None:
+        """Add checked ticks (`_checked_ticks`): each hypothesis' log-likelihood terms."""
         scan = Scan(face, axis, np.full_like(face, np.nan), counts, dt)
         f = templates(scan, self.probe, self.points, plane_point=self._plane[0],
                       plane_normal=self._plane[1])  # [M, T] per MBq
@@ -155,30 +165,8 @@ class NodePosterior:
             self._ll1 += c * np.log(lam1) - lam1
         self.ticks += len(counts)
 
-    def track(self, face: np.ndarray, axis: np.ndarray, counts: Sequence[float] | np.ndarray,
-              dt: float) -> dict[str, np.ndarray]:
-        """Add the ticks one at a time; return the posterior after each ([T] arrays).
-
-        p_present [T], mean_world_m [T, 3] (given a node), spread_xy_m [T]: what a learner
-        sees of the counts so far at each tick (as `update`, tick by tick; the same checks).
-        """
-        face = np.asarray(face, float).reshape(-1, 3)
-        axis = np.asarray(axis, float).reshape(-1, 3)
-        counts = np.asarray(counts, float).reshape(-1)
-        if not (len(face) == len(axis) == len(counts)):
-            raise ValueError(f"face, axis, counts: one per tick, got {len(face)}, {len(axis)}, "
-                             f"{len(counts)}")
-        out = {"p_present": np.zeros(len(counts)), "mean_world_m": np.zeros((len(counts), 3)),
-               "spread_xy_m": np.zeros(len(counts))}
-        for t in range(len(counts)):
-            self.update(face[t], axis[t], counts[t : t + 1], dt)
-            out["p_present"][t] = self.p_present
-            out["mean_world_m"][t], out["spread_xy_m"][t] = self._moments()
-        return out
-
-    def _moments(self) -> tuple[np.ndarray, float]:
-        """Return the mean position [3] given a node and its x-y spread (RMS distance, m)."""
-        w = self.position_weights()
+    def _moments(self, w: np.ndarray) -> tuple[np.ndarray, float]:
+        """Return the mean position [3] under weights w [M] and its x-y spread (RMS, m)."""
         mean = w @ self.points
         return mean, float(np.sqrt(w @ ((self.points[:, :2] - mean[:2]) ** 2).sum(1)))
 
@@ -202,7 +190,11 @@ class NodePosterior:
 
     def map_xy(self) -> np.ndarray:
         """Return the posterior [N] over the grid points `xy` (given a node), depths summed."""
-        return self.position_weights().reshape(len(self.cfg.depths_m), -1).sum(0)
+        return self._on_grid(self.position_weights())
+
+    def _on_grid(self, w: np.ndarray) -> np.ndarray:
+        """Return the point weights w [M] summed over the depths: [N] over the grid `xy`."""
+        return w.reshape(len(self.cfg.depths_m), -1).sum(0)
 
     def summary(self) -> dict[str, Any]:
         """Return what the posterior says now (JSON-ready).
@@ -210,8 +202,9 @@ class NodePosterior:
         ticks, p_present, and given a node: its mean position (world, m), its x-y spread (RMS
         of the x-y distance to the mean, m), the most likely grid point and its probability.
         """
-        mean, spread = self._moments()
-        xy = self.map_xy()
+        w = self.position_weights()
+        mean, spread = self._moments(w)
+        xy = self._on_grid(w)
         k = int(np.argmax(xy))
         return {"ticks": self.ticks, "p_present": round(self.p_present, 6),
                 "mean_world_m": [round(float(v), 6) for v in mean],
@@ -223,3 +216,20 @@ class NodePosterior:
 def _logmeanexp(x: np.ndarray) -> float:
     m = float(x.max())
     return m + math.log(float(np.mean(np.exp(x - m))))
+
+
+def _checked_ticks(face, axis, counts, dt: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Return the ticks as arrays [T, 3], [T, 3], [T]; a ValueError names what is wrong."""
+    face = np.asarray(face, float).reshape(-1, 3)
+    axis = np.asarray(axis, float).reshape(-1, 3)
+    counts = np.asarray(counts, float).reshape(-1)
+    if not (len(face) == len(axis) == len(counts)):
+        raise ValueError(f"face, axis, counts: one per tick, got {len(face)}, {len(axis)}, "
+                         f"{len(counts)}")
+    if not (np.all(np.isfinite(counts)) and np.all(counts >= 0)):
+        raise ValueError("counts: must be finite and >= 0")
+    if not dt > 0:
+        raise ValueError(f"dt: must be > 0, got {dt!r}")
+    if not (np.all(np.isfinite(face)) and np.all(np.isfinite(axis))):
+        raise ValueError("face and axis: must be finite")
+    return face, axis, counts

@@ -153,6 +153,8 @@ def generator_config(args: argparse.Namespace):  # -> sim_harness.collect.Genera
     if not scenes:
         raise ValueError("--scenes: no scene given (name built-in scenes or add --mesh FILE)")
     check_distinct_names(scenes)
+    if args.posterior and args.no_counts:
+        raise ValueError("--posterior: it is made from the counts; drop --no-counts")
     base = GeneratorConfig()
     cfg = GeneratorConfig(
         n_demos=args.n_demos,
@@ -171,12 +173,10 @@ def generator_config(args: argparse.Namespace):  # -> sim_harness.collect.Genera
         radiation=dataclasses.replace(base.radiation, counts=not args.no_counts),
         splits=_splits(args.splits),
         refine=refine_config(args.refine, args.refine_set),
-        posterior=args.posterior and not args.no_counts,
+        posterior=args.posterior,
     )
     if args.refine != "none" and args.no_counts:
         raise ValueError("--refine: the second look decides from the counts; drop --no-counts")
-    if args.posterior and args.no_counts:
-        raise ValueError("--posterior: it is made from the counts; drop --no-counts")
     return cfg
 
 

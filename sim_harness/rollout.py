@@ -61,7 +61,7 @@ from gammapilot.sim_harness.collect import (
 from gammapilot.sim_harness.perturbation import Perturbation
 from gammapilot.sim_harness.perturber import EpisodePerturber
 from gammapilot.sim_harness.radiotracer import ProbeCounter
-from gammapilot.sim_harness.refine import episode_posterior
+from gammapilot.sim_harness.refine import episode_posterior, with_settings
 from gammapilot.sim_harness.safety import Z_AXIS, SafetyConfig, SafetyFilter
 from gammapilot.sim_harness.scenes import SceneSpec
 
@@ -1133,7 +1133,6 @@ def run_rollouts(
     import zenoh
 
     from gammapilot.common.zenoh_config import client_defaults
-    from gammapilot.sim_harness.refine import with_settings
 
     if not isinstance(workers, int) or workers < 1:
         raise ValueError(f"workers: must be an integer >= 1, got {workers!r}")

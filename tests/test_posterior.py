@@ -95,6 +95,9 @@ def test_bad_ticks_are_refused_by_name_and_change_nothing():
                           ((face[:1] * np.nan, axis[:1], [1.0], 0.1), "face and axis")]:
         with pytest.raises(ValueError, match=message):
             post.update(*args)
+    bad = np.array([1.0, 2.0, -1.0])  # the third tick's: none of the three is added
+    with pytest.raises(ValueError, match="counts"):
+        post.track(face[:3], axis[:3], bad, 0.1)
     assert post.ticks == 0 and post.p_present == pytest.approx(0.5)
     with pytest.raises(ValueError, match="prior_present"):
         PosteriorConfig(prior_present=1.0)
