@@ -16,7 +16,10 @@ can do it between the two, while the service computes (ServicePolicy sends the r
 Scan memory: each observed pose (camera frame) is kept; a spec with history_length L > 0 gets
 `history` [L, 7] with entry j the pose of tick max(t - (L - j) * stride, 0) (contract.spec
 `history_indices`), t the number of select_action calls since reset (the current pose is tick
-t). The camera is assumed fixed during a scan (the poses are not re-expressed).
+t). The camera is assumed fixed during a scan (the poses are not re-expressed). The probe's
+counts: `add_counts(n)` after a tick tells the policy what the probe counted there; a spec
+that reads them (count_input) gets `count_rate` [L], their rates at the history's ticks
+(contract.spec `count_rates`).
 Step rule: the prediction spans N ticks; each tick executes frac * delta, frac = step_fraction
 or 1 / N. Stop rules: "done" (the learned stop: done >= done_threshold for done_ticks ticks in
 a row), "motion" (|delta_xyz| < stop_threshold_m for stop_ticks ticks in a row), "both" (either
@@ -28,6 +31,7 @@ Imports contract and numpy; client.policy_client only when ServicePolicy predict
 from __future__ import annotations
 
 import dataclasses
+import math
 from collections.abc import Callable, Mapping
 from typing import Any
 
@@ -41,7 +45,13 @@ from gammapilot.contract.pose import (
     quat_normalize,
     quat_to_matrix,
 )
-from gammapilot.contract.spec import HISTORY_KEY, PolicySpec, history_indices
+from gammapilot.contract.spec import (
+    COUNT_KEY,
+    HISTORY_KEY,
+    PolicySpec,
+    count_rates,
+    history_indices,
+)
 
 STOP_RULES = ("auto", "done", "motion", "both")
 ORIENTATIONS = ("policy", "surface", "limit")  # ScanPolicyConfig.orientation
@@ -205,6 +215,7 @@ class ScanPolicy:
             raise ValueError(f"orientation {self.config.orientation!r} needs the camera K to fit "
                              "the surface normal; this model's spec carries none")
         self._poses: list[np.ndarray] = []
+        self._counts: list[float] = []  # per tick, NaN until add_counts gives it
         self._done_run = 0
         self._still_run = 0
         self._pending: PendingAction | None = None
@@ -220,6 +231,7 @@ class ScanPolicy:
                 uses its plan); None on a robot.
         """
         self._poses = []
+        self._counts = []
         self._done_run = 0
         self._still_run = 0
         self._pending = None
@@ -250,9 +262,12 @@ class ScanPolicy:
         if self._pending is not None and not self._pending.done:
             raise RuntimeError("request_action: take the previous tick's result() first")
         self._poses.append(np.asarray(obs["pose"], np.float32).reshape(POSE_DIM).copy())
+        self._counts.append(math.nan)
         query = dict(obs)
         if self.spec.history_length:
             query[HISTORY_KEY] = self.history()
+        if self.spec.count_input:
+            query[COUNT_KEY] = self.count_rate()
         self._pending = PendingAction(self, obs, self.predict_async(query))
         return self._pending
 
@@ -315,6 +330,31 @@ class ScanPolicy:
             raise RuntimeError("history: no observation since reset")
         idx = history_indices(self.tick, self.spec.history_length, self.spec.history_stride)
         return np.stack([self._poses[i] for i in idx]).astype(np.float32)
+
+    def add_counts(self, counts: float) -> None:
+        """Tell the policy the probe's counts over the last observed tick (at its pose).
+
+        A policy that reads the counts (spec count_input) sends, from the next tick on, their
+        rates at the history's ticks (`count_rate`); a tick never told is left out of its
+        window (contract.spec.count_rates). Other policies keep them and send nothing.
+        """
+        if not self._poses:
+            raise RuntimeError("add_counts: no observation since reset")
+        n = float(counts)
+        if not (math.isfinite(n) and n >= 0):
+            raise ValueError(f"add_counts: counts must be finite and >= 0, got {counts!r}")
+        self._counts[-1] = n
+
+    def count_rate(self) -> np.ndarray:
+        """Return the count rates [L] [counts/s] at the history's ticks, oldest first.
+
+        contract.spec.count_rates of the counts told (add_counts) before this tick.
+        """
+        if not self._poses:
+            raise RuntimeError("count_rate: no observation since reset")
+        s = self.spec
+        return count_rates(self._counts, self.tick, s.history_length, s.history_stride,
+                           1.0 / s.control_rate_hz)
 
     # --- step and stop rules ----------------------------------------------------------------
 

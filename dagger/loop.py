@@ -175,7 +175,8 @@ def write_part(path: str | Path, records: Sequence[Any], summary: dict[str, Any]
                job: dict[str, Any]) -> None:
     """Write the visited states of one episode and their expert labels as one demonstration.
 
-    Group `demo`, atomically: obs/rgb, depth, mask, pose (what the learner saw), actions (the
+    Group `demo`, atomically: obs/rgb, depth, mask, pose (what the learner saw; obs/counts,
+    the probe's counts per tick, where the episode simulated them), actions (the
     expert's dp from each state, attribute action_horizon), dones and left_m (the plan left
     behind each stop label, infinite while a stretch is skipped: the soft label's input).
     """
@@ -190,6 +191,8 @@ def write_part(path: str | Path, records: Sequence[Any], summary: dict[str, Any]
         o.create_dataset("mask", data=obs["mask"].astype(np.uint8), chunks=(1, h, w), **img)
         o.create_dataset("pose", data=obs["pose"].astype(np.float32))
         o.create_dataset("pose_world", data=np.stack([r.tip_pose_world for r in records]))
+        if all(r.counts is not None for r in records):  # what a count-aware learner reads
+            o.create_dataset("counts", data=np.array([r.counts for r in records], np.int64))
         act = g.create_dataset(
             "actions", data=np.stack([r.expert_delta for r in records]).astype(np.float32))
         act.attrs["action_horizon"] = int(summary["action_horizon"])

@@ -54,7 +54,11 @@ def model_version(checkpoint_dir: str | Path, members: list[str | Path] | None =
 
 
 def example_inputs(spec: PolicySpec, batch: int = 2, seed: int = 0) -> tuple[torch.Tensor, ...]:
-    """Random wire inputs in `spec.obs_keys` order (history: the pose plus small offsets)."""
+    """Random wire inputs in `spec.obs_keys` order.
+
+    history: the pose plus small offsets; count_rate: a background of a few hundred counts/s
+    with a node's thousands here and there.
+    """
     rng = np.random.default_rng(seed)
     h, w = spec.height, spec.width
     q = rng.normal(size=(batch, 4))
@@ -70,6 +74,10 @@ def example_inputs(spec: PolicySpec, batch: int = 2, seed: int = 0) -> tuple[tor
         hist = np.repeat(pose[:, None], spec.history_length, axis=1)
         hist[:, :, :3] += rng.normal(0, 0.01, (batch, spec.history_length, 3))
         out.append(torch.from_numpy(hist.astype(np.float32)))
+    if spec.count_input:
+        rate = rng.uniform(50.0, 500.0, (batch, spec.history_length))
+        rate *= np.where(rng.random(rate.shape) < 0.2, 20.0, 1.0)
+        out.append(torch.from_numpy(rate.astype(np.float32)))
     return tuple(out)
 
 
@@ -320,7 +328,8 @@ def _export_and_compare(model: Policy, spec: PolicySpec, out: str | Path,
         # the test split; a dataset made without one (generate --splits) gives its valid split
         split = "test" if split_demos(data, "test") else "valid"
         obs = read_wire_samples(data, split, samples, history=(spec.history_length,
-                                                               spec.history_stride))
+                                                               spec.history_stride),
+                                counts=spec.count_input)
         source = f"{data} ({split} split)"
     else:
         obs = dict(zip(spec.obs_keys, (t.numpy() for t in example_inputs(spec, samples)),

@@ -72,6 +72,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     c.add_argument("--step-anchor", default="command", choices=["command", "pose"],
                    help="rollout --step-anchor for every policy: where each tick's step starts "
                    "(command, default: the last commanded target; pose: the reported pose)")
+    from gammapilot.sim_harness.refine import MOVES
+
+    c.add_argument("--refine", default="none", choices=MOVES,
+                   help="rollout --refine for every policy: the expert's plan with its "
+                   "count-aware moves after the raster (the reference a count-aware policy is "
+                   "measured against: its labels, time limit and nodes); default none")
     c.set_defaults(func=_closed_loop)
 
     p = sub.add_parser(
@@ -145,7 +151,7 @@ def _closed_loop(args: argparse.Namespace) -> int:
                     references=not args.no_references,
                     scene_args=_scene_args(args), query_timeout_s=args.query_timeout_s,
                     video=args.video, pictures=args.pictures, perturb=tuple(args.perturb),
-                    step_anchor=args.step_anchor, workers=args.workers)
+                    step_anchor=args.step_anchor, workers=args.workers, refine=args.refine)
     rows = evaluate(models, ev, out)
     print(table(rows))
     print(f"wrote {out / 'table.md'}, {out / 'table.json'}; reports under {out}/<label>/report")

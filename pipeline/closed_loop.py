@@ -165,6 +165,7 @@ class Evaluation:
     perturb: tuple[str, ...] = ()  # rollout's --perturb values (sim_harness.perturbation)
     step_anchor: str = "command"  # rollout's --step-anchor (ScanPolicyConfig.step_anchor)
     workers: int = 1  # rollout's --workers: episodes at once against the one service
+    refine: str = "none"  # rollout's --refine: the expert's plan with its count-aware moves
     # which references run beside the first model (with `references`)
     reference_policies: tuple[str, ...] = REFERENCES
 
@@ -214,7 +215,8 @@ def run_model(model: ModelSpec, ev: Evaluation, out: Path, refs: bool,
                 *([] if ev.video else ["--no-images"]), "--no-references",
                 "--policy", ",".join(["service", *(ev.reference_policies if refs else ())]),
                 *(a for spec in ev.perturb for a in ("--perturb", spec)),
-                "--step-anchor", ev.step_anchor, "--workers", str(ev.workers)]
+                "--step-anchor", ev.step_anchor, "--workers", str(ev.workers),
+                *(["--refine", ev.refine] if ev.refine != "none" else [])]
         # the rollout's progress bar goes to the terminal; its stdout lines to the log
         rollout = subprocess.run(gammapilot_command(*args), env=env, stdout=logf,
                                  stderr=None if ev.progress else logf)

@@ -46,6 +46,9 @@ class EvaluateStep:
     # which episodes get their PNGs in the reports (metrics --pictures): the failures, a third
     # of the evaluation's CPU saved against "all"; no effect on the figures
     pictures: str = "failed"
+    # the expert's plan in the rollouts (rollout --refine): with its count-aware moves, the
+    # expert reference a count-aware policy is measured against (its labels and time limit too)
+    refine: str = "none"
 
 
 @dataclasses.dataclass
@@ -81,6 +84,8 @@ class Recipe:
         evaluate = dataclasses.asdict(self.evaluate)
         if self.evaluate.pictures == EvaluateStep.pictures:
             del evaluate["pictures"]  # as the recipes written before it was an option hash
+        if self.evaluate.refine == EvaluateStep.refine:
+            del evaluate["refine"]  # likewise
 
         return {"name": self.name, "generate": self.generate,
                 "members": [named(m) if s is None else f"{named(m)} (seed {s})"
@@ -195,6 +200,11 @@ def _check(r: Recipe, where: str) -> None:
         raise ValueError(f"{where}: evaluate.pictures must be one of {', '.join(PICTURES)}, "
                          f"got {e.pictures!r}")
 
+    from gammapilot.sim_harness.refine import MOVES
+
+    if e.refine not in MOVES:
+        raise ValueError(f"{where}: evaluate.refine must be one of {', '.join(MOVES)}, got "
+                         f"{e.refine!r}")
     if e.stop_rule not in STOP_RULES:
         raise ValueError(f"{where}: evaluate.stop_rule must be one of {', '.join(STOP_RULES)}, "
                          f"got {e.stop_rule!r}")

@@ -344,7 +344,7 @@ class Pipeline:
                             Evaluation(episodes=ev.episodes, seed=seed,
                                        references=ev.references,
                                        query_timeout_s=ev.query_timeout_s,
-                                       pictures=ev.pictures,
+                                       pictures=ev.pictures, refine=ev.refine,
                                        progress=progress and self.progress),
                             folder, echo=False)
             return rows, time.monotonic() - t0

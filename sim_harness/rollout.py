@@ -460,6 +460,8 @@ class _EpisodeRun:
         seen.axis = self.world.axis_hit(seen.tip)
         self.timing["checks"] += time.perf_counter() - t0
         seen.counts = self.count(seen.tip)
+        if seen.counts is not None:
+            self.policy.add_counts(seen.counts)  # a count-aware policy sends them next tick
 
     def decide(self, seen: _Seen) -> tuple[Action, Action, str]:
         """Return (the policy's action, the expert's, which one is executed).

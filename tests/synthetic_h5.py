@@ -94,6 +94,12 @@ def write_synthetic(
             obs.create_dataset("pose_world", data=pose.copy())
             obs.create_dataset("joints", data=rng.normal(0, 0.5, (steps, 7)))
             obs.create_dataset("time", data=t / 10.0)
+            # the probe's counts per tick: background, and in every other demonstration a
+            # node under the middle of its path (its own stream: the images stay as they were)
+            crng = np.random.default_rng([seed, i, 7])
+            node = 8000.0 * (i % 2 == 0) * np.exp(
+                -np.sum((pos - pos[steps // 2]) ** 2, axis=1) / (2 * 0.008**2))
+            obs.create_dataset("counts", data=crng.poisson((300.0 + node) * 0.1).astype(np.int64))
             act = g.create_dataset(
                 "actions",
                 data=n_step_delta(pose.astype(np.float32), action_horizon).astype(np.float32),

@@ -49,6 +49,7 @@ def test_collected_states_are_tagged_demonstrations_with_expert_labels(trained):
             assert g.attrs["end_reason"] in ("expert_done", "time_limit")
             t = g["obs/pose"].shape[0]
             assert g["actions"].shape == (t, 7) and g["obs/rgb"].shape == (t, 32, 32, 3)
+            assert g["obs/counts"].shape == (t,)  # what a count-aware learner reads
             done = g["dones"][()].astype(bool)
             assert not done[0]
             if g.attrs["end_reason"] == "expert_done":  # once done held 10 ticks
@@ -61,6 +62,8 @@ def test_collected_states_are_tagged_demonstrations_with_expert_labels(trained):
     with h5py.File(it["data"], "r") as f:
         np.testing.assert_allclose(agg.action[: f["data/demo_0/actions"].shape[0]].numpy(),
                                    f["data/demo_0/actions"][()], atol=1e-7)
+    rated = read_split(it["data"], "train", 10, (32, 32), history=(4, 3), counts=True)
+    assert rated.count_rate.shape == (it["states"], 4)
     # the training file is untouched
     assert len(split_demos(trained["data"], "train")) == len(read_split(
         trained["data"], "train", 10, (32, 32)).demos)

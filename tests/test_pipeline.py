@@ -59,6 +59,22 @@ def test_the_shipped_recipe_loads_with_its_two_members():
     assert load_recipe(ROOT / "configs/scan.toml", ["train.seed=2"]).train.seed == 2
 
 
+def test_the_count_aware_recipe_reads_the_counts_and_scores_against_the_count_aware_expert():
+    from gammapilot.pipeline.run import Pipeline
+    from gammapilot.training.config_file import load_config
+
+    r = load_recipe(ROOT / "configs/scan-count.toml")
+    assert r.generate["refine"] == "gain" and r.evaluate.refine == "gain"
+    for m in r.members:
+        assert load_config(str(m)).policy.count_input
+    assert "--refine" in Pipeline(r, ROOT / "runs" / "unused").generate_args()
+    # the default leaves the recipe's hash as it was before the field existed
+    shipped = load_recipe(ROOT / "configs/scan.toml")
+    assert "refine" not in shipped.to_dict()["evaluate"]
+    assert "refine" in load_recipe(ROOT / "configs/scan.toml",
+                                   ["evaluate.refine=\"gain\""]).to_dict()["evaluate"]
+
+
 @pytest.mark.parametrize("change, message", [
     (("[train]\nthreads = 1\n", "[train]\nthread = 1\n"), r"\[train\]: unknown field\(s\) thread"),
     (("[evaluate]\n", "[evaluation]\n"), r"unknown section\(s\) evaluation"),
@@ -69,6 +85,7 @@ def test_the_shipped_recipe_loads_with_its_two_members():
      r"\[\[members\]\]: one or more tables"),
     (('config = "b.toml"', 'config = "b.toml"\nseed = -1'), r"seed = N \(its training seed"),
     (('config = "b.toml"', 'config = "b.toml"\nsed = 1'), r"\[\[members\]\]: one or more"),
+    (("episodes = 1", 'episodes = 1\nrefine = "twice"'), "evaluate.refine must be one of none"),
 ])
 def test_a_bad_recipe_is_refused_naming_the_field(tmp_path, change, message):
     path = write_recipe(tmp_path, RECIPE.replace(*change))

@@ -106,6 +106,15 @@ class GammaPolicyConfig:
     # always perpendicular, so it is learned together with train.augment.pose_tilt_deg.
     tilt_input: bool = False
     tilt_window_m: float = 0.005
+    # The probe's counts (needs scan memory): the mean count rate over the history_stride
+    # ticks from each history entry's tick (contract.spec.count_rates, the wire's count_rate)
+    # drawn as one more encoder channel, the max over the past look points of the same
+    # Gaussian as "visited" scaled by log(1 + rate / count_scale_cps) / log(1 +
+    # count_full_cps / count_scale_cps): where on the tissue the probe heard what. The
+    # count-aware expert's moves (sim_harness.refine) go where its counts leave a node open.
+    count_input: bool = False
+    count_scale_cps: float = 100.0
+    count_full_cps: float = 30000.0
 
     def __post_init__(self) -> None:
         for name in ("input_height", "input_width", "action_horizon", "pose_hidden",
@@ -118,7 +127,8 @@ class GammaPolicyConfig:
             raise ValueError(f"history_length: an integer >= 0, got {self.history_length!r}")
         for name in ("encoder_width_mult", "encoder_depth_mult", "decoder_scale",
                      "probe_sigma_px", "probe_reach_m", "history_sigma_m", "stop_within_m",
-                     "coverage_radius_m", "tilt_window_m"):
+                     "coverage_radius_m", "tilt_window_m", "count_scale_cps",
+                     "count_full_cps"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name}: must be > 0, got {getattr(self, name)!r}")
         if self.stop_label not in STOP_LABELS:
@@ -126,6 +136,8 @@ class GammaPolicyConfig:
                              f"{self.stop_label!r}")
         if self.coverage_input and not self.history_length:
             raise ValueError("coverage_input: needs scan memory (history_length > 0)")
+        if self.count_input and not self.history_length:
+            raise ValueError("count_input: needs scan memory (history_length > 0)")
         self.image_inputs = tuple(self.image_inputs)  # JSON gives a list
         v = self.image_inputs
         if not v or not set(v) <= {"rgb", "depth", "mask"} or len(set(v)) != len(v):
@@ -163,10 +175,10 @@ class GammaPolicyConfig:
     def spec_fields(self) -> dict[str, Any]:
         """Return what the served contract.spec.PolicySpec takes from the policy.
 
-        Its scan memory and whether it returns a stop.
+        Its scan memory, whether it reads the counts and whether it returns a stop.
         """
         return {"history_length": self.history_length, "history_stride": self.history_stride,
-                "stop_output": self.stop_head}
+                "stop_output": self.stop_head, "count_input": self.count_input}
 
     def scaled(self, width: int) -> int:
         """Return a channel count scaled by decoder_scale (at least 1).

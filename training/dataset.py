@@ -28,7 +28,13 @@ import torch.nn.functional as F
 
 from gammapilot.contract.paths import input_file
 from gammapilot.contract.pose import n_step_delta
-from gammapilot.contract.spec import DONE_WITHIN_M, PolicySpec, history_indices, remaining_path_m
+from gammapilot.contract.spec import (
+    DONE_WITHIN_M,
+    PolicySpec,
+    count_rates,
+    history_indices,
+    remaining_path_m,
+)
 from gammapilot.training.configuration_gamma import AugmentConfig
 from gammapilot.training.modeling_gamma import NORM_KEYS, pool_factor
 
@@ -83,9 +89,14 @@ class SplitData:
     source: list[str] = dataclasses.field(default_factory=list)
     history_length: int = 0  # > 0: batches carry "history" [B, L, 7]
     history_stride: int = 1
-    # float32 [S, 2, h, w]: each sample's history drawn as the policy draws it, computed once
-    # (training.train.cache_history_maps); batches then carry "history_map" too
+    # float32 [S, 2, h, w] (3 with the counts channel): each sample's history drawn as the
+    # policy draws it, computed once (training.train.cache_history_maps); batches then carry
+    # "history_map" too
     history_maps: torch.Tensor | None = None
+    # float32 [S, L]: the probe's count rates at each sample's history ticks [counts/s]
+    # (contract.spec.count_rates), for a policy that reads the counts; batches carry
+    # "count_rate"
+    count_rate: torch.Tensor | None = None
 
     def __len__(self) -> int:
         return int(self.pose.shape[0])
@@ -112,6 +123,8 @@ class SplitData:
             out["history"] = self.history(idx)
         if self.history_maps is not None:
             out["history_map"] = self.history_maps[idx]
+        if self.count_rate is not None:
+            out["count_rate"] = self.count_rate[idx]
         return out
 
 
@@ -224,6 +237,7 @@ def read_split(
     scenes: list[str | int] | None = None,
     done_within_m: float = DONE_WITHIN_M,
     done_label: str = "window",
+    counts: bool = False,
 ) -> SplitData:
     """Load split `split` into memory with labels for horizon N = `action_horizon`.
 
@@ -235,8 +249,16 @@ def read_split(
     0.5 ** (left / done_within_m) instead (GammaPolicyConfig.stop_label).
     `scenes`: keep only demonstrations of these scenes (names, or built-in indices; see
     `scene_names`).
+    `counts`: batches carry each sample's count rates at its history ticks, "count_rate"
+    [B, L] [counts/s] (contract.spec.count_rates at the file's control rate), from the
+    demonstrations' obs/counts (needs history).
     """
     from tqdm import tqdm
+
+    if counts and not history[0]:
+        raise ValueError("counts: the count rates are taken at the history's ticks; they "
+                         "need history (L > 0)")
+    dt = 1.0 / spec_from_file(path).control_rate_hz if counts else 0.0
 
     names = split_demos(path, split)[shard[0] :: shard[1]]
     if scenes is not None:
@@ -245,7 +267,7 @@ def read_split(
         names = names[:max_demos]
     if not names:
         raise DatasetFormatError(f"{path}: split {split!r} is empty")
-    poses, actions, demo_idx, ts, dones, sources = [], [], [], [], [], []
+    poses, actions, demo_idx, ts, dones, sources, rates = [], [], [], [], [], [], []
     with open_h5(path) as f:
         n_total = sum(int(f[f"data/{name}/obs/pose"].shape[0]) for name in names)
         image = torch.empty((n_total, 5, *out_hw), dtype=torch.float16)
@@ -269,6 +291,17 @@ def read_split(
             except KeyError as e:
                 raise DatasetFormatError(f"{path}: {name}: missing dataset {e}") from e
             poses.append(pose.astype(np.float32))
+            if counts:
+                if "obs/counts" not in g:
+                    raise DatasetFormatError(
+                        f"{path}: {name}: no obs/counts, and this policy reads the probe's "
+                        "counts (make the demonstrations with counts on: generate without "
+                        "--no-counts)")
+                ticks = g["obs/counts"][()]
+                if ticks.shape != (n_t,):
+                    raise DatasetFormatError(f"{path}: {name}: obs/counts has shape "
+                                             f"{list(ticks.shape)}, expected [{n_t}]")
+                rates.append(count_rates(ticks, np.arange(n_t), *history, dt))
             source = g.attrs.get("source", "expert")
             source = source.decode() if isinstance(source, bytes) else str(source)
             sources.append(source)
@@ -298,6 +331,7 @@ def read_split(
         source=sources,
         history_length=int(history[0]),
         history_stride=int(history[1]),
+        count_rate=torch.from_numpy(np.concatenate(rates)) if rates else None,
     )
 
 
@@ -322,6 +356,8 @@ def concat_splits(parts: list[SplitData]) -> SplitData:
         done=torch.cat([p.done for p in parts]),
         start=torch.cat([p.start + int(s) for p, s in zip(parts, starts, strict=True)]),
         source=[s for p in parts for s in p.source],
+        count_rate=(torch.cat([p.count_rate for p in parts])
+                    if first.count_rate is not None else None),
     )
 
 
@@ -574,17 +610,20 @@ def _quat_mul(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
 
 def read_wire_samples(
     path: str | Path, split: str = "test", count: int = 8, seed: int = 0,
-    history: tuple[int, int] = (0, 1),
+    history: tuple[int, int] = (0, 1), counts: bool = False,
 ) -> dict[str, np.ndarray]:
     """Read `count` observations of a split exactly as the wire carries them, with labels.
 
     Batched rgb uint8, depth float32 m, mask uint8, pose float32, and with history=(L, stride)
-    > 0 the history float32 [B, L, 7]; plus their labels `action` for N from the file.
+    > 0 the history float32 [B, L, 7] (with `counts` the count_rate float32 [B, L] too,
+    contract.spec.count_rates); plus their labels `action` for N from the file.
     """
     rng = np.random.default_rng(seed)
     names = split_demos(path, split)
     n_file = int(dataset_attrs(path).get("action_horizon", 10))
-    keys = ("rgb", "depth", "mask", "pose", "action") + (("history",) if history[0] else ())
+    keys = (("rgb", "depth", "mask", "pose", "action") + (("history",) if history[0] else ())
+            + (("count_rate",) if counts else ()))
+    dt = 1.0 / spec_from_file(path).control_rate_hz
     out: dict[str, list[np.ndarray]] = {k: [] for k in keys}
     with open_h5(path) as f:
         for _ in range(count):
@@ -597,6 +636,8 @@ def read_wire_samples(
             out["pose"].append(pose[t].astype(np.float32))
             if history[0]:
                 out["history"].append(pose[history_indices(t, *history)].astype(np.float32))
+            if counts:
+                out["count_rate"].append(count_rates(g["obs/counts"][()], t, *history, dt))
             out["action"].append(n_step_delta(pose, n_file)[t].astype(np.float32))
     return {k: np.stack(v) for k, v in out.items()}
 

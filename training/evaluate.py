@@ -41,7 +41,8 @@ def predict_split(
         idx = torch.arange(s, min(len(data), s + batch_size))
         b = data.batch(idx)
         hist = b["history"].to(device) if "history" in b else None
-        d, sd, done = model.predict_all(b["image"].to(device), b["pose"].to(device), hist)
+        rates = b["count_rate"].to(device) if "count_rate" in b else None
+        d, sd, done = model.predict_all(b["image"].to(device), b["pose"].to(device), hist, rates)
         deltas.append(d.double().cpu().numpy())
         stds.append(sd.double().cpu().numpy())
         if done is not None:
@@ -196,7 +197,8 @@ def evaluate(
     model, state = load_policy(checkpoint)
     cfg = model.config
     data = read_split(data_path, split, cfg.action_horizon, cfg.image_hw,
-                      max_demos, progress, history=(cfg.history_length, cfg.history_stride))
+                      max_demos, progress, history=(cfg.history_length, cfg.history_stride),
+                      counts=cfg.count_input)
     res = evaluate_model(model, data, pick_device(device))
     pred = res.pop("_pred")
     res["paper"] = PAPER

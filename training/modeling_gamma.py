@@ -11,6 +11,7 @@ graph.
 from __future__ import annotations
 
 import dataclasses
+import math
 from collections.abc import Mapping
 
 import numpy as np
@@ -196,12 +197,15 @@ class ProbeChannels(nn.Module):
         return torch.stack([x, y, depth], dim=-1).flatten(1, 2)
 
     def history_map(self, history: torch.Tensor, sigma_m: float,
-                    running_max: bool = False) -> torch.Tensor:
+                    running_max: bool = False, counts: torch.Tensor | None = None
+                    ) -> torch.Tensor:
         """Draw past poses [B, L, 7] (camera frame, oldest first) as maps [B, 2, h, w] in [0, 1].
 
         "visited", the max over the past look points of a Gaussian `sigma_m` wide on the tissue
         (its pixel width from K and each point's depth), and "recent", the same with entry j
         weighted (j + 1) / L, so the newest is brightest and the direction of travel shows.
+        `counts` [B, L] in [0, 1] (GammaPolicy.count_weights): a third map, "counts", the same
+        with entry j weighted by counts[:, j]: where the probe heard what.
         `running_max`: take the max point by point into [B, h, w] instead of over one
         [B, h, w, L] product: the same values bit for bit (a max of the same products), a
         third of the time in eager PyTorch (no 300 MB intermediate for 256 samples), but 2 L
@@ -219,20 +223,22 @@ class ProbeChannels(nn.Module):
         dv = (self.grid_v[None, :, None] - v.view(b, 1, n)) ** 2  # [B, h, L]
         ev, eu = torch.exp(-dv / (2 * sig**2)), torch.exp(-du / (2 * sig**2))
         w = torch.arange(1, n + 1, dtype=ev.dtype, device=ev.device).view(1, 1, n) / n
+        weights = [w] if counts is None else [w, counts.to(ev.dtype).view(b, 1, n)]
         if running_max:
-            return self._running_max(history, ev, eu, w)
-        visited = (ev[:, :, None, :] * eu[:, None, :, :]).amax(dim=-1)  # [B, h, w]
-        recent = ((ev * w)[:, :, None, :] * eu[:, None, :, :]).amax(dim=-1)
-        return torch.stack([visited, recent], dim=1)
+            return self._running_max(history, ev, eu, weights)
+        maps = [(ev[:, :, None, :] * eu[:, None, :, :]).amax(dim=-1)]  # visited [B, h, w]
+        maps += [((ev * wj)[:, :, None, :] * eu[:, None, :, :]).amax(dim=-1) for wj in weights]
+        return torch.stack(maps, dim=1)
 
     @staticmethod
     def _running_max(history: torch.Tensor, ev: torch.Tensor, eu: torch.Tensor,
-                     w: torch.Tensor) -> torch.Tensor:
+                     weights: list[torch.Tensor]) -> torch.Tensor:
         """history_map's maxima point by point, each row's repeated leading entries drawn once.
 
         Before a demonstration's first tick the history repeats its first pose
         (contract.spec.history_indices), so most of a row's L entries are one pose: its
-        products are the same in "visited" and scaled by a smaller weight in "recent", so only
+        products are the same in "visited" and scaled by a smaller weight in "recent" (and by
+        the same count weight in "counts": their count windows are the same ticks), so only
         the last of them can be a maximum and the others are skipped, which leaves every value
         the same bit for bit (a product of non-negative floats rounds monotonically in each
         factor). Rows are taken in the order of their first drawn entry, so the rows that draw
@@ -242,17 +248,14 @@ class ProbeChannels(nn.Module):
         first, order = torch.sort(leading_run(history) - 1, stable=True)  # its last entry
         draws = torch.searchsorted(first, torch.arange(n, device=first.device), right=True).tolist()
         ev, eu = ev[order], eu[order]
-        evw = ev * w
-        visited = ev.new_zeros((b, ev.shape[1], eu.shape[1]))  # every product is >= 0
-        recent = torch.zeros_like(visited)
+        scaled = [ev] + [ev * wj[order] if wj.shape[0] == b else ev * wj for wj in weights]
+        maps = [ev.new_zeros((b, ev.shape[1], eu.shape[1])) for _ in scaled]  # products >= 0
         for j, m in enumerate(draws):
             if m:
-                torch.maximum(visited[:m], ev[:m, :, j, None] * eu[:m, None, :, j],
-                              out=visited[:m])
-                torch.maximum(recent[:m], evw[:m, :, j, None] * eu[:m, None, :, j],
-                              out=recent[:m])
-        out = visited.new_empty((b, 2, *visited.shape[1:]))
-        out[order] = torch.stack([visited, recent], dim=1)
+                for e, out in zip(scaled, maps, strict=True):
+                    torch.maximum(out[:m], e[:m, :, j, None] * eu[:m, None, :, j], out=out[:m])
+        out = ev.new_empty((b, len(maps), *maps[0].shape[1:]))
+        out[order] = torch.stack(maps, dim=1)
         return out
 
     def unscanned(
@@ -442,17 +445,17 @@ class _SharedPolicy(nn.Module):
 
     def heads(
         self, image: torch.Tensor, pose: torch.Tensor, crop_jitter: torch.Tensor | None = None,
-        history: torch.Tensor | None = None,
+        history: torch.Tensor | None = None, count_rate: torch.Tensor | None = None,
     ) -> Heads:
         """(mean, logvar) [B, 7] in normalised units and the stop logit [B] or None."""
         raise NotImplementedError
 
     def forward_normalized(
         self, image: torch.Tensor, pose: torch.Tensor, crop_jitter: torch.Tensor | None = None,
-        history: torch.Tensor | None = None,
+        history: torch.Tensor | None = None, count_rate: torch.Tensor | None = None,
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """`heads` without the stop: (mean, logvar) [B, 7] in normalised units."""
-        mean, logvar, _ = self.heads(image, pose, crop_jitter, history)
+        mean, logvar, _ = self.heads(image, pose, crop_jitter, history, count_rate=count_rate)
         return mean, logvar
 
     def _prediction(
@@ -468,20 +471,24 @@ class _SharedPolicy(nn.Module):
         return delta, std, (torch.sigmoid(done) if done is not None else None)
 
     def predict_all(
-        self, image: torch.Tensor, pose: torch.Tensor, history: torch.Tensor | None = None
+        self, image: torch.Tensor, pose: torch.Tensor, history: torch.Tensor | None = None,
+        count_rate: torch.Tensor | None = None,
     ) -> Prediction:
-        """Predict from a raw image [B, 5, h, w], pose [B, 7] (and history [B, L, 7]).
+        """Predict from a raw image [B, 5, h, w], pose [B, 7] (and history, count_rate).
 
-        Returns delta [B, 7] (metres / quaternion units, camera frame), its standard deviation
-        [B, 7] and the probability [B] that the scan is done (None without a stop head).
+        history [B, L, 7] with scan memory, count_rate [B, L] [counts/s] for a policy that
+        reads the counts. Returns delta [B, 7] (metres / quaternion units, camera frame), its
+        standard deviation [B, 7] and the probability [B] that the scan is done (None without
+        a stop head).
         """
-        return self._prediction(*self.heads(image, pose, history=history))
+        return self._prediction(*self.heads(image, pose, history=history, count_rate=count_rate))
 
     def predict(
-        self, image: torch.Tensor, pose: torch.Tensor, history: torch.Tensor | None = None
+        self, image: torch.Tensor, pose: torch.Tensor, history: torch.Tensor | None = None,
+        count_rate: torch.Tensor | None = None,
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """`predict_all` without the stop: delta [B, 7] and its standard deviation [B, 7]."""
-        delta, std, _ = self.predict_all(image, pose, history)
+        delta, std, _ = self.predict_all(image, pose, history, count_rate)
         return delta, std
 
     def _loss_and_heads(
@@ -530,7 +537,7 @@ class GammaPolicy(_SharedPolicy):
         self.register_buffer("image_inputs", torch.tensor(picked), persistent=False)
         self.all_inputs = picked == list(range(IMAGE_CHANNELS))
         in_ch = (len(picked) + 2 * c.probe_channels + 2 * c.coord_channels + 3 * c.xyz_channels
-                 + 2 * bool(c.history_length) + c.coverage_input)
+                 + 2 * bool(c.history_length) + c.coverage_input + c.count_input)
         self.encoder = ResNetEncoder(
             in_ch, c.encoder_width_mult, c.encoder_depth_mult, c.encoder_pool,
             (c.input_height, c.input_width),
@@ -575,7 +582,7 @@ class GammaPolicy(_SharedPolicy):
     def prepare(
         self, image: torch.Tensor, pose: torch.Tensor, crop_jitter: torch.Tensor | None = None,
         history: torch.Tensor | None = None, history_map: torch.Tensor | None = None,
-        chunked: bool = False,
+        chunked: bool = False, count_rate: torch.Tensor | None = None,
     ) -> Inputs:
         """Turn a raw image [B, 5, h, w] into the encoder's input and the graph's features.
 
@@ -589,15 +596,23 @@ class GammaPolicy(_SharedPolicy):
             pose: The tip pose [B, 7], camera frame.
             crop_jitter: The probe crop's training augmentation [B, 3], or None.
             history: The past poses [B, L, 7] (scan memory), or None.
-            history_map: `ProbeChannels.history_map` of `history`, when computed beforehand
-                (training caches it: no augmentation changes it); None computes it here.
+            history_map: `history_map` of `history` (and `count_rate`), when computed
+                beforehand (training caches it: no augmentation changes it); None computes it
+                here.
             chunked: The coverage distances a few samples at a time
                 (`ProbeChannels.unscanned`; `prepare_batch` does, an exported graph does not).
+            count_rate: The probe's count rates [B, L] [counts/s] at the history's ticks
+                (contract.spec.count_rates), for a policy with count_input; else None.
         """
         c = self.config
         if c.history_length and (history is None or history.shape[1:] != (c.history_length, 7)):
             got = None if history is None else tuple(history.shape)
             raise ValueError(f"this policy needs history [B, {c.history_length}, 7], got {got}")
+        if c.count_input and history_map is None and (
+                count_rate is None or count_rate.shape[1:] != (c.history_length,)):
+            got = None if count_rate is None else tuple(count_rate.shape)
+            raise ValueError(f"this policy reads the counts: it needs count_rate "
+                             f"[B, {c.history_length}], got {got}")
         feats = None
         x = (image - self.image_mean[None, :, None, None]) / self.image_std[None, :, None, None]
         if not self.all_inputs:
@@ -609,7 +624,7 @@ class GammaPolicy(_SharedPolicy):
             channels.append(self.probe.points_map(image[:, 3], pose))
         if c.history_length:
             if history_map is None:
-                history_map = self.history_map(history)
+                history_map = self.history_map(history, count_rate=count_rate)
             channels.append(history_map)
         if c.coverage_input:
             left, raw = self.probe.unscanned(image[:, 3], image[:, 4], pose, history,
@@ -629,21 +644,38 @@ class GammaPolicy(_SharedPolicy):
             x = torch.cat([x, self.coords.expand(x.shape[0], -1, -1, -1)], dim=1)
         return x, feats
 
-    def history_map(self, history: torch.Tensor, running_max: bool = False) -> torch.Tensor:
-        """Draw past poses [B, L, 7] as `prepare` does: the two scan-memory channels.
+    def history_map(self, history: torch.Tensor, running_max: bool = False,
+                    count_rate: torch.Tensor | None = None) -> torch.Tensor:
+        """Draw past poses [B, L, 7] as `prepare` does: the two scan-memory channels (three).
 
-        `running_max`: see `ProbeChannels.history_map` (the same values, faster outside a graph).
+        With count_input the third is the counts channel, from `count_rate` [B, L]
+        [counts/s]. `running_max`: see `ProbeChannels.history_map` (the same values, faster
+        outside a graph).
         """
-        return self.probe.history_map(history, self.config.history_sigma_m, running_max)
+        c = self.config
+        counts = self.count_weights(count_rate) if c.count_input else None
+        return self.probe.history_map(history, c.history_sigma_m, running_max, counts)
+
+    def count_weights(self, count_rate: torch.Tensor) -> torch.Tensor:
+        """Count rates [B, L] [counts/s] -> the counts channel's weights, about [0, 1].
+
+        log(1 + rate / count_scale_cps) / log(1 + count_full_cps / count_scale_cps): the
+        background's few hundred counts/s low, a node's thousands high, on one O(1) scale.
+        """
+        c = self.config
+        top = math.log1p(c.count_full_cps / c.count_scale_cps)
+        return torch.log1p(count_rate.to(torch.float32).clamp(min=0.0) / c.count_scale_cps) / top
 
     def prepare_batch(self, batch: Mapping[str, torch.Tensor]) -> Inputs:
         """`prepare` a training or validation batch (its optional keys as they are; chunked)."""
         return self.prepare(batch["image"], batch["pose"], batch.get("crop_jitter"),
-                            batch.get("history"), batch.get("history_map"), chunked=True)
+                            batch.get("history"), batch.get("history_map"), chunked=True,
+                            count_rate=batch.get("count_rate"))
 
     def trunk(
         self, image: torch.Tensor, pose: torch.Tensor, crop_jitter: torch.Tensor | None = None,
         history: torch.Tensor | None = None, prepared: Inputs | None = None,
+        count_rate: torch.Tensor | None = None,
     ) -> tuple[torch.Tensor, torch.Tensor | None]:
         """Run everything before the heads.
 
@@ -652,8 +684,8 @@ class GammaPolicy(_SharedPolicy):
         for these inputs, when already computed (the image, crop_jitter and history are then
         not read).
         """
-        x, feats = prepared if prepared is not None else self.prepare(image, pose, crop_jitter,
-                                                                      history)
+        x, feats = prepared if prepared is not None else self.prepare(
+            image, pose, crop_jitter, history, count_rate=count_rate)
         p = (pose - self.pose_mean) / self.pose_std
         parts = [self.encoder(x), self.pose_encoder(p)]
         if self.coverage_encoder is not None:
@@ -670,6 +702,7 @@ class GammaPolicy(_SharedPolicy):
     def heads(
         self, image: torch.Tensor, pose: torch.Tensor, crop_jitter: torch.Tensor | None = None,
         history: torch.Tensor | None = None, prepared: Inputs | None = None,
+        count_rate: torch.Tensor | None = None,
     ) -> Heads:
         """Return the heads for a raw image [B, 5, h, w], pose [B, 7] and history [B, L, 7].
 
@@ -678,7 +711,7 @@ class GammaPolicy(_SharedPolicy):
         crop (see ProbeChannels.crop). prepared: see `trunk`.
         """
         c = self.config
-        z, feats = self.trunk(image, pose, crop_jitter, history, prepared)
+        z, feats = self.trunk(image, pose, crop_jitter, history, prepared, count_rate)
         t, r = self.translation_head(z), self.rotation_head(z)
         mean = torch.cat([t[:, :3], r[:, :4]], dim=1)
         logvar = torch.cat([t[:, 3:], r[:, 4:]], dim=1)
@@ -747,9 +780,10 @@ class GammaEnsemble(_SharedPolicy):
         for m in self.members:
             m.set_camera(K, image_hw)
 
-    def history_map(self, history: torch.Tensor, running_max: bool = False) -> torch.Tensor:
-        """Draw past poses [B, L, 7] as the members' shared `prepare` does."""
-        return self.members[0].history_map(history, running_max)
+    def history_map(self, history: torch.Tensor, running_max: bool = False,
+                    count_rate: torch.Tensor | None = None) -> torch.Tensor:
+        """Draw past poses [B, L, 7] (and count rates) as the members' shared `prepare` does."""
+        return self.members[0].history_map(history, running_max, count_rate)
 
     def encoders(self) -> list[ResNetEncoder]:
         """Each member's ResNet encoder, for ImageNet weights."""
@@ -771,7 +805,7 @@ class GammaEnsemble(_SharedPolicy):
 
     def heads(
         self, image: torch.Tensor, pose: torch.Tensor, crop_jitter: torch.Tensor | None = None,
-        history: torch.Tensor | None = None,
+        history: torch.Tensor | None = None, count_rate: torch.Tensor | None = None,
     ) -> Heads:
         """Return the mixture of the members' `GammaPolicy.heads`.
 
@@ -779,7 +813,8 @@ class GammaEnsemble(_SharedPolicy):
         the crop: no weights, the same config and buffers), computed once rather than once per
         member (in the exported graph too).
         """
-        prepared = self.members[0].prepare(image, pose, crop_jitter, history)
+        prepared = self.members[0].prepare(image, pose, crop_jitter, history,
+                                           count_rate=count_rate)
         return self._combine([m.heads(image, pose, prepared=prepared) for m in self.members])
 
     def _loss_and_heads(
@@ -808,8 +843,8 @@ def build_policy(config: GammaPolicyConfig) -> Policy:
 class ObservationPolicy(nn.Module):
     """The wire interface, exported: observation tensors in, the prediction out.
 
-    (rgb uint8, depth m, mask uint8, pose, and with scan memory history) -> (delta m, std, and
-    with a stop head done in [0, 1]).
+    (rgb uint8, depth m, mask uint8, pose, with scan memory history, and with count_input
+    count_rate) -> (delta m, std, and with a stop head done in [0, 1]).
     """
 
     def __init__(self, policy: Policy) -> None:
@@ -819,12 +854,13 @@ class ObservationPolicy(nn.Module):
 
     def forward(
         self, rgb: torch.Tensor, depth: torch.Tensor, mask: torch.Tensor, pose: torch.Tensor,
-        history: torch.Tensor | None = None,
+        history: torch.Tensor | None = None, count_rate: torch.Tensor | None = None,
     ) -> tuple[torch.Tensor, ...]:
         """Predict from wire tensors: (delta, std), and done with a stop head."""
         image = prepare_image(rgb, depth, mask, self.out_hw)
         hist = history.to(torch.float32) if history is not None else None
-        delta, std, done = self.policy.predict_all(image, pose.to(torch.float32), hist)
+        delta, std, done = self.policy.predict_all(image, pose.to(torch.float32), hist,
+                                                   count_rate)
         return (delta, std) if done is None else (delta, std, done)
 
 

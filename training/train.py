@@ -244,11 +244,12 @@ def load_splits(
     hw, hist = pc.image_hw, (pc.history_length, pc.history_stride)
     train_data = concat_splits([
         read_split(p, "train", pc.action_horizon, hw, max_demos, progress, history=hist,
-                   scenes=scenes, done_within_m=pc.stop_within_m, done_label=pc.stop_label)
+                   scenes=scenes, done_within_m=pc.stop_within_m, done_label=pc.stop_label,
+                   counts=pc.count_input)
         for p in [data_path, *add_train]])
     valid_data = read_split(data_path, "valid", pc.action_horizon, hw, max_demos, progress,
                             history=hist, scenes=scenes, done_within_m=pc.stop_within_m,
-                            done_label=pc.stop_label)
+                            done_label=pc.stop_label, counts=pc.count_input)
     return train_data, valid_data
 
 
@@ -258,19 +259,22 @@ def cache_history_maps(model: Policy, data: SplitData, progress: bool = False,
     """Draw every sample's scan memory once, as the policy would in each step, into `data`.
 
     No augmentation but `calib_*` changes the past poses (with it on, augment_batch drops these
-    maps and the step draws them), so the two history channels of a sample are the
-    same in every epoch: computed here once (float32, [S, 2, h, w]; bit for bit what the step
-    would draw) instead of in every training and validation step, where they were a fifth of
-    the step's time. Does nothing for a policy without scan memory.
+    maps and the step draws them), so the two history channels of a sample (three with the
+    counts channel) are the same in every epoch: computed here once (float32, [S, 2, h, w];
+    bit for bit what the step would draw) instead of in every training and validation step,
+    where they were a fifth of the step's time. Does nothing for a policy without scan memory.
     """
-    if not model.config.history_length:
+    c = model.config
+    if not c.history_length:
         return
-    h, w = model.config.image_hw
-    maps = torch.empty((len(data), 2, h, w), dtype=torch.float32)
+    h, w = c.image_hw
+    maps = torch.empty((len(data), 2 + c.count_input, h, w), dtype=torch.float32)
     for s in tqdm(range(0, len(data), chunk), desc=f"draw {data.split} history",
                   disable=None if progress else True, leave=False, unit="chunk"):
         idx = torch.arange(s, min(len(data), s + chunk))
-        maps[s:s + len(idx)] = model.history_map(data.history(idx), running_max=True)
+        rates = data.count_rate[idx] if c.count_input else None
+        maps[s:s + len(idx)] = model.history_map(data.history(idx), running_max=True,
+                                                 count_rate=rates)
     data.history_maps = maps
 
 
