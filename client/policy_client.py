@@ -6,7 +6,11 @@
         pose_next = apply_delta(obs["pose"], pred.delta)
 
 A model with scan memory also needs `history` [L, 7] in the observation (L and the stride from
-`client.model_spec()`), and a model with a learned stop answers `pred.done` in [0, 1].
+`client.model_spec()`), a model that reads the probe's counts `count_rate` [L] beside it
+(contract.spec.count_rates), and a model with a learned stop answers `pred.done` in [0, 1].
+A request goes out in wire version 2, or 3 when it carries count_rate (the lowest that carries
+it: contract.wire.request_protocol), so a client that sends no count_rate works against a
+service that speaks only versions 1 and 2.
 `client.submit(obs)` sends without waiting; its `result()` waits for the same Prediction (a
 closed loop works while the service computes).
 
@@ -39,7 +43,6 @@ from gammapilot.contract.errors import ContractError, ErrorCode
 from gammapilot.contract.spec import DONE_KEY, PolicySpec
 from gammapilot.contract.wire import (
     DEFAULT_MAX_BYTES,
-    PROTOCOL_VERSION,
     ErrorReply,
     decode_error,
     decode_response_parts,
@@ -262,8 +265,9 @@ class PolicyClient:
 
         Args:
             obs: One observation: rgb uint8 [H, W, 3], depth float32 [H, W] [m], mask uint8
-                [H, W], pose float32 [7] (position [m], camera frame), and history [L, 7] for a
-                model with scan memory.
+                [H, W], pose float32 [7] (position [m], camera frame), history [L, 7] for a
+                model with scan memory, and count_rate [L] [counts/s] for one that reads the
+                probe's counts.
             timeout_s: The most the call may take [s]; None: the client's timeout_s.
 
         Returns:
@@ -278,13 +282,14 @@ class PolicyClient:
     ) -> Prediction:
         """Predict the actions for a batch of observations.
 
-        Sent in protocol 2, history included when the observation has it. Raises ContractError
+        Sent in protocol 2, history included when the observation has it, or in protocol 3 when
+        it carries count_rate (`contract.wire.request_protocol`). Raises ContractError
         (a ValueError) for an observation that breaks the spec, before anything is sent;
         ServerError, ServiceTimeoutError or NoServiceError otherwise.
 
         Args:
             obs: A batch: the keys of `predict` with a leading B axis on every key (history
-                [B, L, 7] with scan memory).
+                [B, L, 7] with scan memory, count_rate [B, L] with count input).
             timeout_s: The most the call may take [s]; None: the client's timeout_s.
 
         Returns:
@@ -295,7 +300,7 @@ class PolicyClient:
     def _predict(self, obs: Mapping[str, np.ndarray], timeout_s: float | None, single: bool
                  ) -> Prediction:
         rid = new_request_id()
-        payload = encode_request(obs, request_id=rid, spec=self.spec, protocol=PROTOCOL_VERSION)
+        payload = encode_request(obs, request_id=rid, spec=self.spec)
         t0 = time.perf_counter()
         data, replica = self._call(self._infer_key, payload, timeout_s, spread=self.spread)
         return self._prediction(data, rid, obs, time.perf_counter() - t0, replica, single)
@@ -319,7 +324,7 @@ class PolicyClient:
         if self._session is None:
             raise PolicyClientError("the client is closed")
         rid = new_request_id()
-        payload = encode_request(obs, request_id=rid, spec=self.spec, protocol=PROTOCOL_VERSION)
+        payload = encode_request(obs, request_id=rid, spec=self.spec)
         budget = self.timeout_s if timeout_s is None else float(timeout_s)
         deadline = time.monotonic() + budget
         t0 = time.perf_counter()

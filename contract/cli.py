@@ -3,7 +3,10 @@
 `wire example` writes valid request/response/error messages and `wire check` decodes a message
 file, so someone writing a client in another language can test their bytes against ours. With
 `--history L` the example is of a model with scan memory and a learned stop (protocol 2:
-history in the request, done in the response); `--protocol 1` writes the old version.
+history in the request, done in the response), with `--counts` too of one that reads the
+probe's counts (protocol 3: count_rate beside history); the version written is the lowest that
+carries the example, as a client's (`contract.wire.request_protocol`), and `--protocol` names
+another (1 writes the old version).
 """
 
 from __future__ import annotations
@@ -21,6 +24,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="scan memory: L past poses (default 0: none)")
     p.add_argument("--stride", type=int, default=1, help="ticks between history entries")
     p.add_argument("--stop", action="store_true", help="the policy returns done (learned stop)")
+    p.add_argument("--counts", action="store_true",
+                   help="the policy reads the probe's counts: count_rate [B, L] (needs --history)")
     p.set_defaults(func=_spec)
 
     w = sub.add_parser("wire", help="write example wire messages or check a message file")
@@ -35,8 +40,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     e.add_argument("--history", type=int, default=0, metavar="L",
                    help="a model with scan memory and a learned stop: history [B, L, 7] in the "
                         "request, done [B] in the response (protocol 2; default 0: neither)")
-    e.add_argument("--protocol", choices=["1", "2"], default="2",
-                   help="the protocol version to write (default 2)")
+    e.add_argument("--counts", action="store_true",
+                   help="a model that reads the probe's counts too: count_rate [B, L] [counts/s] "
+                        "beside history in the request (protocol 3; needs --history)")
+    e.add_argument("--protocol", choices=["1", "2", "3"], default=None,
+                   help="the protocol version to write (default: the lowest that carries the "
+                        "example, as a client writes: 2, or 3 with --counts)")
     e.set_defaults(func=_example)
     from gammapilot.contract.paths import declare_outputs
 
@@ -59,10 +68,12 @@ def _spec(args: argparse.Namespace) -> int:
                         ("stride", 1)):
         if getattr(args, flag) < least:
             raise ValueError(f"--{flag}: must be >= {least}, got {getattr(args, flag)}")
+    if args.counts and not args.history:
+        raise ValueError("--counts needs --history L (count_rate has one rate per history entry)")
     _check_image_size(args)
     spec = PolicySpec(height=args.height, width=args.width, action_horizon=args.horizon,
                       history_length=args.history, history_stride=args.stride,
-                      stop_output=args.stop)
+                      stop_output=args.stop, count_input=args.counts)
     print(spec.to_json())
     return 0
 
@@ -92,34 +103,43 @@ def _example(args: argparse.Namespace) -> int:
         encode_request,
         encode_response,
         request_bytes,
+        request_protocol,
     )
 
     if args.batch < 1:
         raise ValueError(f"--batch must be >= 1, got {args.batch}")
     if args.history < 0:
         raise ValueError(f"--history must be >= 0, got {args.history}")
+    if args.counts and not args.history:
+        raise ValueError("--counts needs --history L (count_rate has one rate per history entry)")
+    if args.counts and args.protocol in ("1", "2"):
+        raise ValueError(f"--counts needs protocol 3 (protocol {args.protocol} has no count_rate "
+                         "tensor)")
     if args.history and args.protocol == "1":
         raise ValueError("--history needs protocol 2 (protocol 1 has no history tensor)")
     _check_image_size(args)
-    spec = PolicySpec(height=args.height, width=args.width, history_length=args.history)
+    spec = PolicySpec(height=args.height, width=args.width, history_length=args.history,
+                      count_input=args.counts)
     size = request_bytes(spec, args.batch)
     if size > DEFAULT_MAX_BYTES:  # before the example takes that much memory
         raise ValueError(
             f"--batch {args.batch}: a request of {args.batch} observations of {args.height} x "
-            f"{args.width} (--history {args.history}) takes {size / 2**20:.0f} MiB, over the "
-            f"wire's {DEFAULT_MAX_BYTES // 2**20} MiB payload limit")
+            f"{args.width} (--history {args.history}{' --counts' if args.counts else ''}) takes "
+            f"{size / 2**20:.0f} MiB, over the wire's {DEFAULT_MAX_BYTES // 2**20} MiB payload "
+            "limit")
     out = Path(args.out_dir)
     obs = example_observation(args.batch, args.height, args.width, args.seed,
-                              history_length=args.history)
+                              history_length=args.history, counts=args.counts)
+    protocol = args.protocol or request_protocol(obs)  # the reply's is its request's
     rid = f"example-{args.seed}"
     delta = np.zeros((args.batch, 7), np.float32)
     delta[:, 0] = 0.01
     std = np.full((args.batch, 7), 0.002, np.float32)
     done = np.full(args.batch, 0.25, np.float32) if args.history else None
     files = {
-        "request.safetensors": encode_request(obs, request_id=rid, protocol=args.protocol),
+        "request.safetensors": encode_request(obs, request_id=rid, spec=spec, protocol=protocol),
         "response.safetensors": encode_response(delta, std, rid, "example-model", done=done,
-                                                protocol=args.protocol),
+                                                protocol=protocol),
         "error.json": encode_error(
             ContractError(
                 ErrorCode.BAD_SHAPE, "expected shape [128, 128, 3], got [64, 64, 3]", "rgb"

@@ -6,7 +6,10 @@ rgb uint8 [H, W, 3]; depth float32 [H, W] metres along the optical axis (0 = no 
 mask uint8 [H, W] in {0, 1}; pose float32 [7] = (x, y, z, qw, qx, qy, qz) in the camera frame;
 and, for a policy with scan memory (history_length L > 0), history float32 [L, 7]: the tip's past
 poses in the current camera frame, oldest first, entry j taken at tick max(t - (L - j) * stride,
-0) (`history_indices`), so before the scan's start the first pose repeats.
+0) (`history_indices`), so before the scan's start the first pose repeats; and, for a policy that
+reads the probe's counts (count_input), count_rate float32 [L]: the probe's mean count rate
+[counts/s] over the `stride` ticks that start at each history entry's tick, of the ticks before
+the current one (`count_rates`; 0 where no tick is in the window yet).
 Action: delta float32 [7] = p_{t+N} - p_t in the camera frame, and its standard deviation [7];
 a policy with a learned stop also returns done float32 [] in [0, 1]: its probability that the
 scan is complete (the expert would stop here).
@@ -29,10 +32,11 @@ from gammapilot.contract.pose import POSE_DIM, POSE_LAYOUT
 
 OBS_KEYS = ("rgb", "depth", "mask", "pose")  # what every policy needs
 HISTORY_KEY = "history"  # scan memory: only for a spec with history_length > 0
+COUNT_KEY = "count_rate"  # the probe's counts at the history's ticks: only with count_input
 DONE_KEY = "done"  # the learned stop: only from a spec with stop_output
 ACTION_KEYS = ("delta", "std")
 OBS_DTYPES = {"rgb": np.uint8, "depth": np.float32, "mask": np.uint8, "pose": np.float32,
-              HISTORY_KEY: np.float32}
+              HISTORY_KEY: np.float32, COUNT_KEY: np.float32}
 ACTION_DTYPES = {"delta": np.float32, "std": np.float32, DONE_KEY: np.float32}
 
 
@@ -50,6 +54,34 @@ def history_indices(t: np.ndarray | int, length: int, stride: int) -> np.ndarray
     t = np.asarray(t, np.int64)
     back = (length - np.arange(length, dtype=np.int64)) * int(stride)
     return np.maximum(t[..., None] - back, 0)
+
+
+def count_rates(counts: np.ndarray, t: np.ndarray | int, length: int, stride: int,
+                dt: float) -> np.ndarray:
+    """Return the count rates [..., L] [counts/s] a count-aware policy sees at tick(s) t.
+
+    Oldest first. Entry j is the mean rate over the ticks t_j ... t_j + stride - 1 (t_j: history
+    entry j's tick, `history_indices`) of those before tick t: the counts of tick t itself are
+    not in when its request goes out. A tick whose counts are unknown (NaN, or past the end
+    of `counts`) is left out of its window; 0 where no tick is known (the scan's first tick).
+
+    Args:
+        counts: The probe's counts per tick from tick 0 [counts].
+        t: The current tick(s) [ticks], any shape.
+        length: The history length L [entries].
+        stride: Ticks between history entries [ticks].
+        dt: The control period [s].
+    """
+    c = np.asarray(counts, np.float64).ravel()
+    t = np.asarray(t, np.int64)
+    known = np.isfinite(c)
+    cum = np.concatenate([[0.0], np.cumsum(np.where(known, c, 0.0))])
+    seen = np.concatenate([[0], np.cumsum(known)])
+    lo = np.minimum(history_indices(t, length, stride), len(c))
+    hi = np.maximum(np.minimum(np.minimum(lo + int(stride), t[..., None]), len(c)), lo)
+    n = seen[hi] - seen[lo]
+    total = cum[hi] - cum[lo]
+    return np.where(n > 0, total / np.maximum(n, 1) / float(dt), 0.0).astype(np.float32)
 
 
 # The learned stop's label: the scan is done where less than this much of the expert's path
@@ -92,6 +124,8 @@ class PolicySpec:
     history_length: int = 0
     history_stride: int = 1
     stop_output: bool = False  # the policy returns `done`, its learned stop
+    # the policy reads the probe's counts: count_rate [L] beside history (count_rates)
+    count_input: bool = False
     # what the model assumes about the camera and the probe (None: nothing, any camera): K
     # [3, 3] for images of height x width, and the tip's standoff above the tissue [m]
     camera_K: tuple[tuple[float, float, float], ...] | None = None  # noqa: N815 (K as written)
@@ -105,6 +139,8 @@ class PolicySpec:
         if not isinstance(self.history_length, int) or self.history_length < 0:
             raise ValueError(f"history_length: must be an integer >= 0, got "
                              f"{self.history_length!r}")
+        if self.count_input and not self.history_length:
+            raise ValueError("count_input: needs scan memory (history_length > 0)")
         if not self.control_rate_hz > 0:
             raise ValueError(f"control_rate_hz: must be > 0, got {self.control_rate_hz!r}")
         if self.camera_K is not None:
@@ -117,8 +153,12 @@ class PolicySpec:
 
     @property
     def obs_keys(self) -> tuple[str, ...]:
-        """The observation keys this spec needs: OBS_KEYS, and history with scan memory."""
-        return OBS_KEYS + ((HISTORY_KEY,) if self.history_length else ())
+        """The observation keys this spec needs, in order.
+
+        OBS_KEYS, history with scan memory, count_rate when it reads the counts.
+        """
+        return (OBS_KEYS + ((HISTORY_KEY,) if self.history_length else ())
+                + ((COUNT_KEY,) if self.count_input else ()))
 
     @property
     def action_keys(self) -> tuple[str, ...]:
@@ -136,6 +176,8 @@ class PolicySpec:
         shapes = {"rgb": (h, w, 3), "depth": (h, w), "mask": (h, w), "pose": (POSE_DIM,)}
         if self.history_length:
             shapes[HISTORY_KEY] = (self.history_length, POSE_DIM)
+        if self.count_input:
+            shapes[COUNT_KEY] = (self.history_length,)
         return shapes
 
     def to_dict(self) -> dict[str, Any]:
@@ -176,16 +218,18 @@ def validate_observation(
     """Check an observation and return it batched (leading B axis on every key).
 
     Accepts one observation or a batch; all keys must agree. With `spec`, the image size must be
-    the spec's; without, any size consistent across keys. Raises ContractError naming the field
-    and the problem: missing or unknown key, dtype, shape, NaN/Inf, mask outside {0, 1},
-    negative or absurd depth, quaternion norm far from 1.
+    the spec's; without, any size consistent across keys, history optional and count_rate
+    optional beside it. Raises ContractError naming the field and the problem: missing or
+    unknown key (count_rate without history among them), dtype, shape, NaN/Inf, mask outside
+    {0, 1}, negative or absurd depth, quaternion norm far from 1, negative count rate.
 
     Args:
         obs: rgb uint8 [(B,) H, W, 3], depth float32 [(B,) H, W] [m], mask uint8 [(B,) H, W],
-            pose float32 [(B,) 7] (position [m], camera frame), and history float32
-            [(B,) L, 7] for a spec with scan memory.
-        spec: The model's spec (image size [px], history length, depth limit [m]), or None
-            for the default limits.
+            pose float32 [(B,) 7] (position [m], camera frame), history float32 [(B,) L, 7]
+            for a spec with scan memory, and count_rate float32 [(B,) L] [counts/s] for a spec
+            with count_input (L: history's).
+        spec: The model's spec (image size [px], history length, count input, depth limit
+            [m]), or None for the default limits.
     """
     batched = _plainly_valid(obs, spec)
     return batched if batched is not None else _check_observation(obs, spec)
@@ -194,6 +238,9 @@ def validate_observation(
 _DTYPES = {k: np.dtype(v) for k, v in OBS_DTYPES.items()}
 _POSE_SHAPE = (POSE_DIM,)
 _U32 = np.dtype(np.uint32)
+# A float32's bits read as uint32: +0 and up to the largest finite value lie below the bits of
+# +inf; a NaN, +inf or anything with the sign bit set (a negative value, -0.0) at or above them
+_F32_INF_BITS = int(np.float32(np.inf).view(np.uint32))
 _NORM_MARGIN = 1e-9  # the fast path's quaternion norms round apart from _check_observation's
 
 
@@ -223,44 +270,49 @@ def _layout_for(spec: PolicySpec) -> tuple[tuple[str, np.dtype, tuple[int, ...]]
 
 
 @functools.lru_cache(maxsize=32)
-def _sized_layout(h: int, w: int, length: int
+def _sized_layout(h: int, w: int, length: int, counts: bool = False
                   ) -> tuple[tuple[str, np.dtype, tuple[int, ...]], ...]:
     """Return the layout of an observation of h x w images and `length` history poses (0: none).
 
-    Built once per size rather than per observation.
+    With `counts`, count_rate [length] too (only beside a history). Built once per size rather
+    than per observation.
     """
     layout = (("rgb", _DTYPES["rgb"], (h, w, 3)), ("depth", _DTYPES["depth"], (h, w)),
               ("mask", _DTYPES["mask"], (h, w)), ("pose", _DTYPES["pose"], _POSE_SHAPE))
     if not length:
         return layout
-    return (*layout, (HISTORY_KEY, _DTYPES[HISTORY_KEY], (length, POSE_DIM)))
+    layout = (*layout, (HISTORY_KEY, _DTYPES[HISTORY_KEY], (length, POSE_DIM)))
+    return (*layout, (COUNT_KEY, _DTYPES[COUNT_KEY], (length,))) if counts else layout
 
 
 def _layout_of(obs: Mapping[str, np.ndarray], single: bool
                ) -> tuple[tuple[str, np.dtype, tuple[int, ...]], ...] | None:
     """Return the layout `obs` must have without a spec, or None where it cannot be told.
 
-    The image size comes from its depth, the history length from its history; None where those
-    two cannot say.
+    The image size comes from its depth, the history length from its history (count_rate, when
+    there, has one entry per history entry); None where those two cannot say, and for
+    count_rate without history, which `_check_observation` refuses.
     """
     depth, hist = obs.get("depth"), obs.get(HISTORY_KEY)
     rank = 2 if single else 3
     if type(depth) is not np.ndarray or depth.ndim != rank:
         return None
     h, w = depth.shape[-2:]
+    counts = COUNT_KEY in obs
     if HISTORY_KEY not in obs:
-        return _sized_layout(h, w, 0)
+        return None if counts else _sized_layout(h, w, 0)
     if type(hist) is not np.ndarray or hist.ndim != rank or hist.shape[-2] == 0:
         return None
-    return _sized_layout(h, w, hist.shape[-2])
+    return _sized_layout(h, w, hist.shape[-2], counts)
 
 
 def plain_sizes(obs: Mapping[str, np.ndarray], spec: PolicySpec | None
-                ) -> tuple[int, int, int, int] | None:
-    """Return (B, H, W, L) of a plainly valid observation, else None.
+                ) -> tuple[int, int, int, int, bool] | None:
+    """Return (B, H, W, L, counts) of a plainly valid observation, else None.
 
-    B = 1 for a single observation, L = 0 without history. Plainly valid: numpy arrays of exactly
-    the keys, dtypes and shapes required and values inside the limits. Otherwise
+    B = 1 for a single observation, L = 0 without history, counts: it carries count_rate (only
+    beside a history). Plainly valid: numpy arrays of exactly the keys, dtypes and shapes
+    required and values inside the limits. Otherwise
     `_check_observation` decides (and names what is wrong), so every refusal and its message
     come from one place.
 
@@ -287,8 +339,11 @@ def plain_sizes(obs: Mapping[str, np.ndarray], spec: PolicySpec | None
             return None
     if not _values_ok(obs, spec or _DEFAULT_LIMITS):
         return None
-    h, w = layout[1][2]  # depth's (the layouts list rgb, depth, mask, pose, then history)
-    return b, h, w, (layout[4][2][0] if len(layout) == 5 else 0)
+    # depth's size; the layouts list rgb, depth, mask, pose, then history, then count_rate (4,
+    # 5 or 6 entries: count_rate never comes without history)
+    h, w = layout[1][2]
+    n = len(layout)
+    return b, h, w, (layout[4][2][0] if n > 4 else 0), n == 6
 
 
 def _plainly_valid(
@@ -301,7 +356,7 @@ def _plainly_valid(
     sizes = plain_sizes(obs, spec)
     if sizes is None:
         return None
-    keys = OBS_KEYS + ((HISTORY_KEY,) if sizes[3] else ())
+    keys = OBS_KEYS + ((HISTORY_KEY,) if sizes[3] else ()) + ((COUNT_KEY,) if sizes[4] else ())
     if obs["pose"].ndim == 1:
         return {k: obs[k][None] for k in keys}
     return {k: obs[k] for k in keys}
@@ -328,7 +383,7 @@ def _values_ok(arrs: Mapping[str, np.ndarray], limits: PolicySpec) -> bool:
     """Tell whether `_check_observation` would refuse no value of `arrs`.
 
     That is: depth finite in [0, max_depth_m], mask in {0, 1}, poses finite with unit
-    quaternions.
+    quaternions, count rates finite and >= 0.
     """
     # The largest value as a.item(a.argmax()), not a.max(): the same number, but max goes
     # through numpy's ufunc reduction (type resolution, an iterator) and argmax through the
@@ -340,6 +395,13 @@ def _values_ok(arrs: Mapping[str, np.ndarray], limits: PolicySpec) -> bool:
     bits, mask = depth.view(_U32), arrs["mask"]
     if bits.item(bits.argmax()) > bound or mask.item(mask.argmax()) > 1:
         return False
+    counts = arrs.get(COUNT_KEY)
+    if counts is not None:
+        # one max over the bits, as for depth: below +inf's exactly when finite and >= +0
+        # (-0.0 reads above and is left to the full check, which takes it)
+        bits = counts.view(_U32)
+        if bits.item(bits.argmax()) >= _F32_INF_BITS:
+            return False
     return all(_poses_ok(arrs[k], limits.quat_norm_tol)
                for k in ("pose", HISTORY_KEY) if k in arrs)
 
@@ -373,16 +435,27 @@ def _check_observation(
     This is the reference: `_plainly_valid` only spares a valid observation this walk.
     """
     limits = spec or _DEFAULT_LIMITS
-    # Without a spec, history is optional; with one, it is required exactly when the spec has
-    # scan memory (a memory-less model refuses it as unknown).
-    keys = spec.obs_keys if spec is not None else OBS_KEYS + (
-        (HISTORY_KEY,) if HISTORY_KEY in obs else ())
+    # Without a spec, history is optional, and count_rate beside it (one rate per history
+    # entry: without a history it belongs to no model); with one, each is required exactly
+    # when the spec has scan memory, or reads the counts (a model without refuses it as
+    # unknown).
+    if spec is not None:
+        keys = spec.obs_keys
+    else:
+        keys = OBS_KEYS + ((HISTORY_KEY,) if HISTORY_KEY in obs else ())
+        if HISTORY_KEY in obs and COUNT_KEY in obs:
+            keys += (COUNT_KEY,)
     for key in keys:
         if key not in obs:
             raise ContractError(ErrorCode.MISSING_FIELD, "required observation is missing", key)
     extra = sorted(set(obs) - set(keys))
     if extra:
-        raise ContractError(ErrorCode.UNKNOWN_FIELD, "not an observation key", extra[0])
+        why = "not an observation key"
+        if extra[0] == COUNT_KEY:
+            why = ("this model does not read the probe's counts (count_input false)"
+                   if spec is not None else
+                   "count_rate comes only beside history (one rate per history entry)")
+        raise ContractError(ErrorCode.UNKNOWN_FIELD, why, extra[0])
     arrs = {k: np.asarray(obs[k]) for k in keys}
     for key, arr in arrs.items():
         if arr.dtype != OBS_DTYPES[key]:
@@ -417,6 +490,8 @@ def _check_observation(
         length = spec.history_length if spec is not None else (
             hist.shape[1] if hist.ndim == 3 and hist.shape[1] > 0 else 1)
         want[HISTORY_KEY] = (b, length, POSE_DIM)
+        if COUNT_KEY in arrs:  # never without history (above): one rate per history entry
+            want[COUNT_KEY] = (b, length)
     for key, arr in arrs.items():
         if arr.shape != want[key]:
             shown = list(want[key]) if batched else list(want[key][1:])
@@ -429,7 +504,7 @@ def _check_observation(
     lo, hi = (float(depth.min()), float(depth.max())) if depth.size else (0.0, 0.0)
     if not (math.isfinite(lo) and math.isfinite(hi)):
         raise ContractError(ErrorCode.NON_FINITE, "contains NaN or Inf", "depth")
-    for key in ("pose", HISTORY_KEY):
+    for key in ("pose", HISTORY_KEY, COUNT_KEY):
         if key in arrs and not np.isfinite(arrs[key]).all():
             raise ContractError(ErrorCode.NON_FINITE, "contains NaN or Inf", key)
     mask = arrs["mask"]
@@ -460,17 +535,24 @@ def _check_observation(
                 f"{float(qn[np.argmax(np.abs(qn - 1.0))]):.4g}",
                 key,
             )
+    if COUNT_KEY in arrs:
+        low = float(arrs[COUNT_KEY].min())
+        if low < 0:
+            raise ContractError(
+                ErrorCode.BAD_VALUE, f"must be >= 0 counts/s (a count rate), found {low:.4g}",
+                COUNT_KEY)
     return arrs
 
 
 def example_observation(
-    batch: int = 1, height: int = 128, width: int = 128, seed: int = 0, history_length: int = 0
+    batch: int = 1, height: int = 128, width: int = 128, seed: int = 0, history_length: int = 0,
+    counts: bool = False,
 ) -> dict[str, np.ndarray]:
     """Return a valid, batched observation of random content.
 
-    Random RGB, depth about 10 cm, a disc mask, a unit pose, and with `history_length` a history
-    of small steps back from the pose. For examples and tests of code that moves observations
-    around (wire, service, client).
+    Random RGB, depth about 10 cm, a disc mask, a unit pose, with `history_length` a history
+    of small steps back from the pose, and with `counts` count rates at those entries. For
+    examples and tests of code that moves observations around (wire, service, client).
 
     Args:
         batch: The batch size B.
@@ -478,7 +560,10 @@ def example_observation(
         width: Image width [px].
         seed: Seed of the random generator.
         history_length: Number of history poses L (0: no history key).
+        counts: Add count_rate [B, L]: random rates of 50 to 250 counts/s (needs a history).
     """
+    if counts and not history_length:
+        raise ValueError("counts: count_rate needs a history (history_length > 0)")
     rng = np.random.default_rng(seed)
     yy, xx = np.mgrid[0:height, 0:width]
     disc = ((yy - height / 2) ** 2 + (xx - width / 2) ** 2) < (min(height, width) / 4) ** 2
@@ -497,4 +582,6 @@ def example_observation(
         hist = np.repeat(obs["pose"][:, None], history_length, axis=1)
         hist[:, :, :1] -= back  # it came from the left, 2 mm per entry
         obs[HISTORY_KEY] = hist
+    if counts:  # drawn last: the other keys are those of the same seed without counts
+        obs[COUNT_KEY] = (50.0 + 200.0 * rng.random((batch, history_length))).astype(np.float32)
     return obs

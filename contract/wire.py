@@ -6,9 +6,14 @@ safetensors is cross-language and executes no code on load. A message is
 is the normative description. Decoding never lets an exception other than ContractError escape.
 
 Protocol 2 adds, to protocol 1, the optional request tensor `history` (F32 [B, L, 7], the scan
-memory) and the optional response tensor `done` (F32 [B], the learned stop). Both versions are
-decoded; a response is written in the version of its request, so protocol-1 clients keep
-working against a model without scan memory.
+memory) and the optional response tensor `done` (F32 [B], the learned stop); protocol 3 adds,
+to protocol 2, the optional request tensor `count_rate` (F32 [B, L], the probe's count rates at
+the history's ticks), its responses are protocol 2's. All three versions are decoded; a
+response is written in the version of its request, so protocol-1 clients keep working against a
+model without scan memory and protocol-2 clients against a model that reads no counts. A
+request goes out in the lowest version that carries it and its whole reply (`request_protocol`:
+2, or 3 with count_rate), so a client that sends no count_rate works against a service that
+speaks only versions 1 and 2.
 """
 
 from __future__ import annotations
@@ -29,6 +34,7 @@ from gammapilot.contract.errors import ContractError, ErrorCode
 from gammapilot.contract.pose import POSE_DIM
 from gammapilot.contract.spec import (
     ACTION_KEYS,
+    COUNT_KEY,
     DONE_KEY,
     HISTORY_KEY,
     OBS_DTYPES,
@@ -38,8 +44,14 @@ from gammapilot.contract.spec import (
     validate_observation,
 )
 
-PROTOCOL_VERSION = "2"  # what this side writes
-SUPPORTED_PROTOCOLS = ("1", "2")  # what this side reads
+PROTOCOL_VERSION = "3"  # the newest version this side writes (and its error replies' version)
+SUPPORTED_PROTOCOLS = ("1", "2", "3")  # what this side reads
+# The version a request goes out in when it carries nothing newer: the lowest whose reply holds
+# all a model returns (protocol 1 has no done). A request with count_rate goes out in 3.
+BASE_PROTOCOL = "2"
+# The version that brought each optional request tensor (the lowest that carries it)
+REQUEST_SINCE = {HISTORY_KEY: "2", COUNT_KEY: "3"}
+_NO_COUNTS = tuple(v for v in SUPPORTED_PROTOCOLS if int(v) < int(REQUEST_SINCE[COUNT_KEY]))
 DEFAULT_MAX_BYTES = 64 * 1024 * 1024
 MAX_HEADER_BYTES = 64 * 1024  # a valid header is a few hundred bytes
 MAX_ID_CHARS = 128
@@ -70,9 +82,19 @@ _ST_DTYPES = {"U8": np.uint8, "F32": np.float32}  # the only dtypes the protocol
 _ST_NAME = {np.dtype(v): k for k, v in _ST_DTYPES.items()}
 _WIRE_DTYPES = {k: np.dtype(v).newbyteorder("<") for k, v in _ST_DTYPES.items()}
 _REQUEST_ST = {k: _ST_NAME[np.dtype(OBS_DTYPES[k])] for k in OBS_KEYS}
-_HISTORY_ST = _ST_NAME[np.dtype(OBS_DTYPES[HISTORY_KEY])]
+_TENSOR_ST = {k: _ST_NAME[np.dtype(v)] for k, v in OBS_DTYPES.items()}  # the optional ones too
 _REQUEST_RANKS = {"rgb": (3, 4), "depth": (2, 3), "mask": (2, 3), "pose": (1, 2),
-                  HISTORY_KEY: (2, 3)}
+                  HISTORY_KEY: (2, 3), COUNT_KEY: (1, 2)}
+
+
+def request_protocol(obs: Mapping[str, Any]) -> str:
+    """Return the version a request of `obs` goes out in: the lowest that carries it, 2 at least.
+
+    BASE_PROTOCOL ("2"), or "3" when it carries count_rate: a client that sends no count_rate
+    writes what a service speaking only versions 1 and 2 reads, and gets `done` back from a
+    model with a learned stop (protocol 1 would not carry it).
+    """
+    return REQUEST_SINCE[COUNT_KEY] if COUNT_KEY in obs else BASE_PROTOCOL
 
 
 @dataclasses.dataclass(frozen=True)
@@ -199,26 +221,29 @@ def _encode(tensors: Mapping[str, np.ndarray], metadata: Mapping[str, str]) -> b
     return _assemble(_meta_json(metadata), _tensor_entries(tuple(layout)), arrays)
 
 
-# A plainly valid request's tensors in key order, the order the header lists them in
-_REQUEST_ORDER = (tuple(sorted(OBS_KEYS)), tuple(sorted((*OBS_KEYS, HISTORY_KEY))))
+# A plainly valid request's tensors in key order, the order the header lists them in: without
+# history, with it, with it and count_rate (the index: (L > 0) + counts; counts come only
+# beside a history)
+_REQUEST_ORDER = (tuple(sorted(OBS_KEYS)), tuple(sorted((*OBS_KEYS, HISTORY_KEY))),
+                  tuple(sorted((*OBS_KEYS, HISTORY_KEY, COUNT_KEY))))
 
 
 @functools.lru_cache(maxsize=64)
-def _request_entries(batch: int, height: int, width: int, length: int) -> str:
+def _request_entries(batch: int, height: int, width: int, length: int, counts: bool) -> str:
     """Return the tensor entries `_encode` writes for a plainly valid request of these sizes.
 
-    length 0: no history. The header is a function of the four sizes, so it is kept per four.
+    length 0: no history; counts: count_rate [batch, length] too. The header is a function of
+    the five (`plain_sizes`), so it is kept per five.
     """
     shapes = {"rgb": (batch, height, width, 3), "depth": (batch, height, width),
               "mask": (batch, height, width), "pose": (batch, POSE_DIM),
-              HISTORY_KEY: (batch, length, POSE_DIM)}
+              HISTORY_KEY: (batch, length, POSE_DIM), COUNT_KEY: (batch, length)}
     return _tensor_entries(tuple(
-        (k, _REQUEST_ST.get(k, _HISTORY_ST), shapes[k],
-         math.prod(shapes[k]) * np.dtype(OBS_DTYPES[k]).itemsize)
-        for k in _REQUEST_ORDER[length > 0]))
+        (k, _TENSOR_ST[k], shapes[k], math.prod(shapes[k]) * np.dtype(OBS_DTYPES[k]).itemsize)
+        for k in _REQUEST_ORDER[(length > 0) + counts]))
 
 
-def _encode_plain(obs: Mapping[str, np.ndarray], sizes: tuple[int, int, int, int],
+def _encode_plain(obs: Mapping[str, np.ndarray], sizes: tuple[int, int, int, int, bool],
                   meta_json: str) -> bytes | None:
     """Encode the request `_encode` writes for an observation `plain_sizes` passed, or None.
 
@@ -231,7 +256,7 @@ def _encode_plain(obs: Mapping[str, np.ndarray], sizes: tuple[int, int, int, int
         return None
     try:
         return _assemble(meta_json, _request_entries(*sizes),
-                         [obs[k] for k in _REQUEST_ORDER[sizes[3] > 0]])
+                         [obs[k] for k in _REQUEST_ORDER[(sizes[3] > 0) + sizes[4]]])
     except TypeError:
         # bytes.join takes an array's buffer only when it is C-contiguous (numpy exports no
         # other as a plain buffer), so this is the check, without a flags object per array
@@ -263,17 +288,27 @@ def encode_request(
     obs: Mapping[str, np.ndarray],
     request_id: str | None = None,
     spec: PolicySpec | None = None,
-    protocol: str = PROTOCOL_VERSION,
+    protocol: str | None = None,
 ) -> bytes:
     """Validate an observation (single or batched) and encode it as a request message.
 
-    The observation may carry `history` ([L, 7] / [B, L, 7]) in protocol 2; with `spec`, it
-    must exactly when the spec has scan memory. Protocol 1 cannot carry it (unknown_field).
+    The observation may carry `history` ([L, 7] / [B, L, 7]) from protocol 2 on, and beside it
+    `count_rate` ([L] / [B, L], counts/s) in protocol 3; with `spec`, each must be there
+    exactly when the spec has scan memory, or reads the counts. An older protocol cannot carry
+    them (unknown_field). `protocol` None: `request_protocol(obs)`, the lowest that carries it
+    (2, or 3 with count_rate).
     """
-    _check_protocol(protocol)
-    if protocol == "1" and HISTORY_KEY in obs:
-        raise ContractError(ErrorCode.UNKNOWN_FIELD, "protocol 1 has no history tensor",
-                            HISTORY_KEY)
+    if protocol is None:
+        protocol = request_protocol(obs)
+    else:
+        _check_protocol(protocol)
+        if protocol in _NO_COUNTS and COUNT_KEY in obs:  # named first: 3 carries all there is
+            raise ContractError(
+                ErrorCode.UNKNOWN_FIELD, f"protocol {protocol} has no count_rate tensor; it "
+                f"goes in protocol {REQUEST_SINCE[COUNT_KEY]}", COUNT_KEY)
+        if protocol == "1" and HISTORY_KEY in obs:
+            raise ContractError(ErrorCode.UNKNOWN_FIELD, "protocol 1 has no history tensor",
+                                HISTORY_KEY)
     sizes = plain_sizes(obs, spec)  # the usual request: valid, numpy arrays as they should be
     if sizes is None:
         batched = validate_observation(obs, spec)  # raises, naming the fault, or batches it
@@ -312,9 +347,13 @@ def encode_response(
     request_id: str,
     model_version: str,
     done: np.ndarray | None = None,
-    protocol: str = PROTOCOL_VERSION,
+    protocol: str = BASE_PROTOCOL,
 ) -> bytes:
-    """Encode a response; delta and std are float32 [B, 7], done (protocol 2 only) [B]."""
+    """Encode a response; delta and std are float32 [B, 7], done (protocol 2 on) [B].
+
+    `protocol` is its request's (versions 2 and 3 write the same tensors); the default is the
+    version a request without count_rate goes out in.
+    """
     _check_protocol(protocol)
     arrays = {"delta": np.asarray(delta, np.float32), "std": np.asarray(std, np.float32)}
     if done is not None:
@@ -570,15 +609,28 @@ def _request_checks(header: Mapping[str, Any], spec: PolicySpec | None, version:
     for its spec.
     """
     memory = spec is not None and spec.history_length > 0
+    counts = spec is not None and spec.count_input
+    # the version to name where this one cannot carry what the model needs: 3 for a model that
+    # reads the counts (history alone would not do), else 2
+    needed = REQUEST_SINCE[COUNT_KEY] if counts else REQUEST_SINCE[HISTORY_KEY]
     optional, why = {}, {}
     if version == "1":
         why[HISTORY_KEY] = "protocol 1 has no history tensor" + (
             ", and this model has no scan memory" if spec is not None and not memory
-            else f"; send it in protocol {PROTOCOL_VERSION}")
+            else f"; send it in protocol {needed}")
     elif spec is None or memory:
-        optional[HISTORY_KEY] = _HISTORY_ST
+        optional[HISTORY_KEY] = _TENSOR_ST[HISTORY_KEY]
     else:
         why[HISTORY_KEY] = "this model has no scan memory (history_length 0)"
+    if version in _NO_COUNTS:
+        why[COUNT_KEY] = f"protocol {version} has no count_rate tensor" + (
+            ", and this model does not read the probe's counts"
+            if spec is not None and not counts
+            else f"; send it in protocol {REQUEST_SINCE[COUNT_KEY]}")
+    elif spec is None or counts:
+        optional[COUNT_KEY] = _TENSOR_ST[COUNT_KEY]
+    else:
+        why[COUNT_KEY] = "this model does not read the probe's counts (count_input false)"
     _check_entries(header, _REQUEST_ST, optional, why)
     for key, ranks in _REQUEST_RANKS.items():
         if key in header and len(header[key]["shape"]) not in ranks:
@@ -592,9 +644,19 @@ def _request_checks(header: Mapping[str, Any], spec: PolicySpec | None, version:
             ErrorCode.MISSING_FIELD,
             f"this model has scan memory: it needs history [B, {spec.history_length}, 7] "
             f"(stride {spec.history_stride} ticks)"
-            + (f", which protocol 1 cannot carry; send protocol {PROTOCOL_VERSION}"
+            + (f", which protocol 1 cannot carry; send protocol {needed}"
                if version == "1" else ""),
             HISTORY_KEY,
+        )
+    if counts and COUNT_KEY not in header:
+        raise ContractError(
+            ErrorCode.MISSING_FIELD,
+            f"this model reads the probe's counts: it needs count_rate [B, "
+            f"{spec.history_length}] (counts/s over each history entry's "
+            f"{spec.history_stride} ticks)"
+            + (f", which protocol {version} cannot carry; send protocol {needed}"
+               if version in _NO_COUNTS else ""),
+            COUNT_KEY,
         )
     return _spans(header)
 
@@ -609,7 +671,9 @@ def decode_request(
 
     With `spec`, history is required exactly when the spec has scan memory: a request without
     it (protocol 1 cannot carry it) is missing_field "history", a request with it for a
-    memory-less spec unknown_field "history". Without `spec`, protocol 2 may carry it or not.
+    memory-less spec unknown_field "history"; count_rate likewise when the spec reads the counts
+    (count_input; protocols 1 and 2 cannot carry it). Without `spec`, protocols 2 and 3 may carry
+    history or not, and protocol 3 count_rate beside it or not.
     """
     try:
         data, header, meta, known = _parse(data, max_bytes)

@@ -1,8 +1,9 @@
 """The ONNX policy as the service runs it: one onnxruntime session, its interface checked once.
 
 The model interface (docs/service.md): inputs rgb uint8 [B,H,W,3], depth float32 [B,H,W],
-mask uint8 [B,H,W], pose float32 [B,7], and with scan memory (spec history_length L > 0)
-history float32 [B,L,7] - exactly the spec's `obs_keys`; outputs delta and std float32 [B,7],
+mask uint8 [B,H,W], pose float32 [B,7], with scan memory (spec history_length L > 0) history
+float32 [B,L,7], and for a model that reads the probe's counts (spec count_input) count_rate
+float32 [B,L] [counts/s] - exactly the spec's `obs_keys`; outputs delta and std float32 [B,7],
 and with a learned stop (spec stop_output) done float32 [B]; metadata "gammapilot.spec"
 (PolicySpec JSON) and "gammapilot.model_version".
 """
@@ -17,10 +18,10 @@ from typing import Any
 import numpy as np
 import onnxruntime as ort
 
-from gammapilot.contract.spec import DONE_KEY, HISTORY_KEY, PolicySpec
+from gammapilot.contract.spec import COUNT_KEY, DONE_KEY, HISTORY_KEY, PolicySpec
 
 _ORT_TYPES = {"rgb": "tensor(uint8)", "depth": "tensor(float)", "mask": "tensor(uint8)",
-              "pose": "tensor(float)", HISTORY_KEY: "tensor(float)"}
+              "pose": "tensor(float)", HISTORY_KEY: "tensor(float)", COUNT_KEY: "tensor(float)"}
 META_SPEC = "gammapilot.spec"
 META_VERSION = "gammapilot.model_version"
 
@@ -115,6 +116,8 @@ class PolicyModel:
         if set(inputs) != set(spec.obs_keys):
             memory = (f"history_length {spec.history_length}: with scan memory"
                       if spec.history_length else "history_length 0: no scan memory")
+            memory += (", count_input: reads count_rate" if spec.count_input
+                       else ", no count_input")
             raise ModelLoadError(
                 f"model {self.path} inputs are {sorted(inputs)}, expected "
                 f"{sorted(spec.obs_keys)} (its '{META_SPEC}' metadata says {memory})"
@@ -152,8 +155,8 @@ class PolicyModel:
 
         Args:
             obs: rgb uint8 [B, H, W, 3], depth float32 [B, H, W] [m], mask uint8 [B, H, W], pose
-                float32 [B, 7] (position [m], camera frame), and history float32 [B, L, 7] with
-                scan memory.
+                float32 [B, 7] (position [m], camera frame), history float32 [B, L, 7] with
+                scan memory, and count_rate float32 [B, L] [counts/s] with count input.
 
         Returns:
             (delta [B, 7], std [B, 7], done [B] or None), float32; delta's translation in [m].

@@ -7,8 +7,9 @@ request that finds a worker's share of capacity free runs at once on the receivi
 hand-off; `inline_when_idle`), others queue for the worker threads, which run the model and
 reply. Every query is answered exactly once - a response, or `reply_err` with a JSON error from
 contract.wire - and dropped, so no caller waits for its timeout. A response is written in the
-protocol of its request (`done` only in protocol 2, and only from a model with a learned stop),
-so protocol-1 clients keep working against a model without scan memory.
+protocol of its request (`done` from protocol 2 on, and only from a model with a learned stop),
+so protocol-1 clients keep working against a model without scan memory, and protocol-2 clients
+against a model that reads no counts (`count_rate` comes in protocol 3 only).
 """
 
 from __future__ import annotations
@@ -440,13 +441,15 @@ class PolicyService:
 def needs(spec: PolicySpec) -> dict[str, Any]:
     """Return what a client must send and may expect, for the info card.
 
-    The observation keys, the scan memory (L, stride), whether `done` comes back, and the camera
-    and probe the model assumes (None: any).
+    The observation keys, the scan memory (L, stride), whether it reads the probe's counts
+    (count_rate [B, L], protocol 3), whether `done` comes back, and the camera and probe the
+    model assumes (None: any).
     """
     return {
         "observation": list(spec.obs_keys),
         "history_length": spec.history_length,
         "history_stride": spec.history_stride,
+        "count_input": spec.count_input,
         "stop_output": spec.stop_output,
         "camera_K": None if spec.camera_K is None else [list(r) for r in spec.camera_K],
         "standoff_m": spec.standoff_m,

@@ -16,7 +16,9 @@ import sys
 from pathlib import Path
 
 import pytest
+import safetensors.numpy
 
+from gammapilot.contract.spec import example_observation
 from tests.onnx_fixtures import write_policy_model
 from tests.synthetic_h5 import write_synthetic
 
@@ -311,6 +313,22 @@ CASES = [
      "--height: must be <= 2048 px, got 99999", ("w",)),
     ("wire-example-batch-too-large", "wire example --batch 100000 --out-dir w",
      "--batch 100000: a request of 100000 observations of 128 x 128", ("w",)),
+    # the probe's counts (count_rate, wire protocol 3): only beside history, only in protocol 3
+    ("wire-example-counts-without-history", "wire example --counts --out-dir w",
+     "--counts needs --history L (count_rate has one rate per history entry)", ("w",)),
+    ("wire-example-counts-in-protocol-2",
+     "wire example --history 4 --counts --protocol 2 --out-dir w",
+     "--counts needs protocol 3 (protocol 2 has no count_rate tensor)", ("w",)),
+    ("spec-counts-without-history", "spec --counts",
+     "--counts needs --history L (count_rate has one rate per history entry)", ()),
+    ("wire-check-count-rate-in-protocol-2", "wire check {counts_v2}",
+     "invalid request: [unknown_field] count_rate: protocol 2 has no count_rate tensor; send it "
+     "in protocol 3", ()),
+    ("wire-check-count-rate-without-history", "wire check {counts_alone}",
+     "invalid request: [unknown_field] count_rate: count_rate comes only beside history", ()),
+    ("wire-check-negative-count-rate", "wire check {counts_negative}",
+     "invalid request: [bad_value] count_rate: must be >= 0 counts/s (a count rate), found -",
+     ()),
     # ranges named by the flag and the value
     ("scene-negative-fov", "scene show --fov -10 --cache-dir c --out s.png",
      "--fov: must be in (0, 179), got -10", ("s.png", "c")),
@@ -354,6 +372,14 @@ def run_cases(tmp: Path) -> dict[str, tuple[Path, subprocess.CompletedProcess]]:
     files["junk_stl"].write_bytes(b"\x00\x01 not a mesh " * 20)
     files["txt"].write_text("a text file\n")
     files["corrupt_h5"].write_bytes(b"not hdf5 at all\n" * 10)
+    for key, protocol, change in (
+            ("counts_v2", "2", lambda o: o),  # count_rate is protocol 3's
+            ("counts_alone", "3", lambda o: {k: v for k, v in o.items() if k != "history"}),
+            ("counts_negative", "3", lambda o: {**o, "count_rate": -o["count_rate"]})):
+        obs = change(example_observation(1, 8, 8, history_length=2, counts=True))
+        files[key] = tmp / f"{key.replace('_', '-')}.safetensors"
+        files[key].write_bytes(safetensors.numpy.save(
+            obs, metadata={"protocol": protocol, "kind": "request", "request_id": "bad"}))
     env = {**os.environ, "PYTHONPATH": str(ROOT), "OMP_NUM_THREADS": "1"}
     env.pop("GAMMAPILOT_DEBUG", None)
 
@@ -446,7 +472,9 @@ def test_scene_show_writes_its_png_and_under_its_cache_dir_only_and_says_nothing
 SHOWN_AS = {"tmp": "TMP", "onnx": "policy.onnx", "folder": "folder/", "junk_onnx": "junk.onnx",
             "png_stl": "png.stl", "junk_stl": "junk.stl", "txt": "notes.txt",
             "corrupt_h5": "corrupt.h5", "h5": "demos.h5", "other_h5": "other.h5", "run": "run/",
-            "shard0": "shard0.h5", "shard2": "shard2.h5"}
+            "shard0": "shard0.h5", "shard2": "shard2.h5",
+            "counts_v2": "counts-v2.safetensors", "counts_alone": "counts-alone.safetensors",
+            "counts_negative": "counts-negative.safetensors"}
 
 
 def matrix(results: dict[str, tuple[Path, subprocess.CompletedProcess]], tmp: str) -> str:

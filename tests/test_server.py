@@ -99,7 +99,7 @@ BAD_REQUESTS = {
     "garbage bytes": (b"\x00\x01not a message", "malformed", ""),
     "empty payload": (b"", "malformed", ""),
     "json instead of safetensors": (b'{"rgb": [1, 2, 3]}', "malformed", ""),
-    "protocol version 3": (raw_request(batch(1), {"protocol": "3"}), "bad_version", "protocol"),
+    "protocol version 4": (raw_request(batch(1), {"protocol": "4"}), "bad_version", "protocol"),
     "history to a model without memory": (
         raw_request(example_observation(1, 128, 128, history_length=4), {"protocol": "2"}),
         "unknown_field",
@@ -464,11 +464,12 @@ def test_a_stop_model_answers_done_in_protocol_2_and_not_in_1(tmp_path):
 
 def test_info_card_says_what_to_send(memory_running, running):
     card = memory_running[1].info()
-    assert card["protocol"] == "2" and card["protocols"] == ["1", "2"]
+    assert card["protocol"] == "3" and card["protocols"] == ["1", "2", "3"]
     assert card["needs"] == {
         "observation": ["rgb", "depth", "mask", "pose", "history"],
         "history_length": 4,
         "history_stride": 5,
+        "count_input": False,
         "stop_output": True,
         "camera_K": [list(r) for r in K],
         "standoff_m": 0.03,

@@ -22,7 +22,7 @@ from hypothesis import strategies as st
 
 from gammapilot.client import NoServiceError, PolicyClient, ServerError, ServiceTimeoutError
 from gammapilot.contract.errors import ErrorCode
-from gammapilot.contract.wire import encode_request
+from gammapilot.contract.wire import SUPPORTED_PROTOCOLS, encode_request
 from gammapilot.service.config import ServiceConfig
 from gammapilot.service.server import PolicyService
 from tests.onnx_fixtures import reference_outputs, write_policy_model
@@ -156,7 +156,8 @@ def broken_observation(draw) -> bytes:
         else:
             obs["pose"][0, 3:] *= draw(st.sampled_from([0.0, 0.5, 1.2, 10.0]))
     elif how == "version":
-        meta["protocol"] = draw(st.text(max_size=8).filter(lambda s: s not in ("1", "2")))
+        meta["protocol"] = draw(st.text(max_size=8).filter(
+            lambda s: s not in SUPPORTED_PROTOCOLS))
     elif how == "kind":
         meta["kind"] = draw(st.text(max_size=10).filter(lambda s: s != "request"))
     else:

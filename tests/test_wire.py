@@ -141,10 +141,10 @@ def test_missing_and_unknown_tensors():
 def test_protocol_version_checks():
     o = obs()
     rejects(raw_message(o, {"kind": "request"}), ErrorCode.BAD_VERSION, "protocol")
-    err = rejects(raw_message(o, {"protocol": "3", "kind": "request"}), ErrorCode.BAD_VERSION)
-    assert "'3'" in err.message and "'1', '2'" in err.message
+    err = rejects(raw_message(o, {"protocol": "4", "kind": "request"}), ErrorCode.BAD_VERSION)
+    assert "'4'" in err.message and "'1', '2', '3'" in err.message
     rejects(raw_message(o, {"protocol": "1", "kind": "response"}), ErrorCode.MALFORMED, "kind")
-    assert wire.PROTOCOL_VERSION == "2" and wire.SUPPORTED_PROTOCOLS == ("1", "2")
+    assert wire.PROTOCOL_VERSION == "3" and wire.SUPPORTED_PROTOCOLS == ("1", "2", "3")
 
 
 def test_response_decoder_rejects_a_request_and_garbage():
@@ -334,13 +334,13 @@ def test_done_of_the_wrong_shape_or_dtype_is_refused():
 
 def test_unsupported_protocol_on_encode():
     with pytest.raises(ContractError) as info:
-        wire.encode_request(obs(), protocol="3")
+        wire.encode_request(obs(), protocol="4")
     assert info.value.code == ErrorCode.BAD_VERSION
     z = np.zeros((1, 7), np.float32)
     with pytest.raises(ContractError):
         wire.encode_response(z, z, "", "", protocol="0")
     err = ContractError(ErrorCode.BAD_SHAPE, "x", "history")
-    assert json.loads(wire.encode_error(err))["protocol"] == "2"
+    assert json.loads(wire.encode_error(err))["protocol"] == "3"  # the newest this side speaks
 
 
 # --- the codec's own layout checks (it reads and writes safetensors without the library) ----
