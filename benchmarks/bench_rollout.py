@@ -126,12 +126,14 @@ def worker(args: argparse.Namespace) -> None:
     out = {named("expert (in process)", p): _measure(lambda: ExpertPolicy(gen.action_horizon),
                                                      gen, args.episodes, args.clock, None, p)
            for p in variants}
-    if args.model:
-        from gammapilot.client.policy_client import PolicyClient
+    from gammapilot.client.policy_client import PolicyClient
 
+    for model in args.model:  # each model's service in turn, in this pass
+        # one model's rows keep their plain names; with several, each names its file
+        tag = "" if len(args.model) == 1 else f" {Path(model).stem}"
         endpoint = f"tcp/127.0.0.1:{free_port()}"
         proc = subprocess.Popen(
-            [sys.executable, "-m", "gammapilot", "serve", "--model", args.model, "--listen",
+            [sys.executable, "-m", "gammapilot", "serve", "--model", model, "--listen",
              endpoint, "--metrics-port", "0", *args.serve_arg],
             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
         )
@@ -141,8 +143,8 @@ def worker(args: argparse.Namespace) -> None:
                 g = dataclasses.replace(gen, image_height=int(spec["height"]),
                                         image_width=int(spec["width"]),
                                         action_horizon=int(spec["action_horizon"]))
-                rows = {"service": lambda: ServicePolicy(client),
-                        "service, one by one": lambda: ServicePolicy(_OneByOne(client))}
+                rows = {f"service{tag}": lambda: ServicePolicy(client),
+                        f"service{tag}, one by one": lambda: ServicePolicy(_OneByOne(client))}
                 for name, make in rows.items():
                     for p in variants:  # with and without, side by side in this pass
                         out[named(name, p)] = _measure(make, g, args.episodes, args.clock,
@@ -156,8 +158,8 @@ def worker(args: argparse.Namespace) -> None:
 def _run_pass(tree: Path | None, args: argparse.Namespace) -> dict:
     cmd = [sys.executable, str(HERE), "--worker", "--clock", args.clock,
            "--episodes", *map(str, args.episodes)]
-    if args.model:
-        cmd += ["--model", str(Path(args.model).resolve())]
+    for model in args.model:
+        cmd += ["--model", str(Path(model).resolve())]
     cmd += [f"--serve-arg={a}" for a in args.serve_arg]
     if args.posterior:
         cmd.append("--posterior")
@@ -175,7 +177,9 @@ def _run_pass(tree: Path | None, args: argparse.Namespace) -> dict:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--model", default=None, help="an exported policy.onnx for the service rows")
+    ap.add_argument("--model", action="append", default=[],
+                    help="an exported policy.onnx for the service rows (repeat: each model's "
+                    "rows in the same pass, e.g. a count-aware model beside the shipped one)")
     ap.add_argument("--episodes", type=int, nargs="+", default=[0, 1],
                     help="held-out episodes of every row (default 0 1)")
     ap.add_argument("--rounds", type=int, default=1, help="passes per checkout, alternated")
