@@ -49,6 +49,8 @@ class EvaluateStep:
     # the expert's plan in the rollouts (rollout --refine): with its count-aware moves, the
     # expert reference a count-aware policy is measured against (its labels and time limit too)
     refine: str = "none"
+    # the client's done threshold (rollout --done-threshold; None: the client's default, 0.5)
+    done_threshold: float | None = None
 
 
 @dataclasses.dataclass
@@ -84,8 +86,9 @@ class Recipe:
         evaluate = dataclasses.asdict(self.evaluate)
         if self.evaluate.pictures == EvaluateStep.pictures:
             del evaluate["pictures"]  # as the recipes written before it was an option hash
-        if self.evaluate.refine == EvaluateStep.refine:
-            del evaluate["refine"]  # likewise
+        for name in ("refine", "done_threshold"):
+            if getattr(self.evaluate, name) == getattr(EvaluateStep, name):
+                del evaluate[name]  # likewise
 
         return {"name": self.name, "generate": self.generate,
                 "members": [named(m) if s is None else f"{named(m)} (seed {s})"
@@ -205,6 +208,11 @@ def _check(r: Recipe, where: str) -> None:
     if e.refine not in MOVES:
         raise ValueError(f"{where}: evaluate.refine must be one of {', '.join(MOVES)}, got "
                          f"{e.refine!r}")
+    thr = e.done_threshold
+    if thr is not None and (isinstance(thr, bool) or not isinstance(thr, int | float)
+                            or not 0 < thr <= 1):
+        raise ValueError(f"{where}: evaluate.done_threshold must be a number in (0, 1], got "
+                         f"{thr!r}")
     if e.stop_rule not in STOP_RULES:
         raise ValueError(f"{where}: evaluate.stop_rule must be one of {', '.join(STOP_RULES)}, "
                          f"got {e.stop_rule!r}")

@@ -33,7 +33,7 @@ from gammapilot.pipeline.closed_loop import (
     gammapilot_command,
     table,
 )
-from gammapilot.pipeline.recipe import Recipe
+from gammapilot.pipeline.recipe import EvaluateStep, Recipe
 
 STEPS = ("generate", "train", "export", "evaluate", "report")
 CARD_COLUMNS = ("success_rate", "coverage_vs_expert_pct", "contacts", "ends_done",
@@ -330,6 +330,10 @@ class Pipeline:
             key = {"model_sha256": sha, "episodes": ev.episodes, "seed": seed,
                    "stop_rule": ev.stop_rule, "references": ev.references,
                    "query_timeout_s": ev.query_timeout_s}
+            # at their defaults out of the key, as evaluations recorded before them have it
+            key.update({k: v for k, v in (("refine", ev.refine),
+                                           ("done_threshold", ev.done_threshold))
+                        if v != getattr(EvaluateStep, k)})
             rec = self.steps.get("evaluate", {}).get(f"seed-{seed}", {})
             if rec.get("key") == key and (folder / "table.json").is_file():
                 got[seed] = f"seed {seed} reused"
@@ -340,7 +344,10 @@ class Pipeline:
 
         def one(seed: int, folder: Path, progress: bool) -> tuple[list[dict[str, Any]], float]:
             t0 = time.monotonic()
-            rows = evaluate([ModelSpec(self.recipe.name, self.model, ev.stop_rule)],
+            threshold = (() if ev.done_threshold is None
+                         else ("--done-threshold", str(ev.done_threshold)))
+            rows = evaluate([ModelSpec(self.recipe.name, self.model, ev.stop_rule,
+                                       rollout_args=threshold)],
                             Evaluation(episodes=ev.episodes, seed=seed,
                                        references=ev.references,
                                        query_timeout_s=ev.query_timeout_s,
@@ -404,6 +411,8 @@ class Pipeline:
             "commit": commit + ("+dirty" if dirty else "") if commit else "unknown",
             "closed_loop": figures,
             "stop_rule": self.recipe.evaluate.stop_rule,
+            **({"done_threshold": self.recipe.evaluate.done_threshold}
+               if self.recipe.evaluate.done_threshold is not None else {}),
             "step_wall_s": {k: self.steps[k]["wall_s"] for k in STEPS
                             if "wall_s" in self.steps.get(k, {}) and k != "report"},
         }
@@ -465,7 +474,9 @@ def card_markdown(card: dict[str, Any], out: Path | None) -> str:
     lines += ["", f"Trained on {made}a draw of {gen.get('n_demos')} expert demonstrations "
               f"(generator seed {gen.get('seed')}, dataset sha256 "
               f"{card['dataset']['sha256'][:12]}).", "",
-              f"## Closed loop through the service (stop rule `{card['stop_rule']}`)", "",
+              f"## Closed loop through the service (stop rule `{card['stop_rule']}`"
+              + (f", done >= {card['done_threshold']}" if "done_threshold" in card else "")
+              + ")", "",
               "| held-out episodes | policy | episodes | success | coverage vs expert % | "
               "contacts | done | time limit | dist. err. cm | tilt deg | nodes found |",
               "|---|---|---|---|---|---|---|---|---|---|---|"]

@@ -65,12 +65,13 @@ def test_the_count_aware_recipe_reads_the_counts_and_scores_against_the_count_aw
 
     r = load_recipe(ROOT / "configs/scan-count.toml")
     assert r.generate["refine"] == "gain" and r.evaluate.refine == "gain"
+    assert r.evaluate.done_threshold == 0.2  # chosen on the validation stream
     for m in r.members:
         assert load_config(str(m)).policy.count_input
     assert "--refine" in Pipeline(r, ROOT / "runs" / "unused").generate_args()
     # the default leaves the recipe's hash as it was before the field existed
     shipped = load_recipe(ROOT / "configs/scan.toml")
-    assert "refine" not in shipped.to_dict()["evaluate"]
+    assert not {"refine", "done_threshold"} & set(shipped.to_dict()["evaluate"])
     assert "refine" in load_recipe(ROOT / "configs/scan.toml",
                                    ["evaluate.refine=\"gain\""]).to_dict()["evaluate"]
 
@@ -86,6 +87,7 @@ def test_the_count_aware_recipe_reads_the_counts_and_scores_against_the_count_aw
     (('config = "b.toml"', 'config = "b.toml"\nseed = -1'), r"seed = N \(its training seed"),
     (('config = "b.toml"', 'config = "b.toml"\nsed = 1'), r"\[\[members\]\]: one or more"),
     (("episodes = 1", 'episodes = 1\nrefine = "twice"'), "evaluate.refine must be one of none"),
+    (("episodes = 1", "episodes = 1\ndone_threshold = 2"), r"evaluate.done_threshold must be a"),
 ])
 def test_a_bad_recipe_is_refused_naming_the_field(tmp_path, change, message):
     path = write_recipe(tmp_path, RECIPE.replace(*change))
