@@ -31,6 +31,7 @@ from gammapilot.service.model import ModelLoadError, PolicyModel
 from gammapilot.service.server import PolicyService, needs
 from tests.onnx_fixtures import build_policy_model, reference_done, reference_outputs
 from tests.service_fixtures import endpoint, free_port
+from tests.test_wire import _as_json_dumps_writes
 
 H, W, L = 12, 16, 4
 COUNTS = PolicySpec(H, W, history_length=L, history_stride=5, stop_output=True,
@@ -99,22 +100,6 @@ def test_a_single_v3_observation_omits_the_batch_axis_on_count_rate_too():
         req = decode_request(data, COUNTS)
         assert req.obs["count_rate"].shape == (1, L) and req.obs["pose"].shape == (1, 7)
         np.testing.assert_array_equal(req.obs["count_rate"][0], one["count_rate"])
-
-
-def _as_json_dumps_writes(tensors, meta):
-    """The message as docs/wire.md lays it out: json.dumps of the header (tensors in key
-    order), padded to 8 bytes, then every tensor's bytes in key order."""
-    header, offset = {"__metadata__": meta}, 0
-    for k in sorted(tensors):
-        a = np.ascontiguousarray(tensors[k])
-        st = {np.dtype(np.uint8): "U8", np.dtype(np.float32): "F32"}[a.dtype]
-        header[k] = {"dtype": st, "shape": list(a.shape),
-                     "data_offsets": [offset, offset + a.nbytes]}
-        offset += a.nbytes
-    text = json.dumps(header, separators=(",", ":")).encode()
-    text += b" " * (-len(text) % 8)
-    return struct.pack("<Q", len(text)) + text + b"".join(
-        np.ascontiguousarray(tensors[k]).tobytes() for k in sorted(tensors))
 
 
 @pytest.mark.parametrize("spec", [COUNTS, None])
