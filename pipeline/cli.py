@@ -9,6 +9,8 @@ from __future__ import annotations
 import argparse
 import json
 
+REFINE_MOVES = ("none", "cross", "dwell", "gain")
+
 
 def register(sub: argparse._SubParsersAction) -> None:
     """Add the `closed-loop` and `pipeline` subcommands to the CLI's subparsers."""
@@ -72,9 +74,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     c.add_argument("--step-anchor", default="command", choices=["command", "pose"],
                    help="rollout --step-anchor for every policy: where each tick's step starts "
                    "(command, default: the last commanded target; pose: the reported pose)")
-    from gammapilot.sim_harness.refine import MOVES
-
-    c.add_argument("--refine", default="none", choices=MOVES,
+    # sim_harness.refine.MOVES, written out: importing the planner here would make every
+    # `gammapilot` command need the sim extra (tests/test_pipeline.py checks they agree)
+    c.add_argument("--refine", default="none", choices=REFINE_MOVES,
                    help="rollout --refine for every policy: the expert's plan with its "
                    "count-aware moves after the raster (the reference a count-aware policy is "
                    "measured against: its labels, time limit and nodes); default none")

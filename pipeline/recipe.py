@@ -203,10 +203,10 @@ def _check(r: Recipe, where: str) -> None:
         raise ValueError(f"{where}: evaluate.pictures must be one of {', '.join(PICTURES)}, "
                          f"got {e.pictures!r}")
 
-    from gammapilot.sim_harness.refine import MOVES
+    from gammapilot.pipeline.cli import REFINE_MOVES
 
-    if e.refine not in MOVES:
-        raise ValueError(f"{where}: evaluate.refine must be one of {', '.join(MOVES)}, got "
+    if e.refine not in REFINE_MOVES:
+        raise ValueError(f"{where}: evaluate.refine must be one of {', '.join(REFINE_MOVES)}, got "
                          f"{e.refine!r}")
     thr = e.done_threshold
     if thr is not None and (isinstance(thr, bool) or not isinstance(thr, int | float)

@@ -252,6 +252,8 @@ class AugmentConfig:
 # AugmentConfig fields added after configs were shipped: left out of to_dict at their defaults
 ADDED_AUGMENTS = ("colour_cast", "blur_px", "blur_p", "glare", "depth_holes", "calib_mm",
                   "calib_deg", "calib_p")
+# GammaPolicyConfig fields added after configs were shipped: likewise
+ADDED_POLICY = ("count_input", "count_scale_cps", "count_full_cps")
 SELECT_BY = ("val_loss", "val_huber", "val_dist_cm")
 
 # Policy options this version removed (off in every preset; the ablations that found no gain:
@@ -343,9 +345,9 @@ class ExperimentConfig:
     def to_dict(self) -> dict[str, Any]:
         """Return the config as a plain dict (`dataclasses.asdict`).
 
-        `train.validate_every` and the image augmentations of AugmentConfig appear only when
-        they are not at their defaults, so the configs written before they existed keep their
-        text and `sha256` (the shipped model's card names them).
+        `train.validate_every`, the image augmentations of AugmentConfig and the policy's count
+        input appear only when they are not at their defaults, so the configs written before
+        they existed keep their text and `sha256` (the shipped model's card names them).
         """
         d = dataclasses.asdict(self)
         if self.train.validate_every == 1:
@@ -354,6 +356,10 @@ class ExperimentConfig:
         for name in ADDED_AUGMENTS:
             if getattr(self.train.augment, name) == getattr(default, name):
                 del d["train"]["augment"][name]
+        policy = GammaPolicyConfig()
+        for name in ADDED_POLICY:
+            if getattr(self.policy, name) == getattr(policy, name):
+                del d["policy"][name]
         return d
 
     def to_json(self) -> str:
