@@ -204,3 +204,15 @@ def test_the_harness_tells_the_policy_each_ticks_counts():
     assert len(policy.sent) == len(recs) > STRIDE * L and sum(counts) > 0
     for t in (0, 1, len(recs) - 1):
         np.testing.assert_array_equal(policy.sent[t], count_rates(counts, t, L, STRIDE, 0.1))
+
+
+def test_the_count_fields_stay_out_of_a_configs_text_at_their_defaults():
+    # the configs written before the count input existed keep their sha256 (the shipped card)
+    plain = preset("coverage")
+    assert not {"count_input", "count_scale_cps", "count_full_cps"} & set(
+        plain.to_dict()["policy"])
+    counted = dataclasses.replace(plain, policy=dataclasses.replace(
+        plain.policy, history_length=L, count_input=True))
+    assert counted.to_dict()["policy"]["count_input"] is True
+    assert counted.sha256() != dataclasses.replace(
+        plain, policy=dataclasses.replace(plain.policy, history_length=L)).sha256()
