@@ -623,7 +623,7 @@ def read_wire_samples(
     n_file = int(dataset_attrs(path).get("action_horizon", 10))
     keys = (("rgb", "depth", "mask", "pose", "action") + (("history",) if history[0] else ())
             + (("count_rate",) if counts else ()))
-    dt = 1.0 / spec_from_file(path).control_rate_hz
+    dt = 1.0 / spec_from_file(path).control_rate_hz if counts else 0.0
     out: dict[str, list[np.ndarray]] = {k: [] for k in keys}
     with open_h5(path) as f:
         for _ in range(count):
