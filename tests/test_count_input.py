@@ -216,3 +216,17 @@ def test_the_count_fields_stay_out_of_a_configs_text_at_their_defaults():
     assert counted.to_dict()["policy"]["count_input"] is True
     assert counted.sha256() != dataclasses.replace(
         plain, policy=dataclasses.replace(plain.policy, history_length=L)).sha256()
+
+
+def test_the_stop_refit_reads_the_counts_of_a_count_aware_policy(counts_h5):
+    # `dagger --fine-tune stop` on a count-aware run: the stop head's inputs come from the
+    # trunk with each sample's count rates (not refused for want of count_rate)
+    from gammapilot.training.stop_refit import stop_inputs
+
+    model = _policy(stop_head=True)
+    data = read_split(counts_h5, "train", 10, (32, 32), history=(L, STRIDE), counts=True)
+    (x,) = stop_inputs([model], data)
+    assert x.shape[0] == len(data) and torch.isfinite(x).all()
+    silent = dataclasses.replace(data, count_rate=torch.zeros_like(data.count_rate))
+    (x0,) = stop_inputs([model], silent)
+    assert not torch.allclose(x, x0)  # the counts reach the stop head's input

@@ -88,7 +88,8 @@ def stop_inputs(nets: Sequence[GammaPolicy], data: SplitData, batch_size: int = 
                   unit="batch"):
         b = data.batch(torch.arange(s, min(len(data), s + batch_size)))
         for k, m in enumerate(nets):
-            z, feats = m.trunk(b["image"], b["pose"], None, b.get("history"))
+            z, feats = m.trunk(b["image"], b["pose"], None, b.get("history"),
+                               count_rate=b.get("count_rate"))
             out[k].append(m.stop_input(z, feats))
     return [torch.cat(parts) for parts in out]
 
