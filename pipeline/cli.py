@@ -9,8 +9,6 @@ from __future__ import annotations
 import argparse
 import json
 
-REFINE_MOVES = ("none", "cross", "dwell", "gain")
-
 
 def register(sub: argparse._SubParsersAction) -> None:
     """Add the `closed-loop` and `pipeline` subcommands to the CLI's subparsers."""
@@ -74,8 +72,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     c.add_argument("--step-anchor", default="command", choices=["command", "pose"],
                    help="rollout --step-anchor for every policy: where each tick's step starts "
                    "(command, default: the last commanded target; pose: the reported pose)")
-    # sim_harness.refine.MOVES, written out: importing the planner here would make every
-    # `gammapilot` command need the sim extra (tests/test_pipeline.py checks they agree)
+    from gammapilot.sim_harness.generate_cli import REFINE_MOVES  # not the planner's import
+
     c.add_argument("--refine", default="none", choices=REFINE_MOVES,
                    help="rollout --refine for every policy: the expert's plan with its "
                    "count-aware moves after the raster (the reference a count-aware policy is "

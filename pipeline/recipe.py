@@ -203,7 +203,7 @@ def _check(r: Recipe, where: str) -> None:
         raise ValueError(f"{where}: evaluate.pictures must be one of {', '.join(PICTURES)}, "
                          f"got {e.pictures!r}")
 
-    from gammapilot.pipeline.cli import REFINE_MOVES
+    from gammapilot.sim_harness.generate_cli import REFINE_MOVES
 
     if e.refine not in REFINE_MOVES:
         raise ValueError(f"{where}: evaluate.refine must be one of {', '.join(REFINE_MOVES)}, got "

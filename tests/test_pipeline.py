@@ -205,13 +205,6 @@ def test_the_pipeline_builds_then_reuses_every_step_and_ships_a_card(tmp_path):
     assert "b.toml" in changed.stderr and "Traceback" not in changed.stderr
 
 
-def test_closed_loop_offers_the_planners_refine_moves():
-    from gammapilot.pipeline.cli import REFINE_MOVES
-    from gammapilot.sim_harness.refine import MOVES
-
-    assert REFINE_MOVES == MOVES
-
-
 def test_closed_loop_passes_the_scene_and_mesh_flags_on_to_the_rollout():
     import argparse
 

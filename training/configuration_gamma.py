@@ -352,14 +352,12 @@ class ExperimentConfig:
         d = dataclasses.asdict(self)
         if self.train.validate_every == 1:
             del d["train"]["validate_every"]
-        default = AugmentConfig()
-        for name in ADDED_AUGMENTS:
-            if getattr(self.train.augment, name) == getattr(default, name):
-                del d["train"]["augment"][name]
-        policy = GammaPolicyConfig()
-        for name in ADDED_POLICY:
-            if getattr(self.policy, name) == getattr(policy, name):
-                del d["policy"][name]
+        for part, out, names in ((self.train.augment, d["train"]["augment"], ADDED_AUGMENTS),
+                                 (self.policy, d["policy"], ADDED_POLICY)):
+            default = type(part)()
+            for name in names:
+                if getattr(part, name) == getattr(default, name):
+                    del out[name]
         return d
 
     def to_json(self) -> str:
