@@ -19,9 +19,13 @@ import argparse
 import sys
 from pathlib import Path
 
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
 import numpy as np
 import onnx
 from onnx import TensorProto, compose, helper
+
+from gammapilot.common.atomic import atomic_write_bytes
 
 
 def gated(raster: onnx.ModelProto, refine: onnx.ModelProto, gate: float) -> onnx.ModelProto:
@@ -52,14 +56,15 @@ def gated(raster: onnx.ModelProto, refine: onnx.ModelProto, gate: float) -> onnx
     return model
 
 
-def check(raster_path: str, refine_path: str, out: str, gate: float) -> float:
+def check(raster_path: str, refine_path: str, model: onnx.ModelProto, gate: float) -> float:
     """Return the largest difference between the gated graph and the two models run apart."""
     import onnxruntime as ort
 
-    def session(path):
-        return ort.InferenceSession(path, providers=["CPUExecutionProvider"])
+    def session(path_or_bytes):
+        return ort.InferenceSession(path_or_bytes, providers=["CPUExecutionProvider"])
 
-    rs, cs, gs = session(raster_path), session(refine_path), session(out)
+    rs, cs = session(raster_path), session(refine_path)
+    gs = session(model.SerializeToString())
     rng = np.random.default_rng(0)
     b = 4
     # the sizes are the count-aware model's inputs (the batch axis named, the rest fixed)
@@ -89,14 +94,12 @@ def main() -> int:
                     help="the raster policy's done from which the count-aware one drives")
     ap.add_argument("--out", required=True, help="the gated ONNX to write")
     args = ap.parse_args()
-    model = gated(onnx.load(args.raster), onnx.load(args.refine), args.gate)
-    onnx.save(model, args.out)
-    diff = check(args.raster, args.refine, args.out, args.gate)
+    raster, refine = onnx.load(args.raster), onnx.load(args.refine)
+    model = gated(raster, refine, args.gate)
+    diff = check(args.raster, args.refine, model, args.gate)
     # with the gate open on every sample (0) the count-aware branch is checked too
-    tmp = Path(args.out).with_suffix(".open.onnx")
-    onnx.save(gated(onnx.load(args.raster), onnx.load(args.refine), 0.0), tmp)
-    diff = max(diff, check(args.raster, args.refine, str(tmp), 0.0))
-    tmp.unlink()
+    diff = max(diff, check(args.raster, args.refine, gated(raster, refine, 0.0), 0.0))
+    atomic_write_bytes(args.out, model.SerializeToString())
     print(f"{args.out}: {len(model.graph.node)} nodes, max difference to the models apart "
           f"{diff:.3g}")
     return 0 if diff <= 1e-5 else 1

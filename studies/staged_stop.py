@@ -29,23 +29,13 @@ import numpy as np
 _MODELS: dict = {}
 
 
-def _session(path: str):
-    import onnx
-    import onnxruntime as ort
-
-    from gammapilot.contract.spec import PolicySpec
-
-    so = ort.SessionOptions()
-    so.intra_op_num_threads = 1
-    meta = {p.key: p.value for p in onnx.load(path, load_external_data=False).metadata_props}
-    return (ort.InferenceSession(path, so, providers=["CPUExecutionProvider"]),
-            PolicySpec.from_dict(json.loads(meta["gammapilot.spec"])))
-
-
 def _policy(mode: str, threshold: float, raster_threshold: float):
     from gammapilot.client.scan_policy import Guess, ScanPolicy, ScanPolicyConfig
 
-    (rs, rspec), (cs, cspec) = _MODELS["raster"], _MODELS["refine"]
+    raster, refine = _MODELS["raster"], _MODELS["refine"]
+
+    def answer(model, obs):
+        return model.run({k: np.asarray(obs[k])[None] for k in model.spec.obs_keys})
 
     class Staged(ScanPolicy):
         name = "staged"
@@ -56,15 +46,15 @@ def _policy(mode: str, threshold: float, raster_threshold: float):
 
         def predict(self, obs):
             if not self.latched:
-                d, s, done = rs.run(None, {k: np.asarray(obs[k])[None] for k in rspec.obs_keys})
+                d, s, done = answer(raster, obs)
                 self.run = self.run + 1 if done[0] >= raster_threshold else 0
                 if self.run < 2:
                     return Guess(d[0], s[0], 0.0)
                 self.latched, self.latch_tick = True, self.tick
-            d, s, done = cs.run(None, {k: np.asarray(obs[k])[None] for k in cspec.obs_keys})
+            d, s, done = answer(refine, obs)
             return Guess(d[0], s[0], float(done[0]))
 
-    return Staged(cspec, ScanPolicyConfig(stop_rule="done", done_threshold=threshold))
+    return Staged(refine.spec, ScanPolicyConfig(stop_rule="done", done_threshold=threshold))
 
 
 def _job(job: tuple[str, float, float, int, str, str]) -> dict:
@@ -74,9 +64,12 @@ def _job(job: tuple[str, float, float, int, str, str]) -> dict:
 
     mode, threshold, raster_threshold, episode, raster, refine = job
     if not _MODELS:
-        _MODELS.update(raster=_session(raster), refine=_session(refine))
+        from gammapilot.service.model import PolicyModel
+
+        _MODELS.update(raster=PolicyModel(raster, intra_threads=1),
+                       refine=PolicyModel(refine, intra_threads=1))
         base = GeneratorConfig(seed=0)
-        spec = _MODELS["refine"][1]
+        spec = _MODELS["refine"].spec
         gen = dataclasses.replace(base, image_height=spec.height, image_width=spec.width,
                                   action_horizon=spec.action_horizon,
                                   refine=dataclasses.replace(base.refine, move="gain"))
