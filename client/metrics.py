@@ -152,7 +152,7 @@ def episode_metrics(
         "expert_coverage": expert_cov,
         "footprint_radius_m": radius,
     }
-    for key in ("perturbation", "perturbation_stats"):  # the harness's, when it had any
+    for key in ("perturbation", "perturbation_stats", "handoff"):  # the harness's, when it had any
         if isinstance(summary.get(key), dict):
             out[key] = dict(summary[key])
     if not steps:

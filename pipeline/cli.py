@@ -72,12 +72,20 @@ def register(sub: argparse._SubParsersAction) -> None:
     c.add_argument("--step-anchor", default="command", choices=["command", "pose"],
                    help="rollout --step-anchor for every policy: where each tick's step starts "
                    "(command, default: the last commanded target; pose: the reported pose)")
-    from gammapilot.sim_harness.generate_cli import REFINE_MOVES  # not the planner's import
+    from gammapilot.sim_harness.generate_cli import (  # not the planner's import
+        REFINE_MOVES,
+        add_refine_set_argument,
+    )
 
     c.add_argument("--refine", default="none", choices=REFINE_MOVES,
                    help="rollout --refine for every policy: the expert's plan with its "
                    "count-aware moves after the raster (the reference a count-aware policy is "
                    "measured against: its labels, time limit and nodes); default none")
+    c.add_argument("--handoff", action="store_true",
+                   help="rollout --handoff for every model: when its stop fires, the planner's "
+                   "second looks where the counts leave a node open (--refine's moves), then "
+                   "the end; needs --refine")
+    add_refine_set_argument(c)
     c.set_defaults(func=_closed_loop)
 
     p = sub.add_parser(
@@ -147,11 +155,16 @@ def _closed_loop(args: argparse.Namespace) -> int:
     from gammapilot.sim_harness.perturbation import parse_perturbation
 
     parse_perturbation(args.perturb)  # a bad --perturb: now, not after the service is up
+    from gammapilot.sim_harness.generate_cli import check_handoff, refine_config
+
+    refine_config(args.refine, args.refine_set)  # a bad --refine-set: likewise
+    check_handoff(args.handoff, args.refine)
     ev = Evaluation(episodes=args.episodes, seed=args.seed, stream=args.stream,
                     references=not args.no_references,
                     scene_args=_scene_args(args), query_timeout_s=args.query_timeout_s,
                     video=args.video, pictures=args.pictures, perturb=tuple(args.perturb),
-                    step_anchor=args.step_anchor, workers=args.workers, refine=args.refine)
+                    step_anchor=args.step_anchor, workers=args.workers, refine=args.refine,
+                    handoff=args.handoff, refine_set=tuple(args.refine_set))
     rows = evaluate(models, ev, out)
     print(table(rows))
     print(f"wrote {out / 'table.md'}, {out / 'table.json'}; reports under {out}/<label>/report")

@@ -166,6 +166,8 @@ class Evaluation:
     step_anchor: str = "command"  # rollout's --step-anchor (ScanPolicyConfig.step_anchor)
     workers: int = 1  # rollout's --workers: episodes at once against the one service
     refine: str = "none"  # rollout's --refine: the expert's plan with its count-aware moves
+    handoff: bool = False  # rollout's --handoff: the planner's second looks after the stop
+    refine_set: tuple[str, ...] = ()  # rollout's --refine-set values (KEY=VALUE)
     # which references run beside the first model (with `references`)
     reference_policies: tuple[str, ...] = REFERENCES
 
@@ -216,7 +218,9 @@ def run_model(model: ModelSpec, ev: Evaluation, out: Path, refs: bool,
                 "--policy", ",".join(["service", *(ev.reference_policies if refs else ())]),
                 *(a for spec in ev.perturb for a in ("--perturb", spec)),
                 "--step-anchor", ev.step_anchor, "--workers", str(ev.workers),
-                *(["--refine", ev.refine] if ev.refine != "none" else [])]
+                *(["--refine", ev.refine] if ev.refine != "none" else []),
+                *(["--handoff"] if ev.handoff else []),
+                *(a for kv in ev.refine_set for a in ("--refine-set", kv))]
         # the rollout's progress bar goes to the terminal; its stdout lines to the log
         rollout = subprocess.run(gammapilot_command(*args), env=env, stdout=logf,
                                  stderr=None if ev.progress else logf)

@@ -49,6 +49,9 @@ class EvaluateStep:
     # the expert's plan in the rollouts (rollout --refine): with its count-aware moves, the
     # expert reference a count-aware policy is measured against (its labels and time limit too)
     refine: str = "none"
+    # after the policy's stop, the planner's second looks over its counts (rollout --handoff;
+    # needs refine): the learned raster with the count-aware expert's moves
+    handoff: bool = False
     # the client's done threshold (rollout --done-threshold; None: the client's default, 0.5)
     done_threshold: float | None = None
 
@@ -86,7 +89,7 @@ class Recipe:
         evaluate = dataclasses.asdict(self.evaluate)
         if self.evaluate.pictures == EvaluateStep.pictures:
             del evaluate["pictures"]  # as the recipes written before it was an option hash
-        for name in ("refine", "done_threshold"):
+        for name in ("refine", "done_threshold", "handoff"):
             if getattr(self.evaluate, name) == getattr(EvaluateStep, name):
                 del evaluate[name]  # likewise
 
@@ -208,6 +211,11 @@ def _check(r: Recipe, where: str) -> None:
     if e.refine not in REFINE_MOVES:
         raise ValueError(f"{where}: evaluate.refine must be one of {', '.join(REFINE_MOVES)}, got "
                          f"{e.refine!r}")
+    if not isinstance(e.handoff, bool):
+        raise ValueError(f"{where}: evaluate.handoff must be true or false, got {e.handoff!r}")
+    if e.handoff and e.refine == "none":
+        raise ValueError(f"{where}: evaluate.handoff needs evaluate.refine (the second looks "
+                         "are its moves), e.g. refine = \"gain\"")
     thr = e.done_threshold
     if thr is not None and (isinstance(thr, bool) or not isinstance(thr, int | float)
                             or not 0 < thr <= 1):

@@ -332,7 +332,8 @@ class Pipeline:
                    "query_timeout_s": ev.query_timeout_s}
             # at their defaults out of the key, as evaluations recorded before them have it
             key.update({k: v for k, v in (("refine", ev.refine),
-                                           ("done_threshold", ev.done_threshold))
+                                           ("done_threshold", ev.done_threshold),
+                                           ("handoff", ev.handoff))
                         if v != getattr(EvaluateStep, k)})
             rec = self.steps.get("evaluate", {}).get(f"seed-{seed}", {})
             if rec.get("key") == key and (folder / "table.json").is_file():
@@ -352,6 +353,7 @@ class Pipeline:
                                        references=ev.references,
                                        query_timeout_s=ev.query_timeout_s,
                                        pictures=ev.pictures, refine=ev.refine,
+                                       handoff=ev.handoff,
                                        progress=progress and self.progress),
                             folder, echo=False)
             return rows, time.monotonic() - t0

@@ -191,6 +191,13 @@ def refine_config(move: str, items: list[str]):
     return with_settings(RefineConfig(move=move), parse_set(items, "--refine-set"))
 
 
+def check_handoff(handoff: bool, move: str) -> None:
+    """Refuse --handoff without --refine's moves (rollout's and closed-loop's)."""
+    if handoff and move == "none":
+        raise ValueError("--handoff: the planner's second looks are --refine's moves; give "
+                         "--refine gain (or cross, dwell)")
+
+
 def _splits(text: str | None) -> tuple[str, ...]:
     """Return the splits --splits names, in the draw's order (None: every split)."""
     from gammapilot.sim_harness.dataset import SPLITS

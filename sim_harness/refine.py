@@ -662,11 +662,7 @@ def planned_scan(planned: PlannedPath, counter, dt: float):
 
     `counter` a sim_harness.radiotracer.ProbeCounter (its stream goes on), dt the tick [s].
     """
-    from gammapilot.client.gamma import probe_axis
-    from gammapilot.client.localise import Scan
-
-    poses = planned.pose_world
-    return Scan(poses[:, :3], probe_axis(poses), planned.surface_world, counter.counts(poses), dt)
+    return executed_scan(planned, counter.counts(planned.pose_world), dt)
 
 
 def concat_scans(a, b):
@@ -708,7 +704,6 @@ def plan_refinement(world, episode, gen, counts_rng: np.random.Generator
     injection site known (as the metrics client does) and the moves planned over what is
     left open (`gen.refine`, one round: the plan is made before the arm moves).
     """
-    from gammapilot.client.localise import LocaliseConfig
     from gammapilot.sim_harness.radiotracer import ProbeCounter
 
     cfg: RefineConfig = gen.refine
@@ -718,12 +713,46 @@ def plan_refinement(world, episode, gen, counts_rng: np.random.Generator
     rate = gen.expert.control_rate_hz
     scan = planned_scan(planned, ProbeCounter(world, src, gen.radiation.probe, rate, counts_rng),
                         1.0 / rate)
-    region = np.asarray(episode.polygon.exterior.coords)
-    ext, moves = plan_moves(planned, scan, episode.plane, world, gen.radiation.probe,
-                            injection_of(src), region, LocaliseConfig().threshold, cfg,
-                            gen.expert, expert_heading(world, episode.polygon),
-                            gen.coverage.angle_deg)
+    ext, moves = moves_after(planned, scan, world, episode, gen)
     return (None, 0) if ext is None else (joined(planned, ext), moves)
+
+
+def moves_after(path: PlannedPath, scan, world, episode, gen) -> tuple[PlannedPath | None, int]:
+    """Plan the refine moves (`gen.refine`, one round) after `path`, from what `scan` counted.
+
+    `path` is where the probe went (the planned raster, or a learned policy's executed ticks:
+    the moves start at its last surface point), `scan` its counts; the injection site known,
+    as the metrics client has it. Returns the extension alone (or None) and the moves.
+    """
+    from gammapilot.client.localise import LocaliseConfig
+
+    region = np.asarray(episode.polygon.exterior.coords)
+    return plan_moves(path, scan, episode.plane, world, gen.radiation.probe,
+                      injection_of(episode.sources), region, LocaliseConfig().threshold,
+                      gen.refine, gen.expert, expert_heading(world, episode.polygon),
+                      gen.coverage.angle_deg)
+
+
+def executed_path(tips: np.ndarray, surfaces: np.ndarray, normals: np.ndarray, dt: float
+                  ) -> PlannedPath:
+    """Return the ticks a probe went through as a PlannedPath (what `moves_after` plans after).
+
+    tips [T, 7] the tip poses (world), surfaces and normals [T, 3] where the probe axis met the
+    tissue at each; tick k at k * dt.
+    """
+    pose = np.array(tips, np.float64)
+    pose[:, 3:] = make_continuous(pose[:, 3:])
+    return PlannedPath(np.arange(len(pose)) * dt, pose, np.asarray(surfaces, np.float64),
+                       np.asarray(normals, np.float64))
+
+
+def executed_scan(path: PlannedPath, counts: np.ndarray, dt: float):
+    """Return the scan (client.localise.Scan) of an executed path and its counts per tick."""
+    from gammapilot.client.gamma import probe_axis
+    from gammapilot.client.localise import Scan
+
+    poses = path.pose_world
+    return Scan(poses[:, :3], probe_axis(poses), path.surface_world, np.asarray(counts), dt)
 
 
 def expert_heading(world, polygon) -> np.ndarray:

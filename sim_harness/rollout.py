@@ -108,6 +108,11 @@ class RolloutConfig:
     # keep client.posterior.NodePosterior over the target area, updated from every tick's
     # counts (timed as the part "posterior"; its last state in the summary's `posterior`)
     posterior: bool = False
+    # when the learned policy's stop fires, the planner looks again where the counts of its
+    # scan leave a node open (the generator's refine moves, GeneratorConfig.refine, planned
+    # from the executed ticks), then the scan ends: the learned raster, the count-aware
+    # expert's second looks (their ticks executed "planner", the summary's `handoff`)
+    handoff: bool = False
 
     def __post_init__(self) -> None:
         if self.stream not in STREAMS:
@@ -295,8 +300,9 @@ class TickRecord:
     follows from the poses by contract.spec.history_indices); tip_pose_world [7];
     tip_pose_cam [7] (float64, the sign convention of obs); policy_delta [7] (NaN: no answer),
     policy_done (None: no learned stop); expert_delta [7] (the expert's dp from this state,
-    camera frame, same sign convention), expert_done (its stop label); executed: "policy" or
-    "expert"; step [7]: the executed step before the safety filter (zeros when held);
+    camera frame, same sign convention), expert_done (its stop label); executed: "policy",
+    "expert" or "planner" (the second looks after a hand-off, RolloutConfig.handoff);
+    step [7]: the executed step before the safety filter (zeros when held);
     standoff_m, tilt_rad, hit_xy [2]: the probe axis on the tissue (NaN: it misses); flags:
     STEP_FLAGS -> bool; stop_reason: "done", "stopped" or "" (the scan goes on).
     """
@@ -414,6 +420,16 @@ class _EpisodeRun:
         self.renders = (policy.reads_images() or recorder is not None
                         or self.perturber is not None or cfg.telemetry_images
                         or cfg.telemetry_depth)
+        # RolloutConfig.handoff (the learned policy's: the references run as they are): the
+        # ticks so far (true tip pose, where its axis met the tissue, counts), then the
+        # planner that takes over (an ExpertPolicy on the moves)
+        self.handoff = (cfg.handoff and self.counter is not None and gen.refine.move != "none"
+                        and not isinstance(policy, ExpertPolicy | ZeroPolicy))
+        self.scanned: list[tuple[np.ndarray, np.ndarray, np.ndarray, int]] = []
+        self.handed: ExpertPolicy | None = None
+        self.handoff_info: dict[str, Any] | None = (
+            {"tick": None, "rounds": 0, "moves": 0, "plan_s": 0.0} if self.handoff else None)
+        self.handoff_tries = 0  # rounds planned (with moves or without)
 
     def observe(self, tick: int) -> _Seen:
         """Render and read the tip pose.
@@ -462,6 +478,8 @@ class _EpisodeRun:
         seen.counts = self.count(seen.tip)
         if seen.counts is not None:
             self.policy.add_counts(seen.counts)  # a count-aware policy sends them next tick
+        if self.handoff and np.isfinite(seen.axis.standoff_m):
+            self.scanned.append((seen.tip, seen.axis.position, seen.axis.normal, seen.counts))
 
     def decide(self, seen: _Seen) -> tuple[Action, Action, str]:
         """Return (the policy's action, the expert's, which one is executed).
@@ -515,7 +533,8 @@ class _EpisodeRun:
         if chosen.held:
             return
         t0 = time.perf_counter()
-        target_cam = self.policy.target_of(seen.pose_cam, chosen.step)  # its client's anchor
+        acting = self.policy if self.handed is None else self.handed
+        target_cam = acting.target_of(seen.pose_cam, chosen.step)  # its client's anchor
         target, clamps = self.safety.filter(seen.tip, self.told_t.pose_in_world(target_cam))
         seen.flags["clamped_step"] = clamps.step
         seen.flags["clamped_workspace"] = clamps.workspace
@@ -583,10 +602,63 @@ class _EpisodeRun:
 
         Raises PolicyLostError.
         """
+        if self.handed is not None:
+            return self.second_look(seen)
         action, expert, executed = self.decide(seen)
         chosen = self.step_of(self.replied(seen.tick, action), expert, executed)
+        if chosen.stop and self.handoff and not self.handoff_tries and self.hand_off(seen.tick):
+            chosen = dataclasses.replace(chosen, stop=False, stop_reason="")
         self.actuate(seen, chosen)
         return self.record(seen, action, expert, executed, chosen)
+
+    def hand_off(self, tick: int) -> bool:
+        """Plan a round of second looks over the counts so far; True when it has any moves.
+
+        Called when the learned policy's stop fires, and again where a round's moves end while
+        RefineConfig.rounds allows: each round is planned from every tick's counts so far (the
+        learned policy's and the earlier rounds'). While a round lasts the planner (an
+        ExpertPolicy on its moves alone, through the camera the robot believes) acts; its end
+        ends the scan by the policy's stop rule.
+        """
+        from gammapilot.sim_harness.refine import executed_path, executed_scan, moves_after
+
+        info = self.handoff_info
+        info["tick"] = tick if info["tick"] is None else info["tick"]
+        self.handoff_tries += 1
+        if len(self.scanned) < 2:
+            return False
+        tips, surfaces, normals, counts = (np.array(c) for c in zip(*self.scanned, strict=True))
+        t0 = time.perf_counter()
+        path = executed_path(tips, surfaces, normals, self.dt)
+        ext, moves = moves_after(path, executed_scan(path, counts, self.dt), self.world,
+                                 self.ep, self.harness.gen)
+        info["plan_s"] += time.perf_counter() - t0
+        if ext is None:
+            return False
+        info["rounds"] += 1
+        info["moves"] += moves
+        # the moves are a plan, held to the plan's limit: time_limit_factor x their duration
+        # from here (the episode's own limit where that is later)
+        self.limit_ticks = max(self.limit_ticks, tick + 1 + math.ceil(
+            self.harness.cfg.time_limit_factor * len(ext.time_s)))
+        known = self.expert.tracker.camera
+        ep = dataclasses.replace(self.ep, planned=ext, camera=known,
+                                 info={**self.ep.info, "raster_ticks": 0})
+        self.handed = ExpertPolicy(self.harness.gen.action_horizon,
+                                   getattr(self.policy, "config", None))
+        self.handed.reset(ep)
+        return True
+
+    def second_look(self, seen: _Seen) -> TickRecord:
+        """One tick of the planner's second looks after a hand-off: sense, follow, record."""
+        self.sense(seen)
+        expert = self.expert.select_action(seen.obs)
+        chosen = self.handed.select_action(seen.obs)
+        if chosen.stop and self.handoff_tries < self.harness.gen.refine.rounds \
+                and self.hand_off(seen.tick):  # the next round, from where this one ended
+            chosen = dataclasses.replace(chosen, stop=False, stop_reason="")
+        self.actuate(seen, chosen)
+        return self.record(seen, chosen, expert, "planner", chosen)
 
 
 class Harness:
@@ -658,8 +730,8 @@ class Harness:
             raise ValueError(f"end_on: 'policy' or 'expert', got {end_on!r}")
         loop = self.start(policy, episode, scene, render_size, beta, recorder, stream)
         t0 = time.perf_counter()
-        end_reason, ticks, expert_done = "time_limit", 0, 0
-        for tick in range(loop.limit_ticks):
+        end_reason, ticks, expert_done, tick = "time_limit", 0, 0, 0
+        while tick < loop.limit_ticks:  # a hand-off may extend it (RolloutConfig.handoff)
             try:
                 rec = loop.tick(tick)
             except PolicyLostError as e:
@@ -673,6 +745,7 @@ class Harness:
             if end_on == "policy" and rec.stop_reason:
                 end_reason = rec.stop_reason
                 break
+            tick += 1
         return self.end(loop, run, end_reason, ticks, wall_s=time.perf_counter() - t0)
 
     def start(self, policy: ScanPolicy, episode: int, scene: int | str | None = None,
@@ -742,6 +815,7 @@ class Harness:
             **radiation_summary(gen, ep),
             **perturbation_summary(loop.perturber),
             **({"posterior": loop.posterior.summary()} if loop.posterior is not None else {}),
+            **({"handoff": loop.handoff_info} if loop.handoff_info is not None else {}),
         }
 
     def close(self) -> None:
@@ -1175,6 +1249,9 @@ def run_rollouts(
         )
         if refine != "none" and not counts:
             raise ValueError("refine: the second look decides from the counts; they are off")
+        if cfg.handoff and refine == "none":
+            raise ValueError("handoff: the planner's second looks are the refine moves; give "
+                             "refine (e.g. 'gain')")
         if spec is not None:
             check_model_fits(spec, gen)
         with zenoh.open(conf) as session:

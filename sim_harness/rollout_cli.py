@@ -100,6 +100,11 @@ def register(sub: argparse._SubParsersAction) -> None:
                    "counts leave a node open (generate --refine; default none); the time "
                    "limit follows the longer plan")
     add_refine_set_argument(r)
+    r.add_argument("--handoff", action="store_true",
+                   help="when the learned policy's stop fires, the planner looks again where "
+                   "the counts of its scan leave a node open (--refine's moves, planned from "
+                   "the ticks it ran), then the scan ends; needs --refine (e.g. gain). The "
+                   "references run as they are")
     r.add_argument("--posterior", action="store_true",
                    help="keep the posterior over where a node lies (client/posterior.py), "
                    "updated from every tick's counts; its last state in each summary's "
@@ -164,7 +169,7 @@ def _rollout(args: argparse.Namespace) -> int:
     from gammapilot.common.settings import parse_set
     from gammapilot.common.zenoh_flags import client_settings
     from gammapilot.contract import keys
-    from gammapilot.sim_harness.generate_cli import refine_config
+    from gammapilot.sim_harness.generate_cli import check_handoff, refine_config
     from gammapilot.sim_harness.perturbation import parse_perturbation
     from gammapilot.sim_harness.rollout import RolloutConfig, run_rollouts
     from gammapilot.sim_harness.scene_args import check_sizes
@@ -194,6 +199,7 @@ def _rollout(args: argparse.Namespace) -> int:
     scenes = episode_scenes(args)
     perturbation = parse_perturbation(args.perturb)
     refine_config(args.refine, args.refine_set)  # bad settings refused before any session
+    check_handoff(args.handoff, args.refine)
     if args.posterior and args.no_counts:
         raise ValueError("--posterior: it is updated from the counts; drop --no-counts")
     shown = ("policy", "episode", "stream", "scene", "ticks", "end_reason", "holds_ik",
@@ -203,7 +209,8 @@ def _rollout(args: argparse.Namespace) -> int:
         run=run,
         rollout=RolloutConfig(episodes=args.episodes, seed=args.seed, stream=args.stream,
                               telemetry_images=not args.no_images, telemetry_depth=args.depth,
-                              perturbation=perturbation, posterior=args.posterior),
+                              perturbation=perturbation, posterior=args.posterior,
+                              handoff=args.handoff),
         scenes=scenes,
         scan=scan_cfg,
         label=label,

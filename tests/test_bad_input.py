@@ -181,6 +181,8 @@ CASES = [
     ("rollout-refine-set-a-word-for-a-number",
      "rollout --policy expert --no-references --refine gain --refine-set search_lr=x",
      '--refine-set search_lr: expected a number, got "x"', ()),
+    ("rollout-handoff-without-refine", "rollout --policy expert --no-references --handoff",
+     "--handoff: the planner's second looks are --refine's moves; give --refine gain", ()),
     ("rollout-posterior-without-counts",
      "rollout --policy expert --no-references --posterior --no-counts",
      "--posterior: it is updated from the counts; drop --no-counts", ()),

@@ -88,6 +88,8 @@ def test_the_count_aware_recipe_reads_the_counts_and_scores_against_the_count_aw
     (('config = "b.toml"', 'config = "b.toml"\nsed = 1'), r"\[\[members\]\]: one or more"),
     (("episodes = 1", 'episodes = 1\nrefine = "twice"'), "evaluate.refine must be one of none"),
     (("episodes = 1", "episodes = 1\ndone_threshold = 2"), r"evaluate.done_threshold must be a"),
+    (("episodes = 1", "episodes = 1\nhandoff = true"), "evaluate.handoff needs evaluate.refine"),
+    (("episodes = 1", 'episodes = 1\nhandoff = "yes"'), "evaluate.handoff must be true or false"),
 ])
 def test_a_bad_recipe_is_refused_naming_the_field(tmp_path, change, message):
     path = write_recipe(tmp_path, RECIPE.replace(*change))

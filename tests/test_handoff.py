@@ -1,0 +1,89 @@
+"""The hand-off (rollout --handoff): when a learned policy's stop fires, the planner plans the
+count-aware expert's second looks from the counts of the ticks it ran, follows them, and ends
+the scan; the references run as they are. (Its refusal without the refine moves:
+test_bad_input.py, test_pipeline.py.)"""
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from gammapilot.client.metrics import episode_metrics
+from gammapilot.client.scan_policy import Guess, ScanPolicy
+from gammapilot.contract.spec import PolicySpec
+from gammapilot.sim_harness.collect import GeneratorConfig
+from gammapilot.sim_harness.expert import PlannedPath
+from gammapilot.sim_harness.rollout import ExpertPolicy, ExpertTracker, Harness, RolloutConfig
+
+BASE = GeneratorConfig(image_height=16, image_width=16)
+GEN = dataclasses.replace(BASE, refine=dataclasses.replace(BASE.refine, move="gain"))
+pytestmark = pytest.mark.usefixtures("in_sim_cache_dir")
+
+
+class RasterOnly(ScanPolicy):
+    """A learned raster's stand-in: it follows the episode's raster (the refine moves cut off)
+    and its stop fires at the raster's end."""
+
+    name = "raster"
+
+    def __init__(self):
+        super().__init__(PolicySpec(action_horizon=GEN.action_horizon, stop_output=True))
+
+    def reads_images(self) -> bool:
+        return False
+
+    def reset(self, episode=None):
+        super().reset(episode)
+        n = int(episode.info["raster_ticks"])
+        raster = PlannedPath(*(getattr(episode.planned, f.name)[:n]
+                               for f in dataclasses.fields(PlannedPath)))
+        self.tracker = ExpertTracker(dataclasses.replace(episode, planned=raster),
+                                     self.spec.action_horizon)
+
+    def predict(self, obs):
+        pose = np.asarray(obs["pose"], np.float64)
+        tip = self.tracker.camera.pose_in_world(pose)
+        return Guess(self.tracker.delta(tip, pose), done=float(self.tracker.done_label()))
+
+
+def run(policy, handoff, episode=0):
+    steps, recs = [], []
+    h = Harness(GEN, RolloutConfig(telemetry_images=False, handoff=handoff),
+                lambda kind, p, e: steps.append(p) if kind == "step" else None)
+    try:
+        s = h.run_episode(policy, episode, run="test", recorder=recs.append)
+    finally:
+        h.close()
+    return s, episode_metrics(steps, s), recs
+
+
+def test_the_planner_looks_again_after_the_learned_stop_and_finds_what_the_raster_left():
+    # held-out episode 3: two detectable nodes, the raster's counts localise one of them
+    alone, m_alone, recs_alone = run(RasterOnly(), handoff=False, episode=3)
+    handed, m, recs = run(RasterOnly(), handoff=True, episode=3)
+    assert alone["end_reason"] == "done" and "handoff" not in alone
+    assert m_alone["nodes_detectable"] == m["nodes_detectable"] == 2
+    assert m_alone["detectable_found"] == 1
+    # the stop fired where it fired alone; the planner took over from the next tick
+    ho = handed["handoff"]
+    assert ho["tick"] == alone["ticks"] - 1 and ho["moves"] >= 1
+    assert [r.executed for r in recs[: ho["tick"] + 1]] == ["policy"] * (ho["tick"] + 1)
+    assert {r.executed for r in recs[ho["tick"] + 1:]} == {"planner"}
+    assert [r.tip_pose_world.tolist() for r in recs[: ho["tick"]]] == \
+        [r.tip_pose_world.tolist() for r in recs_alone[: ho["tick"]]]
+    # its second looks ended the scan by the policy's stop rule, found both nodes, held the
+    # safety rules, and counted on every tick
+    assert handed["end_reason"] == "done" and handed["ticks"] > alone["ticks"] + 20
+    assert m["detectable_found"] == 2 and m["success"] and m["contacts"] == 0
+    assert all(r.counts is not None for r in recs)
+    assert handed["duration_s"] <= handed["time_limit_s"]
+
+
+def test_the_references_run_as_they_are_and_nothing_changes_without_the_option():
+    plain, _, recs = run(ExpertPolicy(GEN.action_horizon), handoff=False, episode=4)
+    handed, _, recs_handed = run(ExpertPolicy(GEN.action_horizon), handoff=True, episode=4)
+    assert "handoff" not in plain and "handoff" not in handed
+    assert plain["ticks"] == handed["ticks"]
+    assert [r.tip_pose_world.tolist() for r in recs] == \
+        [r.tip_pose_world.tolist() for r in recs_handed]
+    assert {r.executed for r in recs_handed} == {"policy"}
