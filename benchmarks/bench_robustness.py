@@ -50,7 +50,7 @@ def score(model, name: str, level: str, args, out: Path) -> list[dict]:
     want = {"model": str(model.path), "episodes": args.episodes, "seed": args.seed,
             "stream": args.stream, "step_anchor": args.step_anchor, "expert": not args.no_expert,
             "fields": Perturbation(**preset(name, level)).to_dict() if level else {}}
-    if model.rollout_args:  # the client's options (stop rule, threshold, stall rule)
+    if model.rollout_args:  # the client's options (threshold, ticks, tilt limit)
         want["rollout_args"] = list(model.rollout_args)
     stored = folder / "setting.json"
     if stored.is_file() and json.loads(stored.read_text()) == want:

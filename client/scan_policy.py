@@ -23,11 +23,8 @@ that reads them (count_input) gets `count_rate` [L], their rates at the history'
 Step rule: the prediction spans N ticks; each tick executes frac * delta, frac = step_fraction
 or 1 / N. Stop rules: "done" (the learned stop: done >= done_threshold for done_ticks ticks in
 a row), "motion" (|delta_xyz| < stop_threshold_m for stop_ticks ticks in a row), "both" (either
-ends the scan) or "auto" (done where the model gives it, else motion). Beside any of them, the
-stall rule (stall_ticks > 0) ends a scan that has gone over old ground only for stall_ticks
-ticks in a row (reason "stopped"): a learned stop that never fires leaves a probe going round
-an area it has covered. A held tick (no usable prediction) moves nothing and is no decision to
-stop: it restarts the counts.
+ends the scan) or "auto" (done where the model gives it, else motion). A held tick (no usable
+prediction) moves nothing and is no decision to stop: it restarts both counts.
 Imports contract and numpy; client.policy_client only when ServicePolicy predicts.
 """
 
@@ -96,15 +93,6 @@ class ScanPolicyConfig:
     # scans as "pose" does (docs/results/2026-12-robustness.md)
     step_anchor: str = "command"
     anchor_tolerance_m: float = 0.01
-    # the stall rule (0: off): the scan ends when for stall_ticks ticks in a row the point the
-    # probe looks at (its axis at the spec's standoff) lies within stall_radius_m of where it
-    # looked before its last stall_window_m of look path: no new ground. On the expert's own
-    # plans (50 validation episodes) such runs last at most 7 ticks: a raster's lines are
-    # 2.2 cm apart, and where the probe turns with the tissue its look point moves slowly,
-    # so the window is of path, not of ticks
-    stall_ticks: int = 0
-    stall_radius_m: float = 0.004
-    stall_window_m: float = 0.015
 
     def __post_init__(self) -> None:
         if self.step_fraction is not None and not 0 < self.step_fraction <= 1:
@@ -116,12 +104,6 @@ class ScanPolicyConfig:
         for name in ("done_ticks", "stop_ticks"):
             if not isinstance(getattr(self, name), int) or getattr(self, name) < 1:
                 raise ValueError(f"{name}: must be an integer >= 1, got {getattr(self, name)!r}")
-        if not isinstance(self.stall_ticks, int) or self.stall_ticks < 0:
-            raise ValueError(f"stall_ticks: must be an integer >= 0 (0: off), got "
-                             f"{self.stall_ticks!r}")
-        for name in ("stall_radius_m", "stall_window_m"):
-            if not getattr(self, name) > 0:
-                raise ValueError(f"{name}: must be > 0, got {getattr(self, name)!r}")
         if not self.stop_threshold_m >= 0:
             raise ValueError(f"stop_threshold_m: must be >= 0, got {self.stop_threshold_m!r}")
         if self.orientation not in ORIENTATIONS:
@@ -236,9 +218,6 @@ class ScanPolicy:
         self._counts: list[float] = []  # per tick, NaN until add_counts gives it
         self._done_run = 0
         self._still_run = 0
-        self._stall_run = 0
-        self._looks: list[np.ndarray] = []  # per decided tick: where the probe axis looks
-        self._look_path: list[float] = []  # ... and the look point's path length to there
         self._pending: PendingAction | None = None
         self._commanded: np.ndarray | None = None  # the last target_of, for step_anchor
 
@@ -255,9 +234,6 @@ class ScanPolicy:
         self._counts = []
         self._done_run = 0
         self._still_run = 0
-        self._stall_run = 0
-        self._looks = []
-        self._look_path = []
         self._pending = None
         self._commanded: np.ndarray | None = None
 
@@ -426,31 +402,10 @@ class ScanPolicy:
             use_done and done is not None and done >= self.config.done_threshold) else 0
         small = use_motion and float(np.linalg.norm(delta[:3])) < self.config.stop_threshold_m
         self._still_run = self._still_run + 1 if small else 0
-        self._stall_run = self._stall_run + 1 if self._on_old_ground() else 0
-        stalled = bool(self.config.stall_ticks) and self._stall_run >= self.config.stall_ticks
         reason = ("done" if self._done_run >= self.config.done_ticks
-                  else "stopped" if self._still_run >= self.config.stop_ticks or stalled
-                  else "")
+                  else "stopped" if self._still_run >= self.config.stop_ticks else "")
         std = None if guess.std is None else np.asarray(guess.std, np.float64)
         return Action(self.step_of(delta), delta, done, bool(reason), reason, std)
-
-    def _on_old_ground(self) -> bool:
-        """Note where the probe looks this tick; True when it looked there before (stall rule).
-
-        Before: within stall_radius_m of a look point more than stall_window_m of look path
-        back. Always False with the rule off, or before the first observation.
-        """
-        if not self.config.stall_ticks or not self._poses:
-            return False
-        pose = np.asarray(self._poses[-1], np.float64)
-        look = pose[:3] + (self.spec.standoff_m or 0.03) * quat_to_matrix(pose[3:])[:, 2]
-        walked = self._look_path[-1] + float(np.linalg.norm(look - self._looks[-1])) \
-            if self._looks else 0.0
-        self._looks.append(look)
-        self._look_path.append(walked)
-        old = np.searchsorted(self._look_path, walked - self.config.stall_window_m, "right")
-        return bool(old) and float(np.min(np.linalg.norm(np.asarray(self._looks[:old]) - look,
-                                                         axis=1))) <= self.config.stall_radius_m
 
     def _rules(self, done: float | None) -> tuple[bool, bool]:
         """Return (learned stop on, motion rule on) for this answer."""
@@ -461,7 +416,7 @@ class ScanPolicy:
         return rule in ("done", "both"), rule in ("motion", "both")
 
     def _held(self, hold: str, delta: np.ndarray) -> Action:
-        self._done_run = self._still_run = self._stall_run = 0
+        self._done_run = self._still_run = 0
         return Action(np.zeros(POSE_DIM), np.asarray(delta, np.float64), hold=hold)
 
 

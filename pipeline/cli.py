@@ -24,12 +24,11 @@ def register(sub: argparse._SubParsersAction) -> None:
         "holds each model's report with a picture per episode.",
     )
     c.add_argument("--model", action="append", default=[],
-                   metavar="LABEL=PATH[:RULE[:ORIENTATION[:THRESHOLD[:TICKS[:STALL]]]]]",
+                   metavar="LABEL=PATH[:RULE[:ORIENTATION[:THRESHOLD[:TICKS]]]]",
                    help="a policy (repeatable): RULE the stop rule (auto, done, motion, both; "
                    "default auto), ORIENTATION policy, surface, limit or limitDEG, THRESHOLD "
-                   "and TICKS the learned stop's (rollout --done-threshold/--done-ticks), "
-                   "STALL the stall rule's ticks (rollout --stall-ticks); e.g. "
-                   "scan=models/scan-v1.onnx:done or scan=models/scan-v1.onnx:done:policy:0.5:2:10")
+                   "and TICKS the learned stop's (rollout --done-threshold/--done-ticks); "
+                   "e.g. scan=models/scan-v1.onnx:done")
     c.add_argument("--shipped", action="store_true",
                    help="also score the shipped policy (models/scan-v1.onnx, stop rule done) "
                    "after the --model ones")

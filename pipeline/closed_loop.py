@@ -43,7 +43,7 @@ class ModelSpec:
     """One policy to roll out: its label in the table, the ONNX file, and how the client runs it.
 
     The client's options are `gammapilot rollout`'s --stop-rule, --orientation,
-    --done-threshold, --done-ticks and --stall-ticks.
+    --done-threshold and --done-ticks.
     """
 
     label: str
@@ -59,18 +59,17 @@ def parse_model(text: str) -> ModelSpec:
     Raises ValueError naming --model and the field otherwise.
 
     Args:
-        text: LABEL=PATH[:RULE[:ORIENTATION[:THRESHOLD[:TICKS[:STALL]]]]], e.g.
+        text: LABEL=PATH[:RULE[:ORIENTATION[:THRESHOLD[:TICKS]]]], e.g.
             `scan=models/scan-v1.onnx:done` or `tuned=runs/policy.onnx:done:policy:0.35:2`; a
             bare PATH takes the file's stem as label. THRESHOLD is a probability in (0, 1],
-            TICKS a count of ticks, ORIENTATION may be limitDEG (a tilt limit [deg]), STALL
-            the stall rule's ticks (rollout --stall-ticks; 0: off).
+            TICKS a count of ticks, ORIENTATION may be limitDEG (a tilt limit [deg]).
     """
     label, sep, rest = text.partition("=")
     if not sep:
         label, rest = Path(text.split(":")[0]).stem, text
     if not label:
         raise ValueError(f"--model: expected LABEL=PATH[:STOP_RULE[:ORIENTATION[:THRESHOLD"
-                         f"[:TICKS[:STALL]]]]], got {text!r}")
+                         f"[:TICKS]]]], got {text!r}")
     if not re.fullmatch(r"[A-Za-z0-9_.-]{1,64}", label):
         raise ValueError(f"--model {label}: a label is 1-64 of A-Z a-z 0-9 _ . - (a Zenoh key "
                          "chunk)")
@@ -78,10 +77,10 @@ def parse_model(text: str) -> ModelSpec:
         raise ValueError(f"--model {label}: {label!r} is a reference policy's name; choose "
                          "another label")
     path, *fields = rest.split(":")
-    if len(fields) > 5:
-        raise ValueError(f"--model {label}: at most RULE:ORIENTATION:THRESHOLD:TICKS:STALL after "
-                         f"the path, got {':'.join(fields)!r}")
-    rule, orientation, threshold, ticks, stall = (fields + [""] * 5)[:5]
+    if len(fields) > 4:
+        raise ValueError(f"--model {label}: at most RULE:ORIENTATION:THRESHOLD:TICKS after the "
+                         f"path, got {':'.join(fields)!r}")
+    rule, orientation, threshold, ticks = (fields + [""] * 4)[:4]
     rule, orientation = rule or "auto", orientation or "policy"
     if rule not in STOP_RULES:
         raise ValueError(f"--model {label}: the stop rule must be one of {', '.join(STOP_RULES)},"
@@ -108,11 +107,6 @@ def parse_model(text: str) -> ModelSpec:
             raise ValueError(f"--model {label}: the done ticks must be an integer >= 1, got "
                              f"{ticks!r}")
         extra += ["--done-ticks", ticks]
-    if stall:
-        if not stall.isdigit():
-            raise ValueError(f"--model {label}: the stall ticks must be an integer >= 0 (0: "
-                             f"off), got {stall!r}")
-        extra += ["--stall-ticks", stall]
     p = Path(path)
     if p.is_dir():
         raise ValueError(f"--model {label}: {p} is a folder; give the .onnx file")

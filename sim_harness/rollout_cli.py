@@ -122,11 +122,6 @@ def register(sub: argparse._SubParsersAction) -> None:
                    "%(default)s)")
     r.add_argument("--done-ticks", type=int, default=2, metavar="K",
                    help="... for K ticks in a row (default %(default)s)")
-    r.add_argument("--stall-ticks", type=int, default=0, metavar="K",
-                   help="also end the scan (as stopped) when for K ticks in a row the probe "
-                        "looks within 4 mm of where it looked before its last 1.5 cm of look "
-                        "path: it goes over covered ground (a learned stop that does not "
-                        "fire); default 0: off")
     r.add_argument("--orientation", default="policy", choices=["policy", "surface", "limit"],
                    help="the learned policy's rotation as it is (policy, default), turned so "
                         "the probe axis lies on the surface normal fitted to the depth where "
@@ -197,8 +192,7 @@ def _rollout(args: argparse.Namespace) -> int:
         scan_cfg = ScanPolicyConfig(stop_rule=args.stop_rule, done_threshold=args.done_threshold,
                                     done_ticks=args.done_ticks, orientation=args.orientation,
                                     tilt_limit_deg=args.tilt_limit_deg,
-                                    step_anchor=args.step_anchor,
-                                    stall_ticks=args.stall_ticks)
+                                    step_anchor=args.step_anchor)
     except ValueError as e:  # "field: problem"; the field is the flag with underscores
         field, _, problem = str(e).partition(":")
         raise ValueError(f"--{field.replace('_', '-')}:{problem}") from None

@@ -145,44 +145,6 @@ def test_a_held_answer_moves_nothing_and_is_no_decision_to_stop():
     assert [a.stop for a in held_done] == [False, False, False, True]
 
 
-def scan_of(points):
-    """Poses [n, 7] looking straight along the camera's z axis (identity orientation) from
-    3 cm before each look point [n, 2] (x, y at depth 3 cm)."""
-    p = np.zeros((len(points), 7), np.float32)
-    p[:, :2] = points
-    p[:, 3] = 1.0
-    return p
-
-
-def run_poses(policy, pose_list):
-    policy.reset()
-    return [policy.select_action(obs_of(p)) for p in pose_list]
-
-
-def test_the_stall_rule_ends_a_scan_going_back_over_its_own_line_not_a_raster():
-    spec = PolicySpec(stop_output=True, standoff_m=0.03)
-    cfg = ScanPolicyConfig(stall_ticks=5)
-    never = [0.0] * 200  # the learned stop never fires
-    # two raster lines 2.2 cm apart, 1 mm a tick, joined at one end: always new ground
-    line = np.column_stack([0.001 * np.arange(40), np.zeros(40)])
-    turn = np.column_stack([np.full(22, 0.039), 0.001 * np.arange(1, 23)])
-    back = np.column_stack([0.039 - 0.001 * np.arange(1, 40), np.full(39, 0.022)])
-    raster = np.concatenate([line, turn, back])
-    acts = run_poses(Scripted(spec, cfg, dones=never), scan_of(raster))
-    assert not any(a.stop for a in acts)
-    # the same line, then back along it: it stops once 5 ticks lie on old ground, past the
-    # last 1.5 cm of look path
-    again = np.concatenate([line, line[::-1][1:]])
-    acts = run_poses(Scripted(spec, cfg, dones=never), scan_of(again))
-    first = [a.stop for a in acts].index(True)
-    assert acts[first].stop_reason == "stopped"
-    assert 40 + 7 <= first <= 40 + 8 + 5  # 1.5 cm back is 7.5 mm from the turn, then 5 ticks
-    # off by default; hovering in place is the motion rule's (no look path, no old ground)
-    assert not any(a.stop for a in run_poses(Scripted(spec, dones=never), scan_of(again)))
-    still = scan_of(np.zeros((30, 2)))
-    assert not any(a.stop for a in run_poses(Scripted(spec, cfg, dones=never), still))
-
-
 def test_config_refuses_unknown_rules_and_bad_fractions():
     with pytest.raises(ValueError, match="stop_rule"):
         ScanPolicyConfig(stop_rule="sometimes")
@@ -190,10 +152,6 @@ def test_config_refuses_unknown_rules_and_bad_fractions():
         ScanPolicyConfig(step_fraction=1.5)
     with pytest.raises(ValueError, match="done_ticks"):
         ScanPolicyConfig(done_ticks=0)
-    with pytest.raises(ValueError, match="stall_ticks"):
-        ScanPolicyConfig(stall_ticks=-1)
-    with pytest.raises(ValueError, match="stall_window_m"):
-        ScanPolicyConfig(stall_window_m=0)
 
 
 @dataclasses.dataclass
