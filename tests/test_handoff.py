@@ -87,3 +87,26 @@ def test_the_references_run_as_they_are_and_nothing_changes_without_the_option()
     assert [r.tip_pose_world.tolist() for r in recs] == \
         [r.tip_pose_world.tolist() for r in recs_handed]
     assert {r.executed for r in recs_handed} == {"policy"}
+
+
+def test_a_second_round_is_planned_where_the_first_ends_from_every_count_so_far():
+    one, _, recs_one = run(RasterOnly(), handoff=True, episode=0)
+    two_rounds = dataclasses.replace(GEN, refine=dataclasses.replace(GEN.refine, rounds=2))
+    steps, recs = [], []
+    h = Harness(two_rounds, RolloutConfig(telemetry_images=False, handoff=True),
+                lambda kind, p, e: steps.append(p) if kind == "step" else None)
+    try:
+        two = h.run_episode(RasterOnly(), 0, run="test", recorder=recs.append)
+    finally:
+        h.close()
+    assert one["handoff"]["rounds"] == 1 and two["handoff"]["rounds"] == 2
+    assert two["handoff"]["tick"] == one["handoff"]["tick"]
+    assert two["handoff"]["moves"] > one["handoff"]["moves"]
+    # the first round as before; where it ended (the scan's end with one round) the second
+    # round's moves go on, to the scan's end by the stop rule
+    end = one["ticks"] - 1
+    assert [r.tip_pose_world.tolist() for r in recs[:end]] == \
+        [r.tip_pose_world.tolist() for r in recs_one[:end]]
+    assert two["end_reason"] == "done" and two["ticks"] > one["ticks"] + 20
+    assert {r.executed for r in recs[end:]} == {"planner"}
+    assert episode_metrics(steps, two)["contacts"] == 0
