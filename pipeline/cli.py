@@ -74,6 +74,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                    "(command, default: the last commanded target; pose: the reported pose)")
     from gammapilot.sim_harness.generate_cli import (  # not the planner's import
         REFINE_MOVES,
+        add_handoff_arguments,
         add_refine_set_argument,
     )
 
@@ -81,10 +82,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="rollout --refine for every policy: the expert's plan with its "
                    "count-aware moves after the raster (the reference a count-aware policy is "
                    "measured against: its labels, time limit and nodes); default none")
-    c.add_argument("--handoff", action="store_true",
-                   help="rollout --handoff for every model: when its stop fires, the planner's "
-                   "second looks where the counts leave a node open (--refine's moves), then "
-                   "the end; needs --refine")
+    add_handoff_arguments(c, "rollout --handoff for every model: ")
     add_refine_set_argument(c)
     c.set_defaults(func=_closed_loop)
 
@@ -158,13 +156,14 @@ def _closed_loop(args: argparse.Namespace) -> int:
     from gammapilot.sim_harness.generate_cli import check_handoff, refine_config
 
     refine_config(args.refine, args.refine_set)  # a bad --refine-set: likewise
-    check_handoff(args.handoff, args.refine)
+    check_handoff(args.handoff, args.refine, args.handoff_set)
     ev = Evaluation(episodes=args.episodes, seed=args.seed, stream=args.stream,
                     references=not args.no_references,
                     scene_args=_scene_args(args), query_timeout_s=args.query_timeout_s,
                     video=args.video, pictures=args.pictures, perturb=tuple(args.perturb),
                     step_anchor=args.step_anchor, workers=args.workers, refine=args.refine,
-                    handoff=args.handoff, refine_set=tuple(args.refine_set))
+                    handoff=args.handoff, refine_set=tuple(args.refine_set),
+                    handoff_set=tuple(args.handoff_set))
     rows = evaluate(models, ev, out)
     print(table(rows))
     print(f"wrote {out / 'table.md'}, {out / 'table.json'}; reports under {out}/<label>/report")

@@ -168,6 +168,7 @@ class Evaluation:
     refine: str = "none"  # rollout's --refine: the expert's plan with its count-aware moves
     handoff: bool = False  # rollout's --handoff: the planner's second looks after the stop
     refine_set: tuple[str, ...] = ()  # rollout's --refine-set values (KEY=VALUE)
+    handoff_set: tuple[str, ...] = ()  # rollout's --handoff-set values (KEY=VALUE)
     # which references run beside the first model (with `references`)
     reference_policies: tuple[str, ...] = REFERENCES
 
@@ -220,7 +221,8 @@ def run_model(model: ModelSpec, ev: Evaluation, out: Path, refs: bool,
                 "--step-anchor", ev.step_anchor, "--workers", str(ev.workers),
                 *(["--refine", ev.refine] if ev.refine != "none" else []),
                 *(["--handoff"] if ev.handoff else []),
-                *(a for kv in ev.refine_set for a in ("--refine-set", kv))]
+                *(a for kv in ev.refine_set for a in ("--refine-set", kv)),
+                *(a for kv in ev.handoff_set for a in ("--handoff-set", kv))]
         # the rollout's progress bar goes to the terminal; its stdout lines to the log
         rollout = subprocess.run(gammapilot_command(*args), env=env, stdout=logf,
                                  stderr=None if ev.progress else logf)

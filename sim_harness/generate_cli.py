@@ -20,6 +20,18 @@ def add_refine_set_argument(ap: argparse.ArgumentParser) -> None:
                     help=REFINE_SET_HELP)
 
 
+def add_handoff_arguments(ap: argparse.ArgumentParser, what: str) -> None:
+    """Add --handoff and --handoff-set KEY=VALUE (rollout's and closed-loop's)."""
+    ap.add_argument("--handoff", action="store_true",
+                    help=f"{what}when the learned policy's stop fires, the planner looks again "
+                    "where the counts of its scan leave a node open (--refine's moves, planned "
+                    "from the ticks it ran), then the scan ends; needs --refine (e.g. gain). "
+                    "The references run as they are")
+    ap.add_argument("--handoff-set", action="append", default=[], metavar="KEY=VALUE",
+                    help="a refine setting for the hand-off's planning only, over --refine-set "
+                    "and its own default (open_lr=4), e.g. --handoff-set open_lr=9; repeatable")
+
+
 def register(sub: argparse._SubParsersAction) -> None:
     """Add the `generate` subcommand to the CLI's subparsers."""
     g = sub.add_parser(
@@ -191,11 +203,19 @@ def refine_config(move: str, items: list[str]):
     return with_settings(RefineConfig(move=move), parse_set(items, "--refine-set"))
 
 
-def check_handoff(handoff: bool, move: str) -> None:
-    """Refuse --handoff without --refine's moves (rollout's and closed-loop's)."""
+def check_handoff(handoff: bool, move: str, items: list[str]) -> None:
+    """Refuse --handoff without --refine's moves, and bad --handoff-set settings."""
+    from gammapilot.common.settings import parse_set
+    from gammapilot.sim_harness.refine import HANDOFF_SETTINGS, RefineConfig, with_settings
+
     if handoff and move == "none":
         raise ValueError("--handoff: the planner's second looks are --refine's moves; give "
                          "--refine gain (or cross, dwell)")
+    if items and not handoff:
+        raise ValueError("--handoff-set: the settings are the hand-off's; add --handoff")
+    with_settings(RefineConfig(move=move), HANDOFF_SETTINGS + tuple(parse_set(items,
+                                                                                "--handoff-set")),
+                  "--handoff-set")
 
 
 def _splits(text: str | None) -> tuple[str, ...]:

@@ -137,6 +137,14 @@ class RefineConfig:
                              f"{self.near_standoff_m!r}")
 
 
+# The hand-off's own settings over the refine moves' (RolloutConfig.handoff; `--handoff-set`
+# changes them): a candidate from 2 ln LR 4 gets a look. The learned raster's counts show
+# fewer candidates at 9 than the planned raster's do (the count-aware expert's threshold): on
+# 150 validation-stream episodes the hand-off found 53 of 58 detectable nodes at 9, the
+# expert 57 (docs/results/2026-12-learned-raster-handoff.md)
+HANDOFF_SETTINGS: tuple[tuple[str, object], ...] = (("open_lr", 4.0),)
+
+
 def with_settings(cfg: RefineConfig, items, flag: str = "--refine-set") -> RefineConfig:
     """Return `cfg` with each (field, value) of `items` set (`--refine-set KEY=VALUE`).
 

@@ -70,6 +70,9 @@ TRAIN_STREAM = 2_000_000  # DAgger's training draws
 VALID_STREAM = 3_000_000  # DAgger's model selection
 STREAMS = {"held_out": HELD_OUT, "train": TRAIN_STREAM, "valid": VALID_STREAM}
 BETA_DRAWS = 7  # third seed word of the expert-or-policy draws: rng([seed, stream + e, 7])
+# a hand-off's moves end the scan ("stopped") when the planner has got no further along them
+# for this many ticks: a turn the arm does not follow, where the pass comes back near itself
+HANDOFF_STUCK_TICKS = 30
 
 __all__ = [
     "BETA_DRAWS", "HELD_OUT", "POLICY_NAMES", "STREAMS", "TRAIN_STREAM", "VALID_STREAM",
@@ -113,6 +116,9 @@ class RolloutConfig:
     # from the executed ticks), then the scan ends: the learned raster, the count-aware
     # expert's second looks (their ticks executed "planner", the summary's `handoff`)
     handoff: bool = False
+    # (RefineConfig field, value) pairs the hand-off plans with, over the refine moves' and
+    # sim_harness.refine.HANDOFF_SETTINGS (`rollout --handoff-set`)
+    handoff_settings: tuple[tuple[str, Any], ...] = ()
 
     def __post_init__(self) -> None:
         if self.stream not in STREAMS:
@@ -430,6 +436,7 @@ class _EpisodeRun:
         self.handoff_info: dict[str, Any] | None = (
             {"tick": None, "rounds": 0, "moves": 0, "plan_s": 0.0} if self.handoff else None)
         self.handoff_tries = 0  # rounds planned (with moves or without)
+        self.handoff_reach = (-1, 0)  # (the furthest point of the moves reached, its tick)
 
     def observe(self, tick: int) -> _Seen:
         """Render and read the tip pose.
@@ -620,7 +627,12 @@ class _EpisodeRun:
         ExpertPolicy on its moves alone, through the camera the robot believes) acts; its end
         ends the scan by the policy's stop rule.
         """
-        from gammapilot.sim_harness.refine import executed_path, executed_scan, moves_after
+        from gammapilot.sim_harness.refine import (
+            HANDOFF_SETTINGS,
+            executed_path,
+            executed_scan,
+            moves_after,
+        )
 
         info = self.handoff_info
         info["tick"] = tick if info["tick"] is None else info["tick"]
@@ -630,8 +642,12 @@ class _EpisodeRun:
         tips, surfaces, normals, counts = (np.array(c) for c in zip(*self.scanned, strict=True))
         t0 = time.perf_counter()
         path = executed_path(tips, surfaces, normals, self.dt)
+        gen = self.harness.gen
+        gen = dataclasses.replace(gen, refine=with_settings(
+            gen.refine, HANDOFF_SETTINGS + tuple(self.harness.cfg.handoff_settings),
+            "--handoff-set"))
         ext, moves = moves_after(path, executed_scan(path, counts, self.dt), self.world,
-                                 self.ep, self.harness.gen)
+                                 self.ep, gen)
         info["plan_s"] += time.perf_counter() - t0
         if ext is None:
             return False
@@ -647,6 +663,7 @@ class _EpisodeRun:
         self.handed = ExpertPolicy(self.harness.gen.action_horizon,
                                    getattr(self.policy, "config", None))
         self.handed.reset(ep)
+        self.handoff_reach = (-1, tick)
         return True
 
     def second_look(self, seen: _Seen) -> TickRecord:
@@ -654,7 +671,13 @@ class _EpisodeRun:
         self.sense(seen)
         expert = self.expert.select_action(seen.obs)
         chosen = self.handed.select_action(seen.obs)
-        if chosen.stop and self.handoff_tries < self.harness.gen.refine.rounds \
+        far, since = self.handoff_reach
+        k = self.handed.tracker.k
+        self.handoff_reach = (k, seen.tick) if k > far else (far, since)
+        if not chosen.stop and seen.tick - self.handoff_reach[1] >= HANDOFF_STUCK_TICKS:
+            self.handoff_info["stuck"] = seen.tick  # it gets no further: the scan ends
+            chosen = dataclasses.replace(chosen, stop=True, stop_reason="stopped")
+        elif chosen.stop and self.handoff_tries < self.harness.gen.refine.rounds \
                 and self.hand_off(seen.tick):  # the next round, from where this one ended
             chosen = dataclasses.replace(chosen, stop=False, stop_reason="")
         self.actuate(seen, chosen)
@@ -1252,6 +1275,10 @@ def run_rollouts(
         if cfg.handoff and refine == "none":
             raise ValueError("handoff: the planner's second looks are the refine moves; give "
                              "refine (e.g. 'gain')")
+        from gammapilot.sim_harness.refine import HANDOFF_SETTINGS
+
+        with_settings(gen.refine, HANDOFF_SETTINGS + tuple(cfg.handoff_settings),
+                      "--handoff-set")  # bad settings: now, not at the first hand-off
         if spec is not None:
             check_model_fits(spec, gen)
         with zenoh.open(conf) as session:

@@ -93,18 +93,18 @@ def register(sub: argparse._SubParsersAction) -> None:
     r.add_argument("--no-counts", action="store_true",
                    help="do not simulate the gamma probe's counts (telemetry without them; the "
                    "sources are still drawn and in the summary)")
-    from gammapilot.sim_harness.generate_cli import REFINE_MOVES, add_refine_set_argument
+    from gammapilot.sim_harness.generate_cli import (
+        REFINE_MOVES,
+        add_handoff_arguments,
+        add_refine_set_argument,
+    )
 
     r.add_argument("--refine", choices=REFINE_MOVES, default="none",
                    help="the expert's plan with its second look after the raster where the "
                    "counts leave a node open (generate --refine; default none); the time "
                    "limit follows the longer plan")
     add_refine_set_argument(r)
-    r.add_argument("--handoff", action="store_true",
-                   help="when the learned policy's stop fires, the planner looks again where "
-                   "the counts of its scan leave a node open (--refine's moves, planned from "
-                   "the ticks it ran), then the scan ends; needs --refine (e.g. gain). The "
-                   "references run as they are")
+    add_handoff_arguments(r, "")
     r.add_argument("--posterior", action="store_true",
                    help="keep the posterior over where a node lies (client/posterior.py), "
                    "updated from every tick's counts; its last state in each summary's "
@@ -199,7 +199,7 @@ def _rollout(args: argparse.Namespace) -> int:
     scenes = episode_scenes(args)
     perturbation = parse_perturbation(args.perturb)
     refine_config(args.refine, args.refine_set)  # bad settings refused before any session
-    check_handoff(args.handoff, args.refine)
+    check_handoff(args.handoff, args.refine, args.handoff_set)
     if args.posterior and args.no_counts:
         raise ValueError("--posterior: it is updated from the counts; drop --no-counts")
     shown = ("policy", "episode", "stream", "scene", "ticks", "end_reason", "holds_ik",
@@ -210,7 +210,9 @@ def _rollout(args: argparse.Namespace) -> int:
         rollout=RolloutConfig(episodes=args.episodes, seed=args.seed, stream=args.stream,
                               telemetry_images=not args.no_images, telemetry_depth=args.depth,
                               perturbation=perturbation, posterior=args.posterior,
-                              handoff=args.handoff),
+                              handoff=args.handoff,
+                              handoff_settings=tuple(parse_set(args.handoff_set,
+                                                               "--handoff-set"))),
         scenes=scenes,
         scan=scan_cfg,
         label=label,

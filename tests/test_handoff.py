@@ -110,3 +110,35 @@ def test_a_second_round_is_planned_where_the_first_ends_from_every_count_so_far(
     assert two["end_reason"] == "done" and two["ticks"] > one["ticks"] + 20
     assert {r.executed for r in recs[end:]} == {"planner"}
     assert episode_metrics(steps, two)["contacts"] == 0
+
+
+def test_the_hand_offs_own_settings_reach_its_planner():
+    # no moves and no search pass allowed: nothing to hand over, the learned stop stands
+    steps = []
+    cfg = RolloutConfig(telemetry_images=False, handoff=True,
+                        handoff_settings=(("max_moves", 0), ("search_passes", 0)))
+    h = Harness(GEN, cfg, lambda kind, p, e: steps.append(p) if kind == "step" else None)
+    try:
+        none = h.run_episode(RasterOnly(), 3, run="test")
+    finally:
+        h.close()
+    alone, _, _ = run(RasterOnly(), handoff=False, episode=3)
+    assert none["handoff"]["moves"] == 0 and none["handoff"]["rounds"] == 0
+    assert none["ticks"] == alone["ticks"] and none["end_reason"] == "done"
+    with pytest.raises(ValueError, match="--handoff-set max_moves"):
+        bad = RolloutConfig(handoff=True, handoff_settings=(("max_moves", "many"),))
+        Harness(GEN, bad).run_episode(RasterOnly(), 3)
+
+
+def test_moves_the_arm_gets_no_further_along_end_the_scan(monkeypatch):
+    import gammapilot.sim_harness.rollout as rollout
+
+    full, _, _ = run(RasterOnly(), handoff=True, episode=3)
+    # a planner that must get further along its moves every tick: the first tick it does not
+    # ends the scan, as stopped, with the tick in the summary
+    monkeypatch.setattr(rollout, "HANDOFF_STUCK_TICKS", 1)
+    short, m, recs = run(RasterOnly(), handoff=True, episode=3)
+    assert "stuck" not in full["handoff"]
+    assert short["end_reason"] == "stopped" and short["handoff"]["stuck"] == short["ticks"] - 1
+    assert short["handoff"]["tick"] < short["ticks"] - 1 < full["ticks"] - 1
+    assert recs[-1].executed == "planner" and m["contacts"] == 0
