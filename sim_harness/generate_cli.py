@@ -206,16 +206,14 @@ def refine_config(move: str, items: list[str]):
 def check_handoff(handoff: bool, move: str, items: list[str]) -> None:
     """Refuse --handoff without --refine's moves, and bad --handoff-set settings."""
     from gammapilot.common.settings import parse_set
-    from gammapilot.sim_harness.refine import HANDOFF_SETTINGS, RefineConfig, with_settings
+    from gammapilot.sim_harness.refine import RefineConfig, handoff_settings
 
     if handoff and move == "none":
         raise ValueError("--handoff: the planner's second looks are --refine's moves; give "
                          "--refine gain (or cross, dwell)")
     if items and not handoff:
         raise ValueError("--handoff-set: the settings are the hand-off's; add --handoff")
-    with_settings(RefineConfig(move=move), HANDOFF_SETTINGS + tuple(parse_set(items,
-                                                                                "--handoff-set")),
-                  "--handoff-set")
+    handoff_settings(RefineConfig(move=move), parse_set(items, "--handoff-set"))
 
 
 def _splits(text: str | None) -> tuple[str, ...]:

@@ -741,6 +741,14 @@ def moves_after(path: PlannedPath, scan, world, episode, gen) -> tuple[PlannedPa
                       gen.coverage.angle_deg)
 
 
+def handoff_settings(cfg: RefineConfig, items=()) -> RefineConfig:
+    """Return the settings a hand-off plans with: `cfg`, HANDOFF_SETTINGS, then `items`.
+
+    `items` (field, value) pairs (`--handoff-set`); bad ones are a ValueError naming the flag.
+    """
+    return with_settings(cfg, HANDOFF_SETTINGS + tuple(items), "--handoff-set")
+
+
 def executed_path(tips: np.ndarray, surfaces: np.ndarray, normals: np.ndarray, dt: float
                   ) -> PlannedPath:
     """Return the ticks a probe went through as a PlannedPath (what `moves_after` plans after).

@@ -628,9 +628,9 @@ class _EpisodeRun:
         ends the scan by the policy's stop rule.
         """
         from gammapilot.sim_harness.refine import (
-            HANDOFF_SETTINGS,
             executed_path,
             executed_scan,
+            handoff_settings,
             moves_after,
         )
 
@@ -643,9 +643,8 @@ class _EpisodeRun:
         t0 = time.perf_counter()
         path = executed_path(tips, surfaces, normals, self.dt)
         gen = self.harness.gen
-        gen = dataclasses.replace(gen, refine=with_settings(
-            gen.refine, HANDOFF_SETTINGS + tuple(self.harness.cfg.handoff_settings),
-            "--handoff-set"))
+        gen = dataclasses.replace(gen, refine=handoff_settings(
+            gen.refine, self.harness.cfg.handoff_settings))
         ext, moves = moves_after(path, executed_scan(path, counts, self.dt), self.world,
                                  self.ep, gen)
         info["plan_s"] += time.perf_counter() - t0
@@ -1275,10 +1274,9 @@ def run_rollouts(
         if cfg.handoff and refine == "none":
             raise ValueError("handoff: the planner's second looks are the refine moves; give "
                              "refine (e.g. 'gain')")
-        from gammapilot.sim_harness.refine import HANDOFF_SETTINGS
+        from gammapilot.sim_harness.refine import handoff_settings
 
-        with_settings(gen.refine, HANDOFF_SETTINGS + tuple(cfg.handoff_settings),
-                      "--handoff-set")  # bad settings: now, not at the first hand-off
+        handoff_settings(gen.refine, cfg.handoff_settings)  # bad ones: now, not at a hand-off
         if spec is not None:
             check_model_fits(spec, gen)
         with zenoh.open(conf) as session:
