@@ -22,8 +22,12 @@ is what the loop waits for the answer, `expert` the expert's label, `checks` con
 probe axis' hit, `other` the rest (the tip pose, the stop rule, the record). A part a checkout
 does not time shows "-".
 
+With --handoff the episodes are the count-aware expert's (`rollout --refine gain`) and each
+model gets a third row, "service + hand-off": the learned raster, then the planner's second
+looks (RolloutConfig.handoff; its planning is the part `handoff`, its moves ask no model).
+
     nice -n 5 .venv/bin/python benchmarks/bench_rollout.py [--model runs/demo/policy.onnx] \
-        [--episodes 0 1 2] [--rounds 2] [--compare ../base] [--clock wall]
+        [--episodes 0 1 2] [--rounds 2] [--compare ../base] [--clock wall] [--handoff]
 """
 
 from __future__ import annotations
@@ -37,7 +41,7 @@ import sys
 import time
 from pathlib import Path
 
-PARTS = ("render", "policy", "expert", "checks", "counts", "posterior", "safety", "ik",
+PARTS = ("render", "policy", "expert", "checks", "counts", "posterior", "handoff", "safety", "ik",
          "telemetry")
 HERE = Path(__file__).resolve()
 
@@ -68,7 +72,7 @@ class _OneByOne:
 
 
 def _measure(make_policy, gen, episodes, clock: str, server_pid: int | None,
-             posterior: bool = False) -> dict:
+             posterior: bool = False, handoff: bool = False) -> dict:
     """Run the episodes; ticks, wall and CPU per tick (harness, server) and the parts."""
     import gammapilot.sim_harness.rollout as R
     from gammapilot.contract.telemetry import encode_step
@@ -88,8 +92,7 @@ def _measure(make_policy, gen, episodes, clock: str, server_pid: int | None,
     def publish(kind, payload, episode):
         return encode_step(payload, "bench", episode, "x") if kind == "step" else None
 
-    harness = R.Harness(gen, R.RolloutConfig(posterior=True) if posterior else R.RolloutConfig(),
-                        publish)
+    harness = R.Harness(gen, R.RolloutConfig(posterior=posterior, handoff=handoff), publish)
     for e in episodes:
         harness.draw(e)  # built before the timing (a checkout that keeps no draws re-draws)
     parts: dict[str, float] = {}
@@ -118,6 +121,8 @@ def worker(args: argparse.Namespace) -> None:
     from gammapilot.sim_harness.rollout import ExpertPolicy, ServicePolicy
 
     gen = GeneratorConfig()
+    if args.handoff:  # the count-aware expert's episodes: its plan, and the hand-off's moves
+        gen = dataclasses.replace(gen, refine=dataclasses.replace(gen.refine, move="gain"))
     variants = [False, True] if args.posterior else [False]
 
     def named(row: str, posterior: bool) -> str:
@@ -149,6 +154,10 @@ def worker(args: argparse.Namespace) -> None:
                     for p in variants:  # with and without, side by side in this pass
                         out[named(name, p)] = _measure(make, g, args.episodes, args.clock,
                                                        proc.pid, p)
+                if args.handoff:  # the learned raster, then the planner's second looks
+                    out[f"service{tag} + hand-off"] = _measure(
+                        rows[f"service{tag}"], g, args.episodes, args.clock, proc.pid,
+                        handoff=True)
         finally:
             proc.terminate()
             proc.wait(10)
@@ -163,6 +172,8 @@ def _run_pass(tree: Path | None, args: argparse.Namespace) -> dict:
     cmd += [f"--serve-arg={a}" for a in args.serve_arg]
     if args.posterior:
         cmd.append("--posterior")
+    if args.handoff:
+        cmd.append("--handoff")
     env = dict(os.environ)
     if tree is not None:
         env["PYTHONPATH"] = str(tree) + os.pathsep + env.get("PYTHONPATH", "")
@@ -192,6 +203,10 @@ def main() -> None:
     ap.add_argument("--posterior", action="store_true",
                     help="also each row with the node posterior updated every tick "
                     "(RolloutConfig.posterior; its part: posterior)")
+    ap.add_argument("--handoff", action="store_true",
+                    help="the count-aware expert's episodes (rollout --refine gain), and with "
+                    "--model a row 'service + hand-off' (RolloutConfig.handoff; its plan: the "
+                    "part handoff)")
     ap.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.worker:

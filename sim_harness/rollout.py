@@ -648,6 +648,7 @@ class _EpisodeRun:
         ext, moves = moves_after(path, executed_scan(path, counts, self.dt), self.world,
                                  self.ep, gen)
         info["plan_s"] += time.perf_counter() - t0
+        self.timing["handoff"] = self.timing.get("handoff", 0.0) + time.perf_counter() - t0
         if ext is None:
             return False
         info["rounds"] += 1
