@@ -77,7 +77,8 @@ def test_the_planner_looks_again_after_the_learned_stop_and_finds_what_the_raste
     assert m["detectable_found"] == 2 and m["success"] and m["contacts"] == 0
     assert all(r.counts is not None for r in recs)
     assert handed["duration_s"] <= handed["time_limit_s"]
-    assert handed["timing_ms_per_tick"]["handoff"] > 0 and "handoff" not in alone["timing_ms_per_tick"]
+    assert handed["timing_ms_per_tick"]["handoff"] > 0
+    assert "handoff" not in alone["timing_ms_per_tick"]
 
 
 def test_the_references_run_as_they_are_and_nothing_changes_without_the_option():
