@@ -71,8 +71,8 @@ VALID_STREAM = 3_000_000  # DAgger's model selection
 STREAMS = {"held_out": HELD_OUT, "train": TRAIN_STREAM, "valid": VALID_STREAM}
 BETA_DRAWS = 7  # third seed word of the expert-or-policy draws: rng([seed, stream + e, 7])
 # a hand-off's moves end the scan ("stopped") when the planner has got no further along them
-# for this many ticks: a turn the arm does not follow, where the pass comes back near itself
-HANDOFF_STUCK_TICKS = 30
+# for this long [s]: a turn the arm does not follow, where the pass comes back near itself
+HANDOFF_STUCK_S = 3.0
 
 __all__ = [
     "BETA_DRAWS", "HELD_OUT", "POLICY_NAMES", "STREAMS", "TRAIN_STREAM", "VALID_STREAM",
@@ -674,7 +674,7 @@ class _EpisodeRun:
         far, since = self.handoff_reach
         k = self.handed.tracker.k
         self.handoff_reach = (k, seen.tick) if k > far else (far, since)
-        if not chosen.stop and seen.tick - self.handoff_reach[1] >= HANDOFF_STUCK_TICKS:
+        if not chosen.stop and (seen.tick - self.handoff_reach[1]) * self.dt >= HANDOFF_STUCK_S:
             self.handoff_info["stuck"] = seen.tick  # it gets no further: the scan ends
             chosen = dataclasses.replace(chosen, stop=True, stop_reason="stopped")
         elif chosen.stop and self.handoff_tries < self.harness.gen.refine.rounds \

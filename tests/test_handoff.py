@@ -136,9 +136,9 @@ def test_moves_the_arm_gets_no_further_along_end_the_scan(monkeypatch):
     import gammapilot.sim_harness.rollout as rollout
 
     full, _, _ = run(RasterOnly(), handoff=True, episode=3)
-    # a planner that must get further along its moves every tick: the first tick it does not
-    # ends the scan, as stopped, with the tick in the summary
-    monkeypatch.setattr(rollout, "HANDOFF_STUCK_TICKS", 1)
+    # a planner that must get further along its moves every tick (0.1 s at 10 Hz): the first
+    # tick it does not ends the scan, as stopped, with the tick in the summary
+    monkeypatch.setattr(rollout, "HANDOFF_STUCK_S", 0.1)
     short, m, recs = run(RasterOnly(), handoff=True, episode=3)
     assert "stuck" not in full["handoff"]
     assert short["end_reason"] == "stopped" and short["handoff"]["stuck"] == short["ticks"] - 1
