@@ -44,6 +44,10 @@ def add_refine_arguments(ap: argparse.ArgumentParser) -> None:
                     f"(default {d.search_passes})")
     ap.add_argument("--search-lr", type=float, default=d.search_lr,
                     help="move gain: 'would not see': its expected 2 ln LR below this")
+    ap.add_argument("--search-min-share", type=float, default=d.search_min_share,
+                    help="move gain: a search pass only where at least this share of the "
+                    f"target area would not see the node (0: wherever any; default "
+                    f"{d.search_min_share:g})")
     ap.add_argument("--decide-lr", type=float, default=d.decide_lr,
                     help="move gain: a candidate at least this sure (2 ln LR), and no more "
                     "ambiguous than --decide-ambiguity-mm, gets no move (0: none, every "
@@ -57,6 +61,10 @@ def add_refine_arguments(ap: argparse.ArgumentParser) -> None:
     ap.add_argument("--transit-speed-cm-s", type=float, default=100 * d.transit_speed_m_s,
                     help="move gain: the speed between passes (to a pass, down and up; 0: the "
                     "expert's 1 cm/s)")
+    ap.add_argument("--pass-speeds-cm-s", type=float, nargs="+",
+                    default=[100 * v for v in d.pass_speeds_m_s],
+                    help="move gain: the speeds each pass is weighed at (0: the expert's 1 cm/s; "
+                    "the moves to and from it at least as fast)")
     ap.add_argument("--near-standoff-cm", type=float, default=100 * d.near_standoff_m,
                     help="move gain: the standoff of its near and along passes (at least the "
                     "safety filter's 1 cm)")
@@ -85,9 +93,12 @@ def _settings(args: argparse.Namespace) -> dict:
             "gain_options": tuple(args.gain_options),
             "near_standoff_m": args.near_standoff_cm / 100,
             "search_passes": args.search_passes, "search_lr": args.search_lr,
+            "search_min_share": args.search_min_share,
             "decide_lr": args.decide_lr, "decide_ambiguity_m": args.decide_ambiguity_mm / 1000,
             "budget_x": args.budget_x,
-            "transit_speed_m_s": args.transit_speed_cm_s / 100, "tilt_deg": args.tilt_deg}
+            "transit_speed_m_s": args.transit_speed_cm_s / 100,
+            "pass_speeds_m_s": tuple(v / 100 for v in args.pass_speeds_cm_s),
+            "tilt_deg": args.tilt_deg}
 
 
 def add_split_argument(ap: argparse.ArgumentParser) -> None:

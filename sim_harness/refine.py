@@ -89,6 +89,10 @@ class RefineConfig:
     # the median scan of two or more lines 13.8 -> 16.1 s)
     search_passes: int = 1
     search_lr: float = 25.0
+    # move "gain": a search pass only where at least this share of the target area's points
+    # is blind (0: wherever any is). A raster of two or more lines leaves strips at the
+    # area's edge (3-20 % of it); one line leaves most of it
+    search_min_share: float = 0.0
     # the speed of the moves between passes (to a pass's start, down to and up from its
     # standoff; the passes themselves at the expert's speed, ExpertConfig.speed_m_s); 0: the
     # expert's. The safety filter's step clamp (5 mm a tick at 10 Hz) bounds it. 3 cm/s on
@@ -96,6 +100,11 @@ class RefineConfig:
     # the closed-loop draw's added time 122 -> 96 %, but 71 of its 78 nodes against 73: not
     # the default (docs/results/2026-12-near-passes-and-search.md)
     transit_speed_m_s: float = 0.0
+    # move "gain": the speeds a pass (a candidate's, and the search's) is weighed at, each
+    # option at each; 0: the expert's (ExpertConfig.speed_m_s). Nearer the tissue a pass
+    # counts about four times as much, so a quicker one may tell as much per second. The
+    # moves to and from a pass go at least as fast as it
+    pass_speeds_m_s: tuple[float, ...] = (0.0,)
     # what is worth knowing of a node's position (information beyond it is not worth the
     # probe's time: its variance is added to the posterior's before the gain is taken)
     resolution_m: float = 0.001
@@ -118,13 +127,16 @@ class RefineConfig:
                 and self.reaches_m and all(r > 0 for r in self.reaches_m)
                 and self.min_gain_nats >= 0 and self.resolution_m > 0
                 and self.search_passes >= 0 and self.search_lr > 0
+                and 0 <= self.search_min_share < 1
                 and self.transit_speed_m_s >= 0 and 0 < self.tilt_deg <= 45
+                and self.pass_speeds_m_s and all(v >= 0 for v in self.pass_speeds_m_s)
                 and self.decide_lr >= 0 and self.decide_ambiguity_m >= 0
                 and (self.budget_x == 0 or self.budget_x >= 1)):
             raise ValueError("open_lr, cross_half_m, dwell_s, reaches_m, resolution_m, "
                              "search_lr must be > 0, ambiguity_m, max_moves, min_gain_nats, "
                              "decide_lr, decide_ambiguity_m, "
                              "search_passes and transit_speed_m_s >= 0, rounds >= 1, "
+                             "0 <= search_min_share < 1, pass_speeds_m_s >= 0, "
                              "0 < tilt_deg <= 45, budget_x 0 (none) or >= 1")
         if not self.gain_options or not set(self.gain_options) <= set(GAIN_OPTIONS):
             raise ValueError(f"gain_options: some of {', '.join(GAIN_OPTIONS)}, got "
@@ -273,7 +285,7 @@ def _tilted(uv: np.ndarray, plane, surface, cfg: ExpertConfig, fast: ExpertConfi
 def _leg(at: np.ndarray, xy: np.ndarray, kind: str, reach: float, plane, surface,
          expert: ExpertConfig, heading_world: np.ndarray, across: np.ndarray,
          from_standoff_m: float | None = None, near_standoff_m: float | None = None,
-         transit_speed_m_s: float = 0.0, tilt_deg: float = 30.0):
+         transit_speed_m_s: float = 0.0, tilt_deg: float = 30.0, pass_speed_m_s: float = 0.0):
     """Plan one move from `at` (uv) over the estimate `xy` (uv); None where it leaves the tissue.
 
     Returns (time_s, pose, surface, normal) of its ticks after `at`'s, time_s in the leg's own
@@ -286,7 +298,7 @@ def _leg(at: np.ndarray, xy: np.ndarray, kind: str, reach: float, plane, surface
     Where the probe is at another standoff (`from_standoff_m`, the previous leg's; None: the
     expert's), the leg begins with the move to its own along the normal at `at`. That move
     and the transit to the pass's start (or the dwell's point) at `transit_speed_m_s` (0: the
-    expert's speed); the pass itself at the expert's.
+    pass's speed, if faster); the pass itself at `pass_speed_m_s` (0: the expert's).
     """
     standoff = near_standoff_m if kind in ("near", "along") else expert.standoff_m
     if kind != "dwell":
@@ -299,8 +311,10 @@ def _leg(at: np.ndarray, xy: np.ndarray, kind: str, reach: float, plane, surface
         uv = np.stack([at, xy])
     cfg = expert if standoff == expert.standoff_m else dataclasses.replace(expert,
                                                                           standoff_m=standoff)
-    fast = cfg if not transit_speed_m_s else dataclasses.replace(cfg,
-                                                                speed_m_s=transit_speed_m_s)
+    if pass_speed_m_s:
+        cfg = dataclasses.replace(cfg, speed_m_s=pass_speed_m_s)
+    fast = cfg if transit_speed_m_s <= cfg.speed_m_s else dataclasses.replace(
+        cfg, speed_m_s=transit_speed_m_s)
     try:
         if kind == "tilt":
             leg = _tilted(uv, plane, surface, cfg, fast, heading_world, tilt_deg)
@@ -489,9 +503,9 @@ def gain_extension(planned: PlannedPath, scan, plane, surface, probe, injection,
     dt = 1.0 / expert.control_rate_hz
     bases = [[information(scan, h) for h in hk] for hk in hyps]
     at = plane.to_uv(planned.surface_world[-1, :2])
-    options = [(kind, r) for kind in ("cross", "near", "along", "tilt")
-               if kind in cfg.gain_options for r in cfg.reaches_m] \
-        + ([("dwell", cfg.dwell_s)] if "dwell" in cfg.gain_options else [])
+    options = [(kind, r, v) for kind in ("cross", "near", "along", "tilt")
+               if kind in cfg.gain_options for r in cfg.reaches_m for v in cfg.pass_speeds_m_s] \
+        + ([("dwell", cfg.dwell_s, 0.0)] if "dwell" in cfg.gain_options else [])
     left = [k for k, f in enumerate(found)
             if not (cfg.decide_lr and f.lr >= cfg.decide_lr
                     and f.ambiguity_m <= cfg.decide_ambiguity_m)]
@@ -503,10 +517,10 @@ def gain_extension(planned: PlannedPath, scan, plane, surface, probe, injection,
             # a pass shorter than where the node may be leaves part of it unseen (the
             # localiser searches within LocaliseConfig.margin_m of the scanned surface)
             wide = [r for r in cfg.reaches_m if r >= found[k].ambiguity_m] or [max(cfg.reaches_m)]
-            for kind, reach in [o for o in options if o[0] == "dwell" or o[1] in wide]:
+            for kind, reach, speed in [o for o in options if o[0] == "dwell" or o[1] in wide]:
                 leg = _leg(at, xy, kind, reach, plane, surface, expert, heading_world, across,
                            standoff, cfg.near_standoff_m, cfg.transit_speed_m_s,
-                           cfg.tilt_deg)
+                           cfg.tilt_deg, speed)
                 if leg is None or len(leg[0]) * dt > budget_s:
                     continue
                 sc = _probe_scan(leg[1], leg[2], dt)
@@ -613,26 +627,36 @@ def _search_legs(scan, taken, at, standoff, plane, surface, probe, injection, am
     legs = []
     while len(legs) < cfg.search_passes:
         blind = _expected_lr(info) < cfg.search_lr
-        if not blind.any():
+        if not blind.any() or (not legs and blind.mean() < cfg.search_min_share):
             break
         uv = plane.to_uv(pts[blind, :2])
         s = uv @ along
         centre = uv.mean(0) - (s.mean() - 0.5 * (s.min() + s.max())) * along
         reach = max(0.5 * float(np.ptp(s)), min(cfg.reaches_m))
-        leg = None
-        for r in (reach, reach / 2):
-            leg = _leg(at, centre, "along", r, plane, surface, expert, heading_world, across,
-                       standoff, cfg.near_standoff_m, cfg.transit_speed_m_s)
-            if leg is not None and len(leg[0]) * dt > budget_s:
-                leg = None
-            if leg is not None:
-                break
-        if leg is None:
+        best = None  # (points it lets see per second, leg, the information after it)
+        for speed in cfg.pass_speeds_m_s:
+            leg = None
+            for r in (reach, reach / 2):
+                leg = _leg(at, centre, "along", r, plane, surface, expert, heading_world,
+                           across, standoff, cfg.near_standoff_m, cfg.transit_speed_m_s,
+                           pass_speed_m_s=speed)
+                if leg is not None and len(leg[0]) * dt > budget_s:
+                    leg = None
+                if leg is not None:
+                    break
+            if leg is None:
+                continue
+            after = tuple(a + b for a, b in zip(
+                info, information(_probe_scan(leg[1], leg[2], dt)), strict=True))
+            rate = float((blind & (_expected_lr(after) >= cfg.search_lr)).sum()) / float(
+                leg[0][-1])
+            if best is None or rate > best[0]:
+                best = (rate, leg, after)
+        if best is None:
             break
+        _, leg, info = best
         legs.append(leg)
         budget_s -= len(leg[0]) * dt
-        info = tuple(a + b for a, b in zip(info, information(_probe_scan(leg[1], leg[2], dt)),
-                                           strict=True))
         at, standoff = plane.to_uv(leg[2][-1, :2]), cfg.near_standoff_m
     return legs
 

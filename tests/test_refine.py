@@ -333,6 +333,15 @@ def test_the_search_passes_over_where_one_line_would_not_see_a_node_at_the_detec
 
     whole = counted(joined(planned, ext), site, activity=50.0)
     assert blind(scan) >= 10 and blind(whole) < 0.5 * blind(scan), (blind(scan), blind(whole))
+    # search_min_share: no search where less of the area than that is blind
+    share = blind(scan) / len(pts)
+    assert 0.1 < share < 0.95, share
+    for min_share, passes in ((share - 0.05, 1), (share + 0.05, 0)):
+        got = gain_extension(planned, scan, *args, RefineConfig(move="gain",
+                             search_min_share=min_share), EXPERT, HEADING)
+        assert got[1] == passes, (min_share, got[1])
+    with pytest.raises(ValueError, match="search_min_share"):
+        RefineConfig(move="gain", search_min_share=1.0)
     # three lines see the whole area: no search
     wide = three_lines()
     area3 = [(-0.03, -0.002), (0.03, -0.002), (0.03, 0.022), (-0.03, 0.022)]
@@ -358,6 +367,34 @@ def test_the_moves_between_passes_go_at_the_transit_speed_and_the_pass_at_the_ex
         assert np.ptp(surf[on_pass, 1]) == pytest.approx(0.04, abs=1e-3)
     steps = np.linalg.norm(np.diff(fast[1][:, :3], axis=0), axis=1)
     assert steps.max() <= 0.03 * dt * (1 + 1e-6) and steps.max() > 2 * EXPERT.speed_m_s * dt
+
+
+def test_a_quicker_pass_is_taken_where_it_tells_as_much_per_second():
+    """Weighed at 1 and 3 cm/s, the near pass over a node beside one line goes at 3 cm/s (and
+    the moves to it): a shorter scan, the node still placed within 4 mm."""
+    from gammapilot.sim_harness.refine import gain_extension
+
+    node = np.array([0.008, 0.009, -0.012])
+    planned = raster()
+    line = counted(planned, node)
+    dt = 1 / EXPERT.control_rate_hz
+    took = {}
+    for speeds in ((0.0,), (0.0, 0.03)):
+        cfg = RefineConfig(move="gain", search_passes=0, pass_speeds_m_s=speeds)
+        ext, moves = gain_extension(planned, line, PLANE, Flat(), PROBE, None, None, cfg,
+                                    EXPERT, HEADING)
+        assert moves == 1
+        steps = np.linalg.norm(np.diff(ext.pose_world[:, :3], axis=0), axis=1)
+        took[speeds] = (float(ext.time_s[-1] - planned.time_s[-1]), steps.max())
+        (after,), _ = localise(counted(joined(planned, ext), node), PROBE)
+        assert np.linalg.norm(after.position - node) < 0.004, speeds
+    (slow_s, slow_step), (fast_s, fast_step) = took[(0.0,)], took[(0.0, 0.03)]
+    assert slow_step <= EXPERT.speed_m_s * dt * (1 + 1e-6)
+    assert fast_step > 2 * EXPERT.speed_m_s * dt
+    assert fast_step <= 0.03 * dt * (1 + 1e-6)
+    assert fast_s < 0.6 * slow_s, took
+    with pytest.raises(ValueError, match="pass_speeds_m_s"):
+        RefineConfig(move="gain", pass_speeds_m_s=(0.01, -0.01))
 
 
 def test_a_tilted_pass_crosses_there_and_back_tilted_to_either_side_turning_at_the_rate():
