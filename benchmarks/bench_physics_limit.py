@@ -289,6 +289,9 @@ def print_tables(results, depths, activities) -> None:
                   f"{np.median([r['ticks'] for r in rs]) / 10:.1f} s), median "
                   f"{np.median([r['scan_ticks'] / r['ticks'] for r in rs]):.2f} x its raster, "
                   f"{_share_within(rs, 1.3):.0f} % of them within 1.3 x")
+    print(f"all: {len(pool)} trials, median "
+          f"{np.median([r['scan_ticks'] / r['ticks'] for r in pool]):.2f} x its raster, "
+          f"{_share_within(pool, 1.3):.0f} % of them within 1.3 x")
 
 
 def _share_within(rs, factor: float) -> float:
