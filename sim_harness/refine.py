@@ -91,7 +91,8 @@ class RefineConfig:
     search_lr: float = 25.0
     # move "gain": a search pass only where at least this share of the target area's points
     # is blind (0: wherever any is). A raster of two or more lines leaves strips at the
-    # area's edge (3-20 % of it); one line leaves most of it
+    # area's edge (3-20 % of it); one line leaves most of it. 0.25 on the validation stream:
+    # wider areas' median scan 16.1 -> 13.8 s, 72 of the draw's 78 nodes against 73
     search_min_share: float = 0.0
     # the speed of the moves between passes (to a pass's start, down to and up from its
     # standoff; the passes themselves at the expert's speed, ExpertConfig.speed_m_s); 0: the
@@ -103,7 +104,10 @@ class RefineConfig:
     # move "gain": the speeds a pass (a candidate's, and the search's) is weighed at, each
     # option at each; 0: the expert's (ExpertConfig.speed_m_s). Nearer the tissue a pass
     # counts about four times as much, so a quicker one may tell as much per second. The
-    # moves to and from a pass go at least as fast as it
+    # moves to and from a pass go at least as fast as it. 1-4 cm/s with the transit at 4 on
+    # the validation stream: single nodes as often found in 9.0 s against 13.0 (one line),
+    # but 69 of the closed-loop draw's 78 nodes against 73: two nodes 1-2 cm apart are told
+    # apart less (docs/results/2026-12-quicker-second-looks.md)
     pass_speeds_m_s: tuple[float, ...] = (0.0,)
     # what is worth knowing of a node's position (information beyond it is not worth the
     # probe's time: its variance is added to the posterior's before the gain is taken)
