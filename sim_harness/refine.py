@@ -95,8 +95,9 @@ class RefineConfig:
     # wider areas' median scan 16.1 -> 13.8 s, 72 of the draw's 78 nodes against 73
     search_min_share: float = 0.0
     # the speed of the moves between passes (to a pass's start, down to and up from its
-    # standoff; the passes themselves at the expert's speed, ExpertConfig.speed_m_s); 0: the
-    # expert's. The safety filter's step clamp (5 mm a tick at 10 Hz) bounds it. 3 cm/s on
+    # standoff; the passes themselves at the expert's speed, ExpertConfig.speed_m_s); 0, or
+    # slower than the pass: the pass's. The safety filter's step clamp (5 mm a tick at
+    # 10 Hz) bounds it. 3 cm/s on
     # the validation stream: single nodes as often found in 10.8 s against 13.0 (one line),
     # the closed-loop draw's added time 122 -> 96 %, but 71 of its 78 nodes against 73: not
     # the default (docs/results/2026-12-near-passes-and-search.md)
@@ -611,6 +612,8 @@ def _search_legs(scan, taken, at, standoff, plane, surface, probe, injection, am
     along the raster's lines at cfg.near_standoff_m through their middle, reaching over
     them (or half as far, where that leaves the tissue or takes more than `budget_s`
     seconds), then the points it leaves blind, and so on while the passes fit in `budget_s`.
+    Each pass at the speed of cfg.pass_speeds_m_s that lets the most of those points be seen
+    per second; none where fewer than cfg.search_min_share of the points are blind.
     """
     from gammapilot.client.localise import DetectionRule, LocaliseConfig, _candidates, _region
 
