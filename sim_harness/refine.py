@@ -95,9 +95,8 @@ class RefineConfig:
     # wider areas' median scan 16.1 -> 13.8 s, 72 of the draw's 78 nodes against 73
     search_min_share: float = 0.0
     # the speed of the moves between passes (to a pass's start, down to and up from its
-    # standoff; the passes themselves at the expert's speed, ExpertConfig.speed_m_s); 0, or
-    # slower than the pass: the pass's. The safety filter's step clamp (5 mm a tick at
-    # 10 Hz) bounds it. 3 cm/s on
+    # standoff; the passes themselves at pass_speeds_m_s's); 0, or slower than the pass: the
+    # pass's. The safety filter's step clamp (5 mm a tick at 10 Hz) bounds it. 3 cm/s on
     # the validation stream: single nodes as often found in 10.8 s against 13.0 (one line),
     # the closed-loop draw's added time 122 -> 96 %, but 71 of its 78 nodes against 73: not
     # the default (docs/results/2026-12-near-passes-and-search.md)
