@@ -140,7 +140,7 @@ class RefineConfig:
                              "search_lr must be > 0, ambiguity_m, max_moves, min_gain_nats, "
                              "decide_lr, decide_ambiguity_m, "
                              "search_passes and transit_speed_m_s >= 0, rounds >= 1, "
-                             "0 <= search_min_share < 1, pass_speeds_m_s >= 0, "
+                             "0 <= search_min_share < 1, pass_speeds_m_s (at least one) >= 0, "
                              "0 < tilt_deg <= 45, budget_x 0 (none) or >= 1")
         if not self.gain_options or not set(self.gain_options) <= set(GAIN_OPTIONS):
             raise ValueError(f"gain_options: some of {', '.join(GAIN_OPTIONS)}, got "

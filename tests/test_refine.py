@@ -393,8 +393,9 @@ def test_a_quicker_pass_is_taken_where_it_tells_as_much_per_second():
     assert fast_step > 2 * EXPERT.speed_m_s * dt
     assert fast_step <= 0.03 * dt * (1 + 1e-6)
     assert fast_s < 0.6 * slow_s, took
-    with pytest.raises(ValueError, match="pass_speeds_m_s"):
-        RefineConfig(move="gain", pass_speeds_m_s=(0.01, -0.01))
+    for bad in ((0.01, -0.01), ()):
+        with pytest.raises(ValueError, match=r"pass_speeds_m_s \(at least one\) >= 0"):
+            RefineConfig(move="gain", pass_speeds_m_s=bad)
 
 
 def test_a_tilted_pass_crosses_there_and_back_tilted_to_either_side_turning_at_the_rate():
